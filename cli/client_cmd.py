@@ -42,6 +42,15 @@ def register(subparsers) -> None:
         q = subparsers.add_parser(verb, help=text, description=text[0].upper() + text[1:] + ".")
         _cell_arg(q)
         q.set_defaults(func=run_simple, verb=verb)
+    r = subparsers.add_parser(
+        "reset", help="clear a fault, naming it (the robot stays holding until 'layla resume')",
+        description="Acknowledge and clear the daemon's fault. Name the fault you acknowledge (the name "
+                    "'layla status' shows after FAULT); clearing a fault never moves the robot: "
+                    "'layla resume' does.",
+        epilog="example:\n  layla reset following-error", formatter_class=argparse.RawDescriptionHelpFormatter)
+    r.add_argument("fault", metavar="FAULT", help="the name of the fault to clear, as 'layla status' shows it")
+    _cell_arg(r)
+    r.set_defaults(func=run_reset)
 
 
 def call(cell, verb: str, msg, timeout: float):
@@ -157,6 +166,15 @@ def run_simple(args) -> int:
         print_queue(reply.jobs, reply.message)
     else:
         print(reply.message)
+    return 0
+
+
+def run_reset(args) -> int:
+    from layla_planner.cell import load_cell
+    from layla_planner.messages import ResetRequest
+
+    cell = load_cell(args.cell)
+    print(call(cell, "reset", ResetRequest(fault=args.fault), args.timeout).message)
     return 0
 
 

@@ -140,7 +140,7 @@ def run(args) -> int:
     t0 = time.monotonic()
     procs = start_services(work, cell_file, records, queue)
     keys = bus.Keys(cell.name)
-    final = {"done", "failed", "interrupted", "cancelled"}
+    final = {"done", "deviated", "failed", "interrupted", "cancelled"}
     ok = False
     st = None
     try:
@@ -198,7 +198,7 @@ def _summary(console, jobs, records: Path, elapsed: float, ok: bool, codes, work
             f = Path(j.record_dir) / f"L{j.layer}_C{j.course}_job{j.id}.json"
             if f.exists():
                 summ = json.loads(f.read_text())
-        n_done += j.state == "done"
+        n_done += j.state in ("done", "deviated")  # deviated: laid, outside a tolerance
         if summ:
             t.add_row(str(j.id), str(j.layer), str(j.course), j.state, f"{summ['planned_speed'] * 1e3:.1f}",
                       f"{summ['measured_speed_mean'] * 1e3:.2f}", f"{summ['speed_error_max'] * 1e3:.2f}",

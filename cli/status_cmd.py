@@ -30,12 +30,14 @@ def status_line(st) -> str:
         parts.append(f"job {cur.job_id} L{cur.layer} C{cur.course} {cur.phase} {pct:5.1f}% "
                      f"v {cur.measured_speed * 1e3:6.1f}/{cur.planned_speed * 1e3:.1f} mm/s")
     r = st.rsi
-    parts.append(f"RSI {'ok' if r.connected else 'DOWN'} p99 {r.latency_p99_us:.0f} µs late {r.late_replies} "
-                 f"gaps {r.ipoc_gaps} Delay {r.delay}")
+    parts.append(f"RSI {'ok' if r.connected else 'DOWN'} p99 {r.latency_p99_us:.0f} µs late {r.robot_late} "
+                 f"(daemon {r.late_replies}) gaps {r.ipoc_gaps} Delay {r.delay}")
     q = st.queue
     parts.append("queue " + (", ".join(f"{k} {v}" for k, v in q.items() if v) or "empty"))
     if st.fault:
-        parts.append(f"FAULT: {st.fault}")
+        parts.append(f"FAULT{f' {st.fault_kind}' if st.fault_kind else ''}: {st.fault}")
+    elif st.holding_reason:
+        parts.append(f"holding: {st.holding_reason}")
     return " | ".join(parts)
 
 
@@ -54,7 +56,11 @@ def render(st):
     head.append(st.state + (" (paused)" if st.paused else ""), style=f"bold {colour}")
     head.append(f"   {st.message}")
     if st.fault:
-        head.append(f"\nFAULT: {st.fault}", style="bold red")
+        head.append(f"\nFAULT{f' {st.fault_kind}' if st.fault_kind else ''}: {st.fault}", style="bold red")
+        if st.fault_kind:
+            head.append(f"  (clear with: layla reset {st.fault_kind})")
+    elif st.holding_reason:
+        head.append(f"\nholding: {st.holding_reason}", style="bold yellow")
     head.append(f"\nplanner: {st.planner}")
     items = [head]
     cur = st.current
@@ -83,7 +89,7 @@ def render(st):
     rt = Table.grid(padding=(0, 2))
     rt.add_row("connected" if r.connected else Text("NOT CONNECTED", style="bold red"), f"packets {r.packets}",
                f"latency p50 {r.latency_p50_us:.0f} µs  p99 {r.latency_p99_us:.0f} µs  max {r.latency_max_us:.0f} µs",
-               f"late {r.late_replies}", f"IPOC gaps {r.ipoc_gaps}", f"Delay {r.delay} (max {r.max_delay})")
+               f"late {r.robot_late} (robot's count; daemon's {r.late_replies})", f"IPOC gaps {r.ipoc_gaps}", f"Delay {r.delay} (max {r.max_delay})")
     items.append(Panel(rt, title="RSI"))
     qt = Table(box=None, header_style="bold")
     for c in ("job", "layer", "course", "state", "reason"):

@@ -21,7 +21,7 @@ from rsi_emulator.faults import FaultConfig
 from rsi_emulator.runner import Emulator
 
 DEMO = Path(__file__).resolve().parents[1] / "layla_planner" / "data" / "laminates" / "demo.txt"
-FINAL = {"done", "failed", "interrupted", "cancelled"}
+FINAL = {"done", "deviated", "failed", "interrupted", "cancelled"}
 
 
 class EmulatorProcess:

@@ -8,13 +8,14 @@ daemon restart does not need to re-plan.
 States and the transitions this module allows (anything else raises :class:`QueueError`)::
 
     queued ──▶ planning ──▶ ready ──▶ executing ──▶ done
+      │            │          │            ├──────▶ deviated   (laid completely, outside a tolerance)
       │            │          │            ├──────▶ failed
       │            │          │            └──────▶ interrupted
       │            ├─▶ failed ├─▶ failed
       │            ├─▶ queued └─▶ queued      (planner lost / trajectory must be re-planned)
       └────────────┴──────────┴─▶ cancelled
 
-``done``, ``failed``, ``interrupted`` and ``cancelled`` are final: a course is never silently
+``done``, ``deviated`` ("done with deviations"), ``failed``, ``interrupted`` and ``cancelled`` are final: a course is never silently
 re-run. To lay it again, :meth:`CourseQueue.requeue` makes a *new* job for the same course.
 Every transition is recorded with its time and reason in the ``transitions`` table
 (:meth:`CourseQueue.history`).
@@ -40,12 +41,17 @@ from typing import Any
 import msgspec
 
 __all__ = ["CourseQueue", "Job", "Transition", "QueueError", "JobNotFound", "STATES", "TRANSITIONS",
-           "FINAL_STATES", "RESTART_REASON"]
+           "FINAL_STATES", "LAID_STATES", "RESTART_REASON", "SCHEMA_VERSION", "DEVIATED"]
 
 QUEUED, PLANNING, READY, EXECUTING = "queued", "planning", "ready", "executing"
 DONE, FAILED, INTERRUPTED, CANCELLED = "done", "failed", "interrupted", "cancelled"
-STATES = (QUEUED, PLANNING, READY, EXECUTING, DONE, FAILED, INTERRUPTED, CANCELLED)
-FINAL_STATES = frozenset({DONE, FAILED, INTERRUPTED, CANCELLED})
+#: "done with deviations": the course was laid completely but outside a tolerance of the cell
+#: file (which and where is in its reason and record). Counted with ``done`` in views.
+DEVIATED = "deviated"
+STATES = (QUEUED, PLANNING, READY, EXECUTING, DONE, DEVIATED, FAILED, INTERRUPTED, CANCELLED)
+FINAL_STATES = frozenset({DONE, DEVIATED, FAILED, INTERRUPTED, CANCELLED})
+#: Final states of a course that was laid completely (``done`` and ``done with deviations``).
+LAID_STATES = frozenset({DONE, DEVIATED})
 #: Jobs that have not started executing (what ``cancel('all queued')`` cancels).
 PENDING_STATES = (QUEUED, PLANNING, READY)
 
@@ -53,8 +59,9 @@ TRANSITIONS: dict[str, frozenset[str]] = {
     QUEUED: frozenset({PLANNING, CANCELLED}),
     PLANNING: frozenset({READY, FAILED, QUEUED, CANCELLED}),
     READY: frozenset({EXECUTING, FAILED, QUEUED, CANCELLED}),
-    EXECUTING: frozenset({DONE, FAILED, INTERRUPTED}),
+    EXECUTING: frozenset({DONE, DEVIATED, FAILED, INTERRUPTED}),
     DONE: frozenset(),
+    DEVIATED: frozenset(),
     FAILED: frozenset(),
     INTERRUPTED: frozenset(),
     CANCELLED: frozenset(),
@@ -63,9 +70,10 @@ TRANSITIONS: dict[str, frozenset[str]] = {
 RESTART_REASON = "daemon stopped while executing (restart)"
 RESTART_PLANNING_REASON = "daemon restarted while planning: planning again"
 
-SCHEMA_VERSION = 1
-_SCHEMA = f"""
-CREATE TABLE IF NOT EXISTS jobs (
+#: 1: first release; 2: state ``deviated`` (the CHECK constraint on ``jobs.state``).
+SCHEMA_VERSION = 2
+_JOBS_TABLE = f"""
+CREATE TABLE {{name}} (
     id               INTEGER PRIMARY KEY AUTOINCREMENT,
     source           TEXT    NOT NULL,
     layer            INTEGER NOT NULL,
@@ -81,7 +89,8 @@ CREATE TABLE IF NOT EXISTS jobs (
     position         INTEGER NOT NULL,
     interrupted_at_s REAL,
     record_dir       TEXT
-);
+)"""
+_SCHEMA = _JOBS_TABLE.format(name="IF NOT EXISTS jobs") + """;
 CREATE INDEX IF NOT EXISTS jobs_state_position ON jobs (state, position);
 CREATE TABLE IF NOT EXISTS transitions (
     job_id     INTEGER NOT NULL REFERENCES jobs (id),
@@ -185,6 +194,8 @@ class CourseQueue:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._lock = threading.RLock()
+        #: The schema version this file was migrated from when opened (``None``: no migration).
+        self.migrated_from: int | None = None
         self._db: sqlite3.Connection | None = sqlite3.connect(
             str(self.path), timeout=timeout, isolation_level=None, check_same_thread=False)
         db = self._db
@@ -193,16 +204,29 @@ class CourseQueue:
             if mode.lower() != "wal":
                 raise QueueError(f"{self.path}: SQLite refused WAL mode (journal_mode={mode})")
             db.execute("PRAGMA synchronous=NORMAL")
-            db.execute("PRAGMA foreign_keys=ON")
-            version = db.execute("PRAGMA user_version").fetchone()[0]
-            if version > SCHEMA_VERSION:
-                raise QueueError(f"{self.path}: queue schema version {version} is newer than this "
-                                 f"LayLa understands ({SCHEMA_VERSION})")
+            # off while the schema is made or migrated (rebuilding ``jobs`` under the rows of
+            # ``transitions`` that reference it); checked before the commit
+            db.execute("PRAGMA foreign_keys=OFF")
             with self._tx():
+                version = db.execute("PRAGMA user_version").fetchone()[0]
+                if version > SCHEMA_VERSION:
+                    raise QueueError(f"{self.path}: queue schema version {version} is newer than this "
+                                     f"LayLa understands ({SCHEMA_VERSION})")
+                if 0 < version < SCHEMA_VERSION:
+                    self.migrated_from = version
+                    _rebuild_jobs(db)
                 for stmt in _SCHEMA.split(";"):
                     if stmt.strip():
                         db.execute(stmt)
+                bad = db.execute("PRAGMA foreign_key_check").fetchall()
+                if bad:
+                    raise QueueError(f"{self.path}: {len(bad)} transition(s) refer to missing jobs")
                 db.execute(f"PRAGMA user_version={SCHEMA_VERSION}")
+            db.execute("PRAGMA foreign_keys=ON")
+        except QueueError:
+            db.close()
+            self._db = None
+            raise
         except sqlite3.DatabaseError as e:
             db.close()
             self._db = None
@@ -476,6 +500,22 @@ class CourseQueue:
                     self._transition(db, job, new, why, {}, now)
                     changed.append(job.id)
             return [self._get(db, i) for i in changed]
+
+
+def _rebuild_jobs(db: sqlite3.Connection) -> None:
+    """Rebuild ``jobs`` with this version's definition (constraints, new columns), keeping every
+    row, its id and the id sequence (inside the caller's transaction, foreign keys off)."""
+    old_cols = [r[1] for r in db.execute("PRAGMA table_info(jobs)")]
+    seq = db.execute("SELECT seq FROM sqlite_sequence WHERE name = 'jobs'").fetchone()
+    db.execute("DROP TABLE IF EXISTS jobs_migrating")
+    db.execute(_JOBS_TABLE.format(name="jobs_migrating"))
+    common = ", ".join(c for c in (r[1] for r in db.execute("PRAGMA table_info(jobs_migrating)"))
+                       if c in old_cols)
+    db.execute(f"INSERT INTO jobs_migrating ({common}) SELECT {common} FROM jobs")
+    db.execute("DROP TABLE jobs")
+    db.execute("ALTER TABLE jobs_migrating RENAME TO jobs")
+    if seq is not None:
+        db.execute("UPDATE sqlite_sequence SET seq = MAX(seq, ?) WHERE name = 'jobs'", (seq[0],))
 
 
 def _blob(b: Any) -> bytes:

@@ -7,7 +7,7 @@ Tasks on the loop:
     a few ahead of execution, validates and stores what comes back;
   * the status task — publishes :class:`~layla_planner.messages.Status` at 10 Hz.
 Operator commands arrive as Zenoh queries on ``layla/<cell>/cmd/<verb>`` (enqueue, queue,
-pause, resume, abort, cancel, status); their handlers run on Zenoh threads and hand the work
+pause, resume, abort, cancel, reset, status); their handlers run on Zenoh threads and hand the work
 to the loop. SQLite and file access run in worker threads, never on the loop.
 """
 
@@ -31,7 +31,7 @@ from layla_planner.cell import CellConfig
 from layla_planner.laminate import LaminateError, index_laminate
 from layla_planner.placement import StackingDecision, course_as_laid, resolve_stacking
 from layla_planner.messages import (CommandReply, CurrentCourse, EnqueueRequest, Event, JobView, PlanReply,
-                                    PlanRequest, RsiHealth, Status)
+                                    PlanRequest, ResetRequest, RsiHealth, Status)
 from layla_planner.trajectory import decode
 
 from . import queue as Q
@@ -139,6 +139,14 @@ class Daemon:
     async def cmd_abort(self, payload: bytes) -> CommandReply:
         return CommandReply(message=await self.executor.abort())
 
+    async def cmd_reset(self, payload: bytes) -> CommandReply:
+        req = bus.unpack(payload, ResetRequest)
+        reset = getattr(self.executor, "reset", None)
+        if reset is None:
+            return CommandReply(ok=False, message="reset is not supported yet by this daemon")
+        ok, message = reset(req.fault)
+        return CommandReply(ok=ok, message=message)
+
     async def cmd_cancel(self, payload: bytes) -> CommandReply:
         ids = await self.db("cancel", "all queued")
         return CommandReply(message=f"cancelled {len(ids)} job(s) not yet executing", ids=ids)
@@ -224,9 +232,10 @@ class Daemon:
         q_cmd = rec.cmd[rec.n - 1].tolist() if rec.n else []
         q_act = np.radians(rec.act[rec.n - 1]).tolist() if rec.n else []
         return Status(time=time.time(), cell=self.cell.name, state=ex.state, paused=ex.paused, message=ex.message,
-                      fault=ex.fault, q_cmd=q_cmd, q_act=q_act, lower=ex.robot.lower.tolist(),
+                      fault=ex.fault, fault_kind=getattr(ex, "fault_kind", ""),
+                      holding_reason=getattr(ex, "holding_reason", ""), q_cmd=q_cmd, q_act=q_act, lower=ex.robot.lower.tolist(),
                       upper=ex.robot.upper.tolist(), current=cur,
-                      rsi=RsiHealth(connected=ep.connected, packets=ep.packets, latency_p50_us=p50, latency_p99_us=p99,
+                      rsi=RsiHealth(connected=ep.connected, packets=ep.packets, robot_late=getattr(ep, "robot_late", 0), latency_p50_us=p50, latency_p99_us=p99,
                                     latency_max_us=pmax, late_replies=ep.late, ipoc_gaps=ep.ipoc_gaps,
                                     delay=ep.last_delay, max_delay=ep.max_delay),
                       queue=dict(self._counts), planner=self.planner_status, jobs=list(self._jobs))
@@ -286,7 +295,7 @@ class Daemon:
             self.session = s
             self._status_pub = s.declare_publisher(self.keys.status)
             self._event_pub = s.declare_publisher(self.keys.event)
-            for verb in ("enqueue", "queue", "pause", "resume", "abort", "cancel", "status"):
+            for verb in ("enqueue", "queue", "pause", "resume", "abort", "cancel", "reset", "status"):
                 self._serve(verb, getattr(self, f"cmd_{verb}"))
             for job in changed:
                 self.emit("recovered", job.id, f"after restart: {job.state} ({job.reason})")

@@ -105,6 +105,14 @@ class Empty(msgspec.Struct, kw_only=True):
     version: int = VERSION
 
 
+class ResetRequest(msgspec.Struct, kw_only=True):
+    """Clear a fault (``layla/<cell>/cmd/reset``): the operator names the fault he acknowledges
+    (:attr:`Status.fault_kind`)."""
+
+    version: int = VERSION
+    fault: str = ""
+
+
 # --- status and events ----------------------------------------------------------------------
 
 class RsiHealth(msgspec.Struct, kw_only=True):
@@ -113,8 +121,12 @@ class RsiHealth(msgspec.Struct, kw_only=True):
     latency_p50_us: float = 0.0
     latency_p99_us: float = 0.0
     latency_max_us: float = 0.0
+    robot_late: int = 0
+    """Cycles the ROBOT counted late (the sum of the rises of its Delay): the headline lateness
+    figure, as the robot saw it."""
     late_replies: int = 0
-    """Replies that took longer than one cycle, counted by the daemon."""
+    """Replies that took longer than one cycle, counted by the daemon in-process (a second
+    figure: it cannot see time lost before the packet reached the daemon)."""
     ipoc_gaps: int = 0
     """Packets whose IPOC advanced by more than one cycle (robot packets lost)."""
     delay: int = 0
@@ -149,6 +161,10 @@ class Status(msgspec.Struct, kw_only=True):
     paused: bool = False
     message: str = ""
     fault: str = ""
+    fault_kind: str = ""
+    """The fault's name, the one ``layla reset NAME`` clears ('' when there is no fault)."""
+    holding_reason: str = ""
+    """Why the robot is holding still, waiting for an operator ('' while it moves or is idle)."""
     q_cmd: list[float] = msgspec.field(default_factory=list)
     q_act: list[float] = msgspec.field(default_factory=list)
     lower: list[float] = msgspec.field(default_factory=list)

@@ -112,6 +112,7 @@ def test_transition_table_is_enforced(qpath, src):
     paths = {"queued": [], "planning": ["planning"], "ready": ["planning", "ready"],
              "executing": ["planning", "ready", "executing"],
              "done": ["planning", "ready", "executing", "done"],
+             "deviated": ["planning", "ready", "executing", "deviated"],
              "failed": ["planning", "failed"], "interrupted": ["planning", "ready", "executing",
                                                                 "interrupted"],
              "cancelled": ["cancelled"]}
@@ -128,9 +129,9 @@ def test_transition_table_is_enforced(qpath, src):
                     q.set_state(jid, dst)
                 assert q.get(jid).state == src  # unchanged
     # the table itself: finals are final, executing never goes back to a pending state
-    for s in ("done", "failed", "interrupted", "cancelled"):
+    for s in ("done", "deviated", "failed", "interrupted", "cancelled"):
         assert not TRANSITIONS[s]
-    assert TRANSITIONS["executing"] == {"done", "failed", "interrupted"}
+    assert TRANSITIONS["executing"] == {"done", "deviated", "failed", "interrupted"}
 
 
 def test_unknown_state_and_field_raise(q):
@@ -201,7 +202,7 @@ def test_list_filters_and_counts(q):
     assert [j.id for j in q.list("queued")] == [ids[0], ids[3]]
     assert [j.id for j in q.list(["ready", "planning"])] == [ids[1], ids[2]]
     c = q.counts()
-    assert c == {"queued": 2, "planning": 1, "ready": 1, "executing": 0, "done": 0, "failed": 0,
+    assert c == {"queued": 2, "planning": 1, "ready": 1, "executing": 0, "done": 0, "deviated": 0, "failed": 0,
                  "interrupted": 0, "cancelled": 1}
 
 
@@ -350,3 +351,68 @@ def test_killed_mid_write_leaves_last_committed_state(qpath):
             blob = q.load_trajectory(j.id)
             assert blob is None or blob == bytes(range(256)) * 4096
         assert q.counts()["ready"] >= 20 * last_reported
+
+
+#: The schema of queue files written by the first release (user_version 1), verbatim.
+SCHEMA_V1 = """
+CREATE TABLE jobs (
+    id INTEGER PRIMARY KEY AUTOINCREMENT, source TEXT NOT NULL, layer INTEGER NOT NULL,
+    course INTEGER NOT NULL, reversed INTEGER NOT NULL DEFAULT 0 CHECK (reversed IN (0, 1)),
+    state TEXT NOT NULL CHECK (state IN ('queued', 'planning', 'ready', 'executing', 'done', 'failed',
+                                         'interrupted', 'cancelled')),
+    reason TEXT NOT NULL DEFAULT '', created REAL NOT NULL, updated REAL NOT NULL, started REAL,
+    finished REAL, trajectory BLOB, position INTEGER NOT NULL, interrupted_at_s REAL, record_dir TEXT);
+CREATE INDEX jobs_state_position ON jobs (state, position);
+CREATE TABLE transitions (job_id INTEGER NOT NULL REFERENCES jobs (id), at REAL NOT NULL,
+    from_state TEXT, to_state TEXT NOT NULL, reason TEXT NOT NULL DEFAULT '');
+CREATE INDEX transitions_job ON transitions (job_id);
+"""
+
+
+def test_migrates_a_version_1_file_keeping_every_row(qpath):
+    """A queue file of the first release opens: its rows, ids, trajectories and history are kept,
+    the id sequence goes on after the highest id ever given, and the new state ``deviated`` is
+    accepted (the old CHECK constraint refused it)."""
+    qpath.parent.mkdir(parents=True)
+    con = sqlite3.connect(qpath)
+    con.executescript(SCHEMA_V1)
+    for i, state in enumerate(("queued", "ready", "executing", "done", "cancelled"), start=1):
+        con.execute("INSERT INTO jobs (source, layer, course, state, reason, created, updated, position, "
+                    "trajectory) VALUES ('a.txt', 1, ?, ?, 'old', 1.0, 2.0, ?, ?)",
+                    (i, state, i, b"plan" if state == "ready" else None))
+        con.execute("INSERT INTO transitions VALUES (?, 1.0, NULL, ?, 'old')", (i, state))
+    con.execute("INSERT INTO jobs (source, layer, course, state, created, updated, position) "
+                "VALUES ('a.txt', 9, 9, 'queued', 1, 1, 9)")
+    con.execute("DELETE FROM jobs WHERE layer = 9")  # the sequence is ahead of the rows
+    con.execute("PRAGMA user_version=1")
+    con.commit()
+    with pytest.raises(sqlite3.IntegrityError):  # what the old file refuses
+        con.execute("UPDATE jobs SET state = 'deviated' WHERE id = 3")
+    con.close()
+
+    with CourseQueue(qpath) as q:
+        assert q.migrated_from == 1
+        jobs = q.list()
+        assert [(j.id, j.course, j.state, j.reason) for j in jobs] == [
+            (1, 1, "queued", "old"), (2, 2, "ready", "old"), (3, 3, "executing", "old"),
+            (4, 4, "done", "old"), (5, 5, "cancelled", "old")]
+        assert q.load_trajectory(2) == b"plan"
+        assert [h.to_state for h in q.history(4)] == ["done"]
+        assert q.set_state(3, "deviated", "speed outside ±1 %").state == "deviated"
+        assert q.enqueue("b.txt", 1, 1) == 7  # not 6: id 6 was given once
+        assert q.counts()["deviated"] == 1
+        assert q.db.execute("PRAGMA foreign_keys").fetchone()[0] == 1
+        assert q.db.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
+    with CourseQueue(qpath) as q:  # reopening does not migrate again
+        assert q.migrated_from is None
+        assert q.get(3).state == "deviated"
+        assert sqlite3.connect(qpath).execute("PRAGMA user_version").fetchone()[0] >= 2
+
+
+def test_newer_schema_is_refused(qpath):
+    qpath.parent.mkdir(parents=True)
+    con = sqlite3.connect(qpath)
+    con.execute("PRAGMA user_version=999")
+    con.close()
+    with pytest.raises(QueueError, match="newer than this LayLa"):
+        CourseQueue(qpath)
