@@ -6,6 +6,7 @@ plan with a PlanningError that names the course and the reason.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 
@@ -13,6 +14,7 @@ import msgspec
 import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
+from scipy.spatial import cKDTree
 
 from layla_planner.cell import default_cell
 from layla_planner.geometry import build_tool_path, tcp_frames
@@ -32,14 +34,82 @@ ROBOT = CELL.robot_model()
 DEG = np.pi / 180
 
 
-def assert_quality(m: Verification, label: str) -> None:
-    """The issue's quality bar."""
-    assert m.speed_within_05pct >= 0.995, f"{label}: only {m.speed_within_05pct:.4f} of deposit ticks within ±0.5 %"
+#: Largest relative error of the deposit TCP speed (FK chord speed between neighbouring 4 ms
+#: deposit ticks vs the planned laydown speed) on clean input. Measured: ≤ 1.02e-6 on every
+#: clean course here (the noisy 0.1 mm synthetic course; the shipped ones ≤ 6.5e-7).
+SPEED_ERR_MAX = 1.5e-6
+#: The same on the shipped design output the fit has to smooth (staircase ±45° plies, up to
+#: 0.49 mm off the waypoints); measured per laminate (maximum over its planned courses):
+SHIPPED_SPEED_ERR = {
+    "complexPath.txt": 1.5e-4,  # 1.078e-4 (L1 C43)
+    "ExampleRik2.txt": 2.0e-4,  # 1.464e-4 (L5 C62)
+    "ExampleRik3.txt": 2.0e-5,  # 1.392e-5 (L1 C83)
+    "ExampleRik4.txt": 1.5e-4,  # 1.078e-4 (L1 C43)
+}
+#: The FK polyline of the 4 ms ticks is a chord approximation of the planned curve: measured
+#: waypoint distances agree with the fit's own figure within 0.09 µm on every course here, and
+#: exceed the fit's tolerance by at most 0.01 µm (m).
+DEV_SLACK = 0.15e-6
+
+
+@dataclass(frozen=True)
+class FkMeasure:
+    """A trajectory measured by forward kinematics here, with no verify/planner helper."""
+
+    speed_err: float
+    """Largest |chord speed − planned laydown speed| / planned over deposit tick pairs."""
+    waypoint_dev: float
+    """Largest distance of a given waypoint from the FK polyline of the deposit ticks, m."""
+
+
+def fk_tcp(q: np.ndarray) -> np.ndarray:
+    """TCP positions (n, 3) in the laminate frame, m, of joint samples q (n, 6)."""
+    return (np.linalg.inv(CELL.laminate_matrix()) @ fk(ROBOT, q) @ CELL.tcp_matrix())[:, :3, 3]
+
+
+def distance_to_polyline(pts: np.ndarray, line: np.ndarray) -> np.ndarray:
+    """Distance (m,) of each point from the polyline ``line`` (n, 3): nearest vertex (k-d tree),
+    then the nearer of the two segments at that vertex."""
+    _, k = cKDTree(line).query(pts)
+    best = np.full(len(pts), np.inf)
+    for first in (k - 1, k):
+        a = np.clip(first, 0, len(line) - 2)
+        A, ab = line[a], line[a + 1] - line[a]
+        t = np.clip(np.sum((pts - A) * ab, axis=1) / np.maximum(np.sum(ab * ab, axis=1), 1e-30), 0.0, 1.0)
+        best = np.minimum(best, np.linalg.norm(pts - (A + t[:, None] * ab), axis=1))
+    return best
+
+
+def fk_measure(traj, course) -> FkMeasure:
+    p = fk_tcp(traj.q_array())
+    dep = traj.phase_array() == DEPOSIT
+    both = dep[1:] & dep[:-1]
+    chord_speed = np.linalg.norm(np.diff(p, axis=0), axis=1)[both] / traj.dt
+    v = traj.info.laydown_speed
+    idx = np.flatnonzero(dep)
+    path = p[max(idx[0] - 1, 0):idx[-1] + 2]  # the deposit ends between ticks: one more each side
+    pts = course.points[::-1] if traj.reversed else course.points
+    return FkMeasure(float(np.abs(chord_speed - v).max() / v), float(distance_to_polyline(pts, path).max()))
+
+
+def assert_quality(m: Verification, label: str, res=None, course=None, speed_err: float = SPEED_ERR_MAX) -> FkMeasure | None:
+    """The issue's quality bar; with ``res`` and ``course`` also measured by FK here: the deposit
+    speed's largest relative error ≤ ``speed_err`` and every waypoint within the fit's tolerance."""
+    assert m.speed_within_05pct == 1.0, f"{label}: only {m.speed_within_05pct:.4f} of deposit ticks within ±0.5 %"
     assert m.path_max_dev <= 0.5e-3, f"{label}: waypoint {m.path_max_dev * 1e3:.3f} mm from the path"
     assert m.tool_x_max_angle <= 1.0 * DEG, f"{label}: tool x {np.degrees(m.tool_x_max_angle):.3f}° off −tangent"
     assert max(m.limit_usage) <= 1.0 + 1e-9, f"{label}: limit usage {m.limit_usage}"
     assert m.laser_matches_deposit, f"{label}: laser not on exactly during deposit"
     assert m.deposit_ticks >= 1
+    if res is None:
+        return None
+    f = fk_measure(res.trajectory, course)
+    assert f.speed_err <= speed_err, f"{label}: deposit speed off by {100 * f.speed_err:.5f} % (FK)"
+    assert f.waypoint_dev <= CELL.process.max_fit_deviation, \
+        f"{label}: a waypoint {f.waypoint_dev * 1e3:.5f} mm from the FK path"
+    assert abs(f.waypoint_dev - res.trajectory.info.fit_max_dev) <= DEV_SLACK, \
+        f"{label}: FK deviation {f.waypoint_dev * 1e3:.5f} mm, the planner says {res.trajectory.info.fit_max_dev * 1e3:.5f} mm"
+    return f
 
 
 def plan_and_verify(course, **opts):
@@ -53,12 +123,14 @@ def plan_and_verify(course, **opts):
 def test_reference_courses_at_full_speed(name):
     course = read_course(LAMINATES / name, 1, 1)
     res, m = plan_and_verify(course)
-    assert_quality(m, name)
+    # measured: speed error 7.7e-8 (simplePath), 4.2e-7 (circularPath)
+    f = assert_quality(m, name, res, course, speed_err=6e-7)
     info = res.trajectory.info
     assert info.laydown_speed == pytest.approx(0.1)  # both are gentle enough for 0.1 m/s
     assert info.speed_limited_by == ""
     assert m.laydown_speed == pytest.approx(0.1, rel=1e-3)  # FK-measured, not the planner's claim
-    assert info.fit_max_dev <= 0.15e-3 + 1e-9  # clean input: the 0.15 mm target
+    # clean input: the 0.15 mm target, by FK (measured 0.14991 mm simplePath, 0.12712 mm circularPath)
+    assert f.waypoint_dev <= 0.15e-3 + DEV_SLACK
 
 
 def test_s_course_length_and_duration():
@@ -76,16 +148,32 @@ def test_s_course_length_and_duration():
     assert z_lam[res.trajectory.phase_array() == DEPOSIT, 2].max() < -0.999
 
 
-def test_speed_is_reached_before_the_tow_touches_and_held_after():
-    course = read_course(LAMINATES / "simplePath.txt", 1, 1)
-    res = plan_course(course, CELL, ROBOT)
-    s, sd = res.tick_s, res.tick_sdot
-    v = res.trajectory.info.laydown_speed
+@pytest.mark.parametrize("name", ["simplePath.txt", "circularPath.txt"])
+def test_speed_is_reached_before_the_tow_touches_and_held_after(name):
+    """By FK of the 4 ms samples: the roller is on the (flat) mold — TCP height 0 within 1 nm —
+    for at least the 30 mm extension before the tow touches and after it is cut, and the TCP
+    moves at the laydown speed on all of it; the trajectory starts and ends at rest."""
+    course = read_course(LAMINATES / name, 1, 1)
+    traj = plan_course(course, CELL, ROBOT).trajectory
+    p = fk_tcp(traj.q_array())
+    v = traj.info.laydown_speed
+    chord = np.linalg.norm(np.diff(p, axis=0), axis=1)  # chord[k]: tick k → k+1, m
+    dep = np.flatnonzero(traj.phase_array() == DEPOSIT)
+    on = np.abs(p[:, 2]) <= 1e-9
+    assert on[dep].all()
+    # the run of on-mold ticks around the deposit
+    first = dep[0] - np.argmin(on[dep[0]::-1]) + 1 if not on[:dep[0]].all() else 0
+    last = dep[-1] + np.argmin(on[dep[-1]:]) - 1 if not on[dep[-1]:].all() else len(p) - 1
     ext = CELL.process.extension_length
-    on_mold = (s >= -ext) & (s <= res.path.length + ext)
-    assert np.allclose(sd[on_mold], v, rtol=1e-9)
-    assert sd[0] == 0.0 and sd[-1] == pytest.approx(0.0, abs=1e-9)
-    assert np.all(np.diff(s) >= -1e-12)
+    # measured: 30.8 mm before and 31.2 mm after (simplePath), 30.8 / 31.2 mm (circularPath)
+    assert chord[first:dep[0]].sum() >= ext, f"on the mold {chord[first:dep[0]].sum() * 1e3:.2f} mm before the tow touches"
+    assert chord[dep[-1]:last].sum() >= ext, f"on the mold {chord[dep[-1]:last].sum() * 1e3:.2f} mm after the cut"
+    speed = chord[first:last] / traj.dt
+    # measured 7.7e-8 (simplePath), 4.2e-7 (circularPath)
+    assert np.abs(speed - v).max() <= 6e-7 * v, f"{np.abs(speed - v).max() / v:.3e}"
+    # rest to rest: the first and last 4 ms steps are tiny (measured 27 µm/s and ≤ 15 µm/s)
+    assert chord[0] / traj.dt < 1e-4 and chord[-1] / traj.dt < 1e-4
+    assert np.abs(np.diff(traj.q_array()[[0, 1]], axis=0)).max() < 1e-6
 
 
 def test_requested_speed_too_high_is_reduced_to_the_largest_feasible_and_said():
@@ -95,7 +183,7 @@ def test_requested_speed_too_high_is_reduced_to_the_largest_feasible_and_said():
     assert info.requested_speed == 1.5
     assert 0.1 < info.laydown_speed < 1.5
     assert info.speed_limited_by.split()[0] in {"A1", "A2", "A3", "A4", "A5", "A6"}
-    assert_quality(m, "simplePath @1.5 m/s")
+    assert_quality(m, "simplePath @1.5 m/s", res, course)
     # the largest: at 2 % more speed some limit would be exceeded at constant speed
     usage = np.array([info.peak_vel_pct, info.peak_acc_pct, info.peak_jerk_pct]).max()
     assert usage >= 85.0
@@ -107,7 +195,7 @@ def test_reverse_course_mirrors_the_direction():
     course = read_course(LAMINATES / "simplePath.txt", 1, 1)
     fwd, _ = plan_and_verify(course)
     rev, m = plan_and_verify(course, reverse=True)
-    assert_quality(m, "reversed simplePath")
+    assert_quality(m, "reversed simplePath", rev, course)
     p_f = (fk(ROBOT, fwd.trajectory.q_array()) @ CELL.tcp_matrix())[:, :3, 3]
     p_r = (fk(ROBOT, rev.trajectory.q_array()) @ CELL.tcp_matrix())[:, :3, 3]
     dep_f = p_f[fwd.trajectory.phase_array() == DEPOSIT]
@@ -136,7 +224,7 @@ def test_every_shipped_course_passes_or_fails_with_a_reason(name):
             assert e.reason and len(msg) > len(e.reason) + 20, msg  # a reason with detail
             failed += 1
             continue
-        assert_quality(m, label)
+        assert_quality(m, label, res, course, speed_err=SHIPPED_SPEED_ERR.get(name, SPEED_ERR_MAX))
         planned += 1
     assert planned + failed == len(idx.entries)
     if name in ("simplePath.txt", "circularPath.txt"):
@@ -145,13 +233,25 @@ def test_every_shipped_course_passes_or_fails_with_a_reason(name):
 
 def test_clean_layers_of_the_flat_laminate_plan_completely():
     """Layers 1 and 3 of ExampleAndreFlat are clean design output: every course of more than
-    four waypoints plans (the staircase-digitised ±45° layers 2 and 4 are rejected as jagged)."""
+    four waypoints plans (the staircase-digitised ±45° layers 2 and 4 are rejected as jagged),
+    at the laydown speed and within the fit's tolerance by FK."""
     idx = index_laminate(LAMINATES / "ExampleAndreFlat.txt")
+    planned = []
     for layer in (1, 3):
         for entry in idx.select(layer):
             if entry.n_points <= 4:
                 continue
-            plan_course(idx.read(entry), CELL, ROBOT)
+            course = idx.read(entry)
+            res, m = plan_and_verify(course)  # raises PlanningError if it does not plan
+            label = f"L{entry.layer} C{entry.course}"
+            # measured: speed error ≤ 6.5e-7 (L1 C21); every waypoint within the fit's
+            # tolerance (0.15 mm, or 3 σ of the waypoint noise) + 0.01 µm
+            f = assert_quality(m, label, res, course)
+            assert f.waypoint_dev <= res.fit.tolerance + DEV_SLACK, f"{label}: {f.waypoint_dev * 1e3:.5f} mm"
+            info = res.trajectory.info  # the default 0.1 m/s, or less and said why
+            assert info.laydown_speed == pytest.approx(0.1) or (info.laydown_speed < 0.1 and info.speed_limited_by), label
+            planned.append((entry.layer, entry.course))
+    assert len(planned) == 60  # 32 of layer 1 and 28 of layer 3 have more than four waypoints
 
 
 def test_jagged_course_is_rejected_with_the_waypoint_and_line():
@@ -184,7 +284,11 @@ UNSEEN = {
 def test_unseen_courses(label):
     course = synthetic.as_course(UNSEEN[label]())
     res, m = plan_and_verify(course)
-    assert_quality(m, label)
+    f = assert_quality(m, label, res, course)
+    # 0.15 mm on clean input, 3 σ of the noise we added (σ = 0.1 mm) on the noisy one; measured
+    # 0.1492..0.14989 mm on the clean ones, 0.2468 mm on the 0.1 mm noisy one
+    bound = 3 * 100e-6 if label == "noisy 0.1 mm, grid crossings" else 0.15e-3
+    assert f.waypoint_dev <= bound + DEV_SLACK, f"{label}: {f.waypoint_dev * 1e3:.5f} mm"
     assert res.trajectory.info.laydown_speed >= 0.05, res.trajectory.info.speed_limited_by
 
 
@@ -210,7 +314,7 @@ def test_unreachable_course_names_course_sample_and_why():
 def test_exact_mode_interpolates_the_waypoints():
     course = synthetic.as_course(synthetic.circle_arc())
     res, m = plan_and_verify(course, exact=True)
-    assert_quality(m, "exact arc")
+    assert_quality(m, "exact arc", res, course)
     fit = res.fit
     assert fit.method == "interpolation"
     assert np.abs(fit.spline(fit.u) - fit.points).max() < 1e-9
@@ -277,7 +381,7 @@ def test_given_surface_normals_orient_the_tool():
     course = synthetic.as_course(pts)
     course = msgspec.structs.replace(course, normals=n)
     res, m = plan_and_verify(course)
-    assert_quality(m, "tilted mold with normals")
+    assert_quality(m, "tilted mold with normals", res, course)
     T = np.linalg.inv(CELL.laminate_matrix()) @ fk(ROBOT, res.trajectory.q_array()) @ CELL.tcp_matrix()
     dep = res.trajectory.phase_array() == DEPOSIT
     z = T[dep, :3, 2]
