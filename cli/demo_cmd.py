@@ -151,6 +151,10 @@ def run(args) -> int:
             if not reply.ok:
                 raise CommandError(reply.message, status=1)
             ids = set(reply.ids)
+            # the daemon holds until an operator says go: the demo is that operator
+            go = bus.call(s, keys.cmd("resume"), Empty(), CommandReply, timeout=10.0)
+            if not go.ok:
+                raise CommandError(go.message, status=1)
             live = None
             if is_terminal() and not args.plain:
                 from rich.live import Live

@@ -37,14 +37,22 @@ from .estimator import JointEstimator, tcp_speed
 from .loop import RsiEndpoint
 from .records import write_course_record, write_course_record_by_name
 from .rsi_config import ReplyFormat
-from .stream import STOP, CommandStream, Segment, make_segment
+from .safety import check_commands
+from .stream import STOP, CommandStream, Segment, UncheckedBlock, make_segment
 from . import prepare
 from .transfer import TransferError, path_stop_bounds, plan_path_stop, plan_stop, tick_state, transfer_limits
 
 log = logging.getLogger("layla.executor")
 
-#: Ticks between deciding to stop and the first stop sample (time to compute it).
-STOP_LEAD_TICKS = 10
+#: Fault kinds (``Executor.fault_kind``), the names ``layla reset NAME`` clears.
+FAULT_LINK = "robot-link"
+FAULT_TRANSFER = "transfer"
+FAULT_FOLLOWING = "following-error"
+FAULT_RECORD = "record"
+FAULT_INTERNAL = "internal"
+FAULT_KINDS = (FAULT_LINK, FAULT_TRANSFER, FAULT_FOLLOWING, FAULT_RECORD, FAULT_INTERNAL)
+#: Why a freshly started daemon holds: the robot moves only when an operator said so.
+WAITING_FOR_OPERATOR = "holding: waiting for the operator ('layla resume' to start)"
 #: Joint distance (rad) below which the robot counts as at home.
 HOME_TOL = 1e-4
 
@@ -96,6 +104,10 @@ class Running:
     stop_segment: Segment | None = None
     outcome: str = ""
     reason: str = ""
+    stop_bounds: tuple[float, float] | None = None
+    """Path acceleration (m/s²) and jerk (m/s³) bounds for a stop along the course
+    (:func:`~layla_daemon.transfer.path_stop_bounds`, computed when prepared); None: no stop
+    along the path fits the limits, an abort lets the course run to its end."""
 
 
 class Executor:
@@ -121,8 +133,11 @@ class Executor:
         self.stream: CommandStream | None = None
         self.rsi_start: np.ndarray | None = None
         self.state = "disconnected"
-        self.paused = False
+        # the robot moves only when an operator said so: a daemon starts holding
+        self.paused = True
+        self.holding_reason = WAITING_FOR_OPERATOR
         self.fault = ""
+        self.fault_kind = ""
         self.message = "waiting for the robot"
         self.running: list[Running] = []  # [playing?, queued?]
         self.estimator = JointEstimator(self.robot, self.dt)
@@ -134,6 +149,7 @@ class Executor:
         self._boxes: dict[tuple[str, float], MoldBox] = {}
         self.box: MoldBox | None = None  # the mold of the last course: transfers home clear it too
         self.home_pending = False
+        self._final: Segment | None = None  # the <Stop> sample that ends RSI at shutdown
         endpoint.on_connect = self._on_connect
 
     # --- connection ---------------------------------------------------------------------------------
@@ -166,10 +182,10 @@ class Executor:
                              f"without a packet) during {self._phase_name(r)}")
         self.running.clear()
         self.state = "disconnected"
-        self.paused = True
-        self.fault = "robot connection lost (RSI stopped?); resume after RSI is restarted"
         self.message = "waiting for the robot"
-        self.emit("fault", None, self.fault)
+        self.raise_fault(FAULT_LINK, f"robot connection lost ({gap * 1e3:.0f} ms without an RSI packet: RSI "
+                                     "stopped, e-stop or cable?); restart RSI, then 'layla reset "
+                                     f"{FAULT_LINK}' and 'layla resume'")
 
     def _phase_name(self, r: Running) -> str:
         rec = self.endpoint.recorder
@@ -274,9 +290,7 @@ class Executor:
                 await self._schedule()
             except Exception as e:  # never let a bug kill the loop that answers the robot
                 log.exception("scheduler error")
-                self.fault = f"internal error: {e}"
-                self.paused = True
-                self.emit("fault", None, self.fault)
+                self.raise_fault(FAULT_INTERNAL, f"internal error: {e}")
             finally:
                 self._busy = False
 
@@ -299,22 +313,22 @@ class Executor:
             q_end = stream.last_command()
             if np.abs(q_end - self.home).max() > HOME_TOL:
                 seg = await self._transfer_segment(q_end, self.home, stream)
-                if seg is not None and self.stream is stream:
+                if seg is not None and self.stream is stream and not self.paused and stream.follows(seg):
                     stream.append(seg)
                     self.state = "transfer"
                     self.message = "moving home"
 
     async def _transfer_segment(self, q0: np.ndarray, q1: np.ndarray, stream: CommandStream,
                                 job_id: int | None = None) -> Segment | None:
+        after = stream.tail_history()
         try:
             q = await self._in_worker(prepare.checked_transfer, self.spec, self.limits, self.dt, q0, q1, self.box,
-                                      self.tcp, stream.tail_history(), self.rsi_start, self.axiscorr)
+                                      self.tcp, after, self.rsi_start, self.axiscorr)
         except TransferError as e:
-            self.fault = str(e)
-            self.paused = True
-            self.emit("fault", job_id, self.fault)
+            self.raise_fault(FAULT_TRANSFER, str(e), job_id)
             return None
-        return make_segment("transfer", q, self.rsi_start, sensor_type=self.cell.rsi.sensor_type, job_id=job_id)
+        return make_segment("transfer", q, self.rsi_start, sensor_type=self.cell.rsi.sensor_type, job_id=job_id,
+                            after=after)
 
     async def _in_worker(self, fn, *args):
         """Run ``fn(*args)`` in the worker process (never a thread of this one: see prepare.py)."""
@@ -346,97 +360,206 @@ class Executor:
         box = await asyncio.to_thread(self._box_for, job.source)
         self.box = box
         q = traj.q_array()
+        tail = stream.tail_history()
         try:
-            tr = await self._in_worker(prepare.course_transfer, self.spec, self.limits, self.dt, q_from, q, box,
-                                       self.tcp, stream.tail_history(), self.rsi_start, self.axiscorr)
+            tr, bounds = await self._in_worker(prepare.course_transfer, self.spec, self.limits, self.dt, q_from, q,
+                                               traj.s_array(), box, self.tcp, tail, self.rsi_start, self.axiscorr)
         except TransferError as e:
             msg = f"not streamed: {e}"
             await self._set(job.id, Q.FAILED, msg)
             self.emit("rejected", job.id, msg)
             return
         sensor = self.cell.rsi.sensor_type
-        t_seg = make_segment("transfer", tr, self.rsi_start, sensor_type=sensor, job_id=job.id)
+        t_seg = make_segment("transfer", tr, self.rsi_start, sensor_type=sensor, job_id=job.id, after=tail)
         c_seg = make_segment("course", q, self.rsi_start, sensor_type=sensor, phase=traj.phase_array(),
                              s=traj.s_array(), laser=delayed(traj.laser_array(), self.cell.rsi.laser_delay_ticks),
-                             job_id=job.id)
+                             job_id=job.id, after=np.concatenate((tail, tr))[-3:])
         # the stream may have changed while we computed (abort, pause, disconnect)
-        if self.stream is not stream or self.paused or not np.array_equal(stream.last_command(), q_from):
+        if self.stream is not stream or self.paused or not stream.follows(t_seg):
             return
         stream.append(t_seg)
         stream.append(c_seg)
-        self.running.append(Running(job, traj, c_seg, t_seg))
+        self.running.append(Running(job, traj, c_seg, t_seg, stop_bounds=bounds))
         self.message = f"next: L{job.layer} C{job.course}"
         self.emit("course-queued", job.id, f"L{job.layer} C{job.course} prepared ({traj.n} ticks)")
 
     # --- operator commands ------------------------------------------------------------------------
+    def raise_fault(self, kind: str, message: str, job_id: int | None = None) -> None:
+        """Hold (no new motion) until an operator clears ``kind`` with :meth:`reset`; a course
+        that is playing finishes or stops as already streamed."""
+        self.paused = True
+        self.fault, self.fault_kind = message, kind
+        self.holding_reason = f"fault {kind}: {message}"
+        self.emit("fault", job_id, f"{kind}: {message}")
+
     def pause(self) -> str:
         """Hold after the current course: drop what is queued behind it."""
         self.paused = True
+        self.holding_reason = "paused by the operator ('layla resume' to go on)"
         dropped = self._drop_queued()
         return "pausing after the current course" + (f" ({dropped} prepared course(s) put back)" if dropped else "")
 
-    def resume(self) -> str:
-        was = self.fault
+    def resume(self) -> tuple[bool, str]:
+        """Let the robot move: lay the queue (and go home after it). Refused while a fault is
+        active: clearing a fault is its own command (:meth:`reset`)."""
+        if self.fault:
+            return False, (f"not resumed: fault '{self.fault_kind}' is active ({self.fault}); clear it with "
+                           f"'layla reset {self.fault_kind}' first")
+        was = self.paused
         self.paused = False
-        self.fault = ""
+        self.holding_reason = ""
         self.wake.set()
-        return "resumed" + (f" (cleared: {was})" if was else "")
+        if self.stream is None:
+            return True, "resumed: the robot will move once its RSI program runs and connects"
+        return True, "resumed" if was else "already running"
+
+    def reset(self, kind: str) -> tuple[bool, str]:
+        """Clear the active fault, which the operator names (:data:`FAULT_KINDS`). The daemon
+        keeps holding: motion needs a :meth:`resume` after it."""
+        if not self.fault:
+            return False, "no fault is active"
+        if kind != self.fault_kind:
+            return False, f"the active fault is '{self.fault_kind}' ({self.fault}), not '{kind}'"
+        if kind == FAULT_LINK and self.stream is None:
+            return False, "the robot is still not connected: start its RSI program first"
+        was = self.fault
+        self.fault = self.fault_kind = ""
+        self.holding_reason = "fault cleared; holding until 'layla resume'"
+        self.emit("fault-cleared", None, f"{kind}: {was}")
+        return True, f"cleared fault '{kind}' ({was}); the robot holds until 'layla resume'"
+
+    def withdraw(self, job_ids: set[int]) -> tuple[list[int], list[int]]:
+        """Take prepared courses of ``job_ids`` out of the stream before they start.
+
+        Returns ``(withdrawn, playing)``: the jobs removed from the stream, and those of
+        ``job_ids`` already playing (their transfer or course is being sent: only an abort
+        stops them). Segments queued behind a withdrawn course are dropped with it and their
+        courses put back (they are prepared again, from the new end of the stream)."""
+        playing = [r.job.id for r in self.running if r.job.id in job_ids and self._is_playing(r)]
+        hit = [r for r in self.running if r.job.id in job_ids and not self._is_playing(r)]
+        if not hit:
+            return [], playing
+        self._drop_queued()
+        return [r.job.id for r in hit], playing
+
+    def _is_playing(self, r: Running) -> bool:
+        """Whether any sample of the course or of its transfer has been streamed."""
+        stream = self.stream
+        if r.started is not None or stream is None:
+            return r.started is not None
+        return stream.current.id in (r.segment.id, r.transfer.id if r.transfer is not None else -1)
 
     def _drop_queued(self) -> int:
+        """Drop the prepared courses that have not started (their transfer not playing either)."""
         stream = self.stream
         if stream is None:
             return 0
-        queued = [r for r in self.running if r.started is None]
+        queued = [r for r in self.running if not self._is_playing(r)]
         if not queued:
             return 0
-        keep = [s for s in stream.drop_pending() if not any(s.id in (r.segment.id, r.transfer.id) for r in queued)]
-        for s in keep:
-            stream.append(s)
+        ids = {s.id for r in queued for s in (r.segment, r.transfer) if s is not None}
+        pending = stream.drop_pending()
+        keep: list[Segment] = []
+        for seg in pending:
+            if seg.id in ids:
+                break  # everything behind a dropped course continued from it
+            keep.append(seg)
+        for seg in keep:
+            stream.append(seg)
         for r in queued:
             self.running.remove(r)
         return len(queued)
 
-    async def abort(self) -> str:
-        """Stop now: along the course if one is streaming (laser off), else a jerk-limited stop."""
+    def abort(self, reason: str = "aborted by the operator") -> str:
+        """Stop now, from the next packet on: along the course if one is streaming (laser off),
+        else a jerk-limited stop. Computed here on the loop (well under a millisecond) and
+        spliced at the first sample not yet sent, checked as it will be streamed."""
         self.paused = True
+        self.holding_reason = f"{reason} ('layla resume' to go on)"
         stream = self.stream
         if stream is None:
             return "nothing to abort (robot not connected)"
         self._drop_queued()
         cur = stream.current
-        k = stream.index + STOP_LEAD_TICKS
-        if stream.idle() or k >= cur.n - 1:
+        at = stream.index  # the first sample not sent yet
+        if stream.idle() or at >= cur.n - 1:
             stream.drop_pending()
             return "stopped (the robot was at rest or about to be)"
         playing = next((r for r in self.running if r.segment.id == cur.id), None)
-        sensor = self.cell.rsi.sensor_type
-        if playing is not None:
-            q, s = cur.q, cur.s
-
-            def build() -> Segment:
-                acc, jerk = path_stop_bounds(q, s, self.robot, self.dt)
-                qs, ss = plan_path_stop(q, s, k, self.dt, acc, jerk)
-                return make_segment("stop", qs, self.rsi_start, sensor_type=sensor,
-                                    phase=np.full(len(qs), STOP, np.uint8), s=ss, job_id=playing.job.id)
-        else:
-            hist = cur.q[max(k - 3, 0):k + 1]
-
-            def build() -> Segment:
-                q0, v0, a0 = tick_state(hist, self.dt)
-                qs = plan_stop(q0, v0, a0, self.limits, self.dt)
-                return make_segment("stop", qs, self.rsi_start, sensor_type=sensor)
-
-        seg = await asyncio.to_thread(build)
-        if self.stream is not stream or stream.current.id != cur.id or stream.index >= k:
-            return "abort raced with the end of the segment; the robot is stopping at its end"
-        stream.replace_rest(k, seg)
+        after = stream.history_before(at)
+        stop, why = self._stop_from(cur, at, playing)
+        if stop is None:
+            if playing is not None:
+                playing.outcome, playing.reason = "interrupted", f"abort: {why}; the course ran to its end"
+            stream.drop_pending()
+            self.emit("abort-refused", playing.job.id if playing else None, why)
+            return f"no stop passes the safety check ({why}): the robot completes the current segment and holds"
+        seg = make_segment("stop", stop[0], self.rsi_start, sensor_type=self.cell.rsi.sensor_type,
+                           phase=np.full(len(stop[0]), STOP, np.uint8), s=stop[1],
+                           job_id=playing.job.id if playing else None, after=after)
+        stream.replace_rest(at, seg)
+        for r in [r for r in self.running if r.started is None]:
+            self.running.remove(r)  # its course will not follow the stop (the job stays ready)
         self.state = "stopping"
         if playing is not None:
             playing.stop_segment = seg
             playing.outcome = "interrupted"
-            playing.reason = "aborted by the operator"
-            return f"stopping along the course (laser off), job {playing.job.id}"
-        return "stopping the transfer"
+            playing.reason = reason
+            return f"stopping along the course (laser off), job {playing.job.id}" + (f" ({why})" if why else "")
+        return "stopping the transfer" + (f" ({why})" if why else "")
+
+    def end_rsi(self) -> str:
+        """Daemon shutdown: stop along the path (as :meth:`abort`, reason "daemon stopped"),
+        then send ``<Stop>1</Stop>`` with the rest position so the robot ends RSI cleanly
+        instead of timing out. Poll :meth:`rsi_ended` for the Stop to be sent."""
+        if self.stream is None:
+            return "robot not connected"
+        note = self.abort("daemon stopped")
+        stream = self.stream
+        q_end = stream.last_command()
+        fin = make_segment("hold", q_end[None], self.rsi_start, sensor_type=self.cell.rsi.sensor_type,
+                           stop_at_end=True, after=stream.tail_history())
+        chk = check_commands(fin.q, fin.after, self.robot, self.rsi_start, self.axiscorr, self.dt)
+        if not chk.ok:  # the stop ends at rest: holding there always passes
+            return f"{note}; RSI not ended: {chk.message}"
+        stream.append(fin)
+        self._final = fin
+        return f"{note}; then ending RSI (<Stop>1</Stop>)"
+
+    def rsi_ended(self) -> bool:
+        """The final ``<Stop>`` sample of :meth:`end_rsi` has been sent (or there is no robot)."""
+        fin = self._final
+        stream = self.stream
+        return stream is None or fin is None or (stream.current is fin and stream.index >= fin.n)
+
+    def _stop_from(self, cur: Segment, at: int, playing: Running | None
+                   ) -> tuple[tuple[np.ndarray, np.ndarray] | None, str]:
+        """A stop continuing the stream after sample ``at − 1`` of ``cur`` that passes
+        :func:`check_commands` as streamed: ``((q (m, 6), s (m,)), note)`` or ``(None, why)``.
+        Along the course's path first; else (or on a transfer) each joint to rest (ruckig)."""
+        after = self.stream.history_before(at)
+        why = ""
+        if playing is not None and playing.stop_bounds is not None:
+            try:
+                qs, ss = plan_path_stop(cur.q, cur.s, at - 1, self.dt, *playing.stop_bounds)
+                chk = check_commands(qs, after, self.robot, self.rsi_start, self.axiscorr, self.dt)
+                if chk.ok:
+                    return (qs, ss), ""
+                why = f"the stop along the path fails the check: {chk.message}"
+            except TransferError as e:
+                why = f"no stop along the path: {e}"
+        elif playing is not None:
+            why = "no stop along the path fits the limits at this speed"
+        q0, v0, a0 = tick_state(self.stream.history_before(at, 4), self.dt)
+        try:
+            qs = plan_stop(q0, v0, a0, self.limits, self.dt)
+        except TransferError as e:
+            return None, f"{why + '; ' if why else ''}no joint stop: {e}"
+        chk = check_commands(qs, after, self.robot, self.rsi_start, self.axiscorr, self.dt)
+        if not chk.ok:
+            return None, f"{why + '; ' if why else ''}the joint stop fails the check: {chk.message}"
+        s = np.full(len(qs), cur.s[at - 1]) if playing is not None else None
+        return (qs, s if s is not None else np.zeros(len(qs))), (why + "; stopping each joint instead" if why else "")
 
     # --- estimation ------------------------------------------------------------------------------
     def update_estimate(self) -> None:

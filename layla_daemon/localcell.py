@@ -150,6 +150,12 @@ class Cell:
     def call(self, verb: str, msg=None, timeout: float = 10.0) -> CommandReply:
         return bus.call(self.session, self.keys.cmd(verb), msg or Empty(), CommandReply, timeout=timeout)
 
+    def resume(self) -> CommandReply:
+        """The operator's go: the daemon holds after start, restart and faults until told."""
+        r = self.call("resume")
+        assert r.ok, r.message
+        return r
+
     def status(self, timeout: float = 5.0) -> Status:
         return bus.call(self.session, self.keys.cmd("status"), Empty(), Status, timeout=timeout)
 

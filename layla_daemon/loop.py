@@ -30,8 +30,16 @@ class RsiEndpoint(asyncio.DatagramProtocol):
     """The external-system side of RSI. Create with :meth:`open`."""
 
     def __init__(self, cycle_ms: int = 4, on_connect: Callable[[object, tuple], None] | None = None,
-                 timeout_packets: int = 100):
+                 timeout_packets: int = 100, robot_host: str | None = "127.0.0.1", robot_port: int = 0,
+                 on_impostor: Callable[[tuple, str], None] | None = None):
+        """``robot_host``/``robot_port``: the only source address accepted as the robot (None /
+        0: any); packets from elsewhere are counted (``foreign``) and reported once per sender
+        through ``on_impostor`` (called on the loop: keep it short)."""
         self.cycle_ms = cycle_ms
+        self.robot_host = robot_host
+        self.robot_port = robot_port
+        self.on_impostor = on_impostor
+        self._impostors: set[tuple] = set()
         #: no packet for this long (s): the robot's RSI has stopped (its Timeout, plus margin)
         self.silence_s = (timeout_packets + 25) * cycle_ms / 1000.0
         self.cycle_ns = cycle_ms * 1_000_000
@@ -45,6 +53,10 @@ class RsiEndpoint(asyncio.DatagramProtocol):
         self.malformed = 0
         self.foreign = 0
         self.late = 0
+        #: cycles the robot counted late (the rises of its Delay): lateness as the robot saw it
+        self.robot_late = 0
+        #: packets not newer than the last one (duplicated or reordered): answered by nothing
+        self.stale = 0
         self.ipoc_gaps = 0
         self.resent = 0
         self.last_ipoc: int | None = None
@@ -83,21 +95,28 @@ class RsiEndpoint(asyncio.DatagramProtocol):
             if self.malformed <= 5:
                 log.warning("ignored malformed packet from %s: %s", addr, e)
             return
+        if (self.robot_host is not None and addr[0] != self.robot_host) or \
+                (self.robot_port and addr[1] != self.robot_port) or \
+                (self.robot_addr is not None and addr != self.robot_addr):
+            self._foreign(addr)
+            return
         stream = self.stream
+        ipoc = pkt.ipoc
         if stream is None:  # the first packet: the service sets up the stream from it
             if self.robot_addr is None and self.on_connect is not None:
                 self.robot_addr = addr
                 self.first_packet = pkt
+                self.last_ipoc = None
                 self.on_connect(pkt, addr)
                 stream = self.stream
             if stream is None:
                 return
-        elif addr != self.robot_addr:
-            self.foreign += 1
+        elif self.last_ipoc is not None and ipoc <= self.last_ipoc:
+            self.stale += 1  # a duplicate or a reordered packet: never advances the stream
             return
-        ipoc = pkt.ipoc
         d = pkt.delay or 0
         if d > self.last_delay and self.last_ipoc is not None:
+            self.robot_late += d - self.last_delay
             # the robot counted late cycles since the last packet: those not explained by packets
             # of its that never reached us were replies of ours it did not take — resend them
             missed = max((ipoc - self.last_ipoc) // self.cycle_ms - 1, 0)
@@ -124,6 +143,17 @@ class RsiEndpoint(asyncio.DatagramProtocol):
         self.lat_i += 1
         act = pkt.aipos
         self.recorder.add(ipoc, act, seg.q[i], seg.phase[i], seg.id, i, seg.s[i], lat, d)
+
+    def _foreign(self, addr) -> None:
+        self.foreign += 1
+        if addr not in self._impostors and len(self._impostors) < 64:
+            self._impostors.add(addr)
+            why = (f"not the configured robot address {self.robot_host or 'any'}"
+                   f"{':' + str(self.robot_port) if self.robot_port else ''}" if self.robot_addr is None
+                   else f"the robot is {self.robot_addr[0]}:{self.robot_addr[1]}")
+            log.warning("ignored RSI packets from %s:%s (%s)", addr[0], addr[1], why)
+            if self.on_impostor is not None:
+                self.on_impostor(addr, why)
 
     def error_received(self, exc) -> None:  # ICMP port unreachable etc.
         log.debug("RSI socket error: %s", exc)

@@ -16,7 +16,7 @@ from layla_planner.robot import RobotModel, load_robot
 from layla_planner.trajectory import decode
 
 from .safety import check_commands, validate_trajectory
-from .transfer import TransferError, plan_clear_transfer, plan_transfer
+from .transfer import TransferError, path_stop_bounds, plan_clear_transfer, plan_transfer
 
 #: (name, acc_max tuple, jerk_max tuple): how the daemon names its robot model to the worker.
 RobotSpec = tuple[str, tuple[float, ...], tuple[float, ...]]
@@ -48,14 +48,21 @@ def checked_transfer(spec: RobotSpec, limits, dt: float, q0, q1, box, tcp, tail,
     return q
 
 
-def course_transfer(spec: RobotSpec, limits, dt: float, q_from, q_course: np.ndarray, box, tcp, tail, rsi_start,
-                    axiscorr) -> np.ndarray:
-    """The transfer to a course's first sample; transfer and course checked as one stream."""
+def course_transfer(spec: RobotSpec, limits, dt: float, q_from, q_course: np.ndarray, s_course: np.ndarray, box,
+                    tcp, tail, rsi_start, axiscorr) -> tuple[np.ndarray, tuple[float, float] | None]:
+    """The transfer to a course's first sample, transfer and course checked as one stream after
+    the commands ``tail`` (3, 6); and the course's bounds for an abort along its path
+    (:func:`~layla_daemon.transfer.path_stop_bounds`; None when no stop along it fits)."""
+    robot = _robot(spec)
     tr = transfer(spec, limits, dt, q_from, q_course[0], box, tcp)
-    chk = check_commands(np.concatenate((tr, q_course)), tail, _robot(spec), rsi_start, axiscorr, dt)
+    chk = check_commands(np.concatenate((tr, q_course)), tail, robot, rsi_start, axiscorr, dt)
     if not chk.ok:
         raise TransferError(chk.message)
-    return tr
+    try:
+        bounds = path_stop_bounds(q_course, s_course, robot, dt)
+    except TransferError:
+        bounds = None
+    return tr, bounds
 
 
 def check_plan(spec: RobotSpec, dt: float, blob: bytes) -> list[str]:

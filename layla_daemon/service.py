@@ -134,10 +134,11 @@ class Daemon:
         return CommandReply(message=self.executor.pause())
 
     async def cmd_resume(self, payload: bytes) -> CommandReply:
-        return CommandReply(message=self.executor.resume())
+        ok, message = self.executor.resume()
+        return CommandReply(ok=ok, message=message)
 
     async def cmd_abort(self, payload: bytes) -> CommandReply:
-        return CommandReply(message=await self.executor.abort())
+        return CommandReply(message=self.executor.abort())
 
     async def cmd_reset(self, payload: bytes) -> CommandReply:
         req = bus.unpack(payload, ResetRequest)
@@ -283,7 +284,11 @@ class Daemon:
         records = run_directory(self.records_root)
         cfg = self.cell.rsi
         self.endpoint = await RsiEndpoint.open(cfg.listen_host, cfg.listen_port, cycle_ms=cfg.cycle_ms,
-                                              timeout_packets=cfg.timeout_packets)
+                                              timeout_packets=cfg.timeout_packets, robot_host=cfg.robot_host or None,
+                                              robot_port=cfg.robot_port,
+                                              on_impostor=lambda addr, why: self.emit(
+                                                  "impostor", None, f"ignored RSI packets from {addr[0]}:{addr[1]} "
+                                                                    f"({why})"))
         self.executor = Executor(self.cell, self.endpoint, self.db, self.emit, records)
         stop = asyncio.Event()
         for sig in (signal.SIGINT, signal.SIGTERM):
@@ -321,12 +326,11 @@ class Daemon:
 
     async def _shutdown(self) -> None:
         ex = self.executor
-        if ex.stream is not None and not ex.stream.idle():
-            log.info("a motion is running: %s", await ex.abort())
-            t_end = time.monotonic() + 10.0
-            while ex.stream is not None and not ex.stream.idle() and time.monotonic() < t_end:
-                await asyncio.sleep(0.02)
-            await asyncio.sleep(0.2)  # let the record be written
+        log.info("stopping the robot: %s", ex.end_rsi())
+        t_end = time.monotonic() + 15.0
+        while not ex.rsi_ended() and time.monotonic() < t_end:
+            await asyncio.sleep(0.02)
+        await asyncio.sleep(0.2)  # let the record be written
         for t in self._tasks:
             t.cancel()
         shutdown_record_pool()

@@ -11,6 +11,12 @@ the motion by a cycle instead of making it jump.
 
 Segment starts and ends are reported through a callback *scheduled* on the event loop, so the
 reply path does no work beyond picking bytes.
+
+Every block is checked as it will be streamed: a :class:`Segment` carries ``after``, the three
+commands it was checked to follow (:func:`layla_daemon.safety.check_commands`), and the stream
+refuses (:class:`UncheckedBlock`) to append or splice a block whose ``after`` is not exactly
+what it will follow — a block checked against one history can never be played after another,
+and a splice can never skip or repeat a tick.
 """
 
 from __future__ import annotations
@@ -30,6 +36,10 @@ APPROACH, DEPOSIT, RETRACT, TRANSFER, STOP, HOLD = range(6)
 _ids = itertools.count(1)
 
 
+class UncheckedBlock(ValueError):
+    """A segment was not checked against the commands it would follow in the stream."""
+
+
 @dataclass(eq=False)
 class Segment:
     """A block of commands.
@@ -43,6 +53,8 @@ class Segment:
         job_id: the queue job a course (or its stop) belongs to.
         ak: per tick the six axis corrections, degrees (Python floats, ready to format).
         stop_at_end: send ``<Stop>1</Stop>`` with the last sample (ends RSI on the robot).
+        after: (3, 6) the commands, oldest first, this block was checked to follow (rad); the
+            stream plays it only right after exactly those.
     """
 
     kind: str
@@ -54,6 +66,7 @@ class Segment:
     ak: list[list[float]] = field(default_factory=list)
     stop_at_end: bool = False
     id: int = field(default_factory=lambda: next(_ids))
+    after: np.ndarray | None = None
 
     @property
     def n(self) -> int:
@@ -63,9 +76,10 @@ class Segment:
 def make_segment(kind: str, q: np.ndarray, rsi_start: np.ndarray, *, sensor_type: str = "ImFree",
                  phase: np.ndarray | None = None, s: np.ndarray | None = None,
                  laser: np.ndarray | None = None, job_id: int | None = None,
-                 stop_at_end: bool = False, reply=None) -> Segment:
+                 stop_at_end: bool = False, reply=None, after: np.ndarray | None = None) -> Segment:
     """Build a segment: AK = q − rsi_start in degrees for every tick (``sensor_type`` and
-    ``reply`` are kept for the signature; the stream formats replies with its own)."""
+    ``reply`` are kept for the signature; the stream formats replies with its own). ``after``:
+    the (3, 6) commands the block was checked to follow (without it the stream refuses it)."""
     q = np.ascontiguousarray(q, float)
     n = len(q)
     code = {"transfer": TRANSFER, "stop": STOP, "hold": HOLD}.get(kind, DEPOSIT)
@@ -73,7 +87,8 @@ def make_segment(kind: str, q: np.ndarray, rsi_start: np.ndarray, *, sensor_type
     s = np.zeros(n) if s is None else np.asarray(s, float)
     laser = np.zeros(n) if laser is None else np.asarray(laser, float)
     ak = np.degrees(q - rsi_start).tolist()
-    return Segment(kind, q, phase, s, laser, job_id, ak, stop_at_end)
+    after = None if after is None else np.array(after, float).reshape(3, 6)
+    return Segment(kind, q, phase, s, laser, job_id, ak, stop_at_end, after=after)
 
 
 class CommandStream:
@@ -87,8 +102,9 @@ class CommandStream:
         self.on_event = on_event
         self.loop = loop
         self.pending: deque[Segment] = deque()
-        self.current: Segment = make_segment("hold", np.asarray(hold_q, float)[None], self.rsi_start,
-                                             sensor_type=sensor_type, reply=reply)
+        hold = np.asarray(hold_q, float)[None]
+        self.current: Segment = make_segment("hold", hold, self.rsi_start, sensor_type=sensor_type, reply=reply,
+                                             after=np.repeat(hold, 3, axis=0))
         self.index = 1  # samples of `current` already sent
         self.sent = 0
         self._ended = True  # the 'end' of the current segment has been announced
@@ -146,21 +162,29 @@ class CommandStream:
 
     def history(self) -> np.ndarray:
         """The last three commands sent (3, 6), oldest first (repeats at the stream start)."""
-        seg, i = self.current, min(self.index, self.current.n)
-        rows = seg.q[max(i - 3, 0):i]
-        if len(rows) < 3:
-            rows = np.concatenate((np.repeat(seg.q[:1], 3 - len(rows), axis=0), rows))
-        return rows
+        return self.history_before(min(self.index, self.current.n))
+
+    def history_before(self, at: int, rows: int = 3) -> np.ndarray:
+        """The ``rows`` commands (rows, 6), oldest first, streamed before sample ``at`` of the
+        current segment (0 ≤ at ≤ n; rows ≤ 3 + at): its own earlier samples after what it was
+        checked to follow."""
+        return _tail(self.current, at, rows)
 
     def tail_history(self) -> np.ndarray:
         """The last three commands of everything queued (3, 6): what a new segment continues."""
         seg = self.pending[-1] if self.pending else self.current
-        rows = seg.q[-3:]
-        if len(rows) < 3:
-            rows = np.concatenate((np.repeat(rows[:1], 3 - len(rows), axis=0), rows))
-        return rows
+        return _tail(seg, seg.n)
+
+    def follows(self, seg: Segment) -> bool:
+        """Whether ``seg`` was checked to follow exactly what is queued now."""
+        return seg.after is not None and np.array_equal(seg.after, self.tail_history())
 
     def append(self, seg: Segment) -> None:
+        """Queue ``seg`` after everything queued. Raises :class:`UncheckedBlock` unless it was
+        checked to follow exactly the commands it will follow (:meth:`follows`)."""
+        if not self.follows(seg):
+            raise UncheckedBlock(f"{seg.kind} segment {seg.id} was not checked against the commands it would "
+                                 "follow; not streamed")
         self.pending.append(seg)
 
     def idle(self) -> bool:
@@ -175,12 +199,30 @@ class CommandStream:
 
     def replace_rest(self, at: int, seg: Segment) -> None:
         """Play ``seg`` instead of the current segment's samples from index ``at`` on (used to
-        splice a stop into a running segment): the current segment is cut at ``at``."""
+        splice a stop into a running segment): samples ``0 … at−1`` are kept, then ``seg``; the
+        queued segments are dropped. ``at`` must not be sent yet (``at ≥ index``) and ``seg``
+        must have been checked to follow samples ``at−3 … at−1`` (:meth:`history_before`),
+        else :class:`UncheckedBlock` is raised and nothing changes."""
         cur = self.current
-        at = max(at, self.index)
+        if not self.index <= at <= cur.n or at < 1:
+            raise UncheckedBlock(f"cannot splice at sample {at}: samples up to {self.index - 1} of "
+                                 f"{cur.n} are sent")
+        if seg.after is None or not np.array_equal(seg.after, self.history_before(at)):
+            raise UncheckedBlock(f"{seg.kind} segment {seg.id} was not checked against samples "
+                                 f"{at - 3}…{at - 1} it would follow; not spliced")
         cut = Segment(cur.kind, cur.q[:at], cur.phase[:at], cur.s[:at], cur.laser[:at], cur.job_id,
-                      cur.ak[:at], False, cur.id)
+                      cur.ak[:at], False, cur.id, after=cur.after)
         self.current = cut
         self._ended = self.index >= cut.n and self._ended
         self.pending.clear()
         self.pending.append(seg)
+
+
+def _tail(seg: Segment, upto: int, rows: int = 3) -> np.ndarray:
+    """The ``rows`` commands (rows, 6) before sample ``upto`` of ``seg``: its samples after
+    ``seg.after`` (the three commands it follows)."""
+    before = seg.after if seg.after is not None else np.repeat(seg.q[:1], 3, axis=0)
+    out = seg.q[max(upto - rows, 0):upto]
+    if len(out) < rows:
+        out = np.concatenate((before[3 - (rows - len(out)):], out))
+    return out

@@ -59,6 +59,7 @@ STATE_COLORS: dict[str, tuple[int, int, int]] = {
     "laying": (255, 200, 0),
     "executing": (255, 200, 0),
     "done": (30, 170, 60),
+    "deviated": (240, 130, 20),  # laid, outside a tolerance
     "failed": (220, 25, 25),
     "interrupted": (190, 0, 190),
     "cancelled": (95, 95, 95),

@@ -98,6 +98,11 @@ class RsiConfig(msgspec.Struct, forbid_unknown_fields=True):
     """Half-width of the AXISCORR correction window around the RSI start position, degrees;
     None: the window reaches exactly the axis software limits (as ``layla krl export`` writes
     it for the controller)."""
+    robot_host: str = "127.0.0.1"
+    """The controller's address: RSI packets from any other host are ignored and reported
+    ("" accepts any sender — only for tests behind a firewall)."""
+    robot_port: int = 0
+    """The controller's source UDP port (0: any port of ``robot_host``)."""
 
 
 class ZenohConfig(msgspec.Struct, forbid_unknown_fields=True):

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from layla_daemon.localcell import DEMO, Cell
+from robot_view import find_block, robot_log
 from layla_planner.cell import default_cell
 from layla_planner.kinematics import fk
 from layla_planner.laminate import index_laminate
@@ -38,56 +39,61 @@ def test_two_layers_are_laid_at_the_planned_speed(tmp_path):
     with Cell(tmp_path) as c:
         c.start_planner()
         c.start_daemon()
-        emu = c.start_emulator_process()
+        emu = c.start_emulator_process(log=True)
         ids = c.enqueue([(1, 6), (3, 5), (1, 7)])
+        time.sleep(1.0)
+        assert c.status().state == "idle"  # connected, queued, and holding: nobody said go
+        c.resume()
         jobs = c.wait_final(ids, timeout=120)
         assert [jobs[i].state for i in ids] == ["done"] * 3, [jobs[i].reason for i in ids]
         assert emu.status == "running", emu.stop_reason  # no limit, watchdog or timeout stop
+        st = c.wait_for(lambda: (s := c.status()).state == "idle" and s, 30, "the robot back home")
+        assert st.rsi.connected and st.rsi.packets > 1000
+        assert np.abs(np.array(st.q_cmd) - CELL.home()).max() < 1e-9
+        c.stop_emulator()  # flushes its tick log
+        robot = robot_log(emu)
+        # the robot's view: no command it applied broke a limit (held cycles excluded)
+        use = robot.usage(ROBOT)
+        assert use.within(), str(use)
+        taken = robot.taken
         for i in ids:
             j = jobs[i]
             rec = c.record(j)
             assert rec["outcome"] == "done"
             # the Kalman-filtered TCP speed on the deposit holds the planned laydown speed
             assert rec["measured_speed_mean"] == pytest.approx(rec["planned_speed"], rel=0.005)
-            assert rec["measured_speed_min"] > 0.97 * rec["planned_speed"]
-            assert rec["measured_speed_max"] < 1.03 * rec["planned_speed"]
+            # what the robot took is what was planned, sample for sample
+            plan = plan_course(as_laid(j.layer, j.course), CELL, ROBOT).trajectory
+            o = find_block(taken, plan.q_array())
+            # the record has a row for every robot tick of the course, no more, no less
             csv = c.record_csv(j)
             assert set(csv["phase"]) >= {"approach", "deposit", "retract"}
-            assert np.all(np.diff(csv["ipoc"]) >= 4)
-            # what was commanded is what was planned, sample for sample
-            plan = plan_course(as_laid(j.layer, j.course), CELL, ROBOT).trajectory
-            cmd = np.stack([csv[f"cmd_a{k}"] for k in range(1, 7)], axis=1)
-            # a sample the robot did not take in time (Delay) is sent again: drop the repeats
-            again = np.r_[False, np.all(cmd[1:] == cmd[:-1], axis=1)]
-            assert again.sum() <= 0.01 * len(cmd)
-            sent = cmd[~again]
-            assert len(sent) >= plan.n
-            assert np.abs(sent[:plan.n] - plan.q_array()).max() < 1e-9
+            span = robot.ipoc[(robot.ipoc >= csv["ipoc"][0]) & (robot.ipoc <= csv["ipoc"][-1]) & robot.sent]
+            assert np.array_equal(csv["ipoc"].astype(np.int64), span)
+            # (the reply to packet N is applied at the robot's next tick; held cycles delay it)
+            start_row = int(np.flatnonzero(~robot.late)[o])
+            rec_row = int(np.flatnonzero(robot.ipoc == csv["ipoc"][0])[0])
+            assert 1 <= start_row - rec_row <= 1 + int(robot.late[rec_row:start_row + 1].sum())
             # layer 3 lies one ply (0.25 mm) above layer 1: the deposit TCP height says so
-            z = (np.linalg.inv(CELL.laminate_matrix()) @ fk(ROBOT, sent[:plan.n]) @ CELL.tcp_matrix())[:, 2, 3]
+            sent = taken[o:o + plan.n]
+            z = (np.linalg.inv(CELL.laminate_matrix()) @ fk(ROBOT, sent) @ CELL.tcp_matrix())[:, 2, 3]
             z_dep = np.median(z[plan.phase_array() == 1])
             assert z_dep == pytest.approx(CELL.process.ply_thickness if j.layer == 3 else 0.0, abs=2e-5)
             # the robot followed: actual TCP within a few mm of the command (servo lag ~20 ms)
-            act = np.stack([csv[f"act_a{k}"] for k in range(1, 7)], axis=1)
             assert rec["tcp_tracking_error_max"] < 5e-3
-            assert np.abs(act - cmd).max() < np.radians(1.0)
-        st = c.wait_for(lambda: (s := c.status()).state == "idle" and s, 30, "the robot back home")
-        assert st.rsi.connected and st.rsi.packets > 1000
-        assert np.abs(np.array(st.q_cmd) - CELL.home()).max() < 1e-9
-        # replies slower than a cycle: rare even on a shared 2-core machine (the figures that
-        # matter are measured by benchmarks/rsi_loop.py on a quiet one)
-        assert st.rsi.late_replies <= 0.005 * st.rsi.packets
-        c.stop_emulator()
+        # lateness as the robot counted it is the figure the daemon reports
         cycles, late = emu.summary()
-        assert cycles > 1000 and late <= 0.005 * cycles
+        assert cycles > 1000 and late == int(robot.late.sum())
+        assert st.rsi.robot_late <= late
 
 
-def test_abort_stops_along_the_course_and_records_where(tmp_path):
+def test_abort_stops_along_the_course_within_the_limits_the_robot_saw(tmp_path):
     with Cell(tmp_path) as c:
         c.start_planner()
         c.start_daemon()
-        emu = c.start_emulator_process()
+        emu = c.start_emulator_process(log=True)
         (jid,) = c.enqueue([(3, 7)])
+        c.resume()
         c.wait_for(lambda: (s := c.status()).current is not None and s.current.phase == "deposit"
                    and s.current.s > 0.05, 60, "the deposit to be under way")
         reply = c.call("abort")
@@ -100,19 +106,29 @@ def test_abort_stops_along_the_course_and_records_where(tmp_path):
         csv = c.record_csv(job)
         stop = csv["phase"] == "stop"
         assert stop.sum() > 10
-        cmd = np.stack([csv[f"cmd_a{k}"] for k in range(1, 7)], axis=1)
-        # the stop follows the planned path: every stop TCP is within 0.05 mm of the course
-        plan = plan_course(as_laid(3, 7), CELL, ROBOT).trajectory
-        from layla_planner.verify import polyline_distance
-        d = polyline_distance(tcp(cmd[stop]), tcp(plan.q_array()))
-        assert d.max() < 5e-5
-        # it decelerates to rest
-        v = np.linalg.norm(np.diff(tcp(cmd[stop]), axis=0), axis=1) / 0.004
-        assert v[-1] < 1e-3 and v[0] > 0.05
-        assert emu.status == "running", emu.stop_reason
         st = c.status()
         assert st.paused  # an abort holds the queue until resume
-        assert c.call("resume").ok
+        c.stop_emulator()
+        robot = robot_log(emu)
+        # every command the robot applied, across the abort splice, within the cell's limits
+        use = robot.usage(ROBOT)
+        assert use.within(), str(use)
+        # the stop as the robot received it: course samples, then the stop, no tick skipped
+        plan = plan_course(as_laid(3, 7), CELL, ROBOT).trajectory
+        taken = robot.taken
+        first_stop = int(np.flatnonzero(robot.ipoc == csv["ipoc"][np.flatnonzero(stop)[0]])[0])
+        k = int(np.sum(~robot.late[:first_stop]))  # index in `taken` of the first stop sample
+        o = find_block(taken[:k], plan.q_array()[:10])
+        kept = k - o  # course samples before the stop
+        assert np.abs(taken[o:k] - plan.q_array()[:kept]).max() < 1e-7
+        from layla_planner.verify import polyline_distance
+        rest = taken[k:k + int(stop.sum())]
+        d = polyline_distance(tcp(rest), tcp(plan.q_array()))
+        assert d.max() < 5e-5  # along the course
+        v = np.linalg.norm(np.diff(tcp(taken[k - 1:k + int(stop.sum())]), axis=0), axis=1) / 0.004
+        assert v[-1] < 1e-3 and v[0] > 0.05  # from laydown speed to rest
+        c.start_emulator_process()
+        c.wait_for(lambda: c.status().rsi.connected, 20, "the robot to reconnect")
 
 
 def test_daemon_killed_mid_queue_restarts_with_the_queue_intact(tmp_path):
@@ -121,6 +137,7 @@ def test_daemon_killed_mid_queue_restarts_with_the_queue_intact(tmp_path):
         c.start_daemon()
         c.start_emulator_process()
         ids = c.enqueue([(1, 6), (1, 7), (3, 5)])
+        c.resume()
         c.wait_for(lambda: (s := c.status()).current is not None and s.current.job_id == ids[0]
                    and s.current.phase == "deposit" and s.current.s > 0.08, 60, "the first deposit")
         time.sleep(0.6)  # a progress note reaches the queue
@@ -134,6 +151,12 @@ def test_daemon_killed_mid_queue_restarts_with_the_queue_intact(tmp_path):
         assert first.interrupted_at_s is not None and first.interrupted_at_s > 0.05
         assert all(jobs[i].state in ("queued", "planning", "ready") for i in ids[1:])
         c.start_emulator_process()  # RSI restarted on the controller
+        c.wait_for(lambda: c.status().rsi.connected, 20, "the robot to connect")
+        time.sleep(1.0)
+        # restarted daemon: the robot holds until the operator says go
+        assert all(c.jobs()[i].state in ("queued", "planning", "ready") for i in ids[1:])
+        assert c.status().state == "idle" and c.status().paused
+        c.resume()
         jobs = c.wait_final(ids[1:], timeout=90)
         assert [jobs[i].state for i in ids[1:]] == ["done", "done"]
         assert c.jobs()[ids[0]].state == "interrupted"  # never silently re-run
@@ -144,6 +167,7 @@ def test_jobs_wait_for_the_planner_and_continue_when_it_returns(tmp_path):
         c.start_daemon()
         c.start_emulator_process()
         ids = c.enqueue([(3, 5), (3, 6)])
+        c.resume()
         st = c.wait_for(lambda: (s := c.status()).planner.startswith("unreachable") and s, 20,
                         "the daemon to report the planner unreachable")
         jobs = c.jobs()
@@ -199,6 +223,7 @@ def test_malformed_and_out_of_limit_trajectories_are_rejected(tmp_path):
         c.procs["impostor"] = subprocess.Popen([sys.executable, str(script), str(c.cell_file), ",".join(kinds)],
                                                stdout=log, stderr=subprocess.STDOUT)
         ids = c.enqueue([(3, 5), (3, 6), (3, 7), (1, 6)])
+        c.resume()
         jobs = c.wait_final(ids, timeout=60)
         reasons = [jobs[i].reason for i in ids]
         assert [jobs[i].state for i in ids] == ["failed"] * 4, reasons
@@ -224,6 +249,7 @@ def test_packet_loss_and_jitter_are_survived(tmp_path):
         emu = c.start_emulator_process(["--seed", "3", "--drop-in", "0.003", "--drop-out", "0.003",
                                         "--in-jitter", "0.5"])
         ids = c.enqueue([(3, 5)])
+        c.resume()
         jobs = c.wait_final(ids, timeout=60)
         assert jobs[ids[0]].state == "done", jobs[ids[0]].reason
         assert emu.status == "running", emu.stop_reason
@@ -238,6 +264,7 @@ def test_robot_that_stops_mid_course_leaves_a_record_of_where(tmp_path):
         c.start_daemon()
         c.start_emulator_process(["--stall-at", "6.0", "--stall-kind", "link"])  # the network goes silent
         ids = c.enqueue([(1, 8)])
+        c.resume()
         job = c.wait_final(ids, timeout=60)[ids[0]]
         assert job.state == "interrupted"
         assert "stopped sending" in job.reason

@@ -206,7 +206,8 @@ def test_stream_replies_from_the_configured_elements_and_the_old_signature():
     r = ReplyFormat(e)
     stream = CommandStream(q[0], start, "ignored", reply=r)
     assert stream.sensor_type == "LayLaAFP"
-    stream.append(make_segment("course", q, start, laser=np.array([0.0, 0.5]), reply=r, stop_at_end=True))
+    stream.append(make_segment("course", q, start, laser=np.array([0.0, 0.5]), reply=r, stop_at_end=True,
+                               after=stream.tail_history()))
     d0, _, _ = stream.datagram(5)
     d1, seg, i = stream.datagram(9)
     assert i == 1 and d1 == r.format(9, [0.1] * 6, stop=True, laser=0.5)
@@ -214,7 +215,8 @@ def test_stream_replies_from_the_configured_elements_and_the_old_signature():
     assert check_reply(d0, e) == [] and check_reply(d1, e) == []
     # the old signature: no reply format, the cell's sensor type and the Laser element
     old = CommandStream(q[0], start, "ImFree")
-    old.append(make_segment("course", q, start, sensor_type="ImFree", laser=np.array([0.0, 0.5])))
+    old.append(make_segment("course", q, start, sensor_type="ImFree", laser=np.array([0.0, 0.5]),
+                            after=old.tail_history()))
     old.datagram(1)
     d, _, _ = old.datagram(2)
     assert d.startswith(b'<Sen Type="ImFree"><AK A1="0.100000"') and b"<Stop>" not in d and b"<Laser>0.5000" in d
@@ -294,7 +296,7 @@ def test_changed_configuration_emulator_and_daemon_still_agree(exported):
     start = np.radians(HOME)
     q = start + np.radians(np.linspace(0, 0.2, 40))[:, None] * np.array([1, 0, 0, 0, 0, 0])
     stream = CommandStream(start, start, reply=reply)
-    stream.append(make_segment("transfer", q, start, reply=reply))
+    stream.append(make_segment("transfer", q, start, reply=reply, after=stream.tail_history()))
     ctrl = Controller(emu_cfg)
     assert _play(ctrl, stream, len(q)) == ["on-time"] * len(q)
     assert ctrl.counters.rejected == 0

@@ -1,0 +1,70 @@
+"""What the robot received: the emulator's tick log as the oracle of the end-to-end tests.
+
+The daemon's own records say what it *meant* to send; these helpers read what the emulated
+controller *took* (its ``--log`` CSV: IPOC, commanded and actual axes in degrees, Delay, the
+late flag), so a test judges the daemon by the robot's view. Limits are checked with the
+independent finite-difference oracle (:mod:`oracle`), excluding only the cycles the robot
+itself held (no on-time reply: ``late``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from oracle import FdUsage, fd_usage
+
+#: The emulator logs axes in degrees with 6 decimals: a ±0.5e-6° rounding per sample, i.e. at
+#: most this much of a finite difference of order 1, 2, 3 at 4 ms (rad/s, rad/s², rad/s³).
+DT = 0.004
+QUANT = np.radians(0.5e-6)
+FD_QUANT = (2 * QUANT / DT, 4 * QUANT / DT**2, 8 * QUANT / DT**3)
+
+
+@dataclass
+class RobotLog:
+    ipoc: np.ndarray
+    cmd: np.ndarray
+    """(n, 6) the commanded axes the robot applied at each tick, rad."""
+    act: np.ndarray
+    delay: np.ndarray
+    late: np.ndarray
+    """(n,) True where the robot held: no on-time reply to the previous packet."""
+    sent: np.ndarray
+    """(n,) True where the robot sent a packet at that tick."""
+
+    @property
+    def taken(self) -> np.ndarray:
+        """The commands in the order the robot took them (held cycles left out), rad."""
+        return self.cmd[~self.late]
+
+    def usage(self, robot, rows: slice | np.ndarray = slice(None)) -> FdUsage:
+        """Peak velocity, acceleration and jerk of the applied commands over ``rows`` (held cycles
+        excluded), against the robot's limits widened by the log's rounding."""
+        return fd_usage(self.cmd[rows], DT, robot.vel_max + FD_QUANT[0], robot.acc_max + FD_QUANT[1],
+                        robot.jerk_max + FD_QUANT[2], ignore=self.late[rows])
+
+
+def robot_log(emu) -> RobotLog:
+    """Read the emulator's tick log (stop the emulator first: it flushes on exit)."""
+    rows = emu.rows()
+    assert rows, f"no emulator log in {emu.log_csv}"
+    cmd = np.radians([[float(r[f"cmd_A{k}"]) for k in range(1, 7)] for r in rows])
+    act = np.radians([[float(r[f"act_A{k}"]) for k in range(1, 7)] for r in rows])
+    return RobotLog(ipoc=np.array([int(r["ipoc"]) for r in rows]), cmd=cmd, act=act,
+                    delay=np.array([int(r["delay"]) for r in rows]),
+                    late=np.array([r["late"] == "1" for r in rows]), sent=np.array([r["sent"] == "1" for r in rows]))
+
+
+def find_block(taken: np.ndarray, block: np.ndarray, tol: float = 4 * QUANT) -> int:
+    """Index in ``taken`` where ``block`` (m, 6) appears sample for sample (within the log's
+    rounding); the last such place. AssertionError if it never does."""
+    m = len(block)
+    cand = np.flatnonzero(np.abs(taken[:len(taken) - m + 1] - block[0]).max(axis=1) <= tol)
+    for o in cand[::-1]:
+        if np.abs(taken[o:o + m] - block).max() <= tol:
+            return int(o)
+    best = min((np.abs(taken[o:o + m] - block).max() for o in cand), default=np.inf)
+    raise AssertionError(f"the block of {m} samples never reached the robot sample for sample "
+                         f"({len(cand)} candidate starts, closest {np.degrees(best):.3g}°)")
