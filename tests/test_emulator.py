@@ -180,11 +180,13 @@ def test_replies_from_another_address_are_foreign():
                 other.send(sen(rob.ipoc, (0.5, 0, 0, 0, 0, 0)), rob.addr)
                 foreign.append(k)
                 return None
-            return ZERO
+            # before: replies from the sensor; after: silence, so no later reject (a late
+            # reply on a loaded machine) can overwrite what the robot said about the foreign ones
+            return ZERO if k < 5 else None
         got = by_tick(s.exchange(20, policy))
-    c = emu.counters()
+        c = emu.counters()
     assert c.rx_foreign == len(foreign) >= 4
-    assert c.last_reject.startswith("foreign datagram from 127.0.0.1:") or c.on_time > 0
+    assert c.last_reject == f"foreign datagram from 127.0.0.1:{other.port}"
     for k in range(6, 11):
         if k in got and k - 1 in got:
             assert got[k].delay == got[k - 1].delay + 1
@@ -224,7 +226,9 @@ def test_servo_lag_follows_a_step():
         got = by_tick(s.exchange(45, lambda k, rob: (0.02, 0, 0, 0, 0, 0) if k >= 2 else ZERO))
     # HOLDON keeps the command at 0.02 from the first cycle that got it (late replies or not)
     k0 = next(i for i, row in enumerate(emu.log()) if row.q_cmd[0] > 0)
-    assert k0 >= 3 and got[k0].aipos[0] == 0.0 if k0 in got else True
+    assert k0 >= 3  # the reply to packet 2 commands cycle 3 at the earliest
+    if k0 in got:  # the packet of that cycle still shows the old actual position
+        assert got[k0].aipos[0] == 0.0
     checked = 0
     for m in range(1, 40):
         if k0 + m in got:  # actual of packet k0+m: 0.02·(1 − (1−α)^m)
