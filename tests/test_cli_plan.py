@@ -21,7 +21,11 @@ from cli.main import main
 from layla_planner.cell import load_cell
 from layla_planner.laminate import index_laminate
 from layla_planner.planner import plan_course
+from layla_planner.kinematics import fk
 from layla_planner.trajectory import CSV_HEADER, TrajectoryInfo
+from layla_planner.trajectory import read_csv as read_trajectory_csv
+
+from oracle import fd_usage
 
 ROOT = Path(__file__).resolve().parents[1]
 INFO_FIELDS = set(TrajectoryInfo.__struct_fields__)
@@ -246,10 +250,32 @@ def test_planner_bug_is_a_failed_course_not_a_crash(tmp_path, capsys, monkeypatc
 
 
 def test_numpy_scalars_in_trajectory_info(tmp_path, capsys):
-    # ExampleRik2 layer 5 course 69 had its laydown speed cut by the 4 ms check, which left a
-    # numpy.float64 in TrajectoryInfo.laydown_speed (msgspec cannot encode it without a hook)
+    # ExampleRik2 layer 5 courses 69 and 76 have their laydown speed cut by the 4 ms check, which
+    # once left a numpy.float64 in TrajectoryInfo.laydown_speed (msgspec cannot encode it without
+    # a hook). Both plan, and what the summary says about them is what the written CSV does.
     out = tmp_path / "rik"
     code = main(["plan", "ExampleRik2", "--layer", "5", "--course", "69", "76", "--out", str(out)])
-    assert code in (0, 1)
+    assert code == 0
     summary = json.loads((out / "summary.json").read_text())
-    assert all(c["status"] == "ok" or c["failure"] != "internal error" for c in summary["courses"])
+    assert [(c["course"], c["status"]) for c in summary["courses"]] == [(69, "ok"), (76, "ok")]
+    cell = load_cell(None)
+    robot = cell.robot_model()
+    lims = np.stack([robot.vel_max, robot.acc_max, robot.jerk_max])
+    for c in summary["courses"]:
+        assert type(c["laydown_speed"]) is float and c["requested_speed"] == 0.1
+        assert c["laydown_speed"] < 0.1 and c["speed_limited_by"].endswith("jerk (4 ms check)")
+        d = read_trajectory_csv(out / f"L5_C{c['course']}.csv")
+        q = d["q"]
+        # the speed said is the speed laid: FK chord speed of the deposit ticks
+        T = np.linalg.inv(cell.laminate_matrix()) @ fk(robot, q) @ cell.tcp_matrix()
+        dep = np.asarray(d["phase"]) == "deposit"
+        chord = np.linalg.norm(np.diff(T[:, :3, 3], axis=0), axis=1)[dep[1:] & dep[:-1]] / 0.004
+        assert np.abs(chord - c["laydown_speed"]).max() < 1e-6 * c["laydown_speed"]
+        # the peaks said are the peaks of the file (oracle: rest before and after), all < 100 %,
+        # and the limiting jerk was cut just enough (measured 93.6 % and 96.3 %)
+        r = fd_usage(np.concatenate((q, np.repeat(q[-1:], 3, axis=0))), 0.004, *lims,
+                     history=np.repeat(q[:1], 3, axis=0))
+        pct = 100 * r.peak / lims
+        for i, key in enumerate(("peak_vel_pct", "peak_acc_pct", "peak_jerk_pct")):
+            np.testing.assert_allclose(c[key], pct[i], rtol=1e-9, atol=1e-9)
+        assert r.within(0.0) and 90.0 <= max(c["peak_jerk_pct"]) < 100.0
