@@ -10,6 +10,7 @@ import itertools
 import json
 import os
 import queue
+import re
 import socket
 import subprocess
 import sys
@@ -79,7 +80,7 @@ SERVER = COMMON + textwrap.dedent("""
         served = [serve(s, keys.cmd("echo"), echo), serve(s, keys.cmd("fail"), fail),
                   serve(s, keys.cmd("stop"), do_stop), serve(s, keys.plan, echo)]
         pub = s.declare_publisher(keys.status)
-        print("ready", flush=True)
+        print("ready", s.info.zid(), flush=True)
         t_end = time.monotonic() + run_s
         while not stop.is_set() and time.monotonic() < t_end:
             pub.put(pack(Status(seq, "idle")))
@@ -119,6 +120,17 @@ CLIENT = COMMON + textwrap.dedent("""
                 out["reply"] = [r.seq, r.text, r.pid]
             except BusTimeout as e:
                 out["timeout"] = str(e)
+        elif action == "get":
+            # a plain query (the querier declared first, as request() does), whatever the
+            # router lets through: the replies and how long it took
+            querier = s.declare_querier(keys.cmd("echo"))
+            time.sleep(0.5)
+            t = time.monotonic()
+            replies = list(s.get(keys.cmd("echo"), payload=pack(Echo(7, "get")), timeout=timeout))
+            out["get_elapsed"] = time.monotonic() - t
+            out["replies"] = [unpack(r.ok.payload.to_bytes(), EchoReply).text if r.ok is not None
+                              else f"error: {r.err.payload.to_string()}" for r in replies]
+            querier.undeclare()
         elif action == "timeout":
             try:
                 request(s, keys.cmd("queue"), b"", timeout)
@@ -126,23 +138,44 @@ CLIENT = COMMON + textwrap.dedent("""
             except BusTimeout as e:
                 out["timeout"] = str(e)
         out["elapsed"] = time.monotonic() - t0
+        out["zid"] = str(s.info.zid())
     out["t_closed"] = time.time()
     print(json.dumps(out), flush=True)
 """)
 
 
+_ANSI = re.compile(r"\x1b\[[0-9;]*m")
+
+
 class Proc:
     """A subprocess with its stdout lines collected by a reader thread."""
 
-    def __init__(self, script: str, *args: str):
+    def __init__(self, script: str, *args: str, rust_log: str = "error"):
         env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""),
-                   RUST_LOG="error")
+                   RUST_LOG=rust_log)
         self.p = subprocess.Popen([sys.executable, "-c", script, *args], stdout=subprocess.PIPE,
                                   stderr=subprocess.PIPE, text=True, env=env, cwd=REPO)
         self.lines: queue.Queue[str] = queue.Queue()
         self.err: list[str] = []
-        threading.Thread(target=self._read, args=(self.p.stdout, self.lines.put), daemon=True).start()
+        self.out: list[str] = []  # every stdout line (Zenoh's log goes to stdout too)
+        threading.Thread(target=self._read, args=(self.p.stdout, self._out), daemon=True).start()
         threading.Thread(target=self._read, args=(self.p.stderr, self.err.append), daemon=True).start()
+
+    def _out(self, line: str) -> None:
+        self.out.append(line)
+        self.lines.put(line)
+
+    def log_has(self, pattern: str, timeout: float = 10.0) -> bool:
+        """Whether a stdout or stderr line (ANSI colours removed) matches ``pattern`` (regex)
+        within ``timeout`` s."""
+        rx = re.compile(pattern)
+        end = time.monotonic() + timeout
+        while True:
+            if any(rx.search(_ANSI.sub("", ln)) for ln in (*self.out, *self.err)):
+                return True
+            if time.monotonic() >= end:
+                return False
+            time.sleep(0.05)
 
     @staticmethod
     def _read(stream, sink):
@@ -174,8 +207,8 @@ class Proc:
 def spawn():
     procs: list[Proc] = []
 
-    def start(script: str, *args: str) -> Proc:
-        pr = Proc(script, *args)
+    def start(script: str, *args: str, **kw) -> Proc:
+        pr = Proc(script, *args, **kw)
         procs.append(pr)
         return pr
     yield start
@@ -353,6 +386,7 @@ def free_port() -> int:
 
 ROUTER = textwrap.dedent("""
     import sys, time, zenoh
+    zenoh.init_log_from_env_or("error")  # RUST_LOG from the test: the ACL decisions
     s = zenoh.open(zenoh.Config.from_file(sys.argv[1]))
     print("ready", flush=True)
     time.sleep(float(sys.argv[2]))   # the test kills it sooner
@@ -381,19 +415,41 @@ def test_router_config_file_with_documented_acl(spawn, tmp_path):
     d_cfg, c_cfg = str(tmp_path / "layla-daemon.json5"), str(tmp_path / "layla-cli.json5")
     cell = "cell1"  # the documented rules are written for cell1; the router port is private
 
-    router = spawn(ROUTER, str(tmp_path / "router.json5"), "30")
+    # the router logs its ACL decisions (Zenoh's access_control at trace level): "[Using cached
+    # result: ]<zid>[ on <subject>] is (un)authorized to <action> (<flow>) on <key>", and drops
+    # a denied message ("Declare/Undeclare …" lines are the permissions it caches, not decisions)
+    router = spawn(ROUTER, str(tmp_path / "router.json5"), "40",
+                   rust_log="error,zenoh::net::routing::interceptor::access_control=trace")
     router.line("ready")
-    # a process with CLI credentials may not serve commands: nobody gets its answers
-    rogue = spawn(SERVER, cell, c_cfg, "daemon", "6")
-    rogue.line("ready")
+    key = re.escape(f"layla/{cell}/cmd/echo")
+
+    def decision(zid: str, verdict: str, action: str) -> str:
+        return rf"(Using cached result: )?{zid}( on \S+)? is {verdict} to {re.escape(action)} on {key}\b"
+
+    # a process with CLI credentials may not serve commands: the router refuses its queryable
+    rogue = spawn(SERVER, cell, c_cfg, "daemon", "10")
+    rogue_zid = rogue.line("ready").split()[1]
+    assert router.log_has(decision(rogue_zid, "unauthorized", "Declare Queryable (ingress)")), router.out[-20:]
+    # … so nobody gets its answers: a CLI's query ends with no reply, at once
+    out = spawn(CLIENT, cell, c_cfg, "client", "get", "10.0").json()
+    assert out["replies"] == [] and out["get_elapsed"] < 5.0, out
     out = spawn(CLIENT, cell, c_cfg, "client", "echo", "1.0").json()
-    assert "timeout" in out and "reply" not in out
+    assert "timeout" in out and "reply" not in out and "is the daemon running?" in out["timeout"]
     rogue.p.kill()
     rogue.wait(5)
     # the daemon serves; the CLI calls it and receives status
-    daemon = spawn(SERVER, cell, d_cfg, "daemon", "20")
-    daemon.line("ready")
-    # the daemon's credentials may not call commands
+    daemon = spawn(SERVER, cell, d_cfg, "daemon", "25")
+    daemon_zid = daemon.line("ready").split()[1]
+    assert router.log_has(decision(daemon_zid, "authorized", "Declare Queryable (ingress)"))
+    # the daemon's credentials may not call commands: the router does not tell such a session
+    # that anyone serves them (it refuses to pass the daemon's queryable on), so its query ends
+    # at once with no reply — while a CLI's same query, at the same time, gets the answer
+    out = spawn(CLIENT, cell, d_cfg, "client", "get", "10.0").json()
+    assert out["replies"] == [] and out["get_elapsed"] < 5.0, out
+    assert router.log_has(decision(out["zid"], "unauthorized", "Declare Queryable (egress)")), router.out[-20:]
+    ok = spawn(CLIENT, cell, c_cfg, "client", "get", "10.0").json()
+    assert ok["replies"] == ["GET"], ok
+    assert router.log_has(decision(ok["zid"], "authorized", "Declare Queryable (egress)"))
     out = spawn(CLIENT, cell, d_cfg, "client", "echo", "1.0").json()
     assert "timeout" in out
     cli = spawn(CLIENT, cell, c_cfg, "client", "full", "3.0")
