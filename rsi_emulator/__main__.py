@@ -12,17 +12,23 @@ import signal
 import sys
 import time
 
-from .config import AXES, SEND_ELEMENTS, EmulatorConfig
+from .config import AXES, CLOCKS, SEND_ELEMENTS, TIMEOUT_MODES, EmulatorConfig
 from .faults import FaultConfig
 
 EXAMPLES = """\
 examples:
-  rsi-emulator                                  # robot -> 127.0.0.1:49152, 4 ms, Timeout 100
+  rsi-emulator                                  # the reference cell's robot: -> 127.0.0.1:49152, 4 ms, at home
+  rsi-emulator --cell cell.toml                 # the robot the daemon of this cell expects
   rsi-emulator --sensor 192.168.1.10:49152 --log run.csv
   rsi-emulator --cycle 12 --no-holdon --timeout 10
   rsi-emulator --drop-in 0.01 --in-jitter 3 --seed 7      # a bad network, reproducibly
   rsi-emulator --estop-at 5                               # emergency stop after 5 s
   rsi-emulator --rsi-config krl/layla_rsi_ethernet.xml    # configured like the real controller
+  rsi-emulator --clock stretch --log run.csv              # deterministic on a busy host
+  rsi-emulator --timeout-mode cumulative --timeout 10     # Timeout counts every late cycle
+
+defaults: options given > --rsi-config files > --cell (default: the reference cell) > built-in.
+The tick log (--log) and the status file are described in rsi_emulator/README.md.
 
 exit status: 0 RSI ended cleanly (Stop flag, --duration, Ctrl-C), 1 RSI error stop, 2 usage error
 """
@@ -62,6 +68,11 @@ def build_parser() -> argparse.ArgumentParser:
                     "Delay, IPOC) to the external system and expects <Sen Type=..><AK A1..A6 (total "
                     "correction, deg)/><IPOC>..</IPOC></Sen> back before the next tick.",
         epilog=EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter)
+    g = p.add_argument_group("cell")
+    g.add_argument("--cell", metavar="CELL.toml", default=None,
+                   help="take the sensor address, cycle, Timeout, sensor type, start pose (robot.home_deg) and "
+                        "AXISCORR window from this LayLa cell file, as the daemon and 'layla krl export' do "
+                        "(default: the reference cell)")
     g = p.add_argument_group("RSI configuration files (as on the controller)")
     g.add_argument("--rsi-config", metavar="FILE.xml", default=None,
                    help="configure from this RSI Ethernet configuration (layla krl export writes it): sensor "
@@ -78,7 +89,16 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--sensor-type", default=d.sensor_type, help="Type replies must carry (default %(default)s)")
     g.add_argument("--cycle", type=int, choices=(4, 12), default=d.cycle_ms, help="cycle, ms (default %(default)s)")
     g.add_argument("--timeout", type=int, default=d.timeout, metavar="N",
-                   help="stop with an error after N consecutive late cycles (default %(default)s)")
+                   help="stop with an error after N late cycles (default: the cell's rsi.timeout_packets)")
+    g.add_argument("--timeout-mode", choices=TIMEOUT_MODES, default=d.timeout_mode,
+                   help="consecutive: N late cycles in a row (Delay reaches N); cumulative: N late cycles since "
+                        "RSI_ON (default %(default)s; docs/bringup.md says how to tell which the controller does)")
+    g.add_argument("--clock", choices=CLOCKS, default=d.clock,
+                   help="wall: real time, a tick the host wakes the emulator too late for is skipped (a host "
+                        "overrun, reported apart); stretch: a late host stretches emulated time, every tick is "
+                        "sent and IPOC always steps one cycle (deterministic tests; default %(default)s)")
+    g.add_argument("--di", metavar="NAME=VALUE", action="append", default=None,
+                   help="value of a <Di NAME=..> input (repeat); --rsi-config sends the inputs it declares (0)")
     g.add_argument("--holdon", action=argparse.BooleanOptionalAction, default=d.holdon,
                    help="on a late cycle keep the last correction; --no-holdon: fall back to zero (default on)")
     g.add_argument("--ipoc", type=int, default=None, metavar="MS", help="IPOC of the first packet (default arbitrary)")
@@ -109,8 +129,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="commanded acceleration limit, rad/s^2, 0 = off (default %(default)s)")
     g.add_argument("--jerk-watchdog", type=_off_or_float, default=d.jerk_watchdog_rad_s3, metavar="RAD_S3",
                    help="commanded jerk limit, rad/s^3, 0 = off (default %(default)s)")
+    g.add_argument("--watchdog-cycles", type=int, choices=(1, 2, 3), default=d.watchdog_cycles,
+                   help="finite-difference baseline of the acceleration/jerk watchdogs, cycles (default %(default)s)")
     g.add_argument("--watchdog-window", type=float, default=d.watchdog_window_s, metavar="S",
-                   help="finite-difference baseline of the speed/acc/jerk monitors, s (default %(default)s)")
+                   help="finite-difference baseline of the speed monitor, s (default %(default)s)")
     g = p.add_argument_group("fault injection (seeded by --seed)")
     g.add_argument("--drop-out", type=_probability, default=0.0, metavar="P", help="lose outgoing datagrams")
     g.add_argument("--drop-in", type=_probability, default=0.0, metavar="P", help="lose incoming replies")
@@ -128,7 +150,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="axes: AIPos freezes; link: the network goes silent (default %(default)s)")
     g = p.add_argument_group("output / run")
     g.add_argument("--log", metavar="FILE.csv", default=None,
-                   help="one row per tick: IPOC, commanded and actual joints (deg), Delay, late flag")
+                   help="one row per tick: IPOC, commanded and actual joints (deg), Delay, late flag, what became "
+                        "of the reply (on-time/late/missing), held, cause of a late cycle, host overrun, latency, "
+                        "the command as received (columns: rsi_emulator/README.md)")
+    g.add_argument("--status-file", metavar="FILE", default="auto",
+                   help="JSON status (state, stop reason, counters) every second and at the end; 'auto': where "
+                        "the daemon looks for it (layla_daemon.rsi_stop.emulator_status_path), 'none': off")
     g.add_argument("--duration", type=float, default=None, metavar="S", help="stop after this many seconds")
     g.add_argument("--quiet", "-q", action="store_true", help="no status line every second")
     g.add_argument("--rt", action=argparse.BooleanOptionalAction, default=True,
@@ -137,14 +164,18 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def config_from_args(a: argparse.Namespace) -> EmulatorConfig:
-    """The :class:`EmulatorConfig` the command line describes."""
+    """The :class:`EmulatorConfig` the command line alone describes (no files)."""
+    return EmulatorConfig(**_args_fields(a))
+
+
+def _args_fields(a: argparse.Namespace) -> dict:
     lo = a.axiscorr_lower or ([-a.axiscorr] * 6 if a.axiscorr is not None else list(EmulatorConfig().axiscorr_lower_deg))
     hi = a.axiscorr_upper or ([a.axiscorr] * 6 if a.axiscorr is not None else list(EmulatorConfig().axiscorr_upper_deg))
     faults = FaultConfig(seed=a.seed, drop_out=a.drop_out, drop_in=a.drop_in, duplicate_out=a.duplicate_out,
                          duplicate_in=a.duplicate_in, reorder_out=a.reorder, out_jitter_ms=a.out_jitter,
                          in_latency_ms=a.in_latency, in_jitter_ms=a.in_jitter, estop_at_s=a.estop_at,
                          stall_at_s=a.stall_at, stall_for_s=a.stall_for, stall_kind=a.stall_kind)
-    return EmulatorConfig(
+    return dict(
         sensor_host=a.sensor[0], sensor_port=a.sensor[1], bind_host=a.bind[0], bind_port=a.bind[1],
         sensor_type=a.sensor_type, accept_foreign=a.accept_foreign, cycle_ms=a.cycle, timeout=a.timeout,
         holdon=a.holdon, ipoc_start=a.ipoc, precision=a.precision,
@@ -152,11 +183,24 @@ def config_from_args(a: argparse.Namespace) -> EmulatorConfig:
         axiscorr_lower_deg=tuple(lo), axiscorr_upper_deg=tuple(hi), axiscorr_monitor=a.axiscorr_monitor,
         robot=a.robot, start_deg=tuple(a.start), servo_lag_s=a.servo_lag, noise_deg=a.noise, seed=a.seed,
         speed_factor=a.speed_factor, acc_watchdog_rad_s2=a.acc_watchdog, jerk_watchdog_rad_s3=a.jerk_watchdog,
-        watchdog_window_s=a.watchdog_window, faults=faults, log_csv=a.log)
+        watchdog_window_s=a.watchdog_window, watchdog_cycles=a.watchdog_cycles, faults=faults, log_csv=a.log,
+        timeout_mode=a.timeout_mode, clock=a.clock, inputs=_inputs(a.di),
+        status_file=None if a.status_file == "none" else a.status_file)
 
 
-#: Options whose value --rsi-config takes from the files unless given on the command line.
+def _inputs(items: list[str] | None) -> tuple[tuple[str, str, str], ...]:
+    out = []
+    for it in items or ():
+        name, sep, value = it.partition("=")
+        if not sep:
+            raise ValueError(f"--di {it!r}: expected NAME=VALUE")
+        out.append(("Di", name.strip(), value.strip()))
+    return tuple(out)
+
+
+#: Options whose value --cell / --rsi-config take from the files unless given on the command line.
 _FROM_RSI_CONFIG = {"sensor": ("sensor_host", "sensor_port"), "sensor_type": ("sensor_type",),
+                    "start": ("start_deg",), "cycle": ("cycle_ms",), "robot": ("robot",), "di": ("inputs",),
                     "timeout": ("timeout",), "holdon": ("holdon",), "precision": ("precision",),
                     "elements": ("send_elements",), "axiscorr": ("axiscorr_lower_deg", "axiscorr_upper_deg"),
                     "axiscorr_lower": ("axiscorr_lower_deg",), "axiscorr_upper": ("axiscorr_upper_deg",),
@@ -172,16 +216,25 @@ def explicit_options(argv: list[str] | None) -> set[str]:
 
 
 def config_with_rsi_files(a: argparse.Namespace, argv: list[str] | None) -> tuple[EmulatorConfig, list[str]]:
-    """The configuration: the command line, with --rsi-config's values where no option was given."""
-    from .config import rsi_config_fields
+    """The configuration: the command line; where no option was given, --rsi-config's values,
+    then the cell's (--cell, default the reference cell)."""
+    from layla_planner.cell import ConfigError, load_cell
 
-    cfg = config_from_args(a)
-    if a.rsi_config is None:
-        return cfg, []
-    fields, notes = rsi_config_fields(a.rsi_config, a.rsi_context if a.rsi_context is not None else "auto")
+    from .config import cell_fields, rsi_config_fields
+
+    args = _args_fields(a)
+    try:
+        fields = cell_fields(load_cell(a.cell))
+    except (ConfigError, OSError) as e:
+        raise ValueError(f"--cell: {e}") from None
+    notes: list[str] = []
+    if a.rsi_config is not None:
+        more, notes = rsi_config_fields(a.rsi_config, a.rsi_context if a.rsi_context is not None else "auto")
+        fields.update(more)
     given = explicit_options(argv)
     keep = {f for opt, fs in _FROM_RSI_CONFIG.items() if opt in given for f in fs}
-    return cfg.replace(**{k: v for k, v in fields.items() if k not in keep}), notes
+    args.update({k: v for k, v in fields.items() if k not in keep})
+    return EmulatorConfig(**args), notes
 
 
 def _sigterm(signum, frame):
@@ -200,7 +253,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(str(e))
     for n in notes:
         print(f"rsi-emulator: note: {n}", flush=True)
-    from .runner import Emulator
+    from .runner import HOST_LATE_NS, Emulator
 
     emu = Emulator(cfg, realtime=args.rt)
     if args.rt:
@@ -225,7 +278,9 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     host, port = emu.address
     print(f"rsi-emulator: robot {host}:{port} -> sensor {cfg.sensor_host}:{cfg.sensor_port}, "
-          f"{cfg.cycle_ms} ms, Type {cfg.sensor_type}, Timeout {cfg.timeout}, "
+          f"{cfg.cycle_ms} ms, Type {cfg.sensor_type}, Timeout {cfg.timeout}"
+          f"{' (cumulative)' if cfg.timeout_mode == 'cumulative' else ''}, clock {cfg.clock}, "
+          f"AXISCORR {' '.join(f'{lo:g}..{hi:g}' for lo, hi in zip(cfg.axiscorr_lower_deg, cfg.axiscorr_upper_deg))}, "
           f"HOLDON {'on' if cfg.holdon else 'off'}, start {' '.join(f'{v:g}' for v in cfg.start_deg)} deg"
           + (f", {emu.thread_notes}" if emu.thread_notes else ""), flush=True)
     t0 = time.monotonic()
@@ -264,6 +319,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f"rsi-emulator: {c.ticks} cycles, {c.on_time} on-time replies, {c.late_cycles} late cycles "
           f"(max Delay {c.max_delay}), {c.rejected} rejected; send jitter p50 {j.p50_us:.0f} us, "
           f"p99 {j.p99_us:.0f} us, max {j.max_us:.0f} us", flush=True)
+    print(f"rsi-emulator: late cycles by cause: sensor {c.late_sensor}, host {c.late_host}, injected faults "
+          f"{c.late_fault}; host overruns {c.host_late} (ticks taken > {HOST_LATE_NS / 1e6:g} ms late"
+          f"{f', {c.overruns} skipped' if c.overruns else ''}), {c.held} cycles held", flush=True)
     if c.rejected:
         print(f"rsi-emulator: latest rejected reply: {c.last_reject}", flush=True)
     if reason is not None and reason.error:

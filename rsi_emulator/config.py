@@ -12,6 +12,8 @@ name says ``_ms``, watchdog limits in rad/s² and rad/s³ (the units the planner
 
 from __future__ import annotations
 
+import re
+
 import msgspec
 
 from .faults import FaultConfig
@@ -20,6 +22,21 @@ AXES = ("A1", "A2", "A3", "A4", "A5", "A6")
 
 #: Elements the robot can send, in the order the real controller sends them (IPOC always last).
 SEND_ELEMENTS = ("RIst", "RSol", "AIPos", "ASPos", "Delay")
+#: How the RSI timeout counter counts late cycles (see ``EmulatorConfig.timeout_mode``).
+TIMEOUT_MODES = ("consecutive", "cumulative")
+#: Emulated clocks (see ``EmulatorConfig.clock``).
+CLOCKS = ("wall", "stretch")
+
+#: Acceleration each axis of the KR 210 R2700 extra reaches, rad/s²: the published axis speed
+#: (``vel_max``) reached in an assumed 0.3 s ramp (see rsi_emulator/README.md, "Watchdogs").
+RAMP_TIME_S = 0.3
+#: The watchdog trips at this multiple of the axis's own acceleration / jerk capability.
+WATCHDOG_MARGIN = 3.0
+#: Default acceleration watchdog, rad/s²: 3 × A6's 3.82 rad/s / 0.3 s ≈ 38 rad/s², rounded.
+ACC_WATCHDOG_RAD_S2 = 40.0
+#: Default jerk watchdog, rad/s³: the acceleration ramp assumed to take ≥ 0.05 s (≈ 12 IPO
+#: cycles), 3 × 12.7 rad/s² / 0.05 s ≈ 760 rad/s³, rounded.
+JERK_WATCHDOG_RAD_S3 = 800.0
 
 
 def _six(name: str, v: tuple[float, ...]) -> None:
@@ -47,7 +64,16 @@ class EmulatorConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_f
     cycle_ms: int = 4
     """RSI cycle: 4 ms (IPO_FAST) or 12 ms (IPO)."""
     timeout: int = 100
-    """RSI stops with an error when this many consecutive cycles had no on-time reply."""
+    """RSI stops with an error when this many late cycles were counted (``timeout_mode``)."""
+    timeout_mode: str = "consecutive"
+    """How the Timeout counter counts: 'consecutive' (``Delay``, reset by an on-time reply) or
+    'cumulative' (every late cycle since RSI_ON). KUKA's documentation only says "a counter is
+    incremented"; ``Delay`` in ``<Rob>`` is consecutive in both modes, as in the real capture."""
+    clock: str = "wall"
+    """'wall': ticks on the host's clock; a tick the emulator's thread wakes for more than half a
+    cycle late is skipped (IPOC +2 cycles) and counted as a host overrun. 'stretch': a late host
+    stretches emulated time instead — every tick is sent, IPOC always + one cycle, replies are
+    judged against the moment the tick was actually taken (deterministic tests on a busy host)."""
     holdon: bool = True
     """HOLDON: on a late cycle keep the last correction (False: correction falls back to zero)."""
     ipoc_start: int | None = None
@@ -57,6 +83,15 @@ class EmulatorConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_f
     always appended last."""
     precision: int = 4
     """Decimals printed for positions (4: 0.0001° resolution). Feedback is quantised by it."""
+    inputs: tuple[tuple[str, str, str], ...] = ()
+    """Further SEND elements the configuration declares on ETHERNET input channels, as
+    (element, attribute, value) — ``("Di", "ToolReady", "0")`` → ``<Di ToolReady="0" …/>``
+    (attributes of one element grouped, in order); attribute "" → ``<Tag>value</Tag>``. Sent
+    after ``Delay``, before ``IPOC``."""
+    status_file: str | None = None
+    """Write the emulator's status (JSON: state, stop reason, counters) to this file every
+    second and when RSI stops ("auto": :func:`layla_daemon.rsi_stop.emulator_status_path` of
+    the sensor port, where the daemon looks for it)."""
 
     # --- AXISCORR object -----------------------------------------------------------------------
     axiscorr_lower_deg: tuple[float, ...] = (-90.0,) * 6
@@ -82,15 +117,18 @@ class EmulatorConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_f
     # --- monitors -------------------------------------------------------------------------------
     speed_factor: float = 1.01
     """Axis speed limit = published ``vel_max`` × this (1 % margin for quantised commands)."""
-    acc_watchdog_rad_s2: float | None = 50.0
-    """Trip when the commanded acceleration (over ``watchdog_window_s``) exceeds this, rad/s²
-    (None: off). 25× the planner's 2 rad/s²: planned motion never trips, a 1° step does (≈120)."""
-    jerk_watchdog_rad_s3: float | None = 5000.0
-    """Trip when the commanded jerk (over ``watchdog_window_s``) exceeds this, rad/s³ (None: off).
-    250× the planner's 20 rad/s³: a 1° step gives ≈10⁴."""
+    acc_watchdog_rad_s2: float | None = ACC_WATCHDOG_RAD_S2
+    """Trip when the commanded acceleration (finite differences over ``watchdog_cycles``)
+    exceeds this, rad/s² (None: off). See README "Watchdogs": 3× what the KR 210's fastest axis
+    can do; a double step at laydown speed (≈v/dt) trips from 0.16 rad/s on."""
+    jerk_watchdog_rad_s3: float | None = JERK_WATCHDOG_RAD_S3
+    """Trip when the commanded jerk (over ``watchdog_cycles``) exceeds this, rad/s³ (None:
+    off). A double step (2·v/dt² at 4 ms) trips from 0.0064 rad/s (0.37 °/s) on."""
+    watchdog_cycles: int = 1
+    """Baseline of the acceleration/jerk finite differences, cycles (1–3)."""
     watchdog_window_s: float = 0.012
-    """Baseline of the finite differences of the speed/acceleration/jerk monitors, s
-    (rounded to whole cycles, at least one)."""
+    """Baseline of the finite differences of the speed monitor, s (rounded to whole cycles, at
+    least one)."""
 
     # --- fault injection, logging -----------------------------------------------------------------
     faults: FaultConfig = FaultConfig()
@@ -103,6 +141,17 @@ class EmulatorConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_f
     def __post_init__(self) -> None:
         if self.cycle_ms not in (4, 12):
             raise ValueError(f"cycle_ms must be 4 or 12, got {self.cycle_ms}")
+        if self.timeout_mode not in TIMEOUT_MODES:
+            raise ValueError(f"timeout_mode must be one of {TIMEOUT_MODES}, got {self.timeout_mode!r}")
+        if self.clock not in CLOCKS:
+            raise ValueError(f"clock must be one of {CLOCKS}, got {self.clock!r}")
+        if not 1 <= self.watchdog_cycles <= 3:
+            raise ValueError(f"watchdog_cycles must be 1..3, got {self.watchdog_cycles}")
+        for el, at, v in self.inputs:
+            if not re.fullmatch(r"[A-Za-z_][\w]*", el) or (at and not re.fullmatch(r"[A-Za-z_][\w]*", at)) \
+                    or el in SEND_ELEMENTS or el == "IPOC" or not re.fullmatch(r"[-+\w.]*", v):
+                raise ValueError(f"input element {el}.{at}={v!r}: not an XML name / plain value, or a "
+                                 f"standard element")
         if self.timeout < 1:
             raise ValueError(f"timeout must be >= 1 packet, got {self.timeout}")
         if not 0 <= self.precision <= 9:
@@ -196,10 +245,13 @@ def rsi_config_fields(path, context="auto") -> tuple[dict, list[str]]:
                              f"({', '.join(f'{e.tag}={int(bool(e.holdon))}' for e in ak)}); the emulator applies "
                              f"one HOLDON to all axes")
     send = []
+    inputs = []
     for e in eth.send:
         name = e.element
         if e.internal and name in SEND_ELEMENTS:
             send.append(name)
+        elif not e.internal and name not in SEND_ELEMENTS:
+            inputs.append((name, e.attribute or "", "0"))  # an input channel (e.g. a DIGIN): sent, value 0
         else:
             notes.append(f"SEND element {e.tag} is not emulated (not sent)")
     for e in eth.receive:
@@ -215,7 +267,7 @@ def rsi_config_fields(path, context="auto") -> tuple[dict, list[str]]:
     if eth.receive_element(LASER_TAG) is None:
         notes.append("no Laser element: the laser set-point does not reach the robot")
     fields: dict = dict(sensor_host=eth.ip_number, sensor_port=eth.port, sensor_type=eth.sentype,
-                        holdon=holdons.pop(), send_elements=tuple(send))
+                        holdon=holdons.pop(), send_elements=tuple(send), inputs=tuple(inputs))
     ctx_path = find_context(path) if context == "auto" else (Path(context) if context is not None else None)
     if ctx_path is None:
         notes.append(f"no RSI context names {path.name}: Timeout, Precision and the AXISCORR window keep the "
@@ -237,3 +289,21 @@ def rsi_config_fields(path, context="auto") -> tuple[dict, list[str]]:
     else:
         notes.append(f"{ctx_path.name}: no AXISCORR object: corrections would move nothing")
     return fields, notes
+
+
+def cell_fields(cell) -> dict:
+    """:class:`EmulatorConfig` fields from a LayLa cell configuration
+    (:class:`layla_planner.cell.CellConfig`), so that the emulated robot is the one the daemon
+    expects: sends to ``rsi.listen_host``:``rsi.listen_port`` (127.0.0.1 for a wildcard),
+    ``rsi.cycle_ms``, Timeout ``rsi.timeout_packets``, Type ``rsi.sensor_type``, starts RSI at
+    ``robot.home_deg`` (where the exported KRL program runs RSI_ON) with the AXISCORR window of
+    the export (``layla_daemon.krl_export.axiscorr_window``) and the cell's robot model."""
+    from layla_daemon.krl_export import axiscorr_window
+
+    rsi = cell.rsi
+    lower, upper = axiscorr_window(cell)
+    host = rsi.listen_host if rsi.listen_host not in ("", "0.0.0.0") else "127.0.0.1"
+    return dict(sensor_host=host, sensor_port=rsi.listen_port, cycle_ms=rsi.cycle_ms,
+                timeout=max(1, rsi.timeout_packets), sensor_type=rsi.sensor_type,
+                start_deg=tuple(float(v) for v in cell.robot.home_deg), axiscorr_lower_deg=tuple(lower),
+                axiscorr_upper_deg=tuple(upper), robot=cell.robot.model)

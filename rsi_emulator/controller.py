@@ -117,9 +117,24 @@ class Counters(msgspec.Struct, kw_only=True):
     tx_duplicated: int = 0
     tx_reordered: int = 0
     overruns: int = 0
-    """Ticks skipped because the emulator woke more than half a cycle late."""
+    """Ticks skipped because the emulator woke more than half a cycle late (``clock='wall'``)."""
+    host_late: int = 0
+    """Ticks the emulator's own thread took more than ``HOST_LATE_NS`` after their deadline
+    (host overruns, not the sensor's doing; with ``clock='stretch'`` they stretched time)."""
+    late_host: int = 0
+    """Late cycles caused by the host: the packet they answer was skipped or sent more than
+    half a cycle late by the emulator itself."""
+    late_fault: int = 0
+    """Late cycles caused by injected faults (the packet or its reply dropped or delayed)."""
+    held: int = 0
+    """Cycles the robot held its last correction (HOLDON, late cycle)."""
     last_reject: str = ""
     """Why the latest ignored datagram was ignored."""
+
+    @property
+    def late_sensor(self) -> int:
+        """Late cycles that are the external system's (neither the host's nor injected faults)."""
+        return self.late_cycles - self.late_host - self.late_fault
 
     @property
     def rejected(self) -> int:
@@ -133,7 +148,9 @@ class Tick(NamedTuple):
 
     ``data`` is the datagram to send (None once RSI stopped); ``q_cmd`` the commanded axis
     position (start + correction) and ``q_act`` the actual position reported in this packet,
-    deg; ``late``: no on-time reply to the previous packet.
+    deg; ``late``: no on-time reply to the previous packet; ``held``: the robot kept its last
+    correction (HOLDON) because of that; ``rx``: start + AK of the on-time reply as received
+    (before the AXISCORR clamp), deg, None when there was none.
     """
 
     k: int
@@ -145,6 +162,8 @@ class Tick(NamedTuple):
     q_cmd: tuple[float, ...]
     q_act: tuple[float, ...]
     stop: StopReason | None
+    held: bool = False
+    rx: tuple[float, ...] | None = None
 
 
 class Controller:
@@ -166,7 +185,7 @@ class Controller:
         self._abc = kuka_abc_from_matrix
         self.faults = FaultInjector(config.faults)
         self.dt = config.dt
-        self.fmt = RobFormatter(config.precision, config.send_elements)
+        self.fmt = RobFormatter(config.precision, config.send_elements, inputs=config.inputs)
         self.counters = Counters()
         self.stop_reason: StopReason | None = None
 
@@ -185,8 +204,14 @@ class Controller:
         self.speed_limit: tuple[float, ...] = tuple((np.degrees(self.robot.vel_max) * config.speed_factor).tolist())
         self._acc_lim = float(np.degrees(config.acc_watchdog_rad_s2)) if config.acc_watchdog_rad_s2 else None  # deg/s²
         self._jerk_lim = float(np.degrees(config.jerk_watchdog_rad_s3)) if config.jerk_watchdog_rad_s3 else None
-        self._n = max(1, round(config.watchdog_window_s / self.dt))
-        H = 3 * self._n + 1
+        self._n = max(1, round(config.watchdog_window_s / self.dt))  # speed monitor baseline, cycles
+        self._nw = config.watchdog_cycles  # acceleration / jerk baseline, cycles
+        # every commanded position (speed monitor: the axes' real motion, holds included)
+        self._hist_all: deque[tuple[float, ...]] = deque([self.start] * (self._n + 1), maxlen=self._n + 1)
+        # commands as the sensor sent them (acceleration / jerk watchdog): a cycle the robot held
+        # (HOLDON) is not in it, so they judge the stream the external system sent, not the
+        # controller's own hold
+        H = 3 * self._nw + 1
         self._hist: deque[tuple[float, ...]] = deque([self.start] * H, maxlen=H)
         lag = config.servo_lag_s
         self._alpha = 1.0 if lag <= 0 else float(1.0 - np.exp(-self.dt / lag))
@@ -204,11 +229,13 @@ class Controller:
         self.q_act: tuple[float, ...] = self.start
         self._noise = random.Random(f"{config.seed}:noise") if config.noise_deg > 0 else None
         self._awaiting: int | None = None
+        self.last_rx_ipoc: int | None = None
+        """IPOC of the latest well-formed reply :meth:`receive` classified."""
         self._answered = False
         self._reply: SenPacket | None = None
         self._need_advance = False
 
-        self._rendered: dict[str, str] = {"ASPos": self.fmt.axes("ASPos", self.start)}
+        self._rendered: dict[str, str] = {"ASPos": self.fmt.axes("ASPos", self.start), **self.fmt.inputs}
         if "RSol" in self.fmt.elements:
             self._rendered["RSol"] = self.fmt.cart("RSol", self.flange_pose(self.start))
         self._rist_cache: tuple[tuple[float, ...], str] | None = None
@@ -264,6 +291,7 @@ class Controller:
             c.malformed += 1
             c.last_reject = f"malformed: {e}"
             return MALFORMED
+        self.last_rx_ipoc = sen.ipoc
         aw = self._awaiting
         if aw is not None and sen.ipoc == aw:
             if self._answered:
@@ -307,20 +335,28 @@ class Controller:
                 c.max_delay = self.delay
         else:
             self.delay = 0
+        count = self.delay if cfg.timeout_mode == "consecutive" else c.late_cycles
+        held = False
+        rx = None
         q_act = self.q_act
         stop: StopReason | None = None
         if self.faults.estop(t):
             stop = StopReason(code="estop", error=True, ipoc=ipoc, tick=k,
                               message=f"Emergency stop (injected at {cfg.faults.estop_at_s:.3f} s)")
-        elif self.delay >= cfg.timeout:
-            stop = StopReason(code="timeout", error=True, ipoc=ipoc, tick=k, value=self.delay, limit=cfg.timeout,
-                              message=f"RSI timeout: {self.delay} consecutive cycles without an on-time reply "
+        elif count >= cfg.timeout:
+            what = "consecutive" if cfg.timeout_mode == "consecutive" else "(cumulative)"
+            stop = StopReason(code="timeout", error=True, ipoc=ipoc, tick=k, value=count, limit=cfg.timeout,
+                              message=f"RSI timeout: {count} {what} cycles without an on-time reply "
                                       f"(Timeout {cfg.timeout})")
         else:
             if reply is not None:
                 target = reply.ak
+                st = self.start
+                rx = tuple(st[i] + target[i] for i in range(6))
             elif cfg.holdon:
                 target = self.corr
+                held = k > 0
+                c.held += held
             else:
                 target = (0.0,) * 6
             lo, hi = self.corr_lo, self.corr_hi
@@ -339,7 +375,7 @@ class Controller:
             st = self.start
             self.q_cmd = tuple(st[i] + corr[i] for i in range(6))
             if stop is None:
-                stop = self._monitor(self.q_cmd, ipoc, k)
+                stop = self._monitor(self.q_cmd, ipoc, k, held)
             if stop is None and reply is not None and reply.stop:
                 stop = StopReason(code="stop-flag", error=False, ipoc=ipoc, tick=k,
                                   message=f"RSI ended by the sensor (<Stop>1</Stop> answering IPOC {reply.ipoc})")
@@ -350,7 +386,7 @@ class Controller:
             self.stop_reason = stop
         else:
             self._need_advance = True
-        return Tick(k, ipoc, t, data, self.delay, late, self.q_cmd, q_act, stop)
+        return Tick(k, ipoc, t, data, self.delay, late, self.q_cmd, q_act, stop, held, rx)
 
     def advance(self) -> None:
         """Move the servo one cycle towards the latest command and render the feedback of the
@@ -370,10 +406,13 @@ class Controller:
         return self.stop_reason
 
     # ------------------------------------------------------------------ monitors
-    def _monitor(self, q: tuple[float, ...], ipoc: int, k: int) -> StopReason | None:
-        """Limit monitors on the commanded position ``q`` (deg); None if all is well."""
+    def _monitor(self, q: tuple[float, ...], ipoc: int, k: int, held: bool = False) -> StopReason | None:
+        """Limit monitors on the commanded position ``q`` (deg); None if all is well.
+
+        ``held``: the robot held its last correction this cycle (HOLDON): ``q`` is the previous
+        command again, checked against the software limits but not added to the history of the
+        speed / acceleration / jerk monitors (they judge the commands the sensor sent)."""
         h = self._hist
-        h.append(q)
         lower, upper = self.lower, self.upper
         for i in range(6):
             if q[i] > upper[i] or q[i] < lower[i]:
@@ -383,10 +422,14 @@ class Controller:
                                   value=q[i], limit=lim,
                                   message=f"Software limit switch {'+' if hi else '-'}{AXES[i]}: commanded "
                                           f"{q[i]:.4f}° beyond {lim:.4f}°")
+        ha = self._hist_all
+        ha.append(q)
+        if not held:
+            h.append(q)
         n = self._n
         span = n * self.dt
-        q1, q2, q3 = h[-1 - n], h[-1 - 2 * n], h[-1 - 3 * n]
-        if q1 == q and q2 == q and q3 == q:  # standing still
+        q1 = ha[0]
+        if q1 == q and h[0] == q and h[-2] == q and h[-1 - 2 * self._nw] == q:  # standing still
             return None
         vlim = self.speed_limit
         v = [abs(q[i] - q1[i]) / span for i in range(6)]
@@ -396,6 +439,11 @@ class Controller:
                               value=v[i], limit=vlim[i],
                               message=f"{AXES[i]} commanded speed {v[i]:.2f} °/s exceeds the limit "
                                       f"{vlim[i]:.2f} °/s")
+        if held:
+            return None
+        n = self._nw
+        span = n * self.dt
+        q1, q2, q3 = h[-1 - n], h[-1 - 2 * n], h[-1 - 3 * n]
         if self._acc_lim is not None:
             s2 = span * span
             a = [abs(q[i] - 2.0 * q1[i] + q2[i]) / s2 for i in range(6)]

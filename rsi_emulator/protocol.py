@@ -181,6 +181,23 @@ def element_order(data: bytes | str) -> list[str]:
     return [el.tag for el in _xml_root(data, "message")]
 
 
+def render_inputs(inputs: Iterable[tuple[str, str, str]]) -> dict[str, str]:
+    """Element texts of (element, attribute, value) inputs: the attributes of one element
+    grouped in order (``<Di ToolReady="0" LaserReady="1"/>``), attribute "" → ``<Tag>v</Tag>``."""
+    groups: dict[str, list[tuple[str, str]]] = {}
+    for el, at, v in inputs:
+        groups.setdefault(el, []).append((at, v))
+    out = {}
+    for el, items in groups.items():
+        text = [v for a, v in items if not a]
+        attrs = " ".join(f'{a}="{v}"' for a, v in items if a)
+        if text:
+            out[el] = f"<{el}{' ' + attrs if attrs else ''}>{text[0]}</{el}>"
+        else:
+            out[el] = f"<{el} {attrs}/>"
+    return out
+
+
 class RobFormatter:
     """Formats ``<Rob>`` messages with a fixed number of decimals, like the real controller.
 
@@ -190,9 +207,11 @@ class RobFormatter:
     """
 
     def __init__(self, precision: int = 4, elements: Sequence[str] = SEND_ELEMENTS,
-                 robot_type: str = "KUKA") -> None:
+                 robot_type: str = "KUKA", inputs: Sequence[tuple[str, str, str]] = ()) -> None:
         self.precision = precision
-        self.elements = tuple(e for e in elements if e != "IPOC")
+        #: further SEND elements (e.g. ``<Di ToolReady="0" LaserReady="0"/>``), rendered once: tag → text
+        self.inputs: dict[str, str] = render_inputs(inputs)
+        self.elements = tuple(e for e in elements if e != "IPOC") + tuple(self.inputs)
         self._head = f'<Rob Type="{robot_type}">'
         self._num = f"{{:.{precision}f}}".format
 
@@ -231,6 +250,8 @@ class RobFormatter:
         rendered: dict[str, str] = {}
         elements = []
         for e in self.elements:
+            if e in self.inputs:
+                continue
             if e == "Delay":
                 if pkt.delay is not None:
                     elements.append(e)

@@ -6,6 +6,14 @@ a thread that, every cycle, sends the ``<Rob>`` datagram at an absolute deadline
 deadline. It sleeps in ``select`` until shortly before the deadline, then spins to hit it.
 The send jitter (send time − deadline) of every packet is recorded (:meth:`Emulator.jitter`).
 
+Lateness is judged by the kernel's receive timestamp of each reply (``SO_TIMESTAMPNS``), not
+by when this thread happened to read it: a reply that reached the socket before the deadline is
+on time even when the host descheduled the emulator past it. When the thread itself wakes late
+for a tick (a *host overrun*, counted apart from the sensor's late replies and from injected
+faults), ``clock='wall'`` (default) skips the tick if it is more than half a cycle late — the
+packet is lost, IPOC jumps by two cycles — while ``clock='stretch'`` takes it late and shifts
+all later deadlines (emulated time stretches; IPOC always advances by one cycle).
+
 When a reply arrives on time the next cycle is computed right away, so at the deadline only
 the ``sendto`` remains; the servo and the Cartesian feedback of the next packet are computed
 right after sending (the model has one cycle of delay, so they do not depend on the reply).
@@ -21,6 +29,10 @@ from __future__ import annotations
 import collections
 import gc
 import heapq
+import json
+import math
+import os
+import re
 import select
 import socket
 import sys
@@ -33,18 +45,35 @@ import msgspec
 import numpy as np
 
 from .config import AXES, EmulatorConfig
-from .controller import ON_TIME, Controller, Counters, StopReason, Tick
+from .controller import ON_TIME, STALE, Controller, Counters, StopReason, Tick
 
 _SPIN_NS = 500_000  # wake this long before a deadline and spin the rest (VM wake-up latency p99 ~0.3 ms)
+HOST_LATE_NS = 1_000_000
+"""A tick the emulator's thread takes later than this after its deadline is a host overrun."""
+_STRETCH_NS = 250_000  # clock='stretch': a tick taken later than this shifts the later deadlines
+#: SO_TIMESTAMPNS (Linux; the constant is missing from some Python builds): SCM_TIMESTAMPNS too
+_SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
+_IPOC_RE = re.compile(rb"<IPOC>\s*(\d+)")
 _JITTER_CAPACITY = 1 << 18  # samples kept (17 min at 4 ms)
 
 IDLE, RUNNING, STOPPED_OK, STOPPED_ERROR = "idle", "running", "stopped-ok", "stopped-error"
 
 
 class LogRow(NamedTuple):
-    """One tick: IPOC (ms), time since the first tick (s), commanded and actual axis positions
+    """One tick (columns documented in rsi_emulator/README.md, "Tick log").
+
+    IPOC (ms), emulated time since the first tick (s), commanded and actual axis positions
     (deg), Delay D, late flag (no on-time reply to the previous packet), whether a datagram
-    went out."""
+    went out; then: ``reply`` — what became of the reply to the previous packet: 'on-time',
+    'late' (it came during this cycle, after the deadline), 'missing' (not within the cycle), ''
+    for the first tick; ``held`` — the robot held its last correction (HOLDON); ``cause`` of a
+    late cycle — 'sensor', 'host' (the emulator skipped or sent the answered packet more than
+    half a cycle late) or 'fault' (injected); ``host_late_us`` — how late the emulator's thread
+    took this tick (µs after its deadline); ``overrun`` — the tick was a host overrun
+    (> ``HOST_LATE_NS``; with the wall clock, > half a cycle: not sent); ``latency_us`` — the
+    reply's kernel receive time minus the send time of the packet it answers (µs, NaN: none);
+    ``rx`` — start + AK of the on-time reply as received (deg; None when none).
+    """
 
     ipoc: int
     t_s: float
@@ -53,16 +82,27 @@ class LogRow(NamedTuple):
     delay: int
     late: bool
     sent: bool
+    reply: str = ""
+    held: bool = False
+    cause: str = ""
+    host_late_us: float = 0.0
+    overrun: bool = False
+    latency_us: float = math.nan
+    rx: tuple[float, ...] | None = None
 
 
 CSV_HEADER = ("ipoc,t_s," + ",".join(f"cmd_{a}" for a in AXES) + "," + ",".join(f"act_{a}" for a in AXES)
-              + ",delay,late,sent")
+              + ",delay,late,sent,reply,held,late_cause,host_late_us,overrun,latency_us,"
+              + ",".join(f"rx_{a}" for a in AXES))
 
 
 def csv_line(r: LogRow) -> str:
-    """The CSV line of a :class:`LogRow` (positions with 6 decimals, deg)."""
+    """The CSV line of a :class:`LogRow` (positions with 6 decimals, deg; empty rx_ when none)."""
+    rx = ",".join(f"{v:.6f}" for v in r.rx) if r.rx is not None else ",,,,,"
+    lat = "" if math.isnan(r.latency_us) else f"{r.latency_us:.1f}"
     return (f"{r.ipoc},{r.t_s:.3f}," + ",".join(f"{v:.6f}" for v in r.q_cmd) + ","
-            + ",".join(f"{v:.6f}" for v in r.q_act) + f",{r.delay},{int(r.late)},{int(r.sent)}")
+            + ",".join(f"{v:.6f}" for v in r.q_act) + f",{r.delay},{int(r.late)},{int(r.sent)},"
+            + f"{r.reply},{int(r.held)},{r.cause},{r.host_late_us:.1f},{int(r.overrun)},{lat},{rx}")
 
 
 class JitterStats(msgspec.Struct, frozen=True, kw_only=True):
@@ -171,6 +211,15 @@ class Emulator:
         self._log: collections.deque[LogRow] = collections.deque(maxlen=config.log_capacity or None)
         self._csv_pending: collections.deque[LogRow] = collections.deque()
         self._csv_thread: threading.Thread | None = None
+        self._row: LogRow | None = None  # the latest tick's row, final once the next tick is taken
+        self._after_tick: list[tuple[bytes, tuple, int]] = []  # drained before the tick, received after its deadline
+        self._judge_ns = 0  # replies received (kernel time) before this are on time for the pending tick
+        self._rt_off = 0  # CLOCK_REALTIME − perf_counter, ns (the kernel timestamps are realtime)
+        self._sent_ns: dict[int, int] = {}  # IPOC → send time (the last few)
+        self._tx_cause: dict[int, str] = {}  # IPOC → 'host' / 'fault' when that packet did not go out right
+        self._rx_fault: set[int] = set()  # IPOCs whose reply an injected fault dropped or delayed
+        self._reply_lat = math.nan
+        self._status_file: Path | None = None
         self._error: BaseException | None = None
         self._t0_ns = 0
         self.address: tuple[str, int] | None = None
@@ -192,14 +241,25 @@ class Emulator:
         try:
             sock.bind((cfg.bind_host, cfg.bind_port))
             sock.setblocking(False)
+            try:
+                sock.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
+            except OSError:  # no kernel timestamps: judged by the time the thread reads the reply
+                pass
         except OSError:
             sock.close()
             raise
         self._sock = sock
         self.address = sock.getsockname()[:2]
+        f = None
         if cfg.log_csv:
             f = open(cfg.log_csv, "w", buffering=1 << 16)
             f.write(CSV_HEADER + "\n")
+        if cfg.status_file:
+            from layla_daemon.rsi_stop import emulator_status_path
+
+            self._status_file = (emulator_status_path(cfg.sensor_port) if cfg.status_file == "auto"
+                                 else Path(cfg.status_file))
+        if f is not None or self._status_file is not None:
             self._csv_thread = threading.Thread(target=self._csv_writer, args=(f,), name="rsi-emulator-csv",
                                                 daemon=True)
             self._csv_thread.start()
@@ -289,6 +349,34 @@ class Emulator:
                            p999_us=float(p999), max_us=float(us.max()), over_500us=int((us > 500).sum()),
                            over_1ms=int((us > 1000).sum()))
 
+    def status_dict(self) -> dict:
+        """What a status query answers (also written to ``status_file``): state, stop reason,
+        IPOC, Delay, counters (JSON-ready)."""
+        ctrl = self._ctrl
+        d: dict = {"state": self.status, "pid": os.getpid(), "updated": time.time(),
+                   "sensor": list(self.sensor_address or self.config.sensor),
+                   "robot": list(self.address) if self.address else None, "cycle_ms": self.config.cycle_ms,
+                   "clock": self.config.clock, "timeout": self.config.timeout,
+                   "timeout_mode": self.config.timeout_mode}
+        if ctrl is not None:
+            r = ctrl.stop_reason
+            d.update(ipoc=ctrl.ipoc - ctrl.cycle_ms, t_s=ctrl.t_s, delay=ctrl.delay,
+                     stop=msgspec.to_builtins(r) if r is not None else None,
+                     counters={**msgspec.to_builtins(ctrl.counters), "rejected": ctrl.counters.rejected,
+                               "late_sensor": ctrl.counters.late_sensor})
+        return d
+
+    def write_status(self, path: str | Path | None = None) -> Path | None:
+        """Write :meth:`status_dict` as JSON (atomically) to ``path`` (default: the configured
+        ``status_file``); returns the path written."""
+        p = Path(path) if path is not None else self._status_file
+        if p is None:
+            return None
+        tmp = p.with_name(p.name + f".{os.getpid()}.tmp")
+        tmp.write_text(json.dumps(self.status_dict(), indent=1))
+        os.replace(tmp, p)
+        return p
+
     def status_line(self) -> str:
         """One line: time, status, IPOC, Delay, counters, jitter, actual axes."""
         ctrl = self._ctrl
@@ -298,7 +386,8 @@ class Emulator:
         j = self.jitter()
         axes = " ".join(f"{v:.{self.config.precision}f}" for v in ctrl.aipos)
         return (f"{ctrl.t_s:8.1f} s {self.status:<13} IPOC {ctrl.ipoc - ctrl.cycle_ms} D {ctrl.delay} | "
-                f"sent {c.tx_packets} on-time {c.on_time} late {c.late_cycles} (max D {c.max_delay}) "
+                f"sent {c.tx_packets} on-time {c.on_time} late {c.late_cycles} (max D {c.max_delay}; host "
+                f"{c.late_host}, faults {c.late_fault}) host overruns {c.host_late} "
                 f"rejected {c.rejected} | jitter p99 {j.p99_us / 1000:.3f} max {j.max_us / 1000:.3f} ms | "
                 f"AIPos {axes}")
 
@@ -319,6 +408,17 @@ class Emulator:
                     _tune_release()
                 self._done_evt.set()
 
+    def _clock_offset(self) -> None:
+        pc = time.perf_counter_ns
+        best = None
+        for _ in range(3):
+            a = pc()
+            r = time.time_ns()
+            b = pc()
+            if best is None or b - a < best[0]:
+                best = (b - a, r - (a + b) // 2)
+        self._rt_off = best[1]
+
     def _loop(self) -> None:
         ctrl = self._ctrl
         sock = self._sock
@@ -326,8 +426,12 @@ class Emulator:
         sel = select.select
         pc = time.perf_counter_ns
         period = ctrl.cycle_ms * 1_000_000
+        stretch = self.config.clock == "stretch"
+        self._clock_offset()
         deadline = pc() + period
         self._t0_ns = deadline
+        self._judge_ns = math.inf if stretch else deadline
+        next_offset = deadline + 1_000_000_000
         stop_evt = self._stop_evt
         while True:
             wake = deadline - _SPIN_NS
@@ -344,7 +448,8 @@ class Emulator:
                     self._drain()
             if stop_evt.is_set():
                 if self._prepared is not None:  # computed early, never sent
-                    self._record(self._prepared, False)
+                    self._record(self._prepared, False, 0)
+                self._flush_row()
                 ctrl.stop(*self._user_stop)
                 return
             while (now := pc()) < deadline:
@@ -352,21 +457,71 @@ class Emulator:
                     self._drain()
                 if self._delayed and self._delayed[0][0] <= now:
                     self._deliver_due(now)
+            # what reached the socket before the deadline counts, however late this thread reads it
+            if sel(rlist, (), (), 0)[0]:
+                self._drain()
+            late_ns = now - deadline
             tick = self._prepared if self._prepared is not None else ctrl.tick()
             self._prepared = None
+            self._judge_ns = 0  # the tick is taken: whatever arrives now answers too late
             if tick.stop is not None:
-                self._record(tick, False)
+                self._record(tick, False, late_ns)
+                self._flush_row()
                 return
-            sent = self._send(tick, deadline, overrun=now - deadline > period // 2)
+            if stretch and late_ns > _STRETCH_NS:
+                deadline = now  # emulated time stretches: this tick goes out now, the next a cycle later
+            overrun = not stretch and late_ns > period // 2
+            sent = self._send(tick, deadline, overrun=overrun)
             ctrl.sent(tick.ipoc)
-            self._record(tick, sent)
-            ctrl.advance()
             deadline += period
+            self._judge_ns = math.inf if stretch else deadline
+            if self._after_tick:  # replies to the previous packet received after its deadline
+                after, self._after_tick = self._after_tick, []
+                for data, addr, ts in after:
+                    self._deliver(data, addr, ts)
+            self._record(tick, sent, late_ns)
+            ctrl.advance()
+            if now > next_offset:
+                self._clock_offset()
+                next_offset = now + 1_000_000_000
 
-    def _record(self, tick: Tick, sent: bool) -> None:
-        row = LogRow(tick.ipoc, tick.t_s, tick.q_cmd, tick.q_act, tick.delay, tick.late, sent)
+    def _record(self, tick: Tick, sent: bool, late_ns: int) -> None:
+        """The row of ``tick``; the previous row is final now (its reply was late or missing)."""
+        self._flush_row()
+        ctrl = self._ctrl
+        c = ctrl.counters
+        prev = tick.ipoc - ctrl.cycle_ms
+        overrun = late_ns > HOST_LATE_NS
+        if overrun:
+            c.host_late += 1
+        if tick.k == 0:
+            reply, cause, lat = "", "", math.nan
+        elif tick.late:
+            reply, lat = "missing", math.nan
+            cause = self._tx_cause.get(prev) or ("fault" if prev in self._rx_fault else "sensor")
+            if cause == "host":
+                c.late_host += 1
+            elif cause == "fault":
+                c.late_fault += 1
+        else:
+            reply, cause, lat = "on-time", "", self._reply_lat
+        self._reply_lat = math.nan
+        if overrun and not sent:
+            self._tx_cause[tick.ipoc] = "host"
+        elif sent and late_ns > (ctrl.cycle_ms * 1_000_000) // 2:
+            self._tx_cause[tick.ipoc] = "host"
+        for d in (self._tx_cause, self._sent_ns):
+            d.pop(prev - 2 * ctrl.cycle_ms, None)
+        self._rx_fault.discard(prev - ctrl.cycle_ms)
+        self._row = LogRow(tick.ipoc, tick.t_s, tick.q_cmd, tick.q_act, tick.delay, tick.late, sent, reply,
+                           tick.held, cause, late_ns / 1000.0, overrun, lat, tick.rx)
+
+    def _flush_row(self) -> None:
+        row, self._row = self._row, None
+        if row is None:
+            return
         self._log.append(row)
-        if self._csv_thread is not None:
+        if self._csv_thread is not None and self.config.log_csv:
             self._csv_pending.append(row)
 
     def _send(self, tick: Tick, deadline: int, overrun: bool) -> bool:
@@ -387,15 +542,20 @@ class Emulator:
             return False
         if drop or f.stalled(tick.t_s, "link"):
             c.tx_dropped += 1
+            self._tx_cause[tick.ipoc] = "fault"
             return False
         target = deadline + extra
         if extra:
             self._wait_until(target)
+        if extra:
+            self._tx_cause[tick.ipoc] = "fault"
         if reorder and self._held is None:
             self._held = tick.data
             c.tx_reordered += 1
+            self._tx_cause[tick.ipoc] = "fault"
             return False
         t = time.perf_counter_ns()
+        self._sent_ns[tick.ipoc] = t
         self._sendto(tick.data)
         self._jit[self._njit % _JITTER_CAPACITY] = t - target
         self._njit += 1
@@ -430,9 +590,11 @@ class Emulator:
         delays = fc.in_latency_ms > 0 or fc.in_jitter_ms > 0
         link_stall = fc.stall_at_s is not None and fc.stall_kind == "link"
         sock = self._sock
+        anc = socket.CMSG_SPACE(16)
+        off = self._rt_off
         while True:
             try:
-                data, addr = sock.recvfrom(65535)
+                data, ancdata, _, addr = sock.recvmsg(65535, anc)
             except BlockingIOError:
                 return
             except OSError as e:  # e.g. an ICMP error reported on the socket: try again next wake-up
@@ -440,42 +602,76 @@ class Emulator:
                 return
             c.rx_datagrams += 1
             now = time.perf_counter_ns()
+            ts = now
+            for level, kind, raw in ancdata:
+                if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and len(raw) >= 16:
+                    sec, nsec = int.from_bytes(raw[:8], sys.byteorder), int.from_bytes(raw[8:16], sys.byteorder)
+                    ts = min(now, sec * 1_000_000_000 + nsec - off)
             if (link_stall and f.stalled((now - self._t0_ns) / 1e9, "link")) or f.drop_incoming():
                 c.rx_dropped += 1
+                self._note_rx_fault(data)
                 continue
             for _ in range(2 if f.duplicate_incoming() else 1):
                 d = f.in_delay_ns() if delays else 0
                 if d:
                     self._seq += 1
-                    heapq.heappush(self._delayed, (now + d, self._seq, data, addr))
+                    self._note_rx_fault(data)
+                    heapq.heappush(self._delayed, (ts + d, self._seq, data, addr))
                 else:
-                    self._deliver(data, addr)
+                    self._deliver(data, addr, ts)
+
+    def _note_rx_fault(self, data: bytes) -> None:
+        m = _IPOC_RE.search(data)
+        if m:
+            self._rx_fault.add(int(m.group(1)))
 
     def _deliver_due(self, now: int) -> None:
         while self._delayed and self._delayed[0][0] <= now:
-            _, _, data, addr = heapq.heappop(self._delayed)
-            self._deliver(data, addr)
+            t, _, data, addr = heapq.heappop(self._delayed)
+            self._deliver(data, addr, t)
 
-    def _deliver(self, data: bytes, addr: tuple) -> None:
+    def _deliver(self, data: bytes, addr: tuple, ts: int) -> None:
+        """Hand a reply received (kernel time ``ts``) to the controller: before the pending
+        tick's deadline it counts for that tick; after it, once the tick is taken."""
         ctrl = self._ctrl
         if not self.config.accept_foreign and addr[:2] != self.sensor_address:
             ctrl.counters.rx_foreign += 1
             ctrl.counters.last_reject = f"foreign datagram from {addr[0]}:{addr[1]}"
             return
-        if ctrl.receive(data) == ON_TIME and self._prepared is None:
-            self._prepared = ctrl.tick()
+        if ts >= self._judge_ns:
+            self._after_tick.append((data, addr, ts))
+            return
+        verdict = ctrl.receive(data)
+        if verdict == ON_TIME:
+            sent = self._sent_ns.get(ctrl.awaiting_ipoc)
+            self._reply_lat = (ts - sent) / 1000.0 if sent is not None else math.nan
+            if self._prepared is None:
+                self._prepared = ctrl.tick()
+        elif verdict == STALE and self._row is not None and ctrl.last_rx_ipoc == self._row.ipoc - ctrl.cycle_ms \
+                and self._row.reply == "missing":
+            sent = self._sent_ns.get(ctrl.last_rx_ipoc)
+            self._row = self._row._replace(reply="late", latency_us=(ts - sent) / 1000.0 if sent else math.nan)
 
     def _csv_writer(self, f) -> None:
+        """Writes the tick log (``f``, if any) and the status file, off the real-time thread."""
         pending = self._csv_pending
+        next_status = 0.0
         try:
             while True:
                 done = self._done_evt.wait(0.25)
                 lines = []
                 while pending:
                     lines.append(csv_line(pending.popleft()))
-                if lines:
+                if lines and f is not None:
                     f.write("\n".join(lines) + "\n")
+                if self._status_file is not None and (done or time.monotonic() >= next_status):
+                    try:
+                        self.write_status()
+                    except OSError:
+                        pass
+                    next_status = time.monotonic() + 1.0
                 if done:
                     return
         finally:
-            f.close()
+            if f is not None:
+                f.close()

@@ -117,8 +117,16 @@ class Sensor:
         return got
 
 
+#: The default watchdogs (README "Watchdogs"); ``emulator`` leaves them off unless a test asks:
+#: most tests here step the correction (0.01° steps trip a KR C4-like jerk watchdog at 4 ms).
+WATCHDOGS = dict(acc_watchdog_rad_s2=EmulatorConfig().acc_watchdog_rad_s2,
+                 jerk_watchdog_rad_s3=EmulatorConfig().jerk_watchdog_rad_s3)
+
+
 def emulator(sensor: Sensor, **kw) -> Emulator:
     kw.setdefault("ipoc_start", IPOC0)
+    kw.setdefault("acc_watchdog_rad_s2", None)
+    kw.setdefault("jerk_watchdog_rad_s3", None)
     return Emulator(EmulatorConfig(sensor_port=sensor.port, **kw))
 
 
@@ -366,15 +374,15 @@ def test_software_limit_stop_names_axis_value_and_limit():
 
 
 def test_a_one_degree_step_stops_with_command_gear_torque():
-    with Sensor() as s, emulator(s) as emu:
+    with Sensor() as s, emulator(s, **WATCHDOGS) as emu:
         s.exchange(5, lambda k, rob: ZERO)
         while (r := s.recv(0.3)) is not None:
             s.send(sen(r.ipoc, (0, 0, 1.0, 0, 0, 0)), r.addr)
         assert emu.wait(1.0)
     r = emu.stop_reason
-    assert (r.code, r.axis, r.limit) == ("acceleration", "A3", 50.0)
-    assert r.message == ("A3 command gear torque: commanded acceleration 121.2 rad/s² exceeds the watchdog "
-                         "limit 50.0 rad/s²")
+    assert (r.code, r.axis, r.limit) == ("acceleration", "A3", 40.0)
+    assert r.message == ("A3 command gear torque: commanded acceleration 1090.8 rad/s² exceeds the watchdog "
+                         "limit 40.0 rad/s²")
 
 
 def test_speed_limit_stop():
@@ -495,14 +503,20 @@ def test_api_counters_log_csv_and_cleanup(tmp_path):
     sent = {row.ipoc for row in log if row.sent}
     assert {r.ipoc for r in got} <= sent and len(sent) == c.tx_packets
     rows = csv.read_text().splitlines()
+    # the original columns first (tests and tools read them by name), the oracle's columns after
     assert rows[0] == ("ipoc,t_s,cmd_A1,cmd_A2,cmd_A3,cmd_A4,cmd_A5,cmd_A6,act_A1,act_A2,act_A3,act_A4,act_A5,"
-                       "act_A6,delay,late,sent")
+                       "act_A6,delay,late,sent,reply,held,late_cause,host_late_us,overrun,latency_us,"
+                       "rx_A1,rx_A2,rx_A3,rx_A4,rx_A5,rx_A6")
     assert len(rows) == len(log) + 1
     fields = rows[21].split(",")
     assert int(fields[0]) == log[20].ipoc and float(fields[1]) == pytest.approx(0.080)
     assert float(fields[2]) == pytest.approx(log[20].q_cmd[0], abs=1e-6)
     assert float(fields[8]) == pytest.approx(log[20].q_act[0], abs=1e-6)
-    assert fields[-3:] == [str(log[20].delay), str(int(log[20].late)), str(int(log[20].sent))]
+    assert fields[14:17] == [str(log[20].delay), str(int(log[20].late)), str(int(log[20].sent))]
+    assert fields[17] == log[20].reply and fields[17] in ("on-time", "late", "missing")
+    assert (fields[17] == "on-time") == (not log[20].late)
+    if log[20].rx is not None:  # as received: start + AK
+        assert float(fields[23]) == pytest.approx(log[20].rx[0], abs=1e-6)
     j = emu.jitter()
     assert j.samples == c.tx_packets + c.overruns and 0 <= j.p50_us <= j.p99_us <= j.max_us
     with pytest.raises(RuntimeError, match="started once"):

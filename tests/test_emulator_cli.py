@@ -44,7 +44,9 @@ def test_help_describes_the_options():
     (["--cycle", "5"], "invalid choice: 5"),
     (["--sensor", "localhost:x"], "expected HOST:PORT"),
     (["--drop-in", "2"], "probability must be in [0, 1]"),
-    (["--axiscorr-lower", "1", "0", "0", "0", "0", "0"], "AXISCORR window of A1 [1.0, 90.0] must contain 0"),
+    (["--axiscorr-lower", "1", "0", "0", "0", "0", "0"], "AXISCORR window of A1 [1.0, 95.0] must contain 0"),
+    (["--cell", "/nonexistent/cell.toml"], "--cell"),
+    (["--timeout-mode", "sometimes"], "invalid choice"),
 ])
 def test_usage_errors_exit_2(args, message):
     r = run(*args)
@@ -92,10 +94,10 @@ def test_run_with_status_log_and_stop_flag(tmp_path):
     status = [l for l in r.stdout.splitlines() if re.match(r"\s+\d+\.\d s ", l)]
     assert len(status) >= 2  # one per second, and a final one
     assert re.search(r"running\s+IPOC \d+ D \d+ \| sent \d+ on-time \d+", status[0])
-    assert "AIPos 0.0000 -90.0000 90.0000 0.0000 90.0000 0.0000" in status[0]
+    assert "AIPos 90.0000 -59.6000 59.6000 0.0000 90.0000 0.0000" in status[0]  # the reference cell's home
     assert "RSI stopped: RSI ended by the sensor (<Stop>1</Stop> answering IPOC" in r.stdout
     rows = csv.read_text().splitlines()
-    assert rows[0].startswith("ipoc,t_s,cmd_A1") and rows[1].startswith("1000,0.000,0.000000,-90.000000")
+    assert rows[0].startswith("ipoc,t_s,cmd_A1") and rows[1].startswith("1000,0.000,90.000000,-59.600000")
     assert len(rows) - 1 >= len(seen)
 
 

@@ -24,8 +24,16 @@ def sen(ipoc: int, ak=(0.0,) * 6, typ: str = "ImFree", stop: bool = False, decim
             + "</Sen>").encode()
 
 
+#: The default watchdogs (README "Watchdogs"); ``make`` leaves them off unless a test asks: most
+#: tests here step the correction (0.01°-steps trip a KR C4-like jerk watchdog at 4 ms).
+WATCHDOGS = dict(acc_watchdog_rad_s2=EmulatorConfig().acc_watchdog_rad_s2,
+                 jerk_watchdog_rad_s3=EmulatorConfig().jerk_watchdog_rad_s3)
+
+
 def make(**kw) -> Controller:
     kw.setdefault("ipoc_start", 1000)
+    kw.setdefault("acc_watchdog_rad_s2", None)
+    kw.setdefault("jerk_watchdog_rad_s3", None)
     return Controller(EmulatorConfig(**kw))
 
 
@@ -149,48 +157,77 @@ def test_without_holdon_the_correction_falls_back_to_zero():
     assert ticks[5].q_cmd[0] == 0.01 and ticks[6].q_cmd[0] == 0.0
 
 
-def _moving_a1(c: Controller, v_rad_s: float, cycles: int, skip: set[int] = frozenset()) -> list:
-    """Accelerate A1 at 2 rad/s² to ``v_rad_s`` then cruise; no reply in the cycles in ``skip``."""
+def _moving_a1(c: Controller, v_rad_s: float, cycles: int, skip: set[int] = frozenset(), resend: bool = True,
+               double: set[int] = frozenset()) -> list:
+    """Accelerate A1 at 2 rad/s² to ``v_rad_s`` then cruise (the cell's limits: 2 rad/s², jerk
+    steps of 500 rad/s³ at 4 ms); no reply in the cycles in ``skip`` — then, with ``resend``, the
+    sensor sends the sample the robot did not take (as the daemon does), without it jumps to the
+    sample of the clock (a catch-up); in the cycles in ``double`` it skips one sample (a double step)."""
     a = math.degrees(2.0)
     v = math.degrees(v_rad_s)
     t_acc = v / a
     out = []
+    j = -1  # sample index (sample 0: at rest)
     for i in range(cycles):
-        t = (i + 2) * 0.004  # the reply to packet i is the command of cycle i+1, actual at i+2
+        j += 1 + (i in double)
+        t = j * 0.004
         x = 0.5 * a * t * t if t < t_acc else 0.5 * a * t_acc ** 2 + v * (t - t_acc)
+        if i in skip and resend:
+            j -= 1
         out.append(cycle(c, None if i in skip else a1(x), decimals=6))
         if out[-1].data is None:
             break
     return out
 
 
-def test_single_late_reply_while_moving_is_tolerated_with_holdon():
-    c = make(servo_lag_s=0.0, holdon=True)
-    _moving_a1(c, 0.6, 150, skip={120})
-    assert c.stop_reason is None and c.counters.late_cycles == 1
+@pytest.mark.parametrize("v", [0.3, 1.0, 1.9])
+def test_a_late_reply_while_moving_is_the_robots_hold_not_a_fault(v):
+    """HOLDON holds the command for the late cycle; the watchdogs judge the stream the sensor
+    sent, so a sensor that resends the sample the robot missed never trips them."""
+    c = make(servo_lag_s=0.0, holdon=True, axiscorr_lower_deg=(-180.0,) * 6, axiscorr_upper_deg=(180.0,) * 6,
+             **WATCHDOGS)
+    ticks = _moving_a1(c, v, 300, skip={120, 250, 251})
+    assert c.stop_reason is None and c.counters.late_cycles == 3 and c.counters.held == 3
+    assert [t.k for t in ticks if t.held] == [121, 251, 252]
+    assert ticks[121].q_cmd == ticks[120].q_cmd and ticks[121].rx is None and ticks[122].rx is not None
 
 
-def test_single_late_reply_at_high_speed_trips_the_gear_torque_watchdog():
-    c = make(servo_lag_s=0.0, holdon=True)
-    _moving_a1(c, 1.0, 150, skip={120})
+def test_a_catch_up_after_a_late_reply_trips_the_watchdog():
+    """Without the resend the stream the sensor sent skips a sample: a double step."""
+    c = make(servo_lag_s=0.0, holdon=True, **WATCHDOGS)
+    _moving_a1(c, 0.1, 300, skip={120}, resend=False)
     r = c.stop_reason
-    # the held command of cycle 121 is the middle sample of the 12 ms window in cycle 124
-    assert r is not None and r.code == "acceleration" and r.axis == "A1" and r.tick == 124
-    assert r.value == pytest.approx(2 * 1.0 * 0.004 / 0.012 ** 2, rel=0.02) and r.limit == 50.0
+    assert r is not None and r.code == "jerk" and r.axis == "A1" and r.tick == 122  # the first received sample after
+    assert r.value == pytest.approx(0.1 / 0.004 ** 2, rel=0.02) and r.limit == WATCHDOGS["jerk_watchdog_rad_s3"]
+
+
+@pytest.mark.parametrize("v", [0.01, 0.05, 0.38])
+def test_a_double_step_at_laydown_speed_trips_the_watchdog(v):
+    """A1 at deposit speeds of the reference cell (0.1 m/s at the TCP: 0.01–0.4 rad/s on the
+    moving axes) with one sample skipped trips; the same motion without it does not."""
+    c = make(servo_lag_s=0.0, **WATCHDOGS)
+    _moving_a1(c, v, 400)
+    assert c.stop_reason is None
+    c = make(servo_lag_s=0.0, **WATCHDOGS)
+    _moving_a1(c, v, 400, double={300})
+    r = c.stop_reason
+    assert r is not None and r.code in ("acceleration", "jerk") and r.axis == "A1" and r.tick in (301, 302)
+    assert r.code == ("acceleration" if v / 0.004 > WATCHDOGS["acc_watchdog_rad_s2"] else "jerk")
 
 
 def test_without_holdon_a_late_reply_makes_the_robot_jump_and_trip():
-    c = make(servo_lag_s=0.0, holdon=False)
-    ticks = [cycle(c, a1(0.05 * min(i + 1, 20))) for i in range(25)]  # ramp to 1° at 12.5 °/s
+    c = make(servo_lag_s=0.0, holdon=False, **WATCHDOGS)
+    ticks = _moving_a1(c, 0.05, 100)
     assert c.stop_reason is None
     t = cycle(c)  # no reply → the correction falls back to zero in the next cycle
     assert t.data is not None
     cycle(c)
     r = c.stop_reason
     assert r.code == "acceleration" and r.axis == "A1"
-    assert "A1 command gear torque" in r.message and "exceeds the watchdog limit 50.0 rad/s²" in r.message
-    assert r.value == pytest.approx(math.radians(1.0) / 0.012 ** 2, rel=1e-6)
-    assert ticks[-1].q_cmd[0] == pytest.approx(1.0)
+    assert "A1 command gear torque" in r.message and "exceeds the watchdog limit 40.0 rad/s²" in r.message
+    x1, x2 = t.q_cmd[0], ticks[-1].q_cmd[0]  # back to 0 from x1, x2
+    assert r.value == pytest.approx(math.radians(abs(0.0 - 2 * x1 + x2)) / 0.004 ** 2, rel=1e-6)
+
 
 
 # ---------------------------------------------------------------- AXISCORR
@@ -255,7 +292,7 @@ def test_a_well_planned_trajectory_never_trips(cycle_ms):
 
 @pytest.mark.parametrize("axis", range(6))
 def test_a_one_degree_step_trips_command_gear_torque(axis):
-    c = make()
+    c = make(**WATCHDOGS)
     step = [0.0] * 6
     for _ in range(3):
         cycle(c, tuple(step))
@@ -264,17 +301,19 @@ def test_a_one_degree_step_trips_command_gear_torque(axis):
     cycle(c)
     r = c.stop_reason
     assert r.code == "acceleration" and r.axis == f"A{axis + 1}"
-    assert r.value == pytest.approx(math.radians(1.0) / 0.012 ** 2) and r.limit == 50.0
-    assert r.message.startswith(f"A{axis + 1} command gear torque: commanded acceleration 121.2 rad/s²")
+    assert r.value == pytest.approx(math.radians(1.0) / 0.004 ** 2) and r.limit == 40.0
+    assert r.message.startswith(f"A{axis + 1} command gear torque: commanded acceleration 1090.8 rad/s²")
 
 
-def test_jerk_watchdog_alone_trips_on_a_step():
-    c = make(acc_watchdog_rad_s2=None)
+@pytest.mark.parametrize("cycles", [1, 3])
+def test_jerk_watchdog_alone_trips_on_a_step(cycles):
+    c = make(acc_watchdog_rad_s2=None, jerk_watchdog_rad_s3=800.0, watchdog_cycles=cycles)
     cycle(c, (0, 0, 0, 0, 0.5, 0))
     cycle(c)
     r = c.stop_reason
     assert (r.code, r.axis) == ("jerk", "A5")
-    assert r.value == pytest.approx(math.radians(0.5) / 0.012 ** 3) and "rad/s³" in r.message
+    assert r.value == pytest.approx(math.radians(0.5) / (0.004 * cycles) ** 3) and "rad/s³" in r.message
+
 
 
 def test_speed_limit_names_axis_value_and_limit():

@@ -9,6 +9,8 @@ mismatch that is reported with its reason instead of a silent timeout.
 
 from __future__ import annotations
 
+import re
+
 import socket
 import subprocess
 import sys
@@ -248,7 +250,11 @@ def test_emulator_configures_itself_from_the_files(exported):
     assert cfg.send_elements == ("RIst", "RSol", "AIPos", "ASPos", "Delay")
     assert cfg.axiscorr_lower_deg[1] == pytest.approx(-140 - HOME[1]) and cfg.axiscorr_upper_deg[4] == pytest.approx(35)
     _, notes = rsi_config_fields(xml)
-    assert "SEND element Di.ToolReady is not emulated (not sent)" in notes
+    # the digital inputs the configuration declares are sent, after Delay, before IPOC
+    assert cfg.inputs == (("Di", "ToolReady", "0"), ("Di", "LaserReady", "0"))
+    assert not any("Di." in n for n in notes)
+    data = Controller(cfg).tick().data.decode()
+    assert re.search(r'<Delay D="0"/><Di ToolReady="0" LaserReady="0"/><IPOC>\d+</IPOC></Rob>\n$', data)
     # without a context next to it: the ETHERNET values only, and a note
     alone = xml.parent / "alone" / xml.name
     alone.parent.mkdir()
@@ -291,7 +297,9 @@ def test_changed_configuration_emulator_and_daemon_still_agree(exported):
     xml.write_text(text)
     eth = parse_ethernet_config(xml)
     assert eth.receive_element("TowCut") is not None and eth.sentype == "LayLaAFP"
-    emu_cfg = EmulatorConfig.from_rsi_config(xml, start_deg=HOME, servo_lag_s=0.0, ipoc_start=1000)
+    # (watchdogs off: the ramp below starts at full speed, a jerk step no planned motion has)
+    emu_cfg = EmulatorConfig.from_rsi_config(xml, start_deg=HOME, servo_lag_s=0.0, ipoc_start=1000,
+                                             acc_watchdog_rad_s2=None, jerk_watchdog_rad_s3=None)
     reply = ReplyFormat(eth)
     start = np.radians(HOME)
     q = start + np.radians(np.linspace(0, 0.2, 40))[:, None] * np.array([1, 0, 0, 0, 0, 0])
@@ -350,7 +358,7 @@ def test_emulator_cli_takes_the_files_and_says_why_replies_are_rejected(exported
         sensor.close()
     assert r.returncode == 1, r.stdout + r.stderr
     assert "Type LayLaAFP, Timeout 40" in r.stdout  # from the files; --sensor given explicitly wins
-    assert "note: SEND element Di.ToolReady is not emulated" in r.stdout
+    assert "Di.ToolReady" not in r.stdout  # sent, not a note
     assert 'latest rejected reply: wrong type: Type="ImFree", expected Type="LayLaAFP"' in r.stdout
     assert "RSI timeout: 40 consecutive cycles" in r.stderr
     assert 'the replies arrived but were rejected: wrong type: Type="ImFree"' in r.stderr
