@@ -49,8 +49,8 @@ def blocks(lines: list[str]) -> list[list[str]]:
     return out
 
 
-SOURCES = [pytest.param(EXCERPT, id="excerpt"),
-           pytest.param(FULL, id="full", marks=pytest.mark.skipif(not FULL.exists(), reason="no shared capture"))]
+#: The excerpt always; the full capture as well when the shared data directory is there (no skip).
+SOURCES = [pytest.param(EXCERPT, id="excerpt")] + ([pytest.param(FULL, id="full")] if FULL.exists() else [])
 
 
 def test_excerpt_is_a_faithful_sample():

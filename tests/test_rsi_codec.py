@@ -14,7 +14,16 @@ from hypothesis import strategies as st
 
 from layla_daemon.rsi import AXES, RobPacket, RsiFormatError, RsiParseError, format_sen, parse_rob
 
+import rsi_emulator
+
+#: The full real capture (6,523 datagrams) in the shared data directory beside the repository,
+#: and the excerpt of it that ships with the emulator (230 datagrams in contiguous blocks: the
+#: start, the onset of motion, every late cycle with its neighbours, the extremes, the end).
 CAPTURE = Path(__file__).resolve().parents[1].parent / "shared/data/rsi/kr_c4_rsi3_capture.xml.txt"
+EXCERPT = Path(rsi_emulator.__file__).parent / "data" / "kr_c4_rsi3_capture_excerpt.xml.txt"
+#: Both when the full capture is there, else the excerpt alone (never a skip).
+CAPTURES = [pytest.param(EXCERPT, id="excerpt")] + (
+    [pytest.param(CAPTURE, id="full")] if CAPTURE.is_file() else [])
 
 SAMPLE = (b'<Rob Type="KUKA"><AIPos A1="1.5" A2="-90.0" A3="90.25" A4="-0.0001" A5="12.0" A6="-179.9"/>'
           b'<ASPos A1="0.0" A2="-90.0" A3="90.0" A4="0.0" A5="0.0" A6="0.0"/><Delay D="3"/>'
@@ -23,12 +32,9 @@ SAMPLE = (b'<Rob Type="KUKA"><AIPos A1="1.5" A2="-90.0" A3="90.25" A4="-0.0001" 
 SAMPLE_AIPOS = (1.5, -90.0, 90.25, -0.0001, 12.0, -179.9)
 
 
-def capture_lines() -> list[bytes]:
-    if not CAPTURE.is_file():
-        pytest.skip(f"real KR C4 RSI capture not found at {CAPTURE} (the shared data directory "
-                    "sits beside the repository)")
-    lines = [ln for ln in CAPTURE.read_bytes().splitlines(keepends=True) if ln.strip()]
-    assert len(lines) > 1000
+def capture_lines(path: Path) -> list[bytes]:
+    lines = [ln for ln in path.read_bytes().splitlines(keepends=True) if ln.strip()]
+    assert len(lines) == 230 if path == EXCERPT else len(lines) > 1000
     return lines
 
 
@@ -43,8 +49,9 @@ def etree_values(line: bytes):
 
 
 # --- the real capture --------------------------------------------------------------------
-def test_every_capture_line_parses_and_matches_etree():
-    lines = capture_lines()
+@pytest.mark.parametrize("path", CAPTURES)
+def test_every_capture_line_parses_and_matches_etree(path):
+    lines = capture_lines(path)
     prev = None
     for n, line in enumerate(lines):
         p = parse_rob(line)  # lines keep their trailing newline
@@ -54,16 +61,19 @@ def test_every_capture_line_parses_and_matches_etree():
         assert p.aspos == asp, n
         assert p.delay == d, n
         assert p.rist is None
-        if prev is not None:
-            assert p.ipoc - prev == 4, f"line {n + 1}: IPOC {p.ipoc} after {prev}"
+        if prev is not None:  # one cycle on (the excerpt's blocks: a whole number of cycles on)
+            step = p.ipoc - prev
+            assert step == 4 or (path == EXCERPT and step > 0 and step % 4 == 0), \
+                f"line {n + 1}: IPOC {p.ipoc} after {prev}"
         prev = p.ipoc
     # the capture is not trivially constant: A1 moves through a real range
     a1 = np.array([parse_rob(ln).aipos[0] for ln in lines])
     assert a1.max() - a1.min() > 10.0
 
 
-def test_capture_delay_sequence_recovered():
-    lines = capture_lines()
+@pytest.mark.parametrize("path", CAPTURES)
+def test_capture_delay_sequence_recovered(path):
+    lines = capture_lines(path)
     delays = [parse_rob(ln).delay for ln in lines]
     ref = [etree_values(ln)[3] for ln in lines]
     assert delays == ref

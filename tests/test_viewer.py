@@ -6,8 +6,9 @@ protocol (a websocket; no extra package), loads the page from the viewer on loop
 other host unresolvable, and its screenshot must show the rendered cell (not blank, the orange
 robot in it). Live mode runs against ``layla demo`` (emulator + planner + daemon).
 
-Needs the ``viser`` package (skipped without it) and for the browser tests Chromium
-(``apt-get install chromium``; skipped when it is not installed).
+``viser`` is a dependency of the project (imported plainly). The browser tests need Chromium
+(``apt-get install chromium``): without it they skip, and the short summary says so — except
+where ``LAYLA_REQUIRE_BROWSER=1`` (set by ``.ci/run``), where a missing Chromium fails them.
 """
 
 from __future__ import annotations
@@ -27,13 +28,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-pytest.importorskip("viser", reason="layla view needs the 'viser' package (pip install 'viser>=1.1.1')")
+import viser  # noqa: F401  (a hard dependency: its absence is an error, not a skip)
 
-from cli.common import resolve_laminate  # noqa: E402
-from layla_daemon.viewer import LiveFollower, Playback, ViewerApp  # noqa: E402
-from layla_daemon.viewer_timeline import build_planned, build_record, trail_segments  # noqa: E402
-from layla_daemon.viewer_scene import ROBOT_COLOR, STATE_COLORS, rotation_wxyz, speed_colors  # noqa: E402
-from layla_planner.cell import load_cell  # noqa: E402
+from cli.common import resolve_laminate
+from layla_daemon.viewer import LiveFollower, Playback, ViewerApp
+from layla_daemon.viewer_timeline import build_planned, build_record, trail_segments
+from layla_daemon.viewer_scene import ROBOT_COLOR, STATE_COLORS, rotation_wxyz, speed_colors
+from layla_planner.cell import load_cell
 
 ROOT = Path(__file__).resolve().parents[1]
 DEMO = resolve_laminate("demo")
@@ -47,8 +48,10 @@ def chromium_path() -> str | None:
     return None
 
 
-needs_chromium = pytest.mark.skipif(chromium_path() is None,
-                                    reason="Chromium not installed (apt-get install chromium)")
+#: CI (``.ci/run``) requires the browser tests to run: there a missing Chromium is a failure.
+REQUIRE_BROWSER = os.environ.get("LAYLA_REQUIRE_BROWSER", "") not in ("", "0")
+_NO_CHROMIUM = "Chromium not installed (apt-get install chromium): the 3D viewer's browser tests did not run"
+needs_chromium = pytest.mark.skipif(chromium_path() is None and not REQUIRE_BROWSER, reason=_NO_CHROMIUM)
 
 
 def wait_for(pred, timeout: float, what: str, period: float = 0.1):
@@ -156,6 +159,8 @@ class Chromium:
 
 @pytest.fixture
 def browser(tmp_path):
+    if chromium_path() is None:  # only reached when LAYLA_REQUIRE_BROWSER is set
+        pytest.fail(f"{_NO_CHROMIUM}, and LAYLA_REQUIRE_BROWSER=1 requires them", pytrace=False)
     b = Chromium(tmp_path)
     yield b
     b.close()
