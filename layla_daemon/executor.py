@@ -28,6 +28,7 @@ from typing import Awaitable, Callable
 import numpy as np
 
 from layla_planner.cell import CellConfig
+from layla_planner.kinematics import fk
 from layla_planner.laminate import index_laminate
 from layla_planner.placement import MoldBox, Placement
 from layla_planner.trajectory import Trajectory, decode
@@ -35,7 +36,7 @@ from layla_planner.trajectory import Trajectory, decode
 from . import queue as Q
 from .estimator import JointEstimator, tcp_speed
 from .loop import RsiEndpoint
-from .records import write_course_record, write_course_record_by_name
+from .records import append_record_rows, record_paths, write_course_record, write_course_record_by_name
 from .rsi_config import ReplyFormat
 from .safety import check_commands
 from .stream import STOP, CommandStream, Segment, UncheckedBlock, make_segment
@@ -51,10 +52,22 @@ FAULT_FOLLOWING = "following-error"
 FAULT_RECORD = "record"
 FAULT_INTERNAL = "internal"
 FAULT_KINDS = (FAULT_LINK, FAULT_TRANSFER, FAULT_FOLLOWING, FAULT_RECORD, FAULT_INTERNAL)
+#: How often the rows of the playing course are appended to its record, s.
+RECORD_FLUSH_PERIOD = 0.5
 #: Why a freshly started daemon holds: the robot moves only when an operator said so.
 WAITING_FOR_OPERATOR = "holding: waiting for the operator ('layla resume' to start)"
 #: Joint distance (rad) below which the robot counts as at home.
 HOME_TOL = 1e-4
+
+
+def s_reached(rows: dict[str, np.ndarray]) -> float:
+    """Arc length (m) where the robot is at the end of recorded ``rows``: that of the commanded
+    sample nearest (largest joint difference) to its last reported actual position — not the
+    last command sent, which it may not have reached (servo lag) or taken (link lost)."""
+    if not len(rows["s"]):
+        return 0.0
+    d = np.abs(rows["cmd"] - rows["act"][-1]).max(axis=1)
+    return float(rows["s"][int(np.argmin(d))])
 
 
 def delayed(laser: np.ndarray, ticks: int) -> np.ndarray:
@@ -104,6 +117,9 @@ class Running:
     stop_segment: Segment | None = None
     outcome: str = ""
     reason: str = ""
+    csv_rows: int = 0
+    """Rows of the course already appended to its record CSV (written while it plays)."""
+    flushing: "asyncio.Future | None" = None
     stop_bounds: tuple[float, float] | None = None
     """Path acceleration (m/s²) and jerk (m/s³) bounds for a stop along the course
     (:func:`~layla_daemon.transfer.path_stop_bounds`, computed when prepared); None: no stop
@@ -142,13 +158,16 @@ class Executor:
         self.running: list[Running] = []  # [playing?, queued?]
         self.estimator = JointEstimator(self.robot, self.dt)
         self._est_row = 0
+        self._est_floor = 0  # first recorder row of this RSI session
         self.measured_speed = 0.0
+        self.following_error = 0.0
         self.wake = asyncio.Event()
         self._busy = False
         self.completed: list[int] = []
         self._boxes: dict[tuple[str, float], MoldBox] = {}
         self.box: MoldBox | None = None  # the mold of the last course: transfers home clear it too
         self.home_pending = False
+        self._last_flush = 0.0
         self._final: Segment | None = None  # the <Stop> sample that ends RSI at shutdown
         endpoint.on_connect = self._on_connect
 
@@ -162,7 +181,7 @@ class Executor:
                                     asyncio.get_running_loop(), reply=self.reply)
         self.endpoint.stream = self.stream
         self.estimator.reset()
-        self._est_row = self.endpoint.recorder.n
+        self._est_row = self._est_floor = self.endpoint.recorder.n
         self.state = "idle"
         self.message = f"robot connected from {addr[0]}:{addr[1]}"
         asyncio.get_running_loop().call_soon(self.emit, "connected", None, self.message)
@@ -202,7 +221,8 @@ class Executor:
                 r.first_row = self._first_row_of(seg.id)
                 self.state = "course"
                 gc.disable()  # no collector pauses while a course streams
-                asyncio.ensure_future(self._set(r.job.id, Q.EXECUTING, "streaming to the robot"))
+                asyncio.ensure_future(self._set(r.job.id, Q.EXECUTING, "streaming to the robot",
+                                                record_dir=str(self.records_dir)))
                 self.emit("course-started", r.job.id, f"L{r.job.layer} C{r.job.course} started")
             elif what == "start" and r.transfer is not None and seg.id == r.transfer.id:
                 self.state = "transfer"
@@ -222,18 +242,50 @@ class Executor:
             i -= 1
         return i
 
-    def _finish(self, r: Running, outcome: str, reason: str) -> None:
-        """A course left the stream: record it and update the queue (writes in a thread)."""
-        if r in self.running:
-            self.running.remove(r)
+    def _course_rows(self, r: Running) -> dict[str, np.ndarray]:
+        """The recorder rows of a course so far (its own samples and its stop's)."""
         rec = self.endpoint.recorder
         start = r.first_row if r.first_row is not None else rec.n
         rows = rec.rows(start, rec.n)
         ids = [r.segment.id] + ([r.stop_segment.id] if r.stop_segment is not None else [])
         keep = np.isin(rows["seg"], ids)
-        rows = {k: v[keep] for k, v in rows.items()}
-        s_last = float(rows["s"][-1]) if len(rows["s"]) else 0.0
-        interrupted_at = s_last if outcome == "interrupted" else None
+        return {k: v[keep] for k, v in rows.items()}
+
+    async def flush_records(self) -> None:
+        """Append the rows recorded since the last call to the playing course's CSV (in the
+        worker process), so that a daemon killed mid-course leaves its record up to ~0.5 s
+        before. A failed write is a record fault: the course goes on, the queue holds after it."""
+        for r in list(self.running):
+            if r.started is None or r.flushing is not None or r.outcome:
+                continue
+            rows = self._course_rows(r)
+            new = {k: v[r.csv_rows:] for k, v in rows.items()}
+            if not len(new["ipoc"]):
+                continue
+            csv_path, _ = record_paths(self.records_dir, r.job.layer, r.job.course, r.job.id)
+            fut = asyncio.get_running_loop().run_in_executor(
+                record_pool(), partial(append_record_rows, csv_path, new, int(rows["ipoc"][0]), r.csv_rows == 0))
+            r.flushing = fut
+            try:
+                r.csv_rows += await fut
+            except Exception as e:
+                self._record_fault(r, e)
+            finally:
+                r.flushing = None
+
+    def _record_fault(self, r: Running, e: BaseException) -> None:
+        if self.fault_kind != FAULT_RECORD:
+            self.raise_fault(FAULT_RECORD, f"the record of L{r.job.layer} C{r.job.course} (job {r.job.id}) could "
+                                           f"not be written in {self.records_dir}: {e}; holding after this course",
+                             r.job.id)
+
+    def _finish(self, r: Running, outcome: str, reason: str) -> None:
+        """A course left the stream: record it and update the queue (writes in a thread)."""
+        if r in self.running:
+            self.running.remove(r)
+        rows = self._course_rows(r)
+        s_last = s_reached(rows)
+        interrupted_at = s_last if outcome in ("interrupted", "failed") else None
         if outcome == "done" and r.stop_segment is not None:
             outcome, interrupted_at = "interrupted", s_last
         r.outcome = outcome
@@ -242,25 +294,46 @@ class Executor:
         d = self.records_dir
 
         async def write() -> None:
-            job_args = dict(job_id=job.id, source=job.source, layer=job.layer, course=job.course, outcome=outcome,
+            if r.flushing is not None:
+                await asyncio.wait([r.flushing])
+            job_args = dict(written=r.csv_rows, job_id=job.id, source=job.source, layer=job.layer, course=job.course, outcome=outcome,
                             reason=reason, started=r.started or finished, finished=finished,
                             planned_speed=r.traj.info.laydown_speed, tcp=self.tcp,
-                            cycle_ms=self.cell.rsi.cycle_ms, interrupted_at_s=interrupted_at)
+                            cycle_ms=self.cell.rsi.cycle_ms, interrupted_at_s=interrupted_at,
+                            tolerance=self.cell.tolerance)
             try:
                 summary = await asyncio.get_running_loop().run_in_executor(
                     record_pool(), partial(write_course_record_by_name, d, rows, robot_name=self.robot.name,
                                             acc_max=self.robot.acc_max, jerk_max=self.robot.jerk_max, **job_args))
+            except OSError as e:  # the records directory is full, read-only, gone
+                self._record_fault(r, e)
+                await self._set(job.id, Q.DEVIATED if outcome == "done" else Q.INTERRUPTED,
+                                f"laid, but its record could not be written ({e}): not verified"
+                                if outcome == "done" else f"{reason or outcome}; its record could not be written ({e})",
+                                interrupted_at_s=interrupted_at)
+                return
             except Exception as e:  # a broken worker must not lose the record: write it here
                 log.warning("record worker failed (%s); writing in a thread", e)
-                summary = await asyncio.to_thread(write_course_record, d, rows, robot=self.robot, **job_args)
-            state = Q.DONE if outcome == "done" else Q.INTERRUPTED
-            why = reason or (f"laid at {summary.measured_speed_mean:.4f} m/s (planned {summary.planned_speed:.4f})"
-                             if outcome == "done" else "interrupted")
+                try:
+                    summary = await asyncio.to_thread(write_course_record, d, rows, robot=self.robot, **job_args)
+                except Exception as e2:
+                    self._record_fault(r, e2)
+                    await self._set(job.id, Q.DEVIATED if outcome == "done" else Q.INTERRUPTED,
+                                    f"record could not be written: {e2}", interrupted_at_s=interrupted_at)
+                    return
+            verdict = summary.outcome  # done | deviated (judged against the cell's tolerances) | interrupted | failed
+            state = {"done": Q.DONE, "deviated": Q.DEVIATED, "failed": Q.FAILED}.get(verdict, Q.INTERRUPTED)
+            laid = (f"laid at {summary.measured_speed_mean * 1e3:.1f} mm/s (planned "
+                    f"{summary.planned_speed * 1e3:.1f}), speed in tolerance on "
+                    f"{100 * summary.speed_in_tolerance:.1f} % of the deposit, path error "
+                    f"{summary.path_error_max * 1e3:.2f} mm, {summary.robot_late} late cycle(s) seen by the robot")
+            why = {"done": reason or laid, "deviated": "done with deviations: " + "; ".join(summary.deviations)
+                   + f" ({laid})"}.get(verdict, reason or verdict)
             await self._set(job.id, state, why, record_dir=str(d), interrupted_at_s=interrupted_at)
             self.completed.append(job.id)
-            kind = "course-done" if outcome == "done" else "course-interrupted"
             where = f" at {interrupted_at * 1e3:.1f} mm" if interrupted_at is not None else ""
-            self.emit(kind, job.id, f"L{job.layer} C{job.course} {outcome}{where}: {why}; record {summary.csv}")
+            self.emit(f"course-{verdict}", job.id, f"L{job.layer} C{job.course} {verdict}{where}: {why}; "
+                      f"record {summary.csv}")
 
         if r.started is not None:
             asyncio.ensure_future(write())
@@ -271,6 +344,11 @@ class Executor:
             await self.db("set_state", job_id, state, reason, **fields)
         except Q.QueueError as e:
             log.warning("queue: %s", e)
+        except Exception as e:  # the queue file cannot be written: hold after this course
+            log.error("queue write failed: %s", e)
+            if self.fault_kind != FAULT_RECORD:
+                self.raise_fault(FAULT_RECORD, f"the queue could not be written ({e}): job {job_id} should be "
+                                               f"{state} ({reason}); holding", job_id)
 
     # --- scheduling -----------------------------------------------------------------------------
     async def run(self) -> None:
@@ -283,6 +361,10 @@ class Executor:
             self.wake.clear()
             self.check_connection()
             self.update_estimate()
+            now = time.monotonic()
+            if now - self._last_flush >= RECORD_FLUSH_PERIOD and any(r.started is not None for r in self.running):
+                self._last_flush = now
+                asyncio.ensure_future(self.flush_records())
             if self.stream is None or self._busy:
                 continue
             try:
@@ -575,9 +657,42 @@ class Executor:
         self._est_row = n
         q, qd, _ = self.estimator.state
         self.measured_speed = tcp_speed(self.robot, q, qd, self.tcp)
+        self.monitor_following(start, n)
+
+    def monitor_following(self, start: int, n: int) -> None:
+        """Following error of recorder rows [start, n): the distance (m) of each actual TCP from
+        the nearest commanded TCP of the last ``tolerance.following_window`` (servo lag allowed).
+        Beyond ``tolerance.following_error`` the robot is stalled, blocked or elsewhere: the
+        playing course is stopped and fails, and the daemon faults (holds until reset)."""
+        rec = self.endpoint.recorder
+        tol = self.cell.tolerance
+        lag = int(round(tol.following_window / self.dt))
+        lo = max(start - lag, self._est_floor)
+        if n - start < 1 or self.stream is None or lo >= n:
+            return
+        pc = (fk(self.robot, rec.cmd[lo:n]) @ self.tcp)[:, :3, 3]
+        pa = (fk(self.robot, np.radians(rec.act[start:n])) @ self.tcp)[:, :3, 3]
+        err = np.empty(n - start)
+        for i in range(n - start):  # ≤ 16 rows per call, each against ≤ lag + 1 commands
+            t = start + i - lo
+            err[i] = np.linalg.norm(pc[max(t - lag, 0):t + 1] - pa[i], axis=1).min()
+        worst = int(np.argmax(err))
+        self.following_error = float(err[-1])
+        if err[worst] <= tol.following_error or self.fault_kind == FAULT_FOLLOWING:
+            return
+        row = start + worst
+        playing = next((r for r in self.running if r.started is not None and not r.outcome), None)
+        where = f" at {rec.s[row] * 1e3:.1f} mm of L{playing.job.layer} C{playing.job.course}" if playing else ""
+        msg = (f"following error {err[worst] * 1e3:.1f} mm (limit {tol.following_error * 1e3:g} mm){where}: the "
+               "robot does not follow its commands (stalled, blocked or overridden)")
+        note = self.abort("following error")
+        if playing is not None:
+            playing.outcome, playing.reason = "failed", msg
+        self.raise_fault(FAULT_FOLLOWING, f"{msg}; {note}", playing.job.id if playing else None)
 
     def on_recorder_trim(self, dropped: int) -> None:
         self._est_row = max(self._est_row - dropped, 0)
+        self._est_floor = max(self._est_floor - dropped, 0)
         for r in self.running:
             if r.first_row is not None:
                 r.first_row -= dropped

@@ -142,7 +142,7 @@ class RsiEndpoint(asyncio.DatagramProtocol):
         self.lat_window[self.lat_i & 2047] = lat
         self.lat_i += 1
         act = pkt.aipos
-        self.recorder.add(ipoc, act, seg.q[i], seg.phase[i], seg.id, i, seg.s[i], lat, d)
+        self.recorder.add(ipoc, act, seg.q[i], seg.phase[i], seg.id, i, seg.s[i], lat, d, seg.laser[i])
 
     def _foreign(self, addr) -> None:
         self.foreign += 1

@@ -10,20 +10,50 @@ JSON summary next to it.
 from __future__ import annotations
 
 import json
+import os
 import time
 from pathlib import Path
 
 import msgspec
 import numpy as np
 
+from layla_planner.cell import ToleranceConfig
 from layla_planner.kinematics import fk
 from layla_planner.robot import RobotModel
+from layla_planner.verify import polyline_distance
 
 from .estimator import smooth_record, tcp_speeds
 from .stream import DEPOSIT, PHASE_NAMES
 
 CSV_HEADER = ("t,ipoc,phase," + ",".join(f"cmd_a{i}" for i in range(1, 7)) + ","
-              + ",".join(f"act_a{i}" for i in range(1, 7)) + ",latency_us")
+              + ",".join(f"act_a{i}" for i in range(1, 7)) + ",latency_us,delay,s,laser")
+
+
+def record_paths(directory: Path, layer: int, course: int, job_id: int) -> tuple[Path, Path]:
+    """The CSV and JSON of a course record: ``L{layer}_C{course}_job{id}.csv|.json``."""
+    stem = f"L{layer}_C{course}_job{job_id}"
+    return Path(directory) / f"{stem}.csv", Path(directory) / f"{stem}.json"
+
+
+def append_record_rows(csv_path: Path, rows: dict[str, np.ndarray], t0_ipoc: int, header: bool) -> int:
+    """Append recorded rows to a course CSV (with the header first when ``header``), flushed
+    to the OS and fsync'ed so that a daemon killed right after loses none of them; returns
+    the number of rows written. Raises OSError (read-only, disk full) for the caller to fault."""
+    csv_path.parent.mkdir(parents=True, exist_ok=True)
+    ipoc = rows["ipoc"]
+    t = (ipoc - t0_ipoc) / 1000.0
+    zero = np.zeros(len(ipoc))
+    cols = np.column_stack((t, rows["cmd"], rows["act"], rows["lat"] / 1e3, rows.get("delay", zero),
+                            rows.get("s", zero), rows.get("laser", zero))).tolist()  # Python floats: repr is exact
+    names = [PHASE_NAMES[p] for p in rows["phase"].tolist()]
+    with open(csv_path, "a" if not header else "w") as f:
+        if header:
+            f.write(CSV_HEADER + "\n")
+        f.write("".join(f"{r[0]!r},{ip},{ph}," + ",".join(map(repr, r[1:13])) + f",{r[13]!r},{int(r[14])},"
+                        f"{r[15]!r},{r[16]!r}\n" for r, ip, ph in zip(cols, ipoc.tolist(), names)))
+        f.flush()
+        os.fsync(f.fileno())
+    return len(ipoc)
 
 
 class TickRecorder:
@@ -44,16 +74,18 @@ class TickRecorder:
         lat = np.zeros(cap, np.int64)
         s = np.zeros(cap)
         delay = np.zeros(cap, np.int32)
+        laser = np.zeros(cap)
         if old is not None:
             n = self.n
             ipoc[:n], phase[:n], seg[:n], idx[:n] = self.ipoc[:n], self.phase[:n], self.seg[:n], self.idx[:n]
             act[:n], cmd[:n], lat[:n], s[:n], delay[:n] = (self.act[:n], self.cmd[:n], self.lat[:n],
                                                           self.s[:n], self.delay[:n])
+            laser[:n] = self.laser[:n]
         self.ipoc, self.phase, self.seg, self.idx = ipoc, phase, seg, idx
-        self.act, self.cmd, self.lat, self.s, self.delay = act, cmd, lat, s, delay
+        self.act, self.cmd, self.lat, self.s, self.delay, self.laser = act, cmd, lat, s, delay, laser
 
     def add(self, ipoc: int, act, cmd, phase: int, seg_id: int, index: int, s: float, latency_ns: int,
-            delay: int) -> None:
+            delay: int, laser: float = 0.0) -> None:
         n = self.n
         if n >= len(self.ipoc):
             self._alloc(2 * len(self.ipoc))
@@ -66,6 +98,7 @@ class TickRecorder:
         self.s[n] = s
         self.lat[n] = latency_ns
         self.delay[n] = delay
+        self.laser[n] = laser
         self.n = n + 1
 
     def rows(self, start: int, stop: int | None = None) -> dict[str, np.ndarray]:
@@ -73,14 +106,14 @@ class TickRecorder:
         as the robot sent it, in degrees)."""
         stop = self.n if stop is None else stop
         out = {k: getattr(self, k)[start:stop].copy()
-               for k in ("ipoc", "cmd", "phase", "seg", "idx", "s", "lat", "delay")}
+               for k in ("ipoc", "cmd", "phase", "seg", "idx", "s", "lat", "delay", "laser")}
         out["act"] = np.radians(self.act[start:stop])
         return out
 
     def trim(self, keep_from: int) -> int:
         """Drop rows before ``keep_from`` (between courses); returns how many were dropped."""
         n = self.n - keep_from
-        for k in ("ipoc", "act", "cmd", "phase", "seg", "idx", "s", "lat", "delay"):
+        for k in ("ipoc", "act", "cmd", "phase", "seg", "idx", "s", "lat", "delay", "laser"):
             a = getattr(self, k)
             a[:n] = a[keep_from:self.n]
         self.n = n
@@ -95,7 +128,9 @@ class CourseSummary(msgspec.Struct, kw_only=True):
     layer: int
     course: int
     outcome: str
-    """done | interrupted"""
+    """done | deviated (laid completely, outside a tolerance: see ``deviations``) | interrupted | failed"""
+    deviations: list[str] = []
+    """What was outside the cell's tolerances, and where (empty when done)."""
     reason: str = ""
     started: float
     finished: float
@@ -113,6 +148,12 @@ class CourseSummary(msgspec.Struct, kw_only=True):
     """max |commanded − actual| over joints, rad (includes the servo delay)."""
     tcp_tracking_error_max: float
     """max distance between commanded and actual TCP, m (includes the servo delay)."""
+    speed_in_tolerance: float = 0.0
+    """Share of the deposit ticks whose measured speed is within the tolerance (0 … 1)."""
+    path_error_max: float = 0.0
+    """max distance of the actual TCP from the commanded path on the deposit, m (lag-free)."""
+    robot_late: int = 0
+    """Cycles the robot counted late during the course (rises of its Delay)."""
     interrupted_at_s: float | None = None
     """Arc length of the last commanded sample when the course was interrupted, m."""
     late_replies: int
@@ -137,22 +178,22 @@ def summarise_latency(lat_ns: np.ndarray) -> dict[str, float]:
 def write_course_record(directory: Path, rows: dict[str, np.ndarray], *, job_id: int, source: str,
                         layer: int, course: int, outcome: str, reason: str, started: float,
                         finished: float, planned_speed: float, robot: RobotModel, tcp: np.ndarray,
-                        cycle_ms: int = 4, interrupted_at_s: float | None = None) -> CourseSummary:
-    """Write the CSV and JSON of one course from its recorded rows; returns the summary."""
+                        cycle_ms: int = 4, interrupted_at_s: float | None = None,
+                        tolerance: ToleranceConfig | None = None, written: int = 0) -> CourseSummary:
+    """Write the CSV and JSON of one course from its recorded rows; returns the summary.
+
+    A course laid completely (``outcome`` "done") is judged against ``tolerance``: its
+    outcome becomes "deviated" when the measured speed or the path error is outside it, with
+    each deviation named (what, how much, where along the course) in ``deviations``.
+    ``written``: rows already in the CSV (appended while the course ran); the rest are added."""
     directory.mkdir(parents=True, exist_ok=True)
-    stem = f"L{layer}_C{course}_job{job_id}"
-    csv_path = directory / f"{stem}.csv"
+    csv_path, json_path = record_paths(directory, layer, course, job_id)
     n = len(rows["ipoc"])
     dt = cycle_ms / 1000.0
     ipoc = rows["ipoc"]
-    t = (ipoc - ipoc[0]) / 1000.0 if n else np.zeros(0)
-    lat_us = rows["lat"] / 1e3
-    with open(csv_path, "w") as f:
-        f.write(CSV_HEADER + "\n")
-        cols = np.column_stack((t, rows["cmd"], rows["act"], lat_us)).tolist()  # Python floats: repr is exact
-        names = [PHASE_NAMES[p] for p in rows["phase"].tolist()]
-        for r, ip, ph in zip(cols, ipoc.tolist(), names):
-            f.write(f"{r[0]!r},{ip},{ph}," + ",".join(map(repr, r[1:13])) + f",{r[13]!r}\n")
+    if n > written or not written:
+        append_record_rows(csv_path, {k: v[written:] for k, v in rows.items()}, int(ipoc[0]) if n else 0,
+                           header=not written)
     dep = rows["phase"] == DEPOSIT
     meas = np.zeros(0)
     if n >= 8:
@@ -164,8 +205,18 @@ def write_course_record(directory: Path, rows: dict[str, np.ndarray], *, job_id:
     tc = (fk(robot, rows["cmd"]) @ tcp)[:, :3, 3] if n else np.zeros((0, 3))
     ta = (fk(robot, rows["act"]) @ tcp)[:, :3, 3] if n else np.zeros((0, 3))
     gaps = np.diff(ipoc) if n > 1 else np.zeros(0, np.int64)
+    tol = tolerance or ToleranceConfig()
+    dd = np.diff(rows["delay"].astype(np.int64)) if n > 1 else np.zeros(0, np.int64)
+    robot_late = int(np.sum(np.maximum(dd, 0)))
+    deviations, share, path_err = judge(rows, meas, speed_index=np.flatnonzero(dep & edge) if n >= 8 else None,
+                                        planned_speed=planned_speed, tc=tc, ta=ta, tol=tol)
+    if outcome == "done" and n and not dep.any():
+        deviations.append("no deposit ticks were streamed")
+    if outcome == "done" and deviations:
+        outcome = "deviated"
     summary = CourseSummary(
         job_id=job_id, source=source, layer=layer, course=course, outcome=outcome, reason=reason,
+        deviations=deviations, speed_in_tolerance=share, path_error_max=path_err, robot_late=robot_late,
         started=started, finished=finished, ticks=n, deposit_ticks=int(dep.sum()), planned_speed=planned_speed,
         measured_speed_mean=float(meas.mean()) if meas.size else 0.0,
         measured_speed_min=float(meas.min()) if meas.size else 0.0,
@@ -177,8 +228,37 @@ def write_course_record(directory: Path, rows: dict[str, np.ndarray], *, job_id:
         late_replies=int(np.sum(rows["lat"] > cycle_ms * 1_000_000)),
         ipoc_gaps=int(np.sum(gaps > cycle_ms)), max_delay=int(rows["delay"].max()) if n else 0,
         csv=str(csv_path), **summarise_latency(rows["lat"]))
-    (directory / f"{stem}.json").write_text(json.dumps(msgspec.to_builtins(summary), indent=2))
+    json_path.write_text(json.dumps(msgspec.to_builtins(summary), indent=2))
     return summary
+
+
+def judge(rows: dict[str, np.ndarray], meas: np.ndarray, *, speed_index: np.ndarray | None, planned_speed: float,
+          tc: np.ndarray, ta: np.ndarray, tol: ToleranceConfig) -> tuple[list[str], float, float]:
+    """Deviations of a laid course from the tolerances: ``(messages, share of deposit ticks with
+    the speed in tolerance, path error max (m))``. ``meas`` is the measured TCP speed (m/s) at
+    the rows ``speed_index``; ``tc``/``ta`` commanded and actual TCP positions (n, 3), m."""
+    out: list[str] = []
+    dep = rows["phase"] == DEPOSIT
+    share, path_err = 0.0, 0.0
+    if meas.size and planned_speed > 0:
+        ok = np.abs(meas - planned_speed) <= tol.speed_rel * planned_speed
+        share = float(ok.mean())
+        if share < tol.speed_share:
+            bad = speed_index[~ok]
+            s_bad = rows["s"][bad] * 1e3
+            worst = int(np.argmax(np.abs(meas - planned_speed)))
+            out.append(f"laydown speed within ±{100 * tol.speed_rel:g} % on {100 * share:.1f} % of the deposit "
+                       f"(tolerance {100 * tol.speed_share:g} %): off between {s_bad.min():.1f} and "
+                       f"{s_bad.max():.1f} mm, worst {meas[worst] * 1e3:.1f} mm/s (planned "
+                       f"{planned_speed * 1e3:.1f}) at {rows['s'][speed_index[worst]] * 1e3:.1f} mm")
+    if dep.sum() >= 2:
+        d = polyline_distance(ta[dep], tc)  # against the whole commanded path: the servo lag slides along it
+        path_err = float(d.max())
+        if path_err > tol.path_error:
+            k = np.flatnonzero(dep)[int(np.argmax(d))]
+            out.append(f"path error {path_err * 1e3:.2f} mm (tolerance {tol.path_error * 1e3:g} mm) at "
+                       f"{rows['s'][k] * 1e3:.1f} mm")
+    return out, share, path_err
 
 
 def write_course_record_by_name(directory: Path, rows: dict[str, np.ndarray], *, robot_name: str,

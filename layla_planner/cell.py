@@ -116,6 +116,22 @@ class ZenohConfig(msgspec.Struct, forbid_unknown_fields=True):
     """A zenoh JSON5 configuration file used instead of the settings above (router, TLS, ACL)."""
 
 
+class ToleranceConfig(msgspec.Struct, forbid_unknown_fields=True):
+    """What a course must meet to be ``done`` (else ``deviated``), and the live monitor's limit."""
+
+    speed_rel: float = 0.01
+    """Measured laydown speed within ± this fraction of the planned speed …"""
+    speed_share: float = 0.99
+    """… over at least this share of the deposit."""
+    path_error: float = 0.5e-3
+    """Largest distance of the actual TCP from the commanded path on the deposit, m."""
+    following_error: float = 0.005
+    """Live monitor: largest distance of the actual TCP from where it was commanded within the
+    last ``following_window``, m; beyond it the robot is stalled or blocked: stop and fault."""
+    following_window: float = 0.1
+    """Servo lag the monitor allows, s."""
+
+
 class CellConfig(msgspec.Struct, forbid_unknown_fields=True):
     """Everything that describes one cell."""
 
@@ -129,6 +145,7 @@ class CellConfig(msgspec.Struct, forbid_unknown_fields=True):
     process: ProcessConfig = msgspec.field(default_factory=ProcessConfig)
     transfer: TransferConfig = msgspec.field(default_factory=TransferConfig)
     rsi: RsiConfig = msgspec.field(default_factory=RsiConfig)
+    tolerance: ToleranceConfig = msgspec.field(default_factory=ToleranceConfig)
     zenoh: ZenohConfig = msgspec.field(default_factory=ZenohConfig)
     records_dir: str = "records"
     queue_db: str = "layla-queue.sqlite"

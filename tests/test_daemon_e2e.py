@@ -35,17 +35,34 @@ def tcp(q):
     return (fk(ROBOT, q) @ CELL.tcp_matrix())[:, :3, 3]
 
 
+def assert_verdict_matches_the_robot(job, rec: dict, csv: dict, robot) -> None:
+    """A course is ``done`` when the robot took every command of it on time; when it held
+    cycles (late replies, lost packets) the verdict may say ``deviated``, naming what."""
+    span = (robot.ipoc >= csv["ipoc"][0]) & (robot.ipoc <= csv["ipoc"][-1] + 4)
+    held = int(robot.late[span].sum())
+    assert rec["robot_late"] <= held + 1
+    if held == 0:
+        assert job.state == "done", job.reason
+        assert rec["outcome"] == "done" and rec["deviations"] == []
+    else:
+        assert job.state in ("done", "deviated"), job.reason
+        if job.state == "deviated":
+            assert rec["outcome"] == "deviated" and rec["deviations"]
+            assert job.reason.startswith("done with deviations: ") and "late cycle" in job.reason
+
+
 def test_two_layers_are_laid_at_the_planned_speed(tmp_path):
     with Cell(tmp_path) as c:
         c.start_planner()
         c.start_daemon()
         emu = c.start_emulator_process(log=True)
         ids = c.enqueue([(1, 6), (3, 5), (1, 7)])
+        c.wait_for(lambda: c.status().rsi.connected, 20, "the robot to connect")
         time.sleep(1.0)
         assert c.status().state == "idle"  # connected, queued, and holding: nobody said go
         c.resume()
         jobs = c.wait_final(ids, timeout=120)
-        assert [jobs[i].state for i in ids] == ["done"] * 3, [jobs[i].reason for i in ids]
+        assert all(jobs[i].state in ("done", "deviated") for i in ids), [jobs[i].reason for i in ids]
         assert emu.status == "running", emu.stop_reason  # no limit, watchdog or timeout stop
         st = c.wait_for(lambda: (s := c.status()).state == "idle" and s, 30, "the robot back home")
         assert st.rsi.connected and st.rsi.packets > 1000
@@ -59,7 +76,7 @@ def test_two_layers_are_laid_at_the_planned_speed(tmp_path):
         for i in ids:
             j = jobs[i]
             rec = c.record(j)
-            assert rec["outcome"] == "done"
+            assert_verdict_matches_the_robot(j, rec, c.record_csv(j), robot)
             # the Kalman-filtered TCP speed on the deposit holds the planned laydown speed
             assert rec["measured_speed_mean"] == pytest.approx(rec["planned_speed"], rel=0.005)
             # what the robot took is what was planned, sample for sample
@@ -150,7 +167,7 @@ def test_daemon_killed_mid_queue_restarts_with_the_queue_intact(tmp_path):
         assert "restart" in first.reason and "last known position" in first.reason
         assert first.interrupted_at_s is not None and first.interrupted_at_s > 0.05
         assert all(jobs[i].state in ("queued", "planning", "ready") for i in ids[1:])
-        c.start_emulator_process()  # RSI restarted on the controller
+        emu = c.start_emulator_process(log=True)  # RSI restarted on the controller
         c.wait_for(lambda: c.status().rsi.connected, 20, "the robot to connect")
         time.sleep(1.0)
         # restarted daemon: the robot holds until the operator says go
@@ -165,7 +182,7 @@ def test_daemon_killed_mid_queue_restarts_with_the_queue_intact(tmp_path):
 def test_jobs_wait_for_the_planner_and_continue_when_it_returns(tmp_path):
     with Cell(tmp_path) as c:
         c.start_daemon()
-        c.start_emulator_process()
+        emu = c.start_emulator_process(log=True)
         ids = c.enqueue([(3, 5), (3, 6)])
         c.resume()
         st = c.wait_for(lambda: (s := c.status()).planner.startswith("unreachable") and s, 20,
@@ -176,8 +193,11 @@ def test_jobs_wait_for_the_planner_and_continue_when_it_returns(tmp_path):
         assert "is the planner running?" in st.planner
         c.start_planner()
         jobs = c.wait_final(ids, timeout=90)
-        assert [jobs[i].state for i in ids] == ["done", "done"]
         assert c.status().planner == "ok"
+        c.stop_emulator()
+        robot = robot_log(emu)
+        for i in ids:
+            assert_verdict_matches_the_robot(jobs[i], c.record(jobs[i]), c.record_csv(jobs[i]), robot)
 
 
 IMPOSTOR = textwrap.dedent('''
@@ -247,15 +267,20 @@ def test_packet_loss_and_jitter_are_survived(tmp_path):
         # 0.3 % of the robot's packets and of our replies lost, 0.5 ms jitter on ours: each loss
         # makes the robot hold a cycle, which the resend keeps to one cycle
         emu = c.start_emulator_process(["--seed", "3", "--drop-in", "0.003", "--drop-out", "0.003",
-                                        "--in-jitter", "0.5"])
+                                        "--in-jitter", "0.5"], log=True)
         ids = c.enqueue([(3, 5)])
         c.resume()
         jobs = c.wait_final(ids, timeout=60)
-        assert jobs[ids[0]].state == "done", jobs[ids[0]].reason
         assert emu.status == "running", emu.stop_reason
-        rec = c.record(jobs[ids[0]])
+        job = jobs[ids[0]]
+        rec = c.record(job)
         assert rec["ipoc_gaps"] > 0  # the loss really happened
         assert rec["measured_speed_mean"] == pytest.approx(rec["planned_speed"], rel=0.01)
+        c.stop_emulator()
+        robot = robot_log(emu)
+        assert_verdict_matches_the_robot(job, rec, c.record_csv(job), robot)
+        use = robot.usage(ROBOT)  # each loss held a cycle; what the robot took stayed in the limits
+        assert use.within(), str(use)
 
 
 def test_robot_that_stops_mid_course_leaves_a_record_of_where(tmp_path):

@@ -1,0 +1,158 @@
+"""The daemon under faults and operator commands, judged by what the robot received.
+
+Real processes: the daemon and planner as spawned by :class:`layla_daemon.localcell.Cell`,
+the RSI emulator as its own process over UDP with its tick log as the oracle.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from layla_daemon.localcell import Cell
+from layla_planner.cell import default_cell
+from robot_view import QUANT, robot_log
+
+CELL = default_cell()
+ROBOT = CELL.robot_model()
+HOME = (90.0, -59.6, 59.6, 0.0, 90.0, 0.0)
+
+
+def test_daemon_start_and_reconnect_hold_the_robot_until_resume(tmp_path):
+    """Connected, nothing queued, robot away from home: nothing moves until the operator says so."""
+    away = (80.0, -55.0, 62.0, 5.0, 85.0, 10.0)
+    with Cell(tmp_path) as c:
+        c.start_daemon()
+        emu = c.start_emulator_process(["--start", *map(str, away)], log=True)
+        c.wait_for(lambda: c.status().rsi.connected, 20, "the robot to connect")
+        time.sleep(2.0)
+        st = c.status()
+        assert st.state == "idle" and st.paused and "layla resume" in st.holding_reason
+        r = c.call("resume")
+        assert r.ok, r.message
+        c.wait_for(lambda: (s := c.status()).state == "idle" and not s.paused
+                   and np.abs(np.array(s.q_cmd) - CELL.home()).max() < 1e-9 and s, 60, "the robot at home")
+        c.stop_emulator()
+        robot = robot_log(emu)
+    # before the resume, the robot held exactly where it was
+    t_resume = np.flatnonzero(np.abs(robot.cmd - np.radians(away)).max(axis=1) > 4 * QUANT)
+    assert len(t_resume) and t_resume[0] > 2.0 / 0.004 * 0.9
+    use = robot.usage(ROBOT)
+    assert use.within(), str(use)
+
+
+def test_a_fault_is_cleared_only_by_reset_naming_it(tmp_path):
+    with Cell(tmp_path) as c:
+        c.start_daemon()
+        c.start_emulator_process()
+        c.wait_for(lambda: c.status().rsi.connected, 20, "the robot to connect")
+        c.stop_emulator()  # RSI ends on the controller: the link is lost, a fault
+        st = c.wait_for(lambda: (s := c.status()).fault_kind == "robot-link" and s, 20, "the link fault")
+        c.start_emulator_process()
+        c.wait_for(lambda: c.status().rsi.connected, 20, "the robot to reconnect")
+        r = c.call("resume")
+        assert not r.ok and "layla reset robot-link" in r.message  # resume does not clear a fault
+        from layla_planner.messages import ResetRequest
+        r = c.call("reset", ResetRequest(fault="following-error"))
+        assert not r.ok and "robot-link" in r.message  # the operator must name the active fault
+        r = c.call("reset", ResetRequest(fault="robot-link"))
+        assert r.ok, r.message
+        st = c.status()
+        assert not st.fault and st.paused  # cleared, still holding
+        assert c.call("resume").ok
+
+
+def test_sigterm_stops_along_the_course_and_ends_rsi_cleanly(tmp_path):
+    with Cell(tmp_path) as c:
+        c.start_planner()
+        c.start_daemon()
+        emu = c.start_emulator_process(log=True)
+        (jid,) = c.enqueue([(3, 7)])
+        c.resume()
+        c.wait_for(lambda: (s := c.status()).current is not None and s.current.phase == "deposit"
+                   and s.current.s > 0.05, 60, "the deposit to be under way")
+        d = c.procs["daemon"]
+        d.send_signal(signal.SIGTERM)
+        assert d.wait(30) == 0
+        c.procs.pop("daemon")
+        emu.proc.wait(10)  # the robot ends RSI: the <Stop> it received, not a timeout
+        assert emu.status == "stopped-ok", emu.stop_reason
+        robot = robot_log(emu)
+        use = robot.usage(ROBOT)
+        assert use.within(), str(use)
+        c.start_daemon()
+        job = c.jobs()[jid]
+        assert job.state == "interrupted" and "daemon stopped" in job.reason, job.reason
+
+
+def test_a_stalled_robot_fails_the_course_and_faults(tmp_path):
+    """Axes blocked mid-deposit: the daemon sees the following error, stops, fails the course."""
+    with Cell(tmp_path) as c:
+        c.start_planner()
+        c.start_daemon()
+        emu = c.start_emulator_process(["--stall-at", "6.0", "--stall-kind", "axes"], log=True)
+        ids = c.enqueue([(1, 8), (1, 6)])
+        c.resume()
+        first = c.wait_final(ids[:1], timeout=60)[ids[0]]
+        assert first.state == "failed", first.reason
+        assert "following error" in first.reason
+        st = c.wait_for(lambda: (s := c.status()).fault_kind == "following-error" and s, 10, "the fault")
+        assert st.paused
+        time.sleep(1.0)
+        assert c.jobs()[ids[1]].state in ("queued", "planning", "ready")  # the queue holds
+        c.stop_emulator()
+        robot = robot_log(emu)
+        use = robot.usage(ROBOT)
+        assert use.within(), str(use)
+
+
+IMPOSTOR_ROB = ('<Rob Type="KUKA"><RIst X="0" Y="0" Z="0" A="0" B="0" C="0"/>'
+                '<AIPos A1="10.0" A2="-90.0" A3="90.0" A4="0.0" A5="0.0" A6="0.0"/>'
+                '<ASPos A1="10.0" A2="-90.0" A3="90.0" A4="0.0" A5="0.0" A6="0.0"/>'
+                '<Delay D="0"/><IPOC>{ipoc}</IPOC></Rob>')
+
+
+def test_an_impostor_on_another_host_is_ignored(tmp_path):
+    """A sender that is not the configured robot host is never the robot, even if it comes first."""
+    with Cell(tmp_path) as c:
+        c.start_daemon()
+        stop = threading.Event()
+        got = []
+
+        def impostor():
+            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+                s.bind(("127.0.0.2", 0))
+                s.settimeout(0.004)
+                ipoc = 1000
+                while not stop.is_set():
+                    s.sendto(IMPOSTOR_ROB.format(ipoc=ipoc).encode(), ("127.0.0.1", c.port))
+                    ipoc += 4
+                    try:
+                        got.append(s.recv(4096))
+                    except OSError:
+                        pass
+                    time.sleep(0.004)
+
+        t = threading.Thread(target=impostor, daemon=True)
+        t.start()
+        try:
+            time.sleep(1.0)
+            assert not c.status().rsi.connected and not got  # never answered
+            emu = c.start_emulator_process(log=True)
+            c.wait_for(lambda: c.status().rsi.connected, 20, "the real robot to connect")
+            time.sleep(1.0)
+            assert emu.status == "running", emu.stop_reason
+        finally:
+            stop.set()
+            t.join(2)
+        assert not got
+        log = (tmp_path / "daemon.log").read_text()
+        assert "127.0.0.2" in log and "not the configured robot address" in log
