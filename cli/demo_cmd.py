@@ -193,7 +193,7 @@ def _summary(console, jobs, records: Path, elapsed: float, ok: bool, codes, work
 
     t = Table(title="what was laid", title_justify="left")
     for c in ("job", "layer", "course", "state", "planned mm/s", "measured mm/s", "max speed err mm/s",
-              "max TCP lag mm", "late", "latency p99 µs"):
+              "max TCP lag mm", "late (robot)", "latency p99 µs"):
         t.add_column(c, justify="right" if c not in ("state",) else "left")
     n_done = 0
     for j in jobs:
@@ -206,11 +206,14 @@ def _summary(console, jobs, records: Path, elapsed: float, ok: bool, codes, work
         if summ:
             t.add_row(str(j.id), str(j.layer), str(j.course), j.state, f"{summ['planned_speed'] * 1e3:.1f}",
                       f"{summ['measured_speed_mean'] * 1e3:.2f}", f"{summ['speed_error_max'] * 1e3:.2f}",
-                      f"{summ['tcp_tracking_error_max'] * 1e3:.2f}", str(summ["late_replies"]),
+                      f"{summ['tcp_tracking_error_max'] * 1e3:.2f}", str(summ.get("robot_late", summ["late_replies"])),
                       f"{summ['latency_p99_us']:.0f}")
         else:
             t.add_row(str(j.id), str(j.layer), str(j.course), j.state, "", "", "", "", "", "")
     console.print(t)
+    for j in jobs:
+        if j.state not in ("done",):
+            console.print(f"  job {j.id} L{j.layer} C{j.course} {j.state}: {j.reason}")
     console.print(f"{n_done} of {len(jobs)} courses laid in {elapsed:.1f} s; records in {records}")
     bad = {k: v for k, v in codes.items() if v not in (0, None, -15)}
     if bad:
