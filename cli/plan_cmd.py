@@ -63,8 +63,9 @@ examples:
   layla plan ExampleAndreFlat --layer 1 --course 5 --speed 0.2 --out l1c5.csv
   layla plan ExampleAndreFlat --layer 2 --out plans/     # a whole layer
   layla plan part.txt --cell cell.toml --jobs 2 --out plans/
-  layla plan ExampleAndreFlat --course 1-3,7 --max-deviation 2
-  layla plan ExampleAndreFlat --sequence --max-deviation 2     # whole-laminate timeline
+  layla plan ExampleAndreFlat --repair                   # re-pair the mis-sorted -θ courses
+  layla plan ExampleAndreFlat --course 1-3,7 --max-deviation 0.8
+  layla plan ExampleAndreFlat --sequence --repair        # whole-laminate timeline
   layla plan part.txt --sequence --allow-reverse --offset 0.1 0 0 --yaw 90 --out seq.json
 
 exit status: 0 every requested course planned, 1 some courses failed (report printed, CSVs of
@@ -128,6 +129,10 @@ def register(subparsers) -> argparse.ArgumentParser:
                         "(default: the cell's process.max_fit_deviation, 0.5 mm)")
     p.add_argument("--reverse", action="store_true",
                    help="lay every course in the opposite direction")
+    p.add_argument("--repair", action="store_true",
+                   help="repair the export defects whose repair is certain (e.g. x stored in reverse "
+                        "order relative to y) and report each; without it such a course is not laid "
+                        "and the report names the defect (see 'layla check')")
     p.add_argument("--stacking", choices=("auto", "ply", "none"), default="auto",
                    help="raise layer k by (k-1) ply thicknesses: auto (default: unless the file's "
                         "z already carries it, e.g. a flat file is stacked), ply (always), none")
@@ -232,6 +237,11 @@ class CoursePlanner:
                                "waypoints": entry.n_points}
         try:
             course = self.index.read(entry)
+            pre = []
+            if self.yaw_deg:  # defects are found in the file's own axes, before the laminate turns
+                from layla_planner.defects import screen_course
+
+                course, pre = screen_course(course, self.cell.process.min_course_length, self.options.repair)
             if self.stacking != "none" or any(self.offset) or self.yaw_deg:
                 from layla_planner.placement import prepare_course
 
@@ -263,6 +273,8 @@ class CoursePlanner:
             else:
                 out.update(ticks=traj.n, dt=traj.dt, **info,
                            stage_times={k: float(v) for k, v in result.stage_times.items()})
+                if pre:
+                    out["repairs"] = [f"{d.kind.value} (line {d.line}): {d.message}" for d in pre] + out["repairs"]
                 path = self.csv_path(entry)
                 if path is not None:
                     _write_csv_atomic(traj, path)
@@ -500,7 +512,8 @@ def print_report(console, outcomes: list[dict], *, source: str, cell_name: str, 
     from rich.measure import Measurement
     from rich.text import Text
 
-    flags = [f for f, on in (("exact", options.exact), ("reversed", options.reverse)) if on]
+    flags = [f for f, on in (("exact", options.exact), ("reversed", options.reverse),
+                             ("repair", getattr(options, "repair", False))) if on]
     if options.max_deviation is not None:
         flags.append(f"max deviation {options.max_deviation * 1e3:g} mm")
     title = (f"{source} — cell {cell_name}, requested laydown speed {speed:g} m/s"
@@ -527,6 +540,13 @@ def print_report(console, outcomes: list[dict], *, source: str, cell_name: str, 
         for o in failed:
             console.print(Text(f"  L{o['layer']} C{o['course']}: {o['reason']}"),
                           soft_wrap=not console.is_terminal)
+    repaired = [o for o in outcomes if o["status"] == "ok" and o.get("repairs")]
+    if repaired:
+        console.print(Text(f"Repaired ({len(repaired)} course{'s' if len(repaired) != 1 else ''}, --repair):",
+                           style="bold cyan"))
+        for o in repaired:
+            for r in o["repairs"]:
+                console.print(Text(f"  L{o['layer']} C{o['course']}: {r}"), soft_wrap=not console.is_terminal)
     warned = [o for o in outcomes if o["status"] == "ok" and o.get("warnings")]
     if warned:
         console.print(Text("Warnings:", style="bold yellow"))
@@ -560,7 +580,7 @@ def _summary_json(outcomes: list[dict], *, source: str, cell, cell_file: str | N
         "cell_file": cell_file,
         "robot": cell.robot.model,
         "requested_speed": speed,
-        "options": {"exact": options.exact, "reverse": options.reverse, "dt": options.dt,
+        "options": {"exact": options.exact, "reverse": options.reverse, "repair": options.repair, "dt": options.dt,
                     "max_deviation": (options.max_deviation if options.max_deviation is not None
                                       else cell.process.max_fit_deviation)},
         "units": "SI: lengths and deviations m, times s, speeds m/s; *_pct in % of the joint limit "
@@ -629,7 +649,7 @@ def run(args: argparse.Namespace) -> int:
     for e in entries:
         index.read(e)
 
-    options = PlanOptions(speed=args.speed, exact=args.exact, reverse=args.reverse,
+    options = PlanOptions(speed=args.speed, exact=args.exact, reverse=args.reverse, repair=args.repair,
                           max_deviation=None if args.max_deviation is None else args.max_deviation / 1e3)
     speed = args.speed if args.speed is not None else cell.process.laydown_speed
     stacking = resolve_stacking(index, cell, args.stacking)

@@ -64,11 +64,13 @@ class ProcessConfig(msgspec.Struct, forbid_unknown_fields=True):
     """Target maximum deviation of the smoothed course from clean waypoints, m."""
     max_fit_deviation: float = 0.0005
     """A course whose smooth fit deviates more than this from its waypoints is rejected, m
-    (jagged or noisy design output); raise it to lay the smoothed course anyway."""
+    (jagged or noisy design output)."""
     min_steering_radius: float = 0.2
     """Tightest radius a tow is steered along, m; tighter zig-zags of the waypoints are smoothed."""
     min_bend_radius: float = 0.02
     """Tightest bend over the mold (normal curvature) the tool follows, m."""
+    min_course_length: float = 0.020
+    """Courses shorter than this (waypoint polyline, m) are not laid: an export artefact, not a course."""
 
 
 class TransferConfig(msgspec.Struct, forbid_unknown_fields=True):
@@ -193,6 +195,8 @@ def load_cell(path: str | Path | None) -> CellConfig:
             raise ConfigError(f"{path}: `{key}` must be one positive number or six")
     if not (0 < cfg.process.laydown_speed < 2.0):
         raise ConfigError(f"{path}: `process.laydown_speed` = {cfg.process.laydown_speed} m/s is not in (0, 2)")
+    if not (cfg.process.min_course_length >= 0.0 and math.isfinite(cfg.process.min_course_length)):
+        raise ConfigError(f"{path}: `process.min_course_length` must be a length >= 0 (m)")
     if not (0 < cfg.transfer.velocity_scale <= 1.0):
         raise ConfigError(f"{path}: `transfer.velocity_scale` must be in (0, 1]")
     return cfg

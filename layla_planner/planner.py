@@ -16,6 +16,7 @@ import numpy as np
 
 from . import timing
 from .cell import CellConfig
+from .defects import screen_course
 from .fitting import CourseFit, fit_centerline
 from .geometry import ToolPath, build_tool_path, curvature, tcp_frames
 from .laminate import Course
@@ -47,6 +48,8 @@ class PlanOptions:
     """Lay the course in the opposite direction."""
     max_deviation: float | None = None
     """Accept a smooth fit deviating up to this from the waypoints, m (None → cell setting)."""
+    repair: bool = False
+    """Apply the certain repairs of export defects (:mod:`.defects`) instead of refusing the course."""
 
 
 @dataclass
@@ -61,6 +64,8 @@ class PlanResult:
     tick_s: np.ndarray
     tick_sdot: np.ndarray
     stage_times: dict[str, float] = field(default_factory=dict)
+    course: Course | None = None
+    """The course as planned: after the repairs of ``trajectory.info.repairs`` (else as given)."""
 
 
 def flange_poses(path: ToolPath, s: np.ndarray, base_T_laminate: np.ndarray, tcp_inv: np.ndarray) -> np.ndarray:
@@ -90,6 +95,8 @@ def plan_course(course: Course, cell: CellConfig, robot: RobotModel | None = Non
     v_req = float(options.speed if options.speed is not None else proc.laydown_speed)
     if not (0.0 < v_req < 2.0):
         raise PlanningError(name, f"laydown speed {v_req} m/s is not in (0, 2)")
+    # export defects (columns sorted on their own, …): refused, or repaired with options.repair
+    course, repaired = screen_course(course, proc.min_course_length, options.repair)
     points, normals = course.points, course.normals
     if options.reverse:
         points = points[::-1]
@@ -110,7 +117,7 @@ def plan_course(course: Course, cell: CellConfig, robot: RobotModel | None = Non
             detail=(f"the smooth course (no turn tighter than {proc.min_steering_radius:.2f} m) deviates "
                     f"{fit.max_dev * 1e3:.2f} mm from waypoint {worst} (line {int(course.lines[worst])} of "
                     f"{course.source}), more than the {max_dev * 1e3:.2f} mm allowed; waypoint noise "
-                    f"≈ {fit.noise * 1e3:.2f} mm. Raise --max-deviation to lay the smoothed course"))
+                    f"≈ {fit.noise * 1e3:.2f} mm. {_jagged_advice(fit.max_dev)}"))
     if fit.max_curvature * proc.min_steering_radius > 1.05:
         raise PlanningError(
             name, "course turns too tightly",
@@ -212,11 +219,26 @@ def plan_course(course: Course, cell: CellConfig, robot: RobotModel | None = Non
         speed_limited_by=limited_by, fit_max_dev=fit.max_dev, fit_mean_dev=fit.mean_dev,
         peak_vel_pct=(100 * ratio[0]).tolist(), peak_acc_pct=(100 * ratio[1]).tolist(),
         peak_jerk_pct=(100 * ratio[2]).tolist(), limiting_joint=JOINT_NAMES[int(np.argmax(usage))],
-        branch=guide.branch_name, planning_time=time.perf_counter() - t_begin, warnings=warnings)
+        branch=guide.branch_name, planning_time=time.perf_counter() - t_begin, warnings=warnings,
+        repairs=[f"{d.kind.value} (line {d.line}): {d.message}" for d in repaired])
     traj = Trajectory.from_arrays(q_tick, phase, s_tick, laser, dt=options.dt, robot=robot.name,
                                   cell=cell.name, source=course.source, layer=course.layer,
                                   course=course.course, reversed=options.reverse, info=info)
-    return PlanResult(traj, fit, path, guide, law, s_tick, sd_tick, times)
+    return PlanResult(traj, fit, path, guide, law, s_tick, sd_tick, times, course)
+
+
+#: The loosest deviation the planner ever suggests accepting (m): beyond it a smoothed course is
+#: another course, not the designed one.
+MAX_ADVISED_DEVIATION = 1e-3
+
+
+def _jagged_advice(dev: float) -> str:
+    """What to do about a fit that deviates ``dev`` (m): never advise more than about 1 mm."""
+    if dev <= MAX_ADVISED_DEVIATION:
+        return (f"If the design allows it, --max-deviation {np.ceil(dev * 1e4) / 10:.1f} accepts the "
+                "smoothed course")
+    return ("That is not waypoint noise: check the export (layla check FILE names defects such as "
+            "mis-paired columns or height steps) rather than accepting a larger deviation")
 
 
 def _with_waypoint(e: PlanningError, fit: CourseFit, course: Course, reverse: bool) -> PlanningError:

@@ -29,6 +29,7 @@ from typing import Callable
 import numpy as np
 
 from .cell import CellConfig
+from .defects import screen_course
 from .laminate import LaminateError, LaminateIndex
 from .pathsearch import PlanningError
 from .placement import Clearance, MoldBox, Placement, StackingDecision, prepare_course, resolve_stacking
@@ -641,13 +642,23 @@ def plan_laminate(index: LaminateIndex, cell: CellConfig, *, layers: list[int] |
     t0 = time.perf_counter()
     for e in entries:
         t_course = time.perf_counter()
-        course = prepare_course(index.read(e), ranks[e.layer], cell, stacking.mode, placement.offset,
-                                placement.yaw_deg)
+        course = index.read(e)
         got: list[CoursePlan] = []
-        for rev in dirs:
+        if placement.yaw_deg:  # defects are found in the file's own axes, before the laminate turns
+            try:
+                course, _ = screen_course(course, cell.process.min_course_length, options.repair)
+            except PlanningError as err:
+                problems.extend(Problem(e.layer, e.course, rev, err.reason, str(err).split(": ", 1)[-1])
+                                for rev in dirs)
+                course = None
+        if course is not None:
+            course = prepare_course(course, ranks[e.layer], cell, stacking.mode, placement.offset,
+                                    placement.yaw_deg)
+        for rev in dirs if course is not None else ():
             try:
                 res = plan_course(course, cell, robot, PlanOptions(
-                    speed=options.speed, exact=options.exact, dt=dt, reverse=rev, max_deviation=options.max_deviation))
+                    speed=options.speed, exact=options.exact, dt=dt, reverse=rev, max_deviation=options.max_deviation,
+                    repair=options.repair))
             except PlanningError as err:
                 text = str(err)
                 prefix = f"{err.course}: "

@@ -49,6 +49,8 @@ class TrajectoryInfo(msgspec.Struct, kw_only=True):
     planning_time: float = 0.0
     """Wall-clock planning time, s."""
     warnings: list[str] = msgspec.field(default_factory=list)
+    repairs: list[str] = msgspec.field(default_factory=list)
+    """Export defects repaired before planning (``PlanOptions.repair``), one message each."""
 
 
 class Trajectory(msgspec.Struct, kw_only=True):

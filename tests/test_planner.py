@@ -233,7 +233,7 @@ def test_every_shipped_course_passes_or_fails_with_a_reason(name):
 
 def test_clean_layers_of_the_flat_laminate_plan_completely():
     """Layers 1 and 3 of ExampleAndreFlat are clean design output: every course of more than
-    four waypoints plans (the staircase-digitised ±45° layers 2 and 4 are rejected as jagged),
+    four waypoints plans (layers 2 and 4 are refused as an export defect, see test_defects),
     at the laydown speed and within the fit's tolerance by FK."""
     idx = index_laminate(LAMINATES / "ExampleAndreFlat.txt")
     planned = []
@@ -255,15 +255,17 @@ def test_clean_layers_of_the_flat_laminate_plan_completely():
 
 
 def test_jagged_course_is_rejected_with_the_waypoint_and_line():
-    idx = index_laminate(LAMINATES / "ExampleAndreFlat.txt")
-    course = idx.read(4, 8)
+    pts = synthetic.noisy(synthetic.uneven_sample(synthetic.s_course_with_inflection(), 60), 0.6e-3, seed=3)
+    course = synthetic.as_course(pts, source="jagged.txt")
     with pytest.raises(PlanningError) as ei:
         plan_course(course, CELL, ROBOT)
     msg = str(ei.value)
-    assert "too jagged" in msg and "waypoint" in msg and "ExampleAndreFlat.txt" in msg and "line" in msg
-    # … and it plans, smoothed, when the user accepts the deviation
+    assert "too jagged" in msg and "waypoint" in msg and "jagged.txt" in msg and "line" in msg
+    # far beyond a millimetre: no advice to accept it, but to check the export
+    assert "--max-deviation" not in msg and "layla check" in msg
+    # … and it plans, smoothed, when the user accepts the deviation anyway
     res = plan_course(course, CELL, ROBOT, PlanOptions(max_deviation=10e-3))
-    assert res.trajectory.info.fit_max_dev > 0.5e-3
+    assert res.trajectory.info.fit_max_dev > 1e-3
 
 
 # --- courses the planner has not seen ------------------------------------------------------

@@ -234,12 +234,12 @@ def test_planned_scenario_and_failed_courses():
 
     cell = load_cell(None)
     path = resolve_laminate("ExampleAndreFlat")
-    sc = build_planned(cell, path, courses=[1, 2, 3])  # layers 2 and 4 are too jagged to lay
+    sc = build_planned(cell, path, courses=[1, 2, 3])  # layers 2 and 4 have a (not repaired) export defect
     failed = [it for it in sc.items if it.state == "failed"]
     ok = [it for it in sc.items if it.state == "planned"]
     assert failed and ok
     assert {it.key[1] for it in failed} == {2, 4} and {it.key[1] for it in ok} == {1, 3}
-    assert all("too jagged" in it.reason or "turns too tightly" in it.reason for it in failed)
+    assert all("export defect: columns sorted independently" in it.reason for it in failed)
     assert all(it.start < 0 for it in failed) and all(0 <= it.start < it.end for it in ok)
     assert len(sc.courses) == len(index_laminate(path))  # every course of the layers shown
     tl = sc.timeline

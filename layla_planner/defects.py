@@ -1,0 +1,434 @@
+"""Export defects of a course, found by name, and the repairs that are certain.
+
+Design tools hand over courses with defects that no smoothing can fix, only identify:
+
+``columns_sorted`` / ``reversed_pairing``
+    The x column is stored in reverse order relative to the y column: row i holds
+    ``(x[n−1−i], y[i])``. A ``−θ`` course then reads as its mirror image, a zig-zag around the
+    ``+θ`` diagonal (in ExampleAndreFlat layers 2 and 4 each column was sorted ascending on its
+    own: ``columns_sorted``; the same mix-up without sorted columns is ``reversed_pairing``).
+    Smoothing it lays fibres at the wrong angle, so the course is refused, or with ``repair``
+    re-paired. Reversing y instead of x gives the same course in the other direction, so one
+    candidate covers both mirror images. Found when the re-paired course is smoother by a large
+    factor in *two* independent measures (in-plane 3-point residual and total turning angle,
+    both ≥ :data:`PAIRING_FACTOR`); a clean course re-paired that way becomes rougher, so
+    clean courses are not flagged. Detection is in the plane of the file (x, y): heights do
+    not take part (terraced heights would mislead it). The repair is certain when the course
+    is planar (or its heights clearly belong to one of the columns) and carries no normals
+    that vary.
+``duplicate`` / ``near_duplicate``
+    Consecutive waypoints closer than :data:`DUPLICATE_TOL` (1 µm) / :data:`NEAR_DUPLICATE_TOL`
+    (0.1 mm). The planner copes (the fit merges them), so they do not stop planning; the repair
+    (drop the later one, keep the course ends) is certain.
+``revisited``
+    A waypoint coinciding with a non-neighbouring one: the course comes back on itself. Not laid,
+    no certain repair.
+``short_course``
+    A course shorter than ``process.min_course_length`` (default 20 mm): not laid, no repair.
+``height_terrace``
+    Heights that climb in steps (≥ :data:`TERRACE_STEP`, 0.5 mm, over a short in-plane
+    distance) where the design mesh's lines are crossed. Reported; the course is planned (the
+    heights are the mold surface's business), no repair here.
+
+Everything is pure: :func:`find_defects` takes a :class:`~layla_planner.laminate.Course` and
+returns typed :class:`Defect` results (waypoint index, file line, message, whether the repair is
+certain, the waypoints after the repair); :func:`repair_course` applies the certain repairs;
+:func:`screen_course` is the planner's gate (refuse, or repair and report). Units: metres.
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass
+
+import msgspec
+import numpy as np
+
+from .laminate import Course
+from .pathsearch import PlanningError
+
+__all__ = ["DefectKind", "Defect", "find_defects", "repair_course", "screen_course", "course_length",
+           "PAIRING_FACTOR", "DUPLICATE_TOL", "NEAR_DUPLICATE_TOL", "TERRACE_STEP", "DEFAULT_MIN_COURSE_LENGTH"]
+
+#: Both roughness measures must drop by at least this factor for a re-pairing to be found.
+PAIRING_FACTOR = 2.5
+#: Consecutive waypoints closer than this are duplicates (m).
+DUPLICATE_TOL = 1e-6
+#: … closer than this near-duplicates (m).
+NEAR_DUPLICATE_TOL = 1e-4
+#: Smallest height step counted as a terrace (m).
+TERRACE_STEP = 0.5e-3
+#: A terrace riser is steeper than this many times the course's median slope (and than 0.1).
+TERRACE_STEEPNESS = 5.0
+#: Default of ``process.min_course_length`` (m).
+DEFAULT_MIN_COURSE_LENGTH = 0.020
+#: Floors of the roughness measures (m, rad): below them a course counts as straight.
+_ROUGH_FLOOR = 1e-6
+_TURN_FLOOR = 1e-3
+
+REPAIR_HINT = "--repair would fix it (layla plan --repair, or layla check FILE --repair --out FIXED.txt)"
+
+
+class DefectKind(enum.Enum):
+    """What is wrong (the value is the short user-facing name)."""
+
+    COLUMNS_SORTED = "columns sorted independently"
+    REVERSED_PAIRING = "reversed pairing"
+    DUPLICATE = "duplicate waypoints"
+    NEAR_DUPLICATE = "near-duplicate waypoints"
+    REVISITED = "course comes back on itself"
+    SHORT_COURSE = "course too short"
+    HEIGHT_TERRACE = "height terraces"
+
+
+#: Kinds that stop a course from being laid as given.
+BLOCKING = frozenset({DefectKind.COLUMNS_SORTED, DefectKind.REVERSED_PAIRING, DefectKind.REVISITED,
+                      DefectKind.SHORT_COURSE})
+
+
+@dataclass(frozen=True, eq=False)
+class Defect:
+    """One defect of one course.
+
+    Attributes:
+        kind: what is wrong.
+        layer, course: header numbers of the course.
+        index: 0-based index of the first waypoint concerned (in the course as given).
+        line: its 1-based line in ``source`` (0 when unknown).
+        source: the laminate file.
+        message: user-facing description (what, where, how big, what the repair does).
+        certain: a repair exists and is certain (applied by :func:`repair_course`).
+        blocking: the course is not laid as given.
+        repaired: with ``certain``, the course's waypoints (M, 3) after this repair and the
+            earlier ones of the same course; else ``None``.
+        repaired_lines: (M,) file line of each repaired waypoint (the line its y value came from).
+        repaired_normals: (M, 3) normals after the repair, or ``None``.
+        figures: numbers behind the message (SI units), for programs and ``--json``.
+    """
+
+    kind: DefectKind
+    layer: int
+    course: int
+    index: int
+    line: int
+    source: str
+    message: str
+    certain: bool
+    blocking: bool
+    repaired: np.ndarray | None = None
+    repaired_lines: np.ndarray | None = None
+    repaired_normals: np.ndarray | None = None
+    figures: dict | None = None
+
+    @property
+    def where(self) -> str:
+        return f"{self.source}:{self.line}" if self.line else self.source
+
+    def to_dict(self) -> dict:
+        """Plain JSON-able dict (no waypoint arrays)."""
+        return {"kind": self.kind.name.lower(), "name": self.kind.value, "layer": self.layer,
+                "course": self.course, "index": self.index, "line": self.line, "message": self.message,
+                "certain": self.certain, "blocking": self.blocking, "figures": self.figures or {}}
+
+
+# --------------------------------------------------------------------------------------------
+# measures
+# --------------------------------------------------------------------------------------------
+def _distinct(p: np.ndarray, tol: float = DUPLICATE_TOL) -> np.ndarray:
+    """Rows of p without consecutive repeats closer than ``tol``."""
+    if len(p) < 2:
+        return p
+    keep = np.concatenate(([True], np.linalg.norm(np.diff(p, axis=0), axis=1) >= tol))
+    return p[keep]
+
+
+def lateral_roughness(xy: np.ndarray) -> float:
+    """RMS distance (m) of each waypoint from the chord through its two neighbours (plane)."""
+    p = _distinct(np.asarray(xy, float)[:, :2])
+    if len(p) < 3:
+        return 0.0
+    a, b, c = p[:-2], p[1:-1], p[2:]
+    ac = c - a
+    cross = np.abs(ac[:, 0] * (b - a)[:, 1] - ac[:, 1] * (b - a)[:, 0])
+    return float(np.sqrt(np.mean((cross / np.maximum(np.linalg.norm(ac, axis=1), 1e-15)) ** 2)))
+
+
+def total_turning(xy: np.ndarray) -> float:
+    """Sum of |heading changes| (rad) along the in-plane polyline."""
+    p = _distinct(np.asarray(xy, float)[:, :2])
+    if len(p) < 3:
+        return 0.0
+    d = np.diff(p, axis=0)
+    h = np.arctan2(d[:, 1], d[:, 0])
+    return float(np.abs(np.angle(np.exp(1j * np.diff(h)))).sum())
+
+
+def course_length(points: np.ndarray) -> float:
+    """Length of the waypoint polyline, m."""
+    p = np.asarray(points, float)
+    return float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum()) if len(p) > 1 else 0.0
+
+
+def _heading_deg(p: np.ndarray) -> float:
+    d = p[-1, :2] - p[0, :2]
+    return float(np.degrees(np.arctan2(d[1], d[0])))
+
+
+def _ply_angle(deg: float) -> float:
+    """A fibre direction as a ply angle in (−90°, 90°]."""
+    a = (deg + 90.0) % 180.0 - 90.0
+    return 90.0 if a == -90.0 else a
+
+
+def _s_xy(p: np.ndarray) -> np.ndarray:
+    return np.concatenate(([0.0], np.cumsum(np.linalg.norm(np.diff(p[:, :2], axis=0), axis=1))))
+
+
+def _height_roughness(p: np.ndarray) -> float:
+    """RMS second-difference residual of z against in-plane arc length (m)."""
+    keep = np.concatenate(([True], np.linalg.norm(np.diff(p[:, :2], axis=0), axis=1) >= DUPLICATE_TOL))
+    q = p[keep]
+    if len(q) < 3:
+        return 0.0
+    s, z = _s_xy(q), q[:, 2]
+    w = (s[1:-1] - s[:-2]) / np.maximum(s[2:] - s[:-2], 1e-15)
+    return float(np.sqrt(np.mean((z[1:-1] - (z[:-2] + w * (z[2:] - z[:-2]))) ** 2)))
+
+
+# --------------------------------------------------------------------------------------------
+# the checks (each on the waypoints after the earlier repairs)
+# --------------------------------------------------------------------------------------------
+@dataclass
+class _State:
+    """The course being inspected: waypoints after the repairs so far, with their lines."""
+
+    points: np.ndarray
+    lines: np.ndarray
+    normals: np.ndarray | None
+    index: np.ndarray  # row of the course as given each waypoint comes from (its y value)
+    repairable: bool = True  # False once a defect without a certain repair was found
+
+
+def _pairing(course: Course, st: _State, out: list[Defect]) -> None:
+    p = st.points
+    if len(p) < 3:
+        return
+    q = p.copy()
+    q[:, 0] = p[::-1, 0]
+    r0, r1 = lateral_roughness(p), lateral_roughness(q)
+    t0, t1 = total_turning(p), total_turning(q)
+    f_rough = max(r0, _ROUGH_FLOOR) / max(r1, _ROUGH_FLOOR)
+    f_turn = max(t0, _TURN_FLOOR) / max(t1, _TURN_FLOOR)
+    if not (f_rough >= PAIRING_FACTOR and f_turn >= PAIRING_FACTOR):
+        return
+    sorted_cols = bool(np.all(np.diff(p[:, 0]) >= 0) and np.all(np.diff(p[:, 1]) >= 0))
+    kind = DefectKind.COLUMNS_SORTED if sorted_cols else DefectKind.REVERSED_PAIRING
+    # heights: with the y column (as read) or with the x column?
+    certain, note = True, ""
+    if float(np.ptp(p[:, 2])) > DUPLICATE_TOL:
+        q_x = q.copy()
+        q_x[:, 2] = p[::-1, 2]
+        h_y, h_x = _height_roughness(q), _height_roughness(q_x)
+        if h_x * PAIRING_FACTOR <= h_y:
+            q = q_x
+            note = "; heights taken with the x column"
+        elif not h_y * PAIRING_FACTOR <= h_x:
+            certain, note = False, "; the heights fit either column, so the repair is not certain"
+    normals = st.normals
+    if normals is not None and float(np.ptp(normals, axis=0).max()) > 1e-9:
+        certain, note = False, note + "; the course's normals vary and cannot be re-paired with certainty"
+    given, fixed = _ply_angle(_heading_deg(p)), _ply_angle(_heading_deg(q))
+    err = abs(_ply_angle(given - fixed))
+    what = ("x and y columns each sorted ascending on their own (x stored in reverse order relative to y)"
+            if sorted_cols else "x column stored in reverse order relative to y (mirrored pairing)")
+    msg = (f"{what}: re-paired as (x[n−1−i], y[i]) the course is smooth (3-point residual "
+           f"{r0 * 1e3:.2f} → {r1 * 1e3:.3f} mm, turning {np.degrees(t0):.0f}° → {np.degrees(t1):.0f}°) and "
+           f"runs at {fixed:+.0f}°; as given it would be laid at {given:+.0f}° (fibre-angle error "
+           f"{err:.0f}°){note}")
+    figures = {"roughness_given": r0, "roughness_repaired": r1, "turning_given": t0, "turning_repaired": t1,
+               "angle_given_deg": given, "angle_repaired_deg": fixed, "angle_error_deg": err}
+    first = 0
+    d = Defect(kind, course.layer, course.course, int(st.index[first]), int(st.lines[first]), course.source,
+               msg, certain, True, figures=figures)
+    if certain and st.repairable:
+        st.points = q
+        d = _with_repair(d, st)
+    else:
+        st.repairable = False
+    out.append(d)
+
+
+def _with_repair(d: Defect, st: _State) -> Defect:
+    for a in (st.points, st.lines):
+        a.flags.writeable = False
+    return Defect(**{**d.__dict__, "repaired": st.points, "repaired_lines": st.lines,
+                     "repaired_normals": st.normals})
+
+
+def _duplicates(course: Course, st: _State, out: list[Defect]) -> None:
+    p = st.points
+    n = len(p)
+    if n < 2:
+        return
+    step = np.linalg.norm(np.diff(p, axis=0), axis=1)
+    for kind, lo, hi in ((DefectKind.DUPLICATE, -1.0, DUPLICATE_TOL),
+                         (DefectKind.NEAR_DUPLICATE, DUPLICATE_TOL, NEAR_DUPLICATE_TOL)):
+        hits = np.flatnonzero((step >= lo) & (step < hi)) + 1  # the later waypoint of each pair
+        if not hits.size:
+            continue
+        lines = [int(st.lines[i]) for i in hits]
+        shown = ", ".join(str(x) for x in lines[:8]) + (" …" if len(lines) > 8 else "")
+        if kind is DefectKind.DUPLICATE:
+            msg = f"{len(hits)} waypoint(s) repeat the previous one (line {shown})"
+        else:
+            msg = (f"{len(hits)} waypoint(s) within {NEAR_DUPLICATE_TOL * 1e3:g} mm of the previous one "
+                   f"(closest {step[hits - 1].min() * 1e6:.1f} µm; line {shown})")
+        msg += "; the planner merges them, --repair drops them"
+        out.append(Defect(kind, course.layer, course.course, int(st.index[hits[0]]), lines[0], course.source,
+                          msg, True, False, figures={"count": int(hits.size),
+                                                     "closest": float(step[hits - 1].min())}))
+    # the repair: drop every waypoint closer than NEAR_DUPLICATE_TOL to the previous kept one
+    from .fitting import drop_duplicates
+
+    if (step < NEAR_DUPLICATE_TOL).any() and st.repairable:
+        kept = drop_duplicates(p, NEAR_DUPLICATE_TOL)
+        st.points, st.lines, st.index = p[kept], st.lines[kept], st.index[kept]
+        if st.normals is not None:
+            st.normals = st.normals[kept]
+        k = len(out) - 1  # the repair of both kinds: attach to the last one
+        out[k] = _with_repair(out[k], st)
+
+
+def _revisited(course: Course, st: _State, out: list[Defect]) -> None:
+    p = st.points
+    if len(p) < 4:
+        return
+    from scipy.spatial import cKDTree
+
+    pairs = cKDTree(p).query_pairs(NEAR_DUPLICATE_TOL, output_type="ndarray")
+    if not len(pairs):
+        return
+    pairs = pairs[np.abs(pairs[:, 1] - pairs[:, 0]) > 1]
+    if not len(pairs):
+        return
+    i, j = sorted(pairs[np.argmin(pairs.min(axis=1))].tolist())
+    out.append(Defect(DefectKind.REVISITED, course.layer, course.course, int(st.index[i]), int(st.lines[i]),
+                      course.source,
+                      f"waypoint on line {int(st.lines[j])} coincides with the one on line {int(st.lines[i])} "
+                      f"({j - i} waypoints earlier): the course comes back on itself ({len(pairs)} such pair(s))",
+                      False, True, figures={"pairs": int(len(pairs))}))
+    st.repairable = False
+
+
+def _short(course: Course, st: _State, out: list[Defect], min_length: float) -> None:
+    L = course_length(st.points)
+    if L >= min_length:
+        return
+    out.append(Defect(DefectKind.SHORT_COURSE, course.layer, course.course, int(st.index[0]), int(st.lines[0]),
+                      course.source,
+                      f"the course is {L * 1e3:.2f} mm long ({len(st.points)} waypoints, lines {int(st.lines[0])}–"
+                      f"{int(st.lines[-1])}), shorter than process.min_course_length {min_length * 1e3:g} mm: "
+                      "not laid", False, True, figures={"length": L, "min_course_length": min_length}))
+    st.repairable = False
+
+
+def find_terraces(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Height steps of a course: ``(i, dz)`` for each riser between waypoints i and i+1.
+
+    A riser rises or falls by ≥ :data:`TERRACE_STEP` more than the course's median slope
+    predicts over that step, at a slope ≥ :data:`TERRACE_STEEPNESS` × the median slope (and
+    ≥ 0.1). Args: points (N, 3), m. Returns index array and signed excess heights (m).
+    """
+    p = np.asarray(points, float)
+    if len(p) < 2:
+        return np.zeros(0, int), np.zeros(0)
+    ds = np.linalg.norm(np.diff(p[:, :2], axis=0), axis=1)
+    dz = np.diff(p[:, 2])
+    ok = ds > DUPLICATE_TOL
+    if not ok.any():
+        return np.zeros(0, int), np.zeros(0)
+    slope = np.abs(dz[ok]) / ds[ok]
+    med = float(np.median(slope))
+    g = float(np.sum(dz[ok]) / np.sum(ds[ok]))  # mean signed slope
+    excess = dz - g * ds
+    steep = np.abs(dz) > np.maximum(TERRACE_STEEPNESS * med, 0.1) * np.maximum(ds, DUPLICATE_TOL)
+    hit = np.flatnonzero((np.abs(excess) >= TERRACE_STEP) & steep)
+    return hit, excess[hit]
+
+
+def _terraces(course: Course, st: _State, out: list[Defect]) -> None:
+    hit, excess = find_terraces(st.points)
+    if not hit.size:
+        return
+    lines = [int(st.lines[i + 1]) for i in hit]
+    shown = ", ".join(str(x) for x in lines[:8]) + (" …" if len(lines) > 8 else "")
+    out.append(Defect(DefectKind.HEIGHT_TERRACE, course.layer, course.course, int(st.index[hit[0] + 1]), lines[0],
+                      course.source,
+                      f"heights climb in {hit.size} step(s) of up to {np.abs(excess).max() * 1e3:.1f} mm over a "
+                      f"short distance (at line {shown}): terraces where the design mesh's lines are crossed, "
+                      "not the mold's shape", False, False,
+                      figures={"steps": int(hit.size), "max_step": float(np.abs(excess).max())}))
+
+
+def find_defects(course: Course, min_length: float = DEFAULT_MIN_COURSE_LENGTH) -> list[Defect]:
+    """Every defect of ``course`` (as read from its file), in the order they are repaired.
+
+    Args:
+        course: waypoints as given (laminate frame of the file, before any placement yaw).
+        min_length: ``process.min_course_length``, m.
+    """
+    st = _State(np.asarray(course.points, float).copy(), np.asarray(course.lines, np.int64).copy(),
+                None if course.normals is None else np.asarray(course.normals, float).copy(),
+                np.arange(len(course.points)))
+    out: list[Defect] = []
+    _pairing(course, st, out)
+    _duplicates(course, st, out)
+    _revisited(course, st, out)
+    _short(course, st, out, min_length)
+    _terraces(course, st, out)
+    return out
+
+
+def repair_course(course: Course, defects: list[Defect] | None = None,
+                  min_length: float = DEFAULT_MIN_COURSE_LENGTH) -> tuple[Course, list[Defect]]:
+    """The course with its certain repairs applied, and the defects repaired.
+
+    Repairs are applied only when every blocking defect of the course has a certain repair;
+    otherwise the course is returned as given (and nothing is listed as repaired).
+    """
+    defects = find_defects(course, min_length) if defects is None else defects
+    if any(d.blocking and not d.certain for d in defects):
+        return course, []
+    done = [d for d in defects if d.certain and d.repaired is not None]
+    if not done:
+        return course, []
+    last = done[-1]
+    fixed = msgspec.structs.replace(course, points=last.repaired, lines=last.repaired_lines,
+                                    normals=last.repaired_normals, line=int(last.repaired_lines[0]))
+    return fixed, [d for d in defects if d.certain]
+
+
+def screen_course(course: Course, min_length: float = DEFAULT_MIN_COURSE_LENGTH,
+                  repair: bool = False) -> tuple[Course, list[Defect]]:
+    """The planner's gate: the course to plan and the repairs applied to it.
+
+    Raises:
+        PlanningError: a blocking defect (reason ``export defect: <name>`` or ``course too short``);
+            the message names the defect, file and line and says whether ``--repair`` would fix it.
+    """
+    defects = find_defects(course, min_length)
+    blocking = [d for d in defects if d.blocking]
+    name = f"layer {course.layer} course {course.course}"
+    if blocking:
+        fixable = all(d.certain for d in blocking)
+        if not (repair and fixable):
+            d = blocking[0]
+            reason = d.kind.value if d.kind is DefectKind.SHORT_COURSE else f"export defect: {d.kind.value}"
+            hint = ""
+            if d.kind is not DefectKind.SHORT_COURSE:
+                hint = ("; " + REPAIR_HINT) if fixable else "; no certain repair: correct the export"
+            others = "".join(f"; also {o.kind.value} (line {o.line})" for o in blocking[1:])
+            raise PlanningError(name, reason, detail=f"{d.message} (line {d.line} of {d.source}){others}{hint}")
+    if not repair:
+        return course, []
+    return repair_course(course, defects, min_length)

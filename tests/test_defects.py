@@ -1,0 +1,249 @@
+"""Export defects: found by name with file and line, repaired only when certain, gate of the planner."""
+
+from __future__ import annotations
+
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from layla_planner.cell import default_cell
+from layla_planner.defects import (DefectKind, find_defects, lateral_roughness, repair_course,
+                                   screen_course)
+from layla_planner.laminate import index_laminate
+from layla_planner.messages import PlanRequest
+from layla_planner.pathsearch import PlanningError
+from layla_planner.planner import MAX_ADVISED_DEVIATION, PlanOptions, _jagged_advice, plan_course
+from layla_planner.verify import verify
+
+import synthetic
+
+LAMINATES = Path(str(resources.files("layla_planner") / "data" / "laminates"))
+ANDRE = LAMINATES / "ExampleAndreFlat.txt"
+CELL = default_cell()
+PAIRING = {DefectKind.COLUMNS_SORTED, DefectKind.REVERSED_PAIRING}
+
+
+def kinds(defects) -> set:
+    return {d.kind for d in defects}
+
+
+# --------------------------------------------------------------------------------------------
+# the shipped thesis laminate
+# --------------------------------------------------------------------------------------------
+def test_andre_flat_minus_theta_layers_flagged_and_repaired():
+    ix = index_laminate(ANDRE)
+    for e in ix.entries:
+        c = ix.read(e)
+        ds = find_defects(c)
+        pairing = [d for d in ds if d.kind in PAIRING]
+        if e.layer in (1, 3):
+            assert not pairing, f"L{e.layer} C{e.course} is clean but flagged: {pairing[0].message}"
+            continue
+        assert len(pairing) == 1 and pairing[0].kind is DefectKind.COLUMNS_SORTED, f"L{e.layer} C{e.course}"
+        d = pairing[0]
+        assert d.certain and d.blocking
+        assert d.line == e.first_line and d.index == 0
+        fixed, done = repair_course(c, ds)
+        assert DefectKind.COLUMNS_SORTED in kinds(done)
+        # re-paired: the −θ course of the balanced laminate, smooth like its +θ twin
+        assert d.figures["angle_given_deg"] > 0 > d.figures["angle_repaired_deg"]
+        assert lateral_roughness(fixed.points) < 0.3e-3
+        assert lateral_roughness(c.points) > 2.5 * lateral_roughness(fixed.points)
+        # every repaired waypoint is a pair of values of the file: x from row n-1-i, y from row i
+        assert set(np.round(fixed.points[:, 0], 9)) <= set(np.round(c.points[:, 0], 9))
+        assert not kinds(find_defects(fixed)) & PAIRING
+
+
+def test_andre_flat_repaired_course_twin_of_its_plus_theta_course():
+    """Layer 2 course k re-paired is the mirror image of layer 1 course k (balanced ±θ)."""
+    ix = index_laminate(ANDRE)
+    for k in (5, 16, 30):
+        plus = ix.read(1, k).points
+        minus, _ = repair_course(ix.read(2, k))
+        a_plus = np.degrees(np.arctan2(*(plus[-1, :2] - plus[0, :2])[::-1]))
+        d = minus.points[-1, :2] - minus.points[0, :2]
+        a_minus = np.degrees(np.arctan2(d[1], -d[0]))  # mirrored about x = const
+        assert abs(a_plus - a_minus) < 5.0, (k, a_plus, a_minus)
+
+
+def test_repaired_course_plans_and_verifies():
+    ix = index_laminate(ANDRE)
+    c = ix.read(2, 16)
+    with pytest.raises(PlanningError) as err:
+        plan_course(c, CELL)
+    text = str(err.value)
+    assert err.value.reason == "export defect: columns sorted independently"
+    assert "--repair would fix it" in text and f"line {c.lines[0]} of" in text
+    assert "max-deviation" not in text
+    res = plan_course(c, CELL, options=PlanOptions(repair=True))
+    assert res.trajectory.info.repairs and "columns sorted" in res.trajectory.info.repairs[0]
+    m = verify(res.trajectory, res.course, CELL)
+    assert m.path_max_dev <= 0.5e-3
+    assert m.speed_within_05pct >= 0.995
+    assert max(m.limit_usage) <= 1.0 + 1e-9
+    # and the course laid is the −θ one: travel direction opposite in x to the file's as given
+    assert np.sign(res.course.points[-1, 0] - res.course.points[0, 0]) != np.sign(c.points[-1, 0] - c.points[0, 0])
+
+
+def test_no_false_positive_on_shipped_laminates():
+    """Clean courses of every shipped laminate: no pairing defect, nothing that stops planning
+    except genuinely short courses."""
+    flagged = {("ExampleAndreFlat", 2), ("ExampleAndreFlat", 4), ("weirdPath", 1)}  # the known defect
+    checked = 0
+    for path in sorted(LAMINATES.glob("*.txt")):
+        ix = index_laminate(path)
+        for e in ix.entries:
+            c = ix.read(e)
+            ds = find_defects(c, CELL.process.min_course_length)
+            if (path.stem, e.layer) in flagged:
+                assert kinds(ds) & PAIRING, f"{path.stem} L{e.layer} C{e.course} not flagged"
+                continue
+            checked += 1
+            assert not kinds(ds) & PAIRING, f"{path.stem} L{e.layer} C{e.course}: {ds[0].message}"
+            for d in ds:
+                if d.blocking:
+                    assert d.kind is DefectKind.SHORT_COURSE, f"{path.stem} L{e.layer} C{e.course}: {d.message}"
+                    L = np.linalg.norm(np.diff(c.points, axis=0), axis=1).sum()
+                    assert L < CELL.process.min_course_length
+    assert checked > 500
+
+
+# --------------------------------------------------------------------------------------------
+# synthetic defects, written to a file so that the lines are known
+# --------------------------------------------------------------------------------------------
+def _write(tmp_path, courses: list[np.ndarray]) -> tuple[Path, list[int]]:
+    """A one-layer laminate file; returns its path and the first waypoint line of each course."""
+    lines, first = ["Layer 1"], []
+    for k, pts in enumerate(courses, start=1):
+        lines += ["", f"Course {k}", ""]
+        first.append(len(lines) + 1)
+        lines += [" ".join(repr(float(v)) for v in row) for row in pts]
+    path = tmp_path / "defects.txt"
+    path.write_text("\n".join(lines) + "\n")
+    return path, first
+
+
+def _minus_theta(theta_deg: float = 30.0, y0: float = 0.35, seed: int = 0) -> np.ndarray:
+    """A gently curved −θ course as grid crossings (x decreasing as y grows)."""
+    t = np.linspace(0.0, 1.0, 3000)
+    x = 0.505 - 0.35 * t
+    y = y0 - 0.0 + 0.35 * t * np.tan(np.radians(theta_deg)) + 0.01 * np.sin(2 * t)
+    return synthetic.grid_crossings(np.stack([x, y, np.zeros_like(x)], axis=1))
+
+
+def _terraced(points: np.ndarray, at: tuple[int, ...], step: float) -> tuple[np.ndarray, list[int]]:
+    """Heights climbing in terraces as in the curved samples: after waypoint k a waypoint 0.5 mm
+    further on is ``step`` higher, and so is everything after it. Returns the points and the
+    rows of the risers' upper waypoints."""
+    rows, out, lift = [], [], 0.0
+    for i, p in enumerate(points):
+        out.append(p + [0.0, 0.0, lift])
+        if i in at:
+            d = points[i + 1] - p
+            lift += step
+            out.append(p + 0.5e-3 * d / np.linalg.norm(d[:2]) * [1, 1, 0] + [0.0, 0.0, lift])
+            rows.append(len(out) - 1)
+    return np.array(out), rows
+
+
+def test_synthetic_defects_found_with_lines(tmp_path):
+    clean = _minus_theta()
+    sorted_cols = np.sort(clean, axis=0)  # each column sorted on its own
+    curved = synthetic.grid_crossings(synthetic.s_course_with_inflection())
+    mirrored = curved.copy()
+    mirrored[:, 0] = curved[::-1, 0]  # x reversed relative to y, columns not sorted
+    dup = clean.copy()
+    dup = np.insert(dup, 7, dup[6], axis=0)  # exact duplicate: row 7 (0-based)
+    near = clean.copy()
+    near = np.insert(near, 12, near[11] + [3e-5, 0.0, 0.0], axis=0)
+    short = np.array([[0.1, 0.1, 0.0], [0.1 + 0.77e-3, 0.1, 0.0]])
+    ter, risers = _terraced(synthetic.grid_crossings(synthetic.dome_3d()), (8, 15, 22), 1.5e-3)
+    path, first = _write(tmp_path, [clean, sorted_cols, mirrored, dup, near, short, ter])
+    ix = index_laminate(path)
+    found = {e.course: find_defects(ix.read(e)) for e in ix.entries}
+
+    assert not kinds(found[1]) & (PAIRING | {DefectKind.DUPLICATE, DefectKind.SHORT_COURSE})
+    (d,) = [d for d in found[2] if d.kind in PAIRING]
+    assert d.kind is DefectKind.COLUMNS_SORTED and d.certain and d.line == first[1]
+    fixed, _ = repair_course(ix.read(1, 2))
+    np.testing.assert_allclose(fixed.points[::-1] if fixed.points[0, 0] < fixed.points[-1, 0] else fixed.points,
+                               clean, atol=1e-12)
+    (d,) = [d for d in found[3] if d.kind in PAIRING]
+    assert d.kind is DefectKind.REVERSED_PAIRING and d.certain
+    np.testing.assert_allclose(d.repaired, curved, atol=1e-12)  # the re-pairing alone
+    fixed, _ = repair_course(ix.read(1, 3))  # … then near-duplicates (mesh nodes) dropped
+    assert len(fixed.points) < len(curved)
+    assert lateral_roughness(fixed.points) <= 1.1 * lateral_roughness(curved)
+    (d,) = [d for d in found[4] if d.kind is DefectKind.DUPLICATE]
+    assert d.line == first[3] + 7 and d.index == 7 and not d.blocking
+    (d,) = [d for d in found[5] if d.kind is DefectKind.NEAR_DUPLICATE]
+    assert d.line == first[4] + 12 and d.certain
+    fixed, _ = repair_course(ix.read(1, 5))
+    assert len(fixed.points) == len(near) - 1 and first[4] + 12 not in fixed.lines
+    (d,) = found[6]
+    assert d.kind is DefectKind.SHORT_COURSE and d.blocking and not d.certain and d.line == first[5]
+    assert "0.77 mm" in d.message
+    (d,) = [d for d in found[7] if d.kind is DefectKind.HEIGHT_TERRACE]
+    assert d.line == first[6] + risers[0] and d.figures["steps"] == len(risers)
+    assert abs(d.figures["max_step"] - 1.5e-3) < 0.3e-3
+    # the smooth dome itself has no terraces
+    smooth = synthetic.grid_crossings(synthetic.dome_3d())
+    assert DefectKind.HEIGHT_TERRACE not in kinds(find_defects(synthetic.as_course(smooth)))
+
+
+def test_shuffled_column_of_random_courses_always_found():
+    """Not tuned to one file: −θ courses at many angles and offsets, sorted column-wise."""
+    for k, (theta, y0) in enumerate([(10, 0.1), (20, 0.05), (35, 0.0), (45, 0.02), (60, 0.0), (75, 0.0)]):
+        clean = _minus_theta(theta, y0, seed=k)
+        assert not kinds(find_defects(synthetic.as_course(clean))) & PAIRING, theta
+        ds = find_defects(synthetic.as_course(np.sort(clean, axis=0)))
+        assert DefectKind.COLUMNS_SORTED in kinds(ds), theta
+
+
+def test_short_course_not_laid_even_with_repair():
+    c = synthetic.as_course(np.array([[0.1, 0.1, 0.0], [0.1 + 0.77e-3, 0.1, 0.0]]))
+    for repair in (False, True):
+        with pytest.raises(PlanningError) as err:
+            plan_course(c, CELL, options=PlanOptions(repair=repair))
+        assert err.value.reason == "course too short" and "--repair" not in str(err.value)
+
+
+def test_uncertain_repair_is_refused_not_applied():
+    """A mis-paired 3D course whose heights fit either column: no certain repair."""
+    clean = _minus_theta()
+    clean[:, 2] = 0.01  # planar but raised: still certain
+    c = synthetic.as_course(np.sort(clean, axis=0))
+    fixed, done = screen_course(c, repair=True)
+    assert done and fixed is not c
+    sym = np.sort(clean, axis=0)
+    sym[:, 2] = 0.02 * np.sin(np.linspace(0, np.pi, len(sym)))  # symmetric: fits both pairings
+    c = synthetic.as_course(sym)
+    with pytest.raises(PlanningError, match="no certain repair"):
+        screen_course(c, repair=True)
+
+
+def test_jagged_advice_never_above_a_millimetre():
+    assert "--max-deviation 0.8" in _jagged_advice(0.74e-3)
+    for dev in (1.2e-3, 3e-3, 8e-3):
+        text = _jagged_advice(dev)
+        assert "--max-deviation" not in text and "layla check" in text
+    assert MAX_ADVISED_DEVIATION <= 1e-3
+
+
+def test_planner_service_refuses_defective_course_with_the_same_message():
+    from layla_planner.service import PlannerService
+
+    c = index_laminate(ANDRE).read(4, 3)
+    svc = PlannerService(CELL)
+    try:
+        from layla_planner import bus
+        from layla_planner.messages import PlanReply
+
+        reply = bus.unpack(svc._plan(PlanRequest.for_course(c, job_id=7)), PlanReply)
+    finally:
+        svc._pool.shutdown()
+    assert not reply.ok
+    assert "export defect: columns sorted independently" in reply.error
+    assert "--repair would fix it" in reply.error and f"line {c.lines[0]}" in reply.error
