@@ -31,6 +31,7 @@ from .common import EXIT_USAGE, CommandError, debug_enabled
 #: Subcommand modules, in the order ``layla --help`` lists them.
 COMMAND_MODULES: list[str] = [
     "cli.plan_cmd",
+    "cli.check_cmd",
     "cli.demo_cmd",
     "cli.client_cmd",
     "cli.status_cmd",

@@ -53,6 +53,8 @@ __all__ = [
     "LaminateError",
     "LaminateIndex",
     "dedupe_waypoints",
+    "format_laminate",
+    "write_laminate",
     "index_laminate",
     "read_course",
 ]
@@ -619,3 +621,38 @@ def dedupe_waypoints(points: np.ndarray, normals: np.ndarray | None = None,
             kept = np.asarray(keep, dtype=np.intp)
     kept_normals = None if normals is None else np.asarray(normals)[kept]
     return pts[kept], kept_normals, kept
+
+
+# --------------------------------------------------------------------------------------------
+# writing
+# --------------------------------------------------------------------------------------------
+def format_laminate(courses: Sequence[Course], headers: bool = True) -> str:
+    """The LayLa text of ``courses`` (in the order given): ``Layer N`` / ``Course M`` headers and
+    one ``x y z`` (or ``x y z nx ny nz``) line per waypoint, every float at full precision
+    (``repr``: it reads back bit for bit). ``headers=False`` writes one headerless course."""
+    if not headers and len(courses) != 1:
+        raise ValueError("a file without headers holds exactly one course")
+    out: list[str] = []
+    layer = None
+    for c in courses:
+        if headers:
+            if c.layer != layer:
+                if out:
+                    out.append("")
+                out.append(f"Layer {c.layer}")
+                layer = c.layer
+            out += ["", f"Course {c.course}", ""]
+        vals = np.asarray(c.points, float) if c.normals is None else np.hstack((c.points, c.normals))
+        out += [" ".join(map(repr, row)) for row in vals.tolist()]
+    return "\n".join(out) + "\n"
+
+
+def write_laminate(path: str | os.PathLike[str], courses: Sequence[Course], headers: bool = True) -> None:
+    """Write :func:`format_laminate` text to ``path`` (atomically: a temporary file renamed)."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        tmp.write_text(format_laminate(courses, headers))
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)

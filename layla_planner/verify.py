@@ -11,6 +11,7 @@ import msgspec
 import numpy as np
 
 from .cell import CellConfig
+from .coverage import polyline_closest
 from .kinematics import fk
 from .laminate import Course
 from .robot import RobotModel
@@ -54,19 +55,7 @@ def tcp_frames_laminate(traj: Trajectory, robot: RobotModel, cell: CellConfig) -
 
 def polyline_distance(p: np.ndarray, poly: np.ndarray) -> np.ndarray:
     """Distance (n,) of points p (n, 3) from the polyline through poly (m, 3), vectorised."""
-    a = poly[:-1]
-    b = poly[1:]
-    ab = b - a
-    L2 = np.maximum(np.sum(ab * ab, axis=1), 1e-30)
-    out = np.full(len(p), np.inf)
-    # chunk to bound memory: n × m pairs
-    step = max(1, 2_000_000 // max(len(a), 1))
-    for i in range(0, len(p), step):
-        q = p[i:i + step, None, :]
-        t = np.clip(np.sum((q - a) * ab, axis=2) / L2, 0.0, 1.0)
-        d = np.linalg.norm(q - (a + t[..., None] * ab), axis=2)
-        out[i:i + step] = d.min(axis=1)
-    return out
+    return polyline_closest(p, poly)[0]
 
 
 def verify(traj: Trajectory, course: Course, cell: CellConfig, robot: RobotModel | None = None) -> Verification:

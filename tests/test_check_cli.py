@@ -34,3 +34,80 @@ def test_plan_andre_flat_with_and_without_repair(tmp_path, capsys):
         assert bool(sorted_fix) == (r["layer"] in (2, 4)), (r["layer"], r["course"], r["repairs"])
     assert "Planned 126 of 126" in text and "Repaired (" in text
     assert len(list(out.glob("L*_C*.csv"))) == 126
+
+
+def _check(capsys, *argv) -> tuple[int, str]:
+    code = main(["check", *argv])
+    return code, capsys.readouterr().out
+
+
+def test_check_clean_file_exit_0(capsys):
+    code, out = _check(capsys, "simplePath")
+    assert code == 0 and "No defects in 1 courses" in out
+
+
+def test_check_json_names_defects_with_lines(capsys):
+    code, out = _check(capsys, "ExampleAndreFlat", "--json", "--no-reach")
+    assert code == 1
+    doc = json.loads(out)
+    ix = index_laminate(resolve_laminate("ExampleAndreFlat"))
+    assert doc["totals"]["courses"] == 126 and doc["totals"]["blocking"] == 63 and doc["totals"]["repairable"] >= 63
+    by = {(c["layer"], c["course"]): c for c in doc["courses"]}
+    for e in ix.entries:
+        c = by[(e.layer, e.course)]
+        sorted_ = [d for d in c["defects"] if d["kind"] == "columns_sorted"]
+        assert bool(sorted_) == (e.layer in (2, 4))
+        if sorted_:
+            assert sorted_[0]["line"] == e.first_line and sorted_[0]["certain"] and sorted_[0]["blocking"]
+        assert c["steering_radius"] is None or c["steering_radius"] >= 0.19
+        assert c["reach"] == "not checked"
+    layers = {s["layer"]: s for s in doc["layers"]}
+    assert set(layers) == {1, 2, 3, 4}
+    for s in layers.values():  # measured: spacing 20.8/22.1 mm, change ≤ 0.33 mm, rms 0.08 mm
+        assert 0.015 < s["spacing_median"] < 0.03
+        assert abs(s["change_max"]) < 0.5e-3 and s["change_rms"] < 0.15e-3 and s["stations"] > 1000
+
+
+def test_check_repair_out_round_trip(tmp_path, capsys):
+    fixed = tmp_path / "andre_fixed.txt"
+    png = tmp_path / "gaps.png"
+    code, out = _check(capsys, "ExampleAndreFlat", "--no-reach", "--repair", "--out", str(fixed), "--plot", str(png))
+    assert code == 0, out  # nothing left in the written file
+    assert "0 defect(s) left" in out and png.stat().st_size > 10_000 and png.read_bytes()[:4] == b"\x89PNG"
+    src = index_laminate(resolve_laminate("ExampleAndreFlat"))
+    ix = index_laminate(fixed)
+    assert [(e.layer, e.course) for e in ix.entries] == [(e.layer, e.course) for e in src.entries]
+    # layer 1 untouched except near-duplicates; floats at full precision (bit for bit)
+    import numpy as np
+
+    a, b = src.read(1, 2).points, ix.read(1, 2).points
+    assert np.array_equal(a, b)
+    # the repaired layer-2 course is the (x[n-1-i], y[i]) pairing, exactly
+    p = src.read(2, 10).points
+    q = ix.read(2, 10).points
+    assert np.array_equal(q[:, 0], p[::-1, 0]) and np.array_equal(q[:, 1], p[:, 1])
+    code, out = _check(capsys, str(fixed), "--no-reach")
+    assert code == 0 and "No defects in 126 courses" in out
+
+
+def test_check_usage_errors(tmp_path, capsys):
+    assert main(["check", "ExampleAndreFlat", "--repair"]) == 2
+    assert "--out" in capsys.readouterr().err
+    assert main(["check", str(tmp_path / "missing.txt")]) == 2
+    capsys.readouterr()
+
+
+def test_check_reach_and_short_course(tmp_path, capsys):
+    """A course far outside the robot's reach, and a 0.77 mm stub, named as such."""
+    f = tmp_path / "part.txt"
+    f.write_text("Layer 1\nCourse 1\n0.1 0.1 0\n0.2 0.12 0\n0.3 0.14 0\n0.4 0.16 0\n"
+                 "Course 2\n3.1 0.1 0\n3.2 0.12 0\n3.3 0.14 0\n3.4 0.16 0\n"
+                 "Course 3\n0.1 0.3 0\n0.10077 0.3 0\n")
+    code, out = _check(capsys, str(f), "--json")
+    doc = json.loads(out)
+    assert code == 1
+    c1, c2, c3 = doc["courses"]
+    assert c1["reach"] == "ok" and not c1["defects"]
+    assert c2["reach"].startswith("unreachable") and "out of reach" in c2["reach"]
+    assert c3["defects"][0]["kind"] == "short_course" and c3["defects"][0]["line"] == 13
+    assert c3["reach"] == "not checked" and doc["totals"]["unreachable"] == 1

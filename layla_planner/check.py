@@ -1,0 +1,172 @@
+"""Lint a laminate without planning it (``layla check``): defects, steering, reach, spacing, gaps.
+
+Per course: the export defects of :mod:`.defects` (with file and line), the tightest steering
+radius of the smoothed course (the planner's own fit, :func:`~.fitting.fit_centerline`, on the
+repaired waypoints when a repair is certain), its deviation from the waypoints, and — unless
+switched off — whether the robot reaches it in the cell's placement (the planner's joint-path
+search, :func:`~.pathsearch.search`, on the course's tool path). Per layer: the spacing of
+neighbouring courses and the change of gap/overlap the smoothing makes (:mod:`.coverage`).
+
+Heavy parts take the cell; everything returns plain data for the CLI to print or dump.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .cell import CellConfig
+from .coverage import LayerGaps, layer_gaps
+from .defects import Defect, find_defects, repair_course
+from .fitting import CourseFit, fit_centerline
+from .laminate import Course, LaminateIndex
+from .pathsearch import PlanningError
+
+__all__ = ["CourseCheck", "LaminateCheck", "check_laminate", "LAID_SPACING"]
+
+#: Sampling of the smoothed centerline for the gap comparison (m).
+LAID_SPACING = 1e-3
+
+
+@dataclass
+class CourseCheck:
+    """What ``layla check`` found on one course (SI units)."""
+
+    layer: int
+    course: int
+    line: int
+    waypoints: int
+    length: float
+    defects: list[Defect]
+    repaired: Course | None = None
+    """The course after its certain repairs (``None``: nothing to repair, or not certain)."""
+    steering_radius: float | None = None
+    """Tightest in-plane turning radius of the smoothed course, m (``inf`` for a straight one)."""
+    fit_max_dev: float | None = None
+    reach: str = ""
+    """``ok``, ``not checked`` or the planner's reason the robot cannot lay it."""
+    laid: np.ndarray | None = field(default=None, repr=False)
+    """Smoothed centerline samples (K, 3), file frame."""
+
+    @property
+    def blocking(self) -> bool:
+        return any(d.blocking for d in self.defects)
+
+    def to_dict(self) -> dict:
+        r = self.steering_radius
+        return {"layer": self.layer, "course": self.course, "line": self.line, "waypoints": self.waypoints,
+                "length": self.length, "steering_radius": None if r is None or not np.isfinite(r) else r,
+                "fit_max_dev": self.fit_max_dev, "reach": self.reach, "repairable": self.repaired is not None,
+                "defects": [d.to_dict() for d in self.defects]}
+
+
+@dataclass
+class LaminateCheck:
+    source: str
+    courses: list[CourseCheck]
+    layers: list[LayerGaps]
+
+    @property
+    def defects(self) -> list[Defect]:
+        return [d for c in self.courses for d in c.defects]
+
+    def repaired_courses(self, index: LaminateIndex) -> list[Course]:
+        """Every course of the file, repaired where a repair is certain, in file order."""
+        by_key = {(c.layer, c.course): c for c in self.courses}
+        out = []
+        for e in index.entries:
+            cc = by_key.get((e.layer, e.course))
+            out.append(cc.repaired if cc is not None and cc.repaired is not None else index.read(e))
+        return out
+
+    def to_dict(self) -> dict:
+        ds = self.defects
+        return {"laminate": self.source, "units": "SI: m, rad (angles in *_deg: degrees)",
+                "totals": {"courses": len(self.courses), "defects": len(ds),
+                           "courses_with_defects": sum(1 for c in self.courses if c.defects),
+                           "blocking": sum(1 for c in self.courses if c.blocking),
+                           "repairable": sum(1 for c in self.courses if c.repaired is not None),
+                           "unreachable": sum(1 for c in self.courses if c.reach not in ("ok", "not checked", ""))},
+                "courses": [c.to_dict() for c in self.courses],
+                "layers": [lg.summary() for lg in self.layers]}
+
+
+def _reach(course: Course, fit: CourseFit, cell: CellConfig, robot) -> str:
+    """``ok`` or why the planner's joint-path search cannot follow the course's tool path."""
+    from .geometry import build_tool_path
+    from .pathsearch import search
+    from .planner import SEARCH_SPACING, _with_waypoint, flange_poses
+    from .transforms import inverse
+
+    proc = cell.process
+    path = build_tool_path(fit, course.normals, proc.extension_length, np.radians(proc.lift_angle_deg),
+                           proc.lift_length)
+    n = int(np.clip(np.ceil((path.s_end - path.s_start) / SEARCH_SPACING), 12, 400)) + 1
+    s = np.linspace(path.s_start, path.s_end, n)
+    name = f"layer {course.layer} course {course.course}"
+    try:
+        search(robot, flange_poses(path, s, cell.laminate_matrix(), inverse(cell.tcp_matrix())), s, cell.home(), name)
+    except PlanningError as e:
+        text = str(_with_waypoint(e, fit, course, False))
+        return text.split(": ", 1)[-1]
+    return "ok"
+
+
+def check_laminate(index: LaminateIndex, cell: CellConfig, *, reach: bool = True, placement=None,
+                   progress=None) -> LaminateCheck:
+    """Check every course of ``index`` (see the module docstring).
+
+    Args:
+        index: the laminate.
+        cell: process settings (min course length, fit tolerance, steering radius), placement and robot.
+        reach: run the reach check (the planner's joint-path search per course).
+        placement: :class:`~.placement.Placement` for the reach check (default: the cell's, stacking auto).
+        progress: called with each :class:`CourseCheck` as it is done.
+    """
+    from .placement import Placement, prepare_course, resolve_stacking
+
+    proc = cell.process
+    placement = placement or Placement()
+    robot = cell.robot_model() if reach else None
+    stacking = resolve_stacking(index, cell, placement.stacking) if reach else None
+    ranks = {layer: k + 1 for k, layer in enumerate(index.layers())}
+    checks: list[CourseCheck] = []
+    for e in index.entries:
+        c = index.read(e)
+        defects = find_defects(c, proc.min_course_length)
+        fixed, done = repair_course(c, defects, proc.min_course_length)
+        cc = CourseCheck(e.layer, e.course, e.first_line, e.n_points,
+                         float(np.linalg.norm(np.diff(c.points, axis=0), axis=1).sum()), defects,
+                         repaired=fixed if done else None)
+        use = fixed  # the repaired course when certain, else as given
+        try:
+            fit = fit_centerline(use.points, proc.fit_tolerance, min_radius=proc.min_steering_radius)
+        except ValueError:
+            fit = None
+        if fit is not None:
+            cc.steering_radius = 1.0 / fit.max_curvature if fit.max_curvature > 0 else float("inf")
+            cc.fit_max_dev = fit.max_dev
+            u = np.linspace(0.0, fit.u[-1], max(int(np.ceil(fit.u[-1] / LAID_SPACING)), 1) + 1)
+            cc.laid = fit.spline(u)
+        if not reach:
+            cc.reach = "not checked"
+        elif fit is None or any(d.blocking and not d.certain for d in defects):
+            cc.reach = "not checked"  # not laid anyway (too short, no certain repair)
+        else:
+            placed = prepare_course(use, ranks[e.layer], cell, stacking.mode, placement.offset, placement.yaw_deg)
+            pfit = fit if placed is use else fit_centerline(placed.points, proc.fit_tolerance,
+                                                            min_radius=proc.min_steering_radius)
+            cc.reach = _reach(placed, pfit, cell, robot)
+        checks.append(cc)
+        if progress is not None:
+            progress(cc)
+    layers = []
+    for layer in index.layers():
+        rows = []
+        for cc in (x for x in checks if x.layer == layer):
+            design = (cc.repaired.points if cc.repaired is not None else index.read(layer, cc.course).points)
+            blocked = cc.blocking and cc.repaired is None
+            rows.append((cc.course, None if blocked else design, None if blocked else cc.laid))
+        layers.append(layer_gaps(layer, rows))
+    return LaminateCheck(index.source, checks, layers)
