@@ -73,6 +73,33 @@ def _radius(r) -> str:
     return "straight" if not math.isfinite(r) or r > 1e3 else f"{r * 1e3:.0f}"
 
 
+def print_gaps(console, summaries: list[dict]) -> None:
+    """Table of :meth:`layla_planner.coverage.LayerGaps.summary` dicts (shared with ``layla plan``)."""
+    from rich import box
+    from rich.table import Table
+    from rich.text import Text
+
+    if not summaries:
+        return
+    table = Table(box=box.SIMPLE_HEAD, header_style="bold", pad_edge=False, title="Neighbouring courses",
+                  title_justify="left")
+    for col in ("Layer", "Pairs", "Spacing mm\nmedian (min–max)", "Gap change mm\nmax", "rms", "Where (max)"):
+        table.add_column(col, justify="left" if col.startswith(("Layer", "Where")) else "right", no_wrap=True)
+    for s in summaries:
+        if not s.get("stations"):
+            table.add_row(str(s["layer"]), str(s["pairs"]), "", "", "", "no neighbouring courses")
+            continue
+        w = s["where"]
+        table.add_row(str(s["layer"]), str(s["pairs"]),
+                      f"{s['spacing_median'] * 1e3:.1f} ({s['spacing_min'] * 1e3:.1f}–{s['spacing_max'] * 1e3:.1f})",
+                      f"{s['change_max'] * 1e3:+.3f}", f"{s['change_rms'] * 1e3:.3f}",
+                      f"C{w['courses'][0]}/C{w['courses'][1]} at x {w['xyz'][0]:.3f} y {w['xyz'][1]:.3f} m")
+    console.print(table)
+    console.print(Text("Gap change: distance between neighbouring smoothed centerlines minus the distance "
+                       "between their design waypoint polylines (+ wider gap, − more overlap).", style="dim"),
+                  soft_wrap=True)
+
+
 def print_check(console, rep, *, source: str, show_all: bool, shorten) -> None:
     from rich import box
     from rich.table import Table
@@ -111,24 +138,7 @@ def print_check(console, rep, *, source: str, show_all: bool, shorten) -> None:
         console.print(Text("Out of reach in this placement:", style="bold red"))
         for c in unreach:
             console.print(Text(f"  L{c.layer} C{c.course}: {shorten(c.reach)}"), soft_wrap=not console.is_terminal)
-    if rep.layers:
-        table = Table(box=box.SIMPLE_HEAD, header_style="bold", pad_edge=False, title="Neighbouring courses",
-                      title_justify="left")
-        for col in ("Layer", "Pairs", "Spacing mm\nmedian (min–max)", "Gap change mm\nmax", "rms", "Where (max)"):
-            table.add_column(col, justify="left" if col.startswith(("Layer", "Where")) else "right", no_wrap=True)
-        for s in d["layers"]:
-            if not s.get("stations"):
-                table.add_row(str(s["layer"]), str(s["pairs"]), "", "", "", "no neighbouring courses")
-                continue
-            w = s["where"]
-            table.add_row(str(s["layer"]), str(s["pairs"]),
-                          f"{s['spacing_median'] * 1e3:.1f} ({s['spacing_min'] * 1e3:.1f}–{s['spacing_max'] * 1e3:.1f})",
-                          f"{s['change_max'] * 1e3:+.3f}", f"{s['change_rms'] * 1e3:.3f}",
-                          f"C{w['courses'][0]}/C{w['courses'][1]} at x {w['xyz'][0]:.3f} y {w['xyz'][1]:.3f} m")
-        console.print(table)
-        console.print(Text("Gap change: distance between neighbouring smoothed centerlines minus the distance "
-                           "between their design waypoint polylines (+ wider gap, − more overlap).", style="dim"),
-                      soft_wrap=True)
+    print_gaps(console, d["layers"])
     blocking = t["blocking"]
     line = (f"{t['defects']} defect(s) in {t['courses_with_defects']} of {t['courses']} courses"
             + (f"; {blocking} course(s) not laid as given, {sum(1 for c in rep.courses if c.blocking and c.repaired is not None)} "

@@ -38,8 +38,16 @@ t,phase,a1,a2,a3,a4,a5,a6,laser (t in s from 0 at 4 ms, phase approach/deposit/r
 in rad in the KUKA axis convention, laser power as a fraction of nominal in [0, 1]). For several
 courses (or when PATH is an existing directory) PATH is a directory receiving L{layer}_C{course}.csv
 per planned course and summary.json (per course: status, reason if failed, every planning
-figure in SI units; totals; cell and speed used). A stale L*_C*.csv of a course that now fails
-is removed. Without --out only the report is printed.
+figure in SI units, repairs applied; totals; cell and speed used; gaps per layer). A stale
+L*_C*.csv of a course that now fails is removed. Without --out only the report is printed.
+
+Export defects (see 'layla check'): a course whose x column is stored in reverse order relative
+to y (e.g. each column sorted on its own), one shorter than process.min_course_length, or one
+that comes back on itself is not laid, and the report names the defect with file and line.
+--repair applies the repairs that are certain (re-pairing the columns, dropping duplicate
+waypoints) and lists each. Gaps: for every layer the report (and summary.json) gives how much
+smoothing changes the distance between neighbouring planned courses against the design (max,
+rms, where); --plot MAP.png draws it.
 
 Stacking and placement: the courses of the k-th layer of the file (k-th distinct 'Layer' header,
 whatever its number) are raised by (k-1) x the cell's process.ply_thickness along the mold normal
@@ -153,6 +161,9 @@ def register(subparsers) -> argparse.ArgumentParser:
                    help="with --sequence: height above the mold box transfers retract to (default 50)")
     p.add_argument("--out", "-o", metavar="PATH",
                    help="trajectory CSV for one course, else a directory (see above)")
+    p.add_argument("--plot", metavar="MAP.png",
+                   help="write a PNG map of each ply: how much the smoothing changes the gap/overlap "
+                        "between neighbouring planned courses against the design")
     p.add_argument("--jobs", "-j", type=_jobs, default=1, metavar="N",
                    help="plan in N worker processes (default 1; 0 = one per CPU)")
     p.add_argument("--quiet", "-q", action="store_true",
@@ -228,6 +239,8 @@ class CoursePlanner:
         (short) and ``reason`` (full message), else ``ticks``, ``dt``, every
         :class:`~layla_planner.trajectory.TrajectoryInfo` field, ``stage_times`` and ``file``.
         """
+        import numpy as np
+
         from layla_planner.laminate import LaminateError
         from layla_planner.pathsearch import PlanningError
         from layla_planner.planner import plan_course
@@ -275,6 +288,11 @@ class CoursePlanner:
                            stage_times={k: float(v) for k, v in result.stage_times.items()})
                 if pre:
                     out["repairs"] = [f"{d.kind.value} (line {d.line}): {d.message}" for d in pre] + out["repairs"]
+                from layla_planner.coverage import centerline_samples
+
+                # design and laid centerlines for the gap report (popped before summary.json)
+                out["_centerlines"] = (np.asarray(result.course.points),
+                                       centerline_samples(result.fit.spline, float(result.fit.u[-1])))
                 path = self.csv_path(entry)
                 if path is not None:
                     _write_csv_atomic(traj, path)
@@ -568,7 +586,8 @@ def print_report(console, outcomes: list[dict], *, source: str, cell_name: str, 
 
 
 def _summary_json(outcomes: list[dict], *, source: str, cell, cell_file: str | None, speed: float,
-                  options, jobs: int, wall: float, placement: dict | None = None) -> bytes:
+                  options, jobs: int, wall: float, placement: dict | None = None,
+                  gaps: list[dict] | None = None) -> bytes:
     import msgspec
 
     from .main import version
@@ -588,6 +607,7 @@ def _summary_json(outcomes: list[dict], *, source: str, cell, cell_file: str | N
         "placement": placement,
         "totals": {**_totals(outcomes), "wall_time": wall, "jobs": jobs},
         "courses": outcomes,
+        "gaps": gaps or [],
     }
     return msgspec.json.format(msgspec.json.encode(doc), indent=2) + b"\n"
 
@@ -675,10 +695,26 @@ def run(args: argparse.Namespace) -> int:
         for o in outcomes:
             if "reason" in o:
                 o["reason"] = o["reason"].replace(str(path), path.name)
+    from layla_planner.coverage import laminate_gaps
+
+    from .check_cmd import print_gaps
+
+    lines = {(o["layer"], o["course"]): o.pop("_centerlines") for o in outcomes if "_centerlines" in o}
+    layer_gaps = laminate_gaps({la: index.courses(la) for la in dict.fromkeys(e.layer for e in entries)}, lines)
+    gaps = [g.summary() for g in layer_gaps]
     console = make_console(sys.stdout)
     print_report(console, outcomes, source=source, cell_name=cell.name, speed=speed,
                  options=options, wall=wall)
+    print_gaps(console, gaps)
     _print_placement(console, index, entries, stacking, offset, yaw)
+    if args.plot:
+        from layla_planner.coverage import plot_gaps
+
+        designs: dict[int, list] = {}
+        for (la, _c), (design, _laid) in lines.items():
+            designs.setdefault(la, []).append(design)
+        plot_gaps(layer_gaps, designs, args.plot, title=f"{path.name}: gap/overlap change of the planned courses")
+        console.print(f"Wrote the gap map to {args.plot}", soft_wrap=True)
 
     for o in outcomes:
         if o.get("traceback"):
@@ -697,7 +733,8 @@ def run(args: argparse.Namespace) -> int:
                                               jobs=args.jobs, wall=wall,
                                               placement={"stacking": stacking.mode,
                                                          "stacking_reason": stacking.reason,
-                                                         "offset": list(offset), "yaw_deg": yaw}))
+                                                         "offset": list(offset), "yaw_deg": yaw},
+                                              gaps=gaps))
             console.print(f"Wrote {n_ok} trajectory CSV file{'s' if n_ok != 1 else ''} and "
                           f"summary.json to {out}", soft_wrap=True)
         elif n_ok:

@@ -17,16 +17,13 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .cell import CellConfig
-from .coverage import LayerGaps, layer_gaps
+from .coverage import LayerGaps, centerline_samples, laminate_gaps
 from .defects import Defect, find_defects, repair_course
 from .fitting import CourseFit, fit_centerline
 from .laminate import Course, LaminateIndex
 from .pathsearch import PlanningError
 
-__all__ = ["CourseCheck", "LaminateCheck", "check_laminate", "LAID_SPACING"]
-
-#: Sampling of the smoothed centerline for the gap comparison (m).
-LAID_SPACING = 1e-3
+__all__ = ["CourseCheck", "LaminateCheck", "check_laminate"]
 
 
 @dataclass
@@ -147,8 +144,7 @@ def check_laminate(index: LaminateIndex, cell: CellConfig, *, reach: bool = True
         if fit is not None:
             cc.steering_radius = 1.0 / fit.max_curvature if fit.max_curvature > 0 else float("inf")
             cc.fit_max_dev = fit.max_dev
-            u = np.linspace(0.0, fit.u[-1], max(int(np.ceil(fit.u[-1] / LAID_SPACING)), 1) + 1)
-            cc.laid = fit.spline(u)
+            cc.laid = centerline_samples(fit.spline, float(fit.u[-1]))
         if not reach:
             cc.reach = "not checked"
         elif fit is None or any(d.blocking and not d.certain for d in defects):
@@ -161,12 +157,8 @@ def check_laminate(index: LaminateIndex, cell: CellConfig, *, reach: bool = True
         checks.append(cc)
         if progress is not None:
             progress(cc)
-    layers = []
-    for layer in index.layers():
-        rows = []
-        for cc in (x for x in checks if x.layer == layer):
-            design = (cc.repaired.points if cc.repaired is not None else index.read(layer, cc.course).points)
-            blocked = cc.blocking and cc.repaired is None
-            rows.append((cc.course, None if blocked else design, None if blocked else cc.laid))
-        layers.append(layer_gaps(layer, rows))
+    centerlines = {(cc.layer, cc.course): (cc.repaired.points if cc.repaired is not None
+                                           else index.read(cc.layer, cc.course).points, cc.laid)
+                   for cc in checks if cc.laid is not None and not (cc.blocking and cc.repaired is None)}
+    layers = laminate_gaps({layer: index.courses(layer) for layer in index.layers()}, centerlines)
     return LaminateCheck(index.source, checks, layers)

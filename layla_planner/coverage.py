@@ -7,7 +7,9 @@ them across the ply) the *design* distance is measured from stations every
 :data:`STATION_SPACING` along the first course's waypoint polyline to the second's polyline;
 the *laid* distance from the same station projected onto the first course's laid (smoothed)
 centerline to the second's laid centerline. ``change = laid − design``: positive, the gap
-widens (or the overlap shrinks); negative, the courses close up. Stations whose closest point on
+widens (or the overlap shrinks); negative, the courses close up. Distances are measured in the
+laminate plane (x, y): the heights are the mold's, and the terraces some design tools leave in
+them (which the smoothing irons out) would otherwise count as gaps. Stations whose closest point on
 the neighbour is one of its ends (the neighbour stops there) or farther than
 :data:`MAX_NEIGHBOUR_DISTANCE` are not neighbours there and are skipped.
 
@@ -20,12 +22,21 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["polyline_closest", "resample_polyline", "PairGaps", "LayerGaps", "layer_gaps", "STATION_SPACING"]
+__all__ = ["polyline_closest", "resample_polyline", "PairGaps", "LayerGaps", "layer_gaps", "laminate_gaps",
+           "centerline_samples", "plot_gaps", "STATION_SPACING", "LAID_SPACING"]
 
 #: Arc-length spacing of the measuring stations along a course (m).
 STATION_SPACING = 2e-3
 #: Farther than this the other course is not a neighbour at that station (m).
 MAX_NEIGHBOUR_DISTANCE = 0.05
+#: Sampling of a smoothed centerline for the comparison (m).
+LAID_SPACING = 1e-3
+
+
+def centerline_samples(spline, u_end: float, spacing: float = LAID_SPACING) -> np.ndarray:
+    """Points (K, 3) of a fitted centerline c(u), u in [0, u_end] (m), every ``spacing``."""
+    u = np.linspace(0.0, u_end, max(int(np.ceil(u_end / spacing)), 1) + 1)
+    return np.asarray(spline(u), float)
 
 
 def polyline_closest(p: np.ndarray, poly: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -80,7 +91,7 @@ class PairGaps:
     course_a: int
     course_b: int
     stations: np.ndarray
-    """(k, 3) station positions on course a's design polyline."""
+    """(k, 3) station positions on course a's design polyline (z = 0: in the plane)."""
     design: np.ndarray
     """(k,) design centerline distance."""
     change: np.ndarray
@@ -123,7 +134,14 @@ class LayerGaps:
                           "xyz": [float(v) for v in worst.stations[j]]}}
 
 
+def _flat(p: np.ndarray) -> np.ndarray:
+    q = np.array(p, float)
+    q[:, 2] = 0.0
+    return q
+
+
 def _pair(layer: int, a: int, b: int, design_a, laid_a, design_b, laid_b) -> PairGaps | None:
+    design_a, laid_a, design_b, laid_b = map(_flat, (design_a, laid_a, design_b, laid_b))
     st = resample_polyline(design_a, STATION_SPACING)
     d_design, _, inner = polyline_closest(st, design_b)
     ok = inner & (d_design <= MAX_NEIGHBOUR_DISTANCE)
@@ -152,6 +170,19 @@ def layer_gaps(layer: int, courses: list[tuple[int, np.ndarray, np.ndarray]]) ->
         pg = _pair(layer, a, b, da, la, db, lb)
         if pg is not None and len(pg.change):
             out.pairs.append(pg)
+    return out
+
+
+def laminate_gaps(order: dict[int, list[int]],
+                  centerlines: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]]) -> list[LayerGaps]:
+    """:func:`layer_gaps` of every layer: ``order`` maps a layer to its course numbers in file
+    order, ``centerlines`` (layer, course) to (design waypoints, laid centerline) of the courses
+    laid (a course missing there breaks the neighbourhood across it)."""
+    out = []
+    for layer, courses in order.items():
+        rows = [(c, *centerlines.get((layer, c), (None, None))) for c in courses]
+        if sum(r[1] is not None for r in rows) >= 2:
+            out.append(layer_gaps(layer, rows))
     return out
 
 

@@ -24,7 +24,8 @@ def test_plan_andre_flat_with_and_without_repair(tmp_path, capsys):
     assert "Planned 63 of 126" in text
 
     out = tmp_path / "repaired"
-    code = main(["plan", "ExampleAndreFlat", "--repair", "--quiet", "--jobs", "2", "--out", str(out)])
+    png = tmp_path / "plan-gaps.png"
+    code = main(["plan", "ExampleAndreFlat", "--repair", "--quiet", "--jobs", "2", "--out", str(out), "--plot", str(png)])
     text = capsys.readouterr().out
     doc = json.loads((out / "summary.json").read_text())
     assert doc["options"]["repair"] is True
@@ -34,6 +35,14 @@ def test_plan_andre_flat_with_and_without_repair(tmp_path, capsys):
         assert bool(sorted_fix) == (r["layer"] in (2, 4)), (r["layer"], r["course"], r["repairs"])
     assert "Planned 126 of 126" in text and "Repaired (" in text
     assert len(list(out.glob("L*_C*.csv"))) == 126
+    # gaps of the planned courses against the design, per layer (measured: ≤ 0.33 mm, rms 0.08 mm)
+    gaps = {g["layer"]: g for g in doc["gaps"]}
+    assert set(gaps) == {1, 2, 3, 4} and "Neighbouring courses" in text
+    for g in gaps.values():
+        assert g["pairs"] >= 28 and 0.0 < abs(g["change_max"]) < 0.5e-3 and 0.0 < g["change_rms"] < 0.15e-3
+        assert g["where"]["courses"][1] == g["where"]["courses"][0] + 1
+    assert png.read_bytes()[:4] == b"\x89PNG"
+    assert not any("_centerlines" in r for r in doc["courses"])
 
 
 def _check(capsys, *argv) -> tuple[int, str]:
