@@ -39,11 +39,30 @@ def centerline_samples(spline, u_end: float, spacing: float = LAID_SPACING) -> n
     return np.asarray(spline(u), float)
 
 
+#: Polylines with more vertices than this are searched through a k-d tree of their vertices.
+_TREE_MIN_VERTICES = 64
+#: Nearest vertices whose adjacent segments are candidates in the k-d tree search.
+_TREE_K = 8
+
+
+def _closest_on_segments(p: np.ndarray, a: np.ndarray, ab: np.ndarray, L2: np.ndarray,
+                         seg: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Closest point of the candidate segments ``seg`` (n, c) to each point p (n, 3)."""
+    t = np.clip(np.einsum("nck,nck->nc", p[:, None, :] - a[seg], ab[seg]) / L2[seg], 0.0, 1.0)
+    f = a[seg] + t[..., None] * ab[seg]
+    d = np.linalg.norm(p[:, None, :] - f, axis=2)
+    k = np.argmin(d, axis=1)
+    r = np.arange(len(p))
+    return d[r, k], f[r, k], seg[r, k], t[r, k]
+
+
 def polyline_closest(p: np.ndarray, poly: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Closest points of the polyline ``poly`` (m, 3) to points ``p`` (n, 3).
 
     Returns ``(distance (n,), foot (n, 3), interior (n,) bool)``; ``interior`` is False where the
-    closest point is an end of the polyline. Vectorised in chunks (n × m pairs).
+    closest point is an end of the polyline. Short polylines are searched exhaustively (in
+    chunks of n × m pairs); long, dense ones (sampled curves, tick paths) through a k-d tree: the
+    segments next to the 8 nearest vertices are the candidates.
     """
     p = np.asarray(p, float)
     poly = np.asarray(poly, float)
@@ -52,21 +71,25 @@ def polyline_closest(p: np.ndarray, poly: np.ndarray) -> tuple[np.ndarray, np.nd
         return d, np.broadcast_to(poly[0], p.shape).copy(), np.zeros(len(p), bool)
     a, ab = poly[:-1], np.diff(poly, axis=0)
     L2 = np.maximum(np.sum(ab * ab, axis=1), 1e-30)
-    dist = np.empty(len(p))
-    foot = np.empty_like(p)
-    interior = np.empty(len(p), bool)
-    step = max(1, 2_000_000 // max(len(a), 1))
-    for i in range(0, len(p), step):
-        q = p[i:i + step, None, :]
-        t = np.clip(np.sum((q - a) * ab, axis=2) / L2, 0.0, 1.0)
-        f = a + t[..., None] * ab
-        d = np.linalg.norm(q - f, axis=2)
-        j = np.argmin(d, axis=1)
-        r = np.arange(len(j))
-        dist[i:i + step] = d[r, j]
-        foot[i:i + step] = f[r, j]
-        tj = t[r, j]
-        interior[i:i + step] = ~(((j == 0) & (tj <= 0.0)) | ((j == len(a) - 1) & (tj >= 1.0)))
+    nseg = len(a)
+    if len(poly) > _TREE_MIN_VERTICES:
+        from scipy.spatial import cKDTree
+
+        _, v = cKDTree(poly).query(p, k=_TREE_K)
+        seg = np.clip(np.concatenate((v - 1, v), axis=1), 0, nseg - 1)
+        dist, foot, j, tj = _closest_on_segments(p, a, ab, L2, seg)
+    else:
+        dist = np.empty(len(p))
+        foot = np.empty_like(p)
+        j = np.empty(len(p), np.intp)
+        tj = np.empty(len(p))
+        step = max(1, 250_000 // max(nseg, 1))
+        allseg = np.arange(nseg)
+        for i in range(0, len(p), step):
+            q = p[i:i + step]
+            dist[i:i + step], foot[i:i + step], j[i:i + step], tj[i:i + step] = _closest_on_segments(
+                q, a, ab, L2, np.broadcast_to(allseg, (len(q), nseg)))
+    interior = ~(((j == 0) & (tj <= 0.0)) | ((j == nseg - 1) & (tj >= 1.0)))
     return dist, foot, interior
 
 

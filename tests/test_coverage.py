@@ -48,3 +48,17 @@ def test_polyline_closest_agrees_with_brute_force():
     assert np.allclose(d, brute, atol=5e-3)
     assert np.allclose(np.linalg.norm(p - foot, axis=1), d)
     assert np.array_equal(polyline_distance(p, poly), d)
+
+
+def test_polyline_closest_tree_path_on_dense_curves():
+    """Long polylines go through the k-d tree: same answer as the exhaustive search."""
+    s = np.linspace(0.0, 0.6, 601)
+    curve = np.stack([s, 0.1 * np.sin(6 * s), 0.02 * s], axis=1)
+    rng = np.random.default_rng(2)
+    p = curve[rng.integers(0, 601, 300)] + rng.normal(scale=0.01, size=(300, 3))
+    d, foot, inner = polyline_closest(p, curve)
+    a, ab = curve[:-1], np.diff(curve, axis=0)
+    t = np.clip(np.einsum("nsk,sk->ns", p[:, None] - a, ab) / np.sum(ab * ab, axis=1), 0, 1)
+    brute = np.linalg.norm(p[:, None] - (a + t[..., None] * ab), axis=2).min(axis=1)
+    np.testing.assert_allclose(d, brute, rtol=0, atol=1e-12)
+    assert inner[np.abs(p[:, 0] - 0.3) < 0.2].all()  # far from the ends: interior feet
