@@ -19,7 +19,8 @@ Per course: export defects, named with file and line —
   columns sorted independently / reversed pairing: x stored in reverse order relative to y
     (a -θ course reads as a zig-zag +θ course; laying it as given is a fibre-angle error),
   duplicate and near-duplicate waypoints (closer than 1 µm / 0.1 mm to the previous one),
-  a course coming back on itself, a course shorter than process.min_course_length (20 mm),
+  a course coming back on itself or with waypoints out of order (turning back),
+  a course shorter than process.min_course_length (20 mm),
   height terraces (heights climbing in steps of ≥ 0.5 mm where the design mesh is crossed);
 the tightest steering radius of the smoothed course (the planner's fit) and its deviation from
 the waypoints; whether the robot reaches the course in the cell's placement (the planner's

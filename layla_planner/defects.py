@@ -23,6 +23,10 @@ Design tools hand over courses with defects that no smoothing can fix, only iden
 ``revisited``
     A waypoint coinciding with a non-neighbouring one: the course comes back on itself. Not laid,
     no certain repair.
+``out_of_order``
+    The in-plane direction of travel turns back by more than :data:`REVERSAL_DEG` (120°) from
+    one waypoint to the next (clean courses of the shipped files turn by at most 12° there): rows
+    stored out of order, e.g. a column shuffled. Not laid, no certain repair.
 ``short_course``
     A course shorter than ``process.min_course_length`` (default 20 mm): not laid, no repair.
 ``height_terrace``
@@ -60,6 +64,8 @@ NEAR_DUPLICATE_TOL = 1e-4
 TERRACE_STEP = 0.5e-3
 #: A terrace riser is steeper than this many times the course's median slope (and than 0.1).
 TERRACE_STEEPNESS = 5.0
+#: A turn of the in-plane travel direction sharper than this between two steps is a reversal (deg).
+REVERSAL_DEG = 120.0
 #: Default of ``process.min_course_length`` (m).
 DEFAULT_MIN_COURSE_LENGTH = 0.020
 #: Floors of the roughness measures (m, rad): below them a course counts as straight.
@@ -77,13 +83,14 @@ class DefectKind(enum.Enum):
     DUPLICATE = "duplicate waypoints"
     NEAR_DUPLICATE = "near-duplicate waypoints"
     REVISITED = "course comes back on itself"
+    OUT_OF_ORDER = "waypoints out of order"
     SHORT_COURSE = "course too short"
     HEIGHT_TERRACE = "height terraces"
 
 
 #: Kinds that stop a course from being laid as given.
 BLOCKING = frozenset({DefectKind.COLUMNS_SORTED, DefectKind.REVERSED_PAIRING, DefectKind.REVISITED,
-                      DefectKind.SHORT_COURSE})
+                      DefectKind.OUT_OF_ORDER, DefectKind.SHORT_COURSE})
 
 
 @dataclass(frozen=True, eq=False)
@@ -320,6 +327,30 @@ def _revisited(course: Course, st: _State, out: list[Defect]) -> None:
     st.repairable = False
 
 
+def _out_of_order(course: Course, st: _State, out: list[Defect]) -> None:
+    p = st.points
+    d = np.diff(p[:, :2], axis=0)
+    L = np.linalg.norm(d, axis=1)
+    ok = np.flatnonzero(L >= NEAR_DUPLICATE_TOL)  # steps that have a direction in the plane
+    if len(ok) < 2:
+        return
+    u = d[ok] / L[ok, None]
+    cos = np.sum(u[1:] * u[:-1], axis=1)
+    back = np.flatnonzero(cos < np.cos(np.radians(REVERSAL_DEG)))
+    if not back.size:
+        return
+    rows = ok[back + 1]  # the step that turns back starts at this waypoint
+    lines = [int(st.lines[i]) for i in rows]
+    shown = ", ".join(str(x) for x in lines[:8]) + (" …" if len(lines) > 8 else "")
+    turn = float(np.degrees(np.arccos(np.clip(cos[back].min(), -1.0, 1.0))))
+    out.append(Defect(DefectKind.OUT_OF_ORDER, course.layer, course.course, int(st.index[rows[0]]), lines[0],
+                      course.source,
+                      f"the course turns back on itself {back.size} time(s) (by up to {turn:.0f}°, at line {shown}): "
+                      "waypoints stored out of order", False, True, figures={"reversals": int(back.size),
+                                                                              "max_turn_deg": turn}))
+    st.repairable = False
+
+
 def _short(course: Course, st: _State, out: list[Defect], min_length: float) -> None:
     L = course_length(st.points)
     if L >= min_length:
@@ -384,6 +415,7 @@ def find_defects(course: Course, min_length: float = DEFAULT_MIN_COURSE_LENGTH) 
     _pairing(course, st, out)
     _duplicates(course, st, out)
     _revisited(course, st, out)
+    _out_of_order(course, st, out)
     _short(course, st, out, min_length)
     _terraces(course, st, out)
     return out

@@ -247,3 +247,21 @@ def test_planner_service_refuses_defective_course_with_the_same_message():
     assert not reply.ok
     assert "export defect: columns sorted independently" in reply.error
     assert "--repair would fix it" in reply.error and f"line {c.lines[0]}" in reply.error
+
+
+def test_rows_out_of_order_found_not_repaired(tmp_path):
+    clean = _minus_theta()
+    shuffled = clean.copy()
+    shuffled[:, 0] = np.random.default_rng(4).permutation(clean[:, 0])  # one column shuffled
+    swapped = clean.copy()
+    swapped[[9, 10]] = swapped[[10, 9]]  # two rows exchanged
+    path, first = _write(tmp_path, [shuffled, swapped])
+    ix = index_laminate(path)
+    for k, row in ((1, None), (2, 9)):  # the step leaving row 9 (it holds waypoint 10) turns back
+        ds = find_defects(ix.read(1, k))
+        (d,) = [d for d in ds if d.kind is DefectKind.OUT_OF_ORDER]
+        assert d.blocking and not d.certain, k
+        if row is not None:
+            assert d.line == first[1] + row
+        with pytest.raises(PlanningError, match="no certain repair"):
+            screen_course(ix.read(1, k), repair=True)
