@@ -481,6 +481,8 @@ class CourseReport:
     figures: dict[str, Any]
     series: dict[str, np.ndarray] = field(repr=False)
     warnings: list[str] = field(default_factory=list)
+    deviations: list[str] = field(default_factory=list)
+    """What the daemon's verdict found outside the cell's tolerances (outcome ``deviated``)."""
 
     @property
     def name(self) -> str:
@@ -692,7 +694,8 @@ def analyse_course(rec: RecordData, plan: PlanData, robot: RobotModel, tcp: np.n
     stem = Path(source).stem if source else "course"
     return CourseReport(key=f"{stem}_L{layer}_C{course}_job{job}", source=source, layer=layer,
                         course=course, job_id=job, outcome=str(summ.get("outcome", "")), csv=rec.csv,
-                        figures=figs, series=series, warnings=warnings)
+                        figures=figs, series=series, warnings=warnings,
+                        deviations=[str(d) for d in summ.get("deviations", [])])
 
 
 def analyse_record(csv_path: str | Path, cell, robot: RobotModel | None = None) -> CourseReport:
@@ -819,6 +822,8 @@ def _course_section(r: CourseReport, imgs: dict[str, str]) -> list[str]:
            f"Record `{r.csv}`; {f['ticks']} packets, {f['duration']:.2f} s; deposit "
            f"{f['deposit_length'] * 1e3:.1f} of {f['planned_length'] * 1e3:.1f} mm"
            + (" (laid reversed)" if f["reversed"] else "") + ".", ""]
+    for d in r.deviations:
+        out += [f"> **deviation (daemon's verdict):** {d}", ""]
     for w in r.warnings:
         out += [f"> **warning:** {w}", ""]
     out += ["### Path", "",

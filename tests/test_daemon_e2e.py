@@ -175,7 +175,10 @@ def test_daemon_killed_mid_queue_restarts_with_the_queue_intact(tmp_path):
         assert c.status().state == "idle" and c.status().paused
         c.resume()
         jobs = c.wait_final(ids[1:], timeout=90)
-        assert [jobs[i].state for i in ids[1:]] == ["done", "done"]
+        c.stop_emulator()
+        robot = robot_log(emu)
+        for i in ids[1:]:
+            assert_verdict_matches_the_robot(jobs[i], c.record(jobs[i]), c.record_csv(jobs[i]), robot)
         assert c.jobs()[ids[0]].state == "interrupted"  # never silently re-run
 
 

@@ -156,3 +156,27 @@ def test_an_impostor_on_another_host_is_ignored(tmp_path):
         assert not got
         log = (tmp_path / "daemon.log").read_text()
         assert "127.0.0.2" in log and "not the configured robot address" in log
+
+
+def test_duplicated_and_reordered_robot_packets_never_advance_the_stream(tmp_path):
+    """1 % of the robot's packets sent twice, 1 % reordered: no double step reaches the robot."""
+    from layla_planner.laminate import index_laminate
+    from layla_planner.placement import course_as_laid
+    from layla_planner.planner import plan_course
+    from layla_daemon.localcell import DEMO
+    from robot_view import find_block
+
+    with Cell(tmp_path) as c:
+        c.start_planner()
+        c.start_daemon()
+        emu = c.start_emulator_process(["--seed", "5", "--duplicate-out", "0.01", "--reorder", "0.01"], log=True)
+        (jid,) = c.enqueue([(1, 7)])
+        c.resume()
+        job = c.wait_final([jid], timeout=60)[jid]
+        assert job.state in ("done", "deviated"), job.reason
+        c.stop_emulator()
+        robot = robot_log(emu)
+        use = robot.usage(ROBOT)
+        assert use.within(), str(use)  # a duplicate answered as a new packet would be a double step
+        plan = plan_course(course_as_laid(index_laminate(DEMO), 1, 7, CELL), CELL, ROBOT).trajectory
+        find_block(robot.taken, plan.q_array())  # every planned sample, once, in order

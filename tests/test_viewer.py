@@ -407,8 +407,10 @@ def test_live_view_against_demo(browser, tmp_path):
         wait_for(lambda: live.status is not None and len(live.status.q_act) == 6 and app.robot.q is not None
                  and not np.allclose(app.robot.q, 0.0), 60, "joints from the daemon")
         children.update(_children(demo.pid))
+        # the robot shown follows the daemon's status (compared as one snapshot: it may be moving)
+        wait_for(lambda: np.abs(app.robot.q - np.asarray(live.status.q_act)).max() < 0.05, 20,
+                 "the shown robot to follow the status")
         check_rendered(browser, app, tmp_path / "live.png")
-        assert np.abs(app.robot.q - np.asarray(live.status.q_act)).max() < 0.2
         # a course is being laid or done: coloured so, its planned approach/retract received
         wait_for(lambda: any(app.courses.states[k] in ("laying", "executing", "done") for k in keys), 60,
                  "a course being laid")
