@@ -452,8 +452,13 @@ def test_report_of_an_emulated_run(emulated_run, tmp_path, capsys):
         f = c["figures"]
         summ = json.loads(Path(c["csv"]).with_suffix(".json").read_text())
         assert not c["warnings"]
-        # the daemon's verdict: done, or deviated only where the robot held cycles (a loaded machine)
+        # the daemon's verdict: done — or, only where the robot itself missed cycles (a loaded
+        # machine: late replies it held, packets it skipped), deviated for the speed dips those
+        # made and nothing else
+        assert c["outcome"] == summ["outcome"]
         assert c["outcome"] == "done" or (c["outcome"] == "deviated" and c["deviations"] and summ["robot_late"] > 0)
+        if c["outcome"] != "done":
+            assert all(d.startswith("laydown speed within") for d in c["deviations"]), c["deviations"]
         # emulated servo: one cycle + a 20 ms first-order lag ⇒ 26 ms; asked: 10–60 ms
         assert 0.010 < f["delay"] < 0.060
         assert f["delay"] == pytest.approx(0.026, abs=0.002)
