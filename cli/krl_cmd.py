@@ -8,28 +8,38 @@ from .main import USER_ERRORS
 
 EXPORT_DESCRIPTION = """\
 Write the files the KUKA controller needs to run LayLa, rendered from the cell configuration so
-the robot and the daemon cannot disagree: the KRL program (<name>.src: PTP home, RSI_CREATE,
-RSI_ON(#ABSOLUTE, #IPO_FAST), RSI_MOVECORR until the daemon's Stop flag, RSI_OFF), the RSI
-Ethernet configuration (<name>_ethernet.xml: our IP and port, sensor type, exchanged elements)
-and the RSI context (<name>.rsix for RSI 4.x on KSS 8.5/8.6, or <name>.rsi.xml for RSI 3.x on
-KSS 8.2-8.4: ETHERNET with Timeout, AXISCORR at the software limits relative to home, AXISCORRMON,
-STOP, MAP2ANOUT for the laser, DIGIN), plus README.txt saying where each file goes.
+the robot and the daemon cannot disagree: the KRL program (<name>.src: PTP home, RSI_CREATE, the
+AXISCORR window set at run time from the controller's $SOFTN_END/$SOFTP_END (stopping if they are
+tighter than the cell's), RSI_ON(#ABSOLUTE, #IPO_FAST) - RSI 3: RSI_ON(#ABSOLUTE) -, RSI_MOVECORR
+until the daemon's Stop flag, RSI_OFF, then the laser output to 0 and the Ethernet flag reset),
+the RSI Ethernet configuration (<name>_ethernet.xml: our IP and port, sensor type, exchanged
+elements) and the RSI context: RSI 4.x (KSS 8.5/8.6) <name>.rsix with its RsiObjects,
+BlueprintCollections and Constructs; RSI 3.x (KSS 8.2-8.4) <name>.rsi.xml, <name>.rsi and
+<name>.rsi.diagram (ETHERNET with Timeout, AXISCORR at the software limits relative to home,
+AXISCORRMON, STOP, MAP2ANOUT for the laser, DIGIN), plus README.txt saying where each file goes.
 Values from the cell: rsi.listen_host/listen_port/sensor_type/cycle_ms/timeout_packets/
-axiscorr_deg, robot.home_deg and the robot model's axis limits."""
+axiscorr_deg, robot.home_deg and the robot model's axis limits.
+
+The robot must reach the sensor address: a loopback address (the default rsi.listen_host
+127.0.0.1) is an error unless --emulator says the files are for the RSI emulator."""
 
 EXPORT_EPILOG = """\
 examples:
-  layla krl export --cell /etc/layla/cell.toml --out krl/
+  layla krl export --cell /etc/layla/cell.toml --out krl/      # rsi.listen_host = the RSI interface
+  layla krl export --out krl-emu/ --emulator                    # loopback, for rsi-emulator --rsi-config
   layla krl export --cell cell.toml --out krl/ --sensor-ip 192.168.10.1 --laser-anout 2
   layla krl export --cell cell.toml --out krl3/ --rsi-version 3
   layla krl export --out krl/ --digital-input ToolReady=17 --digital-input LaserReady=18"""
 
 CHECK_DESCRIPTION = """\
-Check controller files against the cell configuration: the Ethernet configuration against the
-RSI context next to it (wiring, channel numbers), and both against the cell (IP, port, sensor
-type, Timeout, AXISCORR window) and against the reply the daemon builds. Use it on files copied
-back from the controller after someone edited them in WorkVisual. Exit status 1 if anything
-disagrees."""
+Check controller files. For a directory: the set against the reference structure of KUKA's
+files (every file of the RSI 3 / RSI 4 set, the context's sections, every object's type id,
+parameter names, ids and ranges and its wiring, the KRL program's RSI calls, $ANOUT written only
+with RSI off, flags 1..999 and reset, the run-time correction window), then - as for a single
+Ethernet configuration - the Ethernet configuration against the RSI context next to it (wiring,
+channel numbers), and both against the cell (IP, port, sensor type, Timeout, AXISCORR window)
+and against the reply the daemon builds. Use it on every export and on files copied back from
+the controller after someone edited them in WorkVisual. Exit status 1 if anything disagrees."""
 
 
 def _digital_input(text: str) -> tuple[str, int]:
@@ -74,6 +84,8 @@ def register(subparsers) -> None:
                    help="decimals of the positions the robot sends (default %(default)s)")
     e.add_argument("--home-velocity", type=int, default=10, metavar="PCT",
                    help="axis speed of the PTP moves to home, %% (default %(default)s)")
+    e.add_argument("--emulator", action="store_true",
+                   help="files for the RSI emulator on this machine: allow a loopback sensor address")
     e.add_argument("--force", action="store_true", help="overwrite existing files")
     e.set_defaults(func=run_export)
 
@@ -82,6 +94,7 @@ def register(subparsers) -> None:
     c.add_argument("path", metavar="DIR|FILE.xml", help="exported directory, or the Ethernet configuration file")
     c.add_argument("--cell", metavar="CELL.toml", help="cell configuration (default: the reference cell)")
     c.add_argument("--context", metavar="FILE", help="RSI context (.rsix/.rsi.xml; default: found next to the XML)")
+    c.add_argument("--emulator", action="store_true", help="the files are for the RSI emulator: loopback is fine")
     c.set_defaults(func=run_check)
 
 
@@ -98,13 +111,14 @@ def run_export(args) -> int:
     else:
         di = tuple(DEFAULT_DIGITAL_INPUTS.items())
     opt = ExportOptions(name=args.name, rsi_version=args.rsi_version, sensor_ip=args.sensor_ip,
-                        laser_anout=args.laser_anout, laser=not args.no_laser, digital_inputs=di, flag=args.flag, precision=args.precision,
-                        home_velocity=args.home_velocity)
+                        laser_anout=args.laser_anout, laser=not args.no_laser, digital_inputs=di, flag=args.flag,
+                        precision=args.precision, home_velocity=args.home_velocity, emulator=args.emulator)
     r, paths = export(cell, args.out, opt, cell_source=args.cell, overwrite=args.force)
     e = r.ethernet
     print(f"wrote {len(paths)} files to {args.out}:")
-    dest = {".src": r"KRC:\R1\Program", ".rsix": r"C:\KRC\ROBOTER\Config\User\Common\SensorInterface",
-            ".xml": r"C:\KRC\ROBOTER\Config\User\Common\SensorInterface", ".txt": "(for you)"}
+    sensor = r"C:\KRC\ROBOTER\Config\User\Common\SensorInterface"
+    dest = {".src": r"KRC:\R1\Program", ".rsix": sensor, ".xml": sensor, ".rsi": sensor, ".rsi.diagram": sensor,
+            ".txt": "(for you)"}
     for p in paths:
         where = next(v for k, v in dest.items() if p.name.endswith(k))
         print(f"  {p.name:<28} -> {where}")
@@ -132,9 +146,13 @@ def run_check(args) -> int:
 
     from .common import CommandError
 
+    from layla_daemon.krl_reference import check_export
+
     cell = load_cell(args.cell)
     path = Path(args.path)
+    problems: list[str] = []
     if path.is_dir():
+        problems += check_export(path, emulator_ok=args.emulator)
         xmls = sorted(path.glob("*_ethernet.xml")) or [p for p in sorted(path.glob("*.xml"))
                                                        if not p.name.endswith(".rsi.xml")]
         if len(xmls) != 1:
@@ -142,7 +160,6 @@ def run_check(args) -> int:
                                f"{', '.join(p.name for p in xmls) or 'none'}")
         path = xmls[0]
     eth = parse_ethernet_config(path)
-    problems: list[str] = []
     ctx_path = Path(args.context) if args.context else find_context(path)
     if ctx_path is None:
         problems.append(f"no RSI context (.rsix / .rsi.xml) next to {path.name} reads it")

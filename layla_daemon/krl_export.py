@@ -31,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .krl_reference import OBJECTS
 from .rsi import AXES
 from .rsi_config import (DEFAULT_DIGITAL_INPUTS, LASER_TAG, STOP_EXIT_MOVECORR, STOP_TAG, EthernetConfig,
                          RsiConfigError, ethernet_config_for_cell, write_ethernet_config)
@@ -65,10 +66,13 @@ class ExportOptions:
             element and no MAP2ANOUT (the robot ignores the set-point: first runs without the
             laser; the KRL program still holds the output at 0).
         digital_inputs: name → ``$IN`` index, sent to LayLa as ``<Di NAME=".."/>``.
-        flag: ``$FLAG`` index the ETHERNET object sets when the link is interrupted.
+        flag: ``$FLAG`` index the ETHERNET object sets when the link is interrupted (1..999,
+            the range of the ETHERNET object's Flag parameter; the program resets it).
         precision: decimals of the positions the robot sends.
         home_velocity: axis speed and acceleration of the PTP moves to home, % (1..100).
         interrupt: KRL interrupt number of the link-lost handler.
+        emulator: the files are for the RSI emulator on this machine: a loopback sensor
+            address is allowed (a real robot cannot reach it: without this it is an error).
     """
 
     name: str = "layla_rsi"
@@ -81,6 +85,7 @@ class ExportOptions:
     precision: int = 4
     home_velocity: int = 10
     interrupt: int = 20
+    emulator: bool = False
 
 
 @dataclass
@@ -158,8 +163,11 @@ def _check(cell, opt: ExportOptions) -> tuple[str, list[str]]:
         raise ExportError(f"rsi.timeout_packets must be >= 1, got {cell.rsi.timeout_packets}")
     if not 1 <= opt.laser_anout <= 32:
         raise ExportError(f"laser analog output must be 1..32 ($ANOUT), got {opt.laser_anout}")
-    if not 1 <= opt.flag <= 1024:
-        raise ExportError(f"flag must be a $FLAG index 1..1024, got {opt.flag}")
+    if not 1 <= opt.flag <= 999:
+        raise ExportError(f"--flag must be a $FLAG index 1..999 (the ETHERNET object's Flag range), got {opt.flag}")
+    if opt.rsi_version == 3 and cell.rsi.cycle_ms != 4:
+        raise ExportError(f"RSI 3 export: rsi.cycle_ms must be 4 (RSI_ON(#ABSOLUTE), as the RSI 3 references run), "
+                          f"got {cell.rsi.cycle_ms}")
     if not 1 <= opt.precision <= 9:
         raise ExportError(f"precision must be 1..9 decimals, got {opt.precision}")
     if not 1 <= opt.home_velocity <= 100:
@@ -179,115 +187,281 @@ def _check(cell, opt: ExportOptions) -> tuple[str, list[str]]:
     if addr.is_unspecified:
         raise ExportError(f"rsi.listen_host is {ip}: give the daemon's address on the RSI network "
                           f"(--sensor-ip, or set rsi.listen_host)")
+    if addr.is_loopback and not opt.emulator:
+        raise ExportError(f"the robot cannot reach {ip} (loopback): give the daemon's address on the RSI network "
+                          f"with --sensor-ip IP (or set rsi.listen_host); --emulator exports for the RSI emulator "
+                          f"on this machine")
     if addr.is_loopback:
-        warnings.append(f"IP_NUMBER {ip} is loopback: right for the emulator, unreachable for a robot "
-                        f"(set rsi.listen_host or --sensor-ip to the RSI interface's address)")
+        warnings.append(f"IP_NUMBER {ip} is loopback: exported for the emulator (--emulator), unreachable for a robot")
     elif addr in ipaddress.IPv4Network("192.168.0.0/24"):
         warnings.append(f"IP_NUMBER {ip}: KUKA reserves 192.168.0.x on the controller; use another subnet")
     return ip, warnings
 
 
-def _objects_rsi4(ctx: dict) -> tuple[str, str]:
-    """RsiObjects and Constructs of an RSI 4.x .rsix (indices from 0)."""
-    o, c = [], []
-    p = "         "
+@dataclass(frozen=True)
+class _Obj:
+    """One object of the context, version-neutral: type (RSI 3 name), id stem, parameters
+    (name, value) in reference order, inputs (input index, source object, source output), from 0."""
 
-    def obj(typ_id, typ, oid, inputs=(), params=()):
-        o.append(f'      <RsiObject ObjTypeId="{typ_id}" ObjType="{typ}" ObjId="{oid}">')
-        if inputs:
-            o.append(p + "<Inputs>")
-            o.extend(f'{p}   <Input InIdx="{i}" OutObjId="{src}" OutIdx="{out}" />' for i, src, out in inputs)
-            o.append(p + "</Inputs>")
-        o.append(p + "<Parameters>")
-        for name, pid, value, extra in params:
-            o.append(f'{p}   <Parameter {extra}Name="{name}" ParamId="{pid}" ParamValue="{value}" />')
-        o.append(p + "</Parameters>")
-        o.append("      </RsiObject>")
-
-    def construct(oid, blueprint, x, y, inputs=(), params=()):
-        c.append(f'      <Construct Name="{oid}" BlueprintName="{blueprint}" BlueprintCollection="RSI" '
-                 f'Location="{x},{y}">')
-        if inputs:
-            c.append(p + "<Inputs>")
-            c.extend(f'{p}   <Input Name="{n}" SourceObject="{src}" SourcePort="{port}" />' for n, src, port in inputs)
-            c.append(p + "</Inputs>")
-        if params:
-            c.append(p + "<Parameters>")
-            c.extend(f'{p}   <{kind} Name="{n}" Value="{v}" />' for kind, n, v in params)
-            c.append(p + "</Parameters>")
-        c.append("      </Construct>")
-
-    eth = "Ethernet_1"
-    di = ctx["digital_inputs"]
-    obj(64, "Ethernet", eth, [(k, f"DigIn_{k + 1}", 0) for k in range(len(di))],
-        [("ConfigFile", 0, ctx["ethernet_file"], 'IsRuntime="false" '), ("Timeout", 0, ctx["timeout"], ""),
-         ("Flag", 3, ctx["flag"], ""), ("Precision", 7, ctx["precision"], "")])
-    construct(eth, "Ethernet", 600, 200, [(f"In{k + 1}", f"DigIn_{k + 1}", "Out1") for k in range(len(di))],
-              [("StringParameter", "ConfigFile", ctx["ethernet_file"]), ("IntParameter", "Timeout", ctx["timeout"]),
-               ("IntParameter", "Flag", ctx["flag"]), ("IntParameter", "Precision", ctx["precision"])])
-    lo, hi = ctx["lower"], ctx["upper"]
-    obj(33, "AxisCorr", "AxisCorr_1", [(i, eth, i) for i in range(6)],
-        [(f"LowerLim{a}", i, _num(lo[i]), "") for i, a in enumerate(AXES)]
-        + [(f"UpperLim{a}", 6 + i, _num(hi[i]), "") for i, a in enumerate(AXES)])
-    construct("AxisCorr_1", "AxisCorr", 930, 200, [(f"Corr{a}", eth, f"Out{i + 1}") for i, a in enumerate(AXES)],
-              [("DoubleParameter", f"LowerLim{a}", _num(lo[i])) for i, a in enumerate(AXES)]
-              + [("DoubleParameter", f"UpperLim{a}", _num(hi[i])) for i, a in enumerate(AXES)])
-    mx = ctx["monitor"]
-    obj(82, "AxisCorrMon", "AxisCorrMon_1", (),
-        [(f"Max{a}", i, _num(mx[i]), "") for i, a in enumerate(AXES)]
-        + [(f"MaxE{i + 1}", 6 + i, _num(_MAX_E), "") for i in range(6)])
-    construct("AxisCorrMon_1", "AxisCorrMon", 1200, 200, (),
-              [("DoubleParameter", f"Max{a}", _num(mx[i])) for i, a in enumerate(AXES)])
-    obj(18, "Stop", "Stop_1", [(0, eth, ctx["stop_channel"] - 1)],
-        [("Mode", 0, STOP_EXIT_MOVECORR, ""), ("Channel", 1, 0, "")])
-    construct("Stop_1", "Stop", 930, 600, [("In1", eth, f"Out{ctx['stop_channel']}")])
-    if ctx["laser_channel"] is not None:
-        obj(15, "Map2AnOut", "Map2AnOut_1", [(0, eth, ctx["laser_channel"] - 1)],
-            [("Index", 0, ctx["laser_anout"], "")])
-        construct("Map2AnOut_1", "Map2AnOut", 930, 700, [("In1", eth, f"Out{ctx['laser_channel']}")],
-                  [("IntParameter", "Index", ctx["laser_anout"])])
-    for k, (_, index) in enumerate(di):
-        obj(29, "DigIn", f"DigIn_{k + 1}", (), [("Index", 0, index, ""), ("DataType", 1, 0, "")])
-        construct(f"DigIn_{k + 1}", "DigIn", 300, 200 + 100 * k, (), [("IntParameter", "Index", index)])
-    return "\n".join(o), "\n".join(c)
+    type: str
+    stem: str
+    params: tuple[tuple[str, object], ...]
+    inputs: tuple[tuple[int, "str", int], ...] = ()
+    at: tuple[int, int] = (0, 0)
 
 
-def _objects_rsi3(ctx: dict) -> str:
-    """RSIObjects of an RSI 3.x .rsi.xml (indices from 1)."""
-    o = []
-    p = "    "
-
-    def obj(typ_id, typ, oid, inputs=(), params=()):
-        o.append(f'  <RSIObject ObjType="{typ}" ObjTypeID="{typ_id}" ObjID="{oid}">')
-        if inputs:
-            o.append(p + "<Inputs>")
-            o.extend(f'{p}  <Input InIdx="{i}" OutObjID="{src}" OutIdx="{out}" />' for i, src, out in inputs)
-            o.append(p + "</Inputs>")
-        o.append(p + "<Parameters>")
-        for name, pid, value, extra in params:
-            o.append(f'{p}  <Parameter Name="{name}" ParamID="{pid}" ParamValue="{value}" {extra}/>')
-        o.append(p + "</Parameters>")
-        o.append("  </RSIObject>")
-
-    eth = "ETHERNET1"
+def _context_objects(ctx: dict) -> list[_Obj]:
+    """The objects of LayLa's context (RSI 3 type names; ids via :func:`_ids`)."""
     di = ctx["digital_inputs"]
     lo, hi, mx = ctx["lower"], ctx["upper"], ctx["monitor"]
-    obj(33, "AXISCORR", "AXISCORR1", [(i + 1, eth, i + 1) for i in range(6)],
-        [(f"LowerLim{a}", i + 1, _num(lo[i]), "") for i, a in enumerate(AXES)]
-        + [(f"UpperLim{a}", 13 + i, _num(hi[i]), "") for i, a in enumerate(AXES)])
-    obj(64, "ETHERNET", eth, [(k + 1, f"DIGIN{k + 1}", 1) for k in range(len(di))],
-        [("ConfigFile", 1, ctx["ethernet_file"], 'IsRuntime="false" '), ("Timeout", 1, ctx["timeout"], ""),
-         ("Flag", 4, ctx["flag"], ""), ("Precision", 8, ctx["precision"], "")])
-    obj(82, "AXISCORRMON", "AXISCORRMON1", (),
-        [(f"Max{a}", i + 1, _num(mx[i]), "") for i, a in enumerate(AXES)]
-        + [(f"MaxE{i + 1}", 7 + i, _num(_MAX_E), "") for i in range(6)])
-    obj(18, "STOP", "STOP1", [(1, eth, ctx["stop_channel"])],
-        [("Mode", 1, STOP_EXIT_MOVECORR, ""), ("Channel", 2, 0, "")])
+    objs = [
+        _Obj("ETHERNET", "ETHERNET", (("ConfigFile", ctx["ethernet_file"]), ("Timeout", ctx["timeout"]),
+                                      ("Flag", ctx["flag"]), ("Precision", ctx["precision"])),
+             tuple((k, f"DIGIN{k + 1}", 0) for k in range(len(di))), at=(600, 200)),
+        _Obj("AXISCORR", "AXISCORR", tuple((f"LowerLim{a}", _num(lo[i])) for i, a in enumerate(AXES))
+             + tuple((f"UpperLim{a}", _num(hi[i])) for i, a in enumerate(AXES)),
+             tuple((i, "ETHERNET", i) for i in range(6)), at=(930, 200)),
+        _Obj("AXISCORRMON", "AXISCORRMON", tuple((f"Max{a}", _num(mx[i])) for i, a in enumerate(AXES))
+             + tuple((f"MaxE{i + 1}", _num(_MAX_E)) for i in range(6)), at=(1200, 200)),
+        _Obj("STOP", "STOP", (("Mode", STOP_EXIT_MOVECORR), ("Channel", 0)),
+             ((0, "ETHERNET", ctx["stop_channel"] - 1),), at=(930, 600)),
+    ]
     if ctx["laser_channel"] is not None:
-        obj(15, "MAP2ANOUT", "MAP2ANOUT1", [(1, eth, ctx["laser_channel"])], [("Index", 1, ctx["laser_anout"], "")])
+        objs.append(_Obj("MAP2ANOUT", "MAP2ANOUT", (("Index", ctx["laser_anout"]),),
+                         ((0, "ETHERNET", ctx["laser_channel"] - 1),), at=(930, 700)))
     for k, (_, index) in enumerate(di):
-        obj(29, "DIGIN", f"DIGIN{k + 1}", (), [("Index", 1, index, ""), ("DataSize", 2, 0, "")])
-    return "\n".join(o)
+        objs.append(_Obj("DIGIN", f"DIGIN{k + 1}", (("Index", index), ("DataType", 0)), at=(300, 200 + 100 * k)))
+    return objs
+
+
+def _ids(objs: list[_Obj], version: int) -> dict[str, str]:
+    """Stem → object id as written for ``version`` (RSI 4: ``Ethernet_1``, RSI 3: ``ETHERNET1``)."""
+    out = {}
+    for o in objs:
+        ref = OBJECTS[o.type]
+        n = o.stem[len(o.type):] or "1"
+        out[o.stem] = f"{ref.name4}_{n}" if version == 4 else f"{o.type}{n}"
+    return out
+
+
+def _param_name3(o: _Obj, name: str) -> str:
+    return "DataSize" if (o.type == "DIGIN" and name == "DataType") else name
+
+
+def _objects_rsi4(ctx: dict) -> tuple[str, str, str]:
+    """RsiObjects, BlueprintCollections and Constructs of an RSI 4.x .rsix (indices from 0)."""
+    objs = _context_objects(ctx)
+    ids = _ids(objs, 4)
+    o, c = [], []
+    p = "         "
+    for ob in objs:
+        ref = OBJECTS[ob.type]
+        oid = ids[ob.stem]
+        o.append(f'      <RsiObject ObjTypeId="{ref.type_id}" ObjType="{ref.name4}" ObjId="{oid}">')
+        if ob.inputs:
+            o.append(p + "<Inputs>")
+            o.extend(f'{p}   <Input InIdx="{i}" OutObjId="{ids[src]}" OutIdx="{out}" />' for i, src, out in ob.inputs)
+            o.append(p + "</Inputs>")
+        o.append(p + "<Parameters>")
+        for name, value in ob.params:
+            pr = ref.params_by_name[name]
+            extra = 'IsRuntime="false" ' if name == "ConfigFile" else ""
+            o.append(f'{p}   <Parameter {extra}Name="{name}" ParamId="{pr.id4}" ParamValue="{value}" />')
+        o.append(p + "</Parameters>")
+        o.append("      </RsiObject>")
+        x, y = ob.at
+        c.append(f'      <Construct Name="{oid}" BlueprintName="{ref.name4}" BlueprintCollection="RSI" '
+                 f'Location="{x},{y}">')
+        if ob.inputs:
+            port = "Corr{a}" if ob.type == "AXISCORR" else "In{n}"
+            c.append(p + "<Inputs>")
+            c.extend(f'{p}   <Input Name="{port.format(a=AXES[i] if i < 6 else i, n=i + 1)}" SourceObject="{ids[src]}" '
+                     f'SourcePort="Out{out + 1}" />' for i, src, out in ob.inputs)
+            c.append(p + "</Inputs>")
+        shown = [(n, v) for n, v in ob.params if not n.startswith("MaxE") and not (ob.type == "STOP") and n != "DataType"]
+        if shown:
+            c.append(p + "<Parameters>")
+            for n, v in shown:
+                kind = {"string": "StringParameter", "int": "IntParameter"}.get(ref.params_by_name[n].kind, "DoubleParameter")
+                c.append(f'{p}   <{kind} Name="{n}" Value="{v}" />')
+            c.append(p + "</Parameters>")
+        c.append("      </Construct>")
+    return "\n".join(o), _blueprints_rsi4(sorted({ob.type for ob in objs})), "\n".join(c)
+
+
+#: Blueprint subsets the element types are listed under (WorkVisual's palette).
+_SUBSET = {"ETHERNET": "Communication", "DIGIN": "Communication", "MAP2ANOUT": "Communication",
+           "AXISCORR": "Motion", "AXISCORRMON": "Motion", "STOP": "Motion"}
+_IN_PORTS = {"AXISCORR": [f"Corr{a}" for a in AXES], "STOP": ["In1"], "MAP2ANOUT": ["In1"], "ETHERNET": ["In1"]}
+_OUT_PORTS = {"AXISCORR": ["Stat", *AXES], "AXISCORRMON": [*AXES, *(f"E{i}" for i in range(1, 7))],
+              "DIGIN": ["Out1"], "ETHERNET": ["Out1"]}
+
+
+def _blueprints_rsi4(types: list[str]) -> str:
+    """The BlueprintCollections section: the editor's blueprint of every element type the
+    context uses (ports, parameters with index, range and default), as WorkVisual keeps them."""
+    p = "      "
+    out = ['   <!-- Do not change! Blueprints of the element types this context uses (WorkVisual\'s editor reads them). -->',
+           '   <BlueprintCollections SchemaVersion="2.0.0" xmlns="RsiBlueprint">',
+           '      <BlueprintCollection Name="RSI" Version="2.1.0">']
+    for subset in ("Communication", "Motion"):
+        members = [t for t in types if _SUBSET[t] == subset]
+        if not members:
+            continue
+        out.append(f'{p}   <Subset Name="{subset}">')
+        for t in members:
+            ref = OBJECTS[t]
+            out.append(f'{p}      <Element Name="{ref.name4}" Id="{ref.type_id}">')
+            ins = _IN_PORTS.get(t, [])
+            if ins:
+                out.append(f"{p}         <Inputs>")
+                for i, n in enumerate(ins):
+                    dyn = f' IsMandatory="false" IsDynamic="true" DynamicCopiesCount="{ref.inputs}"' if ref.dynamic_inputs else ""
+                    out.append(f'{p}            <Input Name="{n}" Index="{i}"{dyn} />')
+                out.append(f"{p}         </Inputs>")
+            outs = _OUT_PORTS.get(t, [])
+            if outs:
+                out.append(f"{p}         <Outputs>")
+                for i, n in enumerate(outs):
+                    dyn = f' IsDynamic="true" DynamicCopiesCount="{ref.outputs}"' if t == "ETHERNET" else ""
+                    out.append(f'{p}            <Output Name="{n}" Index="{i}"{dyn} />')
+                out.append(f"{p}         </Outputs>")
+            out.append(f"{p}         <Parameters>")
+            for pr in ref.params:
+                if t == "DIGIN" and pr.name == "DataSize":
+                    continue
+                kind = {"string": "StringParameter", "int": "IntParameter"}.get(pr.kind, "DoubleParameter")
+                rng = (f' Min="{pr.min:g}"' if pr.min is not None else "") + (f' Max="{pr.max:g}"' if pr.max is not None else "")
+                runtime = ' CanBeSetAtRuntime="false"' if pr.name == "ConfigFile" else ""
+                default = _BLUEPRINT_DEFAULTS.get((t, pr.name), "0")
+                out.append(f'{p}            <{kind} Name="{pr.name}" Index="{pr.id4}"{runtime}{rng} Default="{default}" />')
+            out.append(f"{p}         </Parameters>")
+            out.append(f"{p}      </Element>")
+        out.append(f"{p}   </Subset>")
+    out += ["      </BlueprintCollection>", "   </BlueprintCollections>"]
+    return "\n".join(out)
+
+
+_BLUEPRINT_DEFAULTS = {("ETHERNET", "ConfigFile"): "RSIEthernet.xml", ("ETHERNET", "Timeout"): "10",
+                       ("ETHERNET", "Flag"): "-1", ("ETHERNET", "Precision"): "1", ("STOP", "Mode"): "4",
+                       ("MAP2ANOUT", "Index"): "1", ("DIGIN", "Index"): "1",
+                       **{("AXISCORR", f"LowerLim{a}"): "-5" for a in AXES},
+                       **{("AXISCORR", f"UpperLim{a}"): "5" for a in AXES},
+                       **{("AXISCORRMON", f"Max{a}"): "6" for a in AXES},
+                       **{("AXISCORRMON", f"MaxE{i}"): "6" for i in range(1, 7)}}
+
+
+def _objects_rsi3(ctx: dict) -> tuple[str, str, str]:
+    """The RSI 3.x set: RSIObjects of the .rsi.xml (indices from 1), the RSIVisual model
+    (.rsi) and its diagram (.rsi.diagram)."""
+    objs = _context_objects(ctx)
+    ids = _ids(objs, 3)
+    o = []
+    p = "    "
+    for ob in objs:
+        ref = OBJECTS[ob.type]
+        o.append(f'  <RSIObject ObjType="{ob.type}" ObjTypeID="{ref.type_id}" ObjID="{ids[ob.stem]}">')
+        if ob.inputs:
+            o.append(p + "<Inputs>")
+            o.extend(f'{p}  <Input InIdx="{i + 1}" OutObjID="{ids[src]}" OutIdx="{out + 1}" />' for i, src, out in ob.inputs)
+            o.append(p + "</Inputs>")
+        o.append(p + "<Parameters>")
+        for name, value in ob.params:
+            n3 = _param_name3(ob, name)
+            extra = 'IsRuntime="false" ' if name == "ConfigFile" else ""
+            o.append(f'{p}  <Parameter Name="{n3}" ParamID="{ref.params_by_name[n3].id3}" ParamValue="{value}" {extra}/>')
+        o.append(p + "</Parameters>")
+        o.append("  </RSIObject>")
+    return "\n".join(o), _model_rsi3(objs, ids), _diagram_rsi3(objs, ids)
+
+
+def _ports3(ob: _Obj, objs: list[_Obj]) -> tuple[list[str], list[str]]:
+    if ob.type == "ETHERNET":
+        n_out = max(i for o in objs for _, src, i in o.inputs if src == "ETHERNET") + 1
+        return [f"In{k + 1}" for k in range(max(1, len(ob.inputs)))], [f"Out{k + 1}" for k in range(n_out)]
+    return _IN_PORTS.get(ob.type, []), _OUT_PORTS.get(ob.type, [])
+
+
+def _model_rsi3(objs: list[_Obj], ids: dict[str, str]) -> str:
+    """The RSIVisual model (.rsi): every element with its ports, wiring and parameters."""
+    kinds = {"string": "System.FileName", "int": "System.Int32", "double": "System.Double"}
+    lines = ['<?xml version="1.0" encoding="utf-8"?>',
+             '<rSIModel dslVersion="1.0.0.0" name="" xmlns="http://schemas.microsoft.com/dsltools/RSIVisual">',
+             "  <rSIObjects>"]
+    for ob in objs:
+        ref = OBJECTS[ob.type]
+        ins, outs = _ports3(ob, objs)
+        dyn = ref.inputs if ref.dynamic_inputs else 0
+        lines.append(f'    <rSIElement name="{ids[ob.stem]}" objType="{ob.type}" objTypeID="{ref.type_id}" '
+                     f'maxInputs="{dyn}" maxOutputs="{ref.outputs if ob.type == "ETHERNET" else 0}">')
+        if ins:
+            wired = {i: (src, out) for i, src, out in ob.inputs}
+            lines.append("      <rSIInPorts>")
+            for i, n in enumerate(ins):
+                if i in wired:
+                    src, out = wired[i]
+                    src_outs = _ports3(next(x for x in objs if x.stem == src), objs)[1]
+                    lines += [f'        <rSIInPort name="{n}" mandatory="false">', "          <source>",
+                              f'            <rSIOutPortMoniker name="//{ids[src]}/{src_outs[out]}" />',
+                              "          </source>", "        </rSIInPort>"]
+                else:
+                    lines.append(f'        <rSIInPort name="{n}" mandatory="false" />')
+            lines.append("      </rSIInPorts>")
+        if outs:
+            lines.append("      <rSIOutPorts>")
+            lines += [f'        <rSIOutPort name="{n}" />' for n in outs]
+            lines.append("      </rSIOutPorts>")
+        lines.append("      <rSIParameters>")
+        for name, value in ob.params:
+            n3 = _param_name3(ob, name)
+            pr = ref.params_by_name[n3]
+            lo = -2147483648 if pr.min is None else f"{pr.min:g}"
+            hi = 2147483647 if pr.max is None else f"{pr.max:g}"
+            rt = ' isRuntime="false"' if name == "ConfigFile" else ""
+            lines.append(f'        <rSIParameter name="{n3}" value="{value}" paramType="{kinds[pr.kind]}" minVal="{lo}" '
+                         f'maxVal="{hi}" isEnum="false"{rt} index="{pr.id3}" />')
+        lines.append("      </rSIParameters>")
+        lines.append("    </rSIElement>")
+    lines += ["  </rSIObjects>", "</rSIModel>"]
+    return "\n".join(lines)
+
+
+def _diagram_rsi3(objs: list[_Obj], ids: dict[str, str]) -> str:
+    """The RSIVisual layout (.rsi.diagram): one shape per element with its port shapes, one
+    connector per wire (ids are stable: derived from the element and port names)."""
+    import uuid
+
+    def sid(*parts) -> str:
+        return str(uuid.uuid5(uuid.NAMESPACE_URL, "layla-rsi/" + "/".join(parts)))
+
+    lines = ['<?xml version="1.0" encoding="utf-8"?>',
+             '<rSIObjectDiagram dslVersion="1.0.0.0" absoluteBounds="0, 0, 16, 14" name="layla">',
+             '  <rSIModelMoniker name="/" />', "  <nestedChildShapes>"]
+    for ob in objs:
+        ins, outs = _ports3(ob, objs)
+        x, y = ob.at[0] / 100.0, ob.at[1] / 100.0
+        h = 0.5 + 0.4 * max(len(ins), len(outs), 1)
+        oid = ids[ob.stem]
+        lines.append(f'    <rSIElementShape Id="{sid(oid)}" absoluteBounds="{x:g}, {y:g}, 1.5, {h:g}" fillColor="BlanchedAlmond">')
+        lines.append(f'      <rSIElementMoniker name="//{oid}" />')
+        lines.append("      <relativeChildShapes>")
+        for k, n in enumerate(ins):
+            lines += [f'        <rSIInPortShape Id="{sid(oid, "in", n)}" absoluteBounds="{x - 0.4:g}, {y + 0.25 + 0.4 * k:g}, 0.4, 0.075" fillColor="White">',
+                      f'          <rSIInPortMoniker name="//{oid}/{n}" />', "        </rSIInPortShape>"]
+        for k, n in enumerate(outs):
+            lines += [f'        <rSIOutPortShape Id="{sid(oid, "out", n)}" absoluteBounds="{x + 1.5:g}, {y + 0.25 + 0.4 * k:g}, 0.4, 0.075" fillColor="White">',
+                      f'          <rSIOutPortMoniker name="//{oid}/{n}" />', "        </rSIOutPortShape>"]
+        lines += ["      </relativeChildShapes>", "    </rSIElementShape>"]
+    for ob in objs:
+        ins, _ = _ports3(ob, objs)
+        for i, src, out in ob.inputs:
+            src_outs = _ports3(next(x for x in objs if x.stem == src), objs)[1]
+            lines += ["    <rSISignalConnector>", "      <nodes>",
+                      f'        <rSIInPortShapeMoniker Id="{sid(ids[ob.stem], "in", ins[i])}" />',
+                      f'        <rSIOutPortShapeMoniker Id="{sid(ids[src], "out", src_outs[out])}" />',
+                      "      </nodes>", "    </rSISignalConnector>"]
+    lines += ["  </nestedChildShapes>", "</rSIObjectDiagram>"]
+    return "\n".join(lines)
 
 
 def _version() -> str:
@@ -335,6 +509,23 @@ def render(cell, options: ExportOptions | None = None, *, cell_source: str | Non
                   create_note=("RSI 4.x: the context name without extension (" + context_file + ")"
                                if opt.rsi_version == 4 else
                                "RSI 3.x: the .rsi name; the controller runs " + context_file))
+    ac = "AxisCorr_1" if opt.rsi_version == 4 else "AXISCORR1"
+    acm = "AxisCorrMon_1" if opt.rsi_version == 4 else "AXISCORRMON1"
+    wv = []
+    for i, a in enumerate(AXES):
+        wv.append(f"LAYLA_HOME[{i + 1}] = {_num(cell.robot.home_deg[i])}")
+        wv.append(f"LAYLA_XLO[{i + 1}] = {_num(lower[i])}")
+        wv.append(f"LAYLA_XHI[{i + 1}] = {_num(upper[i])}")
+    wc = []
+    for i, a in enumerate(AXES):
+        for obj, par, var in ((ac, f"LowerLim{a}", "LAYLA_LO"), (ac, f"UpperLim{a}", "LAYLA_HI"),
+                              (acm, f"Max{a}", "LAYLA_MAX")):
+            wc += [f'ret = RSI_SETPUBLICPAR(CONTID, "{obj}", "{par}", {var}[{i + 1}])',
+                   "IF (ret <> RSIOK) THEN", "  HALT", "ENDIF"]
+    more = [f"{opt.name}.rsi", f"{opt.name}.rsi.diagram"] if opt.rsi_version == 3 else []
+    values.update(more_files_krl="".join(f";   C:\\KRC\\ROBOTER\\Config\\User\\Common\\SensorInterface\\{m}\n" for m in more))
+    values.update(window_values="\n".join(wv), window_calls="\n".join(wc),
+                  rsi_on_args="#ABSOLUTE" if opt.rsi_version == 3 else f"#ABSOLUTE, {ipo_mode}")
     files: dict[str, str] = {}
     files[f"{opt.name}.src"] = _fill(_template("layla_rsi.src.in"), values)
     comments = {"DEF_Delay": "late cycles counted by the robot (the Timeout counter)",
@@ -347,11 +538,14 @@ def render(cell, options: ExportOptions | None = None, *, cell_source: str | Non
         eth, header=[generated, f"RSI Ethernet configuration of LayLa cell '{cell.name}'. Same format in RSI 3.x "
                                 f"and 4.x."], comments=comments)
     if opt.rsi_version == 4:
-        objects, constructs = _objects_rsi4(ctx)
+        objects, blueprints, constructs = _objects_rsi4(ctx)
         files[context_file] = _fill(_template("context.rsix.in"),
-                                    dict(values, objects=objects, constructs=constructs))
+                                    dict(values, objects=objects, blueprints=blueprints, constructs=constructs))
     else:
-        files[context_file] = _fill(_template("context.rsi.xml.in"), dict(values, objects=_objects_rsi3(ctx)))
+        objects, model, diagram = _objects_rsi3(ctx)
+        files[context_file] = _fill(_template("context.rsi.xml.in"), dict(values, objects=objects))
+        files[f"{opt.name}.rsi"] = model + "\n"
+        files[f"{opt.name}.rsi.diagram"] = diagram + "\n"
 
     elements = []
     for section, els in (("robot sends", eth.send), ("LayLa replies", eth.receive)):
@@ -376,7 +570,9 @@ def render(cell, options: ExportOptions | None = None, *, cell_source: str | Non
     files["README.txt"] = _fill(_template("README.txt.in"), dict(
         values, elements="\n".join(elements), diagram="\n".join(diagram), window=window,
         src_pad=" " * (width - len(opt.name) - 4), context_pad=" " * (width - len(context_file)),
-        ethernet_pad=" " * (width - len(ethernet_file))))
+        ethernet_pad=" " * (width - len(ethernet_file)),
+        more_files="".join(f"  {m:<{width}} -> C:\\KRC\\ROBOTER\\Config\\User\\Common\\SensorInterface\\  (RSIVisual)\n"
+                           for m in more)))
     files = {n: t.replace("\r\n", "\n").replace("\n", "\r\n") for n, t in files.items()}  # the controller is Windows
     return Rendered(files, eth, lower, upper, warnings)
 

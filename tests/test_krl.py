@@ -20,6 +20,7 @@ import pytest
 
 from cli.main import main as layla
 from layla_daemon.krl_export import ExportError, ExportOptions, axiscorr_window, export, render
+from layla_daemon.krl_reference import FILES, OBJECTS, check_export
 from layla_daemon.rsi_config import ReplyFormat, check_reply, parse_context, parse_ethernet_config
 from layla_planner.cell import CellConfig, RobotConfig, RsiConfig, load_cell
 from rsi_emulator import Emulator, EmulatorConfig
@@ -59,10 +60,23 @@ def test_export_writes_the_four_files_from_the_cell(tmp_path):
     assert "DEF layla_rsi( )" in src
     home = "PTP {A1 80, A2 -60, A3 70, A4 1.5, A5 85, A6 -2}"
     assert src.count(home) == 2
-    i = [src.index("\n" + s) for s in (home, 'ret = RSI_CREATE("layla_rsi", CONTID, TRUE)', "ret = RSI_ON(#ABSOLUTE, #IPO_FAST)",
-                                "RSI_MOVECORR()", "ret = RSI_OFF()", "ret = RSI_DELETE(CONTID)")]
-    assert i == sorted(i)  # home, create, on, correction loop, off, delete
-    assert "$ANOUT[1] = 0.0" in src and "WHEN $FLAG[1]==TRUE DO LAYLA_LASER_OFF" in src
+    i = [src.index("\n" + s) for s in (home, 'ret = RSI_CREATE("layla_rsi", CONTID, TRUE)',
+                                "  LAYLA_LO[I] = $SOFTN_END[I] - LAYLA_HOME[I]",
+                                'ret = RSI_SETPUBLICPAR(CONTID, "AxisCorr_1", "LowerLimA1", LAYLA_LO[1])',
+                                "$FLAG[1] = FALSE", "ret = RSI_ON(#ABSOLUTE, #IPO_FAST)", "RSI_MOVECORR()",
+                                "ret = RSI_OFF()", "$ANOUT[1] = 0.0", "ret = RSI_DELETE(CONTID)")]
+    # home, create, window at run time, flag reset, on, correction loop, off, laser off, delete
+    assert i == sorted(i)
+    assert src.count("\n$ANOUT[1] = 0.0") == 1 and "WHEN $FLAG[1]==TRUE DO LAYLA_LINK_LOST" in src
+    # the link-lost routine writes the output only after RSI_OFF, and resets the flag
+    handler = src[src.index("DEF LAYLA_LINK_LOST"):]
+    assert handler.index("r = RSI_OFF()") < handler.index("$ANOUT[1] = 0.0") < handler.index("$FLAG[1] = FALSE")
+    # the exported window is what the program compares the controller's limits with
+    lo, hi = axiscorr_window(c)
+    for k in range(6):
+        assert f"LAYLA_XLO[{k + 1}] = {lo[k]:g}" in src and f"LAYLA_XHI[{k + 1}] = {hi[k]:g}" in src
+        assert f"LAYLA_HOME[{k + 1}] = {c.robot.home_deg[k]:g}" in src
+    assert src.count("RSI_SETPUBLICPAR(") == 18 and check_export(tmp_path / "krl") == []
     assert "192.168.10.1:50200" in src and 'Type="LayLaAFP"' in src
     eth = parse_ethernet_config(tmp_path / "krl" / "layla_rsi_ethernet.xml")
     assert (eth.ip_number, eth.port, eth.sentype) == ("192.168.10.1", 50200, "LayLaAFP")
@@ -78,13 +92,18 @@ def test_export_writes_the_four_files_from_the_cell(tmp_path):
 
 
 def test_rsi3_and_12ms_variants():
-    r = render(cell(cycle_ms=12), ExportOptions(rsi_version=3, name="afp_rsi"))
-    assert set(r.files) == {"afp_rsi.src", "afp_rsi.rsi.xml", "afp_rsi_ethernet.xml", "README.txt"}
+    r = render(cell(listen_host="10.0.0.2"), ExportOptions(rsi_version=3, name="afp_rsi"))
+    assert set(r.files) == {"afp_rsi.src", "afp_rsi.rsi.xml", "afp_rsi.rsi", "afp_rsi.rsi.diagram",
+                            "afp_rsi_ethernet.xml", "README.txt"}
     src = r.files["afp_rsi.src"]
-    assert 'RSI_CREATE("afp_rsi.rsi", CONTID, TRUE)' in src and "RSI_ON(#ABSOLUTE, #IPO)" in src
+    assert 'RSI_CREATE("afp_rsi.rsi", CONTID, TRUE)' in src and "ret = RSI_ON(#ABSOLUTE)\r\n" in src
+    assert 'RSI_SETPUBLICPAR(CONTID, "AXISCORRMON1", "MaxA6", LAYLA_MAX[6])' in src
     ctx = parse_context(r.files["afp_rsi.rsi.xml"].encode())
     assert ctx.version == 3 and ctx.config_file == "afp_rsi_ethernet.xml"
     assert 'ObjType="AXISCORR" ObjTypeID="33"' in r.files["afp_rsi.rsi.xml"]
+    assert "afp_rsi.rsi.diagram" in r.files["README.txt"]
+    r = render(cell(cycle_ms=12, listen_host="10.0.0.2"))
+    assert "ret = RSI_ON(#ABSOLUTE, #IPO)\r\n" in r.files["layla_rsi.src"]
 
 
 def test_axiscorr_deg_cuts_the_window():
@@ -96,11 +115,15 @@ def test_axiscorr_deg_cuts_the_window():
 @pytest.mark.parametrize("c, opt, words", [
     (cell(listen_host="0.0.0.0"), ExportOptions(), "give the daemon's address on the RSI network"),
     (cell(cycle_ms=8), ExportOptions(), "rsi.cycle_ms must be 4 (#IPO_FAST) or 12 (#IPO)"),
-    (CellConfig(robot=RobotConfig(home_deg=(0.0, 0.0, 90.0, 0.0, 90.0, 0.0))), ExportOptions(),
+    (CellConfig(robot=RobotConfig(home_deg=(0.0, 0.0, 90.0, 0.0, 90.0, 0.0))), ExportOptions(emulator=True),
      "robot.home_deg A2=0° is outside the software limits"),
-    (cell(), ExportOptions(name="9lives"), "must be a KRL name"),
-    (cell(), ExportOptions(laser_anout=40), "laser analog output must be 1..32"),
-    (cell(), ExportOptions(digital_inputs=(("Di x", 1),)), "not a valid XML name"),
+    (cell(), ExportOptions(name="9lives", emulator=True), "must be a KRL name"),
+    (cell(), ExportOptions(laser_anout=40, emulator=True), "laser analog output must be 1..32"),
+    (cell(), ExportOptions(digital_inputs=(("Di x", 1),), emulator=True), "not a valid XML name"),
+    (cell(), ExportOptions(), "the robot cannot reach 127.0.0.1 (loopback): give the daemon's address on the RSI "
+                              "network with --sensor-ip IP"),
+    (cell(listen_host="10.0.0.2"), ExportOptions(flag=1000), "--flag must be a $FLAG index 1..999"),
+    (cell(listen_host="10.0.0.2", cycle_ms=12), ExportOptions(rsi_version=3), "RSI 3 export: rsi.cycle_ms must be 4"),
 ])
 def test_export_errors(c, opt, words):
     with pytest.raises(ExportError, match=re.escape(words)):
@@ -108,7 +131,7 @@ def test_export_errors(c, opt, words):
 
 
 def test_warnings_for_addresses_a_robot_cannot_use():
-    assert "loopback: right for the emulator, unreachable for a robot" in render(cell()).warnings[0]
+    assert "loopback: exported for the emulator" in render(cell(), ExportOptions(emulator=True)).warnings[0]
     assert "reserves 192.168.0.x" in render(cell(listen_host="192.168.0.5")).warnings[0]
 
 
@@ -121,7 +144,7 @@ def test_cli_export_and_check(tmp_path, capsys):
     text = capsys.readouterr().out
     assert "robot -> 10.10.10.1:50300 every 4 ms" in text and "layla_rsi.rsix" in text
     assert parse_context(out / "layla_rsi.rsix").digin == {1: 17} and parse_context(out / "layla_rsi.rsix").anout == {8: 3}
-    assert layla(["krl", "export", "--cell", str(c), "--out", str(out)]) == 2
+    assert layla(["krl", "export", "--cell", str(c), "--out", str(out), "--sensor-ip", "10.10.10.1"]) == 2
     assert "would overwrite" in capsys.readouterr().err
     # check: the exported files agree with a cell that listens on that address
     c2 = write_cell(tmp_path / "cell2.toml", listen_host="10.10.10.1", listen_port=50300, sensor_type="LayLaAFP")
@@ -142,6 +165,9 @@ def test_cli_export_usage_errors(tmp_path, capsys):
     c = write_cell(tmp_path / "c.toml", listen_host="0.0.0.0")
     assert layla(["krl", "export", "--cell", str(c), "--out", str(tmp_path / "o")]) == 2
     assert "layla: error: rsi.listen_host is 0.0.0.0" in capsys.readouterr().err
+    assert layla(["krl", "export", "--out", str(tmp_path / "o")]) == 2  # the reference cell: 127.0.0.1
+    assert "--sensor-ip IP" in capsys.readouterr().err
+    assert layla(["krl", "export", "--out", str(tmp_path / "o"), "--emulator"]) == 0
 
 
 # ------------------------------------------------------------------ layla rsi listen vs the emulator
@@ -183,7 +209,7 @@ def listen(args: list[str], out: Out) -> tuple[threading.Thread, dict]:
 def exported_cell(tmp_path, **rsi) -> tuple[Path, Path]:
     rsi.setdefault("listen_port", free_port())
     c = write_cell(tmp_path / "cell.toml", **rsi)
-    r, _ = export(load_cell(c), tmp_path / "krl")
+    r, _ = export(load_cell(c), tmp_path / "krl", ExportOptions(emulator=True))
     return c, tmp_path / "krl" / r.ethernet_file
 
 
@@ -248,7 +274,7 @@ def test_listen_port_in_use(tmp_path, capsys):
 
 
 def test_export_with_the_laser_disabled():
-    r = render(cell(), ExportOptions(laser=False))
+    r = render(cell(), ExportOptions(laser=False, emulator=True))
     eth = parse_ethernet_config(r.files[r.ethernet_file])
     assert eth.receive_element("Laser") is None
     assert parse_context(r.files[r.context_file].encode()).anout == {}
@@ -284,3 +310,133 @@ def test_listener_verdicts_without_sockets():
     assert lst.foreign == 1
     lst.stop = True
     assert b"<Stop>1</Stop>" in lst.handle(rob(ipoc + 12, 0), addr, 0, 99.0, parse_rob, RsiParseError)
+
+
+# ------------------------------------------------------------------ every export variant vs the reference structure
+VARIANTS = {
+    "rsi4": (dict(listen_host="10.0.0.2"), dict()),
+    "rsi4-12ms": (dict(listen_host="10.0.0.2", cycle_ms=12), dict()),
+    "rsi4-no-laser-no-inputs": (dict(listen_host="10.0.0.2"), dict(laser=False, digital_inputs=())),
+    "rsi4-window-40": (dict(listen_host="10.0.0.2", axiscorr_deg=40.0), dict(flag=999, laser_anout=4)),
+    "rsi4-emulator": (dict(), dict(emulator=True)),
+    "rsi3": (dict(listen_host="10.0.0.2"), dict(rsi_version=3)),
+    "rsi3-no-laser": (dict(listen_host="10.0.0.2"), dict(rsi_version=3, laser=False,
+                                                          digital_inputs=(("ToolReady", 17),))),
+    "rsi3-emulator": (dict(), dict(rsi_version=3, emulator=True)),
+}
+
+
+def _params(obj, version):
+    """(name, parameter id) of an exported object, in file order."""
+    pid = "ParamId" if version == 4 else "ParamID"
+    return [(p.get("Name"), int(p.get(pid))) for sect in obj for p in sect if sect.tag.endswith("Parameters")]
+
+
+@pytest.mark.parametrize("variant", sorted(VARIANTS))
+def test_every_export_variant_matches_the_reference_structure(variant, tmp_path, capsys):
+    import xml.etree.ElementTree as ET
+
+    rsi, opt = VARIANTS[variant]
+    c = cell(**rsi)
+    out = tmp_path / "krl"
+    r, paths = export(c, out, ExportOptions(**opt))
+    version = opt.get("rsi_version", 4)
+    assert sorted(p.name for p in paths) == sorted([f.format(n="layla_rsi") for f in FILES[version]] + ["README.txt"])
+    assert check_export(out, emulator_ok=opt.get("emulator", False)) == []
+    # element by element: each object's type id and parameters (names, ids, order) as the reference has them
+    root = ET.parse(out / r.context_file).getroot()
+    if version == 4:
+        assert [ch.tag.split("}")[1] for ch in root] == ["RsiObjects", "BlueprintCollections", "Constructs"]
+        objs = list(root[0])
+        blueprints = {e.get("Name"): e for e in root[1].iter() if e.tag.endswith("}Element")}
+    else:
+        objs = list(root)
+    seen = set()
+    for o in objs:
+        typ = o.get("ObjType").upper()
+        ref = OBJECTS[typ]
+        seen.add(typ)
+        assert o.get("ObjTypeId" if version == 4 else "ObjTypeID") == str(ref.type_id)
+        assert o.get("ObjType") == (ref.name4 if version == 4 else ref.name3)
+        want = [(p.name, p.id4 if version == 4 else p.id3) for p in ref.params
+                if not (typ == "DIGIN" and p.name == ("DataSize" if version == 4 else "DataType"))]
+        assert _params(o, version) == want, typ
+        if version == 4:  # the blueprint of the type names the same parameters at the same indices
+            bp = blueprints[ref.name4]
+            assert bp.get("Id") == str(ref.type_id)
+            assert [(p.get("Name"), int(p.get("Index"))) for sect in bp if sect.tag.endswith("Parameters")
+                    for p in sect] == want
+    assert {"ETHERNET", "AXISCORR", "AXISCORRMON", "STOP"} <= seen
+    assert ("MAP2ANOUT" in seen) == opt.get("laser", True)
+    if version == 3:  # RSIVisual's model and diagram have the same objects
+        model = ET.parse(out / "layla_rsi.rsi").getroot()
+        names = [e.get("name") for e in model.iter() if e.tag.endswith("rSIElement")]
+        assert sorted(names) == sorted(o.get("ObjID") for o in objs)
+        diagram = (out / "layla_rsi.rsi.diagram").read_text()
+        assert all(f'name="//{n}"' in diagram for n in names)
+    # layla krl check on the directory: structure and cell agree
+    cf = write_cell(tmp_path / "cell.toml", **rsi)
+    args = ["krl", "check", str(out), "--cell", str(cf)] + (["--emulator"] if opt.get("emulator") else [])
+    if opt.get("laser", True):
+        assert layla(args) == 0, capsys.readouterr().out
+        assert "ok: the controller files and the cell agree" in capsys.readouterr().out
+    else:  # exported without the laser: the one difference check reports is the daemon's Laser element
+        assert layla(args) == 1
+        text = capsys.readouterr().out
+        assert text.count("problem:") == 1 and "<Laser> is not in the RECEIVE section" in text, text
+    if not opt.get("emulator") and version == 4:  # the same files, checked as if for the emulator: still fine;
+        assert check_export(out, emulator_ok=True) == []  # a loopback address without --emulator is not
+        assert layla(["krl", "export", "--cell", str(write_cell(tmp_path / "lo.toml")), "--out",
+                      str(tmp_path / "lo")]) == 2
+    # the emulator loads the set
+    cfg = EmulatorConfig.from_rsi_config(out / r.ethernet_file, start_deg=c.robot.home_deg)
+    lo, hi = axiscorr_window(c)
+    assert cfg.axiscorr_lower_deg == pytest.approx(lo) and cfg.axiscorr_upper_deg == pytest.approx(hi)
+    assert cfg.inputs == tuple(("Di", n, "0") for n, _ in opt.get("digital_inputs", (("ToolReady", 1), ("LaserReady", 2))))
+    from rsi_emulator import Controller
+
+    assert Controller(cfg).tick().data.startswith(b'<Rob Type="KUKA">')
+
+
+@pytest.mark.parametrize("edit, words", [
+    (("layla_rsi.rsix", "BlueprintCollections", "Blueprints"), "sections"),
+    (("layla_rsi.rsix", 'Name="Flag" ParamId="3" ParamValue="1"', 'Name="Flag" ParamId="3" ParamValue="1000"'),
+     "parameter Flag=1000 outside -1..999"),
+    (("layla_rsi.rsix", 'Name="Precision" ParamId="7"', 'Name="Precision" ParamId="8"'),
+     "parameter Precision ParamId='8', expected 7"),
+    (("layla_rsi.rsix", 'ObjTypeId="33"', 'ObjTypeId="34"'), "ObjTypeId='34', expected 33"),
+    (("layla_rsi.rsix", '<Input InIdx="5" OutObjId="Ethernet_1" OutIdx="5" />', '<Input InIdx="6" OutObjId="Ethernet_1" OutIdx="5" />'),
+     "input index 6 outside the object's 6 inputs"),
+    (("layla_rsi.src", "ret = RSI_OFF()\r\nIF (ret <> RSIOK) THEN\r\n  HALT\r\nENDIF\r\n; RSI is off",
+      "$ANOUT[1] = 0.0\r\nret = RSI_OFF()\r\nIF (ret <> RSIOK) THEN\r\n  HALT\r\nENDIF\r\n; RSI is off"),
+     "$ANOUT written while RSI runs"),
+    (("layla_rsi.src", "r = RSI_OFF()\r\n", ""), "$ANOUT written in LAYLA_LINK_LOST before RSI_OFF"),
+    (("layla_rsi.src", "RSI_ON(#ABSOLUTE, #IPO_FAST)", "RSI_ON(#RELATIVE)"), "no RSI_ON call"),
+    (("layla_rsi.src", '"UpperLimA4", LAYLA_HI[4]', '"UpperLimX", LAYLA_HI[4]'), "does not set UpperLimA4"),
+    (("layla_rsi.src", "$FLAG[1] = FALSE", "$FLAG[1000] = FALSE"), "$FLAG[1000] outside 1..999"),
+    (("layla_rsi_ethernet.xml", "10.0.0.2", "127.0.0.1"), "IP_NUMBER 127.0.0.1 is loopback: a robot cannot reach it"),
+])
+def test_check_names_what_differs_from_the_reference(tmp_path, edit, words):
+    out = tmp_path / "krl"
+    export(cell(listen_host="10.0.0.2"), out)
+    name, old, new = edit
+    f = out / name
+    with open(f, encoding="cp1252", newline="") as fh:
+        text = fh.read()
+    assert old in text
+    with open(f, "w", encoding="cp1252", newline="") as fh:
+        fh.write(text.replace(old, new))
+    problems = check_export(out)
+    assert any(words in p for p in problems), problems
+
+
+def test_check_rsi3_set_needs_all_three_files(tmp_path):
+    out = tmp_path / "krl"
+    export(cell(listen_host="10.0.0.2"), out, ExportOptions(rsi_version=3))
+    src = out / "layla_rsi.src"
+    text = src.read_text(encoding="cp1252")
+    src.write_text(text.replace("RSI_ON(#ABSOLUTE)", "RSI_ON(#ABSOLUTE, #IPO_FAST)"), encoding="cp1252")
+    assert any("RSI 3 references call RSI_ON(#ABSOLUTE)" in p for p in check_export(out))
+    (out / "layla_rsi.rsi.diagram").unlink()
+    assert check_export(out) == [f"{out}: layla_rsi.rsi.diagram missing (an RSI 3 set has layla_rsi.src, layla_rsi.rsi, "
+                                 f"layla_rsi.rsi.diagram, layla_rsi.rsi.xml, layla_rsi_ethernet.xml)"]

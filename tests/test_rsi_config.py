@@ -76,7 +76,7 @@ def exported(tmp_path):
         rsi.setdefault("listen_port", 50001)
         c = cell(**rsi)
         out = tmp_path / f"krl{rsi_version}"
-        r, _ = export(c, out, ExportOptions(rsi_version=rsi_version))
+        r, _ = export(c, out, ExportOptions(rsi_version=rsi_version, emulator=True))
         return c, out / r.ethernet_file, out / r.context_file
     return make
 
