@@ -15,13 +15,21 @@ the reply latency of this machine. The robot does not move. It warns when the ro
 replies as late although they left in time: the controller rejects them (sensor type or
 receive elements differ from its Ethernet configuration). At the end (--duration, Ctrl-C) it
 sends <Stop>1</Stop>, which ends RSI_MOVECORR() in the LayLa KRL program cleanly.
-Run it instead of the daemon (they share the port): start it first, then the KRL program."""
+Run it instead of the daemon (they share the port): start it first, then the KRL program.
+
+When the robot stops sending it names the likely reason (the RSI emulator's exact reason when
+one runs on this machine: its status file; otherwise from the link: a Delay at the Timeout).
+--skip-every N leaves every N-th packet unanswered (one late cycle, never two in a row; the
+robot holds its zero correction): it tells whether the controller's Timeout counts late cycles
+in a row (RSI keeps running past Timeout skipped replies) or cumulatively (RSI stops after
+Timeout of them) - see docs/bringup.md."""
 
 LISTEN_EPILOG = """\
 examples:
   layla rsi listen --cell /etc/layla/cell.toml                 # until Ctrl-C
   layla rsi listen --cell cell.toml --duration 60
   layla rsi listen --rsi-config krl/layla_rsi_ethernet.xml     # port and type from the XML
+  layla rsi listen --cell cell.toml --skip-every 10 --duration 20   # how does the Timeout count?
 exit status: 0 packets were answered and accepted, 1 no packets / replies rejected / RSI ended
 without our Stop flag, 2 usage error (e.g. the port is in use: is the daemon running?)"""
 
@@ -44,6 +52,9 @@ def register(subparsers) -> None:
     q.add_argument("--sensor-type", metavar="TYPE", help="send this <Sen Type> instead of the configured one")
     q.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: until Ctrl-C)")
     q.add_argument("--no-stop", action="store_true", help="do not send the Stop flag at the end")
+    q.add_argument("--skip-every", type=int, metavar="N", default=None,
+                   help="leave every N-th packet unanswered (N >= 2): tells whether the Timeout counts late cycles "
+                        "in a row or cumulatively")
     q.add_argument("--quiet", "-q", action="store_true", help="no line per second, only events and the summary")
     q.set_defaults(func=run_listen)
 
@@ -63,8 +74,14 @@ class Listener:
     #: answered it: the replies are not accepted (at most; fewer with a small Timeout).
     REJECT_AFTER = 20
 
-    def __init__(self, reply, cycle_ms: int, out, timeout: int = 100) -> None:
+    def __init__(self, reply, cycle_ms: int, out, timeout: int = 100, skip_every: int | None = None,
+                 port: int | None = None) -> None:
         self.reply = reply
+        self.timeout = timeout
+        self.skip_every = skip_every
+        self.skipped = 0
+        self.port = port
+        self.silent = False
         self.cycle_ms = cycle_ms
         self.out = out
         self.reject_after = max(3, min(self.REJECT_AFTER, timeout - 2))
@@ -103,6 +120,12 @@ class Listener:
             self.foreign += 1
             return None
         stop = self.stop and self.reply.has_stop
+        if self.skip_every and not stop and (self.total + self.skipped + 1) % self.skip_every == 0:
+            self.skipped += 1  # no reply: one late cycle for the robot (it holds the zero correction)
+            self.last_ipoc, self.last_delay = pkt.ipoc, pkt.delay or 0
+            self.max_delay = max(self.max_delay, self.last_delay)
+            self.last_rx = now
+            return None
         out = self.reply.format(pkt.ipoc, (0.0,) * 6, stop=stop)
         self.stop_sent = self.stop_sent or stop
         self.total += 1
@@ -149,10 +172,32 @@ class Listener:
 
     def on_silence(self) -> None:
         """The robot stopped sending (not after our Stop flag)."""
+        from layla_daemon.rsi_stop import explain_silence, read_emulator_status
+
+        self.silent = True
         if not self.rejected and self.rising >= 3:
             self.warn_rejected()
         self.say(f"the robot stopped sending after {self.total} packets (last Delay {self.last_delay}): RSI ended "
                  f"or stopped with an error - see the pendant's message window")
+        emu = read_emulator_status(self.port) if self.port is not None else None
+        why = explain_silence(last_delay=self.last_delay, timeout=self.timeout, stop_sent=self.stop_sent,
+                              emulator=emu)
+        self.say(f"stop reason{' (RSI emulator)' if emu and emu.get('stop') else ''}: {why}")
+
+    def timeout_verdict(self) -> str | None:
+        """With ``skip_every``: how the controller's Timeout counts, as far as this run tells."""
+        if not self.skip_every or not self.skipped:
+            return None
+        if self.silent and not self.stop_sent and self.max_delay < self.timeout:
+            return (f"the robot stopped after {self.skipped} skipped replies, never {self.max_delay + 1} late cycles "
+                    f"in a row (Timeout {self.timeout}): the Timeout counts late cycles CUMULATIVELY "
+                    f"(rsi-emulator --timeout-mode cumulative)")
+        if not self.silent and self.skipped >= self.timeout:
+            return (f"{self.skipped} skipped replies, at most {self.max_delay} in a row, and RSI kept running "
+                    f"(Timeout {self.timeout}): the Timeout counts CONSECUTIVE late cycles "
+                    f"(rsi-emulator --timeout-mode consecutive)")
+        return (f"{self.skipped} skipped replies (Timeout {self.timeout}): not enough to tell how the Timeout counts; "
+                f"run longer than Timeout x N packets")
 
     def report(self, t: float) -> None:
         if self.robot is None:
@@ -200,7 +245,10 @@ def run_listen(args, out=None) -> int:
     port = args.port if args.port is not None else eth.port
     if args.duration is not None and args.duration <= 0:
         raise CommandError("--duration must be > 0")
-    lst = Listener(ReplyFormat(eth), cell.rsi.cycle_ms, out, cell.rsi.timeout_packets)
+    if args.skip_every is not None and args.skip_every < 2:
+        raise CommandError("--skip-every must be >= 2")
+    lst = Listener(ReplyFormat(eth), cell.rsi.cycle_ms, out, cell.rsi.timeout_packets, skip_every=args.skip_every,
+                   port=port)
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     try:
         sock.bind((host, port))
@@ -267,6 +315,9 @@ def run_listen(args, out=None) -> int:
         silent_reported = True
         lst.say(f"RSI ended by our Stop flag after {lst.total} packets")
     lst.say(lst.summary(interrupted))
+    verdict = lst.timeout_verdict()
+    if verdict:
+        lst.say(f"layla rsi listen: {verdict}")
     if lst.total == 0:
         lst.say(f"layla rsi listen: no packet from the robot on {host}:{port}: check the cable and the RSI "
                 f"interface, IP_NUMBER and PORT in the controller's Ethernet configuration, the firewall, and "

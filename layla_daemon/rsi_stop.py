@@ -30,10 +30,10 @@ def emulator_status_path(sensor_port: int) -> Path:
     return Path(base) / f"layla-rsi-emulator-{int(sensor_port)}.json"
 
 
-def read_emulator_status(sensor_port: int, *, max_age_s: float = 5.0, path: str | Path | None = None) -> dict | None:
+def read_emulator_status(sensor_port: int, *, max_age_s: float = 10.0, path: str | Path | None = None) -> dict | None:
     """The status an emulator sending to ``sensor_port`` published, or None (no emulator, an
-    unreadable file, or one not updated within ``max_age_s`` while it claims to run — a stale
-    file of an emulator that was killed). Keys: ``state`` ('running', 'stopped-ok',
+    unreadable file, or one not written within ``max_age_s``: a running emulator rewrites it
+    every second and once when RSI stops, so an older file is a past run's). Keys: ``state`` ('running', 'stopped-ok',
     'stopped-error'), ``stop`` (None or ``code``, ``error``, ``message``, ``ipoc``, ``axis``,
     ``value``, ``limit``), ``counters``, ``ipoc``, ``delay``, ``pid``, ``updated`` (Unix time)."""
     p = Path(path) if path is not None else emulator_status_path(sensor_port)
@@ -43,7 +43,7 @@ def read_emulator_status(sensor_port: int, *, max_age_s: float = 5.0, path: str 
         return None
     if not isinstance(d, dict):
         return None
-    if d.get("state") == "running" and time.time() - float(d.get("updated", 0)) > max_age_s:
+    if time.time() - float(d.get("updated", 0)) > max_age_s:
         return None
     return d
 

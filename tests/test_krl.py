@@ -440,3 +440,32 @@ def test_check_rsi3_set_needs_all_three_files(tmp_path):
     (out / "layla_rsi.rsi.diagram").unlink()
     assert check_export(out) == [f"{out}: layla_rsi.rsi.diagram missing (an RSI 3 set has layla_rsi.src, layla_rsi.rsi, "
                                  f"layla_rsi.rsi.diagram, layla_rsi.rsi.xml, layla_rsi_ethernet.xml)"]
+
+
+@pytest.mark.parametrize("mode", ["consecutive", "cumulative"])
+def test_listen_skip_every_tells_how_the_timeout_counts(tmp_path, mode):
+    """Every 4th reply left out, Timeout 40: a consecutive counter never gets near 40 (RSI runs
+    on), a cumulative one stops RSI after 40 skipped replies; the listener says which, and names
+    the stop reason the emulator published. (Timeout 40: the listener shares this process with
+    the emulator; a consecutive Timeout would need a 160 ms stall.)"""
+    c, xml = exported_cell(tmp_path, timeout_packets=40)
+    out = Out()
+    t, res = listen(["--cell", str(c), "--duration", "2.5", "--skip-every", "4", "-q"], out)
+    cfg = EmulatorConfig.from_rsi_config(xml, start_deg=HOME, timeout_mode=mode, status_file="auto")
+    with Emulator(cfg) as emu:
+        t.join(15)
+        emu.wait(3)
+    text = out.getvalue()
+    if mode == "cumulative":
+        assert emu.stop_reason.code == "timeout", emu.stop_reason
+        assert "the Timeout counts late cycles CUMULATIVELY" in text, text
+        assert "stop reason (RSI emulator): RSI stopped with an error: RSI timeout: 40 (cumulative) cycles" in text
+        assert res.get("rc") == 1
+    else:
+        # on a loaded machine a late reply of ours can add a second late cycle in a row, never ten
+        assert emu.stop_reason.code == "stop-flag", emu.stop_reason
+        assert "the Timeout counts CONSECUTIVE late cycles" in text, text
+        assert res.get("rc") == 0
+    # the robot held its zero correction through the skipped replies: it did not move
+    assert all(np.allclose(r.q_cmd, HOME) for r in emu.log())
+    assert sum(r.held for r in emu.log()) >= 39
