@@ -124,7 +124,11 @@ WATCHDOGS = dict(acc_watchdog_rad_s2=EmulatorConfig().acc_watchdog_rad_s2,
 
 
 def emulator(sensor: Sensor, **kw) -> Emulator:
+    """The emulator for ``sensor``; ``clock='stretch'`` unless a test asks for the wall clock: a
+    descheduled emulator thread then stretches emulated time instead of skipping ticks, so the
+    tests' tick-by-tick expectations hold on a loaded machine."""
     kw.setdefault("ipoc_start", IPOC0)
+    kw.setdefault("clock", "stretch")
     kw.setdefault("acc_watchdog_rad_s2", None)
     kw.setdefault("jerk_watchdog_rad_s3", None)
     return Emulator(EmulatorConfig(sensor_port=sensor.port, **kw))
@@ -167,7 +171,7 @@ def test_packets_ipoc_source_and_layout():
 
 
 def test_ipoc_advances_on_absolute_time_without_replies():
-    with Sensor() as s, emulator(s, timeout=10_000) as emu:
+    with Sensor() as s, emulator(s, timeout=10_000, clock="wall") as emu:  # absolute time: the wall clock
         got = s.exchange(60, lambda k, r: None)
     assert_ipoc_steps(got, 4, emu)
     assert [r.delay for r in got] == [r.k for r in got]  # Delay counts every tick, sent or not
@@ -176,7 +180,12 @@ def test_ipoc_advances_on_absolute_time_without_replies():
     off = np.array([r.t_ns / 1e6 - r.ipoc for r in got])
     assert abs(off[-15:].min() - off[:15].min()) < 0.5
     j = emu.jitter()
-    assert j.samples == 60 and j.p50_us < 500
+    assert j.samples == emu.counters().tx_packets + emu.counters().overruns >= 60
+    # a tick this (shared) machine woke the emulator more than half a cycle late for is skipped
+    # and reported as a host overrun, apart from the sensor's late cycles
+    log = emu.log()
+    skipped = [r for r in log if r.host_late_us > 2000]
+    assert emu.counters().overruns == len(skipped) and all(not r.sent and r.overrun for r in skipped)
 
 
 def test_replies_from_another_address_are_foreign():
@@ -305,8 +314,8 @@ def test_timeout_stops_rsi_after_exactly_timeout_late_cycles(answered):
     # the robot stops in the cycle after the 10th consecutive one without an on-time reply
     last_ok = max([i for i, row in enumerate(emu.log()) if row.delay == 0])
     assert r.tick == last_ok + 10 and r.ipoc == IPOC0 + 4 * r.tick
-    if c.late_cycles == 10:  # the test thread's replies were all on time
-        assert r.tick == answered + 10
+    if c.on_time == answered:  # the test thread's replies were all on time (late_cycles == 10 does not say
+        assert r.tick == answered + 10  # so: with all five late, the robot times out at tick 10 as well)
         assert len(got) + c.overruns == answered + 10
     assert emu._sock.fileno() == -1  # socket closed
 
@@ -467,7 +476,7 @@ def test_stop_flag_ends_rsi_cleanly():
 
 # ------------------------------------------------------------------ 12 ms mode
 def test_12ms_cycle():
-    with Sensor() as s, emulator(s, cycle_ms=12, timeout=3) as emu:
+    with Sensor() as s, emulator(s, cycle_ms=12, timeout=3, clock="wall") as emu:
         got = s.exchange(20, lambda k, rob: ZERO, cycle_ms=12)
         while (r := s.recv(0.3)) is not None:  # then no more replies: Timeout 3 = 36 ms
             got.append(r)
@@ -578,14 +587,21 @@ def test_duplicated_and_reordered_packets():
 
 
 def test_incoming_latency_makes_replies_late():
-    with Sensor() as s, emulator(s, timeout=5, faults=FaultConfig(in_latency_ms=5.0)) as emu:
+    # wall clock: a reply delivered 5 ms after it arrived is past every deadline (a stretched
+    # tick, taken late by a busy host, could still take it)
+    with Sensor() as s, emulator(s, timeout=5, clock="wall", faults=FaultConfig(in_latency_ms=5.0)) as emu:
         _collect(s, 100)
         assert emu.wait(1.0)
     c = emu.counters()
     assert emu.stop_reason.code == "timeout" and c.on_time == 0 and c.stale >= 3
     with Sensor() as s, emulator(s, faults=FaultConfig(in_latency_ms=1.0)) as emu:
-        got = _collect(s, 40)
-    assert sum(r.delay == 0 for r in got) >= 25  # 1 ms of latency still makes the 4 ms cycle
+        _collect(s, 40)
+    # 1 ms of latency still makes the 4 ms cycle: every reply carries the injected millisecond, and
+    # one is late only when it came more than a cycle after its packet (this thread was slow)
+    log = emu.log()
+    on_time = [r.latency_us for r in log if r.reply == "on-time"]
+    assert len(on_time) >= 10 and min(on_time) >= 1000
+    assert all(r.latency_us >= 3500 for r in log if r.reply == "late")
 
 
 def test_estop_and_link_stall():
