@@ -87,6 +87,17 @@ def test_repaired_course_plans_and_verifies():
     assert np.sign(res.course.points[-1, 0] - res.course.points[0, 0]) != np.sign(c.points[-1, 0] - c.points[0, 0])
 
 
+
+@pytest.mark.parametrize("layer, course", [(2, 1), (2, 33), (4, 15), (4, 29)])
+def test_repaired_stubs_and_long_courses_verify(layer, course):
+    """The 4-waypoint 30 mm stubs at the plate corners and the longest course, re-paired:
+    planned and within 0.5 mm of the re-paired waypoints by FK, speed constant."""
+    c = index_laminate(ANDRE).read(layer, course)
+    res = plan_course(c, CELL, options=PlanOptions(repair=True))
+    m = verify(res.trajectory, res.course, CELL)
+    assert m.path_max_dev <= 0.5e-3 and m.speed_within_05pct >= 0.995 and max(m.limit_usage) <= 1.0 + 1e-9
+
+
 def test_no_false_positive_on_shipped_laminates():
     """Clean courses of every shipped laminate: no pairing defect, nothing that stops planning
     except genuinely short courses."""
