@@ -11,8 +11,10 @@ Design tools hand over courses with defects that no smoothing can fix, only iden
     re-paired. Reversing y instead of x gives the same course in the other direction, so one
     candidate covers both mirror images. Found when the re-paired course is smoother by a large
     factor in *two* independent measures (in-plane 3-point residual and total turning angle,
-    both ≥ :data:`PAIRING_FACTOR`); a clean course re-paired that way becomes rougher, so
-    clean courses are not flagged. Detection is in the plane of the file (x, y): heights do
+    both ≥ :data:`PAIRING_FACTOR`) and the residual it removes is more than noise can explain
+    (:data:`PAIRING_MIN_EXCESS`); a clean course re-paired that way becomes rougher, so clean
+    courses are not flagged. (A straight, evenly spaced course and its mirror image cannot be
+    told apart from the course alone: such a mis-pairing is not found.) Detection is in the plane of the file (x, y): heights do
     not take part (terraced heights would mislead it). The repair is certain when the course
     is planar (or its heights clearly belong to one of the columns) and carries no normals
     that vary.
@@ -56,6 +58,11 @@ __all__ = ["DefectKind", "Defect", "find_defects", "repair_course", "screen_cour
 
 #: Both roughness measures must drop by at least this factor for a re-pairing to be found.
 PAIRING_FACTOR = 2.5
+#: … and the re-pairing must remove at least this much 3-point residual (RMS, m): a straight,
+#: evenly spaced course and its mirror image are equally plausible, and waypoint noise alone
+#: (σ ≤ 0.07 mm in real exports) makes one of them look smoother by up to ≈ 0.1 mm; the
+#: mis-paired courses of ExampleAndreFlat lose 0.36–4.7 mm.
+PAIRING_MIN_EXCESS = 0.15e-3
 #: Consecutive waypoints closer than this are duplicates (m).
 DUPLICATE_TOL = 1e-6
 #: … closer than this near-duplicates (m).
@@ -226,7 +233,7 @@ def _pairing(course: Course, st: _State, out: list[Defect]) -> None:
     t0, t1 = total_turning(p), total_turning(q)
     f_rough = max(r0, _ROUGH_FLOOR) / max(r1, _ROUGH_FLOOR)
     f_turn = max(t0, _TURN_FLOOR) / max(t1, _TURN_FLOOR)
-    if not (f_rough >= PAIRING_FACTOR and f_turn >= PAIRING_FACTOR):
+    if not (f_rough >= PAIRING_FACTOR and f_turn >= PAIRING_FACTOR and r0 - r1 >= PAIRING_MIN_EXCESS):
         return
     sorted_cols = bool(np.all(np.diff(p[:, 0]) >= 0) and np.all(np.diff(p[:, 1]) >= 0))
     kind = DefectKind.COLUMNS_SORTED if sorted_cols else DefectKind.REVERSED_PAIRING

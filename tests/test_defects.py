@@ -276,3 +276,18 @@ def test_rows_out_of_order_found_not_repaired(tmp_path):
             assert d.line == first[1] + row
         with pytest.raises(PlanningError, match="no certain repair"):
             screen_course(ix.read(1, k), repair=True)
+
+
+def test_no_false_positive_on_noisy_straight_courses():
+    """Straight courses, evenly or unevenly spaced, with the waypoint noise of real exports
+    (σ up to 0.07 mm) and six-decimal rounding: never taken for mis-paired (seeded: 3000 cases,
+    3 to 11 waypoints; evenly spaced ones are the hard case, their mirror image is straight too)."""
+    rng = np.random.default_rng(0)
+    for _ in range(3000):
+        n = int(rng.integers(3, 12))
+        th, L, sig = rng.uniform(-80, 80), rng.uniform(0.02, 0.6), rng.choice([1e-6, 5e-6, 2e-5, 7e-5])
+        s = np.linspace(0, L, n) if rng.random() < 0.5 else np.sort(np.concatenate(([0, L], rng.uniform(0, L, n - 2))))
+        p = np.stack([0.1 + s * np.cos(np.radians(th)), 0.1 + s * np.sin(np.radians(th)), np.zeros(n)], axis=1)
+        p[:, :2] += rng.normal(0.0, sig, (n, 2))
+        ds = find_defects(synthetic.as_course(np.round(p, 6)))
+        assert not kinds(ds) & PAIRING, (n, th, L, sig, ds[0].message)
