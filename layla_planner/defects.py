@@ -27,8 +27,9 @@ Design tools hand over courses with defects that no smoothing can fix, only iden
     no certain repair.
 ``out_of_order``
     The in-plane direction of travel turns back by more than :data:`REVERSAL_DEG` (120°) from
-    one waypoint to the next (clean courses of the shipped files turn by at most 12° there): rows
-    stored out of order, e.g. a column shuffled. Not laid, no certain repair.
+    one step to the next, both steps longer than :data:`OUT_OF_ORDER_MIN_STEP` (2 mm) and 6 σ
+    of the waypoint noise (clean courses of the shipped files turn by at most 12° there): rows
+    stored out of order, e.g. two rows exchanged. Not laid, no certain repair.
 ``short_course``
     A course shorter than ``process.min_course_length`` (default 20 mm): not laid, no repair.
 ``height_terrace``
@@ -71,8 +72,10 @@ NEAR_DUPLICATE_TOL = 1e-4
 TERRACE_STEP = 0.5e-3
 #: A terrace riser is steeper than this many times the course's median slope (and than 0.1).
 TERRACE_STEEPNESS = 5.0
-#: A turn of the in-plane travel direction sharper than this between two steps is a reversal (deg).
+#: A turn of the in-plane travel direction sharper than this between two steps is a reversal (deg)…
 REVERSAL_DEG = 120.0
+#: … counted between steps at least this long (m) and 6 σ of the waypoint noise.
+OUT_OF_ORDER_MIN_STEP = 2e-3
 #: Default of ``process.min_course_length`` (m).
 DEFAULT_MIN_COURSE_LENGTH = 0.020
 #: Floors of the roughness measures (m, rad): below them a course counts as straight.
@@ -335,10 +338,16 @@ def _revisited(course: Course, st: _State, out: list[Defect]) -> None:
 
 
 def _out_of_order(course: Course, st: _State, out: list[Defect]) -> None:
+    from .fitting import chord_parameter, estimate_noise
+
     p = st.points
     d = np.diff(p[:, :2], axis=0)
     L = np.linalg.norm(d, axis=1)
-    ok = np.flatnonzero(L >= NEAR_DUPLICATE_TOL)  # steps that have a direction in the plane
+    # only steps long against the waypoint noise have a direction to turn back from (noise of
+    # σ moves a waypoint by ~σ; the median-based estimate ignores a few rows out of order)
+    q = _distinct(p, NEAR_DUPLICATE_TOL)
+    sigma = estimate_noise(q, chord_parameter(q)) if len(q) >= 5 else 0.0
+    ok = np.flatnonzero(L >= max(OUT_OF_ORDER_MIN_STEP, 6.0 * sigma))
     if len(ok) < 2:
         return
     u = d[ok] / L[ok, None]

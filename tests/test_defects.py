@@ -291,3 +291,21 @@ def test_no_false_positive_on_noisy_straight_courses():
         p[:, :2] += rng.normal(0.0, sig, (n, 2))
         ds = find_defects(synthetic.as_course(np.round(p, 6)))
         assert not kinds(ds) & PAIRING, (n, th, L, sig, ds[0].message)
+
+
+def test_noise_is_not_taken_for_rows_out_of_order():
+    """Uneven and grid-crossing samples with noise up to 0.3 mm (4× real exports): no reversal
+    found (seeded, 400 courses); two exchanged rows of a clean course are found (≥ 95 %)."""
+    for seed in range(100):
+        for sig in (40e-6, 300e-6):
+            for pts in (synthetic.noisy(synthetic.uneven_sample(synthetic.s_course_with_inflection(), 60), sig, seed),
+                        synthetic.noisy(synthetic.grid_crossings(synthetic.variable_stiffness()), sig, seed)):
+                assert DefectKind.OUT_OF_ORDER not in kinds(find_defects(synthetic.as_course(pts))), (seed, sig)
+    found = 0
+    for seed in range(100):
+        rng = np.random.default_rng(seed)
+        c = synthetic.grid_crossings(synthetic.variable_stiffness(T1=rng.uniform(0, 40), y0=rng.uniform(0.05, 0.3)))
+        i = int(rng.integers(2, len(c) - 3))
+        c[[i, i + 1]] = c[[i + 1, i]]
+        found += DefectKind.OUT_OF_ORDER in kinds(find_defects(synthetic.as_course(c)))
+    assert found >= 95
