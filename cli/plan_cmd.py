@@ -849,6 +849,8 @@ def print_timeline(console, lp, *, source: str, cell_name: str, speed: float, op
         flags.append("courses may be reversed")
     elif options.reverse:
         flags.append("every course reversed")
+    if options.repair:
+        flags.append("export defects repaired")
     if options.max_deviation is not None:
         flags.append(f"max deviation {options.max_deviation * 1e3:g} mm")
     console.print(Text(f"{source} — cell {cell_name}, whole laminate at {speed:g} m/s, "

@@ -120,3 +120,33 @@ def test_check_reach_and_short_course(tmp_path, capsys):
     assert c2["reach"].startswith("unreachable") and "out of reach" in c2["reach"]
     assert c3["defects"][0]["kind"] == "short_course" and c3["defects"][0]["line"] == 13
     assert c3["reach"] == "not checked" and doc["totals"]["unreachable"] == 1
+
+
+def test_write_laminate_round_trip_bit_for_bit(tmp_path):
+    """Six-column courses, odd layer numbers, a headerless single course: read back exactly
+    (normals to round-off: the reader normalises them)."""
+    import numpy as np
+
+    from layla_planner.laminate import write_laminate
+    from synthetic import as_course
+    import msgspec
+
+    rng = np.random.default_rng(5)
+    pts = rng.uniform(0, 0.5, (7, 3))
+    nrm = rng.normal(size=(7, 3))
+    nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+    a = msgspec.structs.replace(as_course(pts, layer=5, course=12), normals=nrm)
+    b = as_course(rng.uniform(0, 0.5, (3, 3)), layer=7, course=1)
+    f = tmp_path / "six.txt"
+    write_laminate(f, [a, b])
+    ix = index_laminate(f)
+    assert [(e.layer, e.course, e.columns) for e in ix.entries] == [(5, 12, 6), (7, 1, 3)]
+    assert np.array_equal(ix.read(5, 12).points, pts)
+    np.testing.assert_allclose(ix.read(5, 12).normals, nrm, rtol=0, atol=1e-15)  # re-normalised on reading
+    assert np.array_equal(ix.read(7, 1).points, b.points)
+    g = tmp_path / "one.txt"
+    write_laminate(g, [b], headers=False)
+    ix = index_laminate(g)
+    assert ix.entries[0].header_line == 0 and np.array_equal(ix.read(1, 1).points, b.points)
+    with pytest.raises(ValueError):
+        write_laminate(g, [a, b], headers=False)
