@@ -41,7 +41,8 @@ from .rsi_config import ReplyFormat
 from .safety import check_commands
 from .stream import STOP, CommandStream, Segment, UncheckedBlock, make_segment
 from . import prepare
-from .transfer import TransferError, path_stop_bounds, plan_path_stop, plan_stop, tick_state, transfer_limits
+from .transfer import (TransferError, joint_arc, path_stop_bounds, plan_path_stop, plan_stop, tick_state,
+                       transfer_limits)
 
 log = logging.getLogger("layla.executor")
 
@@ -161,6 +162,7 @@ class Executor:
         self._est_floor = 0  # first recorder row of this RSI session
         self.measured_speed = 0.0
         self.following_error = 0.0
+        self.rejoins = 0
         self.wake = asyncio.Event()
         self._busy = False
         self.completed: list[int] = []
@@ -215,6 +217,9 @@ class Executor:
 
     # --- stream events (scheduled by the reply path) -------------------------------------------
     def _on_stream(self, what: str, seg: Segment) -> None:
+        if what == "held":
+            asyncio.ensure_future(self._rejoin(seg))
+            return
         for r in self.running:
             if what == "start" and seg.id == r.segment.id:
                 r.started = time.time()
@@ -589,6 +594,57 @@ class Executor:
             playing.reason = reason
             return f"stopping along the course (laser off), job {playing.job.id}" + (f" ({why})" if why else "")
         return "stopping the transfer" + (f" ({why})" if why else "")
+
+    async def _rejoin(self, seg: Segment) -> None:
+        """The robot stood still for several cycles mid-segment (the stream is frozen at the
+        sample it holds): splice a jerk-limited ramp from rest back onto the plan (worker
+        process), checked after the robot's own view (three times the held sample). If none
+        fits, end the segment there with a hold (a course is then interrupted, and says why)."""
+        stream = self.stream
+        at = stream.index
+        held = seg.q[at - 1]
+        after = np.repeat(held[None], 3, axis=0)
+        why = ""
+        try:
+            qr, j = await self._in_worker(prepare.rejoin, self.spec, self.dt, seg.q, at - 1, self.rsi_start,
+                                          self.axiscorr)
+        except TransferError as e:
+            qr, why = None, str(e)
+        # splice once the robot takes replies again (the hold it is sent is on time): while it
+        # still holds, the stream stays frozen and its index — the rejoin point — does not move
+        t_end = time.monotonic() + 2.0
+        while self.endpoint.held_run and self.stream is stream and stream.frozen and time.monotonic() < t_end:
+            await asyncio.sleep(self.dt)
+        if self.stream is not stream or not stream.frozen or stream.current.id != seg.id or stream.index != at:
+            return  # the stream changed meanwhile (abort, disconnect)
+        self.rejoins += 1
+        if qr is not None:
+            m = len(qr)
+            u = joint_arc(seg.q)
+            ur = joint_arc(np.concatenate((seg.q[at - 1:at], qr)))[1:] + u[at - 1]
+            s_r = np.interp(ur, u, seg.s)
+            step_plan = np.interp(ur, u[1:], np.diff(u))  # the plan's path step per tick there
+            step = np.diff(np.concatenate(([u[at - 1]], ur)))
+            laser_r = np.interp(ur, u, seg.laser) * np.clip(step / np.maximum(step_plan, 1e-12), 0.0, 1.0)
+            phase_r = seg.phase[np.clip(np.searchsorted(u, ur), 0, seg.n - 1)]
+            tail = make_segment(seg.kind, np.concatenate((qr, seg.q[j + 1:])), self.rsi_start,
+                                sensor_type=self.cell.rsi.sensor_type,
+                                phase=np.concatenate((phase_r, seg.phase[j + 1:])),
+                                s=np.concatenate((s_r, seg.s[j + 1:])),
+                                laser=np.concatenate((laser_r, seg.laser[j + 1:])), job_id=seg.job_id, after=after)
+            stream.rejoin(seg.id, at, tail)
+            self.emit("rejoined", seg.job_id, f"the robot held for several cycles at sample {at - 1} of the "
+                      f"{seg.kind}; rejoined the plan at sample {j} with a {m * self.dt * 1e3:.0f} ms ramp")
+            return
+        hold = make_segment("hold", held[None], self.rsi_start, sensor_type=self.cell.rsi.sensor_type,
+                            job_id=seg.job_id, after=after)
+        stream.replace_rest(at, hold)
+        playing = next((r for r in self.running if r.segment.id == seg.id), None)
+        if playing is not None:
+            playing.stop_segment = hold
+            playing.outcome, playing.reason = "interrupted", f"the robot held and the plan could not be rejoined: {why}"
+        self.raise_fault(FAULT_INTERNAL, f"could not rejoin the plan after the robot held: {why}",
+                         seg.job_id)
 
     def end_rsi(self) -> str:
         """Daemon shutdown: stop along the path (as :meth:`abort`, reason "daemon stopped"),

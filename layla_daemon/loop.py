@@ -31,7 +31,7 @@ class RsiEndpoint(asyncio.DatagramProtocol):
 
     def __init__(self, cycle_ms: int = 4, on_connect: Callable[[object, tuple], None] | None = None,
                  timeout_packets: int = 100, robot_host: str | None = "127.0.0.1", robot_port: int = 0,
-                 on_impostor: Callable[[tuple, str], None] | None = None):
+                 on_impostor: Callable[[tuple, str], None] | None = None, rejoin_after_held: int = 2):
         """``robot_host``/``robot_port``: the only source address accepted as the robot (None /
         0: any); packets from elsewhere are counted (``foreign``) and reported once per sender
         through ``on_impostor`` (called on the loop: keep it short)."""
@@ -39,6 +39,10 @@ class RsiEndpoint(asyncio.DatagramProtocol):
         self.robot_host = robot_host
         self.robot_port = robot_port
         self.on_impostor = on_impostor
+        #: this many cycles in a row without a reply the robot took: it stands still; restarting
+        #: at full speed would be a velocity step, so the stream holds until a rejoin is spliced
+        self.rejoin_after_held = rejoin_after_held
+        self.held_run = 0
         self._impostors: set[tuple] = set()
         #: no packet for this long (s): the robot's RSI has stopped (its Timeout, plus margin)
         self.silence_s = (timeout_packets + 25) * cycle_ms / 1000.0
@@ -124,6 +128,11 @@ class RsiEndpoint(asyncio.DatagramProtocol):
             if retake > 0:
                 stream.resend(retake)
                 self.resent += retake
+            self.held_run += d - self.last_delay
+            if self.held_run >= self.rejoin_after_held and stream.current.n > 1 and not stream.idle():
+                stream.freeze()
+        else:
+            self.held_run = 0
         msg, seg, i = stream.datagram(ipoc)
         self.transport.sendto(msg, addr)
         t_tx = time.perf_counter_ns()

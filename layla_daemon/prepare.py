@@ -16,7 +16,8 @@ from layla_planner.robot import RobotModel, load_robot
 from layla_planner.trajectory import decode
 
 from .safety import check_commands, validate_trajectory
-from .transfer import TransferError, path_stop_bounds, plan_clear_transfer, plan_transfer
+from .transfer import (TransferError, joint_arc, path_stop_bounds, plan_clear_transfer, plan_rejoin,
+                       plan_transfer)
 
 #: (name, acc_max tuple, jerk_max tuple): how the daemon names its robot model to the worker.
 RobotSpec = tuple[str, tuple[float, ...], tuple[float, ...]]
@@ -72,3 +73,18 @@ def check_plan(spec: RobotSpec, dt: float, blob: bytes) -> list[str]:
     except Exception as e:  # msgspec.DecodeError and anything a hostile blob may raise
         return [f"undecodable trajectory: {e}"]
     return validate_trajectory(traj, _robot(spec), dt=dt)
+
+
+def rejoin(spec: RobotSpec, dt: float, q: np.ndarray, h: int, rsi_start, axiscorr) -> tuple[np.ndarray, int]:
+    """A jerk-limited ramp from rest at tick ``h`` of the segment ``q`` back onto it
+    (:func:`~layla_daemon.transfer.plan_rejoin`), checked with the rest of the segment after
+    the robot's view of the hold (q[h] three times); returns ``(q_ramp, j)``."""
+    robot = _robot(spec)
+    u = joint_arc(q)
+    A, J = path_stop_bounds(q, u, robot, dt, spacing=max(float(u[-1]) / 4000, 1e-4))
+    qr, j = plan_rejoin(q, h, dt, A, J)
+    chk = check_commands(np.concatenate((qr, q[j + 1:])), np.repeat(q[h][None], 3, axis=0), robot, rsi_start,
+                         axiscorr, dt)
+    if not chk.ok:
+        raise TransferError(f"the rejoin fails the safety check: {chk.message}")
+    return qr, j

@@ -285,7 +285,7 @@ class Daemon:
         cfg = self.cell.rsi
         self.endpoint = await RsiEndpoint.open(cfg.listen_host, cfg.listen_port, cycle_ms=cfg.cycle_ms,
                                               timeout_packets=cfg.timeout_packets, robot_host=cfg.robot_host or None,
-                                              robot_port=cfg.robot_port,
+                                              robot_port=cfg.robot_port, rejoin_after_held=cfg.rejoin_after_held,
                                               on_impostor=lambda addr, why: self.emit(
                                                   "impostor", None, f"ignored RSI packets from {addr[0]}:{addr[1]} "
                                                                     f"({why})"))

@@ -107,6 +107,9 @@ class CommandStream:
                                              after=np.repeat(hold, 3, axis=0))
         self.index = 1  # samples of `current` already sent
         self.sent = 0
+        #: the robot held (no reply it could take) for several cycles: send the sample it holds
+        #: at until the executor splices a jerk-limited rejoin (:meth:`rejoin`)
+        self.frozen = False
         self._ended = True  # the 'end' of the current segment has been announced
 
     # --- reply path ---------------------------------------------------------------------------
@@ -114,6 +117,9 @@ class CommandStream:
         """The segment and sample index to send for this packet (advances the stream)."""
         seg = self.current
         i = self.index
+        if self.frozen:
+            self.sent += 1
+            return seg, i - 1
         if i >= seg.n:
             if not self._ended:
                 self._ended = True
@@ -144,8 +150,36 @@ class CommandStream:
 
     def resend(self, n: int = 1) -> None:
         """The robot did not take our last ``n`` replies (they came late): send them again.
-        Only within the current segment (a segment's first sample is never un-sent)."""
+        Only within the current segment (a segment's first sample is never un-sent); nothing
+        while frozen (the robot is sent the sample it holds at)."""
+        if self.frozen:
+            return
         self.index = max(self.index - n, 1 if self.current.n > 1 else 0)
+
+    def freeze(self) -> int:
+        """Hold at the last sample the robot took (after :meth:`resend`, ``index − 1``) and
+        report ``held`` (the executor plans the rejoin); returns that sample's index."""
+        if not self.frozen:
+            self.frozen = True
+            self._notify("held", self.current)
+        return self.index - 1
+
+    def rejoin(self, seg_id: int, at: int, tail: Segment) -> None:
+        """Replace the frozen current segment's samples from ``at`` on by ``tail`` (same segment:
+        its id, so its start/end and records stay one course) and unfreeze. ``tail`` must have
+        been checked after the robot's own view of the hold — sample ``at − 1`` three times —
+        and must end where the segment ended (what is queued behind still follows it)."""
+        cur = self.current
+        if not self.frozen or cur.id != seg_id or at != self.index or at < 1:
+            raise UncheckedBlock(f"no hold at sample {at} of segment {seg_id} to rejoin from")
+        held = np.repeat(cur.q[at - 1:at], 3, axis=0)
+        if tail.after is None or not np.array_equal(tail.after, held) or not np.array_equal(tail.q[-1], cur.q[-1]):
+            raise UncheckedBlock(f"rejoin of segment {seg_id} was not checked after the hold at sample {at - 1}")
+        self.current = Segment(cur.kind, np.concatenate((cur.q[:at], tail.q)),
+                               np.concatenate((cur.phase[:at], tail.phase)), np.concatenate((cur.s[:at], tail.s)),
+                               np.concatenate((cur.laser[:at], tail.laser)), cur.job_id, cur.ak[:at] + tail.ak,
+                               cur.stop_at_end, cur.id, after=cur.after)
+        self.frozen = False
 
     def _notify(self, what: str, seg: Segment) -> None:
         if self.on_event is not None:
@@ -204,15 +238,19 @@ class CommandStream:
         must have been checked to follow samples ``at−3 … at−1`` (:meth:`history_before`),
         else :class:`UncheckedBlock` is raised and nothing changes."""
         cur = self.current
-        if not self.index <= at <= cur.n or at < 1:
+        if self.frozen and at == self.index and seg.after is not None and \
+                np.array_equal(seg.after, np.repeat(cur.q[at - 1:at], 3, axis=0)):
+            pass  # a block after a hold: checked against the robot's view (at rest at sample at − 1)
+        elif not self.index <= at <= cur.n or at < 1:
             raise UncheckedBlock(f"cannot splice at sample {at}: samples up to {self.index - 1} of "
                                  f"{cur.n} are sent")
-        if seg.after is None or not np.array_equal(seg.after, self.history_before(at)):
+        elif seg.after is None or not np.array_equal(seg.after, self.history_before(at)):
             raise UncheckedBlock(f"{seg.kind} segment {seg.id} was not checked against samples "
                                  f"{at - 3}…{at - 1} it would follow; not spliced")
         cut = Segment(cur.kind, cur.q[:at], cur.phase[:at], cur.s[:at], cur.laser[:at], cur.job_id,
                       cur.ak[:at], False, cur.id, after=cur.after)
         self.current = cut
+        self.frozen = False
         self._ended = self.index >= cut.n and self._ended
         self.pending.clear()
         self.pending.append(seg)

@@ -771,3 +771,73 @@ class _Dip(Exception):
     def __init__(self, gap: float, q: np.ndarray, why: str = "") -> None:
         super().__init__(why)
         self.gap, self.q, self.why = gap, q, why
+
+
+# --------------------------------------------------------------------------------------------
+# Rejoining the plan after the robot held (issue 13)
+# --------------------------------------------------------------------------------------------
+
+def joint_arc(q_ticks: np.ndarray) -> np.ndarray:
+    """Cumulative joint-space distance along sampled commands (n,), rad: a path parameter for
+    any segment (a course's arc length s stands still on its lifts' rests, a transfer has none)."""
+    q = np.asarray(q_ticks, float)
+    return np.concatenate(([0.0], np.cumsum(np.linalg.norm(np.diff(q, axis=0), axis=1))))
+
+
+def plan_rejoin(q_ticks: np.ndarray, h: int, dt: float, u_acc_max: float, u_jerk_max: float,
+                ) -> tuple[np.ndarray, int]:
+    """After the robot held at tick ``h`` of a segment (at rest there: several cycles without a
+    reply it could take), a jerk-limited ramp along the same path from rest that rejoins the
+    planned motion at a later tick ``j`` with its speed and acceleration; the segment then goes
+    on with ticks ``j+1 …`` (delayed by the hold and the ramp, never faster than planned).
+
+    The path parameter is the joint-space arc length u (:func:`joint_arc`); the ramp is a
+    time-optimal 1-DOF ruckig profile from (u_h, 0, 0) to the plan's (u_j, u̇_j, ü_j)
+    (:func:`tick_state`) with |ü| ≤ u_acc_max, |u⃛| ≤ u_jerk_max, stretched to whole ticks; the
+    joints follow from the cubic spline q(u) through the segment's ticks. ``j`` is the first
+    tick (at least h + 3) from which such a ramp moves monotonically along the path.
+
+    Args:
+        q_ticks (n, 6) rad: the segment's commands; h: tick the robot holds at (0 ≤ h < n − 1).
+        dt: RSI cycle, s. u_acc_max (rad/s²), u_jerk_max (rad/s³): path bounds in u, e.g.
+            :func:`path_stop_bounds` on (q, u).
+
+    Returns:
+        ``(q_ramp (m, 6), j)``: commands for the ticks after the hold, the last equal to q[j].
+
+    Raises:
+        TransferError: no tick of the segment can be rejoined within the bounds.
+    """
+    q = np.asarray(q_ticks, float)
+    n = len(q)
+    u = joint_arc(q)
+    if not 0 <= h < n - 1 or u[-1] - u[h] <= 0.0:
+        raise TransferError(f"nothing to rejoin after tick {h} of {n}")
+    spl = None
+    vmax = float(np.max(np.diff(u))) / dt * 1.0 + 1e-9
+    for j in np.unique(np.clip(h + np.round(3 * 1.5 ** np.arange(30)).astype(int), h + 3, n - 1)):
+        uj, vj, aj = (float(x) for x in tick_state(u[max(0, j - 3):j + 1], dt))
+        inp = InputParameter(1)
+        inp.current_position, inp.current_velocity, inp.current_acceleration = [u[h]], [0.0], [0.0]
+        inp.target_position, inp.target_velocity, inp.target_acceleration = [uj], [max(vj, 0.0)], [aj]
+        inp.max_velocity = [max(vmax, vj * 1.001)]
+        inp.max_acceleration = [max(u_acc_max, abs(aj) * 1.001)]
+        inp.max_jerk = [u_jerk_max]
+        try:
+            traj = _calculate(inp, 1, "rejoin")
+            m = _n_ticks(traj.duration, dt)
+            inp.minimum_duration = m * dt  # end on a tick
+            traj = _calculate(inp, 1, "rejoin")
+        except TransferError:
+            continue
+        us = _sample_positions(traj, dt, m)[:, 0]
+        us[-1] = uj
+        if np.any(np.diff(np.concatenate(([u[h]], us))) < -1e-12) or us.max() > uj + 1e-12:
+            continue  # it would back up or overshoot: rejoin later
+        if spl is None:
+            spl = _path_spline(q, u)
+        qr = spl(us)
+        qr[-1] = q[j]
+        return qr, int(j)
+    raise TransferError(f"no tick after {h} can be rejoined from rest within ü ≤ {u_acc_max:.4g}, "
+                        f"u⃛ ≤ {u_jerk_max:.4g}")

@@ -105,6 +105,10 @@ class RsiConfig(msgspec.Struct, forbid_unknown_fields=True):
     ("" accepts any sender — only for tests behind a firewall)."""
     robot_port: int = 0
     """The controller's source UDP port (0: any port of ``robot_host``)."""
+    rejoin_after_held: int = 2
+    """After this many cycles in a row that the robot held (no reply it could take) it stands
+    still: the daemon holds it there and rejoins the plan with a jerk-limited ramp instead of
+    restarting at full speed (a velocity step)."""
 
 
 class ZenohConfig(msgspec.Struct, forbid_unknown_fields=True):

@@ -146,8 +146,9 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--estop-at", type=float, default=None, metavar="S", help="emergency stop at this time, s")
     g.add_argument("--stall-at", type=float, default=None, metavar="S", help="sudden stall at this time, s")
     g.add_argument("--stall-for", type=float, default=None, metavar="S", help="stall duration, s (default: forever)")
-    g.add_argument("--stall-kind", choices=("axes", "link"), default="axes",
-                   help="axes: AIPos freezes; link: the network goes silent (default %(default)s)")
+    g.add_argument("--stall-kind", choices=("axes", "link", "replies"), default="axes",
+                   help="axes: AIPos freezes; link: the network goes silent; replies: the sensor's replies "
+                        "are lost (the robot holds) (default %(default)s)")
     g = p.add_argument_group("output / run")
     g.add_argument("--log", metavar="FILE.csv", default=None,
                    help="one row per tick: IPOC, commanded and actual joints (deg), Delay, late flag, what became "

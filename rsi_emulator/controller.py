@@ -213,6 +213,9 @@ class Controller:
         # controller's own hold
         H = 3 * self._nw + 1
         self._hist: deque[tuple[float, ...]] = deque([self.start] * H, maxlen=H)
+        # held cycles in a row: from the second on the axes stand still, and what the sensor
+        # sends next must start from that rest (a restart at full speed is a velocity step)
+        self._held_run = 0
         lag = config.servo_lag_s
         self._alpha = 1.0 if lag <= 0 else float(1.0 - np.exp(-self.dt / lag))
 
@@ -410,8 +413,10 @@ class Controller:
         """Limit monitors on the commanded position ``q`` (deg); None if all is well.
 
         ``held``: the robot held its last correction this cycle (HOLDON): ``q`` is the previous
-        command again, checked against the software limits but not added to the history of the
-        speed / acceleration / jerk monitors (they judge the commands the sensor sent)."""
+        command again, checked against the software limits; a single held cycle is not added to
+        the history of the acceleration / jerk monitors (they judge the commands the sensor sent,
+        which a resend continues smoothly), but from the second held cycle in a row on the axes
+        stand still and the history records that rest: the sensor must restart from it."""
         h = self._hist
         lower, upper = self.lower, self.upper
         for i in range(6):
@@ -424,8 +429,11 @@ class Controller:
                                           f"{q[i]:.4f}° beyond {lim:.4f}°")
         ha = self._hist_all
         ha.append(q)
+        self._held_run = self._held_run + 1 if held else 0
         if not held:
             h.append(q)
+        elif self._held_run >= 2:  # standing still: what comes next is judged as a start from rest
+            h.extend([q] * len(h))
         n = self._n
         span = n * self.dt
         q1 = ha[0]

@@ -18,7 +18,7 @@ from typing import Literal
 
 import msgspec
 
-StallKind = Literal["axes", "link"]
+StallKind = Literal["axes", "link", "replies"]
 
 
 class FaultConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=True):
@@ -54,7 +54,8 @@ class FaultConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fiel
     """Duration of the stall, s (None: until the end)."""
     stall_kind: StallKind = "axes"
     """'axes': the axes stop following the command (AIPos freezes, as if blocked);
-    'link': the network goes silent (nothing is sent or received)."""
+    'link': the network goes silent (nothing is sent or received); 'replies': the sensor's
+    replies stop reaching the robot (it holds, counting late cycles, and goes on after)."""
 
     def __post_init__(self) -> None:
         for name in ("drop_out", "drop_in", "duplicate_out", "duplicate_in", "reorder_out"):
@@ -66,15 +67,15 @@ class FaultConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fiel
                 raise ValueError(f"faults.{name} must be >= 0")
         if self.stall_for_s is not None and self.stall_for_s < 0:
             raise ValueError("faults.stall_for_s must be >= 0")
-        if self.stall_kind not in ("axes", "link"):
-            raise ValueError(f"faults.stall_kind must be 'axes' or 'link', got {self.stall_kind!r}")
+        if self.stall_kind not in ("axes", "link", "replies"):
+            raise ValueError(f"faults.stall_kind must be 'axes', 'link' or 'replies', got {self.stall_kind!r}")
 
     @property
     def any_network(self) -> bool:
         """True when a network fault (in the UDP loop) is configured."""
         return bool(self.drop_out or self.drop_in or self.duplicate_out or self.duplicate_in
                     or self.reorder_out or self.out_jitter_ms or self.in_latency_ms
-                    or self.in_jitter_ms or (self.stall_at_s is not None and self.stall_kind == "link"))
+                    or self.in_jitter_ms or (self.stall_at_s is not None and self.stall_kind in ("link", "replies")))
 
 
 class FaultInjector:

@@ -588,7 +588,7 @@ class Emulator:
         f = ctrl.faults
         fc = f.config
         delays = fc.in_latency_ms > 0 or fc.in_jitter_ms > 0
-        link_stall = fc.stall_at_s is not None and fc.stall_kind == "link"
+        link_stall = fc.stall_at_s is not None and fc.stall_kind in ("link", "replies")
         sock = self._sock
         anc = socket.CMSG_SPACE(16)
         off = self._rt_off
@@ -607,7 +607,8 @@ class Emulator:
                 if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and len(raw) >= 16:
                     sec, nsec = int.from_bytes(raw[:8], sys.byteorder), int.from_bytes(raw[8:16], sys.byteorder)
                     ts = min(now, sec * 1_000_000_000 + nsec - off)
-            if (link_stall and f.stalled((now - self._t0_ns) / 1e9, "link")) or f.drop_incoming():
+            if (link_stall and (f.stalled((now - self._t0_ns) / 1e9, "link")
+                               or f.stalled((now - self._t0_ns) / 1e9, "replies"))) or f.drop_incoming():
                 c.rx_dropped += 1
                 self._note_rx_fault(data)
                 continue

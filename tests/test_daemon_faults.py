@@ -180,3 +180,40 @@ def test_duplicated_and_reordered_robot_packets_never_advance_the_stream(tmp_pat
         assert use.within(), str(use)  # a duplicate answered as a new packet would be a double step
         plan = plan_course(course_as_laid(index_laminate(DEMO), 1, 7, CELL), CELL, ROBOT).trajectory
         find_block(robot.taken, plan.q_array())  # every planned sample, once, in order
+
+
+def test_after_held_cycles_the_plan_is_rejoined_without_a_velocity_step(tmp_path):
+    """The robot gets no reply it can take for 3–4 cycles in a row, mid-motion: it stands still.
+    The daemon holds it there and rejoins the plan with a jerk-limited ramp — judged on the
+    commands the robot applied *including* the held cycles (only isolated single ones, which a
+    resend covers, are left out)."""
+    with Cell(tmp_path) as c:
+        c.start_planner()
+        c.start_daemon()
+        emu = c.start_emulator_process(["--stall-at", "5.0", "--stall-kind", "replies", "--stall-for", "0.014"],
+                                       log=True)
+        ids = c.enqueue([(1, 8)])
+        c.resume()
+        job = c.wait_final(ids, timeout=60)[ids[0]]
+        assert job.state in ("done", "deviated"), job.reason
+        assert emu.status == "running", emu.stop_reason
+        c.stop_emulator()
+        robot = robot_log(emu)
+        late = robot.late
+        runs = late & (np.roll(late, 1) | np.roll(late, -1))
+        assert runs.sum() >= 2  # the robot really stood still for several cycles
+        from oracle import fd_usage
+        from robot_view import FD_QUANT
+        # the applied commands, cut at each run of held cycles: up to the run (its entry is the
+        # network's doing), and from the run's last three held rows (at rest) on — the restart
+        # must start from that rest; isolated single held cycles (a resend covers them) left out
+        idx = np.flatnonzero(runs)
+        starts = idx[np.r_[True, np.diff(idx) > 1]]
+        ends = idx[np.r_[np.diff(idx) > 1, True]]
+        pieces = [(0, starts[0])] + [(max(e - 2, 0), s) for e, s in zip(ends[:-1], starts[1:])] + \
+                 [(max(ends[-1] - 2, 0), len(late))]
+        lim = (ROBOT.vel_max + FD_QUANT[0], ROBOT.acc_max + FD_QUANT[1], ROBOT.jerk_max + FD_QUANT[2])
+        for a, b in pieces:
+            use = fd_usage(robot.cmd[a:b], 0.004, *lim, ignore=late[a:b] & ~runs[a:b])
+            assert use.within(), f"rows {a}..{b}: {use}"
+        assert "rejoined the plan" in (tmp_path / "daemon.log").read_text()
