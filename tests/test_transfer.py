@@ -313,3 +313,41 @@ def test_path_stop_errors():
     s_bad[10] = s_bad[9] - 1e-3
     with pytest.raises(TransferError, match="non-decreasing"):
         plan_path_stop(q, s_bad, 20, DT, 0.5, 5.0)
+
+
+def test_rejoin_after_a_hold_starts_from_rest_and_meets_the_plan():
+    """The robot held at tick h of a course: the ramp starts from rest there, stays on the
+    course's path, ends exactly on a later planned tick with its speed, and the commands from
+    the hold through the rest of the course are within the limits."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from oracle import fd_usage
+
+    from layla_daemon.transfer import joint_arc, path_stop_bounds, plan_rejoin
+    from layla_planner.cell import default_cell
+    from layla_planner.laminate import index_laminate
+    from layla_planner.placement import course_as_laid
+    from layla_planner.planner import plan_course
+    from layla_daemon.localcell import DEMO
+
+    cell = default_cell()
+    robot = cell.robot_model()
+    t = plan_course(course_as_laid(index_laminate(DEMO), 3, 7, cell), cell, robot).trajectory
+    q = t.q_array()
+    u = joint_arc(q)
+    A, J = path_stop_bounds(q, u, robot)
+    for h in (60, len(q) // 2, len(q) - 80):
+        qr, j = plan_rejoin(q, h, 0.004, A, J)
+        assert h < j < len(q) and np.array_equal(qr[-1], q[j])
+        full = np.concatenate((qr, q[j + 1:]))
+        use = fd_usage(full, 0.004, robot.vel_max, robot.acc_max, robot.jerk_max,
+                       history=np.repeat(q[h][None], 3, axis=0))
+        assert use.within(1e-6), str(use)
+        ur = joint_arc(np.concatenate((q[h:h + 1], qr))) + u[h]
+        assert np.all(np.diff(ur) >= -1e-12) and ur[-1] == pytest.approx(u[j], abs=1e-9)
+        # on the path: each ramp sample within 1e-6 rad of the planned ticks' polyline in joint space
+        from layla_planner.verify import polyline_distance
+        d = polyline_distance(np.c_[qr[:, :3]], q[max(h - 2, 0):j + 2, :3])
+        assert d.max() < 1e-6
