@@ -110,7 +110,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="accept replies from any address (default: only from the sensor address)")
     g = p.add_argument_group("AXISCORR")
     g.add_argument("--axiscorr", type=float, default=None, metavar="DEG",
-                   help="correction window ±DEG on every axis (default ±90)")
+                   help="correction window ±DEG on every axis (default: the cell's, as 'layla krl export' writes it)")
     g.add_argument("--axiscorr-lower", type=float, nargs=6, default=None, metavar=AXES, help="lower bounds, deg")
     g.add_argument("--axiscorr-upper", type=float, nargs=6, default=None, metavar=AXES, help="upper bounds, deg")
     g.add_argument("--axiscorr-monitor", action=argparse.BooleanOptionalAction, default=d.axiscorr_monitor,
@@ -118,7 +118,7 @@ def build_parser() -> argparse.ArgumentParser:
     g = p.add_argument_group("robot")
     g.add_argument("--robot", default=d.robot, help="robot model (default %(default)s)")
     g.add_argument("--start", type=float, nargs=6, default=list(d.start_deg), metavar=AXES,
-                   help="axis position when RSI starts, deg (default 0 -90 90 0 90 0)")
+                   help="axis position when RSI starts, deg (default: the cell's robot.home_deg)")
     g.add_argument("--servo-lag", type=float, default=d.servo_lag_s, metavar="S",
                    help="servo lag time constant, s, on top of one cycle of delay (default %(default)s)")
     g.add_argument("--noise", type=float, default=d.noise_deg, metavar="DEG", help="encoder noise sigma, deg")
