@@ -54,7 +54,7 @@ FAULT_RECORD = "record"
 FAULT_INTERNAL = "internal"
 FAULT_KINDS = (FAULT_LINK, FAULT_TRANSFER, FAULT_FOLLOWING, FAULT_RECORD, FAULT_INTERNAL)
 #: How often the rows of the playing course are appended to its record, s.
-RECORD_FLUSH_PERIOD = 0.5
+RECORD_FLUSH_PERIOD = 0.1
 #: Why a freshly started daemon holds: the robot moves only when an operator said so.
 WAITING_FOR_OPERATOR = "holding: waiting for the operator ('layla resume' to start)"
 #: Joint distance (rad) below which the robot counts as at home.

@@ -232,6 +232,38 @@ def write_course_record(directory: Path, rows: dict[str, np.ndarray], *, job_id:
     return summary
 
 
+def where_the_record_ends(csv_path: Path, tail_bytes: int = 64_000) -> float | None:
+    """Arc length (m) where the robot was at the last row of a (possibly partial) course CSV —
+    that of the commanded sample nearest its last reported actual position (as
+    :func:`layla_daemon.executor.s_reached`); None when the file has no usable rows. Reads only
+    the file's end (bounded), so a long record costs nothing."""
+    try:
+        with open(csv_path, "rb") as f:
+            head = f.readline().decode().strip().split(",")
+            f.seek(0, os.SEEK_END)
+            size = f.tell()
+            f.seek(max(size - tail_bytes, 0))
+            lines = f.read().decode(errors="replace").splitlines()[1:]
+    except OSError:
+        return None
+    col = {c: i for i, c in enumerate(head)}
+    need = [f"cmd_a{i}" for i in range(1, 7)] + [f"act_a{i}" for i in range(1, 7)] + ["s"]
+    if any(c not in col for c in need):
+        return None
+    rows = []
+    for line in lines:
+        parts = line.split(",")
+        try:
+            rows.append([float(parts[col[c]]) for c in need])
+        except (IndexError, ValueError):
+            continue  # the last line may be cut short by the kill
+    if not rows:
+        return None
+    a = np.asarray(rows)
+    d = np.abs(a[:, :6] - a[-1, 6:12]).max(axis=1)
+    return float(a[int(np.argmin(d)), 12])
+
+
 def judge(rows: dict[str, np.ndarray], meas: np.ndarray, *, speed_index: np.ndarray | None, planned_speed: float,
           tc: np.ndarray, ta: np.ndarray, tol: ToleranceConfig) -> tuple[list[str], float, float]:
     """Deviations of a laid course from the tolerances: ``(messages, share of deposit ticks with

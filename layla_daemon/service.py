@@ -37,7 +37,7 @@ from layla_planner.trajectory import decode
 from . import queue as Q
 from .executor import POOL_WORKERS, Executor, record_pool, shutdown_record_pool
 from .loop import RsiEndpoint
-from .records import run_directory
+from .records import record_paths, run_directory, where_the_record_ends
 from .prepare import check_plan
 
 log = logging.getLogger("layla.daemon")
@@ -280,6 +280,11 @@ class Daemon:
         pool = record_pool()
         await asyncio.gather(*(self.loop.run_in_executor(pool, time.sleep, 0.3) for _ in range(POOL_WORKERS)))
         self.queue = Q.CourseQueue(self.queue_path)
+        for job in self.queue.list(Q.EXECUTING):  # where the robot was: from the record it left
+            if job.record_dir:
+                s_end = where_the_record_ends(record_paths(Path(job.record_dir), job.layer, job.course, job.id)[0])
+                if s_end is not None:
+                    self.queue.note_progress(job.id, s_end)
         changed = self.queue.recover_after_restart()
         records = run_directory(self.records_root)
         cfg = self.cell.rsi

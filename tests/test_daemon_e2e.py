@@ -155,12 +155,12 @@ def test_daemon_killed_mid_queue_restarts_with_the_queue_intact(tmp_path):
     with Cell(tmp_path) as c:
         c.start_planner()
         c.start_daemon()
-        c.start_emulator_process()
+        emu0 = c.start_emulator_process(log=True)
         ids = c.enqueue([(1, 6), (1, 7), (3, 5)])
         c.resume()
         c.wait_for(lambda: (s := c.status()).current is not None and s.current.job_id == ids[0]
                    and s.current.phase == "deposit" and s.current.s > 0.08, 60, "the first deposit")
-        time.sleep(0.6)  # a progress note reaches the queue
+        time.sleep(0.6)
         c.stop("daemon", kill=True)  # SIGKILL: no chance to clean up
         c.stop_emulator()  # the robot's RSI times out without its external system
         c.start_daemon()
@@ -168,7 +168,16 @@ def test_daemon_killed_mid_queue_restarts_with_the_queue_intact(tmp_path):
         first = jobs[ids[0]]
         assert first.state == "interrupted"
         assert "restart" in first.reason and "last known position" in first.reason
-        assert first.interrupted_at_s is not None and first.interrupted_at_s > 0.05
+        # the position kept is where the robot stopped (its last applied command, from its own
+        # log, on the planned course), within what the record flushed before the kill (0.1 s)
+        plan = plan_course(as_laid(1, 6), CELL, ROBOT).trajectory
+        last = robot_log(emu0).cmd[-1]
+        s_robot = plan.s_array()[int(np.argmin(np.abs(plan.q_array() - last).max(axis=1)))]
+        assert first.interrupted_at_s is not None
+        assert s_robot - 0.016 <= first.interrupted_at_s <= s_robot + 1e-4, (first.interrupted_at_s, s_robot)
+        # the record the killed daemon left: every row up to then, at full precision
+        csv = c.record_csv(first)
+        assert len(csv["ipoc"]) > 100 and csv["s"][-1] > 0.05
         assert all(jobs[i].state in ("queued", "planning", "ready") for i in ids[1:])
         emu = c.start_emulator_process(log=True)  # RSI restarted on the controller
         c.wait_for(lambda: c.status().rsi.connected, 20, "the robot to connect")

@@ -217,3 +217,29 @@ def test_after_held_cycles_the_plan_is_rejoined_without_a_velocity_step(tmp_path
             use = fd_usage(robot.cmd[a:b], 0.004, *lim, ignore=late[a:b] & ~runs[a:b])
             assert use.within(), f"rows {a}..{b}: {use}"
         assert "rejoined the plan" in (tmp_path / "daemon.log").read_text()
+
+
+def test_a_full_records_disk_is_a_fault_and_nothing_stays_executing(tmp_path):
+    """The records directory fills up mid-course (a 160 kB tmpfs): the course is laid, its job is
+    never left 'executing' nor called 'done', the daemon faults and holds after it."""
+    records = tmp_path / "records"
+    records.mkdir()
+    r = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=160k", "tmpfs", str(records)], capture_output=True)
+    if r.returncode != 0:
+        pytest.skip(f"cannot mount a small tmpfs here (needs root): {r.stderr.decode().strip()}")
+    try:
+        with Cell(tmp_path) as c:
+            c.start_planner()
+            c.start_daemon()
+            c.start_emulator_process()
+            ids = c.enqueue([(1, 8), (1, 6)])
+            c.resume()
+            first = c.wait_final(ids[:1], timeout=60)[ids[0]]
+            assert first.state == "deviated" and "could not be written" in first.reason, first.reason
+            st = c.wait_for(lambda: (s := c.status()).fault_kind == "record" and s, 10, "the record fault")
+            assert "No space left" in st.fault and st.paused
+            time.sleep(1.0)
+            assert c.jobs()[ids[1]].state in ("queued", "planning", "ready")  # held after the course
+            assert not c.call("resume").ok  # the fault must be reset first
+    finally:
+        subprocess.run(["umount", "-l", str(records)], capture_output=True)
