@@ -141,6 +141,10 @@ def register(subparsers) -> argparse.ArgumentParser:
                    help="repair the export defects whose repair is certain (e.g. x stored in reverse "
                         "order relative to y) and report each; without it such a course is not laid "
                         "and the report names the defect (see 'layla check')")
+    p.add_argument("--mold", metavar="MESH",
+                   help="mold surface mesh (STL, OBJ or PLY; metres, laminate frame; default: the "
+                        "cell's mold.mesh, else the surface is reconstructed from all waypoints of "
+                        "the file). Courses are laid on it, the roller along its normal")
     p.add_argument("--stacking", choices=("auto", "ply", "none"), default="auto",
                    help="raise layer k by (k-1) ply thicknesses: auto (default: unless the file's "
                         "z already carries it, e.g. a flat file is stacked), ply (always), none")
@@ -203,8 +207,9 @@ class CoursePlanner:
     """Plans one course given its index entry; picklable (the robot model is rebuilt lazily)."""
 
     def __init__(self, index, cell, options, out: Path | None, out_is_dir: bool, *,
-                 stacking: str = "none", offset=(0.0, 0.0, 0.0), yaw_deg: float = 0.0) -> None:
+                 stacking: str = "none", offset=(0.0, 0.0, 0.0), yaw_deg: float = 0.0, mold=None) -> None:
         self.index = index
+        self.mold = mold
         self.cell = cell
         self.options = options
         self.out = out
@@ -260,7 +265,7 @@ class CoursePlanner:
 
                 course = prepare_course(course, self.ranks[entry.layer], self.cell, self.stacking,
                                         self.offset, self.yaw_deg)
-            result = plan_course(course, self.cell, self.robot, self.options)
+            result = plan_course(course, self.cell, self.robot, self.options, mold=self.mold)
         except PlanningError as e:
             prefix = f"{e.course}: "
             text = str(e)
@@ -587,7 +592,7 @@ def print_report(console, outcomes: list[dict], *, source: str, cell_name: str, 
 
 def _summary_json(outcomes: list[dict], *, source: str, cell, cell_file: str | None, speed: float,
                   options, jobs: int, wall: float, placement: dict | None = None,
-                  gaps: list[dict] | None = None) -> bytes:
+                  gaps: list[dict] | None = None, mold: dict | None = None) -> bytes:
     import msgspec
 
     from .main import version
@@ -605,6 +610,7 @@ def _summary_json(outcomes: list[dict], *, source: str, cell, cell_file: str | N
         "units": "SI: lengths and deviations m, times s, speeds m/s; *_pct in % of the joint limit "
                  "(one value per joint A1..A6)",
         "placement": placement,
+        "mold": mold,
         "totals": {**_totals(outcomes), "wall_time": wall, "jobs": jobs},
         "courses": outcomes,
         "gaps": gaps or [],
@@ -675,13 +681,15 @@ def run(args: argparse.Namespace) -> int:
     stacking = resolve_stacking(index, cell, args.stacking)
     offset = tuple(args.offset) if args.offset else (0.0, 0.0, 0.0)
     yaw = args.yaw or 0.0
+    mold = _mold(args, index, cell, stacking, offset, yaw)
     if args.sequence:
-        return _run_sequence(args, path, cell, index, entries, options, speed, stacking, offset, yaw, t_start)
+        return _run_sequence(args, path, cell, index, entries, options, speed, stacking, offset, yaw, t_start,
+                             mold)
     if out is not None:
         (out if out_is_dir else out.parent).mkdir(parents=True, exist_ok=True)
 
     planner = CoursePlanner(index, cell, options, out, out_is_dir, stacking=stacking.mode, offset=offset,
-                            yaw_deg=yaw)
+                            yaw_deg=yaw, mold=mold)
     progress = _Progress(len(entries), args.quiet)
     try:
         outcomes = _plan_all(planner, entries, args.jobs, progress)
@@ -715,6 +723,7 @@ def run(args: argparse.Namespace) -> int:
             designs.setdefault(la, []).append(design)
         plot_gaps(layer_gaps, designs, args.plot, title=f"{path.name}: gap/overlap change of the planned courses")
         console.print(f"Wrote the gap map to {args.plot}", soft_wrap=True)
+    console.print(_mold_line(mold, outcomes), soft_wrap=True)
 
     for o in outcomes:
         if o.get("traceback"):
@@ -734,7 +743,9 @@ def run(args: argparse.Namespace) -> int:
                                               placement={"stacking": stacking.mode,
                                                          "stacking_reason": stacking.reason,
                                                          "offset": list(offset), "yaw_deg": yaw},
-                                              gaps=gaps))
+                                              gaps=gaps,
+                                              mold={"source": mold.source, "detail": mold.detail,
+                                                    "layer_offsets": {str(k): v for k, v in mold.offsets.items()}}))
             console.print(f"Wrote {n_ok} trajectory CSV file{'s' if n_ok != 1 else ''} and "
                           f"summary.json to {out}", soft_wrap=True)
         elif n_ok:
@@ -761,7 +772,36 @@ def _print_placement(console, index, entries, stacking, offset, yaw) -> None:
     console.print(Text("; ".join(parts) + ".", style="dim"), soft_wrap=True)
 
 
-def _run_sequence(args, path, cell, index, entries, options, speed, stacking, offset, yaw, t_start) -> int:
+def _mold(args, index, cell, stacking, offset, yaw):
+    """The mold surface of the laminate: --mold, else the cell's mold.mesh, else reconstructed."""
+    from layla_planner.surface import SurfaceError, laminate_mold
+
+    mesh = args.mold or cell.mold.mesh
+    if args.mold and not Path(args.mold).is_file():
+        raise CommandError(f"--mold {args.mold}: no such file")
+    try:
+        return laminate_mold(index, cell, stacking.mode, offset, yaw, mesh=mesh)
+    except SurfaceError as e:
+        raise CommandError(str(e)) from None
+
+
+def _mold_line(mold, outcomes: list[dict]) -> str:
+    """Where the roller's normals came from, for the report."""
+    from collections import Counter
+
+    used = Counter(o.get("normals_source", "") for o in outcomes if o["status"] == "ok")
+    per = ", ".join(f"{n} course{'s' if n != 1 else ''} {src}" for src, n in used.items() if src)
+    corr = [o.get("height_correction", 0.0) for o in outcomes if o["status"] == "ok"]
+    text = f"Mold surface: {mold.source} — {mold.detail}"
+    if per:
+        text += f". Normals: {per}"
+    if corr and max(corr) > 0.0:
+        text += f"; waypoint heights corrected by up to {max(corr) * 1e3:.2f} mm"
+    return text + "."
+
+
+def _run_sequence(args, path, cell, index, entries, options, speed, stacking, offset, yaw, t_start,
+                  mold=None) -> int:
     import msgspec
 
     from layla_planner.placement import Clearance, Placement
@@ -784,7 +824,8 @@ def _run_sequence(args, path, cell, index, entries, options, speed, stacking, of
         lp = plan_laminate(index, cell, layers=layers, courses=courses,
                            placement=Placement(args.stacking, offset, yaw), stacking=stacking, options=options,
                            allow_reverse=args.allow_reverse, clearance=clearance,
-                           order="file" if args.file_order else "sequence", progress=progress.advance)
+                           order="file" if args.file_order else "sequence", progress=progress.advance,
+                           mold=mold)
     finally:
         progress.close()
     source = str(path) if Path(args.file).exists() else f"{path.name} (shipped sample)"

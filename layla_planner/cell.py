@@ -71,6 +71,15 @@ class ProcessConfig(msgspec.Struct, forbid_unknown_fields=True):
     """Tightest bend over the mold (normal curvature) the tool follows, m."""
     min_course_length: float = 0.020
     """Courses shorter than this (waypoint polyline, m) are not laid: an export artefact, not a course."""
+    roller_radius: float = 0.03
+    """Radius of the compaction roller, m: it cannot press a course into a mold that is concave
+    more tightly than this along the course (normal curvature above 1/roller_radius)."""
+    max_height_correction: float = 0.005
+    """A three-column waypoint may lie at most this far off the mold surface (its height is taken
+    from the surface: the terraces of design exports are 1–4 mm), m; further off, the course is
+    refused: the surface (reconstructed or given) is not the one the course was designed on."""
+    lift_height: float = 0.010
+    """Height of the TCP above the mold at the end of the approach/retract lift, m (checked)."""
 
 
 class TransferConfig(msgspec.Struct, forbid_unknown_fields=True):
@@ -136,6 +145,12 @@ class ToleranceConfig(msgspec.Struct, forbid_unknown_fields=True):
     last ``following_window``, m; beyond it the robot is stalled or blocked: stop and fault."""
     following_window: float = 0.1
     """Servo lag the monitor allows, s."""
+class MoldConfig(msgspec.Struct, forbid_unknown_fields=True):
+    """The mold surface the courses are laid on."""
+
+    mesh: str | None = None
+    """Mesh of the mold (STL, OBJ or PLY, metres, laminate frame); relative paths are relative to
+    the cell file. None: the surface is reconstructed from the laminate's waypoints."""
 
 
 class CellConfig(msgspec.Struct, forbid_unknown_fields=True):
@@ -153,6 +168,7 @@ class CellConfig(msgspec.Struct, forbid_unknown_fields=True):
     rsi: RsiConfig = msgspec.field(default_factory=RsiConfig)
     tolerance: ToleranceConfig = msgspec.field(default_factory=ToleranceConfig)
     zenoh: ZenohConfig = msgspec.field(default_factory=ZenohConfig)
+    mold: MoldConfig = msgspec.field(default_factory=MoldConfig)
     records_dir: str = "records"
     queue_db: str = "layla-queue.sqlite"
 
@@ -203,6 +219,17 @@ def load_cell(path: str | Path | None) -> CellConfig:
         raise ConfigError(f"{path}: `process.min_course_length` must be a length >= 0 (m)")
     if not (0 < cfg.transfer.velocity_scale <= 1.0):
         raise ConfigError(f"{path}: `transfer.velocity_scale` must be in (0, 1]")
+    for key in ("roller_radius", "lift_height", "max_height_correction"):
+        v = getattr(cfg.process, key)
+        if not (math.isfinite(v) and v > 0):
+            raise ConfigError(f"{path}: `process.{key}` must be a positive length in m, got {v}")
+    if cfg.mold.mesh is not None:
+        mesh = Path(cfg.mold.mesh).expanduser()
+        if not mesh.is_absolute():
+            mesh = path.parent / mesh
+        if not mesh.is_file():
+            raise ConfigError(f"{path}: `mold.mesh` = {cfg.mold.mesh!r}: no such file ({mesh})")
+        cfg = msgspec.structs.replace(cfg, mold=MoldConfig(mesh=str(mesh)))
     return cfg
 
 

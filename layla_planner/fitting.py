@@ -24,6 +24,8 @@ import numpy as np
 from scipy.interpolate import BSpline, make_interp_spline
 from scipy.linalg import solveh_banded
 
+from .surface import geodesic_curvature
+
 DEGREE = 5
 PENALTY_ORDER = 3
 #: Deviation tolerance never exceeds this, however jagged the input (m); the planner has its
@@ -167,7 +169,8 @@ def _to_upper_banded(A: np.ndarray, bw: int) -> np.ndarray:
 
 
 def fit_centerline(points: np.ndarray, tolerance: float = 0.15e-3, exact: bool = False,
-                   knot_spacing: float = 10e-3, min_radius: float = MIN_STEERING_RADIUS) -> CourseFit:
+                   knot_spacing: float = 10e-3, min_radius: float = MIN_STEERING_RADIUS,
+                   normals: np.ndarray | None = None) -> CourseFit:
     """Fit a quintic B-spline c(u) to course waypoints (N, 3) in the laminate frame.
 
     Args:
@@ -177,6 +180,8 @@ def fit_centerline(points: np.ndarray, tolerance: float = 0.15e-3, exact: bool =
         knot_spacing: spacing of the uniform knots of the smoothing spline, m.
         min_radius: tightest turning radius a tow can be steered along, m: where the waypoints
             zig-zag more tightly, the fit smooths them out (and deviates more).
+        normals: mold normals (N, 3) at the waypoints, for the steering (geodesic) curvature;
+            None: the laminate +z.
 
     Raises:
         ValueError: fewer than two distinct waypoints.
@@ -184,6 +189,7 @@ def fit_centerline(points: np.ndarray, tolerance: float = 0.15e-3, exact: bool =
     points = np.asarray(points, float)
     kept = drop_duplicates(points, 2e-4 if exact else 1e-6)
     p = points[kept]
+    nrm = None if normals is None else np.asarray(normals, float)[kept]
     if len(p) < 2:
         raise ValueError("fewer than two distinct waypoints")
     u = chord_parameter(p)
@@ -195,46 +201,51 @@ def fit_centerline(points: np.ndarray, tolerance: float = 0.15e-3, exact: bool =
     if exact:
         k = min(DEGREE, n - 1)
         spl = make_interp_spline(u, p, k=k)
-        return CourseFit(spl, u, p, kept, 0.0, 0.0, 0.0, 0.0, 0.0, "interpolation", *curve_max_curvature(spl, L))
+        return CourseFit(spl, u, p, kept, 0.0, 0.0, 0.0, 0.0, 0.0, "interpolation",
+                         *curve_max_curvature(spl, L, u_nodes=u, normals=nrm))
 
     sigma = estimate_noise(p, u)
     tol = float(min(max(tolerance, 3.0 * sigma), MAX_TOLERANCE))
-    spl, lam, dev = penalised_fit(u, p, tol, knot_spacing, 1.0 / min_radius)
+    spl, lam, dev = penalised_fit(u, p, tol, knot_spacing, 1.0 / min_radius, normals=nrm)
     return CourseFit(spl, u, p, kept, float(dev.max()), float(dev.mean()), tol, sigma, lam, "p-spline",
-                     *curve_max_curvature(spl, L))
+                     *curve_max_curvature(spl, L, u_nodes=u, normals=nrm))
 
 
-def steering_curvature(d1: np.ndarray, d2: np.ndarray) -> np.ndarray:
-    """In-plane (geodesic) curvature (n,), 1/m, from derivatives c′, c″ (n, 3) of a curve.
-
-    The component of the curvature vector along the lateral direction b = n × t, with n the
-    laminate +z made orthogonal to the tangent: how sharply the tow is *steered*. The normal
-    component (the tow following a curved mold) does not count.
-    """
-    sp = np.maximum(np.linalg.norm(d1, axis=-1, keepdims=True), 1e-12)
-    t = d1 / sp
-    kvec = (d2 - np.sum(d2 * t, axis=-1, keepdims=True) * t) / sp ** 2
-    ez = np.array([0.0, 0.0, 1.0])
-    n = ez - t[..., 2:3] * t
-    n /= np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
-    b = np.cross(n, t)
-    return np.sum(kvec * b, axis=-1)
+def steering_curvature(d1: np.ndarray, d2: np.ndarray, normals: np.ndarray | None = None) -> np.ndarray:
+    """In-plane (geodesic) curvature (n,), 1/m, from derivatives c′, c″ (n, 3) of a curve on a
+    mold with unit normals (n, 3) (None: the laminate +z): how sharply the tow is *steered*.
+    The normal component (the tow following a curved mold) does not count
+    (:func:`layla_planner.surface.geodesic_curvature`)."""
+    return geodesic_curvature(d1, d2, normals)
 
 
-def curve_max_curvature(spl: BSpline, u_end: float, n: int = 400) -> tuple[float, float, float]:
+def normals_along(u: np.ndarray, normals: np.ndarray | None, x: np.ndarray) -> np.ndarray | None:
+    """Unit normals (len(x), 3) at parameters x, linearly interpolated from normals (N, 3) given
+    at the waypoint parameters u (None stays None)."""
+    if normals is None:
+        return None
+    n = np.stack([np.interp(x, u, normals[:, j]) for j in range(3)], axis=1)
+    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+
+
+def curve_max_curvature(spl: BSpline, u_end: float, n: int = 400, u_nodes: np.ndarray | None = None,
+                        normals: np.ndarray | None = None) -> tuple[float, float, float]:
     """Largest steering curvature |κ_g| and total curvature |κ| (1/m) of a curve c(u) on
-    [0, u_end] from n samples, and the parameter u (m) where |κ| is largest."""
+    [0, u_end] from n samples, and the parameter u (m) where |κ| is largest. ``normals`` (N, 3)
+    at ``u_nodes``: the mold normals along the curve (None: laminate +z)."""
     u = np.linspace(0.0, u_end, n)
     d1, d2 = spl(u, 1), spl(u, 2)
     sp = np.maximum(np.linalg.norm(d1, axis=1), 1e-12)
     kap = np.linalg.norm(np.cross(d1, d2), axis=1) / sp ** 3
     i = int(np.argmax(kap))
-    return float(np.abs(steering_curvature(d1, d2)).max()), float(kap[i]), float(u[i])
+    nrm = normals_along(u_nodes, normals, u) if normals is not None else None
+    return float(np.abs(steering_curvature(d1, d2, nrm)).max()), float(kap[i]), float(u[i])
 
 
 def penalised_fit(u: np.ndarray, values: np.ndarray, tol: float, knot_spacing: float = 10e-3,
                   max_curvature: float | None = None,
-                  normal_distance: bool = True) -> tuple[BSpline, float, np.ndarray]:
+                  normal_distance: bool = True,
+                  normals: np.ndarray | None = None) -> tuple[BSpline, float, np.ndarray]:
     """Smoothest quintic P-spline v(u) with max |v(u_i) − values_i| ≤ tol (bounded bisection).
 
     Args:
@@ -247,6 +258,7 @@ def penalised_fit(u: np.ndarray, values: np.ndarray, tol: float, knot_spacing: f
         max_curvature: if given (1/m), smooth further until the curve's steering curvature
             (:func:`steering_curvature`) stays below it — waypoints that zig-zag (staircase digitisation) otherwise give a curve no tow
             can be steered along. The deviation then exceeds ``tol``; callers check it.
+        normals: mold normals (N, 3) at u for that steering curvature (None: laminate +z).
     Returns:
         (spline, λ, deviations (N,)). When even the least smoothing misses ``tol``, the least
         smoothed fit is returned.
@@ -271,6 +283,7 @@ def penalised_fit(u: np.ndarray, values: np.ndarray, tol: float, knot_spacing: f
     if max_curvature is not None:
         B1 = BSpline(t, np.eye(nc), k)(x_check, 1)
         B2 = BSpline(t, np.eye(nc), k)(x_check, 2)
+        n_check = normals_along(u, normals, x_check)
 
     if normal_distance:
         Bu1 = BSpline(t, np.eye(nc), k)(u, 1)
@@ -285,7 +298,7 @@ def penalised_fit(u: np.ndarray, values: np.ndarray, tol: float, knot_spacing: f
         return c, np.linalg.norm(r, axis=1)
 
     def too_curved(c: np.ndarray) -> bool:
-        return float(np.abs(steering_curvature(B1 @ c, B2 @ c)).max()) > max_curvature
+        return float(np.abs(steering_curvature(B1 @ c, B2 @ c, n_check)).max()) > max_curvature
 
     # bracket in log10 λ: the top is "almost a parabola"; below the bottom the fit would be an
     # interpolation of whatever the knots allow, not a smoothing fit any more

@@ -1,18 +1,21 @@
-"""Tool path of a course: fitted centerline + soft approach/retract, in arc length, with frames.
+"""Tool path of a course: fitted centerline laid on the mold + soft approach/retract, in arc length.
 
-The fitted centerline (see :mod:`layla_planner.fitting`) is extended at both ends by
-  1. an *extension* that continues the course with its end curvature vector (a circular arc,
-     default 30 mm) — the roller is on the mold, the tow not yet/no longer fed, and
-  2. a *lift* that rises off the mold (default 70 mm, reaching 10° with a C² slope blend and
-     continuing the in-plane curvature),
-and the whole curve is re-sampled at uniform arc length and interpolated by one quintic
-B-spline p(s). Position, tangent and curvature are therefore continuous where the tow starts
-(s = 0) and ends (s = L).
+The fitted centerline (see :mod:`layla_planner.fitting`) is continued at both ends (its
+third-order Taylor continuation, C³ at the join) by
+  1. an *extension* (default 30 mm) on the mold — the roller is on the mold, the tow not
+     yet/no longer fed, and
+  2. a *lift* (default 70 mm) on which the tool rises along the mold normal, its height growing
+     C³-smoothly (quintic-smoothstep slope up to 10°, steeper if needed) to the lift height
+     (``process.lift_height``, default 10 mm) at the end,
+and the whole curve is laid on the mold surface (closest points, :mod:`layla_planner.surface`),
+re-sampled at uniform arc length and interpolated by one quintic B-spline p(s). Position,
+tangent, normal and their derivatives to the third are continuous across every join, so the
+joints' jerk is too and a course plans at the speed its own geometry allows.
 
-Frames (laminate frame, metres): tool x = −tangent, z = −surface normal (into the mold),
-y = z × x. Without per-waypoint normals the surface normal is the laminate +z made orthogonal
-to the tangent (as upright as the tangent allows, never flipped); with normals, the smoothed
-normals made orthogonal to the tangent.
+Frames (laminate frame, metres): tool x = −heading (the travel direction of the tow on the mold;
+on the lift the tool keeps its attitude: it glides, it does not pitch), z = −surface normal
+(into the mold), y = z × x. Without a surface the normal is the given per-waypoint normals
+(smoothed) or the laminate +z, made orthogonal to the heading.
 """
 
 from __future__ import annotations
@@ -20,6 +23,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.integrate import cumulative_simpson
 from scipy.interpolate import BSpline, make_interp_spline
 
 from .fitting import CourseFit, penalised_fit
@@ -28,6 +32,8 @@ from .fitting import CourseFit, penalised_fit
 SAMPLE_SPACING = 2e-3
 #: Below this the curvature of an end is treated as zero (1/m).
 KAPPA_EPS = 1e-9
+#: Half-width of the densely sampled window around the start of each lift (m).
+JOIN_WINDOW = 0.012
 #: End curvature kept by the extension at most (1/m): tows are not steered tighter than ~0.2 m.
 KAPPA_KEEP = 5.0
 
@@ -45,6 +51,7 @@ class ToolPath:
         s_end: retract end (> length), m.
         length: deposit length L, m; the deposit is s ∈ [0, L].
         fit: the centerline fit the path was built from.
+        lift_height: height of the TCP above the mold at the end of the lifts, m.
     """
 
     curve: BSpline
@@ -52,6 +59,7 @@ class ToolPath:
     s_end: float
     length: float
     fit: CourseFit
+    lift_height: float = 0.0
 
     def position(self, s: np.ndarray, nu: int = 0) -> np.ndarray:
         """p(s) or its ``nu``-th derivative, (K, 3)."""
@@ -92,139 +100,176 @@ def _smoothstep5(x: np.ndarray) -> np.ndarray:
     return x * x * x * (10.0 + x * (-15.0 + 6.0 * x))
 
 
-def end_segment(p0: np.ndarray, t0: np.ndarray, kvec: np.ndarray, n_surf: np.ndarray,
-                ext_len: float, lift_angle: float, lift_len: float,
-                spacing: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Samples beyond one end of the course, at equal arc-length steps ≈ ``spacing``.
+def closest_parameter(spl: BSpline, p: np.ndarray, u0: float, steps: int = 8) -> float:
+    """Parameter u (near u0, may lie beyond the spline's ends) of the curve point closest to p."""
+    u = float(u0)
+    for _ in range(steps):
+        r = spl(u) - p
+        d1, d2 = spl(u, 1), spl(u, 2)
+        den = float(d1 @ d1 + r @ d2)
+        if den <= 0.0:
+            break
+        step = float(r @ d1) / den
+        u -= step
+        if abs(step) < 1e-12:
+            break
+    return u
 
-    The extension is the circle of the end curvature vector; the lift keeps turning in the mold
-    plane at the end's in-plane curvature while its slope rises to ``lift_angle`` with a C²
-    blend (starting at the end's normal curvature), so curvature is continuous at both joins.
-    On the lift the tool keeps its attitude to the mold — it glides down at the lift angle
-    rather than pitching — so the *heading* (tool −x) is the in-plane direction of travel.
 
-    Args:
-        p0: end point (3,), m. t0: unit tangent pointing away from the course (3,).
-        kvec: curvature vector d²p/ds² at the end (3,), 1/m.
-        n_surf: unit surface normal at the end (3,), not necessarily ⊥ t0.
-        ext_len: length of the extension, m. lift_angle: final slope, rad. lift_len: m.
-    Returns:
-        positions (M, 3), headings (M, 3) (unit) and normals (M, 3) (unit, ⊥ heading) at
-        σ = j · (ext_len + lift_len) / M, j = 1 … M.
+def _shifted(spl: BSpline, u0: float) -> BSpline:
+    """The same curve with its parameter shifted by −u0 (c̃(u) = c(u + u0))."""
+    return BSpline(spl.t - u0, spl.c, spl.k, extrapolate=True)
+
+
+def _taylor_extension(spl: BSpline, u_end: float, sign: float, delta: np.ndarray, fade: float,
+                      kappa_keep: float | None = None) -> np.ndarray:
+    """c(u_end + sign·δ) continued beyond an end of the spline c(u) by its third-order Taylor
+    polynomial, the cubic term fading out (C³ at the join, no wild higher-order terms).
+
+    When ``kappa_keep`` is given and the end curvature is sharper (an end artefact of the fit), the
+    quadratic term relaxes C³-smoothly to that curvature over ``fade``.
     """
-    total = ext_len + lift_len
-    m = int(max(np.round(total / spacing), 2))
-    fine = np.linspace(0.0, total, 8 * m + 1)
-    n0 = _unit(n_surf - (n_surf @ t0) * t0)
-    kappa = float(np.linalg.norm(kvec))
-    N = kvec / kappa if kappa > KAPPA_EPS else np.zeros(3)
-    ext = fine <= ext_len
-    se = fine[ext]
-    tang = np.empty((fine.size, 3))
-    head = np.empty((fine.size, 3))
-    norm = np.empty((fine.size, 3))
-    # turning angle θ(σ) = ∫κ: the end curvature, relaxing C²-smoothly to KAPPA_KEEP over the
-    # first half of the extension when it is sharper than any tow is steered (end artefacts)
-    if kappa > KAPPA_KEEP:
-        half = 0.5 * ext_len
-        x = np.clip(se / half, 0.0, 1.0)
-        # ∫ (κ_keep + (κ − κ_keep)(1 − S(x))) dσ with S the quintic smoothstep
-        int_s = half * x ** 4 * (2.5 + x * (-3.0 + x))  # ∫₀^σ S(σ/half) dσ
-        int_s = np.where(se <= half, int_s, half * 0.5 + (se - half))
-        theta = KAPPA_KEEP * se + (kappa - KAPPA_KEEP) * (se - int_s)
-        theta_end = KAPPA_KEEP * ext_len + (kappa - KAPPA_KEEP) * (ext_len - (half * 0.5 + (ext_len - half)))
-    else:
-        theta = kappa * se
-        theta_end = kappa * ext_len
-    tang[ext] = np.outer(np.cos(theta), t0) + np.outer(np.sin(theta), N)
-    head[ext] = tang[ext]
-    # project the raw surface normal (not its end value made ⊥ t0): keeps dn/dσ continuous
-    ne = n_surf - (tang[ext] @ n_surf)[:, None] * tang[ext]
-    norm[ext] = _unit(ne)
-    t1 = np.cos(theta_end) * t0 + np.sin(theta_end) * N
-    kend = min(kappa, KAPPA_KEEP)
-    kvec = kvec * (kend / kappa) if kappa > KAPPA_EPS else kvec
-    n1 = _unit(n_surf - (n_surf @ t1) * t1)
-    b1 = _cross3(n1, t1)
-    kg = float(kvec @ _cross3(n0, t0))  # in-plane (geodesic) curvature
-    kn = float(kvec @ n0)  # normal curvature
-    sl = fine[~ext] - ext_len
-    lb = lift_len
-    x = np.clip(sl / lb, 0.0, 1.0)
-    # slope = the course's own normal curvature fading out (the tool follows it, so the frame
-    # turns continuously at the join) + the lift proper (the tool keeps its attitude)
-    gamma_n = kn * sl * (1.0 - _smoothstep5(x))  # slope kn·σ fading out, C³ at the join
-    gamma = lift_angle * _smoothstep5(x) + gamma_n
-    psi = kg * sl
-    H = np.outer(np.cos(psi), t1) + np.outer(np.sin(psi), b1)
-    tang[~ext] = np.cos(gamma)[:, None] * H + np.sin(gamma)[:, None] * n1
-    head[~ext] = np.cos(gamma_n)[:, None] * H + np.sin(gamma_n)[:, None] * n1
-    norm[~ext] = -np.sin(gamma_n)[:, None] * H + np.cos(gamma_n)[:, None] * n1
-    pos = p0 + cumulative_trapezoid(tang, fine[1] - fine[0])
-    sel = slice(8, None, 8)  # fine[8 j] = j · total / m
-    return pos[sel], head[sel], norm[sel]
+    d = [spl(u_end, nu) * sign ** nu for nu in range(4)]
+    x = delta / fade
+    w3 = 1.0 - _smoothstep5(x)
+    g2 = np.ones_like(delta)
+    if kappa_keep is not None:
+        sp = np.linalg.norm(d[1])
+        kappa = np.linalg.norm(np.cross(d[1], d[2])) / max(sp, 1e-12) ** 3
+        if kappa > kappa_keep:
+            g2 = 1.0 - (1.0 - kappa_keep / kappa) * _smoothstep5(x)
+    D = delta[:, None]
+    return d[0] + D * d[1] + 0.5 * D * D * d[2] * g2[:, None] + D ** 3 / 6.0 * d[3] * w3[:, None]
+
+
+def lift_profile(ext_len: float, lift_angle: float, lift_len: float,
+                 lift_height: float) -> tuple[float, float]:
+    """(slope, ramp) of the lift: the height above the mold rises with slope tan(angle)·S(x/ramp)
+    (S the quintic smoothstep, x the fraction of the lift) so that it reaches ``lift_height`` at
+    the end of the lift; the angle is raised when the lift is too short for that at ``lift_angle``.
+    Returns the final slope (tan of the angle actually used) and the ramp fraction."""
+    slope = float(np.tan(lift_angle))
+    if lift_len <= 0.0:
+        return slope, 1.0
+    need = lift_height / lift_len  # mean slope needed: slope · (1 − ramp/2)
+    ramp = 2.0 * (1.0 - need / max(slope, 1e-12))
+    if ramp < 0.4:
+        ramp = 0.4
+        slope = max(slope, need / (1.0 - 0.5 * ramp))
+    return slope, min(ramp, 1.0)
+
+
+def lift_height_at(sigma: np.ndarray, slope: float, ramp_len: float) -> np.ndarray:
+    """Height (m) above the mold at distance σ (m, ≥ 0) into the lift: ∫ slope·S(σ/ramp_len).
+    Zero with its first three derivatives at σ = 0 (C³ join with the extension)."""
+    x = np.clip(sigma / ramp_len, 0.0, 1.0)
+    # ∫₀^x S = x⁴ (2.5 − 3x + x²)
+    inside = ramp_len * x ** 4 * (2.5 + x * (-3.0 + x))
+    return slope * np.where(sigma <= ramp_len, inside, 0.5 * ramp_len + (sigma - ramp_len))
 
 
 def build_tool_path(fit: CourseFit, normals: np.ndarray | None = None,
                     extension_length: float = 0.030, lift_angle: float = np.radians(10.0),
-                    lift_length: float = 0.070, spacing: float = SAMPLE_SPACING) -> ToolPath:
+                    lift_length: float = 0.070, spacing: float = SAMPLE_SPACING, *,
+                    surface=None, offset: float = 0.0, lift_height: float = 0.010) -> ToolPath:
     """Build the arc-length tool path of a course from its centerline fit.
+
+    The course is continued beyond both ends (third-order Taylor continuation of the fit, C³),
+    and the whole curve, deposit and continuations, is laid on the mold: with a ``surface``
+    (:class:`~layla_planner.surface.HeightField`, courses ``offset`` m above it) every point is
+    its closest point on the surface and the normal is the surface normal there. Without one the
+    curve is taken as it is and the normal is the given per-waypoint ``normals`` (smoothed, and
+    continued like the curve) or the laminate +z. The *extension* (``extension_length``) stays
+    on the mold; on the *lift* (``lift_length``) the tool rises along the normal, the height
+    growing C³-smoothly from 0 to ``lift_height`` (m) at a slope of ``lift_angle`` (rad, raised
+    if needed), keeping its attitude to the mold (it glides, it does not pitch).
 
     Args:
         fit: the smoothed centerline.
         normals: optional per-waypoint surface normals (N, 3) for the *given* waypoints.
-        extension_length, lift_angle (rad), lift_length: approach/retract geometry, m.
         spacing: arc-length spacing of the samples the final spline interpolates, m.
     """
-    spl = fit.spline
-    U = float(fit.u[-1])
-    u_tab, s_tab = arc_length_table(spl, U, spacing)
-    L = float(s_tab[-1])
-    n_dep = int(max(np.ceil(L / spacing), 2))
-    s_dep = np.linspace(0.0, L, n_dep + 1)
-    # u(s) is nearly linear (|c′| ≈ 1): linear interpolation of the dense table is exact to ~nm
-    u_dep = np.clip(np.interp(s_dep, s_tab, u_tab), 0.0, U)
-    p_dep = spl(u_dep)
-
-    normal_spl_u = None
-    if normals is not None:
-        nrm = _unit(np.asarray(normals, float)[fit.kept])
-        normal_spl_u, _, _ = penalised_fit(fit.u, nrm, 0.01, normal_distance=False)  # ≤ 0.6° from the given normals
-
-    def surface_normal_u(uu: float) -> np.ndarray:
-        n = normal_spl_u(uu) if normal_spl_u is not None else np.array([0.0, 0.0, 1.0])
-        return n / np.linalg.norm(n)
-
-    def end_state(uu: float, sign: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        d1 = spl(uu, 1)
-        d2 = spl(uu, 2)
-        sp = np.linalg.norm(d1)
-        t = d1 / sp
-        kvec = (d2 - (d2 @ t) * t) / sp ** 2
-        return spl(uu), sign * t, kvec, surface_normal_u(uu)
-
-    p0, t0, k0, n0 = end_state(0.0, -1.0)
-    p1, t1, k1, n1 = end_state(U, 1.0)
-    app, app_h, app_n = end_segment(p0, t0, k0, n0, extension_length, lift_angle, lift_length, spacing)
-    ret, ret_h, ret_n = end_segment(p1, t1, k1, n1, extension_length, lift_angle, lift_length, spacing)
+    # the deposit runs between the points of the curve closest to the first and last waypoint
+    # (a smoothing fit's ends may sit a little along the curve from them)
+    spl0 = fit.spline
+    u_lo = closest_parameter(spl0, fit.points[0], 0.0)
+    u_hi = closest_parameter(spl0, fit.points[-1], float(fit.u[-1]))
+    spl = _shifted(spl0, u_lo)
+    U = u_hi - u_lo
     la = extension_length + lift_length
-    ma, mr = len(app), len(ret)
-    s_app = -np.arange(ma, 0, -1) * (la / ma)
-    s_ret = L + np.arange(1, mr + 1) * (la / mr)
-    s_all = np.concatenate((s_app, s_dep, s_ret))
-    p_all = np.concatenate((app[::-1], p_dep, ret))
-    d1 = spl(u_dep, 1)
-    t_dep = _unit(d1)
-    # heading = travel direction (the approach was built outward from the start: flip it)
-    h_all = np.concatenate((-app_h[::-1], t_dep, ret_h))
-    if normal_spl_u is not None:
-        n_raw = normal_spl_u(u_dep)
+    # the centerline on a uniform u grid, continued by ~la (+10 %) beyond both ends
+    sp0 = float(np.linalg.norm(spl(0.0, 1)))
+    sp1 = float(np.linalg.norm(spl(U, 1)))
+    ua, ub = 1.1 * la / max(sp0, 1e-9), 1.1 * la / max(sp1, 1e-9)
+    du = 0.25 * spacing
+    n_in = int(max(np.ceil(U / du), 4))
+    u_in = np.linspace(0.0, U, n_in + 1)
+    d_a = np.arange(int(np.ceil(ua / (U / n_in))), 0, -1) * (U / n_in)
+    d_b = np.arange(1, int(np.ceil(ub / (U / n_in))) + 1) * (U / n_in)
+    fade = max(extension_length, 1e-3)
+    c_a = _taylor_extension(spl, 0.0, -1.0, d_a, fade / max(sp0, 1e-9), KAPPA_KEEP)
+    c_b = _taylor_extension(spl, U, 1.0, d_b, fade / max(sp1, 1e-9), KAPPA_KEEP)
+    uu = np.concatenate((-d_a, u_in, U + d_b))
+    c_all = np.concatenate((c_a, spl(u_in), c_b))
+    if surface is not None:
+        foot, n_all = surface.project(c_all, offset)
     else:
-        n_raw = np.broadcast_to(np.array([0.0, 0.0, 1.0]), t_dep.shape)
-    n_dep = _unit(n_raw - np.sum(n_raw * t_dep, axis=1, keepdims=True) * t_dep)
-    n_all = np.concatenate((app_n[::-1], n_dep, ret_n))
-    curve = make_interp_spline(s_all, np.concatenate((p_all, h_all, n_all), axis=1), k=5)
-    return ToolPath(curve, float(s_all[0]), float(s_all[-1]), L, fit)
+        foot = c_all
+        if normals is not None:
+            nrm = _unit(np.asarray(normals, float)[fit.kept])
+            nspl, _, _ = penalised_fit(fit.u - u_lo, nrm, 0.01, normal_distance=False)  # ≤ 0.6° from the given normals
+            n_all = np.concatenate((_taylor_extension(nspl, 0.0, -1.0, d_a, fade),
+                                    nspl(u_in), _taylor_extension(nspl, U, 1.0, d_b, fade)))
+            n_all = _unit(n_all)
+        else:
+            n_all = np.broadcast_to(np.array([0.0, 0.0, 1.0]), foot.shape)
+    # arc length of the foot (the tow's path on the mold), 0 at the first waypoint
+    f_spl = make_interp_spline(uu, foot, k=5)
+    fine = np.linspace(uu[0], uu[-1], 4 * len(uu) + 1)
+    sig_f = cumulative_simpson(np.linalg.norm(f_spl(fine, 1), axis=1), dx=fine[1] - fine[0], initial=0.0)
+    sig = np.interp(uu, fine, sig_f)
+    sig -= np.interp(0.0, fine, sig_f)
+    L = float(np.interp(U, uu, sig))
+    slope, ramp = lift_profile(extension_length, lift_angle, lift_length, lift_height)
+    beyond = np.maximum(np.maximum(-sig, sig - L) - extension_length, 0.0)
+    h = lift_height_at(beyond, slope, max(ramp * lift_length, 1e-6))
+    n_unit = _unit(np.asarray(n_all, float))
+    tcp = foot + h[:, None] * n_unit
+    # TCP arc length (= foot arc length on the deposit and the extensions, where h = 0)
+    p_spl = make_interp_spline(uu, tcp, k=5)
+    s_f = cumulative_simpson(np.linalg.norm(p_spl(fine, 1), axis=1), dx=fine[1] - fine[0], initial=0.0)
+    s_f -= np.interp(0.0, fine, s_f)
+    # the path ends where the foot is `la` beyond the course ends
+    u_start = float(np.interp(-la, sig, uu))
+    u_end = float(np.interp(L + la, sig, uu))
+    s_start = float(np.interp(u_start, fine, s_f))
+    s_end = float(np.interp(u_end, fine, s_f))
+    n_dep = int(max(np.ceil(L / spacing), 2))
+    n_app = int(max(np.ceil(-s_start / spacing), 2))
+    n_ret = int(max(np.ceil((s_end - L) / spacing), 2))
+    s_all = np.concatenate((np.linspace(s_start, 0.0, n_app + 1)[:-1], np.linspace(0.0, L, n_dep + 1),
+                            np.linspace(L, s_end, n_ret + 1)[1:]))
+    # 4× denser around where the lifts begin: the height's 4th derivative jumps there, and the
+    # interpolant's ringing (∝ spacing⁴) would otherwise lift the roller off the mold by ~10 nm
+    w = JOIN_WINDOW
+    dense = np.concatenate([np.arange(c - w, c + w + 1e-12, spacing / 4)
+                            for c in (-extension_length, L + extension_length)])
+    dense = dense[(dense > s_start) & (dense < s_end)]
+    s_all = np.union1d(s_all, dense)
+    s_all = s_all[np.concatenate(([True], np.diff(s_all) > 0.1 * spacing / 4))]
+    # u(s) by a cubic through the dense table: linear interpolation would leave ~10 nm errors
+    # whose slope shows as a 1e-5 ripple of the laydown speed
+    u_s = make_interp_spline(s_f, fine, k=3)(s_all)
+    u_s[np.argmin(np.abs(s_all))] = 0.0
+    u_s[np.argmin(np.abs(s_all - L))] = U
+    p_s = p_spl(u_s)
+    head = _unit(f_spl(u_s, 1))  # travel direction of the foot: the tool keeps its attitude on the lift
+    n_spl = make_interp_spline(uu, n_unit, k=5)
+    n_s = n_spl(u_s)
+    n_s = _unit(n_s - np.sum(n_s * head, axis=1, keepdims=True) * head)
+    curve = make_interp_spline(s_all, np.concatenate((p_s, head, n_s), axis=1), k=5)
+    h_end = float(lift_height_at(np.array([lift_length]), slope, max(ramp * lift_length, 1e-6))[0])
+    return ToolPath(curve, float(s_all[0]), float(s_all[-1]), L, fit, h_end)
 
 
 def tcp_frames(path: ToolPath, s: np.ndarray) -> np.ndarray:

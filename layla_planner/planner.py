@@ -22,6 +22,7 @@ from .geometry import ToolPath, build_tool_path, curvature, tcp_frames
 from .laminate import Course
 from .pathsearch import JointPath, PlanningError, follow, search
 from .robot import RobotModel
+from .surface import Mold
 from .trajectory import APPROACH, DEPOSIT, RETRACT, Trajectory, TrajectoryInfo
 from .transforms import inverse
 
@@ -32,6 +33,8 @@ FINE_SPACING = 0.001
 #: Extra safety factor applied when a 4 ms check finds a limit exceeded and the speed is cut.
 RETRY_FACTOR = 0.98
 MAX_ATTEMPTS = 5
+#: The lift is built this much higher than ``process.lift_height`` (which is then checked).
+LIFT_MARGIN = 1.05
 
 
 @dataclass(frozen=True)
@@ -74,8 +77,13 @@ def flange_poses(path: ToolPath, s: np.ndarray, base_T_laminate: np.ndarray, tcp
 
 
 def plan_course(course: Course, cell: CellConfig, robot: RobotModel | None = None,
-                options: PlanOptions = PlanOptions()) -> PlanResult:
+                options: PlanOptions = PlanOptions(), mold: Mold | None = None) -> PlanResult:
     """Plan one course of a laminate for a cell.
+
+    ``mold``: the surface the laminate is laid on (:func:`layla_planner.surface.laminate_mold`):
+    a three-column course is laid on it (heights from the surface, roller along its normal).
+    Six-column courses keep their own normals; without a mold a three-column course is laid as
+    it is, the roller along the laminate +z made orthogonal to the travel direction.
 
     Raises:
         PlanningError: unreachable pose, joint limit, singularity or infeasible time law — the
@@ -101,67 +109,66 @@ def plan_course(course: Course, cell: CellConfig, robot: RobotModel | None = Non
     if options.reverse:
         points = points[::-1]
         normals = normals[::-1] if normals is not None else None
+    # the mold: the roller is pressed along its normal and the course lies on it
+    surface, offset, height_corr = None, 0.0, 0.0
+    if normals is not None:
+        source = "file"
+    elif mold is not None:
+        surface, offset, source = mold.surface_of(course.layer), mold.offset(course.layer), mold.source
+    else:
+        source = "flat"
+    fit_normals = normals
+    if surface is not None:
+        foot, fit_normals = surface.lift(points, offset)
+        gap = np.linalg.norm(points - foot, axis=1)
+        height_corr = float(gap.max())
+        if height_corr > proc.max_height_correction:
+            i = int(np.argmax(gap))
+            i = len(course.points) - 1 - i if options.reverse else i
+            raise PlanningError(
+                name, "waypoints off the mold surface",
+                detail=(f"waypoint {i} (line {int(course.lines[i])} of {course.source}) is "
+                        f"{height_corr * 1e3:.1f} mm off the {source} mold surface ({mold.detail}), more "
+                        f"than the {proc.max_height_correction * 1e3:.0f} mm of a height terrace "
+                        f"(process.max_height_correction): give the mold as a mesh (--mold)"))
+        points = foot
     t0 = time.perf_counter()
-    try:
-        fit = fit_centerline(points, proc.fit_tolerance, exact=options.exact,
-                             min_radius=proc.min_steering_radius)
-    except ValueError as e:
-        raise PlanningError(name, f"cannot fit the course: {e}") from None
     max_dev = options.max_deviation if options.max_deviation is not None else proc.max_fit_deviation
-    if fit.max_dev > max_dev:
-        worst = int(fit.kept[int(np.argmax(np.linalg.norm(fit.spline(fit.u) - fit.points, axis=1)))])
-        if options.reverse:
-            worst = len(course.points) - 1 - worst
-        raise PlanningError(
-            name, "waypoints too jagged to follow",
-            detail=(f"the smooth course (no turn tighter than {proc.min_steering_radius:.2f} m) deviates "
-                    f"{fit.max_dev * 1e3:.2f} mm from waypoint {worst} (line {int(course.lines[worst])} of "
-                    f"{course.source}), more than the {max_dev * 1e3:.2f} mm allowed; waypoint noise "
-                    f"≈ {fit.noise * 1e3:.2f} mm. {_jagged_advice(fit.max_dev)}"))
-    if fit.max_curvature * proc.min_steering_radius > 1.05:
-        raise PlanningError(
-            name, "course turns too tightly",
-            detail=(f"even the smoothest fit within the waypoints turns at a radius of "
-                    f"{1e3 / fit.max_curvature:.0f} mm, below the {proc.min_steering_radius * 1e3:.0f} mm "
-                    f"a tow can be steered (process.min_steering_radius); the course is "
-                    f"{fit.u[-1] * 1e3:.0f} mm long with {len(course.points)} waypoints"))
-    if fit.max_bend * proc.min_bend_radius > 1.0:
-        i = int(fit.kept[int(np.argmin(np.abs(fit.u - fit.u_bend)))])
-        i = len(course.points) - 1 - i if options.reverse else i
-        raise PlanningError(
-            name, "course bends too sharply over the mold",
-            detail=(f"near waypoint {i} (line {int(course.lines[i])} of {course.source}) the smooth course "
-                    f"bends at a radius of {1e3 / fit.max_bend:.1f} mm, below the {proc.min_bend_radius * 1e3:.0f} mm "
-                    f"the tool can follow (process.min_bend_radius): a step in the waypoints' height?"))
-    t0 = lap("fit", t0)
-    path = build_tool_path(fit, normals, proc.extension_length, np.radians(proc.lift_angle_deg), proc.lift_length)
-    t0 = lap("path", t0)
 
+    def fit_with(tolerance: float) -> CourseFit:
+        try:
+            return fit_centerline(points, tolerance, exact=options.exact, min_radius=proc.min_steering_radius,
+                                  normals=fit_normals)
+        except ValueError as e:
+            raise PlanningError(name, f"cannot fit the course: {e}") from None
+
+    fit = fit_with(proc.fit_tolerance)
+    _check_fit(fit, course, options, proc, max_dev, name)
+    t0 = lap("fit", t0)
+    geo = _geometry(fit, normals, surface, offset, cell, robot, course, options, name, lap)
+    t0 = time.perf_counter()
+    # not reachable at the requested speed: spend the unused deviation budget on a smoother fit
+    # where that allows a higher speed (the smoothest fits within 60 % and 90 % of the budget)
+    if geo.limit.speed < v_req and not options.exact and fit.method == "p-spline":
+        for share in (0.6, 0.9):
+            tol = share * max_dev
+            if tol <= max(fit.tolerance, fit.max_dev):
+                continue
+            try:
+                alt_fit = fit_with(tol)
+                if alt_fit.max_dev > max_dev or alt_fit.max_curvature * proc.min_steering_radius > 1.05:
+                    continue
+                alt = _geometry(alt_fit, normals, surface, offset, cell, robot, course, options, name, lap)
+            except PlanningError:
+                continue
+            if alt.limit.speed > geo.limit.speed * 1.01:
+                fit, geo = alt_fit, alt
+            if geo.limit.speed >= v_req:
+                break
+    path, guide, fine_path = geo.path, geo.guide, geo.fine_path
+    s_fine, d1, d2, d3, limit = geo.s_fine, geo.d1, geo.d2, geo.d3, geo.limit
     base_T_lam = cell.laminate_matrix()
     tcp_inv = inverse(cell.tcp_matrix())
-    span = path.s_end - path.s_start
-    # denser where the path turns: at most ~0.15 rad of heading change between search samples
-    s_probe = np.linspace(path.s_start, path.s_end, 200)
-    turn = float(np.sum(curvature(path, s_probe)) * (s_probe[1] - s_probe[0]))
-    n_search = int(np.clip(max(np.ceil(span / SEARCH_SPACING), np.ceil(turn / 0.15)), 12, 400)) + 1
-    s_search = np.linspace(path.s_start, path.s_end, n_search)
-    try:
-        guide = search(robot, flange_poses(path, s_search, base_T_lam, tcp_inv), s_search, cell.home(), name)
-    except PlanningError as e:
-        raise _with_waypoint(e, fit, course, options.reverse) from None
-    t0 = lap("search", t0)
-
-    n_fine = int(np.ceil(span / FINE_SPACING)) + 1
-    s_fine = np.linspace(path.s_start, path.s_end, n_fine)
-    try:
-        q_fine = follow(robot, flange_poses(path, s_fine, base_T_lam, tcp_inv), s_fine, guide, name)
-    except PlanningError as e:
-        raise _with_waypoint(e, fit, course, options.reverse) from None
-    fine_path = JointPath(s_fine, q_fine, guide.branch, guide.shifts)
-    d1, d2, d3 = timing.path_derivatives(s_fine, q_fine)
-    t0 = lap("joint path", t0)
-
-    limit = timing.max_constant_speed(s_fine, d1, d2, d3, robot.vel_max, robot.acc_max, robot.jerk_max)
     v = min(v_req, limit.speed)
     limited_by = ""
     if limit.speed < v_req:
@@ -220,7 +227,9 @@ def plan_course(course: Course, cell: CellConfig, robot: RobotModel | None = Non
         peak_vel_pct=(100 * ratio[0]).tolist(), peak_acc_pct=(100 * ratio[1]).tolist(),
         peak_jerk_pct=(100 * ratio[2]).tolist(), limiting_joint=JOINT_NAMES[int(np.argmax(usage))],
         branch=guide.branch_name, planning_time=time.perf_counter() - t_begin, warnings=warnings,
-        repairs=[f"{d.kind.value} (line {d.line}): {d.message}" for d in repaired])
+        repairs=[f"{d.kind.value} (line {d.line}): {d.message}" for d in repaired],
+        normals_source=source, height_correction=height_corr,
+        lift_clearance=lift_clearance(path, surface, offset))
     traj = Trajectory.from_arrays(q_tick, phase, s_tick, laser, dt=options.dt, robot=robot.name,
                                   cell=cell.name, source=course.source, layer=course.layer,
                                   course=course.course, reversed=options.reverse, info=info)
@@ -239,6 +248,118 @@ def _jagged_advice(dev: float) -> str:
                 "smoothed course")
     return ("That is not waypoint noise: check the export (layla check FILE names defects such as "
             "mis-paired columns or height steps) rather than accepting a larger deviation")
+
+
+@dataclass
+class _Geometry:
+    path: ToolPath
+    guide: JointPath
+    fine_path: JointPath
+    s_fine: np.ndarray
+    d1: np.ndarray
+    d2: np.ndarray
+    d3: np.ndarray
+    limit: timing.SpeedLimit
+
+
+def _check_fit(fit: CourseFit, course: Course, options: PlanOptions, proc, max_dev: float, name: str) -> None:
+    """Reject a fit that misses the waypoints, turns too tightly or bends too sharply."""
+    if fit.max_dev > max_dev:
+        worst = int(fit.kept[int(np.argmax(np.linalg.norm(fit.spline(fit.u) - fit.points, axis=1)))])
+        if options.reverse:
+            worst = len(course.points) - 1 - worst
+        raise PlanningError(
+            name, "waypoints too jagged to follow",
+            detail=(f"the smooth course (no turn tighter than {proc.min_steering_radius:.2f} m) deviates "
+                    f"{fit.max_dev * 1e3:.2f} mm from waypoint {worst} (line {int(course.lines[worst])} of "
+                    f"{course.source}), more than the {max_dev * 1e3:.2f} mm allowed; waypoint noise "
+                    f"≈ {fit.noise * 1e3:.2f} mm. {_jagged_advice(fit.max_dev)}"))
+    if fit.max_curvature * proc.min_steering_radius > 1.05:
+        raise PlanningError(
+            name, "course turns too tightly",
+            detail=(f"even the smoothest fit within the waypoints turns (in the mold's tangent plane) at a "
+                    f"radius of {1e3 / fit.max_curvature:.0f} mm, below the {proc.min_steering_radius * 1e3:.0f} mm "
+                    f"a tow can be steered (process.min_steering_radius); the course is "
+                    f"{fit.u[-1] * 1e3:.0f} mm long with {len(course.points)} waypoints"))
+    if fit.max_bend * proc.min_bend_radius > 1.0:
+        i = int(fit.kept[int(np.argmin(np.abs(fit.u - fit.u_bend)))])
+        i = len(course.points) - 1 - i if options.reverse else i
+        raise PlanningError(
+            name, "course bends too sharply over the mold",
+            detail=(f"near waypoint {i} (line {int(course.lines[i])} of {course.source}) the smooth course "
+                    f"bends at a radius of {1e3 / fit.max_bend:.1f} mm, below the {proc.min_bend_radius * 1e3:.0f} mm "
+                    f"the tool can follow (process.min_bend_radius)"))
+
+
+def _geometry(fit: CourseFit, normals, surface, offset: float, cell: CellConfig, robot: RobotModel,
+              course: Course, options: PlanOptions, name: str, lap) -> _Geometry:
+    """Tool path, its checks against the mold, joint path and the constant-speed limit of a fit."""
+    proc = cell.process
+    t0 = time.perf_counter()
+    path = build_tool_path(fit, normals, proc.extension_length, np.radians(proc.lift_angle_deg), proc.lift_length,
+                           surface=surface, offset=offset, lift_height=LIFT_MARGIN * proc.lift_height)
+    _check_mold(path, surface, offset, fit, course, options, proc, name)
+    t0 = lap("path", t0)
+    base_T_lam = cell.laminate_matrix()
+    tcp_inv = inverse(cell.tcp_matrix())
+    span = path.s_end - path.s_start
+    # denser where the path turns: at most ~0.15 rad of heading change between search samples
+    s_probe = np.linspace(path.s_start, path.s_end, 200)
+    turn = float(np.sum(curvature(path, s_probe)) * (s_probe[1] - s_probe[0]))
+    n_search = int(np.clip(max(np.ceil(span / SEARCH_SPACING), np.ceil(turn / 0.15)), 12, 400)) + 1
+    s_search = np.linspace(path.s_start, path.s_end, n_search)
+    try:
+        guide = search(robot, flange_poses(path, s_search, base_T_lam, tcp_inv), s_search, cell.home(), name)
+    except PlanningError as e:
+        raise _with_waypoint(e, fit, course, options.reverse) from None
+    t0 = lap("search", t0)
+    n_fine = int(np.ceil(span / FINE_SPACING)) + 1
+    s_fine = np.linspace(path.s_start, path.s_end, n_fine)
+    try:
+        q_fine = follow(robot, flange_poses(path, s_fine, base_T_lam, tcp_inv), s_fine, guide, name)
+    except PlanningError as e:
+        raise _with_waypoint(e, fit, course, options.reverse) from None
+    fine_path = JointPath(s_fine, q_fine, guide.branch, guide.shifts)
+    d1, d2, d3 = timing.path_derivatives(s_fine, q_fine)
+    limit = timing.max_constant_speed(s_fine, d1, d2, d3, robot.vel_max, robot.acc_max, robot.jerk_max)
+    lap("joint path", t0)
+    return _Geometry(path, guide, fine_path, s_fine, d1, d2, d3, limit)
+
+
+def _check_mold(path: ToolPath, surface, offset: float, fit: CourseFit, course: Course, options: PlanOptions,
+                proc, name: str) -> None:
+    """The roller fits the mold along the course, and the approach and retract clear it."""
+    s = np.linspace(0.0, path.length, max(int(path.length / 2e-3), 8))
+    c = path.curve(s)
+    n = c[:, 6:9] / np.linalg.norm(c[:, 6:9], axis=1, keepdims=True)
+    kn = np.sum(path.position(s, 2) * n, axis=1)  # > 0: concave, the mold curves up towards the tool
+    i = int(np.argmax(kn))
+    if kn[i] * proc.roller_radius > 1.0:
+        raise _with_waypoint(PlanningError(
+            name, "mold too concave for the roller", 0, float(s[i]),
+            f"the mold is concave along the course at a radius of {1e3 / kn[i]:.1f} mm, tighter than the "
+            f"{proc.roller_radius * 1e3:.0f} mm roller (process.roller_radius)"), fit, course, options.reverse)
+    if surface is None:
+        return
+    ext = proc.extension_length
+    s_app = np.linspace(path.s_start, -ext, 60)
+    s_ret = np.linspace(path.length + ext, path.s_end, 60)
+    for label, ss, end in (("approach", s_app, 0), ("retract", s_ret, -1)):
+        d = surface.signed_distance(path.position(ss), offset)
+        if d.min() < -0.05e-3 or d[end] < proc.lift_height:
+            raise PlanningError(
+                name, f"the {label} does not clear the mold",
+                detail=(f"the tool is {d[end] * 1e3:.1f} mm above the mold at the end of the {label} "
+                        f"(closest {d.min() * 1e3:.1f} mm), less than the {proc.lift_height * 1e3:.0f} mm "
+                        f"required (process.lift_height): a mold that rises beyond the course end?"))
+
+
+def lift_clearance(path: ToolPath, surface, offset: float) -> float:
+    """Smallest height (m) of the TCP above the mold at the two ends of a tool path."""
+    if surface is None:
+        return path.lift_height
+    d = surface.signed_distance(path.position(np.array([path.s_start, path.s_end])), offset)
+    return float(d.min())
 
 
 def _with_waypoint(e: PlanningError, fit: CourseFit, course: Course, reverse: bool) -> PlanningError:

@@ -575,7 +575,7 @@ def plan_laminate(index: LaminateIndex, cell: CellConfig, *, layers: list[int] |
                   clearance: Clearance = Clearance(), robot=None, start: np.ndarray | None = None,
                   end: np.ndarray | None = "home", order: str = "sequence", compare: bool = True,
                   box: MoldBox | None = None, stacking: StackingDecision | None = None,
-                  progress: Callable[[dict], None] | None = None) -> LaminatePlan:
+                  progress: Callable[[dict], None] | None = None, mold=None) -> LaminatePlan:
     """Plan a laminate: every selected course, its reach, the laying order and the transfers.
 
     Args:
@@ -597,6 +597,8 @@ def plan_laminate(index: LaminateIndex, cell: CellConfig, *, layers: list[int] |
         box: the mold box (default: the whole file's, stacked and placed).
         stacking: the stacking decision if already made (default: ``resolve_stacking`` of
             ``placement.stacking``).
+        mold: the mold surface (:func:`layla_planner.surface.laminate_mold`; default: reconstructed
+            from the file's waypoints, stacked and placed as ``placement`` says).
         progress: called after each course is planned with a dict: ``layer``, ``course``,
             ``status`` (``ok``/``failed``), ``failure`` (reason) and ``wall_time`` (s).
 
@@ -618,6 +620,10 @@ def plan_laminate(index: LaminateIndex, cell: CellConfig, *, layers: list[int] |
     dt = options.dt
     tcp = cell.tcp_matrix()
     stacking = stacking or resolve_stacking(index, cell, placement.stacking)
+    if mold is None:
+        from .surface import laminate_mold
+
+        mold = laminate_mold(index, cell, stacking.mode, placement.offset, placement.yaw_deg, mesh=cell.mold.mesh)
     box = box or MoldBox.from_index(index, cell, placement, stacking)
     ranks = {layer: k + 1 for k, layer in enumerate(index.layers())}
     q_home = cell.home()
@@ -658,7 +664,7 @@ def plan_laminate(index: LaminateIndex, cell: CellConfig, *, layers: list[int] |
             try:
                 res = plan_course(course, cell, robot, PlanOptions(
                     speed=options.speed, exact=options.exact, dt=dt, reverse=rev, max_deviation=options.max_deviation,
-                    repair=options.repair))
+                    repair=options.repair), mold=mold)
             except PlanningError as err:
                 text = str(err)
                 prefix = f"{err.course}: "

@@ -48,6 +48,13 @@ class TrajectoryInfo(msgspec.Struct, kw_only=True):
     """Inverse kinematics branch (shoulder/elbow/wrist configuration)."""
     planning_time: float = 0.0
     """Wall-clock planning time, s."""
+    normals_source: str = ""
+    """Where the roller's normals came from: 'mesh', 'reconstructed', 'flat' or 'file'."""
+    height_correction: float = 0.0
+    """Largest distance of a waypoint from the mold surface the course was laid on, m (height
+    terraces of the design export removed)."""
+    lift_clearance: float = 0.0
+    """Smallest TCP height above the mold at the ends of the approach and retract, m."""
     warnings: list[str] = msgspec.field(default_factory=list)
     repairs: list[str] = msgspec.field(default_factory=list)
     """Export defects repaired before planning (``PlanOptions.repair``), one message each."""

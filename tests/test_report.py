@@ -233,7 +233,10 @@ def test_recovers_a_path_offset(tmp_path, planned, cell, robot):
     assert f["path_error_mean"] == pytest.approx(off, abs=5e-6)
     assert f["path_error_p95"] == pytest.approx(off, abs=5e-6)
     assert f["path_error_max"] == pytest.approx(off, abs=8e-6)
-    assert f["tracking_error_mean"] == pytest.approx(off, abs=5e-6)
+    # tracking = |aligned actual − command|: the offset plus the along-track part of the delay
+    # estimate's error (the correlation is pulled a little by the offset ramps: 3.89 ticks for 4)
+    along = res.trajectory.info.laydown_speed * abs(f["delay"] - 4 * DT)
+    assert f["tracking_error_mean"] == pytest.approx(np.hypot(off, along), abs=5e-6)
     assert f["command_path_error_max"] < 1e-6                           # the commands were on course
     assert f["waypoint_error_mean"] == pytest.approx(off, abs=f["fit_error_max"] + 5e-6)
     pe = r.series["path_error"][r.series["deposit"]]

@@ -1,0 +1,425 @@
+"""The mold surface in the laminate frame: closest point, normal and curvatures.
+
+Every course of a laminate lies on one mold (plies stack on it). The planner presses the roller
+along the mold normal and lays the course *on* the surface, so it needs the surface itself, not
+only the waypoints. Where it comes from (:attr:`Mold.source`):
+
+* ``mesh``: a triangle mesh of the mold (STL, OBJ, PLY; ``--mold FILE`` or ``[mold] mesh`` in the
+  cell file), in the laminate frame. The upward-facing part of the mesh is sampled densely and
+  a smooth height field is fitted to the samples (within the chord error of the triangulation).
+* ``reconstructed``: no mesh: a smooth height field fitted to *all* waypoints of the file
+  (every layer lies on the same mold). The height terraces of design exports (waypoint heights
+  of the design mesh's facets, 1–4 mm steps where its lines are crossed) are averaged out.
+  Files whose layers do not lie on one surface (the joint fit explains a layer much worse than
+  the layer's own fit does: ExampleRik2/3/4) get one surface per layer.
+* ``flat``: every waypoint at one height: the plane.
+* ``file``: six-column courses keep their own normals (decided per course by the planner).
+
+The surface is a height field z = f(x, y) over the laminate xy plane: a quintic tensor-product
+B-spline (C⁴, so normals are C³ and a course on it is smooth to the joint jerk), fitted by
+penalised least squares (a P-spline: small second-difference penalty, which also continues the
+surface linearly beyond the covered area, where the approach and lift of the outer courses
+go). Molds whose surface is not a graph over the laminate xy plane (slopes near 90°) are not
+supported.
+
+Sign conventions: the normal n points away from the mold (up, +z side). The normal curvature
+κₙ along a tangent direction is positive where the surface bends *towards* n (concave, as seen
+by the roller): a roller of radius r touches a concave surface only where κₙ ≤ 1/r.
+Units: metres, 1/m.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from scipy.interpolate import NdBSpline
+
+DEGREE = 5
+#: Knot spacing of the height field fitted to a mesh (m).
+KNOTS_MESH = 0.015
+#: Margin of the fitted domain around the data (m): the approach and lift go beyond the courses.
+DOMAIN_MARGIN = 0.15
+#: Dimensionless weights of the second- and first-difference penalties.
+PENALTY_2 = 0.1
+PENALTY_1 = 1e-7
+#: Gauss-Newton steps of the closest-point projection.
+PROJECTION_STEPS = 6
+#: Planes: waypoint heights within this count as one height (m).
+FLAT_TOL = 1e-6
+#: Normals of mesh faces taken as the mold's top side have nz above this.
+MESH_UP_MIN = 0.05
+#: Mesh sample spacing (m).
+MESH_SAMPLE_SPACING = 0.003
+
+#: Height fields tried for a reconstruction, smoothest first: (knot spacing m, penalty).
+RECONSTRUCT_STEPS = ((0.04, 0.1), (0.025, 0.03), (0.015, 0.003))
+#: A reconstruction explains the waypoints when its height residual rms is below this (m).
+RECONSTRUCT_RMS = 1.0e-3
+#: Layers count as lying on one surface when the joint fit's residual rms is within 1.5 × a
+#: layer's own fit rms + this (m).
+ONE_SURFACE_SLACK = 0.5e-3
+
+SOURCES = ("mesh", "reconstructed", "flat", "file")
+
+
+class SurfaceError(ValueError):
+    """A mold surface that cannot be built (message names the file and why)."""
+
+
+@dataclass(frozen=True, eq=False)
+class HeightField:
+    """A smooth surface z = f(x, y) in the laminate frame (quintic tensor-product B-spline).
+
+    Attributes:
+        tx, ty: knot vectors (m). coef: (nx, ny) coefficients (m).
+        rms: RMS height residual of the fit at the data it was fitted to (m).
+        max_residual: largest |height residual| (m).
+    """
+
+    tx: np.ndarray
+    ty: np.ndarray
+    coef: np.ndarray
+    rms: float = 0.0
+    max_residual: float = 0.0
+    _spl: NdBSpline | None = field(default=None, repr=False, compare=False)
+
+    def __getstate__(self) -> dict:
+        d = dict(self.__dict__)
+        d["_spl"] = None
+        return d
+
+    def __setstate__(self, d: dict) -> None:
+        self.__dict__.update(d)
+
+    @property
+    def spline(self) -> NdBSpline:
+        if self._spl is None:
+            object.__setattr__(self, "_spl", NdBSpline((self.tx, self.ty), self.coef, DEGREE))
+        return self._spl
+
+    @classmethod
+    def plane(cls, z0: float, lo: np.ndarray, hi: np.ndarray) -> "HeightField":
+        """The plane z = z0 over the box lo..hi (xy, m)."""
+        tx = _knots(lo[0], hi[0], 1)
+        ty = _knots(lo[1], hi[1], 1)
+        return cls(tx, ty, np.full((len(tx) - DEGREE - 1, len(ty) - DEGREE - 1), float(z0)))
+
+    def height(self, xy: np.ndarray, nu: tuple[int, int] = (0, 0)) -> np.ndarray:
+        """f or a partial derivative ∂^(a+b) f/∂x^a ∂y^b at points xy (..., 2)."""
+        xy = np.asarray(xy, float)
+        return self.spline(np.ascontiguousarray(xy.reshape(-1, 2)), nu=nu).reshape(xy.shape[:-1])
+
+    def _derivs(self, xy: np.ndarray, second: bool = False):
+        fx = self.height(xy, (1, 0))
+        fy = self.height(xy, (0, 1))
+        if not second:
+            return fx, fy
+        return fx, fy, self.height(xy, (2, 0)), self.height(xy, (1, 1)), self.height(xy, (0, 2))
+
+    def normal_xy(self, xy: np.ndarray) -> np.ndarray:
+        """Unit normal (..., 3) (+z side) of the surface point above xy (..., 2)."""
+        fx, fy = self._derivs(xy)
+        n = np.stack((-fx, -fy, np.ones_like(fx)), axis=-1)
+        return n / np.linalg.norm(n, axis=-1, keepdims=True)
+
+    def project(self, p: np.ndarray, offset: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+        """Closest points (K, 3) on the surface offset by ``offset`` (m) along its normal, and the
+        unit normals (K, 3) there, for points p (K, 3) (Gauss-Newton on the foot's xy)."""
+        p = np.asarray(p, float).reshape(-1, 3)
+        xy = p[:, :2].copy()
+        for _ in range(PROJECTION_STEPS):
+            z = self.height(xy)
+            fx, fy = self._derivs(xy)
+            r = p - np.stack((xy[:, 0], xy[:, 1], z), axis=1)
+            if offset:
+                r -= offset * self.normal_xy(xy)
+            # J = [[1, 0], [0, 1], [fx, fy]]: solve (JᵀJ) δ = Jᵀ r
+            a11, a12, a22 = 1.0 + fx * fx, fx * fy, 1.0 + fy * fy
+            b1, b2 = r[:, 0] + fx * r[:, 2], r[:, 1] + fy * r[:, 2]
+            det = a11 * a22 - a12 * a12
+            xy[:, 0] += (a22 * b1 - a12 * b2) / det
+            xy[:, 1] += (a11 * b2 - a12 * b1) / det
+        n = self.normal_xy(xy)
+        foot = np.column_stack((xy, self.height(xy))) + offset * n
+        return foot, n
+
+    def lift(self, p: np.ndarray, offset: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+        """Points (K, 3) of the (offset) surface above or below points p (K, 3) — their x, y kept,
+        the height taken from the surface — and the unit normals (K, 3) there. The design
+        tool's in-plane coordinates are clean and its heights are not (terraces): this keeps
+        what is right, where the closest point would turn a height error into a lateral one."""
+        p = np.asarray(p, float).reshape(-1, 3)
+        n = self.normal_xy(p[:, :2])
+        return np.column_stack((p[:, :2], self.height(p[:, :2]))) + offset * n, n
+
+    def signed_distance(self, p: np.ndarray, offset: float = 0.0) -> np.ndarray:
+        """Signed distance (K,) of points p (K, 3) from the (offset) surface, > 0 on the normal side."""
+        foot, n = self.project(p, offset)
+        return np.sum((np.asarray(p, float).reshape(-1, 3) - foot) * n, axis=1)
+
+    def normal_curvature(self, p: np.ndarray, d: np.ndarray) -> np.ndarray:
+        """Normal curvature κₙ (K,) (1/m) at surface points p (K, 3) along tangent directions d
+        (K, 3); > 0 where the surface bends towards its normal (concave for the roller)."""
+        xy = np.asarray(p, float).reshape(-1, 3)[:, :2]
+        fx, fy, fxx, fxy, fyy = self._derivs(xy, second=True)
+        d = np.asarray(d, float).reshape(-1, 3)
+        a1, a2 = d[:, 0], d[:, 1]  # parameter direction: the tangent's xy part
+        w = np.sqrt(1.0 + fx * fx + fy * fy)
+        ii = (fxx * a1 * a1 + 2.0 * fxy * a1 * a2 + fyy * a2 * a2) / w
+        g = a1 * a1 + a2 * a2 + (fx * a1 + fy * a2) ** 2
+        return ii / np.maximum(g, 1e-300)
+
+    def principal_curvatures(self, p: np.ndarray) -> np.ndarray:
+        """Principal curvatures (K, 2) at surface points p (K, 3), 1/m (same sign convention)."""
+        xy = np.asarray(p, float).reshape(-1, 3)[:, :2]
+        fx, fy, fxx, fxy, fyy = self._derivs(xy, second=True)
+        w = np.sqrt(1.0 + fx * fx + fy * fy)
+        E, F, G = 1 + fx * fx, fx * fy, 1 + fy * fy
+        L, M, N = fxx / w, fxy / w, fyy / w
+        K = (L * N - M * M) / (E * G - F * F)
+        H = (E * N - 2 * F * M + G * L) / (2 * (E * G - F * F))
+        disc = np.sqrt(np.maximum(H * H - K, 0.0))
+        return np.stack((H - disc, H + disc), axis=1)
+
+
+def geodesic_curvature(d1: np.ndarray, d2: np.ndarray, normals: np.ndarray | None = None) -> np.ndarray:
+    """Signed geodesic (steering) curvature (n,) (1/m) of a curve from its derivatives c′, c″
+    (n, 3) (any regular parameter) on a surface with unit normals (n, 3) (None: laminate +z):
+    κ_g = (c′ × c″) · n / |c′|³, the curvature in the surface's tangent plane, how sharply
+    the tow is *steered* (the normal part, the tow following the mold, does not count)."""
+    if normals is None:
+        normals = np.array([0.0, 0.0, 1.0])
+    sp = np.maximum(np.linalg.norm(d1, axis=-1), 1e-12)
+    t = d1 / sp[..., None]
+    # n made ⊥ t (given normals need not be exactly ⊥ the tangent)
+    n = normals - np.sum(normals * t, axis=-1, keepdims=True) * t
+    n = n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
+    return np.sum(np.cross(d1, d2) * n, axis=-1) / sp ** 3
+
+
+# --------------------------------------------------------------------------------------------
+# fitting
+# --------------------------------------------------------------------------------------------
+def _knots(a: float, b: float, n_int: int) -> np.ndarray:
+    return np.concatenate((np.full(DEGREE, a), np.linspace(a, b, n_int + 1), np.full(DEGREE, b)))
+
+
+def _difference(n: int, order: int):
+    from scipy import sparse
+
+    D = sparse.eye(n, format="csr")
+    for _ in range(order):
+        D = D[1:] - D[:-1]
+    return D
+
+
+def _design_matrix(xy: np.ndarray, tx: np.ndarray, ty: np.ndarray):
+    """Sparse (N, nx·ny) tensor-product B-spline collocation matrix (row-wise Kronecker of the
+    x and y collocation rows; index i·ny + j as in ``coef.ravel()``)."""
+    from scipy import sparse
+    from scipy.interpolate import BSpline
+
+    nx, ny = len(tx) - DEGREE - 1, len(ty) - DEGREE - 1
+    Bx = BSpline.design_matrix(np.clip(xy[:, 0], tx[0], tx[-1]), tx, DEGREE).tocsr()
+    By = BSpline.design_matrix(np.clip(xy[:, 1], ty[0], ty[-1]), ty, DEGREE).tocsr()
+    k1 = DEGREE + 1
+    vx, ix = Bx.data.reshape(-1, k1), Bx.indices.reshape(-1, k1)
+    vy, iy = By.data.reshape(-1, k1), By.indices.reshape(-1, k1)
+    vals = (vx[:, :, None] * vy[:, None, :]).reshape(len(xy), -1)
+    cols = (ix[:, :, None] * ny + iy[:, None, :]).reshape(len(xy), -1)
+    rows = np.repeat(np.arange(len(xy)), k1 * k1)
+    return sparse.csr_matrix((vals.ravel(), (rows, cols.ravel())), shape=(len(xy), nx * ny))
+
+
+def fit_height_field(points: np.ndarray, spacing: float = 0.04,
+                     margin: float = DOMAIN_MARGIN, penalty: float = PENALTY_2) -> HeightField:
+    """Penalised least-squares height field through scattered points (N, 3) (laminate frame).
+
+    The domain is the points' xy box grown by ``margin``; knots every ``spacing`` (m). Where
+    there are no points (outside the covered area, between courses) the penalty continues the
+    surface smoothly (linearly).
+    """
+    from scipy import sparse
+    from scipy.sparse.linalg import spsolve
+
+    p = np.asarray(points, float).reshape(-1, 3)
+    if len(p) < 3:
+        raise SurfaceError("fewer than 3 points to fit a mold surface to")
+    lo = p[:, :2].min(axis=0) - margin
+    hi = p[:, :2].max(axis=0) + margin
+    nix = int(max(np.ceil((hi[0] - lo[0]) / spacing), 2))
+    niy = int(max(np.ceil((hi[1] - lo[1]) / spacing), 2))
+    tx, ty = _knots(lo[0], hi[0], nix), _knots(lo[1], hi[1], niy)
+    nx, ny = len(tx) - DEGREE - 1, len(ty) - DEGREE - 1
+    A = _design_matrix(p[:, :2], tx, ty)
+    AtA = (A.T @ A).tocsr()
+    Aty = A.T @ p[:, 2]
+    Ix, Iy = sparse.eye(nx), sparse.eye(ny)
+    P2 = sum(D.T @ D for D in (sparse.kron(_difference(nx, 2), Iy), sparse.kron(Ix, _difference(ny, 2)),
+                               2 * sparse.kron(_difference(nx, 1), _difference(ny, 1))))
+    P1 = sum(D.T @ D for D in (sparse.kron(_difference(nx, 1), Iy), sparse.kron(Ix, _difference(ny, 1))))
+    scale = AtA.diagonal().sum() / (nx * ny)
+    M = AtA + penalty * scale * P2 + PENALTY_1 * scale * P1 + 1e-12 * scale * sparse.eye(nx * ny)
+    c = spsolve(M.tocsc(), Aty)
+    res = A @ c - p[:, 2]
+    return HeightField(tx, ty, c.reshape(nx, ny), float(np.sqrt(np.mean(res * res))), float(np.abs(res).max()))
+
+
+def reconstruct(points: np.ndarray) -> HeightField:
+    """The mold under waypoints (N, 3): the smoothest of a few height fields (knots 40, 25, 15 mm)
+    that explains the waypoints to within the height terraces of a design export (residual rms
+    ≤ ``RECONSTRUCT_RMS``), else the finest."""
+    surf = None
+    for spacing, penalty in RECONSTRUCT_STEPS:
+        surf = fit_height_field(points, spacing, penalty=penalty)
+        if surf.rms <= RECONSTRUCT_RMS:
+            break
+    return surf
+
+
+def mesh_samples(path: str | Path, transform: np.ndarray | None = None,
+                 spacing: float = MESH_SAMPLE_SPACING) -> np.ndarray:
+    """Points (N, 3) on the upward-facing faces of a mesh file (STL, OBJ, PLY; m, laminate
+    frame), about ``spacing`` apart, plus its vertices on those faces."""
+    import trimesh
+
+    path = Path(path)
+    try:
+        mesh = trimesh.load(str(path), force="mesh")
+    except Exception as e:  # trimesh raises many kinds for unreadable files
+        raise SurfaceError(f"{path}: cannot read the mold mesh: {e}") from None
+    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
+        raise SurfaceError(f"{path}: no triangles in the mold mesh")
+    V = np.asarray(mesh.vertices, float)
+    if transform is not None:
+        V = V @ transform[:3, :3].T + transform[:3, 3]
+    F = np.asarray(mesh.faces)
+    tri = V[F]  # (m, 3, 3)
+    nrm = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    area2 = np.linalg.norm(nrm, axis=1)
+    ok = area2 > 1e-15
+    up = np.zeros(len(F), bool)
+    up[ok] = nrm[ok, 2] / area2[ok] > MESH_UP_MIN
+    if not up.any():
+        raise SurfaceError(f"{path}: no upward-facing triangles (is the mesh in the laminate frame, "
+                           "z up, in metres?)")
+    tri = tri[up]
+    # barycentric grid per triangle, as many points as its size needs
+    edge = np.max(np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=2), axis=1)
+    out = [tri.reshape(-1, 3)]
+    for m in np.unique(np.clip(np.ceil(edge / spacing).astype(int), 1, 64)):
+        sel = tri[np.clip(np.ceil(edge / spacing).astype(int), 1, 64) == m]
+        i, j = np.meshgrid(np.arange(m + 1), np.arange(m + 1), indexing="ij")
+        keep = i + j <= m
+        a, b = i[keep] / m, j[keep] / m
+        w = np.stack((1 - a - b, a, b), axis=1)  # (q, 3)
+        out.append(np.einsum("qk,tkd->tqd", w, sel).reshape(-1, 3))
+    pts = np.concatenate(out)
+    span = np.ptp(pts, axis=0)
+    if span.max() > 50.0:
+        raise SurfaceError(f"{path}: the mesh spans {span.max():.0f} units: it must be in metres")
+    return pts
+
+
+# --------------------------------------------------------------------------------------------
+# the mold of a laminate
+# --------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Mold:
+    """The surface a laminate is laid on, and how far each layer's courses lie above it.
+
+    Attributes:
+        surface: the mold surface (laminate frame, placement included).
+        source: ``"mesh"``, ``"reconstructed"`` or ``"flat"``.
+        detail: where it came from, for people (file name, fit figures).
+        offsets: layer number → distance (m) of that layer's courses above the surface along its
+            normal (ply stacking, and the height of the layer's waypoints above the mesh).
+        layer_surfaces: layer number → its own reconstructed surface, for files whose layers do
+            not lie on one surface (the ExampleRik samples); empty otherwise.
+    """
+
+    surface: HeightField
+    source: str
+    detail: str
+    offsets: dict[int, float] = field(default_factory=dict)
+    layer_surfaces: dict[int, HeightField] = field(default_factory=dict)
+
+    def offset(self, layer: int) -> float:
+        return float(self.offsets.get(layer, 0.0))
+
+    def surface_of(self, layer: int) -> HeightField:
+        """The surface the courses of ``layer`` are laid on."""
+        return self.layer_surfaces.get(layer, self.surface)
+
+
+def laminate_mold(index, cell, stacking: str = "none", offset=(0.0, 0.0, 0.0), yaw_deg: float = 0.0,
+                  mesh: str | Path | None = None) -> Mold:
+    """The mold of a laminate file (:class:`~layla_planner.laminate.LaminateIndex`).
+
+    Args:
+        stacking: resolved stacking mode, ``"ply"`` (layer of rank k lies (k − 1) plies above the
+            surface) or ``"none"``.
+        offset, yaw_deg: placement (see :mod:`layla_planner.placement`); the mesh moves with it.
+        mesh: mold mesh file in the laminate frame, or None to reconstruct from the waypoints.
+    """
+    from .placement import placement_matrix, prepare_course
+
+    layers = index.layers()
+    ranks = {layer: k + 1 for k, layer in enumerate(layers)}
+    by_layer: dict[int, list[np.ndarray]] = {la: [] for la in layers}
+    for e in index.entries:
+        c = prepare_course(index.read(e), 1, cell, "none", offset, yaw_deg)
+        by_layer[e.layer].append(c.points)
+    pts = {la: np.concatenate(v) for la, v in by_layer.items() if v}
+    every = np.concatenate(list(pts.values()))
+    t = cell.process.ply_thickness
+    if mesh is not None:
+        T = placement_matrix(offset, yaw_deg)
+        samples = mesh_samples(mesh, T)
+        surf = fit_height_field(samples, KNOTS_MESH, margin=DOMAIN_MARGIN)
+        source = "mesh"
+        detail = (f"mesh {Path(mesh).name} ({len(samples)} samples, fit rms {surf.rms * 1e3:.3f} mm, "
+                  f"max {surf.max_residual * 1e3:.3f} mm)")
+    elif float(np.ptp(every[:, 2])) <= FLAT_TOL:
+        lo = every[:, :2].min(axis=0) - DOMAIN_MARGIN
+        hi = every[:, :2].max(axis=0) + DOMAIN_MARGIN
+        surf = HeightField.plane(float(every[0, 2]), lo, hi)
+        source, detail = "flat", f"plane z = {every[0, 2] * 1e3:g} mm"
+    else:
+        # one surface for every layer: the layers' own heights above it are the offsets below
+        surf = reconstruct(every)
+        source = "reconstructed"
+        detail = (f"reconstructed from {len(every)} waypoints (height residual rms "
+                  f"{surf.rms * 1e3:.2f} mm, max {surf.max_residual * 1e3:.2f} mm)")
+        own = {la: reconstruct(p) for la, p in pts.items()} if len(pts) > 1 else {}
+        if own:
+            # the layers are on one mold when the joint surface explains each of them about as
+            # well as its own surface does (else: each layer keeps its own, as the file says)
+            joint = {la: float(np.sqrt(np.mean((surf.height(p[:, :2]) - p[:, 2]) ** 2))) for la, p in pts.items()}
+            apart = [la for la in pts if joint[la] > 1.5 * own[la].rms + ONE_SURFACE_SLACK]
+            if apart:
+                offsets = {la: ((ranks[la] - 1) * t if stacking == "ply" else 0.0) for la in pts}
+                detail = ("reconstructed per layer: the layers do not lie on one surface (" +
+                          ", ".join(f"layer {la}: {p.shape[0]} waypoints, height residual rms "
+                                    f"{own[la].rms * 1e3:.2f} mm, max {own[la].max_residual * 1e3:.2f} mm"
+                                    for la, p in pts.items()) + ")")
+                return Mold(surf, source, detail, offsets, own)
+    offsets = {}
+    for la, p in pts.items():
+        above = float(np.median(surf.signed_distance(p))) if source != "flat" else 0.0
+        if abs(above) < 0.2 * t:
+            above = 0.0
+        offsets[la] = above + ((ranks[la] - 1) * t if stacking == "ply" else 0.0)
+    return Mold(surf, source, detail, offsets)
+
+
+def course_mold(points: np.ndarray) -> Mold:
+    """The mold seen by a lone course (no file around it): the plane of its height when it is
+    flat, else a height field fitted to its waypoints only (level across the course)."""
+    p = np.asarray(points, float)
+    if float(np.ptp(p[:, 2])) <= FLAT_TOL:
+        return Mold(HeightField.plane(float(p[0, 2]), p[:, :2].min(0) - DOMAIN_MARGIN,
+                                      p[:, :2].max(0) + DOMAIN_MARGIN), "flat", "plane of the course")
+    return Mold(reconstruct(p), "reconstructed", "reconstructed from this course only")

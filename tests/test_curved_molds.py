@@ -1,0 +1,264 @@
+"""Courses on curved molds, judged by forward kinematics against the TRUE analytic surface.
+
+Each mold (cylinder, sphere, saddle) is written as a three-column laminate file whose heights
+climb in terraces, as real design exports do (the height of the design mesh's facet, constant
+over each 6 mm cell: steps of 1–4 mm where its lines are crossed). The planner reconstructs the
+mold from all waypoints of the file (or reads it from a mesh) and must lay the courses ON the
+true surface: roller axis along the true normal, TCP on the surface and on the designed curve,
+speed constant, as fast as the course's own geometry allows, and the approach and lift clear
+of the mold.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from layla_planner.cell import default_cell
+from layla_planner.kinematics import fk
+from layla_planner.laminate import index_laminate
+from layla_planner.pathsearch import follow
+from layla_planner.planner import flange_poses, plan_course
+from layla_planner.surface import laminate_mold
+from layla_planner.timing import max_constant_speed, path_derivatives
+from layla_planner.trajectory import APPROACH, DEPOSIT, RETRACT
+from layla_planner.transforms import inverse
+
+CELL = default_cell()
+ROBOT = CELL.robot_model()
+TERRACE_CELL = 0.006  # m
+
+
+class Mold:
+    """z = f(x, y) with its gradient (analytic)."""
+
+    def __init__(self, name: str):
+        self.name = name
+
+    def f(self, x, y):
+        if self.name == "cylinder":  # R 0.25 m, axis along x at y = 0.2
+            R = 0.25
+            return np.sqrt(R * R - (y - 0.2) ** 2) - R
+        if self.name == "sphere":  # R 0.5 m, centre above (0.3, 0.2)
+            R = 0.5
+            return np.sqrt(R * R - (x - 0.3) ** 2 - (y - 0.2) ** 2) - R
+        return ((x - 0.3) ** 2 - (y - 0.2) ** 2) / (2 * 0.6)  # saddle, radii ±0.6 m
+
+    def grad(self, x, y):
+        h = 1e-6
+        return ((self.f(x + h, y) - self.f(x - h, y)) / (2 * h), (self.f(x, y + h) - self.f(x, y - h)) / (2 * h))
+
+    def normal(self, x, y):
+        fx, fy = self.grad(x, y)
+        n = np.stack((-fx, -fy, np.ones_like(fx)), axis=-1)
+        return n / np.linalg.norm(n, axis=-1, keepdims=True)
+
+    def height_above(self, p):
+        """Distance of points p (K, 3) above the surface (to first order: vertical gap × n_z)."""
+        n = self.normal(p[:, 0], p[:, 1])
+        return (p[:, 2] - self.f(p[:, 0], p[:, 1])) * n[:, 2]
+
+
+def courses_xy(angle_deg: float, n: int = 9):
+    """Parallel straight courses (in xy) across the middle of the mold, 20 mm apart, a waypoint
+    every 5 mm."""
+    a = np.radians(angle_deg)
+    d = np.array([np.cos(a), np.sin(a)])
+    lat = np.array([-d[1], d[0]])
+    out = []
+    for k in range(n):
+        c = np.array([0.3, 0.2]) + (k - n // 2) * 0.02 * lat
+        t = np.linspace(-0.14, 0.14, 57)
+        out.append(c + t[:, None] * d)
+    return out
+
+
+PLIES = (0.0, 90.0, 45.0)
+
+
+def write_laminate(path, mold: Mold, xys, normals: bool = False, terraces: bool = True, plies=PLIES):
+    """Layer 1 holds the courses xys; further layers (the other plies, all on the mold) give the
+    reconstruction the coverage a real laminate gives it."""
+    lines = []
+    layers = [xys] + [courses_xy(a) for a in plies[1:]]
+    for la, group in enumerate(layers):
+        lines.append(f"Layer {la + 1}")
+        lines.extend(_course_lines(mold, group, normals, terraces))
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def _course_lines(mold, xys, normals, terraces):
+    lines = []
+    for k, xy in enumerate(xys):
+        lines.append(f"Course {k + 1}")
+        if terraces:
+            cxy = (np.floor(xy / TERRACE_CELL) + 0.5) * TERRACE_CELL
+            z = mold.f(cxy[:, 0], cxy[:, 1])
+        else:
+            z = mold.f(xy[:, 0], xy[:, 1])
+        nrm = mold.normal(xy[:, 0], xy[:, 1])
+        for i in range(len(xy)):
+            row = [xy[i, 0], xy[i, 1], z[i]] + (list(nrm[i]) if normals else [])
+            lines.append(" ".join(repr(float(v)) for v in row))
+    return lines
+
+
+def write_stl(path, mold: Mold, step: float = 0.004):
+    import trimesh
+
+    x = np.arange(-0.05, 0.65 + 1e-9, step)
+    y = np.arange(-0.02, 0.42 + 1e-9, step)
+    X, Y = np.meshgrid(x, y, indexing="ij")
+    V = np.stack((X.ravel(), Y.ravel(), mold.f(X, Y).ravel()), axis=1)
+    ny = len(y)
+    i, j = np.meshgrid(np.arange(len(x) - 1), np.arange(ny - 1), indexing="ij")
+    a = (i * ny + j).ravel()
+    F = np.concatenate((np.stack((a, a + ny, a + 1), 1), np.stack((a + 1, a + ny, a + ny + 1), 1)))
+    trimesh.Trimesh(V, F, process=False).export(str(path))
+    return path
+
+
+def measure(res, mold: Mold, true_xy: np.ndarray):
+    """FK figures of a planned course against the true surface and curve."""
+    traj = res.trajectory
+    T = inverse(CELL.laminate_matrix()) @ fk(ROBOT, traj.q_array()) @ CELL.tcp_matrix()
+    p = T[:, :3, 3]
+    z = T[:, :3, 2]
+    ph = traj.phase_array()
+    dep = ph == DEPOSIT
+    n_true = mold.normal(p[:, 0], p[:, 1])
+    tilt = np.degrees(np.arccos(np.clip(np.sum(-z * n_true, axis=1), -1, 1)))
+    vel = np.zeros_like(p)
+    vel[1:-1] = (p[2:] - p[:-2]) / (2 * traj.dt)
+    inner = dep.copy()
+    inner[[0, -1]] = False
+    inner[1:-1] &= dep[:-2] & dep[2:]
+    sp = np.linalg.norm(vel[inner], axis=1)
+    v = float(np.median(sp))
+    # the true curve, densely (the designed course on the true surface)
+    t = np.linspace(0, 1, 4000)[:, None]
+    txy = true_xy[0] + t * (true_xy[-1] - true_xy[0])  # the courses are straight in xy
+    curve = np.column_stack((txy, mold.f(txy[:, 0], txy[:, 1])))
+    from layla_planner.verify import polyline_distance
+
+    return dict(
+        tilt=tilt[dep], height=mold.height_above(p), dep=dep, phase=ph,
+        off_curve=polyline_distance(p[dep], curve), speed=v,
+        speed_err=float(np.max(np.abs(sp - v)) / v),
+        # in-plane distance of the deposit ends from the first/last waypoint (heights: see above)
+        start=np.linalg.norm(p[dep][0, :2] - curve[0, :2]), end=np.linalg.norm(p[dep][-1, :2] - curve[-1, :2]))
+
+
+def deposit_only_limit(res) -> float:
+    """The largest constant speed the deposit's own geometry allows (same margin as the planner)."""
+    path = res.path
+    s = np.linspace(0.0, path.length, int(path.length / 1e-3) + 1)
+    q = follow(ROBOT, flange_poses(path, s, CELL.laminate_matrix(), inverse(CELL.tcp_matrix())), s,
+               res.joint_path)
+    d1, d2, d3 = path_derivatives(s, q)
+    return max_constant_speed(s, d1, d2, d3, ROBOT.vel_max, ROBOT.acc_max, ROBOT.jerk_max).speed
+
+
+def assert_on_mold(res, mold: Mold, xy, label: str, edge: float = 0.0, edge_tilt: float = 1.0,
+                   true_clearance: bool = True):
+    """The issue's bar. ``edge`` (m): at that distance from the deposit ends (the border of the
+    area the waypoints cover, where a reconstructed surface is least certain) the tilt may reach
+    ``edge_tilt`` degrees. ``true_clearance``: the lifts are checked against the true surface
+    (a mesh is known beyond the courses; a reconstruction only continues the covered area)."""
+    m = measure(res, mold, xy)
+    s = res.tick_s[m["dep"]]
+    inner = (s >= edge) & (s <= res.path.length - edge)
+    assert m["tilt"][inner].max() <= 1.0, f"{label}: roller tilted {m['tilt'][inner].max():.2f}° off the true normal"
+    assert m["tilt"].max() <= edge_tilt, f"{label}: roller tilted {m['tilt'].max():.2f}° off the true normal at an end"
+    dep = m["dep"]
+    assert np.abs(m["height"][dep]).max() <= 0.5e-3, \
+        f"{label}: TCP {np.abs(m['height'][dep]).max() * 1e3:.2f} mm off the true surface"
+    assert m["off_curve"].max() <= 0.5e-3, f"{label}: TCP {m['off_curve'].max() * 1e3:.2f} mm off the true curve"
+    assert m["start"] <= 0.5e-3 and m["end"] <= 0.5e-3, \
+        f"{label}: deposit ends {m['start'] * 1e3:.2f} / {m['end'] * 1e3:.2f} mm from the first/last waypoint"
+    assert m["speed_err"] <= 0.005, f"{label}: speed varies by {m['speed_err'] * 100:.2f} %"
+    v_req = CELL.process.laydown_speed
+    limit = min(v_req, deposit_only_limit(res))
+    assert m["speed"] >= 0.9 * limit, \
+        f"{label}: planned {m['speed']:.4f} m/s, the deposit alone allows {limit:.4f} m/s " \
+        f"({res.trajectory.info.speed_limited_by}; {res.trajectory.info.warnings})"
+    assert res.trajectory.info.lift_clearance >= CELL.process.lift_height
+    if true_clearance:  # approach and lift clear the true surface: never into it, ≥ lift_height at their ends
+        h = m["height"]
+        ph = m["phase"]
+        assert h[(ph == APPROACH) | (ph == RETRACT)].min() >= -0.05e-3, f"{label}: the lift dips into the mold"
+        assert min(h[0], h[-1]) >= CELL.process.lift_height, \
+            f"{label}: only {min(h[0], h[-1]) * 1e3:.1f} mm above the mold at the end of the lift"
+    return m
+
+
+MOLDS = ["cylinder", "sphere", "saddle"]
+
+
+@pytest.mark.parametrize("name", MOLDS)
+@pytest.mark.parametrize("angle", [0.0, 35.0, 90.0])
+def test_terraced_three_column_courses_are_laid_on_the_true_surface(tmp_path, name, angle):
+    mold = Mold(name)
+    xys = courses_xy(angle)
+    f = write_laminate(tmp_path / f"{name}.txt", mold, xys)
+    idx = index_laminate(f)
+    # the file really is terraced: heights off the true surface by up to several mm
+    pts = np.concatenate([idx.read(e).points for e in idx.entries])
+    assert np.abs(pts[:, 2] - mold.f(pts[:, 0], pts[:, 1])).max() > 1e-3
+    m = laminate_mold(idx, CELL)
+    assert m.source == "reconstructed"
+    for k in (3, 4, 5):
+        res = plan_course(idx.read(1, k + 1), CELL, ROBOT, mold=m)
+        assert res.trajectory.info.normals_source == "reconstructed"
+        assert res.trajectory.info.height_correction > 0.0  # terraces removed, not refused
+        assert_on_mold(res, mold, xys[k], f"{name} {angle}° course {k + 1}", edge=0.02, edge_tilt=4.0,
+                       true_clearance=False)
+
+
+def test_without_the_mold_the_roller_would_tilt(tmp_path):
+    """The comparison that makes the test above meaningful: the laminate +z is off the normal."""
+    mold = Mold("cylinder")
+    xys = courses_xy(0.0)
+    idx = index_laminate(write_laminate(tmp_path / "c.txt", mold, xys, terraces=False))
+    res = plan_course(idx.read(1, 2), CELL, ROBOT)
+    assert measure(res, mold, xys[1])["tilt"].max() > 5.0
+
+
+@pytest.mark.parametrize("name", MOLDS)
+def test_mesh_given_mold(tmp_path, name):
+    mold = Mold(name)
+    xys = courses_xy(35.0)
+    idx = index_laminate(write_laminate(tmp_path / f"{name}.txt", mold, xys))
+    stl = write_stl(tmp_path / f"{name}.stl", mold)
+    m = laminate_mold(idx, CELL, mesh=stl)
+    assert m.source == "mesh" and m.offsets[1] == 0.0
+    for k in (0, 3):
+        res = plan_course(idx.read(1, k + 1), CELL, ROBOT, mold=m)
+        assert res.trajectory.info.normals_source == "mesh"
+        assert_on_mold(res, mold, xys[k], f"{name} mesh course {k + 1}")
+
+
+def test_six_column_courses_keep_their_normals(tmp_path):
+    mold = Mold("cylinder")
+    xys = courses_xy(35.0, n=3)
+    idx = index_laminate(write_laminate(tmp_path / "n.txt", mold, xys, normals=True, terraces=False))
+    m = laminate_mold(idx, CELL)
+    res = plan_course(idx.read(1, 2), CELL, ROBOT, mold=m)
+    assert res.trajectory.info.normals_source == "file"
+    assert_on_mold(res, mold, xys[1], "six-column cylinder")
+
+
+def test_stacked_layer_lies_one_ply_above_the_mold(tmp_path):
+    mold = Mold("cylinder")
+    xys = courses_xy(0.0)
+    f = tmp_path / "two.txt"
+    write_laminate(f, mold, xys, plies=(0.0, 0.0))
+    idx = index_laminate(f)
+    m = laminate_mold(idx, CELL, stacking="ply")
+    t = CELL.process.ply_thickness
+    assert m.offsets[1] == pytest.approx(0.0, abs=0.1e-3) and m.offsets[2] == pytest.approx(m.offsets[1] + t)
+    res = plan_course(idx.read(2, 3), CELL, ROBOT, mold=m)
+    h = measure(res, mold, xys[2])["height"]
+    dep = res.trajectory.phase_array() == DEPOSIT
+    assert np.abs(h[dep] - t).max() <= 0.3e-3
