@@ -117,9 +117,9 @@ def stop_processes(procs: dict[str, subprocess.Popen], timeout: float = 10.0) ->
 def run(args) -> int:
     from layla_planner import bus
     from layla_planner.cell import load_cell
-    from layla_planner.messages import CommandReply, EnqueueRequest, Empty, Status
+    from layla_planner.messages import Command, CommandReply, Empty, Status
 
-    from .client_cmd import expand
+    from .client_cmd import call, course_data, expand, send_enqueue, signed
     from .common import CommandError, is_terminal, make_console
     from .status_cmd import render, status_line
 
@@ -147,14 +147,10 @@ def run(args) -> int:
         with bus.session(cell.zenoh, cell=cell.name, role="client") as s:
             bus.call(s, keys.cmd("status"), Empty(), Status, timeout=30.0)  # the daemon is up
             start_emulator(procs, work, rsi_port)  # the robot starts RSI
-            reply = bus.call(s, keys.cmd("enqueue"), EnqueueRequest(items=items), CommandReply, timeout=30.0)
-            if not reply.ok:
-                raise CommandError(reply.message, status=1)
-            ids = set(reply.ids)
+            _msg, ids = send_enqueue(cell, course_data(items, cell), 30.0, session=s)
+            ids = set(ids)
             # the daemon holds until an operator says go: the demo is that operator
-            go = bus.call(s, keys.cmd("resume"), Empty(), CommandReply, timeout=10.0)
-            if not go.ok:
-                raise CommandError(go.message, status=1)
+            call(cell, "resume", signed(cell, Command()), 10.0, session=s)
             live = None
             if is_terminal() and not args.plain:
                 from rich.live import Live

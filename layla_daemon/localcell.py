@@ -14,7 +14,7 @@ import numpy as np
 from cli.demo_cmd import HOME_DEG, free_udp_port, spawn, stop_processes, write_cell
 from layla_planner import bus
 from layla_planner.cell import load_cell
-from layla_planner.messages import CommandReply, CourseSpec, Empty, EnqueueRequest, Status
+from layla_planner.messages import Command, CommandReply, CourseSpec, Empty, EnqueueRequest, QueueRequest, Status
 from layla_planner.robot import load_robot
 from rsi_emulator.config import EmulatorConfig
 from rsi_emulator.faults import FaultConfig
@@ -82,6 +82,7 @@ class Cell:
         self.procs: dict[str, subprocess.Popen] = {}
         self.emulator: Emulator | None = None
         self.session = bus.open_session(self.cell.zenoh, cell=self.name, role="client")
+        self._token: str | None = None
 
     # --- processes ----------------------------------------------------------------------------
     def start_planner(self) -> None:
@@ -147,8 +148,24 @@ class Cell:
         self.close()
 
     # --- talking to the daemon ----------------------------------------------------------------
-    def call(self, verb: str, msg=None, timeout: float = 10.0) -> CommandReply:
-        return bus.call(self.session, self.keys.cmd(verb), msg or Empty(), CommandReply, timeout=timeout)
+    @property
+    def token(self) -> str:
+        """The operator token the daemon made at its first start (read once)."""
+        if self._token is None:
+            from layla_daemon.auth import read_token, token_path
+
+            self._token = read_token(token_path(self.cell))
+        return self._token
+
+    def call(self, verb: str, msg=None, timeout: float = 10.0, token: str | None = None) -> CommandReply:
+        """``verb`` with ``msg`` (default: a bare Command, Empty for ``queue``). A Command without
+        a token gets the operator token (``token``: send that one instead; '' sends none)."""
+        if msg is None:
+            msg = Empty() if verb == "queue" else Command()
+        if isinstance(msg, Command) and (token is not None or not msg.token):
+            msg.token = self.token if token is None else token
+            msg.client = msg.client or "localcell test harness"
+        return bus.call(self.session, self.keys.cmd(verb), msg, CommandReply, timeout=timeout)
 
     def resume(self) -> CommandReply:
         """The operator's go: the daemon holds after start, restart and faults until told."""
@@ -159,14 +176,22 @@ class Cell:
     def status(self, timeout: float = 5.0) -> Status:
         return bus.call(self.session, self.keys.cmd("status"), Empty(), Status, timeout=timeout)
 
+    def course_items(self, items: list[tuple[int, int]], source: Path = DEMO, reversed: bool = False) -> list:
+        """CourseData of ``(layer, course)`` items of ``source``, read as ``layla enqueue`` reads them."""
+        from cli.client_cmd import course_data
+
+        return course_data([CourseSpec(source=str(Path(source).resolve()), layer=l, course=c, reversed=reversed)
+                            for l, c in items], self.cell)
+
     def enqueue(self, items: list[tuple[int, int]], source: Path = DEMO) -> list[int]:
-        r = self.call("enqueue", EnqueueRequest(items=[CourseSpec(source=str(source), layer=l, course=c)
-                                                      for l, c in items]))
+        r = self.call("enqueue", EnqueueRequest(items=self.course_items(items, source)), timeout=30.0)
         assert r.ok, r.message
         return r.ids
 
-    def jobs(self) -> dict[int, object]:
-        return {j.id: j for j in self.call("queue").jobs}
+    def jobs(self, ids=None) -> dict[int, object]:
+        """The queue's jobs by id (``ids``: those, however long the queue)."""
+        msg = QueueRequest(ids=list(ids)) if ids else QueueRequest()
+        return {j.id: j for j in self.call("queue", msg).jobs}
 
     def wait_for(self, predicate, timeout: float, what: str, period: float = 0.1):
         t_end = time.monotonic() + timeout
@@ -184,8 +209,8 @@ class Cell:
 
     def wait_final(self, ids, timeout: float = 90.0) -> dict[int, object]:
         def done():
-            j = self.jobs()
-            return j if all(j[i].state in FINAL for i in ids) else None
+            j = self.jobs(ids)
+            return j if all(i in j and j[i].state in FINAL for i in ids) else None
         return self.wait_for(done, timeout, f"jobs {ids} to finish")
 
     def record(self, job) -> dict:

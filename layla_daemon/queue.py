@@ -36,9 +36,13 @@ import threading
 import time
 from collections.abc import Iterable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import msgspec
+import numpy as np
+
+if TYPE_CHECKING:
+    from layla_planner.placement import MoldBox
 
 __all__ = ["CourseQueue", "Job", "Transition", "QueueError", "JobNotFound", "STATES", "TRANSITIONS",
            "FINAL_STATES", "LAID_STATES", "RESTART_REASON", "SCHEMA_VERSION", "DEVIATED"]
@@ -70,8 +74,9 @@ TRANSITIONS: dict[str, frozenset[str]] = {
 RESTART_REASON = "daemon stopped while executing (restart)"
 RESTART_PLANNING_REASON = "daemon restarted while planning: planning again"
 
-#: 1: first release; 2: state ``deviated`` (the CHECK constraint on ``jobs.state``).
-SCHEMA_VERSION = 2
+#: 1: first release; 2: state ``deviated`` (the CHECK constraint on ``jobs.state``);
+#: 3: the course data travels with the job (``points``, ``normals``, ``lines``, ``box``).
+SCHEMA_VERSION = 3
 _JOBS_TABLE = f"""
 CREATE TABLE {{name}} (
     id               INTEGER PRIMARY KEY AUTOINCREMENT,
@@ -88,7 +93,11 @@ CREATE TABLE {{name}} (
     trajectory       BLOB,
     position         INTEGER NOT NULL,
     interrupted_at_s REAL,
-    record_dir       TEXT
+    record_dir       TEXT,
+    points           BLOB,
+    normals          BLOB,
+    lines            BLOB,
+    box              BLOB
 )"""
 _SCHEMA = _JOBS_TABLE.format(name="IF NOT EXISTS jobs") + """;
 CREATE INDEX IF NOT EXISTS jobs_state_position ON jobs (state, position);
@@ -103,7 +112,8 @@ CREATE INDEX IF NOT EXISTS transitions_job ON transitions (job_id);
 """
 
 _JOB_COLUMNS = ("id, source, layer, course, reversed, state, reason, created, updated, started, "
-                "finished, position, interrupted_at_s, record_dir, trajectory IS NOT NULL")
+                "finished, position, interrupted_at_s, record_dir, trajectory IS NOT NULL, "
+                "points IS NOT NULL")
 #: Extra columns :meth:`CourseQueue.set_state` may write along with a transition.
 _SETTABLE = frozenset({"interrupted_at_s", "record_dir", "trajectory"})
 
@@ -143,6 +153,15 @@ class Job(msgspec.Struct, kw_only=True):
     """Arc length along the course where it was interrupted, m."""
     record_dir: str | None = None
     has_trajectory: bool = False
+    has_course: bool = False
+    """The job carries its course data (waypoints as laid; enqueued by LayLa ≥ schema 3)."""
+
+
+class CancelResult(msgspec.Struct, kw_only=True):
+    """What :meth:`CourseQueue.cancel_some` did: the cancelled ids, and why the others were not."""
+
+    cancelled: list[int] = msgspec.field(default_factory=list)
+    refused: dict[int, str] = msgspec.field(default_factory=dict)
 
 
 class Transition(msgspec.Struct, kw_only=True):
@@ -157,12 +176,21 @@ def _job(row: Sequence[Any]) -> Job:
     return Job(id=row[0], source=row[1], layer=row[2], course=row[3], reversed=bool(row[4]),
                state=row[5], reason=row[6], created=row[7], updated=row[8], started=row[9],
                finished=row[10], position=row[11], interrupted_at_s=row[12], record_dir=row[13],
-               has_trajectory=bool(row[14]))
+               has_trajectory=bool(row[14]), has_course=bool(row[15]))
 
 
-def _course_spec(item: Any) -> tuple[str, int, int, bool]:
-    """(source, layer, course[, reversed]) tuple or dict → checked tuple."""
-    if isinstance(item, dict):
+#: (points, normals, lines, box) blobs of a course (see :class:`layla_planner.messages.CourseData`).
+CourseBlobs = tuple[bytes, bytes | None, bytes, bytes]
+
+
+def _course_spec(item: Any) -> tuple[str, int, int, bool, CourseBlobs | None]:
+    """(source, layer, course[, reversed]) tuple, dict, or an object with those attributes and
+    the course data (``points``, ``normals``, ``lines``, ``box``: a ``CourseData``) → checked tuple."""
+    data = None
+    if hasattr(item, "points") and hasattr(item, "layer"):
+        src, layer, course, rev = item.source, item.layer, item.course, item.reversed
+        data = _course_blobs(item.points, item.normals, item.lines, item.box)
+    elif isinstance(item, dict):
         try:
             src, layer, course = item["source"], item["layer"], item["course"]
         except KeyError as e:
@@ -184,7 +212,16 @@ def _course_spec(item: Any) -> tuple[str, int, int, bool]:
             raise QueueError(f"{name} must be a non-negative integer, got {v!r}")
     if not isinstance(rev, bool):
         raise QueueError(f"reversed must be a bool, got {rev!r}")
-    return src, int(layer), int(course), rev
+    return src, int(layer), int(course), rev, data
+
+
+def _course_blobs(points: Any, normals: Any, lines: Any, box: Any) -> CourseBlobs:
+    for name, v in (("points", points), ("lines", lines), ("box", box)):
+        if not isinstance(v, (bytes, bytearray, memoryview)):
+            raise QueueError(f"course {name} must be bytes, got {type(v).__name__}")
+    if normals is not None and not isinstance(normals, (bytes, bytearray, memoryview)):
+        raise QueueError(f"course normals must be bytes or None, got {type(normals).__name__}")
+    return bytes(points), None if normals is None else bytes(normals), bytes(lines), bytes(box)
 
 
 class CourseQueue:
@@ -292,23 +329,57 @@ class CourseQueue:
     def enqueue_many(self, items: Iterable[Any]) -> list[int]:
         """Append several courses in one transaction (all or none); returns their ids in order.
 
-        Each item is ``(source, layer, course[, reversed])`` or a dict with those keys.
+        Each item is ``(source, layer, course[, reversed])``, a dict with those keys, or a
+        :class:`layla_planner.messages.CourseData` (the course data is stored with the job).
+        A transaction is held as long as the inserts take: give a large enqueue in pieces
+        (:meth:`enqueue_chunked`).
         """
-        specs = [_course_spec(it) for it in items]
+        return self._insert([_course_spec(it) for it in items])
+
+    def _insert(self, specs: Sequence[tuple]) -> list[int]:
         now = time.time()
         ids = []
         with self._tx() as db:
             pos = db.execute("SELECT COALESCE(MAX(position), 0) FROM jobs").fetchone()[0]
-            for src, layer, course, rev in specs:
+            for src, layer, course, rev, data in specs:
                 pos += 1
+                pts, nrm, lines, box = data if data is not None else (None, None, None, None)
                 cur = db.execute(
                     "INSERT INTO jobs (source, layer, course, reversed, state, reason, created, "
-                    "updated, position) VALUES (?, ?, ?, ?, ?, 'enqueued', ?, ?, ?)",
-                    (src, layer, course, int(rev), QUEUED, now, now, pos))
+                    "updated, position, points, normals, lines, box) "
+                    "VALUES (?, ?, ?, ?, ?, 'enqueued', ?, ?, ?, ?, ?, ?, ?)",
+                    (src, layer, course, int(rev), QUEUED, now, now, pos, pts, nrm, lines, box))
                 ids.append(cur.lastrowid)
                 db.execute("INSERT INTO transitions (job_id, at, from_state, to_state, reason) "
                            "VALUES (?, ?, NULL, ?, 'enqueued')", (cur.lastrowid, now, QUEUED))
         return ids
+
+    def enqueue_chunked(self, items: Sequence[Any], chunk: int = 64) -> list[int]:
+        """:meth:`enqueue_many` in transactions of at most ``chunk`` courses, so that a huge
+        enqueue never holds the file for long (other writers, e.g. the executor, get their turn
+        between chunks). All or none: when a chunk fails, the jobs already added are cancelled
+        (reason: the error) and the error is raised. Callers must not enqueue concurrently (the
+        pieces of two enqueues would interleave)."""
+        specs = [_course_spec(it) for it in items]  # every item checked before the first insert
+        ids: list[int] = []
+        try:
+            for i in range(0, len(specs), max(1, int(chunk))):
+                ids += self._insert(specs[i:i + chunk])
+        except BaseException as e:
+            if ids:
+                self.cancel([j.id for j in self.jobs(ids) if j.state in PENDING_STATES],
+                            f"enqueue failed part way ({e}): cancelled with the rest of its request")
+            raise
+        return ids
+
+    def jobs(self, ids: Sequence[int]) -> list[Job]:
+        """The jobs with these ids that exist, in execution order."""
+        out = []
+        for i in range(0, len(ids), 500):
+            part = list(ids[i:i + 500])
+            marks = ", ".join("?" * len(part))
+            out += [_job(r) for r in self._read(f"SELECT {_JOB_COLUMNS} FROM jobs WHERE id IN ({marks})", part)]
+        return sorted(out, key=lambda j: (j.position, j.id))
 
     def requeue(self, job_id: int, reason: str = "") -> int:
         """A new job (at the end of the queue) for the course of a job in a final state."""
@@ -321,8 +392,9 @@ class CourseQueue:
             why = reason or f"re-queued from job {job_id} ({j.state})"
             cur = db.execute(
                 "INSERT INTO jobs (source, layer, course, reversed, state, reason, created, updated, "
-                "position) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
-                (j.source, j.layer, j.course, int(j.reversed), QUEUED, why, now, now, pos))
+                "position, points, normals, lines, box) SELECT source, layer, course, reversed, ?, ?, ?, "
+                "?, ?, points, normals, lines, box FROM jobs WHERE id = ?",
+                (QUEUED, why, now, now, pos, job_id))
             db.execute("INSERT INTO transitions (job_id, at, from_state, to_state, reason) "
                        "VALUES (?, ?, NULL, ?, ?)", (cur.lastrowid, now, QUEUED, why))
             return cur.lastrowid
@@ -448,6 +520,39 @@ class CourseQueue:
             raise JobNotFound(f"no job {job_id} in the course queue {self.path}")
         return None if rows[0][0] is None else bytes(rows[0][0])
 
+    def load_course(self, job_id: int) -> CourseBlobs | None:
+        """The job's course data ``(points, normals, lines, box)`` bytes (see
+        :class:`layla_planner.messages.CourseData`), or ``None`` for a job enqueued without it;
+        raises :class:`JobNotFound`."""
+        rows = self._read("SELECT points, normals, lines, box FROM jobs WHERE id = ?", (job_id,))
+        if not rows:
+            raise JobNotFound(f"no job {job_id} in the course queue {self.path}")
+        p, n, l, b = rows[0]
+        if p is None:
+            return None
+        return bytes(p), None if n is None else bytes(n), bytes(l or b""), bytes(b or b"")
+
+    def load_box(self, job_id: int, cell) -> "MoldBox | None":
+        """The mold box of the job's laminate (:class:`layla_planner.placement.MoldBox`, in the
+        frame of ``cell``, a :class:`~layla_planner.cell.CellConfig`), as the client that
+        enqueued it computed it from the file; ``None`` when the job has none (transfers then
+        go straight). Raises :class:`JobNotFound`."""
+        rows = self._read("SELECT box FROM jobs WHERE id = ?", (job_id,))
+        if not rows:
+            raise JobNotFound(f"no job {job_id} in the course queue {self.path}")
+        return box_from_bytes(rows[0][0], cell)
+
+    def window(self, pending: int = 12, final: int = 6) -> list[Job]:
+        """The first ``pending`` unfinished jobs by position and the ``final`` last finished ones
+        (what status shows), without reading the whole table."""
+        marks = ", ".join("?" * len(FINAL_STATES))
+        fin = sorted(FINAL_STATES)
+        act = self._read(f"SELECT {_JOB_COLUMNS} FROM jobs WHERE state NOT IN ({marks}) "
+                         "ORDER BY position, id LIMIT ?", (*fin, int(pending)))
+        done = self._read(f"SELECT {_JOB_COLUMNS} FROM jobs WHERE state IN ({marks}) "
+                          "ORDER BY updated DESC, id DESC LIMIT ?", (*fin, int(final)))
+        return [_job(r) for r in act] + [_job(r) for r in reversed(done)]
+
     def cancel(self, ids: int | Iterable[int] | str, reason: str = "cancelled by operator") -> list[int]:
         """Cancel jobs that have not started: ``ids`` (all or none; an id that is executing or
         finished raises :class:`QueueError`) or ``'all queued'`` (every queued, planning and
@@ -471,6 +576,38 @@ class CourseQueue:
             for j in jobs:
                 self._transition(db, j, CANCELLED, reason, {}, now)
         return [j.id for j in jobs]
+
+    def cancel_some(self, ids: Sequence[int], reason: str = "cancelled by operator",
+                    chunk: int = 500) -> "CancelResult":
+        """Cancel each of ``ids`` that has not started; say why for each of the others (unknown,
+        executing, finished). Not all or none; transactions of at most ``chunk`` jobs."""
+        out = CancelResult()
+        ids = list(dict.fromkeys(int(i) for i in ids))
+        for k in range(0, len(ids), max(1, int(chunk))):
+            part = ids[k:k + chunk]
+            now = time.time()
+            with self._tx() as db:
+                marks = ", ".join("?" * len(part))
+                found = {r[0]: _job(r) for r in db.execute(
+                    f"SELECT {_JOB_COLUMNS} FROM jobs WHERE id IN ({marks})", part)}
+                for i in part:
+                    j = found.get(i)
+                    if j is None:
+                        out.refused[i] = f"no job {i}"
+                    elif j.state == EXECUTING:
+                        out.refused[i] = f"job {i} is being laid: use `layla abort`"
+                    elif CANCELLED not in TRANSITIONS[j.state]:
+                        out.refused[i] = f"job {i} is already {j.state}"
+                    else:
+                        self._transition(db, j, CANCELLED, reason, {}, now)
+                        out.cancelled.append(i)
+        return out
+
+    def ids_in(self, states: str | Iterable[str]) -> list[int]:
+        """Ids of the jobs in ``states``, in execution order."""
+        st = [states] if isinstance(states, str) else list(states)
+        marks = ", ".join("?" * len(st))
+        return [r[0] for r in self._read(f"SELECT id FROM jobs WHERE state IN ({marks}) ORDER BY position, id", st)]
 
     def note_progress(self, job_id: int, s: float) -> None:
         """Remember how far an executing job got (arc length s, m), so that a daemon that dies
@@ -500,6 +637,19 @@ class CourseQueue:
                     self._transition(db, job, new, why, {}, now)
                     changed.append(job.id)
             return [self._get(db, i) for i in changed]
+
+
+def box_from_bytes(blob: bytes | None, cell) -> "MoldBox | None":
+    """:class:`~layla_planner.placement.MoldBox` from the 7 float64 of ``CourseData.box``
+    (lo xyz, hi xyz, table z; m, laminate frame) in the frame of ``cell``; ``None`` for b''."""
+    if not blob:
+        return None
+    from layla_planner.placement import MoldBox
+
+    v = np.frombuffer(bytes(blob), "<f8")
+    if v.shape != (7,) or not np.all(np.isfinite(v)):
+        raise QueueError(f"a mold box is 7 finite float64, got {len(bytes(blob))} bytes")
+    return MoldBox(lo=v[0:3].copy(), hi=v[3:6].copy(), table_z=float(v[6]), base_T_laminate=cell.laminate_matrix())
 
 
 def _rebuild_jobs(db: sqlite3.Connection) -> None:

@@ -7,8 +7,11 @@ Tasks on the loop:
     a few ahead of execution, validates and stores what comes back;
   * the status task — publishes :class:`~layla_planner.messages.Status` at 10 Hz.
 Operator commands arrive as Zenoh queries on ``layla/<cell>/cmd/<verb>`` (enqueue, queue,
-pause, resume, abort, cancel, reset, status); their handlers run on Zenoh threads and hand the work
-to the loop. SQLite and file access run in worker threads, never on the loop.
+pause, resume, abort, cancel, reset, status). The Zenoh thread only checks a payload's size; a
+command thread decodes and checks it (:mod:`layla_daemon.commands`: struct, version, operator
+token — :mod:`layla_daemon.auth`) and runs the verb: queue work in that thread, executor work on
+the loop. The daemon never opens a file a client names: ``enqueue`` carries the course data.
+SQLite runs in worker threads, never on the loop.
 """
 
 from __future__ import annotations
@@ -19,25 +22,28 @@ import logging
 import os
 import signal
 import sys
+import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
-from functools import lru_cache, partial
+from functools import partial
 from pathlib import Path
 
+import msgspec
 import numpy as np
 
 from layla_planner import bus
 from layla_planner.cell import CellConfig
-from layla_planner.laminate import LaminateError, index_laminate
-from layla_planner.placement import StackingDecision, course_as_laid, resolve_stacking
-from layla_planner.messages import (CommandReply, CurrentCourse, EnqueueRequest, Event, JobView, PlanReply,
-                                    PlanRequest, ResetRequest, RsiHealth, Status)
+from layla_planner.messages import (VERSION, CancelRequest, CommandReply, CurrentCourse, EnqueueRequest, Event,
+                                    JobView, PlanReply, PlanRequest, ResetRequest, RsiHealth, Status)
 from layla_planner.trajectory import decode
 
+from . import commands as C
 from . import queue as Q
+from .auth import PROTECTED_VERBS, ensure_token, token_path
 from .executor import POOL_WORKERS, Executor, record_pool, shutdown_record_pool
 from .loop import RsiEndpoint
 from .records import record_paths, run_directory, where_the_record_ends
+from .plancheck import check_course_match
 from .prepare import check_plan
 
 log = logging.getLogger("layla.daemon")
@@ -46,19 +52,21 @@ log = logging.getLogger("layla.daemon")
 LOOKAHEAD = 3
 #: How long a plan request may wait for the planner (matching + planning), s.
 PLAN_TIMEOUT = 5.0
+#: Longest wait between two tries while the planner is unreachable, s.
+PLAN_BACKOFF_MAX = 8.0
 STATUS_PERIOD = 0.1
 #: GIL switch interval while the daemon runs, s (Python's default is 5 ms).
 SWITCH_INTERVAL = 0.0002
-
-
-@lru_cache(maxsize=32)
-def _index(path: str, mtime: float):
-    return index_laminate(path)
-
-
-def laminate_index(path: str):
-    p = Path(path)
-    return _index(str(p.resolve()), p.stat().st_mtime)
+#: Threads that decode, check and answer commands (the loop never decodes a payload).
+CMD_WORKERS = 4
+#: How long a command may wait for the loop, s.
+CMD_TIMEOUT = 20.0
+#: Courses per queue transaction of an enqueue.
+ENQUEUE_CHUNK = 64
+#: Jobs a ``queue`` reply lists at most: the next unfinished ones and the last finished ones.
+QUEUE_REPLY_PENDING, QUEUE_REPLY_FINAL = 1000, 200
+#: The verbs served, in order.
+VERBS = ("enqueue", "queue", "pause", "resume", "abort", "cancel", "reset", "status")
 
 
 class Daemon:
@@ -79,8 +87,11 @@ class Daemon:
         self._status_pub = None
         self._event_pub = None
         self._counts: dict[str, int] = {}
-        self._stacking: dict[tuple[str, float], StackingDecision] = {}
         self._jobs: list[JobView] = []
+        self.token_path = token_path(cell, self.queue_path)
+        self.token: str | None = None
+        self._cmd_pool: ThreadPoolExecutor | None = None
+        self._enqueue_lock = threading.Lock()
 
     # --- helpers ------------------------------------------------------------------------------------
     async def db(self, name: str, *args, **kw):
@@ -94,31 +105,50 @@ class Daemon:
             except Exception as e:
                 log.debug("event not published: %s", e)
 
-    # --- commands (Zenoh threads → loop) ----------------------------------------------------------------
-    def _serve(self, verb: str, coro_fn) -> None:
-        def handler(payload: bytes) -> bytes:
-            fut = asyncio.run_coroutine_threadsafe(coro_fn(payload), self.loop)
-            return bus.pack(fut.result(timeout=20.0))
-        bus.serve(self.session, self.keys.cmd(verb), handler)
+    # --- commands (Zenoh thread → command thread → loop) -----------------------------------------------
+    def _serve(self, verb: str, run) -> None:
+        """Serve ``verb``: the Zenoh thread only checks the size (an oversize payload is refused
+        without being copied) and hands the bytes to a command thread, which decodes and checks
+        them (:func:`~layla_daemon.commands.decode_command`), runs ``run(msg)`` and answers."""
+        limit = C.size_limit(verb, self.cell.commands)
 
-    async def cmd_enqueue(self, payload: bytes) -> CommandReply:
-        req = bus.unpack(payload, EnqueueRequest)
+        def too_big(size: int) -> bytes:
+            why = f"{verb}: message of {size} bytes refused undecoded (at most {limit} bytes; " \
+                  "[commands] max_enqueue_bytes / max_command_bytes in the cell file)"
+            log.warning("refused %s from an unknown peer: %s", verb, why)
+            return bus.pack(CommandReply(ok=False, message=why))
 
-        def check():
-            problems = []
-            for it in req.items:
-                try:
-                    laminate_index(it.source).entry(it.layer, it.course)
-                except (LaminateError, OSError) as e:
-                    problems.append(str(e))
-            return problems
+        def handler(payload: bytes, peer: str):
+            return self._cmd_pool.submit(self._run_command, verb, payload, peer, run)
 
-        problems = await asyncio.to_thread(check)
-        if problems:
-            return CommandReply(ok=False, message="; ".join(problems[:5]))
-        ids = await self.db("enqueue_many", [(str(Path(i.source).resolve()), i.layer, i.course, i.reversed)
-                                             for i in req.items])
-        self.emit("enqueued", None, f"{len(ids)} course(s): jobs {ids[0]}–{ids[-1]}" if ids else "nothing")
+        bus.serve(self.session, self.keys.cmd(verb), handler, max_size=limit, too_big=too_big, with_peer=True)
+
+    def _run_command(self, verb: str, payload: bytes, peer: str, run) -> bytes:
+        """One command, in a command thread: decode, check, run, pack the reply."""
+        try:
+            msg = C.decode_command(verb, payload, self.token)
+        except C.Refused as e:
+            claimed = _claimed_client(payload)
+            log.warning("refused %s from %s (%s): %s", verb, claimed, peer, e)
+            if verb == "status":
+                raise bus.BusError(str(e)) from None
+            return bus.pack(CommandReply(ok=False, message=str(e)))
+        if verb in PROTECTED_VERBS:
+            log.info("%s from %s (%s)", verb, C.escape(msg.client or "a client that did not say", 80), peer)
+        reply = run(msg)
+        if asyncio.iscoroutine(reply):
+            reply = asyncio.run_coroutine_threadsafe(reply, self.loop).result(timeout=CMD_TIMEOUT)
+        return bus.pack(reply)
+
+    def cmd_enqueue(self, req: EnqueueRequest) -> CommandReply:
+        """(command thread) Store the courses, in short transactions (:meth:`CourseQueue.enqueue_chunked`)."""
+        with self._enqueue_lock:
+            try:
+                ids = self.queue.enqueue_chunked(req.items, ENQUEUE_CHUNK)
+            except Q.QueueError as e:
+                return CommandReply(ok=False, message=f"enqueue failed, nothing queued: {e}")
+        self.loop.call_soon_threadsafe(self.emit, "enqueued", None,
+                                       f"{len(ids)} course(s): jobs {ids[0]}–{ids[-1]}")
         note = ""
         if not self.endpoint.connected:
             note = " (the robot is not connected: they wait until its RSI program runs)"
@@ -126,43 +156,99 @@ class Daemon:
             note = " (the daemon is paused: 'layla resume' to lay them)"
         return CommandReply(message=f"enqueued {len(ids)} course(s){note}", ids=ids)
 
-    async def cmd_queue(self, payload: bytes) -> CommandReply:
-        jobs = await self.db("list")
-        return CommandReply(jobs=[_view(j) for j in jobs], message=_counts_text(await self.db("counts")))
+    def cmd_queue(self, req) -> CommandReply:
+        """(command thread) The queue: every unfinished job (up to a limit) and the last finished."""
+        counts = self.queue.counts()
+        if req.ids:
+            jobs = self.queue.jobs(req.ids)
+            return CommandReply(jobs=[_view(j) for j in jobs], message=_counts_text(counts))
+        jobs = self.queue.window(QUEUE_REPLY_PENDING, QUEUE_REPLY_FINAL)
+        text = _counts_text(counts)
+        total = sum(counts.values())
+        if len(jobs) < total:
+            text += f" (showing {len(jobs)} of {total} jobs: the next {QUEUE_REPLY_PENDING} and the last " \
+                    f"{QUEUE_REPLY_FINAL} finished)"
+        return CommandReply(jobs=[_view(j) for j in jobs], message=text)
 
-    async def cmd_pause(self, payload: bytes) -> CommandReply:
+    async def cmd_pause(self, req) -> CommandReply:
         return CommandReply(message=self.executor.pause())
 
-    async def cmd_resume(self, payload: bytes) -> CommandReply:
+    async def cmd_resume(self, req) -> CommandReply:
         ok, message = self.executor.resume()
         return CommandReply(ok=ok, message=message)
 
-    async def cmd_abort(self, payload: bytes) -> CommandReply:
+    async def cmd_abort(self, req) -> CommandReply:
         return CommandReply(message=self.executor.abort())
 
-    async def cmd_reset(self, payload: bytes) -> CommandReply:
-        req = bus.unpack(payload, ResetRequest)
+    async def cmd_reset(self, req: ResetRequest) -> CommandReply:
         reset = getattr(self.executor, "reset", None)
         if reset is None:
             return CommandReply(ok=False, message="reset is not supported yet by this daemon")
         ok, message = reset(req.fault)
         return CommandReply(ok=ok, message=message)
 
-    async def cmd_cancel(self, payload: bytes) -> CommandReply:
-        ids = await self.db("cancel", "all queued")
-        return CommandReply(message=f"cancelled {len(ids)} job(s) not yet executing", ids=ids)
+    async def cmd_cancel(self, req: CancelRequest) -> CommandReply:
+        """Cancel pending jobs; withdraw prepared ones from the stream; refuse a course being laid."""
+        ex = self.executor
+        playing = {r.job.id for r in ex.running if r.started is not None}
+        prepared = {r.job.id for r in ex.running if r.started is None}
+        if req.all:
+            wanted = set(await self.db("ids_in", Q.PENDING_STATES)) | prepared
+        else:
+            wanted = set(req.ids)
+        refused: dict[int, str] = {}
+        for i in sorted(wanted & playing):
+            refused[i] = f"job {i} is being laid: use `layla abort`"
+        to_withdraw = wanted & prepared - playing
+        withdrawn: set[int] = set()
+        if to_withdraw:
+            withdraw = getattr(ex, "withdraw", None)
+            if withdraw is None:
+                for i in sorted(to_withdraw):
+                    refused[i] = (f"job {i} is already prepared in the stream and this daemon cannot "
+                                  "withdraw it yet: use `layla abort`")
+            else:
+                done, busy = withdraw(to_withdraw)
+                withdrawn = set(done)
+                for i in busy:
+                    refused[i] = f"job {i} is being laid (its transfer or course is playing): use `layla abort`"
+        db_ids = sorted(wanted - set(refused))
+        result = await self.db("cancel_some", db_ids, "cancelled by the operator")
+        cancelled = set(result.cancelled)
+        for i, why in result.refused.items():
+            refused.setdefault(i, why)
+        # a withdrawn course the executor prepared again before the queue said cancelled
+        again = {r.job.id for r in ex.running if r.started is None} & withdrawn
+        if again and hasattr(ex, "withdraw"):
+            ex.withdraw(again)
+        parts = []
+        if cancelled:
+            parts.append(f"cancelled {len(cancelled)} job(s): {C.id_ranges(cancelled)}"
+                         + (f" ({len(withdrawn & cancelled)} withdrawn from the stream)" if withdrawn & cancelled else ""))
+        else:
+            parts.append("nothing cancelled" + ("" if wanted else ": no job is waiting"))
+        for why in list(refused.values())[:10]:
+            parts.append(why)
+        if len(refused) > 10:
+            parts.append(f"… and {len(refused) - 10} more not cancelled")
+        if cancelled:
+            self.emit("cancelled", None, f"jobs {C.id_ranges(cancelled)}")
+        return CommandReply(ok=not refused, message="; ".join(parts),
+                            ids=sorted(cancelled))
 
-    async def cmd_status(self, payload: bytes) -> Status:
+    async def cmd_status(self, req) -> Status:
         return self.status()
 
     # --- planning ---------------------------------------------------------------------------------
-    def _course_for(self, job: Q.Job):
-        """The job's course as it is laid: stacked on the plies below it (worker thread)."""
-        idx = laminate_index(job.source)
-        key = (job.source, Path(job.source).stat().st_mtime)
-        if key not in self._stacking:
-            self._stacking[key] = resolve_stacking(idx, self.cell, "auto")
-        return course_as_laid(idx, job.layer, job.course, self.cell, stacking=self._stacking[key])
+    async def _fail(self, job: Q.Job, why: str, kind: str = "plan-failed") -> None:
+        """A job the planner cannot or must not plan: failed with ``why``; the queue goes on or
+        pauses as ``[commands] after_failed_job`` says."""
+        await self.db("set_state", job.id, Q.FAILED, why)
+        self.emit(kind, job.id, f"L{job.layer} C{job.course}: {why}")
+        if self.cell.commands.after_failed_job == "pause" and not self.executor.paused:
+            self.executor.pause()
+            self.emit("paused", job.id, f"paused after job {job.id} failed (after_failed_job = \"pause\"): "
+                                        "`layla resume` to go on")
 
     async def planning_task(self) -> None:
         backoff = 0.0
@@ -175,44 +261,71 @@ class Daemon:
             if job is None:
                 continue
             await self.db("set_state", job.id, Q.PLANNING, "sent to the planner")
-            try:
-                course = await asyncio.to_thread(self._course_for, job)
-            except (LaminateError, OSError) as e:
-                await self.db("set_state", job.id, Q.FAILED, str(e))
-                self.emit("plan-failed", job.id, str(e))
+            data = await self.db("load_course", job.id)
+            if data is None:
+                await self._fail(job, "enqueued without its course data (by an older LayLa): enqueue it again")
                 continue
-            req = PlanRequest.for_course(course, job.id, job.reversed)
+            points, normals, lines, _box = data
+            far = C.far_waypoint(points, lines)
+            if far:
+                await self._fail(job, f"{C.escape(job.source, 200)}: {far}")
+                continue
+            req = PlanRequest(job_id=job.id, source=job.source, layer=job.layer, course=job.course,
+                              reversed=job.reversed, points=points, normals=normals, lines=lines)
             try:
-                data = await asyncio.to_thread(bus.request, self.session, self.keys.plan, bus.pack(req), PLAN_TIMEOUT)
-            except bus.BusError as e:
+                raw = await asyncio.to_thread(bus.request, self.session, self.keys.plan, bus.pack(req), PLAN_TIMEOUT)
+            except bus.BusReplyError as e:  # the planner answered: with an error
+                self._planner_back(backoff)
+                backoff = 0.0
+                await self._fail(job, f"planner error: {C.escape(str(e), 300)}")
+                continue
+            except bus.BusError as e:  # nobody answered: wait for the planner
                 self.planner_status = f"unreachable: {e}"
                 await self.db("set_state", job.id, Q.QUEUED, f"waiting for the planner ({e})")
                 if backoff == 0.0:
                     self.emit("planner-unreachable", job.id, str(e))
-                backoff = 1.0
+                backoff = min(max(2 * backoff, 1.0), PLAN_BACKOFF_MAX)
                 continue
-            if backoff:
-                self.emit("planner-back", None, "the planner answers again")
+            self._planner_back(backoff)
             backoff = 0.0
-            self.planner_status = "ok"
-            reply = bus.unpack(data, PlanReply)
+            try:
+                reply = await asyncio.to_thread(bus.unpack, raw, PlanReply)
+            except bus.BusDecodeError as e:
+                await self._fail(job, f"the planner's reply is not a PlanReply: {C.escape(str(e), 200)}", "rejected")
+                continue
+            if reply.version != VERSION:
+                await self._fail(job, f"the planner speaks message version {reply.version}, not {VERSION}", "rejected")
+                continue
             if not reply.ok:
-                await self.db("set_state", job.id, Q.FAILED, reply.error)
-                self.emit("plan-failed", job.id, reply.error)
+                await self._fail(job, C.escape(reply.error, 500) or "the planner failed without a reason")
                 continue
             problems = await self.loop.run_in_executor(
                 record_pool(), partial(check_plan, self.executor.spec, self.cell.rsi.cycle_ms / 1000, reply.trajectory))
             if problems:
-                why = "planner sent an invalid trajectory: " + "; ".join(problems[:3])
-                await self.db("set_state", job.id, Q.FAILED, why)
-                self.emit("rejected", job.id, why)
+                await self._fail(job, "planner sent an invalid trajectory: " + "; ".join(problems[:3]), "rejected")
                 continue
-            traj = decode(reply.trajectory)
+            # a valid trajectory, but of this course? the reply names it, the geometry proves it
+            if reply.job_id != job.id or reply.digest != req.digest():
+                problems = [f"trajectory of another course (the reply is for job {reply.job_id}, waypoint digest "
+                            f"{C.escape(reply.digest, 40) or 'missing'}; asked for job {job.id}, digest {req.digest()})"]
+            else:
+                problems = await self.loop.run_in_executor(
+                    record_pool(), partial(check_course_match, self.cell, reply.trajectory, job.layer, job.course,
+                                           job.reversed, points))
+            if problems:
+                await self._fail(job, "planner sent a " + "; ".join(problems[:2]), "rejected")
+                continue
+            traj = await asyncio.to_thread(decode, reply.trajectory)
             await self.db("set_state", job.id, Q.READY,
                           f"planned: {traj.info.length * 1e3:.0f} mm at {traj.info.laydown_speed:.4f} m/s"
                           + (f" ({traj.info.speed_limited_by})" if traj.info.speed_limited_by else ""),
                           trajectory=reply.trajectory)
             self.executor.wake.set()
+
+    def _planner_back(self, backoff: float) -> None:
+        if backoff:
+            self.emit("planner-back", None, "the planner answers again")
+        self.planner_status = "ok"
 
     # --- status ---------------------------------------------------------------------------------
     def status(self) -> Status:
@@ -246,12 +359,8 @@ class Daemon:
         while True:
             await asyncio.sleep(STATUS_PERIOD)
             if n % 5 == 0:
-                jobs = await self.db("list")
+                self._jobs = [_view(j) for j in await self.db("window", 12, 6)]
                 self._counts = await self.db("counts")
-                active = [j for j in jobs if j.state not in Q.FINAL_STATES]
-                done = [j for j in jobs if j.state in Q.FINAL_STATES]
-                done.sort(key=lambda j: j.updated)
-                self._jobs = [_view(j) for j in active[:12] + done[-6:]]
             n += 1
             st = self.status()
             if st.current is not None and n % 5 == 0:
@@ -285,6 +394,12 @@ class Daemon:
                 s_end = where_the_record_ends(record_paths(Path(job.record_dir), job.layer, job.course, job.id)[0])
                 if s_end is not None:
                     self.queue.note_progress(job.id, s_end)
+        if self.queue.migrated_from is not None:
+            log.info("queue %s migrated from schema %d to %d", self.queue_path, self.queue.migrated_from,
+                     Q.SCHEMA_VERSION)
+        self.token = ensure_token(self.token_path)
+        self._cmd_pool = ThreadPoolExecutor(max_workers=CMD_WORKERS, thread_name_prefix="layla-cmd",
+                                            initializer=normal_priority)
         changed = self.queue.recover_after_restart()
         records = run_directory(self.records_root)
         cfg = self.cell.rsi
@@ -305,7 +420,7 @@ class Daemon:
             self.session = s
             self._status_pub = s.declare_publisher(self.keys.status)
             self._event_pub = s.declare_publisher(self.keys.event)
-            for verb in ("enqueue", "queue", "pause", "resume", "abort", "cancel", "reset", "status"):
+            for verb in VERBS:
                 self._serve(verb, getattr(self, f"cmd_{verb}"))
             for job in changed:
                 self.emit("recovered", job.id, f"after restart: {job.state} ({job.reason})")
@@ -344,6 +459,8 @@ class Daemon:
         if pending:
             await asyncio.wait(pending, timeout=3.0)
         self.endpoint.close()
+        if self._cmd_pool is not None:
+            self._cmd_pool.shutdown(wait=False, cancel_futures=True)
 
 
 def normal_priority() -> None:
@@ -360,6 +477,17 @@ def _view(j: Q.Job) -> JobView:
     return JobView(id=j.id, source=j.source, layer=j.layer, course=j.course, reversed=j.reversed, state=j.state,
                    reason=j.reason, created=j.created, updated=j.updated, interrupted_at_s=j.interrupted_at_s,
                    record_dir=j.record_dir)
+
+
+def _claimed_client(payload: bytes) -> str:
+    """Who a refused command says it is from (its ``client`` field, if it has one)."""
+    try:
+        raw = msgspec.msgpack.decode(payload[:4096]) if len(payload) <= 4096 else None
+    except Exception:
+        raw = None
+    if isinstance(raw, dict) and isinstance(raw.get("client"), str) and raw["client"]:
+        return C.escape(raw["client"], 80)
+    return "a client that did not say who it is"
 
 
 def _counts_text(c: dict[str, int]) -> str:

@@ -147,6 +147,7 @@ import threading
 import time
 import zlib
 from collections.abc import Callable, Iterator
+from concurrent.futures import Future
 from typing import TYPE_CHECKING, Any, TypeVar
 
 import msgspec
@@ -459,22 +460,65 @@ def call(s: zenoh.Session, key: str, msg: Any, reply_type: type[T], timeout: flo
     return unpack(request(s, key, pack(msg), timeout), reply_type)
 
 
-def serve(s: zenoh.Session, key: str, fn: Callable[[bytes], bytes]) -> zenoh.Queryable:
+def peer_of(query: zenoh.Query) -> str:
+    """What the bus tells about who sent ``query`` (its session id, when the sender gave it)."""
+    try:
+        info = query.source_info
+        if info is not None and info.source_id is not None:
+            return f"zid {info.source_id.zid}"
+    except Exception:
+        pass
+    return "unknown peer"
+
+
+def serve(s: zenoh.Session, key: str, fn: Callable[..., "bytes | Future[bytes]"], *,
+          max_size: int | None = None, too_big: Callable[[int], bytes] | None = None,
+          with_peer: bool = False) -> zenoh.Queryable:
     """Declare a queryable on ``key`` answering each query with ``fn(payload)``.
 
     ``fn`` runs on a Zenoh thread; an exception becomes an error reply with its message (the
-    caller's :func:`request` raises :class:`BusReplyError`). Undeclare the returned queryable
-    or close the session to stop serving.
+    caller's :func:`request` raises :class:`BusReplyError`). ``fn`` may instead return a
+    :class:`concurrent.futures.Future` of the reply bytes: the query is answered when it is
+    done, by the thread that completes it (the Zenoh thread is free at once).
+
+    ``max_size``: a payload larger than this many bytes is neither copied nor decoded; it is
+    answered with ``too_big(size)`` (or an error reply). ``with_peer``: call
+    ``fn(payload, peer)`` with :func:`peer_of` the query. Undeclare the returned queryable or
+    close the session to stop serving.
     """
     wild = "*" in key or "$" in key
 
-    def on_query(query: zenoh.Query) -> None:
-        with query:  # drop (finalise) the query however we leave
-            try:
-                data = query.payload.to_bytes() if query.payload is not None else b""
-                out = fn(data)
+    def answer(query: zenoh.Query, out: bytes | None, err: BaseException | None) -> None:
+        try:
+            if err is None:
                 query.reply(str(query.key_expr) if wild else key, out)
-            except Exception as e:
-                query.reply_err(f"{type(e).__name__}: {e}" if not isinstance(e, BusError) else str(e))
+            else:
+                query.reply_err(f"{type(err).__name__}: {err}" if not isinstance(err, BusError) else str(err))
+        except Exception:  # the client left: nobody to tell
+            pass
+        finally:
+            query.drop()
+
+    def on_query(query: zenoh.Query) -> None:
+        try:
+            payload = query.payload
+            size = len(payload) if payload is not None else 0
+            if max_size is not None and size > max_size:
+                if too_big is None:
+                    raise BusError(f"{key}: message of {size} bytes refused (at most {max_size})")
+                answer(query, too_big(size), None)
+                return
+            data = payload.to_bytes() if payload is not None else b""
+            out = fn(data, peer_of(query)) if with_peer else fn(data)
+        except Exception as e:
+            answer(query, None, e)
+            return
+        if isinstance(out, Future):
+            def done(f: Future) -> None:
+                e = f.exception()
+                answer(query, None if e is not None else f.result(), e)
+            out.add_done_callback(done)
+        else:
+            answer(query, out, None)
 
     return s.declare_queryable(key, on_query)

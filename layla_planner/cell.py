@@ -153,6 +153,28 @@ class MoldConfig(msgspec.Struct, forbid_unknown_fields=True):
     the cell file. None: the surface is reconstructed from the laminate's waypoints."""
 
 
+#: What the daemon's queue does after a job fails (``[commands] after_failed_job``).
+AFTER_FAILED_JOB = ("go on", "pause")
+
+
+class CommandsConfig(msgspec.Struct, forbid_unknown_fields=True):
+    """The daemon's command plane (``layla/<cell>/cmd/<verb>``) and what clients may send."""
+
+    token_file: str = ""
+    """Operator token: commands that move the robot or change the queue must carry it. ''
+    (default): ``operator.token`` next to the queue file, created by the daemon (mode 0600)."""
+    max_enqueue_bytes: int = 8 * 2**20
+    """Largest ``enqueue`` message the daemon decodes, bytes (larger: refused undecoded)."""
+    max_command_bytes: int = 64 * 2**10
+    """Largest message of any other command, bytes."""
+    after_failed_job: str = "go on"
+    """After a job fails (planner error, rejected trajectory): "go on" with the next, or "pause"."""
+    max_laminate_bytes: int = 512 * 2**20
+    """Largest laminate file ``layla enqueue`` reads, bytes."""
+    max_line_bytes: int = 4096
+    """Longest line ``layla enqueue`` accepts in a laminate file, bytes."""
+
+
 class CellConfig(msgspec.Struct, forbid_unknown_fields=True):
     """Everything that describes one cell."""
 
@@ -171,6 +193,7 @@ class CellConfig(msgspec.Struct, forbid_unknown_fields=True):
     mold: MoldConfig = msgspec.field(default_factory=MoldConfig)
     records_dir: str = "records"
     queue_db: str = "layla-queue.sqlite"
+    commands: CommandsConfig = msgspec.field(default_factory=CommandsConfig)
 
     # --- SI accessors -------------------------------------------------------------------
     def robot_model(self) -> RobotModel:
@@ -230,6 +253,13 @@ def load_cell(path: str | Path | None) -> CellConfig:
         if not mesh.is_file():
             raise ConfigError(f"{path}: `mold.mesh` = {cfg.mold.mesh!r}: no such file ({mesh})")
         cfg = msgspec.structs.replace(cfg, mold=MoldConfig(mesh=str(mesh)))
+    c = cfg.commands
+    if c.after_failed_job not in AFTER_FAILED_JOB:
+        raise ConfigError(f"{path}: `commands.after_failed_job` = {c.after_failed_job!r} is not one of "
+                          + ", ".join(repr(x) for x in AFTER_FAILED_JOB))
+    for key in ("max_enqueue_bytes", "max_command_bytes", "max_laminate_bytes", "max_line_bytes"):
+        if getattr(c, key) < 1024:
+            raise ConfigError(f"{path}: `commands.{key}` = {getattr(c, key)} must be at least 1024 bytes")
     return cfg
 
 

@@ -6,6 +6,8 @@ are in :class:`layla_planner.bus.Keys`. Units: SI (m, rad, s), times are unix se
 
 from __future__ import annotations
 
+import hashlib
+
 import msgspec
 import numpy as np
 
@@ -50,11 +52,32 @@ class PlanRequest(msgspec.Struct, kw_only=True):
                       line=int(lines[0]) if len(lines) else 0, points=pts, normals=nrm, lines=lines)
 
 
+    def digest(self) -> str:
+        """:func:`waypoint_digest` of the course this request asks for."""
+        return waypoint_digest(self.points, self.normals, self.reversed)
+
+
+def waypoint_digest(points: bytes, normals: bytes | None = None, reversed: bool = False) -> str:
+    """Hex blake2b (16 bytes) of a course's waypoint bytes (``<f8`` (N, 3) points, normals or
+    none) and direction: names the course a trajectory was planned for."""
+    h = hashlib.blake2b(digest_size=16)
+    h.update(b"r" if reversed else b"f")
+    h.update(len(points).to_bytes(8, "little"))
+    h.update(points)
+    if normals is not None:
+        h.update(normals)
+    return h.hexdigest()
+
+
 class PlanReply(msgspec.Struct, kw_only=True):
-    """The planner's answer: the encoded :class:`~layla_planner.trajectory.Trajectory` or why not."""
+    """The planner's answer: the encoded :class:`~layla_planner.trajectory.Trajectory` or why not.
+
+    ``job_id`` and ``digest`` repeat those of the request (:meth:`PlanRequest.digest`): the
+    daemon lays a trajectory only for the course it asked for."""
 
     version: int = VERSION
     job_id: int = 0
+    digest: str = ""
     ok: bool = False
     error: str = ""
     trajectory: bytes = b""
@@ -62,17 +85,75 @@ class PlanReply(msgspec.Struct, kw_only=True):
 
 
 # --- daemon commands --------------------------------------------------------------------------
+# Every command a client sends is a :class:`Command` (or a subclass): the daemon refuses unknown
+# fields, another ``version`` and, for the verbs that move the robot or change the queue, a
+# missing or wrong operator ``token``.
+
+class Command(msgspec.Struct, kw_only=True, forbid_unknown_fields=True):
+    """A command without arguments (``pause``, ``resume``, ``abort``)."""
+
+    version: int = VERSION
+    token: str = ""
+    """The cell's operator token (the token file's content), for the verbs that need it."""
+    client: str = ""
+    """Who sends it, as the client says (``user@host pid``): for the daemon's log only."""
+
 
 class CourseSpec(msgspec.Struct, kw_only=True):
+    """A course named by file, layer and number (what ``layla enqueue`` selects)."""
+
     source: str
     layer: int
     course: int
     reversed: bool = False
 
 
-class EnqueueRequest(msgspec.Struct, kw_only=True):
-    version: int = VERSION
-    items: list[CourseSpec] = msgspec.field(default_factory=list)
+class CourseData(msgspec.Struct, kw_only=True, forbid_unknown_fields=True):
+    """One course to enqueue, as laid (stacked and placed), read by the CLIENT: the daemon never
+    opens a laminate file."""
+
+    source: str
+    """The laminate file's path, for people (the daemon does not open it)."""
+    layer: int
+    course: int
+    reversed: bool = False
+    points: bytes
+    """(N, 3) float64 little-endian waypoints, m, laminate frame, as laid."""
+    normals: bytes | None = None
+    """(N, 3) float64 unit normals, or None."""
+    lines: bytes = b""
+    """(N,) int64: file line of each waypoint (for error messages)."""
+    box: bytes = b""
+    """(7,) float64: the whole laminate's mold box in the laminate frame, m — lo xyz, hi xyz,
+    table z (:class:`layla_planner.placement.MoldBox` without its frame); b'': none."""
+
+    @classmethod
+    def for_course(cls, course, reversed: bool = False, box=None) -> "CourseData":
+        """From a :class:`~layla_planner.laminate.Course` as laid and its file's ``MoldBox``."""
+        return cls(source=course.source, layer=course.layer, course=course.course, reversed=reversed,
+                   points=np.ascontiguousarray(course.points, "<f8").tobytes(),
+                   normals=None if course.normals is None else np.ascontiguousarray(course.normals, "<f8").tobytes(),
+                   lines=np.ascontiguousarray(course.lines, "<i8").tobytes(),
+                   box=b"" if box is None else np.concatenate(
+                       [np.asarray(box.lo, "<f8"), np.asarray(box.hi, "<f8"), [float(box.table_z)]]).astype("<f8").tobytes())
+
+
+class EnqueueRequest(Command, kw_only=True):
+    items: list[CourseData] = msgspec.field(default_factory=list)
+
+
+class CancelRequest(Command, kw_only=True):
+    """Cancel jobs: ``ids`` (explicit ids; the CLI expands ranges) or ``all`` pending jobs."""
+
+    ids: list[int] = msgspec.field(default_factory=list)
+    all: bool = False
+
+
+class ResetRequest(Command, kw_only=True):
+    """Clear a fault (``layla/<cell>/cmd/reset``): the operator names the fault he acknowledges
+    (:attr:`Status.fault_kind`)."""
+
+    fault: str = ""
 
 
 class JobView(msgspec.Struct, kw_only=True):
@@ -102,15 +183,15 @@ class CommandReply(msgspec.Struct, kw_only=True):
 
 
 class Empty(msgspec.Struct, kw_only=True):
-    version: int = VERSION
-
-
-class ResetRequest(msgspec.Struct, kw_only=True):
-    """Clear a fault (``layla/<cell>/cmd/reset``): the operator names the fault he acknowledges
-    (:attr:`Status.fault_kind`)."""
+    """The request of the open verbs (``status``, ``queue``)."""
 
     version: int = VERSION
-    fault: str = ""
+
+
+class QueueRequest(Empty, kw_only=True):
+    """``queue``: by default the next unfinished jobs and the last finished ones; ``ids``: those jobs."""
+
+    ids: list[int] = msgspec.field(default_factory=list)
 
 
 # --- status and events ----------------------------------------------------------------------

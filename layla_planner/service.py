@@ -42,7 +42,8 @@ class PlannerService:
         """One request → one reply (runs the planning on the worker pool and waits for it)."""
         req = bus.unpack(payload, PlanRequest)
         if req.version != VERSION:
-            return bus.pack(PlanReply(job_id=req.job_id, error=f"unsupported message version {req.version}"))
+            return bus.pack(PlanReply(job_id=req.job_id, digest=req.digest(),
+                                      error=f"unsupported message version {req.version}"))
         return self._pool.submit(self._plan, req).result()
 
     def _plan(self, req: PlanRequest) -> bytes:
@@ -54,7 +55,8 @@ class PlannerService:
         except (PlanningError, ValueError) as e:
             self.failed += 1
             log.warning("%s: %s", label, e)
-            return bus.pack(PlanReply(job_id=req.job_id, error=str(e), planning_time=time.perf_counter() - t0))
+            return bus.pack(PlanReply(job_id=req.job_id, digest=req.digest(), error=str(e),
+                                      planning_time=time.perf_counter() - t0))
         data = encode(res.trajectory)
         if self._session is not None:
             try:
@@ -65,7 +67,8 @@ class PlannerService:
         info = res.trajectory.info
         log.info("%s planned in %.0f ms: %.3f m at %.4f m/s%s", label, 1e3 * (time.perf_counter() - t0),
                  info.length, info.laydown_speed, f" ({info.speed_limited_by})" if info.speed_limited_by else "")
-        return bus.pack(PlanReply(job_id=req.job_id, ok=True, trajectory=data, planning_time=time.perf_counter() - t0))
+        return bus.pack(PlanReply(job_id=req.job_id, digest=req.digest(), ok=True, trajectory=data,
+                                  planning_time=time.perf_counter() - t0))
 
     def run(self) -> int:
         """Open the session, serve until SIGINT/SIGTERM or :meth:`stop`, close everything."""
