@@ -17,6 +17,7 @@ import re
 import msgspec
 import numpy as np
 
+from layla_planner import bus
 from layla_planner.messages import (VERSION, CancelRequest, Command, CourseData, Empty, EnqueueRequest,
                                     QueueRequest, ResetRequest)
 
@@ -58,17 +59,14 @@ class _EnqueueHead(Command, kw_only=True):
     items: list[msgspec.Raw] = msgspec.field(default_factory=list)
 
 
-_decoders: dict[type, msgspec.msgpack.Decoder] = {}
+_EnqueueHead.__name__ = "EnqueueRequest"  # what decode errors call it: the message the client sent
 
 
 def _decode(data: bytes, type_: type, what: str):
-    dec = _decoders.get(type_)
-    if dec is None:
-        dec = _decoders[type_] = msgspec.msgpack.Decoder(type_)
     try:
-        return dec.decode(data)
-    except (msgspec.DecodeError, msgspec.ValidationError) as e:
-        raise Refused(f"not a valid {what}: {escape(str(e), 200)}") from None
+        return bus.unpack(data, type_)
+    except bus.BusDecodeError as e:
+        raise Refused(f"{what}: {escape(str(e), 200)}") from None
 
 
 def decode_command(verb: str, data: bytes, token: str | None):
@@ -81,7 +79,7 @@ def decode_command(verb: str, data: bytes, token: str | None):
     if type_ is None:
         raise Refused(f"unknown command {escape(verb, 40)!r}")
     head_type = _EnqueueHead if verb == "enqueue" else type_
-    msg = _decode(data, head_type, f"{verb} request ({type_.__name__} message)")
+    msg = _decode(data, head_type, f"{verb} request")
     if msg.version != VERSION:
         raise Refused(f"{verb}: message version {msg.version} is not the one this daemon speaks "
                       f"({VERSION}): use a `layla` of the same release as the daemon")
@@ -105,7 +103,7 @@ def decode_command(verb: str, data: bytes, token: str | None):
     items = []
     problems = []
     for i, raw in enumerate(msg.items):
-        item = _decode(raw, CourseData, f"enqueue request (course {i + 1})")
+        item = _decode(raw, CourseData, f"enqueue request, course {i + 1}")
         why = check_course(item)
         if why:
             problems.append(f"course {i + 1} ({escape(item.source, 120)} L{item.layer} C{item.course}): {why}")
@@ -163,12 +161,6 @@ def far_waypoint(c_points: bytes, lines: bytes) -> str:
 
 def id_ranges(ids) -> str:
     """``{1, 2, 3, 7}`` → ``'1–3, 7'`` (job ids for people)."""
-    nums = sorted(ids)
-    out, i = [], 0
-    while i < len(nums):
-        j = i
-        while j + 1 < len(nums) and nums[j + 1] == nums[j] + 1:
-            j += 1
-        out.append(str(nums[i]) if i == j else f"{nums[i]}–{nums[j]}")
-        i = j + 1
-    return ", ".join(out)
+    from layla_planner.laminate import _ranges
+
+    return _ranges(list(ids))
