@@ -2,8 +2,8 @@
 outcomes, cancel. Real daemon and planner processes, the RSI emulator over real UDP, real Zenoh
 (:class:`layla_daemon.localcell.Cell`); unit tests of the pure checks at the top.
 
-Lateness is judged by what the robot saw: the emulator's per-tick log (its ``late`` flag), in the
-window of the abuse compared with an equal window before it.
+Lateness is judged by what the robot saw: the emulator's per-tick log (its ``late`` flag where
+the daemon's reply was late), in the window of the abuse compared with an equal window before it.
 """
 
 from __future__ import annotations
@@ -122,8 +122,9 @@ def test_token_file_is_made_once_private_and_read_back(tmp_path):
 # --- helpers for the real cell -------------------------------------------------------------------
 
 def late_flags(emu) -> np.ndarray:
-    """The robot's late flag of every tick it logged so far (the writer may lag a little)."""
-    return np.array([r["late"] == "1" for r in emu.rows()], bool)
+    """Per tick logged so far (the writer may lag a little): the robot held because the daemon's
+    reply was late (``late_cause`` 'sensor'; not the emulator's own host stalls)."""
+    return np.array([r["late"] == "1" and r.get("late_cause", "sensor") == "sensor" for r in emu.rows()], bool)
 
 
 class RobotWindow:
@@ -185,6 +186,7 @@ def test_garbage_wrong_version_and_tokenless_commands_are_refused(tmp_path):
         c.start_planner()
         c.start_daemon()
         emu = c.start_emulator_process()
+        c.resume()  # the operator's go: the daemon holds after start
         (a, b) = c.enqueue([(3, 7), (1, 6)])
         wait_executing(c, a)
         attempts = {
@@ -270,6 +272,7 @@ def test_enqueue_of_dev_zero_and_fifos_is_refused_at_once_while_a_course_is_laid
         c.start_planner()
         c.start_daemon()
         emu = c.start_emulator_process(log=True)
+        c.resume()  # the operator's go: the daemon holds after start
         (a,) = c.enqueue([(3, 7)])
         wait_executing(c, a)
         fifos = []
@@ -306,6 +309,7 @@ def test_a_100_mb_bus_message_is_refused_undecoded(tmp_path):
         c.start_planner()
         c.start_daemon()
         emu = c.start_emulator_process(log=True)
+        c.resume()  # the operator's go: the daemon holds after start
         (a,) = c.enqueue([(3, 7)])
         wait_executing(c, a)
         big = b"\x00" * (100 * 2**20)
@@ -332,6 +336,7 @@ def test_a_10000_course_enqueue_does_not_delay_the_reply_path(tmp_path):
         c.start_planner()
         c.start_daemon()
         emu = c.start_emulator_process(log=True)
+        c.resume()  # the operator's go: the daemon holds after start
         (a,) = c.enqueue([(3, 7)])
         wait_executing(c, a)
         from cli.client_cmd import send_enqueue
@@ -375,6 +380,7 @@ def test_a_1e300_coordinate_fails_that_job_and_the_queue_goes_on(tmp_path):
         c.start_planner()
         c.start_daemon()
         emu = c.start_emulator_process()
+        c.resume()  # the operator's go: the daemon holds after start
         far = tmp_path / "far.txt"
         far.write_text(FAR_LAMINATE)
         (bad,) = c.enqueue([(1, 1)], source=far)
@@ -427,6 +433,7 @@ def test_a_rogue_planners_trajectory_of_another_course_is_rejected(tmp_path, mod
     with Cell(tmp_path) as c:
         c.start_daemon()
         emu = c.start_emulator_process()
+        c.resume()  # the operator's go: the daemon holds after start
         script = tmp_path / "rogue.py"
         script.write_text(ROGUE)
         log = open(tmp_path / "rogue.log", "w")
@@ -451,6 +458,7 @@ def test_cancel_names_what_it_did_and_refuses_a_course_being_laid(tmp_path):
         c.start_planner()
         c.start_daemon()
         emu = c.start_emulator_process()
+        c.resume()  # the operator's go: the daemon holds after start
         ids = c.enqueue([(3, 7), (1, 6), (1, 7), (1, 8)])
         wait_executing(c, ids[0])
         r = c.call("cancel", CancelRequest(ids=[ids[0]]))
@@ -465,7 +473,6 @@ def test_cancel_names_what_it_did_and_refuses_a_course_being_laid(tmp_path):
         assert emu.status == "running", emu.stop_reason
 
 
-@pytest.mark.xfail(strict=True, reason="needs Executor.withdraw")
 def test_cancel_of_a_prepared_course_withdraws_it_from_the_stream(tmp_path):
     """Row: `cancel` of a course already prepared: it was laid anyway, the queue said cancelled.
     Now it is withdrawn from the stream: never laid, no record, and the course before it ends."""
@@ -473,6 +480,7 @@ def test_cancel_of_a_prepared_course_withdraws_it_from_the_stream(tmp_path):
         c.start_planner()
         c.start_daemon()
         emu = c.start_emulator_process()
+        c.resume()  # the operator's go: the daemon holds after start
         a, b = c.enqueue([(3, 7), (1, 6)])
         wait_executing(c, a)
         # b is prepared behind a once the status says so
@@ -485,4 +493,24 @@ def test_cancel_of_a_prepared_course_withdraws_it_from_the_stream(tmp_path):
         st = c.status()
         assert st.current is None and jobs[b].record_dir is None
         assert not (Path(jobs[a].record_dir) / f"L1_C6_job{b}.json").exists()
+        assert emu.status == "running", emu.stop_reason
+
+
+@pytest.mark.xfail(strict=True, reason="needs the executor to take the mold box from CourseQueue.load_box "
+                                       "instead of opening job.source")
+def test_the_daemon_never_opens_a_path_a_client_names(tmp_path):
+    """A client on the bus names a FIFO as its course's source: the daemon plans and lays the
+    course from the data sent, and never opens the name (opening a FIFO would block for ever)."""
+    with Cell(tmp_path) as c:
+        c.start_planner()
+        c.start_daemon()
+        emu = c.start_emulator_process()
+        c.resume()  # the operator's go: the daemon holds after start
+        fifo = tmp_path / "trap.fifo"
+        os.mkfifo(fifo)
+        items = [msgspec.structs.replace(it, source=str(fifo)) for it in c.course_items([(1, 6)])]
+        r = c.call("enqueue", EnqueueRequest(items=items))
+        assert r.ok, r.message
+        job = c.wait_final(r.ids, 40)[r.ids[0]]
+        assert job.state == "done", job.reason
         assert emu.status == "running", emu.stop_reason
