@@ -19,12 +19,13 @@ from __future__ import annotations
 import asyncio
 import gc
 import logging
+import multiprocessing
 import os
 import signal
 import sys
 import threading
 import time
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
 from functools import partial
 from pathlib import Path
 
@@ -37,6 +38,7 @@ from layla_planner.messages import (VERSION, CancelRequest, CommandReply, Curren
                                     JobView, PlanReply, PlanRequest, ResetRequest, RsiHealth, Status)
 from layla_planner.trajectory import decode
 
+from . import cmdworker
 from . import commands as C
 from . import queue as Q
 from .auth import PROTECTED_VERBS, ensure_token, token_path
@@ -91,6 +93,7 @@ class Daemon:
         self.token_path = token_path(cell, self.queue_path)
         self.token: str | None = None
         self._cmd_pool: ThreadPoolExecutor | None = None
+        self._cmd_proc: ProcessPoolExecutor | None = None
         self._enqueue_lock = threading.Lock()
 
     # --- helpers ------------------------------------------------------------------------------------
@@ -125,6 +128,8 @@ class Daemon:
 
     def _run_command(self, verb: str, payload: bytes, peer: str, run) -> bytes:
         """One command, in a command thread: decode, check, run, pack the reply."""
+        if verb == "enqueue":
+            return bus.pack(self._enqueue(payload, peer))
         try:
             msg = C.decode_command(verb, payload, self.token)
         except C.Refused as e:
@@ -140,20 +145,25 @@ class Daemon:
             reply = asyncio.run_coroutine_threadsafe(reply, self.loop).result(timeout=CMD_TIMEOUT)
         return bus.pack(reply)
 
-    def cmd_enqueue(self, req: EnqueueRequest) -> CommandReply:
-        """(command thread) Store the courses, in short transactions (:meth:`CourseQueue.enqueue_chunked`)."""
+    def _enqueue(self, payload: bytes, peer: str) -> CommandReply:
+        """(command thread) Decode, check and store an enqueue in the command worker process
+        (:mod:`layla_daemon.cmdworker`: no GIL shared with the reply path), in short
+        transactions (:meth:`CourseQueue.enqueue_chunked`)."""
         with self._enqueue_lock:
-            try:
-                ids = self.queue.enqueue_chunked(req.items, ENQUEUE_CHUNK)
-            except Q.QueueError as e:
-                return CommandReply(ok=False, message=f"enqueue failed, nothing queued: {e}")
+            ok, why, ids, client = self._cmd_proc.submit(
+                cmdworker.enqueue, str(self.queue_path), payload, self.token, ENQUEUE_CHUNK).result(timeout=300.0)
+        who = C.escape(client, 80) if client else _claimed_client(payload)
+        if not ok:
+            log.warning("refused enqueue from %s (%s): %s", who, peer, why)
+            return CommandReply(ok=False, message=why)
+        log.info("enqueue from %s (%s)", who, peer)
         self.loop.call_soon_threadsafe(self.emit, "enqueued", None,
-                                       f"{len(ids)} course(s): jobs {ids[0]}–{ids[-1]}")
+                                       f"{len(ids)} course(s): jobs {C.id_ranges(ids)}")
         note = ""
         if not self.endpoint.connected:
             note = " (the robot is not connected: they wait until its RSI program runs)"
         elif self.executor.paused or self.executor.fault:
-            note = " (the daemon is paused: 'layla resume' to lay them)"
+            note = " (the robot holds: 'layla resume' to lay them)"
         return CommandReply(message=f"enqueued {len(ids)} course(s){note}", ids=ids)
 
     def cmd_queue(self, req) -> CommandReply:
@@ -193,7 +203,7 @@ class Daemon:
         playing = {r.job.id for r in ex.running if r.started is not None}
         prepared = {r.job.id for r in ex.running if r.started is None}
         if req.all:
-            wanted = set(await self.db("ids_in", Q.PENDING_STATES)) | prepared
+            wanted = set(await self._in_cmd_proc(cmdworker.ids_in, Q.PENDING_STATES)) | prepared
         else:
             wanted = set(req.ids)
         refused: dict[int, str] = {}
@@ -213,7 +223,7 @@ class Daemon:
                 for i in busy:
                     refused[i] = f"job {i} is being laid (its transfer or course is playing): use `layla abort`"
         db_ids = sorted(wanted - set(refused))
-        result = await self.db("cancel_some", db_ids, "cancelled by the operator")
+        result = await self._in_cmd_proc(cmdworker.cancel_some, db_ids, "cancelled by the operator")
         cancelled = set(result.cancelled)
         for i, why in result.refused.items():
             refused.setdefault(i, why)
@@ -235,6 +245,10 @@ class Daemon:
             self.emit("cancelled", None, f"jobs {C.id_ranges(cancelled)}")
         return CommandReply(ok=not refused, message="; ".join(parts),
                             ids=sorted(cancelled))
+
+    async def _in_cmd_proc(self, fn, *args):
+        """``fn(queue_path, *args)`` in the command worker process."""
+        return await self.loop.run_in_executor(self._cmd_proc, partial(fn, str(self.queue_path), *args))
 
     async def cmd_status(self, req) -> Status:
         return self.status()
@@ -387,7 +401,10 @@ class Daemon:
         # start the worker processes first: before the robot's packets arrive (their imports take
         # a CPU for a second), and before this thread turns real-time (they would inherit it)
         pool = record_pool()
-        await asyncio.gather(*(self.loop.run_in_executor(pool, time.sleep, 0.3) for _ in range(POOL_WORKERS)))
+        self._cmd_proc = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"),
+                                             initializer=normal_priority)
+        await asyncio.gather(*(self.loop.run_in_executor(pool, time.sleep, 0.3) for _ in range(POOL_WORKERS)),
+                             self.loop.run_in_executor(self._cmd_proc, cmdworker.warm_up))
         self.queue = Q.CourseQueue(self.queue_path)
         for job in self.queue.list(Q.EXECUTING):  # where the robot was: from the record it left
             if job.record_dir:
@@ -421,7 +438,7 @@ class Daemon:
             self._status_pub = s.declare_publisher(self.keys.status)
             self._event_pub = s.declare_publisher(self.keys.event)
             for verb in VERBS:
-                self._serve(verb, getattr(self, f"cmd_{verb}"))
+                self._serve(verb, getattr(self, f"cmd_{verb}", None))  # enqueue: _enqueue
             for job in changed:
                 self.emit("recovered", job.id, f"after restart: {job.state} ({job.reason})")
             log.info("daemon for cell '%s': RSI on %s:%d (UDP), records in %s, queue %s",
@@ -461,6 +478,8 @@ class Daemon:
         self.endpoint.close()
         if self._cmd_pool is not None:
             self._cmd_pool.shutdown(wait=False, cancel_futures=True)
+        if self._cmd_proc is not None:
+            self._cmd_proc.shutdown(wait=False, cancel_futures=True)
 
 
 def normal_priority() -> None:

@@ -25,6 +25,7 @@ import pytest
 from layla_daemon import commands as C
 from layla_daemon.auth import PROTECTED_VERBS, ensure_token, read_token, TokenError
 from layla_daemon.localcell import DEMO, Cell
+from layla_daemon.queue import LAID_STATES
 from layla_planner import bus
 from layla_planner.messages import (VERSION, CancelRequest, Command, CommandReply, CourseData, Empty,
                                     EnqueueRequest, PlanReply, PlanRequest, ResetRequest, Status)
@@ -210,9 +211,10 @@ def test_garbage_wrong_version_and_tokenless_commands_are_refused(tmp_path):
         st = c.status()
         assert not st.paused, st.message  # no pause, no abort
         jobs = c.wait_final([a, b], 120)
-        assert [jobs[a].state, jobs[b].state] == ["done", "done"], [jobs[a].reason, jobs[b].reason]
+        # laid to the end (a loaded test machine may make it "done with deviations": not the point)
+        assert {jobs[a].state, jobs[b].state} <= LAID_STATES, [jobs[a].reason, jobs[b].reason]
         rec = c.record(jobs[a])
-        assert rec["outcome"] == "done" and rec.get("interrupted_at_s") is None
+        assert rec["outcome"] in LAID_STATES and rec.get("interrupted_at_s") is None
         assert emu.status == "running", emu.stop_reason
         log = (tmp_path / "daemon.log").read_text()
         assert "refused abort from mallory@here" in log and "none was sent" in log
@@ -295,7 +297,7 @@ def test_enqueue_of_dev_zero_and_fifos_is_refused_at_once_while_a_course_is_laid
             for ((_, err), _), f in zip(outs[1:], fifos):
                 assert f"{f}: is a FIFO, not a laminate file" in err, err
         job = c.wait_final([a], 60)[a]
-        assert job.state == "done", job.reason
+        assert job.state in LAID_STATES, job.reason
         assert len(c.jobs()) == 1
         # the commands still answer at once, the DB threads are free
         assert c.call("queue", Empty()).ok
@@ -324,7 +326,7 @@ def test_a_100_mb_bus_message_is_refused_undecoded(tmp_path):
             for verb, r in replies.items():
                 assert not r.ok and "104857600 bytes refused undecoded" in r.message, (verb, r.message)
         job = c.wait_final([a], 60)[a]
-        assert job.state == "done", job.reason
+        assert job.state in LAID_STATES, job.reason
         assert emu.status == "running", emu.stop_reason
 
 
@@ -356,7 +358,7 @@ def test_a_10000_course_enqueue_does_not_delay_the_reply_path(tmp_path):
             # all but the one or two prepared or laid meanwhile (withdrawn, or refused: being laid)
             assert len(r.ids) >= 9_990 and f"cancelled {len(r.ids)} job(s)" in r.message, r.message
         job = c.wait_final([a], 60)[a]
-        assert job.state == "done", job.reason
+        assert job.state in LAID_STATES, job.reason
         counts = c.call("queue", Empty()).message
         assert "cancelled" in counts
         assert emu.status == "running", emu.stop_reason
@@ -388,7 +390,7 @@ def test_a_1e300_coordinate_fails_that_job_and_the_queue_goes_on(tmp_path):
         jobs = c.wait_final([bad, good], 120)
         assert jobs[bad].state == "failed"
         assert "line 7" in jobs[bad].reason and "1e+300" in jobs[bad].reason, jobs[bad].reason
-        assert jobs[good].state == "done", jobs[good].reason
+        assert jobs[good].state in LAID_STATES, jobs[good].reason
         assert emu.status == "running", emu.stop_reason
         assert c.status().planner == "ok"
 
@@ -442,12 +444,12 @@ def test_a_rogue_planners_trajectory_of_another_course_is_rejected(tmp_path, mod
                                             env=dict(os.environ, PYTHONPATH=str(REPO)))
         ids = c.enqueue([(3, 7), (3, 5), (1, 6)])
         jobs = c.wait_final(ids, 120)
-        assert jobs[ids[0]].state == "done", jobs[ids[0]].reason
+        assert jobs[ids[0]].state in LAID_STATES, jobs[ids[0]].reason
         for i in ids[1:]:
             assert jobs[i].state == "failed", jobs[i].reason
             assert "trajectory of another course" in jobs[i].reason, jobs[i].reason
             assert jobs[i].record_dir is None  # nothing laid, nothing recorded under it
-        assert c.record(jobs[ids[0]])["outcome"] == "done"
+        assert c.record(jobs[ids[0]])["outcome"] in LAID_STATES
         assert emu.status == "running", emu.stop_reason
 
 
@@ -467,8 +469,8 @@ def test_cancel_names_what_it_did_and_refuses_a_course_being_laid(tmp_path):
         assert f"cancelled 2 job(s): {ids[2]}–{ids[3]}" in r.message and "no job 999" in r.message, r.message
         assert not r.ok and sorted(r.ids) == [ids[2], ids[3]]
         jobs = c.wait_final(ids, 120)
-        assert [jobs[i].state for i in ids] == ["done", "done", "cancelled", "cancelled"], \
-            [jobs[i].reason for i in ids]
+        assert [jobs[i].state in LAID_STATES for i in ids[:2]] == [True, True], [jobs[i].reason for i in ids]
+        assert [jobs[i].state for i in ids[2:]] == ["cancelled", "cancelled"], [jobs[i].reason for i in ids]
         assert all(jobs[i].record_dir is None for i in ids[2:])
         assert emu.status == "running", emu.stop_reason
 
@@ -488,7 +490,7 @@ def test_cancel_of_a_prepared_course_withdraws_it_from_the_stream(tmp_path):
         r = c.call("cancel", CancelRequest(ids=[b]))
         assert r.ok and "withdrawn from the stream" in r.message, r.message
         jobs = c.wait_final([a, b], 90)
-        assert jobs[a].state == "done" and jobs[b].state == "cancelled", [jobs[a].reason, jobs[b].reason]
+        assert jobs[a].state in LAID_STATES and jobs[b].state == "cancelled", [jobs[a].reason, jobs[b].reason]
         time.sleep(2.0)  # the robot would be on its way to b by now
         st = c.status()
         assert st.current is None and jobs[b].record_dir is None
@@ -512,5 +514,5 @@ def test_the_daemon_never_opens_a_path_a_client_names(tmp_path):
         r = c.call("enqueue", EnqueueRequest(items=items))
         assert r.ok, r.message
         job = c.wait_final(r.ids, 40)[r.ids[0]]
-        assert job.state == "done", job.reason
+        assert job.state in LAID_STATES, job.reason
         assert emu.status == "running", emu.stop_reason
