@@ -166,6 +166,17 @@ def wait_executing(c: Cell, jid: int, timeout: float = 60.0) -> None:
                and s.current.phase == "deposit", timeout, f"job {jid} to be laid")
 
 
+def laying_a_course(c: Cell):
+    """Planner, daemon, robot (logging every tick), the operator's go, and L3 C7 being laid."""
+    c.start_planner()
+    c.start_daemon()
+    emu = c.start_emulator_process(log=True)
+    c.resume()  # the operator's go: the daemon holds after start
+    (a,) = c.enqueue([(3, 7)])
+    wait_executing(c, a)
+    return emu, a
+
+
 def as_nobody(argv, cwd) -> subprocess.CompletedProcess:
     """Run ``argv`` as the user nobody (root only: the tests run as root here)."""
     env = dict(os.environ, PYTHONPATH=str(REPO), HOME="/tmp")
@@ -271,12 +282,7 @@ def test_enqueue_of_dev_zero_and_fifos_is_refused_at_once_while_a_course_is_laid
     Now the client refuses what is not a regular file without blocking, the daemon never opens a
     path a client names, and the robot sees no late cycle from it."""
     with Cell(tmp_path) as c:
-        c.start_planner()
-        c.start_daemon()
-        emu = c.start_emulator_process(log=True)
-        c.resume()  # the operator's go: the daemon holds after start
-        (a,) = c.enqueue([(3, 7)])
-        wait_executing(c, a)
+        emu, a = laying_a_course(c)
         fifos = []
         for k in range(4):
             f = tmp_path / f"fifo{k}"
@@ -308,12 +314,7 @@ def test_a_100_mb_bus_message_is_refused_undecoded(tmp_path):
     """Row: a 100 MB bus message held the robot 22 cycles mid-deposit. Now it is refused without
     being copied or decoded, the course goes on, the robot sees nothing of it."""
     with Cell(tmp_path) as c:
-        c.start_planner()
-        c.start_daemon()
-        emu = c.start_emulator_process(log=True)
-        c.resume()  # the operator's go: the daemon holds after start
-        (a,) = c.enqueue([(3, 7)])
-        wait_executing(c, a)
+        emu, a = laying_a_course(c)
         big = b"\x00" * (100 * 2**20)
 
         def abuse():
@@ -335,12 +336,7 @@ def test_a_10000_course_enqueue_does_not_delay_the_reply_path(tmp_path):
     course by course off the loop and stored in short transactions; the robot sees no late cycle
     from it and the queue holds all 10 000 (then cancelled with one command)."""
     with Cell(tmp_path) as c:
-        c.start_planner()
-        c.start_daemon()
-        emu = c.start_emulator_process(log=True)
-        c.resume()  # the operator's go: the daemon holds after start
-        (a,) = c.enqueue([(3, 7)])
-        wait_executing(c, a)
+        emu, a = laying_a_course(c)
         from cli.client_cmd import send_enqueue
 
         base = c.course_items([(1, 6), (1, 7), (1, 8), (3, 5), (3, 6)])
