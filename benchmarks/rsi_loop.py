@@ -36,6 +36,7 @@ def main() -> int:
         # enough courses for the duration (each ~5–8 s with its transfer)
         items = [(1, 6), (3, 5), (1, 7), (3, 6), (1, 8), (3, 7)] * max(1, int(args.duration // 40) + 1)
         c.enqueue(items)
+        c.resume()  # the daemon holds until an operator says go
         load = None
         if not args.no_load:
             load = subprocess.Popen([sys.executable, "-m", "cli", "plan", "ExampleAndreFlat", "--out", str(work / "plan"),

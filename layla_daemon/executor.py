@@ -29,8 +29,7 @@ import numpy as np
 
 from layla_planner.cell import CellConfig
 from layla_planner.kinematics import fk
-from layla_planner.laminate import index_laminate
-from layla_planner.placement import MoldBox, Placement
+from layla_planner.placement import MoldBox
 from layla_planner.trajectory import Trajectory, decode
 
 from . import queue as Q
@@ -166,7 +165,6 @@ class Executor:
         self.wake = asyncio.Event()
         self._busy = False
         self.completed: list[int] = []
-        self._boxes: dict[tuple[str, float], MoldBox] = {}
         self.box: MoldBox | None = None  # the mold of the last course: transfers home clear it too
         self.home_pending = False
         self._last_flush = 0.0
@@ -421,16 +419,6 @@ class Executor:
         """Run ``fn(*args)`` in the worker process (never a thread of this one: see prepare.py)."""
         return await asyncio.get_running_loop().run_in_executor(record_pool(), partial(fn, *args))
 
-    def _box_for(self, source: str) -> MoldBox | None:
-        """The mold/laminate box of a laminate file (cached by file and modification time)."""
-        try:
-            key = (source, Path(source).stat().st_mtime)
-        except OSError:
-            return None
-        if key not in self._boxes:
-            self._boxes[key] = MoldBox.from_index(index_laminate(source), self.cell, Placement())
-        return self._boxes[key]
-
     async def _prepare(self, job: Q.Job) -> None:
         """Transfer + course segments for a ready job, checked, appended to the stream."""
         stream = self.stream
@@ -444,7 +432,9 @@ class Executor:
             return
         traj = decode(blob)
         q_from = stream.last_command()
-        box = await asyncio.to_thread(self._box_for, job.source)
+        # the mold box the enqueuing client computed from its file: the daemon opens no path a
+        # client names
+        box = await self.db("load_box", job.id, self.cell)
         self.box = box
         q = traj.q_array()
         tail = stream.tail_history()

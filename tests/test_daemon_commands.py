@@ -494,8 +494,6 @@ def test_cancel_of_a_prepared_course_withdraws_it_from_the_stream(tmp_path):
         assert emu.status == "running", emu.stop_reason
 
 
-@pytest.mark.xfail(strict=True, reason="needs the executor to take the mold box from CourseQueue.load_box "
-                                       "instead of opening job.source")
 def test_the_daemon_never_opens_a_path_a_client_names(tmp_path):
     """A client on the bus names a FIFO as its course's source: the daemon plans and lays the
     course from the data sent, and never opens the name (opening a FIFO would block for ever)."""
