@@ -578,7 +578,7 @@ class CourseQueue:
         return [j.id for j in jobs]
 
     def cancel_some(self, ids: Sequence[int], reason: str = "cancelled by operator",
-                    chunk: int = 500) -> "CancelResult":
+                    chunk: int = 25) -> "CancelResult":
         """Cancel each of ``ids`` that has not started; say why for each of the others (unknown,
         executing, finished). Not all or none; transactions of at most ``chunk`` jobs."""
         out = CancelResult()

@@ -64,7 +64,7 @@ CMD_WORKERS = 4
 #: How long a command may wait for the loop, s.
 CMD_TIMEOUT = 20.0
 #: Courses per queue transaction of an enqueue.
-ENQUEUE_CHUNK = 64
+ENQUEUE_CHUNK = 16
 #: Jobs a ``queue`` reply lists at most: the next unfinished ones and the last finished ones.
 QUEUE_REPLY_PENDING, QUEUE_REPLY_FINAL = 1000, 200
 #: The verbs served, in order.
