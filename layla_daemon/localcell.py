@@ -24,6 +24,28 @@ DEMO = Path(__file__).resolve().parents[1] / "layla_planner" / "data" / "laminat
 FINAL = {"done", "deviated", "failed", "interrupted", "cancelled"}
 
 
+def _tcp_port_free(port: int) -> bool:
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        try:
+            s.bind(("127.0.0.1", port))
+        except OSError:
+            return False
+    return True
+
+
+def _cell_name_with_free_ports(work: Path) -> str:
+    """A fresh cell name whose Zenoh rendezvous ports (daemon, planner) nobody uses right now (a
+    name hashing onto a busy port would make the daemon fail to start)."""
+    for k in range(100):
+        name = f"t{abs(hash((str(work), time.time(), k))) % 10**8}"
+        ports = [int(ep.rsplit(":", 1)[1]) for ep in bus.rendezvous_endpoints(name).values()]
+        if all(_tcp_port_free(p) for p in ports):
+            return name
+    raise RuntimeError("no cell name with free rendezvous ports found")
+
+
 class EmulatorProcess:
     """The emulator as its own process (SCHED_FIFO with ``--rt`` where permitted): no GIL shared
     with the test, like a real controller. Mirrors the parts of :class:`Emulator` tests read."""
@@ -75,7 +97,7 @@ class Cell:
         self.queue = self.work / "queue.sqlite"
         self.port = free_udp_port()
         self.cell_file = self.work / "cell.toml"
-        self.name = f"t{abs(hash((str(work), time.time()))) % 10**8}"
+        self.name = _cell_name_with_free_ports(self.work)
         write_cell(self.cell_file, self.name, self.port, self.records, self.queue)
         self.cell = load_cell(self.cell_file)
         self.keys = bus.Keys(self.name)
