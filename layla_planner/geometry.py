@@ -212,7 +212,12 @@ def build_tool_path(fit: CourseFit, normals: np.ndarray | None = None,
     uu = np.concatenate((-d_a, u_in, U + d_b))
     c_all = np.concatenate((c_a, spl(u_in), c_b))
     if surface is not None:
-        foot, n_all = surface.project(c_all, offset)
+        # closest points at every 4th sample; between them the (smooth, small) displacement
+        # from the curve and the normal are interpolated (a quintic through 2 mm samples)
+        sub = np.unique(np.concatenate((np.arange(0, len(uu), 4), [len(uu) - 1])))
+        foot_s, n_s_sub = surface.project(c_all[sub], offset)
+        foot = c_all + make_interp_spline(uu[sub], foot_s - c_all[sub], k=5)(uu)
+        n_all = make_interp_spline(uu[sub], n_s_sub, k=5)(uu)
     else:
         foot = c_all
         if normals is not None:

@@ -44,8 +44,10 @@ DOMAIN_MARGIN = 0.15
 #: Dimensionless weights of the second- and first-difference penalties.
 PENALTY_2 = 0.1
 PENALTY_1 = 1e-7
-#: Gauss-Newton steps of the closest-point projection.
-PROJECTION_STEPS = 6
+#: Gauss-Newton steps of the closest-point projection (at most), and the xy step (m) below
+#: which it has converged.
+PROJECTION_STEPS = 8
+PROJECTION_TOL = 1e-10
 #: Planes: waypoint heights within this count as one height (m).
 FLAT_TOL = 1e-6
 #: Normals of mesh faces taken as the mold's top side have nz above this.
@@ -53,8 +55,10 @@ MESH_UP_MIN = 0.05
 #: Mesh sample spacing (m).
 MESH_SAMPLE_SPACING = 0.003
 
-#: Height fields tried for a reconstruction, smoothest first: (knot spacing m, penalty).
-RECONSTRUCT_STEPS = ((0.04, 0.1), (0.025, 0.03), (0.015, 0.003))
+#: Height fields tried for a reconstruction, smoothest first: (knot spacing m, penalty). Finer
+#: ones follow the inconsistencies of the waypoints (the roller's normal then wobbles: on
+#: ExampleRik2 15 mm knots halve the laydown speed against 25 mm).
+RECONSTRUCT_STEPS = ((0.04, 0.1), (0.025, 0.03))
 #: A reconstruction explains the waypoints when its height residual rms is below this (m).
 RECONSTRUCT_RMS = 1.0e-3
 #: Layers count as lying on one surface when the joint fit's residual rms is within 1.5 × a
@@ -133,14 +137,19 @@ class HeightField:
             z = self.height(xy)
             fx, fy = self._derivs(xy)
             r = p - np.stack((xy[:, 0], xy[:, 1], z), axis=1)
-            if offset:
-                r -= offset * self.normal_xy(xy)
+            if offset:  # the offset surface's normal, from the derivatives already at hand
+                w = np.sqrt(1.0 + fx * fx + fy * fy)
+                r -= offset * np.stack((-fx / w, -fy / w, 1.0 / w), axis=1)
             # J = [[1, 0], [0, 1], [fx, fy]]: solve (JᵀJ) δ = Jᵀ r
             a11, a12, a22 = 1.0 + fx * fx, fx * fy, 1.0 + fy * fy
             b1, b2 = r[:, 0] + fx * r[:, 2], r[:, 1] + fy * r[:, 2]
             det = a11 * a22 - a12 * a12
-            xy[:, 0] += (a22 * b1 - a12 * b2) / det
-            xy[:, 1] += (a11 * b2 - a12 * b1) / det
+            dx = (a22 * b1 - a12 * b2) / det
+            dy = (a11 * b2 - a12 * b1) / det
+            xy[:, 0] += dx
+            xy[:, 1] += dy
+            if float(np.max(np.abs(dx)) + np.max(np.abs(dy))) < PROJECTION_TOL:
+                break
         n = self.normal_xy(xy)
         foot = np.column_stack((xy, self.height(xy))) + offset * n
         return foot, n
@@ -268,9 +277,9 @@ def fit_height_field(points: np.ndarray, spacing: float = 0.04,
 
 
 def reconstruct(points: np.ndarray) -> HeightField:
-    """The mold under waypoints (N, 3): the smoothest of a few height fields (knots 40, 25, 15 mm)
-    that explains the waypoints to within the height terraces of a design export (residual rms
-    ≤ ``RECONSTRUCT_RMS``), else the finest."""
+    """The mold under waypoints (N, 3): the smoother of two height fields (knots 40, 25 mm) that
+    explains the waypoints to within the height terraces of a design export (residual rms
+    ≤ ``RECONSTRUCT_RMS``), else the finer."""
     surf = None
     for spacing, penalty in RECONSTRUCT_STEPS:
         surf = fit_height_field(points, spacing, penalty=penalty)
