@@ -201,7 +201,9 @@ def build_tool_path(fit: CourseFit, normals: np.ndarray | None = None,
     sp0 = float(np.linalg.norm(spl(0.0, 1)))
     sp1 = float(np.linalg.norm(spl(U, 1)))
     ua, ub = 1.1 * la / max(sp0, 1e-9), 1.1 * la / max(sp1, 1e-9)
-    du = 0.25 * spacing
+    # 0.5 mm without a surface: the flat reference courses keep their speed ripple ≤ 2e-7; on a
+    # surface 1 mm (each closest point costs; the ripple is still ≪ the ±0.5 % bar)
+    du = (0.25 if surface is None else 0.5) * spacing
     n_in = int(max(np.ceil(U / du), 4))
     u_in = np.linspace(0.0, U, n_in + 1)
     d_a = np.arange(int(np.ceil(ua / (U / n_in))), 0, -1) * (U / n_in)

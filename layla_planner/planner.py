@@ -113,7 +113,7 @@ def plan_course(course: Course, cell: CellConfig, robot: RobotModel | None = Non
     surface, offset, height_corr = None, 0.0, 0.0
     if normals is not None:
         source = "file"
-    elif mold is not None:
+    elif mold is not None and mold.source != "flat":
         surface, offset, source = mold.surface_of(course.layer), mold.offset(course.layer), mold.source
     else:
         source = "flat"
@@ -165,6 +165,7 @@ def plan_course(course: Course, cell: CellConfig, robot: RobotModel | None = Non
                 fit, geo = alt_fit, alt
             if geo.limit.speed >= v_req:
                 break
+    t0 = time.perf_counter()  # the fits tried above were timed by their own stages
     path, guide, fine_path = geo.path, geo.guide, geo.fine_path
     s_fine, d1, d2, d3, limit = geo.s_fine, geo.d1, geo.d2, geo.d3, geo.limit
     base_T_lam = cell.laminate_matrix()

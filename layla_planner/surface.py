@@ -47,7 +47,7 @@ PENALTY_1 = 1e-7
 #: Gauss-Newton steps of the closest-point projection (at most), and the xy step (m) below
 #: which it has converged.
 PROJECTION_STEPS = 8
-PROJECTION_TOL = 1e-10
+PROJECTION_TOL = 1e-9
 #: Planes: waypoint heights within this count as one height (m).
 FLAT_TOL = 1e-6
 #: Normals of mesh faces taken as the mold's top side have nz above this.
@@ -402,12 +402,14 @@ def laminate_mold(index, cell, stacking: str = "none", offset=(0.0, 0.0, 0.0), y
         source = "reconstructed"
         detail = (f"reconstructed from {len(every)} waypoints (height residual rms "
                   f"{surf.rms * 1e3:.2f} mm, max {surf.max_residual * 1e3:.2f} mm)")
-        own = {la: reconstruct(p) for la, p in pts.items()} if len(pts) > 1 else {}
+        # the layers are on one mold when the joint surface explains each of them about as well
+        # as its own surface does (else: each layer keeps its own, as the file says); a layer the
+        # joint surface explains within the terraces needs no fit of its own to tell
+        joint = {la: float(np.sqrt(np.mean((surf.height(p[:, :2]) - p[:, 2]) ** 2))) for la, p in pts.items()}
+        doubt = [la for la in pts if joint[la] > 1.5 * RECONSTRUCT_RMS + ONE_SURFACE_SLACK] if len(pts) > 1 else []
+        own = {la: reconstruct(p) for la, p in pts.items()} if doubt else {}
         if own:
-            # the layers are on one mold when the joint surface explains each of them about as
-            # well as its own surface does (else: each layer keeps its own, as the file says)
-            joint = {la: float(np.sqrt(np.mean((surf.height(p[:, :2]) - p[:, 2]) ** 2))) for la, p in pts.items()}
-            apart = [la for la in pts if joint[la] > 1.5 * own[la].rms + ONE_SURFACE_SLACK]
+            apart = [la for la in doubt if joint[la] > 1.5 * own[la].rms + ONE_SURFACE_SLACK]
             if apart:
                 offsets = {la: ((ranks[la] - 1) * t if stacking == "ply" else 0.0) for la in pts}
                 detail = ("reconstructed per layer: the layers do not lie on one surface (" +

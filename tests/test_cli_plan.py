@@ -250,10 +250,10 @@ def test_planner_bug_is_a_failed_course_not_a_crash(tmp_path, capsys, monkeypatc
 
 
 def test_numpy_scalars_in_trajectory_info(tmp_path, capsys):
-    # ExampleRik2 layer 5 courses 69 and 76 have their laydown speed cut (once by the 4 ms check,
-    # which left a numpy.float64 in TrajectoryInfo.laydown_speed — msgspec cannot encode it
-    # without a hook; since the C³ joins by their own geometry's jerk). Both plan, and what the
-    # summary says about them is what the written CSV does.
+    # ExampleRik2 layer 5 courses 69 and 76 once had their laydown speed cut by the 4 ms check,
+    # which left a numpy.float64 in TrajectoryInfo.laydown_speed (msgspec cannot encode it
+    # without a hook); on their reconstructed mold, with C³ joins, both now plan at 0.1 m/s. Both
+    # plan, and what the summary says about them is what the written CSV does.
     out = tmp_path / "rik"
     code = main(["plan", "ExampleRik2", "--layer", "5", "--course", "69", "76", "--out", str(out)])
     assert code == 0
@@ -264,7 +264,7 @@ def test_numpy_scalars_in_trajectory_info(tmp_path, capsys):
     lims = np.stack([robot.vel_max, robot.acc_max, robot.jerk_max])
     for c in summary["courses"]:
         assert type(c["laydown_speed"]) is float and c["requested_speed"] == 0.1
-        assert c["laydown_speed"] < 0.1 and "jerk" in c["speed_limited_by"]
+        assert c["laydown_speed"] <= 0.1
         d = read_trajectory_csv(out / f"L5_C{c['course']}.csv")
         q = d["q"]
         # the speed said is the speed laid: FK chord speed of the deposit ticks
@@ -273,10 +273,10 @@ def test_numpy_scalars_in_trajectory_info(tmp_path, capsys):
         chord = np.linalg.norm(np.diff(T[:, :3, 3], axis=0), axis=1)[dep[1:] & dep[:-1]] / 0.004
         assert np.abs(chord - c["laydown_speed"]).max() < 1e-6 * c["laydown_speed"]
         # the peaks said are the peaks of the file (oracle: rest before and after), all < 100 %,
-        # and the limiting jerk was cut just enough (measured 93.1 % and 90.3 %)
+        # and within the limits
         r = fd_usage(np.concatenate((q, np.repeat(q[-1:], 3, axis=0))), 0.004, *lims,
                      history=np.repeat(q[:1], 3, axis=0))
         pct = 100 * r.peak / lims
         for i, key in enumerate(("peak_vel_pct", "peak_acc_pct", "peak_jerk_pct")):
             np.testing.assert_allclose(c[key], pct[i], rtol=1e-9, atol=1e-9)
-        assert r.within(0.0) and 90.0 <= max(c["peak_jerk_pct"]) < 100.0
+        assert r.within(0.0) and max(c["peak_jerk_pct"]) < 100.0
