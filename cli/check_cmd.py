@@ -7,7 +7,7 @@ import sys
 import time
 from pathlib import Path
 
-from .common import EXIT_FAILED, EXIT_OK, CommandError, make_console
+from .common import add_cell_option, EXIT_FAILED, EXIT_OK, CommandError, make_console
 
 NAME = "check"
 HELP = "lint a laminate file without planning: export defects, steering radius, reach, spacing, gaps"
@@ -51,7 +51,7 @@ def register(subparsers) -> argparse.ArgumentParser:
                               formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("file", metavar="FILE",
                    help=f"laminate file, or the name of a shipped laminate: {samples}")
-    p.add_argument("--cell", metavar="CELL.toml", help="cell configuration file (default: the reference cell)")
+    add_cell_option(p)
     p.add_argument("--json", action="store_true", help="print the findings as JSON (SI units) instead of tables")
     p.add_argument("--all", action="store_true", help="list every course, not only those with findings")
     p.add_argument("--no-reach", action="store_true", help="skip the reach check (the slowest part)")
@@ -153,7 +153,7 @@ def print_check(console, rep, *, source: str, show_all: bool, shorten) -> None:
 def run(args: argparse.Namespace) -> int:
     import msgspec
 
-    from layla_planner.cell import load_cell
+    from .common import load_cell_arg
     from layla_planner.check import check_laminate
     from layla_planner.defects import find_defects
     from layla_planner.laminate import index_laminate, write_laminate
@@ -167,7 +167,7 @@ def run(args: argparse.Namespace) -> int:
     path = resolve_laminate(args.file)
     if args.out and Path(args.out).resolve() == path.resolve():
         raise CommandError(f"--out {args.out}: would overwrite the file being checked")
-    cell = load_cell(args.cell)
+    cell = load_cell_arg(args)
     index = index_laminate(path)
     for e in index.entries:  # every value checked before anything else (bad input → exit 2)
         index.read(e)

@@ -9,9 +9,11 @@ from __future__ import annotations
 
 import argparse
 
+from .common import add_cell_option
+
 
 def _cell_arg(p) -> None:
-    p.add_argument("--cell", metavar="CELL.toml", help="cell configuration (default: the reference cell)")
+    add_cell_option(p)
     p.add_argument("--timeout", type=float, default=5.0, metavar="S", help="seconds to wait for the daemon (default 5)")
 
 
@@ -317,14 +319,14 @@ def _report_sequence(path, lp) -> None:
 
 
 def run_enqueue(args) -> int:
-    from layla_planner.cell import load_cell
+    from .common import load_cell_arg
     from layla_planner.laminate import LaminateError
 
     from layla_daemon.commands import escape
 
     from .common import CommandError
 
-    cell = load_cell(args.cell)
+    cell = load_cell_arg(args)
     operator_token(cell)  # no token: say so before reading and planning the files
     try:
         specs = expand(args.files, args.layer, args.course, args.reverse,
@@ -363,7 +365,7 @@ def parse_job_ids(words) -> list[int]:
 
 
 def run_cancel(args) -> int:
-    from layla_planner.cell import load_cell
+    from .common import load_cell_arg
     from layla_planner.messages import CancelRequest
 
     from .common import CommandError
@@ -375,16 +377,16 @@ def run_cancel(args) -> int:
         ids = parse_job_ids(args.jobs or [])
     except argparse.ArgumentTypeError as e:
         raise CommandError(str(e), status=2) from None
-    cell = load_cell(args.cell)
+    cell = load_cell_arg(args)
     print(call(cell, "cancel", signed(cell, CancelRequest(ids=ids, all=args.all)), args.timeout).message)
     return 0
 
 
 def run_simple(args) -> int:
-    from layla_planner.cell import load_cell
+    from .common import load_cell_arg
     from layla_planner.messages import Command, Empty
 
-    cell = load_cell(args.cell)
+    cell = load_cell_arg(args)
     msg = Empty() if args.verb == "queue" else signed(cell, Command())
     reply = call(cell, args.verb, msg, args.timeout)
     if args.verb == "queue":
@@ -395,10 +397,10 @@ def run_simple(args) -> int:
 
 
 def run_reset(args) -> int:
-    from layla_planner.cell import load_cell
+    from .common import load_cell_arg
     from layla_planner.messages import ResetRequest
 
-    cell = load_cell(args.cell)
+    cell = load_cell_arg(args)
     print(call(cell, "reset", signed(cell, ResetRequest(fault=args.fault)), args.timeout).message)
     return 0
 

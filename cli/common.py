@@ -143,3 +143,36 @@ def positive_mm(text: str) -> float:
     if not (v > 0.0 and math.isfinite(v)):
         raise argparse.ArgumentTypeError(f"must be a positive length in mm, got {text}")
     return v
+
+
+# --------------------------------------------------------------------------------------------
+# the cell file: one lookup for every command
+# --------------------------------------------------------------------------------------------
+CELL_HELP = ("cell file (default: $LAYLA_CELL, else ./cell.toml, else /etc/layla/cell.toml, else the "
+             "built-in reference cell; 'layla cell show' tells which)")
+
+
+def add_cell_option(parser: argparse.ArgumentParser, help: str = CELL_HELP) -> None:
+    """The ``--cell CELL.toml`` option every command that talks to or plans for a cell takes."""
+    parser.add_argument("--cell", metavar="CELL.toml", help=help)
+
+
+def load_cell_arg(args, *, log: bool = False):
+    """The cell of ``args.cell`` by the lookup order of :func:`layla_planner.cell.find_cell_file`.
+
+    Says which file it uses: with ``log`` (the long-running processes) always, as a log record of
+    ``layla.cell``; otherwise on stderr when a file was found without being named with
+    ``--cell`` ($LAYLA_CELL, ./cell.toml, /etc/layla/cell.toml: the user did not say which, so
+    they are told; the built-in cell, the plain default, goes unsaid). Returns the
+    configuration; ``args.cell_source`` keeps where it came from."""
+    from layla_planner.cell import locate_cell
+
+    cell, src = locate_cell(getattr(args, "cell", None))
+    args.cell_source = src
+    if log:
+        import logging
+
+        logging.getLogger("layla.cell").info("cell %r: %s", cell.name, src.describe())
+    elif src.path is not None and src.origin != "--cell":
+        print(f"layla: cell {cell.name!r}: {src.describe()}", file=sys.stderr)
+    return cell

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 
+from .common import add_cell_option
 from .main import USER_ERRORS
 
 EXPORT_DESCRIPTION = """\
@@ -63,7 +64,7 @@ def register(subparsers) -> None:
     e = sub.add_parser("export", help="write the KRL program and RSI files for the cell",
                        description=EXPORT_DESCRIPTION, epilog=EXPORT_EPILOG,
                        formatter_class=argparse.RawDescriptionHelpFormatter)
-    e.add_argument("--cell", metavar="CELL.toml", help="cell configuration (default: the reference cell)")
+    add_cell_option(e)
     e.add_argument("--out", required=True, metavar="DIR", help="directory to write the files into (created)")
     e.add_argument("--sensor-ip", metavar="IP",
                    help="the daemon's address on the RSI network (default: the cell's rsi.listen_host)")
@@ -92,7 +93,7 @@ def register(subparsers) -> None:
     c = sub.add_parser("check", help="compare controller files with the cell configuration",
                        description=CHECK_DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
     c.add_argument("path", metavar="DIR|FILE.xml", help="exported directory, or the Ethernet configuration file")
-    c.add_argument("--cell", metavar="CELL.toml", help="cell configuration (default: the reference cell)")
+    add_cell_option(c)
     c.add_argument("--context", metavar="FILE", help="RSI context (.rsix/.rsi.xml; default: found next to the XML)")
     c.add_argument("--emulator", action="store_true", help="the files are for the RSI emulator: loopback is fine")
     c.set_defaults(func=run_check)
@@ -101,9 +102,9 @@ def register(subparsers) -> None:
 def run_export(args) -> int:
     from layla_daemon.krl_export import ExportOptions, export
     from layla_daemon.rsi_config import DEFAULT_DIGITAL_INPUTS
-    from layla_planner.cell import load_cell
+    from .common import load_cell_arg
 
-    cell = load_cell(args.cell)
+    cell = load_cell_arg(args)
     if args.no_digital_inputs:
         di: tuple = ()
     elif args.digital_input:
@@ -142,13 +143,13 @@ def run_check(args) -> int:
     from layla_daemon.krl_export import axiscorr_window
     from layla_daemon.rsi_config import (ReplyFormat, RsiConfigError, check_consistency, check_reply, find_context,
                                          parse_context, parse_ethernet_config)
-    from layla_planner.cell import load_cell
+    from .common import load_cell_arg
 
     from .common import CommandError
 
     from layla_daemon.krl_reference import check_export
 
-    cell = load_cell(args.cell)
+    cell = load_cell_arg(args)
     path = Path(args.path)
     problems: list[str] = []
     if path.is_dir():

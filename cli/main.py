@@ -32,6 +32,7 @@ from .common import EXIT_USAGE, CommandError, debug_enabled
 COMMAND_MODULES: list[str] = [
     "cli.plan_cmd",
     "cli.check_cmd",
+    "cli.cell_cmd",
     "cli.demo_cmd",
     "cli.client_cmd",
     "cli.status_cmd",

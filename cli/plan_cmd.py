@@ -18,7 +18,7 @@ import traceback
 from pathlib import Path
 from typing import Any
 
-from .common import (EXIT_FAILED, EXIT_OK, CommandError, course_numbers, debug_enabled, is_terminal,
+from .common import (add_cell_option, EXIT_FAILED, EXIT_OK, CommandError, course_numbers, debug_enabled, is_terminal,
                      laydown_speed, make_console, positive_mm)
 
 NAME = "plan"
@@ -128,8 +128,7 @@ def register(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--speed", type=laydown_speed, metavar="V",
                    help="requested laydown speed, m/s (default: the cell's process.laydown_speed, "
                         "0.1). Reduced, and reported, where a joint limit requires")
-    p.add_argument("--cell", metavar="CELL.toml",
-                   help="cell configuration file (default: the reference cell)")
+    add_cell_option(p)
     p.add_argument("--exact", action="store_true",
                    help="interpolate the waypoints as given instead of smoothing them")
     p.add_argument("--max-deviation", type=positive_mm, metavar="MM",
@@ -650,7 +649,7 @@ def _output_mode(out: str | None, n_selected: int, single: bool) -> tuple[Path |
 
 
 def run(args: argparse.Namespace) -> int:
-    from layla_planner.cell import load_cell
+    from .common import load_cell_arg
     from layla_planner.laminate import index_laminate
     from layla_planner.planner import PlanOptions
 
@@ -660,7 +659,7 @@ def run(args: argparse.Namespace) -> int:
 
     t_start = time.perf_counter()
     path = resolve_laminate(args.file)
-    cell = load_cell(args.cell)
+    cell = load_cell_arg(args)
     index = index_laminate(path)
     courses = None if args.course is None else [c for group in args.course for c in group]
     entries = _dedupe(index.select(args.layer, courses))

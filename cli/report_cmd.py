@@ -30,7 +30,8 @@ replies, lost packets; the laser power against the power the measured speed need
 RUN_DIR is a daemon run directory (records_dir/run-YYYYmmdd-HHMMSS), a records directory, a
 'layla demo' directory or a single record CSV; several may be given. Each course is re-planned
 from its laminate file with the cell it was laid with: --cell, else the nearest cell.toml in
-or above the record's directory (a 'layla demo' directory has one), else the reference cell.
+or above the record's directory (a 'layla demo' directory has one), else the cell every
+command finds ($LAYLA_CELL, ./cell.toml, /etc/layla/cell.toml, else the built-in one).
 
 Output in --out: report.md (tables and figures), report.json (every figure, SI units), PNG
 plots per course (top view, path error, laydown speed, laser, joint position / velocity /
@@ -143,6 +144,7 @@ def run(args) -> int:
         except ImportError as e:
             raise CommandError(f"the plots need matplotlib ({e}): pip install 'layla[report]', or use --no-plots")
     from layla_daemon import report as rp
+    from layla_planner.cell import find_cell_file as lookup_cell_file
     from layla_planner.cell import load_cell
 
     records = []
@@ -175,6 +177,8 @@ def run(args) -> int:
     reports, failed = [], []
     for f in records:
         cell_file = Path(args.cell) if args.cell else find_cell_file(f)
+        if cell_file is None:  # no cell file beside the records: the commands' lookup
+            cell_file = lookup_cell_file(None).path
         ck = str(cell_file) if cell_file else ""
         if ck not in cells:
             cells[ck] = load_cell(cell_file)

@@ -6,6 +6,8 @@ import argparse
 
 from .main import USER_ERRORS
 
+from .common import add_cell_option
+
 LISTEN_DESCRIPTION = """\
 Bind the RSI port and answer every <Rob> packet of the robot at once with zero corrections
 (AK A1..A6 = 0 with the configured sensor type: in absolute correction mode the robot stays
@@ -43,7 +45,7 @@ def register(subparsers) -> None:
     q = sub.add_parser("listen", help="answer the robot with zero corrections and print rate, Delay, latency",
                        description=LISTEN_DESCRIPTION, epilog=LISTEN_EPILOG,
                        formatter_class=argparse.RawDescriptionHelpFormatter)
-    q.add_argument("--cell", metavar="CELL.toml", help="cell configuration (default: the reference cell)")
+    add_cell_option(q)
     q.add_argument("--rsi-config", metavar="FILE.xml",
                    help="take port, sensor type and receive elements from this RSI Ethernet configuration "
                         "(default: the one 'layla krl export' writes for the cell)")
@@ -228,12 +230,12 @@ def run_listen(args, out=None) -> int:
 
     from layla_daemon.rsi import RsiParseError, parse_rob
     from layla_daemon.rsi_config import ReplyFormat, ethernet_config_for_cell, parse_ethernet_config
-    from layla_planner.cell import load_cell
+    from .common import load_cell_arg
 
     from .common import CommandError
 
     out = out if out is not None else sys.stdout
-    cell = load_cell(args.cell)
+    cell = load_cell_arg(args)
     if args.rsi_config:
         eth = parse_ethernet_config(args.rsi_config)
         host = args.host or eth.ip_number

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from .common import add_cell_option
+
 DAEMON_DESCRIPTION = """\
 Run the cell daemon: the service that owns the RSI link to the robot controller (UDP, one reply
 per 4 ms <Rob> packet), the persistent course queue (SQLite) and execution. It asks the planner
@@ -30,7 +32,7 @@ def register(subparsers) -> None:
     p = subparsers.add_parser("daemon", help="run the cell daemon (RSI, queue, execution)",
                               description=DAEMON_DESCRIPTION,
                               formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--cell", metavar="CELL.toml", help="cell configuration (default: the reference cell)")
+    add_cell_option(p)
     p.add_argument("--records", metavar="DIR", help="where course records go (default: the cell's records_dir)")
     p.add_argument("--queue", metavar="DB", help="queue database file (default: the cell's queue_db)")
     p.add_argument("--rsi-port", type=int, metavar="PORT", help="UDP port the robot sends to (default: cell rsi.listen_port)")
@@ -43,7 +45,7 @@ def register(subparsers) -> None:
     q = subparsers.add_parser("planner", help="run the planner process (plans courses for the daemon)",
                               description=PLANNER_DESCRIPTION,
                               formatter_class=argparse.RawDescriptionHelpFormatter)
-    q.add_argument("--cell", metavar="CELL.toml", help="cell configuration (default: the reference cell)")
+    add_cell_option(q)
     q.add_argument("--log-level", default="info", choices=["debug", "info", "warning"])
     q.set_defaults(func=run_planner)
 
@@ -51,19 +53,19 @@ def register(subparsers) -> None:
 def run_daemon(args) -> int:
     import msgspec
 
-    from layla_planner.cell import load_cell
+    from .common import load_cell_arg
     from layla_daemon.service import main
 
     _logging(args.log_level)
-    cell = load_cell(args.cell)
+    cell = load_cell_arg(args, log=True)
     if args.rsi_port is not None:
         cell = msgspec.structs.replace(cell, rsi=msgspec.structs.replace(cell.rsi, listen_port=args.rsi_port))
     return main(cell, args.records, args.queue, realtime=args.realtime)
 
 
 def run_planner(args) -> int:
-    from layla_planner.cell import load_cell
+    from .common import load_cell_arg
     from layla_planner.service import main
 
     _logging(args.log_level)
-    return main(load_cell(args.cell))
+    return main(load_cell_arg(args, log=True))

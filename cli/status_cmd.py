@@ -6,6 +6,8 @@ import argparse
 import math
 import time
 
+from .common import add_cell_option
+
 
 def register(subparsers) -> None:
     p = subparsers.add_parser(
@@ -13,7 +15,7 @@ def register(subparsers) -> None:
         description="Follow the daemon's status (published at 10 Hz). On a terminal a live view; "
                     "otherwise one line per --period seconds. Ctrl-C to leave.",
         formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--cell", metavar="CELL.toml", help="cell configuration (default: the reference cell)")
+    add_cell_option(p)
     p.add_argument("--once", action="store_true", help="print one snapshot and exit")
     p.add_argument("--period", type=float, default=1.0, metavar="S", help="seconds between plain lines (default 1)")
     p.add_argument("--duration", type=float, metavar="S", help="stop following after S seconds")
@@ -103,12 +105,12 @@ def render(st):
 
 def run(args) -> int:
     from layla_planner import bus
-    from layla_planner.cell import load_cell
+    from .common import load_cell_arg
     from layla_planner.messages import Empty, Status
 
     from .common import CommandError, is_terminal, make_console
 
-    cell = load_cell(args.cell)
+    cell = load_cell_arg(args)
     keys = bus.Keys(cell.name)
     with bus.session(cell.zenoh, cell=cell.name, role="client") as s:
         try:

@@ -9,7 +9,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from .common import course_numbers, laydown_speed, positive_mm
+from .common import add_cell_option, course_numbers, laydown_speed, positive_mm
 
 NAME = "view"
 HELP = "3D view of the cell in the browser: planned playback, live deposition, recorded runs"
@@ -84,7 +84,7 @@ def register(subparsers) -> argparse.ArgumentParser:
                    help="playback speed, multiple of real time (default 1; also in the page)")
     p.add_argument("--no-loop", action="store_true", help="stop at the end instead of playing again")
     p.add_argument("--paused", action="store_true", help="start paused")
-    p.add_argument("--cell", metavar="CELL.toml", help="cell configuration (default: the reference cell)")
+    add_cell_option(p)
     p.add_argument("--host", default="127.0.0.1",
                    help="address to listen on (default 127.0.0.1: this machine only)")
     p.add_argument("--port", type=_port, default=8080,
@@ -97,7 +97,7 @@ def register(subparsers) -> argparse.ArgumentParser:
 def run(args) -> int:
     from layla_daemon.viewer import (LiveFollower, Playback, ViewerApp, ViewerError, build_planned,
                                      build_record, require_viser, short_reason)
-    from layla_planner.cell import load_cell
+    from .common import load_cell_arg
 
     from .common import CommandError, resolve_laminate
 
@@ -111,7 +111,7 @@ def run(args) -> int:
         require_viser()
     except ViewerError as e:
         raise CommandError(str(e)) from None
-    cell = load_cell(args.cell)
+    cell = load_cell_arg(args)
     laminate = resolve_laminate(args.file) if args.file else None
     say = lambda text: print(text, file=sys.stderr, flush=True)  # noqa: E731
     scenario = None

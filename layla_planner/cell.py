@@ -9,9 +9,11 @@ reference cell (KUKA KR 210 R2700 extra laying on a flat table).
 from __future__ import annotations
 
 import math
+import os
 import tomllib
 from importlib import resources
 from pathlib import Path
+from typing import NamedTuple
 
 import msgspec
 import numpy as np
@@ -28,7 +30,9 @@ class Frame(msgspec.Struct, forbid_unknown_fields=True):
     """A rigid transform: translation (m) and fixed-axis roll/pitch/yaw (degrees)."""
 
     xyz: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """Translation x, y, z, m."""
     rpy_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """Roll, pitch, yaw about the fixed x, y, z axes, degrees."""
 
     def matrix(self) -> np.ndarray:
         """4×4 homogeneous transform."""
@@ -39,6 +43,7 @@ class RobotConfig(msgspec.Struct, forbid_unknown_fields=True):
     """Which robot, and the dynamic limits planning and execution must respect."""
 
     model: str = DEFAULT_ROBOT
+    """Robot description: a shipped model name or a URDF file."""
     acc_max: float | list[float] = 2.0
     """Joint acceleration limit, rad/s² (one value for all axes or six)."""
     jerk_max: float | list[float] = 20.0
@@ -97,10 +102,15 @@ class RsiConfig(msgspec.Struct, forbid_unknown_fields=True):
     """RSI link to the robot controller."""
 
     listen_host: str = "127.0.0.1"
+    """Address the daemon receives the controller's RSI packets on (the RSI network interface)."""
     listen_port: int = 49152
+    """UDP port of the RSI link (the controller's RSI Ethernet configuration sends to it)."""
     sensor_type: str = "ImFree"
+    """``<Sen Type>`` of the replies; must match the controller's RSI Ethernet configuration."""
     cycle_ms: int = 4
+    """RSI cycle, ms (4: IPO_FAST)."""
     timeout_packets: int = 100
+    """Late or missing replies the controller tolerates before it stops RSI (its ``Timeout``)."""
     laser_delay_ticks: int = 0
     """Send the laser power this many cycles after the joint command it belongs to: the axes
     reach a commanded position only after the servo delay, the analog output at once. Measure
@@ -124,9 +134,13 @@ class ZenohConfig(msgspec.Struct, forbid_unknown_fields=True):
     """Eclipse Zenoh session. Peer mode on loopback by default; a file switches to a router."""
 
     mode: str = "peer"
+    """Zenoh session mode: "peer" or "client" (with a router in ``connect``)."""
     connect: list[str] = msgspec.field(default_factory=list)
+    """Zenoh endpoints to connect to (e.g. "tcp/10.0.0.5:7447" for a router)."""
     listen: list[str] = msgspec.field(default_factory=lambda: ["tcp/127.0.0.1:0"])
+    """Zenoh endpoints to listen on (port 0: any free port)."""
     multicast_scouting: bool = False
+    """Find peers by UDP multicast (off: loopback and the endpoints above only)."""
     config_file: str | None = None
     """A zenoh JSON5 configuration file used instead of the settings above (router, TLS, ACL)."""
 
@@ -179,6 +193,8 @@ class CellConfig(msgspec.Struct, forbid_unknown_fields=True):
     """Everything that describes one cell."""
 
     name: str = "cell1"
+    """Cell name: the Zenoh key prefix ``layla/<name>/``; daemon, planner and clients of one cell
+    must use the same name."""
     robot: RobotConfig = msgspec.field(default_factory=RobotConfig)
     tcp: Frame = msgspec.field(default_factory=lambda: Frame(xyz=(0.0, 0.00185, 0.6353)))
     """Tool centre point in ``tool0``."""
@@ -192,7 +208,9 @@ class CellConfig(msgspec.Struct, forbid_unknown_fields=True):
     zenoh: ZenohConfig = msgspec.field(default_factory=ZenohConfig)
     mold: MoldConfig = msgspec.field(default_factory=MoldConfig)
     records_dir: str = "records"
+    """Where the daemon writes course records (relative: to the daemon's current directory)."""
     queue_db: str = "layla-queue.sqlite"
+    """The daemon's persistent queue, SQLite (relative: to the daemon's current directory)."""
     commands: CommandsConfig = msgspec.field(default_factory=CommandsConfig)
 
     # --- SI accessors -------------------------------------------------------------------
@@ -263,40 +281,175 @@ def load_cell(path: str | Path | None) -> CellConfig:
     return cfg
 
 
+# --------------------------------------------------------------------------------------------
+# where the cell file comes from
+# --------------------------------------------------------------------------------------------
+#: Environment variable naming the cell file when no ``--cell`` is given.
+CELL_ENV = "LAYLA_CELL"
+#: The cell file of a cell computer (looked up after ``$LAYLA_CELL`` and ``./cell.toml``).
+SYSTEM_CELL_FILE = Path("/etc/layla/cell.toml")
+#: The file name looked up in the current directory.
+LOCAL_CELL_FILE = "cell.toml"
+
+
+class CellSource(NamedTuple):
+    """Which cell file a process uses and why: ``path`` None means the built-in reference cell."""
+
+    path: Path | None
+    origin: str
+    """``--cell``, ``$LAYLA_CELL``, ``./cell.toml``, ``/etc/layla/cell.toml`` or ``built-in``."""
+
+    def describe(self) -> str:
+        """One line for logs: the file and why it was chosen."""
+        if self.path is None:
+            return (f"built-in reference cell (no --cell, ${CELL_ENV}, ./{LOCAL_CELL_FILE} or "
+                    f"{SYSTEM_CELL_FILE}; records and queue relative to the current directory)")
+        return f"{self.path} (from {self.origin})"
+
+
+def find_cell_file(explicit: str | Path | None = None, *, env: dict | None = None,
+                   cwd: Path | None = None, system: Path = SYSTEM_CELL_FILE) -> CellSource:
+    """The cell file to use, in this order: ``explicit`` (``--cell``), ``$LAYLA_CELL``,
+    ``./cell.toml``, ``/etc/layla/cell.toml``, else the built-in reference cell.
+
+    ``explicit`` and ``$LAYLA_CELL`` are taken as given even if the file is missing (loading
+    then says so: a name the user gave is never silently skipped); the two standard places are
+    used only when the file exists.
+    """
+    env = os.environ if env is None else env
+    if explicit:
+        return CellSource(Path(explicit), "--cell")
+    if env.get(CELL_ENV):
+        return CellSource(Path(env[CELL_ENV]), f"${CELL_ENV}")
+    local = (Path.cwd() if cwd is None else Path(cwd)) / LOCAL_CELL_FILE
+    if local.is_file():
+        return CellSource(local, f"./{LOCAL_CELL_FILE}")
+    if system.is_file():
+        return CellSource(system, str(system))
+    return CellSource(None, "built-in")
+
+
+def locate_cell(explicit: str | Path | None = None, **where) -> tuple[CellConfig, CellSource]:
+    """:func:`find_cell_file` then :func:`load_cell`: the configuration and where it came from."""
+    src = find_cell_file(explicit, **where)
+    return load_cell(src.path), src
+
+
+# --------------------------------------------------------------------------------------------
+# the cell file as text: commented template, effective values, JSON Schema
+# --------------------------------------------------------------------------------------------
+def field_docs(cls: type) -> dict[str, str]:
+    """The attribute docstrings of a Struct (the string literal after each field), by field name.
+
+    Python keeps none of them at run time, so they are read from the class's source."""
+    import ast
+    import inspect
+    import textwrap
+
+    tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
+    body = tree.body[0].body
+    out: dict[str, str] = {}
+    for stmt, nxt in zip(body, body[1:]):
+        if (isinstance(stmt, ast.AnnAssign) and isinstance(stmt.target, ast.Name)
+                and isinstance(nxt, ast.Expr) and isinstance(nxt.value, ast.Constant)
+                and isinstance(nxt.value.value, str)):
+            out[stmt.target.id] = inspect.cleandoc(nxt.value.value)
+    return out
+
+
+def _struct_doc(cls: type) -> str:
+    import inspect
+
+    return inspect.cleandoc(cls.__doc__ or "")
+
+
+def _comment_lines(text: str) -> list[str]:
+    return [ln.rstrip() for para in text.splitlines() for ln in ([para] if para.strip() else [""])]
+
+
+def cell_toml(cfg: CellConfig | None = None, *, comments: bool = True, header: str | None = None,
+              defaults: CellConfig | None = None) -> str:
+    """``cfg`` (default: the built-in cell) as TOML: every key, in the order of the Structs.
+
+    With ``comments``, each table and key carries its docstring from this module, and a key whose
+    value is unset (None: TOML has no null) is written commented out. With ``defaults``, a key
+    whose value differs from it says so (``# default: …``) on its line. ``load_cell`` of the
+    text gives ``cfg`` back."""
+    import tomlkit
+
+    cfg = default_cell() if cfg is None else cfg
+    doc = tomlkit.document()
+    if header:
+        for ln in _comment_lines(header):
+            doc.add(tomlkit.comment(ln))
+        doc.add(tomlkit.nl())
+    _fill(doc, cfg, comments, top=True, base=defaults)
+    return tomlkit.dumps(doc)
+
+
+def _fill(container, obj: msgspec.Struct, comments: bool, top: bool = False, doc: str = "",
+          base: msgspec.Struct | None = None) -> None:
+    import tomlkit
+
+    cls = type(obj)
+    docs = field_docs(cls) if comments else {}
+    if comments and not top:
+        for ln in _comment_lines("\n".join(x for x in (doc, _struct_doc(cls)) if x)):
+            container.add(tomlkit.comment(ln))
+        container.add(tomlkit.nl())
+    fields = [(f, getattr(obj, f)) for f in cls.__struct_fields__]
+    scalars = [(f, v) for f, v in fields if not isinstance(v, msgspec.Struct)]
+    tables = [(f, v) for f, v in fields if isinstance(v, msgspec.Struct)]
+    for f, v in scalars:
+        if comments and f in docs:
+            for ln in _comment_lines(docs[f]):
+                container.add(tomlkit.comment(ln))
+        d = None if base is None else getattr(base, f)
+        changed = base is not None and msgspec.to_builtins(v) != msgspec.to_builtins(d)
+        if v is None:
+            if comments or changed:
+                container.add(tomlkit.comment(f"{f} =   (not set)" + (f"   default: {_toml_inline(d)}"
+                                                                        if changed else "")))
+        else:
+            item = tomlkit.item(msgspec.to_builtins(v))
+            if changed:
+                item.comment("default: " + ("not set" if d is None else _toml_inline(d)))
+            container.add(f, item)
+    for f, v in tables:
+        if top:
+            container.add(tomlkit.nl())
+        t = tomlkit.table()
+        _fill(t, v, comments, doc=docs.get(f, ""), base=None if base is None else getattr(base, f))
+        container.add(f, t)
+
+
+def _toml_inline(v) -> str:
+    import tomlkit
+
+    return tomlkit.item(msgspec.to_builtins(v)).as_string()
+
+
 def dump_cell(cfg: CellConfig) -> str:
-    """The configuration as TOML text (for `layla` to show or write a starting file)."""
-    return _to_toml(msgspec.to_builtins(cfg))
+    """The configuration as TOML text without comments."""
+    return cell_toml(cfg, comments=False)
 
 
-def _to_toml(d: dict, prefix: str = "") -> str:
-    scalars, tables = [], []
-    for k, v in d.items():
-        if isinstance(v, dict):
-            tables.append((k, v))
-        elif v is not None:
-            scalars.append(f"{k} = {_toml_value(v)}")
-    out = []
-    if scalars:
-        if prefix:
-            out.append(f"[{prefix}]")
-        out.extend(scalars)
-        out.append("")
-    for k, v in tables:
-        out.append(_to_toml(v, f"{prefix}.{k}" if prefix else k))
-    return "\n".join(out)
+def cell_schema() -> dict:
+    """JSON Schema of the cell file (for editors), with the docstrings as descriptions."""
+    schema = msgspec.json.schema(CellConfig)
+    structs = {c.__name__: c for c in (CellConfig, Frame, RobotConfig, ProcessConfig, TransferConfig,
+                                       RsiConfig, ZenohConfig, ToleranceConfig, MoldConfig, CommandsConfig)}
+    for name, d in schema.get("$defs", {}).items():
+        cls = structs.get(name)
+        if cls is None:
+            continue
+        for f, text in field_docs(cls).items():
+            if f in d.get("properties", {}):
+                d["properties"][f].setdefault("description", text)
+    schema["title"] = "LayLa cell file"
+    return schema
 
 
-def _toml_value(v) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, (int, float)):
-        return repr(v) if not (isinstance(v, float) and math.isinf(v)) else "inf"
-    if isinstance(v, str):
-        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
-    if isinstance(v, (list, tuple)):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    raise TypeError(type(v))
-
-
-def shipped_cell_path(name: str = "default") -> Path:
+def shipped_cell_path(name: str = "reference") -> Path:
+    """A cell file shipped in the package (``reference``: what ``layla cell init`` writes)."""
     return Path(str(resources.files("layla_planner") / "data" / "cells" / f"{name}.toml"))

@@ -27,7 +27,7 @@ examples:
   rsi-emulator --clock stretch --log run.csv              # deterministic on a busy host
   rsi-emulator --timeout-mode cumulative --timeout 10     # Timeout counts every late cycle
 
-defaults: options given > --rsi-config files > --cell (default: the reference cell) > built-in.
+defaults: options given > --rsi-config files > the cell file (--cell, $LAYLA_CELL, ./cell.toml, /etc/layla/cell.toml; default the reference cell) > built-in.
 The tick log (--log) and the status file are described in rsi_emulator/README.md.
 
 exit status: 0 RSI ended cleanly (Stop flag, --duration, Ctrl-C), 1 RSI error stop, 2 usage error
@@ -72,7 +72,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--cell", metavar="CELL.toml", default=None,
                    help="take the sensor address, cycle, Timeout, sensor type, start pose (robot.home_deg) and "
                         "AXISCORR window from this LayLa cell file, as the daemon and 'layla krl export' do "
-                        "(default: the reference cell)")
+                        "(default: $LAYLA_CELL, else ./cell.toml, else /etc/layla/cell.toml, else the reference cell)")
     g = p.add_argument_group("RSI configuration files (as on the controller)")
     g.add_argument("--rsi-config", metavar="FILE.xml", default=None,
                    help="configure from this RSI Ethernet configuration (layla krl export writes it): sensor "
@@ -218,20 +218,22 @@ def explicit_options(argv: list[str] | None) -> set[str]:
 
 def config_with_rsi_files(a: argparse.Namespace, argv: list[str] | None) -> tuple[EmulatorConfig, list[str]]:
     """The configuration: the command line; where no option was given, --rsi-config's values,
-    then the cell's (--cell, default the reference cell)."""
-    from layla_planner.cell import ConfigError, load_cell
+    then the cell's (--cell, else $LAYLA_CELL, ./cell.toml, /etc/layla/cell.toml, else the reference cell)."""
+    from layla_planner.cell import ConfigError, locate_cell
 
     from .config import cell_fields, rsi_config_fields
 
     args = _args_fields(a)
     try:
-        fields = cell_fields(load_cell(a.cell))
+        cell, src = locate_cell(a.cell)
+        fields = cell_fields(cell)
     except (ConfigError, OSError) as e:
         raise ValueError(f"--cell: {e}") from None
-    notes: list[str] = []
+    notes: list[str] = [f"cell {cell.name!r}: {src.describe()}"]
     if a.rsi_config is not None:
-        more, notes = rsi_config_fields(a.rsi_config, a.rsi_context if a.rsi_context is not None else "auto")
+        more, more_notes = rsi_config_fields(a.rsi_config, a.rsi_context if a.rsi_context is not None else "auto")
         fields.update(more)
+        notes += more_notes
     given = explicit_options(argv)
     keep = {f for opt, fs in _FROM_RSI_CONFIG.items() if opt in given for f in fs}
     args.update({k: v for k, v in fields.items() if k not in keep})
