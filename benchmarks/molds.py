@@ -44,13 +44,13 @@ def main(argv=None) -> int:
         ok = [c for c in courses if c["status"] == "ok"]
         index = index_laminate(summary["laminate"])
         stacking = (summary.get("placement") or {}).get("stacking", "none")
-        surf = laminate_mold(index, cell, stacking, mesh=args.mold).surface
+        mold = laminate_mold(index, cell, stacking, mesh=args.mold)
         tilts = []
         for c in ok:
             data = read_csv(d / c["file"])
             dep = np.asarray(data["phase"]) == "deposit"
             T = inv_lam @ fk(robot, data["q"][dep]) @ cell.tcp_matrix()
-            _, n = surf.project(T[:, :3, 3])
+            _, n = mold.surface_of(c["layer"]).project(T[:, :3, 3])
             tilts.append(np.degrees(np.arccos(np.clip(np.sum(-T[:, :3, 2] * n, axis=1), -1, 1))))
         t = np.concatenate(tilts) if tilts else np.zeros(1)
         v = np.median([c["laydown_speed"] for c in ok]) if ok else 0.0
