@@ -121,23 +121,32 @@ def _shifted(spl: BSpline, u0: float) -> BSpline:
     return BSpline(spl.t - u0, spl.c, spl.k, extrapolate=True)
 
 
+def _smoothstep7(x: np.ndarray) -> np.ndarray:
+    """0 → 1 on [0, 1] with zero first to third derivatives at both ends (C³ blends)."""
+    x = np.clip(x, 0.0, 1.0)
+    return x ** 4 * (35.0 + x * (-84.0 + x * (70.0 - 20.0 * x)))
+
+
 def _taylor_extension(spl: BSpline, u_end: float, sign: float, delta: np.ndarray, fade: float,
                       kappa_keep: float | None = None) -> np.ndarray:
     """c(u_end + sign·δ) continued beyond an end of the spline c(u) by its third-order Taylor
-    polynomial, the cubic term fading out (C³ at the join, no wild higher-order terms).
+    polynomial, the cubic term fading out over fade/3 (C³ at the join and wherever a blend ends,
+    no wild higher-order terms).
 
     When ``kappa_keep`` is given and the end curvature is sharper (an end artefact of the fit), the
     quadratic term relaxes C³-smoothly to that curvature over ``fade``.
     """
     d = [spl(u_end, nu) * sign ** nu for nu in range(4)]
     x = delta / fade
-    w3 = 1.0 - _smoothstep5(x)
+    # the cubic term (the end's rate of change of curvature) fades out within a third of the
+    # fade: continued longer it would build up curvature; S7 keeps c‴ continuous at both ends
+    w3 = 1.0 - _smoothstep7(3.0 * x)
     g2 = np.ones_like(delta)
     if kappa_keep is not None:
         sp = np.linalg.norm(d[1])
         kappa = np.linalg.norm(np.cross(d[1], d[2])) / max(sp, 1e-12) ** 3
         if kappa > kappa_keep:
-            g2 = 1.0 - (1.0 - kappa_keep / kappa) * _smoothstep5(x)
+            g2 = 1.0 - (1.0 - kappa_keep / kappa) * _smoothstep7(x)
     D = delta[:, None]
     return d[0] + D * d[1] + 0.5 * D * D * d[2] * g2[:, None] + D ** 3 / 6.0 * d[3] * w3[:, None]
 

@@ -47,10 +47,10 @@ SHIPPED_SPEED_ERR = {
     "ExampleRik4.txt": 1.5e-4,  # 1.078e-4 (L1 C43)
 }
 #: The FK polyline of the 4 ms ticks is a chord approximation of the planned curve: measured
-#: waypoint distances agree with the fit's own figure within 0.16 µm on every course here (the
+#: waypoint distances agree with the fit's own figure within 0.21 µm on every course here (the
 #: largest: the chord sag of the 4 ms polyline of a slowed ExampleRik3 course), and exceed the
 #: fit's tolerance by at most 0.01 µm (m).
-DEV_SLACK = 0.2e-6
+DEV_SLACK = 0.3e-6
 
 
 @dataclass(frozen=True)
