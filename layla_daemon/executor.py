@@ -192,9 +192,13 @@ class Executor:
         if self.stream is None or self.endpoint.connected:
             return
         gap = time.monotonic() - self.endpoint.last_rx
+        stream = self.stream
         self.endpoint.stream = None
         self.endpoint.robot_addr = None
         self.stream = None
+        last_ak = stream.current.ak[min(max(stream.index - 1, 0), stream.current.n - 1)]
+        asyncio.ensure_future(self._explain_silence(self.endpoint.last_delay, last_ak,
+                                                    stop_sent=self._final is not None and stream.current is self._final))
         for r in self.running:
             if r.started is not None and not r.outcome:
                 self._finish(r, "interrupted", f"the robot stopped sending RSI packets ({gap * 1e3:.0f} ms "
@@ -205,6 +209,26 @@ class Executor:
         self.raise_fault(FAULT_LINK, f"robot connection lost ({gap * 1e3:.0f} ms without an RSI packet: RSI "
                                      "stopped, e-stop or cable?); restart RSI, then 'layla reset "
                                      f"{FAULT_LINK}' and 'layla resume'")
+
+    async def _explain_silence(self, last_delay: int, last_ak: list[float], stop_sent: bool) -> None:
+        """Name the robot's likely stop reason (the emulator's published status where there is
+        one, else what the link shows) and add it to the link fault."""
+        from .krl_export import axiscorr_window
+        from .rsi_stop import explain_silence, read_emulator_status
+
+        rsi = self.cell.rsi
+        try:
+            emu = await asyncio.to_thread(read_emulator_status, rsi.listen_port)
+            lo, hi = axiscorr_window(self.cell)
+            why = explain_silence(last_delay=last_delay, timeout=rsi.timeout_packets, last_ak_deg=last_ak,
+                                  window_lower_deg=lo, window_upper_deg=hi, stop_sent=stop_sent, emulator=emu)
+        except Exception as e:  # an explanation is a courtesy: never a second fault
+            log.debug("no stop reason: %s", e)
+            return
+        if self.fault_kind == FAULT_LINK:
+            self.fault = f"{self.fault} — robot side: {why}"
+            self.holding_reason = f"fault {FAULT_LINK}: {self.fault}"
+        self.emit("robot-stop-reason", None, why)
 
     def _phase_name(self, r: Running) -> str:
         rec = self.endpoint.recorder
@@ -595,6 +619,9 @@ class Executor:
         held = seg.q[at - 1]
         after = np.repeat(held[None], 3, axis=0)
         why = ""
+        if np.all(seg.q[at - 1:] == held):  # the rest of the segment stands there: nothing to rejoin
+            stream.unfreeze()
+            return
         try:
             qr, j = await self._in_worker(prepare.rejoin, self.spec, self.dt, seg.q, at - 1, self.rsi_start,
                                           self.axiscorr)

@@ -78,13 +78,32 @@ def check_plan(spec: RobotSpec, dt: float, blob: bytes) -> list[str]:
 def rejoin(spec: RobotSpec, dt: float, q: np.ndarray, h: int, rsi_start, axiscorr) -> tuple[np.ndarray, int]:
     """A jerk-limited ramp from rest at tick ``h`` of the segment ``q`` back onto it
     (:func:`~layla_daemon.transfer.plan_rejoin`), checked with the rest of the segment after
-    the robot's view of the hold (q[h] three times); returns ``(q_ramp, j)``."""
+    the robot's view of the hold (q[h] three times); returns ``(q_ramp, j)``.
+
+    Path bounds: along the joint-space arc length u the joints move as q′(u)·u̇ with |q′| ≤ 1
+    per joint, so ü ≤ a_max / max|q′| keeps the acceleration within the limits where the path
+    is straight; curvature is left to the check, and the bounds are halved until the ramp and
+    the rest of the segment pass it (a course's arcs, a transfer's vias, where it is at rest)."""
     robot = _robot(spec)
     u = joint_arc(q)
-    A, J = path_stop_bounds(q, u, robot, dt, spacing=max(float(u[-1]) / 4000, 1e-4))
-    qr, j = plan_rejoin(q, h, dt, A, J)
-    chk = check_commands(np.concatenate((qr, q[j + 1:])), np.repeat(q[h][None], 3, axis=0), robot, rsi_start,
-                         axiscorr, dt)
-    if not chk.ok:
-        raise TransferError(f"the rejoin fails the safety check: {chk.message}")
-    return qr, j
+    near = slice(h, min(h + 1000, len(q) - 1))
+    du = np.diff(u)[near]
+    moving = du > 1e-12
+    dqdu = np.abs(np.diff(q, axis=0)[near][moving] / du[moving, None]) if moving.any() else np.ones((1, 6))
+    d = np.maximum(dqdu.max(axis=0), 1e-6)
+    A = 0.5 * float(np.min(np.asarray(robot.acc_max, float) / d))
+    J = 0.5 * float(np.min(np.asarray(robot.jerk_max, float) / d))
+    held = np.repeat(q[h][None], 3, axis=0)
+    why = "no rejoin found"
+    for _ in range(6):
+        try:
+            qr, j = plan_rejoin(q, h, dt, A, J)
+        except TransferError as e:
+            why = str(e)
+        else:
+            chk = check_commands(np.concatenate((qr, q[j + 1:])), held, robot, rsi_start, axiscorr, dt)
+            if chk.ok:
+                return qr, j
+            why = f"the rejoin fails the safety check: {chk.message}"
+        A, J = A / 2, J / 2
+    raise TransferError(why)

@@ -164,6 +164,10 @@ class CommandStream:
             self._notify("held", self.current)
         return self.index - 1
 
+    def unfreeze(self) -> None:
+        """Go on with the current segment from where it was frozen (nothing moves there)."""
+        self.frozen = False
+
     def rejoin(self, seg_id: int, at: int, tail: Segment) -> None:
         """Replace the frozen current segment's samples from ``at`` on by ``tail`` (same segment:
         its id, so its start/end and records stay one course) and unfreeze. ``tail`` must have

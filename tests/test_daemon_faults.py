@@ -55,7 +55,8 @@ def test_a_fault_is_cleared_only_by_reset_naming_it(tmp_path):
         c.start_emulator_process()
         c.wait_for(lambda: c.status().rsi.connected, 20, "the robot to connect")
         c.stop_emulator()  # RSI ends on the controller: the link is lost, a fault
-        st = c.wait_for(lambda: (s := c.status()).fault_kind == "robot-link" and s, 20, "the link fault")
+        st = c.wait_for(lambda: (s := c.status()).fault_kind == "robot-link" and "robot side:" in s.fault and s, 20,
+                        "the link fault with the robot's stop reason")
         c.start_emulator_process()
         c.wait_for(lambda: c.status().rsi.connected, 20, "the robot to reconnect")
         r = c.call("resume")

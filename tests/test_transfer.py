@@ -351,3 +351,29 @@ def test_rejoin_after_a_hold_starts_from_rest_and_meets_the_plan():
         from layla_planner.verify import polyline_distance
         d = polyline_distance(np.c_[qr[:, :3]], q[max(h - 2, 0):j + 2, :3])
         assert d.max() < 1e-6
+
+
+def test_rejoin_works_anywhere_on_a_transfer_that_clears_the_mold():
+    """A hold anywhere along a transfer with retract / vias / descend (rest at each knot): the
+    daemon's rejoin (prepare.rejoin: bounds, ramp, and its own safety check) always finds one,
+    meeting the plan before or at the next knot."""
+    from layla_daemon import prepare
+    from layla_daemon.localcell import DEMO
+    from layla_daemon.transfer import transfer_limits
+    from layla_planner.cell import default_cell
+    from layla_planner.laminate import index_laminate
+    from layla_planner.placement import MoldBox, Placement, course_as_laid
+    from layla_planner.planner import plan_course
+
+    cell = default_cell()
+    robot = cell.robot_model()
+    spec = prepare.robot_spec(robot)
+    idx = index_laminate(DEMO)
+    box = MoldBox.from_index(idx, cell, Placement())
+    home = cell.home()
+    t = plan_course(course_as_laid(idx, 3, 5, cell), cell, robot).trajectory
+    tr, _ = prepare.course_transfer(spec, transfer_limits(robot, cell.transfer), 0.004, home, t.q_array(),
+                                    t.s_array(), box, cell.tcp_matrix(), np.repeat(home[None], 3, 0), home, np.inf)
+    for h in range(3, len(tr) - 2, 29):
+        qr, j = prepare.rejoin(spec, 0.004, tr, h, home, np.inf)
+        assert h < j < len(tr) and np.array_equal(qr[-1], tr[j])
