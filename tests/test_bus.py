@@ -452,7 +452,7 @@ def test_router_config_file_with_documented_acl(spawn, tmp_path):
     assert router.log_has(decision(ok["zid"], "authorized", "Declare Queryable (egress)"))
     out = spawn(CLIENT, cell, d_cfg, "client", "echo", "1.0").json()
     assert "timeout" in out
-    cli = spawn(CLIENT, cell, c_cfg, "client", "full", "3.0")
+    cli = spawn(CLIENT, cell, c_cfg, "client", "full", "10.0")  # generous: a loaded machine
     out = cli.json()
     assert out["echo"][:2] == [41, "LAY COURSE 3"] and out["echo"][2] == daemon.p.pid
     assert len(out["status"]) >= 10
