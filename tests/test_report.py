@@ -441,6 +441,7 @@ def _png_size(path: Path) -> tuple[int, int]:
     return int.from_bytes(b[16:20], "big"), int.from_bytes(b[20:24], "big")
 
 
+@pytest.mark.xdist_group("demo")  # one `layla demo` at a time: the demo's cell name is fixed
 def test_report_of_an_emulated_run(emulated_run, tmp_path, capsys):
     out = tmp_path / "report"
     assert layla(["report", str(emulated_run), "--out", str(out)]) == 0

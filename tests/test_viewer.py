@@ -381,6 +381,7 @@ def _children(pid: int) -> list[int]:
 
 
 @needs_chromium
+@pytest.mark.xdist_group("demo")  # one `layla demo` at a time: the demo's cell name is fixed
 def test_live_view_against_demo(browser, tmp_path):
     work = tmp_path / "demo"
     demo = subprocess.Popen([sys.executable, "-m", "cli", "demo", "--plain", "--dir", str(work), "--layer", "3"],
