@@ -20,6 +20,9 @@ from pathlib import Path
 
 HOME_DEG = (90.0, -59.6, 59.6, 0.0, 90.0, 0.0)
 
+#: The demo's cell name: fixed, so that a second terminal finds it (``--cell DIR/cell.toml``).
+DEMO_CELL = "layla-demo"
+
 
 def register(subparsers) -> None:
     p = subparsers.add_parser(
@@ -27,13 +30,18 @@ def register(subparsers) -> None:
         description="Start the RSI emulator (a simulated KUKA KR C4), the planner and the daemon as "
                     "separate processes on loopback, enqueue the shipped demo laminate (two layers, "
                     "six courses), follow the deposition and print a summary. Nothing to install "
-                    "beside LayLa; files go to ./layla-demo/.",
+                    "beside LayLa; files go to ./layla-demo/. The cell is named layla-demo: watch it "
+                    "from another terminal with 'layla status --cell layla-demo/cell.toml' (or 'layla "
+                    "view --live --cell ...'); 'layla report layla-demo' reports the last run.",
         formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--laminate", default="demo", metavar="FILE", help="laminate to lay (default: the shipped demo)")
     p.add_argument("--layer", type=int, action="append", metavar="L", help="layer(s) to lay (default: all)")
     p.add_argument("--dir", default="layla-demo", metavar="DIR", help="working directory (default ./layla-demo)")
     p.add_argument("--timeout", type=float, default=110.0, metavar="S", help="give up after S seconds (default 110)")
     p.add_argument("--plain", action="store_true", help="progress lines instead of the live view")
+    p.add_argument("--name", default=DEMO_CELL, metavar="NAME",
+                   help=f"cell name (default {DEMO_CELL}: 'layla status --cell DIR/cell.toml' attaches from "
+                        "another terminal; give another name to run two demos at once)")
     p.set_defaults(func=run)
 
 
@@ -45,15 +53,16 @@ def free_udp_port() -> int:
 
 
 def write_cell(path: Path, name: str, rsi_port: int, records: Path, queue: Path) -> None:
-    path.write_text(f"""# LayLa demo cell: the reference cell on loopback
-name = "{name}"
-records_dir = "{records}"
-queue_db = "{queue}"
+    """The demo's cell file: the reference cell on loopback, every key written (commented)."""
+    import msgspec
 
-[rsi]
-listen_host = "127.0.0.1"
-listen_port = {rsi_port}
-""")
+    from layla_planner.cell import cell_toml, default_cell
+
+    d = default_cell()
+    cfg = msgspec.structs.replace(d, name=name, records_dir=str(records), queue_db=str(queue),
+                                  rsi=msgspec.structs.replace(d.rsi, listen_host="127.0.0.1", listen_port=rsi_port))
+    path.write_text(cell_toml(cfg, header="LayLa demo cell ('layla demo'): the reference cell on loopback, "
+                                          "RSI on a free UDP port."))
 
 
 def spawn(procs: dict[str, subprocess.Popen], work: Path, name: str, argv: list[str]) -> subprocess.Popen:
@@ -114,6 +123,53 @@ def stop_processes(procs: dict[str, subprocess.Popen], timeout: float = 10.0) ->
     return codes
 
 
+def cell_running(name: str) -> bool:
+    """True when a daemon of cell ``name`` runs on this machine (its loopback rendezvous port,
+    :func:`layla_planner.bus.rendezvous_endpoints`, is taken)."""
+    import errno
+
+    from layla_planner import bus
+
+    host, port = bus.rendezvous_endpoints(name)["daemon"].removeprefix("tcp/").rsplit(":", 1)
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # a port in TIME_WAIT is free
+        try:
+            s.bind((host, int(port)))
+        except OSError as e:
+            return e.errno == errno.EADDRINUSE
+    return False
+
+
+def _last_line(log: Path) -> str:
+    try:
+        lines = [ln for ln in log.read_text(errors="replace").splitlines() if ln.strip()]
+    except OSError:
+        return ""
+    return lines[-1] if lines else ""
+
+
+def _wait_daemon(s, keys, procs: dict[str, subprocess.Popen], work: Path, timeout: float = 30.0) -> None:
+    """Until the daemon answers ``status``; a planner or daemon that exited meanwhile (e.g. a
+    demo of the same name already running) is reported with the last line of its log."""
+    from layla_planner import bus
+    from layla_planner.messages import Empty, Status
+
+    from .common import CommandError
+
+    t_end = time.monotonic() + timeout
+    while True:
+        for name, p in procs.items():
+            if p.poll() is not None:
+                log = work / f"{name}.log"
+                raise CommandError(f"the {name} process exited ({p.returncode}): {_last_line(log)} (log: {log})", 1)
+        try:
+            bus.call(s, keys.cmd("status"), Empty(), Status, timeout=min(2.0, max(t_end - time.monotonic(), 0.1)))
+            return
+        except bus.BusTimeout:
+            if time.monotonic() >= t_end:
+                raise
+
+
 def run(args) -> int:
     from layla_planner import bus
     from layla_planner.cell import load_cell
@@ -124,6 +180,10 @@ def run(args) -> int:
     from .status_cmd import render, status_line
 
     console = make_console()
+    if cell_running(args.name):  # its clients would talk to that daemon, not to ours
+        raise CommandError(f"a cell named {args.name!r} is already running on this machine (another "
+                           f"'layla demo'?): watch it with 'layla status --cell DIR/cell.toml', or give this "
+                           f"demo another --name")
     work = Path(args.dir).resolve()
     work.mkdir(parents=True, exist_ok=True)
     records = work / "records"
@@ -132,7 +192,7 @@ def run(args) -> int:
         f.unlink(missing_ok=True)
     rsi_port = free_udp_port()
     cell_file = work / "cell.toml"
-    write_cell(cell_file, f"demo{os.getpid()}", rsi_port, records, queue)
+    write_cell(cell_file, args.name, rsi_port, records, queue)
     cell = load_cell(cell_file)
     items = expand([args.laminate], args.layer, None, False)
     console.print(f"LayLa demo: {len(items)} courses of {Path(items[0].source).name} on an emulated KUKA KR 210 "
@@ -145,7 +205,9 @@ def run(args) -> int:
     st = None
     try:
         with bus.session(cell.zenoh, cell=cell.name, role="client") as s:
-            bus.call(s, keys.cmd("status"), Empty(), Status, timeout=30.0)  # the daemon is up
+            _wait_daemon(s, keys, procs, work)
+            console.print(f"watch it from another terminal:  layla status --cell {cell_file}\n"
+                          f"                             or  layla view --live --cell {cell_file}")
             start_emulator(procs, work, rsi_port)  # the robot starts RSI
             _msg, ids = send_enqueue(cell, course_data(items, cell), 30.0, session=s)
             ids = set(ids)
@@ -162,7 +224,9 @@ def run(args) -> int:
                 while time.monotonic() - t0 < args.timeout:
                     for name, p in procs.items():
                         if p.poll() is not None:
-                            raise CommandError(f"the {name} process exited ({p.returncode}); see {work / (name + '.log')}", 1)
+                            log = work / f"{name}.log"
+                            raise CommandError(f"the {name} process exited ({p.returncode}): {_last_line(log)} "
+                                               f"(log: {log})", 1)
                     st = bus.call(s, keys.cmd("status"), Empty(), Status, timeout=5.0)
                     if live is not None:
                         live.update(render(st))
@@ -211,6 +275,7 @@ def _summary(console, jobs, records: Path, elapsed: float, ok: bool, codes, work
         if j.state not in ("done",):
             console.print(f"  job {j.id} L{j.layer} C{j.course} {j.state}: {j.reason}")
     console.print(f"{n_done} of {len(jobs)} courses laid in {elapsed:.1f} s; records in {records}")
+    console.print(f"accuracy report of this run: layla report {work} --out {work / 'report'}")
     bad = {k: v for k, v in codes.items() if v not in (0, None, -15)}
     if bad:
         console.print(f"process exit codes: {bad} (logs in {work})")

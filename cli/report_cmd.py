@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import time
@@ -28,7 +29,8 @@ joints' request, command and actual motion against their limits; RSI reply laten
 replies, lost packets; the laser power against the power the measured speed needs.
 
 RUN_DIR is a daemon run directory (records_dir/run-YYYYmmdd-HHMMSS), a records directory, a
-'layla demo' directory or a single record CSV; several may be given. Each course is re-planned
+'layla demo' directory or a single record CSV; several may be given. Of a directory holding
+several runs only the newest is reported, unless --all. Each course is re-planned
 from its laminate file with the cell it was laid with: --cell, else the nearest cell.toml in
 or above the record's directory (a 'layla demo' directory has one), else the cell every
 command finds ($LAYLA_CELL, ./cell.toml, /etc/layla/cell.toml, else the built-in one).
@@ -73,6 +75,9 @@ def register(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--out", "-o", default="layla-report", metavar="DIR",
                    help="output directory (default ./layla-report)")
     p.add_argument("--cell", metavar="CELL.toml", help="cell the courses were laid with (default: see above)")
+    p.add_argument("--all", action="store_true",
+                   help="every run under each RUN_DIR (default: only the newest run in each, e.g. the last "
+                        "'layla demo' of a demo directory)")
     p.add_argument("--no-plots", action="store_true", help="tables only (no matplotlib needed)")
     p.add_argument("--reference", action="store_true",
                    help="lay circularPath and simplePath on the emulator first and compare with the "
@@ -112,7 +117,8 @@ def lay_reference(out: Path, console, timeout: float = 150.0, attempts: int = 2)
             with open(log, "w") as f:
                 try:
                     rc = subprocess.run([sys.executable, "-m", "cli", "demo", "--plain", "--dir", str(d),
-                                         "--laminate", name, "--timeout", str(timeout)], stdout=f,
+                                         "--laminate", name, "--timeout", str(timeout),
+                                         "--name", f"layla-reference-{os.getpid()}"], stdout=f,
                                         stderr=subprocess.STDOUT, timeout=timeout + 60).returncode
                 except subprocess.TimeoutExpired:
                     rc = -1
@@ -152,6 +158,11 @@ def run(args) -> int:
         found = rp.find_records(r)
         if not found:
             raise CommandError(f"{r}: no course records (L*_C*_job*.csv) found")
+        if not args.all:
+            found, older = rp.newest_run(found)
+            if older:
+                console.print(f"{r}: the newest run, {found[0].parent}; {len(older)} older run(s) left out "
+                              f"(--all to report them too)")
         records += found
     out.mkdir(parents=True, exist_ok=True)
     if args.reference:

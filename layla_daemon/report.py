@@ -214,6 +214,29 @@ def find_records(path: str | Path) -> list[Path]:
     return sorted(found, key=key)
 
 
+def newest_run(records: list[Path]) -> tuple[list[Path], list[Path]]:
+    """The records of the newest run among ``records`` (a run: the directory a record is in),
+    and the older run directories left out.
+
+    The daemon names its runs ``run-YYYYmmdd-HHMMSS``: newest is the greatest such name; runs
+    named otherwise are ordered by their directories' modification time, after the named ones."""
+    runs = sorted({f.parent for f in records}, key=_run_order)
+    if len(runs) <= 1:
+        return list(records), []
+    return [f for f in records if f.parent == runs[-1]], runs[:-1]
+
+
+def _run_order(d: Path) -> tuple:
+    import re
+
+    m = re.fullmatch(r"run-(\d{8}-\d{6})(?:[-_.].*)?", d.name)
+    try:
+        mtime = d.stat().st_mtime
+    except OSError:
+        mtime = 0.0
+    return (1, m.group(1), mtime, str(d)) if m else (0, "", mtime, str(d))
+
+
 def replan(summary: dict[str, Any], cell, robot: RobotModel | None = None,
            cmd0: np.ndarray | None = None) -> tuple[PlanData, list[str]]:
     """Re-plan the course a record came from (laminate file named in its summary).

@@ -119,7 +119,8 @@ def test_init_refuses_to_overwrite_and_names(no_cell_env, capsys):
 
 def test_shipped_reference_cell_is_what_init_writes():
     """The package ships ``data/cells/reference.toml`` (pyproject package-data): the same text."""
-    assert shipped_cell_path().read_text() == init_text()
+    assert shipped_cell_path().read_text() == init_text(), (
+        "regenerate it: layla cell init --force layla_planner/data/cells/reference.toml")
     assert '"data/cells/*.toml"' in (ROOT / "pyproject.toml").read_text()
 
 

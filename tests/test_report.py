@@ -13,6 +13,7 @@ figures.
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -23,7 +24,7 @@ import pytest
 from cli.main import main as layla
 from layla_daemon import report as rp
 from layla_daemon.records import write_course_record
-from layla_planner.cell import default_cell
+from layla_planner.cell import default_cell, load_cell
 from layla_planner.kinematics import branch_of, fk, ik_branch
 from layla_planner.laminate import read_course
 from layla_planner.planner import plan_course
@@ -418,6 +419,50 @@ def test_cli_on_synthetic_records(tmp_path, planned, cell, robot, capsys):
     assert "nothing to report" in capsys.readouterr().err
 
 
+def test_cli_reports_the_newest_run_unless_all(tmp_path, planned, cell, robot, capsys):
+    """A records directory with two runs (a demo directory after two demos): the newest only,
+    saying what it left out; --all reports both, the same job of each run told apart."""
+    course, res = planned
+    q = res.trajectory.q_array()
+    old = tmp_path / "records" / "run-20250101-000000"
+    new = tmp_path / "records" / "run-20250102-093000"
+    for job in (1, 2):
+        write_record(old, course, res, q, delayed(q, 5), robot, cell, job_id=job)
+    write_record(new, course, res, q, delayed(offset_joints(res, robot, cell, 0.1e-3), 5), robot, cell, job_id=1)
+    out = tmp_path / "rep"
+    assert layla(["report", str(tmp_path), "--out", str(out), "--no-plots"]) == 0
+    text = capsys.readouterr().out
+    assert f"the newest run, {new}; 1 older run(s) left out (--all" in " ".join(text.split())
+    data = json.loads((out / "report.json").read_text())
+    assert [(Path(c["csv"]).parent, c["job_id"]) for c in data["courses"]] == [(new, 1)]
+    assert data["courses"][0]["figures"]["path_error_mean"] == pytest.approx(0.1e-3, abs=5e-6)
+    assert layla(["report", str(tmp_path), "--all", "--out", str(out), "--no-plots"]) == 0
+    assert "older run" not in capsys.readouterr().out
+    data = json.loads((out / "report.json").read_text())
+    assert sorted((Path(c["csv"]).parent.name, c["job_id"]) for c in data["courses"]) == [
+        (old.name, 1), (old.name, 2), (new.name, 1)]
+    # one run directory given: that run, nothing left out
+    assert layla(["report", str(old), "--out", str(out), "--no-plots"]) == 0
+    assert "older run" not in capsys.readouterr().out
+    assert len(json.loads((out / "report.json").read_text())["courses"]) == 2
+
+
+def test_newest_run_order(tmp_path):
+    import os
+
+    files = []
+    for name, mtime in (("run-20251231-235959", 300), ("run-20260101-000001", 100), ("other", 900)):
+        d = tmp_path / name
+        d.mkdir()
+        files.append(d / "L1_C1_job1.csv")
+        os.utime(d, (mtime, mtime))
+    newest, older = rp.newest_run(files)
+    # named runs by their time stamp (not mtime), a directory named otherwise before them
+    assert newest == [tmp_path / "run-20260101-000001" / "L1_C1_job1.csv"]
+    assert older == [tmp_path / "other", tmp_path / "run-20251231-235959"]
+    assert rp.newest_run(files[:1]) == (files[:1], [])
+
+
 # ------------------------------------------------------------------------------------------------
 # a real emulated run: planner → daemon → RSI emulator (layla demo, one layer of three courses)
 # ------------------------------------------------------------------------------------------------
@@ -425,9 +470,11 @@ def test_cli_on_synthetic_records(tmp_path, planned, cell, robot, capsys):
 def emulated_run(tmp_path_factory):
     for attempt in range(2):  # on a loaded machine the emulated robot may stop with an RSI timeout
         work = tmp_path_factory.mktemp("report_demo")
-        p = subprocess.run([sys.executable, "-m", "cli", "demo", "--plain", "--dir", str(work), "--layer", "3"],
+        p = subprocess.run([sys.executable, "-m", "cli", "demo", "--plain", "--dir", str(work), "--layer", "3",
+                            "--name", f"report-demo-{os.getpid()}"],  # not the fixed name: runs in parallel
                            cwd=ROOT, capture_output=True, text=True, timeout=180)
         if p.returncode == 0:
+            (work / "demo.out").write_text(p.stdout)
             break
     if p.returncode != 0:
         logs = "\n".join(f"--- {f.name}\n{f.read_text()[-3000:]}" for f in work.glob("*.log"))
@@ -439,6 +486,16 @@ def _png_size(path: Path) -> tuple[int, int]:
     b = path.read_bytes()
     assert b[:8] == b"\x89PNG\r\n\x1a\n", path
     return int.from_bytes(b[16:20], "big"), int.from_bytes(b[20:24], "big")
+
+
+@pytest.mark.xdist_group("demo")
+def test_demo_says_how_to_attach_and_report(emulated_run):
+    """The demo names its cell file for a second terminal and the report of this run."""
+    out = " ".join((emulated_run / "demo.out").read_text().split())
+    cell_file = emulated_run / "cell.toml"
+    assert f"watch it from another terminal: layla status --cell {cell_file} or layla view --live --cell {cell_file}" in out
+    assert f"accuracy report of this run: layla report {emulated_run} --out {emulated_run / 'report'}" in out
+    assert load_cell(cell_file).name == f"report-demo-{os.getpid()}"
 
 
 @pytest.mark.xdist_group("demo")  # one `layla demo` at a time: the demo's cell name is fixed

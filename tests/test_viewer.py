@@ -384,7 +384,8 @@ def _children(pid: int) -> list[int]:
 @pytest.mark.xdist_group("demo")  # one `layla demo` at a time: the demo's cell name is fixed
 def test_live_view_against_demo(browser, tmp_path):
     work = tmp_path / "demo"
-    demo = subprocess.Popen([sys.executable, "-m", "cli", "demo", "--plain", "--dir", str(work), "--layer", "3"],
+    demo = subprocess.Popen([sys.executable, "-m", "cli", "demo", "--plain", "--dir", str(work), "--layer", "3",
+                             "--name", f"viewer-demo-{os.getpid()}"],
                             cwd=ROOT, stdout=open(tmp_path / "demo.out", "w"), stderr=subprocess.STDOUT)
     children: set[int] = set()
     app = None

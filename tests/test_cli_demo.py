@@ -1,0 +1,48 @@
+"""`layla demo`: its fixed cell name, the cell file it writes, and refusing to share a name.
+
+The full emulated demo runs in test_report.py (its output checked there: the attach commands)."""
+
+from __future__ import annotations
+
+import os
+import socket
+
+import msgspec
+
+from cli.demo_cmd import DEMO_CELL, cell_running, write_cell
+from cli.main import build_parser, main
+from layla_planner import bus
+from layla_planner.cell import default_cell, load_cell
+
+
+def test_fixed_name_by_default():
+    args = build_parser().parse_args(["demo"])
+    assert args.name == DEMO_CELL == "layla-demo"
+    assert build_parser().parse_args(["demo", "--name", "other"]).name == "other"
+
+
+def test_cell_file_is_the_reference_cell_on_loopback(tmp_path):
+    f = tmp_path / "cell.toml"
+    write_cell(f, "layla-demo", 49999, tmp_path / 'rec "x"', tmp_path / "q.sqlite")
+    cell = load_cell(f)
+    d = default_cell()
+    assert cell == msgspec.structs.replace(
+        d, name="layla-demo", records_dir=str(tmp_path / 'rec "x"'), queue_db=str(tmp_path / "q.sqlite"),
+        rsi=msgspec.structs.replace(d.rsi, listen_host="127.0.0.1", listen_port=49999))
+    assert "# RSI link to the robot controller." in f.read_text()  # commented, every key
+
+
+def test_refuses_a_name_already_running(tmp_path, capsys):
+    """A daemon of that name on this machine (its rendezvous port listening): no second demo,
+    whose commands would go to the running one's daemon."""
+    name = f"demo-test-{os.getpid()}"
+    assert not cell_running(name)
+    host, port = bus.rendezvous_endpoints(name)["daemon"].removeprefix("tcp/").rsplit(":", 1)
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((host, int(port)))
+        s.listen()
+        assert cell_running(name)
+        assert main(["demo", "--name", name, "--dir", str(tmp_path / "d")]) == 2
+    assert f"a cell named {name!r} is already running on this machine" in capsys.readouterr().err
+    assert not (tmp_path / "d").exists()  # nothing started, nothing written
+    assert not cell_running(name)
