@@ -438,7 +438,7 @@ def test_router_config_file_with_documented_acl(spawn, tmp_path):
     rogue.p.kill()
     rogue.wait(5)
     # the daemon serves; the CLI calls it and receives status
-    daemon = spawn(SERVER, cell, d_cfg, "daemon", "25")
+    daemon = spawn(SERVER, cell, d_cfg, "daemon", "90")  # until "stop" (a loaded machine is slow)
     daemon_zid = daemon.line("ready").split()[1]
     assert router.log_has(decision(daemon_zid, "authorized", "Declare Queryable (ingress)"))
     # the daemon's credentials may not call commands: the router does not tell such a session
@@ -453,7 +453,7 @@ def test_router_config_file_with_documented_acl(spawn, tmp_path):
     out = spawn(CLIENT, cell, d_cfg, "client", "echo", "1.0").json()
     assert "timeout" in out
     cli = spawn(CLIENT, cell, c_cfg, "client", "full", "10.0")  # generous: a loaded machine
-    out = cli.json()
+    out = cli.json(60.0)
     assert out["echo"][:2] == [41, "LAY COURSE 3"] and out["echo"][2] == daemon.p.pid
     assert len(out["status"]) >= 10
     assert cli.wait(5) == 0
