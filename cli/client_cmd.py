@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import argparse
 
-from .common import add_cell_option
+from .common import add_cell_option, add_selection_options
 
 
 def _cell_arg(p) -> None:
@@ -26,13 +26,12 @@ def register(subparsers) -> None:
                     "'layla plan --sequence' does; --file-order keeps the file's order); chosen courses keep "
                     "the order given. The files are read here, with your permissions (regular files only), "
                     "and the courses are sent to the daemon as laid; it needs the cell's operator token file.",
-        epilog="examples:\n  layla enqueue demo --layer 1\n  layla enqueue part.txt --layer 5 --course 3 4 9\n"
+        epilog="examples:\n  layla enqueue demo --layer 1\n  layla enqueue part.txt --layer 5 --course 3,4,9\n"
+               "  layla enqueue part.txt --layer 1-3 --course 1-10\n"
                "  layla enqueue a.txt b.txt            (every course of both files)",
         formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("files", nargs="+", metavar="FILE", help="laminate file(s), or the name of a shipped sample")
-    p.add_argument("--layer", "-l", type=int, action="append", metavar="L",
-                   help="layer number (repeat for several; default: every layer)")
-    p.add_argument("--course", "-c", type=int, nargs="+", metavar="C", help="course numbers in the layer (default: all)")
+    add_selection_options(p, course_help="course numbers in the layer(s), laid in the order given")
     p.add_argument("--reverse", action="store_true", help="lay the courses in the opposite direction")
     p.add_argument("--file-order", action="store_true",
                    help="lay whole layers in file order (default: each layer ordered for the shortest "
@@ -294,10 +293,9 @@ def expand(files, layers, courses, reverse, *, order: str = "sequence", allow_re
             items += [CourseSpec(source=source, layer=la, course=c, reversed=rev)
                       for la, c, rev in lp.laying_order()]
             continue
-        for layer in (layers or idx.layers()):
-            for entry in idx.select(layer, courses):
-                items.append(CourseSpec(source=source, layer=entry.layer, course=entry.course,
-                                        reversed=reverse))
+        for entry in idx.select(layers or None, courses):
+            items.append(CourseSpec(source=source, layer=entry.layer, course=entry.course,
+                                    reversed=reverse))
     return items
 
 

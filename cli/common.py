@@ -113,8 +113,12 @@ def course_numbers(text: str) -> list[int]:
             a = int(lo)
             b = int(hi) if sep else a
         except ValueError:
-            raise argparse.ArgumentTypeError(f"expected course numbers like 5, 1-4 or 1,3,7-9; "
-                                             f"got {text!r}") from None
+            hint = ""
+            if ":" in text:
+                lay, _, crs = text.partition(":")
+                hint = f" (a LAYER:COURSE pair? say --layer {lay} --course {crs})"
+            raise argparse.ArgumentTypeError(f"expected numbers like 5, 1-4 or 1,3,7-9; "
+                                             f"got {text!r}{hint}") from None
         if a < 0 or b < a:
             raise argparse.ArgumentTypeError(f"bad course range {part!r}")
         if b - a > 100000:
@@ -123,6 +127,40 @@ def course_numbers(text: str) -> list[int]:
     if not out:
         raise argparse.ArgumentTypeError(f"no course number in {text!r}")
     return out
+
+
+class _NumberList(argparse.Action):
+    """Collects ``--layer``/``--course`` values: each a :func:`course_numbers` spec; several
+    values and repeated options add up, in the order given, duplicates dropped."""
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        groups = values if self.nargs not in (None, "?") else [values]
+        out = list(getattr(namespace, self.dest, None) or [])
+        for group in groups:
+            out += [n for n in group if n not in out]
+        setattr(namespace, self.dest, out)
+
+
+#: The one selection grammar, for every command's help.
+SELECTION_HELP = "5, 1-4 or 1,3,7-9; may be repeated"
+
+
+def add_selection_options(parser: argparse.ArgumentParser, *, layer_help: str = "",
+                          course_help: str | None = "", short: bool = True) -> None:
+    """``--layer`` and ``--course`` (``course_help=None``: no ``--course``) of a command that
+    selects courses, in the one grammar of :func:`course_numbers` (``--layer 1,3 --course 1-3,7``).
+
+    Both end up as a list of numbers (or None: every layer / course). ``--course`` also takes
+    several specs after one flag (``--course 6 7 8``); ``--layer`` one per flag, so that a file
+    argument after it is not taken for a layer."""
+    lflags = ["--layer", "-l"] if short else ["--layer"]
+    parser.add_argument(*lflags, type=course_numbers, action=_NumberList, metavar="L",
+                        help=(layer_help or "layer numbers") + f" ({SELECTION_HELP}; default: every layer)")
+    if course_help is not None:
+        cflags = ["--course", "-c"] if short else ["--course"]
+        parser.add_argument(*cflags, type=course_numbers, action=_NumberList, nargs="+", metavar="C",
+                            help=(course_help or "course numbers") + f" ({SELECTION_HELP}, or several after "
+                                 "one --course; default: every course)")
 
 
 def laydown_speed(text: str) -> float:

@@ -18,6 +18,8 @@ import sys
 import time
 from pathlib import Path
 
+from .common import add_selection_options
+
 HOME_DEG = (90.0, -59.6, 59.6, 0.0, 90.0, 0.0)
 
 #: The demo's cell name: fixed, so that a second terminal finds it (``--cell DIR/cell.toml``).
@@ -35,7 +37,7 @@ def register(subparsers) -> None:
                     "view --live --cell ...'); 'layla report layla-demo' reports the last run.",
         formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--laminate", default="demo", metavar="FILE", help="laminate to lay (default: the shipped demo)")
-    p.add_argument("--layer", type=int, action="append", metavar="L", help="layer(s) to lay (default: all)")
+    add_selection_options(p, layer_help="layers to lay", course_help=None, short=False)
     p.add_argument("--dir", default="layla-demo", metavar="DIR", help="working directory (default ./layla-demo)")
     p.add_argument("--timeout", type=float, default=110.0, metavar="S", help="give up after S seconds (default 110)")
     p.add_argument("--plain", action="store_true", help="progress lines instead of the live view")

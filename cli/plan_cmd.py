@@ -18,7 +18,7 @@ import traceback
 from pathlib import Path
 from typing import Any
 
-from .common import (add_cell_option, EXIT_FAILED, EXIT_OK, CommandError, course_numbers, debug_enabled, is_terminal,
+from .common import (add_cell_option, add_selection_options, EXIT_FAILED, EXIT_OK, CommandError, debug_enabled, is_terminal,
                      laydown_speed, make_console, positive_mm)
 
 NAME = "plan"
@@ -31,7 +31,9 @@ and sample the trajectory at every 4 ms RSI tick. Prints a report per course.
 
 Selection: --layer L --course C plans one course; omit --course to plan every course of the
 layer; omit --layer to plan the whole laminate (--course alone looks the numbers up in every
-layer). Numbers are those of the file's 'Layer N' / 'Course M' headers.
+layer). Numbers are those of the file's 'Layer N' / 'Course M' headers; both options take 5,
+1-4 or 1,3,7-9 and may be repeated, as in every layla command that selects courses
+(--layer 1,3 --course 1-3,7: courses 1-3 and 7 of layers 1 and 3).
 
 Output (--out): for one course, PATH.csv receives the trajectory, columns
 t,phase,a1,a2,a3,a4,a5,a6,laser (t in s from 0 at 4 ms, phase approach/deposit/retract, joints
@@ -121,10 +123,7 @@ def register(subparsers) -> argparse.ArgumentParser:
                    help="laminate file (Layer/Course blocks of 'x y z' waypoints in m). When no "
                         "such file exists, the name of a laminate shipped with LayLa, with or "
                         f"without .txt: {samples}")
-    p.add_argument("--layer", "-l", type=int, metavar="L", help="layer number (default: every layer)")
-    p.add_argument("--course", "-c", type=course_numbers, action="extend", nargs="+", metavar="C",
-                   help="course number(s) in the layer: 5, '5 6 9', 1-4 or 1,3,7-9; may be "
-                        "repeated (default: every course). Planned in the order given")
+    add_selection_options(p, course_help="course numbers in the layer(s), planned in the order given")
     p.add_argument("--speed", type=laydown_speed, metavar="V",
                    help="requested laydown speed, m/s (default: the cell's process.laydown_speed, "
                         "0.1). Reduced, and reported, where a joint limit requires")
@@ -661,7 +660,7 @@ def run(args: argparse.Namespace) -> int:
     path = resolve_laminate(args.file)
     cell = load_cell_arg(args)
     index = index_laminate(path)
-    courses = None if args.course is None else [c for group in args.course for c in group]
+    courses = args.course
     entries = _dedupe(index.select(args.layer, courses))
     for flag in ("allow_reverse", "file_order", "margin", "clearance"):
         if getattr(args, flag, None) not in (None, False) and not args.sequence:

@@ -15,7 +15,7 @@ import sys
 import time
 from pathlib import Path
 
-from .common import EXIT_FAILED, EXIT_OK, CommandError, make_console
+from .common import EXIT_FAILED, EXIT_OK, CommandError, add_selection_options, make_console
 
 NAME = "report"
 HELP = "accuracy report of executed courses: path, laydown speed, joints, RSI, laser (PNG + report.md)"
@@ -46,7 +46,7 @@ minute) and compares them with the published results of the original system on a
 EPILOG = """\
 examples:
   layla report layla-demo --out report/                      # the last demo
-  layla report /var/lib/layla/records/run-20250101-120000 --course 3:5 --course 3:6 --out r/
+  layla report /var/lib/layla/records/run-20250101-120000 --layer 3 --course 5,6 --out r/
   layla report --reference --out reference/                  # lay and compare the reference courses
 
 exit status: 0 every selected course reported, 1 some record could not be analysed (the others
@@ -56,22 +56,12 @@ are reported), 2 usage or input error (nothing to report, bad cell file)."""
 REFERENCE_LAMINATES = ("circularPath", "simplePath")
 
 
-def _course_key(text: str) -> tuple[int, int]:
-    a, sep, b = text.partition(":")
-    try:
-        if not sep:
-            raise ValueError
-        return int(a), int(b)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected LAYER:COURSE like 3:5, got {text!r}") from None
-
-
 def register(subparsers) -> argparse.ArgumentParser:
     p = subparsers.add_parser(NAME, help=HELP, description=DESCRIPTION, epilog=EPILOG,
                               formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("runs", nargs="*", metavar="RUN_DIR", help="run directory, records directory or record CSV")
-    p.add_argument("--course", "-c", type=_course_key, action="append", metavar="L:C",
-                   help="only this layer:course (may be repeated; default every course)")
+    add_selection_options(p, layer_help="only records of these layers",
+                          course_help="only records of these courses (of --layer, or of any layer)")
     p.add_argument("--out", "-o", default="layla-report", metavar="DIR",
                    help="output directory (default ./layla-report)")
     p.add_argument("--cell", metavar="CELL.toml", help="cell the courses were laid with (default: see above)")
@@ -168,8 +158,7 @@ def run(args) -> int:
     if args.reference:
         for d in lay_reference(out, console, args.timeout):
             records += rp.find_records(d)
-    if args.course:
-        want = set(args.course)
+    if args.layer or args.course:
         sel = []
         for f in records:
             js = f.with_suffix(".json")
@@ -177,10 +166,14 @@ def run(args) -> int:
                 s = json.loads(js.read_text())
             except (OSError, ValueError):
                 continue
-            if (int(s.get("layer", -1)), int(s.get("course", -1))) in want:
+            if ((not args.layer or int(s.get("layer", -1)) in args.layer)
+                    and (not args.course or int(s.get("course", -1)) in args.course)):
                 sel.append(f)
         if not sel:
-            raise CommandError("no record of " + ", ".join(f"{a}:{b}" for a, b in sorted(want)))
+            from layla_planner.laminate import _ranges
+
+            raise CommandError("no record of " + " ".join(
+                f"{k} {v}" for k, v in (("layer", _ranges(args.layer)), ("course", _ranges(args.course))) if v))
         records = sel
 
     cells: dict[str, object] = {}

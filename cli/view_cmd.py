@@ -9,7 +9,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from .common import add_cell_option, course_numbers, laydown_speed, positive_mm
+from .common import add_cell_option, add_selection_options, laydown_speed, positive_mm
 
 NAME = "view"
 HELP = "3D view of the cell in the browser: planned playback, live deposition, recorded runs"
@@ -73,9 +73,8 @@ def register(subparsers) -> argparse.ArgumentParser:
     mode.add_argument("--live", action="store_true", help="follow the daemon of the cell over Zenoh")
     mode.add_argument("--record", metavar="RUN_DIR",
                       help="replay a run directory of the daemon's records (or a records directory: its newest run)")
-    p.add_argument("--layer", type=int, metavar="L", help="planned playback: this layer only (default: all)")
-    p.add_argument("--course", type=course_numbers, metavar="C",
-                   help="planned playback: these courses (5, 1-4, 1,3,7-9; of --layer, or of every layer)")
+    add_selection_options(p, layer_help="planned playback: these layers",
+                          course_help="planned playback: these courses (of --layer, or of every layer)", short=False)
     p.add_argument("--speed", type=laydown_speed, metavar="M/S", help="planned playback: requested laydown speed "
                    "(default: the cell's process.laydown_speed)")
     p.add_argument("--max-deviation", type=positive_mm, metavar="MM",

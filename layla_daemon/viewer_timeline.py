@@ -231,7 +231,7 @@ def layer_courses(index, layers) -> dict[tuple, np.ndarray]:
     return out
 
 
-def build_planned(cell, laminate: str | Path, layer: int | None = None, courses: list[int] | None = None,
+def build_planned(cell, laminate: str | Path, layer: int | list[int] | None = None, courses: list[int] | None = None,
                   speed: float | None = None, max_deviation: float | None = None) -> Scenario:
     """Plan the selected courses of ``laminate`` (all when no selection) and lay them in a timeline.
 

@@ -515,15 +515,18 @@ class LaminateIndex:
                                 f"layer {layer} has courses {_ranges(cs)}")
         return e
 
-    def select(self, layer: int | None = None,
+    def select(self, layer: int | Sequence[int] | None = None,
                courses: Sequence[int] | None = None) -> list[CourseEntry]:
         """Entries by layer and course numbers (``None`` = all).
 
         With ``courses`` given the entries come in the order asked (laying order is the
         caller's choice); otherwise in file order. With a ``layer`` every requested course must
         exist in it. With ``layer=None`` the course numbers are looked up in every layer (file
-        order of layers) and a number present in no layer is an error.
+        order of layers) and a number present in no layer is an error. Several layers: the
+        selection of each, in the order given.
         """
+        if layer is not None and not isinstance(layer, int):
+            return [e for lay in layer for e in self.select(int(lay), courses)]
         if layer is not None:
             self._check_layer(layer)
             if courses is None:

@@ -412,8 +412,12 @@ def test_cli_on_synthetic_records(tmp_path, planned, cell, robot, capsys):
     assert data["courses"][1]["figures"]["path_error_mean"] == pytest.approx(0.1e-3, abs=5e-6)
     assert (out / "report.md").read_text().count("## circularPath layer 1 course 1") == 2
     # --course selects; unknown course and empty input are usage errors
-    assert layla(["report", str(run), "--course", "1:1", "--out", str(out), "--no-plots"]) == 0
-    assert layla(["report", str(run), "--course", "2:1", "--out", str(out), "--no-plots"]) == 2
+    assert layla(["report", str(run), "--layer", "1", "--course", "1", "--out", str(out), "--no-plots"]) == 0
+    assert layla(["report", str(run), "--layer", "2", "--course", "1", "--out", str(out), "--no-plots"]) == 2
+    assert "no record of layer 2 course 1" in capsys.readouterr().err
+    # the old LAYER:COURSE form: a usage error that says what to write instead
+    assert layla(["report", str(run), "--course", "1:1", "--out", str(out), "--no-plots"]) == 2
+    assert "(a LAYER:COURSE pair? say --layer 1 --course 1)" in capsys.readouterr().err
     assert layla(["report", str(tmp_path / "rep"), "--out", str(out)]) == 2
     assert layla(["report", "--out", str(out)]) == 2
     assert "nothing to report" in capsys.readouterr().err
