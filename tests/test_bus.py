@@ -72,7 +72,7 @@ SERVER = COMMON + textwrap.dedent("""
         raise ValueError("course 7 not found in flat.txt")
 
     def do_stop(b):
-        stop.set()
+        threading.Timer(0.3, stop.set).start()  # the reply goes out before the session closes
         return pack("stopping")
 
     seq = 0

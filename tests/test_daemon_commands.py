@@ -257,8 +257,13 @@ def test_another_user_cannot_command_the_cell_nor_read_a_file_it_may_not(tmp_pat
             tok = shared / "nobody.token"
             tok.write_text(TOKEN + "\n")
             tok.chmod(0o644)
-            with open(cell_file, "a") as f:
-                f.write(f'\n[commands]\ntoken_file = "{tok}"\n')
+            import msgspec
+
+            from layla_planner.cell import cell_toml, load_cell
+
+            cfg = load_cell(cell_file)
+            cell_file.write_text(cell_toml(msgspec.structs.replace(
+                cfg, commands=msgspec.structs.replace(cfg.commands, token_file=str(tok)))))
             secret = shared / "secret.txt"
             secret.write_text("TOPSECRET-first-line hunter2\n0 0 0\n")
             secret.chmod(0o600)
