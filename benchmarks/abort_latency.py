@@ -42,8 +42,7 @@ def main() -> int:
         for k in range(args.runs):
             (jid,) = c.enqueue([(3, 7)])
             c.resume()
-            c.wait_for(lambda: (s := c.status()).current is not None and s.current.phase == "deposit"
-                       and s.current.s > 0.05, 60, "the deposit")
+            c.wait_deposit()
             t0 = time.monotonic()
             p = subprocess.run([sys.executable, "-m", "cli", "abort", "--cell", str(c.cell_file)],
                                capture_output=True, text=True)

@@ -76,16 +76,14 @@ def _run(work: Path, emu_args: list[str], action=None, courses=COURSES, timeout:
 
 
 def _sigterm(c: Cell) -> None:
-    c.wait_for(lambda: (s := c.status()).current is not None and s.current.phase == "deposit"
-               and s.current.s > 0.05, 60, "a deposit")
+    c.wait_deposit()
     p = c.procs.pop("daemon")
     p.send_signal(signal.SIGTERM)
     p.wait(30)
 
 
 def _abort(c: Cell) -> None:
-    c.wait_for(lambda: (s := c.status()).current is not None and s.current.phase == "deposit"
-               and s.current.s > 0.05, 60, "a deposit")
+    c.wait_deposit()
     c.call("abort")
 
 

@@ -229,6 +229,12 @@ class Cell:
         raise AssertionError(f"timed out after {timeout} s waiting for {what}; last {last!r}; emulator {emu}; "
                              f"logs: {logs}")
 
+    def wait_deposit(self, beyond: float = 0.05, job_id: int | None = None, timeout: float = 60.0) -> Status:
+        """Wait until a course (``job_id``: that one) is being deposited, ``beyond`` m along it."""
+        return self.wait_for(lambda: (s := self.status()).current is not None and s.current.phase == "deposit"
+                             and s.current.s > beyond and (job_id is None or s.current.job_id == job_id) and s,
+                             timeout, "the deposit to be under way")
+
     def wait_final(self, ids, timeout: float = 90.0) -> dict[int, object]:
         def done():
             j = self.jobs(ids)

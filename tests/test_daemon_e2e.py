@@ -114,8 +114,7 @@ def test_abort_stops_along_the_course_within_the_limits_the_robot_saw(tmp_path):
         emu = c.start_emulator_process(log=True)
         (jid,) = c.enqueue([(3, 7)])
         c.resume()
-        c.wait_for(lambda: (s := c.status()).current is not None and s.current.phase == "deposit"
-                   and s.current.s > 0.05, 60, "the deposit to be under way")
+        c.wait_deposit()
         reply = c.call("abort")
         assert "along the course" in reply.message
         job = c.wait_final([jid], 30)[jid]

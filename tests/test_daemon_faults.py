@@ -78,8 +78,7 @@ def test_sigterm_stops_along_the_course_and_ends_rsi_cleanly(tmp_path):
         emu = c.start_emulator_process(log=True)
         (jid,) = c.enqueue([(3, 7)])
         c.resume()
-        c.wait_for(lambda: (s := c.status()).current is not None and s.current.phase == "deposit"
-                   and s.current.s > 0.05, 60, "the deposit to be under way")
+        c.wait_deposit()
         d = c.procs["daemon"]
         d.send_signal(signal.SIGTERM)
         assert d.wait(30) == 0
