@@ -55,16 +55,20 @@ def free_udp_port() -> int:
 
 
 def write_cell(path: Path, name: str, rsi_port: int, records: Path, queue: Path) -> None:
-    """The demo's cell file: the reference cell on loopback, every key written (commented)."""
-    import msgspec
+    """The demo's cell file: the reference cell on loopback. Only the keys that differ from the
+    defaults are written (a file others may append tables to); ``layla cell show`` lists all."""
+    import tomlkit
 
-    from layla_planner.cell import cell_toml, default_cell
-
-    d = default_cell()
-    cfg = msgspec.structs.replace(d, name=name, records_dir=str(records), queue_db=str(queue),
-                                  rsi=msgspec.structs.replace(d.rsi, listen_host="127.0.0.1", listen_port=rsi_port))
-    path.write_text(cell_toml(cfg, header="LayLa demo cell ('layla demo'): the reference cell on loopback, "
-                                          "RSI on a free UDP port."))
+    doc = tomlkit.document()
+    doc.add(tomlkit.comment("LayLa demo cell ('layla demo'): the reference cell on loopback, RSI on a free UDP port."))
+    doc.add(tomlkit.comment(f"Every key and its value: layla cell show --cell {path}"))
+    doc.add(tomlkit.nl())
+    doc.add("name", name)
+    doc.add("records_dir", str(records))
+    doc.add("queue_db", str(queue))
+    doc.add(tomlkit.nl())
+    doc.add("rsi", {"listen_host": "127.0.0.1", "listen_port": int(rsi_port)})
+    path.write_text(tomlkit.dumps(doc))
 
 
 def spawn(procs: dict[str, subprocess.Popen], work: Path, name: str, argv: list[str]) -> subprocess.Popen:

@@ -29,7 +29,12 @@ def test_cell_file_is_the_reference_cell_on_loopback(tmp_path):
     assert cell == msgspec.structs.replace(
         d, name="layla-demo", records_dir=str(tmp_path / 'rec "x"'), queue_db=str(tmp_path / "q.sqlite"),
         rsi=msgspec.structs.replace(d.rsi, listen_host="127.0.0.1", listen_port=49999))
-    assert "# RSI link to the robot controller." in f.read_text()  # commented, every key
+    text = f.read_text()
+    assert f"layla cell show --cell {f}" in text
+    # only what differs from the defaults: a test or a user may append a table
+    assert [ln for ln in text.splitlines() if ln.startswith("[")] == ["[rsi]"]
+    f.write_text(text + '\n[commands]\nafter_failed_job = "pause"\n')
+    assert load_cell(f).commands.after_failed_job == "pause"
 
 
 def test_refuses_a_name_already_running(tmp_path, capsys):
