@@ -303,13 +303,15 @@ def test_robot_that_stops_mid_course_leaves_a_record_of_where(tmp_path):
     with Cell(tmp_path) as c:
         c.start_planner()
         c.start_daemon()
-        c.start_emulator_process(["--stall-at", "6.0", "--stall-kind", "link"])  # the network goes silent
+        emu = c.start_emulator_process()
         ids = c.enqueue([(1, 8)])
         c.resume()
+        c.wait_deposit(0.03)
+        emu.proc.kill()  # the robot goes silent mid-deposit (cable, controller gone)
         job = c.wait_final(ids, timeout=60)[ids[0]]
         assert job.state == "interrupted"
-        assert "stopped sending" in job.reason
-        assert job.interrupted_at_s is not None
+        assert "stopped sending" in job.reason and "during deposit" in job.reason, job.reason
+        assert job.interrupted_at_s is not None and job.interrupted_at_s > 0.03
         rec = c.record(job)
         assert rec["outcome"] == "interrupted" and rec["interrupted_at_s"] == job.interrupted_at_s
         st = c.status()
