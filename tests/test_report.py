@@ -516,6 +516,11 @@ def test_report_of_an_emulated_run(emulated_run, tmp_path, capsys):
     for c in courses:
         f = c["figures"]
         summ = json.loads(Path(c["csv"]).with_suffix(".json").read_text())
+        if f"rejoined job {c['job_id']}:" in (emulated_run / "daemon.log").read_text():
+            # the robot stood still for cycles and the daemon rejoined the plan with a ramp
+            # (a loaded machine): those commands are not planned samples, and the report says so
+            assert any("not samples of the re-planned course" in w for w in c["warnings"]), c["warnings"]
+            continue
         assert not c["warnings"]
         # the daemon's verdict: done — or, only where the robot itself missed cycles (a loaded
         # machine: late replies it held, packets it skipped), deviated for the speed dips those
