@@ -19,7 +19,6 @@ import msgspec
 import numpy as np
 
 from .robot import DEFAULT_ROBOT, RobotModel, load_robot
-from .transforms import transform
 
 
 class ConfigError(ValueError):
@@ -36,6 +35,8 @@ class Frame(msgspec.Struct, forbid_unknown_fields=True):
 
     def matrix(self) -> np.ndarray:
         """4×4 homogeneous transform."""
+        from .transforms import transform  # scipy: loaded when a frame is first needed
+
         return transform(self.xyz, np.radians(self.rpy_deg))
 
 

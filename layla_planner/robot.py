@@ -15,9 +15,12 @@ from dataclasses import dataclass, field
 from functools import lru_cache
 from importlib import resources
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-import pinocchio as pin
+
+if TYPE_CHECKING:
+    import pinocchio as pin
 
 #: Robot shipped with LayLa and used when a cell names no other.
 DEFAULT_ROBOT = "kr210_r2700_extra"
@@ -106,6 +109,8 @@ def load_robot(name: str = DEFAULT_ROBOT, acc_max: float | np.ndarray = 2.0,
 
 @lru_cache(maxsize=8)
 def _load_cached(path: str) -> RobotModel:
+    import pinocchio as pin  # here, not at import: clients that only read the cell stay light
+
     model = pin.buildModelFromUrdf(path)
     names = tuple(model.names[1:])  # names[0] is 'universe'
     if model.nq != 6 or len(names) != 6:
