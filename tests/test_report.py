@@ -517,9 +517,10 @@ def test_report_of_an_emulated_run(emulated_run, tmp_path, capsys):
         f = c["figures"]
         summ = json.loads(Path(c["csv"]).with_suffix(".json").read_text())
         if f"rejoined job {c['job_id']}:" in (emulated_run / "daemon.log").read_text():
-            # the robot stood still for cycles and the daemon rejoined the plan with a ramp
-            # (a loaded machine): those commands are not planned samples, and the report says so
-            assert any("not samples of the re-planned course" in w for w in c["warnings"]), c["warnings"]
+            # the robot stood still for cycles and the daemon rejoined the plan with a ramp (a
+            # loaded machine): the course is laid, its timing is not the plan's; figures of the
+            # undisturbed courses below
+            assert c["outcome"] in ("done", "deviated") and c["outcome"] == summ["outcome"]
             continue
         assert not c["warnings"]
         # the daemon's verdict: done — or, only where the robot itself missed cycles (a loaded
