@@ -106,4 +106,17 @@ def rejoin(spec: RobotSpec, dt: float, q: np.ndarray, h: int, rsi_start, axiscor
                 return qr, j
             why = f"the rejoin fails the safety check: {chk.message}"
         A, J = A / 2, J / 2
+    # near a rest of the plan (a via, the end): the plan itself may continue from the hold, or a
+    # short rest-to-rest move reaches that rest and the plan goes on from there
+    if h + 1 < len(q) and check_commands(q[h + 1:], held, robot, rsi_start, axiscorr, dt).ok:
+        return q[h + 1:h + 2].copy(), h + 1
+    step = np.diff(u)
+    rest = h + 1 + np.flatnonzero(step[h + 1:] <= 1e-3 * float(step.max()))
+    for k in list(rest[:3]) + [len(q) - 1]:
+        k = int(k)
+        qt = plan_transfer(q[h], q[k], (np.asarray(robot.vel_max, float), 0.5 * np.asarray(robot.acc_max, float),
+                                        0.5 * np.asarray(robot.jerk_max, float)), dt)
+        qt[-1] = q[k]
+        if check_commands(np.concatenate((qt, q[k + 1:])), held, robot, rsi_start, axiscorr, dt).ok:
+            return qt, k
     raise TransferError(why)

@@ -818,13 +818,13 @@ def plan_rejoin(q_ticks: np.ndarray, h: int, dt: float, u_acc_max: float, u_jerk
     # candidates: ticks further and further ahead, and last the next tick where the plan itself
     # is at rest (a via of a transfer, the segment's end), reached rest to rest
     step = np.diff(u)
-    rest = h + 1 + np.flatnonzero(step[h + 1:] <= 1e-12)
+    # at rest (a via of a transfer: rest-to-rest moves meet there), or nearly: a jerk-limited
+    # start moves ~J·dt³/6 in its first tick, orders of magnitude below the cruising step
+    rest = h + 1 + np.flatnonzero(step[h + 1:] <= 1e-3 * float(step.max()))
     j_rest = int(rest[0]) if rest.size else n - 1
     cands = np.unique(np.clip(h + np.round(3 * 1.5 ** np.arange(30)).astype(int), h + 3, j_rest))
     for j in list(cands[cands < j_rest]) + [j_rest]:
         uj, vj, aj = (float(x) for x in tick_state(u[max(0, j - 3):j + 1], dt))
-        if j == j_rest:
-            vj = aj = 0.0
         inp = InputParameter(1)
         inp.current_position, inp.current_velocity, inp.current_acceleration = [u[h]], [0.0], [0.0]
         inp.target_position, inp.target_velocity, inp.target_acceleration = [uj], [max(vj, 0.0)], [aj]

@@ -374,6 +374,6 @@ def test_rejoin_works_anywhere_on_a_transfer_that_clears_the_mold():
     t = plan_course(course_as_laid(idx, 3, 5, cell), cell, robot).trajectory
     tr, _ = prepare.course_transfer(spec, transfer_limits(robot, cell.transfer), 0.004, home, t.q_array(),
                                     t.s_array(), box, cell.tcp_matrix(), np.repeat(home[None], 3, 0), home, np.inf)
-    for h in range(3, len(tr) - 2, 29):
+    for h in range(3, len(tr) - 2, 7):
         qr, j = prepare.rejoin(spec, 0.004, tr, h, home, np.inf)
         assert h < j < len(tr) and np.array_equal(qr[-1], tr[j])
