@@ -413,8 +413,10 @@ class Controller:
         """Limit monitors on the commanded position ``q`` (deg); None if all is well.
 
         ``held``: the robot held its last correction this cycle (HOLDON): ``q`` is the previous
-        command again, checked against the software limits but not added to the history of the
-        acceleration / jerk monitors (they judge the commands the sensor sent)."""
+        command again, checked against the software limits; a single held cycle is not added to
+        the history of the acceleration / jerk monitors (they judge the commands the sensor sent,
+        which a resend continues smoothly), but from the second held cycle in a row on the axes
+        stand still and the history records that rest: the sensor must restart from it."""
         h = self._hist
         lower, upper = self.lower, self.upper
         for i in range(6):
@@ -430,6 +432,8 @@ class Controller:
         self._held_run = self._held_run + 1 if held else 0
         if not held:
             h.append(q)
+        elif self._held_run >= 2:  # standing still: what comes next is judged as a start from rest
+            h.extend([q] * len(h))
         n = self._n
         span = n * self.dt
         q1 = ha[0]

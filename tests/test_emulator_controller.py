@@ -186,10 +186,21 @@ def test_a_late_reply_while_moving_is_the_robots_hold_not_a_fault(v):
     sent, so a sensor that resends the sample the robot missed never trips them."""
     c = make(servo_lag_s=0.0, holdon=True, axiscorr_lower_deg=(-180.0,) * 6, axiscorr_upper_deg=(180.0,) * 6,
              **WATCHDOGS)
-    ticks = _moving_a1(c, v, 300, skip={120, 250, 251})
-    assert c.stop_reason is None and c.counters.late_cycles == 3 and c.counters.held == 3
-    assert [t.k for t in ticks if t.held] == [121, 251, 252]
+    ticks = _moving_a1(c, v, 300, skip={120, 250})
+    assert c.stop_reason is None and c.counters.late_cycles == 2 and c.counters.held == 2
+    assert [t.k for t in ticks if t.held] == [121, 251]
     assert ticks[121].q_cmd == ticks[120].q_cmd and ticks[121].rx is None and ticks[122].rx is not None
+
+
+@pytest.mark.parametrize("v", [0.05, 0.3])
+def test_after_two_held_cycles_in_a_row_a_restart_at_full_speed_trips(v):
+    """From the second held cycle in a row the axes stand still: a sensor that then resends and
+    goes on at full speed commands a velocity step from rest (the daemon rejoins with a ramp)."""
+    c = make(servo_lag_s=0.0, holdon=True, axiscorr_lower_deg=(-180.0,) * 6, axiscorr_upper_deg=(180.0,) * 6,
+             **WATCHDOGS)
+    _moving_a1(c, v, 300, skip={250, 251})
+    r = c.stop_reason
+    assert r is not None and r.code in ("acceleration", "jerk") and r.axis == "A1" and r.tick == 253
 
 
 def test_a_catch_up_after_a_late_reply_trips_the_watchdog():
