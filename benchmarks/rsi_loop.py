@@ -58,8 +58,9 @@ def main() -> int:
     lat = []
     for f in sorted(work.glob("records/run-*/*.csv")):
         with open(f) as fh:
-            rows = list(csv.reader(fh))[1:]
-        lat.extend(float(r[-1]) for r in rows)
+            rows = list(csv.reader(fh))
+        col = rows[0].index("latency_us")  # by name: the record has columns after it
+        lat.extend(float(r[col]) for r in rows[1:])
     lat = np.array(lat)
     print(f"daemon vs emulator, {args.duration:.0f} s, planner load: {'no' if args.no_load else f'{loads + 1} whole-laminate plans'}")
     print(f"  packets answered          {st.rsi.packets}")
