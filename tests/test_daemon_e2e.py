@@ -306,12 +306,16 @@ def test_robot_that_stops_mid_course_leaves_a_record_of_where(tmp_path):
         emu = c.start_emulator_process()
         ids = c.enqueue([(1, 8)])
         c.resume()
-        c.wait_deposit(0.03)
+        commanded = c.wait_deposit(0.03).current  # its s is the arc length of the last command sent
         emu.proc.kill()  # the robot goes silent mid-deposit (cable, controller gone)
         job = c.wait_final(ids, timeout=60)[ids[0]]
         assert job.state == "interrupted"
         assert "stopped sending" in job.reason and "during deposit" in job.reason, job.reason
-        assert job.interrupted_at_s is not None and job.interrupted_at_s > 0.03
+        # the record says where the robot *was* (its last AIPos), which trails the command by the
+        # servo lag (20 ms time constant + 2 cycles in the emulator): allow twice that, at laydown speed
+        lag = 2 * (0.02 + 0.008) * commanded.planned_speed
+        assert job.interrupted_at_s is not None
+        assert commanded.s - lag < job.interrupted_at_s < commanded.length, (commanded, job.interrupted_at_s)
         rec = c.record(job)
         assert rec["outcome"] == "interrupted" and rec["interrupted_at_s"] == job.interrupted_at_s
         st = c.status()
