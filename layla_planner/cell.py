@@ -13,12 +13,16 @@ import os
 import tomllib
 from importlib import resources
 from pathlib import Path
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
 import msgspec
-import numpy as np
 
-from .robot import DEFAULT_ROBOT, RobotModel, load_robot
+from .robot import DEFAULT_ROBOT
+
+if TYPE_CHECKING:
+    import numpy as np
+
+    from .robot import RobotModel
 
 
 class ConfigError(ValueError):
@@ -35,6 +39,8 @@ class Frame(msgspec.Struct, forbid_unknown_fields=True):
 
     def matrix(self) -> np.ndarray:
         """4×4 homogeneous transform."""
+        import numpy as np
+
         from .transforms import transform  # scipy: loaded when a frame is first needed
 
         return transform(self.xyz, np.radians(self.rpy_deg))
@@ -217,6 +223,10 @@ class CellConfig(msgspec.Struct, forbid_unknown_fields=True):
     # --- SI accessors -------------------------------------------------------------------
     def robot_model(self) -> RobotModel:
         """The robot description with this cell's acceleration and jerk limits."""
+        import numpy as np
+
+        from .robot import load_robot
+
         return load_robot(self.robot.model, np.asarray(self.robot.acc_max, float),
                           np.asarray(self.robot.jerk_max, float))
 
@@ -228,6 +238,8 @@ class CellConfig(msgspec.Struct, forbid_unknown_fields=True):
 
     def home(self) -> np.ndarray:
         """Home joints, rad."""
+        import numpy as np
+
         return np.radians(np.asarray(self.robot.home_deg, float))
 
 
@@ -250,10 +262,9 @@ def load_cell(path: str | Path | None) -> CellConfig:
         cfg = msgspec.convert(raw, CellConfig)
     except msgspec.ValidationError as e:
         raise ConfigError(f"{path}: {e}") from None
-    acc = np.atleast_1d(np.asarray(cfg.robot.acc_max, float))
-    jerk = np.atleast_1d(np.asarray(cfg.robot.jerk_max, float))
-    for key, arr in (("robot.acc_max", acc), ("robot.jerk_max", jerk)):
-        if arr.size not in (1, 6) or not np.all(np.isfinite(arr)) or np.any(arr <= 0):
+    for key, v in (("robot.acc_max", cfg.robot.acc_max), ("robot.jerk_max", cfg.robot.jerk_max)):
+        arr = list(v) if isinstance(v, (list, tuple)) else [v]
+        if len(arr) not in (1, 6) or not all(math.isfinite(x) and x > 0 for x in arr):
             raise ConfigError(f"{path}: `{key}` must be one positive number or six")
     if not (0 < cfg.process.laydown_speed < 2.0):
         raise ConfigError(f"{path}: `process.laydown_speed` = {cfg.process.laydown_speed} m/s is not in (0, 2)")

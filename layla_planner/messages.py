@@ -9,7 +9,9 @@ from __future__ import annotations
 import hashlib
 
 import msgspec
-import numpy as np
+
+# numpy is imported where course arrays are packed or unpacked: a client sending a verb
+# (`layla abort`) starts without it.
 
 VERSION = 1
 
@@ -36,6 +38,8 @@ class PlanRequest(msgspec.Struct, kw_only=True):
 
     @classmethod
     def for_course(cls, course, job_id: int = 0, reversed: bool = False, speed: float | None = None) -> "PlanRequest":
+        import numpy as np
+
         return cls(job_id=job_id, source=course.source, layer=course.layer, course=course.course,
                    reversed=reversed, speed=speed,
                    points=np.ascontiguousarray(course.points, "<f8").tobytes(),
@@ -43,6 +47,8 @@ class PlanRequest(msgspec.Struct, kw_only=True):
                    lines=np.ascontiguousarray(course.lines, "<i8").tobytes())
 
     def to_course(self):
+        import numpy as np
+
         from .laminate import Course
 
         pts = np.frombuffer(self.points, "<f8").reshape(-1, 3)
@@ -130,6 +136,8 @@ class CourseData(msgspec.Struct, kw_only=True, forbid_unknown_fields=True):
     @classmethod
     def for_course(cls, course, reversed: bool = False, box=None) -> "CourseData":
         """From a :class:`~layla_planner.laminate.Course` as laid and its file's ``MoldBox``."""
+        import numpy as np
+
         return cls(source=course.source, layer=course.layer, course=course.course, reversed=reversed,
                    points=np.ascontiguousarray(course.points, "<f8").tobytes(),
                    normals=None if course.normals is None else np.ascontiguousarray(course.normals, "<f8").tobytes(),

@@ -17,10 +17,12 @@ from importlib import resources
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-import numpy as np
-
 if TYPE_CHECKING:
+    import numpy as np
     import pinocchio as pin
+
+# numpy (like pinocchio) is imported in the functions that use it: a client that only reads a
+# cell file (`layla abort`) starts without it.
 
 #: Robot shipped with LayLa and used when a cell names no other.
 DEFAULT_ROBOT = "kr210_r2700_extra"
@@ -66,12 +68,16 @@ class RobotModel:
 
     def with_dynamic_limits(self, acc_max: np.ndarray | float, jerk_max: np.ndarray | float) -> "RobotModel":
         """A copy with other acceleration (rad/s²) and jerk (rad/s³) limits."""
+        import numpy as np
+
         acc = np.broadcast_to(np.asarray(acc_max, float), (self.dof,)).copy()
         jerk = np.broadcast_to(np.asarray(jerk_max, float), (self.dof,)).copy()
         return RobotModel(**{**self.__dict__, "acc_max": acc, "jerk_max": jerk})
 
     def within_limits(self, q: np.ndarray, tol: float = 0.0) -> np.ndarray:
         """Boolean mask (…,) of configurations q (…, 6) inside the position limits ± tol (rad)."""
+        import numpy as np
+
         q = np.asarray(q)
         return np.all((q >= self.lower - tol) & (q <= self.upper + tol), axis=-1)
 
@@ -91,6 +97,8 @@ def urdf_path_for(name: str) -> Path:
 
 
 def _se3_to_matrix(m: pin.SE3) -> np.ndarray:
+    import numpy as np
+
     return np.asarray(m.homogeneous, dtype=float).copy()
 
 
@@ -109,7 +117,8 @@ def load_robot(name: str = DEFAULT_ROBOT, acc_max: float | np.ndarray = 2.0,
 
 @lru_cache(maxsize=8)
 def _load_cached(path: str) -> RobotModel:
-    import pinocchio as pin  # here, not at import: clients that only read the cell stay light
+    import numpy as np
+    import pinocchio as pin
 
     model = pin.buildModelFromUrdf(path)
     names = tuple(model.names[1:])  # names[0] is 'universe'
