@@ -57,7 +57,7 @@ class RsiEndpoint(asyncio.DatagramProtocol):
         self.malformed = 0
         self.foreign = 0
         self.late = 0
-        #: cycles the robot counted late (the rises of its Delay): lateness as the robot saw it
+        #: cycles the robot counted late (from its Delay and the IPOC gaps): lateness as the robot saw it
         self.robot_late = 0
         #: packets not newer than the last one (duplicated or reordered): answered by nothing
         self.stale = 0
@@ -119,20 +119,21 @@ class RsiEndpoint(asyncio.DatagramProtocol):
             self.stale += 1  # a duplicate or a reordered packet: never advances the stream
             return
         d = pkt.delay or 0
-        if d > self.last_delay and self.last_ipoc is not None:
-            self.robot_late += d - self.last_delay
-            # the robot counted late cycles since the last packet: those not explained by packets
-            # of its that never reached us were replies of ours it did not take — resend them
-            missed = max((ipoc - self.last_ipoc) // self.cycle_ms - 1, 0)
-            retake = d - self.last_delay - missed
-            if retake > 0:
-                stream.resend(retake)
-                self.resent += retake
-            self.held_run += d - self.last_delay
-            if self.held_run >= self.rejoin_after_held and stream.current.n > 1 and not stream.idle():
+        if self.last_ipoc is not None:
+            # ``d`` is the robot's count of late cycles in a row up to this one: the cycles it
+            # held. Since our last packet, ``g`` cycles ago, only our reply to that packet was at
+            # stake, and the robot took it unless all ``g`` cycles were late (a packet of its that
+            # never reached us — lost, or not sent by a late controller — makes the next cycle
+            # late, so d >= g - 1). Counting from d itself, not from its rises, keeps the count
+            # right across such gaps.
+            g = (ipoc - self.last_ipoc) // self.cycle_ms
+            self.robot_late += min(d, g)
+            if d >= g:
+                stream.resend(1)
+                self.resent += 1
+            if d >= self.rejoin_after_held and stream.current.n > 1 and not stream.idle():
                 stream.freeze()
-        else:
-            self.held_run = 0
+        self.held_run = d
         msg, seg, i = stream.datagram(ipoc)
         self.transport.sendto(msg, addr)
         t_tx = time.perf_counter_ns()

@@ -206,8 +206,9 @@ def write_course_record(directory: Path, rows: dict[str, np.ndarray], *, job_id:
     ta = (fk(robot, rows["act"]) @ tcp)[:, :3, 3] if n else np.zeros((0, 3))
     gaps = np.diff(ipoc) if n > 1 else np.zeros(0, np.int64)
     tol = tolerance or ToleranceConfig()
-    dd = np.diff(rows["delay"].astype(np.int64)) if n > 1 else np.zeros(0, np.int64)
-    robot_late = int(np.sum(np.maximum(dd, 0)))
+    # late cycles as the robot counted them between our rows: its Delay (late cycles in a row),
+    # at most the cycles since the previous row (the rule of RsiEndpoint.datagram_received)
+    robot_late = int(np.sum(np.minimum(rows["delay"][1:].astype(np.int64), gaps // cycle_ms))) if n > 1 else 0
     deviations, share, path_err = judge(rows, meas, speed_index=np.flatnonzero(dep & edge) if n >= 8 else None,
                                         planned_speed=planned_speed, tc=tc, ta=ta, tol=tol)
     if outcome == "done" and n and not dep.any():

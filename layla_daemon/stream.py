@@ -149,12 +149,13 @@ class CommandStream:
         return msg, seg, i
 
     def resend(self, n: int = 1) -> None:
-        """The robot did not take our last ``n`` replies (they came late): send them again.
-        Only within the current segment (a segment's first sample is never un-sent); nothing
-        while frozen (the robot is sent the sample it holds at)."""
+        """The robot did not take our last ``n`` replies (they came late): send them again —
+        also the first sample of a segment just begun (skipping it would be a double step at
+        the join). Only within the current segment; nothing while frozen (the robot is sent the
+        sample it holds at)."""
         if self.frozen:
             return
-        self.index = max(self.index - n, 1 if self.current.n > 1 else 0)
+        self.index = max(self.index - n, 0)
 
     def freeze(self) -> int:
         """Hold at the last sample the robot took (after :meth:`resend`, ``index − 1``) and

@@ -45,6 +45,28 @@ class RobotLog:
         return fd_usage(self.cmd[rows], DT, robot.vel_max + FD_QUANT[0], robot.acc_max + FD_QUANT[1],
                         robot.jerk_max + FD_QUANT[2], ignore=self.late[rows])
 
+    def held_runs(self) -> np.ndarray:
+        """(n,) True on the cycles of runs of two or more held cycles in a row: there the robot
+        stood still, and what follows is a start from that rest."""
+        late = self.late
+        return late & (np.roll(late, 1) | np.roll(late, -1))
+
+    def usage_from_rests(self, robot) -> list[tuple[int, int, FdUsage]]:
+        """Usage of the applied commands *including* the multi-cycle holds: the log cut at each
+        run of held cycles — up to the run (its entry is the network's doing), and from the
+        run's last three rows (at rest) on, so a restart must start from that rest. Isolated
+        single held cycles (a resend covers them) are left out. [(first row, end row, usage)]."""
+        late, runs = self.late, self.held_runs()
+        lim = (robot.vel_max + FD_QUANT[0], robot.acc_max + FD_QUANT[1], robot.jerk_max + FD_QUANT[2])
+        idx = np.flatnonzero(runs)
+        if not len(idx):
+            return [(0, len(late), fd_usage(self.cmd, DT, *lim, ignore=late))]
+        starts = idx[np.r_[True, np.diff(idx) > 1]]
+        ends = idx[np.r_[np.diff(idx) > 1, True]]
+        pieces = [(0, starts[0])] + [(max(e - 2, 0), s) for e, s in zip(ends[:-1], starts[1:])] + \
+                 [(max(ends[-1] - 2, 0), len(late))]
+        return [(a, b, fd_usage(self.cmd[a:b], DT, *lim, ignore=late[a:b] & ~runs[a:b])) for a, b in pieces]
+
 
 def robot_log(emu) -> RobotLog:
     """Read the emulator's tick log (stop the emulator first: it flushes on exit)."""

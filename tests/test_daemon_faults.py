@@ -200,24 +200,38 @@ def test_after_held_cycles_the_plan_is_rejoined_without_a_velocity_step(tmp_path
         assert emu.status == "running", emu.stop_reason
         c.stop_emulator()
         robot = robot_log(emu)
-        late = robot.late
-        runs = late & (np.roll(late, 1) | np.roll(late, -1))
-        assert runs.sum() >= 2  # the robot really stood still for several cycles
-        from oracle import fd_usage
-        from robot_view import FD_QUANT
-        # the applied commands, cut at each run of held cycles: up to the run (its entry is the
-        # network's doing), and from the run's last three held rows (at rest) on — the restart
-        # must start from that rest; isolated single held cycles (a resend covers them) left out
-        idx = np.flatnonzero(runs)
-        starts = idx[np.r_[True, np.diff(idx) > 1]]
-        ends = idx[np.r_[np.diff(idx) > 1, True]]
-        pieces = [(0, starts[0])] + [(max(e - 2, 0), s) for e, s in zip(ends[:-1], starts[1:])] + \
-                 [(max(ends[-1] - 2, 0), len(late))]
-        lim = (ROBOT.vel_max + FD_QUANT[0], ROBOT.acc_max + FD_QUANT[1], ROBOT.jerk_max + FD_QUANT[2])
-        for a, b in pieces:
-            use = fd_usage(robot.cmd[a:b], 0.004, *lim, ignore=late[a:b] & ~runs[a:b])
+        assert robot.held_runs().sum() >= 2  # the robot really stood still for several cycles
+        for a, b, use in robot.usage_from_rests(ROBOT):
             assert use.within(), f"rows {a}..{b}: {use}"
         assert "rejoined the plan" in (tmp_path / "daemon.log").read_text()
+
+
+def test_lost_robot_packets_are_counted_as_the_robot_counted_them(tmp_path):
+    """12 % of the robot's packets never reach the daemon (IPOC gaps): each makes the robot hold
+    the next cycle (no reply to take), two in a row make it stand still. The daemon counts the
+    held cycles from the robot's Delay across the gaps — the late figure in its record is the
+    robot's own — and rejoins after every run of them, so the robot never sees a velocity step
+    (its watchdog would stop it)."""
+    with Cell(tmp_path) as c:
+        c.start_planner()
+        c.start_daemon()
+        emu = c.start_emulator_process(["--seed", "11", "--drop-out", "0.12"], log=True)
+        ids = c.enqueue([(1, 8)])
+        c.resume()
+        job = c.wait_final(ids, timeout=90)[ids[0]]
+        assert emu.status == "running", emu.stop_reason
+        assert job.state in ("done", "deviated"), job.reason
+        rec = c.record(job)
+        csv = c.record_csv(job)
+        c.stop_emulator()
+        robot = robot_log(emu)
+        assert robot.held_runs().sum() >= 10  # many multi-cycle holds really happened
+        for a, b, use in robot.usage_from_rests(ROBOT):
+            assert use.within(), f"rows {a}..{b}: {use}"
+        # the robot's late cycles between the course's first and last packet the daemon received
+        span = (robot.ipoc > csv["ipoc"][0]) & (robot.ipoc <= csv["ipoc"][-1])
+        assert rec["robot_late"] == int(robot.late[span].sum()) > 0
+        assert rec["ipoc_gaps"] > 0
 
 
 def test_a_full_records_disk_is_a_fault_and_nothing_stays_executing(tmp_path):

@@ -45,6 +45,17 @@ def test_resend_repeats_what_the_robot_did_not_take():
     assert sent == [0, 1, 2, 3, 3, 4]
 
 
+def test_resend_at_a_join_repeats_the_first_sample_of_the_new_segment():
+    """The reply carrying a segment's first sample came late: that sample is sent again, not
+    skipped (the robot would jump a step at the join)."""
+    st = CommandStream(START, START)
+    add(st, (3,), (4, 0.01))
+    got = [st.next_sample() for _ in range(4)]  # ..., the second segment's sample 0
+    st.resend(1)
+    got += [st.next_sample() for _ in range(2)]
+    assert [(s.n, i) for s, i in got] == [(3, 0), (3, 1), (3, 2), (4, 0), (4, 0), (4, 1)]
+
+
 def test_datagram_carries_the_correction_and_the_ipoc():
     st = CommandStream(START, START)
     add(st, (2, 0.5))
