@@ -35,9 +35,7 @@ def main() -> int:
     walls = []
     work = Path(tempfile.mkdtemp(prefix="layla-abort-bench-"))
     with Cell(work) as c:
-        c.start_planner()
-        c.start_daemon()
-        c.start_emulator_process()
+        c.start_all()
         c.wait_for(lambda: c.status().rsi.connected, 30, "the robot")
         for k in range(args.runs):
             (jid,) = c.enqueue([(3, 7)])

@@ -38,9 +38,7 @@ COURSES = [(1, 7), (3, 5)]
 
 def _run(work: Path, emu_args: list[str], action=None, courses=COURSES, timeout: float = 90.0) -> dict:
     with Cell(work) as c:
-        c.start_planner()
-        c.start_daemon()
-        emu = c.start_emulator_process(emu_args, log=True)
+        emu = c.start_all(emu_args, log=True)
         ids = c.enqueue(courses)
         c.resume()
         if action is not None:

@@ -151,6 +151,14 @@ class Cell:
         self.emulator = EmulatorProcess(p, csv, self.work / "emulator.log")
         return self.emulator
 
+    def start_all(self, extra: list[str] | None = None, log: bool = False) -> EmulatorProcess:
+        """Planner, daemon, then the robot (:meth:`start_emulator_process` with ``extra`` and
+        ``log``): the cell as tests and benchmarks bring it up. The daemon holds until
+        :meth:`resume`."""
+        self.start_planner()
+        self.start_daemon()
+        return self.start_emulator_process(extra, log)
+
     def stop_emulator(self) -> None:
         if self.emulator is not None:
             self.emulator.stop()

@@ -168,9 +168,7 @@ def wait_executing(c: Cell, jid: int, timeout: float = 60.0) -> None:
 
 def laying_a_course(c: Cell):
     """Planner, daemon, robot (logging every tick), the operator's go, and L3 C7 being laid."""
-    c.start_planner()
-    c.start_daemon()
-    emu = c.start_emulator_process(log=True)
+    emu = c.start_all(log=True)
     c.resume()  # the operator's go: the daemon holds after start
     (a,) = c.enqueue([(3, 7)])
     wait_executing(c, a)
@@ -195,9 +193,7 @@ def test_garbage_wrong_version_and_tokenless_commands_are_refused(tmp_path):
     version 99 accepted. Now: every such command is refused, the course is laid to the end, the
     queue is untouched, and the daemon logs who tried."""
     with Cell(tmp_path) as c:
-        c.start_planner()
-        c.start_daemon()
-        emu = c.start_emulator_process()
+        emu = c.start_all()
         c.resume()  # the operator's go: the daemon holds after start
         (a, b) = c.enqueue([(3, 7), (1, 6)])
         wait_executing(c, a)
@@ -380,9 +376,7 @@ def test_a_1e300_coordinate_fails_that_job_and_the_queue_goes_on(tmp_path):
     """Row: a 1e300 coordinate was taken for "planner unreachable", retried forever, the queue
     blocked. Now that job fails with the file line and what is wrong; the next one is laid."""
     with Cell(tmp_path) as c:
-        c.start_planner()
-        c.start_daemon()
-        emu = c.start_emulator_process()
+        emu = c.start_all()
         c.resume()  # the operator's go: the daemon holds after start
         far = tmp_path / "far.txt"
         far.write_text(FAR_LAMINATE)
@@ -458,9 +452,7 @@ def test_cancel_names_what_it_did_and_refuses_a_course_being_laid(tmp_path):
     """`cancel JOB|RANGE`: queued jobs are cancelled, the one being laid is refused with the hint
     to abort (and is laid to the end), unknown ids are named."""
     with Cell(tmp_path) as c:
-        c.start_planner()
-        c.start_daemon()
-        emu = c.start_emulator_process()
+        emu = c.start_all()
         c.resume()  # the operator's go: the daemon holds after start
         ids = c.enqueue([(3, 7), (1, 6), (1, 7), (1, 8)])
         wait_executing(c, ids[0])
@@ -480,9 +472,7 @@ def test_cancel_of_a_prepared_course_withdraws_it_from_the_stream(tmp_path):
     """Row: `cancel` of a course already prepared: it was laid anyway, the queue said cancelled.
     Now it is withdrawn from the stream: never laid, no record, and the course before it ends."""
     with Cell(tmp_path) as c:
-        c.start_planner()
-        c.start_daemon()
-        emu = c.start_emulator_process()
+        emu = c.start_all()
         c.resume()  # the operator's go: the daemon holds after start
         a, b = c.enqueue([(3, 7), (1, 6)])
         wait_executing(c, a)
@@ -503,9 +493,7 @@ def test_the_daemon_never_opens_a_path_a_client_names(tmp_path):
     """A client on the bus names a FIFO as its course's source: the daemon plans and lays the
     course from the data sent, and never opens the name (opening a FIFO would block for ever)."""
     with Cell(tmp_path) as c:
-        c.start_planner()
-        c.start_daemon()
-        emu = c.start_emulator_process()
+        emu = c.start_all()
         c.resume()  # the operator's go: the daemon holds after start
         fifo = tmp_path / "trap.fifo"
         os.mkfifo(fifo)

@@ -53,9 +53,7 @@ def assert_verdict_matches_the_robot(job, rec: dict, csv: dict, robot) -> None:
 
 def test_two_layers_are_laid_at_the_planned_speed(tmp_path):
     with Cell(tmp_path) as c:
-        c.start_planner()
-        c.start_daemon()
-        emu = c.start_emulator_process(log=True)
+        emu = c.start_all(log=True)
         ids = c.enqueue([(1, 6), (3, 5), (1, 7)])
         c.wait_for(lambda: c.status().rsi.connected, 20, "the robot to connect")
         time.sleep(1.0)
@@ -109,9 +107,7 @@ def test_two_layers_are_laid_at_the_planned_speed(tmp_path):
 
 def test_abort_stops_along_the_course_within_the_limits_the_robot_saw(tmp_path):
     with Cell(tmp_path) as c:
-        c.start_planner()
-        c.start_daemon()
-        emu = c.start_emulator_process(log=True)
+        emu = c.start_all(log=True)
         (jid,) = c.enqueue([(3, 7)])
         c.resume()
         c.wait_deposit()
@@ -301,9 +297,7 @@ def test_packet_loss_and_jitter_are_survived(tmp_path):
 
 def test_robot_that_stops_mid_course_leaves_a_record_of_where(tmp_path):
     with Cell(tmp_path) as c:
-        c.start_planner()
-        c.start_daemon()
-        emu = c.start_emulator_process()
+        emu = c.start_all()
         ids = c.enqueue([(1, 8)])
         c.resume()
         commanded = c.wait_deposit(0.03).current  # its s is the arc length of the last command sent

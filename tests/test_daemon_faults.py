@@ -73,9 +73,7 @@ def test_a_fault_is_cleared_only_by_reset_naming_it(tmp_path):
 
 def test_sigterm_stops_along_the_course_and_ends_rsi_cleanly(tmp_path):
     with Cell(tmp_path) as c:
-        c.start_planner()
-        c.start_daemon()
-        emu = c.start_emulator_process(log=True)
+        emu = c.start_all(log=True)
         (jid,) = c.enqueue([(3, 7)])
         c.resume()
         c.wait_deposit()
@@ -96,9 +94,7 @@ def test_sigterm_stops_along_the_course_and_ends_rsi_cleanly(tmp_path):
 def test_a_stalled_robot_fails_the_course_and_faults(tmp_path):
     """Axes blocked mid-deposit: the daemon sees the following error, stops, fails the course."""
     with Cell(tmp_path) as c:
-        c.start_planner()
-        c.start_daemon()
-        emu = c.start_emulator_process(["--stall-at", "6.0", "--stall-kind", "axes"], log=True)
+        emu = c.start_all(["--stall-at", "6.0", "--stall-kind", "axes"], log=True)
         ids = c.enqueue([(1, 8), (1, 6)])
         c.resume()
         first = c.wait_final(ids[:1], timeout=60)[ids[0]]
@@ -167,9 +163,7 @@ def test_duplicated_and_reordered_robot_packets_never_advance_the_stream(tmp_pat
     from robot_view import find_block
 
     with Cell(tmp_path) as c:
-        c.start_planner()
-        c.start_daemon()
-        emu = c.start_emulator_process(["--seed", "5", "--duplicate-out", "0.01", "--reorder", "0.01"], log=True)
+        emu = c.start_all(["--seed", "5", "--duplicate-out", "0.01", "--reorder", "0.01"], log=True)
         (jid,) = c.enqueue([(1, 7)])
         c.resume()
         job = c.wait_final([jid], timeout=60)[jid]
@@ -213,9 +207,7 @@ def test_lost_robot_packets_are_counted_as_the_robot_counted_them(tmp_path):
     robot's own — and rejoins after every run of them, so the robot never sees a velocity step
     (its watchdog would stop it)."""
     with Cell(tmp_path) as c:
-        c.start_planner()
-        c.start_daemon()
-        emu = c.start_emulator_process(["--seed", "11", "--drop-out", "0.12"], log=True)
+        emu = c.start_all(["--seed", "11", "--drop-out", "0.12"], log=True)
         ids = c.enqueue([(1, 8)])
         c.resume()
         job = c.wait_final(ids, timeout=90)[ids[0]]
@@ -244,9 +236,7 @@ def test_a_full_records_disk_is_a_fault_and_nothing_stays_executing(tmp_path):
         pytest.skip(f"cannot mount a small tmpfs here (needs root): {r.stderr.decode().strip()}")
     try:
         with Cell(tmp_path) as c:
-            c.start_planner()
-            c.start_daemon()
-            c.start_emulator_process()
+            c.start_all()
             ids = c.enqueue([(1, 8), (1, 6)])
             c.resume()
             first = c.wait_final(ids[:1], timeout=60)[ids[0]]

@@ -13,9 +13,7 @@ ANDRE = Path(str(resources.files("layla_planner") / "data" / "laminates" / "Exam
 
 def test_queued_defective_course_fails_naming_the_defect(tmp_path):
     with Cell(tmp_path) as c:
-        c.start_planner()
-        c.start_daemon()
-        c.start_emulator_process(log=False)
+        c.start_all(log=False)
         c.wait_for(lambda: c.status().rsi.connected, 20, "the robot to connect")
         (job_id,) = c.enqueue([(2, 3)], source=ANDRE)
         c.resume()
