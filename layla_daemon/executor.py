@@ -18,6 +18,7 @@ import asyncio
 import gc
 import logging
 import multiprocessing
+import os
 import time
 from concurrent.futures import ProcessPoolExecutor
 from functools import partial
@@ -40,7 +41,7 @@ from .rsi_config import ReplyFormat
 from .safety import check_commands
 from .stream import STOP, CommandStream, Segment, UncheckedBlock, make_segment
 from . import prepare
-from .transfer import (TransferError, joint_arc, path_stop_bounds, plan_path_stop, plan_stop, tick_state,
+from layla_planner.transfer import (TransferError, joint_arc, path_stop_bounds, plan_path_stop, plan_stop, tick_state,
                        transfer_limits)
 
 log = logging.getLogger("layla.executor")
@@ -58,6 +59,16 @@ RECORD_FLUSH_PERIOD = 0.1
 WAITING_FOR_OPERATOR = "holding: waiting for the operator ('layla resume' to start)"
 #: Joint distance (rad) below which the robot counts as at home.
 HOME_TOL = 1e-4
+
+
+def normal_priority() -> None:
+    """Run the calling thread (or process) under the normal scheduler: helpers of a real-time
+    daemon must not preempt its reply path, nor the robot's own real-time tasks."""
+    try:
+        if os.sched_getscheduler(0) != os.SCHED_OTHER:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    except (AttributeError, OSError):
+        pass
 
 
 def s_reached(rows: dict[str, np.ndarray]) -> float:
@@ -90,7 +101,6 @@ def record_pool() -> ProcessPoolExecutor:
     Zenoh session is open), and at normal scheduling priority."""
     global _POOL
     if _POOL is None:
-        from .service import normal_priority
 
         _POOL = ProcessPoolExecutor(max_workers=POOL_WORKERS, mp_context=multiprocessing.get_context("spawn"),
                                     initializer=normal_priority)
@@ -122,7 +132,7 @@ class Running:
     flushing: "asyncio.Future | None" = None
     stop_bounds: tuple[float, float] | None = None
     """Path acceleration (m/s²) and jerk (m/s³) bounds for a stop along the course
-    (:func:`~layla_daemon.transfer.path_stop_bounds`, computed when prepared); None: no stop
+    (:func:`~layla_planner.transfer.path_stop_bounds`, computed when prepared); None: no stop
     along the path fits the limits, an abort lets the course run to its end."""
 
 

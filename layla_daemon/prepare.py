@@ -16,7 +16,7 @@ from layla_planner.robot import RobotModel, load_robot
 from layla_planner.trajectory import decode
 
 from .safety import check_commands, validate_trajectory
-from .transfer import (TransferError, joint_arc, path_stop_bounds, plan_clear_transfer, plan_rejoin,
+from layla_planner.transfer import (TransferError, joint_arc, path_stop_bounds, plan_clear_transfer, plan_rejoin,
                        plan_transfer)
 
 #: (name, acc_max tuple, jerk_max tuple): how the daemon names its robot model to the worker.
@@ -53,7 +53,7 @@ def course_transfer(spec: RobotSpec, limits, dt: float, q_from, q_course: np.nda
                     tcp, tail, rsi_start, axiscorr) -> tuple[np.ndarray, tuple[float, float] | None]:
     """The transfer to a course's first sample, transfer and course checked as one stream after
     the commands ``tail`` (3, 6); and the course's bounds for an abort along its path
-    (:func:`~layla_daemon.transfer.path_stop_bounds`; None when no stop along it fits)."""
+    (:func:`~layla_planner.transfer.path_stop_bounds`; None when no stop along it fits)."""
     robot = _robot(spec)
     tr = transfer(spec, limits, dt, q_from, q_course[0], box, tcp)
     chk = check_commands(np.concatenate((tr, q_course)), tail, robot, rsi_start, axiscorr, dt)
@@ -77,7 +77,7 @@ def check_plan(spec: RobotSpec, dt: float, blob: bytes) -> list[str]:
 
 def rejoin(spec: RobotSpec, dt: float, q: np.ndarray, h: int, rsi_start, axiscorr) -> tuple[np.ndarray, int]:
     """A jerk-limited ramp from rest at tick ``h`` of the segment ``q`` back onto it
-    (:func:`~layla_daemon.transfer.plan_rejoin`), checked with the rest of the segment after
+    (:func:`~layla_planner.transfer.plan_rejoin`), checked with the rest of the segment after
     the robot's view of the hold (q[h] three times); returns ``(q_ramp, j)``.
 
     Path bounds: along the joint-space arc length u the joints move as q′(u)·u̇ with |q′| ≤ 1

@@ -42,7 +42,7 @@ from . import cmdworker
 from . import commands as C
 from . import queue as Q
 from .auth import PROTECTED_VERBS, ensure_token, token_path
-from .executor import POOL_WORKERS, Executor, record_pool, shutdown_record_pool
+from .executor import POOL_WORKERS, Executor, normal_priority, record_pool, shutdown_record_pool
 from .loop import RsiEndpoint
 from .records import record_paths, run_directory, where_the_record_ends
 from .plancheck import check_course_match
@@ -480,16 +480,6 @@ class Daemon:
             self._cmd_pool.shutdown(wait=False, cancel_futures=True)
         if self._cmd_proc is not None:
             self._cmd_proc.shutdown(wait=False, cancel_futures=True)
-
-
-def normal_priority() -> None:
-    """Run the calling thread (or process) under the normal scheduler: helpers of a real-time
-    daemon must not preempt its reply path, nor the robot's own real-time tasks."""
-    try:
-        if os.sched_getscheduler(0) != os.SCHED_OTHER:
-            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-    except (AttributeError, OSError):
-        pass
 
 
 def _view(j: Q.Job) -> JobView:

@@ -90,7 +90,7 @@ class TimelineBuilder:
     """Concatenates courses with transfers between them."""
 
     def __init__(self, robot, cell, dt: float = 0.004) -> None:
-        from .transfer import transfer_limits
+        from layla_planner.transfer import transfer_limits
 
         self.robot, self.cell, self.dt = robot, cell, dt
         self.limits = transfer_limits(robot, cell.transfer)
@@ -109,7 +109,7 @@ class TimelineBuilder:
 
     def transfer_to(self, q1: np.ndarray) -> None:
         """Joint transfer from the last tick to ``q1`` (ruckig, the cell's transfer limits)."""
-        from .transfer import TransferError, plan_transfer
+        from layla_planner.transfer import TransferError, plan_transfer
 
         q0 = self.q_last
         q1 = np.asarray(q1, float)

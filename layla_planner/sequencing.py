@@ -6,7 +6,7 @@
 
 Cost of an order: the sum of the transfer durations from the end of one course to the start of
 the next (plus home → first course and last course → home), as the daemon executes them: clear
-transfers (:func:`layla_daemon.transfer.plan_clear_transfer`, rest-to-rest ruckig motions with
+transfers (:func:`layla_planner.transfer.plan_clear_transfer`, rest-to-rest ruckig motions with
 the cell's transfer limits). The course durations do not depend on the order; the direction of a
 course (``allow_reverse``) changes which end it starts from.
 
@@ -59,7 +59,7 @@ BIG = 1.0e6
 def transfer_duration(q0, q1, limits) -> np.ndarray:
     """Duration (s) of the time-optimal rest-to-rest straight joint motion q0 → q1, closed form.
 
-    The motion :func:`layla_daemon.transfer.plan_transfer` makes from rest: a 1-DOF jerk-limited
+    The motion :func:`layla_planner.transfer.plan_transfer` makes from rest: a 1-DOF jerk-limited
     profile on the line parameter λ ∈ [0, 1] with λ̇ ≤ V, λ̈ ≤ A, λ⃛ ≤ J the tightest of
     vmax/|Δq|, amax/|Δq|, jmax/|Δq| over the joints. Its duration (seven-phase S-curve, with the
     cruise or the constant-acceleration phases dropping out for short motions) equals ruckig's
@@ -319,7 +319,7 @@ def _cost(t) -> float:
 class Step:
     """A transfer and the course it leads to."""
 
-    transfer: object  # layla_daemon.transfer.ClearTransfer
+    transfer: object  # layla_planner.transfer.ClearTransfer
     course: CoursePlan
 
 
@@ -607,10 +607,10 @@ def plan_laminate(index: LaminateIndex, cell: CellConfig, *, layers: list[int] |
         ``unplanned`` and take no part in the orders.
 
     Raises:
-        layla_daemon.transfer.TransferError: a transfer between two planned courses cannot be made
+        layla_planner.transfer.TransferError: a transfer between two planned courses cannot be made
             clear of the mold (rare: a lifted pose out of reach).
     """
-    from layla_daemon.transfer import TransferError, _ClearPlanner, plan_clear_transfer, transfer_limits
+    from layla_planner.transfer import TransferError, ClearPlanner, plan_clear_transfer, transfer_limits
 
     if order not in ("sequence", "file"):
         raise ValueError(f"order must be 'sequence' or 'file', got {order!r}")
@@ -684,7 +684,7 @@ def plan_laminate(index: LaminateIndex, cell: CellConfig, *, layers: list[int] |
     problems = _merge_problems(problems, allow_reverse, planned)
     times = {"courses": time.perf_counter() - t0}
 
-    cp = _ClearPlanner(robot, tcp, box, clearance, limits, dt)
+    cp = ClearPlanner(robot, tcp, box, clearance, limits, dt)
     cache: dict[tuple[bytes, bytes], object] = {}
 
     def exact(qa: np.ndarray, qb: np.ndarray):

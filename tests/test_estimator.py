@@ -20,7 +20,7 @@ from layla_daemon.estimator import (
     tcp_speeds,
     tcp_velocities,
 )
-from layla_daemon.transfer import plan_transfer, transfer_limits
+from layla_planner.transfer import plan_transfer, transfer_limits
 
 CELL = default_cell()
 ROBOT = CELL.robot_model()

@@ -337,7 +337,7 @@ def test_recovers_a_late_cycle_from_the_resent_sample(tmp_path, planned, cell, r
 def test_interrupted_course(tmp_path, planned, cell, robot):
     """An abort mid-deposit: the course's ticks up to k, then the daemon's path-consistent stop
     (phase 'stop', not samples of the plan)."""
-    from layla_daemon.transfer import path_stop_bounds, plan_path_stop
+    from layla_planner.transfer import path_stop_bounds, plan_path_stop
 
     course, res = planned
     traj = res.trajectory

@@ -17,7 +17,7 @@ from layla_daemon.safety import (
     check_commands,
     validate_trajectory,
 )
-from layla_daemon.transfer import plan_transfer, transfer_limits
+from layla_planner.transfer import plan_transfer, transfer_limits
 
 CELL = default_cell()
 ROBOT = CELL.robot_model()

@@ -13,7 +13,7 @@ from scipy.spatial.transform import Rotation
 from cli.client_cmd import expand
 from cli.common import resolve_laminate
 from cli.main import main
-from layla_daemon.transfer import _line_duration, plan_clear_transfer, plan_transfer, transfer_limits
+from layla_planner.transfer import _line_duration, plan_clear_transfer, plan_transfer, transfer_limits
 from layla_planner import timing
 from layla_planner.cell import default_cell
 from layla_planner.kinematics import fk, ik_all

@@ -1,4 +1,4 @@
-"""Jerk-limited transfers, stops and path-consistent stops (layla_daemon.transfer)."""
+"""Jerk-limited transfers, stops and path-consistent stops (layla_planner.transfer)."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from layla_planner.laminate import read_course
 from layla_planner.planner import plan_course
 from layla_planner.timing import tick_usage
 from layla_planner.trajectory import DEPOSIT
-from layla_daemon.transfer import (
+from layla_planner.transfer import (
     TransferError,
     plan_path_stop,
     plan_stop,
@@ -325,7 +325,7 @@ def test_rejoin_after_a_hold_starts_from_rest_and_meets_the_plan():
     sys.path.insert(0, str(Path(__file__).parent))
     from oracle import fd_usage
 
-    from layla_daemon.transfer import joint_arc, path_stop_bounds, plan_rejoin
+    from layla_planner.transfer import joint_arc, path_stop_bounds, plan_rejoin
     from layla_planner.cell import default_cell
     from layla_planner.laminate import index_laminate
     from layla_planner.placement import course_as_laid
@@ -359,7 +359,7 @@ def test_rejoin_works_anywhere_on_a_transfer_that_clears_the_mold():
     meeting the plan before or at the next knot."""
     from layla_daemon import prepare
     from layla_daemon.localcell import DEMO
-    from layla_daemon.transfer import transfer_limits
+    from layla_planner.transfer import transfer_limits
     from layla_planner.cell import default_cell
     from layla_planner.laminate import index_laminate
     from layla_planner.placement import MoldBox, Placement, course_as_laid

@@ -46,9 +46,9 @@ from ruckig import (ControlInterface, InputParameter, Result, Ruckig, Synchroniz
                     Trajectory as RuckigTrajectory)
 from scipy.interpolate import CubicSpline
 
-from layla_planner.cell import TransferConfig
-from layla_planner.robot import RobotModel
-from layla_planner.timing import path_derivatives, ramp_bounds
+from .cell import TransferConfig
+from .robot import RobotModel
+from .timing import path_derivatives, ramp_bounds
 
 __all__ = ["TransferError", "TransferLimits", "transfer_limits", "tick_state", "plan_transfer",
            "plan_stop", "plan_path_stop", "path_stop_bounds", "JOINT_NAMES", "PATH_SPLINE_MIN_SPACING"]
@@ -570,11 +570,11 @@ def plan_clear_transfer(q0: np.ndarray, q1: np.ndarray, limits, dt: float = 0.00
     if not dt > 0.0:
         raise TransferError(f"dt must be positive, got {dt}")
     tcp = np.asarray(tcp, float)
-    planner = _ClearPlanner(robot, tcp, box, clearance, lim, dt)
+    planner = ClearPlanner(robot, tcp, box, clearance, lim, dt)
     return planner.plan(q0, q1)
 
 
-class _ClearPlanner:
+class ClearPlanner:
     """The search of :func:`plan_clear_transfer` (one instance per call)."""
 
     def __init__(self, robot, tcp, box, clearance, limits, dt) -> None:
