@@ -54,7 +54,7 @@ def _digital_input(text: str) -> tuple[str, int]:
 
 
 def register(subparsers) -> None:
-    USER_ERRORS.extend([("layla_daemon.rsi_config", "RsiConfigError"), ("layla_daemon.krl_export", "ExportError")])
+    USER_ERRORS.extend([("layla_kuka.rsi_config", "RsiConfigError"), ("layla_kuka.krl_export", "ExportError")])
     p = subparsers.add_parser("krl", help="controller files (KRL program, RSI configuration) for a cell",
                               description="KUKA controller-side files of a cell: 'export' writes them, 'check' "
                                           "compares files with the cell.")
@@ -100,8 +100,8 @@ def register(subparsers) -> None:
 
 
 def run_export(args) -> int:
-    from layla_daemon.krl_export import ExportOptions, export
-    from layla_daemon.rsi_config import DEFAULT_DIGITAL_INPUTS
+    from layla_kuka.krl_export import ExportOptions, export
+    from layla_kuka.rsi_config import DEFAULT_DIGITAL_INPUTS
     from .common import load_cell_arg
 
     cell = load_cell_arg(args)
@@ -140,14 +140,14 @@ def run_check(args) -> int:
 
     import numpy as np
 
-    from layla_daemon.krl_export import axiscorr_window
-    from layla_daemon.rsi_config import (ReplyFormat, RsiConfigError, check_consistency, check_reply, find_context,
+    from layla_kuka.krl_export import axiscorr_window
+    from layla_kuka.rsi_config import (ReplyFormat, RsiConfigError, check_consistency, check_reply, find_context,
                                          parse_context, parse_ethernet_config)
     from .common import load_cell_arg
 
     from .common import CommandError
 
-    from layla_daemon.krl_reference import check_export
+    from layla_kuka.krl_reference import check_export
 
     cell = load_cell_arg(args)
     path = Path(args.path)

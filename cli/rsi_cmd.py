@@ -37,7 +37,7 @@ without our Stop flag, 2 usage error (e.g. the port is in use: is the daemon run
 
 
 def register(subparsers) -> None:
-    USER_ERRORS.append(("layla_daemon.rsi_config", "RsiConfigError"))
+    USER_ERRORS.append(("layla_kuka.rsi_config", "RsiConfigError"))
     p = subparsers.add_parser("rsi", help="RSI link tools ('layla rsi listen': check packets without motion)",
                               description="Tools for the RSI link to the robot controller.")
     sub = p.add_subparsers(title="commands", metavar="COMMAND", dest="rsi_command")
@@ -174,7 +174,7 @@ class Listener:
 
     def on_silence(self) -> None:
         """The robot stopped sending (not after our Stop flag)."""
-        from layla_daemon.rsi_stop import explain_silence, read_emulator_status
+        from layla_kuka.rsi_stop import explain_silence, read_emulator_status
 
         self.silent = True
         if not self.rejected and self.rising >= 3:
@@ -228,8 +228,8 @@ def run_listen(args, out=None) -> int:
     import threading
     import time
 
-    from layla_daemon.rsi import RsiParseError, parse_rob
-    from layla_daemon.rsi_config import ReplyFormat, ethernet_config_for_cell, parse_ethernet_config
+    from layla_kuka.rsi import RsiParseError, parse_rob
+    from layla_kuka.rsi_config import ReplyFormat, ethernet_config_for_cell, parse_ethernet_config
     from .common import load_cell_arg
 
     from .common import CommandError

@@ -37,7 +37,7 @@ from . import queue as Q
 from .estimator import JointEstimator, tcp_speed
 from .loop import RsiEndpoint
 from .records import append_record_rows, record_paths, write_course_record, write_course_record_by_name
-from .rsi_config import ReplyFormat
+from layla_kuka.rsi_config import ReplyFormat
 from .safety import check_commands
 from .stream import STOP, CommandStream, Segment, UncheckedBlock, make_segment
 from . import prepare
@@ -223,8 +223,8 @@ class Executor:
     async def _explain_silence(self, last_delay: int, last_ak: list[float], stop_sent: bool) -> None:
         """Name the robot's likely stop reason (the emulator's published status where there is
         one, else what the link shows) and add it to the link fault."""
-        from .krl_export import axiscorr_window
-        from .rsi_stop import explain_silence, read_emulator_status
+        from layla_kuka.krl_export import axiscorr_window
+        from layla_kuka.rsi_stop import explain_silence, read_emulator_status
 
         rsi = self.cell.rsi
         try:

@@ -18,7 +18,7 @@ from typing import Callable
 import numpy as np
 
 from .records import TickRecorder
-from .rsi import RsiParseError, parse_rob
+from layla_kuka.rsi import RsiParseError, parse_rob
 from .stream import CommandStream
 
 log = logging.getLogger("layla.rsi")

@@ -28,7 +28,7 @@ from typing import Callable
 
 import numpy as np
 
-from .rsi import format_sen
+from layla_kuka.rsi import format_sen
 
 PHASE_NAMES = ("approach", "deposit", "retract", "transfer", "stop", "hold")
 APPROACH, DEPOSIT, RETRACT, TRANSFER, STOP, HOLD = range(6)
@@ -143,7 +143,7 @@ class CommandStream:
         """The ``<Sen>`` datagram for the packet ``ipoc``, with the segment and index sent."""
         seg, i = self.next_sample()
         stop = seg.stop_at_end and i == seg.n - 1
-        if self.reply is not None:  # the configured receive elements (layla_daemon.rsi_config)
+        if self.reply is not None:  # the configured receive elements (layla_kuka.rsi_config)
             return self.reply.format(ipoc, seg.ak[i], laser=float(seg.laser[i]), stop=stop), seg, i
         msg = format_sen(ipoc, seg.ak[i], self.sensor_type, stop=stop, extra={"Laser": "%.4f" % seg.laser[i]})
         return msg, seg, i

@@ -156,7 +156,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "the command as received (columns: rsi_emulator/README.md)")
     g.add_argument("--status-file", metavar="FILE", default="auto",
                    help="JSON status (state, stop reason, counters) every second and at the end; 'auto': where "
-                        "the daemon looks for it (layla_daemon.rsi_stop.emulator_status_path), 'none': off")
+                        "the daemon looks for it (layla_kuka.rsi_stop.emulator_status_path), 'none': off")
     g.add_argument("--duration", type=float, default=None, metavar="S", help="stop after this many seconds")
     g.add_argument("--quiet", "-q", action="store_true", help="no status line every second")
     g.add_argument("--rt", action=argparse.BooleanOptionalAction, default=True,

@@ -90,7 +90,7 @@ class EmulatorConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_f
     after ``Delay``, before ``IPOC``."""
     status_file: str | None = None
     """Write the emulator's status (JSON: state, stop reason, counters) to this file every
-    second and when RSI stops ("auto": :func:`layla_daemon.rsi_stop.emulator_status_path` of
+    second and when RSI stops ("auto": :func:`layla_kuka.rsi_stop.emulator_status_path` of
     the sensor port, where the daemon looks for it)."""
 
     # --- AXISCORR object -----------------------------------------------------------------------
@@ -202,7 +202,7 @@ class EmulatorConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_f
         fields set on top (e.g. ``start_deg``, ``cycle_ms``, ``faults``).
 
         See :func:`rsi_config_fields` for what is taken from where. Raises ``ValueError``
-        (``layla_daemon.rsi_config.RsiConfigError``) for a configuration the emulator cannot
+        (``layla_kuka.rsi_config.RsiConfigError``) for a configuration the emulator cannot
         run as the controller would.
         """
         fields, _ = rsi_config_fields(path, context)
@@ -230,7 +230,7 @@ def rsi_config_fields(path, context="auto") -> tuple[dict, list[str]]:
     """
     from pathlib import Path
 
-    from layla_daemon.rsi_config import (LASER_TAG, STOP_TAG, RsiConfigError, check_consistency, find_context,
+    from layla_kuka.rsi_config import (LASER_TAG, STOP_TAG, RsiConfigError, check_consistency, find_context,
                                          parse_context, parse_ethernet_config)
 
     path = Path(path)
@@ -297,8 +297,8 @@ def cell_fields(cell) -> dict:
     expects: sends to ``rsi.listen_host``:``rsi.listen_port`` (127.0.0.1 for a wildcard),
     ``rsi.cycle_ms``, Timeout ``rsi.timeout_packets``, Type ``rsi.sensor_type``, starts RSI at
     ``robot.home_deg`` (where the exported KRL program runs RSI_ON) with the AXISCORR window of
-    the export (``layla_daemon.krl_export.axiscorr_window``) and the cell's robot model."""
-    from layla_daemon.krl_export import axiscorr_window
+    the export (``layla_kuka.krl_export.axiscorr_window``) and the cell's robot model."""
+    from layla_kuka.krl_export import axiscorr_window
 
     rsi = cell.rsi
     lower, upper = axiscorr_window(cell)

@@ -255,7 +255,7 @@ class Emulator:
             f = open(cfg.log_csv, "w", buffering=1 << 16)
             f.write(CSV_HEADER + "\n")
         if cfg.status_file:
-            from layla_daemon.rsi_stop import emulator_status_path
+            from layla_kuka.rsi_stop import emulator_status_path
 
             self._status_file = (emulator_status_path(cfg.sensor_port) if cfg.status_file == "auto"
                                  else Path(cfg.status_file))

@@ -19,9 +19,9 @@ import numpy as np
 import pytest
 
 from cli.main import main as layla
-from layla_daemon.krl_export import ExportError, ExportOptions, axiscorr_window, export, render
-from layla_daemon.krl_reference import FILES, OBJECTS, check_export
-from layla_daemon.rsi_config import ReplyFormat, check_reply, parse_context, parse_ethernet_config
+from layla_kuka.krl_export import ExportError, ExportOptions, axiscorr_window, export, render
+from layla_kuka.krl_reference import FILES, OBJECTS, check_export
+from layla_kuka.rsi_config import ReplyFormat, check_reply, parse_context, parse_ethernet_config
 from layla_planner.cell import CellConfig, RobotConfig, RsiConfig, load_cell
 from rsi_emulator import Emulator, EmulatorConfig
 
@@ -286,7 +286,7 @@ def test_listener_verdicts_without_sockets():
     """Delay rising one per cycle although every reply was answered: 'not accepted'; Delay back
     to 0 later: it was lateness, and the verdict is withdrawn. IPOC gaps count as cycles."""
     from cli.rsi_cmd import Listener
-    from layla_daemon.rsi import RsiParseError, parse_rob
+    from layla_kuka.rsi import RsiParseError, parse_rob
 
     def rob(ipoc, delay):
         ax = " ".join(f'A{i}="{v}"' for i, v in enumerate(HOME, 1))

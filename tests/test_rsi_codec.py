@@ -12,7 +12,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from layla_daemon.rsi import AXES, RobPacket, RsiFormatError, RsiParseError, format_sen, parse_rob
+from layla_kuka.rsi import AXES, RobPacket, RsiFormatError, RsiParseError, format_sen, parse_rob
 
 import rsi_emulator
 

@@ -1,6 +1,6 @@
 """The RSI Ethernet configuration and context as data, shared by the emulator and the daemon.
 
-Parsing and writing (layla_daemon.rsi_config), the emulator configured from the same files
+Parsing and writing (layla_kuka.rsi_config), the emulator configured from the same files
 (EmulatorConfig.from_rsi_config, rsi-emulator --rsi-config), the daemon's reply built from the
 configured receive elements (ReplyFormat, CommandStream(reply=...)), and a changed
 configuration (another sensor type, an extra element) on which both still agree — and a
@@ -22,9 +22,9 @@ import msgspec
 import numpy as np
 import pytest
 
-from layla_daemon.krl_export import ExportOptions, export
-from layla_daemon.rsi import format_sen
-from layla_daemon.rsi_config import (Element, EthernetConfig, ReplyFormat, RsiConfigError, check_consistency,
+from layla_kuka.krl_export import ExportOptions, export
+from layla_kuka.rsi import format_sen
+from layla_kuka.rsi_config import (Element, EthernetConfig, ReplyFormat, RsiConfigError, check_consistency,
                                      check_reply, ethernet_config_for_cell, find_context, parse_context,
                                      parse_ethernet_config, write_ethernet_config)
 from layla_daemon.stream import CommandStream, make_segment

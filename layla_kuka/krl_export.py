@@ -7,7 +7,7 @@ Three files go onto the controller, and every value in them comes from the cell 
   ``RSI_ON(#ABSOLUTE, #IPO_FAST | #IPO)`` (``rsi.cycle_ms`` 4 or 12), ``RSI_MOVECORR()`` until
   the daemon's ``<Stop>1</Stop>``, laser set-point off, ``RSI_OFF``, ``RSI_DELETE``;
 * ``<name>_ethernet.xml`` — the RSI Ethernet configuration
-  (:func:`layla_daemon.rsi_config.ethernet_config_for_cell`: ``rsi.listen_host`` /
+  (:func:`layla_kuka.rsi_config.ethernet_config_for_cell`: ``rsi.listen_host`` /
   ``listen_port`` / ``sensor_type``, AK.A1..A6 + Stop + Laser received, RIst, RSol, AIPos,
   ASPos, Delay and digital inputs sent);
 * the RSI context — RSI 4.x ``<name>.rsix`` (default) or RSI 3.x ``<name>.rsi.xml``:
@@ -17,7 +17,7 @@ Three files go onto the controller, and every value in them comes from the cell 
   limit is only 6°), STOP (ExitMoveCorr) on the Stop channel, MAP2ANOUT from the Laser channel
   to ``$ANOUT[laser_anout]``, one DIGIN per digital input;
 
-plus a ``README.txt`` saying where each file goes. Templates: ``layla_daemon/krl/``.
+plus a ``README.txt`` saying where each file goes. Templates: ``layla_kuka/krl/``.
 """
 
 from __future__ import annotations
@@ -108,7 +108,7 @@ class Rendered:
 
 
 def _template(name: str) -> str:
-    return (resources.files("layla_daemon") / "krl" / name).read_text(encoding="utf-8")
+    return (resources.files("layla_kuka") / "krl" / name).read_text(encoding="utf-8")
 
 
 def _fill(text: str, values: dict[str, object]) -> str:

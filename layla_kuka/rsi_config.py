@@ -32,7 +32,7 @@ Two files on the controller describe the RSI link, and both sides of LayLa read 
   :func:`parse_context`, :func:`find_context`, :func:`check_consistency`.
 
 For the daemon, :class:`ReplyFormat` builds ``<Sen>`` replies carrying exactly the configured
-receive elements (with :func:`layla_daemon.rsi.format_sen`) and :func:`check_reply` says what
+receive elements (with :func:`layla_kuka.rsi.format_sen`) and :func:`check_reply` says what
 is wrong with a reply against a configuration (the wrong Type, a missing or unconfigured
 element). :func:`ethernet_config_for_cell` is the configuration ``layla krl export`` writes for
 a cell, so the daemon can build its replies from the very same description.
@@ -585,7 +585,7 @@ class ReplyFormat:
     ``AK.A1..A6`` carry the corrections; ``Stop`` (if configured) is always sent, 0 or 1 (so a
     reply never lacks a configured element); ``Laser`` (if configured) the laser power
     fraction; any other plain element a constant (default 0). Built with
-    :func:`layla_daemon.rsi.format_sen`; the constructor formats one reply and checks it with
+    :func:`layla_kuka.rsi.format_sen`; the constructor formats one reply and checks it with
     :func:`check_reply`, so a configuration the daemon cannot answer fails at start-up, not on
     the robot.
 
