@@ -25,7 +25,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from layla_daemon.localcell import Cell  # noqa: E402
+from layla_tools.localcell import Cell  # noqa: E402
 
 
 def main() -> int:

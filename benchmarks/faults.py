@@ -28,7 +28,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
-from layla_daemon.localcell import Cell  # noqa: E402
+from layla_tools.localcell import Cell  # noqa: E402
 from layla_planner.cell import default_cell  # noqa: E402
 from robot_view import robot_log  # noqa: E402  (the tests' oracle: the emulator's tick log)
 

@@ -4,7 +4,7 @@
 
 Lays circularPath (the single arc) and simplePath (the S-course with an inflection point) on
 the RSI emulator N times each (``layla demo``: planner → daemon → emulated KR C4 over UDP, about
-20 s per course), analyses every record with ``layla_daemon.report`` and prints, per course, the
+20 s per course), analyses every record with ``layla_tools.report`` and prints, per course, the
 mean path error and the maximum laydown speed error (min / median / max over the runs) next to
 the published figures (0.03 mm and 1.7 mm/s for the arc, 0.05 mm and 3.5 mm/s for the S-course),
 plus the speed error without the stretches disturbed by RSI events (late replies, lost packets —
@@ -25,7 +25,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 
 from cli.common import CommandError, make_console  # noqa: E402
 from cli.report_cmd import REFERENCE_LAMINATES, find_cell_file, lay_reference  # noqa: E402
-from layla_daemon import report as rp  # noqa: E402
+from layla_tools import report as rp  # noqa: E402
 from layla_planner.cell import load_cell  # noqa: E402
 
 

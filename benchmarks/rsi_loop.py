@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from layla_daemon.localcell import Cell
+from layla_tools.localcell import Cell
 
 
 def main() -> int:

@@ -2,7 +2,7 @@
 
 The module top level imports only the standard library (``layla --help`` imports it); numpy,
 the planner and matplotlib are imported in :func:`run`. The analysis is
-:mod:`layla_daemon.report`, the figures :mod:`layla_daemon.report_plots`.
+:mod:`layla_tools.report`, the figures :mod:`layla_tools.report_plots`.
 """
 
 from __future__ import annotations
@@ -136,10 +136,10 @@ def run(args) -> int:
     plots = None
     if not args.no_plots:
         try:
-            from layla_daemon import report_plots as plots
+            from layla_tools import report_plots as plots
         except ImportError as e:
             raise CommandError(f"the plots need matplotlib ({e}): pip install 'layla[report]', or use --no-plots")
-    from layla_daemon import report as rp
+    from layla_tools import report as rp
     from layla_planner.cell import find_cell_file as lookup_cell_file
     from layla_planner.cell import load_cell
 

@@ -1,6 +1,6 @@
 """``layla view``: a 3D view of the cell in the browser — planned playback, live, or a recorded run.
 
-The scene and the controllers are in :mod:`layla_daemon.viewer`; this module parses the command
+The scene and the controllers are in :mod:`layla_tools.viewer`; this module parses the command
 line, starts the viewer, prints the URL and waits (Ctrl-C to stop).
 """
 
@@ -94,7 +94,7 @@ def register(subparsers) -> argparse.ArgumentParser:
 
 
 def run(args) -> int:
-    from layla_daemon.viewer import (LiveFollower, Playback, ViewerApp, ViewerError, build_planned,
+    from layla_tools.viewer import (LiveFollower, Playback, ViewerApp, ViewerError, build_planned,
                                      build_record, require_viser, short_reason)
     from .common import load_cell_arg
 

@@ -1,6 +1,6 @@
 """The daemon's command plane: payload checks, operator token, bus and file abuse, planner
 outcomes, cancel. Real daemon and planner processes, the RSI emulator over real UDP, real Zenoh
-(:class:`layla_daemon.localcell.Cell`); unit tests of the pure checks at the top.
+(:class:`layla_tools.localcell.Cell`); unit tests of the pure checks at the top.
 
 Lateness is judged by what the robot saw: the emulator's per-tick log (its ``late`` flag where
 the daemon's reply was late), in the window of the abuse compared with an equal window before it.
@@ -24,7 +24,7 @@ import pytest
 
 from layla_daemon import commands as C
 from layla_daemon.auth import PROTECTED_VERBS, ensure_token, read_token, TokenError
-from layla_daemon.localcell import DEMO, Cell
+from layla_tools.localcell import DEMO, Cell
 from layla_daemon.queue import LAID_STATES
 from layla_planner import bus
 from layla_planner.messages import (VERSION, CancelRequest, Command, CommandReply, CourseData, Empty,

@@ -12,7 +12,7 @@ import time
 import numpy as np
 import pytest
 
-from layla_daemon.localcell import DEMO, Cell
+from layla_tools.localcell import DEMO, Cell
 from robot_view import find_block, robot_log
 from layla_planner.cell import default_cell
 from layla_planner.kinematics import fk

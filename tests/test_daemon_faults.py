@@ -1,6 +1,6 @@
 """The daemon under faults and operator commands, judged by what the robot received.
 
-Real processes: the daemon and planner as spawned by :class:`layla_daemon.localcell.Cell`,
+Real processes: the daemon and planner as spawned by :class:`layla_tools.localcell.Cell`,
 the RSI emulator as its own process over UDP with its tick log as the oracle.
 """
 
@@ -17,7 +17,7 @@ import time
 import numpy as np
 import pytest
 
-from layla_daemon.localcell import Cell
+from layla_tools.localcell import Cell
 from layla_planner.cell import default_cell
 from robot_view import QUANT, robot_log
 
@@ -159,7 +159,7 @@ def test_duplicated_and_reordered_robot_packets_never_advance_the_stream(tmp_pat
     from layla_planner.laminate import index_laminate
     from layla_planner.placement import course_as_laid
     from layla_planner.planner import plan_course
-    from layla_daemon.localcell import DEMO
+    from layla_tools.localcell import DEMO
     from robot_view import find_block
 
     with Cell(tmp_path) as c:

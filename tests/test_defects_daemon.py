@@ -6,7 +6,7 @@ from __future__ import annotations
 from importlib import resources
 from pathlib import Path
 
-from layla_daemon.localcell import Cell
+from layla_tools.localcell import Cell
 
 ANDRE = Path(str(resources.files("layla_planner") / "data" / "laminates" / "ExampleAndreFlat.txt"))
 

@@ -1,4 +1,4 @@
-"""`layla report` (layla_daemon.report, report_plots, cli.report_cmd).
+"""`layla report` (layla_tools.report, report_plots, cli.report_cmd).
 
 Synthetic records are built from a planned course the way the daemon records one: ``cmd`` the
 planned joints, one row per robot packet, ``act`` what a robot with a known defect reports —
@@ -22,7 +22,7 @@ import numpy as np
 import pytest
 
 from cli.main import main as layla
-from layla_daemon import report as rp
+from layla_tools import report as rp
 from layla_daemon.records import write_course_record
 from layla_planner.cell import default_cell, load_cell
 from layla_planner.kinematics import branch_of, fk, ik_branch

@@ -330,7 +330,7 @@ def test_rejoin_after_a_hold_starts_from_rest_and_meets_the_plan():
     from layla_planner.laminate import index_laminate
     from layla_planner.placement import course_as_laid
     from layla_planner.planner import plan_course
-    from layla_daemon.localcell import DEMO
+    from layla_tools.localcell import DEMO
 
     cell = default_cell()
     robot = cell.robot_model()
@@ -358,7 +358,7 @@ def test_rejoin_works_anywhere_on_a_transfer_that_clears_the_mold():
     daemon's rejoin (prepare.rejoin: bounds, ramp, and its own safety check) always finds one,
     meeting the plan before or at the next knot."""
     from layla_daemon import prepare
-    from layla_daemon.localcell import DEMO
+    from layla_tools.localcell import DEMO
     from layla_planner.transfer import transfer_limits
     from layla_planner.cell import default_cell
     from layla_planner.laminate import index_laminate

@@ -31,9 +31,9 @@ import pytest
 import viser  # noqa: F401  (a hard dependency: its absence is an error, not a skip)
 
 from cli.common import resolve_laminate
-from layla_daemon.viewer import LiveFollower, Playback, ViewerApp
-from layla_daemon.viewer_timeline import build_planned, build_record, trail_segments
-from layla_daemon.viewer_scene import ROBOT_COLOR, STATE_COLORS, rotation_wxyz, speed_colors
+from layla_tools.viewer import LiveFollower, Playback, ViewerApp
+from layla_tools.viewer_timeline import build_planned, build_record, trail_segments
+from layla_tools.viewer_scene import ROBOT_COLOR, STATE_COLORS, rotation_wxyz, speed_colors
 from layla_planner.cell import load_cell
 
 ROOT = Path(__file__).resolve().parents[1]

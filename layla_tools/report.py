@@ -72,7 +72,7 @@ from layla_planner.trajectory import DEPOSIT
 from layla_planner.transforms import inverse
 from layla_planner.verify import polyline_distance
 
-from .estimator import smooth_record, tcp_speeds
+from layla_daemon.estimator import smooth_record, tcp_speeds
 
 __all__ = [
     "REFERENCE", "RecordData", "PlanData", "CourseReport", "DelayEstimate",

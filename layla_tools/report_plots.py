@@ -1,6 +1,6 @@
 """PNG figures of a course report (matplotlib, headless: the Agg canvas, no pyplot state).
 
-Each ``plot_*`` function takes a :class:`~layla_daemon.report.CourseReport` (its ``series``)
+Each ``plot_*`` function takes a :class:`~layla_tools.report.CourseReport` (its ``series``)
 and a file path, draws one figure and writes it; :func:`plot_course` writes all of a course's
 figures into a directory and returns their file names by kind. matplotlib is an optional
 dependency (``pip install layla[report]``): importing this module without it raises

@@ -1,13 +1,13 @@
 """``layla view``: a 3D view of the cell in the browser (viser), for planned, live and recorded motion.
 
-Three sources drive one scene (:mod:`layla_daemon.viewer_scene` draws it, and
-:mod:`layla_daemon.viewer_timeline` builds what is played):
+Three sources drive one scene (:mod:`layla_tools.viewer_scene` draws it, and
+:mod:`layla_tools.viewer_timeline` builds what is played):
 
-* **planned playback** (:func:`~layla_daemon.viewer_timeline.build_planned`, :class:`Playback`):
+* **planned playback** (:func:`~layla_tools.viewer_timeline.build_planned`, :class:`Playback`):
   plans the selected courses of a laminate file with the cell's configuration, joins them with
   the daemon's jerk-limited transfers (home → course → course … → home) and plays the 4 ms
   trajectory at real speed or faster. Courses the planner rejects are shown red with the reason.
-* **recorded replay** (:func:`~layla_daemon.viewer_timeline.build_record`, :class:`Playback`):
+* **recorded replay** (:func:`~layla_tools.viewer_timeline.build_record`, :class:`Playback`):
   the same playback from a run directory of the daemon's records (``L{l}_C{c}_job{id}.csv``,
   the *actual* joints).
 * **live** (:class:`LiveFollower`): subscribes to the daemon's status (10 Hz) and the planner's

@@ -1,6 +1,6 @@
 """The scene of ``layla view``: cell, robot, courses and TCP trail as nodes of a viser server.
 
-Everything here draws; nothing plans, subscribes or keeps time (that is :mod:`layla_daemon.viewer`).
+Everything here draws; nothing plans, subscribes or keeps time (that is :mod:`layla_tools.viewer`).
 Units are metres; the world frame of the scene is the robot base frame (z up).
 
 Scene tree (node names; tests and people look for these)::
@@ -19,7 +19,7 @@ Scene tree (node names; tests and people look for these)::
     /laminate/paths/<lam>/L<l>/C<c>/approach | retract   the planned approach / retract
     /trail/<k>                  the TCP trail (chunks), coloured by laydown speed, grey with the laser off
 
-``viser`` is imported lazily by the caller (:func:`layla_daemon.viewer.require_viser`); this
+``viser`` is imported lazily by the caller (:func:`layla_tools.viewer.require_viser`); this
 module needs only numpy at import time and receives the server's ``scene`` API.
 """
 
