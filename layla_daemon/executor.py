@@ -39,9 +39,9 @@ from .loop import RsiEndpoint
 from .records import append_record_rows, record_paths, write_course_record, write_course_record_by_name
 from layla_kuka.rsi_config import ReplyFormat
 from .safety import check_commands
-from .stream import STOP, CommandStream, Segment, UncheckedBlock, make_segment
+from .stream import STOP, CommandStream, Segment, make_segment
 from . import prepare
-from layla_planner.transfer import (TransferError, joint_arc, path_stop_bounds, plan_path_stop, plan_stop, tick_state,
+from layla_planner.transfer import (TransferError, joint_arc, plan_path_stop, plan_stop, tick_state,
                        transfer_limits)
 
 log = logging.getLogger("layla.executor")

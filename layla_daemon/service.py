@@ -34,7 +34,7 @@ import numpy as np
 
 from layla_planner import bus
 from layla_planner.cell import CellConfig
-from layla_planner.messages import (VERSION, CancelRequest, CommandReply, CurrentCourse, EnqueueRequest, Event,
+from layla_planner.messages import (VERSION, CancelRequest, CommandReply, CurrentCourse, Event,
                                     JobView, PlanReply, PlanRequest, ResetRequest, RsiHealth, Status)
 from layla_planner.trajectory import decode
 

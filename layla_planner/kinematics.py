@@ -91,8 +91,8 @@ def fk_pinocchio(robot: RobotModel, q: np.ndarray) -> np.ndarray:
 # by θ_i = sign_i·q_i + offset_i, and tool0 = E·tool (a fixed transform, identity for the
 # KR 210). Everything is derived from the RobotModel's chain by :func:`opw_parameters`.
 
-import weakref
-from dataclasses import dataclass
+import weakref  # noqa: E402  (kept beside the IK it serves)
+from dataclasses import dataclass  # noqa: E402
 
 _TWO_PI = 2.0 * np.pi
 

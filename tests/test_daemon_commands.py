@@ -14,7 +14,6 @@ import stat
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 
@@ -24,11 +23,11 @@ import pytest
 
 from layla_daemon import commands as C
 from layla_daemon.auth import PROTECTED_VERBS, ensure_token, read_token, TokenError
-from layla_tools.localcell import DEMO, Cell
+from layla_tools.localcell import Cell
 from layla_daemon.queue import LAID_STATES
 from layla_planner import bus
 from layla_planner.messages import (VERSION, CancelRequest, Command, CommandReply, CourseData, Empty,
-                                    EnqueueRequest, PlanReply, PlanRequest, ResetRequest, Status)
+                                    EnqueueRequest, PlanReply, ResetRequest, Status)
 
 REPO = Path(__file__).resolve().parents[1]
 TOKEN = "0123456789abcdef0123456789abcdef"
@@ -323,7 +322,6 @@ def test_a_100_mb_bus_message_is_refused_undecoded(tmp_path):
                     for verb in ("enqueue", "abort")}
 
         results, seen = no_late_cycles_from(emu, abuse)
-        del big
         for replies in results:
             for verb, r in replies.items():
                 assert not r.ok and "104857600 bytes refused undecoded" in r.message, (verb, r.message)

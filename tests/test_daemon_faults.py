@@ -6,8 +6,6 @@ the RSI emulator as its own process over UDP with its tick log as the oracle.
 
 from __future__ import annotations
 
-import os
-import shutil
 import signal
 import socket
 import subprocess

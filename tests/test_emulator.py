@@ -357,7 +357,7 @@ def test_axiscorr_clamps_the_correction():
 
 def test_axiscorr_monitor_stops_with_a_message():
     with Sensor() as s, emulator(s, axiscorr_lower_deg=(-0.05,) * 6, axiscorr_upper_deg=(0.05,) * 6) as emu:
-        got = s.exchange(5, lambda k, rob: (0, 0.04, 0, 0, 0, 0))
+        s.exchange(5, lambda k, rob: (0, 0.04, 0, 0, 0, 0))
         while (r := s.recv(0.3)) is not None:  # keep asking for 0.2° on A6 until the robot stops
             s.send(sen(r.ipoc, (0, 0.04, 0, 0, 0, 0.2)), r.addr)
         assert emu.wait(1.0)

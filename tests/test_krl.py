@@ -12,7 +12,6 @@ import io
 import re
 import socket
 import threading
-import time
 from pathlib import Path
 
 import numpy as np

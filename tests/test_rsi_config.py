@@ -16,15 +16,13 @@ import subprocess
 import sys
 import threading
 import xml.etree.ElementTree as ET
-from pathlib import Path
 
-import msgspec
 import numpy as np
 import pytest
 
 from layla_kuka.krl_export import ExportOptions, export
 from layla_kuka.rsi import format_sen
-from layla_kuka.rsi_config import (Element, EthernetConfig, ReplyFormat, RsiConfigError, check_consistency,
+from layla_kuka.rsi_config import (Element, ReplyFormat, RsiConfigError, check_consistency,
                                      check_reply, ethernet_config_for_cell, find_context, parse_context,
                                      parse_ethernet_config, write_ethernet_config)
 from layla_daemon.stream import CommandStream, make_segment

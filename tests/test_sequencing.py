@@ -21,7 +21,7 @@ from layla_planner.laminate import index_laminate
 from layla_planner.placement import (Clearance, MoldBox, Placement, layer_rank, prepare_course, resolve_stacking,
                                      tool_points)
 from layla_planner.planner import PlanOptions, plan_course
-from layla_planner.sequencing import BIG, plan_laminate, solve_order, transfer_duration
+from layla_planner.sequencing import plan_laminate, solve_order, transfer_duration
 from layla_planner.trajectory import APPROACH, DEPOSIT, RETRACT
 from layla_planner.transforms import inverse
 
