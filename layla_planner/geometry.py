@@ -227,8 +227,8 @@ def build_tool_path(fit: CourseFit, normals: np.ndarray | None = None,
         # from the curve and the normal are interpolated (a quintic through 2 mm samples)
         sub = np.unique(np.concatenate((np.arange(0, len(uu), 4), [len(uu) - 1])))
         foot_s, n_s_sub = surface.project(c_all[sub], offset)
-        foot = c_all + make_interp_spline(uu[sub], foot_s - c_all[sub], k=5)(uu)
-        n_all = make_interp_spline(uu[sub], n_s_sub, k=5)(uu)
+        both = make_interp_spline(uu[sub], np.hstack((foot_s - c_all[sub], n_s_sub)), k=5)(uu)
+        foot, n_all = c_all + both[:, :3], both[:, 3:]
     else:
         foot = c_all
         if normals is not None:
@@ -239,17 +239,18 @@ def build_tool_path(fit: CourseFit, normals: np.ndarray | None = None,
             n_all = _unit(n_all)
         else:
             n_all = np.broadcast_to(np.array([0.0, 0.0, 1.0]), foot.shape)
-    # arc length of the foot (the tow's path on the mold), 0 at the first waypoint
-    f_spl = make_interp_spline(uu, foot, k=5)
+    n_unit = _unit(np.asarray(n_all, float))
+    # arc length of the foot (the tow's path on the mold), 0 at the first waypoint; the foot and
+    # the normal interpolated together (one banded solve, the columns are independent)
+    fn_spl = make_interp_spline(uu, np.hstack((foot, n_unit)), k=5)
     fine = np.linspace(uu[0], uu[-1], 4 * len(uu) + 1)
-    sig_f = cumulative_simpson(np.linalg.norm(f_spl(fine, 1), axis=1), dx=fine[1] - fine[0], initial=0.0)
+    sig_f = cumulative_simpson(np.linalg.norm(fn_spl(fine, 1)[:, :3], axis=1), dx=fine[1] - fine[0], initial=0.0)
     sig = np.interp(uu, fine, sig_f)
     sig -= np.interp(0.0, fine, sig_f)
     L = float(np.interp(U, uu, sig))
     slope, ramp = lift_profile(extension_length, lift_angle, lift_length, lift_height)
     beyond = np.maximum(np.maximum(-sig, sig - L) - extension_length, 0.0)
     h = lift_height_at(beyond, slope, max(ramp * lift_length, 1e-6))
-    n_unit = _unit(np.asarray(n_all, float))
     tcp = foot + h[:, None] * n_unit
     # TCP arc length (= foot arc length on the deposit and the extensions, where h = 0)
     p_spl = make_interp_spline(uu, tcp, k=5)
@@ -279,9 +280,8 @@ def build_tool_path(fit: CourseFit, normals: np.ndarray | None = None,
     u_s[np.argmin(np.abs(s_all))] = 0.0
     u_s[np.argmin(np.abs(s_all - L))] = U
     p_s = p_spl(u_s)
-    head = _unit(f_spl(u_s, 1))  # travel direction of the foot: the tool keeps its attitude on the lift
-    n_spl = make_interp_spline(uu, n_unit, k=5)
-    n_s = n_spl(u_s)
+    head = _unit(fn_spl(u_s, 1)[:, :3])  # travel direction of the foot: the tool keeps its attitude on the lift
+    n_s = fn_spl(u_s)[:, 3:]
     n_s = _unit(n_s - np.sum(n_s * head, axis=1, keepdims=True) * head)
     curve = make_interp_spline(s_all, np.concatenate((p_s, head, n_s), axis=1), k=5)
     h_end = float(lift_height_at(np.array([lift_length]), slope, max(ramp * lift_length, 1e-6))[0])

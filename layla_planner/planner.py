@@ -230,7 +230,7 @@ def plan_course(course: Course, cell: CellConfig, robot: RobotModel | None = Non
         branch=guide.branch_name, planning_time=time.perf_counter() - t_begin, warnings=warnings,
         repairs=[f"{d.kind.value} (line {d.line}): {d.message}" for d in repaired],
         normals_source=source, height_correction=height_corr,
-        lift_clearance=lift_clearance(path, surface, offset))
+        lift_clearance=geo.clearance)
     traj = Trajectory.from_arrays(q_tick, phase, s_tick, laser, dt=options.dt, robot=robot.name,
                                   cell=cell.name, source=course.source, layer=course.layer,
                                   course=course.course, reversed=options.reverse, info=info)
@@ -261,6 +261,8 @@ class _Geometry:
     d2: np.ndarray
     d3: np.ndarray
     limit: timing.SpeedLimit
+    clearance: float
+    """Smallest TCP height above the mold at the ends of the path, m (see :func:`_check_mold`)."""
 
 
 def _check_fit(fit: CourseFit, course: Course, options: PlanOptions, proc, max_dev: float, name: str) -> None:
@@ -299,7 +301,7 @@ def _geometry(fit: CourseFit, normals, surface, offset: float, cell: CellConfig,
     t0 = time.perf_counter()
     path = build_tool_path(fit, normals, proc.extension_length, np.radians(proc.lift_angle_deg), proc.lift_length,
                            surface=surface, offset=offset, lift_height=LIFT_MARGIN * proc.lift_height)
-    _check_mold(path, surface, offset, fit, course, options, proc, name)
+    clearance = _check_mold(path, surface, offset, fit, course, options, proc, name)
     t0 = lap("path", t0)
     base_T_lam = cell.laminate_matrix()
     tcp_inv = inverse(cell.tcp_matrix())
@@ -324,12 +326,14 @@ def _geometry(fit: CourseFit, normals, surface, offset: float, cell: CellConfig,
     d1, d2, d3 = timing.path_derivatives(s_fine, q_fine)
     limit = timing.max_constant_speed(s_fine, d1, d2, d3, robot.vel_max, robot.acc_max, robot.jerk_max)
     lap("joint path", t0)
-    return _Geometry(path, guide, fine_path, s_fine, d1, d2, d3, limit)
+    return _Geometry(path, guide, fine_path, s_fine, d1, d2, d3, limit, clearance)
 
 
 def _check_mold(path: ToolPath, surface, offset: float, fit: CourseFit, course: Course, options: PlanOptions,
-                proc, name: str) -> None:
-    """The roller fits the mold along the course, and the approach and retract clear it."""
+                proc, name: str) -> float:
+    """The roller fits the mold along the course, and the approach and retract clear it.
+    Returns the lift clearance: the smallest height (m) of the TCP above the mold at the two
+    ends of the path (the lift height without a surface)."""
     s = np.linspace(0.0, path.length, max(int(path.length / 2e-3), 8))
     c = path.curve(s)
     n = c[:, 6:9] / np.linalg.norm(c[:, 6:9], axis=1, keepdims=True)
@@ -341,26 +345,20 @@ def _check_mold(path: ToolPath, surface, offset: float, fit: CourseFit, course: 
             f"the mold is concave along the course at a radius of {1e3 / kn[i]:.1f} mm, tighter than the "
             f"{proc.roller_radius * 1e3:.0f} mm roller (process.roller_radius)"), fit, course, options.reverse)
     if surface is None:
-        return
+        return path.lift_height
     ext = proc.extension_length
     s_app = np.linspace(path.s_start, -ext, 60)
     s_ret = np.linspace(path.length + ext, path.s_end, 60)
-    for label, ss, end in (("approach", s_app, 0), ("retract", s_ret, -1)):
-        d = surface.signed_distance(path.position(ss), offset)
+    # one projection for both lifts (each costs a few Gauss-Newton steps, whatever its size)
+    d_both = surface.signed_distance(path.position(np.concatenate((s_app, s_ret))), offset)
+    for label, d, end in (("approach", d_both[:60], 0), ("retract", d_both[60:], -1)):
         if d.min() < -0.05e-3 or d[end] < proc.lift_height:
             raise PlanningError(
                 name, f"the {label} does not clear the mold",
                 detail=(f"the tool is {d[end] * 1e3:.1f} mm above the mold at the end of the {label} "
                         f"(closest {d.min() * 1e3:.1f} mm), less than the {proc.lift_height * 1e3:.0f} mm "
                         f"required (process.lift_height): a mold that rises beyond the course end?"))
-
-
-def lift_clearance(path: ToolPath, surface, offset: float) -> float:
-    """Smallest height (m) of the TCP above the mold at the two ends of a tool path."""
-    if surface is None:
-        return path.lift_height
-    d = surface.signed_distance(path.position(np.array([path.s_start, path.s_end])), offset)
-    return float(d.min())
+    return float(min(d_both[0], d_both[-1]))
 
 
 def _with_waypoint(e: PlanningError, fit: CourseFit, course: Course, reverse: bool) -> PlanningError:

@@ -30,7 +30,7 @@ Units: metres, 1/m.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
@@ -87,21 +87,33 @@ class HeightField:
     coef: np.ndarray
     rms: float = 0.0
     max_residual: float = 0.0
-    _spl: NdBSpline | None = field(default=None, repr=False, compare=False)
+    def __post_init__(self) -> None:
+        # the surface as one bivariate quintic per knot cell, in the cell's unit coordinates
+        # (ξ, η) ∈ [0, 1]²: f = Σ C[i, j, p, q] ξᵖ ηᵠ (evaluated with a handful of array
+        # operations, where a de Boor evaluation per derivative costs far more per call)
+        k = DEGREE
+        coef = np.asarray(self.coef, float)
+        mx, my = _span_polynomials(self.tx), _span_polynomials(self.ty)
+        nsx, nsy = len(mx), len(my)
+        r = np.arange(k + 1)
+        patch = coef[(np.arange(nsx)[:, None] + r)[:, None, :, None], (np.arange(nsy)[:, None] + r)[None, :, None, :]]
+        cells = np.einsum("iap,ijab,jbq->ijpq", mx, patch, my)  # (nsx, nsy, 6, 6)
+        object.__setattr__(self, "_cells", np.ascontiguousarray(cells))
+        object.__setattr__(self, "_xk", np.ascontiguousarray(self.tx[k:len(self.tx) - k]))  # span edges
+        object.__setattr__(self, "_yk", np.ascontiguousarray(self.ty[k:len(self.ty) - k]))
 
     def __getstate__(self) -> dict:
-        d = dict(self.__dict__)
-        d["_spl"] = None
-        return d
+        return {f.name: getattr(self, f.name) for f in fields(self)}  # the cells are rebuilt
 
-    def __setstate__(self, d: dict) -> None:
-        self.__dict__.update(d)
+    def __setstate__(self, state: dict) -> None:
+        for name, value in state.items():
+            object.__setattr__(self, name, value)
+        self.__post_init__()
 
     @property
     def spline(self) -> NdBSpline:
-        if self._spl is None:
-            object.__setattr__(self, "_spl", NdBSpline((self.tx, self.ty), self.coef, DEGREE))
-        return self._spl
+        """The same surface as a SciPy :class:`~scipy.interpolate.NdBSpline` (for reference)."""
+        return NdBSpline((self.tx, self.ty), self.coef, DEGREE)
 
     @classmethod
     def plane(cls, z0: float, lo: np.ndarray, hi: np.ndarray) -> "HeightField":
@@ -110,23 +122,49 @@ class HeightField:
         ty = _knots(lo[1], hi[1], 1)
         return cls(tx, ty, np.full((len(tx) - DEGREE - 1, len(ty) - DEGREE - 1), float(z0)))
 
+    def evaluate(self, xy: np.ndarray, order: int = 0) -> tuple[np.ndarray, ...]:
+        """f and its partial derivatives at points xy (K, 2), in one pass: order 0 → (f,);
+        1 → (f, fx, fy); 2 → (f, fx, fy, fxx, fxy, fyy). Beyond the knots the boundary cells'
+        polynomials are continued (as SciPy's B-splines with ``extrapolate=True``)."""
+        xy = np.asarray(xy, float).reshape(-1, 2)
+        xk, yk = self._xk, self._yk
+        i = np.searchsorted(xk, xy[:, 0], side="right") - 1
+        j = np.searchsorted(yk, xy[:, 1], side="right") - 1
+        np.clip(i, 0, len(xk) - 2, out=i)
+        np.clip(j, 0, len(yk) - 2, out=j)
+        x0, y0 = xk[i], yk[j]
+        hx, hy = xk[i + 1] - x0, yk[j + 1] - y0
+        px = _power_rows((xy[:, 0] - x0) / hx, order)  # (K, order+1, 6)
+        py = _power_rows((xy[:, 1] - y0) / hy, order)
+        # M[k, a, b] = ∂ᵃ_ξ ∂ᵇ_η f at point k
+        m = px @ (self._cells[i, j] @ py.transpose(0, 2, 1))
+        f = m[:, 0, 0]
+        if order == 0:
+            return (f,)
+        fx, fy = m[:, 1, 0] / hx, m[:, 0, 1] / hy
+        if order == 1:
+            return f, fx, fy
+        return f, fx, fy, m[:, 2, 0] / (hx * hx), m[:, 1, 1] / (hx * hy), m[:, 0, 2] / (hy * hy)
+
     def height(self, xy: np.ndarray, nu: tuple[int, int] = (0, 0)) -> np.ndarray:
-        """f or a partial derivative ∂^(a+b) f/∂x^a ∂y^b at points xy (..., 2)."""
+        """f or a partial derivative ∂^(a+b) f/∂x^a ∂y^b (a + b ≤ 2) at points xy (..., 2)."""
         xy = np.asarray(xy, float)
-        return self.spline(np.ascontiguousarray(xy.reshape(-1, 2)), nu=nu).reshape(xy.shape[:-1])
+        a, b = nu
+        if a + b > 2:
+            raise ValueError(f"derivative order {nu} not supported (at most 2 in all)")
+        vals = self.evaluate(xy.reshape(-1, 2), a + b)
+        pick = {(0, 0): 0, (1, 0): 1, (0, 1): 2, (2, 0): 3, (1, 1): 4, (0, 2): 5}[(a, b)]
+        return vals[pick].reshape(xy.shape[:-1])
 
     def _derivs(self, xy: np.ndarray, second: bool = False):
-        fx = self.height(xy, (1, 0))
-        fy = self.height(xy, (0, 1))
-        if not second:
-            return fx, fy
-        return fx, fy, self.height(xy, (2, 0)), self.height(xy, (1, 1)), self.height(xy, (0, 2))
+        vals = self.evaluate(xy, 2 if second else 1)
+        return vals[1:]
 
     def normal_xy(self, xy: np.ndarray) -> np.ndarray:
         """Unit normal (..., 3) (+z side) of the surface point above xy (..., 2)."""
-        fx, fy = self._derivs(xy)
-        n = np.stack((-fx, -fy, np.ones_like(fx)), axis=-1)
-        return n / np.linalg.norm(n, axis=-1, keepdims=True)
+        xy = np.asarray(xy, float)
+        _, fx, fy = self.evaluate(xy.reshape(-1, 2), 1)
+        return _normal(fx, fy).reshape(xy.shape[:-1] + (3,))
 
     def project(self, p: np.ndarray, offset: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
         """Closest points (K, 3) on the surface offset by ``offset`` (m) along its normal, and the
@@ -134,8 +172,7 @@ class HeightField:
         p = np.asarray(p, float).reshape(-1, 3)
         xy = p[:, :2].copy()
         for _ in range(PROJECTION_STEPS):
-            z = self.height(xy)
-            fx, fy = self._derivs(xy)
+            z, fx, fy = self.evaluate(xy, 1)
             r = p - np.stack((xy[:, 0], xy[:, 1], z), axis=1)
             if offset:  # the offset surface's normal, from the derivatives already at hand
                 w = np.sqrt(1.0 + fx * fx + fy * fy)
@@ -150,8 +187,9 @@ class HeightField:
             xy[:, 1] += dy
             if float(np.max(np.abs(dx)) + np.max(np.abs(dy))) < PROJECTION_TOL:
                 break
-        n = self.normal_xy(xy)
-        foot = np.column_stack((xy, self.height(xy))) + offset * n
+        z, fx, fy = self.evaluate(xy, 1)
+        n = _normal(fx, fy)
+        foot = np.column_stack((xy, z)) + offset * n
         return foot, n
 
     def lift(self, p: np.ndarray, offset: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
@@ -160,8 +198,9 @@ class HeightField:
         tool's in-plane coordinates are clean and its heights are not (terraces): this keeps
         what is right, where the closest point would turn a height error into a lateral one."""
         p = np.asarray(p, float).reshape(-1, 3)
-        n = self.normal_xy(p[:, :2])
-        return np.column_stack((p[:, :2], self.height(p[:, :2]))) + offset * n, n
+        z, fx, fy = self.evaluate(p[:, :2], 1)
+        n = _normal(fx, fy)
+        return np.column_stack((p[:, :2], z)) + offset * n, n
 
     def signed_distance(self, p: np.ndarray, offset: float = 0.0) -> np.ndarray:
         """Signed distance (K,) of points p (K, 3) from the (offset) surface, > 0 on the normal side."""
@@ -193,6 +232,12 @@ class HeightField:
         return np.stack((H - disc, H + disc), axis=1)
 
 
+def _normal(fx: np.ndarray, fy: np.ndarray) -> np.ndarray:
+    """Unit normals (K, 3) (+z side) of a height field from its slopes fx, fy (K,)."""
+    n = np.stack((-fx, -fy, np.ones_like(fx)), axis=-1)
+    return n / np.linalg.norm(n, axis=-1, keepdims=True)
+
+
 def geodesic_curvature(d1: np.ndarray, d2: np.ndarray, normals: np.ndarray | None = None) -> np.ndarray:
     """Signed geodesic (steering) curvature (n,) (1/m) of a curve from its derivatives c′, c″
     (n, 3) (any regular parameter) on a surface with unit normals (n, 3) (None: laminate +z):
@@ -206,6 +251,64 @@ def geodesic_curvature(d1: np.ndarray, d2: np.ndarray, normals: np.ndarray | Non
     n = normals - np.sum(normals * t, axis=-1, keepdims=True) * t
     n = n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
     return np.sum(np.cross(d1, d2) * n, axis=-1) / sp ** 3
+
+
+def _basis_derivatives(t: np.ndarray, i: int, x: float) -> np.ndarray:
+    """The DEGREE + 1 B-splines of knots t non-zero on span i (row r: B_{i−DEGREE+r}) and all
+    their derivatives at x: (DEGREE + 1 derivative orders, DEGREE + 1) (Cox–de Boor and the
+    derivative recursion; used once per span to tabulate the polynomial pieces)."""
+    k = DEGREE
+    bases = [np.ones(1)]  # the non-zero basis of each degree 0..k on span i
+    for j in range(1, k + 1):
+        prev, new, saved = bases[-1], np.empty(j + 1), 0.0
+        for r in range(j):
+            right, left = t[i + r + 1] - x, x - t[i + 1 - j + r]
+            temp = prev[r] / (right + left)
+            new[r] = saved + right * temp
+            saved = left * temp
+        new[j] = saved
+        bases.append(new)
+    out = np.empty((k + 1, k + 1))
+    for d in range(k + 1):
+        D = bases[k - d]
+        for p in range(k - d + 1, k + 1):  # B′_{m,p} = p (B_{m,p−1}/(t_{m+p} − t_m) − B_{m+1,p−1}/(t_{m+p+1} − t_{m+1}))
+            Dp = np.concatenate(([0.0], D, [0.0]))
+            m = i - p + np.arange(p + 1)
+            den1, den2 = t[m + p] - t[m], t[m + p + 1] - t[m + 1]
+            D = p * (np.divide(Dp[:-1], den1, out=np.zeros(p + 1), where=den1 > 0.0)
+                     - np.divide(Dp[1:], den2, out=np.zeros(p + 1), where=den2 > 0.0))
+        out[d] = D
+    return out
+
+
+def _span_polynomials(t: np.ndarray) -> np.ndarray:
+    """Power-form coefficients (n_spans, DEGREE + 1 basis, DEGREE + 1 powers) of the B-splines
+    of knots t on each non-empty span, in the span's unit coordinate ξ = (x − t_i)/(t_{i+1} − t_i):
+    the Taylor coefficients at the span start, B^(p)(t_i) hᵖ/p!."""
+    k = DEGREE
+    spans = np.arange(k, len(t) - k - 1)
+    fact = np.cumprod(np.concatenate(([1.0], np.arange(1.0, k + 1))))
+    out = np.empty((len(spans), k + 1, k + 1))
+    for s, i in enumerate(spans):
+        h = t[i + 1] - t[i]
+        out[s] = (_basis_derivatives(t, i, t[i]) * (h ** np.arange(k + 1) / fact)[:, None]).T
+    return out
+
+
+_POWERS = np.arange(DEGREE + 1, dtype=float)
+
+
+def _power_rows(x: np.ndarray, order: int) -> np.ndarray:
+    """Rows (K, order + 1, DEGREE + 1): xᵖ (p = 0..DEGREE) and its first ``order`` derivatives."""
+    pw = np.vander(x, DEGREE + 1, increasing=True)
+    if order == 0:
+        return pw[:, None, :]
+    out = np.zeros((len(x), order + 1, DEGREE + 1))
+    out[:, 0] = pw
+    out[:, 1, 1:] = pw[:, :-1] * _POWERS[1:]
+    if order >= 2:
+        out[:, 2, 2:] = pw[:, :-2] * (_POWERS[2:] * _POWERS[1:-1])
+    return out
 
 
 # --------------------------------------------------------------------------------------------
