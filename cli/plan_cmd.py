@@ -308,17 +308,95 @@ class CoursePlanner:
         return out
 
 
-_WORKER: CoursePlanner | None = None
+# Worker processes are started before the mold surface is built (their imports and robot model
+# overlap with it); the planner follows with the tasks, pickled once, unpickled once per worker.
+_WORKER: tuple[int, CoursePlanner] | None = None
+_ROBOT: tuple[Any, Any] | None = None  # (cell, its robot model)
 
 
-def _init_worker(planner: CoursePlanner) -> None:
+def _init_worker(cell) -> None:
+    """Worker start-up: import the planner and build the cell's robot model (pinocchio) once."""
+    global _ROBOT
+    import layla_planner.planner  # noqa: F401  (numpy, scipy: the imports take most of a start)
+
+    _ROBOT = (cell, cell.robot_model())
+
+
+def _worker_ready() -> int:
+    return os.getpid()
+
+
+def _worker_plan(token: int, planner_data: bytes, entries: list) -> list[dict[str, Any]]:
     global _WORKER
-    _WORKER = planner
+    if _WORKER is None or _WORKER[0] != token:
+        import pickle
+
+        planner = pickle.loads(planner_data)
+        if _ROBOT is not None and _ROBOT[0] == planner.cell:
+            planner._robot = _ROBOT[1]
+        _WORKER = (token, planner)
+    return [_WORKER[1](e) for e in entries]
 
 
-def _worker_plan(entry) -> dict[str, Any]:
-    assert _WORKER is not None
-    return _WORKER(entry)
+class _Pool:
+    """``jobs`` spawned planning workers, started early (see :func:`_init_worker`)."""
+
+    def __init__(self, jobs: int, cell) -> None:
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+
+        self.jobs = jobs
+        self.cell = cell
+        self.executor = ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn"),
+                                            initializer=_init_worker, initargs=(cell,))
+        # one no-op per worker: the pool spawns a process per task while none is idle
+        self.started = [self.executor.submit(_worker_ready) for _ in range(jobs)]
+
+    def shutdown(self, wait: bool = True) -> None:
+        self.executor.shutdown(wait=wait, cancel_futures=not wait)
+
+
+def _jobs_for(jobs: int, n: int) -> int:
+    if jobs == 0:
+        jobs = os.cpu_count() or 1
+    return max(1, min(jobs, n))
+
+
+def _plan_all(planner: CoursePlanner, entries: list, jobs: int, progress: _Progress,
+              pool: _Pool | None = None) -> list[dict]:
+    jobs = _jobs_for(jobs, len(entries))
+    if jobs <= 1 and pool is None:
+        results = []
+        for e in entries:
+            results.append(planner(e))
+            progress.advance(results[-1])
+        return results
+
+    import pickle
+    from concurrent.futures import as_completed
+    from concurrent.futures.process import BrokenProcessPool
+
+    pool = pool or _Pool(jobs, planner.cell)
+    data = pickle.dumps(planner)
+    # a few courses per task (less traffic), enough tasks to keep every worker busy to the end
+    size = max(1, min(4, len(entries) // (8 * pool.jobs)))
+    chunks = [list(range(i, min(i + size, len(entries)))) for i in range(0, len(entries), size)]
+    results: list[dict | None] = [None] * len(entries)
+    try:
+        futures = {pool.executor.submit(_worker_plan, id(data), data, [entries[i] for i in c]): c for c in chunks}
+        for f in as_completed(futures):
+            for i, r in zip(futures[f], f.result()):
+                results[i] = r
+                progress.advance(r)
+    except BrokenProcessPool as e:
+        pool.shutdown(wait=False)
+        raise CommandError(f"a planning worker process died ({e}); try --jobs 1",
+                           status=EXIT_FAILED) from None
+    except BaseException:
+        pool.shutdown(wait=False)
+        raise
+    pool.shutdown()
+    return results  # type: ignore[return-value]
 
 
 # --------------------------------------------------------------------------------------------
@@ -362,40 +440,6 @@ class _Progress:
         if self.bar is not None:
             self.bar.stop()
             self.bar = None
-
-
-def _plan_all(planner: CoursePlanner, entries: list, jobs: int, progress: _Progress) -> list[dict]:
-    if jobs == 0:
-        jobs = os.cpu_count() or 1
-    jobs = min(jobs, len(entries))
-    if jobs <= 1:
-        results = []
-        for e in entries:
-            results.append(planner(e))
-            progress.advance(results[-1])
-        return results
-
-    import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor, as_completed
-    from concurrent.futures.process import BrokenProcessPool
-
-    results: list[dict | None] = [None] * len(entries)
-    pool = ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn"),
-                               initializer=_init_worker, initargs=(planner,))
-    try:
-        futures = {pool.submit(_worker_plan, e): i for i, e in enumerate(entries)}
-        for f in as_completed(futures):
-            results[futures[f]] = r = f.result()
-            progress.advance(r)
-    except BrokenProcessPool as e:
-        pool.shutdown(wait=False, cancel_futures=True)
-        raise CommandError(f"a planning worker process died ({e}); try --jobs 1",
-                           status=EXIT_FAILED) from None
-    except BaseException:
-        pool.shutdown(wait=False, cancel_futures=True)
-        raise
-    pool.shutdown()
-    return results  # type: ignore[return-value]
 
 
 # --------------------------------------------------------------------------------------------
@@ -679,7 +723,16 @@ def run(args: argparse.Namespace) -> int:
     stacking = resolve_stacking(index, cell, args.stacking)
     offset = tuple(args.offset) if args.offset else (0.0, 0.0, 0.0)
     yaw = args.yaw or 0.0
-    mold = _mold(args, index, cell, stacking, offset, yaw)
+    # the workers start (imports, robot model) while this process builds the mold surface
+    pool = None
+    if not args.sequence and _jobs_for(args.jobs, len(entries)) > 1:
+        pool = _Pool(_jobs_for(args.jobs, len(entries)), cell)
+    try:
+        mold = _mold(args, index, cell, stacking, offset, yaw)
+    except BaseException:
+        if pool is not None:
+            pool.shutdown(wait=False)
+        raise
     if args.sequence:
         return _run_sequence(args, path, cell, index, entries, options, speed, stacking, offset, yaw, t_start,
                              mold)
@@ -690,7 +743,7 @@ def run(args: argparse.Namespace) -> int:
                             yaw_deg=yaw, mold=mold)
     progress = _Progress(len(entries), args.quiet)
     try:
-        outcomes = _plan_all(planner, entries, args.jobs, progress)
+        outcomes = _plan_all(planner, entries, args.jobs, progress, pool)
     finally:
         progress.close()
     wall = time.perf_counter() - t_start

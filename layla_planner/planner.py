@@ -145,7 +145,8 @@ def plan_course(course: Course, cell: CellConfig, robot: RobotModel | None = Non
     fit = fit_with(proc.fit_tolerance)
     _check_fit(fit, course, options, proc, max_dev, name)
     t0 = lap("fit", t0)
-    geo = _geometry(fit, normals, surface, offset, cell, robot, course, options, name, lap)
+    frames = (cell.laminate_matrix(), inverse(cell.tcp_matrix()))  # base ← laminate, TCP → tool0
+    geo = _geometry(fit, normals, surface, offset, cell, robot, course, options, name, lap, frames)
     t0 = time.perf_counter()
     # not reachable at the requested speed: spend the unused deviation budget on a smoother fit
     # where that allows a higher speed (the smoothest fits within 60 % and 90 % of the budget)
@@ -158,7 +159,7 @@ def plan_course(course: Course, cell: CellConfig, robot: RobotModel | None = Non
                 alt_fit = fit_with(tol)
                 if alt_fit.max_dev > max_dev or alt_fit.max_curvature * proc.min_steering_radius > 1.05:
                     continue
-                alt = _geometry(alt_fit, normals, surface, offset, cell, robot, course, options, name, lap)
+                alt = _geometry(alt_fit, normals, surface, offset, cell, robot, course, options, name, lap, frames)
             except PlanningError:
                 continue
             if alt.limit.speed > geo.limit.speed * 1.01:
@@ -168,8 +169,7 @@ def plan_course(course: Course, cell: CellConfig, robot: RobotModel | None = Non
     t0 = time.perf_counter()  # the fits tried above were timed by their own stages
     path, guide, fine_path = geo.path, geo.guide, geo.fine_path
     s_fine, d1, d2, d3, limit = geo.s_fine, geo.d1, geo.d2, geo.d3, geo.limit
-    base_T_lam = cell.laminate_matrix()
-    tcp_inv = inverse(cell.tcp_matrix())
+    base_T_lam, tcp_inv = frames
     v = min(v_req, limit.speed)
     limited_by = ""
     if limit.speed < v_req:
@@ -295,16 +295,16 @@ def _check_fit(fit: CourseFit, course: Course, options: PlanOptions, proc, max_d
 
 
 def _geometry(fit: CourseFit, normals, surface, offset: float, cell: CellConfig, robot: RobotModel,
-              course: Course, options: PlanOptions, name: str, lap) -> _Geometry:
-    """Tool path, its checks against the mold, joint path and the constant-speed limit of a fit."""
+              course: Course, options: PlanOptions, name: str, lap, frames) -> _Geometry:
+    """Tool path, its checks against the mold, joint path and the constant-speed limit of a fit.
+    ``frames``: the laminate frame in the robot base and the inverse TCP transform (4, 4)."""
     proc = cell.process
     t0 = time.perf_counter()
     path = build_tool_path(fit, normals, proc.extension_length, np.radians(proc.lift_angle_deg), proc.lift_length,
                            surface=surface, offset=offset, lift_height=LIFT_MARGIN * proc.lift_height)
     clearance = _check_mold(path, surface, offset, fit, course, options, proc, name)
     t0 = lap("path", t0)
-    base_T_lam = cell.laminate_matrix()
-    tcp_inv = inverse(cell.tcp_matrix())
+    base_T_lam, tcp_inv = frames
     span = path.s_end - path.s_start
     # denser where the path turns: at most ~0.15 rad of heading change between search samples
     s_probe = np.linspace(path.s_start, path.s_end, 200)

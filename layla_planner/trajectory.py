@@ -138,15 +138,15 @@ _json = msgspec.json.Encoder()
 
 def to_csv_text(traj: Trajectory) -> str:
     """CSV text ``t,phase,a1..a6,laser``, floats at full precision (the shortest text that reads
-    back to the same float, as repr; formatted by msgspec's JSON encoder: 5× faster)."""
-    names = [PHASES[p].encode() for p in traj.phase_array().tolist()]
-    cols = np.column_stack((traj.t_array(), traj.q_array(), traj.laser_array()))
-    if not len(cols):
-        return ",".join(CSV_HEADER) + "\n"
-    rows = _json.encode(cols.tolist())[2:-2].split(b"],[")  # b"t,a1,…,a6,laser" per tick
-    out = [",".join(CSV_HEADER).encode()]
-    out += [b"%s,%s,%s" % (r[:i], ph, r[i + 1:]) for r, ph in zip(rows, names) for i in (r.index(b","),)]
-    return (b"\n".join(out) + b"\n").decode()
+    back to the same float, as repr): msgspec's JSON encoder formats one array per tick, whose
+    brackets and quotes are then dropped (5× faster than formatting in Python)."""
+    header = ",".join(CSV_HEADER)
+    if not traj.n:
+        return header + "\n"
+    names = np.array(PHASES, dtype=object)[traj.phase_array()].tolist()
+    rows = list(zip(traj.t_array().tolist(), names, *traj.q_array().T.tolist(), traj.laser_array().tolist()))
+    body = _json.encode(rows)[2:-2].replace(b"],[", b"\n").replace(b'"', b"")
+    return f"{header}\n{body.decode()}\n"
 
 
 def write_csv(traj: Trajectory, path: str | Path) -> None:
