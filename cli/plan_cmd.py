@@ -550,6 +550,31 @@ def _compact_table(outcomes: list[dict], flex_max: int | None = None):
     return table
 
 
+def _widest_rows(table) -> list[int]:
+    """Indices of the rows holding the widest cell of some column (by its longest line), and of
+    every row with a cell rich would measure differently (possible markup, not plain text)."""
+    from rich.cells import cell_len
+    from rich.text import Text
+
+    keep: set[int] = set()
+    for column in table.columns:
+        best, best_i = -1, None
+        for i, cell in enumerate(column.cells):
+            if isinstance(cell, Text):
+                text = cell.plain
+            elif isinstance(cell, str) and "[" not in cell and ":" not in cell:
+                text = cell
+            else:
+                keep.add(i)
+                continue
+            w = max((cell_len(line) for line in text.splitlines()), default=0)
+            if w > best:
+                best, best_i = w, i
+        if best_i is not None:
+            keep.add(best_i)
+    return sorted(keep)
+
+
 def _course_line(o: dict):
     from rich.text import Text
 
@@ -585,13 +610,16 @@ def print_report(console, outcomes: list[dict], *, source: str, cell_name: str, 
              + (f" ({', '.join(flags)})" if flags else ""))
     console.print(Text(title, style="bold"))
 
-    def fits(table) -> bool:
+    def fits(make, flex_max: int) -> bool:
+        # a table is as wide as its widest cell per column: measure only the rows holding those
+        rows = _widest_rows(make(outcomes, flex_max=flex_max))
+        table = make([outcomes[i] for i in rows], flex_max=flex_max)
         unbounded = console.options.update_width(100_000)  # Measurement.get clamps to the width
         return Measurement.get(console, unbounded, table).maximum <= console.width
 
-    if fits(_wide_table(outcomes, flex_max=12)):
+    if fits(_wide_table, 12):
         console.print(_wide_table(outcomes))
-    elif fits(_compact_table(outcomes, flex_max=10)):
+    elif fits(_compact_table, 10):
         console.print(Text("m/s: achieved laydown speed; dev: fit deviation; peak %: joint velocity/"
                            "acceleration/jerk as % of the limit; lim: limiting joint", style="dim"))
         console.print(_compact_table(outcomes))
