@@ -46,10 +46,12 @@ _TREE_K = 8
 
 
 def _closest_on_segments(p: np.ndarray, a: np.ndarray, ab: np.ndarray, L2: np.ndarray,
-                         seg: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Closest point of the candidate segments ``seg`` (n, c) to each point p (n, 3)."""
-    t = np.clip(np.einsum("nck,nck->nc", p[:, None, :] - a[seg], ab[seg]) / L2[seg], 0.0, 1.0)
-    f = a[seg] + t[..., None] * ab[seg]
+                         seg: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Closest point of the candidate segments to each point p (n, d): ``a``, ``ab``, ``L2`` the
+    candidates' starts, vectors and squared lengths, (n, c, d), (n, c, d), (n, c) (or views
+    broadcasting to them), ``seg`` (n, c) their indices."""
+    t = np.clip(np.einsum("nck,nck->nc", p[:, None, :] - a, ab) / L2, 0.0, 1.0)
+    f = a + t[..., None] * ab
     d = np.linalg.norm(p[:, None, :] - f, axis=2)
     k = np.argmin(d, axis=1)
     r = np.arange(len(p))
@@ -57,9 +59,9 @@ def _closest_on_segments(p: np.ndarray, a: np.ndarray, ab: np.ndarray, L2: np.nd
 
 
 def polyline_closest(p: np.ndarray, poly: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Closest points of the polyline ``poly`` (m, 3) to points ``p`` (n, 3).
+    """Closest points of the polyline ``poly`` (m, d) to points ``p`` (n, d) (any dimension d).
 
-    Returns ``(distance (n,), foot (n, 3), interior (n,) bool)``; ``interior`` is False where the
+    Returns ``(distance (n,), foot (n, d), interior (n,) bool)``; ``interior`` is False where the
     closest point is an end of the polyline. Short polylines are searched exhaustively (in
     chunks of n × m pairs); long, dense ones (sampled curves, tick paths) through a k-d tree: the
     segments next to the 8 nearest vertices are the candidates.
@@ -77,7 +79,7 @@ def polyline_closest(p: np.ndarray, poly: np.ndarray) -> tuple[np.ndarray, np.nd
 
         _, v = cKDTree(poly).query(p, k=_TREE_K)
         seg = np.clip(np.concatenate((v - 1, v), axis=1), 0, nseg - 1)
-        dist, foot, j, tj = _closest_on_segments(p, a, ab, L2, seg)
+        dist, foot, j, tj = _closest_on_segments(p, a[seg], ab[seg], L2[seg], seg)
     else:
         dist = np.empty(len(p))
         foot = np.empty_like(p)
@@ -88,7 +90,7 @@ def polyline_closest(p: np.ndarray, poly: np.ndarray) -> tuple[np.ndarray, np.nd
         for i in range(0, len(p), step):
             q = p[i:i + step]
             dist[i:i + step], foot[i:i + step], j[i:i + step], tj[i:i + step] = _closest_on_segments(
-                q, a, ab, L2, np.broadcast_to(allseg, (len(q), nseg)))
+                q, a[None], ab[None], L2[None], np.broadcast_to(allseg, (len(q), nseg)))
     interior = ~(((j == 0) & (tj <= 0.0)) | ((j == nseg - 1) & (tj >= 1.0)))
     return dist, foot, interior
 
@@ -157,14 +159,13 @@ class LayerGaps:
                           "xyz": [float(v) for v in worst.stations[j]]}}
 
 
-def _flat(p: np.ndarray) -> np.ndarray:
-    q = np.array(p, float)
-    q[:, 2] = 0.0
-    return q
+def _plane(p: np.ndarray) -> np.ndarray:
+    """The x, y columns (n, 2) of points (n, 3): distances in the laminate plane."""
+    return np.ascontiguousarray(np.asarray(p, float)[:, :2])
 
 
 def _pair(layer: int, a: int, b: int, design_a, laid_a, design_b, laid_b) -> PairGaps | None:
-    design_a, laid_a, design_b, laid_b = map(_flat, (design_a, laid_a, design_b, laid_b))
+    design_a, laid_a, design_b, laid_b = map(_plane, (design_a, laid_a, design_b, laid_b))
     st = resample_polyline(design_a, STATION_SPACING)
     d_design, _, inner = polyline_closest(st, design_b)
     ok = inner & (d_design <= MAX_NEIGHBOUR_DISTANCE)
@@ -174,7 +175,8 @@ def _pair(layer: int, a: int, b: int, design_a, laid_a, design_b, laid_b) -> Pai
     _, on_laid_a, _ = polyline_closest(st, laid_a)
     d_laid, _, inner_laid = polyline_closest(on_laid_a, laid_b)
     keep = inner_laid
-    return PairGaps(layer, a, b, st[keep], d_design[ok][keep], (d_laid - d_design[ok])[keep])
+    stations = np.column_stack((st[keep], np.zeros(int(keep.sum()))))  # z = 0: in the plane
+    return PairGaps(layer, a, b, stations, d_design[ok][keep], (d_laid - d_design[ok])[keep])
 
 
 def layer_gaps(layer: int, courses: list[tuple[int, np.ndarray, np.ndarray]]) -> LayerGaps:
