@@ -1,12 +1,17 @@
 """Whole-laminate benchmark: a file of N courses planned by `layla plan FILE -o DIR -j 0`.
 
-    .venv/bin/python benchmarks/whole_laminate.py [--courses 1000] [--sample complexPath]
+    .venv/bin/python benchmarks/whole_laminate.py [--courses 1000] [--sample complexPath] [--repeat 3]
 
 The laminate is written from a shipped sample's courses, repeated as further layers (stacked
 plies on the same mold) until N courses; then the whole process — start-up, mold surface,
 planning every course in one worker per CPU, CSVs and summary.json written — is timed from
-outside, with its peak resident set (children included). Target (issue 11): 1000 courses in
-≤ 10 s on a 2-core machine, ≤ 300 MB.
+outside. Printed per run: wall time; CPU time of the process and its workers (user + sys, the
+figure a loaded machine does not inflate much); the peak of the summed proportional set size
+(PSS) of the process tree, sampled every 50 ms; the command's own phases (summary.json ``phase_times``:
+reading and checking the file, mold surface, planning the courses, gap report, printed
+report; the rest of the wall time is interpreter start-up and imports) and the per-course
+planning stages (summed over the courses, worker wall time). Target (issue 11): 1000 courses
+in ≤ 10 s on a 2-core machine, ≤ 300 MB.
 """
 
 from __future__ import annotations
@@ -15,6 +20,7 @@ import argparse
 import json
 import os
 import resource
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -40,25 +46,97 @@ def write_laminate(sample: Path, n: int, out: Path) -> None:
     out.write_text("\n".join(lines) + "\n")
 
 
+def _tree_memory(root: int) -> tuple[int, int]:
+    """Summed resident set and proportional set (bytes) of process ``root`` and all its
+    descendants (from /proc). PSS counts a page shared by n processes (the libraries the
+    workers share) 1/n in each, so its sum is the memory the tree really takes."""
+    parent: dict[int, int] = {}
+    for d in os.listdir("/proc"):
+        if not d.isdigit():
+            continue
+        try:
+            with open(f"/proc/{d}/stat") as f:
+                stat = f.read()
+        except OSError:
+            continue
+        parent[int(d)] = int(stat[stat.rindex(")") + 2:].split()[1])
+    children: dict[int, list[int]] = {}
+    for pid, ppid in parent.items():
+        children.setdefault(ppid, []).append(pid)
+    rss = pss = 0
+    todo = [root]
+    while todo:
+        pid = todo.pop()
+        todo.extend(children.get(pid, []))
+        try:
+            with open(f"/proc/{pid}/smaps_rollup") as f:
+                for line in f:
+                    if line.startswith("Rss:"):
+                        rss += int(line.split()[1]) * 1024
+                    elif line.startswith("Pss:"):
+                        pss += int(line.split()[1]) * 1024
+        except OSError:
+            continue
+    return rss, pss
+
+
+def run_once(f: Path, out: Path) -> dict:
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    t0 = time.perf_counter()
+    proc = subprocess.Popen([sys.executable, "-m", "cli", "plan", str(f), "-q", "-j", "0", "-o", f"{out}/"],
+                            env=env, stdout=subprocess.DEVNULL)
+    peak_rss = peak_pss = 0
+    while proc.poll() is None:
+        rss, pss = _tree_memory(proc.pid)
+        peak_rss, peak_pss = max(peak_rss, rss), max(peak_pss, pss)
+        time.sleep(0.05)
+    wall = time.perf_counter() - t0
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    doc = json.loads((out / "summary.json").read_text())
+    stages: dict[str, float] = {}
+    for c in doc["courses"]:
+        for k, v in c.get("stage_times", {}).items():
+            stages[k] = stages.get(k, 0.0) + v
+    return {"wall": wall, "cpu": cpu, "rss": peak_rss / 2**20, "pss": peak_pss / 2**20, "load": os.getloadavg()[0],
+            "totals": doc["totals"], "phases": doc["totals"].get("phase_times", {}), "stages": stages}
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--courses", type=int, default=1000)
     p.add_argument("--sample", default="complexPath")
+    p.add_argument("--repeat", type=int, default=1, help="runs (the spread is printed)")
     args = p.parse_args(argv)
     sample = ROOT / "layla_planner" / "data" / "laminates" / f"{args.sample}.txt"
+    runs = []
     with tempfile.TemporaryDirectory() as tmp:
         f = Path(tmp) / "big.txt"
         write_laminate(sample, args.courses, f)
-        env = dict(os.environ, PYTHONPATH=str(ROOT))
-        t0 = time.perf_counter()
-        subprocess.run([sys.executable, "-m", "cli", "plan", str(f), "-q", "-j", "0", "-o", f"{tmp}/out/"],
-                       env=env, check=False, stdout=subprocess.DEVNULL)
-        wall = time.perf_counter() - t0
-        rss = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
-        s = json.loads((Path(tmp) / "out" / "summary.json").read_text())["totals"]
-    print(f"{args.courses} courses of {args.sample}: {s['planned']} planned, {s['failed']} failed")
-    print(f"  whole process {wall:.1f} s (target ≤ 10 s), planning {s['wall_time']:.1f} s, "
-          f"peak RSS {rss:.0f} MB (target ≤ 300 MB), load average {os.getloadavg()[0]:.1f}")
+        for k in range(args.repeat):
+            r = run_once(f, Path(tmp) / f"out{k}")
+            runs.append(r)
+            s = r["totals"]
+            if k == 0:
+                print(f"{args.courses} courses of {args.sample}: {s['planned']} planned, {s['failed']} failed, "
+                      f"{s.get('jobs')} jobs (0 = one per CPU: {os.cpu_count()})")
+            ph = r["phases"]
+            rest = r["wall"] - sum(ph.values())
+            print(f"  run {k + 1}: whole process {r['wall']:.1f} s (target ≤ 10 s), CPU {r['cpu']:.1f} s "
+                  f"(user+sys, all processes), peak memory {r['pss']:.0f} MB PSS (target ≤ 300 MB; RSS "
+                  f"{r['rss']:.0f} MB, shared pages counted in every process), summed over the processes, "
+                  f"load average {r['load']:.1f}")
+            print("    phases (s): " + ", ".join(f"{k2} {v:.2f}" for k2, v in ph.items())
+                  + f", start-up/imports/exit {rest:.2f}")
+            n_ok = max(s["planned"], 1)
+            print("    per planned course (ms, worker wall): "
+                  + ", ".join(f"{k2} {v / n_ok * 1e3:.1f}" for k2, v in r["stages"].items())
+                  + f"; whole course incl. CSV {s['planning_time'] / max(s['requested'], 1) * 1e3:.1f}")
+    if len(runs) > 1:
+        for key, label in (("wall", "whole process s"), ("cpu", "CPU s"), ("pss", "peak PSS MB")):
+            vals = [r[key] for r in runs]
+            print(f"  {label}: median {statistics.median(vals):.1f}, min {min(vals):.1f}, max {max(vals):.1f}")
     return 0
 
 

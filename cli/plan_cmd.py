@@ -661,7 +661,7 @@ def print_report(console, outcomes: list[dict], *, source: str, cell_name: str, 
 
 
 def _summary_json(outcomes: list[dict], *, source: str, cell, cell_file: str | None, speed: float,
-                  options, jobs: int, wall: float, placement: dict | None = None,
+                  options, jobs: int, wall: float, phases: dict | None = None, placement: dict | None = None,
                   gaps: list[dict] | None = None, mold: dict | None = None) -> bytes:
     import msgspec
 
@@ -681,7 +681,7 @@ def _summary_json(outcomes: list[dict], *, source: str, cell, cell_file: str | N
                  "(one value per joint A1..A6)",
         "placement": placement,
         "mold": mold,
-        "totals": {**_totals(outcomes), "wall_time": wall, "jobs": jobs},
+        "totals": {**_totals(outcomes), "wall_time": wall, "jobs": jobs, "phase_times": phases or {}},
         "courses": outcomes,
         "gaps": gaps or [],
     }
@@ -719,7 +719,15 @@ def _output_mode(out: str | None, n_selected: int, single: bool) -> tuple[Path |
     return path, False
 
 
+#: BLAS thread count for planning (this process and its workers) unless the environment sets one:
+#: the planner's matrices are small, and OpenBLAS's idle threads spin, so one worker per CPU with
+#: several BLAS threads each spent about a third of the CPU time waiting.
+BLAS_THREADS = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+
+
 def run(args: argparse.Namespace) -> int:
+    for name, value in BLAS_THREADS.items():  # before numpy is imported here and in the workers
+        os.environ.setdefault(name, value)
     from .common import load_cell_arg
     from layla_planner.laminate import index_laminate
     from layla_planner.planner import PlanOptions
@@ -751,16 +759,19 @@ def run(args: argparse.Namespace) -> int:
     stacking = resolve_stacking(index, cell, args.stacking)
     offset = tuple(args.offset) if args.offset else (0.0, 0.0, 0.0)
     yaw = args.yaw or 0.0
+    phases = {"read": time.perf_counter() - t_start}  # wall time of each phase of the command, s
     # the workers start (imports, robot model) while this process builds the mold surface
     pool = None
     if not args.sequence and _jobs_for(args.jobs, len(entries)) > 1:
         pool = _Pool(_jobs_for(args.jobs, len(entries)), cell)
+    t_mold = time.perf_counter()
     try:
         mold = _mold(args, index, cell, stacking, offset, yaw)
     except BaseException:
         if pool is not None:
             pool.shutdown(wait=False)
         raise
+    phases["mold"] = time.perf_counter() - t_mold
     if args.sequence:
         return _run_sequence(args, path, cell, index, entries, options, speed, stacking, offset, yaw, t_start,
                              mold)
@@ -770,11 +781,13 @@ def run(args: argparse.Namespace) -> int:
     planner = CoursePlanner(index, cell, options, out, out_is_dir, stacking=stacking.mode, offset=offset,
                             yaw_deg=yaw, mold=mold)
     progress = _Progress(len(entries), args.quiet)
+    t_plan = time.perf_counter()
     try:
         outcomes = _plan_all(planner, entries, args.jobs, progress, pool)
     finally:
         progress.close()
     wall = time.perf_counter() - t_start
+    phases["courses"] = time.perf_counter() - t_plan
 
     source = str(path)
     if not Path(args.file).exists():  # a shipped sample: its install path only makes lines long
@@ -786,9 +799,12 @@ def run(args: argparse.Namespace) -> int:
 
     from .check_cmd import print_gaps
 
+    t_gaps = time.perf_counter()
     lines = {(o["layer"], o["course"]): o.pop("_centerlines") for o in outcomes if "_centerlines" in o}
     layer_gaps = laminate_gaps({la: index.courses(la) for la in dict.fromkeys(e.layer for e in entries)}, lines)
     gaps = [g.summary() for g in layer_gaps]
+    phases["gaps"] = time.perf_counter() - t_gaps
+    t_report = time.perf_counter()
     console = make_console(sys.stdout)
     print_report(console, outcomes, source=source, cell_name=cell.name, speed=speed,
                  options=options, wall=wall)
@@ -813,12 +829,13 @@ def run(args: argparse.Namespace) -> int:
                 print(o["traceback"], file=sys.stderr)
 
     n_ok = sum(o["status"] == "ok" for o in outcomes)
+    phases["report"] = time.perf_counter() - t_report
     if out is not None:
         if out_is_dir:
             summary = out / "summary.json"
             summary.write_bytes(_summary_json(outcomes, source=str(path), cell=cell,
                                               cell_file=args.cell, speed=speed, options=options,
-                                              jobs=args.jobs, wall=wall,
+                                              jobs=args.jobs, wall=wall, phases=phases,
                                               placement={"stacking": stacking.mode,
                                                          "stacking_reason": stacking.reason,
                                                          "offset": list(offset), "yaw_deg": yaw},
