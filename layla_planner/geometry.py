@@ -23,7 +23,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.integrate import cumulative_simpson
 from scipy.interpolate import BSpline, make_interp_spline
 
 from .fitting import CourseFit, penalised_fit
@@ -92,6 +91,26 @@ def cumulative_trapezoid(f: np.ndarray, h: float) -> np.ndarray:
     out = np.empty_like(f)
     out[0] = 0.0
     np.cumsum(0.5 * h * (f[1:] + f[:-1]), axis=0, out=out[1:])
+    return out
+
+
+def cumulative_simpson(f: np.ndarray, h: float) -> np.ndarray:
+    """Running integral (n,) from 0 of samples f (n ≥ 3,) on a uniform grid of step h by
+    Simpson's rule per interval: the arithmetic of ``scipy.integrate.cumulative_simpson(f,
+    dx=h, initial=0)`` (Cartwright's formula, each interval from the parabola through it and a
+    neighbour), without its per-call validation (two calls per tool path)."""
+    def halves(y: np.ndarray) -> np.ndarray:
+        return h / 3 * (5 * y[:-2] / 4 + 2 * y[1:-1] - y[2:] / 4)
+
+    h1 = halves(f)
+    h2 = halves(f[::-1])[::-1]
+    sub = np.empty(len(f) - 1)
+    sub[:-1:2] = h1[::2]
+    sub[1::2] = h2[::2]
+    sub[-1] = h2[-1]
+    out = np.empty(len(f))
+    out[0] = 0.0
+    np.cumsum(sub, out=out[1:])
     return out
 
 
@@ -244,7 +263,7 @@ def build_tool_path(fit: CourseFit, normals: np.ndarray | None = None,
     # the normal interpolated together (one banded solve, the columns are independent)
     fn_spl = make_interp_spline(uu, np.hstack((foot, n_unit)), k=5)
     fine = np.linspace(uu[0], uu[-1], 4 * len(uu) + 1)
-    sig_f = cumulative_simpson(np.linalg.norm(fn_spl(fine, 1)[:, :3], axis=1), dx=fine[1] - fine[0], initial=0.0)
+    sig_f = cumulative_simpson(np.linalg.norm(fn_spl(fine, 1)[:, :3], axis=1), fine[1] - fine[0])
     sig = np.interp(uu, fine, sig_f)
     sig -= np.interp(0.0, fine, sig_f)
     L = float(np.interp(U, uu, sig))
@@ -254,7 +273,7 @@ def build_tool_path(fit: CourseFit, normals: np.ndarray | None = None,
     tcp = foot + h[:, None] * n_unit
     # TCP arc length (= foot arc length on the deposit and the extensions, where h = 0)
     p_spl = make_interp_spline(uu, tcp, k=5)
-    s_f = cumulative_simpson(np.linalg.norm(p_spl(fine, 1), axis=1), dx=fine[1] - fine[0], initial=0.0)
+    s_f = cumulative_simpson(np.linalg.norm(p_spl(fine, 1), axis=1), fine[1] - fine[0])
     s_f -= np.interp(0.0, fine, s_f)
     # the path ends where the foot is `la` beyond the course ends
     u_start = float(np.interp(-la, sig, uu))

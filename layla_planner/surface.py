@@ -130,8 +130,8 @@ class HeightField:
         xk, yk = self._xk, self._yk
         i = np.searchsorted(xk, xy[:, 0], side="right") - 1
         j = np.searchsorted(yk, xy[:, 1], side="right") - 1
-        np.clip(i, 0, len(xk) - 2, out=i)
-        np.clip(j, 0, len(yk) - 2, out=j)
+        np.minimum(np.maximum(i, 0, out=i), len(xk) - 2, out=i)  # beyond the knots: the boundary cells
+        np.minimum(np.maximum(j, 0, out=j), len(yk) - 2, out=j)
         x0, y0 = xk[i], yk[j]
         hx, hy = xk[i + 1] - x0, yk[j + 1] - y0
         px = _power_rows((xy[:, 0] - x0) / hx, order)  # (K, order+1, 6)
