@@ -87,6 +87,12 @@ class HeightField:
     coef: np.ndarray
     rms: float = 0.0
     max_residual: float = 0.0
+    _cells: np.ndarray = field(init=False, repr=False)
+    """(cells x, cells y, 6, 6) power-form coefficients of each knot cell (see __post_init__)."""
+    _xk: np.ndarray = field(init=False, repr=False)
+    """Cell edges in x (the distinct knots), m."""
+    _yk: np.ndarray = field(init=False, repr=False)
+
     def __post_init__(self) -> None:
         # the surface as one bivariate quintic per knot cell, in the cell's unit coordinates
         # (ξ, η) ∈ [0, 1]²: f = Σ C[i, j, p, q] ξᵖ ηᵠ (evaluated with a handful of array
@@ -103,7 +109,7 @@ class HeightField:
         object.__setattr__(self, "_yk", np.ascontiguousarray(self.ty[k:len(self.ty) - k]))
 
     def __getstate__(self) -> dict:
-        return {f.name: getattr(self, f.name) for f in fields(self)}  # the cells are rebuilt
+        return {f.name: getattr(self, f.name) for f in fields(self) if f.init}  # the cells are rebuilt
 
     def __setstate__(self, state: dict) -> None:
         for name, value in state.items():
@@ -291,7 +297,7 @@ def _span_polynomials(t: np.ndarray) -> np.ndarray:
     out = np.empty((len(spans), k + 1, k + 1))
     for s, i in enumerate(spans):
         h = t[i + 1] - t[i]
-        out[s] = (_basis_derivatives(t, i, t[i]) * (h ** np.arange(k + 1) / fact)[:, None]).T
+        out[s] = (_basis_derivatives(t, int(i), float(t[i])) * (h ** np.arange(k + 1) / fact)[:, None]).T
     return out
 
 
