@@ -39,6 +39,10 @@ def register(subparsers) -> None:
                         "always laid in the order given)")
     p.add_argument("--allow-reverse", action="store_true",
                    help="when ordering whole layers, a course may be laid in either direction")
+    p.add_argument("--repair", action="store_true",
+                   help="let the planner repair the export defects whose repair is certain (e.g. x stored "
+                        "in reverse order relative to y), as 'layla plan --repair' does; without it such a "
+                        "course fails, naming the defect (see 'layla check')")
     _cell_arg(p)
     p.set_defaults(func=run_enqueue)
     for verb, text in (("queue", "show the daemon's queue (open to every user)"),
@@ -169,13 +173,19 @@ def check_laminate_file(path, max_bytes: int, max_line: int) -> None:
                 run, line, start = 0, line + 1, nl + 1
 
 
-def course_data(specs, cell, limits=None):
+def course_data(specs, cell, limits=None, repair: bool = False):
     """The courses of ``specs`` (CourseSpec list from :func:`expand`) as the daemon lays them,
     read here with this user's permissions: each stacked on the plies below it
-    (:func:`layla_planner.placement.course_as_laid`) with its file's mold box."""
+    (:func:`layla_planner.placement.course_as_laid`) with its file's mold box and the mold surface
+    of its layer (:func:`layla_planner.surface.laminate_mold`, as ``layla plan`` builds it: the
+    cell's ``[mold] mesh``, whose digest only is sent — the planner reads its own cell's mesh —
+    else reconstructed from all waypoints of the file). ``repair``: ``--repair``."""
     from layla_planner.laminate import index_laminate
-    from layla_planner.messages import CourseData
+    from layla_planner.messages import CourseData, MoldData
     from layla_planner.placement import MoldBox, Placement, course_as_laid, resolve_stacking
+    from layla_planner.surface import SurfaceError, file_digest, laminate_mold
+
+    from .common import CommandError
 
     files = {}
     out = []
@@ -186,10 +196,15 @@ def course_data(specs, cell, limits=None):
             check_laminate_file(sp.source, lim.max_laminate_bytes, lim.max_line_bytes)
             idx = index_laminate(sp.source)
             stacking = resolve_stacking(idx, cell, "auto")
-            f = files[sp.source] = (idx, stacking, MoldBox.from_index(idx, cell, Placement(), stacking))
-        idx, stacking, box = f
+            try:
+                mesh = cell.mold.mesh
+                mold = (laminate_mold(idx, cell, stacking.mode, mesh=mesh), file_digest(mesh) if mesh else "")
+            except SurfaceError as e:
+                raise CommandError(str(e)) from None
+            f = files[sp.source] = (idx, stacking, MoldBox.from_index(idx, cell, Placement(), stacking), mold)
+        idx, stacking, box, (mold, digest) = f
         c = course_as_laid(idx, sp.layer, sp.course, cell, stacking=stacking)
-        out.append(CourseData.for_course(c, sp.reversed, box))
+        out.append(CourseData.for_course(c, sp.reversed, box, MoldData.of(mold, sp.layer, digest), repair))
     return out
 
 
@@ -240,7 +255,7 @@ def send_enqueue(cell, items, timeout: float, session=None):
 
 
 def expand(files, layers, courses, reverse, *, order: str = "sequence", allow_reverse: bool = False,
-           cell=None, report=None, placement=None):
+           cell=None, report=None, placement=None, repair: bool = False):
     """CourseSpec list for files × layers × courses (validated against the files' indexes).
 
     Whole layers (``courses`` None) are put in laying order by
@@ -250,7 +265,8 @@ def expand(files, layers, courses, reverse, *, order: str = "sequence", allow_re
     in file order (``order="file"``). Chosen courses are kept in the order given. ``report`` is
     called ``report(path, laminate_plan)`` for every sequenced file. ``placement``
     (:class:`layla_planner.placement.Placement`, default: auto stacking, no offset) is the one the
-    daemon will lay the courses with.
+    daemon will lay the courses with; ``repair``: the planner will repair export defects (the
+    ordering plans them so too).
     """
     from layla_planner.laminate import index_laminate
     from layla_planner.messages import CourseSpec
@@ -283,7 +299,7 @@ def expand(files, layers, courses, reverse, *, order: str = "sequence", allow_re
 
             lp = plan_laminate(idx, cell or default_cell(), layers=list(layers) if layers else None,
                                placement=placement or Placement(),
-                               options=PlanOptions(reverse=reverse), allow_reverse=allow_reverse,
+                               options=PlanOptions(reverse=reverse, repair=repair), allow_reverse=allow_reverse,
                                start=q_prev, end="home" if i == len(todo) - 1 else None,
                                compare=report is not None)
             if lp.sequence.steps:
@@ -329,8 +345,8 @@ def run_enqueue(args) -> int:
     try:
         specs = expand(args.files, args.layer, args.course, args.reverse,
                        order="file" if args.file_order else "sequence", allow_reverse=args.allow_reverse,
-                       cell=cell, report=_report_sequence)
-        items = course_data(specs, cell)
+                       cell=cell, report=_report_sequence, repair=args.repair)
+        items = course_data(specs, cell, repair=args.repair)
     except LaminateError as e:
         raise CommandError(escape(str(e), 500)) from None
     message, ids = send_enqueue(cell, items, args.timeout)

@@ -141,6 +141,10 @@ def check_course(c: CourseData) -> str:
     for name, blob in (("points", c.points), ("normals", c.normals), ("box", c.box)):
         if blob and not np.all(np.isfinite(np.frombuffer(blob, "<f8"))):
             return f"{name} hold NaN or infinite values"
+    if c.mold is not None:
+        why = c.mold.problem()
+        if why:
+            return why
     return ""
 
 

@@ -337,7 +337,8 @@ class Executor:
                             reason=reason, started=r.started or finished, finished=finished,
                             planned_speed=r.traj.info.laydown_speed, tcp=self.tcp,
                             cycle_ms=self.cell.rsi.cycle_ms, interrupted_at_s=interrupted_at,
-                            tolerance=self.cell.tolerance)
+                            tolerance=self.cell.tolerance, normals_source=r.traj.info.normals_source,
+                            repairs=list(r.traj.info.repairs))
             try:
                 summary = await asyncio.get_running_loop().run_in_executor(
                     record_pool(), partial(write_course_record_by_name, d, rows, robot_name=self.robot.name,

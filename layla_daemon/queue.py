@@ -75,8 +75,9 @@ RESTART_REASON = "daemon stopped while executing (restart)"
 RESTART_PLANNING_REASON = "daemon restarted while planning: planning again"
 
 #: 1: first release; 2: state ``deviated`` (the CHECK constraint on ``jobs.state``);
-#: 3: the course data travels with the job (``points``, ``normals``, ``lines``, ``box``).
-SCHEMA_VERSION = 3
+#: 3: the course data travels with the job (``points``, ``normals``, ``lines``, ``box``);
+#: 4: and how to plan it: the mold of its layer (``mold``, a msgpack ``MoldData``) and ``repair``.
+SCHEMA_VERSION = 4
 _JOBS_TABLE = f"""
 CREATE TABLE {{name}} (
     id               INTEGER PRIMARY KEY AUTOINCREMENT,
@@ -97,7 +98,9 @@ CREATE TABLE {{name}} (
     points           BLOB,
     normals          BLOB,
     lines            BLOB,
-    box              BLOB
+    box              BLOB,
+    mold             BLOB,
+    repair           INTEGER NOT NULL DEFAULT 0 CHECK (repair IN (0, 1))
 )"""
 _SCHEMA = _JOBS_TABLE.format(name="IF NOT EXISTS jobs") + """;
 CREATE INDEX IF NOT EXISTS jobs_state_position ON jobs (state, position);
@@ -183,13 +186,17 @@ def _job(row: Sequence[Any]) -> Job:
 CourseBlobs = tuple[bytes, bytes | None, bytes, bytes]
 
 
-def _course_spec(item: Any) -> tuple[str, int, int, bool, CourseBlobs | None]:
+def _course_spec(item: Any) -> tuple[str, int, int, bool, CourseBlobs | None, tuple[bytes | None, int]]:
     """(source, layer, course[, reversed]) tuple, dict, or an object with those attributes and
-    the course data (``points``, ``normals``, ``lines``, ``box``: a ``CourseData``) → checked tuple."""
+    the course data (``points``, ``normals``, ``lines``, ``box``, ``mold``, ``repair``: a
+    ``CourseData``) → checked tuple (the last item: the msgpack mold or None, and repair 0/1)."""
     data = None
+    plan: tuple[bytes | None, int] = (None, 0)
     if hasattr(item, "points") and hasattr(item, "layer"):
         src, layer, course, rev = item.source, item.layer, item.course, item.reversed
         data = _course_blobs(item.points, item.normals, item.lines, item.box)
+        mold = getattr(item, "mold", None)
+        plan = (None if mold is None else msgspec.msgpack.encode(mold), int(bool(getattr(item, "repair", False))))
     elif isinstance(item, dict):
         try:
             src, layer, course = item["source"], item["layer"], item["course"]
@@ -212,7 +219,7 @@ def _course_spec(item: Any) -> tuple[str, int, int, bool, CourseBlobs | None]:
             raise QueueError(f"{name} must be a non-negative integer, got {v!r}")
     if not isinstance(rev, bool):
         raise QueueError(f"reversed must be a bool, got {rev!r}")
-    return src, int(layer), int(course), rev, data
+    return src, int(layer), int(course), rev, data, plan
 
 
 def _course_blobs(points: Any, normals: Any, lines: Any, box: Any) -> CourseBlobs:
@@ -341,14 +348,14 @@ class CourseQueue:
         ids = []
         with self._tx() as db:
             pos = db.execute("SELECT COALESCE(MAX(position), 0) FROM jobs").fetchone()[0]
-            for src, layer, course, rev, data in specs:
+            for src, layer, course, rev, data, (mold, repair) in specs:
                 pos += 1
                 pts, nrm, lines, box = data if data is not None else (None, None, None, None)
                 cur = db.execute(
                     "INSERT INTO jobs (source, layer, course, reversed, state, reason, created, "
-                    "updated, position, points, normals, lines, box) "
-                    "VALUES (?, ?, ?, ?, ?, 'enqueued', ?, ?, ?, ?, ?, ?, ?)",
-                    (src, layer, course, int(rev), QUEUED, now, now, pos, pts, nrm, lines, box))
+                    "updated, position, points, normals, lines, box, mold, repair) "
+                    "VALUES (?, ?, ?, ?, ?, 'enqueued', ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                    (src, layer, course, int(rev), QUEUED, now, now, pos, pts, nrm, lines, box, mold, repair))
                 ids.append(cur.lastrowid)
                 db.execute("INSERT INTO transitions (job_id, at, from_state, to_state, reason) "
                            "VALUES (?, ?, NULL, ?, 'enqueued')", (cur.lastrowid, now, QUEUED))
@@ -392,8 +399,8 @@ class CourseQueue:
             why = reason or f"re-queued from job {job_id} ({j.state})"
             cur = db.execute(
                 "INSERT INTO jobs (source, layer, course, reversed, state, reason, created, updated, "
-                "position, points, normals, lines, box) SELECT source, layer, course, reversed, ?, ?, ?, "
-                "?, ?, points, normals, lines, box FROM jobs WHERE id = ?",
+                "position, points, normals, lines, box, mold, repair) SELECT source, layer, course, reversed, "
+                "?, ?, ?, ?, ?, points, normals, lines, box, mold, repair FROM jobs WHERE id = ?",
                 (QUEUED, why, now, now, pos, job_id))
             db.execute("INSERT INTO transitions (job_id, at, from_state, to_state, reason) "
                        "VALUES (?, ?, NULL, ?, ?)", (cur.lastrowid, now, QUEUED, why))
@@ -531,6 +538,16 @@ class CourseQueue:
         if p is None:
             return None
         return bytes(p), None if n is None else bytes(n), bytes(l or b""), bytes(b or b"")
+
+    def load_plan_options(self, job_id: int) -> tuple[bytes | None, bool]:
+        """How the job's course is to be planned: its mold (msgpack
+        :class:`~layla_planner.messages.MoldData`, None: none) and ``repair``; raises
+        :class:`JobNotFound`."""
+        rows = self._read("SELECT mold, repair FROM jobs WHERE id = ?", (job_id,))
+        if not rows:
+            raise JobNotFound(f"no job {job_id} in the course queue {self.path}")
+        m, r = rows[0]
+        return None if m is None else bytes(m), bool(r)
 
     def load_box(self, job_id: int, cell) -> "MoldBox | None":
         """The mold box of the job's laminate (:class:`layla_planner.placement.MoldBox`, in the

@@ -154,6 +154,12 @@ class CourseSummary(msgspec.Struct, kw_only=True):
     """max distance of the actual TCP from the commanded path on the deposit, m (lag-free)."""
     robot_late: int = 0
     """Cycles the robot counted late during the course (rises of its Delay)."""
+    normals_source: str = ""
+    """Where the roller's normals came from when the course was planned: ``mesh``,
+    ``reconstructed`` (the mold fitted to the laminate's waypoints), ``flat`` or ``file``
+    (six-column waypoints) (:attr:`layla_planner.trajectory.TrajectoryInfo.normals_source`)."""
+    repairs: list[str] = []
+    """Export defects the planner repaired (``--repair``), each with its file line."""
     interrupted_at_s: float | None = None
     """Arc length of the last commanded sample when the course was interrupted, m."""
     late_replies: int
@@ -179,7 +185,8 @@ def write_course_record(directory: Path, rows: dict[str, np.ndarray], *, job_id:
                         layer: int, course: int, outcome: str, reason: str, started: float,
                         finished: float, planned_speed: float, robot: RobotModel, tcp: np.ndarray,
                         cycle_ms: int = 4, interrupted_at_s: float | None = None,
-                        tolerance: ToleranceConfig | None = None, written: int = 0) -> CourseSummary:
+                        tolerance: ToleranceConfig | None = None, written: int = 0,
+                        normals_source: str = "", repairs: list[str] | None = None) -> CourseSummary:
     """Write the CSV and JSON of one course from its recorded rows; returns the summary.
 
     A course laid completely (``outcome`` "done") is judged against ``tolerance``: its
@@ -217,7 +224,7 @@ def write_course_record(directory: Path, rows: dict[str, np.ndarray], *, job_id:
         outcome = "deviated"
     summary = CourseSummary(
         job_id=job_id, source=source, layer=layer, course=course, outcome=outcome, reason=reason,
-        deviations=deviations, speed_in_tolerance=share, path_error_max=path_err, robot_late=robot_late,
+        deviations=deviations, normals_source=normals_source, repairs=list(repairs or []), speed_in_tolerance=share, path_error_max=path_err, robot_late=robot_late,
         started=started, finished=finished, ticks=n, deposit_ticks=int(dep.sum()), planned_speed=planned_speed,
         measured_speed_mean=float(meas.mean()) if meas.size else 0.0,
         measured_speed_min=float(meas.min()) if meas.size else 0.0,

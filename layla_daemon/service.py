@@ -35,7 +35,7 @@ import numpy as np
 from layla_planner import bus
 from layla_planner.cell import CellConfig
 from layla_planner.messages import (VERSION, CancelRequest, CommandReply, CurrentCourse, Event,
-                                    JobView, PlanReply, PlanRequest, ResetRequest, RsiHealth, Status)
+                                    JobView, MoldData, PlanReply, PlanRequest, ResetRequest, RsiHealth, Status)
 from layla_planner.trajectory import decode
 
 from . import cmdworker
@@ -284,8 +284,15 @@ class Daemon:
             if far:
                 await self._fail(job, f"{C.escape(job.source, 200)}: {far}")
                 continue
+            mold_blob, repair = await self.db("load_plan_options", job.id)
+            try:
+                mold = None if mold_blob is None else msgspec.msgpack.decode(mold_blob, type=MoldData)
+            except msgspec.DecodeError as e:
+                await self._fail(job, f"the job's stored mold cannot be read: {C.escape(str(e), 200)}")
+                continue
             req = PlanRequest(job_id=job.id, source=job.source, layer=job.layer, course=job.course,
-                              reversed=job.reversed, points=points, normals=normals, lines=lines)
+                              reversed=job.reversed, points=points, normals=normals, lines=lines,
+                              mold=mold, repair=repair)
             try:
                 raw = await asyncio.to_thread(bus.request, self.session, self.keys.plan, bus.pack(req), PLAN_TIMEOUT)
             except bus.BusReplyError as e:  # the planner answered: with an error
@@ -325,7 +332,8 @@ class Daemon:
             else:
                 problems = await self.loop.run_in_executor(
                     record_pool(), partial(check_course_match, self.cell, reply.trajectory, job.layer, job.course,
-                                           job.reversed, points))
+                                           job.reversed, points, lines, repair,
+                                           mold is not None and mold.source != "flat" and normals is None))
             if problems:
                 await self._fail(job, "planner sent a " + "; ".join(problems[:2]), "rejected")
                 continue

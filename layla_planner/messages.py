@@ -18,6 +18,92 @@ VERSION = 1
 
 # --- planner ----------------------------------------------------------------------------------
 
+#: Most knots of a mold height field sent along with a course (per axis), and coefficients.
+MAX_MOLD_KNOTS = 4096
+MAX_MOLD_COEFS = 1 << 20
+
+
+class MoldData(msgspec.Struct, kw_only=True, forbid_unknown_fields=True):
+    """The mold a course is laid on (:class:`layla_planner.surface.Mold` of its laminate, as the
+    enqueuing client computed it with :func:`~layla_planner.surface.laminate_mold`, the function
+    ``layla plan`` uses), for its layer.
+
+    ``reconstructed``: the height field itself travels (``tx``, ``ty``, ``coef``: float64
+    little-endian knot vectors and (nx, ny) coefficients of the quintic B-spline, m).
+    ``mesh``: only the content digest of the mesh the client fitted: the PLANNER reads the
+    mesh of its own cell file (``[mold] mesh``) and refuses a course fitted to another.
+    ``flat``: nothing (the plane of the waypoints)."""
+
+    source: str
+    """``reconstructed``, ``mesh`` or ``flat`` (:data:`layla_planner.surface.SOURCES`)."""
+    detail: str = ""
+    """Where it came from, for people (fit figures, mesh file name)."""
+    offset: float = 0.0
+    """Distance of the course's layer above the surface along its normal, m (ply stacking)."""
+    tx: bytes = b""
+    ty: bytes = b""
+    coef: bytes = b""
+    mesh: str = ""
+    """``mesh``: :func:`layla_planner.surface.file_digest` of the mesh file."""
+
+    @classmethod
+    def of(cls, mold, layer: int, mesh_digest: str = "") -> "MoldData":
+        """The part of ``mold`` (a :class:`~layla_planner.surface.Mold`) a course of ``layer`` needs."""
+        import numpy as np
+
+        md = cls(source=mold.source, detail=mold.detail, offset=mold.offset(layer))
+        if mold.source == "reconstructed":
+            s = mold.surface_of(layer)
+            md.tx, md.ty = (np.ascontiguousarray(s.tx, "<f8").tobytes(), np.ascontiguousarray(s.ty, "<f8").tobytes())
+            md.coef = np.ascontiguousarray(s.coef, "<f8").tobytes()
+        elif mold.source == "mesh":
+            md.mesh = mesh_digest
+        return md
+
+    def problem(self) -> str:
+        """Why this is not a mold description the planner can use ('' when it is)."""
+        import numpy as np
+
+        if self.source not in ("reconstructed", "mesh", "flat"):
+            return f"mold source {self.source[:40]!r} is not reconstructed, mesh or flat"
+        if not np.isfinite(self.offset) or abs(self.offset) > 0.1:
+            return f"mold offset {self.offset!r} m is not a finite distance below 0.1 m"
+        if self.source == "mesh" and not self.mesh:
+            return "a mesh mold without the mesh's digest"
+        if self.source != "reconstructed":
+            return "" if not (self.tx or self.ty or self.coef) else f"a {self.source} mold with a height field"
+        for name, blob in (("tx", self.tx), ("ty", self.ty), ("coef", self.coef)):
+            if len(blob) % 8:
+                return f"mold {name} is {len(blob)} bytes, not float64"
+        tx, ty, c = (np.frombuffer(b, "<f8") for b in (self.tx, self.ty, self.coef))
+        from .surface import DEGREE
+
+        for name, t in (("tx", tx), ("ty", ty)):
+            if not (2 * DEGREE + 2 <= len(t) <= MAX_MOLD_KNOTS) or not np.all(np.isfinite(t)) \
+                    or np.any(np.diff(t) < 0.0) or t[-1] - t[0] <= 0.0:
+                return f"mold knots {name}: {len(t)} values, not a non-decreasing finite knot vector of a quintic spline"
+        n = (len(tx) - DEGREE - 1) * (len(ty) - DEGREE - 1)
+        if len(c) != n or n > MAX_MOLD_COEFS or not np.all(np.isfinite(c)):
+            return f"mold coefficients: {len(c)} values, expected {n} finite ones"
+        return ""
+
+    def to_mold(self, layer: int, mesh_surface=None):
+        """The :class:`~layla_planner.surface.Mold` to plan a course of ``layer`` on
+        (``mesh_surface``: the planner's own mesh height field, for ``mesh``); None for flat."""
+        import numpy as np
+
+        from .surface import DEGREE, HeightField, Mold
+
+        if self.source == "flat":
+            return None
+        if self.source == "mesh":
+            surf = mesh_surface
+        else:
+            tx, ty = np.frombuffer(self.tx, "<f8").copy(), np.frombuffer(self.ty, "<f8").copy()
+            surf = HeightField(tx, ty, np.frombuffer(self.coef, "<f8").reshape(len(tx) - DEGREE - 1, len(ty) - DEGREE - 1).copy())
+        return Mold(surf, self.source, self.detail, {layer: float(self.offset)})
+
+
 class PlanRequest(msgspec.Struct, kw_only=True):
     """Plan one course (``layla/<cell>/plan``). The waypoints travel with the request, so the
     planner needs no access to the laminate file (it may run on another machine)."""
@@ -35,13 +121,18 @@ class PlanRequest(msgspec.Struct, kw_only=True):
     normals: bytes | None = None
     lines: bytes = b""
     """(N,) int64 file line of each waypoint (for error messages)."""
+    mold: MoldData | None = None
+    """The mold to lay the course on (None: none, the roller along the laminate +z)."""
+    repair: bool = False
+    """Apply the certain repairs of export defects (``--repair``), else refuse such a course."""
 
     @classmethod
-    def for_course(cls, course, job_id: int = 0, reversed: bool = False, speed: float | None = None) -> "PlanRequest":
+    def for_course(cls, course, job_id: int = 0, reversed: bool = False, speed: float | None = None,
+                   mold: MoldData | None = None, repair: bool = False) -> "PlanRequest":
         import numpy as np
 
         return cls(job_id=job_id, source=course.source, layer=course.layer, course=course.course,
-                   reversed=reversed, speed=speed,
+                   reversed=reversed, speed=speed, mold=mold, repair=repair,
                    points=np.ascontiguousarray(course.points, "<f8").tobytes(),
                    normals=None if course.normals is None else np.ascontiguousarray(course.normals, "<f8").tobytes(),
                    lines=np.ascontiguousarray(course.lines, "<i8").tobytes())
@@ -132,13 +223,20 @@ class CourseData(msgspec.Struct, kw_only=True, forbid_unknown_fields=True):
     box: bytes = b""
     """(7,) float64: the whole laminate's mold box in the laminate frame, m — lo xyz, hi xyz,
     table z (:class:`layla_planner.placement.MoldBox` without its frame); b'': none."""
+    mold: MoldData | None = None
+    """The mold surface of the course's layer (None: none; the planner then lays it as given)."""
+    repair: bool = False
+    """``layla enqueue --repair``: the planner applies the certain repairs of export defects."""
 
     @classmethod
-    def for_course(cls, course, reversed: bool = False, box=None) -> "CourseData":
-        """From a :class:`~layla_planner.laminate.Course` as laid and its file's ``MoldBox``."""
+    def for_course(cls, course, reversed: bool = False, box=None, mold: MoldData | None = None,
+                   repair: bool = False) -> "CourseData":
+        """From a :class:`~layla_planner.laminate.Course` as laid, its file's ``MoldBox`` and the
+        mold of its layer."""
         import numpy as np
 
         return cls(source=course.source, layer=course.layer, course=course.course, reversed=reversed,
+                   mold=mold, repair=repair,
                    points=np.ascontiguousarray(course.points, "<f8").tobytes(),
                    normals=None if course.normals is None else np.ascontiguousarray(course.normals, "<f8").tobytes(),
                    lines=np.ascontiguousarray(course.lines, "<i8").tobytes(),

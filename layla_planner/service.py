@@ -1,7 +1,10 @@
 """The planner process (``layla planner``): answers plan requests over Zenoh.
 
-It owns nothing persistent. Each request on ``layla/<cell>/plan`` carries a course's waypoints;
-the process plans it with the cell's configuration, publishes the trajectory on
+It owns nothing persistent. Each request on ``layla/<cell>/plan`` carries a course's waypoints
+and the mold of its layer (:class:`~layla_planner.messages.MoldData`: the surface the enqueuing
+client reconstructed from the whole laminate, as ``layla plan`` does; or, when the cell file
+names a mold mesh, only that mesh's digest: this process reads its own cell's mesh, never a path
+a client names); the process plans it with the cell's configuration, publishes the trajectory on
 ``layla/<cell>/trajectory/<job>`` and answers with it (or with the reason it failed). Planning
 runs on a small worker pool so a burst of requests (the daemon plans ahead) is served in order
 while the Zenoh threads stay free.
@@ -14,6 +17,7 @@ import signal
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
 
 from . import bus
 from .cell import CellConfig
@@ -34,6 +38,8 @@ class PlannerService:
         self.keys = bus.Keys(cell.name)
         self._pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="plan")
         self._stop = threading.Event()
+        self._mesh = None  # (digest, HeightField) of the cell's mold mesh, read at the first need
+        self._mesh_lock = threading.Lock()
         self.planned = 0
         self.failed = 0
         self._session = None
@@ -51,7 +57,9 @@ class PlannerService:
         label = f"job {req.job_id} ({req.source} L{req.layer} C{req.course})"
         try:
             course = req.to_course()
-            res = plan_course(course, self.cell, self.robot, PlanOptions(speed=req.speed, reverse=req.reversed))
+            mold = self.mold(req)
+            res = plan_course(course, self.cell, self.robot,
+                              PlanOptions(speed=req.speed, reverse=req.reversed, repair=req.repair), mold=mold)
         except (PlanningError, ValueError) as e:
             self.failed += 1
             log.warning("%s: %s", label, e)
@@ -69,6 +77,52 @@ class PlannerService:
                  info.length, info.laydown_speed, f" ({info.speed_limited_by})" if info.speed_limited_by else "")
         return bus.pack(PlanReply(job_id=req.job_id, digest=req.digest(), ok=True, trajectory=data,
                                   planning_time=time.perf_counter() - t0))
+
+    def mold(self, req: PlanRequest):
+        """The :class:`~layla_planner.surface.Mold` to lay the requested course on (None: none).
+
+        Raises:
+            ValueError: a mold description that is not one (the planner checks what the daemon
+                passes on), or one that does not match this cell's mold mesh.
+        """
+        md = req.mold
+        mesh = self.cell.mold.mesh
+        if md is None:
+            return None
+        why = md.problem()
+        if why:
+            raise ValueError(f"{req.source} L{req.layer} C{req.course}: {why}")
+        if md.source == "mesh" or mesh is not None:
+            digest, surf = self.mesh_surface()
+            if md.source != "mesh":
+                raise ValueError(f"{req.source} L{req.layer} C{req.course}: the cell's mold is the mesh "
+                                 f"{Path(mesh).name}, but the course was enqueued with a {md.source} mold: "
+                                 "enqueue it with the cell file that names the mesh")
+            if md.mesh != digest:
+                raise ValueError(f"{req.source} L{req.layer} C{req.course}: the course was fitted to another mold "
+                                 f"mesh than this cell's {Path(mesh).name} (content digest {md.mesh[:12]}… "
+                                 f"against {digest[:12]}…): enqueue it again with this cell's file")
+            return md.to_mold(req.layer, surf)
+        return md.to_mold(req.layer)
+
+    def mesh_surface(self):
+        """(content digest, height field) of the cell's ``[mold] mesh``, read and fitted once."""
+        from .surface import SurfaceError, file_digest, mesh_surface
+
+        with self._mesh_lock:
+            mesh = self.cell.mold.mesh
+            if mesh is None:
+                raise ValueError("the course was enqueued for a mold mesh, but this cell's file names none "
+                                 "([mold] mesh)")
+            digest = file_digest(mesh)
+            if self._mesh is None or self._mesh[0] != digest:
+                try:
+                    surf, detail = mesh_surface(mesh)
+                except SurfaceError as e:
+                    raise ValueError(str(e)) from None
+                log.info("mold surface: %s", detail)
+                self._mesh = (digest, surf)
+            return self._mesh
 
     def run(self) -> int:
         """Open the session, serve until SIGINT/SIGTERM or :meth:`stop`, close everything."""

@@ -441,6 +441,29 @@ def mesh_samples(path: str | Path, transform: np.ndarray | None = None,
     return pts
 
 
+def mesh_surface(mesh: str | Path, transform: np.ndarray | None = None) -> tuple[HeightField, str]:
+    """The height field of a mold mesh file (laminate frame; ``transform``: the placement, 4×4)
+    and where it came from, for people (file name, fit figures)."""
+    samples = mesh_samples(mesh, transform)
+    surf = fit_height_field(samples, KNOTS_MESH, margin=DOMAIN_MARGIN)
+    return surf, (f"mesh {Path(mesh).name} ({len(samples)} samples, fit rms {surf.rms * 1e3:.3f} mm, "
+                  f"max {surf.max_residual * 1e3:.3f} mm)")
+
+
+def file_digest(path: str | Path) -> str:
+    """Hex blake2b (16 bytes) of a file's content: names a mold mesh between processes."""
+    import hashlib
+
+    h = hashlib.blake2b(digest_size=16)
+    try:
+        with open(path, "rb") as f:
+            for chunk in iter(lambda: f.read(1 << 20), b""):
+                h.update(chunk)
+    except OSError as e:
+        raise SurfaceError(f"{path}: cannot read the mold mesh: {e.strerror or e}") from None
+    return h.hexdigest()
+
+
 # --------------------------------------------------------------------------------------------
 # the mold of a laminate
 # --------------------------------------------------------------------------------------------
@@ -494,12 +517,8 @@ def laminate_mold(index, cell, stacking: str = "none", offset=(0.0, 0.0, 0.0), y
     every = np.concatenate(list(pts.values()))
     t = cell.process.ply_thickness
     if mesh is not None:
-        T = placement_matrix(offset, yaw_deg)
-        samples = mesh_samples(mesh, T)
-        surf = fit_height_field(samples, KNOTS_MESH, margin=DOMAIN_MARGIN)
+        surf, detail = mesh_surface(mesh, placement_matrix(offset, yaw_deg))
         source = "mesh"
-        detail = (f"mesh {Path(mesh).name} ({len(samples)} samples, fit rms {surf.rms * 1e3:.3f} mm, "
-                  f"max {surf.max_residual * 1e3:.3f} mm)")
     elif float(np.ptp(every[:, 2])) <= FLAT_TOL:
         lo = every[:, :2].min(axis=0) - DOMAIN_MARGIN
         hi = every[:, :2].max(axis=0) + DOMAIN_MARGIN

@@ -206,15 +206,17 @@ class Cell:
     def status(self, timeout: float = 5.0) -> Status:
         return bus.call(self.session, self.keys.cmd("status"), Empty(), Status, timeout=timeout)
 
-    def course_items(self, items: list[tuple[int, int]], source: Path = DEMO, reversed: bool = False) -> list:
-        """CourseData of ``(layer, course)`` items of ``source``, read as ``layla enqueue`` reads them."""
+    def course_items(self, items: list[tuple[int, int]], source: Path = DEMO, reversed: bool = False,
+                     repair: bool = False) -> list:
+        """CourseData of ``(layer, course)`` items of ``source``, read as ``layla enqueue`` reads them
+        (``repair``: ``layla enqueue --repair``)."""
         from cli.client_cmd import course_data
 
         return course_data([CourseSpec(source=str(Path(source).resolve()), layer=l, course=c, reversed=reversed)
-                            for l, c in items], self.cell)
+                            for l, c in items], self.cell, repair=repair)
 
-    def enqueue(self, items: list[tuple[int, int]], source: Path = DEMO) -> list[int]:
-        r = self.call("enqueue", EnqueueRequest(items=self.course_items(items, source)), timeout=30.0)
+    def enqueue(self, items: list[tuple[int, int]], source: Path = DEMO, repair: bool = False) -> list[int]:
+        r = self.call("enqueue", EnqueueRequest(items=self.course_items(items, source, repair=repair)), timeout=30.0)
         assert r.ok, r.message
         return r.ids
 

@@ -1,0 +1,172 @@
+"""The daemon path lays a course on the mold `layla plan` would use.
+
+`layla enqueue` (the client) reads the whole laminate and sends, with each course, the mold of
+its layer as `layla plan` builds it (:func:`layla_planner.surface.laminate_mold`): the
+reconstructed height field itself, or — when the cell file names a mold mesh — only the mesh's
+digest, the planner process reading its own cell's mesh. Checked here: the planner process
+plans exactly what `layla plan` plans, refuses a mesh it does not have, repairs on request; and
+end to end (planner, daemon, emulator over UDP) the robot received a curved three-column course
+with the roller along the TRUE surface normal and the TCP on the true surface (FK of the
+commands in the emulator's tick log).
+"""
+
+from __future__ import annotations
+
+from importlib import resources
+from pathlib import Path
+
+import msgspec
+import numpy as np
+import pytest
+
+from analytic_molds import CELL, ROBOT, Mold, courses_xy, tool_on_mold, write_laminate, write_stl
+from cli.client_cmd import course_data
+from layla_daemon.localcell import Cell
+from layla_planner import bus
+from layla_planner.cell import MoldConfig
+from layla_planner.laminate import index_laminate
+from layla_planner.messages import CourseSpec, MoldData, PlanReply, PlanRequest
+from layla_planner.placement import course_as_laid, resolve_stacking
+from layla_planner.planner import PlanOptions, plan_course
+from layla_planner.service import PlannerService
+from layla_planner.surface import laminate_mold
+from layla_planner.trajectory import decode
+from robot_view import robot_log
+
+ANDRE = Path(str(resources.files("layla_planner") / "data" / "laminates" / "ExampleAndreFlat.txt"))
+
+
+def _request(item, job_id: int = 1) -> PlanRequest:
+    """The PlanRequest the daemon makes of a queued CourseData."""
+    return PlanRequest(job_id=job_id, source=item.source, layer=item.layer, course=item.course,
+                       reversed=item.reversed, points=item.points, normals=item.normals, lines=item.lines,
+                       mold=item.mold, repair=item.repair)
+
+
+def _plan_via_service(svc: PlannerService, item) -> PlanReply:
+    return bus.unpack(svc.handle(bus.pack(_request(item))), PlanReply)
+
+
+def _as_layla_plan(path, layer: int, course: int, cell, mesh=None, repair: bool = False):
+    """What `layla plan FILE --layer L --course C` plans (stacking auto, the file's mold)."""
+    idx = index_laminate(path)
+    stacking = resolve_stacking(idx, cell, "auto")
+    mold = laminate_mold(idx, cell, stacking.mode, mesh=mesh)
+    return plan_course(course_as_laid(idx, layer, course, cell, stacking=stacking), cell, ROBOT,
+                       PlanOptions(repair=repair), mold=mold).trajectory
+
+
+def test_planner_process_plans_on_the_reconstructed_mold_of_the_whole_file(tmp_path):
+    mold = Mold("cylinder")
+    f = write_laminate(tmp_path / "cyl.txt", mold, courses_xy(35.0))
+    (item,) = course_data([CourseSpec(source=str(f), layer=1, course=5)], CELL)
+    assert item.mold.source == "reconstructed" and item.mold.coef and not item.mold.mesh
+    reply = _plan_via_service(PlannerService(CELL), item)
+    assert reply.ok, reply.error
+    traj = decode(reply.trajectory)
+    assert traj.info.normals_source == "reconstructed" and traj.info.height_correction > 0.0
+    # one code path: exactly what `layla plan` plans for that course
+    assert np.array_equal(traj.q_array(), _as_layla_plan(f, 1, 5, CELL).q_array())
+    # on the true surface (the end-to-end test below judges what the robot received)
+    _, tilt, height = tool_on_mold(traj.q_array()[traj.phase_array() == 1], mold)
+    assert np.median(tilt) < 0.5 and np.abs(height).max() < 0.5e-3
+
+
+def test_planner_process_uses_its_own_cells_mesh_and_refuses_another(tmp_path):
+    mold = Mold("cylinder")
+    f = write_laminate(tmp_path / "cyl.txt", mold, courses_xy(35.0))
+    stl = write_stl(tmp_path / "cyl.stl", mold)
+    cell = msgspec.structs.replace(CELL, mold=MoldConfig(mesh=str(stl)))
+    (item,) = course_data([CourseSpec(source=str(f), layer=1, course=1)], cell)
+    assert item.mold.source == "mesh" and not item.mold.coef and len(item.mold.mesh) == 32
+    svc = PlannerService(cell)
+    reply = _plan_via_service(svc, item)
+    assert reply.ok, reply.error
+    traj = decode(reply.trajectory)
+    assert traj.info.normals_source == "mesh"
+    assert np.array_equal(traj.q_array(), _as_layla_plan(f, 1, 1, cell, mesh=stl).q_array())
+    # a course fitted to another mesh, or to no mesh, is not laid on this one
+    other = msgspec.structs.replace(item, mold=msgspec.structs.replace(item.mold, mesh="0" * 32))
+    reply = _plan_via_service(svc, other)
+    assert not reply.ok and "another mold mesh than this cell's cyl.stl" in reply.error
+    (plain,) = course_data([CourseSpec(source=str(f), layer=1, course=1)], CELL)
+    reply = _plan_via_service(svc, plain)
+    assert not reply.ok and "the cell's mold is the mesh cyl.stl" in reply.error
+    # and a planner without a mesh refuses a mesh course
+    reply = _plan_via_service(PlannerService(CELL), item)
+    assert not reply.ok and "names none" in reply.error
+
+
+def test_repair_on_request_only(tmp_path):
+    """`layla enqueue --repair`: the planner re-pairs a −θ course whose columns were sorted
+    independently, as `layla plan --repair` does; without it the course is refused by name."""
+    svc = PlannerService(CELL)
+    (item,) = course_data([CourseSpec(source=str(ANDRE), layer=2, course=3)], CELL)
+    reply = _plan_via_service(svc, item)
+    assert not reply.ok and "columns sorted independently" in reply.error and "--repair would fix it" in reply.error
+    (item,) = course_data([CourseSpec(source=str(ANDRE), layer=2, course=3)], CELL, repair=True)
+    reply = _plan_via_service(svc, item)
+    assert reply.ok, reply.error
+    traj = decode(reply.trajectory)
+    assert traj.info.repairs and "columns sorted independently" in traj.info.repairs[0]
+    assert np.array_equal(traj.q_array(), _as_layla_plan(ANDRE, 2, 3, CELL, repair=True).q_array())
+
+
+@pytest.mark.parametrize("bad, why", [
+    (dict(source="cloud"), "is not reconstructed, mesh or flat"),
+    (dict(offset=float("nan")), "finite distance"),
+    (dict(coef=b"\0" * 16), "coefficients"),
+    (dict(tx=b"\0" * 7), "not float64"),
+    (dict(tx=np.arange(20.0)[::-1].astype("<f8").tobytes()), "knot vector"),
+])
+def test_a_broken_mold_is_refused_before_it_is_queued(tmp_path, bad, why):
+    f = write_laminate(tmp_path / "cyl.txt", Mold("cylinder"), courses_xy(0.0))
+    (item,) = course_data([CourseSpec(source=str(f), layer=1, course=5)], CELL)
+    assert item.mold.problem() == ""
+    assert why in msgspec.structs.replace(item.mold, **bad).problem()
+
+
+def _deposit_commands(robot, csv) -> np.ndarray:
+    """The commands the robot applied while the record says the deposit ran (the reply to packet
+    N is applied at the robot's next tick: one tick at each end left out)."""
+    dep = csv["ipoc"][csv["phase"] == "deposit"]
+    rows = (robot.ipoc > dep[0] + 4) & (robot.ipoc < dep[-1]) & ~robot.late
+    return robot.cmd[rows]
+
+
+def test_curved_course_enqueued_through_the_daemon_is_laid_on_the_true_surface(tmp_path):
+    mold = Mold("cylinder")
+    xys = courses_xy(35.0)
+    f = write_laminate(tmp_path / "cyl.txt", mold, xys)
+    with Cell(tmp_path / "cell") as c:
+        c.start_planner()
+        c.start_daemon()
+        emu = c.start_emulator_process(log=True)
+        curved = c.enqueue([(1, 5)], source=f)
+        repaired = c.enqueue([(2, 3)], source=ANDRE, repair=True)
+        c.wait_for(lambda: c.status().rsi.connected, 20, "the robot to connect")
+        c.resume()
+        jobs = c.wait_final(curved + repaired, timeout=120)
+        c.stop_emulator()
+        robot = robot_log(emu)
+        for i in curved + repaired:
+            assert jobs[i].state in ("done", "deviated"), jobs[i].reason
+        rec = c.record(jobs[curved[0]])
+        assert rec["normals_source"] == "reconstructed" and rec["repairs"] == []
+        q = _deposit_commands(robot, c.record_csv(jobs[curved[0]]))
+        assert len(q) > 0.2 / CELL.process.laydown_speed / 0.004  # the 0.28 m course, at most 0.1 m/s
+        p, tilt, height = tool_on_mold(q, mold)
+        # in the covered area; at the very ends (the border of the waypoints, 20 mm) the
+        # reconstruction may tilt more, as offline (test_curved_molds)
+        s = np.concatenate(([0.0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))))
+        inner = (s >= 0.02) & (s <= s[-1] - 0.02)
+        assert tilt[inner].max() <= 1.0, f"roller {tilt[inner].max():.2f}° off the true normal"
+        assert tilt.max() <= 4.0, f"roller {tilt.max():.2f}° off the true normal at an end"
+        assert np.abs(height).max() <= 0.5e-3, f"TCP {np.abs(height).max() * 1e3:.2f} mm off the true surface"
+        # and it is the designed course: in plan within 0.5 mm of the straight design line
+        a, b = xys[4][0], xys[4][-1]
+        d = b - a
+        lateral = np.abs((p[:, 0] - a[0]) * d[1] - (p[:, 1] - a[1]) * d[0]) / np.linalg.norm(d)
+        assert lateral.max() <= 0.5e-3
+        rec = c.record(jobs[repaired[0]])
+        assert rec["normals_source"] == "flat" and "columns sorted independently" in rec["repairs"][0]
