@@ -340,7 +340,9 @@ class Daemon:
             traj = await asyncio.to_thread(decode, reply.trajectory)
             await self.db("set_state", job.id, Q.READY,
                           f"planned: {traj.info.length * 1e3:.0f} mm at {traj.info.laydown_speed:.4f} m/s"
-                          + (f" ({traj.info.speed_limited_by})" if traj.info.speed_limited_by else ""),
+                          + (f" ({traj.info.speed_limited_by})" if traj.info.speed_limited_by else "")
+                          + (f", normals {traj.info.normals_source}" if traj.info.normals_source else "")
+                          + (f", {len(traj.info.repairs)} export defect(s) repaired" if traj.info.repairs else ""),
                           trajectory=reply.trajectory)
             self.executor.wake.set()
 

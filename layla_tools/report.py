@@ -246,7 +246,7 @@ def replan(summary: dict[str, Any], cell, robot: RobotModel | None = None,
     Returns (plan, warnings).
     """
     from layla_planner.laminate import index_laminate
-    from layla_planner.placement import course_as_laid
+    from layla_planner.placement import course_as_laid, resolve_stacking
     from layla_planner.planner import PlanOptions, plan_course
 
     src = summary.get("source", "")
@@ -259,13 +259,22 @@ def replan(summary: dict[str, Any], cell, robot: RobotModel | None = None,
         cand = Path(_pkg).parent / "data" / "laminates" / Path(src).name
         if cand.exists():
             src = str(cand)
-    course = course_as_laid(index_laminate(src), int(summary["layer"]), int(summary["course"]), cell)
+    idx = index_laminate(src)
+    stacking = resolve_stacking(idx, cell, "auto")
+    course = course_as_laid(idx, int(summary["layer"]), int(summary["course"]), cell, stacking=stacking)
+    # on the mold it was laid on (the record says which kind), repaired if it was
+    mold = None
+    if summary.get("normals_source") in ("reconstructed", "mesh"):
+        from layla_planner.surface import laminate_mold
+
+        mold = laminate_mold(idx, cell, stacking.mode, mesh=cell.mold.mesh)
+    repair = bool(summary.get("repairs"))
     robot = robot or cell.robot_model()
     warnings: list[str] = []
     best: tuple[float, PlanData] | None = None
     for rev in (False, True):
-        res = plan_course(course, cell, robot, PlanOptions(reverse=rev))
-        plan = PlanData.from_result(res, course, reversed=rev)
+        res = plan_course(course, cell, robot, PlanOptions(reverse=rev, repair=repair), mold=mold)
+        plan = PlanData.from_result(res, res.course or course, reversed=rev)  # as repaired
         if cmd0 is None:
             return plan, warnings
         d = float(np.abs(plan.q[0] - cmd0).max())

@@ -51,3 +51,36 @@ def test_refuses_a_name_already_running(tmp_path, capsys):
     assert f"a cell named {name!r} is already running on this machine" in capsys.readouterr().err
     assert not (tmp_path / "d").exists()  # nothing started, nothing written
     assert not cell_running(name)
+
+
+def test_the_curved_courses_are_laid_on_the_mold_and_one_is_repaired():
+    """What the demo enqueues after the flat laminate: a course on the curved mold reconstructed
+    from its file, and a −45° course whose columns the export sorted on their own, repaired as
+    `layla enqueue --repair` asks (without it the planner refuses it, naming the defect)."""
+    from cli.client_cmd import course_data
+    from cli.demo_cmd import CURVED, curved_items
+    from layla_planner.messages import PlanReply, PlanRequest
+    from layla_planner.service import PlannerService
+    from layla_planner.trajectory import decode
+
+    cell = default_cell()
+    svc = PlannerService(cell)
+
+    def plan(item):
+        req = PlanRequest(job_id=1, source=item.source, layer=item.layer, course=item.course, points=item.points,
+                          normals=item.normals, lines=item.lines, mold=item.mold, repair=item.repair)
+        return bus.unpack(svc.handle(bus.pack(req)), PlanReply)
+
+    items = course_data(curved_items(), cell, repair=True)
+    assert [(i.layer, i.course) for i in items] == list(CURVED[1])
+    infos = []
+    for item in items:
+        reply = plan(item)
+        assert reply.ok, reply.error
+        infos.append(decode(reply.trajectory).info)
+    assert [i.normals_source for i in infos] == ["reconstructed", "reconstructed"]
+    assert infos[0].height_correction > 0.5e-3  # the file's terraced heights came from the mold
+    assert infos[0].repairs == [] and "columns sorted independently" in infos[1].repairs[0]
+    assert "runs at -45°" in infos[1].repairs[0]
+    refused = plan(course_data(curved_items(), cell)[1])
+    assert not refused.ok and "--repair would fix it" in refused.error

@@ -101,7 +101,8 @@ def test_repaired_stubs_and_long_courses_verify(layer, course):
 def test_no_false_positive_on_shipped_laminates():
     """Clean courses of every shipped laminate: no pairing defect, nothing that stops planning
     except genuinely short courses."""
-    flagged = {("ExampleAndreFlat", 2), ("ExampleAndreFlat", 4), ("weirdPath", 1)}  # the known defect
+    flagged = {("ExampleAndreFlat", 2), ("ExampleAndreFlat", 4), ("weirdPath", 1),  # the known defects
+               ("demoCurved", 2)}  # (the demo's −45° ply, exported with its columns sorted on purpose)
     checked = 0
     for path in sorted(LAMINATES.glob("*.txt")):
         ix = index_laminate(path)

@@ -84,6 +84,7 @@ EXPECTED = {  # file: (layers, total courses); numbers from the data README, che
     "complexPath.txt": ([1], 75),
     "simplePath.txt": ([1], 1),
     "demo.txt": ([1, 3], 6),  # LayLa's demo: ExampleAndreFlat L1 C6–8 and L3 C5–7
+    "demoCurved.txt": ([1, 2, 3, 4], 30),  # the demo's curved courses: [+45/−45/0/90] on a cylinder
     "circularPath.txt": ([1], 1),
     "3dSimplePath.txt": ([1], 1),
     "weirdPath.txt": ([1], 1),
