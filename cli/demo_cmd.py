@@ -312,10 +312,11 @@ def _summary(console, jobs, records: Path, elapsed: float, ok: bool, codes, work
             t.add_row(str(j.id), name, str(j.layer), str(j.course), j.state, "", "", "", "", "", "", "")
     console.print(t)
     for line in repaired:
-        console.print(line, soft_wrap=True, highlight=False)
+        console.print(line, soft_wrap=True, highlight=False, markup=False)  # "(x[n−1−i], y[i])" is no markup
     for j in jobs:
         if j.state not in ("done",):
-            console.print(f"  job {j.id} {Path(j.source).stem} L{j.layer} C{j.course} {j.state}: {j.reason}")
+            console.print(f"  job {j.id} {Path(j.source).stem} L{j.layer} C{j.course} {j.state}: {j.reason}",
+                          markup=False)
     console.print(f"{n_done} of {len(jobs)} courses laid in {elapsed:.1f} s; records in {records}")
     console.print(f"accuracy report of this run: layla report {work} --out {work / 'report'}")
     bad = {k: v for k, v in codes.items() if v not in (0, None, -15)}

@@ -134,7 +134,23 @@ def _deposit_commands(robot, csv) -> np.ndarray:
     return robot.cmd[rows]
 
 
+def _assert_laid_on_the_true_surface(q: np.ndarray, mold: Mold, xy: np.ndarray):
+    """FK of the commands the robot applied on the deposit against the TRUE surface: the roller
+    along the normal within 1°, the TCP on the surface and, in plan, on the straight design
+    line within 0.5 mm."""
+    assert len(q) > 0.2 / CELL.process.laydown_speed / 0.004  # the 0.28 m course, at most 0.1 m/s
+    p, tilt, height = tool_on_mold(q, mold)
+    assert tilt.max() <= 1.0, f"roller {tilt.max():.2f}° off the true normal"
+    assert np.abs(height).max() <= 0.5e-3, f"TCP {np.abs(height).max() * 1e3:.2f} mm off the true surface"
+    a, b = xy[0], xy[-1]
+    d = b - a
+    lateral = np.abs((p[:, 0] - a[0]) * d[1] - (p[:, 1] - a[1]) * d[0]) / np.linalg.norm(d)
+    assert lateral.max() <= 0.5e-3, f"TCP {lateral.max() * 1e3:.2f} mm beside the designed course"
+
+
 def test_curved_course_enqueued_through_the_daemon_is_laid_on_the_true_surface(tmp_path):
+    """No mesh: the client sends the mold it reconstructed from the whole file; a repaired −θ
+    course (`--repair`) is laid in the same run."""
     mold = Mold("cylinder")
     xys = courses_xy(35.0)
     f = write_laminate(tmp_path / "cyl.txt", mold, xys)
@@ -154,19 +170,36 @@ def test_curved_course_enqueued_through_the_daemon_is_laid_on_the_true_surface(t
         rec = c.record(jobs[curved[0]])
         assert rec["normals_source"] == "reconstructed" and rec["repairs"] == []
         q = _deposit_commands(robot, c.record_csv(jobs[curved[0]]))
-        assert len(q) > 0.2 / CELL.process.laydown_speed / 0.004  # the 0.28 m course, at most 0.1 m/s
-        p, tilt, height = tool_on_mold(q, mold)
-        # in the covered area; at the very ends (the border of the waypoints, 20 mm) the
-        # reconstruction may tilt more, as offline (test_curved_molds)
-        s = np.concatenate(([0.0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))))
-        inner = (s >= 0.02) & (s <= s[-1] - 0.02)
-        assert tilt[inner].max() <= 1.0, f"roller {tilt[inner].max():.2f}° off the true normal"
-        assert tilt.max() <= 4.0, f"roller {tilt.max():.2f}° off the true normal at an end"
-        assert np.abs(height).max() <= 0.5e-3, f"TCP {np.abs(height).max() * 1e3:.2f} mm off the true surface"
-        # and it is the designed course: in plan within 0.5 mm of the straight design line
-        a, b = xys[4][0], xys[4][-1]
-        d = b - a
-        lateral = np.abs((p[:, 0] - a[0]) * d[1] - (p[:, 1] - a[1]) * d[0]) / np.linalg.norm(d)
-        assert lateral.max() <= 0.5e-3
+        _assert_laid_on_the_true_surface(q, mold, xys[4])  # the middle course of a covered ply
         rec = c.record(jobs[repaired[0]])
         assert rec["normals_source"] == "flat" and "columns sorted independently" in rec["repairs"][0]
+
+
+def test_the_planner_lays_on_the_mesh_its_cell_file_names(tmp_path):
+    """`[mold] mesh` in the cell file: the client sends only the mesh's digest, the planner
+    process reads the mesh itself; the roller is along the true normal within 1° everywhere."""
+    mold = Mold("cylinder")
+    xys = courses_xy(35.0)
+    f = write_laminate(tmp_path / "cyl.txt", mold, xys)
+    stl = write_stl(tmp_path / "cyl.stl", mold)
+    with Cell(tmp_path / "cell") as c:
+        with open(c.cell_file, "a") as fh:
+            fh.write(f'\n[mold]\nmesh = "{stl}"\n')
+        from layla_planner.cell import load_cell
+
+        c.cell = load_cell(c.cell_file)
+        assert c.cell.mold.mesh == str(stl)
+        c.start_planner()
+        c.start_daemon()
+        emu = c.start_emulator_process(log=True)
+        (item,) = c.course_items([(1, 5)], source=f)
+        assert item.mold.source == "mesh" and not item.mold.coef  # the surface does not travel
+        ids = c.enqueue([(1, 5)], source=f)
+        c.wait_for(lambda: c.status().rsi.connected, 20, "the robot to connect")
+        c.resume()
+        job = c.wait_final(ids, timeout=120)[ids[0]]
+        c.stop_emulator()
+        assert job.state in ("done", "deviated"), job.reason
+        assert c.record(job)["normals_source"] == "mesh"
+        assert "mold surface: mesh cyl.stl" in (c.work / "planner.log").read_text()
+        _assert_laid_on_the_true_surface(_deposit_commands(robot_log(emu), c.record_csv(job)), mold, xys[4])
