@@ -126,6 +126,11 @@ class PlannerService:
 
     def run(self) -> int:
         """Open the session, serve until SIGINT/SIGTERM or :meth:`stop`, close everything."""
+        if self.cell.mold.mesh is not None:  # fitted before serving: it takes seconds, a request has 5
+            try:
+                self.mesh_surface()
+            except ValueError as e:
+                log.error("%s (courses enqueued for this mesh will fail until it is fixed)", e)
         with bus.session(self.cell.zenoh, cell=self.cell.name, role="planner") as s:
             self._session = s
             q = bus.serve(s, self.keys.plan, self.handle)
