@@ -128,8 +128,7 @@ class RsiEndpoint(asyncio.DatagramProtocol):
             # right across such gaps.
             g = (ipoc - self.last_ipoc) // self.cycle_ms
             self.robot_late += min(d, g)
-            if d >= g:
-                stream.resend(1)
+            if d >= g and stream.resend():
                 self.resent += 1
             if d >= self.rejoin_after_held and stream.current.n > 1 and not stream.idle():
                 stream.freeze()

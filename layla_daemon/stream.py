@@ -106,6 +106,8 @@ class CommandStream:
         self.current: Segment = make_segment("hold", hold, self.rsi_start, sensor_type=sensor_type, reply=reply,
                                              after=np.repeat(hold, 3, axis=0))
         self.index = 1  # samples of `current` already sent
+        #: the last reply sent a new sample (index moved on): :meth:`resend` may take it back
+        self.advanced = False
         self.sent = 0
         #: the robot held (no reply it could take) for several cycles: send the sample it holds
         #: at until the executor splices a jerk-limited rejoin (:meth:`rejoin`)
@@ -117,6 +119,7 @@ class CommandStream:
         """The segment and sample index to send for this packet (advances the stream)."""
         seg = self.current
         i = self.index
+        self.advanced = False
         if self.frozen:
             self.sent += 1
             return seg, i - 1
@@ -134,6 +137,7 @@ class CommandStream:
                 self.sent += 1
                 return seg, seg.n - 1  # hold the last command
         self.index = i + 1
+        self.advanced = True
         self.sent += 1
         if i == seg.n - 1 and not self.pending:
             self._notify("last", seg)
@@ -148,14 +152,17 @@ class CommandStream:
         msg = format_sen(ipoc, seg.ak[i], self.sensor_type, stop=stop, extra={"Laser": "%.4f" % seg.laser[i]})
         return msg, seg, i
 
-    def resend(self, n: int = 1) -> None:
-        """The robot did not take our last ``n`` replies (they came late): send them again —
-        also the first sample of a segment just begun (skipping it would be a double step at
-        the join). Only within the current segment; nothing while frozen (the robot is sent the
-        sample it holds at)."""
-        if self.frozen:
-            return
-        self.index = max(self.index - n, 0)
+    def resend(self) -> bool:
+        """The robot did not take our last reply (it came late): send its sample again — also
+        the first sample of a segment just begun (skipping it would be a double step at the
+        join). Only if that reply advanced the stream: a reply sent while frozen, or holding
+        at the end, repeated the sample the robot holds at, so there is nothing to take back
+        (stepping back there would send the robot backwards). True if a sample is resent."""
+        if self.frozen or not self.advanced:
+            return False
+        self.index -= 1
+        self.advanced = False
+        return True
 
     def freeze(self) -> int:
         """Hold at the last sample the robot took (after :meth:`resend`, ``index − 1``) and

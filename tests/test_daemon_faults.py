@@ -198,14 +198,17 @@ def test_after_held_cycles_the_plan_is_rejoined_without_a_velocity_step(tmp_path
         assert "rejoined the plan" in (tmp_path / "daemon.log").read_text()
 
 
-def test_lost_robot_packets_are_counted_as_the_robot_counted_them(tmp_path):
-    """12 % of the robot's packets never reach the daemon (IPOC gaps): each makes the robot hold
-    the next cycle (no reply to take), two in a row make it stand still. The daemon counts the
-    held cycles from the robot's Delay across the gaps — the late figure in its record is the
-    robot's own — and rejoins after every run of them, so the robot never sees a velocity step
-    (its watchdog would stop it)."""
+@pytest.mark.parametrize("loss", [["--drop-out", "0.12"], ["--drop-in", "0.15"]], ids=["robot-packets", "replies"])
+def test_heavy_packet_loss_is_counted_as_the_robot_counted_it_and_never_steps(tmp_path, loss):
+    """12 % of the robot's packets never reach the daemon (IPOC gaps), or 15 % of our replies
+    never reach the robot: the robot holds a cycle for each, and from two in a row it stands
+    still — hundreds of times in a course, also during a rejoin ramp. The daemon counts the held
+    cycles from the robot's Delay across the gaps (the late figure in its record is the
+    robot's own), resends only what moved the robot on, and rejoins after every run of holds:
+    the robot never sees a step — forwards, or backwards to a sample it has passed — and stays
+    within its limits (its watchdog would stop it)."""
     with Cell(tmp_path) as c:
-        emu = c.start_all(["--seed", "11", "--drop-out", "0.12"], log=True)
+        emu = c.start_all(["--seed", "11", *loss], log=True)
         ids = c.enqueue([(1, 8)])
         c.resume()
         job = c.wait_final(ids, timeout=90)[ids[0]]
@@ -221,7 +224,8 @@ def test_lost_robot_packets_are_counted_as_the_robot_counted_them(tmp_path):
         # the robot's late cycles between the course's first and last packet the daemon received
         span = (robot.ipoc > csv["ipoc"][0]) & (robot.ipoc <= csv["ipoc"][-1])
         assert rec["robot_late"] == int(robot.late[span].sum()) > 0
-        assert rec["ipoc_gaps"] > 0
+        if loss[0] == "--drop-out":
+            assert rec["ipoc_gaps"] > 0
 
 
 def test_a_full_records_disk_is_a_fault_and_nothing_stays_executing(tmp_path):

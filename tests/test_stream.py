@@ -40,7 +40,7 @@ def test_resend_repeats_what_the_robot_did_not_take():
     st = CommandStream(START, START)
     add(st, (10,))
     sent = [st.next_sample()[1] for _ in range(4)]
-    st.resend(1)  # the robot's Delay said our last reply came late
+    st.resend()  # the robot's Delay said our last reply came late
     sent += [st.next_sample()[1] for _ in range(2)]
     assert sent == [0, 1, 2, 3, 3, 4]
 
@@ -51,9 +51,29 @@ def test_resend_at_a_join_repeats_the_first_sample_of_the_new_segment():
     st = CommandStream(START, START)
     add(st, (3,), (4, 0.01))
     got = [st.next_sample() for _ in range(4)]  # ..., the second segment's sample 0
-    st.resend(1)
+    st.resend()
     got += [st.next_sample() for _ in range(2)]
     assert [(s.n, i) for s, i in got] == [(3, 0), (3, 1), (3, 2), (4, 0), (4, 0), (4, 1)]
+
+
+def test_no_resend_steps_back_from_a_hold():
+    """The reply that came late repeated the sample the robot holds at (frozen after a
+    multi-cycle hold, and just after the rejoin is spliced): nothing is taken back — stepping
+    back would send the robot backwards, a jerk far beyond its limits."""
+    st = CommandStream(START, START)
+    add(st, (10,))
+    sent = [st.next_sample()[1] for _ in range(4)]  # 0..3; the robot took 0..2 and holds at 2
+    assert st.resend()
+    assert st.freeze() == 2
+    sent += [st.next_sample()[1] for _ in range(2)]  # the held sample, twice
+    assert not st.resend()  # a frozen reply came late: the robot holds at 2 anyway
+    st.unfreeze()  # (the rejoin splices here)
+    assert not st.resend()  # the last reply sent was the held sample
+    sent += [st.next_sample()[1] for _ in range(2)]
+    assert sent == [0, 1, 2, 3, 2, 2, 3, 4]
+    st.index = st.current.n
+    st.next_sample()  # holding at the end: nothing advanced
+    assert not st.resend()
 
 
 def test_datagram_carries_the_correction_and_the_ipoc():
