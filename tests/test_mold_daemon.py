@@ -25,7 +25,7 @@ from layla_tools.localcell import Cell
 from layla_planner import bus
 from layla_planner.cell import MoldConfig
 from layla_planner.laminate import index_laminate
-from layla_planner.messages import CourseSpec, MoldData, PlanReply, PlanRequest
+from layla_planner.messages import CourseSpec, PlanReply, PlanRequest
 from layla_planner.placement import course_as_laid, resolve_stacking
 from layla_planner.planner import PlanOptions, plan_course
 from layla_planner.service import PlannerService
