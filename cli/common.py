@@ -15,6 +15,8 @@ import sys
 from importlib import resources
 from pathlib import Path
 
+from layla_tools.client import ClientError
+
 #: Exit statuses shared by all subcommands.
 EXIT_OK = 0
 EXIT_FAILED = 1
@@ -26,12 +28,9 @@ EXIT_USAGE = 2
 DEBUG_ENV = "LAYLA_DEBUG"
 
 
-class CommandError(Exception):
-    """A problem the user caused or can fix, reported as one ``layla: error: ...`` line."""
-
-    def __init__(self, message: str, status: int = EXIT_USAGE) -> None:
-        super().__init__(message)
-        self.status = status
+#: A problem the user caused or can fix, reported as one ``layla: error: ...`` line: the client
+#: library's error, so what it raises and what the subcommands raise are caught alike.
+CommandError = ClientError
 
 
 def debug_enabled() -> bool:

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cli.demo_cmd import HOME_DEG, free_udp_port, spawn, stop_processes, write_cell
+from .processes import HOME_DEG, emulator_argv, free_udp_port, spawn, stop_processes, write_cell
 from layla_planner import bus
 from layla_planner.cell import load_cell
 from layla_planner.messages import Command, CommandReply, CourseSpec, Empty, EnqueueRequest, QueueRequest, Status
@@ -143,8 +143,6 @@ class Cell:
     def start_emulator_process(self, extra: list[str] | None = None, log: bool = False) -> EmulatorProcess:
         """The emulator as its own process at real-time priority where permitted (``--rt``);
         ``log``: every tick to ``emulator.csv`` (its writer thread costs the loop some jitter)."""
-        from cli.demo_cmd import emulator_argv
-
         csv = self.work / "emulator.csv"
         p = spawn(self.procs, self.work, "emulator",
                   emulator_argv(self.port, (["--log", str(csv)] if log else []) + list(extra or [])))
@@ -210,7 +208,7 @@ class Cell:
                      repair: bool = False) -> list:
         """CourseData of ``(layer, course)`` items of ``source``, read as ``layla enqueue`` reads them
         (``repair``: ``layla enqueue --repair``)."""
-        from cli.client_cmd import course_data
+        from .client import course_data
 
         return course_data([CourseSpec(source=str(Path(source).resolve()), layer=l, course=c, reversed=reversed)
                             for l, c in items], self.cell, repair=repair)

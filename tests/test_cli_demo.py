@@ -9,7 +9,8 @@ import socket
 
 import msgspec
 
-from cli.demo_cmd import DEMO_CELL, cell_running, write_cell
+from cli.demo_cmd import DEMO_CELL
+from layla_tools.processes import cell_running, write_cell
 from cli.main import build_parser, main
 from layla_planner import bus
 from layla_planner.cell import default_cell, load_cell
@@ -57,7 +58,7 @@ def test_the_curved_courses_are_laid_on_the_mold_and_one_is_repaired():
     """What the demo enqueues after the flat laminate: a course on the curved mold reconstructed
     from its file, and a −45° course whose columns the export sorted on their own, repaired as
     `layla enqueue --repair` asks (without it the planner refuses it, naming the defect)."""
-    from cli.client_cmd import course_data
+    from layla_tools.client import course_data
     from cli.demo_cmd import CURVED, curved_items
     from layla_planner.messages import PlanReply, PlanRequest
     from layla_planner.service import PlannerService

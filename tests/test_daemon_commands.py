@@ -336,7 +336,7 @@ def test_a_10000_course_enqueue_does_not_delay_the_reply_path(tmp_path):
     from it and the queue holds all 10 000 (then cancelled with one command)."""
     with Cell(tmp_path) as c:
         emu, a = laying_a_course(c)
-        from cli.client_cmd import send_enqueue
+        from layla_tools.client import send_enqueue
 
         base = c.course_items([(1, 6), (1, 7), (1, 8), (3, 5), (3, 6)])
         items = [base[k % len(base)] for k in range(10_000)]

@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 
 from analytic_molds import CELL, ROBOT, Mold, courses_xy, tool_on_mold, write_laminate, write_stl
-from cli.client_cmd import course_data
+from layla_tools.client import course_data
 from layla_tools.localcell import Cell
 from layla_planner import bus
 from layla_planner.cell import MoldConfig

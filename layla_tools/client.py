@@ -1,0 +1,190 @@
+"""The operator's client, as a library: what ``layla`` verbs do besides parsing and printing.
+
+Reads laminate files with *this* user's permissions (the daemon never opens a path a client
+names), builds the course data the daemon lays, signs commands with the cell's operator token
+and sends them over Zenoh. Imports only the standard library at module level: ``layla abort``
+must start fast.
+"""
+
+from __future__ import annotations
+
+
+class ClientError(Exception):
+    """A problem the user caused or can fix, reported as one line; ``status`` is the exit status
+    a command line tool should return (2: bad input, 1: the command failed)."""
+
+    def __init__(self, message: str, status: int = 2) -> None:
+        super().__init__(message)
+        self.status = status
+
+
+def operator_token(cell) -> str:
+    """The cell's operator token (the file the daemon made), or a ClientError saying why not."""
+    from layla_daemon.auth import TokenError, read_token, token_path
+
+
+    try:
+        return read_token(token_path(cell))
+    except TokenError as e:
+        raise ClientError(str(e), status=1) from None
+
+
+def signed(cell, msg):
+    """``msg`` (a :class:`~layla_planner.messages.Command`) with the operator token and who sends it."""
+    from layla_daemon.auth import client_name
+
+    msg.token = operator_token(cell)
+    msg.client = client_name()
+    return msg
+
+
+def call(cell, verb: str, msg, timeout: float, session=None):
+    """One command to the daemon; returns its CommandReply (raises ClientError if not ok)."""
+    from layla_planner import bus
+    from layla_planner.messages import CommandReply
+
+
+    def ask(s):
+        try:
+            return bus.call(s, bus.Keys(cell.name).cmd(verb), msg, CommandReply, timeout=timeout)
+        except bus.BusTimeout as e:
+            raise ClientError(f"{e}", status=1) from None
+
+    if session is not None:
+        reply = ask(session)
+    else:
+        with bus.session(cell.zenoh, cell=cell.name, role="client") as s:
+            reply = ask(s)
+    if not reply.ok:
+        raise ClientError(reply.message, status=1)
+    return reply
+
+
+def check_laminate_file(path, max_bytes: int, max_line: int) -> None:
+    """Refuse what is not a laminate file this user may read, before parsing it: not a regular
+    file (FIFO, device, directory), larger than ``max_bytes``, a line longer than ``max_line``
+    bytes. Messages name the file and the line, never quote its content, and escape control
+    characters of the name. Opens without blocking (a FIFO never hangs the client)."""
+    import errno
+    import os
+    import stat
+
+    from layla_daemon.commands import escape
+
+
+    name = escape(str(path), 200)
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | os.O_NOCTTY | getattr(os, "O_CLOEXEC", 0))
+    except OSError as e:
+        hint = " (you may only enqueue laminate files you can read)" if e.errno in (errno.EACCES, errno.EPERM) else ""
+        raise ClientError(f"{name}: cannot open it: {e.strerror}{hint}") from None
+    with os.fdopen(fd, "rb", buffering=0) as f:
+        st = os.fstat(f.fileno())
+        if not stat.S_ISREG(st.st_mode):
+            kind = ("a FIFO" if stat.S_ISFIFO(st.st_mode) else "a character device" if stat.S_ISCHR(st.st_mode)
+                    else "a block device" if stat.S_ISBLK(st.st_mode) else "a directory" if stat.S_ISDIR(st.st_mode)
+                    else "a socket" if stat.S_ISSOCK(st.st_mode) else "not a regular file")
+            raise ClientError(f"{name}: is {kind}, not a laminate file (only regular files are read)")
+        if st.st_size > max_bytes:
+            raise ClientError(f"{name}: {st.st_size} bytes, larger than the {max_bytes} bytes a laminate file "
+                               "may have ([commands] max_laminate_bytes in the cell file)")
+        line, run, total = 1, 0, 0
+        while True:
+            try:
+                chunk = f.read(1 << 20)
+            except OSError as e:
+                raise ClientError(f"{name}: cannot read it: {e.strerror}") from None
+            if not chunk:
+                break
+            total += len(chunk)
+            if total > max_bytes:
+                raise ClientError(f"{name}: grew past {max_bytes} bytes while being read")
+            start = 0
+            while True:
+                nl = chunk.find(b"\n", start)
+                seg = (nl if nl != -1 else len(chunk)) - start
+                if run + seg > max_line:
+                    raise ClientError(f"{name}:{line}: line longer than {max_line} bytes: not a laminate file "
+                                       "([commands] max_line_bytes in the cell file)")
+                if nl == -1:
+                    run += seg
+                    break
+                run, line, start = 0, line + 1, nl + 1
+
+
+def course_data(specs, cell, limits=None, repair: bool = False):
+    """The courses of ``specs`` (CourseSpec list from :func:`expand`) as the daemon lays them,
+    read here with this user's permissions: each stacked on the plies below it
+    (:func:`layla_planner.placement.course_as_laid`) with its file's mold box and the mold surface
+    of its layer (:func:`layla_planner.surface.laminate_mold`, as ``layla plan`` builds it: the
+    cell's ``[mold] mesh``, whose digest only is sent — the planner reads its own cell's mesh —
+    else reconstructed from all waypoints of the file). ``repair``: ``--repair``."""
+    from layla_planner.laminate import index_laminate
+    from layla_planner.messages import CourseData, MoldData
+    from layla_planner.placement import MoldBox, Placement, course_as_laid, resolve_stacking
+    from layla_planner.surface import SurfaceError, file_digest, laminate_mold
+
+
+    files = {}
+    out = []
+    for sp in specs:
+        f = files.get(sp.source)
+        if f is None:
+            lim = limits or cell.commands
+            check_laminate_file(sp.source, lim.max_laminate_bytes, lim.max_line_bytes)
+            idx = index_laminate(sp.source)
+            stacking = resolve_stacking(idx, cell, "auto")
+            try:
+                mesh = cell.mold.mesh
+                mold = (laminate_mold(idx, cell, stacking.mode, mesh=mesh), file_digest(mesh) if mesh else "")
+            except SurfaceError as e:
+                raise ClientError(str(e)) from None
+            f = files[sp.source] = (idx, stacking, MoldBox.from_index(idx, cell, Placement(), stacking), mold)
+        idx, stacking, box, (mold, digest) = f
+        c = course_as_laid(idx, sp.layer, sp.course, cell, stacking=stacking)
+        out.append(CourseData.for_course(c, sp.reversed, box, MoldData.of(mold, sp.layer, digest), repair))
+    return out
+
+
+def enqueue_requests(cell, items, max_bytes: int | None = None):
+    """EnqueueRequests (signed) for ``items`` (CourseData), each under the daemon's size cap."""
+    from layla_planner import bus
+    from layla_planner.messages import EnqueueRequest
+
+
+    limit = int(0.95 * (max_bytes or cell.commands.max_enqueue_bytes)) - 1024
+    parts, cur, size = [], [], 0
+    for it in items:
+        n = len(bus.pack(it))
+        if n > limit:
+            raise ClientError(f"{it.source} L{it.layer} C{it.course}: {n} bytes of course data, more than one "
+                               f"enqueue message may carry ({limit}; [commands] max_enqueue_bytes)")
+        if cur and size + n > limit:
+            parts.append(cur)
+            cur, size = [], 0
+        cur.append(it)
+        size += n
+    if cur:
+        parts.append(cur)
+    return [signed(cell, EnqueueRequest(items=p)) for p in parts]
+
+
+def send_enqueue(cell, items, timeout: float, session=None):
+    """Enqueue CourseData ``items`` (in several messages when large); returns (message, ids)."""
+
+    reqs = enqueue_requests(cell, items)
+    ids, msg = [], ""
+    for k, req in enumerate(reqs):
+        try:
+            reply = call(cell, "enqueue", req, timeout, session=session)
+        except ClientError as e:
+            if not ids:
+                raise
+            raise ClientError(f"{e} — after {k} of {len(reqs)} parts of this enqueue were queued "
+                               f"(jobs {ids[0]}–{ids[-1]}); `layla cancel {ids[0]}-{ids[-1]}` removes them",
+                               status=1) from None
+        ids += reply.ids
+        msg = reply.message
+    if len(reqs) > 1:
+        msg = msg.replace(f"enqueued {len(reqs[-1].items)} course(s)", f"enqueued {len(ids)} course(s) in {len(reqs)} parts")
+    return msg, ids
