@@ -22,7 +22,6 @@ def operator_token(cell) -> str:
     """The cell's operator token (the file the daemon made), or a ClientError saying why not."""
     from layla_daemon.auth import TokenError, read_token, token_path
 
-
     try:
         return read_token(token_path(cell))
     except TokenError as e:
@@ -42,7 +41,6 @@ def call(cell, verb: str, msg, timeout: float, session=None):
     """One command to the daemon; returns its CommandReply (raises ClientError if not ok)."""
     from layla_planner import bus
     from layla_planner.messages import CommandReply
-
 
     def ask(s):
         try:
@@ -70,7 +68,6 @@ def check_laminate_file(path, max_bytes: int, max_line: int) -> None:
     import stat
 
     from layla_daemon.commands import escape
-
 
     name = escape(str(path), 200)
     try:
@@ -124,8 +121,7 @@ def course_data(specs, cell, limits=None, repair: bool = False):
     from layla_planner.placement import MoldBox, Placement, course_as_laid, resolve_stacking
     from layla_planner.surface import SurfaceError, file_digest, laminate_mold
 
-
-    files = {}
+    files: dict[str, tuple] = {}
     out = []
     for sp in specs:
         f = files.get(sp.source)
@@ -136,10 +132,10 @@ def course_data(specs, cell, limits=None, repair: bool = False):
             stacking = resolve_stacking(idx, cell, "auto")
             try:
                 mesh = cell.mold.mesh
-                mold = (laminate_mold(idx, cell, stacking.mode, mesh=mesh), file_digest(mesh) if mesh else "")
+                surface = (laminate_mold(idx, cell, stacking.mode, mesh=mesh), file_digest(mesh) if mesh else "")
             except SurfaceError as e:
                 raise ClientError(str(e)) from None
-            f = files[sp.source] = (idx, stacking, MoldBox.from_index(idx, cell, Placement(), stacking), mold)
+            f = files[sp.source] = (idx, stacking, MoldBox.from_index(idx, cell, Placement(), stacking), surface)
         idx, stacking, box, (mold, digest) = f
         c = course_as_laid(idx, sp.layer, sp.course, cell, stacking=stacking)
         out.append(CourseData.for_course(c, sp.reversed, box, MoldData.of(mold, sp.layer, digest), repair))
@@ -151,9 +147,10 @@ def enqueue_requests(cell, items, max_bytes: int | None = None):
     from layla_planner import bus
     from layla_planner.messages import EnqueueRequest
 
-
     limit = int(0.95 * (max_bytes or cell.commands.max_enqueue_bytes)) - 1024
-    parts, cur, size = [], [], 0
+    parts: list[list] = []
+    cur: list = []
+    size = 0
     for it in items:
         n = len(bus.pack(it))
         if n > limit:
@@ -171,9 +168,9 @@ def enqueue_requests(cell, items, max_bytes: int | None = None):
 
 def send_enqueue(cell, items, timeout: float, session=None):
     """Enqueue CourseData ``items`` (in several messages when large); returns (message, ids)."""
-
     reqs = enqueue_requests(cell, items)
-    ids, msg = [], ""
+    ids: list[int] = []
+    msg = ""
     for k, req in enumerate(reqs):
         try:
             reply = call(cell, "enqueue", req, timeout, session=session)
