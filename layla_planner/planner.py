@@ -45,8 +45,8 @@ class PlanOptions:
     """Requested laydown speed, m/s (None → cell default)."""
     exact: bool = False
     """Interpolate the waypoints as given instead of smoothing them."""
-    dt: float = 0.004
-    """RSI cycle, s."""
+    dt: float | None = None
+    """Sample step, s (None → the cell's RSI cycle, ``rsi.cycle_ms``)."""
     reverse: bool = False
     """Lay the course in the opposite direction."""
     max_deviation: float | None = None
@@ -98,6 +98,7 @@ def plan_course(course: Course, cell: CellConfig, robot: RobotModel | None = Non
         return t1
 
     robot = robot or cell.robot_model()
+    dt = options.dt if options.dt is not None else cell.rsi.cycle_ms / 1000.0
     proc = cell.process
     name = f"layer {course.layer} course {course.course}"
     v_req = float(options.speed if options.speed is not None else proc.laydown_speed)
@@ -194,11 +195,11 @@ def plan_course(course: Course, cell: CellConfig, robot: RobotModel | None = Non
             v *= 0.8
             limited_by = limited_by or "speed ramp in the approach/retract"
             continue
-        t_tick, s_tick, sd_tick = law.sample(options.dt)
+        t_tick, s_tick, sd_tick = law.sample(dt)
         t0 = lap("time law", t0)
         q_tick = follow(robot, flange_poses(path, s_tick, base_T_lam, tcp_inv), s_tick, fine_path, name)
         t0 = lap("ticks", t0)
-        usage = timing.tick_usage(q_tick, options.dt, robot.vel_max, robot.acc_max, robot.jerk_max)
+        usage = timing.tick_usage(q_tick, dt, robot.vel_max, robot.acc_max, robot.jerk_max)
         ratio = usage.max(axis=1)  # (3, 6)
         worst = float(ratio.max())
         if worst <= 1.0:
@@ -231,7 +232,7 @@ def plan_course(course: Course, cell: CellConfig, robot: RobotModel | None = Non
         repairs=[f"{d.kind.value} (line {d.line}): {d.message}" for d in repaired],
         normals_source=source, height_correction=height_corr,
         lift_clearance=geo.clearance)
-    traj = Trajectory.from_arrays(q_tick, phase, s_tick, laser, dt=options.dt, robot=robot.name,
+    traj = Trajectory.from_arrays(q_tick, phase, s_tick, laser, dt=dt, robot=robot.name,
                                   cell=cell.name, source=course.source, layer=course.layer,
                                   course=course.course, reversed=options.reverse, info=info)
     return PlanResult(traj, fit, path, guide, law, s_tick, sd_tick, times, course)

@@ -90,7 +90,7 @@ class EmulatorProcess:
 class Cell:
     """Start/stop the pieces of one cell in ``work``; use as a context manager."""
 
-    def __init__(self, work: Path):
+    def __init__(self, work: Path, cycle_ms: int = 4):
         self.work = Path(work)
         self.work.mkdir(parents=True, exist_ok=True)
         self.records = self.work / "records"
@@ -98,7 +98,7 @@ class Cell:
         self.port = free_udp_port()
         self.cell_file = self.work / "cell.toml"
         self.name = _cell_name_with_free_ports(self.work)
-        write_cell(self.cell_file, self.name, self.port, self.records, self.queue)
+        write_cell(self.cell_file, self.name, self.port, self.records, self.queue, cycle_ms)
         self.cell = load_cell(self.cell_file)
         self.keys = bus.Keys(self.name)
         self.procs: dict[str, subprocess.Popen] = {}
@@ -144,8 +144,9 @@ class Cell:
         """The emulator as its own process at real-time priority where permitted (``--rt``);
         ``log``: every tick to ``emulator.csv`` (its writer thread costs the loop some jitter)."""
         csv = self.work / "emulator.csv"
-        p = spawn(self.procs, self.work, "emulator",
-                  emulator_argv(self.port, (["--log", str(csv)] if log else []) + list(extra or [])))
+        cycle = self.cell.rsi.cycle_ms
+        args = (["--cycle", str(cycle)] if cycle != 4 else []) + (["--log", str(csv)] if log else [])
+        p = spawn(self.procs, self.work, "emulator", emulator_argv(self.port, args + list(extra or [])))
         self.emulator = EmulatorProcess(p, csv, self.work / "emulator.log")
         return self.emulator
 

@@ -37,7 +37,7 @@ def free_udp_port() -> int:
         return s.getsockname()[1]
 
 
-def write_cell(path: Path, name: str, rsi_port: int, records: Path, queue: Path) -> None:
+def write_cell(path: Path, name: str, rsi_port: int, records: Path, queue: Path, cycle_ms: int = 4) -> None:
     """The demo's cell file: the reference cell on loopback. Only the keys that differ from the
     defaults are written (a file others may append tables to); ``layla cell show`` lists all."""
     import tomlkit
@@ -50,7 +50,10 @@ def write_cell(path: Path, name: str, rsi_port: int, records: Path, queue: Path)
     doc.add("records_dir", str(records))
     doc.add("queue_db", str(queue))
     doc.add(tomlkit.nl())
-    doc.add("rsi", {"listen_host": "127.0.0.1", "listen_port": int(rsi_port)})
+    rsi = {"listen_host": "127.0.0.1", "listen_port": int(rsi_port)}
+    if cycle_ms != 4:
+        rsi["cycle_ms"] = int(cycle_ms)
+    doc.add("rsi", rsi)
     path.write_text(tomlkit.dumps(doc))
 
 

@@ -33,6 +33,13 @@ class RobotLog:
     """(n,) True where the robot held: no on-time reply to the previous packet."""
     sent: np.ndarray
     """(n,) True where the robot sent a packet at that tick."""
+    dt: float = DT
+    """The RSI cycle, s (the IPOC step)."""
+
+    def _limits(self, robot) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The robot's limits widened by the log's rounding at this cycle."""
+        q = (2 * QUANT / self.dt, 4 * QUANT / self.dt**2, 8 * QUANT / self.dt**3)
+        return robot.vel_max + q[0], robot.acc_max + q[1], robot.jerk_max + q[2]
 
     @property
     def taken(self) -> np.ndarray:
@@ -42,8 +49,7 @@ class RobotLog:
     def usage(self, robot, rows: slice | np.ndarray = slice(None)) -> FdUsage:
         """Peak velocity, acceleration and jerk of the applied commands over ``rows`` (held cycles
         excluded), against the robot's limits widened by the log's rounding."""
-        return fd_usage(self.cmd[rows], DT, robot.vel_max + FD_QUANT[0], robot.acc_max + FD_QUANT[1],
-                        robot.jerk_max + FD_QUANT[2], ignore=self.late[rows])
+        return fd_usage(self.cmd[rows], self.dt, *self._limits(robot), ignore=self.late[rows])
 
     def held_runs(self) -> np.ndarray:
         """(n,) True on the cycles of runs of two or more held cycles in a row: there the robot
@@ -57,15 +63,15 @@ class RobotLog:
         run's last three rows (at rest) on, so a restart must start from that rest. Isolated
         single held cycles (a resend covers them) are left out. [(first row, end row, usage)]."""
         late, runs = self.late, self.held_runs()
-        lim = (robot.vel_max + FD_QUANT[0], robot.acc_max + FD_QUANT[1], robot.jerk_max + FD_QUANT[2])
+        lim = self._limits(robot)
         idx = np.flatnonzero(runs)
         if not len(idx):
-            return [(0, len(late), fd_usage(self.cmd, DT, *lim, ignore=late))]
+            return [(0, len(late), fd_usage(self.cmd, self.dt, *lim, ignore=late))]
         starts = idx[np.r_[True, np.diff(idx) > 1]]
         ends = idx[np.r_[np.diff(idx) > 1, True]]
         pieces = [(0, starts[0])] + [(max(e - 2, 0), s) for e, s in zip(ends[:-1], starts[1:])] + \
                  [(max(ends[-1] - 2, 0), len(late))]
-        return [(a, b, fd_usage(self.cmd[a:b], DT, *lim, ignore=late[a:b] & ~runs[a:b])) for a, b in pieces]
+        return [(a, b, fd_usage(self.cmd[a:b], self.dt, *lim, ignore=late[a:b] & ~runs[a:b])) for a, b in pieces]
 
 
 def robot_log(emu) -> RobotLog:
@@ -74,7 +80,9 @@ def robot_log(emu) -> RobotLog:
     assert rows, f"no emulator log in {emu.log_csv}"
     cmd = np.radians([[float(r[f"cmd_A{k}"]) for k in range(1, 7)] for r in rows])
     act = np.radians([[float(r[f"act_A{k}"]) for k in range(1, 7)] for r in rows])
-    return RobotLog(ipoc=np.array([int(r["ipoc"]) for r in rows]), cmd=cmd, act=act,
+    ipoc = np.array([int(r["ipoc"]) for r in rows])
+    step = int(np.median(np.diff(ipoc))) if len(ipoc) > 1 else 4
+    return RobotLog(ipoc=ipoc, dt=step / 1000.0, cmd=cmd, act=act,
                     delay=np.array([int(r["delay"]) for r in rows]),
                     late=np.array([r["late"] == "1" for r in rows]), sent=np.array([r["sent"] == "1" for r in rows]))
 

@@ -312,3 +312,32 @@ def test_robot_that_stops_mid_course_leaves_a_record_of_where(tmp_path):
         assert rec["outcome"] == "interrupted" and rec["interrupted_at_s"] == job.interrupted_at_s
         st = c.status()
         assert st.state == "disconnected" and st.fault
+
+
+def test_a_12_ms_cell_plans_and_lays_at_its_own_cycle(tmp_path):
+    """The cycle is the cell's, not a default: with ``rsi.cycle_ms = 12`` (as ``layla krl export``
+    allows) the planner samples the course every 12 ms, the daemon accepts it and the robot —
+    the emulator at ``--cycle 12`` — takes it sample for sample, within its limits."""
+    with Cell(tmp_path, cycle_ms=12) as c:
+        assert c.cell.rsi.cycle_ms == 12
+        emu = c.start_all(log=True)
+        ids = c.enqueue([(3, 7)])
+        c.resume()
+        job = c.wait_final(ids, timeout=90)[ids[0]]
+        assert job.state in ("done", "deviated"), job.reason
+        assert emu.status == "running", emu.stop_reason
+        rec = c.record(job)
+        csv = c.record_csv(job)
+        c.stop_emulator()
+        robot = robot_log(emu)
+        assert robot.dt == 0.012 and set(np.diff(csv["ipoc"])) <= {12, 24, 36}
+        # the planned course at 12 ms reached the robot sample for sample
+        course = course_as_laid(index_laminate(DEMO), 3, 7, c.cell)
+        planned = plan_course(course, c.cell).trajectory
+        assert planned.dt == 0.012
+        if f"rejoined job {job.id}:" not in (tmp_path / "daemon.log").read_text():
+            find_block(robot.taken, planned.q_array())
+        use = robot.usage(c.cell.robot_model())
+        assert use.within(), str(use)
+        if job.state == "done":
+            assert rec["measured_speed_mean"] == pytest.approx(rec["planned_speed"], rel=0.01)
