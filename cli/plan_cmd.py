@@ -364,6 +364,8 @@ def _jobs_for(jobs: int, n: int) -> int:
 
 def _plan_all(planner: CoursePlanner, entries: list, jobs: int, progress: _Progress,
               pool: _Pool | None = None) -> list[dict]:
+    """Plan every entry, in this process or in ``pool`` (made here for ``jobs`` > 1 when not
+    given; a given pool is left running for the gap report, the caller shuts it down)."""
     jobs = _jobs_for(jobs, len(entries))
     if jobs <= 1 and pool is None:
         results = []
@@ -376,6 +378,7 @@ def _plan_all(planner: CoursePlanner, entries: list, jobs: int, progress: _Progr
     from concurrent.futures import as_completed
     from concurrent.futures.process import BrokenProcessPool
 
+    own = pool is None
     pool = pool or _Pool(jobs, planner.cell)
     data = pickle.dumps(planner)
     # a few courses per task (less traffic), enough tasks to keep every worker busy to the end
@@ -395,8 +398,27 @@ def _plan_all(planner: CoursePlanner, entries: list, jobs: int, progress: _Progr
     except BaseException:
         pool.shutdown(wait=False)
         raise
-    pool.shutdown()
+    if own:
+        pool.shutdown()
     return results  # type: ignore[return-value]
+
+
+def _layer_gaps_task(order: dict[int, list[int]], lines: dict) -> list:
+    from layla_planner.coverage import laminate_gaps
+
+    return laminate_gaps(order, lines)
+
+
+def _start_gaps(pool: _Pool | None, order: dict[int, list[int]], lines: dict):
+    """The gap report of every layer: computed by the pool's workers, one layer per task, while
+    this process prints the course report (without a pool: here, when asked for). Returns a
+    function giving the :class:`~layla_planner.coverage.LayerGaps` in layer order."""
+    if pool is None:
+        return lambda: _layer_gaps_task(order, lines)
+    futures = [pool.executor.submit(_layer_gaps_task, {la: courses},
+                                    {k: v for k, v in lines.items() if k[0] == la})
+               for la, courses in order.items()]
+    return lambda: [g for f in futures for g in f.result()]
 
 
 # --------------------------------------------------------------------------------------------
@@ -795,19 +817,23 @@ def run(args: argparse.Namespace) -> int:
         for o in outcomes:
             if "reason" in o:
                 o["reason"] = o["reason"].replace(str(path), path.name)
-    from layla_planner.coverage import laminate_gaps
-
     from .check_cmd import print_gaps
 
-    t_gaps = time.perf_counter()
-    lines = {(o["layer"], o["course"]): o.pop("_centerlines") for o in outcomes if "_centerlines" in o}
-    layer_gaps = laminate_gaps({la: index.courses(la) for la in dict.fromkeys(e.layer for e in entries)}, lines)
-    gaps = [g.summary() for g in layer_gaps]
-    phases["gaps"] = time.perf_counter() - t_gaps
     t_report = time.perf_counter()
-    console = make_console(sys.stdout)
-    print_report(console, outcomes, source=source, cell_name=cell.name, speed=speed,
-                 options=options, wall=wall)
+    lines = {(o["layer"], o["course"]): o.pop("_centerlines") for o in outcomes if "_centerlines" in o}
+    try:
+        gaps_of = _start_gaps(pool, {la: index.courses(la) for la in dict.fromkeys(e.layer for e in entries)},
+                              lines)
+        console = make_console(sys.stdout)
+        print_report(console, outcomes, source=source, cell_name=cell.name, speed=speed,
+                     options=options, wall=wall)
+        t_gaps = time.perf_counter()
+        layer_gaps = gaps_of()
+    finally:
+        if pool is not None:
+            pool.shutdown()
+    gaps = [g.summary() for g in layer_gaps]
+    phases["gaps"] = time.perf_counter() - t_gaps  # waited for (the workers started it with the report)
     print_gaps(console, gaps)
     _print_placement(console, index, entries, stacking, offset, yaw)
     if args.plot:
@@ -829,7 +855,7 @@ def run(args: argparse.Namespace) -> int:
                 print(o["traceback"], file=sys.stderr)
 
     n_ok = sum(o["status"] == "ok" for o in outcomes)
-    phases["report"] = time.perf_counter() - t_report
+    phases["report"] = time.perf_counter() - t_report - phases["gaps"]
     if out is not None:
         if out_is_dir:
             summary = out / "summary.json"
