@@ -24,7 +24,7 @@ import numpy as np
 from scipy.interpolate import BSpline, make_interp_spline
 from scipy.linalg import solveh_banded
 
-from .surface import geodesic_curvature
+from .surface import cross, geodesic_curvature
 
 DEGREE = 5
 PENALTY_ORDER = 3
@@ -128,7 +128,7 @@ def estimate_noise(points: np.ndarray, u: np.ndarray) -> float:
     gain = np.sqrt(1.0 + np.sum(w * w, axis=1))[:, None]
     # per component (lateral in the plane, and height) the median of |N(0, σ²)| is 0.674 σ
     up = np.array([0.0, 0.0, 1.0])
-    lateral = np.cross(up, chord)
+    lateral = cross(up, chord)
     lateral /= np.maximum(np.linalg.norm(lateral, axis=1, keepdims=True), 1e-12)
     comps = np.stack([np.sum(r * lateral, axis=1), r[:, 2]], axis=1) / gain
     sigma = np.median(np.abs(comps), axis=0) / 0.674
@@ -236,7 +236,7 @@ def curve_max_curvature(spl: BSpline, u_end: float, n: int = 400, u_nodes: np.nd
     u = np.linspace(0.0, u_end, n)
     d1, d2 = spl(u, 1), spl(u, 2)
     sp = np.maximum(np.linalg.norm(d1, axis=1), 1e-12)
-    kap = np.linalg.norm(np.cross(d1, d2), axis=1) / sp ** 3
+    kap = np.linalg.norm(cross(d1, d2), axis=1) / sp ** 3
     i = int(np.argmax(kap))
     nrm = normals_along(u_nodes, normals, u) if normals is not None else None
     return float(np.abs(steering_curvature(d1, d2, nrm)).max()), float(kap[i]), float(u[i])

@@ -26,6 +26,7 @@ import numpy as np
 from scipy.interpolate import BSpline, make_interp_spline
 
 from .fitting import CourseFit, penalised_fit
+from .surface import cross
 
 #: Arc-length spacing of the samples the final quintic interpolates (m).
 SAMPLE_SPACING = 2e-3
@@ -67,11 +68,6 @@ class ToolPath:
     def heading(self, s: np.ndarray) -> np.ndarray:
         """Travel direction h(s), (K, 3), not normalised."""
         return self.curve(s)[..., 3:6]
-
-
-def _cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Cross product of two 3-vectors (np.cross has a large per-call overhead)."""
-    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
@@ -163,7 +159,7 @@ def _taylor_extension(spl: BSpline, u_end: float, sign: float, delta: np.ndarray
     g2 = np.ones_like(delta)
     if kappa_keep is not None:
         sp = np.linalg.norm(d[1])
-        kappa = np.linalg.norm(np.cross(d[1], d[2])) / max(sp, 1e-12) ** 3
+        kappa = np.linalg.norm(cross(d[1], d[2])) / max(sp, 1e-12) ** 3
         if kappa > kappa_keep:
             g2 = 1.0 - (1.0 - kappa_keep / kappa) * _smoothstep7(x)
     D = delta[:, None]
@@ -321,7 +317,7 @@ def tcp_frames(path: ToolPath, s: np.ndarray) -> np.ndarray:
     T = np.zeros((len(s), 4, 4))
     T[:, :3, 0] = -h
     T[:, :3, 2] = -n
-    T[:, :3, 1] = np.cross(-n, -h)
+    T[:, :3, 1] = cross(-n, -h)
     T[:, :3, 3] = p
     T[:, 3, 3] = 1.0
     return T

@@ -550,14 +550,27 @@ def ik_variant_counts(robot: RobotModel, limits: bool = True, limit_tol: float =
     """Per joint, the number of 2π variants slots :func:`ik_all` keeps: (6,) int.
 
     With limits: the most variants q + 2πn that can lie inside [lower, upper] at once
-    (⌊range/2π⌋ + 1, at most the candidate count); without: all candidates n.
+    (⌊range/2π⌋ + 1, at most the candidate count); without: all candidates n. Cached per robot
+    (read-only array).
     """
+    per_robot = _VARIANT_CACHE.setdefault(robot, {})
+    key = (limits, limit_tol)
+    if key not in per_robot:
+        per_robot[key] = _variant_counts(robot, limits, limit_tol)
+    return per_robot[key]
+
+
+_VARIANT_CACHE: "weakref.WeakKeyDictionary[RobotModel, dict]" = weakref.WeakKeyDictionary()
+
+
+def _variant_counts(robot: RobotModel, limits: bool, limit_tol: float) -> np.ndarray:
     out = np.empty(6, int)
     for j in range(6):
         n = len(_variant_shifts(robot.lower[j], robot.upper[j]))
         if limits:
             n = min(n, int(np.floor((robot.upper[j] - robot.lower[j] + 2 * limit_tol) / _TWO_PI)) + 1)
         out[j] = n
+    out.setflags(write=False)
     return out
 
 

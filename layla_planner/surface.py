@@ -244,6 +244,14 @@ def _normal(fx: np.ndarray, fy: np.ndarray) -> np.ndarray:
     return n / np.linalg.norm(n, axis=-1, keepdims=True)
 
 
+def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Cross products (..., 3) of 3-vectors a, b (..., 3) (broadcast): the arithmetic of
+    ``np.cross`` without its per-call overhead (several per tool path and fit)."""
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack((a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0), axis=-1)
+
+
 def geodesic_curvature(d1: np.ndarray, d2: np.ndarray, normals: np.ndarray | None = None) -> np.ndarray:
     """Signed geodesic (steering) curvature (n,) (1/m) of a curve from its derivatives c′, c″
     (n, 3) (any regular parameter) on a surface with unit normals (n, 3) (None: laminate +z):
@@ -256,7 +264,7 @@ def geodesic_curvature(d1: np.ndarray, d2: np.ndarray, normals: np.ndarray | Non
     # n made ⊥ t (given normals need not be exactly ⊥ the tangent)
     n = normals - np.sum(normals * t, axis=-1, keepdims=True) * t
     n = n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
-    return np.sum(np.cross(d1, d2) * n, axis=-1) / sp ** 3
+    return np.sum(cross(d1, d2) * n, axis=-1) / sp ** 3
 
 
 def _basis_derivatives(t: np.ndarray, i: int, x: float) -> np.ndarray:
