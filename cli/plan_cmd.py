@@ -505,6 +505,15 @@ def _status_text(o: dict, with_reduction: bool):
     return t
 
 
+def _plain_row(table, *cells) -> None:
+    """``table.add_row`` with the plain strings made Text: figures and names carry no markup,
+    and rich would otherwise parse each one for markup and emoji codes every time it measures
+    or renders the cell (a laminate's report has thousands)."""
+    from rich.text import Text
+
+    table.add_row(*(Text(c) if isinstance(c, str) else c for c in cells))
+
+
 def _wide_table(outcomes: list[dict], flex_max: int | None = None):
     """One column per figure (needs ≈ 130 columns); ``flex_max`` caps the wrapping columns."""
     from rich import box
@@ -527,12 +536,12 @@ def _wide_table(outcomes: list[dict], flex_max: int | None = None):
     for o in outcomes:
         name = f"L{o['layer']} C{o['course']}"
         if o["status"] != "ok":
-            table.add_row(name, *[""] * 9, f"{o['wall_time'] * 1e3:.0f}", _status_text(o, False))
+            _plain_row(table, name, *[""] * 9, f"{o['wall_time'] * 1e3:.0f}", _status_text(o, False))
             continue
         (pv, jv), (pa, ja), (pj, jj) = (_peak(o[k]) for k in ("peak_vel_pct", "peak_acc_pct",
                                                                 "peak_jerk_pct"))
-        table.add_row(
-            name, f"{o['length'] * 1e3:.1f}", f"{o['duration']:.2f}",
+        _plain_row(
+            table, name, f"{o['length'] * 1e3:.1f}", f"{o['duration']:.2f}",
             Text(f"{o['laydown_speed']:.4f}/{o['requested_speed']:.3f}",
                  style="yellow" if _reduced(o) else ""),
             (o["speed_limited_by"] or "reduced") if _reduced(o) else "—",
@@ -561,11 +570,11 @@ def _compact_table(outcomes: list[dict], flex_max: int | None = None):
     for o in outcomes:
         name = f"L{o['layer']}C{o['course']}"
         if o["status"] != "ok":
-            table.add_row(name, *[""] * 6, f"{o['wall_time'] * 1e3:.0f}", _status_text(o, False))
+            _plain_row(table, name, *[""] * 6, f"{o['wall_time'] * 1e3:.0f}", _status_text(o, False))
             continue
         peaks = "/".join(f"{max(o[k]):.0f}" for k in ("peak_vel_pct", "peak_acc_pct", "peak_jerk_pct"))
-        table.add_row(
-            name, f"{o['length'] * 1e3:.0f}", f"{o['duration']:.1f}",
+        _plain_row(
+            table, name, f"{o['length'] * 1e3:.0f}", f"{o['duration']:.1f}",
             Text(f"{o['laydown_speed']:.3f}", style="yellow" if _reduced(o) else ""),
             f"{o['fit_max_dev'] * 1e3:.2f}/{o['fit_mean_dev'] * 1e3:.2f}", peaks,
             o["limiting_joint"], f"{o['planning_time'] * 1e3:.0f}", _status_text(o, True))
