@@ -6,7 +6,7 @@ The laminate is written from a shipped sample's courses, repeated as further lay
 plies on the same mold) until N courses; then the whole process — start-up, mold surface,
 planning every course in one worker per CPU, CSVs and summary.json written — is timed from
 outside. Printed per run: wall time; CPU time of the process and its workers (user + sys, the
-figure a loaded machine does not inflate much); the peak of the summed proportional set size
+figure a loaded machine does not inflate much, summed from /proc over the process tree); the peak of the summed proportional set size
 (PSS) of the process tree, sampled every 50 ms; the command's own phases (summary.json ``phase_times``:
 reading and checking the file, mold surface, planning the courses, gap report, printed
 report; the rest of the wall time is interpreter start-up and imports) and the per-course
@@ -19,7 +19,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import resource
 import statistics
 import subprocess
 import sys
@@ -46,11 +45,14 @@ def write_laminate(sample: Path, n: int, out: Path) -> None:
     out.write_text("\n".join(lines) + "\n")
 
 
-def _tree_memory(root: int) -> tuple[int, int]:
+def _tree_sample(root: int) -> tuple[int, int, dict[int, float]]:
     """Summed resident set and proportional set (bytes) of process ``root`` and all its
-    descendants (from /proc). PSS counts a page shared by n processes (the libraries the
-    workers share) 1/n in each, so its sum is the memory the tree really takes."""
+    descendants, and the CPU time (user + sys, s) each has used so far (from /proc). PSS counts
+    a page shared by n processes (the libraries the workers share) 1/n in each, so its sum is
+    the memory the tree really takes."""
     parent: dict[int, int] = {}
+    cpu: dict[int, float] = {}
+    tick = os.sysconf("SC_CLK_TCK")
     for d in os.listdir("/proc"):
         if not d.isdigit():
             continue
@@ -59,15 +61,19 @@ def _tree_memory(root: int) -> tuple[int, int]:
                 stat = f.read()
         except OSError:
             continue
-        parent[int(d)] = int(stat[stat.rindex(")") + 2:].split()[1])
+        fields = stat[stat.rindex(")") + 2:].split()
+        parent[int(d)] = int(fields[1])
+        cpu[int(d)] = (int(fields[11]) + int(fields[12])) / tick
     children: dict[int, list[int]] = {}
     for pid, ppid in parent.items():
         children.setdefault(ppid, []).append(pid)
     rss = pss = 0
+    used: dict[int, float] = {}
     todo = [root]
     while todo:
         pid = todo.pop()
         todo.extend(children.get(pid, []))
+        used[pid] = cpu.get(pid, 0.0)
         try:
             with open(f"/proc/{pid}/smaps_rollup") as f:
                 for line in f:
@@ -77,23 +83,25 @@ def _tree_memory(root: int) -> tuple[int, int]:
                         pss += int(line.split()[1]) * 1024
         except OSError:
             continue
-    return rss, pss
+    return rss, pss, used
 
 
 def run_once(f: Path, out: Path) -> dict:
     env = dict(os.environ, PYTHONPATH=str(ROOT))
-    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
     proc = subprocess.Popen([sys.executable, "-m", "cli", "plan", str(f), "-q", "-j", "0", "-o", f"{out}/"],
                             env=env, stdout=subprocess.DEVNULL)
     peak_rss = peak_pss = 0
+    used: dict[int, float] = {}  # CPU time of every process of the tree, as last seen
     while proc.poll() is None:
-        rss, pss = _tree_memory(proc.pid)
+        rss, pss, now = _tree_sample(proc.pid)
         peak_rss, peak_pss = max(peak_rss, rss), max(peak_pss, pss)
+        used.update(now)
         time.sleep(0.05)
     wall = time.perf_counter() - t0
-    after = resource.getrusage(resource.RUSAGE_CHILDREN)
-    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    # the workers are not all this process's children (a fork server's), so their CPU time is
+    # summed from /proc; each process's last < 50 ms before it ended is missed
+    cpu = sum(used.values())
     doc = json.loads((out / "summary.json").read_text())
     stages: dict[str, float] = {}
     for c in doc["courses"]:

@@ -3,8 +3,9 @@
 The module top level imports only the standard library (``layla --help`` imports it); the planner
 is imported in :func:`run`. Planning a course is :class:`CoursePlanner` called with the course's
 index entry; the same object runs in this process or, with ``--jobs N``, in worker processes
-started with the ``spawn`` method (never fork: a forked child would inherit a live Zenoh session
-or BLAS threads of the parent).
+forked from a fork server (``forkserver``: a freshly started process that imports the planner
+once); never forked from this process, whose live Zenoh session or BLAS threads a child
+would inherit.
 """
 
 from __future__ import annotations
@@ -314,6 +315,10 @@ _WORKER: tuple[int, CoursePlanner] | None = None
 _ROBOT: tuple[Any, Any] | None = None  # (cell, its robot model)
 
 
+#: Modules the worker processes' fork server imports before it forks them.
+_WORKER_PRELOAD = ("cli.plan_cmd", "layla_planner.planner", "layla_planner.robot", "layla_planner.coverage")
+
+
 def _init_worker(cell) -> None:
     """Worker start-up: import the planner and build the cell's robot model (pinocchio) once."""
     global _ROBOT
@@ -347,7 +352,12 @@ class _Pool:
 
         self.jobs = jobs
         self.cell = cell
-        self.executor = ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn"),
+        # forkserver: a fresh server process (no Zenoh session, no BLAS threads of this one)
+        # imports the planner once; every worker is forked from it, started at once and sharing
+        # those pages
+        ctx = multiprocessing.get_context("forkserver")
+        ctx.set_forkserver_preload(list(_WORKER_PRELOAD))
+        self.executor = ProcessPoolExecutor(max_workers=jobs, mp_context=ctx,
                                             initializer=_init_worker, initargs=(cell,))
         # one no-op per worker: the pool spawns a process per task while none is idle
         self.started = [self.executor.submit(_worker_ready) for _ in range(jobs)]
