@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from layla_planner.robot import AXES
+
 from .common import add_cell_option
 from .main import USER_ERRORS
 
@@ -126,7 +128,7 @@ def run_export(args) -> int:
     print(f"robot -> {e.ip_number}:{e.port} every {cell.rsi.cycle_ms} ms, replies <Sen Type=\"{e.sentype}\">, "
           f"Timeout {cell.rsi.timeout_packets} late cycles")
     print("AXISCORR window around home, deg: "
-          + "  ".join(f"{a} {lo:g}..{hi:g}" for a, lo, hi in zip(("A1", "A2", "A3", "A4", "A5", "A6"), r.lower, r.upper)))
+          + "  ".join(f"{a} {lo:g}..{hi:g}" for a, lo, hi in zip(AXES, r.lower, r.upper)))
     if args.no_laser:
         print("laser disabled: the robot ignores the daemon's laser set-point (export again without --no-laser "
               "to lay tows)")

@@ -39,7 +39,7 @@ from .loop import RsiEndpoint
 from .records import append_record_rows, record_paths, write_course_record, write_course_record_by_name
 from layla_kuka.rsi_config import ReplyFormat
 from .safety import check_commands
-from .stream import STOP, CommandStream, Segment, make_segment
+from .stream import PHASE_NAMES, STOP, CommandStream, Segment, make_segment
 from . import prepare
 from layla_planner.transfer import (TransferError, joint_arc, plan_path_stop, plan_stop, tick_state,
                        transfer_limits)
@@ -244,7 +244,7 @@ class Executor:
         rec = self.endpoint.recorder
         if rec.n and r.first_row is not None:
             ph = int(rec.phase[rec.n - 1])
-            return ("approach", "deposit", "retract", "transfer", "stop", "hold")[ph]
+            return PHASE_NAMES[ph]
         return "the course"
 
     # --- stream events (scheduled by the reply path) -------------------------------------------

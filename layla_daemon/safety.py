@@ -24,14 +24,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from layla_planner.robot import RobotModel
+from layla_planner.robot import AXES, RobotModel
 from layla_planner.timing import tick_usage
 from layla_planner.trajectory import PHASES, Trajectory
 
-__all__ = ["SafetyFault", "CommandCheck", "validate_trajectory", "check_commands", "JOINT_NAMES",
+__all__ = ["SafetyFault", "CommandCheck", "validate_trajectory", "check_commands", "AXES",
            "RATE_TOL", "POSITION_TOL", "SUPPORTED_VERSIONS"]
 
-JOINT_NAMES = ("A1", "A2", "A3", "A4", "A5", "A6")
 #: Relative tolerance on the velocity, acceleration and jerk limits.
 RATE_TOL = 1e-6
 #: Tolerance on position limits and the AXISCORR window, rad.
@@ -137,7 +136,7 @@ def validate_trajectory(traj: Trajectory, robot: RobotModel, *, dt: float = 0.00
     laser = traj.laser_array()
 
     finite_q = np.isfinite(q)
-    problems += _per_tick_joint(~finite_q, lambda k, j: f"tick {k} {JOINT_NAMES[j]}: joint value "
+    problems += _per_tick_joint(~finite_q, lambda k, j: f"tick {k} {AXES[j]}: joint value "
                                 f"{q[k, j]!r} is not finite", "joint value")
     for name, arr in (("arc length s", s), ("laser", laser)):
         bad = np.flatnonzero(~np.isfinite(arr))
@@ -163,7 +162,7 @@ def validate_trajectory(traj: Trajectory, robot: RobotModel, *, dt: float = 0.00
     deg = np.degrees
     problems += _per_tick_joint(
         below | above,
-        lambda k, j: (f"tick {k} {JOINT_NAMES[j]}: position {deg(q[k, j]):.4f}° is beyond the "
+        lambda k, j: (f"tick {k} {AXES[j]}: position {deg(q[k, j]):.4f}° is beyond the "
                       f"{'lower' if below[k, j] else 'upper'} limit "
                       f"{deg(lo[j] if below[k, j] else hi[j]):.4f}°"), "position")
 
@@ -177,7 +176,7 @@ def validate_trajectory(traj: Trajectory, robot: RobotModel, *, dt: float = 0.00
                 continue
             problems += _per_tick_joint(
                 over,
-                lambda k, j, i=i: (f"tick {k} {JOINT_NAMES[j]}: {_KINDS[i]} "
+                lambda k, j, i=i: (f"tick {k} {AXES[j]}: {_KINDS[i]} "
                                    f"{deg(usage[i, k, j] * limits[i][j]):.4g} {_UNITS[i]} exceeds the limit "
                                    f"{deg(limits[i][j]):.4g} {_UNITS[i]} ({100 * usage[i, k, j]:.0f} %)"),
                 _KINDS[i])
@@ -188,7 +187,7 @@ def validate_trajectory(traj: Trajectory, robot: RobotModel, *, dt: float = 0.00
         st = np.asarray(start, float).reshape(6)
         off = np.abs(q[0] - st)
         bad = np.flatnonzero(~(off <= start_tol))
-        problems += [f"tick 0 {JOINT_NAMES[j]}: starts at {deg(q[0, j]):.4f}° but the robot is at "
+        problems += [f"tick 0 {AXES[j]}: starts at {deg(q[0, j]):.4f}° but the robot is at "
                      f"{deg(st[j]):.4f}° ({deg(off[j]):.4f}° apart, tolerance {deg(start_tol):.4f}°)"
                      for j in bad]
     return problems
@@ -236,24 +235,24 @@ def check_commands(q_cmd: np.ndarray, q_prev: np.ndarray, robot: RobotModel, rsi
         # checks in order of precedence at one tick; each (K, 6) bool and a message maker
         checks = (
             (~np.isfinite(q) | ~np.isfinite(v) | ~np.isfinite(a) | ~np.isfinite(j),
-             lambda k, i: f"command {k} {JOINT_NAMES[i]}: value {q[k, i]!r} is not finite"),
+             lambda k, i: f"command {k} {AXES[i]}: value {q[k, i]!r} is not finite"),
             (q < lo - POSITION_TOL,
-             lambda k, i: f"command {k} {JOINT_NAMES[i]}: {deg(q[k, i]):.4f}° is below the lower limit "
+             lambda k, i: f"command {k} {AXES[i]}: {deg(q[k, i]):.4f}° is below the lower limit "
                           f"{deg(lo[i]):.4f}°"),
             (q > hi + POSITION_TOL,
-             lambda k, i: f"command {k} {JOINT_NAMES[i]}: {deg(q[k, i]):.4f}° is above the upper limit "
+             lambda k, i: f"command {k} {AXES[i]}: {deg(q[k, i]):.4f}° is above the upper limit "
                           f"{deg(hi[i]):.4f}°"),
             (np.abs(corr) > win + POSITION_TOL,
-             lambda k, i: f"command {k} {JOINT_NAMES[i]}: correction {deg(corr[k, i]):+.4f}° from the RSI "
+             lambda k, i: f"command {k} {AXES[i]}: correction {deg(corr[k, i]):+.4f}° from the RSI "
                           f"start {deg(start[i]):.4f}° is outside the AXISCORR window ±{deg(win[i]):.4f}°"),
             (np.abs(v) > vmax * (1.0 + RATE_TOL),
-             lambda k, i: f"command {k} {JOINT_NAMES[i]}: velocity {deg(v[k, i]):.4g} °/s exceeds the "
+             lambda k, i: f"command {k} {AXES[i]}: velocity {deg(v[k, i]):.4g} °/s exceeds the "
                           f"limit {deg(vmax[i]):.4g} °/s"),
             (np.abs(a) > amax * (1.0 + RATE_TOL),
-             lambda k, i: f"command {k} {JOINT_NAMES[i]}: acceleration {deg(a[k, i]):.4g} °/s² exceeds "
+             lambda k, i: f"command {k} {AXES[i]}: acceleration {deg(a[k, i]):.4g} °/s² exceeds "
                           f"the limit {deg(amax[i]):.4g} °/s²"),
             (np.abs(j) > jmax * (1.0 + RATE_TOL),
-             lambda k, i: f"command {k} {JOINT_NAMES[i]}: jerk {deg(j[k, i]):.4g} °/s³ exceeds the "
+             lambda k, i: f"command {k} {AXES[i]}: jerk {deg(j[k, i]):.4g} °/s³ exceeds the "
                           f"limit {deg(jmax[i]):.4g} °/s³"),
         )
     first = None

@@ -45,6 +45,7 @@ from .auth import PROTECTED_VERBS, ensure_token, token_path
 from .executor import POOL_WORKERS, Executor, normal_priority, record_pool, shutdown_record_pool
 from .loop import RsiEndpoint
 from .records import record_paths, run_directory, where_the_record_ends
+from .stream import PHASE_NAMES
 from .plancheck import check_course_match
 from .prepare import check_plan
 
@@ -362,7 +363,7 @@ class Daemon:
                 i = rec.n - 1
                 ph = int(rec.phase[i])
                 cur = CurrentCourse(job_id=r.job.id, layer=r.job.layer, course=r.job.course, source=r.job.source,
-                                    phase=("approach", "deposit", "retract", "transfer", "stop", "hold")[ph],
+                                    phase=PHASE_NAMES[ph],
                                     s=float(rec.s[i]), length=r.traj.info.length,
                                     planned_speed=r.traj.info.laydown_speed, measured_speed=ex.measured_speed,
                                     laser=0.0)

@@ -28,10 +28,14 @@ from typing import Callable
 
 import numpy as np
 
+from layla_planner.trajectory import APPROACH, DEPOSIT, PHASES, RETRACT  # noqa: F401  (phase codes of the stream)
+
 from layla_kuka.rsi import format_sen
 
-PHASE_NAMES = ("approach", "deposit", "retract", "transfer", "stop", "hold")
-APPROACH, DEPOSIT, RETRACT, TRANSFER, STOP, HOLD = range(6)
+#: Phase codes of a streamed sample: a course's own (:data:`layla_planner.trajectory.PHASES`),
+#: then what the daemon adds around and between courses.
+PHASE_NAMES = PHASES + ("transfer", "stop", "hold")
+TRANSFER, STOP, HOLD = range(len(PHASES), len(PHASE_NAMES))
 
 _ids = itertools.count(1)
 

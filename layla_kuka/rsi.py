@@ -36,9 +36,10 @@ from collections.abc import Mapping, Sequence
 
 import msgspec
 
+from layla_planner.robot import AXES
+
 __all__ = ["RobPacket", "RsiParseError", "RsiFormatError", "parse_rob", "format_sen", "AXES"]
 
-AXES = ("A1", "A2", "A3", "A4", "A5", "A6")
 _CART = ("X", "Y", "Z", "A", "B", "C")
 
 

@@ -21,12 +21,11 @@ from .fitting import CourseFit, fit_centerline
 from .geometry import ToolPath, build_tool_path, curvature, tcp_frames
 from .laminate import Course
 from .pathsearch import JointPath, PlanningError, follow, search
-from .robot import RobotModel
+from .robot import AXES, RobotModel
 from .surface import Mold
 from .trajectory import APPROACH, DEPOSIT, RETRACT, Trajectory, TrajectoryInfo
 from .transforms import inverse
 
-JOINT_NAMES = ("A1", "A2", "A3", "A4", "A5", "A6")
 #: Arc-length spacing of the graph-search samples and of the fine joint grid (m).
 SEARCH_SPACING = 0.025
 FINE_SPACING = 0.001
@@ -174,7 +173,7 @@ def plan_course(course: Course, cell: CellConfig, robot: RobotModel | None = Non
     v = min(v_req, limit.speed)
     limited_by = ""
     if limit.speed < v_req:
-        limited_by = f"{JOINT_NAMES[limit.joint]} {limit.kind} at {limit.s * 1e3:.0f} mm"
+        limited_by = f"{AXES[limit.joint]} {limit.kind} at {limit.s * 1e3:.0f} mm"
     ext = proc.extension_length
     s_c0, s_c1 = -ext, path.length + ext
     # the ramps happen on the lifts (the speed is constant from where the roller touches down)
@@ -211,8 +210,8 @@ def plan_course(course: Course, cell: CellConfig, robot: RobotModel | None = Non
             ramp_margin *= RETRY_FACTOR / worst
         else:
             v *= RETRY_FACTOR * worst ** (-1.0 / (kind + 1))
-            limited_by = f"{JOINT_NAMES[j]} {kinds[kind]} (4 ms check)"
-        warnings.append(f"4 ms check found {JOINT_NAMES[j]} at {worst * 100:.1f} % of its {kinds[kind]} "
+            limited_by = f"{AXES[j]} {kinds[kind]} (4 ms check)"
+        warnings.append(f"4 ms check found {AXES[j]} at {worst * 100:.1f} % of its {kinds[kind]} "
                         f"limit {'in a speed ramp' if in_ramp else 'at constant speed'}; "
                         f"{'ramps made gentler' if in_ramp else f'speed reduced to {v:.4f} m/s'}")
     else:
@@ -227,7 +226,7 @@ def plan_course(course: Course, cell: CellConfig, robot: RobotModel | None = Non
         length=path.length, duration=float(t_tick[-1]), requested_speed=v_req, laydown_speed=float(v),
         speed_limited_by=limited_by, fit_max_dev=fit.max_dev, fit_mean_dev=fit.mean_dev,
         peak_vel_pct=(100 * ratio[0]).tolist(), peak_acc_pct=(100 * ratio[1]).tolist(),
-        peak_jerk_pct=(100 * ratio[2]).tolist(), limiting_joint=JOINT_NAMES[int(np.argmax(usage))],
+        peak_jerk_pct=(100 * ratio[2]).tolist(), limiting_joint=AXES[int(np.argmax(usage))],
         branch=guide.branch_name, planning_time=time.perf_counter() - t_begin, warnings=warnings,
         repairs=[f"{d.kind.value} (line {d.line}): {d.message}" for d in repaired],
         normals_source=source, height_correction=height_corr,

@@ -24,6 +24,9 @@ if TYPE_CHECKING:
 # numpy (like pinocchio) is imported in the functions that use it: a client that only reads a
 # cell file (`layla abort`) starts without it.
 
+#: The controller's names of the six axes, base to wrist (joint values are theirs: KUKA A1..A6).
+AXES = ("A1", "A2", "A3", "A4", "A5", "A6")
+
 #: Robot shipped with LayLa and used when a cell names no other.
 DEFAULT_ROBOT = "kr210_r2700_extra"
 

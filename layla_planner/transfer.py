@@ -47,13 +47,12 @@ from ruckig import (ControlInterface, InputParameter, Result, Ruckig, Synchroniz
 from scipy.interpolate import CubicSpline
 
 from .cell import TransferConfig
-from .robot import RobotModel
+from .robot import AXES, RobotModel
 from .timing import path_derivatives, ramp_bounds
 
 __all__ = ["TransferError", "TransferLimits", "transfer_limits", "tick_state", "plan_transfer",
-           "plan_stop", "plan_path_stop", "path_stop_bounds", "JOINT_NAMES", "PATH_SPLINE_MIN_SPACING"]
+           "plan_stop", "plan_path_stop", "path_stop_bounds", "AXES", "PATH_SPLINE_MIN_SPACING"]
 
-JOINT_NAMES = ("A1", "A2", "A3", "A4", "A5", "A6")
 #: Ticks closer than this along s (m) are merged before interpolating q(s) (near rest the ticks
 #: of a ramp are nm apart; a spline through them would amplify the IK round-off).
 PATH_SPLINE_MIN_SPACING = 1e-5
@@ -194,7 +193,7 @@ def plan_transfer(q0: np.ndarray, q1: np.ndarray, limits, dt: float = 0.004,
         if bad.size:
             j = int(bad[0])
             raise TransferError(
-                f"transfer target {JOINT_NAMES[j]} = {np.degrees(q1[j]):.4f}° is outside the position "
+                f"transfer target {AXES[j]} = {np.degrees(q1[j]):.4f}° is outside the position "
                 f"limits [{np.degrees(robot.lower[j]):.4f}°, {np.degrees(robot.upper[j]):.4f}°]")
 
     d = q1 - q0
@@ -249,7 +248,7 @@ def plan_transfer(q0: np.ndarray, q1: np.ndarray, limits, dt: float = 0.004,
         if over.any():
             k, j = (int(x) for x in np.argwhere(over)[0])
             raise TransferError(
-                f"transfer from the current state would pass the {JOINT_NAMES[j]} position limit "
+                f"transfer from the current state would pass the {AXES[j]} position limit "
                 f"(tick {k + 1}: {np.degrees(q[k, j]):.4f}°, limits [{np.degrees(robot.lower[j]):.4f}°, "
                 f"{np.degrees(robot.upper[j]):.4f}°]); reduce the speed before transferring")
     return q

@@ -66,7 +66,7 @@ from typing import Any
 import numpy as np
 
 from layla_planner.kinematics import fk
-from layla_planner.robot import RobotModel
+from layla_planner.robot import AXES, RobotModel
 from layla_planner.timing import tick_usage
 from layla_planner.trajectory import DEPOSIT
 from layla_planner.transforms import inverse
@@ -82,7 +82,6 @@ __all__ = [
     "reference_comparison", "markdown", "run_summary",
 ]
 
-JOINTS = ("A1", "A2", "A3", "A4", "A5", "A6")
 KINDS = ("velocity", "acceleration", "jerk")
 #: Published results of the original system on a real KR 210 (the same two sample courses):
 #: laminate stem → (description, mean path error m, max laydown speed error m/s).
@@ -693,7 +692,7 @@ def analyse_course(rec: RecordData, plan: PlanData, robot: RobotModel, tcp: np.n
         "peak_pct_quiet": {src: {k: (100 * u[i]).tolist() for i, k in enumerate(KINDS)}
                            for src, u in usage_quiet.items()},
         "speed_limited_by": plan.speed_limited_by, "limiting_joint_plan": plan.limiting_joint,
-        "limiting_joint_actual": f"{JOINTS[kj[1]]} {KINDS[kj[0]]}",
+        "limiting_joint_actual": f"{AXES[kj[1]]} {KINDS[kj[0]]}",
         "limiting_usage_actual": float(100 * ua[kj]),
         "latency_p50_us": ls["p50"], "latency_p90_us": ls["p90"], "latency_p99_us": ls["p99"],
         "latency_p999_us": ls["p999"], "latency_max_us": ls["max"], "late_replies": ls["late"],
@@ -892,7 +891,7 @@ def _course_section(r: CourseReport, imgs: dict[str, str]) -> list[str]:
             f"({f['limiting_usage_actual']:.1f} %). Request: the planned trajectory; command: what the daemon "
             f"sent; actual: the Kalman-smoothed feedback (its jerk is the difference of filtered accelerations of "
             f"0.0001° steps, noise-dominated). Command and actual outside the stretches disturbed by RSI events.", "",
-            "| peak % of limit | " + " | ".join(JOINTS) + " |", "|---|" + "---:|" * 6]
+            "| peak % of limit | " + " | ".join(AXES) + " |", "|---|" + "---:|" * 6]
     for src in ("request", "command", "actual"):
         for k in KINDS:
             out.append(f"| {src} {k} | " + " | ".join(f"{x:.1f}" for x in pq[src][k]) + " |")
@@ -900,7 +899,7 @@ def _course_section(r: CourseReport, imgs: dict[str, str]) -> list[str]:
              if pk[src][k][j] > pq[src][k][j] + 0.05]
     if worse:
         src, k, j, v = max(worse, key=lambda x: x[3])
-        out += ["", f"With the RSI events included the {src} reaches {v:.0f} % of the {JOINTS[j]} {k} limit "
+        out += ["", f"With the RSI events included the {src} reaches {v:.0f} % of the {AXES[j]} {k} limit "
                     f"(a held command after a lost or late packet is a step in velocity)."]
     out += ["", "### RSI", "",
             "| p50 µs | p90 µs | p99 µs | p99.9 µs | max µs | late replies | samples resent (robot Delay) | "

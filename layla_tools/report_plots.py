@@ -16,7 +16,7 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from .report import JOINTS, CourseReport
+from .report import AXES, CourseReport
 
 DPI = 110
 C_PLAN, C_CMD, C_ACT, C_WP = "#1f77b4", "#ff7f0e", "#2ca02c", "#d62728"
@@ -221,7 +221,7 @@ def plot_joints(r: CourseReport, path: Path, kind: str) -> Path:
         ax.plot(t, np.degrees(s[f"{key}_req"][:, j]), "-", color=C_PLAN, lw=1.6, label="request (planned)")
         ax.plot(t, np.degrees(s[f"{key}_cmd"][:, j]), "--", color=C_CMD, lw=1.0, label="command (sent)")
         ax.plot(t, np.degrees(s[f"{key}_act"][:, j]), "-", color=C_ACT, lw=0.8, label="actual (Kalman)")
-        title = JOINTS[j]
+        title = AXES[j]
         if lim is None:  # positions: the curves coincide at this scale, show the residual too
             res = np.degrees(s["q_act_aligned"][:, j] - s["q_cmd"][:, j]) * 1e3
             ax2 = ax.twinx()

@@ -36,6 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
+from layla_planner.trajectory import PHASES
 from .viewer_scene import (STATE_COLORS, STATE_LEGEND, TRAIL_OFF_COLOR, CellView, CourseView, RobotView,
                            Trail, polyline_segments, speed_colors)
 from .viewer_timeline import (PHASE_TEXT, SPEED_SCALE, Scenario, ViewerError, build_planned, build_record,
@@ -577,7 +578,7 @@ class LiveFollower:
         if len(st.q_act) == 6:
             q = np.asarray(st.q_act, float)
             self.samples.append((t, q))
-            laying = cur is not None and cur.phase in ("approach", "deposit", "retract")
+            laying = cur is not None and cur.phase in PHASES
             self.app.robot.set_laser(bool(cur is not None and cur.phase == "deposit"))
             if laying:
                 p = fk_tcp(self.app.robot_model, q, self._tcp)[:3, 3]

@@ -16,13 +16,14 @@ from pathlib import Path
 
 import numpy as np
 
+from layla_daemon.stream import PHASE_NAMES, TRANSFER
 from .viewer_scene import TRAIL_OFF_COLOR, speed_colors
 
 TRAIL_STRIDE = 2
 """Trail samples every this many 4 ms ticks in playback."""
-TRANSFER = 3
-"""Phase code of the transfers between courses in a :class:`Timeline` (after approach/deposit/retract)."""
-PHASE_TEXT = ("approach", "deposit", "retract", "transfer")
+#: Phase codes and names of a :class:`Timeline`: the stream's (approach, deposit, retract,
+#: then the transfers between courses).
+PHASE_TEXT = PHASE_NAMES[:TRANSFER + 1]
 SPEED_SCALE = 1.25
 """The trail's colour scale reaches this multiple of the requested laydown speed."""
 

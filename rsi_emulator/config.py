@@ -16,9 +16,10 @@ import re
 
 import msgspec
 
+from layla_planner.robot import AXES
+
 from .faults import FaultConfig
 
-AXES = ("A1", "A2", "A3", "A4", "A5", "A6")
 
 #: Elements the robot can send, in the order the real controller sends them (IPOC always last).
 SEND_ELEMENTS = ("RIst", "RSol", "AIPos", "ASPos", "Delay")

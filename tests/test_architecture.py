@@ -15,7 +15,7 @@ REPO = Path(__file__).resolve().parents[1]
 
 #: What each package may import of LayLa's own packages (besides itself).
 ALLOWED: dict[str, set[str]] = {
-    "layla_kuka": set(),
+    "layla_kuka": {"layla_planner"},  # the robot model: its axis names
     "layla_planner": set(),
     "layla_daemon": {"layla_planner", "layla_kuka"},
     "rsi_emulator": {"layla_planner", "layla_kuka"},
