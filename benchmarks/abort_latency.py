@@ -28,6 +28,12 @@ from pathlib import Path
 from layla_tools.localcell import Cell  # noqa: E402
 
 
+def _wall(argv: list[str]) -> float:
+    t0 = time.monotonic()
+    subprocess.run(argv, capture_output=True)
+    return time.monotonic() - t0
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--runs", type=int, default=3, help="aborts to time (default 3)")
@@ -51,6 +57,13 @@ def main() -> int:
     print(f"layla abort from the shell: median {1e3 * statistics.median(walls):.0f} ms, "
           f"max {1e3 * max(walls):.0f} ms over {len(walls)} runs (target ≤ 100 ms); the daemon splices "
           "the stop before it replies, so the robot brakes from the next packet after the reply")
+    # where the time goes: the interpreter alone, and the CLI's imports up to the verb
+    floor = [_wall([sys.executable, "-c", "pass"]) for _ in range(args.runs)]
+    imports = [_wall([sys.executable, "-c", "import cli.main, cli.client_cmd, layla_tools.client, "
+                      "layla_planner.bus, layla_planner.cell, layla_planner.messages"]) for _ in range(args.runs)]
+    print(f"  of which: Python start-up {1e3 * statistics.median(floor):.0f} ms, + imports "
+          f"{1e3 * (statistics.median(imports) - statistics.median(floor)):.0f} ms; the rest is the cell file, "
+          "the Zenoh session (open, find the daemon, close) and the query")
     return 0
 
 
