@@ -162,23 +162,51 @@ def add_selection_options(parser: argparse.ArgumentParser, *, layer_help: str = 
                                  "one --course; default: every course)")
 
 
-def laydown_speed(text: str) -> float:
+#: Units a speed or a length may be typed in, with their factor to m/s or m.
+SPEED_UNITS = {"m/s": 1.0, "mm/s": 1e-3, "m/min": 1.0 / 60.0, "mm/min": 1e-3 / 60.0}
+LENGTH_UNITS = {"m": 1.0, "mm": 1e-3, "um": 1e-6, "µm": 1e-6}
+
+
+def quantity(text: str, units: dict[str, float], default: str, what: str) -> float:
+    """``text`` as a number with an optional unit of ``units`` (``100mm/s``, ``0.1 m/s``); a bare
+    number is in ``default``. Returns the value in SI (m/s or m)."""
+    s = text.strip().replace(" ", "")
+    for unit in sorted(units, key=len, reverse=True):
+        if s.lower().endswith(unit):
+            num, u = s[:-len(unit)], unit
+            break
+    else:
+        num, u = s, default
     try:
-        v = float(text)
+        v = float(num)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a speed in m/s, got {text!r}") from None
+        raise argparse.ArgumentTypeError(f"expected a {what} ({', '.join(units)}; a bare number is {default}), "
+                                         f"got {text!r}") from None
+    if not math.isfinite(v):
+        raise argparse.ArgumentTypeError(f"expected a finite {what}, got {text!r}")
+    return v * units[u]
+
+
+def laydown_speed(text: str) -> float:
+    """A laydown speed, m/s: ``0.1``, ``0.1m/s``, ``100mm/s`` or ``6m/min``; bare numbers are m/s."""
+    v = quantity(text, SPEED_UNITS, "m/s", "speed")
     if not (0.0 < v < 2.0):
-        raise argparse.ArgumentTypeError(f"laydown speed {text} m/s is not in (0, 2)")
+        hint = ""
+        if text.strip().replace(".", "", 1).isdigit() and 0.0 < v * 1e-3 < 2.0:
+            hint = f" — did you mean {text.strip()}mm/s ({v * 1e-3:g} m/s)?"
+        raise argparse.ArgumentTypeError(f"laydown speed {v:g} m/s is not in (0, 2){hint}")
     return v
 
 
 def positive_mm(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a length in mm, got {text!r}") from None
-    if not (v > 0.0 and math.isfinite(v)):
-        raise argparse.ArgumentTypeError(f"must be a positive length in mm, got {text}")
+    """A positive length in mm: ``0.3``, ``0.3mm``, ``300um`` or ``0.0003m``; bare numbers are mm.
+    Returns mm (what the options that take it expect)."""
+    v = quantity(text, LENGTH_UNITS, "mm", "length") * 1e3
+    if not v > 0.0:
+        raise argparse.ArgumentTypeError(f"must be a positive length, got {text}")
+    if v > 50.0:
+        raise argparse.ArgumentTypeError(f"{v:g} mm is not a plausible deviation (at most 50 mm; a bare number "
+                                         "is in mm)")
     return v
 
 

@@ -126,13 +126,13 @@ def register(subparsers) -> argparse.ArgumentParser:
                         f"without .txt: {samples}")
     add_selection_options(p, course_help="course numbers in the layer(s), planned in the order given")
     p.add_argument("--speed", type=laydown_speed, metavar="V",
-                   help="requested laydown speed, m/s (default: the cell's process.laydown_speed, "
+                   help="requested laydown speed: 0.1 (m/s), 100mm/s or 6m/min (default: the cell's process.laydown_speed, "
                         "0.1). Reduced, and reported, where a joint limit requires")
     add_cell_option(p)
     p.add_argument("--exact", action="store_true",
                    help="interpolate the waypoints as given instead of smoothing them")
     p.add_argument("--max-deviation", type=positive_mm, metavar="MM",
-                   help="accept a smoothed course deviating up to MM mm from the waypoints "
+                   help="accept a smoothed course deviating up to MM mm (or 300um) from the waypoints "
                         "(default: the cell's process.max_fit_deviation, 0.5 mm)")
     p.add_argument("--reverse", action="store_true",
                    help="lay every course in the opposite direction")

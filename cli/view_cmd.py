@@ -75,10 +75,10 @@ def register(subparsers) -> argparse.ArgumentParser:
                       help="replay a run directory of the daemon's records (or a records directory: its newest run)")
     add_selection_options(p, layer_help="planned playback: these layers",
                           course_help="planned playback: these courses (of --layer, or of every layer)", short=False)
-    p.add_argument("--speed", type=laydown_speed, metavar="M/S", help="planned playback: requested laydown speed "
-                   "(default: the cell's process.laydown_speed)")
+    p.add_argument("--speed", type=laydown_speed, metavar="V", help="planned playback: requested laydown speed, "
+                   "0.1 (m/s), 100mm/s or 6m/min (default: the cell's process.laydown_speed)")
     p.add_argument("--max-deviation", type=positive_mm, metavar="MM",
-                   help="planned playback: accept a smoothed course this far from jagged waypoints")
+                   help="planned playback: accept a smoothed course this far from jagged waypoints (mm; or 300um)")
     p.add_argument("--speed-factor", type=_positive, default=1.0, metavar="F",
                    help="playback speed, multiple of real time (default 1; also in the page)")
     p.add_argument("--no-loop", action="store_true", help="stop at the end instead of playing again")

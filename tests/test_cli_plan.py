@@ -189,6 +189,9 @@ def test_usage_and_input_errors_exit_2(tmp_path, capsys):
         (["plan", "no-such-laminate"], "no-such-laminate: no such file"),
         (["plan", "simplePath", "--cell", str(tmp_path / "missing.toml")], "missing.toml"),
         (["plan", "simplePath", "--speed", "5"], "not in (0, 2)"),
+        (["plan", "simplePath", "--speed", "100"], "did you mean 100mm/s (0.1 m/s)?"),
+        (["plan", "simplePath", "--speed", "fast"], "expected a speed (m/s, mm/s"),
+        (["plan", "simplePath", "--max-deviation", "500"], "500 mm is not a plausible deviation"),
         (["plan", "ExampleAndreFlat", "--layer", "1", "--out", str(tmp_path / "x.csv")],
          "must be a directory"),
     ]
@@ -280,3 +283,28 @@ def test_numpy_scalars_in_trajectory_info(tmp_path, capsys):
         for i, key in enumerate(("peak_vel_pct", "peak_acc_pct", "peak_jerk_pct")):
             np.testing.assert_allclose(c[key], pct[i], rtol=1e-9, atol=1e-9)
         assert r.within(0.0) and max(c["peak_jerk_pct"]) < 100.0
+
+
+@pytest.mark.parametrize("typed, si", [("0.1", 0.1), ("0.1m/s", 0.1), ("100mm/s", 0.1), ("100 mm/s", 0.1),
+                                       ("6m/min", 0.1), ("0.12M/S", 0.12)])
+def test_speeds_are_read_with_their_units(typed, si):
+    from cli.common import laydown_speed
+
+    assert laydown_speed(typed) == pytest.approx(si, rel=1e-12)
+
+
+@pytest.mark.parametrize("typed, mm", [("0.3", 0.3), ("0.3mm", 0.3), ("300um", 0.3), ("0.0003m", 0.3)])
+def test_deviations_are_read_with_their_units(typed, mm):
+    from cli.common import positive_mm
+
+    assert positive_mm(typed) == pytest.approx(mm, rel=1e-12)
+
+
+def test_plan_at_a_speed_typed_in_mm_per_s(tmp_path, capsys):
+    """`--speed 150mm/s` plans at 0.15 m/s, as `--speed 0.15` does."""
+    out = tmp_path / "l1c5.csv"
+    assert main(["plan", "ExampleAndreFlat", "--layer", "1", "--course", "5", "--speed", "150mm/s",
+                 "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "L1 C5" in text and "0.150" in text
+    check_trajectory_csv(out)
