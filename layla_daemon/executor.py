@@ -94,6 +94,9 @@ def delayed(laser: np.ndarray, ticks: int) -> np.ndarray:
 _POOL: ProcessPoolExecutor | None = None
 #: Worker processes: records and segment preparation (a record write never delays a course).
 POOL_WORKERS = 2
+#: A robot whose first AIPos after a restart is within this of a planned sample (every axis,
+#: rad) is taken to stand where the course stopped (0.05°: servo lag is far below that at rest).
+LOCATE_TOL = np.radians(0.05)
 
 
 def record_pool() -> ProcessPoolExecutor:
@@ -143,6 +146,8 @@ class Executor:
                  emit: Callable[[str, int | None, str], None], records_dir: Path):
         self.cell = cell
         self.robot = cell.robot_model()
+        #: jobs a restart found executing: located on their trajectory when the robot connects
+        self.to_locate: list[int] = []
         self.tcp = cell.tcp_matrix()
         self.home = cell.home()
         self.endpoint = endpoint
@@ -192,10 +197,38 @@ class Executor:
         self.endpoint.stream = self.stream
         self.estimator.reset()
         self._est_row = self._est_floor = self.endpoint.recorder.n
+        if self.to_locate:  # courses a restart interrupted: where the robot really is, off the reply path
+            ids, self.to_locate = self.to_locate, []
+            asyncio.get_running_loop().call_soon(lambda: asyncio.ensure_future(self._locate(ids, q_now)))
         self.state = "idle"
         self.message = f"robot connected from {addr[0]}:{addr[1]}"
         asyncio.get_running_loop().call_soon(self.emit, "connected", None, self.message)
         self.wake.set()
+
+    async def _locate(self, ids: list[int], q_now: np.ndarray) -> None:
+        """After a restart: the first ``AIPos`` of the robot against the planned trajectory of
+        each course the restart interrupted. Where it lies on it (within ``LOCATE_TOL`` on every
+        axis), that sample's arc length is where the course stopped — exact, where the restart
+        only had the record's last flush."""
+        for job_id in ids:
+            try:
+                blob = await self.db("load_trajectory", job_id)
+                if not blob:
+                    continue
+                traj = decode(blob)
+                q, s = traj.q_array(), traj.s_array()
+                d = np.abs(q - q_now).max(axis=1)
+                k = int(np.argmin(d))
+                if d[k] > LOCATE_TOL:
+                    continue  # moved since (jogged, homed): the record's position stays
+                job = (await self.db("jobs", [job_id]))[0]
+                was = job.interrupted_at_s
+                why = (f"{Q.RESTART_REASON}; the robot is at {s[k] * 1e3:.1f} mm along the course (its position "
+                       f"when RSI came back" + (f"; the record ended at {was * 1e3:.1f} mm)" if was is not None else ")"))
+                await self.db("locate_interrupted", job_id, float(s[k]), why)
+                self.emit("located", job_id, why)
+            except Exception as e:  # a lookup only: never a fault
+                log.warning("job %d: could not locate the robot on its course: %s", job_id, e)
 
     def check_connection(self) -> None:
         """Called periodically: notice a robot that stopped sending (RSI stopped, e-stop, cable)."""

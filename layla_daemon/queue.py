@@ -633,6 +633,13 @@ class CourseQueue:
             db.execute("UPDATE jobs SET interrupted_at_s = ?, updated = ? WHERE id = ? AND state = ?",
                        (float(s), time.time(), job_id, EXECUTING))
 
+    def locate_interrupted(self, job_id: int, s: float, reason: str) -> None:
+        """Where an interrupted job's robot really stopped (arc length s, m), found when RSI came
+        back: replaces the position the restart kept and the job's reason (history keeps both)."""
+        with self._tx() as db:
+            db.execute("UPDATE jobs SET interrupted_at_s = ?, reason = ?, updated = ? WHERE id = ? AND state = ?",
+                       (float(s), reason, time.time(), job_id, INTERRUPTED))
+
     def recover_after_restart(self) -> list[Job]:
         """Call once when the daemon starts, before executing anything.
 

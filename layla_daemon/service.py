@@ -438,6 +438,7 @@ class Daemon:
                                                   "impostor", None, f"ignored RSI packets from {addr[0]}:{addr[1]} "
                                                                     f"({why})"))
         self.executor = Executor(self.cell, self.endpoint, self.db, self.emit, records)
+        self.executor.to_locate = [j.id for j in changed if j.state == Q.INTERRUPTED and j.has_trajectory]
         stop = asyncio.Event()
         for sig in (signal.SIGINT, signal.SIGTERM):
             try:
