@@ -64,7 +64,7 @@ STATE_COLORS: dict[str, tuple[int, int, int]] = {
     "interrupted": (190, 0, 190),
     "cancelled": (95, 95, 95),
 }
-STATE_LEGEND = ("not queued", "queued", "ready", "laying", "done", "failed", "interrupted", "cancelled")
+STATE_LEGEND = ("not queued", "queued", "ready", "laying", "done", "deviated", "failed", "interrupted", "cancelled")
 
 #: Speed colour map anchors (viridis): slow = purple … nominal ≈ green … fast = yellow.
 SPEED_CMAP = np.array([[68, 1, 84], [59, 82, 139], [33, 145, 140], [94, 201, 98], [253, 231, 37]], float)

@@ -414,7 +414,8 @@ def test_live_view_against_demo(browser, tmp_path):
                  "the shown robot to follow the status")
         check_rendered(browser, app, tmp_path / "live.png")
         # a course is being laid or done: coloured so, its planned approach/retract received
-        wait_for(lambda: any(app.courses.states[k] in ("laying", "executing", "done") for k in keys), 60,
+        # (laid courses are "done", or "deviated" where the robot held cycles on a loaded machine)
+        wait_for(lambda: any(app.courses.states[k] in ("laying", "executing", "done", "deviated") for k in keys), 60,
                  "a course being laid")
     finally:
         if app is not None:
