@@ -620,7 +620,7 @@ class LiveFollower:
             lines.append(f"speed {cur.measured_speed * 1e3:.1f} / {cur.planned_speed * 1e3:.1f} mm/s")
         r = st.rsi
         lines.append(f"RSI {'ok' if r.connected else '**DOWN**'} · p99 {r.latency_p99_us:.0f} µs · "
-                     f"late {r.late_replies}")
+                     f"late {r.robot_late} as the robot counted (daemon {r.late_replies}) · gaps {r.ipoc_gaps}")
         q = st.queue
         lines.append("queue: " + (", ".join(f"{k} {v}" for k, v in q.items() if v) or "empty"))
         if st.fault:
