@@ -9,7 +9,8 @@ from __future__ import annotations
 
 import argparse
 
-from layla_tools.client import call, check_laminate_file, course_data, operator_token, send_enqueue, signed
+from layla_tools.client import (call, check_laminate_file, course_data, operator_token, require_daemon,
+                                send_enqueue, signed)
 
 from .common import add_cell_option, add_selection_options
 
@@ -164,16 +165,20 @@ def run_enqueue(args) -> int:
 
     from .common import CommandError
 
+    from layla_planner import bus
+
     cell = load_cell_arg(args)
     operator_token(cell)  # no token: say so before reading and planning the files
-    try:
-        specs = expand(args.files, args.layer, args.course, args.reverse,
-                       order="file" if args.file_order else "sequence", allow_reverse=args.allow_reverse,
-                       cell=cell, report=_report_sequence, repair=args.repair)
-        items = course_data(specs, cell, repair=args.repair)
-    except LaminateError as e:
-        raise CommandError(escape(str(e), 500)) from None
-    message, ids = send_enqueue(cell, items, args.timeout)
+    with bus.session(cell.zenoh, cell=cell.name, role="client") as s:
+        require_daemon(cell, s, args.timeout)  # no daemon: say so before planning, not after
+        try:
+            specs = expand(args.files, args.layer, args.course, args.reverse,
+                           order="file" if args.file_order else "sequence", allow_reverse=args.allow_reverse,
+                           cell=cell, report=_report_sequence, repair=args.repair)
+            items = course_data(specs, cell, repair=args.repair)
+        except LaminateError as e:
+            raise CommandError(escape(str(e), 500)) from None
+        message, ids = send_enqueue(cell, items, args.timeout, session=s)
     print(f"{message}: job(s) {_ranges_text(ids)}")
     return 0
 

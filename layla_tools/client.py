@@ -28,6 +28,19 @@ def operator_token(cell) -> str:
         raise ClientError(str(e), status=1) from None
 
 
+def require_daemon(cell, session, timeout: float) -> None:
+    """A ClientError (status 1) unless the cell's daemon answers ``status`` within ``timeout``
+    s: checked before long client work (reading and ordering laminates) rather than after."""
+    from layla_planner import bus
+    from layla_planner.messages import Empty, Status
+
+    try:
+        bus.call(session, bus.Keys(cell.name).cmd("status"), Empty(), Status, timeout=timeout)
+    except bus.BusError as e:
+        raise ClientError(f"no daemon of cell {cell.name!r} answers ({e}); start it first "
+                          "('layla daemon --cell ...') — nothing was planned or enqueued", status=1) from None
+
+
 def signed(cell, msg):
     """``msg`` (a :class:`~layla_planner.messages.Command`) with the operator token and who sends it."""
     from layla_daemon.auth import client_name

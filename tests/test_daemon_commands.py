@@ -501,3 +501,22 @@ def test_the_daemon_never_opens_a_path_a_client_names(tmp_path):
         job = c.wait_final(r.ids, 40)[r.ids[0]]
         assert job.state in LAID_STATES, job.reason
         assert emu.status == "running", emu.stop_reason
+
+
+def test_enqueue_without_a_daemon_says_so_before_planning(tmp_path):
+    """Row (#17): `enqueue` with no daemon planned first, printed "0.0 s saved", then failed
+    after 5 s. Now it asks the daemon first and plans nothing when none answers."""
+    from layla_daemon.auth import token_path
+    from layla_planner.cell import load_cell
+    from layla_tools.processes import free_udp_port, write_cell
+
+    cell_file = tmp_path / "cell.toml"
+    write_cell(cell_file, f"nodaemon{os.getpid()}", free_udp_port(), tmp_path / "records", tmp_path / "q.sqlite")
+    ensure_token(token_path(load_cell(cell_file)))  # a daemon ran once: the token exists
+    t0 = time.monotonic()
+    r = subprocess.run([sys.executable, "-m", "cli", "enqueue", "demo", "--cell", str(cell_file), "--timeout", "1"],
+                       cwd=tmp_path, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 1, r.stderr
+    assert "no daemon of cell" in r.stderr and "nothing was planned or enqueued" in r.stderr, r.stderr
+    assert "saved" not in r.stdout + r.stderr and "Traceback" not in r.stderr
+    assert time.monotonic() - t0 < 30
