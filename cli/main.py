@@ -117,11 +117,25 @@ def _exit_code(code: object) -> int:
     return 1
 
 
+def _chosen_parser(parser: argparse.ArgumentParser, argv: list[str]) -> argparse.ArgumentParser:
+    """The (sub)parser of the (sub)command ``argv`` names, e.g. ``layla cell init``'s."""
+    while True:
+        subs = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+        nxt = next((w for w in argv if subs and w in subs[0].choices), None)
+        if nxt is None:
+            return parser
+        parser = subs[0].choices[nxt]
+        argv = argv[argv.index(nxt) + 1:]
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run ``layla`` with ``argv`` (default ``sys.argv[1:]``); returns the exit status."""
     parser = build_parser()
     try:
-        args = parser.parse_args(argv)
+        args, extra = parser.parse_known_args(argv)
+        if extra:  # said by the subcommand's parser: its usage, not the top level's
+            _chosen_parser(parser, list(sys.argv[1:] if argv is None else argv)).error(
+                f"unrecognized arguments: {' '.join(extra)}")
     except SystemExit as e:  # --help, --version, usage errors (argparse already printed)
         return _exit_code(e.code)
     func = getattr(args, "func", None)

@@ -308,3 +308,12 @@ def test_plan_at_a_speed_typed_in_mm_per_s(tmp_path, capsys):
     text = capsys.readouterr().out
     assert "L1 C5" in text and "0.150" in text
     check_trajectory_csv(out)
+
+
+@pytest.mark.parametrize("argv, usage", [(["plan", "simplePath", "--bogus"], "usage: layla plan"),
+                                         (["cell", "init", "--bogus"], "usage: layla cell init"),
+                                         (["--bogus"], "usage: layla [-h]")])
+def test_an_unknown_option_gets_the_subcommands_usage(argv, usage, capsys):
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(usage) and "unrecognized arguments: --bogus" in err, err
