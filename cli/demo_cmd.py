@@ -103,7 +103,7 @@ def run(args) -> int:
 
     from .client_cmd import call, course_data, expand, send_enqueue, signed
     from .common import CommandError, is_terminal, make_console
-    from .status_cmd import render, status_line
+    from layla_tools.status_view import render, status_line
 
     console = make_console()
     if cell_running(args.name):  # its clients would talk to that daemon, not to ours

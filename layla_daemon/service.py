@@ -17,6 +17,7 @@ SQLite runs in worker threads, never on the loop.
 from __future__ import annotations
 
 import asyncio
+import collections
 import gc
 import logging
 import multiprocessing
@@ -58,6 +59,8 @@ PLAN_TIMEOUT = 5.0
 #: Longest wait between two tries while the planner is unreachable, s.
 PLAN_BACKOFF_MAX = 8.0
 STATUS_PERIOD = 0.1
+#: The last events every status carries (:attr:`Status.events`).
+STATUS_EVENTS = 8
 #: GIL switch interval while the daemon runs, s (Python's default is 5 ms).
 SWITCH_INTERVAL = 0.0002
 #: Threads that decode, check and answer commands (the loop never decodes a payload).
@@ -91,6 +94,7 @@ class Daemon:
         self._event_pub = None
         self._counts: dict[str, int] = {}
         self._jobs: list[JobView] = []
+        self._events: collections.deque[Event] = collections.deque(maxlen=STATUS_EVENTS)
         self.token_path = token_path(cell, self.queue_path)
         self.token: str | None = None
         self._cmd_pool: ThreadPoolExecutor | None = None
@@ -103,9 +107,11 @@ class Daemon:
 
     def emit(self, kind: str, job_id: int | None, message: str) -> None:
         log.info("%s%s: %s", kind, f" job {job_id}" if job_id is not None else "", message)
+        ev = Event(time=time.time(), kind=kind, job_id=job_id, message=message)
+        self._events.append(ev)
         if self._event_pub is not None:
             try:
-                self._event_pub.put(bus.pack(Event(time=time.time(), kind=kind, job_id=job_id, message=message)))
+                self._event_pub.put(bus.pack(ev))
             except Exception as e:
                 log.debug("event not published: %s", e)
 
@@ -362,11 +368,13 @@ class Daemon:
             if r.started is not None and rec.n:
                 i = rec.n - 1
                 ph = int(rec.phase[i])
+                playing = next((g for g in (r.segment, r.stop_segment) if g is not None and g.id == rec.seg[i]), None)
                 cur = CurrentCourse(job_id=r.job.id, layer=r.job.layer, course=r.job.course, source=r.job.source,
                                     phase=PHASE_NAMES[ph],
                                     s=float(rec.s[i]), length=r.traj.info.length,
                                     planned_speed=r.traj.info.laydown_speed, measured_speed=ex.measured_speed,
-                                    laser=0.0)
+                                    laser=float(rec.laser[i]),
+                                    time_left=None if playing is None else (len(playing.q) - 1 - int(rec.idx[i])) * r.traj.dt)
                 break
         q_cmd = rec.cmd[rec.n - 1].tolist() if rec.n else []
         q_act = np.radians(rec.act[rec.n - 1]).tolist() if rec.n else []
@@ -377,7 +385,8 @@ class Daemon:
                       rsi=RsiHealth(connected=ep.connected, packets=ep.packets, robot_late=getattr(ep, "robot_late", 0), latency_p50_us=p50, latency_p99_us=p99,
                                     latency_max_us=pmax, late_replies=ep.late, ipoc_gaps=ep.ipoc_gaps,
                                     delay=ep.last_delay, max_delay=ep.max_delay),
-                      queue=dict(self._counts), planner=self.planner_status, jobs=list(self._jobs))
+                      queue=dict(self._counts), planner=self.planner_status, jobs=list(self._jobs),
+                      events=list(self._events))
 
     async def status_task(self) -> None:
         n = 0

@@ -335,6 +335,10 @@ class CurrentCourse(msgspec.Struct, kw_only=True):
     measured_speed: float
     """TCP speed estimated from the feedback (Kalman filter), m/s."""
     laser: float
+    """Laser set-point of the last command sent, fraction of nominal power in [0, 1]."""
+    time_left: float | None = None
+    """Time until the course (its retract, or the stop along it) ends as planned, s: samples
+    left in the segment playing × the cycle (pauses of the stream not counted); None: unknown."""
 
 
 class Status(msgspec.Struct, kw_only=True):
@@ -363,6 +367,9 @@ class Status(msgspec.Struct, kw_only=True):
     """'ok', 'unreachable: …' — what the daemon last saw of the planner."""
     jobs: list[JobView] = msgspec.field(default_factory=list)
     """The next few queue entries and the last finished ones."""
+    events: list["Event"] = msgspec.field(default_factory=list)
+    """The daemon's last few events, oldest first (what ``layla/<cell>/event`` published), so a
+    view started late shows them too."""
 
 
 class Event(msgspec.Struct, kw_only=True):
