@@ -192,17 +192,11 @@ def test_keys_send_signed_commands_and_abort_asks_first(tmp_path):
         app = StatusApp(FakeSource(busy_status()), ClientCommands(cell, 2.0, transport=tr))
         async with app.run_test(size=(80, 24)) as pilot:
             await until(pilot, lambda: "bench-7" in screen_text(app), "the first status")
-            await pilot.press("p")
-            await until(pilot, lambda: "> pause: pause done (double)" in screen_text(app), "the pause answer")
-            await pilot.press("r")
-            await until(pilot, lambda: "> resume FAILED: resume refused: test" in screen_text(app), "the refusal")
-            await pilot.press("a")
-            await until(pilot, lambda: "Abort?" in screen_text(app), "the abort question")
-            assert [v for v, _, _ in tr.sent] == ["pause", "resume"]  # not yet
-            await pilot.press("n")
-            await until(pilot, lambda: "abort: not sent" in screen_text(app), "abort not confirmed")
-            await pilot.press("a")
-            await until(pilot, lambda: "Abort?" in screen_text(app), "the abort question")
+            for key, shows in (("p", "> pause: pause done (double)"), ("r", "> resume FAILED: resume refused: test"),
+                               ("a", "Abort?"), ("n", "abort: not sent"), ("a", "Abort?")):
+                await pilot.press(key)
+                await until(pilot, lambda: shows in screen_text(app), f"{shows!r} after {key}")
+            assert [v for v, _, _ in tr.sent] == ["pause", "resume"]  # no abort before y
             await pilot.press("y")
             await until(pilot, lambda: "> abort: abort done (double)" in screen_text(app), "the abort answer")
             assert [v for v, _, _ in tr.sent] == ["pause", "resume", "abort"]
