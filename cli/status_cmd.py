@@ -10,13 +10,14 @@ from .common import add_cell_option
 def register(subparsers) -> None:
     p = subparsers.add_parser(
         "status", help="live status of the daemon, with keys to pause, resume, abort",
-        description="Follow the daemon's status (published at 10 Hz). On a terminal a live view: the "
-                    "current course (phase, progress, time left, planned and measured speed, laser "
-                    "set-point), the RSI link as the robot saw it, the queue with each course's verdict "
-                    "and the last events; the age of what is shown ('updated 0.3 s ago') and a red "
-                    "DAEMON SILENT when the daemon stops answering. Keys: p pause, r resume, a abort "
-                    "(asks to confirm with y), q quit — sent as 'layla pause/resume/abort' send them, "
-                    "with the cell's operator token (without it the view still shows everything). "
+        description="Follow the daemon's status (published at 10 Hz).\n\n"
+                    "On a terminal, a live view: the current course (phase, progress, time left, planned\n"
+                    "and measured speed, laser set-point), the RSI link as the robot saw it, the queue with\n"
+                    "each course's verdict and the last events. The first line says how old the status is\n"
+                    "('updated 0.3 s ago'); a red DAEMON SILENT when the daemon stops answering.\n"
+                    "Keys: p pause, r resume, a abort (asks; y to confirm), q quit — sent as\n"
+                    "'layla pause/resume/abort' send them, with the cell's operator token (without it the\n"
+                    "view still shows everything, the keys are refused).\n\n"
                     "Piped, or with --plain: one line per --period seconds.",
         epilog="examples:\n  layla status --cell cell.toml\n  layla status --plain --period 5 >> status.log\n"
                "  layla status --once",

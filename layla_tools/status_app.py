@@ -72,8 +72,6 @@ class StatusApp(App):
         self.seen = V.Seen()
         self.last_command = ""
         """The last command's answer, as shown (``> pause: …``)."""
-        self.sent: list[str] = []
-        """The verbs sent, in order (what the keys did)."""
 
     def compose(self) -> ComposeResult:
         yield Static(id="header")
@@ -148,7 +146,6 @@ class StatusApp(App):
     def _send(self, verb: str) -> None:
         from .client import ClientError
 
-        self.sent.append(verb)
         try:
             text = f"> {verb}: {self.commands.send(verb)}"
         except ClientError as e:
