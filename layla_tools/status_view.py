@@ -93,7 +93,7 @@ def state_text(seen: Seen, now: float, after: float = SILENT_AFTER, last_command
     from rich.text import Text
 
     st = seen.status
-    t = Text(overflow="ellipsis")
+    t = Text(no_wrap=True, overflow="ellipsis")
     if st is None:
         return t
     silent = seen.silent(now, after)
