@@ -715,7 +715,7 @@ def _summary_json(outcomes: list[dict], *, source: str, cell, cell_file: str | N
         "cell_file": cell_file,
         "robot": cell.robot.model,
         "requested_speed": speed,
-        "options": {"exact": options.exact, "reverse": options.reverse, "repair": options.repair, "dt": options.dt or cell.rsi.cycle_ms / 1000.0,
+        "options": {"exact": options.exact, "reverse": options.reverse, "repair": options.repair, "dt": options.sample_step(cell),
                     "max_deviation": (options.max_deviation if options.max_deviation is not None
                                       else cell.process.max_fit_deviation)},
         "units": "SI: lengths and deviations m, times s, speeds m/s; *_pct in % of the joint limit "

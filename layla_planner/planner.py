@@ -53,6 +53,10 @@ class PlanOptions:
     repair: bool = False
     """Apply the certain repairs of export defects (:mod:`.defects`) instead of refusing the course."""
 
+    def sample_step(self, cell: CellConfig) -> float:
+        """The sample step (s): ``dt``, else the cell's RSI cycle."""
+        return self.dt if self.dt is not None else cell.rsi.cycle_ms / 1000.0
+
 
 @dataclass
 class PlanResult:
@@ -97,7 +101,7 @@ def plan_course(course: Course, cell: CellConfig, robot: RobotModel | None = Non
         return t1
 
     robot = robot or cell.robot_model()
-    dt = options.dt if options.dt is not None else cell.rsi.cycle_ms / 1000.0
+    dt = options.sample_step(cell)
     proc = cell.process
     name = f"layer {course.layer} course {course.course}"
     v_req = float(options.speed if options.speed is not None else proc.laydown_speed)

@@ -617,7 +617,7 @@ def plan_laminate(index: LaminateIndex, cell: CellConfig, *, layers: list[int] |
     t_all = time.perf_counter()
     robot = robot or cell.robot_model()
     limits = transfer_limits(robot, cell.transfer)
-    dt = options.dt if options.dt is not None else cell.rsi.cycle_ms / 1000.0
+    dt = options.sample_step(cell)
     tcp = cell.tcp_matrix()
     stacking = stacking or resolve_stacking(index, cell, placement.stacking)
     if mold is None:
