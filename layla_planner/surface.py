@@ -298,14 +298,15 @@ def _basis_derivatives(t: np.ndarray, i: int, x: float) -> np.ndarray:
 def _span_polynomials(t: np.ndarray) -> np.ndarray:
     """Power-form coefficients (n_spans, DEGREE + 1 basis, DEGREE + 1 powers) of the B-splines
     of knots t on each non-empty span, in the span's unit coordinate ξ = (x − t_i)/(t_{i+1} − t_i):
-    the Taylor coefficients at the span start, B^(p)(t_i) hᵖ/p!."""
+    the Taylor coefficients at the span start, d^p B/dξ^p (0)/p!, from the knots in that
+    coordinate (so no power of the span length is formed)."""
     k = DEGREE
     spans = np.arange(k, len(t) - k - 1)
     fact = np.cumprod(np.concatenate(([1.0], np.arange(1.0, k + 1))))
     out = np.empty((len(spans), k + 1, k + 1))
     for s, i in enumerate(spans):
-        h = t[i + 1] - t[i]
-        out[s] = (_basis_derivatives(t, int(i), float(t[i])) * (h ** np.arange(k + 1) / fact)[:, None]).T
+        unit = (t - t[i]) / (t[i + 1] - t[i])
+        out[s] = (_basis_derivatives(unit, int(i), 0.0) / fact[:, None]).T
     return out
 
 
