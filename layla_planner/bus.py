@@ -404,7 +404,26 @@ def _close_all_at_exit() -> None:
         close_session(s)
 
 
+#: Set while a subprocess is started whose child runs a ``preexec_fn`` and then execs: it
+#: uses no session, so the fork warning does not apply (:func:`forking_to_exec`).
+_exec_follows = False
+
+
+@contextlib.contextmanager
+def forking_to_exec() -> Iterator[None]:
+    """Around ``subprocess.Popen(..., preexec_fn=...)``: the child execs, no warning."""
+    global _exec_follows
+    _exec_follows = True
+    try:
+        yield
+    finally:
+        _exec_follows = False
+
+
 def _warn_fork_child() -> None:
+    if _exec_follows:
+        _sessions.clear()
+        return
     with _sessions_lock:
         n = sum(1 for s in _sessions if not s.is_closed())
         _sessions.clear()  # the child must not try to close the parent's sessions

@@ -61,8 +61,11 @@ def spawn(procs: dict[str, subprocess.Popen], work: Path, name: str, argv: list[
     """Start a child process in its own session, output to ``work/<name>.log``."""
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     log = open(work / f"{name}.log", "w")
-    procs[name] = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, env=env, start_new_session=True,
-                                   preexec_fn=_die_with_parent if sys.platform == "linux" else None)
+    from layla_planner import bus
+
+    with bus.forking_to_exec():  # the child execs at once: the zenoh fork warning does not apply
+        procs[name] = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, env=env, start_new_session=True,
+                                       preexec_fn=_die_with_parent if sys.platform == "linux" else None)
     return procs[name]
 
 
