@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import asyncio
 import gc
+import hashlib
 import logging
 import multiprocessing
 import os
@@ -371,7 +372,8 @@ class Executor:
                             planned_speed=r.traj.info.laydown_speed, tcp=self.tcp,
                             cycle_ms=self.cell.rsi.cycle_ms, interrupted_at_s=interrupted_at,
                             tolerance=self.cell.tolerance, normals_source=r.traj.info.normals_source,
-                            repairs=list(r.traj.info.repairs))
+                            repairs=list(r.traj.info.repairs), reversed=job.reversed, cell=self.cell.name,
+                            trajectory_digest=hashlib.sha256(r.traj.q).hexdigest())
             try:
                 summary = await asyncio.get_running_loop().run_in_executor(
                     record_pool(), partial(write_course_record_by_name, d, rows, robot_name=self.robot.name,

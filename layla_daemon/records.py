@@ -127,6 +127,14 @@ class CourseSummary(msgspec.Struct, kw_only=True):
     source: str
     layer: int
     course: int
+    reversed: bool | None = None
+    """Laid against the order of the file's waypoints (None: a record from before it was kept)."""
+    cell: str = ""
+    """The cell (its name) the course was laid in."""
+    cycle_ms: int = 4
+    """The RSI cycle of the record's rows, ms."""
+    trajectory_digest: str = ""
+    """SHA-256 of the planned joint samples streamed (the queue keeps the trajectory itself)."""
     outcome: str
     """done | deviated (laid completely, outside a tolerance: see ``deviations``) | interrupted | failed"""
     deviations: list[str] = []
@@ -186,7 +194,8 @@ def write_course_record(directory: Path, rows: dict[str, np.ndarray], *, job_id:
                         finished: float, planned_speed: float, robot: RobotModel, tcp: np.ndarray,
                         cycle_ms: int = 4, interrupted_at_s: float | None = None,
                         tolerance: ToleranceConfig | None = None, written: int = 0,
-                        normals_source: str = "", repairs: list[str] | None = None) -> CourseSummary:
+                        normals_source: str = "", repairs: list[str] | None = None,
+                        reversed: bool | None = None, cell: str = "", trajectory_digest: str = "") -> CourseSummary:
     """Write the CSV and JSON of one course from its recorded rows; returns the summary.
 
     A course laid completely (``outcome`` "done") is judged against ``tolerance``: its
@@ -224,6 +233,7 @@ def write_course_record(directory: Path, rows: dict[str, np.ndarray], *, job_id:
         outcome = "deviated"
     summary = CourseSummary(
         job_id=job_id, source=source, layer=layer, course=course, outcome=outcome, reason=reason,
+        reversed=reversed, cell=cell, cycle_ms=cycle_ms, trajectory_digest=trajectory_digest,
         deviations=deviations, normals_source=normals_source, repairs=list(repairs or []), speed_in_tolerance=share, path_error_max=path_err, robot_late=robot_late,
         started=started, finished=finished, ticks=n, deposit_ticks=int(dep.sum()), planned_speed=planned_speed,
         measured_speed_mean=float(meas.mean()) if meas.size else 0.0,

@@ -240,8 +240,9 @@ def replan(summary: dict[str, Any], cell, robot: RobotModel | None = None,
            cmd0: np.ndarray | None = None) -> tuple[PlanData, list[str]]:
     """Re-plan the course a record came from (laminate file named in its summary).
 
-    The record does not say whether the course was laid reversed: with the record's first
-    command ``cmd0`` both directions are tried and the one that starts there is kept.
+    The record says whether the course was laid reversed; records from before it did are
+    re-planned both ways, and with the record's first command ``cmd0`` the direction that
+    starts there is kept.
     Returns (plan, warnings).
     """
     from layla_planner.laminate import index_laminate
@@ -271,7 +272,8 @@ def replan(summary: dict[str, Any], cell, robot: RobotModel | None = None,
     robot = robot or cell.robot_model()
     warnings: list[str] = []
     best: tuple[float, PlanData] | None = None
-    for rev in (False, True):
+    known = summary.get("reversed")
+    for rev in ((bool(known),) if known is not None else (False, True)):
         res = plan_course(course, cell, robot, PlanOptions(reverse=rev, repair=repair), mold=mold)
         plan = PlanData.from_result(res, res.course or course, reversed=rev)  # as repaired
         if cmd0 is None:

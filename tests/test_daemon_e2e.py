@@ -348,3 +348,13 @@ def test_a_12_ms_cell_plans_and_lays_at_its_own_cycle(tmp_path):
         assert use.within(), str(use)
         if job.state == "done":
             assert rec["measured_speed_mean"] == pytest.approx(rec["planned_speed"], rel=0.01)
+        # the record says what was laid: direction, cell, cycle, and which plan (the queue keeps it)
+        import hashlib
+
+        from layla_daemon.queue import CourseQueue
+        from layla_planner.trajectory import decode
+
+        with CourseQueue(c.queue) as q:
+            streamed = decode(q.load_trajectory(job.id))
+        assert (rec["reversed"], rec["cell"], rec["cycle_ms"]) == (False, c.name, 12)
+        assert rec["trajectory_digest"] == hashlib.sha256(streamed.q).hexdigest()
