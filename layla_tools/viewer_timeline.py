@@ -245,9 +245,15 @@ def build_planned(cell, laminate: str | Path, layer: int | list[int] | None = No
 
     from layla_planner.placement import course_as_laid, resolve_stacking
 
+    from layla_planner.surface import SurfaceError, laminate_mold
+
     robot = cell.robot_model()
     index = index_laminate(laminate)
     stacking = resolve_stacking(index, cell, "auto")
+    try:  # on the mold `layla plan` and the daemon lay it on (the cell's mesh, else reconstructed)
+        mold = laminate_mold(index, cell, stacking.mode, mesh=cell.mold.mesh)
+    except SurfaceError as e:
+        raise ViewerError(str(e)) from None
     entries = index.select(layer, courses)
     layers = list(dict.fromkeys(e.layer for e in entries))
     lines = layer_courses(index, layers)
@@ -263,7 +269,8 @@ def build_planned(cell, laminate: str | Path, layer: int | list[int] | None = No
         item = CourseItem(key, "planned")
         items.append(item)
         try:
-            res = plan_course(course_as_laid(index, e.layer, e.course, cell, stacking=stacking), cell, robot, options)
+            res = plan_course(course_as_laid(index, e.layer, e.course, cell, stacking=stacking), cell, robot, options,
+                              mold=mold)
         except PlanningError as err:
             item.state, item.reason = "failed", str(err)
             continue

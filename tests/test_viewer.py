@@ -441,3 +441,34 @@ def test_state_colours_cover_queue_states():
 
     assert set(STATES) <= set(STATE_COLORS)
     assert ROBOT_COLOR == (255, 102, 0)
+
+
+def test_planned_playback_lays_a_curved_course_on_the_mold_the_daemon_uses():
+    """`layla view` re-plans a three-column curved course on the mold reconstructed from its
+    file — the course the daemon lays (planner process, client's course data) — not on the
+    file's terraced heights: the deposit starts and ends at the same TCP positions."""
+    from layla_tools.client import course_data
+    from layla_planner import bus
+    from layla_planner.cell import default_cell
+    from layla_planner.kinematics import fk_tcp
+    from layla_planner.messages import CourseSpec, PlanReply, PlanRequest
+    from layla_planner.service import PlannerService
+    from layla_planner.trajectory import DEPOSIT, decode
+    from layla_tools.viewer_timeline import lam_points
+
+    cell = default_cell()
+    src = resolve_laminate("demoCurved")
+    scenario = build_planned(cell, src, 1, [3])
+    (key,) = scenario.paths
+    approach, retract = scenario.paths[key]
+    (item,) = course_data([CourseSpec(source=str(src), layer=1, course=3)], cell)
+    req = PlanRequest(job_id=1, source=item.source, layer=item.layer, course=item.course, points=item.points,
+                      normals=item.normals, lines=item.lines, mold=item.mold)
+    reply = bus.unpack(PlannerService(cell).handle(bus.pack(req)), PlanReply)
+    assert reply.ok, reply.error
+    traj = decode(reply.trajectory)
+    assert traj.info.normals_source == "reconstructed" and traj.info.height_correction > 0.5e-3
+    dep = np.flatnonzero(traj.phase_array() == DEPOSIT)
+    ends = lam_points(cell.laminate_matrix(), fk_tcp(cell.robot_model(), traj.q_array()[dep[[0, -1]]],
+                                                     cell.tcp_matrix())[:, :3, 3])
+    assert np.abs(approach[-1] - ends[0]).max() < 1e-6 and np.abs(retract[0] - ends[1]).max() < 1e-6
