@@ -921,7 +921,7 @@ def _mold(args, index, cell, stacking, offset, yaw):
     if args.mold and not Path(args.mold).is_file():
         raise CommandError(f"--mold {args.mold}: no such file")
     try:
-        return laminate_mold(index, cell, stacking.mode, offset, yaw, mesh=mesh)
+        return laminate_mold(index, cell, stacking.mode, offset, yaw, mesh=mesh, repair=args.repair)
     except SurfaceError as e:
         raise CommandError(str(e)) from None
 

@@ -367,7 +367,11 @@ class Executor:
         async def write() -> None:
             if r.flushing is not None:
                 await asyncio.wait([r.flushing])
-            job_args = dict(written=r.csv_rows, job_id=job.id, source=job.source, layer=job.layer, course=job.course, outcome=outcome,
+            try:
+                _, repair = await self.db("load_plan_options", job.id)
+            except Exception:  # the record is written anyway; the report then infers it
+                repair = bool(r.traj.info.repairs)
+            job_args = dict(repair=bool(repair), written=r.csv_rows, job_id=job.id, source=job.source, layer=job.layer, course=job.course, outcome=outcome,
                             reason=reason, started=r.started or finished, finished=finished,
                             planned_speed=r.traj.info.laydown_speed, tcp=self.tcp,
                             cycle_ms=self.cell.rsi.cycle_ms, interrupted_at_s=interrupted_at,

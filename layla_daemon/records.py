@@ -168,6 +168,8 @@ class CourseSummary(msgspec.Struct, kw_only=True):
     (six-column waypoints) (:attr:`layla_planner.trajectory.TrajectoryInfo.normals_source`)."""
     repairs: list[str] = []
     """Export defects the planner repaired (``--repair``), each with its file line."""
+    repair: bool = False
+    """Planned with ``--repair`` (the mold of the file was fitted to the repaired courses too)."""
     interrupted_at_s: float | None = None
     """Arc length of the last commanded sample when the course was interrupted, m."""
     late_replies: int
@@ -195,7 +197,8 @@ def write_course_record(directory: Path, rows: dict[str, np.ndarray], *, job_id:
                         cycle_ms: int = 4, interrupted_at_s: float | None = None,
                         tolerance: ToleranceConfig | None = None, written: int = 0,
                         normals_source: str = "", repairs: list[str] | None = None,
-                        reversed: bool | None = None, cell: str = "", trajectory_digest: str = "") -> CourseSummary:
+                        reversed: bool | None = None, cell: str = "", trajectory_digest: str = "",
+                        repair: bool = False) -> CourseSummary:
     """Write the CSV and JSON of one course from its recorded rows; returns the summary.
 
     A course laid completely (``outcome`` "done") is judged against ``tolerance``: its
@@ -233,7 +236,7 @@ def write_course_record(directory: Path, rows: dict[str, np.ndarray], *, job_id:
         outcome = "deviated"
     summary = CourseSummary(
         job_id=job_id, source=source, layer=layer, course=course, outcome=outcome, reason=reason,
-        reversed=reversed, cell=cell, cycle_ms=cycle_ms, trajectory_digest=trajectory_digest,
+        reversed=reversed, cell=cell, cycle_ms=cycle_ms, trajectory_digest=trajectory_digest, repair=repair,
         deviations=deviations, normals_source=normals_source, repairs=list(repairs or []), speed_in_tolerance=share, path_error_max=path_err, robot_late=robot_late,
         started=started, finished=finished, ticks=n, deposit_ticks=int(dep.sum()), planned_speed=planned_speed,
         measured_speed_mean=float(meas.mean()) if meas.size else 0.0,

@@ -623,7 +623,8 @@ def plan_laminate(index: LaminateIndex, cell: CellConfig, *, layers: list[int] |
     if mold is None:
         from .surface import laminate_mold
 
-        mold = laminate_mold(index, cell, stacking.mode, placement.offset, placement.yaw_deg, mesh=cell.mold.mesh)
+        mold = laminate_mold(index, cell, stacking.mode, placement.offset, placement.yaw_deg, mesh=cell.mold.mesh,
+                             repair=options.repair)
     box = box or MoldBox.from_index(index, cell, placement, stacking)
     ranks = {layer: k + 1 for k, layer in enumerate(index.layers())}
     q_home = cell.home()

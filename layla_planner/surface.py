@@ -505,7 +505,7 @@ class Mold:
 
 
 def laminate_mold(index, cell, stacking: str = "none", offset=(0.0, 0.0, 0.0), yaw_deg: float = 0.0,
-                  mesh: str | Path | None = None) -> Mold:
+                  mesh: str | Path | None = None, repair: bool = False) -> Mold:
     """The mold of a laminate file (:class:`~layla_planner.laminate.LaminateIndex`).
 
     Args:
@@ -513,14 +513,25 @@ def laminate_mold(index, cell, stacking: str = "none", offset=(0.0, 0.0, 0.0), y
             surface) or ``"none"``.
         offset, yaw_deg: placement (see :mod:`layla_planner.placement`); the mesh moves with it.
         mesh: mold mesh file in the laminate frame, or None to reconstruct from the waypoints.
+        repair: the courses are planned repaired (``--repair``): their repaired waypoints shape
+            the reconstructed mold too (a course stored with its columns sorted on its own lies
+            elsewhere than it is laid); a course without a certain repair keeps its own.
     """
+    from .defects import screen_course
+    from .pathsearch import PlanningError
     from .placement import placement_matrix, prepare_course
 
     layers = index.layers()
     ranks = {layer: k + 1 for k, layer in enumerate(layers)}
     by_layer: dict[int, list[np.ndarray]] = {la: [] for la in layers}
     for e in index.entries:
-        c = prepare_course(index.read(e), 1, cell, "none", offset, yaw_deg)
+        raw = index.read(e)
+        if repair:
+            try:
+                raw, _ = screen_course(raw, cell.process.min_course_length, repair=True)
+            except PlanningError:
+                pass  # refused when planned: its waypoints as given
+        c = prepare_course(raw, 1, cell, "none", offset, yaw_deg)
         by_layer[e.layer].append(c.points)
     pts = {la: np.concatenate(v) for la, v in by_layer.items() if v}
     every = np.concatenate(list(pts.values()))

@@ -145,7 +145,7 @@ def course_data(specs, cell, limits=None, repair: bool = False):
             stacking = resolve_stacking(idx, cell, "auto")
             try:
                 mesh = cell.mold.mesh
-                surface = (laminate_mold(idx, cell, stacking.mode, mesh=mesh), file_digest(mesh) if mesh else "")
+                surface = (laminate_mold(idx, cell, stacking.mode, mesh=mesh, repair=repair), file_digest(mesh) if mesh else "")
             except SurfaceError as e:
                 raise ClientError(str(e)) from None
             f = files[sp.source] = (idx, stacking, MoldBox.from_index(idx, cell, Placement(), stacking), surface)

@@ -263,12 +263,12 @@ def replan(summary: dict[str, Any], cell, robot: RobotModel | None = None,
     stacking = resolve_stacking(idx, cell, "auto")
     course = course_as_laid(idx, int(summary["layer"]), int(summary["course"]), cell, stacking=stacking)
     # on the mold it was laid on (the record says which kind), repaired if it was
+    repair = bool(summary.get("repair") or summary.get("repairs"))  # older records: only what was repaired
     mold = None
     if summary.get("normals_source") in ("reconstructed", "mesh"):
         from layla_planner.surface import laminate_mold
 
-        mold = laminate_mold(idx, cell, stacking.mode, mesh=cell.mold.mesh)
-    repair = bool(summary.get("repairs"))
+        mold = laminate_mold(idx, cell, stacking.mode, mesh=cell.mold.mesh, repair=repair)
     robot = robot or cell.robot_model()
     warnings: list[str] = []
     best: tuple[float, PlanData] | None = None

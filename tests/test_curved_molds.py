@@ -136,3 +136,27 @@ def test_stacked_layer_lies_one_ply_above_the_mold(tmp_path):
     h = measure(res, mold, xys[2])["height"]
     dep = res.trajectory.phase_array() == DEPOSIT
     assert np.abs(h[dep] - t).max() <= 0.3e-3
+
+
+def test_with_repair_the_mold_is_fitted_to_the_courses_as_repaired(tmp_path):
+    """`--repair` lays the repaired courses, so the mold reconstructed from the file is fitted to
+    them too: the same surface as from the file `layla check --repair --out` writes — not the
+    one the mis-paired waypoints (demoCurved's −45° ply, columns sorted on their own) shape."""
+    from cli.common import resolve_laminate
+    from cli.main import main
+    from layla_planner.placement import resolve_stacking
+
+    src = resolve_laminate("demoCurved")
+    fixed = tmp_path / "fixed.txt"
+    assert main(["check", str(src), "--repair", "--out", str(fixed)]) in (0, 1)
+    idx, idx_fixed = index_laminate(src), index_laminate(fixed)
+    mode = resolve_stacking(idx, CELL, "auto").mode
+    as_repaired = laminate_mold(idx, CELL, mode, repair=True)
+    from_fixed = laminate_mold(idx_fixed, CELL, mode)
+    as_given = laminate_mold(idx, CELL, mode)
+    pts = np.concatenate([idx.read(e).points[:, :2] for e in idx.entries])
+    xy = pts[::7]
+    h = {name: m.surface_of(2).height(xy) for name, m in
+         (("repaired", as_repaired), ("fixed", from_fixed), ("given", as_given))}
+    assert np.abs(h["repaired"] - h["fixed"]).max() < 1e-9
+    assert np.abs(h["repaired"] - h["given"]).max() > 0.05e-3  # the repair really moves the mold

@@ -51,7 +51,7 @@ def _as_layla_plan(path, layer: int, course: int, cell, mesh=None, repair: bool 
     """What `layla plan FILE --layer L --course C` plans (stacking auto, the file's mold)."""
     idx = index_laminate(path)
     stacking = resolve_stacking(idx, cell, "auto")
-    mold = laminate_mold(idx, cell, stacking.mode, mesh=mesh)
+    mold = laminate_mold(idx, cell, stacking.mode, mesh=mesh, repair=repair)
     return plan_course(course_as_laid(idx, layer, course, cell, stacking=stacking), cell, ROBOT,
                        PlanOptions(repair=repair), mold=mold).trajectory
 
