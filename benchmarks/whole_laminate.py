@@ -90,7 +90,7 @@ def run_once(f: Path, out: Path) -> dict:
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     t0 = time.perf_counter()
     proc = subprocess.Popen([sys.executable, "-m", "cli", "plan", str(f), "-q", "-j", "0", "-o", f"{out}/"],
-                            env=env, stdout=subprocess.DEVNULL)
+                            env=env, cwd=ROOT, stdout=subprocess.DEVNULL)
     peak_rss = peak_pss = 0
     used: dict[int, float] = {}  # CPU time of every process of the tree, as last seen
     while proc.poll() is None:
