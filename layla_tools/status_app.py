@@ -62,7 +62,8 @@ class StatusApp(App):
     #events { height: 1fr; min-height: 3; }
     """
     BINDINGS = [Binding("p", "send('pause')", "pause"), Binding("r", "send('resume')", "resume"),
-                Binding("a", "abort", "abort…"), Binding("q", "quit", "quit")]
+                Binding("a", "abort", "abort…"), Binding("q", "quit", "quit"),
+                Binding("ctrl+c", "quit", show=False, priority=True)]  # leave as every `layla` command does
 
     def __init__(self, source, commands=None, *, silent_after: float = V.SILENT_AFTER,
                  clock: Callable[[], float] = time.monotonic, duration: float | None = None) -> None:

@@ -122,6 +122,8 @@ def test_no_speed_error_during_approach():
             text = screen_text(app)
             assert "measured 24.0 mm/s" in text and "%" not in text.split("measured 24.0 mm/s")[1].split("\n")[0]
             assert "laser set-point 0 %" in text
+            await pilot.press("ctrl+c")  # leaves, as every `layla` command does
+            await until(pilot, lambda: app.return_code is not None, "Ctrl-C leaving")
 
     asyncio.run(main())
 
