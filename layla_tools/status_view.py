@@ -65,8 +65,9 @@ def _counts(queue: dict[str, int]) -> str:
     return ", ".join(f"{k} {v}" for k, v in queue.items() if v) or "empty"
 
 
-def header_text(seen: Seen, now: float, after: float = SILENT_AFTER):
-    """First line: cell, state, how old the status is; DAEMON SILENT (red) when it is too old."""
+def header_text(seen: Seen, now: float, after: float = SILENT_AFTER, snapshot: bool = False):
+    """First line: cell, state, how old the status is; DAEMON SILENT (red) when it is too old.
+    ``snapshot``: a status printed once, just received: its time of day instead of its age."""
     from rich.text import Text
 
     st = seen.status
@@ -79,7 +80,9 @@ def header_text(seen: Seen, now: float, after: float = SILENT_AFTER):
     t.append(st.state + (" (paused)" if st.paused and st.state != "paused" else ""),
              style=STATE_STYLE.get(st.state, "white"))
     age = seen.age(now)
-    if seen.silent(now, after):
+    if snapshot:
+        t.append(f"   at {time.strftime('%H:%M:%S', time.localtime(st.time))}", style="dim")
+    elif seen.silent(now, after):
         t.append("  ")
         t.append(" DAEMON SILENT ", style="bold white on red")
         t.append(f" no status for {fmt_age(age)}", style="bold red")
@@ -247,9 +250,8 @@ def render(st):
     from rich.console import Group
     from rich.panel import Panel
 
-    seen = Seen(st, 0.0)
-    return Group(header_text(seen, 0.0), state_text(seen, 0.0),
-                 Panel(course_text(st), title="course"), Panel(rsi_text(seen, 0.0), title="RSI"),
+    seen = Seen(st, 0.0)  # just received
+    return Group(header_text(seen, 0.0, snapshot=True), state_text(seen, 0.0), Panel(course_text(st), title="course"), rsi_text(seen, 0.0),
                  Panel(queue_table(st, rows=8), title=queue_title(st)), Panel(events_text(st, 5), title="events"))
 
 

@@ -243,3 +243,20 @@ def test_pause_key_pauses_a_real_daemon(tmp_path):
         asyncio.run(main())
         st = c.status()
         assert st.paused and "paused by the operator" in st.holding_reason
+
+
+def test_once_snapshot_at_80_columns():
+    """`layla status --once` on a terminal (and the demo's view): the same texts, whole numbers,
+    the status's time of day rather than an age."""
+    from rich.console import Console
+
+    from layla_tools.status_view import render
+
+    st = busy_status()
+    con = Console(width=80, record=True, file=open("/dev/null", "w"))
+    con.print(render(st))
+    text = con.export_text()
+    assert f"at {time.strftime('%H:%M:%S', time.localtime(st.time))}" in text and "updated" not in text
+    for want in ("139.1 / 273.6 mm", "error -0.12 %", "IPOC gaps 2", "1235", "L3 C17 started"):
+        assert want in text, want
+    assert not re.search(r"\d…", text)
