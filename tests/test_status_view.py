@@ -3,6 +3,7 @@ at 80×24, that it says DAEMON SILENT when statuses stop, that its keys send the
 through a transport double, and once against a real daemon."""
 
 import asyncio
+import io
 import re
 import threading
 import time
@@ -253,7 +254,7 @@ def test_once_snapshot_at_80_columns():
     from layla_tools.status_view import render
 
     st = busy_status()
-    con = Console(width=80, record=True, file=open("/dev/null", "w"))
+    con = Console(width=80, record=True, file=io.StringIO())
     con.print(render(st))
     text = con.export_text()
     assert f"at {time.strftime('%H:%M:%S', time.localtime(st.time))}" in text and "updated" not in text
