@@ -637,8 +637,14 @@ class Executor:
             stream.drop_pending()
             return "stopped (the robot was at rest or about to be)"
         playing = next((r for r in self.running if r.segment.id == cur.id), None)
-        after = stream.history_before(at)
-        stop, why = self._stop_from(cur, at, playing)
+        if stream.frozen:
+            # the robot stands still at the sample it holds (several held cycles): the stop is to
+            # stay there, checked after the robot's own view of the hold
+            held = cur.q[at - 1:at]
+            after, stop, why = np.repeat(held, 3, axis=0), (held, cur.s[at - 1:at]), ""
+        else:
+            after = stream.history_before(at)
+            stop, why = self._stop_from(cur, at, playing)
         if stop is None:
             if playing is not None:
                 playing.outcome, playing.reason = "interrupted", f"abort: {why}; the course ran to its end"

@@ -254,9 +254,11 @@ class CommandStream:
         must have been checked to follow samples ``at−3 … at−1`` (:meth:`history_before`),
         else :class:`UncheckedBlock` is raised and nothing changes."""
         cur = self.current
-        if self.frozen and at == self.index and seg.after is not None and \
-                np.array_equal(seg.after, np.repeat(cur.q[at - 1:at], 3, axis=0)):
-            pass  # a block after a hold: checked against the robot's view (at rest at sample at − 1)
+        if self.frozen:  # the robot stands still at sample index − 1: only a block from that rest
+            if not (at == self.index and seg.after is not None and
+                    np.array_equal(seg.after, np.repeat(cur.q[at - 1:at], 3, axis=0))):
+                raise UncheckedBlock(f"{seg.kind} segment {seg.id} was not checked from the rest the robot holds "
+                                     f"at (sample {self.index - 1}); not spliced")
         elif not self.index <= at <= cur.n or at < 1:
             raise UncheckedBlock(f"cannot splice at sample {at}: samples up to {self.index - 1} of "
                                  f"{cur.n} are sent")

@@ -228,6 +228,36 @@ def test_heavy_packet_loss_is_counted_as_the_robot_counted_it_and_never_steps(tm
             assert rec["ipoc_gaps"] > 0
 
 
+def test_abort_while_the_robot_stands_still_after_held_cycles_keeps_it_there(tmp_path):
+    """The robot gets no reply it can take for 0.3 s mid-deposit (it stands still, its Delay
+    climbing) and the operator aborts meanwhile: the stop is to stay where it stands — checked
+    from that rest — not a stop planned from speed, which restarted the robot with a step its
+    watchdog stopped (the fault campaign's 'axes blocked' row: the following-error abort came
+    during a hold)."""
+    with Cell(tmp_path) as c:
+        emu = c.start_all(["--stall-at", "6.0", "--stall-kind", "replies", "--stall-for", "0.3"], log=True)
+        ids = c.enqueue([(1, 8)])
+        c.resume()
+        c.wait_for(lambda: c.status().rsi.delay >= 3, 60, "the robot to hold several cycles")
+        reply = c.call("abort")
+        assert reply.ok, reply.message
+        # (the hold may come in the transfer to the course or in the course: the job is then
+        # left ready or interrupted)
+        job = c.wait_for(lambda: (j := c.jobs()[ids[0]]).state in ("interrupted", "ready") and j, 30,
+                         "the job to be stopped")
+        assert job.state == "ready" or "aborted by the operator" in job.reason, job.reason
+        time.sleep(1.0)
+        assert emu.status == "running", emu.stop_reason
+        c.stop_emulator()
+        robot = robot_log(emu)
+        assert robot.held_runs().sum() >= 3
+        for a, b, use in robot.usage_from_rests(ROBOT):
+            assert use.within(), f"rows {a}..{b}: {use}"
+        # it stayed where it stood: from the hold on, the commands do not move
+        first = int(np.flatnonzero(robot.held_runs())[0])
+        assert np.abs(robot.cmd[first:] - robot.cmd[first]).max() < 1e-9
+
+
 def test_a_full_records_disk_is_a_fault_and_nothing_stays_executing(tmp_path):
     """The records directory fills up mid-course (a 160 kB tmpfs): the course is laid, its job is
     never left 'executing' nor called 'done', the daemon faults and holds after it."""

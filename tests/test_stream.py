@@ -76,6 +76,26 @@ def test_no_resend_steps_back_from_a_hold():
     assert not st.resend()
 
 
+def test_a_frozen_stream_splices_only_a_block_from_the_rest_the_robot_holds_at():
+    """While frozen the robot stands still at the held sample: a stop checked against the
+    commands streamed before (moving) would restart it with a step — refused; a block checked
+    after three times the held sample is spliced."""
+    st = CommandStream(START, START)
+    add(st, (10,))
+    for _ in range(5):
+        st.next_sample()
+    assert st.resend() and st.freeze() == 3
+    at = st.index
+    moving = make_segment("stop", START + 0.0045, START, after=st.history_before(at))
+    with pytest.raises(UncheckedBlock):
+        st.replace_rest(at, moving)
+    held = st.current.q[at - 1:at]
+    st.replace_rest(at, make_segment("stop", held, START, after=np.repeat(held, 3, axis=0)))
+    assert not st.frozen
+    got = [st.next_sample() for _ in range(2)]  # the stop (at the held sample), then holding there
+    assert [s.kind for s, _ in got] == ["stop", "stop"] and all(np.array_equal(s.q[i], held[0]) for s, i in got)
+
+
 def test_datagram_carries_the_correction_and_the_ipoc():
     st = CommandStream(START, START)
     add(st, (2, 0.5))
