@@ -16,6 +16,7 @@ from textual import work
 from textual.app import App, ComposeResult
 from textual.binding import Binding
 from textual.containers import Vertical
+from textual.css.query import NoMatches
 from textual.screen import ModalScreen
 from textual.widgets import Footer, Static
 
@@ -121,6 +122,12 @@ class StatusApp(App):
         self.redraw()
 
     def redraw(self) -> None:
+        try:
+            self._redraw()
+        except (NoMatches, IndexError):  # a timer or a worker's last status while the app shuts down
+            pass
+
+    def _redraw(self) -> None:
         now, st = self.clock(), self.seen.status
         q = self.screen_stack[0].query_one  # the view's screen, also while the abort question is up
         q("#header", Static).update(V.header_text(self.seen, now, self.silent_after))

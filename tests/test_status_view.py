@@ -107,6 +107,7 @@ def test_fits_80x24_with_every_panel_and_whole_numbers():
             assert not re.search(r"\d…", text), f"a number is cut:\n{text}"
             # the footer (keys) is the last row: nothing pushed below the screen
             assert "quit" in lines[-1] and "pause" in lines[-1]
+        app.redraw()  # a refresh tick racing the shutdown finds no widgets: not an error
 
     asyncio.run(main())
 
