@@ -243,10 +243,13 @@ class Executor:
         last_ak = stream.current.ak[min(max(stream.index - 1, 0), stream.current.n - 1)]
         asyncio.ensure_future(self._explain_silence(self.endpoint.last_delay, last_ak,
                                                     stop_sent=self._final is not None and stream.current is self._final))
-        for r in self.running:
-            if r.started is not None and not r.outcome:
-                self._finish(r, "interrupted", f"the robot stopped sending RSI packets ({gap * 1e3:.0f} ms "
-                             f"without a packet) during {self._phase_name(r)}")
+        for r in list(self.running):
+            if r.started is None:
+                continue
+            link = f"the robot stopped sending RSI packets ({gap * 1e3:.0f} ms without a packet) during " \
+                   f"{self._phase_name(r)}"
+            # a course already being stopped (abort, following error) ends here too: never left executing
+            self._finish(r, r.outcome or "interrupted", f"{r.reason}; then {link}" if r.outcome else link)
         self.running.clear()
         self.state = "disconnected"
         self.message = "waiting for the robot"

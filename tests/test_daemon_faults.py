@@ -258,6 +258,24 @@ def test_abort_while_the_robot_stands_still_after_held_cycles_keeps_it_there(tmp
         assert np.abs(robot.cmd[first:] - robot.cmd[first]).max() < 1e-9
 
 
+def test_a_robot_lost_while_its_course_is_being_stopped_leaves_no_job_executing(tmp_path):
+    """The operator aborts mid-deposit and the robot goes silent during the stop (e-stop,
+    cable): the course ends interrupted, saying both, with its record — it was left
+    'executing' for ever (the fault campaign's 'axes blocked' row: data lost 1)."""
+    with Cell(tmp_path) as c:
+        emu = c.start_all()
+        ids = c.enqueue([(3, 7)])
+        c.resume()
+        c.wait_deposit()
+        assert c.call("abort").ok
+        emu.proc.kill()  # during the stop along the course
+        job = c.wait_final(ids, timeout=60)[ids[0]]
+        assert job.state == "interrupted", job.reason
+        assert "aborted by the operator" in job.reason and "stopped sending RSI packets" in job.reason, job.reason
+        rec = c.record(job)
+        assert rec["outcome"] == "interrupted" and rec["interrupted_at_s"] == job.interrupted_at_s
+
+
 def test_a_full_records_disk_is_a_fault_and_nothing_stays_executing(tmp_path):
     """The records directory fills up mid-course (a 160 kB tmpfs): the course is laid, its job is
     never left 'executing' nor called 'done', the daemon faults and holds after it."""
