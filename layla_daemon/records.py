@@ -35,6 +35,30 @@ def record_paths(directory: Path, layer: int, course: int, job_id: int) -> tuple
     return Path(directory) / f"{stem}.csv", Path(directory) / f"{stem}.json"
 
 
+def read_course_csv(csv_path: str | Path, need: tuple[str, ...] = ("t", "ipoc", "phase")) -> dict[str, np.ndarray]:
+    """The one reader of a course record CSV (:func:`append_record_rows` writes it): every
+    column by name — ``phase`` as strings, ``ipoc`` and ``delay`` as int64, the rest float
+    (joints rad, ``t`` and ``s`` SI). Columns of older records that are missing are absent.
+    Raises ValueError naming the file when a column of ``need`` is missing or a row is malformed."""
+    csv_path = Path(csv_path)
+    with open(csv_path) as f:
+        head = f.readline().strip().split(",")
+        rows = [line.rstrip("\n").split(",") for line in f if line.strip()]
+    missing = [c for c in need if c not in head]
+    if missing:
+        raise ValueError(f"{csv_path}: not a LayLa course record (no column {', '.join(missing)})")
+    out: dict[str, np.ndarray] = {}
+    for i, name in enumerate(head):
+        try:
+            vals = [r[i] for r in rows]
+            out[name] = (np.array(vals, dtype=str) if name == "phase" else
+                         np.array(vals, dtype=np.float64).astype(np.int64) if name in ("ipoc", "delay") else
+                         np.array(vals, dtype=np.float64))
+        except (IndexError, ValueError) as e:
+            raise ValueError(f"{csv_path}: malformed row in column {name!r}: {e}") from None
+    return out
+
+
 def append_record_rows(csv_path: Path, rows: dict[str, np.ndarray], t0_ipoc: int, header: bool) -> int:
     """Append recorded rows to a course CSV (with the header first when ``header``), flushed
     to the OS and fsync'ed so that a daemon killed right after loses none of them; returns

@@ -256,9 +256,6 @@ class Cell:
         return json.loads((Path(job.record_dir) / f"L{job.layer}_C{job.course}_job{job.id}.json").read_text())
 
     def record_csv(self, job) -> dict[str, np.ndarray]:
-        import csv
+        from layla_daemon.records import read_course_csv
 
-        rows = list(csv.reader(open(Path(job.record_dir) / f"L{job.layer}_C{job.course}_job{job.id}.csv")))
-        head, body = rows[0], rows[1:]
-        out = {h: [r[i] for r in body] for i, h in enumerate(head)}
-        return {h: (np.array(v) if h == "phase" else np.array(v, float)) for h, v in out.items()}
+        return read_course_csv(Path(job.record_dir) / f"L{job.layer}_C{job.course}_job{job.id}.csv")

@@ -73,6 +73,7 @@ from layla_planner.transforms import inverse
 from layla_planner.verify import polyline_distance
 
 from layla_daemon.estimator import smooth_record, tcp_speeds
+from layla_daemon.records import read_course_csv
 
 __all__ = [
     "REFERENCE", "RecordData", "PlanData", "CourseReport", "DelayEstimate",
@@ -167,32 +168,21 @@ def read_record(csv_path: str | Path) -> RecordData:
     Columns are found by name; an optional per-row ``delay`` column (the robot's ``Delay``) is
     used when present (late cycles the robot saw but the daemon's latency did not show)."""
     csv_path = Path(csv_path)
-    with open(csv_path) as f:
-        header = f.readline().strip().split(",")
-        rows = [line.rstrip("\n").split(",") for line in f if line.strip()]
-    need = ["t", "ipoc", "phase", *(f"cmd_a{i}" for i in range(1, 7)), *(f"act_a{i}" for i in range(1, 7)),
-            "latency_us"]
-    missing = [c for c in need if c not in header]
-    if missing:
-        raise ValueError(f"{csv_path}: not a LayLa course record (no column {', '.join(missing)})")
-    if not rows:
+    need = ("t", "ipoc", "phase", *(f"cmd_a{i}" for i in range(1, 7)), *(f"act_a{i}" for i in range(1, 7)),
+            "latency_us")
+    cols = read_course_csv(csv_path, need)
+    if not len(cols["ipoc"]):
         raise ValueError(f"{csv_path}: the record has no rows")
-    col = {c: header.index(c) for c in header}
-    ph = col["phase"]
-    try:
-        num = np.array([[float(x) if i != ph else 0.0 for i, x in enumerate(r)] for r in rows])
-    except ValueError as e:
-        raise ValueError(f"{csv_path}: malformed row: {e}") from None
     summary = {}
     js = csv_path.with_suffix(".json")
     if js.exists():
         summary = json.loads(js.read_text())
-    cmd = num[:, [col[f"cmd_a{i}"] for i in range(1, 7)]]
-    act = num[:, [col[f"act_a{i}"] for i in range(1, 7)]]
-    rec = RecordData(ipoc=num[:, col["ipoc"]].astype(np.int64), phase=np.array([r[ph] for r in rows]),
-                     cmd=cmd, act=act, latency_us=num[:, col["latency_us"]], summary=summary, csv=str(csv_path))
-    if "delay" in col:
-        rec.delay = num[:, col["delay"]].astype(np.int64)
+    cmd = np.column_stack([cols[f"cmd_a{i}"] for i in range(1, 7)])
+    act = np.column_stack([cols[f"act_a{i}"] for i in range(1, 7)])
+    rec = RecordData(ipoc=cols["ipoc"], phase=cols["phase"], cmd=cmd, act=act, latency_us=cols["latency_us"],
+                     summary=summary, csv=str(csv_path))
+    if "delay" in cols:
+        rec.delay = cols["delay"]
     return rec
 
 

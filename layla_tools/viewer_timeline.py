@@ -308,13 +308,15 @@ def find_run(path: str | Path) -> Path:
 
 def read_record(path: Path) -> dict:
     """One course record: ``t``, ``phase`` (str), ``cmd`` and ``act`` (n, 6) rad."""
-    header = path.open().readline().strip().split(",")
-    want = ["t", "ipoc", "phase"] + [f"cmd_a{i}" for i in range(1, 7)] + [f"act_a{i}" for i in range(1, 7)]
-    if header[:len(want)] != want:
-        raise ViewerError(f"{path}: not a LayLa course record (header {','.join(header[:4])}…)")
-    num = np.loadtxt(path, delimiter=",", skiprows=1, usecols=[0] + list(range(3, 15)), ndmin=2)
-    phase = np.loadtxt(path, delimiter=",", skiprows=1, usecols=[2], dtype=str, ndmin=1)
-    return {"t": num[:, 0], "phase": phase, "cmd": num[:, 1:7], "act": num[:, 7:13]}
+    from layla_daemon.records import read_course_csv
+
+    need = ("t", "ipoc", "phase", *(f"cmd_a{i}" for i in range(1, 7)), *(f"act_a{i}" for i in range(1, 7)))
+    try:
+        c = read_course_csv(path, need)
+    except ValueError as e:
+        raise ViewerError(str(e)) from None
+    return {"t": c["t"], "phase": c["phase"], "cmd": np.column_stack([c[f"cmd_a{i}"] for i in range(1, 7)]),
+            "act": np.column_stack([c[f"act_a{i}"] for i in range(1, 7)])}
 
 
 def build_record(cell, run_dir: str | Path, laminate: str | Path | None = None) -> Scenario:

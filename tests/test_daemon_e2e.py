@@ -175,12 +175,14 @@ def test_daemon_killed_mid_queue_restarts_with_the_queue_intact(tmp_path):
         assert all(jobs[i].state in ("queued", "planning", "ready") for i in ids[1:])
         # RSI restarted on the controller, the robot where it stopped: the daemon finds it there
         # on the interrupted course (its first AIPos against the stored plan), exactly
-        here = np.degrees(robot_log(emu0).act[-1])
+        act = robot_log(emu0).act[-1]  # where the robot stood (it trails the last command by the servo lag)
+        s_act = plan.s_array()[int(np.argmin(np.abs(plan.q_array() - act).max(axis=1)))]
+        here = np.degrees(act)
         emu = c.start_emulator_process(["--start", *(f"{x:.6f}" for x in here)], log=True)
         c.wait_for(lambda: c.status().rsi.connected, 20, "the robot to connect")
         located = c.wait_for(lambda: (j := c.jobs()[ids[0]]).reason.count("the robot is at") and j, 20,
                              "the interrupted course located")
-        assert located.interrupted_at_s == pytest.approx(s_robot, abs=1e-3), (located.interrupted_at_s, s_robot)
+        assert located.interrupted_at_s == pytest.approx(s_act, abs=0.5e-3), (located.interrupted_at_s, s_act)
         assert located.state == "interrupted" and "when RSI came back" in located.reason
         time.sleep(1.0)
         # restarted daemon: the robot holds until the operator says go
