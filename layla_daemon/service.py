@@ -5,7 +5,11 @@ Tasks on the loop:
   * the executor (:mod:`layla_daemon.executor`) — keeps the command stream fed;
   * the planning task — sends queued courses to the planner process (``layla/<cell>/plan``),
     a few ahead of execution, validates and stores what comes back;
-  * the status task — publishes :class:`~layla_planner.messages.Status` at 10 Hz.
+  * the status task — publishes :class:`~layla_planner.messages.Status` at 10 Hz (and, under
+    systemd, a one-line ``STATUS=`` when it changes: :func:`status_line`);
+  * the watchdog task — under systemd with ``WatchdogSec=``, ``WATCHDOG=1`` at half the interval
+    while the loop runs and its tasks live (:mod:`layla_planner.notify`; ``READY=1`` once
+    serving, ``STOPPING=1`` on shutdown).
 Operator commands arrive as Zenoh queries on ``layla/<cell>/cmd/<verb>`` (enqueue, queue,
 pause, resume, abort, cancel, reset, status). The Zenoh thread only checks a payload's size; a
 command thread decodes and checks it (:mod:`layla_daemon.commands`: struct, version, operator
@@ -34,6 +38,7 @@ import msgspec
 import numpy as np
 
 from layla_planner import bus
+from layla_planner.notify import Notifier
 from layla_planner.cell import CellConfig
 from layla_planner.messages import (VERSION, CancelRequest, CommandReply, CurrentCourse, Event,
                                     JobView, MoldData, PlanReply, PlanRequest, ResetRequest, RsiHealth, Status)
@@ -100,6 +105,9 @@ class Daemon:
         self._cmd_pool: ThreadPoolExecutor | None = None
         self._cmd_proc: ProcessPoolExecutor | None = None
         self._enqueue_lock = threading.Lock()
+        self.notifier = Notifier()
+        self._watchdog: asyncio.Task | None = None
+        self._stopping = False  # SIGTERM came: the tasks end on purpose
 
     # --- helpers ------------------------------------------------------------------------------------
     async def db(self, name: str, *args, **kw):
@@ -403,11 +411,30 @@ class Daemon:
                 self._status_pub.put(bus.pack(st))
             except Exception as e:
                 log.debug("status not published: %s", e)
+            self.notifier.status(status_line(st))
             # keep the tick recorder small while idle
             rec = self.endpoint.recorder
             if self.executor.stream is not None and self.executor.stream.idle() and not self.executor.running \
                     and rec.n > 50_000:
                 self.executor.on_recorder_trim(rec.trim(rec.n - 1000))
+
+    async def watchdog_task(self) -> None:
+        """``WATCHDOG=1`` every half watchdog interval while this loop runs and its tasks are
+        alive: a blocked loop (no RSI replies either) or a task that died stops the pings, and
+        systemd restarts the daemon (the robot then stops on its RSI timeout)."""
+        period = self.notifier.ping_period
+        if period is None:
+            return
+        while True:
+            dead = [t for t in self._tasks if t.done()] if not self._stopping else []
+            if dead:
+                t = dead[0]
+                why = "ended" if t.cancelled() or t.exception() is None else f"failed: {t.exception()!r}"
+                log.error("the %s task %s: no more watchdog pings (systemd restarts the daemon)", t.get_name(), why)
+                self.notifier.status(f"broken: the {t.get_name()} task {why}")
+                return
+            self.notifier.ping()
+            await asyncio.sleep(period)
 
     # --- life cycle -----------------------------------------------------------------------------
     async def main(self) -> int:
@@ -420,11 +447,17 @@ class Daemon:
                                                           initializer=normal_priority))
         # start the worker processes first: before the robot's packets arrive (their imports take
         # a CPU for a second), and before this thread turns real-time (they would inherit it)
+        if self.notifier.ping_period is not None:  # from the start: systemd's watchdog runs during start-up too
+            self._watchdog = asyncio.create_task(self.watchdog_task(), name="watchdog")
+            log.info("systemd watchdog: %.1f s, pinged every %.2f s", self.notifier.watchdog,
+                     self.notifier.ping_period)
+        self.notifier.status("starting: worker processes")
         pool = record_pool()
         self._cmd_proc = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"),
                                              initializer=normal_priority)
         await asyncio.gather(*(self.loop.run_in_executor(pool, time.sleep, 0.3) for _ in range(POOL_WORKERS)),
                              self.loop.run_in_executor(self._cmd_proc, cmdworker.warm_up))
+        self.notifier.status(f"starting: queue {self.queue_path}")
         self.queue = Q.CourseQueue(self.queue_path)
         for job in self.queue.list(Q.EXECUTING):  # where the robot was: from the record it left
             if job.record_dir:
@@ -475,8 +508,12 @@ class Daemon:
                     log.warning("could not get real-time priority %d: %s", self.realtime, e)
             gc.collect()
             gc.freeze()  # everything allocated so far is permanent: collections stay short
+            # serving: commands answered, RSI socket bound, executor running
+            self.notifier.ready(status_line(self.status()))
             await stop.wait()
             log.info("stopping")
+            self._stopping = True
+            self.notifier.stopping("stopping: ending RSI with a path-consistent stop")
             await self._shutdown()
             self.session = None
         self.queue.close()
@@ -501,6 +538,9 @@ class Daemon:
             self._cmd_pool.shutdown(wait=False, cancel_futures=True)
         if self._cmd_proc is not None:
             self._cmd_proc.shutdown(wait=False, cancel_futures=True)
+        if self._watchdog is not None:
+            self._watchdog.cancel()
+        self.notifier.close()
 
 
 def _view(j: Q.Job) -> JobView:
@@ -518,6 +558,39 @@ def _claimed_client(payload: bytes) -> str:
     if isinstance(raw, dict) and isinstance(raw.get("client"), str) and raw["client"]:
         return C.escape(raw["client"], 80)
     return "a client that did not say who it is"
+
+
+def status_line(st: Status, limit: int = 200) -> str:
+    """One line saying what the daemon does, for systemd's ``STATUS=`` (``systemctl status``):
+    ``laying L1 C3 (job 7, deposit)``, ``holding: waiting for the operator (…)``, with the
+    robot link and the queue when they matter. Stable while nothing changes (no counters or
+    arc lengths), so it is sent only on a change."""
+    if st.current is not None:
+        c = st.current
+        text = f"laying L{c.layer} C{c.course} (job {c.job_id}, {c.phase})"
+    elif st.state == "stopping":
+        text = "stopping: " + st.message
+    elif st.fault or st.paused:
+        reason = st.holding_reason or (f"fault {st.fault_kind}: {st.fault}" if st.fault else "paused")
+        text = reason if reason.startswith("holding") else "holding: " + reason
+    elif st.state == "transfer":
+        text = st.message if st.message.startswith("moving") else "moving: " + st.message
+    elif st.state == "idle":
+        text = "idle"  # (the executor's message still names the last course)
+    else:
+        text = f"{st.state}: {st.message}" if st.message else st.state
+    parts = [text]
+    if not st.rsi.connected and "waiting for the robot" not in text:
+        parts.append("robot not connected")
+    pending = {k: st.queue.get(k, 0) for k in Q.PENDING_STATES if st.queue.get(k, 0)}
+    if pending:
+        parts.append("queue: " + ", ".join(f"{v} {k}" for k, v in pending.items()))
+    elif text == "idle":
+        parts.append("queue empty")
+    if st.planner and st.planner != "ok" and st.planner != "not contacted yet":
+        parts.append(f"planner {st.planner}")
+    line = "; ".join(parts)
+    return line if len(line) <= limit else line[:limit - 1] + "…"
 
 
 def _counts_text(c: dict[str, int]) -> str:

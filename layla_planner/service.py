@@ -20,6 +20,7 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 from . import bus
+from .notify import Notifier
 from .cell import CellConfig
 from .messages import VERSION, PlanReply, PlanRequest
 from .pathsearch import PlanningError
@@ -43,6 +44,7 @@ class PlannerService:
         self.planned = 0
         self.failed = 0
         self._session = None
+        self.notifier = Notifier()
 
     def handle(self, payload: bytes) -> bytes:
         """One request → one reply (runs the planning on the worker pool and waits for it)."""
@@ -124,8 +126,20 @@ class PlannerService:
                 self._mesh = (digest, surf)
             return self._mesh
 
+    def status_line(self) -> str:
+        """What ``systemctl status`` shows (systemd's ``STATUS=``)."""
+        return f"serving {self.keys.plan}: {self.planned} planned, {self.failed} failed"
+
     def run(self) -> int:
-        """Open the session, serve until SIGINT/SIGTERM or :meth:`stop`, close everything."""
+        """Open the session, serve until SIGINT/SIGTERM or :meth:`stop`, close everything.
+
+        Under systemd (:mod:`.notify`): ``READY=1`` once the plan queryable is declared,
+        ``STATUS=`` when the counts change, ``WATCHDOG=1`` from the serving loop (half the
+        ``WatchdogSec=`` interval, at most every 0.2 s), ``STOPPING=1`` when told to stop."""
+        n = self.notifier
+        period = n.ping_period
+        if period is not None:
+            n.ping()
         if self.cell.mold.mesh is not None:  # fitted before serving: it takes seconds, a request has 5
             try:
                 self.mesh_surface()
@@ -135,14 +149,21 @@ class PlannerService:
             self._session = s
             q = bus.serve(s, self.keys.plan, self.handle)
             log.info("planner for cell '%s' serving %s", self.cell.name, self.keys.plan)
+            n.ready(self.status_line())
+            last_ping = time.monotonic()
             try:
-                while not self._stop.wait(0.2):
-                    pass
+                while not self._stop.wait(0.2 if period is None else min(0.2, period)):
+                    n.status(self.status_line())
+                    if period is not None and time.monotonic() - last_ping >= period:
+                        n.ping()
+                        last_ping = time.monotonic()
             finally:
+                n.stopping("stopping: finishing the plans under way")
                 q.undeclare()
                 self._session = None
                 self._pool.shutdown(wait=True, cancel_futures=True)
         log.info("planner stopped (%d planned, %d failed)", self.planned, self.failed)
+        n.close()
         return 0
 
     def stop(self, *_args) -> None:

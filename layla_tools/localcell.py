@@ -107,13 +107,18 @@ class Cell:
         self._token: str | None = None
 
     # --- processes ----------------------------------------------------------------------------
-    def start_planner(self) -> None:
-        spawn(self.procs, self.work, "planner", [sys.executable, "-m", "cli", "planner", "--cell", str(self.cell_file)])
+    def start_planner(self, env: dict[str, str] | None = None) -> None:
+        """The planner process (``env``: extra environment variables, e.g. ``NOTIFY_SOCKET``)."""
+        spawn(self.procs, self.work, "planner", [sys.executable, "-m", "cli", "planner", "--cell", str(self.cell_file)],
+              env=env)
 
-    def start_daemon(self, wait: bool = True, realtime: int | None = 50) -> None:
+    def start_daemon(self, wait: bool = True, realtime: int | None = 50, env: dict[str, str] | None = None) -> None:
+        """The daemon process; ``wait``: until it answers ``status``; ``env``: extra environment
+        variables (e.g. systemd's ``NOTIFY_SOCKET`` and ``WATCHDOG_USEC``)."""
         extra = ["--realtime", str(realtime)] if realtime else []
         spawn(self.procs, self.work, "daemon", [sys.executable, "-m", "cli", "daemon", "--cell", str(self.cell_file),
-                                                "--records", str(self.records), "--queue", str(self.queue), *extra])
+                                                "--records", str(self.records), "--queue", str(self.queue), *extra],
+              env=env)
         if wait:
             self.status(timeout=30.0)
 

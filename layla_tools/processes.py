@@ -57,9 +57,11 @@ def write_cell(path: Path, name: str, rsi_port: int, records: Path, queue: Path,
     path.write_text(tomlkit.dumps(doc))
 
 
-def spawn(procs: dict[str, subprocess.Popen], work: Path, name: str, argv: list[str]) -> subprocess.Popen:
-    """Start a child process in its own session, output to ``work/<name>.log``."""
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
+def spawn(procs: dict[str, subprocess.Popen], work: Path, name: str, argv: list[str],
+          env: dict[str, str] | None = None) -> subprocess.Popen:
+    """Start a child process in its own session, output to ``work/<name>.log`` (``env``: extra
+    environment variables, e.g. systemd's ``NOTIFY_SOCKET``)."""
+    env = dict(os.environ, PYTHONUNBUFFERED="1", **(env or {}))
     log = open(work / f"{name}.log", "w")
     from layla_planner import bus
 
