@@ -445,12 +445,12 @@ class Daemon:
         # worker threads never run at the reply path's real-time priority (they inherit it)
         self.loop.set_default_executor(ThreadPoolExecutor(max_workers=4, thread_name_prefix="layla-worker",
                                                           initializer=normal_priority))
-        # start the worker processes first: before the robot's packets arrive (their imports take
-        # a CPU for a second), and before this thread turns real-time (they would inherit it)
         if self.notifier.ping_period is not None:  # from the start: systemd's watchdog runs during start-up too
             self._watchdog = asyncio.create_task(self.watchdog_task(), name="watchdog")
             log.info("systemd watchdog: %.1f s, pinged every %.2f s", self.notifier.watchdog,
                      self.notifier.ping_period)
+        # start the worker processes first: before the robot's packets arrive (their imports take
+        # a CPU for a second), and before this thread turns real-time (they would inherit it)
         self.notifier.status("starting: worker processes")
         pool = record_pool()
         self._cmd_proc = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"),

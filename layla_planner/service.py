@@ -134,8 +134,8 @@ class PlannerService:
         """Open the session, serve until SIGINT/SIGTERM or :meth:`stop`, close everything.
 
         Under systemd (:mod:`.notify`): ``READY=1`` once the plan queryable is declared,
-        ``STATUS=`` when the counts change, ``WATCHDOG=1`` from the serving loop (half the
-        ``WatchdogSec=`` interval, at most every 0.2 s), ``STOPPING=1`` when told to stop."""
+        ``STATUS=`` when the counts change, ``WATCHDOG=1`` from the serving loop every half
+        ``WatchdogSec=`` interval, ``STOPPING=1`` when told to stop."""
         n = self.notifier
         period = n.ping_period
         if period is not None:
