@@ -149,6 +149,9 @@ class Executor:
         self.robot = cell.robot_model()
         #: jobs a restart found executing: located on their trajectory when the robot connects
         self.to_locate: list[int] = []
+        #: jobs an operator is cancelling (set before the queue says so): never prepared again, and
+        #: a preparation in flight for one of them is not streamed
+        self.cancelling: set[int] = set()
         self.tcp = cell.tcp_matrix()
         self.home = cell.home()
         self.endpoint = endpoint
@@ -468,7 +471,7 @@ class Executor:
         if queued_behind:
             return
         job = await self.db("next_ready")
-        if job is not None and all(r.job.id != job.id for r in self.running):
+        if job is not None and job.id not in self.cancelling and all(r.job.id != job.id for r in self.running):
             await self._prepare(job)
             return
         if stream.idle() and not self.running:
@@ -528,8 +531,8 @@ class Executor:
         c_seg = make_segment("course", q, self.rsi_start, sensor_type=sensor, phase=traj.phase_array(),
                              s=traj.s_array(), laser=delayed(traj.laser_array(), self.cell.rsi.laser_delay_ticks),
                              job_id=job.id, after=np.concatenate((tail, tr))[-3:])
-        # the stream may have changed while we computed (abort, pause, disconnect)
-        if self.stream is not stream or self.paused or not stream.follows(t_seg):
+        # the stream may have changed while we computed (abort, pause, disconnect, cancel)
+        if self.stream is not stream or self.paused or not stream.follows(t_seg) or job.id in self.cancelling:
             return
         stream.append(t_seg)
         stream.append(c_seg)

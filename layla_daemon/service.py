@@ -222,6 +222,7 @@ class Daemon:
         else:
             wanted = set(req.ids)
         refused: dict[int, str] = {}
+        ex.cancelling |= wanted - playing  # from now on not prepared, nor streamed if being prepared
         for i in sorted(wanted & playing):
             refused[i] = f"job {i} is being laid: use `layla abort`"
         to_withdraw = wanted & prepared - playing
@@ -238,8 +239,13 @@ class Daemon:
                 for i in busy:
                     refused[i] = f"job {i} is being laid (its transfer or course is playing): use `layla abort`"
         db_ids = sorted(wanted - set(refused))
-        result = await self._in_cmd_proc(cmdworker.cancel_some, db_ids, "cancelled by the operator")
+        try:
+            result = await self._in_cmd_proc(cmdworker.cancel_some, db_ids, "cancelled by the operator")
+        except BaseException:
+            ex.cancelling -= wanted
+            raise
         cancelled = set(result.cancelled)
+        ex.cancelling -= wanted - cancelled  # those the queue did not cancel go on as before
         for i, why in result.refused.items():
             refused.setdefault(i, why)
         # a withdrawn course the executor prepared again before the queue said cancelled
