@@ -174,6 +174,42 @@ class MoldConfig(msgspec.Struct, forbid_unknown_fields=True):
     the cell file. None: the surface is reconstructed from the laminate's waypoints."""
 
 
+class CollisionConfig(msgspec.Struct, forbid_unknown_fields=True):
+    """Collision bodies besides the arm (whose capsules are fixed by the robot model): the AFP
+    head, the table, and the margin every 4 ms sample of a course, transfer and return home must
+    keep. The head is a capsule along ``tool0`` z, the housing only: it ends ``head_clearance``
+    above the TCP, so the roller, which presses the tow onto the laminate, is not a collision body;
+    it is not checked against the mold box where the roller is on the mold."""
+
+    head_radius: float = 0.10
+    """Radius of the head capsule, m (the housing's half-width with the cable hose)."""
+    head_start: float = 0.10
+    """Where the head capsule's axis starts on ``tool0`` z, m (its round end reaches
+    ``head_radius`` closer to the flange)."""
+    head_clearance: float = 0.05
+    """Height above the TCP where the housing ends, m (what is below is the roller and its fork)."""
+    table: list[float] | None = None
+    """Table top box xmin ymin zmin xmax ymax zmax, m, laminate frame; None: the mold box's
+    footprint grown by ``table_margin``, from the table plane down by ``table_thickness``."""
+    table_margin: float = 0.20
+    """Default table: how far it reaches beyond the mold box on every side, m."""
+    table_thickness: float = 0.10
+    """Default table: thickness below the table plane, m."""
+    margin: float = 0.0
+    """Bodies closer than this are a collision, m (the capsules already envelope the arm)."""
+
+
+class Obstacle(msgspec.Struct, forbid_unknown_fields=True):
+    """A fixed object of the cell (fence, creel, cabinet) as a box, ``[[obstacle]]``."""
+
+    name: str
+    """Name used in collision messages."""
+    box: list[float]
+    """xmin ymin zmin xmax ymax zmax, m, in ``frame``."""
+    frame: str = "base"
+    """"base" (the robot base frame) or "laminate" (the laminate frame)."""
+
+
 #: What the daemon's queue does after a job fails (``[commands] after_failed_job``).
 AFTER_FAILED_JOB = ("go on", "pause")
 
@@ -219,6 +255,10 @@ class CellConfig(msgspec.Struct, forbid_unknown_fields=True):
     queue_db: str = "layla-queue.sqlite"
     """The daemon's persistent queue, SQLite (relative: to the daemon's current directory)."""
     commands: CommandsConfig = msgspec.field(default_factory=CommandsConfig)
+    collision: CollisionConfig = msgspec.field(default_factory=CollisionConfig)
+    obstacle: list[Obstacle] = msgspec.field(default_factory=list)
+    """Fixed obstacles, each an ``[[obstacle]]`` table with ``name``, ``box`` (xmin ymin zmin xmax
+    ymax zmax, m) and ``frame`` ("base" or "laminate"); checked against the arm and the head."""
 
     # --- SI accessors -------------------------------------------------------------------
     def robot_model(self) -> RobotModel:
@@ -283,6 +323,20 @@ def load_cell(path: str | Path | None) -> CellConfig:
         if not mesh.is_file():
             raise ConfigError(f"{path}: `mold.mesh` = {cfg.mold.mesh!r}: no such file ({mesh})")
         cfg = msgspec.structs.replace(cfg, mold=MoldConfig(mesh=str(mesh)))
+    col = cfg.collision
+    for key in ("head_radius", "head_start", "head_clearance", "table_margin", "table_thickness", "margin"):
+        v = getattr(col, key)
+        if not (math.isfinite(v) and v >= 0 and (v > 0 or key in ("head_start", "margin"))):
+            raise ConfigError(f"{path}: `collision.{key}` must be a {'non-negative' if key in ('head_start', 'margin') else 'positive'} length in m, got {v}")
+    boxes = [("collision.table", col.table)] if col.table is not None else []
+    for k, ob in enumerate(cfg.obstacle):
+        if ob.frame not in ("base", "laminate"):
+            raise ConfigError(f"{path}: obstacle {k + 1} ({ob.name!r}): `frame` = {ob.frame!r} is not \"base\" or \"laminate\"")
+        boxes.append((f"obstacle {k + 1} ({ob.name!r}) `box`", ob.box))
+    for key, b in boxes:
+        if len(b) != 6 or not all(math.isfinite(x) for x in b) or not all(b[i + 3] > b[i] for i in range(3)):
+            raise ConfigError(f"{path}: {key} must be six numbers xmin ymin zmin xmax ymax zmax (m) with "
+                              f"each max above its min, got {list(b)}")
     c = cfg.commands
     if c.after_failed_job not in AFTER_FAILED_JOB:
         raise ConfigError(f"{path}: `commands.after_failed_job` = {c.after_failed_job!r} is not one of "
@@ -450,7 +504,8 @@ def cell_schema() -> dict:
     """JSON Schema of the cell file (for editors), with the docstrings as descriptions."""
     schema = msgspec.json.schema(CellConfig)
     structs = {c.__name__: c for c in (CellConfig, Frame, RobotConfig, ProcessConfig, TransferConfig,
-                                       RsiConfig, ZenohConfig, ToleranceConfig, MoldConfig, CommandsConfig)}
+                                       RsiConfig, ZenohConfig, ToleranceConfig, MoldConfig, CommandsConfig,
+                                       CollisionConfig, Obstacle)}
     for name, d in schema.get("$defs", {}).items():
         cls = structs.get(name)
         if cls is None:

@@ -1,0 +1,480 @@
+"""Collision model of the cell: the whole arm, the AFP head, the table, the mold box and obstacles.
+
+Model and data are kept apart as in pinocchio: a :class:`CollisionModel` is constant (built once
+per cell and mold box by :func:`build_collision_model`) and holds a ``pinocchio.GeometryModel``
+of coal primitives plus the same bodies as arrays; :func:`check_samples` is a pure function of it
+and the joint values (K, 6), allocating its own scratch data per call.
+
+Bodies (frames as in the URDF; lengths m):
+
+* the arm: one capsule per link of the KR 210 R2700 extra, sized to envelope the published
+  outline (link lengths 350/1150/1200/215 mm, A3 offset 41 mm); ``base_link`` is fixed;
+* the AFP head: a capsule on ``tool0`` (``[collision] head``/``head_radius``), the housing only —
+  it ends ``head`` above the TCP so the roller, which presses the tow onto the laminate by
+  design, is not a collision body;
+* the table (box below its plane), the mold box (:class:`~layla_planner.placement.MoldBox`) and
+  the cell file's ``[[obstacle]]`` boxes — fixed boxes.
+
+Pairs: every arm/head body against every fixed box, and arm bodies against each other except
+adjacent links (they touch at their joint by construction) — filtered once, at build time. The
+head against the mold box is not checked where the roller is on the mold (``contact`` samples:
+the deposit and its tangential extensions): there the housing rides a fixed height above the
+surface, and the mold box is a bounding box the real surface lies below (a curved mold's box
+contains the head wherever the surface is low).
+
+Speed: forward kinematics of all samples is one vectorised pass; distances are screened in NumPy
+with Lipschitz lower bounds (capsule against box through points spaced along the segment;
+capsule against capsule exactly), first on every ``stride``-th sample with a bound on how far any
+body point moves until the next (conservative advancement: Σ_j ρ_j |Δq_j|), then sample by
+sample only in windows that could be close. coal computes the exact signed distance
+(penetration) of every candidate below the margin and of the reported closest pair.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from .kinematics import joint_frames
+
+if TYPE_CHECKING:
+    from .cell import CellConfig
+    from .placement import MoldBox
+    from .robot import RobotModel
+
+__all__ = ["Capsule", "Box", "CollisionModel", "CollisionReport", "build_collision_model", "check_samples",
+           "contact_mask", "cell_collision_model", "ARM_CAPSULES"]
+
+#: Arm capsules of the KR 210 R2700 extra: (name, joint index (0 = base), p0, p1 in that joint's
+#: frame, radius). The URDF's frames: A2 at x = 0.35 of link_1, A3 at x = 1.15 of link_2, A4 at
+#: z = −0.041 of link_3, A5 at x = 1.2 of link_4, flange at x = 0.215 of link_5.
+ARM_CAPSULES: tuple[tuple[str, int, tuple[float, float, float], tuple[float, float, float], float], ...] = (
+    ("base_link", 0, (0.0, 0.0, 0.0), (0.0, 0.0, 0.25), 0.30),       # foot, ~0.6 m across
+    ("link_1", 1, (0.0, 0.0, -0.20), (0.35, 0.0, 0.0), 0.25),        # carousel up to A2
+    ("link_2", 2, (0.0, 0.0, 0.0), (0.85, 0.0, 0.0), 0.16),          # rocker from A2; its end beside the arm housing is link_3's
+    ("link_3", 3, (-0.40, 0.0, -0.041), (0.20, 0.0, -0.041), 0.20),  # arm housing, A4–A6 motors behind A3
+    ("link_4", 4, (0.25, 0.0, 0.0), (1.20, 0.0, 0.0), 0.12),         # forearm to A5
+    ("link_5", 5, (0.0, 0.0, 0.0), (0.13, 0.0, 0.0), 0.09),          # in-line wrist A5–flange
+)
+#: Pairs further apart than this (m) beyond the margin are only bounded, not measured exactly.
+REPORT_RANGE = 0.1
+#: Body name of the AFP head.
+HEAD = "head"
+
+
+@dataclass(frozen=True)
+class Capsule:
+    """A moving body: the points within ``radius`` of the segment p0–p1 (m, in joint ``joint``'s
+    frame after its rotation; 0 is the robot base)."""
+
+    name: str
+    joint: int
+    p0: np.ndarray
+    p1: np.ndarray
+    radius: float
+
+
+@dataclass(frozen=True)
+class Box:
+    """A fixed box in the robot base frame: centre ``c`` (3,), axes ``R`` (3, 3) (columns),
+    half extents ``h`` (3,), m."""
+
+    name: str
+    c: np.ndarray
+    R: np.ndarray
+    h: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
+class CollisionModel:
+    """Constant collision description of a cell (see the module docstring).
+
+    Attributes:
+        robot: the kinematic model the capsules ride on.
+        capsules: moving bodies, arm then head.
+        boxes: fixed bodies (table, mold, obstacles), base frame.
+        self_pairs: (P, 2) capsule index pairs checked against each other (adjacent filtered).
+        box_pairs: (Q, 2) (capsule, box) index pairs.
+        contact_pairs: (Q,) bool: the pair is skipped on ``contact`` samples (head vs mold).
+        margin: a pair closer than this (m) is a collision (0: touching).
+        geometry: the same bodies as a ``pinocchio.GeometryModel`` (coal shapes; boxes on the
+            universe joint), with the checked pairs as its collision pairs.
+        rho: (C, 6) bound on the distance of any point of capsule c from joint j's axis (m):
+            a joint step Δq_j moves it at most ρ_cj |Δq_j|.
+    """
+
+    robot: RobotModel
+    capsules: tuple[Capsule, ...]
+    boxes: tuple[Box, ...]
+    self_pairs: np.ndarray
+    box_pairs: np.ndarray
+    contact_pairs: np.ndarray
+    margin: float
+    geometry: object = field(repr=False)
+    rho: np.ndarray = field(repr=False)
+
+    @property
+    def box_c(self) -> np.ndarray:
+        return np.array([b.c for b in self.boxes]).reshape(-1, 3)
+
+    @property
+    def box_R(self) -> np.ndarray:
+        return np.array([b.R for b in self.boxes]).reshape(-1, 3, 3)
+
+    @property
+    def box_h(self) -> np.ndarray:
+        return np.array([b.h for b in self.boxes]).reshape(-1, 3)
+
+    def pair_names(self, kind: str, k: int) -> tuple[str, str]:
+        if kind == "self":
+            a, b = self.self_pairs[k]
+            return self.capsules[a].name, self.capsules[b].name
+        a, b = self.box_pairs[k]
+        return self.capsules[a].name, self.boxes[b].name
+
+
+@dataclass(frozen=True)
+class CollisionReport:
+    """Result of :func:`check_samples`.
+
+    Attributes:
+        ok: no pair closer than the margin at any sample.
+        index: first colliding sample (None when ok).
+        pair: names of the colliding bodies at ``index`` (or of the closest pair when ok).
+        distance: signed distance of that pair at ``index`` (< margin; negative: penetration
+            depth), m; when ok: the smallest distance found (at ``closest_index``), m.
+        closest_index: sample of the smallest distance over the whole motion.
+        checked_exact: number of coal distance queries made.
+    """
+
+    ok: bool
+    index: int | None
+    pair: tuple[str, str]
+    distance: float
+    closest_index: int
+    checked_exact: int = 0
+
+    def describe(self, t: np.ndarray | None = None, s: np.ndarray | None = None) -> str:
+        """One line: the pair, the sample (time, arc length when given) and the distance."""
+        i = self.index if self.index is not None else self.closest_index
+        where = f"sample {i}"
+        if t is not None:
+            where += f" (t = {float(t[i]):.3f} s"
+            where += f", arc length {float(s[i]) * 1e3:.1f} mm)" if s is not None else ")"
+        if self.ok:
+            return f"closest {self.pair[0]}–{self.pair[1]} {self.distance * 1e3:.1f} mm at {where}"
+        d = self.distance
+        depth = f"penetration {-d * 1e3:.1f} mm" if d < 0 else f"{d * 1e3:.1f} mm apart, under the margin"
+        return f"{self.pair[0]} collides with {self.pair[1]} at {where}: {depth}"
+
+
+# --------------------------------------------------------------------------------------------
+# building
+# --------------------------------------------------------------------------------------------
+def _box_from_bounds(name: str, lo, hi, T: np.ndarray) -> Box:
+    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+    if lo.shape != (3,) or hi.shape != (3,) or not np.all(hi > lo):
+        raise ValueError(f"{name}: box needs xmin ymin zmin xmax ymax zmax with max > min, got {lo}, {hi}")
+    c = T[:3, :3] @ (0.5 * (lo + hi)) + T[:3, 3]
+    return Box(name, c, T[:3, :3].copy(), 0.5 * (hi - lo))
+
+
+def build_collision_model(robot: RobotModel, head: tuple[np.ndarray, np.ndarray, float],
+                          boxes: list[Box], margin: float = 0.0,
+                          contact_boxes: tuple[str, ...] = ("mold",)) -> CollisionModel:
+    """The collision model of the arm (:data:`ARM_CAPSULES`), a head capsule ``(p0, p1, radius)``
+    in ``tool0`` and fixed ``boxes`` (base frame). Pairs of the head with ``contact_boxes`` are
+    skipped on contact samples."""
+    import coal
+    import pinocchio as pin
+
+    caps = [Capsule(n, j, np.asarray(a, float), np.asarray(b, float), float(r)) for n, j, a, b, r in ARM_CAPSULES]
+    f2t = robot.flange_to_tool0
+    hp0, hp1, hr = head
+    caps.append(Capsule(HEAD, 6, f2t[:3, :3] @ np.asarray(hp0, float) + f2t[:3, 3],
+                        f2t[:3, :3] @ np.asarray(hp1, float) + f2t[:3, 3], float(hr)))
+    C = len(caps)
+    # adjacent bodies touch at their joint by construction: the pairs filtered once, here
+    self_pairs = np.array([(a, b) for a in range(C) for b in range(a + 1, C)
+                           if abs(caps[a].joint - caps[b].joint) > 1], dtype=int).reshape(-1, 2)
+    box_pairs = np.array([(a, b) for a in range(C) for b in range(len(boxes))], dtype=int).reshape(-1, 2)
+    contact = np.array([caps[a].name == HEAD and boxes[b].name in contact_boxes for a, b in box_pairs], bool)
+    # ρ: chain bound of every capsule point's distance from each upstream joint origin
+    step = np.linalg.norm(robot.joint_origins[:, :3, 3], axis=1)  # |origin of joint i in joint i−1|
+    rho = np.zeros((C, 6))
+    for c, cap in enumerate(caps):
+        reach = max(np.linalg.norm(cap.p0), np.linalg.norm(cap.p1)) + cap.radius
+        for j in range(1, cap.joint + 1):
+            rho[c, j - 1] = reach + float(np.sum(step[j:cap.joint]))
+    gm = pin.GeometryModel()
+    for cap in caps:
+        gm.addGeometryObject(pin.GeometryObject(cap.name, cap.joint, _capsule_placement(cap),
+                                                coal.Capsule(cap.radius, float(np.linalg.norm(cap.p1 - cap.p0)))))
+    for b in boxes:
+        gm.addGeometryObject(pin.GeometryObject(b.name, 0, pin.SE3(b.R, b.c), coal.Box(*(2.0 * b.h))))
+    for a, b in self_pairs:
+        gm.addCollisionPair(pin.CollisionPair(int(a), int(b)))
+    for a, b in box_pairs:
+        gm.addCollisionPair(pin.CollisionPair(int(a), C + int(b)))
+    return CollisionModel(robot, tuple(caps), tuple(boxes), self_pairs, box_pairs, contact, float(margin), gm, rho)
+
+
+def _capsule_placement(cap: Capsule):
+    """SE3 of coal's capsule (axis z, centred) for the segment p0–p1 in its joint frame."""
+    import pinocchio as pin
+
+    d = cap.p1 - cap.p0
+    z = d / np.linalg.norm(d)
+    x = np.cross(z, [1.0, 0.0, 0.0] if abs(z[0]) < 0.9 else [0.0, 1.0, 0.0])
+    x /= np.linalg.norm(x)
+    R = np.column_stack((x, np.cross(z, x), z))
+    return pin.SE3(R, 0.5 * (cap.p0 + cap.p1))
+
+
+def cell_collision_model(cell: CellConfig, box: MoldBox | None, robot: RobotModel | None = None) -> CollisionModel:
+    """The collision model of a cell laying on the mold ``box`` (None: no mold, table around the
+    laminate frame origin): head from ``[collision]``, table, mold box, ``[[obstacle]]`` boxes."""
+    robot = robot or cell.robot_model()
+    col = cell.collision
+    base_T_lam = cell.laminate_matrix()
+    boxes: list[Box] = []
+    if box is not None:
+        lo, hi, table_z = np.asarray(box.lo, float), np.asarray(box.hi, float), float(box.table_z)
+    else:
+        lo, hi, table_z = np.zeros(3), np.zeros(3), 0.0
+    if col.table is not None:
+        boxes.append(_box_from_bounds("table", col.table[:3], col.table[3:], base_T_lam))
+    else:
+        m = col.table_margin
+        boxes.append(_box_from_bounds("table", (lo[0] - m, lo[1] - m, table_z - col.table_thickness),
+                                      (hi[0] + m, hi[1] + m, table_z), base_T_lam))
+    if box is not None:
+        hi_m = hi.copy()
+        # a flat laminate's box is one ply thick: give it the table's top as its bottom
+        lo_m = np.array([lo[0], lo[1], min(lo[2], table_z)])
+        hi_m = np.maximum(hi_m, lo_m + 1e-6)
+        boxes.append(_box_from_bounds("mold", lo_m, hi_m, base_T_lam))
+    for ob in cell.obstacle:
+        T = base_T_lam if ob.frame == "laminate" else np.eye(4)
+        boxes.append(_box_from_bounds(f"obstacle '{ob.name}'", ob.box[:3], ob.box[3:], T))
+    z_top = float(cell.tcp.xyz[2]) - col.head_clearance - col.head_radius
+    head = (np.array([0.0, 0.0, col.head_start]), np.array([0.0, 0.0, max(z_top, col.head_start + 1e-3)]),
+            col.head_radius)
+    return build_collision_model(robot, head, boxes, col.margin)
+
+
+def contact_mask(phase: np.ndarray, s: np.ndarray, extension: float) -> np.ndarray:
+    """Samples where the roller is on the mold: the deposit and its tangential extensions
+    (arc length within ``extension`` m of the deposit's ends). ``phase`` as in
+    :mod:`layla_planner.trajectory` (1: deposit)."""
+    from .trajectory import DEPOSIT
+
+    s = np.asarray(s, float)
+    dep = np.asarray(phase) == DEPOSIT
+    if not dep.any():
+        return np.zeros(len(s), bool)
+    s0, s1 = float(s[dep].min()), float(s[dep].max())
+    return (s >= s0 - extension - 1e-9) & (s <= s1 + extension + 1e-9)
+
+
+# --------------------------------------------------------------------------------------------
+# distances (NumPy screen)
+# --------------------------------------------------------------------------------------------
+def _candidates() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Index tables of :func:`_seg_box`: region sign combos (26, 3), their active axes, and the
+    15 pairs of the six lines ±(a_i + b_i t) − h_i."""
+    import itertools
+
+    S = np.array([c for c in itertools.product((-1, 0, 1), repeat=3) if any(c)], float)
+    pairs = np.array(list(itertools.combinations(range(6), 2)))
+    return S, (S != 0).astype(float), pairs[:, 0], pairs[:, 1]
+
+
+_S, _ACTIVE, _LU, _LV = _candidates()
+
+
+def _segments(cm: CollisionModel, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """World segment ends (K, C, 3) of every capsule at joint values q (K, 6)."""
+    F = joint_frames(cm.robot, q)  # (K, 6, 4, 4)
+    K = len(q)
+    C = len(cm.capsules)
+    P0 = np.empty((K, C, 3))
+    P1 = np.empty((K, C, 3))
+    for c, cap in enumerate(cm.capsules):
+        if cap.joint == 0:
+            P0[:, c], P1[:, c] = cap.p0, cap.p1
+        else:
+            T = F[:, cap.joint - 1]
+            P0[:, c] = T[:, :3, :3] @ cap.p0 + T[:, :3, 3]
+            P1[:, c] = T[:, :3, :3] @ cap.p1 + T[:, :3, 3]
+    return P0, P1
+
+
+def _seg_seg(p1, q1, p2, q2) -> np.ndarray:
+    """Distance between segments p1–q1 and p2–q2 (..., 3) (Ericson, Real-Time Collision Detection 5.1.9)."""
+    d1, d2, r = q1 - p1, q2 - p2, p1 - p2
+    a = np.sum(d1 * d1, axis=-1)
+    e = np.sum(d2 * d2, axis=-1)
+    f = np.sum(d2 * r, axis=-1)
+    c = np.sum(d1 * r, axis=-1)
+    b = np.sum(d1 * d2, axis=-1)
+    den = a * e - b * b
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s = np.where(den > 1e-12, np.clip((b * f - c * e) / den, 0.0, 1.0), 0.0)
+        t = (b * s + f) / e
+        s = np.where(t < 0.0, np.clip(-c / a, 0.0, 1.0), np.where(t > 1.0, np.clip((b - c) / a, 0.0, 1.0), s))
+        t = np.clip(t, 0.0, 1.0)
+    return np.linalg.norm(p1 + d1 * s[..., None] - p2 - d2 * t[..., None], axis=-1)
+
+
+def _seg_box(P0: np.ndarray, P1: np.ndarray, c: np.ndarray, R: np.ndarray, h: np.ndarray) -> np.ndarray:
+    """Signed distance (n,) (m, −: penetration depth of the deepest point) of segments P0–P1
+    (n, 3) to boxes with centres c (n, 3), axes R (n, 3, 3) (columns) and half extents h (n, 3).
+
+    Exact: along the segment p(t) = a + b t (box frame) the signed distance is convex and
+    piecewise smooth, so its minimum over t ∈ [0, 1] is at an end, where an axis enters or leaves
+    the slab |p_i| ≤ h_i, at the stationary point of one of the 26 quadratic pieces outside, or
+    where two of the six planes' distances cross inside; all 49 are evaluated at once."""
+    d0, d1 = P0 - c, P1 - P0
+    a = d0[..., 0:1] * R[:, 0] + d0[..., 1:2] * R[:, 1] + d0[..., 2:3] * R[:, 2]  # (n, 3)
+    b = d1[..., 0:1] * R[:, 0] + d1[..., 1:2] * R[:, 1] + d1[..., 2:3] * R[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        slab = np.concatenate(((h - a) / b, (-h - a) / b), axis=-1)  # (n, 6)
+        num = (b * a) @ _ACTIVE.T - (b * h) @ _S.T
+        piece = -num / ((b * b) @ _ACTIVE.T)  # (n, 26)
+        al = np.concatenate((a - h, -a - h), axis=-1)
+        be = np.concatenate((b, -b), axis=-1)
+        cross = (al[..., _LV] - al[..., _LU]) / (be[..., _LU] - be[..., _LV])  # (n, 15)
+    ends = np.broadcast_to(np.array([0.0, 1.0]), a.shape[:-1] + (2,))
+    t = np.concatenate((ends, slab, piece, cross), axis=-1)
+    t = np.clip(np.nan_to_num(t, nan=0.0, posinf=1.0, neginf=0.0), 0.0, 1.0)  # (n, 49)
+    loc = np.abs(a[..., None, :] + b[..., None, :] * t[..., None]) - h[:, None, :]
+    sd = np.sqrt(np.sum(np.maximum(loc, 0.0) ** 2, axis=-1)) + np.minimum(loc.max(axis=-1), 0.0)
+    return sd.min(axis=-1)
+
+
+def _lower_bounds(cm: CollisionModel, P0: np.ndarray, P1: np.ndarray, cutoff: float = np.inf
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """Distances (K, P) of the self pairs and lower bounds (K, Q) of the capsule–box signed
+    distances (−: penetration) at the samples of P0, P1 (K, C, 3): exact where a bounding-sphere
+    bound is below ``cutoff`` (m), that bound elsewhere."""
+    r = np.array([c.radius for c in cm.capsules])
+    sp = cm.self_pairs
+    d_self = _seg_seg(P0[:, sp[:, 0]], P1[:, sp[:, 0]], P0[:, sp[:, 1]], P1[:, sp[:, 1]]) - (r[sp[:, 0]] + r[sp[:, 1]])
+    caps, bi = cm.box_pairs[:, 0], cm.box_pairs[:, 1]
+    c, R, h = cm.box_c[bi], cm.box_R[bi], cm.box_h[bi]
+    A, B = P0[:, caps], P1[:, caps]  # (K, Q, 3)
+    half = 0.5 * np.linalg.norm(B - A, axis=-1)
+    d_box = np.linalg.norm(0.5 * (A + B) - c, axis=-1) - np.linalg.norm(h, axis=-1) - half - r[caps]
+    near = np.nonzero(d_box < cutoff)
+    if len(near[0]):
+        q = near[1]
+        d_box[near] = _seg_box(A[near], B[near], c[q], R[q], h[q]) - r[caps][q]
+    return d_self, d_box
+
+
+# --------------------------------------------------------------------------------------------
+# the check
+# --------------------------------------------------------------------------------------------
+def check_samples(cm: CollisionModel, q: np.ndarray, contact: np.ndarray | None = None,
+                  stride: int = 16) -> CollisionReport:
+    """Check every sample of a motion q (K, 6) (rad) against the collision model.
+
+    Args:
+        cm: the collision model.
+        q: joint values, one row per 4 ms sample.
+        contact: (K,) bool, samples where the roller is on the mold (:func:`contact_mask`): the
+            head–mold pair is not checked there. None: no contact (a transfer, a stop).
+        stride: samples per window of the coarse pass.
+
+    Returns:
+        The first sample (in time) where a pair is closer than ``cm.margin``, with the pair and
+        its signed distance from coal; else ``ok`` with the closest pair seen.
+    """
+    import coal
+
+    q = np.atleast_2d(np.asarray(q, float))
+    K = len(q)
+    contact = np.zeros(K, bool) if contact is None else np.asarray(contact, bool)
+    m = max(int(stride), 1)
+    W = -(-K // m)
+    # coarse pass: the first sample of each window, and how far any body point moves within it
+    k0 = np.arange(W) * m
+    pad = np.concatenate((q, np.repeat(q[-1:], W * m - K, axis=0)))
+    dq = np.abs(pad.reshape(W, m, 6) - q[k0][:, None, :]).max(axis=1)  # (W, 6)
+    move = dq @ cm.rho.T  # (W, C) bound of any point's displacement within the window
+    P0, P1 = _segments(cm, q[k0])
+    ds, db = _lower_bounds(cm, P0, P1, cm.margin + REPORT_RANGE + float(move.max(initial=0.0)))
+    cm_ = contact[np.minimum(np.arange(W * m), K - 1)].reshape(W, m)
+    thr = cm.margin
+    sp, bp = cm.self_pairs, cm.box_pairs
+    near_self = ds - move[:, sp[:, 0]] - move[:, sp[:, 1]] < thr
+    near_box = db - move[:, bp[:, 0]] < thr
+    # a head–mold pair counts only in windows with a sample off the mold
+    near_box[:, cm.contact_pairs] &= ~cm_.all(axis=1)[:, None]
+    windows = np.flatnonzero(near_self.any(axis=1) | near_box.any(axis=1))
+    # closest pair of the coarse pass (for the report when nothing is near)
+    db_off = np.where(cm.contact_pairs[None, :] & contact[k0][:, None], np.inf, db)
+    best = _closest(ds, db_off, k0)
+    exact_n = 0
+    if len(windows):
+        idx = (windows[:, None] * m + np.arange(m)[None, :]).ravel()
+        idx = idx[idx < K]
+        F0, F1 = _segments(cm, q[idx])
+        fs, fb = _lower_bounds(cm, F0, F1, cm.margin + REPORT_RANGE)
+        fb = np.where(cm.contact_pairs[None, :] & contact[idx][:, None], np.inf, fb)
+        best = min(best, _closest(fs, fb, idx))
+        cand_s = np.argwhere(fs < thr)
+        cand_b = np.argwhere(fb < thr)
+        if len(cand_s) or len(cand_b):
+            req, res = coal.DistanceRequest(), coal.DistanceResult()
+            shapes = [cm.geometry.geometryObjects[i].geometry for i in range(cm.geometry.ngeoms)]
+            cand = sorted([(int(idx[i]), "self", int(p)) for i, p in cand_s]
+                          + [(int(idx[i]), "box", int(p)) for i, p in cand_b])
+            for i, kind, p in cand:  # in time order: the first real collision ends the check
+                d = _exact(cm, shapes, F0[np.searchsorted(idx, i)], F1[np.searchsorted(idx, i)], kind, p, req, res)
+                exact_n += 1
+                if d < thr:
+                    return CollisionReport(False, i, cm.pair_names(kind, p), d, i, exact_n)
+    return CollisionReport(True, None, cm.pair_names(best[2], best[3]), best[0], best[1], exact_n)
+
+
+def _closest(ds: np.ndarray, db: np.ndarray, idx: np.ndarray) -> tuple[float, int, str, int]:
+    """(distance, sample, kind, pair) of the smallest lower bound."""
+    out = (np.inf, int(idx[0]), "self", 0)
+    if ds.size:
+        i, p = np.unravel_index(int(np.argmin(ds)), ds.shape)
+        out = min(out, (float(ds[i, p]), int(idx[i]), "self", int(p)))
+    if db.size:
+        i, p = np.unravel_index(int(np.argmin(db)), db.shape)
+        out = min(out, (float(db[i, p]), int(idx[i]), "box", int(p)))
+    return out
+
+
+def _capsule_transform(p0: np.ndarray, p1: np.ndarray):
+    import coal
+
+    d = p1 - p0
+    z = d / np.linalg.norm(d)
+    x = np.cross(z, [1.0, 0.0, 0.0] if abs(z[0]) < 0.9 else [0.0, 1.0, 0.0])
+    x /= np.linalg.norm(x)
+    return coal.Transform3s(np.column_stack((x, np.cross(z, x), z)), 0.5 * (p0 + p1))
+
+
+def _exact(cm: CollisionModel, shapes, P0: np.ndarray, P1: np.ndarray, kind: str, p: int, req, res) -> float:
+    """coal's signed distance (m) of pair ``p`` with the capsules at world segments P0, P1 (C, 3)."""
+    import coal
+
+    if kind == "self":
+        a, b = cm.self_pairs[p]
+        Tb = _capsule_transform(P0[b], P1[b])
+        gb = shapes[b]
+    else:
+        a, bi = cm.box_pairs[p]
+        box = cm.boxes[bi]
+        Tb = coal.Transform3s(box.R, box.c)
+        gb = shapes[len(cm.capsules) + bi]
+    res.clear()
+    return float(coal.distance(shapes[a], _capsule_transform(P0[a], P1[a]), gb, Tb, req, res))
