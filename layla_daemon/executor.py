@@ -488,7 +488,7 @@ class Executor:
         after = stream.tail_history()
         try:
             q = await self._in_worker(prepare.checked_transfer, self.spec, self.limits, self.dt, q0, q1, self.box,
-                                      self.tcp, after, self.rsi_start, self.axiscorr)
+                                      self.tcp, after, self.rsi_start, self.axiscorr, self.cell)
         except TransferError as e:
             self.raise_fault(FAULT_TRANSFER, str(e), job_id)
             return None
@@ -520,7 +520,8 @@ class Executor:
         tail = stream.tail_history()
         try:
             tr, bounds = await self._in_worker(prepare.course_transfer, self.spec, self.limits, self.dt, q_from, q,
-                                               traj.s_array(), box, self.tcp, tail, self.rsi_start, self.axiscorr)
+                                               traj.s_array(), box, self.tcp, tail, self.rsi_start, self.axiscorr,
+                                               self.cell, traj.phase_array())
         except TransferError as e:
             msg = f"not streamed: {e}"
             await self._set(job.id, Q.FAILED, msg)

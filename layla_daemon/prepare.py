@@ -12,6 +12,8 @@ from functools import lru_cache
 
 import numpy as np
 
+from layla_planner.cell import CellConfig
+from layla_planner.collision import CollisionModel, cell_collision_model, check_samples, contact_mask
 from layla_planner.robot import RobotModel, load_robot
 from layla_planner.trajectory import decode
 
@@ -33,6 +35,36 @@ def _robot(spec: RobotSpec) -> RobotModel:
     return load_robot(name, np.asarray(acc), np.asarray(jerk))
 
 
+#: Collision models built in this worker, by (cell, mold box): built once, used for every check.
+_MODELS: dict[tuple[bytes, bytes], CollisionModel] = {}
+
+
+def _collision(spec: RobotSpec, cell: CellConfig, box) -> CollisionModel:
+    """The cell's collision model with the mold ``box`` (None: none), cached in the worker."""
+    import msgspec
+
+    key = (msgspec.json.encode(cell, enc_hook=float), b"" if box is None else
+           np.concatenate((box.lo, box.hi, [box.table_z])).astype(float).tobytes())
+    cm = _MODELS.get(key)
+    if cm is None:
+        if len(_MODELS) > 8:
+            _MODELS.clear()
+        cm = _MODELS[key] = cell_collision_model(cell, box, _robot(spec))
+    return cm
+
+
+def check_collision(spec: RobotSpec, cell: CellConfig, box, q: np.ndarray, dt: float, what: str,
+                    phase: np.ndarray | None = None, s: np.ndarray | None = None) -> None:
+    """Raise :class:`TransferError` when a block of commands q (K, 6) brings two bodies of the
+    cell's collision model closer than its margin (the pair, the sample's time and arc length
+    and the penetration in the message). ``phase`` and ``s`` (a course's): the head may touch
+    the mold where the roller is on it."""
+    contact = None if phase is None or s is None else contact_mask(phase, s, cell.process.extension_length)
+    rep = check_samples(_collision(spec, cell, box), q, contact)
+    if not rep.ok:
+        raise TransferError(f"{what} collides: {rep.describe(np.arange(len(q)) * dt, s)}")
+
+
 def transfer(spec: RobotSpec, limits, dt: float, q0: np.ndarray, q1: np.ndarray, box, tcp: np.ndarray) -> np.ndarray:
     """A transfer q0 → q1 (rest to rest) that clears the mold ``box`` (straight if None)."""
     if box is None:
@@ -40,25 +72,34 @@ def transfer(spec: RobotSpec, limits, dt: float, q0: np.ndarray, q1: np.ndarray,
     return plan_clear_transfer(q0, q1, limits, dt, robot=_robot(spec), tcp=tcp, box=box).q
 
 
-def checked_transfer(spec: RobotSpec, limits, dt: float, q0, q1, box, tcp, tail, rsi_start, axiscorr) -> np.ndarray:
-    """:func:`transfer`, checked as it would be streamed after the commands ``tail`` (3, 6)."""
+def checked_transfer(spec: RobotSpec, limits, dt: float, q0, q1, box, tcp, tail, rsi_start, axiscorr,
+                     cell: CellConfig | None = None) -> np.ndarray:
+    """:func:`transfer`, checked as it would be streamed after the commands ``tail`` (3, 6), and
+    against the ``cell``'s collision model (every sample)."""
     q = transfer(spec, limits, dt, q0, q1, box, tcp)
     chk = check_commands(q, tail, _robot(spec), rsi_start, axiscorr, dt)
     if not chk.ok:
         raise TransferError(f"transfer rejected by the safety check: {chk.message}")
+    if cell is not None:
+        check_collision(spec, cell, box, q, dt, "the transfer")
     return q
 
 
 def course_transfer(spec: RobotSpec, limits, dt: float, q_from, q_course: np.ndarray, s_course: np.ndarray, box,
-                    tcp, tail, rsi_start, axiscorr) -> tuple[np.ndarray, tuple[float, float] | None]:
+                    tcp, tail, rsi_start, axiscorr, cell: CellConfig | None = None,
+                    phase: np.ndarray | None = None) -> tuple[np.ndarray, tuple[float, float] | None]:
     """The transfer to a course's first sample, transfer and course checked as one stream after
-    the commands ``tail`` (3, 6); and the course's bounds for an abort along its path
+    the commands ``tail`` (3, 6) and, with ``cell``, both against its collision model at every
+    sample (the course with its ``phase``); and the course's bounds for an abort along its path
     (:func:`~layla_planner.transfer.path_stop_bounds`; None when no stop along it fits)."""
     robot = _robot(spec)
     tr = transfer(spec, limits, dt, q_from, q_course[0], box, tcp)
     chk = check_commands(np.concatenate((tr, q_course)), tail, robot, rsi_start, axiscorr, dt)
     if not chk.ok:
         raise TransferError(chk.message)
+    if cell is not None:
+        check_collision(spec, cell, box, tr, dt, "the transfer to the course")
+        check_collision(spec, cell, box, q_course, dt, "the course", phase, s_course)
     try:
         bounds = path_stop_bounds(q_course, s_course, robot, dt)
     except TransferError:

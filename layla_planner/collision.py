@@ -48,12 +48,14 @@ __all__ = ["Capsule", "Box", "CollisionModel", "CollisionReport", "build_collisi
            "contact_mask", "cell_collision_model", "ARM_CAPSULES"]
 
 #: Arm capsules of the KR 210 R2700 extra: (name, joint index (0 = base), p0, p1 in that joint's
-#: frame, radius). The URDF's frames: A2 at x = 0.35 of link_1, A3 at x = 1.15 of link_2, A4 at
+#: frame, radius). Envelopes of the published outline, not the exact castings. The URDF's frames: A2 at x = 0.35 of link_1, A3 at x = 1.15 of link_2, A4 at
 #: z = −0.041 of link_3, A5 at x = 1.2 of link_4, flange at x = 0.215 of link_5.
 ARM_CAPSULES: tuple[tuple[str, int, tuple[float, float, float], tuple[float, float, float], float], ...] = (
     ("base_link", 0, (0.0, 0.0, 0.0), (0.0, 0.0, 0.25), 0.30),       # foot, ~0.6 m across
     ("link_1", 1, (0.0, 0.0, -0.20), (0.35, 0.0, 0.0), 0.25),        # carousel up to A2
-    ("link_2", 2, (0.0, 0.0, 0.0), (0.85, 0.0, 0.0), 0.16),          # rocker from A2; its end beside the arm housing is link_3's
+    # the link arm (rocker) A2–A3 runs beside the arm, 0.29 m along the A2 axis from the arm's
+    # plane: so A3 folds to +155° without rocker and forearm meeting (they cannot, as modelled)
+    ("link_2", 2, (0.0, -0.29, 0.0), (1.15, -0.29, 0.0), 0.16),
     ("link_3", 3, (-0.40, 0.0, -0.041), (0.20, 0.0, -0.041), 0.20),  # arm housing, A4–A6 motors behind A3
     ("link_4", 4, (0.25, 0.0, 0.0), (1.20, 0.0, 0.0), 0.12),         # forearm to A5
     ("link_5", 5, (0.0, 0.0, 0.0), (0.13, 0.0, 0.0), 0.09),          # in-line wrist A5–flange
@@ -433,11 +435,16 @@ def check_samples(cm: CollisionModel, q: np.ndarray, contact: np.ndarray | None 
             shapes = [cm.geometry.geometryObjects[i].geometry for i in range(cm.geometry.ngeoms)]
             cand = sorted([(int(idx[i]), "self", int(p)) for i, p in cand_s]
                           + [(int(idx[i]), "box", int(p)) for i, p in cand_b])
-            for i, kind, p in cand:  # in time order: the first real collision ends the check
+            hit: tuple[float, str, int] | None = None
+            for n, (i, kind, p) in enumerate(cand):  # in time order: the first colliding sample ends it
+                if hit is not None and i != cand[n - 1][0]:
+                    break
                 d = _exact(cm, shapes, F0[np.searchsorted(idx, i)], F1[np.searchsorted(idx, i)], kind, p, req, res)
                 exact_n += 1
-                if d < thr:
-                    return CollisionReport(False, i, cm.pair_names(kind, p), d, i, exact_n)
+                if d < thr and (hit is None or d < hit[0]):  # the deepest pair of that sample
+                    hit, at = (d, kind, p), i
+            if hit is not None:
+                return CollisionReport(False, at, cm.pair_names(hit[1], hit[2]), hit[0], at, exact_n)
     return CollisionReport(True, None, cm.pair_names(best[2], best[3]), best[0], best[1], exact_n)
 
 

@@ -16,6 +16,7 @@ import numpy as np
 
 from . import timing
 from .cell import CellConfig
+from .collision import CollisionModel
 from .defects import screen_course
 from .fitting import CourseFit, fit_centerline
 from .geometry import ToolPath, build_tool_path, curvature, tcp_frames
@@ -80,13 +81,19 @@ def flange_poses(path: ToolPath, s: np.ndarray, base_T_laminate: np.ndarray, tcp
 
 
 def plan_course(course: Course, cell: CellConfig, robot: RobotModel | None = None,
-                options: PlanOptions = PlanOptions(), mold: Mold | None = None) -> PlanResult:
+                options: PlanOptions = PlanOptions(), mold: Mold | None = None,
+                collision: CollisionModel | None = None) -> PlanResult:
     """Plan one course of a laminate for a cell.
 
     ``mold``: the surface the laminate is laid on (:func:`layla_planner.surface.laminate_mold`):
     a three-column course is laid on it (heights from the surface, roller along its normal).
     Six-column courses keep their own normals; without a mold a three-column course is laid as
     it is, the roller along the laminate +z made orthogonal to the travel direction.
+
+    ``collision``: the cell's collision model (:func:`layla_planner.collision.cell_collision_model`
+    with the laminate's mold box); every 4 ms sample of the course is checked against it (the
+    head not against the mold where the roller is on it). None: the model of the cell with the
+    box around this course's waypoints as the mold.
 
     Raises:
         PlanningError: unreachable pose, joint limit, singularity or infeasible time law — the
@@ -225,6 +232,7 @@ def plan_course(course: Course, cell: CellConfig, robot: RobotModel | None = Non
     phase[s_tick < 0.0] = APPROACH
     phase[s_tick > path.length] = RETRACT
     laser = np.where(phase == DEPOSIT, sd_tick / v_req, 0.0)
+    _check_collision(collision, course, cell, robot, q_tick, phase, s_tick, t_tick, name)
     usage = ratio.max(axis=0)
     info = TrajectoryInfo(
         length=path.length, duration=float(t_tick[-1]), requested_speed=v_req, laydown_speed=float(v),
@@ -239,6 +247,21 @@ def plan_course(course: Course, cell: CellConfig, robot: RobotModel | None = Non
                                   cell=cell.name, source=course.source, layer=course.layer,
                                   course=course.course, reversed=options.reverse, info=info)
     return PlanResult(traj, fit, path, guide, law, s_tick, sd_tick, times, course)
+
+
+def _check_collision(collision: CollisionModel | None, course: Course, cell: CellConfig, robot: RobotModel,
+                     q: np.ndarray, phase: np.ndarray, s: np.ndarray, t: np.ndarray, name: str) -> None:
+    """Every sample of the course against the cell's collision bodies; raises PlanningError with
+    the pair, sample, time, arc length and penetration."""
+    from .collision import cell_collision_model, check_samples, contact_mask
+    from .placement import MoldBox
+
+    if collision is None:
+        collision = cell_collision_model(cell, MoldBox.from_points(course.points, cell), robot)
+    rep = check_samples(collision, q, contact_mask(phase, s, cell.process.extension_length))
+    if not rep.ok:
+        raise PlanningError(name, f"collision: {rep.pair[0]} with {rep.pair[1]}", rep.index, float(s[rep.index]),
+                            rep.describe(t, s))
 
 
 #: The loosest deviation the planner ever suggests accepting (m): beyond it a smoothed course is

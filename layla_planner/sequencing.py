@@ -610,6 +610,7 @@ def plan_laminate(index: LaminateIndex, cell: CellConfig, *, layers: list[int] |
         layla_planner.transfer.TransferError: a transfer between two planned courses cannot be made
             clear of the mold (rare: a lifted pose out of reach).
     """
+    from layla_planner.collision import cell_collision_model, check_samples
     from layla_planner.transfer import TransferError, ClearPlanner, plan_clear_transfer, transfer_limits
 
     if order not in ("sequence", "file"):
@@ -626,6 +627,7 @@ def plan_laminate(index: LaminateIndex, cell: CellConfig, *, layers: list[int] |
         mold = laminate_mold(index, cell, stacking.mode, placement.offset, placement.yaw_deg, mesh=cell.mold.mesh,
                              repair=options.repair)
     box = box or MoldBox.from_index(index, cell, placement, stacking)
+    collision = cell_collision_model(cell, box, robot)
     ranks = {layer: k + 1 for k, layer in enumerate(index.layers())}
     q_home = cell.home()
     q_start = q_home if start is None else np.asarray(start, float)
@@ -665,7 +667,7 @@ def plan_laminate(index: LaminateIndex, cell: CellConfig, *, layers: list[int] |
             try:
                 res = plan_course(course, cell, robot, PlanOptions(
                     speed=options.speed, exact=options.exact, dt=dt, reverse=rev, max_deviation=options.max_deviation,
-                    repair=options.repair), mold=mold)
+                    repair=options.repair), mold=mold, collision=collision)
             except PlanningError as err:
                 text = str(err)
                 prefix = f"{err.course}: "
@@ -694,6 +696,9 @@ def plan_laminate(index: LaminateIndex, cell: CellConfig, *, layers: list[int] |
         if t is None:
             try:
                 t = plan_clear_transfer(qa, qb, limits, dt, robot=robot, tcp=tcp, box=box, clearance=clearance)
+                hit = check_samples(collision, t.q)
+                if not hit.ok:
+                    raise TransferError(f"transfer collides: {hit.describe(np.arange(len(t.q)) * dt)}")
             except TransferError as err:
                 t = FailedTransfer(str(err), np.stack((qa, qb)), dt)
             cache[key] = t

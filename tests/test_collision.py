@@ -1,0 +1,185 @@
+"""Collision model of the cell (#16): known geometry is found with the right pair, the shipped
+laminates' courses are clear, and the NumPy screen agrees with coal."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import msgspec
+import numpy as np
+import pytest
+
+from layla_planner.cell import CollisionConfig, ConfigError, Obstacle, default_cell, load_cell
+from layla_planner.collision import _lower_bounds, _segments, cell_collision_model, check_samples
+from layla_planner.kinematics import fk_tcp, joint_frames
+from layla_planner.laminate import index_laminate
+from layla_planner.pathsearch import PlanningError
+from layla_planner.placement import MoldBox, Placement, course_as_laid, resolve_stacking
+from layla_planner.planner import plan_course
+from layla_planner.transfer import TransferError, plan_transfer, transfer_limits
+
+DATA = Path(__file__).resolve().parents[1] / "layla_planner" / "data" / "laminates"
+DEMO = DATA / "demo.txt"
+CELL = default_cell()
+ROBOT = CELL.robot_model()
+
+
+def _with(cell, **kw):
+    return msgspec.structs.replace(cell, **kw)
+
+
+def _demo_box():
+    return MoldBox.from_index(index_laminate(DEMO), CELL, Placement())
+
+
+def test_numpy_distances_agree_with_coal_through_pinocchio():
+    """The vectorised distances equal coal's on the pinocchio GeometryModel (its own FK and
+    placements) at random configurations, every pair: the model and the screen are one."""
+    import pinocchio as pin
+
+    rng = np.random.default_rng(3)
+    q = rng.uniform(ROBOT.lower, ROBOT.upper, size=(40, 6))
+    q[1] = np.radians([0.0, -90.0, 155.0, 0.0, 90.0, 0.0])  # folded: the head in the carousel
+    # a tilted obstacle box (base frame) round the TCP at the first pose: boxes are penetrated too
+    tip = fk_tcp(ROBOT, q[0], CELL.tcp_matrix())[:3, 3]
+    cell = _with(CELL, obstacle=[Obstacle("post", [1.0, -1.2, 0.0, 1.3, -0.9, 1.6]),
+                                 Obstacle("crate", [float(x) for x in (*(tip - 0.2), *(tip + 0.2))])])
+    cm = cell_collision_model(cell, _demo_box(), ROBOT)
+    ds, db = _lower_bounds(cm, *_segments(cm, q))
+    model, gm = ROBOT.pin_model, cm.geometry
+    data, gd = model.createData(), pin.GeometryData(gm)
+    C = len(cm.capsules)
+    for k in range(len(q)):
+        pin.updateGeometryPlacements(model, data, gm, gd, q[k])
+        pin.computeDistances(gm, gd)
+        ref = {(gm.collisionPairs[i].first, gm.collisionPairs[i].second): gd.distanceResults[i].min_distance
+               for i in range(len(gm.collisionPairs))}
+        for p, (a, b) in enumerate(cm.self_pairs):
+            assert ds[k, p] == pytest.approx(ref[(a, b)], abs=1e-6)
+        for p, (a, b) in enumerate(cm.box_pairs):
+            d = ref[(a, C + b)]
+            if d > 0:
+                assert db[k, p] == pytest.approx(d, abs=1e-6)
+            else:  # overlapping: coal's depth is the translation apart, ours the deepest point's
+                assert d - 1e-6 <= db[k, p] <= 1e-9
+    assert (ds < 0).any() and (db < 0).any() and (db > 0).any()  # random poses do collide
+
+
+def test_box_on_a_transfer_path_is_found_with_the_pair_and_the_daemon_refuses_it():
+    idx = index_laminate(DEMO)
+    traj = plan_course(course_as_laid(idx, 1, 6, CELL), CELL, ROBOT).trajectory
+    q = plan_transfer(CELL.home(), traj.q_array()[0], transfer_limits(ROBOT, CELL.transfer), 0.004)
+    box = _demo_box()
+    assert check_samples(cell_collision_model(CELL, box, ROBOT), q).ok  # clear without the crate
+    k = len(q) // 2
+    tip = fk_tcp(ROBOT, q[k], CELL.tcp_matrix())
+    mid_head = tip[:3, 3] - 0.3 * tip[:3, 2]  # on the head's axis, 0.3 m above the TCP
+    crate = [float(x) for x in (*(mid_head - 0.05), *(mid_head + 0.05))]
+    cell = _with(CELL, obstacle=[Obstacle("crate", crate)])
+    rep = check_samples(cell_collision_model(cell, box, ROBOT), q)
+    assert not rep.ok
+    assert rep.pair == ("head", "obstacle 'crate'")
+    assert 0 < rep.index <= k and rep.distance < 0
+    # the 4 ms sample before is clear: the first contact, not some later one
+    assert check_samples(cell_collision_model(cell, box, ROBOT), q[:rep.index]).ok
+
+    from layla_daemon import prepare
+
+    spec = prepare.robot_spec(ROBOT)
+    tail = np.repeat(CELL.home()[None], 3, axis=0)
+    with pytest.raises(TransferError, match="head collides with obstacle 'crate'.*penetration"):
+        prepare.checked_transfer(spec, transfer_limits(ROBOT, CELL.transfer), 0.004, CELL.home(),
+                                 traj.q_array()[0], box, CELL.tcp_matrix(), tail, CELL.home(), None, cell)
+
+
+def test_tall_obstacle_in_the_forearms_way_fails_the_course_naming_the_pair():
+    idx = index_laminate(DEMO)
+    course = course_as_laid(idx, 1, 7, CELL)
+    traj = plan_course(course, CELL, ROBOT).trajectory
+    q = traj.q_array()
+    k = len(q) // 2
+    T4 = joint_frames(ROBOT, q[k])[0, 3]  # link_4 frame (after A4)
+    p = T4[:3, :3] @ np.array([0.7, 0.0, 0.0]) + T4[:3, 3]  # on the forearm, 0.7 m from A4
+    # a column from the floor to 5 cm above the forearm's axis there
+    column = [float(x) for x in (p[0] - 0.05, p[1] - 0.05, 0.0, p[0] + 0.05, p[1] + 0.05, p[2] + 0.05)]
+    cell = _with(CELL, obstacle=[Obstacle("column", column)])
+    cm = cell_collision_model(cell, _demo_box(), ROBOT)
+    with pytest.raises(PlanningError) as err:
+        plan_course(course, cell, ROBOT, collision=cm)
+    e = err.value
+    assert e.reason == "collision: link_4 with obstacle 'column'"
+    assert e.index is not None and e.index <= k and e.s is not None
+    assert "t = " in str(e) and "arc length" in str(e) and "penetration" in str(e)
+
+
+def _oracle_distance(a0, a1, ra, b0, b1, rb, n=2001):
+    """Capsule distance by brute force: dense points on both axes."""
+    u = np.linspace(0.0, 1.0, n)[:, None]
+    pa, pb = a0 + u * (a1 - a0), b0 + u * (b1 - b0)
+    step = 4000
+    best = np.inf
+    for i in range(0, n, step):
+        best = min(best, float(np.min(np.linalg.norm(pa[i:i + step, None] - pb[None], axis=-1))))
+    return best - ra - rb
+
+
+def test_self_collision_of_the_folded_wrist_is_found():
+    """A5 folds the head back onto the forearm: with a bulky head (0.2 m radius) it hits link_4
+    at the A5 limit (125°); the brute-force distance of the two capsules agrees. The default head clears the
+    forearm there."""
+    q_fold = np.radians([0.0, -90.0, 90.0, 0.0, 125.0, 0.0])
+    bulky = _with(CELL, collision=CollisionConfig(head_radius=0.2, head_start=0.15))
+    cm = cell_collision_model(bulky, None, ROBOT)
+    rep = check_samples(cm, q_fold[None])
+    assert not rep.ok and rep.pair == ("link_4", "head")
+    P0, P1 = _segments(cm, q_fold[None])
+    names = [c.name for c in cm.capsules]
+    i4, ih = names.index("link_4"), names.index("head")
+    ref = _oracle_distance(P0[0, i4], P1[0, i4], 0.12, P0[0, ih], P1[0, ih], 0.2)
+    assert ref < 0 and rep.distance == pytest.approx(ref, abs=2e-3)
+    # the straight wrist is clear; the default head is clear even at the A5 limit
+    assert check_samples(cm, np.radians([[0.0, -90.0, 90.0, 0.0, 0.0, 0.0]])).ok
+    default = check_samples(cell_collision_model(CELL, None, ROBOT), np.radians([[0.0, -90.0, 90.0, 0.0, 125.0, 0.0]]))
+    assert default.ok and default.pair == ("link_4", "head") and 0 < default.distance < 0.06
+    # the forearm folded down (A3 at its +155° limit), the wrist bent: the head in the carousel
+    folded = check_samples(cell_collision_model(CELL, None, ROBOT), np.radians([[0.0, -90.0, 155.0, 0.0, 90.0, 0.0]]))
+    assert not folded.ok and folded.pair == ("link_1", "head") and folded.distance < -0.1
+
+
+@pytest.mark.parametrize("name,layer", [("demo", None), ("ExampleAndreFlat", 1)])
+def test_no_false_positive_on_shipped_laminates(name, layer):
+    """Every course (demo) / every course of layer 1 (ExampleAndreFlat) in the reference cell:
+    planned with the file's mold box, clear at every sample, with a margin of centimetres."""
+    idx = index_laminate(DATA / f"{name}.txt")
+    box = MoldBox.from_index(idx, CELL, Placement())
+    cm = cell_collision_model(CELL, box, ROBOT)
+    stacking = resolve_stacking(idx, CELL)
+    entries = idx.entries if layer is None else idx.select(layer)
+    closest = np.inf
+    for e in entries:
+        traj = plan_course(course_as_laid(idx, e.layer, e.course, CELL, stacking=stacking), CELL, ROBOT,
+                           collision=cm).trajectory
+        from layla_planner.collision import contact_mask
+
+        rep = check_samples(cm, traj.q_array(), contact_mask(traj.phase_array(), traj.s_array(),
+                                                             CELL.process.extension_length))
+        assert rep.ok
+        closest = min(closest, rep.distance)
+    assert 0.02 < closest < 0.2  # the head rides 50 mm above the table: measured, not skipped
+
+
+def test_cell_file_obstacles_are_checked(tmp_path):
+    f = tmp_path / "cell.toml"
+    f.write_text('[[obstacle]]\nname = "creel"\nframe = "laminate"\nbox = [0.1, 0.1, 0.2, 0.3, 0.3, 0.5]\n')
+    cfg = load_cell(f)
+    assert cfg.obstacle == [Obstacle("creel", [0.1, 0.1, 0.2, 0.3, 0.3, 0.5], "laminate")]
+    cm = cell_collision_model(cfg, None, ROBOT)
+    ob = next(b for b in cm.boxes if b.name == "obstacle 'creel'")
+    # the laminate frame is turned 180° about z: the box centre lands at origin − (0.2, 0.2)
+    assert ob.c == pytest.approx(np.array([0.8333 - 0.2, -1.4667 - 0.2, 0.525 + 0.35]))
+    f.write_text('[[obstacle]]\nname = "creel"\nframe = "floor"\nbox = [0, 0, 0, 1, 1, 1]\n')
+    with pytest.raises(ConfigError, match=r"cell.toml: obstacle 1 \('creel'\): `frame` = 'floor'"):
+        load_cell(f)
+    f.write_text('[[obstacle]]\nname = "creel"\nbox = [0, 0, 0, 1, -1, 1]\n')
+    with pytest.raises(ConfigError, match="each max above its min"):
+        load_cell(f)
