@@ -33,7 +33,7 @@ sample only in windows that could be close. coal computes the exact signed dista
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -114,7 +114,7 @@ class CollisionModel:
     box_pairs: np.ndarray
     contact_pairs: np.ndarray
     margin: float
-    geometry: object = field(repr=False)
+    geometry: Any = field(repr=False)
     rho: np.ndarray = field(repr=False)
 
     @property
@@ -413,9 +413,9 @@ def check_samples(cm: CollisionModel, q: np.ndarray, contact: np.ndarray | None 
     thr = cm.margin
     sp, bp = cm.self_pairs, cm.box_pairs
     near_self = ds - move[:, sp[:, 0]] - move[:, sp[:, 1]] < thr
-    near_box = db - move[:, bp[:, 0]] < thr
+    near_box = np.asarray(db - move[:, bp[:, 0]] < thr)
     # a head–mold pair counts only in windows with a sample off the mold
-    near_box[:, cm.contact_pairs] &= ~cm_.all(axis=1)[:, None]
+    near_box[:, cm.contact_pairs] &= ~np.asarray(cm_.all(axis=1))[:, None]
     windows = np.flatnonzero(near_self.any(axis=1) | near_box.any(axis=1))
     # closest pair of the coarse pass (for the report when nothing is near)
     db_off = np.where(cm.contact_pairs[None, :] & contact[k0][:, None], np.inf, db)

@@ -1,0 +1,79 @@
+"""Time to check one course at every 4 ms sample against the cell's collision model (#16).
+
+    .venv/bin/python benchmarks/collision.py [--laminate demo] [--repeat 20]
+
+Plans every course of the laminate (reference cell, its mold box), then times
+:func:`layla_planner.collision.check_samples` on each course's samples (approach, deposit,
+retract): median and worst per course over the repeats, against the 5 ms target; also the model
+build time and, for scale, the same check done naively (pinocchio's computeDistances sample by
+sample) on one course.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import sys
+import time
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+
+from layla_planner.cell import default_cell  # noqa: E402
+from layla_planner.collision import cell_collision_model, check_samples, contact_mask  # noqa: E402
+from layla_planner.laminate import index_laminate  # noqa: E402
+from layla_planner.placement import MoldBox, Placement, course_as_laid, resolve_stacking  # noqa: E402
+from layla_planner.planner import plan_course  # noqa: E402
+
+DATA = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "layla_planner", "data", "laminates")
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--laminate", default="demo", help="shipped laminate name (default demo)")
+    ap.add_argument("--repeat", type=int, default=20, help="timed checks per course (default 20)")
+    ap.add_argument("--max-courses", type=int, default=12, help="courses planned and timed (default 12)")
+    args = ap.parse_args()
+    cell = default_cell()
+    robot = cell.robot_model()
+    idx = index_laminate(os.path.join(DATA, f"{args.laminate}.txt"))
+    box = MoldBox.from_index(idx, cell, Placement())
+    t0 = time.perf_counter()
+    cm = cell_collision_model(cell, box, robot)
+    print(f"collision model: {len(cm.capsules)} moving bodies, {len(cm.boxes)} fixed, "
+          f"{len(cm.self_pairs)} self pairs + {len(cm.box_pairs)} body–box pairs; built in "
+          f"{(time.perf_counter() - t0) * 1e3:.1f} ms")
+    stacking = resolve_stacking(idx, cell)
+    worst_all = []
+    for e in idx.entries[:args.max_courses]:
+        traj = plan_course(course_as_laid(idx, e.layer, e.course, cell, stacking=stacking), cell, robot,
+                           collision=cm).trajectory
+        q = traj.q_array()
+        contact = contact_mask(traj.phase_array(), traj.s_array(), cell.process.extension_length)
+        times = []
+        for _ in range(args.repeat):
+            t1 = time.perf_counter()
+            rep = check_samples(cm, q, contact)
+            times.append(time.perf_counter() - t1)
+        med, worst = statistics.median(times), max(times)
+        worst_all.append(med)
+        print(f"L{e.layer} C{e.course}: {len(q)} samples ({len(q) * traj.dt:.1f} s): median {med * 1e3:.2f} ms, "
+              f"worst {worst * 1e3:.2f} ms; {rep.describe(traj.t_array(), traj.s_array())}; "
+              f"{rep.checked_exact} coal queries")
+    print(f"median over courses of the per-course median: {statistics.median(worst_all) * 1e3:.2f} ms; "
+          f"slowest course {max(worst_all) * 1e3:.2f} ms (target ≤ 5 ms); load average "
+          f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs")
+    # for scale: pinocchio + coal sample by sample on the last course
+    import pinocchio as pin
+
+    data, gd = robot.pin_model.createData(), pin.GeometryData(cm.geometry)
+    t1 = time.perf_counter()
+    for k in range(len(q)):
+        pin.updateGeometryPlacements(robot.pin_model, data, cm.geometry, gd, q[k])
+        pin.computeDistances(cm.geometry, gd)
+    print(f"naive per-sample pinocchio computeDistances of that course: {(time.perf_counter() - t1) * 1e3:.1f} ms")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
