@@ -259,10 +259,10 @@ class CellConfig(msgspec.Struct, forbid_unknown_fields=True):
     obstacle: list[Obstacle] = msgspec.field(default_factory=list)
     """Fixed obstacles (fence, creel, cabinet) as boxes, checked against the arm and the head at
     every 4 ms sample. Write each as a table of its own instead of this line, e.g.
-    [[obstacle]]
-    name = "creel"
-    frame = "laminate"   # or "base" (the default): the frame of the box
-    box = [0.1, 0.1, 0.2, 0.3, 0.3, 0.5]   # xmin ymin zmin xmax ymax zmax, m"""
+        [[obstacle]]
+        name = "creel"
+        frame = "laminate"   # or "base" (the default): the frame of the box
+        box = [0.1, 0.1, 0.2, 0.3, 0.3, 0.5]   # xmin ymin zmin xmax ymax zmax, m"""
 
     # --- SI accessors -------------------------------------------------------------------
     def robot_model(self) -> RobotModel:
