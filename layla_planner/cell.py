@@ -179,7 +179,8 @@ class CollisionConfig(msgspec.Struct, forbid_unknown_fields=True):
     head, the table, and the margin every 4 ms sample of a course, transfer and return home must
     keep. The head is a capsule along ``tool0`` z, the housing only: it ends ``head_clearance``
     above the TCP, so the roller, which presses the tow onto the laminate, is not a collision body;
-    it is not checked against the mold box where the roller is on the mold."""
+    where the roller is on the mold, the head is not checked against the mold and the table (it
+    rides on the surface there)."""
 
     head_radius: float = 0.10
     """Radius of the head capsule, m (the housing's half-width with the cable hose)."""
@@ -190,7 +191,8 @@ class CollisionConfig(msgspec.Struct, forbid_unknown_fields=True):
     """Height above the TCP where the housing ends, m (what is below is the roller and its fork)."""
     table: list[float] | None = None
     """Table top box xmin ymin zmin xmax ymax zmax, m, laminate frame; None: the mold box's
-    footprint grown by ``table_margin``, from the table plane down by ``table_thickness``."""
+    footprint grown by ``table_margin``, from the table plane (the lowest waypoint; 0.1 m lower
+    under a curved mold, whose surface goes on below the laminate) down by ``table_thickness``."""
     table_margin: float = 0.20
     """Default table: how far it reaches beyond the mold box on every side, m."""
     table_thickness: float = 0.10

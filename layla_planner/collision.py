@@ -12,15 +12,19 @@ Bodies (frames as in the URDF; lengths m):
 * the AFP head: a capsule on ``tool0`` (``[collision] head``/``head_radius``), the housing only —
   it ends ``head`` above the TCP so the roller, which presses the tow onto the laminate by
   design, is not a collision body;
-* the table (box below its plane), the mold box (:class:`~layla_planner.placement.MoldBox`) and
+* the table (box below its plane; under a curved mold :data:`CURVED_TABLE_DROP` lower), the mold box (:class:`~layla_planner.placement.MoldBox`) and
   the cell file's ``[[obstacle]]`` boxes — fixed boxes.
 
 Pairs: every arm/head body against every fixed box, and arm bodies against each other except
 adjacent links (they touch at their joint by construction) — filtered once, at build time. The
-head against the mold box is not checked where the roller is on the mold (``contact`` samples:
-the deposit and its tangential extensions): there the housing rides a fixed height above the
-surface, and the mold box is a bounding box the real surface lies below (a curved mold's box
-contains the head wherever the surface is low).
+head is not checked against the mold box and the table where the roller is on the mold
+(``contact`` samples: the deposit and its tangential extensions): there the head's pose is the
+surface's (its fit to the roller and the lifts are checked against the surface itself by the
+planner), it rides a fixed height above it. A curved mold's box (taller than
+:data:`FLAT_MOLD`) is a bounding box the real surface lies below — it contains the head
+wherever the surface is low — so the head is checked against it only for a flat mold, whose box
+is the mold; the arm's links are checked against it always. (The mold's mesh or surface as a
+body is not built yet.)
 
 Speed: forward kinematics of all samples is one vectorised pass; distances are screened in NumPy
 with Lipschitz lower bounds (capsule against box through points spaced along the segment;
@@ -62,6 +66,11 @@ ARM_CAPSULES: tuple[tuple[str, int, tuple[float, float, float], tuple[float, flo
 )
 #: Pairs further apart than this (m) beyond the margin are only bounded, not measured exactly.
 REPORT_RANGE = 0.1
+#: A mold box at most this tall (m) is a flat mold: the box is the mold, checked against the head.
+FLAT_MOLD = 0.01
+#: Default table under a curved mold: this far (m) below its lowest waypoint (a flat laminate
+#: lies on the table); ``[collision] table`` gives the real one.
+CURVED_TABLE_DROP = 0.1
 #: Body name of the AFP head.
 HEAD = "head"
 
@@ -185,10 +194,11 @@ def _box_from_bounds(name: str, lo, hi, T: np.ndarray) -> Box:
 
 def build_collision_model(robot: RobotModel, head: tuple[np.ndarray, np.ndarray, float],
                           boxes: list[Box], margin: float = 0.0,
-                          contact_boxes: tuple[str, ...] = ("mold",)) -> CollisionModel:
+                          contact_boxes: tuple[str, ...] = ("mold", "table"),
+                          skip: tuple[tuple[str, str], ...] = ()) -> CollisionModel:
     """The collision model of the arm (:data:`ARM_CAPSULES`), a head capsule ``(p0, p1, radius)``
     in ``tool0`` and fixed ``boxes`` (base frame). Pairs of the head with ``contact_boxes`` are
-    skipped on contact samples."""
+    skipped on contact samples; ``skip`` (body, box) pairs are not checked at all."""
     import coal
     import pinocchio as pin
 
@@ -201,7 +211,8 @@ def build_collision_model(robot: RobotModel, head: tuple[np.ndarray, np.ndarray,
     # adjacent bodies touch at their joint by construction: the pairs filtered once, here
     self_pairs = np.array([(a, b) for a in range(C) for b in range(a + 1, C)
                            if abs(caps[a].joint - caps[b].joint) > 1], dtype=int).reshape(-1, 2)
-    box_pairs = np.array([(a, b) for a in range(C) for b in range(len(boxes))], dtype=int).reshape(-1, 2)
+    box_pairs = np.array([(a, b) for a in range(C) for b in range(len(boxes))
+                          if (caps[a].name, boxes[b].name) not in skip], dtype=int).reshape(-1, 2)
     contact = np.array([caps[a].name == HEAD and boxes[b].name in contact_boxes for a, b in box_pairs], bool)
     # ρ: chain bound of every capsule point's distance from each upstream joint origin
     step = np.linalg.norm(robot.joint_origins[:, :3, 3], axis=1)  # |origin of joint i in joint i−1|
@@ -246,10 +257,13 @@ def cell_collision_model(cell: CellConfig, box: MoldBox | None, robot: RobotMode
         lo, hi, table_z = np.asarray(box.lo, float), np.asarray(box.hi, float), float(box.table_z)
     else:
         lo, hi, table_z = np.zeros(3), np.zeros(3), 0.0
+    flat = box is None or float(hi[2] - min(lo[2], table_z)) <= FLAT_MOLD
     if col.table is not None:
         boxes.append(_box_from_bounds("table", col.table[:3], col.table[3:], base_T_lam))
     else:
         m = col.table_margin
+        if not flat:  # the surface continues below the lowest waypoint (the lifts follow it)
+            table_z -= CURVED_TABLE_DROP
         boxes.append(_box_from_bounds("table", (lo[0] - m, lo[1] - m, table_z - col.table_thickness),
                                       (hi[0] + m, hi[1] + m, table_z), base_T_lam))
     if box is not None:
@@ -264,7 +278,9 @@ def cell_collision_model(cell: CellConfig, box: MoldBox | None, robot: RobotMode
     z_top = float(cell.tcp.xyz[2]) - col.head_clearance - col.head_radius
     head = (np.array([0.0, 0.0, col.head_start]), np.array([0.0, 0.0, max(z_top, col.head_start + 1e-3)]),
             col.head_radius)
-    return build_collision_model(robot, head, boxes, col.margin)
+    # a curved mold's box is a bounding box: the head rides inside it wherever the surface is
+    # low, so only a flat mold's (a slab: the mold itself) is checked against the head
+    return build_collision_model(robot, head, boxes, col.margin, skip=() if flat else ((HEAD, "mold"),))
 
 
 def contact_mask(phase: np.ndarray, s: np.ndarray, extension: float) -> np.ndarray:
