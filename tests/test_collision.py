@@ -110,6 +110,20 @@ def test_tall_obstacle_in_the_forearms_way_fails_the_course_naming_the_pair():
     assert e.reason == "collision: link_4 with obstacle 'column'"
     assert e.index is not None and e.index <= k and e.s is not None
     assert "t = " in str(e) and "arc length" in str(e) and "penetration" in str(e)
+    # the daemon's worker refuses the course planned without the column (as a stale plan would be)
+    from layla_daemon import prepare
+
+    spec = prepare.robot_spec(ROBOT)
+    tail = np.repeat(CELL.home()[None], 3, axis=0)
+    lim = transfer_limits(ROBOT, CELL.transfer)
+    tail = np.repeat(q[:1], 3, axis=0)  # the robot already at the course start: no transfer to it
+    args = (spec, lim, 0.004, q[0], q, traj.s_array(), _demo_box(), CELL.tcp_matrix(), tail, CELL.home(), None)
+    prepare.course_transfer(*args, CELL, traj.phase_array())  # streamable in the cell without it
+    # (the column stands where the forearm is from the course's first sample: the transfer ending
+    # there is refused first)
+    with pytest.raises(TransferError, match=r"collides: link_4 collides with obstacle 'column' at "
+                                            r"sample \d+ \(t = [\d.]+ s.*\): penetration"):
+        prepare.course_transfer(*args, cell, traj.phase_array())
 
 
 def _oracle_distance(a0, a1, ra, b0, b1, rb, n=2001):
