@@ -33,6 +33,20 @@ DEBUG_ENV = "LAYLA_DEBUG"
 CommandError = ClientError
 
 
+#: BLAS thread count for the planning and daemon processes (and their workers) unless the
+#: environment sets one: LayLa's matrices are small, and OpenBLAS's idle threads spin — one
+#: worker per CPU with several BLAS threads each spent about a third of the CPU time waiting,
+#: CPU a busy cell's reply path needs.
+BLAS_THREADS = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+
+
+def one_blas_thread() -> None:
+    """One BLAS thread per process unless the environment says otherwise; call before numpy
+    is imported (child processes inherit it)."""
+    for name, value in BLAS_THREADS.items():
+        os.environ.setdefault(name, value)
+
+
 def debug_enabled() -> bool:
     """True when ``LAYLA_DEBUG`` is set to anything but empty/``0``."""
     return os.environ.get(DEBUG_ENV, "") not in ("", "0")

@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from .common import (add_cell_option, add_selection_options, EXIT_FAILED, EXIT_OK, CommandError, debug_enabled, is_terminal,
+                     one_blas_thread,
                      laydown_speed, make_console, positive_mm)
 
 NAME = "plan"
@@ -760,15 +761,8 @@ def _output_mode(out: str | None, n_selected: int, single: bool) -> tuple[Path |
     return path, False
 
 
-#: BLAS thread count for planning (this process and its workers) unless the environment sets one:
-#: the planner's matrices are small, and OpenBLAS's idle threads spin, so one worker per CPU with
-#: several BLAS threads each spent about a third of the CPU time waiting.
-BLAS_THREADS = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
-
-
 def run(args: argparse.Namespace) -> int:
-    for name, value in BLAS_THREADS.items():  # before numpy is imported here and in the workers
-        os.environ.setdefault(name, value)
+    one_blas_thread()  # before numpy is imported here and in the workers
     from .common import load_cell_arg
     from layla_planner.laminate import index_laminate
     from layla_planner.planner import PlanOptions

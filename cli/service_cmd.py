@@ -51,9 +51,11 @@ def register(subparsers) -> None:
 
 
 def run_daemon(args) -> int:
+    from .common import load_cell_arg, one_blas_thread
+
+    one_blas_thread()  # before numpy: idle BLAS threads would spin beside the reply path
     import msgspec
 
-    from .common import load_cell_arg
     from layla_daemon.service import main
 
     _logging(args.log_level)
@@ -64,7 +66,9 @@ def run_daemon(args) -> int:
 
 
 def run_planner(args) -> int:
-    from .common import load_cell_arg
+    from .common import load_cell_arg, one_blas_thread
+
+    one_blas_thread()
     from layla_planner.service import main
 
     _logging(args.log_level)
