@@ -157,12 +157,14 @@ class CommandStream:
         return msg, seg, i
 
     def resend(self) -> bool:
-        """The robot did not take our last reply (it came late): send its sample again — also
-        the first sample of a segment just begun (skipping it would be a double step at the
-        join). Only if that reply advanced the stream: a reply sent while frozen, or holding
-        at the end, repeated the sample the robot holds at, so there is nothing to take back
-        (stepping back there would send the robot backwards). True if a sample is resent."""
-        if self.frozen or not self.advanced:
+        """The robot did not take our last reply (it came late): send its sample again. Only if
+        that reply advanced the stream: a reply sent while frozen, or holding at the end,
+        repeated the sample the robot holds at, so there is nothing to take back (stepping back
+        there would send the robot backwards). Only within the current segment: the first
+        sample of a segment just begun is not sent again (the segment before it is gone; the
+        index never goes below 1, so a freeze right after holds at a sample of this segment).
+        True if a sample is resent."""
+        if self.frozen or not self.advanced or self.index <= (1 if self.current.n > 1 else 0):
             return False
         self.index -= 1
         self.advanced = False

@@ -45,15 +45,18 @@ def test_resend_repeats_what_the_robot_did_not_take():
     assert sent == [0, 1, 2, 3, 3, 4]
 
 
-def test_resend_at_a_join_repeats_the_first_sample_of_the_new_segment():
-    """The reply carrying a segment's first sample came late: that sample is sent again, not
-    skipped (the robot would jump a step at the join)."""
+def test_resend_and_freeze_at_a_join_stay_within_the_new_segment():
+    """The reply carrying a segment's first sample came late, and the robot then held several
+    cycles: nothing steps back into the segment before it (it is gone), and the freeze holds
+    at a sample of this segment — never at index −1, which is its *last* sample (the robot
+    was once sent to the end of a transfer, home, in one tick)."""
     st = CommandStream(START, START)
     add(st, (3,), (4, 0.01))
     got = [st.next_sample() for _ in range(4)]  # ..., the second segment's sample 0
-    st.resend()
+    assert not st.resend()  # its first sample: not taken back
+    assert st.freeze() == 0
     got += [st.next_sample() for _ in range(2)]
-    assert [(s.n, i) for s, i in got] == [(3, 0), (3, 1), (3, 2), (4, 0), (4, 0), (4, 1)]
+    assert [(s.n, i) for s, i in got] == [(3, 0), (3, 1), (3, 2), (4, 0), (4, 0), (4, 0)]
 
 
 def test_no_resend_steps_back_from_a_hold():
