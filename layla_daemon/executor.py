@@ -693,7 +693,7 @@ class Executor:
         # splice once the robot takes replies again (the hold it is sent is on time): while it
         # still holds, the stream stays frozen and its index — the rejoin point — does not move
         t_end = time.monotonic() + 2.0
-        while self.endpoint.held_run and self.stream is stream and stream.frozen and time.monotonic() < t_end:
+        while self.endpoint.last_delay and self.stream is stream and stream.frozen and time.monotonic() < t_end:
             await asyncio.sleep(self.dt)
         if self.stream is not stream or not stream.frozen or stream.current.id != seg.id or stream.index != at:
             return  # the stream changed meanwhile (abort, disconnect)

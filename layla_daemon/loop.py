@@ -42,7 +42,6 @@ class RsiEndpoint(asyncio.DatagramProtocol):
         #: this many cycles in a row without a reply the robot took: it stands still; restarting
         #: at full speed would be a velocity step, so the stream holds until a rejoin is spliced
         self.rejoin_after_held = rejoin_after_held
-        self.held_run = 0
         self._impostors: set[tuple] = set()
         #: no packet for this long (s): the robot's RSI has stopped (its Timeout, plus margin)
         self.silence_s = (timeout_packets + 25) * cycle_ms / 1000.0
@@ -65,6 +64,7 @@ class RsiEndpoint(asyncio.DatagramProtocol):
         self.resent = 0
         self.last_ipoc: int | None = None
         self.last_rx = 0.0
+        #: the robot's Delay in its last packet: how many cycles in a row it has held
         self.last_delay = 0
         self.max_delay = 0
         self.first_packet = None
@@ -132,7 +132,6 @@ class RsiEndpoint(asyncio.DatagramProtocol):
                 self.resent += 1
             if d >= self.rejoin_after_held and stream.current.n > 1 and not stream.idle():
                 stream.freeze()
-        self.held_run = d
         msg, seg, i = stream.datagram(ipoc)
         self.transport.sendto(msg, addr)
         t_tx = time.perf_counter_ns()
