@@ -48,22 +48,40 @@ def main() -> int:
             c.resume()
             c.wait_deposit()
             t0 = time.monotonic()
-            p = subprocess.run([sys.executable, "-m", "cli", "abort", "--cell", str(c.cell_file)],
-                               capture_output=True, text=True)
+            p = subprocess.run(
+                [sys.executable, "-m", "cli", "abort", "--cell", str(c.cell_file)], capture_output=True, text=True
+            )
             walls.append(time.monotonic() - t0)
             c.wait_final([jid], 30)
-            print(f"run {k + 1}: layla abort {1e3 * walls[-1]:.0f} ms (rc {p.returncode}: "
-                  f"{(p.stdout or p.stderr).strip()[:90]})", file=sys.stderr, flush=True)
-    print(f"layla abort from the shell: median {1e3 * statistics.median(walls):.0f} ms, "
-          f"max {1e3 * max(walls):.0f} ms over {len(walls)} runs (target ≤ 100 ms); the daemon splices "
-          "the stop before it replies, so the robot brakes from the next packet after the reply")
+            print(
+                f"run {k + 1}: layla abort {1e3 * walls[-1]:.0f} ms (rc {p.returncode}: "
+                f"{(p.stdout or p.stderr).strip()[:90]})",
+                file=sys.stderr,
+                flush=True,
+            )
+    print(
+        f"layla abort from the shell: median {1e3 * statistics.median(walls):.0f} ms, "
+        f"max {1e3 * max(walls):.0f} ms over {len(walls)} runs (target ≤ 100 ms); the daemon splices "
+        "the stop before it replies, so the robot brakes from the next packet after the reply"
+    )
     # where the time goes: the interpreter alone, and the CLI's imports up to the verb
     floor = [_wall([sys.executable, "-c", "pass"]) for _ in range(args.runs)]
-    imports = [_wall([sys.executable, "-c", "import cli.main, cli.client_cmd, layla_tools.client, "
-                      "layla_planner.bus, layla_planner.cell, layla_planner.messages"]) for _ in range(args.runs)]
-    print(f"  of which: Python start-up {1e3 * statistics.median(floor):.0f} ms, + imports "
-          f"{1e3 * (statistics.median(imports) - statistics.median(floor)):.0f} ms; the rest is the cell file, "
-          "the Zenoh session (open, find the daemon, close) and the query")
+    imports = [
+        _wall(
+            [
+                sys.executable,
+                "-c",
+                "import cli.main, cli.client_cmd, layla_tools.client, "
+                "layla_planner.bus, layla_planner.cell, layla_planner.messages",
+            ]
+        )
+        for _ in range(args.runs)
+    ]
+    print(
+        f"  of which: Python start-up {1e3 * statistics.median(floor):.0f} ms, + imports "
+        f"{1e3 * (statistics.median(imports) - statistics.median(floor)):.0f} ms; the rest is the cell file, "
+        "the Zenoh session (open, find the daemon, close) and the query"
+    )
     return 0
 
 

@@ -40,14 +40,17 @@ def main() -> int:
     box = MoldBox.from_index(idx, cell, Placement())
     t0 = time.perf_counter()
     cm = cell_collision_model(cell, box, robot)
-    print(f"collision model: {len(cm.capsules)} moving bodies, {len(cm.boxes)} fixed, "
-          f"{len(cm.self_pairs)} self pairs + {len(cm.box_pairs)} body–box pairs; built in "
-          f"{(time.perf_counter() - t0) * 1e3:.1f} ms")
+    print(
+        f"collision model: {len(cm.capsules)} moving bodies, {len(cm.boxes)} fixed, "
+        f"{len(cm.self_pairs)} self pairs + {len(cm.box_pairs)} body–box pairs; built in "
+        f"{(time.perf_counter() - t0) * 1e3:.1f} ms"
+    )
     stacking = resolve_stacking(idx, cell)
     worst_all = []
-    for e in idx.entries[:args.max_courses]:
-        traj = plan_course(course_as_laid(idx, e.layer, e.course, cell, stacking=stacking), cell, robot,
-                           collision=cm).trajectory
+    for e in idx.entries[: args.max_courses]:
+        traj = plan_course(
+            course_as_laid(idx, e.layer, e.course, cell, stacking=stacking), cell, robot, collision=cm
+        ).trajectory
         q = traj.q_array()
         contact = contact_mask(traj.phase_array(), traj.s_array(), cell.process.extension_length)
         times = []
@@ -57,12 +60,16 @@ def main() -> int:
             times.append(time.perf_counter() - t1)
         med, worst = statistics.median(times), max(times)
         worst_all.append(med)
-        print(f"L{e.layer} C{e.course}: {len(q)} samples ({len(q) * traj.dt:.1f} s): median {med * 1e3:.2f} ms, "
-              f"worst {worst * 1e3:.2f} ms; {rep.describe(traj.t_array(), traj.s_array())}; "
-              f"{rep.checked_exact} coal queries")
-    print(f"median over courses of the per-course median: {statistics.median(worst_all) * 1e3:.2f} ms; "
-          f"slowest course {max(worst_all) * 1e3:.2f} ms (target ≤ 5 ms); load average "
-          f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs")
+        print(
+            f"L{e.layer} C{e.course}: {len(q)} samples ({len(q) * traj.dt:.1f} s): median {med * 1e3:.2f} ms, "
+            f"worst {worst * 1e3:.2f} ms; {rep.describe(traj.t_array(), traj.s_array())}; "
+            f"{rep.checked_exact} coal queries"
+        )
+    print(
+        f"median over courses of the per-course median: {statistics.median(worst_all) * 1e3:.2f} ms; "
+        f"slowest course {max(worst_all) * 1e3:.2f} ms (target ≤ 5 ms); load average "
+        f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs"
+    )
     # for scale: pinocchio + coal sample by sample on the last course
     import pinocchio as pin
 

@@ -24,8 +24,10 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
 from rsi_emulator import Emulator, EmulatorConfig  # noqa: E402
 
-REPLY = (b'<Sen Type="ImFree"><AK A1="0.0000" A2="0.0000" A3="0.0000" A4="0.0000" A5="0.0000" A6="0.0000"/>'
-         b"<IPOC>%s</IPOC></Sen>")
+REPLY = (
+    b'<Sen Type="ImFree"><AK A1="0.0000" A2="0.0000" A3="0.0000" A4="0.0000" A5="0.0000" A6="0.0000"/>'
+    b"<IPOC>%s</IPOC></Sen>"
+)
 
 
 def responder(sock: socket.socket, stop_at: float, out) -> None:
@@ -39,7 +41,7 @@ def responder(sock: socket.socket, stop_at: float, out) -> None:
             continue
         arrivals.append(time.perf_counter_ns())
         i = data.find(b"<IPOC>")
-        ipoc = data[i + 6:data.find(b"</IPOC>", i)]
+        ipoc = data[i + 6 : data.find(b"</IPOC>", i)]
         sock.sendto(REPLY % ipoc, addr)
     sock.close()
     out.put(arrivals)
@@ -83,19 +85,25 @@ def main() -> int:
     arrivals = np.array(out.get(timeout=10), dtype=np.int64)
 
     j, c = emu.jitter(), emu.counters()
-    print(f"RSI emulator, {a.cycle} ms cycle, {a.duration:g} s, responder in a {a.responder}, "
-          f"{os.cpu_count()} CPUs{', ' + emu.thread_notes if emu.thread_notes else ''}")
+    print(
+        f"RSI emulator, {a.cycle} ms cycle, {a.duration:g} s, responder in a {a.responder}, "
+        f"{os.cpu_count()} CPUs{', ' + emu.thread_notes if emu.thread_notes else ''}"
+    )
     print(f"  stop: {emu.status} ({emu.stop_reason.message if emu.stop_reason else '-'})")
     print(f"  send jitter (send time - deadline), {j.samples} packets:")
     print(f"    p50 {j.p50_us:8.1f} us   p99 {j.p99_us:8.1f} us   p99.9 {j.p999_us:8.1f} us   max {j.max_us:8.1f} us")
     print(f"    over 0.5 ms: {j.over_500us}   over 1 ms: {j.over_1ms}   skipped ticks (overruns): {c.overruns}")
-    print(f"  replies: on-time {c.on_time}, late cycles {c.late_cycles} (max Delay {c.max_delay}), "
-          f"stale {c.stale}, rejected {c.rejected}")
+    print(
+        f"  replies: on-time {c.on_time}, late cycles {c.late_cycles} (max Delay {c.max_delay}), "
+        f"stale {c.stale}, rejected {c.rejected}"
+    )
     if len(arrivals) > 2:
         iv = np.diff(arrivals) / 1e3
         dev = iv - a.cycle * 1000
-        print(f"  packet interval at the responder: mean {iv.mean():.1f} us, |dev| p99 "
-              f"{np.percentile(np.abs(dev), 99):.1f} us, max {np.abs(dev).max():.1f} us")
+        print(
+            f"  packet interval at the responder: mean {iv.mean():.1f} us, |dev| p99 "
+            f"{np.percentile(np.abs(dev), 99):.1f} us, max {np.abs(dev).max():.1f} us"
+        )
     ok = emu.status != "stopped-error"
     return 0 if ok else 1
 

@@ -56,8 +56,9 @@ def _run(work: Path, emu_args: list[str], action=None, courses=COURSES, timeout:
                 st = c.status(timeout=2.0)
             except Exception:
                 st = None  # the daemon was stopped (SIGTERM scenario)
-            if (st is not None and st.fault and not any(jobs[i].state == "executing" for i in ids)) or \
-                    (st is None and "daemon" not in c.procs):
+            if (st is not None and st.fault and not any(jobs[i].state == "executing" for i in ids)) or (
+                st is None and "daemon" not in c.procs
+            ):
                 time.sleep(1.0)
                 break
             time.sleep(0.2)
@@ -68,8 +69,12 @@ def _run(work: Path, emu_args: list[str], action=None, courses=COURSES, timeout:
         reason = emu.stop_reason or ""
         c.stop_emulator()
         log = robot_log(emu)
-        lost = sum(1 for i in ids if jobs[i].state == "executing"
-                   or (jobs[i].state in ("done", "deviated", "interrupted", "failed") and not jobs[i].record_dir))
+        lost = sum(
+            1
+            for i in ids
+            if jobs[i].state == "executing"
+            or (jobs[i].state in ("done", "deviated", "interrupted", "failed") and not jobs[i].record_dir)
+        )
         return {"jobs": [jobs[i].state for i in ids], "robot": robot_end, "reason": reason, "log": log, "lost": lost}
 
 

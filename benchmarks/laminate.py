@@ -45,8 +45,9 @@ def largest_sample() -> str:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("file", nargs="?", help="laminate file or shipped sample (default: the largest sample)")
-    p.add_argument("--max-deviation", type=float, default=5.0, metavar="MM",
-                   help="accepted fit deviation, mm (default 5)")
+    p.add_argument(
+        "--max-deviation", type=float, default=5.0, metavar="MM", help="accepted fit deviation, mm (default 5)"
+    )
     p.add_argument("--allow-reverse", action="store_true", help="courses may be laid in either direction")
     p.add_argument("--layer", type=int, action="append", help="only these layers")
     p.add_argument("--cell", help="cell configuration file")
@@ -59,39 +60,55 @@ def main(argv=None) -> int:
     robot = cell.robot_model()
     index = index_laminate(path)
     t_setup = time.perf_counter() - t0
-    print(f"{path.name}: {index.summary().splitlines()[0].split(': ', 1)[1]}; max deviation "
-          f"{args.max_deviation:g} mm; reversal {'allowed' if args.allow_reverse else 'not allowed'}")
+    print(
+        f"{path.name}: {index.summary().splitlines()[0].split(': ', 1)[1]}; max deviation "
+        f"{args.max_deviation:g} mm; reversal {'allowed' if args.allow_reverse else 'not allowed'}"
+    )
     t0 = time.perf_counter()
-    lp = plan_laminate(index, cell, robot=robot, layers=args.layer, placement=Placement(),
-                       options=PlanOptions(max_deviation=args.max_deviation / 1e3),
-                       allow_reverse=args.allow_reverse)
+    lp = plan_laminate(
+        index,
+        cell,
+        robot=robot,
+        layers=args.layer,
+        placement=Placement(),
+        options=PlanOptions(max_deviation=args.max_deviation / 1e3),
+        allow_reverse=args.allow_reverse,
+    )
     wall = time.perf_counter() - t0
 
     n_sel = len(lp.planned) + len(lp.unplanned)
     reasons = collections.Counter(pr.reason for pr in lp.problems if (pr.layer, pr.course) in lp.unplanned)
-    print(f"courses planned: {len(lp.planned)} of {n_sel}"
-          + (f" (not plannable: {', '.join(f'{n} {r}' for r, n in reasons.most_common())})" if reasons else ""))
+    print(
+        f"courses planned: {len(lp.planned)} of {n_sel}"
+        + (f" (not plannable: {', '.join(f'{n} {r}' for r, n in reasons.most_common())})" if reasons else "")
+    )
     print(f"stacking: {lp.stacking.mode} ({lp.stacking.reason})")
     for label, tl in (("file order", lp.file_order), ("sequenced ", lp.sequence)):
         kinds = collections.Counter(t.kind for t in tl.transfers)
-        print(f"{label}: deposition {tl.deposit_time:8.1f} s, on courses {tl.course_time:8.1f} s, transfers "
-              f"{tl.transfer_time:7.1f} s, total {tl.total:8.1f} s, laying tow {100 * tl.share:5.1f} % "
-              f"[transfers: {', '.join(f'{n} {k}' for k, n in kinds.most_common())}]")
+        print(
+            f"{label}: deposition {tl.deposit_time:8.1f} s, on courses {tl.course_time:8.1f} s, transfers "
+            f"{tl.transfer_time:7.1f} s, total {tl.total:8.1f} s, laying tow {100 * tl.share:5.1f} % "
+            f"[transfers: {', '.join(f'{n} {k}' for k, n in kinds.most_common())}]"
+        )
         for err in tl.errors:
             print(f"    transfer {err}")
     base = lp.file_order
     saved = lp.saving
-    print(f"cycle time saved: {saved:.1f} s ({100 * saved / base.total:.2f} % of the cycle, "
-          f"{100 * saved / base.transfer_time:.1f} % of the transfer time)")
+    print(
+        f"cycle time saved: {saved:.1f} s ({100 * saved / base.total:.2f} % of the cycle, "
+        f"{100 * saved / base.transfer_time:.1f} % of the transfer time)"
+    )
     t = lp.times
     n_var = sum(len(v) for v in lp.planned.values())
     n_try = n_sel * (2 if args.allow_reverse else 1)
-    print(f"planning time: {wall:.2f} s total — courses {t['courses']:.2f} s ({n_try} plans, {n_var} ok, "
-          f"{1e3 * t['courses'] / max(1, n_try):.1f} ms each), transfer matrix "
-          f"{t['matrix']:.2f} s, ordering {t['ordering']:.2f} s ({t['rounds']} solve rounds, "
-          f"{t['exact_transfers']} transfers planned exactly), final transfers {t['transfers']:.2f} s; "
-          f"sequencing + transfers {t['matrix'] + t['ordering'] + t['transfers']:.2f} s "
-          f"(+{t_setup:.2f} s loading the robot and indexing)")
+    print(
+        f"planning time: {wall:.2f} s total — courses {t['courses']:.2f} s ({n_try} plans, {n_var} ok, "
+        f"{1e3 * t['courses'] / max(1, n_try):.1f} ms each), transfer matrix "
+        f"{t['matrix']:.2f} s, ordering {t['ordering']:.2f} s ({t['rounds']} solve rounds, "
+        f"{t['exact_transfers']} transfers planned exactly), final transfers {t['transfers']:.2f} s; "
+        f"sequencing + transfers {t['matrix'] + t['ordering'] + t['transfers']:.2f} s "
+        f"(+{t_setup:.2f} s loading the robot and indexing)"
+    )
     return 0
 
 

@@ -46,10 +46,15 @@ DEFAULT_FILES = ("ExampleAndreFlat.txt", "simplePath.txt")
 
 
 def parse_args(argv=None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("files", nargs="*", metavar="FILE",
-                   help=f"laminate files or shipped sample names (default: {' '.join(DEFAULT_FILES)})")
+    p = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    p.add_argument(
+        "files",
+        nargs="*",
+        metavar="FILE",
+        help=f"laminate files or shipped sample names (default: {' '.join(DEFAULT_FILES)})",
+    )
     p.add_argument("--layer", type=int, help="only this layer of every file")
     p.add_argument("--limit", type=int, metavar="N", help="plan at most N courses in total")
     p.add_argument("--speed", type=float, metavar="V", help="laydown speed, m/s (default: cell's)")
@@ -110,10 +115,14 @@ def main(argv=None) -> int:
         return 2
     options = PlanOptions(speed=args.speed)
 
-    print(f"LayLa planner benchmark — {len(courses)} courses from {', '.join(files)}"
-          + (f", layer {args.layer}" if args.layer is not None else ""))
-    print(f"python {sys.version.split()[0]}, {os.cpu_count()} CPUs; imports {t_import:.2f} s, "
-          f"robot model {t_robot * 1e3:.0f} ms, index + parse {t_read * 1e3:.0f} ms")
+    print(
+        f"LayLa planner benchmark — {len(courses)} courses from {', '.join(files)}"
+        + (f", layer {args.layer}" if args.layer is not None else "")
+    )
+    print(
+        f"python {sys.version.split()[0]}, {os.cpu_count()} CPUs; imports {t_import:.2f} s, "
+        f"robot model {t_robot * 1e3:.0f} ms, index + parse {t_read * 1e3:.0f} ms"
+    )
 
     # warm-up: every course once, untimed (first calls, caches, lazy imports inside the planner)
     t0 = time.perf_counter()
@@ -127,8 +136,10 @@ def main(argv=None) -> int:
     ok = [r for r in runs if r[0] == "ok"]
     failed = [r for r in runs if r[0] == "failed"]
     errors = [(c, r) for c, r in zip(courses, runs) if r[0] == "error"]
-    print(f"\nplanned {len(ok)} of {len(runs)} courses; {len(failed)} rejected by the planner, "
-          f"{len(errors)} crashed (warm-up pass {t_warm:.2f} s, timed pass {t_timed:.2f} s)")
+    print(
+        f"\nplanned {len(ok)} of {len(runs)} courses; {len(failed)} rejected by the planner, "
+        f"{len(errors)} crashed (warm-up pass {t_warm:.2f} s, timed pass {t_timed:.2f} s)"
+    )
     reasons = collections.Counter(r[3] for r in failed)
     for reason, n in reasons.most_common():
         print(f"  rejected: {n:4d} × {reason}")
@@ -145,16 +156,16 @@ def main(argv=None) -> int:
         print(f"  {'stage':<12}{'median':>8}{'max':>9}{'share':>8}")
         for st in STAGES:
             vals = [r[2].get(st, 0.0) for r in ok]
-            print(f"  {st:<12}{ms(statistics.median(vals))}{ms(max(vals)):>9}"
-                  f"{100 * sum(vals) / total_ok:7.1f}%")
+            print(f"  {st:<12}{ms(statistics.median(vals))}{ms(max(vals)):>9}{100 * sum(vals) / total_ok:7.1f}%")
         other = [r[1] - sum(r[2].values()) for r in ok]
-        print(f"  {'(other)':<12}{ms(statistics.median(other))}{ms(max(other)):>9}"
-              f"{100 * sum(other) / total_ok:7.1f}%")
+        print(f"  {'(other)':<12}{ms(statistics.median(other))}{ms(max(other)):>9}{100 * sum(other) / total_ok:7.1f}%")
         med_ms = statistics.median(r[1] for r in ok) * 1e3
         print("\nper course, full pipeline (fit → frames → IK → graph search → time law → 4 ms ticks):")
-        print(f"  planned  courses: {med_max(r[1] for r in ok)}, "
-              f"mean {statistics.fmean(r[1] for r in ok) * 1e3:7.2f} ms"
-              f"   target ≤ {TARGET_MEDIAN_MS:g} ms median: {verdict(med_ms <= TARGET_MEDIAN_MS)}")
+        print(
+            f"  planned  courses: {med_max(r[1] for r in ok)}, "
+            f"mean {statistics.fmean(r[1] for r in ok) * 1e3:7.2f} ms"
+            f"   target ≤ {TARGET_MEDIAN_MS:g} ms median: {verdict(med_ms <= TARGET_MEDIAN_MS)}"
+        )
     else:
         print("\nno course planned: no stage figures")
     if failed:
@@ -171,12 +182,16 @@ def main(argv=None) -> int:
         _, peak = tracemalloc.get_traced_memory()
         tracemalloc.stop()
         peak_mb = peak / 2**20
-        print(f"  tracemalloc peak while planning every course: {peak_mb:8.1f} MB   (pass {t_mem:.1f} s)"
-              f"   target ≤ {TARGET_PEAK_MB:g} MB: {verdict(peak_mb <= TARGET_PEAK_MB)}")
+        print(
+            f"  tracemalloc peak while planning every course: {peak_mb:8.1f} MB   (pass {t_mem:.1f} s)"
+            f"   target ≤ {TARGET_PEAK_MB:g} MB: {verdict(peak_mb <= TARGET_PEAK_MB)}"
+        )
     rss_kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # KiB on Linux
     rss_mb = rss_kb / 1024
-    print(f"  process peak RSS (getrusage maxrss, incl. interpreter + libraries): {rss_mb:8.1f} MB"
-          f"   target ≤ {TARGET_PEAK_MB:g} MB: {verdict(rss_mb <= TARGET_PEAK_MB)}")
+    print(
+        f"  process peak RSS (getrusage maxrss, incl. interpreter + libraries): {rss_mb:8.1f} MB"
+        f"   target ≤ {TARGET_PEAK_MB:g} MB: {verdict(rss_mb <= TARGET_PEAK_MB)}"
+    )
     print(f"\ntotal benchmark time {time.perf_counter() - t_all:.1f} s")
     return 1 if errors else 0
 

@@ -53,8 +53,10 @@ def main() -> int:
                 if r.name in results:
                     results[r.name].append(r.figures)
     print(f"\n{args.repeat} run(s) per course in {time.monotonic() - t0:.0f} s (emulator, this machine)\n")
-    hdr = (f"{'course':<14} {'published':>10} {'measured mean path error mm':>30}   {'published':>10} "
-           f"{'max speed error mm/s':>24} {'without RSI events':>24}")
+    hdr = (
+        f"{'course':<14} {'published':>10} {'measured mean path error mm':>30}   {'published':>10} "
+        f"{'max speed error mm/s':>24} {'without RSI events':>24}"
+    )
     print(hdr)
     print("-" * len(hdr))
 
@@ -65,9 +67,11 @@ def main() -> int:
 
     for name, figs in results.items():
         desc, pe, se = rp.REFERENCE[name]
-        print(f"{name:<14} {pe * 1e3:>10.2f} {mmm([f['path_error_mean'] for f in figs], 1e3, 4):>30}   "
-              f"{se * 1e3:>10.1f} {mmm([f['speed_error_max'] for f in figs], 1e3, 2):>24} "
-              f"{mmm([f['speed_error_max_quiet'] for f in figs], 1e3, 2):>24}")
+        print(
+            f"{name:<14} {pe * 1e3:>10.2f} {mmm([f['path_error_mean'] for f in figs], 1e3, 4):>30}   "
+            f"{se * 1e3:>10.1f} {mmm([f['speed_error_max'] for f in figs], 1e3, 2):>24} "
+            f"{mmm([f['speed_error_max_quiet'] for f in figs], 1e3, 2):>24}"
+        )
     print("(measured: min/median/max over the runs; the emulator has no arm dynamics, see the report)")
     if last is None:
         return 1

@@ -39,17 +39,22 @@ def main() -> int:
         c.resume()  # the daemon holds until an operator says go
         load = None
         if not args.no_load:
-            load = subprocess.Popen([sys.executable, "-m", "cli", "plan", "ExampleAndreFlat", "--out", str(work / "plan"),
-                                     "--quiet"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            load = subprocess.Popen(
+                [sys.executable, "-m", "cli", "plan", "ExampleAndreFlat", "--out", str(work / "plan"), "--quiet"],
+                stdout=subprocess.DEVNULL,
+                stderr=subprocess.DEVNULL,
+            )
         t0 = time.monotonic()
         loads = 0
         while time.monotonic() - t0 < args.duration:
             time.sleep(0.5)
             if load is not None and load.poll() is not None:  # keep the planner busy all along
                 loads += 1
-                load = subprocess.Popen([sys.executable, "-m", "cli", "plan", "ExampleAndreFlat", "--out",
-                                         str(work / "plan"), "--quiet"], stdout=subprocess.DEVNULL,
-                                        stderr=subprocess.DEVNULL)
+                load = subprocess.Popen(
+                    [sys.executable, "-m", "cli", "plan", "ExampleAndreFlat", "--out", str(work / "plan"), "--quiet"],
+                    stdout=subprocess.DEVNULL,
+                    stderr=subprocess.DEVNULL,
+                )
         if load is not None:
             load.kill()
         st = c.status()
@@ -62,12 +67,16 @@ def main() -> int:
         col = rows[0].index("latency_us")  # by name: the record has columns after it
         lat.extend(float(r[col]) for r in rows[1:])
     lat = np.array(lat)
-    print(f"daemon vs emulator, {args.duration:.0f} s, planner load: {'no' if args.no_load else f'{loads + 1} whole-laminate plans'}")
+    print(
+        f"daemon vs emulator, {args.duration:.0f} s, planner load: {'no' if args.no_load else f'{loads + 1} whole-laminate plans'}"
+    )
     print(f"  packets answered          {st.rsi.packets}")
     if lat.size:
         p = np.percentile(lat, [50, 99, 99.9])
-        print(f"  receive→send latency      p50 {p[0]:.0f} µs   p99 {p[1]:.0f} µs   p99.9 {p[2]:.0f} µs   max {lat.max():.0f} µs"
-              f"   (over {lat.size} course ticks)")
+        print(
+            f"  receive→send latency      p50 {p[0]:.0f} µs   p99 {p[1]:.0f} µs   p99.9 {p[2]:.0f} µs   max {lat.max():.0f} µs"
+            f"   (over {lat.size} course ticks)"
+        )
         print(f"  target p99.9 ≤ 1000 µs    {'met' if p[2] <= 1000 else 'NOT met'}")
     print(f"  late replies (daemon)     {st.rsi.late_replies}")
     print(f"  late cycles (robot)       {late} of {cycles}")

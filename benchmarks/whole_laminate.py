@@ -30,8 +30,11 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def write_laminate(sample: Path, n: int, out: Path) -> None:
-    body = [line for line in sample.read_text().splitlines() if line.strip()
-            and not line.strip().lower().startswith("layer")]
+    body = [
+        line
+        for line in sample.read_text().splitlines()
+        if line.strip() and not line.strip().lower().startswith("layer")
+    ]
     lines, count, layer = [], 0, 0
     while count < n:
         layer += 1
@@ -61,7 +64,7 @@ def _tree_sample(root: int) -> tuple[int, int, dict[int, float]]:
                 stat = f.read()
         except OSError:
             continue
-        fields = stat[stat.rindex(")") + 2:].split()
+        fields = stat[stat.rindex(")") + 2 :].split()
         parent[int(d)] = int(fields[1])
         cpu[int(d)] = (int(fields[11]) + int(fields[12])) / tick
     children: dict[int, list[int]] = {}
@@ -89,8 +92,12 @@ def _tree_sample(root: int) -> tuple[int, int, dict[int, float]]:
 def run_once(f: Path, out: Path) -> dict:
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     t0 = time.perf_counter()
-    proc = subprocess.Popen([sys.executable, "-m", "cli", "plan", str(f), "-q", "-j", "0", "-o", f"{out}/"],
-                            env=env, cwd=ROOT, stdout=subprocess.DEVNULL)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "cli", "plan", str(f), "-q", "-j", "0", "-o", f"{out}/"],
+        env=env,
+        cwd=ROOT,
+        stdout=subprocess.DEVNULL,
+    )
     peak_rss = peak_pss = 0
     used: dict[int, float] = {}  # CPU time of every process of the tree, as last seen
     while proc.poll() is None:
@@ -107,8 +114,16 @@ def run_once(f: Path, out: Path) -> dict:
     for c in doc["courses"]:
         for k, v in c.get("stage_times", {}).items():
             stages[k] = stages.get(k, 0.0) + v
-    return {"wall": wall, "cpu": cpu, "rss": peak_rss / 2**20, "pss": peak_pss / 2**20, "load": os.getloadavg()[0],
-            "totals": doc["totals"], "phases": doc["totals"].get("phase_times", {}), "stages": stages}
+    return {
+        "wall": wall,
+        "cpu": cpu,
+        "rss": peak_rss / 2**20,
+        "pss": peak_pss / 2**20,
+        "load": os.getloadavg()[0],
+        "totals": doc["totals"],
+        "phases": doc["totals"].get("phase_times", {}),
+        "stages": stages,
+    }
 
 
 def main(argv=None) -> int:
@@ -127,20 +142,29 @@ def main(argv=None) -> int:
             runs.append(r)
             s = r["totals"]
             if k == 0:
-                print(f"{args.courses} courses of {args.sample}: {s['planned']} planned, {s['failed']} failed, "
-                      f"{s.get('jobs')} jobs (0 = one per CPU: {os.cpu_count()})")
+                print(
+                    f"{args.courses} courses of {args.sample}: {s['planned']} planned, {s['failed']} failed, "
+                    f"{s.get('jobs')} jobs (0 = one per CPU: {os.cpu_count()})"
+                )
             ph = r["phases"]
             rest = r["wall"] - sum(ph.values())
-            print(f"  run {k + 1}: whole process {r['wall']:.1f} s (target ≤ 10 s), CPU {r['cpu']:.1f} s "
-                  f"(user+sys, all processes), peak memory {r['pss']:.0f} MB PSS (target ≤ 300 MB; RSS "
-                  f"{r['rss']:.0f} MB, shared pages counted in every process), summed over the processes, "
-                  f"load average {r['load']:.1f}")
-            print("    phases (s): " + ", ".join(f"{k2} {v:.2f}" for k2, v in ph.items())
-                  + f", start-up/imports/exit {rest:.2f}")
+            print(
+                f"  run {k + 1}: whole process {r['wall']:.1f} s (target ≤ 10 s), CPU {r['cpu']:.1f} s "
+                f"(user+sys, all processes), peak memory {r['pss']:.0f} MB PSS (target ≤ 300 MB; RSS "
+                f"{r['rss']:.0f} MB, shared pages counted in every process), summed over the processes, "
+                f"load average {r['load']:.1f}"
+            )
+            print(
+                "    phases (s): "
+                + ", ".join(f"{k2} {v:.2f}" for k2, v in ph.items())
+                + f", start-up/imports/exit {rest:.2f}"
+            )
             n_ok = max(s["planned"], 1)
-            print("    per planned course (ms, worker wall): "
-                  + ", ".join(f"{k2} {v / n_ok * 1e3:.1f}" for k2, v in r["stages"].items())
-                  + f"; whole course incl. CSV {s['planning_time'] / max(s['requested'], 1) * 1e3:.1f}")
+            print(
+                "    per planned course (ms, worker wall): "
+                + ", ".join(f"{k2} {v / n_ok * 1e3:.1f}" for k2, v in r["stages"].items())
+                + f"; whole course incl. CSV {s['planning_time'] / max(s['requested'], 1) * 1e3:.1f}"
+            )
     if len(runs) > 1:
         for key, label in (("wall", "whole process s"), ("cpu", "CPU s"), ("pss", "peak PSS MB")):
             vals = [r[key] for r in runs]

@@ -30,28 +30,46 @@ Check it with 'layla cell show --cell FILE'."""
 
 
 def register(subparsers) -> None:
-    p = subparsers.add_parser("cell", help="cell file: write a commented one, show the effective cell, JSON Schema",
-                              description=DESCRIPTION, epilog=EPILOG,
-                              formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = subparsers.add_parser(
+        "cell",
+        help="cell file: write a commented one, show the effective cell, JSON Schema",
+        description=DESCRIPTION,
+        epilog=EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     sub = p.add_subparsers(title="commands", metavar="COMMAND", dest="cell_command")
     p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
-    i = sub.add_parser("init", help="write a cell file with every key, its default and its meaning",
-                       description="Write a commented cell file: every key with its default value. "
-                                   "Refuses to overwrite an existing file unless --force.")
-    i.add_argument("path", nargs="?", default="cell.toml", metavar="PATH",
-                   help="file to write (default ./cell.toml; '-' for standard output)")
+    i = sub.add_parser(
+        "init",
+        help="write a cell file with every key, its default and its meaning",
+        description="Write a commented cell file: every key with its default value. "
+        "Refuses to overwrite an existing file unless --force.",
+    )
+    i.add_argument(
+        "path",
+        nargs="?",
+        default="cell.toml",
+        metavar="PATH",
+        help="file to write (default ./cell.toml; '-' for standard output)",
+    )
     i.add_argument("--name", help="cell name (the Zenoh key prefix layla/<name>/; default cell1)")
     i.add_argument("--force", action="store_true", help="overwrite an existing file")
     i.set_defaults(func=run_init)
-    s = sub.add_parser("show", help="print the effective cell and which file it came from",
-                       description="Print the cell the other commands would use (same lookup as "
-                                   "theirs), after defaults: every key, values that differ from the "
-                                   "defaults marked '# default: ...'.")
+    s = sub.add_parser(
+        "show",
+        help="print the effective cell and which file it came from",
+        description="Print the cell the other commands would use (same lookup as "
+        "theirs), after defaults: every key, values that differ from the "
+        "defaults marked '# default: ...'.",
+    )
     add_cell_option(s)
     s.set_defaults(func=run_show)
-    j = sub.add_parser("schema", help="print the JSON Schema of the cell file",
-                       description="Print the JSON Schema of the cell file (generated from the "
-                                   "configuration types), for editors that validate TOML.")
+    j = sub.add_parser(
+        "schema",
+        help="print the JSON Schema of the cell file",
+        description="Print the JSON Schema of the cell file (generated from the "
+        "configuration types), for editors that validate TOML.",
+    )
     j.set_defaults(func=run_schema)
 
 
@@ -82,8 +100,11 @@ def run_init(args) -> int:
     if not path.parent.is_dir():
         raise CommandError(f"{path.parent}: no such directory")
     path.write_text(text)
-    print(f"wrote {path}: edit it, check it with 'layla cell show --cell {path}', "
-          f"use it with --cell {path} or LAYLA_CELL={path.resolve()}", file=sys.stderr)
+    print(
+        f"wrote {path}: edit it, check it with 'layla cell show --cell {path}', "
+        f"use it with --cell {path} or LAYLA_CELL={path.resolve()}",
+        file=sys.stderr,
+    )
     return 0
 
 
@@ -91,8 +112,9 @@ def run_show(args) -> int:
     from layla_planner.cell import cell_toml, default_cell, locate_cell
 
     cell, src = locate_cell(args.cell)
-    sys.stdout.write(cell_toml(cell, comments=False, defaults=default_cell(),
-                               header=f"cell {cell.name!r}: {src.describe()}"))
+    sys.stdout.write(
+        cell_toml(cell, comments=False, defaults=default_cell(), header=f"cell {cell.name!r}: {src.describe()}")
+    )
     return 0
 
 

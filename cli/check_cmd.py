@@ -47,10 +47,10 @@ def register(subparsers) -> argparse.ArgumentParser:
     from .common import shipped_laminates
 
     samples = ", ".join(s.removesuffix(".txt") for s in shipped_laminates()) or "none"
-    p = subparsers.add_parser(NAME, help=HELP, description=DESCRIPTION, epilog=EPILOG,
-                              formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("file", metavar="FILE",
-                   help=f"laminate file, or the name of a shipped laminate: {samples}")
+    p = subparsers.add_parser(
+        NAME, help=HELP, description=DESCRIPTION, epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    p.add_argument("file", metavar="FILE", help=f"laminate file, or the name of a shipped laminate: {samples}")
     add_cell_option(p)
     p.add_argument("--json", action="store_true", help="print the findings as JSON (SI units) instead of tables")
     p.add_argument("--all", action="store_true", help="list every course, not only those with findings")
@@ -82,8 +82,9 @@ def print_gaps(console, summaries: list[dict]) -> None:
 
     if not summaries:
         return
-    table = Table(box=box.SIMPLE_HEAD, header_style="bold", pad_edge=False, title="Neighbouring courses",
-                  title_justify="left")
+    table = Table(
+        box=box.SIMPLE_HEAD, header_style="bold", pad_edge=False, title="Neighbouring courses", title_justify="left"
+    )
     for col in ("Layer", "Pairs", "Spacing mm\nmedian (min–max)", "Gap change mm\nmax", "rms", "Where (max)"):
         table.add_column(col, justify="left" if col.startswith(("Layer", "Where")) else "right", no_wrap=True)
     for s in summaries:
@@ -91,14 +92,23 @@ def print_gaps(console, summaries: list[dict]) -> None:
             table.add_row(str(s["layer"]), str(s["pairs"]), "", "", "", "no neighbouring courses")
             continue
         w = s["where"]
-        table.add_row(str(s["layer"]), str(s["pairs"]),
-                      f"{s['spacing_median'] * 1e3:.1f} ({s['spacing_min'] * 1e3:.1f}–{s['spacing_max'] * 1e3:.1f})",
-                      f"{s['change_max'] * 1e3:+.3f}", f"{s['change_rms'] * 1e3:.3f}",
-                      f"C{w['courses'][0]}/C{w['courses'][1]} at x {w['xyz'][0]:.3f} y {w['xyz'][1]:.3f} m")
+        table.add_row(
+            str(s["layer"]),
+            str(s["pairs"]),
+            f"{s['spacing_median'] * 1e3:.1f} ({s['spacing_min'] * 1e3:.1f}–{s['spacing_max'] * 1e3:.1f})",
+            f"{s['change_max'] * 1e3:+.3f}",
+            f"{s['change_rms'] * 1e3:.3f}",
+            f"C{w['courses'][0]}/C{w['courses'][1]} at x {w['xyz'][0]:.3f} y {w['xyz'][1]:.3f} m",
+        )
     console.print(table)
-    console.print(Text("Gap change: distance between neighbouring smoothed centerlines minus the distance "
-                       "between their design waypoint polylines (+ wider gap, − more overlap).", style="dim"),
-                  soft_wrap=True)
+    console.print(
+        Text(
+            "Gap change: distance between neighbouring smoothed centerlines minus the distance "
+            "between their design waypoint polylines (+ wider gap, − more overlap).",
+            style="dim",
+        ),
+        soft_wrap=True,
+    )
 
 
 def print_check(console, rep, *, source: str, show_all: bool, shorten) -> None:
@@ -108,14 +118,19 @@ def print_check(console, rep, *, source: str, show_all: bool, shorten) -> None:
 
     d = rep.to_dict()
     t = d["totals"]
-    console.print(Text(f"{source}: {t['courses']} courses in {len(rep.layers)} layer(s)", style="bold"),
-                  soft_wrap=True)
+    console.print(Text(f"{source}: {t['courses']} courses in {len(rep.layers)} layer(s)", style="bold"), soft_wrap=True)
     rows = [c for c in rep.courses if show_all or c.defects or c.reach not in ("ok", "not checked")]
     if rows:
         table = Table(box=box.SIMPLE_HEAD, header_style="bold", pad_edge=False)
-        for col, just in (("Course", "left"), ("Pts", "right"), ("Length\nmm", "right"),
-                          ("Radius\nmm", "right"), ("Fit dev\nmm", "right"), ("Reach", "left"),
-                          ("Findings", "left")):
+        for col, just in (
+            ("Course", "left"),
+            ("Pts", "right"),
+            ("Length\nmm", "right"),
+            ("Radius\nmm", "right"),
+            ("Fit dev\nmm", "right"),
+            ("Reach", "left"),
+            ("Findings", "left"),
+        ):
             table.add_column(col, justify=just, no_wrap=col != "Findings" and col != "Reach")
         for c in rows:
             names = ", ".join(dict.fromkeys(x.kind.value for x in c.defects)) or "—"
@@ -123,17 +138,27 @@ def print_check(console, rep, *, source: str, show_all: bool, shorten) -> None:
             if c.blocking and c.repaired is not None:
                 names += " (repairable)"
             reach = c.reach if len(c.reach) < 40 else c.reach.split(":")[0]
-            table.add_row(f"L{c.layer} C{c.course}", str(c.waypoints), f"{c.length * 1e3:.1f}", _radius(c.steering_radius),
-                          _mm(c.fit_max_dev, 3), Text(reach, style="" if reach in ("ok", "not checked") else "red"),
-                          Text(names, style=style))
+            table.add_row(
+                f"L{c.layer} C{c.course}",
+                str(c.waypoints),
+                f"{c.length * 1e3:.1f}",
+                _radius(c.steering_radius),
+                _mm(c.fit_max_dev, 3),
+                Text(reach, style="" if reach in ("ok", "not checked") else "red"),
+                Text(names, style=style),
+            )
         console.print(table)
     defects = rep.defects
     if defects:
         console.print(Text("Defects:", style="bold"))
         for x in defects:
-            fix = ("repair certain" if x.certain else "no certain repair") + (", not laid as given" if x.blocking else "")
-            console.print(Text(f"  {shorten(x.where)} L{x.layer} C{x.course}: {x.kind.value} — {x.message} [{fix}]"),
-                          soft_wrap=not console.is_terminal)
+            fix = ("repair certain" if x.certain else "no certain repair") + (
+                ", not laid as given" if x.blocking else ""
+            )
+            console.print(
+                Text(f"  {shorten(x.where)} L{x.layer} C{x.course}: {x.kind.value} — {x.message} [{fix}]"),
+                soft_wrap=not console.is_terminal,
+            )
     unreach = [c for c in rep.courses if c.reach not in ("ok", "not checked", "")]
     if unreach:
         console.print(Text("Out of reach in this placement:", style="bold red"))
@@ -141,13 +166,27 @@ def print_check(console, rep, *, source: str, show_all: bool, shorten) -> None:
             console.print(Text(f"  L{c.layer} C{c.course}: {shorten(c.reach)}"), soft_wrap=not console.is_terminal)
     print_gaps(console, d["layers"])
     blocking = t["blocking"]
-    line = (f"{t['defects']} defect(s) in {t['courses_with_defects']} of {t['courses']} courses"
-            + (f"; {blocking} course(s) not laid as given, {sum(1 for c in rep.courses if c.blocking and c.repaired is not None)} "
-               "of them repairable (--repair)" if blocking else "")
-            + (f"; {t['unreachable']} out of reach" if t["unreachable"] else "") + ".")
-    console.print(Text(line if t["defects"] else f"No defects in {t['courses']} courses."
-                       + (f" {t['unreachable']} out of reach." if t["unreachable"] else ""),
-                       style="bold" if t["defects"] else "bold green"), soft_wrap=True)
+    line = (
+        f"{t['defects']} defect(s) in {t['courses_with_defects']} of {t['courses']} courses"
+        + (
+            f"; {blocking} course(s) not laid as given, {sum(1 for c in rep.courses if c.blocking and c.repaired is not None)} "
+            "of them repairable (--repair)"
+            if blocking
+            else ""
+        )
+        + (f"; {t['unreachable']} out of reach" if t["unreachable"] else "")
+        + "."
+    )
+    console.print(
+        Text(
+            line
+            if t["defects"]
+            else f"No defects in {t['courses']} courses."
+            + (f" {t['unreachable']} out of reach." if t["unreachable"] else ""),
+            style="bold" if t["defects"] else "bold green",
+        ),
+        soft_wrap=True,
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -211,8 +250,11 @@ def run(args: argparse.Namespace) -> int:
         console = make_console(sys.stdout)
         print_check(console, rep, source=source, show_all=args.all, shorten=shorten)
         if written:
-            console.print(f"Wrote {written['file']}: {written['repaired_courses']} course(s) repaired; "
-                          f"{remaining} defect(s) left in it.", soft_wrap=True)
+            console.print(
+                f"Wrote {written['file']}: {written['repaired_courses']} course(s) repaired; "
+                f"{remaining} defect(s) left in it.",
+                soft_wrap=True,
+            )
         if args.plot:
             console.print(f"Wrote the gap map to {args.plot}", soft_wrap=True)
     return EXIT_OK if remaining == 0 else EXIT_FAILED

@@ -9,8 +9,15 @@ from __future__ import annotations
 
 import argparse
 
-from layla_tools.client import (call, check_laminate_file, course_data, operator_token, require_daemon,
-                                send_enqueue, signed)
+from layla_tools.client import (
+    call,
+    check_laminate_file,
+    course_data,
+    operator_token,
+    require_daemon,
+    send_enqueue,
+    signed,
+)
 
 from .common import add_cell_option, add_selection_options
 
@@ -22,65 +29,100 @@ def _cell_arg(p) -> None:
 
 def register(subparsers) -> None:
     p = subparsers.add_parser(
-        "enqueue", help="add courses to the daemon's queue",
+        "enqueue",
+        help="add courses to the daemon's queue",
         description="Add whole layers or chosen courses of one or more laminate files to the queue of the "
-                    "running daemon. The daemon plans them (through the planner process) and lays them in order. "
-                    "Whole layers are put in the order with the shortest transfers (planned here first, as "
-                    "'layla plan --sequence' does; --file-order keeps the file's order); chosen courses keep "
-                    "the order given. The files are read here, with your permissions (regular files only), "
-                    "and the courses are sent to the daemon as laid; it needs the cell's operator token file.",
+        "running daemon. The daemon plans them (through the planner process) and lays them in order. "
+        "Whole layers are put in the order with the shortest transfers (planned here first, as "
+        "'layla plan --sequence' does; --file-order keeps the file's order); chosen courses keep "
+        "the order given. The files are read here, with your permissions (regular files only), "
+        "and the courses are sent to the daemon as laid; it needs the cell's operator token file.",
         epilog="examples:\n  layla enqueue demo --layer 1\n  layla enqueue part.txt --layer 5 --course 3,4,9\n"
-               "  layla enqueue part.txt --layer 1-3 --course 1-10\n"
-               "  layla enqueue a.txt b.txt            (every course of both files)",
-        formatter_class=argparse.RawDescriptionHelpFormatter)
+        "  layla enqueue part.txt --layer 1-3 --course 1-10\n"
+        "  layla enqueue a.txt b.txt            (every course of both files)",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     p.add_argument("files", nargs="+", metavar="FILE", help="laminate file(s), or the name of a shipped sample")
     add_selection_options(p, course_help="course numbers in the layer(s), laid in the order given")
     p.add_argument("--reverse", action="store_true", help="lay the courses in the opposite direction")
-    p.add_argument("--file-order", action="store_true",
-                   help="lay whole layers in file order (default: each layer ordered for the shortest "
-                        "transfers, as 'layla plan --sequence' plans it; chosen courses (--course) are "
-                        "always laid in the order given)")
-    p.add_argument("--allow-reverse", action="store_true",
-                   help="when ordering whole layers, a course may be laid in either direction")
-    p.add_argument("--repair", action="store_true",
-                   help="let the planner repair the export defects whose repair is certain (e.g. x stored "
-                        "in reverse order relative to y), as 'layla plan --repair' does; without it such a "
-                        "course fails, naming the defect (see 'layla check')")
+    p.add_argument(
+        "--file-order",
+        action="store_true",
+        help="lay whole layers in file order (default: each layer ordered for the shortest "
+        "transfers, as 'layla plan --sequence' plans it; chosen courses (--course) are "
+        "always laid in the order given)",
+    )
+    p.add_argument(
+        "--allow-reverse",
+        action="store_true",
+        help="when ordering whole layers, a course may be laid in either direction",
+    )
+    p.add_argument(
+        "--repair",
+        action="store_true",
+        help="let the planner repair the export defects whose repair is certain (e.g. x stored "
+        "in reverse order relative to y), as 'layla plan --repair' does; without it such a "
+        "course fails, naming the defect (see 'layla check')",
+    )
     _cell_arg(p)
     p.set_defaults(func=run_enqueue)
-    for verb, text in (("queue", "show the daemon's queue (open to every user)"),
-                       ("pause", "hold after the current course"),
-                       ("resume", "continue after pause or abort (a fault is cleared by 'layla reset')"),
-                       ("abort", "stop now: decelerate along the course (laser off), mark it interrupted")):
-        q = subparsers.add_parser(verb, help=text, description=text[0].upper() + text[1:] + "."
-                                  + ("" if verb == "queue" else " Needs the cell's operator token file."))
+    for verb, text in (
+        ("queue", "show the daemon's queue (open to every user)"),
+        ("pause", "hold after the current course"),
+        ("resume", "continue after pause or abort (a fault is cleared by 'layla reset')"),
+        ("abort", "stop now: decelerate along the course (laser off), mark it interrupted"),
+    ):
+        q = subparsers.add_parser(
+            verb,
+            help=text,
+            description=text[0].upper()
+            + text[1:]
+            + "."
+            + ("" if verb == "queue" else " Needs the cell's operator token file."),
+        )
         _cell_arg(q)
         q.set_defaults(func=run_simple, verb=verb)
     c = subparsers.add_parser(
-        "cancel", help="remove jobs that have not started (JOB, RANGE or --all)",
+        "cancel",
+        help="remove jobs that have not started (JOB, RANGE or --all)",
         description="Cancel jobs that are not being laid: queued, being planned, ready, or already prepared in "
-                    "the stream (withdrawn from it). A course being laid is not cancelled: 'layla abort' stops it. "
-                    "The answer says what was cancelled and what was not, and why. Needs the cell's operator "
-                    "token file.",
+        "the stream (withdrawn from it). A course being laid is not cancelled: 'layla abort' stops it. "
+        "The answer says what was cancelled and what was not, and why. Needs the cell's operator "
+        "token file.",
         epilog="examples:\n  layla cancel 12\n  layla cancel 12-20 25\n  layla cancel --all",
-        formatter_class=argparse.RawDescriptionHelpFormatter)
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     c.add_argument("jobs", nargs="*", metavar="JOB|RANGE", help="job ids or ranges (12-20)")
     c.add_argument("--all", action="store_true", help="every job that has not started")
     _cell_arg(c)
     c.set_defaults(func=run_cancel)
     r = subparsers.add_parser(
-        "reset", help="clear a fault, naming it (the robot stays holding until 'layla resume')",
+        "reset",
+        help="clear a fault, naming it (the robot stays holding until 'layla resume')",
         description="Acknowledge and clear the daemon's fault. Name the fault you acknowledge (the name "
-                    "'layla status' shows after FAULT); clearing a fault never moves the robot: "
-                    "'layla resume' does.",
-        epilog="example:\n  layla reset following-error", formatter_class=argparse.RawDescriptionHelpFormatter)
+        "'layla status' shows after FAULT); clearing a fault never moves the robot: "
+        "'layla resume' does.",
+        epilog="example:\n  layla reset following-error",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     r.add_argument("fault", metavar="FAULT", help="the name of the fault to clear, as 'layla status' shows it")
     _cell_arg(r)
     r.set_defaults(func=run_reset)
 
 
-def expand(files, layers, courses, reverse, *, order: str = "sequence", allow_reverse: bool = False,
-           cell=None, report=None, placement=None, repair: bool = False):
+def expand(
+    files,
+    layers,
+    courses,
+    reverse,
+    *,
+    order: str = "sequence",
+    allow_reverse: bool = False,
+    cell=None,
+    report=None,
+    placement=None,
+    repair: bool = False,
+):
     """CourseSpec list for files × layers × courses (validated against the files' indexes).
 
     Whole layers (``courses`` None) are put in laying order by
@@ -102,11 +144,12 @@ def expand(files, layers, courses, reverse, *, order: str = "sequence", allow_re
         raise ValueError(f"order must be 'sequence' or 'file', got {order!r}")
     items = []
     todo = []
-    lim = (cell.commands if cell is not None else None)
+    lim = cell.commands if cell is not None else None
     for f in files:
         path = resolve_laminate(f)
         if lim is None:
             from layla_planner.cell import CommandsConfig
+
             lim = CommandsConfig()
         check_laminate_file(path, lim.max_laminate_bytes, lim.max_line_bytes)
         todo.append((path, index_laminate(path)))
@@ -122,21 +165,25 @@ def expand(files, layers, courses, reverse, *, order: str = "sequence", allow_re
                 idx.courses(layer)  # unknown layer: the LaminateError listing the layers
             from layla_planner.placement import Placement
 
-            lp = plan_laminate(idx, cell or default_cell(), layers=list(layers) if layers else None,
-                               placement=placement or Placement(),
-                               options=PlanOptions(reverse=reverse, repair=repair), allow_reverse=allow_reverse,
-                               start=q_prev, end="home" if i == len(todo) - 1 else None,
-                               compare=report is not None)
+            lp = plan_laminate(
+                idx,
+                cell or default_cell(),
+                layers=list(layers) if layers else None,
+                placement=placement or Placement(),
+                options=PlanOptions(reverse=reverse, repair=repair),
+                allow_reverse=allow_reverse,
+                start=q_prev,
+                end="home" if i == len(todo) - 1 else None,
+                compare=report is not None,
+            )
             if lp.sequence.steps:
                 q_prev = lp.sequence.steps[-1].course.q_end
             if report is not None:
                 report(path, lp)
-            items += [CourseSpec(source=source, layer=la, course=c, reversed=rev)
-                      for la, c, rev in lp.laying_order()]
+            items += [CourseSpec(source=source, layer=la, course=c, reversed=rev) for la, c, rev in lp.laying_order()]
             continue
         for entry in idx.select(layers or None, courses):
-            items.append(CourseSpec(source=source, layer=entry.layer, course=entry.course,
-                                    reversed=reverse))
+            items.append(CourseSpec(source=source, layer=entry.layer, course=entry.course, reversed=reverse))
     return items
 
 
@@ -145,8 +192,10 @@ def _report_sequence(path, lp) -> None:
     seq, base = lp.sequence, lp.file_order
     line = f"{path.name}: {len(seq.steps)} course(s) ordered for the shortest transfers"
     if base is not None and base is not seq and base.total > 0:
-        line += (f" (transfers {seq.transfer_time:.1f} s instead of {base.transfer_time:.1f} s in file order, "
-                 f"{base.total - seq.total:.1f} s of {base.total:.0f} s saved)")
+        line += (
+            f" (transfers {seq.transfer_time:.1f} s instead of {base.transfer_time:.1f} s in file order, "
+            f"{base.total - seq.total:.1f} s of {base.total:.0f} s saved)"
+        )
     print(line)
     if lp.unplanned:
         why = {(p.layer, p.course): p.message for p in lp.problems}
@@ -172,9 +221,17 @@ def run_enqueue(args) -> int:
     with bus.session(cell.zenoh, cell=cell.name, role="client") as s:
         require_daemon(cell, s, args.timeout)  # no daemon: say so before planning, not after
         try:
-            specs = expand(args.files, args.layer, args.course, args.reverse,
-                           order="file" if args.file_order else "sequence", allow_reverse=args.allow_reverse,
-                           cell=cell, report=_report_sequence, repair=args.repair)
+            specs = expand(
+                args.files,
+                args.layer,
+                args.course,
+                args.reverse,
+                order="file" if args.file_order else "sequence",
+                allow_reverse=args.allow_reverse,
+                cell=cell,
+                report=_report_sequence,
+                repair=args.repair,
+            )
             items = course_data(specs, cell, repair=args.repair)
         except LaminateError as e:
             raise CommandError(escape(str(e), 500)) from None
@@ -214,8 +271,9 @@ def run_cancel(args) -> int:
     from .common import CommandError
 
     if bool(args.jobs) == bool(args.all):
-        raise CommandError("name the jobs to cancel (e.g. `layla cancel 12` or `layla cancel 12-20`) or --all",
-                           status=2)
+        raise CommandError(
+            "name the jobs to cancel (e.g. `layla cancel 12` or `layla cancel 12-20`) or --all", status=2
+        )
     try:
         ids = parse_job_ids(args.jobs or [])
     except argparse.ArgumentTypeError as e:
@@ -259,6 +317,12 @@ def print_queue(jobs, summary: str = "") -> None:
     from pathlib import Path
 
     for j in jobs:
-        t.add_row(str(j.id), Path(j.source).name, str(j.layer), str(j.course) + (" (rev)" if j.reversed else ""),
-                  j.state, j.reason)
+        t.add_row(
+            str(j.id),
+            Path(j.source).name,
+            str(j.layer),
+            str(j.course) + (" (rev)" if j.reversed else ""),
+            j.state,
+            j.reason,
+        )
     make_console().print(t)

@@ -86,8 +86,7 @@ def resolve_laminate(name: str) -> Path:
         if sample.is_file():
             return Path(str(sample))
     samples = ", ".join(s.removesuffix(".txt") for s in shipped_laminates())
-    raise FileNotFoundError(errno.ENOENT, f"no such file, nor a shipped sample of that name "
-                                          f"(samples: {samples})", name)
+    raise FileNotFoundError(errno.ENOENT, f"no such file, nor a shipped sample of that name (samples: {samples})", name)
 
 
 # --------------------------------------------------------------------------------------------
@@ -130,8 +129,7 @@ def course_numbers(text: str) -> list[int]:
             if ":" in text:
                 lay, _, crs = text.partition(":")
                 hint = f" (a LAYER:COURSE pair? say --layer {lay} --course {crs})"
-            raise argparse.ArgumentTypeError(f"expected numbers like 5, 1-4 or 1,3,7-9; "
-                                             f"got {text!r}{hint}") from None
+            raise argparse.ArgumentTypeError(f"expected numbers like 5, 1-4 or 1,3,7-9; got {text!r}{hint}") from None
         if a < 0 or b < a:
             raise argparse.ArgumentTypeError(f"bad course range {part!r}")
         if b - a > 100000:
@@ -158,8 +156,9 @@ class _NumberList(argparse.Action):
 SELECTION_HELP = "5, 1-4 or 1,3,7-9; may be repeated"
 
 
-def add_selection_options(parser: argparse.ArgumentParser, *, layer_help: str = "",
-                          course_help: str | None = "", short: bool = True) -> None:
+def add_selection_options(
+    parser: argparse.ArgumentParser, *, layer_help: str = "", course_help: str | None = "", short: bool = True
+) -> None:
     """``--layer`` and ``--course`` (``course_help=None``: no ``--course``) of a command that
     selects courses, in the one grammar of :func:`course_numbers` (``--layer 1,3 --course 1-3,7``).
 
@@ -167,13 +166,24 @@ def add_selection_options(parser: argparse.ArgumentParser, *, layer_help: str = 
     several specs after one flag (``--course 6 7 8``); ``--layer`` one per flag, so that a file
     argument after it is not taken for a layer."""
     lflags = ["--layer", "-l"] if short else ["--layer"]
-    parser.add_argument(*lflags, type=course_numbers, action=_NumberList, metavar="L",
-                        help=(layer_help or "layer numbers") + f" ({SELECTION_HELP}; default: every layer)")
+    parser.add_argument(
+        *lflags,
+        type=course_numbers,
+        action=_NumberList,
+        metavar="L",
+        help=(layer_help or "layer numbers") + f" ({SELECTION_HELP}; default: every layer)",
+    )
     if course_help is not None:
         cflags = ["--course", "-c"] if short else ["--course"]
-        parser.add_argument(*cflags, type=course_numbers, action=_NumberList, nargs="+", metavar="C",
-                            help=(course_help or "course numbers") + f" ({SELECTION_HELP}, or several after "
-                                 "one --course; default: every course)")
+        parser.add_argument(
+            *cflags,
+            type=course_numbers,
+            action=_NumberList,
+            nargs="+",
+            metavar="C",
+            help=(course_help or "course numbers") + f" ({SELECTION_HELP}, or several after "
+            "one --course; default: every course)",
+        )
 
 
 #: Units a speed or a length may be typed in, with their factor to m/s or m.
@@ -187,15 +197,16 @@ def quantity(text: str, units: dict[str, float], default: str, what: str) -> flo
     s = text.strip().replace(" ", "")
     for unit in sorted(units, key=len, reverse=True):
         if s.lower().endswith(unit):
-            num, u = s[:-len(unit)], unit
+            num, u = s[: -len(unit)], unit
             break
     else:
         num, u = s, default
     try:
         v = float(num)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a {what} ({', '.join(units)}; a bare number is {default}), "
-                                         f"got {text!r}") from None
+        raise argparse.ArgumentTypeError(
+            f"expected a {what} ({', '.join(units)}; a bare number is {default}), got {text!r}"
+        ) from None
     if not math.isfinite(v):
         raise argparse.ArgumentTypeError(f"expected a finite {what}, got {text!r}")
     return v * units[u]
@@ -219,16 +230,19 @@ def positive_mm(text: str) -> float:
     if not v > 0.0:
         raise argparse.ArgumentTypeError(f"must be a positive length, got {text}")
     if v > 50.0:
-        raise argparse.ArgumentTypeError(f"{v:g} mm is not a plausible deviation (at most 50 mm; a bare number "
-                                         "is in mm)")
+        raise argparse.ArgumentTypeError(
+            f"{v:g} mm is not a plausible deviation (at most 50 mm; a bare number is in mm)"
+        )
     return v
 
 
 # --------------------------------------------------------------------------------------------
 # the cell file: one lookup for every command
 # --------------------------------------------------------------------------------------------
-CELL_HELP = ("cell file (default: $LAYLA_CELL, else ./cell.toml, else /etc/layla/cell.toml, else the "
-             "built-in reference cell; 'layla cell show' tells which)")
+CELL_HELP = (
+    "cell file (default: $LAYLA_CELL, else ./cell.toml, else /etc/layla/cell.toml, else the "
+    "built-in reference cell; 'layla cell show' tells which)"
+)
 
 
 def add_cell_option(parser: argparse.ArgumentParser, help: str = CELL_HELP) -> None:

@@ -16,7 +16,14 @@ import subprocess
 import time
 from pathlib import Path
 
-from layla_tools.processes import cell_running, free_udp_port, start_emulator, start_services, stop_processes, write_cell
+from layla_tools.processes import (
+    cell_running,
+    free_udp_port,
+    start_emulator,
+    start_services,
+    stop_processes,
+    write_cell,
+)
 
 from .common import add_selection_options
 
@@ -31,27 +38,34 @@ CURVED = ("demoCurved", ((1, 3), (2, 2)))
 
 def register(subparsers) -> None:
     p = subparsers.add_parser(
-        "demo", help="run the whole cell on loopback and lay a sample laminate (emulated robot)",
+        "demo",
+        help="run the whole cell on loopback and lay a sample laminate (emulated robot)",
         description="Start the RSI emulator (a simulated KUKA KR C4), the planner and the daemon as "
-                    "separate processes on loopback, enqueue the shipped demo laminate (two layers, "
-                    "six flat courses) and two courses on a curved mold (the demoCurved sample: one "
-                    "laid on the mold reconstructed from its waypoints, roller normal to it; one -45° "
-                    "course whose export sorted each column on its own, repaired as 'layla enqueue "
-                    "--repair' does), follow the deposition and print a summary. --laminate or "
-                    "--layer lay only that laminate (layers), without the curved courses. Nothing to install "
-                    "beside LayLa; files go to ./layla-demo/. The cell is named layla-demo: watch it "
-                    "from another terminal with 'layla status --cell layla-demo/cell.toml' (or 'layla "
-                    "view --live --cell ...'); 'layla report layla-demo' reports the last run.",
-        formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--laminate", metavar="FILE",
-                   help="laminate to lay instead (default: the shipped demo and the curved courses)")
+        "separate processes on loopback, enqueue the shipped demo laminate (two layers, "
+        "six flat courses) and two courses on a curved mold (the demoCurved sample: one "
+        "laid on the mold reconstructed from its waypoints, roller normal to it; one -45° "
+        "course whose export sorted each column on its own, repaired as 'layla enqueue "
+        "--repair' does), follow the deposition and print a summary. --laminate or "
+        "--layer lay only that laminate (layers), without the curved courses. Nothing to install "
+        "beside LayLa; files go to ./layla-demo/. The cell is named layla-demo: watch it "
+        "from another terminal with 'layla status --cell layla-demo/cell.toml' (or 'layla "
+        "view --live --cell ...'); 'layla report layla-demo' reports the last run.",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument(
+        "--laminate", metavar="FILE", help="laminate to lay instead (default: the shipped demo and the curved courses)"
+    )
     add_selection_options(p, layer_help="layers to lay", course_help=None, short=False)
     p.add_argument("--dir", default="layla-demo", metavar="DIR", help="working directory (default ./layla-demo)")
     p.add_argument("--timeout", type=float, default=180.0, metavar="S", help="give up after S seconds (default 180)")
     p.add_argument("--plain", action="store_true", help="progress lines instead of the live view")
-    p.add_argument("--name", default=DEMO_CELL, metavar="NAME",
-                   help=f"cell name (default {DEMO_CELL}: 'layla status --cell DIR/cell.toml' attaches from "
-                        "another terminal; give another name to run two demos at once)")
+    p.add_argument(
+        "--name",
+        default=DEMO_CELL,
+        metavar="NAME",
+        help=f"cell name (default {DEMO_CELL}: 'layla status --cell DIR/cell.toml' attaches from "
+        "another terminal; give another name to run two demos at once)",
+    )
     p.set_defaults(func=run)
 
 
@@ -107,9 +121,11 @@ def run(args) -> int:
 
     console = make_console()
     if cell_running(args.name):  # its clients would talk to that daemon, not to ours
-        raise CommandError(f"a cell named {args.name!r} is already running on this machine (another "
-                           f"'layla demo'?): watch it with 'layla status --cell DIR/cell.toml', or give this "
-                           f"demo another --name")
+        raise CommandError(
+            f"a cell named {args.name!r} is already running on this machine (another "
+            f"'layla demo'?): watch it with 'layla status --cell DIR/cell.toml', or give this "
+            f"demo another --name"
+        )
     work = Path(args.dir).resolve()
     work.mkdir(parents=True, exist_ok=True)
     records = work / "records"
@@ -125,8 +141,7 @@ def run(args) -> int:
     what = f"{len(items)} courses of {Path(items[0].source).name}"
     if curved:
         what += f" and {len(curved)} curved ones of {Path(curved[0].source).name} (one repaired)"
-    console.print(f"LayLa demo: {what} on an emulated KUKA KR 210 (RSI on UDP 127.0.0.1:{rsi_port}); "
-                  f"files in {work}")
+    console.print(f"LayLa demo: {what} on an emulated KUKA KR 210 (RSI on UDP 127.0.0.1:{rsi_port}); files in {work}")
     t0 = time.monotonic()
     procs = start_services(work, cell_file, records, queue)
     keys = bus.Keys(cell.name)
@@ -136,8 +151,10 @@ def run(args) -> int:
     try:
         with bus.session(cell.zenoh, cell=cell.name, role="client") as s:
             _wait_daemon(s, keys, procs, work)
-            console.print(f"watch it from another terminal:  layla status --cell {cell_file}\n"
-                          f"                             or  layla view --live --cell {cell_file}")
+            console.print(
+                f"watch it from another terminal:  layla status --cell {cell_file}\n"
+                f"                             or  layla view --live --cell {cell_file}"
+            )
             start_emulator(procs, work, rsi_port)  # the robot starts RSI
             data = course_data(items, cell) + course_data(curved, cell, repair=True)
             _msg, ids = send_enqueue(cell, data, 30.0, session=s)
@@ -156,8 +173,9 @@ def run(args) -> int:
                     for name, p in procs.items():
                         if p.poll() is not None:
                             log = work / f"{name}.log"
-                            raise CommandError(f"the {name} process exited ({p.returncode}): {_last_line(log)} "
-                                               f"(log: {log})", 1)
+                            raise CommandError(
+                                f"the {name} process exited ({p.returncode}): {_last_line(log)} (log: {log})", 1
+                            )
                     st = bus.call(s, keys.cmd("status"), Empty(), Status, timeout=5.0)
                     if live is not None:
                         live.update(render(st))
@@ -183,8 +201,20 @@ def _summary(console, jobs, records: Path, elapsed: float, ok: bool, codes, work
     from rich.table import Table
 
     t = Table(title="what was laid", title_justify="left")
-    for c in ("job", "file", "layer", "course", "state", "normals", "planned mm/s", "measured mm/s",
-              "max speed err mm/s", "max TCP lag mm", "late (robot)", "latency p99 µs"):
+    for c in (
+        "job",
+        "file",
+        "layer",
+        "course",
+        "state",
+        "normals",
+        "planned mm/s",
+        "measured mm/s",
+        "max speed err mm/s",
+        "max TCP lag mm",
+        "late (robot)",
+        "latency p99 µs",
+    ):
         t.add_column(c, justify="left" if c in ("file", "state", "normals") else "right")
     repaired = []
     n_done = 0
@@ -200,11 +230,20 @@ def _summary(console, jobs, records: Path, elapsed: float, ok: bool, codes, work
             # where the roller's normals came from (the mold), and a mark on a repaired course
             normals = summ.get("normals_source", "") + (" (repaired)" if summ.get("repairs") else "")
             repaired += [f"  job {j.id} {name} L{j.layer} C{j.course} repaired: {r}" for r in summ.get("repairs", [])]
-            t.add_row(str(j.id), name, str(j.layer), str(j.course), j.state, normals,
-                      f"{summ['planned_speed'] * 1e3:.1f}",
-                      f"{summ['measured_speed_mean'] * 1e3:.2f}", f"{summ['speed_error_max'] * 1e3:.2f}",
-                      f"{summ['tcp_tracking_error_max'] * 1e3:.2f}", str(summ.get("robot_late", summ["late_replies"])),
-                      f"{summ['latency_p99_us']:.0f}")
+            t.add_row(
+                str(j.id),
+                name,
+                str(j.layer),
+                str(j.course),
+                j.state,
+                normals,
+                f"{summ['planned_speed'] * 1e3:.1f}",
+                f"{summ['measured_speed_mean'] * 1e3:.2f}",
+                f"{summ['speed_error_max'] * 1e3:.2f}",
+                f"{summ['tcp_tracking_error_max'] * 1e3:.2f}",
+                str(summ.get("robot_late", summ["late_replies"])),
+                f"{summ['latency_p99_us']:.0f}",
+            )
         else:
             t.add_row(str(j.id), name, str(j.layer), str(j.course), j.state, "", "", "", "", "", "", "")
     console.print(t)
@@ -212,8 +251,9 @@ def _summary(console, jobs, records: Path, elapsed: float, ok: bool, codes, work
         console.print(line, soft_wrap=True, highlight=False, markup=False)  # "(x[n−1−i], y[i])" is no markup
     for j in jobs:
         if j.state not in ("done",):
-            console.print(f"  job {j.id} {Path(j.source).stem} L{j.layer} C{j.course} {j.state}: {j.reason}",
-                          markup=False)
+            console.print(
+                f"  job {j.id} {Path(j.source).stem} L{j.layer} C{j.course} {j.state}: {j.reason}", markup=False
+            )
     console.print(f"{n_done} of {len(jobs)} courses laid in {elapsed:.1f} s; records in {records}")
     console.print(f"accuracy report of this run: layla report {work} --out {work / 'report'}")
     bad = {k: v for k, v in codes.items() if v not in (0, None, -15)}

@@ -55,8 +55,7 @@ USER_ERRORS: list[tuple[str, str]] = [
     ("layla_planner.bus", "BusError"),
 ]
 
-_OS_USER_ERRORS = (FileNotFoundError, IsADirectoryError, NotADirectoryError, PermissionError,
-                   FileExistsError)
+_OS_USER_ERRORS = (FileNotFoundError, IsADirectoryError, NotADirectoryError, PermissionError, FileExistsError)
 
 DESCRIPTION = """\
 LayLa (Laying Laminates) plans and runs automated fiber placement on an industrial robot.
@@ -75,6 +74,7 @@ Set LAYLA_DEBUG=1 to see a traceback instead of the one-line error message."""
 def version() -> str:
     try:
         from importlib.metadata import PackageNotFoundError, version as _version
+
         return _version("layla")
     except PackageNotFoundError:  # pragma: no cover - running from a source tree
         return "unknown"
@@ -95,11 +95,11 @@ class _VersionAction(argparse.Action):
 def build_parser(modules: Sequence[str] | None = None) -> argparse.ArgumentParser:
     """The ``layla`` parser with the subcommands of ``modules`` (default :data:`COMMAND_MODULES`)."""
     parser = argparse.ArgumentParser(
-        prog="layla", description=DESCRIPTION, epilog=EPILOG,
-        formatter_class=argparse.RawDescriptionHelpFormatter)
+        prog="layla", description=DESCRIPTION, epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--version", action=_VersionAction, help="show the version and exit")
     subparsers = parser.add_subparsers(title="commands", metavar="COMMAND", dest="command")
-    for name in (COMMAND_MODULES if modules is None else modules):
+    for name in COMMAND_MODULES if modules is None else modules:
         importlib.import_module(name).register(subparsers)
     return parser
 
@@ -137,7 +137,7 @@ def _chosen_parser(parser: argparse.ArgumentParser, argv: list[str]) -> argparse
         if nxt is None:
             return parser
         parser = subs[0].choices[nxt]
-        argv = argv[argv.index(nxt) + 1:]
+        argv = argv[argv.index(nxt) + 1 :]
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -147,7 +147,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         args, extra = parser.parse_known_args(argv)
         if extra:  # said by the subcommand's parser: its usage, not the top level's
             _chosen_parser(parser, list(sys.argv[1:] if argv is None else argv)).error(
-                f"unrecognized arguments: {' '.join(extra)}")
+                f"unrecognized arguments: {' '.join(extra)}"
+            )
     except SystemExit as e:  # --help, --version, usage errors (argparse already printed)
         return _exit_code(e.code)
     func = getattr(args, "func", None)

@@ -19,9 +19,19 @@ import traceback
 from pathlib import Path
 from typing import Any
 
-from .common import (add_cell_option, add_selection_options, EXIT_FAILED, EXIT_OK, CommandError, debug_enabled, is_terminal,
-                     one_blas_thread,
-                     laydown_speed, make_console, positive_mm)
+from .common import (
+    add_cell_option,
+    add_selection_options,
+    EXIT_FAILED,
+    EXIT_OK,
+    CommandError,
+    debug_enabled,
+    is_terminal,
+    one_blas_thread,
+    laydown_speed,
+    make_console,
+    positive_mm,
+)
 
 NAME = "plan"
 HELP = "plan courses of a laminate into 4 ms joint trajectories (CSV) and print a report"
@@ -119,59 +129,103 @@ def register(subparsers) -> argparse.ArgumentParser:
     from .common import shipped_laminates
 
     samples = ", ".join(s.removesuffix(".txt") for s in shipped_laminates()) or "none"
-    p = subparsers.add_parser(NAME, help=HELP, description=DESCRIPTION, epilog=EPILOG,
-                              formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("file", metavar="FILE",
-                   help="laminate file (Layer/Course blocks of 'x y z' waypoints in m). When no "
-                        "such file exists, the name of a laminate shipped with LayLa, with or "
-                        f"without .txt: {samples}")
+    p = subparsers.add_parser(
+        NAME, help=HELP, description=DESCRIPTION, epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    p.add_argument(
+        "file",
+        metavar="FILE",
+        help="laminate file (Layer/Course blocks of 'x y z' waypoints in m). When no "
+        "such file exists, the name of a laminate shipped with LayLa, with or "
+        f"without .txt: {samples}",
+    )
     add_selection_options(p, course_help="course numbers in the layer(s), planned in the order given")
-    p.add_argument("--speed", type=laydown_speed, metavar="V",
-                   help="requested laydown speed: 0.1 (m/s), 100mm/s or 6m/min (default: the cell's process.laydown_speed, "
-                        "0.1). Reduced, and reported, where a joint limit requires")
+    p.add_argument(
+        "--speed",
+        type=laydown_speed,
+        metavar="V",
+        help="requested laydown speed: 0.1 (m/s), 100mm/s or 6m/min (default: the cell's process.laydown_speed, "
+        "0.1). Reduced, and reported, where a joint limit requires",
+    )
     add_cell_option(p)
-    p.add_argument("--exact", action="store_true",
-                   help="interpolate the waypoints as given instead of smoothing them")
-    p.add_argument("--max-deviation", type=positive_mm, metavar="MM",
-                   help="accept a smoothed course deviating up to MM mm (or 300um) from the waypoints "
-                        "(default: the cell's process.max_fit_deviation, 0.5 mm)")
-    p.add_argument("--reverse", action="store_true",
-                   help="lay every course in the opposite direction")
-    p.add_argument("--repair", action="store_true",
-                   help="repair the export defects whose repair is certain (e.g. x stored in reverse "
-                        "order relative to y) and report each; without it such a course is not laid "
-                        "and the report names the defect (see 'layla check')")
-    p.add_argument("--mold", metavar="MESH",
-                   help="mold surface mesh (STL, OBJ or PLY; metres, laminate frame; default: the "
-                        "cell's mold.mesh, else the surface is reconstructed from all waypoints of "
-                        "the file). Courses are laid on it, the roller along its normal")
-    p.add_argument("--stacking", choices=("auto", "ply", "none"), default="auto",
-                   help="raise layer k by (k-1) ply thicknesses: auto (default: unless the file's "
-                        "z already carries it, e.g. a flat file is stacked), ply (always), none")
-    p.add_argument("--offset", type=_finite, nargs=3, metavar=("X", "Y", "Z"),
-                   help="move the laminate by X Y Z m (laminate frame axes)")
-    p.add_argument("--yaw", type=_finite, metavar="DEG",
-                   help="turn the laminate by DEG degrees about the laminate frame's z axis")
-    p.add_argument("--sequence", action="store_true",
-                   help="plan the whole selection as one laminate: reach report, course order, "
-                        "clear transfers, timeline (see above)")
-    p.add_argument("--allow-reverse", action="store_true",
-                   help="with --sequence: a course may be laid in either direction")
-    p.add_argument("--file-order", action="store_true",
-                   help="with --sequence: keep the file order (timeline only)")
-    p.add_argument("--margin", type=_nonneg_mm, metavar="MM",
-                   help="with --sequence: distance transfers keep from the mold box (default 20)")
-    p.add_argument("--clearance", type=_nonneg_mm, metavar="MM",
-                   help="with --sequence: height above the mold box transfers retract to (default 50)")
-    p.add_argument("--out", "-o", metavar="PATH",
-                   help="trajectory CSV for one course, else a directory (see above)")
-    p.add_argument("--plot", metavar="MAP.png",
-                   help="write a PNG map of each ply: how much the smoothing changes the gap/overlap "
-                        "between neighbouring planned courses against the design")
-    p.add_argument("--jobs", "-j", type=_jobs, default=1, metavar="N",
-                   help="plan in N worker processes (default 1; 0 = one per CPU)")
-    p.add_argument("--quiet", "-q", action="store_true",
-                   help="no progress output (the report is still printed)")
+    p.add_argument("--exact", action="store_true", help="interpolate the waypoints as given instead of smoothing them")
+    p.add_argument(
+        "--max-deviation",
+        type=positive_mm,
+        metavar="MM",
+        help="accept a smoothed course deviating up to MM mm (or 300um) from the waypoints "
+        "(default: the cell's process.max_fit_deviation, 0.5 mm)",
+    )
+    p.add_argument("--reverse", action="store_true", help="lay every course in the opposite direction")
+    p.add_argument(
+        "--repair",
+        action="store_true",
+        help="repair the export defects whose repair is certain (e.g. x stored in reverse "
+        "order relative to y) and report each; without it such a course is not laid "
+        "and the report names the defect (see 'layla check')",
+    )
+    p.add_argument(
+        "--mold",
+        metavar="MESH",
+        help="mold surface mesh (STL, OBJ or PLY; metres, laminate frame; default: the "
+        "cell's mold.mesh, else the surface is reconstructed from all waypoints of "
+        "the file). Courses are laid on it, the roller along its normal",
+    )
+    p.add_argument(
+        "--stacking",
+        choices=("auto", "ply", "none"),
+        default="auto",
+        help="raise layer k by (k-1) ply thicknesses: auto (default: unless the file's "
+        "z already carries it, e.g. a flat file is stacked), ply (always), none",
+    )
+    p.add_argument(
+        "--offset",
+        type=_finite,
+        nargs=3,
+        metavar=("X", "Y", "Z"),
+        help="move the laminate by X Y Z m (laminate frame axes)",
+    )
+    p.add_argument(
+        "--yaw", type=_finite, metavar="DEG", help="turn the laminate by DEG degrees about the laminate frame's z axis"
+    )
+    p.add_argument(
+        "--sequence",
+        action="store_true",
+        help="plan the whole selection as one laminate: reach report, course order, "
+        "clear transfers, timeline (see above)",
+    )
+    p.add_argument(
+        "--allow-reverse", action="store_true", help="with --sequence: a course may be laid in either direction"
+    )
+    p.add_argument("--file-order", action="store_true", help="with --sequence: keep the file order (timeline only)")
+    p.add_argument(
+        "--margin",
+        type=_nonneg_mm,
+        metavar="MM",
+        help="with --sequence: distance transfers keep from the mold box (default 20)",
+    )
+    p.add_argument(
+        "--clearance",
+        type=_nonneg_mm,
+        metavar="MM",
+        help="with --sequence: height above the mold box transfers retract to (default 50)",
+    )
+    p.add_argument("--out", "-o", metavar="PATH", help="trajectory CSV for one course, else a directory (see above)")
+    p.add_argument(
+        "--plot",
+        metavar="MAP.png",
+        help="write a PNG map of each ply: how much the smoothing changes the gap/overlap "
+        "between neighbouring planned courses against the design",
+    )
+    p.add_argument(
+        "--jobs",
+        "-j",
+        type=_jobs,
+        default=1,
+        metavar="N",
+        help="plan in N worker processes (default 1; 0 = one per CPU)",
+    )
+    p.add_argument("--quiet", "-q", action="store_true", help="no progress output (the report is still printed)")
     p.set_defaults(func=run)
     return p
 
@@ -206,8 +260,19 @@ def _numpy_to_builtin(obj):
 class CoursePlanner:
     """Plans one course given its index entry; picklable (the robot model is rebuilt lazily)."""
 
-    def __init__(self, index, cell, options, out: Path | None, out_is_dir: bool, *,
-                 stacking: str = "none", offset=(0.0, 0.0, 0.0), yaw_deg: float = 0.0, mold=None) -> None:
+    def __init__(
+        self,
+        index,
+        cell,
+        options,
+        out: Path | None,
+        out_is_dir: bool,
+        *,
+        stacking: str = "none",
+        offset=(0.0, 0.0, 0.0),
+        yaw_deg: float = 0.0,
+        mold=None,
+    ) -> None:
         self.index = index
         self.mold = mold
         self.cell = cell
@@ -251,8 +316,12 @@ class CoursePlanner:
         from layla_planner.planner import plan_course
 
         t0 = time.perf_counter()
-        out: dict[str, Any] = {"layer": entry.layer, "course": entry.course, "status": "ok",
-                               "waypoints": entry.n_points}
+        out: dict[str, Any] = {
+            "layer": entry.layer,
+            "course": entry.course,
+            "status": "ok",
+            "waypoints": entry.n_points,
+        }
         try:
             course = self.index.read(entry)
             pre = []
@@ -263,20 +332,25 @@ class CoursePlanner:
             if self.stacking != "none" or any(self.offset) or self.yaw_deg:
                 from layla_planner.placement import prepare_course
 
-                course = prepare_course(course, self.ranks[entry.layer], self.cell, self.stacking,
-                                        self.offset, self.yaw_deg)
+                course = prepare_course(
+                    course, self.ranks[entry.layer], self.cell, self.stacking, self.offset, self.yaw_deg
+                )
             result = plan_course(course, self.cell, self.robot, self.options, mold=self.mold)
         except PlanningError as e:
             prefix = f"{e.course}: "
             text = str(e)
-            out.update(status="failed", failure=e.reason,
-                       reason=text[len(prefix):] if text.startswith(prefix) else text)
+            out.update(
+                status="failed", failure=e.reason, reason=text[len(prefix) :] if text.startswith(prefix) else text
+            )
         except LaminateError as e:  # the file changed after it was checked
             out.update(status="failed", failure="bad laminate file", reason=str(e))
         except Exception as e:  # a planner bug: report the course, keep planning the others
-            out.update(status="failed", failure="internal error",
-                       reason=f"internal error in the planner: {type(e).__name__}: {e}",
-                       traceback=traceback.format_exc())
+            out.update(
+                status="failed",
+                failure="internal error",
+                reason=f"internal error in the planner: {type(e).__name__}: {e}",
+                traceback=traceback.format_exc(),
+            )
         else:
             import msgspec
 
@@ -285,19 +359,25 @@ class CoursePlanner:
                 # enc_hook: tolerate numpy scalars the planner may leave in TrajectoryInfo
                 info = msgspec.to_builtins(traj.info, enc_hook=_numpy_to_builtin)
             except Exception as e:
-                out.update(status="failed", failure="internal error",
-                           reason=f"internal error in the planner's result: {type(e).__name__}: {e}",
-                           traceback=traceback.format_exc())
+                out.update(
+                    status="failed",
+                    failure="internal error",
+                    reason=f"internal error in the planner's result: {type(e).__name__}: {e}",
+                    traceback=traceback.format_exc(),
+                )
             else:
-                out.update(ticks=traj.n, dt=traj.dt, **info,
-                           stage_times={k: float(v) for k, v in result.stage_times.items()})
+                out.update(
+                    ticks=traj.n, dt=traj.dt, **info, stage_times={k: float(v) for k, v in result.stage_times.items()}
+                )
                 if pre:
                     out["repairs"] = [f"{d.kind.value} (line {d.line}): {d.message}" for d in pre] + out["repairs"]
                 from layla_planner.coverage import centerline_samples
 
                 # design and laid centerlines for the gap report (popped before summary.json)
-                out["_centerlines"] = (np.asarray(result.course.points),
-                                       centerline_samples(result.fit.spline, float(result.fit.u[-1])))
+                out["_centerlines"] = (
+                    np.asarray(result.course.points),
+                    centerline_samples(result.fit.spline, float(result.fit.u[-1])),
+                )
                 path = self.csv_path(entry)
                 if path is not None:
                     _write_csv_atomic(traj, path)
@@ -358,8 +438,9 @@ class _Pool:
         # those pages
         ctx = multiprocessing.get_context("forkserver")
         ctx.set_forkserver_preload(list(_WORKER_PRELOAD))
-        self.executor = ProcessPoolExecutor(max_workers=jobs, mp_context=ctx,
-                                            initializer=_init_worker, initargs=(cell,))
+        self.executor = ProcessPoolExecutor(
+            max_workers=jobs, mp_context=ctx, initializer=_init_worker, initargs=(cell,)
+        )
         # one no-op per worker: the pool spawns a process per task while none is idle
         self.started = [self.executor.submit(_worker_ready) for _ in range(jobs)]
 
@@ -373,8 +454,9 @@ def _jobs_for(jobs: int, n: int) -> int:
     return max(1, min(jobs, n))
 
 
-def _plan_all(planner: CoursePlanner, entries: list, jobs: int, progress: _Progress,
-              pool: _Pool | None = None) -> list[dict]:
+def _plan_all(
+    planner: CoursePlanner, entries: list, jobs: int, progress: _Progress, pool: _Pool | None = None
+) -> list[dict]:
     """Plan every entry, in this process or in ``pool`` (made here for ``jobs`` > 1 when not
     given; a given pool is left running for the gap report, the caller shuts it down)."""
     jobs = _jobs_for(jobs, len(entries))
@@ -404,8 +486,7 @@ def _plan_all(planner: CoursePlanner, entries: list, jobs: int, progress: _Progr
                 progress.advance(r)
     except BrokenProcessPool as e:
         pool.shutdown(wait=False)
-        raise CommandError(f"a planning worker process died ({e}); try --jobs 1",
-                           status=EXIT_FAILED) from None
+        raise CommandError(f"a planning worker process died ({e}); try --jobs 1", status=EXIT_FAILED) from None
     except BaseException:
         pool.shutdown(wait=False)
         raise
@@ -426,9 +507,10 @@ def _start_gaps(pool: _Pool | None, order: dict[int, list[int]], lines: dict):
     function giving the :class:`~layla_planner.coverage.LayerGaps` in layer order."""
     if pool is None:
         return lambda: _layer_gaps_task(order, lines)
-    futures = [pool.executor.submit(_layer_gaps_task, {la: courses},
-                                    {k: v for k, v in lines.items() if k[0] == la})
-               for la, courses in order.items()]
+    futures = [
+        pool.executor.submit(_layer_gaps_task, {la: courses}, {k: v for k, v in lines.items() if k[0] == la})
+        for la, courses in order.items()
+    ]
     return lambda: [g for f in futures for g in f.result()]
 
 
@@ -446,13 +528,25 @@ class _Progress:
         if quiet or total < 2:
             return
         if is_terminal(sys.stdout):
-            from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn,
-                                       TimeElapsedColumn, TimeRemainingColumn)
+            from rich.progress import (
+                BarColumn,
+                MofNCompleteColumn,
+                Progress,
+                TextColumn,
+                TimeElapsedColumn,
+                TimeRemainingColumn,
+            )
 
-            self.bar = Progress(TextColumn("planning"), BarColumn(), MofNCompleteColumn(),
-                                TextColumn("{task.fields[last]}"), TimeElapsedColumn(),
-                                TimeRemainingColumn(), console=make_console(sys.stdout),
-                                transient=True)
+            self.bar = Progress(
+                TextColumn("planning"),
+                BarColumn(),
+                MofNCompleteColumn(),
+                TextColumn("{task.fields[last]}"),
+                TimeElapsedColumn(),
+                TimeRemainingColumn(),
+                console=make_console(sys.stdout),
+                transient=True,
+            )
             self.task = self.bar.add_task("plan", total=total, last="")
             self.bar.start()
         else:
@@ -466,8 +560,11 @@ class _Progress:
             self.bar.update(self.task, advance=1, last=label)
         elif self.plain:
             width = len(str(self.total))
-            print(f"[{self.done:{width}d}/{self.total}] {label} ({o['wall_time'] * 1e3:.0f} ms)",
-                  file=sys.stderr, flush=True)
+            print(
+                f"[{self.done:{width}d}/{self.total}] {label} ({o['wall_time'] * 1e3:.0f} ms)",
+                file=sys.stderr,
+                flush=True,
+            )
 
     def close(self) -> None:
         if self.bar is not None:
@@ -549,16 +646,22 @@ def _wide_table(outcomes: list[dict], flex_max: int | None = None):
         if o["status"] != "ok":
             _plain_row(table, name, *[""] * 9, f"{o['wall_time'] * 1e3:.0f}", _status_text(o, False))
             continue
-        (pv, jv), (pa, ja), (pj, jj) = (_peak(o[k]) for k in ("peak_vel_pct", "peak_acc_pct",
-                                                                "peak_jerk_pct"))
+        (pv, jv), (pa, ja), (pj, jj) = (_peak(o[k]) for k in ("peak_vel_pct", "peak_acc_pct", "peak_jerk_pct"))
         _plain_row(
-            table, name, f"{o['length'] * 1e3:.1f}", f"{o['duration']:.2f}",
-            Text(f"{o['laydown_speed']:.4f}/{o['requested_speed']:.3f}",
-                 style="yellow" if _reduced(o) else ""),
+            table,
+            name,
+            f"{o['length'] * 1e3:.1f}",
+            f"{o['duration']:.2f}",
+            Text(f"{o['laydown_speed']:.4f}/{o['requested_speed']:.3f}", style="yellow" if _reduced(o) else ""),
             (o["speed_limited_by"] or "reduced") if _reduced(o) else "—",
             f"{o['fit_max_dev'] * 1e3:.3f}/{o['fit_mean_dev'] * 1e3:.3f}",
-            f"{pv:.1f} {jv}", f"{pa:.1f} {ja}", f"{pj:.1f} {jj}", o["limiting_joint"],
-            f"{o['planning_time'] * 1e3:.0f}", _status_text(o, False))
+            f"{pv:.1f} {jv}",
+            f"{pa:.1f} {ja}",
+            f"{pj:.1f} {jj}",
+            o["limiting_joint"],
+            f"{o['planning_time'] * 1e3:.0f}",
+            _status_text(o, False),
+        )
     return table
 
 
@@ -585,10 +688,17 @@ def _compact_table(outcomes: list[dict], flex_max: int | None = None):
             continue
         peaks = "/".join(f"{max(o[k]):.0f}" for k in ("peak_vel_pct", "peak_acc_pct", "peak_jerk_pct"))
         _plain_row(
-            table, name, f"{o['length'] * 1e3:.0f}", f"{o['duration']:.1f}",
+            table,
+            name,
+            f"{o['length'] * 1e3:.0f}",
+            f"{o['duration']:.1f}",
             Text(f"{o['laydown_speed']:.3f}", style="yellow" if _reduced(o) else ""),
-            f"{o['fit_max_dev'] * 1e3:.2f}/{o['fit_mean_dev'] * 1e3:.2f}", peaks,
-            o["limiting_joint"], f"{o['planning_time'] * 1e3:.0f}", _status_text(o, True))
+            f"{o['fit_max_dev'] * 1e3:.2f}/{o['fit_mean_dev'] * 1e3:.2f}",
+            peaks,
+            o["limiting_joint"],
+            f"{o['planning_time'] * 1e3:.0f}",
+            _status_text(o, True),
+        )
     return table
 
 
@@ -623,19 +733,21 @@ def _course_line(o: dict):
     name = f"L{o['layer']} C{o['course']}"
     if o["status"] != "ok":
         return Text(f"{name} FAILED: {o['failure']}", style="red")
-    (pv, jv), (pa, ja), (pj, jj) = (_peak(o[k]) for k in (
-        "peak_vel_pct", "peak_acc_pct", "peak_jerk_pct"))
+    (pv, jv), (pa, ja), (pj, jj) = (_peak(o[k]) for k in ("peak_vel_pct", "peak_acc_pct", "peak_jerk_pct"))
     speed = f"{o['laydown_speed']:.4f} of {o['requested_speed']:.3f} m/s"
     if _reduced(o):
         speed += f" (reduced by {o['speed_limited_by'] or '?'})"
-    return Text(f"{name} ok: {o['length'] * 1e3:.1f} mm, {o['duration']:.2f} s, {speed}, fit dev "
-                f"{o['fit_max_dev'] * 1e3:.3f}/{o['fit_mean_dev'] * 1e3:.3f} mm, peak vel {pv:.1f} % "
-                f"{jv}, acc {pa:.1f} % {ja}, jerk {pj:.1f} % {jj}, limiting {o['limiting_joint']}, "
-                f"{o['planning_time'] * 1e3:.0f} ms")
+    return Text(
+        f"{name} ok: {o['length'] * 1e3:.1f} mm, {o['duration']:.2f} s, {speed}, fit dev "
+        f"{o['fit_max_dev'] * 1e3:.3f}/{o['fit_mean_dev'] * 1e3:.3f} mm, peak vel {pv:.1f} % "
+        f"{jv}, acc {pa:.1f} % {ja}, jerk {pj:.1f} % {jj}, limiting {o['limiting_joint']}, "
+        f"{o['planning_time'] * 1e3:.0f} ms"
+    )
 
 
-def print_report(console, outcomes: list[dict], *, source: str, cell_name: str, speed: float,
-                 options, wall: float) -> None:
+def print_report(
+    console, outcomes: list[dict], *, source: str, cell_name: str, speed: float, options, wall: float
+) -> None:
     """Table of the planned/failed courses, then failures, warnings and a summary line.
 
     The table has one column per figure when the console is wide enough (≥ ~130 columns; a
@@ -644,12 +756,20 @@ def print_report(console, outcomes: list[dict], *, source: str, cell_name: str, 
     from rich.measure import Measurement
     from rich.text import Text
 
-    flags = [f for f, on in (("exact", options.exact), ("reversed", options.reverse),
-                             ("repair", getattr(options, "repair", False))) if on]
+    flags = [
+        f
+        for f, on in (
+            ("exact", options.exact),
+            ("reversed", options.reverse),
+            ("repair", getattr(options, "repair", False)),
+        )
+        if on
+    ]
     if options.max_deviation is not None:
         flags.append(f"max deviation {options.max_deviation * 1e3:g} mm")
-    title = (f"{source} — cell {cell_name}, requested laydown speed {speed:g} m/s"
-             + (f" ({', '.join(flags)})" if flags else ""))
+    title = f"{source} — cell {cell_name}, requested laydown speed {speed:g} m/s" + (
+        f" ({', '.join(flags)})" if flags else ""
+    )
     console.print(Text(title, style="bold"))
 
     def fits(make, flex_max: int) -> bool:
@@ -662,8 +782,13 @@ def print_report(console, outcomes: list[dict], *, source: str, cell_name: str, 
     if fits(_wide_table, 12):
         console.print(_wide_table(outcomes))
     elif fits(_compact_table, 10):
-        console.print(Text("m/s: achieved laydown speed; dev: fit deviation; peak %: joint velocity/"
-                           "acceleration/jerk as % of the limit; lim: limiting joint", style="dim"))
+        console.print(
+            Text(
+                "m/s: achieved laydown speed; dev: fit deviation; peak %: joint velocity/"
+                "acceleration/jerk as % of the limit; lim: limiting joint",
+                style="dim",
+            )
+        )
         console.print(_compact_table(outcomes))
     else:  # very narrow: one paragraph per course
         for o in outcomes:
@@ -673,12 +798,12 @@ def print_report(console, outcomes: list[dict], *, source: str, cell_name: str, 
     if failed:
         console.print(Text(f"Failed course{'s' if len(failed) != 1 else ''}:", style="bold red"))
         for o in failed:
-            console.print(Text(f"  L{o['layer']} C{o['course']}: {o['reason']}"),
-                          soft_wrap=not console.is_terminal)
+            console.print(Text(f"  L{o['layer']} C{o['course']}: {o['reason']}"), soft_wrap=not console.is_terminal)
     repaired = [o for o in outcomes if o["status"] == "ok" and o.get("repairs")]
     if repaired:
-        console.print(Text(f"Repaired ({len(repaired)} course{'s' if len(repaired) != 1 else ''}, --repair):",
-                           style="bold cyan"))
+        console.print(
+            Text(f"Repaired ({len(repaired)} course{'s' if len(repaired) != 1 else ''}, --repair):", style="bold cyan")
+        )
         for o in repaired:
             for r in o["repairs"]:
                 console.print(Text(f"  L{o['layer']} C{o['course']}: {r}"), soft_wrap=not console.is_terminal)
@@ -687,24 +812,38 @@ def print_report(console, outcomes: list[dict], *, source: str, cell_name: str, 
         console.print(Text("Warnings:", style="bold yellow"))
         for o in warned:
             for w in o["warnings"]:
-                console.print(Text(f"  L{o['layer']} C{o['course']}: {w}"),
-                              soft_wrap=not console.is_terminal)
+                console.print(Text(f"  L{o['layer']} C{o['course']}: {w}"), soft_wrap=not console.is_terminal)
 
     t = _totals(outcomes)
-    line = (f"Planned {t['planned']} of {t['requested']} course{'s' if t['requested'] != 1 else ''}"
-            + (f" ({t['failed']} failed)" if t["failed"] else ""))
+    line = f"Planned {t['planned']} of {t['requested']} course{'s' if t['requested'] != 1 else ''}" + (
+        f" ({t['failed']} failed)" if t["failed"] else ""
+    )
     if t["planned"]:
-        line += (f": deposit {t['deposit_length']:.3f} m in {t['deposit_time']:.1f} s, "
-                 f"trajectories {t['duration']:.1f} s in total")
+        line += (
+            f": deposit {t['deposit_length']:.3f} m in {t['deposit_time']:.1f} s, "
+            f"trajectories {t['duration']:.1f} s in total"
+        )
         if t["speed_reduced"]:
             line += f", laydown speed reduced on {t['speed_reduced']}"
     line += f"; planning took {wall:.2f} s."
     console.print(Text(line, style="bold"), soft_wrap=True)
 
 
-def _summary_json(outcomes: list[dict], *, source: str, cell, cell_file: str | None, speed: float,
-                  options, jobs: int, wall: float, phases: dict | None = None, placement: dict | None = None,
-                  gaps: list[dict] | None = None, mold: dict | None = None) -> bytes:
+def _summary_json(
+    outcomes: list[dict],
+    *,
+    source: str,
+    cell,
+    cell_file: str | None,
+    speed: float,
+    options,
+    jobs: int,
+    wall: float,
+    phases: dict | None = None,
+    placement: dict | None = None,
+    gaps: list[dict] | None = None,
+    mold: dict | None = None,
+) -> bytes:
     import msgspec
 
     from .main import version
@@ -716,11 +855,17 @@ def _summary_json(outcomes: list[dict], *, source: str, cell, cell_file: str | N
         "cell_file": cell_file,
         "robot": cell.robot.model,
         "requested_speed": speed,
-        "options": {"exact": options.exact, "reverse": options.reverse, "repair": options.repair, "dt": options.sample_step(cell),
-                    "max_deviation": (options.max_deviation if options.max_deviation is not None
-                                      else cell.process.max_fit_deviation)},
+        "options": {
+            "exact": options.exact,
+            "reverse": options.reverse,
+            "repair": options.repair,
+            "dt": options.sample_step(cell),
+            "max_deviation": (
+                options.max_deviation if options.max_deviation is not None else cell.process.max_fit_deviation
+            ),
+        },
         "units": "SI: lengths and deviations m, times s, speeds m/s; *_pct in % of the joint limit "
-                 "(one value per joint A1..A6)",
+        "(one value per joint A1..A6)",
         "placement": placement,
         "mold": mold,
         "totals": {**_totals(outcomes), "wall_time": wall, "jobs": jobs, "phase_times": phases or {}},
@@ -751,10 +896,12 @@ def _output_mode(out: str | None, n_selected: int, single: bool) -> tuple[Path |
         return path, True
     if not single:
         if path.suffix.lower() == ".csv":
-            raise CommandError(f"--out {out}: {n_selected} courses are selected, so --out must "
-                               "be a directory (it receives L{layer}_C{course}.csv files and "
-                               "summary.json); select one course with --layer and --course to "
-                               "write a single CSV")
+            raise CommandError(
+                f"--out {out}: {n_selected} courses are selected, so --out must "
+                "be a directory (it receives L{layer}_C{course}.csv files and "
+                "summary.json); select one course with --layer and --course to "
+                "write a single CSV"
+            )
         if path.exists():
             raise CommandError(f"--out {out}: exists and is not a directory")
         return path, True
@@ -788,8 +935,13 @@ def run(args: argparse.Namespace) -> int:
     for e in entries:
         index.read(e)
 
-    options = PlanOptions(speed=args.speed, exact=args.exact, reverse=args.reverse, repair=args.repair,
-                          max_deviation=None if args.max_deviation is None else args.max_deviation / 1e3)
+    options = PlanOptions(
+        speed=args.speed,
+        exact=args.exact,
+        reverse=args.reverse,
+        repair=args.repair,
+        max_deviation=None if args.max_deviation is None else args.max_deviation / 1e3,
+    )
     speed = args.speed if args.speed is not None else cell.process.laydown_speed
     stacking = resolve_stacking(index, cell, args.stacking)
     offset = tuple(args.offset) if args.offset else (0.0, 0.0, 0.0)
@@ -808,13 +960,13 @@ def run(args: argparse.Namespace) -> int:
         raise
     phases["mold"] = time.perf_counter() - t_mold
     if args.sequence:
-        return _run_sequence(args, path, cell, index, entries, options, speed, stacking, offset, yaw, t_start,
-                             mold)
+        return _run_sequence(args, path, cell, index, entries, options, speed, stacking, offset, yaw, t_start, mold)
     if out is not None:
         (out if out_is_dir else out.parent).mkdir(parents=True, exist_ok=True)
 
-    planner = CoursePlanner(index, cell, options, out, out_is_dir, stacking=stacking.mode, offset=offset,
-                            yaw_deg=yaw, mold=mold)
+    planner = CoursePlanner(
+        index, cell, options, out, out_is_dir, stacking=stacking.mode, offset=offset, yaw_deg=yaw, mold=mold
+    )
     progress = _Progress(len(entries), args.quiet)
     t_plan = time.perf_counter()
     try:
@@ -835,11 +987,9 @@ def run(args: argparse.Namespace) -> int:
     t_report = time.perf_counter()
     lines = {(o["layer"], o["course"]): o.pop("_centerlines") for o in outcomes if "_centerlines" in o}
     try:
-        gaps_of = _start_gaps(pool, {la: index.courses(la) for la in dict.fromkeys(e.layer for e in entries)},
-                              lines)
+        gaps_of = _start_gaps(pool, {la: index.courses(la) for la in dict.fromkeys(e.layer for e in entries)}, lines)
         console = make_console(sys.stdout)
-        print_report(console, outcomes, source=source, cell_name=cell.name, speed=speed,
-                     options=options, wall=wall)
+        print_report(console, outcomes, source=source, cell_name=cell.name, speed=speed, options=options, wall=wall)
         t_gaps = time.perf_counter()
         layer_gaps = gaps_of()
     finally:
@@ -861,9 +1011,11 @@ def run(args: argparse.Namespace) -> int:
 
     for o in outcomes:
         if o.get("traceback"):
-            print(f"layla: L{o['layer']} C{o['course']}: {o['reason']} — this is a bug in LayLa, "
-                  "please report it" + ("" if debug_enabled() else
-                                        " (LAYLA_DEBUG=1 shows the traceback)"), file=sys.stderr)
+            print(
+                f"layla: L{o['layer']} C{o['course']}: {o['reason']} — this is a bug in LayLa, "
+                "please report it" + ("" if debug_enabled() else " (LAYLA_DEBUG=1 shows the traceback)"),
+                file=sys.stderr,
+            )
             if debug_enabled():
                 print(o["traceback"], file=sys.stderr)
 
@@ -872,17 +1024,34 @@ def run(args: argparse.Namespace) -> int:
     if out is not None:
         if out_is_dir:
             summary = out / "summary.json"
-            summary.write_bytes(_summary_json(outcomes, source=str(path), cell=cell,
-                                              cell_file=args.cell, speed=speed, options=options,
-                                              jobs=args.jobs, wall=wall, phases=phases,
-                                              placement={"stacking": stacking.mode,
-                                                         "stacking_reason": stacking.reason,
-                                                         "offset": list(offset), "yaw_deg": yaw},
-                                              gaps=gaps,
-                                              mold={"source": mold.source, "detail": mold.detail,
-                                                    "layer_offsets": {str(k): v for k, v in mold.offsets.items()}}))
-            console.print(f"Wrote {n_ok} trajectory CSV file{'s' if n_ok != 1 else ''} and "
-                          f"summary.json to {out}", soft_wrap=True)
+            summary.write_bytes(
+                _summary_json(
+                    outcomes,
+                    source=str(path),
+                    cell=cell,
+                    cell_file=args.cell,
+                    speed=speed,
+                    options=options,
+                    jobs=args.jobs,
+                    wall=wall,
+                    phases=phases,
+                    placement={
+                        "stacking": stacking.mode,
+                        "stacking_reason": stacking.reason,
+                        "offset": list(offset),
+                        "yaw_deg": yaw,
+                    },
+                    gaps=gaps,
+                    mold={
+                        "source": mold.source,
+                        "detail": mold.detail,
+                        "layer_offsets": {str(k): v for k, v in mold.offsets.items()},
+                    },
+                )
+            )
+            console.print(
+                f"Wrote {n_ok} trajectory CSV file{'s' if n_ok != 1 else ''} and summary.json to {out}", soft_wrap=True
+            )
         elif n_ok:
             o = outcomes[0]
             console.print(f"Wrote {o['ticks']} ticks ({o['duration']:.3f} s) to {out}", soft_wrap=True)
@@ -935,16 +1104,18 @@ def _mold_line(mold, outcomes: list[dict]) -> str:
     return text + "."
 
 
-def _run_sequence(args, path, cell, index, entries, options, speed, stacking, offset, yaw, t_start,
-                  mold=None) -> int:
+def _run_sequence(args, path, cell, index, entries, options, speed, stacking, offset, yaw, t_start, mold=None) -> int:
     import msgspec
 
     from layla_planner.placement import Clearance, Placement
     from layla_planner.sequencing import plan_laminate
 
-    clearance = Clearance(margin=0.02 if args.margin is None else args.margin / 1e3,
-                          height=max(0.05 if args.clearance is None else args.clearance / 1e3,
-                                     0.02 if args.margin is None else args.margin / 1e3))
+    clearance = Clearance(
+        margin=0.02 if args.margin is None else args.margin / 1e3,
+        height=max(
+            0.05 if args.clearance is None else args.clearance / 1e3, 0.02 if args.margin is None else args.margin / 1e3
+        ),
+    )
     out = Path(args.out) if args.out else None
     out_dir = out is not None and (out.is_dir() or args.out.endswith(("/", os.sep)))
     if out is not None and not out_dir and out.suffix.lower() == ".csv":
@@ -956,17 +1127,33 @@ def _run_sequence(args, path, cell, index, entries, options, speed, stacking, of
     courses = None if args.course is None else sorted({e.course for e in entries})
     progress = _Progress(len(entries), args.quiet)
     try:
-        lp = plan_laminate(index, cell, layers=layers, courses=courses,
-                           placement=Placement(args.stacking, offset, yaw), stacking=stacking, options=options,
-                           allow_reverse=args.allow_reverse, clearance=clearance,
-                           order="file" if args.file_order else "sequence", progress=progress.advance,
-                           mold=mold)
+        lp = plan_laminate(
+            index,
+            cell,
+            layers=layers,
+            courses=courses,
+            placement=Placement(args.stacking, offset, yaw),
+            stacking=stacking,
+            options=options,
+            allow_reverse=args.allow_reverse,
+            clearance=clearance,
+            order="file" if args.file_order else "sequence",
+            progress=progress.advance,
+            mold=mold,
+        )
     finally:
         progress.close()
     source = str(path) if Path(args.file).exists() else f"{path.name} (shipped sample)"
     console = make_console(sys.stdout)
-    print_timeline(console, lp, source=source, cell_name=cell.name, speed=speed, options=options,
-                   wall=time.perf_counter() - t_start)
+    print_timeline(
+        console,
+        lp,
+        source=source,
+        cell_name=cell.name,
+        speed=speed,
+        options=options,
+        wall=time.perf_counter() - t_start,
+    )
     if out is not None:
         doc = lp.to_json()
         doc["cell"] = cell.name
@@ -977,13 +1164,17 @@ def _run_sequence(args, path, cell, index, entries, options, speed, stacking, of
             out.mkdir(parents=True, exist_ok=True)
             (out / "sequence.json").write_bytes(data)
             _write_sequence_csvs(lp, out)
-            console.print(f"Wrote sequence.json, {len(lp.sequence.steps)} course CSV file"
-                          f"{'s' if len(lp.sequence.steps) != 1 else ''} and the transfers to {out}", soft_wrap=True)
+            console.print(
+                f"Wrote sequence.json, {len(lp.sequence.steps)} course CSV file"
+                f"{'s' if len(lp.sequence.steps) != 1 else ''} and the transfers to {out}",
+                soft_wrap=True,
+            )
         else:
             out.parent.mkdir(parents=True, exist_ok=True)
             out.write_bytes(data)
-            console.print(f"Wrote the sequence of {len(lp.sequence.steps)} courses with their transfers to {out}",
-                          soft_wrap=True)
+            console.print(
+                f"Wrote the sequence of {len(lp.sequence.steps)} courses with their transfers to {out}", soft_wrap=True
+            )
     ok = not lp.unplanned and not lp.sequence.errors
     return EXIT_OK if ok else EXIT_FAILED
 
@@ -998,8 +1189,7 @@ def _write_sequence_csvs(lp, out: Path) -> None:
         if not len(q):
             continue
         tt = (np.arange(1, len(q) + 1) * t.dt)[:, None]
-        lines = ["t,a1,a2,a3,a4,a5,a6"] + [",".join(repr(float(x)) for x in row)
-                                           for row in np.hstack((tt, q)).tolist()]
+        lines = ["t,a1,a2,a3,a4,a5,a6"] + [",".join(repr(float(x)) for x in row) for row in np.hstack((tt, q)).tolist()]
         (out / f"transfer_{k:03d}.csv").write_text("\n".join(lines) + "\n")
 
 
@@ -1029,18 +1219,29 @@ def print_timeline(console, lp, *, source: str, cell_name: str, speed: float, op
         flags.append("export defects repaired")
     if options.max_deviation is not None:
         flags.append(f"max deviation {options.max_deviation * 1e3:g} mm")
-    console.print(Text(f"{source} — cell {cell_name}, whole laminate at {speed:g} m/s, "
-                       f"{'file order' if lp.order == 'file' else 'sequenced'}"
-                       + (f" ({', '.join(flags)})" if flags else ""), style="bold"), soft_wrap=True)
+    console.print(
+        Text(
+            f"{source} — cell {cell_name}, whole laminate at {speed:g} m/s, "
+            f"{'file order' if lp.order == 'file' else 'sequenced'}" + (f" ({', '.join(flags)})" if flags else ""),
+            style="bold",
+        ),
+        soft_wrap=True,
+    )
     pl = lp.placement
     line = f"Stacking {lp.stacking.mode}: {lp.stacking.reason}"
     if pl.moved:
         line += f"; placement offset ({pl.offset[0]:g}, {pl.offset[1]:g}, {pl.offset[2]:g}) m, yaw {pl.yaw_deg:g}°"
     console.print(Text(line + ".", style="dim"), soft_wrap=True)
     b = lp.box
-    console.print(Text(f"Mold box (laminate frame) x {b.lo[0]:.3f}…{b.hi[0]:.3f}, y {b.lo[1]:.3f}…{b.hi[1]:.3f}, "
-                       f"z {b.lo[2]:.4f}…{b.hi[2]:.4f} m; transfers keep {lp.clearance.margin * 1e3:g} mm from it "
-                       f"and retract to {lp.clearance.height * 1e3:g} mm above it.", style="dim"), soft_wrap=True)
+    console.print(
+        Text(
+            f"Mold box (laminate frame) x {b.lo[0]:.3f}…{b.hi[0]:.3f}, y {b.lo[1]:.3f}…{b.hi[1]:.3f}, "
+            f"z {b.lo[2]:.4f}…{b.hi[2]:.4f} m; transfers keep {lp.clearance.margin * 1e3:g} mm from it "
+            f"and retract to {lp.clearance.height * 1e3:g} mm above it.",
+            style="dim",
+        ),
+        soft_wrap=True,
+    )
 
     # reach report
     n_sel = len(lp.planned) + len(lp.unplanned)
@@ -1049,31 +1250,49 @@ def print_timeline(console, lp, *, source: str, cell_name: str, speed: float, op
     shorten = (lambda m: m.replace(lp.source, Path(lp.source).name)) if "shipped" in source else (lambda m: m)
     if not reach:
         fitted = n_sel - len({(p.layer, p.course) for p in other if (p.layer, p.course) in lp.unplanned})
-        console.print(Text(f"Reach: all {n_sel} courses within reach and joint limits in this placement."
-                           if fitted == n_sel else
-                           f"Reach: every course that could be fitted ({fitted} of {n_sel}) is within reach and "
-                           "joint limits in this placement.", style="green"), soft_wrap=True)
+        console.print(
+            Text(
+                f"Reach: all {n_sel} courses within reach and joint limits in this placement."
+                if fitted == n_sel
+                else f"Reach: every course that could be fitted ({fitted} of {n_sel}) is within reach and "
+                "joint limits in this placement.",
+                style="green",
+            ),
+            soft_wrap=True,
+        )
     else:
         n_reach = len({(p.layer, p.course) for p in reach})
-        console.print(Text(f"Reach: {n_reach} of {n_sel} course(s) out of reach or joint limits in this "
-                           "placement:", style="bold red"), soft_wrap=True)
+        console.print(
+            Text(
+                f"Reach: {n_reach} of {n_sel} course(s) out of reach or joint limits in this placement:",
+                style="bold red",
+            ),
+            soft_wrap=True,
+        )
         for p in reach[:REACH_LINES]:
             d = " (reversed)" if p.reversed and lp.allow_reverse else ""
             laid = "" if (p.layer, p.course) in lp.unplanned else " — laid in the other direction"
-            console.print(Text(f"  L{p.layer} C{p.course}{d}: {shorten(p.message)}{laid}"),
-                          soft_wrap=not console.is_terminal)
+            console.print(
+                Text(f"  L{p.layer} C{p.course}{d}: {shorten(p.message)}{laid}"), soft_wrap=not console.is_terminal
+            )
         if len(reach) > REACH_LINES:
             console.print(Text(f"  … and {len(reach) - REACH_LINES} more (all in the --out JSON)"))
     if other:
         by_reason: dict[str, list] = {}
         for p in other:
             by_reason.setdefault(p.reason, []).append(p)
-        console.print(Text(f"Not plannable for other reasons: {len({(p.layer, p.course) for p in other})} "
-                           "course(s):", style="bold yellow"))
+        console.print(
+            Text(
+                f"Not plannable for other reasons: {len({(p.layer, p.course) for p in other})} course(s):",
+                style="bold yellow",
+            )
+        )
         for reason, ps in by_reason.items():
             names = ", ".join(f"L{p.layer} C{p.course}" for p in ps[:12]) + (" …" if len(ps) > 12 else "")
-            console.print(Text(f"  {reason} ({len(ps)}): {names}; e.g. L{ps[0].layer} C{ps[0].course}: "
-                               f"{shorten(ps[0].message)}"), soft_wrap=not console.is_terminal)
+            console.print(
+                Text(f"  {reason} ({len(ps)}): {names}; e.g. L{ps[0].layer} C{ps[0].course}: {shorten(ps[0].message)}"),
+                soft_wrap=not console.is_terminal,
+            )
     if lp.unplanned:
         console.print(Text(f"{len(lp.unplanned)} course(s) left out of the timeline.", style="yellow"))
 
@@ -1083,45 +1302,88 @@ def print_timeline(console, lp, *, source: str, cell_name: str, speed: float, op
         return
     base_layers = {f["layer"]: f for f in base.layer_figures()} if base is not None and base is not seq else {}
     table = Table(box=box.SIMPLE_HEAD, header_style="bold", pad_edge=False)
-    for col, just in (("Layer", "left"), ("Courses", "right"), ("Laying tow\ns", "right"),
-                      ("On courses\ns", "right"), ("Transfers\ns", "right"), ("Total\ns", "right"),
-                      ("Tow\nshare", "right")):
+    for col, just in (
+        ("Layer", "left"),
+        ("Courses", "right"),
+        ("Laying tow\ns", "right"),
+        ("On courses\ns", "right"),
+        ("Transfers\ns", "right"),
+        ("Total\ns", "right"),
+        ("Tow\nshare", "right"),
+    ):
         table.add_column(col, justify=just, no_wrap=True)
     if base_layers:
         table.add_column("File order\ntotal s", justify="right", no_wrap=True)
         table.add_column("Saved\ns", justify="right", no_wrap=True)
     for f in seq.layer_figures():
-        row = [str(f["layer"]), str(f["courses"]), f"{f['deposit_time']:.1f}", f"{f['course_time']:.1f}",
-               f"{f['transfer_time']:.1f}", f"{f['total']:.1f}", f"{100 * f['share']:.1f} %"]
+        row = [
+            str(f["layer"]),
+            str(f["courses"]),
+            f"{f['deposit_time']:.1f}",
+            f"{f['course_time']:.1f}",
+            f"{f['transfer_time']:.1f}",
+            f"{f['total']:.1f}",
+            f"{100 * f['share']:.1f} %",
+        ]
         if base_layers:
             bf = base_layers.get(f["layer"])
-            row += [f"{bf['total']:.1f}", f"{bf['total'] - f['total'] + 0.0:.1f}".replace("-0.0", "0.0")] if bf else ["", ""]
+            row += (
+                [f"{bf['total']:.1f}", f"{bf['total'] - f['total'] + 0.0:.1f}".replace("-0.0", "0.0")]
+                if bf
+                else ["", ""]
+            )
         table.add_row(*row)
     console.print(table)
     kinds = Counter(t.kind for t in seq.transfers)
     names = {"direct": "direct", "lifted": "lifted over the mold", "raised": "raised higher", "failed": "FAILED"}
-    console.print(Text("Transfers: " + ", ".join(f"{n} {names.get(k, k)}" for k, n in kinds.most_common())
-                       + f"; {len(seq.steps)} courses in "
-                       + ", ".join(f"layer {f['layer']}" for f in seq.layer_figures()) + "."), soft_wrap=True)
+    console.print(
+        Text(
+            "Transfers: "
+            + ", ".join(f"{n} {names.get(k, k)}" for k, n in kinds.most_common())
+            + f"; {len(seq.steps)} courses in "
+            + ", ".join(f"layer {f['layer']}" for f in seq.layer_figures())
+            + "."
+        ),
+        soft_wrap=True,
+    )
     for err in seq.errors:
         console.print(Text(f"  transfer {err}", style="red"), soft_wrap=not console.is_terminal)
-    text = (f"Whole laminate: deposition {seq.deposit_time:.1f} s laying tow, {seq.course_time:.1f} s on the "
-            f"courses, transfers {seq.transfer_time:.1f} s, total {seq.total:.1f} s"
-            f"{' (' + _mmss(seq.total) + ')' if seq.total >= 60 else ''}; "
-            f"laying tow {100 * seq.share:.1f} % of the time.")
+    text = (
+        f"Whole laminate: deposition {seq.deposit_time:.1f} s laying tow, {seq.course_time:.1f} s on the "
+        f"courses, transfers {seq.transfer_time:.1f} s, total {seq.total:.1f} s"
+        f"{' (' + _mmss(seq.total) + ')' if seq.total >= 60 else ''}; "
+        f"laying tow {100 * seq.share:.1f} % of the time."
+    )
     console.print(Text(text, style="bold"), soft_wrap=True)
     if base is not None and base is not seq:
         saved = base.total - seq.total
         pct = 100 * saved / base.total if base.total > 0 else 0.0
-        console.print(Text(f"File order: total {base.total:.1f} s (transfers {base.transfer_time:.1f} s, laying tow "
-                           f"{100 * base.share:.1f} %); the sequence saves {saved:.1f} s ({pct:.1f} % of the cycle, "
-                           f"{100 * saved / base.transfer_time if base.transfer_time > 0 else 0.0:.1f} % of the "
-                           "transfer time).", style="bold"), soft_wrap=True)
+        console.print(
+            Text(
+                f"File order: total {base.total:.1f} s (transfers {base.transfer_time:.1f} s, laying tow "
+                f"{100 * base.share:.1f} %); the sequence saves {saved:.1f} s ({pct:.1f} % of the cycle, "
+                f"{100 * saved / base.transfer_time if base.transfer_time > 0 else 0.0:.1f} % of the "
+                "transfer time).",
+                style="bold",
+            ),
+            soft_wrap=True,
+        )
         if base.errors:
-            console.print(Text(f"  (the file order has {len(base.errors)} transfer(s) that cannot clear the mold, "
-                               "counted as 0 s)", style="yellow"), soft_wrap=True)
+            console.print(
+                Text(
+                    f"  (the file order has {len(base.errors)} transfer(s) that cannot clear the mold, counted as 0 s)",
+                    style="yellow",
+                ),
+                soft_wrap=True,
+            )
     t = lp.times
-    console.print(Text(f"Planning took {wall:.2f} s: courses {t['courses']:.2f} s, transfer matrix "
-                       f"{t.get('matrix', 0.0):.2f} s, ordering {t.get('ordering', 0.0):.2f} s "
-                       f"({t.get('exact_transfers', 0)} transfers planned exactly), final transfers "
-                       f"{t.get('transfers', 0.0):.2f} s.", style="dim"), soft_wrap=True)
+    console.print(
+        Text(
+            f"Planning took {wall:.2f} s: courses {t['courses']:.2f} s, transfer matrix "
+            f"{t.get('matrix', 0.0):.2f} s, ordering {t.get('ordering', 0.0):.2f} s "
+            f"({t.get('exact_transfers', 0)} transfers planned exactly), final transfers "
+            f"{t.get('transfers', 0.0):.2f} s.",
+            style="dim",
+        ),
+        soft_wrap=True,
+    )

@@ -57,23 +57,38 @@ REFERENCE_LAMINATES = ("circularPath", "simplePath")
 
 
 def register(subparsers) -> argparse.ArgumentParser:
-    p = subparsers.add_parser(NAME, help=HELP, description=DESCRIPTION, epilog=EPILOG,
-                              formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = subparsers.add_parser(
+        NAME, help=HELP, description=DESCRIPTION, epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     p.add_argument("runs", nargs="*", metavar="RUN_DIR", help="run directory, records directory or record CSV")
-    add_selection_options(p, layer_help="only records of these layers",
-                          course_help="only records of these courses (of --layer, or of any layer)")
-    p.add_argument("--out", "-o", default="layla-report", metavar="DIR",
-                   help="output directory (default ./layla-report)")
+    add_selection_options(
+        p,
+        layer_help="only records of these layers",
+        course_help="only records of these courses (of --layer, or of any layer)",
+    )
+    p.add_argument(
+        "--out", "-o", default="layla-report", metavar="DIR", help="output directory (default ./layla-report)"
+    )
     p.add_argument("--cell", metavar="CELL.toml", help="cell the courses were laid with (default: see above)")
-    p.add_argument("--all", action="store_true",
-                   help="every run under each RUN_DIR (default: only the newest run in each, e.g. the last "
-                        "'layla demo' of a demo directory)")
+    p.add_argument(
+        "--all",
+        action="store_true",
+        help="every run under each RUN_DIR (default: only the newest run in each, e.g. the last "
+        "'layla demo' of a demo directory)",
+    )
     p.add_argument("--no-plots", action="store_true", help="tables only (no matplotlib needed)")
-    p.add_argument("--reference", action="store_true",
-                   help="lay circularPath and simplePath on the emulator first and compare with the "
-                        "published real-robot results")
-    p.add_argument("--timeout", type=float, default=150.0, metavar="S",
-                   help="--reference: give up on one emulated run after S seconds (default 150)")
+    p.add_argument(
+        "--reference",
+        action="store_true",
+        help="lay circularPath and simplePath on the emulator first and compare with the published real-robot results",
+    )
+    p.add_argument(
+        "--timeout",
+        type=float,
+        default=150.0,
+        metavar="S",
+        help="--reference: give up on one emulated run after S seconds (default 150)",
+    )
     p.set_defaults(func=run)
     return p
 
@@ -106,15 +121,32 @@ def lay_reference(out: Path, console, timeout: float = 150.0, attempts: int = 2)
             t0 = time.monotonic()
             with open(log, "w") as f:
                 try:
-                    rc = subprocess.run([sys.executable, "-m", "cli", "demo", "--plain", "--dir", str(d),
-                                         "--laminate", name, "--timeout", str(timeout),
-                                         "--name", f"layla-reference-{os.getpid()}"], stdout=f,
-                                        stderr=subprocess.STDOUT, timeout=timeout + 60).returncode
+                    rc = subprocess.run(
+                        [
+                            sys.executable,
+                            "-m",
+                            "cli",
+                            "demo",
+                            "--plain",
+                            "--dir",
+                            str(d),
+                            "--laminate",
+                            name,
+                            "--timeout",
+                            str(timeout),
+                            "--name",
+                            f"layla-reference-{os.getpid()}",
+                        ],
+                        stdout=f,
+                        stderr=subprocess.STDOUT,
+                        timeout=timeout + 60,
+                    ).returncode
                 except subprocess.TimeoutExpired:
                     rc = -1
             runs = sorted((d / "records").glob("run-*"))  # the newest run: the directory may hold older ones
-            laid = bool(runs) and any(json.loads(j.read_text()).get("outcome") == "done"
-                                      for j in runs[-1].glob("L*_C*_job*.json"))
+            laid = bool(runs) and any(
+                json.loads(j.read_text()).get("outcome") == "done" for j in runs[-1].glob("L*_C*_job*.json")
+            )
             if laid:
                 if rc != 0:  # e.g. the emulator stopped on the way home after the course
                     console.print(f"  (the demo ended with exit {rc} after the course was laid; see {log})")
@@ -151,8 +183,10 @@ def run(args) -> int:
         if not args.all:
             found, older = rp.newest_run(found)
             if older:
-                console.print(f"{r}: the newest run, {found[0].parent}; {len(older)} older run(s) left out "
-                              f"(--all to report them too)")
+                console.print(
+                    f"{r}: the newest run, {found[0].parent}; {len(older)} older run(s) left out "
+                    f"(--all to report them too)"
+                )
         records += found
     out.mkdir(parents=True, exist_ok=True)
     if args.reference:
@@ -166,14 +200,19 @@ def run(args) -> int:
                 s = json.loads(js.read_text())
             except (OSError, ValueError):
                 continue
-            if ((not args.layer or int(s.get("layer", -1)) in args.layer)
-                    and (not args.course or int(s.get("course", -1)) in args.course)):
+            if (not args.layer or int(s.get("layer", -1)) in args.layer) and (
+                not args.course or int(s.get("course", -1)) in args.course
+            ):
                 sel.append(f)
         if not sel:
             from layla_planner.laminate import _ranges
 
-            raise CommandError("no record of " + " ".join(
-                f"{k} {v}" for k, v in (("layer", _ranges(args.layer)), ("course", _ranges(args.course))) if v))
+            raise CommandError(
+                "no record of "
+                + " ".join(
+                    f"{k} {v}" for k, v in (("layer", _ranges(args.layer)), ("course", _ranges(args.course))) if v
+                )
+            )
         records = sel
 
     cells: dict[str, object] = {}
@@ -211,17 +250,29 @@ def run(args) -> int:
             images[rep.key] = plots.plot_course(rep, out)
         run_images["latency (all courses)"] = plots.plot_run_latency(course_reports, out)
     cell_note = ", ".join(sorted({ck or "the reference cell" for _, ck in reports}))
-    context = (f"Generated {time.strftime('%Y-%m-%d %H:%M:%S')} by `layla report` from "
-               f"{len({str(Path(r.csv).parent) for r in course_reports})} run directory(ies); courses re-planned "
-               f"with {cell_note}.")
+    context = (
+        f"Generated {time.strftime('%Y-%m-%d %H:%M:%S')} by `layla report` from "
+        f"{len({str(Path(r.csv).parent) for r in course_reports})} run directory(ies); courses re-planned "
+        f"with {cell_note}."
+    )
     (out / "report.md").write_text(rp.markdown(course_reports, images, run_images, context=context))
-    (out / "report.json").write_text(json.dumps({
-        "run": rp.run_summary(course_reports), "reference": rp.reference_comparison(course_reports),
-        "courses": [r.to_dict() for r in course_reports],
-        "failed": [{"csv": str(f), "error": e} for f, e in failed]}, indent=1, default=_json_default))
+    (out / "report.json").write_text(
+        json.dumps(
+            {
+                "run": rp.run_summary(course_reports),
+                "reference": rp.reference_comparison(course_reports),
+                "courses": [r.to_dict() for r in course_reports],
+                "failed": [{"csv": str(f), "error": e} for f, e in failed],
+            },
+            indent=1,
+            default=_json_default,
+        )
+    )
     _print_tables(console, course_reports, rp)
-    console.print(f"report: {out / 'report.md'}" + (f" ({sum(len(v) for v in images.values()) + len(run_images)} "
-                                                     f"figures)" if images else ""))
+    console.print(
+        f"report: {out / 'report.md'}"
+        + (f" ({sum(len(v) for v in images.values()) + len(run_images)} figures)" if images else "")
+    )
     return EXIT_FAILED if failed else EXIT_OK
 
 
@@ -239,35 +290,61 @@ def _print_tables(console, reports, rp) -> None:
     from rich.table import Table
 
     t = Table(title="what the robot did against the plan (deposit, servo delay removed)", title_justify="left")
-    cols = ("course", "state", "delay\nms", "path error\nmean/max mm", "speed mm/s\nplanned→measured",
-            "speed err\nmax mm/s", "within\n±1 %", "within\n±0.5 %", "late/resent/\nlost", "latency\np99 µs",
-            "highest joint\nusage (actual)")
+    cols = (
+        "course",
+        "state",
+        "delay\nms",
+        "path error\nmean/max mm",
+        "speed mm/s\nplanned→measured",
+        "speed err\nmax mm/s",
+        "within\n±1 %",
+        "within\n±0.5 %",
+        "late/resent/\nlost",
+        "latency\np99 µs",
+        "highest joint\nusage (actual)",
+    )
     for c in cols:
         t.add_column(c, justify="left" if c.startswith(("course", "state", "highest")) else "right", no_wrap=True)
     short = {"velocity": "vel", "acceleration": "acc", "jerk": "jerk"}
     for r in reports:
         f = r.figures
         joint, kind = (f["limiting_joint_actual"].split(" ") + [""])[:2]
-        t.add_row(f"{r.name} L{r.layer} C{r.course} #{r.job_id}", r.outcome, f"{f['delay'] * 1e3:.1f}",
-                  f"{f['path_error_mean'] * 1e3:.4f}/{f['path_error_max'] * 1e3:.4f}",
-                  f"{f['planned_speed'] * 1e3:.1f}→{f['measured_speed_mean'] * 1e3:.2f}",
-                  f"{f['speed_error_max'] * 1e3:.2f}", f"{f['speed_within_1pct'] * 100:.1f} %",
-                  f"{f['speed_within_05pct'] * 100:.1f} %", f"{f['late_replies']}/{f['resent_samples']}/{f['lost_packets']}",
-                  f"{f['latency_p99_us']:.0f}", f"{joint} {short.get(kind, kind)} {f['limiting_usage_actual']:.0f} %")
+        t.add_row(
+            f"{r.name} L{r.layer} C{r.course} #{r.job_id}",
+            r.outcome,
+            f"{f['delay'] * 1e3:.1f}",
+            f"{f['path_error_mean'] * 1e3:.4f}/{f['path_error_max'] * 1e3:.4f}",
+            f"{f['planned_speed'] * 1e3:.1f}→{f['measured_speed_mean'] * 1e3:.2f}",
+            f"{f['speed_error_max'] * 1e3:.2f}",
+            f"{f['speed_within_1pct'] * 100:.1f} %",
+            f"{f['speed_within_05pct'] * 100:.1f} %",
+            f"{f['late_replies']}/{f['resent_samples']}/{f['lost_packets']}",
+            f"{f['latency_p99_us']:.0f}",
+            f"{joint} {short.get(kind, kind)} {f['limiting_usage_actual']:.0f} %",
+        )
     console.print(t)
     for r in reports:
         for w in r.warnings:
             console.print(f"[yellow]{r.key}: {w}[/yellow]")
     ref = rp.reference_comparison(reports)
     if ref:
-        t = Table(title="against the published real-robot results (original system, real KR 210)",
-                  title_justify="left")
-        for c in ("course", "published\nmean path\nerror mm", "measured\nmean path\nerror mm",
-                  "published\nmax speed\nerror mm/s", "measured\nmax speed\nerror mm/s",
-                  "measured without\nRSI events\nmm/s"):
+        t = Table(title="against the published real-robot results (original system, real KR 210)", title_justify="left")
+        for c in (
+            "course",
+            "published\nmean path\nerror mm",
+            "measured\nmean path\nerror mm",
+            "published\nmax speed\nerror mm/s",
+            "measured\nmax speed\nerror mm/s",
+            "measured without\nRSI events\nmm/s",
+        ):
             t.add_column(c, justify="left" if c == "course" else "right", no_wrap=True)
         for x in ref:
-            t.add_row(f"{x['course']} ({x['description']})", f"{x['published_path_error_mean'] * 1e3:.2f}",
-                      f"{x['path_error_mean'] * 1e3:.4f}", f"{x['published_speed_error_max'] * 1e3:.1f}",
-                      f"{x['speed_error_max'] * 1e3:.2f}", f"{x['speed_error_max_quiet'] * 1e3:.2f}")
+            t.add_row(
+                f"{x['course']} ({x['description']})",
+                f"{x['published_path_error_mean'] * 1e3:.2f}",
+                f"{x['path_error_mean'] * 1e3:.4f}",
+                f"{x['published_speed_error_max'] * 1e3:.1f}",
+                f"{x['speed_error_max'] * 1e3:.2f}",
+                f"{x['speed_error_max_quiet'] * 1e3:.2f}",
+            )
         console.print(t)

@@ -38,25 +38,40 @@ without our Stop flag, 2 usage error (e.g. the port is in use: is the daemon run
 
 def register(subparsers) -> None:
     USER_ERRORS.append(("layla_kuka.rsi_config", "RsiConfigError"))
-    p = subparsers.add_parser("rsi", help="RSI link tools ('layla rsi listen': check packets without motion)",
-                              description="Tools for the RSI link to the robot controller.")
+    p = subparsers.add_parser(
+        "rsi",
+        help="RSI link tools ('layla rsi listen': check packets without motion)",
+        description="Tools for the RSI link to the robot controller.",
+    )
     sub = p.add_subparsers(title="commands", metavar="COMMAND", dest="rsi_command")
     p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
-    q = sub.add_parser("listen", help="answer the robot with zero corrections and print rate, Delay, latency",
-                       description=LISTEN_DESCRIPTION, epilog=LISTEN_EPILOG,
-                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    q = sub.add_parser(
+        "listen",
+        help="answer the robot with zero corrections and print rate, Delay, latency",
+        description=LISTEN_DESCRIPTION,
+        epilog=LISTEN_EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     add_cell_option(q)
-    q.add_argument("--rsi-config", metavar="FILE.xml",
-                   help="take port, sensor type and receive elements from this RSI Ethernet configuration "
-                        "(default: the one 'layla krl export' writes for the cell)")
+    q.add_argument(
+        "--rsi-config",
+        metavar="FILE.xml",
+        help="take port, sensor type and receive elements from this RSI Ethernet configuration "
+        "(default: the one 'layla krl export' writes for the cell)",
+    )
     q.add_argument("--host", help="address to bind (default: the cell's rsi.listen_host)")
     q.add_argument("--port", type=int, help="UDP port (default: the cell's rsi.listen_port)")
     q.add_argument("--sensor-type", metavar="TYPE", help="send this <Sen Type> instead of the configured one")
     q.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: until Ctrl-C)")
     q.add_argument("--no-stop", action="store_true", help="do not send the Stop flag at the end")
-    q.add_argument("--skip-every", type=int, metavar="N", default=None,
-                   help="leave every N-th packet unanswered (N >= 2): tells whether the Timeout counts late cycles "
-                        "in a row or cumulatively")
+    q.add_argument(
+        "--skip-every",
+        type=int,
+        metavar="N",
+        default=None,
+        help="leave every N-th packet unanswered (N >= 2): tells whether the Timeout counts late cycles "
+        "in a row or cumulatively",
+    )
     q.add_argument("--quiet", "-q", action="store_true", help="no line per second, only events and the summary")
     q.set_defaults(func=run_listen)
 
@@ -76,8 +91,9 @@ class Listener:
     #: answered it: the replies are not accepted (at most; fewer with a small Timeout).
     REJECT_AFTER = 20
 
-    def __init__(self, reply, cycle_ms: int, out, timeout: int = 100, skip_every: int | None = None,
-                 port: int | None = None) -> None:
+    def __init__(
+        self, reply, cycle_ms: int, out, timeout: int = 100, skip_every: int | None = None, port: int | None = None
+    ) -> None:
         self.reply = reply
         self.timeout = timeout
         self.skip_every = skip_every
@@ -116,8 +132,11 @@ class Listener:
         if self.robot is None:
             self.robot = addr
             self.first_ipoc = pkt.ipoc
-            self.say(f"robot connected from {addr[0]}:{addr[1]}: IPOC {pkt.ipoc}, AIPos "
-                     + " ".join(f"{v:g}" for v in pkt.aipos) + (f", Delay {pkt.delay}" if pkt.delay else ""))
+            self.say(
+                f"robot connected from {addr[0]}:{addr[1]}: IPOC {pkt.ipoc}, AIPos "
+                + " ".join(f"{v:g}" for v in pkt.aipos)
+                + (f", Delay {pkt.delay}" if pkt.delay else "")
+            )
         elif addr != self.robot:
             self.foreign += 1
             return None
@@ -146,8 +165,10 @@ class Listener:
         self.rising = self.rising + 1 if d > 0 and d == self.last_delay + cycles else 0
         if d == 0 and self.rejected:  # accepted again: they were late (host, network), not rejected
             self.rejected = False
-            self.say("Delay is back to 0: the robot accepts our replies again (they were late, not rejected); "
-                     "see the latency figures")
+            self.say(
+                "Delay is back to 0: the robot accepts our replies again (they were late, not rejected); "
+                "see the latency figures"
+            )
         self.last_delay = d
         self.max_delay = max(self.max_delay, d)
         return out
@@ -164,13 +185,15 @@ class Listener:
         """Say that the robot does not accept our replies, and what to check."""
         self.rejected = True
         r = self.reply
-        within = max(self.lat[-max(self.rising, 1):]) / 1e3 if self.lat else 0.0
-        self.say(f"WARNING: the robot does not accept our replies: its Delay rose to {self.last_delay}, one more "
-                 f"every cycle for {self.rising} packets, although each reply left within {within:.0f} us. Either "
-                 f"it rejects them - check that its Ethernet configuration has SENTYPE \"{r.sensor_type}\" (we "
-                 f"send <Sen Type=\"{r.sensor_type}\">) and the RECEIVE elements we send "
-                 f"({', '.join(e.tag for e in r.config.receive)}); 'layla krl check' compares the files - or they "
-                 f"reach it too late (network: see docs/bringup.md)")
+        within = max(self.lat[-max(self.rising, 1) :]) / 1e3 if self.lat else 0.0
+        self.say(
+            f"WARNING: the robot does not accept our replies: its Delay rose to {self.last_delay}, one more "
+            f"every cycle for {self.rising} packets, although each reply left within {within:.0f} us. Either "
+            f'it rejects them - check that its Ethernet configuration has SENTYPE "{r.sensor_type}" (we '
+            f'send <Sen Type="{r.sensor_type}">) and the RECEIVE elements we send '
+            f"({', '.join(e.tag for e in r.config.receive)}); 'layla krl check' compares the files - or they "
+            f"reach it too late (network: see docs/bringup.md)"
+        )
 
     def on_silence(self) -> None:
         """The robot stopped sending (not after our Stop flag)."""
@@ -179,11 +202,12 @@ class Listener:
         self.silent = True
         if not self.rejected and self.rising >= 3:
             self.warn_rejected()
-        self.say(f"the robot stopped sending after {self.total} packets (last Delay {self.last_delay}): RSI ended "
-                 f"or stopped with an error - see the pendant's message window")
+        self.say(
+            f"the robot stopped sending after {self.total} packets (last Delay {self.last_delay}): RSI ended "
+            f"or stopped with an error - see the pendant's message window"
+        )
         emu = read_emulator_status(self.port) if self.port is not None else None
-        why = explain_silence(last_delay=self.last_delay, timeout=self.timeout, stop_sent=self.stop_sent,
-                              emulator=emu)
+        why = explain_silence(last_delay=self.last_delay, timeout=self.timeout, stop_sent=self.stop_sent, emulator=emu)
         self.say(f"stop reason{' (RSI emulator)' if emu and emu.get('stop') else ''}: {why}")
 
     def timeout_verdict(self) -> str | None:
@@ -191,15 +215,21 @@ class Listener:
         if not self.skip_every or not self.skipped:
             return None
         if self.silent and not self.stop_sent and self.max_delay < self.timeout:
-            return (f"the robot stopped after {self.skipped} skipped replies, never {self.max_delay + 1} late cycles "
-                    f"in a row (Timeout {self.timeout}): the Timeout counts late cycles CUMULATIVELY "
-                    f"(rsi-emulator --timeout-mode cumulative)")
+            return (
+                f"the robot stopped after {self.skipped} skipped replies, never {self.max_delay + 1} late cycles "
+                f"in a row (Timeout {self.timeout}): the Timeout counts late cycles CUMULATIVELY "
+                f"(rsi-emulator --timeout-mode cumulative)"
+            )
         if not self.silent and self.skipped >= self.timeout:
-            return (f"{self.skipped} skipped replies, at most {self.max_delay} in a row, and RSI kept running "
-                    f"(Timeout {self.timeout}): the Timeout counts CONSECUTIVE late cycles "
-                    f"(rsi-emulator --timeout-mode consecutive)")
-        return (f"{self.skipped} skipped replies (Timeout {self.timeout}): not enough to tell how the Timeout counts; "
-                f"run longer than Timeout x N packets")
+            return (
+                f"{self.skipped} skipped replies, at most {self.max_delay} in a row, and RSI kept running "
+                f"(Timeout {self.timeout}): the Timeout counts CONSECUTIVE late cycles "
+                f"(rsi-emulator --timeout-mode consecutive)"
+            )
+        return (
+            f"{self.skipped} skipped replies (Timeout {self.timeout}): not enough to tell how the Timeout counts; "
+            f"run longer than Timeout x N packets"
+        )
 
     def report(self, t: float) -> None:
         if self.robot is None:
@@ -207,18 +237,22 @@ class Listener:
         elif self.win_n:
             p50, p99, mx = _percentiles(self.win_lat)
             steps = "/".join(str(s) for s in sorted(self.win_steps)) or "-"
-            self.say(f"{t:7.1f} s  {self.win_n:4d} packets/s  IPOC step {steps} ms  gaps {self.gaps}  "
-                     f"Delay {self.last_delay} (max {self.max_delay})  reply latency p50 {p50:.0f} p99 {p99:.0f} "
-                     f"max {mx:.0f} us")
+            self.say(
+                f"{t:7.1f} s  {self.win_n:4d} packets/s  IPOC step {steps} ms  gaps {self.gaps}  "
+                f"Delay {self.last_delay} (max {self.max_delay})  reply latency p50 {p50:.0f} p99 {p99:.0f} "
+                f"max {mx:.0f} us"
+            )
         self.win_lat, self.win_n, self.win_steps = [], 0, set()
 
     def summary(self, interrupted: bool) -> str:
         p50, p99, mx = _percentiles(self.lat)
         span = ((self.last_ipoc - self.first_ipoc) / 1000.0) if self.first_ipoc is not None else 0.0
-        return (f"layla rsi listen: {self.total} packets answered over {span:.1f} s of IPOC, {self.gaps} IPOC gaps, "
-                f"max Delay {self.max_delay}, {self.late} replies later than {self.cycle_ms} ms; reply latency p50 "
-                f"{p50:.0f} p99 {p99:.0f} max {mx:.0f} us; {self.malformed} malformed, {self.foreign} from other "
-                f"addresses" + ("; interrupted" if interrupted else ""))
+        return (
+            f"layla rsi listen: {self.total} packets answered over {span:.1f} s of IPOC, {self.gaps} IPOC gaps, "
+            f"max Delay {self.max_delay}, {self.late} replies later than {self.cycle_ms} ms; reply latency p50 "
+            f"{p50:.0f} p99 {p99:.0f} max {mx:.0f} us; {self.malformed} malformed, {self.foreign} from other "
+            f"addresses" + ("; interrupted" if interrupted else "")
+        )
 
 
 def run_listen(args, out=None) -> int:
@@ -249,8 +283,9 @@ def run_listen(args, out=None) -> int:
         raise CommandError("--duration must be > 0")
     if args.skip_every is not None and args.skip_every < 2:
         raise CommandError("--skip-every must be >= 2")
-    lst = Listener(ReplyFormat(eth), cell.rsi.cycle_ms, out, cell.rsi.timeout_packets, skip_every=args.skip_every,
-                   port=port)
+    lst = Listener(
+        ReplyFormat(eth), cell.rsi.cycle_ms, out, cell.rsi.timeout_packets, skip_every=args.skip_every, port=port
+    )
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     try:
         sock.bind((host, port))
@@ -258,8 +293,10 @@ def run_listen(args, out=None) -> int:
         sock.close()
         raise CommandError(f"cannot bind {host}:{port}: {e.strerror or e} (is the daemon running on it?)") from None
     sock.settimeout(0.05)
-    lst.say(f"layla rsi listen: waiting for the robot on {host}:{port} (UDP); replying zero corrections with "
-            f"<Sen Type=\"{lst.reply.sensor_type}\">, {lst.cycle_ms} ms cycle expected")
+    lst.say(
+        f"layla rsi listen: waiting for the robot on {host}:{port} (UDP); replying zero corrections with "
+        f'<Sen Type="{lst.reply.sensor_type}">, {lst.cycle_ms} ms cycle expected'
+    )
 
     def on_term(signum, frame):
         raise KeyboardInterrupt
@@ -321,9 +358,11 @@ def run_listen(args, out=None) -> int:
     if verdict:
         lst.say(f"layla rsi listen: {verdict}")
     if lst.total == 0:
-        lst.say(f"layla rsi listen: no packet from the robot on {host}:{port}: check the cable and the RSI "
-                f"interface, IP_NUMBER and PORT in the controller's Ethernet configuration, the firewall, and "
-                f"that the KRL program reached RSI_ON")
+        lst.say(
+            f"layla rsi listen: no packet from the robot on {host}:{port}: check the cable and the RSI "
+            f"interface, IP_NUMBER and PORT in the controller's Ethernet configuration, the firewall, and "
+            f"that the KRL program reached RSI_ON"
+        )
         return 1
     if lst.rejected:
         lst.say("layla rsi listen: the controller rejected our replies (see the warning above)")

@@ -24,27 +24,41 @@ at a router (see the README)."""
 def _logging(level: str) -> None:
     import logging
 
-    logging.basicConfig(level=getattr(logging, level.upper()),
-                        format="%(asctime)s %(name)s %(levelname)s: %(message)s", datefmt="%H:%M:%S")
+    logging.basicConfig(
+        level=getattr(logging, level.upper()),
+        format="%(asctime)s %(name)s %(levelname)s: %(message)s",
+        datefmt="%H:%M:%S",
+    )
 
 
 def register(subparsers) -> None:
-    p = subparsers.add_parser("daemon", help="run the cell daemon (RSI, queue, execution)",
-                              description=DAEMON_DESCRIPTION,
-                              formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = subparsers.add_parser(
+        "daemon",
+        help="run the cell daemon (RSI, queue, execution)",
+        description=DAEMON_DESCRIPTION,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     add_cell_option(p)
     p.add_argument("--records", metavar="DIR", help="where course records go (default: the cell's records_dir)")
     p.add_argument("--queue", metavar="DB", help="queue database file (default: the cell's queue_db)")
-    p.add_argument("--rsi-port", type=int, metavar="PORT", help="UDP port the robot sends to (default: cell rsi.listen_port)")
-    p.add_argument("--realtime", type=int, metavar="PRIO",
-                   help="run at SCHED_FIFO priority PRIO (1–99; needs CAP_SYS_NICE or root; the systemd unit "
-                        "sets it instead)")
+    p.add_argument(
+        "--rsi-port", type=int, metavar="PORT", help="UDP port the robot sends to (default: cell rsi.listen_port)"
+    )
+    p.add_argument(
+        "--realtime",
+        type=int,
+        metavar="PRIO",
+        help="run at SCHED_FIFO priority PRIO (1–99; needs CAP_SYS_NICE or root; the systemd unit sets it instead)",
+    )
     p.add_argument("--log-level", default="info", choices=["debug", "info", "warning"])
     p.set_defaults(func=run_daemon)
 
-    q = subparsers.add_parser("planner", help="run the planner process (plans courses for the daemon)",
-                              description=PLANNER_DESCRIPTION,
-                              formatter_class=argparse.RawDescriptionHelpFormatter)
+    q = subparsers.add_parser(
+        "planner",
+        help="run the planner process (plans courses for the daemon)",
+        description=PLANNER_DESCRIPTION,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     add_cell_option(q)
     q.add_argument("--log-level", default="info", choices=["debug", "info", "warning"])
     q.set_defaults(func=run_planner)

@@ -9,28 +9,37 @@ from .common import add_cell_option
 
 def register(subparsers) -> None:
     p = subparsers.add_parser(
-        "status", help="live status of the daemon, with keys to pause, resume, abort",
+        "status",
+        help="live status of the daemon, with keys to pause, resume, abort",
         description="Follow the daemon's status (published at 10 Hz).\n\n"
-                    "On a terminal, a live view: the current course (phase, progress, time left, planned\n"
-                    "and measured speed, laser set-point), the RSI link as the robot saw it, the queue with\n"
-                    "each course's verdict and the last events. The first line says how old the status is\n"
-                    "('updated 0.3 s ago'); a red DAEMON SILENT when the daemon stops answering.\n"
-                    "Keys: p pause, r resume, a abort (asks; y to confirm), q quit — sent as\n"
-                    "'layla pause/resume/abort' send them, with the cell's operator token (without it the\n"
-                    "view still shows everything, the keys are refused).\n\n"
-                    "Piped, or with --plain: one line per --period seconds.",
+        "On a terminal, a live view: the current course (phase, progress, time left, planned\n"
+        "and measured speed, laser set-point), the RSI link as the robot saw it, the queue with\n"
+        "each course's verdict and the last events. The first line says how old the status is\n"
+        "('updated 0.3 s ago'); a red DAEMON SILENT when the daemon stops answering.\n"
+        "Keys: p pause, r resume, a abort (asks; y to confirm), q quit — sent as\n"
+        "'layla pause/resume/abort' send them, with the cell's operator token (without it the\n"
+        "view still shows everything, the keys are refused).\n\n"
+        "Piped, or with --plain: one line per --period seconds.",
         epilog="examples:\n  layla status --cell cell.toml\n  layla status --plain --period 5 >> status.log\n"
-               "  layla status --once",
-        formatter_class=argparse.RawDescriptionHelpFormatter)
+        "  layla status --once",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     add_cell_option(p)
-    p.add_argument("--plain", action="store_true",
-                   help="one line per --period seconds instead of the live view (the default when stdout "
-                        "is not a terminal)")
+    p.add_argument(
+        "--plain",
+        action="store_true",
+        help="one line per --period seconds instead of the live view (the default when stdout is not a terminal)",
+    )
     p.add_argument("--once", action="store_true", help="print one snapshot and exit")
     p.add_argument("--period", type=float, default=1.0, metavar="S", help="seconds between plain lines (default 1)")
     p.add_argument("--duration", type=float, metavar="S", help="stop following after S seconds")
-    p.add_argument("--timeout", type=float, default=5.0, metavar="S",
-                   help="seconds to wait for the daemon's first status and for each command (default 5)")
+    p.add_argument(
+        "--timeout",
+        type=float,
+        default=5.0,
+        metavar="S",
+        help="seconds to wait for the daemon's first status and for each command (default 5)",
+    )
     p.set_defaults(func=run)
 
 
@@ -44,8 +53,11 @@ def run(args) -> int:
     try:
         st = source.query(args.timeout)
         if st is None:
-            raise CommandError(f"no status from the daemon of cell '{cell.name}' within {args.timeout:g} s: "
-                               "is it running ('layla daemon --cell …')?", status=1)
+            raise CommandError(
+                f"no status from the daemon of cell '{cell.name}' within {args.timeout:g} s: "
+                "is it running ('layla daemon --cell …')?",
+                status=1,
+            )
         if args.once:
             if is_terminal():
                 make_console().print(render(st))

@@ -64,48 +64,82 @@ def _port(text: str) -> int:
 
 
 def register(subparsers) -> argparse.ArgumentParser:
-    p = subparsers.add_parser(NAME, help=HELP, description=DESCRIPTION, epilog=EPILOG,
-                              formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("file", metavar="FILE", nargs="?",
-                   help="laminate file to plan and play (or a shipped sample's name, e.g. demo); with "
-                        "--live or --record: a laminate whose courses to draw")
+    p = subparsers.add_parser(
+        NAME, help=HELP, description=DESCRIPTION, epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    p.add_argument(
+        "file",
+        metavar="FILE",
+        nargs="?",
+        help="laminate file to plan and play (or a shipped sample's name, e.g. demo); with "
+        "--live or --record: a laminate whose courses to draw",
+    )
     mode = p.add_mutually_exclusive_group()
     mode.add_argument("--live", action="store_true", help="follow the daemon of the cell over Zenoh")
-    mode.add_argument("--record", metavar="RUN_DIR",
-                      help="replay a run directory of the daemon's records (or a records directory: its newest run)")
-    add_selection_options(p, layer_help="planned playback: these layers",
-                          course_help="planned playback: these courses (of --layer, or of every layer)", short=False)
-    p.add_argument("--speed", type=laydown_speed, metavar="V", help="planned playback: requested laydown speed, "
-                   "0.1 (m/s), 100mm/s or 6m/min (default: the cell's process.laydown_speed)")
-    p.add_argument("--max-deviation", type=positive_mm, metavar="MM",
-                   help="planned playback: accept a smoothed course this far from jagged waypoints (mm; or 300um)")
-    p.add_argument("--speed-factor", type=_positive, default=1.0, metavar="F",
-                   help="playback speed, multiple of real time (default 1; also in the page)")
+    mode.add_argument(
+        "--record",
+        metavar="RUN_DIR",
+        help="replay a run directory of the daemon's records (or a records directory: its newest run)",
+    )
+    add_selection_options(
+        p,
+        layer_help="planned playback: these layers",
+        course_help="planned playback: these courses (of --layer, or of every layer)",
+        short=False,
+    )
+    p.add_argument(
+        "--speed",
+        type=laydown_speed,
+        metavar="V",
+        help="planned playback: requested laydown speed, "
+        "0.1 (m/s), 100mm/s or 6m/min (default: the cell's process.laydown_speed)",
+    )
+    p.add_argument(
+        "--max-deviation",
+        type=positive_mm,
+        metavar="MM",
+        help="planned playback: accept a smoothed course this far from jagged waypoints (mm; or 300um)",
+    )
+    p.add_argument(
+        "--speed-factor",
+        type=_positive,
+        default=1.0,
+        metavar="F",
+        help="playback speed, multiple of real time (default 1; also in the page)",
+    )
     p.add_argument("--no-loop", action="store_true", help="stop at the end instead of playing again")
     p.add_argument("--paused", action="store_true", help="start paused")
     add_cell_option(p)
-    p.add_argument("--host", default="127.0.0.1",
-                   help="address to listen on (default 127.0.0.1: this machine only)")
-    p.add_argument("--port", type=_port, default=8080,
-                   help="TCP port (default 8080; the next free one if taken; 0: any free port)")
+    p.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1: this machine only)")
+    p.add_argument(
+        "--port", type=_port, default=8080, help="TCP port (default 8080; the next free one if taken; 0: any free port)"
+    )
     p.add_argument("--duration", type=_positive, metavar="S", help="stop after S seconds (default: Ctrl-C)")
     p.set_defaults(func=run)
     return p
 
 
 def run(args) -> int:
-    from layla_tools.viewer import (LiveFollower, Playback, ViewerApp, ViewerError, build_planned,
-                                     build_record, require_viser, short_reason)
+    from layla_tools.viewer import (
+        LiveFollower,
+        Playback,
+        ViewerApp,
+        ViewerError,
+        build_planned,
+        build_record,
+        require_viser,
+        short_reason,
+    )
     from .common import load_cell_arg
 
     from .common import CommandError, resolve_laminate
 
     if not (args.live or args.record or args.file):
-        raise CommandError("give a laminate FILE to plan and play, --live or --record RUN_DIR "
-                           "(layla view --help)")
+        raise CommandError("give a laminate FILE to plan and play, --live or --record RUN_DIR (layla view --help)")
     if (args.live or args.record) and (args.layer is not None or args.course or args.speed or args.max_deviation):
-        raise CommandError("--layer, --course, --speed and --max-deviation are for planned playback "
-                           "(a FILE without --live/--record)")
+        raise CommandError(
+            "--layer, --course, --speed and --max-deviation are for planned playback (a FILE without --live/--record)"
+        )
     try:
         require_viser()
     except ViewerError as e:
@@ -119,8 +153,14 @@ def run(args) -> int:
             if args.record:
                 scenario = build_record(cell, args.record, laminate)
             else:
-                scenario = build_planned(cell, laminate, args.layer, args.course, args.speed,
-                                         None if args.max_deviation is None else args.max_deviation / 1e3)
+                scenario = build_planned(
+                    cell,
+                    laminate,
+                    args.layer,
+                    args.course,
+                    args.speed,
+                    None if args.max_deviation is None else args.max_deviation / 1e3,
+                )
         except ViewerError as e:
             raise CommandError(str(e)) from None
     try:

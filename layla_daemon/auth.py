@@ -56,13 +56,16 @@ def ensure_token(path: str | os.PathLike) -> str:
     else:
         with os.fdopen(fd, "w") as f:
             f.write(secrets.token_hex(_TOKEN_BYTES) + "\n")
-        log.info("created the operator token file %s (mode 0600): give the cell's operators read "
-                 "access to it", path)
+        log.info("created the operator token file %s (mode 0600): give the cell's operators read access to it", path)
     token = read_token(path)
     mode = os.stat(path).st_mode
     if mode & stat.S_IROTH:
-        log.warning("the operator token file %s is readable by every user (mode %o): anyone on this "
-                    "machine may move the robot; chmod o-r it", path, stat.S_IMODE(mode))
+        log.warning(
+            "the operator token file %s is readable by every user (mode %o): anyone on this "
+            "machine may move the robot; chmod o-r it",
+            path,
+            stat.S_IMODE(mode),
+        )
     return token
 
 
@@ -85,8 +88,9 @@ def read_token(path: str | os.PathLike) -> str:
         data = f.read(1024)
     token = data.strip().decode("ascii", "replace")
     if len(token) < 16 or not token.isalnum():
-        raise TokenError(f"the operator token file {path} does not hold a token (delete it and restart "
-                         "the daemon to make a new one)")
+        raise TokenError(
+            f"the operator token file {path} does not hold a token (delete it and restart the daemon to make a new one)"
+        )
     return token
 
 

@@ -18,15 +18,29 @@ import msgspec
 import numpy as np
 
 from layla_planner import bus
-from layla_planner.messages import (VERSION, CancelRequest, Command, CourseData, Empty, EnqueueRequest,
-                                    QueueRequest, ResetRequest)
+from layla_planner.messages import (
+    VERSION,
+    CancelRequest,
+    Command,
+    CourseData,
+    Empty,
+    EnqueueRequest,
+    QueueRequest,
+    ResetRequest,
+)
 
 from .auth import PROTECTED_VERBS, token_ok
 
 #: The Struct each verb's payload must decode as.
 VERB_TYPES: dict[str, type] = {
-    "enqueue": EnqueueRequest, "queue": QueueRequest, "status": Empty, "pause": Command, "resume": Command,
-    "abort": Command, "cancel": CancelRequest, "reset": ResetRequest,
+    "enqueue": EnqueueRequest,
+    "queue": QueueRequest,
+    "status": Empty,
+    "pause": Command,
+    "resume": Command,
+    "abort": Command,
+    "cancel": CancelRequest,
+    "reset": ResetRequest,
 }
 #: Largest |coordinate| of a waypoint the daemon sends to the planner, m (a cell is a few metres).
 MAX_COORD = 100.0
@@ -81,12 +95,16 @@ def decode_command(verb: str, data: bytes, token: str | None):
     head_type = _EnqueueHead if verb == "enqueue" else type_
     msg = _decode(data, head_type, f"{verb} request")
     if msg.version != VERSION:
-        raise Refused(f"{verb}: message version {msg.version} is not the one this daemon speaks "
-                      f"({VERSION}): use a `layla` of the same release as the daemon")
+        raise Refused(
+            f"{verb}: message version {msg.version} is not the one this daemon speaks "
+            f"({VERSION}): use a `layla` of the same release as the daemon"
+        )
     if verb in PROTECTED_VERBS and token is not None:
         if not msg.token:
-            raise Refused(f"{verb} needs the cell's operator token and none was sent: only the cell's "
-                          "operators may move the robot or change the queue (status and queue are open)")
+            raise Refused(
+                f"{verb} needs the cell's operator token and none was sent: only the cell's "
+                "operators may move the robot or change the queue (status and queue are open)"
+            )
         if not token_ok(msg.token, token):
             raise Refused(f"{verb}: wrong operator token (is the token file of this cell's daemon?)")
     if verb != "enqueue":
@@ -159,8 +177,10 @@ def far_waypoint(c_points: bytes, lines: bytes) -> str:
     ln = np.frombuffer(lines, "<i8") if lines else None
     where = f"line {int(ln[i])}" if ln is not None and len(ln) > i else f"waypoint {i + 1}"
     x = p[i][np.argmax(np.abs(p[i]))]
-    return (f"{where}: coordinate {x:.6g} m is more than {MAX_COORD:g} m from the laminate origin — "
-            "not a course this cell can reach (units? the file is in metres)")
+    return (
+        f"{where}: coordinate {x:.6g} m is more than {MAX_COORD:g} m from the laminate origin — "
+        "not a course this cell can reach (units? the file is in metres)"
+    )
 
 
 def id_ranges(ids) -> str:

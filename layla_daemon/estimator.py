@@ -48,8 +48,16 @@ from scipy.linalg import block_diag
 from layla_planner.kinematics import joint_frames
 from layla_planner.robot import RobotModel
 
-__all__ = ["JointEstimator", "tcp_speed", "tcp_speeds", "tcp_velocities", "smooth_record",
-           "make_filter", "JERK_SCALE", "quantisation_variance"]
+__all__ = [
+    "JointEstimator",
+    "tcp_speed",
+    "tcp_speeds",
+    "tcp_velocities",
+    "smooth_record",
+    "make_filter",
+    "JERK_SCALE",
+    "quantisation_variance",
+]
 
 #: κ in q_j = (κ·j_max)²·dt: white-jerk process noise as a fraction of the jerk limit.
 JERK_SCALE = 0.3
@@ -57,9 +65,9 @@ JERK_SCALE = 0.3
 #: steady-state form (constant gain, filterpy ``predict_steadystate`` / ``update_steadystate``).
 STEADY_TOL = 1e-9
 #: Default limits used by :func:`smooth_record` without a robot (KR 210 cell defaults).
-_DEFAULT_VEL = 3.0     # rad/s
-_DEFAULT_ACC = 2.0     # rad/s²
-_DEFAULT_JERK = 20.0   # rad/s³
+_DEFAULT_VEL = 3.0  # rad/s
+_DEFAULT_ACC = 2.0  # rad/s²
+_DEFAULT_JERK = 20.0  # rad/s³
 
 
 def quantisation_variance(precision_deg: float) -> float:
@@ -68,9 +76,14 @@ def quantisation_variance(precision_deg: float) -> float:
     return float(step * step / 12.0)
 
 
-def make_filter(dt: float, jerk_max: np.ndarray | float, meas_var: float,
-                vel_std: np.ndarray | float = _DEFAULT_VEL, acc_std: np.ndarray | float = _DEFAULT_ACC,
-                jerk_scale: float = JERK_SCALE) -> KalmanFilter:
+def make_filter(
+    dt: float,
+    jerk_max: np.ndarray | float,
+    meas_var: float,
+    vel_std: np.ndarray | float = _DEFAULT_VEL,
+    acc_std: np.ndarray | float = _DEFAULT_ACC,
+    jerk_scale: float = JERK_SCALE,
+) -> KalmanFilter:
     """The 18-state constant-acceleration :class:`filterpy.kalman.KalmanFilter` described above.
 
     Args:
@@ -92,7 +105,7 @@ def make_filter(dt: float, jerk_max: np.ndarray | float, meas_var: float,
     kf.H = H
     kf.R = np.eye(6) * meas_var
     kf.Q = block_diag(*[Q_continuous_white_noise(3, dt, (jerk_scale * jerk[i]) ** 2 * dt) for i in range(6)])
-    kf.P = np.diag(np.ravel(np.column_stack([np.full(6, meas_var), vs ** 2, as_ ** 2])))
+    kf.P = np.diag(np.ravel(np.column_stack([np.full(6, meas_var), vs**2, as_**2])))
     kf.x = np.zeros((18, 1))
     return kf
 
@@ -113,16 +126,22 @@ class JointEstimator:
     (or :meth:`reset` without arguments) initialises the position from the measurement.
     """
 
-    def __init__(self, robot: RobotModel, dt: float = 0.004, precision_deg: float = 1e-4,
-                 encoder_noise: float = 0.0, jerk_scale: float = JERK_SCALE, steady_state: bool = True):
+    def __init__(
+        self,
+        robot: RobotModel,
+        dt: float = 0.004,
+        precision_deg: float = 1e-4,
+        encoder_noise: float = 0.0,
+        jerk_scale: float = JERK_SCALE,
+        steady_state: bool = True,
+    ):
         if not dt > 0:
             raise ValueError(f"dt must be positive, got {dt}")
         self.dt = float(dt)
         self.meas_var = quantisation_variance(precision_deg) + float(encoder_noise) ** 2
         self._vel_std = np.asarray(robot.vel_max, float)
         self._acc_std = np.asarray(robot.acc_max, float)
-        self.kf = make_filter(self.dt, robot.jerk_max, self.meas_var, self._vel_std, self._acc_std,
-                              jerk_scale)
+        self.kf = make_filter(self.dt, robot.jerk_max, self.meas_var, self._vel_std, self._acc_std, jerk_scale)
         self._P0 = self.kf.P.copy()
         self._initialised = False
         self._allow_steady = bool(steady_state)
@@ -196,11 +215,11 @@ def tcp_velocities(robot: RobotModel, q: np.ndarray, qd: np.ndarray, tcp: np.nda
     """
     q = np.atleast_2d(np.asarray(q, float))
     qd = np.atleast_2d(np.asarray(qd, float))
-    T = joint_frames(robot, q)                                    # (n, 6, 4, 4)
+    T = joint_frames(robot, q)  # (n, 6, 4, 4)
     w = np.einsum("nikl,il->nik", T[:, :, :3, :3], robot.joint_axes)  # (n, 6, 3) world axes
-    o = T[:, :, :3, 3]                                            # (n, 6, 3)
+    o = T[:, :, :3, 3]  # (n, 6, 3)
     flange_tcp = robot.flange_to_tool0 @ np.asarray(tcp, float)
-    p = T[:, 5, :3, :3] @ flange_tcp[:3, 3] + T[:, 5, :3, 3]      # (n, 3)
+    p = T[:, 5, :3, :3] @ flange_tcp[:3, 3] + T[:, 5, :3, 3]  # (n, 3)
     return np.einsum("nik,ni->nk", np.cross(w, p[:, None, :] - o), qd)
 
 
@@ -214,9 +233,15 @@ def tcp_speed(robot: RobotModel, q: np.ndarray, qd: np.ndarray, tcp: np.ndarray)
     return float(tcp_speeds(robot, np.reshape(q, (1, 6)), np.reshape(qd, (1, 6)), tcp)[0])
 
 
-def smooth_record(q_meas: np.ndarray, dt: float = 0.004, robot: RobotModel | None = None, *,
-                  precision_deg: float = 1e-4, encoder_noise: float = 0.0,
-                  jerk_scale: float = JERK_SCALE) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def smooth_record(
+    q_meas: np.ndarray,
+    dt: float = 0.004,
+    robot: RobotModel | None = None,
+    *,
+    precision_deg: float = 1e-4,
+    encoder_noise: float = 0.0,
+    jerk_scale: float = JERK_SCALE,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Offline estimate of (q, q̇, q̈), each (n, 6) in rad, rad/s, rad/s², from a record of measured
     joints q_meas (n, 6) rad at step dt (s): forward Kalman filter (``batch_filter``) then the RTS
     smoother (``rts_smoother``). Same model as :class:`JointEstimator`; the robot (optional)

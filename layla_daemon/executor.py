@@ -42,8 +42,7 @@ from layla_kuka.rsi_config import ReplyFormat
 from .safety import check_commands
 from .stream import PHASE_NAMES, STOP, CommandStream, Segment, make_segment
 from . import prepare
-from layla_planner.transfer import (TransferError, joint_arc, plan_path_stop, plan_stop, tick_state,
-                       transfer_limits)
+from layla_planner.transfer import TransferError, joint_arc, plan_path_stop, plan_stop, tick_state, transfer_limits
 
 log = logging.getLogger("layla.executor")
 
@@ -105,9 +104,9 @@ def record_pool() -> ProcessPoolExecutor:
     Zenoh session is open), and at normal scheduling priority."""
     global _POOL
     if _POOL is None:
-
-        _POOL = ProcessPoolExecutor(max_workers=POOL_WORKERS, mp_context=multiprocessing.get_context("spawn"),
-                                    initializer=normal_priority)
+        _POOL = ProcessPoolExecutor(
+            max_workers=POOL_WORKERS, mp_context=multiprocessing.get_context("spawn"), initializer=normal_priority
+        )
     return _POOL
 
 
@@ -143,8 +142,14 @@ class Running:
 class Executor:
     """Drives one robot through the queue. All methods run on the event loop."""
 
-    def __init__(self, cell: CellConfig, endpoint: RsiEndpoint, db: Callable[..., Awaitable],
-                 emit: Callable[[str, int | None, str], None], records_dir: Path):
+    def __init__(
+        self,
+        cell: CellConfig,
+        endpoint: RsiEndpoint,
+        db: Callable[..., Awaitable],
+        emit: Callable[[str, int | None, str], None],
+        records_dir: Path,
+    ):
         self.cell = cell
         self.robot = cell.robot_model()
         #: jobs a restart found executing: located on their trajectory when the robot connects
@@ -196,8 +201,14 @@ class Executor:
         ref = pkt.aspos if pkt.aspos is not None else pkt.aipos
         self.rsi_start = np.radians(np.asarray(ref, float))
         q_now = np.radians(np.asarray(pkt.aipos, float))
-        self.stream = CommandStream(q_now, self.rsi_start, self.cell.rsi.sensor_type, self._on_stream,
-                                    asyncio.get_running_loop(), reply=self.reply)
+        self.stream = CommandStream(
+            q_now,
+            self.rsi_start,
+            self.cell.rsi.sensor_type,
+            self._on_stream,
+            asyncio.get_running_loop(),
+            reply=self.reply,
+        )
         self.endpoint.stream = self.stream
         self.estimator.reset()
         self._est_row = self._est_floor = self.endpoint.recorder.n
@@ -227,8 +238,10 @@ class Executor:
                     continue  # moved since (jogged, homed): the record's position stays
                 job = (await self.db("jobs", [job_id]))[0]
                 was = job.interrupted_at_s
-                why = (f"{Q.RESTART_REASON}; the robot is at {s[k] * 1e3:.1f} mm along the course (its position "
-                       f"when RSI came back" + (f"; the record ended at {was * 1e3:.1f} mm)" if was is not None else ")"))
+                why = (
+                    f"{Q.RESTART_REASON}; the robot is at {s[k] * 1e3:.1f} mm along the course (its position "
+                    f"when RSI came back" + (f"; the record ended at {was * 1e3:.1f} mm)" if was is not None else ")")
+                )
                 await self.db("locate_interrupted", job_id, float(s[k]), why)
                 self.emit("located", job_id, why)
             except Exception as e:  # a lookup only: never a fault
@@ -244,21 +257,29 @@ class Executor:
         self.endpoint.robot_addr = None
         self.stream = None
         last_ak = stream.current.ak[min(max(stream.index - 1, 0), stream.current.n - 1)]
-        asyncio.ensure_future(self._explain_silence(self.endpoint.last_delay, last_ak,
-                                                    stop_sent=self._final is not None and stream.current is self._final))
+        asyncio.ensure_future(
+            self._explain_silence(
+                self.endpoint.last_delay, last_ak, stop_sent=self._final is not None and stream.current is self._final
+            )
+        )
         for r in list(self.running):
             if r.started is None:
                 continue
-            link = f"the robot stopped sending RSI packets ({gap * 1e3:.0f} ms without a packet) during " \
-                   f"{self._phase_name(r)}"
+            link = (
+                f"the robot stopped sending RSI packets ({gap * 1e3:.0f} ms without a packet) during "
+                f"{self._phase_name(r)}"
+            )
             # a course already being stopped (abort, following error) ends here too: never left executing
             self._finish(r, r.outcome or "interrupted", f"{r.reason}; then {link}" if r.outcome else link)
         self.running.clear()
         self.state = "disconnected"
         self.message = "waiting for the robot"
-        self.raise_fault(FAULT_LINK, f"robot connection lost ({gap * 1e3:.0f} ms without an RSI packet: RSI "
-                                     "stopped, e-stop or cable?); restart RSI, then 'layla reset "
-                                     f"{FAULT_LINK}' and 'layla resume'")
+        self.raise_fault(
+            FAULT_LINK,
+            f"robot connection lost ({gap * 1e3:.0f} ms without an RSI packet: RSI "
+            "stopped, e-stop or cable?); restart RSI, then 'layla reset "
+            f"{FAULT_LINK}' and 'layla resume'",
+        )
 
     async def _explain_silence(self, last_delay: int, last_ak: list[float], stop_sent: bool) -> None:
         """Name the robot's likely stop reason (the emulator's published status where there is
@@ -270,8 +291,15 @@ class Executor:
         try:
             emu = await asyncio.to_thread(read_emulator_status, rsi.listen_port)
             lo, hi = axiscorr_window(self.cell)
-            why = explain_silence(last_delay=last_delay, timeout=rsi.timeout_packets, last_ak_deg=last_ak,
-                                  window_lower_deg=lo, window_upper_deg=hi, stop_sent=stop_sent, emulator=emu)
+            why = explain_silence(
+                last_delay=last_delay,
+                timeout=rsi.timeout_packets,
+                last_ak_deg=last_ak,
+                window_lower_deg=lo,
+                window_upper_deg=hi,
+                stop_sent=stop_sent,
+                emulator=emu,
+            )
         except Exception as e:  # an explanation is a courtesy: never a second fault
             log.debug("no stop reason: %s", e)
             return
@@ -298,16 +326,23 @@ class Executor:
                 r.first_row = self._first_row_of(seg.id)
                 self.state = "course"
                 gc.disable()  # no collector pauses while a course streams
-                asyncio.ensure_future(self._set(r.job.id, Q.EXECUTING, "streaming to the robot",
-                                                record_dir=str(self.records_dir)))
+                asyncio.ensure_future(
+                    self._set(r.job.id, Q.EXECUTING, "streaming to the robot", record_dir=str(self.records_dir))
+                )
                 self.emit("course-started", r.job.id, f"L{r.job.layer} C{r.job.course} started")
             elif what == "start" and r.transfer is not None and seg.id == r.transfer.id:
                 self.state = "transfer"
-            elif what == "end" and (seg.id == r.segment.id or (r.stop_segment is not None and seg.id == r.stop_segment.id)):
+            elif what == "end" and (
+                seg.id == r.segment.id or (r.stop_segment is not None and seg.id == r.stop_segment.id)
+            ):
                 if r.stop_segment is not None and seg.id == r.segment.id:
                     continue  # the stop follows
                 self._finish(r, r.outcome or "done", r.reason)
-        if what == "start" and seg.kind == "transfer" and not any(r.transfer is not None and r.transfer.id == seg.id for r in self.running):
+        if (
+            what == "start"
+            and seg.kind == "transfer"
+            and not any(r.transfer is not None and r.transfer.id == seg.id for r in self.running)
+        ):
             self.state = "transfer"
         if what == "last":
             self.wake.set()
@@ -336,12 +371,13 @@ class Executor:
             if r.started is None or r.flushing is not None or r.outcome:
                 continue
             rows = self._course_rows(r)
-            new = {k: v[r.csv_rows:] for k, v in rows.items()}
+            new = {k: v[r.csv_rows :] for k, v in rows.items()}
             if not len(new["ipoc"]):
                 continue
             csv_path, _ = record_paths(self.records_dir, r.job.layer, r.job.course, r.job.id)
             fut = asyncio.get_running_loop().run_in_executor(
-                record_pool(), partial(append_record_rows, csv_path, new, int(rows["ipoc"][0]), r.csv_rows == 0))
+                record_pool(), partial(append_record_rows, csv_path, new, int(rows["ipoc"][0]), r.csv_rows == 0)
+            )
             r.flushing = fut
             try:
                 r.csv_rows += await fut
@@ -352,9 +388,12 @@ class Executor:
 
     def _record_fault(self, r: Running, e: BaseException) -> None:
         if self.fault_kind != FAULT_RECORD:
-            self.raise_fault(FAULT_RECORD, f"the record of L{r.job.layer} C{r.job.course} (job {r.job.id}) could "
-                                           f"not be written in {self.records_dir}: {e}; holding after this course",
-                             r.job.id)
+            self.raise_fault(
+                FAULT_RECORD,
+                f"the record of L{r.job.layer} C{r.job.course} (job {r.job.id}) could "
+                f"not be written in {self.records_dir}: {e}; holding after this course",
+                r.job.id,
+            )
 
     def _finish(self, r: Running, outcome: str, reason: str) -> None:
         """A course left the stream: record it and update the queue (writes in a thread)."""
@@ -377,23 +416,51 @@ class Executor:
                 _, repair = await self.db("load_plan_options", job.id)
             except Exception:  # the record is written anyway; the report then infers it
                 repair = bool(r.traj.info.repairs)
-            job_args = dict(repair=bool(repair), written=r.csv_rows, job_id=job.id, source=job.source, layer=job.layer, course=job.course, outcome=outcome,
-                            reason=reason, started=r.started or finished, finished=finished,
-                            planned_speed=r.traj.info.laydown_speed, tcp=self.tcp,
-                            cycle_ms=self.cell.rsi.cycle_ms, interrupted_at_s=interrupted_at,
-                            tolerance=self.cell.tolerance, normals_source=r.traj.info.normals_source,
-                            repairs=list(r.traj.info.repairs), reversed=job.reversed, cell=self.cell.name,
-                            trajectory_digest=hashlib.sha256(r.traj.q).hexdigest())
+            job_args = dict(
+                repair=bool(repair),
+                written=r.csv_rows,
+                job_id=job.id,
+                source=job.source,
+                layer=job.layer,
+                course=job.course,
+                outcome=outcome,
+                reason=reason,
+                started=r.started or finished,
+                finished=finished,
+                planned_speed=r.traj.info.laydown_speed,
+                tcp=self.tcp,
+                cycle_ms=self.cell.rsi.cycle_ms,
+                interrupted_at_s=interrupted_at,
+                tolerance=self.cell.tolerance,
+                normals_source=r.traj.info.normals_source,
+                repairs=list(r.traj.info.repairs),
+                reversed=job.reversed,
+                cell=self.cell.name,
+                trajectory_digest=hashlib.sha256(r.traj.q).hexdigest(),
+            )
             try:
                 summary = await asyncio.get_running_loop().run_in_executor(
-                    record_pool(), partial(write_course_record_by_name, d, rows, robot_name=self.robot.name,
-                                            acc_max=self.robot.acc_max, jerk_max=self.robot.jerk_max, **job_args))
+                    record_pool(),
+                    partial(
+                        write_course_record_by_name,
+                        d,
+                        rows,
+                        robot_name=self.robot.name,
+                        acc_max=self.robot.acc_max,
+                        jerk_max=self.robot.jerk_max,
+                        **job_args,
+                    ),
+                )
             except OSError as e:  # the records directory is full, read-only, gone
                 self._record_fault(r, e)
-                await self._set(job.id, Q.DEVIATED if outcome == "done" else Q.INTERRUPTED,
-                                f"laid, but its record could not be written ({e}): not verified"
-                                if outcome == "done" else f"{reason or outcome}; its record could not be written ({e})",
-                                interrupted_at_s=interrupted_at)
+                await self._set(
+                    job.id,
+                    Q.DEVIATED if outcome == "done" else Q.INTERRUPTED,
+                    f"laid, but its record could not be written ({e}): not verified"
+                    if outcome == "done"
+                    else f"{reason or outcome}; its record could not be written ({e})",
+                    interrupted_at_s=interrupted_at,
+                )
                 return
             except Exception as e:  # a broken worker must not lose the record: write it here
                 log.warning("record worker failed (%s); writing in a thread", e)
@@ -401,22 +468,31 @@ class Executor:
                     summary = await asyncio.to_thread(write_course_record, d, rows, robot=self.robot, **job_args)
                 except Exception as e2:
                     self._record_fault(r, e2)
-                    await self._set(job.id, Q.DEVIATED if outcome == "done" else Q.INTERRUPTED,
-                                    f"record could not be written: {e2}", interrupted_at_s=interrupted_at)
+                    await self._set(
+                        job.id,
+                        Q.DEVIATED if outcome == "done" else Q.INTERRUPTED,
+                        f"record could not be written: {e2}",
+                        interrupted_at_s=interrupted_at,
+                    )
                     return
             verdict = summary.outcome  # done | deviated (judged against the cell's tolerances) | interrupted | failed
             state = {"done": Q.DONE, "deviated": Q.DEVIATED, "failed": Q.FAILED}.get(verdict, Q.INTERRUPTED)
-            laid = (f"laid at {summary.measured_speed_mean * 1e3:.1f} mm/s (planned "
-                    f"{summary.planned_speed * 1e3:.1f}), speed in tolerance on "
-                    f"{100 * summary.speed_in_tolerance:.1f} % of the deposit, path error "
-                    f"{summary.path_error_max * 1e3:.2f} mm, {summary.robot_late} late cycle(s) seen by the robot")
-            why = {"done": reason or laid, "deviated": "done with deviations: " + "; ".join(summary.deviations)
-                   + f" ({laid})"}.get(verdict, reason or verdict)
+            laid = (
+                f"laid at {summary.measured_speed_mean * 1e3:.1f} mm/s (planned "
+                f"{summary.planned_speed * 1e3:.1f}), speed in tolerance on "
+                f"{100 * summary.speed_in_tolerance:.1f} % of the deposit, path error "
+                f"{summary.path_error_max * 1e3:.2f} mm, {summary.robot_late} late cycle(s) seen by the robot"
+            )
+            why = {
+                "done": reason or laid,
+                "deviated": "done with deviations: " + "; ".join(summary.deviations) + f" ({laid})",
+            }.get(verdict, reason or verdict)
             await self._set(job.id, state, why, record_dir=str(d), interrupted_at_s=interrupted_at)
             self.completed.append(job.id)
             where = f" at {interrupted_at * 1e3:.1f} mm" if interrupted_at is not None else ""
-            self.emit(f"course-{verdict}", job.id, f"L{job.layer} C{job.course} {verdict}{where}: {why}; "
-                      f"record {summary.csv}")
+            self.emit(
+                f"course-{verdict}", job.id, f"L{job.layer} C{job.course} {verdict}{where}: {why}; record {summary.csv}"
+            )
 
         if r.started is not None:
             asyncio.ensure_future(write())
@@ -430,8 +506,11 @@ class Executor:
         except Exception as e:  # the queue file cannot be written: hold after this course
             log.error("queue write failed: %s", e)
             if self.fault_kind != FAULT_RECORD:
-                self.raise_fault(FAULT_RECORD, f"the queue could not be written ({e}): job {job_id} should be "
-                                               f"{state} ({reason}); holding", job_id)
+                self.raise_fault(
+                    FAULT_RECORD,
+                    f"the queue could not be written ({e}): job {job_id} should be {state} ({reason}); holding",
+                    job_id,
+                )
 
     # --- scheduling -----------------------------------------------------------------------------
     async def run(self) -> None:
@@ -483,17 +562,31 @@ class Executor:
                     self.state = "transfer"
                     self.message = "moving home"
 
-    async def _transfer_segment(self, q0: np.ndarray, q1: np.ndarray, stream: CommandStream,
-                                job_id: int | None = None) -> Segment | None:
+    async def _transfer_segment(
+        self, q0: np.ndarray, q1: np.ndarray, stream: CommandStream, job_id: int | None = None
+    ) -> Segment | None:
         after = stream.tail_history()
         try:
-            q = await self._in_worker(prepare.checked_transfer, self.spec, self.limits, self.dt, q0, q1, self.box,
-                                      self.tcp, after, self.rsi_start, self.axiscorr, self.cell)
+            q = await self._in_worker(
+                prepare.checked_transfer,
+                self.spec,
+                self.limits,
+                self.dt,
+                q0,
+                q1,
+                self.box,
+                self.tcp,
+                after,
+                self.rsi_start,
+                self.axiscorr,
+                self.cell,
+            )
         except TransferError as e:
             self.raise_fault(FAULT_TRANSFER, str(e), job_id)
             return None
-        return make_segment("transfer", q, self.rsi_start, sensor_type=self.cell.rsi.sensor_type, job_id=job_id,
-                            after=after)
+        return make_segment(
+            "transfer", q, self.rsi_start, sensor_type=self.cell.rsi.sensor_type, job_id=job_id, after=after
+        )
 
     async def _in_worker(self, fn, *args):
         """Run ``fn(*args)`` in the worker process (never a thread of this one: see prepare.py)."""
@@ -503,8 +596,11 @@ class Executor:
         """Transfer + course segments for a ready job, checked, appended to the stream."""
         stream = self.stream
         blob = await self.db("load_trajectory", job.id)
-        problems = ["no trajectory stored"] if blob is None else \
-            await self._in_worker(prepare.check_plan, self.spec, self.dt, blob)
+        problems = (
+            ["no trajectory stored"]
+            if blob is None
+            else await self._in_worker(prepare.check_plan, self.spec, self.dt, blob)
+        )
         if problems:
             bad = "trajectory rejected: " + "; ".join(problems[:3])
             await self._set(job.id, Q.FAILED, bad)
@@ -519,9 +615,22 @@ class Executor:
         q = traj.q_array()
         tail = stream.tail_history()
         try:
-            tr, bounds = await self._in_worker(prepare.course_transfer, self.spec, self.limits, self.dt, q_from, q,
-                                               traj.s_array(), box, self.tcp, tail, self.rsi_start, self.axiscorr,
-                                               self.cell, traj.phase_array())
+            tr, bounds = await self._in_worker(
+                prepare.course_transfer,
+                self.spec,
+                self.limits,
+                self.dt,
+                q_from,
+                q,
+                traj.s_array(),
+                box,
+                self.tcp,
+                tail,
+                self.rsi_start,
+                self.axiscorr,
+                self.cell,
+                traj.phase_array(),
+            )
         except TransferError as e:
             msg = f"not streamed: {e}"
             await self._set(job.id, Q.FAILED, msg)
@@ -529,9 +638,17 @@ class Executor:
             return
         sensor = self.cell.rsi.sensor_type
         t_seg = make_segment("transfer", tr, self.rsi_start, sensor_type=sensor, job_id=job.id, after=tail)
-        c_seg = make_segment("course", q, self.rsi_start, sensor_type=sensor, phase=traj.phase_array(),
-                             s=traj.s_array(), laser=delayed(traj.laser_array(), self.cell.rsi.laser_delay_ticks),
-                             job_id=job.id, after=np.concatenate((tail, tr))[-3:])
+        c_seg = make_segment(
+            "course",
+            q,
+            self.rsi_start,
+            sensor_type=sensor,
+            phase=traj.phase_array(),
+            s=traj.s_array(),
+            laser=delayed(traj.laser_array(), self.cell.rsi.laser_delay_ticks),
+            job_id=job.id,
+            after=np.concatenate((tail, tr))[-3:],
+        )
         # the stream may have changed while we computed (abort, pause, disconnect, cancel)
         if self.stream is not stream or self.paused or not stream.follows(t_seg) or job.id in self.cancelling:
             return
@@ -561,8 +678,10 @@ class Executor:
         """Let the robot move: lay the queue (and go home after it). Refused while a fault is
         active: clearing a fault is its own command (:meth:`reset`)."""
         if self.fault:
-            return False, (f"not resumed: fault '{self.fault_kind}' is active ({self.fault}); clear it with "
-                           f"'layla reset {self.fault_kind}' first")
+            return False, (
+                f"not resumed: fault '{self.fault_kind}' is active ({self.fault}); clear it with "
+                f"'layla reset {self.fault_kind}' first"
+            )
         was = self.paused
         self.paused = False
         self.holding_reason = ""
@@ -647,8 +766,8 @@ class Executor:
         if stream.frozen:
             # the robot stands still at the sample it holds (several held cycles): the stop is to
             # stay there, checked after the robot's own view of the hold
-            held = cur.q[at - 1:at]
-            after, stop, why = np.repeat(held, 3, axis=0), (held, cur.s[at - 1:at]), ""
+            held = cur.q[at - 1 : at]
+            after, stop, why = np.repeat(held, 3, axis=0), (held, cur.s[at - 1 : at]), ""
         else:
             after = stream.history_before(at)
             stop, why = self._stop_from(cur, at, playing)
@@ -658,9 +777,16 @@ class Executor:
             stream.drop_pending()
             self.emit("abort-refused", playing.job.id if playing else None, why)
             return f"no stop passes the safety check ({why}): the robot completes the current segment and holds"
-        seg = make_segment("stop", stop[0], self.rsi_start, sensor_type=self.cell.rsi.sensor_type,
-                           phase=np.full(len(stop[0]), STOP, np.uint8), s=stop[1],
-                           job_id=playing.job.id if playing else None, after=after)
+        seg = make_segment(
+            "stop",
+            stop[0],
+            self.rsi_start,
+            sensor_type=self.cell.rsi.sensor_type,
+            phase=np.full(len(stop[0]), STOP, np.uint8),
+            s=stop[1],
+            job_id=playing.job.id if playing else None,
+            after=after,
+        )
         stream.replace_rest(at, seg)
         for r in [r for r in self.running if r.started is None]:
             self.running.remove(r)  # its course will not follow the stop (the job stays ready)
@@ -682,12 +808,13 @@ class Executor:
         held = seg.q[at - 1]
         after = np.repeat(held[None], 3, axis=0)
         why = ""
-        if np.all(seg.q[at - 1:] == held):  # the rest of the segment stands there: nothing to rejoin
+        if np.all(seg.q[at - 1 :] == held):  # the rest of the segment stands there: nothing to rejoin
             stream.unfreeze()
             return
         try:
-            qr, j = await self._in_worker(prepare.rejoin, self.spec, self.dt, seg.q, at - 1, self.rsi_start,
-                                          self.axiscorr)
+            qr, j = await self._in_worker(
+                prepare.rejoin, self.spec, self.dt, seg.q, at - 1, self.rsi_start, self.axiscorr
+            )
         except TransferError as e:
             qr, why = None, str(e)
         # splice once the robot takes replies again (the hold it is sent is on time): while it
@@ -701,30 +828,40 @@ class Executor:
         if qr is not None:
             m = len(qr)
             u = joint_arc(seg.q)
-            ur = joint_arc(np.concatenate((seg.q[at - 1:at], qr)))[1:] + u[at - 1]
+            ur = joint_arc(np.concatenate((seg.q[at - 1 : at], qr)))[1:] + u[at - 1]
             s_r = np.interp(ur, u, seg.s)
             step_plan = np.interp(ur, u[1:], np.diff(u))  # the plan's path step per tick there
             step = np.diff(np.concatenate(([u[at - 1]], ur)))
             laser_r = np.interp(ur, u, seg.laser) * np.clip(step / np.maximum(step_plan, 1e-12), 0.0, 1.0)
             phase_r = seg.phase[np.clip(np.searchsorted(u, ur), 0, seg.n - 1)]
-            tail = make_segment(seg.kind, np.concatenate((qr, seg.q[j + 1:])), self.rsi_start,
-                                sensor_type=self.cell.rsi.sensor_type,
-                                phase=np.concatenate((phase_r, seg.phase[j + 1:])),
-                                s=np.concatenate((s_r, seg.s[j + 1:])),
-                                laser=np.concatenate((laser_r, seg.laser[j + 1:])), job_id=seg.job_id, after=after)
+            tail = make_segment(
+                seg.kind,
+                np.concatenate((qr, seg.q[j + 1 :])),
+                self.rsi_start,
+                sensor_type=self.cell.rsi.sensor_type,
+                phase=np.concatenate((phase_r, seg.phase[j + 1 :])),
+                s=np.concatenate((s_r, seg.s[j + 1 :])),
+                laser=np.concatenate((laser_r, seg.laser[j + 1 :])),
+                job_id=seg.job_id,
+                after=after,
+            )
             stream.rejoin(seg.id, at, tail)
-            self.emit("rejoined", seg.job_id, f"the robot held for several cycles at sample {at - 1} of the "
-                      f"{seg.kind}; rejoined the plan at sample {j} with a {m * self.dt * 1e3:.0f} ms ramp")
+            self.emit(
+                "rejoined",
+                seg.job_id,
+                f"the robot held for several cycles at sample {at - 1} of the "
+                f"{seg.kind}; rejoined the plan at sample {j} with a {m * self.dt * 1e3:.0f} ms ramp",
+            )
             return
-        hold = make_segment("hold", held[None], self.rsi_start, sensor_type=self.cell.rsi.sensor_type,
-                            job_id=seg.job_id, after=after)
+        hold = make_segment(
+            "hold", held[None], self.rsi_start, sensor_type=self.cell.rsi.sensor_type, job_id=seg.job_id, after=after
+        )
         stream.replace_rest(at, hold)
         playing = next((r for r in self.running if r.segment.id == seg.id), None)
         if playing is not None:
             playing.stop_segment = hold
             playing.outcome, playing.reason = "interrupted", f"the robot held and the plan could not be rejoined: {why}"
-        self.raise_fault(FAULT_INTERNAL, f"could not rejoin the plan after the robot held: {why}",
-                         seg.job_id)
+        self.raise_fault(FAULT_INTERNAL, f"could not rejoin the plan after the robot held: {why}", seg.job_id)
 
     def end_rsi(self) -> str:
         """Daemon shutdown: stop along the path (as :meth:`abort`, reason "daemon stopped"),
@@ -735,8 +872,14 @@ class Executor:
         note = self.abort("daemon stopped")
         stream = self.stream
         q_end = stream.last_command()
-        fin = make_segment("hold", q_end[None], self.rsi_start, sensor_type=self.cell.rsi.sensor_type,
-                           stop_at_end=True, after=stream.tail_history())
+        fin = make_segment(
+            "hold",
+            q_end[None],
+            self.rsi_start,
+            sensor_type=self.cell.rsi.sensor_type,
+            stop_at_end=True,
+            after=stream.tail_history(),
+        )
         chk = check_commands(fin.q, fin.after, self.robot, self.rsi_start, self.axiscorr, self.dt)
         if not chk.ok:  # the stop ends at rest: holding there always passes
             return f"{note}; RSI not ended: {chk.message}"
@@ -750,8 +893,9 @@ class Executor:
         stream = self.stream
         return stream is None or fin is None or (stream.current is fin and stream.index >= fin.n)
 
-    def _stop_from(self, cur: Segment, at: int, playing: Running | None
-                   ) -> tuple[tuple[np.ndarray, np.ndarray] | None, str]:
+    def _stop_from(
+        self, cur: Segment, at: int, playing: Running | None
+    ) -> tuple[tuple[np.ndarray, np.ndarray] | None, str]:
         """A stop continuing the stream after sample ``at − 1`` of ``cur`` that passes
         :func:`check_commands` as streamed: ``((q (m, 6), s (m,)), note)`` or ``(None, why)``.
         Along the course's path first; else (or on a transfer) each joint to rest (ruckig)."""
@@ -811,7 +955,7 @@ class Executor:
         err = np.empty(n - start)
         for i in range(n - start):  # ≤ 16 rows per call, each against ≤ lag + 1 commands
             t = start + i - lo
-            err[i] = np.linalg.norm(pc[max(t - lag, 0):t + 1] - pa[i], axis=1).min()
+            err[i] = np.linalg.norm(pc[max(t - lag, 0) : t + 1] - pa[i], axis=1).min()
         worst = int(np.argmax(err))
         self.following_error = float(err[-1])
         if err[worst] <= tol.following_error or self.fault_kind == FAULT_FOLLOWING:
@@ -819,8 +963,10 @@ class Executor:
         row = start + worst
         playing = next((r for r in self.running if r.started is not None and not r.outcome), None)
         where = f" at {rec.s[row] * 1e3:.1f} mm of L{playing.job.layer} C{playing.job.course}" if playing else ""
-        msg = (f"following error {err[worst] * 1e3:.1f} mm (limit {tol.following_error * 1e3:g} mm){where}: the "
-               "robot does not follow its commands (stalled, blocked or overridden)")
+        msg = (
+            f"following error {err[worst] * 1e3:.1f} mm (limit {tol.following_error * 1e3:g} mm){where}: the "
+            "robot does not follow its commands (stalled, blocked or overridden)"
+        )
         note = self.abort("following error")
         if playing is not None:
             playing.outcome, playing.reason = "failed", msg

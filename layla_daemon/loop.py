@@ -29,9 +29,16 @@ _DEG = np.pi / 180.0
 class RsiEndpoint(asyncio.DatagramProtocol):
     """The external-system side of RSI. Create with :meth:`open`."""
 
-    def __init__(self, cycle_ms: int = 4, on_connect: Callable[[object, tuple], None] | None = None,
-                 timeout_packets: int = 100, robot_host: str | None = "127.0.0.1", robot_port: int = 0,
-                 on_impostor: Callable[[tuple, str], None] | None = None, rejoin_after_held: int = 2):
+    def __init__(
+        self,
+        cycle_ms: int = 4,
+        on_connect: Callable[[object, tuple], None] | None = None,
+        timeout_packets: int = 100,
+        robot_host: str | None = "127.0.0.1",
+        robot_port: int = 0,
+        on_impostor: Callable[[tuple, str], None] | None = None,
+        rejoin_after_held: int = 2,
+    ):
         """``robot_host``/``robot_port``: the only source address accepted as the robot (None /
         0: any); packets from elsewhere are counted (``foreign``) and reported once per sender
         through ``on_impostor`` (called on the loop: keep it short)."""
@@ -99,9 +106,11 @@ class RsiEndpoint(asyncio.DatagramProtocol):
             if self.malformed <= 5:
                 log.warning("ignored malformed packet from %s: %s", addr, e)
             return
-        if (self.robot_host is not None and addr[0] != self.robot_host) or \
-                (self.robot_port and addr[1] != self.robot_port) or \
-                (self.robot_addr is not None and addr != self.robot_addr):
+        if (
+            (self.robot_host is not None and addr[0] != self.robot_host)
+            or (self.robot_port and addr[1] != self.robot_port)
+            or (self.robot_addr is not None and addr != self.robot_addr)
+        ):
             self._foreign(addr)
             return
         stream = self.stream
@@ -156,9 +165,12 @@ class RsiEndpoint(asyncio.DatagramProtocol):
         self.foreign += 1
         if addr not in self._impostors and len(self._impostors) < 64:
             self._impostors.add(addr)
-            why = (f"not the configured robot address {self.robot_host or 'any'}"
-                   f"{':' + str(self.robot_port) if self.robot_port else ''}" if self.robot_addr is None
-                   else f"the robot is {self.robot_addr[0]}:{self.robot_addr[1]}")
+            why = (
+                f"not the configured robot address {self.robot_host or 'any'}"
+                f"{':' + str(self.robot_port) if self.robot_port else ''}"
+                if self.robot_addr is None
+                else f"the robot is {self.robot_addr[0]}:{self.robot_addr[1]}"
+            )
             log.warning("ignored RSI packets from %s:%s (%s)", addr[0], addr[1], why)
             if self.on_impostor is not None:
                 self.on_impostor(addr, why)

@@ -34,8 +34,17 @@ def _robot(cell):
     return _robots[key]
 
 
-def check_course_match(cell, blob: bytes, layer: int, course: int, reversed: bool, points: bytes,
-                       lines: bytes = b"", repair: bool = False, on_mold: bool = False) -> list[str]:
+def check_course_match(
+    cell,
+    blob: bytes,
+    layer: int,
+    course: int,
+    reversed: bool,
+    points: bytes,
+    lines: bytes = b"",
+    repair: bool = False,
+    on_mold: bool = False,
+) -> list[str]:
     """Why the encoded trajectory ``blob`` is not one of this course (empty: it is).
 
     ``points``: the requested waypoints, (N, 3) float64 bytes, m, laminate frame (as laid).
@@ -47,9 +56,11 @@ def check_course_match(cell, blob: bytes, layer: int, course: int, reversed: boo
     traj = decode(blob)
     problems = []
     if (traj.layer, traj.course, bool(traj.reversed)) != (layer, course, bool(reversed)):
-        problems.append(f"trajectory of another course (it says L{traj.layer} C{traj.course}"
-                        f"{' reversed' if traj.reversed else ''}; asked for L{layer} C{course}"
-                        f"{' reversed' if reversed else ''})")
+        problems.append(
+            f"trajectory of another course (it says L{traj.layer} C{traj.course}"
+            f"{' reversed' if traj.reversed else ''}; asked for L{layer} C{course}"
+            f"{' reversed' if reversed else ''})"
+        )
         return problems
     dep = np.flatnonzero(traj.phase_array() == DEPOSIT)
     if dep.size < 2:
@@ -67,19 +78,26 @@ def check_course_match(cell, blob: bytes, layer: int, course: int, reversed: boo
 
         ln = np.frombuffer(lines, "<i8") if lines else np.arange(1, len(wp) + 1)
         try:
-            wp = screen_course(Course(source="", layer=layer, course=course, line=int(ln[0]), points=wp,
-                                      normals=None, lines=ln), cell.process.min_course_length, True)[0].points
+            wp = screen_course(
+                Course(source="", layer=layer, course=course, line=int(ln[0]), points=wp, normals=None, lines=ln),
+                cell.process.min_course_length,
+                True,
+            )[0].points
         except PlanningError as e:
             return [f"trajectory of a course that cannot be repaired ({e})"]
     slack = cell.process.max_height_correction if on_mold else 0.0
     d = polyline_distance(p, wp)
     if float(d.max()) > PATH_TOL + slack:
-        problems.append(f"trajectory of another course: its deposit passes {d.max() * 1e3:.1f} mm from the "
-                        f"requested waypoints (at most {(PATH_TOL + slack) * 1e3:g} mm)")
+        problems.append(
+            f"trajectory of another course: its deposit passes {d.max() * 1e3:.1f} mm from the "
+            f"requested waypoints (at most {(PATH_TOL + slack) * 1e3:g} mm)"
+        )
         return problems
     a, b = (wp[-1], wp[0]) if reversed else (wp[0], wp[-1])
     e0, e1 = float(np.linalg.norm(p[0] - a)), float(np.linalg.norm(p[-1] - b))
     if max(e0, e1) > END_TOL + slack:
-        problems.append(f"trajectory of another course: its deposit starts {e0 * 1e3:.1f} mm and ends "
-                        f"{e1 * 1e3:.1f} mm from the requested course's ends (at most {(END_TOL + slack) * 1e3:g} mm)")
+        problems.append(
+            f"trajectory of another course: its deposit starts {e0 * 1e3:.1f} mm and ends "
+            f"{e1 * 1e3:.1f} mm from the requested course's ends (at most {(END_TOL + slack) * 1e3:g} mm)"
+        )
     return problems

@@ -18,8 +18,14 @@ from layla_planner.robot import RobotModel, load_robot
 from layla_planner.trajectory import decode
 
 from .safety import check_commands, validate_trajectory
-from layla_planner.transfer import (TransferError, joint_arc, path_stop_bounds, plan_clear_transfer, plan_rejoin,
-                       plan_transfer)
+from layla_planner.transfer import (
+    TransferError,
+    joint_arc,
+    path_stop_bounds,
+    plan_clear_transfer,
+    plan_rejoin,
+    plan_transfer,
+)
 
 #: (name, acc_max tuple, jerk_max tuple): how the daemon names its robot model to the worker.
 RobotSpec = tuple[str, tuple[float, ...], tuple[float, ...]]
@@ -43,8 +49,10 @@ def _collision(spec: RobotSpec, cell: CellConfig, box) -> CollisionModel:
     """The cell's collision model with the mold ``box`` (None: none), cached in the worker."""
     import msgspec
 
-    key = (msgspec.json.encode(cell, enc_hook=float), b"" if box is None else
-           np.concatenate((box.lo, box.hi, [box.table_z])).astype(float).tobytes())
+    key = (
+        msgspec.json.encode(cell, enc_hook=float),
+        b"" if box is None else np.concatenate((box.lo, box.hi, [box.table_z])).astype(float).tobytes(),
+    )
     cm = _MODELS.get(key)
     if cm is None:
         if len(_MODELS) > 8:
@@ -53,8 +61,16 @@ def _collision(spec: RobotSpec, cell: CellConfig, box) -> CollisionModel:
     return cm
 
 
-def check_collision(spec: RobotSpec, cell: CellConfig, box, q: np.ndarray, dt: float, what: str,
-                    phase: np.ndarray | None = None, s: np.ndarray | None = None) -> None:
+def check_collision(
+    spec: RobotSpec,
+    cell: CellConfig,
+    box,
+    q: np.ndarray,
+    dt: float,
+    what: str,
+    phase: np.ndarray | None = None,
+    s: np.ndarray | None = None,
+) -> None:
     """Raise :class:`TransferError` when a block of commands q (K, 6) brings two bodies of the
     cell's collision model closer than its margin (the pair, the sample's time and arc length
     and the penetration in the message). ``phase`` and ``s`` (a course's): the head may touch
@@ -72,8 +88,9 @@ def transfer(spec: RobotSpec, limits, dt: float, q0: np.ndarray, q1: np.ndarray,
     return plan_clear_transfer(q0, q1, limits, dt, robot=_robot(spec), tcp=tcp, box=box).q
 
 
-def checked_transfer(spec: RobotSpec, limits, dt: float, q0, q1, box, tcp, tail, rsi_start, axiscorr,
-                     cell: CellConfig | None = None) -> np.ndarray:
+def checked_transfer(
+    spec: RobotSpec, limits, dt: float, q0, q1, box, tcp, tail, rsi_start, axiscorr, cell: CellConfig | None = None
+) -> np.ndarray:
     """:func:`transfer`, checked as it would be streamed after the commands ``tail`` (3, 6), and
     against the ``cell``'s collision model (every sample)."""
     q = transfer(spec, limits, dt, q0, q1, box, tcp)
@@ -85,9 +102,21 @@ def checked_transfer(spec: RobotSpec, limits, dt: float, q0, q1, box, tcp, tail,
     return q
 
 
-def course_transfer(spec: RobotSpec, limits, dt: float, q_from, q_course: np.ndarray, s_course: np.ndarray, box,
-                    tcp, tail, rsi_start, axiscorr, cell: CellConfig | None = None,
-                    phase: np.ndarray | None = None) -> tuple[np.ndarray, tuple[float, float] | None]:
+def course_transfer(
+    spec: RobotSpec,
+    limits,
+    dt: float,
+    q_from,
+    q_course: np.ndarray,
+    s_course: np.ndarray,
+    box,
+    tcp,
+    tail,
+    rsi_start,
+    axiscorr,
+    cell: CellConfig | None = None,
+    phase: np.ndarray | None = None,
+) -> tuple[np.ndarray, tuple[float, float] | None]:
     """The transfer to a course's first sample, transfer and course checked as one stream after
     the commands ``tail`` (3, 6) and, with ``cell``, both against its collision model at every
     sample (the course with its ``phase``); and the course's bounds for an abort along its path
@@ -142,22 +171,30 @@ def rejoin(spec: RobotSpec, dt: float, q: np.ndarray, h: int, rsi_start, axiscor
         except TransferError as e:
             why = str(e)
         else:
-            chk = check_commands(np.concatenate((qr, q[j + 1:])), held, robot, rsi_start, axiscorr, dt)
+            chk = check_commands(np.concatenate((qr, q[j + 1 :])), held, robot, rsi_start, axiscorr, dt)
             if chk.ok:
                 return qr, j
             why = f"the rejoin fails the safety check: {chk.message}"
         A, J = A / 2, J / 2
     # near a rest of the plan (a via, the end): the plan itself may continue from the hold, or a
     # short rest-to-rest move reaches that rest and the plan goes on from there
-    if h + 1 < len(q) and check_commands(q[h + 1:], held, robot, rsi_start, axiscorr, dt).ok:
-        return q[h + 1:h + 2].copy(), h + 1
+    if h + 1 < len(q) and check_commands(q[h + 1 :], held, robot, rsi_start, axiscorr, dt).ok:
+        return q[h + 1 : h + 2].copy(), h + 1
     step = np.diff(u)
-    rest = h + 1 + np.flatnonzero(step[h + 1:] <= 1e-3 * float(step.max()))
+    rest = h + 1 + np.flatnonzero(step[h + 1 :] <= 1e-3 * float(step.max()))
     for k in list(rest[:3]) + [len(q) - 1]:
         k = int(k)
-        qt = plan_transfer(q[h], q[k], (np.asarray(robot.vel_max, float), 0.5 * np.asarray(robot.acc_max, float),
-                                        0.5 * np.asarray(robot.jerk_max, float)), dt)
+        qt = plan_transfer(
+            q[h],
+            q[k],
+            (
+                np.asarray(robot.vel_max, float),
+                0.5 * np.asarray(robot.acc_max, float),
+                0.5 * np.asarray(robot.jerk_max, float),
+            ),
+            dt,
+        )
         qt[-1] = q[k]
-        if check_commands(np.concatenate((qt, q[k + 1:])), held, robot, rsi_start, axiscorr, dt).ok:
+        if check_commands(np.concatenate((qt, q[k + 1 :])), held, robot, rsi_start, axiscorr, dt).ok:
             return qt, k
     raise TransferError(why)

@@ -44,8 +44,20 @@ import numpy as np
 if TYPE_CHECKING:
     from layla_planner.placement import MoldBox
 
-__all__ = ["CourseQueue", "Job", "Transition", "QueueError", "JobNotFound", "STATES", "TRANSITIONS",
-           "FINAL_STATES", "LAID_STATES", "RESTART_REASON", "SCHEMA_VERSION", "DEVIATED"]
+__all__ = [
+    "CourseQueue",
+    "Job",
+    "Transition",
+    "QueueError",
+    "JobNotFound",
+    "STATES",
+    "TRANSITIONS",
+    "FINAL_STATES",
+    "LAID_STATES",
+    "RESTART_REASON",
+    "SCHEMA_VERSION",
+    "DEVIATED",
+]
 
 QUEUED, PLANNING, READY, EXECUTING = "queued", "planning", "ready", "executing"
 DONE, FAILED, INTERRUPTED, CANCELLED = "done", "failed", "interrupted", "cancelled"
@@ -102,7 +114,9 @@ CREATE TABLE {{name}} (
     mold             BLOB,
     repair           INTEGER NOT NULL DEFAULT 0 CHECK (repair IN (0, 1))
 )"""
-_SCHEMA = _JOBS_TABLE.format(name="IF NOT EXISTS jobs") + """;
+_SCHEMA = (
+    _JOBS_TABLE.format(name="IF NOT EXISTS jobs")
+    + """;
 CREATE INDEX IF NOT EXISTS jobs_state_position ON jobs (state, position);
 CREATE TABLE IF NOT EXISTS transitions (
     job_id     INTEGER NOT NULL REFERENCES jobs (id),
@@ -113,10 +127,13 @@ CREATE TABLE IF NOT EXISTS transitions (
 );
 CREATE INDEX IF NOT EXISTS transitions_job ON transitions (job_id);
 """
+)
 
-_JOB_COLUMNS = ("id, source, layer, course, reversed, state, reason, created, updated, started, "
-                "finished, position, interrupted_at_s, record_dir, trajectory IS NOT NULL, "
-                "points IS NOT NULL")
+_JOB_COLUMNS = (
+    "id, source, layer, course, reversed, state, reason, created, updated, started, "
+    "finished, position, interrupted_at_s, record_dir, trajectory IS NOT NULL, "
+    "points IS NOT NULL"
+)
 #: Extra columns :meth:`CourseQueue.set_state` may write along with a transition.
 _SETTABLE = frozenset({"interrupted_at_s", "record_dir", "trajectory"})
 
@@ -176,10 +193,24 @@ class Transition(msgspec.Struct, kw_only=True):
 
 
 def _job(row: Sequence[Any]) -> Job:
-    return Job(id=row[0], source=row[1], layer=row[2], course=row[3], reversed=bool(row[4]),
-               state=row[5], reason=row[6], created=row[7], updated=row[8], started=row[9],
-               finished=row[10], position=row[11], interrupted_at_s=row[12], record_dir=row[13],
-               has_trajectory=bool(row[14]), has_course=bool(row[15]))
+    return Job(
+        id=row[0],
+        source=row[1],
+        layer=row[2],
+        course=row[3],
+        reversed=bool(row[4]),
+        state=row[5],
+        reason=row[6],
+        created=row[7],
+        updated=row[8],
+        started=row[9],
+        finished=row[10],
+        position=row[11],
+        interrupted_at_s=row[12],
+        record_dir=row[13],
+        has_trajectory=bool(row[14]),
+        has_course=bool(row[15]),
+    )
 
 
 #: (points, normals, lines, box) blobs of a course (see :class:`layla_planner.messages.CourseData`).
@@ -241,7 +272,8 @@ class CourseQueue:
         #: The schema version this file was migrated from when opened (``None``: no migration).
         self.migrated_from: int | None = None
         self._db: sqlite3.Connection | None = sqlite3.connect(
-            str(self.path), timeout=timeout, isolation_level=None, check_same_thread=False)
+            str(self.path), timeout=timeout, isolation_level=None, check_same_thread=False
+        )
         db = self._db
         try:
             mode = db.execute("PRAGMA journal_mode=WAL").fetchone()[0]
@@ -254,8 +286,10 @@ class CourseQueue:
             with self._tx():
                 version = db.execute("PRAGMA user_version").fetchone()[0]
                 if version > SCHEMA_VERSION:
-                    raise QueueError(f"{self.path}: queue schema version {version} is newer than this "
-                                     f"LayLa understands ({SCHEMA_VERSION})")
+                    raise QueueError(
+                        f"{self.path}: queue schema version {version} is newer than this "
+                        f"LayLa understands ({SCHEMA_VERSION})"
+                    )
                 if 0 < version < SCHEMA_VERSION:
                     self.migrated_from = version
                     _rebuild_jobs(db)
@@ -355,10 +389,14 @@ class CourseQueue:
                     "INSERT INTO jobs (source, layer, course, reversed, state, reason, created, "
                     "updated, position, points, normals, lines, box, mold, repair) "
                     "VALUES (?, ?, ?, ?, ?, 'enqueued', ?, ?, ?, ?, ?, ?, ?, ?, ?)",
-                    (src, layer, course, int(rev), QUEUED, now, now, pos, pts, nrm, lines, box, mold, repair))
+                    (src, layer, course, int(rev), QUEUED, now, now, pos, pts, nrm, lines, box, mold, repair),
+                )
                 ids.append(cur.lastrowid)
-                db.execute("INSERT INTO transitions (job_id, at, from_state, to_state, reason) "
-                           "VALUES (?, ?, NULL, ?, 'enqueued')", (cur.lastrowid, now, QUEUED))
+                db.execute(
+                    "INSERT INTO transitions (job_id, at, from_state, to_state, reason) "
+                    "VALUES (?, ?, NULL, ?, 'enqueued')",
+                    (cur.lastrowid, now, QUEUED),
+                )
         return ids
 
     def enqueue_chunked(self, items: Sequence[Any], chunk: int = 64) -> list[int]:
@@ -371,11 +409,13 @@ class CourseQueue:
         ids: list[int] = []
         try:
             for i in range(0, len(specs), max(1, int(chunk))):
-                ids += self._insert(specs[i:i + chunk])
+                ids += self._insert(specs[i : i + chunk])
         except BaseException as e:
             if ids:
-                self.cancel([j.id for j in self.jobs(ids) if j.state in PENDING_STATES],
-                            f"enqueue failed part way ({e}): cancelled with the rest of its request")
+                self.cancel(
+                    [j.id for j in self.jobs(ids) if j.state in PENDING_STATES],
+                    f"enqueue failed part way ({e}): cancelled with the rest of its request",
+                )
             raise
         return ids
 
@@ -383,7 +423,7 @@ class CourseQueue:
         """The jobs with these ids that exist, in execution order."""
         out = []
         for i in range(0, len(ids), 500):
-            part = list(ids[i:i + 500])
+            part = list(ids[i : i + 500])
             marks = ", ".join("?" * len(part))
             out += [_job(r) for r in self._read(f"SELECT {_JOB_COLUMNS} FROM jobs WHERE id IN ({marks})", part)]
         return sorted(out, key=lambda j: (j.position, j.id))
@@ -401,9 +441,12 @@ class CourseQueue:
                 "INSERT INTO jobs (source, layer, course, reversed, state, reason, created, updated, "
                 "position, points, normals, lines, box, mold, repair) SELECT source, layer, course, reversed, "
                 "?, ?, ?, ?, ?, points, normals, lines, box, mold, repair FROM jobs WHERE id = ?",
-                (QUEUED, why, now, now, pos, job_id))
-            db.execute("INSERT INTO transitions (job_id, at, from_state, to_state, reason) "
-                       "VALUES (?, ?, NULL, ?, ?)", (cur.lastrowid, now, QUEUED, why))
+                (QUEUED, why, now, now, pos, job_id),
+            )
+            db.execute(
+                "INSERT INTO transitions (job_id, at, from_state, to_state, reason) VALUES (?, ?, NULL, ?, ?)",
+                (cur.lastrowid, now, QUEUED, why),
+            )
             return cur.lastrowid
 
     # --- reading -------------------------------------------------------------------------
@@ -428,14 +471,12 @@ class CourseQueue:
                 if s not in STATES:
                     raise QueueError(f"unknown job state {s!r} (states: {', '.join(STATES)})")
             marks = ", ".join("?" * len(st))
-            rows = self._read(f"SELECT {_JOB_COLUMNS} FROM jobs WHERE state IN ({marks}) "
-                              "ORDER BY position, id", st)
+            rows = self._read(f"SELECT {_JOB_COLUMNS} FROM jobs WHERE state IN ({marks}) ORDER BY position, id", st)
         return [_job(r) for r in rows]
 
     def next_to_plan(self) -> Job | None:
         """The first ``queued`` job by position (the planner's next piece of work)."""
-        rows = self._read(f"SELECT {_JOB_COLUMNS} FROM jobs WHERE state = ? "
-                          "ORDER BY position, id LIMIT 1", (QUEUED,))
+        rows = self._read(f"SELECT {_JOB_COLUMNS} FROM jobs WHERE state = ? ORDER BY position, id LIMIT 1", (QUEUED,))
         return _job(rows[0]) if rows else None
 
     def next_ready(self, in_order: bool = True) -> Job | None:
@@ -448,11 +489,12 @@ class CourseQueue:
         """
         if in_order:
             marks = ", ".join("?" * len(PENDING_STATES))
-            rows = self._read(f"SELECT {_JOB_COLUMNS} FROM jobs WHERE state IN ({marks}) "
-                              "ORDER BY position, id LIMIT 1", PENDING_STATES)
+            rows = self._read(
+                f"SELECT {_JOB_COLUMNS} FROM jobs WHERE state IN ({marks}) ORDER BY position, id LIMIT 1",
+                PENDING_STATES,
+            )
             return _job(rows[0]) if rows and rows[0][5] == READY else None
-        rows = self._read(f"SELECT {_JOB_COLUMNS} FROM jobs WHERE state = ? "
-                          "ORDER BY position, id LIMIT 1", (READY,))
+        rows = self._read(f"SELECT {_JOB_COLUMNS} FROM jobs WHERE state = ? ORDER BY position, id LIMIT 1", (READY,))
         return _job(rows[0]) if rows else None
 
     def counts(self) -> dict[str, int]:
@@ -464,26 +506,28 @@ class CourseQueue:
 
     def history(self, job_id: int) -> list[Transition]:
         """Every transition of a job, oldest first."""
-        rows = self._read("SELECT job_id, at, from_state, to_state, reason FROM transitions "
-                          "WHERE job_id = ? ORDER BY rowid", (job_id,))
+        rows = self._read(
+            "SELECT job_id, at, from_state, to_state, reason FROM transitions WHERE job_id = ? ORDER BY rowid",
+            (job_id,),
+        )
         if not rows:
             self.get(job_id)  # raises JobNotFound
-        return [Transition(job_id=r[0], at=r[1], from_state=r[2], to_state=r[3], reason=r[4])
-                for r in rows]
+        return [Transition(job_id=r[0], at=r[1], from_state=r[2], to_state=r[3], reason=r[4]) for r in rows]
 
     # --- changing ------------------------------------------------------------------------
-    def _transition(self, db: sqlite3.Connection, job: Job, new_state: str, reason: str,
-                    fields: dict[str, Any], now: float) -> None:
+    def _transition(
+        self, db: sqlite3.Connection, job: Job, new_state: str, reason: str, fields: dict[str, Any], now: float
+    ) -> None:
         if new_state not in STATES:
             raise QueueError(f"unknown job state {new_state!r} (states: {', '.join(STATES)})")
         if new_state not in TRANSITIONS[job.state]:
             allowed = ", ".join(sorted(TRANSITIONS[job.state])) or "none: it is final"
-            raise QueueError(f"job {job.id} cannot go from {job.state} to {new_state} "
-                             f"(allowed: {allowed})")
+            raise QueueError(f"job {job.id} cannot go from {job.state} to {new_state} (allowed: {allowed})")
         bad = set(fields) - _SETTABLE
         if bad:
-            raise QueueError(f"set_state cannot set {', '.join(sorted(bad))} "
-                             f"(settable: {', '.join(sorted(_SETTABLE))})")
+            raise QueueError(
+                f"set_state cannot set {', '.join(sorted(bad))} (settable: {', '.join(sorted(_SETTABLE))})"
+            )
         cols = {"state": new_state, "reason": reason, "updated": now, **fields}
         if "trajectory" in cols and cols["trajectory"] is not None:
             cols["trajectory"] = _blob(cols["trajectory"])
@@ -495,8 +539,10 @@ class CourseQueue:
             cols["trajectory"] = None  # back to the planner: the old plan is not used
         sets = ", ".join(f"{k} = ?" for k in cols)
         db.execute(f"UPDATE jobs SET {sets} WHERE id = ?", (*cols.values(), job.id))
-        db.execute("INSERT INTO transitions (job_id, at, from_state, to_state, reason) "
-                   "VALUES (?, ?, ?, ?, ?)", (job.id, now, job.state, new_state, reason))
+        db.execute(
+            "INSERT INTO transitions (job_id, at, from_state, to_state, reason) VALUES (?, ?, ?, ?, ?)",
+            (job.id, now, job.state, new_state, reason),
+        )
 
     def set_state(self, job_id: int, new_state: str, reason: str = "", **fields: Any) -> Job:
         """Move a job to ``new_state`` (checked against :data:`TRANSITIONS`); returns the job.
@@ -515,10 +561,8 @@ class CourseQueue:
         with self._tx() as db:
             job = self._get(db, job_id)
             if job.state not in (PLANNING, READY):
-                raise QueueError(f"job {job_id} is {job.state}: a trajectory is stored only while "
-                                 "planning or ready")
-            db.execute("UPDATE jobs SET trajectory = ?, updated = ? WHERE id = ?",
-                       (_blob(blob), time.time(), job_id))
+                raise QueueError(f"job {job_id} is {job.state}: a trajectory is stored only while planning or ready")
+            db.execute("UPDATE jobs SET trajectory = ?, updated = ? WHERE id = ?", (_blob(blob), time.time(), job_id))
 
     def load_trajectory(self, job_id: int) -> bytes | None:
         """The stored trajectory bytes, or ``None``; raises :class:`JobNotFound`."""
@@ -564,10 +608,14 @@ class CourseQueue:
         (what status shows), without reading the whole table."""
         marks = ", ".join("?" * len(FINAL_STATES))
         fin = sorted(FINAL_STATES)
-        act = self._read(f"SELECT {_JOB_COLUMNS} FROM jobs WHERE state NOT IN ({marks}) "
-                         "ORDER BY position, id LIMIT ?", (*fin, int(pending)))
-        done = self._read(f"SELECT {_JOB_COLUMNS} FROM jobs WHERE state IN ({marks}) "
-                          "ORDER BY updated DESC, id DESC LIMIT ?", (*fin, int(final)))
+        act = self._read(
+            f"SELECT {_JOB_COLUMNS} FROM jobs WHERE state NOT IN ({marks}) ORDER BY position, id LIMIT ?",
+            (*fin, int(pending)),
+        )
+        done = self._read(
+            f"SELECT {_JOB_COLUMNS} FROM jobs WHERE state IN ({marks}) ORDER BY updated DESC, id DESC LIMIT ?",
+            (*fin, int(final)),
+        )
         return [_job(r) for r in act] + [_job(r) for r in reversed(done)]
 
     def cancel(self, ids: int | Iterable[int] | str, reason: str = "cancelled by operator") -> list[int]:
@@ -580,9 +628,12 @@ class CourseQueue:
                 if ids != "all queued":
                     raise QueueError(f"cancel() takes job ids or 'all queued', not {ids!r}")
                 marks = ", ".join("?" * len(PENDING_STATES))
-                jobs = [_job(r) for r in db.execute(
-                    f"SELECT {_JOB_COLUMNS} FROM jobs WHERE state IN ({marks}) ORDER BY position",
-                    PENDING_STATES)]
+                jobs = [
+                    _job(r)
+                    for r in db.execute(
+                        f"SELECT {_JOB_COLUMNS} FROM jobs WHERE state IN ({marks}) ORDER BY position", PENDING_STATES
+                    )
+                ]
             else:
                 id_list = [ids] if isinstance(ids, int) else list(ids)
                 jobs = [self._get(db, i) for i in id_list]
@@ -594,19 +645,19 @@ class CourseQueue:
                 self._transition(db, j, CANCELLED, reason, {}, now)
         return [j.id for j in jobs]
 
-    def cancel_some(self, ids: Sequence[int], reason: str = "cancelled by operator",
-                    chunk: int = 25) -> "CancelResult":
+    def cancel_some(self, ids: Sequence[int], reason: str = "cancelled by operator", chunk: int = 25) -> "CancelResult":
         """Cancel each of ``ids`` that has not started; say why for each of the others (unknown,
         executing, finished). Not all or none; transactions of at most ``chunk`` jobs."""
         out = CancelResult()
         ids = list(dict.fromkeys(int(i) for i in ids))
         for k in range(0, len(ids), max(1, int(chunk))):
-            part = ids[k:k + chunk]
+            part = ids[k : k + chunk]
             now = time.time()
             with self._tx() as db:
                 marks = ", ".join("?" * len(part))
-                found = {r[0]: _job(r) for r in db.execute(
-                    f"SELECT {_JOB_COLUMNS} FROM jobs WHERE id IN ({marks})", part)}
+                found = {
+                    r[0]: _job(r) for r in db.execute(f"SELECT {_JOB_COLUMNS} FROM jobs WHERE id IN ({marks})", part)
+                }
                 for i in part:
                     j = found.get(i)
                     if j is None:
@@ -630,15 +681,19 @@ class CourseQueue:
         """Remember how far an executing job got (arc length s, m), so that a daemon that dies
         mid-course still leaves a record of where: kept in ``interrupted_at_s``."""
         with self._tx() as db:
-            db.execute("UPDATE jobs SET interrupted_at_s = ?, updated = ? WHERE id = ? AND state = ?",
-                       (float(s), time.time(), job_id, EXECUTING))
+            db.execute(
+                "UPDATE jobs SET interrupted_at_s = ?, updated = ? WHERE id = ? AND state = ?",
+                (float(s), time.time(), job_id, EXECUTING),
+            )
 
     def locate_interrupted(self, job_id: int, s: float, reason: str) -> None:
         """Where an interrupted job's robot really stopped (arc length s, m), found when RSI came
         back: replaces the position the restart kept and the job's reason (history keeps both)."""
         with self._tx() as db:
-            db.execute("UPDATE jobs SET interrupted_at_s = ?, reason = ?, updated = ? WHERE id = ? AND state = ?",
-                       (float(s), reason, time.time(), job_id, INTERRUPTED))
+            db.execute(
+                "UPDATE jobs SET interrupted_at_s = ?, reason = ?, updated = ? WHERE id = ? AND state = ?",
+                (float(s), reason, time.time(), job_id, INTERRUPTED),
+            )
 
     def recover_after_restart(self) -> list[Job]:
         """Call once when the daemon starts, before executing anything.
@@ -650,10 +705,13 @@ class CourseQueue:
         now = time.time()
         changed = []
         with self._tx() as db:
-            for state, new, reason in ((EXECUTING, INTERRUPTED, RESTART_REASON),
-                                       (PLANNING, QUEUED, RESTART_PLANNING_REASON)):
-                for r in db.execute(f"SELECT {_JOB_COLUMNS} FROM jobs WHERE state = ? "
-                                    "ORDER BY position", (state,)).fetchall():
+            for state, new, reason in (
+                (EXECUTING, INTERRUPTED, RESTART_REASON),
+                (PLANNING, QUEUED, RESTART_PLANNING_REASON),
+            ):
+                for r in db.execute(
+                    f"SELECT {_JOB_COLUMNS} FROM jobs WHERE state = ? ORDER BY position", (state,)
+                ).fetchall():
                     job = _job(r)
                     why = reason
                     if state == EXECUTING and job.interrupted_at_s is not None:
@@ -683,8 +741,7 @@ def _rebuild_jobs(db: sqlite3.Connection) -> None:
     seq = db.execute("SELECT seq FROM sqlite_sequence WHERE name = 'jobs'").fetchone()
     db.execute("DROP TABLE IF EXISTS jobs_migrating")
     db.execute(_JOBS_TABLE.format(name="jobs_migrating"))
-    common = ", ".join(c for c in (r[1] for r in db.execute("PRAGMA table_info(jobs_migrating)"))
-                       if c in old_cols)
+    common = ", ".join(c for c in (r[1] for r in db.execute("PRAGMA table_info(jobs_migrating)")) if c in old_cols)
     db.execute(f"INSERT INTO jobs_migrating ({common}) SELECT {common} FROM jobs")
     db.execute("DROP TABLE jobs")
     db.execute("ALTER TABLE jobs_migrating RENAME TO jobs")

@@ -25,8 +25,13 @@ from layla_planner.verify import polyline_distance
 from .estimator import smooth_record, tcp_speeds
 from .stream import DEPOSIT, PHASE_NAMES
 
-CSV_HEADER = ("t,ipoc,phase," + ",".join(f"cmd_a{i}" for i in range(1, 7)) + ","
-              + ",".join(f"act_a{i}" for i in range(1, 7)) + ",latency_us,delay,s,laser")
+CSV_HEADER = (
+    "t,ipoc,phase,"
+    + ",".join(f"cmd_a{i}" for i in range(1, 7))
+    + ","
+    + ",".join(f"act_a{i}" for i in range(1, 7))
+    + ",latency_us,delay,s,laser"
+)
 
 
 def record_paths(directory: Path, layer: int, course: int, job_id: int) -> tuple[Path, Path]:
@@ -51,9 +56,13 @@ def read_course_csv(csv_path: str | Path, need: tuple[str, ...] = ("t", "ipoc", 
     for i, name in enumerate(head):
         try:
             vals = [r[i] for r in rows]
-            out[name] = (np.array(vals, dtype=str) if name == "phase" else
-                         np.array(vals, dtype=np.float64).astype(np.int64) if name in ("ipoc", "delay") else
-                         np.array(vals, dtype=np.float64))
+            out[name] = (
+                np.array(vals, dtype=str)
+                if name == "phase"
+                else np.array(vals, dtype=np.float64).astype(np.int64)
+                if name in ("ipoc", "delay")
+                else np.array(vals, dtype=np.float64)
+            )
         except (IndexError, ValueError) as e:
             raise ValueError(f"{csv_path}: malformed row in column {name!r}: {e}") from None
     return out
@@ -67,14 +76,27 @@ def append_record_rows(csv_path: Path, rows: dict[str, np.ndarray], t0_ipoc: int
     ipoc = rows["ipoc"]
     t = (ipoc - t0_ipoc) / 1000.0
     zero = np.zeros(len(ipoc))
-    cols = np.column_stack((t, rows["cmd"], rows["act"], rows["lat"] / 1e3, rows.get("delay", zero),
-                            rows.get("s", zero), rows.get("laser", zero))).tolist()  # Python floats: repr is exact
+    cols = np.column_stack(
+        (
+            t,
+            rows["cmd"],
+            rows["act"],
+            rows["lat"] / 1e3,
+            rows.get("delay", zero),
+            rows.get("s", zero),
+            rows.get("laser", zero),
+        )
+    ).tolist()  # Python floats: repr is exact
     names = [PHASE_NAMES[p] for p in rows["phase"].tolist()]
     with open(csv_path, "a" if not header else "w") as f:
         if header:
             f.write(CSV_HEADER + "\n")
-        f.write("".join(f"{r[0]!r},{ip},{ph}," + ",".join(map(repr, r[1:13])) + f",{r[13]!r},{int(r[14])},"
-                        f"{r[15]!r},{r[16]!r}\n" for r, ip, ph in zip(cols, ipoc.tolist(), names)))
+        f.write(
+            "".join(
+                f"{r[0]!r},{ip},{ph}," + ",".join(map(repr, r[1:13])) + f",{r[13]!r},{int(r[14])},{r[15]!r},{r[16]!r}\n"
+                for r, ip, ph in zip(cols, ipoc.tolist(), names)
+            )
+        )
         f.flush()
         os.fsync(f.fileno())
     return len(ipoc)
@@ -102,14 +124,30 @@ class TickRecorder:
         if old is not None:
             n = self.n
             ipoc[:n], phase[:n], seg[:n], idx[:n] = self.ipoc[:n], self.phase[:n], self.seg[:n], self.idx[:n]
-            act[:n], cmd[:n], lat[:n], s[:n], delay[:n] = (self.act[:n], self.cmd[:n], self.lat[:n],
-                                                          self.s[:n], self.delay[:n])
+            act[:n], cmd[:n], lat[:n], s[:n], delay[:n] = (
+                self.act[:n],
+                self.cmd[:n],
+                self.lat[:n],
+                self.s[:n],
+                self.delay[:n],
+            )
             laser[:n] = self.laser[:n]
         self.ipoc, self.phase, self.seg, self.idx = ipoc, phase, seg, idx
         self.act, self.cmd, self.lat, self.s, self.delay, self.laser = act, cmd, lat, s, delay, laser
 
-    def add(self, ipoc: int, act, cmd, phase: int, seg_id: int, index: int, s: float, latency_ns: int,
-            delay: int, laser: float = 0.0) -> None:
+    def add(
+        self,
+        ipoc: int,
+        act,
+        cmd,
+        phase: int,
+        seg_id: int,
+        index: int,
+        s: float,
+        latency_ns: int,
+        delay: int,
+        laser: float = 0.0,
+    ) -> None:
         n = self.n
         if n >= len(self.ipoc):
             self._alloc(2 * len(self.ipoc))
@@ -129,8 +167,10 @@ class TickRecorder:
         """Copies of the columns of rows [start, stop); ``act`` converted to rad (it is stored
         as the robot sent it, in degrees)."""
         stop = self.n if stop is None else stop
-        out = {k: getattr(self, k)[start:stop].copy()
-               for k in ("ipoc", "cmd", "phase", "seg", "idx", "s", "lat", "delay", "laser")}
+        out = {
+            k: getattr(self, k)[start:stop].copy()
+            for k in ("ipoc", "cmd", "phase", "seg", "idx", "s", "lat", "delay", "laser")
+        }
         out["act"] = np.radians(self.act[start:stop])
         return out
 
@@ -139,7 +179,7 @@ class TickRecorder:
         n = self.n - keep_from
         for k in ("ipoc", "act", "cmd", "phase", "seg", "idx", "s", "lat", "delay", "laser"):
             a = getattr(self, k)
-            a[:n] = a[keep_from:self.n]
+            a[:n] = a[keep_from : self.n]
         self.n = n
         return keep_from
 
@@ -211,18 +251,40 @@ def summarise_latency(lat_ns: np.ndarray) -> dict[str, float]:
         return {"latency_p50_us": 0.0, "latency_p99_us": 0.0, "latency_p999_us": 0.0, "latency_max_us": 0.0}
     us = lat_ns / 1e3
     p = np.percentile(us, [50, 99, 99.9])
-    return {"latency_p50_us": float(p[0]), "latency_p99_us": float(p[1]), "latency_p999_us": float(p[2]),
-            "latency_max_us": float(us.max())}
+    return {
+        "latency_p50_us": float(p[0]),
+        "latency_p99_us": float(p[1]),
+        "latency_p999_us": float(p[2]),
+        "latency_max_us": float(us.max()),
+    }
 
 
-def write_course_record(directory: Path, rows: dict[str, np.ndarray], *, job_id: int, source: str,
-                        layer: int, course: int, outcome: str, reason: str, started: float,
-                        finished: float, planned_speed: float, robot: RobotModel, tcp: np.ndarray,
-                        cycle_ms: int = 4, interrupted_at_s: float | None = None,
-                        tolerance: ToleranceConfig | None = None, written: int = 0,
-                        normals_source: str = "", repairs: list[str] | None = None,
-                        reversed: bool | None = None, cell: str = "", trajectory_digest: str = "",
-                        repair: bool = False) -> CourseSummary:
+def write_course_record(
+    directory: Path,
+    rows: dict[str, np.ndarray],
+    *,
+    job_id: int,
+    source: str,
+    layer: int,
+    course: int,
+    outcome: str,
+    reason: str,
+    started: float,
+    finished: float,
+    planned_speed: float,
+    robot: RobotModel,
+    tcp: np.ndarray,
+    cycle_ms: int = 4,
+    interrupted_at_s: float | None = None,
+    tolerance: ToleranceConfig | None = None,
+    written: int = 0,
+    normals_source: str = "",
+    repairs: list[str] | None = None,
+    reversed: bool | None = None,
+    cell: str = "",
+    trajectory_digest: str = "",
+    repair: bool = False,
+) -> CourseSummary:
     """Write the CSV and JSON of one course from its recorded rows; returns the summary.
 
     A course laid completely (``outcome`` "done") is judged against ``tolerance``: its
@@ -235,8 +297,9 @@ def write_course_record(directory: Path, rows: dict[str, np.ndarray], *, job_id:
     dt = cycle_ms / 1000.0
     ipoc = rows["ipoc"]
     if n > written or not written:
-        append_record_rows(csv_path, {k: v[written:] for k, v in rows.items()}, int(ipoc[0]) if n else 0,
-                           header=not written)
+        append_record_rows(
+            csv_path, {k: v[written:] for k, v in rows.items()}, int(ipoc[0]) if n else 0, header=not written
+        )
     dep = rows["phase"] == DEPOSIT
     meas = np.zeros(0)
     if n >= 8:
@@ -252,17 +315,42 @@ def write_course_record(directory: Path, rows: dict[str, np.ndarray], *, job_id:
     # late cycles as the robot counted them between our rows: its Delay (late cycles in a row),
     # at most the cycles since the previous row (the rule of RsiEndpoint.datagram_received)
     robot_late = int(np.sum(np.minimum(rows["delay"][1:].astype(np.int64), gaps // cycle_ms))) if n > 1 else 0
-    deviations, share, path_err = judge(rows, meas, speed_index=np.flatnonzero(dep & edge) if n >= 8 else None,
-                                        planned_speed=planned_speed, tc=tc, ta=ta, tol=tol)
+    deviations, share, path_err = judge(
+        rows,
+        meas,
+        speed_index=np.flatnonzero(dep & edge) if n >= 8 else None,
+        planned_speed=planned_speed,
+        tc=tc,
+        ta=ta,
+        tol=tol,
+    )
     if outcome == "done" and n and not dep.any():
         deviations.append("no deposit ticks were streamed")
     if outcome == "done" and deviations:
         outcome = "deviated"
     summary = CourseSummary(
-        job_id=job_id, source=source, layer=layer, course=course, outcome=outcome, reason=reason,
-        reversed=reversed, cell=cell, cycle_ms=cycle_ms, trajectory_digest=trajectory_digest, repair=repair,
-        deviations=deviations, normals_source=normals_source, repairs=list(repairs or []), speed_in_tolerance=share, path_error_max=path_err, robot_late=robot_late,
-        started=started, finished=finished, ticks=n, deposit_ticks=int(dep.sum()), planned_speed=planned_speed,
+        job_id=job_id,
+        source=source,
+        layer=layer,
+        course=course,
+        outcome=outcome,
+        reason=reason,
+        reversed=reversed,
+        cell=cell,
+        cycle_ms=cycle_ms,
+        trajectory_digest=trajectory_digest,
+        repair=repair,
+        deviations=deviations,
+        normals_source=normals_source,
+        repairs=list(repairs or []),
+        speed_in_tolerance=share,
+        path_error_max=path_err,
+        robot_late=robot_late,
+        started=started,
+        finished=finished,
+        ticks=n,
+        deposit_ticks=int(dep.sum()),
+        planned_speed=planned_speed,
         measured_speed_mean=float(meas.mean()) if meas.size else 0.0,
         measured_speed_min=float(meas.min()) if meas.size else 0.0,
         measured_speed_max=float(meas.max()) if meas.size else 0.0,
@@ -271,8 +359,11 @@ def write_course_record(directory: Path, rows: dict[str, np.ndarray], *, job_id:
         tcp_tracking_error_max=float(np.linalg.norm(tc - ta, axis=1).max()) if n else 0.0,
         interrupted_at_s=interrupted_at_s,
         late_replies=int(np.sum(rows["lat"] > cycle_ms * 1_000_000)),
-        ipoc_gaps=int(np.sum(gaps > cycle_ms)), max_delay=int(rows["delay"].max()) if n else 0,
-        csv=str(csv_path), **summarise_latency(rows["lat"]))
+        ipoc_gaps=int(np.sum(gaps > cycle_ms)),
+        max_delay=int(rows["delay"].max()) if n else 0,
+        csv=str(csv_path),
+        **summarise_latency(rows["lat"]),
+    )
     json_path.write_text(json.dumps(msgspec.to_builtins(summary), indent=2))
     return summary
 
@@ -309,8 +400,16 @@ def where_the_record_ends(csv_path: Path, tail_bytes: int = 64_000) -> float | N
     return float(a[int(np.argmin(d)), 12])
 
 
-def judge(rows: dict[str, np.ndarray], meas: np.ndarray, *, speed_index: np.ndarray | None, planned_speed: float,
-          tc: np.ndarray, ta: np.ndarray, tol: ToleranceConfig) -> tuple[list[str], float, float]:
+def judge(
+    rows: dict[str, np.ndarray],
+    meas: np.ndarray,
+    *,
+    speed_index: np.ndarray | None,
+    planned_speed: float,
+    tc: np.ndarray,
+    ta: np.ndarray,
+    tol: ToleranceConfig,
+) -> tuple[list[str], float, float]:
     """Deviations of a laid course from the tolerances: ``(messages, share of deposit ticks with
     the speed in tolerance, path error max (m))``. ``meas`` is the measured TCP speed (m/s) at
     the rows ``speed_index``; ``tc``/``ta`` commanded and actual TCP positions (n, 3), m."""
@@ -324,22 +423,27 @@ def judge(rows: dict[str, np.ndarray], meas: np.ndarray, *, speed_index: np.ndar
             bad = speed_index[~ok]
             s_bad = rows["s"][bad] * 1e3
             worst = int(np.argmax(np.abs(meas - planned_speed)))
-            out.append(f"laydown speed within ±{100 * tol.speed_rel:g} % on {100 * share:.1f} % of the deposit "
-                       f"(tolerance {100 * tol.speed_share:g} %): off between {s_bad.min():.1f} and "
-                       f"{s_bad.max():.1f} mm, worst {meas[worst] * 1e3:.1f} mm/s (planned "
-                       f"{planned_speed * 1e3:.1f}) at {rows['s'][speed_index[worst]] * 1e3:.1f} mm")
+            out.append(
+                f"laydown speed within ±{100 * tol.speed_rel:g} % on {100 * share:.1f} % of the deposit "
+                f"(tolerance {100 * tol.speed_share:g} %): off between {s_bad.min():.1f} and "
+                f"{s_bad.max():.1f} mm, worst {meas[worst] * 1e3:.1f} mm/s (planned "
+                f"{planned_speed * 1e3:.1f}) at {rows['s'][speed_index[worst]] * 1e3:.1f} mm"
+            )
     if dep.sum() >= 2:
         d = polyline_distance(ta[dep], tc)  # against the whole commanded path: the servo lag slides along it
         path_err = float(d.max())
         if path_err > tol.path_error:
             k = np.flatnonzero(dep)[int(np.argmax(d))]
-            out.append(f"path error {path_err * 1e3:.2f} mm (tolerance {tol.path_error * 1e3:g} mm) at "
-                       f"{rows['s'][k] * 1e3:.1f} mm")
+            out.append(
+                f"path error {path_err * 1e3:.2f} mm (tolerance {tol.path_error * 1e3:g} mm) at "
+                f"{rows['s'][k] * 1e3:.1f} mm"
+            )
     return out, share, path_err
 
 
-def write_course_record_by_name(directory: Path, rows: dict[str, np.ndarray], *, robot_name: str,
-                                acc_max, jerk_max, **kw) -> CourseSummary:
+def write_course_record_by_name(
+    directory: Path, rows: dict[str, np.ndarray], *, robot_name: str, acc_max, jerk_max, **kw
+) -> CourseSummary:
     """:func:`write_course_record` for a worker process: the robot model is loaded there by name
     (the daemon writes records in a separate process, so the Kalman smoother's Python loops
     never compete with the reply path for the GIL)."""

@@ -28,8 +28,16 @@ from layla_planner.robot import AXES, RobotModel
 from layla_planner.timing import tick_usage
 from layla_planner.trajectory import PHASES, Trajectory
 
-__all__ = ["SafetyFault", "CommandCheck", "validate_trajectory", "check_commands", "AXES",
-           "RATE_TOL", "POSITION_TOL", "SUPPORTED_VERSIONS"]
+__all__ = [
+    "SafetyFault",
+    "CommandCheck",
+    "validate_trajectory",
+    "check_commands",
+    "AXES",
+    "RATE_TOL",
+    "POSITION_TOL",
+    "SUPPORTED_VERSIONS",
+]
 
 #: Relative tolerance on the velocity, acceleration and jerk limits.
 RATE_TOL = 1e-6
@@ -90,8 +98,9 @@ def _per_tick_joint(mask: np.ndarray, fmt, kind: str) -> list[str]:
     return _limited([fmt(int(k), int(j)) for k, j in idx[:MAX_PER_KIND]], kind, len(idx))
 
 
-def validate_trajectory(traj: Trajectory, robot: RobotModel, *, dt: float = 0.004,
-                        start: np.ndarray | None = None, start_tol: float = 1e-3) -> list[str]:
+def validate_trajectory(
+    traj: Trajectory, robot: RobotModel, *, dt: float = 0.004, start: np.ndarray | None = None, start_tol: float = 1e-3
+) -> list[str]:
     """Every problem of a course trajectory that makes it unsafe or unusable (empty list = ok).
 
     Args:
@@ -113,8 +122,10 @@ def validate_trajectory(traj: Trajectory, robot: RobotModel, *, dt: float = 0.00
     if not isinstance(traj, Trajectory):
         return [f"not a trajectory: got {type(traj).__name__}"]
     if traj.version not in SUPPORTED_VERSIONS:
-        problems.append(f"trajectory version {traj.version} is not supported (known: "
-                        f"{', '.join(map(str, sorted(SUPPORTED_VERSIONS)))})")
+        problems.append(
+            f"trajectory version {traj.version} is not supported (known: "
+            f"{', '.join(map(str, sorted(SUPPORTED_VERSIONS)))})"
+        )
     if traj.robot and traj.robot != robot.name:
         problems.append(f"trajectory was planned for robot '{traj.robot}', this cell has '{robot.name}'")
     if not (isinstance(traj.dt, (int, float)) and abs(float(traj.dt) - dt) <= 1e-9):
@@ -123,10 +134,15 @@ def validate_trajectory(traj: Trajectory, robot: RobotModel, *, dt: float = 0.00
     if not isinstance(n, int) or n < 2:
         problems.append(f"n = {n!r}: a trajectory needs at least 2 ticks")
         return problems
-    sizes = {"q": (len(traj.q), n * 6 * 8), "phase": (len(traj.phase), n),
-             "s": (len(traj.s), n * 8), "laser": (len(traj.laser), n * 8)}
-    bad_sizes = [f"{name} has {got} bytes, expected {want} for n = {n}"
-                 for name, (got, want) in sizes.items() if got != want]
+    sizes = {
+        "q": (len(traj.q), n * 6 * 8),
+        "phase": (len(traj.phase), n),
+        "s": (len(traj.s), n * 8),
+        "laser": (len(traj.laser), n * 8),
+    }
+    bad_sizes = [
+        f"{name} has {got} bytes, expected {want} for n = {n}" for name, (got, want) in sizes.items() if got != want
+    ]
     if bad_sizes:
         return problems + bad_sizes  # the arrays cannot be read; nothing else can be checked
 
@@ -136,24 +152,37 @@ def validate_trajectory(traj: Trajectory, robot: RobotModel, *, dt: float = 0.00
     laser = traj.laser_array()
 
     finite_q = np.isfinite(q)
-    problems += _per_tick_joint(~finite_q, lambda k, j: f"tick {k} {AXES[j]}: joint value "
-                                f"{q[k, j]!r} is not finite", "joint value")
+    problems += _per_tick_joint(
+        ~finite_q, lambda k, j: f"tick {k} {AXES[j]}: joint value {q[k, j]!r} is not finite", "joint value"
+    )
     for name, arr in (("arc length s", s), ("laser", laser)):
         bad = np.flatnonzero(~np.isfinite(arr))
-        problems += _limited([f"tick {k}: {name} {arr[k]!r} is not finite" for k in bad[:MAX_PER_KIND]],
-                             name, len(bad))
+        problems += _limited([f"tick {k}: {name} {arr[k]!r} is not finite" for k in bad[:MAX_PER_KIND]], name, len(bad))
     bad = np.flatnonzero(phase > 2)
-    problems += _limited([f"tick {k}: phase code {int(phase[k])} is not one of 0, 1, 2 "
-                          f"({', '.join(PHASES)})" for k in bad[:MAX_PER_KIND]], "phase", len(bad))
+    problems += _limited(
+        [
+            f"tick {k}: phase code {int(phase[k])} is not one of 0, 1, 2 ({', '.join(PHASES)})"
+            for k in bad[:MAX_PER_KIND]
+        ],
+        "phase",
+        len(bad),
+    )
     with np.errstate(invalid="ignore"):
         bad = np.flatnonzero((laser < 0.0) | (laser > 1.0))
-    problems += _limited([f"tick {k}: laser {laser[k]:g} is outside [0, 1]" for k in bad[:MAX_PER_KIND]],
-                         "laser", len(bad))
+    problems += _limited(
+        [f"tick {k}: laser {laser[k]:g} is outside [0, 1]" for k in bad[:MAX_PER_KIND]], "laser", len(bad)
+    )
     with np.errstate(invalid="ignore"):
         ds = np.diff(s)
         bad = np.flatnonzero(ds < -S_TOL) + 1
-    problems += _limited([f"tick {k}: arc length s goes back from {s[k - 1] * 1e3:.4f} mm to "
-                          f"{s[k] * 1e3:.4f} mm" for k in bad[:MAX_PER_KIND]], "arc length", len(bad))
+    problems += _limited(
+        [
+            f"tick {k}: arc length s goes back from {s[k - 1] * 1e3:.4f} mm to {s[k] * 1e3:.4f} mm"
+            for k in bad[:MAX_PER_KIND]
+        ],
+        "arc length",
+        len(bad),
+    )
 
     lo, hi = robot.lower, robot.upper
     with np.errstate(invalid="ignore"):
@@ -162,13 +191,16 @@ def validate_trajectory(traj: Trajectory, robot: RobotModel, *, dt: float = 0.00
     deg = np.degrees
     problems += _per_tick_joint(
         below | above,
-        lambda k, j: (f"tick {k} {AXES[j]}: position {deg(q[k, j]):.4f}° is beyond the "
-                      f"{'lower' if below[k, j] else 'upper'} limit "
-                      f"{deg(lo[j] if below[k, j] else hi[j]):.4f}°"), "position")
+        lambda k, j: (
+            f"tick {k} {AXES[j]}: position {deg(q[k, j]):.4f}° is beyond the "
+            f"{'lower' if below[k, j] else 'upper'} limit "
+            f"{deg(lo[j] if below[k, j] else hi[j]):.4f}°"
+        ),
+        "position",
+    )
 
     if finite_q.all():
-        limits = (np.asarray(robot.vel_max, float), np.asarray(robot.acc_max, float),
-                  np.asarray(robot.jerk_max, float))
+        limits = (np.asarray(robot.vel_max, float), np.asarray(robot.acc_max, float), np.asarray(robot.jerk_max, float))
         usage = tick_usage(q, dt, *limits)  # (3, n, 6), |x| / limit at the newest sample
         for i in range(3):
             over = usage[i] > 1.0 + RATE_TOL
@@ -176,10 +208,13 @@ def validate_trajectory(traj: Trajectory, robot: RobotModel, *, dt: float = 0.00
                 continue
             problems += _per_tick_joint(
                 over,
-                lambda k, j, i=i: (f"tick {k} {AXES[j]}: {_KINDS[i]} "
-                                   f"{deg(usage[i, k, j] * limits[i][j]):.4g} {_UNITS[i]} exceeds the limit "
-                                   f"{deg(limits[i][j]):.4g} {_UNITS[i]} ({100 * usage[i, k, j]:.0f} %)"),
-                _KINDS[i])
+                lambda k, j, i=i: (
+                    f"tick {k} {AXES[j]}: {_KINDS[i]} "
+                    f"{deg(usage[i, k, j] * limits[i][j]):.4g} {_UNITS[i]} exceeds the limit "
+                    f"{deg(limits[i][j]):.4g} {_UNITS[i]} ({100 * usage[i, k, j]:.0f} %)"
+                ),
+                _KINDS[i],
+            )
     else:
         problems.append("velocity, acceleration and jerk not checked: joint values are not all finite")
 
@@ -187,14 +222,22 @@ def validate_trajectory(traj: Trajectory, robot: RobotModel, *, dt: float = 0.00
         st = np.asarray(start, float).reshape(6)
         off = np.abs(q[0] - st)
         bad = np.flatnonzero(~(off <= start_tol))
-        problems += [f"tick 0 {AXES[j]}: starts at {deg(q[0, j]):.4f}° but the robot is at "
-                     f"{deg(st[j]):.4f}° ({deg(off[j]):.4f}° apart, tolerance {deg(start_tol):.4f}°)"
-                     for j in bad]
+        problems += [
+            f"tick 0 {AXES[j]}: starts at {deg(q[0, j]):.4f}° but the robot is at "
+            f"{deg(st[j]):.4f}° ({deg(off[j]):.4f}° apart, tolerance {deg(start_tol):.4f}°)"
+            for j in bad
+        ]
     return problems
 
 
-def check_commands(q_cmd: np.ndarray, q_prev: np.ndarray, robot: RobotModel, rsi_start: np.ndarray,
-                   axiscorr_rad: float | np.ndarray, dt: float = 0.004) -> CommandCheck:
+def check_commands(
+    q_cmd: np.ndarray,
+    q_prev: np.ndarray,
+    robot: RobotModel,
+    rsi_start: np.ndarray,
+    axiscorr_rad: float | np.ndarray,
+    dt: float = 0.004,
+) -> CommandCheck:
     """Check a block of joint commands before it is queued for streaming.
 
     Args:
@@ -216,17 +259,18 @@ def check_commands(q_cmd: np.ndarray, q_prev: np.ndarray, robot: RobotModel, rsi
     q = np.asarray(q_cmd, float)
     prev = np.asarray(q_prev, float)
     if q.ndim != 2 or q.shape[1] != 6 or prev.shape != (3, 6):
-        return CommandCheck(False, 0, f"bad command block shapes: q_cmd {q.shape}, q_prev {prev.shape} "
-                                      "(need (K, 6) and (3, 6))")
+        return CommandCheck(
+            False, 0, f"bad command block shapes: q_cmd {q.shape}, q_prev {prev.shape} (need (K, 6) and (3, 6))"
+        )
     if len(q) == 0:
         return CommandCheck(True)
     start = np.asarray(rsi_start, float).reshape(6)
     win = np.broadcast_to(np.asarray(axiscorr_rad, float), (6,))
     qq = np.concatenate((prev, q))
     with np.errstate(invalid="ignore"):
-        v = np.diff(qq, axis=0) / dt            # rows 2.. (K+2): v[r] ends at qq[r+1]
-        a = np.diff(v, axis=0) / dt             # a[r] ends at qq[r+2]
-        j = np.diff(a, axis=0) / dt             # j[r] ends at qq[r+3] = q[r]
+        v = np.diff(qq, axis=0) / dt  # rows 2.. (K+2): v[r] ends at qq[r+1]
+        a = np.diff(v, axis=0) / dt  # a[r] ends at qq[r+2]
+        j = np.diff(a, axis=0) / dt  # j[r] ends at qq[r+3] = q[r]
         v, a = v[2:], a[1:]
         corr = q - start
         deg = np.degrees
@@ -234,26 +278,44 @@ def check_commands(q_cmd: np.ndarray, q_prev: np.ndarray, robot: RobotModel, rsi
         vmax, amax, jmax = (np.asarray(x, float) for x in (robot.vel_max, robot.acc_max, robot.jerk_max))
         # checks in order of precedence at one tick; each (K, 6) bool and a message maker
         checks = (
-            (~np.isfinite(q) | ~np.isfinite(v) | ~np.isfinite(a) | ~np.isfinite(j),
-             lambda k, i: f"command {k} {AXES[i]}: value {q[k, i]!r} is not finite"),
-            (q < lo - POSITION_TOL,
-             lambda k, i: f"command {k} {AXES[i]}: {deg(q[k, i]):.4f}° is below the lower limit "
-                          f"{deg(lo[i]):.4f}°"),
-            (q > hi + POSITION_TOL,
-             lambda k, i: f"command {k} {AXES[i]}: {deg(q[k, i]):.4f}° is above the upper limit "
-                          f"{deg(hi[i]):.4f}°"),
-            (np.abs(corr) > win + POSITION_TOL,
-             lambda k, i: f"command {k} {AXES[i]}: correction {deg(corr[k, i]):+.4f}° from the RSI "
-                          f"start {deg(start[i]):.4f}° is outside the AXISCORR window ±{deg(win[i]):.4f}°"),
-            (np.abs(v) > vmax * (1.0 + RATE_TOL),
-             lambda k, i: f"command {k} {AXES[i]}: velocity {deg(v[k, i]):.4g} °/s exceeds the "
-                          f"limit {deg(vmax[i]):.4g} °/s"),
-            (np.abs(a) > amax * (1.0 + RATE_TOL),
-             lambda k, i: f"command {k} {AXES[i]}: acceleration {deg(a[k, i]):.4g} °/s² exceeds "
-                          f"the limit {deg(amax[i]):.4g} °/s²"),
-            (np.abs(j) > jmax * (1.0 + RATE_TOL),
-             lambda k, i: f"command {k} {AXES[i]}: jerk {deg(j[k, i]):.4g} °/s³ exceeds the "
-                          f"limit {deg(jmax[i]):.4g} °/s³"),
+            (
+                ~np.isfinite(q) | ~np.isfinite(v) | ~np.isfinite(a) | ~np.isfinite(j),
+                lambda k, i: f"command {k} {AXES[i]}: value {q[k, i]!r} is not finite",
+            ),
+            (
+                q < lo - POSITION_TOL,
+                lambda k, i: f"command {k} {AXES[i]}: {deg(q[k, i]):.4f}° is below the lower limit {deg(lo[i]):.4f}°",
+            ),
+            (
+                q > hi + POSITION_TOL,
+                lambda k, i: f"command {k} {AXES[i]}: {deg(q[k, i]):.4f}° is above the upper limit {deg(hi[i]):.4f}°",
+            ),
+            (
+                np.abs(corr) > win + POSITION_TOL,
+                lambda k, i: (
+                    f"command {k} {AXES[i]}: correction {deg(corr[k, i]):+.4f}° from the RSI "
+                    f"start {deg(start[i]):.4f}° is outside the AXISCORR window ±{deg(win[i]):.4f}°"
+                ),
+            ),
+            (
+                np.abs(v) > vmax * (1.0 + RATE_TOL),
+                lambda k, i: (
+                    f"command {k} {AXES[i]}: velocity {deg(v[k, i]):.4g} °/s exceeds the limit {deg(vmax[i]):.4g} °/s"
+                ),
+            ),
+            (
+                np.abs(a) > amax * (1.0 + RATE_TOL),
+                lambda k, i: (
+                    f"command {k} {AXES[i]}: acceleration {deg(a[k, i]):.4g} °/s² exceeds "
+                    f"the limit {deg(amax[i]):.4g} °/s²"
+                ),
+            ),
+            (
+                np.abs(j) > jmax * (1.0 + RATE_TOL),
+                lambda k, i: (
+                    f"command {k} {AXES[i]}: jerk {deg(j[k, i]):.4g} °/s³ exceeds the limit {deg(jmax[i]):.4g} °/s³"
+                ),
+            ),
         )
     first = None
     for mask, _ in checks:

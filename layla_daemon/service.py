@@ -40,8 +40,20 @@ import numpy as np
 from layla_planner import bus
 from layla_planner.notify import Notifier
 from layla_planner.cell import CellConfig
-from layla_planner.messages import (VERSION, CancelRequest, CommandReply, CurrentCourse, Event,
-                                    JobView, MoldData, PlanReply, PlanRequest, ResetRequest, RsiHealth, Status)
+from layla_planner.messages import (
+    VERSION,
+    CancelRequest,
+    CommandReply,
+    CurrentCourse,
+    Event,
+    JobView,
+    MoldData,
+    PlanReply,
+    PlanRequest,
+    ResetRequest,
+    RsiHealth,
+    Status,
+)
 from layla_planner.trajectory import decode
 
 from . import cmdworker
@@ -81,8 +93,13 @@ VERBS = ("enqueue", "queue", "pause", "resume", "abort", "cancel", "reset", "sta
 
 
 class Daemon:
-    def __init__(self, cell: CellConfig, records_root: str | Path | None = None, queue_db: str | Path | None = None,
-                 realtime: int | None = None):
+    def __init__(
+        self,
+        cell: CellConfig,
+        records_root: str | Path | None = None,
+        queue_db: str | Path | None = None,
+        realtime: int | None = None,
+    ):
         self.cell = cell
         self.realtime = realtime
         self.keys = bus.Keys(cell.name)
@@ -131,8 +148,10 @@ class Daemon:
         limit = C.size_limit(verb, self.cell.commands)
 
         def too_big(size: int) -> bytes:
-            why = f"{verb}: message of {size} bytes refused undecoded (at most {limit} bytes; " \
-                  "[commands] max_enqueue_bytes / max_command_bytes in the cell file)"
+            why = (
+                f"{verb}: message of {size} bytes refused undecoded (at most {limit} bytes; "
+                "[commands] max_enqueue_bytes / max_command_bytes in the cell file)"
+            )
             log.warning("refused %s from an unknown peer: %s", verb, why)
             return bus.pack(CommandReply(ok=False, message=why))
 
@@ -166,14 +185,14 @@ class Daemon:
         transactions (:meth:`CourseQueue.enqueue_chunked`)."""
         with self._enqueue_lock:
             ok, why, ids, client = self._cmd_proc.submit(
-                cmdworker.enqueue, str(self.queue_path), payload, self.token, ENQUEUE_CHUNK).result(timeout=300.0)
+                cmdworker.enqueue, str(self.queue_path), payload, self.token, ENQUEUE_CHUNK
+            ).result(timeout=300.0)
         who = C.escape(client, 80) if client else _claimed_client(payload)
         if not ok:
             log.warning("refused enqueue from %s (%s): %s", who, peer, why)
             return CommandReply(ok=False, message=why)
         log.info("enqueue from %s (%s)", who, peer)
-        self.loop.call_soon_threadsafe(self.emit, "enqueued", None,
-                                       f"{len(ids)} course(s): jobs {C.id_ranges(ids)}")
+        self.loop.call_soon_threadsafe(self.emit, "enqueued", None, f"{len(ids)} course(s): jobs {C.id_ranges(ids)}")
         note = ""
         if not self.endpoint.connected:
             note = " (the robot is not connected: they wait until its RSI program runs)"
@@ -191,8 +210,10 @@ class Daemon:
         text = _counts_text(counts)
         total = sum(counts.values())
         if len(jobs) < total:
-            text += f" (showing {len(jobs)} of {total} jobs: the next {QUEUE_REPLY_PENDING} and the last " \
-                    f"{QUEUE_REPLY_FINAL} finished)"
+            text += (
+                f" (showing {len(jobs)} of {total} jobs: the next {QUEUE_REPLY_PENDING} and the last "
+                f"{QUEUE_REPLY_FINAL} finished)"
+            )
         return CommandReply(jobs=[_view(j) for j in jobs], message=text)
 
     async def cmd_pause(self, req) -> CommandReply:
@@ -231,8 +252,10 @@ class Daemon:
             withdraw = getattr(ex, "withdraw", None)
             if withdraw is None:
                 for i in sorted(to_withdraw):
-                    refused[i] = (f"job {i} is already prepared in the stream and this daemon cannot "
-                                  "withdraw it yet: use `layla abort`")
+                    refused[i] = (
+                        f"job {i} is already prepared in the stream and this daemon cannot "
+                        "withdraw it yet: use `layla abort`"
+                    )
             else:
                 done, busy = withdraw(to_withdraw)
                 withdrawn = set(done)
@@ -254,8 +277,10 @@ class Daemon:
             ex.withdraw(again)
         parts = []
         if cancelled:
-            parts.append(f"cancelled {len(cancelled)} job(s): {C.id_ranges(cancelled)}"
-                         + (f" ({len(withdrawn & cancelled)} withdrawn from the stream)" if withdrawn & cancelled else ""))
+            parts.append(
+                f"cancelled {len(cancelled)} job(s): {C.id_ranges(cancelled)}"
+                + (f" ({len(withdrawn & cancelled)} withdrawn from the stream)" if withdrawn & cancelled else "")
+            )
         else:
             parts.append("nothing cancelled" + ("" if wanted else ": no job is waiting"))
         for why in list(refused.values())[:10]:
@@ -264,8 +289,7 @@ class Daemon:
             parts.append(f"… and {len(refused) - 10} more not cancelled")
         if cancelled:
             self.emit("cancelled", None, f"jobs {C.id_ranges(cancelled)}")
-        return CommandReply(ok=not refused, message="; ".join(parts),
-                            ids=sorted(cancelled))
+        return CommandReply(ok=not refused, message="; ".join(parts), ids=sorted(cancelled))
 
     async def _in_cmd_proc(self, fn, *args):
         """``fn(queue_path, *args)`` in the command worker process."""
@@ -282,8 +306,11 @@ class Daemon:
         self.emit(kind, job.id, f"L{job.layer} C{job.course}: {why}")
         if self.cell.commands.after_failed_job == "pause" and not self.executor.paused:
             self.executor.pause()
-            self.emit("paused", job.id, f"paused after job {job.id} failed (after_failed_job = \"pause\"): "
-                                        "`layla resume` to go on")
+            self.emit(
+                "paused",
+                job.id,
+                f'paused after job {job.id} failed (after_failed_job = "pause"): `layla resume` to go on',
+            )
 
     async def planning_task(self) -> None:
         backoff = 0.0
@@ -311,9 +338,18 @@ class Daemon:
             except msgspec.DecodeError as e:
                 await self._fail(job, f"the job's stored mold cannot be read: {C.escape(str(e), 200)}")
                 continue
-            req = PlanRequest(job_id=job.id, source=job.source, layer=job.layer, course=job.course,
-                              reversed=job.reversed, points=points, normals=normals, lines=lines,
-                              mold=mold, repair=repair)
+            req = PlanRequest(
+                job_id=job.id,
+                source=job.source,
+                layer=job.layer,
+                course=job.course,
+                reversed=job.reversed,
+                points=points,
+                normals=normals,
+                lines=lines,
+                mold=mold,
+                repair=repair,
+            )
             try:
                 raw = await asyncio.to_thread(bus.request, self.session, self.keys.plan, bus.pack(req), PLAN_TIMEOUT)
             except bus.BusReplyError as e:  # the planner answered: with an error
@@ -342,29 +378,47 @@ class Daemon:
                 await self._fail(job, C.escape(reply.error, 500) or "the planner failed without a reason")
                 continue
             problems = await self.loop.run_in_executor(
-                record_pool(), partial(check_plan, self.executor.spec, self.cell.rsi.cycle_ms / 1000, reply.trajectory))
+                record_pool(), partial(check_plan, self.executor.spec, self.cell.rsi.cycle_ms / 1000, reply.trajectory)
+            )
             if problems:
                 await self._fail(job, "planner sent an invalid trajectory: " + "; ".join(problems[:3]), "rejected")
                 continue
             # a valid trajectory, but of this course? the reply names it, the geometry proves it
             if reply.job_id != job.id or reply.digest != req.digest():
-                problems = [f"trajectory of another course (the reply is for job {reply.job_id}, waypoint digest "
-                            f"{C.escape(reply.digest, 40) or 'missing'}; asked for job {job.id}, digest {req.digest()})"]
+                problems = [
+                    f"trajectory of another course (the reply is for job {reply.job_id}, waypoint digest "
+                    f"{C.escape(reply.digest, 40) or 'missing'}; asked for job {job.id}, digest {req.digest()})"
+                ]
             else:
                 problems = await self.loop.run_in_executor(
-                    record_pool(), partial(check_course_match, self.cell, reply.trajectory, job.layer, job.course,
-                                           job.reversed, points, lines, repair,
-                                           mold is not None and mold.source != "flat" and normals is None))
+                    record_pool(),
+                    partial(
+                        check_course_match,
+                        self.cell,
+                        reply.trajectory,
+                        job.layer,
+                        job.course,
+                        job.reversed,
+                        points,
+                        lines,
+                        repair,
+                        mold is not None and mold.source != "flat" and normals is None,
+                    ),
+                )
             if problems:
                 await self._fail(job, "planner sent a " + "; ".join(problems[:2]), "rejected")
                 continue
             traj = await asyncio.to_thread(decode, reply.trajectory)
-            await self.db("set_state", job.id, Q.READY,
-                          f"planned: {traj.info.length * 1e3:.0f} mm at {traj.info.laydown_speed:.4f} m/s"
-                          + (f" ({traj.info.speed_limited_by})" if traj.info.speed_limited_by else "")
-                          + (f", normals {traj.info.normals_source}" if traj.info.normals_source else "")
-                          + (f", {len(traj.info.repairs)} export defect(s) repaired" if traj.info.repairs else ""),
-                          trajectory=reply.trajectory)
+            await self.db(
+                "set_state",
+                job.id,
+                Q.READY,
+                f"planned: {traj.info.length * 1e3:.0f} mm at {traj.info.laydown_speed:.4f} m/s"
+                + (f" ({traj.info.speed_limited_by})" if traj.info.speed_limited_by else "")
+                + (f", normals {traj.info.normals_source}" if traj.info.normals_source else "")
+                + (f", {len(traj.info.repairs)} export defect(s) repaired" if traj.info.repairs else ""),
+                trajectory=reply.trajectory,
+            )
             self.executor.wake.set()
 
     def _planner_back(self, backoff: float) -> None:
@@ -383,24 +437,53 @@ class Daemon:
                 i = rec.n - 1
                 ph = int(rec.phase[i])
                 playing = next((g for g in (r.segment, r.stop_segment) if g is not None and g.id == rec.seg[i]), None)
-                cur = CurrentCourse(job_id=r.job.id, layer=r.job.layer, course=r.job.course, source=r.job.source,
-                                    phase=PHASE_NAMES[ph],
-                                    s=float(rec.s[i]), length=r.traj.info.length,
-                                    planned_speed=r.traj.info.laydown_speed, measured_speed=ex.measured_speed,
-                                    laser=float(rec.laser[i]),
-                                    time_left=None if playing is None else (len(playing.q) - 1 - int(rec.idx[i])) * r.traj.dt)
+                cur = CurrentCourse(
+                    job_id=r.job.id,
+                    layer=r.job.layer,
+                    course=r.job.course,
+                    source=r.job.source,
+                    phase=PHASE_NAMES[ph],
+                    s=float(rec.s[i]),
+                    length=r.traj.info.length,
+                    planned_speed=r.traj.info.laydown_speed,
+                    measured_speed=ex.measured_speed,
+                    laser=float(rec.laser[i]),
+                    time_left=None if playing is None else (len(playing.q) - 1 - int(rec.idx[i])) * r.traj.dt,
+                )
                 break
         q_cmd = rec.cmd[rec.n - 1].tolist() if rec.n else []
         q_act = np.radians(rec.act[rec.n - 1]).tolist() if rec.n else []
-        return Status(time=time.time(), cell=self.cell.name, state=ex.state, paused=ex.paused, message=ex.message,
-                      fault=ex.fault, fault_kind=getattr(ex, "fault_kind", ""),
-                      holding_reason=getattr(ex, "holding_reason", ""), q_cmd=q_cmd, q_act=q_act, lower=ex.robot.lower.tolist(),
-                      upper=ex.robot.upper.tolist(), current=cur,
-                      rsi=RsiHealth(connected=ep.connected, packets=ep.packets, robot_late=getattr(ep, "robot_late", 0), latency_p50_us=p50, latency_p99_us=p99,
-                                    latency_max_us=pmax, late_replies=ep.late, ipoc_gaps=ep.ipoc_gaps,
-                                    delay=ep.last_delay, max_delay=ep.max_delay),
-                      queue=dict(self._counts), planner=self.planner_status, jobs=list(self._jobs),
-                      events=list(self._events))
+        return Status(
+            time=time.time(),
+            cell=self.cell.name,
+            state=ex.state,
+            paused=ex.paused,
+            message=ex.message,
+            fault=ex.fault,
+            fault_kind=getattr(ex, "fault_kind", ""),
+            holding_reason=getattr(ex, "holding_reason", ""),
+            q_cmd=q_cmd,
+            q_act=q_act,
+            lower=ex.robot.lower.tolist(),
+            upper=ex.robot.upper.tolist(),
+            current=cur,
+            rsi=RsiHealth(
+                connected=ep.connected,
+                packets=ep.packets,
+                robot_late=getattr(ep, "robot_late", 0),
+                latency_p50_us=p50,
+                latency_p99_us=p99,
+                latency_max_us=pmax,
+                late_replies=ep.late,
+                ipoc_gaps=ep.ipoc_gaps,
+                delay=ep.last_delay,
+                max_delay=ep.max_delay,
+            ),
+            queue=dict(self._counts),
+            planner=self.planner_status,
+            jobs=list(self._jobs),
+            events=list(self._events),
+        )
 
     async def status_task(self) -> None:
         n = 0
@@ -420,8 +503,12 @@ class Daemon:
             self.notifier.status(status_line(st))
             # keep the tick recorder small while idle
             rec = self.endpoint.recorder
-            if self.executor.stream is not None and self.executor.stream.idle() and not self.executor.running \
-                    and rec.n > 50_000:
+            if (
+                self.executor.stream is not None
+                and self.executor.stream.idle()
+                and not self.executor.running
+                and rec.n > 50_000
+            ):
                 self.executor.on_recorder_trim(rec.trim(rec.n - 1000))
 
     async def watchdog_task(self) -> None:
@@ -449,20 +536,23 @@ class Daemon:
         sys.setswitchinterval(SWITCH_INTERVAL)
         self.loop = asyncio.get_running_loop()
         # worker threads never run at the reply path's real-time priority (they inherit it)
-        self.loop.set_default_executor(ThreadPoolExecutor(max_workers=4, thread_name_prefix="layla-worker",
-                                                          initializer=normal_priority))
+        self.loop.set_default_executor(
+            ThreadPoolExecutor(max_workers=4, thread_name_prefix="layla-worker", initializer=normal_priority)
+        )
         if self.notifier.ping_period is not None:  # from the start: systemd's watchdog runs during start-up too
             self._watchdog = asyncio.create_task(self.watchdog_task(), name="watchdog")
-            log.info("systemd watchdog: %.1f s, pinged every %.2f s", self.notifier.watchdog,
-                     self.notifier.ping_period)
+            log.info("systemd watchdog: %.1f s, pinged every %.2f s", self.notifier.watchdog, self.notifier.ping_period)
         # start the worker processes first: before the robot's packets arrive (their imports take
         # a CPU for a second), and before this thread turns real-time (they would inherit it)
         self.notifier.status("starting: worker processes")
         pool = record_pool()
-        self._cmd_proc = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"),
-                                             initializer=normal_priority)
-        await asyncio.gather(*(self.loop.run_in_executor(pool, time.sleep, 0.3) for _ in range(POOL_WORKERS)),
-                             self.loop.run_in_executor(self._cmd_proc, cmdworker.warm_up))
+        self._cmd_proc = ProcessPoolExecutor(
+            max_workers=1, mp_context=multiprocessing.get_context("spawn"), initializer=normal_priority
+        )
+        await asyncio.gather(
+            *(self.loop.run_in_executor(pool, time.sleep, 0.3) for _ in range(POOL_WORKERS)),
+            self.loop.run_in_executor(self._cmd_proc, cmdworker.warm_up),
+        )
         self.notifier.status(f"starting: queue {self.queue_path}")
         self.queue = Q.CourseQueue(self.queue_path)
         for job in self.queue.list(Q.EXECUTING):  # where the robot was: from the record it left
@@ -471,20 +561,28 @@ class Daemon:
                 if s_end is not None:
                     self.queue.note_progress(job.id, s_end)
         if self.queue.migrated_from is not None:
-            log.info("queue %s migrated from schema %d to %d", self.queue_path, self.queue.migrated_from,
-                     Q.SCHEMA_VERSION)
+            log.info(
+                "queue %s migrated from schema %d to %d", self.queue_path, self.queue.migrated_from, Q.SCHEMA_VERSION
+            )
         self.token = ensure_token(self.token_path)
-        self._cmd_pool = ThreadPoolExecutor(max_workers=CMD_WORKERS, thread_name_prefix="layla-cmd",
-                                            initializer=normal_priority)
+        self._cmd_pool = ThreadPoolExecutor(
+            max_workers=CMD_WORKERS, thread_name_prefix="layla-cmd", initializer=normal_priority
+        )
         changed = self.queue.recover_after_restart()
         records = run_directory(self.records_root)
         cfg = self.cell.rsi
-        self.endpoint = await RsiEndpoint.open(cfg.listen_host, cfg.listen_port, cycle_ms=cfg.cycle_ms,
-                                              timeout_packets=cfg.timeout_packets, robot_host=cfg.robot_host or None,
-                                              robot_port=cfg.robot_port, rejoin_after_held=cfg.rejoin_after_held,
-                                              on_impostor=lambda addr, why: self.emit(
-                                                  "impostor", None, f"ignored RSI packets from {addr[0]}:{addr[1]} "
-                                                                    f"({why})"))
+        self.endpoint = await RsiEndpoint.open(
+            cfg.listen_host,
+            cfg.listen_port,
+            cycle_ms=cfg.cycle_ms,
+            timeout_packets=cfg.timeout_packets,
+            robot_host=cfg.robot_host or None,
+            robot_port=cfg.robot_port,
+            rejoin_after_held=cfg.rejoin_after_held,
+            on_impostor=lambda addr, why: self.emit(
+                "impostor", None, f"ignored RSI packets from {addr[0]}:{addr[1]} ({why})"
+            ),
+        )
         self.executor = Executor(self.cell, self.endpoint, self.db, self.emit, records)
         self.executor.to_locate = [j.id for j in changed if j.state == Q.INTERRUPTED and j.has_trajectory]
         stop = asyncio.Event()
@@ -501,11 +599,19 @@ class Daemon:
                 self._serve(verb, getattr(self, f"cmd_{verb}", None))  # enqueue: _enqueue
             for job in changed:
                 self.emit("recovered", job.id, f"after restart: {job.state} ({job.reason})")
-            log.info("daemon for cell '%s': RSI on %s:%d (UDP), records in %s, queue %s",
-                     self.cell.name, cfg.listen_host, cfg.listen_port, records, self.queue_path)
-            self._tasks = [asyncio.create_task(self.executor.run(), name="executor"),
-                           asyncio.create_task(self.planning_task(), name="planning"),
-                           asyncio.create_task(self.status_task(), name="status")]
+            log.info(
+                "daemon for cell '%s': RSI on %s:%d (UDP), records in %s, queue %s",
+                self.cell.name,
+                cfg.listen_host,
+                cfg.listen_port,
+                records,
+                self.queue_path,
+            )
+            self._tasks = [
+                asyncio.create_task(self.executor.run(), name="executor"),
+                asyncio.create_task(self.planning_task(), name="planning"),
+                asyncio.create_task(self.status_task(), name="status"),
+            ]
             if self.realtime:
                 try:  # this thread only: the loop with the reply path
                     os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.realtime))
@@ -550,9 +656,19 @@ class Daemon:
 
 
 def _view(j: Q.Job) -> JobView:
-    return JobView(id=j.id, source=j.source, layer=j.layer, course=j.course, reversed=j.reversed, state=j.state,
-                   reason=j.reason, created=j.created, updated=j.updated, interrupted_at_s=j.interrupted_at_s,
-                   record_dir=j.record_dir)
+    return JobView(
+        id=j.id,
+        source=j.source,
+        layer=j.layer,
+        course=j.course,
+        reversed=j.reversed,
+        state=j.state,
+        reason=j.reason,
+        created=j.created,
+        updated=j.updated,
+        interrupted_at_s=j.interrupted_at_s,
+        record_dir=j.record_dir,
+    )
 
 
 def _claimed_client(payload: bytes) -> str:
@@ -596,13 +712,12 @@ def status_line(st: Status, limit: int = 200) -> str:
     if st.planner and st.planner != "ok" and st.planner != "not contacted yet":
         parts.append(f"planner {st.planner}")
     line = "; ".join(parts)
-    return line if len(line) <= limit else line[:limit - 1] + "…"
+    return line if len(line) <= limit else line[: limit - 1] + "…"
 
 
 def _counts_text(c: dict[str, int]) -> str:
     return ", ".join(f"{k} {v}" for k, v in c.items() if v) or "empty"
 
 
-def main(cell: CellConfig, records: str | None = None, queue_db: str | None = None,
-         realtime: int | None = None) -> int:
+def main(cell: CellConfig, records: str | None = None, queue_db: str | None = None, realtime: int | None = None) -> int:
     return asyncio.run(Daemon(cell, records, queue_db, realtime).main())

@@ -77,10 +77,20 @@ class Segment:
         return len(self.q)
 
 
-def make_segment(kind: str, q: np.ndarray, rsi_start: np.ndarray, *, sensor_type: str = "ImFree",
-                 phase: np.ndarray | None = None, s: np.ndarray | None = None,
-                 laser: np.ndarray | None = None, job_id: int | None = None,
-                 stop_at_end: bool = False, reply=None, after: np.ndarray | None = None) -> Segment:
+def make_segment(
+    kind: str,
+    q: np.ndarray,
+    rsi_start: np.ndarray,
+    *,
+    sensor_type: str = "ImFree",
+    phase: np.ndarray | None = None,
+    s: np.ndarray | None = None,
+    laser: np.ndarray | None = None,
+    job_id: int | None = None,
+    stop_at_end: bool = False,
+    reply=None,
+    after: np.ndarray | None = None,
+) -> Segment:
     """Build a segment: AK = q − rsi_start in degrees for every tick (``sensor_type`` and
     ``reply`` are kept for the signature; the stream formats replies with its own). ``after``:
     the (3, 6) commands the block was checked to follow (without it the stream refuses it)."""
@@ -98,8 +108,15 @@ def make_segment(kind: str, q: np.ndarray, rsi_start: np.ndarray, *, sensor_type
 class CommandStream:
     """What the reply path plays. Not thread-safe: used from the event loop only."""
 
-    def __init__(self, hold_q: np.ndarray, rsi_start: np.ndarray, sensor_type: str = "ImFree",
-                 on_event: Callable[[str, Segment], None] | None = None, loop=None, reply=None):
+    def __init__(
+        self,
+        hold_q: np.ndarray,
+        rsi_start: np.ndarray,
+        sensor_type: str = "ImFree",
+        on_event: Callable[[str, Segment], None] | None = None,
+        loop=None,
+        reply=None,
+    ):
         self.rsi_start = np.asarray(rsi_start, float)
         self.sensor_type = sensor_type if reply is None else reply.sensor_type
         self.reply = reply
@@ -107,8 +124,9 @@ class CommandStream:
         self.loop = loop
         self.pending: deque[Segment] = deque()
         hold = np.asarray(hold_q, float)[None]
-        self.current: Segment = make_segment("hold", hold, self.rsi_start, sensor_type=sensor_type, reply=reply,
-                                             after=np.repeat(hold, 3, axis=0))
+        self.current: Segment = make_segment(
+            "hold", hold, self.rsi_start, sensor_type=sensor_type, reply=reply, after=np.repeat(hold, 3, axis=0)
+        )
         self.index = 1  # samples of `current` already sent
         #: the last reply sent a new sample (index moved on): :meth:`resend` may take it back
         self.advanced = False
@@ -190,13 +208,21 @@ class CommandStream:
         cur = self.current
         if not self.frozen or cur.id != seg_id or at != self.index or at < 1:
             raise UncheckedBlock(f"no hold at sample {at} of segment {seg_id} to rejoin from")
-        held = np.repeat(cur.q[at - 1:at], 3, axis=0)
+        held = np.repeat(cur.q[at - 1 : at], 3, axis=0)
         if tail.after is None or not np.array_equal(tail.after, held) or not np.array_equal(tail.q[-1], cur.q[-1]):
             raise UncheckedBlock(f"rejoin of segment {seg_id} was not checked after the hold at sample {at - 1}")
-        self.current = Segment(cur.kind, np.concatenate((cur.q[:at], tail.q)),
-                               np.concatenate((cur.phase[:at], tail.phase)), np.concatenate((cur.s[:at], tail.s)),
-                               np.concatenate((cur.laser[:at], tail.laser)), cur.job_id, cur.ak[:at] + tail.ak,
-                               cur.stop_at_end, cur.id, after=cur.after)
+        self.current = Segment(
+            cur.kind,
+            np.concatenate((cur.q[:at], tail.q)),
+            np.concatenate((cur.phase[:at], tail.phase)),
+            np.concatenate((cur.s[:at], tail.s)),
+            np.concatenate((cur.laser[:at], tail.laser)),
+            cur.job_id,
+            cur.ak[:at] + tail.ak,
+            cur.stop_at_end,
+            cur.id,
+            after=cur.after,
+        )
         self.frozen = False
 
     def _notify(self, what: str, seg: Segment) -> None:
@@ -235,8 +261,9 @@ class CommandStream:
         """Queue ``seg`` after everything queued. Raises :class:`UncheckedBlock` unless it was
         checked to follow exactly the commands it will follow (:meth:`follows`)."""
         if not self.follows(seg):
-            raise UncheckedBlock(f"{seg.kind} segment {seg.id} was not checked against the commands it would "
-                                 "follow; not streamed")
+            raise UncheckedBlock(
+                f"{seg.kind} segment {seg.id} was not checked against the commands it would follow; not streamed"
+            )
         self.pending.append(seg)
 
     def idle(self) -> bool:
@@ -257,18 +284,34 @@ class CommandStream:
         else :class:`UncheckedBlock` is raised and nothing changes."""
         cur = self.current
         if self.frozen:  # the robot stands still at sample index − 1: only a block from that rest
-            if not (at == self.index and seg.after is not None and
-                    np.array_equal(seg.after, np.repeat(cur.q[at - 1:at], 3, axis=0))):
-                raise UncheckedBlock(f"{seg.kind} segment {seg.id} was not checked from the rest the robot holds "
-                                     f"at (sample {self.index - 1}); not spliced")
+            if not (
+                at == self.index
+                and seg.after is not None
+                and np.array_equal(seg.after, np.repeat(cur.q[at - 1 : at], 3, axis=0))
+            ):
+                raise UncheckedBlock(
+                    f"{seg.kind} segment {seg.id} was not checked from the rest the robot holds "
+                    f"at (sample {self.index - 1}); not spliced"
+                )
         elif not self.index <= at <= cur.n or at < 1:
-            raise UncheckedBlock(f"cannot splice at sample {at}: samples up to {self.index - 1} of "
-                                 f"{cur.n} are sent")
+            raise UncheckedBlock(f"cannot splice at sample {at}: samples up to {self.index - 1} of {cur.n} are sent")
         elif seg.after is None or not np.array_equal(seg.after, self.history_before(at)):
-            raise UncheckedBlock(f"{seg.kind} segment {seg.id} was not checked against samples "
-                                 f"{at - 3}…{at - 1} it would follow; not spliced")
-        cut = Segment(cur.kind, cur.q[:at], cur.phase[:at], cur.s[:at], cur.laser[:at], cur.job_id,
-                      cur.ak[:at], False, cur.id, after=cur.after)
+            raise UncheckedBlock(
+                f"{seg.kind} segment {seg.id} was not checked against samples "
+                f"{at - 3}…{at - 1} it would follow; not spliced"
+            )
+        cut = Segment(
+            cur.kind,
+            cur.q[:at],
+            cur.phase[:at],
+            cur.s[:at],
+            cur.laser[:at],
+            cur.job_id,
+            cur.ak[:at],
+            False,
+            cur.id,
+            after=cur.after,
+        )
         self.current = cut
         self.frozen = False
         self._ended = self.index >= cut.n and self._ended
@@ -280,7 +323,7 @@ def _tail(seg: Segment, upto: int, rows: int = 3) -> np.ndarray:
     """The ``rows`` commands (rows, 6) before sample ``upto`` of ``seg``: its samples after
     ``seg.after`` (the three commands it follows)."""
     before = seg.after if seg.after is not None else np.repeat(seg.q[:1], 3, axis=0)
-    out = seg.q[max(upto - rows, 0):upto]
+    out = seg.q[max(upto - rows, 0) : upto]
     if len(out) < rows:
-        out = np.concatenate((before[3 - (rows - len(out)):], out))
+        out = np.concatenate((before[3 - (rows - len(out)) :], out))
     return out

@@ -33,8 +33,16 @@ import numpy as np
 
 from .krl_reference import OBJECTS
 from .rsi import AXES
-from .rsi_config import (DEFAULT_DIGITAL_INPUTS, LASER_TAG, STOP_EXIT_MOVECORR, STOP_TAG, EthernetConfig,
-                         RsiConfigError, ethernet_config_for_cell, write_ethernet_config)
+from .rsi_config import (
+    DEFAULT_DIGITAL_INPUTS,
+    LASER_TAG,
+    STOP_EXIT_MOVECORR,
+    STOP_TAG,
+    EthernetConfig,
+    RsiConfigError,
+    ethernet_config_for_cell,
+    write_ethernet_config,
+)
 
 __all__ = ["ExportOptions", "ExportError", "Rendered", "render", "export", "axiscorr_window", "TARGETS"]
 
@@ -117,6 +125,7 @@ def _fill(text: str, values: dict[str, object]) -> str:
         if key not in values:
             raise KeyError(f"template placeholder {{{{{key}}}}} has no value")
         return str(values[key])
+
     return _PLACEHOLDER.sub(sub, text)
 
 
@@ -153,8 +162,9 @@ def _check(cell, opt: ExportOptions) -> tuple[str, list[str]]:
     """Validate; returns the sensor IP and warnings."""
     warnings = []
     if not _KRL_NAME.match(opt.name):
-        raise ExportError(f"name {opt.name!r} must be a KRL name: a letter, then letters, digits or _, "
-                          f"at most 24 characters")
+        raise ExportError(
+            f"name {opt.name!r} must be a KRL name: a letter, then letters, digits or _, at most 24 characters"
+        )
     if opt.rsi_version not in TARGETS:
         raise ExportError(f"rsi_version must be 3 or 4, got {opt.rsi_version}")
     if cell.rsi.cycle_ms not in (4, 12):
@@ -166,8 +176,10 @@ def _check(cell, opt: ExportOptions) -> tuple[str, list[str]]:
     if not 1 <= opt.flag <= 999:
         raise ExportError(f"--flag must be a $FLAG index 1..999 (the ETHERNET object's Flag range), got {opt.flag}")
     if opt.rsi_version == 3 and cell.rsi.cycle_ms != 4:
-        raise ExportError(f"RSI 3 export: rsi.cycle_ms must be 4 (RSI_ON(#ABSOLUTE), as the RSI 3 references run), "
-                          f"got {cell.rsi.cycle_ms}")
+        raise ExportError(
+            f"RSI 3 export: rsi.cycle_ms must be 4 (RSI_ON(#ABSOLUTE), as the RSI 3 references run), "
+            f"got {cell.rsi.cycle_ms}"
+        )
     if not 1 <= opt.precision <= 9:
         raise ExportError(f"precision must be 1..9 decimals, got {opt.precision}")
     if not 1 <= opt.home_velocity <= 100:
@@ -182,15 +194,20 @@ def _check(cell, opt: ExportOptions) -> tuple[str, list[str]]:
     try:
         addr = ipaddress.IPv4Address(ip)
     except ValueError:
-        raise ExportError(f"the robot needs our IPv4 address on the RSI network, got {ip!r} "
-                          f"(rsi.listen_host or --sensor-ip)") from None
+        raise ExportError(
+            f"the robot needs our IPv4 address on the RSI network, got {ip!r} (rsi.listen_host or --sensor-ip)"
+        ) from None
     if addr.is_unspecified:
-        raise ExportError(f"rsi.listen_host is {ip}: give the daemon's address on the RSI network "
-                          f"(--sensor-ip, or set rsi.listen_host)")
+        raise ExportError(
+            f"rsi.listen_host is {ip}: give the daemon's address on the RSI network "
+            f"(--sensor-ip, or set rsi.listen_host)"
+        )
     if addr.is_loopback and not opt.emulator:
-        raise ExportError(f"the robot cannot reach {ip} (loopback): give the daemon's address on the RSI network "
-                          f"with --sensor-ip IP (or set rsi.listen_host); --emulator exports for the RSI emulator "
-                          f"on this machine")
+        raise ExportError(
+            f"the robot cannot reach {ip} (loopback): give the daemon's address on the RSI network "
+            f"with --sensor-ip IP (or set rsi.listen_host); --emulator exports for the RSI emulator "
+            f"on this machine"
+        )
     if addr.is_loopback:
         warnings.append(f"IP_NUMBER {ip} is loopback: exported for the emulator (--emulator), unreachable for a robot")
     elif addr in ipaddress.IPv4Network("192.168.0.0/24"):
@@ -215,20 +232,51 @@ def _context_objects(ctx: dict) -> list[_Obj]:
     di = ctx["digital_inputs"]
     lo, hi, mx = ctx["lower"], ctx["upper"], ctx["monitor"]
     objs = [
-        _Obj("ETHERNET", "ETHERNET", (("ConfigFile", ctx["ethernet_file"]), ("Timeout", ctx["timeout"]),
-                                      ("Flag", ctx["flag"]), ("Precision", ctx["precision"])),
-             tuple((k, f"DIGIN{k + 1}", 0) for k in range(len(di))), at=(600, 200)),
-        _Obj("AXISCORR", "AXISCORR", tuple((f"LowerLim{a}", _num(lo[i])) for i, a in enumerate(AXES))
-             + tuple((f"UpperLim{a}", _num(hi[i])) for i, a in enumerate(AXES)),
-             tuple((i, "ETHERNET", i) for i in range(6)), at=(930, 200)),
-        _Obj("AXISCORRMON", "AXISCORRMON", tuple((f"Max{a}", _num(mx[i])) for i, a in enumerate(AXES))
-             + tuple((f"MaxE{i + 1}", _num(_MAX_E)) for i in range(6)), at=(1200, 200)),
-        _Obj("STOP", "STOP", (("Mode", STOP_EXIT_MOVECORR), ("Channel", 0)),
-             ((0, "ETHERNET", ctx["stop_channel"] - 1),), at=(930, 600)),
+        _Obj(
+            "ETHERNET",
+            "ETHERNET",
+            (
+                ("ConfigFile", ctx["ethernet_file"]),
+                ("Timeout", ctx["timeout"]),
+                ("Flag", ctx["flag"]),
+                ("Precision", ctx["precision"]),
+            ),
+            tuple((k, f"DIGIN{k + 1}", 0) for k in range(len(di))),
+            at=(600, 200),
+        ),
+        _Obj(
+            "AXISCORR",
+            "AXISCORR",
+            tuple((f"LowerLim{a}", _num(lo[i])) for i, a in enumerate(AXES))
+            + tuple((f"UpperLim{a}", _num(hi[i])) for i, a in enumerate(AXES)),
+            tuple((i, "ETHERNET", i) for i in range(6)),
+            at=(930, 200),
+        ),
+        _Obj(
+            "AXISCORRMON",
+            "AXISCORRMON",
+            tuple((f"Max{a}", _num(mx[i])) for i, a in enumerate(AXES))
+            + tuple((f"MaxE{i + 1}", _num(_MAX_E)) for i in range(6)),
+            at=(1200, 200),
+        ),
+        _Obj(
+            "STOP",
+            "STOP",
+            (("Mode", STOP_EXIT_MOVECORR), ("Channel", 0)),
+            ((0, "ETHERNET", ctx["stop_channel"] - 1),),
+            at=(930, 600),
+        ),
     ]
     if ctx["laser_channel"] is not None:
-        objs.append(_Obj("MAP2ANOUT", "MAP2ANOUT", (("Index", ctx["laser_anout"]),),
-                         ((0, "ETHERNET", ctx["laser_channel"] - 1),), at=(930, 700)))
+        objs.append(
+            _Obj(
+                "MAP2ANOUT",
+                "MAP2ANOUT",
+                (("Index", ctx["laser_anout"]),),
+                ((0, "ETHERNET", ctx["laser_channel"] - 1),),
+                at=(930, 700),
+            )
+        )
     for k, (_, index) in enumerate(di):
         objs.append(_Obj("DIGIN", f"DIGIN{k + 1}", (("Index", index), ("DataType", 0)), at=(300, 200 + 100 * k)))
     return objs
@@ -239,7 +287,7 @@ def _ids(objs: list[_Obj], version: int) -> dict[str, str]:
     out = {}
     for o in objs:
         ref = OBJECTS[o.type]
-        n = o.stem[len(o.type):] or "1"
+        n = o.stem[len(o.type) :] or "1"
         out[o.stem] = f"{ref.name4}_{n}" if version == 4 else f"{o.type}{n}"
     return out
 
@@ -270,19 +318,27 @@ def _objects_rsi4(ctx: dict) -> tuple[str, str, str]:
         o.append(p + "</Parameters>")
         o.append("      </RsiObject>")
         x, y = ob.at
-        c.append(f'      <Construct Name="{oid}" BlueprintName="{ref.name4}" BlueprintCollection="RSI" '
-                 f'Location="{x},{y}">')
+        c.append(
+            f'      <Construct Name="{oid}" BlueprintName="{ref.name4}" BlueprintCollection="RSI" Location="{x},{y}">'
+        )
         if ob.inputs:
             port = "Corr{a}" if ob.type == "AXISCORR" else "In{n}"
             c.append(p + "<Inputs>")
-            c.extend(f'{p}   <Input Name="{port.format(a=AXES[i] if i < 6 else i, n=i + 1)}" SourceObject="{ids[src]}" '
-                     f'SourcePort="Out{out + 1}" />' for i, src, out in ob.inputs)
+            c.extend(
+                f'{p}   <Input Name="{port.format(a=AXES[i] if i < 6 else i, n=i + 1)}" SourceObject="{ids[src]}" '
+                f'SourcePort="Out{out + 1}" />'
+                for i, src, out in ob.inputs
+            )
             c.append(p + "</Inputs>")
-        shown = [(n, v) for n, v in ob.params if not n.startswith("MaxE") and not (ob.type == "STOP") and n != "DataType"]
+        shown = [
+            (n, v) for n, v in ob.params if not n.startswith("MaxE") and not (ob.type == "STOP") and n != "DataType"
+        ]
         if shown:
             c.append(p + "<Parameters>")
             for n, v in shown:
-                kind = {"string": "StringParameter", "int": "IntParameter"}.get(ref.params_by_name[n].kind, "DoubleParameter")
+                kind = {"string": "StringParameter", "int": "IntParameter"}.get(
+                    ref.params_by_name[n].kind, "DoubleParameter"
+                )
                 c.append(f'{p}   <{kind} Name="{n}" Value="{v}" />')
             c.append(p + "</Parameters>")
         c.append("      </Construct>")
@@ -290,20 +346,32 @@ def _objects_rsi4(ctx: dict) -> tuple[str, str, str]:
 
 
 #: Blueprint subsets the element types are listed under (WorkVisual's palette).
-_SUBSET = {"ETHERNET": "Communication", "DIGIN": "Communication", "MAP2ANOUT": "Communication",
-           "AXISCORR": "Motion", "AXISCORRMON": "Motion", "STOP": "Motion"}
+_SUBSET = {
+    "ETHERNET": "Communication",
+    "DIGIN": "Communication",
+    "MAP2ANOUT": "Communication",
+    "AXISCORR": "Motion",
+    "AXISCORRMON": "Motion",
+    "STOP": "Motion",
+}
 _IN_PORTS = {"AXISCORR": [f"Corr{a}" for a in AXES], "STOP": ["In1"], "MAP2ANOUT": ["In1"], "ETHERNET": ["In1"]}
-_OUT_PORTS = {"AXISCORR": ["Stat", *AXES], "AXISCORRMON": [*AXES, *(f"E{i}" for i in range(1, 7))],
-              "DIGIN": ["Out1"], "ETHERNET": ["Out1"]}
+_OUT_PORTS = {
+    "AXISCORR": ["Stat", *AXES],
+    "AXISCORRMON": [*AXES, *(f"E{i}" for i in range(1, 7))],
+    "DIGIN": ["Out1"],
+    "ETHERNET": ["Out1"],
+}
 
 
 def _blueprints_rsi4(types: list[str]) -> str:
     """The BlueprintCollections section: the editor's blueprint of every element type the
     context uses (ports, parameters with index, range and default), as WorkVisual keeps them."""
     p = "      "
-    out = ['   <!-- Do not change! Blueprints of the element types this context uses (WorkVisual\'s editor reads them). -->',
-           '   <BlueprintCollections SchemaVersion="2.0.0" xmlns="RsiBlueprint">',
-           '      <BlueprintCollection Name="RSI" Version="2.1.0">']
+    out = [
+        "   <!-- Do not change! Blueprints of the element types this context uses (WorkVisual's editor reads them). -->",
+        '   <BlueprintCollections SchemaVersion="2.0.0" xmlns="RsiBlueprint">',
+        '      <BlueprintCollection Name="RSI" Version="2.1.0">',
+    ]
     for subset in ("Communication", "Motion"):
         members = [t for t in types if _SUBSET[t] == subset]
         if not members:
@@ -316,7 +384,11 @@ def _blueprints_rsi4(types: list[str]) -> str:
             if ins:
                 out.append(f"{p}         <Inputs>")
                 for i, n in enumerate(ins):
-                    dyn = f' IsMandatory="false" IsDynamic="true" DynamicCopiesCount="{ref.inputs}"' if ref.dynamic_inputs else ""
+                    dyn = (
+                        f' IsMandatory="false" IsDynamic="true" DynamicCopiesCount="{ref.inputs}"'
+                        if ref.dynamic_inputs
+                        else ""
+                    )
                     out.append(f'{p}            <Input Name="{n}" Index="{i}"{dyn} />')
                 out.append(f"{p}         </Inputs>")
             outs = _OUT_PORTS.get(t, [])
@@ -331,10 +403,14 @@ def _blueprints_rsi4(types: list[str]) -> str:
                 if t == "DIGIN" and pr.name == "DataSize":
                     continue
                 kind = {"string": "StringParameter", "int": "IntParameter"}.get(pr.kind, "DoubleParameter")
-                rng = (f' Min="{pr.min:g}"' if pr.min is not None else "") + (f' Max="{pr.max:g}"' if pr.max is not None else "")
+                rng = (f' Min="{pr.min:g}"' if pr.min is not None else "") + (
+                    f' Max="{pr.max:g}"' if pr.max is not None else ""
+                )
                 runtime = ' CanBeSetAtRuntime="false"' if pr.name == "ConfigFile" else ""
                 default = _BLUEPRINT_DEFAULTS.get((t, pr.name), "0")
-                out.append(f'{p}            <{kind} Name="{pr.name}" Index="{pr.id4}"{runtime}{rng} Default="{default}" />')
+                out.append(
+                    f'{p}            <{kind} Name="{pr.name}" Index="{pr.id4}"{runtime}{rng} Default="{default}" />'
+                )
             out.append(f"{p}         </Parameters>")
             out.append(f"{p}      </Element>")
         out.append(f"{p}   </Subset>")
@@ -342,13 +418,19 @@ def _blueprints_rsi4(types: list[str]) -> str:
     return "\n".join(out)
 
 
-_BLUEPRINT_DEFAULTS = {("ETHERNET", "ConfigFile"): "RSIEthernet.xml", ("ETHERNET", "Timeout"): "10",
-                       ("ETHERNET", "Flag"): "-1", ("ETHERNET", "Precision"): "1", ("STOP", "Mode"): "4",
-                       ("MAP2ANOUT", "Index"): "1", ("DIGIN", "Index"): "1",
-                       **{("AXISCORR", f"LowerLim{a}"): "-5" for a in AXES},
-                       **{("AXISCORR", f"UpperLim{a}"): "5" for a in AXES},
-                       **{("AXISCORRMON", f"Max{a}"): "6" for a in AXES},
-                       **{("AXISCORRMON", f"MaxE{i}"): "6" for i in range(1, 7)}}
+_BLUEPRINT_DEFAULTS = {
+    ("ETHERNET", "ConfigFile"): "RSIEthernet.xml",
+    ("ETHERNET", "Timeout"): "10",
+    ("ETHERNET", "Flag"): "-1",
+    ("ETHERNET", "Precision"): "1",
+    ("STOP", "Mode"): "4",
+    ("MAP2ANOUT", "Index"): "1",
+    ("DIGIN", "Index"): "1",
+    **{("AXISCORR", f"LowerLim{a}"): "-5" for a in AXES},
+    **{("AXISCORR", f"UpperLim{a}"): "5" for a in AXES},
+    **{("AXISCORRMON", f"Max{a}"): "6" for a in AXES},
+    **{("AXISCORRMON", f"MaxE{i}"): "6" for i in range(1, 7)},
+}
 
 
 def _objects_rsi3(ctx: dict) -> tuple[str, str, str]:
@@ -363,13 +445,17 @@ def _objects_rsi3(ctx: dict) -> tuple[str, str, str]:
         o.append(f'  <RSIObject ObjType="{ob.type}" ObjTypeID="{ref.type_id}" ObjID="{ids[ob.stem]}">')
         if ob.inputs:
             o.append(p + "<Inputs>")
-            o.extend(f'{p}  <Input InIdx="{i + 1}" OutObjID="{ids[src]}" OutIdx="{out + 1}" />' for i, src, out in ob.inputs)
+            o.extend(
+                f'{p}  <Input InIdx="{i + 1}" OutObjID="{ids[src]}" OutIdx="{out + 1}" />' for i, src, out in ob.inputs
+            )
             o.append(p + "</Inputs>")
         o.append(p + "<Parameters>")
         for name, value in ob.params:
             n3 = _param_name3(ob, name)
             extra = 'IsRuntime="false" ' if name == "ConfigFile" else ""
-            o.append(f'{p}  <Parameter Name="{n3}" ParamID="{ref.params_by_name[n3].id3}" ParamValue="{value}" {extra}/>')
+            o.append(
+                f'{p}  <Parameter Name="{n3}" ParamID="{ref.params_by_name[n3].id3}" ParamValue="{value}" {extra}/>'
+            )
         o.append(p + "</Parameters>")
         o.append("  </RSIObject>")
     return "\n".join(o), _model_rsi3(objs, ids), _diagram_rsi3(objs, ids)
@@ -385,15 +471,19 @@ def _ports3(ob: _Obj, objs: list[_Obj]) -> tuple[list[str], list[str]]:
 def _model_rsi3(objs: list[_Obj], ids: dict[str, str]) -> str:
     """The RSIVisual model (.rsi): every element with its ports, wiring and parameters."""
     kinds = {"string": "System.FileName", "int": "System.Int32", "double": "System.Double"}
-    lines = ['<?xml version="1.0" encoding="utf-8"?>',
-             '<rSIModel dslVersion="1.0.0.0" name="" xmlns="http://schemas.microsoft.com/dsltools/RSIVisual">',
-             "  <rSIObjects>"]
+    lines = [
+        '<?xml version="1.0" encoding="utf-8"?>',
+        '<rSIModel dslVersion="1.0.0.0" name="" xmlns="http://schemas.microsoft.com/dsltools/RSIVisual">',
+        "  <rSIObjects>",
+    ]
     for ob in objs:
         ref = OBJECTS[ob.type]
         ins, outs = _ports3(ob, objs)
         dyn = ref.inputs if ref.dynamic_inputs else 0
-        lines.append(f'    <rSIElement name="{ids[ob.stem]}" objType="{ob.type}" objTypeID="{ref.type_id}" '
-                     f'maxInputs="{dyn}" maxOutputs="{ref.outputs if ob.type == "ETHERNET" else 0}">')
+        lines.append(
+            f'    <rSIElement name="{ids[ob.stem]}" objType="{ob.type}" objTypeID="{ref.type_id}" '
+            f'maxInputs="{dyn}" maxOutputs="{ref.outputs if ob.type == "ETHERNET" else 0}">'
+        )
         if ins:
             wired = {i: (src, out) for i, src, out in ob.inputs}
             lines.append("      <rSIInPorts>")
@@ -401,9 +491,13 @@ def _model_rsi3(objs: list[_Obj], ids: dict[str, str]) -> str:
                 if i in wired:
                     src, out = wired[i]
                     src_outs = _ports3(next(x for x in objs if x.stem == src), objs)[1]
-                    lines += [f'        <rSIInPort name="{n}" mandatory="false">', "          <source>",
-                              f'            <rSIOutPortMoniker name="//{ids[src]}/{src_outs[out]}" />',
-                              "          </source>", "        </rSIInPort>"]
+                    lines += [
+                        f'        <rSIInPort name="{n}" mandatory="false">',
+                        "          <source>",
+                        f'            <rSIOutPortMoniker name="//{ids[src]}/{src_outs[out]}" />',
+                        "          </source>",
+                        "        </rSIInPort>",
+                    ]
                 else:
                     lines.append(f'        <rSIInPort name="{n}" mandatory="false" />')
             lines.append("      </rSIInPorts>")
@@ -418,8 +512,10 @@ def _model_rsi3(objs: list[_Obj], ids: dict[str, str]) -> str:
             lo = -2147483648 if pr.min is None else f"{pr.min:g}"
             hi = 2147483647 if pr.max is None else f"{pr.max:g}"
             rt = ' isRuntime="false"' if name == "ConfigFile" else ""
-            lines.append(f'        <rSIParameter name="{n3}" value="{value}" paramType="{kinds[pr.kind]}" minVal="{lo}" '
-                         f'maxVal="{hi}" isEnum="false"{rt} index="{pr.id3}" />')
+            lines.append(
+                f'        <rSIParameter name="{n3}" value="{value}" paramType="{kinds[pr.kind]}" minVal="{lo}" '
+                f'maxVal="{hi}" isEnum="false"{rt} index="{pr.id3}" />'
+            )
         lines.append("      </rSIParameters>")
         lines.append("    </rSIElement>")
     lines += ["  </rSIObjects>", "</rSIModel>"]
@@ -434,32 +530,47 @@ def _diagram_rsi3(objs: list[_Obj], ids: dict[str, str]) -> str:
     def sid(*parts) -> str:
         return str(uuid.uuid5(uuid.NAMESPACE_URL, "layla-rsi/" + "/".join(parts)))
 
-    lines = ['<?xml version="1.0" encoding="utf-8"?>',
-             '<rSIObjectDiagram dslVersion="1.0.0.0" absoluteBounds="0, 0, 16, 14" name="layla">',
-             '  <rSIModelMoniker name="/" />', "  <nestedChildShapes>"]
+    lines = [
+        '<?xml version="1.0" encoding="utf-8"?>',
+        '<rSIObjectDiagram dslVersion="1.0.0.0" absoluteBounds="0, 0, 16, 14" name="layla">',
+        '  <rSIModelMoniker name="/" />',
+        "  <nestedChildShapes>",
+    ]
     for ob in objs:
         ins, outs = _ports3(ob, objs)
         x, y = ob.at[0] / 100.0, ob.at[1] / 100.0
         h = 0.5 + 0.4 * max(len(ins), len(outs), 1)
         oid = ids[ob.stem]
-        lines.append(f'    <rSIElementShape Id="{sid(oid)}" absoluteBounds="{x:g}, {y:g}, 1.5, {h:g}" fillColor="BlanchedAlmond">')
+        lines.append(
+            f'    <rSIElementShape Id="{sid(oid)}" absoluteBounds="{x:g}, {y:g}, 1.5, {h:g}" fillColor="BlanchedAlmond">'
+        )
         lines.append(f'      <rSIElementMoniker name="//{oid}" />')
         lines.append("      <relativeChildShapes>")
         for k, n in enumerate(ins):
-            lines += [f'        <rSIInPortShape Id="{sid(oid, "in", n)}" absoluteBounds="{x - 0.4:g}, {y + 0.25 + 0.4 * k:g}, 0.4, 0.075" fillColor="White">',
-                      f'          <rSIInPortMoniker name="//{oid}/{n}" />', "        </rSIInPortShape>"]
+            lines += [
+                f'        <rSIInPortShape Id="{sid(oid, "in", n)}" absoluteBounds="{x - 0.4:g}, {y + 0.25 + 0.4 * k:g}, 0.4, 0.075" fillColor="White">',
+                f'          <rSIInPortMoniker name="//{oid}/{n}" />',
+                "        </rSIInPortShape>",
+            ]
         for k, n in enumerate(outs):
-            lines += [f'        <rSIOutPortShape Id="{sid(oid, "out", n)}" absoluteBounds="{x + 1.5:g}, {y + 0.25 + 0.4 * k:g}, 0.4, 0.075" fillColor="White">',
-                      f'          <rSIOutPortMoniker name="//{oid}/{n}" />', "        </rSIOutPortShape>"]
+            lines += [
+                f'        <rSIOutPortShape Id="{sid(oid, "out", n)}" absoluteBounds="{x + 1.5:g}, {y + 0.25 + 0.4 * k:g}, 0.4, 0.075" fillColor="White">',
+                f'          <rSIOutPortMoniker name="//{oid}/{n}" />',
+                "        </rSIOutPortShape>",
+            ]
         lines += ["      </relativeChildShapes>", "    </rSIElementShape>"]
     for ob in objs:
         ins, _ = _ports3(ob, objs)
         for i, src, out in ob.inputs:
             src_outs = _ports3(next(x for x in objs if x.stem == src), objs)[1]
-            lines += ["    <rSISignalConnector>", "      <nodes>",
-                      f'        <rSIInPortShapeMoniker Id="{sid(ids[ob.stem], "in", ins[i])}" />',
-                      f'        <rSIOutPortShapeMoniker Id="{sid(ids[src], "out", src_outs[out])}" />',
-                      "      </nodes>", "    </rSISignalConnector>"]
+            lines += [
+                "    <rSISignalConnector>",
+                "      <nodes>",
+                f'        <rSIInPortShapeMoniker Id="{sid(ids[ob.stem], "in", ins[i])}" />',
+                f'        <rSIOutPortShapeMoniker Id="{sid(ids[src], "out", src_outs[out])}" />',
+                "      </nodes>",
+                "    </rSISignalConnector>",
+            ]
     lines += ["  </nestedChildShapes>", "</rSIObjectDiagram>"]
     return "\n".join(lines)
 
@@ -467,13 +578,15 @@ def _diagram_rsi3(objs: list[_Obj], ids: dict[str, str]) -> str:
 def _version() -> str:
     try:
         from importlib.metadata import version
+
         return version("layla")
     except Exception:  # pragma: no cover - source tree
         return "unknown"
 
 
-def render(cell, options: ExportOptions | None = None, *, cell_source: str | None = None,
-           now: _dt.datetime | None = None) -> Rendered:
+def render(
+    cell, options: ExportOptions | None = None, *, cell_source: str | None = None, now: _dt.datetime | None = None
+) -> Rendered:
     """Render the controller files for ``cell`` (nothing is written).
 
     Raises:
@@ -488,27 +601,55 @@ def render(cell, options: ExportOptions | None = None, *, cell_source: str | Non
     except RsiConfigError as e:
         raise ExportError(str(e)) from None
     now = now or _dt.datetime.now().replace(microsecond=0)
-    generated = (f"Generated by 'layla krl export' (LayLa {_version()}) on {now.isoformat(sep=' ')} from "
-                 f"{cell_source or 'the default cell configuration'}.")
+    generated = (
+        f"Generated by 'layla krl export' (LayLa {_version()}) on {now.isoformat(sep=' ')} from "
+        f"{cell_source or 'the default cell configuration'}."
+    )
     ethernet_file = f"{opt.name}_ethernet.xml"
     context_file = f"{opt.name}.rsix" if opt.rsi_version == 4 else f"{opt.name}.rsi.xml"
     monitor = tuple(max(abs(a), abs(b)) for a, b in zip(lower, upper))
     stop_el, laser_el = eth.receive_element(STOP_TAG), eth.receive_element(LASER_TAG)
-    ctx = dict(ethernet_file=ethernet_file, timeout=cell.rsi.timeout_packets, flag=opt.flag,
-               precision=opt.precision, lower=lower, upper=upper, monitor=monitor, stop_channel=stop_el.indx,
-               laser_channel=laser_el.indx if laser_el is not None else None, laser_anout=opt.laser_anout,
-               digital_inputs=list(opt.digital_inputs))
+    ctx = dict(
+        ethernet_file=ethernet_file,
+        timeout=cell.rsi.timeout_packets,
+        flag=opt.flag,
+        precision=opt.precision,
+        lower=lower,
+        upper=upper,
+        monitor=monitor,
+        stop_channel=stop_el.indx,
+        laser_channel=laser_el.indx if laser_el is not None else None,
+        laser_anout=opt.laser_anout,
+        digital_inputs=list(opt.digital_inputs),
+    )
     ipo_mode = "#IPO_FAST" if cell.rsi.cycle_ms == 4 else "#IPO"
     home = "{" + ", ".join(f"{a} {_num(v)}" for a, v in zip(AXES, cell.robot.home_deg)) + "}"
-    values = dict(name=opt.name, cell=cell.name, generated=generated, target=TARGETS[opt.rsi_version],
-                  context_file=context_file, ethernet_file=ethernet_file, home=home,
-                  home_vel=opt.home_velocity, cycle_ms=cell.rsi.cycle_ms, ipo_mode=ipo_mode, ip=eth.ip_number,
-                  port=eth.port, sentype=eth.sentype, timeout=cell.rsi.timeout_packets, flag=opt.flag,
-                  laser_anout=opt.laser_anout, interrupt=opt.interrupt, precision=opt.precision,
-                  create_arg=opt.name if opt.rsi_version == 4 else f"{opt.name}.rsi",
-                  create_note=("RSI 4.x: the context name without extension (" + context_file + ")"
-                               if opt.rsi_version == 4 else
-                               "RSI 3.x: the .rsi name; the controller runs " + context_file))
+    values = dict(
+        name=opt.name,
+        cell=cell.name,
+        generated=generated,
+        target=TARGETS[opt.rsi_version],
+        context_file=context_file,
+        ethernet_file=ethernet_file,
+        home=home,
+        home_vel=opt.home_velocity,
+        cycle_ms=cell.rsi.cycle_ms,
+        ipo_mode=ipo_mode,
+        ip=eth.ip_number,
+        port=eth.port,
+        sentype=eth.sentype,
+        timeout=cell.rsi.timeout_packets,
+        flag=opt.flag,
+        laser_anout=opt.laser_anout,
+        interrupt=opt.interrupt,
+        precision=opt.precision,
+        create_arg=opt.name if opt.rsi_version == 4 else f"{opt.name}.rsi",
+        create_note=(
+            "RSI 4.x: the context name without extension (" + context_file + ")"
+            if opt.rsi_version == 4
+            else "RSI 3.x: the .rsi name; the controller runs " + context_file
+        ),
+    )
     ac = "AxisCorr_1" if opt.rsi_version == 4 else "AXISCORR1"
     acm = "AxisCorrMon_1" if opt.rsi_version == 4 else "AXISCORRMON1"
     wv = []
@@ -518,29 +659,46 @@ def render(cell, options: ExportOptions | None = None, *, cell_source: str | Non
         wv.append(f"LAYLA_XHI[{i + 1}] = {_num(upper[i])}")
     wc = []
     for i, a in enumerate(AXES):
-        for obj, par, var in ((ac, f"LowerLim{a}", "LAYLA_LO"), (ac, f"UpperLim{a}", "LAYLA_HI"),
-                              (acm, f"Max{a}", "LAYLA_MAX")):
-            wc += [f'ret = RSI_SETPUBLICPAR(CONTID, "{obj}", "{par}", {var}[{i + 1}])',
-                   "IF (ret <> RSIOK) THEN", "  HALT", "ENDIF"]
+        for obj, par, var in (
+            (ac, f"LowerLim{a}", "LAYLA_LO"),
+            (ac, f"UpperLim{a}", "LAYLA_HI"),
+            (acm, f"Max{a}", "LAYLA_MAX"),
+        ):
+            wc += [
+                f'ret = RSI_SETPUBLICPAR(CONTID, "{obj}", "{par}", {var}[{i + 1}])',
+                "IF (ret <> RSIOK) THEN",
+                "  HALT",
+                "ENDIF",
+            ]
     more = [f"{opt.name}.rsi", f"{opt.name}.rsi.diagram"] if opt.rsi_version == 3 else []
-    values.update(more_files_krl="".join(f";   C:\\KRC\\ROBOTER\\Config\\User\\Common\\SensorInterface\\{m}\n" for m in more))
-    values.update(window_values="\n".join(wv), window_calls="\n".join(wc),
-                  rsi_on_args="#ABSOLUTE" if opt.rsi_version == 3 else f"#ABSOLUTE, {ipo_mode}")
+    values.update(
+        more_files_krl="".join(f";   C:\\KRC\\ROBOTER\\Config\\User\\Common\\SensorInterface\\{m}\n" for m in more)
+    )
+    values.update(
+        window_values="\n".join(wv),
+        window_calls="\n".join(wc),
+        rsi_on_args="#ABSOLUTE" if opt.rsi_version == 3 else f"#ABSOLUTE, {ipo_mode}",
+    )
     files: dict[str, str] = {}
     files[f"{opt.name}.src"] = _fill(_template("layla_rsi.src.in"), values)
-    comments = {"DEF_Delay": "late cycles counted by the robot (the Timeout counter)",
-                "AK.A1": "total axis correction, deg, relative to the position at RSI_ON (home)",
-                STOP_TAG: "1: end RSI_MOVECORR() (STOP object, ExitMoveCorr)",
-                LASER_TAG: f"laser power fraction 0..1 -> $ANOUT[{opt.laser_anout}]; HOLDON 0: off on a late cycle"}
+    comments = {
+        "DEF_Delay": "late cycles counted by the robot (the Timeout counter)",
+        "AK.A1": "total axis correction, deg, relative to the position at RSI_ON (home)",
+        STOP_TAG: "1: end RSI_MOVECORR() (STOP object, ExitMoveCorr)",
+        LASER_TAG: f"laser power fraction 0..1 -> $ANOUT[{opt.laser_anout}]; HOLDON 0: off on a late cycle",
+    }
     for n, index in opt.digital_inputs:
         comments[f"Di.{n}"] = f"$IN[{index}] (DIGIN object)"
     files[ethernet_file] = write_ethernet_config(
-        eth, header=[generated, f"RSI Ethernet configuration of LayLa cell '{cell.name}'. Same format in RSI 3.x "
-                                f"and 4.x."], comments=comments)
+        eth,
+        header=[generated, f"RSI Ethernet configuration of LayLa cell '{cell.name}'. Same format in RSI 3.x and 4.x."],
+        comments=comments,
+    )
     if opt.rsi_version == 4:
         objects, blueprints, constructs = _objects_rsi4(ctx)
-        files[context_file] = _fill(_template("context.rsix.in"),
-                                    dict(values, objects=objects, blueprints=blueprints, constructs=constructs))
+        files[context_file] = _fill(
+            _template("context.rsix.in"), dict(values, objects=objects, blueprints=blueprints, constructs=constructs)
+        )
     else:
         objects, model, diagram = _objects_rsi3(ctx)
         files[context_file] = _fill(_template("context.rsi.xml.in"), dict(values, objects=objects))
@@ -553,32 +711,52 @@ def render(cell, options: ExportOptions | None = None, *, cell_source: str | Non
             where = "INTERNAL" if e.internal else f"channel {e.indx}"
             hold = "" if e.holdon is None else f", HOLDON {int(e.holdon)}"
             elements.append(f"  {section:<14} {e.tag:<16} {e.type:<7} {where}{hold}")
-    diagram = [f"  ETHERNET  ConfigFile {ethernet_file}, Timeout {cell.rsi.timeout_packets}, Flag {opt.flag}, "
-               f"Precision {opt.precision}",
-               "  AXISCORR  CorrA1..CorrA6 <- ETHERNET Out1..Out6, limits below",
-               "  AXISCORRMON  MaxA1..MaxA6 = " + " ".join(_num(v) for v in monitor),
-               f"  STOP      In1 <- ETHERNET Out{stop_el.indx}, Mode ExitMoveCorr"]
+    diagram = [
+        f"  ETHERNET  ConfigFile {ethernet_file}, Timeout {cell.rsi.timeout_packets}, Flag {opt.flag}, "
+        f"Precision {opt.precision}",
+        "  AXISCORR  CorrA1..CorrA6 <- ETHERNET Out1..Out6, limits below",
+        "  AXISCORRMON  MaxA1..MaxA6 = " + " ".join(_num(v) for v in monitor),
+        f"  STOP      In1 <- ETHERNET Out{stop_el.indx}, Mode ExitMoveCorr",
+    ]
     if laser_el is not None:
         diagram.append(f"  MAP2ANOUT In1 <- ETHERNET Out{laser_el.indx}, Index {opt.laser_anout}")
     else:
         diagram.append("  (no MAP2ANOUT: exported with the laser disabled; the daemon's <Laser> is ignored)")
     for k, (n, index) in enumerate(opt.digital_inputs):
         diagram.append(f"  DIGIN     Index {index}, Bit -> ETHERNET In{k + 1} ({n})")
-    window = "\n".join(f"  {a}: {_num(lo):>9} .. {_num(hi):<9}  (limits {_num(lo + h)} .. {_num(hi + h)}, home {_num(h)})"
-                       for a, lo, hi, h in zip(AXES, lower, upper, cell.robot.home_deg))
+    window = "\n".join(
+        f"  {a}: {_num(lo):>9} .. {_num(hi):<9}  (limits {_num(lo + h)} .. {_num(hi + h)}, home {_num(h)})"
+        for a, lo, hi, h in zip(AXES, lower, upper, cell.robot.home_deg)
+    )
     width = max(len(f"{opt.name}.src"), len(context_file), len(ethernet_file))
-    files["README.txt"] = _fill(_template("README.txt.in"), dict(
-        values, elements="\n".join(elements), diagram="\n".join(diagram), window=window,
-        src_pad=" " * (width - len(opt.name) - 4), context_pad=" " * (width - len(context_file)),
-        ethernet_pad=" " * (width - len(ethernet_file)),
-        more_files="".join(f"  {m:<{width}} -> C:\\KRC\\ROBOTER\\Config\\User\\Common\\SensorInterface\\  (RSIVisual)\n"
-                           for m in more)))
+    files["README.txt"] = _fill(
+        _template("README.txt.in"),
+        dict(
+            values,
+            elements="\n".join(elements),
+            diagram="\n".join(diagram),
+            window=window,
+            src_pad=" " * (width - len(opt.name) - 4),
+            context_pad=" " * (width - len(context_file)),
+            ethernet_pad=" " * (width - len(ethernet_file)),
+            more_files="".join(
+                f"  {m:<{width}} -> C:\\KRC\\ROBOTER\\Config\\User\\Common\\SensorInterface\\  (RSIVisual)\n"
+                for m in more
+            ),
+        ),
+    )
     files = {n: t.replace("\r\n", "\n").replace("\n", "\r\n") for n, t in files.items()}  # the controller is Windows
     return Rendered(files, eth, lower, upper, warnings)
 
 
-def export(cell, out_dir: str | Path, options: ExportOptions | None = None, *, cell_source: str | None = None,
-           overwrite: bool = True) -> tuple[Rendered, list[Path]]:
+def export(
+    cell,
+    out_dir: str | Path,
+    options: ExportOptions | None = None,
+    *,
+    cell_source: str | None = None,
+    overwrite: bool = True,
+) -> tuple[Rendered, list[Path]]:
     """Render and write the files into ``out_dir`` (created); returns what was rendered and the
     paths written. ``overwrite=False`` refuses to replace existing files."""
     r = render(cell, options, cell_source=cell_source)

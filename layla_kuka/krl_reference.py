@@ -56,30 +56,69 @@ def _axes_params(prefix: str, first4: int, first3: int, **kw) -> tuple[ParamRef,
 
 
 #: The object types LayLa's context uses (keyed by the RSI 3 upper-case name).
-OBJECTS: dict[str, ObjectRef] = {o.name3: o for o in (
-    ObjectRef("Ethernet", "ETHERNET", 64, (
-        ParamRef("ConfigFile", 0, 1, "string"),
-        ParamRef("Timeout", 0, 1, "int", 0, None),
-        ParamRef("Flag", 3, 4, "int", -1, 999),
-        ParamRef("Precision", 7, 8, "int", 1, 32)), inputs=64, dynamic_inputs=True, outputs=64),
-    ObjectRef("AxisCorr", "AXISCORR", 33,
-              _axes_params("LowerLim", 0, 1) + _axes_params("UpperLim", 6, 13), inputs=6, outputs=7),
-    ObjectRef("AxisCorrMon", "AXISCORRMON", 82,
-              _axes_params("Max", 0, 1, min=0.0)
-              + tuple(ParamRef(f"MaxE{i + 1}", 6 + i, 7 + i, min=0.0) for i in range(6)), outputs=12),
-    ObjectRef("Stop", "STOP", 18, (ParamRef("Mode", 0, 1, "int", 0, None), ParamRef("Channel", 1, 2, "int", 0, None)),
-              inputs=1, outputs=0),
-    ObjectRef("Map2AnOut", "MAP2ANOUT", 15, (ParamRef("Index", 0, 1, "int", 1, 32),), inputs=1, outputs=0),
-    ObjectRef("DigIn", "DIGIN", 29, (ParamRef("Index", 0, 1, "int", 1, 8192),
-                                      ParamRef("DataType", 1, 2, "int", 0, 7, required=False),
-                                      ParamRef("DataSize", 1, 2, "int", 0, 7, required=False)), outputs=1),
-)}
+OBJECTS: dict[str, ObjectRef] = {
+    o.name3: o
+    for o in (
+        ObjectRef(
+            "Ethernet",
+            "ETHERNET",
+            64,
+            (
+                ParamRef("ConfigFile", 0, 1, "string"),
+                ParamRef("Timeout", 0, 1, "int", 0, None),
+                ParamRef("Flag", 3, 4, "int", -1, 999),
+                ParamRef("Precision", 7, 8, "int", 1, 32),
+            ),
+            inputs=64,
+            dynamic_inputs=True,
+            outputs=64,
+        ),
+        ObjectRef(
+            "AxisCorr",
+            "AXISCORR",
+            33,
+            _axes_params("LowerLim", 0, 1) + _axes_params("UpperLim", 6, 13),
+            inputs=6,
+            outputs=7,
+        ),
+        ObjectRef(
+            "AxisCorrMon",
+            "AXISCORRMON",
+            82,
+            _axes_params("Max", 0, 1, min=0.0)
+            + tuple(ParamRef(f"MaxE{i + 1}", 6 + i, 7 + i, min=0.0) for i in range(6)),
+            outputs=12,
+        ),
+        ObjectRef(
+            "Stop",
+            "STOP",
+            18,
+            (ParamRef("Mode", 0, 1, "int", 0, None), ParamRef("Channel", 1, 2, "int", 0, None)),
+            inputs=1,
+            outputs=0,
+        ),
+        ObjectRef("Map2AnOut", "MAP2ANOUT", 15, (ParamRef("Index", 0, 1, "int", 1, 32),), inputs=1, outputs=0),
+        ObjectRef(
+            "DigIn",
+            "DIGIN",
+            29,
+            (
+                ParamRef("Index", 0, 1, "int", 1, 8192),
+                ParamRef("DataType", 1, 2, "int", 0, 7, required=False),
+                ParamRef("DataSize", 1, 2, "int", 0, 7, required=False),
+            ),
+            outputs=1,
+        ),
+    )
+}
 #: Objects every LayLa context must have (RSI 3 names).
 REQUIRED_OBJECTS = ("ETHERNET", "AXISCORR", "AXISCORRMON", "STOP")
 
 #: The files of one set, per RSI version (``{n}`` = the base name).
-FILES = {4: ("{n}.src", "{n}.rsix", "{n}_ethernet.xml"),
-         3: ("{n}.src", "{n}.rsi", "{n}.rsi.diagram", "{n}.rsi.xml", "{n}_ethernet.xml")}
+FILES = {
+    4: ("{n}.src", "{n}.rsix", "{n}_ethernet.xml"),
+    3: ("{n}.src", "{n}.rsi", "{n}.rsi.diagram", "{n}.rsi.xml", "{n}_ethernet.xml"),
+}
 #: Sections of an RSI 4 .rsix, in order.
 RSIX_SECTIONS = ("RsiObjects", "BlueprintCollections", "Constructs")
 
@@ -92,8 +131,9 @@ def find_set(directory: Path) -> tuple[str, int]:
     """(base name, RSI version) of the set in ``directory`` (from its .src)."""
     srcs = sorted(directory.glob("*.src"))
     if len(srcs) != 1:
-        raise ValueError(f"{directory}: expected one KRL program (*.src), found "
-                         f"{', '.join(p.name for p in srcs) or 'none'}")
+        raise ValueError(
+            f"{directory}: expected one KRL program (*.src), found {', '.join(p.name for p in srcs) or 'none'}"
+        )
     name = srcs[0].stem
     version = 4 if (directory / f"{name}.rsix").exists() else 3
     return name, version
@@ -119,8 +159,9 @@ def _check_objects(where: str, objs: list[ET.Element], version: int) -> tuple[li
     """Problems of the runtime object list, and ObjId → RSI 3 type name."""
     problems: list[str] = []
     ids: dict[str, str] = {}
-    id_attr, type_id_attr, param_id_attr, out_obj_attr = (("ObjId", "ObjTypeId", "ParamId", "OutObjId") if version == 4
-                                                          else ("ObjID", "ObjTypeID", "ParamID", "OutObjID"))
+    id_attr, type_id_attr, param_id_attr, out_obj_attr = (
+        ("ObjId", "ObjTypeId", "ParamId", "OutObjId") if version == 4 else ("ObjID", "ObjTypeID", "ParamID", "OutObjID")
+    )
     base = 0 if version == 4 else 1
     for o in objs:
         typ = o.get("ObjType") or ""
@@ -184,8 +225,10 @@ def _check_objects(where: str, objs: list[ET.Element], version: int) -> tuple[li
                     out_ref = next(r for r in OBJECTS.values() if r.name3 == ids[src])
                     oi = int(i.get("OutIdx", "-1")) - base
                     if not 0 <= oi < out_ref.outputs:
-                        problems.append(f"{w}: input {i.get('InIdx')} reads output {i.get('OutIdx')} of {src}, "
-                                        f"which has {out_ref.outputs}")
+                        problems.append(
+                            f"{w}: input {i.get('InIdx')} reads output {i.get('OutIdx')} of {src}, "
+                            f"which has {out_ref.outputs}"
+                        )
     have = set(ids.values())
     for req in REQUIRED_OBJECTS:
         if req not in have:
@@ -281,8 +324,9 @@ def _check_krl(path: Path, version: int, name: str) -> list[str]:
             problems.append(f"{w}: no {k} call")
     m = found["RSI_CREATE"]
     if m and m.group(1) != (name if version == 4 else f"{name}.rsi"):
-        problems.append(f"{w}: RSI_CREATE(\"{m.group(1)}\"), RSI {version} expects "
-                        f"\"{name if version == 4 else name + '.rsi'}\"")
+        problems.append(
+            f'{w}: RSI_CREATE("{m.group(1)}"), RSI {version} expects "{name if version == 4 else name + ".rsi"}"'
+        )
     m = found["RSI_ON"]
     if m and version == 3 and m.group(1).replace(" ", "").upper() != "#ABSOLUTE":
         problems.append(f"{w}: RSI 3 references call RSI_ON(#ABSOLUTE), found RSI_ON({m.group(1)})")
@@ -297,10 +341,11 @@ def _check_krl(path: Path, version: int, name: str) -> list[str]:
         if in_main and on_at is not None and off_at is not None and on_at < am.start() < off_at:
             problems.append(f"{w}: $ANOUT written while RSI runs (MAP2ANOUT drives it): write it after RSI_OFF")
         if not in_main:
-            body = code[routine:am.start()]
+            body = code[routine : am.start()]
             if not re.search(r"RSI_OFF\(\)", body, re.I):
-                problems.append(f"{w}: $ANOUT written in {code[routine + 5:code.find('(', routine)].strip()} "
-                                f"before RSI_OFF")
+                problems.append(
+                    f"{w}: $ANOUT written in {code[routine + 5 : code.find('(', routine)].strip()} before RSI_OFF"
+                )
     for fm in re.finditer(r"\$FLAG\[(\d+)\]", code):
         if not 1 <= int(fm.group(1)) <= 999:
             problems.append(f"{w}: $FLAG[{fm.group(1)}] outside 1..999")
@@ -329,8 +374,10 @@ def _check_ethernet(path: Path, emulator_ok: bool) -> list[str]:
     try:
         addr = ipaddress.IPv4Address(eth.ip_number)
         if addr.is_loopback and not emulator_ok:
-            problems.append(f"{path.name}: IP_NUMBER {eth.ip_number} is loopback: a robot cannot reach it "
-                            f"(export with --sensor-ip, or --emulator for the emulator)")
+            problems.append(
+                f"{path.name}: IP_NUMBER {eth.ip_number} is loopback: a robot cannot reach it "
+                f"(export with --sensor-ip, or --emulator for the emulator)"
+            )
         if addr.is_unspecified:
             problems.append(f"{path.name}: IP_NUMBER {eth.ip_number} is no address")
     except ValueError:
@@ -360,8 +407,10 @@ def check_export(directory: str | Path, *, emulator_ok: bool = False) -> list[st
     for pattern in FILES[version]:
         f = d / pattern.format(n=name)
         if not f.exists():
-            problems.append(f"{d}: {f.name} missing (an RSI {version} set has "
-                            f"{', '.join(p.format(n=name) for p in FILES[version])})")
+            problems.append(
+                f"{d}: {f.name} missing (an RSI {version} set has "
+                f"{', '.join(p.format(n=name) for p in FILES[version])})"
+            )
     if problems:
         return problems
     try:

@@ -74,8 +74,7 @@ _WS = b" \t\r\n"
 
 def _fast_six(names: tuple[str, ...]) -> re.Pattern[bytes]:
     """Canonical `` N1="v" N2="v" ... N6="v"/>`` (any whitespace between attributes)."""
-    return re.compile(rb"\s+".join(rb'%s="([-+.\deE]+)"' % n.encode() for n in names).join(
-        (rb"\s+", rb"\s*/?>")))
+    return re.compile(rb"\s+".join(rb'%s="([-+.\deE]+)"' % n.encode() for n in names).join((rb"\s+", rb"\s*/?>")))
 
 
 _DELAY = re.compile(rb'\s+D\s*=\s*"\s*(\d+)\s*"\s*/?>')
@@ -83,9 +82,11 @@ _Q = rb'="([^"]*)"'
 _FAST_ROB = re.compile(
     rb"<AIPos\s+" + rb"\s+".join(b"%s%s" % (a.encode(), _Q) for a in AXES) + rb"\s*/>\s*"
     rb"<ASPos\s+" + rb"\s+".join(b"%s%s" % (a.encode(), _Q) for a in AXES) + rb"\s*/>\s*"
-    rb'<Delay\s+D="(\d+)"\s*/>')
-_decode13 = msgspec.json.Decoder(tuple[float, float, float, float, float, float,
-                                       float, float, float, float, float, float, int]).decode
+    rb'<Delay\s+D="(\d+)"\s*/>'
+)
+_decode13 = msgspec.json.Decoder(
+    tuple[float, float, float, float, float, float, float, float, float, float, float, float, int]
+).decode
 _AX_KEYS = tuple(a.encode() for a in AXES)
 _CART_KEYS = tuple(a.encode() for a in _CART)
 _FAST_AX = _fast_six(AXES)
@@ -119,7 +120,7 @@ def _slow_six(data: bytes, tag: bytes, keys: tuple[bytes, ...]):
     for k in keys:
         raw = attrs.get(k)
         if raw is None:
-            raise RsiParseError(f"<{name}> lacks attribute {k.decode()}: {_excerpt(data[i:end + 1])!r}")
+            raise RsiParseError(f"<{name}> lacks attribute {k.decode()}: {_excerpt(data[i : end + 1])!r}")
         if not _NUMBER.match(raw):
             raise RsiParseError(f'<{name} {k.decode()}="{raw.decode("ascii", "replace")}"> is not a number')
         v = float(raw)
@@ -170,7 +171,7 @@ def parse_rob(data: bytes) -> RobPacket:
     j = data.find(b"</IPOC>", i)
     if j < 0:
         raise RsiParseError("<IPOC> is not closed")
-    raw = data[i + 6:j]
+    raw = data[i + 6 : j]
     if not raw.isdigit():
         raw = raw.strip()
         if not raw.isdigit():
@@ -186,8 +187,9 @@ def parse_rob(data: bytes) -> RobPacket:
             v = _decode13(b"[" + b",".join(m.groups()) + b"]")
         except msgspec.DecodeError:
             v = None
-        if v is not None and math.isfinite(v[0] + v[1] + v[2] + v[3] + v[4] + v[5]
-                                           + v[6] + v[7] + v[8] + v[9] + v[10] + v[11]):
+        if v is not None and math.isfinite(
+            v[0] + v[1] + v[2] + v[3] + v[4] + v[5] + v[6] + v[7] + v[8] + v[9] + v[10] + v[11]
+        ):
             rist = _six(data, b"<RIst", _FAST_CART, _CART_KEYS) if b"<RIst" in data else None
             return RobPacket(ipoc, v[0:6], v[6:12], rist, v[12])
 
@@ -202,7 +204,7 @@ def parse_rob(data: bytes) -> RobPacket:
         e = data.find(b">", k)
         m = _DELAY.match(data, k + 6, e + 1 if e >= 0 else len(data))
         if m is None:
-            raise RsiParseError(f"<Delay D=...> is not a non-negative integer: {_excerpt(data[k:e + 1])!r}")
+            raise RsiParseError(f"<Delay D=...> is not a non-negative integer: {_excerpt(data[k : e + 1])!r}")
         delay = int(m.group(1))
     return RobPacket(ipoc, aipos, aspos, rist, delay)
 
@@ -220,14 +222,24 @@ def _xml_escape(s: str) -> str:
 def _check_name(name: str) -> None:
     if name in _checked_names:
         return
-    if not isinstance(name, str) or not _NAME.match(name) or name.lower().startswith("xml") \
-            or name in ("AK", "IPOC", "Stop"):
+    if (
+        not isinstance(name, str)
+        or not _NAME.match(name)
+        or name.lower().startswith("xml")
+        or name in ("AK", "IPOC", "Stop")
+    ):
         raise RsiFormatError(f"{name!r} cannot be an extra <Sen> element name")
     _checked_names.add(name)
 
 
-def format_sen(ipoc: int, ak_deg: Sequence[float], sensor_type: str = "ImFree", stop: bool = False,
-               extra: Mapping[str, str] | None = None, explicit_stop: bool = False) -> bytes:
+def format_sen(
+    ipoc: int,
+    ak_deg: Sequence[float],
+    sensor_type: str = "ImFree",
+    stop: bool = False,
+    extra: Mapping[str, str] | None = None,
+    explicit_stop: bool = False,
+) -> bytes:
     """The ``<Sen>`` reply for ``ipoc`` with axis corrections ``ak_deg`` (A1..A6, degrees).
 
     ``stop`` adds ``<Stop>1</Stop>`` (``explicit_stop``: ``<Stop>0</Stop>`` otherwise, for a
@@ -243,8 +255,9 @@ def format_sen(ipoc: int, ak_deg: Sequence[float], sensor_type: str = "ImFree", 
     if head is None:
         if not _NAME.match(sensor_type):
             raise RsiFormatError(f"{sensor_type!r} is not a valid sensor type")
-        head = _sen_head_cache[sensor_type] = ('<Sen Type="' + sensor_type + '"><AK A1="%.6f" A2="%.6f" '
-                                               'A3="%.6f" A4="%.6f" A5="%.6f" A6="%.6f"/>')
+        head = _sen_head_cache[sensor_type] = (
+            '<Sen Type="' + sensor_type + '"><AK A1="%.6f" A2="%.6f" A3="%.6f" A4="%.6f" A5="%.6f" A6="%.6f"/>'
+        )
     s = head % (a1, a2, a3, a4, a5, a6)
     if stop:
         s += "<Stop>1</Stop>"

@@ -51,9 +51,24 @@ import msgspec
 
 from .rsi import AXES, RsiFormatError, format_sen
 
-__all__ = ["Element", "EthernetConfig", "RsiContext", "RsiConfigError", "ReplyFormat", "parse_ethernet_config",
-           "write_ethernet_config", "parse_context", "find_context", "check_consistency", "check_reply",
-           "ethernet_config_for_cell", "DEFAULT_DIGITAL_INPUTS", "LASER_TAG", "STOP_TAG", "MAX_CHANNELS"]
+__all__ = [
+    "Element",
+    "EthernetConfig",
+    "RsiContext",
+    "RsiConfigError",
+    "ReplyFormat",
+    "parse_ethernet_config",
+    "write_ethernet_config",
+    "parse_context",
+    "find_context",
+    "check_consistency",
+    "check_reply",
+    "ethernet_config_for_cell",
+    "DEFAULT_DIGITAL_INPUTS",
+    "LASER_TAG",
+    "STOP_TAG",
+    "MAX_CHANNELS",
+]
 
 TYPES = ("BOOL", "LONG", "DOUBLE", "STRING")
 #: Channels of the ETHERNET object (inputs and outputs each).
@@ -173,8 +188,9 @@ class EthernetConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_f
                     if section == "RECEIVE" and not e.tag == "DEF_EStr":
                         out.append(f"{where}: INDX INTERNAL is for values the robot sends")
                     elif section == "SEND" and e.tag not in INTERNAL_TAGS and not _TECH.match(e.tag):
-                        out.append(f"{where}: unknown INTERNAL value (known: {', '.join(INTERNAL_TAGS)}, "
-                                   f"DEF_Tech.C1..T6)")
+                        out.append(
+                            f"{where}: unknown INTERNAL value (known: {', '.join(INTERNAL_TAGS)}, DEF_Tech.C1..T6)"
+                        )
                 else:
                     if not 1 <= e.indx <= MAX_CHANNELS:
                         out.append(f"{where}: INDX {e.indx} is not in 1..{MAX_CHANNELS}")
@@ -183,8 +199,12 @@ class EthernetConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_f
                     channels[e.indx] = e.tag
                     parts = e.tag.split(".")
                     # (KUKA's own examples use attribute names such as Out.01)
-                    if len(parts) > 2 or not _NAME.match(parts[0]) or e.tag.startswith("DEF_") \
-                            or (len(parts) == 2 and not re.fullmatch(r"\w+", parts[1])):
+                    if (
+                        len(parts) > 2
+                        or not _NAME.match(parts[0])
+                        or e.tag.startswith("DEF_")
+                        or (len(parts) == 2 and not re.fullmatch(r"\w+", parts[1]))
+                    ):
                         out.append(f"{where}: TAG must be NAME or NAME.ATTRIBUTE")
                 if section == "SEND" and e.holdon is not None:
                     out.append(f"{where}: HOLDON only applies to RECEIVE elements")
@@ -201,8 +221,10 @@ class EthernetConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_f
         """The six AK.A1..AK.A6 receive elements (absolute joint corrections)."""
         missing = [a for a in AXES if self.receive_element(f"AK.{a}") is None]
         if missing:
-            raise RsiConfigError(f"the RECEIVE section lacks {', '.join('AK.' + a for a in missing)}: absolute "
-                                 f"joint correction (AXISCORR) needs all six axes")
+            raise RsiConfigError(
+                f"the RECEIVE section lacks {', '.join('AK.' + a for a in missing)}: absolute "
+                f"joint correction (AXISCORR) needs all six axes"
+            )
         return tuple(self.receive_element(f"AK.{a}") for a in AXES)
 
     def replace(self, **changes) -> "EthernetConfig":
@@ -266,8 +288,9 @@ def parse_ethernet_config(source: str | Path | bytes) -> EthernetConfig:
                 try:
                     indx = int(indx_s)
                 except ValueError:
-                    raise RsiConfigError(f"{name}: {section} element {tag!r}: INDX {indx_s!r} is neither a channel "
-                                         f"number nor INTERNAL") from None
+                    raise RsiConfigError(
+                        f"{name}: {section} element {tag!r}: INDX {indx_s!r} is neither a channel number nor INTERNAL"
+                    ) from None
             h = el.get("HOLDON")
             holdon = None if h is None else _bool(h)
             if section == "RECEIVE" and holdon is None:
@@ -276,9 +299,14 @@ def parse_ethernet_config(source: str | Path | bytes) -> EthernetConfig:
         return tuple(out)
 
     try:
-        return EthernetConfig(ip_number=text("IP_NUMBER"), port=port, sentype=text("SENTYPE"),
-                              onlysend=_bool(text("ONLYSEND", "FALSE")), send=elements("SEND"),
-                              receive=elements("RECEIVE"))
+        return EthernetConfig(
+            ip_number=text("IP_NUMBER"),
+            port=port,
+            sentype=text("SENTYPE"),
+            onlysend=_bool(text("ONLYSEND", "FALSE")),
+            send=elements("SEND"),
+            receive=elements("RECEIVE"),
+        )
     except RsiConfigError as e:
         if str(e).startswith(name):
             raise
@@ -289,24 +317,26 @@ def _attr(v: str) -> str:
     return v.replace("&", "&amp;").replace('"', "&quot;").replace("<", "&lt;")
 
 
-def write_ethernet_config(cfg: EthernetConfig, header: Sequence[str] = (),
-                          comments: Mapping[str, str] | None = None) -> str:
+def write_ethernet_config(
+    cfg: EthernetConfig, header: Sequence[str] = (), comments: Mapping[str, str] | None = None
+) -> str:
     """The Ethernet configuration file text (``header``: comment lines at the top;
     ``comments``: a comment per TAG written after its element)."""
     comments = comments or {}
     lines = ["<ROOT>"]
     lines += [f"   <!-- {h} -->" for h in header]
     lines += [
-              "   <CONFIG>",
-              f"      <IP_NUMBER>{cfg.ip_number}</IP_NUMBER>  <!-- the external system (LayLa daemon) -->",
-              f"      <PORT>{cfg.port}</PORT>  <!-- its UDP port -->",
-              f"      <SENTYPE>{cfg.sentype}</SENTYPE>  <!-- replies must be <Sen Type=\"{cfg.sentype}\"> -->",
-              f"      <ONLYSEND>{'TRUE' if cfg.onlysend else 'FALSE'}</ONLYSEND>  <!-- FALSE: a reply is expected "
-              f"every cycle -->",
-              "   </CONFIG>",
-              "   <!-- TYPE: BOOL, LONG, DOUBLE, STRING. INDX: channel of the ETHERNET object (1..64), INTERNAL for",
-              "        the DEF_ system values. HOLDON=\"1\": keep the last received value on a late cycle,",
-              "        \"0\": fall back to 0. A dotted TAG is an attribute: AK.A1 is <AK A1=\"..\"/>. -->"]
+        "   <CONFIG>",
+        f"      <IP_NUMBER>{cfg.ip_number}</IP_NUMBER>  <!-- the external system (LayLa daemon) -->",
+        f"      <PORT>{cfg.port}</PORT>  <!-- its UDP port -->",
+        f'      <SENTYPE>{cfg.sentype}</SENTYPE>  <!-- replies must be <Sen Type="{cfg.sentype}"> -->',
+        f"      <ONLYSEND>{'TRUE' if cfg.onlysend else 'FALSE'}</ONLYSEND>  <!-- FALSE: a reply is expected "
+        f"every cycle -->",
+        "   </CONFIG>",
+        "   <!-- TYPE: BOOL, LONG, DOUBLE, STRING. INDX: channel of the ETHERNET object (1..64), INTERNAL for",
+        '        the DEF_ system values. HOLDON="1": keep the last received value on a late cycle,',
+        '        "0": fall back to 0. A dotted TAG is an attribute: AK.A1 is <AK A1=".."/>. -->',
+    ]
     for section, elements in (("SEND", cfg.send), ("RECEIVE", cfg.receive)):
         lines += [f"   <{section}>", "      <ELEMENTS>"]
         for e in elements:
@@ -385,8 +415,9 @@ def parse_context(source: str | Path | bytes) -> RsiContext:
     elif top == "RSIObjects":
         version, base, objs = 3, 1, root
     else:
-        raise RsiConfigError(f"{name}: root element is <{top}>, expected <RsiContext> (RSI 4.x .rsix) or "
-                             f"<RSIObjects> (RSI 3.x .rsi.xml)")
+        raise RsiConfigError(
+            f"{name}: root element is <{top}>, expected <RsiContext> (RSI 4.x .rsix) or <RSIObjects> (RSI 3.x .rsi.xml)"
+        )
 
     def attr(el, *names):
         for n in names:
@@ -409,8 +440,13 @@ def parse_context(source: str | Path | bytes) -> RsiContext:
                     params[p.get("Name")] = p.get("ParamValue")
             elif kind == "Inputs":
                 for i in sub:
-                    inputs.append((int(i.get("InIdx")) - base + 1, attr(i, "OutObjId", "OutObjID"),
-                                   int(i.get("OutIdx")) - base + 1))
+                    inputs.append(
+                        (
+                            int(i.get("InIdx")) - base + 1,
+                            attr(i, "OutObjId", "OutObjID"),
+                            int(i.get("OutIdx")) - base + 1,
+                        )
+                    )
         objects.append((typ, oid, params, inputs))
 
     eth = [o for o in objects if o[0] == "ETHERNET"]
@@ -427,10 +463,13 @@ def parse_context(source: str | Path | bytes) -> RsiContext:
         except ValueError:
             raise RsiConfigError(f"{name}: parameter {key}={v!r} is not a number") from None
 
-    kw: dict = dict(version=version, config_file=eth_params.get("ConfigFile") or "",
-                    timeout=num(eth_params, "Timeout", int, _ETH_DEFAULTS["Timeout"]),
-                    flag=num(eth_params, "Flag", int, _ETH_DEFAULTS["Flag"]),
-                    precision=num(eth_params, "Precision", int, _ETH_DEFAULTS["Precision"]))
+    kw: dict = dict(
+        version=version,
+        config_file=eth_params.get("ConfigFile") or "",
+        timeout=num(eth_params, "Timeout", int, _ETH_DEFAULTS["Timeout"]),
+        flag=num(eth_params, "Flag", int, _ETH_DEFAULTS["Flag"]),
+        precision=num(eth_params, "Precision", int, _ETH_DEFAULTS["Precision"]),
+    )
     by_id = {o[1]: o for o in objects}
     for typ, oid, params, inputs in objects:
         if typ == "AXISCORR":
@@ -492,15 +531,21 @@ def check_consistency(eth: EthernetConfig, ctx: RsiContext, ethernet_file: str |
             out.append("the context has no AXISCORR object: the AK corrections move nothing")
         for a, e, wired in zip(AXES, ak, ctx.axiscorr_inputs):
             if wired != e.indx:
-                out.append(f"AK.{a} arrives on ETHERNET output {e.indx} but AXISCORR Corr{a} is wired to "
-                           f"{'nothing' if wired is None else f'output {wired}'}")
+                out.append(
+                    f"AK.{a} arrives on ETHERNET output {e.indx} but AXISCORR Corr{a} is wired to "
+                    f"{'nothing' if wired is None else f'output {wired}'}"
+                )
     stop = eth.receive_element(STOP_TAG)
     if stop is not None and stop.indx not in ctx.stop_channels:
-        out.append(f"'{STOP_TAG}' arrives on ETHERNET output {stop.indx}, which no STOP object reads: "
-                   f"<Stop>1</Stop> would not end RSI_MOVECORR()")
+        out.append(
+            f"'{STOP_TAG}' arrives on ETHERNET output {stop.indx}, which no STOP object reads: "
+            f"<Stop>1</Stop> would not end RSI_MOVECORR()"
+        )
     elif stop is not None and ctx.stop_channels[stop.indx] != STOP_EXIT_MOVECORR:
-        out.append(f"the STOP object on output {stop.indx} has Mode {ctx.stop_channels[stop.indx]}, "
-                   f"expected {STOP_EXIT_MOVECORR} (ExitMoveCorr)")
+        out.append(
+            f"the STOP object on output {stop.indx} has Mode {ctx.stop_channels[stop.indx]}, "
+            f"expected {STOP_EXIT_MOVECORR} (ExitMoveCorr)"
+        )
     laser = eth.receive_element(LASER_TAG)
     if laser is not None and laser.indx not in ctx.anout:
         out.append(f"'{LASER_TAG}' arrives on ETHERNET output {laser.indx}, which no MAP2ANOUT object reads")
@@ -620,8 +665,9 @@ class ReplyFormat:
             raise RsiConfigError("the daemon's reply would not fit the configuration: " + "; ".join(problems))
         probe = (0.123456789, -1.5, 2.25, -3.0, 4.0000005, 350.0)
         for stop in (False, True):  # the fast template is format_sen's text, exactly
-            want = format_sen(7, probe, self.sensor_type, stop=stop, extra=self.extra(0.5) or None,
-                              explicit_stop=self.has_stop)
+            want = format_sen(
+                7, probe, self.sensor_type, stop=stop, extra=self.extra(0.5) or None, explicit_stop=self.has_stop
+            )
             if self.format(7, probe, stop=stop, laser=0.5) != want:  # pragma: no cover - defensive
                 raise RsiConfigError("internal: the compiled reply differs from format_sen")
 
@@ -629,8 +675,7 @@ class ReplyFormat:
         """Pre-build the reply text around the numbers (the reply path formats one per packet):
         the layout of :func:`format_sen` — AK, Stop, the extra elements sorted by name, IPOC."""
         format_sen(0, (0.0,) * 6, self.sensor_type, extra=self.extra(0.0) or None)  # validates the names
-        head = ('<Sen Type="' + self.sensor_type + '"><AK A1="%.6f" A2="%.6f" A3="%.6f" A4="%.6f" A5="%.6f" '
-                'A6="%.6f"/>')
+        head = '<Sen Type="' + self.sensor_type + '"><AK A1="%.6f" A2="%.6f" A3="%.6f" A4="%.6f" A5="%.6f" A6="%.6f"/>'
         tail = ""
         for k in sorted(self.extra(0.0)):
             if k == LASER_TAG and self.has_laser:
@@ -639,8 +684,10 @@ class ReplyFormat:
                 v = self._constants[k].replace("&", "&amp;").replace("<", "&lt;").replace(">", "&gt;")
                 tail += f"<{k}>{v.replace('%', '%%')}</{k}>"
         tail += "<IPOC>%d</IPOC></Sen>"
-        self._tmpl = {False: head + ("<Stop>0</Stop>" if self.has_stop else "") + tail,
-                      True: head + "<Stop>1</Stop>" + tail}
+        self._tmpl = {
+            False: head + ("<Stop>0</Stop>" if self.has_stop else "") + tail,
+            True: head + "<Stop>1</Stop>" + tail,
+        }
 
     def extra(self, laser: float = 0.0) -> dict[str, str]:
         """The plain elements besides AK and Stop, as :func:`format_sen` takes them."""
@@ -659,7 +706,9 @@ class ReplyFormat:
         """
         a1, a2, a3, a4, a5, a6 = ak_deg
         if not math.isfinite(a1 + a2 + a3 + a4 + a5 + a6 + laser):
-            raise RsiFormatError(f"non-finite axis correction or laser value {list(ak_deg)!r}, {laser!r} for IPOC {ipoc}")
+            raise RsiFormatError(
+                f"non-finite axis correction or laser value {list(ak_deg)!r}, {laser!r} for IPOC {ipoc}"
+            )
         if stop and not self.has_stop:
             raise RsiFormatError("the configuration has no Stop element: RSI cannot be ended from here")
         if self.has_laser:
@@ -673,9 +722,13 @@ class ReplyFormat:
 
 
 # ================================================================================ for a cell
-def ethernet_config_for_cell(cell, *, sensor_ip: str | None = None,
-                             digital_inputs: Mapping[str, int] | Iterable[tuple[str, int]] | None = None,
-                             laser: bool = True) -> EthernetConfig:
+def ethernet_config_for_cell(
+    cell,
+    *,
+    sensor_ip: str | None = None,
+    digital_inputs: Mapping[str, int] | Iterable[tuple[str, int]] | None = None,
+    laser: bool = True,
+) -> EthernetConfig:
     """The Ethernet configuration LayLa uses for ``cell`` (``layla_planner.cell.CellConfig``).
 
     Robot → us: RIst, RSol, AIPos, ASPos, Delay, then the digital inputs as ``<Di NAME="0|1" …/>``
@@ -701,5 +754,11 @@ def ethernet_config_for_cell(cell, *, sensor_ip: str | None = None,
     receive.append(Element(tag=STOP_TAG, type="BOOL", indx=7, holdon=False))
     if laser:
         receive.append(Element(tag=LASER_TAG, type="DOUBLE", indx=8, holdon=False))
-    return EthernetConfig(ip_number=sensor_ip or rsi.listen_host, port=rsi.listen_port, sentype=rsi.sensor_type,
-                          onlysend=False, send=tuple(send), receive=tuple(receive))
+    return EthernetConfig(
+        ip_number=sensor_ip or rsi.listen_host,
+        port=rsi.listen_port,
+        sentype=rsi.sensor_type,
+        onlysend=False,
+        send=tuple(send),
+        receive=tuple(receive),
+    )

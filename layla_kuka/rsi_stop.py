@@ -57,9 +57,16 @@ def stop_message(status: dict | None) -> str | None:
     return f"RSI stopped{' with an error' if s.get('error') else ''}: {s.get('message', s.get('code', '?'))}"
 
 
-def explain_silence(*, last_delay: int | None, timeout: int | None, last_ak_deg: Sequence[float] | None = None,
-                    window_lower_deg: Sequence[float] | None = None, window_upper_deg: Sequence[float] | None = None,
-                    stop_sent: bool = False, emulator: dict | None = None) -> str:
+def explain_silence(
+    *,
+    last_delay: int | None,
+    timeout: int | None,
+    last_ak_deg: Sequence[float] | None = None,
+    window_lower_deg: Sequence[float] | None = None,
+    window_upper_deg: Sequence[float] | None = None,
+    stop_sent: bool = False,
+    emulator: dict | None = None,
+) -> str:
     """The most likely reason the robot went silent, as one sentence.
 
     Args:
@@ -78,10 +85,16 @@ def explain_silence(*, last_delay: int | None, timeout: int | None, last_ak_deg:
     if last_ak_deg is not None and window_lower_deg is not None and window_upper_deg is not None:
         for i, (v, lo, hi) in enumerate(zip(last_ak_deg, window_lower_deg, window_upper_deg)):
             if not lo - 1e-9 <= v <= hi + 1e-9:
-                return (f"probably the AXISCORR monitor: our last A{i + 1} correction {v:.4f}° is outside the "
-                        f"window [{lo:.4f}, {hi:.4f}]° (see the robot's message window)")
+                return (
+                    f"probably the AXISCORR monitor: our last A{i + 1} correction {v:.4f}° is outside the "
+                    f"window [{lo:.4f}, {hi:.4f}]° (see the robot's message window)"
+                )
     if last_delay is not None and timeout and last_delay >= timeout - 1:
-        return (f"probably the RSI timeout: the robot's Delay had reached {last_delay} of Timeout {timeout} "
-                f"(our replies were late or lost)")
-    return ("the robot stopped sending without a sign on the link: an error on the controller (limit switch, "
-            "monitor, E-stop) or the program was stopped; see the robot's message window")
+        return (
+            f"probably the RSI timeout: the robot's Delay had reached {last_delay} of Timeout {timeout} "
+            f"(our replies were late or lost)"
+        )
+    return (
+        "the robot stopped sending without a sign on the link: an error on the controller (limit switch, "
+        "monitor, E-stop) or the program was stopped; see the robot's message window"
+    )

@@ -156,9 +156,26 @@ import zenoh
 if TYPE_CHECKING:  # the cell module pulls in the robot model; the bus does not need it
     from .cell import ZenohConfig
 
-__all__ = ["Keys", "BusError", "BusTimeout", "BusReplyError", "BusConfigError", "BusDecodeError",
-           "ROLES", "open_session", "session", "build_config", "endpoints", "rendezvous_endpoints",
-           "request", "call", "serve", "pack", "unpack", "close_session"]
+__all__ = [
+    "Keys",
+    "BusError",
+    "BusTimeout",
+    "BusReplyError",
+    "BusConfigError",
+    "BusDecodeError",
+    "ROLES",
+    "open_session",
+    "session",
+    "build_config",
+    "endpoints",
+    "rendezvous_endpoints",
+    "request",
+    "call",
+    "serve",
+    "pack",
+    "unpack",
+    "close_session",
+]
 
 ROLES = ("daemon", "planner", "client")
 PORT_BASE, PORT_CELLS = 17400, 1000
@@ -196,8 +213,7 @@ class Keys:
 
     def __init__(self, cell: str):
         if not isinstance(cell, str) or not _CHUNK.match(cell):
-            raise ValueError(f"cell name {cell!r} cannot be a Zenoh key chunk "
-                             "(use letters, digits, '_', '-', '.')")
+            raise ValueError(f"cell name {cell!r} cannot be a Zenoh key chunk (use letters, digits, '_', '-', '.')")
         self.cell = cell
         self.prefix = f"layla/{cell}"
 
@@ -308,11 +324,11 @@ def endpoints(cfg: "ZenohConfig", cell: str, role: str) -> tuple[list[str], list
     raise BusConfigError(f"unknown zenoh mode {mode!r} (peer, client or router)")
 
 
-def build_config(cfg: "ZenohConfig | None" = None, *, cell: str = "cell1",
-                 role: str = "client") -> zenoh.Config:
+def build_config(cfg: "ZenohConfig | None" = None, *, cell: str = "cell1", role: str = "client") -> zenoh.Config:
     """The ``zenoh.Config`` for this process: ``cfg.config_file`` as is, or built from ``cfg``."""
     if cfg is None:
         from .cell import ZenohConfig
+
         cfg = ZenohConfig()
     if cfg.config_file:
         path = os.path.expanduser(cfg.config_file)
@@ -332,8 +348,9 @@ def build_config(cfg: "ZenohConfig | None" = None, *, cell: str = "cell1",
         if cfg.mode == "peer":
             z.insert_json5("scouting/gossip/enabled", "true")
             # reconnect fast when the daemon or the planner restarts
-            z.insert_json5("connect/retry",
-                           '{"period_init_ms": 200, "period_max_ms": 1000, "period_increase_factor": 2}')
+            z.insert_json5(
+                "connect/retry", '{"period_init_ms": 200, "period_max_ms": 1000, "period_increase_factor": 2}'
+            )
     except Exception as e:
         raise BusConfigError(f"invalid zenoh settings (listen={listen}, connect={connect}): {e}") from None
     return z
@@ -344,8 +361,7 @@ _sessions: list[zenoh.Session] = []
 _sessions_lock = threading.Lock()
 
 
-def open_session(cfg: "ZenohConfig | None" = None, *, cell: str = "cell1",
-                 role: str = "client") -> zenoh.Session:
+def open_session(cfg: "ZenohConfig | None" = None, *, cell: str = "cell1", role: str = "client") -> zenoh.Session:
     """Open a Zenoh session for ``role`` (``daemon``, ``planner`` or ``client``) of ``cell``.
 
     Close it with :func:`close_session` (or use :func:`session`). Raises
@@ -354,6 +370,7 @@ def open_session(cfg: "ZenohConfig | None" = None, *, cell: str = "cell1",
     """
     if cfg is None:
         from .cell import ZenohConfig
+
         cfg = ZenohConfig()
     zcfg = build_config(cfg, cell=cell, role=role)
     try:
@@ -362,8 +379,9 @@ def open_session(cfg: "ZenohConfig | None" = None, *, cell: str = "cell1",
         msg = str(e)
         if "Address already in use" in msg and not cfg.config_file and role in ("daemon", "planner"):
             ep = rendezvous_endpoints(cell)[role] if cfg.mode == "peer" else cfg.listen
-            raise BusConfigError(f"cannot listen on {ep}: address in use — is a LayLa {role} for "
-                                 f"cell {cell!r} already running?") from None
+            raise BusConfigError(
+                f"cannot listen on {ep}: address in use — is a LayLa {role} for cell {cell!r} already running?"
+            ) from None
         raise BusConfigError(f"cannot open a zenoh session ({role} of {cell!r}): {msg}") from None
     with _sessions_lock:
         _sessions[:] = [x for x in _sessions if not x.is_closed()]
@@ -386,8 +404,7 @@ def close_session(s: zenoh.Session | None) -> None:
 
 
 @contextlib.contextmanager
-def session(cfg: "ZenohConfig | None" = None, *, cell: str = "cell1",
-            role: str = "client") -> Iterator[zenoh.Session]:
+def session(cfg: "ZenohConfig | None" = None, *, cell: str = "cell1", role: str = "client") -> Iterator[zenoh.Session]:
     """``with session(cfg, cell=..., role=...) as s:`` — the session is always closed."""
     s = open_session(cfg, cell=cell, role=role)
     try:
@@ -428,8 +445,11 @@ def _warn_fork_child() -> None:
         n = sum(1 for s in _sessions if not s.is_closed())
         _sessions.clear()  # the child must not try to close the parent's sessions
     if n:
-        print("layla: warning: fork() after opening a zenoh session; the child cannot use it "
-              "(start processes with subprocess or multiprocessing 'spawn')", file=sys.stderr)
+        print(
+            "layla: warning: fork() after opening a zenoh session; the child cannot use it "
+            "(start processes with subprocess or multiprocessing 'spawn')",
+            file=sys.stderr,
+        )
 
 
 if hasattr(os, "register_at_fork"):
@@ -456,8 +476,7 @@ def request(s: zenoh.Session, key: str, payload: bytes = b"", timeout: float = 2
     try:
         while not _matching(querier):
             if time.monotonic() >= deadline:
-                raise BusTimeout(f"no reply from {key} within {timeout:.1f} s — is {_who(key)} "
-                                 "running?")
+                raise BusTimeout(f"no reply from {key} within {timeout:.1f} s — is {_who(key)} running?")
             time.sleep(0.01)
     finally:
         querier.undeclare()
@@ -470,8 +489,9 @@ def request(s: zenoh.Session, key: str, payload: bytes = b"", timeout: float = 2
         err = reply.err
         text = err.payload.to_string() if err is not None else "unknown error"
         raise BusReplyError(f"{key}: {text}")
-    raise BusTimeout(f"no reply from {key} within {timeout:.1f} s — {_who(key)} is reachable but "
-                     "did not answer (busy or stuck?)")
+    raise BusTimeout(
+        f"no reply from {key} within {timeout:.1f} s — {_who(key)} is reachable but did not answer (busy or stuck?)"
+    )
 
 
 def call(s: zenoh.Session, key: str, msg: Any, reply_type: type[T], timeout: float = 2.0) -> T:
@@ -490,9 +510,15 @@ def peer_of(query: zenoh.Query) -> str:
     return "unknown peer"
 
 
-def serve(s: zenoh.Session, key: str, fn: Callable[..., "bytes | Future[bytes]"], *,
-          max_size: int | None = None, too_big: Callable[[int], bytes] | None = None,
-          with_peer: bool = False) -> zenoh.Queryable:
+def serve(
+    s: zenoh.Session,
+    key: str,
+    fn: Callable[..., "bytes | Future[bytes]"],
+    *,
+    max_size: int | None = None,
+    too_big: Callable[[int], bytes] | None = None,
+    with_peer: bool = False,
+) -> zenoh.Queryable:
     """Declare a queryable on ``key`` answering each query with ``fn(payload)``.
 
     ``fn`` runs on a Zenoh thread; an exception becomes an error reply with its message (the
@@ -533,9 +559,11 @@ def serve(s: zenoh.Session, key: str, fn: Callable[..., "bytes | Future[bytes]"]
             answer(query, None, e)
             return
         if isinstance(out, Future):
+
             def done(f: Future) -> None:
                 e = f.exception()
                 answer(query, None if e is not None else f.result(), e)
+
             out.add_done_callback(done)
         else:
             answer(query, out, None)

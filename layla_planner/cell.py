@@ -166,6 +166,8 @@ class ToleranceConfig(msgspec.Struct, forbid_unknown_fields=True):
     last ``following_window``, m; beyond it the robot is stalled or blocked: stop and fault."""
     following_window: float = 0.1
     """Servo lag the monitor allows, s."""
+
+
 class MoldConfig(msgspec.Struct, forbid_unknown_fields=True):
     """The mold surface the courses are laid on."""
 
@@ -244,7 +246,8 @@ class CellConfig(msgspec.Struct, forbid_unknown_fields=True):
     tcp: Frame = msgspec.field(default_factory=lambda: Frame(xyz=(0.0, 0.00185, 0.6353)))
     """Tool centre point in ``tool0``."""
     laminate_frame: Frame = msgspec.field(
-        default_factory=lambda: Frame(xyz=(0.8333, -1.4667, 0.525), rpy_deg=(0.0, 0.0, 180.0)))
+        default_factory=lambda: Frame(xyz=(0.8333, -1.4667, 0.525), rpy_deg=(0.0, 0.0, 180.0))
+    )
     """Laminate (mold) frame in the robot base frame."""
     process: ProcessConfig = msgspec.field(default_factory=ProcessConfig)
     transfer: TransferConfig = msgspec.field(default_factory=TransferConfig)
@@ -273,8 +276,9 @@ class CellConfig(msgspec.Struct, forbid_unknown_fields=True):
 
         from .robot import load_robot
 
-        return load_robot(self.robot.model, np.asarray(self.robot.acc_max, float),
-                          np.asarray(self.robot.jerk_max, float))
+        return load_robot(
+            self.robot.model, np.asarray(self.robot.acc_max, float), np.asarray(self.robot.jerk_max, float)
+        )
 
     def tcp_matrix(self) -> np.ndarray:
         return self.tcp.matrix()
@@ -333,20 +337,28 @@ def load_cell(path: str | Path | None) -> CellConfig:
     for key in ("head_radius", "head_start", "head_clearance", "table_margin", "table_thickness", "margin"):
         v = getattr(col, key)
         if not (math.isfinite(v) and v >= 0 and (v > 0 or key in ("head_start", "margin"))):
-            raise ConfigError(f"{path}: `collision.{key}` must be a {'non-negative' if key in ('head_start', 'margin') else 'positive'} length in m, got {v}")
+            raise ConfigError(
+                f"{path}: `collision.{key}` must be a {'non-negative' if key in ('head_start', 'margin') else 'positive'} length in m, got {v}"
+            )
     boxes = [("collision.table", col.table)] if col.table is not None else []
     for k, ob in enumerate(cfg.obstacle):
         if ob.frame not in ("base", "laminate"):
-            raise ConfigError(f"{path}: obstacle {k + 1} ({ob.name!r}): `frame` = {ob.frame!r} is not \"base\" or \"laminate\"")
+            raise ConfigError(
+                f'{path}: obstacle {k + 1} ({ob.name!r}): `frame` = {ob.frame!r} is not "base" or "laminate"'
+            )
         boxes.append((f"obstacle {k + 1} ({ob.name!r}) `box`", ob.box))
     for key, b in boxes:
         if len(b) != 6 or not all(math.isfinite(x) for x in b) or not all(b[i + 3] > b[i] for i in range(3)):
-            raise ConfigError(f"{path}: {key} must be six numbers xmin ymin zmin xmax ymax zmax (m) with "
-                              f"each max above its min, got {list(b)}")
+            raise ConfigError(
+                f"{path}: {key} must be six numbers xmin ymin zmin xmax ymax zmax (m) with "
+                f"each max above its min, got {list(b)}"
+            )
     c = cfg.commands
     if c.after_failed_job not in AFTER_FAILED_JOB:
-        raise ConfigError(f"{path}: `commands.after_failed_job` = {c.after_failed_job!r} is not one of "
-                          + ", ".join(repr(x) for x in AFTER_FAILED_JOB))
+        raise ConfigError(
+            f"{path}: `commands.after_failed_job` = {c.after_failed_job!r} is not one of "
+            + ", ".join(repr(x) for x in AFTER_FAILED_JOB)
+        )
     for key in ("max_enqueue_bytes", "max_command_bytes", "max_laminate_bytes", "max_line_bytes"):
         if getattr(c, key) < 1024:
             raise ConfigError(f"{path}: `commands.{key}` = {getattr(c, key)} must be at least 1024 bytes")
@@ -374,13 +386,20 @@ class CellSource(NamedTuple):
     def describe(self) -> str:
         """One line for logs: the file and why it was chosen."""
         if self.path is None:
-            return (f"built-in reference cell (no --cell, ${CELL_ENV}, ./{LOCAL_CELL_FILE} or "
-                    f"{SYSTEM_CELL_FILE}; records and queue relative to the current directory)")
+            return (
+                f"built-in reference cell (no --cell, ${CELL_ENV}, ./{LOCAL_CELL_FILE} or "
+                f"{SYSTEM_CELL_FILE}; records and queue relative to the current directory)"
+            )
         return f"{self.path} (from {self.origin})"
 
 
-def find_cell_file(explicit: str | Path | None = None, *, env: dict | None = None,
-                   cwd: Path | None = None, system: Path = SYSTEM_CELL_FILE) -> CellSource:
+def find_cell_file(
+    explicit: str | Path | None = None,
+    *,
+    env: dict | None = None,
+    cwd: Path | None = None,
+    system: Path = SYSTEM_CELL_FILE,
+) -> CellSource:
     """The cell file to use, in this order: ``explicit`` (``--cell``), ``$LAYLA_CELL``,
     ``./cell.toml``, ``/etc/layla/cell.toml``, else the built-in reference cell.
 
@@ -422,9 +441,13 @@ def field_docs(cls: type) -> dict[str, str]:
     body = tree.body[0].body
     out: dict[str, str] = {}
     for stmt, nxt in zip(body, body[1:]):
-        if (isinstance(stmt, ast.AnnAssign) and isinstance(stmt.target, ast.Name)
-                and isinstance(nxt, ast.Expr) and isinstance(nxt.value, ast.Constant)
-                and isinstance(nxt.value.value, str)):
+        if (
+            isinstance(stmt, ast.AnnAssign)
+            and isinstance(stmt.target, ast.Name)
+            and isinstance(nxt, ast.Expr)
+            and isinstance(nxt.value, ast.Constant)
+            and isinstance(nxt.value.value, str)
+        ):
             out[stmt.target.id] = inspect.cleandoc(nxt.value.value)
     return out
 
@@ -439,8 +462,13 @@ def _comment_lines(text: str) -> list[str]:
     return [ln.rstrip() for para in text.splitlines() for ln in ([para] if para.strip() else [""])]
 
 
-def cell_toml(cfg: CellConfig | None = None, *, comments: bool = True, header: str | None = None,
-              defaults: CellConfig | None = None) -> str:
+def cell_toml(
+    cfg: CellConfig | None = None,
+    *,
+    comments: bool = True,
+    header: str | None = None,
+    defaults: CellConfig | None = None,
+) -> str:
     """``cfg`` (default: the built-in cell) as TOML: every key, in the order of the Structs.
 
     With ``comments``, each table and key carries its docstring from this module, and a key whose
@@ -459,8 +487,9 @@ def cell_toml(cfg: CellConfig | None = None, *, comments: bool = True, header: s
     return tomlkit.dumps(doc)
 
 
-def _fill(container, obj: msgspec.Struct, comments: bool, top: bool = False, doc: str = "",
-          base: msgspec.Struct | None = None) -> None:
+def _fill(
+    container, obj: msgspec.Struct, comments: bool, top: bool = False, doc: str = "", base: msgspec.Struct | None = None
+) -> None:
     import tomlkit
 
     cls = type(obj)
@@ -480,8 +509,9 @@ def _fill(container, obj: msgspec.Struct, comments: bool, top: bool = False, doc
         changed = base is not None and msgspec.to_builtins(v) != msgspec.to_builtins(d)
         if v is None:
             if comments or changed:
-                container.add(tomlkit.comment(f"{f} =   (not set)" + (f"   default: {_toml_inline(d)}"
-                                                                        if changed else "")))
+                container.add(
+                    tomlkit.comment(f"{f} =   (not set)" + (f"   default: {_toml_inline(d)}" if changed else ""))
+                )
         else:
             item = tomlkit.item(msgspec.to_builtins(v))
             if changed:
@@ -509,9 +539,23 @@ def dump_cell(cfg: CellConfig) -> str:
 def cell_schema() -> dict:
     """JSON Schema of the cell file (for editors), with the docstrings as descriptions."""
     schema = msgspec.json.schema(CellConfig)
-    structs = {c.__name__: c for c in (CellConfig, Frame, RobotConfig, ProcessConfig, TransferConfig,
-                                       RsiConfig, ZenohConfig, ToleranceConfig, MoldConfig, CommandsConfig,
-                                       CollisionConfig, Obstacle)}
+    structs = {
+        c.__name__: c
+        for c in (
+            CellConfig,
+            Frame,
+            RobotConfig,
+            ProcessConfig,
+            TransferConfig,
+            RsiConfig,
+            ZenohConfig,
+            ToleranceConfig,
+            MoldConfig,
+            CommandsConfig,
+            CollisionConfig,
+            Obstacle,
+        )
+    }
     for name, d in schema.get("$defs", {}).items():
         cls = structs.get(name)
         if cls is None:

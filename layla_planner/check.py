@@ -52,10 +52,18 @@ class CourseCheck:
 
     def to_dict(self) -> dict:
         r = self.steering_radius
-        return {"layer": self.layer, "course": self.course, "line": self.line, "waypoints": self.waypoints,
-                "length": self.length, "steering_radius": None if r is None or not np.isfinite(r) else r,
-                "fit_max_dev": self.fit_max_dev, "reach": self.reach, "repairable": self.repaired is not None,
-                "defects": [d.to_dict() for d in self.defects]}
+        return {
+            "layer": self.layer,
+            "course": self.course,
+            "line": self.line,
+            "waypoints": self.waypoints,
+            "length": self.length,
+            "steering_radius": None if r is None or not np.isfinite(r) else r,
+            "fit_max_dev": self.fit_max_dev,
+            "reach": self.reach,
+            "repairable": self.repaired is not None,
+            "defects": [d.to_dict() for d in self.defects],
+        }
 
 
 @dataclass
@@ -79,14 +87,20 @@ class LaminateCheck:
 
     def to_dict(self) -> dict:
         ds = self.defects
-        return {"laminate": self.source, "units": "SI: m, rad (angles in *_deg: degrees)",
-                "totals": {"courses": len(self.courses), "defects": len(ds),
-                           "courses_with_defects": sum(1 for c in self.courses if c.defects),
-                           "blocking": sum(1 for c in self.courses if c.blocking),
-                           "repairable": sum(1 for c in self.courses if c.repaired is not None),
-                           "unreachable": sum(1 for c in self.courses if c.reach not in ("ok", "not checked", ""))},
-                "courses": [c.to_dict() for c in self.courses],
-                "layers": [lg.summary() for lg in self.layers]}
+        return {
+            "laminate": self.source,
+            "units": "SI: m, rad (angles in *_deg: degrees)",
+            "totals": {
+                "courses": len(self.courses),
+                "defects": len(ds),
+                "courses_with_defects": sum(1 for c in self.courses if c.defects),
+                "blocking": sum(1 for c in self.courses if c.blocking),
+                "repairable": sum(1 for c in self.courses if c.repaired is not None),
+                "unreachable": sum(1 for c in self.courses if c.reach not in ("ok", "not checked", "")),
+            },
+            "courses": [c.to_dict() for c in self.courses],
+            "layers": [lg.summary() for lg in self.layers],
+        }
 
 
 def _reach(course: Course, fit: CourseFit, cell: CellConfig, robot) -> str:
@@ -97,8 +111,9 @@ def _reach(course: Course, fit: CourseFit, cell: CellConfig, robot) -> str:
     from .transforms import inverse
 
     proc = cell.process
-    path = build_tool_path(fit, course.normals, proc.extension_length, np.radians(proc.lift_angle_deg),
-                           proc.lift_length)
+    path = build_tool_path(
+        fit, course.normals, proc.extension_length, np.radians(proc.lift_angle_deg), proc.lift_length
+    )
     n = int(np.clip(np.ceil((path.s_end - path.s_start) / SEARCH_SPACING), 12, 400)) + 1
     s = np.linspace(path.s_start, path.s_end, n)
     name = f"layer {course.layer} course {course.course}"
@@ -110,8 +125,9 @@ def _reach(course: Course, fit: CourseFit, cell: CellConfig, robot) -> str:
     return "ok"
 
 
-def check_laminate(index: LaminateIndex, cell: CellConfig, *, reach: bool = True, placement=None,
-                   progress=None) -> LaminateCheck:
+def check_laminate(
+    index: LaminateIndex, cell: CellConfig, *, reach: bool = True, placement=None, progress=None
+) -> LaminateCheck:
     """Check every course of ``index`` (see the module docstring).
 
     Args:
@@ -133,9 +149,15 @@ def check_laminate(index: LaminateIndex, cell: CellConfig, *, reach: bool = True
         c = index.read(e)
         defects = find_defects(c, proc.min_course_length)
         fixed, done = repair_course(c, defects, proc.min_course_length)
-        cc = CourseCheck(e.layer, e.course, e.first_line, e.n_points,
-                         float(np.linalg.norm(np.diff(c.points, axis=0), axis=1).sum()), defects,
-                         repaired=fixed if done else None)
+        cc = CourseCheck(
+            e.layer,
+            e.course,
+            e.first_line,
+            e.n_points,
+            float(np.linalg.norm(np.diff(c.points, axis=0), axis=1).sum()),
+            defects,
+            repaired=fixed if done else None,
+        )
         use = fixed  # the repaired course when certain, else as given
         try:
             fit = fit_centerline(use.points, proc.fit_tolerance, min_radius=proc.min_steering_radius)
@@ -151,14 +173,22 @@ def check_laminate(index: LaminateIndex, cell: CellConfig, *, reach: bool = True
             cc.reach = "not checked"  # not laid anyway (too short, no certain repair)
         else:
             placed = prepare_course(use, ranks[e.layer], cell, stacking.mode, placement.offset, placement.yaw_deg)
-            pfit = fit if placed is use else fit_centerline(placed.points, proc.fit_tolerance,
-                                                            min_radius=proc.min_steering_radius)
+            pfit = (
+                fit
+                if placed is use
+                else fit_centerline(placed.points, proc.fit_tolerance, min_radius=proc.min_steering_radius)
+            )
             cc.reach = _reach(placed, pfit, cell, robot)
         checks.append(cc)
         if progress is not None:
             progress(cc)
-    centerlines = {(cc.layer, cc.course): (cc.repaired.points if cc.repaired is not None
-                                           else index.read(cc.layer, cc.course).points, cc.laid)
-                   for cc in checks if cc.laid is not None and not (cc.blocking and cc.repaired is None)}
+    centerlines = {
+        (cc.layer, cc.course): (
+            cc.repaired.points if cc.repaired is not None else index.read(cc.layer, cc.course).points,
+            cc.laid,
+        )
+        for cc in checks
+        if cc.laid is not None and not (cc.blocking and cc.repaired is None)
+    }
     layers = laminate_gaps({layer: index.courses(layer) for layer in index.layers()}, centerlines)
     return LaminateCheck(index.source, checks, layers)

@@ -48,21 +48,30 @@ if TYPE_CHECKING:
     from .placement import MoldBox
     from .robot import RobotModel
 
-__all__ = ["Capsule", "Box", "CollisionModel", "CollisionReport", "build_collision_model", "check_samples",
-           "contact_mask", "cell_collision_model", "ARM_CAPSULES"]
+__all__ = [
+    "Capsule",
+    "Box",
+    "CollisionModel",
+    "CollisionReport",
+    "build_collision_model",
+    "check_samples",
+    "contact_mask",
+    "cell_collision_model",
+    "ARM_CAPSULES",
+]
 
 #: Arm capsules of the KR 210 R2700 extra: (name, joint index (0 = base), p0, p1 in that joint's
 #: frame, radius). Envelopes of the published outline, not the exact castings. The URDF's frames: A2 at x = 0.35 of link_1, A3 at x = 1.15 of link_2, A4 at
 #: z = −0.041 of link_3, A5 at x = 1.2 of link_4, flange at x = 0.215 of link_5.
 ARM_CAPSULES: tuple[tuple[str, int, tuple[float, float, float], tuple[float, float, float], float], ...] = (
-    ("base_link", 0, (0.0, 0.0, 0.0), (0.0, 0.0, 0.25), 0.30),       # foot, ~0.6 m across
-    ("link_1", 1, (0.0, 0.0, -0.20), (0.35, 0.0, 0.0), 0.25),        # carousel up to A2
+    ("base_link", 0, (0.0, 0.0, 0.0), (0.0, 0.0, 0.25), 0.30),  # foot, ~0.6 m across
+    ("link_1", 1, (0.0, 0.0, -0.20), (0.35, 0.0, 0.0), 0.25),  # carousel up to A2
     # the link arm (rocker) A2–A3 runs beside the arm, 0.29 m along the A2 axis from the arm's
     # plane: so A3 folds to +155° without rocker and forearm meeting (they cannot, as modelled)
     ("link_2", 2, (0.0, -0.29, 0.0), (1.15, -0.29, 0.0), 0.16),
     ("link_3", 3, (-0.40, 0.0, -0.041), (0.20, 0.0, -0.041), 0.20),  # arm housing, A4–A6 motors behind A3
-    ("link_4", 4, (0.25, 0.0, 0.0), (1.20, 0.0, 0.0), 0.12),         # forearm to A5
-    ("link_5", 5, (0.0, 0.0, 0.0), (0.13, 0.0, 0.0), 0.09),          # in-line wrist A5–flange
+    ("link_4", 4, (0.25, 0.0, 0.0), (1.20, 0.0, 0.0), 0.12),  # forearm to A5
+    ("link_5", 5, (0.0, 0.0, 0.0), (0.13, 0.0, 0.0), 0.09),  # in-line wrist A5–flange
 )
 #: Pairs further apart than this (m) beyond the margin are only bounded, not measured exactly.
 REPORT_RANGE = 0.1
@@ -192,10 +201,14 @@ def _box_from_bounds(name: str, lo, hi, T: np.ndarray) -> Box:
     return Box(name, c, T[:3, :3].copy(), 0.5 * (hi - lo))
 
 
-def build_collision_model(robot: RobotModel, head: tuple[np.ndarray, np.ndarray, float],
-                          boxes: list[Box], margin: float = 0.0,
-                          contact_boxes: tuple[str, ...] = ("mold", "table"),
-                          skip: tuple[tuple[str, str], ...] = ()) -> CollisionModel:
+def build_collision_model(
+    robot: RobotModel,
+    head: tuple[np.ndarray, np.ndarray, float],
+    boxes: list[Box],
+    margin: float = 0.0,
+    contact_boxes: tuple[str, ...] = ("mold", "table"),
+    skip: tuple[tuple[str, str], ...] = (),
+) -> CollisionModel:
     """The collision model of the arm (:data:`ARM_CAPSULES`), a head capsule ``(p0, p1, radius)``
     in ``tool0`` and fixed ``boxes`` (base frame). Pairs of the head with ``contact_boxes`` are
     skipped on contact samples; ``skip`` (body, box) pairs are not checked at all."""
@@ -205,14 +218,23 @@ def build_collision_model(robot: RobotModel, head: tuple[np.ndarray, np.ndarray,
     caps = [Capsule(n, j, np.asarray(a, float), np.asarray(b, float), float(r)) for n, j, a, b, r in ARM_CAPSULES]
     f2t = robot.flange_to_tool0
     hp0, hp1, hr = head
-    caps.append(Capsule(HEAD, 6, f2t[:3, :3] @ np.asarray(hp0, float) + f2t[:3, 3],
-                        f2t[:3, :3] @ np.asarray(hp1, float) + f2t[:3, 3], float(hr)))
+    caps.append(
+        Capsule(
+            HEAD,
+            6,
+            f2t[:3, :3] @ np.asarray(hp0, float) + f2t[:3, 3],
+            f2t[:3, :3] @ np.asarray(hp1, float) + f2t[:3, 3],
+            float(hr),
+        )
+    )
     C = len(caps)
     # adjacent bodies touch at their joint by construction: the pairs filtered once, here
-    self_pairs = np.array([(a, b) for a in range(C) for b in range(a + 1, C)
-                           if abs(caps[a].joint - caps[b].joint) > 1], dtype=int).reshape(-1, 2)
-    box_pairs = np.array([(a, b) for a in range(C) for b in range(len(boxes))
-                          if (caps[a].name, boxes[b].name) not in skip], dtype=int).reshape(-1, 2)
+    self_pairs = np.array(
+        [(a, b) for a in range(C) for b in range(a + 1, C) if abs(caps[a].joint - caps[b].joint) > 1], dtype=int
+    ).reshape(-1, 2)
+    box_pairs = np.array(
+        [(a, b) for a in range(C) for b in range(len(boxes)) if (caps[a].name, boxes[b].name) not in skip], dtype=int
+    ).reshape(-1, 2)
     contact = np.array([caps[a].name == HEAD and boxes[b].name in contact_boxes for a, b in box_pairs], bool)
     # ρ: chain bound of every capsule point's distance from each upstream joint origin
     step = np.linalg.norm(robot.joint_origins[:, :3, 3], axis=1)  # |origin of joint i in joint i−1|
@@ -220,11 +242,17 @@ def build_collision_model(robot: RobotModel, head: tuple[np.ndarray, np.ndarray,
     for c, cap in enumerate(caps):
         reach = max(np.linalg.norm(cap.p0), np.linalg.norm(cap.p1)) + cap.radius
         for j in range(1, cap.joint + 1):
-            rho[c, j - 1] = reach + float(np.sum(step[j:cap.joint]))
+            rho[c, j - 1] = reach + float(np.sum(step[j : cap.joint]))
     gm = pin.GeometryModel()
     for cap in caps:
-        gm.addGeometryObject(pin.GeometryObject(cap.name, cap.joint, _capsule_placement(cap),
-                                                coal.Capsule(cap.radius, float(np.linalg.norm(cap.p1 - cap.p0)))))
+        gm.addGeometryObject(
+            pin.GeometryObject(
+                cap.name,
+                cap.joint,
+                _capsule_placement(cap),
+                coal.Capsule(cap.radius, float(np.linalg.norm(cap.p1 - cap.p0))),
+            )
+        )
     for b in boxes:
         gm.addGeometryObject(pin.GeometryObject(b.name, 0, pin.SE3(b.R, b.c), coal.Box(*(2.0 * b.h))))
     for a, b in self_pairs:
@@ -264,8 +292,14 @@ def cell_collision_model(cell: CellConfig, box: MoldBox | None, robot: RobotMode
         m = col.table_margin
         if not flat:  # the surface continues below the lowest waypoint (the lifts follow it)
             table_z -= CURVED_TABLE_DROP
-        boxes.append(_box_from_bounds("table", (lo[0] - m, lo[1] - m, table_z - col.table_thickness),
-                                      (hi[0] + m, hi[1] + m, table_z), base_T_lam))
+        boxes.append(
+            _box_from_bounds(
+                "table",
+                (lo[0] - m, lo[1] - m, table_z - col.table_thickness),
+                (hi[0] + m, hi[1] + m, table_z),
+                base_T_lam,
+            )
+        )
     if box is not None:
         hi_m = hi.copy()
         # a flat laminate's box is one ply thick: give it the table's top as its bottom
@@ -276,8 +310,11 @@ def cell_collision_model(cell: CellConfig, box: MoldBox | None, robot: RobotMode
         T = base_T_lam if ob.frame == "laminate" else np.eye(4)
         boxes.append(_box_from_bounds(f"obstacle '{ob.name}'", ob.box[:3], ob.box[3:], T))
     z_top = float(cell.tcp.xyz[2]) - col.head_clearance - col.head_radius
-    head = (np.array([0.0, 0.0, col.head_start]), np.array([0.0, 0.0, max(z_top, col.head_start + 1e-3)]),
-            col.head_radius)
+    head = (
+        np.array([0.0, 0.0, col.head_start]),
+        np.array([0.0, 0.0, max(z_top, col.head_start + 1e-3)]),
+        col.head_radius,
+    )
     # a curved mold's box is a bounding box: the head rides inside it wherever the surface is
     # low, so only a flat mold's (a slab: the mold itself) is checked against the head
     return build_collision_model(robot, head, boxes, col.margin, skip=() if flat else ((HEAD, "mold"),))
@@ -373,8 +410,9 @@ def _seg_box(P0: np.ndarray, P1: np.ndarray, c: np.ndarray, R: np.ndarray, h: np
     return sd.min(axis=-1)
 
 
-def _lower_bounds(cm: CollisionModel, P0: np.ndarray, P1: np.ndarray, cutoff: float = np.inf
-                  ) -> tuple[np.ndarray, np.ndarray]:
+def _lower_bounds(
+    cm: CollisionModel, P0: np.ndarray, P1: np.ndarray, cutoff: float = np.inf
+) -> tuple[np.ndarray, np.ndarray]:
     """Distances (K, P) of the self pairs and lower bounds (K, Q) of the capsule–box signed
     distances (−: penetration) at the samples of P0, P1 (K, C, 3): exact where a bounding-sphere
     bound is below ``cutoff`` (m), that bound elsewhere."""
@@ -396,8 +434,9 @@ def _lower_bounds(cm: CollisionModel, P0: np.ndarray, P1: np.ndarray, cutoff: fl
 # --------------------------------------------------------------------------------------------
 # the check
 # --------------------------------------------------------------------------------------------
-def check_samples(cm: CollisionModel, q: np.ndarray, contact: np.ndarray | None = None,
-                  stride: int = 16) -> CollisionReport:
+def check_samples(
+    cm: CollisionModel, q: np.ndarray, contact: np.ndarray | None = None, stride: int = 16
+) -> CollisionReport:
     """Check every sample of a motion q (K, 6) (rad) against the collision model.
 
     Args:
@@ -449,8 +488,9 @@ def check_samples(cm: CollisionModel, q: np.ndarray, contact: np.ndarray | None 
         if len(cand_s) or len(cand_b):
             req, res = coal.DistanceRequest(), coal.DistanceResult()
             shapes = [cm.geometry.geometryObjects[i].geometry for i in range(cm.geometry.ngeoms)]
-            cand = sorted([(int(idx[i]), "self", int(p)) for i, p in cand_s]
-                          + [(int(idx[i]), "box", int(p)) for i, p in cand_b])
+            cand = sorted(
+                [(int(idx[i]), "self", int(p)) for i, p in cand_s] + [(int(idx[i]), "box", int(p)) for i, p in cand_b]
+            )
             hit: tuple[float, str, int] | None = None
             for n, (i, kind, p) in enumerate(cand):  # in time order: the first colliding sample ends it
                 if hit is not None and i != cand[n - 1][0]:

@@ -22,8 +22,18 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["polyline_closest", "resample_polyline", "PairGaps", "LayerGaps", "layer_gaps", "laminate_gaps",
-           "centerline_samples", "plot_gaps", "STATION_SPACING", "LAID_SPACING"]
+__all__ = [
+    "polyline_closest",
+    "resample_polyline",
+    "PairGaps",
+    "LayerGaps",
+    "layer_gaps",
+    "laminate_gaps",
+    "centerline_samples",
+    "plot_gaps",
+    "STATION_SPACING",
+    "LAID_SPACING",
+]
 
 #: Arc-length spacing of the measuring stations along a course (m).
 STATION_SPACING = 2e-3
@@ -45,8 +55,9 @@ _TREE_MIN_VERTICES = 64
 _TREE_K = 8
 
 
-def _closest_on_segments(p: np.ndarray, a: np.ndarray, ab: np.ndarray, L2: np.ndarray,
-                         seg: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def _closest_on_segments(
+    p: np.ndarray, a: np.ndarray, ab: np.ndarray, L2: np.ndarray, seg: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Closest point of the candidate segments to each point p (n, d): ``a``, ``ab``, ``L2`` the
     candidates' starts, vectors and squared lengths, (n, c, d), (n, c, d), (n, c) (or views
     broadcasting to them), ``seg`` (n, c) their indices."""
@@ -88,9 +99,10 @@ def polyline_closest(p: np.ndarray, poly: np.ndarray) -> tuple[np.ndarray, np.nd
         step = max(1, 250_000 // max(nseg, 1))
         allseg = np.arange(nseg)
         for i in range(0, len(p), step):
-            q = p[i:i + step]
-            dist[i:i + step], foot[i:i + step], j[i:i + step], tj[i:i + step] = _closest_on_segments(
-                q, a[None], ab[None], L2[None], np.broadcast_to(allseg, (len(q), nseg)))
+            q = p[i : i + step]
+            dist[i : i + step], foot[i : i + step], j[i : i + step], tj[i : i + step] = _closest_on_segments(
+                q, a[None], ab[None], L2[None], np.broadcast_to(allseg, (len(q), nseg))
+            )
     interior = ~(((j == 0) & (tj <= 0.0)) | ((j == nseg - 1) & (tj >= 1.0)))
     return dist, foot, interior
 
@@ -151,12 +163,17 @@ class LayerGaps:
                 worst, j = p, k - off
                 break
             off += len(p.change)
-        return {"layer": self.layer, "pairs": len(self.pairs), "stations": int(len(change)),
-                "spacing_median": float(np.median(design)), "spacing_min": float(design.min()),
-                "spacing_max": float(design.max()),
-                "change_max": float(change[k]), "change_rms": float(np.sqrt(np.mean(change ** 2))),
-                "where": {"courses": [worst.course_a, worst.course_b],
-                          "xyz": [float(v) for v in worst.stations[j]]}}
+        return {
+            "layer": self.layer,
+            "pairs": len(self.pairs),
+            "stations": int(len(change)),
+            "spacing_median": float(np.median(design)),
+            "spacing_min": float(design.min()),
+            "spacing_max": float(design.max()),
+            "change_max": float(change[k]),
+            "change_rms": float(np.sqrt(np.mean(change**2))),
+            "where": {"courses": [worst.course_a, worst.course_b], "xyz": [float(v) for v in worst.stations[j]]},
+        }
 
 
 def _plane(p: np.ndarray) -> np.ndarray:
@@ -198,8 +215,9 @@ def layer_gaps(layer: int, courses: list[tuple[int, np.ndarray, np.ndarray]]) ->
     return out
 
 
-def laminate_gaps(order: dict[int, list[int]],
-                  centerlines: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]]) -> list[LayerGaps]:
+def laminate_gaps(
+    order: dict[int, list[int]], centerlines: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]]
+) -> list[LayerGaps]:
     """:func:`layer_gaps` of every layer: ``order`` maps a layer to its course numbers in file
     order, ``centerlines`` (layer, course) to (design waypoints, laid centerline) of the courses
     laid (a course missing there breaks the neighbourhood across it)."""
@@ -229,18 +247,22 @@ def plot_gaps(layers: list[LayerGaps], designs: dict[int, list[np.ndarray]], pat
             ax.plot(poly[:, 0], poly[:, 1], color="0.75", lw=0.6)
         sc = None
         for p in lg.pairs:
-            sc = ax.scatter(p.stations[:, 0], p.stations[:, 1], c=p.change * 1e3, s=3, cmap="coolwarm",
-                            vmin=-lim, vmax=lim)
+            sc = ax.scatter(
+                p.stations[:, 0], p.stations[:, 1], c=p.change * 1e3, s=3, cmap="coolwarm", vmin=-lim, vmax=lim
+            )
         s = lg.summary()
-        text = (f"layer {lg.layer}: change max {s['change_max'] * 1e3:+.3f} mm, rms {s['change_rms'] * 1e3:.3f} mm"
-                if s.get("stations") else f"layer {lg.layer}: no neighbouring courses")
+        text = (
+            f"layer {lg.layer}: change max {s['change_max'] * 1e3:+.3f} mm, rms {s['change_rms'] * 1e3:.3f} mm"
+            if s.get("stations")
+            else f"layer {lg.layer}: no neighbouring courses"
+        )
         ax.set_title(text, fontsize=9)
         ax.set_aspect("equal")
         ax.set_xlabel("x (m)")
         ax.set_ylabel("y (m)")
         if sc is not None:
             fig.colorbar(sc, ax=ax, label="gap change (mm): + wider, − closer")
-    for ax in axes.ravel()[len(layers):]:
+    for ax in axes.ravel()[len(layers) :]:
         ax.axis("off")
     if title:
         fig.suptitle(title, fontsize=10)

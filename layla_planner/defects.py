@@ -54,8 +54,19 @@ import numpy as np
 from .laminate import Course
 from .pathsearch import PlanningError
 
-__all__ = ["DefectKind", "Defect", "find_defects", "repair_course", "screen_course", "course_length",
-           "PAIRING_FACTOR", "DUPLICATE_TOL", "NEAR_DUPLICATE_TOL", "TERRACE_STEP", "DEFAULT_MIN_COURSE_LENGTH"]
+__all__ = [
+    "DefectKind",
+    "Defect",
+    "find_defects",
+    "repair_course",
+    "screen_course",
+    "course_length",
+    "PAIRING_FACTOR",
+    "DUPLICATE_TOL",
+    "NEAR_DUPLICATE_TOL",
+    "TERRACE_STEP",
+    "DEFAULT_MIN_COURSE_LENGTH",
+]
 
 #: Both roughness measures must drop by at least this factor for a re-pairing to be found.
 PAIRING_FACTOR = 2.5
@@ -99,8 +110,15 @@ class DefectKind(enum.Enum):
 
 
 #: Kinds that stop a course from being laid as given.
-BLOCKING = frozenset({DefectKind.COLUMNS_SORTED, DefectKind.REVERSED_PAIRING, DefectKind.REVISITED,
-                      DefectKind.OUT_OF_ORDER, DefectKind.SHORT_COURSE})
+BLOCKING = frozenset(
+    {
+        DefectKind.COLUMNS_SORTED,
+        DefectKind.REVERSED_PAIRING,
+        DefectKind.REVISITED,
+        DefectKind.OUT_OF_ORDER,
+        DefectKind.SHORT_COURSE,
+    }
+)
 
 
 @dataclass(frozen=True, eq=False)
@@ -143,9 +161,18 @@ class Defect:
 
     def to_dict(self) -> dict:
         """Plain JSON-able dict (no waypoint arrays)."""
-        return {"kind": self.kind.name.lower(), "name": self.kind.value, "layer": self.layer,
-                "course": self.course, "index": self.index, "line": self.line, "message": self.message,
-                "certain": self.certain, "blocking": self.blocking, "figures": self.figures or {}}
+        return {
+            "kind": self.kind.name.lower(),
+            "name": self.kind.value,
+            "layer": self.layer,
+            "course": self.course,
+            "index": self.index,
+            "line": self.line,
+            "message": self.message,
+            "certain": self.certain,
+            "blocking": self.blocking,
+            "figures": self.figures or {},
+        }
 
 
 # --------------------------------------------------------------------------------------------
@@ -256,17 +283,39 @@ def _pairing(course: Course, st: _State, out: list[Defect]) -> None:
         certain, note = False, note + "; the course's normals vary and cannot be re-paired with certainty"
     given, fixed = _ply_angle(_heading_deg(p)), _ply_angle(_heading_deg(q))
     err = abs(_ply_angle(given - fixed))
-    what = ("x and y columns each sorted ascending on their own (x stored in reverse order relative to y)"
-            if sorted_cols else "x column stored in reverse order relative to y (mirrored pairing)")
-    msg = (f"{what}: re-paired as (x[n−1−i], y[i]) the course is smooth (3-point residual "
-           f"{r0 * 1e3:.2f} → {r1 * 1e3:.3f} mm, turning {np.degrees(t0):.0f}° → {np.degrees(t1):.0f}°) and "
-           f"runs at {fixed:+.0f}°; as given it would be laid at {given:+.0f}° (fibre-angle error "
-           f"{err:.0f}°){note}")
-    figures = {"roughness_given": r0, "roughness_repaired": r1, "turning_given": t0, "turning_repaired": t1,
-               "angle_given_deg": given, "angle_repaired_deg": fixed, "angle_error_deg": err}
+    what = (
+        "x and y columns each sorted ascending on their own (x stored in reverse order relative to y)"
+        if sorted_cols
+        else "x column stored in reverse order relative to y (mirrored pairing)"
+    )
+    msg = (
+        f"{what}: re-paired as (x[n−1−i], y[i]) the course is smooth (3-point residual "
+        f"{r0 * 1e3:.2f} → {r1 * 1e3:.3f} mm, turning {np.degrees(t0):.0f}° → {np.degrees(t1):.0f}°) and "
+        f"runs at {fixed:+.0f}°; as given it would be laid at {given:+.0f}° (fibre-angle error "
+        f"{err:.0f}°){note}"
+    )
+    figures = {
+        "roughness_given": r0,
+        "roughness_repaired": r1,
+        "turning_given": t0,
+        "turning_repaired": t1,
+        "angle_given_deg": given,
+        "angle_repaired_deg": fixed,
+        "angle_error_deg": err,
+    }
     first = 0
-    d = Defect(kind, course.layer, course.course, int(st.index[first]), int(st.lines[first]), course.source,
-               msg, certain, True, figures=figures)
+    d = Defect(
+        kind,
+        course.layer,
+        course.course,
+        int(st.index[first]),
+        int(st.lines[first]),
+        course.source,
+        msg,
+        certain,
+        True,
+        figures=figures,
+    )
     if certain and st.repairable:
         st.points = q
         d = _with_repair(d, st)
@@ -278,8 +327,7 @@ def _pairing(course: Course, st: _State, out: list[Defect]) -> None:
 def _with_repair(d: Defect, st: _State) -> Defect:
     for a in (st.points, st.lines):
         a.flags.writeable = False
-    return Defect(**{**d.__dict__, "repaired": st.points, "repaired_lines": st.lines,
-                     "repaired_normals": st.normals})
+    return Defect(**{**d.__dict__, "repaired": st.points, "repaired_lines": st.lines, "repaired_normals": st.normals})
 
 
 def _duplicates(course: Course, st: _State, out: list[Defect]) -> None:
@@ -288,8 +336,10 @@ def _duplicates(course: Course, st: _State, out: list[Defect]) -> None:
     if n < 2:
         return
     step = np.linalg.norm(np.diff(p, axis=0), axis=1)
-    for kind, lo, hi in ((DefectKind.DUPLICATE, -1.0, DUPLICATE_TOL),
-                         (DefectKind.NEAR_DUPLICATE, DUPLICATE_TOL, NEAR_DUPLICATE_TOL)):
+    for kind, lo, hi in (
+        (DefectKind.DUPLICATE, -1.0, DUPLICATE_TOL),
+        (DefectKind.NEAR_DUPLICATE, DUPLICATE_TOL, NEAR_DUPLICATE_TOL),
+    ):
         hits = np.flatnonzero((step >= lo) & (step < hi)) + 1  # the later waypoint of each pair
         if not hits.size:
             continue
@@ -298,12 +348,25 @@ def _duplicates(course: Course, st: _State, out: list[Defect]) -> None:
         if kind is DefectKind.DUPLICATE:
             msg = f"{len(hits)} waypoint(s) repeat the previous one (line {shown})"
         else:
-            msg = (f"{len(hits)} waypoint(s) within {NEAR_DUPLICATE_TOL * 1e3:g} mm of the previous one "
-                   f"(closest {step[hits - 1].min() * 1e6:.1f} µm; line {shown})")
+            msg = (
+                f"{len(hits)} waypoint(s) within {NEAR_DUPLICATE_TOL * 1e3:g} mm of the previous one "
+                f"(closest {step[hits - 1].min() * 1e6:.1f} µm; line {shown})"
+            )
         msg += "; the planner merges them, --repair drops them"
-        out.append(Defect(kind, course.layer, course.course, int(st.index[hits[0]]), lines[0], course.source,
-                          msg, True, False, figures={"count": int(hits.size),
-                                                     "closest": float(step[hits - 1].min())}))
+        out.append(
+            Defect(
+                kind,
+                course.layer,
+                course.course,
+                int(st.index[hits[0]]),
+                lines[0],
+                course.source,
+                msg,
+                True,
+                False,
+                figures={"count": int(hits.size), "closest": float(step[hits - 1].min())},
+            )
+        )
     # the repair: drop every waypoint closer than NEAR_DUPLICATE_TOL to the previous kept one
     from .fitting import drop_duplicates
 
@@ -329,11 +392,21 @@ def _revisited(course: Course, st: _State, out: list[Defect]) -> None:
     if not len(pairs):
         return
     i, j = sorted(pairs[np.argmin(pairs.min(axis=1))].tolist())
-    out.append(Defect(DefectKind.REVISITED, course.layer, course.course, int(st.index[i]), int(st.lines[i]),
-                      course.source,
-                      f"waypoint on line {int(st.lines[j])} coincides with the one on line {int(st.lines[i])} "
-                      f"({j - i} waypoints earlier): the course comes back on itself ({len(pairs)} such pair(s))",
-                      False, True, figures={"pairs": int(len(pairs))}))
+    out.append(
+        Defect(
+            DefectKind.REVISITED,
+            course.layer,
+            course.course,
+            int(st.index[i]),
+            int(st.lines[i]),
+            course.source,
+            f"waypoint on line {int(st.lines[j])} coincides with the one on line {int(st.lines[i])} "
+            f"({j - i} waypoints earlier): the course comes back on itself ({len(pairs)} such pair(s))",
+            False,
+            True,
+            figures={"pairs": int(len(pairs))},
+        )
+    )
     st.repairable = False
 
 
@@ -359,11 +432,21 @@ def _out_of_order(course: Course, st: _State, out: list[Defect]) -> None:
     lines = [int(st.lines[i]) for i in rows]
     shown = ", ".join(str(x) for x in lines[:8]) + (" …" if len(lines) > 8 else "")
     turn = float(np.degrees(np.arccos(np.clip(cos[back].min(), -1.0, 1.0))))
-    out.append(Defect(DefectKind.OUT_OF_ORDER, course.layer, course.course, int(st.index[rows[0]]), lines[0],
-                      course.source,
-                      f"the course turns back on itself {back.size} time(s) (by up to {turn:.0f}°, at line {shown}): "
-                      "waypoints stored out of order", False, True, figures={"reversals": int(back.size),
-                                                                              "max_turn_deg": turn}))
+    out.append(
+        Defect(
+            DefectKind.OUT_OF_ORDER,
+            course.layer,
+            course.course,
+            int(st.index[rows[0]]),
+            lines[0],
+            course.source,
+            f"the course turns back on itself {back.size} time(s) (by up to {turn:.0f}°, at line {shown}): "
+            "waypoints stored out of order",
+            False,
+            True,
+            figures={"reversals": int(back.size), "max_turn_deg": turn},
+        )
+    )
     st.repairable = False
 
 
@@ -371,11 +454,22 @@ def _short(course: Course, st: _State, out: list[Defect], min_length: float) -> 
     L = course_length(st.points)
     if L >= min_length:
         return
-    out.append(Defect(DefectKind.SHORT_COURSE, course.layer, course.course, int(st.index[0]), int(st.lines[0]),
-                      course.source,
-                      f"the course is {L * 1e3:.2f} mm long ({len(st.points)} waypoints, lines {int(st.lines[0])}–"
-                      f"{int(st.lines[-1])}), shorter than process.min_course_length {min_length * 1e3:g} mm: "
-                      "not laid", False, True, figures={"length": L, "min_course_length": min_length}))
+    out.append(
+        Defect(
+            DefectKind.SHORT_COURSE,
+            course.layer,
+            course.course,
+            int(st.index[0]),
+            int(st.lines[0]),
+            course.source,
+            f"the course is {L * 1e3:.2f} mm long ({len(st.points)} waypoints, lines {int(st.lines[0])}–"
+            f"{int(st.lines[-1])}), shorter than process.min_course_length {min_length * 1e3:g} mm: "
+            "not laid",
+            False,
+            True,
+            figures={"length": L, "min_course_length": min_length},
+        )
+    )
     st.repairable = False
 
 
@@ -409,12 +503,22 @@ def _terraces(course: Course, st: _State, out: list[Defect]) -> None:
         return
     lines = [int(st.lines[i + 1]) for i in hit]
     shown = ", ".join(str(x) for x in lines[:8]) + (" …" if len(lines) > 8 else "")
-    out.append(Defect(DefectKind.HEIGHT_TERRACE, course.layer, course.course, int(st.index[hit[0] + 1]), lines[0],
-                      course.source,
-                      f"heights climb in {hit.size} step(s) of up to {np.abs(excess).max() * 1e3:.1f} mm over a "
-                      f"short distance (at line {shown}): terraces where the design mesh's lines are crossed, "
-                      "not the mold's shape", False, False,
-                      figures={"steps": int(hit.size), "max_step": float(np.abs(excess).max())}))
+    out.append(
+        Defect(
+            DefectKind.HEIGHT_TERRACE,
+            course.layer,
+            course.course,
+            int(st.index[hit[0] + 1]),
+            lines[0],
+            course.source,
+            f"heights climb in {hit.size} step(s) of up to {np.abs(excess).max() * 1e3:.1f} mm over a "
+            f"short distance (at line {shown}): terraces where the design mesh's lines are crossed, "
+            "not the mold's shape",
+            False,
+            False,
+            figures={"steps": int(hit.size), "max_step": float(np.abs(excess).max())},
+        )
+    )
 
 
 def find_defects(course: Course, min_length: float = DEFAULT_MIN_COURSE_LENGTH) -> list[Defect]:
@@ -424,9 +528,12 @@ def find_defects(course: Course, min_length: float = DEFAULT_MIN_COURSE_LENGTH) 
         course: waypoints as given (laminate frame of the file, before any placement yaw).
         min_length: ``process.min_course_length``, m.
     """
-    st = _State(np.asarray(course.points, float).copy(), np.asarray(course.lines, np.int64).copy(),
-                None if course.normals is None else np.asarray(course.normals, float).copy(),
-                np.arange(len(course.points)))
+    st = _State(
+        np.asarray(course.points, float).copy(),
+        np.asarray(course.lines, np.int64).copy(),
+        None if course.normals is None else np.asarray(course.normals, float).copy(),
+        np.arange(len(course.points)),
+    )
     out: list[Defect] = []
     _pairing(course, st, out)
     _duplicates(course, st, out)
@@ -437,8 +544,9 @@ def find_defects(course: Course, min_length: float = DEFAULT_MIN_COURSE_LENGTH) 
     return out
 
 
-def repair_course(course: Course, defects: list[Defect] | None = None,
-                  min_length: float = DEFAULT_MIN_COURSE_LENGTH) -> tuple[Course, list[Defect]]:
+def repair_course(
+    course: Course, defects: list[Defect] | None = None, min_length: float = DEFAULT_MIN_COURSE_LENGTH
+) -> tuple[Course, list[Defect]]:
     """The course with its certain repairs applied, and the defects repaired.
 
     Repairs are applied only when every blocking defect of the course has a certain repair;
@@ -451,13 +559,19 @@ def repair_course(course: Course, defects: list[Defect] | None = None,
     if not done:
         return course, []
     last = done[-1]
-    fixed = msgspec.structs.replace(course, points=last.repaired, lines=last.repaired_lines,
-                                    normals=last.repaired_normals, line=int(last.repaired_lines[0]))
+    fixed = msgspec.structs.replace(
+        course,
+        points=last.repaired,
+        lines=last.repaired_lines,
+        normals=last.repaired_normals,
+        line=int(last.repaired_lines[0]),
+    )
     return fixed, [d for d in defects if d.certain]
 
 
-def screen_course(course: Course, min_length: float = DEFAULT_MIN_COURSE_LENGTH,
-                  repair: bool = False) -> tuple[Course, list[Defect]]:
+def screen_course(
+    course: Course, min_length: float = DEFAULT_MIN_COURSE_LENGTH, repair: bool = False
+) -> tuple[Course, list[Defect]]:
     """The planner's gate: the course to plan and the repairs applied to it.
 
     Raises:

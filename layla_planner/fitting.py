@@ -119,8 +119,12 @@ def estimate_noise(points: np.ndarray, u: np.ndarray) -> float:
         for b in range(4):
             if a != b:
                 w[:, a] *= (xi[:, 0] - nodes[:, b]) / (nodes[:, a] - nodes[:, b])
-    pred = (w[:, 0, None] * points[i - 2] + w[:, 1, None] * points[i - 1]
-            + w[:, 2, None] * points[i + 1] + w[:, 3, None] * points[i + 2])
+    pred = (
+        w[:, 0, None] * points[i - 2]
+        + w[:, 1, None] * points[i - 1]
+        + w[:, 2, None] * points[i + 1]
+        + w[:, 3, None] * points[i + 2]
+    )
     r = points[i] - pred
     chord = points[i + 1] - points[i - 1]
     chord /= np.maximum(np.linalg.norm(chord, axis=1, keepdims=True), 1e-12)
@@ -168,9 +172,14 @@ def _to_upper_banded(A: np.ndarray, bw: int) -> np.ndarray:
     return ab
 
 
-def fit_centerline(points: np.ndarray, tolerance: float = 0.15e-3, exact: bool = False,
-                   knot_spacing: float = 10e-3, min_radius: float = MIN_STEERING_RADIUS,
-                   normals: np.ndarray | None = None) -> CourseFit:
+def fit_centerline(
+    points: np.ndarray,
+    tolerance: float = 0.15e-3,
+    exact: bool = False,
+    knot_spacing: float = 10e-3,
+    min_radius: float = MIN_STEERING_RADIUS,
+    normals: np.ndarray | None = None,
+) -> CourseFit:
     """Fit a quintic B-spline c(u) to course waypoints (N, 3) in the laminate frame.
 
     Args:
@@ -201,14 +210,36 @@ def fit_centerline(points: np.ndarray, tolerance: float = 0.15e-3, exact: bool =
     if exact:
         k = min(DEGREE, n - 1)
         spl = make_interp_spline(u, p, k=k)
-        return CourseFit(spl, u, p, kept, 0.0, 0.0, 0.0, 0.0, 0.0, "interpolation",
-                         *curve_max_curvature(spl, L, u_nodes=u, normals=nrm))
+        return CourseFit(
+            spl,
+            u,
+            p,
+            kept,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+            "interpolation",
+            *curve_max_curvature(spl, L, u_nodes=u, normals=nrm),
+        )
 
     sigma = estimate_noise(p, u)
     tol = float(min(max(tolerance, 3.0 * sigma), MAX_TOLERANCE))
     spl, lam, dev = penalised_fit(u, p, tol, knot_spacing, 1.0 / min_radius, normals=nrm)
-    return CourseFit(spl, u, p, kept, float(dev.max()), float(dev.mean()), tol, sigma, lam, "p-spline",
-                     *curve_max_curvature(spl, L, u_nodes=u, normals=nrm))
+    return CourseFit(
+        spl,
+        u,
+        p,
+        kept,
+        float(dev.max()),
+        float(dev.mean()),
+        tol,
+        sigma,
+        lam,
+        "p-spline",
+        *curve_max_curvature(spl, L, u_nodes=u, normals=nrm),
+    )
 
 
 def steering_curvature(d1: np.ndarray, d2: np.ndarray, normals: np.ndarray | None = None) -> np.ndarray:
@@ -228,24 +259,30 @@ def normals_along(u: np.ndarray, normals: np.ndarray | None, x: np.ndarray) -> n
     return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
 
 
-def curve_max_curvature(spl: BSpline, u_end: float, n: int = 400, u_nodes: np.ndarray | None = None,
-                        normals: np.ndarray | None = None) -> tuple[float, float, float]:
+def curve_max_curvature(
+    spl: BSpline, u_end: float, n: int = 400, u_nodes: np.ndarray | None = None, normals: np.ndarray | None = None
+) -> tuple[float, float, float]:
     """Largest steering curvature |κ_g| and total curvature |κ| (1/m) of a curve c(u) on
     [0, u_end] from n samples, and the parameter u (m) where |κ| is largest. ``normals`` (N, 3)
     at ``u_nodes``: the mold normals along the curve (None: laminate +z)."""
     u = np.linspace(0.0, u_end, n)
     d1, d2 = spl(u, 1), spl(u, 2)
     sp = np.maximum(np.linalg.norm(d1, axis=1), 1e-12)
-    kap = np.linalg.norm(cross(d1, d2), axis=1) / sp ** 3
+    kap = np.linalg.norm(cross(d1, d2), axis=1) / sp**3
     i = int(np.argmax(kap))
     nrm = normals_along(u_nodes, normals, u) if normals is not None else None
     return float(np.abs(steering_curvature(d1, d2, nrm)).max()), float(kap[i]), float(u[i])
 
 
-def penalised_fit(u: np.ndarray, values: np.ndarray, tol: float, knot_spacing: float = 10e-3,
-                  max_curvature: float | None = None,
-                  normal_distance: bool = True,
-                  normals: np.ndarray | None = None) -> tuple[BSpline, float, np.ndarray]:
+def penalised_fit(
+    u: np.ndarray,
+    values: np.ndarray,
+    tol: float,
+    knot_spacing: float = 10e-3,
+    max_curvature: float | None = None,
+    normal_distance: bool = True,
+    normals: np.ndarray | None = None,
+) -> tuple[BSpline, float, np.ndarray]:
     """Smoothest quintic P-spline v(u) with max |v(u_i) − values_i| ≤ tol (bounded bisection).
 
     Args:
@@ -289,7 +326,7 @@ def penalised_fit(u: np.ndarray, values: np.ndarray, tol: float, knot_spacing: f
         Bu1 = BSpline(t, np.eye(nc), k)(u, 1)
 
     def solve(log_lam: float) -> tuple[np.ndarray, np.ndarray]:
-        c = solveh_banded(BtB_banded + 10.0 ** log_lam * P_banded, Bty, check_finite=False)
+        c = solveh_banded(BtB_banded + 10.0**log_lam * P_banded, Bty, check_finite=False)
         r = B @ c - values
         if normal_distance:  # distance to the curve, not to c(u_i): drop the part along it
             tng = Bu1 @ c
@@ -338,4 +375,4 @@ def penalised_fit(u: np.ndarray, values: np.ndarray, tol: float, knot_spacing: f
             break
         log_lam = min(log_lam + 1.0, LOG_LAMBDA_MAX)
         c_best, dev_best = solve(log_lam)
-    return BSpline(t, c_best, k, extrapolate=True), float(10.0 ** log_lam), dev_best
+    return BSpline(t, c_best, k, extrapolate=True), float(10.0**log_lam), dev_best

@@ -95,6 +95,7 @@ def cumulative_simpson(f: np.ndarray, h: float) -> np.ndarray:
     Simpson's rule per interval: the arithmetic of ``scipy.integrate.cumulative_simpson(f,
     dx=h, initial=0)`` (Cartwright's formula, each interval from the parabola through it and a
     neighbour), without its per-call validation (two calls per tool path)."""
+
     def halves(y: np.ndarray) -> np.ndarray:
         return h / 3 * (5 * y[:-2] / 4 + 2 * y[1:-1] - y[2:] / 4)
 
@@ -139,11 +140,12 @@ def _shifted(spl: BSpline, u0: float) -> BSpline:
 def _smoothstep7(x: np.ndarray) -> np.ndarray:
     """0 → 1 on [0, 1] with zero first to third derivatives at both ends (C³ blends)."""
     x = np.clip(x, 0.0, 1.0)
-    return x ** 4 * (35.0 + x * (-84.0 + x * (70.0 - 20.0 * x)))
+    return x**4 * (35.0 + x * (-84.0 + x * (70.0 - 20.0 * x)))
 
 
-def _taylor_extension(spl: BSpline, u_end: float, sign: float, delta: np.ndarray, fade: float,
-                      kappa_keep: float | None = None) -> np.ndarray:
+def _taylor_extension(
+    spl: BSpline, u_end: float, sign: float, delta: np.ndarray, fade: float, kappa_keep: float | None = None
+) -> np.ndarray:
     """c(u_end + sign·δ) continued beyond an end of the spline c(u) by its third-order Taylor
     polynomial, the cubic term fading out over fade/3 (C³ at the join and wherever a blend ends,
     no wild higher-order terms).
@@ -151,7 +153,7 @@ def _taylor_extension(spl: BSpline, u_end: float, sign: float, delta: np.ndarray
     When ``kappa_keep`` is given and the end curvature is sharper (an end artefact of the fit), the
     quadratic term relaxes C³-smoothly to that curvature over ``fade``.
     """
-    d = [spl(u_end, nu) * sign ** nu for nu in range(4)]
+    d = [spl(u_end, nu) * sign**nu for nu in range(4)]
     x = delta / fade
     # the cubic term (the end's rate of change of curvature) fades out within a third of the
     # fade: continued longer it would build up curvature; S7 keeps c‴ continuous at both ends
@@ -163,11 +165,10 @@ def _taylor_extension(spl: BSpline, u_end: float, sign: float, delta: np.ndarray
         if kappa > kappa_keep:
             g2 = 1.0 - (1.0 - kappa_keep / kappa) * _smoothstep7(x)
     D = delta[:, None]
-    return d[0] + D * d[1] + 0.5 * D * D * d[2] * g2[:, None] + D ** 3 / 6.0 * d[3] * w3[:, None]
+    return d[0] + D * d[1] + 0.5 * D * D * d[2] * g2[:, None] + D**3 / 6.0 * d[3] * w3[:, None]
 
 
-def lift_profile(ext_len: float, lift_angle: float, lift_len: float,
-                 lift_height: float) -> tuple[float, float]:
+def lift_profile(ext_len: float, lift_angle: float, lift_len: float, lift_height: float) -> tuple[float, float]:
     """(slope, ramp) of the lift: the height above the mold rises with slope tan(angle)·S(x/ramp)
     (S the quintic smoothstep, x the fraction of the lift) so that it reaches ``lift_height`` at
     the end of the lift; the angle is raised when the lift is too short for that at ``lift_angle``.
@@ -188,14 +189,22 @@ def lift_height_at(sigma: np.ndarray, slope: float, ramp_len: float) -> np.ndarr
     Zero with its first three derivatives at σ = 0 (C³ join with the extension)."""
     x = np.clip(sigma / ramp_len, 0.0, 1.0)
     # ∫₀^x S = x⁴ (2.5 − 3x + x²)
-    inside = ramp_len * x ** 4 * (2.5 + x * (-3.0 + x))
+    inside = ramp_len * x**4 * (2.5 + x * (-3.0 + x))
     return slope * np.where(sigma <= ramp_len, inside, 0.5 * ramp_len + (sigma - ramp_len))
 
 
-def build_tool_path(fit: CourseFit, normals: np.ndarray | None = None,
-                    extension_length: float = 0.030, lift_angle: float = np.radians(10.0),
-                    lift_length: float = 0.070, spacing: float = SAMPLE_SPACING, *,
-                    surface=None, offset: float = 0.0, lift_height: float = 0.010) -> ToolPath:
+def build_tool_path(
+    fit: CourseFit,
+    normals: np.ndarray | None = None,
+    extension_length: float = 0.030,
+    lift_angle: float = np.radians(10.0),
+    lift_length: float = 0.070,
+    spacing: float = SAMPLE_SPACING,
+    *,
+    surface=None,
+    offset: float = 0.0,
+    lift_height: float = 0.010,
+) -> ToolPath:
     """Build the arc-length tool path of a course from its centerline fit.
 
     The course is continued beyond both ends (third-order Taylor continuation of the fit, C³),
@@ -249,8 +258,9 @@ def build_tool_path(fit: CourseFit, normals: np.ndarray | None = None,
         if normals is not None:
             nrm = _unit(np.asarray(normals, float)[fit.kept])
             nspl, _, _ = penalised_fit(fit.u - u_lo, nrm, 0.01, normal_distance=False)  # ≤ 0.6° from the given normals
-            n_all = np.concatenate((_taylor_extension(nspl, 0.0, -1.0, d_a, fade),
-                                    nspl(u_in), _taylor_extension(nspl, U, 1.0, d_b, fade)))
+            n_all = np.concatenate(
+                (_taylor_extension(nspl, 0.0, -1.0, d_a, fade), nspl(u_in), _taylor_extension(nspl, U, 1.0, d_b, fade))
+            )
             n_all = _unit(n_all)
         else:
             n_all = np.broadcast_to(np.array([0.0, 0.0, 1.0]), foot.shape)
@@ -279,13 +289,19 @@ def build_tool_path(fit: CourseFit, normals: np.ndarray | None = None,
     n_dep = int(max(np.ceil(L / spacing), 2))
     n_app = int(max(np.ceil(-s_start / spacing), 2))
     n_ret = int(max(np.ceil((s_end - L) / spacing), 2))
-    s_all = np.concatenate((np.linspace(s_start, 0.0, n_app + 1)[:-1], np.linspace(0.0, L, n_dep + 1),
-                            np.linspace(L, s_end, n_ret + 1)[1:]))
+    s_all = np.concatenate(
+        (
+            np.linspace(s_start, 0.0, n_app + 1)[:-1],
+            np.linspace(0.0, L, n_dep + 1),
+            np.linspace(L, s_end, n_ret + 1)[1:],
+        )
+    )
     # 4× denser around where the lifts begin: the height's 4th derivative jumps there, and the
     # interpolant's ringing (∝ spacing⁴) would otherwise lift the roller off the mold by ~10 nm
     w = JOIN_WINDOW
-    dense = np.concatenate([np.arange(c - w, c + w + 1e-12, spacing / 4)
-                            for c in (-extension_length, L + extension_length)])
+    dense = np.concatenate(
+        [np.arange(c - w, c + w + 1e-12, spacing / 4) for c in (-extension_length, L + extension_length)]
+    )
     dense = dense[(dense > s_start) & (dense < s_end)]
     s_all = np.union1d(s_all, dense)
     s_all = s_all[np.concatenate(([True], np.diff(s_all) > 0.1 * spacing / 4))]

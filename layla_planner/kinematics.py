@@ -260,7 +260,7 @@ def _derive_opw(robot: RobotModel) -> OpwParameters:
 
     cands = [frame1(1.0), frame1(-1.0)]
     if abs(cands[0][3]) > tol:
-        s2 = 1.0 if cands[0][3] > 0 else -1.0          # a1 > 0
+        s2 = 1.0 if cands[0][3] > 0 else -1.0  # a1 > 0
     else:
         s2 = 1.0 if abs(cands[0][2]) <= abs(cands[1][2]) else -1.0
     ex1, ey1, th1, a1 = frame1(s2)
@@ -284,7 +284,7 @@ def _derive_opw(robot: RobotModel) -> OpwParameters:
     if _line_distance(p5, w5, C) > tol or _line_distance(p6, w6, C) > tol:
         fail("wrist axes 4, 5, 6 must intersect in one point")
     s4 = 1.0 if (C - p3) @ w4 >= 0 else -1.0
-    f = s4 * w4                                           # forearm direction, elbow → C
+    f = s4 * w4  # forearm direction, elbow → C
     phi = float(np.arctan2(f @ ex1, f @ ez))
     th3 = phi - th2
     xc = np.cross(ey1, f)
@@ -296,7 +296,7 @@ def _derive_opw(robot: RobotModel) -> OpwParameters:
 
     # axis 5 = ±Rc·Rz(θ4)·y, with Rc = [xc, ey1, f]
     Rc = np.column_stack([xc, ey1, f])
-    w5c = Rc.T @ w5                                      # = s5·(−sin θ4, cos θ4, 0)
+    w5c = Rc.T @ w5  # = s5·(−sin θ4, cos θ4, 0)
     th4 = float(np.arctan2(-w5c[0], w5c[1]))
     s5 = 1.0
     if abs(th4) > np.pi / 2:
@@ -322,7 +322,13 @@ def _derive_opw(robot: RobotModel) -> OpwParameters:
     tool[np.abs(tool) < 1e-15] = 0.0
 
     params = OpwParameters(
-        a1=a1, a2=a2, b=b, c1=c1, c2=c2, c3=c3, c4=c4,
+        a1=a1,
+        a2=a2,
+        b=b,
+        c1=c1,
+        c2=c2,
+        c3=c3,
+        c4=c4,
         sign=np.array([s1, s2, s3, s4, s5, s6]),
         offset=np.array([th1, th2, th3, th4, th5, th6]) + 0.0,  # no −0.0
         tool=tool,
@@ -353,8 +359,13 @@ def opw_fk(params: OpwParameters, q: np.ndarray) -> np.ndarray:
     z = params.c1 + params.c2 * np.cos(t2) + params.c3 * cp - params.a2 * sp
     Cw = np.stack([c1_ * x1 - s1_ * params.b, s1_ * x1 + c1_ * params.b, z], axis=-1)
     ez, ey = np.array([0.0, 0.0, 1.0]), np.array([0.0, 1.0, 0.0])
-    R = (axis_angle_matrices(ez, t1) @ axis_angle_matrices(ey, phi) @ axis_angle_matrices(ez, t4)
-         @ axis_angle_matrices(ey, t5) @ axis_angle_matrices(ez, t6))
+    R = (
+        axis_angle_matrices(ez, t1)
+        @ axis_angle_matrices(ey, phi)
+        @ axis_angle_matrices(ez, t4)
+        @ axis_angle_matrices(ey, t5)
+        @ axis_angle_matrices(ez, t6)
+    )
     TE = np.zeros((q.shape[0] if not single else 1, 4, 4))
     TE[:, :3, :3] = R
     TE[:, :3, 3] = Cw + params.c4 * R[:, :, 2]
@@ -372,13 +383,14 @@ def _as_poses(poses: np.ndarray) -> np.ndarray:
     return P
 
 
-def _ik_solve(prm: "OpwParameters", P: np.ndarray, sh: list[int], el: list[int],
-              wr: list[int]) -> tuple[np.ndarray, np.ndarray]:
+def _ik_solve(
+    prm: "OpwParameters", P: np.ndarray, sh: list[int], el: list[int], wr: list[int]
+) -> tuple[np.ndarray, np.ndarray]:
     """OPW solutions for the selected shoulder/elbow/wrist branch indices: q (K, S, E, W, 6)
     wrapped robot joint values and valid (K, S, E, W); see :func:`ik`."""
     TE = P @ prm.tool_inv
     R = TE[:, :3, :3]
-    Cw = TE[:, :3, 3] - prm.c4 * R[:, :, 2]                       # wrist centre (K, 3)
+    Cw = TE[:, :3, 3] - prm.c4 * R[:, :, 2]  # wrist centre (K, 3)
     a1, a2, b, c1, c2, c3 = prm.a1, prm.a2, prm.b, prm.c1, prm.c2, prm.c3
     k2 = a2 * a2 + c3 * c3
     k = np.sqrt(k2)
@@ -390,11 +402,11 @@ def _ik_solve(prm: "OpwParameters", P: np.ndarray, sh: list[int], el: list[int],
     ok_rho = rho2 >= -_REACH_SLACK * max(b * b, 1.0)
     rho = np.sqrt(np.clip(rho2, 0.0, None))
     shoulder_sing = np.sqrt(r2) < SHOULDER_SINGULAR_TOL
-    th1_ref = prm.offset[0]                                       # A1 = 0
+    th1_ref = prm.offset[0]  # A1 = 0
     gamma = np.where(shoulder_sing, th1_ref + np.arctan2(b, rho), np.arctan2(Cw[:, 1], Cw[:, 0]))
     th1_f = gamma - np.arctan2(b, rho)
     th1_b = gamma + np.arctan2(b, rho) - np.pi
-    x1 = np.stack([rho, -rho], axis=1)[:, sh]                     # (K, S) shoulder s
+    x1 = np.stack([rho, -rho], axis=1)[:, sh]  # (K, S) shoulder s
     th1 = np.stack([th1_f, th1_b], axis=1)[:, sh]
 
     # --- elbow: planar two-link from axis 2 at (a1, c1) to C at (x1, z)
@@ -403,14 +415,13 @@ def _ik_solve(prm: "OpwParameters", P: np.ndarray, sh: list[int], el: list[int],
     d2 = dx * dx + dz * dz
     cb = (d2 - c2 * c2 - k2) / (2.0 * c2 * k)
     ok_reach = np.abs(cb) <= 1.0 + _REACH_SLACK
-    beta0 = np.arccos(np.clip(cb, -1.0, 1.0))                     # (K, 2) ≥ 0
+    beta0 = np.arccos(np.clip(cb, -1.0, 1.0))  # (K, 2) ≥ 0
     # elbow-up is β > 0 in front, β < 0 at the back
-    esign = np.array([[1.0, -1.0], [-1.0, 1.0]])[np.ix_(sh, el)]   # [shoulder, elbow]
-    beta = beta0[:, :, None] * esign[None]                        # (K, S, E)
-    th2 = (np.arctan2(dx, dz)[:, :, None]
-           - np.arctan2(k * np.sin(beta), c2 + k * np.cos(beta)))
+    esign = np.array([[1.0, -1.0], [-1.0, 1.0]])[np.ix_(sh, el)]  # [shoulder, elbow]
+    beta = beta0[:, :, None] * esign[None]  # (K, S, E)
+    th2 = np.arctan2(dx, dz)[:, :, None] - np.arctan2(k * np.sin(beta), c2 + k * np.cos(beta))
     th3 = beta - psi3
-    phi = th2 + th3                                               # (K, 2, 2)
+    phi = th2 + th3  # (K, 2, 2)
     th1e = np.broadcast_to(th1[:, :, None], phi.shape)
 
     # --- wrist: Rw = Rc^T R = Rz(θ4) Ry(θ5) Rz(θ6) (ZYZ)
@@ -427,11 +438,11 @@ def _ik_solve(prm: "OpwParameters", P: np.ndarray, sh: list[int], el: list[int],
     Rc[..., 2, 0] = -sp
     Rc[..., 2, 1] = 0.0
     Rc[..., 2, 2] = cp
-    Rw = np.swapaxes(Rc, -1, -2) @ R[:, None, None]               # (K, 2, 2, 3, 3)
+    Rw = np.swapaxes(Rc, -1, -2) @ R[:, None, None]  # (K, 2, 2, 3, 3)
     s5 = np.hypot(Rw[..., 0, 2], Rw[..., 1, 2])
-    th5 = np.arctan2(s5, Rw[..., 2, 2])                           # ∈ [0, π]
+    th5 = np.arctan2(s5, Rw[..., 2, 2])  # ∈ [0, π]
     wrist_sing = s5 < WRIST_SINGULAR_TOL
-    th4_ref = prm.offset[3]                                       # A4 = 0
+    th4_ref = prm.offset[3]  # A4 = 0
     th4 = np.where(wrist_sing, th4_ref, np.arctan2(Rw[..., 1, 2], Rw[..., 0, 2]))
     # θ6 from the remainder Ry(−θ5) Rz(−θ4) Rw = Rz(θ6): consistent even when θ4 is ill-conditioned
     c4_, s4_ = np.cos(th4), np.sin(th4)
@@ -574,8 +585,9 @@ def _variant_counts(robot: RobotModel, limits: bool, limit_tol: float) -> np.nda
     return out
 
 
-def ik_all(robot: RobotModel, poses: np.ndarray, limits: bool = True,
-           limit_tol: float = LIMIT_TOL) -> tuple[np.ndarray, np.ndarray]:
+def ik_all(
+    robot: RobotModel, poses: np.ndarray, limits: bool = True, limit_tol: float = LIMIT_TOL
+) -> tuple[np.ndarray, np.ndarray]:
     """All IK solutions including the ±2π variants of the joints, vectorised.
 
     Each of the 8 branches of :func:`ik` is expanded over per-joint variants q_j + 2πn. With
@@ -597,13 +609,13 @@ def ik_all(robot: RobotModel, poses: np.ndarray, limits: bool = True,
         limits, 216 without), slot m on branch ``m // (M // 8)``; valid (K, M) True for existing
         (and, with limits, inside-limit) solutions. Invalid slots hold 0.
     """
-    q8, v8 = ik(robot, poses)                                     # (K, 8, 6), (K, 8)
+    q8, v8 = ik(robot, poses)  # (K, 8, 6), (K, 8)
     K = q8.shape[0]
     m = ik_variant_counts(robot, limits, limit_tol)
     per_joint_q, per_joint_v = [], []
     for j in range(6):
         n = _variant_shifts(robot.lower[j], robot.upper[j])
-        cand = q8[..., j, None] + _TWO_PI * n                        # (K, 8, n)
+        cand = q8[..., j, None] + _TWO_PI * n  # (K, 8, n)
         if limits:
             lo, hi = robot.lower[j], robot.upper[j]
             inside = (cand >= lo - limit_tol) & (cand <= hi + limit_tol)

@@ -195,21 +195,30 @@ class _Indexer:
         return LaminateError(self.source, line, reason)
 
     # -- events ---------------------------------------------------------------------------
-    def waypoints(self, chunk: bytes, base_offset: int, base_line: int, starts: np.ndarray,
-                  ends: np.ndarray, nb: np.ndarray, i0: int, i1: int) -> None:
+    def waypoints(
+        self,
+        chunk: bytes,
+        base_offset: int,
+        base_line: int,
+        starts: np.ndarray,
+        ends: np.ndarray,
+        nb: np.ndarray,
+        i0: int,
+        i1: int,
+    ) -> None:
         """Waypoint lines ``nb[i0:i1]`` (chunk line indices) follow the current header."""
         first = int(nb[i0])
         cur = self.open
         if cur is None:  # after a Layer header, before its first Course header
-            raise self.error(base_line + first,
-                             f"waypoint after 'Layer {self.layer}' (line {self.layer_line}) "
-                             "before any Course header")
+            raise self.error(
+                base_line + first,
+                f"waypoint after 'Layer {self.layer}' (line {self.layer_line}) before any Course header",
+            )
         if cur.n == 0:
             s, e = int(starts[first]), int(ends[first])
             ncol = len(chunk[s:e].split())
             if ncol not in (3, 6):
-                raise self.error(base_line + first,
-                                 f"found {ncol} columns, expected 3 (x y z) or 6 (x y z nx ny nz)")
+                raise self.error(base_line + first, f"found {ncol} columns, expected 3 (x y z) or 6 (x y z nx ny nz)")
             cur.first_line = base_line + first
             cur.start = base_offset + s
             cur.columns = ncol
@@ -221,8 +230,9 @@ class _Indexer:
             self.any_header = True
             implicit = self.open
             if implicit is not None and implicit.n:
-                raise self.error(implicit.first_line, "waypoint before any Course header "
-                                 f"(the first header is on line {line})")
+                raise self.error(
+                    implicit.first_line, f"waypoint before any Course header (the first header is on line {line})"
+                )
             self.open = None
         self.close()
         if kind == b"layer":
@@ -231,8 +241,9 @@ class _Indexer:
             return
         key = (self.layer, number)
         if key in self.seen:
-            raise self.error(line, f"duplicate course {number} in layer {self.layer} "
-                                   f"(already defined on line {self.seen[key]})")
+            raise self.error(
+                line, f"duplicate course {number} in layer {self.layer} (already defined on line {self.seen[key]})"
+            )
         self.seen[key] = line
         self.open = _Open(self.layer, number, line)
 
@@ -243,10 +254,10 @@ class _Indexer:
         if cur.n < 2:
             what = f"layer {cur.layer} course {cur.course}" if cur.header_line else "the course"
             line = cur.header_line or cur.first_line or None
-            raise self.error(line, f"{what} has {cur.n} waypoint{'s' if cur.n != 1 else ''}; "
-                                   "a course needs at least 2")
-        self.entries.append(CourseEntry(cur.layer, cur.course, cur.header_line, cur.first_line,
-                                        cur.n, cur.start, cur.end, cur.columns))
+            raise self.error(line, f"{what} has {cur.n} waypoint{'s' if cur.n != 1 else ''}; a course needs at least 2")
+        self.entries.append(
+            CourseEntry(cur.layer, cur.course, cur.header_line, cur.first_line, cur.n, cur.start, cur.end, cur.columns)
+        )
 
     # -- one chunk (whole lines) ------------------------------------------------------------
     def chunk(self, chunk: bytes, base_offset: int, base_line: int) -> None:
@@ -295,12 +306,11 @@ class _Indexer:
             return m.group(1).lower(), int(m.group(2))
         shown = text.decode("utf-8", "replace")
         if _KEYWORD_RE.match(text):
-            kw = text[:len(_KEYWORD_RE.match(text).group(1))].decode().capitalize()
+            kw = text[: len(_KEYWORD_RE.match(text).group(1))].decode().capitalize()
             raise self.error(line, f"bad header '{shown}': expected '{kw} <number>'")
         first = text.split()[0].lower().lstrip(b"+-")
         if first[:1].isalpha() and first not in _FLOAT_WORDS:
-            raise self.error(line, f"unrecognised line '{shown}': expected 'Layer N', "
-                                   "'Course N' or a waypoint 'x y z'")
+            raise self.error(line, f"unrecognised line '{shown}': expected 'Layer N', 'Course N' or a waypoint 'x y z'")
         return None  # a waypoint (perhaps with a bad value: checked when the course is read)
 
     def finish(self) -> list[CourseEntry]:
@@ -324,8 +334,8 @@ def _chunks(f, size: int) -> Iterator[bytes]:
         if cut == -1:  # a line longer than the chunk: keep reading
             carry = buf
             continue
-        yield buf[:cut + 1]
-        carry = buf[cut + 1:]
+        yield buf[: cut + 1]
+        carry = buf[cut + 1 :]
 
 
 def index_laminate(path: str | os.PathLike[str]) -> "LaminateIndex":
@@ -355,8 +365,7 @@ def index_laminate(path: str | os.PathLike[str]) -> "LaminateIndex":
 # --------------------------------------------------------------------------------------------
 # course parse
 # --------------------------------------------------------------------------------------------
-def _parse_block(block: bytes, line0: int, columns: int, source: str,
-                 first_line: int) -> tuple[np.ndarray, np.ndarray]:
+def _parse_block(block: bytes, line0: int, columns: int, source: str, first_line: int) -> tuple[np.ndarray, np.ndarray]:
     """Values (n, columns) and 1-based line numbers of the waypoint lines in ``block``."""
     a = np.frombuffer(block, dtype=np.uint8)
     nonws = _NONWS[a]
@@ -370,9 +379,12 @@ def _parse_block(block: bytes, line0: int, columns: int, source: str,
     if bad.size:
         li = int(wl[bad[0]])
         what = "x y z" if columns == 3 else "x y z nx ny nz"
-        raise LaminateError(source, line0 + li,
-                            f"found {counts[li]} columns, expected {columns} ({what}) like the "
-                            f"course's first waypoint on line {first_line}")
+        raise LaminateError(
+            source,
+            line0 + li,
+            f"found {counts[li]} columns, expected {columns} ({what}) like the "
+            f"course's first waypoint on line {first_line}",
+        )
     tokens = block.split()
     try:
         vals = np.array(tokens, dtype=np.float64)
@@ -382,28 +394,25 @@ def _parse_block(block: bytes, line0: int, columns: int, source: str,
                 float(tok)
             except ValueError:
                 shown = tok.decode("utf-8", "replace")
-                raise LaminateError(source, line0 + int(tok_line[i]),
-                                    f"non-numeric value '{shown}' in column "
-                                    f"{i % columns + 1}") from None
+                raise LaminateError(
+                    source, line0 + int(tok_line[i]), f"non-numeric value '{shown}' in column {i % columns + 1}"
+                ) from None
         raise  # numpy rejected something float() accepts: should not happen
     vals = vals.reshape(-1, columns)
     ok = np.isfinite(vals)
     if not ok.all():
         r, c = (int(v[0]) for v in np.nonzero(~ok))
         shown = tokens[r * columns + c].decode("utf-8", "replace")
-        raise LaminateError(source, line0 + int(wl[r]),
-                            f"non-finite value '{shown}' in column {c + 1}")
+        raise LaminateError(source, line0 + int(wl[r]), f"non-finite value '{shown}' in column {c + 1}")
     return vals, line0 + wl.astype(np.int64)
 
 
-def _read_entry(path: Path, source: str, entry: CourseEntry,
-                stamp: tuple[int, int] | None) -> Course:
+def _read_entry(path: Path, source: str, entry: CourseEntry, stamp: tuple[int, int] | None) -> Course:
     with open(path, "rb") as f:
         if stamp is not None:
             st = os.fstat(f.fileno())
             if (st.st_size, st.st_mtime_ns) != stamp:
-                raise LaminateError(source, None, "file changed since it was indexed; index it "
-                                                  "again")
+                raise LaminateError(source, None, "file changed since it was indexed; index it again")
         f.seek(entry.start)
         data = f.read(entry.end - entry.start)
     vals_parts, line_parts = [], []
@@ -420,9 +429,12 @@ def _read_entry(path: Path, source: str, entry: CourseEntry,
     vals = np.concatenate(vals_parts) if len(vals_parts) != 1 else vals_parts[0]
     lines = np.concatenate(line_parts) if len(line_parts) != 1 else line_parts[0]
     if len(vals) != entry.n_points:
-        raise LaminateError(source, entry.first_line,
-                            f"layer {entry.layer} course {entry.course}: found {len(vals)} "
-                            f"waypoints, the index counted {entry.n_points} (file changed?)")
+        raise LaminateError(
+            source,
+            entry.first_line,
+            f"layer {entry.layer} course {entry.course}: found {len(vals)} "
+            f"waypoints, the index counted {entry.n_points} (file changed?)",
+        )
     points = np.ascontiguousarray(vals[:, :3])
     normals = None
     if entry.columns == 6:
@@ -435,8 +447,15 @@ def _read_entry(path: Path, source: str, entry: CourseEntry,
         normals.flags.writeable = False
     points.flags.writeable = False
     lines.flags.writeable = False
-    return Course(source=source, layer=entry.layer, course=entry.course, line=entry.first_line,
-                  points=points, normals=normals, lines=lines)
+    return Course(
+        source=source,
+        layer=entry.layer,
+        course=entry.course,
+        line=entry.first_line,
+        points=points,
+        normals=normals,
+        lines=lines,
+    )
 
 
 # --------------------------------------------------------------------------------------------
@@ -462,8 +481,7 @@ class LaminateIndex:
     Layers are listed in order of first appearance, courses in file order.
     """
 
-    def __init__(self, path: Path, entries: list[CourseEntry],
-                 _stamp: tuple[int, int] | None = None) -> None:
+    def __init__(self, path: Path, entries: list[CourseEntry], _stamp: tuple[int, int] | None = None) -> None:
         self.path = Path(path)
         self.entries: list[CourseEntry] = entries
         self._stamp = _stamp
@@ -483,19 +501,18 @@ class LaminateIndex:
         return iter(self.entries)
 
     def __repr__(self) -> str:
-        return (f"LaminateIndex({self.source!r}, {len(self._layers)} layers, "
-                f"{len(self.entries)} courses)")
+        return f"LaminateIndex({self.source!r}, {len(self._layers)} layers, {len(self.entries)} courses)"
 
     def _layers_text(self) -> str:
-        return ", ".join(f"{layer} ({len(cs)} course{'s' if len(cs) != 1 else ''})"
-                         for layer, cs in self._layers.items())
+        return ", ".join(
+            f"{layer} ({len(cs)} course{'s' if len(cs) != 1 else ''})" for layer, cs in self._layers.items()
+        )
 
     def _check_layer(self, layer: int) -> list[int]:
         try:
             return self._layers[layer]
         except KeyError:
-            raise LaminateError(self.source, None, f"layer {layer} not found; "
-                                                   f"layers: {self._layers_text()}") from None
+            raise LaminateError(self.source, None, f"layer {layer} not found; layers: {self._layers_text()}") from None
 
     def layers(self) -> list[int]:
         """Layer numbers, in order of first appearance in the file."""
@@ -510,13 +527,16 @@ class LaminateIndex:
         e = self._by_key.get((layer, course))
         if e is None:
             cs = self._check_layer(layer)
-            raise LaminateError(self.source, None,
-                                f"course {course} not found in layer {layer}; "
-                                f"layer {layer} has courses {_ranges(cs)}")
+            raise LaminateError(
+                self.source,
+                None,
+                f"course {course} not found in layer {layer}; layer {layer} has courses {_ranges(cs)}",
+            )
         return e
 
-    def select(self, layer: int | Sequence[int] | None = None,
-               courses: Sequence[int] | None = None) -> list[CourseEntry]:
+    def select(
+        self, layer: int | Sequence[int] | None = None, courses: Sequence[int] | None = None
+    ) -> list[CourseEntry]:
         """Entries by layer and course numbers (``None`` = all).
 
         With ``courses`` given the entries come in the order asked (laying order is the
@@ -536,12 +556,13 @@ class LaminateIndex:
             return list(self.entries)
         missing = [c for c in courses if not any((lay, c) in self._by_key for lay in self._layers)]
         if missing:
-            raise LaminateError(self.source, None,
-                                f"course {_ranges(missing)} not found in any layer; "
-                                + "; ".join(f"layer {lay}: courses {_ranges(cs)}"
-                                            for lay, cs in self._layers.items()))
-        return [self._by_key[(lay, c)] for lay in self._layers for c in courses
-                if (lay, c) in self._by_key]
+            raise LaminateError(
+                self.source,
+                None,
+                f"course {_ranges(missing)} not found in any layer; "
+                + "; ".join(f"layer {lay}: courses {_ranges(cs)}" for lay, cs in self._layers.items()),
+            )
+        return [self._by_key[(lay, c)] for lay in self._layers for c in courses if (lay, c) in self._by_key]
 
     def read(self, entry_or_layer: CourseEntry | int, course: int | None = None) -> Course:
         """Parse one course: ``read(entry)`` or ``read(layer, course)``.
@@ -562,17 +583,21 @@ class LaminateIndex:
         """Human-readable description: layers, courses, waypoints."""
         n_pts = sum(e.n_points for e in self.entries)
         nl = len(self._layers)
-        lines = [f"{self.source}: {nl} layer{'s' if nl != 1 else ''}, "
-                 f"{len(self.entries)} course{'s' if len(self.entries) != 1 else ''}, "
-                 f"{n_pts} waypoints"]
+        lines = [
+            f"{self.source}: {nl} layer{'s' if nl != 1 else ''}, "
+            f"{len(self.entries)} course{'s' if len(self.entries) != 1 else ''}, "
+            f"{n_pts} waypoints"
+        ]
         for layer, cs in self._layers.items():
             es = [self._by_key[(layer, c)] for c in cs]
             counts = [e.n_points for e in es]
             normals = sum(e.columns == 6 for e in es)
             extra = f", {normals} with normals" if normals else ""
-            lines.append(f"  layer {layer}: {len(cs)} course{'s' if len(cs) != 1 else ''} "
-                         f"({_ranges(cs)}), {sum(counts)} waypoints "
-                         f"({min(counts)}–{max(counts)} per course){extra}")
+            lines.append(
+                f"  layer {layer}: {len(cs)} course{'s' if len(cs) != 1 else ''} "
+                f"({_ranges(cs)}), {sum(counts)} waypoints "
+                f"({min(counts)}–{max(counts)} per course){extra}"
+            )
         return "\n".join(lines)
 
 
@@ -584,8 +609,9 @@ def read_course(path: str | os.PathLike[str], layer: int, course: int) -> Course
 # --------------------------------------------------------------------------------------------
 # helpers for the fitting stage
 # --------------------------------------------------------------------------------------------
-def dedupe_waypoints(points: np.ndarray, normals: np.ndarray | None = None,
-                     tol: float = 1e-6) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
+def dedupe_waypoints(
+    points: np.ndarray, normals: np.ndarray | None = None, tol: float = 1e-6
+) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
     """Drop waypoints closer than ``tol`` (metres) to the previous *kept* waypoint.
 
     The first and the last waypoint are always kept (they are the course's ends): when the last

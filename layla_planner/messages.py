@@ -79,9 +79,15 @@ class MoldData(msgspec.Struct, kw_only=True, forbid_unknown_fields=True):
         from .surface import DEGREE
 
         for name, t in (("tx", tx), ("ty", ty)):
-            if not (2 * DEGREE + 2 <= len(t) <= MAX_MOLD_KNOTS) or not np.all(np.isfinite(t)) \
-                    or np.any(np.diff(t) < 0.0) or t[-1] - t[0] <= 0.0:
-                return f"mold knots {name}: {len(t)} values, not a non-decreasing finite knot vector of a quintic spline"
+            if (
+                not (2 * DEGREE + 2 <= len(t) <= MAX_MOLD_KNOTS)
+                or not np.all(np.isfinite(t))
+                or np.any(np.diff(t) < 0.0)
+                or t[-1] - t[0] <= 0.0
+            ):
+                return (
+                    f"mold knots {name}: {len(t)} values, not a non-decreasing finite knot vector of a quintic spline"
+                )
         n = (len(tx) - DEGREE - 1) * (len(ty) - DEGREE - 1)
         if len(c) != n or n > MAX_MOLD_COEFS or not np.all(np.isfinite(c)):
             return f"mold coefficients: {len(c)} values, expected {n} finite ones"
@@ -100,7 +106,9 @@ class MoldData(msgspec.Struct, kw_only=True, forbid_unknown_fields=True):
             surf = mesh_surface
         else:
             tx, ty = np.frombuffer(self.tx, "<f8").copy(), np.frombuffer(self.ty, "<f8").copy()
-            surf = HeightField(tx, ty, np.frombuffer(self.coef, "<f8").reshape(len(tx) - DEGREE - 1, len(ty) - DEGREE - 1).copy())
+            surf = HeightField(
+                tx, ty, np.frombuffer(self.coef, "<f8").reshape(len(tx) - DEGREE - 1, len(ty) - DEGREE - 1).copy()
+            )
         return Mold(surf, self.source, self.detail, {layer: float(self.offset)})
 
 
@@ -127,15 +135,30 @@ class PlanRequest(msgspec.Struct, kw_only=True):
     """Apply the certain repairs of export defects (``--repair``), else refuse such a course."""
 
     @classmethod
-    def for_course(cls, course, job_id: int = 0, reversed: bool = False, speed: float | None = None,
-                   mold: MoldData | None = None, repair: bool = False) -> "PlanRequest":
+    def for_course(
+        cls,
+        course,
+        job_id: int = 0,
+        reversed: bool = False,
+        speed: float | None = None,
+        mold: MoldData | None = None,
+        repair: bool = False,
+    ) -> "PlanRequest":
         import numpy as np
 
-        return cls(job_id=job_id, source=course.source, layer=course.layer, course=course.course,
-                   reversed=reversed, speed=speed, mold=mold, repair=repair,
-                   points=np.ascontiguousarray(course.points, "<f8").tobytes(),
-                   normals=None if course.normals is None else np.ascontiguousarray(course.normals, "<f8").tobytes(),
-                   lines=np.ascontiguousarray(course.lines, "<i8").tobytes())
+        return cls(
+            job_id=job_id,
+            source=course.source,
+            layer=course.layer,
+            course=course.course,
+            reversed=reversed,
+            speed=speed,
+            mold=mold,
+            repair=repair,
+            points=np.ascontiguousarray(course.points, "<f8").tobytes(),
+            normals=None if course.normals is None else np.ascontiguousarray(course.normals, "<f8").tobytes(),
+            lines=np.ascontiguousarray(course.lines, "<i8").tobytes(),
+        )
 
     def to_course(self):
         import numpy as np
@@ -145,9 +168,15 @@ class PlanRequest(msgspec.Struct, kw_only=True):
         pts = np.frombuffer(self.points, "<f8").reshape(-1, 3)
         nrm = None if self.normals is None else np.frombuffer(self.normals, "<f8").reshape(-1, 3)
         lines = np.frombuffer(self.lines, "<i8") if self.lines else np.arange(1, len(pts) + 1)
-        return Course(source=self.source, layer=self.layer, course=self.course,
-                      line=int(lines[0]) if len(lines) else 0, points=pts, normals=nrm, lines=lines)
-
+        return Course(
+            source=self.source,
+            layer=self.layer,
+            course=self.course,
+            line=int(lines[0]) if len(lines) else 0,
+            points=pts,
+            normals=nrm,
+            lines=lines,
+        )
 
     def digest(self) -> str:
         """:func:`waypoint_digest` of the course this request asks for."""
@@ -185,6 +214,7 @@ class PlanReply(msgspec.Struct, kw_only=True):
 # Every command a client sends is a :class:`Command` (or a subclass): the daemon refuses unknown
 # fields, another ``version`` and, for the verbs that move the robot or change the queue, a
 # missing or wrong operator ``token``.
+
 
 class Command(msgspec.Struct, kw_only=True, forbid_unknown_fields=True):
     """A command without arguments (``pause``, ``resume``, ``abort``)."""
@@ -229,19 +259,29 @@ class CourseData(msgspec.Struct, kw_only=True, forbid_unknown_fields=True):
     """``layla enqueue --repair``: the planner applies the certain repairs of export defects."""
 
     @classmethod
-    def for_course(cls, course, reversed: bool = False, box=None, mold: MoldData | None = None,
-                   repair: bool = False) -> "CourseData":
+    def for_course(
+        cls, course, reversed: bool = False, box=None, mold: MoldData | None = None, repair: bool = False
+    ) -> "CourseData":
         """From a :class:`~layla_planner.laminate.Course` as laid, its file's ``MoldBox`` and the
         mold of its layer."""
         import numpy as np
 
-        return cls(source=course.source, layer=course.layer, course=course.course, reversed=reversed,
-                   mold=mold, repair=repair,
-                   points=np.ascontiguousarray(course.points, "<f8").tobytes(),
-                   normals=None if course.normals is None else np.ascontiguousarray(course.normals, "<f8").tobytes(),
-                   lines=np.ascontiguousarray(course.lines, "<i8").tobytes(),
-                   box=b"" if box is None else np.concatenate(
-                       [np.asarray(box.lo, "<f8"), np.asarray(box.hi, "<f8"), [float(box.table_z)]]).astype("<f8").tobytes())
+        return cls(
+            source=course.source,
+            layer=course.layer,
+            course=course.course,
+            reversed=reversed,
+            mold=mold,
+            repair=repair,
+            points=np.ascontiguousarray(course.points, "<f8").tobytes(),
+            normals=None if course.normals is None else np.ascontiguousarray(course.normals, "<f8").tobytes(),
+            lines=np.ascontiguousarray(course.lines, "<i8").tobytes(),
+            box=b""
+            if box is None
+            else np.concatenate([np.asarray(box.lo, "<f8"), np.asarray(box.hi, "<f8"), [float(box.table_z)]])
+            .astype("<f8")
+            .tobytes(),
+        )
 
 
 class EnqueueRequest(Command, kw_only=True):
@@ -301,6 +341,7 @@ class QueueRequest(Empty, kw_only=True):
 
 
 # --- status and events ----------------------------------------------------------------------
+
 
 class RsiHealth(msgspec.Struct, kw_only=True):
     connected: bool = False

@@ -29,8 +29,9 @@ MAX_FINE_STEP = 0.1
 class PlanningError(ValueError):
     """A course that cannot be planned; the message names the course, the sample and why."""
 
-    def __init__(self, course: str, reason: str, index: int | None = None, s: float | None = None,
-                 detail: str = "") -> None:
+    def __init__(
+        self, course: str, reason: str, index: int | None = None, s: float | None = None, detail: str = ""
+    ) -> None:
         self.course, self.reason, self.index, self.s, self.detail = course, reason, index, s, detail
         where = ""
         if index is not None:
@@ -91,14 +92,22 @@ def _describe_unreachable(robot: RobotModel, pose: np.ndarray) -> str:
         if best is None:
             return "joint limits exceeded"
         _, j, val = best
-        return (f"joint limit: A{j + 1} would be {np.degrees(val):.1f}° "
-                f"(limits {np.degrees(robot.lower[j]):.0f}° … {np.degrees(robot.upper[j]):.0f}°)")
+        return (
+            f"joint limit: A{j + 1} would be {np.degrees(val):.1f}° "
+            f"(limits {np.degrees(robot.lower[j]):.0f}° … {np.degrees(robot.upper[j]):.0f}°)"
+        )
     a5 = np.abs(qa[0][va[0], 4])
     return f"wrist singularity: |A5| would be {np.degrees(a5.max()):.1f}° (< {np.degrees(WRIST_MIN):.0f}°)"
 
 
-def search(robot: RobotModel, poses: np.ndarray, s: np.ndarray, home: np.ndarray, course: str = "course",
-           wrist_min: float = WRIST_MIN) -> JointPath:
+def search(
+    robot: RobotModel,
+    poses: np.ndarray,
+    s: np.ndarray,
+    home: np.ndarray,
+    course: str = "course",
+    wrist_min: float = WRIST_MIN,
+) -> JointPath:
     """Cheapest continuous joint path through tool0 poses (K, 4, 4) at arc lengths s (K,).
 
     Raises:
@@ -129,8 +138,13 @@ def search(robot: RobotModel, poses: np.ndarray, s: np.ndarray, home: np.ndarray
         cost = total[back[k - 1], np.arange(len(cols))]
         cost[~valid[k]] = inf
         if not np.isfinite(cost).any():
-            raise PlanningError(course, "no continuous joint path", k, float(s[k]),
-                                "every solution would need a jump of a joint (branch change through a singularity)")
+            raise PlanningError(
+                course,
+                "no continuous joint path",
+                k,
+                float(s[k]),
+                "every solution would need a jump of a joint (branch change through a singularity)",
+            )
     idx = np.empty(K, dtype=np.int64)
     idx[-1] = int(np.argmin(cost))
     for k in range(K - 1, 0, -1):
@@ -154,8 +168,14 @@ def _wrap(a: np.ndarray) -> np.ndarray:
     return (a + np.pi) % (2 * np.pi) - np.pi
 
 
-def follow(robot: RobotModel, poses: np.ndarray, s: np.ndarray, guide: JointPath, course: str = "course",
-           max_step: float = MAX_FINE_STEP) -> np.ndarray:
+def follow(
+    robot: RobotModel,
+    poses: np.ndarray,
+    s: np.ndarray,
+    guide: JointPath,
+    course: str = "course",
+    max_step: float = MAX_FINE_STEP,
+) -> np.ndarray:
     """Joint values (K, 6) on the guide's branch at tool0 poses (K, 4, 4), continuous with it.
 
     Each joint's 2π variant is the one nearest the guide path (interpolated at s), so the
@@ -173,15 +193,25 @@ def follow(robot: RobotModel, poses: np.ndarray, s: np.ndarray, guide: JointPath
     if bad.any():
         k = int(np.argmax(bad))
         j = int(np.argmax((q[k] < robot.lower - 1e-9) | (q[k] > robot.upper + 1e-9)))
-        raise PlanningError(course, "joint limit", k, float(s[k]),
-                            f"A{j + 1} would be {np.degrees(q[k, j]):.1f}° "
-                            f"(limits {np.degrees(robot.lower[j]):.0f}° … {np.degrees(robot.upper[j]):.0f}°)")
+        raise PlanningError(
+            course,
+            "joint limit",
+            k,
+            float(s[k]),
+            f"A{j + 1} would be {np.degrees(q[k, j]):.1f}° "
+            f"(limits {np.degrees(robot.lower[j]):.0f}° … {np.degrees(robot.upper[j]):.0f}°)",
+        )
     if len(q) > 1:
         step = np.abs(np.diff(q, axis=0)).max(axis=1)
         if step.max() > max_step:
             k = int(np.argmax(step)) + 1
-            raise PlanningError(course, "no continuous joint path", k, float(s[k]),
-                                f"A{int(np.argmax(np.abs(np.diff(q, axis=0))[k - 1])) + 1} moves {np.degrees(step.max()):.1f}° between "
-                                f"samples {1e3 * (s[k] - s[k - 1]):.1f} mm apart (an abrupt change of tool "
-                                f"orientation, or a singularity)")
+            raise PlanningError(
+                course,
+                "no continuous joint path",
+                k,
+                float(s[k]),
+                f"A{int(np.argmax(np.abs(np.diff(q, axis=0))[k - 1])) + 1} moves {np.degrees(step.max()):.1f}° between "
+                f"samples {1e3 * (s[k] - s[k - 1]):.1f} mm apart (an abrupt change of tool "
+                f"orientation, or a singularity)",
+            )
     return q

@@ -46,8 +46,19 @@ import numpy as np
 from .cell import CellConfig
 from .laminate import Course, LaminateIndex
 
-__all__ = ["Placement", "StackingDecision", "Clearance", "MoldBox", "resolve_stacking", "layer_rank",
-           "placement_matrix", "prepare_course", "course_as_laid", "tool_points", "STACKING_MODES"]
+__all__ = [
+    "Placement",
+    "StackingDecision",
+    "Clearance",
+    "MoldBox",
+    "resolve_stacking",
+    "layer_rank",
+    "placement_matrix",
+    "prepare_course",
+    "course_as_laid",
+    "tool_points",
+    "STACKING_MODES",
+]
 
 STACKING_MODES = ("auto", "ply", "none")
 #: Heights within this are "the same" (m): files are written with 6 decimals.
@@ -144,8 +155,9 @@ class MoldBox:
         return float(self.hi[2])
 
     @classmethod
-    def from_points(cls, points: np.ndarray, cell: CellConfig, top_extra: float | None = None,
-                    table_z: float | None = None) -> "MoldBox":
+    def from_points(
+        cls, points: np.ndarray, cell: CellConfig, top_extra: float | None = None, table_z: float | None = None
+    ) -> "MoldBox":
         """Box around waypoints (N, 3) (laminate frame, placed); top raised by ``top_extra``
         (default one ply thickness)."""
         p = np.asarray(points, float).reshape(-1, 3)
@@ -155,13 +167,22 @@ class MoldBox:
         return cls(lo, hi, float(lo[2]) if table_z is None else float(table_z), cell.laminate_matrix())
 
     @classmethod
-    def from_index(cls, index: LaminateIndex, cell: CellConfig, placement: Placement = Placement(),
-                   stacking: StackingDecision | None = None) -> "MoldBox":
+    def from_index(
+        cls,
+        index: LaminateIndex,
+        cell: CellConfig,
+        placement: Placement = Placement(),
+        stacking: StackingDecision | None = None,
+    ) -> "MoldBox":
         """Box around every course of the file, stacked and placed as ``placement`` says."""
         stacking = stacking or resolve_stacking(index, cell, placement.stacking)
         ranks = {layer: k + 1 for k, layer in enumerate(index.layers())}
-        pts = [prepare_course(index.read(e), ranks[e.layer], cell, stacking.mode, placement.offset,
-                              placement.yaw_deg).points for e in index.entries]
+        pts = [
+            prepare_course(
+                index.read(e), ranks[e.layer], cell, stacking.mode, placement.offset, placement.yaw_deg
+            ).points
+            for e in index.entries
+        ]
         return cls.from_points(np.concatenate(pts), cell)
 
     def to_laminate(self, points_base: np.ndarray) -> np.ndarray:
@@ -260,12 +281,18 @@ def resolve_stacking(index: LaminateIndex, cell: CellConfig, stacking: str = "au
         if max(heights) - min(heights) <= _Z_TOL:
             return StackingDecision("ply", f"flat file: layer k raised by (k−1) × {t * 1e3:g} mm")
         if all(b > a + _Z_TOL for a, b in zip(heights, heights[1:])):
-            return StackingDecision("none", "the file's layers are at increasing heights "
-                                            f"({', '.join(f'{h * 1e3:g}' for h in heights)} mm): "
-                                            "stacking taken from the file")
-        return StackingDecision("none", "the file's layers are planar at unordered heights "
-                                        f"({', '.join(f'{h * 1e3:g}' for h in heights)} mm): "
-                                        "heights taken as they are (--stacking ply to stack anyway)")
+            return StackingDecision(
+                "none",
+                "the file's layers are at increasing heights "
+                f"({', '.join(f'{h * 1e3:g}' for h in heights)} mm): "
+                "stacking taken from the file",
+            )
+        return StackingDecision(
+            "none",
+            "the file's layers are planar at unordered heights "
+            f"({', '.join(f'{h * 1e3:g}' for h in heights)} mm): "
+            "heights taken as they are (--stacking ply to stack anyway)",
+        )
     from scipy.spatial import cKDTree
 
     ref = xyz[layers[0]]
@@ -275,22 +302,31 @@ def resolve_stacking(index: LaminateIndex, cell: CellConfig, stacking: str = "au
         d, i = tree.query(xyz[layer][:, :2], distance_upper_bound=_MATCH_XY)
         m = np.isfinite(d)
         if m.sum() < _MIN_MATCHES:
-            return StackingDecision("none", f"curved file whose layer {layer} shares too few points "
-                                            f"with layer {layers[0]} to compare their heights: heights "
-                                            "taken as they are (--stacking ply to stack anyway)")
+            return StackingDecision(
+                "none",
+                f"curved file whose layer {layer} shares too few points "
+                f"with layer {layers[0]} to compare their heights: heights "
+                "taken as they are (--stacking ply to stack anyway)",
+            )
         dz = xyz[layer][m, 2] - ref[i[m], 2]
         q25, q50, q75 = np.percentile(dz, [25, 50, 75])
         if q75 - q25 > t:
-            return StackingDecision("none", f"curved file whose layers {layers[0]} and {layer} are not on "
-                                            f"one surface (heights differ by {q25 * 1e3:.1f}…{q75 * 1e3:.1f} mm "
-                                            "where they meet): heights taken as they are (--stacking ply "
-                                            "to stack anyway)")
+            return StackingDecision(
+                "none",
+                f"curved file whose layers {layers[0]} and {layer} are not on "
+                f"one surface (heights differ by {q25 * 1e3:.1f}…{q75 * 1e3:.1f} mm "
+                "where they meet): heights taken as they are (--stacking ply "
+                "to stack anyway)",
+            )
         offsets.append(float(q50))
     if all(abs(o) < 0.5 * t for o in offsets):
         return StackingDecision("ply", f"all layers on one mold surface: layer k raised by (k−1) × {t * 1e3:g} mm")
-    return StackingDecision("none", "the file's layers are already raised above each other "
-                                    f"({', '.join(f'{o * 1e3:.3g}' for o in offsets)} mm): stacking taken "
-                                    "from the file")
+    return StackingDecision(
+        "none",
+        "the file's layers are already raised above each other "
+        f"({', '.join(f'{o * 1e3:.3g}' for o in offsets)} mm): stacking taken "
+        "from the file",
+    )
 
 
 def placement_matrix(offset=(0.0, 0.0, 0.0), yaw_deg: float = 0.0) -> np.ndarray:
@@ -302,8 +338,14 @@ def placement_matrix(offset=(0.0, 0.0, 0.0), yaw_deg: float = 0.0) -> np.ndarray
     return T
 
 
-def prepare_course(course: Course, layer_rank: int, cell: CellConfig, stacking: str = "ply",
-                   offset=(0.0, 0.0, 0.0), yaw_deg: float = 0.0) -> Course:
+def prepare_course(
+    course: Course,
+    layer_rank: int,
+    cell: CellConfig,
+    stacking: str = "ply",
+    offset=(0.0, 0.0, 0.0),
+    yaw_deg: float = 0.0,
+) -> Course:
     """The course as it is laid: raised for its ply, then placed (module docstring).
 
     Args:
@@ -319,8 +361,9 @@ def prepare_course(course: Course, layer_rank: int, cell: CellConfig, stacking: 
         itself when nothing changes.
     """
     if stacking not in ("ply", "none"):
-        raise ValueError(f"stacking must be 'ply' or 'none' here (resolve 'auto' with resolve_stacking), "
-                         f"got {stacking!r}")
+        raise ValueError(
+            f"stacking must be 'ply' or 'none' here (resolve 'auto' with resolve_stacking), got {stacking!r}"
+        )
     k = int(layer_rank)
     if k < 1:
         raise ValueError(f"layer rank must be ≥ 1, got {layer_rank}")
@@ -343,11 +386,18 @@ def prepare_course(course: Course, layer_rank: int, cell: CellConfig, stacking: 
     return msgspec.structs.replace(course, points=pts, normals=nrm)
 
 
-def course_as_laid(index: LaminateIndex, layer: int, course: int, cell: CellConfig,
-                   placement: Placement = Placement(), stacking: StackingDecision | None = None) -> Course:
+def course_as_laid(
+    index: LaminateIndex,
+    layer: int,
+    course: int,
+    cell: CellConfig,
+    placement: Placement = Placement(),
+    stacking: StackingDecision | None = None,
+) -> Course:
     """One course of a laminate as the cell lays it: stacked (``placement.stacking``, ``auto``
     resolved for the whole file) and placed. The one definition the daemon, ``layla report`` and
     ``layla view`` share, so that what is re-planned is what was laid."""
     stacking = stacking or resolve_stacking(index, cell, placement.stacking)
-    return prepare_course(index.read(layer, course), layer_rank(index, layer), cell, stacking.mode,
-                          placement.offset, placement.yaw_deg)
+    return prepare_course(
+        index.read(layer, course), layer_rank(index, layer), cell, stacking.mode, placement.offset, placement.yaw_deg
+    )

@@ -80,9 +80,14 @@ def flange_poses(path: ToolPath, s: np.ndarray, base_T_laminate: np.ndarray, tcp
     return base_T_laminate @ tcp_frames(path, s) @ tcp_inv
 
 
-def plan_course(course: Course, cell: CellConfig, robot: RobotModel | None = None,
-                options: PlanOptions = PlanOptions(), mold: Mold | None = None,
-                collision: CollisionModel | None = None) -> PlanResult:
+def plan_course(
+    course: Course,
+    cell: CellConfig,
+    robot: RobotModel | None = None,
+    options: PlanOptions = PlanOptions(),
+    mold: Mold | None = None,
+    collision: CollisionModel | None = None,
+) -> PlanResult:
     """Plan one course of a laminate for a cell.
 
     ``mold``: the surface the laminate is laid on (:func:`layla_planner.surface.laminate_mold`):
@@ -137,19 +142,24 @@ def plan_course(course: Course, cell: CellConfig, robot: RobotModel | None = Non
             i = int(np.argmax(gap))
             i = len(course.points) - 1 - i if options.reverse else i
             raise PlanningError(
-                name, "waypoints off the mold surface",
-                detail=(f"waypoint {i} (line {int(course.lines[i])} of {course.source}) is "
-                        f"{height_corr * 1e3:.1f} mm off the {source} mold surface ({mold.detail}), more "
-                        f"than the {proc.max_height_correction * 1e3:.0f} mm of a height terrace "
-                        f"(process.max_height_correction): give the mold as a mesh (--mold)"))
+                name,
+                "waypoints off the mold surface",
+                detail=(
+                    f"waypoint {i} (line {int(course.lines[i])} of {course.source}) is "
+                    f"{height_corr * 1e3:.1f} mm off the {source} mold surface ({mold.detail}), more "
+                    f"than the {proc.max_height_correction * 1e3:.0f} mm of a height terrace "
+                    f"(process.max_height_correction): give the mold as a mesh (--mold)"
+                ),
+            )
         points = foot
     t0 = time.perf_counter()
     max_dev = options.max_deviation if options.max_deviation is not None else proc.max_fit_deviation
 
     def fit_with(tolerance: float) -> CourseFit:
         try:
-            return fit_centerline(points, tolerance, exact=options.exact, min_radius=proc.min_steering_radius,
-                                  normals=fit_normals)
+            return fit_centerline(
+                points, tolerance, exact=options.exact, min_radius=proc.min_steering_radius, normals=fit_normals
+            )
         except ValueError as e:
             raise PlanningError(name, f"cannot fit the course: {e}") from None
 
@@ -195,8 +205,7 @@ def plan_course(course: Course, cell: CellConfig, robot: RobotModel | None = Non
     kinds = ("velocity", "acceleration", "jerk")
     for attempt in range(MAX_ATTEMPTS):
         bounds_up = timing.ramp_bounds(d1[up], d2[up], d3[up], v, robot.acc_max, robot.jerk_max, ramp_margin)
-        bounds_down = timing.ramp_bounds(d1[down], d2[down], d3[down], v, robot.acc_max, robot.jerk_max,
-                                         ramp_margin)
+        bounds_down = timing.ramp_bounds(d1[down], d2[down], d3[down], v, robot.acc_max, robot.jerk_max, ramp_margin)
         try:
             law = timing.plan_time_law(path.s_start, s_c0, s_c1, path.s_end, v, bounds_up, bounds_down)
         except timing.TimingError as e:
@@ -222,9 +231,11 @@ def plan_course(course: Course, cell: CellConfig, robot: RobotModel | None = Non
         else:
             v *= RETRY_FACTOR * worst ** (-1.0 / (kind + 1))
             limited_by = f"{AXES[j]} {kinds[kind]} (4 ms check)"
-        warnings.append(f"4 ms check found {AXES[j]} at {worst * 100:.1f} % of its {kinds[kind]} "
-                        f"limit {'in a speed ramp' if in_ramp else 'at constant speed'}; "
-                        f"{'ramps made gentler' if in_ramp else f'speed reduced to {v:.4f} m/s'}")
+        warnings.append(
+            f"4 ms check found {AXES[j]} at {worst * 100:.1f} % of its {kinds[kind]} "
+            f"limit {'in a speed ramp' if in_ramp else 'at constant speed'}; "
+            f"{'ramps made gentler' if in_ramp else f'speed reduced to {v:.4f} m/s'}"
+        )
     else:
         raise PlanningError(name, f"the time law exceeds a joint limit at the 4 ms ticks after {MAX_ATTEMPTS} attempts")
 
@@ -235,22 +246,53 @@ def plan_course(course: Course, cell: CellConfig, robot: RobotModel | None = Non
     _check_collision(collision, course, cell, robot, q_tick, phase, s_tick, t_tick, name)
     usage = ratio.max(axis=0)
     info = TrajectoryInfo(
-        length=path.length, duration=float(t_tick[-1]), requested_speed=v_req, laydown_speed=float(v),
-        speed_limited_by=limited_by, fit_max_dev=fit.max_dev, fit_mean_dev=fit.mean_dev,
-        peak_vel_pct=(100 * ratio[0]).tolist(), peak_acc_pct=(100 * ratio[1]).tolist(),
-        peak_jerk_pct=(100 * ratio[2]).tolist(), limiting_joint=AXES[int(np.argmax(usage))],
-        branch=guide.branch_name, planning_time=time.perf_counter() - t_begin, warnings=warnings,
+        length=path.length,
+        duration=float(t_tick[-1]),
+        requested_speed=v_req,
+        laydown_speed=float(v),
+        speed_limited_by=limited_by,
+        fit_max_dev=fit.max_dev,
+        fit_mean_dev=fit.mean_dev,
+        peak_vel_pct=(100 * ratio[0]).tolist(),
+        peak_acc_pct=(100 * ratio[1]).tolist(),
+        peak_jerk_pct=(100 * ratio[2]).tolist(),
+        limiting_joint=AXES[int(np.argmax(usage))],
+        branch=guide.branch_name,
+        planning_time=time.perf_counter() - t_begin,
+        warnings=warnings,
         repairs=[f"{d.kind.value} (line {d.line}): {d.message}" for d in repaired],
-        normals_source=source, height_correction=height_corr,
-        lift_clearance=geo.clearance)
-    traj = Trajectory.from_arrays(q_tick, phase, s_tick, laser, dt=dt, robot=robot.name,
-                                  cell=cell.name, source=course.source, layer=course.layer,
-                                  course=course.course, reversed=options.reverse, info=info)
+        normals_source=source,
+        height_correction=height_corr,
+        lift_clearance=geo.clearance,
+    )
+    traj = Trajectory.from_arrays(
+        q_tick,
+        phase,
+        s_tick,
+        laser,
+        dt=dt,
+        robot=robot.name,
+        cell=cell.name,
+        source=course.source,
+        layer=course.layer,
+        course=course.course,
+        reversed=options.reverse,
+        info=info,
+    )
     return PlanResult(traj, fit, path, guide, law, s_tick, sd_tick, times, course)
 
 
-def _check_collision(collision: CollisionModel | None, course: Course, cell: CellConfig, robot: RobotModel,
-                     q: np.ndarray, phase: np.ndarray, s: np.ndarray, t: np.ndarray, name: str) -> None:
+def _check_collision(
+    collision: CollisionModel | None,
+    course: Course,
+    cell: CellConfig,
+    robot: RobotModel,
+    q: np.ndarray,
+    phase: np.ndarray,
+    s: np.ndarray,
+    t: np.ndarray,
+    name: str,
+) -> None:
     """Every sample of the course against the cell's collision bodies; raises PlanningError with
     the pair, sample, time, arc length and penetration."""
     from .collision import cell_collision_model, check_samples, contact_mask
@@ -260,8 +302,9 @@ def _check_collision(collision: CollisionModel | None, course: Course, cell: Cel
         collision = cell_collision_model(cell, MoldBox.from_points(course.points, cell), robot)
     rep = check_samples(collision, q, contact_mask(phase, s, cell.process.extension_length))
     if not rep.ok:
-        raise PlanningError(name, f"collision: {rep.pair[0]} with {rep.pair[1]}", rep.index, float(s[rep.index]),
-                            rep.describe(t, s))
+        raise PlanningError(
+            name, f"collision: {rep.pair[0]} with {rep.pair[1]}", rep.index, float(s[rep.index]), rep.describe(t, s)
+        )
 
 
 #: The loosest deviation the planner ever suggests accepting (m): beyond it a smoothed course is
@@ -272,10 +315,11 @@ MAX_ADVISED_DEVIATION = 1e-3
 def _jagged_advice(dev: float) -> str:
     """What to do about a fit that deviates ``dev`` (m): never advise more than about 1 mm."""
     if dev <= MAX_ADVISED_DEVIATION:
-        return (f"If the design allows it, --max-deviation {np.ceil(dev * 1e4) / 10:.1f} accepts the "
-                "smoothed course")
-    return ("That is not waypoint noise: check the export (layla check FILE names defects such as "
-            "mis-paired columns or height steps) rather than accepting a larger deviation")
+        return f"If the design allows it, --max-deviation {np.ceil(dev * 1e4) / 10:.1f} accepts the smoothed course"
+    return (
+        "That is not waypoint noise: check the export (layla check FILE names defects such as "
+        "mis-paired columns or height steps) rather than accepting a larger deviation"
+    )
 
 
 @dataclass
@@ -299,36 +343,67 @@ def _check_fit(fit: CourseFit, course: Course, options: PlanOptions, proc, max_d
         if options.reverse:
             worst = len(course.points) - 1 - worst
         raise PlanningError(
-            name, "waypoints too jagged to follow",
-            detail=(f"the smooth course (no turn tighter than {proc.min_steering_radius:.2f} m) deviates "
-                    f"{fit.max_dev * 1e3:.2f} mm from waypoint {worst} (line {int(course.lines[worst])} of "
-                    f"{course.source}), more than the {max_dev * 1e3:.2f} mm allowed; waypoint noise "
-                    f"≈ {fit.noise * 1e3:.2f} mm. {_jagged_advice(fit.max_dev)}"))
+            name,
+            "waypoints too jagged to follow",
+            detail=(
+                f"the smooth course (no turn tighter than {proc.min_steering_radius:.2f} m) deviates "
+                f"{fit.max_dev * 1e3:.2f} mm from waypoint {worst} (line {int(course.lines[worst])} of "
+                f"{course.source}), more than the {max_dev * 1e3:.2f} mm allowed; waypoint noise "
+                f"≈ {fit.noise * 1e3:.2f} mm. {_jagged_advice(fit.max_dev)}"
+            ),
+        )
     if fit.max_curvature * proc.min_steering_radius > 1.05:
         raise PlanningError(
-            name, "course turns too tightly",
-            detail=(f"even the smoothest fit within the waypoints turns (in the mold's tangent plane) at a "
-                    f"radius of {1e3 / fit.max_curvature:.0f} mm, below the {proc.min_steering_radius * 1e3:.0f} mm "
-                    f"a tow can be steered (process.min_steering_radius); the course is "
-                    f"{fit.u[-1] * 1e3:.0f} mm long with {len(course.points)} waypoints"))
+            name,
+            "course turns too tightly",
+            detail=(
+                f"even the smoothest fit within the waypoints turns (in the mold's tangent plane) at a "
+                f"radius of {1e3 / fit.max_curvature:.0f} mm, below the {proc.min_steering_radius * 1e3:.0f} mm "
+                f"a tow can be steered (process.min_steering_radius); the course is "
+                f"{fit.u[-1] * 1e3:.0f} mm long with {len(course.points)} waypoints"
+            ),
+        )
     if fit.max_bend * proc.min_bend_radius > 1.0:
         i = int(fit.kept[int(np.argmin(np.abs(fit.u - fit.u_bend)))])
         i = len(course.points) - 1 - i if options.reverse else i
         raise PlanningError(
-            name, "course bends too sharply over the mold",
-            detail=(f"near waypoint {i} (line {int(course.lines[i])} of {course.source}) the smooth course "
-                    f"bends at a radius of {1e3 / fit.max_bend:.1f} mm, below the {proc.min_bend_radius * 1e3:.0f} mm "
-                    f"the tool can follow (process.min_bend_radius)"))
+            name,
+            "course bends too sharply over the mold",
+            detail=(
+                f"near waypoint {i} (line {int(course.lines[i])} of {course.source}) the smooth course "
+                f"bends at a radius of {1e3 / fit.max_bend:.1f} mm, below the {proc.min_bend_radius * 1e3:.0f} mm "
+                f"the tool can follow (process.min_bend_radius)"
+            ),
+        )
 
 
-def _geometry(fit: CourseFit, normals, surface, offset: float, cell: CellConfig, robot: RobotModel,
-              course: Course, options: PlanOptions, name: str, lap, frames) -> _Geometry:
+def _geometry(
+    fit: CourseFit,
+    normals,
+    surface,
+    offset: float,
+    cell: CellConfig,
+    robot: RobotModel,
+    course: Course,
+    options: PlanOptions,
+    name: str,
+    lap,
+    frames,
+) -> _Geometry:
     """Tool path, its checks against the mold, joint path and the constant-speed limit of a fit.
     ``frames``: the laminate frame in the robot base and the inverse TCP transform (4, 4)."""
     proc = cell.process
     t0 = time.perf_counter()
-    path = build_tool_path(fit, normals, proc.extension_length, np.radians(proc.lift_angle_deg), proc.lift_length,
-                           surface=surface, offset=offset, lift_height=LIFT_MARGIN * proc.lift_height)
+    path = build_tool_path(
+        fit,
+        normals,
+        proc.extension_length,
+        np.radians(proc.lift_angle_deg),
+        proc.lift_length,
+        surface=surface,
+        offset=offset,
+        lift_height=LIFT_MARGIN * proc.lift_height,
+    )
     clearance = _check_mold(path, surface, offset, fit, course, options, proc, name)
     t0 = lap("path", t0)
     base_T_lam, tcp_inv = frames
@@ -356,8 +431,9 @@ def _geometry(fit: CourseFit, normals, surface, offset: float, cell: CellConfig,
     return _Geometry(path, guide, fine_path, s_fine, d1, d2, d3, limit, clearance)
 
 
-def _check_mold(path: ToolPath, surface, offset: float, fit: CourseFit, course: Course, options: PlanOptions,
-                proc, name: str) -> float:
+def _check_mold(
+    path: ToolPath, surface, offset: float, fit: CourseFit, course: Course, options: PlanOptions, proc, name: str
+) -> float:
     """The roller fits the mold along the course, and the approach and retract clear it.
     Returns the lift clearance: the smallest height (m) of the TCP above the mold at the two
     ends of the path (the lift height without a surface)."""
@@ -367,10 +443,19 @@ def _check_mold(path: ToolPath, surface, offset: float, fit: CourseFit, course: 
     kn = np.sum(path.position(s, 2) * n, axis=1)  # > 0: concave, the mold curves up towards the tool
     i = int(np.argmax(kn))
     if kn[i] * proc.roller_radius > 1.0:
-        raise _with_waypoint(PlanningError(
-            name, "mold too concave for the roller", 0, float(s[i]),
-            f"the mold is concave along the course at a radius of {1e3 / kn[i]:.1f} mm, tighter than the "
-            f"{proc.roller_radius * 1e3:.0f} mm roller (process.roller_radius)"), fit, course, options.reverse)
+        raise _with_waypoint(
+            PlanningError(
+                name,
+                "mold too concave for the roller",
+                0,
+                float(s[i]),
+                f"the mold is concave along the course at a radius of {1e3 / kn[i]:.1f} mm, tighter than the "
+                f"{proc.roller_radius * 1e3:.0f} mm roller (process.roller_radius)",
+            ),
+            fit,
+            course,
+            options.reverse,
+        )
     if surface is None:
         return path.lift_height
     ext = proc.extension_length
@@ -381,10 +466,14 @@ def _check_mold(path: ToolPath, surface, offset: float, fit: CourseFit, course: 
     for label, d, end in (("approach", d_both[:60], 0), ("retract", d_both[60:], -1)):
         if d.min() < -0.05e-3 or d[end] < proc.lift_height:
             raise PlanningError(
-                name, f"the {label} does not clear the mold",
-                detail=(f"the tool is {d[end] * 1e3:.1f} mm above the mold at the end of the {label} "
-                        f"(closest {d.min() * 1e3:.1f} mm), less than the {proc.lift_height * 1e3:.0f} mm "
-                        f"required (process.lift_height): a mold that rises beyond the course end?"))
+                name,
+                f"the {label} does not clear the mold",
+                detail=(
+                    f"the tool is {d[end] * 1e3:.1f} mm above the mold at the end of the {label} "
+                    f"(closest {d.min() * 1e3:.1f} mm), less than the {proc.lift_height * 1e3:.0f} mm "
+                    f"required (process.lift_height): a mold that rises beyond the course end?"
+                ),
+            )
     return float(min(d_both[0], d_both[-1]))
 
 

@@ -93,8 +93,11 @@ def urdf_path_for(name: str) -> Path:
     ref = resources.files("layla_planner") / "data" / "robots" / f"{name}.urdf"
     path = Path(str(ref))
     if not path.exists():
-        shipped = sorted(x.name.removesuffix(".urdf") for x in (resources.files("layla_planner") / "data" / "robots").iterdir()
-                         if x.name.endswith(".urdf"))
+        shipped = sorted(
+            x.name.removesuffix(".urdf")
+            for x in (resources.files("layla_planner") / "data" / "robots").iterdir()
+            if x.name.endswith(".urdf")
+        )
         raise FileNotFoundError(f"robot '{name}' not found; shipped robots: {', '.join(shipped)}")
     return path
 
@@ -105,8 +108,9 @@ def _se3_to_matrix(m: pin.SE3) -> np.ndarray:
     return np.asarray(m.homogeneous, dtype=float).copy()
 
 
-def load_robot(name: str = DEFAULT_ROBOT, acc_max: float | np.ndarray = 2.0,
-               jerk_max: float | np.ndarray = 20.0) -> RobotModel:
+def load_robot(
+    name: str = DEFAULT_ROBOT, acc_max: float | np.ndarray = 2.0, jerk_max: float | np.ndarray = 20.0
+) -> RobotModel:
     """Build the :class:`RobotModel` of a shipped robot (or URDF path).
 
     Args:

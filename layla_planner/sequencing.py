@@ -36,9 +36,18 @@ from .placement import Clearance, MoldBox, Placement, StackingDecision, prepare_
 from .planner import PlanOptions, plan_course
 from .trajectory import DEPOSIT, Trajectory
 
-__all__ = ["transfer_duration", "solve_order", "CoursePlan", "Problem", "Step", "Timeline", "LaminatePlan",
-           "FailedTransfer",
-           "plan_laminate", "REACH_REASONS"]
+__all__ = [
+    "transfer_duration",
+    "solve_order",
+    "CoursePlan",
+    "Problem",
+    "Step",
+    "Timeline",
+    "LaminatePlan",
+    "FailedTransfer",
+    "plan_laminate",
+    "REACH_REASONS",
+]
 
 #: PlanningError reasons that mean the placement is out of the robot's reach or joint limits.
 REACH_REASONS = frozenset({"unreachable", "joint limit", "no continuous joint path"})
@@ -114,7 +123,7 @@ def _nearest_neighbour(Mx: np.ndarray, groups: np.ndarray, V: int, first: int | 
             if not tour and first is not None:
                 v = first
             else:
-                cand = (todo[:, None] * V + np.arange(V)[None, :])
+                cand = todo[:, None] * V + np.arange(V)[None, :]
                 cost = Mx[cur, cand].copy()
                 cost[~left] = np.inf
                 v = int(cand.flat[int(np.argmin(cost))])
@@ -137,8 +146,12 @@ def _improve(Mx: np.ndarray, u: np.ndarray, groups: np.ndarray, V: int, S: int, 
     same = gpos[:, None] == gpos[None, :]
     mask2 = same & ((ar[:, None] <= ar[None, :]) if V == 2 else (ar[:, None] < ar[None, :]))
     p = np.arange(n + 1)
-    bad_move = (p[None, :] < bs[:, None]) | (p[None, :] > be[:, None]) | (p[None, :] == ar[:, None]) \
+    bad_move = (
+        (p[None, :] < bs[:, None])
+        | (p[None, :] > be[:, None])
+        | (p[None, :] == ar[:, None])
         | (p[None, :] == ar[:, None] + 1)
+    )
     for _ in range(max_iter):
         prev = np.concatenate(([S], u[:-1]))
         nxt = np.concatenate((u[1:], [S]))
@@ -173,7 +186,7 @@ def _improve(Mx: np.ndarray, u: np.ndarray, groups: np.ndarray, V: int, S: int, 
             break
         if move[0] == "2opt":
             _, i, j = move
-            u = np.concatenate((u[:i], fu[i:j + 1][::-1], u[j + 1:]))
+            u = np.concatenate((u[:i], fu[i : j + 1][::-1], u[j + 1 :]))
         else:
             _, i, pp, x = move
             rest = np.delete(u, i)
@@ -181,9 +194,16 @@ def _improve(Mx: np.ndarray, u: np.ndarray, groups: np.ndarray, V: int, S: int, 
     return u
 
 
-def solve_order(M: np.ndarray, s0: np.ndarray, e: np.ndarray, variants: int = 1, starts: int = 8,
-                max_iter: int | None = None, initial=(), groups: np.ndarray | None = None
-                ) -> tuple[np.ndarray, float]:
+def solve_order(
+    M: np.ndarray,
+    s0: np.ndarray,
+    e: np.ndarray,
+    variants: int = 1,
+    starts: int = 8,
+    max_iter: int | None = None,
+    initial=(),
+    groups: np.ndarray | None = None,
+) -> tuple[np.ndarray, float]:
     """A short open path through n courses: nearest neighbour from several starts + 2-opt/relocate.
 
     Args:
@@ -374,8 +394,10 @@ class Timeline:
         transfer into a layer's first course counts for that layer, the final one for the last."""
         out: dict[int, dict] = {}
         for s in self.steps:
-            f = out.setdefault(s.course.layer, {"layer": s.course.layer, "courses": 0, "deposit_time": 0.0,
-                                                "course_time": 0.0, "transfer_time": 0.0})
+            f = out.setdefault(
+                s.course.layer,
+                {"layer": s.course.layer, "courses": 0, "deposit_time": 0.0, "course_time": 0.0, "transfer_time": 0.0},
+            )
             f["courses"] += 1
             f["deposit_time"] += s.course.deposit_time
             f["course_time"] += s.course.duration
@@ -421,8 +443,11 @@ class LaminatePlan:
         the others of their layer (in file order) when ``include_unplanned``."""
         out: list[tuple[int, int, bool]] = []
         for lay in self.layers:
-            out += [(s.course.layer, s.course.course, s.course.reversed) for s in self.sequence.steps
-                    if s.course.layer == lay]
+            out += [
+                (s.course.layer, s.course.course, s.course.reversed)
+                for s in self.sequence.steps
+                if s.course.layer == lay
+            ]
             if include_unplanned:
                 out += [(la, c, self.placement_reverse) for la, c in self.unplanned if la == lay]
         return out
@@ -438,28 +463,46 @@ class LaminatePlan:
         def transfer(t) -> dict:
             if isinstance(t, FailedTransfer):
                 return {"kind": "failed", "error": t.error, "waypoints": np.asarray(t.waypoints).tolist()}
-            return {"duration": t.duration, "ticks": int(len(t.q)), "kind": t.kind, "vias": t.vias,
-                    "min_clearance": None if not np.isfinite(t.min_gap) else t.min_gap,
-                    "segments": [{"role": r, "ticks": k, "duration": k * t.dt}
-                                 for r, k in zip(t.roles, t.ticks)],
-                    "waypoints": np.asarray(t.waypoints).tolist()}
+            return {
+                "duration": t.duration,
+                "ticks": int(len(t.q)),
+                "kind": t.kind,
+                "vias": t.vias,
+                "min_clearance": None if not np.isfinite(t.min_gap) else t.min_gap,
+                "segments": [{"role": r, "ticks": k, "duration": k * t.dt} for r, k in zip(t.roles, t.ticks)],
+                "waypoints": np.asarray(t.waypoints).tolist(),
+            }
 
         def timeline(tl: Timeline | None) -> dict | None:
             if tl is None:
                 return None
             return {
                 "errors": tl.errors,
-                "totals": {"courses": len(tl.steps), "deposit_time": tl.deposit_time,
-                           "course_time": tl.course_time, "transfer_time": tl.transfer_time,
-                           "total": tl.total, "deposit_share": tl.share},
+                "totals": {
+                    "courses": len(tl.steps),
+                    "deposit_time": tl.deposit_time,
+                    "course_time": tl.course_time,
+                    "transfer_time": tl.transfer_time,
+                    "total": tl.total,
+                    "deposit_share": tl.share,
+                },
                 "layers": tl.layer_figures(),
-                "steps": [{"layer": s.course.layer, "course": s.course.course, "reversed": s.course.reversed,
-                           "transfer": transfer(s.transfer), "duration": s.course.duration,
-                           "deposit_time": s.course.deposit_time, "ticks": s.course.trajectory.n,
-                           "length": s.course.trajectory.info.length,
-                           "laydown_speed": s.course.trajectory.info.laydown_speed,
-                           "q_start": s.course.q_start.tolist(), "q_end": s.course.q_end.tolist()}
-                          for s in tl.steps],
+                "steps": [
+                    {
+                        "layer": s.course.layer,
+                        "course": s.course.course,
+                        "reversed": s.course.reversed,
+                        "transfer": transfer(s.transfer),
+                        "duration": s.course.duration,
+                        "deposit_time": s.course.deposit_time,
+                        "ticks": s.course.trajectory.n,
+                        "length": s.course.trajectory.info.length,
+                        "laydown_speed": s.course.trajectory.info.laydown_speed,
+                        "q_start": s.course.q_start.tolist(),
+                        "q_end": s.course.q_end.tolist(),
+                    }
+                    for s in tl.steps
+                ],
                 "final_transfer": transfer(tl.final) if tl.final is not None else None,
             }
 
@@ -474,10 +517,22 @@ class LaminatePlan:
             "stacking": {"mode": self.stacking.mode, "reason": self.stacking.reason},
             "placement": {"offset": list(self.placement.offset), "yaw_deg": self.placement.yaw_deg},
             "mold_box": {"lo": self.box.lo.tolist(), "hi": self.box.hi.tolist(), "table_z": self.box.table_z},
-            "clearance": {"margin": self.clearance.margin, "table_margin": self.clearance.table_margin,
-                          "height": self.clearance.height},
-            "reach": [{"layer": p.layer, "course": p.course, "reversed": p.reversed, "reach_problem": p.reach,
-                       "reason": p.reason, "message": p.message} for p in self.problems],
+            "clearance": {
+                "margin": self.clearance.margin,
+                "table_margin": self.clearance.table_margin,
+                "height": self.clearance.height,
+            },
+            "reach": [
+                {
+                    "layer": p.layer,
+                    "course": p.course,
+                    "reversed": p.reversed,
+                    "reach_problem": p.reach,
+                    "reason": p.reason,
+                    "message": p.message,
+                }
+                for p in self.problems
+            ],
             "unplanned": [{"layer": la, "course": c} for la, c in self.unplanned],
             "sequence": seq,
             "file_order": base,
@@ -525,11 +580,11 @@ def _lines_clear(planner, qa: np.ndarray, qb: np.ndarray, chunk: int = 2048) -> 
             idx = idx[keep[idx]]
         ok = np.ones(len(idx), bool)
         for s in range(0, len(idx), chunk):
-            i = idx[s:s + chunk]
+            i = idx[s : s + chunk]
             a, b = qa[i], qb[i]
             q = a[:, None, :] + lams[None, :, None] * (b - a)[:, None, :]
             g = planner.gaps(q.reshape(-1, 6)).min(axis=1).reshape(len(i), len(lams))
-            ok[s:s + chunk] = (g >= ESTIMATE_EXTRA).all(axis=1)
+            ok[s : s + chunk] = (g >= ESTIMATE_EXTRA).all(axis=1)
         if lams is not lam:
             keep = np.zeros(len(qa), bool)
             keep[idx[ok]] = True
@@ -544,12 +599,23 @@ def _estimate(planner, fr: _Ends, to: _Ends) -> np.ndarray:
     qa, qb = fr.q[:, None, :], to.q[None, :, :]
     ua, ub = np.nan_to_num(fr.up)[:, None, :], np.nan_to_num(to.up)[None, :, :]
     half = 0.5 * planner.dt  # a block ends on a tick: on average half a tick more per segment
-    best = np.where(fr.has_up[:, None] & to.has_up[None, :],
-                    fr.t_vert[:, None] + transfer_duration(ua, ub, lim) + to.t_vert[None, :] + 3 * half, BIG)
+    best = np.where(
+        fr.has_up[:, None] & to.has_up[None, :],
+        fr.t_vert[:, None] + transfer_duration(ua, ub, lim) + to.t_vert[None, :] + 3 * half,
+        BIG,
+    )
     cands = [
         (fr.clear[:, None] & to.clear[None, :], lambda: transfer_duration(qa, qb, lim) + half, "qq"),
-        (fr.clear[:, None] & to.has_up[None, :], lambda: transfer_duration(qa, ub, lim) + to.t_vert[None, :] + 2 * half, "qu"),
-        (fr.has_up[:, None] & to.clear[None, :], lambda: fr.t_vert[:, None] + transfer_duration(ua, qb, lim) + 2 * half, "uq"),
+        (
+            fr.clear[:, None] & to.has_up[None, :],
+            lambda: transfer_duration(qa, ub, lim) + to.t_vert[None, :] + 2 * half,
+            "qu",
+        ),
+        (
+            fr.has_up[:, None] & to.clear[None, :],
+            lambda: fr.t_vert[:, None] + transfer_duration(ua, qb, lim) + 2 * half,
+            "uq",
+        ),
     ]
     Pa, Pb = best.shape
     for ok, dur, kind in cands:
@@ -569,13 +635,26 @@ def _estimate(planner, fr: _Ends, to: _Ends) -> np.ndarray:
 # --------------------------------------------------------------------------------------------
 # the whole laminate
 # --------------------------------------------------------------------------------------------
-def plan_laminate(index: LaminateIndex, cell: CellConfig, *, layers: list[int] | None = None,
-                  courses: list[int] | None = None, placement: Placement = Placement(),
-                  options: PlanOptions = PlanOptions(), allow_reverse: bool = False,
-                  clearance: Clearance = Clearance(), robot=None, start: np.ndarray | None = None,
-                  end: np.ndarray | None = "home", order: str = "sequence", compare: bool = True,
-                  box: MoldBox | None = None, stacking: StackingDecision | None = None,
-                  progress: Callable[[dict], None] | None = None, mold=None) -> LaminatePlan:
+def plan_laminate(
+    index: LaminateIndex,
+    cell: CellConfig,
+    *,
+    layers: list[int] | None = None,
+    courses: list[int] | None = None,
+    placement: Placement = Placement(),
+    options: PlanOptions = PlanOptions(),
+    allow_reverse: bool = False,
+    clearance: Clearance = Clearance(),
+    robot=None,
+    start: np.ndarray | None = None,
+    end: np.ndarray | None = "home",
+    order: str = "sequence",
+    compare: bool = True,
+    box: MoldBox | None = None,
+    stacking: StackingDecision | None = None,
+    progress: Callable[[dict], None] | None = None,
+    mold=None,
+) -> LaminatePlan:
     """Plan a laminate: every selected course, its reach, the laying order and the transfers.
 
     Args:
@@ -624,8 +703,9 @@ def plan_laminate(index: LaminateIndex, cell: CellConfig, *, layers: list[int] |
     if mold is None:
         from .surface import laminate_mold
 
-        mold = laminate_mold(index, cell, stacking.mode, placement.offset, placement.yaw_deg, mesh=cell.mold.mesh,
-                             repair=options.repair)
+        mold = laminate_mold(
+            index, cell, stacking.mode, placement.offset, placement.yaw_deg, mesh=cell.mold.mesh, repair=options.repair
+        )
     box = box or MoldBox.from_index(index, cell, placement, stacking)
     collision = cell_collision_model(cell, box, robot)
     ranks = {layer: k + 1 for k, layer in enumerate(index.layers())}
@@ -657,22 +737,37 @@ def plan_laminate(index: LaminateIndex, cell: CellConfig, *, layers: list[int] |
             try:
                 course, _ = screen_course(course, cell.process.min_course_length, options.repair)
             except PlanningError as err:
-                problems.extend(Problem(e.layer, e.course, rev, err.reason, str(err).split(": ", 1)[-1])
-                                for rev in dirs)
+                problems.extend(
+                    Problem(e.layer, e.course, rev, err.reason, str(err).split(": ", 1)[-1]) for rev in dirs
+                )
                 course = None
         if course is not None:
-            course = prepare_course(course, ranks[e.layer], cell, stacking.mode, placement.offset,
-                                    placement.yaw_deg)
+            course = prepare_course(course, ranks[e.layer], cell, stacking.mode, placement.offset, placement.yaw_deg)
         for rev in dirs if course is not None else ():
             try:
-                res = plan_course(course, cell, robot, PlanOptions(
-                    speed=options.speed, exact=options.exact, dt=dt, reverse=rev, max_deviation=options.max_deviation,
-                    repair=options.repair), mold=mold, collision=collision)
+                res = plan_course(
+                    course,
+                    cell,
+                    robot,
+                    PlanOptions(
+                        speed=options.speed,
+                        exact=options.exact,
+                        dt=dt,
+                        reverse=rev,
+                        max_deviation=options.max_deviation,
+                        repair=options.repair,
+                    ),
+                    mold=mold,
+                    collision=collision,
+                )
             except PlanningError as err:
                 text = str(err)
                 prefix = f"{err.course}: "
-                problems.append(Problem(e.layer, e.course, rev, err.reason,
-                                        text[len(prefix):] if text.startswith(prefix) else text))
+                problems.append(
+                    Problem(
+                        e.layer, e.course, rev, err.reason, text[len(prefix) :] if text.startswith(prefix) else text
+                    )
+                )
                 continue
             got.append(CoursePlan(e.layer, e.course, rev, res.trajectory))
         if got:
@@ -681,8 +776,15 @@ def plan_laminate(index: LaminateIndex, cell: CellConfig, *, layers: list[int] |
             unplanned.append((e.layer, e.course))
         if progress is not None:
             last_problem = problems[-1].reason if problems and not got else ""
-            progress({"layer": e.layer, "course": e.course, "status": "ok" if got else "failed",
-                      "failure": last_problem, "wall_time": time.perf_counter() - t_course})
+            progress(
+                {
+                    "layer": e.layer,
+                    "course": e.course,
+                    "status": "ok" if got else "failed",
+                    "failure": last_problem,
+                    "wall_time": time.perf_counter() - t_course,
+                }
+            )
     # one problem per course when it fails in both directions with the same reason
     problems = _merge_problems(problems, allow_reverse, planned)
     times = {"courses": time.perf_counter() - t0}
@@ -711,8 +813,10 @@ def plan_laminate(index: LaminateIndex, cell: CellConfig, *, layers: list[int] |
     order_nodes: list[CoursePlan] = []
     V = 2 if allow_reverse else 1
     layer_seq = [la for la in layer_list if any(k[0] == la for k in planned)]
-    keys_of = {la: [(e.layer, e.course) for e in entries if e.layer == la and (e.layer, e.course) in planned]
-               for la in layer_seq}
+    keys_of = {
+        la: [(e.layer, e.course) for e in entries if e.layer == la and (e.layer, e.course) in planned]
+        for la in layer_seq
+    }
     if not layer_seq:
         pass  # nothing could be planned
     elif order == "file":
@@ -756,9 +860,18 @@ def plan_laminate(index: LaminateIndex, cell: CellConfig, *, layers: list[int] |
         file_tour_a = np.asarray(file_tour, np.int64)
         tours = [file_tour_a]
         if V == 2:  # first the best order keeping the file's directions: a start 2-opt may miss
-            sub, _, r = _refine([nodes[int(i)] for i in file_tour_a], M[np.ix_(file_tour_a, file_tour_a)].copy(),
-                                s0[file_tour_a].copy(), e_cost[file_tour_a].copy(), 1, groups_a,
-                                [np.arange(len(file_tour_a))], q_start, q_end, exact)
+            sub, _, r = _refine(
+                [nodes[int(i)] for i in file_tour_a],
+                M[np.ix_(file_tour_a, file_tour_a)].copy(),
+                s0[file_tour_a].copy(),
+                e_cost[file_tour_a].copy(),
+                1,
+                groups_a,
+                [np.arange(len(file_tour_a))],
+                q_start,
+                q_end,
+                exact,
+            )
             rounds += r
             tours.append(file_tour_a[sub])
         u, _, r = _refine(nodes, M, s0, e_cost, V, groups_a, tours, q_start, q_end, exact)
@@ -790,10 +903,23 @@ def plan_laminate(index: LaminateIndex, cell: CellConfig, *, layers: list[int] |
         base = sequence
     times["transfers"] = time.perf_counter() - t0
     times["total"] = time.perf_counter() - t_all
-    return LaminatePlan(source=index.source, stacking=stacking, placement=placement, box=box, clearance=clearance,
-                        problems=problems, sequence=sequence, file_order=base, allow_reverse=allow_reverse,
-                        order=order, times=times, planned=planned, unplanned=unplanned,
-                        placement_reverse=bool(options.reverse), layers=layer_list)
+    return LaminatePlan(
+        source=index.source,
+        stacking=stacking,
+        placement=placement,
+        box=box,
+        clearance=clearance,
+        problems=problems,
+        sequence=sequence,
+        file_order=base,
+        allow_reverse=allow_reverse,
+        order=order,
+        times=times,
+        planned=planned,
+        unplanned=unplanned,
+        placement_reverse=bool(options.reverse),
+        layers=layer_list,
+    )
 
 
 def _refine(nodes, M, s0, e_cost, V, groups, tours, q_start, q_end, exact) -> tuple[np.ndarray, float, int]:

@@ -50,8 +50,9 @@ class PlannerService:
         """One request → one reply (runs the planning on the worker pool and waits for it)."""
         req = bus.unpack(payload, PlanRequest)
         if req.version != VERSION:
-            return bus.pack(PlanReply(job_id=req.job_id, digest=req.digest(),
-                                      error=f"unsupported message version {req.version}"))
+            return bus.pack(
+                PlanReply(job_id=req.job_id, digest=req.digest(), error=f"unsupported message version {req.version}")
+            )
         return self._pool.submit(self._plan, req).result()
 
     def _plan(self, req: PlanRequest) -> bytes:
@@ -60,13 +61,19 @@ class PlannerService:
         try:
             course = req.to_course()
             mold = self.mold(req)
-            res = plan_course(course, self.cell, self.robot,
-                              PlanOptions(speed=req.speed, reverse=req.reversed, repair=req.repair), mold=mold)
+            res = plan_course(
+                course,
+                self.cell,
+                self.robot,
+                PlanOptions(speed=req.speed, reverse=req.reversed, repair=req.repair),
+                mold=mold,
+            )
         except (PlanningError, ValueError) as e:
             self.failed += 1
             log.warning("%s: %s", label, e)
-            return bus.pack(PlanReply(job_id=req.job_id, digest=req.digest(), error=str(e),
-                                      planning_time=time.perf_counter() - t0))
+            return bus.pack(
+                PlanReply(job_id=req.job_id, digest=req.digest(), error=str(e), planning_time=time.perf_counter() - t0)
+            )
         data = encode(res.trajectory)
         if self._session is not None:
             try:
@@ -75,10 +82,19 @@ class PlannerService:
                 log.warning("could not publish %s: %s", label, e)
         self.planned += 1
         info = res.trajectory.info
-        log.info("%s planned in %.0f ms: %.3f m at %.4f m/s%s", label, 1e3 * (time.perf_counter() - t0),
-                 info.length, info.laydown_speed, f" ({info.speed_limited_by})" if info.speed_limited_by else "")
-        return bus.pack(PlanReply(job_id=req.job_id, digest=req.digest(), ok=True, trajectory=data,
-                                  planning_time=time.perf_counter() - t0))
+        log.info(
+            "%s planned in %.0f ms: %.3f m at %.4f m/s%s",
+            label,
+            1e3 * (time.perf_counter() - t0),
+            info.length,
+            info.laydown_speed,
+            f" ({info.speed_limited_by})" if info.speed_limited_by else "",
+        )
+        return bus.pack(
+            PlanReply(
+                job_id=req.job_id, digest=req.digest(), ok=True, trajectory=data, planning_time=time.perf_counter() - t0
+            )
+        )
 
     def mold(self, req: PlanRequest):
         """The :class:`~layla_planner.surface.Mold` to lay the requested course on (None: none).
@@ -97,13 +113,17 @@ class PlannerService:
         if md.source == "mesh" or mesh is not None:
             digest, surf = self.mesh_surface()
             if md.source != "mesh":
-                raise ValueError(f"{req.source} L{req.layer} C{req.course}: the cell's mold is the mesh "
-                                 f"{Path(mesh).name}, but the course was enqueued with a {md.source} mold: "
-                                 "enqueue it with the cell file that names the mesh")
+                raise ValueError(
+                    f"{req.source} L{req.layer} C{req.course}: the cell's mold is the mesh "
+                    f"{Path(mesh).name}, but the course was enqueued with a {md.source} mold: "
+                    "enqueue it with the cell file that names the mesh"
+                )
             if md.mesh != digest:
-                raise ValueError(f"{req.source} L{req.layer} C{req.course}: the course was fitted to another mold "
-                                 f"mesh than this cell's {Path(mesh).name} (content digest {md.mesh[:12]}… "
-                                 f"against {digest[:12]}…): enqueue it again with this cell's file")
+                raise ValueError(
+                    f"{req.source} L{req.layer} C{req.course}: the course was fitted to another mold "
+                    f"mesh than this cell's {Path(mesh).name} (content digest {md.mesh[:12]}… "
+                    f"against {digest[:12]}…): enqueue it again with this cell's file"
+                )
             return md.to_mold(req.layer, surf)
         return md.to_mold(req.layer)
 
@@ -114,8 +134,9 @@ class PlannerService:
         with self._mesh_lock:
             mesh = self.cell.mold.mesh
             if mesh is None:
-                raise ValueError("the course was enqueued for a mold mesh, but this cell's file names none "
-                                 "([mold] mesh)")
+                raise ValueError(
+                    "the course was enqueued for a mold mesh, but this cell's file names none ([mold] mesh)"
+                )
             digest = file_digest(mesh)
             if self._mesh is None or self._mesh[0] != digest:
                 try:

@@ -105,8 +105,8 @@ class HeightField:
         patch = coef[(np.arange(nsx)[:, None] + r)[:, None, :, None], (np.arange(nsy)[:, None] + r)[None, :, None, :]]
         cells = np.einsum("iap,ijab,jbq->ijpq", mx, patch, my)  # (nsx, nsy, 6, 6)
         object.__setattr__(self, "_cells", np.ascontiguousarray(cells))
-        object.__setattr__(self, "_xk", np.ascontiguousarray(self.tx[k:len(self.tx) - k]))  # span edges
-        object.__setattr__(self, "_yk", np.ascontiguousarray(self.ty[k:len(self.ty) - k]))
+        object.__setattr__(self, "_xk", np.ascontiguousarray(self.tx[k : len(self.tx) - k]))  # span edges
+        object.__setattr__(self, "_yk", np.ascontiguousarray(self.ty[k : len(self.ty) - k]))
 
     def __getstate__(self) -> dict:
         return {f.name: getattr(self, f.name) for f in fields(self) if f.init}  # the cells are rebuilt
@@ -264,7 +264,7 @@ def geodesic_curvature(d1: np.ndarray, d2: np.ndarray, normals: np.ndarray | Non
     # n made ⊥ t (given normals need not be exactly ⊥ the tangent)
     n = normals - np.sum(normals * t, axis=-1, keepdims=True) * t
     n = n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
-    return np.sum(cross(d1, d2) * n, axis=-1) / sp ** 3
+    return np.sum(cross(d1, d2) * n, axis=-1) / sp**3
 
 
 def _basis_derivatives(t: np.ndarray, i: int, x: float) -> np.ndarray:
@@ -285,12 +285,16 @@ def _basis_derivatives(t: np.ndarray, i: int, x: float) -> np.ndarray:
     out = np.empty((k + 1, k + 1))
     for d in range(k + 1):
         D = bases[k - d]
-        for p in range(k - d + 1, k + 1):  # B′_{m,p} = p (B_{m,p−1}/(t_{m+p} − t_m) − B_{m+1,p−1}/(t_{m+p+1} − t_{m+1}))
+        for p in range(
+            k - d + 1, k + 1
+        ):  # B′_{m,p} = p (B_{m,p−1}/(t_{m+p} − t_m) − B_{m+1,p−1}/(t_{m+p+1} − t_{m+1}))
             Dp = np.concatenate(([0.0], D, [0.0]))
             m = i - p + np.arange(p + 1)
             den1, den2 = t[m + p] - t[m], t[m + p + 1] - t[m + 1]
-            D = p * (np.divide(Dp[:-1], den1, out=np.zeros(p + 1), where=den1 > 0.0)
-                     - np.divide(Dp[1:], den2, out=np.zeros(p + 1), where=den2 > 0.0))
+            D = p * (
+                np.divide(Dp[:-1], den1, out=np.zeros(p + 1), where=den1 > 0.0)
+                - np.divide(Dp[1:], den2, out=np.zeros(p + 1), where=den2 > 0.0)
+            )
         out[d] = D
     return out
 
@@ -360,8 +364,9 @@ def _design_matrix(xy: np.ndarray, tx: np.ndarray, ty: np.ndarray):
     return sparse.csr_matrix((vals.ravel(), (rows, cols.ravel())), shape=(len(xy), nx * ny))
 
 
-def fit_height_field(points: np.ndarray, spacing: float = 0.04,
-                     margin: float = DOMAIN_MARGIN, penalty: float = PENALTY_2) -> HeightField:
+def fit_height_field(
+    points: np.ndarray, spacing: float = 0.04, margin: float = DOMAIN_MARGIN, penalty: float = PENALTY_2
+) -> HeightField:
     """Penalised least-squares height field through scattered points (N, 3) (laminate frame).
 
     The domain is the points' xy box grown by ``margin``; knots every ``spacing`` (m). Where
@@ -384,8 +389,14 @@ def fit_height_field(points: np.ndarray, spacing: float = 0.04,
     AtA = (A.T @ A).tocsr()
     Aty = A.T @ p[:, 2]
     Ix, Iy = sparse.eye(nx), sparse.eye(ny)
-    P2 = sum(D.T @ D for D in (sparse.kron(_difference(nx, 2), Iy), sparse.kron(Ix, _difference(ny, 2)),
-                               2 * sparse.kron(_difference(nx, 1), _difference(ny, 1))))
+    P2 = sum(
+        D.T @ D
+        for D in (
+            sparse.kron(_difference(nx, 2), Iy),
+            sparse.kron(Ix, _difference(ny, 2)),
+            2 * sparse.kron(_difference(nx, 1), _difference(ny, 1)),
+        )
+    )
     P1 = sum(D.T @ D for D in (sparse.kron(_difference(nx, 1), Iy), sparse.kron(Ix, _difference(ny, 1))))
     scale = AtA.diagonal().sum() / (nx * ny)
     M = AtA + penalty * scale * P2 + PENALTY_1 * scale * P1 + 1e-12 * scale * sparse.eye(nx * ny)
@@ -406,8 +417,9 @@ def reconstruct(points: np.ndarray) -> HeightField:
     return surf
 
 
-def mesh_samples(path: str | Path, transform: np.ndarray | None = None,
-                 spacing: float = MESH_SAMPLE_SPACING) -> np.ndarray:
+def mesh_samples(
+    path: str | Path, transform: np.ndarray | None = None, spacing: float = MESH_SAMPLE_SPACING
+) -> np.ndarray:
     """Points (N, 3) on the upward-facing faces of a mesh file (STL, OBJ, PLY; m, laminate
     frame), about ``spacing`` apart, plus its vertices on those faces."""
     import trimesh
@@ -430,8 +442,7 @@ def mesh_samples(path: str | Path, transform: np.ndarray | None = None,
     up = np.zeros(len(F), bool)
     up[ok] = nrm[ok, 2] / area2[ok] > MESH_UP_MIN
     if not up.any():
-        raise SurfaceError(f"{path}: no upward-facing triangles (is the mesh in the laminate frame, "
-                           "z up, in metres?)")
+        raise SurfaceError(f"{path}: no upward-facing triangles (is the mesh in the laminate frame, z up, in metres?)")
     tri = tri[up]
     # barycentric grid per triangle, as many points as its size needs
     edge = np.max(np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=2), axis=1)
@@ -455,8 +466,10 @@ def mesh_surface(mesh: str | Path, transform: np.ndarray | None = None) -> tuple
     and where it came from, for people (file name, fit figures)."""
     samples = mesh_samples(mesh, transform)
     surf = fit_height_field(samples, KNOTS_MESH, margin=DOMAIN_MARGIN)
-    return surf, (f"mesh {Path(mesh).name} ({len(samples)} samples, fit rms {surf.rms * 1e3:.3f} mm, "
-                  f"max {surf.max_residual * 1e3:.3f} mm)")
+    return surf, (
+        f"mesh {Path(mesh).name} ({len(samples)} samples, fit rms {surf.rms * 1e3:.3f} mm, "
+        f"max {surf.max_residual * 1e3:.3f} mm)"
+    )
 
 
 def file_digest(path: str | Path) -> str:
@@ -504,8 +517,15 @@ class Mold:
         return self.layer_surfaces.get(layer, self.surface)
 
 
-def laminate_mold(index, cell, stacking: str = "none", offset=(0.0, 0.0, 0.0), yaw_deg: float = 0.0,
-                  mesh: str | Path | None = None, repair: bool = False) -> Mold:
+def laminate_mold(
+    index,
+    cell,
+    stacking: str = "none",
+    offset=(0.0, 0.0, 0.0),
+    yaw_deg: float = 0.0,
+    mesh: str | Path | None = None,
+    repair: bool = False,
+) -> Mold:
     """The mold of a laminate file (:class:`~layla_planner.laminate.LaminateIndex`).
 
     Args:
@@ -548,8 +568,10 @@ def laminate_mold(index, cell, stacking: str = "none", offset=(0.0, 0.0, 0.0), y
         # one surface for every layer: the layers' own heights above it are the offsets below
         surf = reconstruct(every)
         source = "reconstructed"
-        detail = (f"reconstructed from {len(every)} waypoints (height residual rms "
-                  f"{surf.rms * 1e3:.2f} mm, max {surf.max_residual * 1e3:.2f} mm)")
+        detail = (
+            f"reconstructed from {len(every)} waypoints (height residual rms "
+            f"{surf.rms * 1e3:.2f} mm, max {surf.max_residual * 1e3:.2f} mm)"
+        )
         # the layers are on one mold when the joint surface explains each of them about as well
         # as its own surface does (else: each layer keeps its own, as the file says); a layer the
         # joint surface explains within the terraces needs no fit of its own to tell
@@ -560,10 +582,15 @@ def laminate_mold(index, cell, stacking: str = "none", offset=(0.0, 0.0, 0.0), y
             apart = [la for la in doubt if joint[la] > 1.5 * own[la].rms + ONE_SURFACE_SLACK]
             if apart:
                 offsets = {la: ((ranks[la] - 1) * t if stacking == "ply" else 0.0) for la in pts}
-                detail = ("reconstructed per layer: the layers do not lie on one surface (" +
-                          ", ".join(f"layer {la}: {p.shape[0]} waypoints, height residual rms "
-                                    f"{own[la].rms * 1e3:.2f} mm, max {own[la].max_residual * 1e3:.2f} mm"
-                                    for la, p in pts.items()) + ")")
+                detail = (
+                    "reconstructed per layer: the layers do not lie on one surface ("
+                    + ", ".join(
+                        f"layer {la}: {p.shape[0]} waypoints, height residual rms "
+                        f"{own[la].rms * 1e3:.2f} mm, max {own[la].max_residual * 1e3:.2f} mm"
+                        for la, p in pts.items()
+                    )
+                    + ")"
+                )
                 return Mold(surf, source, detail, offsets, own)
     offsets = {}
     for la, p in pts.items():
@@ -579,6 +606,9 @@ def course_mold(points: np.ndarray) -> Mold:
     flat, else a height field fitted to its waypoints only (level across the course)."""
     p = np.asarray(points, float)
     if float(np.ptp(p[:, 2])) <= FLAT_TOL:
-        return Mold(HeightField.plane(float(p[0, 2]), p[:, :2].min(0) - DOMAIN_MARGIN,
-                                      p[:, :2].max(0) + DOMAIN_MARGIN), "flat", "plane of the course")
+        return Mold(
+            HeightField.plane(float(p[0, 2]), p[:, :2].min(0) - DOMAIN_MARGIN, p[:, :2].max(0) + DOMAIN_MARGIN),
+            "flat",
+            "plane of the course",
+        )
     return Mold(reconstruct(p), "reconstructed", "reconstructed from this course only")

@@ -63,30 +63,46 @@ def path_derivatives(s: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarr
     d2[1:-1] = (q[2:] - 2 * q[1:-1] + q[:-2]) / (h * h)
     d2[0], d2[-1] = d2[1], d2[-2]
     if n >= 5:
-        d3[2:-2] = (q[4:] - 2 * q[3:-1] + 2 * q[1:-3] - q[:-4]) / (2 * h ** 3)
+        d3[2:-2] = (q[4:] - 2 * q[3:-1] + 2 * q[1:-3] - q[:-4]) / (2 * h**3)
         d3[:2], d3[-2:] = d3[2], d3[-3]
     else:
         d3[:] = 0.0
     return d1, d2, d3
 
 
-def max_constant_speed(s: np.ndarray, d1: np.ndarray, d2: np.ndarray, d3: np.ndarray,
-                       vel_max: np.ndarray, acc_max: np.ndarray, jerk_max: np.ndarray,
-                       margin: float = SPEED_MARGIN) -> SpeedLimit:
+def max_constant_speed(
+    s: np.ndarray,
+    d1: np.ndarray,
+    d2: np.ndarray,
+    d3: np.ndarray,
+    vel_max: np.ndarray,
+    acc_max: np.ndarray,
+    jerk_max: np.ndarray,
+    margin: float = SPEED_MARGIN,
+) -> SpeedLimit:
     """Largest v with |q′|v ≤ m·v̄, |q″|v² ≤ m·ā, |q‴|v³ ≤ m·j̄ at every sample (closed form)."""
     tiny = 1e-12
-    cand = np.stack([
-        margin * vel_max / np.maximum(np.abs(d1), tiny),
-        np.sqrt(margin * acc_max / np.maximum(np.abs(d2), tiny)),
-        np.cbrt(margin * jerk_max / np.maximum(np.abs(d3), tiny)),
-    ])  # (3, n, 6)
+    cand = np.stack(
+        [
+            margin * vel_max / np.maximum(np.abs(d1), tiny),
+            np.sqrt(margin * acc_max / np.maximum(np.abs(d2), tiny)),
+            np.cbrt(margin * jerk_max / np.maximum(np.abs(d3), tiny)),
+        ]
+    )  # (3, n, 6)
     flat = int(np.argmin(cand))
     kind, i, j = np.unravel_index(flat, cand.shape)
     return SpeedLimit(float(cand[kind, i, j]), int(j), ("velocity", "acceleration", "jerk")[kind], float(s[i]))
 
 
-def ramp_bounds(d1: np.ndarray, d2: np.ndarray, d3: np.ndarray, v: float, acc_max: np.ndarray,
-                jerk_max: np.ndarray, margin: float = RAMP_MARGIN) -> tuple[float, float]:
+def ramp_bounds(
+    d1: np.ndarray,
+    d2: np.ndarray,
+    d3: np.ndarray,
+    v: float,
+    acc_max: np.ndarray,
+    jerk_max: np.ndarray,
+    margin: float = RAMP_MARGIN,
+) -> tuple[float, float]:
     """Path acceleration A (m/s²) and jerk J (m/s³) bounds for a ramp up to speed v on a segment.
 
     With ṡ ≤ v, |s̈| ≤ A, |s⃛| ≤ J the joint acceleration is at most |q″|v² + |q′|A and the
@@ -98,7 +114,7 @@ def ramp_bounds(d1: np.ndarray, d2: np.ndarray, d3: np.ndarray, v: float, acc_ma
     a2 = np.abs(d2).max(axis=0)
     a3 = np.abs(d3).max(axis=0)
     acc_left = margin * acc_max - a2 * v * v
-    jerk_left = margin * jerk_max - a3 * v ** 3
+    jerk_left = margin * jerk_max - a3 * v**3
     A = float(np.min(acc_left / a1))
     A = min(A, float(np.min(0.5 * jerk_left / np.maximum(3.0 * a2 * v, 1e-12))), RAMP_ACC_CAP)
     J = float(np.min((jerk_left - 3.0 * a2 * v * max(A, 0.0)) / a1))
@@ -195,8 +211,15 @@ def evaluate_profile(traj: RuckigTrajectory, t: np.ndarray) -> tuple[np.ndarray,
     return pos, vel
 
 
-def plan_time_law(s_start: float, s_cruise0: float, s_cruise1: float, s_end: float, speed: float,
-                  ramp_up: tuple[float, float], ramp_down: tuple[float, float]) -> TimeLaw:
+def plan_time_law(
+    s_start: float,
+    s_cruise0: float,
+    s_cruise1: float,
+    s_end: float,
+    speed: float,
+    ramp_up: tuple[float, float],
+    ramp_down: tuple[float, float],
+) -> TimeLaw:
     """Time law with constant ``speed`` on [s_cruise0, s_cruise1] and ruckig ramps outside.
 
     Args:
@@ -211,8 +234,7 @@ def plan_time_law(s_start: float, s_cruise0: float, s_cruise1: float, s_end: flo
     return TimeLaw(s_start, s_end, s_cruise0, s_cruise1, speed, up, down)
 
 
-def tick_usage(q: np.ndarray, dt: float, vel_max: np.ndarray, acc_max: np.ndarray,
-               jerk_max: np.ndarray) -> np.ndarray:
+def tick_usage(q: np.ndarray, dt: float, vel_max: np.ndarray, acc_max: np.ndarray, jerk_max: np.ndarray) -> np.ndarray:
     """Share of each limit used at every tick: (3, n, 6) for velocity, acceleration, jerk.
 
     Backward differences of the samples q (n, 6) at step dt, as a controller monitoring the
@@ -227,10 +249,10 @@ def tick_usage(q: np.ndarray, dt: float, vel_max: np.ndarray, acc_max: np.ndarra
         x = np.diff(x, axis=0) / dt  # row r of the order-th difference ends at padded sample r+order+1
         u = np.abs(x) / lim
         off = 2 - order  # row of the difference ending at q[0]
-        out[order] = u[off:off + n]
+        out[order] = u[off : off + n]
         if off > 0:
             out[order, 0] = np.maximum(out[order, 0], u[:off].max(axis=0))
-        out[order, -1] = np.maximum(out[order, -1], u[off + n:].max(axis=0))
+        out[order, -1] = np.maximum(out[order, -1], u[off + n :].max(axis=0))
     return out
 
 
@@ -241,5 +263,8 @@ def finite_difference_peaks(q: np.ndarray, dt: float) -> tuple[np.ndarray, np.nd
     a = np.diff(v, axis=0) / dt
     j = np.diff(a, axis=0) / dt
     z = np.zeros(q.shape[1])
-    return (np.abs(v).max(axis=0) if len(v) else z, np.abs(a).max(axis=0) if len(a) else z,
-            np.abs(j).max(axis=0) if len(j) else z)
+    return (
+        np.abs(v).max(axis=0) if len(v) else z,
+        np.abs(a).max(axis=0) if len(a) else z,
+        np.abs(j).max(axis=0) if len(j) else z,
+    )

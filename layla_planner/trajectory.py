@@ -88,16 +88,22 @@ class Trajectory(msgspec.Struct, kw_only=True):
 
     # --- construction / access -----------------------------------------------------------
     @classmethod
-    def from_arrays(cls, q: np.ndarray, phase: np.ndarray, s: np.ndarray, laser: np.ndarray,
-                    dt: float = 0.004, **meta) -> "Trajectory":
+    def from_arrays(
+        cls, q: np.ndarray, phase: np.ndarray, s: np.ndarray, laser: np.ndarray, dt: float = 0.004, **meta
+    ) -> "Trajectory":
         q = np.ascontiguousarray(q, dtype="<f8")
         n = q.shape[0]
         if q.shape != (n, 6):
             raise ValueError(f"q must be (n, 6), got {q.shape}")
-        return cls(n=n, dt=dt, q=q.tobytes(),
-                   phase=np.ascontiguousarray(phase, dtype="u1").tobytes(),
-                   s=np.ascontiguousarray(s, dtype="<f8").tobytes(),
-                   laser=np.ascontiguousarray(laser, dtype="<f8").tobytes(), **meta)
+        return cls(
+            n=n,
+            dt=dt,
+            q=q.tobytes(),
+            phase=np.ascontiguousarray(phase, dtype="u1").tobytes(),
+            s=np.ascontiguousarray(s, dtype="<f8").tobytes(),
+            laser=np.ascontiguousarray(laser, dtype="<f8").tobytes(),
+            **meta,
+        )
 
     def q_array(self) -> np.ndarray:
         return np.frombuffer(self.q, dtype="<f8").reshape(self.n, 6)

@@ -42,16 +42,25 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import numpy as np
-from ruckig import (ControlInterface, InputParameter, Result, Ruckig, Synchronization,
-                    Trajectory as RuckigTrajectory)
+from ruckig import ControlInterface, InputParameter, Result, Ruckig, Synchronization, Trajectory as RuckigTrajectory
 from scipy.interpolate import CubicSpline
 
 from .cell import TransferConfig
 from .robot import AXES, RobotModel
 from .timing import path_derivatives, ramp_bounds
 
-__all__ = ["TransferError", "TransferLimits", "transfer_limits", "tick_state", "plan_transfer",
-           "plan_stop", "plan_path_stop", "path_stop_bounds", "AXES", "PATH_SPLINE_MIN_SPACING"]
+__all__ = [
+    "TransferError",
+    "TransferLimits",
+    "transfer_limits",
+    "tick_state",
+    "plan_transfer",
+    "plan_stop",
+    "plan_path_stop",
+    "path_stop_bounds",
+    "AXES",
+    "PATH_SPLINE_MIN_SPACING",
+]
 
 #: Ticks closer than this along s (m) are merged before interpolating q(s) (near rest the ticks
 #: of a ramp are nm apart; a spline through them would amplify the IK round-off).
@@ -156,9 +165,16 @@ def _calculate(inp: InputParameter, dofs: int, what: str) -> RuckigTrajectory:
     return traj
 
 
-def plan_transfer(q0: np.ndarray, q1: np.ndarray, limits, dt: float = 0.004,
-                  v0: np.ndarray | None = None, a0: np.ndarray | None = None, *,
-                  robot: RobotModel | None = None) -> np.ndarray:
+def plan_transfer(
+    q0: np.ndarray,
+    q1: np.ndarray,
+    limits,
+    dt: float = 0.004,
+    v0: np.ndarray | None = None,
+    a0: np.ndarray | None = None,
+    *,
+    robot: RobotModel | None = None,
+) -> np.ndarray:
     """Time-optimal jerk-limited joint motion from state (q0, v0, a0) to rest at q1.
 
     Args:
@@ -194,7 +210,8 @@ def plan_transfer(q0: np.ndarray, q1: np.ndarray, limits, dt: float = 0.004,
             j = int(bad[0])
             raise TransferError(
                 f"transfer target {AXES[j]} = {np.degrees(q1[j]):.4f}° is outside the position "
-                f"limits [{np.degrees(robot.lower[j]):.4f}°, {np.degrees(robot.upper[j]):.4f}°]")
+                f"limits [{np.degrees(robot.lower[j]):.4f}°, {np.degrees(robot.upper[j]):.4f}°]"
+            )
 
     d = q1 - q0
     dd = float(d @ d)
@@ -204,8 +221,9 @@ def plan_transfer(q0: np.ndarray, q1: np.ndarray, limits, dt: float = 0.004,
         lam_v = float(v0 @ d) / dd
         lam_a = float(a0 @ d) / dd
         scale = 1.0 + float(np.abs(d).max())
-        line = (np.abs(v0 - lam_v * d).max() <= _COLLINEAR_TOL * (scale + np.abs(v0).max())
-                and np.abs(a0 - lam_a * d).max() <= _COLLINEAR_TOL * (scale + np.abs(a0).max()))
+        line = np.abs(v0 - lam_v * d).max() <= _COLLINEAR_TOL * (scale + np.abs(v0).max()) and np.abs(
+            a0 - lam_a * d
+        ).max() <= _COLLINEAR_TOL * (scale + np.abs(a0).max())
     elif not moving:
         return q1[None, :].copy()
 
@@ -250,7 +268,8 @@ def plan_transfer(q0: np.ndarray, q1: np.ndarray, limits, dt: float = 0.004,
             raise TransferError(
                 f"transfer from the current state would pass the {AXES[j]} position limit "
                 f"(tick {k + 1}: {np.degrees(q[k, j]):.4f}°, limits [{np.degrees(robot.lower[j]):.4f}°, "
-                f"{np.degrees(robot.upper[j]):.4f}°]); reduce the speed before transferring")
+                f"{np.degrees(robot.upper[j]):.4f}°]); reduce the speed before transferring"
+            )
     return q
 
 
@@ -301,6 +320,7 @@ def plan_stop(q0: np.ndarray, v0: np.ndarray, a0: np.ndarray, limits, dt: float 
 # Path-consistent stop on a course
 # --------------------------------------------------------------------------------------------
 
+
 def _thin(s: np.ndarray, min_spacing: float) -> np.ndarray:
     """Indices of samples of a non-decreasing s (n,) at least ``min_spacing/2`` apart (m), always
     with the first and the last sample.
@@ -349,8 +369,9 @@ def _check_path(q_ticks, s_ticks) -> tuple[np.ndarray, np.ndarray]:
     return q, s
 
 
-def plan_path_stop(q_ticks: np.ndarray, s_ticks: np.ndarray, k: int, dt: float,
-                   s_acc_max: float, s_jerk_max: float) -> tuple[np.ndarray, np.ndarray]:
+def plan_path_stop(
+    q_ticks: np.ndarray, s_ticks: np.ndarray, k: int, dt: float, s_acc_max: float, s_jerk_max: float
+) -> tuple[np.ndarray, np.ndarray]:
     """Path-consistent stop from tick k of a course: decelerate along the same path to rest.
 
     The path state at tick k — s, ṡ, s̈ (m, m/s, m/s²) — comes from the last commanded ticks
@@ -389,11 +410,11 @@ def plan_path_stop(q_ticks: np.ndarray, s_ticks: np.ndarray, k: int, dt: float,
         raise TransferError(f"path stop bounds must be positive: s̈ ≤ {s_acc_max}, s⃛ ≤ {s_jerk_max}")
     if k == n - 1:
         return q[-1:].copy(), s[-1:].copy()
-    sk, vk, ak = tick_state(s[max(0, k - 3):k + 1], dt)
+    sk, vk, ak = tick_state(s[max(0, k - 3) : k + 1], dt)
     sk, vk, ak = float(sk), float(vk), float(ak)
     scale = max(abs(vk), 1e-3)
     if abs(vk) <= 1e-9 * scale and abs(ak) * dt <= 1e-9 * scale:
-        return q[k:k + 1].copy(), s[k:k + 1].copy()
+        return q[k : k + 1].copy(), s[k : k + 1].copy()
 
     inp = InputParameter(1)
     inp.control_interface = ControlInterface.Velocity
@@ -411,12 +432,12 @@ def plan_path_stop(q_ticks: np.ndarray, s_ticks: np.ndarray, k: int, dt: float,
     m = _n_ticks(traj.duration, dt)
     if s_final > s_end + 1e-9 or n - 1 - k <= m:
         # past the end, or the planned course reaches rest as soon: its own ramp is the stop
-        return q[k + 1:].copy(), s[k + 1:].copy()
+        return q[k + 1 :].copy(), s[k + 1 :].copy()
     s_stop = _sample_positions(traj, dt, m)[:, 0]
     s_stop[-1] = s_final
     if s_stop.min() < sk - 1e-9:
         # it would back up (braking harder than the jerk bound can unwind, late in a ramp)
-        return q[k + 1:].copy(), s[k + 1:].copy()
+        return q[k + 1 :].copy(), s[k + 1 :].copy()
     s_stop = np.clip(s_stop, s[0], s_end)
     # spline only over the ticks the stop covers (and a few either side)
     lo = max(0, int(np.searchsorted(s, s_stop.min(), side="left")) - 4)
@@ -426,8 +447,14 @@ def plan_path_stop(q_ticks: np.ndarray, s_ticks: np.ndarray, k: int, dt: float,
     return spl(s_stop), s_stop
 
 
-def path_stop_bounds(q_ticks: np.ndarray, s_ticks: np.ndarray, robot: RobotModel, dt: float = 0.004,
-                     spacing: float = 1e-3, s_range: tuple[float, float] | None = None) -> tuple[float, float]:
+def path_stop_bounds(
+    q_ticks: np.ndarray,
+    s_ticks: np.ndarray,
+    robot: RobotModel,
+    dt: float = 0.004,
+    spacing: float = 1e-3,
+    s_range: tuple[float, float] | None = None,
+) -> tuple[float, float]:
     """Conservative path acceleration (m/s²) and jerk (m/s³) bounds for a stop along a course.
 
     q(s) is resampled on a uniform s-grid of ``spacing`` (m) with the same cubic spline as
@@ -445,8 +472,11 @@ def path_stop_bounds(q_ticks: np.ndarray, s_ticks: np.ndarray, robot: RobotModel
     """
     q, s = _check_path(q_ticks, s_ticks)
     spl = _path_spline(q, s)
-    lo, hi = (float(s[0]), float(s[-1])) if s_range is None else (max(float(s[0]), s_range[0]),
-                                                                   min(float(s[-1]), s_range[1]))
+    lo, hi = (
+        (float(s[0]), float(s[-1]))
+        if s_range is None
+        else (max(float(s[0]), s_range[0]), min(float(s[-1]), s_range[1]))
+    )
     if not hi > lo:
         raise TransferError(f"empty arc-length range [{lo}, {hi}] m")
     n = max(int(np.ceil((hi - lo) / spacing)) + 1, 5)
@@ -457,13 +487,15 @@ def path_stop_bounds(q_ticks: np.ndarray, s_ticks: np.ndarray, robot: RobotModel
     if not (A > 0.0 and J > 0.0):
         raise TransferError(
             f"no path acceleration/jerk left for a stop at {v:.4f} m/s (s̈ ≤ {A:.4g} m/s², s⃛ ≤ {J:.4g} m/s³): "
-            "the course uses nearly all of a joint limit at constant speed")
+            "the course uses nearly all of a joint limit at constant speed"
+        )
     return A, J
 
 
 # --------------------------------------------------------------------------------------------
 # Transfers that clear the mold (issue 7)
 # --------------------------------------------------------------------------------------------
+
 
 class ClearTransfer(NamedTuple):
     """A transfer between two rest configurations that keeps the tool clear of the mold box.
@@ -526,8 +558,17 @@ def _line_duration(q0: np.ndarray, q1: np.ndarray, limits: TransferLimits) -> fl
     return float(_calculate(inp, 1, "transfer").duration)
 
 
-def plan_clear_transfer(q0: np.ndarray, q1: np.ndarray, limits, dt: float = 0.004, *,
-                        robot: RobotModel, tcp: np.ndarray, box, clearance=None) -> ClearTransfer:
+def plan_clear_transfer(
+    q0: np.ndarray,
+    q1: np.ndarray,
+    limits,
+    dt: float = 0.004,
+    *,
+    robot: RobotModel,
+    tcp: np.ndarray,
+    box,
+    clearance=None,
+) -> ClearTransfer:
     """Rest-to-rest transfer q0 → q1 whose every 4 ms sample keeps the tool clear of the mold.
 
     Checked points: the flange, the middle of the flange–TCP segment and the TCP (tool tip),
@@ -644,7 +685,9 @@ class ClearPlanner:
             return False
         return bool(p[:, :2, 2].min() >= self.box.table_z)
 
-    def move(self, qa: np.ndarray, qb: np.ndarray, budget: list[int]) -> tuple[list[np.ndarray], list[np.ndarray], float]:
+    def move(
+        self, qa: np.ndarray, qb: np.ndarray, budget: list[int]
+    ) -> tuple[list[np.ndarray], list[np.ndarray], float]:
         """Knots after qa and sampled blocks for a clear move qa → qb (vias from ``budget``).
 
         Raises _Dip(k, gap, q_k) when it cannot be made clear. The ticks of a rest-to-rest motion
@@ -692,8 +735,10 @@ class ClearPlanner:
             cands.append(([q0, up0, up1, q1], ["retract", "move", "descend"]))
         if not cands:
             which = " and ".join(w for w, u in (("start", up0), ("target", up1)) if u is None)
-            raise TransferError(f"no clear transfer: the tool cannot be lifted to {self.z_up * 1e3:.0f} mm "
-                                f"(laminate frame) at the {which} (out of reach or joint limits)")
+            raise TransferError(
+                f"no clear transfer: the tool cannot be lifted to {self.z_up * 1e3:.0f} mm "
+                f"(laminate frame) at the {which} (out of reach or joint limits)"
+            )
         # drop zero-length segments (an end already at the clearance height), dedupe, order by time
         seen, ordered = set(), []
         for knots, roles in cands:
@@ -740,8 +785,9 @@ class ClearPlanner:
                     else:
                         q = self.sample(qa, qb)
                         if not self.check_vertical(qa, qb, q):
-                            raise _Dip(-np.inf, q[int(np.argmin(self.tip_z(q)))],
-                                       f"the {r} would dip below its lower end")
+                            raise _Dip(
+                                -np.inf, q[int(np.argmin(self.tip_z(q)))], f"the {r} would dip below its lower end"
+                            )
                         knots.append(qb)
                         blocks.append(q)
                         roles.append(r)
@@ -754,8 +800,16 @@ class ClearPlanner:
                 continue
             n_vias = vias_allowed - budget[0]
             kind = "raised" if (n_vias or higher) else ("direct" if len(rs) == 1 else "lifted")
-            return ClearTransfer(np.concatenate(blocks), np.stack(knots), tuple(roles),
-                                 tuple(len(b) for b in blocks), kind, n_vias, float(gmin), self.dt)
+            return ClearTransfer(
+                np.concatenate(blocks),
+                np.stack(knots),
+                tuple(roles),
+                tuple(len(b) for b in blocks),
+                kind,
+                n_vias,
+                float(gmin),
+                self.dt,
+            )
         gap, qw, why = worst if worst is not None else (-np.inf, q0, "")
         tip = self.box.to_laminate(self.points(qw[None])[0, 2])
         raise TransferError(
@@ -763,7 +817,8 @@ class ClearPlanner:
             + (f" ({why})" if why else "")
             + (f": the tool would come {-gap * 1e3:.1f} mm too close to the mold box" if np.isfinite(gap) else "")
             + f" near the tool tip at ({tip[0]:.3f}, {tip[1]:.3f}, {tip[2]:.3f}) m in the laminate frame "
-            f"with A1..A6 = {np.round(np.degrees(qw), 1).tolist()}°")
+            f"with A1..A6 = {np.round(np.degrees(qw), 1).tolist()}°"
+        )
 
 
 class _Dip(Exception):
@@ -776,6 +831,7 @@ class _Dip(Exception):
 # Rejoining the plan after the robot held (issue 13)
 # --------------------------------------------------------------------------------------------
 
+
 def joint_arc(q_ticks: np.ndarray) -> np.ndarray:
     """Cumulative joint-space distance along sampled commands (n,), rad: a path parameter for
     any segment (a course's arc length s stands still on its lifts' rests, a transfer has none)."""
@@ -783,8 +839,13 @@ def joint_arc(q_ticks: np.ndarray) -> np.ndarray:
     return np.concatenate(([0.0], np.cumsum(np.linalg.norm(np.diff(q, axis=0), axis=1))))
 
 
-def plan_rejoin(q_ticks: np.ndarray, h: int, dt: float, u_acc_max: float, u_jerk_max: float,
-                ) -> tuple[np.ndarray, int]:
+def plan_rejoin(
+    q_ticks: np.ndarray,
+    h: int,
+    dt: float,
+    u_acc_max: float,
+    u_jerk_max: float,
+) -> tuple[np.ndarray, int]:
     """After the robot held at tick ``h`` of a segment (at rest there: several cycles without a
     reply it could take), a jerk-limited ramp along the same path from rest that rejoins the
     planned motion at a later tick ``j`` with its speed and acceleration; the segment then goes
@@ -819,11 +880,11 @@ def plan_rejoin(q_ticks: np.ndarray, h: int, dt: float, u_acc_max: float, u_jerk
     step = np.diff(u)
     # at rest (a via of a transfer: rest-to-rest moves meet there), or nearly: a jerk-limited
     # start moves ~J·dt³/6 in its first tick, orders of magnitude below the cruising step
-    rest = h + 1 + np.flatnonzero(step[h + 1:] <= 1e-3 * float(step.max()))
+    rest = h + 1 + np.flatnonzero(step[h + 1 :] <= 1e-3 * float(step.max()))
     j_rest = int(rest[0]) if rest.size else n - 1
     cands = np.unique(np.clip(h + np.round(3 * 1.5 ** np.arange(30)).astype(int), h + 3, j_rest))
     for j in list(cands[cands < j_rest]) + [j_rest]:
-        uj, vj, aj = (float(x) for x in tick_state(u[max(0, j - 3):j + 1], dt))
+        uj, vj, aj = (float(x) for x in tick_state(u[max(0, j - 3) : j + 1], dt))
         inp = InputParameter(1)
         inp.current_position, inp.current_velocity, inp.current_acceleration = [u[h]], [0.0], [0.0]
         inp.target_position, inp.target_velocity, inp.target_acceleration = [uj], [max(vj, 0.0)], [aj]
@@ -846,5 +907,4 @@ def plan_rejoin(q_ticks: np.ndarray, h: int, dt: float, u_acc_max: float, u_jerk
         qr = spl(us)
         qr[-1] = q[j]
         return qr, int(j)
-    raise TransferError(f"no tick after {h} can be rejoined from rest within ü ≤ {u_acc_max:.4g}, "
-                        f"u⃛ ≤ {u_jerk_max:.4g}")
+    raise TransferError(f"no tick after {h} can be rejoined from rest within ü ≤ {u_acc_max:.4g}, u⃛ ≤ {u_jerk_max:.4g}")

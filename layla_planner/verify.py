@@ -91,11 +91,14 @@ def verify(traj: Trajectory, course: Course, cell: CellConfig, robot: RobotModel
     pos_usage = float(np.max(np.abs(q - centre) / half))
     laser = traj.laser_array()
     return Verification(
-        laydown_speed=v, speed_within_05pct=within,
+        laydown_speed=v,
+        speed_within_05pct=within,
         speed_max_error=float(np.max(np.abs(sp - v))) if sp.size else 0.0,
-        path_max_dev=float(dev.max()), path_mean_dev=float(dev.mean()),
+        path_max_dev=float(dev.max()),
+        path_mean_dev=float(dev.mean()),
         polyline_max_dev=float(dev_poly.max()),
         tool_x_max_angle=float(ang.max()),
         limit_usage=[pos_usage, *map(float, usage)],
         laser_matches_deposit=bool(np.array_equal(laser > 0.0, dep)),
-        deposit_ticks=int(dep.sum()))
+        deposit_ticks=int(dep.sum()),
+    )

@@ -37,8 +37,11 @@ def require_daemon(cell, session, timeout: float) -> None:
     try:
         bus.call(session, bus.Keys(cell.name).cmd("status"), Empty(), Status, timeout=timeout)
     except bus.BusError as e:
-        raise ClientError(f"no daemon of cell {cell.name!r} answers ({e}); start it first "
-                          "('layla daemon --cell ...') — nothing was planned or enqueued", status=1) from None
+        raise ClientError(
+            f"no daemon of cell {cell.name!r} answers ({e}); start it first "
+            "('layla daemon --cell ...') — nothing was planned or enqueued",
+            status=1,
+        ) from None
 
 
 def signed(cell, msg):
@@ -91,13 +94,25 @@ def check_laminate_file(path, max_bytes: int, max_line: int) -> None:
     with os.fdopen(fd, "rb", buffering=0) as f:
         st = os.fstat(f.fileno())
         if not stat.S_ISREG(st.st_mode):
-            kind = ("a FIFO" if stat.S_ISFIFO(st.st_mode) else "a character device" if stat.S_ISCHR(st.st_mode)
-                    else "a block device" if stat.S_ISBLK(st.st_mode) else "a directory" if stat.S_ISDIR(st.st_mode)
-                    else "a socket" if stat.S_ISSOCK(st.st_mode) else "not a regular file")
+            kind = (
+                "a FIFO"
+                if stat.S_ISFIFO(st.st_mode)
+                else "a character device"
+                if stat.S_ISCHR(st.st_mode)
+                else "a block device"
+                if stat.S_ISBLK(st.st_mode)
+                else "a directory"
+                if stat.S_ISDIR(st.st_mode)
+                else "a socket"
+                if stat.S_ISSOCK(st.st_mode)
+                else "not a regular file"
+            )
             raise ClientError(f"{name}: is {kind}, not a laminate file (only regular files are read)")
         if st.st_size > max_bytes:
-            raise ClientError(f"{name}: {st.st_size} bytes, larger than the {max_bytes} bytes a laminate file "
-                               "may have ([commands] max_laminate_bytes in the cell file)")
+            raise ClientError(
+                f"{name}: {st.st_size} bytes, larger than the {max_bytes} bytes a laminate file "
+                "may have ([commands] max_laminate_bytes in the cell file)"
+            )
         line, run, total = 1, 0, 0
         while True:
             try:
@@ -114,8 +129,10 @@ def check_laminate_file(path, max_bytes: int, max_line: int) -> None:
                 nl = chunk.find(b"\n", start)
                 seg = (nl if nl != -1 else len(chunk)) - start
                 if run + seg > max_line:
-                    raise ClientError(f"{name}:{line}: line longer than {max_line} bytes: not a laminate file "
-                                       "([commands] max_line_bytes in the cell file)")
+                    raise ClientError(
+                        f"{name}:{line}: line longer than {max_line} bytes: not a laminate file "
+                        "([commands] max_line_bytes in the cell file)"
+                    )
                 if nl == -1:
                     run += seg
                     break
@@ -145,7 +162,10 @@ def course_data(specs, cell, limits=None, repair: bool = False):
             stacking = resolve_stacking(idx, cell, "auto")
             try:
                 mesh = cell.mold.mesh
-                surface = (laminate_mold(idx, cell, stacking.mode, mesh=mesh, repair=repair), file_digest(mesh) if mesh else "")
+                surface = (
+                    laminate_mold(idx, cell, stacking.mode, mesh=mesh, repair=repair),
+                    file_digest(mesh) if mesh else "",
+                )
             except SurfaceError as e:
                 raise ClientError(str(e)) from None
             f = files[sp.source] = (idx, stacking, MoldBox.from_index(idx, cell, Placement(), stacking), surface)
@@ -167,8 +187,10 @@ def enqueue_requests(cell, items, max_bytes: int | None = None):
     for it in items:
         n = len(bus.pack(it))
         if n > limit:
-            raise ClientError(f"{it.source} L{it.layer} C{it.course}: {n} bytes of course data, more than one "
-                               f"enqueue message may carry ({limit}; [commands] max_enqueue_bytes)")
+            raise ClientError(
+                f"{it.source} L{it.layer} C{it.course}: {n} bytes of course data, more than one "
+                f"enqueue message may carry ({limit}; [commands] max_enqueue_bytes)"
+            )
         if cur and size + n > limit:
             parts.append(cur)
             cur, size = [], 0
@@ -190,11 +212,15 @@ def send_enqueue(cell, items, timeout: float, session=None):
         except ClientError as e:
             if not ids:
                 raise
-            raise ClientError(f"{e} — after {k} of {len(reqs)} parts of this enqueue were queued "
-                               f"(jobs {ids[0]}–{ids[-1]}); `layla cancel {ids[0]}-{ids[-1]}` removes them",
-                               status=1) from None
+            raise ClientError(
+                f"{e} — after {k} of {len(reqs)} parts of this enqueue were queued "
+                f"(jobs {ids[0]}–{ids[-1]}); `layla cancel {ids[0]}-{ids[-1]}` removes them",
+                status=1,
+            ) from None
         ids += reply.ids
         msg = reply.message
     if len(reqs) > 1:
-        msg = msg.replace(f"enqueued {len(reqs[-1].items)} course(s)", f"enqueued {len(ids)} course(s) in {len(reqs)} parts")
+        msg = msg.replace(
+            f"enqueued {len(reqs[-1].items)} course(s)", f"enqueued {len(ids)} course(s) in {len(reqs)} parts"
+        )
     return msg, ids

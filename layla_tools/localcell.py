@@ -109,16 +109,37 @@ class Cell:
     # --- processes ----------------------------------------------------------------------------
     def start_planner(self, env: dict[str, str] | None = None) -> None:
         """The planner process (``env``: extra environment variables, e.g. ``NOTIFY_SOCKET``)."""
-        spawn(self.procs, self.work, "planner", [sys.executable, "-m", "cli", "planner", "--cell", str(self.cell_file)],
-              env=env)
+        spawn(
+            self.procs,
+            self.work,
+            "planner",
+            [sys.executable, "-m", "cli", "planner", "--cell", str(self.cell_file)],
+            env=env,
+        )
 
     def start_daemon(self, wait: bool = True, realtime: int | None = 50, env: dict[str, str] | None = None) -> None:
         """The daemon process; ``wait``: until it answers ``status``; ``env``: extra environment
         variables (e.g. systemd's ``NOTIFY_SOCKET`` and ``WATCHDOG_USEC``)."""
         extra = ["--realtime", str(realtime)] if realtime else []
-        spawn(self.procs, self.work, "daemon", [sys.executable, "-m", "cli", "daemon", "--cell", str(self.cell_file),
-                                                "--records", str(self.records), "--queue", str(self.queue), *extra],
-              env=env)
+        spawn(
+            self.procs,
+            self.work,
+            "daemon",
+            [
+                sys.executable,
+                "-m",
+                "cli",
+                "daemon",
+                "--cell",
+                str(self.cell_file),
+                "--records",
+                str(self.records),
+                "--queue",
+                str(self.queue),
+                *extra,
+            ],
+            env=env,
+        )
         if wait:
             self.status(timeout=30.0)
 
@@ -132,9 +153,12 @@ class Cell:
 
     def start_emulator(self, **overrides) -> Emulator:
         r = load_robot()
-        cfg = EmulatorConfig(sensor_port=self.port, start_deg=HOME_DEG,
-                             axiscorr_lower_deg=tuple(np.degrees(r.lower) - HOME_DEG),
-                             axiscorr_upper_deg=tuple(np.degrees(r.upper) - HOME_DEG))
+        cfg = EmulatorConfig(
+            sensor_port=self.port,
+            start_deg=HOME_DEG,
+            axiscorr_lower_deg=tuple(np.degrees(r.lower) - HOME_DEG),
+            axiscorr_upper_deg=tuple(np.degrees(r.upper) - HOME_DEG),
+        )
         faults = overrides.pop("faults", None)
         if faults:
             cfg = cfg.replace(faults=FaultConfig(**faults))
@@ -210,14 +234,18 @@ class Cell:
     def status(self, timeout: float = 5.0) -> Status:
         return bus.call(self.session, self.keys.cmd("status"), Empty(), Status, timeout=timeout)
 
-    def course_items(self, items: list[tuple[int, int]], source: Path = DEMO, reversed: bool = False,
-                     repair: bool = False) -> list:
+    def course_items(
+        self, items: list[tuple[int, int]], source: Path = DEMO, reversed: bool = False, repair: bool = False
+    ) -> list:
         """CourseData of ``(layer, course)`` items of ``source``, read as ``layla enqueue`` reads them
         (``repair``: ``layla enqueue --repair``)."""
         from .client import course_data
 
-        return course_data([CourseSpec(source=str(Path(source).resolve()), layer=l, course=c, reversed=reversed)
-                            for l, c in items], self.cell, repair=repair)
+        return course_data(
+            [CourseSpec(source=str(Path(source).resolve()), layer=l, course=c, reversed=reversed) for l, c in items],
+            self.cell,
+            repair=repair,
+        )
 
     def enqueue(self, items: list[tuple[int, int]], source: Path = DEMO, repair: bool = False) -> list[int]:
         r = self.call("enqueue", EnqueueRequest(items=self.course_items(items, source, repair=repair)), timeout=30.0)
@@ -237,22 +265,35 @@ class Cell:
             if last:
                 return last
             time.sleep(period)
-        logs = {n: (self.work / f"{n}.log").read_text()[-2000:] for n in ("daemon", "planner")
-                if (self.work / f"{n}.log").exists()}
+        logs = {
+            n: (self.work / f"{n}.log").read_text()[-2000:]
+            for n in ("daemon", "planner")
+            if (self.work / f"{n}.log").exists()
+        }
         emu = (self.emulator.status, self.emulator.stop_reason) if self.emulator is not None else None
-        raise AssertionError(f"timed out after {timeout} s waiting for {what}; last {last!r}; emulator {emu}; "
-                             f"logs: {logs}")
+        raise AssertionError(
+            f"timed out after {timeout} s waiting for {what}; last {last!r}; emulator {emu}; logs: {logs}"
+        )
 
     def wait_deposit(self, beyond: float = 0.05, job_id: int | None = None, timeout: float = 60.0) -> Status:
         """Wait until a course (``job_id``: that one) is being deposited, ``beyond`` m along it."""
-        return self.wait_for(lambda: (s := self.status()).current is not None and s.current.phase == "deposit"
-                             and s.current.s > beyond and (job_id is None or s.current.job_id == job_id) and s,
-                             timeout, "the deposit to be under way")
+        return self.wait_for(
+            lambda: (
+                (s := self.status()).current is not None
+                and s.current.phase == "deposit"
+                and s.current.s > beyond
+                and (job_id is None or s.current.job_id == job_id)
+                and s
+            ),
+            timeout,
+            "the deposit to be under way",
+        )
 
     def wait_final(self, ids, timeout: float = 90.0) -> dict[int, object]:
         def done():
             j = self.jobs(ids)
             return j if all(i in j and j[i].state in FINAL for i in ids) else None
+
         return self.wait_for(done, timeout, f"jobs {ids} to finish")
 
     def record(self, job) -> dict:

@@ -57,8 +57,9 @@ def write_cell(path: Path, name: str, rsi_port: int, records: Path, queue: Path,
     path.write_text(tomlkit.dumps(doc))
 
 
-def spawn(procs: dict[str, subprocess.Popen], work: Path, name: str, argv: list[str],
-          env: dict[str, str] | None = None) -> subprocess.Popen:
+def spawn(
+    procs: dict[str, subprocess.Popen], work: Path, name: str, argv: list[str], env: dict[str, str] | None = None
+) -> subprocess.Popen:
     """Start a child process in its own session, output to ``work/<name>.log`` (``env``: extra
     environment variables, e.g. systemd's ``NOTIFY_SOCKET``)."""
     env = dict(os.environ, PYTHONUNBUFFERED="1", **(env or {}))
@@ -66,8 +67,14 @@ def spawn(procs: dict[str, subprocess.Popen], work: Path, name: str, argv: list[
     from layla_planner import bus
 
     with bus.forking_to_exec():  # the child execs at once: the zenoh fork warning does not apply
-        procs[name] = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, env=env, start_new_session=True,
-                                       preexec_fn=_die_with_parent if sys.platform == "linux" else None)
+        procs[name] = subprocess.Popen(
+            argv,
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            env=env,
+            start_new_session=True,
+            preexec_fn=_die_with_parent if sys.platform == "linux" else None,
+        )
     return procs[name]
 
 
@@ -77,8 +84,25 @@ def start_services(work: Path, cell_file: Path, records: Path, queue: Path) -> d
     procs: dict[str, subprocess.Popen] = {}
     spawn(procs, work, "planner", [py, "-m", "cli", "planner", "--cell", str(cell_file)])
     # real-time priority where permitted (as the systemd unit gives it); ignored otherwise
-    spawn(procs, work, "daemon", [py, "-m", "cli", "daemon", "--cell", str(cell_file), "--records", str(records),
-                                  "--queue", str(queue), "--realtime", "50"])
+    spawn(
+        procs,
+        work,
+        "daemon",
+        [
+            py,
+            "-m",
+            "cli",
+            "daemon",
+            "--cell",
+            str(cell_file),
+            "--records",
+            str(records),
+            "--queue",
+            str(queue),
+            "--realtime",
+            "50",
+        ],
+    )
     return procs
 
 
@@ -92,13 +116,27 @@ def emulator_argv(rsi_port: int, extra: list[str] | None = None) -> list[str]:  
     r = load_robot()
     lo = np.degrees(r.lower) - HOME_DEG
     hi = np.degrees(r.upper) - HOME_DEG
-    return [sys.executable, "-m", "rsi_emulator", "--sensor", f"127.0.0.1:{rsi_port}", "--start",
-            *map(str, HOME_DEG), "--axiscorr-lower", *(f"{x:.4f}" for x in lo), "--axiscorr-upper",
-            *(f"{x:.4f}" for x in hi), "--quiet", "--rt", *(extra or [])]
+    return [
+        sys.executable,
+        "-m",
+        "rsi_emulator",
+        "--sensor",
+        f"127.0.0.1:{rsi_port}",
+        "--start",
+        *map(str, HOME_DEG),
+        "--axiscorr-lower",
+        *(f"{x:.4f}" for x in lo),
+        "--axiscorr-upper",
+        *(f"{x:.4f}" for x in hi),
+        "--quiet",
+        "--rt",
+        *(extra or []),
+    ]
 
 
-def start_emulator(procs: dict[str, subprocess.Popen], work: Path, rsi_port: int,
-                   extra: list[str] | None = None) -> subprocess.Popen:
+def start_emulator(
+    procs: dict[str, subprocess.Popen], work: Path, rsi_port: int, extra: list[str] | None = None
+) -> subprocess.Popen:
     return spawn(procs, work, "emulator", emulator_argv(rsi_port, extra))
 
 

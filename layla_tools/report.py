@@ -76,11 +76,31 @@ from layla_daemon.estimator import smooth_record, tcp_speeds
 from layla_daemon.records import read_course_csv
 
 __all__ = [
-    "REFERENCE", "RecordData", "PlanData", "CourseReport", "DelayEstimate",
-    "read_record", "find_records", "replan", "analyse_course", "analyse_record",
-    "regularise", "plan_index", "estimate_delay", "shift", "tcp_positions", "speed_from_positions",
-    "error_stats", "share_within", "latency_stats", "ipoc_stats", "event_mask", "energy_error",
-    "reference_comparison", "markdown", "run_summary",
+    "REFERENCE",
+    "RecordData",
+    "PlanData",
+    "CourseReport",
+    "DelayEstimate",
+    "read_record",
+    "find_records",
+    "replan",
+    "analyse_course",
+    "analyse_record",
+    "regularise",
+    "plan_index",
+    "estimate_delay",
+    "shift",
+    "tcp_positions",
+    "speed_from_positions",
+    "error_stats",
+    "share_within",
+    "latency_stats",
+    "ipoc_stats",
+    "event_mask",
+    "energy_error",
+    "reference_comparison",
+    "markdown",
+    "run_summary",
 ]
 
 KINDS = ("velocity", "acceleration", "jerk")
@@ -110,32 +130,32 @@ LATENCY_BIN_US = 100.0
 class RecordData:
     """One course record as written by the daemon (rows in packet order)."""
 
-    ipoc: np.ndarray          # (n,) int64, ms
-    phase: np.ndarray         # (n,) str
-    cmd: np.ndarray           # (n, 6) rad
-    act: np.ndarray           # (n, 6) rad
-    latency_us: np.ndarray    # (n,)
+    ipoc: np.ndarray  # (n,) int64, ms
+    phase: np.ndarray  # (n,) str
+    cmd: np.ndarray  # (n, 6) rad
+    act: np.ndarray  # (n, 6) rad
+    latency_us: np.ndarray  # (n,)
     summary: dict[str, Any] = field(default_factory=dict)
     csv: str = ""
-    delay: np.ndarray | None = None   # (n,) the robot's Delay per packet, if recorded
+    delay: np.ndarray | None = None  # (n,) the robot's Delay per packet, if recorded
 
 
 @dataclass
 class PlanData:
     """What was planned for a course (from :func:`layla_planner.planner.plan_course`), as arrays."""
 
-    q: np.ndarray             # (m, 6) planned joints per tick, rad
-    phase: np.ndarray         # (m,) uint8 (APPROACH/DEPOSIT/RETRACT)
-    s: np.ndarray             # (m,) arc length, m, 0 at the deposit start
-    sdot: np.ndarray          # (m,) planned TCP speed along the path, m/s
-    laser: np.ndarray         # (m,) planned laser power fraction
-    length: float             # deposit length, m
-    laydown_speed: float      # m/s
-    requested_speed: float    # m/s
-    curve: np.ndarray         # (K, 3) fitted course (tool path centerline) every CURVE_SPACING, laminate frame
-    curve_s: np.ndarray       # (K,) arc length of the curve samples
-    waypoints: np.ndarray     # (N, 3) given waypoints in laying order, laminate frame
-    waypoint_s: np.ndarray    # (N,) chord parameter of the waypoints along the fit (≈ arc length)
+    q: np.ndarray  # (m, 6) planned joints per tick, rad
+    phase: np.ndarray  # (m,) uint8 (APPROACH/DEPOSIT/RETRACT)
+    s: np.ndarray  # (m,) arc length, m, 0 at the deposit start
+    sdot: np.ndarray  # (m,) planned TCP speed along the path, m/s
+    laser: np.ndarray  # (m,) planned laser power fraction
+    length: float  # deposit length, m
+    laydown_speed: float  # m/s
+    requested_speed: float  # m/s
+    curve: np.ndarray  # (K, 3) fitted course (tool path centerline) every CURVE_SPACING, laminate frame
+    curve_s: np.ndarray  # (K,) arc length of the curve samples
+    waypoints: np.ndarray  # (N, 3) given waypoints in laying order, laminate frame
+    waypoint_s: np.ndarray  # (N,) chord parameter of the waypoints along the fit (≈ arc length)
     fit_max_dev: float = 0.0
     fit_mean_dev: float = 0.0
     speed_limited_by: str = ""
@@ -153,13 +173,26 @@ class PlanData:
         # chord parameter of every given waypoint (duplicates share the kept neighbour's)
         u = np.interp(np.arange(len(pts)), fit.kept, fit.u) if len(fit.kept) > 1 else np.zeros(len(pts))
         info = traj.info
-        return cls(q=traj.q_array().copy(), phase=traj.phase_array().copy(), s=traj.s_array().copy(),
-                   sdot=np.asarray(result.tick_sdot, float).copy(), laser=traj.laser_array().copy(),
-                   length=L, laydown_speed=float(info.laydown_speed), requested_speed=float(info.requested_speed),
-                   curve=path.position(cs), curve_s=cs, waypoints=np.asarray(pts, float), waypoint_s=u,
-                   fit_max_dev=float(fit.max_dev), fit_mean_dev=float(fit.mean_dev),
-                   speed_limited_by=info.speed_limited_by, limiting_joint=info.limiting_joint,
-                   reversed=reversed, dt=float(traj.dt))
+        return cls(
+            q=traj.q_array().copy(),
+            phase=traj.phase_array().copy(),
+            s=traj.s_array().copy(),
+            sdot=np.asarray(result.tick_sdot, float).copy(),
+            laser=traj.laser_array().copy(),
+            length=L,
+            laydown_speed=float(info.laydown_speed),
+            requested_speed=float(info.requested_speed),
+            curve=path.position(cs),
+            curve_s=cs,
+            waypoints=np.asarray(pts, float),
+            waypoint_s=u,
+            fit_max_dev=float(fit.max_dev),
+            fit_mean_dev=float(fit.mean_dev),
+            speed_limited_by=info.speed_limited_by,
+            limiting_joint=info.limiting_joint,
+            reversed=reversed,
+            dt=float(traj.dt),
+        )
 
 
 def read_record(csv_path: str | Path) -> RecordData:
@@ -168,8 +201,14 @@ def read_record(csv_path: str | Path) -> RecordData:
     Columns are found by name; an optional per-row ``delay`` column (the robot's ``Delay``) is
     used when present (late cycles the robot saw but the daemon's latency did not show)."""
     csv_path = Path(csv_path)
-    need = ("t", "ipoc", "phase", *(f"cmd_a{i}" for i in range(1, 7)), *(f"act_a{i}" for i in range(1, 7)),
-            "latency_us")
+    need = (
+        "t",
+        "ipoc",
+        "phase",
+        *(f"cmd_a{i}" for i in range(1, 7)),
+        *(f"act_a{i}" for i in range(1, 7)),
+        "latency_us",
+    )
     cols = read_course_csv(csv_path, need)
     if not len(cols["ipoc"]):
         raise ValueError(f"{csv_path}: the record has no rows")
@@ -179,8 +218,15 @@ def read_record(csv_path: str | Path) -> RecordData:
         summary = json.loads(js.read_text())
     cmd = np.column_stack([cols[f"cmd_a{i}"] for i in range(1, 7)])
     act = np.column_stack([cols[f"act_a{i}"] for i in range(1, 7)])
-    rec = RecordData(ipoc=cols["ipoc"], phase=cols["phase"], cmd=cmd, act=act, latency_us=cols["latency_us"],
-                     summary=summary, csv=str(csv_path))
+    rec = RecordData(
+        ipoc=cols["ipoc"],
+        phase=cols["phase"],
+        cmd=cmd,
+        act=act,
+        latency_us=cols["latency_us"],
+        summary=summary,
+        csv=str(csv_path),
+    )
     if "delay" in cols:
         rec.delay = cols["delay"]
     return rec
@@ -226,8 +272,9 @@ def _run_order(d: Path) -> tuple:
     return (1, m.group(1), mtime, str(d)) if m else (0, "", mtime, str(d))
 
 
-def replan(summary: dict[str, Any], cell, robot: RobotModel | None = None,
-           cmd0: np.ndarray | None = None) -> tuple[PlanData, list[str]]:
+def replan(
+    summary: dict[str, Any], cell, robot: RobotModel | None = None, cmd0: np.ndarray | None = None
+) -> tuple[PlanData, list[str]]:
     """Re-plan the course a record came from (laminate file named in its summary).
 
     The record says whether the course was laid reversed; records from before it did are
@@ -263,7 +310,7 @@ def replan(summary: dict[str, Any], cell, robot: RobotModel | None = None,
     warnings: list[str] = []
     best: tuple[float, PlanData] | None = None
     known = summary.get("reversed")
-    for rev in ((bool(known),) if known is not None else (False, True)):
+    for rev in (bool(known),) if known is not None else (False, True):
         res = plan_course(course, cell, robot, PlanOptions(reverse=rev, repair=repair), mold=mold)
         plan = PlanData.from_result(res, res.course or course, reversed=rev)  # as repaired
         if cmd0 is None:
@@ -275,12 +322,16 @@ def replan(summary: dict[str, Any], cell, robot: RobotModel | None = None,
             break
     assert best is not None
     if best[0] > MATCH_TOL:
-        warnings.append(f"the recorded commands do not start at the re-planned course ({math.degrees(best[0]):.4f}° "
-                        f"apart): planned with another cell or speed? Arc lengths are then by nearest position")
+        warnings.append(
+            f"the recorded commands do not start at the re-planned course ({math.degrees(best[0]):.4f}° "
+            f"apart): planned with another cell or speed? Arc lengths are then by nearest position"
+        )
     planned = summary.get("planned_speed")
     if planned and abs(planned - best[1].laydown_speed) > 1e-9:
-        warnings.append(f"re-planned laydown speed {best[1].laydown_speed * 1e3:.2f} mm/s differs from the "
-                        f"recorded {planned * 1e3:.2f} mm/s")
+        warnings.append(
+            f"re-planned laydown speed {best[1].laydown_speed * 1e3:.2f} mm/s differs from the "
+            f"recorded {planned * 1e3:.2f} mm/s"
+        )
     return best[1], warnings
 
 
@@ -294,13 +345,14 @@ class Regular:
     ipoc: np.ndarray
     cmd: np.ndarray
     act: np.ndarray
-    latency_us: np.ndarray    # NaN on filled rows
-    filled: np.ndarray        # (n,) bool: no packet at this cycle (IPOC gap)
-    row: np.ndarray           # (n,) index of the record row (-1 on filled rows)
+    latency_us: np.ndarray  # NaN on filled rows
+    filled: np.ndarray  # (n,) bool: no packet at this cycle (IPOC gap)
+    row: np.ndarray  # (n,) index of the record row (-1 on filled rows)
 
 
-def regularise(ipoc: np.ndarray, cmd: np.ndarray, act: np.ndarray, latency_us: np.ndarray,
-               cycle_ms: int = 4) -> Regular:
+def regularise(
+    ipoc: np.ndarray, cmd: np.ndarray, act: np.ndarray, latency_us: np.ndarray, cycle_ms: int = 4
+) -> Regular:
     """Put record rows on a uniform grid of cycles (see the module docstring, *Time base*)."""
     ipoc = np.asarray(ipoc, np.int64)
     k = (ipoc - ipoc[0]) // cycle_ms
@@ -339,11 +391,11 @@ def plan_index(cmd: np.ndarray, q_plan: np.ndarray, tol: float = MATCH_TOL) -> n
 
 @dataclass
 class DelayEstimate:
-    delay: float              # s
-    ticks: float              # delay / dt
-    peak: float               # normalised correlation at the peak (1 = identical shape)
-    lags: np.ndarray          # (L,) lag in ticks
-    correlation: np.ndarray   # (L,) normalised correlation
+    delay: float  # s
+    ticks: float  # delay / dt
+    peak: float  # normalised correlation at the peak (1 = identical shape)
+    lags: np.ndarray  # (L,) lag in ticks
+    correlation: np.ndarray  # (L,) normalised correlation
 
 
 def estimate_delay(cmd: np.ndarray, act: np.ndarray, dt: float, max_delay: float = MAX_DELAY) -> DelayEstimate:
@@ -369,7 +421,7 @@ def estimate_delay(cmd: np.ndarray, act: np.ndarray, dt: float, max_delay: float
     c = np.empty(len(lags))
     e0 = float(np.sum(c0 * c0)) or 1.0
     for i, l in enumerate(lags):
-        a = pad[L + l:L + l + n]
+        a = pad[L + l : L + l + n]
         c[i] = np.sum(c0 * a) / (math.sqrt(e0 * float(np.sum(a * a))) or 1.0)
     i = int(np.argmax(c))
     frac = 0.0
@@ -438,16 +490,21 @@ def latency_stats(latency_us: np.ndarray, cycle_us: float) -> dict[str, float]:
     if x.size == 0:
         return {"p50": 0.0, "p90": 0.0, "p99": 0.0, "p999": 0.0, "max": 0.0, "late": 0}
     p = np.percentile(x, [50, 90, 99, 99.9])
-    return {"p50": float(p[0]), "p90": float(p[1]), "p99": float(p[2]), "p999": float(p[3]),
-            "max": float(x.max()), "late": int(np.sum(x > cycle_us))}
+    return {
+        "p50": float(p[0]),
+        "p90": float(p[1]),
+        "p99": float(p[2]),
+        "p999": float(p[3]),
+        "max": float(x.max()),
+        "late": int(np.sum(x > cycle_us)),
+    }
 
 
 def ipoc_stats(ipoc: np.ndarray, cycle_ms: int) -> dict[str, int]:
     """IPOC gaps (a packet followed by one more than a cycle later) and the packets lost in them."""
     d = np.diff(np.asarray(ipoc, np.int64))
     gaps = d > cycle_ms
-    return {"gaps": int(gaps.sum()), "lost": int(np.sum(d[gaps] // cycle_ms - 1)),
-            "out_of_order": int(np.sum(d <= 0))}
+    return {"gaps": int(gaps.sum()), "lost": int(np.sum(d[gaps] // cycle_ms - 1)), "out_of_order": int(np.sum(d <= 0))}
 
 
 def event_mask(events: np.ndarray, window: tuple[int, int] = QUIET_WINDOW) -> np.ndarray:
@@ -456,7 +513,7 @@ def event_mask(events: np.ndarray, window: tuple[int, int] = QUIET_WINDOW) -> np
     n = len(events)
     out = np.zeros(n, bool)
     for i in np.flatnonzero(events):
-        out[max(i - window[0], 0):min(i + window[1] + 1, n)] = True
+        out[max(i - window[0], 0) : min(i + window[1] + 1, n)] = True
     return out
 
 
@@ -517,8 +574,15 @@ class CourseReport:
         return d
 
 
-def analyse_course(rec: RecordData, plan: PlanData, robot: RobotModel, tcp: np.ndarray, laminate: np.ndarray,
-                   cycle_ms: int = 4, warnings: list[str] | None = None) -> CourseReport:
+def analyse_course(
+    rec: RecordData,
+    plan: PlanData,
+    robot: RobotModel,
+    tcp: np.ndarray,
+    laminate: np.ndarray,
+    cycle_ms: int = 4,
+    warnings: list[str] | None = None,
+) -> CourseReport:
     """Everything the report says about one course (see the module docstring)."""
     warnings = list(warnings or [])
     dt = cycle_ms / 1000.0
@@ -596,7 +660,7 @@ def analyse_course(rec: RecordData, plan: PlanData, robot: RobotModel, tcp: np.n
     with np.errstate(invalid="ignore"):
         speed_err = np.where(ok, v_meas - v_plan, np.nan)
         rel = speed_err / v_plan
-    ds = np.where(ok, np.nan_to_num(v_plan) * dt, 0.0)   # deposit length per tick
+    ds = np.where(ok, np.nan_to_num(v_plan) * dt, 0.0)  # deposit length per tick
     late_rows = np.nan_to_num(reg.latency_us, nan=0.0) > cycle_ms * 1000.0
     # a plan sample sent twice mid-course: the robot's Delay said it had not taken our reply in
     # time (it held instead), so the daemon sent that sample again
@@ -617,21 +681,25 @@ def analyse_course(rec: RecordData, plan: PlanData, robot: RobotModel, tcp: np.n
     # --- joints ---------------------------------------------------------------------------------------
     vr, ar, jr = _backward(q_req, dt)
     vc, ac, jc = _backward(reg.cmd, dt)
-    calm = ~event_mask(events)   # rows (in time) not disturbed by an RSI event
+    calm = ~event_mask(events)  # rows (in time) not disturbed by an RSI event
 
     def peaks(rows: np.ndarray, *xs: np.ndarray) -> np.ndarray:
         if not rows.any():
             return np.zeros((3, 6))
-        return np.stack([np.abs(x[rows]).max(axis=0) / lim for x, lim in
-                         zip(xs, (robot.vel_max, robot.acc_max, robot.jerk_max))])
+        return np.stack(
+            [np.abs(x[rows]).max(axis=0) / lim for x, lim in zip(xs, (robot.vel_max, robot.acc_max, robot.jerk_max))]
+        )
 
     usage = {
         "request": _stream_usage(plan.q, dt, robot),
         "command": _stream_usage(reg.cmd, dt, robot),
         "actual": peaks(np.ones(n, bool), qd_s, qdd_s, qddd_s),
     }
-    usage_quiet = {"request": usage["request"], "command": peaks(calm, vc, ac, jc),
-                   "actual": peaks(calm, qd_s, qdd_s, qddd_s)}
+    usage_quiet = {
+        "request": usage["request"],
+        "command": peaks(calm, vc, ac, jc),
+        "actual": peaks(calm, qd_s, qdd_s, qddd_s),
+    }
     # the highest measured usage of velocity or acceleration (the filtered jerk of 0.0001° steps
     # is noise-dominated: reported, not ranked)
     ua = usage_quiet["actual"][:2]
@@ -643,82 +711,149 @@ def analyse_course(rec: RecordData, plan: PlanData, robot: RobotModel, tcp: np.n
 
     # --- laser ------------------------------------------------------------------------------------------
     v_req = plan.requested_speed
-    laser_at_tcp = shift(laser_row, D)   # the power when the TCP is where row k commanded it
+    laser_at_tcp = shift(laser_row, D)  # the power when the TCP is where row k commanded it
     e_err = np.where(ok, energy_error(laser_at_tcp, v_meas, v_req), np.nan)
     lead = D * dt * plan.laydown_speed
-    interior = ok & (s_row <= plan.length - max(lead, 0.0) - 2 * dt * plan.laydown_speed) & \
-        (s_row >= -min(lead, 0.0) + 2 * dt * plan.laydown_speed)
+    interior = (
+        ok
+        & (s_row <= plan.length - max(lead, 0.0) - 2 * dt * plan.laydown_speed)
+        & (s_row >= -min(lead, 0.0) + 2 * dt * plan.laydown_speed)
+    )
     ee = error_stats(np.abs(np.where(interior, e_err, np.nan)))
 
     ps, ts, cs = error_stats(path_err), error_stats(track_err), error_stats(cmd_path_err)
-    dep_len = float(ds.sum())   # the weight of the shares: planned length per deposit tick
+    dep_len = float(ds.sum())  # the weight of the shares: planned length per deposit tick
     figs: dict[str, Any] = {
-        "ticks": int(len(rec.ipoc)), "duration": float(t[-1]) if n else 0.0,
-        "deposit_ticks": int(ok.sum()), "planned_length": plan.length,
+        "ticks": int(len(rec.ipoc)),
+        "duration": float(t[-1]) if n else 0.0,
+        "deposit_ticks": int(ok.sum()),
+        "planned_length": plan.length,
         "deposit_length": float(np.ptp(s_row[ok])) if ok.sum() > 1 else 0.0,
         "reversed": plan.reversed,
-        "delay": de.delay, "delay_ticks": de.ticks, "delay_correlation": de.peak,
-        "path_error_max": ps["max"], "path_error_mean": ps["mean"], "path_error_p95": ps["p95"],
-        "command_path_error_max": cs["max"], "command_path_error_mean": cs["mean"],
-        "tracking_error_max": ts["max"], "tracking_error_mean": ts["mean"], "tracking_error_p95": ts["p95"],
+        "delay": de.delay,
+        "delay_ticks": de.ticks,
+        "delay_correlation": de.peak,
+        "path_error_max": ps["max"],
+        "path_error_mean": ps["mean"],
+        "path_error_p95": ps["p95"],
+        "command_path_error_max": cs["max"],
+        "command_path_error_mean": cs["mean"],
+        "tracking_error_max": ts["max"],
+        "tracking_error_mean": ts["mean"],
+        "tracking_error_p95": ts["p95"],
         "lag_error_max": float(lag_err[dep].max()) if dep.any() else 0.0,
         "waypoint_error_max": float(wp_err.max()) if wp_err.size else 0.0,
         "waypoint_error_mean": float(wp_err.mean()) if wp_err.size else 0.0,
         "waypoints": int(wp_err.size),
-        "fit_error_max": plan.fit_max_dev, "fit_error_mean": plan.fit_mean_dev,
-        "requested_speed": v_req, "planned_speed": plan.laydown_speed,
+        "fit_error_max": plan.fit_max_dev,
+        "fit_error_mean": plan.fit_mean_dev,
+        "requested_speed": v_req,
+        "planned_speed": plan.laydown_speed,
         "commanded_speed_mean": float(np.mean(v_cmd[ok])) if ok.any() else 0.0,
         "measured_speed_mean": float(np.nanmean(v_meas[ok])) if ok.any() else 0.0,
         "measured_speed_min": float(np.nanmin(v_meas[ok])) if ok.any() else 0.0,
         "measured_speed_max": float(np.nanmax(v_meas[ok])) if ok.any() else 0.0,
-        "speed_error_max": se["max"], "speed_error_mean": se["mean"], "speed_error_p95": se["p95"],
+        "speed_error_max": se["max"],
+        "speed_error_mean": se["mean"],
+        "speed_error_p95": se["p95"],
         "speed_error_bias": float(np.nanmean(speed_err[ok])) if ok.any() else 0.0,
         "speed_within_1pct": share_within(np.where(ok, rel, np.nan), 0.01, ds),
         "speed_within_05pct": share_within(np.where(ok, rel, np.nan), 0.005, ds),
         "quiet_share": float(ds[quiet].sum() / dep_len) if dep_len > 0 else 0.0,
         "rsi_events": int(events.sum()),
-        "speed_error_max_quiet": sq["max"], "speed_error_mean_quiet": sq["mean"],
+        "speed_error_max_quiet": sq["max"],
+        "speed_error_mean_quiet": sq["mean"],
         "speed_within_1pct_quiet": share_within(np.where(quiet, rel, np.nan), 0.01, ds),
         "speed_within_05pct_quiet": share_within(np.where(quiet, rel, np.nan), 0.005, ds),
         "peak_pct": {src: {k: (100 * u[i]).tolist() for i, k in enumerate(KINDS)} for src, u in usage.items()},
-        "peak_pct_quiet": {src: {k: (100 * u[i]).tolist() for i, k in enumerate(KINDS)}
-                           for src, u in usage_quiet.items()},
-        "speed_limited_by": plan.speed_limited_by, "limiting_joint_plan": plan.limiting_joint,
+        "peak_pct_quiet": {
+            src: {k: (100 * u[i]).tolist() for i, k in enumerate(KINDS)} for src, u in usage_quiet.items()
+        },
+        "speed_limited_by": plan.speed_limited_by,
+        "limiting_joint_plan": plan.limiting_joint,
         "limiting_joint_actual": f"{AXES[kj[1]]} {KINDS[kj[0]]}",
         "limiting_usage_actual": float(100 * ua[kj]),
-        "latency_p50_us": ls["p50"], "latency_p90_us": ls["p90"], "latency_p99_us": ls["p99"],
-        "latency_p999_us": ls["p999"], "latency_max_us": ls["max"], "late_replies": ls["late"],
-        "ipoc_gaps": gs["gaps"], "lost_packets": gs["lost"], "max_delay": int(summ.get("max_delay", 0)),
+        "latency_p50_us": ls["p50"],
+        "latency_p90_us": ls["p90"],
+        "latency_p99_us": ls["p99"],
+        "latency_p999_us": ls["p999"],
+        "latency_max_us": ls["max"],
+        "late_replies": ls["late"],
+        "ipoc_gaps": gs["gaps"],
+        "lost_packets": gs["lost"],
+        "max_delay": int(summ.get("max_delay", 0)),
         "resent_samples": int(resent.sum()),
         "laser_lead": lead,
-        "energy_error_max": ee["max"], "energy_error_mean": ee["mean"],
+        "energy_error_max": ee["max"],
+        "energy_error_mean": ee["mean"],
         "energy_within_1pct": share_within(np.where(interior, e_err, np.nan), 0.01, ds),
     }
     series = {
-        "t": t, "s": s_row, "deposit": ok, "quiet": quiet, "filled": reg.filled, "events": events,
-        "path_error": path_err, "tracking_error": track_err, "command_path_error": cmd_path_err,
+        "t": t,
+        "s": s_row,
+        "deposit": ok,
+        "quiet": quiet,
+        "filled": reg.filled,
+        "events": events,
+        "path_error": path_err,
+        "tracking_error": track_err,
+        "command_path_error": cmd_path_err,
         "lag_error": lag_err,
-        "v_plan": v_plan, "v_cmd": v_cmd, "v_meas": v_meas, "speed_error": speed_err,
-        "laser": laser_at_tcp, "laser_plan": laser_row,
-        "laser_implied": np.where(ok, v_meas / v_req, np.nan), "energy_error": e_err,
-        "p_cmd": p_cmd, "p_act": p_act, "p_aligned": p_al, "curve": plan.curve, "curve_s": plan.curve_s,
-        "waypoints": plan.waypoints, "waypoint_error": wp_err, "waypoint_s": wp_s,
-        "q_req": q_req, "q_cmd": reg.cmd, "q_act": q_s, "q_act_aligned": shift(reg.act, D),
-        "qd_req": vr, "qd_cmd": vc, "qd_act": qd_s, "qdd_req": ar, "qdd_cmd": ac, "qdd_act": qdd_s,
-        "qddd_req": jr, "qddd_cmd": jc, "qddd_act": qddd_s,
-        "vel_max": robot.vel_max, "acc_max": robot.acc_max, "jerk_max": robot.jerk_max,
-        "latency_us": np.asarray(rec.latency_us, float), "cycle_us": np.array(cycle_ms * 1000.0),
-        "delay_lags": de.lags * dt, "delay_correlation": de.correlation,
+        "v_plan": v_plan,
+        "v_cmd": v_cmd,
+        "v_meas": v_meas,
+        "speed_error": speed_err,
+        "laser": laser_at_tcp,
+        "laser_plan": laser_row,
+        "laser_implied": np.where(ok, v_meas / v_req, np.nan),
+        "energy_error": e_err,
+        "p_cmd": p_cmd,
+        "p_act": p_act,
+        "p_aligned": p_al,
+        "curve": plan.curve,
+        "curve_s": plan.curve_s,
+        "waypoints": plan.waypoints,
+        "waypoint_error": wp_err,
+        "waypoint_s": wp_s,
+        "q_req": q_req,
+        "q_cmd": reg.cmd,
+        "q_act": q_s,
+        "q_act_aligned": shift(reg.act, D),
+        "qd_req": vr,
+        "qd_cmd": vc,
+        "qd_act": qd_s,
+        "qdd_req": ar,
+        "qdd_cmd": ac,
+        "qdd_act": qdd_s,
+        "qddd_req": jr,
+        "qddd_cmd": jc,
+        "qddd_act": qddd_s,
+        "vel_max": robot.vel_max,
+        "acc_max": robot.acc_max,
+        "jerk_max": robot.jerk_max,
+        "latency_us": np.asarray(rec.latency_us, float),
+        "cycle_us": np.array(cycle_ms * 1000.0),
+        "delay_lags": de.lags * dt,
+        "delay_correlation": de.correlation,
     }
     layer = int(summ.get("layer", 0))
     course = int(summ.get("course", 0))
     job = int(summ.get("job_id", 0))
     source = str(summ.get("source", ""))
     stem = Path(source).stem if source else "course"
-    return CourseReport(key=f"{stem}_L{layer}_C{course}_job{job}", source=source, layer=layer,
-                        course=course, job_id=job, outcome=str(summ.get("outcome", "")), csv=rec.csv,
-                        figures=figs, series=series, warnings=warnings,
-                        deviations=[str(d) for d in summ.get("deviations", [])])
+    return CourseReport(
+        key=f"{stem}_L{layer}_C{course}_job{job}",
+        source=source,
+        layer=layer,
+        course=course,
+        job_id=job,
+        outcome=str(summ.get("outcome", "")),
+        csv=rec.csv,
+        figures=figs,
+        series=series,
+        warnings=warnings,
+        deviations=[str(d) for d in summ.get("deviations", [])],
+    )
 
 
 def analyse_record(csv_path: str | Path, cell, robot: RobotModel | None = None) -> CourseReport:
@@ -743,15 +878,19 @@ def run_summary(reports: list[CourseReport], cycle_ms: int = 4) -> dict[str, Any
     f = [r.figures for r in reports]
     length = sum(x["deposit_length"] for x in f)
     return {
-        "courses": len(reports), "deposit_length": length,
+        "courses": len(reports),
+        "deposit_length": length,
         "path_error_max": max(x["path_error_max"] for x in f),
         "path_error_mean": (sum(x["path_error_mean"] * x["deposit_length"] for x in f) / length) if length else 0.0,
         "speed_error_max": max(x["speed_error_max"] for x in f),
         "speed_within_1pct": (sum(x["speed_within_1pct"] * x["deposit_length"] for x in f) / length) if length else 0.0,
-        "delay_min": min(x["delay"] for x in f), "delay_max": max(x["delay"] for x in f),
-        "late_replies": sum(x["late_replies"] for x in f), "ipoc_gaps": sum(x["ipoc_gaps"] for x in f),
+        "delay_min": min(x["delay"] for x in f),
+        "delay_max": max(x["delay"] for x in f),
+        "late_replies": sum(x["late_replies"] for x in f),
+        "ipoc_gaps": sum(x["ipoc_gaps"] for x in f),
         "resent_samples": sum(x["resent_samples"] for x in f),
-        "lost_packets": sum(x["lost_packets"] for x in f), "max_delay": max(x["max_delay"] for x in f),
+        "lost_packets": sum(x["lost_packets"] for x in f),
+        "max_delay": max(x["max_delay"] for x in f),
         **{f"latency_{k}_us": v for k, v in ls.items() if k != "late"},
     }
 
@@ -764,13 +903,22 @@ def reference_comparison(reports: list[CourseReport]) -> list[dict[str, Any]]:
         if ref is None:
             continue
         f = r.figures
-        rows.append({"course": r.name, "description": ref[0], "key": r.key,
-                     "published_path_error_mean": ref[1], "path_error_mean": f["path_error_mean"],
-                     "path_error_max": f["path_error_max"],
-                     "published_speed_error_max": ref[2], "speed_error_max": f["speed_error_max"],
-                     "speed_error_max_quiet": f["speed_error_max_quiet"], "late_replies": f["late_replies"],
-                     "resent_samples": f["resent_samples"],
-                     "lost_packets": f["lost_packets"]})
+        rows.append(
+            {
+                "course": r.name,
+                "description": ref[0],
+                "key": r.key,
+                "published_path_error_mean": ref[1],
+                "path_error_mean": f["path_error_mean"],
+                "path_error_max": f["path_error_max"],
+                "published_speed_error_max": ref[2],
+                "speed_error_max": f["speed_error_max"],
+                "speed_error_max_quiet": f["speed_error_max_quiet"],
+                "late_replies": f["late_replies"],
+                "resent_samples": f["resent_samples"],
+                "lost_packets": f["lost_packets"],
+            }
+        )
     return rows
 
 
@@ -782,9 +930,13 @@ def _pct(x: float, nd: int = 1) -> str:
     return f"{x * 100:.{nd}f} %"
 
 
-def markdown(reports: list[CourseReport], images: dict[str, dict[str, str]] | None = None,
-             run_images: dict[str, str] | None = None, title: str = "LayLa accuracy report",
-             context: str = "") -> str:
+def markdown(
+    reports: list[CourseReport],
+    images: dict[str, dict[str, str]] | None = None,
+    run_images: dict[str, str] | None = None,
+    title: str = "LayLa accuracy report",
+    context: str = "",
+) -> str:
     """The text of ``report.md``: run summary, reference comparison, one section per course
     (``images``: per course key, figure kind → file name relative to the report)."""
     images = images or {}
@@ -793,46 +945,65 @@ def markdown(reports: list[CourseReport], images: dict[str, dict[str, str]] | No
         out += [context, ""]
     rs = run_summary(reports)
     if rs:
-        out += ["## Summary", "",
-                "| course | outcome | delay ms | path err mean / p95 / max mm | tracking err max mm | "
-                "planned mm/s | measured mm/s | speed err max mm/s | within ±1 % | within ±0.5 % | "
-                "late / resent / lost | limited by |",
-                "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|"]
+        out += [
+            "## Summary",
+            "",
+            "| course | outcome | delay ms | path err mean / p95 / max mm | tracking err max mm | "
+            "planned mm/s | measured mm/s | speed err max mm/s | within ±1 % | within ±0.5 % | "
+            "late / resent / lost | limited by |",
+            "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|",
+        ]
         for r in reports:
             f = r.figures
-            out.append(f"| {r.name} L{r.layer} C{r.course} #{r.job_id} | {r.outcome} | {f['delay'] * 1e3:.1f} | "
-                       f"{_mm(f['path_error_mean'], 4)} / {_mm(f['path_error_p95'], 4)} / {_mm(f['path_error_max'], 4)} | "
-                       f"{_mm(f['tracking_error_max'])} | "
-                       f"{f['planned_speed'] * 1e3:.2f} | {f['measured_speed_mean'] * 1e3:.2f} | "
-                       f"{f['speed_error_max'] * 1e3:.2f} | {_pct(f['speed_within_1pct'])} | "
-                       f"{_pct(f['speed_within_05pct'])} | {f['late_replies']} / {f['resent_samples']} / {f['lost_packets']} | "
-                       f"{f['speed_limited_by'] or 'not limited'} |")
-        out += ["", f"{rs['courses']} course(s), {rs['deposit_length'] * 1e3:.0f} mm deposited; path error "
-                    f"mean {_mm(rs['path_error_mean'], 4)} mm, max {_mm(rs['path_error_max'], 4)} mm; servo delay "
-                    f"{rs['delay_min'] * 1e3:.1f}–{rs['delay_max'] * 1e3:.1f} ms; reply latency p50 "
-                    f"{rs['latency_p50_us']:.0f} µs, p99 {rs['latency_p99_us']:.0f} µs, max "
-                    f"{rs['latency_max_us']:.0f} µs; {rs['late_replies']} late replies, {rs['resent_samples']} samples resent "
-                    f"(late for the robot), {rs['ipoc_gaps']} IPOC "
-                    f"gaps ({rs['lost_packets']} packets lost), largest Delay {rs['max_delay']}.", ""]
+            out.append(
+                f"| {r.name} L{r.layer} C{r.course} #{r.job_id} | {r.outcome} | {f['delay'] * 1e3:.1f} | "
+                f"{_mm(f['path_error_mean'], 4)} / {_mm(f['path_error_p95'], 4)} / {_mm(f['path_error_max'], 4)} | "
+                f"{_mm(f['tracking_error_max'])} | "
+                f"{f['planned_speed'] * 1e3:.2f} | {f['measured_speed_mean'] * 1e3:.2f} | "
+                f"{f['speed_error_max'] * 1e3:.2f} | {_pct(f['speed_within_1pct'])} | "
+                f"{_pct(f['speed_within_05pct'])} | {f['late_replies']} / {f['resent_samples']} / {f['lost_packets']} | "
+                f"{f['speed_limited_by'] or 'not limited'} |"
+            )
+        out += [
+            "",
+            f"{rs['courses']} course(s), {rs['deposit_length'] * 1e3:.0f} mm deposited; path error "
+            f"mean {_mm(rs['path_error_mean'], 4)} mm, max {_mm(rs['path_error_max'], 4)} mm; servo delay "
+            f"{rs['delay_min'] * 1e3:.1f}–{rs['delay_max'] * 1e3:.1f} ms; reply latency p50 "
+            f"{rs['latency_p50_us']:.0f} µs, p99 {rs['latency_p99_us']:.0f} µs, max "
+            f"{rs['latency_max_us']:.0f} µs; {rs['late_replies']} late replies, {rs['resent_samples']} samples resent "
+            f"(late for the robot), {rs['ipoc_gaps']} IPOC "
+            f"gaps ({rs['lost_packets']} packets lost), largest Delay {rs['max_delay']}.",
+            "",
+        ]
         if run_images:
-            out += ["| " + " | ".join(run_images) + " |", "|" + "---|" * len(run_images),
-                    "| " + " | ".join(f"![{k}]({v})" for k, v in run_images.items()) + " |", ""]
+            out += [
+                "| " + " | ".join(run_images) + " |",
+                "|" + "---|" * len(run_images),
+                "| " + " | ".join(f"![{k}]({v})" for k, v in run_images.items()) + " |",
+                "",
+            ]
     ref = reference_comparison(reports)
     if ref:
-        out += ["## Against the published real-robot results", "",
-                "The original system on a real KR 210 against LayLa on the RSI emulator (planner → daemon → "
-                "emulated KR C4 with one cycle of delay, a 20 ms first-order servo lag and 0.0001° feedback). "
-                "The emulator has no arm dynamics: the figures measure what planning, streaming and the "
-                "servo model contribute, not a real arm's dynamics.", "",
-                "| course | published mean path error mm | measured mean mm | measured max mm | "
-                "published max speed error mm/s | measured max mm/s | without RSI events mm/s | late / resent / lost |",
-                "|---|---:|---:|---:|---:|---:|---:|---:|"]
+        out += [
+            "## Against the published real-robot results",
+            "",
+            "The original system on a real KR 210 against LayLa on the RSI emulator (planner → daemon → "
+            "emulated KR C4 with one cycle of delay, a 20 ms first-order servo lag and 0.0001° feedback). "
+            "The emulator has no arm dynamics: the figures measure what planning, streaming and the "
+            "servo model contribute, not a real arm's dynamics.",
+            "",
+            "| course | published mean path error mm | measured mean mm | measured max mm | "
+            "published max speed error mm/s | measured max mm/s | without RSI events mm/s | late / resent / lost |",
+            "|---|---:|---:|---:|---:|---:|---:|---:|",
+        ]
         for x in ref:
-            out.append(f"| {x['course']} ({x['description']}) | {_mm(x['published_path_error_mean'], 2)} | "
-                       f"{_mm(x['path_error_mean'], 4)} | {_mm(x['path_error_max'], 4)} | "
-                       f"{x['published_speed_error_max'] * 1e3:.1f} | {x['speed_error_max'] * 1e3:.2f} | "
-                       f"{x['speed_error_max_quiet'] * 1e3:.2f} | {x['late_replies']} / {x['resent_samples']} / "
-                       f"{x['lost_packets']} |")
+            out.append(
+                f"| {x['course']} ({x['description']}) | {_mm(x['published_path_error_mean'], 2)} | "
+                f"{_mm(x['path_error_mean'], 4)} | {_mm(x['path_error_max'], 4)} | "
+                f"{x['published_speed_error_max'] * 1e3:.1f} | {x['speed_error_max'] * 1e3:.2f} | "
+                f"{x['speed_error_max_quiet'] * 1e3:.2f} | {x['late_replies']} / {x['resent_samples']} / "
+                f"{x['lost_packets']} |"
+            )
         out.append("")
     for r in reports:
         out += _course_section(r, images.get(r.key, {}))
@@ -841,75 +1012,117 @@ def markdown(reports: list[CourseReport], images: dict[str, dict[str, str]] | No
 
 def _course_section(r: CourseReport, imgs: dict[str, str]) -> list[str]:
     f = r.figures
-    out = [f"## {r.name} layer {r.layer} course {r.course} (job {r.job_id}, {r.outcome})", "",
-           f"Record `{r.csv}`; {f['ticks']} packets, {f['duration']:.2f} s; deposit "
-           f"{f['deposit_length'] * 1e3:.1f} of {f['planned_length'] * 1e3:.1f} mm"
-           + (" (laid reversed)" if f["reversed"] else "") + ".", ""]
+    out = [
+        f"## {r.name} layer {r.layer} course {r.course} (job {r.job_id}, {r.outcome})",
+        "",
+        f"Record `{r.csv}`; {f['ticks']} packets, {f['duration']:.2f} s; deposit "
+        f"{f['deposit_length'] * 1e3:.1f} of {f['planned_length'] * 1e3:.1f} mm"
+        + (" (laid reversed)" if f["reversed"] else "")
+        + ".",
+        "",
+    ]
     for d in r.deviations:
         out += [f"> **deviation (daemon's verdict):** {d}", ""]
     for w in r.warnings:
         out += [f"> **warning:** {w}", ""]
-    out += ["### Path", "",
-            f"Servo delay estimated from the data: **{f['delay'] * 1e3:.1f} ms** ({f['delay_ticks']:.2f} cycles, "
-            f"1 − correlation {1 - f['delay_correlation']:.1e}); removed before comparing.", "",
-            "| error on the deposit | max mm | mean mm | p95 mm |", "|---|---:|---:|---:|",
-            f"| executed path vs fitted course | {_mm(f['path_error_max'], 4)} | {_mm(f['path_error_mean'], 4)} | "
-            f"{_mm(f['path_error_p95'], 4)} |",
-            f"| executed vs commanded TCP, delay removed | {_mm(f['tracking_error_max'], 4)} | "
-            f"{_mm(f['tracking_error_mean'], 4)} | {_mm(f['tracking_error_p95'], 4)} |",
-            f"| commanded path vs fitted course (planner) | {_mm(f['command_path_error_max'], 4)} | "
-            f"{_mm(f['command_path_error_mean'], 4)} | |",
-            f"| waypoints vs executed path ({f['waypoints']} waypoints) | {_mm(f['waypoint_error_max'], 4)} | "
-            f"{_mm(f['waypoint_error_mean'], 4)} | |",
-            f"| waypoints vs fitted course (smoothing) | {_mm(f['fit_error_max'], 4)} | {_mm(f['fit_error_mean'], 4)} | |",
-            f"| executed vs commanded TCP, delay not removed | {_mm(f['lag_error_max'], 3)} | | |", ""]
-    out += ["### Laydown speed", "",
-            "| | mm/s |", "|---|---:|",
-            f"| requested | {f['requested_speed'] * 1e3:.2f} |", f"| planned | {f['planned_speed'] * 1e3:.2f} |",
-            f"| commanded (mean) | {f['commanded_speed_mean'] * 1e3:.3f} |",
-            f"| measured (Kalman, mean / min / max) | {f['measured_speed_mean'] * 1e3:.3f} / "
-            f"{f['measured_speed_min'] * 1e3:.3f} / {f['measured_speed_max'] * 1e3:.3f} |",
-            f"| error max / mean / bias | {f['speed_error_max'] * 1e3:.3f} / {f['speed_error_mean'] * 1e3:.3f} / "
-            f"{f['speed_error_bias'] * 1e3:+.3f} |",
-            f"| error max / mean without RSI events ({_pct(f['quiet_share'])} of the deposit) | "
-            f"{f['speed_error_max_quiet'] * 1e3:.3f} / {f['speed_error_mean_quiet'] * 1e3:.3f} |", "",
-            f"Deposit length within ±1 %: **{_pct(f['speed_within_1pct'])}**, within ±0.5 %: "
-            f"**{_pct(f['speed_within_05pct'])}** (without RSI events: {_pct(f['speed_within_1pct_quiet'])} / "
-            f"{_pct(f['speed_within_05pct_quiet'])}).", ""]
+    out += [
+        "### Path",
+        "",
+        f"Servo delay estimated from the data: **{f['delay'] * 1e3:.1f} ms** ({f['delay_ticks']:.2f} cycles, "
+        f"1 − correlation {1 - f['delay_correlation']:.1e}); removed before comparing.",
+        "",
+        "| error on the deposit | max mm | mean mm | p95 mm |",
+        "|---|---:|---:|---:|",
+        f"| executed path vs fitted course | {_mm(f['path_error_max'], 4)} | {_mm(f['path_error_mean'], 4)} | "
+        f"{_mm(f['path_error_p95'], 4)} |",
+        f"| executed vs commanded TCP, delay removed | {_mm(f['tracking_error_max'], 4)} | "
+        f"{_mm(f['tracking_error_mean'], 4)} | {_mm(f['tracking_error_p95'], 4)} |",
+        f"| commanded path vs fitted course (planner) | {_mm(f['command_path_error_max'], 4)} | "
+        f"{_mm(f['command_path_error_mean'], 4)} | |",
+        f"| waypoints vs executed path ({f['waypoints']} waypoints) | {_mm(f['waypoint_error_max'], 4)} | "
+        f"{_mm(f['waypoint_error_mean'], 4)} | |",
+        f"| waypoints vs fitted course (smoothing) | {_mm(f['fit_error_max'], 4)} | {_mm(f['fit_error_mean'], 4)} | |",
+        f"| executed vs commanded TCP, delay not removed | {_mm(f['lag_error_max'], 3)} | | |",
+        "",
+    ]
+    out += [
+        "### Laydown speed",
+        "",
+        "| | mm/s |",
+        "|---|---:|",
+        f"| requested | {f['requested_speed'] * 1e3:.2f} |",
+        f"| planned | {f['planned_speed'] * 1e3:.2f} |",
+        f"| commanded (mean) | {f['commanded_speed_mean'] * 1e3:.3f} |",
+        f"| measured (Kalman, mean / min / max) | {f['measured_speed_mean'] * 1e3:.3f} / "
+        f"{f['measured_speed_min'] * 1e3:.3f} / {f['measured_speed_max'] * 1e3:.3f} |",
+        f"| error max / mean / bias | {f['speed_error_max'] * 1e3:.3f} / {f['speed_error_mean'] * 1e3:.3f} / "
+        f"{f['speed_error_bias'] * 1e3:+.3f} |",
+        f"| error max / mean without RSI events ({_pct(f['quiet_share'])} of the deposit) | "
+        f"{f['speed_error_max_quiet'] * 1e3:.3f} / {f['speed_error_mean_quiet'] * 1e3:.3f} |",
+        "",
+        f"Deposit length within ±1 %: **{_pct(f['speed_within_1pct'])}**, within ±0.5 %: "
+        f"**{_pct(f['speed_within_05pct'])}** (without RSI events: {_pct(f['speed_within_1pct_quiet'])} / "
+        f"{_pct(f['speed_within_05pct_quiet'])}).",
+        "",
+    ]
     pk, pq = f["peak_pct"], f["peak_pct_quiet"]
-    out += ["### Joints", "",
-            f"Speed limited by: {f['speed_limited_by'] or 'nothing (requested speed reached)'}; highest planned "
-            f"usage {f['limiting_joint_plan']}; highest measured usage {f['limiting_joint_actual']} "
-            f"({f['limiting_usage_actual']:.1f} %). Request: the planned trajectory; command: what the daemon "
-            f"sent; actual: the Kalman-smoothed feedback (its jerk is the difference of filtered accelerations of "
-            f"0.0001° steps, noise-dominated). Command and actual outside the stretches disturbed by RSI events.", "",
-            "| peak % of limit | " + " | ".join(AXES) + " |", "|---|" + "---:|" * 6]
+    out += [
+        "### Joints",
+        "",
+        f"Speed limited by: {f['speed_limited_by'] or 'nothing (requested speed reached)'}; highest planned "
+        f"usage {f['limiting_joint_plan']}; highest measured usage {f['limiting_joint_actual']} "
+        f"({f['limiting_usage_actual']:.1f} %). Request: the planned trajectory; command: what the daemon "
+        f"sent; actual: the Kalman-smoothed feedback (its jerk is the difference of filtered accelerations of "
+        f"0.0001° steps, noise-dominated). Command and actual outside the stretches disturbed by RSI events.",
+        "",
+        "| peak % of limit | " + " | ".join(AXES) + " |",
+        "|---|" + "---:|" * 6,
+    ]
     for src in ("request", "command", "actual"):
         for k in KINDS:
             out.append(f"| {src} {k} | " + " | ".join(f"{x:.1f}" for x in pq[src][k]) + " |")
-    worse = [(src, k, j, pk[src][k][j]) for src in ("command", "actual") for k in KINDS for j in range(6)
-             if pk[src][k][j] > pq[src][k][j] + 0.05]
+    worse = [
+        (src, k, j, pk[src][k][j])
+        for src in ("command", "actual")
+        for k in KINDS
+        for j in range(6)
+        if pk[src][k][j] > pq[src][k][j] + 0.05
+    ]
     if worse:
         src, k, j, v = max(worse, key=lambda x: x[3])
-        out += ["", f"With the RSI events included the {src} reaches {v:.0f} % of the {AXES[j]} {k} limit "
-                    f"(a held command after a lost or late packet is a step in velocity)."]
-    out += ["", "### RSI", "",
-            "| p50 µs | p90 µs | p99 µs | p99.9 µs | max µs | late replies | samples resent (robot Delay) | "
-            "IPOC gaps | lost packets | max Delay |",
-            "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
-            f"| {f['latency_p50_us']:.0f} | {f['latency_p90_us']:.0f} | {f['latency_p99_us']:.0f} | "
-            f"{f['latency_p999_us']:.0f} | {f['latency_max_us']:.0f} | {f['late_replies']} | {f['resent_samples']} | "
-            f"{f['ipoc_gaps']} | {f['lost_packets']} | {f['max_delay']} |", "",
-            "### Laser", "",
-            f"Energy per length at the TCP (planned power against the power the measured speed needs): error max "
-            f"{_pct(f['energy_error_max'], 2)}, mean {_pct(f['energy_error_mean'], 3)}, within ±1 % on "
-            f"{_pct(f['energy_within_1pct'])} of the deposit. The laser command leads the TCP by "
-            f"{f['laser_lead'] * 1e3:.2f} mm (servo delay × speed): the last {f['laser_lead'] * 1e3:.2f} mm of the "
-            f"course get no laser unless the laser is delayed by the servo delay.", ""]
+        out += [
+            "",
+            f"With the RSI events included the {src} reaches {v:.0f} % of the {AXES[j]} {k} limit "
+            f"(a held command after a lost or late packet is a step in velocity).",
+        ]
+    out += [
+        "",
+        "### RSI",
+        "",
+        "| p50 µs | p90 µs | p99 µs | p99.9 µs | max µs | late replies | samples resent (robot Delay) | "
+        "IPOC gaps | lost packets | max Delay |",
+        "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        f"| {f['latency_p50_us']:.0f} | {f['latency_p90_us']:.0f} | {f['latency_p99_us']:.0f} | "
+        f"{f['latency_p999_us']:.0f} | {f['latency_max_us']:.0f} | {f['late_replies']} | {f['resent_samples']} | "
+        f"{f['ipoc_gaps']} | {f['lost_packets']} | {f['max_delay']} |",
+        "",
+        "### Laser",
+        "",
+        f"Energy per length at the TCP (planned power against the power the measured speed needs): error max "
+        f"{_pct(f['energy_error_max'], 2)}, mean {_pct(f['energy_error_mean'], 3)}, within ±1 % on "
+        f"{_pct(f['energy_within_1pct'])} of the deposit. The laser command leads the TCP by "
+        f"{f['laser_lead'] * 1e3:.2f} mm (servo delay × speed): the last {f['laser_lead'] * 1e3:.2f} mm of the "
+        f"course get no laser unless the laser is delayed by the servo delay.",
+        "",
+    ]
     if imgs:
         names = list(imgs)
         for i in range(0, len(names), 2):
-            pair = names[i:i + 2]
-            out += ["| " + " | ".join(k.replace("_", " ") for k in pair) + " |", "|" + "---|" * len(pair),
-                    "| " + " | ".join(f"![{k}]({imgs[k]})" for k in pair) + " |", ""]
+            pair = names[i : i + 2]
+            out += [
+                "| " + " | ".join(k.replace("_", " ") for k in pair) + " |",
+                "|" + "---|" * len(pair),
+                "| " + " | ".join(f"![{k}]({imgs[k]})" for k in pair) + " |",
+                "",
+            ]
     return out

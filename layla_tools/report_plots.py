@@ -27,8 +27,7 @@ def _figure(w: float, h: float, rows: int = 1, cols: int = 1, margins: dict | No
     fig = Figure(figsize=(w, h), dpi=DPI)
     FigureCanvasAgg(fig)
     axes = fig.subplots(rows, cols, squeeze=False, **kw)
-    m = {"left": 0.8 / w, "right": 1 - 0.3 / w, "bottom": 0.55 / h, "top": 1 - 0.4 / h, "hspace": 0.25,
-         "wspace": 0.2}
+    m = {"left": 0.8 / w, "right": 1 - 0.3 / w, "bottom": 0.55 / h, "top": 1 - 0.4 / h, "hspace": 0.25, "wspace": 0.2}
     m.update(margins or {})
     fig.subplots_adjust(**m)
     return fig, axes
@@ -91,15 +90,19 @@ def plot_top(r: CourseReport, path: Path) -> Path:
         k = _nice(0.04 * extent / max(float(np.nanmax(dev)), 1e-9))
         if k > 1:
             ex = pc + k * d
-            ax.plot(ex[:, 0], ex[:, 1], "-", color=C_CMD, lw=0.7, alpha=0.8,
-                    label=f"executed, cross-track deviation ×{k:g}")
+            ax.plot(
+                ex[:, 0], ex[:, 1], "-", color=C_CMD, lw=0.7, alpha=0.8, label=f"executed, cross-track deviation ×{k:g}"
+            )
         ax.plot(pa[0, 0], pa[0, 1], ">", color="k", ms=6, label="deposit start")
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_xlabel("x (mm, laminate frame)")
     ax.set_ylabel("y (mm)")
     f = r.figures
-    ax.set_title(f"{_title(r)} — top view; path error mean {f['path_error_mean'] * 1e3:.4f} mm, "
-                 f"max {f['path_error_max'] * 1e3:.4f} mm", fontsize=9)
+    ax.set_title(
+        f"{_title(r)} — top view; path error mean {f['path_error_mean'] * 1e3:.4f} mm, "
+        f"max {f['path_error_max'] * 1e3:.4f} mm",
+        fontsize=9,
+    )
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8, loc="best")
     return _save(fig, path)
@@ -115,16 +118,33 @@ def plot_path_error(r: CourseReport, path: Path) -> Path:
     dep = s["deposit"]
     _events(ax, r, s["s"], 1e3)
     ax.plot(x[dep], s["path_error"][dep] * 1e3, "-", color=C_ACT, lw=0.9, label="executed vs fitted course")
-    ax.plot(x[dep], s["tracking_error"][dep] * 1e3, "-", color=C_CMD, lw=0.7, alpha=0.8,
-            label=f"executed vs commanded, {f['delay'] * 1e3:.1f} ms delay removed")
+    ax.plot(
+        x[dep],
+        s["tracking_error"][dep] * 1e3,
+        "-",
+        color=C_CMD,
+        lw=0.7,
+        alpha=0.8,
+        label=f"executed vs commanded, {f['delay'] * 1e3:.1f} ms delay removed",
+    )
     ax.plot(x[dep], s["command_path_error"][dep] * 1e3, "-", color=C_PLAN, lw=0.7, label="commanded vs fitted course")
     if len(s["waypoint_s"]):
-        ax.plot(s["waypoint_s"] * 1e3, s["waypoint_error"] * 1e3, "o", ms=3, mfc="none", color=C_WP,
-                label="waypoints vs executed path")
+        ax.plot(
+            s["waypoint_s"] * 1e3,
+            s["waypoint_error"] * 1e3,
+            "o",
+            ms=3,
+            mfc="none",
+            color=C_WP,
+            label="waypoints vs executed path",
+        )
     ax.set_xlabel("arc length (mm)")
     ax.set_ylabel("error (mm)")
-    ax.set_title(f"{_title(r)} — path error on the deposit: max {f['path_error_max'] * 1e3:.4f}, mean "
-                 f"{f['path_error_mean'] * 1e3:.4f}, p95 {f['path_error_p95'] * 1e3:.4f} mm", fontsize=9)
+    ax.set_title(
+        f"{_title(r)} — path error on the deposit: max {f['path_error_max'] * 1e3:.4f}, mean "
+        f"{f['path_error_mean'] * 1e3:.4f}, p95 {f['path_error_p95'] * 1e3:.4f} mm",
+        fontsize=9,
+    )
     top = np.nanmax(np.concatenate([s["path_error"][dep], s["waypoint_error"], [1e-6]])) * 1e3
     tr = s["tracking_error"][dep]
     if np.isfinite(tr).any():
@@ -154,8 +174,11 @@ def plot_speed(r: CourseReport, path: Path) -> Path:
     if np.isfinite(vm).any():
         lo, hi = np.nanpercentile(vm * 1e3, [0.5, 99.5])
         ax.set_ylim(min(lo, v * 0.985) - 0.2, max(hi, v * 1.015) + 0.2)
-    ax.set_title(f"{_title(r)} — laydown speed: within ±1 % on {f['speed_within_1pct'] * 100:.1f} %, ±0.5 % on "
-                 f"{f['speed_within_05pct'] * 100:.1f} % of the deposit", fontsize=9)
+    ax.set_title(
+        f"{_title(r)} — laydown speed: within ±1 % on {f['speed_within_1pct'] * 100:.1f} %, ±0.5 % on "
+        f"{f['speed_within_05pct'] * 100:.1f} % of the deposit",
+        fontsize=9,
+    )
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8, loc="lower right", ncol=5)
     ax = axs[1, 0]
@@ -165,9 +188,11 @@ def plot_speed(r: CourseReport, path: Path) -> Path:
     ax.plot(x[dep], s["speed_error"][dep] * 1e3, "-", color=C_ACT, lw=0.8, label="measured − planned")
     ax.set_xlabel("arc length (mm)")
     ax.set_ylabel("speed error (mm/s)")
-    ax.set_title(f"error max {f['speed_error_max'] * 1e3:.2f} mm/s, mean {f['speed_error_mean'] * 1e3:.3f} mm/s "
-                 f"(without RSI events: max {f['speed_error_max_quiet'] * 1e3:.2f} mm/s); bands ±0.5 % and ±1 %",
-                 fontsize=9)
+    ax.set_title(
+        f"error max {f['speed_error_max'] * 1e3:.2f} mm/s, mean {f['speed_error_mean'] * 1e3:.3f} mm/s "
+        f"(without RSI events: max {f['speed_error_max_quiet'] * 1e3:.2f} mm/s); bands ±0.5 % and ±1 %",
+        fontsize=9,
+    )
     ax.grid(alpha=0.3)
     return _save(fig, path)
 
@@ -181,11 +206,19 @@ def plot_laser(r: CourseReport, path: Path) -> Path:
     dep = s["deposit"]
     ax = axs[0, 0]
     ax.plot(x[dep], s["laser"][dep], "-", color=C_PLAN, lw=1.0, label="laser power at the TCP (as streamed)")
-    ax.plot(x[dep], s["laser_implied"][dep], "-", color=C_ACT, lw=0.8,
-            label="power for the design line energy at the measured speed")
+    ax.plot(
+        x[dep],
+        s["laser_implied"][dep],
+        "-",
+        color=C_ACT,
+        lw=0.8,
+        label="power for the design line energy at the measured speed",
+    )
     ax.set_ylabel("power (fraction of nominal)")
-    ax.set_title(f"{_title(r)} — laser (constant line energy); the laser leads the TCP by "
-                 f"{f['laser_lead'] * 1e3:.2f} mm", fontsize=9)
+    ax.set_title(
+        f"{_title(r)} — laser (constant line energy); the laser leads the TCP by {f['laser_lead'] * 1e3:.2f} mm",
+        fontsize=9,
+    )
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8, loc="lower center")
     ax = axs[1, 0]
@@ -199,9 +232,11 @@ def plot_laser(r: CourseReport, path: Path) -> Path:
         lo, hi = np.percentile(fin, [1, 99])
         pad = max(hi - lo, 0.5) * 0.3
         ax.set_ylim(lo - pad, hi + pad)
-    ax.set_title(f"energy per length error (interior) max {f['energy_error_max'] * 100:.2f} %, mean "
-                 f"{f['energy_error_mean'] * 100:.3f} %; the end {f['laser_lead'] * 1e3:.2f} mm gets no laser",
-                 fontsize=9)
+    ax.set_title(
+        f"energy per length error (interior) max {f['energy_error_max'] * 100:.2f} %, mean "
+        f"{f['energy_error_mean'] * 100:.3f} %; the end {f['laser_lead'] * 1e3:.2f} mm gets no laser",
+        fontsize=9,
+    )
     ax.grid(alpha=0.3)
     return _save(fig, path)
 
@@ -209,11 +244,26 @@ def plot_laser(r: CourseReport, path: Path) -> Path:
 def plot_joints(r: CourseReport, path: Path, kind: str) -> Path:
     """A1–A6 request / command / actual: ``kind`` position | velocity | acceleration."""
     s = r.series
-    key, unit, lim = {"position": ("q", "°", None), "velocity": ("qd", "°/s", "vel_max"),
-                      "acceleration": ("qdd", "°/s²", "acc_max")}[kind]
-    fig, axs = _figure(12, 8.5, 3, 2, sharex=True,
-                       margins={"left": 0.06, "right": 0.93 if kind == "position" else 0.98, "top": 0.9,
-                                "bottom": 0.06, "hspace": 0.42, "wspace": 0.28 if kind == "position" else 0.16})
+    key, unit, lim = {
+        "position": ("q", "°", None),
+        "velocity": ("qd", "°/s", "vel_max"),
+        "acceleration": ("qdd", "°/s²", "acc_max"),
+    }[kind]
+    fig, axs = _figure(
+        12,
+        8.5,
+        3,
+        2,
+        sharex=True,
+        margins={
+            "left": 0.06,
+            "right": 0.93 if kind == "position" else 0.98,
+            "top": 0.9,
+            "bottom": 0.06,
+            "hspace": 0.42,
+            "wspace": 0.28 if kind == "position" else 0.16,
+        },
+    )
     t = s["t"]
     pk = r.figures["peak_pct_quiet"]
     for j in range(6):
@@ -244,8 +294,10 @@ def plot_joints(r: CourseReport, path: Path, kind: str) -> Path:
                 ymax = max(ymax, L)
             ax.set_ylim(-1.15 * ymax, 1.15 * ymax)
             spike = float(np.abs(np.degrees(s[f"{key}_cmd"][:, j])).max())
-            title += (f" — peak {pk['request'][kind][j]:.0f} % planned, {pk['actual'][kind][j]:.0f} % actual "
-                      f"of {L:.0f} {unit}")
+            title += (
+                f" — peak {pk['request'][kind][j]:.0f} % planned, {pk['actual'][kind][j]:.0f} % actual "
+                f"of {L:.0f} {unit}"
+            )
             if spike > 1.15 * ymax:
                 title += f"\ncommand spikes at RSI events up to {spike:.0f} {unit} (clipped)"
         ax.set_title(title, fontsize=9)
@@ -255,8 +307,9 @@ def plot_joints(r: CourseReport, path: Path, kind: str) -> Path:
             ax.legend(fontsize=7, loc="best")
     for ax in axs[-1]:
         ax.set_xlabel("time (s)")
-    fig.suptitle(f"{_title(r)} — joint {kind}; the actual lags by {r.figures['delay'] * 1e3:.1f} ms", fontsize=10,
-                 y=0.985)
+    fig.suptitle(
+        f"{_title(r)} — joint {kind}; the actual lags by {r.figures['delay'] * 1e3:.1f} ms", fontsize=10, y=0.985
+    )
     return _save(fig, path)
 
 
@@ -271,8 +324,11 @@ def plot_latency(latency_us: np.ndarray, cycle_us: float, path: Path, title: str
         bins = np.arange(0.0, top + 50.0, 50.0)
         ax.hist(x, bins=bins, color=C_PLAN, log=True)
         p50, p99 = np.percentile(x, [50, 99])
-        for v, lab, c in ((p50, f"p50 {p50:.0f} µs", "k"), (p99, f"p99 {p99:.0f} µs", C_CMD),
-                          (cycle_us, f"cycle {cycle_us:.0f} µs (late above)", C_WP)):
+        for v, lab, c in (
+            (p50, f"p50 {p50:.0f} µs", "k"),
+            (p99, f"p99 {p99:.0f} µs", C_CMD),
+            (cycle_us, f"cycle {cycle_us:.0f} µs (late above)", C_WP),
+        ):
             ax.axvline(v, color=c, lw=1, ls="--", label=lab)
         late = int(np.sum(x > cycle_us))
         ax.set_title(f"{title} — reply latency, {x.size} packets, {late} late", fontsize=9)

@@ -38,8 +38,11 @@ class ConfirmAbort(ModalScreen[bool]):
     """
 
     def compose(self) -> ComposeResult:
-        yield Static("[b]Abort?[/b] The course stops now (decelerating along it, laser off) and is "
-                     "marked interrupted.\n\n[b]y[/b] abort   [b]n[/b] / Esc keep laying", id="question")
+        yield Static(
+            "[b]Abort?[/b] The course stops now (decelerating along it, laser off) and is "
+            "marked interrupted.\n\n[b]y[/b] abort   [b]n[/b] / Esc keep laying",
+            id="question",
+        )
 
     def action_answer(self, yes: bool) -> None:
         self.dismiss(yes)
@@ -62,12 +65,23 @@ class StatusApp(App):
     #queue { height: 8; }
     #events { height: 1fr; min-height: 3; }
     """
-    BINDINGS = [Binding("p", "send('pause')", "pause"), Binding("r", "send('resume')", "resume"),
-                Binding("a", "abort", "abort…"), Binding("q", "quit", "quit"),
-                Binding("ctrl+c", "quit", show=False, priority=True)]  # leave as every `layla` command does
+    BINDINGS = [
+        Binding("p", "send('pause')", "pause"),
+        Binding("r", "send('resume')", "resume"),
+        Binding("a", "abort", "abort…"),
+        Binding("q", "quit", "quit"),
+        Binding("ctrl+c", "quit", show=False, priority=True),
+    ]  # leave as every `layla` command does
 
-    def __init__(self, source, commands=None, *, silent_after: float = V.SILENT_AFTER,
-                 clock: Callable[[], float] = time.monotonic, duration: float | None = None) -> None:
+    def __init__(
+        self,
+        source,
+        commands=None,
+        *,
+        silent_after: float = V.SILENT_AFTER,
+        clock: Callable[[], float] = time.monotonic,
+        duration: float | None = None,
+    ) -> None:
         super().__init__()
         self.source, self.commands, self.silent_after, self.clock = source, commands, silent_after, clock
         self.duration = duration
@@ -137,7 +151,9 @@ class StatusApp(App):
         queue = q("#queue")
         queue.border_title = V.queue_title(st)
         # the panels' content heights (0 before the first layout: the defaults of 80×24)
-        q("#queue-text", Static).update(V.queue_table(st, rows=max(queue.size.height - 1, 1) if queue.size.height else 5))
+        q("#queue-text", Static).update(
+            V.queue_table(st, rows=max(queue.size.height - 1, 1) if queue.size.height else 5)
+        )
         events = q("#events")
         q("#events-text", Static).update(V.events_text(st, events.size.height or 3))
 

@@ -24,15 +24,22 @@ if TYPE_CHECKING:
 SILENT_AFTER = 2.0
 
 #: Job states that are a course's verdict, with their colours.
-VERDICT_STYLE = {"done": "green", "deviated": "yellow", "failed": "bold red", "interrupted": "red",
-                 "cancelled": "dim"}
-STATE_STYLE = {"course": "green", "transfer": "cyan", "idle": "white", "stopping": "yellow",
-               "disconnected": "red", "fault": "bold red", "paused": "yellow"}
+VERDICT_STYLE = {"done": "green", "deviated": "yellow", "failed": "bold red", "interrupted": "red", "cancelled": "dim"}
+STATE_STYLE = {
+    "course": "green",
+    "transfer": "cyan",
+    "idle": "white",
+    "stopping": "yellow",
+    "disconnected": "red",
+    "fault": "bold red",
+    "paused": "yellow",
+}
 #: The verbs the view sends (keys p, r, a).
 VERBS = ("pause", "resume", "abort")
 
 
 # --- age --------------------------------------------------------------------------------------
+
 
 def fmt_age(age: float) -> str:
     """``age`` (s) for people: ``0.4 s`` below 10 s, whole seconds below 2 min, then minutes."""
@@ -61,6 +68,7 @@ class Seen:
 
 # --- text of one status -------------------------------------------------------------------------
 
+
 def _counts(queue: dict[str, int]) -> str:
     return ", ".join(f"{k} {v}" for k, v in queue.items() if v) or "empty"
 
@@ -77,8 +85,9 @@ def header_text(seen: Seen, now: float, after: float = SILENT_AFTER, snapshot: b
         t.append(" no status received yet")
         return t
     t.append(f"cell {st.cell}  ", style="bold")
-    t.append(st.state + (" (paused)" if st.paused and st.state != "paused" else ""),
-             style=STATE_STYLE.get(st.state, "white"))
+    t.append(
+        st.state + (" (paused)" if st.paused and st.state != "paused" else ""), style=STATE_STYLE.get(st.state, "white")
+    )
     age = seen.age(now)
     if snapshot:
         t.append(f"   at {time.strftime('%H:%M:%S', time.localtime(st.time))}", style="dim")
@@ -109,8 +118,7 @@ def state_text(seen: Seen, now: float, after: float = SILENT_AFTER, last_command
     else:
         t.append(st.message)
     t.append("\n")
-    t.append("planner: " + ("unknown (daemon silent)" if silent else st.planner or "?"),
-             style="dim" if silent else "")
+    t.append("planner: " + ("unknown (daemon silent)" if silent else st.planner or "?"), style="dim" if silent else "")
     if last_command:
         t.append(f"   {last_command}", style="bold")
     return t
@@ -176,7 +184,7 @@ def _verdict(j) -> str:
     """A job's reason as shown in the queue: for a deviated course what deviated."""
     why = j.reason
     if j.state == "deviated" and why.startswith("done with deviations: "):
-        why = why[len("done with deviations: "):]
+        why = why[len("done with deviations: ") :]
     return why
 
 
@@ -197,10 +205,11 @@ def queue_table(st, rows: int = 4):
     final = [j for j in st.jobs if j.state in VERDICT_STYLE]
     live = [j for j in st.jobs if j.state not in VERDICT_STYLE]
     n_final = min(len(final), max(rows - len(live), (rows + 1) // 2))
-    shown = (final[-n_final:] if n_final else []) + live[:rows - n_final]
+    shown = (final[-n_final:] if n_final else []) + live[: rows - n_final]
     for j in shown:
-        t.add_row(str(j.id), f"L{j.layer} C{j.course}", Text(j.state, style=VERDICT_STYLE.get(j.state, "cyan")),
-                  _verdict(j))
+        t.add_row(
+            str(j.id), f"L{j.layer} C{j.course}", Text(j.state, style=VERDICT_STYLE.get(j.state, "cyan")), _verdict(j)
+        )
     return t
 
 
@@ -231,12 +240,16 @@ def status_line(st) -> str:
     cur = st.current
     parts = [f"{time.strftime('%H:%M:%S', time.localtime(st.time))} {st.state}{' (paused)' if st.paused else ''}"]
     if cur is not None:
-        parts.append(f"job {cur.job_id} L{cur.layer} C{cur.course} {cur.phase} {100 * course_fraction(cur):5.1f}%"
-                     + (f" {max(cur.time_left, 0.0):.1f} s left" if cur.time_left is not None else "")
-                     + f" v {cur.measured_speed * 1e3:6.1f}/{cur.planned_speed * 1e3:.1f} mm/s laser {100 * cur.laser:.0f}%")
+        parts.append(
+            f"job {cur.job_id} L{cur.layer} C{cur.course} {cur.phase} {100 * course_fraction(cur):5.1f}%"
+            + (f" {max(cur.time_left, 0.0):.1f} s left" if cur.time_left is not None else "")
+            + f" v {cur.measured_speed * 1e3:6.1f}/{cur.planned_speed * 1e3:.1f} mm/s laser {100 * cur.laser:.0f}%"
+        )
     r = st.rsi
-    parts.append(f"RSI {'ok' if r.connected else 'DOWN'} p99 {r.latency_p99_us:.0f} µs late {r.robot_late} "
-                 f"(daemon {r.late_replies}) gaps {r.ipoc_gaps} Delay {r.delay}")
+    parts.append(
+        f"RSI {'ok' if r.connected else 'DOWN'} p99 {r.latency_p99_us:.0f} µs late {r.robot_late} "
+        f"(daemon {r.late_replies}) gaps {r.ipoc_gaps} Delay {r.delay}"
+    )
     parts.append("queue " + _counts(st.queue))
     if st.fault:
         parts.append(f"FAULT{f' {st.fault_kind}' if st.fault_kind else ''}: {st.fault}")
@@ -251,11 +264,18 @@ def render(st):
     from rich.panel import Panel
 
     seen = Seen(st, 0.0)  # just received
-    return Group(header_text(seen, 0.0, snapshot=True), state_text(seen, 0.0), Panel(course_text(st), title="course"), rsi_text(seen, 0.0),
-                 Panel(queue_table(st, rows=8), title=queue_title(st)), Panel(events_text(st, 5), title="events"))
+    return Group(
+        header_text(seen, 0.0, snapshot=True),
+        state_text(seen, 0.0),
+        Panel(course_text(st), title="course"),
+        rsi_text(seen, 0.0),
+        Panel(queue_table(st, rows=8), title=queue_title(st)),
+        Panel(events_text(st, 5), title="events"),
+    )
 
 
 # --- where statuses come from ---------------------------------------------------------------------
+
 
 class StatusSource(Protocol):
     def next(self, timeout: float):
@@ -324,6 +344,7 @@ class BusStatusSource:
 
 # --- what the keys send -------------------------------------------------------------------------------
 
+
 class ClientCommands:
     """``pause``, ``resume``, ``abort`` as ``layla pause/resume/abort`` send them: a signed
     :class:`~layla_planner.messages.Command` through :func:`layla_tools.client.call`.
@@ -348,8 +369,14 @@ class ClientCommands:
 
 # --- plain lines -----------------------------------------------------------------------------------------
 
-def plain_lines(source, period: float = 1.0, duration: float | None = None, after: float = SILENT_AFTER,
-                clock: Callable[[], float] = time.monotonic) -> Iterator[str]:
+
+def plain_lines(
+    source,
+    period: float = 1.0,
+    duration: float | None = None,
+    after: float = SILENT_AFTER,
+    clock: Callable[[], float] = time.monotonic,
+) -> Iterator[str]:
     """One line every ``period`` s for ``duration`` s (None: until the caller stops): the latest
     status (:func:`status_line`) with its age, or ``DAEMON SILENT`` when it is older than ``after``."""
     seen = Seen()

@@ -37,13 +37,40 @@ from pathlib import Path
 import numpy as np
 
 from layla_planner.trajectory import PHASES
-from .viewer_scene import (STATE_COLORS, STATE_LEGEND, TRAIL_OFF_COLOR, CellView, CourseView, RobotView,
-                           Trail, polyline_segments, speed_colors)
-from .viewer_timeline import (PHASE_TEXT, SPEED_SCALE, Scenario, ViewerError, build_planned, build_record,
-                              lam_points, layer_courses, phase_paths, trail_segments)
+from .viewer_scene import (
+    STATE_COLORS,
+    STATE_LEGEND,
+    TRAIL_OFF_COLOR,
+    CellView,
+    CourseView,
+    RobotView,
+    Trail,
+    polyline_segments,
+    speed_colors,
+)
+from .viewer_timeline import (
+    PHASE_TEXT,
+    SPEED_SCALE,
+    Scenario,
+    ViewerError,
+    build_planned,
+    build_record,
+    lam_points,
+    layer_courses,
+    phase_paths,
+    trail_segments,
+)
 
-__all__ = ["ViewerApp", "Playback", "LiveFollower", "ViewerError", "require_viser", "build_planned",
-           "build_record", "VISER_REQUIREMENT"]
+__all__ = [
+    "ViewerApp",
+    "Playback",
+    "LiveFollower",
+    "ViewerError",
+    "require_viser",
+    "build_planned",
+    "build_record",
+    "VISER_REQUIREMENT",
+]
 
 #: The pip requirement of the viewer (not a dependency of the rest of LayLa).
 VISER_REQUIREMENT = "viser>=1.1.1"
@@ -56,8 +83,9 @@ def require_viser():
     try:
         import viser
     except ImportError as e:
-        raise ViewerError(f"layla view needs the Python package 'viser' ({e}); install it with "
-                          f"pip install '{VISER_REQUIREMENT}'") from None
+        raise ViewerError(
+            f"layla view needs the Python package 'viser' ({e}); install it with pip install '{VISER_REQUIREMENT}'"
+        ) from None
     return viser
 
 
@@ -190,23 +218,26 @@ def _quiet(on: bool):
 
 def _swatch(rgb) -> str:
     r, g, b = rgb
-    return (f'<span style="display:inline-block;width:0.8em;height:0.8em;margin:0 0.25em 0 0.6em;'
-            f'vertical-align:-0.05em;border:1px solid #888;background:rgb({r},{g},{b})"></span>')
+    return (
+        f'<span style="display:inline-block;width:0.8em;height:0.8em;margin:0 0.25em 0 0.6em;'
+        f'vertical-align:-0.05em;border:1px solid #888;background:rgb({r},{g},{b})"></span>'
+    )
 
 
 def _legend(v_scale: float) -> str:
     """HTML legend of the colours (inline styles only: nothing to fetch)."""
     from .viewer_scene import APPROACH_COLOR, LASER_ON_COLOR, RETRACT_COLOR, SPEED_CMAP
 
-    states = "".join(f"<span style='white-space:nowrap'>{_swatch(STATE_COLORS[s])}{s}</span> "
-                     for s in STATE_LEGEND)
+    states = "".join(f"<span style='white-space:nowrap'>{_swatch(STATE_COLORS[s])}{s}</span> " for s in STATE_LEGEND)
     grad = ", ".join(f"rgb({int(r)},{int(g)},{int(b)})" for r, g, b in SPEED_CMAP)
-    return (f"<div style='font-size:0.85em;line-height:1.7'><b>courses</b>{states}<br>"
-            f"<b>planned</b>{_swatch(APPROACH_COLOR)}approach {_swatch(RETRACT_COLOR)}retract<br>"
-            f"<b>trail</b> laydown speed 0 <span style='display:inline-block;width:7em;height:0.7em;"
-            f"vertical-align:-0.05em;background:linear-gradient(90deg, {grad})'></span> "
-            f"{v_scale * 1e3:.0f} mm/s{_swatch(TRAIL_OFF_COLOR)}laser off<br>"
-            f"<b>TCP</b>{_swatch(LASER_ON_COLOR)}laser on</div>")
+    return (
+        f"<div style='font-size:0.85em;line-height:1.7'><b>courses</b>{states}<br>"
+        f"<b>planned</b>{_swatch(APPROACH_COLOR)}approach {_swatch(RETRACT_COLOR)}retract<br>"
+        f"<b>trail</b> laydown speed 0 <span style='display:inline-block;width:7em;height:0.7em;"
+        f"vertical-align:-0.05em;background:linear-gradient(90deg, {grad})'></span> "
+        f"{v_scale * 1e3:.0f} mm/s{_swatch(TRAIL_OFF_COLOR)}laser off<br>"
+        f"<b>TCP</b>{_swatch(LASER_ON_COLOR)}laser on</div>"
+    )
 
 
 def short_reason(reason: str, n: int = 130) -> str:
@@ -214,7 +245,7 @@ def short_reason(reason: str, n: int = 130) -> str:
     text = reason.splitlines()[0] if reason else ""
     if re.match(r"layer -?\d+ course -?\d+: ", text):
         text = text.split(": ", 1)[1]
-    return text if len(text) <= n else text[:n - 1] + "…"
+    return text if len(text) <= n else text[: n - 1] + "…"
 
 
 class LayerChooser:
@@ -247,8 +278,9 @@ class LayerChooser:
 class Playback:
     """Plays a :class:`Scenario` (planned or recorded) with play/pause, seek, speed and loop."""
 
-    def __init__(self, app: ViewerApp, sc: Scenario, speed_factor: float = 1.0, loop: bool = True,
-                 playing: bool = True) -> None:
+    def __init__(
+        self, app: ViewerApp, sc: Scenario, speed_factor: float = 1.0, loop: bool = True, playing: bool = True
+    ) -> None:
         self.app, self.sc, self.tl = app, sc, sc.timeline
         self.factor = float(speed_factor)
         self.loop = loop
@@ -276,8 +308,9 @@ class Playback:
         with gui.add_folder("Playback"):
             self.b_play = gui.add_button("Pause" if self.playing else "Play")
             self.b_play.on_click(lambda _: self.toggle())
-            self.s_time = gui.add_slider("time (s)", min=0.0, max=max(round(self.tl.duration, 1), 0.1), step=0.1,
-                                         initial_value=0.0)
+            self.s_time = gui.add_slider(
+                "time (s)", min=0.0, max=max(round(self.tl.duration, 1), 0.1), step=0.1, initial_value=0.0
+            )
             self.s_time.on_update(self._on_slider)
             self.n_speed = gui.add_number("speed ×", initial_value=self.factor, min=0.05, max=200.0, step=0.05)
             self.n_speed.on_update(lambda ev: setattr(self, "factor", float(self.n_speed.value)))
@@ -379,8 +412,10 @@ class Playback:
         ph = int(tl.phase[k])
         if cur >= 0:
             it = self.sc.items[cur]
-            txt = (f"**{it.label}** {PHASE_TEXT[ph]} · s {tl.s[k] * 1e3:6.1f} / {it.length * 1e3:.1f} mm  \n"
-                   f"TCP {tl.speed[k] * 1e3:5.1f} mm/s · laser {'on' if tl.laser[k] > 0 else 'off'}")
+            txt = (
+                f"**{it.label}** {PHASE_TEXT[ph]} · s {tl.s[k] * 1e3:6.1f} / {it.length * 1e3:.1f} mm  \n"
+                f"TCP {tl.speed[k] * 1e3:5.1f} mm/s · laser {'on' if tl.laser[k] > 0 else 'off'}"
+            )
         else:
             txt = "transfer  \n&nbsp;"
         txt += f"  \nt {k * tl.dt:6.1f} / {tl.duration:.1f} s · ×{self.factor:g}"
@@ -430,8 +465,10 @@ class LiveFollower:
                     self._show_layer(idx.source, layer)
         self.session = bus.open_session(cell.zenoh, cell=cell.name, role="client")
         try:
-            self.subs = [self.session.declare_subscriber(self.keys.status, self._on_status),
-                         self.session.declare_subscriber(self.keys.trajectories, self._on_trajectory)]
+            self.subs = [
+                self.session.declare_subscriber(self.keys.status, self._on_status),
+                self.session.declare_subscriber(self.keys.trajectories, self._on_trajectory),
+            ]
         except Exception:
             bus.close_session(self.session)
             raise
@@ -470,8 +507,9 @@ class LiveFollower:
     def _poll_queue(self) -> None:
         while not self._closed.is_set():
             try:
-                reply = self.bus.call(self.session, self.keys.cmd("queue"), self._Empty(), self._CommandReply,
-                                      timeout=2.0)
+                reply = self.bus.call(
+                    self.session, self.keys.cmd("queue"), self._Empty(), self._CommandReply, timeout=2.0
+                )
                 self.inbox.append((time.monotonic(), reply.jobs))
             except Exception:  # daemon not (yet) there: the status stream still works
                 pass
@@ -586,8 +624,9 @@ class LiveFollower:
                 if prev is not None and prev[0] == cur.job_id:
                     off = cur.phase != "deposit" or prev[2] != "deposit"
                     c = TRAIL_OFF_COLOR if off else tuple(speed_colors([cur.measured_speed], self.v_scale)[0])
-                    self.app.trail.append(polyline_segments(np.stack((prev[1], p))),
-                                          np.broadcast_to(np.array(c, np.uint8), (1, 2, 3)))
+                    self.app.trail.append(
+                        polyline_segments(np.stack((prev[1], p))), np.broadcast_to(np.array(c, np.uint8), (1, 2, 3))
+                    )
                 self._trail_prev = (cur.job_id, p, cur.phase)
             else:
                 self._trail_prev = None
@@ -615,12 +654,16 @@ class LiveFollower:
         frac = 0.0
         if cur is not None:
             frac = min(max(cur.s / cur.length, 0.0), 1.0) if cur.length > 0 else 0.0
-            lines.append(f"job {cur.job_id}: **L{cur.layer} C{cur.course}** {cur.phase} · "
-                         f"s {cur.s * 1e3:.1f} / {cur.length * 1e3:.1f} mm")
+            lines.append(
+                f"job {cur.job_id}: **L{cur.layer} C{cur.course}** {cur.phase} · "
+                f"s {cur.s * 1e3:.1f} / {cur.length * 1e3:.1f} mm"
+            )
             lines.append(f"speed {cur.measured_speed * 1e3:.1f} / {cur.planned_speed * 1e3:.1f} mm/s")
         r = st.rsi
-        lines.append(f"RSI {'ok' if r.connected else '**DOWN**'} · p99 {r.latency_p99_us:.0f} µs · "
-                     f"late {r.robot_late} as the robot counted (daemon {r.late_replies}) · gaps {r.ipoc_gaps}")
+        lines.append(
+            f"RSI {'ok' if r.connected else '**DOWN**'} · p99 {r.latency_p99_us:.0f} µs · "
+            f"late {r.robot_late} as the robot counted (daemon {r.late_replies}) · gaps {r.ipoc_gaps}"
+        )
         q = st.queue
         lines.append("queue: " + (", ".join(f"{k} {v}" for k, v in q.items() if v) or "empty"))
         if st.fault:

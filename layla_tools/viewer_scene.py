@@ -193,8 +193,9 @@ def parse_urdf(path: str | Path) -> UrdfLinks:
                 elif mat.get("name") in materials:
                     color = materials[mat.get("name")]
             if geo.tag == "cylinder":
-                vis.append(Visual(_origin(v), "cylinder", (float(geo.get("radius")), float(geo.get("length"))),
-                                  color=color))
+                vis.append(
+                    Visual(_origin(v), "cylinder", (float(geo.get("radius")), float(geo.get("length"))), color=color)
+                )
             elif geo.tag == "box":
                 vis.append(Visual(_origin(v), "box", tuple(float(x) for x in geo.get("size").split()), color=color))
             elif geo.tag == "sphere":
@@ -254,13 +255,21 @@ class RobotView:
             x = np.cross([0.0, 1.0, 0.0], z) if abs(z[1]) < 0.9 else np.cross([1.0, 0.0, 0.0], z)
             x /= np.linalg.norm(x)
             R = np.column_stack((x, np.cross(z, x), z))
-            scene.add_cylinder(f"{name}/tool0/tool", radius=0.045, height=length, color=TOOL_COLOR,
-                               wxyz=rotation_wxyz(R), position=d / 2)
+            scene.add_cylinder(
+                f"{name}/tool0/tool",
+                radius=0.045,
+                height=length,
+                color=TOOL_COLOR,
+                wxyz=rotation_wxyz(R),
+                position=d / 2,
+            )
         wxyz, xyz = pose(tcp)
-        self.tcp_frame = scene.add_frame(f"{name}/tool0/tcp", axes_length=0.12, axes_radius=0.006,
-                                         wxyz=wxyz, position=xyz)
-        self.laser = scene.add_icosphere(f"{name}/tool0/tcp/laser", radius=0.012, color=LASER_OFF_COLOR,
-                                         subdivisions=2, cast_shadow=False)
+        self.tcp_frame = scene.add_frame(
+            f"{name}/tool0/tcp", axes_length=0.12, axes_radius=0.006, wxyz=wxyz, position=xyz
+        )
+        self.laser = scene.add_icosphere(
+            f"{name}/tool0/tcp/laser", radius=0.012, color=LASER_OFF_COLOR, subdivisions=2, cast_shadow=False
+        )
         self._laser_on: bool | None = None
         self.q: np.ndarray | None = None
 
@@ -282,8 +291,14 @@ class RobotView:
             import trimesh  # a dependency of viser
 
             mesh = trimesh.load(path, force="mesh")
-            scene.add_mesh_simple(node, np.asarray(mesh.vertices) * np.asarray(v.size), np.asarray(mesh.faces),
-                                  color=color, wxyz=wxyz, position=xyz)
+            scene.add_mesh_simple(
+                node,
+                np.asarray(mesh.vertices) * np.asarray(v.size),
+                np.asarray(mesh.faces),
+                color=color,
+                wxyz=wxyz,
+                position=xyz,
+            )
 
     def link_poses(self, q: np.ndarray) -> dict[str, np.ndarray]:
         """World (robot base) pose of every link for joints ``q`` (6,), rad."""
@@ -326,8 +341,9 @@ class CellView:
         # plain lights, no image-based lighting: the page renders at once even without a GPU
         # (cell PCs, remote desktops); viser's default directional lights cast the shadows
         scene.configure_environment_map(None)
-        scene.add_light_hemisphere("/lights/sky", sky_color=(255, 255, 255), ground_color=(110, 110, 120),
-                                   intensity=2.0)
+        scene.add_light_hemisphere(
+            "/lights/sky", sky_color=(255, 255, 255), ground_color=(110, 110, 120), intensity=2.0
+        )
         scene.add_grid("/floor", width=8.0, height=8.0, cell_size=0.25, section_size=1.0, plane="xy")
         wxyz, xyz = pose(self.base_T_lam)
         self.laminate = scene.add_frame("/laminate", axes_length=0.2, axes_radius=0.006, wxyz=wxyz, position=xyz)
@@ -358,8 +374,12 @@ class CellView:
         top = float(world[:, 2].min())
         if top > 0.05:
             a, b = world[:, :2].min(axis=0), world[:, :2].max(axis=0)
-            self.scene.add_box("/table", color=TABLE_COLOR, dimensions=(float(b[0] - a[0]), float(b[1] - a[1]), top),
-                               position=(float(a[0] + b[0]) / 2, float(a[1] + b[1]) / 2, top / 2))
+            self.scene.add_box(
+                "/table",
+                color=TABLE_COLOR,
+                dimensions=(float(b[0] - a[0]), float(b[1] - a[1]), top),
+                position=(float(a[0] + b[0]) / 2, float(a[1] + b[1]) / 2, top / 2),
+            )
 
 
 class CourseView:
@@ -425,8 +445,9 @@ class CourseView:
             return
         self.points[key] = np.asarray(points, float)
         self.states[key] = state
-        self.lines[key] = self.scene.add_line_segments(self.node(key), seg, self._colors(len(seg), state),
-                                                       thickness=COURSE_THICKNESS)
+        self.lines[key] = self.scene.add_line_segments(
+            self.node(key), seg, self._colors(len(seg), state), thickness=COURSE_THICKNESS
+        )
 
     @staticmethod
     def _colors(n: int, state: str) -> np.ndarray:
@@ -489,10 +510,12 @@ class Trail:
             cap = max(1024, 2 * (self.n_total + k))
             s2 = np.zeros((cap, 2, 3), np.float32)
             c2 = np.zeros((cap, 2, 3), np.uint8)
-            s2[:self.n_total], c2[:self.n_total] = self.seg[:self.n_total], self.col[:self.n_total]
+            s2[: self.n_total], c2[: self.n_total] = self.seg[: self.n_total], self.col[: self.n_total]
             self.seg, self.col, self._n_alloc = s2, c2, cap
-        self.seg[self.n_total:self.n_total + k] = np.asarray(seg, np.float32) + np.array([0, 0, TRAIL_LIFT], np.float32)
-        self.col[self.n_total:self.n_total + k] = col
+        self.seg[self.n_total : self.n_total + k] = np.asarray(seg, np.float32) + np.array(
+            [0, 0, TRAIL_LIFT], np.float32
+        )
+        self.col[self.n_total : self.n_total + k] = col
         self.n_total += k
         self.show(self.n_total)
 
@@ -517,8 +540,13 @@ class Trail:
             if c < len(self._chunks) and self._chunks[c][1] == want:
                 continue
             a = c * C
-            h = self.scene.add_line_segments(f"{self.name}/{c}", self.seg[a:a + want], self.col[a:a + want],
-                                             thickness=TRAIL_THICKNESS, visible=self.visible)
+            h = self.scene.add_line_segments(
+                f"{self.name}/{c}",
+                self.seg[a : a + want],
+                self.col[a : a + want],
+                thickness=TRAIL_THICKNESS,
+                visible=self.visible,
+            )
             if c < len(self._chunks):
                 self._chunks[c] = (h, want)
             else:

@@ -23,7 +23,7 @@ TRAIL_STRIDE = 2
 """Trail samples every this many 4 ms ticks in playback."""
 #: Phase codes and names of a :class:`Timeline`: the stream's (approach, deposit, retract,
 #: then the transfers between courses).
-PHASE_TEXT = PHASE_NAMES[:TRANSFER + 1]
+PHASE_TEXT = PHASE_NAMES[: TRANSFER + 1]
 SPEED_SCALE = 1.25
 """The trail's colour scale reaches this multiple of the requested laydown speed."""
 
@@ -100,8 +100,15 @@ class TimelineBuilder:
         self.q_last: np.ndarray | None = None
 
     def _append(self, q, phase, laser, item, s) -> None:
-        self.parts.append((np.asarray(q, float), np.asarray(phase, np.uint8), np.asarray(laser, float),
-                           np.full(len(q), item, np.int32), np.asarray(s, float)))
+        self.parts.append(
+            (
+                np.asarray(q, float),
+                np.asarray(phase, np.uint8),
+                np.asarray(laser, float),
+                np.full(len(q), item, np.int32),
+                np.asarray(s, float),
+            )
+        )
         self.n += len(q)
         self.q_last = np.asarray(q[-1], float)
 
@@ -141,7 +148,7 @@ class TimelineBuilder:
         tl = Timeline(self.dt, q, phase, laser, item, s)
         pos = np.empty((tl.n, 3))
         for a in range(0, tl.n, 20000):  # chunks: joint_frames holds (K, 6, 4, 4)
-            pos[a:a + 20000] = fk_tcp(self.robot, q[a:a + 20000], tcp)[:, :3, 3]
+            pos[a : a + 20000] = fk_tcp(self.robot, q[a : a + 20000], tcp)[:, :3, 3]
         tl.tcp = pos
         v = np.linalg.norm(np.gradient(pos, self.dt, axis=0), axis=1) if tl.n > 1 else np.zeros(tl.n)
         if smooth > 1 and tl.n > smooth:
@@ -232,8 +239,14 @@ def layer_courses(index, layers) -> dict[tuple, np.ndarray]:
     return out
 
 
-def build_planned(cell, laminate: str | Path, layer: int | list[int] | None = None, courses: list[int] | None = None,
-                  speed: float | None = None, max_deviation: float | None = None) -> Scenario:
+def build_planned(
+    cell,
+    laminate: str | Path,
+    layer: int | list[int] | None = None,
+    courses: list[int] | None = None,
+    speed: float | None = None,
+    max_deviation: float | None = None,
+) -> Scenario:
     """Plan the selected courses of ``laminate`` (all when no selection) and lay them in a timeline.
 
     Raises the planner's ``LaminateError`` for a bad file or an unknown layer/course; a course
@@ -269,8 +282,9 @@ def build_planned(cell, laminate: str | Path, layer: int | list[int] | None = No
         item = CourseItem(key, "planned")
         items.append(item)
         try:
-            res = plan_course(course_as_laid(index, e.layer, e.course, cell, stacking=stacking), cell, robot, options,
-                              mold=mold)
+            res = plan_course(
+                course_as_laid(index, e.layer, e.course, cell, stacking=stacking), cell, robot, options, mold=mold
+            )
         except PlanningError as err:
             item.state, item.reason = "failed", str(err)
             continue
@@ -299,8 +313,10 @@ def find_run(path: str | Path) -> Path:
         raise ViewerError(f"{p}: no such directory (expected a run directory of the daemon's records)")
     if any(_RECORD.match(f.name) for f in p.iterdir()):
         return p
-    runs = sorted((d for d in p.glob("run-*") if d.is_dir() and any(_RECORD.match(f.name) for f in d.iterdir())),
-                  key=lambda d: d.name)
+    runs = sorted(
+        (d for d in p.glob("run-*") if d.is_dir() and any(_RECORD.match(f.name) for f in d.iterdir())),
+        key=lambda d: d.name,
+    )
     if not runs:
         raise ViewerError(f"{p}: no course records (L<layer>_C<course>_job<id>.csv) here or in a run-* subdirectory")
     return runs[-1]
@@ -315,8 +331,12 @@ def read_record(path: Path) -> dict:
         c = read_course_csv(path, need)
     except ValueError as e:
         raise ViewerError(str(e)) from None
-    return {"t": c["t"], "phase": c["phase"], "cmd": np.column_stack([c[f"cmd_a{i}"] for i in range(1, 7)]),
-            "act": np.column_stack([c[f"act_a{i}"] for i in range(1, 7)])}
+    return {
+        "t": c["t"],
+        "phase": c["phase"],
+        "cmd": np.column_stack([c[f"cmd_a{i}"] for i in range(1, 7)]),
+        "act": np.column_stack([c[f"act_a{i}"] for i in range(1, 7)]),
+    }
 
 
 def build_record(cell, run_dir: str | Path, laminate: str | Path | None = None) -> Scenario:
@@ -372,8 +392,12 @@ def build_record(cell, run_dir: str | Path, laminate: str | Path | None = None) 
                 break
         src = index.source if index is not None else (meta.get("source") or run.name)
         key = (src, layer, course)
-        item = CourseItem(key, meta.get("outcome", "done") or "done", meta.get("reason", ""),
-                          speed=float(meta.get("planned_speed", 0.0)))
+        item = CourseItem(
+            key,
+            meta.get("outcome", "done") or "done",
+            meta.get("reason", ""),
+            speed=float(meta.get("planned_speed", 0.0)),
+        )
         v_max = max(v_max, item.speed)
         items.append(item)
         ph = np.array([phase_code.get(p, TRANSFER) for p in rec["phase"]], np.uint8)

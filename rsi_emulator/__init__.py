@@ -14,5 +14,14 @@ from .controller import Controller, Counters, StopReason, Tick
 from .faults import FaultConfig
 from .runner import Emulator, JitterStats, LogRow
 
-__all__ = ["Controller", "Counters", "Emulator", "EmulatorConfig", "FaultConfig", "JitterStats", "LogRow",
-           "StopReason", "Tick"]
+__all__ = [
+    "Controller",
+    "Counters",
+    "Emulator",
+    "EmulatorConfig",
+    "FaultConfig",
+    "JitterStats",
+    "LogRow",
+    "StopReason",
+    "Tick",
+]

@@ -149,10 +149,14 @@ class EmulatorConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_f
         if not 1 <= self.watchdog_cycles <= 3:
             raise ValueError(f"watchdog_cycles must be 1..3, got {self.watchdog_cycles}")
         for el, at, v in self.inputs:
-            if not re.fullmatch(r"[A-Za-z_][\w]*", el) or (at and not re.fullmatch(r"[A-Za-z_][\w]*", at)) \
-                    or el in SEND_ELEMENTS or el == "IPOC" or not re.fullmatch(r"[-+\w.]*", v):
-                raise ValueError(f"input element {el}.{at}={v!r}: not an XML name / plain value, or a "
-                                 f"standard element")
+            if (
+                not re.fullmatch(r"[A-Za-z_][\w]*", el)
+                or (at and not re.fullmatch(r"[A-Za-z_][\w]*", at))
+                or el in SEND_ELEMENTS
+                or el == "IPOC"
+                or not re.fullmatch(r"[-+\w.]*", v)
+            ):
+                raise ValueError(f"input element {el}.{at}={v!r}: not an XML name / plain value, or a standard element")
         if self.timeout < 1:
             raise ValueError(f"timeout must be >= 1 packet, got {self.timeout}")
         if not 0 <= self.precision <= 9:
@@ -231,8 +235,15 @@ def rsi_config_fields(path, context="auto") -> tuple[dict, list[str]]:
     """
     from pathlib import Path
 
-    from layla_kuka.rsi_config import (LASER_TAG, STOP_TAG, RsiConfigError, check_consistency, find_context,
-                                         parse_context, parse_ethernet_config)
+    from layla_kuka.rsi_config import (
+        LASER_TAG,
+        STOP_TAG,
+        RsiConfigError,
+        check_consistency,
+        find_context,
+        parse_context,
+        parse_ethernet_config,
+    )
 
     path = Path(path)
     eth = parse_ethernet_config(path)
@@ -242,9 +253,11 @@ def rsi_config_fields(path, context="auto") -> tuple[dict, list[str]]:
     ak = eth.ak()
     holdons = {bool(e.holdon) for e in ak}
     if len(holdons) != 1:
-        raise RsiConfigError(f"{path}: HOLDON differs between AK.A1..AK.A6 "
-                             f"({', '.join(f'{e.tag}={int(bool(e.holdon))}' for e in ak)}); the emulator applies "
-                             f"one HOLDON to all axes")
+        raise RsiConfigError(
+            f"{path}: HOLDON differs between AK.A1..AK.A6 "
+            f"({', '.join(f'{e.tag}={int(bool(e.holdon))}' for e in ak)}); the emulator applies "
+            f"one HOLDON to all axes"
+        )
     send = []
     inputs = []
     for e in eth.send:
@@ -257,22 +270,33 @@ def rsi_config_fields(path, context="auto") -> tuple[dict, list[str]]:
             notes.append(f"SEND element {e.tag} is not emulated (not sent)")
     for e in eth.receive:
         if e.element not in ("AK", STOP_TAG):
-            notes.append(f"RECEIVE element {e.tag} is accepted but has no effect in the emulator"
-                         + (" (HOLDON not emulated)" if e.holdon else ""))
+            notes.append(
+                f"RECEIVE element {e.tag} is accepted but has no effect in the emulator"
+                + (" (HOLDON not emulated)" if e.holdon else "")
+            )
     stop = eth.receive_element(STOP_TAG)
     if stop is None:
-        notes.append("no Stop element: the real controller cannot be ended from outside; the emulator still ends "
-                     "on <Stop>1</Stop>")
+        notes.append(
+            "no Stop element: the real controller cannot be ended from outside; the emulator still ends "
+            "on <Stop>1</Stop>"
+        )
     elif stop.type != "BOOL":
         notes.append(f"Stop is {stop.type}, expected BOOL")
     if eth.receive_element(LASER_TAG) is None:
         notes.append("no Laser element: the laser set-point does not reach the robot")
-    fields: dict = dict(sensor_host=eth.ip_number, sensor_port=eth.port, sensor_type=eth.sentype,
-                        holdon=holdons.pop(), send_elements=tuple(send), inputs=tuple(inputs))
+    fields: dict = dict(
+        sensor_host=eth.ip_number,
+        sensor_port=eth.port,
+        sensor_type=eth.sentype,
+        holdon=holdons.pop(),
+        send_elements=tuple(send),
+        inputs=tuple(inputs),
+    )
     ctx_path = find_context(path) if context == "auto" else (Path(context) if context is not None else None)
     if ctx_path is None:
-        notes.append(f"no RSI context names {path.name}: Timeout, Precision and the AXISCORR window keep the "
-                     f"emulator's defaults")
+        notes.append(
+            f"no RSI context names {path.name}: Timeout, Precision and the AXISCORR window keep the emulator's defaults"
+        )
         return fields, notes
     ctx = parse_context(ctx_path)
     for problem in check_consistency(eth, ctx, str(path)):
@@ -282,11 +306,15 @@ def rsi_config_fields(path, context="auto") -> tuple[dict, list[str]]:
         mon = ctx.axiscorrmon_max
         if mon is None:
             mon = (DEFAULT_AXISCORRMON_DEG,) * 6
-            notes.append(f"{ctx_path.name}: no AXISCORRMON object: the overall correction is limited to "
-                         f"±{DEFAULT_AXISCORRMON_DEG:g}°")
-        fields.update(axiscorr_lower_deg=tuple(max(lo, -m) for lo, m in zip(ctx.axiscorr_lower, mon)),
-                      axiscorr_upper_deg=tuple(min(hi, m) for hi, m in zip(ctx.axiscorr_upper, mon)),
-                      axiscorr_monitor=True)
+            notes.append(
+                f"{ctx_path.name}: no AXISCORRMON object: the overall correction is limited to "
+                f"±{DEFAULT_AXISCORRMON_DEG:g}°"
+            )
+        fields.update(
+            axiscorr_lower_deg=tuple(max(lo, -m) for lo, m in zip(ctx.axiscorr_lower, mon)),
+            axiscorr_upper_deg=tuple(min(hi, m) for hi, m in zip(ctx.axiscorr_upper, mon)),
+            axiscorr_monitor=True,
+        )
     else:
         notes.append(f"{ctx_path.name}: no AXISCORR object: corrections would move nothing")
     return fields, notes
@@ -304,7 +332,14 @@ def cell_fields(cell) -> dict:
     rsi = cell.rsi
     lower, upper = axiscorr_window(cell)
     host = rsi.listen_host if rsi.listen_host not in ("", "0.0.0.0") else "127.0.0.1"
-    return dict(sensor_host=host, sensor_port=rsi.listen_port, cycle_ms=rsi.cycle_ms,
-                timeout=max(1, rsi.timeout_packets), sensor_type=rsi.sensor_type,
-                start_deg=tuple(float(v) for v in cell.robot.home_deg), axiscorr_lower_deg=tuple(lower),
-                axiscorr_upper_deg=tuple(upper), robot=cell.robot.model)
+    return dict(
+        sensor_host=host,
+        sensor_port=rsi.listen_port,
+        cycle_ms=rsi.cycle_ms,
+        timeout=max(1, rsi.timeout_packets),
+        sensor_type=rsi.sensor_type,
+        start_deg=tuple(float(v) for v in cell.robot.home_deg),
+        axiscorr_lower_deg=tuple(lower),
+        axiscorr_upper_deg=tuple(upper),
+        robot=cell.robot.model,
+    )

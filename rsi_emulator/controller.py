@@ -139,8 +139,7 @@ class Counters(msgspec.Struct, kw_only=True):
     @property
     def rejected(self) -> int:
         """All ignored replies."""
-        return (self.stale + self.wrong_ipoc + self.duplicates + self.malformed + self.wrong_type
-                + self.rx_foreign)
+        return self.stale + self.wrong_ipoc + self.duplicates + self.malformed + self.wrong_type + self.rx_foreign
 
 
 class Tick(NamedTuple):
@@ -196,8 +195,10 @@ class Controller:
         self.upper: tuple[float, ...] = tuple(round(v, 9) for v in np.degrees(self.robot.upper).tolist())
         for i, ax in enumerate(AXES):
             if not self.lower[i] <= self.start[i] <= self.upper[i]:
-                raise ValueError(f"start position {ax}={self.start[i]}° is outside the software limits "
-                                 f"[{self.lower[i]:.1f}, {self.upper[i]:.1f}]°")
+                raise ValueError(
+                    f"start position {ax}={self.start[i]}° is outside the software limits "
+                    f"[{self.lower[i]:.1f}, {self.upper[i]:.1f}]°"
+                )
         self.corr_lo: tuple[float, ...] = tuple(float(v) for v in config.axiscorr_lower_deg)
         self.corr_hi: tuple[float, ...] = tuple(float(v) for v in config.axiscorr_upper_deg)
         #: axis speed limits, deg/s
@@ -223,7 +224,9 @@ class Controller:
         if config.ipoc_start is not None:
             self.ipoc = int(config.ipoc_start)
         else:
-            self.ipoc = random.Random(f"{config.seed}:ipoc").randrange(100_000, 1_000_000_000) // self.cycle_ms * self.cycle_ms
+            self.ipoc = (
+                random.Random(f"{config.seed}:ipoc").randrange(100_000, 1_000_000_000) // self.cycle_ms * self.cycle_ms
+            )
         self.ipoc0 = self.ipoc
         self.k = 0
         self.delay = 0
@@ -344,13 +347,24 @@ class Controller:
         q_act = self.q_act
         stop: StopReason | None = None
         if self.faults.estop(t):
-            stop = StopReason(code="estop", error=True, ipoc=ipoc, tick=k,
-                              message=f"Emergency stop (injected at {cfg.faults.estop_at_s:.3f} s)")
+            stop = StopReason(
+                code="estop",
+                error=True,
+                ipoc=ipoc,
+                tick=k,
+                message=f"Emergency stop (injected at {cfg.faults.estop_at_s:.3f} s)",
+            )
         elif count >= cfg.timeout:
             what = "consecutive" if cfg.timeout_mode == "consecutive" else "(cumulative)"
-            stop = StopReason(code="timeout", error=True, ipoc=ipoc, tick=k, value=count, limit=cfg.timeout,
-                              message=f"RSI timeout: {count} {what} cycles without an on-time reply "
-                                      f"(Timeout {cfg.timeout})")
+            stop = StopReason(
+                code="timeout",
+                error=True,
+                ipoc=ipoc,
+                tick=k,
+                value=count,
+                limit=cfg.timeout,
+                message=f"RSI timeout: {count} {what} cycles without an on-time reply (Timeout {cfg.timeout})",
+            )
         else:
             if reply is not None:
                 target = reply.ak
@@ -370,18 +384,29 @@ class Controller:
                     i = max(range(6), key=lambda i: abs(corr[i] - target[i]))
                     x = target[i]
                     lim = hi[i] if x > hi[i] else lo[i]
-                    stop = StopReason(code="axiscorr", error=True, ipoc=ipoc, tick=k, axis=AXES[i],
-                                      value=x, limit=lim,
-                                      message=f"AXISCORR monitor: {AXES[i]} correction {x:.4f}° outside "
-                                              f"[{lo[i]:.4f}, {hi[i]:.4f}]°")
+                    stop = StopReason(
+                        code="axiscorr",
+                        error=True,
+                        ipoc=ipoc,
+                        tick=k,
+                        axis=AXES[i],
+                        value=x,
+                        limit=lim,
+                        message=f"AXISCORR monitor: {AXES[i]} correction {x:.4f}° outside [{lo[i]:.4f}, {hi[i]:.4f}]°",
+                    )
             self.corr = corr
             st = self.start
             self.q_cmd = tuple(st[i] + corr[i] for i in range(6))
             if stop is None:
                 stop = self._monitor(self.q_cmd, ipoc, k, held)
             if stop is None and reply is not None and reply.stop:
-                stop = StopReason(code="stop-flag", error=False, ipoc=ipoc, tick=k,
-                                  message=f"RSI ended by the sensor (<Stop>1</Stop> answering IPOC {reply.ipoc})")
+                stop = StopReason(
+                    code="stop-flag",
+                    error=False,
+                    ipoc=ipoc,
+                    tick=k,
+                    message=f"RSI ended by the sensor (<Stop>1</Stop> answering IPOC {reply.ipoc})",
+                )
         data = None if stop is not None else self.fmt.join(self._rendered, self.delay, ipoc)
         self.k += 1
         self.ipoc += self.cycle_ms
@@ -423,10 +448,17 @@ class Controller:
             if q[i] > upper[i] or q[i] < lower[i]:
                 hi = q[i] > upper[i]
                 lim = upper[i] if hi else lower[i]
-                return StopReason(code="position-limit", error=True, ipoc=ipoc, tick=k, axis=AXES[i],
-                                  value=q[i], limit=lim,
-                                  message=f"Software limit switch {'+' if hi else '-'}{AXES[i]}: commanded "
-                                          f"{q[i]:.4f}° beyond {lim:.4f}°")
+                return StopReason(
+                    code="position-limit",
+                    error=True,
+                    ipoc=ipoc,
+                    tick=k,
+                    axis=AXES[i],
+                    value=q[i],
+                    limit=lim,
+                    message=f"Software limit switch {'+' if hi else '-'}{AXES[i]}: commanded "
+                    f"{q[i]:.4f}° beyond {lim:.4f}°",
+                )
         ha = self._hist_all
         ha.append(q)
         self._held_run = self._held_run + 1 if held else 0
@@ -443,10 +475,16 @@ class Controller:
         v = [abs(q[i] - q1[i]) / span for i in range(6)]
         i = max(range(6), key=lambda i: v[i] / vlim[i])
         if v[i] > vlim[i]:
-            return StopReason(code="speed-limit", error=True, ipoc=ipoc, tick=k, axis=AXES[i],
-                              value=v[i], limit=vlim[i],
-                              message=f"{AXES[i]} commanded speed {v[i]:.2f} °/s exceeds the limit "
-                                      f"{vlim[i]:.2f} °/s")
+            return StopReason(
+                code="speed-limit",
+                error=True,
+                ipoc=ipoc,
+                tick=k,
+                axis=AXES[i],
+                value=v[i],
+                limit=vlim[i],
+                message=f"{AXES[i]} commanded speed {v[i]:.2f} °/s exceeds the limit {vlim[i]:.2f} °/s",
+            )
         if held:
             return None
         n = self._nw
@@ -458,18 +496,32 @@ class Controller:
             i = max(range(6), key=a.__getitem__)
             if a[i] > self._acc_lim:
                 va, lim = math.radians(a[i]), self.config.acc_watchdog_rad_s2
-                return StopReason(code="acceleration", error=True, ipoc=ipoc, tick=k, axis=AXES[i],
-                                  value=va, limit=lim,
-                                  message=f"{AXES[i]} command gear torque: commanded acceleration "
-                                          f"{va:.1f} rad/s² exceeds the watchdog limit {lim:.1f} rad/s²")
+                return StopReason(
+                    code="acceleration",
+                    error=True,
+                    ipoc=ipoc,
+                    tick=k,
+                    axis=AXES[i],
+                    value=va,
+                    limit=lim,
+                    message=f"{AXES[i]} command gear torque: commanded acceleration "
+                    f"{va:.1f} rad/s² exceeds the watchdog limit {lim:.1f} rad/s²",
+                )
         if self._jerk_lim is not None:
             s3 = span * span * span
             j = [abs(q[i] - 3.0 * q1[i] + 3.0 * q2[i] - q3[i]) / s3 for i in range(6)]
             i = max(range(6), key=j.__getitem__)
             if j[i] > self._jerk_lim:
                 vj, lim = math.radians(j[i]), self.config.jerk_watchdog_rad_s3
-                return StopReason(code="jerk", error=True, ipoc=ipoc, tick=k, axis=AXES[i],
-                                  value=vj, limit=lim,
-                                  message=f"{AXES[i]} command gear torque: commanded jerk "
-                                          f"{vj:.0f} rad/s³ exceeds the watchdog limit {lim:.0f} rad/s³")
+                return StopReason(
+                    code="jerk",
+                    error=True,
+                    ipoc=ipoc,
+                    tick=k,
+                    axis=AXES[i],
+                    value=vj,
+                    limit=lim,
+                    message=f"{AXES[i]} command gear torque: commanded jerk "
+                    f"{vj:.0f} rad/s³ exceeds the watchdog limit {lim:.0f} rad/s³",
+                )
         return None

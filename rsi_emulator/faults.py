@@ -73,9 +73,17 @@ class FaultConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fiel
     @property
     def any_network(self) -> bool:
         """True when a network fault (in the UDP loop) is configured."""
-        return bool(self.drop_out or self.drop_in or self.duplicate_out or self.duplicate_in
-                    or self.reorder_out or self.out_jitter_ms or self.in_latency_ms
-                    or self.in_jitter_ms or (self.stall_at_s is not None and self.stall_kind in ("link", "replies")))
+        return bool(
+            self.drop_out
+            or self.drop_in
+            or self.duplicate_out
+            or self.duplicate_in
+            or self.reorder_out
+            or self.out_jitter_ms
+            or self.in_latency_ms
+            or self.in_jitter_ms
+            or (self.stall_at_s is not None and self.stall_kind in ("link", "replies"))
+        )
 
 
 class FaultInjector:
@@ -85,9 +93,18 @@ class FaultInjector:
         self.config = config
         seed = config.seed
         # string seeds are hashed with SHA-512 by random.Random: stable across runs and hosts
-        self._rng = {name: random.Random(f"{seed}:{name}") for name in (
-            "drop_out", "drop_in", "duplicate_out", "duplicate_in", "reorder_out",
-            "out_jitter", "in_jitter")}
+        self._rng = {
+            name: random.Random(f"{seed}:{name}")
+            for name in (
+                "drop_out",
+                "drop_in",
+                "duplicate_out",
+                "duplicate_in",
+                "reorder_out",
+                "out_jitter",
+                "in_jitter",
+            )
+        }
 
     def _chance(self, name: str) -> bool:
         p = getattr(self.config, name)

@@ -206,8 +206,13 @@ class RobFormatter:
     the work at the send deadline to a string join.
     """
 
-    def __init__(self, precision: int = 4, elements: Sequence[str] = SEND_ELEMENTS,
-                 robot_type: str = "KUKA", inputs: Sequence[tuple[str, str, str]] = ()) -> None:
+    def __init__(
+        self,
+        precision: int = 4,
+        elements: Sequence[str] = SEND_ELEMENTS,
+        robot_type: str = "KUKA",
+        inputs: Sequence[tuple[str, str, str]] = (),
+    ) -> None:
         self.precision = precision
         #: further SEND elements (e.g. ``<Di ToolReady="0" LaserReady="0"/>``), rendered once: tag → text
         self.inputs: dict[str, str] = render_inputs(inputs)

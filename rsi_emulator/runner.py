@@ -91,18 +91,28 @@ class LogRow(NamedTuple):
     rx: tuple[float, ...] | None = None
 
 
-CSV_HEADER = ("ipoc,t_s," + ",".join(f"cmd_{a}" for a in AXES) + "," + ",".join(f"act_{a}" for a in AXES)
-              + ",delay,late,sent,reply,held,late_cause,host_late_us,overrun,latency_us,"
-              + ",".join(f"rx_{a}" for a in AXES))
+CSV_HEADER = (
+    "ipoc,t_s,"
+    + ",".join(f"cmd_{a}" for a in AXES)
+    + ","
+    + ",".join(f"act_{a}" for a in AXES)
+    + ",delay,late,sent,reply,held,late_cause,host_late_us,overrun,latency_us,"
+    + ",".join(f"rx_{a}" for a in AXES)
+)
 
 
 def csv_line(r: LogRow) -> str:
     """The CSV line of a :class:`LogRow` (positions with 6 decimals, deg; empty rx_ when none)."""
     rx = ",".join(f"{v:.6f}" for v in r.rx) if r.rx is not None else ",,,,,"
     lat = "" if math.isnan(r.latency_us) else f"{r.latency_us:.1f}"
-    return (f"{r.ipoc},{r.t_s:.3f}," + ",".join(f"{v:.6f}" for v in r.q_cmd) + ","
-            + ",".join(f"{v:.6f}" for v in r.q_act) + f",{r.delay},{int(r.late)},{int(r.sent)},"
-            + f"{r.reply},{int(r.held)},{r.cause},{r.host_late_us:.1f},{int(r.overrun)},{lat},{rx}")
+    return (
+        f"{r.ipoc},{r.t_s:.3f},"
+        + ",".join(f"{v:.6f}" for v in r.q_cmd)
+        + ","
+        + ",".join(f"{v:.6f}" for v in r.q_act)
+        + f",{r.delay},{int(r.late)},{int(r.sent)},"
+        + f"{r.reply},{int(r.held)},{r.cause},{r.host_late_us:.1f},{int(r.overrun)},{lat},{rx}"
+    )
 
 
 class JitterStats(msgspec.Struct, frozen=True, kw_only=True):
@@ -186,8 +196,16 @@ class Emulator:
         **overrides: fields of ``config`` to change (``Emulator(sensor_port=p, timeout=10)``).
     """
 
-    def __init__(self, config: EmulatorConfig | None = None, *, robot=None, realtime: bool = False,
-                 tune_runtime: bool = True, switch_interval_s: float = 2e-4, **overrides) -> None:
+    def __init__(
+        self,
+        config: EmulatorConfig | None = None,
+        *,
+        robot=None,
+        realtime: bool = False,
+        tune_runtime: bool = True,
+        switch_interval_s: float = 2e-4,
+        **overrides,
+    ) -> None:
         config = config if config is not None else EmulatorConfig()
         if overrides:
             config = config.replace(**overrides)
@@ -257,11 +275,13 @@ class Emulator:
         if cfg.status_file:
             from layla_kuka.rsi_stop import emulator_status_path
 
-            self._status_file = (emulator_status_path(cfg.sensor_port) if cfg.status_file == "auto"
-                                 else Path(cfg.status_file))
+            self._status_file = (
+                emulator_status_path(cfg.sensor_port) if cfg.status_file == "auto" else Path(cfg.status_file)
+            )
         if f is not None or self._status_file is not None:
-            self._csv_thread = threading.Thread(target=self._csv_writer, args=(f,), name="rsi-emulator-csv",
-                                                daemon=True)
+            self._csv_thread = threading.Thread(
+                target=self._csv_writer, args=(f,), name="rsi-emulator-csv", daemon=True
+            )
             self._csv_thread.start()
         if self._tune:
             _tune_acquire(self._switch)
@@ -345,25 +365,45 @@ class Emulator:
             return JitterStats()
         us = self._jit[:n].astype(float) / 1000.0
         p50, p99, p999 = np.percentile(us, [50, 99, 99.9])
-        return JitterStats(samples=n, mean_us=float(us.mean()), p50_us=float(p50), p99_us=float(p99),
-                           p999_us=float(p999), max_us=float(us.max()), over_500us=int((us > 500).sum()),
-                           over_1ms=int((us > 1000).sum()))
+        return JitterStats(
+            samples=n,
+            mean_us=float(us.mean()),
+            p50_us=float(p50),
+            p99_us=float(p99),
+            p999_us=float(p999),
+            max_us=float(us.max()),
+            over_500us=int((us > 500).sum()),
+            over_1ms=int((us > 1000).sum()),
+        )
 
     def status_dict(self) -> dict:
         """What a status query answers (also written to ``status_file``): state, stop reason,
         IPOC, Delay, counters (JSON-ready)."""
         ctrl = self._ctrl
-        d: dict = {"state": self.status, "pid": os.getpid(), "updated": time.time(),
-                   "sensor": list(self.sensor_address or self.config.sensor),
-                   "robot": list(self.address) if self.address else None, "cycle_ms": self.config.cycle_ms,
-                   "clock": self.config.clock, "timeout": self.config.timeout,
-                   "timeout_mode": self.config.timeout_mode}
+        d: dict = {
+            "state": self.status,
+            "pid": os.getpid(),
+            "updated": time.time(),
+            "sensor": list(self.sensor_address or self.config.sensor),
+            "robot": list(self.address) if self.address else None,
+            "cycle_ms": self.config.cycle_ms,
+            "clock": self.config.clock,
+            "timeout": self.config.timeout,
+            "timeout_mode": self.config.timeout_mode,
+        }
         if ctrl is not None:
             r = ctrl.stop_reason
-            d.update(ipoc=ctrl.ipoc - ctrl.cycle_ms, t_s=ctrl.t_s, delay=ctrl.delay,
-                     stop=msgspec.to_builtins(r) if r is not None else None,
-                     counters={**msgspec.to_builtins(ctrl.counters), "rejected": ctrl.counters.rejected,
-                               "late_sensor": ctrl.counters.late_sensor})
+            d.update(
+                ipoc=ctrl.ipoc - ctrl.cycle_ms,
+                t_s=ctrl.t_s,
+                delay=ctrl.delay,
+                stop=msgspec.to_builtins(r) if r is not None else None,
+                counters={
+                    **msgspec.to_builtins(ctrl.counters),
+                    "rejected": ctrl.counters.rejected,
+                    "late_sensor": ctrl.counters.late_sensor,
+                },
+            )
         return d
 
     def write_status(self, path: str | Path | None = None) -> Path | None:
@@ -385,11 +425,13 @@ class Emulator:
         c = ctrl.counters
         j = self.jitter()
         axes = " ".join(f"{v:.{self.config.precision}f}" for v in ctrl.aipos)
-        return (f"{ctrl.t_s:8.1f} s {self.status:<13} IPOC {ctrl.ipoc - ctrl.cycle_ms} D {ctrl.delay} | "
-                f"sent {c.tx_packets} on-time {c.on_time} late {c.late_cycles} (max D {c.max_delay}; host "
-                f"{c.late_host}, faults {c.late_fault}) host overruns {c.host_late} "
-                f"rejected {c.rejected} | jitter p99 {j.p99_us / 1000:.3f} max {j.max_us / 1000:.3f} ms | "
-                f"AIPos {axes}")
+        return (
+            f"{ctrl.t_s:8.1f} s {self.status:<13} IPOC {ctrl.ipoc - ctrl.cycle_ms} D {ctrl.delay} | "
+            f"sent {c.tx_packets} on-time {c.on_time} late {c.late_cycles} (max D {c.max_delay}; host "
+            f"{c.late_host}, faults {c.late_fault}) host overruns {c.host_late} "
+            f"rejected {c.rejected} | jitter p99 {j.p99_us / 1000:.3f} max {j.max_us / 1000:.3f} ms | "
+            f"AIPos {axes}"
+        )
 
     # ------------------------------------------------------------------ thread
     def _run(self) -> None:
@@ -513,8 +555,22 @@ class Emulator:
         for d in (self._tx_cause, self._sent_ns):
             d.pop(prev - 2 * ctrl.cycle_ms, None)
         self._rx_fault.discard(prev - ctrl.cycle_ms)
-        self._row = LogRow(tick.ipoc, tick.t_s, tick.q_cmd, tick.q_act, tick.delay, tick.late, sent, reply,
-                           tick.held, cause, late_ns / 1000.0, overrun, lat, tick.rx)
+        self._row = LogRow(
+            tick.ipoc,
+            tick.t_s,
+            tick.q_cmd,
+            tick.q_act,
+            tick.delay,
+            tick.late,
+            sent,
+            reply,
+            tick.held,
+            cause,
+            late_ns / 1000.0,
+            overrun,
+            lat,
+            tick.rx,
+        )
 
     def _flush_row(self) -> None:
         row, self._row = self._row, None
@@ -607,8 +663,10 @@ class Emulator:
                 if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and len(raw) >= 16:
                     sec, nsec = int.from_bytes(raw[:8], sys.byteorder), int.from_bytes(raw[8:16], sys.byteorder)
                     ts = min(now, sec * 1_000_000_000 + nsec - off)
-            if (link_stall and (f.stalled((now - self._t0_ns) / 1e9, "link")
-                               or f.stalled((now - self._t0_ns) / 1e9, "replies"))) or f.drop_incoming():
+            if (
+                link_stall
+                and (f.stalled((now - self._t0_ns) / 1e9, "link") or f.stalled((now - self._t0_ns) / 1e9, "replies"))
+            ) or f.drop_incoming():
                 c.rx_dropped += 1
                 self._note_rx_fault(data)
                 continue
@@ -648,8 +706,12 @@ class Emulator:
             self._reply_lat = (ts - sent) / 1000.0 if sent is not None else math.nan
             if self._prepared is None:
                 self._prepared = ctrl.tick()
-        elif verdict == STALE and self._row is not None and ctrl.last_rx_ipoc == self._row.ipoc - ctrl.cycle_ms \
-                and self._row.reply == "missing":
+        elif (
+            verdict == STALE
+            and self._row is not None
+            and ctrl.last_rx_ipoc == self._row.ipoc - ctrl.cycle_ms
+            and self._row.reply == "missing"
+        ):
             sent = self._sent_ns.get(ctrl.last_rx_ipoc)
             self._row = self._row._replace(reply="late", latency_us=(ts - sent) / 1000.0 if sent else math.nan)
 

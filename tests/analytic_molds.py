@@ -139,8 +139,14 @@ def measure(res, mold: Mold, true_xy: np.ndarray):
     from layla_planner.verify import polyline_distance
 
     return dict(
-        tilt=tilt[dep], height=height, dep=dep, phase=ph,
-        off_curve=polyline_distance(p[dep], curve), speed=v,
+        tilt=tilt[dep],
+        height=height,
+        dep=dep,
+        phase=ph,
+        off_curve=polyline_distance(p[dep], curve),
+        speed=v,
         speed_err=float(np.max(np.abs(sp - v)) / v),
         # in-plane distance of the deposit ends from the first/last waypoint (heights: see above)
-        start=np.linalg.norm(p[dep][0, :2] - curve[0, :2]), end=np.linalg.norm(p[dep][-1, :2] - curve[-1, :2]))
+        start=np.linalg.norm(p[dep][0, :2] - curve[0, :2]),
+        end=np.linalg.norm(p[dep][-1, :2] - curve[-1, :2]),
+    )

@@ -50,9 +50,11 @@ class FdUsage:
                 parts.append(f"{kind}: no difference")
                 continue
             j = int(self.joint[i])
-            parts.append(f"{kind} {100 * self.usage[i]:.2f} % of the limit at tick {int(self.tick[i])} "
-                         f"A{j + 1} ({np.degrees(self.usage[i] * self.limits[i, j]):.5g} {_UNITS[i]} "
-                         f"vs {np.degrees(self.limits[i, j]):.5g})")
+            parts.append(
+                f"{kind} {100 * self.usage[i]:.2f} % of the limit at tick {int(self.tick[i])} "
+                f"A{j + 1} ({np.degrees(self.usage[i] * self.limits[i, j]):.5g} {_UNITS[i]} "
+                f"vs {np.degrees(self.limits[i, j]):.5g})"
+            )
         return "; ".join(parts)
 
 
@@ -79,11 +81,11 @@ def fd_usage(q, dt: float, vmax, amax, jmax, history=None, ignore=None) -> FdUsa
     h = np.zeros((0, q.shape[1])) if history is None else np.asarray(history, float).reshape(-1, q.shape[1])
     x = np.concatenate((h, q))
     skip = np.zeros(len(x), bool)
-    skip[:len(h)] = True  # a stencil may reach into history, but must end in q
+    skip[: len(h)] = True  # a stencil may reach into history, but must end in q
     drop = np.zeros(len(x), bool)
     if ignore is not None:
         ign = np.asarray(ignore, bool).reshape(len(q))
-        drop[len(h):] = ign
+        drop[len(h) :] = ign
     lim = np.stack([np.broadcast_to(np.asarray(v, float), (q.shape[1],)) for v in (vmax, amax, jmax)])
     peak = np.zeros((3, q.shape[1]))
     usage = np.zeros(3)
@@ -92,8 +94,8 @@ def fd_usage(q, dt: float, vmax, amax, jmax, history=None, ignore=None) -> FdUsa
     d = x
     touched = drop.copy()
     for m in range(3):
-        d = np.diff(d, axis=0) / dt              # row r ends at x[r + m + 1]
-        touched = touched[1:] | touched[:-1]     # stencil x[r .. r+m+1] touches a dropped row
+        d = np.diff(d, axis=0) / dt  # row r ends at x[r + m + 1]
+        touched = touched[1:] | touched[:-1]  # stencil x[r .. r+m+1] touches a dropped row
         end = np.arange(len(d)) + m + 1
         keep = ~skip[end] & ~touched
         if not keep.any():

@@ -69,8 +69,11 @@ class RobotLog:
             return [(0, len(late), fd_usage(self.cmd, self.dt, *lim, ignore=late))]
         starts = idx[np.r_[True, np.diff(idx) > 1]]
         ends = idx[np.r_[np.diff(idx) > 1, True]]
-        pieces = [(0, starts[0])] + [(max(e - 2, 0), s) for e, s in zip(ends[:-1], starts[1:])] + \
-                 [(max(ends[-1] - 2, 0), len(late))]
+        pieces = (
+            [(0, starts[0])]
+            + [(max(e - 2, 0), s) for e, s in zip(ends[:-1], starts[1:])]
+            + [(max(ends[-1] - 2, 0), len(late))]
+        )
         return [(a, b, fd_usage(self.cmd[a:b], self.dt, *lim, ignore=late[a:b] & ~runs[a:b])) for a, b in pieces]
 
 
@@ -82,19 +85,27 @@ def robot_log(emu) -> RobotLog:
     act = np.radians([[float(r[f"act_A{k}"]) for k in range(1, 7)] for r in rows])
     ipoc = np.array([int(r["ipoc"]) for r in rows])
     step = int(np.median(np.diff(ipoc))) if len(ipoc) > 1 else 4
-    return RobotLog(ipoc=ipoc, dt=step / 1000.0, cmd=cmd, act=act,
-                    delay=np.array([int(r["delay"]) for r in rows]),
-                    late=np.array([r["late"] == "1" for r in rows]), sent=np.array([r["sent"] == "1" for r in rows]))
+    return RobotLog(
+        ipoc=ipoc,
+        dt=step / 1000.0,
+        cmd=cmd,
+        act=act,
+        delay=np.array([int(r["delay"]) for r in rows]),
+        late=np.array([r["late"] == "1" for r in rows]),
+        sent=np.array([r["sent"] == "1" for r in rows]),
+    )
 
 
 def find_block(taken: np.ndarray, block: np.ndarray, tol: float = 4 * QUANT) -> int:
     """Index in ``taken`` where ``block`` (m, 6) appears sample for sample (within the log's
     rounding); the last such place. AssertionError if it never does."""
     m = len(block)
-    cand = np.flatnonzero(np.abs(taken[:len(taken) - m + 1] - block[0]).max(axis=1) <= tol)
+    cand = np.flatnonzero(np.abs(taken[: len(taken) - m + 1] - block[0]).max(axis=1) <= tol)
     for o in cand[::-1]:
-        if np.abs(taken[o:o + m] - block).max() <= tol:
+        if np.abs(taken[o : o + m] - block).max() <= tol:
             return int(o)
-    best = min((np.abs(taken[o:o + m] - block).max() for o in cand), default=np.inf)
-    raise AssertionError(f"the block of {m} samples never reached the robot sample for sample "
-                         f"({len(cand)} candidate starts, closest {np.degrees(best):.3g}°)")
+    best = min((np.abs(taken[o : o + m] - block).max() for o in cand), default=np.inf)
+    raise AssertionError(
+        f"the block of {m} samples never reached the robot sample for sample "
+        f"({len(cand)} candidate starts, closest {np.degrees(best):.3g}°)"
+    )

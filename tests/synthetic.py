@@ -88,5 +88,12 @@ def uneven_sample(curve: np.ndarray, count: int, seed: int = 0) -> np.ndarray:
 
 def as_course(points: np.ndarray, layer: int = 1, course: int = 1, source: str = "synthetic") -> Course:
     points = np.asarray(points, float)
-    return Course(source=source, layer=layer, course=course, line=1, points=points, normals=None,
-                  lines=np.arange(1, len(points) + 1))
+    return Course(
+        source=source,
+        layer=layer,
+        course=course,
+        line=1,
+        points=points,
+        normals=None,
+        lines=np.arange(1, len(points) + 1),
+    )

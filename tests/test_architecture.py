@@ -35,7 +35,7 @@ def imports_of(path: Path, package: str) -> list[tuple[int, str]]:
             names = [a.name for a in node.names]
         elif isinstance(node, ast.ImportFrom):
             if node.level:
-                base = here[:len(here) - (node.level - 1)]
+                base = here[: len(here) - (node.level - 1)]
                 names = [".".join(base + ([node.module] if node.module else []))]
             else:
                 names = [node.module or ""]

@@ -151,10 +151,15 @@ class Proc:
     """A subprocess with its stdout lines collected by a reader thread."""
 
     def __init__(self, script: str, *args: str, rust_log: str = "error"):
-        env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""),
-                   RUST_LOG=rust_log)
-        self.p = subprocess.Popen([sys.executable, "-c", script, *args], stdout=subprocess.PIPE,
-                                  stderr=subprocess.PIPE, text=True, env=env, cwd=REPO)
+        env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""), RUST_LOG=rust_log)
+        self.p = subprocess.Popen(
+            [sys.executable, "-c", script, *args],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            env=env,
+            cwd=REPO,
+        )
         self.lines: queue.Queue[str] = queue.Queue()
         self.err: list[str] = []
         self.out: list[str] = []  # every stdout line (Zenoh's log goes to stdout too)
@@ -188,8 +193,9 @@ class Proc:
             try:
                 ln = self.lines.get(timeout=max(end - time.monotonic(), 0.01))
             except queue.Empty:
-                raise AssertionError(f"no {prefix!r} line within {timeout} s; "
-                                     f"rc={self.p.poll()} stderr={self.err[-20:]}") from None
+                raise AssertionError(
+                    f"no {prefix!r} line within {timeout} s; rc={self.p.poll()} stderr={self.err[-20:]}"
+                ) from None
             if ln.startswith(prefix):
                 return ln
 
@@ -211,6 +217,7 @@ def spawn():
         pr = Proc(script, *args, **kw)
         procs.append(pr)
         return pr
+
     yield start
     for pr in procs:  # only the processes this test started, by their own handle
         if pr.p.poll() is None:
@@ -399,27 +406,39 @@ def test_router_config_file_with_documented_acl(spawn, tmp_path):
     """The module docstring's ACL rules on a router; processes join via `config_file`."""
     ep = f"tcp/127.0.0.1:{free_port()}"
     acl = json.loads(zenoh.Config.from_json5(doc_json5_blocks()[2]).get_json("access_control"))
-    acl["subjects"] = [{"id": "daemon", "usernames": ["layla-daemon"]},
-                       {"id": "cli", "usernames": ["layla-cli"]}]
+    acl["subjects"] = [{"id": "daemon", "usernames": ["layla-daemon"]}, {"id": "cli", "usernames": ["layla-cli"]}]
     (tmp_path / "users.txt").write_text("layla-daemon:pw-d\nlayla-cli:pw-c\n")
-    router_cfg = {"mode": "router", "listen": {"endpoints": [ep]},
-                  "scouting": {"multicast": {"enabled": False}},
-                  "transport": {"auth": {"usrpwd": {"dictionary_file": str(tmp_path / "users.txt")}}},
-                  "access_control": acl}
+    router_cfg = {
+        "mode": "router",
+        "listen": {"endpoints": [ep]},
+        "scouting": {"multicast": {"enabled": False}},
+        "transport": {"auth": {"usrpwd": {"dictionary_file": str(tmp_path / "users.txt")}}},
+        "access_control": acl,
+    }
     (tmp_path / "router.json5").write_text(json.dumps(router_cfg))
     for user, pw in (("layla-daemon", "pw-d"), ("layla-cli", "pw-c")):
-        (tmp_path / f"{user}.json5").write_text(json.dumps(
-            {"mode": "client", "connect": {"endpoints": [ep]},
-             "scouting": {"multicast": {"enabled": False}},
-             "transport": {"auth": {"usrpwd": {"user": user, "password": pw}}}}))
+        (tmp_path / f"{user}.json5").write_text(
+            json.dumps(
+                {
+                    "mode": "client",
+                    "connect": {"endpoints": [ep]},
+                    "scouting": {"multicast": {"enabled": False}},
+                    "transport": {"auth": {"usrpwd": {"user": user, "password": pw}}},
+                }
+            )
+        )
     d_cfg, c_cfg = str(tmp_path / "layla-daemon.json5"), str(tmp_path / "layla-cli.json5")
     cell = "cell1"  # the documented rules are written for cell1; the router port is private
 
     # the router logs its ACL decisions (Zenoh's access_control at trace level): "[Using cached
     # result: ]<zid>[ on <subject>] is (un)authorized to <action> (<flow>) on <key>", and drops
     # a denied message ("Declare/Undeclare …" lines are the permissions it caches, not decisions)
-    router = spawn(ROUTER, str(tmp_path / "router.json5"), "40",
-                   rust_log="error,zenoh::net::routing::interceptor::access_control=trace")
+    router = spawn(
+        ROUTER,
+        str(tmp_path / "router.json5"),
+        "40",
+        rust_log="error,zenoh::net::routing::interceptor::access_control=trace",
+    )
     router.line("ready")
     key = re.escape(f"layla/{cell}/cmd/echo")
 

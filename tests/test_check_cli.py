@@ -25,11 +25,15 @@ def test_plan_andre_flat_with_and_without_repair(tmp_path, capsys):
 
     out = tmp_path / "repaired"
     png = tmp_path / "plan-gaps.png"
-    code = main(["plan", "ExampleAndreFlat", "--repair", "--quiet", "--jobs", "2", "--out", str(out), "--plot", str(png)])
+    code = main(
+        ["plan", "ExampleAndreFlat", "--repair", "--quiet", "--jobs", "2", "--out", str(out), "--plot", str(png)]
+    )
     text = capsys.readouterr().out
     doc = json.loads((out / "summary.json").read_text())
     assert doc["options"]["repair"] is True
-    assert doc["totals"]["planned"] == 126 and code == 0, [r.get("reason") for r in doc["courses"] if r["status"] != "ok"]
+    assert doc["totals"]["planned"] == 126 and code == 0, [
+        r.get("reason") for r in doc["courses"] if r["status"] != "ok"
+    ]
     for r in doc["courses"]:
         sorted_fix = [x for x in r["repairs"] if x.startswith("columns sorted independently")]
         assert bool(sorted_fix) == (r["layer"] in (2, 4)), (r["layer"], r["course"], r["repairs"])
@@ -109,9 +113,11 @@ def test_check_usage_errors(tmp_path, capsys):
 def test_check_reach_and_short_course(tmp_path, capsys):
     """A course far outside the robot's reach, and a 0.77 mm stub, named as such."""
     f = tmp_path / "part.txt"
-    f.write_text("Layer 1\nCourse 1\n0.1 0.1 0\n0.2 0.12 0\n0.3 0.14 0\n0.4 0.16 0\n"
-                 "Course 2\n3.1 0.1 0\n3.2 0.12 0\n3.3 0.14 0\n3.4 0.16 0\n"
-                 "Course 3\n0.1 0.3 0\n0.10077 0.3 0\n")
+    f.write_text(
+        "Layer 1\nCourse 1\n0.1 0.1 0\n0.2 0.12 0\n0.3 0.14 0\n0.4 0.16 0\n"
+        "Course 2\n3.1 0.1 0\n3.2 0.12 0\n3.3 0.14 0\n3.4 0.16 0\n"
+        "Course 3\n0.1 0.3 0\n0.10077 0.3 0\n"
+    )
     code, out = _check(capsys, str(f), "--json")
     doc = json.loads(out)
     assert code == 1

@@ -20,8 +20,15 @@ import pytest
 from cli.cell_cmd import init_text
 from cli.main import main
 from layla_planner import cell as cellmod
-from layla_planner.cell import (CellConfig, ConfigError, default_cell, field_docs, find_cell_file,
-                                load_cell, shipped_cell_path)
+from layla_planner.cell import (
+    CellConfig,
+    ConfigError,
+    default_cell,
+    field_docs,
+    find_cell_file,
+    load_cell,
+    shipped_cell_path,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -59,8 +66,12 @@ def no_cell_env(monkeypatch, tmp_path):
 def test_every_key_documented():
     """Each key of the file has a docstring (they become the comments of `cell init`); a table
     (Struct-valued key) has its class docstring instead."""
-    missing = [f"{s.__name__}.{f}" for s in _structs() for f in s.__struct_fields__
-               if f not in field_docs(s) and not isinstance(getattr(s(), f), msgspec.Struct)]
+    missing = [
+        f"{s.__name__}.{f}"
+        for s in _structs()
+        for f in s.__struct_fields__
+        if f not in field_docs(s) and not isinstance(getattr(s(), f), msgspec.Struct)
+    ]
     assert not missing, f"undocumented cell keys: {missing}"
     assert all(s.__doc__ for s in _structs())
     assert field_docs(cellmod.ProcessConfig)["laydown_speed"].startswith("Requested constant TCP speed")
@@ -91,8 +102,11 @@ def test_init_writes_every_key_with_its_default_and_comment(no_cell_env, capsys)
             table = m.group(1)
         elif m := re.match(r"^#? ?(\w+) =", ln):
             where[(table, m.group(1))] = i
-    tables = [("", default_cell())] + [(f, getattr(default_cell(), f)) for f in CellConfig.__struct_fields__
-                                       if isinstance(getattr(default_cell(), f), msgspec.Struct)]
+    tables = [("", default_cell())] + [
+        (f, getattr(default_cell(), f))
+        for f in CellConfig.__struct_fields__
+        if isinstance(getattr(default_cell(), f), msgspec.Struct)
+    ]
     for table, obj in tables:
         for f, doc in field_docs(type(obj)).items():
             if not isinstance(getattr(obj, f), msgspec.Struct):
@@ -120,7 +134,8 @@ def test_init_refuses_to_overwrite_and_names(no_cell_env, capsys):
 def test_shipped_reference_cell_is_what_init_writes():
     """The package ships ``data/cells/reference.toml`` (pyproject package-data): the same text."""
     assert shipped_cell_path().read_text() == init_text(), (
-        "regenerate it: layla cell init --force layla_planner/data/cells/reference.toml")
+        "regenerate it: layla cell init --force layla_planner/data/cells/reference.toml"
+    )
     assert '"data/cells/*.toml"' in (ROOT / "pyproject.toml").read_text()
 
 
@@ -157,25 +172,28 @@ def test_lookup_order(no_cell_env, monkeypatch):
         load_cell(src.path)
 
 
-@pytest.mark.parametrize("argv", [
-    ["plan", "simplePath", "--out", "x.csv"],
-    ["check", "simplePath"],
-    ["status", "--once"],
-    ["queue"],
-    ["pause"],
-    ["resume"],
-    ["abort"],
-    ["cancel", "1"],
-    ["reset", "estop"],
-    ["enqueue", "simplePath"],
-    ["krl", "export", "--out", "krl"],
-    ["krl", "check", "krl"],
-    ["rsi", "listen", "--duration", "0.1"],
-    ["view", "simplePath"],
-    ["daemon"],
-    ["planner"],
-    ["cell", "show"],
-])
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["plan", "simplePath", "--out", "x.csv"],
+        ["check", "simplePath"],
+        ["status", "--once"],
+        ["queue"],
+        ["pause"],
+        ["resume"],
+        ["abort"],
+        ["cancel", "1"],
+        ["reset", "estop"],
+        ["enqueue", "simplePath"],
+        ["krl", "export", "--out", "krl"],
+        ["krl", "check", "krl"],
+        ["rsi", "listen", "--duration", "0.1"],
+        ["view", "simplePath"],
+        ["daemon"],
+        ["planner"],
+        ["cell", "show"],
+    ],
+)
 def test_every_command_uses_the_lookup(argv, no_cell_env, monkeypatch, capsys):
     """$LAYLA_CELL naming a bad file: each command refuses with that file's error (so it used it)."""
     bad = no_cell_env / "bad-cell.toml"
@@ -204,8 +222,14 @@ def test_planner_process_logs_its_cell(tmp_path):
     (tmp_path / "cell.toml").write_text(f'name = "logtest{os.getpid()}"\n')
     env = {**os.environ, "PYTHONPATH": str(ROOT), "LAYLA_DEBUG": ""}
     env.pop("LAYLA_CELL", None)
-    p = subprocess.Popen([sys.executable, "-m", "cli", "planner"], cwd=tmp_path, env=env,
-                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    p = subprocess.Popen(
+        [sys.executable, "-m", "cli", "planner"],
+        cwd=tmp_path,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     try:
         line, t_end = "", time.monotonic() + 60
         while time.monotonic() < t_end:
@@ -223,8 +247,9 @@ def test_planner_process_logs_its_cell(tmp_path):
 # --------------------------------------------------------------------------------------------
 def test_show_marks_changes_and_round_trips(no_cell_env, capsys, monkeypatch):
     f = no_cell_env / "c.toml"
-    f.write_text('name = "press-2"\n[rsi]\nlisten_port = 50000\naxiscorr_deg = 5.0\n'
-                 '[zenoh]\nconnect = ["tcp/10.0.0.5:7447"]\n')
+    f.write_text(
+        'name = "press-2"\n[rsi]\nlisten_port = 50000\naxiscorr_deg = 5.0\n[zenoh]\nconnect = ["tcp/10.0.0.5:7447"]\n'
+    )
     monkeypatch.setenv("LAYLA_CELL", str(f))
     assert main(["cell", "show"]) == 0
     out = capsys.readouterr().out

@@ -28,8 +28,12 @@ def test_cell_file_is_the_reference_cell_on_loopback(tmp_path):
     cell = load_cell(f)
     d = default_cell()
     assert cell == msgspec.structs.replace(
-        d, name="layla-demo", records_dir=str(tmp_path / 'rec "x"'), queue_db=str(tmp_path / "q.sqlite"),
-        rsi=msgspec.structs.replace(d.rsi, listen_host="127.0.0.1", listen_port=49999))
+        d,
+        name="layla-demo",
+        records_dir=str(tmp_path / 'rec "x"'),
+        queue_db=str(tmp_path / "q.sqlite"),
+        rsi=msgspec.structs.replace(d.rsi, listen_host="127.0.0.1", listen_port=49999),
+    )
     text = f.read_text()
     assert f"layla cell show --cell {f}" in text
     # only what differs from the defaults: a test or a user may append a table
@@ -68,8 +72,17 @@ def test_the_curved_courses_are_laid_on_the_mold_and_one_is_repaired():
     svc = PlannerService(cell)
 
     def plan(item):
-        req = PlanRequest(job_id=1, source=item.source, layer=item.layer, course=item.course, points=item.points,
-                          normals=item.normals, lines=item.lines, mold=item.mold, repair=item.repair)
+        req = PlanRequest(
+            job_id=1,
+            source=item.source,
+            layer=item.layer,
+            course=item.course,
+            points=item.points,
+            normals=item.normals,
+            lines=item.lines,
+            mold=item.mold,
+            repair=item.repair,
+        )
         return bus.unpack(svc.handle(bus.pack(req)), PlanReply)
 
     items = course_data(curved_items(), cell, repair=True)

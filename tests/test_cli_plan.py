@@ -35,8 +35,14 @@ def run_cli(*args: str, cwd: Path | None = None, env: dict | None = None, module
     """``python -m cli <args>`` → CompletedProcess (text)."""
     full_env = {**os.environ, "LAYLA_DEBUG": "", **(env or {})}
     full_env.pop("COLUMNS", None)
-    return subprocess.run([sys.executable, "-m", module, *args], cwd=cwd or ROOT, env=full_env,
-                          capture_output=True, text=True, timeout=120)
+    return subprocess.run(
+        [sys.executable, "-m", module, *args],
+        cwd=cwd or ROOT,
+        env=full_env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
 
 
 def read_csv(path: Path) -> tuple[list[str], list[list[str]]]:
@@ -111,8 +117,9 @@ def test_single_course_csv(tmp_path, capsys):
 
 def test_single_course_subprocess_sample_by_name(tmp_path):
     out = tmp_path / "sub" / "l1c5.csv"  # parent directory is created
-    r = run_cli("plan", "ExampleAndreFlat", "--layer", "1", "--course", "5", "--speed", "0.15",
-                "--out", str(out), cwd=tmp_path)
+    r = run_cli(
+        "plan", "ExampleAndreFlat", "--layer", "1", "--course", "5", "--speed", "0.15", "--out", str(out), cwd=tmp_path
+    )
     assert r.returncode == 0, r.stderr
     assert "Traceback" not in r.stderr
     assert "L1 C5" in r.stdout and "0.150" in r.stdout and "Planned 1 of 1" in r.stdout
@@ -192,8 +199,7 @@ def test_usage_and_input_errors_exit_2(tmp_path, capsys):
         (["plan", "simplePath", "--speed", "100"], "did you mean 100mm/s (0.1 m/s)?"),
         (["plan", "simplePath", "--speed", "fast"], "expected a speed (m/s, mm/s"),
         (["plan", "simplePath", "--max-deviation", "500"], "500 mm is not a plausible deviation"),
-        (["plan", "ExampleAndreFlat", "--layer", "1", "--out", str(tmp_path / "x.csv")],
-         "must be a directory"),
+        (["plan", "ExampleAndreFlat", "--layer", "1", "--out", str(tmp_path / "x.csv")], "must be a directory"),
     ]
     bad_cell = tmp_path / "cell.toml"
     bad_cell.write_text('[robot]\nacc_max = "fast"\n')
@@ -277,16 +283,19 @@ def test_numpy_scalars_in_trajectory_info(tmp_path, capsys):
         assert np.abs(chord - c["laydown_speed"]).max() < 1e-6 * c["laydown_speed"]
         # the peaks said are the peaks of the file (oracle: rest before and after), all < 100 %,
         # and within the limits
-        r = fd_usage(np.concatenate((q, np.repeat(q[-1:], 3, axis=0))), 0.004, *lims,
-                     history=np.repeat(q[:1], 3, axis=0))
+        r = fd_usage(
+            np.concatenate((q, np.repeat(q[-1:], 3, axis=0))), 0.004, *lims, history=np.repeat(q[:1], 3, axis=0)
+        )
         pct = 100 * r.peak / lims
         for i, key in enumerate(("peak_vel_pct", "peak_acc_pct", "peak_jerk_pct")):
             np.testing.assert_allclose(c[key], pct[i], rtol=1e-9, atol=1e-9)
         assert r.within(0.0) and max(c["peak_jerk_pct"]) < 100.0
 
 
-@pytest.mark.parametrize("typed, si", [("0.1", 0.1), ("0.1m/s", 0.1), ("100mm/s", 0.1), ("100 mm/s", 0.1),
-                                       ("6m/min", 0.1), ("0.12M/S", 0.12)])
+@pytest.mark.parametrize(
+    "typed, si",
+    [("0.1", 0.1), ("0.1m/s", 0.1), ("100mm/s", 0.1), ("100 mm/s", 0.1), ("6m/min", 0.1), ("0.12M/S", 0.12)],
+)
 def test_speeds_are_read_with_their_units(typed, si):
     from cli.common import laydown_speed
 
@@ -303,16 +312,23 @@ def test_deviations_are_read_with_their_units(typed, mm):
 def test_plan_at_a_speed_typed_in_mm_per_s(tmp_path, capsys):
     """`--speed 150mm/s` plans at 0.15 m/s, as `--speed 0.15` does."""
     out = tmp_path / "l1c5.csv"
-    assert main(["plan", "ExampleAndreFlat", "--layer", "1", "--course", "5", "--speed", "150mm/s",
-                 "--out", str(out)]) == 0
+    assert (
+        main(["plan", "ExampleAndreFlat", "--layer", "1", "--course", "5", "--speed", "150mm/s", "--out", str(out)])
+        == 0
+    )
     text = capsys.readouterr().out
     assert "L1 C5" in text and "0.150" in text
     check_trajectory_csv(out)
 
 
-@pytest.mark.parametrize("argv, usage", [(["plan", "simplePath", "--bogus"], "usage: layla plan"),
-                                         (["cell", "init", "--bogus"], "usage: layla cell init"),
-                                         (["--bogus"], "usage: layla [-h]")])
+@pytest.mark.parametrize(
+    "argv, usage",
+    [
+        (["plan", "simplePath", "--bogus"], "usage: layla plan"),
+        (["cell", "init", "--bogus"], "usage: layla cell init"),
+        (["--bogus"], "usage: layla [-h]"),
+    ],
+)
 def test_an_unknown_option_gets_the_subcommands_usage(argv, usage, capsys):
     assert main(argv) == 2
     err = capsys.readouterr().err

@@ -38,8 +38,9 @@ def test_same_grammar_everywhere(cmd):
     # a file after --layer is not taken for a layer
     a = build_parser().parse_args([cmd, "--layer", "1-3", *COMMANDS[cmd]])
     assert a.layer == [1, 2, 3]
-    assert {"plan": lambda: a.file, "view": lambda: a.file, "enqueue": lambda: a.files,
-            "report": lambda: a.runs}[cmd]() in ("demo", ["demo"], ["somewhere"])
+    assert {"plan": lambda: a.file, "view": lambda: a.file, "enqueue": lambda: a.files, "report": lambda: a.runs}[
+        cmd
+    ]() in ("demo", ["demo"], ["somewhere"])
 
 
 def test_demo_layers():
@@ -48,11 +49,14 @@ def test_demo_layers():
 
 
 @pytest.mark.parametrize("cmd", sorted(COMMANDS))
-@pytest.mark.parametrize("bad, says", [
-    ("3:5", "(a LAYER:COURSE pair? say --layer 3 --course 5)"),
-    ("5-2", "bad course range '5-2'"),
-    ("x", "expected numbers like 5, 1-4 or 1,3,7-9; got 'x'"),
-])
+@pytest.mark.parametrize(
+    "bad, says",
+    [
+        ("3:5", "(a LAYER:COURSE pair? say --layer 3 --course 5)"),
+        ("5-2", "bad course range '5-2'"),
+        ("x", "expected numbers like 5, 1-4 or 1,3,7-9; got 'x'"),
+    ],
+)
 def test_bad_selection_is_a_usage_error_saying_why(cmd, bad, says, capsys):
     assert main([cmd, *COMMANDS[cmd], "--course", bad]) == 2
     err = capsys.readouterr().err
@@ -70,6 +74,7 @@ def test_plan_selects_layers_and_courses(tmp_path):
 
 def test_enqueue_selection_is_the_laminate_selection():
     """What `layla enqueue` would send (the specs it builds before talking to the daemon)."""
+
     def keys(layers, courses):
         return [(s.layer, s.course) for s in expand(["demo"], layers, courses, False)]
 

@@ -42,8 +42,13 @@ def test_numpy_distances_agree_with_coal_through_pinocchio():
     q[1] = np.radians([0.0, -90.0, 155.0, 0.0, 90.0, 0.0])  # folded: the head in the carousel
     # a tilted obstacle box (base frame) round the TCP at the first pose: boxes are penetrated too
     tip = fk_tcp(ROBOT, q[0], CELL.tcp_matrix())[:3, 3]
-    cell = _with(CELL, obstacle=[Obstacle("post", [1.0, -1.2, 0.0, 1.3, -0.9, 1.6]),
-                                 Obstacle("crate", [float(x) for x in (*(tip - 0.2), *(tip + 0.2))])])
+    cell = _with(
+        CELL,
+        obstacle=[
+            Obstacle("post", [1.0, -1.2, 0.0, 1.3, -0.9, 1.6]),
+            Obstacle("crate", [float(x) for x in (*(tip - 0.2), *(tip + 0.2))]),
+        ],
+    )
     cm = cell_collision_model(cell, _demo_box(), ROBOT)
     ds, db = _lower_bounds(cm, *_segments(cm, q))
     model, gm = ROBOT.pin_model, cm.geometry
@@ -52,8 +57,10 @@ def test_numpy_distances_agree_with_coal_through_pinocchio():
     for k in range(len(q)):
         pin.updateGeometryPlacements(model, data, gm, gd, q[k])
         pin.computeDistances(gm, gd)
-        ref = {(gm.collisionPairs[i].first, gm.collisionPairs[i].second): gd.distanceResults[i].min_distance
-               for i in range(len(gm.collisionPairs))}
+        ref = {
+            (gm.collisionPairs[i].first, gm.collisionPairs[i].second): gd.distanceResults[i].min_distance
+            for i in range(len(gm.collisionPairs))
+        }
         for p, (a, b) in enumerate(cm.self_pairs):
             assert ds[k, p] == pytest.approx(ref[(a, b)], abs=1e-6)
         for p, (a, b) in enumerate(cm.box_pairs):
@@ -81,15 +88,26 @@ def test_box_on_a_transfer_path_is_found_with_the_pair_and_the_daemon_refuses_it
     assert rep.pair == ("head", "obstacle 'crate'")
     assert 0 < rep.index <= k and rep.distance < 0
     # the 4 ms sample before is clear: the first contact, not some later one
-    assert check_samples(cell_collision_model(cell, box, ROBOT), q[:rep.index]).ok
+    assert check_samples(cell_collision_model(cell, box, ROBOT), q[: rep.index]).ok
 
     from layla_daemon import prepare
 
     spec = prepare.robot_spec(ROBOT)
     tail = np.repeat(CELL.home()[None], 3, axis=0)
     with pytest.raises(TransferError, match="head collides with obstacle 'crate'.*penetration"):
-        prepare.checked_transfer(spec, transfer_limits(ROBOT, CELL.transfer), 0.004, CELL.home(),
-                                 traj.q_array()[0], box, CELL.tcp_matrix(), tail, CELL.home(), None, cell)
+        prepare.checked_transfer(
+            spec,
+            transfer_limits(ROBOT, CELL.transfer),
+            0.004,
+            CELL.home(),
+            traj.q_array()[0],
+            box,
+            CELL.tcp_matrix(),
+            tail,
+            CELL.home(),
+            None,
+            cell,
+        )
 
 
 def test_tall_obstacle_in_the_forearms_way_fails_the_course_naming_the_pair():
@@ -121,8 +139,11 @@ def test_tall_obstacle_in_the_forearms_way_fails_the_course_naming_the_pair():
     prepare.course_transfer(*args, CELL, traj.phase_array())  # streamable in the cell without it
     # (the column stands where the forearm is from the course's first sample: the transfer ending
     # there is refused first)
-    with pytest.raises(TransferError, match=r"collides: link_4 collides with obstacle 'column' at "
-                                            r"sample \d+ \(t = [\d.]+ s.*\): penetration"):
+    with pytest.raises(
+        TransferError,
+        match=r"collides: link_4 collides with obstacle 'column' at "
+        r"sample \d+ \(t = [\d.]+ s.*\): penetration",
+    ):
         prepare.course_transfer(*args, cell, traj.phase_array())
 
 
@@ -133,7 +154,7 @@ def _oracle_distance(a0, a1, ra, b0, b1, rb, n=2001):
     step = 4000
     best = np.inf
     for i in range(0, n, step):
-        best = min(best, float(np.min(np.linalg.norm(pa[i:i + step, None] - pb[None], axis=-1))))
+        best = min(best, float(np.min(np.linalg.norm(pa[i : i + step, None] - pb[None], axis=-1))))
     return best - ra - rb
 
 
@@ -171,12 +192,14 @@ def test_no_false_positive_on_shipped_laminates(name, layer):
     entries = idx.entries if layer is None else idx.select(layer)
     closest = np.inf
     for e in entries:
-        traj = plan_course(course_as_laid(idx, e.layer, e.course, CELL, stacking=stacking), CELL, ROBOT,
-                           collision=cm).trajectory
+        traj = plan_course(
+            course_as_laid(idx, e.layer, e.course, CELL, stacking=stacking), CELL, ROBOT, collision=cm
+        ).trajectory
         from layla_planner.collision import contact_mask
 
-        rep = check_samples(cm, traj.q_array(), contact_mask(traj.phase_array(), traj.s_array(),
-                                                             CELL.process.extension_length))
+        rep = check_samples(
+            cm, traj.q_array(), contact_mask(traj.phase_array(), traj.s_array(), CELL.process.extension_length)
+        )
         assert rep.ok
         closest = min(closest, rep.distance)
     assert 0.02 < closest < 0.2  # the head rides 50 mm above the table: measured, not skipped

@@ -16,7 +16,7 @@ def _line(y: float, n: int = 30) -> np.ndarray:
 def test_known_shift_is_measured_where_it_is():
     a, b, c = _line(0.10), _line(0.12), _line(0.14)
     dense = np.linspace(0.0, 0.4, 401)
-    laid_b = np.stack([dense, 0.12 + 0.3e-3 * np.exp(-((dense - 0.25) / 0.02) ** 2), np.zeros_like(dense)], axis=1)
+    laid_b = np.stack([dense, 0.12 + 0.3e-3 * np.exp(-(((dense - 0.25) / 0.02) ** 2)), np.zeros_like(dense)], axis=1)
     lg = layer_gaps(3, [(1, a, a), (2, b, laid_b), (3, c, c)])
     s = lg.summary()
     assert s["pairs"] == 2 and abs(s["spacing_median"] - 0.02) < 1e-9

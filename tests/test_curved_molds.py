@@ -28,14 +28,14 @@ def deposit_only_limit(res) -> float:
     """The largest constant speed the deposit's own geometry allows (same margin as the planner)."""
     path = res.path
     s = np.linspace(0.0, path.length, int(path.length / 1e-3) + 1)
-    q = follow(ROBOT, flange_poses(path, s, CELL.laminate_matrix(), inverse(CELL.tcp_matrix())), s,
-               res.joint_path)
+    q = follow(ROBOT, flange_poses(path, s, CELL.laminate_matrix(), inverse(CELL.tcp_matrix())), s, res.joint_path)
     d1, d2, d3 = path_derivatives(s, q)
     return max_constant_speed(s, d1, d2, d3, ROBOT.vel_max, ROBOT.acc_max, ROBOT.jerk_max).speed
 
 
-def assert_on_mold(res, mold: Mold, xy, label: str, edge: float = 0.0, edge_tilt: float = 1.0,
-                   true_clearance: bool = True):
+def assert_on_mold(
+    res, mold: Mold, xy, label: str, edge: float = 0.0, edge_tilt: float = 1.0, true_clearance: bool = True
+):
     """The issue's bar. ``edge`` (m): at that distance from the deposit ends (the border of the
     area the waypoints cover, where a reconstructed surface is least certain) the tilt may reach
     ``edge_tilt`` degrees. ``true_clearance``: the lifts are checked against the true surface
@@ -46,24 +46,28 @@ def assert_on_mold(res, mold: Mold, xy, label: str, edge: float = 0.0, edge_tilt
     assert m["tilt"][inner].max() <= 1.0, f"{label}: roller tilted {m['tilt'][inner].max():.2f}° off the true normal"
     assert m["tilt"].max() <= edge_tilt, f"{label}: roller tilted {m['tilt'].max():.2f}° off the true normal at an end"
     dep = m["dep"]
-    assert np.abs(m["height"][dep]).max() <= 0.5e-3, \
+    assert np.abs(m["height"][dep]).max() <= 0.5e-3, (
         f"{label}: TCP {np.abs(m['height'][dep]).max() * 1e3:.2f} mm off the true surface"
+    )
     assert m["off_curve"].max() <= 0.5e-3, f"{label}: TCP {m['off_curve'].max() * 1e3:.2f} mm off the true curve"
-    assert m["start"] <= 0.5e-3 and m["end"] <= 0.5e-3, \
+    assert m["start"] <= 0.5e-3 and m["end"] <= 0.5e-3, (
         f"{label}: deposit ends {m['start'] * 1e3:.2f} / {m['end'] * 1e3:.2f} mm from the first/last waypoint"
+    )
     assert m["speed_err"] <= 0.005, f"{label}: speed varies by {m['speed_err'] * 100:.2f} %"
     v_req = CELL.process.laydown_speed
     limit = min(v_req, deposit_only_limit(res))
-    assert m["speed"] >= 0.9 * limit, \
-        f"{label}: planned {m['speed']:.4f} m/s, the deposit alone allows {limit:.4f} m/s " \
+    assert m["speed"] >= 0.9 * limit, (
+        f"{label}: planned {m['speed']:.4f} m/s, the deposit alone allows {limit:.4f} m/s "
         f"({res.trajectory.info.speed_limited_by}; {res.trajectory.info.warnings})"
+    )
     assert res.trajectory.info.lift_clearance >= CELL.process.lift_height
     if true_clearance:  # approach and lift clear the true surface: never into it, ≥ lift_height at their ends
         h = m["height"]
         ph = m["phase"]
         assert h[(ph == APPROACH) | (ph == RETRACT)].min() >= -0.05e-3, f"{label}: the lift dips into the mold"
-        assert min(h[0], h[-1]) >= CELL.process.lift_height, \
+        assert min(h[0], h[-1]) >= CELL.process.lift_height, (
             f"{label}: only {min(h[0], h[-1]) * 1e3:.1f} mm above the mold at the end of the lift"
+        )
     return m
 
 
@@ -86,8 +90,9 @@ def test_terraced_three_column_courses_are_laid_on_the_true_surface(tmp_path, na
         res = plan_course(idx.read(1, k + 1), CELL, ROBOT, mold=m)
         assert res.trajectory.info.normals_source == "reconstructed"
         assert res.trajectory.info.height_correction > 0.0  # terraces removed, not refused
-        assert_on_mold(res, mold, xys[k], f"{name} {angle}° course {k + 1}", edge=0.02, edge_tilt=4.0,
-                       true_clearance=False)
+        assert_on_mold(
+            res, mold, xys[k], f"{name} {angle}° course {k + 1}", edge=0.02, edge_tilt=4.0, true_clearance=False
+        )
 
 
 def test_without_the_mold_the_roller_would_tilt(tmp_path):
@@ -156,7 +161,9 @@ def test_with_repair_the_mold_is_fitted_to_the_courses_as_repaired(tmp_path):
     as_given = laminate_mold(idx, CELL, mode)
     pts = np.concatenate([idx.read(e).points[:, :2] for e in idx.entries])
     xy = pts[::7]
-    h = {name: m.surface_of(2).height(xy) for name, m in
-         (("repaired", as_repaired), ("fixed", from_fixed), ("given", as_given))}
+    h = {
+        name: m.surface_of(2).height(xy)
+        for name, m in (("repaired", as_repaired), ("fixed", from_fixed), ("given", as_given))
+    }
     assert np.abs(h["repaired"] - h["fixed"]).max() < 1e-9
     assert np.abs(h["repaired"] - h["given"]).max() > 0.05e-3  # the repair really moves the mold

@@ -26,8 +26,18 @@ from layla_daemon.auth import PROTECTED_VERBS, ensure_token, read_token, TokenEr
 from layla_tools.localcell import Cell
 from layla_daemon.queue import LAID_STATES
 from layla_planner import bus
-from layla_planner.messages import (VERSION, CancelRequest, Command, CommandReply, CourseData, Empty,
-                                    EnqueueRequest, PlanReply, ResetRequest, Status)
+from layla_planner.messages import (
+    VERSION,
+    CancelRequest,
+    Command,
+    CommandReply,
+    CourseData,
+    Empty,
+    EnqueueRequest,
+    PlanReply,
+    ResetRequest,
+    Status,
+)
 
 REPO = Path(__file__).resolve().parents[1]
 TOKEN = "0123456789abcdef0123456789abcdef"
@@ -35,11 +45,17 @@ TOKEN = "0123456789abcdef0123456789abcdef"
 
 def course_item(n: int = 5, x0: float = 0.0) -> CourseData:
     p = np.column_stack([np.linspace(x0, x0 + 0.2, n), np.zeros(n), np.zeros(n)])
-    return CourseData(source="/x/a.txt", layer=1, course=1, points=p.astype("<f8").tobytes(),
-                      lines=np.arange(1, n + 1, dtype="<i8").tobytes())
+    return CourseData(
+        source="/x/a.txt",
+        layer=1,
+        course=1,
+        points=p.astype("<f8").tobytes(),
+        lines=np.arange(1, n + 1, dtype="<i8").tobytes(),
+    )
 
 
 # --- unit: payload checks ------------------------------------------------------------------------
+
 
 def test_payloads_are_checked_before_anything_runs():
     ok = msgspec.msgpack.encode(Command(token=TOKEN))
@@ -82,7 +98,8 @@ def test_enqueue_courses_are_checked_one_by_one():
         "not a multiple of 24": msgspec.structs.replace(good, points=good.points[:-1]),
         "at least 2": msgspec.structs.replace(good, points=good.points[:24], lines=b""),
         "NaN or infinite": msgspec.structs.replace(
-            good, points=np.array([[0, 0, 0], [np.inf, 0, 0]], "<f8").tobytes(), lines=b""),
+            good, points=np.array([[0, 0, 0], [np.inf, 0, 0]], "<f8").tobytes(), lines=b""
+        ),
         "normals are": msgspec.structs.replace(good, normals=b"\x00" * 24),
         "lines are": msgspec.structs.replace(good, lines=b"\x00" * 8),
         "mold box": msgspec.structs.replace(good, box=b"\x00" * 8),
@@ -121,6 +138,7 @@ def test_token_file_is_made_once_private_and_read_back(tmp_path):
 
 # --- helpers for the real cell -------------------------------------------------------------------
 
+
 def late_flags(emu) -> np.ndarray:
     """Per tick logged so far (the writer may lag a little): the robot held because the daemon's
     reply was late (``late_cause`` 'sensor'; not the emulator's own host stalls)."""
@@ -139,8 +157,8 @@ class RobotWindow:
         time.sleep(settle_s)  # the log writer catches up; a late effect would show here too
         flags = late_flags(self.emu)
         n = len(flags) - self.n0
-        during = int(flags[self.n0:].sum())
-        before = int(flags[max(0, self.n0 - n):self.n0].sum())
+        during = int(flags[self.n0 :].sum())
+        before = int(flags[max(0, self.n0 - n) : self.n0].sum())
         return during, before
 
 
@@ -161,8 +179,11 @@ def no_late_cycles_from(emu, action, attempts: int = 3, margin: int = 2):
 
 
 def wait_executing(c: Cell, jid: int, timeout: float = 60.0) -> None:
-    c.wait_for(lambda: (s := c.status()).current is not None and s.current.job_id == jid
-               and s.current.phase == "deposit", timeout, f"job {jid} to be laid")
+    c.wait_for(
+        lambda: (s := c.status()).current is not None and s.current.job_id == jid and s.current.phase == "deposit",
+        timeout,
+        f"job {jid} to be laid",
+    )
 
 
 def laying_a_course(c: Cell):
@@ -177,15 +198,23 @@ def laying_a_course(c: Cell):
 def as_nobody(argv, cwd) -> subprocess.CompletedProcess:
     """Run ``argv`` as the user nobody (root only: the tests run as root here)."""
     env = dict(os.environ, PYTHONPATH=str(REPO), HOME="/tmp")
-    return subprocess.run(["setpriv", "--reuid=nobody", "--regid=nogroup", "--clear-groups", *argv],
-                          cwd=cwd, env=env, capture_output=True, text=True, timeout=120)
+    return subprocess.run(
+        ["setpriv", "--reuid=nobody", "--regid=nogroup", "--clear-groups", *argv],
+        cwd=cwd,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
 
 
-needs_root = pytest.mark.skipif(os.geteuid() != 0 or shutil.which("setpriv") is None,
-                                reason="needs root and setpriv to act as another user")
+needs_root = pytest.mark.skipif(
+    os.geteuid() != 0 or shutil.which("setpriv") is None, reason="needs root and setpriv to act as another user"
+)
 
 
 # --- real cell ---------------------------------------------------------------------------------
+
 
 def test_garbage_wrong_version_and_tokenless_commands_are_refused(tmp_path):
     """Row: another local user aborted, cancelled, cleared a fault; garbage payloads ran any verb;
@@ -197,9 +226,11 @@ def test_garbage_wrong_version_and_tokenless_commands_are_refused(tmp_path):
         (a, b) = c.enqueue([(3, 7), (1, 6)])
         wait_executing(c, a)
         attempts = {
-            "garbage": b"\x93\x01\x02garbage", "other struct": bus.pack(PlanReply(job_id=a)),
+            "garbage": b"\x93\x01\x02garbage",
+            "other struct": bus.pack(PlanReply(job_id=a)),
             "version 99": bus.pack(Command(version=99, token=c.token)),
-            "no token": bus.pack(Command(client="mallory@here")), "wrong token": bus.pack(Command(token="f" * 64)),
+            "no token": bus.pack(Command(client="mallory@here")),
+            "wrong token": bus.pack(Command(token="f" * 64)),
         }
         for verb in ("abort", "pause", "resume", "reset", "cancel", "enqueue"):
             for what, payload in attempts.items():
@@ -207,8 +238,13 @@ def test_garbage_wrong_version_and_tokenless_commands_are_refused(tmp_path):
                     payload = bus.pack(CancelRequest(all=True))
                 reply = bus.unpack(bus.request(c.session, c.keys.cmd(verb), payload, 10.0), CommandReply)
                 assert not reply.ok, (verb, what, reply.message)
-                key = {"garbage": "not a valid", "other struct": "not a valid", "version 99": "version 99",
-                       "no token": "none was sent", "wrong token": "wrong operator token"}[what]
+                key = {
+                    "garbage": "not a valid",
+                    "other struct": "not a valid",
+                    "version 99": "version 99",
+                    "no token": "none was sent",
+                    "wrong token": "wrong operator token",
+                }[what]
                 assert key in reply.message, (verb, what, reply.message)
         # status is open but checks its message too
         with pytest.raises(bus.BusReplyError, match="version 99"):
@@ -257,8 +293,11 @@ def test_another_user_cannot_command_the_cell_nor_read_a_file_it_may_not(tmp_pat
             from layla_planner.cell import cell_toml, load_cell
 
             cfg = load_cell(cell_file)
-            cell_file.write_text(cell_toml(msgspec.structs.replace(
-                cfg, commands=msgspec.structs.replace(cfg.commands, token_file=str(tok)))))
+            cell_file.write_text(
+                cell_toml(
+                    msgspec.structs.replace(cfg, commands=msgspec.structs.replace(cfg.commands, token_file=str(tok)))
+                )
+            )
             secret = shared / "secret.txt"
             secret.write_text("TOPSECRET-first-line hunter2\n0 0 0\n")
             secret.chmod(0o600)
@@ -290,10 +329,17 @@ def test_enqueue_of_dev_zero_and_fifos_is_refused_at_once_while_a_course_is_laid
             fifos.append(str(f))
 
         def abuse():
-            procs = [subprocess.Popen(["nice", "-n", "10", sys.executable, "-m", "cli", "enqueue", path, "--cell",
-                                       str(c.cell_file)], cwd=tmp_path, env=dict(os.environ, PYTHONPATH=str(REPO)),
-                                      stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-                     for path in ["/dev/zero", *fifos]]
+            procs = [
+                subprocess.Popen(
+                    ["nice", "-n", "10", sys.executable, "-m", "cli", "enqueue", path, "--cell", str(c.cell_file)],
+                    cwd=tmp_path,
+                    env=dict(os.environ, PYTHONPATH=str(REPO)),
+                    stdout=subprocess.PIPE,
+                    stderr=subprocess.PIPE,
+                    text=True,
+                )
+                for path in ["/dev/zero", *fifos]
+            ]
             return [(p.communicate(timeout=60), p.returncode) for p in procs]  # none blocks on its file
 
         results, seen = no_late_cycles_from(emu, abuse)
@@ -318,8 +364,10 @@ def test_a_100_mb_bus_message_is_refused_undecoded(tmp_path):
         big = b"\x00" * (100 * 2**20)
 
         def abuse():
-            return {verb: bus.unpack(bus.request(c.session, c.keys.cmd(verb), big, 60.0), CommandReply)
-                    for verb in ("enqueue", "abort")}
+            return {
+                verb: bus.unpack(bus.request(c.session, c.keys.cmd(verb), big, 60.0), CommandReply)
+                for verb in ("enqueue", "abort")
+            }
 
         results, seen = no_late_cycles_from(emu, abuse)
         for replies in results:
@@ -432,9 +480,12 @@ def test_a_rogue_planners_trajectory_of_another_course_is_rejected(tmp_path, mod
         script = tmp_path / "rogue.py"
         script.write_text(ROGUE)
         log = open(tmp_path / "rogue.log", "w")
-        c.procs["rogue"] = subprocess.Popen([sys.executable, str(script), str(c.cell_file), mode],
-                                            stdout=log, stderr=subprocess.STDOUT,
-                                            env=dict(os.environ, PYTHONPATH=str(REPO)))
+        c.procs["rogue"] = subprocess.Popen(
+            [sys.executable, str(script), str(c.cell_file), mode],
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            env=dict(os.environ, PYTHONPATH=str(REPO)),
+        )
         ids = c.enqueue([(3, 7), (3, 5), (1, 6)])
         jobs = c.wait_final(ids, 120)
         assert jobs[ids[0]].state in LAID_STATES, jobs[ids[0]].reason
@@ -514,8 +565,13 @@ def test_enqueue_without_a_daemon_says_so_before_planning(tmp_path):
     write_cell(cell_file, f"nodaemon{os.getpid()}", free_udp_port(), tmp_path / "records", tmp_path / "q.sqlite")
     ensure_token(token_path(load_cell(cell_file)))  # a daemon ran once: the token exists
     t0 = time.monotonic()
-    r = subprocess.run([sys.executable, "-m", "cli", "enqueue", "demo", "--cell", str(cell_file), "--timeout", "1"],
-                       cwd=tmp_path, capture_output=True, text=True, timeout=60)
+    r = subprocess.run(
+        [sys.executable, "-m", "cli", "enqueue", "demo", "--cell", str(cell_file), "--timeout", "1"],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert r.returncode == 1, r.stderr
     assert "no daemon of cell" in r.stderr and "nothing was planned or enqueued" in r.stderr, r.stderr
     assert "saved" not in r.stdout + r.stderr and "Traceback" not in r.stderr

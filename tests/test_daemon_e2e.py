@@ -89,9 +89,9 @@ def test_two_layers_are_laid_at_the_planned_speed(tmp_path):
             # (the reply to packet N is applied at the robot's next tick; held cycles delay it)
             start_row = int(np.flatnonzero(~robot.late)[o])
             rec_row = int(np.flatnonzero(robot.ipoc == csv["ipoc"][0])[0])
-            assert 1 <= start_row - rec_row <= 1 + int(robot.late[rec_row:start_row + 1].sum())
+            assert 1 <= start_row - rec_row <= 1 + int(robot.late[rec_row : start_row + 1].sum())
             # layer 3 lies one ply (0.25 mm) above layer 1: the deposit TCP height says so
-            sent = taken[o:o + plan.n]
+            sent = taken[o : o + plan.n]
             z = (np.linalg.inv(CELL.laminate_matrix()) @ fk(ROBOT, sent) @ CELL.tcp_matrix())[:, 2, 3]
             z_dep = np.median(z[plan.phase_array() == 1])
             assert z_dep == pytest.approx(CELL.process.ply_thickness if j.layer == 3 else 0.0, abs=2e-5)
@@ -136,10 +136,11 @@ def test_abort_stops_along_the_course_within_the_limits_the_robot_saw(tmp_path):
         if f"rejoined job {jid}:" not in (tmp_path / "daemon.log").read_text():  # (else a ramp after a hold)
             assert np.abs(taken[o:k] - plan.q_array()[:kept]).max() < 1e-7
         from layla_planner.verify import polyline_distance
-        rest = taken[k:k + int(stop.sum())]
+
+        rest = taken[k : k + int(stop.sum())]
         d = polyline_distance(tcp(rest), tcp(plan.q_array()))
         assert d.max() < 5e-5  # along the course
-        v = np.linalg.norm(np.diff(tcp(taken[k - 1:k + int(stop.sum())]), axis=0), axis=1) / 0.004
+        v = np.linalg.norm(np.diff(tcp(taken[k - 1 : k + int(stop.sum())]), axis=0), axis=1) / 0.004
         assert v[-1] < 1e-3 and v[0] > 0.05  # from laydown speed to rest
         c.start_emulator_process()
         c.wait_for(lambda: c.status().rsi.connected, 20, "the robot to reconnect")
@@ -152,8 +153,16 @@ def test_daemon_killed_mid_queue_restarts_with_the_queue_intact(tmp_path):
         emu0 = c.start_emulator_process(log=True)
         ids = c.enqueue([(1, 6), (1, 7), (3, 5)])
         c.resume()
-        c.wait_for(lambda: (s := c.status()).current is not None and s.current.job_id == ids[0]
-                   and s.current.phase == "deposit" and s.current.s > 0.08, 60, "the first deposit")
+        c.wait_for(
+            lambda: (
+                (s := c.status()).current is not None
+                and s.current.job_id == ids[0]
+                and s.current.phase == "deposit"
+                and s.current.s > 0.08
+            ),
+            60,
+            "the first deposit",
+        )
         time.sleep(0.6)
         c.stop("daemon", kill=True)  # SIGKILL: no chance to clean up
         c.stop_emulator()  # the robot's RSI times out without its external system
@@ -180,8 +189,9 @@ def test_daemon_killed_mid_queue_restarts_with_the_queue_intact(tmp_path):
         here = np.degrees(act)
         emu = c.start_emulator_process(["--start", *(f"{x:.6f}" for x in here)], log=True)
         c.wait_for(lambda: c.status().rsi.connected, 20, "the robot to connect")
-        located = c.wait_for(lambda: (j := c.jobs()[ids[0]]).reason.count("the robot is at") and j, 20,
-                             "the interrupted course located")
+        located = c.wait_for(
+            lambda: (j := c.jobs()[ids[0]]).reason.count("the robot is at") and j, 20, "the interrupted course located"
+        )
         assert located.interrupted_at_s == pytest.approx(s_act, abs=0.5e-3), (located.interrupted_at_s, s_act)
         assert located.state == "interrupted" and "when RSI came back" in located.reason
         time.sleep(1.0)
@@ -203,8 +213,11 @@ def test_jobs_wait_for_the_planner_and_continue_when_it_returns(tmp_path):
         emu = c.start_emulator_process(log=True)
         ids = c.enqueue([(3, 5), (3, 6)])
         c.resume()
-        st = c.wait_for(lambda: (s := c.status()).planner.startswith("unreachable") and s, 20,
-                        "the daemon to report the planner unreachable")
+        st = c.wait_for(
+            lambda: (s := c.status()).planner.startswith("unreachable") and s,
+            20,
+            "the daemon to report the planner unreachable",
+        )
         jobs = c.jobs()
         assert all(jobs[i].state in ("queued", "planning") for i in ids)  # waiting, not failed
         assert "waiting for the planner" in jobs[ids[0]].reason
@@ -218,7 +231,7 @@ def test_jobs_wait_for_the_planner_and_continue_when_it_returns(tmp_path):
             assert_verdict_matches_the_robot(jobs[i], c.record(jobs[i]), c.record_csv(jobs[i]), robot)
 
 
-IMPOSTOR = textwrap.dedent('''
+IMPOSTOR = textwrap.dedent("""
     import sys, time, numpy as np
     from layla_planner import bus
     from layla_planner.cell import load_cell
@@ -247,7 +260,7 @@ IMPOSTOR = textwrap.dedent('''
         bus.serve(s, bus.Keys(cell.name).plan, handle)
         print("serving", flush=True)
         time.sleep(120)
-''')
+""")
 
 
 def test_malformed_and_out_of_limit_trajectories_are_rejected(tmp_path):
@@ -258,8 +271,9 @@ def test_malformed_and_out_of_limit_trajectories_are_rejected(tmp_path):
         script.write_text(IMPOSTOR)
         kinds = ["garbage", "step", "nan", "limit"]
         log = open(tmp_path / "impostor.log", "w")
-        c.procs["impostor"] = subprocess.Popen([sys.executable, str(script), str(c.cell_file), ",".join(kinds)],
-                                               stdout=log, stderr=subprocess.STDOUT)
+        c.procs["impostor"] = subprocess.Popen(
+            [sys.executable, str(script), str(c.cell_file), ",".join(kinds)], stdout=log, stderr=subprocess.STDOUT
+        )
         ids = c.enqueue([(3, 5), (3, 6), (3, 7), (1, 6)])
         c.resume()
         jobs = c.wait_final(ids, timeout=60)
@@ -284,8 +298,9 @@ def test_packet_loss_and_jitter_are_survived(tmp_path):
         c.start_daemon()
         # 0.3 % of the robot's packets and of our replies lost, 0.5 ms jitter on ours: each loss
         # makes the robot hold a cycle, which the resend keeps to one cycle
-        emu = c.start_emulator_process(["--seed", "3", "--drop-in", "0.003", "--drop-out", "0.003",
-                                        "--in-jitter", "0.5"], log=True)
+        emu = c.start_emulator_process(
+            ["--seed", "3", "--drop-in", "0.003", "--drop-out", "0.003", "--in-jitter", "0.5"], log=True
+        )
         ids = c.enqueue([(3, 5)])
         c.resume()
         jobs = c.wait_final(ids, timeout=60)

@@ -36,8 +36,16 @@ def test_daemon_start_and_reconnect_hold_the_robot_until_resume(tmp_path):
         assert st.state == "idle" and st.paused and "layla resume" in st.holding_reason
         r = c.call("resume")
         assert r.ok, r.message
-        c.wait_for(lambda: (s := c.status()).state == "idle" and not s.paused
-                   and np.abs(np.array(s.q_cmd) - CELL.home()).max() < 1e-9 and s, 60, "the robot at home")
+        c.wait_for(
+            lambda: (
+                (s := c.status()).state == "idle"
+                and not s.paused
+                and np.abs(np.array(s.q_cmd) - CELL.home()).max() < 1e-9
+                and s
+            ),
+            60,
+            "the robot at home",
+        )
         c.stop_emulator()
         robot = robot_log(emu)
     # before the resume, the robot held exactly where it was
@@ -53,13 +61,17 @@ def test_a_fault_is_cleared_only_by_reset_naming_it(tmp_path):
         c.start_emulator_process()
         c.wait_for(lambda: c.status().rsi.connected, 20, "the robot to connect")
         c.stop_emulator()  # RSI ends on the controller: the link is lost, a fault
-        st = c.wait_for(lambda: (s := c.status()).fault_kind == "robot-link" and "robot side:" in s.fault and s, 20,
-                        "the link fault with the robot's stop reason")
+        st = c.wait_for(
+            lambda: (s := c.status()).fault_kind == "robot-link" and "robot side:" in s.fault and s,
+            20,
+            "the link fault with the robot's stop reason",
+        )
         c.start_emulator_process()
         c.wait_for(lambda: c.status().rsi.connected, 20, "the robot to reconnect")
         r = c.call("resume")
         assert not r.ok and "layla reset robot-link" in r.message  # resume does not clear a fault
         from layla_planner.messages import ResetRequest
+
         r = c.call("reset", ResetRequest(fault="following-error"))
         assert not r.ok and "robot-link" in r.message  # the operator must name the active fault
         r = c.call("reset", ResetRequest(fault="robot-link"))
@@ -108,10 +120,12 @@ def test_a_stalled_robot_fails_the_course_and_faults(tmp_path):
         assert use.within(), str(use)
 
 
-IMPOSTOR_ROB = ('<Rob Type="KUKA"><RIst X="0" Y="0" Z="0" A="0" B="0" C="0"/>'
-                '<AIPos A1="10.0" A2="-90.0" A3="90.0" A4="0.0" A5="0.0" A6="0.0"/>'
-                '<ASPos A1="10.0" A2="-90.0" A3="90.0" A4="0.0" A5="0.0" A6="0.0"/>'
-                '<Delay D="0"/><IPOC>{ipoc}</IPOC></Rob>')
+IMPOSTOR_ROB = (
+    '<Rob Type="KUKA"><RIst X="0" Y="0" Z="0" A="0" B="0" C="0"/>'
+    '<AIPos A1="10.0" A2="-90.0" A3="90.0" A4="0.0" A5="0.0" A6="0.0"/>'
+    '<ASPos A1="10.0" A2="-90.0" A3="90.0" A4="0.0" A5="0.0" A6="0.0"/>'
+    '<Delay D="0"/><IPOC>{ipoc}</IPOC></Rob>'
+)
 
 
 def test_an_impostor_on_another_host_is_ignored(tmp_path):
@@ -183,8 +197,9 @@ def test_after_held_cycles_the_plan_is_rejoined_without_a_velocity_step(tmp_path
     with Cell(tmp_path) as c:
         c.start_planner()
         c.start_daemon()
-        emu = c.start_emulator_process(["--stall-at", "5.0", "--stall-kind", "replies", "--stall-for", "0.014"],
-                                       log=True)
+        emu = c.start_emulator_process(
+            ["--stall-at", "5.0", "--stall-kind", "replies", "--stall-for", "0.014"], log=True
+        )
         ids = c.enqueue([(1, 8)])
         c.resume()
         job = c.wait_final(ids, timeout=60)[ids[0]]
@@ -243,8 +258,9 @@ def test_abort_while_the_robot_stands_still_after_held_cycles_keeps_it_there(tmp
         assert reply.ok, reply.message
         # (the hold may come in the transfer to the course or in the course: the job is then
         # left ready or interrupted)
-        job = c.wait_for(lambda: (j := c.jobs()[ids[0]]).state in ("interrupted", "ready") and j, 30,
-                         "the job to be stopped")
+        job = c.wait_for(
+            lambda: (j := c.jobs()[ids[0]]).state in ("interrupted", "ready") and j, 30, "the job to be stopped"
+        )
         assert job.state == "ready" or "aborted by the operator" in job.reason, job.reason
         time.sleep(1.0)
         assert emu.status == "running", emu.stop_reason

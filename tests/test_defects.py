@@ -9,8 +9,7 @@ import numpy as np
 import pytest
 
 from layla_planner.cell import default_cell
-from layla_planner.defects import (DefectKind, find_defects, lateral_roughness, repair_course,
-                                   screen_course)
+from layla_planner.defects import DefectKind, find_defects, lateral_roughness, repair_course, screen_course
 from layla_planner.laminate import index_laminate
 from layla_planner.messages import PlanRequest
 from layla_planner.pathsearch import PlanningError
@@ -87,7 +86,6 @@ def test_repaired_course_plans_and_verifies():
     assert np.sign(res.course.points[-1, 0] - res.course.points[0, 0]) != np.sign(c.points[-1, 0] - c.points[0, 0])
 
 
-
 @pytest.mark.parametrize("layer, course", [(2, 1), (2, 33), (4, 15), (4, 29)])
 def test_repaired_stubs_and_long_courses_verify(layer, course):
     """The 4-waypoint 30 mm stubs at the plate corners and the longest course, re-paired:
@@ -101,8 +99,12 @@ def test_repaired_stubs_and_long_courses_verify(layer, course):
 def test_no_false_positive_on_shipped_laminates():
     """Clean courses of every shipped laminate: no pairing defect, nothing that stops planning
     except genuinely short courses."""
-    flagged = {("ExampleAndreFlat", 2), ("ExampleAndreFlat", 4), ("weirdPath", 1),  # the known defects
-               ("demoCurved", 2)}  # (the demo's −45° ply, exported with its columns sorted on purpose)
+    flagged = {
+        ("ExampleAndreFlat", 2),
+        ("ExampleAndreFlat", 4),
+        ("weirdPath", 1),  # the known defects
+        ("demoCurved", 2),
+    }  # (the demo's −45° ply, exported with its columns sorted on purpose)
     checked = 0
     for path in sorted(LAMINATES.glob("*.txt")):
         ix = index_laminate(path)
@@ -180,8 +182,9 @@ def test_synthetic_defects_found_with_lines(tmp_path):
     (d,) = [d for d in found[2] if d.kind in PAIRING]
     assert d.kind is DefectKind.COLUMNS_SORTED and d.certain and d.line == first[1]
     fixed, _ = repair_course(ix.read(1, 2))
-    np.testing.assert_allclose(fixed.points[::-1] if fixed.points[0, 0] < fixed.points[-1, 0] else fixed.points,
-                               clean, atol=1e-12)
+    np.testing.assert_allclose(
+        fixed.points[::-1] if fixed.points[0, 0] < fixed.points[-1, 0] else fixed.points, clean, atol=1e-12
+    )
     (d,) = [d for d in found[3] if d.kind in PAIRING]
     assert d.kind is DefectKind.REVERSED_PAIRING and d.certain
     np.testing.assert_allclose(d.repaired, curved, atol=1e-12)  # the re-pairing alone
@@ -299,8 +302,10 @@ def test_noise_is_not_taken_for_rows_out_of_order():
     found (seeded, 400 courses); two exchanged rows of a clean course are found (≥ 95 %)."""
     for seed in range(100):
         for sig in (40e-6, 300e-6):
-            for pts in (synthetic.noisy(synthetic.uneven_sample(synthetic.s_course_with_inflection(), 60), sig, seed),
-                        synthetic.noisy(synthetic.grid_crossings(synthetic.variable_stiffness()), sig, seed)):
+            for pts in (
+                synthetic.noisy(synthetic.uneven_sample(synthetic.s_course_with_inflection(), 60), sig, seed),
+                synthetic.noisy(synthetic.grid_crossings(synthetic.variable_stiffness()), sig, seed),
+            ):
                 assert DefectKind.OUT_OF_ORDER not in kinds(find_defects(synthetic.as_course(pts))), (seed, sig)
     found = 0
     for seed in range(100):

@@ -59,14 +59,25 @@ def parse(raw: bytes, addr, t_ns) -> Rob:
     def cart(tag):
         return tuple(float(root.find(tag).get(k)) for k in "XYZABC")
 
-    return Rob(raw, addr, t_ns, int(root.find("IPOC").text), int(root.find("Delay").get("D")),
-               axes("AIPos"), axes("ASPos"), cart("RIst"), cart("RSol"), [e.tag for e in root])
+    return Rob(
+        raw,
+        addr,
+        t_ns,
+        int(root.find("IPOC").text),
+        int(root.find("Delay").get("D")),
+        axes("AIPos"),
+        axes("ASPos"),
+        cart("RIst"),
+        cart("RSol"),
+        [e.tag for e in root],
+    )
 
 
 def sen(ipoc: int, ak=ZERO, typ: str = "ImFree", stop: bool = False) -> bytes:
     attrs = " ".join(f'A{i + 1}="{v:.4f}"' for i, v in enumerate(ak))
-    return (f'<Sen Type="{typ}"><AK {attrs}/><IPOC>{ipoc}</IPOC>' + ("<Stop>1</Stop>" if stop else "")
-            + "</Sen>").encode()
+    return (
+        f'<Sen Type="{typ}"><AK {attrs}/><IPOC>{ipoc}</IPOC>' + ("<Stop>1</Stop>" if stop else "") + "</Sen>"
+    ).encode()
 
 
 class Sensor:
@@ -119,8 +130,9 @@ class Sensor:
 
 #: The default watchdogs (README "Watchdogs"); ``emulator`` leaves them off unless a test asks:
 #: most tests here step the correction (0.01° steps trip a KR C4-like jerk watchdog at 4 ms).
-WATCHDOGS = dict(acc_watchdog_rad_s2=EmulatorConfig().acc_watchdog_rad_s2,
-                 jerk_watchdog_rad_s3=EmulatorConfig().jerk_watchdog_rad_s3)
+WATCHDOGS = dict(
+    acc_watchdog_rad_s2=EmulatorConfig().acc_watchdog_rad_s2, jerk_watchdog_rad_s3=EmulatorConfig().jerk_watchdog_rad_s3
+)
 
 
 def emulator(sensor: Sensor, **kw) -> Emulator:
@@ -200,6 +212,7 @@ def test_replies_from_another_address_are_foreign():
             # before: replies from the sensor; after: silence, so no later reject (a late
             # reply on a loaded machine) can overwrite what the robot said about the foreign ones
             return ZERO if k < 5 else None
+
         got = by_tick(s.exchange(20, policy))
         c = emu.counters()
     assert c.rx_foreign == len(foreign) >= 4
@@ -348,8 +361,12 @@ def test_without_holdon_the_correction_falls_back_to_zero():
 
 # ------------------------------------------------------------------ AXISCORR
 def test_axiscorr_clamps_the_correction():
-    with Sensor() as s, emulator(s, servo_lag_s=0.0, axiscorr_lower_deg=(-0.05,) * 6,
-                                 axiscorr_upper_deg=(0.05,) * 6, axiscorr_monitor=False) as emu:
+    with (
+        Sensor() as s,
+        emulator(
+            s, servo_lag_s=0.0, axiscorr_lower_deg=(-0.05,) * 6, axiscorr_upper_deg=(0.05,) * 6, axiscorr_monitor=False
+        ) as emu,
+    ):
         got = s.exchange(30, lambda k, rob: (0.04, 0, -0.04, 0, 0, 0) if k < 5 else (0.08, 0, -0.09, 0, 0, 0))
     assert got[-1].aipos[0] == 0.05 and got[-1].aipos[2] == 89.95
     assert emu.counters().clamped >= 15 and emu.status == "stopped-ok"
@@ -390,8 +407,9 @@ def test_a_one_degree_step_stops_with_command_gear_torque():
         assert emu.wait(1.0)
     r = emu.stop_reason
     assert (r.code, r.axis, r.limit) == ("acceleration", "A3", 40.0)
-    assert r.message == ("A3 command gear torque: commanded acceleration 1090.8 rad/s² exceeds the watchdog "
-                         "limit 40.0 rad/s²")
+    assert r.message == (
+        "A3 command gear torque: commanded acceleration 1090.8 rad/s² exceeds the watchdog limit 40.0 rad/s²"
+    )
 
 
 def test_speed_limit_stop():
@@ -428,14 +446,19 @@ def test_malformed_and_wrong_replies_are_ignored_and_counted():
         if 5 <= k < 5 + len(BAD):
             template, kind = BAD[k - 5]
             sent.append(kind)
-            return template.replace(b"{ipoc}", str(rob.ipoc).encode()).replace(b"{future}", str(rob.ipoc + 400).encode())
+            return template.replace(b"{ipoc}", str(rob.ipoc).encode()).replace(
+                b"{future}", str(rob.ipoc + 400).encode()
+            )
         return ZERO
 
     with Sensor() as s, emulator(s, servo_lag_s=0.0, timeout=100) as emu:
         got = by_tick(s.exchange(25, policy))
     c = emu.counters()
-    assert (c.malformed, c.wrong_type, c.wrong_ipoc) == (sent.count("malformed"), sent.count("wrong_type"),
-                                                          sent.count("wrong_ipoc"))
+    assert (c.malformed, c.wrong_type, c.wrong_ipoc) == (
+        sent.count("malformed"),
+        sent.count("wrong_type"),
+        sent.count("wrong_ipoc"),
+    )
     assert len(sent) >= 7 and c.rejected - c.stale == len(sent)  # (stale: a good reply this machine delayed)
     # no usable reply in ticks 5..13: Delay climbs by one every cycle from packet 6 to 14
     for k in range(6, 15):
@@ -513,9 +536,11 @@ def test_api_counters_log_csv_and_cleanup(tmp_path):
     assert {r.ipoc for r in got} <= sent and len(sent) == c.tx_packets
     rows = csv.read_text().splitlines()
     # the original columns first (tests and tools read them by name), the oracle's columns after
-    assert rows[0] == ("ipoc,t_s,cmd_A1,cmd_A2,cmd_A3,cmd_A4,cmd_A5,cmd_A6,act_A1,act_A2,act_A3,act_A4,act_A5,"
-                       "act_A6,delay,late,sent,reply,held,late_cause,host_late_us,overrun,latency_us,"
-                       "rx_A1,rx_A2,rx_A3,rx_A4,rx_A5,rx_A6")
+    assert rows[0] == (
+        "ipoc,t_s,cmd_A1,cmd_A2,cmd_A3,cmd_A4,cmd_A5,cmd_A6,act_A1,act_A2,act_A3,act_A4,act_A5,"
+        "act_A6,delay,late,sent,reply,held,late_cause,host_late_us,overrun,latency_us,"
+        "rx_A1,rx_A2,rx_A3,rx_A4,rx_A5,rx_A6"
+    )
     assert len(rows) == len(log) + 1
     fields = rows[21].split(",")
     assert int(fields[0]) == log[20].ipoc and float(fields[1]) == pytest.approx(0.080)
@@ -636,6 +661,7 @@ def test_an_internal_error_is_an_error_stop():
 
         def broken():
             raise ZeroDivisionError("boom")
+
         emu.controller.advance = broken
         assert emu.wait(1.0)
     assert emu.status == "stopped-error" and emu.stop_reason.code == "internal"

@@ -20,14 +20,16 @@ START = (0.0, -90.0, 90.0, 0.0, 90.0, 0.0)
 
 def sen(ipoc: int, ak=(0.0,) * 6, typ: str = "ImFree", stop: bool = False, decimals: int = 4) -> bytes:
     attrs = " ".join(f'A{i + 1}="{v:.{decimals}f}"' for i, v in enumerate(ak))
-    return (f'<Sen Type="{typ}"><AK {attrs}/><IPOC>{ipoc}</IPOC>' + ("<Stop>1</Stop>" if stop else "")
-            + "</Sen>").encode()
+    return (
+        f'<Sen Type="{typ}"><AK {attrs}/><IPOC>{ipoc}</IPOC>' + ("<Stop>1</Stop>" if stop else "") + "</Sen>"
+    ).encode()
 
 
 #: The default watchdogs (README "Watchdogs"); ``make`` leaves them off unless a test asks: most
 #: tests here step the correction (0.01°-steps trip a KR C4-like jerk watchdog at 4 ms).
-WATCHDOGS = dict(acc_watchdog_rad_s2=EmulatorConfig().acc_watchdog_rad_s2,
-                 jerk_watchdog_rad_s3=EmulatorConfig().jerk_watchdog_rad_s3)
+WATCHDOGS = dict(
+    acc_watchdog_rad_s2=EmulatorConfig().acc_watchdog_rad_s2, jerk_watchdog_rad_s3=EmulatorConfig().jerk_watchdog_rad_s3
+)
 
 
 def make(**kw) -> Controller:
@@ -157,8 +159,14 @@ def test_without_holdon_the_correction_falls_back_to_zero():
     assert ticks[5].q_cmd[0] == 0.01 and ticks[6].q_cmd[0] == 0.0
 
 
-def _moving_a1(c: Controller, v_rad_s: float, cycles: int, skip: set[int] = frozenset(), resend: bool = True,
-               double: set[int] = frozenset()) -> list:
+def _moving_a1(
+    c: Controller,
+    v_rad_s: float,
+    cycles: int,
+    skip: set[int] = frozenset(),
+    resend: bool = True,
+    double: set[int] = frozenset(),
+) -> list:
     """Accelerate A1 at 2 rad/s² to ``v_rad_s`` then cruise (the cell's limits: 2 rad/s², jerk
     steps of 500 rad/s³ at 4 ms); no reply in the cycles in ``skip`` — then, with ``resend``, the
     sensor sends the sample the robot did not take (as the daemon does), without it jumps to the
@@ -171,7 +179,7 @@ def _moving_a1(c: Controller, v_rad_s: float, cycles: int, skip: set[int] = froz
     for i in range(cycles):
         j += 1 + (i in double)
         t = j * 0.004
-        x = 0.5 * a * t * t if t < t_acc else 0.5 * a * t_acc ** 2 + v * (t - t_acc)
+        x = 0.5 * a * t * t if t < t_acc else 0.5 * a * t_acc**2 + v * (t - t_acc)
         if i in skip and resend:
             j -= 1
         out.append(cycle(c, None if i in skip else a1(x), decimals=6))
@@ -184,8 +192,9 @@ def _moving_a1(c: Controller, v_rad_s: float, cycles: int, skip: set[int] = froz
 def test_a_late_reply_while_moving_is_the_robots_hold_not_a_fault(v):
     """HOLDON holds the command for the late cycle; the watchdogs judge the stream the sensor
     sent, so a sensor that resends the sample the robot missed never trips them."""
-    c = make(servo_lag_s=0.0, holdon=True, axiscorr_lower_deg=(-180.0,) * 6, axiscorr_upper_deg=(180.0,) * 6,
-             **WATCHDOGS)
+    c = make(
+        servo_lag_s=0.0, holdon=True, axiscorr_lower_deg=(-180.0,) * 6, axiscorr_upper_deg=(180.0,) * 6, **WATCHDOGS
+    )
     ticks = _moving_a1(c, v, 300, skip={120, 250})
     assert c.stop_reason is None and c.counters.late_cycles == 2 and c.counters.held == 2
     assert [t.k for t in ticks if t.held] == [121, 251]
@@ -196,8 +205,9 @@ def test_a_late_reply_while_moving_is_the_robots_hold_not_a_fault(v):
 def test_after_two_held_cycles_in_a_row_a_restart_at_full_speed_trips(v):
     """From the second held cycle in a row the axes stand still: a sensor that then resends and
     goes on at full speed commands a velocity step from rest (the daemon rejoins with a ramp)."""
-    c = make(servo_lag_s=0.0, holdon=True, axiscorr_lower_deg=(-180.0,) * 6, axiscorr_upper_deg=(180.0,) * 6,
-             **WATCHDOGS)
+    c = make(
+        servo_lag_s=0.0, holdon=True, axiscorr_lower_deg=(-180.0,) * 6, axiscorr_upper_deg=(180.0,) * 6, **WATCHDOGS
+    )
     _moving_a1(c, v, 300, skip={250, 251})
     r = c.stop_reason
     assert r is not None and r.code in ("acceleration", "jerk") and r.axis == "A1" and r.tick == 253
@@ -209,7 +219,7 @@ def test_a_catch_up_after_a_late_reply_trips_the_watchdog():
     _moving_a1(c, 0.1, 300, skip={120}, resend=False)
     r = c.stop_reason
     assert r is not None and r.code == "jerk" and r.axis == "A1" and r.tick == 122  # the first received sample after
-    assert r.value == pytest.approx(0.1 / 0.004 ** 2, rel=0.02) and r.limit == WATCHDOGS["jerk_watchdog_rad_s3"]
+    assert r.value == pytest.approx(0.1 / 0.004**2, rel=0.02) and r.limit == WATCHDOGS["jerk_watchdog_rad_s3"]
 
 
 @pytest.mark.parametrize("v", [0.01, 0.05, 0.38])
@@ -237,16 +247,15 @@ def test_without_holdon_a_late_reply_makes_the_robot_jump_and_trip():
     assert r.code == "acceleration" and r.axis == "A1"
     assert "A1 command gear torque" in r.message and "exceeds the watchdog limit 40.0 rad/s²" in r.message
     x1, x2 = t.q_cmd[0], ticks[-1].q_cmd[0]  # back to 0 from x1, x2
-    assert r.value == pytest.approx(math.radians(abs(0.0 - 2 * x1 + x2)) / 0.004 ** 2, rel=1e-6)
-
+    assert r.value == pytest.approx(math.radians(abs(0.0 - 2 * x1 + x2)) / 0.004**2, rel=1e-6)
 
 
 # ---------------------------------------------------------------- AXISCORR
 def test_axiscorr_clamps_without_monitor():
-    c = make(servo_lag_s=0.0, axiscorr_lower_deg=(-0.05,) * 6, axiscorr_upper_deg=(0.05,) * 6,
-             axiscorr_monitor=False)
-    ticks = [cycle(c, (0.04, -0.04, 0, 0, 0, 0)) for _ in range(3)] + \
-            [cycle(c, (0.08, -0.09, 0, 0, 0, 0)) for _ in range(4)]
+    c = make(servo_lag_s=0.0, axiscorr_lower_deg=(-0.05,) * 6, axiscorr_upper_deg=(0.05,) * 6, axiscorr_monitor=False)
+    ticks = [cycle(c, (0.04, -0.04, 0, 0, 0, 0)) for _ in range(3)] + [
+        cycle(c, (0.08, -0.09, 0, 0, 0, 0)) for _ in range(4)
+    ]
     assert c.stop_reason is None
     assert aipos(ticks[-1])[:2] == (0.05, -90.05)
     assert c.counters.clamped == 3  # cycles 4, 5, 6 command the replies to packets 3, 4, 5
@@ -279,8 +288,11 @@ def _ruckig_path(robot, start_deg, target_deg, dt):
     while otg.update(inp, out) in (Result.Working, Result.Finished):
         path.append(np.degrees(out.new_position))
         out.pass_to_input(inp)
-        if len(path) > 1 and np.allclose(path[-1], np.degrees(inp.target_position)) and \
-                np.allclose(out.new_velocity, 0):
+        if (
+            len(path) > 1
+            and np.allclose(path[-1], np.degrees(inp.target_position))
+            and np.allclose(out.new_velocity, 0)
+        ):
             break
     return np.array(path)
 
@@ -290,8 +302,12 @@ def test_a_well_planned_trajectory_never_trips(cycle_ms):
     robot = load_robot()
     target = (120.0, -40.0, 20.0, 200.0, -60.0, 300.0)  # long moves: cruise at 98 % of vel_max
     path = _ruckig_path(robot, START, target, cycle_ms / 1000)
-    c = Controller(EmulatorConfig(ipoc_start=0, cycle_ms=cycle_ms, axiscorr_lower_deg=(-400.0,) * 6,
-                                  axiscorr_upper_deg=(400.0,) * 6), robot)
+    c = Controller(
+        EmulatorConfig(
+            ipoc_start=0, cycle_ms=cycle_ms, axiscorr_lower_deg=(-400.0,) * 6, axiscorr_upper_deg=(400.0,) * 6
+        ),
+        robot,
+    )
     for q in path:
         t = cycle(c, tuple(q - np.array(START)))  # quantised to 4 decimals by the reply
         assert t.data is not None, c.stop_reason
@@ -312,7 +328,7 @@ def test_a_one_degree_step_trips_command_gear_torque(axis):
     cycle(c)
     r = c.stop_reason
     assert r.code == "acceleration" and r.axis == f"A{axis + 1}"
-    assert r.value == pytest.approx(math.radians(1.0) / 0.004 ** 2) and r.limit == 40.0
+    assert r.value == pytest.approx(math.radians(1.0) / 0.004**2) and r.limit == 40.0
     assert r.message.startswith(f"A{axis + 1} command gear torque: commanded acceleration 1090.8 rad/s²")
 
 
@@ -324,7 +340,6 @@ def test_jerk_watchdog_alone_trips_on_a_step(cycles):
     r = c.stop_reason
     assert (r.code, r.axis) == ("jerk", "A5")
     assert r.value == pytest.approx(math.radians(0.5) / (0.004 * cycles) ** 3) and "rad/s³" in r.message
-
 
 
 def test_speed_limit_names_axis_value_and_limit():
@@ -340,8 +355,9 @@ def test_speed_limit_names_axis_value_and_limit():
     assert r.message == f"A1 commanded speed 150.00 °/s exceeds the limit {limit:.2f} °/s"
 
 
-@pytest.mark.parametrize("axis, start, direction, limit, sign", [
-    (0, 184.95, +1, 185.0, "+"), (2, -119.95, -1, -120.0, "-")])
+@pytest.mark.parametrize(
+    "axis, start, direction, limit, sign", [(0, 184.95, +1, 185.0, "+"), (2, -119.95, -1, -120.0, "-")]
+)
 def test_software_limit_switch(axis, start, direction, limit, sign):
     s = list(START)
     s[axis] = start
@@ -355,8 +371,9 @@ def test_software_limit_switch(axis, start, direction, limit, sign):
     r = c.stop_reason
     assert (r.code, r.axis, r.limit) == ("position-limit", f"A{axis + 1}", limit)
     assert r.value == pytest.approx(limit + direction * 0.01)
-    assert r.message == (f"Software limit switch {sign}A{axis + 1}: commanded {limit + direction * 0.01:.4f}° "
-                         f"beyond {limit:.4f}°")
+    assert r.message == (
+        f"Software limit switch {sign}A{axis + 1}: commanded {limit + direction * 0.01:.4f}° beyond {limit:.4f}°"
+    )
 
 
 def test_start_outside_the_limits_is_refused():

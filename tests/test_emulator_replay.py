@@ -113,9 +113,16 @@ def test_replayed_exchange_reproduces_the_capture(path):
         # the capture is quantised to 0.1°: no acc/jerk watchdog; speed limits apply to blocks
         # that start at rest (a block starting mid-motion begins with a jump from the start)
         at_rest = pkts[0].aipos == pkts[0].aspos
-        cfg = EmulatorConfig(precision=1, send_elements=OURS, start_deg=start, ipoc_start=pkts[0].ipoc,
-                             servo_lag_s=0.0, acc_watchdog_rad_s2=None, jerk_watchdog_rad_s3=None,
-                             speed_factor=1.01 if at_rest else 1e6)
+        cfg = EmulatorConfig(
+            precision=1,
+            send_elements=OURS,
+            start_deg=start,
+            ipoc_start=pkts[0].ipoc,
+            servo_lag_s=0.0,
+            acc_watchdog_rad_s2=None,
+            jerk_watchdog_rad_s3=None,
+            speed_factor=1.01 if at_rest else 1e6,
+        )
         ctrl = Controller(cfg)
         recent_late = 99
         for k, (line, pkt) in enumerate(zip(block, pkts)):
@@ -133,6 +140,8 @@ def test_replayed_exchange_reproduces_the_capture(path):
             if nxt < len(pkts) and pkts[nxt].delay == 0:  # the real sensor answered on time
                 target = pkts[min(k + 2, len(pkts) - 1)].aipos
                 ak = " ".join(f'A{i + 1}="{t - s:.6f}"' for i, (t, s) in enumerate(zip(target, start)))
-                assert ctrl.receive(f'<Sen Type="ImFree"><AK {ak}/><IPOC>{tick.ipoc}</IPOC></Sen>'.encode()) == "on-time"
+                assert (
+                    ctrl.receive(f'<Sen Type="ImFree"><AK {ak}/><IPOC>{tick.ipoc}</IPOC></Sen>'.encode()) == "on-time"
+                )
         assert ctrl.stop_reason is None
     assert checked > 0.9 * len(capture_lines(path)) - 3 * len(blocks(capture_lines(path)))

@@ -49,7 +49,7 @@ def run(est: JointEstimator, z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.
 def naive(z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Backward finite differences of the measurements (what a display would do without a filter)."""
     v = np.vstack([np.zeros((1, 6)), np.diff(z, axis=0) / DT])
-    a = np.vstack([np.zeros((2, 6)), np.diff(z, 2, axis=0) / DT ** 2])
+    a = np.vstack([np.zeros((2, 6)), np.diff(z, 2, axis=0) / DT**2])
     return v, a
 
 
@@ -77,7 +77,7 @@ def sinusoid():
 
 def test_quantisation_variance():
     step = np.radians(1e-4)
-    assert quantisation_variance(1e-4) == pytest.approx(step ** 2 / 12)
+    assert quantisation_variance(1e-4) == pytest.approx(step**2 / 12)
     err = quantise(np.linspace(0, 1, 100001)) - np.linspace(0, 1, 100001)
     assert np.var(err) == pytest.approx(quantisation_variance(1e-4), rel=0.05)
 
@@ -162,8 +162,9 @@ def test_smoother_better_than_forward_filter(planned, sinusoid):
     # the forward pass is the online estimator
     _, q, _, _ = planned
     z = quantise(q[:300])
-    np.testing.assert_allclose(_forward_filter(z, DT, ROBOT)[:, :, 1], run(JointEstimator(ROBOT), z)[1],
-                               rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(
+        _forward_filter(z, DT, ROBOT)[:, :, 1], run(JointEstimator(ROBOT), z)[1], rtol=1e-6, atol=1e-9
+    )
 
 
 def test_tcp_speed_of_planned_deposit(planned):
@@ -193,9 +194,13 @@ def test_tcp_velocity_matches_pinocchio_and_fk():
 def test_estimated_speed_on_a_transfer():
     q0 = CELL.home()
     q1 = q0 + np.radians([20, 10, -15, 30, 20, -40])
-    Q = np.vstack([np.repeat(q0[None], 20, axis=0),
-                   plan_transfer(q0, q1, transfer_limits(ROBOT, CELL.transfer), DT),
-                   np.repeat(q1[None], 50, axis=0)])
+    Q = np.vstack(
+        [
+            np.repeat(q0[None], 20, axis=0),
+            plan_transfer(q0, q1, transfer_limits(ROBOT, CELL.transfer), DT),
+            np.repeat(q1[None], 50, axis=0),
+        ]
+    )
     t = np.arange(len(Q)) * DT
     qd = CubicSpline(t, Q)(t, 1)
     _, qde, _ = run(JointEstimator(ROBOT), quantise(Q))

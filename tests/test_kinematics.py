@@ -25,8 +25,8 @@ from layla_planner.kinematics import (
 from layla_planner.robot import RobotModel, load_robot
 
 ROBOT = load_robot()
-POS_TOL = 1e-9   # m
-ROT_TOL = 1e-9   # rad
+POS_TOL = 1e-9  # m
+ROT_TOL = 1e-9  # rad
 HOME = np.radians([90.0, -59.6, 59.6, 0.0, 90.0, 0.0])
 
 SETTINGS = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -34,8 +34,9 @@ SETTINGS = settings(max_examples=60, deadline=None, suppress_health_check=[Healt
 
 def joints_in_limits(robot: RobotModel = ROBOT) -> st.SearchStrategy[np.ndarray]:
     """Joint vectors (6,) rad inside the robot's position limits."""
-    return st.tuples(*[st.floats(float(lo), float(hi), allow_nan=False)
-                       for lo, hi in zip(robot.lower, robot.upper)]).map(np.array)
+    return st.tuples(
+        *[st.floats(float(lo), float(hi), allow_nan=False) for lo, hi in zip(robot.lower, robot.upper)]
+    ).map(np.array)
 
 
 any_joints = st.tuples(*[st.floats(-2 * np.pi, 2 * np.pi, allow_nan=False)] * 6).map(np.array)
@@ -66,11 +67,14 @@ def random_rotation(rng: np.random.Generator, n: int) -> np.ndarray:
     qv = rng.normal(size=(n, 4))
     qv /= np.linalg.norm(qv, axis=1, keepdims=True)
     w, x, y, z = qv.T
-    return np.stack([
-        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
-        np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
-        np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
-    ], 1)
+    return np.stack(
+        [
+            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
+            np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
+            np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
+        ],
+        1,
+    )
 
 
 def synthetic_robot() -> RobotModel:
@@ -91,16 +95,19 @@ def synthetic_robot() -> RobotModel:
     tool = np.eye(4)
     ang = 0.7
     tool[:3, :3] = [[np.cos(ang), 0, np.sin(ang)], [0, 1, 0], [-np.sin(ang), 0, np.cos(ang)]] @ np.array(
-        [[1, 0, 0], [0, np.cos(1.1), -np.sin(1.1)], [0, np.sin(1.1), np.cos(1.1)]])
+        [[1, 0, 0], [0, np.cos(1.1), -np.sin(1.1)], [0, np.sin(1.1), np.cos(1.1)]]
+    )
     tool[:3, 3] = [0.02, -0.03, 0.01]
-    return RobotModel(**{**ROBOT.__dict__, "name": "synthetic", "joint_origins": O,
-                         "joint_axes": axes, "flange_to_tool0": tool})
+    return RobotModel(
+        **{**ROBOT.__dict__, "name": "synthetic", "joint_origins": O, "joint_axes": axes, "flange_to_tool0": tool}
+    )
 
 
 SYNTH = synthetic_robot()
 
 
 # --------------------------------------------------------------------------- forward kinematics
+
 
 @SETTINGS
 @given(any_joints)
@@ -117,6 +124,7 @@ def test_fk_batch_shapes() -> None:
 
 # --------------------------------------------------------------------------- OPW parameters
 
+
 def test_kr210_opw_parameters() -> None:
     """Matches the published ROS-Industrial OPW set of the KR 210 (a2 = 0.041 etc.), with the
     A2 offset of π/2 because this URDF's zero is the KUKA controller zero (upper arm
@@ -127,7 +135,7 @@ def test_kr210_opw_parameters() -> None:
     np.testing.assert_array_equal(p.sign, [-1, 1, 1, -1, 1, -1])
     np.testing.assert_allclose(p.offset, [0, np.pi / 2, 0, 0, 0, 0], atol=1e-12)
     np.testing.assert_allclose(p.tool, np.eye(4), atol=1e-12)
-    assert opw_parameters(ROBOT) is p                       # cached
+    assert opw_parameters(ROBOT) is p  # cached
 
 
 @SETTINGS
@@ -152,17 +160,20 @@ def _modified(**changes) -> RobotModel:
     return RobotModel(**{**ROBOT.__dict__, **changes})
 
 
-@pytest.mark.parametrize("edit, match", [
-    (lambda O, A: A.__setitem__(0, [0.0, 0.1, -1.0]), "axis 1"),
-    (lambda O, A: O.__setitem__((0, 0, 3), 0.05), "axis 1"),
-    (lambda O, A: A.__setitem__(1, [0.0, 1.0, 0.1]), "axis 2"),
-    (lambda O, A: A.__setitem__(2, [0.1, 1.0, 0.0]), "axes 2 and 3"),
-    (lambda O, A: A.__setitem__(3, [-1.0, 0.2, 0.0]), "axis 4"),
-    (lambda O, A: O.__setitem__((4, 2, 3), 0.01), "intersect"),
-    (lambda O, A: O.__setitem__((5, 1, 3), 0.01), "intersect"),
-    (lambda O, A: A.__setitem__(5, [-1.0, 0.0, 0.3]), "intersect"),
-    (lambda O, A: A.__setitem__(5, [-1.0, 0.3, 0.0]), "4 ⟂ 5 and 5 ⟂ 6"),
-])
+@pytest.mark.parametrize(
+    "edit, match",
+    [
+        (lambda O, A: A.__setitem__(0, [0.0, 0.1, -1.0]), "axis 1"),
+        (lambda O, A: O.__setitem__((0, 0, 3), 0.05), "axis 1"),
+        (lambda O, A: A.__setitem__(1, [0.0, 1.0, 0.1]), "axis 2"),
+        (lambda O, A: A.__setitem__(2, [0.1, 1.0, 0.0]), "axes 2 and 3"),
+        (lambda O, A: A.__setitem__(3, [-1.0, 0.2, 0.0]), "axis 4"),
+        (lambda O, A: O.__setitem__((4, 2, 3), 0.01), "intersect"),
+        (lambda O, A: O.__setitem__((5, 1, 3), 0.01), "intersect"),
+        (lambda O, A: A.__setitem__(5, [-1.0, 0.0, 0.3]), "intersect"),
+        (lambda O, A: A.__setitem__(5, [-1.0, 0.3, 0.0]), "4 ⟂ 5 and 5 ⟂ 6"),
+    ],
+)
 def test_non_opw_chain_rejected(edit, match) -> None:
     O = ROBOT.joint_origins.copy()
     A = ROBOT.joint_axes.copy()
@@ -173,6 +184,7 @@ def test_non_opw_chain_rejected(edit, match) -> None:
 
 
 # --------------------------------------------------------------------------- inverse kinematics
+
 
 def _check_roundtrip(robot: RobotModel, q0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     T = fk(robot, q0)
@@ -245,7 +257,7 @@ def test_home_pose_reproduced() -> None:
     qa, va = ik_all(ROBOT, T)
     inside = qa[0, va[0]]
     assert (angle_dist(inside, HOME) < 1e-10).sum() >= 1
-    assert np.min(np.abs(inside - HOME).max(axis=1)) < 1e-10   # home itself, unshifted
+    assert np.min(np.abs(inside - HOME).max(axis=1)) < 1e-10  # home itself, unshifted
 
 
 def test_unreachable_poses_invalid() -> None:
@@ -267,7 +279,7 @@ def test_partially_reachable_pose() -> None:
     """Wrist centre 2.5 m in front at shoulder height: reachable from the front only."""
     T = np.eye(4)
     T[:3, 3] = [2.5 + 0.215, 0.0, 0.675]
-    T[:3, :3] = [[0, 0, 1], [0, 1, 0], [-1, 0, 0]]       # tool0 z along base x
+    T[:3, :3] = [[0, 0, 1], [0, 1, 0], [-1, 0, 0]]  # tool0 z along base x
     q, valid = ik(ROBOT, T)
     assert valid[0, :4].all() and not valid[0, 4:].any()
 
@@ -299,6 +311,7 @@ def test_shoulder_singularity_convention() -> None:
 
 
 # --------------------------------------------------------------------------- ik_all
+
 
 def _in_limit_variants(robot: RobotModel, q: np.ndarray, tol: float = 0.0) -> list[np.ndarray]:
     """Brute force: every q + 2πn (n ∈ −3..3 per joint) inside the limits ± tol (rad)."""
@@ -356,7 +369,7 @@ def test_ik_all_sliver_and_wide_joints() -> None:
 def test_ik_all_without_limits() -> None:
     T = fk(ROBOT, HOME)
     qa, va = ik_all(ROBOT, T, limits=False)
-    assert qa.shape[1] == 8 * 3 * 3 * 3           # A1, A4, A6 have 3 candidate windows
+    assert qa.shape[1] == 8 * 3 * 3 * 3  # A1, A4, A6 have 3 candidate windows
     assert not ROBOT.within_limits(qa[0, va[0]]).all()
     q8, v8 = ik(ROBOT, T)
     assert va.sum() == 27 * v8.sum()

@@ -47,9 +47,10 @@ def free_port() -> int:
 
 # ------------------------------------------------------------------ rendering
 def test_export_writes_the_four_files_from_the_cell(tmp_path):
-    c = CellConfig(robot=RobotConfig(home_deg=(80.0, -60.0, 70.0, 1.5, 85.0, -2.0)),
-                   rsi=RsiConfig(listen_host="192.168.10.1", listen_port=50200, sensor_type="LayLaAFP",
-                                 timeout_packets=50))
+    c = CellConfig(
+        robot=RobotConfig(home_deg=(80.0, -60.0, 70.0, 1.5, 85.0, -2.0)),
+        rsi=RsiConfig(listen_host="192.168.10.1", listen_port=50200, sensor_type="LayLaAFP", timeout_packets=50),
+    )
     r, paths = export(c, tmp_path / "krl")
     assert sorted(p.name for p in paths) == ["README.txt", "layla_rsi.rsix", "layla_rsi.src", "layla_rsi_ethernet.xml"]
     assert r.warnings == []
@@ -59,16 +60,26 @@ def test_export_writes_the_four_files_from_the_cell(tmp_path):
     assert "DEF layla_rsi( )" in src
     home = "PTP {A1 80, A2 -60, A3 70, A4 1.5, A5 85, A6 -2}"
     assert src.count(home) == 2
-    i = [src.index("\n" + s) for s in (home, 'ret = RSI_CREATE("layla_rsi", CONTID, TRUE)',
-                                "  LAYLA_LO[I] = $SOFTN_END[I] - LAYLA_HOME[I]",
-                                'ret = RSI_SETPUBLICPAR(CONTID, "AxisCorr_1", "LowerLimA1", LAYLA_LO[1])',
-                                "$FLAG[1] = FALSE", "ret = RSI_ON(#ABSOLUTE, #IPO_FAST)", "RSI_MOVECORR()",
-                                "ret = RSI_OFF()", "$ANOUT[1] = 0.0", "ret = RSI_DELETE(CONTID)")]
+    i = [
+        src.index("\n" + s)
+        for s in (
+            home,
+            'ret = RSI_CREATE("layla_rsi", CONTID, TRUE)',
+            "  LAYLA_LO[I] = $SOFTN_END[I] - LAYLA_HOME[I]",
+            'ret = RSI_SETPUBLICPAR(CONTID, "AxisCorr_1", "LowerLimA1", LAYLA_LO[1])',
+            "$FLAG[1] = FALSE",
+            "ret = RSI_ON(#ABSOLUTE, #IPO_FAST)",
+            "RSI_MOVECORR()",
+            "ret = RSI_OFF()",
+            "$ANOUT[1] = 0.0",
+            "ret = RSI_DELETE(CONTID)",
+        )
+    ]
     # home, create, window at run time, flag reset, on, correction loop, off, laser off, delete
     assert i == sorted(i)
     assert src.count("\n$ANOUT[1] = 0.0") == 1 and "WHEN $FLAG[1]==TRUE DO LAYLA_LINK_LOST" in src
     # the link-lost routine writes the output only after RSI_OFF, and resets the flag
-    handler = src[src.index("DEF LAYLA_LINK_LOST"):]
+    handler = src[src.index("DEF LAYLA_LINK_LOST") :]
     assert handler.index("r = RSI_OFF()") < handler.index("$ANOUT[1] = 0.0") < handler.index("$FLAG[1] = FALSE")
     # the exported window is what the program compares the controller's limits with
     lo, hi = axiscorr_window(c)
@@ -92,8 +103,14 @@ def test_export_writes_the_four_files_from_the_cell(tmp_path):
 
 def test_rsi3_and_12ms_variants():
     r = render(cell(listen_host="10.0.0.2"), ExportOptions(rsi_version=3, name="afp_rsi"))
-    assert set(r.files) == {"afp_rsi.src", "afp_rsi.rsi.xml", "afp_rsi.rsi", "afp_rsi.rsi.diagram",
-                            "afp_rsi_ethernet.xml", "README.txt"}
+    assert set(r.files) == {
+        "afp_rsi.src",
+        "afp_rsi.rsi.xml",
+        "afp_rsi.rsi",
+        "afp_rsi.rsi.diagram",
+        "afp_rsi_ethernet.xml",
+        "README.txt",
+    }
     src = r.files["afp_rsi.src"]
     assert 'RSI_CREATE("afp_rsi.rsi", CONTID, TRUE)' in src and "ret = RSI_ON(#ABSOLUTE)\r\n" in src
     assert 'RSI_SETPUBLICPAR(CONTID, "AXISCORRMON1", "MaxA6", LAYLA_MAX[6])' in src
@@ -111,19 +128,33 @@ def test_axiscorr_deg_cuts_the_window():
     assert hi == (40.0, 40.0, 40.0, 40.0, 35.0, 40.0)  # A5: home 90, software limit 125
 
 
-@pytest.mark.parametrize("c, opt, words", [
-    (cell(listen_host="0.0.0.0"), ExportOptions(), "give the daemon's address on the RSI network"),
-    (cell(cycle_ms=8), ExportOptions(), "rsi.cycle_ms must be 4 (#IPO_FAST) or 12 (#IPO)"),
-    (CellConfig(robot=RobotConfig(home_deg=(0.0, 0.0, 90.0, 0.0, 90.0, 0.0))), ExportOptions(emulator=True),
-     "robot.home_deg A2=0° is outside the software limits"),
-    (cell(), ExportOptions(name="9lives", emulator=True), "must be a KRL name"),
-    (cell(), ExportOptions(laser_anout=40, emulator=True), "laser analog output must be 1..32"),
-    (cell(), ExportOptions(digital_inputs=(("Di x", 1),), emulator=True), "not a valid XML name"),
-    (cell(), ExportOptions(), "the robot cannot reach 127.0.0.1 (loopback): give the daemon's address on the RSI "
-                              "network with --sensor-ip IP"),
-    (cell(listen_host="10.0.0.2"), ExportOptions(flag=1000), "--flag must be a $FLAG index 1..999"),
-    (cell(listen_host="10.0.0.2", cycle_ms=12), ExportOptions(rsi_version=3), "RSI 3 export: rsi.cycle_ms must be 4"),
-])
+@pytest.mark.parametrize(
+    "c, opt, words",
+    [
+        (cell(listen_host="0.0.0.0"), ExportOptions(), "give the daemon's address on the RSI network"),
+        (cell(cycle_ms=8), ExportOptions(), "rsi.cycle_ms must be 4 (#IPO_FAST) or 12 (#IPO)"),
+        (
+            CellConfig(robot=RobotConfig(home_deg=(0.0, 0.0, 90.0, 0.0, 90.0, 0.0))),
+            ExportOptions(emulator=True),
+            "robot.home_deg A2=0° is outside the software limits",
+        ),
+        (cell(), ExportOptions(name="9lives", emulator=True), "must be a KRL name"),
+        (cell(), ExportOptions(laser_anout=40, emulator=True), "laser analog output must be 1..32"),
+        (cell(), ExportOptions(digital_inputs=(("Di x", 1),), emulator=True), "not a valid XML name"),
+        (
+            cell(),
+            ExportOptions(),
+            "the robot cannot reach 127.0.0.1 (loopback): give the daemon's address on the RSI "
+            "network with --sensor-ip IP",
+        ),
+        (cell(listen_host="10.0.0.2"), ExportOptions(flag=1000), "--flag must be a $FLAG index 1..999"),
+        (
+            cell(listen_host="10.0.0.2", cycle_ms=12),
+            ExportOptions(rsi_version=3),
+            "RSI 3 export: rsi.cycle_ms must be 4",
+        ),
+    ],
+)
 def test_export_errors(c, opt, words):
     with pytest.raises(ExportError, match=re.escape(words)):
         render(c, opt)
@@ -138,11 +169,30 @@ def test_warnings_for_addresses_a_robot_cannot_use():
 def test_cli_export_and_check(tmp_path, capsys):
     c = write_cell(tmp_path / "cell.toml", listen_port=50300, sensor_type="LayLaAFP")
     out = tmp_path / "krl"
-    assert layla(["krl", "export", "--cell", str(c), "--out", str(out), "--sensor-ip", "10.10.10.1",
-                  "--digital-input", "ToolReady=17", "--laser-anout", "3"]) == 0
+    assert (
+        layla(
+            [
+                "krl",
+                "export",
+                "--cell",
+                str(c),
+                "--out",
+                str(out),
+                "--sensor-ip",
+                "10.10.10.1",
+                "--digital-input",
+                "ToolReady=17",
+                "--laser-anout",
+                "3",
+            ]
+        )
+        == 0
+    )
     text = capsys.readouterr().out
     assert "robot -> 10.10.10.1:50300 every 4 ms" in text and "layla_rsi.rsix" in text
-    assert parse_context(out / "layla_rsi.rsix").digin == {1: 17} and parse_context(out / "layla_rsi.rsix").anout == {8: 3}
+    assert parse_context(out / "layla_rsi.rsix").digin == {1: 17} and parse_context(out / "layla_rsi.rsix").anout == {
+        8: 3
+    }
     assert layla(["krl", "export", "--cell", str(c), "--out", str(out), "--sensor-ip", "10.10.10.1"]) == 2
     assert "would overwrite" in capsys.readouterr().err
     # check: the exported files agree with a cell that listens on that address
@@ -226,8 +276,11 @@ def test_listen_answers_the_emulator_configured_from_the_same_files(tmp_path):
     assert re.search(r"robot connected from 127\.0\.0\.1:\d+: IPOC \d+, AIPos 90 -59\.6 59\.6 0 90 0", text)
     lines = [l for l in text.splitlines() if "packets/s" in l]
     assert lines, text
-    assert re.search(r"\d+ packets/s  IPOC step [\d/]+ ms  gaps \d+  Delay \d+ \(max \d+\)  reply latency p50 \d+ "
-                     r"p99 \d+ max \d+ us", lines[0])
+    assert re.search(
+        r"\d+ packets/s  IPOC step [\d/]+ ms  gaps \d+  Delay \d+ \(max \d+\)  reply latency p50 \d+ "
+        r"p99 \d+ max \d+ us",
+        lines[0],
+    )
     assert "RSI ended by our Stop flag" in text and "packets answered over" in text
     c_ = emu.counters()
     assert emu.status == "stopped-ok" and emu.stop_reason.code == "stop-flag", emu.stop_reason
@@ -319,8 +372,10 @@ VARIANTS = {
     "rsi4-window-40": (dict(listen_host="10.0.0.2", axiscorr_deg=40.0), dict(flag=999, laser_anout=4)),
     "rsi4-emulator": (dict(), dict(emulator=True)),
     "rsi3": (dict(listen_host="10.0.0.2"), dict(rsi_version=3)),
-    "rsi3-no-laser": (dict(listen_host="10.0.0.2"), dict(rsi_version=3, laser=False,
-                                                          digital_inputs=(("ToolReady", 17),))),
+    "rsi3-no-laser": (
+        dict(listen_host="10.0.0.2"),
+        dict(rsi_version=3, laser=False, digital_inputs=(("ToolReady", 17),)),
+    ),
     "rsi3-emulator": (dict(), dict(rsi_version=3, emulator=True)),
 }
 
@@ -357,14 +412,18 @@ def test_every_export_variant_matches_the_reference_structure(variant, tmp_path,
         seen.add(typ)
         assert o.get("ObjTypeId" if version == 4 else "ObjTypeID") == str(ref.type_id)
         assert o.get("ObjType") == (ref.name4 if version == 4 else ref.name3)
-        want = [(p.name, p.id4 if version == 4 else p.id3) for p in ref.params
-                if not (typ == "DIGIN" and p.name == ("DataSize" if version == 4 else "DataType"))]
+        want = [
+            (p.name, p.id4 if version == 4 else p.id3)
+            for p in ref.params
+            if not (typ == "DIGIN" and p.name == ("DataSize" if version == 4 else "DataType"))
+        ]
         assert _params(o, version) == want, typ
         if version == 4:  # the blueprint of the type names the same parameters at the same indices
             bp = blueprints[ref.name4]
             assert bp.get("Id") == str(ref.type_id)
-            assert [(p.get("Name"), int(p.get("Index"))) for sect in bp if sect.tag.endswith("Parameters")
-                    for p in sect] == want
+            assert [
+                (p.get("Name"), int(p.get("Index"))) for sect in bp if sect.tag.endswith("Parameters") for p in sect
+            ] == want
     assert {"ETHERNET", "AXISCORR", "AXISCORRMON", "STOP"} <= seen
     assert ("MAP2ANOUT" in seen) == opt.get("laser", True)
     if version == 3:  # RSIVisual's model and diagram have the same objects
@@ -385,36 +444,61 @@ def test_every_export_variant_matches_the_reference_structure(variant, tmp_path,
         assert text.count("problem:") == 1 and "<Laser> is not in the RECEIVE section" in text, text
     if not opt.get("emulator") and version == 4:  # the same files, checked as if for the emulator: still fine;
         assert check_export(out, emulator_ok=True) == []  # a loopback address without --emulator is not
-        assert layla(["krl", "export", "--cell", str(write_cell(tmp_path / "lo.toml")), "--out",
-                      str(tmp_path / "lo")]) == 2
+        assert (
+            layla(["krl", "export", "--cell", str(write_cell(tmp_path / "lo.toml")), "--out", str(tmp_path / "lo")])
+            == 2
+        )
     # the emulator loads the set
     cfg = EmulatorConfig.from_rsi_config(out / r.ethernet_file, start_deg=c.robot.home_deg)
     lo, hi = axiscorr_window(c)
     assert cfg.axiscorr_lower_deg == pytest.approx(lo) and cfg.axiscorr_upper_deg == pytest.approx(hi)
-    assert cfg.inputs == tuple(("Di", n, "0") for n, _ in opt.get("digital_inputs", (("ToolReady", 1), ("LaserReady", 2))))
+    assert cfg.inputs == tuple(
+        ("Di", n, "0") for n, _ in opt.get("digital_inputs", (("ToolReady", 1), ("LaserReady", 2)))
+    )
     from rsi_emulator import Controller
 
     assert Controller(cfg).tick().data.startswith(b'<Rob Type="KUKA">')
 
 
-@pytest.mark.parametrize("edit, words", [
-    (("layla_rsi.rsix", "BlueprintCollections", "Blueprints"), "sections"),
-    (("layla_rsi.rsix", 'Name="Flag" ParamId="3" ParamValue="1"', 'Name="Flag" ParamId="3" ParamValue="1000"'),
-     "parameter Flag=1000 outside -1..999"),
-    (("layla_rsi.rsix", 'Name="Precision" ParamId="7"', 'Name="Precision" ParamId="8"'),
-     "parameter Precision ParamId='8', expected 7"),
-    (("layla_rsi.rsix", 'ObjTypeId="33"', 'ObjTypeId="34"'), "ObjTypeId='34', expected 33"),
-    (("layla_rsi.rsix", '<Input InIdx="5" OutObjId="Ethernet_1" OutIdx="5" />', '<Input InIdx="6" OutObjId="Ethernet_1" OutIdx="5" />'),
-     "input index 6 outside the object's 6 inputs"),
-    (("layla_rsi.src", "ret = RSI_OFF()\r\nIF (ret <> RSIOK) THEN\r\n  HALT\r\nENDIF\r\n; RSI is off",
-      "$ANOUT[1] = 0.0\r\nret = RSI_OFF()\r\nIF (ret <> RSIOK) THEN\r\n  HALT\r\nENDIF\r\n; RSI is off"),
-     "$ANOUT written while RSI runs"),
-    (("layla_rsi.src", "r = RSI_OFF()\r\n", ""), "$ANOUT written in LAYLA_LINK_LOST before RSI_OFF"),
-    (("layla_rsi.src", "RSI_ON(#ABSOLUTE, #IPO_FAST)", "RSI_ON(#RELATIVE)"), "no RSI_ON call"),
-    (("layla_rsi.src", '"UpperLimA4", LAYLA_HI[4]', '"UpperLimX", LAYLA_HI[4]'), "does not set UpperLimA4"),
-    (("layla_rsi.src", "$FLAG[1] = FALSE", "$FLAG[1000] = FALSE"), "$FLAG[1000] outside 1..999"),
-    (("layla_rsi_ethernet.xml", "10.0.0.2", "127.0.0.1"), "IP_NUMBER 127.0.0.1 is loopback: a robot cannot reach it"),
-])
+@pytest.mark.parametrize(
+    "edit, words",
+    [
+        (("layla_rsi.rsix", "BlueprintCollections", "Blueprints"), "sections"),
+        (
+            ("layla_rsi.rsix", 'Name="Flag" ParamId="3" ParamValue="1"', 'Name="Flag" ParamId="3" ParamValue="1000"'),
+            "parameter Flag=1000 outside -1..999",
+        ),
+        (
+            ("layla_rsi.rsix", 'Name="Precision" ParamId="7"', 'Name="Precision" ParamId="8"'),
+            "parameter Precision ParamId='8', expected 7",
+        ),
+        (("layla_rsi.rsix", 'ObjTypeId="33"', 'ObjTypeId="34"'), "ObjTypeId='34', expected 33"),
+        (
+            (
+                "layla_rsi.rsix",
+                '<Input InIdx="5" OutObjId="Ethernet_1" OutIdx="5" />',
+                '<Input InIdx="6" OutObjId="Ethernet_1" OutIdx="5" />',
+            ),
+            "input index 6 outside the object's 6 inputs",
+        ),
+        (
+            (
+                "layla_rsi.src",
+                "ret = RSI_OFF()\r\nIF (ret <> RSIOK) THEN\r\n  HALT\r\nENDIF\r\n; RSI is off",
+                "$ANOUT[1] = 0.0\r\nret = RSI_OFF()\r\nIF (ret <> RSIOK) THEN\r\n  HALT\r\nENDIF\r\n; RSI is off",
+            ),
+            "$ANOUT written while RSI runs",
+        ),
+        (("layla_rsi.src", "r = RSI_OFF()\r\n", ""), "$ANOUT written in LAYLA_LINK_LOST before RSI_OFF"),
+        (("layla_rsi.src", "RSI_ON(#ABSOLUTE, #IPO_FAST)", "RSI_ON(#RELATIVE)"), "no RSI_ON call"),
+        (("layla_rsi.src", '"UpperLimA4", LAYLA_HI[4]', '"UpperLimX", LAYLA_HI[4]'), "does not set UpperLimA4"),
+        (("layla_rsi.src", "$FLAG[1] = FALSE", "$FLAG[1000] = FALSE"), "$FLAG[1000] outside 1..999"),
+        (
+            ("layla_rsi_ethernet.xml", "10.0.0.2", "127.0.0.1"),
+            "IP_NUMBER 127.0.0.1 is loopback: a robot cannot reach it",
+        ),
+    ],
+)
 def test_check_names_what_differs_from_the_reference(tmp_path, edit, words):
     out = tmp_path / "krl"
     export(cell(listen_host="10.0.0.2"), out)
@@ -437,8 +521,10 @@ def test_check_rsi3_set_needs_all_three_files(tmp_path):
     src.write_text(text.replace("RSI_ON(#ABSOLUTE)", "RSI_ON(#ABSOLUTE, #IPO_FAST)"), encoding="cp1252")
     assert any("RSI 3 references call RSI_ON(#ABSOLUTE)" in p for p in check_export(out))
     (out / "layla_rsi.rsi.diagram").unlink()
-    assert check_export(out) == [f"{out}: layla_rsi.rsi.diagram missing (an RSI 3 set has layla_rsi.src, layla_rsi.rsi, "
-                                 f"layla_rsi.rsi.diagram, layla_rsi.rsi.xml, layla_rsi_ethernet.xml)"]
+    assert check_export(out) == [
+        f"{out}: layla_rsi.rsi.diagram missing (an RSI 3 set has layla_rsi.src, layla_rsi.rsi, "
+        f"layla_rsi.rsi.diagram, layla_rsi.rsi.xml, layla_rsi_ethernet.xml)"
+    ]
 
 
 @pytest.mark.parametrize("mode", ["consecutive", "cumulative"])

@@ -168,10 +168,10 @@ def test_byte_range_covers_exactly_the_waypoints():
     raw = path.read_bytes()
     ix = index_laminate(path)
     for e in ix.entries:
-        text = raw[e.start:e.end]
+        text = raw[e.start : e.end]
         assert len(text.split(b"\n")) - 1 >= e.n_points
         assert b"ourse" not in text and b"ayer" not in text
-        assert raw[:e.start].count(b"\n") + 1 == e.first_line
+        assert raw[: e.start].count(b"\n") + 1 == e.first_line
     # entries are in file order and do not overlap
     assert all(a.end <= b.start for a, b in zip(ix.entries, ix.entries[1:]))
 
@@ -218,8 +218,7 @@ def test_missing_course_lists_compact_ranges(tmp_path):
     p = write(tmp_path, "Layer 2\n" + body)
     with pytest.raises(LaminateError) as ei:
         index_laminate(p).entry(2, 4)
-    assert str(ei.value) == (f"{p}: course 4 not found in layer 2; "
-                             "layer 2 has courses 1–3, 5, 7–8, 20")
+    assert str(ei.value) == (f"{p}: course 4 not found in layer 2; layer 2 has courses 1–3, 5, 7–8, 20")
 
 
 def test_select():
@@ -258,7 +257,9 @@ def test_variants_and_line_endings(tmp_path, newline):
     ix = index_laminate(p)
     assert ix.layers() == [1, 5]
     assert [(e.layer, e.course, e.header_line, e.first_line, e.n_points) for e in ix.entries] == [
-        (1, 7, 3, 4, 3), (5, 12, 9, 10, 2)]
+        (1, 7, 3, 4, 3),
+        (5, 12, 9, 10, 2),
+    ]
     c = ix.read(1, 7)
     np.testing.assert_array_equal(c.points, [[0.1, 0.2, 0.3], [0.2, 0.3, 0.4], [0.3, 0.4, 0.5]])
     np.testing.assert_array_equal(c.lines, [4, 5, 7])
@@ -270,8 +271,9 @@ def test_crlf_shipped_copy_reads_identically(tmp_path):
     p = tmp_path / "rik3_crlf.txt"
     p.write_bytes(src.read_bytes().replace(b"\n", b"\r\n"))
     a, b = index_laminate(src), index_laminate(p)
-    assert [(e.layer, e.course, e.first_line, e.n_points) for e in a.entries] == \
-        [(e.layer, e.course, e.first_line, e.n_points) for e in b.entries]
+    assert [(e.layer, e.course, e.first_line, e.n_points) for e in a.entries] == [
+        (e.layer, e.course, e.first_line, e.n_points) for e in b.entries
+    ]
     for key in [(1, 1), (5, 50), (5, 107)]:
         ca, cb = a.read(*key), b.read(*key)
         np.testing.assert_array_equal(ca.points, cb.points)
@@ -297,8 +299,9 @@ def test_no_headers_is_one_course(tmp_path):
 
 
 def test_repeated_layer_header_merges_courses(tmp_path):
-    p = write(tmp_path, "Layer 1\nCourse 1\n0 0 0\n1 1 1\nLayer 2\nCourse 1\n0 0 0\n1 1 1\n"
-                        "Layer 1\nCourse 2\n5 5 5\n6 6 6\n")
+    p = write(
+        tmp_path, "Layer 1\nCourse 1\n0 0 0\n1 1 1\nLayer 2\nCourse 1\n0 0 0\n1 1 1\nLayer 1\nCourse 2\n5 5 5\n6 6 6\n"
+    )
     ix = index_laminate(p)
     assert ix.layers() == [1, 2]
     assert ix.courses(1) == [1, 2]
@@ -348,8 +351,7 @@ def test_small_chunks_errors_keep_line_numbers(monkeypatch, tmp_path):
 # normals (6 columns)
 # --------------------------------------------------------------------------------------------
 def test_six_columns_give_unit_normals(tmp_path):
-    p = write(tmp_path, "Layer 1\nCourse 1\n0 0 0 0 0 2\n0.1 0 0.01 0 0.6 0.8\n0.2 0 0 0 0 1\n"
-                        "Course 2\n0 0 0\n1 0 0\n")
+    p = write(tmp_path, "Layer 1\nCourse 1\n0 0 0 0 0 2\n0.1 0 0.01 0 0.6 0.8\n0.2 0 0 0 0 1\nCourse 2\n0 0 0\n1 0 0\n")
     ix = index_laminate(p)
     assert [e.columns for e in ix.entries] == [6, 3]
     assert ix.entries[0].has_normals and not ix.entries[1].has_normals
@@ -422,8 +424,11 @@ def test_waypoint_before_any_header(tmp_path):
 
 
 def test_duplicate_course_in_layer(tmp_path):
-    p = write(tmp_path, "Layer 1\nCourse 1\n0 0 0\n1 1 1\nCourse 2\n0 0 0\n1 1 1\n"
-                        "Layer 5\nCourse 2\n0 0 0\n1 1 1\nCourse 2\n0 0 0\n1 1 1\n")
+    p = write(
+        tmp_path,
+        "Layer 1\nCourse 1\n0 0 0\n1 1 1\nCourse 2\n0 0 0\n1 1 1\n"
+        "Layer 5\nCourse 2\n0 0 0\n1 1 1\nCourse 2\n0 0 0\n1 1 1\n",
+    )
     raises_at(p, 12, "duplicate course 2 in layer 5", "line 9")
 
 
@@ -432,13 +437,16 @@ def test_duplicate_via_repeated_layer_header(tmp_path):
     raises_at(p, 6, "duplicate course 1 in layer 1", "line 2")
 
 
-@pytest.mark.parametrize("header,expect", [
-    ("Course abc", "bad header 'Course abc': expected 'Course <number>'"),
-    ("Layer", "bad header 'Layer': expected 'Layer <number>'"),
-    ("course 1.5", "bad header 'course 1.5'"),
-    ("Layer 1 Course 2", "bad header 'Layer 1 Course 2'"),
-    ("Course -3", "bad header 'Course -3'"),
-])
+@pytest.mark.parametrize(
+    "header,expect",
+    [
+        ("Course abc", "bad header 'Course abc': expected 'Course <number>'"),
+        ("Layer", "bad header 'Layer': expected 'Layer <number>'"),
+        ("course 1.5", "bad header 'course 1.5'"),
+        ("Layer 1 Course 2", "bad header 'Layer 1 Course 2'"),
+        ("Course -3", "bad header 'Course -3'"),
+    ],
+)
 def test_bad_header(tmp_path, header, expect):
     p = write(tmp_path, f"Course 1\n0 0 0\n1 1 1\n\n{header}\n0 0 0\n1 1 1\n")
     raises_at(p, 5, expect)
@@ -449,13 +457,18 @@ def test_unrecognised_line(tmp_path):
     raises_at(p, 3, "unrecognised line 'Lyer 5'")
 
 
-@pytest.mark.parametrize("text,line,expect", [
-    ("Layer 3\nCourse 4\n0 0 0\nCourse 5\n0 0 0\n1 1 1\n", 2,
-     "layer 3 course 4 has 1 waypoint; a course needs at least 2"),
-    ("Layer 3\nCourse 4\n0 0 0\n1 1 1\nCourse 5\n\nLayer 4\n", 5,
-     "layer 3 course 5 has 0 waypoints"),
-    ("\n0 0 0\n", 2, "the course has 1 waypoint; a course needs at least 2"),
-])
+@pytest.mark.parametrize(
+    "text,line,expect",
+    [
+        (
+            "Layer 3\nCourse 4\n0 0 0\nCourse 5\n0 0 0\n1 1 1\n",
+            2,
+            "layer 3 course 4 has 1 waypoint; a course needs at least 2",
+        ),
+        ("Layer 3\nCourse 4\n0 0 0\n1 1 1\nCourse 5\n\nLayer 4\n", 5, "layer 3 course 5 has 0 waypoints"),
+        ("\n0 0 0\n", 2, "the course has 1 waypoint; a course needs at least 2"),
+    ],
+)
 def test_course_with_fewer_than_two_waypoints(tmp_path, text, line, expect):
     raises_at(write(tmp_path, text), line, expect)
 
@@ -505,8 +518,7 @@ def test_index_object():
 # dedupe_waypoints
 # --------------------------------------------------------------------------------------------
 def test_dedupe_removes_consecutive_near_duplicates():
-    pts = np.array([[0, 0, 0], [0, 0, 0], [1e-7, 0, 0], [1, 0, 0], [2, 0, 0], [2, 0, 5e-7],
-                    [3, 0, 0]], dtype=float)
+    pts = np.array([[0, 0, 0], [0, 0, 0], [1e-7, 0, 0], [1, 0, 0], [2, 0, 0], [2, 0, 5e-7], [3, 0, 0]], dtype=float)
     nrm = np.tile([0.0, 0.0, 1.0], (7, 1))
     nrm[3] = [0, 1, 0]
     p, n, kept = dedupe_waypoints(pts, nrm, tol=1e-6)

@@ -38,9 +38,18 @@ ANDRE = Path(str(resources.files("layla_planner") / "data" / "laminates" / "Exam
 
 def _request(item, job_id: int = 1) -> PlanRequest:
     """The PlanRequest the daemon makes of a queued CourseData."""
-    return PlanRequest(job_id=job_id, source=item.source, layer=item.layer, course=item.course,
-                       reversed=item.reversed, points=item.points, normals=item.normals, lines=item.lines,
-                       mold=item.mold, repair=item.repair)
+    return PlanRequest(
+        job_id=job_id,
+        source=item.source,
+        layer=item.layer,
+        course=item.course,
+        reversed=item.reversed,
+        points=item.points,
+        normals=item.normals,
+        lines=item.lines,
+        mold=item.mold,
+        repair=item.repair,
+    )
 
 
 def _plan_via_service(svc: PlannerService, item) -> PlanReply:
@@ -52,8 +61,9 @@ def _as_layla_plan(path, layer: int, course: int, cell, mesh=None, repair: bool 
     idx = index_laminate(path)
     stacking = resolve_stacking(idx, cell, "auto")
     mold = laminate_mold(idx, cell, stacking.mode, mesh=mesh, repair=repair)
-    return plan_course(course_as_laid(idx, layer, course, cell, stacking=stacking), cell, ROBOT,
-                       PlanOptions(repair=repair), mold=mold).trajectory
+    return plan_course(
+        course_as_laid(idx, layer, course, cell, stacking=stacking), cell, ROBOT, PlanOptions(repair=repair), mold=mold
+    ).trajectory
 
 
 def test_planner_process_plans_on_the_reconstructed_mold_of_the_whole_file(tmp_path):
@@ -112,13 +122,16 @@ def test_repair_on_request_only(tmp_path):
     assert np.array_equal(traj.q_array(), _as_layla_plan(ANDRE, 2, 3, CELL, repair=True).q_array())
 
 
-@pytest.mark.parametrize("bad, why", [
-    (dict(source="cloud"), "is not reconstructed, mesh or flat"),
-    (dict(offset=float("nan")), "finite distance"),
-    (dict(coef=b"\0" * 16), "coefficients"),
-    (dict(tx=b"\0" * 7), "not float64"),
-    (dict(tx=np.arange(20.0)[::-1].astype("<f8").tobytes()), "knot vector"),
-])
+@pytest.mark.parametrize(
+    "bad, why",
+    [
+        (dict(source="cloud"), "is not reconstructed, mesh or flat"),
+        (dict(offset=float("nan")), "finite distance"),
+        (dict(coef=b"\0" * 16), "coefficients"),
+        (dict(tx=b"\0" * 7), "not float64"),
+        (dict(tx=np.arange(20.0)[::-1].astype("<f8").tobytes()), "knot vector"),
+    ],
+)
 def test_a_broken_mold_is_refused_before_it_is_queued(tmp_path, bad, why):
     f = write_laminate(tmp_path / "cyl.txt", Mold("cylinder"), courses_xy(0.0))
     (item,) = course_data([CourseSpec(source=str(f), layer=1, course=5)], CELL)

@@ -88,12 +88,14 @@ def fk_measure(traj, course) -> FkMeasure:
     chord_speed = np.linalg.norm(np.diff(p, axis=0), axis=1)[both] / traj.dt
     v = traj.info.laydown_speed
     idx = np.flatnonzero(dep)
-    path = p[max(idx[0] - 1, 0):idx[-1] + 2]  # the deposit ends between ticks: one more each side
+    path = p[max(idx[0] - 1, 0) : idx[-1] + 2]  # the deposit ends between ticks: one more each side
     pts = course.points[::-1] if traj.reversed else course.points
     return FkMeasure(float(np.abs(chord_speed - v).max() / v), float(distance_to_polyline(pts, path).max()))
 
 
-def assert_quality(m: Verification, label: str, res=None, course=None, speed_err: float = SPEED_ERR_MAX) -> FkMeasure | None:
+def assert_quality(
+    m: Verification, label: str, res=None, course=None, speed_err: float = SPEED_ERR_MAX
+) -> FkMeasure | None:
     """The issue's quality bar; with ``res`` and ``course`` also measured by FK here: the deposit
     speed's largest relative error ≤ ``speed_err`` and every waypoint within the fit's tolerance."""
     assert m.speed_within_05pct == 1.0, f"{label}: only {m.speed_within_05pct:.4f} of deposit ticks within ±0.5 %"
@@ -106,10 +108,12 @@ def assert_quality(m: Verification, label: str, res=None, course=None, speed_err
         return None
     f = fk_measure(res.trajectory, course)
     assert f.speed_err <= speed_err, f"{label}: deposit speed off by {100 * f.speed_err:.5f} % (FK)"
-    assert f.waypoint_dev <= CELL.process.max_fit_deviation, \
+    assert f.waypoint_dev <= CELL.process.max_fit_deviation, (
         f"{label}: a waypoint {f.waypoint_dev * 1e3:.5f} mm from the FK path"
-    assert abs(f.waypoint_dev - res.trajectory.info.fit_max_dev) <= DEV_SLACK, \
+    )
+    assert abs(f.waypoint_dev - res.trajectory.info.fit_max_dev) <= DEV_SLACK, (
         f"{label}: FK deviation {f.waypoint_dev * 1e3:.5f} mm, the planner says {res.trajectory.info.fit_max_dev * 1e3:.5f} mm"
+    )
     return f
 
 
@@ -119,6 +123,7 @@ def plan_and_verify(course, **opts):
 
 
 # --- the reference courses --------------------------------------------------------------
+
 
 @pytest.mark.parametrize("name", ["simplePath.txt", "circularPath.txt"])
 def test_reference_courses_at_full_speed(name):
@@ -163,12 +168,14 @@ def test_speed_is_reached_before_the_tow_touches_and_held_after(name):
     on = np.abs(p[:, 2]) <= 1e-9
     assert on[dep].all()
     # the run of on-mold ticks around the deposit
-    first = dep[0] - np.argmin(on[dep[0]::-1]) + 1 if not on[:dep[0]].all() else 0
-    last = dep[-1] + np.argmin(on[dep[-1]:]) - 1 if not on[dep[-1]:].all() else len(p) - 1
+    first = dep[0] - np.argmin(on[dep[0] :: -1]) + 1 if not on[: dep[0]].all() else 0
+    last = dep[-1] + np.argmin(on[dep[-1] :]) - 1 if not on[dep[-1] :].all() else len(p) - 1
     ext = CELL.process.extension_length
     # measured: 30.8 mm before and 31.2 mm after (simplePath), 30.8 / 31.2 mm (circularPath)
-    assert chord[first:dep[0]].sum() >= ext, f"on the mold {chord[first:dep[0]].sum() * 1e3:.2f} mm before the tow touches"
-    assert chord[dep[-1]:last].sum() >= ext, f"on the mold {chord[dep[-1]:last].sum() * 1e3:.2f} mm after the cut"
+    assert chord[first : dep[0]].sum() >= ext, (
+        f"on the mold {chord[first : dep[0]].sum() * 1e3:.2f} mm before the tow touches"
+    )
+    assert chord[dep[-1] : last].sum() >= ext, f"on the mold {chord[dep[-1] : last].sum() * 1e3:.2f} mm after the cut"
     speed = chord[first:last] / traj.dt
     # measured 7.7e-8 (simplePath), 4.2e-7 (circularPath)
     assert np.abs(speed - v).max() <= 6e-7 * v, f"{np.abs(speed - v).max() / v:.3e}"
@@ -250,7 +257,9 @@ def test_clean_layers_of_the_flat_laminate_plan_completely():
             f = assert_quality(m, label, res, course)
             assert f.waypoint_dev <= res.fit.tolerance + DEV_SLACK, f"{label}: {f.waypoint_dev * 1e3:.5f} mm"
             info = res.trajectory.info  # the default 0.1 m/s, or less and said why
-            assert info.laydown_speed == pytest.approx(0.1) or (info.laydown_speed < 0.1 and info.speed_limited_by), label
+            assert info.laydown_speed == pytest.approx(0.1) or (info.laydown_speed < 0.1 and info.speed_limited_by), (
+                label
+            )
             planned.append((entry.layer, entry.course))
     assert len(planned) == 60  # 32 of layer 1 and 28 of layer 3 have more than four waypoints
 
@@ -276,7 +285,9 @@ UNSEEN = {
     "S-course with inflection": lambda: synthetic.grid_crossings(synthetic.s_course_with_inflection()),
     "curvature jump": lambda: synthetic.grid_crossings(synthetic.curvature_jump()),
     "noisy, uneven": lambda: synthetic.noisy(synthetic.uneven_sample(synthetic.s_course_with_inflection(), 60), 40e-6),
-    "noisy 0.1 mm, grid crossings": lambda: synthetic.noisy(synthetic.grid_crossings(synthetic.variable_stiffness()), 100e-6, 3),
+    "noisy 0.1 mm, grid crossings": lambda: synthetic.noisy(
+        synthetic.grid_crossings(synthetic.variable_stiffness()), 100e-6, 3
+    ),
     "3D over a bump": lambda: synthetic.grid_crossings(synthetic.dome_3d()),
     "two waypoints": lambda: np.array([[0.1, 0.1, 0.0], [0.4, 0.2, 0.0]]),
     "three waypoints": lambda: np.array([[0.1, 0.1, 0.0], [0.25, 0.16, 0.0], [0.4, 0.2, 0.0]]),
@@ -305,8 +316,9 @@ def test_curvature_jump_is_smoothed_not_followed():
 
 
 def test_unreachable_course_names_course_sample_and_why():
-    far = synthetic.as_course(np.array([[0.0, 0.0, 0.0], [0.2, 0.0, 0.0], [0.4, 0.0, 0.0]]) + [0.0, 0.0, 2.5],
-                              layer=2, course=7)  # 2.5 m above the table
+    far = synthetic.as_course(
+        np.array([[0.0, 0.0, 0.0], [0.2, 0.0, 0.0], [0.4, 0.0, 0.0]]) + [0.0, 0.0, 2.5], layer=2, course=7
+    )  # 2.5 m above the table
     with pytest.raises(PlanningError) as ei:
         plan_course(far, CELL, ROBOT)
     msg = str(ei.value)
@@ -324,6 +336,7 @@ def test_exact_mode_interpolates_the_waypoints():
 
 
 # --- messages and files -----------------------------------------------------------------
+
 
 def test_trajectory_struct_and_csv_round_trip(tmp_path):
     course = read_course(LAMINATES / "circularPath.txt", 1, 1)
@@ -344,9 +357,15 @@ def test_trajectory_struct_and_csv_round_trip(tmp_path):
 
 # --- property tests: frames ------------------------------------------------------------------
 
+
 @settings(max_examples=25, deadline=None)
-@given(amp=st.floats(0.0, 0.08), wl=st.floats(0.3, 1.2), phase=st.floats(0, 6.28),
-       tilt=st.floats(-0.08, 0.08), yaw=st.floats(-1.5, 1.5))
+@given(
+    amp=st.floats(0.0, 0.08),
+    wl=st.floats(0.3, 1.2),
+    phase=st.floats(0, 6.28),
+    tilt=st.floats(-0.08, 0.08),
+    yaw=st.floats(-1.5, 1.5),
+)
 def test_frames_property(amp, wl, phase, tilt, yaw):
     x = np.linspace(0.0, 0.4, 80)
     y = amp * np.sin(2 * np.pi * x / wl + phase)

@@ -15,8 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from layla_daemon.queue import (RESTART_REASON, STATES, TRANSITIONS, CourseQueue, Job, JobNotFound,
-                                QueueError)
+from layla_daemon.queue import RESTART_REASON, STATES, TRANSITIONS, CourseQueue, Job, JobNotFound, QueueError
 from layla_planner import trajectory as tr
 
 REPO = Path(__file__).resolve().parents[1]
@@ -42,8 +41,9 @@ def to_ready(q: CourseQueue, job_id: int, blob: bytes = b"plan") -> Job:
 def sample_trajectory(n: int = 500) -> tr.Trajectory:
     t = np.arange(n) * 0.004
     q = np.column_stack([np.sin(t + k) for k in range(6)])
-    return tr.Trajectory.from_arrays(q, np.ones(n), t * 0.1, np.full(n, 0.8), source="flat.txt",
-                                     layer=2, course=3, cell="cell1")
+    return tr.Trajectory.from_arrays(
+        q, np.ones(n), t * 0.1, np.full(n, 0.8), source="flat.txt", layer=2, course=3, cell="cell1"
+    )
 
 
 def test_wal_and_synchronous_normal(q, qpath):
@@ -59,8 +59,7 @@ def test_enqueue_get_and_fields(q):
     before = time.time()
     jid = q.enqueue("laminates/flat.txt", 2, 5, reversed=True)
     j = q.get(jid)
-    assert (j.id, j.source, j.layer, j.course, j.reversed, j.state) == (jid, "laminates/flat.txt", 2, 5,
-                                                                         True, "queued")
+    assert (j.id, j.source, j.layer, j.course, j.reversed, j.state) == (jid, "laminates/flat.txt", 2, 5, True, "queued")
     assert before <= j.created <= time.time() and j.updated == j.created
     assert j.started is None and j.finished is None and j.interrupted_at_s is None
     assert not j.has_trajectory
@@ -76,11 +75,13 @@ def test_enqueue_get_and_fields(q):
 
 
 def test_enqueue_many_is_one_transaction_and_ordered(q):
-    ids = q.enqueue_many([("a.txt", 1, 1), ("a.txt", 1, 2, True), {"source": "b.txt", "layer": 2,
-                                                                   "course": 1}])
+    ids = q.enqueue_many([("a.txt", 1, 1), ("a.txt", 1, 2, True), {"source": "b.txt", "layer": 2, "course": 1}])
     assert ids == sorted(ids) and len(set(ids)) == 3
     assert [(j.source, j.layer, j.course, j.reversed) for j in q.list()] == [
-        ("a.txt", 1, 1, False), ("a.txt", 1, 2, True), ("b.txt", 2, 1, False)]
+        ("a.txt", 1, 1, False),
+        ("a.txt", 1, 2, True),
+        ("b.txt", 2, 1, False),
+    ]
     assert [j.position for j in q.list()] == [1, 2, 3]
     # a bad item anywhere means nothing is added
     with pytest.raises(QueueError):
@@ -100,8 +101,12 @@ def test_full_lifecycle_timestamps_and_history(q):
     assert j.finished >= j.started
     hist = q.history(jid)
     assert [(h.from_state, h.to_state) for h in hist] == [
-        (None, "queued"), ("queued", "planning"), ("planning", "ready"), ("ready", "executing"),
-        ("executing", "done")]
+        (None, "queued"),
+        ("queued", "planning"),
+        ("planning", "ready"),
+        ("ready", "executing"),
+        ("executing", "done"),
+    ]
     assert [h.reason for h in hist][-1] == "laid"
     assert all(a.at <= b.at for a, b in zip(hist, hist[1:]))
 
@@ -109,13 +114,17 @@ def test_full_lifecycle_timestamps_and_history(q):
 @pytest.mark.parametrize("src", STATES)
 def test_transition_table_is_enforced(qpath, src):
     """Reach every state, then try every target: legal ones pass, the others raise."""
-    paths = {"queued": [], "planning": ["planning"], "ready": ["planning", "ready"],
-             "executing": ["planning", "ready", "executing"],
-             "done": ["planning", "ready", "executing", "done"],
-             "deviated": ["planning", "ready", "executing", "deviated"],
-             "failed": ["planning", "failed"], "interrupted": ["planning", "ready", "executing",
-                                                                "interrupted"],
-             "cancelled": ["cancelled"]}
+    paths = {
+        "queued": [],
+        "planning": ["planning"],
+        "ready": ["planning", "ready"],
+        "executing": ["planning", "ready", "executing"],
+        "done": ["planning", "ready", "executing", "done"],
+        "deviated": ["planning", "ready", "executing", "deviated"],
+        "failed": ["planning", "failed"],
+        "interrupted": ["planning", "ready", "executing", "interrupted"],
+        "cancelled": ["cancelled"],
+    }
     with CourseQueue(qpath) as q:
         for dst in STATES:
             jid = q.enqueue("a.txt", 1, 1)
@@ -202,8 +211,17 @@ def test_list_filters_and_counts(q):
     assert [j.id for j in q.list("queued")] == [ids[0], ids[3]]
     assert [j.id for j in q.list(["ready", "planning"])] == [ids[1], ids[2]]
     c = q.counts()
-    assert c == {"queued": 2, "planning": 1, "ready": 1, "executing": 0, "done": 0, "deviated": 0, "failed": 0,
-                 "interrupted": 0, "cancelled": 1}
+    assert c == {
+        "queued": 2,
+        "planning": 1,
+        "ready": 1,
+        "executing": 0,
+        "done": 0,
+        "deviated": 0,
+        "failed": 0,
+        "interrupted": 0,
+        "cancelled": 1,
+    }
 
 
 def test_cancel(q):
@@ -234,8 +252,7 @@ def test_persistence_across_close_and_reopen(qpath):
         q.list()
     q2 = CourseQueue(qpath)
     jobs = q2.list()
-    assert [(j.id, j.state, j.reversed) for j in jobs] == [(ids[0], "ready", False),
-                                                          (ids[1], "queued", True)]
+    assert [(j.id, j.state, j.reversed) for j in jobs] == [(ids[0], "ready", False), (ids[1], "queued", True)]
     assert q2.load_trajectory(ids[0]) == b"blob-1"
     new = q2.enqueue("b.txt", 2, 1)
     assert new > ids[1] and q2.get(new).position == 3
@@ -291,6 +308,7 @@ def test_safe_from_worker_threads(q):
         ids = await asyncio.gather(*(asyncio.to_thread(q.enqueue, "a.txt", 1, k) for k in range(40)))
         await asyncio.gather(*(asyncio.to_thread(q.set_state, i, "planning") for i in ids))
         return ids
+
     ids = asyncio.run(main())
     assert len(set(ids)) == 40
     assert q.counts()["planning"] == 40
@@ -317,8 +335,9 @@ CHILD = textwrap.dedent("""
 def test_killed_mid_write_leaves_last_committed_state(qpath):
     qpath.parent.mkdir(parents=True)
     env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    p = subprocess.Popen([sys.executable, "-c", CHILD, str(qpath)], stdout=subprocess.PIPE,
-                         text=True, env=env, cwd=REPO)
+    p = subprocess.Popen(
+        [sys.executable, "-c", CHILD, str(qpath)], stdout=subprocess.PIPE, text=True, env=env, cwd=REPO
+    )
     try:
         done = [int(p.stdout.readline()) for _ in range(3)]
         time.sleep(0.05)  # land somewhere inside a later batch
@@ -377,12 +396,16 @@ def test_migrates_a_version_1_file_keeping_every_row(qpath):
     con = sqlite3.connect(qpath)
     con.executescript(SCHEMA_V1)
     for i, state in enumerate(("queued", "ready", "executing", "done", "cancelled"), start=1):
-        con.execute("INSERT INTO jobs (source, layer, course, state, reason, created, updated, position, "
-                    "trajectory) VALUES ('a.txt', 1, ?, ?, 'old', 1.0, 2.0, ?, ?)",
-                    (i, state, i, b"plan" if state == "ready" else None))
+        con.execute(
+            "INSERT INTO jobs (source, layer, course, state, reason, created, updated, position, "
+            "trajectory) VALUES ('a.txt', 1, ?, ?, 'old', 1.0, 2.0, ?, ?)",
+            (i, state, i, b"plan" if state == "ready" else None),
+        )
         con.execute("INSERT INTO transitions VALUES (?, 1.0, NULL, ?, 'old')", (i, state))
-    con.execute("INSERT INTO jobs (source, layer, course, state, created, updated, position) "
-                "VALUES ('a.txt', 9, 9, 'queued', 1, 1, 9)")
+    con.execute(
+        "INSERT INTO jobs (source, layer, course, state, created, updated, position) "
+        "VALUES ('a.txt', 9, 9, 'queued', 1, 1, 9)"
+    )
     con.execute("DELETE FROM jobs WHERE layer = 9")  # the sequence is ahead of the rows
     con.execute("PRAGMA user_version=1")
     con.commit()
@@ -394,8 +417,12 @@ def test_migrates_a_version_1_file_keeping_every_row(qpath):
         assert q.migrated_from == 1
         jobs = q.list()
         assert [(j.id, j.course, j.state, j.reason) for j in jobs] == [
-            (1, 1, "queued", "old"), (2, 2, "ready", "old"), (3, 3, "executing", "old"),
-            (4, 4, "done", "old"), (5, 5, "cancelled", "old")]
+            (1, 1, "queued", "old"),
+            (2, 2, "ready", "old"),
+            (3, 3, "executing", "old"),
+            (4, 4, "done", "old"),
+            (5, 5, "cancelled", "old"),
+        ]
         assert q.load_trajectory(2) == b"plan"
         assert [h.to_state for h in q.history(4)] == ["done"]
         assert q.set_state(3, "deviated", "speed outside ±1 %").state == "deviated"

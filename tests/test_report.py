@@ -66,10 +66,22 @@ def delayed(q: np.ndarray, n: int) -> np.ndarray:
     return np.concatenate((np.repeat(q[:1], n, axis=0), q[: len(q) - n])) if n else q.copy()
 
 
-def write_record(directory: Path, course, res, cmd: np.ndarray, act: np.ndarray, robot, cell, *,
-                 ipoc: np.ndarray | None = None, latency_us: np.ndarray | None = None,
-                 delay: np.ndarray | None = None, job_id: int = 1, tail: int = 8,
-                 index: np.ndarray | None = None) -> Path:
+def write_record(
+    directory: Path,
+    course,
+    res,
+    cmd: np.ndarray,
+    act: np.ndarray,
+    robot,
+    cell,
+    *,
+    ipoc: np.ndarray | None = None,
+    latency_us: np.ndarray | None = None,
+    delay: np.ndarray | None = None,
+    job_id: int = 1,
+    tail: int = 8,
+    index: np.ndarray | None = None,
+) -> Path:
     """A record as the daemon writes it (plus ``tail`` packets holding the last command, as the
     stream does at the end of a course); ``index``: the plan sample of each command row (default
     0, 1, 2 …). Returns the CSV path."""
@@ -87,12 +99,32 @@ def write_record(directory: Path, course, res, cmd: np.ndarray, act: np.ndarray,
         ipoc = np.concatenate((ipoc, ipoc[-1] + 4 * np.arange(1, tail + 1)))
     lat = np.full(m, 150.0) if latency_us is None else np.concatenate((latency_us, np.full(tail, 150.0)))
     dly = np.zeros(m, np.int32) if delay is None else np.concatenate((delay, np.zeros(tail, np.int32)))
-    rows = {"ipoc": np.asarray(ipoc, np.int64), "cmd": cmd, "act": quantise(act), "phase": phase.astype(np.uint8),
-            "seg": np.ones(m, np.int64), "idx": np.concatenate((idx, np.full(tail, idx[-1]))), "s": s,
-            "lat": (lat * 1000).astype(np.int64), "delay": dly}
-    summ = write_course_record(directory, rows, job_id=job_id, source=course.source, layer=course.layer,
-                               course=course.course, outcome="done", reason="", started=0.0, finished=1.0,
-                               planned_speed=traj.info.laydown_speed, robot=robot, tcp=cell.tcp_matrix())
+    rows = {
+        "ipoc": np.asarray(ipoc, np.int64),
+        "cmd": cmd,
+        "act": quantise(act),
+        "phase": phase.astype(np.uint8),
+        "seg": np.ones(m, np.int64),
+        "idx": np.concatenate((idx, np.full(tail, idx[-1]))),
+        "s": s,
+        "lat": (lat * 1000).astype(np.int64),
+        "delay": dly,
+    }
+    summ = write_course_record(
+        directory,
+        rows,
+        job_id=job_id,
+        source=course.source,
+        layer=course.layer,
+        course=course.course,
+        outcome="done",
+        reason="",
+        started=0.0,
+        finished=1.0,
+        planned_speed=traj.info.laydown_speed,
+        robot=robot,
+        tcp=cell.tcp_matrix(),
+    )
     return Path(summ.csv)
 
 
@@ -104,14 +136,14 @@ def offset_joints(res, robot, cell, offset: float) -> np.ndarray:
     s = traj.s_array()
     tcp = cell.tcp_matrix()
     lam = cell.laminate_matrix()
-    T = fk(robot, q) @ tcp                                          # TCP in base
+    T = fk(robot, q) @ tcp  # TCP in base
     tan = res.path.position(s, 1)
     tan /= np.linalg.norm(tan, axis=1, keepdims=True)
     left = np.cross([0.0, 0.0, 1.0], tan)
     left /= np.linalg.norm(left, axis=1, keepdims=True)
     L = res.path.length
     ramp = np.clip((s + 0.030) / 0.020, 0, 1) * np.clip((L + 0.030 - s) / 0.020, 0, 1)
-    ramp = ramp * ramp * (3 - 2 * ramp)                             # smoothstep
+    ramp = ramp * ramp * (3 - 2 * ramp)  # smoothstep
     d_base = (lam[:3, :3] @ (offset * ramp[:, None] * left).T).T
     T[:, :3, 3] += d_base
     q_new, ok = ik_branch(robot, T @ inverse(tcp), int(branch_of(robot, q[0])))
@@ -169,13 +201,13 @@ def test_shift_regularise_and_plan_index():
     x = np.arange(10.0)
     assert np.allclose(rp.shift(x, 1.5)[:8], x[:8] + 1.5)
     assert np.isnan(rp.shift(x, 1.5)[8:]).all() and np.isnan(rp.shift(x, -1)[0])
-    ipoc = np.array([0, 4, 8, 20, 24])               # two packets lost after 8
+    ipoc = np.array([0, 4, 8, 20, 24])  # two packets lost after 8
     cmd = np.arange(5.0)[:, None] * np.ones(6)
     act = cmd + 0.5
     reg = rp.regularise(ipoc, cmd, act, np.full(5, 100.0))
     assert len(reg.cmd) == 7 and reg.filled.tolist() == [False, False, False, True, True, False, False]
     assert reg.cmd[:, 0].tolist() == [0, 1, 2, 2, 2, 3, 4]  # the robot holds the last command
-    assert reg.act[3, 0] == pytest.approx(2.5 + 1 / 3)      # interpolated feedback
+    assert reg.act[3, 0] == pytest.approx(2.5 + 1 / 3)  # interpolated feedback
     assert np.isnan(reg.latency_us[3])
     plan = np.arange(4.0)[:, None] * np.ones(6)
     idx = rp.plan_index(np.array([0, 1, 1, 2, 3, 3, 9.0])[:, None] * np.ones(6), plan)
@@ -193,8 +225,16 @@ def test_shares_stats_and_energy():
     assert rp.energy_error(np.array([1.0, 1.0]), np.array([0.1, 0.095]), 0.1) == pytest.approx([0, 0.1 / 0.095 - 1])
     assert rp.latency_stats(np.array([100, 200, 5000.0]), 4000)["late"] == 1
     assert rp.ipoc_stats(np.array([0, 4, 8, 20, 24]), 4) == {"gaps": 1, "lost": 2, "out_of_order": 0}
-    assert rp.event_mask(np.array([0, 0, 0, 1, 0, 0, 0, 0], bool), (1, 2)).tolist() == \
-        [False, False, True, True, True, True, False, False]
+    assert rp.event_mask(np.array([0, 0, 0, 1, 0, 0, 0, 0], bool), (1, 2)).tolist() == [
+        False,
+        False,
+        True,
+        True,
+        True,
+        True,
+        False,
+        False,
+    ]
 
 
 # ------------------------------------------------------------------------------------------------
@@ -207,12 +247,12 @@ def test_recovers_a_servo_delay(tmp_path, planned, cell, robot, n):
     r = analyse(write_record(tmp_path, course, res, q, delayed(q, n), robot, cell), cell, robot)
     f = r.figures
     assert not r.warnings
-    assert f["delay"] == pytest.approx(n * DT, abs=0.25e-3)            # ±0.25 ms
-    assert f["path_error_mean"] < 2e-6 and f["path_error_max"] < 6e-6    # quantisation only
-    assert f["tracking_error_max"] < 6e-6                                # the delay is removed
+    assert f["delay"] == pytest.approx(n * DT, abs=0.25e-3)  # ±0.25 ms
+    assert f["path_error_mean"] < 2e-6 and f["path_error_max"] < 6e-6  # quantisation only
+    assert f["tracking_error_max"] < 6e-6  # the delay is removed
     assert f["lag_error_max"] > 0.9 * n * DT * res.trajectory.info.laydown_speed  # … and was there
     assert f["command_path_error_max"] < 1e-6
-    assert f["speed_within_05pct"] == 1.0 and f["speed_error_max"] < 0.3e-3   # Kalman on 0.0001° steps
+    assert f["speed_within_05pct"] == 1.0 and f["speed_error_max"] < 0.3e-3  # Kalman on 0.0001° steps
     assert f["deposit_length"] == pytest.approx(res.path.length, abs=1e-3)
     assert f["late_replies"] == 0 and f["ipoc_gaps"] == 0
     assert f["energy_error_max"] < 2e-3
@@ -238,7 +278,7 @@ def test_recovers_a_path_offset(tmp_path, planned, cell, robot):
     # estimate's error (the correlation is pulled a little by the offset ramps: 3.89 ticks for 4)
     along = res.trajectory.info.laydown_speed * abs(f["delay"] - 4 * DT)
     assert f["tracking_error_mean"] == pytest.approx(np.hypot(off, along), abs=5e-6)
-    assert f["command_path_error_max"] < 1e-6                           # the commands were on course
+    assert f["command_path_error_max"] < 1e-6  # the commands were on course
     assert f["waypoint_error_mean"] == pytest.approx(off, abs=f["fit_error_max"] + 5e-6)
     pe = r.series["path_error"][r.series["deposit"]]
     assert np.nanmin(pe) > off - 8e-6
@@ -285,26 +325,27 @@ def test_recovers_lost_packets_and_a_late_burst(tmp_path, planned, cell, robot):
     n = len(q)
     # robot clock: three packets lost after packet g (the robot holds the command meanwhile)
     g, lost = n // 3, 3
-    eff = np.concatenate((q[:g + 1], np.repeat(q[g:g + 1], lost, axis=0), q[g + 1:]))
+    eff = np.concatenate((q[: g + 1], np.repeat(q[g : g + 1], lost, axis=0), q[g + 1 :]))
     act_clock = delayed(eff, 2)
     keep = np.ones(len(eff), bool)
-    keep[g + 1:g + 1 + lost] = False
+    keep[g + 1 : g + 1 + lost] = False
     act = act_clock[keep]
     ipoc = 2_000_000 + 4 * np.flatnonzero(keep)
     rng = np.random.default_rng(3)
     lat = 120 + 40 * rng.random(n)
     b0, burst = 2 * n // 3, 20
-    lat[b0:b0 + burst] = np.linspace(4500, 9000, burst)
+    lat[b0 : b0 + burst] = np.linspace(4500, 9000, burst)
     delay = np.zeros(n, np.int32)
-    delay[b0:b0 + burst] = np.arange(1, burst + 1) % 6
-    r = analyse(write_record(tmp_path, course, res, q, act, robot, cell, ipoc=ipoc, latency_us=lat, delay=delay),
-                cell, robot)
+    delay[b0 : b0 + burst] = np.arange(1, burst + 1) % 6
+    r = analyse(
+        write_record(tmp_path, course, res, q, act, robot, cell, ipoc=ipoc, latency_us=lat, delay=delay), cell, robot
+    )
     f = r.figures
     assert f["ipoc_gaps"] == 1 and f["lost_packets"] == lost
     assert f["late_replies"] == burst
     assert f["latency_max_us"] == pytest.approx(9000, abs=1)
     assert f["latency_p50_us"] == pytest.approx(140, abs=10)
-    assert f["latency_p99_us"] > 4500                      # 20 of ~1270 packets: above the 99th percentile
+    assert f["latency_p99_us"] > 4500  # 20 of ~1270 packets: above the 99th percentile
     assert f["max_delay"] == 5
     # on the robot's clock the record is a plain 2-cycle delay: the lost packets are bridged
     assert f["delay"] == pytest.approx(2 * DT, abs=0.25e-3)
@@ -323,13 +364,13 @@ def test_recovers_a_late_cycle_from_the_resent_sample(tmp_path, planned, cell, r
     course, res = planned
     q = res.trajectory.q_array()
     g = len(q) // 2
-    cmd = np.concatenate((q[:g + 1], q[g:]))              # sample g sent twice
-    eff = np.concatenate((q[:g], q[g - 1:g], q[g:]))      # the robot applied g − 1 twice
+    cmd = np.concatenate((q[: g + 1], q[g:]))  # sample g sent twice
+    eff = np.concatenate((q[:g], q[g - 1 : g], q[g:]))  # the robot applied g − 1 twice
     index = np.concatenate((np.arange(g + 1), np.arange(g, len(q))))
     r = analyse(write_record(tmp_path, course, res, cmd, delayed(eff, 2), robot, cell, index=index), cell, robot)
     f = r.figures
     assert f["resent_samples"] == 1 and f["late_replies"] == 0 and not r.warnings
-    assert f["speed_error_max"] > 0.01                      # one held cycle: a deep, short dip
+    assert f["speed_error_max"] > 0.01  # one held cycle: a deep, short dip
     assert f["speed_error_max_quiet"] < 0.5e-3 and f["quiet_share"] > 0.9
     assert f["path_error_max"] < 6e-6
 
@@ -346,16 +387,35 @@ def test_interrupted_course(tmp_path, planned, cell, robot):
     k = int(dep[len(dep) // 2])
     acc, jerk = path_stop_bounds(q, s, robot, DT)
     q_stop, s_stop = plan_path_stop(q, s, k, DT, acc, jerk)
-    cmd = np.concatenate((q[:k + 1], q_stop))
+    cmd = np.concatenate((q[: k + 1], q_stop))
     n = len(cmd)
-    rows = {"ipoc": 1_000_000 + 4 * np.arange(n), "cmd": cmd, "act": quantise(delayed(cmd, 3)),
-            "phase": np.concatenate((traj.phase_array()[:k + 1], np.full(len(q_stop), 4))).astype(np.uint8),
-            "seg": np.ones(n, np.int64), "idx": np.arange(n), "s": np.concatenate((s[:k + 1], s_stop)),
-            "lat": np.full(n, 150_000, np.int64), "delay": np.zeros(n, np.int32)}
-    summ = write_course_record(tmp_path, rows, job_id=4, source=course.source, layer=1, course=1,
-                               outcome="interrupted", reason="aborted by the operator", started=0.0, finished=1.0,
-                               planned_speed=traj.info.laydown_speed, robot=robot, tcp=cell.tcp_matrix(),
-                               interrupted_at_s=float(s_stop[-1]))
+    rows = {
+        "ipoc": 1_000_000 + 4 * np.arange(n),
+        "cmd": cmd,
+        "act": quantise(delayed(cmd, 3)),
+        "phase": np.concatenate((traj.phase_array()[: k + 1], np.full(len(q_stop), 4))).astype(np.uint8),
+        "seg": np.ones(n, np.int64),
+        "idx": np.arange(n),
+        "s": np.concatenate((s[: k + 1], s_stop)),
+        "lat": np.full(n, 150_000, np.int64),
+        "delay": np.zeros(n, np.int32),
+    }
+    summ = write_course_record(
+        tmp_path,
+        rows,
+        job_id=4,
+        source=course.source,
+        layer=1,
+        course=1,
+        outcome="interrupted",
+        reason="aborted by the operator",
+        started=0.0,
+        finished=1.0,
+        planned_speed=traj.info.laydown_speed,
+        robot=robot,
+        tcp=cell.tcp_matrix(),
+        interrupted_at_s=float(s_stop[-1]),
+    )
     r = analyse(Path(summ.csv), cell, robot)
     f = r.figures
     assert r.outcome == "interrupted" and not r.warnings
@@ -365,7 +425,7 @@ def test_interrupted_course(tmp_path, planned, cell, robot):
     assert f["path_error_max"] < 6e-6 and f["speed_within_1pct"] == 1.0
     assert 0 < f["waypoints"] < len(course.points)
     # the stop rows get arc lengths by position, past the interruption
-    stop = r.series["s"][k + 1:n]
+    stop = r.series["s"][k + 1 : n]
     assert np.all(np.diff(stop) >= -1e-3) and stop[-1] == pytest.approx(s_stop[-1], abs=1e-3)
 
 
@@ -444,7 +504,10 @@ def test_cli_reports_the_newest_run_unless_all(tmp_path, planned, cell, robot, c
     assert "older run" not in capsys.readouterr().out
     data = json.loads((out / "report.json").read_text())
     assert sorted((Path(c["csv"]).parent.name, c["job_id"]) for c in data["courses"]) == [
-        (old.name, 1), (old.name, 2), (new.name, 1)]
+        (old.name, 1),
+        (old.name, 2),
+        (new.name, 1),
+    ]
     # one run directory given: that run, nothing left out
     assert layla(["report", str(old), "--out", str(out), "--no-plots"]) == 0
     assert "older run" not in capsys.readouterr().out
@@ -474,9 +537,25 @@ def test_newest_run_order(tmp_path):
 def emulated_run(tmp_path_factory):
     for attempt in range(2):  # on a loaded machine the emulated robot may stop with an RSI timeout
         work = tmp_path_factory.mktemp("report_demo")
-        p = subprocess.run([sys.executable, "-m", "cli", "demo", "--plain", "--dir", str(work), "--layer", "3",
-                            "--name", f"report-demo-{os.getpid()}"],  # not the fixed name: runs in parallel
-                           cwd=ROOT, capture_output=True, text=True, timeout=180)
+        p = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "cli",
+                "demo",
+                "--plain",
+                "--dir",
+                str(work),
+                "--layer",
+                "3",
+                "--name",
+                f"report-demo-{os.getpid()}",
+            ],  # not the fixed name: runs in parallel
+            cwd=ROOT,
+            capture_output=True,
+            text=True,
+            timeout=180,
+        )
         if p.returncode == 0:
             (work / "demo.out").write_text(p.stdout)
             break
@@ -497,7 +576,10 @@ def test_demo_says_how_to_attach_and_report(emulated_run):
     """The demo names its cell file for a second terminal and the report of this run."""
     out = " ".join((emulated_run / "demo.out").read_text().split())
     cell_file = emulated_run / "cell.toml"
-    assert f"watch it from another terminal: layla status --cell {cell_file} or layla view --live --cell {cell_file}" in out
+    assert (
+        f"watch it from another terminal: layla status --cell {cell_file} or layla view --live --cell {cell_file}"
+        in out
+    )
     assert f"accuracy report of this run: layla report {emulated_run} --out {emulated_run / 'report'}" in out
     assert load_cell(cell_file).name == f"report-demo-{os.getpid()}"
 
@@ -537,7 +619,7 @@ def test_report_of_an_emulated_run(emulated_run, tmp_path, capsys):
         assert f["path_error_mean"] < 0.1e-3 and f["path_error_max"] < 0.2e-3
         assert f["tracking_error_mean"] < 0.05e-3
         assert f["command_path_error_max"] < 1e-6
-        assert f["lag_error_max"] > 2e-3   # without removing the delay the TCP is ≈ 2.6 mm behind
+        assert f["lag_error_max"] > 2e-3  # without removing the delay the TCP is ≈ 2.6 mm behind
         # laydown speed measured within 1 % of planned on ≥ 95 % of the deposit — away from RSI
         # events: on a loaded 2-core machine the emulated robot misses cycles (lost packets, late
         # cycles the daemon answers by resending the sample), each a real ~10 mm dip the report
@@ -561,8 +643,17 @@ def test_report_of_an_emulated_run(emulated_run, tmp_path, capsys):
     for c in courses:
         assert f"| demo L{c['layer']} C{c['course']} #{c['job_id']} | {c['outcome']} |" in md
         assert all(d in md for d in c["deviations"])
-    kinds = ("top_view", "path_error", "laydown_speed", "laser", "joint_position", "joint_velocity",
-             "joint_acceleration", "latency", "servo_delay")
+    kinds = (
+        "top_view",
+        "path_error",
+        "laydown_speed",
+        "laser",
+        "joint_position",
+        "joint_velocity",
+        "joint_acceleration",
+        "latency",
+        "servo_delay",
+    )
     for c in courses:
         key = f"demo_L{c['layer']}_C{c['course']}_job{c['job_id']}"
         for k in kinds:

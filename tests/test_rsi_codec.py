@@ -22,13 +22,14 @@ import rsi_emulator
 CAPTURE = Path(__file__).resolve().parents[1].parent / "shared/data/rsi/kr_c4_rsi3_capture.xml.txt"
 EXCERPT = Path(rsi_emulator.__file__).parent / "data" / "kr_c4_rsi3_capture_excerpt.xml.txt"
 #: Both when the full capture is there, else the excerpt alone (never a skip).
-CAPTURES = [pytest.param(EXCERPT, id="excerpt")] + (
-    [pytest.param(CAPTURE, id="full")] if CAPTURE.is_file() else [])
+CAPTURES = [pytest.param(EXCERPT, id="excerpt")] + ([pytest.param(CAPTURE, id="full")] if CAPTURE.is_file() else [])
 
-SAMPLE = (b'<Rob Type="KUKA"><AIPos A1="1.5" A2="-90.0" A3="90.25" A4="-0.0001" A5="12.0" A6="-179.9"/>'
-          b'<ASPos A1="0.0" A2="-90.0" A3="90.0" A4="0.0" A5="0.0" A6="0.0"/><Delay D="3"/>'
-          b'<Tech C11="0.0" C12="0.0"  C13="0.0"/><DiL>0</DiL><Digout o1="0" o2="0" o3="0"/>'
-          b'<Source1>-19.8</Source1><IPOC>762192</IPOC></Rob>')
+SAMPLE = (
+    b'<Rob Type="KUKA"><AIPos A1="1.5" A2="-90.0" A3="90.25" A4="-0.0001" A5="12.0" A6="-179.9"/>'
+    b'<ASPos A1="0.0" A2="-90.0" A3="90.0" A4="0.0" A5="0.0" A6="0.0"/><Delay D="3"/>'
+    b'<Tech C11="0.0" C12="0.0"  C13="0.0"/><DiL>0</DiL><Digout o1="0" o2="0" o3="0"/>'
+    b"<Source1>-19.8</Source1><IPOC>762192</IPOC></Rob>"
+)
 SAMPLE_AIPOS = (1.5, -90.0, 90.25, -0.0001, 12.0, -179.9)
 
 
@@ -63,8 +64,9 @@ def test_every_capture_line_parses_and_matches_etree(path):
         assert p.rist is None
         if prev is not None:  # one cycle on (the excerpt's blocks: a whole number of cycles on)
             step = p.ipoc - prev
-            assert step == 4 or (path == EXCERPT and step > 0 and step % 4 == 0), \
+            assert step == 4 or (path == EXCERPT and step > 0 and step % 4 == 0), (
                 f"line {n + 1}: IPOC {p.ipoc} after {prev}"
+            )
         prev = p.ipoc
     # the capture is not trivially constant: A1 moves through a real range
     a1 = np.array([parse_rob(ln).aipos[0] for ln in lines])
@@ -79,28 +81,33 @@ def test_capture_delay_sequence_recovered(path):
     assert delays == ref
     first = next(i for i, d in enumerate(delays) if d)
     # the controller counted two consecutive late answers, then recovered
-    assert delays[first:first + 3] == [1, 2, 0]
+    assert delays[first : first + 3] == [1, 2, 0]
     assert parse_rob(lines[first + 1]).ipoc == parse_rob(lines[first]).ipoc + 4
     assert max(delays) == 2
     assert sum(1 for d in delays if d) >= 5
 
 
 # --- tolerated variations ----------------------------------------------------------------
-@pytest.mark.parametrize("variant", [
-    SAMPLE,
-    SAMPLE + b"\n",
-    SAMPLE + b"\r\n",
-    b"  " + SAMPLE + b"\n\n",
-    SAMPLE.replace(b'" A', b'"  A'),                          # double spaces between attributes
-    SAMPLE.replace(b'<AIPos A1="1.5" A2="-90.0"', b'<AIPos A2="-90.0"   A1="1.5"'),  # order
-    SAMPLE.replace(b'<AIPos A1="1.5" A2="-90.0" A3="90.25" A4="-0.0001" A5="12.0" A6="-179.9"/>',
-                   b'<AIPos A6="-179.9" A5="12.0" A4="-0.0001" A3="90.25" A2="-90.0" A1="1.5" />'),
-    SAMPLE.replace(b'<ASPos', b'<DiL>1</DiL><ASPos'),          # elements in other places
-    SAMPLE.replace(b'<AIPos A1="1.5"', b'<AIPos\tA1 = "1.5"'),  # tab, spaces around '='
-    SAMPLE.replace(b'A1="1.5"', b'A1="1.5e0"'),
-    SAMPLE.replace(b'A1="1.5"', b'A1="+1.50"'),
-    SAMPLE.replace(b'A6="-179.9"/>', b'A6="-179.9"></AIPos>'),  # non-self-closing element
-])
+@pytest.mark.parametrize(
+    "variant",
+    [
+        SAMPLE,
+        SAMPLE + b"\n",
+        SAMPLE + b"\r\n",
+        b"  " + SAMPLE + b"\n\n",
+        SAMPLE.replace(b'" A', b'"  A'),  # double spaces between attributes
+        SAMPLE.replace(b'<AIPos A1="1.5" A2="-90.0"', b'<AIPos A2="-90.0"   A1="1.5"'),  # order
+        SAMPLE.replace(
+            b'<AIPos A1="1.5" A2="-90.0" A3="90.25" A4="-0.0001" A5="12.0" A6="-179.9"/>',
+            b'<AIPos A6="-179.9" A5="12.0" A4="-0.0001" A3="90.25" A2="-90.0" A1="1.5" />',
+        ),
+        SAMPLE.replace(b"<ASPos", b"<DiL>1</DiL><ASPos"),  # elements in other places
+        SAMPLE.replace(b'<AIPos A1="1.5"', b'<AIPos\tA1 = "1.5"'),  # tab, spaces around '='
+        SAMPLE.replace(b'A1="1.5"', b'A1="1.5e0"'),
+        SAMPLE.replace(b'A1="1.5"', b'A1="+1.50"'),
+        SAMPLE.replace(b'A6="-179.9"/>', b'A6="-179.9"></AIPos>'),  # non-self-closing element
+    ],
+)
 def test_variants_parse_to_same_values(variant):
     p = parse_rob(variant)
     assert p.ipoc == 762192
@@ -119,8 +126,7 @@ def test_optional_elements_absent_and_rist_present():
     p = parse_rob(minimal)
     assert p == RobPacket(ipoc=4, aipos=(1.0, 2.0, 3.0, 4.0, 5.0, 6.0))
     assert p.aspos is None and p.rist is None and p.delay is None
-    with_rist = SAMPLE.replace(
-        b"<Delay", b'<RIst X="1200.5" Y="-3.25" Z="900.0" A="180.0" B="0.5" C="-179.75"/><Delay')
+    with_rist = SAMPLE.replace(b"<Delay", b'<RIst X="1200.5" Y="-3.25" Z="900.0" A="180.0" B="0.5" C="-179.75"/><Delay')
     p = parse_rob(with_rist)
     assert p.rist == (1200.5, -3.25, 900.0, 180.0, 0.5, -179.75)
     assert p.aipos == SAMPLE_AIPOS and p.delay == 3
@@ -129,33 +135,38 @@ def test_optional_elements_absent_and_rist_present():
 
 
 # --- malformed input ---------------------------------------------------------------------
-@pytest.mark.parametrize("bad, words", [
-    (b"", "not a <Rob>"),
-    (b"hello", "not a <Rob>"),
-    (SAMPLE.replace(b"<Rob", b"<Sen").replace(b"</Rob>", b"</Sen>"), "not a <Rob>"),
-    (SAMPLE.replace(b"<Rob ", b"<Robot "), "not a <Rob>"),
-    (SAMPLE[:-3], "not closed"),
-    (SAMPLE[:200], "not closed"),
-    (SAMPLE.replace(b"<IPOC>762192</IPOC>", b""), "no <IPOC>"),
-    (SAMPLE.replace(b"762192", b"-4"), "IPOC"),
-    (SAMPLE.replace(b"762192", b"12a"), "IPOC"),
-    (SAMPLE.replace(b"762192", b""), "IPOC"),
-    (SAMPLE.replace(b"</IPOC>", b""), "IPOC"),
-    (SAMPLE.replace(b'<AIPos A1="1.5" A2="-90.0" A3="90.25" A4="-0.0001" A5="12.0" A6="-179.9"/>', b""),
-     "no <AIPos>"),
-    (SAMPLE.replace(b' A3="90.25"', b""), "lacks attribute A3"),
-    (SAMPLE.replace(b'A1="1.5"', b'A1="abc"'), "not a number"),
-    (SAMPLE.replace(b'A1="1.5"', b'A1=""'), "not a number"),
-    (SAMPLE.replace(b'A1="1.5"', b'A1="1.2.3"'), "not a number"),
-    (SAMPLE.replace(b'A1="1.5"', b'A1="nan"'), "not a number"),
-    (SAMPLE.replace(b'A1="1.5"', b'A1="inf"'), "not a number"),
-    (SAMPLE.replace(b'A1="1.5"', b'A1="1_5"'), "not a number"),
-    (SAMPLE.replace(b'A1="1.5"', b'A1="1e999"'), "out of range"),
-    (SAMPLE.replace(b'<ASPos A1="0.0"', b'<ASPos A1="x"'), "<ASPos A1"),
-    (SAMPLE.replace(b'D="3"', b'D="-1"'), "Delay"),
-    (SAMPLE.replace(b'D="3"', b'D="soon"'), "Delay"),
-    (SAMPLE.replace(b'<AIPos A1', b'<AIPosX A1'), "no <AIPos>"),
-])
+@pytest.mark.parametrize(
+    "bad, words",
+    [
+        (b"", "not a <Rob>"),
+        (b"hello", "not a <Rob>"),
+        (SAMPLE.replace(b"<Rob", b"<Sen").replace(b"</Rob>", b"</Sen>"), "not a <Rob>"),
+        (SAMPLE.replace(b"<Rob ", b"<Robot "), "not a <Rob>"),
+        (SAMPLE[:-3], "not closed"),
+        (SAMPLE[:200], "not closed"),
+        (SAMPLE.replace(b"<IPOC>762192</IPOC>", b""), "no <IPOC>"),
+        (SAMPLE.replace(b"762192", b"-4"), "IPOC"),
+        (SAMPLE.replace(b"762192", b"12a"), "IPOC"),
+        (SAMPLE.replace(b"762192", b""), "IPOC"),
+        (SAMPLE.replace(b"</IPOC>", b""), "IPOC"),
+        (
+            SAMPLE.replace(b'<AIPos A1="1.5" A2="-90.0" A3="90.25" A4="-0.0001" A5="12.0" A6="-179.9"/>', b""),
+            "no <AIPos>",
+        ),
+        (SAMPLE.replace(b' A3="90.25"', b""), "lacks attribute A3"),
+        (SAMPLE.replace(b'A1="1.5"', b'A1="abc"'), "not a number"),
+        (SAMPLE.replace(b'A1="1.5"', b'A1=""'), "not a number"),
+        (SAMPLE.replace(b'A1="1.5"', b'A1="1.2.3"'), "not a number"),
+        (SAMPLE.replace(b'A1="1.5"', b'A1="nan"'), "not a number"),
+        (SAMPLE.replace(b'A1="1.5"', b'A1="inf"'), "not a number"),
+        (SAMPLE.replace(b'A1="1.5"', b'A1="1_5"'), "not a number"),
+        (SAMPLE.replace(b'A1="1.5"', b'A1="1e999"'), "out of range"),
+        (SAMPLE.replace(b'<ASPos A1="0.0"', b'<ASPos A1="x"'), "<ASPos A1"),
+        (SAMPLE.replace(b'D="3"', b'D="-1"'), "Delay"),
+        (SAMPLE.replace(b'D="3"', b'D="soon"'), "Delay"),
+        (SAMPLE.replace(b"<AIPos A1", b"<AIPosX A1"), "no <AIPos>"),
+    ],
+)
 def test_malformed_raises_with_clear_message(bad, words):
     with pytest.raises(RsiParseError, match=words.replace("<", "<").replace("(", r"\(")):
         parse_rob(bad)
@@ -175,7 +186,7 @@ def test_every_truncation_raises_parse_error():
 @settings(max_examples=300, deadline=None)
 @given(st.integers(0, len(SAMPLE) - 1), st.binary(min_size=0, max_size=3))
 def test_mutations_raise_only_parse_error(pos, junk):
-    mutated = SAMPLE[:pos] + junk + SAMPLE[pos + 1:]
+    mutated = SAMPLE[:pos] + junk + SAMPLE[pos + 1 :]
     try:
         p = parse_rob(mutated)
     except RsiParseError:
@@ -192,14 +203,16 @@ def test_mutations_raise_only_parse_error(pos, junk):
 # --- format_sen --------------------------------------------------------------------------
 def test_format_sen_exact_text():
     out = format_sen(762192, [0.0, -0.5, 1.25, 0.0001, -12.345678, 180.0])
-    assert out == (b'<Sen Type="ImFree"><AK A1="0.000000" A2="-0.500000" A3="1.250000" A4="0.000100" '
-                   b'A5="-12.345678" A6="180.000000"/><IPOC>762192</IPOC></Sen>')
+    assert out == (
+        b'<Sen Type="ImFree"><AK A1="0.000000" A2="-0.500000" A3="1.250000" A4="0.000100" '
+        b'A5="-12.345678" A6="180.000000"/><IPOC>762192</IPOC></Sen>'
+    )
 
 
 @settings(max_examples=200, deadline=None)
-@given(st.integers(0, 2**40),
-       st.lists(st.floats(-360.0, 360.0, allow_nan=False), min_size=6, max_size=6),
-       st.booleans())
+@given(
+    st.integers(0, 2**40), st.lists(st.floats(-360.0, 360.0, allow_nan=False), min_size=6, max_size=6), st.booleans()
+)
 def test_format_sen_round_trips_through_etree(ipoc, ak, stop):
     out = format_sen(ipoc, ak, stop=stop, extra={"Laser": "0.5"})
     root = ET.fromstring(out)
@@ -231,8 +244,7 @@ def test_format_sen_extra_stable_order_and_escaping():
     assert b"<Stop>1</Stop>" in a
 
 
-@pytest.mark.parametrize("ak", [[math.nan, 0, 0, 0, 0, 0], [0, 0, 0, 0, 0, math.inf],
-                                [0, 0, 0, 0, -math.inf, 0]])
+@pytest.mark.parametrize("ak", [[math.nan, 0, 0, 0, 0, 0], [0, 0, 0, 0, 0, math.inf], [0, 0, 0, 0, -math.inf, 0]])
 def test_format_sen_refuses_non_finite(ak):
     with pytest.raises(RsiFormatError, match="non-finite"):
         format_sen(4, ak)

@@ -22,9 +22,18 @@ import pytest
 
 from layla_kuka.krl_export import ExportOptions, export
 from layla_kuka.rsi import format_sen
-from layla_kuka.rsi_config import (Element, ReplyFormat, RsiConfigError, check_consistency,
-                                     check_reply, ethernet_config_for_cell, find_context, parse_context,
-                                     parse_ethernet_config, write_ethernet_config)
+from layla_kuka.rsi_config import (
+    Element,
+    ReplyFormat,
+    RsiConfigError,
+    check_consistency,
+    check_reply,
+    ethernet_config_for_cell,
+    find_context,
+    parse_context,
+    parse_ethernet_config,
+    write_ethernet_config,
+)
 from layla_daemon.stream import CommandStream, make_segment
 from layla_planner.cell import CellConfig, RsiConfig
 from rsi_emulator import Controller, EmulatorConfig
@@ -69,6 +78,7 @@ def cell(**rsi) -> CellConfig:
 @pytest.fixture
 def exported(tmp_path):
     """Files exported for a cell with another sensor type and port, loopback IP."""
+
     def make(rsi_version=4, **rsi):
         rsi.setdefault("sensor_type", "LayLaAFP")
         rsi.setdefault("listen_port", 50001)
@@ -76,6 +86,7 @@ def exported(tmp_path):
         out = tmp_path / f"krl{rsi_version}"
         r, _ = export(c, out, ExportOptions(rsi_version=rsi_version, emulator=True))
         return c, out / r.ethernet_file, out / r.context_file
+
     return make
 
 
@@ -101,18 +112,23 @@ def test_write_parse_round_trip(tmp_path):
     assert parse_ethernet_config(text) == e
 
 
-@pytest.mark.parametrize("edit, words", [
-    (lambda t: t.replace("<PORT>59152</PORT>", ""), "<CONFIG> has no <PORT>"),
-    (lambda t: t.replace("<PORT>59152", "<PORT>x"), "<PORT> 'x' is not a number"),
-    (lambda t: t.replace('TAG="AK.A2" TYPE="DOUBLE" INDX="2"', 'TAG="AK.A2" TYPE="DOUBLE" INDX="1"'),
-     "INDX 1 is already used by 'AK.A1'"),
-    (lambda t: t.replace('INDX="7"', 'INDX="65"'), "INDX 65 is not in 1..64"),
-    (lambda t: t.replace('TYPE="BOOL"', 'TYPE="FLOAT"'), "TYPE 'FLOAT' is not one of"),
-    (lambda t: t.replace('INDX="7"', 'INDX="seven"'), "neither a channel number nor INTERNAL"),
-    (lambda t: t.replace("<ROOT>", "<RSI>").replace("</ROOT>", "</RSI>"), "expected <ROOT>"),
-    (lambda t: t.replace("</ROOT>", ""), "not well-formed XML"),
-    (lambda t: t.replace("192.168.1.25", "robot-pc"), "IP_NUMBER 'robot-pc' is not an IPv4 address"),
-])
+@pytest.mark.parametrize(
+    "edit, words",
+    [
+        (lambda t: t.replace("<PORT>59152</PORT>", ""), "<CONFIG> has no <PORT>"),
+        (lambda t: t.replace("<PORT>59152", "<PORT>x"), "<PORT> 'x' is not a number"),
+        (
+            lambda t: t.replace('TAG="AK.A2" TYPE="DOUBLE" INDX="2"', 'TAG="AK.A2" TYPE="DOUBLE" INDX="1"'),
+            "INDX 1 is already used by 'AK.A1'",
+        ),
+        (lambda t: t.replace('INDX="7"', 'INDX="65"'), "INDX 65 is not in 1..64"),
+        (lambda t: t.replace('TYPE="BOOL"', 'TYPE="FLOAT"'), "TYPE 'FLOAT' is not one of"),
+        (lambda t: t.replace('INDX="7"', 'INDX="seven"'), "neither a channel number nor INTERNAL"),
+        (lambda t: t.replace("<ROOT>", "<RSI>").replace("</ROOT>", "</RSI>"), "expected <ROOT>"),
+        (lambda t: t.replace("</ROOT>", ""), "not well-formed XML"),
+        (lambda t: t.replace("192.168.1.25", "robot-pc"), "IP_NUMBER 'robot-pc' is not an IPv4 address"),
+    ],
+)
 def test_bad_files_say_what_is_wrong(tmp_path, edit, words):
     p = tmp_path / "bad.xml"
     p.write_text(edit(KUKA_STYLE))
@@ -155,8 +171,10 @@ def test_consistency_finds_miswiring(exported):
     assert any("'Stop' arrives on ETHERNET output 7, which no STOP object reads" in p for p in problems)
     assert any("output 10, which the RECEIVE section does not declare" in p for p in problems)
     eth2 = eth.replace(receive=tuple(e for e in eth.receive if e.tag != "Laser"))
-    assert any("output 8, which the RECEIVE section does not declare" in p
-               for p in check_consistency(eth2, parse_context(ctx_path)))
+    assert any(
+        "output 8, which the RECEIVE section does not declare" in p
+        for p in check_consistency(eth2, parse_context(ctx_path))
+    )
 
 
 def test_context_errors(tmp_path):
@@ -174,8 +192,10 @@ def test_reply_format_carries_exactly_the_configured_elements():
     e = ethernet_config_for_cell(cell(sensor_type="LayLaAFP"))
     r = ReplyFormat(e)
     msg = r.format(762192, (0.5, 0, 0, 0, 0, -1.25), laser=0.25)
-    assert msg == (b'<Sen Type="LayLaAFP"><AK A1="0.500000" A2="0.000000" A3="0.000000" A4="0.000000" '
-                   b'A5="0.000000" A6="-1.250000"/><Stop>0</Stop><Laser>0.2500</Laser><IPOC>762192</IPOC></Sen>')
+    assert msg == (
+        b'<Sen Type="LayLaAFP"><AK A1="0.500000" A2="0.000000" A3="0.000000" A4="0.000000" '
+        b'A5="0.000000" A6="-1.250000"/><Stop>0</Stop><Laser>0.2500</Laser><IPOC>762192</IPOC></Sen>'
+    )
     assert check_reply(msg, e) == []
     assert b"<Stop>1</Stop>" in r.format(1, (0,) * 6, stop=True)
     # an extra plain element is filled with a constant; an attribute group the daemon cannot fill is refused
@@ -206,8 +226,11 @@ def test_stream_replies_from_the_configured_elements_and_the_old_signature():
     r = ReplyFormat(e)
     stream = CommandStream(q[0], start, "ignored", reply=r)
     assert stream.sensor_type == "LayLaAFP"
-    stream.append(make_segment("course", q, start, laser=np.array([0.0, 0.5]), reply=r, stop_at_end=True,
-                               after=stream.tail_history()))
+    stream.append(
+        make_segment(
+            "course", q, start, laser=np.array([0.0, 0.5]), reply=r, stop_at_end=True, after=stream.tail_history()
+        )
+    )
     d0, _, _ = stream.datagram(5)
     d1, seg, i = stream.datagram(9)
     assert i == 1 and d1 == r.format(9, [0.1] * 6, stop=True, laser=0.5)
@@ -215,8 +238,9 @@ def test_stream_replies_from_the_configured_elements_and_the_old_signature():
     assert check_reply(d0, e) == [] and check_reply(d1, e) == []
     # the old signature: no reply format, the cell's sensor type and the Laser element
     old = CommandStream(q[0], start, "ImFree")
-    old.append(make_segment("course", q, start, sensor_type="ImFree", laser=np.array([0.0, 0.5]),
-                            after=old.tail_history()))
+    old.append(
+        make_segment("course", q, start, sensor_type="ImFree", laser=np.array([0.0, 0.5]), after=old.tail_history())
+    )
     old.datagram(1)
     d, _, _ = old.datagram(2)
     assert d.startswith(b'<Sen Type="ImFree"><AK A1="0.100000"') and b"<Stop>" not in d and b"<Laser>0.5000" in d
@@ -230,8 +254,9 @@ def test_reply_format_is_format_sen_exactly():
     for _ in range(200):
         ak = rng.uniform(-360, 360, 6).tolist()
         laser, stop, ipoc = float(rng.uniform(0, 1)), bool(rng.integers(2)), int(rng.integers(0, 2**31))
-        want = format_sen(ipoc, ak, "LayLaAFP", stop=stop, extra={"Laser": f"{laser:.4f}", "Aux": "3"},
-                          explicit_stop=True)
+        want = format_sen(
+            ipoc, ak, "LayLaAFP", stop=stop, extra={"Laser": f"{laser:.4f}", "Aux": "3"}, explicit_stop=True
+        )
         assert r.format(ipoc, ak, stop=stop, laser=laser) == want
     with pytest.raises(ValueError, match="non-finite"):
         r.format(1, (0, 0, float("nan"), 0, 0, 0))
@@ -263,7 +288,11 @@ def test_emulator_configures_itself_from_the_files(exported):
 
 def test_emulator_refuses_what_it_cannot_run(tmp_path):
     p = tmp_path / "e.xml"
-    p.write_text(KUKA_STYLE.replace('TAG="AK.A3" TYPE="DOUBLE" INDX="3" HOLDON="1"', 'TAG="AK.A3" TYPE="DOUBLE" INDX="3" HOLDON="0"'))
+    p.write_text(
+        KUKA_STYLE.replace(
+            'TAG="AK.A3" TYPE="DOUBLE" INDX="3" HOLDON="1"', 'TAG="AK.A3" TYPE="DOUBLE" INDX="3" HOLDON="0"'
+        )
+    )
     with pytest.raises(ValueError, match="HOLDON differs between AK.A1..AK.A6"):
         EmulatorConfig.from_rsi_config(p)
     p.write_text(KUKA_STYLE.replace("<ONLYSEND>FALSE", "<ONLYSEND>TRUE"))
@@ -291,13 +320,16 @@ def test_changed_configuration_emulator_and_daemon_still_agree(exported):
     XML, are accepted by the emulator configured from the same XML, and move it."""
     _, xml, ctx = exported()
     text = xml.read_text().replace(
-        '<ELEMENT TAG="Laser"', '<ELEMENT TAG="TowCut" TYPE="BOOL" INDX="9" HOLDON="0" />\r\n         <ELEMENT TAG="Laser"')
+        '<ELEMENT TAG="Laser"',
+        '<ELEMENT TAG="TowCut" TYPE="BOOL" INDX="9" HOLDON="0" />\r\n         <ELEMENT TAG="Laser"',
+    )
     xml.write_text(text)
     eth = parse_ethernet_config(xml)
     assert eth.receive_element("TowCut") is not None and eth.sentype == "LayLaAFP"
     # (watchdogs off: the ramp below starts at full speed, a jerk step no planned motion has)
-    emu_cfg = EmulatorConfig.from_rsi_config(xml, start_deg=HOME, servo_lag_s=0.0, ipoc_start=1000,
-                                             acc_watchdog_rad_s2=None, jerk_watchdog_rad_s3=None)
+    emu_cfg = EmulatorConfig.from_rsi_config(
+        xml, start_deg=HOME, servo_lag_s=0.0, ipoc_start=1000, acc_watchdog_rad_s2=None, jerk_watchdog_rad_s3=None
+    )
     reply = ReplyFormat(eth)
     start = np.radians(HOME)
     q = start + np.radians(np.linspace(0, 0.2, 40))[:, None] * np.array([1, 0, 0, 0, 0, 0])
@@ -347,9 +379,26 @@ def test_emulator_cli_takes_the_files_and_says_why_replies_are_rejected(exported
     t = threading.Thread(target=wrong_type_replies, daemon=True)
     t.start()
     try:
-        r = subprocess.run([sys.executable, "-m", "rsi_emulator", "--rsi-config", str(xml), "--sensor",
-                            f"127.0.0.1:{port}", "--start", *map(str, HOME), "--duration", "20", "--no-rt", "-q"],
-                           capture_output=True, text=True, timeout=60)
+        r = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "rsi_emulator",
+                "--rsi-config",
+                str(xml),
+                "--sensor",
+                f"127.0.0.1:{port}",
+                "--start",
+                *map(str, HOME),
+                "--duration",
+                "20",
+                "--no-rt",
+                "-q",
+            ],
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
     finally:
         stop.set()
         t.join(2)

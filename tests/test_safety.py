@@ -39,7 +39,8 @@ def with_arrays(t: Trajectory, q=None, phase=None, s=None, laser=None, **fields)
         q=np.ascontiguousarray(q if q is not None else t.q_array(), "<f8").tobytes(),
         phase=np.ascontiguousarray(phase if phase is not None else t.phase_array(), "u1").tobytes(),
         s=np.ascontiguousarray(s if s is not None else t.s_array(), "<f8").tobytes(),
-        laser=np.ascontiguousarray(laser if laser is not None else t.laser_array(), "<f8").tobytes())
+        laser=np.ascontiguousarray(laser if laser is not None else t.laser_array(), "<f8").tobytes(),
+    )
     return msgspec.structs.replace(out, **fields) if fields else out
 
 
@@ -48,6 +49,7 @@ def problems_about(problems: list[str], *words: str) -> list[str]:
 
 
 # --- validate_trajectory --------------------------------------------------------------------
+
 
 def test_planned_trajectory_validates_clean(traj):
     assert validate_trajectory(traj, ROBOT) == []
@@ -66,7 +68,7 @@ def test_nan_named(traj):
 def test_beyond_position_limit_named(traj):
     q = traj.q_array().copy()
     k = 700
-    q[k:k + 5, 1] = ROBOT.upper[1] + 0.01
+    q[k : k + 5, 1] = ROBOT.upper[1] + 0.01
     p = validate_trajectory(with_arrays(traj, q=q), ROBOT)
     hit = problems_about(p, f"tick {k} A2", "upper limit")
     assert hit, p
@@ -159,6 +161,7 @@ def test_message_count_is_bounded(traj):
 
 # --- check_commands -------------------------------------------------------------------------
 
+
 @pytest.fixture(scope="module")
 def block():
     """A 10° A1 transfer from home (commands after the current tick) and its history."""
@@ -211,7 +214,12 @@ def test_position_limit_and_nan(block):
     Q = Q.copy()
     Q[40:, 2] = ROBOT.lower[2] - 1e-6
     r = check_commands(Q, prev, ROBOT, HOME, 2 * np.pi)
-    assert not r.ok and r.first_bad == 40 and r.message.startswith("command 40 A3") and "below the lower limit" in r.message
+    assert (
+        not r.ok
+        and r.first_bad == 40
+        and r.message.startswith("command 40 A3")
+        and "below the lower limit" in r.message
+    )
     Q2 = block[0].copy()
     Q2[7, 5] = np.nan
     r = check_commands(Q2, prev, ROBOT, HOME, np.pi)

@@ -18,8 +18,15 @@ from layla_planner import timing
 from layla_planner.cell import default_cell
 from layla_planner.kinematics import fk, ik_all
 from layla_planner.laminate import index_laminate
-from layla_planner.placement import (Clearance, MoldBox, Placement, layer_rank, prepare_course, resolve_stacking,
-                                     tool_points)
+from layla_planner.placement import (
+    Clearance,
+    MoldBox,
+    Placement,
+    layer_rank,
+    prepare_course,
+    resolve_stacking,
+    tool_points,
+)
 from layla_planner.planner import PlanOptions, plan_course
 from layla_planner.sequencing import plan_laminate, solve_order, transfer_duration
 from layla_planner.trajectory import APPROACH, DEPOSIT, RETRACT
@@ -125,8 +132,9 @@ def test_stacking_flat_file_raises_each_layer_by_its_rank(tmp_path):
 
 
 def test_stacking_already_in_the_file_is_not_applied_twice(tmp_path):
-    lam = write_laminate(tmp_path / "stacked.txt", {1: [straight(0.1, 0.0)], 2: [straight(0.2, T_PLY)],
-                                                    3: [straight(0.3, 2 * T_PLY)]})
+    lam = write_laminate(
+        tmp_path / "stacked.txt", {1: [straight(0.1, 0.0)], 2: [straight(0.2, T_PLY)], 3: [straight(0.3, 2 * T_PLY)]}
+    )
     idx = index_laminate(lam)
     assert resolve_stacking(idx, CELL, "auto").mode == "none"
     forced = resolve_stacking(idx, CELL, "ply")
@@ -249,7 +257,7 @@ def test_transfer_that_would_cross_the_mold_is_lifted(robot, limits):
     assert pts[over, 2, 2].min() >= FLAT_BOX.top + c.margin - 1e-9  # over the mold: above the margin
     assert pts[:, 2, 2].min() >= 0.012 - 1e-3  # never below where it started
     k0 = t.ticks[0]
-    move = t.q[k0:k0 + t.ticks[1]]
+    move = t.q[k0 : k0 + t.ticks[1]]
     assert FLAT_BOX.gaps(tool_points(robot, move, CELL.tcp_matrix()), c).min() >= -1e-9
     assert t.min_gap >= 0.0
     # a continuous, rest-to-rest stream within the joint limits at every 4 ms tick
@@ -297,8 +305,13 @@ def test_sequence_cli_timeline_and_json(tmp_path, capsys):
     code = main(["plan", "demo", "--sequence", "--out", str(out), "-q"])
     text = capsys.readouterr().out
     assert code == 0
-    for what in ("Reach: all 6 courses", "Whole laminate: deposition", "laying tow", "File order: total",
-                 "the sequence saves"):
+    for what in (
+        "Reach: all 6 courses",
+        "Whole laminate: deposition",
+        "laying tow",
+        "File order: total",
+        "the sequence saves",
+    ):
         assert what in text
     doc = json.loads(out.read_text())
     seq = doc["sequence"]

@@ -23,23 +23,61 @@ WAIT = 30.0
 def busy_status(phase="deposit", **kw) -> Status:
     """A status in the middle of a deposit, with figures whose digits must all be shown."""
     t0 = time.time()
-    cur = CurrentCourse(job_id=1234, layer=3, course=17, source="/tmp/part.txt", phase=phase, s=0.1391234,
-                        length=0.2735678, planned_speed=0.1, measured_speed=0.0998765 if phase == "deposit" else 0.024,
-                        laser=1.0 if phase == "deposit" else 0.0, time_left=1.87)
-    jobs = [JobView(id=1231, source="p", layer=3, course=14, state="done", reason="laid at 100.0 mm/s"),
-            JobView(id=1232, source="p", layer=3, course=15, state="deviated",
-                    reason="done with deviations: path error 0.81 mm > 0.50 mm at s 112.3 mm (laid at 99.9 mm/s)"),
-            JobView(id=1233, source="p", layer=3, course=16, state="failed", reason="IK: A5 singular at s 20.0 mm"),
-            JobView(id=1234, source="p", layer=3, course=17, state="executing", reason="streaming to the robot"),
-            JobView(id=1235, source="p", layer=3, course=18, state="ready", reason="planned: 274 mm at 0.1000 m/s")]
-    events = [Event(time=t0 - 3, kind="course-deviated", job_id=1232, message="L3 C15 deviated: path error 0.81 mm"),
-              Event(time=t0 - 2, kind="course-failed", job_id=1233, message="L3 C16 failed: IK"),
-              Event(time=t0 - 1, kind="course-started", job_id=1234, message="L3 C17 started")]
-    st = Status(time=t0, cell="bench-7", state="course", message="laying L3 C17", current=cur,
-                rsi=RsiHealth(connected=True, packets=123456, latency_p50_us=61.0, latency_p99_us=139.4567,
-                              latency_max_us=812.0, robot_late=3, late_replies=5, ipoc_gaps=2, delay=0, max_delay=4),
-                queue={"done": 1, "deviated": 1, "failed": 1, "executing": 1, "ready": 1}, planner="ok",
-                jobs=jobs, events=events)
+    cur = CurrentCourse(
+        job_id=1234,
+        layer=3,
+        course=17,
+        source="/tmp/part.txt",
+        phase=phase,
+        s=0.1391234,
+        length=0.2735678,
+        planned_speed=0.1,
+        measured_speed=0.0998765 if phase == "deposit" else 0.024,
+        laser=1.0 if phase == "deposit" else 0.0,
+        time_left=1.87,
+    )
+    jobs = [
+        JobView(id=1231, source="p", layer=3, course=14, state="done", reason="laid at 100.0 mm/s"),
+        JobView(
+            id=1232,
+            source="p",
+            layer=3,
+            course=15,
+            state="deviated",
+            reason="done with deviations: path error 0.81 mm > 0.50 mm at s 112.3 mm (laid at 99.9 mm/s)",
+        ),
+        JobView(id=1233, source="p", layer=3, course=16, state="failed", reason="IK: A5 singular at s 20.0 mm"),
+        JobView(id=1234, source="p", layer=3, course=17, state="executing", reason="streaming to the robot"),
+        JobView(id=1235, source="p", layer=3, course=18, state="ready", reason="planned: 274 mm at 0.1000 m/s"),
+    ]
+    events = [
+        Event(time=t0 - 3, kind="course-deviated", job_id=1232, message="L3 C15 deviated: path error 0.81 mm"),
+        Event(time=t0 - 2, kind="course-failed", job_id=1233, message="L3 C16 failed: IK"),
+        Event(time=t0 - 1, kind="course-started", job_id=1234, message="L3 C17 started"),
+    ]
+    st = Status(
+        time=t0,
+        cell="bench-7",
+        state="course",
+        message="laying L3 C17",
+        current=cur,
+        rsi=RsiHealth(
+            connected=True,
+            packets=123456,
+            latency_p50_us=61.0,
+            latency_p99_us=139.4567,
+            latency_max_us=812.0,
+            robot_late=3,
+            late_replies=5,
+            ipoc_gaps=2,
+            delay=0,
+            max_delay=4,
+        ),
+        queue={"done": 1, "deviated": 1, "failed": 1, "executing": 1, "ready": 1},
+        planner="ok",
+        jobs=jobs,
+        events=events,
+    )
     for k, v in kw.items():
         setattr(st, k, v)
     return st
@@ -91,18 +129,49 @@ def test_fits_80x24_with_every_panel_and_whole_numbers():
     async def main():
         app = StatusApp(FakeSource(busy_status()))
         async with app.run_test(size=(80, 24)) as pilot:
-            await until(pilot, lambda: "L3 C17 started" in screen_text(app) and "1235" in screen_text(app)
-                        and "quit" in screen_text(app).splitlines()[-1], "the whole screen")
+            await until(
+                pilot,
+                lambda: (
+                    "L3 C17 started" in screen_text(app)
+                    and "1235" in screen_text(app)
+                    and "quit" in screen_text(app).splitlines()[-1]
+                ),
+                "the whole screen",
+            )
             text = screen_text(app)
             lines = text.splitlines()
             assert len(lines) == 24 and all(len(li) <= 80 for li in lines)
-            for want in ("cell bench-7", "updated", "job 1234", "layer 3 course 17", "deposit",
-                         "139.1 / 273.6 mm", "50.9 %", "1.9 s left in course", "planned 100.0 mm/s",
-                         "measured 99.9 mm/s", "error -0.12 %", "laser set-point 100 %",
-                         "robot-late 3", "(daemon 5)", "IPOC gaps 2", "Delay 0/4", "p99 139 µs",
-                         "queue: done 1, deviated 1, failed 1, executing 1, ready 1",
-                         "L3 C15", "deviated", "path error 0.81 mm", "failed", "IK: A5 singular",
-                         "course-started", "L3 C17 started", "pause", "resume", "abort", "quit"):
+            for want in (
+                "cell bench-7",
+                "updated",
+                "job 1234",
+                "layer 3 course 17",
+                "deposit",
+                "139.1 / 273.6 mm",
+                "50.9 %",
+                "1.9 s left in course",
+                "planned 100.0 mm/s",
+                "measured 99.9 mm/s",
+                "error -0.12 %",
+                "laser set-point 100 %",
+                "robot-late 3",
+                "(daemon 5)",
+                "IPOC gaps 2",
+                "Delay 0/4",
+                "p99 139 µs",
+                "queue: done 1, deviated 1, failed 1, executing 1, ready 1",
+                "L3 C15",
+                "deviated",
+                "path error 0.81 mm",
+                "failed",
+                "IK: A5 singular",
+                "course-started",
+                "L3 C17 started",
+                "pause",
+                "resume",
+                "abort",
+                "quit",
+            ):
                 assert want in text, f"{want!r} not on the 80×24 screen:\n{text}"
             assert not re.search(r"\d…", text), f"a number is cut:\n{text}"
             # the footer (keys) is the last row: nothing pushed below the screen
@@ -196,8 +265,13 @@ def test_keys_send_signed_commands_and_abort_asks_first(tmp_path):
         app = StatusApp(FakeSource(busy_status()), ClientCommands(cell, 2.0, transport=tr))
         async with app.run_test(size=(80, 24)) as pilot:
             await until(pilot, lambda: "bench-7" in screen_text(app), "the first status")
-            for key, shows in (("p", "> pause: pause done (double)"), ("r", "> resume FAILED: resume refused: test"),
-                               ("a", "Abort?"), ("n", "abort: not sent"), ("a", "Abort?")):
+            for key, shows in (
+                ("p", "> pause: pause done (double)"),
+                ("r", "> resume FAILED: resume refused: test"),
+                ("a", "Abort?"),
+                ("n", "abort: not sent"),
+                ("a", "Abort?"),
+            ):
                 await pilot.press(key)
                 await until(pilot, lambda: shows in screen_text(app), f"{shows!r} after {key}")
             assert [v for v, _, _ in tr.sent] == ["pause", "resume"]  # no abort before y
@@ -235,10 +309,16 @@ def test_pause_key_pauses_a_real_daemon(tmp_path):
                 async with app.run_test(size=(80, 24)) as pilot:
                     await until(pilot, lambda: f"cell {c.name}" in screen_text(app), "the daemon's status")
                     await pilot.press("p")
-                    await until(pilot, lambda: "> pause: pausing after the current course" in screen_text(app),
-                                "the daemon's answer")
-                    await until(pilot, lambda: "holding: paused by the operator" in screen_text(app),
-                                "the paused state in the view")
+                    await until(
+                        pilot,
+                        lambda: "> pause: pausing after the current course" in screen_text(app),
+                        "the daemon's answer",
+                    )
+                    await until(
+                        pilot,
+                        lambda: "holding: paused by the operator" in screen_text(app),
+                        "the paused state in the view",
+                    )
             finally:
                 src.close()
 

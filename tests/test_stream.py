@@ -29,8 +29,16 @@ def test_samples_advance_per_packet_then_hold_and_events_are_reported():
     add(st, (3,), (2, 0.01, "course"))
     got = [st.next_sample() for _ in range(8)]
     idx = [(s.kind, i) for s, i in got]
-    assert idx == [("transfer", 0), ("transfer", 1), ("transfer", 2), ("course", 0), ("course", 1),
-                   ("course", 1), ("course", 1), ("course", 1)]  # then it holds the last command
+    assert idx == [
+        ("transfer", 0),
+        ("transfer", 1),
+        ("transfer", 2),
+        ("course", 0),
+        ("course", 1),
+        ("course", 1),
+        ("course", 1),
+        ("course", 1),
+    ]  # then it holds the last command
     assert ("start", "transfer") in events and ("end", "transfer") in events
     assert events.count(("end", "course")) == 1  # announced once, when the hold begins
     assert st.idle()
@@ -92,7 +100,7 @@ def test_a_frozen_stream_splices_only_a_block_from_the_rest_the_robot_holds_at()
     moving = make_segment("stop", START + 0.0045, START, after=st.history_before(at))
     with pytest.raises(UncheckedBlock):
         st.replace_rest(at, moving)
-    held = st.current.q[at - 1:at]
+    held = st.current.q[at - 1 : at]
     st.replace_rest(at, make_segment("stop", held, START, after=np.repeat(held, 3, axis=0)))
     assert not st.frozen
     got = [st.next_sample() for _ in range(2)]  # the stop (at the held sample), then holding there
@@ -132,10 +140,10 @@ def test_a_splice_keeps_every_sent_sample_and_follows_exactly_the_last_three():
     q = st.current.q
     stop = START + 1e-3 * 5.5 + np.zeros((4, 6))
     with pytest.raises(UncheckedBlock):  # cannot splice into what was sent
-        st.replace_rest(at - 1, make_segment("stop", stop, START, after=q[at - 4:at - 1]))
+        st.replace_rest(at - 1, make_segment("stop", stop, START, after=q[at - 4 : at - 1]))
     # the old defect: a stop planned to follow sample `at` spliced in place of it (a skipped tick)
     with pytest.raises(UncheckedBlock):
-        st.replace_rest(at, make_segment("stop", stop, START, after=q[at - 2:at + 1]))
+        st.replace_rest(at, make_segment("stop", stop, START, after=q[at - 2 : at + 1]))
     st.replace_rest(at, make_segment("stop", stop, START, after=st.history_before(at)))
     played = [st.next_sample() for _ in range(5)]
     assert sent == [0, 1, 2, 3, 4, 5]

@@ -91,18 +91,38 @@ def test_watchdog_interval_from_the_environment():
 
 
 def test_status_line_says_what_the_daemon_does():
-    holding = Status(state="disconnected", paused=True, holding_reason=WAITING_FOR_OPERATOR,
-                     message="waiting for the robot")
+    holding = Status(
+        state="disconnected", paused=True, holding_reason=WAITING_FOR_OPERATOR, message="waiting for the robot"
+    )
     line = status_line(holding)
     assert line.startswith("holding: waiting for the operator") and line.endswith("; robot not connected")
-    laying = Status(state="course", current=CurrentCourse(job_id=7, layer=1, course=3, source="x", phase="deposit",
-                                                          s=0.1, length=1.0, planned_speed=0.1, measured_speed=0.1,
-                                                          laser=0.0),
-                    rsi=RsiHealth(connected=True), queue={"queued": 2, "ready": 1, "done": 4})
+    laying = Status(
+        state="course",
+        current=CurrentCourse(
+            job_id=7,
+            layer=1,
+            course=3,
+            source="x",
+            phase="deposit",
+            s=0.1,
+            length=1.0,
+            planned_speed=0.1,
+            measured_speed=0.1,
+            laser=0.0,
+        ),
+        rsi=RsiHealth(connected=True),
+        queue={"queued": 2, "ready": 1, "done": 4},
+    )
     assert status_line(laying) == "laying L1 C3 (job 7, deposit); queue: 2 queued, 1 ready"
-    fault = Status(state="idle", paused=True, fault="robot connection lost", fault_kind="link",
-                   holding_reason="fault link: robot connection lost", rsi=RsiHealth(connected=True),
-                   planner="unreachable: no reply")
+    fault = Status(
+        state="idle",
+        paused=True,
+        fault="robot connection lost",
+        fault_kind="link",
+        holding_reason="fault link: robot connection lost",
+        rsi=RsiHealth(connected=True),
+        planner="unreachable: no reply",
+    )
     assert status_line(fault) == "holding: fault link: robot connection lost; planner unreachable: no reply"
     idle = Status(state="idle", message="next: L1 C6", rsi=RsiHealth(connected=True))
     assert status_line(idle) == "idle; queue empty", "not the last course's message"
@@ -128,8 +148,10 @@ def test_watchdog_pings_stop_when_a_daemon_task_dies(tmp_path):
         raise RuntimeError("executor bug")
 
     async def run():
-        d._tasks = [asyncio.create_task(asyncio.sleep(60), name="status"),
-                    asyncio.create_task(fails_later(), name="executor")]
+        d._tasks = [
+            asyncio.create_task(asyncio.sleep(60), name="status"),
+            asyncio.create_task(fails_later(), name="executor"),
+        ]
         t0 = time.monotonic()
         await asyncio.wait_for(d.watchdog_task(), 10.0)  # returns: no more pings
         for t in d._tasks:
@@ -240,8 +262,11 @@ def test_daemon_and_planner_notify_systemd(tmp_path):
 
             # the robot connects: STATUS follows
             c.start_emulator_process()
-            daemon.wait_status(lambda s: s.startswith("holding: waiting for the operator")
-                               and "robot not connected" not in s, 30, "with the robot connected")
+            daemon.wait_status(
+                lambda s: s.startswith("holding: waiting for the operator") and "robot not connected" not in s,
+                30,
+                "with the robot connected",
+            )
             planner.first("READY", 30, "from the planner")
             assert planner.statuses()[0] == f"serving layla/{c.name}/plan: 0 planned, 0 failed"
             [job] = c.enqueue([(1, 6)])
@@ -259,7 +284,7 @@ def test_daemon_and_planner_notify_systemd(tmp_path):
             msgs = listener.messages()
             stops = [i for i, (_, f) in enumerate(msgs) if "STOPPING" in f]
             assert stops, f"no STOPPING=1 from the {who}: {msgs[-5:]}"
-            assert not any("READY" in f for _, f in msgs[stops[0]:]), who
+            assert not any("READY" in f for _, f in msgs[stops[0] :]), who
         assert not [s for s in daemon.statuses() if s.startswith("broken")], "a clean stop is not a broken task"
         assert pings_total >= 10, "the daemon stopped pinging while laying"
     finally:
@@ -312,13 +337,19 @@ def _root_with_units(root: Path, extra_dropin: str | None = None) -> Path:
 
 
 def _verify(root: Path) -> subprocess.CompletedProcess:
-    return subprocess.run(["systemd-analyze", "verify", f"--root={root}", "layla-daemon.service",
-                           "layla-planner.service"], capture_output=True, text=True, timeout=60)
+    return subprocess.run(
+        ["systemd-analyze", "verify", f"--root={root}", "layla-daemon.service", "layla-planner.service"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
 
 
 @pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="systemd-analyze is not installed")
-@pytest.mark.skipif(not Path("/usr/lib/systemd/system/sysinit.target").exists(),
-                    reason="no distribution units (/usr/lib/systemd/system/sysinit.target) to verify against")
+@pytest.mark.skipif(
+    not Path("/usr/lib/systemd/system/sysinit.target").exists(),
+    reason="no distribution units (/usr/lib/systemd/system/sysinit.target) to verify against",
+)
 def test_units_pass_systemd_analyze_verify(tmp_path):
     root = _root_with_units(tmp_path / "root")
     r = _verify(root)

@@ -17,8 +17,8 @@ from layla_planner.timing import finite_difference_peaks, tick_usage
 from oracle import fd_usage
 
 DT = 0.004
-VMAX = np.array([2.1, 1.8, 2.2, 2.9, 2.8, 4.1])        # rad/s
-AMAX = np.array([5.0, 4.0, 5.5, 9.0, 9.0, 12.0])       # rad/s²
+VMAX = np.array([2.1, 1.8, 2.2, 2.9, 2.8, 4.1])  # rad/s
+AMAX = np.array([5.0, 4.0, 5.5, 9.0, 9.0, 12.0])  # rad/s²
 JMAX = np.array([50.0, 40.0, 55.0, 90.0, 90.0, 120.0])  # rad/s³
 LIMS = np.stack([VMAX, AMAX, JMAX])
 
@@ -35,6 +35,7 @@ def sines(n: int, amp: np.ndarray, omega: np.ndarray, phase: np.ndarray) -> np.n
 
 # --- the oracle itself, against closed forms ------------------------------------------------
 
+
 def test_oracle_is_exact_on_polynomials():
     """Backward differences are exact for the derivative of the matching polynomial degree."""
     t = np.arange(200)[:, None] * DT
@@ -42,10 +43,10 @@ def test_oracle_is_exact_on_polynomials():
     lin = fd_usage(c * t + 1.0, DT, VMAX, AMAX, JMAX)
     np.testing.assert_allclose(lin.peak[0], np.abs(c), rtol=1e-9)
     assert np.abs(lin.peak[1:]).max() < 1e-6
-    quad = fd_usage(c * t ** 2, DT, VMAX, AMAX, JMAX)
+    quad = fd_usage(c * t**2, DT, VMAX, AMAX, JMAX)
     np.testing.assert_allclose(quad.peak[1], 2 * np.abs(c), rtol=1e-7)
     assert np.abs(quad.peak[2]).max() < 1e-3
-    cub = fd_usage(c * t ** 3, DT, VMAX, AMAX, JMAX)
+    cub = fd_usage(c * t**3, DT, VMAX, AMAX, JMAX)
     np.testing.assert_allclose(cub.peak[2], 6 * np.abs(c), rtol=1e-6)
     assert cub.tick[0] == 199 and cub.tick[1] == 199  # |v|, |a| grow with t: peak at the last row
 
@@ -66,17 +67,17 @@ def test_oracle_history_and_ignore():
     r = fd_usage(q, DT, VMAX, AMAX, JMAX)
     assert r.tick[0] == 5 and r.joint[0] == 2
     assert r.peak[0, 2] == pytest.approx(1e-3 / DT)
-    assert r.peak[1, 2] == pytest.approx(1e-3 / DT ** 2)  # ending at row 5 and (reversed) at 6
+    assert r.peak[1, 2] == pytest.approx(1e-3 / DT**2)  # ending at row 5 and (reversed) at 6
     # a step between the history and q[0] counts; differences inside the history do not
     h = np.zeros((4, 6))
     h[0, 0] = 5.0  # a jump of 5 rad inside the history, three samples at rest before q
     r = fd_usage(np.zeros((4, 6)), DT, VMAX, AMAX, JMAX, history=h)
     assert r.peak.max() == 0.0
     r = fd_usage(np.zeros((4, 6)), DT, VMAX, AMAX, JMAX, history=h[:3])  # now the jerk reaches it
-    assert r.peak[2, 0] == pytest.approx(5.0 / DT ** 3) and r.tick[2] == 0
+    assert r.peak[2, 0] == pytest.approx(5.0 / DT**3) and r.tick[2] == 0
     r = fd_usage(np.full((4, 6), 1e-3), DT, VMAX, AMAX, JMAX, history=np.zeros((3, 6)))
     assert r.tick[0] == 0 and r.peak[0, 0] == pytest.approx(1e-3 / DT)
-    assert r.peak[2, 0] == pytest.approx(2e-3 / DT ** 3) and r.tick[2] == 1  # Δ³ of 0, 0, x, x
+    assert r.peak[2, 0] == pytest.approx(2e-3 / DT**3) and r.tick[2] == 1  # Δ³ of 0, 0, x, x
     # ignoring row 5 drops every difference whose stencil touches it: the step is then unseen
     # by velocity (only |q5 - q4| and |q6 - q5| touch it, and the latter is 0 anyway)
     ign = np.zeros(10, bool)
@@ -96,6 +97,7 @@ def test_oracle_reports_nothing_when_too_short():
 
 # --- tick_usage against the oracle ----------------------------------------------------------
 
+
 def test_interior_ticks_are_backward_differences():
     """Every tick whose stencil lies inside q is |backward difference ending there| / limit."""
     rng = np.random.default_rng(7)
@@ -105,7 +107,7 @@ def test_interior_ticks_are_backward_differences():
     d = q
     for m in range(3):
         d = np.diff(d, axis=0) / DT  # row r ends at q[r + m + 1]
-        np.testing.assert_allclose(u[m, m + 1:-1], np.abs(d[:-1]) / LIMS[m], rtol=1e-12, atol=1e-15)
+        np.testing.assert_allclose(u[m, m + 1 : -1], np.abs(d[:-1]) / LIMS[m], rtol=1e-12, atol=1e-15)
 
 
 def test_first_and_last_ticks_see_the_rest_around():
@@ -119,11 +121,11 @@ def test_first_and_last_ticks_see_the_rest_around():
     np.testing.assert_allclose(u[0, 0], 0.0, atol=1e-12)
     np.testing.assert_allclose(u[0, 1:], np.broadcast_to(np.abs(v) / VMAX, (n - 1, 6)), rtol=1e-9)
     np.testing.assert_allclose(u[1, 1], np.abs(v) / DT / AMAX, rtol=1e-9)
-    np.testing.assert_allclose(u[2, 1], np.abs(v) / DT ** 2 / JMAX, rtol=1e-9)
-    np.testing.assert_allclose(u[2, 2], np.abs(v) / DT ** 2 / JMAX, rtol=1e-9)
+    np.testing.assert_allclose(u[2, 1], np.abs(v) / DT**2 / JMAX, rtol=1e-9)
+    np.testing.assert_allclose(u[2, 2], np.abs(v) / DT**2 / JMAX, rtol=1e-9)
     # rest after: stopping dead from v is folded onto the last tick
     np.testing.assert_allclose(u[1, -1], np.abs(v) / DT / AMAX, rtol=1e-9)
-    np.testing.assert_allclose(u[2, -1], np.abs(v) / DT ** 2 / JMAX, rtol=1e-9)
+    np.testing.assert_allclose(u[2, -1], np.abs(v) / DT**2 / JMAX, rtol=1e-9)
     np.testing.assert_allclose(u[1, 3:-1], 0.0, atol=1e-9)
     # and it is the peak the oracle sees on the rest-padded samples
     h, qq = rest_padded(q)
@@ -132,7 +134,7 @@ def test_first_and_last_ticks_see_the_rest_around():
 
 
 @settings(max_examples=60, deadline=None)
-@given(n=st.integers(1, 40), seed=st.integers(0, 2 ** 32 - 1))
+@given(n=st.integers(1, 40), seed=st.integers(0, 2**32 - 1))
 def test_peaks_equal_the_oracle_at_rest_before_and_after(n, seed):
     """For any samples (including 1, 2, 3 of them), the per-joint peaks of tick_usage equal the
     oracle's peaks over the samples with rest before (history) and after (appended)."""
@@ -190,8 +192,8 @@ def test_start_with_acceleration_shows_a_jerk_spike_at_the_first_tick():
     u = tick_usage(q, DT, VMAX, AMAX, JMAX)
     jerk = u[2, :-1, 0] * JMAX[0]  # (the last tick holds the dead stop from moving)
     assert int(np.argmax(jerk)) in (1, 2)
-    assert jerk.max() == pytest.approx(A * om ** 2 / DT / 2, rel=0.05)  # half the step on each of 2 ticks
-    assert jerk[5:-5].max() == pytest.approx(A * om ** 3, rel=0.05)     # then the analytic jerk
+    assert jerk.max() == pytest.approx(A * om**2 / DT / 2, rel=0.05)  # half the step on each of 2 ticks
+    assert jerk[5:-5].max() == pytest.approx(A * om**3, rel=0.05)  # then the analytic jerk
 
 
 def test_double_step_is_seen_by_both():
@@ -206,7 +208,7 @@ def test_double_step_is_seen_by_both():
     assert r.tick[1] in (60, 61) and r.joint[1] == 5  # +v/dt ending at 60, −v/dt at 61
     assert r.tick[2] == 61  # jerk +v/dt², −2v/dt², +v/dt² ending at 60, 61, 62
     assert r.peak[1, 5] == pytest.approx(v[5] / DT, rel=1e-9)
-    assert r.peak[2, 5] == pytest.approx(2 * v[5] / DT ** 2, rel=1e-9)
+    assert r.peak[2, 5] == pytest.approx(2 * v[5] / DT**2, rel=1e-9)
     # tick_usage also sees the start from / stop to rest at the ends (v/dt as well): look inside
     assert 5 + int(np.argmax(u[1, 5:-5, 5])) in (60, 61)
     assert 5 + int(np.argmax(u[2, 5:-5, 5])) == 61

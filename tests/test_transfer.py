@@ -70,6 +70,7 @@ def polyline_distance(p: np.ndarray, line: np.ndarray) -> np.ndarray:
 
 # --- limits ---------------------------------------------------------------------------------
 
+
 def test_transfer_limits_scale_and_cap():
     vmax, amax, jmax = transfer_limits(ROBOT, TransferConfig(velocity_scale=0.25, acc_max=5.0, jerk_max=10.0))
     np.testing.assert_allclose(vmax, 0.25 * ROBOT.vel_max)
@@ -83,17 +84,18 @@ def test_transfer_limits_scale_and_cap():
 def test_tick_state_exact_on_cubic():
     t = np.arange(10) * DT
     c = np.array([0.3, -0.2, 1.5, 7.0])  # p0, v0, a0, j
-    p = c[0] + c[1] * t + c[2] * t ** 2 / 2 + c[3] * t ** 3 / 6
+    p = c[0] + c[1] * t + c[2] * t**2 / 2 + c[3] * t**3 / 6
     q, v, a = tick_state(p[:, None], DT)
     T = t[-1]
     assert q[0] == pytest.approx(p[-1])
-    assert v[0] == pytest.approx(c[1] + c[2] * T + c[3] * T ** 2 / 2, rel=1e-9)
+    assert v[0] == pytest.approx(c[1] + c[2] * T + c[3] * T**2 / 2, rel=1e-9)
     assert a[0] == pytest.approx(c[2] + c[3] * T, rel=1e-9)
     q, v, a = tick_state(np.array([[1.0, 2.0]]), DT)  # one sample: at rest
     assert np.all(v == 0) and np.all(a == 0)
 
 
 # --- transfers ------------------------------------------------------------------------------
+
 
 def check_line(q0, q1, Q):
     d = q1 - q0
@@ -109,7 +111,7 @@ def test_transfer_home_to_course_start(course):
     assert Q.shape[1] == 6 and len(Q) > 10
     assert np.array_equal(Q[-1], q1), "last command must be the target exactly"
     # starts next to q0: the first 4 ms of a jerk-limited start from rest move ≤ j·dt³/6
-    assert np.all(np.abs(Q[0] - q0) <= LIM.jmax * DT ** 3 / 6 + 1e-12)
+    assert np.all(np.abs(Q[0] - q0) <= LIM.jmax * DT**3 / 6 + 1e-12)
     assert np.all(usage_max(np.vstack([q0, Q])) <= 1.0 + RATE_TOL)
     # the scaled velocity limit is really reached (time-optimal), not just respected
     assert usage_max(np.vstack([q0, Q]))[0] > 0.99
@@ -189,10 +191,11 @@ def test_transfer_overshoot_past_limit_is_refused():
 
 # --- stops ----------------------------------------------------------------------------------
 
+
 def stop_ticks_expected(v: np.ndarray, amax: np.ndarray, jmax: np.ndarray) -> int:
     """Ticks of a time-optimal stop from speed |v| with zero acceleration (per joint, max)."""
     v = np.abs(v)
-    T = np.where(v >= amax ** 2 / jmax, v / amax + amax / jmax, 2.0 * np.sqrt(v / jmax))
+    T = np.where(v >= amax**2 / jmax, v / amax + amax / jmax, 2.0 * np.sqrt(v / jmax))
     return int(np.ceil(T.max() / DT - 1e-9))
 
 
@@ -225,6 +228,7 @@ def test_plan_stop_while_accelerating_and_at_rest():
 
 # --- path-consistent stop -------------------------------------------------------------------
 
+
 def synthetic_path(v: float = 0.1, L: float = 0.6):
     """Smooth curved joint path q(s) (analytic) sampled at constant speed v: (q, s, q_of_s)."""
     q_c = np.radians([60.0, -80.0, 100.0, 5.0, 70.0, -60.0])
@@ -233,7 +237,7 @@ def synthetic_path(v: float = 0.1, L: float = 0.6):
 
     def q_of_s(s):
         s = np.asarray(s, float)[:, None]
-        return q_c + amp * np.sin(freq * s) + 0.05 * s ** 2
+        return q_c + amp * np.sin(freq * s) + 0.05 * s**2
 
     s = np.arange(0.0, L, v * DT)
     return q_of_s(s), s, q_of_s
@@ -253,7 +257,7 @@ def test_path_stop_synthetic_on_path_and_monotone():
     sp = np.diff(np.concatenate([[s[k]], s_stop])) / DT
     assert sp[0] == pytest.approx(0.1, rel=1e-3)
     assert np.all(np.diff(sp) <= 1e-12)
-    assert 0 <= sp[-1] <= J * DT ** 2 and s_stop[-1] > s[k]  # last step: v = J·τ²/2, τ ≤ dt
+    assert 0 <= sp[-1] <= J * DT**2 and s_stop[-1] > s[k]  # last step: v = J·τ²/2, τ ≤ dt
     # the stop takes about as long as the bounds allow: v/A + A/J
     assert len(s_stop) == pytest.approx((0.1 / A + A / J) / DT, abs=2)
     d = polyline_distance(tcp_points(q_stop), tcp_points(q))
@@ -268,11 +272,11 @@ def test_path_stop_on_planned_course(course):
     line = tcp_points(q)
     dep = np.flatnonzero(phase == DEPOSIT)
     k_ramp = int(np.flatnonzero(np.diff(s) / DT > 0.05)[0]) + 1  # accelerating in the approach
-    _, v_ramp, a_ramp = tick_state(s[k_ramp - 3:k_ramp + 1], DT)
+    _, v_ramp, a_ramp = tick_state(s[k_ramp - 3 : k_ramp + 1], DT)
     assert 0.03 < v_ramp < 0.08 and a_ramp > 0.05
     for k in (dep[5], dep[len(dep) // 2], dep[-1], k_ramp, len(s) - 40):
         q_stop, s_stop = plan_path_stop(q, s, int(k), DT, A, J)
-        stream = np.vstack([q[:k + 1], q_stop])
+        stream = np.vstack([q[: k + 1], q_stop])
         u = usage_max(stream, robot_limits())
         assert np.all(u <= 1.0 + RATE_TOL), f"stop at tick {k} exceeds a limit: {u}"
         d = polyline_distance(tcp_points(q_stop), line)
@@ -294,11 +298,11 @@ def test_path_stop_past_the_end_follows_the_planned_retract(course):
     # (and with tiny bounds the stop would have to back up, braking less than it already is)
     for k, bounds in ((n - 15, (A, J)), (n - 15, (1e-3, 1e-2)), (n - 200, (1e-3, 1e-2))):
         q_stop, s_stop = plan_path_stop(q, s, k, DT, *bounds)
-        assert np.array_equal(q_stop, q[k + 1:]) and np.array_equal(s_stop, s[k + 1:])
+        assert np.array_equal(q_stop, q[k + 1 :]) and np.array_equal(s_stop, s[k + 1 :])
     # in the middle of the deposit with bounds too weak to stop before the end: also the tail
     k = int(np.flatnonzero(course.phase_array() == DEPOSIT)[-1]) - 50
     q_stop, s_stop = plan_path_stop(q, s, k, DT, 0.01, 0.1)
-    assert np.array_equal(q_stop, q[k + 1:])
+    assert np.array_equal(q_stop, q[k + 1 :])
     q_last, s_last = plan_path_stop(q, s, len(s) - 1, DT, 0.1, 1.0)
     assert q_last.shape == (1, 6) and s_last[0] == s[-1]
 
@@ -341,15 +345,17 @@ def test_rejoin_after_a_hold_starts_from_rest_and_meets_the_plan():
     for h in (60, len(q) // 2, len(q) - 80):
         qr, j = plan_rejoin(q, h, 0.004, A, J)
         assert h < j < len(q) and np.array_equal(qr[-1], q[j])
-        full = np.concatenate((qr, q[j + 1:]))
-        use = fd_usage(full, 0.004, robot.vel_max, robot.acc_max, robot.jerk_max,
-                       history=np.repeat(q[h][None], 3, axis=0))
+        full = np.concatenate((qr, q[j + 1 :]))
+        use = fd_usage(
+            full, 0.004, robot.vel_max, robot.acc_max, robot.jerk_max, history=np.repeat(q[h][None], 3, axis=0)
+        )
         assert use.within(1e-6), str(use)
-        ur = joint_arc(np.concatenate((q[h:h + 1], qr))) + u[h]
+        ur = joint_arc(np.concatenate((q[h : h + 1], qr))) + u[h]
         assert np.all(np.diff(ur) >= -1e-12) and ur[-1] == pytest.approx(u[j], abs=1e-9)
         # on the path: each ramp sample within 1e-6 rad of the planned ticks' polyline in joint space
         from layla_planner.verify import polyline_distance
-        d = polyline_distance(np.c_[qr[:, :3]], q[max(h - 2, 0):j + 2, :3])
+
+        d = polyline_distance(np.c_[qr[:, :3]], q[max(h - 2, 0) : j + 2, :3])
         assert d.max() < 1e-6
 
 
@@ -372,8 +378,19 @@ def test_rejoin_works_anywhere_on_a_transfer_that_clears_the_mold():
     box = MoldBox.from_index(idx, cell, Placement())
     home = cell.home()
     t = plan_course(course_as_laid(idx, 3, 5, cell), cell, robot).trajectory
-    tr, _ = prepare.course_transfer(spec, transfer_limits(robot, cell.transfer), 0.004, home, t.q_array(),
-                                    t.s_array(), box, cell.tcp_matrix(), np.repeat(home[None], 3, 0), home, np.inf)
+    tr, _ = prepare.course_transfer(
+        spec,
+        transfer_limits(robot, cell.transfer),
+        0.004,
+        home,
+        t.q_array(),
+        t.s_array(),
+        box,
+        cell.tcp_matrix(),
+        np.repeat(home[None], 3, 0),
+        home,
+        np.inf,
+    )
     for h in range(3, len(tr) - 2, 7):
         qr, j = prepare.rejoin(spec, 0.004, tr, h, home, np.inf)
         assert h < j < len(tr) and np.array_equal(qr[-1], tr[j])

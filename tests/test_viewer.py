@@ -77,16 +77,33 @@ class Chromium:
         profile.mkdir(parents=True, exist_ok=True)
         (profile / "DevToolsActivePort").unlink(missing_ok=True)
         self.log = open(work / "chromium.log", "w")
-        args = [chromium_path(), "--headless", "--no-sandbox", "--disable-gpu", "--enable-unsafe-swiftshader",
-                "--disable-quic", "--no-first-run", "--disable-background-networking",
-                "--disable-component-update", "--disable-sync", "--disable-extensions",
-                f"--user-data-dir={profile}", "--remote-debugging-address=127.0.0.1",
-                "--remote-debugging-port=0", f"--window-size={size[0]},{size[1]}",
-                # nothing but loopback resolves: the page must not need the internet
-                "--host-resolver-rules=MAP * ~NOTFOUND, EXCLUDE 127.0.0.1", "about:blank"]
+        args = [
+            chromium_path(),
+            "--headless",
+            "--no-sandbox",
+            "--disable-gpu",
+            "--enable-unsafe-swiftshader",
+            "--disable-quic",
+            "--no-first-run",
+            "--disable-background-networking",
+            "--disable-component-update",
+            "--disable-sync",
+            "--disable-extensions",
+            f"--user-data-dir={profile}",
+            "--remote-debugging-address=127.0.0.1",
+            "--remote-debugging-port=0",
+            f"--window-size={size[0]},{size[1]}",
+            # nothing but loopback resolves: the page must not need the internet
+            "--host-resolver-rules=MAP * ~NOTFOUND, EXCLUDE 127.0.0.1",
+            "about:blank",
+        ]
         nice = shutil.which("nice")
-        self.proc = subprocess.Popen(([nice, "-n", "10"] if nice else []) + args, stdout=self.log,
-                                     stderr=subprocess.STDOUT, start_new_session=True)
+        self.proc = subprocess.Popen(
+            ([nice, "-n", "10"] if nice else []) + args,
+            stdout=self.log,
+            stderr=subprocess.STDOUT,
+            start_new_session=True,
+        )
         try:
             port_file = profile / "DevToolsActivePort"
             wait_for(lambda: port_file.exists() and port_file.read_text().strip(), 30, "Chromium's DevTools port")
@@ -102,8 +119,10 @@ class Chromium:
         """URL of every request the page made (events seen while waiting for replies)."""
         self.call("Network.enable")
         self.call("Page.enable")
-        self.call("Emulation.setDeviceMetricsOverride", {"width": size[0], "height": size[1],
-                                                         "deviceScaleFactor": 1, "mobile": False})
+        self.call(
+            "Emulation.setDeviceMetricsOverride",
+            {"width": size[0], "height": size[1], "deviceScaleFactor": 1, "mobile": False},
+        )
 
     def call(self, method: str, params: dict | None = None, timeout: float = 90.0) -> dict:
         self._id += 1
@@ -171,7 +190,7 @@ def robot_pixels(img: np.ndarray) -> float:
     blue), leaving out the control panel (right) and the notification (top left), orange too."""
     h, w, _ = img.shape
     view = np.ones((h, w), bool)
-    view[:, w - 350:] = False
+    view[:, w - 350 :] = False
     view[:170, :330] = False
     r, g, b = (img[..., i].astype(int) for i in range(3))
     orange = (r > 140) & (r - g > 35) & (g - b > 15) & (r - b > 80)
@@ -183,11 +202,20 @@ def check_rendered(browser: Chromium, app: ViewerApp, shot: Path, settle: float 
     browser.goto(app.url)
     wait_for(lambda: app.server.get_clients(), 90, "the browser to connect to the viewer")
     # the 3D canvas is there and shown (viser fades it in while image-based lighting loads)
-    wait_for(lambda: browser.eval("(() => { const cs = Array.from(document.querySelectorAll('canvas'));"
-                                  " if (!cs.length) return '0';"
-                                  " const c = cs.reduce((a, b) => a.width * a.height >= b.width * b.height ? a : b);"
-                                  " return c.width > 0 ? getComputedStyle(c).opacity : '0'; })()") == "1",
-             90, "the 3D canvas to be shown", period=0.5)
+    wait_for(
+        lambda: (
+            browser.eval(
+                "(() => { const cs = Array.from(document.querySelectorAll('canvas'));"
+                " if (!cs.length) return '0';"
+                " const c = cs.reduce((a, b) => a.width * a.height >= b.width * b.height ? a : b);"
+                " return c.width > 0 ? getComputedStyle(c).opacity : '0'; })()"
+            )
+            == "1"
+        ),
+        90,
+        "the 3D canvas to be shown",
+        period=0.5,
+    )
     time.sleep(settle)
     img = browser.screenshot(shot)
     assert img.shape == (640, 960, 3)
@@ -206,9 +234,20 @@ def check_rendered(browser: Chromium, app: ViewerApp, shot: Path, settle: float 
 
 
 def expect_cell_nodes(app: ViewerApp) -> None:
-    for name in ["/floor", "/robot", "/robot/base_link", "/robot/tool0", "/robot/tool0/tcp", "/robot/tool0/tool",
-                 "/robot/tool0/tcp/laser", "/laminate", "/laminate/mold", "/table",
-                 *(f"/robot/link_{i}" for i in range(1, 7)), *(f"/robot/link_{i}/visual0" for i in range(1, 7))]:
+    for name in [
+        "/floor",
+        "/robot",
+        "/robot/base_link",
+        "/robot/tool0",
+        "/robot/tool0/tcp",
+        "/robot/tool0/tool",
+        "/robot/tool0/tcp/laser",
+        "/laminate",
+        "/laminate/mold",
+        "/table",
+        *(f"/robot/link_{i}" for i in range(1, 7)),
+        *(f"/robot/link_{i}/visual0" for i in range(1, 7)),
+    ]:
         assert app.has_node(name), f"scene has no node {name}"
 
 
@@ -246,7 +285,7 @@ def test_planned_scenario_and_failed_courses():
     assert tl.q.shape == (tl.n, 6) and tl.tcp.shape == (tl.n, 3)
     # course ticks are the planner's 4 ms trajectory; the TCP lays at the planned speed
     for it in ok[:3]:
-        dep = np.flatnonzero(tl.phase[it.start:it.end + 1] == 1) + it.start
+        dep = np.flatnonzero(tl.phase[it.start : it.end + 1] == 1) + it.start
         v = tl.speed[dep[5:-5]]
         assert abs(np.median(v) - it.speed) < 0.01 * it.speed
     seg, col, end = trail_segments(tl, sc.v_scale)
@@ -282,8 +321,9 @@ def test_planned_playback_in_browser(browser, tmp_path):
         pb.toggle()
         assert not pb.playing
         pb.seek(0.0)
-        wait_for(lambda: app.trail.n_shown == 0 and app.courses.states[first.key] == "queued", 10,
-                 "the seek to the start")
+        wait_for(
+            lambda: app.trail.n_shown == 0 and app.courses.states[first.key] == "queued", 10, "the seek to the start"
+        )
     finally:
         app.stop()
 
@@ -303,15 +343,34 @@ def _write_records(run: Path, cell, source: Path) -> list:
         q, ph = tr.q_array().tolist(), tr.phase_array()
         stem = f"L3_C{c}_job{job}"
         with open(run / f"{stem}.csv", "w") as f:
-            f.write("t,ipoc,phase," + ",".join(f"cmd_a{i}" for i in range(1, 7)) + ","
-                    + ",".join(f"act_a{i}" for i in range(1, 7)) + ",latency_us\n")
+            f.write(
+                "t,ipoc,phase,"
+                + ",".join(f"cmd_a{i}" for i in range(1, 7))
+                + ","
+                + ",".join(f"act_a{i}" for i in range(1, 7))
+                + ",latency_us\n"
+            )
             for k in range(tr.n):
-                f.write(f"{k * 0.004!r},{1000 + 4 * k},{names[ph[k]]}," + ",".join(map(repr, q[k]))
-                        + "," + ",".join(map(repr, q[k])) + ",80.0\n")
-        (run / f"{stem}.json").write_text(json.dumps({
-            "job_id": job, "source": str(source), "layer": 3, "course": c,
-            "outcome": "done" if job == 1 else "interrupted", "started": t0 + 10 * job,
-            "planned_speed": tr.info.laydown_speed}))
+                f.write(
+                    f"{k * 0.004!r},{1000 + 4 * k},{names[ph[k]]},"
+                    + ",".join(map(repr, q[k]))
+                    + ","
+                    + ",".join(map(repr, q[k]))
+                    + ",80.0\n"
+                )
+        (run / f"{stem}.json").write_text(
+            json.dumps(
+                {
+                    "job_id": job,
+                    "source": str(source),
+                    "layer": 3,
+                    "course": c,
+                    "outcome": "done" if job == 1 else "interrupted",
+                    "started": t0 + 10 * job,
+                    "planned_speed": tr.info.laydown_speed,
+                }
+            )
+        )
         out.append((c, tr))
     return out
 
@@ -324,7 +383,7 @@ def test_record_replay(tmp_path):
     assert [it.state for it in sc.items] == ["done", "interrupted"]
     assert len(sc.courses) == 3  # every course of layer 3 from the laminate named in the records
     for it, (_, tr) in zip(sc.items, written):
-        assert np.allclose(sc.timeline.q[it.start:it.end + 1], tr.q_array())
+        assert np.allclose(sc.timeline.q[it.start : it.end + 1], tr.q_array())
         assert abs(it.length - tr.info.length) < 0.002
     app = ViewerApp(cell, port=0)
     try:
@@ -342,8 +401,14 @@ def test_record_replay(tmp_path):
 def test_cli(tmp_path):
     """`layla view FILE` prints the URL on loopback and serves the page; usage errors are one line."""
     env = {**os.environ, "LAYLA_DEBUG": ""}
-    p = subprocess.Popen([sys.executable, "-m", "cli", "view", "simplePath", "--port", "0", "--duration", "30"],
-                         cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    p = subprocess.Popen(
+        [sys.executable, "-m", "cli", "view", "simplePath", "--port", "0", "--duration", "30"],
+        cwd=ROOT,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     try:
         line = p.stdout.readline()
         assert line.startswith("layla view: http://127.0.0.1:"), line
@@ -356,11 +421,18 @@ def test_cli(tmp_path):
         p.send_signal(signal.SIGINT)
         out, err = p.communicate(timeout=20)
     assert p.returncode == 0, err
-    r = subprocess.run([sys.executable, "-m", "cli", "view"], cwd=ROOT, env=env, capture_output=True, text=True,
-                       timeout=60)
+    r = subprocess.run(
+        [sys.executable, "-m", "cli", "view"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=60
+    )
     assert r.returncode == 2 and "layla: error: give a laminate FILE" in r.stderr
-    r = subprocess.run([sys.executable, "-m", "cli", "view", "--record", str(tmp_path)], cwd=ROOT, env=env,
-                       capture_output=True, text=True, timeout=60)
+    r = subprocess.run(
+        [sys.executable, "-m", "cli", "view", "--record", str(tmp_path)],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert r.returncode == 2 and "no course records" in r.stderr
 
 
@@ -384,9 +456,24 @@ def _children(pid: int) -> list[int]:
 @pytest.mark.xdist_group("demo")  # one `layla demo` at a time: the demo's cell name is fixed
 def test_live_view_against_demo(browser, tmp_path):
     work = tmp_path / "demo"
-    demo = subprocess.Popen([sys.executable, "-m", "cli", "demo", "--plain", "--dir", str(work), "--layer", "3",
-                             "--name", f"viewer-demo-{os.getpid()}"],
-                            cwd=ROOT, stdout=open(tmp_path / "demo.out", "w"), stderr=subprocess.STDOUT)
+    demo = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "cli",
+            "demo",
+            "--plain",
+            "--dir",
+            str(work),
+            "--layer",
+            "3",
+            "--name",
+            f"viewer-demo-{os.getpid()}",
+        ],
+        cwd=ROOT,
+        stdout=open(tmp_path / "demo.out", "w"),
+        stderr=subprocess.STDOUT,
+    )
     children: set[int] = set()
     app = None
     try:
@@ -406,17 +493,31 @@ def test_live_view_against_demo(browser, tmp_path):
             assert app.has_node(app.courses.node(k))
         wait_for(lambda: all(app.courses.states[k] != "not queued" for k in keys), 30, "the jobs' states")
         # the robot mirrors the actual joints once RSI runs
-        wait_for(lambda: live.status is not None and len(live.status.q_act) == 6 and app.robot.q is not None
-                 and not np.allclose(app.robot.q, 0.0), 60, "joints from the daemon")
+        wait_for(
+            lambda: (
+                live.status is not None
+                and len(live.status.q_act) == 6
+                and app.robot.q is not None
+                and not np.allclose(app.robot.q, 0.0)
+            ),
+            60,
+            "joints from the daemon",
+        )
         children.update(_children(demo.pid))
         # the robot shown follows the daemon's status (compared as one snapshot: it may be moving)
-        wait_for(lambda: np.abs(app.robot.q - np.asarray(live.status.q_act)).max() < 0.05, 20,
-                 "the shown robot to follow the status")
+        wait_for(
+            lambda: np.abs(app.robot.q - np.asarray(live.status.q_act)).max() < 0.05,
+            20,
+            "the shown robot to follow the status",
+        )
         check_rendered(browser, app, tmp_path / "live.png")
         # a course is being laid or done: coloured so, its planned approach/retract received
         # (laid courses are "done", or "deviated" where the robot held cycles on a loaded machine)
-        wait_for(lambda: any(app.courses.states[k] in ("laying", "executing", "done", "deviated") for k in keys), 60,
-                 "a course being laid")
+        wait_for(
+            lambda: any(app.courses.states[k] in ("laying", "executing", "done", "deviated") for k in keys),
+            60,
+            "a course being laid",
+        )
     finally:
         if app is not None:
             app.stop()
@@ -462,13 +563,22 @@ def test_planned_playback_lays_a_curved_course_on_the_mold_the_daemon_uses():
     (key,) = scenario.paths
     approach, retract = scenario.paths[key]
     (item,) = course_data([CourseSpec(source=str(src), layer=1, course=3)], cell)
-    req = PlanRequest(job_id=1, source=item.source, layer=item.layer, course=item.course, points=item.points,
-                      normals=item.normals, lines=item.lines, mold=item.mold)
+    req = PlanRequest(
+        job_id=1,
+        source=item.source,
+        layer=item.layer,
+        course=item.course,
+        points=item.points,
+        normals=item.normals,
+        lines=item.lines,
+        mold=item.mold,
+    )
     reply = bus.unpack(PlannerService(cell).handle(bus.pack(req)), PlanReply)
     assert reply.ok, reply.error
     traj = decode(reply.trajectory)
     assert traj.info.normals_source == "reconstructed" and traj.info.height_correction > 0.5e-3
     dep = np.flatnonzero(traj.phase_array() == DEPOSIT)
-    ends = lam_points(cell.laminate_matrix(), fk_tcp(cell.robot_model(), traj.q_array()[dep[[0, -1]]],
-                                                     cell.tcp_matrix())[:, :3, 3])
+    ends = lam_points(
+        cell.laminate_matrix(), fk_tcp(cell.robot_model(), traj.q_array()[dep[[0, -1]]], cell.tcp_matrix())[:, :3, 3]
+    )
     assert np.abs(approach[-1] - ends[0]).max() < 1e-6 and np.abs(retract[0] - ends[1]).max() < 1e-6
