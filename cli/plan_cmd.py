@@ -1,11 +1,8 @@
 """``layla plan``: plan courses of a laminate file offline, write trajectory CSVs, print a report.
 
 The module top level imports only the standard library (``layla --help`` imports it); the planner
-is imported in :func:`run`. Planning a course is :class:`CoursePlanner` called with the course's
-index entry; the same object runs in this process or, with ``--jobs N``, in worker processes
-forked from a fork server (``forkserver``: a freshly started process that imports the planner
-once); never forked from this process, whose live Zenoh session or BLAS threads a child
-would inherit.
+is imported in :func:`run`. The batch planning itself (one course per call, the worker pool, the
+summary.json document) is :mod:`layla_planner.batch`; this module parses, calls it and prints.
 """
 
 from __future__ import annotations
@@ -15,7 +12,6 @@ import math
 import os
 import sys
 import time
-import traceback
 from pathlib import Path
 from typing import Any
 
@@ -231,290 +227,6 @@ def register(subparsers) -> argparse.ArgumentParser:
 
 
 # --------------------------------------------------------------------------------------------
-# planning one course (in this process or a spawned worker)
-# --------------------------------------------------------------------------------------------
-def _write_csv_atomic(traj, path: Path) -> None:
-    from layla_planner.trajectory import write_csv
-
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        write_csv(traj, tmp)
-        os.replace(tmp, path)
-    except OSError as e:
-        raise CommandError(f"cannot write {path}: {e.strerror or e}") from None
-    finally:
-        try:
-            tmp.unlink(missing_ok=True)
-        except OSError:
-            pass
-
-
-def _numpy_to_builtin(obj):
-    """msgspec ``enc_hook``: numpy scalars and arrays → Python numbers and lists."""
-    tolist = getattr(obj, "tolist", None)
-    if tolist is not None:
-        return tolist()
-    raise NotImplementedError(f"cannot encode {type(obj).__name__}")
-
-
-class CoursePlanner:
-    """Plans one course given its index entry; picklable (the robot model is rebuilt lazily)."""
-
-    def __init__(
-        self,
-        index,
-        cell,
-        options,
-        out: Path | None,
-        out_is_dir: bool,
-        *,
-        stacking: str = "none",
-        offset=(0.0, 0.0, 0.0),
-        yaw_deg: float = 0.0,
-        mold=None,
-    ) -> None:
-        self.index = index
-        self.mold = mold
-        self.cell = cell
-        self.options = options
-        self.out = out
-        self.out_is_dir = out_is_dir
-        self.stacking = stacking  # "ply" or "none" (resolved)
-        self.offset = tuple(offset)
-        self.yaw_deg = float(yaw_deg)
-        self.ranks = {layer: k + 1 for k, layer in enumerate(index.layers())}
-        self._robot = None
-
-    def __getstate__(self) -> dict:
-        state = self.__dict__.copy()
-        state["_robot"] = None  # pinocchio objects stay in their process
-        return state
-
-    @property
-    def robot(self):
-        if self._robot is None:
-            self._robot = self.cell.robot_model()
-        return self._robot
-
-    def csv_path(self, entry) -> Path | None:
-        if self.out is None:
-            return None
-        return self.out / f"L{entry.layer}_C{entry.course}.csv" if self.out_is_dir else self.out
-
-    def __call__(self, entry) -> dict[str, Any]:
-        """Plan ``entry`` (and write its CSV); never raises for a course that cannot be planned.
-
-        Returns a plain dict (one ``courses`` item of summary.json): ``layer``, ``course``,
-        ``status`` (``ok``/``failed``), ``waypoints``, ``wall_time`` and, if failed, ``failure``
-        (short) and ``reason`` (full message), else ``ticks``, ``dt``, every
-        :class:`~layla_planner.trajectory.TrajectoryInfo` field, ``stage_times`` and ``file``.
-        """
-        import numpy as np
-
-        from layla_planner.laminate import LaminateError
-        from layla_planner.pathsearch import PlanningError
-        from layla_planner.planner import plan_course
-
-        t0 = time.perf_counter()
-        out: dict[str, Any] = {
-            "layer": entry.layer,
-            "course": entry.course,
-            "status": "ok",
-            "waypoints": entry.n_points,
-        }
-        try:
-            course = self.index.read(entry)
-            pre = []
-            if self.yaw_deg:  # defects are found in the file's own axes, before the laminate turns
-                from layla_planner.defects import screen_course
-
-                course, pre = screen_course(course, self.cell.process.min_course_length, self.options.repair)
-            if self.stacking != "none" or any(self.offset) or self.yaw_deg:
-                from layla_planner.placement import prepare_course
-
-                course = prepare_course(
-                    course, self.ranks[entry.layer], self.cell, self.stacking, self.offset, self.yaw_deg
-                )
-            result = plan_course(course, self.cell, self.robot, self.options, mold=self.mold)
-        except PlanningError as e:
-            prefix = f"{e.course}: "
-            text = str(e)
-            out.update(
-                status="failed", failure=e.reason, reason=text[len(prefix) :] if text.startswith(prefix) else text
-            )
-        except LaminateError as e:  # the file changed after it was checked
-            out.update(status="failed", failure="bad laminate file", reason=str(e))
-        except Exception as e:  # a planner bug: report the course, keep planning the others
-            out.update(
-                status="failed",
-                failure="internal error",
-                reason=f"internal error in the planner: {type(e).__name__}: {e}",
-                traceback=traceback.format_exc(),
-            )
-        else:
-            import msgspec
-
-            traj = result.trajectory
-            try:
-                # enc_hook: tolerate numpy scalars the planner may leave in TrajectoryInfo
-                info = msgspec.to_builtins(traj.info, enc_hook=_numpy_to_builtin)
-            except Exception as e:
-                out.update(
-                    status="failed",
-                    failure="internal error",
-                    reason=f"internal error in the planner's result: {type(e).__name__}: {e}",
-                    traceback=traceback.format_exc(),
-                )
-            else:
-                out.update(
-                    ticks=traj.n, dt=traj.dt, **info, stage_times={k: float(v) for k, v in result.stage_times.items()}
-                )
-                if pre:
-                    out["repairs"] = [f"{d.kind.value} (line {d.line}): {d.message}" for d in pre] + out["repairs"]
-                from layla_planner.coverage import centerline_samples
-
-                # design and laid centerlines for the gap report (popped before summary.json)
-                out["_centerlines"] = (
-                    np.asarray(result.course.points),
-                    centerline_samples(result.fit.spline, float(result.fit.u[-1])),
-                )
-                path = self.csv_path(entry)
-                if path is not None:
-                    _write_csv_atomic(traj, path)
-                    out["file"] = path.name if self.out_is_dir else str(path)
-        if out["status"] != "ok" and self.out_is_dir:
-            stale = self.csv_path(entry)
-            if stale is not None and stale.is_file():
-                stale.unlink()
-        out["wall_time"] = time.perf_counter() - t0
-        return out
-
-
-# Worker processes are started before the mold surface is built (their imports and robot model
-# overlap with it); the planner follows with the tasks, pickled once, unpickled once per worker.
-_WORKER: tuple[int, CoursePlanner] | None = None
-_ROBOT: tuple[Any, Any] | None = None  # (cell, its robot model)
-
-
-#: Modules the worker processes' fork server imports before it forks them.
-_WORKER_PRELOAD = ("cli.plan_cmd", "layla_planner.planner", "layla_planner.robot", "layla_planner.coverage")
-
-
-def _init_worker(cell) -> None:
-    """Worker start-up: import the planner and build the cell's robot model (pinocchio) once."""
-    global _ROBOT
-    import layla_planner.planner  # noqa: F401  (numpy, scipy: the imports take most of a start)
-
-    _ROBOT = (cell, cell.robot_model())
-
-
-def _worker_ready() -> int:
-    return os.getpid()
-
-
-def _worker_plan(token: int, planner_data: bytes, entries: list) -> list[dict[str, Any]]:
-    global _WORKER
-    if _WORKER is None or _WORKER[0] != token:
-        import pickle
-
-        planner = pickle.loads(planner_data)
-        if _ROBOT is not None and _ROBOT[0] == planner.cell:
-            planner._robot = _ROBOT[1]
-        _WORKER = (token, planner)
-    return [_WORKER[1](e) for e in entries]
-
-
-class _Pool:
-    """``jobs`` spawned planning workers, started early (see :func:`_init_worker`)."""
-
-    def __init__(self, jobs: int, cell) -> None:
-        import multiprocessing
-        from concurrent.futures import ProcessPoolExecutor
-
-        self.jobs = jobs
-        self.cell = cell
-        # forkserver: a fresh server process (no Zenoh session, no BLAS threads of this one)
-        # imports the planner once; every worker is forked from it, started at once and sharing
-        # those pages
-        ctx = multiprocessing.get_context("forkserver")
-        ctx.set_forkserver_preload(list(_WORKER_PRELOAD))
-        self.executor = ProcessPoolExecutor(
-            max_workers=jobs, mp_context=ctx, initializer=_init_worker, initargs=(cell,)
-        )
-        # one no-op per worker: the pool spawns a process per task while none is idle
-        self.started = [self.executor.submit(_worker_ready) for _ in range(jobs)]
-
-    def shutdown(self, wait: bool = True) -> None:
-        self.executor.shutdown(wait=wait, cancel_futures=not wait)
-
-
-def _jobs_for(jobs: int, n: int) -> int:
-    if jobs == 0:
-        jobs = os.cpu_count() or 1
-    return max(1, min(jobs, n))
-
-
-def _plan_all(
-    planner: CoursePlanner, entries: list, jobs: int, progress: _Progress, pool: _Pool | None = None
-) -> list[dict]:
-    """Plan every entry, in this process or in ``pool`` (made here for ``jobs`` > 1 when not
-    given; a given pool is left running for the gap report, the caller shuts it down)."""
-    jobs = _jobs_for(jobs, len(entries))
-    if jobs <= 1 and pool is None:
-        results = []
-        for e in entries:
-            results.append(planner(e))
-            progress.advance(results[-1])
-        return results
-
-    import pickle
-    from concurrent.futures import as_completed
-    from concurrent.futures.process import BrokenProcessPool
-
-    own = pool is None
-    pool = pool or _Pool(jobs, planner.cell)
-    data = pickle.dumps(planner)
-    # a few courses per task (less traffic), enough tasks to keep every worker busy to the end
-    size = max(1, min(4, len(entries) // (8 * pool.jobs)))
-    chunks = [list(range(i, min(i + size, len(entries)))) for i in range(0, len(entries), size)]
-    results: list[dict | None] = [None] * len(entries)
-    try:
-        futures = {pool.executor.submit(_worker_plan, id(data), data, [entries[i] for i in c]): c for c in chunks}
-        for f in as_completed(futures):
-            for i, r in zip(futures[f], f.result()):
-                results[i] = r
-                progress.advance(r)
-    except BrokenProcessPool as e:
-        pool.shutdown(wait=False)
-        raise CommandError(f"a planning worker process died ({e}); try --jobs 1", status=EXIT_FAILED) from None
-    except BaseException:
-        pool.shutdown(wait=False)
-        raise
-    if own:
-        pool.shutdown()
-    return results  # type: ignore[return-value]
-
-
-def _layer_gaps_task(order: dict[int, list[int]], lines: dict) -> list:
-    from layla_planner.coverage import laminate_gaps
-
-    return laminate_gaps(order, lines)
-
-
-def _start_gaps(pool: _Pool | None, order: dict[int, list[int]], lines: dict):
-    """The gap report of every layer: computed by the pool's workers, one layer per task, while
-    this process prints the course report (without a pool: here, when asked for). Returns a
-    function giving the :class:`~layla_planner.coverage.LayerGaps` in layer order."""
-    if pool is None:
-        return lambda: _layer_gaps_task(order, lines)
-    futures = [
-        pool.executor.submit(_layer_gaps_task, {la: courses}, {k: v for k, v in lines.items() if k[0] == la})
-        for la, courses in order.items()
-    ]
-    return lambda: [g for f in futures for g in f.result()]
-
-
-# --------------------------------------------------------------------------------------------
 # progress
 # --------------------------------------------------------------------------------------------
 class _Progress:
@@ -578,20 +290,6 @@ class _Progress:
 def _peak(pcts: list[float]) -> tuple[float, str]:
     j = max(range(len(pcts)), key=pcts.__getitem__)
     return pcts[j], f"A{j + 1}"
-
-
-def _totals(outcomes: list[dict]) -> dict[str, Any]:
-    ok = [o for o in outcomes if o["status"] == "ok"]
-    return {
-        "requested": len(outcomes),
-        "planned": len(ok),
-        "failed": len(outcomes) - len(ok),
-        "deposit_length": sum(o["length"] for o in ok),
-        "deposit_time": sum(o["length"] / o["laydown_speed"] for o in ok if o["laydown_speed"] > 0),
-        "duration": sum(o["duration"] for o in ok),
-        "planning_time": sum(o["wall_time"] for o in outcomes),
-        "speed_reduced": sum(1 for o in ok if o["laydown_speed"] < o["requested_speed"] * (1 - 1e-9)),
-    }
 
 
 def _reduced(o: dict) -> bool:
@@ -814,7 +512,9 @@ def print_report(
             for w in o["warnings"]:
                 console.print(Text(f"  L{o['layer']} C{o['course']}: {w}"), soft_wrap=not console.is_terminal)
 
-    t = _totals(outcomes)
+    from layla_planner.batch import totals
+
+    t = totals(outcomes)
     line = f"Planned {t['planned']} of {t['requested']} course{'s' if t['requested'] != 1 else ''}" + (
         f" ({t['failed']} failed)" if t["failed"] else ""
     )
@@ -827,52 +527,6 @@ def print_report(
             line += f", laydown speed reduced on {t['speed_reduced']}"
     line += f"; planning took {wall:.2f} s."
     console.print(Text(line, style="bold"), soft_wrap=True)
-
-
-def _summary_json(
-    outcomes: list[dict],
-    *,
-    source: str,
-    cell,
-    cell_file: str | None,
-    speed: float,
-    options,
-    jobs: int,
-    wall: float,
-    phases: dict | None = None,
-    placement: dict | None = None,
-    gaps: list[dict] | None = None,
-    mold: dict | None = None,
-) -> bytes:
-    import msgspec
-
-    from .main import version
-
-    doc = {
-        "layla_version": version(),
-        "laminate": source,
-        "cell": cell.name,
-        "cell_file": cell_file,
-        "robot": cell.robot.model,
-        "requested_speed": speed,
-        "options": {
-            "exact": options.exact,
-            "reverse": options.reverse,
-            "repair": options.repair,
-            "dt": options.sample_step(cell),
-            "max_deviation": (
-                options.max_deviation if options.max_deviation is not None else cell.process.max_fit_deviation
-            ),
-        },
-        "units": "SI: lengths and deviations m, times s, speeds m/s; *_pct in % of the joint limit "
-        "(one value per joint A1..A6)",
-        "placement": placement,
-        "mold": mold,
-        "totals": {**_totals(outcomes), "wall_time": wall, "jobs": jobs, "phase_times": phases or {}},
-        "courses": outcomes,
-        "gaps": gaps or [],
-    }
-    return msgspec.json.format(msgspec.json.encode(doc), indent=2) + b"\n"
 
 
 # --------------------------------------------------------------------------------------------
@@ -917,6 +571,16 @@ def run(args: argparse.Namespace) -> int:
     from .common import resolve_laminate
 
     from layla_planner.placement import resolve_stacking
+    from layla_planner.batch import (
+        BatchError,
+        CoursePlanner,
+        WorkerDied,
+        WorkerPool,
+        jobs_for,
+        plan_all,
+        start_gaps,
+        summary_json,
+    )
 
     t_start = time.perf_counter()
     path = resolve_laminate(args.file)
@@ -949,8 +613,8 @@ def run(args: argparse.Namespace) -> int:
     phases = {"read": time.perf_counter() - t_start}  # wall time of each phase of the command, s
     # the workers start (imports, robot model) while this process builds the mold surface
     pool = None
-    if not args.sequence and _jobs_for(args.jobs, len(entries)) > 1:
-        pool = _Pool(_jobs_for(args.jobs, len(entries)), cell)
+    if not args.sequence and jobs_for(args.jobs, len(entries)) > 1:
+        pool = WorkerPool(jobs_for(args.jobs, len(entries)), cell)
     t_mold = time.perf_counter()
     try:
         mold = _mold(args, index, cell, stacking, offset, yaw)
@@ -970,7 +634,9 @@ def run(args: argparse.Namespace) -> int:
     progress = _Progress(len(entries), args.quiet)
     t_plan = time.perf_counter()
     try:
-        outcomes = _plan_all(planner, entries, args.jobs, progress, pool)
+        outcomes = plan_all(planner, entries, args.jobs, progress.advance, pool)
+    except BatchError as e:
+        raise CommandError(str(e), status=EXIT_FAILED if isinstance(e, WorkerDied) else 2) from None
     finally:
         progress.close()
     wall = time.perf_counter() - t_start
@@ -987,7 +653,7 @@ def run(args: argparse.Namespace) -> int:
     t_report = time.perf_counter()
     lines = {(o["layer"], o["course"]): o.pop("_centerlines") for o in outcomes if "_centerlines" in o}
     try:
-        gaps_of = _start_gaps(pool, {la: index.courses(la) for la in dict.fromkeys(e.layer for e in entries)}, lines)
+        gaps_of = start_gaps(pool, {la: index.courses(la) for la in dict.fromkeys(e.layer for e in entries)}, lines)
         console = make_console(sys.stdout)
         print_report(console, outcomes, source=source, cell_name=cell.name, speed=speed, options=options, wall=wall)
         t_gaps = time.perf_counter()
@@ -1023,9 +689,11 @@ def run(args: argparse.Namespace) -> int:
     phases["report"] = time.perf_counter() - t_report - phases["gaps"]
     if out is not None:
         if out_is_dir:
+            from .main import version
+
             summary = out / "summary.json"
             summary.write_bytes(
-                _summary_json(
+                summary_json(
                     outcomes,
                     source=str(path),
                     cell=cell,
@@ -1047,6 +715,7 @@ def run(args: argparse.Namespace) -> int:
                         "detail": mold.detail,
                         "layer_offsets": {str(k): v for k, v in mold.offsets.items()},
                     },
+                    layla_version=version(),
                 )
             )
             console.print(
@@ -1107,6 +776,7 @@ def _mold_line(mold, outcomes: list[dict]) -> str:
 def _run_sequence(args, path, cell, index, entries, options, speed, stacking, offset, yaw, t_start, mold=None) -> int:
     import msgspec
 
+    from layla_planner.batch import numpy_to_builtin
     from layla_planner.placement import Clearance, Placement
     from layla_planner.sequencing import plan_laminate
 
@@ -1159,7 +829,7 @@ def _run_sequence(args, path, cell, index, entries, options, speed, stacking, of
         doc["cell"] = cell.name
         doc["cell_file"] = args.cell
         doc["requested_speed"] = speed
-        data = msgspec.json.format(msgspec.json.encode(doc, enc_hook=_numpy_to_builtin), indent=2) + b"\n"
+        data = msgspec.json.format(msgspec.json.encode(doc, enc_hook=numpy_to_builtin), indent=2) + b"\n"
         if out_dir:
             out.mkdir(parents=True, exist_ok=True)
             (out / "sequence.json").write_bytes(data)
@@ -1182,8 +852,10 @@ def _run_sequence(args, path, cell, index, entries, options, speed, stacking, of
 def _write_sequence_csvs(lp, out: Path) -> None:
     import numpy as np
 
+    from layla_planner.batch import write_csv_atomic
+
     for st in lp.sequence.steps:
-        _write_csv_atomic(st.course.trajectory, out / f"L{st.course.layer}_C{st.course.course}.csv")
+        write_csv_atomic(st.course.trajectory, out / f"L{st.course.layer}_C{st.course.course}.csv")
     for k, t in enumerate(lp.sequence.transfers):
         q = np.asarray(t.q)
         if not len(q):
