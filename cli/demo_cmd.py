@@ -113,7 +113,7 @@ def curved_items():
 def run(args) -> int:
     from layla_planner import bus
     from layla_planner.cell import load_cell
-    from layla_planner.messages import Command, CommandReply, Empty, Status
+    from layla_planner.messages import FINAL_STATES, Command, CommandReply, Empty, Status
 
     from .client_cmd import call, course_data, expand, send_enqueue, signed
     from .common import CommandError, is_terminal, make_console
@@ -145,7 +145,6 @@ def run(args) -> int:
     t0 = time.monotonic()
     procs = start_services(work, cell_file, records, queue)
     keys = bus.Keys(cell.name)
-    final = {"done", "deviated", "failed", "interrupted", "cancelled"}
     ok = False
     st = None
     try:
@@ -182,7 +181,7 @@ def run(args) -> int:
                     elif time.monotonic() - last_line >= 1.0:
                         print(status_line(st), flush=True)
                         last_line = time.monotonic()
-                    finished = sum(st.queue.get(k, 0) for k in final)
+                    finished = sum(st.queue.get(k, 0) for k in FINAL_STATES)
                     if finished >= len(ids) and st.state == "idle" and not st.current:
                         ok = True
                         break
@@ -199,6 +198,7 @@ def run(args) -> int:
 
 def _summary(console, jobs, records: Path, elapsed: float, ok: bool, codes, work: Path, timeout: float) -> int:
     from rich.table import Table
+    from layla_planner.messages import LAID_STATES, JobState
 
     t = Table(title="what was laid", title_justify="left")
     for c in (
@@ -224,7 +224,7 @@ def _summary(console, jobs, records: Path, elapsed: float, ok: bool, codes, work
             f = Path(j.record_dir) / f"L{j.layer}_C{j.course}_job{j.id}.json"
             if f.exists():
                 summ = json.loads(f.read_text())
-        n_done += j.state in ("done", "deviated")  # deviated: laid, outside a tolerance
+        n_done += j.state in LAID_STATES  # deviated: laid, outside a tolerance
         name = Path(j.source).stem
         if summ:
             # where the roller's normals came from (the mold), and a mark on a repaired course
@@ -250,7 +250,7 @@ def _summary(console, jobs, records: Path, elapsed: float, ok: bool, codes, work
     for line in repaired:
         console.print(line, soft_wrap=True, highlight=False, markup=False)  # "(x[n−1−i], y[i])" is no markup
     for j in jobs:
-        if j.state not in ("done",):
+        if j.state != JobState.DONE:
             console.print(
                 f"  job {j.id} {Path(j.source).stem} L{j.layer} C{j.course} {j.state}: {j.reason}", markup=False
             )

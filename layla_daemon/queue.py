@@ -41,6 +41,8 @@ from typing import TYPE_CHECKING, Any
 import msgspec
 import numpy as np
 
+from layla_planner.messages import FINAL_STATES, LAID_STATES, JobState
+
 if TYPE_CHECKING:
     from layla_planner.placement import MoldBox
 
@@ -57,21 +59,17 @@ __all__ = [
     "RESTART_REASON",
     "SCHEMA_VERSION",
     "DEVIATED",
+    "JobState",
 ]
 
-QUEUED, PLANNING, READY, EXECUTING = "queued", "planning", "ready", "executing"
-DONE, FAILED, INTERRUPTED, CANCELLED = "done", "failed", "interrupted", "cancelled"
-#: "done with deviations": the course was laid completely but outside a tolerance of the cell
-#: file (which and where is in its reason and record). Counted with ``done`` in views.
-DEVIATED = "deviated"
-STATES = (QUEUED, PLANNING, READY, EXECUTING, DONE, DEVIATED, FAILED, INTERRUPTED, CANCELLED)
-FINAL_STATES = frozenset({DONE, DEVIATED, FAILED, INTERRUPTED, CANCELLED})
-#: Final states of a course that was laid completely (``done`` and ``done with deviations``).
-LAID_STATES = frozenset({DONE, DEVIATED})
+QUEUED, PLANNING, READY, EXECUTING = JobState.QUEUED, JobState.PLANNING, JobState.READY, JobState.EXECUTING
+DONE, FAILED, INTERRUPTED, CANCELLED = JobState.DONE, JobState.FAILED, JobState.INTERRUPTED, JobState.CANCELLED
+DEVIATED = JobState.DEVIATED
+STATES = tuple(JobState)
 #: Jobs that have not started executing (what ``cancel('all queued')`` cancels).
 PENDING_STATES = (QUEUED, PLANNING, READY)
 
-TRANSITIONS: dict[str, frozenset[str]] = {
+TRANSITIONS: dict[JobState, frozenset[JobState]] = {
     QUEUED: frozenset({PLANNING, CANCELLED}),
     PLANNING: frozenset({READY, FAILED, QUEUED, CANCELLED}),
     READY: frozenset({EXECUTING, FAILED, QUEUED, CANCELLED}),
@@ -97,7 +95,7 @@ CREATE TABLE {{name}} (
     layer            INTEGER NOT NULL,
     course           INTEGER NOT NULL,
     reversed         INTEGER NOT NULL DEFAULT 0 CHECK (reversed IN (0, 1)),
-    state            TEXT    NOT NULL CHECK (state IN ({", ".join(repr(s) for s in STATES)})),
+    state            TEXT    NOT NULL CHECK (state IN ({", ".join(repr(s.value) for s in STATES)})),
     reason           TEXT    NOT NULL DEFAULT '',
     created          REAL    NOT NULL,
     updated          REAL    NOT NULL,
@@ -158,7 +156,7 @@ class Job(msgspec.Struct, kw_only=True):
     layer: int
     course: int
     reversed: bool = False
-    state: str = QUEUED
+    state: JobState = QUEUED
     reason: str = ""
     """Why it is in this state (last transition's reason)."""
     created: float = 0.0
@@ -187,8 +185,8 @@ class CancelResult(msgspec.Struct, kw_only=True):
 class Transition(msgspec.Struct, kw_only=True):
     job_id: int
     at: float
-    from_state: str | None
-    to_state: str
+    from_state: JobState | None
+    to_state: JobState
     reason: str
 
 
@@ -199,7 +197,7 @@ def _job(row: Sequence[Any]) -> Job:
         layer=row[2],
         course=row[3],
         reversed=bool(row[4]),
-        state=row[5],
+        state=JobState(row[5]),
         reason=row[6],
         created=row[7],
         updated=row[8],
@@ -512,7 +510,16 @@ class CourseQueue:
         )
         if not rows:
             self.get(job_id)  # raises JobNotFound
-        return [Transition(job_id=r[0], at=r[1], from_state=r[2], to_state=r[3], reason=r[4]) for r in rows]
+        return [
+            Transition(
+                job_id=r[0],
+                at=r[1],
+                from_state=None if r[2] is None else JobState(r[2]),
+                to_state=JobState(r[3]),
+                reason=r[4],
+            )
+            for r in rows
+        ]
 
     # --- changing ------------------------------------------------------------------------
     def _transition(

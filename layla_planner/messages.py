@@ -6,6 +6,7 @@ are in :class:`layla_planner.bus.Keys`. Units: SI (m, rad, s), times are unix se
 
 from __future__ import annotations
 
+import enum
 import hashlib
 
 import msgspec
@@ -14,6 +15,35 @@ import msgspec
 # (`layla abort`) starts without it.
 
 VERSION = 1
+
+
+# --- the course queue -------------------------------------------------------------------------
+
+
+class JobState(enum.StrEnum):
+    """State of a queue entry (one course to lay), as the daemon's queue stores it and every
+    screen shows it. A ``str``: members compare equal to (and serialise as) their values."""
+
+    QUEUED = "queued"
+    PLANNING = "planning"
+    READY = "ready"
+    """Planned and checked: waiting for its turn on the robot."""
+    EXECUTING = "executing"
+    DONE = "done"
+    """Laid completely, within every tolerance of the cell file."""
+    DEVIATED = "deviated"
+    """"Done with deviations": laid completely but outside a tolerance of the cell file (which
+    and where is in its reason and record). Counted with ``done`` in views."""
+    FAILED = "failed"
+    INTERRUPTED = "interrupted"
+    """Stopped part-way (abort, fault, restart); ``interrupted_at_s`` says where."""
+    CANCELLED = "cancelled"
+
+
+#: States a job never leaves.
+FINAL_STATES = frozenset({JobState.DONE, JobState.DEVIATED, JobState.FAILED, JobState.INTERRUPTED, JobState.CANCELLED})
+#: Final states of a course that was laid completely (``done`` and ``done with deviations``).
+LAID_STATES = frozenset({JobState.DONE, JobState.DEVIATED})
 
 
 # --- planner ----------------------------------------------------------------------------------
@@ -310,7 +340,7 @@ class JobView(msgspec.Struct, kw_only=True):
     layer: int
     course: int
     reversed: bool = False
-    state: str
+    state: JobState
     reason: str = ""
     created: float = 0.0
     updated: float = 0.0

@@ -14,14 +14,22 @@ import numpy as np
 from .processes import HOME_DEG, emulator_argv, free_udp_port, spawn, stop_processes, write_cell
 from layla_planner import bus
 from layla_planner.cell import load_cell
-from layla_planner.messages import Command, CommandReply, CourseSpec, Empty, EnqueueRequest, QueueRequest, Status
+from layla_planner.messages import (
+    FINAL_STATES,
+    Command,
+    CommandReply,
+    CourseSpec,
+    Empty,
+    EnqueueRequest,
+    QueueRequest,
+    Status,
+)
 from layla_planner.robot import load_robot
 from rsi_emulator.config import EmulatorConfig
 from rsi_emulator.faults import FaultConfig
 from rsi_emulator.runner import Emulator
 
 DEMO = Path(__file__).resolve().parents[1] / "layla_planner" / "data" / "laminates" / "demo.txt"
-FINAL = {"done", "deviated", "failed", "interrupted", "cancelled"}
 
 
 def _tcp_port_free(port: int) -> bool:
@@ -292,7 +300,7 @@ class Cell:
     def wait_final(self, ids, timeout: float = 90.0) -> dict[int, object]:
         def done():
             j = self.jobs(ids)
-            return j if all(i in j and j[i].state in FINAL for i in ids) else None
+            return j if all(i in j and j[i].state in FINAL_STATES for i in ids) else None
 
         return self.wait_for(done, timeout, f"jobs {ids} to finish")
 

@@ -443,3 +443,24 @@ def test_newer_schema_is_refused(qpath):
     con.close()
     with pytest.raises(QueueError, match="newer than this LayLa"):
         CourseQueue(qpath)
+
+
+def test_job_states_are_one_typed_definition_on_the_wire_and_in_the_store(tmp_path):
+    """The queue stores, and the daemon sends, :class:`JobState` members; a client decodes them
+    back to members, and a state no one defined is refused at the wire, not shown."""
+    import msgspec
+
+    from layla_planner.messages import FINAL_STATES, JobState, JobView
+
+    q = CourseQueue(tmp_path / "q.db")
+    jid = q.enqueue("lam.txt", 1, 2)
+    q.set_state(jid, "planning", "test")
+    got = q.get(jid)
+    assert got.state is JobState.PLANNING
+    assert [t.to_state for t in q.history(jid)] == [JobState.QUEUED, JobState.PLANNING]
+    wire = msgspec.msgpack.encode(JobView(id=1, source="x", layer=1, course=2, state=got.state))
+    assert msgspec.msgpack.decode(wire, type=JobView).state is JobState.PLANNING
+    bogus = msgspec.msgpack.encode({"id": 1, "source": "x", "layer": 1, "course": 2, "state": "laid-ish"})
+    with pytest.raises(msgspec.ValidationError, match="state"):
+        msgspec.msgpack.decode(bogus, type=JobView)
+    assert set(STATES) - FINAL_STATES == {"queued", "planning", "ready", "executing"}
