@@ -499,9 +499,11 @@ def test_stop_flag_ends_rsi_cleanly():
 
 # ------------------------------------------------------------------ 12 ms mode
 def test_12ms_cycle():
-    with Sensor() as s, emulator(s, cycle_ms=12, timeout=3, clock="wall") as emu:
+    # Timeout 25 cycles = 0.3 s: on a loaded machine this test's own reply can be tens of ms late
+    # (a Timeout of 3, 36 ms, once ended RSI before the 20th packet)
+    with Sensor() as s, emulator(s, cycle_ms=12, timeout=25, clock="wall") as emu:
         got = s.exchange(20, lambda k, rob: ZERO, cycle_ms=12)
-        while (r := s.recv(0.3)) is not None:  # then no more replies: Timeout 3 = 36 ms
+        while (r := s.recv(0.6)) is not None:  # then no more replies: the robot times out
             got.append(r)
         assert emu.wait(1.0)
     assert_ipoc_steps(got, 12, emu)
