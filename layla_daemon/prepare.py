@@ -81,11 +81,26 @@ def check_collision(
         raise TransferError(f"{what} collides: {rep.describe(np.arange(len(q)) * dt, s)}")
 
 
-def transfer(spec: RobotSpec, limits, dt: float, q0: np.ndarray, q1: np.ndarray, box, tcp: np.ndarray) -> np.ndarray:
-    """A transfer q0 → q1 (rest to rest) that clears the mold ``box`` (straight if None)."""
+def transfer(
+    spec: RobotSpec,
+    limits,
+    dt: float,
+    q0: np.ndarray,
+    q1: np.ndarray,
+    box,
+    tcp: np.ndarray,
+    cell: CellConfig | None = None,
+) -> np.ndarray:
+    """A transfer q0 → q1 (rest to rest) that clears the mold ``box`` (straight if None) and,
+    with ``cell``, keeps ``safety.min_clearance`` from its collision bodies (re-routed through
+    raised waypoints when the direct one does not; :func:`plan_clear_transfer`)."""
     if box is None:
         return plan_transfer(q0, q1, limits, dt)
-    return plan_clear_transfer(q0, q1, limits, dt, robot=_robot(spec), tcp=tcp, box=box).q
+    cm = None if cell is None else _collision(spec, cell, box)
+    mc = 0.0 if cell is None else cell.safety.min_clearance
+    return plan_clear_transfer(
+        q0, q1, limits, dt, robot=_robot(spec), tcp=tcp, box=box, collision=cm, min_clearance=mc
+    ).q
 
 
 def checked_transfer(
@@ -93,7 +108,7 @@ def checked_transfer(
 ) -> np.ndarray:
     """:func:`transfer`, checked as it would be streamed after the commands ``tail`` (3, 6), and
     against the ``cell``'s collision model (every sample)."""
-    q = transfer(spec, limits, dt, q0, q1, box, tcp)
+    q = transfer(spec, limits, dt, q0, q1, box, tcp, cell)
     chk = check_commands(q, tail, _robot(spec), rsi_start, axiscorr, dt)
     if not chk.ok:
         raise TransferError(f"transfer rejected by the safety check: {chk.message}")
@@ -122,7 +137,7 @@ def course_transfer(
     sample (the course with its ``phase``); and the course's bounds for an abort along its path
     (:func:`~layla_planner.transfer.path_stop_bounds`; None when no stop along it fits)."""
     robot = _robot(spec)
-    tr = transfer(spec, limits, dt, q_from, q_course[0], box, tcp)
+    tr = transfer(spec, limits, dt, q_from, q_course[0], box, tcp, cell)
     chk = check_commands(np.concatenate((tr, q_course)), tail, robot, rsi_start, axiscorr, dt)
     if not chk.ok:
         raise TransferError(chk.message)

@@ -203,6 +203,17 @@ class CollisionConfig(msgspec.Struct, forbid_unknown_fields=True):
     """Bodies closer than this are a collision, m (the capsules already envelope the arm)."""
 
 
+class SafetyConfig(msgspec.Struct, forbid_unknown_fields=True):
+    """What the planner and the daemon keep between the robot and everything else besides not
+    colliding (the collision model of ``[collision]`` and ``[[obstacle]]``)."""
+
+    min_clearance: float = 0.02
+    """Smallest distance every 4 ms sample of a transfer (and return home) keeps between the
+    robot's bodies and the table, mold and obstacles, m: a transfer that comes closer is lifted
+    and routed through higher waypoints, and refused when none clears (a transfer's very ends,
+    a course's start and end, may be closer: it leaves and enters them vertically)."""
+
+
 class Obstacle(msgspec.Struct, forbid_unknown_fields=True):
     """A fixed object of the cell (fence, creel, cabinet) as a box, ``[[obstacle]]``."""
 
@@ -261,6 +272,7 @@ class CellConfig(msgspec.Struct, forbid_unknown_fields=True):
     """The daemon's persistent queue, SQLite (relative: to the daemon's current directory)."""
     commands: CommandsConfig = msgspec.field(default_factory=CommandsConfig)
     collision: CollisionConfig = msgspec.field(default_factory=CollisionConfig)
+    safety: SafetyConfig = msgspec.field(default_factory=SafetyConfig)
     obstacle: list[Obstacle] = msgspec.field(default_factory=list)
     """Fixed obstacles (fence, creel, cabinet) as boxes, checked against the arm and the head at
     every 4 ms sample. Write each as a table of its own instead of this line, e.g.
@@ -340,6 +352,9 @@ def load_cell(path: str | Path | None) -> CellConfig:
             raise ConfigError(
                 f"{path}: `collision.{key}` must be a {'non-negative' if key in ('head_start', 'margin') else 'positive'} length in m, got {v}"
             )
+    mc = cfg.safety.min_clearance
+    if not (math.isfinite(mc) and mc >= 0):
+        raise ConfigError(f"{path}: `safety.min_clearance` must be a non-negative length in m, got {mc}")
     boxes = [("collision.table", col.table)] if col.table is not None else []
     for k, ob in enumerate(cfg.obstacle):
         if ob.frame not in ("base", "laminate"):

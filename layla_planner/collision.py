@@ -55,6 +55,7 @@ __all__ = [
     "CollisionReport",
     "build_collision_model",
     "check_samples",
+    "sample_distances",
     "contact_mask",
     "cell_collision_model",
     "ARM_CAPSULES",
@@ -146,6 +147,16 @@ class CollisionModel:
     @property
     def box_h(self) -> np.ndarray:
         return np.array([b.h for b in self.boxes]).reshape(-1, 3)
+
+    def pair_of(self, j: int) -> tuple[str, str]:
+        """Names of pair ``j`` of :func:`sample_distances` (self pairs first, then body–box)."""
+        P = len(self.self_pairs)
+        return self.pair_names("self", j) if j < P else self.pair_names("box", j - P)
+
+    def box_of(self, j: int) -> Box | None:
+        """The fixed box of pair ``j`` of :func:`sample_distances` (None: a self pair)."""
+        P = len(self.self_pairs)
+        return None if j < P else self.boxes[int(self.box_pairs[j - P, 1])]
 
     def pair_names(self, kind: str, k: int) -> tuple[str, str]:
         if kind == "self":
@@ -414,8 +425,9 @@ def _lower_bounds(
     cm: CollisionModel, P0: np.ndarray, P1: np.ndarray, cutoff: float = np.inf
 ) -> tuple[np.ndarray, np.ndarray]:
     """Distances (K, P) of the self pairs and lower bounds (K, Q) of the capsule–box signed
-    distances (−: penetration) at the samples of P0, P1 (K, C, 3): exact where a bounding-sphere
-    bound is below ``cutoff`` (m), that bound elsewhere."""
+    distances (−: penetration) at the samples of P0, P1 (K, C, 3): exact where a bound (the
+    segment midpoint's signed distance less half the segment and the radius) is below
+    ``cutoff`` (m), that bound elsewhere."""
     r = np.array([c.radius for c in cm.capsules])
     sp = cm.self_pairs
     d_self = _seg_seg(P0[:, sp[:, 0]], P1[:, sp[:, 0]], P0[:, sp[:, 1]], P1[:, sp[:, 1]]) - (r[sp[:, 0]] + r[sp[:, 1]])
@@ -423,7 +435,11 @@ def _lower_bounds(
     c, R, h = cm.box_c[bi], cm.box_R[bi], cm.box_h[bi]
     A, B = P0[:, caps], P1[:, caps]  # (K, Q, 3)
     half = 0.5 * np.linalg.norm(B - A, axis=-1)
-    d_box = np.linalg.norm(0.5 * (A + B) - c, axis=-1) - np.linalg.norm(h, axis=-1) - half - r[caps]
+    # the signed distance to a box is 1-Lipschitz: the segment's midpoint's, less its half length
+    d = 0.5 * (A + B) - c
+    loc = np.abs(d[..., 0:1] * R[:, 0] + d[..., 1:2] * R[:, 1] + d[..., 2:3] * R[:, 2]) - h
+    d_mid = np.sqrt(np.sum(np.maximum(loc, 0.0) ** 2, axis=-1)) + np.minimum(loc.max(axis=-1), 0.0)
+    d_box = d_mid - half - r[caps]
     near = np.nonzero(d_box < cutoff)
     if len(near[0]):
         q = near[1]
@@ -502,6 +518,55 @@ def check_samples(
             if hit is not None:
                 return CollisionReport(False, at, cm.pair_names(hit[1], hit[2]), hit[0], at, exact_n)
     return CollisionReport(True, None, cm.pair_names(best[2], best[3]), best[0], best[1], exact_n)
+
+
+def sample_distances(
+    cm: CollisionModel,
+    q: np.ndarray,
+    contact: np.ndarray | None = None,
+    cutoff: float = REPORT_RANGE,
+    stride: int = 8,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Smallest signed distance between any checked pair at every sample of q (K, 6), m
+    (negative: penetration depth of the deepest point), and which pair (K,) (index for
+    :meth:`CollisionModel.pair_of`). Exact (NumPy) where it is below ``cutoff``; elsewhere a
+    lower bound above it. ``contact`` as for :func:`check_samples`. For planning (a transfer's
+    clearance at every tick): no coal, no early exit. Windows of ``stride`` samples that stay
+    beyond ``cutoff`` by the bound on how far the bodies move within them (as in
+    :func:`check_samples`) are not measured sample by sample."""
+    q = np.atleast_2d(np.asarray(q, float))
+    K = len(q)
+    contact = np.zeros(K, bool) if contact is None else np.asarray(contact, bool)
+    m = max(int(stride), 1)
+    W = -(-K // m)
+    k0 = np.arange(W) * m
+    pad = np.concatenate((q, np.repeat(q[-1:], W * m - K, axis=0)))
+    move = np.abs(pad.reshape(W, m, 6) - q[k0][:, None, :]).max(axis=1) @ cm.rho.T  # (W, C)
+    ds, db = _lower_bounds(cm, *_segments(cm, q[k0]), cutoff + float(move.max(initial=0.0)))
+    sp, bp = cm.self_pairs, cm.box_pairs
+    lb = np.concatenate((ds - move[:, sp[:, 0]] - move[:, sp[:, 1]], db - move[:, bp[:, 0]]), axis=1)
+    # a head–mold pair counts in a window with a sample off the mold
+    cw = np.asarray(contact[np.minimum(np.arange(W * m), K - 1)].reshape(W, m).all(axis=1), bool)
+    lb[:, len(sp) :] = np.where(cm.contact_pairs[None, :] & cw[:, None], np.inf, lb[:, len(sp) :])
+    jw = np.argmin(lb, axis=1)
+    d = np.repeat(lb[np.arange(W), jw], m)[:K]
+    j = np.repeat(jw, m)[:K]
+    near = np.flatnonzero(lb[np.arange(W), jw] < cutoff)
+    if len(near):
+        idx = (near[:, None] * m + np.arange(m)[None, :]).ravel()
+        idx = idx[idx < K]
+        fs, fb = _lower_bounds(cm, *_segments(cm, q[idx]), cutoff)
+        fb = np.where(cm.contact_pairs[None, :] & contact[idx][:, None], np.inf, fb)
+        f = np.concatenate((fs, fb), axis=1)
+        jf = np.argmin(f, axis=1)
+        d[idx], j[idx] = f[np.arange(len(idx)), jf], jf
+    return d, j
+
+
+def box_top(box: Box, T: np.ndarray) -> float:
+    """Highest point of a fixed box along the z axis of frame T (4, 4) (base frame), m, in T."""
+    corners = box.c + (np.array(np.meshgrid(*[(-1.0, 1.0)] * 3)).reshape(3, -1).T * box.h) @ box.R.T
+    return float(((corners - T[:3, 3]) @ T[:3, 2]).max())
 
 
 def _closest(ds: np.ndarray, db: np.ndarray, idx: np.ndarray) -> tuple[float, int, str, int]:

@@ -797,7 +797,18 @@ def plan_laminate(
         t = cache.get(key)
         if t is None:
             try:
-                t = plan_clear_transfer(qa, qb, limits, dt, robot=robot, tcp=tcp, box=box, clearance=clearance)
+                t = plan_clear_transfer(
+                    qa,
+                    qb,
+                    limits,
+                    dt,
+                    robot=robot,
+                    tcp=tcp,
+                    box=box,
+                    clearance=clearance,
+                    collision=collision,
+                    min_clearance=cell.safety.min_clearance,
+                )
                 hit = check_samples(collision, t.q)
                 if not hit.ok:
                     raise TransferError(f"transfer collides: {hit.describe(np.arange(len(t.q)) * dt)}")

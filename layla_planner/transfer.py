@@ -523,6 +523,13 @@ class ClearTransfer(NamedTuple):
     """Smallest clearance beyond the margins over the samples of the moves, m (≥ 0); the retract
     and descend are checked not to dip below their lower end instead."""
     dt: float
+    clearance: float = float("inf")
+    """With a collision model: the smallest distance between any checked pair over every
+    sample, m (inf without one)."""
+    closest: tuple[str, ...] = ()
+    """… that pair's body names."""
+    closest_tick: int = -1
+    """… and the row of ``q`` where it is."""
 
     @property
     def duration(self) -> float:
@@ -537,6 +544,11 @@ PRECHECK_POINTS = 24
 PRECHECK_DIP = 5e-4
 #: Extra lift heights (m, above the clearance height) tried when no candidate can be made clear.
 HIGHER_LIFTS = (0.1, 0.2, 0.3)
+#: How far above an obstacle's top plus the minimum clearance a via or lift takes the TCP, m.
+OBSTACLE_EXTRA = 0.02
+#: Distances to the collision bodies are computed exactly up to this far beyond the minimum
+#: clearance (m); further ones are bounds (enough to know they are clear).
+DISTANCE_RANGE = 0.05
 
 
 def _line_duration(q0: np.ndarray, q1: np.ndarray, limits: TransferLimits) -> float:
@@ -568,6 +580,8 @@ def plan_clear_transfer(
     tcp: np.ndarray,
     box,
     clearance=None,
+    collision=None,
+    min_clearance: float = 0.0,
 ) -> ClearTransfer:
     """Rest-to-rest transfer q0 → q1 whose every 4 ms sample keeps the tool clear of the mold.
 
@@ -596,10 +610,20 @@ def plan_clear_transfer(
         box: a :class:`layla_planner.placement.MoldBox` (e.g. ``MoldBox.from_index(index, cell)``).
         clearance: :class:`layla_planner.placement.Clearance` (default margins 20 mm from the box,
             5 mm above the table, retract to 50 mm above the box top).
+        collision: the cell's :class:`~layla_planner.collision.CollisionModel` (the whole arm, the
+            head, table, mold box, obstacles): every sample also keeps ``min_clearance`` (m,
+            ``[safety] min_clearance``) between every checked pair — except that a segment
+            leaving or entering an end (a course's start or end, often closer by design) need
+            not be clearer than that end. A move that comes closer is split at its worst sample,
+            raised by the shortfall or, when the pair is an obstacle, to the obstacle's top
+            (laminate z) + ``min_clearance`` + :data:`OBSTACLE_EXTRA`; the retract and descend
+            are also tried to that height. The result's ``clearance``/``closest`` say how close
+            it comes and which pair.
 
     Raises:
         TransferError: no clear transfer (a lifted pose out of reach or limits, or still too low
-            after the vias) — the message says where.
+            after the vias, or an end itself in collision) — the message says where and, with a
+            collision model, which pair.
     """
     from layla_planner.placement import Clearance
 
@@ -610,18 +634,76 @@ def plan_clear_transfer(
     if not dt > 0.0:
         raise TransferError(f"dt must be positive, got {dt}")
     tcp = np.asarray(tcp, float)
-    planner = ClearPlanner(robot, tcp, box, clearance, lim, dt)
+    planner = ClearPlanner(robot, tcp, box, clearance, lim, dt, collision, min_clearance)
     return planner.plan(q0, q1)
 
 
 class ClearPlanner:
     """The search of :func:`plan_clear_transfer` (one instance per call)."""
 
-    def __init__(self, robot, tcp, box, clearance, limits, dt) -> None:
+    def __init__(self, robot, tcp, box, clearance, limits, dt, collision=None, min_clearance: float = 0.0) -> None:
         self.robot, self.tcp, self.box, self.c, self.limits, self.dt = robot, tcp, box, clearance, limits, dt
         self.z_up = float(box.top) + float(clearance.height)
         self.ez = np.asarray(box.base_T_laminate, float)[:3, 2]
         self._samples: dict[tuple[bytes, bytes], np.ndarray] = {}
+        self.cm = collision
+        self.min_clear = float(min_clearance)
+        self.end_d: dict[bytes, float] = {}  # distance at the transfer's ends (set by plan)
+        self._dist: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}
+
+    # -- collision bodies -------------------------------------------------------------------
+    def distances(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(K,) smallest distance between checked pairs (m) and the pair (K,) at q (K, 6)."""
+        from layla_planner.collision import sample_distances
+
+        key = q.tobytes()  # a block is checked by its move, then again for the result
+        out = self._dist.get(key)
+        if out is None:
+            out = self._dist[key] = sample_distances(self.cm, q, cutoff=self.min_clear + DISTANCE_RANGE)
+        return out
+
+    def need(self, qa: np.ndarray, qb: np.ndarray) -> float:
+        """Distance a segment qa → qb keeps (m): the minimum clearance, or less if it leaves or
+        enters a transfer end that is closer (less a millimetre)."""
+        n = self.min_clear
+        for qe in (qa, qb):
+            d = self.end_d.get(np.asarray(qe).tobytes())
+            if d is not None:
+                n = min(n, d - VERTICAL_TOL)
+        return n
+
+    def col_min(self, q: np.ndarray, need: float) -> tuple[int, float, int, float]:
+        """(tick, distance − need, pair, distance) at the closest sample of q (K, 6)."""
+        d, j = self.distances(q)
+        k = int(np.argmin(d))
+        return k, float(d[k]) - need, int(j[k]), float(d[k])
+
+    def via_lift(self, qk: np.ndarray, gap: float, pair: int, need: float) -> float:
+        """How far (m, laminate +z) to raise the TCP of a sample short of clearance by ``gap``
+        (< 0): the shortfall plus (height − margin), or to above the obstacle of ``pair``."""
+        from layla_planner.collision import box_top
+
+        dz = -gap + max(self.c.height - self.c.margin, 0.01)
+        b = None if pair < 0 or self.cm is None else self.cm.box_of(pair)
+        if b is not None and b.name not in ("table", "mold"):
+            top = box_top(b, np.asarray(self.box.base_T_laminate, float))
+            dz = max(dz, top + need + OBSTACLE_EXTRA - float(self.tip_z(qk[None])[0]))
+        return dz
+
+    def obstacle_lifts(self) -> list[float]:
+        """Extra lift heights above ``z_up`` (m) that take the TCP over each obstacle's top plus
+        the minimum clearance (the obstacles above the clearance height)."""
+        from layla_planner.collision import box_top
+
+        if self.cm is None:
+            return []
+        T = np.asarray(self.box.base_T_laminate, float)
+        tops = [
+            box_top(b, T) + self.min_clear + OBSTACLE_EXTRA - self.z_up
+            for b in self.cm.boxes
+            if b.name not in ("table", "mold")
+        ]
+        return sorted({round(t, 6) for t in tops if t > 0.0})
 
     # -- geometry ---------------------------------------------------------------------------
     def points(self, q: np.ndarray) -> np.ndarray:
@@ -688,6 +770,40 @@ class ClearPlanner:
     def move(
         self, qa: np.ndarray, qb: np.ndarray, budget: list[int]
     ) -> tuple[list[np.ndarray], list[np.ndarray], float]:
+        """:meth:`move_box`, then (with a collision model) the move's samples against the
+        collision bodies: one closer than the segment's :meth:`need` is split at its closest
+        sample through a raised via (:meth:`via_lift`), up to the same via budget."""
+        knots, blocks, g = self.move_box(qa, qb, budget)
+        if self.cm is None:
+            return knots, blocks, g
+        need = self.need(qa, qb)
+        out_k: list[np.ndarray] = []
+        out_b: list[np.ndarray] = []
+        prev = qa
+        for kn, bl in zip(knots, blocks):
+            k, gc, pair, dist = self.col_min(bl, need)
+            if gc >= -1e-9:
+                out_k.append(kn)
+                out_b.append(bl)
+            else:
+                qk = bl[k]
+                if budget[0] <= 0:
+                    raise _Dip(gc, qk, "", pair, dist)
+                via = self.raised(qk, self.via_lift(qk, gc, pair, need))
+                if via is None:
+                    raise _Dip(gc, qk, "the raised waypoint is out of reach or outside the joint limits", pair, dist)
+                budget[0] -= 1
+                k1, b1, g1 = self.move(prev, via, budget)
+                k2, b2, g2 = self.move(via, kn, budget)
+                out_k += k1 + k2
+                out_b += b1 + b2
+                g = min(g, g1, g2)
+            prev = kn
+        return out_k, out_b, g
+
+    def move_box(
+        self, qa: np.ndarray, qb: np.ndarray, budget: list[int]
+    ) -> tuple[list[np.ndarray], list[np.ndarray], float]:
         """Knots after qa and sampled blocks for a clear move qa → qb (vias from ``budget``).
 
         Raises _Dip(k, gap, q_k) when it cannot be made clear. The ticks of a rest-to-rest motion
@@ -716,11 +832,21 @@ class ClearPlanner:
         if via is None:
             raise _Dip(g, qk, "the raised waypoint is out of reach or outside the joint limits")
         budget[0] -= 1
-        k1, b1, g1 = self.move(qa, via, budget)
-        k2, b2, g2 = self.move(via, qb, budget)
+        k1, b1, g1 = self.move_box(qa, via, budget)
+        k2, b2, g2 = self.move_box(via, qb, budget)
         return k1 + k2, b1 + b2, min(g1, g2)
 
     def plan(self, q0: np.ndarray, q1: np.ndarray) -> ClearTransfer:
+        if self.cm is not None:
+            d, j = self.distances(np.stack((q0, q1)))
+            for i, what in enumerate(("start", "target")):
+                if d[i] < self.cm.margin:
+                    a, b = self.cm.pair_of(int(j[i]))
+                    raise TransferError(
+                        f"no clear transfer: at its {what} (A1..A6 = {np.round(np.degrees((q0, q1)[i]), 1).tolist()}°) "
+                        f"{a} collides with {b}: penetration {-d[i] * 1e3:.1f} mm"
+                    )
+            self.end_d = {q0.tobytes(): float(d[0]), q1.tobytes(): float(d[1])}
         g_ends = self.gaps(np.stack((q0, q1))).min(axis=1)
         clear0, clear1 = bool(g_ends[0] >= 0.0), bool(g_ends[1] >= 0.0)
         up0, up1 = self.up(q0), self.up(q1)
@@ -755,7 +881,7 @@ class ClearPlanner:
             t = sum(_line_duration(a, b, self.limits) for a, b in zip(ks, ks[1:]))
             ordered.append((t, ks, rs))
         if not ordered:  # q0 == q1
-            return ClearTransfer(q1[None, :].copy(), np.stack((q0, q1)), ("move",), (1,), "direct", 0, np.inf, self.dt)
+            return self._result(q1[None, :].copy(), np.stack((q0, q1)), ("move",), (1,), "direct", 0, np.inf)
         ordered.sort(key=lambda c: c[0])
         worst: tuple[float, np.ndarray, str] | None = None
 
@@ -765,7 +891,7 @@ class ClearPlanner:
             for vias_allowed in (0, self.c.max_vias):
                 for _, ks, rs in ordered:
                     yield vias_allowed, ks, rs, False
-            for extra in HIGHER_LIFTS:
+            for extra in sorted(set(HIGHER_LIFTS) | set(self.obstacle_lifts())):
                 h0 = self.raised(q0, self.z_up + extra - float(self.tip_z(q0[None])[0]))
                 h1 = self.raised(q1, self.z_up + extra - float(self.tip_z(q1[None])[0]))
                 if h0 is not None and h1 is not None:
@@ -788,19 +914,23 @@ class ClearPlanner:
                             raise _Dip(
                                 -np.inf, q[int(np.argmin(self.tip_z(q)))], f"the {r} would dip below its lower end"
                             )
+                        if self.cm is not None:
+                            k, gc, pair, dist = self.col_min(q, self.need(qa, qb))
+                            if gc < -1e-9:
+                                raise _Dip(gc, q[k], f"the {r} comes too close", pair, dist)
                         knots.append(qb)
                         blocks.append(q)
                         roles.append(r)
             except _Dip as d:
                 if worst is None or d.gap > worst[0]:
-                    worst = (d.gap, d.q, d.why)
+                    worst = (d.gap, d.q, d.why, d.pair, d.dist)
                 continue
             except TransferError as e:
-                worst = worst or (-np.inf, qa, str(e))
+                worst = worst or (-np.inf, qa, str(e), -1, np.nan)
                 continue
             n_vias = vias_allowed - budget[0]
             kind = "raised" if (n_vias or higher) else ("direct" if len(rs) == 1 else "lifted")
-            return ClearTransfer(
+            return self._result(
                 np.concatenate(blocks),
                 np.stack(knots),
                 tuple(roles),
@@ -808,23 +938,44 @@ class ClearPlanner:
                 kind,
                 n_vias,
                 float(gmin),
-                self.dt,
             )
-        gap, qw, why = worst if worst is not None else (-np.inf, q0, "")
+        gap, qw, why, pair, dist = worst if worst is not None else (-np.inf, q0, "", -1, np.nan)
         tip = self.box.to_laminate(self.points(qw[None])[0, 2])
+        if pair >= 0 and self.cm is not None:
+            a, b = self.cm.pair_of(pair)
+            near = (
+                f"{a} collides with {b} (penetration {-dist * 1e3:.1f} mm)"
+                if dist < self.cm.margin
+                else f"{a} would come {dist * 1e3:.1f} mm from {b} (safety.min_clearance {self.min_clear * 1e3:.0f} mm)"
+            )
+            what = f": {near}"
+        else:
+            what = f": the tool would come {-gap * 1e3:.1f} mm too close to the mold box" if np.isfinite(gap) else ""
         raise TransferError(
             "no clear transfer within the mold clearance"
             + (f" ({why})" if why else "")
-            + (f": the tool would come {-gap * 1e3:.1f} mm too close to the mold box" if np.isfinite(gap) else "")
+            + what
             + f" near the tool tip at ({tip[0]:.3f}, {tip[1]:.3f}, {tip[2]:.3f}) m in the laminate frame "
             f"with A1..A6 = {np.round(np.degrees(qw), 1).tolist()}°"
         )
 
+    def _result(self, q, knots, roles, ticks, kind, vias, gmin) -> ClearTransfer:
+        """The ClearTransfer, with its closest pair over every sample when there is a model."""
+        if self.cm is None:
+            return ClearTransfer(q, knots, roles, ticks, kind, vias, gmin, self.dt)
+        blocks = np.split(q, np.cumsum(ticks)[:-1])
+        d = np.concatenate([self.distances(b)[0] for b in blocks])
+        j = np.concatenate([self.distances(b)[1] for b in blocks])
+        k = int(np.argmin(d))
+        return ClearTransfer(
+            q, knots, roles, ticks, kind, vias, gmin, self.dt, float(d[k]), self.cm.pair_of(int(j[k])), k
+        )
+
 
 class _Dip(Exception):
-    def __init__(self, gap: float, q: np.ndarray, why: str = "") -> None:
+    def __init__(self, gap: float, q: np.ndarray, why: str = "", pair: int = -1, dist: float = np.nan) -> None:
         super().__init__(why)
-        self.gap, self.q, self.why = gap, q, why
+        self.gap, self.q, self.why, self.pair, self.dist = gap, q, why, pair, dist
 
 
 # --------------------------------------------------------------------------------------------

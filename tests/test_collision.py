@@ -3,6 +3,7 @@ laminates' courses are clear, and the NumPy screen agrees with coal."""
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import msgspec
@@ -10,13 +11,13 @@ import numpy as np
 import pytest
 
 from layla_planner.cell import CollisionConfig, ConfigError, Obstacle, default_cell, load_cell
-from layla_planner.collision import _lower_bounds, _segments, cell_collision_model, check_samples
+from layla_planner.collision import _lower_bounds, _segments, cell_collision_model, check_samples, sample_distances
 from layla_planner.kinematics import fk_tcp, joint_frames
 from layla_planner.laminate import index_laminate
 from layla_planner.pathsearch import PlanningError
 from layla_planner.placement import MoldBox, Placement, course_as_laid, resolve_stacking
 from layla_planner.planner import plan_course
-from layla_planner.transfer import TransferError, plan_transfer, transfer_limits
+from layla_planner.transfer import TransferError, plan_clear_transfer, plan_transfer, transfer_limits
 
 DATA = Path(__file__).resolve().parents[1] / "layla_planner" / "data" / "laminates"
 DEMO = DATA / "demo.txt"
@@ -72,42 +73,106 @@ def test_numpy_distances_agree_with_coal_through_pinocchio():
     assert (ds < 0).any() and (db < 0).any() and (db > 0).any()  # random poses do collide
 
 
-def test_box_on_a_transfer_path_is_found_with_the_pair_and_the_daemon_refuses_it():
+def _crate_on_transfer():
+    """The demo's transfer home → course 1/6's start (straight in joint space) and a 0.1 m crate
+    centred on the head's axis 0.3 m above the TCP at its middle sample."""
     idx = index_laminate(DEMO)
     traj = plan_course(course_as_laid(idx, 1, 6, CELL), CELL, ROBOT).trajectory
     q = plan_transfer(CELL.home(), traj.q_array()[0], transfer_limits(ROBOT, CELL.transfer), 0.004)
-    box = _demo_box()
-    assert check_samples(cell_collision_model(CELL, box, ROBOT), q).ok  # clear without the crate
     k = len(q) // 2
     tip = fk_tcp(ROBOT, q[k], CELL.tcp_matrix())
-    mid_head = tip[:3, 3] - 0.3 * tip[:3, 2]  # on the head's axis, 0.3 m above the TCP
+    return traj, q, k, tip[:3, 3] - 0.3 * tip[:3, 2], tip
+
+
+def _assert_clear_every_sample(cm, q, clearance):
+    """coal (through check_samples with the margin set to the clearance) at every 4 ms sample."""
+    rep = check_samples(dataclasses.replace(cm, margin=clearance), q)
+    assert rep.ok, rep.describe()
+    d, _ = sample_distances(cm, q)
+    assert d.min() >= clearance - 1e-9
+    return rep
+
+
+def test_box_on_a_transfer_path_is_found_with_the_pair_and_the_transfer_goes_round_it():
+    traj, q, k, mid_head, _ = _crate_on_transfer()
+    box = _demo_box()
+    lim = transfer_limits(ROBOT, CELL.transfer)
+    assert check_samples(cell_collision_model(CELL, box, ROBOT), q).ok  # clear without the crate
     crate = [float(x) for x in (*(mid_head - 0.05), *(mid_head + 0.05))]
     cell = _with(CELL, obstacle=[Obstacle("crate", crate)])
-    rep = check_samples(cell_collision_model(cell, box, ROBOT), q)
+    cm = cell_collision_model(cell, box, ROBOT)
+    rep = check_samples(cm, q)
     assert not rep.ok
     assert rep.pair == ("head", "obstacle 'crate'")
     assert 0 < rep.index <= k and rep.distance < 0
     # the 4 ms sample before is clear: the first contact, not some later one
-    assert check_samples(cell_collision_model(cell, box, ROBOT), q[: rep.index]).ok
+    assert check_samples(cm, q[: rep.index]).ok
 
+    mc = cell.safety.min_clearance
+    assert mc == 0.02
+    t = plan_clear_transfer(
+        CELL.home(),
+        traj.q_array()[0],
+        lim,
+        0.004,
+        robot=ROBOT,
+        tcp=CELL.tcp_matrix(),
+        box=box,
+        collision=cm,
+        min_clearance=mc,
+    )
+    assert t.kind == "raised" and t.vias >= 1
+    assert np.array_equal(t.q[-1], traj.q_array()[0]) and len(t.waypoints) > 2
+    _assert_clear_every_sample(cm, t.q, mc)
+    assert t.closest == ("head", "obstacle 'crate'") and mc <= t.clearance < 0.1  # round it, not far off
+    # within the transfer limits at every tick (rest-to-rest ruckig segments through the vias)
+    v = np.abs(np.diff(np.concatenate((CELL.home()[None], t.q)), axis=0)) / 0.004
+    assert (v <= lim.vmax * (1 + 1e-6)).all()
+
+    # the daemon's worker re-routes it the same way before streaming
     from layla_daemon import prepare
 
     spec = prepare.robot_spec(ROBOT)
     tail = np.repeat(CELL.home()[None], 3, axis=0)
-    with pytest.raises(TransferError, match="head collides with obstacle 'crate'.*penetration"):
-        prepare.checked_transfer(
-            spec,
-            transfer_limits(ROBOT, CELL.transfer),
-            0.004,
-            CELL.home(),
-            traj.q_array()[0],
-            box,
-            CELL.tcp_matrix(),
-            tail,
-            CELL.home(),
-            None,
-            cell,
-        )
+    args = (spec, lim, 0.004, CELL.home(), traj.q_array()[0], box, CELL.tcp_matrix(), tail, CELL.home(), None)
+    qd = prepare.checked_transfer(*args, cell)
+    _assert_clear_every_sample(cm, qd, mc)
+    # a crate round the course's start: no route there; refused with the pair and where
+    s0 = fk_tcp(ROBOT, traj.q_array()[0], CELL.tcp_matrix())[:3, 3]
+    big = _with(CELL, obstacle=[Obstacle("crate", [float(x) for x in (*(s0 - 0.3), *(s0 + 0.3))])])
+    with pytest.raises(TransferError, match=r"at its target .* collides with obstacle 'crate': penetration"):
+        prepare.checked_transfer(*args, big)
+
+
+def test_a_transfer_closer_than_the_minimum_clearance_is_lifted_until_it_keeps_it():
+    """A crate beside the head's path, 5–15 mm from it: no collision, but under
+    ``safety.min_clearance``: re-routed to keep it; with the clearance 0 the direct move stays."""
+    traj, q, k, mid_head, tip = _crate_on_transfer()
+    box = _demo_box()
+    lim = transfer_limits(ROBOT, CELL.transfer)
+    side = np.cross(tip[:3, 2], fk_tcp(ROBOT, q[k + 5], CELL.tcp_matrix())[:3, 3] - tip[:3, 3])
+    side /= np.linalg.norm(side)
+
+    def crate_at(off):
+        c = mid_head + off * side
+        return _with(CELL, obstacle=[Obstacle("crate", [float(x) for x in (*(c - 0.05), *(c + 0.05))])])
+
+    lo, hi = 0.0, 0.5  # bisect the offset where the straight transfer passes 10 mm from the crate
+    for _ in range(30):
+        mid = 0.5 * (lo + hi)
+        d, _ = sample_distances(cell_collision_model(crate_at(mid), box, ROBOT), q)
+        lo, hi = (mid, hi) if d.min() < 0.01 else (lo, mid)
+    cell = crate_at(hi)
+    cm = cell_collision_model(cell, box, ROBOT)
+    d, j = sample_distances(cm, q)
+    assert 0.005 < d.min() < 0.015 and cm.pair_of(int(j[np.argmin(d)]))[1] == "obstacle 'crate'"
+    assert check_samples(cm, q).ok  # not a collision
+    kw = dict(robot=ROBOT, tcp=CELL.tcp_matrix(), box=box, collision=cm)
+    t = plan_clear_transfer(CELL.home(), traj.q_array()[0], lim, 0.004, **kw, min_clearance=0.02)
+    assert t.kind == "raised"
+    _assert_clear_every_sample(cm, t.q, 0.02)
+    direct = plan_clear_transfer(CELL.home(), traj.q_array()[0], lim, 0.004, **kw, min_clearance=0.0)
+    assert direct.kind == "direct" and direct.clearance == pytest.approx(d.min(), abs=1e-9)
 
 
 def test_tall_obstacle_in_the_forearms_way_fails_the_course_naming_the_pair():
@@ -138,11 +203,11 @@ def test_tall_obstacle_in_the_forearms_way_fails_the_course_naming_the_pair():
     args = (spec, lim, 0.004, q[0], q, traj.s_array(), _demo_box(), CELL.tcp_matrix(), tail, CELL.home(), None)
     prepare.course_transfer(*args, CELL, traj.phase_array())  # streamable in the cell without it
     # (the column stands where the forearm is from the course's first sample: the transfer ending
-    # there is refused first)
+    # there is refused first, naming the pair and the pose)
     with pytest.raises(
         TransferError,
-        match=r"collides: link_4 collides with obstacle 'column' at "
-        r"sample \d+ \(t = [\d.]+ s.*\): penetration",
+        match=r"no clear transfer: at its start \(A1..A6 = \[.*\]°\) link_4 collides with obstacle 'column': "
+        r"penetration [\d.]+ mm",
     ):
         prepare.course_transfer(*args, cell, traj.phase_array())
 
