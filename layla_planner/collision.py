@@ -450,6 +450,23 @@ def _lower_bounds(
 # --------------------------------------------------------------------------------------------
 # the check
 # --------------------------------------------------------------------------------------------
+def _coarse(cm: CollisionModel, q, contact, stride: int, cutoff: float):
+    """The coarse pass over windows of ``stride`` samples: (q (K, 6), contact (K,), K, stride m,
+    windows W, first samples k0 (W,), move (W, C) bound of any body point's displacement within
+    each window, and the pair distances ds, db at k0 as :func:`_lower_bounds`, exact up to
+    ``cutoff`` plus the largest move)."""
+    q = np.atleast_2d(np.asarray(q, float))
+    K = len(q)
+    contact = np.zeros(K, bool) if contact is None else np.asarray(contact, bool)
+    m = max(int(stride), 1)
+    W = -(-K // m)
+    k0 = np.arange(W) * m
+    pad = np.concatenate((q, np.repeat(q[-1:], W * m - K, axis=0)))
+    move = np.abs(pad.reshape(W, m, 6) - q[k0][:, None, :]).max(axis=1) @ cm.rho.T  # (W, C)
+    ds, db = _lower_bounds(cm, *_segments(cm, q[k0]), cutoff + float(move.max(initial=0.0)))
+    return q, contact, K, m, W, k0, move, ds, db
+
+
 def check_samples(
     cm: CollisionModel, q: np.ndarray, contact: np.ndarray | None = None, stride: int = 16
 ) -> CollisionReport:
@@ -468,18 +485,7 @@ def check_samples(
     """
     import coal
 
-    q = np.atleast_2d(np.asarray(q, float))
-    K = len(q)
-    contact = np.zeros(K, bool) if contact is None else np.asarray(contact, bool)
-    m = max(int(stride), 1)
-    W = -(-K // m)
-    # coarse pass: the first sample of each window, and how far any body point moves within it
-    k0 = np.arange(W) * m
-    pad = np.concatenate((q, np.repeat(q[-1:], W * m - K, axis=0)))
-    dq = np.abs(pad.reshape(W, m, 6) - q[k0][:, None, :]).max(axis=1)  # (W, 6)
-    move = dq @ cm.rho.T  # (W, C) bound of any point's displacement within the window
-    P0, P1 = _segments(cm, q[k0])
-    ds, db = _lower_bounds(cm, P0, P1, cm.margin + REPORT_RANGE + float(move.max(initial=0.0)))
+    q, contact, K, m, W, k0, move, ds, db = _coarse(cm, q, contact, stride, cm.margin + REPORT_RANGE)
     cm_ = contact[np.minimum(np.arange(W * m), K - 1)].reshape(W, m)
     thr = cm.margin
     sp, bp = cm.self_pairs, cm.box_pairs
@@ -534,15 +540,7 @@ def sample_distances(
     clearance at every tick): no coal, no early exit. Windows of ``stride`` samples that stay
     beyond ``cutoff`` by the bound on how far the bodies move within them (as in
     :func:`check_samples`) are not measured sample by sample."""
-    q = np.atleast_2d(np.asarray(q, float))
-    K = len(q)
-    contact = np.zeros(K, bool) if contact is None else np.asarray(contact, bool)
-    m = max(int(stride), 1)
-    W = -(-K // m)
-    k0 = np.arange(W) * m
-    pad = np.concatenate((q, np.repeat(q[-1:], W * m - K, axis=0)))
-    move = np.abs(pad.reshape(W, m, 6) - q[k0][:, None, :]).max(axis=1) @ cm.rho.T  # (W, C)
-    ds, db = _lower_bounds(cm, *_segments(cm, q[k0]), cutoff + float(move.max(initial=0.0)))
+    q, contact, K, m, W, k0, move, ds, db = _coarse(cm, q, contact, stride, cutoff)
     sp, bp = cm.self_pairs, cm.box_pairs
     lb = np.concatenate((ds - move[:, sp[:, 0]] - move[:, sp[:, 1]], db - move[:, bp[:, 0]]), axis=1)
     # a head–mold pair counts in a window with a sample off the mold
