@@ -16,7 +16,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from ruckig import InputParameter, Result, Ruckig, Trajectory as RuckigTrajectory
+
+from .jerk_profile import InputParameter, RuckigError, Trajectory, calculate, sample
 
 #: Fraction of each joint limit the constant-speed part may use.
 SPEED_MARGIN = 0.9
@@ -121,7 +122,7 @@ def ramp_bounds(
     return A, min(J, RAMP_JERK_CAP)
 
 
-def _ramp(distance: float, v0: float, v1: float, vmax: float, A: float, J: float) -> RuckigTrajectory:
+def _ramp(distance: float, v0: float, v1: float, vmax: float, A: float, J: float) -> Trajectory:
     """Time-optimal 1-DOF profile covering ``distance`` from speed v0 to v1 (rest-to-rest ok)."""
     inp = InputParameter(1)
     inp.current_position = [0.0]
@@ -133,10 +134,10 @@ def _ramp(distance: float, v0: float, v1: float, vmax: float, A: float, J: float
     inp.max_velocity = [vmax]
     inp.max_acceleration = [A]
     inp.max_jerk = [J]
-    traj = RuckigTrajectory(1)
-    res = Ruckig(1).calculate(inp, traj)
-    if res not in (Result.Working, Result.Finished):
-        raise TimingError(f"ruckig could not compute the ramp ({res})")
+    try:
+        traj = calculate(inp)
+    except RuckigError as e:
+        raise TimingError(f"ruckig could not compute the ramp ({e})") from None
     ext = traj.position_extrema[0]
     if ext.min < -1e-9 or ext.max > distance + 1e-9:
         raise TimingError("the approach/retract segment is too short for the speed ramp")
@@ -154,8 +155,8 @@ class TimeLaw:
     s_cruise1: float
     """Where the retract ramp starts."""
     speed: float
-    up: RuckigTrajectory
-    down: RuckigTrajectory
+    up: Trajectory
+    down: Trajectory
 
     @property
     def t_cruise0(self) -> float:
@@ -182,33 +183,12 @@ class TimeLaw:
         mid = ~(up | down)
         s[mid] = self.s_cruise0 + self.speed * (t[mid] - t0)
         sd[mid] = self.speed
-        s[up], sd[up] = evaluate_profile(self.up, t[up])
+        s[up], sd[up] = (x[:, 0] for x in sample(self.up, t[up])[:2])
         s[up] += self.s_start
-        s[down], sd[down] = evaluate_profile(self.down, np.minimum(t[down] - t1, self.down.duration))
+        s[down], sd[down] = (x[:, 0] for x in sample(self.down, np.minimum(t[down] - t1, self.down.duration))[:2])
         s[down] += self.s_cruise1
         s[-1] = min(s[-1], self.s_end)
         return t, s, sd
-
-
-def evaluate_profile(traj: RuckigTrajectory, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Position and velocity of a 1-DOF ruckig trajectory at times t (vectorised).
-
-    A ruckig profile is seven constant-jerk phases; each sample is the cubic of its phase.
-    Falls back to ``at_time`` per sample when the profile has a brake pre-phase.
-    """
-    prof = traj.profiles[0][0]
-    if (prof.brake.duration if prof.brake else 0.0) > 0.0:
-        pv = [traj.at_time(float(x)) for x in t]
-        return np.array([p[0][0] for p in pv]), np.array([p[1][0] for p in pv])
-    dur = np.asarray(prof.t, float)
-    starts = np.concatenate(([0.0], np.cumsum(dur)))
-    i = np.clip(np.searchsorted(starts, t, side="right") - 1, 0, 6)
-    tau = np.minimum(t - starts[i], dur[i])
-    p0, v0, a0 = np.asarray(prof.p)[i], np.asarray(prof.v)[i], np.asarray(prof.a)[i]
-    j = np.asarray(prof.j)[i]
-    pos = p0 + tau * (v0 + tau * (a0 / 2.0 + tau * j / 6.0))
-    vel = v0 + tau * (a0 + tau * j / 2.0)
-    return pos, vel
 
 
 def plan_time_law(

@@ -31,8 +31,9 @@ provided the block continues the commands before it with the same position, velo
 acceleration. :func:`tick_state` derives that state from the last commanded ticks.
 
 Cost (2-core reference machine, CPython 3.11, ruckig 0.19, measured under load): ruckig's
-calculation is ≈ 12 µs (1-DOF line profile) to ≈ 30 µs (6-DOF); sampling with ``at_time`` costs
-≈ 1.5–2.5 µs per tick, so a 4 s transfer (≈ 1000 ticks) takes ≈ 1.5–2.5 ms in all, a stop
+calculation is ≈ 12 µs (1-DOF line profile) to ≈ 30 µs (6-DOF); sampling it, vectorised
+(:mod:`layla_planner.jerk_profile`), costs ≈ 0.5 µs per tick for six DOFs and 0.1 µs for one
+(CPU time; ruckig's ``at_time``, point by point: ≈ 1.0 and 0.6 µs), so a 4 s transfer (≈ 1000 ticks) takes ≈ 1 ms in all, a stop
 ≈ 0.3 ms, a path stop ≈ 1 ms and :func:`path_stop_bounds` ≈ 2.5 ms for a 2200-tick course.
 Run them off the reply path.
 """
@@ -42,10 +43,18 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import numpy as np
-from ruckig import ControlInterface, InputParameter, Result, Ruckig, Synchronization, Trajectory as RuckigTrajectory
 from scipy.interpolate import CubicSpline
 
 from .cell import TransferConfig
+from .jerk_profile import (
+    ControlInterface,
+    InputParameter,
+    RuckigError,
+    Synchronization,
+    Trajectory,
+    calculate,
+    sample_ticks,
+)
 from .robot import AXES, RobotModel
 from .timing import path_derivatives, ramp_bounds
 
@@ -67,7 +76,6 @@ __all__ = [
 PATH_SPLINE_MIN_SPACING = 1e-5
 #: Relative tolerance of "v0, a0 lie on the line q0 → q1".
 _COLLINEAR_TOL = 1e-9
-_OK = (Result.Working, Result.Finished)
 
 
 class TransferError(ValueError):
@@ -148,21 +156,11 @@ def _n_ticks(duration: float, dt: float) -> int:
     return max(1, int(np.ceil(duration / dt - 1e-9)))
 
 
-def _sample_positions(traj: RuckigTrajectory, dt: float, k: int) -> np.ndarray:
-    """Positions (k, dofs) of a ruckig trajectory at t = dt … k·dt (past the end: final state)."""
-    at = traj.at_time
-    return np.array([at(i * dt)[0] for i in range(1, k + 1)], dtype=float)
-
-
-def _calculate(inp: InputParameter, dofs: int, what: str) -> RuckigTrajectory:
-    traj = RuckigTrajectory(dofs)
+def _calculate(inp: InputParameter, what: str) -> Trajectory:
     try:
-        res = Ruckig(dofs).calculate(inp, traj)
-    except Exception as e:  # ruckig raises RuntimeError on some invalid inputs
-        raise TransferError(f"ruckig could not plan the {what}: {e}") from None
-    if res not in _OK:
-        raise TransferError(f"ruckig could not plan the {what} ({res.name})")
-    return traj
+        return calculate(inp)
+    except RuckigError as e:
+        raise TransferError(f"ruckig could not plan the {what} ({e})") from None
 
 
 def plan_transfer(
@@ -241,8 +239,8 @@ def plan_transfer(
         inp.max_velocity = [float(np.min(vmax[nz] / ad[nz]))]
         inp.max_acceleration = [float(np.min(amax[nz] / ad[nz]))]
         inp.max_jerk = [float(np.min(jmax[nz] / ad[nz]))]
-        traj = _calculate(inp, 1, "transfer")
-        lam = _sample_positions(traj, dt, _n_ticks(traj.duration, dt))[:, 0]
+        traj = _calculate(inp, "transfer")
+        lam = sample_ticks(traj, dt, _n_ticks(traj.duration, dt))[:, 0]
         q = q0 + lam[:, None] * d
     else:
         inp = InputParameter(6)
@@ -256,8 +254,8 @@ def plan_transfer(
         inp.max_acceleration = amax
         inp.max_jerk = jmax
         inp.synchronization = Synchronization.Time
-        traj = _calculate(inp, 6, "transfer")
-        q = _sample_positions(traj, dt, _n_ticks(traj.duration, dt))
+        traj = _calculate(inp, "transfer")
+        q = sample_ticks(traj, dt, _n_ticks(traj.duration, dt))
     q[-1] = q1
     if robot is not None:
         lo = np.minimum(robot.lower, q0)
@@ -309,9 +307,9 @@ def plan_stop(q0: np.ndarray, v0: np.ndarray, a0: np.ndarray, limits, dt: float 
     inp.max_velocity = np.maximum(vmax, np.abs(v0))
     inp.max_acceleration = amax
     inp.max_jerk = jmax
-    traj = _calculate(inp, 6, "stop")
+    traj = _calculate(inp, "stop")
     k = _n_ticks(traj.duration, dt)
-    q = _sample_positions(traj, dt, k)
+    q = sample_ticks(traj, dt, k)
     q[-1] = np.asarray(traj.at_time(traj.duration)[0], float)
     return q
 
@@ -426,14 +424,14 @@ def plan_path_stop(
     inp.max_velocity = [max(abs(vk), 1e-6) * 2.0]
     inp.max_acceleration = [float(s_acc_max)]
     inp.max_jerk = [float(s_jerk_max)]
-    traj = _calculate(inp, 1, "path stop")
+    traj = _calculate(inp, "path stop")
     s_final = float(traj.at_time(traj.duration)[0][0])
     s_end = float(s[-1])
     m = _n_ticks(traj.duration, dt)
     if s_final > s_end + 1e-9 or n - 1 - k <= m:
         # past the end, or the planned course reaches rest as soon: its own ramp is the stop
         return q[k + 1 :].copy(), s[k + 1 :].copy()
-    s_stop = _sample_positions(traj, dt, m)[:, 0]
+    s_stop = sample_ticks(traj, dt, m)[:, 0]
     s_stop[-1] = s_final
     if s_stop.min() < sk - 1e-9:
         # it would back up (braking harder than the jerk bound can unwind, late in a ramp)
@@ -567,7 +565,7 @@ def _line_duration(q0: np.ndarray, q1: np.ndarray, limits: TransferLimits) -> fl
     inp.max_velocity = [float(np.min(limits.vmax[nz] / d[nz]))]
     inp.max_acceleration = [float(np.min(limits.amax[nz] / d[nz]))]
     inp.max_jerk = [float(np.min(limits.jmax[nz] / d[nz]))]
-    return float(_calculate(inp, 1, "transfer").duration)
+    return float(_calculate(inp, "transfer").duration)
 
 
 def plan_clear_transfer(
@@ -1043,13 +1041,13 @@ def plan_rejoin(
         inp.max_acceleration = [max(u_acc_max, abs(aj) * 1.001)]
         inp.max_jerk = [u_jerk_max]
         try:
-            traj = _calculate(inp, 1, "rejoin")
+            traj = _calculate(inp, "rejoin")
             m = _n_ticks(traj.duration, dt)
             inp.minimum_duration = m * dt  # end on a tick
-            traj = _calculate(inp, 1, "rejoin")
+            traj = _calculate(inp, "rejoin")
         except TransferError:
             continue
-        us = _sample_positions(traj, dt, m)[:, 0]
+        us = sample_ticks(traj, dt, m)[:, 0]
         us[-1] = uj
         if np.any(np.diff(np.concatenate(([u[h]], us))) < -1e-12) or us.max() > uj + 1e-12:
             continue  # it would back up or overshoot: rejoin later

@@ -68,3 +68,27 @@ def test_the_rule_sees_a_backward_import(tmp_path, monkeypatch):
     (pkg / "sub" / "rel.py").write_text("from ..cell import CellConfig\n")
     monkeypatch.setattr(__import__(__name__), "REPO", tmp_path)
     assert violations("layla_planner") == ["layla_planner/bad.py:4 imports layla_daemon"]
+
+
+def _modules_importing(top: str) -> list[str]:
+    """Library modules (not tests) that import the third-party package ``top``."""
+    found = []
+    for package in sorted(OURS):
+        for path in sorted((REPO / package).rglob("*.py")):
+            for node in ast.walk(ast.parse(path.read_text(), str(path))):
+                names = (
+                    [a.name for a in node.names]
+                    if isinstance(node, ast.Import)
+                    else [node.module or ""]
+                    if isinstance(node, ast.ImportFrom) and not node.level
+                    else []
+                )
+                if any(n.split(".")[0] == top for n in names):
+                    found.append(str(path.relative_to(REPO)))
+                    break
+    return found
+
+
+def test_ruckig_is_used_through_one_module():
+    """Every ruckig call goes through ``layla_planner.jerk_profile`` (one error mapping, one sampler)."""
+    assert _modules_importing("ruckig") == ["layla_planner/jerk_profile.py"]
