@@ -378,21 +378,28 @@ def _segments(cm: CollisionModel, q: np.ndarray) -> tuple[np.ndarray, np.ndarray
     return P0, P1
 
 
+def _dot3(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Row-wise dot product over the last axis (length 3), summed in index order: the same
+    value as ``np.sum(u * v, axis=-1)`` without a reduction over a 3-long axis (slow in NumPy)."""
+    return u[..., 0] * v[..., 0] + u[..., 1] * v[..., 1] + u[..., 2] * v[..., 2]
+
+
 def _seg_seg(p1, q1, p2, q2) -> np.ndarray:
     """Distance between segments p1–q1 and p2–q2 (..., 3) (Ericson, Real-Time Collision Detection 5.1.9)."""
     d1, d2, r = q1 - p1, q2 - p2, p1 - p2
-    a = np.sum(d1 * d1, axis=-1)
-    e = np.sum(d2 * d2, axis=-1)
-    f = np.sum(d2 * r, axis=-1)
-    c = np.sum(d1 * r, axis=-1)
-    b = np.sum(d1 * d2, axis=-1)
+    a = _dot3(d1, d1)
+    e = _dot3(d2, d2)
+    f = _dot3(d2, r)
+    c = _dot3(d1, r)
+    b = _dot3(d1, d2)
     den = a * e - b * b
     with np.errstate(divide="ignore", invalid="ignore"):
         s = np.where(den > 1e-12, np.clip((b * f - c * e) / den, 0.0, 1.0), 0.0)
         t = (b * s + f) / e
         s = np.where(t < 0.0, np.clip(-c / a, 0.0, 1.0), np.where(t > 1.0, np.clip((b - c) / a, 0.0, 1.0), s))
         t = np.clip(t, 0.0, 1.0)
-    return np.linalg.norm(p1 + d1 * s[..., None] - p2 - d2 * t[..., None], axis=-1)
+    w = p1 + d1 * s[..., None] - p2 - d2 * t[..., None]
+    return np.sqrt(_dot3(w, w))
 
 
 def _seg_box(P0: np.ndarray, P1: np.ndarray, c: np.ndarray, R: np.ndarray, h: np.ndarray) -> np.ndarray:
@@ -416,18 +423,21 @@ def _seg_box(P0: np.ndarray, P1: np.ndarray, c: np.ndarray, R: np.ndarray, h: np
     ends = np.broadcast_to(np.array([0.0, 1.0]), a.shape[:-1] + (2,))
     t = np.concatenate((ends, slab, piece, cross), axis=-1)
     t = np.clip(np.nan_to_num(t, nan=0.0, posinf=1.0, neginf=0.0), 0.0, 1.0)  # (n, 49)
-    loc = np.abs(a[..., None, :] + b[..., None, :] * t[..., None]) - h[:, None, :]
-    sd = np.sqrt(np.sum(np.maximum(loc, 0.0) ** 2, axis=-1)) + np.minimum(loc.max(axis=-1), 0.0)
+    # per axis (n, 49): the distance outside the slab of each candidate point
+    l0, l1, l2 = (np.abs(a[:, i : i + 1] + b[:, i : i + 1] * t) - h[:, i : i + 1] for i in range(3))
+    o0, o1, o2 = np.maximum(l0, 0.0), np.maximum(l1, 0.0), np.maximum(l2, 0.0)
+    sd = np.sqrt(o0 * o0 + o1 * o1 + o2 * o2) + np.minimum(np.maximum(np.maximum(l0, l1), l2), 0.0)
     return sd.min(axis=-1)
 
 
 def _lower_bounds(
-    cm: CollisionModel, P0: np.ndarray, P1: np.ndarray, cutoff: float = np.inf
+    cm: CollisionModel, P0: np.ndarray, P1: np.ndarray, cutoff: float = np.inf, skip: np.ndarray | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
     """Distances (K, P) of the self pairs and lower bounds (K, Q) of the capsule–box signed
     distances (−: penetration) at the samples of P0, P1 (K, C, 3): exact where a bound (the
     segment midpoint's signed distance less half the segment and the radius) is below
-    ``cutoff`` (m), that bound elsewhere."""
+    ``cutoff`` (m), that bound elsewhere; ``inf`` where ``skip`` (K, Q) is set (pairs the caller
+    does not check at that sample: not measured at all)."""
     r = np.array([c.radius for c in cm.capsules])
     sp = cm.self_pairs
     d_self = _seg_seg(P0[:, sp[:, 0]], P1[:, sp[:, 0]], P0[:, sp[:, 1]], P1[:, sp[:, 1]]) - (r[sp[:, 0]] + r[sp[:, 1]])
@@ -437,9 +447,14 @@ def _lower_bounds(
     half = 0.5 * np.linalg.norm(B - A, axis=-1)
     # the signed distance to a box is 1-Lipschitz: the segment's midpoint's, less its half length
     d = 0.5 * (A + B) - c
-    loc = np.abs(d[..., 0:1] * R[:, 0] + d[..., 1:2] * R[:, 1] + d[..., 2:3] * R[:, 2]) - h
-    d_mid = np.sqrt(np.sum(np.maximum(loc, 0.0) ** 2, axis=-1)) + np.minimum(loc.max(axis=-1), 0.0)
+    l0, l1, l2 = (
+        np.abs(d[..., 0] * R[:, 0, i] + d[..., 1] * R[:, 1, i] + d[..., 2] * R[:, 2, i]) - h[:, i] for i in range(3)
+    )
+    o0, o1, o2 = np.maximum(l0, 0.0), np.maximum(l1, 0.0), np.maximum(l2, 0.0)
+    d_mid = np.sqrt(o0 * o0 + o1 * o1 + o2 * o2) + np.minimum(np.maximum(np.maximum(l0, l1), l2), 0.0)
     d_box = d_mid - half - r[caps]
+    if skip is not None:
+        d_box[skip] = np.inf
     near = np.nonzero(d_box < cutoff)
     if len(near[0]):
         q = near[1]
@@ -454,7 +469,8 @@ def _coarse(cm: CollisionModel, q, contact, stride: int, cutoff: float):
     """The coarse pass over windows of ``stride`` samples: (q (K, 6), contact (K,), K, stride m,
     windows W, first samples k0 (W,), move (W, C) bound of any body point's displacement within
     each window, and the pair distances ds, db at k0 as :func:`_lower_bounds`, exact up to
-    ``cutoff`` plus the largest move)."""
+    ``cutoff`` plus the largest move; ``inf`` for a head–mold pair in a window with every sample
+    on the mold, where it is not checked)."""
     q = np.atleast_2d(np.asarray(q, float))
     K = len(q)
     contact = np.zeros(K, bool) if contact is None else np.asarray(contact, bool)
@@ -463,7 +479,10 @@ def _coarse(cm: CollisionModel, q, contact, stride: int, cutoff: float):
     k0 = np.arange(W) * m
     pad = np.concatenate((q, np.repeat(q[-1:], W * m - K, axis=0)))
     move = np.abs(pad.reshape(W, m, 6) - q[k0][:, None, :]).max(axis=1) @ cm.rho.T  # (W, C)
-    ds, db = _lower_bounds(cm, *_segments(cm, q[k0]), cutoff + float(move.max(initial=0.0)))
+    on_mold = (
+        cm.contact_pairs[None, :] & contact[np.minimum(np.arange(W * m), K - 1)].reshape(W, m).all(axis=1)[:, None]
+    )
+    ds, db = _lower_bounds(cm, *_segments(cm, q[k0]), cutoff + float(move.max(initial=0.0)), on_mold)
     return q, contact, K, m, W, k0, move, ds, db
 
 
@@ -486,13 +505,10 @@ def check_samples(
     import coal
 
     q, contact, K, m, W, k0, move, ds, db = _coarse(cm, q, contact, stride, cm.margin + REPORT_RANGE)
-    cm_ = contact[np.minimum(np.arange(W * m), K - 1)].reshape(W, m)
     thr = cm.margin
     sp, bp = cm.self_pairs, cm.box_pairs
     near_self = ds - move[:, sp[:, 0]] - move[:, sp[:, 1]] < thr
     near_box = np.asarray(db - move[:, bp[:, 0]] < thr)
-    # a head–mold pair counts only in windows with a sample off the mold
-    near_box[:, cm.contact_pairs] &= ~np.asarray(cm_.all(axis=1))[:, None]
     windows = np.flatnonzero(near_self.any(axis=1) | near_box.any(axis=1))
     # closest pair of the coarse pass (for the report when nothing is near)
     db_off = np.where(cm.contact_pairs[None, :] & contact[k0][:, None], np.inf, db)
@@ -502,8 +518,7 @@ def check_samples(
         idx = (windows[:, None] * m + np.arange(m)[None, :]).ravel()
         idx = idx[idx < K]
         F0, F1 = _segments(cm, q[idx])
-        fs, fb = _lower_bounds(cm, F0, F1, cm.margin + REPORT_RANGE)
-        fb = np.where(cm.contact_pairs[None, :] & contact[idx][:, None], np.inf, fb)
+        fs, fb = _lower_bounds(cm, F0, F1, cm.margin + REPORT_RANGE, cm.contact_pairs[None, :] & contact[idx][:, None])
         best = min(best, _closest(fs, fb, idx))
         cand_s = np.argwhere(fs < thr)
         cand_b = np.argwhere(fb < thr)
@@ -553,8 +568,7 @@ def sample_distances(
     if len(near):
         idx = (near[:, None] * m + np.arange(m)[None, :]).ravel()
         idx = idx[idx < K]
-        fs, fb = _lower_bounds(cm, *_segments(cm, q[idx]), cutoff)
-        fb = np.where(cm.contact_pairs[None, :] & contact[idx][:, None], np.inf, fb)
+        fs, fb = _lower_bounds(cm, *_segments(cm, q[idx]), cutoff, cm.contact_pairs[None, :] & contact[idx][:, None])
         f = np.concatenate((fs, fb), axis=1)
         jf = np.argmin(f, axis=1)
         d[idx], j[idx] = f[np.arange(len(idx)), jf], jf
