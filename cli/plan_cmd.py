@@ -425,6 +425,113 @@ def _widest_rows(table) -> list[int]:
     return sorted(keep)
 
 
+def _print_table(console, make, outcomes: list[dict]) -> None:
+    """``console.print(make(outcomes))``: the same text in a fraction of the time for a long
+    table on a console without styles (a pipe or file). rich measures and lays out each of the
+    thousands of cells on its own (~1 ms a row).
+
+    The column widths are those rich gives the rows holding each column's widest cell (they set
+    the whole table's widths). With those widths fixed, a row whose cells all fit on one line is
+    padded here — after checking that this gives exactly rich's line for each of those rows and
+    for one rendered alone; a row with a wrapped cell is rendered by rich alone at those widths.
+    Whenever a check fails rich prints the whole table (at the fixed widths: no second
+    measuring pass)."""
+    from rich.cells import cell_len
+    from rich.text import Text
+
+    full = make(outcomes)
+    if console.color_system is not None or len(outcomes) < 50:
+        console.print(full)
+        return
+    rows = _widest_rows(full)
+    sample = make([outcomes[i] for i in rows])
+    ncol = len(sample.columns)
+    pads = []
+    for j in range(ncol):  # as rich.table.Table._get_cells: (left, right) padding of column j
+        left, right = sample.padding[3], sample.padding[1]
+        if sample.collapse_padding and j > 0:
+            left = max(0, left - right)
+        if not sample.pad_edge:
+            left = 0 if j == 0 else left
+            right = 0 if j == ncol - 1 else right
+        pads.append((left, right))
+    try:
+        widths = sample._calculate_column_widths(
+            console, console.options.update_width(console.width - sample._extra_width)
+        )
+    except Exception:  # rich's layout API changed: let rich lay it out
+        console.print(full)
+        return
+    room = console.width - sample._extra_width
+    if sum(widths) > room or any(w - p[0] - p[1] < 1 for w, p in zip(widths, pads)):
+        console.print(full)  # over-wide: rich crops and squeezes it as it renders
+        return
+
+    def fixed(table, header: bool = True):
+        for j, col in enumerate(table.columns):
+            col.width = widths[j] - pads[j][0] - pads[j][1]
+        table.show_header = header
+        return table
+
+    def render(table) -> list[str]:
+        with console.capture() as cap:
+            console.print(table)
+        return cap.get().split("\n")[:-1]
+
+    edge = " " if sample.show_edge else ""
+
+    def line_of(cells: list) -> str | None:
+        out = []
+        for j, (cell, col) in enumerate(zip(cells, sample.columns)):
+            text = cell.plain if isinstance(cell, Text) else cell
+            if not isinstance(text, str) or "\n" in text or "[" in text:
+                return None
+            left, right = pads[j]
+            room = widths[j] - left - right - cell_len(text)
+            if room < 0:
+                return None
+            if col.justify == "right":
+                text = " " * room + text
+            elif col.justify == "center":
+                text = " " * (room // 2) + text + " " * (room - room // 2)
+            else:
+                text = text + " " * room
+            out.append(" " * left + text + " " * right)
+        return edge + " ".join(out) + edge
+
+    def cells_of(table, i: int) -> list:
+        return [c._cells[i] for c in table.columns]
+
+    lines = render(fixed(make([])))  # top edge, header, rule, bottom edge
+    rule = next((i for i, line in enumerate(lines) if "─" in line), -1)
+    head, foot = lines[: rule + 1], lines[rule + 1 :]
+
+    def alone(o: dict) -> list[str] | None:
+        """The lines of one row as rich renders it at the fixed widths."""
+        got = render(fixed(make([o]), header=False))
+        n = len(got) - len(foot)
+        return got[1:n] if rule >= 1 and n >= 2 and got[0] == lines[0] and got[n:] == foot else None
+
+    checked = [(line_of(cells_of(sample, k)), alone(outcomes[i])) for k, i in enumerate(rows)]
+    ok = rule >= 1 and all(a is not None and (lo is None or a == [lo]) for lo, a in checked)
+    ok = ok and any(lo is not None for lo, _ in checked)
+    if not ok:
+        console.print(fixed(full))
+        return
+    body: list[str] = []
+    for i, o in enumerate(outcomes):
+        line = line_of(cells_of(full, i))
+        if line is not None:
+            body.append(line)
+            continue
+        rendered = alone(o)
+        if rendered is None:
+            console.print(fixed(full))
+            return
+        body += rendered
+    console.out("\n".join(head + body + foot), highlight=False)
+
+
 def _course_line(o: dict):
     from rich.text import Text
 
@@ -478,7 +585,7 @@ def print_report(
         return Measurement.get(console, unbounded, table).maximum <= console.width
 
     if fits(_wide_table, 12):
-        console.print(_wide_table(outcomes))
+        _print_table(console, _wide_table, outcomes)
     elif fits(_compact_table, 10):
         console.print(
             Text(
@@ -487,7 +594,7 @@ def print_report(
                 style="dim",
             )
         )
-        console.print(_compact_table(outcomes))
+        _print_table(console, _compact_table, outcomes)
     else:  # very narrow: one paragraph per course
         for o in outcomes:
             console.print(_course_line(o))

@@ -38,12 +38,21 @@ class Frame(msgspec.Struct, forbid_unknown_fields=True):
     """Roll, pitch, yaw about the fixed x, y, z axes, degrees."""
 
     def matrix(self) -> np.ndarray:
-        """4×4 homogeneous transform."""
-        import numpy as np
+        """4×4 homogeneous transform (a new array; computed once per distinct frame)."""
+        key = (tuple(self.xyz), tuple(self.rpy_deg))
+        T = _FRAME_MATRICES.get(key)
+        if T is None:
+            import numpy as np
 
-        from .transforms import transform  # scipy: loaded when a frame is first needed
+            from .transforms import transform  # scipy: loaded when a frame is first needed
 
-        return transform(self.xyz, np.radians(self.rpy_deg))
+            T = _FRAME_MATRICES[key] = transform(self.xyz, np.radians(self.rpy_deg))
+        return T.copy()
+
+
+#: Frame.matrix of each distinct (xyz, rpy_deg): scipy's rotation costs ~0.5 ms a call, and the
+#: planner asks for the cell's frames per course.
+_FRAME_MATRICES: dict[tuple, np.ndarray] = {}
 
 
 class RobotConfig(msgspec.Struct, forbid_unknown_fields=True):

@@ -37,6 +37,7 @@ sample only in windows that could be close. coal computes the exact signed dista
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import cached_property
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -121,7 +122,8 @@ class CollisionModel:
         contact_pairs: (Q,) bool: the pair is skipped on ``contact`` samples (head vs mold).
         margin: a pair closer than this (m) is a collision (0: touching).
         geometry: the same bodies as a ``pinocchio.GeometryModel`` (coal shapes; boxes on the
-            universe joint), with the checked pairs as its collision pairs.
+            universe joint), with the checked pairs as its collision pairs; built when first
+            asked for (only a check with a candidate below the margin needs coal).
         rho: (C, 6) bound on the distance of any point of capsule c from joint j's axis (m):
             a joint step Δq_j moves it at most ρ_cj |Δq_j|.
     """
@@ -133,8 +135,31 @@ class CollisionModel:
     box_pairs: np.ndarray
     contact_pairs: np.ndarray
     margin: float
-    geometry: Any = field(repr=False)
     rho: np.ndarray = field(repr=False)
+
+    @cached_property
+    def geometry(self) -> Any:
+        import coal
+        import pinocchio as pin
+
+        gm = pin.GeometryModel()
+        for cap in self.capsules:
+            gm.addGeometryObject(
+                pin.GeometryObject(
+                    cap.name,
+                    cap.joint,
+                    _capsule_placement(cap),
+                    coal.Capsule(cap.radius, float(np.linalg.norm(cap.p1 - cap.p0))),
+                )
+            )
+        for b in self.boxes:
+            gm.addGeometryObject(pin.GeometryObject(b.name, 0, pin.SE3(b.R, b.c), coal.Box(*(2.0 * b.h))))
+        C = len(self.capsules)
+        for a, b in self.self_pairs:
+            gm.addCollisionPair(pin.CollisionPair(int(a), int(b)))
+        for a, b in self.box_pairs:
+            gm.addCollisionPair(pin.CollisionPair(int(a), C + int(b)))
+        return gm
 
     @property
     def box_c(self) -> np.ndarray:
@@ -223,9 +248,6 @@ def build_collision_model(
     """The collision model of the arm (:data:`ARM_CAPSULES`), a head capsule ``(p0, p1, radius)``
     in ``tool0`` and fixed ``boxes`` (base frame). Pairs of the head with ``contact_boxes`` are
     skipped on contact samples; ``skip`` (body, box) pairs are not checked at all."""
-    import coal
-    import pinocchio as pin
-
     caps = [Capsule(n, j, np.asarray(a, float), np.asarray(b, float), float(r)) for n, j, a, b, r in ARM_CAPSULES]
     f2t = robot.flange_to_tool0
     hp0, hp1, hr = head
@@ -254,23 +276,7 @@ def build_collision_model(
         reach = max(np.linalg.norm(cap.p0), np.linalg.norm(cap.p1)) + cap.radius
         for j in range(1, cap.joint + 1):
             rho[c, j - 1] = reach + float(np.sum(step[j : cap.joint]))
-    gm = pin.GeometryModel()
-    for cap in caps:
-        gm.addGeometryObject(
-            pin.GeometryObject(
-                cap.name,
-                cap.joint,
-                _capsule_placement(cap),
-                coal.Capsule(cap.radius, float(np.linalg.norm(cap.p1 - cap.p0))),
-            )
-        )
-    for b in boxes:
-        gm.addGeometryObject(pin.GeometryObject(b.name, 0, pin.SE3(b.R, b.c), coal.Box(*(2.0 * b.h))))
-    for a, b in self_pairs:
-        gm.addCollisionPair(pin.CollisionPair(int(a), int(b)))
-    for a, b in box_pairs:
-        gm.addCollisionPair(pin.CollisionPair(int(a), C + int(b)))
-    return CollisionModel(robot, tuple(caps), tuple(boxes), self_pairs, box_pairs, contact, float(margin), gm, rho)
+    return CollisionModel(robot, tuple(caps), tuple(boxes), self_pairs, box_pairs, contact, float(margin), rho)
 
 
 def _capsule_placement(cap: Capsule):
