@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Literal
+
 import argparse
 import sys
 import time
@@ -122,7 +124,7 @@ def print_check(console, rep, *, source: str, show_all: bool, shorten) -> None:
     rows = [c for c in rep.courses if show_all or c.defects or c.reach not in ("ok", "not checked")]
     if rows:
         table = Table(box=box.SIMPLE_HEAD, header_style="bold", pad_edge=False)
-        for col, just in (
+        columns: tuple[tuple[str, Literal["left", "right"]], ...] = (
             ("Course", "left"),
             ("Pts", "right"),
             ("Length\nmm", "right"),
@@ -130,7 +132,8 @@ def print_check(console, rep, *, source: str, show_all: bool, shorten) -> None:
             ("Fit dev\nmm", "right"),
             ("Reach", "left"),
             ("Findings", "left"),
-        ):
+        )
+        for col, just in columns:
             table.add_column(col, justify=just, no_wrap=col != "Findings" and col != "Reach")
         for c in rows:
             names = ", ".join(dict.fromkeys(x.kind.value for x in c.defects)) or "—"
@@ -231,7 +234,7 @@ def run(args: argparse.Namespace) -> int:
     if args.plot:
         from layla_planner.coverage import plot_gaps
 
-        designs = {}
+        designs: dict[int, list] = {}
         for c in rep.courses:
             pts = c.repaired.points if c.repaired is not None else index.read(c.layer, c.course).points
             designs.setdefault(c.layer, []).append(pts)

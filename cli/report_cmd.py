@@ -6,6 +6,7 @@ the planner and matplotlib are imported in :func:`run`. The analysis is
 """
 
 from __future__ import annotations
+from typing import Any
 
 import argparse
 import json
@@ -165,7 +166,7 @@ def run(args) -> int:
     runs = [Path(r) for r in args.runs]
     if not runs and not args.reference:
         raise CommandError("nothing to report: give RUN_DIR(s) or --reference")
-    plots = None
+    plots: Any = None
     if not args.no_plots:
         try:
             from layla_tools import report_plots as plots
@@ -215,8 +216,8 @@ def run(args) -> int:
             )
         records = sel
 
-    cells: dict[str, object] = {}
-    robots: dict[str, object] = {}
+    cells: dict[str, Any] = {}
+    robots: dict[str, Any] = {}
     reports, failed = [], []
     for f in records:
         cell_file = Path(args.cell) if args.cell else find_cell_file(f)

@@ -25,7 +25,7 @@ from concurrent.futures import ProcessPoolExecutor
 from functools import partial
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Awaitable, Callable
+from typing import Any, Awaitable, Callable
 
 import numpy as np
 
@@ -416,7 +416,7 @@ class Executor:
                 _, repair = await self.db("load_plan_options", job.id)
             except Exception:  # the record is written anyway; the report then infers it
                 repair = bool(r.traj.info.repairs)
-            job_args = dict(
+            job_args: dict[str, Any] = dict(
                 repair=bool(repair),
                 written=r.csv_rows,
                 job_id=job.id,

@@ -18,7 +18,7 @@ from typing import Callable
 import numpy as np
 
 from .records import TickRecorder
-from layla_kuka.rsi import RsiParseError, parse_rob
+from layla_kuka.rsi import RobPacket, RsiParseError, parse_rob
 from .stream import CommandStream
 
 log = logging.getLogger("layla.rsi")
@@ -74,7 +74,7 @@ class RsiEndpoint(asyncio.DatagramProtocol):
         #: the robot's Delay in its last packet: how many cycles in a row it has held
         self.last_delay = 0
         self.max_delay = 0
-        self.first_packet = None
+        self.first_packet: RobPacket | None = None
         self.lat_window = np.zeros(2048, np.int64)  # ring of recent latencies, ns
         self.lat_i = 0
 

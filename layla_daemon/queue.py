@@ -31,6 +31,7 @@ lock, so the daemon may call it from a worker thread (``asyncio.to_thread``) —
 
 from __future__ import annotations
 
+import builtins
 import sqlite3
 import threading
 import time
@@ -497,12 +498,12 @@ class CourseQueue:
 
     def counts(self) -> dict[str, int]:
         """Number of jobs in every state (zeros included)."""
-        out = dict.fromkeys(STATES, 0)
+        out: dict[str, int] = dict.fromkeys(STATES, 0)
         for state, n in self._read("SELECT state, COUNT(*) FROM jobs GROUP BY state"):
             out[state] = n
         return out
 
-    def history(self, job_id: int) -> list[Transition]:
+    def history(self, job_id: int) -> builtins.list[Transition]:
         """Every transition of a job, oldest first."""
         rows = self._read(
             "SELECT job_id, at, from_state, to_state, reason FROM transitions WHERE job_id = ? ORDER BY rowid",
@@ -610,7 +611,7 @@ class CourseQueue:
             raise JobNotFound(f"no job {job_id} in the course queue {self.path}")
         return box_from_bytes(rows[0][0], cell)
 
-    def window(self, pending: int = 12, final: int = 6) -> list[Job]:
+    def window(self, pending: int = 12, final: int = 6) -> builtins.list[Job]:
         """The first ``pending`` unfinished jobs by position and the ``final`` last finished ones
         (what status shows), without reading the whole table."""
         marks = ", ".join("?" * len(FINAL_STATES))
@@ -625,7 +626,7 @@ class CourseQueue:
         )
         return [_job(r) for r in act] + [_job(r) for r in reversed(done)]
 
-    def cancel(self, ids: int | Iterable[int] | str, reason: str = "cancelled by operator") -> list[int]:
+    def cancel(self, ids: int | Iterable[int] | str, reason: str = "cancelled by operator") -> builtins.list[int]:
         """Cancel jobs that have not started: ``ids`` (all or none; an id that is executing or
         finished raises :class:`QueueError`) or ``'all queued'`` (every queued, planning and
         ready job). Returns the cancelled ids."""
@@ -678,7 +679,7 @@ class CourseQueue:
                         out.cancelled.append(i)
         return out
 
-    def ids_in(self, states: str | Iterable[str]) -> list[int]:
+    def ids_in(self, states: str | Iterable[str]) -> builtins.list[int]:
         """Ids of the jobs in ``states``, in execution order."""
         st = [states] if isinstance(states, str) else list(states)
         marks = ", ".join("?" * len(st))
@@ -702,7 +703,7 @@ class CourseQueue:
                 (float(s), reason, time.time(), job_id, INTERRUPTED),
             )
 
-    def recover_after_restart(self) -> list[Job]:
+    def recover_after_restart(self) -> builtins.list[Job]:
         """Call once when the daemon starts, before executing anything.
 
         A job found ``executing`` is marked ``interrupted`` (reason :data:`RESTART_REASON`): it

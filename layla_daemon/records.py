@@ -105,6 +105,17 @@ def append_record_rows(csv_path: Path, rows: dict[str, np.ndarray], t0_ipoc: int
 class TickRecorder:
     """Growable columns of per-tick data, filled by the reply path."""
 
+    ipoc: np.ndarray
+    phase: np.ndarray
+    seg: np.ndarray
+    idx: np.ndarray
+    act: np.ndarray
+    cmd: np.ndarray
+    lat: np.ndarray
+    s: np.ndarray
+    delay: np.ndarray
+    laser: np.ndarray
+
     def __init__(self, capacity: int = 1 << 14):
         self.n = 0
         self._alloc(capacity)

@@ -707,11 +707,11 @@ def render(
 
     elements = []
     for section, els in (("robot sends", eth.send), ("LayLa replies", eth.receive)):
-        for e in els:
-            where = "INTERNAL" if e.internal else f"channel {e.indx}"
-            hold = "" if e.holdon is None else f", HOLDON {int(e.holdon)}"
-            elements.append(f"  {section:<14} {e.tag:<16} {e.type:<7} {where}{hold}")
-    diagram = [
+        for el in els:
+            where = "INTERNAL" if el.internal else f"channel {el.indx}"
+            hold = "" if el.holdon is None else f", HOLDON {int(el.holdon)}"
+            elements.append(f"  {section:<14} {el.tag:<16} {el.type:<7} {where}{hold}")
+    wiring = [
         f"  ETHERNET  ConfigFile {ethernet_file}, Timeout {cell.rsi.timeout_packets}, Flag {opt.flag}, "
         f"Precision {opt.precision}",
         "  AXISCORR  CorrA1..CorrA6 <- ETHERNET Out1..Out6, limits below",
@@ -719,11 +719,11 @@ def render(
         f"  STOP      In1 <- ETHERNET Out{stop_el.indx}, Mode ExitMoveCorr",
     ]
     if laser_el is not None:
-        diagram.append(f"  MAP2ANOUT In1 <- ETHERNET Out{laser_el.indx}, Index {opt.laser_anout}")
+        wiring.append(f"  MAP2ANOUT In1 <- ETHERNET Out{laser_el.indx}, Index {opt.laser_anout}")
     else:
-        diagram.append("  (no MAP2ANOUT: exported with the laser disabled; the daemon's <Laser> is ignored)")
+        wiring.append("  (no MAP2ANOUT: exported with the laser disabled; the daemon's <Laser> is ignored)")
     for k, (n, index) in enumerate(opt.digital_inputs):
-        diagram.append(f"  DIGIN     Index {index}, Bit -> ETHERNET In{k + 1} ({n})")
+        wiring.append(f"  DIGIN     Index {index}, Bit -> ETHERNET In{k + 1} ({n})")
     window = "\n".join(
         f"  {a}: {_num(lo):>9} .. {_num(hi):<9}  (limits {_num(lo + h)} .. {_num(hi + h)}, home {_num(h)})"
         for a, lo, hi, h in zip(AXES, lower, upper, cell.robot.home_deg)
@@ -734,7 +734,7 @@ def render(
         dict(
             values,
             elements="\n".join(elements),
-            diagram="\n".join(diagram),
+            diagram="\n".join(wiring),
             window=window,
             src_pad=" " * (width - len(opt.name) - 4),
             context_pad=" " * (width - len(context_file)),

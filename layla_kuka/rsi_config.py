@@ -176,7 +176,8 @@ class EthernetConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_f
         if not _NAME.match(self.sentype):
             out.append(f"SENTYPE {self.sentype!r} is not a valid XML name")
         for section, elements in (("SEND", self.send), ("RECEIVE", self.receive)):
-            tags, channels = set(), {}
+            tags: set[str] = set()
+            channels: dict[int, str] = {}
             for e in elements:
                 where = f"{section} element {e.tag!r}"
                 if e.type not in TYPES:
@@ -491,9 +492,9 @@ def parse_context(source: str | Path | bytes) -> RsiContext:
                 if src == eth_id:
                     kw.setdefault("anout", {})[out_idx] = num(params, "Index", int, 1)
     for in_idx, src, out_idx in eth_inputs:
-        o = by_id.get(src)
-        if o is not None and o[0] == "DIGIN":
-            kw.setdefault("digin", {})[in_idx] = num(o[2], "Index", int, 1)
+        obj = by_id.get(src)
+        if obj is not None and obj[0] == "DIGIN":
+            kw.setdefault("digin", {})[in_idx] = num(obj[2], "Index", int, 1)
     try:
         return RsiContext(**kw)
     except (TypeError, ValueError) as e:  # pragma: no cover - defensive
@@ -529,10 +530,10 @@ def check_consistency(eth: EthernetConfig, ctx: RsiContext, ethernet_file: str |
     else:
         if ctx.axiscorr_lower is None:
             out.append("the context has no AXISCORR object: the AK corrections move nothing")
-        for a, e, wired in zip(AXES, ak, ctx.axiscorr_inputs):
-            if wired != e.indx:
+        for a, el, wired in zip(AXES, ak, ctx.axiscorr_inputs):
+            if wired != el.indx:
                 out.append(
-                    f"AK.{a} arrives on ETHERNET output {e.indx} but AXISCORR Corr{a} is wired to "
+                    f"AK.{a} arrives on ETHERNET output {el.indx} but AXISCORR Corr{a} is wired to "
                     f"{'nothing' if wired is None else f'output {wired}'}"
                 )
     stop = eth.receive_element(STOP_TAG)
@@ -596,19 +597,19 @@ def check_reply(datagram: bytes | str, cfg: EthernetConfig) -> list[str]:
     if typ != cfg.sentype:
         out.append(f'Type="{typ}", but the configuration expects SENTYPE "{cfg.sentype}"')
     declared: dict[str, set[str]] = {}
-    for e in cfg.receive:
-        declared.setdefault(e.element, set())
-        if e.attribute:
-            declared[e.element].add(e.attribute)
-        el = root.find(e.element)
+    for r in cfg.receive:
+        declared.setdefault(r.element, set())
+        if r.attribute:
+            declared[r.element].add(r.attribute)
+        el = root.find(r.element)
         if el is None:
-            out.append(f"<{e.element}> is missing (RECEIVE element {e.tag})")
+            out.append(f"<{r.element}> is missing (RECEIVE element {r.tag})")
             continue
-        raw = el.get(e.attribute) if e.attribute else (el.text or "")
+        raw = el.get(r.attribute) if r.attribute else (el.text or "")
         if raw is None:
-            out.append(f"<{e.element}> lacks attribute {e.attribute} (RECEIVE element {e.tag})")
-        elif not _number_ok(e.type, raw):
-            out.append(f"{e.tag}={raw!r} is not a {e.type}")
+            out.append(f"<{r.element}> lacks attribute {r.attribute} (RECEIVE element {r.tag})")
+        elif not _number_ok(r.type, raw):
+            out.append(f"{r.tag}={raw!r} is not a {r.type}")
     for el in root:
         if el.tag == "IPOC":
             continue

@@ -13,6 +13,7 @@ import os
 import tomllib
 from importlib import resources
 from pathlib import Path
+from collections.abc import Mapping
 from typing import TYPE_CHECKING, NamedTuple
 
 import msgspec
@@ -420,7 +421,7 @@ class CellSource(NamedTuple):
 def find_cell_file(
     explicit: str | Path | None = None,
     *,
-    env: dict | None = None,
+    env: Mapping[str, str] | None = None,
     cwd: Path | None = None,
     system: Path = SYSTEM_CELL_FILE,
 ) -> CellSource:
@@ -462,7 +463,9 @@ def field_docs(cls: type) -> dict[str, str]:
     import textwrap
 
     tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
-    body = tree.body[0].body
+    node = tree.body[0]
+    assert isinstance(node, ast.ClassDef)
+    body = node.body
     out: dict[str, str] = {}
     for stmt, nxt in zip(body, body[1:]):
         if (

@@ -160,7 +160,7 @@ def _taylor_extension(
     w3 = 1.0 - _smoothstep7(3.0 * x)
     g2 = np.ones_like(delta)
     if kappa_keep is not None:
-        sp = np.linalg.norm(d[1])
+        sp = float(np.linalg.norm(d[1]))
         kappa = np.linalg.norm(cross(d[1], d[2])) / max(sp, 1e-12) ** 3
         if kappa > kappa_keep:
             g2 = 1.0 - (1.0 - kappa_keep / kappa) * _smoothstep7(x)

@@ -300,7 +300,7 @@ def _derive_opw(robot: RobotModel) -> OpwParameters:
     th4 = float(np.arctan2(-w5c[0], w5c[1]))
     s5 = 1.0
     if abs(th4) > np.pi / 2:
-        th4 = float(wrap_angle(th4 + np.pi))
+        th4 = float(wrap_angle(np.asarray(th4 + np.pi)))
         s5 = -1.0
     R4 = Rc @ _rot_z(th4)
     # axis 6 = ±R4·Ry(θ5)·z

@@ -18,6 +18,7 @@ import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
+from typing import Any
 
 from . import bus
 from .notify import Notifier
@@ -43,7 +44,7 @@ class PlannerService:
         self._mesh_lock = threading.Lock()
         self.planned = 0
         self.failed = 0
-        self._session = None
+        self._session: Any = None  # the zenoh session while serving
         self.notifier = Notifier()
 
     def handle(self, payload: bytes) -> bytes:

@@ -110,7 +110,7 @@ class Cell:
         self.cell = load_cell(self.cell_file)
         self.keys = bus.Keys(self.name)
         self.procs: dict[str, subprocess.Popen] = {}
-        self.emulator: Emulator | None = None
+        self.emulator: Emulator | EmulatorProcess | None = None
         self.session = bus.open_session(self.cell.zenoh, cell=self.name, role="client")
         self._token: str | None = None
 
@@ -184,8 +184,9 @@ class Cell:
         cycle = self.cell.rsi.cycle_ms
         args = (["--cycle", str(cycle)] if cycle != 4 else []) + (["--log", str(csv)] if log else [])
         p = spawn(self.procs, self.work, "emulator", emulator_argv(self.port, args + list(extra or [])))
-        self.emulator = EmulatorProcess(p, csv, self.work / "emulator.log")
-        return self.emulator
+        proc = EmulatorProcess(p, csv, self.work / "emulator.log")
+        self.emulator = proc
+        return proc
 
     def start_all(self, extra: list[str] | None = None, log: bool = False) -> EmulatorProcess:
         """Planner, daemon, then the robot (:meth:`start_emulator_process` with ``extra`` and

@@ -343,7 +343,7 @@ class Controller:
             self.delay = 0
         count = self.delay if cfg.timeout_mode == "consecutive" else c.late_cycles
         held = False
-        rx = None
+        rx: tuple[float, ...] | None = None
         q_act = self.q_act
         stop: StopReason | None = None
         if self.faults.estop(t):
@@ -366,6 +366,7 @@ class Controller:
                 message=f"RSI timeout: {count} {what} cycles without an on-time reply (Timeout {cfg.timeout})",
             )
         else:
+            target: tuple[float, ...]
             if reply is not None:
                 target = reply.ak
                 st = self.start

@@ -231,7 +231,7 @@ class Emulator:
         self._csv_thread: threading.Thread | None = None
         self._row: LogRow | None = None  # the latest tick's row, final once the next tick is taken
         self._after_tick: list[tuple[bytes, tuple, int]] = []  # drained before the tick, received after its deadline
-        self._judge_ns = 0  # replies received (kernel time) before this are on time for the pending tick
+        self._judge_ns: float = 0  # replies received (kernel time) before this are on time for the pending tick
         self._rt_off = 0  # CLOCK_REALTIME − perf_counter, ns (the kernel timestamps are realtime)
         self._sent_ns: dict[int, int] = {}  # IPOC → send time (the last few)
         self._tx_cause: dict[int, str] = {}  # IPOC → 'host' / 'fault' when that packet did not go out right
@@ -254,7 +254,8 @@ class Emulator:
         cfg = self.config
         self._ctrl = Controller(cfg, self._robot)
         info = socket.getaddrinfo(cfg.sensor_host, cfg.sensor_port, socket.AF_INET, socket.SOCK_DGRAM)
-        self.sensor_address = info[0][4][:2]
+        host, port = info[0][4][:2]
+        self.sensor_address = (str(host), int(port))
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
             sock.bind((cfg.bind_host, cfg.bind_port))
