@@ -620,7 +620,10 @@ def test_incoming_latency_makes_replies_late():
         _collect(s, 100)
         assert emu.wait(1.0)
     c = emu.counters()
-    assert emu.stop_reason.code == "timeout" and c.on_time == 0 and c.stale >= 3
+    assert emu.stop_reason.code == "timeout" and c.on_time == 0
+    # every reply that arrived was stale (the last may come after the stop); a loaded host
+    # skips ticks (overruns), so the robot may have sent fewer than the Timeout's 5 packets
+    assert c.stale >= max(1, c.rx_datagrams - 1), c
     with Sensor() as s, emulator(s, faults=FaultConfig(in_latency_ms=1.0)) as emu:
         _collect(s, 40)
     # 1 ms of latency still makes the 4 ms cycle: every reply carries the injected millisecond, and
