@@ -35,6 +35,10 @@ RETRY_FACTOR = 0.98
 MAX_ATTEMPTS = 5
 #: The lift is built this much higher than ``process.lift_height`` (which is then checked).
 LIFT_MARGIN = 1.05
+#: Samples per window of the collision check's coarse pass (every sample is still checked): at
+#: laydown speed 8 (32 ms) bounds the bodies' motion tightly enough that few windows need a
+#: sample-by-sample look; 16 left twice the work (measured on complexPath courses).
+COLLISION_STRIDE = 8
 
 
 @dataclass(frozen=True)
@@ -300,7 +304,7 @@ def _check_collision(
 
     if collision is None:
         collision = cell_collision_model(cell, MoldBox.from_points(course.points, cell), robot)
-    rep = check_samples(collision, q, contact_mask(phase, s, cell.process.extension_length))
+    rep = check_samples(collision, q, contact_mask(phase, s, cell.process.extension_length), stride=COLLISION_STRIDE)
     if not rep.ok:
         raise PlanningError(
             name, f"collision: {rep.pair[0]} with {rep.pair[1]}", rep.index, float(s[rep.index]), rep.describe(t, s)
