@@ -61,12 +61,22 @@ def _closest_on_segments(
     """Closest point of the candidate segments to each point p (n, d): ``a``, ``ab``, ``L2`` the
     candidates' starts, vectors and squared lengths, (n, c, d), (n, c, d), (n, c) (or views
     broadcasting to them), ``seg`` (n, c) their indices."""
-    t = np.clip(np.einsum("nck,nck->nc", p[:, None, :] - a, ab) / L2, 0.0, 1.0)
-    f = a + t[..., None] * ab
-    d = np.linalg.norm(p[:, None, :] - f, axis=2)
-    k = np.argmin(d, axis=1)
+    # coordinate by coordinate (d is 2 or 3): NumPy reductions over so short an axis are slow
+    dims = range(p.shape[1])
+    pa = [p[:, None, i] - a[..., i] for i in dims]
+    dot = pa[0] * ab[..., 0]
+    for i in dims[1:]:
+        dot = dot + pa[i] * ab[..., i]
+    t = np.clip(dot / L2, 0.0, 1.0)
+    d2 = (pa[0] - t * ab[..., 0]) ** 2
+    for i in dims[1:]:
+        d2 = d2 + (pa[i] - t * ab[..., i]) ** 2
+    k = np.argmin(d2, axis=1)
     r = np.arange(len(p))
-    return d[r, k], f[r, k], seg[r, k], t[r, k]
+    tk = t[r, k]
+    f = a[r, k] if a.shape[0] == len(p) else a[0, k]
+    fab = ab[r, k] if ab.shape[0] == len(p) else ab[0, k]
+    return np.sqrt(d2[r, k]), f + tk[:, None] * fab, seg[r, k], tk
 
 
 def polyline_closest(p: np.ndarray, poly: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
