@@ -2,9 +2,11 @@
 
     .venv/bin/python benchmarks/collision.py [--laminate demo] [--repeat 20]
 
-Plans every course of the laminate (reference cell, its mold box), then times
+Plans every course of the laminate (reference cell, its mold box; a curved mold's surface as
+its body, as ``plan_laminate`` builds it), then times
 :func:`layla_planner.collision.check_samples` on each course's samples (approach, deposit,
-retract): median and worst per course over the repeats, against the 5 ms target; also the model
+retract): median and worst per course over the repeats (wall time, and the process's CPU time,
+which other processes on a loaded machine inflate less), against the 5 ms target; also the model
 build time and, for scale, the same check done naively (pinocchio's computeDistances sample by
 sample) on one course.
 """
@@ -24,6 +26,7 @@ from layla_planner.collision import cell_collision_model, check_samples, contact
 from layla_planner.laminate import index_laminate  # noqa: E402
 from layla_planner.placement import MoldBox, Placement, course_as_laid, resolve_stacking  # noqa: E402
 from layla_planner.planner import plan_course  # noqa: E402
+from layla_planner.surface import laminate_mold, mold_body  # noqa: E402
 
 DATA = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "layla_planner", "data", "laminates")
 
@@ -38,36 +41,42 @@ def main() -> int:
     robot = cell.robot_model()
     idx = index_laminate(os.path.join(DATA, f"{args.laminate}.txt"))
     box = MoldBox.from_index(idx, cell, Placement())
+    mold = laminate_mold(idx, cell, mesh=cell.mold.mesh)
     t0 = time.perf_counter()
-    cm = cell_collision_model(cell, box, robot)
+    cm = cell_collision_model(cell, box, robot, surface=mold_body(mold))
     print(
         f"collision model: {len(cm.capsules)} moving bodies, {len(cm.boxes)} fixed, "
-        f"{len(cm.self_pairs)} self pairs + {len(cm.box_pairs)} body–box pairs; built in "
+        f"{len(cm.self_pairs)} self pairs + {len(cm.box_pairs)} body–box pairs"
+        f"{f' + {len(cm.surf_caps)} body–mold surface' if cm.surface is not None else ''}; built in "
         f"{(time.perf_counter() - t0) * 1e3:.1f} ms"
     )
     stacking = resolve_stacking(idx, cell)
-    worst_all = []
+    worst_all, cpu_all = [], []
     for e in idx.entries[: args.max_courses]:
         traj = plan_course(
-            course_as_laid(idx, e.layer, e.course, cell, stacking=stacking), cell, robot, collision=cm
+            course_as_laid(idx, e.layer, e.course, cell, stacking=stacking), cell, robot, collision=cm, mold=mold
         ).trajectory
         q = traj.q_array()
         contact = contact_mask(traj.phase_array(), traj.s_array(), cell.process.extension_length)
-        times = []
+        times, cpu = [], []
         for _ in range(args.repeat):
-            t1 = time.perf_counter()
+            t1, c1 = time.perf_counter(), time.process_time()
             rep = check_samples(cm, q, contact)
             times.append(time.perf_counter() - t1)
+            cpu.append(time.process_time() - c1)
         med, worst = statistics.median(times), max(times)
         worst_all.append(med)
+        cpu_all.append(statistics.median(cpu))
         print(
-            f"L{e.layer} C{e.course}: {len(q)} samples ({len(q) * traj.dt:.1f} s): median {med * 1e3:.2f} ms, "
-            f"worst {worst * 1e3:.2f} ms; {rep.describe(traj.t_array(), traj.s_array())}; "
+            f"L{e.layer} C{e.course}: {len(q)} samples ({len(q) * traj.dt:.1f} s): median {med * 1e3:.2f} ms "
+            f"(CPU {cpu_all[-1] * 1e3:.2f} ms), worst {worst * 1e3:.2f} ms; "
+            f"{rep.describe(traj.t_array(), traj.s_array())}; "
             f"{rep.checked_exact} coal queries"
         )
     print(
         f"median over courses of the per-course median: {statistics.median(worst_all) * 1e3:.2f} ms; "
-        f"slowest course {max(worst_all) * 1e3:.2f} ms (target ≤ 5 ms); load average "
+        f"slowest course {max(worst_all) * 1e3:.2f} ms; CPU time median {statistics.median(cpu_all) * 1e3:.2f} ms, "
+        f"slowest {max(cpu_all) * 1e3:.2f} ms (target ≤ 5 ms); load average "
         f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs"
     )
     # for scale: pinocchio + coal sample by sample on the last course

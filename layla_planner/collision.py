@@ -23,8 +23,11 @@ surface's (its fit to the roller and the lifts are checked against the surface i
 planner), it rides a fixed height above it. A curved mold's box (taller than
 :data:`FLAT_MOLD`) is a bounding box the real surface lies below — it contains the head
 wherever the surface is low — so the head is checked against it only for a flat mold, whose box
-is the mold; the arm's links are checked against it always. (The mold's mesh or surface as a
-body is not built yet.)
+is the mold; the arm's links are checked against it always. Given the mold's surface (a mesh's or
+a reconstruction's height field, :func:`surface_body`), a curved mold is that surface instead of
+its box: the solid below it over the box's footprint, checked against every moving body, the
+head included on the deposit (its housing ends above the roller; the roller's fit to the
+surface is the planner's check).
 
 Speed: forward kinematics of all samples is one vectorised pass; distances are screened in NumPy
 with Lipschitz lower bounds (capsule against box through points spaced along the segment;
@@ -84,6 +87,167 @@ FLAT_MOLD = 0.01
 CURVED_TABLE_DROP = 0.1
 #: Body name of the AFP head.
 HEAD = "head"
+#: Body name of the mold surface.
+SURFACE = "mold surface"
+#: Grid step (m) the mold surface is sampled at as a body, and the spacing of the points along a
+#: capsule's axis compared with it.
+SURFACE_STEP = 0.005
+SURFACE_POINT_SPACING = 0.02
+#: Radii (m) of the slope maps of a surface body (the slope bound near a point; see SurfaceBody).
+SURFACE_SLOPE_RADII = (0.02, 0.05, 0.1, 0.2, 0.4)
+
+
+@dataclass(frozen=True, eq=False)
+class SurfaceBody:
+    """The mold surface as a collision body: the solid below a height field z = f(x, y)
+    (laminate frame) over its footprint ``lo``–``hi`` (xy, m), sampled on a grid of
+    :data:`SURFACE_STEP` (bilinear in between).
+
+    Distances are lower bounds: a point p with vertical gap g = z − f(x, y) is at least
+    min(r, g / √(1 + s_r²)) from the surface for every radius r, s_r the largest slope |∇f|
+    within r of xy (by Cauchy–Schwarz z − f(x′, y′) ≥ g − s_r·|xy − x′y′| there; points further
+    off in xy are further than r anyway), g less the interpolation error ``slack``; the slopes
+    come from maps dilated by :data:`SURFACE_SLOPE_RADII` (less 1.5 grid steps) and the whole
+    footprint's (a steep mold part far off does not weaken the bound near a flat one); outside the
+    footprint, with g taken at the nearest footprint point and its xy distance o to it, at least
+    √(o² + max(g, 0)²/(1 + s²)). A capsule is checked at points
+    :data:`SURFACE_POINT_SPACING` apart along its axis (half that spacing less again).
+
+    Attributes:
+        T: (4, 4) laminate frame in the robot base frame.
+        lo, hi: (2,) footprint, m (laminate xy).
+        z: (nx, ny) heights at the grid nodes lo + step·(i, j), m.
+        step: grid step, m.
+        radii: (L,) dilation radii of ``k`` (m; the last: the whole footprint).
+        k: (L, nx, ny) 1 / √(1 + s²), s the largest slope within radii[l] of node (i, j).
+        slack: (nx, ny) bound of |f − bilinear| in the cells round each node (m).
+        top: highest point of the surface over the footprint, m.
+    """
+
+    T: np.ndarray
+    lo: np.ndarray
+    hi: np.ndarray
+    z: np.ndarray
+    step: float
+    radii: np.ndarray
+    k: np.ndarray
+    slack: np.ndarray
+    top: float
+
+    def mesh(self):
+        """The grid as a coal triangle mesh (BVH), base frame, built on first use: the exact
+        distance of a capsule the bounds put near (``check_samples``)."""
+        m = self.__dict__.get("_mesh")
+        if m is None:
+            import coal
+
+            nx, ny = self.z.shape
+            gx = self.lo[0] + self.step * np.arange(nx)
+            gy = self.lo[1] + self.step * np.arange(ny)
+            X, Y = np.meshgrid(gx, gy, indexing="ij")
+            v = np.column_stack((X.ravel(), Y.ravel(), self.z.ravel())) @ self.T[:3, :3].T + self.T[:3, 3]
+            i = (np.arange(nx - 1)[:, None] * ny + np.arange(ny - 1)[None, :]).ravel()
+            tris = np.concatenate((np.column_stack((i, i + ny, i + 1)), np.column_stack((i + 1, i + ny, i + ny + 1))))
+            m = coal.BVHModelOBBRSS()
+            m.beginModel(len(tris), len(v))
+            m.addVertices(np.ascontiguousarray(v))
+            m.addTriangles(np.ascontiguousarray(tris, dtype=np.int64))
+            m.endModel()
+            self.__dict__["_mesh"] = m
+        return m
+
+    def point_distance(self, p_lam: np.ndarray) -> np.ndarray:
+        """Lower bound (n,) of the signed distance (m; −: below the surface, inside the mold) of
+        points p_lam (n, 3) (laminate frame)."""
+        xy = p_lam[:, :2]
+        c = np.clip(xy, self.lo, self.hi)
+        out_xy = np.linalg.norm(xy - c, axis=1)
+        u = (c - self.lo) / self.step
+        i = np.minimum(u.astype(int), np.array(self.z.shape) - 2)
+        f = u - i
+        z = self.z
+        h = (
+            z[i[:, 0], i[:, 1]] * (1 - f[:, 0]) * (1 - f[:, 1])
+            + z[i[:, 0] + 1, i[:, 1]] * f[:, 0] * (1 - f[:, 1])
+            + z[i[:, 0], i[:, 1] + 1] * (1 - f[:, 0]) * f[:, 1]
+            + z[i[:, 0] + 1, i[:, 1] + 1] * f[:, 0] * f[:, 1]
+        )
+        g = p_lam[:, 2] - h - self.slack[i[:, 0], i[:, 1]]
+        # within r of xy the slope is below s_r: d ≥ g k_r there, and ≥ r beyond; every r bounds
+        k = self.k[:, i[:, 0], i[:, 1]]  # (L, n)
+        r = (self.radii - 1.5 * self.step)[:, None]
+        d = np.where(g > 0.0, np.max(np.minimum(r, g * k), axis=0), g * k[0])
+        # outside: |xy − xy′|² ≥ out² + |c − xy′|² (c the projection), so d² ≥ out² + max(d, 0)²
+        return np.where(out_xy > 0.0, np.hypot(out_xy, np.maximum(d, 0.0)), d)
+
+
+def surface_body(surface, T: np.ndarray, lo, hi, step: float = SURFACE_STEP) -> SurfaceBody:
+    """The :class:`SurfaceBody` of a height field ``surface`` (anything with ``evaluate(xy,
+    order)`` as :class:`layla_planner.surface.HeightField`, laminate frame) over the footprint
+    lo–hi (xy, m), the laminate frame at T (4, 4) in the base frame."""
+    lo, hi = np.asarray(lo, float)[:2], np.asarray(hi, float)[:2]
+    nx, ny = (np.maximum(np.ceil((hi - lo) / step), 1).astype(int) + 1).tolist()
+    gx = lo[0] + step * np.arange(nx)
+    gy = lo[1] + step * np.arange(ny)
+    xy = np.stack(np.meshgrid(gx, gy, indexing="ij"), axis=-1).reshape(-1, 2)
+    from scipy.ndimage import maximum_filter
+
+    f, fx, fy, fxx, fxy, fyy = surface.evaluate(xy, 2)
+    # |f″| near each node (the cells round it): bilinear error ≤ step²/8 · (|fxx| + |fyy|) +
+    # step²/4 · |fxy|, doubled for the nodes' own sampling of the maxima; the slope between
+    # nodes grows by at most step · |f″|
+    curv = maximum_filter((np.abs(fxx) + np.abs(fyy) + 2 * np.abs(fxy)).reshape(nx, ny), size=5, mode="nearest")
+    slack = 0.25 * step * step * curv
+    slope = np.hypot(fx, fy).reshape(nx, ny) + step * curv
+    radii = np.array([*SURFACE_SLOPE_RADII, np.inf])
+    smax = [maximum_filter(slope, size=2 * int(np.ceil(r / step)) + 1, mode="nearest") for r in SURFACE_SLOPE_RADII]
+    smax.append(np.full_like(slope, slope.max()))
+    z = f.reshape(nx, ny)
+    return SurfaceBody(
+        np.asarray(T, float),
+        lo,
+        lo + step * (np.array([nx, ny]) - 1),
+        z,
+        float(step),
+        radii,
+        1.0 / np.hypot(1.0, np.array(smax)),
+        slack,
+        float(z.max() + slack.max()),
+    )
+
+
+def _surface_bounds(cm: CollisionModel, P0: np.ndarray, P1: np.ndarray, cutoff: float = np.inf) -> np.ndarray:
+    """Lower bounds (K, S) of the distances of the capsules ``cm.surf_caps`` at segments P0, P1
+    (K, C, 3) to the mold surface; where the capsule's lowest point is more than ``cutoff``
+    above the surface's top, that height (a bound too)."""
+    sb = cm.surface
+    K = len(P0)
+    out = np.empty((K, len(cm.surf_caps)))
+    if sb is None:
+        return out
+    R, t = sb.T[:3, :3], sb.T[:3, 3]
+    for n, c in enumerate(cm.surf_caps):
+        r = cm.capsules[c].radius
+        A = (P0[:, c] - t) @ R
+        B = (P1[:, c] - t) @ R
+        low = np.minimum(A[:, 2], B[:, 2]) - r - sb.top
+        out[:, n] = low
+        near = np.flatnonzero(low < cutoff)
+        if not len(near):
+            continue
+        L = float(np.linalg.norm(cm.capsules[c].p1 - cm.capsules[c].p0))
+        m = int(np.ceil(L / SURFACE_POINT_SPACING)) + 1
+        u = np.linspace(0.0, 1.0, m)
+        An, Bn = A[near], B[near]
+        # above the top a point is at least that far: only the points lower than the cutoff are
+        # looked up on the surface
+        d = An[:, 2:3] + u[None, :] * (Bn[:, 2:3] - An[:, 2:3]) - sb.top  # (n, m)
+        i, j = np.nonzero(d - r < cutoff)
+        if len(i):
+            d[i, j] = sb.point_distance(An[i] + u[j, None] * (Bn[i] - An[i]))
+        d = d.min(axis=1)
+        out[near, n] = np.maximum(low[near], d - 0.5 * L / (m - 1)) - r
+    return out
 
 
 @dataclass(frozen=True)
@@ -119,13 +283,15 @@ class CollisionModel:
         boxes: fixed bodies (table, mold, obstacles), base frame.
         self_pairs: (P, 2) capsule index pairs checked against each other (adjacent filtered).
         box_pairs: (Q, 2) (capsule, box) index pairs.
-        contact_pairs: (Q,) bool: the pair is skipped on ``contact`` samples (head vs mold).
+        contact_pairs: (Q + S,) bool: the pair is skipped on ``contact`` samples (head vs mold).
         margin: a pair closer than this (m) is a collision (0: touching).
         geometry: the same bodies as a ``pinocchio.GeometryModel`` (coal shapes; boxes on the
             universe joint), with the checked pairs as its collision pairs; built when first
             asked for (only a check with a candidate below the margin needs coal).
         rho: (C, 6) bound on the distance of any point of capsule c from joint j's axis (m):
             a joint step Δq_j moves it at most ρ_cj |Δq_j|.
+        surface: the mold surface as a body (:class:`SurfaceBody`) or None; checked against
+            the capsules ``surf_caps`` (S,) — pairs Q … Q + S − 1 of the body–fixed distances.
     """
 
     robot: RobotModel
@@ -136,6 +302,13 @@ class CollisionModel:
     contact_pairs: np.ndarray
     margin: float
     rho: np.ndarray = field(repr=False)
+    surface: SurfaceBody | None = field(default=None, repr=False)
+    surf_caps: np.ndarray = field(default_factory=lambda: np.zeros(0, int), repr=False)
+
+    @property
+    def fixed_caps(self) -> np.ndarray:
+        """(Q + S,) the capsule of each body–fixed pair (boxes, then the surface)."""
+        return np.concatenate((self.box_pairs[:, 0], self.surf_caps)).astype(int)
 
     @cached_property
     def geometry(self) -> Any:
@@ -181,12 +354,14 @@ class CollisionModel:
     def box_of(self, j: int) -> Box | None:
         """The fixed box of pair ``j`` of :func:`sample_distances` (None: a self pair)."""
         P = len(self.self_pairs)
-        return None if j < P else self.boxes[int(self.box_pairs[j - P, 1])]
+        return None if j < P or j - P >= len(self.box_pairs) else self.boxes[int(self.box_pairs[j - P, 1])]
 
     def pair_names(self, kind: str, k: int) -> tuple[str, str]:
         if kind == "self":
             a, b = self.self_pairs[k]
             return self.capsules[a].name, self.capsules[b].name
+        if k >= len(self.box_pairs):
+            return self.capsules[int(self.surf_caps[k - len(self.box_pairs)])].name, SURFACE
         a, b = self.box_pairs[k]
         return self.capsules[a].name, self.boxes[b].name
 
@@ -244,10 +419,13 @@ def build_collision_model(
     margin: float = 0.0,
     contact_boxes: tuple[str, ...] = ("mold", "table"),
     skip: tuple[tuple[str, str], ...] = (),
+    surface: SurfaceBody | None = None,
 ) -> CollisionModel:
     """The collision model of the arm (:data:`ARM_CAPSULES`), a head capsule ``(p0, p1, radius)``
     in ``tool0`` and fixed ``boxes`` (base frame). Pairs of the head with ``contact_boxes`` are
-    skipped on contact samples; ``skip`` (body, box) pairs are not checked at all."""
+    skipped on contact samples; ``skip`` (body, box) pairs are not checked at all. ``surface``:
+    the mold surface as a body, checked against every moving capsule at every sample (no
+    contact skip: the head housing ends above the roller)."""
     caps = [Capsule(n, j, np.asarray(a, float), np.asarray(b, float), float(r)) for n, j, a, b, r in ARM_CAPSULES]
     f2t = robot.flange_to_tool0
     hp0, hp1, hr = head
@@ -276,7 +454,11 @@ def build_collision_model(
         reach = max(np.linalg.norm(cap.p0), np.linalg.norm(cap.p1)) + cap.radius
         for j in range(1, cap.joint + 1):
             rho[c, j - 1] = reach + float(np.sum(step[j : cap.joint]))
-    return CollisionModel(robot, tuple(caps), tuple(boxes), self_pairs, box_pairs, contact, float(margin), rho)
+    surf_caps = np.array([c for c in range(C) if caps[c].joint > 0 and surface is not None], int)
+    contact = np.concatenate((contact, np.zeros(len(surf_caps), bool)))
+    return CollisionModel(
+        robot, tuple(caps), tuple(boxes), self_pairs, box_pairs, contact, float(margin), rho, surface, surf_caps
+    )
 
 
 def _capsule_placement(cap: Capsule):
@@ -291,9 +473,15 @@ def _capsule_placement(cap: Capsule):
     return pin.SE3(R, 0.5 * (cap.p0 + cap.p1))
 
 
-def cell_collision_model(cell: CellConfig, box: MoldBox | None, robot: RobotModel | None = None) -> CollisionModel:
+def cell_collision_model(
+    cell: CellConfig, box: MoldBox | None, robot: RobotModel | None = None, surface=None
+) -> CollisionModel:
     """The collision model of a cell laying on the mold ``box`` (None: no mold, table around the
-    laminate frame origin): head from ``[collision]``, table, mold box, ``[[obstacle]]`` boxes."""
+    laminate frame origin): head from ``[collision]``, table, mold box, ``[[obstacle]]`` boxes.
+    ``surface``: the mold's surface (a :class:`~layla_planner.surface.HeightField`, laminate
+    frame: ``Mold.surface`` from ``--mold``/``[mold] mesh`` or reconstructed); for a curved mold
+    it replaces the mold box as the mold's body (:class:`SurfaceBody` over the box's footprint),
+    checked against the head too."""
     robot = robot or cell.robot_model()
     col = cell.collision
     base_T_lam = cell.laminate_matrix()
@@ -317,7 +505,10 @@ def cell_collision_model(cell: CellConfig, box: MoldBox | None, robot: RobotMode
                 base_T_lam,
             )
         )
-    if box is not None:
+    sb = None
+    if surface is not None and box is not None and not flat:
+        sb = surface_body(surface, base_T_lam, lo, hi)
+    if box is not None and sb is None:
         hi_m = hi.copy()
         # a flat laminate's box is one ply thick: give it the table's top as its bottom
         lo_m = np.array([lo[0], lo[1], min(lo[2], table_z)])
@@ -334,7 +525,7 @@ def cell_collision_model(cell: CellConfig, box: MoldBox | None, robot: RobotMode
     )
     # a curved mold's box is a bounding box: the head rides inside it wherever the surface is
     # low, so only a flat mold's (a slab: the mold itself) is checked against the head
-    return build_collision_model(robot, head, boxes, col.margin, skip=() if flat else ((HEAD, "mold"),))
+    return build_collision_model(robot, head, boxes, col.margin, skip=() if flat else ((HEAD, "mold"),), surface=sb)
 
 
 def contact_mask(phase: np.ndarray, s: np.ndarray, extension: float) -> np.ndarray:
@@ -442,7 +633,7 @@ def _lower_bounds(
     """Distances (K, P) of the self pairs and lower bounds (K, Q) of the capsule–box signed
     distances (−: penetration) at the samples of P0, P1 (K, C, 3): exact where a bound (the
     segment midpoint's signed distance less half the segment and the radius) is below
-    ``cutoff`` (m), that bound elsewhere; ``inf`` where ``skip`` (K, Q) is set (pairs the caller
+    ``cutoff`` (m), that bound elsewhere; ``inf`` where ``skip`` (K, Q + S) is set (pairs the caller
     does not check at that sample: not measured at all)."""
     r = np.array([c.radius for c in cm.capsules])
     sp = cm.self_pairs
@@ -459,12 +650,14 @@ def _lower_bounds(
     o0, o1, o2 = np.maximum(l0, 0.0), np.maximum(l1, 0.0), np.maximum(l2, 0.0)
     d_mid = np.sqrt(o0 * o0 + o1 * o1 + o2 * o2) + np.minimum(np.maximum(np.maximum(l0, l1), l2), 0.0)
     d_box = d_mid - half - r[caps]
-    if skip is not None:
-        d_box[skip] = np.inf
+    if skip is not None:  # (K, Q + S): the surface pairs are never skipped
+        d_box[np.asarray(skip)[..., : d_box.shape[1]]] = np.inf
     near = np.nonzero(d_box < cutoff)
     if len(near[0]):
         q = near[1]
         d_box[near] = _seg_box(A[near], B[near], c[q], R[q], h[q]) - r[caps][q]
+    if cm.surface is not None:
+        d_box = np.concatenate((d_box, _surface_bounds(cm, P0, P1, cutoff)), axis=1)
     return d_self, d_box
 
 
@@ -512,9 +705,9 @@ def check_samples(
 
     q, contact, K, m, W, k0, move, ds, db = _coarse(cm, q, contact, stride, cm.margin + REPORT_RANGE)
     thr = cm.margin
-    sp, bp = cm.self_pairs, cm.box_pairs
+    sp, bc = cm.self_pairs, cm.fixed_caps
     near_self = ds - move[:, sp[:, 0]] - move[:, sp[:, 1]] < thr
-    near_box = np.asarray(db - move[:, bp[:, 0]] < thr)
+    near_box = np.asarray(db - move[:, bc] < thr)
     windows = np.flatnonzero(near_self.any(axis=1) | near_box.any(axis=1))
     # closest pair of the coarse pass (for the report when nothing is near)
     db_off = np.where(cm.contact_pairs[None, :] & contact[k0][:, None], np.inf, db)
@@ -562,8 +755,8 @@ def sample_distances(
     beyond ``cutoff`` by the bound on how far the bodies move within them (as in
     :func:`check_samples`) are not measured sample by sample."""
     q, contact, K, m, W, k0, move, ds, db = _coarse(cm, q, contact, stride, cutoff)
-    sp, bp = cm.self_pairs, cm.box_pairs
-    lb = np.concatenate((ds - move[:, sp[:, 0]] - move[:, sp[:, 1]], db - move[:, bp[:, 0]]), axis=1)
+    sp = cm.self_pairs
+    lb = np.concatenate((ds - move[:, sp[:, 0]] - move[:, sp[:, 1]], db - move[:, cm.fixed_caps]), axis=1)
     # a head–mold pair counts in a window with a sample off the mold
     cw = np.asarray(contact[np.minimum(np.arange(W * m), K - 1)].reshape(W, m).all(axis=1), bool)
     lb[:, len(sp) :] = np.where(cm.contact_pairs[None, :] & cw[:, None], np.inf, lb[:, len(sp) :])
@@ -617,6 +810,17 @@ def _exact(cm: CollisionModel, shapes, P0: np.ndarray, P1: np.ndarray, kind: str
         a, b = cm.self_pairs[p]
         Tb = _capsule_transform(P0[b], P1[b])
         gb = shapes[b]
+    elif p >= len(cm.box_pairs):  # the mold surface: coal against its grid mesh, unless inside
+        sb = cm.surface
+        n = p - len(cm.box_pairs)
+        c = int(cm.surf_caps[n])
+        A, B = (P0[c] - sb.T[:3, 3]) @ sb.T[:3, :3], (P1[c] - sb.T[:3, 3]) @ sb.T[:3, :3]
+        pts = A + np.linspace(0.0, 1.0, 33)[:, None] * (B - A)
+        if (sb.point_distance(pts) < 0.0).any():  # the axis below the surface: in the mold
+            return float(_surface_bounds(cm, P0[None], P1[None])[0, n])
+        res.clear()
+        d = coal.distance(shapes[c], _capsule_transform(P0[c], P1[c]), sb.mesh(), coal.Transform3s(), req, res)
+        return float(d) - float(sb.slack.max())
     else:
         a, bi = cm.box_pairs[p]
         box = cm.boxes[bi]

@@ -690,6 +690,7 @@ def plan_laminate(
             clear of the mold (rare: a lifted pose out of reach).
     """
     from layla_planner.collision import cell_collision_model, check_samples
+    from layla_planner.surface import mold_body
     from layla_planner.transfer import TransferError, ClearPlanner, plan_clear_transfer, transfer_limits
 
     if order not in ("sequence", "file"):
@@ -707,7 +708,7 @@ def plan_laminate(
             index, cell, stacking.mode, placement.offset, placement.yaw_deg, mesh=cell.mold.mesh, repair=options.repair
         )
     box = box or MoldBox.from_index(index, cell, placement, stacking)
-    collision = cell_collision_model(cell, box, robot)
+    collision = cell_collision_model(cell, box, robot, surface=mold_body(mold))
     ranks = {layer: k + 1 for k, layer in enumerate(index.layers())}
     q_home = cell.home()
     q_start = q_home if start is None else np.asarray(start, float)

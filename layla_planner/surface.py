@@ -517,6 +517,15 @@ class Mold:
         return self.layer_surfaces.get(layer, self.surface)
 
 
+def mold_body(mold: Mold | None) -> HeightField | None:
+    """The surface to use as the mold's collision body (:func:`layla_planner.collision.cell_collision_model`):
+    a mesh's or a reconstruction's; None for a flat mold (its box is the mold) and for files whose
+    layers lie on surfaces of their own (no one surface is the mold)."""
+    if mold is None or mold.source not in ("mesh", "reconstructed") or mold.layer_surfaces:
+        return None
+    return mold.surface
+
+
 def laminate_mold(
     index,
     cell,

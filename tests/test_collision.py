@@ -11,7 +11,14 @@ import numpy as np
 import pytest
 
 from layla_planner.cell import CollisionConfig, ConfigError, Obstacle, default_cell, load_cell
-from layla_planner.collision import _lower_bounds, _segments, cell_collision_model, check_samples, sample_distances
+from layla_planner.collision import (
+    _lower_bounds,
+    _segments,
+    cell_collision_model,
+    check_samples,
+    contact_mask,
+    sample_distances,
+)
 from layla_planner.kinematics import fk_tcp, joint_frames
 from layla_planner.laminate import index_laminate
 from layla_planner.pathsearch import PlanningError
@@ -260,8 +267,6 @@ def test_no_false_positive_on_shipped_laminates(name, layer):
         traj = plan_course(
             course_as_laid(idx, e.layer, e.course, CELL, stacking=stacking), CELL, ROBOT, collision=cm
         ).trajectory
-        from layla_planner.collision import contact_mask
-
         rep = check_samples(
             cm, traj.q_array(), contact_mask(traj.phase_array(), traj.s_array(), CELL.process.extension_length)
         )
@@ -285,3 +290,107 @@ def test_cell_file_obstacles_are_checked(tmp_path):
     f.write_text('[[obstacle]]\nname = "creel"\nbox = [0, 0, 0, 1, -1, 1]\n')
     with pytest.raises(ConfigError, match="each max above its min"):
         load_cell(f)
+
+
+def _hill_mold(height: float, centre, width: float = 0.06):
+    """A mold plate (laminate z = 0) with a smooth hill z = height · exp(−r²/width²) at
+    ``centre`` (laminate xy), fitted as the planner fits a mesh (a quintic height field), and
+    the mold box round it."""
+    from layla_planner.placement import MoldBox
+    from layla_planner.surface import fit_height_field
+
+    g = np.stack(np.meshgrid(np.arange(-0.1, 0.55, 0.005), np.arange(-0.45, 0.55, 0.005), indexing="ij"), -1)
+    g = g.reshape(-1, 2)
+    z = height * np.exp(-np.sum((g - centre) ** 2, axis=1) / width**2)
+    hf = fit_height_field(np.column_stack((g, z)), spacing=0.02, margin=0.0)
+    return hf, MoldBox(np.array([-0.1, -0.45, 0.0]), np.array([0.55, 0.55, height]), 0.0, CELL.laminate_matrix())
+
+
+def test_a_tall_mold_in_the_forearms_way_fails_the_course_naming_the_pair():
+    """The mold's surface is a body (not its bounding box): a 1 m hill of the mold where the
+    forearm passes fails the course with link_4 against the mold surface; a 0.3 m hill at the
+    same place (the forearm 0.7 m above it) lets it pass, the head measured above the flat part."""
+    idx = index_laminate(DEMO)
+    course = course_as_laid(idx, 1, 7, CELL)
+    traj = plan_course(course, CELL, ROBOT).trajectory
+    q = traj.q_array()
+    k = len(q) // 2
+    T4 = joint_frames(ROBOT, q[k])[0, 3]
+    p = CELL.laminate_matrix()[:3, :3].T @ (
+        T4[:3, :3] @ np.array([0.7, 0.0, 0.0]) + T4[:3, 3] - CELL.laminate_matrix()[:3, 3]
+    )
+    assert np.hypot(*(p[:2] - course.points[:, :2]).T).min() > 0.3  # the hill is well off the course
+    hf, box = _hill_mold(float(p[2]) + 0.05, p[:2])
+    cm = cell_collision_model(CELL, box, ROBOT, surface=hf)
+    assert "mold" not in [b.name for b in cm.boxes]  # the surface replaces the bounding box
+    with pytest.raises(PlanningError) as err:
+        plan_course(course, CELL, ROBOT, collision=cm)
+    assert err.value.reason == "collision: link_4 with mold surface"
+    assert "penetration" in str(err.value)
+    low_hf = type(hf)(hf.tx, hf.ty, hf.coef * 0.3 / (float(p[2]) + 0.05))
+    low_box = type(box)(box.lo, np.array([*box.hi[:2], 0.3]), 0.0, box.base_T_laminate)
+    cm_low = cell_collision_model(CELL, low_box, ROBOT, surface=low_hf)
+    rep = check_samples(cm_low, q, contact_mask(traj.phase_array(), traj.s_array(), CELL.process.extension_length))
+    assert rep.ok and rep.pair == ("head", "mold surface")
+    assert 0.03 < rep.distance <= 0.05 + 1e-9  # the head housing ends 50 mm above the TCP on the plate
+
+
+def test_mold_surface_distances_are_lower_bounds_of_the_true_ones():
+    """Random poses over the hill mold: the surface body's distance of every capsule is at most
+    the brute-force distance (300 capsule axis points against a 3 mm point cloud of the surface:
+    it overestimates by at most 2.1 + 1.9 mm), negative where the capsule's axis is inside the
+    mold; near the surface, the exact step (coal against the surface's grid mesh) gives the true
+    distance."""
+    from scipy.spatial import cKDTree
+
+    import coal
+
+    from layla_planner.collision import _exact, _surface_bounds
+
+    hf, box = _hill_mold(0.5, np.array([0.25, 0.0]), width=0.1)
+    cm = cell_collision_model(CELL, box, ROBOT, surface=hf)
+    sb = cm.surface
+    g = np.stack(np.meshgrid(np.arange(-0.1, 0.55, 0.003), np.arange(-0.45, 0.55, 0.003), indexing="ij"), -1)
+    g = g.reshape(-1, 2)
+    tree = cKDTree(np.column_stack((g, hf.height(g))))
+    rng = np.random.default_rng(5)
+    # poses with the TCP over the mold, 0–0.6 m above it
+    centre = CELL.laminate_matrix() @ np.array([0.25, 0.05, 0.3, 1.0])
+    from layla_planner.kinematics import ik_branch
+
+    qs = []
+    while len(qs) < 30:
+        T = np.eye(4)
+        T[:3, :3] = np.diag([1.0, -1.0, -1.0])
+        T[:3, 3] = centre[:3] + rng.uniform([-0.35, -0.45, -0.3], [0.3, 0.45, 0.3])
+        sol, ok = ik_branch(ROBOT, (T @ np.linalg.inv(CELL.tcp_matrix()))[None], 0)
+        if ok[0] and ROBOT.within_limits(sol[0], 1e-9):
+            qs.append(sol[0])
+    q = np.array(qs)
+    P0, P1 = _segments(cm, q)
+    bound = _surface_bounds(cm, P0, P1)
+    T = sb.T
+    u = np.linspace(0.0, 1.0, 300)[:, None]
+    shapes = [cm.geometry.geometryObjects[i].geometry for i in range(cm.geometry.ngeoms)]
+    req, res = coal.DistanceRequest(), coal.DistanceResult()
+    close = 0
+    for n, c in enumerate(cm.surf_caps):
+        r = cm.capsules[c].radius
+        for i in range(len(q)):
+            a, b = (P0[i, c] - T[:3, 3]) @ T[:3, :3], (P1[i, c] - T[:3, 3]) @ T[:3, :3]
+            pts = a + u * (b - a)
+            inside = np.all((pts[:, :2] >= sb.lo) & (pts[:, :2] <= sb.hi), axis=1)
+            below = inside & (pts[:, 2] < hf.height(pts[:, :2]))
+            if below.any():
+                assert bound[i, n] < 0.0
+                continue
+            true = float(tree.query(pts)[0].min()) - r
+            assert bound[i, n] <= true + 4e-3, (cm.capsules[c].name, i, bound[i, n], true)
+            if true < 0.15:  # near: coal's distance to the surface's grid mesh is the true one
+                ex = _exact(cm, shapes, P0[i], P1[i], "box", len(cm.box_pairs) + n, req, res)
+                if true > 0.0:
+                    assert ex == pytest.approx(true, abs=4e-3)
+                    close += 1
+                else:  # overlapping (the axis above the surface): a collision, its depth per triangle
+                    assert ex <= 0.0
+    assert close >= 5
