@@ -71,8 +71,11 @@ log = logging.getLogger("layla.daemon")
 
 #: Courses planned ahead of execution (ready + being planned).
 LOOKAHEAD = 3
-#: How long a plan request may wait for the planner (matching + planning), s.
+#: How long a plan request waits for a planner to serve the cell, s.
 PLAN_TIMEOUT = 5.0
+#: And for its answer (one course; the planner may be cold or its host loaded), s. A planner
+#: that does not answer in time is treated as unreachable: the job waits and is asked again.
+PLAN_ANSWER_TIMEOUT = 30.0
 #: Longest wait between two tries while the planner is unreachable, s.
 PLAN_BACKOFF_MAX = 8.0
 STATUS_PERIOD = 0.1
@@ -351,7 +354,9 @@ class Daemon:
                 repair=repair,
             )
             try:
-                raw = await asyncio.to_thread(bus.request, self.session, self.keys.plan, bus.pack(req), PLAN_TIMEOUT)
+                raw = await asyncio.to_thread(
+                    bus.request, self.session, self.keys.plan, bus.pack(req), PLAN_TIMEOUT, PLAN_ANSWER_TIMEOUT
+                )
             except bus.BusReplyError as e:  # the planner answered: with an error
                 self._planner_back(backoff)
                 backoff = 0.0

@@ -190,6 +190,11 @@ class BusTimeout(BusError, TimeoutError):
     """Nobody answered a request in time."""
 
 
+#: The error reply zenoh itself delivers when a query's timeout expires before the queryable
+#: answered (a slow server, not a failed one).
+ZENOH_QUERY_TIMEOUT = "Timeout"
+
+
 class BusReplyError(BusError):
     """The other side answered with an error (its message is this exception's message)."""
 
@@ -462,12 +467,16 @@ def _matching(querier: zenoh.Querier) -> bool:
     return bool(getattr(st, "matching", st))
 
 
-def request(s: zenoh.Session, key: str, payload: bytes = b"", timeout: float = 2.0) -> bytes:
+def request(
+    s: zenoh.Session, key: str, payload: bytes = b"", timeout: float = 2.0, answer_timeout: float | None = None
+) -> bytes:
     """Query ``key`` with ``payload`` and return the first reply's bytes.
 
-    Waits (within ``timeout``) until some process serves ``key``, then sends the query once.
-    Raises :class:`BusTimeout` when nobody answers, :class:`BusReplyError` when the server
-    replied with an error.
+    Waits (within ``timeout``, s) until some process serves ``key``, then sends the query once
+    and waits for its answer until the same deadline — or, with ``answer_timeout``, for that
+    long after the server was found (a server that is known to work slowly, as the planner).
+    Raises :class:`BusTimeout` when nobody serves the key or the server did not answer in time,
+    :class:`BusReplyError` when the server replied with an error.
     """
     if timeout <= 0:
         raise ValueError("timeout must be positive")
@@ -480,7 +489,7 @@ def request(s: zenoh.Session, key: str, payload: bytes = b"", timeout: float = 2
             time.sleep(0.01)
     finally:
         querier.undeclare()
-    remaining = max(deadline - time.monotonic(), 0.05)
+    remaining = answer_timeout if answer_timeout is not None else max(deadline - time.monotonic(), 0.05)
     replies = s.get(key, payload=bytes(payload), timeout=remaining)
     for reply in replies:
         ok = reply.ok
@@ -488,9 +497,11 @@ def request(s: zenoh.Session, key: str, payload: bytes = b"", timeout: float = 2
             return ok.payload.to_bytes()
         err = reply.err
         text = err.payload.to_string() if err is not None else "unknown error"
+        if text == ZENOH_QUERY_TIMEOUT:  # zenoh's, not the server's (serve() names the error type)
+            break
         raise BusReplyError(f"{key}: {text}")
     raise BusTimeout(
-        f"no reply from {key} within {timeout:.1f} s — {_who(key)} is reachable but did not answer (busy or stuck?)"
+        f"no reply from {key} within {remaining:.1f} s — {_who(key)} is reachable but did not answer (busy or stuck?)"
     )
 
 

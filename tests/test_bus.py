@@ -478,3 +478,18 @@ def test_router_config_file_with_documented_acl(spawn, tmp_path):
     assert cli.wait(5) == 0
     daemon.line("closed", 5)
     assert daemon.wait(5) == 0
+
+
+def test_a_slow_server_is_a_timeout_not_its_error_and_answer_timeout_waits_for_it():
+    """zenoh delivers an expired query as an error reply "Timeout": that is a server that did not
+    answer in time (the daemon waits and asks again), not a server that failed (the daemon fails
+    the job). ``answer_timeout`` gives a known-slow server (the planner) longer to answer."""
+    cell = unique_cell()
+    key = Keys(cell).plan
+    with bus.session(None, cell=cell, role="planner") as srv, bus.session(None, cell=cell, role="client") as cli:
+        bus.serve(srv, key, lambda b: (time.sleep(1.0), b"planned " + b)[1])
+        t0 = time.monotonic()
+        with pytest.raises(bus.BusTimeout, match="did not answer"):
+            bus.request(cli, key, b"c1", 3.0, answer_timeout=0.3)
+        assert time.monotonic() - t0 < 2.5
+        assert bus.request(cli, key, b"c2", 3.0, answer_timeout=10.0) == b"planned c2"
