@@ -1,4 +1,4 @@
-"""``layla daemon`` and ``layla planner``: the two long-running cell processes."""
+"""``layla daemon``, ``layla planner`` and ``layla router``: the long-running cell processes."""
 
 from __future__ import annotations
 
@@ -18,7 +18,27 @@ PLANNER_DESCRIPTION = """\
 Run the planner process: it answers plan requests from the daemon over Zenoh
 (layla/<cell>/plan), publishes each trajectory on layla/<cell>/trajectory/<job>, and keeps
 nothing on disk. It can run on another machine when the cell's Zenoh configuration points both
-at a router (see the README)."""
+at a router ('layla router'; docs/network.md)."""
+
+ROUTER_DESCRIPTION = """\
+Run a Zenoh router for cells on a network: the daemons, planners and operator clients of any
+number of cells connect to it ([zenoh] mode = "client", connect = ["tls/ROUTER-HOST:7447"] in
+their cell files) and it routes their key spaces (layla/<cell>/...). It keeps no state: after a
+restart every process reconnects, and a robot laying a course is not affected.
+
+Off loopback it runs only with mutual TLS: the certificates come from the [zenoh] section of
+--cell (tls_ca: the authority whose certificates are admitted; tls_cert/tls_key: the router's
+own, naming its host) or from a zenoh JSON5 --config file (e.g. with access control); plain TCP
+off loopback needs --insecure. Every connection is logged with the certificate's common name.
+
+examples:
+  layla router --listen tls/0.0.0.0:7447 --cell /etc/layla/router.toml
+  layla router --listen tcp/127.0.0.1:7447          (one host, no TLS needed)"""
+
+INSECURE_HELP = (
+    "allow plain TCP (or TLS without the cell's authority) off loopback: anyone on the network "
+    "could then watch and command the cell — only on a network you trust"
+)
 
 
 def _logging(level: str) -> None:
@@ -50,6 +70,7 @@ def register(subparsers) -> None:
         metavar="PRIO",
         help="run at SCHED_FIFO priority PRIO (1–99; needs CAP_SYS_NICE or root; the systemd unit sets it instead)",
     )
+    p.add_argument("--insecure", action="store_true", help=INSECURE_HELP)
     p.add_argument("--log-level", default="info", choices=["debug", "info", "warning"])
     p.set_defaults(func=run_daemon)
 
@@ -60,8 +81,30 @@ def register(subparsers) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     add_cell_option(q)
+    q.add_argument("--insecure", action="store_true", help=INSECURE_HELP)
     q.add_argument("--log-level", default="info", choices=["debug", "info", "warning"])
     q.set_defaults(func=run_planner)
+
+    r = subparsers.add_parser(
+        "router",
+        help="run a Zenoh router for cells, planners and operators on a network",
+        description=ROUTER_DESCRIPTION,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    r.add_argument(
+        "--listen",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="endpoint to listen on, e.g. tls/0.0.0.0:7447 (repeat for several)",
+    )
+    r.add_argument(
+        "--config", metavar="FILE", help="a zenoh JSON5 configuration used instead of the cell's [zenoh] TLS settings"
+    )
+    add_cell_option(r, help="cell file whose [zenoh] tls_ca, tls_cert, tls_key the router uses")
+    r.add_argument("--insecure", action="store_true", help=INSECURE_HELP)
+    r.add_argument("--log-level", default="info", choices=["debug", "info", "warning"])
+    r.set_defaults(func=run_router)
 
 
 def run_daemon(args) -> int:
@@ -76,7 +119,7 @@ def run_daemon(args) -> int:
     cell = load_cell_arg(args, log=True)
     if args.rsi_port is not None:
         cell = msgspec.structs.replace(cell, rsi=msgspec.structs.replace(cell.rsi, listen_port=args.rsi_port))
-    return main(cell, args.records, args.queue, realtime=args.realtime)
+    return main(cell, args.records, args.queue, realtime=args.realtime, insecure=args.insecure)
 
 
 def run_planner(args) -> int:
@@ -86,4 +129,15 @@ def run_planner(args) -> int:
     from layla_planner.service import main
 
     _logging(args.log_level)
-    return main(load_cell_arg(args, log=True))
+    return main(load_cell_arg(args, log=True), insecure=args.insecure)
+
+
+def run_router(args) -> int:
+    from .common import load_cell_arg
+
+    from layla_tools.router import router_config, run_router
+
+    _logging(args.log_level)
+    cell = load_cell_arg(args, log=args.cell is not None)
+    z = router_config(cell.zenoh, args.listen, args.config)
+    return run_router(z, insecure=args.insecure)

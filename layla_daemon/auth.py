@@ -20,6 +20,8 @@ import secrets
 import stat
 from pathlib import Path
 
+import msgspec
+
 log = logging.getLogger("layla.daemon")
 
 #: The verbs that need the token (everything that moves the robot or changes the queue).
@@ -109,3 +111,168 @@ def client_name() -> str:
     except Exception:
         user = f"uid {os.getuid()}"
     return f"{user}@{socket.gethostname()} pid {os.getpid()}"
+
+
+# --- identities: commands signed with the operator's certificate --------------------------------
+# A client whose cell file has certificates ([zenoh] tls_cert / tls_key, the ones its TLS link to
+# the router presents) signs each command that needs an operator: the query's attachment carries
+# its certificate, the time, a nonce and an ECDSA/RSA/Ed25519 signature over the key expression,
+# those and the payload's SHA-256. The daemon checks that the cell's authority ([zenoh] tls_ca)
+# signed the certificate, that its common name is one of [commands] operators, the signature, that
+# the time is within ±SIGNATURE_WINDOW s of its own and that the nonce is new. The router's mutual
+# TLS keeps everybody without a certificate of the cell off the bus; this says who the operator is.
+
+#: How far the time a client signed a command may be from the daemon's clock, s.
+SIGNATURE_WINDOW = 120.0
+_SIG_DOMAIN = b"layla-command-v1\0"
+
+
+class IdentityError(RuntimeError):
+    """A signed command that cannot be accepted, or certificates that cannot be used (why)."""
+
+
+class Signature(msgspec.Struct, forbid_unknown_fields=True):
+    """The attachment of a signed command (msgpack)."""
+
+    cert: bytes
+    """The operator's certificate, PEM."""
+    time: float
+    """When it was signed, s since the epoch (the client's clock)."""
+    nonce: bytes
+    """16 random bytes: a command replayed is refused."""
+    sig: bytes
+    """Signature of :func:`_signed_bytes` with the certificate's key."""
+
+
+def _signed_bytes(key: str, time_s: float, nonce: bytes, payload: bytes) -> bytes:
+    import hashlib
+
+    return b"\0".join(
+        (_SIG_DOMAIN, key.encode(), repr(float(time_s)).encode(), nonce, hashlib.sha256(payload).digest())
+    )
+
+
+def _hash():
+    from cryptography.hazmat.primitives import hashes
+
+    return hashes.SHA256()
+
+
+def sign_command(key: str, payload: bytes, cert_path: str, key_path: str) -> bytes:
+    """The attachment for a command on ``key`` with ``payload``, signed with ``key_path``.
+
+    Raises :class:`IdentityError` when the files cannot be read or used."""
+    import time
+
+    from cryptography.hazmat.primitives import serialization
+    from cryptography.hazmat.primitives.asymmetric import ec, ed25519, padding, rsa
+
+    try:
+        cert = Path(cert_path).read_bytes()
+        pkey = serialization.load_pem_private_key(Path(key_path).read_bytes(), password=None)
+    except OSError as e:
+        raise IdentityError(f"cannot read the certificate or key to sign the command: {e}") from None
+    except (ValueError, TypeError) as e:
+        raise IdentityError(f"{key_path}: not an unencrypted PEM private key: {e}") from None
+    t, nonce = time.time(), secrets.token_bytes(16)
+    data = _signed_bytes(key, t, nonce, payload)
+    if isinstance(pkey, ec.EllipticCurvePrivateKey):
+        sig = pkey.sign(data, ec.ECDSA(_hash()))
+    elif isinstance(pkey, rsa.RSAPrivateKey):
+        sig = pkey.sign(data, padding.PKCS1v15(), _hash())
+    elif isinstance(pkey, ed25519.Ed25519PrivateKey):
+        sig = pkey.sign(data)
+    else:
+        raise IdentityError(f"{key_path}: a {type(pkey).__name__} cannot sign commands (use EC, RSA or Ed25519)")
+    return msgspec.msgpack.encode(Signature(cert=cert, time=t, nonce=nonce, sig=sig))
+
+
+def common_name(cert) -> str:
+    """The subject common name of a ``cryptography`` certificate ('' when it has none)."""
+    from cryptography.x509.oid import NameOID
+
+    names = cert.subject.get_attributes_for_oid(NameOID.COMMON_NAME)
+    return str(names[0].value) if names else ""
+
+
+class IdentityChecker:
+    """The daemon's side: who signed a command (:meth:`verify`). Thread-safe."""
+
+    def __init__(self, ca_path: str, operators: list[str] | tuple[str, ...]):
+        from cryptography import x509
+
+        self.operators = tuple(operators)
+        self.ca = None
+        if ca_path:
+            try:
+                self.ca = x509.load_pem_x509_certificate(Path(ca_path).read_bytes())
+            except (OSError, ValueError) as e:
+                raise IdentityError(f"{ca_path}: cannot load the cell's certificate authority: {e}") from None
+        self._seen: dict[bytes, float] = {}
+        import threading
+
+        self._lock = threading.Lock()
+
+    def verify(self, key: str, payload: bytes, attachment: bytes) -> str:
+        """The common name of the operator who signed this command; raises :class:`IdentityError`
+        saying why it is not accepted (unknown authority, not an operator, bad signature …)."""
+        import time
+
+        from cryptography import x509
+        from cryptography.exceptions import InvalidSignature
+        from cryptography.hazmat.primitives.asymmetric import ec, ed25519, padding, rsa
+
+        if self.ca is None:
+            raise IdentityError(
+                "this daemon has no certificate authority ([zenoh] tls_ca): it cannot check signed commands"
+            )
+        try:
+            s = msgspec.msgpack.decode(attachment, type=Signature)
+            cert = x509.load_pem_x509_certificate(s.cert)
+        except (msgspec.DecodeError, msgspec.ValidationError, ValueError) as e:
+            raise IdentityError(f"the command's signature cannot be read: {e}") from None
+        cn = common_name(cert)
+        try:
+            cert.verify_directly_issued_by(self.ca)
+        except (ValueError, TypeError, InvalidSignature):
+            raise IdentityError(
+                f"certificate {cn!r} is not signed by this cell's certificate authority ({common_name(self.ca)!r})"
+            ) from None
+        now = time.time()
+        if not (cert.not_valid_before_utc.timestamp() <= now <= cert.not_valid_after_utc.timestamp()):
+            raise IdentityError(
+                f"certificate {cn!r} is not valid now (valid {cert.not_valid_before_utc} … {cert.not_valid_after_utc})"
+            )
+        data = _signed_bytes(key, s.time, s.nonce, payload)
+        pub = cert.public_key()
+        try:
+            if isinstance(pub, ec.EllipticCurvePublicKey):
+                pub.verify(s.sig, data, ec.ECDSA(_hash()))
+            elif isinstance(pub, rsa.RSAPublicKey):
+                pub.verify(s.sig, data, padding.PKCS1v15(), _hash())
+            elif isinstance(pub, ed25519.Ed25519PublicKey):
+                pub.verify(s.sig, data)
+            else:
+                raise InvalidSignature
+        except InvalidSignature:
+            raise IdentityError(
+                f"the signature of {cn!r} does not match the command (altered, or not its key)"
+            ) from None
+        if abs(now - s.time) > SIGNATURE_WINDOW:
+            raise IdentityError(
+                f"command signed by {cn!r} {now - s.time:+.0f} s ago: more than {SIGNATURE_WINDOW:g} s off "
+                "(replayed, or the clocks of client and cell computer differ: run NTP)"
+            )
+        with self._lock:
+            for n, t in [(n, t) for n, t in self._seen.items() if now - t > 2 * SIGNATURE_WINDOW]:
+                del self._seen[n]
+            if s.nonce in self._seen:
+                raise IdentityError(f"command signed by {cn!r} was already received once (replayed)")
+            self._seen[s.nonce] = now
+        if cn not in self.operators:
+            named = ", ".join(repr(o) for o in self.operators) or "none"
+            raise IdentityError(
+                f"{cn!r} is not an operator of this cell (the cell file's [commands] operators: {named}); "
+                "it may watch (status, queue) but not move the robot or change the queue"
+            )
+        return cn

@@ -59,7 +59,7 @@ from layla_planner.trajectory import decode
 from . import cmdworker
 from . import commands as C
 from . import queue as Q
-from .auth import PROTECTED_VERBS, ensure_token, token_path
+from .auth import PROTECTED_VERBS, IdentityChecker, IdentityError, ensure_token, token_path
 from .executor import POOL_WORKERS, Executor, normal_priority, record_pool, shutdown_record_pool
 from .loop import RsiEndpoint
 from .records import record_paths, run_directory, where_the_record_ends
@@ -122,6 +122,8 @@ class Daemon:
         self._events: collections.deque[Event] = collections.deque(maxlen=STATUS_EVENTS)
         self.token_path = token_path(cell, self.queue_path)
         self.token: str | None = None
+        self.identities: IdentityChecker | None = None
+        self.insecure = False  # --insecure: plain TCP off loopback allowed
         self._cmd_pool: ThreadPoolExecutor | None = None
         self._cmd_proc: ProcessPoolExecutor | None = None
         self._enqueue_lock = threading.Lock()
@@ -158,17 +160,42 @@ class Daemon:
             log.warning("refused %s from an unknown peer: %s", verb, why)
             return bus.pack(CommandReply(ok=False, message=why))
 
-        def handler(payload: bytes, peer: str):
-            return self._cmd_pool.submit(self._run_command, verb, payload, peer, run)
+        def handler(payload: bytes, peer: str, attachment: bytes | None):
+            return self._cmd_pool.submit(self._run_command, verb, payload, peer, attachment, run)
 
-        bus.serve(self.session, self.keys.cmd(verb), handler, max_size=limit, too_big=too_big, with_peer=True)
+        bus.serve(
+            self.session,
+            self.keys.cmd(verb),
+            handler,
+            max_size=limit,
+            too_big=too_big,
+            with_peer=True,
+            with_attachment=True,
+        )
 
-    def _run_command(self, verb: str, payload: bytes, peer: str, run) -> bytes:
-        """One command, in a command thread: decode, check, run, pack the reply."""
-        if verb == "enqueue":
-            return bus.pack(self._enqueue(payload, peer))
+    def _who_signed(self, verb: str, payload: bytes, attachment: bytes | None) -> str | None:
+        """(command thread) The operator who signed a command that needs one (None: not signed,
+        the operator token decides); raises :class:`~layla_daemon.commands.Refused`."""
+        if verb not in PROTECTED_VERBS or attachment is None:
+            return None
         try:
-            msg = C.decode_command(verb, payload, self.token)
+            return self.identities.verify(self.keys.cmd(verb), payload, attachment)
+        except IdentityError as e:
+            raise C.Refused(f"{verb} refused: {e}") from None
+
+    def _run_command(self, verb: str, payload: bytes, peer: str, attachment: bytes | None, run) -> bytes:
+        """One command, in a command thread: who signed it, decode, check, run, pack the reply."""
+        try:
+            operator = self._who_signed(verb, payload, attachment)
+        except C.Refused as e:
+            log.warning("refused %s from %s (%s): %s", verb, _claimed_client(payload), peer, e)
+            return bus.pack(CommandReply(ok=False, message=str(e)))
+        if operator is not None:
+            peer = f"operator {operator!r}, {peer}"
+        if verb == "enqueue":
+            return bus.pack(self._enqueue(payload, peer, operator is None))
+        try:
+            msg = C.decode_command(verb, payload, self.token if operator is None else None)
         except C.Refused as e:
             claimed = _claimed_client(payload)
             log.warning("refused %s from %s (%s): %s", verb, claimed, peer, e)
@@ -182,13 +209,13 @@ class Daemon:
             reply = asyncio.run_coroutine_threadsafe(reply, self.loop).result(timeout=CMD_TIMEOUT)
         return bus.pack(reply)
 
-    def _enqueue(self, payload: bytes, peer: str) -> CommandReply:
+    def _enqueue(self, payload: bytes, peer: str, need_token: bool = True) -> CommandReply:
         """(command thread) Decode, check and store an enqueue in the command worker process
         (:mod:`layla_daemon.cmdworker`: no GIL shared with the reply path), in short
         transactions (:meth:`CourseQueue.enqueue_chunked`)."""
         with self._enqueue_lock:
             ok, why, ids, client = self._cmd_proc.submit(
-                cmdworker.enqueue, str(self.queue_path), payload, self.token, ENQUEUE_CHUNK
+                cmdworker.enqueue, str(self.queue_path), payload, self.token if need_token else None, ENQUEUE_CHUNK
             ).result(timeout=300.0)
         who = C.escape(client, 80) if client else _claimed_client(payload)
         if not ok:
@@ -539,6 +566,8 @@ class Daemon:
         # worker threads (ruckig, formatting, SQLite) must hand the GIL back quickly so the
         # reply path answers within a fraction of the 4 ms cycle
         sys.setswitchinterval(SWITCH_INTERVAL)
+        if not self.insecure:  # before anything starts: a daemon open to the network in the clear refuses
+            bus.refuse_insecure(self.cell.zenoh, "daemon", self.cell.name)
         self.loop = asyncio.get_running_loop()
         # worker threads never run at the reply path's real-time priority (they inherit it)
         self.loop.set_default_executor(
@@ -570,6 +599,13 @@ class Daemon:
                 "queue %s migrated from schema %d to %d", self.queue_path, self.queue.migrated_from, Q.SCHEMA_VERSION
             )
         self.token = ensure_token(self.token_path)
+        self.identities = IdentityChecker(self.cell.zenoh.tls_ca, self.cell.commands.operators)
+        if self.cell.commands.operators:
+            log.info(
+                "operators (signed commands, certificates of %s): %s",
+                self.cell.zenoh.tls_ca or "no authority: none accepted",
+                ", ".join(self.cell.commands.operators),
+            )
         self._cmd_pool = ThreadPoolExecutor(
             max_workers=CMD_WORKERS, thread_name_prefix="layla-cmd", initializer=normal_priority
         )
@@ -596,7 +632,16 @@ class Daemon:
                 self.loop.add_signal_handler(sig, stop.set)
             except (NotImplementedError, RuntimeError):
                 pass
-        with bus.session(self.cell.zenoh, cell=self.cell.name, role="daemon") as s:
+        # the robot is served from now on, whatever the network does: the session is opened in
+        # a thread (in client mode it waits for the router) while the loop answers the robot
+        self._tasks = [asyncio.create_task(self.executor.run(), name="executor")]
+        self.notifier.status(
+            f"starting: zenoh ({self.cell.zenoh.mode} {', '.join(self.cell.zenoh.connect) or 'loopback'})"
+        )
+        s = await asyncio.to_thread(
+            bus.open_session, self.cell.zenoh, cell=self.cell.name, role="daemon", insecure=self.insecure
+        )
+        try:
             self.session = s
             self._status_pub = s.declare_publisher(self.keys.status)
             self._event_pub = s.declare_publisher(self.keys.event)
@@ -612,8 +657,7 @@ class Daemon:
                 records,
                 self.queue_path,
             )
-            self._tasks = [
-                asyncio.create_task(self.executor.run(), name="executor"),
+            self._tasks += [
                 asyncio.create_task(self.planning_task(), name="planning"),
                 asyncio.create_task(self.status_task(), name="status"),
             ]
@@ -633,6 +677,8 @@ class Daemon:
             self.notifier.stopping("stopping: ending RSI with a path-consistent stop")
             await self._shutdown()
             self.session = None
+        finally:
+            bus.close_session(s)
         self.queue.close()
         return 0
 
@@ -724,5 +770,13 @@ def _counts_text(c: dict[str, int]) -> str:
     return ", ".join(f"{k} {v}" for k, v in c.items() if v) or "empty"
 
 
-def main(cell: CellConfig, records: str | None = None, queue_db: str | None = None, realtime: int | None = None) -> int:
-    return asyncio.run(Daemon(cell, records, queue_db, realtime).main())
+def main(
+    cell: CellConfig,
+    records: str | None = None,
+    queue_db: str | None = None,
+    realtime: int | None = None,
+    insecure: bool = False,
+) -> int:
+    d = Daemon(cell, records, queue_db, realtime)
+    d.insecure = insecure
+    return asyncio.run(d.main())

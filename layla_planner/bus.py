@@ -329,8 +329,18 @@ def endpoints(cfg: "ZenohConfig", cell: str, role: str) -> tuple[list[str], list
     raise BusConfigError(f"unknown zenoh mode {mode!r} (peer, client or router)")
 
 
+#: Client-mode sessions of long-running roles wait for the router (and retry after it
+#: restarts); a one-shot command waits this long, then says the router is not reachable, ms.
+CLIENT_CONNECT_TIMEOUT_MS = 5000
+_RETRY = '{"period_init_ms": 200, "period_max_ms": 1000, "period_increase_factor": 2}'
+
+
 def build_config(cfg: "ZenohConfig | None" = None, *, cell: str = "cell1", role: str = "client") -> zenoh.Config:
-    """The ``zenoh.Config`` for this process: ``cfg.config_file`` as is, or built from ``cfg``."""
+    """The ``zenoh.Config`` for this process: ``cfg.config_file`` as is, or built from ``cfg``.
+
+    ``role`` ``router``: a router listening on ``cfg.listen``. With certificates
+    (``cfg.tls_ca`` …) every TLS link is mutual: the certificate the other side presents must be
+    signed by ``tls_ca``, and this process presents ``tls_cert``."""
     if cfg is None:
         from .cell import ZenohConfig
 
@@ -343,22 +353,112 @@ def build_config(cfg: "ZenohConfig | None" = None, *, cell: str = "cell1", role:
             return zenoh.Config.from_file(path)
         except Exception as e:  # zenoh.ZError and friends
             raise BusConfigError(f"{path}: not a usable zenoh configuration: {e}") from None
-    listen, connect = endpoints(cfg, cell, role)
+    mode = "router" if role == "router" else cfg.mode
+    if role == "router":
+        listen, connect = list(cfg.listen), list[str]()
+    else:
+        listen, connect = endpoints(cfg, cell, role)
     z = zenoh.Config()
     try:
-        z.insert_json5("mode", json.dumps(cfg.mode))
+        z.insert_json5("mode", json.dumps(mode))
         z.insert_json5("listen/endpoints", json.dumps(listen))
         z.insert_json5("connect/endpoints", json.dumps(connect))
         z.insert_json5("scouting/multicast/enabled", json.dumps(bool(cfg.multicast_scouting)))
-        if cfg.mode == "peer":
+        if mode == "peer":
             z.insert_json5("scouting/gossip/enabled", "true")
-            # reconnect fast when the daemon or the planner restarts
-            z.insert_json5(
-                "connect/retry", '{"period_init_ms": 200, "period_max_ms": 1000, "period_increase_factor": 2}'
-            )
+        # reconnect fast when the daemon, the planner or the router restarts
+        z.insert_json5("connect/retry", _RETRY)
+        if mode == "client":
+            # a service waits for the router as long as it takes (and reconnects after a
+            # router restart); a one-shot command gives up after a few seconds
+            wait = -1 if role in ("daemon", "planner") else CLIENT_CONNECT_TIMEOUT_MS
+            z.insert_json5("connect/timeout_ms", json.dumps({"client": wait}))
+        if cfg.tls_ca or cfg.tls_cert or cfg.tls_key:
+            tls: dict[str, Any] = {"root_ca_certificate": cfg.tls_ca, "enable_mtls": True}
+            if cfg.tls_cert:
+                tls.update(
+                    listen_certificate=cfg.tls_cert,
+                    listen_private_key=cfg.tls_key,
+                    connect_certificate=cfg.tls_cert,
+                    connect_private_key=cfg.tls_key,
+                )
+            z.insert_json5("transport/link/tls", json.dumps(tls))
     except Exception as e:
         raise BusConfigError(f"invalid zenoh settings (listen={listen}, connect={connect}): {e}") from None
     return z
+
+
+def _loopback(endpoint: str) -> bool:
+    """Whether a zenoh endpoint (``tcp/127.0.0.1:7447``, ``tls/[::1]:7447#…``) stays on this host."""
+    proto, _, addr = endpoint.partition("/")
+    if proto.startswith("unixsock"):
+        return True
+    addr = addr.split("#", 1)[0].split("?", 1)[0]
+    host = addr.rsplit(":", 1)[0].strip("[]") if ":" in addr else addr
+    if host == "localhost":
+        return True
+    import ipaddress
+
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False  # a host name: it resolves to who knows where
+
+
+def config_value(z: zenoh.Config, key: str) -> Any:
+    """The value at ``key`` of a zenoh configuration (None when unset)."""
+    try:
+        return json.loads(z.get_json(key))
+    except Exception:
+        return None
+
+
+def config_endpoints(z: zenoh.Config, key: str) -> list[str]:
+    """The endpoints at ``key`` (``listen/endpoints`` …) of a zenoh configuration, for its mode
+    (zenoh's defaults are per mode: ``{router: [...], peer: [...], client: [...]}``)."""
+    v = config_value(z, key)
+    if isinstance(v, dict):
+        v = v.get(config_value(z, "mode") or "peer")
+    return [str(ep) for ep in (v or [])]
+
+
+def insecure_links(z: zenoh.Config) -> list[str]:
+    """Why the session ``z`` would be open to the network without protection ([] when not):
+    a plain (non-TLS) endpoint off loopback, or TLS without a certificate authority and mutual
+    authentication."""
+    problems = []
+    eps = [("listen on", ep) for ep in config_endpoints(z, "listen/endpoints")]
+    eps += [("connect to", ep) for ep in config_endpoints(z, "connect/endpoints")]
+    for what, ep in eps:
+        proto = ep.partition("/")[0]
+        if proto == "tls":
+            tls = config_value(z, "transport/link/tls") or {}
+            if not tls.get("root_ca_certificate") or not tls.get("enable_mtls"):
+                problems.append(f"{what} {ep}: TLS without the cell's certificate authority and mutual TLS")
+        elif not _loopback(ep):
+            problems.append(
+                f"{what} {ep}: plain {proto.upper()} off loopback (anyone on the network can listen and send)"
+            )
+    if config_value(z, "scouting/multicast/enabled"):
+        problems.append("multicast scouting on: the session announces itself on the LAN")
+    return problems
+
+
+def refuse_insecure(z: "zenoh.Config | ZenohConfig", role: str, cell: str = "cell1") -> None:
+    """Raise :class:`BusConfigError` when ``role`` (the daemon, a planner, the router; clients
+    are not checked) would talk to the network unprotected (:func:`insecure_links`)."""
+    if role == "client":
+        return
+    if not isinstance(z, zenoh.Config):
+        z = build_config(z, cell=cell, role=role)
+    problems = insecure_links(z)
+    if problems:
+        raise BusConfigError(
+            f"the {role} refuses to run unprotected: "
+            + "; ".join(problems)
+            + " — use tls/ endpoints with the cell's certificates ([zenoh] tls_ca, tls_cert, tls_key), "
+            "or run with --insecure on a network you trust"
+        )
 
 
 # --- sessions ----------------------------------------------------------------------------
@@ -366,18 +466,25 @@ _sessions: list[zenoh.Session] = []
 _sessions_lock = threading.Lock()
 
 
-def open_session(cfg: "ZenohConfig | None" = None, *, cell: str = "cell1", role: str = "client") -> zenoh.Session:
-    """Open a Zenoh session for ``role`` (``daemon``, ``planner`` or ``client``) of ``cell``.
+def open_session(
+    cfg: "ZenohConfig | None" = None, *, cell: str = "cell1", role: str = "client", insecure: bool = False
+) -> zenoh.Session:
+    """Open a Zenoh session for ``role`` (``daemon``, ``planner``, ``client`` or ``router``) of ``cell``.
 
     Close it with :func:`close_session` (or use :func:`session`). Raises
     :class:`BusConfigError` when it cannot be opened, e.g. the role's port is in use because
-    that process is already running.
+    that process is already running, or — for the daemon, a planner and the router, unless
+    ``insecure`` — when it would talk to the network in the clear (:func:`insecure_links`).
     """
     if cfg is None:
         from .cell import ZenohConfig
 
         cfg = ZenohConfig()
+    if role not in ROLES + ("router",):
+        raise BusConfigError(f"unknown bus role {role!r} (one of {', '.join(ROLES)}, router)")
     zcfg = build_config(cfg, cell=cell, role=role)
+    if not insecure:
+        refuse_insecure(zcfg, role)
     try:
         s = zenoh.open(zcfg)
     except Exception as e:
@@ -386,6 +493,12 @@ def open_session(cfg: "ZenohConfig | None" = None, *, cell: str = "cell1", role:
             ep = rendezvous_endpoints(cell)[role] if cfg.mode == "peer" else cfg.listen
             raise BusConfigError(
                 f"cannot listen on {ep}: address in use — is a LayLa {role} for cell {cell!r} already running?"
+            ) from None
+        if "Unable to connect" in msg and cfg.mode == "client":
+            raise BusConfigError(
+                f"cannot reach the zenoh router at {', '.join(cfg.connect)} within "
+                f"{CLIENT_CONNECT_TIMEOUT_MS / 1000:g} s — is 'layla router' running there, and "
+                "(TLS) are the certificates in [zenoh] signed by the router's authority?"
             ) from None
         raise BusConfigError(f"cannot open a zenoh session ({role} of {cell!r}): {msg}") from None
     with _sessions_lock:
@@ -409,9 +522,11 @@ def close_session(s: zenoh.Session | None) -> None:
 
 
 @contextlib.contextmanager
-def session(cfg: "ZenohConfig | None" = None, *, cell: str = "cell1", role: str = "client") -> Iterator[zenoh.Session]:
+def session(
+    cfg: "ZenohConfig | None" = None, *, cell: str = "cell1", role: str = "client", insecure: bool = False
+) -> Iterator[zenoh.Session]:
     """``with session(cfg, cell=..., role=...) as s:`` — the session is always closed."""
-    s = open_session(cfg, cell=cell, role=role)
+    s = open_session(cfg, cell=cell, role=role, insecure=insecure)
     try:
         yield s
     finally:
@@ -468,9 +583,14 @@ def _matching(querier: zenoh.Querier) -> bool:
 
 
 def request(
-    s: zenoh.Session, key: str, payload: bytes = b"", timeout: float = 2.0, answer_timeout: float | None = None
+    s: zenoh.Session,
+    key: str,
+    payload: bytes = b"",
+    timeout: float = 2.0,
+    answer_timeout: float | None = None,
+    attachment: bytes | None = None,
 ) -> bytes:
-    """Query ``key`` with ``payload`` and return the first reply's bytes.
+    """Query ``key`` with ``payload`` (and ``attachment``: a signature) and return the first reply's bytes.
 
     Waits (within ``timeout``, s) until some process serves ``key``, then sends the query once
     and waits for its answer until the same deadline — or, with ``answer_timeout``, for that
@@ -490,7 +610,7 @@ def request(
     finally:
         querier.undeclare()
     remaining = answer_timeout if answer_timeout is not None else max(deadline - time.monotonic(), 0.05)
-    replies = s.get(key, payload=bytes(payload), timeout=remaining)
+    replies = s.get(key, payload=bytes(payload), timeout=remaining, attachment=attachment)
     for reply in replies:
         ok = reply.ok
         if ok is not None:
@@ -505,9 +625,20 @@ def request(
     )
 
 
-def call(s: zenoh.Session, key: str, msg: Any, reply_type: type[T], timeout: float = 2.0) -> T:
-    """:func:`request` with msgspec Structs: ``pack(msg)`` out, ``unpack(reply, reply_type)`` back."""
-    return unpack(request(s, key, pack(msg), timeout), reply_type)
+def call(
+    s: zenoh.Session,
+    key: str,
+    msg: Any,
+    reply_type: type[T],
+    timeout: float = 2.0,
+    sign: Callable[[str, bytes], bytes] | None = None,
+) -> T:
+    """:func:`request` with msgspec Structs: ``pack(msg)`` out, ``unpack(reply, reply_type)`` back;
+    ``sign(key, payload)``: the attachment to send along (a signature)."""
+    payload = pack(msg)
+    return unpack(
+        request(s, key, payload, timeout, attachment=None if sign is None else sign(key, payload)), reply_type
+    )
 
 
 def peer_of(query: zenoh.Query) -> str:
@@ -529,6 +660,7 @@ def serve(
     max_size: int | None = None,
     too_big: Callable[[int], bytes] | None = None,
     with_peer: bool = False,
+    with_attachment: bool = False,
 ) -> zenoh.Queryable:
     """Declare a queryable on ``key`` answering each query with ``fn(payload)``.
 
@@ -539,7 +671,8 @@ def serve(
 
     ``max_size``: a payload larger than this many bytes is neither copied nor decoded; it is
     answered with ``too_big(size)`` (or an error reply). ``with_peer``: call
-    ``fn(payload, peer)`` with :func:`peer_of` the query. Undeclare the returned queryable or
+    ``fn(payload, peer)`` with :func:`peer_of` the query; ``with_attachment`` (with ``with_peer``):
+    ``fn(payload, peer, attachment)``, the query's attachment bytes or None. Undeclare the returned queryable or
     close the session to stop serving.
     """
     wild = "*" in key or "$" in key
@@ -565,7 +698,13 @@ def serve(
                 answer(query, too_big(size), None)
                 return
             data = payload.to_bytes() if payload is not None else b""
-            out = fn(data, peer_of(query)) if with_peer else fn(data)
+            if with_attachment:
+                att = query.attachment
+                out = fn(data, peer_of(query), att.to_bytes() if att is not None else None)
+            elif with_peer:
+                out = fn(data, peer_of(query))
+            else:
+                out = fn(data)
         except Exception as e:
             answer(query, None, e)
             return

@@ -148,18 +148,33 @@ class RsiConfig(msgspec.Struct, forbid_unknown_fields=True):
 
 
 class ZenohConfig(msgspec.Struct, forbid_unknown_fields=True):
-    """Eclipse Zenoh session. Peer mode on loopback by default; a file switches to a router."""
+    """Eclipse Zenoh session, the same for every process of the cell (daemon, planner, CLI, views).
+    Peer mode on loopback by default; "client" with a router (``layla router``) in ``connect``
+    for a cell on a network. Off loopback the daemon, the planners and the router want TLS with
+    the three certificate files below (they refuse plain TCP unless run with ``--insecure``)."""
 
     mode: str = "peer"
-    """Zenoh session mode: "peer" or "client" (with a router in ``connect``)."""
+    """Zenoh session mode: "peer" (loopback rendezvous) or "client" (with a router in ``connect``)."""
     connect: list[str] = msgspec.field(default_factory=list)
-    """Zenoh endpoints to connect to (e.g. "tcp/10.0.0.5:7447" for a router)."""
+    """Zenoh endpoints to connect to (e.g. "tls/10.0.0.5:7447", the router)."""
     listen: list[str] = msgspec.field(default_factory=lambda: ["tcp/127.0.0.1:0"])
-    """Zenoh endpoints to listen on (port 0: any free port)."""
+    """Zenoh endpoints to listen on (port 0: any free port); "client" mode listens on nothing."""
     multicast_scouting: bool = False
     """Find peers by UDP multicast (off: loopback and the endpoints above only)."""
+    tls_ca: str = ""
+    """The cell's certificate authority, PEM: a router or process presenting a certificate it did
+    not sign is refused (mutual TLS); relative paths are relative to the cell file."""
+    tls_cert: str = ""
+    """This process's certificate, PEM, signed by ``tls_ca``; its common name is the process's
+    identity (``commands.operators``). The router's names its host (address or DNS name)."""
+    tls_key: str = ""
+    """The private key of ``tls_cert``, PEM (keep it mode 0600)."""
     config_file: str | None = None
-    """A zenoh JSON5 configuration file used instead of the settings above (router, TLS, ACL)."""
+    """A zenoh JSON5 configuration file used instead of the settings above (access control …)."""
+
+    def tls(self) -> bool:
+        """Whether certificates are configured."""
+        return bool(self.tls_ca or self.tls_cert or self.tls_key)
 
 
 class ToleranceConfig(msgspec.Struct, forbid_unknown_fields=True):
@@ -245,6 +260,11 @@ class CommandsConfig(msgspec.Struct, forbid_unknown_fields=True):
     token_file: str = ""
     """Operator token: commands that move the robot or change the queue must carry it. ''
     (default): ``operator.token`` next to the queue file, created by the daemon (mode 0600)."""
+    operators: list[str] = msgspec.field(default_factory=list)
+    """Identities (certificate common names, signed by ``zenoh.tls_ca``) that may move the robot
+    or change the queue from anywhere on the network: the client signs each such command with
+    its ``zenoh.tls_key``. Others may watch (``status``, ``queue``); the operator token above
+    still serves the cell computer's own operators."""
     max_enqueue_bytes: int = 8 * 2**20
     """Largest ``enqueue`` message the daemon decodes, bytes (larger: refused undecoded)."""
     max_command_bytes: int = 64 * 2**10
@@ -378,7 +398,11 @@ def load_cell(path: str | Path | None) -> CellConfig:
                 f"{path}: {key} must be six numbers xmin ymin zmin xmax ymax zmax (m) with "
                 f"each max above its min, got {list(b)}"
             )
+    cfg = _check_zenoh(cfg, path)
     c = cfg.commands
+    for op in c.operators:
+        if not op or not op.strip() or len(op) > 256:
+            raise ConfigError(f"{path}: `commands.operators`: {op!r} is not a certificate common name")
     if c.after_failed_job not in AFTER_FAILED_JOB:
         raise ConfigError(
             f"{path}: `commands.after_failed_job` = {c.after_failed_job!r} is not one of "
@@ -387,6 +411,55 @@ def load_cell(path: str | Path | None) -> CellConfig:
     for key in ("max_enqueue_bytes", "max_command_bytes", "max_laminate_bytes", "max_line_bytes"):
         if getattr(c, key) < 1024:
             raise ConfigError(f"{path}: `commands.{key}` = {getattr(c, key)} must be at least 1024 bytes")
+    return cfg
+
+
+#: Zenoh link protocols an endpoint may name.
+ZENOH_PROTOCOLS = ("tcp", "tls", "udp", "quic", "ws", "unixsock-stream")
+ZENOH_MODES = ("peer", "client")
+
+
+def _check_zenoh(cfg: CellConfig, path: Path) -> CellConfig:
+    """The ``[zenoh]`` section checked, with certificate paths made absolute (relative: to the
+    cell file). Raises :class:`ConfigError` naming the key."""
+    z = cfg.zenoh
+    if z.mode not in ZENOH_MODES:
+        raise ConfigError(f"{path}: `zenoh.mode` = {z.mode!r} is not one of {', '.join(ZENOH_MODES)}")
+    if z.mode == "client" and not z.connect and not z.config_file:
+        raise ConfigError(
+            f'{path}: `zenoh.mode` = "client" needs `zenoh.connect` (the router, e.g. "tls/10.0.0.5:7447")'
+        )
+    for key in ("connect", "listen"):
+        for ep in getattr(z, key):
+            proto, sep, addr = ep.partition("/")
+            if not sep or proto not in ZENOH_PROTOCOLS or not addr:
+                raise ConfigError(
+                    f"{path}: `zenoh.{key}`: {ep!r} is not a zenoh endpoint (PROTOCOL/ADDRESS:PORT, e.g. "
+                    f'"tls/10.0.0.5:7447"; protocols {", ".join(ZENOH_PROTOCOLS)})'
+                )
+            if proto == "tls" and not (z.tls_ca and z.tls_cert and z.tls_key):
+                raise ConfigError(
+                    f"{path}: `zenoh.{key}`: {ep!r} is TLS but the certificates are not all set "
+                    "(`zenoh.tls_ca`, `zenoh.tls_cert`, `zenoh.tls_key`)"
+                )
+    paths = {}
+    for key in ("tls_ca", "tls_cert", "tls_key"):
+        v = getattr(z, key)
+        if not v:
+            continue
+        f = Path(v).expanduser()
+        if not f.is_absolute():
+            f = path.parent / f
+        if not f.is_file():
+            raise ConfigError(f"{path}: `zenoh.{key}` = {v!r}: no such file ({f})")
+        paths[key] = str(f)
+    if z.tls() and len(paths) != 3:
+        missing = [k for k in ("tls_ca", "tls_cert", "tls_key") if k not in paths]
+        raise ConfigError(
+            f"{path}: TLS needs all three of `zenoh.tls_ca`, `tls_cert`, `tls_key` (missing: {', '.join(missing)})"
+        )
+    if paths:
+        cfg = msgspec.structs.replace(cfg, zenoh=msgspec.structs.replace(z, **paths))
     return cfg
 
 

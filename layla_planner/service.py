@@ -46,6 +46,7 @@ class PlannerService:
         self.failed = 0
         self._session: Any = None  # the zenoh session while serving
         self.notifier = Notifier()
+        self.insecure = False  # --insecure: plain TCP off loopback allowed
 
     def handle(self, payload: bytes) -> bytes:
         """One request → one reply (runs the planning on the worker pool and waits for it)."""
@@ -167,7 +168,7 @@ class PlannerService:
                 self.mesh_surface()
             except ValueError as e:
                 log.error("%s (courses enqueued for this mesh will fail until it is fixed)", e)
-        with bus.session(self.cell.zenoh, cell=self.cell.name, role="planner") as s:
+        with bus.session(self.cell.zenoh, cell=self.cell.name, role="planner", insecure=self.insecure) as s:
             self._session = s
             q = bus.serve(s, self.keys.plan, self.handle)
             log.info("planner for cell '%s' serving %s", self.cell.name, self.keys.plan)
@@ -192,8 +193,11 @@ class PlannerService:
         self._stop.set()
 
 
-def main(cell: CellConfig) -> int:
+def main(cell: CellConfig, insecure: bool = False) -> int:
+    if not insecure:
+        bus.refuse_insecure(cell.zenoh, "planner", cell.name)
     svc = PlannerService(cell)
+    svc.insecure = insecure
     signal.signal(signal.SIGINT, svc.stop)
     signal.signal(signal.SIGTERM, svc.stop)
     return svc.run()

@@ -18,14 +18,41 @@ class ClientError(Exception):
         self.status = status
 
 
+def has_identity(cell) -> bool:
+    """Whether this client signs commands with a certificate (``[zenoh] tls_cert`` and ``tls_key``)."""
+    return bool(cell.zenoh.tls_cert and cell.zenoh.tls_key)
+
+
 def operator_token(cell) -> str:
-    """The cell's operator token (the file the daemon made), or a ClientError saying why not."""
+    """The cell's operator token (the file the daemon made), or a ClientError saying why not.
+
+    A client with a certificate (:func:`has_identity`) signs its commands instead: without a
+    readable token file it sends none ('')."""
     from layla_daemon.auth import TokenError, read_token, token_path
 
     try:
         return read_token(token_path(cell))
     except TokenError as e:
+        if has_identity(cell):
+            return ""
         raise ClientError(str(e), status=1) from None
+
+
+def signer(cell, verb: str):
+    """``sign(key, payload)`` for :func:`layla_planner.bus.call`: the signature of a command
+    that needs an operator, by this client's certificate (None: nothing to sign)."""
+    from layla_daemon.auth import PROTECTED_VERBS, IdentityError, sign_command
+
+    if verb not in PROTECTED_VERBS or not has_identity(cell):
+        return None
+
+    def sign(key: str, payload: bytes) -> bytes:
+        try:
+            return sign_command(key, payload, cell.zenoh.tls_cert, cell.zenoh.tls_key)
+        except IdentityError as e:
+            raise ClientError(str(e), status=1) from None
+
+    return sign
 
 
 def require_daemon(cell, session, timeout: float) -> None:
@@ -60,7 +87,9 @@ def call(cell, verb: str, msg, timeout: float, session=None):
 
     def ask(s):
         try:
-            return bus.call(s, bus.Keys(cell.name).cmd(verb), msg, CommandReply, timeout=timeout)
+            return bus.call(
+                s, bus.Keys(cell.name).cmd(verb), msg, CommandReply, timeout=timeout, sign=signer(cell, verb)
+            )
         except bus.BusTimeout as e:
             raise ClientError(f"{e}", status=1) from None
 

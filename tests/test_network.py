@@ -1,0 +1,350 @@
+"""A cell on a network: router, daemon + robot, planner and operators in four network namespaces.
+
+Each namespace is its own host (own interfaces, own loopback); the router's namespace is joined
+to each of the other three by a veth pair. Everything runs over mutual TLS with certificates
+made here; nothing is mocked: real ``layla router``, ``layla daemon``, ``layla planner``, the RSI
+emulator over UDP and the operators' ``layla`` commands. Judged by what the robot took (the
+emulator's tick log) and by the daemon's queue file.
+
+Needs root (``ip netns``); skipped, saying why, where namespaces cannot be made.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import shutil
+import signal
+import sqlite3
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from layla_planner.cell import default_cell
+from layla_planner.laminate import index_laminate
+from layla_planner.placement import course_as_laid, resolve_stacking
+from layla_planner.planner import plan_course
+from layla_tools.localcell import DEMO, EmulatorProcess
+from layla_tools.processes import emulator_argv, free_udp_port, spawn, write_cell
+from robot_view import QUANT, robot_log
+
+pytestmark = pytest.mark.xdist_group("netns")  # one set of namespaces at a time
+
+REPO = Path(__file__).resolve().parents[1]
+HOSTS = ("d", "p", "c")  # daemon + robot, planner, client: each joined to the router's namespace
+PORT = 7447
+
+
+def _ip(*args: str, check: bool = True) -> subprocess.CompletedProcess:
+    return subprocess.run(["ip", *args], capture_output=True, text=True, check=check, timeout=20)
+
+
+def _why_no_netns() -> str:
+    if sys.platform != "linux":
+        return "network namespaces are Linux only"
+    if shutil.which("ip") is None:
+        return "no `ip` command (iproute2)"
+    if os.geteuid() != 0:
+        return "creating network namespaces needs root (ip netns add)"
+    name = f"llprobe{os.getpid() % 100000}"
+    r = _ip("netns", "add", name, check=False)
+    if r.returncode != 0:
+        return f"ip netns add is not permitted here: {r.stderr.strip()}"
+    _ip("netns", "del", name, check=False)
+    return ""
+
+
+class Network:
+    """Namespaces ``<tag>r`` (router), ``<tag>d``, ``<tag>p``, ``<tag>c``; host ``h`` is
+    10.213.<i>.2, the router 10.213.<i>.1 on the pair to it."""
+
+    def __init__(self, tag: str):
+        self.tag = tag
+        self.ns = {k: f"{tag}{k}" for k in ("r",) + HOSTS}
+        self.made: list[str] = []
+
+    def router_ip(self, host: str) -> str:
+        return f"10.213.{HOSTS.index(host) + 1}.1"
+
+    def up(self) -> None:
+        for name in self.ns.values():
+            _ip("netns", "add", name)
+            self.made.append(name)
+            _ip("-n", name, "link", "set", "lo", "up")
+        r = self.ns["r"]
+        for i, h in enumerate(HOSTS, 1):
+            a, b = f"{self.tag}{h}0", f"{self.tag}{h}1"
+            _ip("link", "add", a, "type", "veth", "peer", "name", b)
+            _ip("link", "set", a, "netns", r)
+            _ip("link", "set", b, "netns", self.ns[h])
+            _ip("-n", r, "addr", "add", f"10.213.{i}.1/24", "dev", a)
+            _ip("-n", self.ns[h], "addr", "add", f"10.213.{i}.2/24", "dev", b)
+            _ip("-n", r, "link", "set", a, "up")
+            _ip("-n", self.ns[h], "link", "set", b, "up")
+
+    def down(self) -> None:
+        for name in reversed(self.made):  # the veth pairs go with their namespaces
+            _ip("netns", "del", name, check=False)
+        self.made.clear()
+
+    def argv(self, host: str, argv: list[str]) -> list[str]:
+        return ["ip", "netns", "exec", self.ns[host], *argv]
+
+
+@pytest.fixture
+def net():
+    why = _why_no_netns()
+    if why:
+        pytest.skip(why)
+    n = Network(f"ll{os.getpid() % 10000}")
+    try:
+        n.up()
+        yield n
+    finally:
+        n.down()
+
+
+def _cell_file(path: Path, base: str, connect: str, ca: Path, pki: Path, cn: str, token_file: str = "") -> Path:
+    """The shared cell file ``base`` with this process's ``[zenoh]`` (client of the router at
+    ``connect``, mutual TLS with ``cn``'s certificate in ``pki``, authority ``ca``)."""
+    text = base + (
+        f'\n[zenoh]\nmode = "client"\nconnect = ["{connect}"]\n'
+        f'tls_ca = "{ca}"\ntls_cert = "{pki / (cn + ".pem")}"\ntls_key = "{pki / (cn + "-key.pem")}"\n'
+        f'\n[commands]\noperators = ["alice"]\n' + (f'token_file = "{token_file}"\n' if token_file else "")
+    )
+    path.write_text(text)
+    return path
+
+
+class Procs:
+    def __init__(self, work: Path, net: Network):
+        self.work, self.net = work, net
+        self.procs: dict[str, subprocess.Popen] = {}
+
+    def start(self, name: str, host: str, argv: list[str]) -> subprocess.Popen:
+        return spawn(self.procs, self.work, name, self.net.argv(host, argv), env={"PYTHONPATH": str(REPO)})
+
+    def log(self, name: str) -> str:
+        return (self.work / f"{name}.log").read_text(errors="replace")
+
+    def wait_log(self, name: str, pattern: str, timeout: float) -> re.Match:
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            m = re.search(pattern, self.log(name))
+            if m:
+                return m
+            p = self.procs.get(name)
+            if p is not None and p.poll() is not None:
+                break
+            time.sleep(0.1)
+        raise AssertionError(f"no {pattern!r} in {name}.log within {timeout} s:\n{self.log(name)[-3000:]}")
+
+    def stop(self, name: str, sig: int = signal.SIGTERM, timeout: float = 20.0) -> int | None:
+        p = self.procs.pop(name, None)
+        if p is None:
+            return None
+        if p.poll() is None:
+            p.send_signal(sig)
+            try:
+                p.wait(timeout)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+        return p.returncode
+
+    def stop_all(self) -> None:
+        for name in ("emulator", "daemon", *[n for n in self.procs if n.startswith("planner")], "router"):
+            self.stop(name)
+        for name in list(self.procs):
+            self.stop(name)
+
+
+def layla(net: Network, host: str, *args: str, timeout: float = 60.0) -> subprocess.CompletedProcess:
+    """A ``layla`` command on ``host`` (a one-shot client)."""
+    return subprocess.run(
+        net.argv(host, [sys.executable, "-m", "cli", *args]),
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env=dict(os.environ, PYTHONPATH=str(REPO)),
+    )
+
+
+def jobs_in(queue: Path) -> dict[int, tuple[int, int, str, str]]:
+    """id → (layer, course, state, reason), read-only from the daemon's queue file."""
+    db = sqlite3.connect(f"file:{queue}?mode=ro", uri=True, timeout=5.0)
+    try:
+        return {r[0]: r[1:] for r in db.execute("SELECT id, layer, course, state, reason FROM jobs")}
+    finally:
+        db.close()
+
+
+def times_taken(taken: np.ndarray, block: np.ndarray, tol: float = 4 * QUANT) -> int:
+    """How often ``block`` (m, 6) appears in ``taken`` sample for sample (the robot laid it)."""
+    m = len(block)
+    cand = np.flatnonzero(np.abs(taken[: len(taken) - m + 1] - block[0]).max(axis=1) <= tol)
+    return sum(1 for o in cand if np.abs(taken[o : o + m] - block).max() <= tol)
+
+
+def test_cell_over_tls_across_namespaces_with_operators_and_a_router_restart(net, tmp_path):
+    from tlscerts import TestCA
+
+    pki = tmp_path / "pki"
+    ca = TestCA(pki)
+    ca.issue("layla-router", [net.router_ip(h) for h in HOSTS])
+    for cn in ("layla-daemon", "layla-planner", "alice", "mallory"):
+        ca.issue(cn)
+    other = tmp_path / "other-pki"  # a certificate of another authority: not admitted at all
+    TestCA(other, "someone else's CA").issue("eve")
+
+    rsi_port = free_udp_port()
+    queue = tmp_path / "queue.sqlite"
+    write_cell(tmp_path / "base.toml", "press1", rsi_port, tmp_path / "records", queue)
+    base = (tmp_path / "base.toml").read_text()
+    ep = {h: f"tls/{net.router_ip(h)}:{PORT}" for h in HOSTS}
+    no_token = str(tmp_path / "office" / "operator.token")  # the office has no token file: identity only
+    ca_pem = pki / "ca.pem"
+    cells = {
+        "daemon": _cell_file(tmp_path / "daemon.toml", base, ep["d"], ca_pem, pki, "layla-daemon"),
+        "planner": _cell_file(tmp_path / "planner.toml", base, ep["p"], ca_pem, pki, "layla-planner"),
+        "alice": _cell_file(tmp_path / "alice.toml", base, ep["c"], ca_pem, pki, "alice", no_token),
+        "mallory": _cell_file(tmp_path / "mallory.toml", base, ep["c"], ca_pem, pki, "mallory", no_token),
+        # the cell's authority, but her certificate is signed by another one
+        "eve": _cell_file(tmp_path / "eve.toml", base, ep["c"], ca_pem, other, "eve", no_token),
+    }
+    router_cell = tmp_path / "router.toml"
+    router_cell.write_text(
+        f'[zenoh]\ntls_ca = "{pki / "ca.pem"}"\ntls_cert = "{pki / "layla-router.pem"}"\n'
+        f'tls_key = "{pki / "layla-router-key.pem"}"\n'
+    )
+    py = sys.executable
+    router_argv = [py, "-m", "cli", "router", "--listen", f"tls/0.0.0.0:{PORT}", "--cell", str(router_cell)]
+    P = Procs(tmp_path, net)
+    try:
+        # plain TCP off loopback: the router and the daemon refuse to start
+        r = layla(net, "r", "router", "--listen", f"tcp/0.0.0.0:{PORT}")
+        assert r.returncode == 2 and "refuses to run unprotected" in r.stderr and "--insecure" in r.stderr, r
+        P.start("router", "r", router_argv)
+        P.wait_log("router", r"listening on tls/0\.0\.0\.0:7447 \(mutual TLS", 30)
+        P.start(
+            "daemon",
+            "d",
+            [
+                py,
+                "-m",
+                "cli",
+                "daemon",
+                "--cell",
+                str(cells["daemon"]),
+                "--records",
+                str(tmp_path / "records"),
+                "--realtime",
+                "50",
+            ],
+        )
+        P.start("planner1", "p", [py, "-m", "cli", "planner", "--cell", str(cells["planner"])])
+        P.wait_log("daemon", r"daemon for cell 'press1'", 60)  # then the robot's RSI program starts
+        emu_csv = tmp_path / "emulator.csv"
+        emu = EmulatorProcess(
+            P.start("emulator", "d", emulator_argv(rsi_port, ["--log", str(emu_csv)])),
+            emu_csv,
+            tmp_path / "emulator.log",
+        )
+        P.wait_log("router", r"certificate 'layla-daemon'", 60)
+        P.wait_log("router", r"certificate 'layla-planner'", 60)
+
+        # status is open: mallory (a certificate of the cell, not an operator) may watch
+        end = time.monotonic() + 60
+        while True:
+            st = layla(net, "c", "status", "--once", "--cell", str(cells["mallory"]), "--timeout", "10")
+            if st.returncode == 0 or time.monotonic() > end:
+                break
+        assert st.returncode == 0, st.stderr
+        # … but not move the robot: refused, saying why, and the daemon logs who tried
+        r = layla(net, "c", "enqueue", "demo", "--layer", "1", "--cell", str(cells["mallory"]), "--timeout", "10")
+        assert r.returncode == 1, (r.stdout, r.stderr)
+        assert "'mallory' is not an operator of this cell" in r.stderr, r.stderr
+        r = layla(net, "c", "resume", "--cell", str(cells["mallory"]), "--timeout", "10")
+        assert r.returncode == 1 and "'mallory' is not an operator" in r.stderr, r.stderr
+        P.wait_log("daemon", r"refused enqueue from .*: enqueue refused: 'mallory' is not an operator", 10)
+        P.wait_log("daemon", r"refused resume from .*'mallory' is not an operator", 10)
+        assert jobs_in(queue) == {}
+        # a certificate of another authority does not even get onto the bus
+        r = layla(net, "c", "status", "--once", "--cell", str(cells["eve"]), "--timeout", "5")
+        assert r.returncode != 0 and "cannot reach the zenoh router" in r.stderr, r.stderr
+
+        # alice, an operator, enqueues a layer and says go
+        r = layla(net, "c", "enqueue", "demo", "--layer", "1", "--cell", str(cells["alice"]), "--timeout", "20")
+        assert r.returncode == 0, r.stderr
+        ids = [int(x) for x in re.findall(r"\d+", r.stdout.rsplit("job(s)", 1)[1])]
+        ids = list(range(ids[0], ids[-1] + 1))
+        assert len(ids) == 3
+        P.wait_log("daemon", r"enqueue from .*operator 'alice'", 10)
+        r = layla(net, "c", "resume", "--cell", str(cells["alice"]), "--timeout", "10")
+        assert r.returncode == 0, r.stderr
+        P.wait_log("daemon", r"resume from .*operator 'alice'", 10)
+
+        # mid-layer (the second course being laid) the router dies and comes back
+        second = ids[1]
+        P.wait_log("daemon", rf"course-started job {second}:", 120)
+        assert P.stop("router", signal.SIGKILL) is not None
+        time.sleep(2.0)
+        P.start("router2", "r", router_argv)
+        P.wait_log("router2", r"certificate 'layla-daemon'", 30)
+        P.wait_log("router2", r"certificate 'layla-planner'", 30)
+
+        # everything reconnected: alice enqueues one more course, the planner plans it, it is laid
+        r = layla(
+            net,
+            "c",
+            "enqueue",
+            "demo",
+            "--layer",
+            "3",
+            "--course",
+            "5",
+            "--cell",
+            str(cells["alice"]),
+            "--timeout",
+            "20",
+        )
+        assert r.returncode == 0, r.stderr
+        extra = int(re.findall(r"\d+", r.stdout.rsplit("job(s)", 1)[1])[0])
+        ids.append(extra)
+        end = time.monotonic() + 180
+        while time.monotonic() < end:
+            jobs = jobs_in(queue)
+            if all(jobs.get(i, (0, 0, ""))[2] in ("done", "deviated", "failed", "interrupted") for i in ids):
+                break
+            time.sleep(0.5)
+        # every course laid within tolerance; on a loaded machine a course may be "deviated",
+        # only when the robot itself held cycles (late replies) during it
+        for i in ids:
+            state, reason = jobs[i][2], jobs[i][3]
+            assert state == "done" or (state == "deviated" and re.search(r"[1-9]\d* late cycle", reason)), (i, jobs[i])
+        assert emu.status == "running"  # the robot never stopped RSI (no timeout, no limit)
+        P.stop("emulator")
+    finally:
+        P.stop_all()
+
+    # the robot's view: each course of the layer, and the one after the restart, laid exactly once
+    cell = default_cell()
+    robot = cell.robot_model()
+    idx = index_laminate(DEMO)
+    assert resolve_stacking(idx, cell, "auto").mode == "ply"
+    log = robot_log(emu)
+    assert log.usage(robot).within()
+    daemon_log = (tmp_path / "daemon.log").read_text()
+    for i in ids:
+        layer, course = jobs[i][0], jobs[i][1]
+        assert len(re.findall(rf"course-started job {i}:", daemon_log)) == 1
+        if f"rejoined job {i}:" in daemon_log:
+            continue  # the robot held and the plan was rejoined with a ramp: not sample for sample
+        plan = plan_course(course_as_laid(idx, layer, course, cell), cell, robot).trajectory
+        assert times_taken(log.taken, plan.q_array()) == 1, (i, layer, course)
+    # the operators' identities as the router saw them
+    assert "certificate 'alice'" in P.log("router") and "certificate 'mallory'" in P.log("router")
