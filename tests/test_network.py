@@ -191,15 +191,15 @@ def times_taken(taken: np.ndarray, block: np.ndarray, tol: float = 4 * QUANT) ->
 
 
 def test_cell_over_tls_across_namespaces_with_operators_and_a_router_restart(net, tmp_path):
-    from tlscerts import TestCA
+    from tlscerts import CertAuthority
 
     pki = tmp_path / "pki"
-    ca = TestCA(pki)
+    ca = CertAuthority(pki)
     ca.issue("layla-router", [net.router_ip(h) for h in HOSTS])
     for cn in ("layla-daemon", "layla-planner", "alice", "mallory"):
         ca.issue(cn)
     other = tmp_path / "other-pki"  # a certificate of another authority: not admitted at all
-    TestCA(other, "someone else's CA").issue("eve")
+    CertAuthority(other, "someone else's CA").issue("eve")
 
     rsi_port = free_udp_port()
     queue = tmp_path / "queue.sqlite"

@@ -23,7 +23,7 @@ def _write_key(key, path: Path) -> None:
     path.chmod(0o600)
 
 
-class TestCA:
+class CertAuthority:
     """A certificate authority in ``folder`` (``ca.pem``); :meth:`issue` writes ``<cn>.pem`` and ``<cn>-key.pem``."""
 
     def __init__(self, folder: Path, name: str = "LayLa test CA"):
@@ -46,7 +46,7 @@ class TestCA:
         self.ca_path = self.folder / "ca.pem"
         self.ca_path.write_bytes(self.cert.public_bytes(serialization.Encoding.PEM))
 
-    def issue(self, cn: str, hosts: list[str] = (), ca: "TestCA | None" = None) -> tuple[Path, Path]:
+    def issue(self, cn: str, hosts: list[str] = (), ca: "CertAuthority | None" = None) -> tuple[Path, Path]:
         """A leaf certificate for ``cn`` (DNS names / IP addresses ``hosts`` as SANs): (cert, key) paths."""
         key = ec.generate_private_key(ec.SECP256R1())
         now = datetime.datetime.now(datetime.timezone.utc)
