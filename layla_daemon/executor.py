@@ -52,7 +52,9 @@ FAULT_TRANSFER = "transfer"
 FAULT_FOLLOWING = "following-error"
 FAULT_RECORD = "record"
 FAULT_INTERNAL = "internal"
-FAULT_KINDS = (FAULT_LINK, FAULT_TRANSFER, FAULT_FOLLOWING, FAULT_RECORD, FAULT_INTERNAL)
+#: an interlock input of the robot (``rsi.interlock_inputs``) dropped while a course was laid
+FAULT_INPUT = "robot-input"
+FAULT_KINDS = (FAULT_LINK, FAULT_TRANSFER, FAULT_FOLLOWING, FAULT_RECORD, FAULT_INTERNAL, FAULT_INPUT)
 #: How often the rows of the playing course are appended to its record, s.
 RECORD_FLUSH_PERIOD = 0.1
 #: Why a freshly started daemon holds: the robot moves only when an operator said so.
@@ -218,7 +220,44 @@ class Executor:
         self.state = "idle"
         self.message = f"robot connected from {addr[0]}:{addr[1]}"
         asyncio.get_running_loop().call_soon(self.emit, "connected", None, self.message)
+        required = self.cell.rsi.interlock_inputs
+        if required and pkt.inputs is None:
+            log.warning(
+                "the robot sends no <Di> inputs: no interlock on %s (rsi.interlock_inputs; "
+                "`layla krl export` wires them)",
+                ", ".join(required),
+            )
         self.wake.set()
+
+    def inputs_not_ready(self) -> list[str]:
+        """The interlock inputs (``rsi.interlock_inputs``) the robot's last packet does not
+        report as 1 — absent ones included; [] when it sends no ``<Di>`` at all."""
+        got = self.endpoint.inputs
+        if got is None:
+            return []
+        values = dict(got)
+        return [n for n in self.cell.rsi.interlock_inputs if values.get(n) != 1]
+
+    def monitor_inputs(self) -> None:
+        """Stop a course whose interlock input dropped (tool or laser not ready), along its path,
+        and fault: the course is interrupted where it was, and clearing the fault is the
+        operator's (``layla reset robot-input``, then ``resume``)."""
+        missing = self.inputs_not_ready()
+        if not missing or self.fault_kind == FAULT_INPUT:
+            return
+        playing = next((r for r in self.running if r.started is not None and not r.outcome), None)
+        if playing is None:
+            return
+        rec = self.endpoint.recorder
+        where = f" at {rec.s[rec.n - 1] * 1e3:.1f} mm" if rec.n else ""
+        msg = (
+            f"robot input {', '.join(missing)} dropped{where} of L{playing.job.layer} C{playing.job.course} "
+            f"(rsi.interlock_inputs): the course was stopped"
+        )
+        note = self.abort(f"robot input {', '.join(missing)} dropped")
+        if playing.stop_segment is not None:  # the stop was spliced: interrupted where it stops
+            playing.reason = msg
+        self.raise_fault(FAULT_INPUT, f"{msg}; {note}", playing.job.id)
 
     async def _locate(self, ids: list[int], q_now: np.ndarray) -> None:
         """After a restart: the first ``AIPos`` of the robot against the planned trajectory of
@@ -523,6 +562,7 @@ class Executor:
             self.wake.clear()
             self.check_connection()
             self.update_estimate()
+            self.monitor_inputs()
             now = time.monotonic()
             if now - self._last_flush >= RECORD_FLUSH_PERIOD and any(r.started is not None for r in self.running):
                 self._last_flush = now
@@ -551,6 +591,13 @@ class Executor:
             return
         job = await self.db("next_ready")
         if job is not None and job.id not in self.cancelling and all(r.job.id != job.id for r in self.running):
+            missing = self.inputs_not_ready()
+            if missing:  # the tool or the laser is not ready: the robot holds where it is
+                waiting = f"waiting for robot input {', '.join(missing)} before job {job.id}"
+                if self.message != waiting:
+                    self.message = waiting
+                    self.emit("waiting", job.id, waiting)
+                return
             await self._prepare(job)
             return
         if stream.idle() and not self.running:

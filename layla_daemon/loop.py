@@ -75,6 +75,8 @@ class RsiEndpoint(asyncio.DatagramProtocol):
         self.last_delay = 0
         self.max_delay = 0
         self.first_packet: RobPacket | None = None
+        #: the robot's digital inputs in its last packet (``RobPacket.inputs``; None: no <Di>)
+        self.inputs: tuple[tuple[str, int], ...] | None = None
         self.lat_window = np.zeros(2048, np.int64)  # ring of recent latencies, ns
         self.lat_i = 0
 
@@ -127,6 +129,7 @@ class RsiEndpoint(asyncio.DatagramProtocol):
         elif self.last_ipoc is not None and ipoc <= self.last_ipoc:
             self.stale += 1  # a duplicate or a reordered packet: never advances the stream
             return
+        self.inputs = pkt.inputs
         d = pkt.delay or 0
         if self.last_ipoc is not None:
             # ``d`` is the robot's count of late cycles in a row up to this one: the cycles it

@@ -513,6 +513,7 @@ class Daemon:
             ),
             queue=dict(self._counts),
             planner=self.planner_status,
+            inputs=None if ep.inputs is None else dict(ep.inputs),
             jobs=list(self._jobs),
             events=list(self._events),
         )

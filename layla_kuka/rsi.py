@@ -63,6 +63,9 @@ class RobPacket(msgspec.Struct, frozen=True, gc=False):
     """Actual Cartesian pose X, Y, Z (mm), A, B, C (deg) (``None`` when not sent)."""
     delay: int | None = None
     """``Delay D``: number of late/missing answers the controller counted (``None`` if absent)."""
+    inputs: tuple[tuple[str, int], ...] | None = None
+    """The digital inputs the RSI configuration sends as ``<Di NAME="0|1" …/>`` (LayLa's KRL
+    export wires ``ToolReady`` and ``LaserReady``), in packet order (``None``: no ``<Di>``)."""
 
 
 # name="value" pairs; tolerant of extra whitespace around '='.
@@ -146,11 +149,29 @@ def _six(data: bytes, tag: bytes, fast: re.Pattern[bytes], keys: tuple[bytes, ..
     return _slow_six(data, tag, keys)
 
 
+def _inputs(data: bytes) -> tuple[tuple[str, int], ...] | None:
+    """``<Di NAME="v" …/>`` as ((name, v), …): integers (a DIGIN is 0 or 1), else refused."""
+    i = data.find(b"<Di")
+    while i >= 0 and data[i + 3 : i + 4] not in (b" ", b"\t", b"\r", b"\n", b"/", b">"):
+        i = data.find(b"<Di", i + 3)  # <DiL> and the like are other elements
+    if i < 0:
+        return None
+    end = data.find(b">", i)
+    if end < 0:
+        raise RsiParseError("<Di> element is not closed (truncated packet?)")
+    out = []
+    for k, v in _ATTR.findall(data, i + 3, end):
+        if not v.strip().isdigit():
+            raise RsiParseError(f'<Di {k.decode()}="{v.decode("ascii", "replace")}"> is not a digital input value')
+        out.append((k.decode(), int(v)))
+    return tuple(out)
+
+
 def parse_rob(data: bytes) -> RobPacket:
     """Parse one ``<Rob>`` datagram. Raises :class:`RsiParseError` when it is not usable.
 
-    Requires ``<IPOC>`` and ``<AIPos A1..A6>``; reads ``<ASPos>``, ``<RIst>`` and
-    ``<Delay D>`` when present; ignores everything else.
+    Requires ``<IPOC>`` and ``<AIPos A1..A6>``; reads ``<ASPos>``, ``<RIst>``, ``<Delay D>``
+    and ``<Di …>`` when present; ignores everything else.
     """
     if type(data) is not bytes:
         if not isinstance(data, (bytearray, memoryview)):
@@ -191,7 +212,8 @@ def parse_rob(data: bytes) -> RobPacket:
             v[0] + v[1] + v[2] + v[3] + v[4] + v[5] + v[6] + v[7] + v[8] + v[9] + v[10] + v[11]
         ):
             rist = _six(data, b"<RIst", _FAST_CART, _CART_KEYS) if b"<RIst" in data else None
-            return RobPacket(ipoc, v[0:6], v[6:12], rist, v[12])
+            di = _inputs(data) if b"<Di" in data else None
+            return RobPacket(ipoc, v[0:6], v[6:12], rist, v[12], di)
 
     aipos = _six(data, b"<AIPos", _FAST_AX, _AX_KEYS)
     if aipos is None:
@@ -206,7 +228,8 @@ def parse_rob(data: bytes) -> RobPacket:
         if m is None:
             raise RsiParseError(f"<Delay D=...> is not a non-negative integer: {_excerpt(data[k : e + 1])!r}")
         delay = int(m.group(1))
-    return RobPacket(ipoc, aipos, aspos, rist, delay)
+    di = _inputs(data) if b"<Di" in data else None
+    return RobPacket(ipoc, aipos, aspos, rist, delay, di)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -145,6 +145,12 @@ class RsiConfig(msgspec.Struct, forbid_unknown_fields=True):
     """After this many cycles in a row that the robot held (no reply it could take) it stands
     still: the daemon holds it there and rejoins the plan with a jerk-limited ramp instead of
     restarting at full speed (a velocity step)."""
+    interlock_inputs: list[str] = msgspec.field(default_factory=lambda: ["ToolReady", "LaserReady"])
+    """Digital inputs of the robot's ``<Di>`` element (``layla krl export`` wires ToolReady and
+    LaserReady) that must be 1 for a course to start and stay 1 while it is laid: a course
+    waits for them, and one that loses them is stopped along its path (fault ``robot-input``).
+    Checked when the robot sends ``<Di>``; a robot that sends none has no interlock (the
+    daemon logs it at connect). [] disables the check."""
 
 
 class ZenohConfig(msgspec.Struct, forbid_unknown_fields=True):

@@ -436,6 +436,9 @@ class Status(msgspec.Struct, kw_only=True):
     queue: dict[str, int] = msgspec.field(default_factory=dict)
     planner: str = ""
     """'ok', 'unreachable: …' — what the daemon last saw of the planner."""
+    inputs: dict[str, int] | None = None
+    """The robot's digital inputs (its ``<Di>``: ToolReady, LaserReady, …) in its last packet;
+    None when it sends none."""
     jobs: list[JobView] = msgspec.field(default_factory=list)
     """The next few queue entries and the last finished ones."""
     events: list["Event"] = msgspec.field(default_factory=list)

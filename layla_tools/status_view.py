@@ -119,6 +119,10 @@ def state_text(seen: Seen, now: float, after: float = SILENT_AFTER, last_command
         t.append(st.message)
     t.append("\n")
     t.append("planner: " + ("unknown (daemon silent)" if silent else st.planner or "?"), style="dim" if silent else "")
+    if st.inputs:  # the robot's <Di>: the interlock inputs (ToolReady, LaserReady)
+        t.append("  inputs:")
+        for name, v in st.inputs.items():
+            t.append(f" {name} {v}", style="dim" if silent else ("green" if v == 1 else "bold red"))
     if last_command:
         t.append(f"   {last_command}", style="bold")
     return t
@@ -251,6 +255,8 @@ def status_line(st) -> str:
         f"(daemon {r.late_replies}) gaps {r.ipoc_gaps} Delay {r.delay}"
     )
     parts.append("queue " + _counts(st.queue))
+    if st.inputs:
+        parts.append("inputs " + " ".join(f"{n}={v}" for n, v in st.inputs.items()))
     if st.fault:
         parts.append(f"FAULT{f' {st.fault_kind}' if st.fault_kind else ''}: {st.fault}")
     elif st.holding_reason:

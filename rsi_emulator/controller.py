@@ -38,14 +38,14 @@ from __future__ import annotations
 import math
 import random
 from collections import deque
-from typing import NamedTuple
+from typing import NamedTuple, Sequence
 
 import msgspec
 import numpy as np
 
 from .config import AXES, EmulatorConfig
 from .faults import FaultInjector
-from .protocol import RobFormatter, SenError, SenPacket, SenTypeError, parse_sen
+from .protocol import RobFormatter, SenError, SenPacket, SenTypeError, parse_sen, render_inputs
 
 # Verdicts of Controller.receive()
 ON_TIME = "on-time"
@@ -248,6 +248,21 @@ class Controller:
         self._render_feedback()
 
     # ------------------------------------------------------------------ helpers
+
+    def set_inputs(self, inputs: Sequence[tuple[str, str, str]]) -> None:
+        """Change the values of further SEND elements (``("Di", "LaserReady", "0")``, the others
+        of the element keep theirs); the next packet carries them. Only configured inputs."""
+        values = {(el, at): v for el, at, v in self.config.inputs}
+        values.update(getattr(self, "_input_values", {}))
+        unknown = [f"{el}.{at}" for el, at, _ in inputs if (el, at) not in values]
+        if unknown:
+            raise ValueError(f"inputs {unknown} are not among the configured SEND elements {sorted(values)}")
+        values.update({(el, at): v for el, at, v in inputs})
+        self._input_values = values
+        rendered = render_inputs([(el, at, v) for (el, at), v in values.items()])
+        self.fmt.inputs.update(rendered)
+        self._rendered.update(rendered)  # one dict update: the loop thread sees old or new
+
     def flange_pose(self, q_deg) -> tuple[float, ...]:
         """Flange pose X, Y, Z (mm), A, B, C (deg) for axis values ``q_deg`` (deg)."""
         T = self._fk(self.robot, np.radians(np.asarray(q_deg, float)))

@@ -290,6 +290,11 @@ class Emulator:
         self._thread.start()
         return self
 
+    def set_inputs(self, *inputs: tuple[str, str, str]) -> None:
+        """Set further SEND elements from now on, as the cell's I/O would: ``set_inputs(("Di",
+        "LaserReady", "0"))`` (the element must be configured, e.g. ``inputs=`` of the config)."""
+        self.controller.set_inputs(inputs)
+
     def stop(self, timeout: float = 2.0, message: str = "stopped by the user") -> StopReason | None:
         """Stop the loop (if still running), close the socket; returns the stop reason."""
         if self._thread is None:

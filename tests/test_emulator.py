@@ -671,3 +671,24 @@ def test_an_internal_error_is_an_error_stop():
     assert emu.status == "stopped-error" and emu.stop_reason.code == "internal"
     assert "ZeroDivisionError('boom')" in emu.stop_reason.message and isinstance(emu.error, ZeroDivisionError)
     assert emu._sock.fileno() == -1 and sys.getswitchinterval() == switch
+
+
+def test_inputs_change_while_running():
+    """The cell's I/O as the robot sends it: ``set_inputs`` changes a configured ``<Di>`` value
+    from the next packet on, keeps the element's other inputs, and refuses one not configured."""
+    from layla_kuka.rsi import parse_rob
+
+    inputs = (("Di", "ToolReady", "1"), ("Di", "LaserReady", "1"))
+    with Sensor() as s, emulator(s, inputs=inputs, timeout=1000) as emu:
+        first = s.recv()
+        s.send(sen(first.ipoc), first.addr)
+        emu.set_inputs(("Di", "LaserReady", "0"))
+        with pytest.raises(ValueError, match="not among the configured"):
+            emu.set_inputs(("Di", "Vacuum", "1"))
+        seen = []
+        for _ in range(5):
+            r = s.recv()
+            s.send(sen(r.ipoc), r.addr)
+            seen.append(parse_rob(r.raw).inputs)
+    assert parse_rob(first.raw).inputs == (("ToolReady", 1), ("LaserReady", 1))
+    assert seen[-1] == (("ToolReady", 1), ("LaserReady", 0))

@@ -134,6 +134,19 @@ def test_optional_elements_absent_and_rist_present():
     assert parse_rob(shuffled).rist == (1200.5, -3.25, 900.0, 180.0, 0.5, -179.75)
 
 
+def test_digital_inputs_read_and_other_di_elements_ignored():
+    """``<Di ToolReady=".." LaserReady="..">`` (LayLa's KRL export) is read on both paths; the
+    capture's ``<DiL>`` and ``<Digout>`` are other elements."""
+    assert parse_rob(SAMPLE).inputs is None  # the real capture has <DiL> and <Digout>, no <Di>
+    di = SAMPLE.replace(b"<IPOC>", b'<Di ToolReady="1" LaserReady="0"/><IPOC>')
+    assert parse_rob(di).inputs == (("ToolReady", 1), ("LaserReady", 0))
+    slow = di.replace(b'A1="1.5" A2', b'A2="-90.0" A1="1.5" A3').replace(b' A3="90.25"', b"", 1)  # attribute order
+    p = parse_rob(slow)
+    assert p.aipos[0] == 1.5 and p.inputs == (("ToolReady", 1), ("LaserReady", 0))
+    with pytest.raises(RsiParseError, match="not a digital input value"):
+        parse_rob(di.replace(b'LaserReady="0"', b'LaserReady="on"'))
+
+
 # --- malformed input ---------------------------------------------------------------------
 @pytest.mark.parametrize(
     "bad, words",
