@@ -673,11 +673,9 @@ def run(args: argparse.Namespace) -> int:
     one_blas_thread()  # before numpy is imported here and in the workers
     from .common import load_cell_arg
     from layla_planner.laminate import index_laminate
-    from layla_planner.planner import PlanOptions
 
     from .common import resolve_laminate
 
-    from layla_planner.placement import resolve_stacking
     from layla_planner.batch import (
         BatchError,
         CoursePlanner,
@@ -702,28 +700,32 @@ def run(args: argparse.Namespace) -> int:
     if not args.sequence:
         out, out_is_dir = _output_mode(args.out, len(entries), single)
 
-    # Check every selected course's values before planning any (bad input → exit 2 up front).
-    for e in entries:
-        index.read(e)
-
-    options = PlanOptions(
-        speed=args.speed,
-        exact=args.exact,
-        reverse=args.reverse,
-        repair=args.repair,
-        max_deviation=None if args.max_deviation is None else args.max_deviation / 1e3,
-    )
-    speed = args.speed if args.speed is not None else cell.process.laydown_speed
-    stacking = resolve_stacking(index, cell, args.stacking)
-    offset = tuple(args.offset) if args.offset else (0.0, 0.0, 0.0)
-    yaw = args.yaw or 0.0
-    phases = {"read": time.perf_counter() - t_start}  # wall time of each phase of the command, s
-    # the workers start (imports, robot model) while this process builds the mold surface
+    # the workers start (imports, robot model) while this process imports the planner, checks
+    # the file and builds the mold surface
     pool = None
     if not args.sequence and jobs_for(args.jobs, len(entries)) > 1:
         pool = WorkerPool(jobs_for(args.jobs, len(entries)), cell)
-    t_mold = time.perf_counter()
     try:
+        from layla_planner.placement import resolve_stacking
+        from layla_planner.planner import PlanOptions
+
+        # Check every selected course's values before planning any (bad input → exit 2 up front).
+        for e in entries:
+            index.read(e)
+
+        options = PlanOptions(
+            speed=args.speed,
+            exact=args.exact,
+            reverse=args.reverse,
+            repair=args.repair,
+            max_deviation=None if args.max_deviation is None else args.max_deviation / 1e3,
+        )
+        speed = args.speed if args.speed is not None else cell.process.laydown_speed
+        stacking = resolve_stacking(index, cell, args.stacking)
+        offset = tuple(args.offset) if args.offset else (0.0, 0.0, 0.0)
+        yaw = args.yaw or 0.0
+        phases = {"read": time.perf_counter() - t_start}  # wall time of each phase of the command, s
+        t_mold = time.perf_counter()
         mold = _mold(args, index, cell, stacking, offset, yaw)
     except BaseException:
         if pool is not None:

@@ -14,6 +14,7 @@ forked from the calling process, whose live Zenoh session or BLAS threads a chil
 from __future__ import annotations
 
 import os
+import threading
 import time
 import traceback
 from collections.abc import Callable
@@ -238,10 +239,22 @@ class WorkerPool:
         self.executor = ProcessPoolExecutor(
             max_workers=jobs, mp_context=ctx, initializer=_init_worker, initargs=(cell,)
         )
-        # one no-op per worker: the pool spawns a process per task while none is idle
-        self.started = [self.executor.submit(_worker_ready) for _ in range(jobs)]
+        # one no-op per worker: the pool spawns a process per task while none is idle. Starting
+        # a process waits for the fork server to have imported the planner (~1 s), so the
+        # workers are started from a thread: the caller goes on (its own imports, the mold)
+        self.started: list = []
+        self._starter = threading.Thread(target=self._start, name="layla-pool-start", daemon=True)
+        self._starter.start()
+
+    def _start(self) -> None:
+        try:
+            for _ in range(self.jobs):
+                self.started.append(self.executor.submit(_worker_ready))
+        except Exception:  # shut down meanwhile, or a broken pool: plan_all's submit says so
+            pass
 
     def shutdown(self, wait: bool = True) -> None:
+        self._starter.join()
         self.executor.shutdown(wait=wait, cancel_futures=not wait)
 
 
