@@ -39,6 +39,7 @@ sample only in windows that could be close. coal computes the exact signed dista
 
 from __future__ import annotations
 
+import weakref
 from dataclasses import dataclass, field
 from functools import cached_property
 from typing import TYPE_CHECKING, Any
@@ -426,9 +427,30 @@ def build_collision_model(
     skipped on contact samples; ``skip`` (body, box) pairs are not checked at all. ``surface``:
     the mold surface as a body, checked against every moving capsule at every sample (no
     contact skip: the head housing ends above the roller)."""
+    caps, self_pairs, rho = _moving_bodies(robot, head)
+    C = len(caps)
+    box_pairs = np.array(
+        [(a, b) for a in range(C) for b in range(len(boxes)) if (caps[a].name, boxes[b].name) not in skip], dtype=int
+    ).reshape(-1, 2)
+    contact = np.array([caps[a].name == HEAD and boxes[b].name in contact_boxes for a, b in box_pairs], bool)
+    surf_caps = np.array([c for c in range(C) if caps[c].joint > 0 and surface is not None], int)
+    contact = np.concatenate((contact, np.zeros(len(surf_caps), bool)))
+    return CollisionModel(
+        robot, caps, tuple(boxes), self_pairs, box_pairs, contact, float(margin), rho, surface, surf_caps
+    )
+
+
+def _moving_bodies(robot: RobotModel, head) -> tuple[tuple[Capsule, ...], np.ndarray, np.ndarray]:
+    """The capsules (arm, then head), the self pairs checked and ρ of a robot and head: the part
+    of a model that does not depend on the boxes, made once per robot and head (the planner
+    builds a model per course, for its own mold box). Arrays read-only."""
+    hp0, hp1, hr = head
+    key = (tuple(np.asarray(hp0, float).tolist()), tuple(np.asarray(hp1, float).tolist()), float(hr))
+    per_robot = _MOVING.setdefault(robot, {})
+    if key in per_robot:
+        return per_robot[key]
     caps = [Capsule(n, j, np.asarray(a, float), np.asarray(b, float), float(r)) for n, j, a, b, r in ARM_CAPSULES]
     f2t = robot.flange_to_tool0
-    hp0, hp1, hr = head
     caps.append(
         Capsule(
             HEAD,
@@ -443,10 +465,6 @@ def build_collision_model(
     self_pairs = np.array(
         [(a, b) for a in range(C) for b in range(a + 1, C) if abs(caps[a].joint - caps[b].joint) > 1], dtype=int
     ).reshape(-1, 2)
-    box_pairs = np.array(
-        [(a, b) for a in range(C) for b in range(len(boxes)) if (caps[a].name, boxes[b].name) not in skip], dtype=int
-    ).reshape(-1, 2)
-    contact = np.array([caps[a].name == HEAD and boxes[b].name in contact_boxes for a, b in box_pairs], bool)
     # ρ: chain bound of every capsule point's distance from each upstream joint origin
     step = np.linalg.norm(robot.joint_origins[:, :3, 3], axis=1)  # |origin of joint i in joint i−1|
     rho = np.zeros((C, 6))
@@ -454,11 +472,13 @@ def build_collision_model(
         reach = max(np.linalg.norm(cap.p0), np.linalg.norm(cap.p1)) + cap.radius
         for j in range(1, cap.joint + 1):
             rho[c, j - 1] = reach + float(np.sum(step[j : cap.joint]))
-    surf_caps = np.array([c for c in range(C) if caps[c].joint > 0 and surface is not None], int)
-    contact = np.concatenate((contact, np.zeros(len(surf_caps), bool)))
-    return CollisionModel(
-        robot, tuple(caps), tuple(boxes), self_pairs, box_pairs, contact, float(margin), rho, surface, surf_caps
-    )
+    for arr in (self_pairs, rho, *(x for cap in caps for x in (cap.p0, cap.p1))):
+        arr.setflags(write=False)
+    per_robot[key] = out = (tuple(caps), self_pairs, rho)
+    return out
+
+
+_MOVING: "weakref.WeakKeyDictionary[RobotModel, dict]" = weakref.WeakKeyDictionary()
 
 
 def _capsule_placement(cap: Capsule):
