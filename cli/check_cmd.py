@@ -167,6 +167,21 @@ def print_check(console, rep, *, source: str, show_all: bool, shorten) -> None:
         console.print(Text("Out of reach in this placement:", style="bold red"))
         for c in unreach:
             console.print(Text(f"  L{c.layer} C{c.course}: {shorten(c.reach)}"), soft_wrap=not console.is_terminal)
+    measured = [c for c in rep.courses if c.min_distance is not None]
+    hits = [c for c in measured if c.min_distance < 0.0 or "collides" in c.closest]
+    if hits:
+        console.print(Text("Collisions along the joint path (arm, head, table, mold, obstacles):", style="bold red"))
+        for c in hits:
+            console.print(Text(f"  L{c.layer} C{c.course}: {c.closest}"), soft_wrap=not console.is_terminal)
+    if measured:
+        c = min(measured, key=lambda c: c.min_distance)
+        console.print(
+            Text(
+                f"Closest approach of the collision bodies: L{c.layer} C{c.course} {c.closest} "
+                "(every course's in the JSON: min_distance, closest)"
+            ),
+            soft_wrap=not console.is_terminal,
+        )
     print_gaps(console, d["layers"])
     blocking = t["blocking"]
     line = (

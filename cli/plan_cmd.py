@@ -783,6 +783,21 @@ def run(args: argparse.Namespace) -> int:
         plot_gaps(layer_gaps, designs, args.plot, title=f"{path.name}: gap/overlap change of the planned courses")
         console.print(f"Wrote the gap map to {args.plot}", soft_wrap=True)
     console.print(_mold_line(mold, outcomes), soft_wrap=True)
+    near = [o for o in outcomes if o["status"] == "ok" and o.get("min_distance") is not None]
+    if near:
+        o = min(near, key=lambda o: o["min_distance"])
+        s = o.get("closest_s")
+        from rich.text import Text
+
+        console.print(
+            Text(
+                f"Closest approach of the collision bodies: {'–'.join(o.get('closest_pair', []))} "
+                f"{o['min_distance'] * 1e3:.1f} mm (L{o['layer']} C{o['course']}"
+                + (f" at arc length {s * 1e3:.1f} mm" if s is not None else "")
+                + "; every course's in summary.json: min_distance, closest_pair, closest_s)."
+            ),
+            soft_wrap=True,
+        )
 
     for o in outcomes:
         if o.get("traceback"):
@@ -865,6 +880,35 @@ def _mold(args, index, cell, stacking, offset, yaw):
         return laminate_mold(index, cell, stacking.mode, offset, yaw, mesh=mesh, repair=args.repair)
     except SurfaceError as e:
         raise CommandError(str(e)) from None
+
+
+def _closest_line(seq) -> str:
+    """The closest approach of the collision bodies over the courses and over the transfers."""
+    import numpy as np
+
+    parts = []
+    courses = [
+        (s.course.trajectory.info.min_distance, s.course)
+        for s in seq.steps
+        if s.course.trajectory.info.min_distance is not None
+    ]
+    if courses:
+        d, c = min(courses, key=lambda x: x[0])
+        info = c.trajectory.info
+        where = f" at arc length {info.closest_s * 1e3:.1f} mm" if info.closest_s is not None else ""
+        parts.append(f"courses {'–'.join(info.closest_pair)} {d * 1e3:.1f} mm ({c.name}{where})")
+    prev = ["start"] + [s.course.name for s in seq.steps]
+    tr = [
+        (t.clearance, f"{a} → {b}", t)
+        for t, a, b in zip(seq.transfers, prev, [s.course.name for s in seq.steps] + ["end"])
+        if np.isfinite(getattr(t, "clearance", np.inf))
+    ]
+    if tr:
+        d, where, t = min(tr, key=lambda x: x[0])
+        parts.append(f"transfers {'–'.join(t.closest)} {d * 1e3:.1f} mm ({where}, {t.closest_tick * t.dt:.2f} s in)")
+    if not parts:
+        return "Closest approach of the collision bodies: not measured."
+    return "Closest approach of the collision bodies: " + "; ".join(parts) + " (each in the JSON: min_distance)."
 
 
 def _mold_line(mold, outcomes: list[dict]) -> str:
@@ -1129,6 +1173,7 @@ def print_timeline(console, lp, *, source: str, cell_name: str, speed: float, op
     )
     for err in seq.errors:
         console.print(Text(f"  transfer {err}", style="red"), soft_wrap=not console.is_terminal)
+    console.print(Text(_closest_line(seq)), soft_wrap=True)
     text = (
         f"Whole laminate: deposition {seq.deposit_time:.1f} s laying tow, {seq.course_time:.1f} s on the "
         f"courses, transfers {seq.transfer_time:.1f} s, total {seq.total:.1f} s"

@@ -43,6 +43,12 @@ class CourseCheck:
     fit_max_dev: float | None = None
     reach: str = ""
     """``ok``, ``not checked`` or the planner's reason the robot cannot lay it."""
+    min_distance: float | None = None
+    """Reach check: smallest distance between two collision bodies (arm, head, table, mold box,
+    obstacles) over the joint path's samples, m (negative: they collide); None: not checked."""
+    closest: str = ""
+    """Reach check: which pair and where (``head–table 50.0 mm at arc length 12.0 mm``, or the
+    collision)."""
     laid: np.ndarray | None = field(default=None, repr=False)
     """Smoothed centerline samples (K, 3), file frame."""
 
@@ -61,6 +67,8 @@ class CourseCheck:
             "steering_radius": None if r is None or not np.isfinite(r) else r,
             "fit_max_dev": self.fit_max_dev,
             "reach": self.reach,
+            "min_distance": self.min_distance,
+            "closest": self.closest,
             "repairable": self.repaired is not None,
             "defects": [d.to_dict() for d in self.defects],
         }
@@ -103,8 +111,9 @@ class LaminateCheck:
         }
 
 
-def _reach(course: Course, fit: CourseFit, cell: CellConfig, robot) -> str:
-    """``ok`` or why the planner's joint-path search cannot follow the course's tool path."""
+def _reach(course: Course, fit: CourseFit, cell: CellConfig, robot, collision=None):
+    """``ok`` or why the planner's joint-path search cannot follow the course's tool path; and,
+    with a collision model, its report over the joint path's samples (None without)."""
     from .geometry import build_tool_path
     from .pathsearch import search
     from .planner import SEARCH_SPACING, _with_waypoint, flange_poses
@@ -118,11 +127,29 @@ def _reach(course: Course, fit: CourseFit, cell: CellConfig, robot) -> str:
     s = np.linspace(path.s_start, path.s_end, n)
     name = f"layer {course.layer} course {course.course}"
     try:
-        search(robot, flange_poses(path, s, cell.laminate_matrix(), inverse(cell.tcp_matrix())), s, cell.home(), name)
+        jp = search(
+            robot, flange_poses(path, s, cell.laminate_matrix(), inverse(cell.tcp_matrix())), s, cell.home(), name
+        )
     except PlanningError as e:
         text = str(_with_waypoint(e, fit, course, False))
-        return text.split(": ", 1)[-1]
-    return "ok"
+        return text.split(": ", 1)[-1], None
+    if collision is None:
+        return "ok", None
+    from .collision import check_samples, contact_mask
+    from .trajectory import APPROACH, DEPOSIT, RETRACT
+
+    phase = np.where(jp.s < 0.0, APPROACH, np.where(jp.s > path.length, RETRACT, DEPOSIT))
+    rep = check_samples(collision, jp.q, contact_mask(phase, jp.s, proc.extension_length), stride=1)
+    i = rep.index if rep.index is not None else rep.closest_index
+    where = f"at arc length {float(jp.s[i]) * 1e3:.1f} mm"
+    d = rep.distance
+    if rep.ok:
+        text = f"{rep.pair[0]}–{rep.pair[1]} {d * 1e3:.1f} mm {where}"
+    else:
+        text = f"{rep.pair[0]} collides with {rep.pair[1]} {where}" + (
+            f": penetration {-d * 1e3:.1f} mm" if d < 0 else f": {d * 1e3:.1f} mm apart, under the margin"
+        )
+    return "ok", (rep, text)
 
 
 def check_laminate(
@@ -144,6 +171,12 @@ def check_laminate(
     robot = cell.robot_model() if reach else None
     stacking = resolve_stacking(index, cell, placement.stacking) if reach else None
     ranks = {layer: k + 1 for k, layer in enumerate(index.layers())}
+    collision = None
+    if reach:
+        from .collision import cell_collision_model
+        from .placement import MoldBox
+
+        collision = cell_collision_model(cell, MoldBox.from_index(index, cell, placement, stacking), robot)
     checks: list[CourseCheck] = []
     for e in index.entries:
         c = index.read(e)
@@ -178,7 +211,10 @@ def check_laminate(
                 if placed is use
                 else fit_centerline(placed.points, proc.fit_tolerance, min_radius=proc.min_steering_radius)
             )
-            cc.reach = _reach(placed, pfit, cell, robot)
+            cc.reach, col = _reach(placed, pfit, cell, robot, collision)
+            if col is not None:
+                cc.min_distance = float(col[0].distance) if np.isfinite(col[0].distance) else None
+                cc.closest = col[1]
         checks.append(cc)
         if progress is not None:
             progress(cc)

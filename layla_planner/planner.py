@@ -247,7 +247,7 @@ def plan_course(
     phase[s_tick < 0.0] = APPROACH
     phase[s_tick > path.length] = RETRACT
     laser = np.where(phase == DEPOSIT, sd_tick / v_req, 0.0)
-    _check_collision(collision, course, cell, robot, q_tick, phase, s_tick, t_tick, name)
+    closest = _check_collision(collision, course, cell, robot, q_tick, phase, s_tick, t_tick, name)
     usage = ratio.max(axis=0)
     info = TrajectoryInfo(
         length=path.length,
@@ -268,6 +268,9 @@ def plan_course(
         normals_source=source,
         height_correction=height_corr,
         lift_clearance=geo.clearance,
+        min_distance=float(closest[0]) if np.isfinite(closest[0]) else None,
+        closest_pair=list(closest[1]),
+        closest_s=float(s_tick[closest[2]]),
     )
     traj = Trajectory.from_arrays(
         q_tick,
@@ -296,19 +299,24 @@ def _check_collision(
     s: np.ndarray,
     t: np.ndarray,
     name: str,
-) -> None:
+):
     """Every sample of the course against the cell's collision bodies; raises PlanningError with
-    the pair, sample, time, arc length and penetration."""
-    from .collision import cell_collision_model, check_samples, contact_mask
+    the pair, sample, time, arc length and penetration. Returns the closest approach over every
+    sample: (distance m, pair names, sample index) (exact within 0.1 m, a bound beyond)."""
+    from .collision import REPORT_RANGE, cell_collision_model, check_samples, contact_mask, sample_distances
     from .placement import MoldBox
 
     if collision is None:
         collision = cell_collision_model(cell, MoldBox.from_points(course.points, cell), robot)
-    rep = check_samples(collision, q, contact_mask(phase, s, cell.process.extension_length), stride=COLLISION_STRIDE)
+    contact = contact_mask(phase, s, cell.process.extension_length)
+    rep = check_samples(collision, q, contact, stride=COLLISION_STRIDE)
     if not rep.ok:
         raise PlanningError(
             name, f"collision: {rep.pair[0]} with {rep.pair[1]}", rep.index, float(s[rep.index]), rep.describe(t, s)
         )
+    d, j = sample_distances(collision, q, contact, cutoff=collision.margin + REPORT_RANGE)
+    k = int(np.argmin(d))
+    return float(d[k]), collision.pair_of(int(j[k])), k
 
 
 #: The loosest deviation the planner ever suggests accepting (m): beyond it a smoothed course is

@@ -469,6 +469,10 @@ class LaminatePlan:
                 "kind": t.kind,
                 "vias": t.vias,
                 "min_clearance": None if not np.isfinite(t.min_gap) else t.min_gap,
+                # the closest pair of collision bodies over every tick (safety.min_clearance)
+                "min_distance": None if not np.isfinite(t.clearance) else t.clearance,
+                "closest_pair": list(t.closest),
+                "closest_tick": t.closest_tick,
                 "segments": [{"role": r, "ticks": k, "duration": k * t.dt} for r, k in zip(t.roles, t.ticks)],
                 "waypoints": np.asarray(t.waypoints).tolist(),
             }

@@ -55,6 +55,14 @@ class TrajectoryInfo(msgspec.Struct, kw_only=True):
     terraces of the design export removed)."""
     lift_clearance: float = 0.0
     """Smallest TCP height above the mold at the ends of the approach and retract, m."""
+    min_distance: float | None = None
+    """Smallest distance between two checked collision bodies over every 4 ms sample, m (a
+    lower bound where it is beyond 0.1 m; the head–mold pairs not counted where the roller is on
+    the mold); None: not checked."""
+    closest_pair: list[str] = msgspec.field(default_factory=list)
+    """The two bodies at ``min_distance`` (e.g. ``["head", "table"]``)."""
+    closest_s: float | None = None
+    """Arc length where they are closest, m."""
     warnings: list[str] = msgspec.field(default_factory=list)
     repairs: list[str] = msgspec.field(default_factory=list)
     """Export defects repaired before planning (``PlanOptions.repair``), one message each."""

@@ -394,3 +394,42 @@ def test_mold_surface_distances_are_lower_bounds_of_the_true_ones():
                 else:  # overlapping (the axis above the surface): a collision, its depth per triangle
                     assert ex <= 0.0
     assert close >= 5
+
+
+def test_minimum_distance_per_course_and_transfer_in_the_plan_and_the_check():
+    """The plan's JSON gives each course's and each transfer's closest pair and distance, equal
+    to an independent check of the samples; ``layla check`` gives each course's over its joint
+    path, and names a collision with an obstacle there."""
+    from layla_planner.check import check_laminate
+    from layla_planner.sequencing import plan_laminate
+
+    idx = index_laminate(DEMO)
+    lp = plan_laminate(idx, CELL, layers=[1])
+    doc = lp.to_json()
+    cm = cell_collision_model(CELL, lp.box, ROBOT)
+    for step, js in zip(lp.sequence.steps, doc["sequence"]["steps"]):
+        tr, info = step.course.trajectory, step.course.trajectory.info
+        contact = contact_mask(tr.phase_array(), tr.s_array(), CELL.process.extension_length)
+        assert check_samples(cm, tr.q_array(), contact).ok
+        # the closest pair over every sample, by brute force: every pair exactly at every sample
+        ds, db = _lower_bounds(cm, *_segments(cm, tr.q_array()))
+        db = np.where(cm.contact_pairs[None, :] & contact[:, None], np.inf, db)
+        full = np.concatenate((ds, db), axis=1)
+        k, p = np.unravel_index(int(np.argmin(full)), full.shape)
+        assert info.min_distance == pytest.approx(full[k, p], abs=1e-12) and info.closest_pair == list(cm.pair_of(p))
+        assert info.closest_s == tr.s_array()[k]
+        t = js["transfer"]
+        d, j = sample_distances(cm, step.transfer.q)
+        assert t["min_distance"] == pytest.approx(d.min(), abs=1e-12)
+        assert t["min_distance"] >= CELL.safety.min_clearance
+        assert t["closest_pair"] == list(cm.pair_of(int(j[np.argmin(d)])))
+    # the check: a crate over the first course's middle (as laid), 40 mm above the laminate
+    chk = check_laminate(idx, CELL)
+    c0 = chk.courses[0]
+    assert c0.min_distance is not None and 0.02 < c0.min_distance < 0.2 and c0.closest.startswith("head–table")
+    assert c0.to_dict()["min_distance"] == c0.min_distance
+    mid = np.median(index_laminate(DEMO).read(idx.entries[0]).points, axis=0)
+    crate = Obstacle("crate", [mid[0] - 0.1, mid[1] - 0.1, 0.04, mid[0] + 0.1, mid[1] + 0.1, 0.3], "laminate")
+    hit = check_laminate(idx, _with(CELL, obstacle=[crate])).courses[0]
+    assert hit.min_distance is not None and hit.min_distance < 0
+    assert "head collides with obstacle 'crate' at arc length" in hit.closest and "penetration" in hit.closest
