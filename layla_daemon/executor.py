@@ -195,6 +195,7 @@ class Executor:
         self.home_pending = False
         self._last_flush = 0.0
         self._final: Segment | None = None  # the <Stop> sample that ends RSI at shutdown
+        self._stop_check: asyncio.Task | None = None  # the collision check of the last abort stop
         endpoint.on_connect = self._on_connect
 
     # --- connection ---------------------------------------------------------------------------------
@@ -835,6 +836,7 @@ class Executor:
             after=after,
         )
         stream.replace_rest(at, seg)
+        self._check_stop(seg, playing)
         for r in [r for r in self.running if r.started is None]:
             self.running.remove(r)  # its course will not follow the stop (the job stays ready)
         self.state = "stopping"
@@ -844,6 +846,31 @@ class Executor:
             playing.reason = reason
             return f"stopping along the course (laser off), job {playing.job.id}" + (f" ({why})" if why else "")
         return "stopping the transfer" + (f" ({why})" if why else "")
+
+    def _check_stop(self, seg: Segment, playing: Running | None) -> None:
+        """The stop just spliced, against the cell's collision model in the worker process — after
+        the splice (stopping is never delayed for it) and never on the reply path. A stop that
+        would collide or come within ``safety.min_clearance`` is said in the daemon's log, as an
+        event and in the course's record (its reason)."""
+        try:
+            loop = asyncio.get_running_loop()
+        except RuntimeError:  # no loop (a unit test driving the executor by hand): nothing to schedule
+            return
+        job_id = playing.job.id if playing is not None else None
+
+        async def check() -> None:
+            try:
+                note = await self._in_worker(prepare.stop_clearance, self.spec, self.cell, self.box, seg.q, self.dt)
+            except Exception as e:  # the worker is gone: say so, the stop streams anyway
+                note = f"the abort stop could not be checked for collisions: {e}"
+            if not note:
+                return
+            log.warning("%s", note)
+            self.emit("stop-collision", job_id, note)
+            if playing is not None and playing.stop_segment is seg:
+                playing.reason = f"{playing.reason}; {note}"
+
+        self._stop_check = loop.create_task(check())
 
     async def _rejoin(self, seg: Segment) -> None:
         """The robot stood still for several cycles mid-segment (the stream is frozen at the

@@ -13,7 +13,14 @@ from functools import lru_cache
 import numpy as np
 
 from layla_planner.cell import CellConfig
-from layla_planner.collision import CollisionModel, cell_collision_model, check_samples, contact_mask
+from layla_planner.collision import (
+    REPORT_RANGE,
+    CollisionModel,
+    cell_collision_model,
+    check_samples,
+    contact_mask,
+    sample_distances,
+)
 from layla_planner.robot import RobotModel, load_robot
 from layla_planner.trajectory import decode
 
@@ -79,6 +86,26 @@ def check_collision(
     rep = check_samples(_collision(spec, cell, box), q, contact)
     if not rep.ok:
         raise TransferError(f"{what} collides: {rep.describe(np.arange(len(q)) * dt, s)}")
+
+
+def stop_clearance(spec: RobotSpec, cell: CellConfig, box, q: np.ndarray, dt: float) -> str:
+    """'' when an abort stop q (K, 6) keeps ``safety.min_clearance`` from every collision body;
+    else what it does (it is streamed already: said in the record, not refused)."""
+    cm = _collision(spec, cell, box)
+    d, j = sample_distances(cm, q, cutoff=cell.safety.min_clearance + REPORT_RANGE)
+    k = int(np.argmin(d))
+    if d[k] >= cell.safety.min_clearance:
+        return ""
+    a, b = cm.pair_of(int(j[k]))
+    if d[k] < cm.margin:
+        return (
+            f"the abort stop collides: {a} with {b} at {k * dt:.3f} s into the stop (penetration "
+            f"{-d[k] * 1e3:.1f} mm; the stop was streamed: stopping comes first)"
+        )
+    return (
+        f"the abort stop comes within {d[k] * 1e3:.1f} mm of a collision ({a} and {b}, {k * dt:.3f} s into it; "
+        f"safety.min_clearance {cell.safety.min_clearance * 1e3:.0f} mm)"
+    )
 
 
 def transfer(

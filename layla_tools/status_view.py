@@ -232,7 +232,15 @@ def events_text(st, n: int = 3):
     for k, e in enumerate(evs):
         if k:
             t.append("\n")
-        bad = e.kind in ("fault", "course-failed", "course-interrupted", "rejected", "plan-failed", "abort-refused")
+        bad = e.kind in (
+            "fault",
+            "course-failed",
+            "course-interrupted",
+            "rejected",
+            "plan-failed",
+            "abort-refused",
+            "stop-collision",
+        )
         t.append(f"{time.strftime('%H:%M:%S', time.localtime(e.time))} ")
         t.append(e.kind, style="bold red" if bad else "bold")
         t.append(f" {e.message}")

@@ -433,3 +433,35 @@ def test_minimum_distance_per_course_and_transfer_in_the_plan_and_the_check():
     hit = check_laminate(idx, _with(CELL, obstacle=[crate])).courses[0]
     assert hit.min_distance is not None and hit.min_distance < 0
     assert "head collides with obstacle 'crate' at arc length" in hit.closest and "penetration" in hit.closest
+
+
+def test_an_abort_stop_is_checked_and_one_into_an_obstacle_is_named():
+    """prepare.stop_clearance (the daemon's worker, after the stop is spliced): a joint stop
+    from the middle of the home → course transfer is clear; with a crate where the head goes
+    while stopping it names the pair and says the stop was streamed; a stop clear of everything
+    but closer than ``safety.min_clearance`` is reported as such."""
+    from layla_daemon import prepare
+    from layla_planner.transfer import plan_stop, tick_state
+
+    traj, q, k, _, _ = _crate_on_transfer()
+    lim = transfer_limits(ROBOT, CELL.transfer)
+    spec = prepare.robot_spec(ROBOT)
+    box = _demo_box()
+    q0, v0, a0 = tick_state(q[k - 3 : k + 1])
+    stop = plan_stop(q0, v0, a0, lim)
+    assert len(stop) > 10 and np.abs(stop[-1] - q[k]).max() > 1e-3  # it moves on while braking
+    assert prepare.stop_clearance(spec, CELL, box, stop, 0.004) == ""
+    tip = fk_tcp(ROBOT, stop[-1], CELL.tcp_matrix())
+    at_rest = tip[:3, 3] - 0.3 * tip[:3, 2]  # the head's axis where the robot comes to rest
+    crate = [float(x) for x in (*(at_rest - 0.05), *(at_rest + 0.05))]
+    cell = _with(CELL, obstacle=[Obstacle("crate", crate)])
+    note = prepare.stop_clearance(spec, cell, box, stop, 0.004)
+    assert note.startswith("the abort stop collides: head with obstacle 'crate'") and "streamed" in note
+
+    # clear of every body, but closer than a (larger) minimum clearance: said so, with the pair
+    cm = cell_collision_model(CELL, box, ROBOT)
+    d, jp = sample_distances(cm, stop, cutoff=1.0)
+    a, b = cm.pair_of(int(jp[np.argmin(d)]))
+    strict = _with(CELL, safety=msgspec.structs.replace(CELL.safety, min_clearance=float(d.min()) + 0.01))
+    note = prepare.stop_clearance(spec, strict, box, stop, 0.004)
+    assert note.startswith(f"the abort stop comes within {d.min() * 1e3:.1f} mm of a collision ({a} and {b}")

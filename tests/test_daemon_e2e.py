@@ -10,7 +10,7 @@ import time
 import numpy as np
 import pytest
 
-from layla_tools.localcell import DEMO, Cell
+from layla_tools.localcell import DEMO, Cell, spawn
 from robot_view import find_block, robot_log
 from layla_planner.cell import default_cell
 from layla_planner.kinematics import fk
@@ -142,6 +142,9 @@ def test_abort_stops_along_the_course_within_the_limits_the_robot_saw(tmp_path):
         assert d.max() < 5e-5  # along the course
         v = np.linalg.norm(np.diff(tcp(taken[k - 1 : k + int(stop.sum())]), axis=0), axis=1) / 0.004
         assert v[-1] < 1e-3 and v[0] > 0.05  # from laydown speed to rest
+        # the stop was checked against the collision model in the worker (along the course: clear)
+        daemon_log = (tmp_path / "daemon.log").read_text()
+        assert "abort stop" not in daemon_log and "could not be checked" not in daemon_log
         c.start_emulator_process()
         c.wait_for(lambda: c.status().rsi.connected, 20, "the robot to reconnect")
 
@@ -375,3 +378,49 @@ def test_a_12_ms_cell_plans_and_lays_at_its_own_cycle(tmp_path):
             streamed = decode(q.load_trajectory(job.id))
         assert (rec["reversed"], rec["cell"], rec["cycle_ms"]) == (False, c.name, 12)
         assert rec["trajectory_digest"] == hashlib.sha256(streamed.q).hexdigest()
+
+
+def test_a_trajectory_that_collides_in_the_daemons_cell_is_refused_before_streaming(tmp_path):
+    """A planner whose cell lacks an obstacle the daemon's cell has (a crate on the table since)
+    sends a trajectory that is within every limit and runs along the waypoints, but the head would go
+    through the crate mid-deposit. The daemon's worker checks it against its own collision model
+    before streaming and refuses it naming the pair; the robot never received a command of it."""
+    from layla_planner.cell import Obstacle, load_cell
+    from layla_planner.collision import cell_collision_model, check_samples, contact_mask
+    from layla_planner.placement import MoldBox, Placement
+
+    course = as_laid(3, 5)
+    traj = plan_course(course, CELL, ROBOT).trajectory
+    q = traj.q_array()
+    k = int(np.flatnonzero(traj.phase_array() == 1).mean())  # mid-deposit
+    T = fk(ROBOT, q[k]) @ CELL.tcp_matrix()
+    head = T[:3, 3] + 0.3 * T[:3, 2]  # on the head's axis, 0.3 m above the TCP
+    head = T[:3, 3] - 0.3 * T[:3, 2] if head[2] < T[2, 3] else head
+    crate = Obstacle("crate", [float(x) for x in (*(head - 0.05), *(head + 0.05))])
+    with Cell(tmp_path) as c:
+        honest = tmp_path / "planner-cell.toml"  # the planner's cell: the same, without the crate
+        honest.write_text(c.cell_file.read_text())
+        with open(c.cell_file, "a") as f:
+            f.write(f'\n[[obstacle]]\nname = "crate"\nbox = [{", ".join(repr(x) for x in crate.box)}]\n')
+        daemon_cell = load_cell(c.cell_file)
+        assert daemon_cell.obstacle == [crate]
+        # known geometry: in the daemon's cell the course collides mid-deposit, its start is clear
+        cm = cell_collision_model(daemon_cell, MoldBox.from_index(index_laminate(DEMO), CELL, Placement()), ROBOT)
+        rep = check_samples(cm, q, contact_mask(traj.phase_array(), traj.s_array(), CELL.process.extension_length))
+        assert not rep.ok and rep.pair == ("head", "obstacle 'crate'") and 0 < rep.index <= k
+        # the real planner process, on the bus, with its own (stale) cell file; then the daemon
+        spawn(c.procs, c.work, "planner", [sys.executable, "-m", "cli", "planner", "--cell", str(honest)])
+        c.start_daemon()
+        emu = c.start_emulator_process(log=True)
+        ids = c.enqueue([(3, 5)])
+        c.resume()
+        job = c.wait_final(ids, timeout=90)[ids[0]]
+        assert job.state == "failed", job.reason
+        assert job.reason.startswith("not streamed: the course collides: head collides with obstacle 'crate'")
+        assert "penetration" in job.reason
+        assert emu.status == "running", emu.stop_reason
+        c.stop_emulator()  # flushes its per-tick log
+        rows = emu.rows()
+        home = np.degrees(CELL.home())
+        moved = max(abs(float(r[f"cmd_A{j + 1}"]) - home[j]) for r in rows for j in range(6))
+        assert len(rows) > 100 and moved < 1e-3  # the robot never left home: nothing was streamed
