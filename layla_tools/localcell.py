@@ -149,7 +149,24 @@ class Cell:
             env=env,
         )
         if wait:
-            self.status(timeout=30.0)
+            self.wait_daemon()
+
+    def wait_daemon(self, timeout: float = 90.0) -> None:
+        """Until the daemon answers ``status``: it starts in about 2 s on a quiet machine, over
+        10 s on a heavily loaded one; a daemon that exited is said at once, with its log."""
+        deadline = time.monotonic() + timeout
+        while True:
+            try:
+                self.status(timeout=5.0)
+                return
+            except bus.BusTimeout:
+                p = self.procs.get("daemon")
+                if p is not None and p.poll() is not None:
+                    log = self.work / "daemon.log"
+                    tail = log.read_text()[-2000:] if log.exists() else ""
+                    raise AssertionError(f"the daemon exited with {p.returncode}: {tail}") from None
+                if time.monotonic() > deadline:
+                    raise
 
     def stop(self, name: str, kill: bool = False) -> int | None:
         p = self.procs.pop(name)
