@@ -8,7 +8,7 @@ Scene tree (node names; tests and people look for these)::
     /floor                      grid on the floor (z = 0)
     /lights/sky                 hemisphere light (with viser's default directional lights)
     /robot                      the arm, one frame per URDF link (world poses, updated per frame)
-    /robot/<link>/visual<k>     the link's URDF visuals (primitive cylinders/boxes/spheres, meshes)
+    /robot/<link>/visual<k>     the link's URDF visuals, as pinocchio reads them (cylinders, boxes, spheres, meshes)
     /robot/tool0/tool           the tool body (tool0 → TCP)
     /robot/tool0/tcp            the TCP frame (axes); /robot/tool0/tcp/laser: red when the laser is on
     /table                      the table under the mold (world frame)
@@ -27,8 +27,6 @@ from __future__ import annotations
 
 import math
 import re
-import xml.etree.ElementTree as ET
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -127,126 +125,49 @@ def node_chunk(text: str) -> str:
     return re.sub(r"[^A-Za-z0-9_-]+", "_", text).strip("_") or "laminate"
 
 
-# --- URDF ------------------------------------------------------------------------------------------
-@dataclass
-class Visual:
-    """One ``<visual>`` of a URDF link: its origin in the link frame and its geometry."""
-
-    origin: np.ndarray
-    kind: str
-    """cylinder | box | sphere | mesh"""
-    size: tuple[float, ...] = ()
-    """cylinder (radius, length), box (x, y, z), sphere (radius,), mesh scale (sx, sy, sz)."""
-    filename: str = ""
-    color: tuple[int, int, int] | None = None
+# --- the arm ---------------------------------------------------------------------------------------
+#: pinocchio's colour of a URDF visual that names no material (the viewer's own colours apply).
+_PIN_DEFAULT_RGBA = (0.9, 0.9, 0.9, 1.0)
 
 
-@dataclass
-class UrdfLinks:
-    """What the viewer needs of a URDF: the links, how their frames follow the joints, visuals."""
+def visual_model(robot):
+    """pinocchio's visual ``GeometryModel`` of ``robot`` (a :class:`~layla_planner.robot.RobotModel`):
+    the URDF's ``<visual>`` shapes (the geometry its kinematic model ignores), each attached to a
+    joint with its placement; mesh files are resolved next to the URDF."""
+    import pinocchio as pin
 
-    root: str
-    """The root link (its frame is the robot base frame)."""
-    parents: dict[str, tuple[str, np.ndarray, str | None]] = field(default_factory=dict)
-    """child link → (parent link, joint origin, joint name if it moves, else None)."""
-    order: list[str] = field(default_factory=list)
-    """Links, parents first."""
-    visuals: dict[str, list[Visual]] = field(default_factory=dict)
-
-
-def _origin(el) -> np.ndarray:
-    from layla_planner.transforms import transform
-
-    T = np.eye(4)
-    o = el.find("origin") if el is not None else None
-    if o is not None:
-        xyz = [float(x) for x in o.get("xyz", "0 0 0").split()]
-        rpy = [float(x) for x in o.get("rpy", "0 0 0").split()]
-        T = transform(xyz, rpy)
-    return T
-
-
-def parse_urdf(path: str | Path) -> UrdfLinks:
-    """Links, joints and visuals of a URDF (the geometry the planner's pinocchio model ignores)."""
-    root = ET.parse(path).getroot()
-    materials: dict[str, tuple[int, int, int]] = {}
-    for m in root.findall("material"):
-        c = m.find("color")
-        if c is not None and m.get("name"):
-            rgba = [float(x) for x in c.get("rgba", "1 1 1 1").split()]
-            materials[m.get("name")] = tuple(int(round(255 * x)) for x in rgba[:3])
-    links = UrdfLinks(root="")
-    names = [lk.get("name") for lk in root.findall("link")]
-    for lk in root.findall("link"):
-        vis = []
-        for v in lk.findall("visual"):
-            g = v.find("geometry")
-            if g is None or len(g) == 0:
-                continue
-            geo = g[0]
-            color = None
-            mat = v.find("material")
-            if mat is not None:
-                c = mat.find("color")
-                if c is not None:
-                    color = tuple(int(round(255 * float(x))) for x in c.get("rgba", "1 1 1 1").split()[:3])
-                elif mat.get("name") in materials:
-                    color = materials[mat.get("name")]
-            if geo.tag == "cylinder":
-                vis.append(
-                    Visual(_origin(v), "cylinder", (float(geo.get("radius")), float(geo.get("length"))), color=color)
-                )
-            elif geo.tag == "box":
-                vis.append(Visual(_origin(v), "box", tuple(float(x) for x in geo.get("size").split()), color=color))
-            elif geo.tag == "sphere":
-                vis.append(Visual(_origin(v), "sphere", (float(geo.get("radius")),), color=color))
-            elif geo.tag == "mesh":
-                scale = tuple(float(x) for x in geo.get("scale", "1 1 1").split())
-                vis.append(Visual(_origin(v), "mesh", scale, filename=geo.get("filename", ""), color=color))
-        links.visuals[lk.get("name")] = vis
-    children = set()
-    for j in root.findall("joint"):
-        parent, child = j.find("parent").get("link"), j.find("child").get("link")
-        moving = j.get("type") in ("revolute", "continuous", "prismatic")
-        links.parents[child] = (parent, _origin(j), j.get("name") if moving else None)
-        children.add(child)
-    roots = [n for n in names if n not in children]
-    if len(roots) != 1:
-        raise ValueError(f"{path}: expected one root link, found {roots}")
-    links.root = roots[0]
-    order, todo = [links.root], [links.root]
-    while todo:
-        p = todo.pop(0)
-        for c, (par, _, _) in links.parents.items():
-            if par == p:
-                order.append(c)
-                todo.append(c)
-    links.order = order
-    return links
+    urdf = str(robot.urdf_path)
+    return pin.buildGeomFromUrdf(robot.pin_model, urdf, pin.GeometryType.VISUAL, package_dirs=[str(Path(urdf).parent)])
 
 
 class RobotView:
-    """The arm from its URDF: one scene frame per link, posed from the planner's kinematics.
-
-    The link frames of moving joints are :func:`layla_planner.kinematics.joint_frames` (the
-    same forward kinematics the planner checks its trajectories with), fixed links follow
-    their parent. The tool is a cylinder from ``tool0`` to the TCP; the TCP frame carries the
-    laser spot.
+    """The arm from its URDF, through pinocchio: one scene frame per link (pinocchio's body
+    frames), the link's visuals (:func:`visual_model`) under it, posed by pinocchio's forward
+    kinematics of the same model the planner uses. The tool is a cylinder from ``tool0`` to the
+    TCP; the TCP frame carries the laser spot.
     """
 
     def __init__(self, scene, robot, tcp: np.ndarray, name: str = "/robot") -> None:
+        import pinocchio as pin
+
         self.robot = robot
         self.name = name
-        self.urdf = parse_urdf(robot.urdf_path)
-        self._joint_index = {n: i for i, n in enumerate(robot.joint_names)}
+        model = robot.pin_model
+        self._data = model.createData()
+        #: pinocchio frame id → link name, for every link (body frame) of the URDF
+        self._links = {i: f.name for i, f in enumerate(model.frames) if f.type == pin.FrameType.BODY}
         self.root = scene.add_frame(name, show_axes=False)
-        self.frames = {}
-        for link in self.urdf.order:
-            self.frames[link] = scene.add_frame(f"{name}/{link}", show_axes=False)
-            for k, v in enumerate(self.urdf.visuals.get(link, [])):
-                self._add_visual(scene, f"{name}/{link}/visual{k}", v, link == self.urdf.root)
+        self.frames = {link: scene.add_frame(f"{name}/{link}", show_axes=False) for link in self._links.values()}
         if "tool0" not in self.frames:
             raise ValueError(f"{robot.urdf_path}: no tool0 link")
+        base = next(iter(self._links.values()))  # the root link: the robot's base frame
+        count: dict[str, int] = {}
+        for g in visual_model(robot).geometryObjects:
+            link = model.frames[g.parentFrame].name
+            k = count[link] = count.get(link, -1) + 1
+            # the visual's placement is in its joint's frame; the node sits in its link's frame
+            local = model.frames[g.parentFrame].placement.inverse() * g.placement
+            self._add_visual(scene, f"{name}/{link}/visual{k}", g, np.asarray(local.homogeneous), link == base)
         tcp = np.asarray(tcp, float)
         d = tcp[:3, 3]
         length = float(np.linalg.norm(d))
@@ -273,27 +194,30 @@ class RobotView:
         self._laser_on: bool | None = None
         self.q: np.ndarray | None = None
 
-    def _add_visual(self, scene, node: str, v: Visual, is_base: bool) -> None:
-        color = v.color or (BASE_COLOR if is_base else ROBOT_COLOR)
-        wxyz, xyz = pose(v.origin)
-        if v.kind == "cylinder":
-            scene.add_cylinder(node, radius=v.size[0], height=v.size[1], color=color, wxyz=wxyz, position=xyz)
-        elif v.kind == "box":
-            scene.add_box(node, color=color, dimensions=v.size, wxyz=wxyz, position=xyz)
-        elif v.kind == "sphere":
-            scene.add_icosphere(node, radius=v.size[0], color=color, wxyz=wxyz, position=xyz)
-        elif v.kind == "mesh":
-            path = Path(v.filename.removeprefix("file://"))
-            if not path.is_absolute():
-                path = Path(self.robot.urdf_path).parent / path
-            if not path.is_file():  # package:// URIs and missing files: nothing to draw
-                return
+    def _add_visual(self, scene, node: str, g, local: np.ndarray, is_base: bool) -> None:
+        """One pinocchio ``GeometryObject`` (coal shape or mesh file) as a scene node."""
+        rgba = tuple(float(x) for x in g.meshColor)
+        color = (
+            tuple(int(round(255 * x)) for x in rgba[:3])
+            if not np.allclose(rgba, _PIN_DEFAULT_RGBA)
+            else (BASE_COLOR if is_base else ROBOT_COLOR)
+        )
+        wxyz, xyz = pose(local)
+        shape = type(g.geometry).__name__
+        geo = g.geometry
+        if shape == "Cylinder":
+            scene.add_cylinder(node, radius=geo.radius, height=2 * geo.halfLength, color=color, wxyz=wxyz, position=xyz)
+        elif shape == "Box":
+            scene.add_box(node, color=color, dimensions=tuple(2 * np.asarray(geo.halfSide)), wxyz=wxyz, position=xyz)
+        elif shape == "Sphere":
+            scene.add_icosphere(node, radius=geo.radius, color=color, wxyz=wxyz, position=xyz)
+        elif g.meshPath and Path(g.meshPath).is_file():  # a mesh (unresolved package:// URIs: nothing to draw)
             import trimesh  # a dependency of viser
 
-            mesh = trimesh.load(path, force="mesh")
+            mesh = trimesh.load(g.meshPath, force="mesh")
             scene.add_mesh_simple(
                 node,
-                np.asarray(mesh.vertices) * np.asarray(v.size),
+                np.asarray(mesh.vertices) * np.asarray(g.meshScale),
                 np.asarray(mesh.faces),
                 color=color,
                 wxyz=wxyz,
@@ -302,17 +226,10 @@ class RobotView:
 
     def link_poses(self, q: np.ndarray) -> dict[str, np.ndarray]:
         """World (robot base) pose of every link for joints ``q`` (6,), rad."""
-        from layla_planner.kinematics import joint_frames
+        import pinocchio as pin
 
-        jf = joint_frames(self.robot, np.asarray(q, float))[0]
-        out = {self.urdf.root: np.eye(4)}
-        for link in self.urdf.order[1:]:
-            parent, origin, joint = self.urdf.parents[link]
-            if joint is not None and joint in self._joint_index:
-                out[link] = jf[self._joint_index[joint]]
-            else:
-                out[link] = out[parent] @ origin
-        return out
+        pin.framesForwardKinematics(self.robot.pin_model, self._data, np.asarray(q, float))
+        return {link: np.asarray(self._data.oMf[i].homogeneous) for i, link in self._links.items()}
 
     def update(self, q: np.ndarray) -> None:
         q = np.asarray(q, float)
@@ -320,8 +237,6 @@ class RobotView:
             return
         self.q = q.copy()
         for link, T in self.link_poses(q).items():
-            if link == self.urdf.root:
-                continue
             h = self.frames[link]
             h.wxyz, h.position = pose(T)
 

@@ -582,3 +582,40 @@ def test_planned_playback_lays_a_curved_course_on_the_mold_the_daemon_uses():
         cell.laminate_matrix(), fk_tcp(cell.robot_model(), traj.q_array()[dep[[0, -1]]], cell.tcp_matrix())[:, :3, 3]
     )
     assert np.abs(approach[-1] - ends[0]).max() < 1e-6 and np.abs(retract[0] - ends[1]).max() < 1e-6
+
+
+def test_the_arm_is_pinocchios_visual_model_posed_by_the_planners_kinematics():
+    """RobotView reads the URDF's visuals through pinocchio (no URDF parser of ours): one node
+    per link and visual, sized as the URDF says, and tool0 where the planner's FK puts it."""
+    from types import SimpleNamespace
+
+    from layla_planner.kinematics import fk
+    from layla_planner.robot import load_robot
+    from layla_tools.viewer_scene import RobotView
+
+    class Scene:  # viser's scene API, as far as RobotView uses it
+        def __init__(self):
+            self.nodes: dict[str, dict] = {}
+
+        def _add(self, kind, name, **kw):
+            self.nodes[name] = dict(kind=kind, **kw)
+            return SimpleNamespace(wxyz=kw.get("wxyz"), position=kw.get("position"), color=kw.get("color"))
+
+        def __getattr__(self, attr):
+            if attr.startswith("add_"):
+                return lambda name, **kw: self._add(attr[4:], name, **kw)
+            raise AttributeError(attr)
+
+    robot = load_robot()
+    scene = Scene()
+    view = RobotView(scene, robot, np.eye(4))
+    visuals = {n: v for n, v in scene.nodes.items() if "/visual" in n}
+    assert len(visuals) == 7 and visuals["/robot/link_2/visual0"]["kind"] == "cylinder"
+    assert visuals["/robot/link_2/visual0"]["radius"] == pytest.approx(0.15)
+    assert visuals["/robot/link_2/visual0"]["height"] == pytest.approx(1.15)
+    rng = np.random.default_rng(7)
+    for _ in range(5):
+        q = rng.uniform(robot.lower, robot.upper)
+        assert np.allclose(view.link_poses(q)["tool0"], fk(robot, q), atol=1e-12)
+    view.update(q)
+    assert np.allclose(view.frames["tool0"].position, fk(robot, q)[:3, 3])
