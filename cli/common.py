@@ -12,7 +12,6 @@ import errno
 import math
 import os
 import sys
-from importlib import resources
 from pathlib import Path
 
 from layla_tools.client import ClientError
@@ -56,6 +55,8 @@ def debug_enabled() -> bool:
 # shipped sample laminates
 # --------------------------------------------------------------------------------------------
 def _samples_dir():
+    from importlib import resources
+
     return resources.files("layla_planner") / "data" / "laminates"
 
 

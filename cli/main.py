@@ -4,9 +4,11 @@ Adding a subcommand
 -------------------
 Write a module ``cli/<name>_cmd.py`` exposing ``register(subparsers)``; it adds its parser with
 ``subparsers.add_parser(name, help=<one line>, description=...)`` and
-``set_defaults(func=run)`` where ``run(args) -> int`` returns the exit status. Then add the module
-name to :data:`COMMAND_MODULES`. Keep the module's top level cheap (standard library only):
-every module is imported to build ``layla --help``; import numpy/planner/zenoh inside ``run``.
+``set_defaults(func=run)`` where ``run(args) -> int`` returns the exit status. Then name each
+command it adds in :data:`COMMANDS`. A command line naming a command builds that module's
+parsers only (``layla abort`` starts without importing the other ten); ``layla --help``, an
+unknown command and shell completion build them all. Keep the module's top level cheap
+(standard library only); import numpy/planner/zenoh inside ``run``.
 
 Errors
 ------
@@ -28,20 +30,24 @@ from collections.abc import Sequence
 
 from .common import EXIT_USAGE, CommandError, debug_enabled
 
+#: Each command and the module that registers it, in the order ``layla --help`` lists them.
+COMMANDS: dict[str, str] = {
+    "plan": "cli.plan_cmd",
+    "check": "cli.check_cmd",
+    "cell": "cli.cell_cmd",
+    "demo": "cli.demo_cmd",
+    **dict.fromkeys(("enqueue", "queue", "pause", "resume", "abort", "cancel", "reset"), "cli.client_cmd"),
+    "status": "cli.status_cmd",
+    "daemon": "cli.service_cmd",
+    "planner": "cli.service_cmd",
+    "view": "cli.view_cmd",
+    "krl": "cli.krl_cmd",
+    "rsi": "cli.rsi_cmd",
+    "report": "cli.report_cmd",
+}
+
 #: Subcommand modules, in the order ``layla --help`` lists them.
-COMMAND_MODULES: list[str] = [
-    "cli.plan_cmd",
-    "cli.check_cmd",
-    "cli.cell_cmd",
-    "cli.demo_cmd",
-    "cli.client_cmd",
-    "cli.status_cmd",
-    "cli.service_cmd",
-    "cli.view_cmd",
-    "cli.krl_cmd",
-    "cli.rsi_cmd",
-    "cli.report_cmd",
-]
+COMMAND_MODULES: list[str] = list(dict.fromkeys(COMMANDS.values()))
 
 #: Exception classes reported as user errors, as ``(module, class name)``. Looked up only in
 #: modules already imported (an exception of a class whose module was never imported cannot
@@ -129,6 +135,21 @@ def _exit_code(code: object) -> int:
     return 1
 
 
+def command_modules(argv: Sequence[str]) -> list[str] | None:
+    """The modules to build the parser of ``argv`` from: the one registering the command it
+    names (its first word that is not an option: ``layla`` has no option taking a value), or
+    ``None`` (all) for ``layla --help``, no or an unknown command, and shell completion."""
+    if "_ARGCOMPLETE" in os.environ:
+        return None
+    for word in argv:
+        if word == "--":
+            return None
+        if not word.startswith("-"):
+            module = COMMANDS.get(word)
+            return [module] if module else None
+    return None
+
+
 def _chosen_parser(parser: argparse.ArgumentParser, argv: list[str]) -> argparse.ArgumentParser:
     """The (sub)parser of the (sub)command ``argv`` names, e.g. ``layla cell init``'s."""
     while True:
@@ -142,13 +163,12 @@ def _chosen_parser(parser: argparse.ArgumentParser, argv: list[str]) -> argparse
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run ``layla`` with ``argv`` (default ``sys.argv[1:]``); returns the exit status."""
-    parser = build_parser()
+    words = list(sys.argv[1:] if argv is None else argv)
+    parser = build_parser(command_modules(words))
     try:
-        args, extra = parser.parse_known_args(argv)
+        args, extra = parser.parse_known_args(words)
         if extra:  # said by the subcommand's parser: its usage, not the top level's
-            _chosen_parser(parser, list(sys.argv[1:] if argv is None else argv)).error(
-                f"unrecognized arguments: {' '.join(extra)}"
-            )
+            _chosen_parser(parser, words).error(f"unrecognized arguments: {' '.join(extra)}")
     except SystemExit as e:  # --help, --version, usage errors (argparse already printed)
         return _exit_code(e.code)
     func = getattr(args, "func", None)

@@ -8,21 +8,19 @@ named by ``[commands] token_file`` in the cell file, by default ``operator.token
 queue file.
 
 The daemon reads the file once at start. The token is compared in constant time.
+
+The client's side (:func:`read_token`, :func:`client_name`) imports little: it is on the path
+of every ``layla abort``; the daemon's side imports what it needs when called.
 """
 
 from __future__ import annotations
 
 import errno
-import hmac
-import logging
 import os
-import secrets
 import stat
 from pathlib import Path
 
 import msgspec
-
-log = logging.getLogger("layla.daemon")
 
 #: The verbs that need the token (everything that moves the robot or changes the queue).
 PROTECTED_VERBS = frozenset({"enqueue", "pause", "resume", "abort", "cancel", "reset"})
@@ -47,6 +45,10 @@ def ensure_token(path: str | os.PathLike) -> str:
 
     Warns when anyone may read it. Raises :class:`TokenError`.
     """
+    import logging
+    import secrets
+
+    log = logging.getLogger("layla.daemon")
     path = Path(path)
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -98,19 +100,20 @@ def read_token(path: str | os.PathLike) -> str:
 
 def token_ok(given: str, expected: str) -> bool:
     """Constant-time comparison (a wrong token takes as long as a right one)."""
+    import hmac
+
     return bool(given) and hmac.compare_digest(given.encode(), expected.encode())
 
 
 def client_name() -> str:
     """``user@host pid`` of this process, sent with commands for the daemon's log."""
     import getpass
-    import socket
 
     try:
         user = getpass.getuser()
     except Exception:
         user = f"uid {os.getuid()}"
-    return f"{user}@{socket.gethostname()} pid {os.getpid()}"
+    return f"{user}@{os.uname().nodename} pid {os.getpid()}"  # the host name, without importing socket
 
 
 # --- identities: commands signed with the operator's certificate --------------------------------
@@ -162,6 +165,7 @@ def sign_command(key: str, payload: bytes, cert_path: str, key_path: str) -> byt
     """The attachment for a command on ``key`` with ``payload``, signed with ``key_path``.
 
     Raises :class:`IdentityError` when the files cannot be read or used."""
+    import secrets
     import time
 
     from cryptography.hazmat.primitives import serialization

@@ -34,6 +34,11 @@ hash onto a port in use, set ``zenoh.config_file`` (below). :func:`request` wait
 timeout — until a queryable for the key is known, so a command issued right after start-up
 does not fail while the links are still being made.
 
+A client that only sends the daemon one command (``layla abort``) need not join the mesh:
+``daemon_only`` sessions (:func:`build_config`) are Zenoh *clients* linked to the daemon's port
+alone, and :func:`request` ``at_once`` sends the query without first waiting to learn the
+daemon's queryable (sent again only when nobody served it).
+
 A router for multi-host cells (``zenohd``)
 ------------------------------------------
 When the planner runs on another machine, or several cells share a network, run a Zenoh
@@ -147,13 +152,14 @@ import threading
 import time
 import zlib
 from collections.abc import Callable, Iterator
-from concurrent.futures import Future
 from typing import TYPE_CHECKING, Any, TypeVar
 
 import msgspec
 import zenoh
 
 if TYPE_CHECKING:  # the cell module pulls in the robot model; the bus does not need it
+    from concurrent.futures import Future  # imported by serve(): a client never needs it
+
     from .cell import ZenohConfig
 
 __all__ = [
@@ -335,12 +341,32 @@ CLIENT_CONNECT_TIMEOUT_MS = 5000
 _RETRY = '{"period_init_ms": 200, "period_max_ms": 1000, "period_increase_factor": 2}'
 
 
-def build_config(cfg: "ZenohConfig | None" = None, *, cell: str = "cell1", role: str = "client") -> zenoh.Config:
+def reaches_daemon_directly(cfg: "ZenohConfig") -> bool:
+    """True when a client can link to the daemon itself: peer mode on the rendezvous, no config
+    file (with a router or a file, every process goes through what is configured)."""
+    return cfg.mode == "peer" and not cfg.config_file
+
+
+def build_config(
+    cfg: "ZenohConfig | None" = None,
+    *,
+    cell: str = "cell1",
+    role: str = "client",
+    daemon_only: float | None = None,
+) -> zenoh.Config:
     """The ``zenoh.Config`` for this process: ``cfg.config_file`` as is, or built from ``cfg``.
 
     ``role`` ``router``: a router listening on ``cfg.listen``. With certificates
     (``cfg.tls_ca`` …) every TLS link is mutual: the certificate the other side presents must be
-    signed by ``tls_ca``, and this process presents ``tls_cert``."""
+    signed by ``tls_ca``, and this process presents ``tls_cert``.
+
+    ``daemon_only`` (seconds; ``role="client"`` only): a client that talks to the daemon alone,
+    e.g. one ``layla abort``. Where :func:`reaches_daemon_directly`, its session is a Zenoh
+    *client* whose one link is the daemon's rendezvous endpoint (loopback): no listening socket,
+    no scouting or gossip, the daemon's queryables known as soon as the link is up (opening a
+    peer session and learning the mesh cost an operator's abort 20–500 ms). Linking is retried
+    for ``daemon_only`` s, then opening fails (:func:`open_session` raises :class:`BusTimeout`).
+    Otherwise the session is the configured one."""
     if cfg is None:
         from .cell import ZenohConfig
 
@@ -353,6 +379,17 @@ def build_config(cfg: "ZenohConfig | None" = None, *, cell: str = "cell1", role:
             return zenoh.Config.from_file(path)
         except Exception as e:  # zenoh.ZError and friends
             raise BusConfigError(f"{path}: not a usable zenoh configuration: {e}") from None
+    if daemon_only is not None and role == "client" and reaches_daemon_directly(cfg):
+        if not daemon_only > 0:
+            raise ValueError("daemon_only must be a positive number of seconds")
+        z = zenoh.Config()
+        z.insert_json5("mode", '"client"')
+        z.insert_json5("connect/endpoints", json.dumps([rendezvous_endpoints(cell)["daemon"]]))
+        z.insert_json5("listen/endpoints", "[]")
+        z.insert_json5("scouting/multicast/enabled", "false")
+        z.insert_json5("connect/timeout_ms", str(max(1, round(1e3 * daemon_only))))
+        z.insert_json5("connect/retry", '{"period_init_ms": 50, "period_max_ms": 200, "period_increase_factor": 2}')
+        return z
     mode = "router" if role == "router" else cfg.mode
     if role == "router":
         listen, connect = list(cfg.listen), list[str]()
@@ -467,14 +504,21 @@ _sessions_lock = threading.Lock()
 
 
 def open_session(
-    cfg: "ZenohConfig | None" = None, *, cell: str = "cell1", role: str = "client", insecure: bool = False
+    cfg: "ZenohConfig | None" = None,
+    *,
+    cell: str = "cell1",
+    role: str = "client",
+    insecure: bool = False,
+    daemon_only: float | None = None,
 ) -> zenoh.Session:
-    """Open a Zenoh session for ``role`` (``daemon``, ``planner``, ``client`` or ``router``) of ``cell``.
+    """Open a Zenoh session for ``role`` (``daemon``, ``planner``, ``client`` or ``router``) of ``cell``
+    (``daemon_only``: see :func:`build_config`).
 
     Close it with :func:`close_session` (or use :func:`session`). Raises
     :class:`BusConfigError` when it cannot be opened, e.g. the role's port is in use because
     that process is already running, or — for the daemon, a planner and the router, unless
-    ``insecure`` — when it would talk to the network in the clear (:func:`insecure_links`).
+    ``insecure`` — when it would talk to the network in the clear (:func:`insecure_links`);
+    :class:`BusTimeout` when a ``daemon_only`` session found no daemon listening within its time.
     """
     if cfg is None:
         from .cell import ZenohConfig
@@ -482,13 +526,18 @@ def open_session(
         cfg = ZenohConfig()
     if role not in ROLES + ("router",):
         raise BusConfigError(f"unknown bus role {role!r} (one of {', '.join(ROLES)}, router)")
-    zcfg = build_config(cfg, cell=cell, role=role)
+    zcfg = build_config(cfg, cell=cell, role=role, daemon_only=daemon_only)
     if not insecure:
         refuse_insecure(zcfg, role)
     try:
         s = zenoh.open(zcfg)
     except Exception as e:
         msg = str(e)
+        if daemon_only is not None and role == "client" and reaches_daemon_directly(cfg):
+            raise BusTimeout(
+                f"no daemon of cell {cell!r} listens on {rendezvous_endpoints(cell)['daemon']} "
+                f"(tried for {daemon_only:.1f} s) — is the daemon running?"
+            ) from None
         if "Address already in use" in msg and not cfg.config_file and role in ("daemon", "planner"):
             ep = rendezvous_endpoints(cell)[role] if cfg.mode == "peer" else cfg.listen
             raise BusConfigError(
@@ -523,10 +572,15 @@ def close_session(s: zenoh.Session | None) -> None:
 
 @contextlib.contextmanager
 def session(
-    cfg: "ZenohConfig | None" = None, *, cell: str = "cell1", role: str = "client", insecure: bool = False
+    cfg: "ZenohConfig | None" = None,
+    *,
+    cell: str = "cell1",
+    role: str = "client",
+    insecure: bool = False,
+    daemon_only: float | None = None,
 ) -> Iterator[zenoh.Session]:
     """``with session(cfg, cell=..., role=...) as s:`` — the session is always closed."""
-    s = open_session(cfg, cell=cell, role=role, insecure=insecure)
+    s = open_session(cfg, cell=cell, role=role, insecure=insecure, daemon_only=daemon_only)
     try:
         yield s
     finally:
@@ -582,6 +636,25 @@ def _matching(querier: zenoh.Querier) -> bool:
     return bool(getattr(st, "matching", st))
 
 
+def _first_reply(s: zenoh.Session, key: str, payload: bytes, timeout: float, attachment: bytes | None) -> bytes | None:
+    """The first reply's bytes to one query, ``None`` when none came: nobody served it.
+    Raises :class:`BusReplyError` for the server's error reply, :class:`BusTimeout` when the
+    query expired unanswered (it reached a server that did not answer in time)."""
+    for reply in s.get(key, payload=payload, timeout=timeout, attachment=attachment):
+        ok = reply.ok
+        if ok is not None:
+            return ok.payload.to_bytes()
+        err = reply.err
+        text = err.payload.to_string() if err is not None else "unknown error"
+        if text == ZENOH_QUERY_TIMEOUT:  # zenoh's, not the server's (serve() names the error type)
+            raise BusTimeout(
+                f"no reply from {key} within {timeout:.1f} s — {_who(key)} is reachable but did not answer "
+                "(busy or stuck?)"
+            )
+        raise BusReplyError(f"{key}: {text}")
+    return None
+
+
 def request(
     s: zenoh.Session,
     key: str,
@@ -589,18 +662,28 @@ def request(
     timeout: float = 2.0,
     answer_timeout: float | None = None,
     attachment: bytes | None = None,
+    *,
+    at_once: bool = False,
 ) -> bytes:
     """Query ``key`` with ``payload`` (and ``attachment``: a signature) and return the first reply's bytes.
 
     Waits (within ``timeout``, s) until some process serves ``key``, then sends the query once
     and waits for its answer until the same deadline — or, with ``answer_timeout``, for that
     long after the server was found (a server that is known to work slowly, as the planner).
-    Raises :class:`BusTimeout` when nobody serves the key or the server did not answer in time,
-    :class:`BusReplyError` when the server replied with an error.
+    ``at_once``: for a session whose one link is the server itself (a ``daemon_only`` session,
+    :func:`build_config`), where a query nobody serves comes back empty at once and so was not
+    run: send it first, and wait for the server only if it came back so (e.g. the daemon still
+    starting). Raises :class:`BusTimeout` when nobody serves the key or the server did not
+    answer in time, :class:`BusReplyError` when the server replied with an error.
     """
     if timeout <= 0:
         raise ValueError("timeout must be positive")
     deadline = time.monotonic() + timeout
+    payload = bytes(payload)
+    if at_once:
+        out = _first_reply(s, key, payload, answer_timeout or timeout, attachment)
+        if out is not None:
+            return out
     querier = s.declare_querier(key)
     try:
         while not _matching(querier):
@@ -610,16 +693,9 @@ def request(
     finally:
         querier.undeclare()
     remaining = answer_timeout if answer_timeout is not None else max(deadline - time.monotonic(), 0.05)
-    replies = s.get(key, payload=bytes(payload), timeout=remaining, attachment=attachment)
-    for reply in replies:
-        ok = reply.ok
-        if ok is not None:
-            return ok.payload.to_bytes()
-        err = reply.err
-        text = err.payload.to_string() if err is not None else "unknown error"
-        if text == ZENOH_QUERY_TIMEOUT:  # zenoh's, not the server's (serve() names the error type)
-            break
-        raise BusReplyError(f"{key}: {text}")
+    out = _first_reply(s, key, payload, remaining, attachment)
+    if out is not None:
+        return out
     raise BusTimeout(
         f"no reply from {key} within {remaining:.1f} s — {_who(key)} is reachable but did not answer (busy or stuck?)"
     )
@@ -632,12 +708,16 @@ def call(
     reply_type: type[T],
     timeout: float = 2.0,
     sign: Callable[[str, bytes], bytes] | None = None,
+    *,
+    at_once: bool = False,
 ) -> T:
     """:func:`request` with msgspec Structs: ``pack(msg)`` out, ``unpack(reply, reply_type)`` back;
-    ``sign(key, payload)``: the attachment to send along (a signature)."""
+    ``sign(key, payload)``: the attachment to send along (a signature); ``at_once``: see
+    :func:`request`."""
     payload = pack(msg)
     return unpack(
-        request(s, key, payload, timeout, attachment=None if sign is None else sign(key, payload)), reply_type
+        request(s, key, payload, timeout, attachment=None if sign is None else sign(key, payload), at_once=at_once),
+        reply_type,
     )
 
 
@@ -675,6 +755,8 @@ def serve(
     ``fn(payload, peer, attachment)``, the query's attachment bytes or None. Undeclare the returned queryable or
     close the session to stop serving.
     """
+    from concurrent.futures import Future
+
     wild = "*" in key or "$" in key
 
     def answer(query: zenoh.Query, out: bytes | None, err: BaseException | None) -> None:

@@ -11,7 +11,6 @@ from __future__ import annotations
 import math
 import os
 import tomllib
-from importlib import resources
 from pathlib import Path
 from collections.abc import Mapping
 from typing import TYPE_CHECKING, NamedTuple
@@ -675,4 +674,6 @@ def cell_schema() -> dict:
 
 def shipped_cell_path(name: str = "reference") -> Path:
     """A cell file shipped in the package (``reference``: what ``layla cell init`` writes)."""
+    from importlib import resources
+
     return Path(str(resources.files("layla_planner") / "data" / "cells" / f"{name}.toml"))

@@ -7,7 +7,6 @@ are in :class:`layla_planner.bus.Keys`. Units: SI (m, rad, s), times are unix se
 from __future__ import annotations
 
 import enum
-import hashlib
 
 import msgspec
 
@@ -216,6 +215,8 @@ class PlanRequest(msgspec.Struct, kw_only=True):
 def waypoint_digest(points: bytes, normals: bytes | None = None, reversed: bool = False) -> str:
     """Hex blake2b (16 bytes) of a course's waypoint bytes (``<f8`` (N, 3) points, normals or
     none) and direction: names the course a trajectory was planned for."""
+    import hashlib  # OpenSSL's start-up: not on the path of a command like `layla abort`
+
     h = hashlib.blake2b(digest_size=16)
     h.update(b"r" if reversed else b"f")
     h.update(len(points).to_bytes(8, "little"))

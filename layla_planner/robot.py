@@ -13,7 +13,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from functools import lru_cache
-from importlib import resources
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -87,6 +86,8 @@ class RobotModel:
 
 def urdf_path_for(name: str) -> Path:
     """Path of a robot URDF shipped in the package data, or ``name`` itself if it is a file."""
+    from importlib import resources  # not at import: the cell module (every CLI command) imports this one
+
     p = Path(name)
     if p.suffix == ".urdf" and p.exists():
         return p

@@ -81,23 +81,44 @@ def signed(cell, msg):
 
 
 def call(cell, verb: str, msg, timeout: float, session=None):
-    """One command to the daemon; returns its CommandReply (raises ClientError if not ok)."""
+    """One command to the daemon; returns its CommandReply (raises ClientError if not ok).
+
+    Without ``session``, over a session of its own that links to the daemon alone
+    (``bus.session(daemon_only=...)``): what makes ``layla abort`` reach the daemon in a few
+    milliseconds. ``timeout`` bounds finding the daemon and its answer together."""
+    import time
+
     from layla_planner import bus
     from layla_planner.messages import CommandReply
 
-    def ask(s):
+    deadline = time.monotonic() + timeout
+
+    def ask(s, at_once: bool):
+        left = max(deadline - time.monotonic(), 0.05)
         try:
             return bus.call(
-                s, bus.Keys(cell.name).cmd(verb), msg, CommandReply, timeout=timeout, sign=signer(cell, verb)
+                s,
+                bus.Keys(cell.name).cmd(verb),
+                msg,
+                CommandReply,
+                timeout=left,
+                sign=signer(cell, verb),
+                at_once=at_once,
             )
         except bus.BusTimeout as e:
             raise ClientError(f"{e}", status=1) from None
 
     if session is not None:
-        reply = ask(session)
+        reply = ask(session, False)
     else:
-        with bus.session(cell.zenoh, cell=cell.name, role="client") as s:
-            reply = ask(s)
+        try:
+            s = bus.open_session(cell.zenoh, cell=cell.name, role="client", daemon_only=timeout)
+        except bus.BusTimeout as e:
+            raise ClientError(f"{verb}: {e}", status=1) from None
+        try:
+            reply = ask(s, True)
+        finally:
+            bus.close_session(s)
     if not reply.ok:
         raise ClientError(reply.message, status=1)
     return reply

@@ -493,3 +493,64 @@ def test_a_slow_server_is_a_timeout_not_its_error_and_answer_timeout_waits_for_i
             bus.request(cli, key, b"c1", 3.0, answer_timeout=0.3)
         assert time.monotonic() - t0 < 2.5
         assert bus.request(cli, key, b"c2", 3.0, answer_timeout=10.0) == b"planned c2"
+
+
+# --- a client that talks to the daemon alone (`layla abort`) ---------------------------------
+def test_daemon_only_config_is_one_link_to_the_daemon(tmp_path):
+    rv = rendezvous_endpoints("cell1")
+    z = bus.build_config(ZenohConfig(), cell="cell1", role="client", daemon_only=2.5)
+    assert json.loads(z.get_json("mode")) == "client"
+    assert json.loads(z.get_json("connect/endpoints")) == [rv["daemon"]]
+    assert json.loads(z.get_json("listen/endpoints")) == []
+    assert json.loads(z.get_json("scouting/multicast/enabled")) is False
+    assert json.loads(z.get_json("connect/timeout_ms")) == 2500
+    # a router's file, or another mode, is used as configured: no shortcut around it
+    f = tmp_path / "z.json5"
+    f.write_text('{ mode: "client", connect: { endpoints: ["tcp/192.0.2.1:7447"] } }')
+    z = bus.build_config(ZenohConfig(config_file=str(f)), cell="cell1", role="client", daemon_only=2.5)
+    assert json.loads(z.get_json("connect/endpoints")) == ["tcp/192.0.2.1:7447"]
+    z = bus.build_config(ZenohConfig(mode="client", connect=["tcp/192.0.2.1:7447"]), cell="cell1", daemon_only=2.5)
+    assert json.loads(z.get_json("connect/endpoints")) == ["tcp/192.0.2.1:7447"]
+    # the daemon and the planner keep their peer sessions
+    z = bus.build_config(ZenohConfig(), cell="cell1", role="daemon", daemon_only=2.5)
+    assert json.loads(z.get_json("mode")) == "peer"
+
+
+def test_daemon_only_session_without_a_daemon_says_so_after_its_time():
+    cell = unique_cell()
+    t0 = time.monotonic()
+    with pytest.raises(bus.BusTimeout, match=f"no daemon of cell '{cell}' listens on tcp/127.0.0.1:"):
+        bus.open_session(ZenohConfig(), cell=cell, role="client", daemon_only=0.6)
+    assert 0.5 <= time.monotonic() - t0 < 5.0
+
+
+def test_a_query_sent_at_once_runs_once_even_before_the_daemon_serves_it():
+    """`at_once` sends before knowing the server; a query nobody served comes back empty and is
+    sent again once the queryable is there: answered, and run exactly once."""
+    cell = unique_cell()
+    key = Keys(cell).cmd("abort")
+    runs: list[bytes] = []
+    daemon = bus.open_session(ZenohConfig(), cell=cell, role="daemon")
+    try:
+        client = bus.open_session(ZenohConfig(), cell=cell, role="client", daemon_only=5.0)
+        try:
+
+            def serve_late():
+                time.sleep(0.5)
+                bus.serve(daemon, key, lambda b: runs.append(b) or b"stopping " + b)
+
+            threading.Thread(target=serve_late, daemon=True).start()
+            t0 = time.monotonic()
+            assert bus.request(client, key, b"job 3", timeout=10.0, at_once=True) == b"stopping job 3"
+            assert time.monotonic() - t0 >= 0.45  # it waited for the daemon's queryable …
+            assert runs == [b"job 3"]  # … and the early, unserved query did not run
+            # once served: one round trip, one run each
+            for k in range(5):
+                assert bus.request(client, key, b"%d" % k, timeout=5.0, at_once=True) == b"stopping %d" % k
+            assert runs == [b"job 3", b"0", b"1", b"2", b"3", b"4"]
+            with pytest.raises(bus.BusTimeout, match="within 0.5 s"):
+                bus.request(client, Keys(cell).cmd("nobody"), b"", timeout=0.5, at_once=True)
+        finally:
+            bus.close_session(client)
+    finally:
+        bus.close_session(daemon)
