@@ -9,7 +9,7 @@ import sys
 import time
 from pathlib import Path
 
-from .common import add_cell_option, EXIT_FAILED, EXIT_OK, CommandError, make_console
+from .common import add_cell_option, EXIT_FAILED, EXIT_OK, CommandError, make_console, output_path
 
 NAME = "check"
 HELP = "lint a laminate file without planning: export defects, steering radius, reach, spacing, gaps"
@@ -224,6 +224,8 @@ def run(args: argparse.Namespace) -> int:
     path = resolve_laminate(args.file)
     if args.out and Path(args.out).resolve() == path.resolve():
         raise CommandError(f"--out {args.out}: would overwrite the file being checked")
+    if args.out:
+        output_path(args.out, directory=False)
     cell = load_cell_arg(args)
     index = index_laminate(path)
     for e in index.entries:  # every value checked before anything else (bad input → exit 2)
@@ -238,7 +240,6 @@ def run(args: argparse.Namespace) -> int:
     written = None
     if args.repair:
         out = Path(args.out)
-        out.parent.mkdir(parents=True, exist_ok=True)
         courses = rep.repaired_courses(index)
         headerless = len(index.entries) == 1 and index.entries[0].header_line == 0
         write_laminate(out, courses, headers=not headerless)

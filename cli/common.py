@@ -93,6 +93,25 @@ def resolve_laminate(name: str) -> Path:
 # --------------------------------------------------------------------------------------------
 # output
 # --------------------------------------------------------------------------------------------
+def output_path(out: str, *, directory: bool, option: str = "--out") -> Path:
+    """The path ``option`` names, checked before any work is done. Nothing makes directories the
+    user did not name: a file goes into a directory that exists; a ``directory`` output is made
+    if missing, but only itself, inside one that exists. A :class:`CommandError` says which
+    directory does not exist (or what is in the way)."""
+    path = Path(out)
+    if directory and path.is_dir():
+        return path
+    if path.exists() and (directory or path.is_dir()):
+        raise CommandError(f"{option} {out}: exists and is not a {'directory' if directory else 'file'}")
+    parent = path.parent
+    if not parent.is_dir():
+        what = "is not a directory" if parent.exists() else "does not exist"
+        raise CommandError(
+            f"{option} {out}: the directory {parent} {what} (create it first, or name a path in an existing directory)"
+        )
+    return path
+
+
 def is_terminal(stream=None) -> bool:
     stream = sys.stdout if stream is None else stream
     try:

@@ -25,7 +25,7 @@ from layla_tools.processes import (
     write_cell,
 )
 
-from .common import add_selection_options
+from .common import add_selection_options, output_path
 
 #: The demo's cell name: fixed, so that a second terminal finds it (``--cell DIR/cell.toml``).
 DEMO_CELL = "layla-demo"
@@ -126,8 +126,8 @@ def run(args) -> int:
             f"'layla demo'?): watch it with 'layla status --cell DIR/cell.toml', or give this "
             f"demo another --name"
         )
-    work = Path(args.dir).resolve()
-    work.mkdir(parents=True, exist_ok=True)
+    work = output_path(args.dir, directory=True, option="--dir").resolve()
+    work.mkdir(exist_ok=True)
     records = work / "records"
     queue = work / "queue.sqlite"
     for f in (queue, Path(str(queue) + "-wal"), Path(str(queue) + "-shm")):

@@ -6,7 +6,7 @@ import argparse
 
 from layla_planner.robot import AXES
 
-from .common import add_cell_option
+from .common import add_cell_option, output_path
 from .main import USER_ERRORS
 
 EXPORT_DESCRIPTION = """\
@@ -156,6 +156,7 @@ def run_export(args) -> int:
     from layla_kuka.rsi_config import DEFAULT_DIGITAL_INPUTS
     from .common import load_cell_arg
 
+    output_path(args.out, directory=True)  # the directory is made, not its parents
     cell = load_cell_arg(args)
     if args.no_digital_inputs:
         di: tuple = ()

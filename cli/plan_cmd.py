@@ -26,6 +26,7 @@ from .common import (
     one_blas_thread,
     laydown_speed,
     make_console,
+    output_path,
     positive_mm,
 )
 
@@ -654,7 +655,7 @@ def _output_mode(out: str | None, n_selected: int, single: bool) -> tuple[Path |
         return None, False
     path = Path(out)
     if path.is_dir() or out.endswith(("/", os.sep)):
-        return path, True
+        return output_path(out, directory=True), True
     if not single:
         if path.suffix.lower() == ".csv":
             raise CommandError(
@@ -663,10 +664,8 @@ def _output_mode(out: str | None, n_selected: int, single: bool) -> tuple[Path |
                 "summary.json); select one course with --layer and --course to "
                 "write a single CSV"
             )
-        if path.exists():
-            raise CommandError(f"--out {out}: exists and is not a directory")
-        return path, True
-    return path, False
+        return output_path(out, directory=True), True
+    return output_path(out, directory=False), False
 
 
 def run(args: argparse.Namespace) -> int:
@@ -734,8 +733,8 @@ def run(args: argparse.Namespace) -> int:
     phases["mold"] = time.perf_counter() - t_mold
     if args.sequence:
         return _run_sequence(args, path, cell, index, entries, options, speed, stacking, offset, yaw, t_start, mold)
-    if out is not None:
-        (out if out_is_dir else out.parent).mkdir(parents=True, exist_ok=True)
+    if out is not None and out_is_dir:
+        out.mkdir(exist_ok=True)  # its directory exists (_output_mode)
 
     planner = CoursePlanner(
         index, cell, options, out, out_is_dir, stacking=stacking.mode, offset=offset, yaw_deg=yaw, mold=mold
@@ -943,6 +942,8 @@ def _run_sequence(args, path, cell, index, entries, options, speed, stacking, of
     out_dir = out is not None and (out.is_dir() or args.out.endswith(("/", os.sep)))
     if out is not None and not out_dir and out.suffix.lower() == ".csv":
         raise CommandError(f"--out {args.out}: with --sequence, --out is a .json file or a directory")
+    if out is not None:
+        out = output_path(args.out, directory=out_dir)  # before planning: say a missing directory now
     layers = []
     for e in entries:
         if e.layer not in layers:
@@ -984,7 +985,7 @@ def _run_sequence(args, path, cell, index, entries, options, speed, stacking, of
         doc["requested_speed"] = speed
         data = msgspec.json.format(msgspec.json.encode(doc, enc_hook=numpy_to_builtin), indent=2) + b"\n"
         if out_dir:
-            out.mkdir(parents=True, exist_ok=True)
+            out.mkdir(exist_ok=True)
             (out / "sequence.json").write_bytes(data)
             _write_sequence_csvs(lp, out)
             console.print(
@@ -993,7 +994,6 @@ def _run_sequence(args, path, cell, index, entries, options, speed, stacking, of
                 soft_wrap=True,
             )
         else:
-            out.parent.mkdir(parents=True, exist_ok=True)
             out.write_bytes(data)
             console.print(
                 f"Wrote the sequence of {len(lp.sequence.steps)} courses with their transfers to {out}", soft_wrap=True

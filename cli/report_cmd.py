@@ -16,7 +16,7 @@ import sys
 import time
 from pathlib import Path
 
-from .common import EXIT_FAILED, EXIT_OK, CommandError, add_selection_options, make_console
+from .common import EXIT_FAILED, EXIT_OK, CommandError, add_selection_options, make_console, output_path
 
 NAME = "report"
 HELP = "accuracy report of executed courses: path, laydown speed, joints, RSI, laser (PNG + report.md)"
@@ -162,7 +162,7 @@ def lay_reference(out: Path, console, timeout: float = 150.0, attempts: int = 2)
 
 def run(args) -> int:
     console = make_console()
-    out = Path(args.out)
+    out = output_path(args.out, directory=True)
     runs = [Path(r) for r in args.runs]
     if not runs and not args.reference:
         raise CommandError("nothing to report: give RUN_DIR(s) or --reference")
@@ -189,7 +189,7 @@ def run(args) -> int:
                     f"(--all to report them too)"
                 )
         records += found
-    out.mkdir(parents=True, exist_ok=True)
+    out.mkdir(exist_ok=True)
     if args.reference:
         for d in lay_reference(out, console, args.timeout):
             records += rp.find_records(d)
