@@ -1,3 +1,4 @@
+# PYTHON_ARGCOMPLETE_OK  (argcomplete: this entry point completes; see `layla completion`)
 """The ``layla`` command: one entry point, one module per subcommand.
 
 Adding a subcommand
@@ -44,6 +45,7 @@ COMMANDS: dict[str, str] = {
     "krl": "cli.krl_cmd",
     "rsi": "cli.rsi_cmd",
     "report": "cli.report_cmd",
+    "completion": "cli.completion_cmd",
 }
 
 #: Subcommand modules, in the order ``layla --help`` lists them.
@@ -150,6 +152,16 @@ def command_modules(argv: Sequence[str]) -> list[str] | None:
     return None
 
 
+def _complete(parser: argparse.ArgumentParser) -> None:
+    """Shell completion: argcomplete's shell hook runs ``layla`` with ``_ARGCOMPLETE`` set; this
+    prints the candidates and exits. Without argcomplete, nothing (the command runs as typed)."""
+    try:
+        import argcomplete
+    except ImportError:
+        return
+    argcomplete.autocomplete(parser)
+
+
 def _chosen_parser(parser: argparse.ArgumentParser, argv: list[str]) -> argparse.ArgumentParser:
     """The (sub)parser of the (sub)command ``argv`` names, e.g. ``layla cell init``'s."""
     while True:
@@ -165,6 +177,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Run ``layla`` with ``argv`` (default ``sys.argv[1:]``); returns the exit status."""
     words = list(sys.argv[1:] if argv is None else argv)
     parser = build_parser(command_modules(words))
+    if "_ARGCOMPLETE" in os.environ:
+        _complete(parser)
     try:
         args, extra = parser.parse_known_args(words)
         if extra:  # said by the subcommand's parser: its usage, not the top level's

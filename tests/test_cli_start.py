@@ -79,6 +79,7 @@ def test_abort_imports_only_what_the_verb_needs(tmp_path):
     mods = set(out["modules"])
     assert {m for m in mods if m.startswith("cli.")} <= {"cli.main", "cli.common", "cli.client_cmd"}
     heavy = {"numpy", "scipy", "pinocchio", "rich", "textual", "layla_tools.processes", "concurrent.futures"}
+    heavy |= {"argcomplete"}  # completion only when the shell asks for it
     assert not heavy & mods, heavy & mods
     assert not {"logging", "hashlib", "socket", "secrets"} & mods, {"logging", "hashlib", "socket", "secrets"} & mods
 
@@ -120,3 +121,37 @@ def test_layla_abort_from_the_shell_stops_the_course_and_says_so(tmp_path):
         finally:
             token.write_text(good)
         assert r.returncode == 1 and "wrong operator token" in r.stderr, (r.stdout, r.stderr)
+
+
+def _complete(line: str, tmp: Path) -> list[str]:
+    """The candidates argcomplete's bash hook would get for the command line ``line``."""
+    out = tmp / "candidates"
+    env = dict(
+        os.environ,
+        PYTHONPATH=str(REPO),
+        _ARGCOMPLETE="1",
+        _ARGCOMPLETE_SHELL="bash",
+        COMP_LINE=line,
+        COMP_POINT=str(len(line)),
+        _ARGCOMPLETE_STDOUT_FILENAME=str(out),
+    )
+    r = subprocess.run([sys.executable, "-m", "cli"], capture_output=True, text=True, env=env, cwd=tmp, timeout=60)
+    assert r.returncode == 0, r.stderr
+    return sorted(c.strip() for c in out.read_text().split("\x0b") if c.strip())
+
+
+def test_tab_completes_commands_options_and_choices(tmp_path):
+    assert _complete("layla ab", tmp_path) == ["abort"]
+    assert _complete("layla c", tmp_path) == ["cancel", "cell", "check", "completion"]
+    assert "--cell" in _complete("layla abort --", tmp_path) and "--timeout" in _complete("layla abort --", tmp_path)
+    assert _complete("layla completion b", tmp_path) == ["bash"]
+    assert {"bash", "fish", "powershell", "tcsh", "zsh"} <= set(_complete("layla completion ", tmp_path))
+    assert {"init", "schema", "show"} <= set(_complete("layla cell ", tmp_path))
+
+
+def test_completion_prints_the_shell_hook(capsys):
+    assert climain.main(["completion", "bash"]) == 0
+    code = capsys.readouterr().out
+    assert "complete " in code and "layla" in code and "_ARGCOMPLETE" in code
+    assert climain.main(["completion", "zsh"]) == 0
+    assert capsys.readouterr().out.startswith("#compdef layla")
