@@ -26,8 +26,10 @@ browser and print its URL. Three ways to use it:
                                              (queued, laying, done, failed …), the TCP trail
   layla view --record RUN_DIR                replay a run of the daemon's records
 
-The TCP trail is coloured by laydown speed (grey where the laser is off); the planned approach
-and retract are drawn next to each course. The page needs no internet: the viewer (viser) serves
+The view opens framed on the laminate's courses; the Frame buttons (laminate, whole cell) point
+the camera at them or at the whole cell with the arm. The TCP trail is coloured by laydown speed
+(grey where the laser is off); the planned approach and retract are drawn next to each course.
+The page needs no internet: the viewer (viser) serves
 every asset itself. It listens on 127.0.0.1 unless --host says otherwise."""
 
 EPILOG = """\

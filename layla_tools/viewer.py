@@ -38,6 +38,7 @@ import numpy as np
 
 from layla_planner.trajectory import PHASES
 from .viewer_scene import (
+    CAMERA_FOV,
     STATE_COLORS,
     STATE_LEGEND,
     TRAIL_OFF_COLOR,
@@ -45,6 +46,7 @@ from .viewer_scene import (
     CourseView,
     RobotView,
     Trail,
+    frame_points,
     polyline_segments,
     speed_colors,
 )
@@ -75,6 +77,8 @@ __all__ = [
 #: The pip requirement of the viewer (not a dependency of the rest of LayLa).
 VISER_REQUIREMENT = "viser>=1.1.1"
 FPS = 30.0
+#: What the camera can be framed on (the Frame buttons); the first is the initial view.
+FRAMINGS = ("laminate", "whole cell")
 """Frames per second of the render loop (robot pose, trail, states sent to the browsers)."""
 
 
@@ -114,8 +118,12 @@ class ViewerApp:
         self.robot.update(cell.home())
         self.courses = CourseView(scene)
         self.trail = Trail(scene)
-        self.frame_camera(None)
         self.header = srv.gui.add_markdown(f"**LayLa** — cell `{cell.name}`")
+        self.frame_buttons = srv.gui.add_button_group(
+            "Frame", FRAMINGS, hint="point this browser's camera at the laminate, or at the whole cell"
+        )
+        self.frame_buttons.on_click(lambda ev: self.frame_client(ev.client, ev.target.value))
+        self.frame_camera()
         self.controller = None
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -144,30 +152,47 @@ class ViewerApp:
         for key, pts in lines.items():
             if key not in self.courses.lines:
                 self.courses.add(key, pts, state)
-        pts = self.courses.all_points()
-        self.cell_view.set_extent(pts)
-        self.frame_camera(pts)
+        self.cell_view.set_extent(self.courses.all_points())
+        self.frame_camera()
 
-    def frame_camera(self, points: np.ndarray | None) -> None:
-        """Initial camera (for browsers connecting from now on): the mold from outside the cell,
-        beside and above it, close enough to see the tows, the arm in the picture."""
+    def laminate_points(self) -> np.ndarray:
+        """What framing the laminate shows (robot base frame, m): the courses' waypoints, or the
+        mold plate's corners while none is shown."""
         from layla_planner.transforms import apply
 
-        base_T_lam = self.cell.laminate_matrix()
-        if points is None or len(points) == 0:
-            centre, size = base_T_lam[:3, 3], 0.8
-        else:
-            lo, hi = points.min(axis=0), points.max(axis=0)
-            centre, size = apply(base_T_lam, (lo + hi) / 2), float(np.linalg.norm(hi - lo))
-        away = np.array([centre[0], centre[1], 0.0])
-        away = away / (np.linalg.norm(away) or 1.0)
-        side = np.array([-away[1], away[0], 0.0])
-        view = 0.75 * away - 0.45 * side + np.array([0.0, 0.0, 1.0])
-        view /= np.linalg.norm(view)
-        look = centre + np.array([0.0, 0.0, 0.35]) - 0.35 * away
-        dist = float(np.clip(2.5 * size, 2.4, 6.0))
-        self.server.initial_camera.look_at = tuple(look)
-        self.server.initial_camera.position = tuple(look + dist * view)
+        pts = self.courses.all_points()
+        if pts is None or len(pts) == 0:
+            lo, hi = self.cell_view.bounds
+            pts = np.array([[x, y, lo[2]] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])])
+        return apply(self.cell.laminate_matrix(), pts)
+
+    def camera_pose(self, framing: str, fov: float = CAMERA_FOV) -> tuple[np.ndarray, np.ndarray]:
+        """(position, look_at) of a camera framed on ``framing`` (:data:`FRAMINGS`): the laminate
+        (its courses filling the view), or the whole cell (the arm as shown, the laminate, and
+        the floor under it)."""
+        lam = self.laminate_points()
+        if framing == FRAMINGS[0]:
+            return frame_points(lam, fov)
+        if framing != FRAMINGS[1]:
+            raise ValueError(f"framing {framing!r} is not one of {FRAMINGS}")
+        q = self.robot.q if self.robot.q is not None else self.cell.home()
+        arm = np.array([T[:3, 3] for T in self.robot.link_poses(q).values()])
+        floor = lam * np.array([1.0, 1.0, 0.0])
+        return frame_points(np.vstack([arm, lam, floor]), fov, margin=1.05)
+
+    def frame_camera(self) -> None:
+        """Initial camera (for browsers connecting from now on): framed on the laminate."""
+        position, look_at = self.camera_pose(FRAMINGS[0])
+        self.server.initial_camera.fov = CAMERA_FOV
+        self.server.initial_camera.look_at = tuple(look_at)
+        self.server.initial_camera.position = tuple(position)
+
+    def frame_client(self, client, framing: str) -> None:
+        """Point one browser's camera at ``framing`` (the Frame buttons)."""
+        position, look_at = self.camera_pose(framing, float(client.camera.fov))
+        with client.atomic():  # position first: viser moves look_at with it, then the target is set
+            client.camera.position = tuple(position)
+            client.camera.look_at = tuple(look_at)
 
     def start(self, controller) -> None:
         """Run ``controller.step(now)`` at ~30 Hz in a thread until :meth:`stop`."""

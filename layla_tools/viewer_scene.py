@@ -112,6 +112,36 @@ def rotation_wxyz(R: np.ndarray) -> np.ndarray:
     return q / np.linalg.norm(q)
 
 
+#: The vertical field of view the viewer's camera is framed for (viser's default), rad.
+CAMERA_FOV = math.radians(75.0)
+
+
+def view_direction(target: np.ndarray) -> np.ndarray:
+    """Unit vector from a ``target`` (robot base frame, m) to the camera looking at it: from
+    outside the cell (away from the robot base), beside and above, the arm behind the target."""
+    away = np.array([target[0], target[1], 0.0], float)
+    n = float(np.linalg.norm(away))
+    away = away / n if n > 1e-9 else np.array([1.0, 0.0, 0.0])
+    side = np.array([-away[1], away[0], 0.0])
+    v = 0.75 * away - 0.45 * side + np.array([0.0, 0.0, 1.0])
+    return v / np.linalg.norm(v)
+
+
+def frame_points(
+    points: np.ndarray, fov: float = CAMERA_FOV, margin: float = 1.25, min_radius: float = 0.05
+) -> tuple[np.ndarray, np.ndarray]:
+    """(position, look_at) of a camera that shows all ``points`` ((N, 3), robot base frame, m)
+    as large as the view allows: it looks at the centre of their bounding box along
+    :func:`view_direction`, from where the box's bounding sphere (radius at least
+    ``min_radius``) fills the vertical field of view ``fov`` (rad) but for ``margin``."""
+    p = np.asarray(points, float).reshape(-1, 3)
+    lo, hi = p.min(axis=0), p.max(axis=0)
+    centre = (lo + hi) / 2
+    radius = max(float(np.linalg.norm(hi - lo)) / 2, min_radius)
+    dist = margin * radius / math.sin(fov / 2)
+    return centre + dist * view_direction(centre), centre
+
+
 def polyline_segments(points: np.ndarray) -> np.ndarray:
     """(N, 3) polyline → (N-1, 2, 3) segments (empty (0, 2, 3) for fewer than two points)."""
     p = np.asarray(points, np.float32).reshape(-1, 3)
@@ -264,6 +294,12 @@ class CellView:
         self.laminate = scene.add_frame("/laminate", axes_length=0.2, axes_radius=0.006, wxyz=wxyz, position=xyz)
         self._bounds: tuple | None = None
         self.set_extent(None)
+
+    @property
+    def bounds(self) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+        """(lo, hi) corners of the mold plate's top, laminate frame, m."""
+        assert self._bounds is not None
+        return self._bounds
 
     def set_extent(self, points: np.ndarray | None, margin: float = 0.1, min_size: float = 0.8) -> None:
         """Size the mold plate to the courses' waypoints (laminate frame, (N, 3)), table under it."""

@@ -197,8 +197,11 @@ def robot_pixels(img: np.ndarray) -> float:
     return float(np.mean(orange[view]))
 
 
-def check_rendered(browser: Chromium, app: ViewerApp, shot: Path, settle: float = 2.0) -> np.ndarray:
-    """Open the viewer, wait for the client to connect and draw; the screenshot must show the cell."""
+def check_rendered(
+    browser: Chromium, app: ViewerApp, shot: Path, settle: float = 2.0, robot: bool = True
+) -> np.ndarray:
+    """Open the viewer, wait for the client to connect and draw; the screenshot must show the cell
+    (``robot``: the arm in it; the view opens framed on the laminate, where it may not be)."""
     browser.goto(app.url)
     wait_for(lambda: app.server.get_clients(), 90, "the browser to connect to the viewer")
     # the 3D canvas is there and shown (viser fades it in while image-based lighting loads)
@@ -225,7 +228,8 @@ def check_rendered(browser: Chromium, app: ViewerApp, shot: Path, settle: float 
     not_bg = float(np.mean(np.abs(flat.astype(int) - bg).sum(axis=1) > 30))
     assert not_bg > 0.05, f"screenshot {shot} is (nearly) blank: {not_bg:.1%} differs from the background"
     assert len(np.unique(flat // 8, axis=0)) > 100, f"screenshot {shot} has hardly any colours"
-    assert robot_pixels(img) > 0.01, f"the robot is not in the screenshot {shot}"
+    if robot:
+        assert robot_pixels(img) > 0.01, f"the robot is not in the screenshot {shot}"
     text = browser.text()
     assert "LayLa" in text, text[:500]
     local = ("http://127.0.0.1:", "ws://127.0.0.1:", "data:", "blob:", "about:")
@@ -310,7 +314,8 @@ def test_planned_playback_in_browser(browser, tmp_path):
             assert app.has_node(app.courses.path_node(it.key) + "/retract")
         assert app.has_node("/laminate/courses/demo/L3/C5")
         assert pb.t == 0.0  # the clock waits for the first browser
-        check_rendered(browser, app, tmp_path / "planned.png")
+        check_rendered(browser, app, tmp_path / "planned.png", robot=False)  # framed on the laminate
+        assert robot_pixels(frame(browser, app, "whole cell", tmp_path / "planned-cell.png")) > 0.01
         # it plays: the robot moved, the trail grows, courses go laying → done
         wait_for(lambda: pb.t > 8.0, 60, "playback to advance")
         assert app.has_node("/trail/0") and app.trail.n_shown > 0
@@ -324,6 +329,74 @@ def test_planned_playback_in_browser(browser, tmp_path):
         wait_for(
             lambda: app.trail.n_shown == 0 and app.courses.states[first.key] == "queued", 10, "the seek to the start"
         )
+    finally:
+        app.stop()
+
+
+def mold_pixels(img: np.ndarray) -> float:
+    """Fraction of the 3D view's pixels in the mold plate's tan (shaded), control panel left out."""
+    h, w, _ = img.shape
+    view = np.ones((h, w), bool)
+    view[:, w - 350 :] = False
+    r, g, b = (img[..., i].astype(int) for i in range(3))
+    tan = (r > 80) & (r - g > 4) & (r - g < 45) & (g - b > 12) & (r - b > 25) & (r - b < 100)
+    return float(np.mean(tan[view]))
+
+
+def click(browser: Chromium, label: str) -> None:
+    """Click the page's button labelled ``label``."""
+    found = browser.eval(
+        "(() => { const b = [...document.querySelectorAll('button')].find(x => x.innerText.trim() === "
+        + json.dumps(label)
+        + "); if (!b) return false; b.click(); return true; })()"
+    )
+    assert found, f"no button {label!r} on the page"
+
+
+def frame(browser: Chromium, app: ViewerApp, framing: str, shot: Path) -> np.ndarray:
+    """Press the Frame button ``framing``; once the browser's camera is there, its screenshot."""
+    (client,) = app.server.get_clients().values()
+    click(browser, framing)
+    want, target = app.camera_pose(framing, float(client.camera.fov))
+    wait_for(
+        lambda: (
+            np.linalg.norm(np.asarray(client.camera.position) - want) < 0.05
+            and np.linalg.norm(np.asarray(client.camera.look_at) - target) < 0.05
+        ),
+        30,
+        f"the camera to frame the {framing}",
+    )
+    time.sleep(2.0)
+    return browser.screenshot(shot)
+
+
+@needs_chromium
+def test_the_view_opens_on_the_laminate_and_a_button_frames_the_whole_cell(browser, tmp_path):
+    """Issue 17: the tows filled about 1 % of the screen. Now the initial camera frames the
+    laminate's courses (its mold plate fills much of the picture); "whole cell" shows the arm."""
+    from layla_tools.viewer import FRAMINGS
+    from layla_tools.viewer_scene import CAMERA_FOV
+
+    cell = load_cell(None)
+    sc = build_planned(cell, DEMO, layer=3)
+    app = ViewerApp(cell, port=0)
+    try:
+        app.start(Playback(app, sc, playing=False))
+        # the camera sees every waypoint, the laminate's extent filling most of the view's height
+        pos, look = (np.asarray(app.server.initial_camera.position), np.asarray(app.server.initial_camera.look_at))
+        axis = (look - pos) / np.linalg.norm(look - pos)
+        pts = app.laminate_points()
+        ang = np.arccos(np.clip(((pts - pos) / np.linalg.norm(pts - pos, axis=1)[:, None]) @ axis, -1, 1))
+        assert ang.max() < CAMERA_FOV / 2
+        assert ang.max() > 0.5 * CAMERA_FOV / 2  # not a speck in the middle
+        img = check_rendered(browser, app, tmp_path / "laminate.png", robot=False)
+        on_laminate = mold_pixels(img)
+        assert on_laminate > 0.25, f"the mold plate fills {on_laminate:.1%} of {tmp_path / 'laminate.png'}"
+        img = frame(browser, app, FRAMINGS[1], tmp_path / "cell.png")
+        assert robot_pixels(img) > 0.01, f"the arm is not in {tmp_path / 'cell.png'}"
+        assert mold_pixels(img) < 0.5 * on_laminate, (mold_pixels(img), on_laminate)
+        img = frame(browser, app, FRAMINGS[0], tmp_path / "back.png")  # and back
+        assert mold_pixels(img) > 0.25
     finally:
         app.stop()
 
@@ -510,7 +583,8 @@ def test_live_view_against_demo(browser, tmp_path):
             20,
             "the shown robot to follow the status",
         )
-        check_rendered(browser, app, tmp_path / "live.png")
+        check_rendered(browser, app, tmp_path / "live.png", robot=False)  # framed on the laminate
+        assert robot_pixels(frame(browser, app, "whole cell", tmp_path / "live-cell.png")) > 0.01
         # a course is being laid or done: coloured so, its planned approach/retract received
         # (laid courses are "done", or "deviated" where the robot held cycles on a loaded machine)
         wait_for(
