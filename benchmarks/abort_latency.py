@@ -46,9 +46,9 @@ T = [time.perf_counter()]
 import cli.main, cli.client_cmd, cli.common, layla_tools.client, layla_planner.bus
 import layla_planner.cell, layla_planner.messages, layla_daemon.auth
 T.append(time.perf_counter())
-from cli.main import build_parser, command_modules
 argv = ["abort", "--cell", sys.argv[1]]
-args = build_parser(command_modules(argv)).parse_args(argv)
+modules = cli.main.command_modules(argv) if hasattr(cli.main, "command_modules") else None  # (older trees)
+args = cli.main.build_parser(modules).parse_args(argv)
 T.append(time.perf_counter())
 cell = cli.common.load_cell_arg(args)
 T.append(time.perf_counter())
