@@ -115,8 +115,8 @@ def call(cell, verb: str, msg, timeout: float, session=None):
             s = bus.open_session(cell.zenoh, cell=cell.name, role="client", daemon_only=timeout)
         except bus.BusTimeout as e:
             raise ClientError(f"{verb}: {e}", status=1) from None
-        try:
-            reply = ask(s, True)
+        try:  # at once only on the one link to the daemon itself (no router that could drop a reply)
+            reply = ask(s, bus.reaches_daemon_directly(cell.zenoh))
         finally:
             bus.close_session(s)
     if not reply.ok:
