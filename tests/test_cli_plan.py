@@ -116,7 +116,8 @@ def test_single_course_csv(tmp_path, capsys):
 
 
 def test_single_course_subprocess_sample_by_name(tmp_path):
-    out = tmp_path / "sub" / "l1c5.csv"  # parent directory is created
+    (tmp_path / "sub").mkdir()  # --out never makes directories (tests/test_cli_out.py)
+    out = tmp_path / "sub" / "l1c5.csv"
     r = run_cli(
         "plan", "ExampleAndreFlat", "--layer", "1", "--course", "5", "--speed", "0.15", "--out", str(out), cwd=tmp_path
     )
