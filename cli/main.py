@@ -41,6 +41,7 @@ COMMANDS: dict[str, str] = {
     "status": "cli.status_cmd",
     "daemon": "cli.service_cmd",
     "planner": "cli.service_cmd",
+    "router": "cli.service_cmd",
     "view": "cli.view_cmd",
     "krl": "cli.krl_cmd",
     "rsi": "cli.rsi_cmd",

@@ -550,6 +550,13 @@ def test_a_query_sent_at_once_runs_once_even_before_the_daemon_serves_it():
             assert runs == [b"job 3", b"0", b"1", b"2", b"3", b"4"]
             with pytest.raises(bus.BusTimeout, match="within 0.5 s"):
                 bus.request(client, Keys(cell).cmd("nobody"), b"", timeout=0.5, at_once=True)
+            # a daemon that got the query but answers late: a timeout, and the query is not sent again
+            slow: list[bytes] = []
+            bus.serve(daemon, Keys(cell).cmd("slow"), lambda b: (slow.append(b), time.sleep(1.0), b"late")[2])
+            with pytest.raises(bus.BusTimeout, match="did not answer"):
+                bus.request(client, Keys(cell).cmd("slow"), b"once", timeout=0.4, at_once=True)
+            time.sleep(1.5)
+            assert slow == [b"once"]
         finally:
             bus.close_session(client)
     finally:
