@@ -39,13 +39,27 @@ A client that only sends the daemon one command (``layla abort``) need not join 
 alone, and :func:`request` ``at_once`` sends the query without first waiting to learn the
 daemon's queryable (sent again only when nobody served it).
 
-A router for multi-host cells (``zenohd``)
-------------------------------------------
-When the planner runs on another machine, or several cells share a network, run a Zenoh
-router (``zenohd``, from https://zenoh.io or the ``eclipse/zenoh`` container) and point every
-LayLa process at it with one JSON5 file named in the cell file
-(``[zenoh] config_file = "/etc/layla/zenoh.json5"``; the file is used *as is*, the
-rendezvous above does not apply)::
+A router for multi-host cells (``layla router``)
+-----------------------------------------------
+When the planner or the operators run on other machines, or several cells share a network, run
+``layla router --listen tls/0.0.0.0:7447 --cell router.toml`` (a zenoh session in router mode,
+:mod:`layla_tools.router`) and make every LayLa process its client in the cell file::
+
+    [zenoh]
+    mode = "client"
+    connect = ["tls/cell-router.local:7447"]
+    tls_ca = "/etc/layla/tls/ca.pem"        # mutual TLS: the other side's certificate must be signed by it
+    tls_cert = "/etc/layla/tls/daemon.pem"  # this process's certificate (its CN: its identity)
+    tls_key = "/etc/layla/tls/daemon-key.pem"
+
+:func:`build_config` turns that into zenoh's ``transport/link/tls`` settings. Client-mode
+services (daemon, planner) wait for the router and reconnect after it restarts; a one-shot
+command gives up after :data:`CLIENT_CONNECT_TIMEOUT_MS`. The daemon, a planner and the router
+refuse to open a session that talks to the network in the clear (:func:`refuse_insecure`)
+unless told ``insecure`` (``--insecure``). docs/network.md has the layouts. For anything else
+zenoh can do, a JSON5 file named in the cell file replaces the section
+(``[zenoh] config_file = "/etc/layla/zenoh.json5"``, used *as is*, the rendezvous above does
+not apply), e.g. for ``zenohd`` or a router with access control::
 
     {
       mode: "client",
