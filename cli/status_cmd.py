@@ -31,14 +31,20 @@ def register(subparsers) -> None:
         help="one line per --period seconds instead of the live view (the default when stdout is not a terminal)",
     )
     p.add_argument("--once", action="store_true", help="print one snapshot and exit")
+    p.add_argument(
+        "--all",
+        action="store_true",
+        help="one line for every cell whose daemon answers on the router (the cell file's [zenoh] "
+        "section says which router), then exit; waits --timeout seconds for the answers (default 2)",
+    )
     p.add_argument("--period", type=float, default=1.0, metavar="S", help="seconds between plain lines (default 1)")
     p.add_argument("--duration", type=float, metavar="S", help="stop following after S seconds")
     p.add_argument(
         "--timeout",
         type=float,
-        default=5.0,
+        default=None,
         metavar="S",
-        help="seconds to wait for the daemon's first status and for each command (default 5)",
+        help="seconds to wait for the daemon's first status and for each command (default 5; --all: 2)",
     )
     p.set_defaults(func=run)
 
@@ -49,6 +55,10 @@ def run(args) -> int:
     from .common import CommandError, is_terminal, load_cell_arg, make_console
 
     cell = load_cell_arg(args)
+    if args.all:
+        return _every_cell(cell, 2.0 if args.timeout is None else args.timeout)
+    if args.timeout is None:
+        args.timeout = 5.0
     source = BusStatusSource(cell)
     try:
         st = source.query(args.timeout)
@@ -77,3 +87,19 @@ def run(args) -> int:
         return 0
     finally:
         source.close()
+
+
+def _every_cell(cell, timeout: float) -> int:
+    from layla_planner import bus
+    from layla_tools.status_view import cells_table, every_cell
+
+    from .common import CommandError
+
+    with bus.session(cell.zenoh, cell=cell.name, role="client") as s:
+        cells = every_cell(s, timeout)
+    if not cells:
+        where = ", ".join(cell.zenoh.connect) or "loopback"
+        raise CommandError(f"no daemon answered within {timeout:g} s ({cell.zenoh.mode} mode, {where})", status=1)
+    for line in cells_table(cells):
+        print(line)
+    return 0

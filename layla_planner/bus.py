@@ -190,6 +190,7 @@ __all__ = [
     "endpoints",
     "rendezvous_endpoints",
     "request",
+    "request_all",
     "call",
     "serve",
     "pack",
@@ -713,6 +714,29 @@ def request(
     raise BusTimeout(
         f"no reply from {key} within {remaining:.1f} s — {_who(key)} is reachable but did not answer (busy or stuck?)"
     )
+
+
+def request_all(s: zenoh.Session, key: str, payload: bytes = b"", timeout: float = 2.0) -> list[tuple[str, bytes]]:
+    """Query ``key`` (a wildcard, e.g. ``layla/*/cmd/status``: every cell on the router) and
+    collect the answers of every process serving it within ``timeout`` s: ``(key, bytes)`` of each
+    reply (error replies are left out). Waits the whole ``timeout``: nobody knows how many answer."""
+    replies = s.get(
+        key,
+        payload=bytes(payload),
+        timeout=timeout,
+        target=zenoh.QueryTarget.ALL,
+        consolidation=zenoh.ConsolidationMode.NONE,
+    )
+    out = []
+    for reply in replies:
+        ok = reply.ok
+        if ok is not None:
+            out.append((str(ok.key_expr), ok.payload.to_bytes()))
+    return out
+
+
+#: Every cell's status command (``layla status --all``).
+EVERY_CELL_STATUS = "layla/*/cmd/status"
 
 
 def call(

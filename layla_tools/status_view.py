@@ -298,6 +298,27 @@ class StatusSource(Protocol):
     def close(self) -> None: ...
 
 
+def every_cell(session, timeout: float = 2.0) -> list[tuple[str, Status]]:
+    """``(cell name, status)`` of every daemon that answers on the bus (the router's cells)
+    within ``timeout`` s, by name; an answer that is not a Status is left out."""
+    from layla_planner import bus
+    from layla_planner.messages import Empty, Status
+
+    out = []
+    for key, raw in bus.request_all(session, bus.EVERY_CELL_STATUS, bus.pack(Empty()), timeout):
+        try:
+            out.append((key.split("/")[1], bus.unpack(raw, Status)))
+        except bus.BusDecodeError:
+            continue
+    return sorted(out, key=lambda x: x[0])
+
+
+def cells_table(cells: list[tuple[str, Status]]) -> list[str]:
+    """One line per cell: its name, padded, then :func:`status_line` (state, course, RSI, queue)."""
+    w = max((len(name) for name, _ in cells), default=4)
+    return [f"{name:<{w}}  {status_line(st)}" for name, st in cells]
+
+
 class BusStatusSource:
     """The statuses the cell's daemon publishes (``layla/<cell>/status``, 10 Hz); when none comes
     for a while, one ``status`` query (short timeout) before saying there is none — so a lost

@@ -348,3 +348,69 @@ def test_cell_over_tls_across_namespaces_with_operators_and_a_router_restart(net
         assert times_taken(log.taken, plan.q_array()) == 1, (i, layer, course)
     # the operators' identities as the router saw them
     assert "certificate 'alice'" in P.log("router") and "certificate 'mallory'" in P.log("router")
+
+
+def test_status_all_lists_every_cell_on_the_router(tmp_path):
+    """Two cells' daemons, clients of one router (loopback: no TLS needed), and an office
+    client that names neither: ``layla status --all`` lists both, each with its state."""
+    py = sys.executable
+    router_port = free_tcp_port()
+    ep = f"tcp/127.0.0.1:{router_port}"
+    procs: dict[str, subprocess.Popen] = {}
+    env = {"PYTHONPATH": str(REPO)}
+    files = {}
+    for name in ("press1", "press2", "office"):
+        write_cell(
+            tmp_path / f"{name}.base", name, free_udp_port(), tmp_path / name / "records", tmp_path / name / "q.sqlite"
+        )
+        f = tmp_path / f"{name}.toml"
+        f.write_text((tmp_path / f"{name}.base").read_text() + f'\n[zenoh]\nmode = "client"\nconnect = ["{ep}"]\n')
+        files[name] = f
+    try:
+        spawn(procs, tmp_path, "router", [py, "-m", "cli", "router", "--listen", ep], env=env)
+        for name in ("press1", "press2"):
+            spawn(procs, tmp_path, name, [py, "-m", "cli", "daemon", "--cell", str(files[name])], env=env)
+        end = time.monotonic() + 90
+        while True:
+            r = subprocess.run(
+                [py, "-m", "cli", "status", "--all", "--cell", str(files["office"])],
+                capture_output=True,
+                text=True,
+                timeout=60,
+                env=dict(os.environ, **env),
+            )
+            if r.stdout.count("\n") >= 2 or time.monotonic() > end:
+                break
+            time.sleep(0.5)
+        lines = r.stdout.splitlines()
+        assert [ln.split()[0] for ln in lines] == ["press1", "press2"], (r.stdout, r.stderr)
+        # each line says what that daemon does: no robot connected, holding, empty queue
+        assert all(" disconnected (paused) " in ln and "RSI DOWN" in ln and "queue empty" in ln for ln in lines), lines
+    finally:
+        stop = {n: p for n, p in procs.items()}
+        for name in ("press1", "press2", "router"):
+            p = stop.get(name)
+            if p is not None and p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+                try:
+                    p.wait(20)
+                except subprocess.TimeoutExpired:
+                    p.kill()
+                    p.wait()
+    # nobody answers: a clear error, not an empty list
+    r = subprocess.run(
+        [py, "-m", "cli", "status", "--all", "--cell", str(files["office"])],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env=dict(os.environ, **env),
+    )
+    assert r.returncode != 0 and "cannot reach the zenoh router" in r.stderr, r.stderr
+
+
+def free_tcp_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
