@@ -68,6 +68,9 @@ def run_router(z, *, insecure: bool = False, stop: threading.Event | None = None
         msg = str(e)
         hint = " — is another router already listening there?" if "in use" in msg else ""
         raise bus.BusConfigError(f"the router cannot start on {', '.join(listened(z))}: {msg}{hint}") from None
+    from layla_planner.notify import Notifier
+
+    n = Notifier()
     stop = stop or threading.Event()
     try:
         signal.signal(signal.SIGINT, lambda *_: stop.set())
@@ -92,10 +95,15 @@ def run_router(z, *, insecure: bool = False, stop: threading.Event | None = None
         log.info("router %s listening on %s (%s)", s.info.zid(), ", ".join(listened(z)), how)
         if ready is not None:
             ready(s)
-        while not stop.wait(0.5):
-            pass
+        n.ready(f"routing on {', '.join(listened(z))} ({how})")  # systemd, when run as a unit
+        period = n.ping_period
+        while not stop.wait(0.5 if period is None else min(0.5, period)):
+            if period is not None:
+                n.ping()
         log.info("router stopping")
+        n.stopping("stopping")
     finally:
         listener.undeclare()
         bus.close_session(s)
+        n.close()
     return 0

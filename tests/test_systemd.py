@@ -338,7 +338,14 @@ def _root_with_units(root: Path, extra_dropin: str | None = None) -> Path:
 
 def _verify(root: Path) -> subprocess.CompletedProcess:
     return subprocess.run(
-        ["systemd-analyze", "verify", f"--root={root}", "layla-daemon.service", "layla-planner.service"],
+        [
+            "systemd-analyze",
+            "verify",
+            f"--root={root}",
+            "layla-daemon.service",
+            "layla-planner.service",
+            "layla-router.service",
+        ],
         capture_output=True,
         text=True,
         timeout=60,
