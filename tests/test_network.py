@@ -366,19 +366,23 @@ def test_status_all_lists_every_cell_on_the_router(tmp_path):
         f = tmp_path / f"{name}.toml"
         f.write_text((tmp_path / f"{name}.base").read_text() + f'\n[zenoh]\nmode = "client"\nconnect = ["{ep}"]\n')
         files[name] = f
+
+    def status_all() -> subprocess.CompletedProcess:
+        return subprocess.run(
+            [py, "-m", "cli", "status", "--all", "--cell", str(files["office"])],
+            capture_output=True,
+            text=True,
+            timeout=60,
+            env=dict(os.environ, **env),
+        )
+
     try:
         spawn(procs, tmp_path, "router", [py, "-m", "cli", "router", "--listen", ep], env=env)
         for name in ("press1", "press2"):
             spawn(procs, tmp_path, name, [py, "-m", "cli", "daemon", "--cell", str(files[name])], env=env)
         end = time.monotonic() + 90
         while True:
-            r = subprocess.run(
-                [py, "-m", "cli", "status", "--all", "--cell", str(files["office"])],
-                capture_output=True,
-                text=True,
-                timeout=60,
-                env=dict(os.environ, **env),
-            )
+            r = status_all()
             if r.stdout.count("\n") >= 2 or time.monotonic() > end:
                 break
             time.sleep(0.5)
@@ -398,13 +402,7 @@ def test_status_all_lists_every_cell_on_the_router(tmp_path):
                     p.kill()
                     p.wait()
     # nobody answers: a clear error, not an empty list
-    r = subprocess.run(
-        [py, "-m", "cli", "status", "--all", "--cell", str(files["office"])],
-        capture_output=True,
-        text=True,
-        timeout=60,
-        env=dict(os.environ, **env),
-    )
+    r = status_all()
     assert r.returncode != 0 and "cannot reach the zenoh router" in r.stderr, r.stderr
 
 
