@@ -8,7 +8,7 @@ planning every course in one worker per CPU, CSVs and summary.json written — i
 outside. Printed per run: wall time; CPU time of the process and its workers (user + sys, the
 figure a loaded machine does not inflate much, summed from /proc over the process tree); the peak of the summed proportional set size
 (PSS) of the process tree, sampled every 50 ms; the command's own phases (summary.json ``phase_times``:
-reading and checking the file, mold surface, planning the courses, gap report, printed
+reading and checking the file (with the planner's imports), mold surface, planning the courses, gap report, printed
 report; the rest of the wall time is interpreter start-up and imports) and the per-course
 planning stages (summed over the courses, worker wall time). Target (issue 11): 1000 courses
 in ≤ 10 s on a 2-core machine, ≤ 300 MB.
