@@ -12,6 +12,7 @@ Key space of one cell
 ``layla/<cell>/status``            publish     daemon: status at ~10 Hz
 ``layla/<cell>/event``             publish     daemon: course started/done/fault … events
 ``layla/<cell>/cmd/<verb>``        queryable   daemon: enqueue, queue, pause, resume, abort …
+``layla/<cell>/planner/<name>``    liveliness  planner: alive while it serves the cell (host-pid)
 =================================  ==========  ===============================================
 
 Finding each other without multicast (the default)
@@ -191,6 +192,7 @@ __all__ = [
     "rendezvous_endpoints",
     "request",
     "request_all",
+    "alive",
     "call",
     "serve",
     "pack",
@@ -265,6 +267,17 @@ class Keys:
     @property
     def event(self) -> str:
         return f"{self.prefix}/event"
+
+    def planner(self, name: str) -> str:
+        """The liveliness token of one planner process (``name``: ``<host>-<pid>``)."""
+        if not _CHUNK.match(name):
+            raise ValueError(f"planner name {name!r} cannot be a Zenoh key chunk")
+        return f"{self.prefix}/planner/{name}"
+
+    @property
+    def planners(self) -> str:
+        """Wildcard for every planner's liveliness token."""
+        return f"{self.prefix}/planner/*"
 
     def cmd(self, verb: str) -> str:
         if not isinstance(verb, str) or not _CHUNK.match(verb):
@@ -733,6 +746,12 @@ def request_all(s: zenoh.Session, key: str, payload: bytes = b"", timeout: float
         if ok is not None:
             out.append((str(ok.key_expr), ok.payload.to_bytes()))
     return out
+
+
+def alive(s: zenoh.Session, key: str, timeout: float = 1.0) -> list[str]:
+    """The last chunks of the liveliness tokens alive on ``key`` (a wildcard), sorted."""
+    out = {str(r.ok.key_expr).rsplit("/", 1)[-1] for r in s.liveliness().get(key, timeout=timeout) if r.ok is not None}
+    return sorted(out)
 
 
 #: Every cell's status command (``layla status --all``).

@@ -13,6 +13,7 @@ while the Zenoh threads stay free.
 from __future__ import annotations
 
 import logging
+import os
 import signal
 import threading
 import time
@@ -171,6 +172,8 @@ class PlannerService:
         with bus.session(self.cell.zenoh, cell=self.cell.name, role="planner", insecure=self.insecure) as s:
             self._session = s
             q = bus.serve(s, self.keys.plan, self.handle)
+            # alive while it serves: 'layla status --all' names the planners of each cell
+            token = s.liveliness().declare_token(self.keys.planner(planner_name()))
             log.info("planner for cell '%s' serving %s", self.cell.name, self.keys.plan)
             n.ready(self.status_line())
             last_ping = time.monotonic()
@@ -182,6 +185,7 @@ class PlannerService:
                         last_ping = time.monotonic()
             finally:
                 n.stopping("stopping: finishing the plans under way")
+                token.undeclare()
                 q.undeclare()
                 self._session = None
                 self._pool.shutdown(wait=True, cancel_futures=True)
@@ -191,6 +195,15 @@ class PlannerService:
 
     def stop(self, *_args) -> None:
         self._stop.set()
+
+
+def planner_name() -> str:
+    """``<host>-<pid>`` of this planner process (its liveliness token's last chunk)."""
+    import re
+    import socket
+
+    host = re.sub(r"[^A-Za-z0-9_.\-]", "_", socket.gethostname()) or "host"
+    return f"{host}-{os.getpid()}"
 
 
 def main(cell: CellConfig, insecure: bool = False) -> int:

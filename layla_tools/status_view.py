@@ -298,9 +298,10 @@ class StatusSource(Protocol):
     def close(self) -> None: ...
 
 
-def every_cell(session, timeout: float = 2.0) -> list[tuple[str, Status]]:
-    """``(cell name, status)`` of every daemon that answers on the bus (the router's cells)
-    within ``timeout`` s, by name; an answer that is not a Status is left out."""
+def every_cell(session, timeout: float = 2.0) -> list[tuple[str, Status, list[str]]]:
+    """``(cell name, status, planners)`` of every daemon that answers on the bus (the router's
+    cells) within ``timeout`` s, by name; ``planners``: the planner processes alive for that cell
+    (``<host>-<pid>``). An answer that is not a Status is left out."""
     from layla_planner import bus
     from layla_planner.messages import Empty, Status
 
@@ -310,13 +311,17 @@ def every_cell(session, timeout: float = 2.0) -> list[tuple[str, Status]]:
             out.append((key.split("/")[1], bus.unpack(raw, Status)))
         except bus.BusDecodeError:
             continue
-    return sorted(out, key=lambda x: x[0])
+    return [(name, st, bus.alive(session, bus.Keys(name).planners)) for name, st in sorted(out, key=lambda x: x[0])]
 
 
-def cells_table(cells: list[tuple[str, Status]]) -> list[str]:
-    """One line per cell: its name, padded, then :func:`status_line` (state, course, RSI, queue)."""
-    w = max((len(name) for name, _ in cells), default=4)
-    return [f"{name:<{w}}  {status_line(st)}" for name, st in cells]
+def cells_table(cells: list[tuple[str, Status, list[str]]]) -> list[str]:
+    """One line per cell: its name, padded, :func:`status_line` (state, course, RSI, queue) and
+    the planners that serve it."""
+    w = max((len(name) for name, _, _ in cells), default=4)
+    return [
+        f"{name:<{w}}  {status_line(st)} | " + (f"planners {', '.join(pl)}" if pl else "NO PLANNER")
+        for name, st, pl in cells
+    ]
 
 
 class BusStatusSource:

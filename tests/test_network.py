@@ -15,6 +15,7 @@ import os
 import re
 import shutil
 import signal
+import socket
 import sqlite3
 import subprocess
 import sys
@@ -380,19 +381,25 @@ def test_status_all_lists_every_cell_on_the_router(tmp_path):
         spawn(procs, tmp_path, "router", [py, "-m", "cli", "router", "--listen", ep], env=env)
         for name in ("press1", "press2"):
             spawn(procs, tmp_path, name, [py, "-m", "cli", "daemon", "--cell", str(files[name])], env=env)
+        planner = spawn(
+            procs, tmp_path, "planner", [py, "-m", "cli", "planner", "--cell", str(files["press1"])], env=env
+        )
         end = time.monotonic() + 90
         while True:
             r = status_all()
-            if r.stdout.count("\n") >= 2 or time.monotonic() > end:
+            if (r.stdout.count("\n") >= 2 and "planners" in r.stdout) or time.monotonic() > end:
                 break
             time.sleep(0.5)
         lines = r.stdout.splitlines()
         assert [ln.split()[0] for ln in lines] == ["press1", "press2"], (r.stdout, r.stderr)
         # each line says what that daemon does: no robot connected, holding, empty queue
         assert all(" disconnected (paused) " in ln and "RSI DOWN" in ln and "queue empty" in ln for ln in lines), lines
+        # … and which planners serve it: press1's one (host-pid), none for press2
+        assert lines[0].endswith(f"| planners {socket.gethostname()}-{planner.pid}"), lines[0]
+        assert lines[1].endswith("| NO PLANNER"), lines[1]
     finally:
         stop = {n: p for n, p in procs.items()}
-        for name in ("press1", "press2", "router"):
+        for name in ("planner", "press1", "press2", "router"):
             p = stop.get(name)
             if p is not None and p.poll() is None:
                 p.send_signal(signal.SIGTERM)
@@ -407,8 +414,6 @@ def test_status_all_lists_every_cell_on_the_router(tmp_path):
 
 
 def free_tcp_port() -> int:
-    import socket
-
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
