@@ -249,11 +249,14 @@ class Keys:
     def plan(self) -> str:
         return f"{self.prefix}/plan"
 
+    def _under(self, kind: str, chunk: str, what: str) -> str:
+        """``layla/<cell>/<kind>/<chunk>``, ``chunk`` checked (ValueError naming ``what``)."""
+        if not _CHUNK.match(chunk):
+            raise ValueError(f"{what} {chunk!r} cannot be a Zenoh key chunk")
+        return f"{self.prefix}/{kind}/{chunk}"
+
     def trajectory(self, job: int | str) -> str:
-        job = str(job)
-        if not _CHUNK.match(job):
-            raise ValueError(f"job key {job!r} cannot be a Zenoh key chunk")
-        return f"{self.prefix}/trajectory/{job}"
+        return self._under("trajectory", str(job), "job key")
 
     @property
     def trajectories(self) -> str:
@@ -270,9 +273,7 @@ class Keys:
 
     def planner(self, name: str) -> str:
         """The liveliness token of one planner process (``name``: ``<host>-<pid>``)."""
-        if not _CHUNK.match(name):
-            raise ValueError(f"planner name {name!r} cannot be a Zenoh key chunk")
-        return f"{self.prefix}/planner/{name}"
+        return self._under("planner", name, "planner name")
 
     @property
     def planners(self) -> str:
