@@ -25,6 +25,7 @@ from layla_planner.cell import default_cell  # noqa: E402
 from layla_planner.collision import cell_collision_model, check_samples, contact_mask  # noqa: E402
 from layla_planner.laminate import index_laminate  # noqa: E402
 from layla_planner.placement import MoldBox, Placement, course_as_laid, resolve_stacking  # noqa: E402
+from layla_planner.pathsearch import PlanningError  # noqa: E402
 from layla_planner.planner import plan_course  # noqa: E402
 from layla_planner.surface import laminate_mold, mold_body  # noqa: E402
 
@@ -53,9 +54,13 @@ def main() -> int:
     stacking = resolve_stacking(idx, cell)
     worst_all, cpu_all = [], []
     for e in idx.entries[: args.max_courses]:
-        traj = plan_course(
-            course_as_laid(idx, e.layer, e.course, cell, stacking=stacking), cell, robot, collision=cm, mold=mold
-        ).trajectory
+        try:
+            traj = plan_course(
+                course_as_laid(idx, e.layer, e.course, cell, stacking=stacking), cell, robot, collision=cm, mold=mold
+            ).trajectory
+        except PlanningError as err:  # (an export defect, a collision): not timed, said why
+            print(f"L{e.layer} C{e.course}: not planned ({err.reason})")
+            continue
         q = traj.q_array()
         contact = contact_mask(traj.phase_array(), traj.s_array(), cell.process.extension_length)
         times, cpu = [], []
