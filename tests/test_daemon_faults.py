@@ -269,8 +269,11 @@ def test_abort_while_the_robot_stands_still_after_held_cycles_keeps_it_there(tmp
         assert robot.held_runs().sum() >= 3
         for a, b, use in robot.usage_from_rests(ROBOT):
             assert use.within(), f"rows {a}..{b}: {use}"
-        # it stayed where it stood: from the hold on, the commands do not move
-        first = int(np.flatnonzero(robot.held_runs())[0])
+        # it stayed where it stood: from the injected hold on (0.3 s: the first run of at least
+        # 10 held cycles; a loaded host can add short holds before it), the commands do not move
+        ten = np.convolve(robot.late.astype(int), np.ones(10, int), "valid") == 10
+        assert ten.any(), "the injected 0.3 s hold is not in the robot's log"
+        first = int(np.flatnonzero(ten)[0])
         assert np.abs(robot.cmd[first:] - robot.cmd[first]).max() < 1e-9
 
 
