@@ -135,11 +135,7 @@ class CoursePlanner:
                 )
             result = plan_course(course, self.cell, self.robot, self.options, mold=self.mold)
         except PlanningError as e:
-            prefix = f"{e.course}: "
-            text = str(e)
-            out.update(
-                status="failed", failure=e.reason, reason=text[len(prefix) :] if text.startswith(prefix) else text
-            )
+            out.update(status="failed", failure=e.reason, reason=e.what)
         except LaminateError as e:  # the file changed after it was checked
             out.update(status="failed", failure="bad laminate file", reason=str(e))
         except Exception as e:  # a planner bug: report the course, keep planning the others

@@ -33,12 +33,17 @@ class PlanningError(ValueError):
         self, course: str, reason: str, index: int | None = None, s: float | None = None, detail: str = ""
     ) -> None:
         self.course, self.reason, self.index, self.s, self.detail = course, reason, index, s, detail
+        super().__init__(f"{course}: {self.what}")
+
+    @property
+    def what(self) -> str:
+        """The message without the course's name: the reason, where and the detail."""
         where = ""
-        if index is not None:
-            where = f" at sample {index}"
-            if s is not None:
-                where += f" (arc length {s * 1e3:.1f} mm)"
-        super().__init__(f"{course}: {reason}{where}{': ' + detail if detail else ''}")
+        if self.index is not None:
+            where = f" at sample {self.index}"
+            if self.s is not None:
+                where += f" (arc length {self.s * 1e3:.1f} mm)"
+        return f"{self.reason}{where}{': ' + self.detail if self.detail else ''}"
 
     def __reduce__(self):  # picklable across process pools
         return (PlanningError, (self.course, self.reason, self.index, self.s, self.detail))

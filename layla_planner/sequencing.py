@@ -766,13 +766,7 @@ def plan_laminate(
                     collision=collision,
                 )
             except PlanningError as err:
-                text = str(err)
-                prefix = f"{err.course}: "
-                problems.append(
-                    Problem(
-                        e.layer, e.course, rev, err.reason, text[len(prefix) :] if text.startswith(prefix) else text
-                    )
-                )
+                problems.append(Problem(e.layer, e.course, rev, err.reason, err.what))
                 continue
             got.append(CoursePlan(e.layer, e.course, rev, res.trajectory))
         if got:
