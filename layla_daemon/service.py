@@ -33,6 +33,7 @@ import time
 from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
 from functools import partial
 from pathlib import Path
+from typing import Any
 
 import msgspec
 import numpy as np
@@ -109,14 +110,14 @@ class Daemon:
         self.records_root = Path(records_root or cell.records_dir)
         self.queue_path = Path(queue_db or cell.queue_db)
         self.queue: Q.CourseQueue | None = None
-        self.session = None
+        self.session: Any = None  # the zenoh session, once opened
         self.loop: asyncio.AbstractEventLoop | None = None
         self.endpoint: RsiEndpoint | None = None
         self.executor: Executor | None = None
         self.planner_status = "not contacted yet"
         self._tasks: list[asyncio.Task] = []
-        self._status_pub = None
-        self._event_pub = None
+        self._status_pub: Any = None
+        self._event_pub: Any = None
         self._counts: dict[str, int] = {}
         self._jobs: list[JobView] = []
         self._events: collections.deque[Event] = collections.deque(maxlen=STATUS_EVENTS)

@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 
@@ -35,6 +35,9 @@ from .pathsearch import PlanningError
 from .placement import Clearance, MoldBox, Placement, StackingDecision, prepare_course, resolve_stacking
 from .planner import PlanOptions, plan_course
 from .trajectory import DEPOSIT, Trajectory
+
+if TYPE_CHECKING:
+    from .transfer import ClearTransfer
 
 __all__ = [
     "transfer_duration",
@@ -158,7 +161,8 @@ def _improve(Mx: np.ndarray, u: np.ndarray, groups: np.ndarray, V: int, S: int, 
         E = np.concatenate((Mx[prev, u], [Mx[u[-1], S]]))  # E[k]: edge into position k; E[n]: to the end
         P = np.concatenate(([0.0], np.cumsum(E)))
         fu = flip(u)
-        best, move = -1e-9, None
+        best = -1e-9
+        move: tuple | None = None
         # 2-opt: reverse positions i..j
         R = Mx[fu[1:], fu[:-1]]
         Q = np.concatenate(([0.0], np.cumsum(R)))
@@ -339,7 +343,7 @@ def _cost(t) -> float:
 class Step:
     """A transfer and the course it leads to."""
 
-    transfer: object  # layla_planner.transfer.ClearTransfer
+    transfer: ClearTransfer | FailedTransfer
     course: CoursePlan
 
 
@@ -348,7 +352,7 @@ class Timeline:
     """Courses in laying order with the transfers before each, and the final transfer."""
 
     steps: list[Step] = field(default_factory=list)
-    final: object | None = None
+    final: ClearTransfer | FailedTransfer | None = None
     """Transfer from the last course to the end configuration (home), or None."""
 
     @property
@@ -358,7 +362,7 @@ class Timeline:
     @property
     def errors(self) -> list[str]:
         """Transfers that could not be planned clear of the mold: ``"<from> → <to>: why"``."""
-        out = []
+        out: list[str] = []
         prev = "start"
         for s in self.steps:
             if isinstance(s.transfer, FailedTransfer):
@@ -651,7 +655,7 @@ def plan_laminate(
     clearance: Clearance = Clearance(),
     robot=None,
     start: np.ndarray | None = None,
-    end: np.ndarray | None = "home",
+    end: np.ndarray | str | None = "home",
     order: str = "sequence",
     compare: bool = True,
     box: MoldBox | None = None,

@@ -408,8 +408,7 @@ def plan_path_stop(
         raise TransferError(f"path stop bounds must be positive: s̈ ≤ {s_acc_max}, s⃛ ≤ {s_jerk_max}")
     if k == n - 1:
         return q[-1:].copy(), s[-1:].copy()
-    sk, vk, ak = tick_state(s[max(0, k - 3) : k + 1], dt)
-    sk, vk, ak = float(sk), float(vk), float(ak)
+    sk, vk, ak = (float(x) for x in tick_state(s[max(0, k - 3) : k + 1], dt))
     scale = max(abs(vk), 1e-3)
     if abs(vk) <= 1e-9 * scale and abs(ak) * dt <= 1e-9 * scale:
         return q[k : k + 1].copy(), s[k : k + 1].copy()
@@ -881,7 +880,7 @@ class ClearPlanner:
         if not ordered:  # q0 == q1
             return self._result(q1[None, :].copy(), np.stack((q0, q1)), ("move",), (1,), "direct", 0, np.inf)
         ordered.sort(key=lambda c: c[0])
-        worst: tuple[float, np.ndarray, str] | None = None
+        worst: tuple[float, np.ndarray, str, int, float] | None = None
 
         def passes():
             """(vias allowed, candidate) in the order tried: every candidate as it is, then with
