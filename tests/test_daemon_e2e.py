@@ -419,6 +419,7 @@ def test_a_trajectory_that_collides_in_the_daemons_cell_is_refused_before_stream
         assert job.reason.startswith("not streamed: the course collides: head collides with obstacle 'crate'")
         assert "penetration" in job.reason
         assert emu.status == "running", emu.stop_reason
+        time.sleep(1.0)  # a second more of the robot's log: anything streamed after the refusal shows
         c.stop_emulator()  # flushes its per-tick log
         rows = emu.rows()
         home = np.degrees(CELL.home())
