@@ -185,6 +185,8 @@ class Controller:
         self.faults = FaultInjector(config.faults)
         self.dt = config.dt
         self.fmt = RobFormatter(config.precision, config.send_elements, inputs=config.inputs)
+        #: current values of the further SEND elements, (element, attribute) → value (set_inputs)
+        self._input_values = {(el, at): v for el, at, v in config.inputs}
         self.counters = Counters()
         self.stop_reason: StopReason | None = None
 
@@ -252,13 +254,11 @@ class Controller:
     def set_inputs(self, inputs: Sequence[tuple[str, str, str]]) -> None:
         """Change the values of further SEND elements (``("Di", "LaserReady", "0")``, the others
         of the element keep theirs); the next packet carries them. Only configured inputs."""
-        values = {(el, at): v for el, at, v in self.config.inputs}
-        values.update(getattr(self, "_input_values", {}))
+        values = self._input_values
         unknown = [f"{el}.{at}" for el, at, _ in inputs if (el, at) not in values]
         if unknown:
             raise ValueError(f"inputs {unknown} are not among the configured SEND elements {sorted(values)}")
         values.update({(el, at): v for el, at, v in inputs})
-        self._input_values = values
         rendered = render_inputs([(el, at, v) for (el, at), v in values.items()])
         self.fmt.inputs.update(rendered)
         self._rendered.update(rendered)  # one dict update: the loop thread sees old or new
