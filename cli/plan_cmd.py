@@ -13,7 +13,7 @@ import os
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from .common import (
     add_cell_option,
@@ -1127,7 +1127,7 @@ def print_timeline(console, lp, *, source: str, cell_name: str, speed: float, op
         return
     base_layers = {f["layer"]: f for f in base.layer_figures()} if base is not None and base is not seq else {}
     table = Table(box=box.SIMPLE_HEAD, header_style="bold", pad_edge=False)
-    for col, just in (
+    columns: tuple[tuple[str, Literal["left", "right"]], ...] = (
         ("Layer", "left"),
         ("Courses", "right"),
         ("Laying tow\ns", "right"),
@@ -1135,7 +1135,8 @@ def print_timeline(console, lp, *, source: str, cell_name: str, speed: float, op
         ("Transfers\ns", "right"),
         ("Total\ns", "right"),
         ("Tow\nshare", "right"),
-    ):
+    )
+    for col, just in columns:
         table.add_column(col, justify=just, no_wrap=True)
     if base_layers:
         table.add_column("File order\ntotal s", justify="right", no_wrap=True)
@@ -1160,11 +1161,11 @@ def print_timeline(console, lp, *, source: str, cell_name: str, speed: float, op
         table.add_row(*row)
     console.print(table)
     kinds = Counter(t.kind for t in seq.transfers)
-    names = {"direct": "direct", "lifted": "lifted over the mold", "raised": "raised higher", "failed": "FAILED"}
+    kind_names = {"direct": "direct", "lifted": "lifted over the mold", "raised": "raised higher", "failed": "FAILED"}
     console.print(
         Text(
             "Transfers: "
-            + ", ".join(f"{n} {names.get(k, k)}" for k, n in kinds.most_common())
+            + ", ".join(f"{n} {kind_names.get(k, k)}" for k, n in kinds.most_common())
             + f"; {len(seq.steps)} courses in "
             + ", ".join(f"layer {f['layer']}" for f in seq.layer_figures())
             + "."
