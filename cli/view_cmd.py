@@ -169,6 +169,7 @@ def run(args) -> int:
         app = ViewerApp(cell, host=args.host, port=args.port)
     except ViewerError as e:
         raise CommandError(str(e)) from None
+    controller: Playback | LiveFollower
     try:
         if args.live:
             controller = LiveFollower(app, cell, [laminate] if laminate else [])
