@@ -13,11 +13,15 @@ import json
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from layla_daemon.stream import PHASE_NAMES, TRANSFER
 from .viewer_scene import TRAIL_OFF_COLOR, speed_colors
+
+if TYPE_CHECKING:
+    from layla_planner.laminate import LaminateIndex
 
 TRAIL_STRIDE = 2
 """Trail samples every this many 4 ms ticks in playback."""
@@ -198,7 +202,7 @@ def phase_paths(robot, tcp, base_T_lam, q, phase, step: int = 5):
     """Approach and retract TCP paths (laminate frame) of a course trajectory."""
     from layla_planner.kinematics import fk_tcp
 
-    out = []
+    out: list[np.ndarray | None] = []
     for ph in (0, 2):
         k = np.flatnonzero(phase == ph)
         if len(k) < 2:
@@ -265,8 +269,8 @@ def build_planned(
     stacking = resolve_stacking(index, cell, "auto")
     try:  # on the mold `layla plan` and the daemon lay it on (the cell's mesh, else reconstructed)
         mold = laminate_mold(index, cell, stacking.mode, mesh=cell.mold.mesh)
-    except SurfaceError as e:
-        raise ViewerError(str(e)) from None
+    except SurfaceError as exc:
+        raise ViewerError(str(exc)) from None
     entries = index.select(layer, courses)
     layers = list(dict.fromkeys(e.layer for e in entries))
     lines = layer_courses(index, layers)
@@ -370,7 +374,7 @@ def build_record(cell, run_dir: str | Path, laminate: str | Path | None = None) 
     items: list[CourseItem] = []
     lines: dict[tuple, np.ndarray] = {}
     notes = []
-    indexes: dict[str, object] = {}
+    indexes: dict[str, LaminateIndex | None] = {}
     phase_code = {"approach": 0, "deposit": 1, "retract": 2}
     v_max = 0.0
     for _, job, layer, course, f, meta in recs:
