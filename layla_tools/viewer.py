@@ -32,11 +32,16 @@ import math
 import re
 import threading
 import time
+from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
 from layla_planner.trajectory import PHASES
+
+if TYPE_CHECKING:
+    from layla_planner.messages import JobView
 from .viewer_scene import (
     CAMERA_FOV,
     STATE_COLORS,
@@ -96,6 +101,13 @@ def require_viser():
 # --------------------------------------------------------------------------------------------------
 # the application
 # --------------------------------------------------------------------------------------------------
+class Controller(Protocol):
+    """What the render loop drives: :class:`Playback` or :class:`LiveFollower`."""
+
+    def step(self, now: float) -> None:
+        """Advance to monotonic time ``now`` (s) and update the scene."""
+
+
 class ViewerApp:
     """The viser server with the cell scene, and the render loop driving one controller."""
 
@@ -124,7 +136,7 @@ class ViewerApp:
         )
         self.frame_buttons.on_click(lambda ev: self.frame_client(ev.client, ev.target.value))
         self.frame_camera()
-        self.controller = None
+        self.controller: Controller | None = None
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.ready = threading.Event()
@@ -194,7 +206,7 @@ class ViewerApp:
             client.camera.position = tuple(position)
             client.camera.look_at = tuple(look_at)
 
-    def start(self, controller) -> None:
+    def start(self, controller: Controller) -> None:
         """Run ``controller.step(now)`` at ~30 Hz in a thread until :meth:`stop`."""
         self.controller = controller
         self._thread = threading.Thread(target=self._loop, name="layla-view", daemon=True)
@@ -459,7 +471,7 @@ class LiveFollower:
     DELAY = 0.12
     """The robot is drawn this far behind the newest status (s), interpolating between statuses."""
 
-    def __init__(self, app: ViewerApp, cell, laminates: list[str | Path] = ()) -> None:
+    def __init__(self, app: ViewerApp, cell, laminates: Sequence[str | Path] = ()) -> None:
         from layla_planner import bus
         from layla_planner.messages import CommandReply, Empty, Status
         from layla_planner.trajectory import decode
@@ -470,12 +482,12 @@ class LiveFollower:
         self.inbox: collections.deque = collections.deque(maxlen=64)
         self.traj_inbox: collections.deque = collections.deque(maxlen=64)
         self.samples: collections.deque = collections.deque(maxlen=16)
-        self.jobs: dict[int, object] = {}
+        self.jobs: dict[int, JobView] = {}
         self.indexes: dict[str, object] = {}
         self._shown: set[tuple] = set()
         self.status = None
         self.n_status = 0
-        self._trail_prev = None
+        self._trail_prev: tuple[int, np.ndarray, str] | None = None
         self._md_text = ""
         self._closed = threading.Event()
         self.v_scale = SPEED_SCALE * cell.process.laydown_speed
@@ -648,7 +660,7 @@ class LiveFollower:
                 prev = self._trail_prev
                 if prev is not None and prev[0] == cur.job_id:
                     off = cur.phase != "deposit" or prev[2] != "deposit"
-                    c = TRAIL_OFF_COLOR if off else tuple(speed_colors([cur.measured_speed], self.v_scale)[0])
+                    c = TRAIL_OFF_COLOR if off else tuple(speed_colors(np.array([cur.measured_speed]), self.v_scale)[0])
                     self.app.trail.append(
                         polyline_segments(np.stack((prev[1], p))), np.broadcast_to(np.array(c, np.uint8), (1, 2, 3))
                     )
@@ -665,7 +677,7 @@ class LiveFollower:
 
     def _update_states(self) -> None:
         cur = self.status.current if self.status is not None else None
-        latest: dict[tuple, object] = {}
+        latest: dict[tuple, JobView] = {}
         for j in sorted(self.jobs.values(), key=lambda j: j.id):
             latest[(j.source, j.layer, j.course)] = j
         for key, j in latest.items():

@@ -28,8 +28,13 @@ from __future__ import annotations
 import math
 import re
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
+from scipy.spatial.transform import Rotation
+
+if TYPE_CHECKING:
+    import viser
 
 # --- colours (RGB 0..255) ------------------------------------------------------------------------
 ROBOT_COLOR = (255, 102, 0)
@@ -93,23 +98,8 @@ def pose(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def rotation_wxyz(R: np.ndarray) -> np.ndarray:
-    """Unit quaternion (w, x, y, z) of a rotation matrix (Shepperd's method)."""
-    R = np.asarray(R, float)
-    tr = R[0, 0] + R[1, 1] + R[2, 2]
-    if tr > 0:
-        s = 2.0 * math.sqrt(tr + 1.0)
-        q = (0.25 * s, (R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s)
-    elif R[0, 0] > R[1, 1] and R[0, 0] > R[2, 2]:
-        s = 2.0 * math.sqrt(1.0 + R[0, 0] - R[1, 1] - R[2, 2])
-        q = ((R[2, 1] - R[1, 2]) / s, 0.25 * s, (R[0, 1] + R[1, 0]) / s, (R[0, 2] + R[2, 0]) / s)
-    elif R[1, 1] > R[2, 2]:
-        s = 2.0 * math.sqrt(1.0 + R[1, 1] - R[0, 0] - R[2, 2])
-        q = ((R[0, 2] - R[2, 0]) / s, (R[0, 1] + R[1, 0]) / s, 0.25 * s, (R[1, 2] + R[2, 1]) / s)
-    else:
-        s = 2.0 * math.sqrt(1.0 + R[2, 2] - R[0, 0] - R[1, 1])
-        q = ((R[1, 0] - R[0, 1]) / s, (R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, 0.25 * s)
-    q = np.asarray(q)
-    return q / np.linalg.norm(q)
+    """Unit quaternion (w, x, y, z) of a rotation matrix, as viser wants it."""
+    return Rotation.from_matrix(np.asarray(R, float)).as_quat(scalar_first=True)
 
 
 #: The vertical field of view the viewer's camera is framed for (viser's default), rad.
@@ -244,7 +234,7 @@ class RobotView:
         elif g.meshPath and Path(g.meshPath).is_file():  # a mesh (unresolved package:// URIs: nothing to draw)
             import trimesh  # a dependency of viser
 
-            mesh = trimesh.load(g.meshPath, force="mesh")
+            mesh = trimesh.load_mesh(g.meshPath)
             scene.add_mesh_simple(
                 node,
                 np.asarray(mesh.vertices) * np.asarray(g.meshScale),
@@ -338,7 +328,7 @@ class CourseView:
 
     def __init__(self, scene) -> None:
         self.scene = scene
-        self.lines: dict[tuple, object] = {}
+        self.lines: dict[tuple, viser.LineSegmentsHandle] = {}
         self.states: dict[tuple, str] = {}
         self.points: dict[tuple, np.ndarray] = {}
         self.paths: set[tuple] = set()
