@@ -61,6 +61,8 @@ __all__ = [
     "build_collision_model",
     "check_samples",
     "sample_distances",
+    "capsule_segments",
+    "closest_points",
     "contact_mask",
     "cell_collision_model",
     "ARM_CAPSULES",
@@ -142,13 +144,7 @@ class SurfaceBody:
         if m is None:
             import coal
 
-            nx, ny = self.z.shape
-            gx = self.lo[0] + self.step * np.arange(nx)
-            gy = self.lo[1] + self.step * np.arange(ny)
-            X, Y = np.meshgrid(gx, gy, indexing="ij")
-            v = np.column_stack((X.ravel(), Y.ravel(), self.z.ravel())) @ self.T[:3, :3].T + self.T[:3, 3]
-            i = (np.arange(nx - 1)[:, None] * ny + np.arange(ny - 1)[None, :]).ravel()
-            tris = np.concatenate((np.column_stack((i, i + ny, i + 1)), np.column_stack((i + 1, i + ny, i + ny + 1))))
+            v, tris = self.grid_mesh()
             m = coal.BVHModelOBBRSS()
             m.beginModel(len(tris), len(v))
             m.addVertices(np.ascontiguousarray(v))
@@ -156,6 +152,18 @@ class SurfaceBody:
             m.endModel()
             self.__dict__["_mesh"] = m
         return m
+
+    def grid_mesh(self) -> tuple[np.ndarray, np.ndarray]:
+        """The grid as triangles: vertices (n, 3) in the base frame (m) and triangles (m, 3)
+        (vertex indices) — what :meth:`mesh` measures against and the viewer draws."""
+        nx, ny = self.z.shape
+        gx = self.lo[0] + self.step * np.arange(nx)
+        gy = self.lo[1] + self.step * np.arange(ny)
+        X, Y = np.meshgrid(gx, gy, indexing="ij")
+        v = np.column_stack((X.ravel(), Y.ravel(), self.z.ravel())) @ self.T[:3, :3].T + self.T[:3, 3]
+        i = (np.arange(nx - 1)[:, None] * ny + np.arange(ny - 1)[None, :]).ravel()
+        tris = np.concatenate((np.column_stack((i, i + ny, i + 1)), np.column_stack((i + 1, i + ny, i + ny + 1))))
+        return v, tris
 
     def point_distance(self, p_lam: np.ndarray) -> np.ndarray:
         """Lower bound (n,) of the signed distance (m; −: below the surface, inside the mold) of
@@ -848,3 +856,42 @@ def _exact(cm: CollisionModel, shapes, P0: np.ndarray, P1: np.ndarray, kind: str
         gb = shapes[len(cm.capsules) + bi]
     res.clear()
     return float(coal.distance(shapes[a], _capsule_transform(P0[a], P1[a]), gb, Tb, req, res))
+
+
+def capsule_segments(cm: CollisionModel, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Segment ends p0, p1 of every capsule (arm, then head) in the robot base frame (m) at
+    joint values q: (K, C, 3) each for q (K, 6), (C, 3) for q (6,) (rad). The capsules are the
+    points within ``cm.capsules[c].radius`` of these segments."""
+    q = np.asarray(q, float)
+    P0, P1 = _segments(cm, np.atleast_2d(q))
+    return (P0[0], P1[0]) if q.ndim == 1 else (P0, P1)
+
+
+def closest_points(cm: CollisionModel, q: np.ndarray, pair: tuple[str, str]) -> tuple[np.ndarray, np.ndarray, float]:
+    """The two closest points (robot base frame, m) of the bodies named ``pair`` (a moving
+    capsule, then a capsule, a fixed box or :data:`SURFACE`, as :meth:`CollisionModel.pair_of`
+    names them) at joint values q (6,) (rad), and coal's signed distance between them (m;
+    negative: penetration, the points then its witnesses). Raises KeyError for an unknown name."""
+    import coal
+
+    caps = {c.name: i for i, c in enumerate(cm.capsules)}
+    P0, P1 = capsule_segments(cm, np.asarray(q, float).reshape(6))
+    a = caps[pair[0]]
+    ca = cm.capsules[a]
+    ga = coal.Capsule(ca.radius, float(np.linalg.norm(ca.p1 - ca.p0)))
+    boxes = {b.name: b for b in cm.boxes}
+    if pair[1] in caps:
+        cb = cm.capsules[caps[pair[1]]]
+        gb = coal.Capsule(cb.radius, float(np.linalg.norm(cb.p1 - cb.p0)))
+        Tb = _capsule_transform(P0[caps[pair[1]]], P1[caps[pair[1]]])
+    elif pair[1] in boxes:
+        box = boxes[pair[1]]
+        gb, Tb = coal.Box(*(2.0 * box.h)), coal.Transform3s(box.R, box.c)
+    elif pair[1] == SURFACE and cm.surface is not None:
+        gb, Tb = cm.surface.mesh(), coal.Transform3s()
+    else:
+        raise KeyError(f"no body {pair[1]!r} in the collision model")
+    req, res = coal.DistanceRequest(), coal.DistanceResult()
+    req.enable_signed_distance = True
+    d = coal.distance(ga, _capsule_transform(P0[a], P1[a]), gb, Tb, req, res)
+    return np.array(res.getNearestPoint1(), float), np.array(res.getNearestPoint2(), float), float(d)

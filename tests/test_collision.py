@@ -465,3 +465,46 @@ def test_an_abort_stop_is_checked_and_one_into_an_obstacle_is_named():
     strict = _with(CELL, safety=msgspec.structs.replace(CELL.safety, min_clearance=float(d.min()) + 0.01))
     note = prepare.stop_clearance(spec, strict, box, stop, 0.004)
     assert note.startswith(f"the abort stop comes within {d.min() * 1e3:.1f} mm of a collision ({a} and {b}")
+
+
+def test_closest_points_of_a_pair_are_on_its_bodies_and_as_far_apart_as_the_screen_says():
+    """``closest_points`` (what the viewer draws): for every pair at random poses the two points
+    are as far apart as the pair's signed distance from the NumPy screen, the first lies on the
+    capsule's surface (radius from its segment, whose ends are the FK frame's points), the
+    second on the other body's."""
+    from layla_planner.collision import capsule_segments, closest_points
+
+    rng = np.random.default_rng(7)
+    q = rng.uniform(ROBOT.lower, ROBOT.upper, size=(6, 6))
+    cell = _with(CELL, obstacle=[Obstacle("post", [1.0, -1.2, 0.0, 1.3, -0.9, 1.6])])
+    cm = cell_collision_model(cell, _demo_box(), ROBOT)
+    F = joint_frames(ROBOT, q)
+    P0, P1 = capsule_segments(cm, q)
+    n = 0
+    for k in range(len(q)):
+        p0, p1 = capsule_segments(cm, q[k])
+        assert np.array_equal(p0, P0[k]) and np.array_equal(p1, P1[k])
+        for c, cap in enumerate(cm.capsules):  # the segment rides on its joint's FK frame
+            if cap.joint:
+                T = F[k, cap.joint - 1]
+                assert np.allclose(p1[c], T[:3, :3] @ cap.p1 + T[:3, 3], atol=1e-12)
+        ds, db = _lower_bounds(cm, P0[k : k + 1], P1[k : k + 1])
+        d_all = np.concatenate((ds[0], db[0]))
+        for j in range(len(d_all)):
+            pair = cm.pair_of(j)
+            a, b, d = closest_points(cm, q[k], pair)
+            if d_all[j] < 0:  # penetrating: coal's depth is the translation that separates them
+                assert d < 0, pair
+                continue
+            assert d == pytest.approx(d_all[j], abs=2e-5), pair
+            if d > 1e-4:
+                assert np.linalg.norm(a - b) == pytest.approx(d, abs=2e-5), pair
+                ca = cm.capsules[[x.name for x in cm.capsules].index(pair[0])]
+                i = cm.capsules.index(ca)
+                u = np.clip(np.dot(a - p0[i], p1[i] - p0[i]) / np.dot(p1[i] - p0[i], p1[i] - p0[i]), 0.0, 1.0)
+                on_axis = np.linalg.norm(a - p0[i] - u * (p1[i] - p0[i]))
+                assert on_axis == pytest.approx(ca.radius, abs=2e-5)
+                n += 1
+    assert n > 50
+    with pytest.raises(KeyError):
+        closest_points(cm, q[0], ("head", "no such body"))
