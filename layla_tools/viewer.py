@@ -48,6 +48,7 @@ from .viewer_scene import (
     STATE_LEGEND,
     TRAIL_OFF_COLOR,
     CellView,
+    CollisionView,
     CourseView,
     RobotView,
     Trail,
@@ -62,6 +63,7 @@ from .viewer_timeline import (
     ViewerError,
     build_planned,
     build_record,
+    cell_model,
     lam_points,
     layer_courses,
     phase_paths,
@@ -130,6 +132,7 @@ class ViewerApp:
         self.robot.update(cell.home())
         self.courses = CourseView(scene)
         self.trail = Trail(scene)
+        self.collision: CollisionView | None = None
         self.header = srv.gui.add_markdown(f"**LayLa** — cell `{cell.name}`")
         self.frame_buttons = srv.gui.add_button_group(
             "Frame", FRAMINGS, hint="point this browser's camera at the laminate, or at the whole cell"
@@ -156,6 +159,40 @@ class ViewerApp:
         if ":" in host:
             host = f"[{host}]"
         return f"http://{host}:{self.port}"
+
+    def set_collision(self, cm) -> CollisionView:
+        """Draw the collision model ``cm`` (hidden until asked for), posed at the arm's joints."""
+        if self.collision is None:
+            self.collision = CollisionView(self.server.scene, cm)
+            if self.robot.q is not None:
+                self.collision.update(self.robot.q)
+        return self.collision
+
+    def pose_arm(self, q: np.ndarray) -> None:
+        """The arm (and its collision capsules) at joints ``q`` (6,), rad."""
+        self.robot.update(q)
+        if self.collision is not None:
+            self.collision.update(q)
+
+    def add_collision_gui(self, closest: bool, go_to=None):
+        """The "Collision" folder: the bodies' checkbox (off), and with ``closest`` the closest
+        pair's checkbox (off) and a button calling ``go_to()`` (jump to its tick)."""
+        gui = self.server.gui
+        out = {}
+        with gui.add_folder("Collision", expand_by_default=False):
+            out["bodies"] = gui.add_checkbox(
+                "collision bodies", False, hint="the capsules, boxes and mold the planner checks"
+            )
+            out["bodies"].on_update(lambda ev: self.collision.set_visible(bool(out["bodies"].value)))
+            if closest:
+                out["closest"] = gui.add_checkbox(
+                    "closest pair", False, hint="the two closest points of the course or transfer, and their distance"
+                )
+                if go_to is not None:
+                    out["go"] = gui.add_button("go to closest approach")
+                    out["go"].on_click(lambda _: go_to())
+                out["md"] = gui.add_markdown("")
+        return out
 
     def has_node(self, name: str) -> bool:
         return self.server.scene.get_handle_by_name(name) is not None
@@ -337,6 +374,9 @@ class Playback:
         seg, col, self.seg_end = trail_segments(self.tl, sc.v_scale)
         app.trail.set_segments(seg, col)
         self.k = -1
+        if sc.collision is not None:
+            app.set_collision(sc.collision)
+        self._closest_text = ""
         self._build_gui()
 
     def _build_gui(self) -> None:
@@ -371,10 +411,21 @@ class Playback:
                 for n in self.sc.notes[:5]:
                     text += f"  \n{n}"
                 gui.add_markdown(text)
+        self.collision_gui = (
+            self.app.add_collision_gui(True, self.go_to_closest) if self.app.collision is not None else {}
+        )
         with gui.add_folder("Legend", expand_by_default=False):
             gui.add_html(_legend(self.sc.v_scale))
 
     # GUI callbacks (viser threads): only set fields
+    def go_to_closest(self) -> None:
+        """Jump to the tick where the current course or transfer comes closest."""
+        c = self.sc.closest_at(max(self.k, 0))
+        if c is not None:
+            self.playing = False
+            self.b_play.label = "Play"
+            self.seek(c.tick * self.tl.dt)
+
     def seek(self, t: float) -> None:
         """Jump to ``t`` s of the timeline (at the next frame)."""
         self._seek = float(min(max(t, 0.0), self.tl.duration))
@@ -428,7 +479,8 @@ class Playback:
     def show(self, k: int) -> None:
         tl = self.tl
         self.k = k
-        self.app.robot.update(tl.q[k])
+        self.app.pose_arm(tl.q[k])
+        self._show_closest(k)
         self.app.robot.set_laser(bool(tl.laser[k] > 0))
         self.app.trail.show(int(np.searchsorted(self.seg_end, k, side="right")))
         cur = int(tl.item[k])
@@ -459,6 +511,16 @@ class Playback:
         if txt != self._status:
             self._status = txt
             self.md.content = txt
+
+    def _show_closest(self, k: int) -> None:
+        g = self.collision_gui
+        if not g:
+            return
+        c = self.sc.closest_at(k)
+        self.app.collision.show_closest(c if g["closest"].value else None)
+        text = "" if c is None else f"closest {c.text} at t {c.tick * self.tl.dt:.2f} s"
+        if text != self._closest_text:
+            self._closest_text = g["md"].content = text
 
 
 # --------------------------------------------------------------------------------------------------
@@ -495,11 +557,14 @@ class LiveFollower:
         self._tcp = cell.tcp_matrix()
         self._base_T_lam = cell.laminate_matrix()
         self._build_gui()
+        first = None
         for lam in laminates:
             idx = self._index(str(lam))
             if idx is not None:
+                first = first or idx
                 for layer in idx.layers():
                     self._show_layer(idx.source, layer)
+        app.set_collision(cell_model(cell, first, app.robot_model))
         self.session = bus.open_session(cell.zenoh, cell=cell.name, role="client")
         try:
             self.subs = [
@@ -524,6 +589,7 @@ class LiveFollower:
             self.b_clear.on_click(lambda _: setattr(self, "_clear", True))
             self.layer_chooser = LayerChooser(gui, self.app.courses, "all")
         self._clear = False
+        self.app.add_collision_gui(False)
         with gui.add_folder("Legend", expand_by_default=False):
             gui.add_html(_legend(self.v_scale))
 
@@ -623,7 +689,7 @@ class LiveFollower:
             self._trail_prev = None
         q = self._robot_q(now)
         if q is not None:
-            self.app.robot.update(q)
+            self.app.pose_arm(q)
         cur = self.status.current if self.status is not None else None
         if cur is not None:
             self._layer = cur.layer

@@ -18,6 +18,11 @@ Scene tree (node names; tests and people look for these)::
     /laminate/courses/<lam>/L<l>/C<c>      a course's waypoints, coloured by state
     /laminate/paths/<lam>/L<l>/C<c>/approach | retract   the planned approach / retract
     /trail/<k>                  the TCP trail (chunks), coloured by laydown speed, grey with the laser off
+    /collision                  the collision model (hidden unless asked for: the "collision bodies" box)
+    /collision/moving/<body>    the arm's capsules and the head's (posed per frame, world frame)
+    /collision/fixed/<body>     table, mold box or surface, cell obstacles (world frame)
+    /closest                    closest pair of the course / transfer (hidden unless asked for)
+    /closest/segment, /closest/label   the segment between its two closest points, and its distance
 
 ``viser`` is imported lazily by the caller (:func:`layla_tools.viewer.require_viser`); this
 module needs only numpy at import time and receives the server's ``scene`` API.
@@ -49,6 +54,13 @@ APPROACH_COLOR = (60, 150, 255)
 RETRACT_COLOR = (255, 140, 200)
 TRAIL_OFF_COLOR = (150, 150, 150)
 """Trail colour where the laser is off (approach, retract)."""
+MOVING_BODY_COLOR = (40, 160, 255)
+"""Collision capsules of the arm and head (drawn see-through)."""
+FIXED_BODY_COLOR = (255, 80, 60)
+"""Fixed collision bodies: table, mold, obstacles."""
+CLOSEST_COLOR = (255, 0, 200)
+BODY_OPACITY = 0.35
+CLOSEST_THICKNESS = 0.004
 
 #: Course state → colour. Live states are the daemon's queue states plus "laying" (the course
 #: being executed now) and "not queued" (a course of a shown layer without a job); planned
@@ -498,3 +510,120 @@ class Trail:
         self.visible = on
         for h, _ in self._chunks:
             h.visible = on
+
+
+# --- collision model ----------------------------------------------------------------------------------
+def capsule_pose(p0: np.ndarray, p1: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(wxyz, xyz) of a capsule mesh made along z and centred (:func:`capsule_mesh`) whose axis
+    runs from p0 to p1 (world frame, m)."""
+    p0, p1 = np.asarray(p0, float), np.asarray(p1, float)
+    d = p1 - p0
+    n = float(np.linalg.norm(d))
+    z = d / n if n > 1e-12 else np.array([0.0, 0.0, 1.0])
+    x = np.cross(z, [1.0, 0.0, 0.0] if abs(z[0]) < 0.9 else [0.0, 1.0, 0.0])
+    x /= np.linalg.norm(x)
+    return rotation_wxyz(np.column_stack((x, np.cross(z, x), z))), 0.5 * (p0 + p1)
+
+
+def capsule_mesh(length: float, radius: float) -> tuple[np.ndarray, np.ndarray]:
+    """Vertices (n, 3) and faces (m, 3) of a capsule along z, centred, its axis ``length`` long
+    (sphere centre to sphere centre), ``radius`` (m)."""
+    import trimesh  # a dependency of viser
+
+    m = trimesh.creation.capsule(height=float(length), radius=float(radius), count=[16, 16])
+    return np.asarray(m.vertices, float), np.asarray(m.faces, np.int32)
+
+
+class CollisionView:
+    """The planner's collision model (:class:`layla_planner.collision.CollisionModel`) drawn:
+    its capsules posed by :func:`layla_planner.collision.capsule_segments` at the shown joints
+    (the same function the check uses), its fixed boxes and mold surface, and a closest pair as
+    a segment with its distance. Hidden until :meth:`set_visible` / :meth:`show_closest`; while
+    hidden the capsules are not posed (no forward kinematics per frame)."""
+
+    def __init__(self, scene, cm, name: str = "/collision", closest_name: str = "/closest") -> None:
+        from layla_planner.collision import SURFACE
+
+        self.cm = cm
+        self.visible = False
+        self.q: np.ndarray | None = None
+        self.root = scene.add_frame(name, show_axes=False, visible=False)
+        self.moving = []
+        for cap in cm.capsules:
+            v, f = capsule_mesh(float(np.linalg.norm(cap.p1 - cap.p0)), cap.radius)
+            self.moving.append(
+                scene.add_mesh_simple(
+                    f"{name}/moving/{node_chunk(cap.name)}",
+                    v,
+                    f,
+                    color=MOVING_BODY_COLOR,
+                    opacity=BODY_OPACITY,
+                    cast_shadow=False,
+                    receive_shadow=False,
+                )
+            )
+        #: fixed body name → node name
+        self.fixed: dict[str, str] = {}
+        for b in cm.boxes:
+            node = f"{name}/fixed/{node_chunk(b.name)}"
+            wxyz, xyz = rotation_wxyz(b.R), np.asarray(b.c, float)
+            scene.add_box(
+                node,
+                color=FIXED_BODY_COLOR,
+                dimensions=tuple(2.0 * np.asarray(b.h, float)),
+                opacity=BODY_OPACITY,
+                wxyz=wxyz,
+                position=xyz,
+                cast_shadow=False,
+                receive_shadow=False,
+            )
+            self.fixed[b.name] = node
+        if cm.surface is not None:
+            v, f = cm.surface.grid_mesh()
+            node = f"{name}/fixed/{node_chunk(SURFACE)}"
+            scene.add_mesh_simple(
+                node, v, f, color=FIXED_BODY_COLOR, opacity=BODY_OPACITY, side="double", cast_shadow=False
+            )
+            self.fixed[SURFACE] = node
+        self.closest_root = scene.add_frame(closest_name, show_axes=False, visible=False)
+        self.segment = scene.add_line_segments(
+            f"{closest_name}/segment", np.zeros((1, 2, 3), np.float32), CLOSEST_COLOR, thickness=CLOSEST_THICKNESS
+        )
+        self.label = scene.add_label(f"{closest_name}/label", "", anchor="bottom-center")
+        self.closest: tuple | None = None
+
+    def update(self, q: np.ndarray) -> None:
+        """Pose the capsules at joints ``q`` (6,), rad (only while shown)."""
+        q = np.asarray(q, float)
+        self.q = q.copy()
+        if not self.visible:
+            return
+        from layla_planner.collision import capsule_segments
+
+        P0, P1 = capsule_segments(self.cm, q)
+        for h, p0, p1 in zip(self.moving, P0, P1):
+            h.wxyz, h.position = capsule_pose(p0, p1)
+
+    def set_visible(self, on: bool) -> None:
+        self.visible = bool(on)
+        self.root.visible = self.visible
+        if self.visible and self.q is not None:
+            self.update(self.q)
+
+    def show_closest(self, closest) -> None:
+        """Draw a :class:`~layla_tools.viewer_timeline.ClosestPair` (None: hide the segment)."""
+        if closest is self.closest:
+            return
+        self.closest = closest
+        if closest is None:
+            self.closest_root.visible = False
+            return
+        self.segment.points = np.stack((closest.a, closest.b))[None].astype(np.float32)
+        mid = 0.5 * (np.asarray(closest.a) + np.asarray(closest.b))
+        self.label.position = tuple(float(x) for x in mid)
+        self.label.text = closest.text
+        self.closest_root.visible = True
+
+    def hide_closest(self) -> None:
+        self.closest_root.visible = False
+        self.closest = None

@@ -56,6 +56,9 @@ class CourseItem:
     """Deposit length, m."""
     speed: float = 0.0
     """Planned laydown speed, m/s."""
+    closest: tuple | None = None
+    """The planner's closest approach (distance m, (body, body), arc length m) of the course
+    (``TrajectoryInfo.min_distance``, ``closest_pair``, ``closest_s``), None if not reported."""
 
     @property
     def label(self) -> str:
@@ -231,6 +234,75 @@ class Scenario:
     """(source, layer, course) → (approach, retract) TCP paths, laminate frame."""
     v_scale: float = 0.1
     notes: list[str] = field(default_factory=list)
+    collision: object | None = None
+    """The cell's collision model (:class:`layla_planner.collision.CollisionModel`) the courses
+    were checked against; None: not known."""
+    closest: list["ClosestPair"] = field(default_factory=list)
+    """The closest pair of every course and transfer of the timeline, in time order."""
+
+    def closest_at(self, k: int) -> "ClosestPair | None":
+        """The closest pair of the course or transfer tick ``k`` belongs to."""
+        for c in self.closest:
+            if c.start <= k <= c.end:
+                return c
+        return None
+
+
+@dataclass
+class ClosestPair:
+    """Where a course or a transfer of a timeline comes closest to a collision: the pair of
+    bodies, the tick, their two closest points (robot base frame, m) and coal's distance (m)."""
+
+    start: int
+    end: int
+    """Ticks of the course or transfer."""
+    what: str
+    """"L1 C3" or "transfer"."""
+    tick: int
+    pair: tuple[str, str]
+    a: np.ndarray
+    b: np.ndarray
+    distance: float
+
+    @property
+    def text(self) -> str:
+        return f"{self.what}: {self.pair[0]}–{self.pair[1]} {self.distance * 1e3:.1f} mm"
+
+
+def closest_pairs(cm, tl: Timeline, items: list[CourseItem], extension: float) -> list[ClosestPair]:
+    """The closest pair of each course and transfer of ``tl`` against the collision model ``cm``.
+
+    A course with the planner's report (:attr:`CourseItem.closest`) takes its pair and the tick
+    of its arc length; other courses (records) and the transfers are measured here with the
+    planner's :func:`~layla_planner.collision.sample_distances` (the head not against the mold
+    where the roller is on it, :func:`~layla_planner.collision.contact_mask`). The two points
+    come from :func:`~layla_planner.collision.closest_points` at that tick."""
+    from layla_planner.collision import closest_points, contact_mask, sample_distances
+
+    runs: list[tuple[int, int, CourseItem | None]] = [(it.start, it.end, it) for it in items if it.start >= 0]
+    off = np.flatnonzero(tl.item < 0)
+    if len(off):  # the transfers: runs of ticks outside every course
+        cut = np.flatnonzero(np.diff(off) > 1)
+        for a, b in zip(np.r_[off[0], off[cut + 1]], np.r_[off[cut], off[-1]]):
+            if b > a:
+                runs.append((int(a), int(b), None))
+    out = []
+    for a, b, it in sorted(runs, key=lambda r: r[0]):
+        sl = slice(a, b + 1)
+        if it is not None and it.closest is not None:
+            _, pair, s_closest = it.closest
+            k = a + int(np.argmin(np.abs(tl.s[sl] - s_closest)))
+        else:
+            contact = None if it is None else contact_mask(tl.phase[sl], tl.s[sl], extension)
+            d, j = sample_distances(cm, tl.q[sl], contact)
+            i = int(np.argmin(d))
+            k, pair = a + i, cm.pair_of(int(j[i]))
+        try:
+            pa, pb, dist = closest_points(cm, tl.q[k], tuple(pair))
+        except KeyError:  # a report naming a body this model lacks (another cell file)
+            continue
+        out.append(ClosestPair(a, b, "transfer" if it is None else it.label, k, (pair[0], pair[1]), pa, pb, dist))
+    return out
 
 
 def layer_courses(index, layers) -> dict[tuple, np.ndarray]:
@@ -260,9 +332,10 @@ def build_planned(
     from layla_planner.pathsearch import PlanningError
     from layla_planner.planner import PlanOptions, plan_course
 
-    from layla_planner.placement import course_as_laid, resolve_stacking
+    from layla_planner.collision import cell_collision_model
+    from layla_planner.placement import MoldBox, course_as_laid, resolve_stacking
 
-    from layla_planner.surface import SurfaceError, laminate_mold
+    from layla_planner.surface import SurfaceError, laminate_mold, mold_body
 
     robot = cell.robot_model()
     index = index_laminate(laminate)
@@ -271,6 +344,8 @@ def build_planned(
         mold = laminate_mold(index, cell, stacking.mode, mesh=cell.mold.mesh)
     except SurfaceError as exc:
         raise ViewerError(str(exc)) from None
+    # the model `layla plan` checks the laminate against: its mold box (or surface), table, obstacles
+    cm = cell_collision_model(cell, MoldBox.from_index(index, cell, stacking=stacking), robot, surface=mold_body(mold))
     entries = index.select(layer, courses)
     layers = list(dict.fromkeys(e.layer for e in entries))
     lines = layer_courses(index, layers)
@@ -287,7 +362,12 @@ def build_planned(
         items.append(item)
         try:
             res = plan_course(
-                course_as_laid(index, e.layer, e.course, cell, stacking=stacking), cell, robot, options, mold=mold
+                course_as_laid(index, e.layer, e.course, cell, stacking=stacking),
+                cell,
+                robot,
+                options,
+                mold=mold,
+                collision=cm,
             )
         except PlanningError as err:
             item.state, item.reason = "failed", str(err)
@@ -295,6 +375,8 @@ def build_planned(
         tr = res.trajectory
         q, phase = tr.q_array(), tr.phase_array()
         item.length, item.speed = tr.info.length, tr.info.laydown_speed
+        if tr.info.min_distance is not None and len(tr.info.closest_pair) == 2:
+            item.closest = (tr.info.min_distance, tuple(tr.info.closest_pair), tr.info.closest_s)
         builder.course(q, phase, tr.laser_array(), tr.s_array(), item, len(items) - 1)
         paths[key] = phase_paths(robot, tcp, base_T_lam, q, phase)
     builder.transfer_to(cell.home())
@@ -303,7 +385,8 @@ def build_planned(
     ok = sum(i.state != "failed" for i in items)
     what = f"layer {layer}" if layer is not None else f"{len(layers)} layer{'s' if len(layers) != 1 else ''}"
     title = f"{Path(index.source).name}, {what}: {ok} of {len(items)} courses planned"
-    return Scenario(title, items, tl, lines, paths, SPEED_SCALE * v_req)
+    closest = closest_pairs(cm, tl, items, cell.process.extension_length)
+    return Scenario(title, items, tl, lines, paths, SPEED_SCALE * v_req, collision=cm, closest=closest)
 
 
 # --- recorded replay ------------------------------------------------------------------------------
@@ -437,4 +520,25 @@ def build_record(cell, run_dir: str | Path, laminate: str | Path | None = None) 
         tl.s[sl] = s
         paths[item.key] = phase_paths(robot, tcp, base_T_lam, tl.q[sl], tl.phase[sl])
     title = f"replay of {run}: {len(items)} course record{'s' if len(items) != 1 else ''}"
-    return Scenario(title, items, tl, lines, paths, SPEED_SCALE * (v_max or cell.process.laydown_speed), notes)
+    cm = cell_model(cell, next((i for i in indexes.values() if i is not None), None), robot)
+    return Scenario(
+        title,
+        items,
+        tl,
+        lines,
+        paths,
+        SPEED_SCALE * (v_max or cell.process.laydown_speed),
+        notes,
+        collision=cm,
+        closest=closest_pairs(cm, tl, items, cell.process.extension_length),
+    )
+
+
+def cell_model(cell, index=None, robot=None):
+    """The cell's collision model with the mold box of a laminate ``index`` (None: no mold, the
+    table round the laminate frame's origin), as the daemon checks a job of it (no surface)."""
+    from layla_planner.collision import cell_collision_model
+    from layla_planner.placement import MoldBox
+
+    box = None if index is None else MoldBox.from_index(index, cell)
+    return cell_collision_model(cell, box, robot or cell.robot_model())

@@ -693,3 +693,143 @@ def test_the_arm_is_pinocchios_visual_model_posed_by_the_planners_kinematics():
         assert np.allclose(view.link_poses(q)["tool0"], fk(robot, q), atol=1e-12)
     view.update(q)
     assert np.allclose(view.frames["tool0"].position, fk(robot, q)[:3, 3])
+
+
+class _FakeScene:
+    """viser's scene API, as far as the scene classes use it: nodes recorded by name."""
+
+    def __init__(self):
+        self.nodes: dict[str, dict] = {}
+        self.handles: dict[str, object] = {}
+
+    def _add(self, kind, name, *args, **kw):
+        from types import SimpleNamespace
+
+        self.nodes[name] = dict(kind=kind, args=args, **kw)
+        h = self.handles[name] = SimpleNamespace(**kw)
+        return h
+
+    def __getattr__(self, attr):
+        if attr.startswith("add_"):
+            return lambda name, *args, **kw: self._add(attr[4:], name, *args, **kw)
+        raise AttributeError(attr)
+
+
+def test_the_collision_bodies_and_closest_pairs_are_the_planners():
+    """`layla view`'s collision scene (#16): the capsules sit where the planner's kinematics put
+    the links (the head capsule starts on tool0's axis at head_start), the boxes are the
+    table, the mold and the cell file's obstacle as placed; every course and transfer has its
+    closest pair, a course's with the planner's reported pair and distance, and the segment
+    drawn between the two points is as long as the distance. A crate put 40 mm beside the head
+    on a transfer is that transfer's closest pair."""
+    import msgspec
+
+    from layla_planner.cell import Obstacle
+    from layla_planner.collision import HEAD, REPORT_RANGE, capsule_segments, sample_distances
+    from layla_planner.kinematics import fk
+    from layla_tools.viewer_scene import CollisionView
+
+    cell = load_cell(None)
+    plain = build_planned(cell, DEMO, 1)
+    tr = next(c for c in plain.closest if c.what == "transfer" and c.end - c.start > 200)
+    k_mid = (tr.start + tr.end) // 2
+    cm0 = plain.collision
+    h = [c.name for c in cm0.capsules].index(HEAD)
+    P0, P1 = capsule_segments(cm0, plain.timeline.q[k_mid])
+    mid = 0.5 * (P0[h] + P1[h])
+    side = np.cross(P1[h] - P0[h], [0.0, 0.0, 1.0])
+    side /= np.linalg.norm(side)
+    mold = next(b for b in cm0.boxes if b.name == "mold")
+    side *= np.sign(np.dot(side, mid - mold.c))  # away from the laminate
+    centre = mid + side * (cm0.capsules[h].radius + 0.04 + 0.05)  # a 0.1 m crate, its face 40 mm off
+    crate = Obstacle("crate", [float(x) for x in (*(centre - 0.05), *(centre + 0.05))])
+    cell = msgspec.structs.replace(cell, obstacle=[crate])
+    sc = build_planned(cell, DEMO, 1)
+    cm, tl = sc.collision, sc.timeline
+    assert [b.name for b in cm.boxes] == ["table", "mold", "obstacle 'crate'"]
+    # one closest pair per course and per transfer, in time order, covering the timeline
+    ok = [it for it in sc.items if it.start >= 0]
+    assert [c.what for c in sc.closest if c.what != "transfer"] == [it.label for it in ok]
+    assert sc.closest[0].start == 0 and sc.closest[-1].end == tl.n - 1
+    assert all(b.start == a.end + 1 for a, b in zip(sc.closest, sc.closest[1:]))
+    for c in sc.closest:
+        assert c.start <= c.tick <= c.end and sc.closest_at(c.tick) is c
+        if c.distance > 1e-4:
+            assert np.linalg.norm(c.a - c.b) == pytest.approx(c.distance, abs=1e-6)
+        if c.what == "transfer":  # measured here: the smallest exact distance of the transfer
+            d, _ = sample_distances(cm, tl.q[c.start : c.end + 1])
+            assert d.min() < cm.margin + REPORT_RANGE
+            assert c.distance == pytest.approx(d.min(), abs=1e-5)
+        else:  # the planner's report of the course
+            it = next(it for it in ok if it.label == c.what)
+            assert c.pair == it.closest[1] and c.distance == pytest.approx(it.closest[0], abs=1e-5)
+            assert tl.s[c.tick] == pytest.approx(it.closest[2], abs=1e-9)
+    near = [c for c in sc.closest if c.start <= k_mid <= c.end][0]
+    assert near.what == "transfer" and near.pair[1] == "obstacle 'crate'"
+    assert 0.0 < near.distance <= 0.04 + 1e-6
+
+    scene = _FakeScene()
+    view = CollisionView(scene, cm)
+    moving = {n: v for n, v in scene.nodes.items() if n.startswith("/collision/moving/")}
+    assert len(moving) == len(cm.capsules) == 7
+    box = scene.nodes["/collision/fixed/obstacle_crate"]
+    assert np.allclose(box["position"], centre) and np.allclose(box["dimensions"], 0.1)
+    assert np.allclose(scene.nodes["/collision/fixed/table"]["dimensions"], 2 * cm.boxes[0].h)
+    assert scene.nodes["/collision"]["visible"] is False  # off by default
+    view.update(tl.q[k_mid])  # hidden: not posed
+    assert "wxyz" not in vars(view.moving[h]) or view.moving[h].wxyz == (1.0, 0.0, 0.0, 0.0)
+    view.set_visible(True)
+    for k in (k_mid, near.tick, 0):
+        view.update(tl.q[k])
+        T = fk(cell.robot_model(), tl.q[k])  # tool0, the planner's FK
+        hd = view.moving[h]
+        from scipy.spatial.transform import Rotation
+
+        w, x, y, z = hd.wxyz
+        axis = Rotation.from_quat([x, y, z, w]).as_matrix()[:, 2]
+        cap = cm.capsules[h]
+        half = 0.5 * float(np.linalg.norm(cap.p1 - cap.p0))
+        start = np.asarray(hd.position) - half * axis
+        assert np.allclose(start, T[:3, :3] @ [0.0, 0.0, cell.collision.head_start] + T[:3, 3], atol=1e-9)
+        assert np.allclose(axis, T[:3, 2], atol=1e-9)  # along tool0's z
+    view.show_closest(near)
+    seg = view.segment.points[0]
+    assert np.linalg.norm(seg[1] - seg[0]) == pytest.approx(near.distance, abs=1e-6)
+    assert view.label.text == near.text and "crate" in near.text and view.closest_root.visible
+    view.show_closest(None)
+    assert view.closest_root.visible is False
+
+
+def test_playback_shows_the_collision_bodies_and_the_closest_pair_when_asked():
+    """In the viewer (a real viser server): the Collision folder's boxes are off by default;
+    ticked, the capsules follow the shown tick and the closest pair of the course or transfer
+    there is drawn and named; "go to closest approach" jumps to its tick."""
+    from layla_planner.collision import capsule_segments
+    from layla_tools.viewer_scene import capsule_pose
+
+    cell = load_cell(None)
+    sc = build_planned(cell, DEMO, 1)
+    app = ViewerApp(cell, port=0)
+    try:
+        pb = Playback(app, sc, playing=False)
+        g = pb.collision_gui
+        assert g["bodies"].value is False and g["closest"].value is False
+        assert app.has_node("/collision/moving/head") and app.has_node("/collision/fixed/mold")
+        course = next(c for c in sc.closest if c.what != "transfer")
+        k = (course.start + course.end) // 2
+        pb.show(k)
+        assert not app.collision.root.visible and not app.collision.closest_root.visible
+        g["bodies"].value = True
+        g["closest"].value = True
+        app.collision.set_visible(True)  # what the checkbox's callback does in a browser
+        pb.show(k + 1)
+        P0, P1 = capsule_segments(sc.collision, sc.timeline.q[k + 1])
+        for hd, p0, p1 in zip(app.collision.moving, P0, P1):
+            w, p = capsule_pose(p0, p1)
+            assert np.allclose(hd.position, p) and np.allclose(hd.wxyz, w)
+        assert app.collision.closest is course and app.collision.closest_root.visible
+        assert g["md"].content.startswith(f"closest {course.what}: ")
+        pb.go_to_closest()
+        assert pb._seek == pytest.approx(course.tick * sc.timeline.dt)
+    finally:
+        app.stop()
