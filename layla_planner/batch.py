@@ -103,14 +103,14 @@ class CoursePlanner:
         """Plan ``entry`` (and write its CSV); never raises for a course that cannot be planned.
 
         Returns a plain dict (one ``courses`` item of summary.json): ``layer``, ``course``,
-        ``status`` (``ok``/``failed``), ``waypoints``, ``wall_time`` and, if failed, ``failure``
-        (short) and ``reason`` (full message), else ``ticks``, ``dt``, every
+        ``status`` (``ok``/``failed``), ``waypoints``, ``wall_time`` and, if failed, ``kind`` (the
+        :class:`~layla_planner.pathsearch.Failure`), ``failure`` (the headline) and ``reason`` (full message), else ``ticks``, ``dt``, every
         :class:`~layla_planner.trajectory.TrajectoryInfo` field, ``stage_times`` and ``file``.
         """
         import numpy as np
 
         from layla_planner.laminate import LaminateError
-        from layla_planner.pathsearch import PlanningError
+        from layla_planner.pathsearch import Failure, PlanningError
         from layla_planner.planner import plan_course
 
         t0 = time.perf_counter()
@@ -135,12 +135,13 @@ class CoursePlanner:
                 )
             result = plan_course(course, self.cell, self.robot, self.options, mold=self.mold)
         except PlanningError as e:
-            out.update(status="failed", failure=e.reason, reason=e.what)
+            out.update(status="failed", kind=e.kind, failure=e.reason, reason=e.what)
         except LaminateError as e:  # the file changed after it was checked
-            out.update(status="failed", failure="bad laminate file", reason=str(e))
+            out.update(status="failed", kind=Failure.BAD_FILE, failure="bad laminate file", reason=str(e))
         except Exception as e:  # a planner bug: report the course, keep planning the others
             out.update(
                 status="failed",
+                kind=Failure.INTERNAL,
                 failure="internal error",
                 reason=f"internal error in the planner: {type(e).__name__}: {e}",
                 traceback=traceback.format_exc(),
@@ -155,6 +156,7 @@ class CoursePlanner:
             except Exception as e:
                 out.update(
                     status="failed",
+                    kind=Failure.INTERNAL,
                     failure="internal error",
                     reason=f"internal error in the planner's result: {type(e).__name__}: {e}",
                     traceback=traceback.format_exc(),

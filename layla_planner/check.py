@@ -131,8 +131,7 @@ def _reach(course: Course, fit: CourseFit, cell: CellConfig, robot, collision=No
             robot, flange_poses(path, s, cell.laminate_matrix(), inverse(cell.tcp_matrix())), s, cell.home(), name
         )
     except PlanningError as e:
-        text = str(_with_waypoint(e, fit, course, False))
-        return text.split(": ", 1)[-1], None
+        return _with_waypoint(e, fit, course, False).what, None
     if collision is None:
         return "ok", None
     from .collision import check_samples, contact_mask

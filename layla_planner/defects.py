@@ -52,7 +52,7 @@ import msgspec
 import numpy as np
 
 from .laminate import Course
-from .pathsearch import PlanningError
+from .pathsearch import Failure, PlanningError
 
 __all__ = [
     "DefectKind",
@@ -590,7 +590,10 @@ def screen_course(
             if d.kind is not DefectKind.SHORT_COURSE:
                 hint = ("; " + REPAIR_HINT) if fixable else "; no certain repair: correct the export"
             others = "".join(f"; also {o.kind.value} (line {o.line})" for o in blocking[1:])
-            raise PlanningError(name, reason, detail=f"{d.message} (line {d.line} of {d.source}){others}{hint}")
+            kind = Failure.SHORT_COURSE if d.kind is DefectKind.SHORT_COURSE else Failure.EXPORT_DEFECT
+            raise PlanningError(
+                name, reason, detail=f"{d.message} (line {d.line} of {d.source}){others}{hint}", kind=kind
+            )
     if not repair:
         return course, []
     return repair_course(course, defects, min_length)

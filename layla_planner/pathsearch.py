@@ -11,6 +11,7 @@ path; the chosen branch and 2π variants then give q(s) on any finer grid by exa
 
 from __future__ import annotations
 
+import enum
 from dataclasses import dataclass
 
 import numpy as np
@@ -26,27 +27,68 @@ MAX_SEARCH_STEP = 1.2
 MAX_FINE_STEP = 0.1
 
 
+class Failure(enum.StrEnum):
+    """The kind of a :class:`PlanningError`: what a report groups and a program branches on (its
+    ``reason`` is the headline for people, with the figures of this course)."""
+
+    UNREACHABLE = "unreachable"  # a pose has no IK solution
+    JOINT_LIMIT = "joint limit"  # the path leaves an axis range
+    NO_JOINT_PATH = "no joint path"  # solutions exist, but no continuous path through them
+    SPEED = "laydown speed"  # the requested speed is out of range
+    EXPORT_DEFECT = "export defect"  # the design export is flawed (columns sorted, mirrored, …)
+    SHORT_COURSE = "short course"  # shorter than process.min_course_length
+    OFF_MOLD = "off the mold"  # the waypoints lie too far from the mold surface
+    FIT = "fit"  # the centerline cannot be fitted
+    SHAPE = "course shape"  # too jagged, turns or bends too tightly
+    MOLD = "mold"  # concave under the roller, or the lifts do not clear it
+    TIME_LAW = "time law"  # no speed ramp or time law within the joint limits
+    COLLISION = "collision"  # a robot or tool body hits the cell
+    BAD_FILE = "bad laminate file"  # the file changed after it was checked
+    INTERNAL = "internal error"  # a planner bug
+
+
+#: Failures that mean the placement is out of the robot's reach or joint limits (not the course's shape).
+REACH_FAILURES = frozenset({Failure.UNREACHABLE, Failure.JOINT_LIMIT, Failure.NO_JOINT_PATH})
+
+
 class PlanningError(ValueError):
-    """A course that cannot be planned; the message names the course, the sample and why."""
+    """A course that cannot be planned; the message names the course, the sample and why.
+
+    ``kind`` is the :class:`Failure`; ``reason`` the headline; ``index`` and ``s`` the sample and
+    its arc length (m) where known; ``detail`` the figures and the advice."""
 
     def __init__(
-        self, course: str, reason: str, index: int | None = None, s: float | None = None, detail: str = ""
+        self,
+        course: str,
+        reason: str,
+        index: int | None = None,
+        s: float | None = None,
+        detail: str = "",
+        *,
+        kind: Failure,
     ) -> None:
         self.course, self.reason, self.index, self.s, self.detail = course, reason, index, s, detail
+        self.kind = Failure(kind)
         super().__init__(f"{course}: {self.what}")
 
     @property
     def what(self) -> str:
         """The message without the course's name: the reason, where and the detail."""
-        where = ""
-        if self.index is not None:
-            where = f" at sample {self.index}"
-            if self.s is not None:
-                where += f" (arc length {self.s * 1e3:.1f} mm)"
-        return f"{self.reason}{where}{': ' + self.detail if self.detail else ''}"
+        return f"{self.reason}{self.where}{': ' + self.detail if self.detail else ''}"
+
+    @property
+    def where(self) -> str:
+        """`` at sample K (arc length S mm)`` where the sample is known, else empty."""
+        if self.index is None:
+            return ""
+        return f" at sample {self.index}" + (f" (arc length {self.s * 1e3:.1f} mm)" if self.s is not None else "")
 
     def __reduce__(self):  # picklable across process pools
-        return (PlanningError, (self.course, self.reason, self.index, self.s, self.detail))
+        return (_planning_error, (self.course, self.reason, self.index, self.s, self.detail, self.kind.value))
+
+
+def _planning_error(course, reason, index, s, detail, kind) -> PlanningError:
+    return PlanningError(course, reason, index, s, detail, kind=Failure(kind))
 
 
 @dataclass(frozen=True)
@@ -124,7 +166,9 @@ def search(
     dead = ~valid.any(axis=1)
     if dead.any():
         k = int(np.argmax(dead))
-        raise PlanningError(course, "unreachable", k, float(s[k]), _describe_unreachable(robot, poses[k]))
+        raise PlanningError(
+            course, "unreachable", k, float(s[k]), _describe_unreachable(robot, poses[k]), kind=Failure.UNREACHABLE
+        )
     # only slots that are valid somewhere take part: keeps the graph small
     cols = np.flatnonzero(valid.any(axis=0))
     q = q[:, cols]
@@ -149,6 +193,7 @@ def search(
                 k,
                 float(s[k]),
                 "every solution would need a jump of a joint (branch change through a singularity)",
+                kind=Failure.NO_JOINT_PATH,
             )
     idx = np.empty(K, dtype=np.int64)
     idx[-1] = int(np.argmin(cost))
@@ -159,7 +204,9 @@ def search(
     branches = slots // per_branch
     if np.any(branches != branches[0]):
         k = int(np.argmax(branches != branches[0]))
-        raise PlanningError(course, "no continuous joint path", k, float(s[k]), "the path changes IK branch")
+        raise PlanningError(
+            course, "no continuous joint path", k, float(s[k]), "the path changes IK branch", kind=Failure.NO_JOINT_PATH
+        )
     qpath = q[np.arange(K), idx]
     shifts = np.round((qpath[0] - _wrap(qpath[0])) / (2 * np.pi)).astype(int)
     return JointPath(s=np.asarray(s, float), q=qpath, branch=int(branches[0]), shifts=shifts)
@@ -191,7 +238,9 @@ def follow(
     q, ok = ik_branch(robot, poses, guide.branch)
     if not ok.all():
         k = int(np.argmin(ok))
-        raise PlanningError(course, "unreachable", k, float(s[k]), _describe_unreachable(robot, poses[k]))
+        raise PlanningError(
+            course, "unreachable", k, float(s[k]), _describe_unreachable(robot, poses[k]), kind=Failure.UNREACHABLE
+        )
     ref = np.stack([np.interp(s, guide.s, guide.q[:, j]) for j in range(6)], axis=1)
     q = q + 2 * np.pi * np.round((ref - q) / (2 * np.pi))
     bad = ~robot.within_limits(q, 1e-9)
@@ -205,6 +254,7 @@ def follow(
             float(s[k]),
             f"A{j + 1} would be {np.degrees(q[k, j]):.1f}° "
             f"(limits {np.degrees(robot.lower[j]):.0f}° … {np.degrees(robot.upper[j]):.0f}°)",
+            kind=Failure.JOINT_LIMIT,
         )
     if len(q) > 1:
         step = np.abs(np.diff(q, axis=0)).max(axis=1)
@@ -218,5 +268,6 @@ def follow(
                 f"A{int(np.argmax(np.abs(np.diff(q, axis=0))[k - 1])) + 1} moves {np.degrees(step.max()):.1f}° between "
                 f"samples {1e3 * (s[k] - s[k - 1]):.1f} mm apart (an abrupt change of tool "
                 f"orientation, or a singularity)",
+                kind=Failure.NO_JOINT_PATH,
             )
     return q

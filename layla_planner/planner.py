@@ -21,7 +21,7 @@ from .defects import screen_course
 from .fitting import CourseFit, fit_centerline
 from .geometry import ToolPath, build_tool_path, curvature, tcp_frames
 from .laminate import Course
-from .pathsearch import JointPath, PlanningError, follow, search
+from .pathsearch import Failure, JointPath, PlanningError, follow, search
 from .robot import AXES, RobotModel
 from .surface import Mold
 from .trajectory import APPROACH, DEPOSIT, RETRACT, Trajectory, TrajectoryInfo
@@ -122,7 +122,7 @@ def plan_course(
     name = f"layer {course.layer} course {course.course}"
     v_req = float(options.speed if options.speed is not None else proc.laydown_speed)
     if not (0.0 < v_req < 2.0):
-        raise PlanningError(name, f"laydown speed {v_req} m/s is not in (0, 2)")
+        raise PlanningError(name, f"laydown speed {v_req} m/s is not in (0, 2)", kind=Failure.SPEED)
     # export defects (columns sorted on their own, …): refused, or repaired with options.repair
     course, repaired = screen_course(course, proc.min_course_length, options.repair)
     points, normals = course.points, course.normals
@@ -154,6 +154,7 @@ def plan_course(
                     f"than the {proc.max_height_correction * 1e3:.0f} mm of a height terrace "
                     f"(process.max_height_correction): give the mold as a mesh (--mold)"
                 ),
+                kind=Failure.OFF_MOLD,
             )
         points = foot
     t0 = time.perf_counter()
@@ -165,7 +166,7 @@ def plan_course(
                 points, tolerance, exact=options.exact, min_radius=proc.min_steering_radius, normals=fit_normals
             )
         except ValueError as e:
-            raise PlanningError(name, f"cannot fit the course: {e}") from None
+            raise PlanningError(name, f"cannot fit the course: {e}", kind=Failure.FIT) from None
 
     fit = fit_with(proc.fit_tolerance)
     _check_fit(fit, course, options, proc, max_dev, name)
@@ -214,7 +215,7 @@ def plan_course(
             law = timing.plan_time_law(path.s_start, s_c0, s_c1, path.s_end, v, bounds_up, bounds_down)
         except timing.TimingError as e:
             if attempt == MAX_ATTEMPTS - 1:
-                raise PlanningError(name, f"no feasible speed ramp: {e}") from None
+                raise PlanningError(name, f"no feasible speed ramp: {e}", kind=Failure.TIME_LAW) from None
             v *= 0.8
             limited_by = limited_by or "speed ramp in the approach/retract"
             continue
@@ -241,7 +242,11 @@ def plan_course(
             f"{'ramps made gentler' if in_ramp else f'speed reduced to {v:.4f} m/s'}"
         )
     else:
-        raise PlanningError(name, f"the time law exceeds a joint limit at the 4 ms ticks after {MAX_ATTEMPTS} attempts")
+        raise PlanningError(
+            name,
+            f"the time law exceeds a joint limit at the 4 ms ticks after {MAX_ATTEMPTS} attempts",
+            kind=Failure.TIME_LAW,
+        )
 
     phase = np.full(len(s_tick), DEPOSIT, dtype=np.uint8)
     phase[s_tick < 0.0] = APPROACH
@@ -312,7 +317,12 @@ def _check_collision(
     rep = check_samples(collision, q, contact, stride=COLLISION_STRIDE)
     if not rep.ok:
         raise PlanningError(
-            name, f"collision: {rep.pair[0]} with {rep.pair[1]}", rep.index, float(s[rep.index]), rep.describe(t, s)
+            name,
+            f"collision: {rep.pair[0]} with {rep.pair[1]}",
+            rep.index,
+            float(s[rep.index]),
+            rep.describe(t, s),
+            kind=Failure.COLLISION,
         )
     d, j = sample_distances(collision, q, contact, cutoff=collision.margin + REPORT_RANGE)
     k = int(np.argmin(d))
@@ -363,6 +373,7 @@ def _check_fit(fit: CourseFit, course: Course, options: PlanOptions, proc, max_d
                 f"{course.source}), more than the {max_dev * 1e3:.2f} mm allowed; waypoint noise "
                 f"≈ {fit.noise * 1e3:.2f} mm. {_jagged_advice(fit.max_dev)}"
             ),
+            kind=Failure.SHAPE,
         )
     if fit.max_curvature * proc.min_steering_radius > 1.05:
         raise PlanningError(
@@ -374,6 +385,7 @@ def _check_fit(fit: CourseFit, course: Course, options: PlanOptions, proc, max_d
                 f"a tow can be steered (process.min_steering_radius); the course is "
                 f"{fit.u[-1] * 1e3:.0f} mm long with {len(course.points)} waypoints"
             ),
+            kind=Failure.SHAPE,
         )
     if fit.max_bend * proc.min_bend_radius > 1.0:
         i = int(fit.kept[int(np.argmin(np.abs(fit.u - fit.u_bend)))])
@@ -386,6 +398,7 @@ def _check_fit(fit: CourseFit, course: Course, options: PlanOptions, proc, max_d
                 f"bends at a radius of {1e3 / fit.max_bend:.1f} mm, below the {proc.min_bend_radius * 1e3:.0f} mm "
                 f"the tool can follow (process.min_bend_radius)"
             ),
+            kind=Failure.SHAPE,
         )
 
 
@@ -463,6 +476,7 @@ def _check_mold(
                 float(s[i]),
                 f"the mold is concave along the course at a radius of {1e3 / kn[i]:.1f} mm, tighter than the "
                 f"{proc.roller_radius * 1e3:.0f} mm roller (process.roller_radius)",
+                kind=Failure.MOLD,
             ),
             fit,
             course,
@@ -485,6 +499,7 @@ def _check_mold(
                     f"(closest {d.min() * 1e3:.1f} mm), less than the {proc.lift_height * 1e3:.0f} mm "
                     f"required (process.lift_height): a mold that rises beyond the course end?"
                 ),
+                kind=Failure.MOLD,
             )
     return float(min(d_both[0], d_both[-1]))
 
@@ -504,4 +519,4 @@ def _with_waypoint(e: PlanningError, fit: CourseFit, course: Course, reverse: bo
             idx = len(course.points) - 1 - idx
         line = int(course.lines[idx]) if course.lines is not None and len(course.lines) > idx else None
         where = f"near waypoint {idx}" + (f" (line {line} of {course.source})" if line else "")
-    return PlanningError(e.course, e.reason, e.index, e.s, f"{where}; {str(e).split(': ', 2)[-1]}")
+    return PlanningError(e.course, e.reason, e.index, e.s, f"{where}; {e.detail}" if e.detail else where, kind=e.kind)

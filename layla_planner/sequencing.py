@@ -31,7 +31,7 @@ import numpy as np
 from .cell import CellConfig
 from .defects import screen_course
 from .laminate import LaminateError, LaminateIndex
-from .pathsearch import PlanningError
+from .pathsearch import REACH_FAILURES, Failure, PlanningError
 from .placement import Clearance, MoldBox, Placement, StackingDecision, prepare_course, resolve_stacking
 from .planner import PlanOptions, plan_course
 from .trajectory import DEPOSIT, Trajectory
@@ -49,11 +49,8 @@ __all__ = [
     "LaminatePlan",
     "FailedTransfer",
     "plan_laminate",
-    "REACH_REASONS",
 ]
 
-#: PlanningError reasons that mean the placement is out of the robot's reach or joint limits.
-REACH_REASONS = frozenset({"unreachable", "joint limit", "no continuous joint path"})
 #: Interior points of a joint-space line checked against the mold box in the cost estimate, and
 #: the extra clearance (m) they must keep (a dip between them is then unlikely; the chosen
 #: transfers are planned exactly and the order re-solved with any estimate that was short).
@@ -303,15 +300,17 @@ class Problem:
     layer: int
     course: int
     reversed: bool
+    kind: Failure
+    """What kind of failure (:class:`~layla_planner.pathsearch.Failure`)."""
     reason: str
-    """The planner's short reason (``unreachable``, ``joint limit``, ``waypoints too jagged…``)."""
+    """The planner's headline (``unreachable``, ``joint limit``, ``waypoints too jagged…``)."""
     message: str
     """The whole message: where (sample, arc length, waypoint and file line) and why."""
 
     @property
     def reach(self) -> bool:
         """True for reach/joint-limit problems (the placement), False for the course's shape."""
-        return self.reason in REACH_REASONS
+        return self.kind in REACH_FAILURES
 
 
 @dataclass(frozen=True)
@@ -536,6 +535,7 @@ class LaminatePlan:
                     "course": p.course,
                     "reversed": p.reversed,
                     "reach_problem": p.reach,
+                    "kind": p.kind,
                     "reason": p.reason,
                     "message": p.message,
                 }
@@ -746,9 +746,7 @@ def plan_laminate(
             try:
                 course, _ = screen_course(course, cell.process.min_course_length, options.repair)
             except PlanningError as err:
-                problems.extend(
-                    Problem(e.layer, e.course, rev, err.reason, str(err).split(": ", 1)[-1]) for rev in dirs
-                )
+                problems.extend(Problem(e.layer, e.course, rev, err.kind, err.reason, err.what) for rev in dirs)
                 course = None
         if course is not None:
             course = prepare_course(course, ranks[e.layer], cell, stacking.mode, placement.offset, placement.yaw_deg)
@@ -770,7 +768,7 @@ def plan_laminate(
                     collision=collision,
                 )
             except PlanningError as err:
-                problems.append(Problem(e.layer, e.course, rev, err.reason, err.what))
+                problems.append(Problem(e.layer, e.course, rev, err.kind, err.reason, err.what))
                 continue
             got.append(CoursePlan(e.layer, e.course, rev, res.trajectory))
         if got:

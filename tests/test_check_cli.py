@@ -20,6 +20,7 @@ def test_plan_andre_flat_with_and_without_repair(tmp_path, capsys):
     assert code == 1
     assert {(r["layer"]) for r in failed} == {2, 4} and len(failed) == 63
     assert all(r["failure"] == "export defect: columns sorted independently" for r in failed)
+    assert all(r["kind"] == "export defect" for r in failed)
     assert all("--repair would fix it" in r["reason"] and "max-deviation" not in r["reason"] for r in failed)
     assert "Planned 63 of 126" in text
 

@@ -10,6 +10,8 @@ from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 
+import pickle
+
 import msgspec
 import numpy as np
 import pytest
@@ -21,7 +23,7 @@ from layla_planner.geometry import build_tool_path, tcp_frames
 from layla_planner.fitting import fit_centerline
 from layla_planner.kinematics import fk
 from layla_planner.laminate import index_laminate, read_course
-from layla_planner.pathsearch import PlanningError
+from layla_planner.pathsearch import REACH_FAILURES, Failure, PlanningError
 from layla_planner.planner import PlanOptions, plan_course
 from layla_planner.trajectory import DEPOSIT, decode, encode, read_csv, write_csv
 from layla_planner.verify import Verification, verify
@@ -271,6 +273,7 @@ def test_jagged_course_is_rejected_with_the_waypoint_and_line():
         plan_course(course, CELL, ROBOT)
     msg = str(ei.value)
     assert "too jagged" in msg and "waypoint" in msg and "jagged.txt" in msg and "line" in msg
+    assert ei.value.kind is Failure.SHAPE
     # far beyond a millimetre: no advice to accept it, but to check the export
     assert "--max-deviation" not in msg and "layla check" in msg
     # … and it plans, smoothed, when the user accepts the deviation anyway
@@ -324,6 +327,19 @@ def test_unreachable_course_names_course_sample_and_why():
     msg = str(ei.value)
     assert msg.startswith("layer 2 course 7: unreachable at sample")
     assert "arc length" in msg and ("out of reach" in msg or "joint limit" in msg)
+    assert ei.value.kind is Failure.UNREACHABLE and ei.value.kind in REACH_FAILURES
+    # the worker pool sends it back pickled: every field survives, the message is the same
+    back = pickle.loads(pickle.dumps(ei.value))
+    assert (back.kind, back.course, back.index, back.s, back.detail, str(back)) == (
+        ei.value.kind,
+        ei.value.course,
+        ei.value.index,
+        ei.value.s,
+        ei.value.detail,
+        msg,
+    )
+    # the message without the course's name is built from the fields, not cut from the text
+    assert msg == f"{ei.value.course}: {ei.value.what}" and ei.value.what.startswith("unreachable" + ei.value.where)
 
 
 def test_exact_mode_interpolates_the_waypoints():

@@ -14,6 +14,7 @@ from cli.client_cmd import expand
 from cli.common import resolve_laminate
 from cli.main import main
 from layla_planner.transfer import _line_duration, plan_clear_transfer, plan_transfer, transfer_limits
+from layla_planner.pathsearch import Failure
 from layla_planner import timing
 from layla_planner.cell import default_cell
 from layla_planner.kinematics import fk, ik_all
@@ -289,7 +290,7 @@ def test_unreachable_placement_is_reported_by_course(robot, capsys):
     bad = {(p.layer, p.course) for p in lp.problems}
     assert bad == {(1, 6), (1, 7), (1, 8), (3, 5)} and set(lp.unplanned) == bad
     for p in lp.problems:
-        assert p.reach and p.reason == "unreachable"
+        assert p.reach and p.reason == "unreachable" and p.kind is Failure.UNREACHABLE
         assert "arc length" in p.message and "out of reach" in p.message
     assert {(s.course.layer, s.course.course) for s in lp.sequence.steps} == {(3, 6), (3, 7)}
     assert lp.laying_order()[-1][:2] == (3, 5)  # unplannable courses follow the others of their layer
