@@ -13,7 +13,10 @@ import os
 import sys
 import time
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Literal
+
+if TYPE_CHECKING:
+    from layla_planner.batch import CourseOutcome
 
 from .common import (
     add_cell_option,
@@ -265,16 +268,16 @@ class _Progress:
         else:
             self.plain = True
 
-    def advance(self, o: dict[str, Any]) -> None:
+    def advance(self, o: CourseOutcome) -> None:
         self.done += 1
-        what = "ok" if o["status"] == "ok" else f"failed ({o['failure']})"
-        label = f"L{o['layer']} C{o['course']} {what}"
+        what = "ok" if o.ok else f"failed ({o.failure})"
+        label = f"L{o.layer} C{o.course} {what}"
         if self.bar is not None:
             self.bar.update(self.task, advance=1, last=label)
         elif self.plain:
             width = len(str(self.total))
             print(
-                f"[{self.done:{width}d}/{self.total}] {label} ({o['wall_time'] * 1e3:.0f} ms)",
+                f"[{self.done:{width}d}/{self.total}] {label} ({o.wall_time * 1e3:.0f} ms)",
                 file=sys.stderr,
                 flush=True,
             )
@@ -293,20 +296,20 @@ def _peak(pcts: list[float]) -> tuple[float, str]:
     return pcts[j], f"A{j + 1}"
 
 
-def _reduced(o: dict) -> bool:
-    return o["laydown_speed"] < o["requested_speed"] * (1 - 1e-9)
+def _reduced(o: CourseOutcome) -> bool:
+    return o.info.laydown_speed < o.info.requested_speed * (1 - 1e-9)
 
 
-def _status_text(o: dict, with_reduction: bool):
+def _status_text(o: CourseOutcome, with_reduction: bool):
     """Status cell: 'ok' (+ why the speed was reduced, + warnings) or 'FAILED: reason'."""
     from rich.text import Text
 
-    if o["status"] != "ok":
-        return Text(f"FAILED: {o['failure']}", style="bold red")
+    if not o.ok:
+        return Text(f"FAILED: {o.failure}", style="bold red")
     t = Text("ok", style="green")
     if with_reduction and _reduced(o):
-        t.append(f", speed ↓ {o['speed_limited_by'] or 'reduced'}", style="yellow")
-    n_warn = len(o.get("warnings", []))
+        t.append(f", speed ↓ {o.info.speed_limited_by or 'reduced'}", style="yellow")
+    n_warn = len(o.info.warnings)
     if n_warn:
         t.append(f", {n_warn} warning{'s' if n_warn != 1 else ''}", style="yellow")
     return t
@@ -321,7 +324,7 @@ def _plain_row(table, *cells) -> None:
     table.add_row(*(Text(c) if isinstance(c, str) else c for c in cells))
 
 
-def _wide_table(outcomes: list[dict], flex_max: int | None = None):
+def _wide_table(outcomes: list[CourseOutcome], flex_max: int | None = None):
     """One column per figure (needs ≈ 130 columns); ``flex_max`` caps the wrapping columns."""
     from rich import box
     from rich.table import Table
@@ -341,30 +344,32 @@ def _wide_table(outcomes: list[dict], flex_max: int | None = None):
     table.add_column("Plan\nms", justify="right", no_wrap=True)
     table.add_column("Status", min_width=12, max_width=flex_max)
     for o in outcomes:
-        name = f"L{o['layer']} C{o['course']}"
-        if o["status"] != "ok":
-            _plain_row(table, name, *[""] * 9, f"{o['wall_time'] * 1e3:.0f}", _status_text(o, False))
+        name = f"L{o.layer} C{o.course}"
+        if not o.ok:
+            _plain_row(table, name, *[""] * 9, f"{o.wall_time * 1e3:.0f}", _status_text(o, False))
             continue
-        (pv, jv), (pa, ja), (pj, jj) = (_peak(o[k]) for k in ("peak_vel_pct", "peak_acc_pct", "peak_jerk_pct"))
+        (pv, jv), (pa, ja), (pj, jj) = (
+            _peak(getattr(o.info, k)) for k in ("peak_vel_pct", "peak_acc_pct", "peak_jerk_pct")
+        )
         _plain_row(
             table,
             name,
-            f"{o['length'] * 1e3:.1f}",
-            f"{o['duration']:.2f}",
-            Text(f"{o['laydown_speed']:.4f}/{o['requested_speed']:.3f}", style="yellow" if _reduced(o) else ""),
-            (o["speed_limited_by"] or "reduced") if _reduced(o) else "—",
-            f"{o['fit_max_dev'] * 1e3:.3f}/{o['fit_mean_dev'] * 1e3:.3f}",
+            f"{o.info.length * 1e3:.1f}",
+            f"{o.info.duration:.2f}",
+            Text(f"{o.info.laydown_speed:.4f}/{o.info.requested_speed:.3f}", style="yellow" if _reduced(o) else ""),
+            (o.info.speed_limited_by or "reduced") if _reduced(o) else "—",
+            f"{o.info.fit_max_dev * 1e3:.3f}/{o.info.fit_mean_dev * 1e3:.3f}",
             f"{pv:.1f} {jv}",
             f"{pa:.1f} {ja}",
             f"{pj:.1f} {jj}",
-            o["limiting_joint"],
-            f"{o['planning_time'] * 1e3:.0f}",
+            o.info.limiting_joint,
+            f"{o.info.planning_time * 1e3:.0f}",
             _status_text(o, False),
         )
     return table
 
 
-def _compact_table(outcomes: list[dict], flex_max: int | None = None):
+def _compact_table(outcomes: list[CourseOutcome], flex_max: int | None = None):
     """The same figures in fewer, narrower columns (fits ≈ 80 columns)."""
     from rich import box
     from rich.table import Table
@@ -381,21 +386,21 @@ def _compact_table(outcomes: list[dict], flex_max: int | None = None):
     table.add_column("ms", justify="right", no_wrap=True)
     table.add_column("status", min_width=10, max_width=flex_max)
     for o in outcomes:
-        name = f"L{o['layer']}C{o['course']}"
-        if o["status"] != "ok":
-            _plain_row(table, name, *[""] * 6, f"{o['wall_time'] * 1e3:.0f}", _status_text(o, False))
+        name = f"L{o.layer}C{o.course}"
+        if not o.ok:
+            _plain_row(table, name, *[""] * 6, f"{o.wall_time * 1e3:.0f}", _status_text(o, False))
             continue
-        peaks = "/".join(f"{max(o[k]):.0f}" for k in ("peak_vel_pct", "peak_acc_pct", "peak_jerk_pct"))
+        peaks = "/".join(f"{max(getattr(o.info, k)):.0f}" for k in ("peak_vel_pct", "peak_acc_pct", "peak_jerk_pct"))
         _plain_row(
             table,
             name,
-            f"{o['length'] * 1e3:.0f}",
-            f"{o['duration']:.1f}",
-            Text(f"{o['laydown_speed']:.3f}", style="yellow" if _reduced(o) else ""),
-            f"{o['fit_max_dev'] * 1e3:.2f}/{o['fit_mean_dev'] * 1e3:.2f}",
+            f"{o.info.length * 1e3:.0f}",
+            f"{o.info.duration:.1f}",
+            Text(f"{o.info.laydown_speed:.3f}", style="yellow" if _reduced(o) else ""),
+            f"{o.info.fit_max_dev * 1e3:.2f}/{o.info.fit_mean_dev * 1e3:.2f}",
             peaks,
-            o["limiting_joint"],
-            f"{o['planning_time'] * 1e3:.0f}",
+            o.info.limiting_joint,
+            f"{o.info.planning_time * 1e3:.0f}",
             _status_text(o, True),
         )
     return table
@@ -426,7 +431,7 @@ def _widest_rows(table) -> list[int]:
     return sorted(keep)
 
 
-def _print_table(console, make, outcomes: list[dict]) -> None:
+def _print_table(console, make, outcomes: list[CourseOutcome]) -> None:
     """``console.print(make(outcomes))``: the same text in a fraction of the time for a long
     table on a console without styles (a pipe or file). rich measures and lays out each of the
     thousands of cells on its own (~1 ms a row).
@@ -507,7 +512,7 @@ def _print_table(console, make, outcomes: list[dict]) -> None:
     rule = next((i for i, line in enumerate(lines) if "─" in line), -1)
     head, foot = lines[: rule + 1], lines[rule + 1 :]
 
-    def alone(o: dict) -> list[str] | None:
+    def alone(o: CourseOutcome) -> list[str] | None:
         """The lines of one row as rich renders it at the fixed widths."""
         got = render(fixed(make([o]), header=False))
         n = len(got) - len(foot)
@@ -533,26 +538,28 @@ def _print_table(console, make, outcomes: list[dict]) -> None:
     console.out("\n".join(head + body + foot), highlight=False)
 
 
-def _course_line(o: dict):
+def _course_line(o: CourseOutcome):
     from rich.text import Text
 
-    name = f"L{o['layer']} C{o['course']}"
-    if o["status"] != "ok":
-        return Text(f"{name} FAILED: {o['failure']}", style="red")
-    (pv, jv), (pa, ja), (pj, jj) = (_peak(o[k]) for k in ("peak_vel_pct", "peak_acc_pct", "peak_jerk_pct"))
-    speed = f"{o['laydown_speed']:.4f} of {o['requested_speed']:.3f} m/s"
+    name = f"L{o.layer} C{o.course}"
+    if not o.ok:
+        return Text(f"{name} FAILED: {o.failure}", style="red")
+    (pv, jv), (pa, ja), (pj, jj) = (
+        _peak(getattr(o.info, k)) for k in ("peak_vel_pct", "peak_acc_pct", "peak_jerk_pct")
+    )
+    speed = f"{o.info.laydown_speed:.4f} of {o.info.requested_speed:.3f} m/s"
     if _reduced(o):
-        speed += f" (reduced by {o['speed_limited_by'] or '?'})"
+        speed += f" (reduced by {o.info.speed_limited_by or '?'})"
     return Text(
-        f"{name} ok: {o['length'] * 1e3:.1f} mm, {o['duration']:.2f} s, {speed}, fit dev "
-        f"{o['fit_max_dev'] * 1e3:.3f}/{o['fit_mean_dev'] * 1e3:.3f} mm, peak vel {pv:.1f} % "
-        f"{jv}, acc {pa:.1f} % {ja}, jerk {pj:.1f} % {jj}, limiting {o['limiting_joint']}, "
-        f"{o['planning_time'] * 1e3:.0f} ms"
+        f"{name} ok: {o.info.length * 1e3:.1f} mm, {o.info.duration:.2f} s, {speed}, fit dev "
+        f"{o.info.fit_max_dev * 1e3:.3f}/{o.info.fit_mean_dev * 1e3:.3f} mm, peak vel {pv:.1f} % "
+        f"{jv}, acc {pa:.1f} % {ja}, jerk {pj:.1f} % {jj}, limiting {o.info.limiting_joint}, "
+        f"{o.info.planning_time * 1e3:.0f} ms"
     )
 
 
 def print_report(
-    console, outcomes: list[dict], *, source: str, cell_name: str, speed: float, options, wall: float
+    console, outcomes: list[CourseOutcome], *, source: str, cell_name: str, speed: float, options, wall: float
 ) -> None:
     """Table of the planned/failed courses, then failures, warnings and a summary line.
 
@@ -600,25 +607,25 @@ def print_report(
         for o in outcomes:
             console.print(_course_line(o))
 
-    failed = [o for o in outcomes if o["status"] != "ok"]
+    failed = [o for o in outcomes if not o.ok]
     if failed:
         console.print(Text(f"Failed course{'s' if len(failed) != 1 else ''}:", style="bold red"))
         for o in failed:
-            console.print(Text(f"  L{o['layer']} C{o['course']}: {o['reason']}"), soft_wrap=not console.is_terminal)
-    repaired = [o for o in outcomes if o["status"] == "ok" and o.get("repairs")]
+            console.print(Text(f"  L{o.layer} C{o.course}: {o.reason}"), soft_wrap=not console.is_terminal)
+    repaired = [o for o in outcomes if o.ok and o.info.repairs]
     if repaired:
         console.print(
             Text(f"Repaired ({len(repaired)} course{'s' if len(repaired) != 1 else ''}, --repair):", style="bold cyan")
         )
         for o in repaired:
-            for r in o["repairs"]:
-                console.print(Text(f"  L{o['layer']} C{o['course']}: {r}"), soft_wrap=not console.is_terminal)
-    warned = [o for o in outcomes if o["status"] == "ok" and o.get("warnings")]
+            for r in o.info.repairs:
+                console.print(Text(f"  L{o.layer} C{o.course}: {r}"), soft_wrap=not console.is_terminal)
+    warned = [o for o in outcomes if o.ok and o.info.warnings]
     if warned:
         console.print(Text("Warnings:", style="bold yellow"))
         for o in warned:
-            for w in o["warnings"]:
-                console.print(Text(f"  L{o['layer']} C{o['course']}: {w}"), soft_wrap=not console.is_terminal)
+            for w in o.info.warnings:
+                console.print(Text(f"  L{o.layer} C{o.course}: {w}"), soft_wrap=not console.is_terminal)
 
     from layla_planner.batch import totals
 
@@ -754,12 +761,11 @@ def run(args: argparse.Namespace) -> int:
     if not Path(args.file).exists():  # a shipped sample: its install path only makes lines long
         source = f"{path.name} (shipped sample)"
         for o in outcomes:
-            if "reason" in o:
-                o["reason"] = o["reason"].replace(str(path), path.name)
+            o.reason = o.reason.replace(str(path), path.name)
     from .check_cmd import print_gaps
 
     t_report = time.perf_counter()
-    lines = {(o["layer"], o["course"]): o.pop("_centerlines") for o in outcomes if "_centerlines" in o}
+    lines = {(o.layer, o.course): o.centerlines for o in outcomes if o.centerlines is not None}
     try:
         gaps_of = start_gaps(pool, {la: index.courses(la) for la in dict.fromkeys(e.layer for e in entries)}, lines)
         console = make_console(sys.stdout)
@@ -782,16 +788,16 @@ def run(args: argparse.Namespace) -> int:
         plot_gaps(layer_gaps, designs, args.plot, title=f"{path.name}: gap/overlap change of the planned courses")
         console.print(f"Wrote the gap map to {args.plot}", soft_wrap=True)
     console.print(_mold_line(mold, outcomes), soft_wrap=True)
-    near = [o for o in outcomes if o["status"] == "ok" and o.get("min_distance") is not None]
+    near = [o for o in outcomes if o.ok and o.info.min_distance is not None]
     if near:
-        o = min(near, key=lambda o: o["min_distance"])
-        s = o.get("closest_s")
+        o = min(near, key=lambda o: o.info.min_distance)
+        s = o.info.closest_s
         from rich.text import Text
 
         console.print(
             Text(
-                f"Closest approach of the collision bodies: {'–'.join(o.get('closest_pair', []))} "
-                f"{o['min_distance'] * 1e3:.1f} mm (L{o['layer']} C{o['course']}"
+                f"Closest approach of the collision bodies: {'–'.join(o.info.closest_pair)} "
+                f"{o.info.min_distance * 1e3:.1f} mm (L{o.layer} C{o.course}"
                 + (f" at arc length {s * 1e3:.1f} mm" if s is not None else "")
                 + "; every course's in summary.json: min_distance, closest_pair, closest_s)."
             ),
@@ -799,16 +805,16 @@ def run(args: argparse.Namespace) -> int:
         )
 
     for o in outcomes:
-        if o.get("traceback"):
+        if o.traceback:
             print(
-                f"layla: L{o['layer']} C{o['course']}: {o['reason']} — this is a bug in LayLa, "
+                f"layla: L{o.layer} C{o.course}: {o.reason} — this is a bug in LayLa, "
                 "please report it" + ("" if debug_enabled() else " (LAYLA_DEBUG=1 shows the traceback)"),
                 file=sys.stderr,
             )
             if debug_enabled():
-                print(o["traceback"], file=sys.stderr)
+                print(o.traceback, file=sys.stderr)
 
-    n_ok = sum(o["status"] == "ok" for o in outcomes)
+    n_ok = sum(o.ok for o in outcomes)
     phases["report"] = time.perf_counter() - t_report - phases["gaps"]
     if out is not None:
         if out_is_dir:
@@ -846,7 +852,7 @@ def run(args: argparse.Namespace) -> int:
             )
         elif n_ok:
             o = outcomes[0]
-            console.print(f"Wrote {o['ticks']} ticks ({o['duration']:.3f} s) to {out}", soft_wrap=True)
+            console.print(f"Wrote {o.ticks} ticks ({o.info.duration:.3f} s) to {out}", soft_wrap=True)
     return EXIT_OK if n_ok == len(outcomes) else EXIT_FAILED
 
 
@@ -910,13 +916,13 @@ def _closest_line(seq) -> str:
     return "Closest approach of the collision bodies: " + "; ".join(parts) + " (each in the JSON: min_distance)."
 
 
-def _mold_line(mold, outcomes: list[dict]) -> str:
+def _mold_line(mold, outcomes: list[CourseOutcome]) -> str:
     """Where the roller's normals came from, for the report."""
     from collections import Counter
 
-    used = Counter(o.get("normals_source", "") for o in outcomes if o["status"] == "ok")
+    used = Counter(o.info.normals_source for o in outcomes if o.ok)
     per = ", ".join(f"{n} course{'s' if n != 1 else ''} {src}" for src, n in used.items() if src)
-    corr = [o.get("height_correction", 0.0) for o in outcomes if o["status"] == "ok"]
+    corr = [o.info.height_correction for o in outcomes if o.ok]
     text = f"Mold surface: {mold.source} — {mold.detail}"
     if per:
         text += f". Normals: {per}"

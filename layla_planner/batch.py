@@ -2,7 +2,8 @@
 worker processes, and the summary.json document of the result.
 
 Planning a course is :class:`CoursePlanner` called with the course's index entry; it returns one
-``courses`` item of summary.json (a plain dict, SI units) and writes the course's trajectory CSV.
+:class:`CourseOutcome` (its :meth:`~CourseOutcome.summary` is the ``courses`` item of
+summary.json, SI units) and writes the course's trajectory CSV.
 The same object runs in this process or, with ``jobs`` > 1, in worker processes forked from a
 fork server (``forkserver``: a freshly started process that imports the planner once); never
 forked from the calling process, whose live Zenoh session or BLAS threads a child would inherit.
@@ -18,8 +19,13 @@ import threading
 import time
 import traceback
 from collections.abc import Callable
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from layla_planner.pathsearch import Failure
+    from layla_planner.trajectory import TrajectoryInfo
 
 
 class BatchError(Exception):
@@ -53,6 +59,66 @@ def numpy_to_builtin(obj):
     if tolist is not None:
         return tolist()
     raise NotImplementedError(f"cannot encode {type(obj).__name__}")
+
+
+@dataclass
+class CourseOutcome:
+    """What planning one course gave: its trajectory's figures, or why it failed.
+
+    ``info`` is the trajectory's :class:`~layla_planner.trajectory.TrajectoryInfo` (SI units) when
+    planned; ``kind`` (:class:`~layla_planner.pathsearch.Failure`), ``failure`` (the headline),
+    ``reason`` (the whole message) and, for a planner bug, ``traceback`` when not. :meth:`summary`
+    is its item of summary.json."""
+
+    layer: int
+    course: int
+    waypoints: int
+    info: TrajectoryInfo | None = None
+    ticks: int = 0
+    dt: float = 0.0
+    """The trajectory's time step, s."""
+    stage_times: dict[str, float] = field(default_factory=dict)
+    """CPU seconds per planning stage."""
+    file: str | None = None
+    """The trajectory CSV written (its name in an output folder), if any."""
+    kind: Failure | None = None
+    failure: str = ""
+    reason: str = ""
+    traceback: str = ""
+    wall_time: float = 0.0
+    """Time this course took, s."""
+    centerlines: tuple | None = None
+    """(design waypoints, laid centerline samples), laminate frame, m: for the gap report."""
+
+    @property
+    def ok(self) -> bool:
+        return self.kind is None
+
+    @property
+    def status(self) -> str:
+        return "ok" if self.ok else "failed"
+
+    def fail(self, kind: Failure, failure: str, reason: str, tb: str = "") -> None:
+        self.kind, self.failure, self.reason, self.traceback = kind, failure, reason, tb
+
+    def summary(self) -> dict[str, Any]:
+        """The ``courses`` item of summary.json: ``layer``, ``course``, ``status`` (ok/failed),
+        ``waypoints``, then ``kind``, ``failure``, ``reason`` (and ``traceback``) when failed, else
+        ``ticks``, ``dt``, every TrajectoryInfo field, ``stage_times`` and ``file``; ``wall_time``."""
+        import msgspec
+
+        d: dict[str, Any] = {"layer": self.layer, "course": self.course, "status": self.status}
+        d["waypoints"] = self.waypoints
+        if not self.ok:
+            d.update(kind=self.kind, failure=self.failure, reason=self.reason)
+            if self.traceback:
+                d["traceback"] = self.traceback
+        else:
+            d.update(ticks=self.ticks, dt=self.dt, **msgspec.to_builtins(self.info), stage_times=self.stage_times)
+            if self.file is not None:
+                d["file"] = self.file
+        d["wall_time"] = self.wall_time
+        return d
 
 
 class CoursePlanner:
@@ -99,27 +165,18 @@ class CoursePlanner:
             return None
         return self.out / f"L{entry.layer}_C{entry.course}.csv" if self.out_is_dir else self.out
 
-    def __call__(self, entry) -> dict[str, Any]:
-        """Plan ``entry`` (and write its CSV); never raises for a course that cannot be planned.
-
-        Returns a plain dict (one ``courses`` item of summary.json): ``layer``, ``course``,
-        ``status`` (``ok``/``failed``), ``waypoints``, ``wall_time`` and, if failed, ``kind`` (the
-        :class:`~layla_planner.pathsearch.Failure`), ``failure`` (the headline) and ``reason`` (full message), else ``ticks``, ``dt``, every
-        :class:`~layla_planner.trajectory.TrajectoryInfo` field, ``stage_times`` and ``file``.
-        """
+    def __call__(self, entry) -> CourseOutcome:
+        """Plan ``entry`` (and write its CSV); never raises for a course that cannot be planned."""
+        import msgspec
         import numpy as np
 
         from layla_planner.laminate import LaminateError
         from layla_planner.pathsearch import Failure, PlanningError
         from layla_planner.planner import plan_course
+        from layla_planner.trajectory import TrajectoryInfo
 
         t0 = time.perf_counter()
-        out: dict[str, Any] = {
-            "layer": entry.layer,
-            "course": entry.course,
-            "status": "ok",
-            "waypoints": entry.n_points,
-        }
+        out = CourseOutcome(layer=entry.layer, course=entry.course, waypoints=entry.n_points)
         try:
             course = self.index.read(entry)
             pre: list = []
@@ -135,54 +192,48 @@ class CoursePlanner:
                 )
             result = plan_course(course, self.cell, self.robot, self.options, mold=self.mold)
         except PlanningError as e:
-            out.update(status="failed", kind=e.kind, failure=e.reason, reason=e.what)
+            out.fail(e.kind, e.reason, e.what)
         except LaminateError as e:  # the file changed after it was checked
-            out.update(status="failed", kind=Failure.BAD_FILE, failure="bad laminate file", reason=str(e))
+            out.fail(Failure.BAD_FILE, "bad laminate file", str(e))
         except Exception as e:  # a planner bug: report the course, keep planning the others
-            out.update(
-                status="failed",
-                kind=Failure.INTERNAL,
-                failure="internal error",
-                reason=f"internal error in the planner: {type(e).__name__}: {e}",
-                traceback=traceback.format_exc(),
+            out.fail(
+                Failure.INTERNAL,
+                "internal error",
+                f"internal error in the planner: {type(e).__name__}: {e}",
+                traceback.format_exc(),
             )
         else:
-            import msgspec
-
             traj = result.trajectory
             try:
-                # enc_hook: tolerate numpy scalars the planner may leave in TrajectoryInfo
-                info = msgspec.to_builtins(traj.info, enc_hook=numpy_to_builtin)
+                # a copy with plain Python numbers (numpy scalars the planner may leave in it)
+                info = msgspec.convert(msgspec.to_builtins(traj.info, enc_hook=numpy_to_builtin), TrajectoryInfo)
             except Exception as e:
-                out.update(
-                    status="failed",
-                    kind=Failure.INTERNAL,
-                    failure="internal error",
-                    reason=f"internal error in the planner's result: {type(e).__name__}: {e}",
-                    traceback=traceback.format_exc(),
+                out.fail(
+                    Failure.INTERNAL,
+                    "internal error",
+                    f"internal error in the planner's result: {type(e).__name__}: {e}",
+                    traceback.format_exc(),
                 )
             else:
-                out.update(
-                    ticks=traj.n, dt=traj.dt, **info, stage_times={k: float(v) for k, v in result.stage_times.items()}
-                )
-                if pre:
-                    out["repairs"] = [f"{d.kind.value} (line {d.line}): {d.message}" for d in pre] + out["repairs"]
                 from layla_planner.coverage import centerline_samples
 
-                # design and laid centerlines for the gap report (popped before summary.json)
-                out["_centerlines"] = (
+                if pre:
+                    info.repairs = [f"{d.kind.value} (line {d.line}): {d.message}" for d in pre] + info.repairs
+                out.info, out.ticks, out.dt = info, traj.n, traj.dt
+                out.stage_times = {k: float(v) for k, v in result.stage_times.items()}
+                out.centerlines = (
                     np.asarray(result.course.points),
                     centerline_samples(result.fit.spline, float(result.fit.u[-1])),
                 )
                 path = self.csv_path(entry)
                 if path is not None:
                     write_csv_atomic(traj, path)
-                    out["file"] = path.name if self.out_is_dir else str(path)
-        if out["status"] != "ok" and self.out_is_dir:
+                    out.file = path.name if self.out_is_dir else str(path)
+        if not out.ok and self.out_is_dir:
             stale = self.csv_path(entry)
             if stale is not None and stale.is_file():
                 stale.unlink()
-        out["wall_time"] = time.perf_counter() - t0
+        out.wall_time = time.perf_counter() - t0
         return out
 
 
@@ -208,7 +259,7 @@ def _worker_ready() -> int:
     return os.getpid()
 
 
-def _worker_plan(token: int, planner_data: bytes, entries: list) -> list[dict[str, Any]]:
+def _worker_plan(token: int, planner_data: bytes, entries: list) -> list[CourseOutcome]:
     global _WORKER
     if _WORKER is None or _WORKER[0] != token:
         import pickle
@@ -266,9 +317,9 @@ def plan_all(
     planner: CoursePlanner,
     entries: list,
     jobs: int,
-    progress: Callable[[dict[str, Any]], None] | None = None,
+    progress: Callable[[CourseOutcome], None] | None = None,
     pool: WorkerPool | None = None,
-) -> list[dict]:
+) -> list[CourseOutcome]:
     """Plan every entry, in this process or in ``pool`` (made here for ``jobs`` > 1 when not
     given; a given pool is left running for the gap report, the caller shuts it down)."""
     jobs = jobs_for(jobs, len(entries))
@@ -290,7 +341,7 @@ def plan_all(
     # a few courses per task (less traffic), enough tasks to keep every worker busy to the end
     size = max(1, min(4, len(entries) // (8 * pool.jobs)))
     chunks = [list(range(i, min(i + size, len(entries)))) for i in range(0, len(entries), size)]
-    results: list[dict | None] = [None] * len(entries)
+    results: list[CourseOutcome | None] = [None] * len(entries)
     try:
         futures = {pool.executor.submit(_worker_plan, id(data), data, [entries[i] for i in c]): c for c in chunks}
         for f in as_completed(futures):
@@ -328,22 +379,24 @@ def start_gaps(pool: WorkerPool | None, order: dict[int, list[int]], lines: dict
     return lambda: [g for f in futures for g in f.result()]
 
 
-def totals(outcomes: list[dict]) -> dict[str, Any]:
-    ok = [o for o in outcomes if o["status"] == "ok"]
+def totals(outcomes: list[CourseOutcome]) -> dict[str, Any]:
+    """The totals of summary.json: courses requested/planned/failed, deposit length (m), deposit
+    and trajectory time (s), planning CPU (s), courses laid slower than requested."""
+    ok = [o.info for o in outcomes if o.ok]
     return {
         "requested": len(outcomes),
         "planned": len(ok),
         "failed": len(outcomes) - len(ok),
-        "deposit_length": sum(o["length"] for o in ok),
-        "deposit_time": sum(o["length"] / o["laydown_speed"] for o in ok if o["laydown_speed"] > 0),
-        "duration": sum(o["duration"] for o in ok),
-        "planning_time": sum(o["wall_time"] for o in outcomes),
-        "speed_reduced": sum(1 for o in ok if o["laydown_speed"] < o["requested_speed"] * (1 - 1e-9)),
+        "deposit_length": sum(i.length for i in ok),
+        "deposit_time": sum(i.length / i.laydown_speed for i in ok if i.laydown_speed > 0),
+        "duration": sum(i.duration for i in ok),
+        "planning_time": sum(o.wall_time for o in outcomes),
+        "speed_reduced": sum(1 for i in ok if i.laydown_speed < i.requested_speed * (1 - 1e-9)),
     }
 
 
 def summary_json(
-    outcomes: list[dict],
+    outcomes: list[CourseOutcome],
     *,
     source: str,
     cell,
@@ -381,7 +434,7 @@ def summary_json(
         "placement": placement,
         "mold": mold,
         "totals": {**totals(outcomes), "wall_time": wall, "jobs": jobs, "phase_times": phases or {}},
-        "courses": outcomes,
+        "courses": [o.summary() for o in outcomes],
         "gaps": gaps or [],
     }
     return msgspec.json.format(msgspec.json.encode(doc), indent=2) + b"\n"

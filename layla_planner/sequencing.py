@@ -28,6 +28,7 @@ from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 
+from .batch import CourseOutcome
 from .cell import CellConfig
 from .defects import screen_course
 from .laminate import LaminateError, LaminateIndex
@@ -660,7 +661,7 @@ def plan_laminate(
     compare: bool = True,
     box: MoldBox | None = None,
     stacking: StackingDecision | None = None,
-    progress: Callable[[dict], None] | None = None,
+    progress: Callable[[CourseOutcome], None] | None = None,
     mold=None,
 ) -> LaminatePlan:
     """Plan a laminate: every selected course, its reach, the laying order and the transfers.
@@ -686,8 +687,9 @@ def plan_laminate(
             ``placement.stacking``).
         mold: the mold surface (:func:`layla_planner.surface.laminate_mold`; default: reconstructed
             from the file's waypoints, stacked and placed as ``placement`` says).
-        progress: called after each course is planned with a dict: ``layer``, ``course``,
-            ``status`` (``ok``/``failed``), ``failure`` (reason) and ``wall_time`` (s).
+        progress: called after each course is planned with its
+            :class:`~layla_planner.batch.CourseOutcome` (layer, course, wall time and, when it
+            failed in every direction, the last failure; no trajectory figures).
 
     Returns:
         A :class:`LaminatePlan`. Courses that cannot be planned are in ``problems`` and
@@ -776,16 +778,10 @@ def plan_laminate(
         else:
             unplanned.append((e.layer, e.course))
         if progress is not None:
-            last_problem = problems[-1].reason if problems and not got else ""
-            progress(
-                {
-                    "layer": e.layer,
-                    "course": e.course,
-                    "status": "ok" if got else "failed",
-                    "failure": last_problem,
-                    "wall_time": time.perf_counter() - t_course,
-                }
-            )
+            done = CourseOutcome(e.layer, e.course, e.n_points, wall_time=time.perf_counter() - t_course)
+            if not got:
+                done.fail(problems[-1].kind, problems[-1].reason, problems[-1].message)
+            progress(done)
     # one problem per course when it fails in both directions with the same reason
     problems = _merge_problems(problems, allow_reverse, planned)
     times = {"courses": time.perf_counter() - t0}

@@ -9,20 +9,26 @@ import pytest
 
 from cli.common import make_console
 from cli.plan_cmd import _compact_table, _print_table, _wide_table
+from layla_planner.batch import CourseOutcome
+from layla_planner.pathsearch import Failure
+from layla_planner.trajectory import TrajectoryInfo
 
 REASONS = ["", "A5 jerk (4 ms check)", "speed ramp in the approach/retract", "A4 acceleration at 1234 mm far along"]
 
 
-def _outcomes(n: int) -> list[dict]:
+def _outcomes(n: int) -> list[CourseOutcome]:
     out = []
     for i in range(n):
-        o = {"layer": 1 + i // 40, "course": 1 + i % 40, "wall_time": 0.01 + 0.001 * i}
+        o = CourseOutcome(layer=1 + i // 40, course=1 + i % 40, waypoints=10, wall_time=0.01 + 0.001 * i)
         if i % 17 == 5:
-            o.update(status="failed", failure=["course too short", "waypoints too jagged to follow"][i % 2])
+            kind, failure = [
+                (Failure.SHORT_COURSE, "course too short"),
+                (Failure.SHAPE, "waypoints too jagged to follow"),
+            ][i % 2]
+            o.fail(kind, failure, failure + ": detail")
         else:
             reduced = i % 3 == 0
-            o.update(
-                status="ok",
+            o.info = TrajectoryInfo(
                 length=0.02 + 0.013 * i,
                 duration=1.0 + 0.1 * i,
                 laydown_speed=0.1 * (0.5 if reduced else 1.0) + 1e-5 * i,
