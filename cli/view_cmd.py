@@ -29,6 +29,10 @@ browser and print its URL. Three ways to use it:
 The view opens framed on the laminate's courses; the Frame buttons (laminate, whole cell) point
 the camera at them or at the whole cell with the arm. The TCP trail is coloured by laydown speed
 (grey where the laser is off); the planned approach and retract are drawn next to each course.
+The Collision folder shows the collision model the planner checks (the arm's and head's
+capsules, table, mold, [[obstacle]] boxes) and, in playback, the closest pair of each course
+and transfer: a segment between the two closest points, labelled with their distance, and a
+button that jumps to that moment.
 The page needs no internet: the viewer (viser) serves
 every asset itself. It listens on 127.0.0.1 unless --host says otherwise."""
 
