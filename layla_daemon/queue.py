@@ -626,6 +626,31 @@ class CourseQueue:
         )
         return [_job(r) for r in act] + [_job(r) for r in reversed(done)]
 
+    def layer_run(self, source: str | None = None, layer: int | None = None, chunk: int = 256) -> builtins.list[Job]:
+        """The pending jobs (queued, planning, ready) in execution order from the first one, for
+        as long as they belong to layer ``layer`` of ``source`` (None: the first pending job's):
+        the rest of a layer the robot lays before it moves on. Read ``chunk`` rows at a time."""
+        marks = ", ".join("?" * len(PENDING_STATES))
+        out: builtins.list[Job] = []
+        last: tuple[int, int] | None = None
+        while True:
+            after = "" if last is None else "AND (position > ? OR (position = ? AND id > ?))"
+            args: tuple = (*PENDING_STATES,) + (() if last is None else (last[0], last[0], last[1]))
+            rows = self._read(
+                f"SELECT {_JOB_COLUMNS} FROM jobs WHERE state IN ({marks}) {after} ORDER BY position, id LIMIT ?",
+                (*args, int(chunk)),
+            )
+            for r in rows:
+                j = _job(r)
+                if source is None:
+                    source, layer = j.source, j.layer
+                if (j.source, j.layer) != (source, layer):
+                    return out
+                out.append(j)
+            if len(rows) < chunk:
+                return out
+            last = (out[-1].position, out[-1].id)
+
     def cancel(self, ids: int | Iterable[int] | str, reason: str = "cancelled by operator") -> builtins.list[int]:
         """Cancel jobs that have not started: ``ids`` (all or none; an id that is executing or
         finished raises :class:`QueueError`) or ``'all queued'`` (every queued, planning and

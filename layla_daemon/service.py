@@ -48,6 +48,7 @@ from layla_planner.messages import (
     CurrentCourse,
     Event,
     JobView,
+    LayerLeft,
     MoldData,
     PlanReply,
     PlanRequest,
@@ -58,6 +59,7 @@ from layla_planner.messages import (
 from layla_planner.trajectory import decode
 
 from . import cmdworker
+from . import layer_time as LT
 from . import commands as C
 from . import queue as Q
 from .auth import PROTECTED_VERBS, IdentityChecker, IdentityError, ensure_token, token_path
@@ -121,6 +123,12 @@ class Daemon:
         self._counts: dict[str, int] = {}
         self._jobs: list[JobView] = []
         self._events: collections.deque[Event] = collections.deque(maxlen=STATUS_EVENTS)
+        # time left in the layer (layer_time): the pending part, from the status task
+        self._layer_rest: tuple[str, int, float, int, dict[int, tuple[float, int]]] | None = None
+        self._plan_figures: dict[int, tuple[float, float, float]] = {}  # job id → planned figures
+        self._waypoint_length: dict[int, float] = {}  # job id → length of its waypoints, m
+        self._transfers: collections.deque[float] = collections.deque(maxlen=32)  # prepared, s
+        self._transfer_ids: set[int] = set()
         self.token_path = token_path(cell, self.queue_path)
         self.token: str | None = None
         self.identities: IdentityChecker | None = None
@@ -484,6 +492,7 @@ class Daemon:
                     time_left=None if playing is None else (len(playing.q) - 1 - int(rec.idx[i])) * r.traj.dt,
                 )
                 break
+        layer_left = self._layer_left()
         q_cmd = rec.cmd[rec.n - 1].tolist() if rec.n else []
         q_act = np.radians(rec.act[rec.n - 1]).tolist() if rec.n else []
         return Status(
@@ -500,6 +509,7 @@ class Daemon:
             lower=ex.robot.lower.tolist(),
             upper=ex.robot.upper.tolist(),
             current=cur,
+            layer_left=layer_left,
             rsi=RsiHealth(
                 connected=ep.connected,
                 packets=ep.packets,
@@ -519,6 +529,87 @@ class Daemon:
             events=list(self._events),
         )
 
+    def _layer_left(self) -> LayerLeft | None:
+        """Courses and time left in the layer: the stream's segments of the layer's courses
+        (exact: samples left), plus the pending part the status task last computed."""
+        ex, rec = self.executor, self.endpoint.recorder
+        rest = self._layer_rest
+        running = list(ex.running)
+        if running:
+            key = (running[0].job.source, running[0].job.layer)
+        elif rest is not None:
+            key = (rest[0], rest[1])
+        else:
+            return None
+        playing = (int(rec.seg[rec.n - 1]), int(rec.idx[rec.n - 1])) if rec.n else (-1, 0)
+        segs: list[tuple[int, int | None]] = []
+        ids = set()
+        for r in running:
+            if (r.job.source, r.job.layer) != key:
+                continue
+            ids.add(r.job.id)
+            parts = [r.stop_segment] if r.stop_segment is not None else [r.transfer, r.segment]
+            parts = [g for g in parts if g is not None]
+            at = next((k for k, g in enumerate(parts) if g.id == playing[0]), None)
+            if at is None and r.started is not None and r.stop_segment is None:
+                continue  # its course has played (the record not closed yet)
+            for k, g in enumerate(parts):
+                if at is None or k > at:
+                    segs.append((len(g.q), None))
+                elif k == at:
+                    segs.append((len(g.q), playing[1]))
+        t = LT.stream_time(segs, ex.dt)
+        courses, estimated = len(ids), 0
+        if rest is not None and (rest[0], rest[1]) == key:
+            t += rest[2] - sum(rest[4][i][0] for i in ids if i in rest[4])
+            estimated = rest[3] - sum(rest[4][i][1] for i in ids if i in rest[4])
+            courses += len(rest[4]) - sum(1 for i in ids if i in rest[4])
+        return LayerLeft(source=key[0], layer=key[1], courses=courses, time_left=t, estimated=estimated)
+
+    async def _layer_ahead(self) -> None:
+        """The pending part of :meth:`_layer_left` (off the reply path, every half second): the
+        jobs of the layer after the stream's, their planned durations or estimates."""
+        ex = self.executor
+        running = list(ex.running)
+        for r in running:
+            if r.transfer is not None and r.transfer.id not in self._transfer_ids:
+                self._transfer_ids.add(r.transfer.id)
+                self._transfers.append((len(r.transfer.q) - 1) * ex.dt)
+                info = r.traj.info
+                self._plan_figures.setdefault(r.job.id, (info.duration, info.length, info.laydown_speed))
+        key = (running[0].job.source, running[0].job.layer) if running else (None, None)
+        run = await self.db("layer_run", *key)
+        if not run:
+            self._layer_rest = None if key[0] is None else (key[0], key[1], 0.0, 0, {})
+            return
+        in_stream = {r.job.id for r in running}
+        pending = [j for j in run if j.id not in in_stream]
+        for j in pending:
+            if j.has_trajectory and j.id not in self._plan_figures:
+                blob = await self.db("load_trajectory", j.id)
+                if blob is not None:
+                    try:
+                        self._plan_figures[j.id] = await asyncio.to_thread(LT.plan_figures, blob)
+                    except (msgspec.DecodeError, msgspec.ValidationError):
+                        pass
+            if j.id not in self._plan_figures and j.id not in self._waypoint_length:
+                data = await self.db("load_course", j.id)
+                self._waypoint_length[j.id] = LT.polyline_length(data[0]) if data is not None else 0.0
+        keep = {j.id for j in run} | in_stream
+        for cache in (self._plan_figures, self._waypoint_length):
+            for i in [i for i in cache if i not in keep]:
+                del cache[i]
+        self._transfer_ids &= {r.transfer.id for r in running if r.transfer is not None}
+        ends = LT.typical_ends(self._plan_figures.values())
+        transfer = LT.typical_transfer(self._transfers)
+        per: dict[int, tuple[float, int]] = {}
+        for j in pending:
+            fig = self._plan_figures.get(j.id) if j.has_trajectory else None
+            course = LT.PendingCourse(None if fig is None else fig[0], self._waypoint_length.get(j.id))
+            per[j.id] = LT.pending_time([course], self.cell.process.laydown_speed, ends, transfer)
+        total = sum(v[0] for v in per.values())
+        self._layer_rest = (run[0].source, run[0].layer, total, sum(v[1] for v in per.values()), per)
+
     async def status_task(self) -> None:
         n = 0
         while True:
@@ -526,6 +617,10 @@ class Daemon:
             if n % 5 == 0:
                 self._jobs = [_view(j) for j in await self.db("window", 12, 6)]
                 self._counts = await self.db("counts")
+                try:
+                    await self._layer_ahead()
+                except Q.QueueError as e:  # a job cancelled or gone meanwhile: next time
+                    log.debug("layer time not computed: %s", e)
             n += 1
             st = self.status()
             if st.current is not None and n % 5 == 0:

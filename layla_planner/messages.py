@@ -413,6 +413,23 @@ class CurrentCourse(msgspec.Struct, kw_only=True):
     left in the segment playing × the cycle (pauses of the stream not counted); None: unknown."""
 
 
+class LayerLeft(msgspec.Struct, kw_only=True):
+    """What is left of the layer being laid (the current course's, else the next job's): see
+    :mod:`layla_daemon.layer_time`."""
+
+    source: str
+    layer: int
+    courses: int
+    """Courses of the layer not laid yet, the playing one included."""
+    time_left: float
+    """Time until the layer's last course ends as planned, s (pauses not counted): the samples
+    left in the stream, then each pending course with a typical transfer before it."""
+    estimated: int = 0
+    """How many of those courses are not planned yet: their time is estimated (waypoints'
+    length at the laydown speed plus a typical approach and retract). 0: the courses' times
+    are all from their plans."""
+
+
 class Status(msgspec.Struct, kw_only=True):
     """Published at ~10 Hz on ``layla/<cell>/status``."""
 
@@ -433,6 +450,8 @@ class Status(msgspec.Struct, kw_only=True):
     lower: list[float] = msgspec.field(default_factory=list)
     upper: list[float] = msgspec.field(default_factory=list)
     current: CurrentCourse | None = None
+    layer_left: LayerLeft | None = None
+    """Time and courses left in the layer (None: no course playing or pending)."""
     rsi: RsiHealth = msgspec.field(default_factory=RsiHealth)
     queue: dict[str, int] = msgspec.field(default_factory=dict)
     planner: str = ""

@@ -425,3 +425,58 @@ def test_a_trajectory_that_collides_in_the_daemons_cell_is_refused_before_stream
         home = np.degrees(CELL.home())
         moved = max(abs(float(r[f"cmd_A{j + 1}"]) - home[j]) for r in rows for j in range(6))
         assert len(rows) > 100 and moved < 1e-3  # the robot never left home: nothing was streamed
+
+
+def test_time_left_in_the_layer_is_the_plans_ahead_or_an_estimate_and_the_robot_agrees(tmp_path):
+    """``Status.layer_left`` (#17): with no planner every course of the layer is estimated from
+    its waypoints (laydown speed, typical approach/retract and transfer) and says so; once
+    planned it is their planned durations; while course 2 is laid (course 3 prepared behind it)
+    it is exactly the time the robot then took to the end of the layer's last course, and while
+    course 1 is laid it is off by no more than the typical transfer's error on course 3."""
+    from layla_daemon.layer_time import DEFAULT_ENDS_S, DEFAULT_TRANSFER_S
+
+    courses = [6, 7, 8]
+    v = CELL.process.laydown_speed
+    with Cell(tmp_path) as c:
+        c.start_daemon()
+        emu = c.start_emulator_process(log=True)
+        ids = c.enqueue([(1, k) for k in courses])
+        st = c.wait_for(lambda: (s := c.status()).layer_left is not None and s, 30, "the layer's figure")
+        left = st.layer_left
+        assert (left.layer, left.courses, left.estimated) == (1, 3, 3)
+        lengths = [float(np.linalg.norm(np.diff(as_laid(1, k).points, axis=0), axis=1).sum()) for k in courses]
+        assert left.time_left == pytest.approx(sum(DEFAULT_TRANSFER_S + DEFAULT_ENDS_S + L / v for L in lengths))
+        c.start_planner()
+        plans = [plan_course(as_laid(1, k), CELL, ROBOT).trajectory for k in courses]
+        st = c.wait_for(
+            lambda: (s := c.status()).layer_left is not None and s.layer_left.estimated == 0 and s, 90, "every plan"
+        )
+        assert st.layer_left.courses == 3
+        assert st.layer_left.time_left == pytest.approx(sum(DEFAULT_TRANSFER_S + p.info.duration for p in plans))
+        c.resume()
+        st1 = c.wait_deposit(beyond=0.05, job_id=ids[0])
+        st2 = c.wait_deposit(beyond=0.05, job_id=ids[1])
+        jobs = c.wait_final(ids, timeout=120)
+        assert all(jobs[i].state in ("done", "deviated") for i in ids), [jobs[i].reason for i in ids]
+        c.stop_emulator()
+        robot = robot_log(emu)
+    csv = [c.record_csv(jobs[i]) for i in ids]
+
+    def tick_of(cs, s):  # the robot tick of the record row the status's arc length came from
+        row = int(np.argmin(np.abs(cs["s"] - s)))
+        assert abs(cs["s"][row] - s) < 1e-9
+        return int(np.flatnonzero(robot.ipoc == cs["ipoc"][row])[0])
+
+    end = int(np.flatnonzero(robot.ipoc == csv[2]["ipoc"][-1])[0])
+    first = [int(np.flatnonzero(robot.ipoc == cs["ipoc"][0])[0]) for cs in csv]
+    last = [int(np.flatnonzero(robot.ipoc == cs["ipoc"][-1])[0]) for cs in csv]
+    moved = int(np.flatnonzero(np.abs(robot.cmd - robot.cmd[0]).max(axis=1) > 1e-9)[0])
+    transfers = [(first[0] - moved) * robot.dt, *((first[k] - last[k - 1]) * robot.dt for k in (1, 2))]
+    for st, courses_left, slack in ((st2, 2, 0.0), (st1, 3, abs(np.mean(transfers[:2]) - transfers[2]))):
+        left = st.layer_left
+        assert (left.layer, left.courses, left.estimated) == (1, courses_left, 0)
+        k = tick_of(csv[ids.index(st.current.job_id)], st.current.s)
+        truth = (end - k) * robot.dt
+        held = int(robot.late[k : end + 1].sum())
+        print(f"layer time left at job {st.current.job_id}: {left.time_left:.3f} s, robot {truth:.3f} s, {held} held")
+        assert abs(left.time_left - truth) <= slack + (held + 4) * robot.dt

@@ -464,3 +464,21 @@ def test_job_states_are_one_typed_definition_on_the_wire_and_in_the_store(tmp_pa
     with pytest.raises(msgspec.ValidationError, match="state"):
         msgspec.msgpack.decode(bogus, type=JobView)
     assert set(STATES) - FINAL_STATES == {"queued", "planning", "ready", "executing"}
+
+
+def test_layer_run_is_the_rest_of_the_layer_in_execution_order(q):
+    """``layer_run``: the pending jobs from the first, while they are of one layer (read in
+    chunks: a chunk boundary changes nothing), not the same layer's jobs after another layer."""
+    ids = q.enqueue_many([("a.txt", 1, c) for c in range(1, 8)] + [("a.txt", 2, 1), ("a.txt", 1, 9)])
+    q.set_state(ids[0], "cancelled", "operator")
+    to_ready(q, ids[1])
+    for chunk in (1, 2, 3, 256):
+        run = q.layer_run(chunk=chunk)
+        assert [j.id for j in run] == ids[1:7], chunk
+        assert run[0].has_trajectory and not run[1].has_trajectory
+    assert [j.id for j in q.layer_run("a.txt", 1, chunk=4)] == ids[1:7]
+    assert q.layer_run("a.txt", 2) == [] and q.layer_run("b.txt", 1) == []
+    q.cancel(ids[1:7])
+    assert [j.id for j in q.layer_run()] == [ids[7]]
+    q.cancel([ids[7], ids[8]])
+    assert q.layer_run() == []
