@@ -141,13 +141,41 @@ def course_fraction(cur) -> float:
     return min(max(cur.s / cur.length, 0.0), 1.0) if cur.length > 0 else 0.0
 
 
+def fmt_span(t: float) -> str:
+    """A duration (s) as people read it: ``42.3 s``, ``3 min 05 s``, ``2 h 07 min``."""
+    t = max(float(t), 0.0)
+    if t < 60.0:
+        return f"{t:.1f} s"
+    m = int(t // 60)
+    if m < 60:
+        return f"{m} min {int(t - 60 * m):02d} s"
+    return f"{m // 60} h {m % 60:02d} min"
+
+
+def layer_text(st) -> str:
+    """What is left of the layer (``Status.layer_left``): courses and time, ≈ and how many
+    courses are not planned yet where the figure is an estimate; '' when none."""
+    left = getattr(st, "layer_left", None) if st is not None else None
+    if left is None:
+        return ""
+    n = left.courses
+    text = f"layer {left.layer}: {n} course{'s' if n != 1 else ''}, "
+    if left.estimated:
+        return text + f"≈{fmt_span(left.time_left)} left ({left.estimated} not planned)"
+    return text + f"{fmt_span(left.time_left)} left"
+
+
 def course_text(st, bar_width: int = 40):
     """The current course: what, phase, where along the deposit, time left, speeds, laser."""
     from rich.text import Text
 
     cur = st.current if st is not None else None
+    layer = layer_text(st)
     if cur is None:
-        return Text("no course playing" + (f" ({st.state})" if st is not None else ""), style="dim")
+        t = Text("no course playing" + (f" ({st.state})" if st is not None else ""), style="dim")
+        if layer:
+            t.append("\nnext " + layer)
+        return t
     frac = course_fraction(cur)
     t = Text(no_wrap=True, overflow="ellipsis")
     t.append(f"job {cur.job_id}  layer {cur.layer} course {cur.course}  ", style="bold")
@@ -161,6 +189,8 @@ def course_text(st, bar_width: int = 40):
         t.append(f"   {max(cur.time_left, 0.0):.1f} s left in course")
     t.append("\n" + speed_text(cur) + "\n")
     t.append(f"laser set-point {100 * cur.laser:.0f} %")
+    if layer:
+        t.append("   " + layer)
     return t
 
 
@@ -257,6 +287,8 @@ def status_line(st) -> str:
             + (f" {max(cur.time_left, 0.0):.1f} s left" if cur.time_left is not None else "")
             + f" v {cur.measured_speed * 1e3:6.1f}/{cur.planned_speed * 1e3:.1f} mm/s laser {100 * cur.laser:.0f}%"
         )
+    if layer_text(st):
+        parts.append(layer_text(st))
     r = st.rsi
     parts.append(
         f"RSI {'ok' if r.connected else 'DOWN'} p99 {r.latency_p99_us:.0f} µs late {r.robot_late} "

@@ -10,7 +10,7 @@ import time
 
 from layla_daemon.auth import ensure_token
 from layla_planner.cell import default_cell
-from layla_planner.messages import CommandReply, CurrentCourse, Event, JobView, RsiHealth, Status
+from layla_planner.messages import CommandReply, CurrentCourse, Event, JobView, LayerLeft, RsiHealth, Status
 from layla_tools.client import ClientError
 from layla_tools.localcell import Cell
 from layla_tools.status_app import StatusApp
@@ -61,6 +61,7 @@ def busy_status(phase="deposit", **kw) -> Status:
         state="course",
         message="laying L3 C17",
         current=cur,
+        layer_left=LayerLeft(source="/tmp/part.txt", layer=3, courses=4, time_left=85.3, estimated=2),
         rsi=RsiHealth(
             connected=True,
             packets=123456,
@@ -154,6 +155,7 @@ def test_fits_80x24_with_every_panel_and_whole_numbers():
                 "measured 99.9 mm/s",
                 "error -0.12 %",
                 "laser set-point 100 %",
+                "layer 3: 4 courses, ≈1 min 25 s left (2 not planned)",
                 "robot-late 3",
                 "(daemon 5)",
                 "IPOC gaps 2",
