@@ -195,51 +195,83 @@ def fit_centerline(
     Raises:
         ValueError: fewer than two distinct waypoints.
     """
-    points = np.asarray(points, float)
-    kept = drop_duplicates(points, 2e-4 if exact else 1e-6)
-    p = points[kept]
-    nrm = None if normals is None else np.asarray(normals, float)[kept]
-    if len(p) < 2:
-        raise ValueError("fewer than two distinct waypoints")
-    u = chord_parameter(p)
-    L = float(u[-1])
-    n = len(p)
-    if n == 2:
-        spl = make_interp_spline(u, p, k=1)
-        return CourseFit(spl, u, p, kept, 0.0, 0.0, tolerance, 0.0, 0.0, "line")
-    if exact:
-        k = min(DEGREE, n - 1)
-        spl = make_interp_spline(u, p, k=k)
+    return CenterlineFitter(points, exact, knot_spacing, min_radius, normals).fit(tolerance)
+
+
+class CenterlineFitter:
+    """The fits of one course's waypoints (arguments of :func:`fit_centerline`) for any
+    tolerance: what depends on the waypoints only (duplicates, chord parameter, noise, the
+    P-spline's matrices and each smoothing weight's solve) is computed once, so a refit at
+    another tolerance (the planner's speed-for-deviation trade) costs only its bisection.
+
+    Raises:
+        ValueError: fewer than two distinct waypoints.
+    """
+
+    def __init__(
+        self,
+        points: np.ndarray,
+        exact: bool = False,
+        knot_spacing: float = 10e-3,
+        min_radius: float = MIN_STEERING_RADIUS,
+        normals: np.ndarray | None = None,
+    ) -> None:
+        points = np.asarray(points, float)
+        self.exact = exact
+        self.kept = drop_duplicates(points, 2e-4 if exact else 1e-6)
+        self.points = points[self.kept]
+        self.normals = None if normals is None else np.asarray(normals, float)[self.kept]
+        if len(self.points) < 2:
+            raise ValueError("fewer than two distinct waypoints")
+        self.u = chord_parameter(self.points)
+        self.knot_spacing = knot_spacing
+        self.min_radius = min_radius
+        self._problem: PSplineProblem | None = None
+        self._sigma: float | None = None
+
+    def fit(self, tolerance: float = 0.15e-3) -> CourseFit:
+        """The fit for ``tolerance`` (m): as :func:`fit_centerline`."""
+        u, p, kept, nrm = self.u, self.points, self.kept, self.normals
+        L = float(u[-1])
+        n = len(p)
+        if n == 2:
+            spl = make_interp_spline(u, p, k=1)
+            return CourseFit(spl, u, p, kept, 0.0, 0.0, tolerance, 0.0, 0.0, "line")
+        if self.exact:
+            k = min(DEGREE, n - 1)
+            spl = make_interp_spline(u, p, k=k)
+            return CourseFit(
+                spl,
+                u,
+                p,
+                kept,
+                0.0,
+                0.0,
+                0.0,
+                0.0,
+                0.0,
+                "interpolation",
+                *curve_max_curvature(spl, L, u_nodes=u, normals=nrm),
+            )
+        if self._problem is None:
+            self._sigma = estimate_noise(p, u)
+            self._problem = PSplineProblem(u, p, self.knot_spacing, 1.0 / self.min_radius, normals=nrm)
+        sigma = float(self._sigma or 0.0)
+        tol = float(min(max(tolerance, 3.0 * sigma), MAX_TOLERANCE))
+        spl, lam, dev = self._problem.fit(tol)
         return CourseFit(
             spl,
             u,
             p,
             kept,
-            0.0,
-            0.0,
-            0.0,
-            0.0,
-            0.0,
-            "interpolation",
+            float(dev.max()),
+            float(dev.mean()),
+            tol,
+            sigma,
+            lam,
+            "p-spline",
             *curve_max_curvature(spl, L, u_nodes=u, normals=nrm),
         )
-
-    sigma = estimate_noise(p, u)
-    tol = float(min(max(tolerance, 3.0 * sigma), MAX_TOLERANCE))
-    spl, lam, dev = penalised_fit(u, p, tol, knot_spacing, 1.0 / min_radius, normals=nrm)
-    return CourseFit(
-        spl,
-        u,
-        p,
-        kept,
-        float(dev.max()),
-        float(dev.mean()),
-        tol,
-        sigma,
-        lam,
-        "p-spline",
-        *curve_max_curvature(spl, L, u_nodes=u, normals=nrm),
-    )
 
 
 def steering_curvature(d1: np.ndarray, d2: np.ndarray, normals: np.ndarray | None = None) -> np.ndarray:
@@ -300,79 +332,110 @@ def penalised_fit(
         (spline, λ, deviations (N,)). When even the least smoothing misses ``tol``, the least
         smoothed fit is returned.
     """
-    k = DEGREE
-    L = float(u[-1] - u[0])
-    n_int = int(max(np.ceil(L / knot_spacing), 4))
-    t = _uniform_knots(L, n_int, k) + u[0]
-    B = BSpline.design_matrix(u, t, k).toarray()  # (n, nc): small, dense is faster
-    nc = B.shape[1]
-    BtB = B.T @ B
-    Bty = B.T @ values
-    # penalty: integral of the squared third derivative (changes of curvature), normalised so
-    # that λ is dimensionless
-    P = derivative_penalty(n_int, L, k, PENALTY_ORDER)
-    P = P * (np.trace(BtB) / np.trace(P))
-    ridge = 1e-12 * np.trace(BtB) / nc  # keeps the system positive definite at λ → 0
-    BtB_banded = _to_upper_banded(BtB + ridge * np.eye(nc), k)
-    P_banded = _to_upper_banded(P, k)
-    x_check = np.linspace(u[0], u[-1], 4 * len(u) + 1)
-    B0 = BSpline.design_matrix(x_check, t, k).toarray()
-    if max_curvature is not None:
-        B1 = BSpline(t, np.eye(nc), k)(x_check, 1)
-        B2 = BSpline(t, np.eye(nc), k)(x_check, 2)
-        n_check = normals_along(u, normals, x_check)
+    return PSplineProblem(u, values, knot_spacing, max_curvature, normal_distance, normals).fit(tol)
 
-    if normal_distance:
-        Bu1 = BSpline(t, np.eye(nc), k)(u, 1)
 
-    def solve(log_lam: float) -> tuple[np.ndarray, np.ndarray]:
-        c = solveh_banded(BtB_banded + 10.0**log_lam * P_banded, Bty, check_finite=False)
-        r = B @ c - values
-        if normal_distance:  # distance to the curve, not to c(u_i): drop the part along it
-            tng = Bu1 @ c
+class PSplineProblem:
+    """The P-spline fit of samples ``values`` (N, d) at ``u`` (N,) (arguments of
+    :func:`penalised_fit`) for any tolerance: the knots, design and penalty matrices are set up
+    once and each smoothing weight's banded solve is kept, so fits at several tolerances share
+    them (the bisections of two tolerances start alike)."""
+
+    def __init__(
+        self,
+        u: np.ndarray,
+        values: np.ndarray,
+        knot_spacing: float = 10e-3,
+        max_curvature: float | None = None,
+        normal_distance: bool = True,
+        normals: np.ndarray | None = None,
+    ) -> None:
+        k = DEGREE
+        L = float(u[-1] - u[0])
+        n_int = int(max(np.ceil(L / knot_spacing), 4))
+        t = _uniform_knots(L, n_int, k) + u[0]
+        B = BSpline.design_matrix(u, t, k).toarray()  # (n, nc): small, dense is faster
+        nc = B.shape[1]
+        BtB = B.T @ B
+        self.Bty = B.T @ values
+        # penalty: integral of the squared third derivative (changes of curvature), normalised so
+        # that λ is dimensionless
+        P = derivative_penalty(n_int, L, k, PENALTY_ORDER)
+        P = P * (np.trace(BtB) / np.trace(P))
+        ridge = 1e-12 * np.trace(BtB) / nc  # keeps the system positive definite at λ → 0
+        self.BtB_banded = _to_upper_banded(BtB + ridge * np.eye(nc), k)
+        self.P_banded = _to_upper_banded(P, k)
+        x_check = np.linspace(u[0], u[-1], 4 * len(u) + 1)
+        self.B0 = BSpline.design_matrix(x_check, t, k).toarray()
+        self.max_curvature = max_curvature
+        if max_curvature is not None:
+            self.B1 = BSpline(t, np.eye(nc), k)(x_check, 1)
+            self.B2 = BSpline(t, np.eye(nc), k)(x_check, 2)
+            self.n_check = normals_along(u, normals, x_check)
+        self.normal_distance = normal_distance
+        if normal_distance:
+            self.Bu1 = BSpline(t, np.eye(nc), k)(u, 1)
+        self.t, self.k, self.B, self.values = t, k, B, values
+        self._solved: dict[float, tuple[np.ndarray, np.ndarray]] = {}
+
+    def solve(self, log_lam: float) -> tuple[np.ndarray, np.ndarray]:
+        """Coefficients (nc, d) and deviations (N,) of the fit with weight 10^log_lam (kept:
+        do not modify them)."""
+        got = self._solved.get(log_lam)
+        if got is not None:
+            return got
+        c = solveh_banded(self.BtB_banded + 10.0**log_lam * self.P_banded, self.Bty, check_finite=False)
+        r = self.B @ c - self.values
+        if self.normal_distance:  # distance to the curve, not to c(u_i): drop the part along it
+            tng = self.Bu1 @ c
             tng /= np.maximum(np.linalg.norm(tng, axis=1, keepdims=True), 1e-12)
             r = r - np.sum(r * tng, axis=1, keepdims=True) * tng
-        return c, np.linalg.norm(r, axis=1)
+        got = self._solved[log_lam] = (c, np.linalg.norm(r, axis=1))
+        return got
 
-    def too_curved(c: np.ndarray) -> bool:
-        return float(np.abs(steering_curvature(B1 @ c, B2 @ c, n_check)).max()) > max_curvature
+    def too_curved(self, c: np.ndarray) -> bool:
+        assert self.max_curvature is not None
+        return float(np.abs(steering_curvature(self.B1 @ c, self.B2 @ c, self.n_check)).max()) > self.max_curvature
 
-    # bracket in log10 λ: the top is "almost a parabola"; below the bottom the fit would be an
-    # interpolation of whatever the knots allow, not a smoothing fit any more
-    lo, hi = LOG_LAMBDA_MIN, LOG_LAMBDA_MAX
-    c_lo, dev_lo = solve(lo)
-    tol = max(tol, 1.1 * float(dev_lo.max()))  # even the least smoothing misses tol: aim at it
-    best = (c_lo, dev_lo, lo)
-    c_hi, dev_hi = solve(hi)
-    if dev_hi.max() <= tol:
-        best = (c_hi, dev_hi, hi)
-    else:
-        for _ in range(BISECTION_STEPS):
-            mid = 0.5 * (lo + hi)
-            c, dev = solve(mid)
-            if dev.max() <= tol:
-                lo, best = mid, (c, dev, mid)
-            else:
-                hi = mid
-    if max_curvature is not None and too_curved(best[0]) and best[2] < LOG_LAMBDA_MAX:
-        lo, hi = best[2], LOG_LAMBDA_MAX
+    def fit(self, tol: float) -> tuple[BSpline, float, np.ndarray]:
+        """(spline, λ, deviations (N,)) of the smoothest fit within ``tol``: :func:`penalised_fit`."""
+        solve, too_curved, values = self.solve, self.too_curved, self.values
+        # bracket in log10 λ: the top is "almost a parabola"; below the bottom the fit would be an
+        # interpolation of whatever the knots allow, not a smoothing fit any more
+        lo, hi = LOG_LAMBDA_MIN, LOG_LAMBDA_MAX
+        c_lo, dev_lo = solve(lo)
+        tol = max(tol, 1.1 * float(dev_lo.max()))  # even the least smoothing misses tol: aim at it
+        best = (c_lo, dev_lo, lo)
         c_hi, dev_hi = solve(hi)
-        best = (c_hi, dev_hi, hi)
-        for _ in range(BISECTION_STEPS):
-            mid = 0.5 * (lo + hi)
-            c, dev = solve(mid)
-            if too_curved(c):
-                lo = mid
-            else:
-                hi, best = mid, (c, dev, mid)
-    c_best, dev_best, log_lam = best
-    # never hand on a divergent curve: one much longer than the waypoint polyline oscillates
-    # between the waypoints; smooth more (a decade at a time) until it does not
-    chord = float(np.sum(np.linalg.norm(np.diff(values, axis=0), axis=1)))
-    while log_lam < LOG_LAMBDA_MAX:
-        pts = B0 @ c_best
-        if float(np.sum(np.linalg.norm(np.diff(pts, axis=0), axis=1))) <= chord * (1.0 + MAX_EXCESS_LENGTH):
-            break
-        log_lam = min(log_lam + 1.0, LOG_LAMBDA_MAX)
-        c_best, dev_best = solve(log_lam)
-    return BSpline(t, c_best, k, extrapolate=True), float(10.0**log_lam), dev_best
+        if dev_hi.max() <= tol:
+            best = (c_hi, dev_hi, hi)
+        else:
+            for _ in range(BISECTION_STEPS):
+                mid = 0.5 * (lo + hi)
+                c, dev = solve(mid)
+                if dev.max() <= tol:
+                    lo, best = mid, (c, dev, mid)
+                else:
+                    hi = mid
+        if self.max_curvature is not None and too_curved(best[0]) and best[2] < LOG_LAMBDA_MAX:
+            lo, hi = best[2], LOG_LAMBDA_MAX
+            c_hi, dev_hi = solve(hi)
+            best = (c_hi, dev_hi, hi)
+            for _ in range(BISECTION_STEPS):
+                mid = 0.5 * (lo + hi)
+                c, dev = solve(mid)
+                if too_curved(c):
+                    lo = mid
+                else:
+                    hi, best = mid, (c, dev, mid)
+        c_best, dev_best, log_lam = best
+        # never hand on a divergent curve: one much longer than the waypoint polyline oscillates
+        # between the waypoints; smooth more (a decade at a time) until it does not
+        chord = float(np.sum(np.linalg.norm(np.diff(values, axis=0), axis=1)))
+        while log_lam < LOG_LAMBDA_MAX:
+            pts = self.B0 @ c_best
+            if float(np.sum(np.linalg.norm(np.diff(pts, axis=0), axis=1))) <= chord * (1.0 + MAX_EXCESS_LENGTH):
+                break
+            log_lam = min(log_lam + 1.0, LOG_LAMBDA_MAX)
+            c_best, dev_best = solve(log_lam)
+        return BSpline(self.t, c_best, self.k, extrapolate=True), float(10.0**log_lam), dev_best

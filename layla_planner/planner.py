@@ -18,7 +18,7 @@ from . import timing
 from .cell import CellConfig
 from .collision import CollisionModel
 from .defects import screen_course
-from .fitting import CourseFit, fit_centerline
+from .fitting import CenterlineFitter, CourseFit
 from .geometry import ToolPath, build_tool_path, curvature, tcp_frames
 from .laminate import Course
 from .pathsearch import Failure, JointPath, PlanningError, follow, search
@@ -160,11 +160,15 @@ def plan_course(
     t0 = time.perf_counter()
     max_dev = options.max_deviation if options.max_deviation is not None else proc.max_fit_deviation
 
+    fitter: list[CenterlineFitter] = []  # one setup for every tolerance tried
+
     def fit_with(tolerance: float) -> CourseFit:
         try:
-            return fit_centerline(
-                points, tolerance, exact=options.exact, min_radius=proc.min_steering_radius, normals=fit_normals
-            )
+            if not fitter:
+                fitter.append(
+                    CenterlineFitter(points, options.exact, min_radius=proc.min_steering_radius, normals=fit_normals)
+                )
+            return fitter[0].fit(tolerance)
         except ValueError as e:
             raise PlanningError(name, f"cannot fit the course: {e}", kind=Failure.FIT) from None
 

@@ -148,23 +148,25 @@ def decode(data: bytes) -> Trajectory:
 
 
 _json = msgspec.json.Encoder()
+#: The phase names as raw JSON text (no quotes), for :func:`to_csv_bytes`.
+_PHASE_RAW = [msgspec.Raw(name.encode()) for name in PHASES]
 
 
-def to_csv_text(traj: Trajectory) -> str:
-    """CSV text ``t,phase,a1..a6,laser``, floats at full precision (the shortest text that reads
-    back to the same float, as repr): msgspec's JSON encoder formats one array per tick, whose
-    brackets and quotes are then dropped (5× faster than formatting in Python)."""
-    header = ",".join(CSV_HEADER)
+def to_csv_bytes(traj: Trajectory) -> bytes:
+    """CSV ``t,phase,a1..a6,laser`` (UTF-8), floats at full precision (the shortest text that
+    reads back to the same float, as repr): msgspec's JSON encoder formats one array per tick
+    (the phase names as raw text, no quotes), whose brackets are then dropped (5× faster than
+    formatting in Python)."""
+    header = ",".join(CSV_HEADER).encode()
     if not traj.n:
-        return header + "\n"
-    names = np.array(PHASES, dtype=object)[traj.phase_array()].tolist()
+        return header + b"\n"
+    names = [_PHASE_RAW[i] for i in traj.phase_array().tolist()]
     rows = list(zip(traj.t_array().tolist(), names, *traj.q_array().T.tolist(), traj.laser_array().tolist()))
-    body = _json.encode(rows)[2:-2].replace(b"],[", b"\n").replace(b'"', b"")
-    return f"{header}\n{body.decode()}\n"
+    return b"%s\n%s\n" % (header, _json.encode(rows)[2:-2].replace(b"],[", b"\n"))
 
 
 def write_csv(traj: Trajectory, path: str | Path) -> None:
-    Path(path).write_text(to_csv_text(traj))
+    Path(path).write_bytes(to_csv_bytes(traj))
 
 
 def read_csv(path: str | Path) -> dict[str, np.ndarray]:
