@@ -63,11 +63,21 @@ class ToolPath:
 
     def position(self, s: np.ndarray, nu: int = 0) -> np.ndarray:
         """p(s) or its ``nu``-th derivative, (K, 3)."""
-        return self.curve(s, nu)[..., :3]
+        return self.columns(0, 3)(s, nu)
 
     def heading(self, s: np.ndarray) -> np.ndarray:
         """Travel direction h(s), (K, 3), not normalised."""
-        return self.curve(s)[..., 3:6]
+        return self.columns(3, 6)(s)
+
+    def normal(self, s: np.ndarray) -> np.ndarray:
+        """Surface normal n(s), (K, 3), not normalised."""
+        return self.columns(6, 9)(s)
+
+    def columns(self, first: int, stop: int) -> BSpline:
+        """The spline of columns ``first:stop`` of :attr:`curve` (the same values, evaluated
+        without the other columns)."""
+        c = self.curve
+        return BSpline.construct_fast(c.t, c.c[:, first:stop], c.k, extrapolate=c.extrapolate)
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
@@ -269,7 +279,8 @@ def build_tool_path(
     # the normal interpolated together (one banded solve, the columns are independent)
     fn_spl = make_interp_spline(uu, np.hstack((foot, n_unit)), k=5)
     fine = np.linspace(uu[0], uu[-1], 4 * len(uu) + 1)
-    sig_f = cumulative_simpson(np.linalg.norm(fn_spl(fine, 1)[:, :3], axis=1), fine[1] - fine[0])
+    foot_spl = BSpline.construct_fast(fn_spl.t, fn_spl.c[:, :3], fn_spl.k)  # the foot's columns only
+    sig_f = cumulative_simpson(np.linalg.norm(foot_spl(fine, 1), axis=1), fine[1] - fine[0])
     sig = np.interp(uu, fine, sig_f)
     sig -= np.interp(0.0, fine, sig_f)
     L = float(np.interp(U, uu, sig))
@@ -311,8 +322,8 @@ def build_tool_path(
     u_s[np.argmin(np.abs(s_all))] = 0.0
     u_s[np.argmin(np.abs(s_all - L))] = U
     p_s = p_spl(u_s)
-    head = _unit(fn_spl(u_s, 1)[:, :3])  # travel direction of the foot: the tool keeps its attitude on the lift
-    n_s = fn_spl(u_s)[:, 3:]
+    head = _unit(foot_spl(u_s, 1))  # travel direction of the foot: the tool keeps its attitude on the lift
+    n_s = BSpline.construct_fast(fn_spl.t, fn_spl.c[:, 3:], fn_spl.k)(u_s)
     n_s = _unit(n_s - np.sum(n_s * head, axis=1, keepdims=True) * head)
     curve = make_interp_spline(s_all, np.concatenate((p_s, head, n_s), axis=1), k=5)
     h_end = float(lift_height_at(np.array([lift_length]), slope, max(ramp * lift_length, 1e-6))[0])

@@ -467,8 +467,8 @@ def _check_mold(
     Returns the lift clearance: the smallest height (m) of the TCP above the mold at the two
     ends of the path (the lift height without a surface)."""
     s = np.linspace(0.0, path.length, max(int(path.length / 2e-3), 8))
-    c = path.curve(s)
-    n = c[:, 6:9] / np.linalg.norm(c[:, 6:9], axis=1, keepdims=True)
+    n = path.normal(s)
+    n = n / np.linalg.norm(n, axis=1, keepdims=True)
     kn = np.sum(path.position(s, 2) * n, axis=1)  # > 0: concave, the mold curves up towards the tool
     i = int(np.argmax(kn))
     if kn[i] * proc.roller_radius > 1.0:
