@@ -39,6 +39,9 @@ LIFT_MARGIN = 1.05
 #: laydown speed 8 (32 ms) bounds the bodies' motion tightly enough that few windows need a
 #: sample-by-sample look; 16 left twice the work (measured on complexPath courses).
 COLLISION_STRIDE = 8
+#: Fine samples each side of where the current fit is speed-limited on which a refit's speed
+#: limit is bounded first (:func:`_may_beat`): 30 mm.
+BOUND_WINDOW = 30
 
 
 @dataclass(frozen=True)
@@ -177,6 +180,7 @@ def plan_course(
     t0 = lap("fit", t0)
     frames = (cell.laminate_matrix(), inverse(cell.tcp_matrix()))  # base ← laminate, TCP → tool0
     geo = _geometry(fit, normals, surface, offset, cell, robot, course, options, name, lap, frames)
+    assert geo is not None  # None only for a refit that cannot win (beat)
     t0 = time.perf_counter()
     # not reachable at the requested speed: spend the unused deviation budget on a smoother fit
     # where that allows a higher speed (the smoothest fits within 60 % and 90 % of the budget)
@@ -189,8 +193,23 @@ def plan_course(
                 alt_fit = fit_with(tol)
                 if alt_fit.max_dev > max_dev or alt_fit.max_curvature * proc.min_steering_radius > 1.05:
                     continue
-                alt = _geometry(alt_fit, normals, surface, offset, cell, robot, course, options, name, lap, frames)
+                alt = _geometry(
+                    alt_fit,
+                    normals,
+                    surface,
+                    offset,
+                    cell,
+                    robot,
+                    course,
+                    options,
+                    name,
+                    lap,
+                    frames,
+                    beat=(geo.limit.speed * 1.01, geo.limit.s),
+                )
             except PlanningError:
+                continue
+            if alt is None:  # provably not fast enough to be laid (a bound on a piece of it)
                 continue
             if alt.limit.speed > geo.limit.speed * 1.01:
                 fit, geo = alt_fit, alt
@@ -418,9 +437,17 @@ def _geometry(
     name: str,
     lap,
     frames,
-) -> _Geometry:
+    beat: tuple[float, float] | None = None,
+) -> _Geometry | None:
     """Tool path, its checks against the mold, joint path and the constant-speed limit of a fit.
-    ``frames``: the laminate frame in the robot base and the inverse TCP transform (4, 4)."""
+    ``frames``: the laminate frame in the robot base and the inverse TCP transform (4, 4).
+
+    ``beat``: (speed m/s, arc length m) when the fit is only of use if its speed limit exceeds
+    that speed (a refit). After the graph search the limit is bounded from above on a piece of
+    the fine grid around that arc length (:func:`_may_beat`); when the bound does not exceed the
+    speed, None is returned — the fit would not be laid — without the mold checks and the
+    fine joint path.
+    """
     proc = cell.process
     t0 = time.perf_counter()
     path = build_tool_path(
@@ -433,7 +460,8 @@ def _geometry(
         offset=offset,
         lift_height=LIFT_MARGIN * proc.lift_height,
     )
-    clearance = _check_mold(path, surface, offset, fit, course, options, proc, name)
+    if beat is None:
+        clearance = _check_mold(path, surface, offset, fit, course, options, proc, name)
     t0 = lap("path", t0)
     base_T_lam, tcp_inv = frames
     span = path.s_end - path.s_start
@@ -449,6 +477,13 @@ def _geometry(
     t0 = lap("search", t0)
     n_fine = int(np.ceil(span / FINE_SPACING)) + 1
     s_fine = np.linspace(path.s_start, path.s_end, n_fine)
+    if beat is not None:
+        may = _may_beat(path, s_fine, guide, robot, frames, name, *beat)
+        t0 = lap("joint path", t0)
+        if not may:
+            return None
+        clearance = _check_mold(path, surface, offset, fit, course, options, proc, name)
+        t0 = lap("path", t0)
     try:
         q_fine = follow(robot, flange_poses(path, s_fine, base_T_lam, tcp_inv), s_fine, guide, name)
     except PlanningError as e:
@@ -458,6 +493,30 @@ def _geometry(
     limit = timing.max_constant_speed(s_fine, d1, d2, d3, robot.vel_max, robot.acc_max, robot.jerk_max)
     lap("joint path", t0)
     return _Geometry(path, guide, fine_path, s_fine, d1, d2, d3, limit, clearance)
+
+
+def _may_beat(
+    path: ToolPath, s_fine: np.ndarray, guide: JointPath, robot: RobotModel, frames, name: str, speed: float, s: float
+) -> bool:
+    """False when the constant-speed limit of the fine joint path on ``s_fine`` (m) is provably
+    at most ``speed`` (m/s): bounded on the samples within :data:`BOUND_WINDOW` of arc length
+    ``s`` (m), whose joint values and derivatives are those of the whole grid (the same poses,
+    IK and stencils; the limit is the minimum over all samples), or their IK already fails (the
+    whole grid fails too)."""
+    if len(s_fine) <= 2 * BOUND_WINDOW:
+        return True
+    i = int(np.searchsorted(s_fine, s))
+    piece = s_fine[max(i - BOUND_WINDOW, 0) : i + BOUND_WINDOW + 1]
+    try:
+        q_piece = follow(robot, flange_poses(path, piece, *frames), piece, guide, name)
+    except PlanningError:
+        return False
+    d1, d2, d3 = timing.path_derivatives(piece, q_piece, h=s_fine[1] - s_fine[0])
+    inner = slice(2, -2)  # the two samples at each end of the piece lack the grid's stencils
+    bound = timing.max_constant_speed(
+        piece[inner], d1[inner], d2[inner], d3[inner], robot.vel_max, robot.acc_max, robot.jerk_max
+    )
+    return bound.speed > speed
 
 
 def _check_mold(

@@ -46,15 +46,16 @@ class SpeedLimit:
     """Arc length where the limit is tightest, m."""
 
 
-def path_derivatives(s: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def path_derivatives(s: np.ndarray, q: np.ndarray, h: float | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """q′, q″, q‴ (n, 6) of joint samples q (n, 6) on a uniform arc-length grid s (n,).
 
     Compact central differences (second-order accurate, stencils of 3, 3 and 5 samples, so a
     peak is not smeared as repeated first differences would); the two samples at each end take
     the nearest interior value. The samples are exact IK of a C⁴ path, so this is accurate to
-    O(h²) with h the grid step.
+    O(h²) with h the grid step (m; default s[1] − s[0]: give the whole grid's when s is a piece
+    of it, so that the interior values are the whole grid's).
     """
-    h = float(s[1] - s[0])
+    h = float(s[1] - s[0]) if h is None else float(h)
     n = len(q)
     d1 = np.empty_like(q)
     d2 = np.empty_like(q)

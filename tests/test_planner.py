@@ -429,3 +429,23 @@ def test_given_surface_normals_orient_the_tool():
     T0 = np.linalg.inv(CELL.laminate_matrix()) @ fk(ROBOT, res0.trajectory.q_array()) @ CELL.tcp_matrix()
     z0 = T0[res0.trajectory.phase_array() == DEPOSIT, :3, 2]
     assert np.degrees(np.arccos(np.clip(-(z0 @ n[0]), -1, 1))).min() > 5.0
+
+
+def test_refit_speed_bound_is_the_whole_grids_limit():
+    """A refit is skipped when a bound on a piece of its fine grid does not beat the current fit
+    (planner._may_beat): the piece's joint values and stencils must be the whole grid's, so the
+    bound is the grid's limit where the grid is limited and never below it elsewhere."""
+    from layla_planner.pathsearch import follow
+    from layla_planner.planner import FINE_SPACING, _may_beat, flange_poses
+    from layla_planner.timing import max_constant_speed, path_derivatives
+    from layla_planner.transforms import inverse
+
+    res = plan_course(read_course(LAMINATES / "circularPath.txt", 1, 1), CELL, ROBOT)
+    path, guide = res.path, res.joint_path
+    frames = (CELL.laminate_matrix(), inverse(CELL.tcp_matrix()))
+    s = np.linspace(path.s_start, path.s_end, int(np.ceil((path.s_end - path.s_start) / FINE_SPACING)) + 1)
+    q = follow(ROBOT, flange_poses(path, s, *frames), s, guide)
+    lim = max_constant_speed(s, *path_derivatives(s, q), ROBOT.vel_max, ROBOT.acc_max, ROBOT.jerk_max)
+    assert not _may_beat(path, s, guide, ROBOT, frames, "c", lim.speed, lim.s)  # bound = limit there
+    for where in (lim.s, path.s_start, 0.0, 0.5 * path.length, path.s_end):
+        assert _may_beat(path, s, guide, ROBOT, frames, "c", lim.speed * (1 - 1e-12), where)
