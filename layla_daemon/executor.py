@@ -49,6 +49,9 @@ log = logging.getLogger("layla.executor")
 #: Fault kinds (``Executor.fault_kind``), the names ``layla reset NAME`` clears.
 FAULT_LINK = "robot-link"
 FAULT_TRANSFER = "transfer"
+#: How long a course's record waits for the collision check of its abort stop (s): the check runs
+#: in a worker process after the splice and may end after the stop does.
+STOP_CHECK_WAIT = 10.0
 FAULT_FOLLOWING = "following-error"
 FAULT_RECORD = "record"
 FAULT_INTERNAL = "internal"
@@ -135,6 +138,10 @@ class Running:
     csv_rows: int = 0
     """Rows of the course already appended to its record CSV (written while it plays)."""
     flushing: "asyncio.Future | None" = None
+    stop_check: "asyncio.Task | None" = None
+    """The collision check of its abort stop (:meth:`Executor._check_stop`), while it runs."""
+    stop_note: str = ""
+    """What that check found ('' : the stop keeps ``safety.min_clearance``)."""
     stop_bounds: tuple[float, float] | None = None
     """Path acceleration (m/s²) and jerk (m/s³) bounds for a stop along the course
     (:func:`~layla_planner.transfer.path_stop_bounds`, computed when prepared); None: no stop
@@ -450,8 +457,13 @@ class Executor:
         d = self.records_dir
 
         async def write() -> None:
+            nonlocal reason
             if r.flushing is not None:
                 await asyncio.wait([r.flushing])
+            if r.stop_check is not None:  # a short stop may end before its check: the note goes in the record
+                await asyncio.wait([r.stop_check], timeout=STOP_CHECK_WAIT)
+                if r.stop_note and r.stop_note not in reason:
+                    reason = f"{reason}; {r.stop_note}" if reason else r.stop_note
             try:
                 _, repair = await self.db("load_plan_options", job.id)
             except Exception:  # the record is written anyway; the report then infers it
@@ -868,9 +880,12 @@ class Executor:
             log.warning("%s", note)
             self.emit("stop-collision", job_id, note)
             if playing is not None and playing.stop_segment is seg:
+                playing.stop_note = note
                 playing.reason = f"{playing.reason}; {note}"
 
         self._stop_check = loop.create_task(check())
+        if playing is not None:
+            playing.stop_check = self._stop_check
 
     async def _rejoin(self, seg: Segment) -> None:
         """The robot stood still for several cycles mid-segment (the stream is frozen at the
