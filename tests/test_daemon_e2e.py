@@ -480,3 +480,106 @@ def test_time_left_in_the_layer_is_the_plans_ahead_or_an_estimate_and_the_robot_
         held = int(robot.late[k : end + 1].sum())
         print(f"layer time left at job {st.current.job_id}: {left.time_left:.3f} s, robot {truth:.3f} s, {held} held")
         assert abs(left.time_left - truth) <= slack + (held + 4) * robot.dt
+
+
+def _fence(points: np.ndarray, offset: float, at: np.ndarray, size: float = 0.05, top: float = 0.35) -> list:
+    """Posts (``[[obstacle]]`` boxes in the laminate frame, ``size`` square, from the table up
+    to ``top``) beside a course: one corner of each ``offset`` to the left of its waypoints'
+    polyline at the arc lengths ``at`` (m), the post away from the course."""
+    from layla_planner.cell import Obstacle
+
+    p = np.asarray(points, float)
+    seg = np.linalg.norm(np.diff(p, axis=0), axis=1)
+    cum = np.r_[0.0, np.cumsum(seg)]
+    posts = []
+    for i, t in enumerate(at):
+        j = int(np.clip(np.searchsorted(cum, t) - 1, 0, len(seg) - 1))
+        tangent = (p[j + 1] - p[j]) / seg[j]
+        left = np.array([-tangent[1], tangent[0], 0.0]) / np.hypot(tangent[0], tangent[1])
+        c = p[j] + tangent * (t - cum[j]) + left * offset
+        assert left[0] < 0 < left[1]  # (the courses of demo layer 1 run up and to the right)
+        box = [c[0] - size, c[1], 0.001, c[0], c[1] + size, top]
+        posts.append(Obstacle(f"post {i + 1}", [float(x) for x in box], frame="laminate"))
+    return posts
+
+
+def test_an_abort_stop_closer_than_the_minimum_clearance_is_streamed_and_then_said(tmp_path):
+    """#16, the abort stop's collision check end to end. A stop along the course lies on the
+    course's own path, so it comes no closer to anything than the course does; but a course is
+    held to the collision margin (the head rides low over the mold by design) while an abort
+    stop, like a transfer, must keep ``safety.min_clearance`` (20 mm). A fence of posts along the
+    mold's edge that course L1 C6 passes at about 17 mm from s = 30 mm to its end: the course
+    is accepted (planner and daemon), its transfer keeps 20 mm, and an abort on the deposit
+    brings a stop within 20 mm of a post. The daemon splices the stop at once and streams it
+    (the robot takes it right after the last course sample, comes to rest within its limits,
+    its RSI never stops), then says so: a ``stop-collision`` event and a log line naming the
+    head and the post with the distance, and the course record's reason. The distance said is
+    the stop's closest approach computed here from the commands the robot took."""
+    import re
+
+    from layla_planner.cell import load_cell
+    from layla_planner.collision import cell_collision_model, contact_mask, sample_distances
+    from layla_planner.placement import MoldBox
+
+    course = as_laid(1, 6)
+    posts = _fence(course.points, 0.115, np.arange(0.06, 0.2401, 0.02))
+    with Cell(tmp_path) as c:
+        with open(c.cell_file, "a") as f:
+            for ob in posts:
+                f.write(
+                    f'\n[[obstacle]]\nname = "{ob.name}"\nframe = "laminate"\nbox = [{", ".join(map(repr, ob.box))}]\n'
+                )
+        cell = load_cell(c.cell_file)
+        assert cell.obstacle == posts and cell.safety.min_clearance == pytest.approx(0.02)
+        cm = cell_collision_model(cell, MoldBox.from_index(index_laminate(DEMO), cell), ROBOT)
+        # known geometry: the planned course passes the fence beyond the margin, within 20 mm
+        plan = plan_course(course, cell, ROBOT).trajectory
+        q, s, ph = plan.q_array(), plan.s_array(), plan.phase_array()
+        d, j = sample_distances(cm, q, contact_mask(ph, s, cell.process.extension_length))
+        along = (ph == 1) & (s > 0.04)
+        assert cm.margin < d.min() and d[along].max() < cell.safety.min_clearance
+        assert {cm.pair_of(int(k)) for k in j[along]} <= {("head", f"obstacle '{p.name}'") for p in posts}
+        emu = c.start_all(log=True)
+        (jid,) = c.enqueue([(1, 6)])
+        c.resume()
+        c.wait_deposit(beyond=0.07)
+        reply = c.call("abort")
+        assert reply.ok and "along the course" in reply.message, reply.message
+        job = c.wait_final([jid], 60)[jid]
+        assert job.state == "interrupted"
+
+        def stop_note():
+            return next((e for e in c.status().events if e.kind == "stop-collision"), None)
+
+        ev = c.wait_for(stop_note, 30, "the stop's note")
+        assert ev.job_id == jid
+        m = re.match(
+            r"the abort stop comes within (\d+\.\d) mm of a collision \(head and obstacle 'post (\d+)', ", ev.message
+        )
+        assert m and "safety.min_clearance 20 mm" in ev.message, ev.message
+        said = float(m.group(1)) * 1e-3
+        assert ev.message in (tmp_path / "daemon.log").read_text()
+        # the record and the job say it too, after the interruption's own reason
+        rec = c.record(job)
+        assert rec["outcome"] == "interrupted" and ev.message in rec["reason"] and ev.message in job.reason
+        assert job.reason.startswith("aborted by the operator")
+        csv = c.record_csv(job)
+        stop = csv["phase"] == "stop"
+        assert stop.sum() > 10 and not stop[: np.flatnonzero(stop)[0]].any()
+        assert emu.status == "running", emu.stop_reason
+        c.stop_emulator()
+        robot = robot_log(emu)
+    # the robot's view: the stop right after the course, no held tick at the splice, to rest
+    use = robot.usage(ROBOT)
+    assert use.within(), str(use)
+    first_stop = int(np.flatnonzero(robot.ipoc == csv["ipoc"][np.flatnonzero(stop)[0]])[0])
+    assert not robot.late[first_stop - 2 : first_stop + 3].any()
+    taken_stop = robot.cmd[first_stop : first_stop + int(stop.sum()) + 1][
+        ~robot.late[first_stop : first_stop + int(stop.sum()) + 1]
+    ]
+    v_end = np.linalg.norm(np.diff(tcp(robot.taken[-20:]), axis=0), axis=1) / robot.dt
+    assert v_end.max() < 1e-4  # at rest, holding
+    ds, _ = sample_distances(cm, taken_stop)
+    print(f"{ev.message}; from the robot's commands: {ds.min() * 1e3:.2f} mm over {len(taken_stop)} samples")
+    assert ds.min() == pytest.approx(said, abs=0.06e-3)
+    assert cm.margin < ds.min() < cell.safety.min_clearance
