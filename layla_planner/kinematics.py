@@ -32,8 +32,15 @@ def axis_angle_matrices(axis: np.ndarray, angle: np.ndarray) -> np.ndarray:
 
 
 def joint_frames(robot: RobotModel, q: np.ndarray) -> np.ndarray:
-    """Frames of all six joints after rotation, in the base frame: (K, 6, 4, 4)."""
+    """Frames of all six joints after rotation, in the base frame: (K, 6, 4, 4).
+
+    When every joint origin is a pure translation and every axis a ± coordinate axis (the KUKA
+    arms), each step rotates two columns of the frame in their plane (4 products per row instead
+    of a 3×3 matrix product; equal to the general product within a few ulps)."""
     q = np.atleast_2d(np.asarray(q, float))
+    axes = _coordinate_axes(robot)
+    if axes is not None:
+        return _joint_frames_axis_aligned(robot, q, axes)
     K = q.shape[0]
     out = np.empty((K, 6, 4, 4))
     T = np.broadcast_to(np.eye(4), (K, 4, 4)).copy()
@@ -43,6 +50,47 @@ def joint_frames(robot: RobotModel, q: np.ndarray) -> np.ndarray:
         T[:, :3, :3] = T[:, :3, :3] @ Rj
         out[:, i] = T
     return out
+
+
+def _coordinate_axes(robot: RobotModel) -> list[tuple[int, int, int, float]] | None:
+    """Per joint (k, i, j, σ): its axis is σ·e_k, and (i, j) the columns it turns (e_i → e_j);
+    None unless every joint origin is a pure translation and every axis a ± coordinate axis.
+    Cached per robot."""
+    if robot not in _AXES_CACHE:
+        out: list[tuple[int, int, int, float]] | None = []
+        for origin, axis in zip(robot.joint_origins, robot.joint_axes):
+            k = int(np.argmax(np.abs(axis)))
+            if not (np.array_equal(origin[:3, :3], np.eye(3)) and abs(axis[k]) == 1.0 and np.sum(axis != 0) == 1):
+                out = None
+                break
+            assert out is not None
+            out.append((k, (k + 1) % 3, (k + 2) % 3, float(axis[k])))
+        _AXES_CACHE[robot] = out
+    return _AXES_CACHE[robot]
+
+
+def _joint_frames_axis_aligned(robot: RobotModel, q: np.ndarray, axes) -> np.ndarray:
+    K = q.shape[0]
+    out = np.zeros((K, 6, 4, 4))
+    out[:, :, 3, 3] = 1.0
+    eye = np.eye(3)
+    cols = [np.broadcast_to(eye[:, m], (K, 3)) for m in range(3)]  # the frame's axes, (K, 3) each
+    p = np.zeros((K, 3))
+    cq, sq = np.cos(q), np.sin(q)
+    for n, (k, i, j, sign) in enumerate(axes):
+        for m, tm in enumerate(robot.joint_origins[n][:3, 3]):
+            if tm != 0.0:
+                p = p + cols[m] * tm
+        c, s = cq[:, n, None], sign * sq[:, n, None]
+        # R · Rot(σ e_k, θ): e_i ↦ c e_i + σ s e_j, e_j ↦ −σ s e_i + c e_j
+        cols[i], cols[j] = c * cols[i] + s * cols[j], c * cols[j] - s * cols[i]
+        for m in range(3):
+            out[:, n, :3, m] = cols[m]
+        out[:, n, :3, 3] = p
+    return out
+
+
+_AXES_CACHE: "weakref.WeakKeyDictionary[RobotModel, list | None]"
 
 
 def fk(robot: RobotModel, q: np.ndarray) -> np.ndarray:
@@ -194,6 +242,7 @@ def _closest_point_on_line(p1: np.ndarray, w1: np.ndarray, p2: np.ndarray, w2: n
 
 
 _OPW_CACHE: "weakref.WeakKeyDictionary[RobotModel, OpwParameters]" = weakref.WeakKeyDictionary()
+_AXES_CACHE = weakref.WeakKeyDictionary()
 
 
 def opw_parameters(robot: RobotModel) -> OpwParameters:

@@ -18,6 +18,7 @@ from layla_planner.kinematics import (
     ik,
     ik_all,
     ik_variant_counts,
+    joint_frames,
     opw_fk,
     opw_parameters,
     wrap_angle,
@@ -114,6 +115,24 @@ SYNTH = synthetic_robot()
 def test_fk_matches_pinocchio(q: np.ndarray) -> None:
     dp, dr = pose_errors(fk(ROBOT, q), fk_pinocchio(ROBOT, q)[0])
     assert dp < 1e-12 and dr < 1e-12
+
+
+@pytest.mark.parametrize("robot", [ROBOT, SYNTH], ids=["KR 210 (axis-aligned chain)", "synthetic (general)"])
+def test_joint_frames_are_the_chain_of_joint_transforms(robot: RobotModel) -> None:
+    """Every joint frame is the product origin_1 Rot_1(q1) … origin_n Rot_n(qn), written out here
+    with Rodrigues' formula (the KR 210 takes the column-rotation shortcut, the synthetic arm's
+    tilted axes the general product)."""
+    q = np.random.default_rng(7).uniform(-3.0, 3.0, (200, 6))
+    F = joint_frames(robot, q)
+    for k in range(len(q)):
+        T = np.eye(4)
+        for i in range(6):
+            a = robot.joint_axes[i]
+            A = np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
+            rot = np.eye(4)
+            rot[:3, :3] = np.eye(3) + np.sin(q[k, i]) * A + (1.0 - np.cos(q[k, i])) * (A @ A)
+            T = T @ robot.joint_origins[i] @ rot
+            assert np.abs(F[k, i] - T).max() < 1e-14
 
 
 def test_fk_batch_shapes() -> None:
