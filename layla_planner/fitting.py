@@ -22,7 +22,7 @@ from functools import lru_cache
 
 import numpy as np
 from scipy.interpolate import BSpline, make_interp_spline
-from scipy.linalg import solveh_banded
+from scipy.linalg.lapack import dpbsv
 
 from .surface import cross, geodesic_curvature
 
@@ -384,7 +384,10 @@ class PSplineProblem:
         got = self._solved.get(log_lam)
         if got is not None:
             return got
-        c = solveh_banded(self.BtB_banded + 10.0**log_lam * self.P_banded, self.Bty, check_finite=False)
+        # LAPACK's banded Cholesky solve, as scipy.linalg.solveh_banded calls it (without its checks)
+        _, c, info = dpbsv(self.BtB_banded + 10.0**log_lam * self.P_banded, self.Bty, lower=0, overwrite_ab=1)
+        if info != 0:
+            raise np.linalg.LinAlgError(f"P-spline system not positive definite (LAPACK pbsv info {info})")
         r = self.B @ c - self.values
         if self.normal_distance:  # distance to the curve, not to c(u_i): drop the part along it
             tng = self.Bu1 @ c
