@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import asyncio
 import collections
+import contextlib
 import gc
 import logging
 import multiprocessing
@@ -72,8 +73,6 @@ from .prepare import check_plan
 
 log = logging.getLogger("layla.daemon")
 
-#: Courses planned ahead of execution (ready + being planned).
-LOOKAHEAD = 3
 #: How long a plan request waits for a planner to serve the cell, s.
 PLAN_TIMEOUT = 5.0
 #: And for its answer (one course; the planner may be cold or its host loaded), s. A planner
@@ -117,6 +116,8 @@ class Daemon:
         self.endpoint: RsiEndpoint | None = None
         self.executor: Executor | None = None
         self.planner_status = "not contacted yet"
+        self.planners: bus.AliveSet | None = None  # the planner processes alive (planning task)
+        self.planner_list: list[str] = []
         self._tasks: list[asyncio.Task] = []
         self._status_pub: Any = None
         self._event_pub: Any = None
@@ -352,120 +353,240 @@ class Daemon:
             )
 
     async def planning_task(self) -> None:
-        backoff = 0.0
-        while True:
-            await asyncio.sleep(0.1 + backoff)
-            counts = await self.db("counts")
-            if counts.get(Q.READY, 0) + counts.get(Q.PLANNING, 0) >= LOOKAHEAD:
-                continue
-            job = await self.db("next_to_plan")
-            if job is None:
-                continue
-            await self.db("set_state", job.id, Q.PLANNING, "sent to the planner")
-            data = await self.db("load_course", job.id)
-            if data is None:
-                await self._fail(job, "enqueued without its course data (by an older LayLa): enqueue it again")
-                continue
-            points, normals, lines, _box = data
-            far = C.far_waypoint(points, lines)
-            if far:
-                await self._fail(job, f"{C.escape(job.source, 200)}: {far}")
-                continue
-            mold_blob, repair = await self.db("load_plan_options", job.id)
-            try:
-                mold = None if mold_blob is None else msgspec.msgpack.decode(mold_blob, type=MoldData)
-            except msgspec.DecodeError as e:
-                await self._fail(job, f"the job's stored mold cannot be read: {C.escape(str(e), 200)}")
-                continue
-            req = PlanRequest(
-                job_id=job.id,
-                source=job.source,
-                layer=job.layer,
-                course=job.course,
-                reversed=job.reversed,
-                points=points,
-                normals=normals,
-                lines=lines,
-                mold=mold,
-                repair=repair,
-            )
-            try:
-                raw = await asyncio.to_thread(
-                    bus.request, self.session, self.keys.plan, bus.pack(req), PLAN_TIMEOUT, PLAN_ANSWER_TIMEOUT
-                )
-            except bus.BusReplyError as e:  # the planner answered: with an error
-                self._planner_back(backoff)
-                backoff = 0.0
-                await self._fail(job, f"planner error: {C.escape(str(e), 300)}")
-                continue
-            except bus.BusError as e:  # nobody answered: wait for the planner
-                self.planner_status = f"unreachable: {e}"
-                await self.db("set_state", job.id, Q.QUEUED, f"waiting for the planner ({e})")
-                if backoff == 0.0:
-                    self.emit("planner-unreachable", job.id, str(e))
-                backoff = min(max(2 * backoff, 1.0), PLAN_BACKOFF_MAX)
-                continue
-            self._planner_back(backoff)
-            backoff = 0.0
-            try:
-                reply = await asyncio.to_thread(bus.unpack, raw, PlanReply)
-            except bus.BusDecodeError as e:
-                await self._fail(job, f"the planner's reply is not a PlanReply: {C.escape(str(e), 200)}", "rejected")
-                continue
-            if reply.version != VERSION:
-                await self._fail(job, f"the planner speaks message version {reply.version}, not {VERSION}", "rejected")
-                continue
-            if not reply.ok:
-                await self._fail(job, C.escape(reply.error, 500) or "the planner failed without a reason")
-                continue
-            problems = await self.loop.run_in_executor(
-                record_pool(), partial(check_plan, self.executor.spec, self.cell.rsi.cycle_ms / 1000, reply.trajectory)
-            )
-            if problems:
-                await self._fail(job, "planner sent an invalid trajectory: " + "; ".join(problems[:3]), "rejected")
-                continue
-            # a valid trajectory, but of this course? the reply names it, the geometry proves it
-            if reply.job_id != job.id or reply.digest != req.digest():
-                problems = [
-                    f"trajectory of another course (the reply is for job {reply.job_id}, waypoint digest "
-                    f"{C.escape(reply.digest, 40) or 'missing'}; asked for job {job.id}, digest {req.digest()})"
-                ]
-            else:
-                problems = await self.loop.run_in_executor(
-                    record_pool(),
-                    partial(
-                        check_course_match,
-                        self.cell,
-                        reply.trajectory,
-                        job.layer,
-                        job.course,
-                        job.reversed,
-                        points,
-                        lines,
-                        repair,
-                        mold is not None and mold.source != "flat" and normals is None,
-                    ),
-                )
-            if problems:
-                await self._fail(job, "planner sent a " + "; ".join(problems[:2]), "rejected")
-                continue
-            traj = await asyncio.to_thread(decode, reply.trajectory)
-            await self.db(
-                "set_state",
-                job.id,
-                Q.READY,
-                f"planned: {traj.info.length * 1e3:.0f} mm at {traj.info.laydown_speed:.4f} m/s"
-                + (f" ({traj.info.speed_limited_by})" if traj.info.speed_limited_by else "")
-                + (f", normals {traj.info.normals_source}" if traj.info.normals_source else "")
-                + (f", {len(traj.info.repairs)} export defect(s) repaired" if traj.info.repairs else ""),
-                trajectory=reply.trajectory,
-            )
-            self.executor.wake.set()
+        """Keep ``[commands] lookahead`` courses planned ahead of the robot, spread over the
+        planner processes that serve the cell.
 
-    def _planner_back(self, backoff: float) -> None:
-        if backoff:
-            self.emit("planner-back", None, "the planner answers again")
-        self.planner_status = "ok"
+        The planners are those whose liveliness token is alive (:class:`~layla_planner.bus.AliveSet`);
+        each gets one request at a time on its own key (``layla/<cell>/plan/<name>``), so up to
+        as many courses are planned at once as planners answer, within the look-ahead. With no
+        token seen (a planner that does not announce itself), one request at a time goes to
+        ``layla/<cell>/plan``. A job is sent to one planner only (it is ``planning`` until the
+        answer is stored); a planner that dies or does not answer gives its job back to the
+        queue (``queued``), the next free planner plans it, and that planner waits (backing off)
+        before it is asked again. The planner idle longest gets the next course. Each answer is stored when it comes; the executor lays the
+        courses in queue order (:meth:`~layla_daemon.queue.CourseQueue.next_ready`), so a later
+        course planned first waits for those before it."""
+        self.planners = bus.AliveSet(self.session, self.keys.planners)
+        lookahead = self.cell.commands.lookahead
+        busy: dict[str | None, int] = {}  # planner (None: whichever zenoh picks) → job it plans
+        retry_at: dict[str | None, float] = {}  # a planner that did not answer is asked again then
+        backoff: dict[str | None, float] = {}
+        last_sent: dict[str | None, float] = {}  # the planner idle longest gets the next course
+        tasks: set[asyncio.Task] = set()
+        seen: list[str] = []
+        wake = asyncio.Event()
+
+        def finished(target: str | None, task: asyncio.Task) -> None:
+            tasks.discard(task)
+            busy.pop(target, None)
+            if task.cancelled():
+                return
+            why = task.exception() or task.result()
+            if why is None:  # answered
+                was_waiting = backoff.pop(target, 0.0) + (backoff.pop(None, 0.0) if target else 0.0)
+                if was_waiting:
+                    self.emit(
+                        "planner-back", None, f"planner {target} answers" if target else "the planner answers again"
+                    )
+                retry_at.pop(target, None)
+                if target is None:
+                    self.planner_status = "ok"
+            else:
+                if not backoff.get(target):
+                    self.emit("planner-unreachable", None, str(why))
+                b = backoff[target] = min(max(2 * backoff.get(target, 0.0), 1.0), PLAN_BACKOFF_MAX)
+                retry_at[target] = time.monotonic() + b
+            wake.set()
+
+        try:
+            while True:
+                with contextlib.suppress(TimeoutError):
+                    await asyncio.wait_for(wake.wait(), 0.1)
+                wake.clear()
+                live = self.planners.names()
+                if live != seen:
+                    self._planners_changed(seen, live, busy)
+                    seen = live
+                    for gone in set(last_sent) - set(live) - {None}:  # forget those that left
+                        backoff.pop(gone, None)
+                        retry_at.pop(gone, None)
+                        last_sent.pop(gone, None)
+                targets: list[str | None] = list(live) if live else [None]
+                now = time.monotonic()
+                free = sorted(
+                    (t for t in targets if t not in busy and retry_at.get(t, 0.0) <= now),
+                    key=lambda t: last_sent.get(t, 0.0),
+                )
+                self._note_planners(live, busy, retry_at)
+                if not free:
+                    continue
+                counts = await self.db("counts")
+                room = lookahead - counts.get(Q.READY, 0) - counts.get(Q.PLANNING, 0)
+                for target in free[: max(room, 0)]:
+                    job = await self.db("next_to_plan")
+                    if job is None:
+                        break
+                    await self.db(
+                        "set_state",
+                        job.id,
+                        Q.PLANNING,
+                        f"sent to planner {target}" if target else "sent to the planner",
+                    )
+                    busy[target] = job.id
+                    last_sent[target] = time.monotonic()
+                    task = asyncio.create_task(self._plan_job(job, target), name=f"plan job {job.id}")
+                    tasks.add(task)
+                    task.add_done_callback(partial(finished, target))
+        finally:
+            for t in list(tasks):
+                t.cancel()
+            self.planners.close()
+
+    def _planners_changed(self, before: list[str], now: list[str], busy: dict[str | None, int]) -> None:
+        """Events for planners that came and went (one planning a job: it is planned again)."""
+        for name in sorted(set(now) - set(before)):
+            self.emit("planner-joined", None, f"planner {name} serves the cell ({len(now)} in all)")
+        for name in sorted(set(before) - set(now)):
+            job = busy.get(name)
+            self.emit(
+                "planner-left",
+                job,
+                f"planner {name} is gone ({len(now)} left)"
+                + (f" while planning job {job}: another planner plans it" if job is not None else ""),
+            )
+
+    def _note_planners(self, live: list[str], busy: dict[str | None, int], retry_at: dict[str | None, float]) -> None:
+        """``planner_status`` (what the status says of the planners): ``ok: 2 planners: a-1
+        (job 7), b-2`` — who serves the cell and who plans what; ``unreachable: …`` when none
+        answers. Without any planner's token, what the last request to ``layla/<cell>/plan`` found
+        (``ok``, ``unreachable: …``)."""
+        self.planner_list = list(live)
+        if not live:
+            if self.planner_status.startswith("ok:"):  # the last announced planner left
+                self.planner_status = "no planner serves the cell"
+            return
+        waiting = [n for n in live if n in retry_at]
+        parts = [f"{n} (job {busy[n]})" if n in busy else (f"{n} (not answering)" if n in waiting else n) for n in live]
+        head = "ok" if len(waiting) < len(live) else "unreachable: no planner answers"
+        self.planner_status = f"{head}: {len(live)} planner{'s' if len(live) > 1 else ''}: " + ", ".join(parts)
+
+    async def _plan_job(self, job: Q.Job, target: str | None) -> str | None:
+        """Plan one job on ``target`` (a planner's name; None: whichever serves ``layla/<cell>/plan``),
+        check and store the answer. None when the planner answered (with a plan or its error);
+        why not when it did not (the job is back in the queue, for another planner)."""
+        try:
+            return await self._plan_on(job, target)
+        except Q.QueueError as e:  # cancelled (or changed) while it was planned: the answer is dropped
+            log.info("job %d: plan not stored (%s)", job.id, e)
+            return None
+        except asyncio.CancelledError:
+            raise
+        except Exception:  # one job's planning must not stop the others
+            log.exception("job %d: planning failed unexpectedly", job.id)
+            with contextlib.suppress(Exception):
+                await self.db("set_state", job.id, Q.QUEUED, "planning failed in the daemon: planning again")
+            return "planning failed in the daemon (see its log)"
+
+    async def _plan_on(self, job: Q.Job, target: str | None) -> str | None:
+        t0 = time.monotonic()
+        key = self.keys.plan if target is None else self.keys.plan_at(target)
+        who = f"planner {target}" if target else "the planner"
+        data = await self.db("load_course", job.id)
+        if data is None:
+            await self._fail(job, "enqueued without its course data (by an older LayLa): enqueue it again")
+            return None
+        points, normals, lines, _box = data
+        far = C.far_waypoint(points, lines)
+        if far:
+            await self._fail(job, f"{C.escape(job.source, 200)}: {far}")
+            return None
+        mold_blob, repair = await self.db("load_plan_options", job.id)
+        try:
+            mold = None if mold_blob is None else msgspec.msgpack.decode(mold_blob, type=MoldData)
+        except msgspec.DecodeError as e:
+            await self._fail(job, f"the job's stored mold cannot be read: {C.escape(str(e), 200)}")
+            return None
+        req = PlanRequest(
+            job_id=job.id,
+            source=job.source,
+            layer=job.layer,
+            course=job.course,
+            reversed=job.reversed,
+            points=points,
+            normals=normals,
+            lines=lines,
+            mold=mold,
+            repair=repair,
+        )
+        try:
+            raw = await asyncio.to_thread(
+                bus.request, self.session, key, bus.pack(req), PLAN_TIMEOUT, PLAN_ANSWER_TIMEOUT
+            )
+        except bus.BusReplyError as e:  # the planner answered: with an error
+            await self._fail(job, f"planner error: {C.escape(str(e), 300)}")
+            return None
+        except bus.BusError as e:  # nobody answered (gone, unreachable, too slow): another planner plans it
+            if target is None:
+                self.planner_status = f"unreachable: {e}"
+            await self.db("set_state", job.id, Q.QUEUED, f"waiting for the planner ({who}: {e})")
+            return f"{who}: {e} (job {job.id} waits for a planner)"
+        latency = time.monotonic() - t0
+        try:
+            reply = await asyncio.to_thread(bus.unpack, raw, PlanReply)
+        except bus.BusDecodeError as e:
+            await self._fail(job, f"the planner's reply is not a PlanReply: {C.escape(str(e), 200)}", "rejected")
+            return None
+        by = C.escape(reply.planner, 80) or target or "the planner"
+        if reply.version != VERSION:
+            await self._fail(job, f"the planner speaks message version {reply.version}, not {VERSION}", "rejected")
+            return None
+        if not reply.ok:
+            await self._fail(job, C.escape(reply.error, 500) or "the planner failed without a reason")
+            return None
+        problems = await self.loop.run_in_executor(
+            record_pool(), partial(check_plan, self.executor.spec, self.cell.rsi.cycle_ms / 1000, reply.trajectory)
+        )
+        if problems:
+            await self._fail(job, f"{by} sent an invalid trajectory: " + "; ".join(problems[:3]), "rejected")
+            return None
+        # a valid trajectory, but of this course? the reply names it, the geometry proves it
+        if reply.job_id != job.id or reply.digest != req.digest():
+            problems = [
+                f"trajectory of another course (the reply is for job {reply.job_id}, waypoint digest "
+                f"{C.escape(reply.digest, 40) or 'missing'}; asked for job {job.id}, digest {req.digest()})"
+            ]
+        else:
+            problems = await self.loop.run_in_executor(
+                record_pool(),
+                partial(
+                    check_course_match,
+                    self.cell,
+                    reply.trajectory,
+                    job.layer,
+                    job.course,
+                    job.reversed,
+                    points,
+                    lines,
+                    repair,
+                    mold is not None and mold.source != "flat" and normals is None,
+                ),
+            )
+        if problems:
+            await self._fail(job, "planner sent a " + "; ".join(problems[:2]), "rejected")
+            return None
+        traj = await asyncio.to_thread(decode, reply.trajectory)
+        await self.db(
+            "set_state",
+            job.id,
+            Q.READY,
+            f"planned by {by} in {latency:.2f} s: {traj.info.length * 1e3:.0f} mm at {traj.info.laydown_speed:.4f} m/s"
+            + (f" ({traj.info.speed_limited_by})" if traj.info.speed_limited_by else "")
+            + (f", normals {traj.info.normals_source}" if traj.info.normals_source else "")
+            + (f", {len(traj.info.repairs)} export defect(s) repaired" if traj.info.repairs else ""),
+            trajectory=reply.trajectory,
+        )
+        self.executor.wake.set()
+        return None
 
     # --- status ---------------------------------------------------------------------------------
     def status(self) -> Status:
@@ -524,6 +645,7 @@ class Daemon:
             ),
             queue=dict(self._counts),
             planner=self.planner_status,
+            planners=list(self.planner_list),
             inputs=None if ep.inputs is None else dict(ep.inputs),
             jobs=list(self._jobs),
             events=list(self._events),
@@ -857,7 +979,7 @@ def status_line(st: Status, limit: int = 200) -> str:
         parts.append("queue: " + ", ".join(f"{v} {k}" for k, v in pending.items()))
     elif text == "idle":
         parts.append("queue empty")
-    if st.planner and st.planner != "ok" and st.planner != "not contacted yet":
+    if st.planner and not st.planner.startswith("ok") and st.planner != "not contacted yet":
         parts.append(f"planner {st.planner}")
     line = "; ".join(parts)
     return line if len(line) <= limit else line[: limit - 1] + "…"

@@ -8,6 +8,7 @@ Key space of one cell
 ---------------------
 =================================  ==========  ===============================================
 ``layla/<cell>/plan``              queryable   planner: plan request → trajectory / error
+``layla/<cell>/plan/<name>``       queryable   the same, of one planner (the daemon's farm)
 ``layla/<cell>/trajectory/<job>``  publish     planner: each planned trajectory
 ``layla/<cell>/status``            publish     daemon: status at ~10 Hz
 ``layla/<cell>/event``             publish     daemon: course started/done/fault … events
@@ -193,6 +194,7 @@ __all__ = [
     "request",
     "request_all",
     "alive",
+    "AliveSet",
     "call",
     "serve",
     "pack",
@@ -247,7 +249,13 @@ class Keys:
 
     @property
     def plan(self) -> str:
+        """Plan requests to whichever planner zenoh picks."""
         return f"{self.prefix}/plan"
+
+    def plan_at(self, name: str) -> str:
+        """Plan requests to one planner process (``name``: its ``<host>-<pid>``, as its
+        liveliness token :meth:`planner`): the daemon spreads its look-ahead this way."""
+        return self._under("plan", name, "planner name")
 
     def _under(self, kind: str, chunk: str, what: str) -> str:
         """``layla/<cell>/<kind>/<chunk>``, ``chunk`` checked (ValueError naming ``what``)."""
@@ -722,9 +730,15 @@ def request(
     finally:
         querier.undeclare()
     remaining = answer_timeout if answer_timeout is not None else max(deadline - time.monotonic(), 0.05)
+    t_sent = time.monotonic()
     out = _first_reply(s, key, payload, remaining, attachment)
     if out is not None:
         return out
+    took = time.monotonic() - t_sent
+    if took < 0.9 * remaining:  # the query ended early, unanswered: the server's session is gone
+        raise BusTimeout(
+            f"no reply from {key}: {_who(key)} went away after {took:.1f} s without answering (stopped or killed?)"
+        )
     raise BusTimeout(
         f"no reply from {key} within {remaining:.1f} s — {_who(key)} is reachable but did not answer (busy or stuck?)"
     )
@@ -753,6 +767,35 @@ def alive(s: zenoh.Session, key: str, timeout: float = 1.0) -> list[str]:
     """The last chunks of the liveliness tokens alive on ``key`` (a wildcard), sorted."""
     out = {str(r.ok.key_expr).rsplit("/", 1)[-1] for r in s.liveliness().get(key, timeout=timeout) if r.ok is not None}
     return sorted(out)
+
+
+class AliveSet:
+    """The liveliness tokens alive on ``key`` (a wildcard), kept up to date by a liveliness
+    subscriber (with history: the tokens already there count): a process that closes its
+    session, is killed or loses its link drops out as soon as zenoh knows (at once on loopback,
+    after the link's lease on a network). Its callback only updates a set (Zenoh thread)."""
+
+    def __init__(self, s: zenoh.Session, key: str):
+        self._names: set[str] = set()
+        self._lock = threading.Lock()
+        self._sub = s.liveliness().declare_subscriber(key, self._on_sample, history=True)
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        name = str(sample.key_expr).rsplit("/", 1)[-1]
+        with self._lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self._names.add(name)
+            else:
+                self._names.discard(name)
+
+    def names(self) -> list[str]:
+        """The last chunks of the tokens alive now, sorted."""
+        with self._lock:
+            return sorted(self._names)
+
+    def close(self) -> None:
+        with contextlib.suppress(Exception):
+            self._sub.undeclare()
 
 
 #: Every cell's status command (``layla status --all``).

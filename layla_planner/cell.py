@@ -276,6 +276,10 @@ class CommandsConfig(msgspec.Struct, forbid_unknown_fields=True):
     """Largest message of any other command, bytes."""
     after_failed_job: str = "go on"
     """After a job fails (planner error, rejected trajectory): "go on" with the next, or "pause"."""
+    lookahead: int = 3
+    """Courses the daemon keeps planned ahead of the robot (ready + being planned). Each planner
+    process that serves the cell plans one of them at a time, so up to this many are planned at
+    once; they are laid in queue order whichever is planned first."""
     max_laminate_bytes: int = 512 * 2**20
     """Largest laminate file ``layla enqueue`` reads, bytes."""
     max_line_bytes: int = 4096
@@ -413,6 +417,8 @@ def load_cell(path: str | Path | None) -> CellConfig:
             f"{path}: `commands.after_failed_job` = {c.after_failed_job!r} is not one of "
             + ", ".join(repr(x) for x in AFTER_FAILED_JOB)
         )
+    if not 1 <= c.lookahead <= 100_000:
+        raise ConfigError(f"{path}: `commands.lookahead` = {c.lookahead} must be a number of courses from 1 to 100000")
     for key in ("max_enqueue_bytes", "max_command_bytes", "max_laminate_bytes", "max_line_bytes"):
         if getattr(c, key) < 1024:
             raise ConfigError(f"{path}: `commands.{key}` = {getattr(c, key)} must be at least 1024 bytes")

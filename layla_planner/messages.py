@@ -239,6 +239,9 @@ class PlanReply(msgspec.Struct, kw_only=True):
     error: str = ""
     trajectory: bytes = b""
     planning_time: float = 0.0
+    """How long the planner worked on it, s."""
+    planner: str = ""
+    """Which planner process answered (``<host>-<pid>``; '' from a planner that does not say)."""
 
 
 # --- daemon commands --------------------------------------------------------------------------
@@ -455,7 +458,10 @@ class Status(msgspec.Struct, kw_only=True):
     rsi: RsiHealth = msgspec.field(default_factory=RsiHealth)
     queue: dict[str, int] = msgspec.field(default_factory=dict)
     planner: str = ""
-    """'ok', 'unreachable: …' — what the daemon last saw of the planner."""
+    """'ok: 2 planners: a-1 (job 7), b-2', 'unreachable: …' — what the daemon last saw of the
+    planners (who serves the cell, who plans which job)."""
+    planners: list[str] = msgspec.field(default_factory=list)
+    """The planner processes serving the cell (``<host>-<pid>``, their liveliness tokens)."""
     inputs: dict[str, int] | None = None
     """The robot's digital inputs (its ``<Di>``: ToolReady, LaserReady, …) in its last packet;
     None when it sends none."""

@@ -8,6 +8,14 @@ a client names); the process plans it with the cell's configuration, publishes t
 ``layla/<cell>/trajectory/<job>`` and answers with it (or with the reason it failed). Planning
 runs on a small worker pool so a burst of requests (the daemon plans ahead) is served in order
 while the Zenoh threads stay free.
+
+Any number of planner processes may serve a cell (a farm, on any hosts): each is named
+``<host>-<pid>`` (:func:`planner_name`), announces itself with the liveliness token
+``layla/<cell>/planner/<name>`` and serves its own key ``layla/<cell>/plan/<name>`` besides the
+shared ``layla/<cell>/plan``; the daemon sends one request at a time to each planner it sees
+(:meth:`layla_daemon.service.Daemon.planning_task`), and every reply names the planner. In peer
+mode on one host the first planner takes the cell's rendezvous port; the others link to the
+daemon's and the first planner's ports from a port of their own.
 """
 
 from __future__ import annotations
@@ -48,13 +56,19 @@ class PlannerService:
         self._session: Any = None  # the zenoh session while serving
         self.notifier = Notifier()
         self.insecure = False  # --insecure: plain TCP off loopback allowed
+        self.name = planner_name()
 
     def handle(self, payload: bytes) -> bytes:
         """One request → one reply (runs the planning on the worker pool and waits for it)."""
         req = bus.unpack(payload, PlanRequest)
         if req.version != VERSION:
             return bus.pack(
-                PlanReply(job_id=req.job_id, digest=req.digest(), error=f"unsupported message version {req.version}")
+                PlanReply(
+                    job_id=req.job_id,
+                    digest=req.digest(),
+                    error=f"unsupported message version {req.version}",
+                    planner=self.name,
+                )
             )
         return self._pool.submit(self._plan, req).result()
 
@@ -75,7 +89,13 @@ class PlannerService:
             self.failed += 1
             log.warning("%s: %s", label, e)
             return bus.pack(
-                PlanReply(job_id=req.job_id, digest=req.digest(), error=str(e), planning_time=time.perf_counter() - t0)
+                PlanReply(
+                    job_id=req.job_id,
+                    digest=req.digest(),
+                    error=str(e),
+                    planning_time=time.perf_counter() - t0,
+                    planner=self.name,
+                )
             )
         data = encode(res.trajectory)
         if self._session is not None:
@@ -95,7 +115,12 @@ class PlannerService:
         )
         return bus.pack(
             PlanReply(
-                job_id=req.job_id, digest=req.digest(), ok=True, trajectory=data, planning_time=time.perf_counter() - t0
+                job_id=req.job_id,
+                digest=req.digest(),
+                ok=True,
+                trajectory=data,
+                planning_time=time.perf_counter() - t0,
+                planner=self.name,
             )
         )
 
@@ -169,12 +194,22 @@ class PlannerService:
                 self.mesh_surface()
             except ValueError as e:
                 log.error("%s (courses enqueued for this mesh will fail until it is fixed)", e)
-        with bus.session(self.cell.zenoh, cell=self.cell.name, role="planner", insecure=self.insecure) as s:
+        s = self.open_session()
+        try:
             self._session = s
-            q = bus.serve(s, self.keys.plan, self.handle)
-            # alive while it serves: 'layla status --all' names the planners of each cell
-            token = s.liveliness().declare_token(self.keys.planner(planner_name()))
-            log.info("planner for cell '%s' serving %s", self.cell.name, self.keys.plan)
+            queryables = [
+                bus.serve(s, self.keys.plan, self.handle),
+                bus.serve(s, self.keys.plan_at(self.name), self.handle),
+            ]
+            # alive while it serves: the daemon sends it requests, 'layla status' names it
+            token = s.liveliness().declare_token(self.keys.planner(self.name))
+            log.info(
+                "planner %s for cell '%s' serving %s and %s",
+                self.name,
+                self.cell.name,
+                self.keys.plan,
+                self.keys.plan_at(self.name),
+            )
             n.ready(self.status_line())
             last_ping = time.monotonic()
             try:
@@ -186,12 +221,35 @@ class PlannerService:
             finally:
                 n.stopping("stopping: finishing the plans under way")
                 token.undeclare()
-                q.undeclare()
+                for q in queryables:
+                    q.undeclare()
                 self._session = None
                 self._pool.shutdown(wait=True, cancel_futures=True)
+        finally:
+            bus.close_session(s)
         log.info("planner stopped (%d planned, %d failed)", self.planned, self.failed)
         n.close()
         return 0
+
+    def open_session(self) -> Any:
+        """The planner's zenoh session. In peer mode (no config file) the cell's rendezvous port
+        belongs to the first planner on this host; when it is taken, this process is one more
+        planner of the farm: it listens on ``[zenoh] listen`` (a free loopback port by default)
+        and links to the daemon's and the first planner's ports, as a client does."""
+        z = self.cell.zenoh
+        try:
+            return bus.open_session(z, cell=self.cell.name, role="planner", insecure=self.insecure)
+        except bus.BusConfigError as e:
+            if z.mode != "peer" or z.config_file or "address in use" not in str(e):
+                raise
+        if not self.insecure:  # the links of a client session, judged as a planner's
+            bus.refuse_insecure(bus.build_config(z, cell=self.cell.name, role="client"), "planner")
+        log.info(
+            "another planner of cell '%s' listens on %s: joining the farm from a port of its own",
+            self.cell.name,
+            bus.rendezvous_endpoints(self.cell.name)["planner"],
+        )
+        return bus.open_session(z, cell=self.cell.name, role="client", insecure=True)
 
     def stop(self, *_args) -> None:
         self._stop.set()

@@ -115,12 +115,13 @@ class Cell:
         self._token: str | None = None
 
     # --- processes ----------------------------------------------------------------------------
-    def start_planner(self, env: dict[str, str] | None = None) -> None:
-        """The planner process (``env``: extra environment variables, e.g. ``NOTIFY_SOCKET``)."""
-        spawn(
+    def start_planner(self, env: dict[str, str] | None = None, name: str = "planner") -> subprocess.Popen:
+        """A planner process (``env``: extra environment variables, e.g. ``NOTIFY_SOCKET``;
+        ``name``: its key in :attr:`procs` and its log ``<name>.log``, for a second planner)."""
+        return spawn(
             self.procs,
             self.work,
-            "planner",
+            name,
             [sys.executable, "-m", "cli", "planner", "--cell", str(self.cell_file)],
             env=env,
         )

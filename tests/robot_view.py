@@ -109,3 +109,10 @@ def find_block(taken: np.ndarray, block: np.ndarray, tol: float = 4 * QUANT) -> 
         f"the block of {m} samples never reached the robot sample for sample "
         f"({len(cand)} candidate starts, closest {np.degrees(best):.3g}°)"
     )
+
+
+def times_taken(taken: np.ndarray, block: np.ndarray, tol: float = 4 * QUANT) -> int:
+    """How often ``block`` (m, 6) appears in ``taken`` sample for sample (the robot laid it)."""
+    m = len(block)
+    cand = np.flatnonzero(np.abs(taken[: len(taken) - m + 1] - block[0]).max(axis=1) <= tol)
+    return sum(1 for o in cand if np.abs(taken[o : o + m] - block).max() <= tol)

@@ -433,7 +433,7 @@ def test_a_1e300_coordinate_fails_that_job_and_the_queue_goes_on(tmp_path):
         assert "line 7" in jobs[bad].reason and "1e+300" in jobs[bad].reason, jobs[bad].reason
         assert jobs[good].state in LAID_STATES, jobs[good].reason
         assert emu.status == "running", emu.stop_reason
-        assert c.status().planner == "ok"
+        assert c.status().planner.startswith("ok")
 
 
 ROGUE = """

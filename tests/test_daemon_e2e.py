@@ -227,7 +227,7 @@ def test_jobs_wait_for_the_planner_and_continue_when_it_returns(tmp_path):
         assert "is the planner running?" in st.planner
         c.start_planner()
         jobs = c.wait_final(ids, timeout=90)
-        assert c.status().planner == "ok"
+        assert c.status().planner.startswith("ok")
         c.stop_emulator()
         robot = robot_log(emu)
         for i in ids:

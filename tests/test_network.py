@@ -22,7 +22,6 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 from layla_planner.cell import default_cell
@@ -31,7 +30,7 @@ from layla_planner.placement import course_as_laid, resolve_stacking
 from layla_planner.planner import plan_course
 from layla_tools.localcell import DEMO, EmulatorProcess
 from layla_tools.processes import emulator_argv, free_udp_port, spawn, write_cell
-from robot_view import QUANT, robot_log
+from robot_view import robot_log, times_taken
 
 pytestmark = pytest.mark.xdist_group("netns")  # one set of namespaces at a time
 
@@ -182,13 +181,6 @@ def jobs_in(queue: Path) -> dict[int, tuple[int, int, str, str]]:
         return {r[0]: r[1:] for r in db.execute("SELECT id, layer, course, state, reason FROM jobs")}
     finally:
         db.close()
-
-
-def times_taken(taken: np.ndarray, block: np.ndarray, tol: float = 4 * QUANT) -> int:
-    """How often ``block`` (m, 6) appears in ``taken`` sample for sample (the robot laid it)."""
-    m = len(block)
-    cand = np.flatnonzero(np.abs(taken[: len(taken) - m + 1] - block[0]).max(axis=1) <= tol)
-    return sum(1 for o in cand if np.abs(taken[o : o + m] - block).max() <= tol)
 
 
 def test_cell_over_tls_across_namespaces_with_operators_and_a_router_restart(net, tmp_path):

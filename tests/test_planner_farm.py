@@ -1,0 +1,103 @@
+"""A planner farm: several real planner processes serve one cell's daemon (peer mode, loopback).
+
+The daemon spreads its look-ahead over the planners whose liveliness tokens it sees; a planner
+killed mid-plan costs a re-plan by another, nothing lost, nothing laid twice. Judged by the
+queue's history (who planned what, when) and by what the robot took (the emulator's tick log).
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+import socket
+import time
+
+from layla_daemon.queue import CourseQueue
+from layla_planner.cell import default_cell
+from layla_planner.laminate import index_laminate
+from layla_planner.messages import LAID_STATES
+from layla_planner.placement import course_as_laid, resolve_stacking
+from layla_planner.planner import plan_course
+from layla_tools.localcell import DEMO, Cell
+from robot_view import find_block, robot_log, times_taken
+
+ITEMS = [(1, 6), (1, 7), (1, 8), (3, 5), (3, 6), (3, 7)]  # the whole demo laminate, in order
+
+
+def name_of(pid: int) -> str:
+    """A planner's name (its liveliness token) as :func:`layla_planner.service.planner_name` makes it."""
+    return re.sub(r"[^A-Za-z0-9_.\-]", "_", socket.gethostname()) + f"-{pid}"
+
+
+def planned_by(history) -> list[str]:
+    """The planners a job's history says planned it (each ``ready`` transition)."""
+    return [m.group(1) for t in history if t.to_state == "ready" and (m := re.match(r"planned by (\S+) in ", t.reason))]
+
+
+def test_two_planners_share_the_laminate_and_a_killed_one_costs_a_replan(tmp_path):
+    with Cell(tmp_path) as c:
+        a = name_of(c.start_planner(name="planner").pid)
+        pb = c.start_planner(name="planner2")
+        b = name_of(pb.pid)
+        c.start_daemon()
+        emu = c.start_emulator_process(log=True)
+        c.wait_for(lambda: sorted(c.status().planners) == sorted([a, b]), 60, "both planners seen by the daemon")
+        # the look-ahead (3) is planned while the robot holds, by both planners at once
+        ids = c.enqueue(ITEMS[:3])
+        c.wait_for(lambda: all(j.state == "ready" for j in c.jobs(ids).values()), 60, "the look-ahead planned")
+        # b freezes (alive for the bus, never answering), the rest of the laminate comes and the
+        # robot lays: b is sent one of the courses (the idle planner goes first) and holds it
+        os.kill(pb.pid, signal.SIGSTOP)
+        ids += c.enqueue(ITEMS[3:])
+        c.resume()
+
+        def held_by_b():
+            held = [j for j in c.jobs(ids).values() if j.state == "planning" and j.reason == f"sent to planner {b}"]
+            return held[0].id if held else None
+
+        victim = c.wait_for(held_by_b, 120, "a course sent to the frozen planner b")
+        time.sleep(1.0)
+        assert held_by_b() == victim  # b holds it: the request is in b's hands, unanswered
+        assert c.stop("planner2", kill=True) == -signal.SIGKILL  # dies mid-plan
+
+        jobs = c.wait_final(ids, 240)
+        for i in ids:
+            assert jobs[i].state in LAID_STATES, (i, jobs[i].reason)
+        st = c.wait_for(lambda: (s := c.status()).planners == [a] and s, 30, "the daemon to see b gone")
+        assert st.planner.startswith("ok: 1 planner: " + a), st.planner
+        c.stop_emulator()
+        daemon_log = (tmp_path / "daemon.log").read_text()
+
+    q = CourseQueue(c.queue)
+    try:
+        hist = {i: q.history(i) for i in ids}
+    finally:
+        q.close()
+    by = {i: planned_by(hist[i]) for i in ids}
+    assert all(len(p) == 1 for p in by.values()), by  # each course planned (and stored) once
+    assert {p[0] for p in by.values()} == {a, b}, by  # both planners planned courses
+    # the killed planner's course: sent to b, given back to the queue when b died, planned by a
+    sent = [t.reason for t in hist[victim] if t.to_state == "planning"]
+    assert sent[0] == f"sent to planner {b}" and sent[-1] == f"sent to planner {a}", sent
+    back = [t for t in hist[victim] if t.from_state == "planning" and t.to_state == "queued"]
+    assert len(back) == 1 and f"planner {b}" in back[0].reason, [t.reason for t in hist[victim]]
+    assert by[victim] == [a]
+    assert re.search(rf"planner-left: planner {re.escape(b)} is gone \(1 left\)", daemon_log), daemon_log[-3000:]
+
+    # the robot's view: every course laid exactly once, in queue order (whichever was planned first)
+    cell = default_cell()
+    robot = cell.robot_model()
+    idx = index_laminate(DEMO)
+    assert resolve_stacking(idx, cell, "auto").mode == "ply"
+    log = robot_log(emu)
+    assert log.usage(robot).within()
+    starts = []
+    for i, (layer, course) in zip(ids, ITEMS):
+        assert len(re.findall(rf"course-started job {i}:", daemon_log)) == 1
+        if f"rejoined job {i}:" in daemon_log:
+            continue  # the robot held and the plan was rejoined with a ramp: not sample for sample
+        plan = plan_course(course_as_laid(idx, layer, course, cell), cell, robot).trajectory
+        assert times_taken(log.taken, plan.q_array()) == 1, (i, layer, course)
+        starts.append(find_block(log.taken, plan.q_array()))
+    assert starts == sorted(starts), starts
