@@ -9,7 +9,8 @@ from .common import add_cell_option
 DAEMON_DESCRIPTION = """\
 Run the cell daemon: the service that owns the RSI link to the robot controller (UDP, one reply
 per 4 ms <Rob> packet), the persistent course queue (SQLite) and execution. It asks the planner
-process ('layla planner') to plan queued courses a few ahead, moves the robot between courses
+processes ('layla planner', one course at a time to each) to plan queued courses a few ahead
+([commands] lookahead), moves the robot between courses
 with jerk-limited ruckig transfers, streams each course, and writes a record of what the robot
 did (CSV per course + JSON summary). Operators talk to it with 'layla enqueue/queue/pause/
 resume/abort/status' over Zenoh (peer mode on loopback by default)."""
@@ -18,7 +19,10 @@ PLANNER_DESCRIPTION = """\
 Run the planner process: it answers plan requests from the daemon over Zenoh
 (layla/<cell>/plan), publishes each trajectory on layla/<cell>/trajectory/<job>, and keeps
 nothing on disk. It can run on another machine when the cell's Zenoh configuration points both
-at a router ('layla router'; docs/network.md)."""
+at a router ('layla router'; docs/network.md). Run several (on one host or many) to plan
+several courses at once: the daemon sends one course at a time to each planner it sees
+(named <host>-<pid>; 'layla status' lists them), and a planner that stops or dies costs only
+a re-plan by another."""
 
 ROUTER_DESCRIPTION = """\
 Run a Zenoh router for cells on a network: the daemons, planners and operator clients of any
