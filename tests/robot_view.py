@@ -116,3 +116,34 @@ def times_taken(taken: np.ndarray, block: np.ndarray, tol: float = 4 * QUANT) ->
     m = len(block)
     cand = np.flatnonzero(np.abs(taken[: len(taken) - m + 1] - block[0]).max(axis=1) <= tol)
     return sum(1 for o in cand if np.abs(taken[o : o + m] - block).max() <= tol)
+
+
+def demo_laid_once(emu, items, daemon_log: str) -> dict[int, int]:
+    """What the robot took (the emulator ``emu``'s tick log; stop it first), judged for the demo
+    laminate's courses ``items`` ((job id, layer, course)) laid by the reference cell: no limit
+    broken; each started once by the daemon and found exactly once, sample for sample, among
+    the commands the robot took (unless the daemon rejoined it after a hold: then not sample for
+    sample, and left out). Returns {job id: row of the robot's log where the course starts}."""
+    import re
+
+    from layla_planner.cell import default_cell
+    from layla_planner.laminate import index_laminate
+    from layla_planner.placement import course_as_laid, resolve_stacking
+    from layla_planner.planner import plan_course
+    from layla_tools.localcell import DEMO
+
+    cell = default_cell()
+    robot = cell.robot_model()
+    idx = index_laminate(DEMO)
+    assert resolve_stacking(idx, cell, "auto").mode == "ply"
+    log = robot_log(emu)
+    assert log.usage(robot).within()
+    starts = {}
+    for i, layer, course in items:
+        assert len(re.findall(rf"course-started job {i}:", daemon_log)) == 1, i
+        if f"rejoined job {i}:" in daemon_log:
+            continue
+        plan = plan_course(course_as_laid(idx, layer, course, cell), cell, robot).trajectory
+        assert times_taken(log.taken, plan.q_array()) == 1, (i, layer, course)
+        starts[i] = find_block(log.taken, plan.q_array())
+    return starts

@@ -19,11 +19,9 @@ from pathlib import Path
 from layla_planner.cell import load_cell
 from layla_planner.laminate import index_laminate
 from layla_planner.messages import LAID_STATES, CancelRequest, CourseSpec
-from layla_planner.placement import course_as_laid
-from layla_planner.planner import plan_course
 from layla_tools.client import course_data, enqueue_requests
-from layla_tools.localcell import DEMO, Cell
-from robot_view import robot_log, times_taken
+from layla_tools.localcell import Cell
+from robot_view import demo_laid_once
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "benchmarks"))
@@ -106,9 +104,5 @@ def test_an_operator_killed_mid_enqueue_leaves_whole_messages_and_the_robot_serv
         assert emu.status == "running", emu.stop_reason  # the robot's RSI never timed out
         c.stop_emulator()
 
-    robot = c.cell.robot_model()
-    taken = robot_log(emu)
-    assert taken.usage(robot).within()
-    plan = plan_course(course_as_laid(index_laminate(DEMO), 1, 6, c.cell), c.cell, robot).trajectory
-    if f"rejoined job {first}:" not in daemon_log:
-        assert times_taken(taken.taken, plan.q_array()) == 1
+    # the robot's view: the course laid meanwhile is in its log exactly once, no limit broken
+    demo_laid_once(emu, [(first, 1, 6)], (tmp_path / "daemon.log").read_text())

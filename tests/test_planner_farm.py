@@ -14,13 +14,9 @@ import socket
 import time
 
 from layla_daemon.queue import CourseQueue
-from layla_planner.cell import default_cell
-from layla_planner.laminate import index_laminate
 from layla_planner.messages import LAID_STATES
-from layla_planner.placement import course_as_laid, resolve_stacking
-from layla_planner.planner import plan_course
-from layla_tools.localcell import DEMO, Cell
-from robot_view import find_block, robot_log, times_taken
+from layla_tools.localcell import Cell
+from robot_view import demo_laid_once
 
 ITEMS = [(1, 6), (1, 7), (1, 8), (3, 5), (3, 6), (3, 7)]  # the whole demo laminate, in order
 
@@ -43,20 +39,21 @@ def test_two_planners_share_the_laminate_and_a_killed_one_costs_a_replan(tmp_pat
         c.start_daemon()
         emu = c.start_emulator_process(log=True)
         c.wait_for(lambda: sorted(c.status().planners) == sorted([a, b]), 60, "both planners seen by the daemon")
-        # the look-ahead (3) is planned while the robot holds, by both planners at once
-        ids = c.enqueue(ITEMS[:3])
-        c.wait_for(lambda: all(j.state == "ready" for j in c.jobs(ids).values()), 60, "the look-ahead planned")
-        # b freezes (alive for the bus, never answering), the rest of the laminate comes and the
-        # robot lays: b is sent one of the courses (the idle planner goes first) and holds it
+        # two courses, planned at once by the two planners while the robot holds
+        ids = c.enqueue(ITEMS[:2])
+        c.wait_for(lambda: all(j.state == "ready" for j in c.jobs(ids).values()), 60, "both courses planned")
+        # b freezes (alive for the bus until its link's lease runs out, about 10 s; never
+        # answering) and the rest of the laminate comes: the planner idle longest gets the next
+        # course, so b gets the third (look-ahead 3) or, once the robot lays the first, the fourth
         os.kill(pb.pid, signal.SIGSTOP)
-        ids += c.enqueue(ITEMS[3:])
+        ids += c.enqueue(ITEMS[2:])
         c.resume()
 
         def held_by_b():
             held = [j for j in c.jobs(ids).values() if j.state == "planning" and j.reason == f"sent to planner {b}"]
             return held[0].id if held else None
 
-        victim = c.wait_for(held_by_b, 120, "a course sent to the frozen planner b")
+        victim = c.wait_for(held_by_b, 60, "a course sent to the frozen planner b")
         time.sleep(1.0)
         assert held_by_b() == victim  # b holds it: the request is in b's hands, unanswered
         assert c.stop("planner2", kill=True) == -signal.SIGKILL  # dies mid-plan
@@ -86,18 +83,5 @@ def test_two_planners_share_the_laminate_and_a_killed_one_costs_a_replan(tmp_pat
     assert re.search(rf"planner-left: planner {re.escape(b)} is gone \(1 left\)", daemon_log), daemon_log[-3000:]
 
     # the robot's view: every course laid exactly once, in queue order (whichever was planned first)
-    cell = default_cell()
-    robot = cell.robot_model()
-    idx = index_laminate(DEMO)
-    assert resolve_stacking(idx, cell, "auto").mode == "ply"
-    log = robot_log(emu)
-    assert log.usage(robot).within()
-    starts = []
-    for i, (layer, course) in zip(ids, ITEMS):
-        assert len(re.findall(rf"course-started job {i}:", daemon_log)) == 1
-        if f"rejoined job {i}:" in daemon_log:
-            continue  # the robot held and the plan was rejoined with a ramp: not sample for sample
-        plan = plan_course(course_as_laid(idx, layer, course, cell), cell, robot).trajectory
-        assert times_taken(log.taken, plan.q_array()) == 1, (i, layer, course)
-        starts.append(find_block(log.taken, plan.q_array()))
-    assert starts == sorted(starts), starts
+    starts = demo_laid_once(emu, [(i, layer, course) for i, (layer, course) in zip(ids, ITEMS)], daemon_log)
+    assert list(starts.values()) == sorted(starts.values()), starts
