@@ -1,4 +1,4 @@
-"""A cell on a network: router, daemon + robot, planner and operators in four network namespaces.
+"""A cell on a network: router, daemon + robot, two planners and operators in four network namespaces.
 
 Each namespace is its own host (own interfaces, own loopback); the router's namespace is joined
 to each of the other three by a veth pair. Everything runs over mutual TLS with certificates
@@ -24,18 +24,14 @@ from pathlib import Path
 
 import pytest
 
-from layla_planner.cell import default_cell
-from layla_planner.laminate import index_laminate
-from layla_planner.placement import course_as_laid, resolve_stacking
-from layla_planner.planner import plan_course
-from layla_tools.localcell import DEMO, EmulatorProcess
+from layla_tools.localcell import EmulatorProcess
 from layla_tools.processes import emulator_argv, free_udp_port, spawn, write_cell
-from robot_view import robot_log, times_taken
+from robot_view import demo_laid_once
 
 pytestmark = pytest.mark.xdist_group("netns")  # one set of namespaces at a time
 
 REPO = Path(__file__).resolve().parents[1]
-HOSTS = ("d", "p", "c")  # daemon + robot, planner, client: each joined to the router's namespace
+HOSTS = ("d", "p", "c")  # daemon + robot, the planners, client: each joined to the router's namespace
 PORT = 7447
 
 
@@ -239,7 +235,9 @@ def test_cell_over_tls_across_namespaces_with_operators_and_a_router_restart(net
                 "50",
             ],
         )
-        P.start("planner1", "p", [py, "-m", "cli", "planner", "--cell", str(cells["planner"])])
+        # two planners on the planner host: the daemon spreads the layer over both
+        for name in ("planner1", "planner2"):
+            P.start(name, "p", [py, "-m", "cli", "planner", "--cell", str(cells["planner"])])
         P.wait_log("daemon", r"daemon for cell 'press1'", 60)  # then the robot's RSI program starts
         emu_csv = tmp_path / "emulator.csv"
         emu = EmulatorProcess(
@@ -249,6 +247,10 @@ def test_cell_over_tls_across_namespaces_with_operators_and_a_router_restart(net
         )
         P.wait_log("router", r"certificate 'layla-daemon'", 60)
         P.wait_log("router", r"certificate 'layla-planner'", 60)
+        planners = {
+            P.wait_log(n, r"planner (\S+) for cell 'press1' serving", 60).group(1) for n in ("planner1", "planner2")
+        }
+        P.wait_log("daemon", r"planner-joined: .*\(2 in all\)", 60)
 
         # status is open: mallory (a certificate of the cell, not an operator) may watch
         end = time.monotonic() + 60
@@ -325,27 +327,25 @@ def test_cell_over_tls_across_namespaces_with_operators_and_a_router_restart(net
         P.stop_all()
 
     # the robot's view: each course of the layer, and the one after the restart, laid exactly once
-    cell = default_cell()
-    robot = cell.robot_model()
-    idx = index_laminate(DEMO)
-    assert resolve_stacking(idx, cell, "auto").mode == "ply"
-    log = robot_log(emu)
-    assert log.usage(robot).within()
     daemon_log = (tmp_path / "daemon.log").read_text()
-    for i in ids:
-        layer, course = jobs[i][0], jobs[i][1]
-        assert len(re.findall(rf"course-started job {i}:", daemon_log)) == 1
-        if f"rejoined job {i}:" in daemon_log:
-            continue  # the robot held and the plan was rejoined with a ramp: not sample for sample
-        plan = plan_course(course_as_laid(idx, layer, course, cell), cell, robot).trajectory
-        assert times_taken(log.taken, plan.q_array()) == 1, (i, layer, course)
+    demo_laid_once(emu, [(i, jobs[i][0], jobs[i][1]) for i in ids], daemon_log)
+    # both planners planned courses of it, each course once (the queue's history says who)
+    db = sqlite3.connect(f"file:{queue}?mode=ro", uri=True, timeout=5.0)
+    try:
+        ready = db.execute("SELECT job_id, reason FROM transitions WHERE to_state = 'ready'").fetchall()
+    finally:
+        db.close()
+    by = {i: re.match(r"planned by (\S+) in ", reason).group(1) for i, reason in ready}
+    assert len(ready) == len(by) == len(ids) and set(by) == set(ids), ready
+    assert set(by.values()) == planners, (by, planners)
     # the operators' identities as the router saw them
     assert "certificate 'alice'" in P.log("router") and "certificate 'mallory'" in P.log("router")
 
 
 def test_status_all_lists_every_cell_on_the_router(tmp_path):
     """Two cells' daemons, clients of one router (loopback: no TLS needed), and an office
-    client that names neither: ``layla status --all`` lists both, each with its state."""
+    client that names neither: ``layla status --all`` lists both, each with its state, and
+    ``layla view --live --cell press2`` follows one by its name."""
     py = sys.executable
     router_port = free_tcp_port()
     ep = f"tcp/127.0.0.1:{router_port}"
@@ -389,6 +389,25 @@ def test_status_all_lists_every_cell_on_the_router(tmp_path):
         # … and which planners serve it: press1's one (host-pid), none for press2
         assert lines[0].endswith(f"| planners {socket.gethostname()}-{planner.pid}"), lines[0]
         assert lines[1].endswith("| NO PLANNER"), lines[1]
+
+        # the office follows any cell by its name: `view --live --cell press2`, the bus settings
+        # from the office's own file ($LAYLA_CELL)
+        def view(name: str) -> subprocess.CompletedProcess:
+            return subprocess.run(
+                [py, "-m", "cli", "view", "--live", "--cell", name, "--port", "0", "--duration", "2"],
+                capture_output=True,
+                text=True,
+                timeout=120,
+                env=dict(os.environ, **env, LAYLA_CELL=str(files["office"])),
+            )
+
+        r = view("press2")
+        assert r.returncode == 0, r.stderr
+        assert "layla view: following cell 'press2' (" in r.stderr and "live view of cell press2" in r.stdout, r
+        r = view("press9")  # nobody of that name: the view says so and which cells there are
+        assert r.returncode == 0, r.stderr
+        assert "no daemon of cell 'press9' answers yet" in r.stderr, r.stderr
+        assert "cells that answer: press1, press2" in r.stderr, r.stderr
     finally:
         stop = {n: p for n, p in procs.items()}
         for name in ("planner", "press1", "press2", "router"):
