@@ -7,6 +7,7 @@ line, starts the viewer, prints the URL and waits (Ctrl-C to stop).
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 import sys
 
 from .common import add_cell_option, add_selection_options, laydown_speed, positive_mm
@@ -24,6 +25,11 @@ browser and print its URL. Three ways to use it:
   layla view --live [--cell CELL]            follow the daemon: actual joints, every course of
                                              the laminate's layers coloured by its queue state
                                              (queued, laying, done, failed …), the TCP trail
+  layla view --live --cell NAME              follow any cell on the bus (the router) by its name:
+                                             the bus settings (and the robot and frames drawn)
+                                             are those of the cell file found as usual
+                                             ($LAYLA_CELL, ./cell.toml …; 'layla status --all'
+                                             lists the cells)
   layla view --record RUN_DIR                replay a run of the daemon's records
 
 The view opens framed on the laminate's courses; the Frame buttons (laminate, whole cell) point
@@ -42,6 +48,7 @@ examples:
   layla view ExampleAndreFlat --layer 1 --speed-factor 5
   layla view part.txt --layer 2 --course 1-4 --port 8090
   layla view --live --cell /etc/layla/cell.toml
+  LAYLA_CELL=office.toml layla view --live --cell press2   # a cell on the shop's router
   layla view --record /var/lib/layla/records       # its newest run
   layla view --record records/run-20260101-120000 --speed-factor 2
 
@@ -125,6 +132,45 @@ def register(subparsers) -> argparse.ArgumentParser:
     return p
 
 
+def _live_cell(args):
+    """The cell ``--live`` follows. ``--cell NAME`` (a cell name, not a file here): the cell of that
+    name on the bus of the cell file found as usual ($LAYLA_CELL, ./cell.toml, …: its ``[zenoh]``
+    section, e.g. the shop's router; the robot, frames and mold are drawn from it too). Says on
+    stderr which daemon it follows, or that none of that name answers yet (naming those that do)."""
+    import re
+
+    import msgspec
+
+    from layla_planner import bus
+    from layla_planner.messages import Empty, Status
+
+    from .common import load_cell_arg
+
+    name = args.cell
+    if name is None or Path(name).exists() or name.endswith(".toml") or not re.fullmatch(r"[A-Za-z0-9_.\-]+", name):
+        return load_cell_arg(args)
+    args.cell = None
+    base = load_cell_arg(args)
+    cell = msgspec.structs.replace(base, name=name)
+    say = lambda text: print(text, file=sys.stderr, flush=True)  # noqa: E731
+    where = args.cell_source.describe() if args.cell_source.path is not None else "the built-in cell"
+    with bus.session(cell.zenoh, cell=name, role="client") as s:
+        try:
+            st = bus.call(s, bus.Keys(name).cmd("status"), Empty(), Status, timeout=3.0)
+        except bus.BusError:
+            from layla_tools.status_view import every_cell
+
+            others = [n for n, _st, _pl in every_cell(s, 2.0)]
+            say(
+                f"layla view: no daemon of cell {name!r} answers yet ({cell.zenoh.mode} mode, bus of {where}); "
+                + (f"cells that answer: {', '.join(others)}" if others else "no cell answers")
+                + " — the view waits for it"
+            )
+        else:
+            say(f"layla view: following cell {name!r} ({st.state}; bus, robot and frames of {where})")
+    return cell
+
+
 def run(args) -> int:
     from layla_tools.viewer import (
         LiveFollower,
@@ -150,7 +196,7 @@ def run(args) -> int:
         require_viser()
     except ViewerError as e:
         raise CommandError(str(e)) from None
-    cell = load_cell_arg(args)
+    cell = _live_cell(args) if args.live else load_cell_arg(args)
     laminate = resolve_laminate(args.file) if args.file else None
     say = lambda text: print(text, file=sys.stderr, flush=True)  # noqa: E731
     scenario = None
