@@ -80,6 +80,42 @@ class ToolPath:
         return BSpline.construct_fast(c.t, c.c[:, first:stop], c.k, extrapolate=c.extrapolate)
 
 
+def interpolating_spline(x: np.ndarray, y: np.ndarray, k: int) -> BSpline:
+    """The not-a-knot B-spline of degree k through (x (n,) strictly increasing, y (n, …)):
+    ``scipy.interpolate.make_interp_spline(x, y, k)`` computed the same way (its knots, its
+    collocation matrix, LAPACK's banded solve: the same coefficients) without its per-call
+    argument handling, which costs a third of a call at the sizes of a tool path (five a path).
+    Falls back to ``make_interp_spline`` where SciPy's internals are not as expected."""
+    x = np.asarray(x, float)
+    y = np.asarray(y, float)
+    if _COLOC is None or k < 2 or x.ndim != 1 or len(x) != len(y) or len(x) <= k:
+        return make_interp_spline(x, y, k=k)
+    if np.any(x[1:] <= x[:-1]):
+        raise ValueError("Expect x to be a 1D strictly increasing sequence.")
+    t = _NOT_A_KNOT(x, k)
+    nt = t.size - k - 1
+    ab = np.zeros((3 * k + 1, nt), dtype=np.float64, order="F")
+    _COLOC(x, t, k, ab.T, 0)
+    rhs = np.array(y.reshape(len(x), -1), dtype=np.float64)  # a copy: gbsv overwrites it
+    _, _, c, info = _gbsv(k, k, ab, rhs, overwrite_ab=True, overwrite_b=True)
+    if info != 0:
+        raise np.linalg.LinAlgError(f"collocation matrix is singular (LAPACK gbsv info {info})")
+    return BSpline.construct_fast(t, np.ascontiguousarray(c.reshape((nt,) + y.shape[1:])), k)
+
+
+def _scipy_interp_internals():
+    try:
+        from scipy.interpolate import _bsplines, _dierckx
+        from scipy.linalg.lapack import dgbsv
+
+        return _bsplines._not_a_knot, _dierckx._coloc, dgbsv
+    except (ImportError, AttributeError):  # pragma: no cover - another SciPy
+        return None, None, None
+
+
+_NOT_A_KNOT, _COLOC, _gbsv = _scipy_interp_internals()
+
+
 def _unit(v: np.ndarray) -> np.ndarray:
     return v / np.linalg.norm(v, axis=-1, keepdims=True)
 
@@ -261,7 +297,7 @@ def build_tool_path(
         # from the curve and the normal are interpolated (a quintic through 2 mm samples)
         sub = np.unique(np.concatenate((np.arange(0, len(uu), 4), [len(uu) - 1])))
         foot_s, n_s_sub = surface.project(c_all[sub], offset)
-        both = make_interp_spline(uu[sub], np.hstack((foot_s - c_all[sub], n_s_sub)), k=5)(uu)
+        both = interpolating_spline(uu[sub], np.hstack((foot_s - c_all[sub], n_s_sub)), 5)(uu)
         foot, n_all = c_all + both[:, :3], both[:, 3:]
     else:
         foot = c_all
@@ -277,7 +313,7 @@ def build_tool_path(
     n_unit = _unit(np.asarray(n_all, float))
     # arc length of the foot (the tow's path on the mold), 0 at the first waypoint; the foot and
     # the normal interpolated together (one banded solve, the columns are independent)
-    fn_spl = make_interp_spline(uu, np.hstack((foot, n_unit)), k=5)
+    fn_spl = interpolating_spline(uu, np.hstack((foot, n_unit)), 5)
     fine = np.linspace(uu[0], uu[-1], 4 * len(uu) + 1)
     foot_spl = BSpline.construct_fast(fn_spl.t, fn_spl.c[:, :3], fn_spl.k)  # the foot's columns only
     sig_f = cumulative_simpson(np.linalg.norm(foot_spl(fine, 1), axis=1), fine[1] - fine[0])
@@ -289,7 +325,7 @@ def build_tool_path(
     h = lift_height_at(beyond, slope, max(ramp * lift_length, 1e-6))
     tcp = foot + h[:, None] * n_unit
     # TCP arc length (= foot arc length on the deposit and the extensions, where h = 0)
-    p_spl = make_interp_spline(uu, tcp, k=5)
+    p_spl = interpolating_spline(uu, tcp, 5)
     s_f = cumulative_simpson(np.linalg.norm(p_spl(fine, 1), axis=1), fine[1] - fine[0])
     s_f -= np.interp(0.0, fine, s_f)
     # the path ends where the foot is `la` beyond the course ends
@@ -318,14 +354,14 @@ def build_tool_path(
     s_all = s_all[np.concatenate(([True], np.diff(s_all) > 0.1 * spacing / 4))]
     # u(s) by a cubic through the dense table: linear interpolation would leave ~10 nm errors
     # whose slope shows as a 1e-5 ripple of the laydown speed
-    u_s = make_interp_spline(s_f, fine, k=3)(s_all)
+    u_s = interpolating_spline(s_f, fine, 3)(s_all)
     u_s[np.argmin(np.abs(s_all))] = 0.0
     u_s[np.argmin(np.abs(s_all - L))] = U
     p_s = p_spl(u_s)
     head = _unit(foot_spl(u_s, 1))  # travel direction of the foot: the tool keeps its attitude on the lift
     n_s = BSpline.construct_fast(fn_spl.t, fn_spl.c[:, 3:], fn_spl.k)(u_s)
     n_s = _unit(n_s - np.sum(n_s * head, axis=1, keepdims=True) * head)
-    curve = make_interp_spline(s_all, np.concatenate((p_s, head, n_s), axis=1), k=5)
+    curve = interpolating_spline(s_all, np.concatenate((p_s, head, n_s), axis=1), 5)
     h_end = float(lift_height_at(np.array([lift_length]), slope, max(ramp * lift_length, 1e-6))[0])
     return ToolPath(curve, float(s_all[0]), float(s_all[-1]), L, fit, h_end)
 

@@ -449,3 +449,19 @@ def test_refit_speed_bound_is_the_whole_grids_limit():
     assert not _may_beat(path, s, guide, ROBOT, frames, "c", lim.speed, lim.s)  # bound = limit there
     for where in (lim.s, path.s_start, 0.0, 0.5 * path.length, path.s_end):
         assert _may_beat(path, s, guide, ROBOT, frames, "c", lim.speed * (1 - 1e-12), where)
+
+
+@pytest.mark.parametrize("k, shape", [(3, ()), (5, (6,)), (5, (3,)), (1, (2,))])
+def test_interpolating_spline_is_scipys(k, shape):
+    """The tool path's lean interpolation gives SciPy's make_interp_spline coefficients, bit for bit."""
+    from scipy.interpolate import make_interp_spline
+
+    from layla_planner.geometry import interpolating_spline
+
+    rng = np.random.default_rng(k)
+    x = np.cumsum(rng.uniform(1e-3, 2e-3, 400))
+    y = rng.normal(size=(400, *shape))
+    ours, theirs = interpolating_spline(x, y, k), make_interp_spline(x, y, k=k)
+    assert np.array_equal(ours.t, theirs.t) and np.array_equal(ours.c, theirs.c) and ours.k == k
+    with pytest.raises(ValueError):
+        interpolating_spline(x[::-1], y, k)
