@@ -668,6 +668,10 @@ def ik_all(
         if limits:
             lo, hi = robot.lower[j], robot.upper[j]
             inside = (cand >= lo - limit_tol) & (cand <= hi + limit_tol)
+            if len(n) == 1:  # one candidate, one slot: nothing to order
+                per_joint_q.append(np.clip(cand, lo, hi))
+                per_joint_v.append(inside)
+                continue
             order = np.argsort(~inside, axis=-1, kind="stable")[..., : m[j]]
             per_joint_q.append(np.clip(np.take_along_axis(cand, order, axis=-1), lo, hi))
             per_joint_v.append(np.take_along_axis(inside, order, axis=-1))
