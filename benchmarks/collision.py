@@ -3,12 +3,19 @@
     .venv/bin/python benchmarks/collision.py [--laminate demo] [--repeat 20]
 
 Plans every course of the laminate (reference cell, its mold box; a curved mold's surface as
-its body, as ``plan_laminate`` builds it), then times
-:func:`layla_planner.collision.check_samples` on each course's samples (approach, deposit,
-retract): median and worst per course over the repeats (wall time, and the process's CPU time,
-which other processes on a loaded machine inflate less), against the 5 ms target; also the model
-build time and, for scale, the same check done naively (pinocchio's computeDistances sample by
-sample) on one course.
+its body, as ``plan_laminate`` builds it), then times on each course's samples (approach,
+deposit, retract), median and worst over the repeats (wall time, and the process's CPU time,
+which other processes on a loaded machine inflate less):
+
+* the check alone, :func:`~layla_planner.collision.check_samples` with ``closest=False`` (what
+  the daemon runs before streaming);
+* the planner's whole check: the same with the closest pair over every sample (``closest=True``,
+  what ``plan_course`` runs), against the 5 ms target;
+* :func:`~layla_planner.collision.sample_distances` (every sample's smallest distance, exact
+  within 0.1 m; transfers' ends and per-tick reports use it).
+
+Also the model build time and, for scale, the check done naively (pinocchio's computeDistances
+sample by sample, boxes only) on one course.
 """
 
 from __future__ import annotations
@@ -22,11 +29,11 @@ import time
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
 from layla_planner.cell import default_cell  # noqa: E402
-from layla_planner.collision import cell_collision_model, check_samples, contact_mask  # noqa: E402
+from layla_planner.collision import cell_collision_model, check_samples, contact_mask, sample_distances  # noqa: E402
 from layla_planner.laminate import index_laminate  # noqa: E402
 from layla_planner.placement import MoldBox, Placement, course_as_laid, resolve_stacking  # noqa: E402
 from layla_planner.pathsearch import PlanningError  # noqa: E402
-from layla_planner.planner import plan_course  # noqa: E402
+from layla_planner.planner import COLLISION_STRIDE, plan_course  # noqa: E402
 from layla_planner.surface import laminate_mold, mold_body  # noqa: E402
 
 DATA = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "layla_planner", "data", "laminates")
@@ -52,7 +59,7 @@ def main() -> int:
         f"{(time.perf_counter() - t0) * 1e3:.1f} ms"
     )
     stacking = resolve_stacking(idx, cell)
-    worst_all, cpu_all = [], []
+    worst_all, cpu_all, check_all, sd_all = [], [], [], []
     for e in idx.entries[: args.max_courses]:
         try:
             traj = plan_course(
@@ -63,25 +70,36 @@ def main() -> int:
             continue
         q = traj.q_array()
         contact = contact_mask(traj.phase_array(), traj.s_array(), cell.process.extension_length)
-        times, cpu = [], []
+        times, cpu, cpu_check, cpu_sd = [], [], [], []
         for _ in range(args.repeat):
+            c0 = time.process_time()
+            check_samples(cm, q, contact, stride=COLLISION_STRIDE, closest=False)
+            cpu_check.append(time.process_time() - c0)
             t1, c1 = time.perf_counter(), time.process_time()
-            rep = check_samples(cm, q, contact)
+            rep = check_samples(cm, q, contact, stride=COLLISION_STRIDE)
             times.append(time.perf_counter() - t1)
             cpu.append(time.process_time() - c1)
+            c2 = time.process_time()
+            sample_distances(cm, q, contact)
+            cpu_sd.append(time.process_time() - c2)
         med, worst = statistics.median(times), max(times)
         worst_all.append(med)
         cpu_all.append(statistics.median(cpu))
+        check_all.append(statistics.median(cpu_check))
+        sd_all.append(statistics.median(cpu_sd))
         print(
-            f"L{e.layer} C{e.course}: {len(q)} samples ({len(q) * traj.dt:.1f} s): median {med * 1e3:.2f} ms "
-            f"(CPU {cpu_all[-1] * 1e3:.2f} ms), worst {worst * 1e3:.2f} ms; "
+            f"L{e.layer} C{e.course}: {len(q)} samples ({len(q) * traj.dt:.1f} s): check + closest median "
+            f"{med * 1e3:.2f} ms (CPU {cpu_all[-1] * 1e3:.2f} ms; check alone {check_all[-1] * 1e3:.2f}, "
+            f"sample_distances {sd_all[-1] * 1e3:.2f}), worst {worst * 1e3:.2f} ms; "
             f"{rep.describe(traj.t_array(), traj.s_array())}; "
             f"{rep.checked_exact} coal queries"
         )
     print(
         f"median over courses of the per-course median: {statistics.median(worst_all) * 1e3:.2f} ms; "
-        f"slowest course {max(worst_all) * 1e3:.2f} ms; CPU time median {statistics.median(cpu_all) * 1e3:.2f} ms, "
-        f"slowest {max(cpu_all) * 1e3:.2f} ms (target ≤ 5 ms); load average "
+        f"slowest course {max(worst_all) * 1e3:.2f} ms; CPU time of check + closest (the planner's) median "
+        f"{statistics.median(cpu_all) * 1e3:.2f} ms, slowest {max(cpu_all) * 1e3:.2f} ms (target ≤ 5 ms); "
+        f"check alone median {statistics.median(check_all) * 1e3:.2f} ms, slowest {max(check_all) * 1e3:.2f} ms; "
+        f"sample_distances median {statistics.median(sd_all) * 1e3:.2f} ms; load average "
         f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs"
     )
     # for scale: pinocchio + coal sample by sample on the last course

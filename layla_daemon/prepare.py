@@ -18,8 +18,8 @@ from layla_planner.collision import (
     CollisionModel,
     cell_collision_model,
     check_samples,
+    closest,
     contact_mask,
-    sample_distances,
 )
 from layla_planner.robot import RobotModel, load_robot
 from layla_planner.trajectory import decode
@@ -83,7 +83,7 @@ def check_collision(
     and the penetration in the message). ``phase`` and ``s`` (a course's): the head may touch
     the mold where the roller is on it."""
     contact = None if phase is None or s is None else contact_mask(phase, s, cell.process.extension_length)
-    rep = check_samples(_collision(spec, cell, box), q, contact)
+    rep = check_samples(_collision(spec, cell, box), q, contact, closest=False)
     if not rep.ok:
         raise TransferError(f"{what} collides: {rep.describe(np.arange(len(q)) * dt, s)}")
 
@@ -92,18 +92,17 @@ def stop_clearance(spec: RobotSpec, cell: CellConfig, box, q: np.ndarray, dt: fl
     """'' when an abort stop q (K, 6) keeps ``safety.min_clearance`` from every collision body;
     else what it does (it is streamed already: said in the record, not refused)."""
     cm = _collision(spec, cell, box)
-    d, j = sample_distances(cm, q, cutoff=cell.safety.min_clearance + REPORT_RANGE)
-    k = int(np.argmin(d))
-    if d[k] >= cell.safety.min_clearance:
+    d, j, k = closest(cm, q, cutoff=cell.safety.min_clearance + REPORT_RANGE)
+    if d >= cell.safety.min_clearance:
         return ""
-    a, b = cm.pair_of(int(j[k]))
-    if d[k] < cm.margin:
+    a, b = cm.pair_of(j)
+    if d < cm.margin:
         return (
             f"the abort stop collides: {a} with {b} at {k * dt:.3f} s into the stop (penetration "
-            f"{-d[k] * 1e3:.1f} mm; the stop was streamed: stopping comes first)"
+            f"{-d * 1e3:.1f} mm; the stop was streamed: stopping comes first)"
         )
     return (
-        f"the abort stop comes within {d[k] * 1e3:.1f} mm of a collision ({a} and {b}, {k * dt:.3f} s into it; "
+        f"the abort stop comes within {d * 1e3:.1f} mm of a collision ({a} and {b}, {k * dt:.3f} s into it; "
         f"safety.min_clearance {cell.safety.min_clearance * 1e3:.0f} mm)"
     )
 

@@ -63,6 +63,7 @@ __all__ = [
     "sample_distances",
     "capsule_segments",
     "closest_points",
+    "closest",
     "contact_mask",
     "cell_collision_model",
     "ARM_CAPSULES",
@@ -92,39 +93,54 @@ CURVED_TABLE_DROP = 0.1
 HEAD = "head"
 #: Body name of the mold surface.
 SURFACE = "mold surface"
-#: Grid step (m) the mold surface is sampled at as a body, and the spacing of the points along a
-#: capsule's axis compared with it.
+#: Grid step (m) at which the mold surface's heights, slopes and curvatures are tabulated.
 SURFACE_STEP = 0.005
-SURFACE_POINT_SPACING = 0.02
-#: Radii (m) of the slope maps of a surface body (the slope bound near a point; see SurfaceBody).
-SURFACE_SLOPE_RADII = (0.02, 0.05, 0.1, 0.2, 0.4)
+#: A capsule's axis is bounded against the mold surface at its ends; where the spacing loses
+#: more than the tolerance, the interval with the lowest bound is cut in four, up to this often.
+SURFACE_REFINE = 4
+#: Radii (m) of the curvature maps of a surface body (the largest upward bending within a radius
+#: of a node; see SurfaceBody); the last map is the whole footprint's.
+SURFACE_CURVATURE_RADII = (0.02, 0.03, 0.05, 0.07, 0.1, 0.14, 0.2, 0.28, 0.4, 0.56)
+#: The surface distance of a capsule is exact to this (m) where it matters (below the cutoff):
+#: its lower and upper bounds are refined until they are this close.
+SURFACE_TOL = 2e-4
+#: Smallest curvature bound used (1/m): a flat or convex neighbourhood is bounded by this gently
+#: curved paraboloid (a numerically safe stand-in for the tangent plane; ≤ 0.01 mm at 0.15 m).
+_LAMBDA_MIN = 1e-3
 
 
 @dataclass(frozen=True, eq=False)
 class SurfaceBody:
     """The mold surface as a collision body: the solid below a height field z = f(x, y)
-    (laminate frame) over its footprint ``lo``–``hi`` (xy, m), sampled on a grid of
-    :data:`SURFACE_STEP` (bilinear in between).
+    (laminate frame) over its footprint ``lo``–``hi`` (xy, m), f the mold's own surface (the
+    quintic :class:`~layla_planner.surface.HeightField`), tabulated at the nodes of a grid of
+    :data:`SURFACE_STEP`.
 
-    Distances are lower bounds: a point p with vertical gap g = z − f(x, y) is at least
-    min(r, g / √(1 + s_r²)) from the surface for every radius r, s_r the largest slope |∇f|
-    within r of xy (by Cauchy–Schwarz z − f(x′, y′) ≥ g − s_r·|xy − x′y′| there; points further
-    off in xy are further than r anyway), g less the interpolation error ``slack``; the slopes
-    come from maps dilated by :data:`SURFACE_SLOPE_RADII` (less 1.5 grid steps) and the whole
-    footprint's (a steep mold part far off does not weaken the bound near a flat one); outside the
-    footprint, with g taken at the nearest footprint point and its xy distance o to it, at least
-    √(o² + max(g, 0)²/(1 + s²)). A capsule is checked at points
-    :data:`SURFACE_POINT_SPACING` apart along its axis (half that spacing less again).
+    Distances (:meth:`point_bounds`) are a lower and an upper bound of the true signed distance,
+    equal (to about 0.05 mm) wherever the surface within that distance bends up by less than
+    1/distance (always over convex or flat parts). For a point p: a foot x₀ near its closest
+    point (Newton steps on the tabulated f, snapped to a node, where f, ∇f are exact) gives the
+    upper bound U = |p − (x₀, f(x₀))| (a point of the surface). Every surface point closer than
+    U lies within U of p in xy, and there f ≤ Q, the paraboloid of revolution
+    f(x₀) + ∇f(x₀)·δ + ½λ|δ|² (Taylor, λ the largest Hessian eigenvalue within that radius, from
+    the maps ``lam`` dilated by :data:`SURFACE_CURVATURE_RADII`): the distance from p to the solid
+    below Q (a cubic, solved in closed form) is the lower bound. Outside the footprint the
+    nearest footprint point's bound is combined with the xy distance o to it:
+    √(o² + max(d, 0)²). A capsule's axis is bounded at points along it: between two points a
+    and b (bounds l_a, l_b, δ apart) the 1-Lipschitz distance stays above (l_a + l_b − δ)/2.
 
     Attributes:
         T: (4, 4) laminate frame in the robot base frame.
         lo, hi: (2,) footprint, m (laminate xy).
         z: (nx, ny) heights at the grid nodes lo + step·(i, j), m.
         step: grid step, m.
-        radii: (L,) dilation radii of ``k`` (m; the last: the whole footprint).
-        k: (L, nx, ny) 1 / √(1 + s²), s the largest slope within radii[l] of node (i, j).
-        slack: (nx, ny) bound of |f − bilinear| in the cells round each node (m).
+        radii: (L,) dilation radii of ``lam`` (m; the last: the whole footprint).
+        lam: (L, nx, ny) largest upward bending (Hessian eigenvalue, 1/m, ≥ 0) within radii[l] of
+            node (i, j), with a margin for the values between nodes.
+        nodes: (nx, ny, 6) f, fx, fy, fxx, fxy, fyy at the nodes (m, 1, 1/m).
         top: highest point of the surface over the footprint, m.
+        slack: bound of the surface's distance from its grid mesh (:meth:`mesh`), m.
+        surface: the height field itself (laminate frame), or None.
     """
 
     T: np.ndarray
@@ -133,13 +149,15 @@ class SurfaceBody:
     z: np.ndarray
     step: float
     radii: np.ndarray
-    k: np.ndarray
-    slack: np.ndarray
+    lam: np.ndarray
+    nodes: np.ndarray
     top: float
+    slack: float = 0.0
+    surface: Any = None
 
     def mesh(self):
-        """The grid as a coal triangle mesh (BVH), base frame, built on first use: the exact
-        distance of a capsule the bounds put near (``check_samples``)."""
+        """The grid as a coal triangle mesh (BVH), base frame, built on first use (for viewers
+        and cross-checks; the checks use :meth:`point_bounds`)."""
         m = self.__dict__.get("_mesh")
         if m is None:
             import coal
@@ -165,53 +183,190 @@ class SurfaceBody:
         tris = np.concatenate((np.column_stack((i, i + ny, i + 1)), np.column_stack((i + 1, i + ny, i + ny + 1))))
         return v, tris
 
-    def point_distance(self, p_lam: np.ndarray) -> np.ndarray:
-        """Lower bound (n,) of the signed distance (m; −: below the surface, inside the mold) of
-        points p_lam (n, 3) (laminate frame)."""
-        xy = p_lam[:, :2]
-        c = np.clip(xy, self.lo, self.hi)
-        out_xy = np.linalg.norm(xy - c, axis=1)
-        u = (c - self.lo) / self.step
-        i = np.minimum(u.astype(int), np.array(self.z.shape) - 2)
-        f = u - i
-        z = self.z
-        h = (
-            z[i[:, 0], i[:, 1]] * (1 - f[:, 0]) * (1 - f[:, 1])
-            + z[i[:, 0] + 1, i[:, 1]] * f[:, 0] * (1 - f[:, 1])
-            + z[i[:, 0], i[:, 1] + 1] * (1 - f[:, 0]) * f[:, 1]
-            + z[i[:, 0] + 1, i[:, 1] + 1] * f[:, 0] * f[:, 1]
-        )
-        g = p_lam[:, 2] - h - self.slack[i[:, 0], i[:, 1]]
-        # within r of xy the slope is below s_r: d ≥ g k_r there, and ≥ r beyond; every r bounds
-        k = self.k[:, i[:, 0], i[:, 1]]  # (L, n)
-        r = (self.radii - 1.5 * self.step)[:, None]
-        d = np.where(g > 0.0, np.max(np.minimum(r, g * k), axis=0), g * k[0])
-        # outside: |xy − xy′|² ≥ out² + |c − xy′|² (c the projection), so d² ≥ out² + max(d, 0)²
-        return np.where(out_xy > 0.0, np.hypot(out_xy, np.maximum(d, 0.0)), d)
+    def __getstate__(self) -> dict:
+        return {k: v for k, v in self.__dict__.items() if k != "_mesh"}  # coal's BVH is rebuilt
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+
+    def _interp(self, xy: np.ndarray) -> np.ndarray:
+        """Bilinear interpolation (6, n) of the node table at xy (n, 2) in the footprint."""
+        u = (xy - self.lo) / self.step
+        nx, ny = self.z.shape
+        i0 = np.minimum(np.maximum(u[:, 0].astype(int), 0), nx - 2)
+        i1 = np.minimum(np.maximum(u[:, 1].astype(int), 0), ny - 2)
+        a = np.clip(u[:, 0] - i0, 0.0, 1.0)
+        b = np.clip(u[:, 1] - i1, 0.0, 1.0)
+        k = i0 * ny + i1
+        N = self.nodes_t  # (6, nx·ny)
+        n00, n01, n10, n11 = N[:, k], N[:, k + 1], N[:, k + ny], N[:, k + ny + 1]
+        return (n00 + (n01 - n00) * b) * (1 - a) + (n10 + (n11 - n10) * b) * a
+
+    @cached_property
+    def nodes_t(self) -> np.ndarray:
+        """The node table as (6, nx·ny) rows (f, fx, fy, fxx, fxy, fyy), for gathering."""
+        return np.ascontiguousarray(self.nodes.reshape(-1, 6).T)
+
+    def point_bounds(self, p_lam: np.ndarray, newton: int = 3, models: bool = False, grow: float = 0.0):
+        """Lower and upper bounds (n,), (n,) of the signed distance (m; −: below the surface,
+        inside the mold) of points p_lam (n, 3) (laminate frame); see the class docstring. With
+        ``models``, also the paraboloids (n, 8) the lower bounds come from (:meth:`model_bounds`),
+        their curvature taken over a radius ``grow`` (fraction, and × 5 cm) wider."""
+        p = np.asarray(p_lam, float).reshape(-1, 3)
+        c = np.clip(p[:, :2], self.lo, self.hi)
+        px, py, z = p[:, 0], p[:, 1], p[:, 2]
+        out = np.hypot(px - c[:, 0], py - c[:, 1])
+        x = c.copy()
+        for _ in range(newton):  # the foot of the closest point (Newton on ½|p − (x, f(x))|²)
+            f, fx, fy, fxx, fxy, fyy = self._interp(x)
+            rz = z - f
+            b1 = px - x[:, 0] + fx * rz
+            b2 = py - x[:, 1] + fy * rz
+            a11, a12, a22 = 1.0 + fx * fx - rz * fxx, fx * fy - rz * fxy, 1.0 + fy * fy - rz * fyy
+            det = a11 * a22 - a12 * a12
+            gn = (a11 <= 0.0) | (det <= 1e-9 * a11 * a22)  # beyond the focal distance: Gauss-Newton
+            if gn.any():
+                a11 = np.where(gn, 1.0 + fx * fx, a11)
+                a12 = np.where(gn, fx * fy, a12)
+                a22 = np.where(gn, 1.0 + fy * fy, a22)
+                det = a11 * a22 - a12 * a12
+            x[:, 0] += (a22 * b1 - a12 * b2) / det
+            x[:, 1] += (a11 * b2 - a12 * b1) / det
+            np.clip(x, self.lo, self.hi, out=x)
+        nx, ny = self.z.shape
+        i0 = np.minimum(np.maximum(np.rint((x[:, 0] - self.lo[0]) / self.step).astype(int), 0), nx - 1)
+        i1 = np.minimum(np.maximum(np.rint((x[:, 1] - self.lo[1]) / self.step).astype(int), 0), ny - 1)
+        k = i0 * ny + i1
+        x0, y0 = self.lo[0] + self.step * i0, self.lo[1] + self.step * i1
+        f0, g1, g2 = self.nodes_t[0, k], self.nodes_t[1, k], self.nodes_t[2, k]
+        # upper bound: the surface point at the node
+        ub = np.sqrt((px - x0) ** 2 + (py - y0) ** 2 + (z - f0) ** 2)
+        # every closer surface point is within ub of p in xy (and p_c's within less of c): within
+        # ub + |p − x₀| of the node; the map taken a little wider (``grow``: the same model then
+        # bounds the point a little displaced, :meth:`model_bounds`)
+        reach = (ub + np.hypot(px - x0, py - y0)) * (1.0 + grow) + grow * 0.05
+        level = np.minimum(np.searchsorted(self.radii, reach), len(self.radii) - 1)
+        lam = np.maximum(self.lam.reshape(len(self.radii), -1)[level, k], _LAMBDA_MIN)
+        # Q = f0 + g·δ + ½λ|δ|² = z_v + ½λ|x − x_v|²: its vertex x_v, z_v
+        xv, yv = x0 - g1 / lam, y0 - g2 / lam
+        zv = f0 - 0.5 * (g1 * g1 + g2 * g2) / lam
+        model = np.stack((xv, yv, zv, lam, self.radii[level], x0, y0, f0), axis=1)
+        lb = self.model_bounds(model, p, c, out)
+        # a bend far off (a steep feature beyond the point's own neighbourhood) weakens λ: the
+        # closest point is either within a smaller disk D(p, ρ) — where a smaller λ holds — or
+        # at least ρ away; each smaller map bounds the distance by min(ρ, its paraboloid's)
+        off = np.hypot(px - x0, py - y0)
+        for drop in range(1, len(self.radii)):
+            lv = level - drop
+            rad = self.radii[np.maximum(lv, 0)] - off
+            use = np.flatnonzero((lv >= 0) & (rad > lb) & (ub - lb > SURFACE_TOL))
+            if not len(use):
+                continue
+            lam_s = np.maximum(self.lam.reshape(len(self.radii), -1)[lv[use], k[use]], _LAMBDA_MIN)
+            g1s, g2s = g1[use], g2[use]
+            ms = np.stack(
+                (
+                    x0[use] - g1s / lam_s,
+                    y0[use] - g2s / lam_s,
+                    f0[use] - 0.5 * (g1s * g1s + g2s * g2s) / lam_s,
+                    lam_s,
+                    np.full(len(use), np.inf),
+                    x0[use],
+                    y0[use],
+                    f0[use],
+                ),
+                axis=1,
+            )
+            small = self.model_bounds(ms, p[use], c[use], out[use])
+            lb[use] = np.maximum(lb[use], np.minimum(rad[use], small))
+        return (lb, ub, model) if models else (lb, ub)
+
+    def model_bounds(
+        self, model: np.ndarray, p: np.ndarray, c: np.ndarray | None = None, out: np.ndarray | None = None
+    ) -> np.ndarray:
+        """Lower bounds (n,) of the signed distance of points p (n, 3) (laminate frame) from the
+        paraboloids ``model`` (n, 8) of :meth:`point_bounds` (vertex x, y, z, λ, the radius the
+        λ holds within, the node x, y, f): valid for any point within that radius of the node
+        (and then tight for points near the one it was made for); −inf where not."""
+        xv, yv, zv, lam, rad, x0, y0, f0 = model.T
+        px, py, z = p[:, 0], p[:, 1], p[:, 2]
+        if c is None:
+            c = np.clip(p[:, :2], self.lo, self.hi)
+            out = np.hypot(px - c[:, 0], py - c[:, 1])
+        ok = np.sqrt((px - x0) ** 2 + (py - y0) ** 2 + (z - f0) ** 2) + np.hypot(px - x0, py - y0) <= rad
+        h = z - zv
+        rho = np.hypot(c[:, 0] - xv, c[:, 1] - yv)
+        above = h - 0.5 * lam * rho * rho  # z − Q(c): p_c above the paraboloid when ≥ 0
+        lb = np.where(above >= 0.0, _paraboloid_distance(rho, np.maximum(h, 0.0), lam) - 1e-9, above)
+        o = np.flatnonzero(out > 0.0)
+        if len(o):  # outside the footprint: the nearest footprint point's bound, or p's own
+            rp = np.hypot(px[o] - xv[o], py[o] - yv[o])
+            hp = h[o]
+            own = np.where(
+                hp >= 0.5 * lam[o] * rp * rp, _paraboloid_distance(rp, np.maximum(hp, 0.0), lam[o]) - 1e-9, 0.0
+            )
+            lb[o] = np.maximum(np.hypot(out[o], np.maximum(lb[o], 0.0)), own)
+        return np.where(ok, lb, -np.inf)
+
+
+def _paraboloid_distance(rho: np.ndarray, h: np.ndarray, lam: np.ndarray) -> np.ndarray:
+    """Distance (n,) from points at radius ``rho`` ≥ 0 from the axis and height ``h`` above the
+    vertex of the paraboloid z = ½λr² (λ > 0, 1/m), at or above it (h ≥ ½λρ²): in the meridian
+    plane, the smallest of (r − ρ)² + (½λr² − h)² at the real roots r of its derivative, the
+    cubic x³ + 2(1 − H)x − 2P = 0 in x = λr (P = λρ, H = λh), in closed form, one Newton step
+    polishing each root."""
+    P, H = lam * rho, lam * h
+    A = 2.0 * (1.0 - H)
+    A3 = A / 3.0
+    disc = P * P + A3 * A3 * A3
+    u = np.cbrt(P + np.sqrt(np.maximum(disc, 0.0)))
+    # one real root x = u + v, v = −A/(3u): for A > 0 as 2P/(u² + A/3 + v²) (no cancellation)
+    pos = u > 0.0
+    v = -A3 / np.where(pos, u, 1.0)
+    x = np.where(A > 0.0, 2.0 * P / np.where(pos, u * u + A3 + v * v, 1.0), u + v)
+    x = np.where(pos | (A <= 0.0), x, 0.0)
+    x = x - (x * x * x + A * x - 2.0 * P) / np.maximum(3.0 * x * x + A, 1e-300) * (3.0 * x * x + A > 1e-12)
+    phi = (x - P) ** 2 + (0.5 * x * x - H) ** 2
+    three = np.flatnonzero(disc < 0.0)  # three real roots (beyond the focus: A < 0)
+    if len(three):
+        a3, p3, h3 = A[three], P[three], H[three]
+        m = 2.0 * np.sqrt(-a3 / 3.0)
+        th = np.arccos(np.clip(-3.0 * p3 / a3 * np.sqrt(-3.0 / a3), -1.0, 1.0)) / 3.0
+        for k in range(3):
+            r = m * np.cos(th - 2.0 * np.pi * k / 3.0)
+            den = 3.0 * r * r + a3
+            r = r - np.where(np.abs(den) > 1e-12, (r * r * r + a3 * r - 2.0 * p3) / np.where(den == 0.0, 1.0, den), 0.0)
+            phi[three] = np.minimum(phi[three], (r - p3) ** 2 + (0.5 * r * r - h3) ** 2)
+    return np.sqrt(phi) / lam
 
 
 def surface_body(surface, T: np.ndarray, lo, hi, step: float = SURFACE_STEP) -> SurfaceBody:
     """The :class:`SurfaceBody` of a height field ``surface`` (anything with ``evaluate(xy,
     order)`` as :class:`layla_planner.surface.HeightField`, laminate frame) over the footprint
     lo–hi (xy, m), the laminate frame at T (4, 4) in the base frame."""
+    from scipy.ndimage import maximum_filter, minimum_filter
+
     lo, hi = np.asarray(lo, float)[:2], np.asarray(hi, float)[:2]
     nx, ny = (np.maximum(np.ceil((hi - lo) / step), 1).astype(int) + 1).tolist()
     gx = lo[0] + step * np.arange(nx)
     gy = lo[1] + step * np.arange(ny)
     xy = np.stack(np.meshgrid(gx, gy, indexing="ij"), axis=-1).reshape(-1, 2)
-    from scipy.ndimage import maximum_filter
-
-    f, fx, fy, fxx, fxy, fyy = surface.evaluate(xy, 2)
-    # |f″| near each node (the cells round it): bilinear error ≤ step²/8 · (|fxx| + |fyy|) +
-    # step²/4 · |fxy|, doubled for the nodes' own sampling of the maxima; the slope between
-    # nodes grows by at most step · |f″|
-    curv = maximum_filter((np.abs(fxx) + np.abs(fyy) + 2 * np.abs(fxy)).reshape(nx, ny), size=5, mode="nearest")
-    slack = 0.25 * step * step * curv
-    slope = np.hypot(fx, fy).reshape(nx, ny) + step * curv
-    radii = np.array([*SURFACE_SLOPE_RADII, np.inf])
-    smax = [maximum_filter(slope, size=2 * int(np.ceil(r / step)) + 1, mode="nearest") for r in SURFACE_SLOPE_RADII]
-    smax.append(np.full_like(slope, slope.max()))
-    z = f.reshape(nx, ny)
+    vals = np.stack(surface.evaluate(xy, 2), axis=-1).reshape(nx, ny, 6)
+    fxx, fxy, fyy = vals[..., 3], vals[..., 4], vals[..., 5]
+    up = 0.5 * (fxx + fyy) + np.sqrt(0.25 * (fxx - fyy) ** 2 + fxy * fxy)  # largest Hessian eigenvalue
+    # between nodes: the largest of the cell's corners plus half their spread (the eigenvalue of
+    # a quintic varies smoothly over 5 mm; the spread bounds its change across a cell)
+    hi3, lo3 = maximum_filter(up, size=3, mode="nearest"), minimum_filter(up, size=3, mode="nearest")
+    up = np.maximum(hi3 + 0.5 * (hi3 - lo3), 0.0)
+    radii = np.array([*SURFACE_CURVATURE_RADII, np.inf])
+    lam = [maximum_filter(up, size=2 * int(np.ceil(r / step)) + 3, mode="nearest") for r in SURFACE_CURVATURE_RADII]
+    lam.append(np.full_like(up, up.max()))
+    z = vals[..., 0]
+    # the grid mesh's triangles interpolate f linearly: off it by at most step²/4·(|fxx| + |fyy| +
+    # 2|fxy|) (generous), the largest over the cells round each node
+    slack = 0.25 * step * step * float(maximum_filter(np.abs(fxx) + np.abs(fyy) + 2 * np.abs(fxy), size=3).max())
+    for a in (z, vals, *lam):
+        a.setflags(write=False)
     return SurfaceBody(
         np.asarray(T, float),
         lo,
@@ -219,44 +374,143 @@ def surface_body(surface, T: np.ndarray, lo, hi, step: float = SURFACE_STEP) -> 
         z,
         float(step),
         radii,
-        1.0 / np.hypot(1.0, np.array(smax)),
+        np.array(lam),
+        vals,
+        float(z.max()),
         slack,
-        float(z.max() + slack.max()),
+        surface,
     )
 
 
-def _surface_bounds(cm: CollisionModel, P0: np.ndarray, P1: np.ndarray, cutoff: float = np.inf) -> np.ndarray:
-    """Lower bounds (K, S) of the distances of the capsules ``cm.surf_caps`` at segments P0, P1
-    (K, C, 3) to the mold surface; where the capsule's lowest point is more than ``cutoff``
-    above the surface's top, that height (a bound too)."""
+def _surface_bounds(
+    cm: CollisionModel, P0: np.ndarray, P1: np.ndarray, cutoff: float = np.inf, tol: float = SURFACE_TOL
+) -> tuple[np.ndarray, np.ndarray]:
+    """Lower and upper bounds (K, S), (K, S) of the signed distances (m) of the capsules
+    ``cm.surf_caps`` at segments P0, P1 (K, C, 3) to the mold surface (:func:`_surface_capsule`)."""
+    K, S = len(P0), len(cm.surf_caps)
+    lb, ub = np.full((K, S), np.inf), np.full((K, S), np.inf)
+    if cm.surface is not None:
+        for n, c in enumerate(cm.surf_caps):
+            lb[:, n], ub[:, n] = _surface_capsule(cm, n, P0[:, c], P1[:, c], cutoff, tol)
+    return lb, ub
+
+
+def _surface_capsule(
+    cm: CollisionModel, n: int, P0: np.ndarray, P1: np.ndarray, cutoff: float = np.inf, tol: float = SURFACE_TOL
+) -> tuple[np.ndarray, np.ndarray]:
+    """Lower and upper bounds (m,), (m,) of the signed distance (m) to the mold surface of the
+    capsule ``cm.surf_caps[n]`` with its axis at P0–P1 (m, 3) (base frame): within ``tol`` of
+    each other where the lower one is below ``cutoff`` (the axis bounded at its ends, then at 4,
+    16, … points where the spacing loses more than that; see SurfaceBody); the capsule's
+    distance to the box the mold lies in (footprint, below the surface's top) where that is
+    ``cutoff`` or more (the upper bound inf)."""
     sb = cm.surface
-    K = len(P0)
-    out = np.empty((K, len(cm.surf_caps)))
-    if sb is None:
-        return out
+    cap = cm.capsules[int(cm.surf_caps[n])]
+    r = cap.radius
     R, t = sb.T[:3, :3], sb.T[:3, 3]
-    for n, c in enumerate(cm.surf_caps):
-        r = cm.capsules[c].radius
-        A = (P0[:, c] - t) @ R
-        B = (P1[:, c] - t) @ R
-        low = np.minimum(A[:, 2], B[:, 2]) - r - sb.top
-        out[:, n] = low
-        near = np.flatnonzero(low < cutoff)
-        if not len(near):
-            continue
-        L = float(np.linalg.norm(cm.capsules[c].p1 - cm.capsules[c].p0))
-        m = int(np.ceil(L / SURFACE_POINT_SPACING)) + 1
-        u = np.linspace(0.0, 1.0, m)
-        An, Bn = A[near], B[near]
-        # above the top a point is at least that far: only the points lower than the cutoff are
-        # looked up on the surface
-        d = An[:, 2:3] + u[None, :] * (Bn[:, 2:3] - An[:, 2:3]) - sb.top  # (n, m)
-        i, j = np.nonzero(d - r < cutoff)
-        if len(i):
-            d[i, j] = sb.point_distance(An[i] + u[j, None] * (Bn[i] - An[i]))
-        d = d.min(axis=1)
-        out[near, n] = np.maximum(low[near], d - 0.5 * L / (m - 1)) - r
-    return out
+    A, B = (P0 - t) @ R, (P1 - t) @ R
+    K = len(A)
+    # the mold lies in the box over the footprint up to the surface's top (its bottom far below):
+    # the capsule's distance to that box bounds it (its midpoint's less half its length first)
+    L = float(np.linalg.norm(cap.p1 - cap.p0))
+    ctr = np.array([*(0.5 * (sb.lo + sb.hi)), sb.top - 5.0])
+    half = np.array([*(0.5 * (sb.hi - sb.lo)), 5.0])
+    e = np.abs(0.5 * (A + B) - ctr) - half
+    low = np.sqrt(_dot3(np.maximum(e, 0.0), np.maximum(e, 0.0))) + np.minimum(e.max(axis=1), 0.0) - 0.5 * L - r
+    k = np.flatnonzero(low < cutoff)
+    if len(k):
+        n_ = len(k)
+        low[k] = (
+            _seg_box(
+                A[k],
+                B[k],
+                np.broadcast_to(ctr, (n_, 3)),
+                np.broadcast_to(np.eye(3), (n_, 3, 3)),
+                np.broadcast_to(half, (n_, 3)),
+            )
+            - r
+        )
+    lb, ub = low.copy(), np.full(K, np.inf)
+    near = np.flatnonzero(low < cutoff)
+    if not len(near):
+        return lb, ub
+    # points along the axis, closer near its ends (where the closest point usually is); then the
+    # interval with the lowest tent is cut in 4, up to SURFACE_REFINE times, where the tent loses
+    # more than ``tol`` below the points' bounds
+    An, Bn = A[near], B[near]
+    nn = len(near)
+    uu = _AXIS_POINTS
+    lo0, up0 = sb.point_bounds((An[:, None, :] + uu[None, :, None] * (Bn - An)[:, None, :]).reshape(-1, 3))
+    lo0, up0 = lo0.reshape(nn, -1), up0.reshape(nn, -1)
+    best_p = lo0.min(axis=1)  # smallest point bound so far
+    up = up0.min(axis=1)
+    tents = _tent(lo0[:, :-1], lo0[:, 1:], np.diff(uu)[None, :] * L)
+    j0 = np.argmin(tents, axis=1)
+    i0 = np.arange(nn)
+    act = tents[i0, j0]
+    rest = np.where(np.arange(tents.shape[1])[None, :] == j0[:, None], np.inf, tents).min(axis=1)
+    ua, ub_ = uu[j0], uu[j0 + 1]  # the active interval (axis fraction)
+    ea, eb = lo0[i0, j0], lo0[i0, j0 + 1]  # the point bounds at its ends
+    rows = np.arange(len(near))
+    for _ in range(SURFACE_REFINE):
+        now = np.minimum(act[rows], rest[rows])
+        # refined where it matters (below the cutoff), is loose, and the spacing is what loses
+        rows = rows[
+            (now - r < cutoff) & (up[rows] - now > tol) & (now < best_p[rows] - tol) & (act[rows] <= rest[rows])
+        ]
+        if not len(rows):
+            break
+        w = ub_[rows] - ua[rows]
+        f = ua[rows, None] + w[:, None] * np.array([0.25, 0.5, 0.75])[None, :]  # (n, 3)
+        P_ = An[rows, None, :] + f[..., None] * (Bn[rows] - An[rows])[:, None, :]
+        lp, upp = sb.point_bounds(P_.reshape(-1, 3))
+        lp, upp = lp.reshape(-1, 3), upp.reshape(-1, 3)
+        ends = np.column_stack((ea[rows], lp, eb[rows]))
+        tents = _tent(ends[:, :-1], ends[:, 1:], (0.25 * w * L)[:, None])  # (n, 4)
+        j = np.argmin(tents, axis=1)
+        i = np.arange(len(rows))
+        others = np.where(np.arange(4)[None, :] == j[:, None], np.inf, tents).min(axis=1)
+        rest[rows] = np.minimum(rest[rows], others)
+        act[rows] = tents[i, j]
+        best_p[rows] = np.minimum(best_p[rows], lp.min(axis=1))
+        up[rows] = np.minimum(up[rows], upp.min(axis=1))
+        # the new active interval and its end bounds
+        new_a = ua[rows] + 0.25 * w * j
+        ua[rows], ub_[rows] = new_a, new_a + 0.25 * w
+        ea[rows], eb[rows] = ends[i, j], ends[i, j + 1]
+    lb[near] = np.maximum(low[near], np.minimum(act, rest) - r)
+    ub[near] = up - r
+    return lb, ub
+
+
+def _surface_exact(cm: CollisionModel, n: int, P0: np.ndarray, P1: np.ndarray, req=None, res=None) -> float:
+    """The signed distance (m) of capsule ``cm.surf_caps[n]`` at segments P0, P1 (C, 3) to the
+    mold surface: its bounds (:func:`_surface_capsule`) where they agree to :data:`SURFACE_TOL`
+    or it is in the mold; else coal's distance to the surface's grid mesh, less its ``slack``
+    (never below the lower bound)."""
+    c = int(cm.surf_caps[n])
+    lb, ub = _surface_capsule(cm, n, P0[c][None], P1[c][None])
+    lo, up = float(lb[0]), float(ub[0])
+    if up - lo <= SURFACE_TOL or up <= 0.0:
+        return lo
+    import coal
+
+    req = req or coal.DistanceRequest()
+    res = res or coal.DistanceResult()
+    res.clear()
+    shape = cm.geometry.geometryObjects[c].geometry
+    d = float(coal.distance(shape, _capsule_transform(P0[c], P1[c]), cm.surface.mesh(), coal.Transform3s(), req, res))
+    return max(lo, d - cm.surface.slack) if d > 0.0 else lo
+
+
+#: Where along a capsule's axis (fraction) its distance to the surface is first bounded.
+_AXIS_POINTS = np.array([0.0, 1 / 32, 1 / 8, 1 / 4, 3 / 8, 1 / 2, 5 / 8, 3 / 4, 7 / 8, 31 / 32, 1.0])
+
+
+def _tent(a, b, delta):
+    """Lower bound of a 1-Lipschitz function between two points ``delta`` apart where it is at
+    least a and b there."""
+    return np.where(np.abs(a - b) <= delta, 0.5 * (a + b - delta), np.minimum(a, b))
 
 
 @dataclass(frozen=True)
@@ -313,6 +567,20 @@ class CollisionModel:
     rho: np.ndarray = field(repr=False)
     surface: SurfaceBody | None = field(default=None, repr=False)
     surf_caps: np.ndarray = field(default_factory=lambda: np.zeros(0, int), repr=False)
+
+    @cached_property
+    def rho_pairs(self) -> np.ndarray:
+        """(P, 6) bound on how much a joint step moves the bodies of each self pair one against the
+        other: a step Δq_j changes the pair's distance by at most ρ_pj |Δq_j|. Only the joints
+        between the two bodies count (those before both move them together): the downstream
+        body's ρ from the upstream body's joint on."""
+        out = np.zeros((len(self.self_pairs), 6))
+        for n, (a, b) in enumerate(self.self_pairs):
+            ja, jb = self.capsules[a].joint, self.capsules[b].joint
+            lo_, hi_ = (a, b) if ja <= jb else (b, a)
+            j0 = self.capsules[lo_].joint
+            out[n, j0:] = self.rho[hi_, j0:]
+        return out
 
     @property
     def fixed_caps(self) -> np.ndarray:
@@ -473,13 +741,19 @@ def _moving_bodies(robot: RobotModel, head) -> tuple[tuple[Capsule, ...], np.nda
     self_pairs = np.array(
         [(a, b) for a in range(C) for b in range(a + 1, C) if abs(caps[a].joint - caps[b].joint) > 1], dtype=int
     ).reshape(-1, 2)
-    # ρ: chain bound of every capsule point's distance from each upstream joint origin
+    # ρ: chain bound of every capsule axis point's distance from each upstream joint origin (a
+    # capsule's distances are its axis segment's less the radius: the axis is what moves); about
+    # its own joint, the exact distance from that axis (0 for the head on A6's axis: it turns in
+    # itself)
     step = np.linalg.norm(robot.joint_origins[:, :3, 3], axis=1)  # |origin of joint i in joint i−1|
     rho = np.zeros((C, 6))
     for c, cap in enumerate(caps):
-        reach = max(np.linalg.norm(cap.p0), np.linalg.norm(cap.p1)) + cap.radius
+        reach = max(np.linalg.norm(cap.p0), np.linalg.norm(cap.p1))
         for j in range(1, cap.joint + 1):
             rho[c, j - 1] = reach + float(np.sum(step[j : cap.joint]))
+        if cap.joint > 0:
+            ax = robot.joint_axes[cap.joint - 1]
+            rho[c, cap.joint - 1] = max(float(np.linalg.norm(np.cross(ax, p))) for p in (cap.p0, cap.p1))
     for arr in (self_pairs, rho, *(x for cap in caps for x in (cap.p0, cap.p1))):
         arr.setflags(write=False)
     per_robot[key] = out = (tuple(caps), self_pairs, rho)
@@ -656,16 +930,40 @@ def _seg_box(P0: np.ndarray, P1: np.ndarray, c: np.ndarray, R: np.ndarray, h: np
 
 
 def _lower_bounds(
-    cm: CollisionModel, P0: np.ndarray, P1: np.ndarray, cutoff: float = np.inf, skip: np.ndarray | None = None
+    cm: CollisionModel,
+    P0: np.ndarray,
+    P1: np.ndarray,
+    cutoff: float = np.inf,
+    skip: np.ndarray | None = None,
+    surf_floor: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Distances (K, P) of the self pairs and lower bounds (K, Q) of the capsule–box signed
-    distances (−: penetration) at the samples of P0, P1 (K, C, 3): exact where a bound (the
-    segment midpoint's signed distance less half the segment and the radius) is below
-    ``cutoff`` (m), that bound elsewhere; ``inf`` where ``skip`` (K, Q + S) is set (pairs the caller
-    does not check at that sample: not measured at all)."""
+    """Distances (K, P) of the self pairs and lower bounds (K, Q + S) of the capsule–box and
+    capsule–surface signed distances (−: penetration) at the samples of P0, P1 (K, C, 3): exact
+    (the surface's to :data:`SURFACE_TOL`) where a bound (for a box the segment midpoint's signed
+    distance less half the segment and the radius) is below ``cutoff`` (m), that bound
+    elsewhere; ``inf`` where ``skip`` (K, Q + S) is set (pairs the caller does not check at that
+    sample: not measured at all). ``surf_floor`` (K, S): known lower bounds of the surface pairs
+    (conservative advancement from a measured sample); measured only where below ``cutoff``."""
     r = np.array([c.radius for c in cm.capsules])
     sp = cm.self_pairs
     d_self = _seg_seg(P0[:, sp[:, 0]], P1[:, sp[:, 0]], P0[:, sp[:, 1]], P1[:, sp[:, 1]]) - (r[sp[:, 0]] + r[sp[:, 1]])
+    d_box = _box_bounds(cm, P0, P1, cutoff, None if skip is None else np.asarray(skip)[..., : len(cm.box_pairs)])
+    if cm.surface is not None:
+        if surf_floor is None:
+            d_surf = _surface_bounds(cm, P0, P1, cutoff)[0]
+        else:
+            d_surf = np.array(surf_floor, float)
+            for n, c in enumerate(cm.surf_caps):
+                k = np.flatnonzero(d_surf[:, n] < cutoff)
+                if len(k):
+                    d_surf[k, n] = np.maximum(d_surf[k, n], _surface_capsule(cm, n, P0[k, c], P1[k, c], cutoff)[0])
+        d_box = np.concatenate((d_box, d_surf), axis=1)
+    return d_self, d_box
+
+
+def _box_bounds(cm: CollisionModel, P0, P1, cutoff: float, skip: np.ndarray | None) -> np.ndarray:
+    """The capsule–box part (K, Q) of :func:`_lower_bounds`."""
+    r = np.array([c.radius for c in cm.capsules])
     caps, bi = cm.box_pairs[:, 0], cm.box_pairs[:, 1]
     c, R, h = cm.box_c[bi], cm.box_R[bi], cm.box_h[bi]
     A, B = P0[:, caps], P1[:, caps]  # (K, Q, 3)
@@ -678,15 +976,21 @@ def _lower_bounds(
     o0, o1, o2 = np.maximum(l0, 0.0), np.maximum(l1, 0.0), np.maximum(l2, 0.0)
     d_mid = np.sqrt(o0 * o0 + o1 * o1 + o2 * o2) + np.minimum(np.maximum(np.maximum(l0, l1), l2), 0.0)
     d_box = d_mid - half - r[caps]
-    if skip is not None:  # (K, Q + S): the surface pairs are never skipped
-        d_box[np.asarray(skip)[..., : d_box.shape[1]]] = np.inf
+    if skip is not None:
+        d_box[skip] = np.inf
     near = np.nonzero(d_box < cutoff)
     if len(near[0]):
         q = near[1]
         d_box[near] = _seg_box(A[near], B[near], c[q], R[q], h[q]) - r[caps][q]
-    if cm.surface is not None:
-        d_box = np.concatenate((d_box, _surface_bounds(cm, P0, P1, cutoff)), axis=1)
-    return d_self, d_box
+    return d_box
+
+
+def _displacement(F0: np.ndarray, F1: np.ndarray, a: np.ndarray) -> np.ndarray:
+    """(n, C) how far any axis point of each capsule is from where it is at sample ``a`` (n,)
+    (rows of F0, F1 (n, C, 3)): the larger of its ends' displacements (a rigid motion moves the
+    points of a segment by convex combinations of its ends')."""
+    d0, d1 = F0 - F0[a], F1 - F1[a]
+    return np.sqrt(np.maximum(_dot3(d0, d0), _dot3(d1, d1)))
 
 
 # --------------------------------------------------------------------------------------------
@@ -694,8 +998,9 @@ def _lower_bounds(
 # --------------------------------------------------------------------------------------------
 def _coarse(cm: CollisionModel, q, contact, stride: int, cutoff: float):
     """The coarse pass over windows of ``stride`` samples: (q (K, 6), contact (K,), K, stride m,
-    windows W, first samples k0 (W,), move (W, C) bound of any body point's displacement within
-    each window, and the pair distances ds, db at k0 as :func:`_lower_bounds`, exact up to
+    windows W, first samples k0 (W,), (move (W, C) bound of any body point's displacement within
+    each window, move_self (W, P) of each self pair's relative one: :attr:`CollisionModel.rho_pairs`),
+    and the pair distances ds, db at k0 as :func:`_lower_bounds`, exact up to
     ``cutoff`` plus the largest move; ``inf`` for a head–mold pair in a window with every sample
     on the mold, where it is not checked)."""
     q = np.atleast_2d(np.asarray(q, float))
@@ -705,16 +1010,17 @@ def _coarse(cm: CollisionModel, q, contact, stride: int, cutoff: float):
     W = -(-K // m)
     k0 = np.arange(W) * m
     pad = np.concatenate((q, np.repeat(q[-1:], W * m - K, axis=0)))
-    move = np.abs(pad.reshape(W, m, 6) - q[k0][:, None, :]).max(axis=1) @ cm.rho.T  # (W, C)
+    dq = np.abs(pad.reshape(W, m, 6) - q[k0][:, None, :]).max(axis=1)  # (W, 6)
+    move = dq @ cm.rho.T  # (W, C)
     on_mold = (
         cm.contact_pairs[None, :] & contact[np.minimum(np.arange(W * m), K - 1)].reshape(W, m).all(axis=1)[:, None]
     )
     ds, db = _lower_bounds(cm, *_segments(cm, q[k0]), cutoff + float(move.max(initial=0.0)), on_mold)
-    return q, contact, K, m, W, k0, move, ds, db
+    return q, contact, K, m, W, k0, (move, dq @ cm.rho_pairs.T), ds, db
 
 
 def check_samples(
-    cm: CollisionModel, q: np.ndarray, contact: np.ndarray | None = None, stride: int = 16
+    cm: CollisionModel, q: np.ndarray, contact: np.ndarray | None = None, stride: int = 16, closest: bool = True
 ) -> CollisionReport:
     """Check every sample of a motion q (K, 6) (rad) against the collision model.
 
@@ -724,17 +1030,20 @@ def check_samples(
         contact: (K,) bool, samples where the roller is on the mold (:func:`contact_mask`): the
             head–mold pair is not checked there. None: no contact (a transfer, a stop).
         stride: samples per window of the coarse pass.
+        closest: when ok, report the closest pair over every sample (:func:`closest`: within
+            :data:`CLOSEST_TOL`, exact up to :data:`REPORT_RANGE`); False: the check alone (the
+            report's distance is then only the smallest bound the check met).
 
     Returns:
         The first sample (in time) where a pair is closer than ``cm.margin``, with the pair and
-        its signed distance from coal; else ``ok`` with the closest pair seen.
+        its signed distance (coal's; the surface's own bounds); else ``ok`` with the closest pair.
     """
     import coal
 
-    q, contact, K, m, W, k0, move, ds, db = _coarse(cm, q, contact, stride, cm.margin + REPORT_RANGE)
     thr = cm.margin
-    sp, bc = cm.self_pairs, cm.fixed_caps
-    near_self = ds - move[:, sp[:, 0]] - move[:, sp[:, 1]] < thr
+    q, contact, K, m, W, k0, (move, move_self), ds, db = _coarse(cm, q, contact, stride, thr)
+    bc = cm.fixed_caps
+    near_self = ds - move_self < thr
     near_box = np.asarray(db - move[:, bc] < thr)
     windows = np.flatnonzero(near_self.any(axis=1) | near_box.any(axis=1))
     # closest pair of the coarse pass (for the report when nothing is near)
@@ -745,7 +1054,11 @@ def check_samples(
         idx = (windows[:, None] * m + np.arange(m)[None, :]).ravel()
         idx = idx[idx < K]
         F0, F1 = _segments(cm, q[idx])
-        fs, fb = _lower_bounds(cm, F0, F1, cm.margin + REPORT_RANGE, cm.contact_pairs[None, :] & contact[idx][:, None])
+        # the surface pairs at the window's first sample (measured in the coarse pass) less how
+        # far each capsule has moved since: measured only where that could come under the margin
+        first = np.searchsorted(idx, (idx // m) * m)
+        floor = db[idx // m, len(cm.box_pairs) :] - _displacement(F0, F1, first)[:, cm.surf_caps]
+        fs, fb = _lower_bounds(cm, F0, F1, thr, cm.contact_pairs[None, :] & contact[idx][:, None], floor)
         best = min(best, _closest(fs, fb, idx))
         cand_s = np.argwhere(fs < thr)
         cand_b = np.argwhere(fb < thr)
@@ -765,7 +1078,151 @@ def check_samples(
                     hit, at = (d, kind, p), i
             if hit is not None:
                 return CollisionReport(False, at, cm.pair_names(hit[1], hit[2]), hit[0], at, exact_n)
+    if closest:
+        d, j, k = globals()["closest"](cm, q, contact, stride=8)
+        return CollisionReport(True, None, cm.pair_of(j), d, k, exact_n)
     return CollisionReport(True, None, cm.pair_names(best[2], best[3]), best[0], best[1], exact_n)
+
+
+#: :func:`closest` is within this of the true smallest distance (m).
+CLOSEST_TOL = 5e-4
+
+
+def _distances(
+    cm: CollisionModel, q, contact, cutoff: float, stride: int, tol: float | None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Lower bounds V (K, P + Q + S) of every pair's signed distance at every sample of q (K, 6)
+    (self pairs, then body–box, then body–surface; ``inf`` where a pair is not checked: the
+    head–mold pairs on ``contact`` samples) and which of them are measured (K, P + Q + S) bool.
+
+    Windows of ``stride`` samples: their first sample is measured (:func:`_coarse`) and bounds
+    the window by how far its bodies can move within it (joint steps); a window is looked at
+    sample by sample where that bound is below ``cutoff`` and — with ``tol`` — below the
+    smallest measured distance less ``tol`` (only the smallest distance is wanted:
+    :func:`closest`); None: below ``cutoff`` (every sample's, :func:`sample_distances`). There,
+    the self pairs are measured at every sample (exact segment distances), the body–box and
+    body–surface pairs bounded from the window's first sample by how far each capsule moved
+    since (forward kinematics of every sample; for the surface also that sample's paraboloids,
+    :func:`_surface_advance`), and measured where that bound is still below the limit.
+    Measured: exact up to ``cutoff`` (the surface's to :data:`SURFACE_TOL`)."""
+    q, contact, K, m, W, k0, (move, move_self), ds, db = _coarse(cm, q, contact, stride, cutoff)
+    sp, fc = cm.self_pairs, cm.fixed_caps
+    P, QS = len(sp), len(fc)
+    S0 = P + len(cm.box_pairs)
+    r = np.array([c.radius for c in cm.capsules])
+    off = np.zeros((K, P + QS), bool)
+    off[:, P:] = cm.contact_pairs[None, :] & contact[:, None]
+    Va = np.concatenate((ds, db), axis=1)  # (W, ·) at the windows' first samples
+    lbw = np.concatenate((ds - move_self, db - move[:, fc]), axis=1)
+    win_off = np.concatenate(  # a pair off at every sample of its window is not bounded there
+        (np.zeros((W, P), bool), np.isinf(db) & cm.contact_pairs[None, :]), axis=1
+    )
+    lbw[win_off] = np.inf
+    limit = cutoff
+    if tol is not None:
+        at = np.where(off[k0], np.inf, Va)
+        at[:, S0:] += SURFACE_TOL  # a surface pair's upper bound is within that of its lower
+        limit = min(cutoff, float(at.min(initial=np.inf))) - tol
+    V = np.repeat(lbw, m, axis=0)[:K]
+    measured = np.zeros((K, P + QS), bool)
+    V[k0], measured[k0] = Va, True
+    windows = np.flatnonzero((lbw < limit).any(axis=1))
+    if len(windows):
+        idx = (windows[:, None] * m + np.arange(m)[None, :]).ravel()
+        idx = idx[idx < K]
+        F0, F1 = _segments(cm, q[idx])
+        first = np.searchsorted(idx, (idx // m) * m)  # each sample's window start, in idx
+        # the self pairs at every sample: exact, cheaper than bounding them
+        V[idx, :P] = _seg_seg(F0[:, sp[:, 0]], F1[:, sp[:, 0]], F0[:, sp[:, 1]], F1[:, sp[:, 1]]) - (
+            r[sp[:, 0]] + r[sp[:, 1]]
+        )
+        measured[idx, :P] = True
+        d = _displacement(F0, F1, first)  # (n, C)
+        Vi = np.maximum(V[idx, P:], Va[idx // m, P:] - d[:, fc])
+        Vi[first == np.arange(len(idx))] = Va[idx[first == np.arange(len(idx))] // m, P:]
+        mi = measured[idx, P:]
+        oi = off[idx, P:]
+        if cm.surface is not None:  # the surface pairs: the first sample's paraboloids, moved along
+            anchors = np.unique(first)
+            nearest = np.searchsorted(anchors, first)
+            for n in range(len(cm.surf_caps)):
+                col = S0 - P + n
+                rows = np.flatnonzero((Vi[:, col] < limit) & ~mi[:, col] & ~oi[:, col])
+                if len(rows):
+                    Vi[rows, col] = np.maximum(
+                        Vi[rows, col], _surface_advance(cm, n, F0, F1, anchors, nearest[rows], rows)
+                    )
+        ks, js = np.nonzero((Vi < limit) & ~mi & ~oi)
+        if len(ks):
+            vals = np.empty(len(ks))
+            bx = js < len(cm.box_pairs)
+            if bx.any():
+                c, bi = cm.box_pairs[js[bx], 0], cm.box_pairs[js[bx], 1]
+                vals[bx] = _seg_box(F0[ks[bx], c], F1[ks[bx], c], cm.box_c[bi], cm.box_R[bi], cm.box_h[bi]) - r[c]
+            for n, cap in enumerate(cm.surf_caps):
+                w = js == S0 - P + n
+                if w.any():
+                    vals[w] = _surface_capsule(cm, n, F0[ks[w], cap], F1[ks[w], cap], cutoff)[0]
+            Vi[ks, js] = np.maximum(Vi[ks, js], vals)
+            mi[ks, js] = True
+        V[idx, P:], measured[idx, P:] = Vi, mi
+    V[off] = np.inf
+    return V, measured
+
+
+def _surface_advance(cm: CollisionModel, n: int, F0, F1, anchors, nearest, rows) -> np.ndarray:
+    """Lower bounds (len(rows),) of capsule ``cm.surf_caps[n]``'s distance to the surface at the
+    samples ``rows`` (segments F0, F1 (K, C, 3)) from the paraboloids that bound the surface near
+    its axis ends at the measured samples ``anchors`` (each row's neighbours ``before``,
+    ``after``, indices into anchors): the surface lies below them wherever the ends stay within
+    their radii, so each end's distance to them bounds its own
+    (:meth:`SurfaceBody.model_bounds`), and the tent between the ends the axis's; −inf where an
+    end moved out of its paraboloid's radius."""
+    sb = cm.surface
+    R, t = sb.T[:3, :3], sb.T[:3, 3]
+    c = int(cm.surf_caps[n])
+    cap = cm.capsules[c]
+    used = np.unique(nearest)
+    A, B = (F0[:, c] - t) @ R, (F1[:, c] - t) @ R
+    _, _, MA = sb.point_bounds(A[anchors[used]], models=True, grow=0.2)
+    _, _, MB = sb.point_bounds(B[anchors[used]], models=True, grow=0.2)
+    L = float(np.linalg.norm(cap.p1 - cap.p0))
+    i = np.searchsorted(used, nearest)
+    la, lb_ = sb.model_bounds(MA[i], A[rows]), sb.model_bounds(MB[i], B[rows])
+    with np.errstate(invalid="ignore"):
+        tent = np.where(np.abs(la - lb_) <= L, 0.5 * (la + lb_ - L), np.minimum(la, lb_))
+    return np.nan_to_num(tent, nan=-np.inf) - cap.radius
+
+
+def closest(
+    cm: CollisionModel,
+    q: np.ndarray,
+    contact: np.ndarray | None = None,
+    cutoff: float = REPORT_RANGE,
+    stride: int = 8,
+    tol: float = CLOSEST_TOL,
+) -> tuple[float, int, int]:
+    """The smallest signed distance between any checked pair over every sample of q (K, 6), m
+    (negative: penetration), the pair (index for :meth:`CollisionModel.pair_of`) and the sample:
+    never above the true one, at most ``tol`` (m) below it where it is below ``cutoff`` (a lower
+    bound beyond). ``contact`` as for :func:`check_samples`. Branch and bound over the samples
+    (:func:`_distances`): a sample is measured only where it could be closer than the closest
+    one measured."""
+    V, measured = _distances(cm, q, contact, cutoff, stride, tol)
+    q = np.atleast_2d(np.asarray(q, float))
+    S0 = len(cm.self_pairs) + len(cm.box_pairs)
+    done: set[tuple[int, int]] = set()
+    while True:  # a measured surface minimum whose bounds disagree: coal's distance there
+        k, j = (int(x) for x in np.unravel_index(int(np.argmin(V)), V.shape))
+        if j < S0 or not measured[k, j] or (k, j) in done or len(done) >= CLOSEST_STEPS or V[k, j] >= cutoff:
+            return float(V[k, j]), j, k
+        done.add((k, j))
+        P0, P1 = _segments(cm, q[k : k + 1])
+        V[k, j] = max(V[k, j], _surface_exact(cm, j - S0, P0[0], P1[0]))
+
+
+#: At most this many coal queries of :func:`closest` (a surface minimum whose bounds disagree).
+CLOSEST_STEPS = 4
 
 
 def sample_distances(
@@ -777,29 +1234,14 @@ def sample_distances(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Smallest signed distance between any checked pair at every sample of q (K, 6), m
     (negative: penetration depth of the deepest point), and which pair (K,) (index for
-    :meth:`CollisionModel.pair_of`). Exact (NumPy) where it is below ``cutoff``; elsewhere a
-    lower bound above it. ``contact`` as for :func:`check_samples`. For planning (a transfer's
-    clearance at every tick): no coal, no early exit. Windows of ``stride`` samples that stay
-    beyond ``cutoff`` by the bound on how far the bodies move within them (as in
-    :func:`check_samples`) are not measured sample by sample."""
-    q, contact, K, m, W, k0, move, ds, db = _coarse(cm, q, contact, stride, cutoff)
-    sp = cm.self_pairs
-    lb = np.concatenate((ds - move[:, sp[:, 0]] - move[:, sp[:, 1]], db - move[:, cm.fixed_caps]), axis=1)
-    # a head–mold pair counts in a window with a sample off the mold
-    cw = np.asarray(contact[np.minimum(np.arange(W * m), K - 1)].reshape(W, m).all(axis=1), bool)
-    lb[:, len(sp) :] = np.where(cm.contact_pairs[None, :] & cw[:, None], np.inf, lb[:, len(sp) :])
-    jw = np.argmin(lb, axis=1)
-    d = np.repeat(lb[np.arange(W), jw], m)[:K]
-    j = np.repeat(jw, m)[:K]
-    near = np.flatnonzero(lb[np.arange(W), jw] < cutoff)
-    if len(near):
-        idx = (near[:, None] * m + np.arange(m)[None, :]).ravel()
-        idx = idx[idx < K]
-        fs, fb = _lower_bounds(cm, *_segments(cm, q[idx]), cutoff, cm.contact_pairs[None, :] & contact[idx][:, None])
-        f = np.concatenate((fs, fb), axis=1)
-        jf = np.argmin(f, axis=1)
-        d[idx], j[idx] = f[np.arange(len(idx)), jf], jf
-    return d, j
+    :meth:`CollisionModel.pair_of`). Exact (NumPy; the surface's to :data:`SURFACE_TOL`) where
+    it is below ``cutoff``; elsewhere a lower bound above it. ``contact`` as for
+    :func:`check_samples`. No coal, no early exit; every ``stride``-th sample is measured and
+    the others only where they could come below ``cutoff`` (:func:`_distances`). For the
+    smallest distance alone, :func:`closest` is cheaper."""
+    V, _ = _distances(cm, q, contact, cutoff, stride, None)
+    j = np.argmin(V, axis=1)
+    return V[np.arange(len(V)), j], j
 
 
 def box_top(box: Box, T: np.ndarray) -> float:
@@ -838,17 +1280,8 @@ def _exact(cm: CollisionModel, shapes, P0: np.ndarray, P1: np.ndarray, kind: str
         a, b = cm.self_pairs[p]
         Tb = _capsule_transform(P0[b], P1[b])
         gb = shapes[b]
-    elif p >= len(cm.box_pairs):  # the mold surface: coal against its grid mesh, unless inside
-        sb = cm.surface
-        n = p - len(cm.box_pairs)
-        c = int(cm.surf_caps[n])
-        A, B = (P0[c] - sb.T[:3, 3]) @ sb.T[:3, :3], (P1[c] - sb.T[:3, 3]) @ sb.T[:3, :3]
-        pts = A + np.linspace(0.0, 1.0, 33)[:, None] * (B - A)
-        if (sb.point_distance(pts) < 0.0).any():  # the axis below the surface: in the mold
-            return float(_surface_bounds(cm, P0[None], P1[None])[0, n])
-        res.clear()
-        d = coal.distance(shapes[c], _capsule_transform(P0[c], P1[c]), sb.mesh(), coal.Transform3s(), req, res)
-        return float(d) - float(sb.slack.max())
+    elif p >= len(cm.box_pairs):  # the mold surface: its bounds; coal where they are inconclusive
+        return _surface_exact(cm, p - len(cm.box_pairs), P0, P1, req, res)
     else:
         a, bi = cm.box_pairs[p]
         box = cm.boxes[bi]

@@ -330,14 +330,15 @@ def _check_collision(
 ):
     """Every sample of the course against the cell's collision bodies; raises PlanningError with
     the pair, sample, time, arc length and penetration. Returns the closest approach over every
-    sample: (distance m, pair names, sample index) (exact within 0.1 m, a bound beyond)."""
-    from .collision import REPORT_RANGE, cell_collision_model, check_samples, contact_mask, sample_distances
+    sample: (distance m, pair names, sample index) (:func:`~layla_planner.collision.closest`:
+    within 0.5 mm below 0.1 m, a bound beyond)."""
+    from .collision import cell_collision_model, check_samples, contact_mask
     from .placement import MoldBox
 
     if collision is None:
         collision = cell_collision_model(cell, MoldBox.from_points(course.points, cell), robot)
     contact = contact_mask(phase, s, cell.process.extension_length)
-    rep = check_samples(collision, q, contact, stride=COLLISION_STRIDE)
+    rep = check_samples(collision, q, contact, stride=COLLISION_STRIDE)  # with the closest pair
     if not rep.ok:
         raise PlanningError(
             name,
@@ -347,9 +348,7 @@ def _check_collision(
             rep.describe(t, s),
             kind=Failure.COLLISION,
         )
-    d, j = sample_distances(collision, q, contact, cutoff=collision.margin + REPORT_RANGE)
-    k = int(np.argmin(d))
-    return float(d[k]), collision.pair_of(int(j[k])), k
+    return float(rep.distance), rep.pair, int(rep.closest_index)
 
 
 #: The loosest deviation the planner ever suggests accepting (m): beyond it a smoothed course is

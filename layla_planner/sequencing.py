@@ -806,7 +806,7 @@ def plan_laminate(
                     collision=collision,
                     min_clearance=cell.safety.min_clearance,
                 )
-                hit = check_samples(collision, t.q)
+                hit = check_samples(collision, t.q, closest=False)
                 if not hit.ok:
                     raise TransferError(f"transfer collides: {hit.describe(np.arange(len(t.q)) * dt)}")
             except TransferError as err:

@@ -647,6 +647,7 @@ class ClearPlanner:
         self.min_clear = float(min_clearance)
         self.end_d: dict[bytes, float] = {}  # distance at the transfer's ends (set by plan)
         self._dist: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}
+        self._closest: dict[bytes, tuple[float, int, int]] = {}
 
     # -- collision bodies -------------------------------------------------------------------
     def distances(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -670,10 +671,16 @@ class ClearPlanner:
         return n
 
     def col_min(self, q: np.ndarray, need: float) -> tuple[int, float, int, float]:
-        """(tick, distance − need, pair, distance) at the closest sample of q (K, 6)."""
-        d, j = self.distances(q)
-        k = int(np.argmin(d))
-        return k, float(d[k]) - need, int(j[k]), float(d[k])
+        """(tick, distance − need, pair, distance) at the closest sample of q (K, 6) (a lower
+        bound within :data:`~layla_planner.collision.CLOSEST_TOL` of it)."""
+        from layla_planner.collision import closest
+
+        key = q.tobytes()  # a block is checked by its move, then again for the result
+        out = self._closest.get(key)
+        if out is None:
+            out = self._closest[key] = closest(self.cm, q, cutoff=self.min_clear + DISTANCE_RANGE)
+        d, j, k = out
+        return k, d - need, j, d
 
     def via_lift(self, qk: np.ndarray, gap: float, pair: int, need: float) -> float:
         """How far (m, laminate +z) to raise the TCP of a sample short of clearance by ``gap``
@@ -961,12 +968,10 @@ class ClearPlanner:
         if self.cm is None:
             return ClearTransfer(q, knots, roles, ticks, kind, vias, gmin, self.dt)
         blocks = np.split(q, np.cumsum(ticks)[:-1])
-        d = np.concatenate([self.distances(b)[0] for b in blocks])
-        j = np.concatenate([self.distances(b)[1] for b in blocks])
-        k = int(np.argmin(d))
-        return ClearTransfer(
-            q, knots, roles, ticks, kind, vias, gmin, self.dt, float(d[k]), self.cm.pair_of(int(j[k])), k
-        )
+        starts = np.concatenate(([0], np.cumsum(ticks)[:-1]))
+        k, _, j, d = min((self.col_min(b, 0.0) for b in blocks), key=lambda r: r[3])
+        at = int(starts[[n for n, b in enumerate(blocks) if self.col_min(b, 0.0)[3] == d][0]]) + k
+        return ClearTransfer(q, knots, roles, ticks, kind, vias, gmin, self.dt, d, self.cm.pair_of(j), at)
 
 
 class _Dip(Exception):

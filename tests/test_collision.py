@@ -12,6 +12,7 @@ import pytest
 
 from layla_planner.cell import CollisionConfig, ConfigError, Obstacle, default_cell, load_cell
 from layla_planner.collision import (
+    CLOSEST_TOL,
     _lower_bounds,
     _segments,
     cell_collision_model,
@@ -179,7 +180,8 @@ def test_a_transfer_closer_than_the_minimum_clearance_is_lifted_until_it_keeps_i
     assert t.kind == "raised"
     _assert_clear_every_sample(cm, t.q, 0.02)
     direct = plan_clear_transfer(CELL.home(), traj.q_array()[0], lim, 0.004, **kw, min_clearance=0.0)
-    assert direct.kind == "direct" and direct.clearance == pytest.approx(d.min(), abs=1e-9)
+    # the closest approach: a lower bound of the smallest distance, within CLOSEST_TOL of it
+    assert direct.kind == "direct" and d.min() - CLOSEST_TOL <= direct.clearance <= d.min() + 1e-12
 
 
 def test_tall_obstacle_in_the_forearms_way_fails_the_course_naming_the_pair():
@@ -335,65 +337,152 @@ def test_a_tall_mold_in_the_forearms_way_fails_the_course_naming_the_pair():
     assert 0.03 < rep.distance <= 0.05 + 1e-9  # the head housing ends 50 mm above the TCP on the plate
 
 
+def _poses_over(centre_lam, rng, n, lo=(-0.35, -0.45, -0.3), hi=(0.3, 0.45, 0.3), tilt=0.0):
+    """n joint configurations with the TCP around ``centre_lam`` (laminate frame), tool down,
+    tilted up to ``tilt`` rad."""
+    from scipy.spatial.transform import Rotation
+
+    from layla_planner.kinematics import ik_branch
+
+    centre = CELL.laminate_matrix() @ np.array([*centre_lam, 1.0])
+    qs = []
+    while len(qs) < n:
+        T = np.eye(4)
+        ax = rng.normal(size=3)
+        tilt_R = Rotation.from_rotvec(ax / np.linalg.norm(ax) * rng.uniform(0, tilt)).as_matrix()
+        T[:3, :3] = tilt_R @ np.diag([1.0, -1.0, -1.0])
+        T[:3, 3] = centre[:3] + rng.uniform(lo, hi)
+        sol, ok = ik_branch(ROBOT, (T @ np.linalg.inv(CELL.tcp_matrix()))[None], 0)
+        if ok[0] and ROBOT.within_limits(sol[0], 1e-9):
+            qs.append(sol[0])
+    return np.array(qs)
+
+
 def test_mold_surface_distances_are_lower_bounds_of_the_true_ones():
-    """Random poses over the hill mold: the surface body's distance of every capsule is at most
-    the brute-force distance (300 capsule axis points against a 3 mm point cloud of the surface:
-    it overestimates by at most 2.1 + 1.9 mm), negative where the capsule's axis is inside the
-    mold; near the surface, the exact step (coal against the surface's grid mesh) gives the true
-    distance."""
+    """Random poses over the hill mold: the surface body's lower bound of every capsule's distance
+    never exceeds the true one (600 axis points against a 1.5 mm point cloud of the surface within
+    0.3 m, which overestimates by at most 1.1 + 0.4 mm; up to 0.2 m), its upper bound never goes
+    below it, and they are negative where the capsule's axis is inside the mold."""
     from scipy.spatial import cKDTree
 
-    import coal
-
-    from layla_planner.collision import _exact, _surface_bounds
+    from layla_planner.collision import _surface_bounds
 
     hf, box = _hill_mold(0.5, np.array([0.25, 0.0]), width=0.1)
     cm = cell_collision_model(CELL, box, ROBOT, surface=hf)
     sb = cm.surface
-    g = np.stack(np.meshgrid(np.arange(-0.1, 0.55, 0.003), np.arange(-0.45, 0.55, 0.003), indexing="ij"), -1)
-    g = g.reshape(-1, 2)
-    tree = cKDTree(np.column_stack((g, hf.height(g))))
-    rng = np.random.default_rng(5)
-    # poses with the TCP over the mold, 0–0.6 m above it
-    centre = CELL.laminate_matrix() @ np.array([0.25, 0.05, 0.3, 1.0])
-    from layla_planner.kinematics import ik_branch
-
-    qs = []
-    while len(qs) < 30:
-        T = np.eye(4)
-        T[:3, :3] = np.diag([1.0, -1.0, -1.0])
-        T[:3, 3] = centre[:3] + rng.uniform([-0.35, -0.45, -0.3], [0.3, 0.45, 0.3])
-        sol, ok = ik_branch(ROBOT, (T @ np.linalg.inv(CELL.tcp_matrix()))[None], 0)
-        if ok[0] and ROBOT.within_limits(sol[0], 1e-9):
-            qs.append(sol[0])
-    q = np.array(qs)
+    q = _poses_over((0.25, 0.05, 0.3), np.random.default_rng(5), 30, tilt=0.5)
     P0, P1 = _segments(cm, q)
-    bound = _surface_bounds(cm, P0, P1)
+    lb, ub = _surface_bounds(cm, P0, P1)
     T = sb.T
-    u = np.linspace(0.0, 1.0, 300)[:, None]
-    shapes = [cm.geometry.geometryObjects[i].geometry for i in range(cm.geometry.ngeoms)]
-    req, res = coal.DistanceRequest(), coal.DistanceResult()
+    u = np.linspace(0.0, 1.0, 600)[:, None]
     close = 0
+    trees = {}
+    for n, c in enumerate(cm.surf_caps):
+        r = cm.capsules[c].radius
+        for i in range(len(q)):
+            a, b = (P0[i, c] - T[:3, 3]) @ T[:3, :3], (P1[i, c] - T[:3, 3]) @ T[:3, :3]
+            if lb[i, n] > 0.25:
+                continue  # far: not measured exactly
+            pts = a + u * (b - a)
+            inside = np.all((pts[:, :2] >= sb.lo) & (pts[:, :2] <= sb.hi), axis=1)
+            below = inside & (pts[:, 2] < hf.height(pts[:, :2]))
+            if below.any():
+                assert lb[i, n] < 0.0
+                continue
+            # the surface near the axis at 1 mm (the whole of it at 4 mm first)
+            key = tuple(np.round(pts.mean(axis=0)[:2], 1))
+            if key not in trees:
+                lo_, hi_ = np.maximum(sb.lo, np.array(key) - 0.3), np.minimum(sb.hi, np.array(key) + 0.3)
+                g = np.stack(
+                    np.meshgrid(*(np.arange(lo_[d], hi_[d] + 1e-9, 0.0015) for d in (0, 1)), indexing="ij"), -1
+                )
+                g = g.reshape(-1, 2)
+                trees[key] = cKDTree(np.column_stack((g, hf.height(g))))
+            true = float(trees[key].query(pts)[0].min()) - r
+            if true > 0.2:
+                continue  # beyond the local cloud's reach
+            assert lb[i, n] <= true + 1e-9, (cm.capsules[c].name, i, lb[i, n], true)
+            assert ub[i, n] >= true - 1.6e-3, (cm.capsules[c].name, i, ub[i, n], true)
+            close += true < 0.15
+    assert close >= 5
+
+
+class _Analytic:
+    """Analytic height fields with exact derivatives (``evaluate`` as HeightField's): a sphere
+    cap (convex, R 0.5 m) and a cylindrical trough (concave, R 0.6 m)."""
+
+    def __init__(self, kind: str):
+        self.kind, self.R = kind, 0.5 if kind == "sphere" else 0.6
+
+    def centre(self, x, y):
+        return (0.3, 0.2, -self.R) if self.kind == "sphere" else (x, 0.2, self.R)
+
+    def evaluate(self, xy, order=0):
+        x, y, R = xy[:, 0], xy[:, 1], self.R
+        if self.kind == "sphere":
+            w = np.sqrt(R * R - (x - 0.3) ** 2 - (y - 0.2) ** 2)
+            out = (w - R, -(x - 0.3) / w, -(y - 0.2) / w, -1 / w - (x - 0.3) ** 2 / w**3,
+                   -(x - 0.3) * (y - 0.2) / w**3, -1 / w - (y - 0.2) ** 2 / w**3)  # fmt: skip
+        else:
+            w = np.sqrt(R * R - (y - 0.2) ** 2)
+            z0 = np.zeros_like(x)
+            out = (R - w, z0, (y - 0.2) / w, z0, z0, 1 / w + (y - 0.2) ** 2 / w**3)
+        return out[: (1, 3, 6)[order]]
+
+
+@pytest.mark.parametrize("kind", ["sphere", "trough"])
+def test_the_surface_distance_is_the_true_one_on_analytic_molds(kind):
+    """A sphere cap and a cylindrical trough with their exact derivatives as the mold: every
+    capsule's distance to the surface body equals the analytic one (the axis's distance to the
+    sphere's centre less R, or R less its distance to the trough's axis, less the capsule's
+    radius) to SURFACE_TOL (the trough, concave, to 0.5 mm) where it is below 0.2 m — lower bound
+    never above it — wherever the
+    closest point lies inside the footprint; ``closest`` of a motion over the mold gives the
+    smallest of them."""
+    from layla_planner.collision import SURFACE_TOL, _surface_bounds, closest
+    from layla_planner.placement import MoldBox
+
+    mold = _Analytic(kind)
+    tol = SURFACE_TOL if kind == "sphere" else 2.5 * SURFACE_TOL  # concave: the bend bounds it
+    box = MoldBox(np.array([0.0, 0.0, -0.2]), np.array([0.6, 0.4, 0.0]), -0.2, CELL.laminate_matrix())
+    cm = cell_collision_model(CELL, box, ROBOT, surface=mold)
+    sb = cm.surface
+    q = _poses_over((0.3, 0.2, 0.15), np.random.default_rng(7), 50, (-0.2, -0.15, -0.1), (0.2, 0.15, 0.1), tilt=0.4)
+    P0, P1 = _segments(cm, q)
+    lb, ub = _surface_bounds(cm, P0, P1)
+    T = sb.T
+    u = np.linspace(0.0, 1.0, 2001)[:, None]
+    checked, exact = 0, np.full(lb.shape, np.inf)
     for n, c in enumerate(cm.surf_caps):
         r = cm.capsules[c].radius
         for i in range(len(q)):
             a, b = (P0[i, c] - T[:3, 3]) @ T[:3, :3], (P1[i, c] - T[:3, 3]) @ T[:3, :3]
             pts = a + u * (b - a)
-            inside = np.all((pts[:, :2] >= sb.lo) & (pts[:, :2] <= sb.hi), axis=1)
-            below = inside & (pts[:, 2] < hf.height(pts[:, :2]))
-            if below.any():
-                assert bound[i, n] < 0.0
-                continue
-            true = float(tree.query(pts)[0].min()) - r
-            assert bound[i, n] <= true + 4e-3, (cm.capsules[c].name, i, bound[i, n], true)
-            if true < 0.15:  # near: coal's distance to the surface's grid mesh is the true one
-                ex = _exact(cm, shapes, P0[i], P1[i], "box", len(cm.box_pairs) + n, req, res)
-                if true > 0.0:
-                    assert ex == pytest.approx(true, abs=4e-3)
-                    close += 1
-                else:  # overlapping (the axis above the surface): a collision, its depth per triangle
-                    assert ex <= 0.0
-    assert close >= 5
+            cx, cy, cz = mold.centre(pts[:, 0], pts[:, 1])
+            v = pts - np.column_stack(np.broadcast_arrays(cx, cy, cz))
+            if kind == "sphere":
+                dist = np.linalg.norm(v, axis=1) - mold.R
+                foot = (
+                    np.column_stack(np.broadcast_arrays(cx, cy, cz)) + mold.R * v / np.linalg.norm(v, axis=1)[:, None]
+                )
+            else:
+                rad = np.hypot(v[:, 1], v[:, 2])
+                dist = mold.R - rad
+                foot = pts + (v / rad[:, None]) * (mold.R - rad)[:, None] * np.array([0.0, 1.0, 1.0])
+            k = int(np.argmin(dist))
+            if dist[k] <= 0.0 or not np.all((foot[k, :2] > sb.lo + 0.03) & (foot[k, :2] < sb.hi - 0.03)):
+                continue  # inside, or the closest point off the footprint (its edge then counts)
+            if foot[k, 2] < -0.25 or foot[k, 2] > 0.05:
+                continue  # the sphere's lower half, the trough's upper: not the mold
+            exact[i, n] = true = float(dist[k]) - r
+            assert lb[i, n] <= true + 1e-9 and ub[i, n] >= true - 1e-9
+            if true < 0.2:
+                assert lb[i, n] == pytest.approx(true, abs=tol), (cm.capsules[c].name, i, lb[i, n], ub[i, n], true)
+                checked += 1
+    assert checked >= 12
+    # the smallest over the poses as a "motion" (every pair exact to CLOSEST_TOL)
+    d, j, k = closest(cm, q)
+    assert d <= exact.min() + 1e-9
 
 
 def test_minimum_distance_per_course_and_transfer_in_the_plan_and_the_check():
@@ -416,11 +505,12 @@ def test_minimum_distance_per_course_and_transfer_in_the_plan_and_the_check():
         db = np.where(cm.contact_pairs[None, :] & contact[:, None], np.inf, db)
         full = np.concatenate((ds, db), axis=1)
         k, p = np.unravel_index(int(np.argmin(full)), full.shape)
-        assert info.min_distance == pytest.approx(full[k, p], abs=1e-12) and info.closest_pair == list(cm.pair_of(p))
-        assert info.closest_s == tr.s_array()[k]
+        assert full[k, p] - CLOSEST_TOL <= info.min_distance <= full[k, p] + 1e-12
+        if full[k, p] < np.partition(full.min(axis=1), 1)[1] - CLOSEST_TOL:  # a clear closest sample
+            assert info.closest_pair == list(cm.pair_of(p)) and info.closest_s == tr.s_array()[k]
         t = js["transfer"]
         d, j = sample_distances(cm, step.transfer.q)
-        assert t["min_distance"] == pytest.approx(d.min(), abs=1e-12)
+        assert d.min() - CLOSEST_TOL <= t["min_distance"] <= d.min() + 1e-12
         assert t["min_distance"] >= CELL.safety.min_clearance
         assert t["closest_pair"] == list(cm.pair_of(int(j[np.argmin(d)])))
     # the check: a crate over the first course's middle (as laid), 40 mm above the laminate
@@ -464,7 +554,9 @@ def test_an_abort_stop_is_checked_and_one_into_an_obstacle_is_named():
     a, b = cm.pair_of(int(jp[np.argmin(d)]))
     strict = _with(CELL, safety=msgspec.structs.replace(CELL.safety, min_clearance=float(d.min()) + 0.01))
     note = prepare.stop_clearance(spec, strict, box, stop, 0.004)
-    assert note.startswith(f"the abort stop comes within {d.min() * 1e3:.1f} mm of a collision ({a} and {b}")
+    said = float(note.removeprefix("the abort stop comes within ").split(" mm")[0]) * 1e-3
+    assert d.min() - CLOSEST_TOL - 1e-4 <= said <= d.min() + 1e-4  # closest: within CLOSEST_TOL below
+    assert f"mm of a collision ({a} and {b}" in note
 
 
 def test_closest_points_of_a_pair_are_on_its_bodies_and_as_far_apart_as_the_screen_says():
@@ -508,3 +600,36 @@ def test_closest_points_of_a_pair_are_on_its_bodies_and_as_far_apart_as_the_scre
     assert n > 50
     with pytest.raises(KeyError):
         closest_points(cm, q[0], ("head", "no such body"))
+
+
+def test_the_head_over_a_curved_mold_keeps_the_distance_it_really_has():
+    """demoCurved (reconstructed mold): the head housing ends 50 mm above the TCP, along the
+    roller's normal, so over the mold's convex surface it is 50 mm from it; the course's reported
+    closest approach is that (it was 13.6 mm by the old slope bound), and coal's distance of the
+    head capsule to the surface's grid mesh at that sample agrees."""
+    import coal
+
+    from layla_planner.collision import _capsule_transform
+    from layla_planner.surface import laminate_mold, mold_body
+
+    idx = index_laminate(DATA / "demoCurved.txt")
+    box = MoldBox.from_index(idx, CELL, Placement())
+    mold = laminate_mold(idx, CELL)
+    cm = cell_collision_model(CELL, box, ROBOT, surface=mold_body(mold))
+    course = course_as_laid(idx, 1, 1, CELL, stacking=resolve_stacking(idx, CELL))
+    tr = plan_course(course, CELL, ROBOT, collision=cm, mold=mold).trajectory
+    info = tr.info
+    assert info.closest_pair == ["head", "mold surface"]
+    assert 0.0490 <= info.min_distance <= 0.0501
+    k = int(np.flatnonzero(tr.s_array() == info.closest_s)[0])
+    P0, P1 = _segments(cm, tr.q_array()[k : k + 1])
+    h = len(cm.capsules) - 1
+    d = coal.distance(
+        cm.geometry.geometryObjects[h].geometry,
+        _capsule_transform(P0[0, h], P1[0, h]),
+        cm.surface.mesh(),
+        coal.Transform3s(),
+        coal.DistanceRequest(),
+        coal.DistanceResult(),
+    )
+    assert info.min_distance <= d + 1e-6 and d - cm.surface.slack - info.min_distance < 1e-3
