@@ -1084,7 +1084,7 @@ def check_samples(
     return CollisionReport(True, None, cm.pair_names(best[2], best[3]), best[0], best[1], exact_n)
 
 
-#: :func:`closest` is within this of the true smallest distance (m).
+#: No sample is closer than :func:`closest`'s distance less this (m).
 CLOSEST_TOL = 5e-4
 
 
@@ -1204,21 +1204,25 @@ def closest(
 ) -> tuple[float, int, int]:
     """The smallest signed distance between any checked pair over every sample of q (K, 6), m
     (negative: penetration), the pair (index for :meth:`CollisionModel.pair_of`) and the sample:
-    never above the true one, at most ``tol`` (m) below it where it is below ``cutoff`` (a lower
-    bound beyond). ``contact`` as for :func:`check_samples`. Branch and bound over the samples
-    (:func:`_distances`): a sample is measured only where it could be closer than the closest
-    one measured."""
+    the distance measured at that sample (exact; the surface's lower bound, to
+    :data:`SURFACE_TOL`), and no sample is closer than it less ``tol`` (m) where it is below
+    ``cutoff`` (beyond, a bound). ``contact`` as for :func:`check_samples`. Branch and bound
+    over the samples (:func:`_distances`): a sample is measured only where it could be closer
+    than the closest one measured less ``tol``."""
     V, measured = _distances(cm, q, contact, cutoff, stride, tol)
     q = np.atleast_2d(np.asarray(q, float))
     S0 = len(cm.self_pairs) + len(cm.box_pairs)
     done: set[tuple[int, int]] = set()
+    if not measured.any():
+        measured[:] = True
+    Vm = np.where(measured, V, np.inf)
     while True:  # a measured surface minimum whose bounds disagree: coal's distance there
-        k, j = (int(x) for x in np.unravel_index(int(np.argmin(V)), V.shape))
-        if j < S0 or not measured[k, j] or (k, j) in done or len(done) >= CLOSEST_STEPS or V[k, j] >= cutoff:
-            return float(V[k, j]), j, k
+        k, j = (int(x) for x in np.unravel_index(int(np.argmin(Vm)), V.shape))
+        if j < S0 or (k, j) in done or len(done) >= CLOSEST_STEPS or Vm[k, j] >= cutoff:
+            return float(Vm[k, j]), j, k
         done.add((k, j))
         P0, P1 = _segments(cm, q[k : k + 1])
-        V[k, j] = max(V[k, j], _surface_exact(cm, j - S0, P0[0], P1[0]))
+        Vm[k, j] = max(Vm[k, j], _surface_exact(cm, j - S0, P0[0], P1[0]))
 
 
 #: At most this many coal queries of :func:`closest` (a surface minimum whose bounds disagree).

@@ -671,16 +671,17 @@ class ClearPlanner:
         return n
 
     def col_min(self, q: np.ndarray, need: float) -> tuple[int, float, int, float]:
-        """(tick, distance − need, pair, distance) at the closest sample of q (K, 6) (a lower
-        bound within :data:`~layla_planner.collision.CLOSEST_TOL` of it)."""
-        from layla_planner.collision import closest
+        """(tick, distance − tolerance − need, pair, distance) at the closest sample of q (K, 6):
+        no sample is closer than the distance less :data:`~layla_planner.collision.CLOSEST_TOL`
+        (the tolerance), so a move that keeps ``need`` by this keeps it at every tick."""
+        from layla_planner.collision import CLOSEST_TOL, closest
 
         key = q.tobytes()  # a block is checked by its move, then again for the result
         out = self._closest.get(key)
         if out is None:
             out = self._closest[key] = closest(self.cm, q, cutoff=self.min_clear + DISTANCE_RANGE)
         d, j, k = out
-        return k, d - need, j, d
+        return k, d - CLOSEST_TOL - need, j, d
 
     def via_lift(self, qk: np.ndarray, gap: float, pair: int, need: float) -> float:
         """How far (m, laminate +z) to raise the TCP of a sample short of clearance by ``gap``

@@ -180,8 +180,8 @@ def test_a_transfer_closer_than_the_minimum_clearance_is_lifted_until_it_keeps_i
     assert t.kind == "raised"
     _assert_clear_every_sample(cm, t.q, 0.02)
     direct = plan_clear_transfer(CELL.home(), traj.q_array()[0], lim, 0.004, **kw, min_clearance=0.0)
-    # the closest approach: a lower bound of the smallest distance, within CLOSEST_TOL of it
-    assert direct.kind == "direct" and d.min() - CLOSEST_TOL <= direct.clearance <= d.min() + 1e-12
+    # the closest approach: a distance at a sample, no sample closer by more than CLOSEST_TOL
+    assert direct.kind == "direct" and d.min() - 1e-12 <= direct.clearance <= d.min() + CLOSEST_TOL
 
 
 def test_tall_obstacle_in_the_forearms_way_fails_the_course_naming_the_pair():
@@ -482,7 +482,7 @@ def test_the_surface_distance_is_the_true_one_on_analytic_molds(kind):
     assert checked >= 12
     # the smallest over the poses as a "motion" (every pair exact to CLOSEST_TOL)
     d, j, k = closest(cm, q)
-    assert d <= exact.min() + 1e-9
+    assert d - CLOSEST_TOL - tol <= exact.min() + 1e-9
 
 
 def test_minimum_distance_per_course_and_transfer_in_the_plan_and_the_check():
@@ -505,12 +505,12 @@ def test_minimum_distance_per_course_and_transfer_in_the_plan_and_the_check():
         db = np.where(cm.contact_pairs[None, :] & contact[:, None], np.inf, db)
         full = np.concatenate((ds, db), axis=1)
         k, p = np.unravel_index(int(np.argmin(full)), full.shape)
-        assert full[k, p] - CLOSEST_TOL <= info.min_distance <= full[k, p] + 1e-12
+        assert full[k, p] - 1e-12 <= info.min_distance <= full[k, p] + CLOSEST_TOL
         if full[k, p] < np.partition(full.min(axis=1), 1)[1] - CLOSEST_TOL:  # a clear closest sample
             assert info.closest_pair == list(cm.pair_of(p)) and info.closest_s == tr.s_array()[k]
         t = js["transfer"]
         d, j = sample_distances(cm, step.transfer.q)
-        assert d.min() - CLOSEST_TOL <= t["min_distance"] <= d.min() + 1e-12
+        assert d.min() - 1e-12 <= t["min_distance"] <= d.min() + CLOSEST_TOL
         assert t["min_distance"] >= CELL.safety.min_clearance
         assert t["closest_pair"] == list(cm.pair_of(int(j[np.argmin(d)])))
     # the check: a crate over the first course's middle (as laid), 40 mm above the laminate
@@ -555,7 +555,7 @@ def test_an_abort_stop_is_checked_and_one_into_an_obstacle_is_named():
     strict = _with(CELL, safety=msgspec.structs.replace(CELL.safety, min_clearance=float(d.min()) + 0.01))
     note = prepare.stop_clearance(spec, strict, box, stop, 0.004)
     said = float(note.removeprefix("the abort stop comes within ").split(" mm")[0]) * 1e-3
-    assert d.min() - CLOSEST_TOL - 1e-4 <= said <= d.min() + 1e-4  # closest: within CLOSEST_TOL below
+    assert d.min() - 1e-4 <= said <= d.min() + CLOSEST_TOL + 1e-4  # closest: within CLOSEST_TOL
     assert f"mm of a collision ({a} and {b}" in note
 
 
