@@ -458,6 +458,16 @@ def test_record_replay(tmp_path):
     for it, (_, tr) in zip(sc.items, written):
         assert np.allclose(sc.timeline.q[it.start : it.end + 1], tr.q_array())
         assert abs(it.length - tr.info.length) < 0.002
+    # no planner's report in a record: each course's closest pair is measured on the actual joints
+    # (the head not against the mold on the deposit), as the planner reports it for the plan
+    from layla_planner.collision import REPORT_RANGE
+
+    assert [b.name for b in sc.collision.boxes] == ["table", "mold"]
+    courses = [c for c in sc.closest if c.what != "transfer"]
+    assert [c.what for c in courses] == [it.label for it in sc.items]
+    for c, (_, tr) in zip(courses, written):
+        if tr.info.min_distance is not None and tr.info.min_distance < REPORT_RANGE:
+            assert c.distance == pytest.approx(tr.info.min_distance, abs=2e-3), c.text
     app = ViewerApp(cell, port=0)
     try:
         pb = Playback(app, sc, speed_factor=50.0, loop=False)  # plays once: ends in the final states
