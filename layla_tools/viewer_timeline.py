@@ -274,10 +274,10 @@ def closest_pairs(cm, tl: Timeline, items: list[CourseItem], extension: float) -
 
     A course with the planner's report (:attr:`CourseItem.closest`) takes its pair and the tick
     of its arc length; other courses (records) and the transfers are measured here with the
-    planner's :func:`~layla_planner.collision.sample_distances` (the head not against the mold
+    planner's :func:`~layla_planner.collision.closest` (the head not against the mold
     where the roller is on it, :func:`~layla_planner.collision.contact_mask`). The two points
     come from :func:`~layla_planner.collision.closest_points` at that tick."""
-    from layla_planner.collision import closest_points, contact_mask, sample_distances
+    from layla_planner.collision import closest, closest_points, contact_mask
 
     runs: list[tuple[int, int, CourseItem | None]] = [(it.start, it.end, it) for it in items if it.start >= 0]
     off = np.flatnonzero(tl.item < 0)
@@ -294,9 +294,8 @@ def closest_pairs(cm, tl: Timeline, items: list[CourseItem], extension: float) -
             k = a + int(np.argmin(np.abs(tl.s[sl] - s_closest)))
         else:
             contact = None if it is None else contact_mask(tl.phase[sl], tl.s[sl], extension)
-            d, j = sample_distances(cm, tl.q[sl], contact)
-            i = int(np.argmin(d))
-            k, pair = a + i, cm.pair_of(int(j[i]))
+            _, j, i = closest(cm, tl.q[sl], contact)
+            k, pair = a + i, cm.pair_of(j)
         try:
             pa, pb, dist = closest_points(cm, tl.q[k], tuple(pair))
         except KeyError:  # a report naming a body this model lacks (another cell file)

@@ -549,7 +549,7 @@ def test_an_abort_stop_closer_than_the_minimum_clearance_is_streamed_and_then_sa
     the stop's closest approach computed here from the commands the robot took."""
 
     from layla_planner.cell import load_cell
-    from layla_planner.collision import cell_collision_model, contact_mask, sample_distances
+    from layla_planner.collision import CLOSEST_TOL, cell_collision_model, contact_mask, sample_distances
     from layla_planner.placement import MoldBox
 
     course = as_laid(1, 6)
@@ -609,5 +609,6 @@ def test_an_abort_stop_closer_than_the_minimum_clearance_is_streamed_and_then_sa
     assert v_end.max() < 1e-4  # at rest, holding
     ds, _ = sample_distances(cm, taken_stop)
     print(f"{ev.message}; from the robot's commands: {ds.min() * 1e3:.2f} mm")
-    assert ds.min() == pytest.approx(said, abs=0.06e-3)
+    # (said to 0.1 mm; the daemon's closest() is within CLOSEST_TOL above the true minimum)
+    assert ds.min() - 0.06e-3 <= said <= ds.min() + CLOSEST_TOL + 0.06e-3
     assert cm.margin < ds.min() < cell.safety.min_clearance

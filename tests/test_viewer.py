@@ -735,7 +735,7 @@ def test_the_collision_bodies_and_closest_pairs_are_the_planners():
     import msgspec
 
     from layla_planner.cell import Obstacle
-    from layla_planner.collision import HEAD, REPORT_RANGE, capsule_segments, sample_distances
+    from layla_planner.collision import CLOSEST_TOL, HEAD, REPORT_RANGE, capsule_segments, sample_distances
     from layla_planner.kinematics import fk
     from layla_tools.viewer_scene import CollisionView
 
@@ -766,10 +766,10 @@ def test_the_collision_bodies_and_closest_pairs_are_the_planners():
         assert c.start <= c.tick <= c.end and sc.closest_at(c.tick) is c
         if c.distance > 1e-4:
             assert np.linalg.norm(c.a - c.b) == pytest.approx(c.distance, abs=1e-6)
-        if c.what == "transfer":  # measured here: the smallest exact distance of the transfer
+        if c.what == "transfer":  # measured here: the transfer's closest approach (within CLOSEST_TOL)
             d, _ = sample_distances(cm, tl.q[c.start : c.end + 1])
             assert d.min() < cm.margin + REPORT_RANGE
-            assert c.distance == pytest.approx(d.min(), abs=1e-5)
+            assert d.min() - 1e-5 <= c.distance <= d.min() + CLOSEST_TOL
         else:  # the planner's report of the course
             it = next(it for it in ok if it.label == c.what)
             assert c.pair == it.closest[1] and c.distance == pytest.approx(it.closest[0], abs=1e-5)
