@@ -142,9 +142,10 @@ def start_emulator(
 
 def stop_processes(procs: dict[str, subprocess.Popen], timeout: float = 10.0) -> dict[str, int | None]:
     """SIGTERM the robot first (it leaves RSI cleanly), then the daemon (which finishes its
-    records) and the planner."""
+    records), then the planners and anything else in ``procs``; one that does not end within
+    ``timeout`` s (e.g. stopped by SIGSTOP) is killed."""
     codes = {}
-    for name in ("emulator", "daemon", "planner"):
+    for name in ("emulator", "daemon", *sorted(set(procs) - {"emulator", "daemon"})):
         p = procs.get(name)
         if p is None:
             continue
