@@ -278,7 +278,7 @@ def events_text(st, n: int = 3):
 
 
 def status_line(st) -> str:
-    """One line for pipes: state, course progress, speeds, RSI health, queue."""
+    """One line for pipes: state, course progress, speeds, RSI health, queue, planners."""
     cur = st.current
     parts = [f"{time.strftime('%H:%M:%S', time.localtime(st.time))} {st.state}{' (paused)' if st.paused else ''}"]
     if cur is not None:
@@ -295,6 +295,10 @@ def status_line(st) -> str:
         f"(daemon {r.late_replies}) gaps {r.ipoc_gaps} Delay {r.delay}"
     )
     parts.append("queue " + _counts(st.queue))
+    if st.planners:  # the planner processes serving the cell (a farm: several)
+        parts.append("planners " + ", ".join(st.planners))
+    elif st.planner.startswith("unreachable"):
+        parts.append("planner unreachable")
     if st.inputs:
         parts.append("inputs " + " ".join(f"{n}={v}" for n, v in st.inputs.items()))
     if st.fault:

@@ -11,7 +11,10 @@ import os
 import re
 import signal
 import socket
+import subprocess
+import sys
 import time
+from pathlib import Path
 
 from layla_daemon.queue import CourseQueue
 from layla_planner.messages import LAID_STATES
@@ -39,6 +42,15 @@ def test_two_planners_share_the_laminate_and_a_killed_one_costs_a_replan(tmp_pat
         c.start_daemon()
         emu = c.start_emulator_process(log=True)
         c.wait_for(lambda: sorted(c.status().planners) == sorted([a, b]), 60, "both planners seen by the daemon")
+        # `layla status` names them
+        out = subprocess.run(
+            [sys.executable, "-m", "cli", "status", "--once", "--cell", str(c.cell_file)],
+            capture_output=True,
+            text=True,
+            timeout=60,
+            env=dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1])),
+        )
+        assert out.returncode == 0 and f"| planners {', '.join(sorted([a, b]))}" in out.stdout, (out.stdout, out.stderr)
         # two courses, planned at once by the two planners while the robot holds
         ids = c.enqueue(ITEMS[:2])
         c.wait_for(lambda: all(j.state == "ready" for j in c.jobs(ids).values()), 60, "both courses planned")
