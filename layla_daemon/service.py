@@ -363,9 +363,10 @@ class Daemon:
         ``layla/<cell>/plan``. A job is sent to one planner only (it is ``planning`` until the
         answer is stored); a planner that dies or does not answer gives its job back to the
         queue (``queued``), the next free planner plans it, and that planner waits (backing off)
-        before it is asked again. The planner idle longest gets the next course. Each answer is stored when it comes; the executor lays the
-        courses in queue order (:meth:`~layla_daemon.queue.CourseQueue.next_ready`), so a later
-        course planned first waits for those before it."""
+        before it is asked again. The planner idle longest gets the next course. Each answer is
+        stored when it comes; the executor lays the courses in queue order
+        (:meth:`~layla_daemon.queue.CourseQueue.next_ready`), so a later course planned first
+        waits for those before it."""
         self.planners = bus.AliveSet(self.session, self.keys.planners)
         lookahead = self.cell.commands.lookahead
         busy: dict[str | None, int] = {}  # planner (None: whichever zenoh picks) → job it plans
