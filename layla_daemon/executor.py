@@ -199,6 +199,7 @@ class Executor:
         self._busy = False
         self.completed: list[int] = []
         self.box: MoldBox | None = None  # the mold of the last course: transfers home clear it too
+        self.mold: bytes | None = None  # … and its surface (the job's MoldData as enqueued)
         self.home_pending = False
         self._last_flush = 0.0
         self._final: Segment | None = None  # the <Stop> sample that ends RSI at shutdown
@@ -640,6 +641,7 @@ class Executor:
                 self.rsi_start,
                 self.axiscorr,
                 self.cell,
+                self.mold,
             )
         except TransferError as e:
             self.raise_fault(FAULT_TRANSFER, str(e), job_id)
@@ -671,7 +673,10 @@ class Executor:
         # the mold box the enqueuing client computed from its file: the daemon opens no path a
         # client names
         box = await self.db("load_box", job.id, self.cell)
-        self.box = box
+        # … and its mold as the client sent it: a curved mold's surface is checked against, not
+        # the box (the reconstruction itself, or the digest of this cell's own mesh)
+        mold, _ = await self.db("load_plan_options", job.id)
+        self.box, self.mold = box, mold
         q = traj.q_array()
         tail = stream.tail_history()
         try:
@@ -690,6 +695,7 @@ class Executor:
                 self.axiscorr,
                 self.cell,
                 traj.phase_array(),
+                mold,
             )
         except TransferError as e:
             msg = f"not streamed: {e}"
@@ -872,7 +878,9 @@ class Executor:
 
         async def check() -> None:
             try:
-                note = await self._in_worker(prepare.stop_clearance, self.spec, self.cell, self.box, seg.q, self.dt)
+                note = await self._in_worker(
+                    prepare.stop_clearance, self.spec, self.cell, self.box, seg.q, self.dt, self.mold
+                )
             except Exception as e:  # the worker is gone: say so, the stop streams anyway
                 note = f"the abort stop could not be checked for collisions: {e}"
             if not note:

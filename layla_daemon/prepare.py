@@ -48,24 +48,67 @@ def _robot(spec: RobotSpec) -> RobotModel:
     return load_robot(name, np.asarray(acc), np.asarray(jerk))
 
 
-#: Collision models built in this worker, by (cell, mold box): built once, used for every check.
-_MODELS: dict[tuple[bytes, bytes], CollisionModel] = {}
+#: Collision models built in this worker, by (cell, mold box, mold): built once, used for every check.
+_MODELS: dict[tuple[bytes, bytes, bytes], CollisionModel] = {}
+#: The cell's ``[mold] mesh`` fitted in this worker: (path, content digest, height field).
+_MESH: list[tuple[str, str, object]] = []
 
 
-def _collision(spec: RobotSpec, cell: CellConfig, box) -> CollisionModel:
-    """The cell's collision model with the mold ``box`` (None: none), cached in the worker."""
+def _collision(spec: RobotSpec, cell: CellConfig, box, mold: bytes | None = None) -> CollisionModel:
+    """The cell's collision model with the mold ``box`` (None: none) and, for a curved mold, its
+    surface as the body (``mold``: the job's msgpack :class:`~layla_planner.messages.MoldData`
+    as the enqueuing client sent it — the reconstruction itself, or the digest of a mesh this
+    daemon's own cell file names, read and fitted here), cached in the worker. The surface is
+    never the planner's: a planner's reply cannot change what its trajectory is checked
+    against."""
     import msgspec
 
     key = (
         msgspec.json.encode(cell, enc_hook=float),
         b"" if box is None else np.concatenate((box.lo, box.hi, [box.table_z])).astype(float).tobytes(),
+        mold or b"",
     )
     cm = _MODELS.get(key)
     if cm is None:
         if len(_MODELS) > 8:
             _MODELS.clear()
-        cm = _MODELS[key] = cell_collision_model(cell, box, _robot(spec))
+        cm = _MODELS[key] = cell_collision_model(cell, box, _robot(spec), surface=_surface(cell, mold))
     return cm
+
+
+def _surface(cell: CellConfig, mold: bytes | None):
+    """The mold's collision body of a job (see :func:`_collision`), or None."""
+    import msgspec
+
+    from layla_planner.messages import MoldData
+
+    if not mold:
+        return None
+    md = msgspec.msgpack.decode(mold, type=MoldData)
+    if not md.body:
+        return None
+    if md.source != "mesh":
+        return md.collision_surface()
+    from layla_planner.surface import SurfaceError, file_digest, mesh_surface
+
+    path = cell.mold.mesh
+    if path is None:
+        raise TransferError(
+            "the course was enqueued for a mold mesh, but this daemon's cell file names none "
+            "([mold] mesh): its surface cannot be checked"
+        )
+    try:
+        digest = file_digest(path)
+        if not _MESH or _MESH[0][:2] != (str(path), digest):
+            _MESH[:] = [(str(path), digest, mesh_surface(path)[0])]
+    except SurfaceError as e:
+        raise TransferError(f"the mold mesh cannot be checked against: {e}") from None
+    if md.mesh != digest:
+        raise TransferError(
+            f"the course was fitted to another mold mesh than this daemon's {path} (content digest "
+            f"{md.mesh[:12]}… against {digest[:12]}…): its surface cannot be checked"
+        )
+    return md.collision_surface(_MESH[0][2])
 
 
 def check_collision(
@@ -77,21 +120,22 @@ def check_collision(
     what: str,
     phase: np.ndarray | None = None,
     s: np.ndarray | None = None,
+    mold: bytes | None = None,
 ) -> None:
     """Raise :class:`TransferError` when a block of commands q (K, 6) brings two bodies of the
     cell's collision model closer than its margin (the pair, the sample's time and arc length
     and the penetration in the message). ``phase`` and ``s`` (a course's): the head may touch
     the mold where the roller is on it."""
     contact = None if phase is None or s is None else contact_mask(phase, s, cell.process.extension_length)
-    rep = check_samples(_collision(spec, cell, box), q, contact, closest=False)
+    rep = check_samples(_collision(spec, cell, box, mold), q, contact, closest=False)
     if not rep.ok:
         raise TransferError(f"{what} collides: {rep.describe(np.arange(len(q)) * dt, s)}")
 
 
-def stop_clearance(spec: RobotSpec, cell: CellConfig, box, q: np.ndarray, dt: float) -> str:
+def stop_clearance(spec: RobotSpec, cell: CellConfig, box, q: np.ndarray, dt: float, mold: bytes | None = None) -> str:
     """'' when an abort stop q (K, 6) keeps ``safety.min_clearance`` from every collision body;
     else what it does (it is streamed already: said in the record, not refused)."""
-    cm = _collision(spec, cell, box)
+    cm = _collision(spec, cell, box, mold)
     d, j, k = closest(cm, q, cutoff=cell.safety.min_clearance + REPORT_RANGE)
     if d >= cell.safety.min_clearance:
         return ""
@@ -116,13 +160,14 @@ def transfer(
     box,
     tcp: np.ndarray,
     cell: CellConfig | None = None,
+    mold: bytes | None = None,
 ) -> np.ndarray:
     """A transfer q0 → q1 (rest to rest) that clears the mold ``box`` (straight if None) and,
     with ``cell``, keeps ``safety.min_clearance`` from its collision bodies (re-routed through
     raised waypoints when the direct one does not; :func:`plan_clear_transfer`)."""
     if box is None:
         return plan_transfer(q0, q1, limits, dt)
-    cm = None if cell is None else _collision(spec, cell, box)
+    cm = None if cell is None else _collision(spec, cell, box, mold)
     mc = 0.0 if cell is None else cell.safety.min_clearance
     return plan_clear_transfer(
         q0, q1, limits, dt, robot=_robot(spec), tcp=tcp, box=box, collision=cm, min_clearance=mc
@@ -130,16 +175,27 @@ def transfer(
 
 
 def checked_transfer(
-    spec: RobotSpec, limits, dt: float, q0, q1, box, tcp, tail, rsi_start, axiscorr, cell: CellConfig | None = None
+    spec: RobotSpec,
+    limits,
+    dt: float,
+    q0,
+    q1,
+    box,
+    tcp,
+    tail,
+    rsi_start,
+    axiscorr,
+    cell: CellConfig | None = None,
+    mold: bytes | None = None,
 ) -> np.ndarray:
     """:func:`transfer`, checked as it would be streamed after the commands ``tail`` (3, 6), and
     against the ``cell``'s collision model (every sample)."""
-    q = transfer(spec, limits, dt, q0, q1, box, tcp, cell)
+    q = transfer(spec, limits, dt, q0, q1, box, tcp, cell, mold)
     chk = check_commands(q, tail, _robot(spec), rsi_start, axiscorr, dt)
     if not chk.ok:
         raise TransferError(f"transfer rejected by the safety check: {chk.message}")
     if cell is not None:
-        check_collision(spec, cell, box, q, dt, "the transfer")
+        check_collision(spec, cell, box, q, dt, "the transfer", mold=mold)
     return q
 
 
@@ -157,19 +213,21 @@ def course_transfer(
     axiscorr,
     cell: CellConfig | None = None,
     phase: np.ndarray | None = None,
+    mold: bytes | None = None,
 ) -> tuple[np.ndarray, tuple[float, float] | None]:
     """The transfer to a course's first sample, transfer and course checked as one stream after
     the commands ``tail`` (3, 6) and, with ``cell``, both against its collision model at every
-    sample (the course with its ``phase``); and the course's bounds for an abort along its path
+    sample (the course with its ``phase``; a curved mold's surface from the job's ``mold``, see
+    :func:`_collision`); and the course's bounds for an abort along its path
     (:func:`~layla_planner.transfer.path_stop_bounds`; None when no stop along it fits)."""
     robot = _robot(spec)
-    tr = transfer(spec, limits, dt, q_from, q_course[0], box, tcp, cell)
+    tr = transfer(spec, limits, dt, q_from, q_course[0], box, tcp, cell, mold)
     chk = check_commands(np.concatenate((tr, q_course)), tail, robot, rsi_start, axiscorr, dt)
     if not chk.ok:
         raise TransferError(chk.message)
     if cell is not None:
-        check_collision(spec, cell, box, tr, dt, "the transfer to the course")
-        check_collision(spec, cell, box, q_course, dt, "the course", phase, s_course)
+        check_collision(spec, cell, box, tr, dt, "the transfer to the course", mold=mold)
+        check_collision(spec, cell, box, q_course, dt, "the course", phase, s_course, mold)
     try:
         bounds = path_stop_bounds(q_course, s_course, robot, dt)
     except TransferError:

@@ -74,13 +74,19 @@ class MoldData(msgspec.Struct, kw_only=True, forbid_unknown_fields=True):
     coef: bytes = b""
     mesh: str = ""
     """``mesh``: :func:`layla_planner.surface.file_digest` of the mesh file."""
+    body: bool = False
+    """The surface is the mold's collision body (:func:`layla_planner.surface.mold_body`: one
+    surface under every layer, a mesh's or a reconstruction's), as ``layla plan`` checks it: the
+    planner and the daemon's own safety check take it instead of the mold's bounding box."""
 
     @classmethod
     def of(cls, mold, layer: int, mesh_digest: str = "") -> "MoldData":
         """The part of ``mold`` (a :class:`~layla_planner.surface.Mold`) a course of ``layer`` needs."""
         import numpy as np
 
-        md = cls(source=mold.source, detail=mold.detail, offset=mold.offset(layer))
+        from .surface import mold_body
+
+        md = cls(source=mold.source, detail=mold.detail, offset=mold.offset(layer), body=mold_body(mold) is not None)
         if mold.source == "reconstructed":
             s = mold.surface_of(layer)
             md.tx, md.ty = (np.ascontiguousarray(s.tx, "<f8").tobytes(), np.ascontiguousarray(s.ty, "<f8").tobytes())
@@ -121,6 +127,15 @@ class MoldData(msgspec.Struct, kw_only=True, forbid_unknown_fields=True):
         if len(c) != n or n > MAX_MOLD_COEFS or not np.all(np.isfinite(c)):
             return f"mold coefficients: {len(c)} values, expected {n} finite ones"
         return ""
+
+    def collision_surface(self, mesh_surface=None):
+        """The mold's collision body as a height field (laminate frame), or None (flat, a
+        surface per layer): the reconstruction that travelled with the course, or the reader's
+        own fitted mesh ``mesh_surface`` for ``mesh`` (whose digest the caller has checked)."""
+        if not self.body or self.source == "flat":
+            return None
+        m = self.to_mold(1, mesh_surface)
+        return None if m is None else m.surface
 
     def to_mold(self, layer: int, mesh_surface=None):
         """The :class:`~layla_planner.surface.Mold` to plan a course of ``layer`` on

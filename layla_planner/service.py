@@ -84,6 +84,7 @@ class PlannerService:
                 self.robot,
                 PlanOptions(speed=req.speed, reverse=req.reversed, repair=req.repair),
                 mold=mold,
+                collision=self.collision(course, req, mold),
             )
         except (PlanningError, ValueError) as e:
             self.failed += 1
@@ -154,6 +155,17 @@ class PlannerService:
                 )
             return md.to_mold(req.layer, surf)
         return md.to_mold(req.layer)
+
+    def collision(self, course, req: PlanRequest, mold):
+        """The collision model a course is checked against: the cell's with the course's own
+        waypoint box (the planner sees no laminate file) and, when the client marked the mold's
+        surface as its body (``MoldData.body``: what ``layla plan`` checks), that surface over
+        the box's footprint — the one the daemon checks the trajectory against again."""
+        from .collision import cell_collision_model
+        from .placement import MoldBox
+
+        surface = mold.surface if mold is not None and req.mold is not None and req.mold.body else None
+        return cell_collision_model(self.cell, MoldBox.from_points(course.points, self.cell), self.robot, surface)
 
     def mesh_surface(self):
         """(content digest, height field) of the cell's ``[mold] mesh``, read and fitted once."""

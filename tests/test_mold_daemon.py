@@ -216,3 +216,59 @@ def test_the_planner_lays_on_the_mesh_its_cell_file_names(tmp_path):
         assert c.record(job)["normals_source"] == "mesh"
         assert "mold surface: mesh cyl.stl" in (c.work / "planner.log").read_text()
         _assert_laid_on_the_true_surface(_deposit_commands(robot_log(emu), c.record_csv(job)), mold, xys[4])
+
+
+def test_a_trajectory_into_the_curved_mold_is_refused_by_the_daemon_against_the_molds_surface(tmp_path):
+    """The daemon checks a course against the curved mold's SURFACE, the one the client enqueued
+    with it (demoCurved's reconstruction), not only its bounding box, and not whatever the
+    planner used. A planner with a stale cell file — its tool 60° off (the TCP where the
+    daemon's is, the tool's axis turned) and a thin head — plans a course that follows the
+    waypoints within every limit, but with the daemon's real tool the 0.1 m head housing swings
+    into the mold beside the roller. The bounding-box check (what the daemon had before) lets it
+    pass; the daemon refuses it naming the head and the mold surface, and the robot never left
+    home (the emulator's tick log)."""
+    import sys
+    import time
+
+    from layla_planner.cell import Frame, load_cell
+    from layla_planner.collision import cell_collision_model, check_samples, contact_mask
+    from layla_planner.placement import MoldBox, Placement
+    from layla_planner.surface import mold_body
+    from layla_tools.processes import spawn
+
+    curved = Path(str(resources.files("layla_planner") / "data" / "laminates" / "demoCurved.txt"))
+    idx = index_laminate(curved)
+    with Cell(tmp_path) as c:
+        stale = tmp_path / "planner-cell.toml"
+        stale.write_text(
+            c.cell_file.read_text()
+            + f"\n[tcp]\nxyz = [{', '.join(repr(x) for x in CELL.tcp.xyz)}]\nrpy_deg = [0.0, 60.0, 0.0]\n"
+            + "\n[collision]\nhead_radius = 0.01\n"
+        )
+        pcell, dcell = load_cell(stale), load_cell(c.cell_file)
+        assert pcell.tcp == Frame(CELL.tcp.xyz, (0.0, 60.0, 0.0)) and dcell.tcp == CELL.tcp
+        # known geometry: what the stale planner plans enters the surface in the daemon's cell
+        mold = laminate_mold(idx, dcell)
+        course = course_as_laid(idx, 1, 1, pcell, stacking=resolve_stacking(idx, pcell))
+        traj = plan_course(course, pcell, pcell.robot_model(), mold=mold).trajectory
+        q = traj.q_array()
+        contact = contact_mask(traj.phase_array(), traj.s_array(), CELL.process.extension_length)
+        box = MoldBox.from_index(idx, dcell, Placement())
+        rep = check_samples(cell_collision_model(dcell, box, ROBOT, surface=mold_body(mold)), q, contact)
+        assert not rep.ok and rep.pair == ("head", "mold surface")
+        assert check_samples(cell_collision_model(dcell, box, ROBOT), q, contact).ok  # the box alone: passes
+        spawn(c.procs, c.work, "planner", [sys.executable, "-m", "cli", "planner", "--cell", str(stale)])
+        c.start_daemon()
+        emu = c.start_emulator_process(log=True)
+        ids = c.enqueue([(1, 1)], source=curved)
+        c.resume()
+        job = c.wait_final(ids, timeout=120)[ids[0]]
+        assert job.state == "failed", job.reason
+        assert job.reason.startswith("not streamed: the course collides: head collides with mold surface"), job.reason
+        assert emu.status == "running", emu.stop_reason
+        time.sleep(1.0)  # a second more of the robot's log: anything streamed after the refusal shows
+        c.stop_emulator()
+        rows = emu.rows()
+        home = np.degrees(CELL.home())
+        moved = max(abs(float(r[f"cmd_A{j + 1}"]) - home[j]) for r in rows for j in range(6))
+        assert len(rows) > 100 and moved < 1e-3  # the robot never left home: nothing was streamed
