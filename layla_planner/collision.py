@@ -27,14 +27,18 @@ is the mold; the arm's links are checked against it always. Given the mold's sur
 a reconstruction's height field, :func:`surface_body`), a curved mold is that surface instead of
 its box: the solid below it over the box's footprint, checked against every moving body, the
 head included on the deposit (its housing ends above the roller; the roller's fit to the
-surface is the planner's check).
+surface is the planner's check); its distances are true to :data:`SURFACE_TOL` where the
+surface bends less than 1/distance (see :class:`SurfaceBody`), lower bounds everywhere.
 
-Speed: forward kinematics of all samples is one vectorised pass; distances are screened in NumPy
-with Lipschitz lower bounds (capsule against box through points spaced along the segment;
-capsule against capsule exactly), first on every ``stride``-th sample with a bound on how far any
-body point moves until the next (conservative advancement: Σ_j ρ_j |Δq_j|), then sample by
-sample only in windows that could be close. coal computes the exact signed distance
-(penetration) of every candidate below the margin and of the reported closest pair.
+Speed: forward kinematics of all samples is one vectorised pass; distances are screened in NumPy:
+exact capsule–capsule and capsule–box distances, the surface's lower and upper bounds
+(:class:`SurfaceBody`), first on every ``stride``-th sample with a bound on how far any body
+point moves until the next (conservative advancement: Σ_j ρ_j |Δq_j|; for a self pair only the
+joints between its bodies), then sample by sample only in windows that could be close, the
+surface pairs there bounded by how far each capsule really moved. coal computes the exact signed
+distance (penetration) of every candidate below the margin (against the surface's grid mesh only
+where its bounds disagree) and :func:`closest` the closest pair over every sample (branch and
+bound, within :data:`CLOSEST_TOL`).
 """
 
 from __future__ import annotations
