@@ -95,6 +95,12 @@ class ProcessConfig(msgspec.Struct, forbid_unknown_fields=True):
     roller_radius: float = 0.03
     """Radius of the compaction roller, m: it cannot press a course into a mold that is concave
     more tightly than this along the course (normal curvature above 1/roller_radius)."""
+    roller_width: float = 0.03
+    """Width of the compaction roller along its axis, m: with roller_radius its collision body
+    (against the obstacles and the arm), and how far across the course it rests on the mold."""
+    roller_compliance: float = 0.0005
+    """How far the roller's rubber gives, m: on a curved mold a course whose roller would be
+    deeper in the mold anywhere but on its contact patch is planned with a warning that says where."""
     max_height_correction: float = 0.005
     """A three-column waypoint may lie at most this far off the mold surface (its height is taken
     from the surface: the terraces of design exports are 1–4 mm), m; further off, the course is
@@ -373,10 +379,12 @@ def load_cell(path: str | Path | None) -> CellConfig:
         raise ConfigError(f"{path}: `process.min_course_length` must be a length >= 0 (m)")
     if not (0 < cfg.transfer.velocity_scale <= 1.0):
         raise ConfigError(f"{path}: `transfer.velocity_scale` must be in (0, 1]")
-    for key in ("roller_radius", "lift_height", "max_height_correction"):
+    for key in ("roller_radius", "roller_width", "lift_height", "max_height_correction"):
         v = getattr(cfg.process, key)
         if not (math.isfinite(v) and v > 0):
             raise ConfigError(f"{path}: `process.{key}` must be a positive length in m, got {v}")
+    if not (math.isfinite(cfg.process.roller_compliance) and cfg.process.roller_compliance >= 0):
+        raise ConfigError(f"{path}: `process.roller_compliance` must be a length >= 0 (m)")
     if cfg.mold.mesh is not None:
         mesh = Path(cfg.mold.mesh).expanduser()
         if not mesh.is_absolute():

@@ -10,8 +10,13 @@ Bodies (frames as in the URDF; lengths m):
 * the arm: one capsule per link of the KR 210 R2700 extra, sized to envelope the published
   outline (link lengths 350/1150/1200/215 mm, A3 offset 41 mm); ``base_link`` is fixed;
 * the AFP head: a capsule on ``tool0`` (``[collision] head``/``head_radius``), the housing only —
-  it ends ``head`` above the TCP so the roller, which presses the tow onto the laminate by
-  design, is not a collision body;
+  it ends ``head_clearance`` above the TCP;
+* the compaction roller: a capsule across the course through the roller's axis
+  (``process.roller_radius``/``roller_width``), checked against the obstacles and the arm. It
+  presses the tow onto the laminate by design, so against the mold, its surface and the table it
+  is not a body of this model: there :mod:`layla_planner.roller` checks that it touches the mold
+  only on its contact patch (a curved mold), and the lifts and the transfers' tool points keep it
+  above the mold;
 * the table (box below its plane; under a curved mold :data:`CURVED_TABLE_DROP` lower), the mold box (:class:`~layla_planner.placement.MoldBox`) and
   the cell file's ``[[obstacle]]`` boxes — fixed boxes.
 
@@ -95,6 +100,8 @@ FLAT_MOLD = 0.01
 CURVED_TABLE_DROP = 0.1
 #: Body name of the AFP head.
 HEAD = "head"
+#: Name of the compaction roller's capsule.
+ROLLER = "roller"
 #: Body name of the mold surface.
 SURFACE = "mold surface"
 #: Grid step (m) at which the mold surface's heights, slopes and curvatures are tabulated.
@@ -546,7 +553,7 @@ class CollisionModel:
 
     Attributes:
         robot: the kinematic model the capsules ride on.
-        capsules: moving bodies, arm then head.
+        capsules: moving bodies, arm, head, then the roller.
         boxes: fixed bodies (table, mold, obstacles), base frame.
         self_pairs: (P, 2) capsule index pairs checked against each other (adjacent filtered).
         box_pairs: (Q, 2) (capsule, box) index pairs.
@@ -701,31 +708,43 @@ def build_collision_model(
     contact_boxes: tuple[str, ...] = ("mold", "table"),
     skip: tuple[tuple[str, str], ...] = (),
     surface: SurfaceBody | None = None,
+    roller: tuple[np.ndarray, np.ndarray, float] | None = None,
 ) -> CollisionModel:
     """The collision model of the arm (:data:`ARM_CAPSULES`), a head capsule ``(p0, p1, radius)``
     in ``tool0`` and fixed ``boxes`` (base frame). Pairs of the head with ``contact_boxes`` are
     skipped on contact samples; ``skip`` (body, box) pairs are not checked at all. ``surface``:
     the mold surface as a body, checked against every moving capsule at every sample (no
-    contact skip: the head housing ends above the roller)."""
-    caps, self_pairs, rho = _moving_bodies(robot, head)
+    contact skip: the head housing ends above the roller). ``roller``: the roller's capsule in
+    ``tool0``, checked against the obstacles and the arm; the mold, its surface and the table it
+    presses the tow onto are the roller check's (:mod:`layla_planner.roller`) and the lifts'."""
+    caps, self_pairs, rho = _moving_bodies(robot, head, roller)
+    skip = tuple(skip) + tuple((ROLLER, b.name) for b in boxes if b.name in ("mold", "table"))
     C = len(caps)
     box_pairs = np.array(
         [(a, b) for a in range(C) for b in range(len(boxes)) if (caps[a].name, boxes[b].name) not in skip], dtype=int
     ).reshape(-1, 2)
     contact = np.array([caps[a].name == HEAD and boxes[b].name in contact_boxes for a, b in box_pairs], bool)
-    surf_caps = np.array([c for c in range(C) if caps[c].joint > 0 and surface is not None], int)
+    surf_caps = np.array(
+        [c for c in range(C) if caps[c].joint > 0 and caps[c].name != ROLLER and surface is not None], int
+    )
     contact = np.concatenate((contact, np.zeros(len(surf_caps), bool)))
     return CollisionModel(
         robot, caps, tuple(boxes), self_pairs, box_pairs, contact, float(margin), rho, surface, surf_caps
     )
 
 
-def _moving_bodies(robot: RobotModel, head) -> tuple[tuple[Capsule, ...], np.ndarray, np.ndarray]:
-    """The capsules (arm, then head), the self pairs checked and ρ of a robot and head: the part
-    of a model that does not depend on the boxes, made once per robot and head (the planner
-    builds a model per course, for its own mold box). Arrays read-only."""
+def _moving_bodies(robot: RobotModel, head, roller=None) -> tuple[tuple[Capsule, ...], np.ndarray, np.ndarray]:
+    """The capsules (arm, then head, then the roller if given), the self pairs checked and ρ of a
+    robot and tool: the part of a model that does not depend on the boxes, made once per robot
+    and tool (the planner builds a model per course, for its own mold box). Arrays read-only."""
     hp0, hp1, hr = head
-    key = (tuple(np.asarray(hp0, float).tolist()), tuple(np.asarray(hp1, float).tolist()), float(hr))
+    key: tuple = (tuple(np.asarray(hp0, float).tolist()), tuple(np.asarray(hp1, float).tolist()), float(hr))
+    if roller is not None:
+        key += (
+            tuple(np.asarray(roller[0], float).tolist()),
+            tuple(np.asarray(roller[1], float).tolist()),
+            float(roller[2]),
+        )
     per_robot = _MOVING.setdefault(robot, {})
     if key in per_robot:
         return per_robot[key]
@@ -740,6 +759,17 @@ def _moving_bodies(robot: RobotModel, head) -> tuple[tuple[Capsule, ...], np.nda
             float(hr),
         )
     )
+    if roller is not None:
+        rp0, rp1, rr = roller
+        caps.append(
+            Capsule(
+                ROLLER,
+                6,
+                f2t[:3, :3] @ np.asarray(rp0, float) + f2t[:3, 3],
+                f2t[:3, :3] @ np.asarray(rp1, float) + f2t[:3, 3],
+                float(rr),
+            )
+        )
     C = len(caps)
     # adjacent bodies touch at their joint by construction: the pairs filtered once, here
     self_pairs = np.array(
@@ -829,9 +859,19 @@ def cell_collision_model(
         np.array([0.0, 0.0, max(z_top, col.head_start + 1e-3)]),
         col.head_radius,
     )
+    # the roller: its axis across the course, its bottom line through the TCP (the TCP frame's z
+    # points into the mold), as wide as the roller (an envelope: its round ends reach a radius
+    # further, where the fork holds it)
+    proc = cell.process
+    T = cell.tcp_matrix()
+    centre = T[:3, 3] + T[:3, :3] @ np.array([0.0, 0.0, -proc.roller_radius])
+    half = T[:3, :3] @ np.array([0.0, 0.5 * proc.roller_width, 0.0])
+    roller = (centre - half, centre + half, proc.roller_radius)
     # a curved mold's box is a bounding box: the head rides inside it wherever the surface is
     # low, so only a flat mold's (a slab: the mold itself) is checked against the head
-    return build_collision_model(robot, head, boxes, col.margin, skip=() if flat else ((HEAD, "mold"),), surface=sb)
+    return build_collision_model(
+        robot, head, boxes, col.margin, skip=() if flat else ((HEAD, "mold"),), surface=sb, roller=roller
+    )
 
 
 def contact_mask(phase: np.ndarray, s: np.ndarray, extension: float) -> np.ndarray:

@@ -276,6 +276,11 @@ def plan_course(
     phase[s_tick > path.length] = RETRACT
     laser = np.where(phase == DEPOSIT, sd_tick / v_req, 0.0)
     closest = _check_collision(collision, course, cell, robot, q_tick, phase, s_tick, t_tick, name)
+    sink = None
+    if surface is not None:
+        sink, note = _roller_sink(path, surface, offset, proc)
+        if note:
+            warnings.append(note)
     usage = ratio.max(axis=0)
     info = TrajectoryInfo(
         length=path.length,
@@ -296,6 +301,7 @@ def plan_course(
         normals_source=source,
         height_correction=height_corr,
         lift_clearance=geo.clearance,
+        roller_sink=sink,
         min_distance=float(closest[0]) if np.isfinite(closest[0]) else None,
         closest_pair=list(closest[1]),
         closest_s=float(s_tick[closest[2]]),
@@ -564,6 +570,28 @@ def _check_mold(
                 kind=Failure.MOLD,
             )
     return float(min(d_both[0], d_both[-1]))
+
+
+def _roller_sink(path: ToolPath, surface, offset: float, proc) -> tuple[float, str]:
+    """How deep the roller would be in the mold outside its contact patch, from the start of the
+    approach to the end of the retract (:func:`~layla_planner.roller.roller_sink` every
+    :data:`~layla_planner.roller.STEP` of arc length): (depth m, a warning when deeper than
+    ``process.roller_compliance``, else '')."""
+    from .geometry import tcp_frames
+    from .roller import STEP, roller_sink
+
+    s = np.linspace(path.s_start, path.s_end, max(int((path.s_end - path.s_start) / STEP) + 1, 8))
+    sink = roller_sink(surface, offset, tcp_frames(path, s), proc.roller_radius, proc.roller_width)
+    if sink.depth <= proc.roller_compliance:
+        return sink.depth, ""
+    T = tcp_frames(path, s[sink.index : sink.index + 1])[0]
+    kn = float(surface.normal_curvature(T[:3, 3][None], T[:3, 1][None])[0])  # across the course
+    why = f": the mold is concave across the course there (radius {1e3 / kn:.0f} mm)" if kn > 1e-3 else ""
+    return sink.depth, (
+        f"the {proc.roller_width * 1e3:.0f} mm roller would be {sink.depth * 1e3:.2f} mm inside the mold "
+        f"{sink.where()} at arc length {s[sink.index] * 1e3:.1f} mm, outside its contact patch and deeper "
+        f"than the {proc.roller_compliance * 1e3:.1f} mm its rubber gives (process.roller_compliance){why}"
+    )
 
 
 def _with_waypoint(e: PlanningError, fit: CourseFit, course: Course, reverse: bool) -> PlanningError:

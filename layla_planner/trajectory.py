@@ -55,6 +55,10 @@ class TrajectoryInfo(msgspec.Struct, kw_only=True):
     terraces of the design export removed)."""
     lift_clearance: float = 0.0
     """Smallest TCP height above the mold at the ends of the approach and retract, m."""
+    roller_sink: float | None = None
+    """On a curved mold: how deep the roller would be in the mold anywhere but on its contact
+    patch, m (≤ 0: clear; :mod:`layla_planner.roller`); a warning says where when it is deeper than
+    ``process.roller_compliance``. None: a flat mold (nothing to check)."""
     min_distance: float | None = None
     """Smallest distance between two checked collision bodies over every 4 ms sample, m (a
     lower bound where it is beyond 0.1 m; the head–mold pairs not counted where the roller is on

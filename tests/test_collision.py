@@ -132,7 +132,7 @@ def test_box_on_a_transfer_path_is_found_with_the_pair_and_the_transfer_goes_rou
     assert t.kind == "raised" and t.vias >= 1
     assert np.array_equal(t.q[-1], traj.q_array()[0]) and len(t.waypoints) > 2
     _assert_clear_every_sample(cm, t.q, mc)
-    assert t.closest == ("head", "obstacle 'crate'") and mc <= t.clearance < 0.1  # round it, not far off
+    assert t.closest == ("roller", "obstacle 'crate'") and mc <= t.clearance < 0.1  # round it, not far off
     # within the transfer limits at every tick (rest-to-rest ruckig segments through the vias)
     v = np.abs(np.diff(np.concatenate((CELL.home()[None], t.q)), axis=0)) / 0.004
     assert (v <= lim.vmax * (1 + 1e-6)).all()
@@ -623,7 +623,7 @@ def test_the_head_over_a_curved_mold_keeps_the_distance_it_really_has():
     assert 0.0490 <= info.min_distance <= 0.0501
     k = int(np.flatnonzero(tr.s_array() == info.closest_s)[0])
     P0, P1 = _segments(cm, tr.q_array()[k : k + 1])
-    h = len(cm.capsules) - 1
+    h = [c.name for c in cm.capsules].index("head")
     d = coal.distance(
         cm.geometry.geometryObjects[h].geometry,
         _capsule_transform(P0[0, h], P1[0, h]),

@@ -1,0 +1,97 @@
+"""The compaction roller on the mold: it may touch the mold only where it presses the tow.
+
+The roller is a cylinder of radius ``process.roller_radius`` and width ``process.roller_width``
+with its axis along the TCP frame's y (across the course, in the mold's tangent plane) and its
+bottom line through the TCP (the TCP frame's z points into the mold, see
+:func:`~layla_planner.geometry.tcp_frames`). Along the deposit that bottom line is the contact
+patch: it lies on the mold. Anywhere else — its edges where the mold is concave across the
+course, its front and back where the mold rises ahead of it, any pose of the lifts — the roller
+must stay out of the mold, within the little its rubber gives (``process.roller_compliance``).
+The planner measures this for every course on a curved mold (``TrajectoryInfo.roller_sink``)
+and warns where it is exceeded; it does not refuse the course yet (on the shipped Rik molds the
+roller's tilt near the course ends, where a reconstructed surface is least certain, would refuse
+dozens of courses that are laid today).
+
+:func:`roller_sink` measures that on the lower half of the roller's surface (points at
+:data:`ANGLES` around its axis and :data:`ACROSS` positions across its width) for any number of
+TCP poses. A point is inside the mold if it lies below the (offset) height field; the depth is
+the vertical gap times the normal's z (first order in the slope; exact
+:meth:`~layla_planner.surface.HeightField.signed_distance` for the deepest point reported).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+#: Angles around the roller's axis of the checked points, rad (0: the bottom line, ± towards the
+#: front and back). The lower half: the upper half faces away from the mold.
+ANGLES = np.radians([-80.0, -60.0, -40.0, -20.0, 0.0, 20.0, 40.0, 60.0, 80.0])
+#: Checked positions across the roller's width (both edges included).
+ACROSS = 9
+#: Arc length between checked poses of a course, m.
+STEP = 0.002
+
+
+@dataclass(frozen=True)
+class RollerSink:
+    """The deepest point of the roller inside the mold over a set of poses.
+
+    Attributes:
+        depth: how far it is inside the mold, m (≤ 0: the roller is clear everywhere but on its
+            contact patch).
+        index: the pose (index into the poses given).
+        across: its position across the roller from the TCP, m (along the TCP frame's y).
+        angle: its angle around the roller's axis from the bottom line, rad.
+    """
+
+    depth: float
+    index: int
+    across: float
+    angle: float
+
+    def where(self) -> str:
+        """'at the roller's edge 15 mm left of the course, 40° ahead of its bottom line'."""
+        side = "on the course" if abs(self.across) < 1e-6 else f"{abs(self.across) * 1e3:.0f} mm "
+        if abs(self.across) >= 1e-6:
+            side += "left of the course" if self.across > 0 else "right of the course"
+        turn = "on its bottom line" if abs(self.angle) < 1e-9 else f"{np.degrees(abs(self.angle)):.0f}° "
+        if abs(self.angle) >= 1e-9:
+            turn += "ahead of its bottom line" if self.angle > 0 else "behind its bottom line"
+        return f"{side}, {turn}"
+
+
+def roller_points(T_tcp: np.ndarray, radius: float, width: float) -> np.ndarray:
+    """Points (K, A·U, 3) of the lower half of the roller at TCP poses T_tcp (K, 4, 4) (laminate
+    frame, m); point ``a·U + u`` is at angle :data:`ANGLES`\\[a] and across position u."""
+    T = np.asarray(T_tcp, float).reshape(-1, 4, 4)
+    phi = ANGLES[:, None]
+    u = np.linspace(-0.5 * width, 0.5 * width, ACROSS)[None, :]
+    # in the TCP frame (x = −heading, y across to the left, z into the mold)
+    local = np.stack(
+        np.broadcast_arrays(radius * np.sin(phi), u, -radius * (1.0 - np.cos(phi))),
+        axis=-1,
+    ).reshape(-1, 3)
+    return np.einsum("kij,pj->kpi", T[:, :3, :3], local) + T[:, None, :3, 3]
+
+
+def roller_sink(surface, offset: float, T_tcp: np.ndarray, radius: float, width: float) -> RollerSink:
+    """The deepest point of the roller inside the mold ``surface`` (a
+    :class:`~layla_planner.surface.HeightField`, laminate frame, the ply ``offset`` m above it)
+    over the TCP poses T_tcp (K, 4, 4). The contact patch itself (bottom line, on the course)
+    measures ~0 by construction; anything deeper than the roller's compliance is a collision."""
+    P = roller_points(T_tcp, radius, width)
+    K, N = P.shape[:2]
+    flat = P.reshape(-1, 3)
+    f, fx, fy = surface.evaluate(flat[:, :2], order=1)[:3]
+    nz = 1.0 / np.sqrt(1.0 + fx * fx + fy * fy)
+    depth = (f + offset / nz - flat[:, 2]) * nz  # > 0: below the offset surface
+    i = int(np.argmax(depth))
+    d = float(depth[i])
+    if d > 0.0:  # the reported figure exact
+        d = float(-surface.signed_distance(flat[i : i + 1], offset)[0])
+    a, u = divmod(i % N, ACROSS)
+    across = float(np.linspace(-0.5 * width, 0.5 * width, ACROSS)[u])
+    # the frame's x is −heading: an angle towards +x is behind the roller's direction of travel
+    return RollerSink(depth=d, index=i // N, across=across, angle=-float(ANGLES[a]))
