@@ -15,7 +15,7 @@ dozens of courses that are laid today).
 :func:`roller_sink` measures that on the lower half of the roller's surface (points at
 :data:`ANGLES` around its axis and :data:`ACROSS` positions across its width) for any number of
 TCP poses. A point is inside the mold if it lies below the (offset) height field; the depth is
-the vertical gap times the normal's z (first order in the slope; exact
+the vertical gap times the normal's z at the pose (first order in the slope; exact
 :meth:`~layla_planner.surface.HeightField.signed_distance` for the deepest point reported).
 """
 
@@ -27,11 +27,12 @@ import numpy as np
 
 #: Angles around the roller's axis of the checked points, rad (0: the bottom line, ± towards the
 #: front and back). The lower half: the upper half faces away from the mold.
-ANGLES = np.radians([-80.0, -60.0, -40.0, -20.0, 0.0, 20.0, 40.0, 60.0, 80.0])
+ANGLES = np.radians([-75.0, -50.0, -25.0, 0.0, 25.0, 50.0, 75.0])
 #: Checked positions across the roller's width (both edges included).
-ACROSS = 9
-#: Arc length between checked poses of a course, m.
-STEP = 0.002
+ACROSS = 7
+#: Arc length between checked poses of a course, m (a reconstructed mold has knots 25–40 mm
+#: apart, a mesh's surface a 5 mm grid: nothing it holds fits between two poses).
+STEP = 0.004
 
 
 @dataclass(frozen=True)
@@ -81,11 +82,13 @@ def roller_sink(surface, offset: float, T_tcp: np.ndarray, radius: float, width:
     :class:`~layla_planner.surface.HeightField`, laminate frame, the ply ``offset`` m above it)
     over the TCP poses T_tcp (K, 4, 4). The contact patch itself (bottom line, on the course)
     measures ~0 by construction; anything deeper than the roller's compliance is a collision."""
-    P = roller_points(T_tcp, radius, width)
+    T = np.asarray(T_tcp, float).reshape(-1, 4, 4)
+    P = roller_points(T, radius, width)
     K, N = P.shape[:2]
     flat = P.reshape(-1, 3)
-    f, fx, fy = surface.evaluate(flat[:, :2], order=1)[:3]
-    nz = 1.0 / np.sqrt(1.0 + fx * fx + fy * fy)
+    (f,) = surface.evaluate(flat[:, :2])
+    # the normal's z there: the pose's own (the roller stands on the surface along its normal)
+    nz = np.repeat(np.maximum(-T[:, 2, 2], 1e-3), N)
     depth = (f + offset / nz - flat[:, 2]) * nz  # > 0: below the offset surface
     i = int(np.argmax(depth))
     d = float(depth[i])
