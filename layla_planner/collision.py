@@ -1085,6 +1085,12 @@ def check_samples(
     import coal
 
     thr = cm.margin
+    if closest:  # the closest pair's bounds first: when every one is clear, that is the check too
+        q = np.atleast_2d(np.asarray(q, float))
+        V, measured = _distances(cm, q, contact, REPORT_RANGE, 8, CLOSEST_TOL)
+        if float(V.min(initial=np.inf)) >= thr:  # lower bounds of every checked pair at every sample
+            d, j, k = _closest_of(cm, q, V, measured, REPORT_RANGE)
+            return CollisionReport(True, None, cm.pair_of(j), d, k, 0)
     q, contact, K, m, W, k0, (move, move_self), ds, db = _coarse(cm, q, contact, stride, thr)
     bc = cm.fixed_caps
     near_self = ds - move_self < thr
@@ -1254,7 +1260,11 @@ def closest(
     over the samples (:func:`_distances`): a sample is measured only where it could be closer
     than the closest one measured less ``tol``."""
     V, measured = _distances(cm, q, contact, cutoff, stride, tol)
-    q = np.atleast_2d(np.asarray(q, float))
+    return _closest_of(cm, np.atleast_2d(np.asarray(q, float)), V, measured, cutoff)
+
+
+def _closest_of(cm: CollisionModel, q: np.ndarray, V: np.ndarray, measured: np.ndarray, cutoff: float):
+    """:func:`closest` from its :func:`_distances` (V, measured) of q (K, 6)."""
     S0 = len(cm.self_pairs) + len(cm.box_pairs)
     done: set[tuple[int, int]] = set()
     if not measured.any():
