@@ -750,26 +750,18 @@ def _moving_bodies(robot: RobotModel, head, roller=None) -> tuple[tuple[Capsule,
         return per_robot[key]
     caps = [Capsule(n, j, np.asarray(a, float), np.asarray(b, float), float(r)) for n, j, a, b, r in ARM_CAPSULES]
     f2t = robot.flange_to_tool0
-    caps.append(
-        Capsule(
-            HEAD,
-            6,
-            f2t[:3, :3] @ np.asarray(hp0, float) + f2t[:3, 3],
-            f2t[:3, :3] @ np.asarray(hp1, float) + f2t[:3, 3],
-            float(hr),
-        )
-    )
-    if roller is not None:
-        rp0, rp1, rr = roller
-        caps.append(
-            Capsule(
-                ROLLER,
-                6,
-                f2t[:3, :3] @ np.asarray(rp0, float) + f2t[:3, 3],
-                f2t[:3, :3] @ np.asarray(rp1, float) + f2t[:3, 3],
-                float(rr),
+    for name, body in ((HEAD, head), (ROLLER, roller)):  # given in tool0, held in the flange's frame
+        if body is not None:
+            p0, p1, r = body
+            caps.append(
+                Capsule(
+                    name,
+                    6,
+                    f2t[:3, :3] @ np.asarray(p0, float) + f2t[:3, 3],
+                    f2t[:3, :3] @ np.asarray(p1, float) + f2t[:3, 3],
+                    float(r),
+                )
             )
-        )
     C = len(caps)
     # adjacent bodies touch at their joint by construction: the pairs filtered once, here
     self_pairs = np.array(
