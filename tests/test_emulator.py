@@ -648,13 +648,17 @@ def test_estop_and_link_stall():
 
 
 def test_duplicated_replies_and_injected_send_jitter(tmp_path):
+    with Sensor() as s, emulator(s) as plain:  # the host's own send jitter, now, for comparison
+        _collect(s, 50)
     with Sensor() as s, emulator(s, faults=FaultConfig(duplicate_in=1.0, out_jitter_ms=1.5)) as emu:
         got = _collect(s, 50)
     c = emu.counters()
     assert c.duplicates + c.stale >= 0.8 * len(got)  # every reply delivered twice
     off = np.array([r.t_ns / 1e6 - r.ipoc for r in got])
-    assert np.ptp(off) > 0.5  # packets leave up to 1.5 ms after the tick ...
-    assert emu.jitter().p50_us < 500  # ... which the self-reported jitter does not count
+    assert np.ptp(off) > 0.5  # packets leave up to 1.5 ms after the tick (750 µs median) ...
+    # ... which the self-reported jitter does not count: it stays the host's own (a loaded host's
+    # median reaches 500 µs by itself), well short of the injected delays' median added to it
+    assert emu.jitter().p50_us < plain.jitter().p50_us + 375, (emu.jitter(), plain.jitter())
     assert emu.write_csv(tmp_path / "x.csv") == len(emu.log()) == c.ticks
 
 
