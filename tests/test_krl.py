@@ -529,11 +529,12 @@ def test_check_rsi3_set_needs_all_three_files(tmp_path):
 
 @pytest.mark.parametrize("mode", ["consecutive", "cumulative"])
 def test_listen_skip_every_tells_how_the_timeout_counts(tmp_path, mode):
-    """Every 4th reply left out, Timeout 40: a consecutive counter never gets near 40 (RSI runs
-    on), a cumulative one stops RSI after 40 skipped replies; the listener says which, and names
-    the stop reason the emulator published. (Timeout 40: the listener shares this process with
-    the emulator; a consecutive Timeout would need a 160 ms stall.)"""
-    c, xml = exported_cell(tmp_path, timeout_packets=40)
+    """Every 4th reply left out, Timeout 100: a consecutive counter never gets near 100 (RSI runs
+    on), a cumulative one stops RSI after 100 skipped replies (1.6 s); the listener says which,
+    and names the stop reason the emulator published. (Timeout 100: the listener shares this
+    process with the emulator; a consecutive Timeout needs a 400 ms stall of it, which a loaded
+    2-core host gives a 160 ms one at times.)"""
+    c, xml = exported_cell(tmp_path, timeout_packets=100)
     out = Out()
     t, res = listen(["--cell", str(c), "--duration", "2.5", "--skip-every", "4", "-q"], out)
     cfg = EmulatorConfig.from_rsi_config(xml, start_deg=HOME, timeout_mode=mode, status_file="auto")
@@ -544,7 +545,7 @@ def test_listen_skip_every_tells_how_the_timeout_counts(tmp_path, mode):
     if mode == "cumulative":
         assert emu.stop_reason.code == "timeout", emu.stop_reason
         assert "the Timeout counts late cycles CUMULATIVELY" in text, text
-        assert "stop reason (RSI emulator): RSI stopped with an error: RSI timeout: 40 (cumulative) cycles" in text
+        assert "stop reason (RSI emulator): RSI stopped with an error: RSI timeout: 100 (cumulative) cycles" in text
         assert res.get("rc") == 1
     else:
         # on a loaded machine a late reply of ours can add a second late cycle in a row, never ten
@@ -553,4 +554,4 @@ def test_listen_skip_every_tells_how_the_timeout_counts(tmp_path, mode):
         assert res.get("rc") == 0
     # the robot held its zero correction through the skipped replies: it did not move
     assert all(np.allclose(r.q_cmd, HOME) for r in emu.log())
-    assert sum(r.held for r in emu.log()) >= 39
+    assert sum(r.held for r in emu.log()) >= 99
