@@ -31,6 +31,7 @@ import numpy as np
 
 from layla_planner.cell import CellConfig
 from layla_planner.kinematics import fk
+from layla_planner.workers import die_with_parent
 from layla_planner.placement import MoldBox
 from layla_planner.trajectory import Trajectory, decode
 
@@ -76,6 +77,13 @@ def normal_priority() -> None:
         pass
 
 
+def worker_process_init() -> None:
+    """Initializer of the daemon's worker processes: normal priority, and gone with the daemon
+    (:func:`~layla_planner.workers.die_with_parent`: a SIGKILLed daemon leaves no workers)."""
+    normal_priority()
+    die_with_parent()
+
+
 def s_reached(rows: dict[str, np.ndarray]) -> float:
     """Arc length (m) where the robot is at the end of recorded ``rows``: that of the commanded
     sample nearest (largest joint difference) to its last reported actual position — not the
@@ -110,7 +118,7 @@ def record_pool() -> ProcessPoolExecutor:
     global _POOL
     if _POOL is None:
         _POOL = ProcessPoolExecutor(
-            max_workers=POOL_WORKERS, mp_context=multiprocessing.get_context("spawn"), initializer=normal_priority
+            max_workers=POOL_WORKERS, mp_context=multiprocessing.get_context("spawn"), initializer=worker_process_init
         )
     return _POOL
 

@@ -64,7 +64,7 @@ from . import layer_time as LT
 from . import commands as C
 from . import queue as Q
 from .auth import PROTECTED_VERBS, IdentityChecker, IdentityError, ensure_token, token_path
-from .executor import POOL_WORKERS, Executor, normal_priority, record_pool, shutdown_record_pool
+from .executor import POOL_WORKERS, Executor, normal_priority, record_pool, shutdown_record_pool, worker_process_init
 from .loop import RsiEndpoint
 from .records import record_paths, run_directory, where_the_record_ends
 from .stream import PHASE_NAMES
@@ -801,7 +801,7 @@ class Daemon:
         self.notifier.status("starting: worker processes")
         pool = record_pool()
         self._cmd_proc = ProcessPoolExecutor(
-            max_workers=1, mp_context=multiprocessing.get_context("spawn"), initializer=normal_priority
+            max_workers=1, mp_context=multiprocessing.get_context("spawn"), initializer=worker_process_init
         )
         await asyncio.gather(
             *(self.loop.run_in_executor(pool, time.sleep, 0.3) for _ in range(POOL_WORKERS)),

@@ -247,9 +247,13 @@ _ROBOT: tuple[Any, Any] | None = None  # (cell, its robot model)
 _WORKER_PRELOAD = ("layla_planner.batch", "layla_planner.planner", "layla_planner.robot", "layla_planner.coverage")
 
 
-def _init_worker(cell) -> None:
-    """Worker start-up: import the planner and build the cell's robot model (pinocchio) once."""
+def _init_worker(cell, owner: int | None = None) -> None:
+    """Worker start-up: import the planner and build the cell's robot model (pinocchio) once;
+    end with ``owner`` (the pool's process: a killed `layla plan` leaves no workers behind)."""
     global _ROBOT
+    from layla_planner.workers import die_with_parent
+
+    die_with_parent(owner)
     import layla_planner.planner  # noqa: F401  (numpy, scipy: the imports take most of a start)
 
     _ROBOT = (cell, cell.robot_model())
@@ -286,7 +290,7 @@ class WorkerPool:
         ctx = multiprocessing.get_context("forkserver")
         ctx.set_forkserver_preload(list(_WORKER_PRELOAD))
         self.executor = ProcessPoolExecutor(
-            max_workers=jobs, mp_context=ctx, initializer=_init_worker, initargs=(cell,)
+            max_workers=jobs, mp_context=ctx, initializer=_init_worker, initargs=(cell, os.getpid())
         )
         # one no-op per worker: the pool spawns a process per task while none is idle. Starting
         # a process waits for the fork server to have imported the planner (~1 s), so the
