@@ -735,7 +735,15 @@ def test_the_collision_bodies_and_closest_pairs_are_the_planners():
     import msgspec
 
     from layla_planner.cell import Obstacle
-    from layla_planner.collision import CLOSEST_TOL, HEAD, REPORT_RANGE, capsule_segments, sample_distances
+    from layla_planner.collision import (
+        ARM_CAPSULES,
+        CLOSEST_TOL,
+        HEAD,
+        REPORT_RANGE,
+        ROLLER,
+        capsule_segments,
+        sample_distances,
+    )
     from layla_planner.kinematics import fk
     from layla_tools.viewer_scene import CollisionView
 
@@ -781,7 +789,8 @@ def test_the_collision_bodies_and_closest_pairs_are_the_planners():
     scene = _FakeScene()
     view = CollisionView(scene, cm)
     moving = {n: v for n, v in scene.nodes.items() if n.startswith("/collision/moving/")}
-    assert len(moving) == len(cm.capsules) == 7
+    assert len(moving) == len(cm.capsules) == len(ARM_CAPSULES) + 2  # the arm, the head and the roller
+    assert cm.capsules[-1].name == ROLLER
     box = scene.nodes["/collision/fixed/obstacle_crate"]
     assert np.allclose(box["position"], centre) and np.allclose(box["dimensions"], 0.1)
     assert np.allclose(scene.nodes["/collision/fixed/table"]["dimensions"], 2 * cm.boxes[0].h)
