@@ -581,10 +581,11 @@ def _roller_sink(path: ToolPath, surface, offset: float, proc) -> tuple[float, s
     from .roller import STEP, roller_sink
 
     s = np.linspace(path.s_start, path.s_end, max(int((path.s_end - path.s_start) / STEP) + 1, 8))
-    sink = roller_sink(surface, offset, tcp_frames(path, s), proc.roller_radius, proc.roller_width)
+    frames = tcp_frames(path, s)
+    sink = roller_sink(surface, offset, frames, proc.roller_radius, proc.roller_width)
     if sink.depth <= proc.roller_compliance:
         return sink.depth, ""
-    T = tcp_frames(path, s[sink.index : sink.index + 1])[0]
+    T = frames[sink.index]
     kn = float(surface.normal_curvature(T[:3, 3][None], T[:3, 1][None])[0])  # across the course
     why = f": the mold is concave across the course there (radius {1e3 / kn:.0f} mm)" if kn > 1e-3 else ""
     return sink.depth, (

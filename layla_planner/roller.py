@@ -63,12 +63,17 @@ class RollerSink:
         return f"{side}, {turn}"
 
 
+def _across(width: float) -> np.ndarray:
+    """Positions across the roller of the checked points, m (along the TCP frame's y)."""
+    return np.linspace(-0.5 * width, 0.5 * width, ACROSS)
+
+
 def roller_points(T_tcp: np.ndarray, radius: float, width: float) -> np.ndarray:
     """Points (K, A·U, 3) of the lower half of the roller at TCP poses T_tcp (K, 4, 4) (laminate
     frame, m); point ``a·U + u`` is at angle :data:`ANGLES`\\[a] and across position u."""
     T = np.asarray(T_tcp, float).reshape(-1, 4, 4)
     phi = ANGLES[:, None]
-    u = np.linspace(-0.5 * width, 0.5 * width, ACROSS)[None, :]
+    u = _across(width)[None, :]
     # in the TCP frame (x = −heading, y across to the left, z into the mold)
     local = np.stack(
         np.broadcast_arrays(radius * np.sin(phi), u, -radius * (1.0 - np.cos(phi))),
@@ -95,6 +100,6 @@ def roller_sink(surface, offset: float, T_tcp: np.ndarray, radius: float, width:
     if d > 0.0:  # the reported figure exact
         d = float(-surface.signed_distance(flat[i : i + 1], offset)[0])
     a, u = divmod(i % N, ACROSS)
-    across = float(np.linspace(-0.5 * width, 0.5 * width, ACROSS)[u])
+    across = float(_across(width)[u])
     # the frame's x is −heading: an angle towards +x is behind the roller's direction of travel
     return RollerSink(depth=d, index=i // N, across=across, angle=-float(ANGLES[a]))
