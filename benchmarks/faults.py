@@ -8,7 +8,8 @@ It prints one row per scenario:
 
 * robot late — cycles the robot counted late (its log: no on-time reply);
 * double steps — ticks where the robot applied a command step much larger than the steps
-  before and after it (a skipped sample doubles one step), between ticks it took;
+  before and after it (a skipped sample doubles one step), over the ticks it took (a sample
+  skipped across held ticks counts);
 * limits — largest share of the velocity / acceleration / jerk limits used by the applied
   commands (independent finite differences, held cycles excluded);
 * data lost — jobs that ended without a record, or still 'executing';
@@ -105,11 +106,11 @@ SCENARIOS = {
 
 def _judge(log) -> tuple[int, int, str]:
     late = log.late
-    # a double step: a command step (between two ticks the robot took) much larger than both
-    # steps around it — a skipped sample doubles one step
-    ok = ~late[1:] & ~late[:-1]
-    d = np.abs(np.diff(log.cmd, axis=0)).max(axis=1)
-    d[~ok] = np.nan
+    # a double step: a step between two commands the robot took much larger than both steps
+    # around it — a skipped sample doubles one step. Counted over the ticks the robot took, so
+    # a sample skipped across held (late) ticks counts too
+    taken = log.cmd[~late]
+    d = np.abs(np.diff(taken, axis=0)).max(axis=1)
     prev, nxt = np.r_[np.nan, d[:-1]], np.r_[d[1:], np.nan]
     with np.errstate(invalid="ignore"):
         doubles = int(np.sum((d > 1.6 * np.fmax(prev, nxt)) & (d > np.radians(1e-3))))

@@ -312,7 +312,9 @@ class Executor:
         self.endpoint.stream = None
         self.endpoint.robot_addr = None
         self.stream = None
-        last_ak = stream.current.ak[min(max(stream.index - 1, 0), stream.current.n - 1)]
+        last_ak = (
+            stream.current.ak[min(max(stream.index - 1, 0), stream.current.n - 1)] if stream.current.n else [0.0] * 6
+        )
         asyncio.ensure_future(
             self._explain_silence(
                 self.endpoint.last_delay, last_ak, stop_sent=self._final is not None and stream.current is self._final
@@ -833,6 +835,10 @@ class Executor:
         self._drop_queued()
         cur = stream.current
         at = stream.index  # the first sample not sent yet
+        if not stream.frozen:
+            # index 0: the robot did not take the segment's first sample, which goes out again
+            # next; the stop follows it (a splice keeps at least one sample of the segment)
+            at = max(at, 1)
         if stream.idle() or at >= cur.n - 1:
             stream.drop_pending()
             return "stopped (the robot was at rest or about to be)"
@@ -840,8 +846,8 @@ class Executor:
         if stream.frozen:
             # the robot stands still at the sample it holds (several held cycles): the stop is to
             # stay there, checked after the robot's own view of the hold
-            held = cur.q[at - 1 : at]
-            after, stop, why = np.repeat(held, 3, axis=0), (held, cur.s[at - 1 : at]), ""
+            held = stream.held_command()[None]
+            after, stop, why = np.repeat(held, 3, axis=0), (held, cur.s[max(at - 1, 0) :][:1]), ""
         else:
             after = stream.history_before(at)
             stop, why = self._stop_from(cur, at, playing)
@@ -910,16 +916,24 @@ class Executor:
         fits, end the segment there with a hold (a course is then interrupted, and says why)."""
         stream = self.stream
         at = stream.index
-        held = seg.q[at - 1]
+        held = stream.held_command()
         after = np.repeat(held[None], 3, axis=0)
         why = ""
-        if np.all(seg.q[at - 1 :] == held):  # the rest of the segment stands there: nothing to rejoin
+        # the plan from the held command on, as tick h of (q, s, laser, phase): the segment's own
+        # sample at − 1, or, held before its first sample, the command it follows put in front
+        if at:
+            q, s, laser, phase, h = seg.q, seg.s, seg.laser, seg.phase, at - 1
+        else:
+            q = np.concatenate((held[None], seg.q))
+            s = np.concatenate((seg.s[:1], seg.s))
+            laser = np.concatenate(([0.0], seg.laser))
+            phase = np.concatenate((seg.phase[:1], seg.phase))
+            h = 0
+        if np.all(q[h:] == held):  # the rest of the segment stands there: nothing to rejoin
             stream.unfreeze()
             return
         try:
-            qr, j = await self._in_worker(
-                prepare.rejoin, self.spec, self.dt, seg.q, at - 1, self.rsi_start, self.axiscorr
-            )
+            qr, j = await self._in_worker(prepare.rejoin, self.spec, self.dt, q, h, self.rsi_start, self.axiscorr)
         except TransferError as e:
             qr, why = None, str(e)
         # splice once the robot takes replies again (the hold it is sent is on time): while it
@@ -932,21 +946,21 @@ class Executor:
         self.rejoins += 1
         if qr is not None:
             m = len(qr)
-            u = joint_arc(seg.q)
-            ur = joint_arc(np.concatenate((seg.q[at - 1 : at], qr)))[1:] + u[at - 1]
-            s_r = np.interp(ur, u, seg.s)
+            u = joint_arc(q)
+            ur = joint_arc(np.concatenate((q[h : h + 1], qr)))[1:] + u[h]
+            s_r = np.interp(ur, u, s)
             step_plan = np.interp(ur, u[1:], np.diff(u))  # the plan's path step per tick there
-            step = np.diff(np.concatenate(([u[at - 1]], ur)))
-            laser_r = np.interp(ur, u, seg.laser) * np.clip(step / np.maximum(step_plan, 1e-12), 0.0, 1.0)
-            phase_r = seg.phase[np.clip(np.searchsorted(u, ur), 0, seg.n - 1)]
+            step = np.diff(np.concatenate(([u[h]], ur)))
+            laser_r = np.interp(ur, u, laser) * np.clip(step / np.maximum(step_plan, 1e-12), 0.0, 1.0)
+            phase_r = phase[np.clip(np.searchsorted(u, ur), 0, len(q) - 1)]
             tail = make_segment(
                 seg.kind,
-                np.concatenate((qr, seg.q[j + 1 :])),
+                np.concatenate((qr, q[j + 1 :])),
                 self.rsi_start,
                 sensor_type=self.cell.rsi.sensor_type,
-                phase=np.concatenate((phase_r, seg.phase[j + 1 :])),
-                s=np.concatenate((s_r, seg.s[j + 1 :])),
-                laser=np.concatenate((laser_r, seg.laser[j + 1 :])),
+                phase=np.concatenate((phase_r, phase[j + 1 :])),
+                s=np.concatenate((s_r, s[j + 1 :])),
+                laser=np.concatenate((laser_r, laser[j + 1 :])),
                 job_id=seg.job_id,
                 after=after,
             )
@@ -955,7 +969,7 @@ class Executor:
                 "rejoined",
                 seg.job_id,
                 f"the robot held for several cycles at sample {at - 1} of the "
-                f"{seg.kind}; rejoined the plan at sample {j} with a {m * self.dt * 1e3:.0f} ms ramp",
+                f"{seg.kind}; rejoined the plan at sample {j - (0 if at else 1)} with a {m * self.dt * 1e3:.0f} ms ramp",
             )
             return
         hold = make_segment(

@@ -134,6 +134,7 @@ class CommandStream:
         #: the robot held (no reply it could take) for several cycles: send the sample it holds
         #: at until the executor splices a jerk-limited rejoin (:meth:`rejoin`)
         self.frozen = False
+        self._held_before: Segment = self.current  # what a freeze at index 0 sends (see freeze)
         self._ended = True  # the 'end' of the current segment has been announced
 
     # --- reply path ---------------------------------------------------------------------------
@@ -144,6 +145,8 @@ class CommandStream:
         self.advanced = False
         if self.frozen:
             self.sent += 1
+            if i < 1:  # holding at the command before the segment (see :meth:`freeze`)
+                return self._held_before, 0
             return seg, i - 1
         if i >= seg.n:
             if not self._ended:
@@ -178,21 +181,36 @@ class CommandStream:
         """The robot did not take our last reply (it came late): send its sample again. Only if
         that reply advanced the stream: a reply sent while frozen, or holding at the end,
         repeated the sample the robot holds at, so there is nothing to take back (stepping back
-        there would send the robot backwards). Only within the current segment: the first
-        sample of a segment just begun is not sent again (the segment before it is gone; the
-        index never goes below 1, so a freeze right after holds at a sample of this segment).
-        True if a sample is resent."""
-        if self.frozen or not self.advanced or self.index <= (1 if self.current.n > 1 else 0):
+        there would send the robot backwards). A segment's first sample is taken back too (the
+        index goes to 0): the robot then holds at the command the segment was checked to follow
+        (``after[-1]``, the segment before's last), and sample 0 is what it takes next — a late
+        reply at a join or a splice never skips a sample. True if a sample is resent."""
+        if self.frozen or not self.advanced or self.index < 1:
             return False
         self.index -= 1
         self.advanced = False
         return True
 
+    def held_command(self) -> np.ndarray:
+        """The last command the robot took (6,), rad: sample ``index − 1`` of the current
+        segment, or before its first sample (index 0, after a :meth:`resend` at a join) the
+        command it follows, ``after[-1]``. While frozen, what the robot holds at."""
+        cur = self.current
+        if self.index >= 1:
+            return cur.q[min(self.index, cur.n) - 1]
+        return cur.after[-1] if cur.after is not None else cur.q[0]
+
     def freeze(self) -> int:
-        """Hold at the last sample the robot took (after :meth:`resend`, ``index − 1``) and
-        report ``held`` (the executor plans the rejoin); returns that sample's index."""
+        """Hold at the last sample the robot took (after :meth:`resend`, ``index − 1``; −1: the
+        command before the segment, :meth:`held_command`) and report ``held`` (the executor
+        plans the rejoin); returns that sample's index."""
         if not self.frozen:
             self.frozen = True
+            if self.index < 1:  # held before the first sample: a one-sample hold to send and record
+                q = self.held_command()[None]
+                self._held_before = make_segment(
+                    "hold", q, self.rsi_start, job_id=self.current.job_id, after=np.repeat(q, 3, axis=0)
+                )
             self._notify("held", self.current)
         return self.index - 1
 
@@ -203,12 +221,14 @@ class CommandStream:
     def rejoin(self, seg_id: int, at: int, tail: Segment) -> None:
         """Replace the frozen current segment's samples from ``at`` on by ``tail`` (same segment:
         its id, so its start/end and records stay one course) and unfreeze. ``tail`` must have
-        been checked after the robot's own view of the hold — sample ``at − 1`` three times —
-        and must end where the segment ended (what is queued behind still follows it)."""
+        been checked after the robot's own view of the hold — the held command
+        (:meth:`held_command`: sample ``at − 1``, or at ``at`` = 0 the command the segment
+        follows) three times — and must end where the segment ended (what is queued behind
+        still follows it)."""
         cur = self.current
-        if not self.frozen or cur.id != seg_id or at != self.index or at < 1:
+        if not self.frozen or cur.id != seg_id or at != self.index or at < 0:
             raise UncheckedBlock(f"no hold at sample {at} of segment {seg_id} to rejoin from")
-        held = np.repeat(cur.q[at - 1 : at], 3, axis=0)
+        held = np.repeat(self.held_command()[None], 3, axis=0)
         if tail.after is None or not np.array_equal(tail.after, held) or not np.array_equal(tail.q[-1], cur.q[-1]):
             raise UncheckedBlock(f"rejoin of segment {seg_id} was not checked after the hold at sample {at - 1}")
         self.current = Segment(
@@ -221,7 +241,8 @@ class CommandStream:
             cur.ak[:at] + tail.ak,
             cur.stop_at_end,
             cur.id,
-            after=cur.after,
+            # from a hold before the first sample the robot's history is the hold itself
+            after=cur.after if at else tail.after,
         )
         self.frozen = False
 
@@ -281,13 +302,16 @@ class CommandStream:
         splice a stop into a running segment): samples ``0 … at−1`` are kept, then ``seg``; the
         queued segments are dropped. ``at`` must not be sent yet (``at ≥ index``) and ``seg``
         must have been checked to follow samples ``at−3 … at−1`` (:meth:`history_before`),
-        else :class:`UncheckedBlock` is raised and nothing changes."""
+        else :class:`UncheckedBlock` is raised and nothing changes. While frozen, ``at`` is the
+        index and ``seg`` must start from the rest at :meth:`held_command`; frozen before the
+        first sample (index 0) the segment keeps none of its samples and ``seg`` follows the
+        command it followed."""
         cur = self.current
-        if self.frozen:  # the robot stands still at sample index − 1: only a block from that rest
+        if self.frozen:  # the robot stands still at the held command: only a block from that rest
             if not (
                 at == self.index
                 and seg.after is not None
-                and np.array_equal(seg.after, np.repeat(cur.q[at - 1 : at], 3, axis=0))
+                and np.array_equal(seg.after, np.repeat(self.held_command()[None], 3, axis=0))
             ):
                 raise UncheckedBlock(
                     f"{seg.kind} segment {seg.id} was not checked from the rest the robot holds "

@@ -502,9 +502,10 @@ def latency_stats(latency_us: np.ndarray, cycle_us: float) -> dict[str, float]:
 
 def ipoc_stats(ipoc: np.ndarray, cycle_ms: int) -> dict[str, int]:
     """IPOC gaps (a packet followed by one more than a cycle later) and the packets lost in them."""
-    d = np.diff(np.asarray(ipoc, np.int64))
+    d: np.ndarray = np.diff(np.asarray(ipoc, np.int64))
     gaps = d > cycle_ms
-    return {"gaps": int(gaps.sum()), "lost": int(np.sum(d[gaps] // cycle_ms - 1)), "out_of_order": int(np.sum(d <= 0))}
+    lost = int(np.floor_divide(d[gaps], cycle_ms).sum()) - int(gaps.sum())
+    return {"gaps": int(gaps.sum()), "lost": lost, "out_of_order": int(np.sum(d <= 0))}
 
 
 def event_mask(events: np.ndarray, window: tuple[int, int] = QUIET_WINDOW) -> np.ndarray:

@@ -53,18 +53,131 @@ def test_resend_repeats_what_the_robot_did_not_take():
     assert sent == [0, 1, 2, 3, 3, 4]
 
 
-def test_resend_and_freeze_at_a_join_stay_within_the_new_segment():
-    """The reply carrying a segment's first sample came late, and the robot then held several
-    cycles: nothing steps back into the segment before it (it is gone), and the freeze holds
-    at a sample of this segment — never at index −1, which is its *last* sample (the robot
-    was once sent to the end of a transfer, home, in one tick)."""
+def test_a_late_reply_at_a_join_is_resent_and_a_freeze_there_holds_where_the_robot_is():
+    """The reply carrying a segment's first sample came late: that sample is sent again (a
+    double step otherwise — last session's campaign saw A6 commanded 0.0565°, 0, 0.113° in
+    three cycles, 61.6 rad/s² against the robot's 40). When the robot then holds several
+    cycles, the freeze holds at the command the segment follows (the segment before's last,
+    which the robot holds) — never at index −1, which is the segment's *last* sample (the
+    robot was once sent to the end of a transfer, home, in one tick)."""
     st = CommandStream(START, START)
     add(st, (3,), (4, 0.01))
     got = [st.next_sample() for _ in range(4)]  # ..., the second segment's sample 0
-    assert not st.resend()  # its first sample: not taken back
-    assert st.freeze() == 0
-    got += [st.next_sample() for _ in range(2)]
-    assert [(s.n, i) for s, i in got] == [(3, 0), (3, 1), (3, 2), (4, 0), (4, 0), (4, 0)]
+    assert st.resend()  # its first sample: sent again
+    got.append(st.next_sample())
+    assert [(s.n, i) for s, i in got] == [(3, 0), (3, 1), (3, 2), (4, 0), (4, 0)]
+    assert st.resend()  # late again: back to before the first sample
+    assert np.array_equal(st.held_command(), got[2][0].q[2])  # the robot holds the transfer's end
+    assert st.freeze() == -1
+    held = [st.next_sample() for _ in range(3)]
+    assert all(s.kind == "hold" and s.n == 1 and np.array_equal(s.q[0], got[2][0].q[2]) for s, _ in held)
+    assert [i for _, i in held] == [0, 0, 0]
+    assert not st.resend()  # replies while frozen repeat the hold: nothing to take back
+
+
+def test_a_freeze_before_the_first_sample_rejoins_or_splices_from_the_held_command():
+    st = CommandStream(START, START)
+    add(st, (3,), (6, 0.01))
+    for _ in range(4):
+        st.next_sample()
+    st.resend()
+    st.freeze()
+    cur = st.current
+    held = np.repeat(st.held_command()[None], 3, axis=0)
+    with pytest.raises(UncheckedBlock):  # checked after the segment's own first sample: refused
+        st.rejoin(cur.id, 0, make_segment(cur.kind, cur.q[1:], START, after=np.repeat(cur.q[:1], 3, axis=0)))
+    tail = make_segment(cur.kind, cur.q, START, after=held)
+    st.rejoin(cur.id, 0, tail)
+    assert not st.frozen and st.current.id == cur.id and np.array_equal(st.history(), held)
+    got = [st.next_sample() for _ in range(6)]
+    assert [i for _, i in got] == [0, 1, 2, 3, 4, 5] and all(s.id == cur.id for s, _ in got)
+
+    # the same hold, stopped there instead: the segment keeps no sample, the stop follows the hold
+    st = CommandStream(START, START)
+    add(st, (3,), (6, 0.01))
+    for _ in range(4):
+        st.next_sample()
+    st.resend()
+    st.freeze()
+    h = st.held_command()[None]
+    st.replace_rest(0, make_segment("stop", h, START, after=np.repeat(h, 3, axis=0)))
+    got = [st.next_sample() for _ in range(2)]
+    assert [s.kind for s, _ in got] == ["stop", "stop"] and all(np.array_equal(s.q[i], h[0]) for s, i in got)
+
+
+def _rob(ipoc: int, delay: int) -> bytes:
+    return (
+        b'<Rob Type="KUKA"><AIPos A1="0" A2="0" A3="0" A4="0" A5="0" A6="0"/>'
+        b'<Delay D="%d"/><IPOC>%d</IPOC></Rob>' % (delay, ipoc)
+    )
+
+
+class _Wire:
+    def __init__(self):
+        self.sent: list[bytes] = []
+
+    def sendto(self, data, addr):
+        self.sent.append(data)
+
+
+@pytest.mark.parametrize("seed", range(40))
+def test_late_replies_anywhere_never_make_the_robot_skip_a_sample(seed):
+    """The reply path (:class:`~layla_daemon.loop.RsiEndpoint` and the stream) against a robot
+    that takes a reply only when it is on time and else holds, counting its ``Delay`` as a KR C4
+    does. The plan is one ramp split into segments at random joins, with a stop spliced in
+    mid-way; replies come late at random, in runs of one to three, most often at the joins and
+    the splice. Judged by the commands the robot applied: it never skips a sample of what was
+    streamed (a double step) and never steps back; a hold of two or more cycles freezes the
+    stream, and the test rejoins from the held command as the executor does."""
+    from rsi_emulator.protocol import parse_sen
+
+    from layla_daemon.loop import RsiEndpoint
+
+    rng = np.random.default_rng(seed)
+    n = 120
+    ramp = START + np.outer(np.arange(n) * 1e-3, np.ones(6))  # sample k moves every axis to k mrad
+    cuts = np.sort(rng.choice(np.arange(1, n - 1), size=rng.integers(2, 7), replace=False))
+    ep = RsiEndpoint(robot_host=None, rejoin_after_held=2)
+    ep.transport = _Wire()
+    ep.stream = st = CommandStream(START, START)
+    for part in np.split(ramp, cuts):
+        st.append(make_segment("course", part, START, after=st.tail_history()))
+    splice_at_cycle = int(rng.integers(20, 100))
+    joins: set[int] = set()
+    applied = [0]  # ramp index the robot is at (START is sample 0)
+    delay = 0
+    late_run = 0
+    for cycle in range(400):
+        ep.datagram_received(_rob(1000 + 4 * cycle, delay), ("127.0.0.1", 49152))
+        reply = parse_sen(ep.transport.sent[-1])
+        k = int(round(np.radians(reply.ak[0]) * 1e3))
+        if st.index <= 1 and st.advanced:
+            joins.add(cycle)
+        if late_run == 0 and rng.random() < (0.5 if cycle in joins or cycle == splice_at_cycle else 0.08):
+            late_run = int(rng.integers(1, 4))
+        if late_run:
+            late_run -= 1
+            delay += 1
+        else:
+            delay = 0
+            assert k - applied[-1] in (0, 1), f"cycle {cycle}: the robot stepped from sample {applied[-1]} to {k}"
+            applied.append(k)
+        if cycle == splice_at_cycle and not st.frozen:  # an abort: a stop spliced at the next sample
+            at = max(st.index, 1)
+            if at < st.current.n - 1:
+                h = st.history_before(at)
+                stop = ramp[int(round((h[-1, 0] - START[0]) * 1e3)) + 1 :][:5]
+                st.replace_rest(at, make_segment("stop", stop, START, after=h))
+        if st.frozen and delay == 0:  # the robot takes replies again: rejoin from where it holds
+            cur, at = st.current, st.index
+            held = st.held_command()
+            k_held = int(round((held[0] - START[0]) * 1e3))
+            rest = ramp[k_held + 1 : int(round((cur.q[-1, 0] - START[0]) * 1e3)) + 1]
+            if len(rest):
+                st.rejoin(cur.id, at, make_segment(cur.kind, rest, START, after=np.repeat(held[None], 3, axis=0)))
+            else:
+                st.unfreeze()
+    assert applied[-1] > 0 and np.all(np.diff(applied) >= 0)
 
 
 def test_no_resend_steps_back_from_a_hold():
