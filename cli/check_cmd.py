@@ -26,7 +26,10 @@ Per course: export defects, named with file and line —
   height terraces (heights climbing in steps of ≥ 0.5 mm where the design mesh is crossed);
 the tightest steering radius of the smoothed course (the planner's fit) and its deviation from
 the waypoints; whether the robot reaches the course in the cell's placement (the planner's
-joint-path search; --no-reach skips it). Per layer: the spacing between neighbouring courses
+joint-path search; --no-reach skips it); on a curved mold (the cell's [mold] mesh, else the
+surface reconstructed from the waypoints) how deep the roller would be in the mold outside its
+contact patch (roller_sink in the JSON; named where it exceeds process.roller_compliance, as
+`layla plan` warns). Per layer: the spacing between neighbouring courses
 and how much the smoothing changes the gap/overlap between them against the design (max, rms,
 where); --plot writes a PNG map of each ply coloured by that change.
 
@@ -121,7 +124,7 @@ def print_check(console, rep, *, source: str, show_all: bool, shorten) -> None:
     d = rep.to_dict()
     t = d["totals"]
     console.print(Text(f"{source}: {t['courses']} courses in {len(rep.layers)} layer(s)", style="bold"), soft_wrap=True)
-    rows = [c for c in rep.courses if show_all or c.defects or c.reach not in ("ok", "not checked")]
+    rows = [c for c in rep.courses if show_all or c.defects or c.roller or c.reach not in ("ok", "not checked")]
     if rows:
         table = Table(box=box.SIMPLE_HEAD, header_style="bold", pad_edge=False)
         columns: tuple[tuple[str, Literal["left", "right"]], ...] = (
@@ -136,8 +139,11 @@ def print_check(console, rep, *, source: str, show_all: bool, shorten) -> None:
         for col, just in columns:
             table.add_column(col, justify=just, no_wrap=col != "Findings" and col != "Reach")
         for c in rows:
-            names = ", ".join(dict.fromkeys(x.kind.value for x in c.defects)) or "—"
-            style = "red" if c.blocking and c.repaired is None else ("yellow" if c.defects else "")
+            names = ", ".join(
+                [*dict.fromkeys(x.kind.value for x in c.defects), *(["roller in the mold"] if c.roller else [])]
+            )
+            names = names or "—"
+            style = "red" if c.blocking and c.repaired is None else ("yellow" if c.defects or c.roller else "")
             if c.blocking and c.repaired is not None:
                 names += " (repairable)"
             reach = c.reach if len(c.reach) < 40 else c.reach.split(":")[0]
@@ -167,6 +173,11 @@ def print_check(console, rep, *, source: str, show_all: bool, shorten) -> None:
         console.print(Text("Out of reach in this placement:", style="bold red"))
         for c in unreach:
             console.print(Text(f"  L{c.layer} C{c.course}: {shorten(c.reach)}"), soft_wrap=not console.is_terminal)
+    sunk = [c for c in rep.courses if c.roller]
+    if sunk:
+        console.print(Text("Roller deeper in the mold than its compliance (laid with a warning):", style="bold yellow"))
+        for c in sunk:
+            console.print(Text(f"  L{c.layer} C{c.course}: {c.roller}"), soft_wrap=not console.is_terminal)
     measured = [c for c in rep.courses if c.min_distance is not None]
     hits = [c for c in measured if c.min_distance < 0.0 or "collides" in c.closest]
     if hits:
@@ -193,6 +204,11 @@ def print_check(console, rep, *, source: str, show_all: bool, shorten) -> None:
             else ""
         )
         + (f"; {t['unreachable']} out of reach" if t["unreachable"] else "")
+        + (
+            f"; the roller would be deeper in the mold than its compliance on {t['roller_sink_over_compliance']}"
+            if t["roller_sink_over_compliance"]
+            else ""
+        )
         + "."
     )
     console.print(
@@ -200,7 +216,12 @@ def print_check(console, rep, *, source: str, show_all: bool, shorten) -> None:
             line
             if t["defects"]
             else f"No defects in {t['courses']} courses."
-            + (f" {t['unreachable']} out of reach." if t["unreachable"] else ""),
+            + (f" {t['unreachable']} out of reach." if t["unreachable"] else "")
+            + (
+                f" The roller would be deeper in the mold than its compliance on {t['roller_sink_over_compliance']}."
+                if t["roller_sink_over_compliance"]
+                else ""
+            ),
             style="bold" if t["defects"] else "bold green",
         ),
         soft_wrap=True,
@@ -231,7 +252,12 @@ def run(args: argparse.Namespace) -> int:
     for e in index.entries:  # every value checked before anything else (bad input → exit 2)
         index.read(e)
     t0 = time.perf_counter()
-    rep = check_laminate(index, cell, reach=not args.no_reach)
+    from layla_planner.surface import SurfaceError
+
+    try:
+        rep = check_laminate(index, cell, reach=not args.no_reach)
+    except SurfaceError as e:
+        raise CommandError(str(e)) from None
     shipped = not Path(args.file).exists()
     source = f"{path.name} (shipped sample)" if shipped else str(path)
     shorten = (lambda m: m.replace(str(path), path.name)) if shipped else (lambda m: m)

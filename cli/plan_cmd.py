@@ -804,6 +804,12 @@ def run(args: argparse.Namespace) -> int:
             soft_wrap=True,
         )
 
+    roller = _roller_line(outcomes, cell.process.roller_compliance)
+    if roller:
+        from rich.text import Text
+
+        console.print(Text(roller, style="yellow"), soft_wrap=True)
+
     for o in outcomes:
         if o.traceback:
             print(
@@ -885,6 +891,24 @@ def _mold(args, index, cell, stacking, offset, yaw):
         return laminate_mold(index, cell, stacking.mode, offset, yaw, mesh=mesh, repair=args.repair)
     except SurfaceError as e:
         raise CommandError(str(e)) from None
+
+
+def _roller_line(outcomes, compliance: float) -> str:
+    """The courses whose roller would be deeper in the mold than its compliance outside its
+    contact patch (each one's warning says where), or '' when there are none."""
+    from layla_planner.batch import roller_over
+
+    n = roller_over(outcomes, compliance)
+    if not n:
+        return ""
+    o = max((o for o in outcomes if o.ok and o.info.roller_sink is not None), key=lambda o: o.info.roller_sink)
+    return (
+        f"Roller: on {n} planned course{'s' if n != 1 else ''} the roller would be deeper in the mold than the "
+        f"{compliance * 1e3:.1f} mm its rubber gives (process.roller_compliance), outside its contact patch "
+        f"(deepest {o.info.roller_sink * 1e3:.2f} mm, L{o.layer} C{o.course}; each one's warning says where and the "
+        "mold's radius across the course there; laid, not refused; every course's in summary.json: roller_sink, "
+        "totals.roller_sink_over_compliance)."
+    )
 
 
 def _closest_line(seq) -> str:

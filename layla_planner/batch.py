@@ -399,6 +399,12 @@ def totals(outcomes: list[CourseOutcome]) -> dict[str, Any]:
     }
 
 
+def roller_over(outcomes: list[CourseOutcome], compliance: float) -> int:
+    """Planned courses whose roller would be deeper in the mold than ``compliance`` (m) outside
+    its contact patch (``TrajectoryInfo.roller_sink``; each has a warning saying where)."""
+    return sum(1 for o in outcomes if o.ok and o.info.roller_sink is not None and o.info.roller_sink > compliance)
+
+
 def summary_json(
     outcomes: list[CourseOutcome],
     *,
@@ -437,7 +443,13 @@ def summary_json(
         "(one value per joint A1..A6)",
         "placement": placement,
         "mold": mold,
-        "totals": {**totals(outcomes), "wall_time": wall, "jobs": jobs, "phase_times": phases or {}},
+        "totals": {
+            **totals(outcomes),
+            "roller_sink_over_compliance": roller_over(outcomes, cell.process.roller_compliance),
+            "wall_time": wall,
+            "jobs": jobs,
+            "phase_times": phases or {},
+        },
         "courses": [o.summary() for o in outcomes],
         "gaps": gaps or [],
     }

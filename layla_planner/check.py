@@ -5,7 +5,12 @@ radius of the smoothed course (the planner's own fit, :func:`~.fitting.fit_cente
 repaired waypoints when a repair is certain), its deviation from the waypoints, and — unless
 switched off — whether the robot reaches it in the cell's placement (the planner's joint-path
 search, :func:`~.pathsearch.search`, on the course's tool path). Per layer: the spacing of
-neighbouring courses and the change of gap/overlap the smoothing makes (:mod:`.coverage`).
+neighbouring courses and the change of gap/overlap the smoothing makes (:mod:`.coverage`). On a
+curved mold (the cell's ``[mold] mesh``, else the surface reconstructed from the waypoints, as
+``layla plan --repair`` builds it) it also measures how deep the roller would be in the mold
+outside its contact patch along the course's tool path (the planner's own check,
+:func:`~.planner.roller_sink_note`), with the planner's warning where that exceeds
+``process.roller_compliance``.
 
 Heavy parts take the cell; everything returns plain data for the CLI to print or dump.
 """
@@ -49,6 +54,13 @@ class CourseCheck:
     closest: str = ""
     """Reach check: which pair and where (``head–table 50.0 mm at arc length 12.0 mm``, or the
     collision)."""
+    roller_sink: float | None = None
+    """How deep the roller would be in the mold outside its contact patch, m (from the start of
+    the approach to the end of the retract, as the planner measures it); None: a flat mold, six
+    columns or no fit (not measured)."""
+    roller: str = ""
+    """Where and why when ``roller_sink`` exceeds ``process.roller_compliance`` (the planner's
+    warning), else ''."""
     laid: np.ndarray | None = field(default=None, repr=False)
     """Smoothed centerline samples (K, 3), file frame."""
 
@@ -69,6 +81,8 @@ class CourseCheck:
             "reach": self.reach,
             "min_distance": self.min_distance,
             "closest": self.closest,
+            "roller_sink": self.roller_sink,
+            "roller": self.roller,
             "repairable": self.repaired is not None,
             "defects": [d.to_dict() for d in self.defects],
         }
@@ -105,6 +119,7 @@ class LaminateCheck:
                 "blocking": sum(1 for c in self.courses if c.blocking),
                 "repairable": sum(1 for c in self.courses if c.repaired is not None),
                 "unreachable": sum(1 for c in self.courses if c.reach not in ("ok", "not checked", "")),
+                "roller_sink_over_compliance": sum(1 for c in self.courses if c.roller),
             },
             "courses": [c.to_dict() for c in self.courses],
             "layers": [lg.summary() for lg in self.layers],
@@ -151,8 +166,37 @@ def _reach(course: Course, fit: CourseFit, cell: CellConfig, robot, collision=No
     return "ok", (rep, text)
 
 
+def _roller(course: Course, mold, cell: CellConfig) -> tuple[float | None, str]:
+    """How deep the roller would be in ``mold`` outside its contact patch along the tool path the
+    planner builds for ``course`` (placed; waypoints lifted onto the surface, roller along its
+    normal) and the planner's warning beyond the compliance: (depth m or None, note)."""
+    from .geometry import build_tool_path
+    from .planner import LIFT_MARGIN, roller_sink_note
+
+    if mold is None or mold.source == "flat" or course.normals is not None:
+        return None, ""
+    proc = cell.process
+    surface, offset = mold.surface_of(course.layer), mold.offset(course.layer)
+    foot, normals = surface.lift(course.points, offset)
+    try:
+        fit = fit_centerline(foot, proc.fit_tolerance, min_radius=proc.min_steering_radius, normals=normals)
+    except ValueError:
+        return None, ""
+    path = build_tool_path(
+        fit,
+        None,
+        proc.extension_length,
+        np.radians(proc.lift_angle_deg),
+        proc.lift_length,
+        surface=surface,
+        offset=offset,
+        lift_height=LIFT_MARGIN * proc.lift_height,
+    )
+    return roller_sink_note(path, surface, offset, proc)
+
+
 def check_laminate(
-    index: LaminateIndex, cell: CellConfig, *, reach: bool = True, placement=None, progress=None
+    index: LaminateIndex, cell: CellConfig, *, reach: bool = True, placement=None, progress=None, mold=None
 ) -> LaminateCheck:
     """Check every course of ``index`` (see the module docstring).
 
@@ -162,14 +206,22 @@ def check_laminate(
         reach: run the reach check (the planner's joint-path search per course).
         placement: :class:`~.placement.Placement` for the reach check (default: the cell's, stacking auto).
         progress: called with each :class:`CourseCheck` as it is done.
+        mold: the :class:`~.surface.Mold` to measure the roller on (default: the cell's
+            ``[mold] mesh``, else reconstructed from the repaired waypoints, in the placement).
     """
     from .placement import Placement, prepare_course, resolve_stacking
 
     proc = cell.process
     placement = placement or Placement()
     robot = cell.robot_model() if reach else None
-    stacking = resolve_stacking(index, cell, placement.stacking) if reach else None
+    stacking = resolve_stacking(index, cell, placement.stacking)
     ranks = {layer: k + 1 for k, layer in enumerate(index.layers())}
+    if mold is None:
+        from .surface import laminate_mold
+
+        mold = laminate_mold(
+            index, cell, stacking.mode, placement.offset, placement.yaw_deg, mesh=cell.mold.mesh, repair=True
+        )
     collision = None
     if reach:
         from .collision import cell_collision_model
@@ -199,12 +251,17 @@ def check_laminate(
             cc.steering_radius = 1.0 / fit.max_curvature if fit.max_curvature > 0 else float("inf")
             cc.fit_max_dev = fit.max_dev
             cc.laid = centerline_samples(fit.spline, float(fit.u[-1]))
-        if not reach:
-            cc.reach = "not checked"
-        elif fit is None or any(d.blocking and not d.certain for d in defects):
-            cc.reach = "not checked"  # not laid anyway (too short, no certain repair)
+        laid = fit is not None and not any(d.blocking and not d.certain for d in defects)
+        placed = (
+            prepare_course(use, ranks[e.layer], cell, stacking.mode, placement.offset, placement.yaw_deg)
+            if laid
+            else None
+        )
+        if placed is not None:
+            cc.roller_sink, cc.roller = _roller(placed, mold, cell)
+        if not reach or placed is None:
+            cc.reach = "not checked"  # or not laid anyway (too short, no certain repair)
         else:
-            placed = prepare_course(use, ranks[e.layer], cell, stacking.mode, placement.offset, placement.yaw_deg)
             pfit = (
                 fit
                 if placed is use

@@ -278,7 +278,7 @@ def plan_course(
     closest = _check_collision(collision, course, cell, robot, q_tick, phase, s_tick, t_tick, name)
     sink = None
     if surface is not None:
-        sink, note = _roller_sink(path, surface, offset, proc)
+        sink, note = roller_sink_note(path, surface, offset, proc)
         if note:
             warnings.append(note)
     usage = ratio.max(axis=0)
@@ -572,7 +572,7 @@ def _check_mold(
     return float(min(d_both[0], d_both[-1]))
 
 
-def _roller_sink(path: ToolPath, surface, offset: float, proc) -> tuple[float, str]:
+def roller_sink_note(path: ToolPath, surface, offset: float, proc) -> tuple[float, str]:
     """How deep the roller would be in the mold outside its contact patch, from the start of the
     approach to the end of the retract (:func:`~layla_planner.roller.roller_sink` every
     :data:`~layla_planner.roller.STEP` of arc length): (depth m, a warning when deeper than

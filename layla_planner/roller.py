@@ -8,9 +8,10 @@ patch: it lies on the mold. Anywhere else — its edges where the mold is concav
 course, its front and back where the mold rises ahead of it, any pose of the lifts — the roller
 must stay out of the mold, within the little its rubber gives (``process.roller_compliance``).
 The planner measures this for every course on a curved mold (``TrajectoryInfo.roller_sink``)
-and warns where it is exceeded; it does not refuse the course yet (on the shipped Rik molds the
-roller's tilt near the course ends, where a reconstructed surface is least certain, would refuse
-dozens of courses that are laid today).
+and warns where it is exceeded; it does not refuse the course: on the shipped Rik molds the
+waypoints themselves describe troughs narrower than the roller on 111 planned courses (the
+reconstruction follows them, it does not make them; docs/design.md), laid today. ``layla plan``
+counts them in its report and summary.json, ``layla check`` names them per course.
 
 :func:`roller_sink` measures that on the lower half of the roller's surface (points at
 :data:`ANGLES` around its axis and :data:`ACROSS` positions across its width) for any number of

@@ -126,3 +126,36 @@ def test_the_roller_is_a_collision_body_against_obstacles():
         if hit:
             assert rep.pair == (ROLLER, "obstacle 'block'") and rep.distance < 0
     assert ACROSS >= 3
+
+
+def test_the_roller_in_the_mold_is_said_in_the_plan_summary_and_by_layla_check(tmp_path, capsys):
+    """The saddle with a 100 mm roller (cell file): `layla plan` names the course in its report
+    line and counts it in summary.json's totals; `layla check` measures the same depth on the
+    same course (the planner's own check on the course's tool path) and names it; the default
+    30 mm roller is within its compliance: nothing said, by either."""
+    import json
+
+    from cli.main import main
+
+    path = write_laminate(tmp_path / "saddle.txt", Mold("saddle"), courses_xy(90.0))
+    wide = tmp_path / "wide.toml"
+    wide.write_text("[process]\nroller_width = 0.1\n")
+    out = tmp_path / "plan"
+    out.mkdir()
+    assert main(["plan", str(path), "--layer", "1", "--course", "4-6", "--cell", str(wide), "--out", str(out)]) == 0
+    report = capsys.readouterr().out
+    doc = json.loads((out / "summary.json").read_text())
+    sinks = {c["course"]: c["roller_sink"] for c in doc["courses"]}
+    assert doc["totals"]["roller_sink_over_compliance"] == 3 and all(1.6e-3 <= v <= 2.6e-3 for v in sinks.values())
+    assert "Roller: on 3 planned courses" in " ".join(report.split()) and "L1 C" in report
+    assert main(["check", str(path), "--no-reach", "--json", "--cell", str(wide)]) in (0, 1)
+    chk = json.loads(capsys.readouterr().out)
+    by = {(c["layer"], c["course"]): c for c in chk["courses"]}
+    for k, v in sinks.items():  # the same check on the same course: the same figure
+        assert by[(1, k)]["roller_sink"] == pytest.approx(v, abs=0.1e-3)
+        assert "roller would be" in by[(1, k)]["roller"] and "process.roller_compliance" in by[(1, k)]["roller"]
+    assert chk["totals"]["roller_sink_over_compliance"] >= 3
+    assert main(["check", str(path), "--no-reach", "--json"]) in (0, 1)
+    narrow = json.loads(capsys.readouterr().out)
+    assert narrow["totals"]["roller_sink_over_compliance"] == 0
+    assert all(c["roller"] == "" and c["roller_sink"] < CELL.process.roller_compliance for c in narrow["courses"])
