@@ -15,6 +15,7 @@ command the robot is at rest at when the previous segment ends.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import gc
 import hashlib
 import logging
@@ -154,6 +155,27 @@ class Running:
     """Path acceleration (m/s²) and jerk (m/s³) bounds for a stop along the course
     (:func:`~layla_planner.transfer.path_stop_bounds`, computed when prepared); None: no stop
     along the path fits the limits, an abort lets the course run to its end."""
+
+
+def warm_up(cell: CellConfig) -> float:
+    """Run the abort's computation once on a made-up course (a stop along a straight path and
+    a joint stop, each checked), before the robot's packets arrive: the first call pays for
+    lazy imports and first-use set-up (about 10 ms, last measured 8.7 ms in the daemon's first
+    abort), which would otherwise come from the reply path's cycle. Returns the seconds taken."""
+    t0 = time.perf_counter()
+    robot = cell.robot_model()
+    dt = cell.rsi.cycle_ms / 1000.0
+    q0 = cell.home()
+    n = 200
+    s = np.linspace(0.0, 0.2, n)
+    q = q0 + np.outer(s, np.full(6, 0.05))
+    qs, _ = plan_path_stop(q, s, n // 2, dt, 1.0, 10.0)
+    check_commands(qs, q[n // 2 - 2 : n // 2 + 1], robot, q0, np.inf, dt)
+    v = np.full(6, 0.05 * 0.2 / (n * dt))
+    qj = plan_stop(q[n // 2], v, np.zeros(6), transfer_limits(robot, cell.transfer), dt)
+    check_commands(qj, q[n // 2 - 2 : n // 2 + 1], robot, q0, np.inf, dt)
+    make_segment("stop", qs, q0, after=q[n // 2 - 2 : n // 2 + 1])
+    return time.perf_counter() - t0
 
 
 class Executor:
@@ -584,6 +606,7 @@ class Executor:
             except asyncio.TimeoutError:
                 pass
             self.wake.clear()
+            await self.after_reply()
             self.check_connection()
             self.update_estimate()
             self.monitor_inputs()
@@ -823,10 +846,31 @@ class Executor:
             self.running.remove(r)
         return len(queued)
 
+    async def after_reply(self) -> None:
+        """Wait until the reply path has just answered a packet (at most two cycles; at once
+        without a robot): what runs on the loop next has the cycle to itself."""
+        if self.stream is None or not self.endpoint.connected:
+            return
+        with contextlib.suppress(asyncio.TimeoutError):
+            await asyncio.wait_for(self.endpoint.next_reply(), 2 * self.dt)
+
+    async def abort_now(self, reason: str = "aborted by the operator") -> str:
+        """:meth:`abort`, computed right after a reply went out (:meth:`after_reply`): the stop
+        is spliced before the next packet, and its computation never delays a reply."""
+        await self.after_reply()
+        return self.abort(reason)
+
     def abort(self, reason: str = "aborted by the operator") -> str:
         """Stop now, from the next packet on: along the course if one is streaming (laser off),
         else a jerk-limited stop. Computed here on the loop (well under a millisecond) and
         spliced at the first sample not yet sent, checked as it will be streamed."""
+        t0 = time.perf_counter()
+        try:
+            return self._abort(reason)
+        finally:
+            log.info("abort (%s): stop computed and spliced in %.2f ms", reason, 1e3 * (time.perf_counter() - t0))
+
+    def _abort(self, reason: str) -> str:
         self.paused = True
         self.holding_reason = f"{reason} ('layla resume' to go on)"
         stream = self.stream

@@ -79,6 +79,8 @@ class RsiEndpoint(asyncio.DatagramProtocol):
         self.inputs: tuple[tuple[str, int], ...] | None = None
         self.lat_window = np.zeros(2048, np.int64)  # ring of recent latencies, ns
         self.lat_i = 0
+        #: futures resolved right after the next reply is sent (:meth:`next_reply`)
+        self._after_reply: list[asyncio.Future] = []
 
     @classmethod
     async def open(cls, host: str, port: int, **kw) -> "RsiEndpoint":
@@ -163,6 +165,19 @@ class RsiEndpoint(asyncio.DatagramProtocol):
         self.lat_i += 1
         act = pkt.aipos
         self.recorder.add(ipoc, act, seg.q[i], seg.phase[i], seg.id, i, seg.s[i], lat, d, seg.laser[i])
+        if self._after_reply:
+            waiters, self._after_reply = self._after_reply, []
+            for f in waiters:
+                if not f.done():
+                    f.set_result(None)
+
+    def next_reply(self) -> asyncio.Future:
+        """A future resolved right after the next reply has been sent: work awaiting it starts
+        with the whole cycle before the next packet ahead of it, so a few milliseconds of work
+        on the loop (an abort's stop, the estimator) never hold a reply back."""
+        fut = asyncio.get_running_loop().create_future()
+        self._after_reply.append(fut)
+        return fut
 
     def _foreign(self, addr) -> None:
         self.foreign += 1

@@ -65,6 +65,7 @@ from . import commands as C
 from . import queue as Q
 from .auth import PROTECTED_VERBS, IdentityChecker, IdentityError, ensure_token, token_path
 from .executor import POOL_WORKERS, Executor, normal_priority, record_pool, shutdown_record_pool, worker_process_init
+from .executor import warm_up as executor_warm_up
 from .loop import RsiEndpoint
 from .records import record_paths, run_directory, where_the_record_ends
 from .stream import PHASE_NAMES
@@ -171,7 +172,7 @@ class Daemon:
             return bus.pack(CommandReply(ok=False, message=why))
 
         def handler(payload: bytes, peer: str, attachment: bytes | None):
-            return self._cmd_pool.submit(self._run_command, verb, payload, peer, attachment, run)
+            return self._cmd_pool.submit(self._run_command, verb, payload, peer, attachment, run, time.perf_counter())
 
         bus.serve(
             self.session,
@@ -193,8 +194,13 @@ class Daemon:
         except IdentityError as e:
             raise C.Refused(f"{verb} refused: {e}") from None
 
-    def _run_command(self, verb: str, payload: bytes, peer: str, attachment: bytes | None, run) -> bytes:
-        """One command, in a command thread: who signed it, decode, check, run, pack the reply."""
+    def _run_command(
+        self, verb: str, payload: bytes, peer: str, attachment: bytes | None, run, t_query: float = 0.0
+    ) -> bytes:
+        """One command, in a command thread: who signed it, decode, check, run, pack the reply.
+        ``t_query``: when the Zenoh thread handed it over (perf_counter, s); an operator command's
+        log line says how long it waited for a thread, was checked, and ran."""
+        t_start = time.perf_counter()
         try:
             operator = self._who_signed(verb, payload, attachment)
         except C.Refused as e:
@@ -212,11 +218,23 @@ class Daemon:
             if verb == "status":
                 raise bus.BusError(str(e)) from None
             return bus.pack(CommandReply(ok=False, message=str(e)))
-        if verb in PROTECTED_VERBS:
-            log.info("%s from %s (%s)", verb, C.escape(msg.client or "a client that did not say", 80), peer)
+        t_checked = time.perf_counter()
         reply = run(msg)
         if asyncio.iscoroutine(reply):
             reply = asyncio.run_coroutine_threadsafe(reply, self.loop).result(timeout=CMD_TIMEOUT)
+        if verb in PROTECTED_VERBS:
+            t_done = time.perf_counter()
+            log.info(
+                "%s from %s (%s): %s — answered in %.1f ms (waited %.1f, checked %.1f, ran %.1f)",
+                verb,
+                C.escape(msg.client or "a client that did not say", 80),
+                peer,
+                C.escape(getattr(reply, "message", "") or "", 200),
+                1e3 * (t_done - (t_query or t_start)),
+                1e3 * (t_start - (t_query or t_start)),
+                1e3 * (t_checked - t_start),
+                1e3 * (t_done - t_checked),
+            )
         return bus.pack(reply)
 
     def _enqueue(self, payload: bytes, peer: str, need_token: bool = True) -> CommandReply:
@@ -264,7 +282,7 @@ class Daemon:
         return CommandReply(ok=ok, message=message)
 
     async def cmd_abort(self, req) -> CommandReply:
-        return CommandReply(message=self.executor.abort())
+        return CommandReply(message=await self.executor.abort_now())
 
     async def cmd_reset(self, req: ResetRequest) -> CommandReply:
         reset = getattr(self.executor, "reset", None)
@@ -832,6 +850,7 @@ class Daemon:
         changed = self.queue.recover_after_restart()
         records = run_directory(self.records_root)
         cfg = self.cell.rsi
+        log.info("abort path warmed up in %.1f ms", 1e3 * executor_warm_up(self.cell))
         self.endpoint = await RsiEndpoint.open(
             cfg.listen_host,
             cfg.listen_port,
