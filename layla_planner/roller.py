@@ -9,8 +9,9 @@ course, its front and back where the mold rises ahead of it, any pose of the lif
 must stay out of the mold, within the little its rubber gives (``process.roller_compliance``).
 The planner measures this for every course on a curved mold (``TrajectoryInfo.roller_sink``)
 and warns where it is exceeded; it does not refuse the course: on the shipped Rik molds the
-waypoints themselves describe troughs narrower than the roller on 111 planned courses (the
-reconstruction follows them, it does not make them; docs/design.md), laid today. ``layla plan``
+waypoints themselves describe troughs narrower than the roller at 78 of the 111 places it
+warns about (the reconstruction follows them, it does not make them; the other 33, at most
+1.4 mm deep, are the fit's: docs/design.md, benchmarks/roller_creases.py), laid today. ``layla plan``
 counts them in its report and summary.json, ``layla check`` names them per course.
 
 :func:`roller_sink` measures that on the lower half of the roller's surface (points at
