@@ -7,8 +7,9 @@ and the joint values (K, 6), allocating its own scratch data per call.
 
 Bodies (frames as in the URDF; lengths m):
 
-* the arm: one capsule per link of the KR 210 R2700 extra, sized to envelope the published
-  outline (link lengths 350/1150/1200/215 mm, A3 offset 41 mm); ``base_link`` is fixed;
+* the arm: one capsule per link of the KR 210 R2700 extra (two for the link arm), their axes
+  between the URDF's joint origins (KUKA's published 675/350/1150/−41/1200/215 mm, as in
+  ROS-Industrial's kr210r2700extra macro), sized to envelope the outline; ``base_link`` is fixed;
 * the AFP head: a capsule on ``tool0`` (``[collision] head``/``head_radius``), the housing only —
   it ends ``head_clearance`` above the TCP;
 * the compaction roller: a capsule across the course through the roller's axis
@@ -78,15 +79,24 @@ __all__ = [
     "ARM_CAPSULES",
 ]
 
+#: The link arm (link_2): its plate's mid-plane from the arm's plane along the A2 axis (−y), its
+#: long edges' capsules from the A2–A3 line in the arm's plane (±z) and their radius, m.
+_LINK_ARM_Y = 0.205
+_LINK_ARM_EDGE = 0.075
+_LINK_ARM_R = 0.08
 #: Arm capsules of the KR 210 R2700 extra: (name, joint index (0 = base), p0, p1 in that joint's
 #: frame, radius). Envelopes of the published outline, not the exact castings. The URDF's frames: A2 at x = 0.35 of link_1, A3 at x = 1.15 of link_2, A4 at
 #: z = −0.041 of link_3, A5 at x = 1.2 of link_4, flange at x = 0.215 of link_5.
 ARM_CAPSULES: tuple[tuple[str, int, tuple[float, float, float], tuple[float, float, float], float], ...] = (
     ("base_link", 0, (0.0, 0.0, 0.0), (0.0, 0.0, 0.25), 0.30),  # foot, ~0.6 m across
     ("link_1", 1, (0.0, 0.0, -0.20), (0.35, 0.0, 0.0), 0.25),  # carousel up to A2
-    # the link arm (rocker) A2–A3 runs beside the arm, 0.29 m along the A2 axis from the arm's
-    # plane: so A3 folds to +155° without rocker and forearm meeting (they cannot, as modelled)
-    ("link_2", 2, (0.0, -0.29, 0.0), (1.15, -0.29, 0.0), 0.16),
+    # the link arm A2–A3 is a plate beside the arm's plane, on the −y side of the A2 axis: its
+    # faces 0.16 and 0.24 m from that plane, ±0.15 m tall in it (ROS-Industrial kuka_experimental
+    # kuka_kr210_support, meshes/kr210r2700extra/visual/link_2.dae, vertices in link_2's frame;
+    # docs/design.md). Two capsules along its long edges envelop it (one round capsule around
+    # it would reach the forearm's path: A3 folds to +155° with the forearm passing beside it)
+    ("link_2", 2, (0.0, -_LINK_ARM_Y, _LINK_ARM_EDGE), (1.15, -_LINK_ARM_Y, _LINK_ARM_EDGE), _LINK_ARM_R),
+    ("link_2b", 2, (0.0, -_LINK_ARM_Y, -_LINK_ARM_EDGE), (1.15, -_LINK_ARM_Y, -_LINK_ARM_EDGE), _LINK_ARM_R),
     ("link_3", 3, (-0.40, 0.0, -0.041), (0.20, 0.0, -0.041), 0.20),  # arm housing, A4–A6 motors behind A3
     ("link_4", 4, (0.25, 0.0, 0.0), (1.20, 0.0, 0.0), 0.12),  # forearm to A5
     ("link_5", 5, (0.0, 0.0, 0.0), (0.13, 0.0, 0.0), 0.09),  # in-line wrist A5–flange

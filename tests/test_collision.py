@@ -604,12 +604,11 @@ def test_closest_points_of_a_pair_are_on_its_bodies_and_as_far_apart_as_the_scre
 
 def test_the_head_over_a_curved_mold_keeps_the_distance_it_really_has():
     """demoCurved (reconstructed mold): the head housing ends 50 mm above the TCP, along the
-    roller's normal, so over the mold's convex surface it is 50 mm from it; the course's reported
-    closest approach is that (it was 13.6 mm by the old slope bound), and coal's distance of the
-    head capsule to the surface's grid mesh at that sample agrees."""
-    import coal
-
-    from layla_planner.collision import _capsule_transform
+    roller's normal, so over the mold's convex surface it is 50 mm from it (coal's distance of the
+    head capsule to the surface's grid mesh at every sample); the planner's measure of that pair
+    is a lower bound at every sample and the true one where it is closest (the old slope bound
+    said 13.6 mm)."""
+    from layla_planner.collision import REPORT_RANGE, _distances, closest_points
     from layla_planner.surface import laminate_mold, mold_body
 
     idx = index_laminate(DATA / "demoCurved.txt")
@@ -619,17 +618,15 @@ def test_the_head_over_a_curved_mold_keeps_the_distance_it_really_has():
     course = course_as_laid(idx, 1, 1, CELL, stacking=resolve_stacking(idx, CELL))
     tr = plan_course(course, CELL, ROBOT, collision=cm, mold=mold).trajectory
     info = tr.info
-    assert info.closest_pair == ["head", "mold surface"]
-    assert 0.0490 <= info.min_distance <= 0.0501
-    k = int(np.flatnonzero(tr.s_array() == info.closest_s)[0])
-    P0, P1 = _segments(cm, tr.q_array()[k : k + 1])
-    h = [c.name for c in cm.capsules].index("head")
-    d = coal.distance(
-        cm.geometry.geometryObjects[h].geometry,
-        _capsule_transform(P0[0, h], P1[0, h]),
-        cm.surface.mesh(),
-        coal.Transform3s(),
-        coal.DistanceRequest(),
-        coal.DistanceResult(),
-    )
-    assert info.min_distance <= d + 1e-6 and d - cm.surface.slack - info.min_distance < 1e-3
+    # the course's closest pair overall may be the arm's own (the link arm's edge and the
+    # forearm, 49.5 mm at the approach's start): the head's distance to the surface is its pair's,
+    # coal's to the surface's grid mesh at every sample, and the planner's there
+    q = tr.q_array()
+    coal_d = np.array([closest_points(cm, qk, ("head", "mold surface"))[2] for qk in q])
+    k = int(np.argmin(coal_d))
+    d = float(coal_d[k])
+    assert 0.0490 <= d <= 0.0501 + cm.surface.slack and info.min_distance <= d + 1e-6
+    V, _ = _distances(cm, q, None, REPORT_RANGE, 8, None)
+    j = [cm.pair_of(i) for i in range(V.shape[1])].index(("head", "mold surface"))
+    assert np.all(V[:, j] <= coal_d + cm.surface.slack + 1e-6)  # lower bounds everywhere
+    assert V[k, j] <= d + 1e-6 and d - cm.surface.slack - V[k, j] < 1e-3  # and true where it is closest
