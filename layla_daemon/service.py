@@ -763,6 +763,7 @@ class Daemon:
                 except Q.QueueError as e:  # a job cancelled or gone meanwhile: next time
                     log.debug("layer time not computed: %s", e)
             n += 1
+            await self.executor.after_reply()  # the status is built and sent with the cycle to itself
             st = self.status()
             if st.current is not None and n % 5 == 0:
                 await self.db("note_progress", st.current.job_id, st.current.s)
