@@ -10,7 +10,8 @@ figure a loaded machine does not inflate much, summed from /proc over the proces
 (PSS) of the process tree, sampled every 50 ms; the command's own phases (summary.json ``phase_times``:
 reading and checking the file (with the planner's imports), mold surface, planning the courses, gap report, printed
 report; the rest of the wall time is interpreter start-up and imports) and the per-course
-planning stages (summed over the courses, worker wall time). Target (issue 11): 1000 courses
+planning stages (summed over the courses, CPU time of the planning thread: fit, path, search, joint path, time
+law, ticks, collision, roller, defects, csv, other; a loaded machine's waiting not in them). Target (issue 11): 1000 courses
 in ≤ 10 s on a 2-core machine, ≤ 300 MB.
 """
 
@@ -161,9 +162,10 @@ def main(argv=None) -> int:
             )
             n_ok = max(s["planned"], 1)
             print(
-                "    per planned course (ms, worker wall): "
+                "    per planned course (ms CPU): "
                 + ", ".join(f"{k2} {v / n_ok * 1e3:.1f}" for k2, v in r["stages"].items())
-                + f"; whole course incl. CSV {s['planning_time'] / max(s['requested'], 1) * 1e3:.1f}"
+                + f"; sum {sum(r['stages'].values()) / n_ok * 1e3:.1f}; whole course incl. CSV "
+                f"{s['planning_time'] / max(s['requested'], 1) * 1e3:.1f} (wall)"
             )
     if len(runs) > 1:
         for key, label in (("wall", "whole process s"), ("cpu", "CPU s"), ("pss", "peak PSS MB")):

@@ -437,11 +437,13 @@ def _print_table(console, make, outcomes: list[CourseOutcome]) -> None:
     thousands of cells on its own (~1 ms a row).
 
     The column widths are those rich gives the rows holding each column's widest cell (they set
-    the whole table's widths). With those widths fixed, a row whose cells all fit on one line is
-    padded here — after checking that this gives exactly rich's line for each of those rows and
-    for one rendered alone; a row with a wrapped cell is rendered by rich alone at those widths.
-    Whenever a check fails rich prints the whole table (at the fixed widths: no second
-    measuring pass)."""
+    the whole table's widths). With those widths fixed, each row is laid out here — its cells
+    padded, a cell wider than its column wrapped as rich wraps it (``Text.wrap`` at the column's
+    width, justify and overflow), the row's cells aligned at the top — after checking that this
+    gives exactly rich's lines for each of those rows and for the first row with a wrapped cell,
+    each rendered alone; a row with markup or a line break in a cell is rendered by rich alone
+    at those widths. Whenever a check fails rich prints the whole table (at the fixed widths: no
+    second measuring pass)."""
     from rich.cells import cell_len
     from rich.text import Text
 
@@ -486,24 +488,48 @@ def _print_table(console, make, outcomes: list[CourseOutcome]) -> None:
 
     edge = " " if sample.show_edge else ""
 
-    def line_of(cells: list) -> str | None:
+    def cell_lines(text: str, j: int, col) -> list[str] | None:
+        """The lines of one cell, padded to the column's width (rich's wrapping of a cell
+        too wide for its column: Text.wrap at the column's justify and overflow)."""
+        left, right = pads[j]
+        inner = widths[j] - left - right
+        if cell_len(text) <= inner:
+            parts = [text]
+        elif col.no_wrap:
+            return None
+        else:
+            parts = [ln.plain for ln in Text(text).wrap(console, inner, justify=col.justify, overflow=col.overflow)]
         out = []
+        for part in parts:
+            room = inner - cell_len(part)
+            if room < 0:
+                return None
+            if col.justify == "right":
+                part = " " * room + part
+            elif col.justify == "center":
+                part = " " * (room // 2) + part + " " * (room - room // 2)
+            else:
+                part = part + " " * room
+            out.append(" " * left + part + " " * right)
+        return out
+
+    def lines_of(cells: list) -> list[str] | None:
+        """A row's lines as rich renders them at the fixed widths (cells aligned at the top),
+        or None where that is not certain (markup, line breaks in a cell)."""
+        columns = []
         for j, (cell, col) in enumerate(zip(cells, sample.columns)):
             text = cell.plain if isinstance(cell, Text) else cell
             if not isinstance(text, str) or "\n" in text or "[" in text:
                 return None
-            left, right = pads[j]
-            room = widths[j] - left - right - cell_len(text)
-            if room < 0:
+            got = cell_lines(text, j, col)
+            if got is None:
                 return None
-            if col.justify == "right":
-                text = " " * room + text
-            elif col.justify == "center":
-                text = " " * (room // 2) + text + " " * (room - room // 2)
-            else:
-                text = text + " " * room
-            out.append(" " * left + text + " " * right)
-        return edge + " ".join(out) + edge
+            columns.append(got)
+        height = max(len(c) for c in columns)
+        return [
+            edge + " ".join(c[r] if r < len(c) else " " * widths[j] for j, c in enumerate(columns)) + edge
+            for r in range(height)
+        ]
 
     def cells_of(table, i: int) -> list:
         return [c._cells[i] for c in table.columns]
@@ -518,23 +544,28 @@ def _print_table(console, make, outcomes: list[CourseOutcome]) -> None:
         n = len(got) - len(foot)
         return got[1:n] if rule >= 1 and n >= 2 and got[0] == lines[0] and got[n:] == foot else None
 
-    checked = [(line_of(cells_of(sample, k)), alone(outcomes[i])) for k, i in enumerate(rows)]
-    ok = rule >= 1 and all(a is not None and (lo is None or a == [lo]) for lo, a in checked)
+    checked = [(lines_of(cells_of(sample, k)), alone(outcomes[i])) for k, i in enumerate(rows)]
+    ok = rule >= 1 and all(a is not None and (lo is None or a == lo) for lo, a in checked)
     ok = ok and any(lo is not None for lo, _ in checked)
     if not ok:
         console.print(fixed(full))
         return
     body: list[str] = []
+    wrapped_checked = any(lo is not None and len(lo) > 1 for lo, _ in checked)
     for i, o in enumerate(outcomes):
-        line = line_of(cells_of(full, i))
-        if line is not None:
-            body.append(line)
-            continue
-        rendered = alone(o)
-        if rendered is None:
-            console.print(fixed(full))
-            return
-        body += rendered
+        got = lines_of(cells_of(full, i))
+        if got is not None and len(got) > 1 and not wrapped_checked:
+            # the first row with a wrapped cell: the wrapping is checked against rich's once
+            if got != alone(o):
+                console.print(fixed(full))
+                return
+            wrapped_checked = True
+        if got is None:
+            got = alone(o)
+            if got is None:
+                console.print(fixed(full))
+                return
+        body += got
     console.out("\n".join(head + body + foot), highlight=False)
 
 
@@ -706,14 +737,13 @@ def run(args: argparse.Namespace) -> int:
     if not args.sequence:
         out, out_is_dir = _output_mode(args.out, len(entries), single)
 
-    # the workers start (imports, robot model) while this process imports the planner, checks
-    # the file and builds the mold surface
+    # the workers start (imports, robot model) while this process checks the file; the first
+    # one ready builds the mold surface (this process then never imports the planner and SciPy)
     pool = None
     if not args.sequence and jobs_for(args.jobs, len(entries)) > 1:
         pool = WorkerPool(jobs_for(args.jobs, len(entries)), cell)
     try:
-        from layla_planner.placement import resolve_stacking
-        from layla_planner.planner import PlanOptions
+        from layla_planner.options import PlanOptions
 
         # Check every selected course's values before planning any (bad input → exit 2 up front).
         for e in entries:
@@ -727,12 +757,11 @@ def run(args: argparse.Namespace) -> int:
             max_deviation=None if args.max_deviation is None else args.max_deviation / 1e3,
         )
         speed = args.speed if args.speed is not None else cell.process.laydown_speed
-        stacking = resolve_stacking(index, cell, args.stacking)
         offset = tuple(args.offset) if args.offset else (0.0, 0.0, 0.0)
         yaw = args.yaw or 0.0
         phases = {"read": time.perf_counter() - t_start}  # wall time of each phase of the command, s
         t_mold = time.perf_counter()
-        mold = _mold(args, index, cell, stacking, offset, yaw)
+        stacking, mold = _stacking_and_mold(args, index, cell, offset, yaw, pool)
     except BaseException:
         if pool is not None:
             pool.shutdown(wait=False)
@@ -880,17 +909,28 @@ def _print_placement(console, index, entries, stacking, offset, yaw) -> None:
     console.print(Text("; ".join(parts) + ".", style="dim"), soft_wrap=True)
 
 
-def _mold(args, index, cell, stacking, offset, yaw):
-    """The mold surface of the laminate: --mold, else the cell's mold.mesh, else reconstructed."""
+def _stacking_and_mold(args, index, cell, offset, yaw, pool=None):
+    """The stacking decision and the mold surface of the laminate (--mold, else the cell's
+    mold.mesh, else reconstructed): worked out in a worker of ``pool`` when given (a curved
+    file's layers are compared, its surface fitted with SciPy, which this process then never
+    imports), else here."""
+    from layla_planner.batch import WorkerDied
+    from layla_planner.placement import resolve_stacking
     from layla_planner.surface import SurfaceError, laminate_mold
+
+    def call(fn, *a, **kw):
+        return pool.call(fn, *a, **kw) if pool is not None else fn(*a, **kw)
 
     mesh = args.mold or cell.mold.mesh
     if args.mold and not Path(args.mold).is_file():
         raise CommandError(f"--mold {args.mold}: no such file")
     try:
-        return laminate_mold(index, cell, stacking.mode, offset, yaw, mesh=mesh, repair=args.repair)
+        stacking = call(resolve_stacking, index, cell, args.stacking)
+        return stacking, call(laminate_mold, index, cell, stacking.mode, offset, yaw, mesh=mesh, repair=args.repair)
     except SurfaceError as e:
         raise CommandError(str(e)) from None
+    except WorkerDied as e:
+        raise CommandError(str(e), status=EXIT_FAILED) from None
 
 
 def _roller_line(outcomes, compliance: float) -> str:

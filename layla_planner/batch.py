@@ -78,7 +78,9 @@ class CourseOutcome:
     dt: float = 0.0
     """The trajectory's time step, s."""
     stage_times: dict[str, float] = field(default_factory=dict)
-    """CPU seconds per planning stage."""
+    """CPU seconds (the planning thread's) per stage: the planner's
+    (:attr:`~layla_planner.planner.PlanResult.stage_times`), ``csv`` (writing the trajectory CSV)
+    and ``other`` (the rest: reading and placing the course, copying the result)."""
     file: str | None = None
     """The trajectory CSV written (its name in an output folder), if any."""
     kind: Failure | None = None
@@ -176,6 +178,7 @@ class CoursePlanner:
         from layla_planner.trajectory import TrajectoryInfo
 
         t0 = time.perf_counter()
+        cpu0 = time.thread_time()
         out = CourseOutcome(layer=entry.layer, course=entry.course, waypoints=entry.n_points)
         try:
             course = self.index.read(entry)
@@ -227,8 +230,12 @@ class CoursePlanner:
                 )
                 path = self.csv_path(entry)
                 if path is not None:
+                    cpu1 = time.thread_time()
                     write_csv_atomic(traj, path)
+                    out.stage_times["csv"] = time.thread_time() - cpu1
                     out.file = path.name if self.out_is_dir else str(path)
+                # the rest of the course's CPU time: reading and placing it, the result's copies
+                out.stage_times["other"] = time.thread_time() - cpu0 - sum(out.stage_times.values())
         if not out.ok and self.out_is_dir:
             stale = self.csv_path(entry)
             if stale is not None and stale.is_file():
@@ -305,6 +312,19 @@ class WorkerPool:
                 self.started.append(self.executor.submit(_worker_ready))
         except Exception:  # shut down meanwhile, or a broken pool: plan_all's submit says so
             pass
+
+    def call(self, fn: Callable[..., Any], *args, **kwargs) -> Any:
+        """``fn(*args, **kwargs)`` run in a worker (a module-level function; its exceptions are
+        raised here): work that needs the planner's imports, which this process then need not
+        import (the mold surface, built while the other worker starts). Raises
+        :class:`WorkerDied` when the worker dies."""
+        from concurrent.futures.process import BrokenProcessPool
+
+        try:
+            return self.executor.submit(fn, *args, **kwargs).result()
+        except BrokenProcessPool as e:
+            self.shutdown(wait=False)
+            raise WorkerDied(f"a planning worker process died ({e}); try --jobs 1") from None
 
     def shutdown(self, wait: bool = True) -> None:
         self._starter.join()

@@ -21,6 +21,7 @@ from .defects import screen_course
 from .fitting import CenterlineFitter, CourseFit
 from .geometry import ToolPath, build_tool_path, curvature, tcp_frames
 from .laminate import Course
+from .options import PlanOptions
 from .pathsearch import Failure, JointPath, PlanningError, follow, search
 from .robot import AXES, RobotModel
 from .surface import Mold
@@ -44,28 +45,6 @@ COLLISION_STRIDE = 8
 BOUND_WINDOW = 30
 
 
-@dataclass(frozen=True)
-class PlanOptions:
-    """Per-request planning options (defaults come from the cell)."""
-
-    speed: float | None = None
-    """Requested laydown speed, m/s (None → cell default)."""
-    exact: bool = False
-    """Interpolate the waypoints as given instead of smoothing them."""
-    dt: float | None = None
-    """Sample step, s (None → the cell's RSI cycle, ``rsi.cycle_ms``)."""
-    reverse: bool = False
-    """Lay the course in the opposite direction."""
-    max_deviation: float | None = None
-    """Accept a smooth fit deviating up to this from the waypoints, m (None → cell setting)."""
-    repair: bool = False
-    """Apply the certain repairs of export defects (:mod:`.defects`) instead of refusing the course."""
-
-    def sample_step(self, cell: CellConfig) -> float:
-        """The sample step (s): ``dt``, else the cell's RSI cycle."""
-        return self.dt if self.dt is not None else cell.rsi.cycle_ms / 1000.0
-
-
 @dataclass
 class PlanResult:
     """A planned course with the intermediate products (for reports, plots and tests)."""
@@ -78,6 +57,8 @@ class PlanResult:
     tick_s: np.ndarray
     tick_sdot: np.ndarray
     stage_times: dict[str, float] = field(default_factory=dict)
+    """CPU time (s, this thread's) of each stage: defects, fit, path, search, joint path, time
+    law, ticks, collision, roller (refits included in their stages)."""
     course: Course | None = None
     """The course as planned: after the repairs of ``trajectory.info.repairs`` (else as given)."""
 
@@ -112,10 +93,10 @@ def plan_course(
             message names the course, the sample/waypoint and why.
     """
     t_begin = time.perf_counter()
-    times: dict[str, float] = {}
+    times: dict[str, float] = {}  # CPU time of this thread per stage, s (a loaded machine's wait not in it)
 
     def lap(name: str, t0: float) -> float:
-        t1 = time.perf_counter()
+        t1 = time.thread_time()
         times[name] = times.get(name, 0.0) + (t1 - t0)
         return t1
 
@@ -127,7 +108,9 @@ def plan_course(
     if not (0.0 < v_req < 2.0):
         raise PlanningError(name, f"laydown speed {v_req} m/s is not in (0, 2)", kind=Failure.SPEED)
     # export defects (columns sorted on their own, …): refused, or repaired with options.repair
+    t0 = time.thread_time()
     course, repaired = screen_course(course, proc.min_course_length, options.repair)
+    lap("defects", t0)
     points, normals = course.points, course.normals
     if options.reverse:
         points = points[::-1]
@@ -160,7 +143,7 @@ def plan_course(
                 kind=Failure.OFF_MOLD,
             )
         points = foot
-    t0 = time.perf_counter()
+    t0 = time.thread_time()
     max_dev = options.max_deviation if options.max_deviation is not None else proc.max_fit_deviation
 
     fitter: list[CenterlineFitter] = []  # one setup for every tolerance tried
@@ -181,7 +164,7 @@ def plan_course(
     frames = (cell.laminate_matrix(), inverse(cell.tcp_matrix()))  # base ← laminate, TCP → tool0
     geo = _geometry(fit, normals, surface, offset, cell, robot, course, options, name, lap, frames)
     assert geo is not None  # None only for a refit that cannot win (beat)
-    t0 = time.perf_counter()
+    t0 = time.thread_time()
     # not reachable at the requested speed: spend the unused deviation budget on a smoother fit
     # where that allows a higher speed (the smoothest fits within 60 % and 90 % of the budget)
     if geo.limit.speed < v_req and not options.exact and fit.method == "p-spline":
@@ -215,7 +198,7 @@ def plan_course(
                 fit, geo = alt_fit, alt
             if geo.limit.speed >= v_req:
                 break
-    t0 = time.perf_counter()  # the fits tried above were timed by their own stages
+    t0 = time.thread_time()  # the fits tried above were timed by their own stages
     path, guide, fine_path = geo.path, geo.guide, geo.fine_path
     s_fine, d1, d2, d3, limit = geo.s_fine, geo.d1, geo.d2, geo.d3, geo.limit
     base_T_lam, tcp_inv = frames
@@ -275,12 +258,15 @@ def plan_course(
     phase[s_tick < 0.0] = APPROACH
     phase[s_tick > path.length] = RETRACT
     laser = np.where(phase == DEPOSIT, sd_tick / v_req, 0.0)
+    t0 = time.thread_time()
     closest = _check_collision(collision, course, cell, robot, q_tick, phase, s_tick, t_tick, name)
+    t0 = lap("collision", t0)
     sink = None
     if surface is not None:
         sink, note = roller_sink_note(path, surface, offset, proc)
         if note:
             warnings.append(note)
+        lap("roller", t0)
     usage = ratio.max(axis=0)
     info = TrajectoryInfo(
         length=path.length,
@@ -454,7 +440,7 @@ def _geometry(
     fine joint path.
     """
     proc = cell.process
-    t0 = time.perf_counter()
+    t0 = time.thread_time()
     path = build_tool_path(
         fit,
         normals,

@@ -32,9 +32,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field, fields
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-from scipy.interpolate import NdBSpline
+
+if TYPE_CHECKING:  # SciPy is imported where a surface is fitted (a process that only uses one needs none)
+    from scipy.interpolate import NdBSpline
 
 DEGREE = 5
 #: Knot spacing of the height field fitted to a mesh (m).
@@ -119,6 +122,8 @@ class HeightField:
     @property
     def spline(self) -> NdBSpline:
         """The same surface as a SciPy :class:`~scipy.interpolate.NdBSpline` (for reference)."""
+        from scipy.interpolate import NdBSpline
+
         return NdBSpline((self.tx, self.ty), self.coef, DEGREE)
 
     @classmethod

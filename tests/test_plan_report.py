@@ -64,4 +64,6 @@ def test_fast_table_is_riches_text(monkeypatch, columns, make):
     assert fast.getvalue() == ref.getvalue()
     if columns >= 160 or make is _compact_table and columns >= 130:  # unshrunk: rich laid out only a few rows
         assert max(printed) < 20
+        # … in a few tables: the rows with a wrapped cell are wrapped here, not each by rich
+        assert len(printed) < 20
     assert len(ref.getvalue().splitlines()) > len(outcomes)  # a wrapped cell was among them
