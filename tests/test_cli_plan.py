@@ -166,6 +166,29 @@ def test_parallel_jobs_match_serial(tmp_path):
         assert (serial / f"L1_C{c}.csv").read_bytes() == (parallel / f"L1_C{c}.csv").read_bytes()
 
 
+def test_parallel_jobs_curved_mold_from_a_worker(tmp_path):
+    """With workers the stacking and the mold are worked out in one of them (the command does
+    not import SciPy): the same surface, the same trajectories as planned by the command alone;
+    a mold mesh the worker cannot read is refused before any course, exit 2."""
+    serial, parallel = tmp_path / "serial", tmp_path / "parallel"
+    sel = ["complexPath", "--course", "2-4", "-q"]
+    r1 = run_cli("plan", *sel, "--out", str(serial))
+    r2 = run_cli("plan", *sel, "--out", str(parallel), "--jobs", "2", module="cli.main")
+    assert r1.returncode == r2.returncode == 0, r1.stderr + r2.stderr
+    s1 = json.loads((serial / "summary.json").read_text())
+    s2 = json.loads((parallel / "summary.json").read_text())
+    assert s1["mold"] == s2["mold"] and s2["mold"]["source"] == "reconstructed"
+    assert s1["placement"] == s2["placement"]
+    for c in (2, 3, 4):
+        assert (serial / f"L1_C{c}.csv").read_bytes() == (parallel / f"L1_C{c}.csv").read_bytes()
+    bad = tmp_path / "bad.stl"
+    bad.write_text("not a mesh\n")
+    r = run_cli("plan", *sel, "--mold", str(bad), "--out", str(tmp_path / "bad"), "--jobs", "2", module="cli.main")
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    assert r.stderr.strip() == f"layla: error: {bad}: no triangles in the mold mesh"
+    assert not (tmp_path / "bad" / "summary.json").exists()
+
+
 def test_malformed_laminate_exit_2(tmp_path, capsys):
     bad = tmp_path / "bad.txt"
     bad.write_text("Layer 1\nCourse 1\n0.0 0.0 0.0\n0.1 abc 0.0\n0.2 0.0 0.0\n")
