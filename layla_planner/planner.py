@@ -574,9 +574,14 @@ def roller_sink_note(path: ToolPath, surface, offset: float, proc) -> tuple[floa
     T = frames[sink.index]
     kn = float(surface.normal_curvature(T[:3, 3][None], T[:3, 1][None])[0])  # across the course
     why = f": the mold is concave across the course there (radius {1e3 / kn:.0f} mm)" if kn > 1e-3 else ""
+    at = float(s[sink.index])
+    # beyond the course's ends the roller is over the mold where the file has no waypoint of this
+    # course (a reconstructed surface there is its fit's continuation)
+    end = " (in the approach, before the first waypoint)" if at < 0.0 else ""
+    end = " (in the retract, after the last waypoint)" if at > path.length else end
     return sink.depth, (
         f"the {proc.roller_width * 1e3:.0f} mm roller would be {sink.depth * 1e3:.2f} mm inside the mold "
-        f"{sink.where()} at arc length {s[sink.index] * 1e3:.1f} mm, outside its contact patch and deeper "
+        f"{sink.where()} at arc length {at * 1e3:.1f} mm{end}, outside its contact patch and deeper "
         f"than the {proc.roller_compliance * 1e3:.1f} mm its rubber gives (process.roller_compliance){why}"
     )
 

@@ -159,3 +159,29 @@ def test_the_roller_in_the_mold_is_said_in_the_plan_summary_and_by_layla_check(t
     narrow = json.loads(capsys.readouterr().out)
     assert narrow["totals"]["roller_sink_over_compliance"] == 0
     assert all(c["roller"] == "" and c["roller_sink"] < CELL.process.roller_compliance for c in narrow["courses"])
+
+
+def test_a_trough_before_the_first_waypoint_is_said_to_be_in_the_approach():
+    """A mold flat under the course and a 50 mm trough across it just before the course's start:
+    the roller sinks (w/2)²/2R ≈ 2.2 mm at most there, in the approach's tangential extension, and
+    the warning says so; the course reversed (the trough after its last waypoint): in the retract."""
+    from layla_planner.laminate import Course
+    from layla_planner.planner import PlanOptions
+    from layla_planner.surface import Mold as MoldSurface
+
+    def f(x, y):
+        return (x - 0.3) ** 2 / (2 * 0.05) / (1.0 + np.exp((y - 0.09) / 0.004))
+
+    x, y = np.meshgrid(np.linspace(0.1, 0.5, 161), np.linspace(0.0, 0.4, 161))
+    surf = fit_height_field(np.column_stack((x.ravel(), y.ravel(), f(x.ravel(), y.ravel()))), 0.005, penalty=1e-8)
+    mold = MoldSurface(surf, "reconstructed", "a trough before the course")
+    yy = np.arange(0.12, 0.32, 0.005)
+    pts = np.column_stack((np.full_like(yy, 0.3), yy, f(0.3, yy)))
+    course = Course("trough.txt", 1, 1, 3, pts, None, np.arange(len(pts)) + 3)
+    for reverse, where in (
+        (False, "(in the approach, before the first waypoint)"),
+        (True, "(in the retract, after the last waypoint)"),
+    ):
+        info = plan_course(course, CELL, ROBOT, PlanOptions(reverse=reverse), mold=mold).trajectory.info
+        (note,) = [w for w in info.warnings if "roller" in w]
+        assert 0.5e-3 < info.roller_sink <= 2.4e-3 and where in note, note
