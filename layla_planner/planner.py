@@ -188,7 +188,7 @@ def plan_course(
                     name,
                     lap,
                     frames,
-                    beat=(geo.limit.speed * 1.01, geo.limit.s),
+                    beat=(geo.limit.speed * 1.01, geo.limit.s, geo.fine_path),
                 )
             except PlanningError:
                 continue
@@ -428,16 +428,19 @@ def _geometry(
     name: str,
     lap,
     frames,
-    beat: tuple[float, float] | None = None,
+    beat: tuple[float, float, JointPath] | None = None,
 ) -> _Geometry | None:
     """Tool path, its checks against the mold, joint path and the constant-speed limit of a fit.
     ``frames``: the laminate frame in the robot base and the inverse TCP transform (4, 4).
 
-    ``beat``: (speed m/s, arc length m) when the fit is only of use if its speed limit exceeds
-    that speed (a refit). After the graph search the limit is bounded from above on a piece of
-    the fine grid around that arc length (:func:`_may_beat`); when the bound does not exceed the
-    speed, None is returned — the fit would not be laid — without the mold checks and the
-    fine joint path.
+    ``beat``: (speed m/s, arc length m, the current fit's fine joint path) when the fit is only
+    of use if its speed limit exceeds that speed (a refit). The limit is bounded from above on a
+    piece of the fine grid around that arc length (:func:`_may_beat`); when the bound does not
+    exceed the speed, None is returned — the fit would not be laid — without the mold checks
+    and the fine joint path. The bound is taken first on the current fit's IK branch (its joint
+    path as the guide), before the graph search: the refit's path is within the deviation budget
+    of the current one, and its search keeps that branch (on every shipped sample); only a bound
+    that may beat is taken again, after the search, on the branch the search chose.
     """
     proc = cell.process
     t0 = time.thread_time()
@@ -456,6 +459,11 @@ def _geometry(
     t0 = lap("path", t0)
     base_T_lam, tcp_inv = frames
     span = path.s_end - path.s_start
+    n_fine = int(np.ceil(span / FINE_SPACING)) + 1
+    s_fine = np.linspace(path.s_start, path.s_end, n_fine)
+    if beat is not None and _may_beat(path, s_fine, beat[2], robot, frames, name, beat[0], beat[1]) is False:
+        lap("joint path", t0)
+        return None
     # denser where the path turns: at most ~0.15 rad of heading change between search samples
     s_probe = np.linspace(path.s_start, path.s_end, 200)
     turn = float(np.sum(curvature(path, s_probe)) * (s_probe[1] - s_probe[0]))
@@ -466,10 +474,8 @@ def _geometry(
     except PlanningError as e:
         raise _with_waypoint(e, fit, course, options.reverse) from None
     t0 = lap("search", t0)
-    n_fine = int(np.ceil(span / FINE_SPACING)) + 1
-    s_fine = np.linspace(path.s_start, path.s_end, n_fine)
     if beat is not None:
-        may = _may_beat(path, s_fine, guide, robot, frames, name, *beat)
+        may = _may_beat(path, s_fine, guide, robot, frames, name, beat[0], beat[1])
         t0 = lap("joint path", t0)
         if not may:
             return None
@@ -488,12 +494,13 @@ def _geometry(
 
 def _may_beat(
     path: ToolPath, s_fine: np.ndarray, guide: JointPath, robot: RobotModel, frames, name: str, speed: float, s: float
-) -> bool:
-    """False when the constant-speed limit of the fine joint path on ``s_fine`` (m) is provably
-    at most ``speed`` (m/s): bounded on the samples within :data:`BOUND_WINDOW` of arc length
-    ``s`` (m), whose joint values and derivatives are those of the whole grid (the same poses,
-    IK and stencils; the limit is the minimum over all samples), or their IK already fails (the
-    whole grid fails too)."""
+) -> bool | None:
+    """False when the constant-speed limit of the fine joint path on ``s_fine`` (m) on the
+    guide's branch is provably at most ``speed`` (m/s): bounded on the samples within
+    :data:`BOUND_WINDOW` of arc length ``s`` (m), whose joint values and derivatives are those
+    of the whole grid (the same poses, IK and stencils; the limit is the minimum over all
+    samples). None when their IK already fails on that branch (the whole grid's would too),
+    True when the bound exceeds the speed."""
     if len(s_fine) <= 2 * BOUND_WINDOW:
         return True
     i = int(np.searchsorted(s_fine, s))
@@ -501,7 +508,7 @@ def _may_beat(
     try:
         q_piece = follow(robot, flange_poses(path, piece, *frames), piece, guide, name)
     except PlanningError:
-        return False
+        return None
     d1, d2, d3 = timing.path_derivatives(piece, q_piece, h=s_fine[1] - s_fine[0])
     inner = slice(2, -2)  # the two samples at each end of the piece lack the grid's stencils
     bound = timing.max_constant_speed(
