@@ -123,7 +123,10 @@ def print_check(console, rep, *, source: str, show_all: bool, shorten) -> None:
 
     d = rep.to_dict()
     t = d["totals"]
-    console.print(Text(f"{source}: {t['courses']} courses in {len(rep.layers)} layer(s)", style="bold"), soft_wrap=True)
+    console.print(
+        Text(f"{source}: {t['courses']} courses in {len({c.layer for c in rep.courses})} layer(s)", style="bold"),
+        soft_wrap=True,
+    )
     rows = [c for c in rep.courses if show_all or c.defects or c.roller or c.reach not in ("ok", "not checked")]
     if rows:
         table = Table(box=box.SIMPLE_HEAD, header_style="bold", pad_edge=False)

@@ -19,6 +19,10 @@ Accepted variants (all occur in the shipped files or in files written on Windows
 * blank lines anywhere, CRLF line endings, tabs, trailing whitespace, a UTF-8 byte-order mark;
 * repeated and near-duplicate waypoints are kept as given (see :func:`dedupe_waypoints`).
 
+Not accepted, and named as what they are (not as a column count): UTF-16 or binary files,
+lone-CR (old Mac) line ends, comment lines (``# …``), trailing comments and comma-separated
+values. Line text quoted in a message is cut to :data:`SHOWN_MAX` characters.
+
 A ``Layer`` header repeated with the same number is *not* an error: the courses that follow it
 are added to that layer. It is an error only through its consequence, a course number occurring
 twice in the same layer (reported as a duplicate course, naming both lines).
@@ -78,9 +82,48 @@ for _c in b"ABCDFGHIJKLMNOPQRSTUVWXYZabcdfghijklmnopqrstuvwxyz":
 _MARK_TABLE = bytes(_MARK)
 del _MARK, _c
 
+#: Longest line text quoted in a message (characters); longer lines are cut with "…".
+SHOWN_MAX = 60
+
 _HEADER_RE = re.compile(rb"(layer|course)[ \t\x0b\x0c]*(\d+)", re.IGNORECASE)
 _KEYWORD_RE = re.compile(rb"(layer|course)", re.IGNORECASE)
 _FLOAT_WORDS = frozenset({b"nan", b"inf", b"infinity"})
+
+
+def _shown(text: bytes) -> str:
+    """A file's text as quoted in a message: decoded, cut to :data:`SHOWN_MAX` characters."""
+    t = text.decode("utf-8", "replace")
+    return t if len(t) <= SHOWN_MAX else t[: SHOWN_MAX - 1] + "…"
+
+
+def _is_number(token: bytes) -> bool:
+    try:
+        float(token)
+    except ValueError:
+        return False
+    return True
+
+
+def _not_a_waypoint(text: bytes) -> str | None:
+    """Why a line that is no header is not a waypoint either (its first word is no number,
+    e.g. a ``#`` comment; a later word is none, e.g. a trailing comment), or None."""
+    words = text.split()
+    bad = [k for k, w in enumerate(words) if not _is_number(w)]
+    if bad and bad[0] > 0:
+        return f"non-numeric value '{_shown(words[bad[0]])}' in column {bad[0] + 1}"
+    if words and not _is_number(words[0]):
+        hint = " (values separated by spaces or tabs, not commas)" if b"," in words[0] else ""
+        return f"unrecognised line '{_shown(text.strip())}': expected 'Layer N', 'Course N' or a waypoint 'x y z'{hint}"
+    return None
+
+
+def _encoding_problem(head: bytes) -> str | None:
+    """What makes a file's first bytes unreadable as LayLa text (UTF-16, lone-CR line ends)."""
+    if head.startswith((b"\xff\xfe", b"\xfe\xff")) or b"\x00" in head:
+        return "the file is not plain text (UTF-16 or binary?): save it as UTF-8 or ASCII text"
+    if b"\r" in head.strip() and b"\n" not in head:
+        return "the lines end with a lone CR (old Mac line ends): save the file with LF or CRLF line ends"
+    return None
 
 
 class LaminateError(ValueError):
@@ -218,6 +261,9 @@ class _Indexer:
             s, e = int(starts[first]), int(ends[first])
             ncol = len(chunk[s:e].split())
             if ncol not in (3, 6):
+                why = _not_a_waypoint(chunk[s:e])
+                if why:
+                    raise self.error(base_line + first, why)
                 raise self.error(base_line + first, f"found {ncol} columns, expected 3 (x y z) or 6 (x y z nx ny nz)")
             cur.first_line = base_line + first
             cur.start = base_offset + s
@@ -304,13 +350,15 @@ class _Indexer:
         m = _HEADER_RE.fullmatch(text)
         if m:
             return m.group(1).lower(), int(m.group(2))
-        shown = text.decode("utf-8", "replace")
+        shown = _shown(text)
         if _KEYWORD_RE.match(text):
             kw = text[: len(_KEYWORD_RE.match(text).group(1))].decode().capitalize()
             raise self.error(line, f"bad header '{shown}': expected '{kw} <number>'")
         first = text.split()[0].lower().lstrip(b"+-")
         if first[:1].isalpha() and first not in _FLOAT_WORDS:
             raise self.error(line, f"unrecognised line '{shown}': expected 'Layer N', 'Course N' or a waypoint 'x y z'")
+        if not first[:1].isalnum() and first[:1] != b".":  # e.g. a '#' comment
+            raise self.error(line, _not_a_waypoint(text) or f"unrecognised line '{shown}'")
         return None  # a waypoint (perhaps with a bad value: checked when the course is read)
 
     def finish(self) -> list[CourseEntry]:
@@ -350,10 +398,14 @@ def index_laminate(path: str | os.PathLike[str]) -> "LaminateIndex":
     with open(path, "rb") as f:
         st = os.fstat(f.fileno())
         offset = 0
-        if f.read(3) == _BOM:
+        head = f.read(1 << 16)
+        why = _encoding_problem(head)
+        if why:
+            raise ix.error(1, why)
+        f.seek(0)
+        if head.startswith(_BOM):
             offset = 3
-        else:
-            f.seek(0)
+            f.seek(3)
         line = 1
         for chunk in _chunks(f, CHUNK_SIZE):
             ix.chunk(chunk, offset, line)
@@ -378,6 +430,11 @@ def _parse_block(block: bytes, line0: int, columns: int, source: str, first_line
     bad = np.flatnonzero(counts[wl] != columns)
     if bad.size:
         li = int(wl[bad[0]])
+        nl = np.flatnonzero(a == 10)
+        text = block[(int(nl[li - 1]) + 1 if li else 0) : (int(nl[li]) if li < len(nl) else len(block))]
+        why = _not_a_waypoint(text)
+        if why:
+            raise LaminateError(source, line0 + li, why)
         what = "x y z" if columns == 3 else "x y z nx ny nz"
         raise LaminateError(
             source,
@@ -393,7 +450,7 @@ def _parse_block(block: bytes, line0: int, columns: int, source: str, first_line
             try:
                 float(tok)
             except ValueError:
-                shown = tok.decode("utf-8", "replace")
+                shown = _shown(tok)
                 raise LaminateError(
                     source, line0 + int(tok_line[i]), f"non-numeric value '{shown}' in column {i % columns + 1}"
                 ) from None
@@ -402,7 +459,7 @@ def _parse_block(block: bytes, line0: int, columns: int, source: str, first_line
     ok = np.isfinite(vals)
     if not ok.all():
         r, c = (int(v[0]) for v in np.nonzero(~ok))
-        shown = tokens[r * columns + c].decode("utf-8", "replace")
+        shown = _shown(tokens[r * columns + c])
         raise LaminateError(source, line0 + int(wl[r]), f"non-finite value '{shown}' in column {c + 1}")
     return vals, line0 + wl.astype(np.int64)
 

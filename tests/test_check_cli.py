@@ -157,3 +157,13 @@ def test_write_laminate_round_trip_bit_for_bit(tmp_path):
     assert ix.entries[0].header_line == 0 and np.array_equal(ix.read(1, 1).points, b.points)
     with pytest.raises(ValueError):
         write_laminate(g, [a, b], headers=False)
+
+
+def test_check_counts_the_layers_of_blocked_courses(tmp_path, capsys):
+    """The headline counts the file's layers, also when no layer has two courses laid (no gap
+    table): two short courses in layer 3 are '2 courses in 1 layer(s)'."""
+    f = tmp_path / "stubs.txt"
+    f.write_text("Layer 3\nCourse 1\n0.1 0.1 0\n0.105 0.1 0\nCourse 2\n0.1 0.2 0\n0.105 0.2 0\n")
+    code, out = _check(capsys, str(f), "--no-reach")
+    assert code == 1
+    assert "2 courses in 1 layer(s)" in out, out

@@ -460,6 +460,37 @@ def test_unrecognised_line(tmp_path):
 @pytest.mark.parametrize(
     "text,line,expect",
     [
+        ("# exported by tool\nCourse 1\n0 0 0\n1 1 1\n", 1, "unrecognised line '# exported by tool'"),
+        ("Course 1\n0 0 0\n# 1 2\n1 1 1\n", 3, "non-numeric value '#' in column 1"),
+        ("Course 1\n0 0 0\n1 1 1\nCourse 2\n#end of course\n", 5, "unrecognised line '#end of course'"),
+        ("Course 1\n0,0,0\n1,1,1\n", 2, ("unrecognised line '0,0,0'", "not commas")),
+        ("Course 1\n0 0 0\n1,1,1\n", 3, ("unrecognised line '1,1,1'", "not commas")),
+        ("Course 1\n0 0 0\n1 1 1 # ok\n", 3, "non-numeric value '#' in column 4"),
+    ],
+)
+def test_line_that_is_neither_header_nor_waypoint(tmp_path, text, line, expect):
+    """A comment, or comma-separated values, is named as what it is — not as a column count."""
+    raises_at(write(tmp_path, text), line, *((expect,) if isinstance(expect, str) else expect), read=(1, 1))
+
+
+def test_not_plain_text_is_named(tmp_path):
+    text = "Layer 1\nCourse 1\n0 0 0\n1 1 1\n"
+    for name, data in (("u16.txt", text.encode("utf-16")), ("u16be.txt", b"\xfe\xff" + text.encode("utf-16-be"))):
+        (tmp_path / name).write_bytes(data)
+        raises_at(tmp_path / name, 1, "not plain text (UTF-16 or binary?)")
+    (tmp_path / "cr.txt").write_bytes(text.replace("\n", "\r").encode())
+    raises_at(tmp_path / "cr.txt", 1, "lone CR")
+
+
+def test_long_line_is_quoted_cut(tmp_path):
+    p = write(tmp_path, "Course 1\n0 0 0\nLyer " + "9" * 500 + "\n1 1 1\n")
+    e = raises_at(p, 3, "unrecognised line 'Lyer 999")
+    assert len(str(e)) < len(str(p)) + 200 and "…" in str(e)
+
+
+@pytest.mark.parametrize(
+    "text,line,expect",
+    [
         (
             "Layer 3\nCourse 4\n0 0 0\nCourse 5\n0 0 0\n1 1 1\n",
             2,
