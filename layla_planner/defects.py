@@ -12,7 +12,8 @@ Design tools hand over courses with defects that no smoothing can fix, only iden
     candidate covers both mirror images. Found when the re-paired course is smoother by a large
     factor in *two* independent measures (in-plane 3-point residual and total turning angle,
     both ≥ :data:`PAIRING_FACTOR`) and the residual it removes is more than noise can explain
-    (:data:`PAIRING_MIN_EXCESS`); a clean course re-paired that way becomes rougher, so clean
+    (:data:`PAIRING_MIN_EXCESS`), or the re-paired course is exactly smooth
+    (:data:`PAIRING_EXACT_EXCESS`); a clean course re-paired that way becomes rougher, so clean
     courses are not flagged. (A straight, evenly spaced course and its mirror image cannot be
     told apart from the course alone: such a mis-pairing is not found.) Detection is in the plane of the file (x, y): heights do
     not take part (terraced heights would mislead it). The repair is certain when the course
@@ -75,6 +76,11 @@ PAIRING_FACTOR = 2.5
 #: (σ ≤ 0.07 mm in real exports) makes one of them look smoother by up to ≈ 0.1 mm; the
 #: mis-paired courses of ExampleAndreFlat lose 0.36–4.7 mm.
 PAIRING_MIN_EXCESS = 0.15e-3
+#: … or the re-paired course is smooth to within :data:`_ROUGH_FLOOR` (1 µm: exact, as no noise
+#: leaves it) while the course as given is rougher by at least this (m): a noise-free export
+#: whose re-pairing is exactly smooth (a straight −θ course stored with sorted columns, 0.08 mm
+#: residual as given) is mis-paired, however small its zig-zag.
+PAIRING_EXACT_EXCESS = 20e-6
 #: Consecutive waypoints closer than this are duplicates (m).
 DUPLICATE_TOL = 1e-6
 #: … closer than this near-duplicates (m).
@@ -263,7 +269,8 @@ def _pairing(course: Course, st: _State, out: list[Defect]) -> None:
     t0, t1 = total_turning(p), total_turning(q)
     f_rough = max(r0, _ROUGH_FLOOR) / max(r1, _ROUGH_FLOOR)
     f_turn = max(t0, _TURN_FLOOR) / max(t1, _TURN_FLOOR)
-    if not (f_rough >= PAIRING_FACTOR and f_turn >= PAIRING_FACTOR and r0 - r1 >= PAIRING_MIN_EXCESS):
+    exact = r1 <= _ROUGH_FLOOR and r0 >= PAIRING_EXACT_EXCESS
+    if not (f_rough >= PAIRING_FACTOR and f_turn >= PAIRING_FACTOR and (r0 - r1 >= PAIRING_MIN_EXCESS or exact)):
         return
     sorted_cols = bool(np.all(np.diff(p[:, 0]) >= 0) and np.all(np.diff(p[:, 1]) >= 0))
     kind = DefectKind.COLUMNS_SORTED if sorted_cols else DefectKind.REVERSED_PAIRING

@@ -315,3 +315,38 @@ def test_noise_is_not_taken_for_rows_out_of_order():
         c[[i, i + 1]] = c[[i + 1, i]]
         found += DefectKind.OUT_OF_ORDER in kinds(find_defects(synthetic.as_course(c)))
     assert found >= 95
+
+
+def test_exactly_smooth_repairing_is_found_however_small_the_zigzag():
+    """A straight −θ course of a noise-free export (grid crossings, six decimals) stored with its
+    columns sorted: its zig-zag is small (3-point residual below PAIRING_MIN_EXCESS, where noise
+    could explain it) but re-paired it is straight to the µm — mis-paired, and named so instead
+    of 'too jagged' with advice to loosen --max-deviation (which would lay it at +θ)."""
+    from layla_planner.defects import PAIRING_MIN_EXCESS
+
+    found = 0
+    for k, (th, off) in enumerate([(-45.0, 0.02), (-45.0, 0.0), (-30.0, 0.013), (-60.0, 0.007)]):
+        a = np.radians(th)
+        t = np.linspace(-0.125, 0.125, 2000)
+        c = np.array([0.3037, 0.2071]) + off * np.array([np.sin(-a), np.cos(a)])
+        dense = np.column_stack((c[0] + t * np.cos(a), c[1] + t * np.sin(a), np.zeros_like(t)))
+        p = synthetic.grid_crossings(dense)
+        p = p[np.concatenate(([True], np.linalg.norm(np.diff(p, axis=0), axis=1) > 1e-6))]
+        given = p.copy()
+        given[:, 0], given[:, 1] = np.sort(p[:, 0]), np.sort(p[:, 1])
+        ds = find_defects(synthetic.as_course(given, course=k + 1))
+        pairing = [d for d in ds if d.kind in PAIRING]
+        assert pairing and pairing[0].certain, (th, off, [d.message for d in ds])
+        assert abs(pairing[0].figures["angle_repaired_deg"] - th) < 1.0
+        found += pairing[0].figures["roughness_given"] < PAIRING_MIN_EXCESS
+    assert found >= 1  # at least one case the residual rule alone misses
+    # clean exact courses re-paired are not smooth: never flagged
+    for clean in (
+        synthetic.grid_crossings(synthetic.s_course_with_inflection()),
+        synthetic.grid_crossings(synthetic.curvature_jump()),
+        synthetic.circle_arc(),
+        synthetic.grid_crossings(
+            np.column_stack((np.linspace(0.1, 0.5, 900), np.linspace(0.31, 0.05, 900), np.zeros(900)))
+        ),
+    ):
+        assert not kinds(find_defects(synthetic.as_course(clean))) & PAIRING
