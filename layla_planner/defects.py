@@ -62,6 +62,7 @@ __all__ = [
     "repair_course",
     "screen_course",
     "course_length",
+    "waypoint_radius",
     "PAIRING_FACTOR",
     "DUPLICATE_TOL",
     "NEAR_DUPLICATE_TOL",
@@ -217,6 +218,31 @@ def course_length(points: np.ndarray) -> float:
     """Length of the waypoint polyline, m."""
     p = np.asarray(points, float)
     return float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum()) if len(p) > 1 else 0.0
+
+
+#: Chord between the waypoints :func:`waypoint_radius` takes (m): long enough that waypoint noise
+#: (σ ≤ 0.07 mm in real exports) cannot fake a turn tighter than ~0.5 m.
+RADIUS_CHORD = 15e-3
+
+
+def waypoint_radius(points: np.ndarray, chord: float = RADIUS_CHORD) -> tuple[float, int]:
+    """The tightest in-plane turning radius (m) of the waypoints themselves, and the index of the
+    waypoint where it is: circles through waypoints about ``chord`` apart (x, y of the laminate
+    frame). ``(inf, 0)`` when the course is straight or too short to tell."""
+    p = np.asarray(points, float)[:, :2]
+    keep = [0]
+    for i in range(1, len(p)):
+        if np.linalg.norm(p[i] - p[keep[-1]]) >= chord:
+            keep.append(i)
+    if len(keep) < 3:
+        return float("inf"), 0
+    k = np.asarray(keep)
+    a, b, c = p[k[:-2]], p[k[1:-1]], p[k[2:]]
+    ab, bc, ca = (np.linalg.norm(x, axis=1) for x in (b - a, c - b, a - c))
+    area2 = np.abs((b - a)[:, 0] * (c - a)[:, 1] - (b - a)[:, 1] * (c - a)[:, 0])
+    r = ab * bc * ca / np.maximum(2.0 * area2, 1e-300)
+    j = int(np.argmin(r))
+    return float(r[j]), int(k[j + 1])
 
 
 def _heading_deg(p: np.ndarray) -> float:

@@ -17,7 +17,7 @@ import numpy as np
 from . import timing
 from .cell import CellConfig
 from .collision import CollisionModel
-from .defects import screen_course
+from .defects import RADIUS_CHORD, screen_course, waypoint_radius
 from .fitting import CenterlineFitter, CourseFit
 from .geometry import ToolPath, build_tool_path, curvature, tcp_frames
 from .laminate import Course
@@ -378,6 +378,23 @@ def _check_fit(fit: CourseFit, course: Course, options: PlanOptions, proc, max_d
         worst = int(fit.kept[int(np.argmax(np.linalg.norm(fit.spline(fit.u) - fit.points, axis=1)))])
         if options.reverse:
             worst = len(course.points) - 1 - worst
+        # the waypoints themselves turn tighter than a tow can be steered (not noise, not a
+        # defect): circles through waypoints a chord apart that noise of 3 σ cannot bend below
+        # 0.8 × the steering radius (sagitta 3 σ)
+        chord = max(RADIUS_CHORD, float(np.sqrt(8.0 * 3.0 * fit.noise * 0.8 * proc.min_steering_radius)))
+        radius, i = waypoint_radius(course.points, chord)
+        if radius < 0.8 * proc.min_steering_radius:
+            raise PlanningError(
+                name,
+                "course turns too tightly",
+                detail=(
+                    f"the waypoints themselves turn at a radius of about {radius * 1e3:.0f} mm near waypoint {i} "
+                    f"(line {int(course.lines[i])} of {course.source}), below the "
+                    f"{proc.min_steering_radius * 1e3:.0f} mm a tow can be steered (process.min_steering_radius): "
+                    f"the smooth course that can be steered deviates {fit.max_dev * 1e3:.2f} mm from them"
+                ),
+                kind=Failure.SHAPE,
+            )
         raise PlanningError(
             name,
             "waypoints too jagged to follow",

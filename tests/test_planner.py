@@ -266,6 +266,25 @@ def test_clean_layers_of_the_flat_laminate_plan_completely():
     assert len(planned) == 60  # 32 of layer 1 and 28 of layer 3 have more than four waypoints
 
 
+def test_clean_course_turning_too_tightly_is_named_so_not_jagged():
+    """Clean waypoints of an S-course whose own radius (≈ 78 mm) is below the 200 mm a tow can be
+    steered: 'course turns too tightly', with the radius, the waypoint and its line — not 'too
+    jagged' with advice to check the export for defects it does not have."""
+    from layla_planner.defects import waypoint_radius
+
+    x = np.linspace(0.15, 0.45, 40)
+    pts = np.column_stack((x, 0.2 + 0.03 * np.sin(2 * np.pi * (x - 0.15) / 0.3), np.zeros_like(x)))
+    course = synthetic.as_course(pts, source="tight.txt")
+    with pytest.raises(PlanningError) as ei:
+        plan_course(course, CELL, ROBOT)
+    msg = str(ei.value)
+    assert ei.value.reason == "course turns too tightly" and ei.value.kind is Failure.SHAPE, msg
+    assert "radius of about 7" in msg and "line" in msg and "tight.txt" in msg and "layla check" not in msg
+    # the measure itself: a clean arc's radius, a straight course's none
+    assert waypoint_radius(synthetic.circle_arc(0.5, 0.6, 25))[0] == pytest.approx(0.5, rel=1e-6)
+    assert waypoint_radius(np.column_stack((x, 0.1 + 0 * x, 0 * x)))[0] > 1e6
+
+
 def test_jagged_course_is_rejected_with_the_waypoint_and_line():
     pts = synthetic.noisy(synthetic.uneven_sample(synthetic.s_course_with_inflection(), 60), 0.6e-3, seed=3)
     course = synthetic.as_course(pts, source="jagged.txt")
