@@ -132,23 +132,57 @@ def check_collision(
         raise TransferError(f"{what} collides: {rep.describe(np.arange(len(q)) * dt, s)}")
 
 
+#: A stop's sample has the roller on the mold (:func:`stop_contact`) where the TCP is within
+#: this (m) of the mold's surface (a flat mold: of its box's height range).
+STOP_CONTACT_TOL = 2e-3
+
+
+def stop_contact(cm: CollisionModel, cell: CellConfig, box, q: np.ndarray) -> np.ndarray:
+    """(K,) bool: the samples of a stop q (K, 6) where the roller is on the mold — as the course's
+    :func:`~layla_planner.collision.contact_mask` has them (the deposit and its tangential
+    extensions, where the head's pose is the surface's): the TCP within
+    :data:`STOP_CONTACT_TOL` of the mold's surface (a curved mold's surface body; else the mold
+    box's height range) and within the box's footprint grown by ``process.extension_length``.
+    A stop along the course lies on its path, so its samples there are the course's own. None
+    without a mold box: no contact."""
+    from layla_planner.kinematics import fk_tcp
+
+    q = np.atleast_2d(np.asarray(q, float))
+    if box is None:
+        return np.zeros(len(q), bool)
+    T = cell.laminate_matrix()
+    p = (fk_tcp(cm.robot, q, cell.tcp_matrix())[:, :3, 3] - T[:3, 3]) @ T[:3, :3]  # laminate frame
+    lo, hi = np.asarray(box.lo, float), np.asarray(box.hi, float)
+    ext = cell.process.extension_length + STOP_CONTACT_TOL
+    inside = np.all((p[:, :2] >= lo[:2] - ext) & (p[:, :2] <= hi[:2] + ext), axis=1)
+    if cm.surface is not None:
+        on = np.abs(p[:, 2] - cm.surface.height(p[:, :2])) <= STOP_CONTACT_TOL
+    else:
+        on = (p[:, 2] >= min(lo[2], float(box.table_z)) - STOP_CONTACT_TOL) & (p[:, 2] <= hi[2] + STOP_CONTACT_TOL)
+    return inside & on
+
+
 def stop_clearance(spec: RobotSpec, cell: CellConfig, box, q: np.ndarray, dt: float, mold: bytes | None = None) -> str:
-    """'' when an abort stop q (K, 6) keeps ``safety.min_clearance`` from every collision body;
-    else what it does (it is streamed already: said in the record, not refused)."""
+    """'' when an abort stop q (K, 6) keeps ``safety.min_clearance`` from every collision body
+    (the head not against the mold box and the table where the roller is on the mold,
+    :func:`stop_contact`, as for the course it stops on); else what it does (it is streamed
+    already: said in the record, not refused)."""
     cm = _collision(spec, cell, box, mold)
-    d, j, k = closest(cm, q, cutoff=cell.safety.min_clearance + REPORT_RANGE)
-    if d >= cell.safety.min_clearance:
+    mc = cell.safety.min_clearance
+    keep = max(mc, cm.margin)
+    d, j, k = closest(cm, q, stop_contact(cm, cell, box, q), cutoff=keep + REPORT_RANGE)
+    if d >= keep:
         return ""
     a, b = cm.pair_of(j)
+    at = f"{k * dt:.3f} s into the stop"
+    if d < 0.0:
+        return f"the abort stop collides: {a} penetrates {b} by {-d * 1e3:.1f} mm at {at} (the stop was streamed: stopping comes first)"
     if d < cm.margin:
         return (
-            f"the abort stop collides: {a} with {b} at {k * dt:.3f} s into the stop (penetration "
-            f"{-d * 1e3:.1f} mm; the stop was streamed: stopping comes first)"
+            f"the abort stop collides: {a} comes within {d * 1e3:.1f} mm of {b} at {at}, below the "
+            f"{cm.margin * 1e3:g} mm collision margin (the stop was streamed: stopping comes first)"
         )
-    return (
-        f"the abort stop comes within {d * 1e3:.1f} mm of a collision ({a} and {b}, {k * dt:.3f} s into it; "
-        f"safety.min_clearance {cell.safety.min_clearance * 1e3:.0f} mm)"
-    )
+    return f"the abort stop comes within {d * 1e3:.1f} mm of {b} ({a}, {at}), below the {mc * 1e3:g} mm clearance (safety.min_clearance)"
 
 
 def transfer(

@@ -210,6 +210,14 @@ class SurfaceBody:
     def __setstate__(self, state: dict) -> None:
         self.__dict__.update(state)
 
+    def height(self, xy: np.ndarray) -> np.ndarray:
+        """Heights (n,) of the surface at xy (n, 2) (laminate frame, m; clamped to the
+        footprint): the height field's own, or the grid's (bilinear) without it."""
+        c = np.clip(np.asarray(xy, float).reshape(-1, 2), self.lo, self.hi)
+        if self.surface is not None:
+            return np.asarray(self.surface.evaluate(c, 0)[0], float)
+        return self._interp(c)[0]
+
     def _interp(self, xy: np.ndarray) -> np.ndarray:
         """Bilinear interpolation (6, n) of the node table at xy (n, 2) in the footprint."""
         u = (xy - self.lo) / self.step
@@ -224,15 +232,23 @@ class SurfaceBody:
         return (n00 + (n01 - n00) * b) * (1 - a) + (n10 + (n11 - n10) * b) * a
 
     @cached_property
+    def edge_top(self) -> float:
+        """Highest point of the surface along the footprint's edge (m, laminate z; the grid's
+        edge nodes plus ``slack``): the top of the solid's walls."""
+        z = self.z
+        return float(max(z[0].max(), z[-1].max(), z[:, 0].max(), z[:, -1].max())) + self.slack
+
+    @cached_property
     def nodes_t(self) -> np.ndarray:
         """The node table as (6, nx·ny) rows (f, fx, fy, fxx, fxy, fyy), for gathering."""
         return np.ascontiguousarray(self.nodes.reshape(-1, 6).T)
 
-    def point_bounds(self, p_lam: np.ndarray, newton: int = 3, models: bool = False, grow: float = 0.0):
+    def point_bounds(self, p_lam: np.ndarray, newton: int = 3, exact_below=None):
         """Lower and upper bounds (n,), (n,) of the signed distance (m; −: below the surface,
-        inside the mold) of points p_lam (n, 3) (laminate frame); see the class docstring. With
-        ``models``, also the paraboloids (n, 8) the lower bounds come from (:meth:`model_bounds`),
-        their curvature taken over a radius ``grow`` (fraction, and × 5 cm) wider."""
+        inside the mold) of points p_lam (n, 3) (laminate frame); see the class docstring.
+        ``exact_below`` (m, scalar or (n,)): where the lower bound is below it and the bounds
+        still disagree by more than :data:`SURFACE_TOL` (the surface bends up more than
+        1/distance nearby), coal's distance to the grid mesh bounds them (:meth:`mesh_bounds`)."""
         p = np.asarray(p_lam, float).reshape(-1, 3)
         c = np.clip(p[:, :2], self.lo, self.hi)
         px, py, z = p[:, 0], p[:, 1], p[:, 2]
@@ -263,9 +279,8 @@ class SurfaceBody:
         # upper bound: the surface point at the node
         ub = np.sqrt((px - x0) ** 2 + (py - y0) ** 2 + (z - f0) ** 2)
         # every closer surface point is within ub of p in xy (and p_c's within less of c): within
-        # ub + |p − x₀| of the node; the map taken a little wider (``grow``: the same model then
-        # bounds the point a little displaced, :meth:`model_bounds`)
-        reach = (ub + np.hypot(px - x0, py - y0)) * (1.0 + grow) + grow * 0.05
+        # ub + |p − x₀| of the node
+        reach = ub + np.hypot(px - x0, py - y0)
         level = np.minimum(np.searchsorted(self.radii, reach), len(self.radii) - 1)
         lam = np.maximum(self.lam.reshape(len(self.radii), -1)[level, k], _LAMBDA_MIN)
         # Q = f0 + g·δ + ½λ|δ|² = z_v + ½λ|x − x_v|²: its vertex x_v, z_v
@@ -300,7 +315,46 @@ class SurfaceBody:
             )
             small = self.model_bounds(ms, p[use], c[use], out[use])
             lb[use] = np.maximum(lb[use], np.minimum(rad[use], small))
-        return (lb, ub, model) if models else (lb, ub)
+        if exact_below is not None:
+            weak = np.flatnonzero((lb < exact_below) & (ub - lb > SURFACE_TOL))
+            if len(weak):
+                ml, mu = self.mesh_bounds(p[weak])
+                lb[weak] = np.maximum(lb[weak], ml)
+                ub[weak] = np.minimum(ub[weak], mu)
+        return lb, ub
+
+    def mesh_bounds(self, p_lam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Lower and upper bounds (n,), (n,) of the signed distance (m) of points p_lam (n, 3)
+        (laminate frame) from coal's distance d to the grid mesh (:meth:`mesh`; a few µs a
+        point), whatever the surface's bending. The surface lies within ``slack`` of the mesh:
+        the top of the solid is between d − slack and d + slack from p. Its walls (over the
+        footprint's edge, up to the surface there) are at least o from a point outside the
+        footprint (o its xy distance from it), and none is closer than the surface's edge when
+        p is above the edge's highest point (:attr:`edge_top`); a point inside the footprint
+        above the surface is closer to the surface than to any wall. −inf, inf where p is in
+        the footprint and not clearly above the surface."""
+        import coal
+
+        p = np.asarray(p_lam, float).reshape(-1, 3)
+        c = np.clip(p[:, :2], self.lo, self.hi)
+        o = np.hypot(p[:, 0] - c[:, 0], p[:, 1] - c[:, 1])
+        lb, ub = np.full(len(p), -np.inf), np.full(len(p), np.inf)
+        use = np.flatnonzero((o > 0.0) | (p[:, 2] > self._interp(c)[0] + 2.0 * self.slack))
+        if not len(use):
+            return lb, ub
+        pts = p[use] @ self.T[:3, :3].T + self.T[:3, 3]
+        mesh, ball, at, eye = self.mesh(), coal.Sphere(_BALL), coal.Transform3s(), coal.Transform3s()
+        req, res = coal.DistanceRequest(), coal.DistanceResult()
+        d = np.empty(len(use))
+        for i, x in enumerate(pts):
+            at.setTranslation(x)
+            res.clear()
+            d[i] = coal.distance(ball, at, mesh, eye, req, res) + _BALL
+        ou, zu = o[use], p[use, 2]
+        wall = np.where((ou > 0.0) & (zu < self.edge_top), ou, np.inf)
+        lb[use] = np.minimum(d - self.slack, wall)
+        ub[use] = d + self.slack
+        return lb, ub
 
     def model_bounds(
         self, model: np.ndarray, p: np.ndarray, c: np.ndarray | None = None, out: np.ndarray | None = None
@@ -328,6 +382,10 @@ class SurfaceBody:
             )
             lb[o] = np.maximum(np.hypot(out[o], np.maximum(lb[o], 0.0)), own)
         return np.where(ok, lb, -np.inf)
+
+
+#: Radius (m) of the ball coal measures a point's distance to the grid mesh with.
+_BALL = 1e-9
 
 
 def _paraboloid_distance(rho: np.ndarray, h: np.ndarray, lam: np.ndarray) -> np.ndarray:
@@ -404,36 +462,52 @@ def surface_body(surface, T: np.ndarray, lo, hi, step: float = SURFACE_STEP) -> 
 
 
 def _surface_bounds(
-    cm: CollisionModel, P0: np.ndarray, P1: np.ndarray, cutoff: float = np.inf, tol: float = SURFACE_TOL
-) -> tuple[np.ndarray, np.ndarray]:
+    cm: CollisionModel,
+    P0: np.ndarray,
+    P1: np.ndarray,
+    cutoff: float = np.inf,
+    tol: float = SURFACE_TOL,
+    points: bool = False,
+):
     """Lower and upper bounds (K, S), (K, S) of the signed distances (m) of the capsules
-    ``cm.surf_caps`` at segments P0, P1 (K, C, 3) to the mold surface (:func:`_surface_capsule`)."""
+    ``cm.surf_caps`` at segments P0, P1 (K, C, 3) to the mold surface (:func:`_surface_capsule`);
+    with ``points`` also the lower bounds (K, S, len(_AXIS_POINTS)) of their axis points'."""
     K, S = len(P0), len(cm.surf_caps)
     lb, ub = np.full((K, S), np.inf), np.full((K, S), np.inf)
-    if cm.surface is not None:
-        for n, c in enumerate(cm.surf_caps):
-            lb[:, n], ub[:, n] = _surface_capsule(cm, n, P0[:, c], P1[:, c], cutoff, tol)
-    return lb, ub
+    pl = np.full((K, S, len(_AXIS_POINTS)), np.inf)
+    if cm.surface is not None and K and S:  # every capsule at every sample in one pass
+        c = cm.surf_caps
+        n = np.broadcast_to(np.arange(S), (K, S)).ravel()
+        out = _surface_capsule(cm, n, P0[:, c].reshape(-1, 3), P1[:, c].reshape(-1, 3), cutoff, tol, points=True)
+        lb, ub, pl = out[0].reshape(K, S), out[1].reshape(K, S), out[2].reshape(K, S, -1)
+    return (lb, ub, pl) if points else (lb, ub)
 
 
 def _surface_capsule(
-    cm: CollisionModel, n: int, P0: np.ndarray, P1: np.ndarray, cutoff: float = np.inf, tol: float = SURFACE_TOL
-) -> tuple[np.ndarray, np.ndarray]:
+    cm: CollisionModel,
+    n,
+    P0: np.ndarray,
+    P1: np.ndarray,
+    cutoff: float = np.inf,
+    tol: float = SURFACE_TOL,
+    points: bool = False,
+):
     """Lower and upper bounds (m,), (m,) of the signed distance (m) to the mold surface of the
-    capsule ``cm.surf_caps[n]`` with its axis at P0–P1 (m, 3) (base frame): within ``tol`` of
+    capsule ``cm.surf_caps[n]`` (n: one index, or one per row (m,)) with its axis at P0–P1
+    (m, 3) (base frame): within ``tol`` of
     each other where the lower one is below ``cutoff`` (the axis bounded at its ends, then at 4,
     16, … points where the spacing loses more than that; see SurfaceBody); the capsule's
     distance to the box the mold lies in (footprint, below the surface's top) where that is
-    ``cutoff`` or more (the upper bound inf)."""
+    ``cutoff`` or more (the upper bound inf). With ``points``, also lower bounds (m,
+    len(_AXIS_POINTS)) of the distances of the axis's points at :data:`_AXIS_POINTS` (not less
+    the radius)."""
     sb = cm.surface
-    cap = cm.capsules[int(cm.surf_caps[n])]
-    r = cap.radius
     R, t = sb.T[:3, :3], sb.T[:3, 3]
     A, B = (P0 - t) @ R, (P1 - t) @ R
     K = len(A)
+    r, L = (np.broadcast_to(x[np.asarray(n)], (K,)) for x in cm.surf_dims)  # radius, axis length per row
     # the mold lies in the box over the footprint up to the surface's top (its bottom far below):
     # the capsule's distance to that box bounds it (its midpoint's less half its length first)
-    L = float(np.linalg.norm(cap.p1 - cap.p0))
     ctr = np.array([*(0.5 * (sb.lo + sb.hi)), sb.top - 5.0])
     half = np.array([*(0.5 * (sb.hi - sb.lo)), 5.0])
     e = np.abs(0.5 * (A + B) - ctr) - half
@@ -449,23 +523,40 @@ def _surface_capsule(
                 np.broadcast_to(np.eye(3), (n_, 3, 3)),
                 np.broadcast_to(half, (n_, 3)),
             )
-            - r
+            - r[k]
         )
     lb, ub = low.copy(), np.full(K, np.inf)
+    pl = np.repeat((low + r)[:, None], len(_AXIS_POINTS), axis=1)
     near = np.flatnonzero(low < cutoff)
     if not len(near):
-        return lb, ub
+        return (lb, ub, pl) if points else (lb, ub)
     # points along the axis, closer near its ends (where the closest point usually is); then the
     # interval with the lowest tent is cut in 4, up to SURFACE_REFINE times, where the tent loses
     # more than ``tol`` below the points' bounds
     An, Bn = A[near], B[near]
+    rn, Ln = r[near], L[near]
     nn = len(near)
     uu = _AXIS_POINTS
-    lo0, up0 = sb.point_bounds((An[:, None, :] + uu[None, :, None] * (Bn - An)[:, None, :]).reshape(-1, 3))
+    pts = (An[:, None, :] + uu[None, :, None] * (Bn - An)[:, None, :]).reshape(-1, 3)
+    lo0, up0 = sb.point_bounds(pts)
+    # where the surface bends too much for its own bounds: the grid mesh's distance at the points
+    # that matter — the ends of intervals whose bound is below the cutoff and more than ``tol``
+    # below the closest point's upper bound
+    spacing = np.diff(uu)[None, :] * Ln[:, None]
+    short = _axis_bound(lo0.reshape(nn, -1)[:, :-1], lo0.reshape(nn, -1)[:, 1:], spacing)
+    short = short < np.minimum(cutoff + rn, up0.reshape(nn, -1).min(axis=1) - tol)[:, None]
+    ends = np.zeros((nn, len(uu)), bool)
+    ends[:, :-1] |= short
+    ends[:, 1:] |= short
+    weak = np.flatnonzero(ends.ravel() & (up0 - lo0 > tol))
+    if len(weak):
+        ml, mu = sb.mesh_bounds(pts[weak])
+        lo0[weak], up0[weak] = np.maximum(lo0[weak], ml), np.minimum(up0[weak], mu)
     lo0, up0 = lo0.reshape(nn, -1), up0.reshape(nn, -1)
+    pl[near] = np.maximum(pl[near], lo0)
     best_p = lo0.min(axis=1)  # smallest point bound so far
     up = up0.min(axis=1)
-    tents = _tent(lo0[:, :-1], lo0[:, 1:], np.diff(uu)[None, :] * L)
+    tents = _axis_bound(lo0[:, :-1], lo0[:, 1:], spacing)
     j0 = np.argmin(tents, axis=1)
     i0 = np.arange(nn)
     act = tents[i0, j0]
@@ -477,17 +568,18 @@ def _surface_capsule(
         now = np.minimum(act[rows], rest[rows])
         # refined where it matters (below the cutoff), is loose, and the spacing is what loses
         rows = rows[
-            (now - r < cutoff) & (up[rows] - now > tol) & (now < best_p[rows] - tol) & (act[rows] <= rest[rows])
+            (now - rn[rows] < cutoff) & (up[rows] - now > tol) & (now < best_p[rows] - tol) & (act[rows] <= rest[rows])
         ]
         if not len(rows):
             break
         w = ub_[rows] - ua[rows]
         f = ua[rows, None] + w[:, None] * np.array([0.25, 0.5, 0.75])[None, :]  # (n, 3)
         P_ = An[rows, None, :] + f[..., None] * (Bn[rows] - An[rows])[:, None, :]
-        lp, upp = sb.point_bounds(P_.reshape(-1, 3))
+        below = np.minimum(cutoff + rn[rows], up[rows] + 0.25 * w * Ln[rows])
+        lp, upp = sb.point_bounds(P_.reshape(-1, 3), exact_below=np.repeat(below, 3))
         lp, upp = lp.reshape(-1, 3), upp.reshape(-1, 3)
         ends = np.column_stack((ea[rows], lp, eb[rows]))
-        tents = _tent(ends[:, :-1], ends[:, 1:], (0.25 * w * L)[:, None])  # (n, 4)
+        tents = _axis_bound(ends[:, :-1], ends[:, 1:], (0.25 * w * Ln[rows])[:, None])  # (n, 4)
         j = np.argmin(tents, axis=1)
         i = np.arange(len(rows))
         others = np.where(np.arange(4)[None, :] == j[:, None], np.inf, tents).min(axis=1)
@@ -499,19 +591,23 @@ def _surface_capsule(
         new_a = ua[rows] + 0.25 * w * j
         ua[rows], ub_[rows] = new_a, new_a + 0.25 * w
         ea[rows], eb[rows] = ends[i, j], ends[i, j + 1]
-    lb[near] = np.maximum(low[near], np.minimum(act, rest) - r)
-    ub[near] = up - r
-    return lb, ub
+    lb[near] = np.maximum(low[near], np.minimum(act, rest) - rn)
+    ub[near] = up - rn
+    return (lb, ub, pl) if points else (lb, ub)
 
 
-def _surface_exact(cm: CollisionModel, n: int, P0: np.ndarray, P1: np.ndarray, req=None, res=None) -> float:
+def _surface_exact(
+    cm: CollisionModel, n: int, P0: np.ndarray, P1: np.ndarray, req=None, res=None, bounds=None
+) -> float:
     """The signed distance (m) of capsule ``cm.surf_caps[n]`` at segments P0, P1 (C, 3) to the
-    mold surface: its bounds (:func:`_surface_capsule`) where they agree to :data:`SURFACE_TOL`
-    or it is in the mold; else coal's distance to the surface's grid mesh, less its ``slack``
-    (never below the lower bound)."""
+    mold surface: its bounds (:func:`_surface_capsule`, or ``bounds`` (lower, upper) already
+    measured) where they agree to :data:`SURFACE_TOL` or it is in the mold; else coal's
+    distance to the surface's grid mesh, less its ``slack`` (never below the lower bound)."""
     c = int(cm.surf_caps[n])
-    lb, ub = _surface_capsule(cm, n, P0[c][None], P1[c][None])
-    lo, up = float(lb[0]), float(ub[0])
+    if bounds is None:
+        lb, ub = _surface_capsule(cm, n, P0[c][None], P1[c][None])
+        bounds = (float(lb[0]), float(ub[0]))
+    lo, up = float(bounds[0]), float(bounds[1])
     if up - lo <= SURFACE_TOL or up <= 0.0:
         return lo
     import coal
@@ -525,13 +621,28 @@ def _surface_exact(cm: CollisionModel, n: int, P0: np.ndarray, P1: np.ndarray, r
 
 
 #: Where along a capsule's axis (fraction) its distance to the surface is first bounded.
-_AXIS_POINTS = np.array([0.0, 1 / 32, 1 / 8, 1 / 4, 3 / 8, 1 / 2, 5 / 8, 3 / 4, 7 / 8, 31 / 32, 1.0])
+_AXIS_POINTS = np.array([0.0, 1 / 8, 1 / 4, 1 / 2, 3 / 4, 7 / 8, 1.0])
 
 
 def _tent(a, b, delta):
     """Lower bound of a 1-Lipschitz function between two points ``delta`` apart where it is at
     least a and b there."""
     return np.where(np.abs(a - b) <= delta, 0.5 * (a + b - delta), np.minimum(a, b))
+
+
+def _axis_bound(a, b, delta):
+    """Lower bound of the distance to a closed set along a segment ``delta`` long whose ends are
+    at least a and b from it: the tent (:func:`_tent`, the distance is 1-Lipschitz) and, where
+    that is some m > 0, the semiconcave bound — along a line the distance less t²δ²/(2m) is
+    concave (see :func:`_surface_between`), so it is at least (1 − t)a + tb − t(1 − t)δ²/(2m)
+    at the fraction t, whose smallest value over [0, 1] is taken (loses δ²/(8m) where a = b,
+    against the tent's δ/2)."""
+    tent = _tent(a, b, delta)
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        c = delta * delta / (2.0 * tent)
+        t = np.clip((c - (b - a)) / (2.0 * c), 0.0, 1.0)
+        g = a + t * (b - a - c) + c * t * t
+    return np.where((tent > 0.0) & np.isfinite(g), np.maximum(tent, g), tent)
 
 
 @dataclass(frozen=True)
@@ -602,6 +713,15 @@ class CollisionModel:
             j0 = self.capsules[lo_].joint
             out[n, j0:] = self.rho[hi_, j0:]
         return out
+
+    @cached_property
+    def surf_dims(self) -> tuple[np.ndarray, np.ndarray]:
+        """Radius and axis length (S,), (S,) of the capsules checked against the surface (m)."""
+        caps = [self.capsules[int(c)] for c in self.surf_caps]
+        return (
+            np.array([c.radius for c in caps], float),
+            np.array([float(np.linalg.norm(c.p1 - c.p0)) for c in caps], float),
+        )
 
     @property
     def fixed_caps(self) -> np.ndarray:
@@ -906,14 +1026,16 @@ def _candidates() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
 _S, _ACTIVE, _LU, _LV = _candidates()
 
 
-def _segments(cm: CollisionModel, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """World segment ends (K, C, 3) of every capsule at joint values q (K, 6)."""
+def _segments(cm: CollisionModel, q: np.ndarray, caps=None) -> tuple[np.ndarray, np.ndarray]:
+    """World segment ends (K, C, 3) of every capsule (of ``caps`` only, the others zero) at joint
+    values q (K, 6)."""
     F = joint_frames(cm.robot, q)  # (K, 6, 4, 4)
     K = len(q)
     C = len(cm.capsules)
-    P0 = np.empty((K, C, 3))
-    P1 = np.empty((K, C, 3))
-    for c, cap in enumerate(cm.capsules):
+    P0 = np.zeros((K, C, 3))
+    P1 = np.zeros((K, C, 3))
+    for c in range(C) if caps is None else caps:
+        cap = cm.capsules[c]
         if cap.joint == 0:
             P0[:, c], P1[:, c] = cap.p0, cap.p1
         else:
@@ -981,30 +1103,25 @@ def _lower_bounds(
     P1: np.ndarray,
     cutoff: float = np.inf,
     skip: np.ndarray | None = None,
-    surf_floor: np.ndarray | None = None,
-) -> tuple[np.ndarray, np.ndarray]:
+    upper: bool = False,
+):
     """Distances (K, P) of the self pairs and lower bounds (K, Q + S) of the capsule–box and
     capsule–surface signed distances (−: penetration) at the samples of P0, P1 (K, C, 3): exact
     (the surface's to :data:`SURFACE_TOL`) where a bound (for a box the segment midpoint's signed
     distance less half the segment and the radius) is below ``cutoff`` (m), that bound
     elsewhere; ``inf`` where ``skip`` (K, Q + S) is set (pairs the caller does not check at that
-    sample: not measured at all). ``surf_floor`` (K, S): known lower bounds of the surface pairs
-    (conservative advancement from a measured sample); measured only where below ``cutoff``."""
+    sample: not measured at all). With ``upper``, also the surface pairs' upper bounds (K, S)
+    (``inf`` where not measured) and their axis points' lower bounds (K, S, len(_AXIS_POINTS))."""
     r = np.array([c.radius for c in cm.capsules])
     sp = cm.self_pairs
     d_self = _seg_seg(P0[:, sp[:, 0]], P1[:, sp[:, 0]], P0[:, sp[:, 1]], P1[:, sp[:, 1]]) - (r[sp[:, 0]] + r[sp[:, 1]])
     d_box = _box_bounds(cm, P0, P1, cutoff, None if skip is None else np.asarray(skip)[..., : len(cm.box_pairs)])
+    u_surf = np.full((len(P0), len(cm.surf_caps)), np.inf)
+    p_surf = np.full((len(P0), len(cm.surf_caps), len(_AXIS_POINTS)), np.inf)
     if cm.surface is not None:
-        if surf_floor is None:
-            d_surf = _surface_bounds(cm, P0, P1, cutoff)[0]
-        else:
-            d_surf = np.array(surf_floor, float)
-            for n, c in enumerate(cm.surf_caps):
-                k = np.flatnonzero(d_surf[:, n] < cutoff)
-                if len(k):
-                    d_surf[k, n] = np.maximum(d_surf[k, n], _surface_capsule(cm, n, P0[k, c], P1[k, c], cutoff)[0])
+        d_surf, u_surf, p_surf = _surface_bounds(cm, P0, P1, cutoff, points=True)
         d_box = np.concatenate((d_box, d_surf), axis=1)
-    return d_self, d_box
+    return (d_self, d_box, u_surf, p_surf) if upper else (d_self, d_box)
 
 
 def _box_bounds(cm: CollisionModel, P0, P1, cutoff: float, skip: np.ndarray | None) -> np.ndarray:
@@ -1031,40 +1148,81 @@ def _box_bounds(cm: CollisionModel, P0, P1, cutoff: float, skip: np.ndarray | No
     return d_box
 
 
-def _displacement(F0: np.ndarray, F1: np.ndarray, a: np.ndarray) -> np.ndarray:
-    """(n, C) how far any axis point of each capsule is from where it is at sample ``a`` (n,)
-    (rows of F0, F1 (n, C, 3)): the larger of its ends' displacements (a rigid motion moves the
+def _moved(Fa: np.ndarray, Fb: np.ndarray, Ga: np.ndarray, Gb: np.ndarray) -> np.ndarray:
+    """(n, C) how far any axis point of each capsule is between two poses (segment ends Fa, Fb
+    and Ga, Gb, (n, C, 3)): the larger of its ends' displacements (a rigid motion moves the
     points of a segment by convex combinations of its ends')."""
-    d0, d1 = F0 - F0[a], F1 - F1[a]
+    d0, d1 = Fa - Ga, Fb - Gb
     return np.sqrt(np.maximum(_dot3(d0, d0), _dot3(d1, d1)))
+
+
+def _surface_between(
+    cm: CollisionModel, ns, F0, F1, G0, G1, H0, H1, s: np.ndarray, l0: np.ndarray, l1: np.ndarray
+) -> np.ndarray:
+    """Lower bounds (n, len(ns)) of the surface capsules ``cm.surf_caps[ns]``'s distances at
+    poses F0, F1 (n, C, 3) between two measured poses G (s = 0) and H (s = 1) of the same rows,
+    from those poses' lower bounds l0, l1 (n, len(ns)) — no surface query.
+
+    The distance d to a closed set is semiconcave where it is at least δ: along a straight line
+    x(s) = x₀ + sΔ, d(x(s)) − s²|Δ|²/(2δ) is concave (an infimum of |x − y| whose second
+    derivatives are at most |Δ|²/δ). Each axis point of the capsule interpolated linearly
+    between G and H (its chord) thus stays at least (1 − s)·l0 + s·l1 − s(1 − s)·M²/(2δ) from
+    the surface (radius added back; M the larger end displacement G → H, δ the tent of l0, l1
+    over M, which bounds d along every chord), and the capsule at F, whose axis points are
+    within e (its ends' distances from the chord's) of the chord capsule's, at least that less
+    e. −inf where δ ≤ 0 (the chord may touch the surface)."""
+    c = cm.surf_caps[ns]
+    r = np.array([cm.capsules[i].radius for i in c])
+    g0, g1, h0, h1 = G0[:, c], G1[:, c], H0[:, c], H1[:, c]
+    sv = s[:, None, None]
+    e0 = F0[:, c] - (g0 + sv * (h0 - g0))
+    e1 = F1[:, c] - (g1 + sv * (h1 - g1))
+    e = np.sqrt(np.maximum(_dot3(e0, e0), _dot3(e1, e1)))
+    m0, m1 = h0 - g0, h1 - g1
+    M2 = np.maximum(_dot3(m0, m0), _dot3(m1, m1))
+    L0, L1 = l0 + r, l1 + r
+    with np.errstate(invalid="ignore", divide="ignore"):
+        delta = _tent(L0, L1, np.sqrt(M2))
+        sc = s[:, None]
+        out = (1.0 - sc) * L0 + sc * L1 - sc * (1.0 - sc) * M2 / (2.0 * delta) - e - r
+    return np.where(delta > 0.0, np.nan_to_num(out, nan=-np.inf), -np.inf)
+
+
+def _axis_between(cm: CollisionModel, n, F0, F1, G0, G1, H0, H1, s, l0, l1) -> np.ndarray:
+    """Lower bounds (m,) of surface capsules ``cm.surf_caps[n]`` (n (m,)) at poses F (m, C, 3)
+    between two measured poses G (s = 0) and H (s = 1), from the lower bounds l0, l1 (m, A) of
+    the distances of their axis points at :data:`_AXIS_POINTS`: the chord bound of
+    :func:`_surface_between` for each point on its own (its own displacement and distance: a
+    far end that moves much is far), or its distance at G or H less how far it moved, the
+    largest; then :func:`_axis_bound` between neighbouring points, the smallest less the
+    radius."""
+    c = cm.surf_caps[n]
+    rows = np.arange(len(c))
+    u = _AXIS_POINTS[None, :, None]
+
+    def pts(X0, X1):
+        a, b = X0[rows, c], X1[rows, c]
+        return a[:, None, :] + u * (b - a)[:, None, :]  # (m, A, 3)
+
+    x, g, h = pts(F0, F1), pts(G0, G1), pts(H0, H1)
+    sv = s[:, None]
+    e = x - (g + sv[..., None] * (h - g))
+    e = np.sqrt(_dot3(e, e))
+    d0, d1, dm = x - g, x - h, h - g
+    M2 = _dot3(dm, dm)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        delta = _tent(l0, l1, np.sqrt(M2))
+        chord = (1.0 - sv) * l0 + sv * l1 - sv * (1.0 - sv) * M2 / (2.0 * delta) - e
+    chord = np.where(delta > 0.0, np.nan_to_num(chord, nan=-np.inf), -np.inf)
+    b = np.maximum(chord, np.maximum(l0 - np.sqrt(_dot3(d0, d0)), l1 - np.sqrt(_dot3(d1, d1))))
+    L = np.array([float(np.linalg.norm(cm.capsules[i].p1 - cm.capsules[i].p0)) for i in c]).reshape(-1, 1)
+    r = np.array([cm.capsules[i].radius for i in c])
+    return _axis_bound(b[:, :-1], b[:, 1:], np.diff(_AXIS_POINTS)[None, :] * L).min(axis=1) - r
 
 
 # --------------------------------------------------------------------------------------------
 # the check
 # --------------------------------------------------------------------------------------------
-def _coarse(cm: CollisionModel, q, contact, stride: int, cutoff: float):
-    """The coarse pass over windows of ``stride`` samples: (q (K, 6), contact (K,), K, stride m,
-    windows W, first samples k0 (W,), (move (W, C) bound of any body point's displacement within
-    each window, move_self (W, P) of each self pair's relative one: :attr:`CollisionModel.rho_pairs`),
-    and the pair distances ds, db at k0 as :func:`_lower_bounds`, exact up to
-    ``cutoff`` plus the largest move; ``inf`` for a head–mold pair in a window with every sample
-    on the mold, where it is not checked)."""
-    q = np.atleast_2d(np.asarray(q, float))
-    K = len(q)
-    contact = np.zeros(K, bool) if contact is None else np.asarray(contact, bool)
-    m = max(int(stride), 1)
-    W = -(-K // m)
-    k0 = np.arange(W) * m
-    pad = np.concatenate((q, np.repeat(q[-1:], W * m - K, axis=0)))
-    dq = np.abs(pad.reshape(W, m, 6) - q[k0][:, None, :]).max(axis=1)  # (W, 6)
-    move = dq @ cm.rho.T  # (W, C)
-    on_mold = (
-        cm.contact_pairs[None, :] & contact[np.minimum(np.arange(W * m), K - 1)].reshape(W, m).all(axis=1)[:, None]
-    )
-    ds, db = _lower_bounds(cm, *_segments(cm, q[k0]), cutoff + float(move.max(initial=0.0)), on_mold)
-    return q, contact, K, m, W, k0, (move, dq @ cm.rho_pairs.T), ds, db
-
-
 def check_samples(
     cm: CollisionModel, q: np.ndarray, contact: np.ndarray | None = None, stride: int = 16, closest: bool = True
 ) -> CollisionReport:
@@ -1075,7 +1233,7 @@ def check_samples(
         q: joint values, one row per 4 ms sample.
         contact: (K,) bool, samples where the roller is on the mold (:func:`contact_mask`): the
             head–mold pair is not checked there. None: no contact (a transfer, a stop).
-        stride: samples per window of the coarse pass.
+        stride: samples per window of the check (:func:`_distances`).
         closest: when ok, report the closest pair over every sample (:func:`closest`: within
             :data:`CLOSEST_TOL`, exact up to :data:`REPORT_RANGE`); False: the check alone (the
             report's distance is then only the smallest bound the check met).
@@ -1087,163 +1245,184 @@ def check_samples(
     import coal
 
     thr = cm.margin
+    q = np.atleast_2d(np.asarray(q, float))
     if closest:  # the closest pair's bounds first: when every one is clear, that is the check too
-        q = np.atleast_2d(np.asarray(q, float))
-        V, measured = _distances(cm, q, contact, REPORT_RANGE, 8, CLOSEST_TOL)
+        V, measured, U = _distances(cm, q, contact, REPORT_RANGE, CLOSEST_STRIDE, CLOSEST_TOL)
         if float(V.min(initial=np.inf)) >= thr:  # lower bounds of every checked pair at every sample
-            d, j, k = _closest_of(cm, q, V, measured, REPORT_RANGE)
+            d, j, k = _closest_of(cm, q, V, measured, U, REPORT_RANGE, CLOSEST_TOL)
             return CollisionReport(True, None, cm.pair_of(j), d, k, 0)
-    q, contact, K, m, W, k0, (move, move_self), ds, db = _coarse(cm, q, contact, stride, thr)
-    bc = cm.fixed_caps
-    near_self = ds - move_self < thr
-    near_box = np.asarray(db - move[:, bc] < thr)
-    windows = np.flatnonzero(near_self.any(axis=1) | near_box.any(axis=1))
-    # closest pair of the coarse pass (for the report when nothing is near)
-    db_off = np.where(cm.contact_pairs[None, :] & contact[k0][:, None], np.inf, db)
-    best = _closest(ds, db_off, k0)
+    V, measured, U = _distances(cm, q, contact, thr, stride, None)
+    S0 = len(cm.self_pairs) + len(cm.box_pairs)
+    cand = np.argwhere(V < thr)  # measured (exact; the surface's bounds) wherever below the margin
     exact_n = 0
-    if len(windows):
-        idx = (windows[:, None] * m + np.arange(m)[None, :]).ravel()
-        idx = idx[idx < K]
-        F0, F1 = _segments(cm, q[idx])
-        # the surface pairs at the window's first sample (measured in the coarse pass) less how
-        # far each capsule has moved since: measured only where that could come under the margin
-        first = np.searchsorted(idx, (idx // m) * m)
-        floor = db[idx // m, len(cm.box_pairs) :] - _displacement(F0, F1, first)[:, cm.surf_caps]
-        fs, fb = _lower_bounds(cm, F0, F1, thr, cm.contact_pairs[None, :] & contact[idx][:, None], floor)
-        best = min(best, _closest(fs, fb, idx))
-        cand_s = np.argwhere(fs < thr)
-        cand_b = np.argwhere(fb < thr)
-        if len(cand_s) or len(cand_b):
-            req, res = coal.DistanceRequest(), coal.DistanceResult()
-            shapes = [cm.geometry.geometryObjects[i].geometry for i in range(cm.geometry.ngeoms)]
-            cand = sorted(
-                [(int(idx[i]), "self", int(p)) for i, p in cand_s] + [(int(idx[i]), "box", int(p)) for i, p in cand_b]
-            )
-            hit: tuple[float, str, int] | None = None
-            for n, (i, kind, p) in enumerate(cand):  # in time order: the first colliding sample ends it
-                if hit is not None and i != cand[n - 1][0]:
-                    break
-                d = _exact(cm, shapes, F0[np.searchsorted(idx, i)], F1[np.searchsorted(idx, i)], kind, p, req, res)
-                exact_n += 1
-                if d < thr and (hit is None or d < hit[0]):  # the deepest pair of that sample
-                    hit, at = (d, kind, p), i
-            if hit is not None:
-                return CollisionReport(False, at, cm.pair_names(hit[1], hit[2]), hit[0], at, exact_n)
+    if len(cand):
+        req, res = coal.DistanceRequest(), coal.DistanceResult()
+        shapes = [cm.geometry.geometryObjects[i].geometry for i in range(cm.geometry.ngeoms)]
+        P = len(cm.self_pairs)
+        hit: tuple[float, int] | None = None
+        at = -1
+        rows = np.unique(cand[:, 0])
+        F0, F1 = _segments(cm, q[rows])
+        for i, p in cand:  # in time order: the first colliding sample ends it
+            i, p = int(i), int(p)
+            if hit is not None and i != at:
+                break
+            n = int(np.searchsorted(rows, i))
+            if p >= S0:
+                bounds = (float(V[i, p]), float(U[i, p - S0]))
+                d = _surface_exact(cm, p - S0, F0[n], F1[n], req, res, bounds)
+            else:
+                d = _exact(cm, shapes, F0[n], F1[n], "self" if p < P else "box", p if p < P else p - P, req, res)
+            exact_n += 1
+            if d < thr and (hit is None or d < hit[0]):  # the deepest pair of that sample
+                hit, at = (d, p), i
+        if hit is not None:
+            return CollisionReport(False, at, cm.pair_of(hit[1]), hit[0], at, exact_n)
     if closest:
-        d, j, k = globals()["closest"](cm, q, contact, stride=8)
+        d, j, k = globals()["closest"](cm, q, contact)
         return CollisionReport(True, None, cm.pair_of(j), d, k, exact_n)
-    return CollisionReport(True, None, cm.pair_names(best[2], best[3]), best[0], best[1], exact_n)
+    k, j = (int(x) for x in np.unravel_index(int(np.argmin(V)), V.shape)) if V.size else (0, 0)
+    return CollisionReport(True, None, cm.pair_of(j), float(V[k, j]) if V.size else np.inf, k, exact_n)
 
 
 #: No sample is closer than :func:`closest`'s distance less this (m).
 CLOSEST_TOL = 5e-4
+#: Samples per window of :func:`closest` (its anchors: every so many samples, measured).
+CLOSEST_STRIDE = 16
 
 
 def _distances(
     cm: CollisionModel, q, contact, cutoff: float, stride: int, tol: float | None
-) -> tuple[np.ndarray, np.ndarray]:
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Lower bounds V (K, P + Q + S) of every pair's signed distance at every sample of q (K, 6)
     (self pairs, then body–box, then body–surface; ``inf`` where a pair is not checked: the
-    head–mold pairs on ``contact`` samples) and which of them are measured (K, P + Q + S) bool.
+    head–mold pairs on ``contact`` samples), which of them are measured (K, P + Q + S) bool, and
+    the surface pairs' upper bounds U (K, S) where measured (``inf`` elsewhere).
 
-    Windows of ``stride`` samples: their first sample is measured (:func:`_coarse`) and bounds
-    the window by how far its bodies can move within it (joint steps); a window is looked at
-    sample by sample where that bound is below ``cutoff`` and — with ``tol`` — below the
-    smallest measured distance less ``tol`` (only the smallest distance is wanted:
-    :func:`closest`); None: below ``cutoff`` (every sample's, :func:`sample_distances`). There,
-    the self pairs are measured at every sample (exact segment distances), the body–box and
-    body–surface pairs bounded from the window's first sample by how far each capsule moved
-    since (forward kinematics of every sample; for the surface also that sample's paraboloids,
-    :func:`_surface_advance`), and measured where that bound is still below the limit.
-    Measured: exact up to ``cutoff`` (the surface's to :data:`SURFACE_TOL`)."""
-    q, contact, K, m, W, k0, (move, move_self), ds, db = _coarse(cm, q, contact, stride, cutoff)
+    Anchors — every ``stride``-th sample and the last — are measured (exact up to ``cutoff``
+    plus the largest move; the surface's to :data:`SURFACE_TOL`, or to the grid mesh's where
+    it bends too much for its own bounds). Each window between two anchors is bounded per pair
+    by both: the distance changes by at most how far the bodies move (conservative
+    advancement: Σ_j ρ_j |Δq_j| summed over the window's steps, so moving from either anchor
+    counts), the lowest point of that tent. Where it is below the limit — ``cutoff``, and with
+    ``tol`` the smallest distance measured at an anchor less ``tol`` (only the smallest
+    distance is wanted: :func:`closest`, whose branch and bound measures what this leaves
+    closer than its result less ``tol``); None: below ``cutoff`` (:func:`sample_distances`, the
+    check) — the pair is bounded sample by sample (forward kinematics of those samples): a self
+    pair measured (exact segment distances), a body–box or body–surface pair by either anchor
+    less how far its capsule really moved from or to it and, for the surface, the semiconcave
+    chord bound between the anchors (:func:`_surface_between`), measured only where that is
+    still below the limit."""
+    q = np.atleast_2d(np.asarray(q, float))
+    K = len(q)
+    contact = np.zeros(K, bool) if contact is None else np.asarray(contact, bool)
     sp, fc = cm.self_pairs, cm.fixed_caps
-    P, QS = len(sp), len(fc)
-    S0 = P + len(cm.box_pairs)
-    r = np.array([c.radius for c in cm.capsules])
-    off = np.zeros((K, P + QS), bool)
+    P, NF, Q = len(sp), len(fc), len(cm.box_pairs)
+    S0 = P + Q
+    m = max(int(stride), 1)
+    ka = np.arange(0, K, m)
+    if ka[-1] != K - 1:
+        ka = np.append(ka, K - 1)
+    W = len(ka) - 1
+    off = np.zeros((K, P + NF), bool)
     off[:, P:] = cm.contact_pairs[None, :] & contact[:, None]
-    Va = np.concatenate((ds, db), axis=1)  # (W, ·) at the windows' first samples
-    lbw = np.concatenate((ds - move_self, db - move[:, fc]), axis=1)
-    win_off = np.concatenate(  # a pair off at every sample of its window is not bounded there
-        (np.zeros((W, P), bool), np.isinf(db) & cm.contact_pairs[None, :]), axis=1
+    # the joints' path between neighbouring anchors (total variation) and how far it moves each pair
+    step = np.concatenate((np.zeros((1, 6)), np.cumsum(np.abs(np.diff(q, axis=0)), axis=0)))
+    dtv = step[ka[1:]] - step[ka[:-1]]  # (W, 6)
+    move = np.concatenate((dtv @ cm.rho_pairs.T, (dtv @ cm.rho.T)[:, fc]), axis=1)  # (W, P + NF)
+    # a head–mold pair off at every sample of a window is not bounded there, nor measured at an
+    # anchor whose windows are both so
+    free = np.concatenate(([0], np.cumsum(~contact)))
+    all_on = free[ka[1:] + 1] - free[ka[:-1]] == 0  # (W,)
+    both = np.concatenate(([True], all_on)) & np.concatenate((all_on, [True])) & contact[ka]
+    Pa0, Pa1 = _segments(cm, q[ka])
+    ds, db, ua, pa = _lower_bounds(
+        cm, Pa0, Pa1, cutoff + float(move.max(initial=0.0)), cm.contact_pairs[None, :] & both[:, None], upper=True
     )
-    lbw[win_off] = np.inf
+    Va = np.concatenate((ds, db), axis=1)  # (A, P + NF)
+    with np.errstate(invalid="ignore"):
+        lbw = _tent(Va[:-1], Va[1:], move)
+    lbw[:, P:][cm.contact_pairs[None, :] & all_on[:, None]] = np.inf
     limit = cutoff
     if tol is not None:
-        at = np.where(off[k0], np.inf, Va)
-        at[:, S0:] += SURFACE_TOL  # a surface pair's upper bound is within that of its lower
-        limit = min(cutoff, float(at.min(initial=np.inf))) - tol
-    V = np.repeat(lbw, m, axis=0)[:K]
-    measured = np.zeros((K, P + QS), bool)
-    V[k0], measured[k0] = Va, True
-    windows = np.flatnonzero((lbw < limit).any(axis=1))
-    if len(windows):
-        idx = (windows[:, None] * m + np.arange(m)[None, :]).ravel()
-        idx = idx[idx < K]
-        F0, F1 = _segments(cm, q[idx])
-        first = np.searchsorted(idx, (idx // m) * m)  # each sample's window start, in idx
-        # the self pairs at every sample: exact, cheaper than bounding them
-        V[idx, :P] = _seg_seg(F0[:, sp[:, 0]], F1[:, sp[:, 0]], F0[:, sp[:, 1]], F1[:, sp[:, 1]]) - (
-            r[sp[:, 0]] + r[sp[:, 1]]
+        limit = min(cutoff, float(np.where(off[ka], np.inf, Va).min(initial=np.inf))) - tol
+    wk = np.minimum(np.arange(K) // m, max(W - 1, 0))  # each sample's window
+    V = lbw[wk] if W else np.array(Va)
+    V[ka], measured = Va, np.zeros((K, P + NF), bool)
+    measured[ka] = True
+    U = np.full((K, len(cm.surf_caps)), np.inf)
+    U[ka] = ua
+    near = lbw < limit  # (W, P + NF)
+    rw = np.flatnonzero(near.any(axis=1))
+    if len(rw):
+        # the windows' inner samples
+        n_in = ka[rw + 1] - ka[rw] - 1
+        start = np.repeat(ka[rw] + 1, n_in)
+        idx = start + np.arange(int(n_in.sum())) - np.repeat(np.cumsum(n_in) - n_in, n_in)
+        w = wk[idx]
+        ent = near[w] & ~off[idx]  # (n, P + NF) the pairs bounded at each
+        cols = ent.any(axis=0)
+        fu = np.flatnonzero(cols[P:])  # the fixed pairs bounded somewhere, and their capsules
+        F0, F1 = _segments(cm, q[idx], np.unique(np.concatenate((sp[cols[:P]].ravel(), fc[fu]))))
+        # the fixed bodies: either anchor's distance less how far the capsule moved from / to it
+        G0, G1, H0, H1 = Pa0[w], Pa1[w], Pa0[w + 1], Pa1[w + 1]
+        cu = fc[fu]
+        Vf = np.maximum(
+            Va[w][:, P + fu] - _moved(F0[:, cu], F1[:, cu], G0[:, cu], G1[:, cu]),
+            Va[w + 1][:, P + fu] - _moved(F0[:, cu], F1[:, cu], H0[:, cu], H1[:, cu]),
         )
-        measured[idx, :P] = True
-        d = _displacement(F0, F1, first)  # (n, C)
-        Vi = np.maximum(V[idx, P:], Va[idx // m, P:] - d[:, fc])
-        Vi[first == np.arange(len(idx))] = Va[idx[first == np.arange(len(idx))] // m, P:]
-        mi = measured[idx, P:]
-        oi = off[idx, P:]
-        if cm.surface is not None:  # the surface pairs: the first sample's paraboloids, moved along
-            anchors = np.unique(first)
-            nearest = np.searchsorted(anchors, first)
-            for n in range(len(cm.surf_caps)):
-                col = S0 - P + n
-                rows = np.flatnonzero((Vi[:, col] < limit) & ~mi[:, col] & ~oi[:, col])
-                if len(rows):
-                    Vi[rows, col] = np.maximum(
-                        Vi[rows, col], _surface_advance(cm, n, F0, F1, anchors, nearest[rows], rows)
-                    )
-        ks, js = np.nonzero((Vi < limit) & ~mi & ~oi)
-        if len(ks):
-            vals = np.empty(len(ks))
-            bx = js < len(cm.box_pairs)
-            if bx.any():
-                c, bi = cm.box_pairs[js[bx], 0], cm.box_pairs[js[bx], 1]
-                vals[bx] = _seg_box(F0[ks[bx], c], F1[ks[bx], c], cm.box_c[bi], cm.box_R[bi], cm.box_h[bi]) - r[c]
-            for n, cap in enumerate(cm.surf_caps):
-                w = js == S0 - P + n
-                if w.any():
-                    vals[w] = _surface_capsule(cm, n, F0[ks[w], cap], F1[ks[w], cap], cutoff)[0]
-            Vi[ks, js] = np.maximum(Vi[ks, js], vals)
-            mi[ks, js] = True
-        V[idx, P:], measured[idx, P:] = Vi, mi
+        su = np.flatnonzero(fu >= Q)  # the surface pairs among them
+        s = (idx - ka[w]) / (ka[w + 1] - ka[w])  # where between its anchors
+        if len(su):
+            ns = fu[su] - Q
+            Vf[:, su] = np.maximum(
+                Vf[:, su], _surface_between(cm, ns, F0, F1, G0, G1, H0, H1, s, Va[w][:, S0 + ns], Va[w + 1][:, S0 + ns])
+            )
+        cur = V[idx][:, P + fu]
+        V[idx[:, None], P + fu[None, :]] = np.where(ent[:, P + fu], np.maximum(cur, Vf), cur)
+        if cm.surface is not None:  # still below: the chord bound of each axis point on its own
+            ks, js = np.nonzero(ent[:, S0:] & (V[idx, S0:] < limit))
+            if len(ks):
+                wk_ = w[ks]
+                V[idx[ks], S0 + js] = np.maximum(
+                    V[idx[ks], S0 + js],
+                    _axis_between(cm, js, F0[ks], F1[ks], Pa0[wk_], Pa1[wk_], Pa0[wk_ + 1], Pa1[wk_ + 1],
+                                  s[ks], pa[wk_, js], pa[wk_ + 1, js]),
+                )  # fmt: skip
+        # the self pairs (exact, cheaper than bounding them), and the rest still below the limit
+        todo = ent & np.concatenate((np.ones((len(idx), P), bool), V[idx, P:] < limit), axis=1)
+        ks, js = np.nonzero(todo)
+        _measure(cm, F0, F1, ks, idx[ks], js, V, U, measured, cutoff)
     V[off] = np.inf
-    return V, measured
+    return V, measured, U
 
 
-def _surface_advance(cm: CollisionModel, n: int, F0, F1, anchors, nearest, rows) -> np.ndarray:
-    """Lower bounds (len(rows),) of capsule ``cm.surf_caps[n]``'s distance to the surface at the
-    samples ``rows`` (segments F0, F1 (K, C, 3)) from the paraboloids that bound the surface near
-    its axis ends at the measured samples ``anchors`` (each row's neighbours ``before``,
-    ``after``, indices into anchors): the surface lies below them wherever the ends stay within
-    their radii, so each end's distance to them bounds its own
-    (:meth:`SurfaceBody.model_bounds`), and the tent between the ends the axis's; −inf where an
-    end moved out of its paraboloid's radius."""
-    sb = cm.surface
-    R, t = sb.T[:3, :3], sb.T[:3, 3]
-    c = int(cm.surf_caps[n])
-    cap = cm.capsules[c]
-    used = np.unique(nearest)
-    A, B = (F0[:, c] - t) @ R, (F1[:, c] - t) @ R
-    _, _, MA = sb.point_bounds(A[anchors[used]], models=True, grow=0.2)
-    _, _, MB = sb.point_bounds(B[anchors[used]], models=True, grow=0.2)
-    L = float(np.linalg.norm(cap.p1 - cap.p0))
-    i = np.searchsorted(used, nearest)
-    la, lb_ = sb.model_bounds(MA[i], A[rows]), sb.model_bounds(MB[i], B[rows])
-    with np.errstate(invalid="ignore"):
-        tent = np.where(np.abs(la - lb_) <= L, 0.5 * (la + lb_ - L), np.minimum(la, lb_))
-    return np.nan_to_num(tent, nan=-np.inf) - cap.radius
+def _measure(cm: CollisionModel, F0, F1, rows, ks, js, V, U, measured, cutoff: float) -> None:
+    """Measure pairs ``js`` at samples ``ks`` (their segments rows ``rows`` of F0, F1 (n, C, 3))
+    into V, U and ``measured`` of :func:`_distances`: self pairs and boxes exact, the surface
+    as :func:`_surface_capsule` (to ``cutoff``)."""
+    if not len(ks):
+        return
+    P, Q = len(cm.self_pairs), len(cm.box_pairs)
+    r = np.array([c.radius for c in cm.capsules])
+    vals = np.empty(len(ks))
+    sf = js < P
+    if sf.any():
+        a, b = cm.self_pairs[js[sf], 0], cm.self_pairs[js[sf], 1]
+        ro = rows[sf]
+        vals[sf] = _seg_seg(F0[ro, a], F1[ro, a], F0[ro, b], F1[ro, b]) - (r[a] + r[b])
+    bx = (js >= P) & (js < P + Q)
+    if bx.any():
+        c, bi = cm.box_pairs[js[bx] - P, 0], cm.box_pairs[js[bx] - P, 1]
+        ro = rows[bx]
+        vals[bx] = _seg_box(F0[ro, c], F1[ro, c], cm.box_c[bi], cm.box_R[bi], cm.box_h[bi]) - r[c]
+    sf = js >= P + Q
+    if sf.any():
+        n, ro = js[sf] - P - Q, rows[sf]
+        c = cm.surf_caps[n]
+        vals[sf], U[ks[sf], n] = _surface_capsule(cm, n, F0[ro, c], F1[ro, c], cutoff)
+    V[ks, js] = np.maximum(V[ks, js], vals)
+    measured[ks, js] = True
 
 
 def closest(
@@ -1251,34 +1430,55 @@ def closest(
     q: np.ndarray,
     contact: np.ndarray | None = None,
     cutoff: float = REPORT_RANGE,
-    stride: int = 8,
+    stride: int = CLOSEST_STRIDE,
     tol: float = CLOSEST_TOL,
 ) -> tuple[float, int, int]:
     """The smallest signed distance between any checked pair over every sample of q (K, 6), m
     (negative: penetration), the pair (index for :meth:`CollisionModel.pair_of`) and the sample:
-    the distance measured at that sample (exact; the surface's lower bound, to
-    :data:`SURFACE_TOL`), and no sample is closer than it less ``tol`` (m) where it is below
-    ``cutoff`` (beyond, a bound). ``contact`` as for :func:`check_samples`. Branch and bound
-    over the samples (:func:`_distances`): a sample is measured only where it could be closer
-    than the closest one measured less ``tol``."""
-    V, measured = _distances(cm, q, contact, cutoff, stride, tol)
-    return _closest_of(cm, np.atleast_2d(np.asarray(q, float)), V, measured, cutoff)
+    the distance measured at that sample (exact; the surface's to :data:`SURFACE_TOL`, or to
+    the grid mesh's ``slack`` where it bends too much for that), and no sample is closer than
+    it less ``tol`` (m) where it is below ``cutoff`` (beyond, a bound). ``contact`` as for
+    :func:`check_samples`. Branch and bound over the samples (:func:`_distances`): a sample is
+    measured only where it could be closer than the closest one measured less ``tol``."""
+    q = np.atleast_2d(np.asarray(q, float))
+    V, measured, U = _distances(cm, q, contact, cutoff, stride, tol)
+    return _closest_of(cm, q, V, measured, U, cutoff, tol)
 
 
-def _closest_of(cm: CollisionModel, q: np.ndarray, V: np.ndarray, measured: np.ndarray, cutoff: float):
-    """:func:`closest` from its :func:`_distances` (V, measured) of q (K, 6)."""
+def _closest_of(
+    cm: CollisionModel, q: np.ndarray, V: np.ndarray, measured: np.ndarray, U: np.ndarray, cutoff: float, tol: float
+) -> tuple[float, int, int]:
+    """:func:`closest` from its :func:`_distances` (V, measured, U) of q (K, 6): the smallest
+    measured distance d — where a surface pair's bounds there disagree by more than
+    :data:`SURFACE_TOL` and twice the grid mesh's slack, coal's distance there first (at most
+    :data:`CLOSEST_STEPS` times) — once no bound not measured is below d − ``tol`` (those are
+    measured, and it starts again); failing that, the smallest lower bound."""
     S0 = len(cm.self_pairs) + len(cm.box_pairs)
-    done: set[tuple[int, int]] = set()
-    if not measured.any():
-        measured[:] = True
-    Vm = np.where(measured, V, np.inf)
-    while True:  # a measured surface minimum whose bounds disagree: coal's distance there
+    V, measured, U = V.copy(), measured.copy(), U.copy()
+    slack = 0.0 if cm.surface is None else 2.0 * cm.surface.slack
+    coal_n = 0
+    for _ in range(4 * CLOSEST_STEPS):
+        Vm = np.where(measured, V, np.inf)
         k, j = (int(x) for x in np.unravel_index(int(np.argmin(Vm)), V.shape))
-        if j < S0 or (k, j) in done or len(done) >= CLOSEST_STEPS or Vm[k, j] >= cutoff:
-            return float(Vm[k, j]), j, k
-        done.add((k, j))
-        P0, P1 = _segments(cm, q[k : k + 1])
-        Vm[k, j] = max(Vm[k, j], _surface_exact(cm, j - S0, P0[0], P1[0]))
+        d = float(Vm[k, j])
+        if j >= S0 and d < cutoff and U[k, j - S0] - d > max(SURFACE_TOL, slack):
+            if coal_n >= CLOSEST_STEPS:
+                break
+            coal_n += 1  # a surface minimum whose bounds disagree: coal's distance there
+            P0, P1 = _segments(cm, q[k : k + 1])
+            V[k, j] = max(d, _surface_exact(cm, j - S0, P0[0], P1[0], bounds=(d, float(U[k, j - S0]))))
+            U[k, j - S0] = V[k, j]
+            continue
+        if d >= cutoff:
+            return d, j, k
+        ks, js = np.nonzero(~measured & (V < d - tol))
+        if not len(ks):
+            return d, j, k
+        rows = np.unique(ks)  # closer bounds left unmeasured: measured, all at once
+        F0, F1 = _segments(cm, q[rows])
+        _measure(cm, F0, F1, np.searchsorted(rows, ks), ks, js, V, U, measured, cutoff)
+    k, j = (int(x) for x in np.unravel_index(int(np.argmin(V)), V.shape))  # the smallest lower bound
+    return float(V[k, j]), j, k
 
 
 #: At most this many coal queries of :func:`closest` (a surface minimum whose bounds disagree).
@@ -1290,7 +1490,7 @@ def sample_distances(
     q: np.ndarray,
     contact: np.ndarray | None = None,
     cutoff: float = REPORT_RANGE,
-    stride: int = 8,
+    stride: int = CLOSEST_STRIDE,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Smallest signed distance between any checked pair at every sample of q (K, 6), m
     (negative: penetration depth of the deepest point), and which pair (K,) (index for
@@ -1299,7 +1499,7 @@ def sample_distances(
     :func:`check_samples`. No coal, no early exit; every ``stride``-th sample is measured and
     the others only where they could come below ``cutoff`` (:func:`_distances`). For the
     smallest distance alone, :func:`closest` is cheaper."""
-    V, _ = _distances(cm, q, contact, cutoff, stride, None)
+    V, _, _ = _distances(cm, q, contact, cutoff, stride, None)
     j = np.argmin(V, axis=1)
     return V[np.arange(len(V)), j], j
 
@@ -1308,18 +1508,6 @@ def box_top(box: Box, T: np.ndarray) -> float:
     """Highest point of a fixed box along the z axis of frame T (4, 4) (base frame), m, in T."""
     corners = box.c + (np.array(np.meshgrid(*[(-1.0, 1.0)] * 3)).reshape(3, -1).T * box.h) @ box.R.T
     return float(((corners - T[:3, 3]) @ T[:3, 2]).max())
-
-
-def _closest(ds: np.ndarray, db: np.ndarray, idx: np.ndarray) -> tuple[float, int, str, int]:
-    """(distance, sample, kind, pair) of the smallest lower bound."""
-    out = (np.inf, int(idx[0]), "self", 0)
-    if ds.size:
-        i, p = np.unravel_index(int(np.argmin(ds)), ds.shape)
-        out = min(out, (float(ds[i, p]), int(idx[i]), "self", int(p)))
-    if db.size:
-        i, p = np.unravel_index(int(np.argmin(db)), db.shape)
-        out = min(out, (float(db[i, p]), int(idx[i]), "box", int(p)))
-    return out
 
 
 def _capsule_transform(p0: np.ndarray, p1: np.ndarray):

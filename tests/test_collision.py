@@ -14,6 +14,7 @@ from layla_planner.cell import CollisionConfig, ConfigError, Obstacle, default_c
 from layla_planner.collision import (
     CLOSEST_TOL,
     _lower_bounds,
+    closest,
     _segments,
     cell_collision_model,
     check_samples,
@@ -407,6 +408,58 @@ def test_mold_surface_distances_are_lower_bounds_of_the_true_ones():
     assert close >= 5
 
 
+def _motion_through(qs: np.ndarray, per: int) -> np.ndarray:
+    """A smooth joint motion (4 ms samples) through the configurations qs, ``per`` samples from
+    each to the next (cosine blend: at rest at each)."""
+    t = 0.5 - 0.5 * np.cos(np.pi * np.arange(per) / per)
+    return np.concatenate([a + t[:, None] * (b - a) for a, b in zip(qs[:-1], qs[1:])] + [qs[-1:]])
+
+
+def test_the_fast_check_agrees_with_every_pair_measured_at_every_sample_over_a_steep_hill():
+    """Motions over the steep hill mold (0.5 m, where the surface's own bounds are weak and coal's
+    grid-mesh distance stands in): the planner's check (anchors every 16 samples, the chord and
+    motion bounds between them, branch and bound) against every pair measured at every sample.
+    Its per-sample lower bounds never exceed the brute force's upper bound (the true distance);
+    the closest distance it reports is never above the one at its own sample and no more than
+    CLOSEST_TOL above the smallest over the motion, nor far below it; with a margin above that
+    minimum check_samples finds the collision at the brute force's first sample under it (one
+    motion goes deep into the hill), with one below it none."""
+    from layla_planner.collision import SURFACE_TOL, _distances, _surface_bounds
+
+    hf, box = _hill_mold(0.5, np.array([0.25, 0.0]), width=0.1)
+    cm = cell_collision_model(CELL, box, ROBOT, surface=hf)
+    S0 = len(cm.self_pairs) + len(cm.box_pairs)
+    rng = np.random.default_rng(11)
+    near = clear = 0
+    for _ in range(4):
+        q = _motion_through(_poses_over((0.25, 0.0, 0.3), rng, 4, tilt=0.5), 60)
+        P0, P1 = _segments(cm, q)
+        ds, db = _lower_bounds(cm, P0, P1)  # every pair, exact (no cutoff)
+        lb_s, ub_s = _surface_bounds(cm, P0, P1)
+        lo = np.concatenate((ds, db), axis=1)
+        up = lo.copy()
+        up[:, S0:] = ub_s
+        assert np.all(lo[:, S0:] == lb_s) and np.all(up >= lo)
+        V, measured, U = _distances(cm, q, None, 0.1, 16, CLOSEST_TOL)
+        assert np.all(V <= up + 1e-9)  # bounds everywhere, measured or not
+        d, j, k = closest(cm, q)
+        true_min = float(up.min())  # the smallest upper bound: at least the smallest true distance
+        assert d <= up[k, j] + 1e-9 and d - CLOSEST_TOL <= true_min + 1e-9
+        assert d >= float(lo.min()) - 2.0 * cm.surface.slack - SURFACE_TOL - 1e-9
+        near += d < 0.1
+        # the verdict at a margin 5 mm above the minimum: the first sample the brute force puts under it
+        m_hi = max(true_min, 0.0) + 0.005
+        rep = check_samples(dataclasses.replace(cm, margin=m_hi), q, stride=8)
+        first_lo = int(np.flatnonzero((lo < m_hi).any(axis=1))[0])  # lower bound under: may collide
+        first_up = int(np.flatnonzero((up < m_hi).any(axis=1))[0])  # upper bound under: does
+        assert not rep.ok and first_lo <= rep.index <= first_up, (rep, first_lo, first_up)
+        assert rep.distance < m_hi and rep.distance <= up[rep.index].min() + 1e-9
+        if lo.min() > 0.002:
+            assert check_samples(dataclasses.replace(cm, margin=float(lo.min()) - 0.002), q, stride=8).ok
+            clear += 1
+    assert near >= 2 and clear >= 2
+
+
 class _Analytic:
     """Analytic height fields with exact derivatives (``evaluate`` as HeightField's): a sphere
     cap (convex, R 0.5 m) and a cylindrical trough (concave, R 0.6 m)."""
@@ -439,7 +492,7 @@ def test_the_surface_distance_is_the_true_one_on_analytic_molds(kind):
     never above it — wherever the
     closest point lies inside the footprint; ``closest`` of a motion over the mold gives the
     smallest of them."""
-    from layla_planner.collision import SURFACE_TOL, _surface_bounds, closest
+    from layla_planner.collision import SURFACE_TOL, _surface_bounds
     from layla_planner.placement import MoldBox
 
     mold = _Analytic(kind)
@@ -546,7 +599,7 @@ def test_an_abort_stop_is_checked_and_one_into_an_obstacle_is_named():
     crate = [float(x) for x in (*(at_rest - 0.05), *(at_rest + 0.05))]
     cell = _with(CELL, obstacle=[Obstacle("crate", crate)])
     note = prepare.stop_clearance(spec, cell, box, stop, 0.004)
-    assert note.startswith("the abort stop collides: head with obstacle 'crate'") and "streamed" in note
+    assert note.startswith("the abort stop collides: head penetrates obstacle 'crate' by ") and "streamed" in note
 
     # clear of every body, but closer than a (larger) minimum clearance: said so, with the pair
     cm = cell_collision_model(CELL, box, ROBOT)
@@ -556,7 +609,51 @@ def test_an_abort_stop_is_checked_and_one_into_an_obstacle_is_named():
     note = prepare.stop_clearance(spec, strict, box, stop, 0.004)
     said = float(note.removeprefix("the abort stop comes within ").split(" mm")[0]) * 1e-3
     assert d.min() - 1e-4 <= said <= d.min() + CLOSEST_TOL + 1e-4  # closest: within CLOSEST_TOL
-    assert f"mm of a collision ({a} and {b}" in note
+    assert f"mm of {b} ({a}, " in note and note.endswith(
+        f"below the {strict.safety.min_clearance * 1e3:g} mm clearance (safety.min_clearance)"
+    )
+    # closer than a (larger) collision margin, but apart: a collision that comes within, no penetration
+    wide = _with(CELL, collision=msgspec.structs.replace(CELL.collision, margin=float(d.min()) + 0.005))
+    note = prepare.stop_clearance(spec, wide, box, stop, 0.004)
+    assert note.startswith(f"the abort stop collides: {a} comes within ") and f"mm of {b} at " in note, note
+    assert f"below the {wide.collision.margin * 1e3:g} mm collision margin" in note and "penetrat" not in note
+    said = float(note.split(" comes within ")[1].split(" mm")[0]) * 1e-3
+    assert d.min() - 1e-4 <= said <= d.min() + CLOSEST_TOL + 1e-4
+
+
+def test_an_abort_stop_along_the_deposit_is_checked_as_the_course_is():
+    """A stop along a course's path on the flat demo mold: a course's head is not checked against
+    the mold box and the table where the roller is on the mold (it rides ``head_clearance`` above
+    the laminate by design), and neither is the stop where its TCP lies on the mold
+    (``prepare.stop_contact``): with the head housing 8 mm above the TCP — under the 20 mm
+    ``safety.min_clearance`` — the course is planned and a stop from the middle of its deposit is
+    clear, while checked without the contact the head would be 8 mm from the mold. A stop
+    from the approach, above the mold, has no sample on it."""
+    from layla_daemon import prepare
+    from layla_planner.trajectory import DEPOSIT
+    from layla_planner.transfer import path_stop_bounds, plan_path_stop
+
+    cell = _with(CELL, collision=msgspec.structs.replace(CELL.collision, head_clearance=0.008))
+    idx = index_laminate(DEMO)
+    box = _demo_box()
+    tr = plan_course(course_as_laid(idx, 1, 6, cell), cell, ROBOT).trajectory
+    q, s, ph = tr.q_array(), tr.s_array(), tr.phase_array()
+    bounds = path_stop_bounds(q, s, ROBOT, tr.dt)
+    dep = np.flatnonzero(ph == DEPOSIT)
+    stop, _ = plan_path_stop(q, s, int(dep[len(dep) // 2]), tr.dt, *bounds)
+    assert len(stop) > 10
+    cm = cell_collision_model(cell, box, ROBOT)
+    on = prepare.stop_contact(cm, cell, box, stop)
+    assert on.all()  # every sample of the stop is on the deposit's path, on the mold
+    d, j, _ = closest(cm, stop, cutoff=0.1)  # as the stop was checked before: no contact
+    assert d < cell.safety.min_clearance and cm.pair_of(j)[0] == "head" and cm.pair_of(j)[1] in ("mold", "table")
+    assert prepare.stop_clearance(prepare.robot_spec(ROBOT), cell, box, stop, tr.dt) == ""
+    # the course's own contact samples are where the stop's TCP test says: the whole course
+    contact = contact_mask(ph, s, cell.process.extension_length)
+    assert np.array_equal(prepare.stop_contact(cm, cell, box, q)[contact], np.ones(contact.sum(), bool))
+    early = int(np.flatnonzero(~contact & (s < 0))[len(np.flatnonzero(~contact & (s < 0))) // 2])
+    far, _ = plan_path_stop(q, s, early, tr.dt, *bounds)
+    assert not prepare.stop_contact(cm, cell, box, far).any()
 
 
 def test_closest_points_of_a_pair_are_on_its_bodies_and_as_far_apart_as_the_screen_says():

@@ -584,10 +584,8 @@ def test_an_abort_stop_closer_than_the_minimum_clearance_is_streamed_and_then_sa
 
         ev = c.wait_for(stop_note, 30, "the stop's note")
         assert ev.job_id == jid
-        m = re.match(
-            r"the abort stop comes within (\d+\.\d) mm of a collision \(head and obstacle 'post (\d+)', ", ev.message
-        )
-        assert m and "safety.min_clearance 20 mm" in ev.message, ev.message
+        m = re.match(r"the abort stop comes within (\d+\.\d) mm of obstacle 'post (\d+)' \(head, ", ev.message)
+        assert m and ev.message.endswith("below the 20 mm clearance (safety.min_clearance)"), ev.message
         said = float(m.group(1)) * 1e-3
         assert ev.message in (tmp_path / "daemon.log").read_text()
         # the record and the job say it too, after the interruption's own reason
