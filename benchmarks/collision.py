@@ -14,8 +14,12 @@ which other processes on a loaded machine inflate less):
 * :func:`~layla_planner.collision.sample_distances` (every sample's smallest distance, exact
   within 0.1 m; transfers' ends and per-tick reports use it).
 
-Also the model build time and, for scale, the check done naively (pinocchio's computeDistances
-sample by sample, boxes only) on one course.
+Also the model build time (a curved mold's grid mesh for coal, built on first use, apart) and,
+for scale, the check done naively (pinocchio's computeDistances sample by sample, boxes only) on
+one course. Several laminates may be given; the load average is printed with each summary (CPU
+time on a loaded host is inflated too: compare figures taken at similar loads).
+
+    .venv/bin/python benchmarks/collision.py --laminate demoCurved complexPath ExampleRik2 --repeat 10
 """
 
 from __future__ import annotations
@@ -41,26 +45,39 @@ DATA = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "layla_pla
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--laminate", default="demo", help="shipped laminate name (default demo)")
+    ap.add_argument("--laminate", nargs="+", default=["demo"], help="shipped laminate names (default demo)")
     ap.add_argument("--repeat", type=int, default=20, help="timed checks per course (default 20)")
     ap.add_argument("--max-courses", type=int, default=12, help="courses planned and timed (default 12)")
     args = ap.parse_args()
+    for name in args.laminate:
+        bench(name, args.repeat, args.max_courses)
+    return 0
+
+
+def bench(name: str, repeat: int, max_courses: int) -> None:
+    """Plan and time the courses of one laminate (see the module docstring)."""
     cell = default_cell()
     robot = cell.robot_model()
-    idx = index_laminate(os.path.join(DATA, f"{args.laminate}.txt"))
+    idx = index_laminate(os.path.join(DATA, f"{name}.txt"))
     box = MoldBox.from_index(idx, cell, Placement())
     mold = laminate_mold(idx, cell, mesh=cell.mold.mesh)
     t0 = time.perf_counter()
     cm = cell_collision_model(cell, box, robot, surface=mold_body(mold))
+    built = time.perf_counter() - t0
+    mesh = ""
+    if cm.surface is not None:
+        t0 = time.perf_counter()
+        cm.surface.mesh()
+        mesh = f" (+ {(time.perf_counter() - t0) * 1e3:.1f} ms for the surface's grid mesh, once)"
     print(
-        f"collision model: {len(cm.capsules)} moving bodies, {len(cm.boxes)} fixed, "
+        f"{name}: collision model: {len(cm.capsules)} moving bodies, {len(cm.boxes)} fixed, "
         f"{len(cm.self_pairs)} self pairs + {len(cm.box_pairs)} body–box pairs"
         f"{f' + {len(cm.surf_caps)} body–mold surface' if cm.surface is not None else ''}; built in "
-        f"{(time.perf_counter() - t0) * 1e3:.1f} ms"
+        f"{built * 1e3:.1f} ms{mesh}"
     )
     stacking = resolve_stacking(idx, cell)
-    worst_all, cpu_all, check_all, sd_all = [], [], [], []
-    for e in idx.entries[: args.max_courses]:
+    worst_all, cpu_all, check_all, sd_all, cpu_min = [], [], [], [], []
+    for e in idx.entries[:max_courses]:
         try:
             traj = plan_course(
                 course_as_laid(idx, e.layer, e.course, cell, stacking=stacking), cell, robot, collision=cm, mold=mold
@@ -71,9 +88,9 @@ def main() -> int:
         q = traj.q_array()
         contact = contact_mask(traj.phase_array(), traj.s_array(), cell.process.extension_length)
         times, cpu, cpu_check, cpu_sd = [], [], [], []
-        for _ in range(args.repeat):
+        for _ in range(repeat):
             c0 = time.process_time()
-            check_samples(cm, q, contact, stride=COLLISION_STRIDE, closest=False)
+            check_samples(cm, q, contact, closest=False)  # as the daemon runs it (its stride)
             cpu_check.append(time.process_time() - c0)
             t1, c1 = time.perf_counter(), time.process_time()
             rep = check_samples(cm, q, contact, stride=COLLISION_STRIDE)
@@ -85,19 +102,24 @@ def main() -> int:
         med, worst = statistics.median(times), max(times)
         worst_all.append(med)
         cpu_all.append(statistics.median(cpu))
+        cpu_min.append(min(cpu))
         check_all.append(statistics.median(cpu_check))
         sd_all.append(statistics.median(cpu_sd))
         print(
             f"L{e.layer} C{e.course}: {len(q)} samples ({len(q) * traj.dt:.1f} s): check + closest median "
-            f"{med * 1e3:.2f} ms (CPU {cpu_all[-1] * 1e3:.2f} ms; check alone {check_all[-1] * 1e3:.2f}, "
+            f"{med * 1e3:.2f} ms (CPU {cpu_all[-1] * 1e3:.2f} ms, fastest {cpu_min[-1] * 1e3:.2f}; check alone {check_all[-1] * 1e3:.2f}, "
             f"sample_distances {sd_all[-1] * 1e3:.2f}), worst {worst * 1e3:.2f} ms; "
             f"{rep.describe(traj.t_array(), traj.s_array())}; "
             f"{rep.checked_exact} coal queries"
         )
+    if not cpu_all:
+        print(f"{name}: no course planned")
+        return
     print(
-        f"median over courses of the per-course median: {statistics.median(worst_all) * 1e3:.2f} ms; "
+        f"{name}: median over courses of the per-course median: {statistics.median(worst_all) * 1e3:.2f} ms; "
         f"slowest course {max(worst_all) * 1e3:.2f} ms; CPU time of check + closest (the planner's) median "
-        f"{statistics.median(cpu_all) * 1e3:.2f} ms, slowest {max(cpu_all) * 1e3:.2f} ms (target ≤ 5 ms); "
+        f"{statistics.median(cpu_all) * 1e3:.2f} ms, slowest {max(cpu_all) * 1e3:.2f} ms (target ≤ 5 ms; the fastest "
+        f"repeat's median {statistics.median(cpu_min) * 1e3:.2f} ms); "
         f"check alone median {statistics.median(check_all) * 1e3:.2f} ms, slowest {max(check_all) * 1e3:.2f} ms; "
         f"sample_distances median {statistics.median(sd_all) * 1e3:.2f} ms; load average "
         f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs"
@@ -111,7 +133,6 @@ def main() -> int:
         pin.updateGeometryPlacements(robot.pin_model, data, cm.geometry, gd, q[k])
         pin.computeDistances(cm.geometry, gd)
     print(f"naive per-sample pinocchio computeDistances of that course: {(time.perf_counter() - t1) * 1e3:.1f} ms")
-    return 0
 
 
 if __name__ == "__main__":

@@ -232,6 +232,18 @@ class SurfaceBody:
         return (n00 + (n01 - n00) * b) * (1 - a) + (n10 + (n11 - n10) * b) * a
 
     @cached_property
+    def height_maps(self) -> np.ndarray:
+        """(L, nx·ny): the highest node within ``radii[l]`` + one step of each node (m; a square
+        window, the last the whole grid) — with ``slack``, above the surface within ``radii[l]``
+        (xy) of any point whose nearest node that is."""
+        from scipy.ndimage import maximum_filter
+
+        z = self.z
+        maps = [maximum_filter(z, size=2 * int(np.ceil(r / self.step)) + 3, mode="nearest") for r in self.radii[:-1]]
+        maps.append(np.full_like(z, z.max()))
+        return np.array(maps).reshape(len(self.radii), -1)
+
+    @cached_property
     def edge_top(self) -> float:
         """Highest point of the surface along the footprint's edge (m, laminate z; the grid's
         edge nodes plus ``slack``): the top of the solid's walls."""
@@ -315,6 +327,12 @@ class SurfaceBody:
             )
             small = self.model_bounds(ms, p[use], c[use], out[use])
             lb[use] = np.maximum(lb[use], np.minimum(rad[use], small))
+        # whatever the bending: the surface within ρ of p_c (in xy) is below the highest node
+        # within ρ of its nearest node (+ a step, + slack between nodes), the rest ρ away
+        kc = np.rint((c - self.lo) / self.step).astype(int)
+        kc = np.minimum(np.maximum(kc[:, 0], 0), nx - 1) * ny + np.minimum(np.maximum(kc[:, 1], 0), ny - 1)
+        lh = np.max(np.minimum(self.radii[:, None], z[None, :] - self.height_maps[:, kc] - self.slack), axis=0)
+        lb = np.where(lh > 0.0, np.maximum(lb, np.hypot(out, np.maximum(lh, 0.0))), lb)
         if exact_below is not None:
             weak = np.flatnonzero((lb < exact_below) & (ub - lb > SURFACE_TOL))
             if len(weak):

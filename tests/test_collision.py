@@ -723,7 +723,7 @@ def test_the_head_over_a_curved_mold_keeps_the_distance_it_really_has():
     k = int(np.argmin(coal_d))
     d = float(coal_d[k])
     assert 0.0490 <= d <= 0.0501 + cm.surface.slack and info.min_distance <= d + 1e-6
-    V, _ = _distances(cm, q, None, REPORT_RANGE, 8, None)
+    V, _, _ = _distances(cm, q, None, REPORT_RANGE, 8, None)
     j = [cm.pair_of(i) for i in range(V.shape[1])].index(("head", "mold surface"))
     assert np.all(V[:, j] <= coal_d + cm.surface.slack + 1e-6)  # lower bounds everywhere
     assert V[k, j] <= d + 1e-6 and d - cm.surface.slack - V[k, j] < 1e-3  # and true where it is closest
