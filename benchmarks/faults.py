@@ -97,7 +97,7 @@ SCENARIOS = {
     "duplicates + reorder 1 %": (["--seed", "5", "--duplicate-out", "0.01", "--reorder", "0.01"], None),
     "replies lost 14 ms": (["--stall-at", "5.0", "--stall-kind", "replies", "--stall-for", "0.014"], None),
     "reply jitter 3 ms": (["--seed", "7", "--in-jitter", "3"], None),
-    "axes blocked": (["--stall-at", "6.0", "--stall-kind", "axes"], None),
+    "axes blocked": (["--stall-after-laser", "1.0", "--stall-kind", "axes"], None),
     "link silent": (["--stall-at", "6.0", "--stall-kind", "link"], None),
     "operator abort": ([], _abort),
     "SIGTERM mid-course": ([], _sigterm),

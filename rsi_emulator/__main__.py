@@ -254,6 +254,14 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--stall-at", type=float, default=None, metavar="S", help="sudden stall at this time, s")
     g.add_argument("--stall-for", type=float, default=None, metavar="S", help="stall duration, s (default: forever)")
     g.add_argument(
+        "--stall-after-laser",
+        type=float,
+        default=None,
+        metavar="S",
+        help="instead of --stall-at: an axes stall this long after the sensor first commands laser "
+        "power (this far into the first deposit, however long what came before took), s",
+    )
+    g.add_argument(
         "--stall-kind",
         choices=("axes", "link", "replies"),
         default="axes",
@@ -310,6 +318,7 @@ def _args_fields(a: argparse.Namespace) -> dict:
         estop_at_s=a.estop_at,
         stall_at_s=a.stall_at,
         stall_for_s=a.stall_for,
+        stall_after_laser_s=a.stall_after_laser,
         stall_kind=a.stall_kind,
     )
     return dict(

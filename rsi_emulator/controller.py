@@ -322,6 +322,8 @@ class Controller:
             self._answered = True
             self._reply = sen
             c.on_time += 1
+            if sen.laser and sen.laser > 0.0:
+                self.faults.laser_on(self.k * self.dt)
             return ON_TIME
         if aw is not None and self.ipoc0 <= sen.ipoc < aw and (aw - sen.ipoc) % self.cycle_ms == 0:
             c.stale += 1

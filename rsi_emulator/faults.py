@@ -52,6 +52,10 @@ class FaultConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fiel
     """A sudden stall starts at this time."""
     stall_for_s: float | None = None
     """Duration of the stall, s (None: until the end)."""
+    stall_after_laser_s: float | None = None
+    """Instead of ``stall_at_s``: the stall starts this long after the sensor first commands
+    laser power (a ``<Laser>`` above 0), i.e. this far into the first deposit whatever came
+    before it (planning, transfers, held cycles). 'axes' stalls only."""
     stall_kind: StallKind = "axes"
     """'axes': the axes stop following the command (AIPos freezes, as if blocked);
     'link': the network goes silent (nothing is sent or received); 'replies': the sensor's
@@ -69,6 +73,11 @@ class FaultConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fiel
             raise ValueError("faults.stall_for_s must be >= 0")
         if self.stall_kind not in ("axes", "link", "replies"):
             raise ValueError(f"faults.stall_kind must be 'axes', 'link' or 'replies', got {self.stall_kind!r}")
+        if self.stall_after_laser_s is not None:
+            if self.stall_at_s is not None:
+                raise ValueError("faults: give stall_at_s or stall_after_laser_s, not both")
+            if self.stall_after_laser_s < 0 or self.stall_kind != "axes":
+                raise ValueError("faults.stall_after_laser_s must be >= 0 and is for an 'axes' stall")
 
     @property
     def any_network(self) -> bool:
@@ -91,6 +100,8 @@ class FaultInjector:
 
     def __init__(self, config: FaultConfig) -> None:
         self.config = config
+        #: when the sensor first commanded laser power, s since start (None: not yet)
+        self.laser_on_at: float | None = None
         seed = config.seed
         # string seeds are hashed with SHA-512 by random.Random: stable across runs and hosts
         self._rng = {
@@ -150,9 +161,18 @@ class FaultInjector:
         at = self.config.estop_at_s
         return at is not None and t_s >= at - 1e-9
 
+    def laser_on(self, t_s: float) -> None:
+        """The sensor commanded laser power at time ``t_s`` (s since start): the first call
+        places a stall given as ``stall_after_laser_s``."""
+        if self.laser_on_at is None:
+            self.laser_on_at = t_s
+
     def stalled(self, t_s: float, kind: StallKind) -> bool:
         """Whether a stall of ``kind`` is in effect at time ``t_s`` (s since start)."""
         c = self.config
-        if c.stall_at_s is None or c.stall_kind != kind or t_s < c.stall_at_s - 1e-9:
+        at = c.stall_at_s
+        if c.stall_after_laser_s is not None:
+            at = None if self.laser_on_at is None else self.laser_on_at + c.stall_after_laser_s
+        if at is None or c.stall_kind != kind or t_s < at - 1e-9:
             return False
-        return c.stall_for_s is None or t_s < c.stall_at_s + c.stall_for_s - 1e-9
+        return c.stall_for_s is None or t_s < at + c.stall_for_s - 1e-9

@@ -54,12 +54,14 @@ class SenPacket(msgspec.Struct, frozen=True):
         ak: total axis correction A1..A6, deg, relative to the RSI start position.
         ipoc: IPOC the reply answers, ms.
         stop: ``<Stop>1</Stop>`` was present.
+        laser: the ``<Laser>`` set-point (power fraction), None without the element.
     """
 
     type: str
     ak: tuple[float, float, float, float, float, float]
     ipoc: int
     stop: bool = False
+    laser: float | None = None
 
 
 class RobPacket(msgspec.Struct, kw_only=True):
@@ -142,7 +144,9 @@ def parse_sen(data: bytes | str, expected_type: str | None = None) -> SenPacket:
         stop = s == "1"
     if expected_type is not None and typ != expected_type:
         raise SenTypeError(f'Type="{typ}", expected Type="{expected_type}"')
-    return SenPacket(type=typ, ak=ak, ipoc=int(text), stop=stop)  # type: ignore[arg-type]
+    las = root.find("Laser")
+    laser = _number((las.text or "").strip(), "Laser") if las is not None else None
+    return SenPacket(type=typ, ak=ak, ipoc=int(text), stop=stop, laser=laser)  # type: ignore[arg-type]
 
 
 def parse_rob(data: bytes | str) -> RobPacket:

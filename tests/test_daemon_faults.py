@@ -104,7 +104,8 @@ def test_sigterm_stops_along_the_course_and_ends_rsi_cleanly(tmp_path):
 def test_a_stalled_robot_fails_the_course_and_faults(tmp_path):
     """Axes blocked mid-deposit: the daemon sees the following error, stops, fails the course."""
     with Cell(tmp_path) as c:
-        emu = c.start_all(["--stall-at", "6.0", "--stall-kind", "axes"], log=True)
+        # 1 s into the first deposit, however long planning, the transfer and held cycles took
+        emu = c.start_all(["--stall-after-laser", "1.0", "--stall-kind", "axes"], log=True)
         ids = c.enqueue([(1, 8), (1, 6)])
         c.resume()
         first = c.wait_final(ids[:1], timeout=60)[ids[0]]

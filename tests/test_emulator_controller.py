@@ -418,6 +418,27 @@ def test_estop_at_a_given_time():
     assert n == 25 and c.stop_reason.code == "estop" and c.stop_reason.error
 
 
+def test_an_axes_stall_after_the_laser_starts_that_far_into_the_deposit():
+    """``stall_after_laser_s``: the stall is placed from the first reply commanding laser power
+    (however long the robot moved before), not from the start."""
+    c = make(servo_lag_s=0.0, faults=FaultConfig(stall_after_laser_s=0.02, stall_for_s=0.02))
+    pos = []
+    for i in range(40):
+        t = c.tick()
+        c.sent(t.ipoc)
+        laser = "<Laser>%.4f</Laser>" % (1.0 if i >= 20 else 0.0)
+        ak = 'A1="%.4f" A2="0" A3="0" A4="0" A5="0" A6="0"' % (0.001 * i)
+        c.receive(f'<Sen Type="ImFree"><AK {ak}/>{laser}<IPOC>{t.ipoc}</IPOC></Sen>'.encode())
+        pos.append(aipos(t)[0])
+    assert c.faults.laser_on_at == pytest.approx(21 * 0.004)  # taken in the cycle after
+    still = [i for i in range(3, 40) if pos[i] == pos[i - 1]]
+    assert still == [26, 27, 28, 29, 30], pos  # frozen for 20 ms from 20 ms after the laser came on
+    with pytest.raises(ValueError):
+        FaultConfig(stall_at_s=1.0, stall_after_laser_s=1.0)
+    with pytest.raises(ValueError):
+        FaultConfig(stall_after_laser_s=1.0, stall_kind="link")
+
+
 def test_axes_stall_freezes_the_actual_position():
     c = make(servo_lag_s=0.0, faults=FaultConfig(stall_at_s=0.04, stall_for_s=0.02))
     ticks = [cycle(c, a1(0.001 * i)) for i in range(30)]

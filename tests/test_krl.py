@@ -536,7 +536,10 @@ def test_listen_skip_every_tells_how_the_timeout_counts(tmp_path, mode):
     2-core host gives a 160 ms one at times.)"""
     c, xml = exported_cell(tmp_path, timeout_packets=100)
     out = Out()
-    t, res = listen(["--cell", str(c), "--duration", "2.5", "--skip-every", "4", "-q"], out)
+    # the listener needs 100 skipped replies (400 packets) to tell; a starved emulator sent only
+    # 262 packets in 2.5 s once (load 13 on 2 cores), so the consecutive run listens for 5 s
+    duration = "2.5" if mode == "cumulative" else "5.0"
+    t, res = listen(["--cell", str(c), "--duration", duration, "--skip-every", "4", "-q"], out)
     cfg = EmulatorConfig.from_rsi_config(xml, start_deg=HOME, timeout_mode=mode, status_file="auto")
     with Emulator(cfg) as emu:
         t.join(15)
