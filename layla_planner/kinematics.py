@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from .robot import RobotModel
+from .transforms import stack_product
 
 
 def axis_angle_matrices(axis: np.ndarray, angle: np.ndarray) -> np.ndarray:
@@ -97,13 +98,14 @@ def fk(robot: RobotModel, q: np.ndarray) -> np.ndarray:
     """Pose of ``tool0`` in the base frame for joint values q (K, 6) or (6,): (K, 4, 4) or (4, 4)."""
     q = np.asarray(q, float)
     single = q.ndim == 1
-    T = joint_frames(robot, q)[:, 5] @ robot.flange_to_tool0
+    T = stack_product(None, joint_frames(robot, q)[:, 5], robot.flange_to_tool0)
     return T[0] if single else T
 
 
 def fk_tcp(robot: RobotModel, q: np.ndarray, tcp: np.ndarray) -> np.ndarray:
     """TCP pose in the base frame: ``fk(q) @ tcp`` with ``tcp`` (4, 4) given in ``tool0``."""
-    return fk(robot, q) @ tcp
+    T = fk(robot, q)
+    return T @ tcp if T.ndim == 2 else stack_product(None, T, tcp)
 
 
 def fk_pinocchio(robot: RobotModel, q: np.ndarray) -> np.ndarray:
@@ -437,7 +439,7 @@ def _ik_solve(
 ) -> tuple[np.ndarray, np.ndarray]:
     """OPW solutions for the selected shoulder/elbow/wrist branch indices: q (K, S, E, W, 6)
     wrapped robot joint values and valid (K, S, E, W); see :func:`ik`."""
-    TE = P @ prm.tool_inv
+    TE = stack_product(None, P, prm.tool_inv)
     R = TE[:, :3, :3]
     Cw = TE[:, :3, 3] - prm.c4 * R[:, :, 2]  # wrist centre (K, 3)
     a1, a2, b, c1, c2, c3 = prm.a1, prm.a2, prm.b, prm.c1, prm.c2, prm.c3

@@ -26,7 +26,7 @@ from .pathsearch import Failure, JointPath, PlanningError, follow, search
 from .robot import AXES, RobotModel
 from .surface import Mold
 from .trajectory import APPROACH, DEPOSIT, RETRACT, Trajectory, TrajectoryInfo
-from .transforms import inverse
+from .transforms import inverse, stack_product
 
 #: Arc-length spacing of the graph-search samples and of the fine joint grid (m).
 SEARCH_SPACING = 0.025
@@ -65,7 +65,7 @@ class PlanResult:
 
 def flange_poses(path: ToolPath, s: np.ndarray, base_T_laminate: np.ndarray, tcp_inv: np.ndarray) -> np.ndarray:
     """tool0 poses (K, 4, 4) in the robot base frame for arc lengths s along the tool path."""
-    return base_T_laminate @ tcp_frames(path, s) @ tcp_inv
+    return stack_product(base_T_laminate, tcp_frames(path, s), tcp_inv)
 
 
 def plan_course(

@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 
 def transform(xyz=(0.0, 0.0, 0.0), rpy=(0.0, 0.0, 0.0)) -> np.ndarray:
     """Homogeneous transform from a translation (m) and URDF roll-pitch-yaw (rad, fixed X-Y-Z)."""
+    from scipy.spatial.transform import Rotation  # SciPy: imported where a rotation is converted
+
     T = np.eye(4)
     T[:3, :3] = Rotation.from_euler("xyz", rpy).as_matrix()
     T[:3, 3] = xyz
@@ -26,6 +27,22 @@ def inverse(T: np.ndarray) -> np.ndarray:
     return out
 
 
+def stack_product(left: np.ndarray | None, T: np.ndarray, right: np.ndarray | None = None) -> np.ndarray:
+    """``left @ T @ right`` for a stack of matrices T (K, 4, 4) and single ones ``left``,
+    ``right`` (4, 4) (None: the identity), evaluated as numpy does — (left @ T) @ right, the
+    same dot products — but as one matrix product over the whole stack each: numpy multiplies
+    a stack matrix by matrix (a BLAS call per pose, ~1 µs each, the planner's poses come by the
+    thousand). left @ T is (Tᵀ leftᵀ)ᵀ with the stack's rows side by side; every product gave
+    bit-identical values (checked on the planner's tool paths and random stacks)."""
+    T = np.asarray(T, float)
+    K = T.shape[0]
+    if left is not None:
+        T = (T.transpose(0, 2, 1).reshape(-1, 4) @ np.asarray(left, float).T).reshape(K, 4, 4).transpose(0, 2, 1)
+    if right is not None:
+        T = (T.reshape(-1, 4) @ np.asarray(right, float)).reshape(K, 4, 4)
+    return np.ascontiguousarray(T)
+
+
 def apply(T: np.ndarray, p: np.ndarray) -> np.ndarray:
     """Transform points p (..., 3) by a single transform T (4, 4)."""
     return p @ T[:3, :3].T + T[:3, 3]
@@ -40,6 +57,8 @@ def rotation_angle(Ra: np.ndarray, Rb: np.ndarray) -> np.ndarray:
 
 def kuka_abc_from_matrix(R: np.ndarray) -> np.ndarray:
     """KUKA A, B, C angles (rad) of rotation matrices (..., 3, 3): R = Rz(A) · Ry(B) · Rx(C)."""
+    from scipy.spatial.transform import Rotation
+
     R = np.asarray(R)
     flat = R.reshape(-1, 3, 3)
     abc = Rotation.from_matrix(flat).as_euler("ZYX")
