@@ -23,7 +23,7 @@ import numpy as np
 
 from .cell import CellConfig
 from .coverage import LayerGaps, centerline_samples, laminate_gaps
-from .defects import Defect, find_defects, repair_course
+from .defects import Defect, DefectKind, find_defects, repair_course
 from .fitting import CourseFit, fit_centerline
 from .laminate import Course, LaminateIndex
 from .pathsearch import PlanningError
@@ -243,10 +243,12 @@ def check_laminate(
             repaired=fixed if done else None,
         )
         use = fixed  # the repaired course when certain, else as given
+        fit = None
         try:
-            fit = fit_centerline(use.points, proc.fit_tolerance, min_radius=proc.min_steering_radius)
+            if not any(d.kind is DefectKind.NOT_METRES for d in defects):  # (a fit in mm runs out of memory)
+                fit = fit_centerline(use.points, proc.fit_tolerance, min_radius=proc.min_steering_radius)
         except ValueError:
-            fit = None
+            pass
         if fit is not None:
             cc.steering_radius = 1.0 / fit.max_curvature if fit.max_curvature > 0 else float("inf")
             cc.fit_max_dev = fit.max_dev

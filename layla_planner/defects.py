@@ -33,6 +33,10 @@ Design tools hand over courses with defects that no smoothing can fix, only iden
     stored out of order, e.g. two rows exchanged. Not laid, no certain repair.
 ``short_course``
     A course shorter than ``process.min_course_length`` (default 20 mm): not laid, no repair.
+``not_metres``
+    A waypoint coordinate beyond :data:`MAX_COORDINATE` (50 m): the file is not in metres
+    (millimetres, most likely). Not laid, no repair; the other checks are skipped (and such a
+    course takes no part in a reconstructed mold).
 ``height_terrace``
     Heights that climb in steps (≥ :data:`TERRACE_STEP`, 0.5 mm, over a short in-plane
     distance) where the design mesh's lines are crossed. Reported; the course is planned (the
@@ -94,6 +98,9 @@ TERRACE_STEEPNESS = 5.0
 REVERSAL_DEG = 120.0
 #: … counted between steps at least this long (m) and 6 σ of the waypoint noise.
 OUT_OF_ORDER_MIN_STEP = 2e-3
+#: Waypoint coordinates beyond this (m, from the laminate origin) are not metres of a robot
+#: cell: the file is in another unit (millimetres, most likely).
+MAX_COORDINATE = 50.0
 #: Default of ``process.min_course_length`` (m).
 DEFAULT_MIN_COURSE_LENGTH = 0.020
 #: Floors of the roughness measures (m, rad): below them a course counts as straight.
@@ -114,6 +121,7 @@ class DefectKind(enum.Enum):
     OUT_OF_ORDER = "waypoints out of order"
     SHORT_COURSE = "course too short"
     HEIGHT_TERRACE = "height terraces"
+    NOT_METRES = "coordinates not in metres"
 
 
 #: Kinds that stop a course from being laid as given.
@@ -124,6 +132,7 @@ BLOCKING = frozenset(
         DefectKind.REVISITED,
         DefectKind.OUT_OF_ORDER,
         DefectKind.SHORT_COURSE,
+        DefectKind.NOT_METRES,
     }
 )
 
@@ -506,6 +515,32 @@ def _short(course: Course, st: _State, out: list[Defect], min_length: float) -> 
     st.repairable = False
 
 
+def _units(course: Course, st: _State, out: list[Defect]) -> bool:
+    """A course whose coordinates cannot be metres (beyond :data:`MAX_COORDINATE`): True when found."""
+    size = np.abs(st.points).max(axis=1)
+    i = int(np.argmax(size))
+    if not size[i] > MAX_COORDINATE:
+        return False
+    out.append(
+        Defect(
+            DefectKind.NOT_METRES,
+            course.layer,
+            course.course,
+            int(st.index[i]),
+            int(st.lines[i]),
+            course.source,
+            f"waypoint coordinates reach {size[i]:g} (line {int(st.lines[i])}), beyond the {MAX_COORDINATE:g} m "
+            "of any robot cell: a laminate file is in metres, this one looks like millimetres (divide every "
+            "value by 1000): not laid",
+            False,
+            True,
+            figures={"max_coordinate": float(size[i])},
+        )
+    )
+    st.repairable = False
+    return True
+
+
 def find_terraces(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Height steps of a course: ``(i, dz)`` for each riser between waypoints i and i+1.
 
@@ -568,6 +603,8 @@ def find_defects(course: Course, min_length: float = DEFAULT_MIN_COURSE_LENGTH) 
         np.arange(len(course.points)),
     )
     out: list[Defect] = []
+    if _units(course, st, out):  # the other measures (in metres) mean nothing then
+        return out
     _pairing(course, st, out)
     _duplicates(course, st, out)
     _revisited(course, st, out)

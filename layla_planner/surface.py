@@ -551,7 +551,7 @@ def laminate_mold(
             the reconstructed mold too (a course stored with its columns sorted on its own lies
             elsewhere than it is laid); a course without a certain repair keeps its own.
     """
-    from .defects import screen_course
+    from .defects import MAX_COORDINATE, screen_course
     from .pathsearch import PlanningError
     from .placement import placement_matrix, prepare_course
 
@@ -565,9 +565,14 @@ def laminate_mold(
                 raw, _ = screen_course(raw, cell.process.min_course_length, repair=True)
             except PlanningError:
                 pass  # refused when planned: its waypoints as given
+        if not float(np.abs(raw.points).max()) <= MAX_COORDINATE:
+            continue  # not in metres (millimetres?): refused when planned, no part of the mold
         c = prepare_course(raw, 1, cell, "none", offset, yaw_deg)
         by_layer[e.layer].append(c.points)
     pts = {la: np.concatenate(v) for la, v in by_layer.items() if v}
+    if not pts:  # no course in metres: nothing to shape a mold (every course is refused)
+        z = np.zeros(2)
+        return Mold(HeightField.plane(0.0, z - 1.0, z + 1.0), "flat", "no course in metres: plane z = 0")
     every = np.concatenate(list(pts.values()))
     t = cell.process.ply_thickness
     if mesh is not None:

@@ -350,3 +350,26 @@ def test_exactly_smooth_repairing_is_found_however_small_the_zigzag():
         ),
     ):
         assert not kinds(find_defects(synthetic.as_course(clean))) & PAIRING
+
+
+def test_file_in_millimetres_is_named_not_planned(tmp_path):
+    """A laminate written in millimetres (coordinates of hundreds): each course is refused as
+    'coordinates not in metres' with its line, at once — the planner ran out of memory on it
+    (MemoryError after a minute; a curved one in the mold reconstruction) — and no mold is
+    reconstructed from it."""
+    from layla_planner.surface import laminate_mold
+
+    t = np.linspace(0.0, 300.0, 31)
+    c1 = np.column_stack((100 + t * np.cos(0.35), 100 + t * np.sin(0.35), np.linspace(0, 5, 31)))
+    path, first = _write(tmp_path, [c1, c1 + [0, 50, 0]])
+    ix = index_laminate(path)
+    c = ix.read(1, 2)
+    ds = find_defects(c)
+    assert [d.kind for d in ds] == [DefectKind.NOT_METRES]
+    assert ds[0].blocking and not ds[0].certain and ds[0].line == first[1] + 30 and "millimetres" in ds[0].message
+    with pytest.raises(PlanningError) as err:
+        plan_course(c, CELL, options=PlanOptions(repair=True))
+    assert err.value.reason == "export defect: coordinates not in metres"
+    assert f"line {first[1] + 30} of {path}" in str(err.value)
+    m = laminate_mold(ix, CELL)
+    assert m.source == "flat"
