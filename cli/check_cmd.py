@@ -24,7 +24,8 @@ Per course: export defects, named with file and line —
   a course coming back on itself or with waypoints out of order (turning back),
   a course shorter than process.min_course_length (20 mm),
   height terraces (heights climbing in steps of ≥ 0.5 mm where the design mesh is crossed),
-  coordinates not in metres (beyond 50 m: a file written in millimetres);
+  coordinates not in metres (beyond 50 m: a file written in millimetres),
+  six-column normals pointing down into the mold (the sign flipped; --repair flips them);
 the tightest steering radius of the smoothed course (the planner's fit) and its deviation from
 the waypoints; whether the robot reaches the course in the cell's placement (the planner's
 joint-path search; --no-reach skips it); on a curved mold (the cell's [mold] mesh, else the

@@ -37,6 +37,10 @@ Design tools hand over courses with defects that no smoothing can fix, only iden
     A waypoint coordinate beyond :data:`MAX_COORDINATE` (50 m): the file is not in metres
     (millimetres, most likely). Not laid, no repair; the other checks are skipped (and such a
     course takes no part in a reconstructed mold).
+``normals_into_mold``
+    Six-column courses whose normals point down (z < 0), into the mold: the sign flipped on
+    export. Not laid as given; the repair (flip them) is certain when each such normal is
+    clearly downward (z < −:data:`NORMAL_FLIP_MIN`).
 ``height_terrace``
     Heights that climb in steps (≥ :data:`TERRACE_STEP`, 0.5 mm, over a short in-plane
     distance) where the design mesh's lines are crossed. Reported; the course is planned (the
@@ -101,6 +105,10 @@ OUT_OF_ORDER_MIN_STEP = 2e-3
 #: Waypoint coordinates beyond this (m, from the laminate origin) are not metres of a robot
 #: cell: the file is in another unit (millimetres, most likely).
 MAX_COORDINATE = 50.0
+#: A given normal with a z component below this points into the mold (the laminate +z is the
+#: side the roller comes from); flipping it is certain when every such normal's z is below
+#: −:data:`NORMAL_FLIP_MIN` (clearly downward, not a near-vertical wall).
+NORMAL_FLIP_MIN = 0.05
 #: Default of ``process.min_course_length`` (m).
 DEFAULT_MIN_COURSE_LENGTH = 0.020
 #: Floors of the roughness measures (m, rad): below them a course counts as straight.
@@ -122,6 +130,7 @@ class DefectKind(enum.Enum):
     SHORT_COURSE = "course too short"
     HEIGHT_TERRACE = "height terraces"
     NOT_METRES = "coordinates not in metres"
+    NORMALS_INTO_MOLD = "normals point into the mold"
 
 
 #: Kinds that stop a course from being laid as given.
@@ -133,6 +142,7 @@ BLOCKING = frozenset(
         DefectKind.OUT_OF_ORDER,
         DefectKind.SHORT_COURSE,
         DefectKind.NOT_METRES,
+        DefectKind.NORMALS_INTO_MOLD,
     }
 )
 
@@ -541,6 +551,46 @@ def _units(course: Course, st: _State, out: list[Defect]) -> bool:
     return True
 
 
+def _normals_into_mold(course: Course, st: _State, out: list[Defect]) -> None:
+    """Six-column courses whose normals point down, into the mold (the sign flipped on export)."""
+    if st.normals is None:
+        return
+    nz = st.normals[:, 2]
+    down = np.flatnonzero(nz < 0.0)
+    if not down.size:
+        return
+    certain = bool(np.all(nz[down] < -NORMAL_FLIP_MIN))
+    lines = [int(st.lines[i]) for i in down]
+    shown = ", ".join(str(x) for x in lines[:8]) + (" …" if len(lines) > 8 else "")
+    what = "every normal points" if down.size == len(nz) else f"{down.size} of {len(nz)} normals point"
+    msg = (
+        f"{what} down, into the mold (nz as low as {nz[down].min():.2f}; line {shown}): the "
+        "roller would come from below"
+        + ("; --repair flips them" if certain else "; some are near horizontal, so flipping is not certain")
+    )
+    d = Defect(
+        DefectKind.NORMALS_INTO_MOLD,
+        course.layer,
+        course.course,
+        int(st.index[down[0]]),
+        lines[0],
+        course.source,
+        msg,
+        certain,
+        True,
+        figures={"count": int(down.size), "min_nz": float(nz[down].min())},
+    )
+    if certain and st.repairable:
+        n = st.normals.copy()
+        n[down] *= -1.0
+        n.flags.writeable = False
+        st.normals = n
+        d = _with_repair(d, st)
+    else:
+        st.repairable = False
+    out.append(d)
+
+
 def find_terraces(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Height steps of a course: ``(i, dz)`` for each riser between waypoints i and i+1.
 
@@ -605,6 +655,7 @@ def find_defects(course: Course, min_length: float = DEFAULT_MIN_COURSE_LENGTH) 
     out: list[Defect] = []
     if _units(course, st, out):  # the other measures (in metres) mean nothing then
         return out
+    _normals_into_mold(course, st, out)
     _pairing(course, st, out)
     _duplicates(course, st, out)
     _revisited(course, st, out)

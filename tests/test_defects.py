@@ -373,3 +373,34 @@ def test_file_in_millimetres_is_named_not_planned(tmp_path):
     assert f"line {first[1] + 30} of {path}" in str(err.value)
     m = laminate_mold(ix, CELL)
     assert m.source == "flat"
+
+
+def test_normals_pointing_into_the_mold_found_and_flipped(tmp_path):
+    """Six-column normals exported with the sign flipped (z < 0, into the mold): named with the
+    line — the planner said 'unreachable: A5 would be 163°' — and flipped by --repair when each
+    is clearly downward; a near-horizontal one makes the flip uncertain."""
+    t = np.linspace(0.0, 0.25, 26)
+    p = np.column_stack((0.15 + t * np.cos(0.3), 0.1 + t * np.sin(0.3), 0.02 * t))
+    n = np.tile([-0.02, 0.0, 1.0], (26, 1)) / np.linalg.norm([-0.02, 0.0, 1.0])
+    part = n.copy()
+    part[10:] *= -1.0
+    edge = n.copy()
+    edge[5] = [1.0, 0.0, -0.01]
+    path, first = _write(tmp_path, [np.hstack((p, -n)), np.hstack((p, part)), np.hstack((p, edge))])
+    ix = index_laminate(path)
+    c1, c2, c3 = (ix.read(1, k) for k in (1, 2, 3))
+    for c, line, certain in ((c1, first[0], True), (c2, first[1] + 10, True), (c3, first[2] + 5, False)):
+        d = [d for d in find_defects(c) if d.kind is DefectKind.NORMALS_INTO_MOLD]
+        assert len(d) == 1 and d[0].blocking and d[0].certain is certain and d[0].line == line, d
+    fixed, done = repair_course(c2)
+    assert [d.kind for d in done] == [DefectKind.NORMALS_INTO_MOLD]
+    assert np.allclose(fixed.normals, n) and np.array_equal(fixed.points, c2.points)
+    with pytest.raises(PlanningError) as err:
+        plan_course(c1, CELL)
+    assert err.value.reason == "export defect: normals point into the mold" and "--repair would fix it" in str(
+        err.value
+    )
+    res = plan_course(c1, CELL, options=PlanOptions(repair=True))
+    assert res.trajectory.info.normals_source == "file" and np.allclose(res.course.normals, n)
+    with pytest.raises(PlanningError):
+        plan_course(c3, CELL, options=PlanOptions(repair=True))
