@@ -1174,12 +1174,10 @@ def _moved(Fa: np.ndarray, Fb: np.ndarray, Ga: np.ndarray, Gb: np.ndarray) -> np
     return np.sqrt(np.maximum(_dot3(d0, d0), _dot3(d1, d1)))
 
 
-def _surface_between(
-    cm: CollisionModel, ns, F0, F1, G0, G1, H0, H1, s: np.ndarray, l0: np.ndarray, l1: np.ndarray
-) -> np.ndarray:
-    """Lower bounds (n, len(ns)) of the surface capsules ``cm.surf_caps[ns]``'s distances at
-    poses F0, F1 (n, C, 3) between two measured poses G (s = 0) and H (s = 1) of the same rows,
-    from those poses' lower bounds l0, l1 (n, len(ns)) — no surface query.
+def _surface_between(r, F0, F1, G0, G1, H0, H1, s: np.ndarray, l0: np.ndarray, l1: np.ndarray) -> np.ndarray:
+    """Lower bounds (n, u) of the distances to the surface of capsules of radii r (u,) with their
+    axes at F0–F1 (n, u, 3), between two measured poses G (s = 0) and H (s = 1) of the same rows
+    and capsules, from those poses' lower bounds l0, l1 (n, u) — no surface query.
 
     The distance d to a closed set is semiconcave where it is at least δ: along a straight line
     x(s) = x₀ + sΔ, d(x(s)) − s²|Δ|²/(2δ) is concave (an infimum of |x − y| whose second
@@ -1189,12 +1187,10 @@ def _surface_between(
     over M, which bounds d along every chord), and the capsule at F, whose axis points are
     within e (its ends' distances from the chord's) of the chord capsule's, at least that less
     e. −inf where δ ≤ 0 (the chord may touch the surface)."""
-    c = cm.surf_caps[ns]
-    r = np.array([cm.capsules[i].radius for i in c])
-    g0, g1, h0, h1 = G0[:, c], G1[:, c], H0[:, c], H1[:, c]
+    g0, g1, h0, h1 = G0, G1, H0, H1
     sv = s[:, None, None]
-    e0 = F0[:, c] - (g0 + sv * (h0 - g0))
-    e1 = F1[:, c] - (g1 + sv * (h1 - g1))
+    e0 = F0 - (g0 + sv * (h0 - g0))
+    e1 = F1 - (g1 + sv * (h1 - g1))
     e = np.sqrt(np.maximum(_dot3(e0, e0), _dot3(e1, e1)))
     m0, m1 = h0 - g0, h1 - g1
     M2 = np.maximum(_dot3(m0, m0), _dot3(m1, m1))
@@ -1383,19 +1379,18 @@ def _distances(
         fu = np.flatnonzero(cols[P:])  # the fixed pairs bounded somewhere, and their capsules
         F0, F1 = _segments(cm, q[idx], np.unique(np.concatenate((sp[cols[:P]].ravel(), fc[fu]))))
         # the fixed bodies: either anchor's distance less how far the capsule moved from / to it
-        G0, G1, H0, H1 = Pa0[w], Pa1[w], Pa0[w + 1], Pa1[w + 1]
         cu = fc[fu]
-        Vf = np.maximum(
-            Va[w][:, P + fu] - _moved(F0[:, cu], F1[:, cu], G0[:, cu], G1[:, cu]),
-            Va[w + 1][:, P + fu] - _moved(F0[:, cu], F1[:, cu], H0[:, cu], H1[:, cu]),
-        )
+        f0, f1, A0, A1, Vu = F0[:, cu], F1[:, cu], Pa0[:, cu], Pa1[:, cu], Va[:, P + fu]
+        g0, g1, h0, h1 = A0[w], A1[w], A0[w + 1], A1[w + 1]
+        Vf = np.maximum(Vu[w] - _moved(f0, f1, g0, g1), Vu[w + 1] - _moved(f0, f1, h0, h1))
         su = np.flatnonzero(fu >= Q)  # the surface pairs among them
         s = (idx - ka[w]) / (ka[w + 1] - ka[w])  # where between its anchors
         if len(su):
-            ns = fu[su] - Q
             Vf[:, su] = np.maximum(
-                Vf[:, su], _surface_between(cm, ns, F0, F1, G0, G1, H0, H1, s, Va[w][:, S0 + ns], Va[w + 1][:, S0 + ns])
-            )
+                Vf[:, su],
+                _surface_between(cm.surf_dims[0][fu[su] - Q], f0[:, su], f1[:, su], g0[:, su], g1[:, su],
+                                 h0[:, su], h1[:, su], s, Vu[w][:, su], Vu[w + 1][:, su]),
+            )  # fmt: skip
         cur = V[idx][:, P + fu]
         V[idx[:, None], P + fu[None, :]] = np.where(ent[:, P + fu], np.maximum(cur, Vf), cur)
         if cm.surface is not None:  # still below: the chord bound of each axis point on its own
