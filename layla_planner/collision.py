@@ -307,7 +307,7 @@ class SurfaceBody:
         for drop in range(1, len(self.radii)):
             lv = level - drop
             rad = self.radii[np.maximum(lv, 0)] - off
-            use = np.flatnonzero((lv >= 0) & (rad > lb) & (ub - lb > SURFACE_TOL))
+            use = np.flatnonzero((lv >= 0) & (rad >= ub - SURFACE_TOL) & (ub - lb > SURFACE_TOL))
             if not len(use):
                 continue
             lam_s = np.maximum(self.lam.reshape(len(self.radii), -1)[lv[use], k[use]], _LAMBDA_MIN)
