@@ -36,15 +36,18 @@ head included on the deposit (its housing ends above the roller; the roller's fi
 surface is the planner's check); its distances are true to :data:`SURFACE_TOL` where the
 surface bends less than 1/distance (see :class:`SurfaceBody`), lower bounds everywhere.
 
-Speed: forward kinematics of all samples is one vectorised pass; distances are screened in NumPy:
-exact capsule–capsule and capsule–box distances, the surface's lower and upper bounds
-(:class:`SurfaceBody`), first on every ``stride``-th sample with a bound on how far any body
-point moves until the next (conservative advancement: Σ_j ρ_j |Δq_j|; for a self pair only the
-joints between its bodies), then sample by sample only in windows that could be close, the
-surface pairs there bounded by how far each capsule really moved. coal computes the exact signed
-distance (penetration) of every candidate below the margin (against the surface's grid mesh only
-where its bounds disagree) and :func:`closest` the closest pair over every sample (branch and
-bound, within :data:`CLOSEST_TOL`).
+Speed: distances are screened in NumPy (:func:`_distances`): exact capsule–capsule and
+capsule–box distances and the surface's lower and upper bounds (:class:`SurfaceBody`) at anchors
+(every ``stride``-th sample and the last), every window between two anchors bounded from both by
+how far its bodies can move (conservative advancement: Σ_j ρ_j |Δq_j|; for a self pair only the
+joints between its bodies); only the pairs of windows that could come below the limit are
+bounded sample by sample (forward kinematics of the capsules they need): by how far each capsule
+really moved from either anchor and, for the surface, by the semiconcave chord bound between the
+anchors (no surface query), measured where still below. coal computes the exact signed distance
+(penetration) of every candidate below the margin (against the surface's grid mesh only where
+its bounds disagree), its point distance to that mesh where the surface bends too much for its
+own bounds, and :func:`closest` the closest pair over every sample (branch and bound, within
+:data:`CLOSEST_TOL`).
 """
 
 from __future__ import annotations
