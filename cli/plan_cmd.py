@@ -838,6 +838,11 @@ def run(args: argparse.Namespace) -> int:
         from rich.text import Text
 
         console.print(Text(roller, style="yellow"), soft_wrap=True)
+    lifts = _lifts_line(outcomes)
+    if lifts:
+        from rich.text import Text
+
+        console.print(Text(lifts, style="yellow"), soft_wrap=True)
 
     for o in outcomes:
         if o.traceback:
@@ -931,6 +936,22 @@ def _stacking_and_mold(args, index, cell, offset, yaw, pool=None):
         raise CommandError(str(e)) from None
     except WorkerDied as e:
         raise CommandError(str(e), status=EXIT_FAILED) from None
+
+
+def _lifts_line(outcomes) -> str:
+    """The planned courses whose approach or lift runs beyond the area the mold surface was fitted
+    to (there its clearance is the fit's linear continuation's), or ''."""
+    beyond = [o for o in outcomes if o.ok and o.info.lift_beyond_data > 0.0]
+    if not beyond:
+        return ""
+    o = max(beyond, key=lambda o: o.info.lift_beyond_data)
+    return (
+        f"Lifts: on {len(beyond)} planned course{'s' if len(beyond) != 1 else ''} the approach or lift runs beyond "
+        f"the area the mold surface was fitted to (up to {o.info.lift_beyond_data * 1e3:.0f} mm, L{o.layer} "
+        f"C{o.course}); there its clearance is measured on the surface continued linearly, not on the mold. "
+        "A mold that bends up past the waypoints can be closer: give its mesh (--mold FILE, or [mold] mesh) "
+        "to check the lifts on it (summary.json: lift_beyond_data, totals.lifts_beyond_data)."
+    )
 
 
 def _roller_line(outcomes, compliance: float) -> str:

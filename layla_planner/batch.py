@@ -416,6 +416,10 @@ def totals(outcomes: list[CourseOutcome]) -> dict[str, Any]:
         "duration": sum(i.duration for i in ok),
         "planning_time": sum(o.wall_time for o in outcomes),
         "speed_reduced": sum(1 for i in ok if i.laydown_speed < i.requested_speed * (1 - 1e-9)),
+        # approaches/lifts beyond the area the mold was fitted to: their clearance is the fit's
+        # linear continuation's (TrajectoryInfo.lift_beyond_data)
+        "lifts_beyond_data": sum(1 for i in ok if i.lift_beyond_data > 0.0),
+        "lift_beyond_data_max": max((i.lift_beyond_data for i in ok), default=0.0),
     }
 
 

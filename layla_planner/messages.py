@@ -50,6 +50,8 @@ LAID_STATES = frozenset({JobState.DONE, JobState.DEVIATED})
 #: Most knots of a mold height field sent along with a course (per axis), and coefficients.
 MAX_MOLD_KNOTS = 4096
 MAX_MOLD_COEFS = 1 << 20
+#: cells of a reconstructed mold's cover map (5 mm cells: a 10 m × 10 m mold)
+MAX_MOLD_COVER = 1 << 22
 
 
 class MoldData(msgspec.Struct, kw_only=True, forbid_unknown_fields=True):
@@ -74,6 +76,13 @@ class MoldData(msgspec.Struct, kw_only=True, forbid_unknown_fields=True):
     coef: bytes = b""
     mesh: str = ""
     """``mesh``: :func:`layla_planner.surface.file_digest` of the mesh file."""
+    cover: bytes = b""
+    """``reconstructed``: the area its waypoints cover (:attr:`HeightField.cover
+    <layla_planner.surface.HeightField.cover>`, ``numpy.packbits`` of the (nx, ny) bool map
+    ``cover_shape``, cells of ``cover_step`` m from ``cover_lo``); empty: not sent."""
+    cover_shape: tuple[int, int] = (0, 0)
+    cover_lo: tuple[float, float] = (0.0, 0.0)
+    cover_step: float = 0.0
     body: bool = False
     """The surface is the mold's collision body (:func:`layla_planner.surface.mold_body`: one
     surface under every layer, a mesh's or a reconstruction's), as ``layla plan`` checks it: the
@@ -91,6 +100,10 @@ class MoldData(msgspec.Struct, kw_only=True, forbid_unknown_fields=True):
             s = mold.surface_of(layer)
             md.tx, md.ty = (np.ascontiguousarray(s.tx, "<f8").tobytes(), np.ascontiguousarray(s.ty, "<f8").tobytes())
             md.coef = np.ascontiguousarray(s.coef, "<f8").tobytes()
+            if s.cover is not None:
+                md.cover = np.packbits(s.cover, axis=None).tobytes()
+                md.cover_shape = (int(s.cover.shape[0]), int(s.cover.shape[1]))
+                md.cover_lo, md.cover_step = (float(s.cover_lo[0]), float(s.cover_lo[1])), float(s.cover_step)
         elif mold.source == "mesh":
             md.mesh = mesh_digest
         return md
@@ -126,6 +139,16 @@ class MoldData(msgspec.Struct, kw_only=True, forbid_unknown_fields=True):
         n = (len(tx) - DEGREE - 1) * (len(ty) - DEGREE - 1)
         if len(c) != n or n > MAX_MOLD_COEFS or not np.all(np.isfinite(c)):
             return f"mold coefficients: {len(c)} values, expected {n} finite ones"
+        if self.cover:
+            cells = self.cover_shape[0] * self.cover_shape[1]
+            if (
+                min(self.cover_shape) < 1
+                or cells > MAX_MOLD_COVER
+                or len(self.cover) != (cells + 7) // 8
+                or not (0.0 < self.cover_step <= 1.0)
+                or not np.all(np.isfinite(self.cover_lo))
+            ):
+                return f"mold cover map: {len(self.cover)} bytes for {self.cover_shape} cells of {self.cover_step!r} m"
         return ""
 
     def collision_surface(self, mesh_surface=None):
@@ -150,8 +173,18 @@ class MoldData(msgspec.Struct, kw_only=True, forbid_unknown_fields=True):
             surf = mesh_surface
         else:
             tx, ty = np.frombuffer(self.tx, "<f8").copy(), np.frombuffer(self.ty, "<f8").copy()
+            cover = None
+            if self.cover:
+                shape = self.cover_shape
+                bits = np.unpackbits(np.frombuffer(self.cover, np.uint8), count=shape[0] * shape[1])
+                cover = bits.astype(bool).reshape(shape)
             surf = HeightField(
-                tx, ty, np.frombuffer(self.coef, "<f8").reshape(len(tx) - DEGREE - 1, len(ty) - DEGREE - 1).copy()
+                tx,
+                ty,
+                np.frombuffer(self.coef, "<f8").reshape(len(tx) - DEGREE - 1, len(ty) - DEGREE - 1).copy(),
+                cover=cover,
+                cover_lo=(float(self.cover_lo[0]), float(self.cover_lo[1])),
+                cover_step=float(self.cover_step) or 0.005,
             )
         return Mold(surf, self.source, self.detail, {layer: float(self.offset)})
 

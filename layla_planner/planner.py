@@ -262,10 +262,12 @@ def plan_course(
     closest = _check_collision(collision, course, cell, robot, q_tick, phase, s_tick, t_tick, name)
     t0 = lap("collision", t0)
     sink = None
+    beyond = 0.0
     if surface is not None:
         sink, note = roller_sink_note(path, surface, offset, proc)
         if note:
             warnings.append(note)
+        beyond = lift_beyond_data(path, surface)
         lap("roller", t0)
     usage = ratio.max(axis=0)
     info = TrajectoryInfo(
@@ -287,6 +289,7 @@ def plan_course(
         normals_source=source,
         height_correction=height_corr,
         lift_clearance=geo.clearance,
+        lift_beyond_data=beyond,
         roller_sink=sink,
         min_distance=float(closest[0]) if np.isfinite(closest[0]) else None,
         closest_pair=list(closest[1]),
@@ -580,6 +583,23 @@ def _check_mold(
                 kind=Failure.MOLD,
             )
     return float(min(d_both[0], d_both[-1]))
+
+
+def lift_beyond_data(path: ToolPath, surface) -> float:
+    """How far (xy, m) the approach or the retract runs beyond the area the surface was fitted to
+    (the file's waypoints, or a mesh's samples: :meth:`~layla_planner.surface.HeightField.covered`):
+    from where it leaves that area to its farthest point outside it; 0 when it stays inside.
+    Beyond it the clearance is measured on the fit's linear continuation, not on the mold."""
+    worst = 0.0
+    for s in (np.linspace(0.0, path.s_start, 60), np.linspace(path.length, path.s_end, 60)):
+        p = path.position(s)
+        cov = surface.covered(p[:, :2])
+        if cov.all():
+            continue
+        k = int(np.argmin(cov))  # the first sample outside, from the course end outwards
+        border = p[max(k - 1, 0), :2]
+        worst = max(worst, float(np.linalg.norm(p[k:, :2] - border, axis=1).max()))
+    return worst
 
 
 def roller_sink_note(path: ToolPath, surface, offset: float, proc) -> tuple[float, str]:

@@ -64,6 +64,10 @@ MESH_SAMPLE_SPACING = 0.003
 RECONSTRUCT_STEPS = ((0.04, 0.1), (0.025, 0.03))
 #: A reconstruction explains the waypoints when its height residual rms is below this (m).
 RECONSTRUCT_RMS = 1.0e-3
+#: The area a fitted surface knows: within this (xy, m) of a point it was fitted to. Beyond it
+#: the surface is its fit's continuation (linear), not the mold.
+COVER_RADIUS = 0.03
+COVER_STEP = 0.005  # m, cells of the map of that area
 #: Layers count as lying on one surface when the joint fit's residual rms is within 1.5 × a
 #: layer's own fit rms + this (m).
 ONE_SURFACE_SLACK = 0.5e-3
@@ -90,6 +94,11 @@ class HeightField:
     coef: np.ndarray
     rms: float = 0.0
     max_residual: float = 0.0
+    cover: np.ndarray | None = None
+    """(nx, ny) bool map of the area the fitted data cover (cells of ``cover_step`` from
+    ``cover_lo``; within :data:`COVER_RADIUS` of a point), None: known everywhere (a plane)."""
+    cover_lo: tuple[float, float] = (0.0, 0.0)
+    cover_step: float = COVER_STEP
     _cells: np.ndarray = field(init=False, repr=False)
     """(cells x, cells y, 6, 6) power-form coefficients of each knot cell (see __post_init__)."""
     _xk: np.ndarray = field(init=False, repr=False)
@@ -170,6 +179,20 @@ class HeightField:
     def _derivs(self, xy: np.ndarray, second: bool = False):
         vals = self.evaluate(xy, 2 if second else 1)
         return vals[1:]
+
+    def covered(self, xy: np.ndarray) -> np.ndarray:
+        """(K,) bool: whether the points xy (K, 2) (m) lie in the area of the data the surface was
+        fitted to (waypoints or mesh samples, within :data:`COVER_RADIUS`); everywhere for a
+        surface without a cover map."""
+        xy = np.asarray(xy, float).reshape(-1, 2)
+        if self.cover is None:
+            return np.ones(len(xy), bool)
+        ij = np.floor((xy - np.asarray(self.cover_lo)) / self.cover_step).astype(np.int64)
+        n = np.asarray(self.cover.shape)
+        inside = np.all((ij >= 0) & (ij < n), axis=1)
+        out = np.zeros(len(xy), bool)
+        out[inside] = self.cover[ij[inside, 0], ij[inside, 1]]
+        return out
 
     def normal_xy(self, xy: np.ndarray) -> np.ndarray:
         """Unit normal (..., 3) (+z side) of the surface point above xy (..., 2)."""
@@ -407,7 +430,30 @@ def fit_height_field(
     M = AtA + penalty * scale * P2 + PENALTY_1 * scale * P1 + 1e-12 * scale * sparse.eye(nx * ny)
     c = spsolve(M.tocsc(), Aty)
     res = A @ c - p[:, 2]
-    return HeightField(tx, ty, c.reshape(nx, ny), float(np.sqrt(np.mean(res * res))), float(np.abs(res).max()))
+    cover = _cover_map(p[:, :2], lo, hi)
+    return HeightField(
+        tx,
+        ty,
+        c.reshape(nx, ny),
+        float(np.sqrt(np.mean(res * res))),
+        float(np.abs(res).max()),
+        cover=cover,
+        cover_lo=(float(lo[0]), float(lo[1])),
+    )
+
+
+def _cover_map(xy: np.ndarray, lo: np.ndarray, hi: np.ndarray, step: float = COVER_STEP) -> np.ndarray:
+    """(nx, ny) bool: the cells of ``step`` (m) from ``lo`` to ``hi`` within :data:`COVER_RADIUS`
+    of a point xy (N, 2) (each point's cell, grown by a disk)."""
+    from scipy.ndimage import binary_dilation
+
+    n = np.ceil((np.asarray(hi) - np.asarray(lo)) / step).astype(np.int64) + 1
+    ij = np.clip(np.floor((xy - lo) / step).astype(np.int64), 0, n - 1)
+    grid = np.zeros(n, bool)
+    grid[ij[:, 0], ij[:, 1]] = True
+    r = int(np.ceil(COVER_RADIUS / step))
+    a, b = np.mgrid[-r : r + 1, -r : r + 1]
+    return binary_dilation(grid, structure=a * a + b * b <= r * r)
 
 
 def reconstruct(points: np.ndarray) -> HeightField:

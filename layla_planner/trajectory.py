@@ -55,6 +55,10 @@ class TrajectoryInfo(msgspec.Struct, kw_only=True):
     terraces of the design export removed)."""
     lift_clearance: float = 0.0
     """Smallest TCP height above the mold at the ends of the approach and retract, m."""
+    lift_beyond_data: float = 0.0
+    """How far the approach or retract runs beyond the area the mold surface was fitted to
+    (waypoints or mesh), m; there ``lift_clearance`` is measured on the fit's linear
+    continuation, not on the mold (a mesh that reaches further checks it)."""
     roller_sink: float | None = None
     """On a curved mold: how deep the roller would be in the mold anywhere but on its contact
     patch, m (≤ 0: clear; :mod:`layla_planner.roller`); a warning says where when it is deeper than

@@ -167,3 +167,32 @@ def test_with_repair_the_mold_is_fitted_to_the_courses_as_repaired(tmp_path):
     }
     assert np.abs(h["repaired"] - h["fixed"]).max() < 1e-9
     assert np.abs(h["repaired"] - h["given"]).max() > 0.05e-3  # the repair really moves the mold
+
+
+def test_the_lifts_beyond_the_waypoints_are_said_and_a_mesh_that_reaches_further_covers_them(tmp_path):
+    """A reconstructed surface knows the mold only where the file's waypoints are: the approach
+    and lift of a course that ends at the part's edge run beyond them (there the clearance is the
+    fit's linear continuation's), and the plan says how far. A mesh reaching past the part
+    covers them. The area travels with the course to a planner (MoldData) and to workers."""
+    import pickle
+
+    from layla_planner.messages import MoldData
+
+    mold = Mold("saddle")
+    xys = courses_xy(0.0)
+    idx = index_laminate(write_laminate(tmp_path / "s.txt", mold, xys))
+    m = laminate_mold(idx, CELL)
+    surf = m.surface
+    assert surf.covered(xys[4]).all()  # every waypoint is in the area
+    assert not surf.covered(np.array([[0.3 + 0.14 + 0.06, 0.2], [-0.2, -0.2]])).any()  # 60 mm past a course end
+    res = plan_course(idx.read(1, 5), CELL, ROBOT, mold=m)
+    assert res.trajectory.info.lift_beyond_data > 0.05
+    sent = MoldData.of(m, 1).to_mold(1)
+    assert sent is not None and np.array_equal(sent.surface.cover, surf.cover)
+    assert sent.surface.cover_lo == surf.cover_lo and MoldData.of(m, 1).problem() == ""
+    assert np.array_equal(pickle.loads(pickle.dumps(surf)).cover, surf.cover)
+    assert plan_course(idx.read(1, 5), CELL, ROBOT, mold=sent).trajectory.info.lift_beyond_data == pytest.approx(
+        res.trajectory.info.lift_beyond_data
+    )
+    meshed = laminate_mold(idx, CELL, mesh=write_stl(tmp_path / "s.stl", mold))
+    assert plan_course(idx.read(1, 5), CELL, ROBOT, mold=meshed).trajectory.info.lift_beyond_data == 0.0
