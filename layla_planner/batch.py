@@ -250,8 +250,18 @@ _WORKER: tuple[int, CoursePlanner] | None = None
 _ROBOT: tuple[Any, Any] | None = None  # (cell, its robot model)
 
 
-#: Modules the worker processes' fork server imports before it forks them.
-_WORKER_PRELOAD = ("layla_planner.batch", "layla_planner.planner", "layla_planner.robot", "layla_planner.coverage")
+#: Modules the worker processes' fork server imports before it forks them: the planner and what
+#: it imports on its first course (pinocchio for the robot model, coal for the collision check,
+#: the roller check), shared by the workers instead of imported by each.
+_WORKER_PRELOAD = (
+    "layla_planner.batch",
+    "layla_planner.planner",
+    "layla_planner.robot",
+    "layla_planner.coverage",
+    "layla_planner.roller",
+    "pinocchio",
+    "coal",
+)
 
 
 def _init_worker(cell, owner: int | None = None) -> None:
