@@ -129,15 +129,12 @@ class LaminateCheck:
 def _reach(course: Course, fit: CourseFit, cell: CellConfig, robot, collision=None):
     """``ok`` or why the planner's joint-path search cannot follow the course's tool path; and,
     with a collision model, its report over the joint path's samples (None without)."""
-    from .geometry import build_tool_path
     from .pathsearch import search
-    from .planner import SEARCH_SPACING, _with_waypoint, flange_poses
+    from .planner import SEARCH_SPACING, _with_waypoint, course_tool_path, flange_poses
     from .transforms import inverse
 
     proc = cell.process
-    path = build_tool_path(
-        fit, course.normals, proc.extension_length, np.radians(proc.lift_angle_deg), proc.lift_length
-    )
+    path = course_tool_path(fit, course.normals, None, 0.0, proc)
     n = int(np.clip(np.ceil((path.s_end - path.s_start) / SEARCH_SPACING), 12, 400)) + 1
     s = np.linspace(path.s_start, path.s_end, n)
     name = f"layer {course.layer} course {course.course}"
@@ -170,8 +167,7 @@ def _roller(course: Course, mold, cell: CellConfig) -> tuple[float | None, str]:
     """How deep the roller would be in ``mold`` outside its contact patch along the tool path the
     planner builds for ``course`` (placed; waypoints lifted onto the surface, roller along its
     normal) and the planner's warning beyond the compliance: (depth m or None, note)."""
-    from .geometry import build_tool_path
-    from .planner import LIFT_MARGIN, roller_sink_note
+    from .planner import course_tool_path, roller_sink_note
 
     if mold is None or mold.source == "flat" or course.normals is not None:
         return None, ""
@@ -182,17 +178,7 @@ def _roller(course: Course, mold, cell: CellConfig) -> tuple[float | None, str]:
         fit = fit_centerline(foot, proc.fit_tolerance, min_radius=proc.min_steering_radius, normals=normals)
     except ValueError:
         return None, ""
-    path = build_tool_path(
-        fit,
-        None,
-        proc.extension_length,
-        np.radians(proc.lift_angle_deg),
-        proc.lift_length,
-        surface=surface,
-        offset=offset,
-        lift_height=LIFT_MARGIN * proc.lift_height,
-    )
-    return roller_sink_note(path, surface, offset, proc)
+    return roller_sink_note(course_tool_path(fit, None, surface, offset, proc), surface, offset, proc)
 
 
 def check_laminate(

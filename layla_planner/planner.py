@@ -464,16 +464,7 @@ def _geometry(
     """
     proc = cell.process
     t0 = time.thread_time()
-    path = build_tool_path(
-        fit,
-        normals,
-        proc.extension_length,
-        np.radians(proc.lift_angle_deg),
-        proc.lift_length,
-        surface=surface,
-        offset=offset,
-        lift_height=LIFT_MARGIN * proc.lift_height,
-    )
+    path = course_tool_path(fit, normals, surface, offset, proc)
     if beat is None:
         clearance = _check_mold(path, surface, offset, fit, course, options, proc, name)
     t0 = lap("path", t0)
@@ -535,6 +526,21 @@ def _may_beat(
         piece[inner], d1[inner], d2[inner], d3[inner], robot.vel_max, robot.acc_max, robot.jerk_max
     )
     return bound.speed > speed
+
+
+def course_tool_path(fit: CourseFit, normals, surface, offset: float, proc) -> ToolPath:
+    """The tool path the planner lays a fitted course on (``cell.process``: extensions, lifts
+    and their height with the planner's margin), on ``surface`` at ``offset`` when given."""
+    return build_tool_path(
+        fit,
+        normals,
+        proc.extension_length,
+        np.radians(proc.lift_angle_deg),
+        proc.lift_length,
+        surface=surface,
+        offset=offset,
+        lift_height=LIFT_MARGIN * proc.lift_height,
+    )
 
 
 def _check_mold(
