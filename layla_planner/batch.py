@@ -337,8 +337,16 @@ class WorkerPool:
             raise WorkerDied(f"a planning worker process died ({e}); try --jobs 1") from None
 
     def shutdown(self, wait: bool = True) -> None:
+        """Stop the workers; ``wait=False`` (an error, Ctrl-C): cancel what has not started."""
         self._starter.join()
         self.executor.shutdown(wait=wait, cancel_futures=not wait)
+        if not wait:
+            # CPython 3.11's exit hook for process pools writes to the wakeup pipe that the
+            # pool's manager thread closes as it ends: an 'OSError: Bad file descriptor'
+            # traceback at exit (seen after a refused mold mesh) unless that thread has ended
+            t = getattr(self.executor, "_executor_manager_thread", None)
+            if t is not None:
+                t.join(timeout=10.0)
 
 
 def jobs_for(jobs: int, n: int) -> int:
