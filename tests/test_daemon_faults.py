@@ -270,9 +270,12 @@ def test_abort_while_the_robot_stands_still_after_held_cycles_keeps_it_there(tmp
         assert robot.held_runs().sum() >= 3
         for a, b, use in robot.usage_from_rests(ROBOT):
             assert use.within(), f"rows {a}..{b}: {use}"
-        # it stayed where it stood: from the injected hold on (0.3 s: the first run of at least
-        # 10 held cycles; a loaded host can add short holds before it), the commands do not move
+        # it stayed where it stood: from the injected hold on (0.3 s from 6.0 s of the robot's
+        # time: the first run of at least 10 held cycles from then; a loaded host adds holds of
+        # its own, once 18 cycles on the transfer before it), the commands do not move
+        t = (robot.ipoc - robot.ipoc[0]) / 1000.0
         ten = np.convolve(robot.late.astype(int), np.ones(10, int), "valid") == 10
+        ten &= t[: len(ten)] >= 6.0 - 0.01
         assert ten.any(), "the injected 0.3 s hold is not in the robot's log"
         first = int(np.flatnonzero(ten)[0])
         assert np.abs(robot.cmd[first:] - robot.cmd[first]).max() < 1e-9
