@@ -71,6 +71,9 @@ class Segment:
     stop_at_end: bool = False
     id: int = field(default_factory=lambda: next(_ids))
     after: np.ndarray | None = None
+    #: a one-sample hold at ``after[-1]``: what the stream sends while frozen before this
+    #: block's first sample (set when the block enters the stream, off the reply path)
+    hold_before: "Segment | None" = None
 
     @property
     def n(self) -> int:
@@ -134,7 +137,6 @@ class CommandStream:
         #: the robot held (no reply it could take) for several cycles: send the sample it holds
         #: at until the executor splices a jerk-limited rejoin (:meth:`rejoin`)
         self.frozen = False
-        self._held_before: Segment = self.current  # what a freeze at index 0 sends (see freeze)
         self._ended = True  # the 'end' of the current segment has been announced
 
     # --- reply path ---------------------------------------------------------------------------
@@ -146,7 +148,7 @@ class CommandStream:
         if self.frozen:
             self.sent += 1
             if i < 1:  # holding at the command before the segment (see :meth:`freeze`)
-                return self._held_before, 0
+                return seg.hold_before or self._hold_before(seg), 0
             return seg, i - 1
         if i >= seg.n:
             if not self._ended:
@@ -206,11 +208,6 @@ class CommandStream:
         plans the rejoin); returns that sample's index."""
         if not self.frozen:
             self.frozen = True
-            if self.index < 1:  # held before the first sample: a one-sample hold to send and record
-                q = self.held_command()[None]
-                self._held_before = make_segment(
-                    "hold", q, self.rsi_start, job_id=self.current.job_id, after=np.repeat(q, 3, axis=0)
-                )
             self._notify("held", self.current)
         return self.index - 1
 
@@ -243,8 +240,16 @@ class CommandStream:
             cur.id,
             # from a hold before the first sample the robot's history is the hold itself
             after=cur.after if at else tail.after,
+            hold_before=cur.hold_before if at else self._hold_before(tail),
         )
         self.frozen = False
+
+    def _hold_before(self, seg: Segment) -> Segment:
+        """``seg.hold_before``, made now if it was not when ``seg`` entered the stream."""
+        if seg.hold_before is None:
+            q = (seg.after[-1] if seg.after is not None else seg.q[0])[None]
+            seg.hold_before = make_segment("hold", q, self.rsi_start, job_id=seg.job_id, after=np.repeat(q, 3, axis=0))
+        return seg.hold_before
 
     def _notify(self, what: str, seg: Segment) -> None:
         if self.on_event is not None:
@@ -285,6 +290,7 @@ class CommandStream:
             raise UncheckedBlock(
                 f"{seg.kind} segment {seg.id} was not checked against the commands it would follow; not streamed"
             )
+        self._hold_before(seg)
         self.pending.append(seg)
 
     def idle(self) -> bool:
@@ -335,11 +341,13 @@ class CommandStream:
             False,
             cur.id,
             after=cur.after,
+            hold_before=cur.hold_before,
         )
         self.current = cut
         self.frozen = False
         self._ended = self.index >= cut.n and self._ended
         self.pending.clear()
+        self._hold_before(seg)
         self.pending.append(seg)
 
 
