@@ -237,8 +237,7 @@ def run(args: argparse.Namespace) -> int:
     import msgspec
 
     from .common import load_cell_arg
-    from layla_planner.check import check_laminate
-    from layla_planner.defects import find_defects
+    from layla_planner.check import check_laminate, count_defects
     from layla_planner.laminate import index_laminate, write_laminate
 
     from .common import resolve_laminate
@@ -276,7 +275,7 @@ def run(args: argparse.Namespace) -> int:
         write_laminate(out, courses, headers=not headerless)
         written = {"file": str(out), "repaired_courses": sum(1 for c in rep.courses if c.repaired is not None)}
         fixed = index_laminate(out)
-        remaining = sum(len(find_defects(fixed.read(e), cell.process.min_course_length)) for e in fixed.entries)
+        remaining = count_defects(fixed, cell.process.min_course_length)
         written["defects_left"] = remaining
     if args.plot:
         from layla_planner.coverage import plot_gaps

@@ -721,6 +721,7 @@ def run(args: argparse.Namespace) -> int:
         jobs_for,
         plan_all,
         start_gaps,
+        start_layer_evidence,
         summary_json,
     )
 
@@ -760,20 +761,38 @@ def run(args: argparse.Namespace) -> int:
         offset = tuple(args.offset) if args.offset else (0.0, 0.0, 0.0)
         yaw = args.yaw or 0.0
         phases = {"read": time.perf_counter() - t_start}  # wall time of each phase of the command, s
+        # what each layer's courses show about each other (mis-paired, duplicate, overlapping
+        # courses): one worker works it out while another builds the mold surface
+        layers_of = start_layer_evidence(pool, index, list(dict.fromkeys(e.layer for e in entries)))
         t_mold = time.perf_counter()
         stacking, mold = _stacking_and_mold(args, index, cell, offset, yaw, pool)
+        try:
+            layer_evidence = layers_of()
+        except WorkerDied as e:
+            raise CommandError(str(e), status=EXIT_FAILED) from None
     except BaseException:
         if pool is not None:
             pool.shutdown(wait=False)
         raise
     phases["mold"] = time.perf_counter() - t_mold
     if args.sequence:
-        return _run_sequence(args, path, cell, index, entries, options, speed, stacking, offset, yaw, t_start, mold)
+        return _run_sequence(
+            args, path, cell, index, entries, options, speed, stacking, offset, yaw, t_start, mold, layer_evidence
+        )
     if out is not None and out_is_dir:
         out.mkdir(exist_ok=True)  # its directory exists (_output_mode)
 
     planner = CoursePlanner(
-        index, cell, options, out, out_is_dir, stacking=stacking.mode, offset=offset, yaw_deg=yaw, mold=mold
+        index,
+        cell,
+        options,
+        out,
+        out_is_dir,
+        stacking=stacking.mode,
+        offset=offset,
+        yaw_deg=yaw,
+        mold=mold,
+        layers=layer_evidence,
     )
     progress = _Progress(len(entries), args.quiet)
     t_plan = time.perf_counter()
@@ -1016,7 +1035,9 @@ def _mold_line(mold, outcomes: list[CourseOutcome]) -> str:
     return text + "."
 
 
-def _run_sequence(args, path, cell, index, entries, options, speed, stacking, offset, yaw, t_start, mold=None) -> int:
+def _run_sequence(
+    args, path, cell, index, entries, options, speed, stacking, offset, yaw, t_start, mold=None, layer_evidence=None
+) -> int:
     import msgspec
 
     from layla_planner.batch import numpy_to_builtin
@@ -1055,6 +1076,7 @@ def _run_sequence(args, path, cell, index, entries, options, speed, stacking, of
             order="file" if args.file_order else "sequence",
             progress=progress.advance,
             mold=mold,
+            layer_evidence=layer_evidence,
         )
     finally:
         progress.close()

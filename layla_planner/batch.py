@@ -138,9 +138,12 @@ class CoursePlanner:
         offset=(0.0, 0.0, 0.0),
         yaw_deg: float = 0.0,
         mold=None,
+        layers: dict | None = None,
     ) -> None:
         self.index = index
         self.mold = mold
+        # (layer, course) → LayerEvidence: what the other courses of its layer show about it
+        self.layers = layers or {}
         self.cell = cell
         self.options = options
         self.out = out
@@ -183,10 +186,17 @@ class CoursePlanner:
         try:
             course = self.index.read(entry)
             pre: list = []
-            if self.yaw_deg:  # defects are found in the file's own axes, before the laminate turns
-                from layla_planner.defects import screen_course
+            warnings: list[str] = []
+            layer = self.layers.get((entry.layer, entry.course))
+            # defects are found in the file's own axes, before the laminate turns, with what the
+            # course's layer shows about it
+            if self.yaw_deg or layer is not None:
+                from layla_planner.defects import overlap_warnings, screen_course
 
-                course, pre = screen_course(course, self.cell.process.min_course_length, self.options.repair)
+                warnings = overlap_warnings(course, layer)
+                course, pre = screen_course(
+                    course, self.cell.process.min_course_length, self.options.repair, layer=layer
+                )
             if self.stacking != "none" or any(self.offset) or self.yaw_deg:
                 from layla_planner.placement import prepare_course
 
@@ -222,6 +232,7 @@ class CoursePlanner:
 
                 if pre:
                     info.repairs = [f"{d.kind.value} (line {d.line}): {d.message}" for d in pre] + info.repairs
+                info.warnings = warnings + info.warnings
                 out.info, out.ticks, out.dt = info, traj.n, traj.dt
                 out.stage_times = {k: float(v) for k, v in result.stage_times.items()}
                 out.centerlines = (
@@ -406,6 +417,33 @@ def _layer_gaps_task(order: dict[int, list[int]], lines: dict) -> list:
     from layla_planner.coverage import laminate_gaps
 
     return laminate_gaps(order, lines)
+
+
+def _layer_evidence_task(index, layers: list[int]) -> dict:
+    from layla_planner.layer_checks import layer_evidence
+
+    return layer_evidence([index.read(e) for e in index.entries if e.layer in layers])
+
+
+def start_layer_evidence(pool: WorkerPool | None, index, layers: list[int]):
+    """What the courses of each of ``layers`` show about each other
+    (:func:`~layla_planner.layer_checks.layer_evidence`): worked out by one of the pool's workers
+    while another builds the mold surface (without a pool: here, when asked for). Returns a
+    function giving the ``(layer, course) → LayerEvidence`` dict."""
+    if pool is None:
+        return lambda: _layer_evidence_task(index, layers)
+    from concurrent.futures.process import BrokenProcessPool
+
+    future = pool.executor.submit(_layer_evidence_task, index, list(layers))
+
+    def result() -> dict:
+        try:
+            return future.result()
+        except BrokenProcessPool as e:
+            pool.shutdown(wait=False)
+            raise WorkerDied(f"a planning worker process died ({e}); try --jobs 1") from None
+
+    return result
 
 
 def start_gaps(pool: WorkerPool | None, order: dict[int, list[int]], lines: dict):

@@ -1,6 +1,8 @@
 """Lint a laminate without planning it (``layla check``): defects, steering, reach, spacing, gaps.
 
-Per course: the export defects of :mod:`.defects` (with file and line), the tightest steering
+Per course: the export defects of :mod:`.defects` (with file and line; with what the course's
+layer shows about it, :mod:`.layer_checks`: mis-paired straight courses, duplicate and
+overlapping courses), the tightest steering
 radius of the smoothed course (the planner's own fit, :func:`~.fitting.fit_centerline`, on the
 repaired waypoints when a repair is certain), its deviation from the waypoints, and — unless
 switched off — whether the robot reaches it in the cell's placement (the planner's joint-path
@@ -26,9 +28,10 @@ from .coverage import LayerGaps, centerline_samples, laminate_gaps
 from .defects import Defect, DefectKind, find_defects, repair_course
 from .fitting import CourseFit, fit_centerline
 from .laminate import Course, LaminateIndex
+from .layer_checks import layer_evidence
 from .pathsearch import PlanningError
 
-__all__ = ["CourseCheck", "LaminateCheck", "check_laminate"]
+__all__ = ["CourseCheck", "LaminateCheck", "check_laminate", "count_defects"]
 
 
 @dataclass
@@ -215,10 +218,12 @@ def check_laminate(
 
         collision = cell_collision_model(cell, MoldBox.from_index(index, cell, placement, stacking), robot)
     checks: list[CourseCheck] = []
+    evidence = layer_evidence([index.read(e) for e in index.entries])
     for e in index.entries:
         c = index.read(e)
-        defects = find_defects(c, proc.min_course_length)
-        fixed, done = repair_course(c, defects, proc.min_course_length)
+        layer = evidence.get((e.layer, e.course))
+        defects = find_defects(c, proc.min_course_length, layer)
+        fixed, done = repair_course(c, defects, proc.min_course_length, layer)
         cc = CourseCheck(
             e.layer,
             e.course,
@@ -272,3 +277,11 @@ def check_laminate(
     }
     layers = laminate_gaps({layer: index.courses(layer) for layer in index.layers()}, centerlines)
     return LaminateCheck(index.source, checks, layers)
+
+
+def count_defects(index: LaminateIndex, min_length: float) -> int:
+    """How many defects the courses of ``index`` have, each found with what its layer shows
+    (``layla check --repair``: what is left in the repaired file)."""
+    courses = [index.read(e) for e in index.entries]
+    evidence = layer_evidence(courses)
+    return sum(len(find_defects(c, min_length, evidence.get((c.layer, c.course)))) for c in courses)

@@ -15,7 +15,7 @@ Design tools hand over courses with defects that no smoothing can fix, only iden
     (:data:`PAIRING_MIN_EXCESS`), or the re-paired course is exactly smooth
     (:data:`PAIRING_EXACT_EXCESS`); a clean course re-paired that way becomes rougher, so clean
     courses are not flagged. (A straight, evenly spaced course and its mirror image cannot be
-    told apart from the course alone: such a mis-pairing is not found.) Detection is in the plane of the file (x, y): heights do
+    told apart from the course alone; its layer tells them apart, :mod:`.layer_checks`.) Detection is in the plane of the file (x, y): heights do
     not take part (terraced heights would mislead it). The repair is certain when the course
     is planar (or its heights clearly belong to one of the columns) and carries no normals
     that vary.
@@ -46,6 +46,13 @@ Design tools hand over courses with defects that no smoothing can fix, only iden
     distance) where the design mesh's lines are crossed. Reported; the course is planned (the
     heights are the mold surface's business), no repair here.
 
+``duplicate_course`` / ``courses_overlap``
+    Found from the course's layer (:mod:`.layer_checks`, passed in as a :class:`LayerEvidence`):
+    a course lying on another of its layer over nearly its whole length is a copy (blocking, no
+    repair: which one is meant is the designer's call); a crossing or a stretch on another is
+    reported and laid. The layer also finds the mis-pairing of straight, evenly spaced courses
+    that the course alone cannot (``columns_sorted``, ``figures["found_in_layer"]``).
+
 Everything is pure: :func:`find_defects` takes a :class:`~layla_planner.laminate.Course` and
 returns typed :class:`Defect` results (waypoint index, file line, message, whether the repair is
 certain, the waypoints after the repair); :func:`repair_course` applies the certain repairs;
@@ -66,6 +73,11 @@ from .pathsearch import Failure, PlanningError
 __all__ = [
     "DefectKind",
     "Defect",
+    "CourseOverlap",
+    "LayerEvidence",
+    "overlap_warnings",
+    "columns_sorted",
+    "pairing_evident",
     "find_defects",
     "repair_course",
     "screen_course",
@@ -109,6 +121,8 @@ MAX_COORDINATE = 50.0
 #: side the roller comes from); flipping it is certain when every such normal's z is below
 #: −:data:`NORMAL_FLIP_MIN` (clearly downward, not a near-vertical wall).
 NORMAL_FLIP_MIN = 0.05
+#: An overlap with another course shorter than this (m) is a crossing.
+OVERLAP_CROSSING_LENGTH = 10e-3
 #: Default of ``process.min_course_length`` (m).
 DEFAULT_MIN_COURSE_LENGTH = 0.020
 #: Floors of the roughness measures (m, rad): below them a course counts as straight.
@@ -131,6 +145,8 @@ class DefectKind(enum.Enum):
     HEIGHT_TERRACE = "height terraces"
     NOT_METRES = "coordinates not in metres"
     NORMALS_INTO_MOLD = "normals point into the mold"
+    DUPLICATE_COURSE = "duplicate course"
+    COURSES_OVERLAP = "courses overlap"
 
 
 #: Kinds that stop a course from being laid as given.
@@ -143,8 +159,44 @@ BLOCKING = frozenset(
         DefectKind.SHORT_COURSE,
         DefectKind.NOT_METRES,
         DefectKind.NORMALS_INTO_MOLD,
+        DefectKind.DUPLICATE_COURSE,
     }
 )
+
+
+@dataclass(frozen=True)
+class CourseOverlap:
+    """Where a course lies on, or crosses, another course of its layer (laminate plane, m):
+    its tow centerline comes within :data:`~layla_planner.layer_checks.OVERLAP_TOL` of the
+    other's, so the two tows lie on each other there."""
+
+    other: int
+    """The other course's number (same layer)."""
+    length: float
+    """Length of this course that close to the other (m)."""
+    fraction: float
+    """… as a fraction of this course's length."""
+    closest: float
+    """Smallest distance between the two centerlines (m)."""
+    index: int
+    """Row of this course (as given) nearest the closest place."""
+    xy: tuple[float, float]
+    """The closest place, laminate plane (m)."""
+    duplicate: bool = False
+    """This course is a copy of the other (lies on it over nearly all its length; of two copies
+    of each other, the later in the file): not laid."""
+
+
+@dataclass(frozen=True)
+class LayerEvidence:
+    """What the courses of a layer together show about one of them
+    (:func:`~layla_planner.layer_checks.layer_evidence`)."""
+
+    mirrored: str = ""
+    """Non-empty: the course's columns were sorted on their own, which the course alone does not
+    show (a straight, evenly spaced course and its mirror image are equally smooth) but its layer
+    does; says how."""
+    overlaps: tuple[CourseOverlap, ...] = ()
 
 
 @dataclass(frozen=True, eq=False)
@@ -304,10 +356,21 @@ class _State:
     repairable: bool = True  # False once a defect without a certain repair was found
 
 
-def _pairing(course: Course, st: _State, out: list[Defect]) -> None:
-    p = st.points
+def columns_sorted(p: np.ndarray) -> bool:
+    """Both in-plane columns of waypoints ``p`` (N, ≥2) ascending (non-decreasing)."""
+    return bool(np.all(np.diff(p[:, 0]) >= 0) and np.all(np.diff(p[:, 1]) >= 0))
+
+
+def pairing_evident(p: np.ndarray) -> bool:
+    """The course alone shows the x column stored in reverse order relative to y: re-paired as
+    ``(x[n−1−i], y[i])`` it is far smoother (the test of ``columns_sorted`` /
+    ``reversed_pairing`` above). ``p``: (N, ≥2) waypoints, m."""
     if len(p) < 3:
-        return
+        return False
+    return _pairing_measures(p)[0]
+
+
+def _pairing_measures(p: np.ndarray) -> tuple[bool, np.ndarray, float, float, float, float]:
     q = p.copy()
     q[:, 0] = p[::-1, 0]
     r0, r1 = lateral_roughness(p), lateral_roughness(q)
@@ -315,9 +378,19 @@ def _pairing(course: Course, st: _State, out: list[Defect]) -> None:
     f_rough = max(r0, _ROUGH_FLOOR) / max(r1, _ROUGH_FLOOR)
     f_turn = max(t0, _TURN_FLOOR) / max(t1, _TURN_FLOOR)
     exact = r1 <= _ROUGH_FLOOR and r0 >= PAIRING_EXACT_EXCESS
-    if not (f_rough >= PAIRING_FACTOR and f_turn >= PAIRING_FACTOR and (r0 - r1 >= PAIRING_MIN_EXCESS or exact)):
+    found = f_rough >= PAIRING_FACTOR and f_turn >= PAIRING_FACTOR and (r0 - r1 >= PAIRING_MIN_EXCESS or exact)
+    return bool(found), q, r0, r1, t0, t1
+
+
+def _pairing(course: Course, st: _State, out: list[Defect], layer: LayerEvidence | None = None) -> None:
+    p = st.points
+    if len(p) < 3:
         return
-    sorted_cols = bool(np.all(np.diff(p[:, 0]) >= 0) and np.all(np.diff(p[:, 1]) >= 0))
+    found, q, r0, r1, t0, t1 = _pairing_measures(p)
+    evidence = layer.mirrored if layer is not None else ""
+    if not found and not (evidence and columns_sorted(p)):
+        return
+    sorted_cols = columns_sorted(p)
     kind = DefectKind.COLUMNS_SORTED if sorted_cols else DefectKind.REVERSED_PAIRING
     # heights: with the y column (as read) or with the x column?
     certain, note = True, ""
@@ -340,12 +413,18 @@ def _pairing(course: Course, st: _State, out: list[Defect]) -> None:
         if sorted_cols
         else "x column stored in reverse order relative to y (mirrored pairing)"
     )
-    msg = (
-        f"{what}: re-paired as (x[n−1−i], y[i]) the course is smooth (3-point residual "
-        f"{r0 * 1e3:.2f} → {r1 * 1e3:.3f} mm, turning {np.degrees(t0):.0f}° → {np.degrees(t1):.0f}°) and "
-        f"runs at {fixed:+.0f}°; as given it would be laid at {given:+.0f}° (fibre-angle error "
-        f"{err:.0f}°){note}"
-    )
+    if found:
+        msg = (
+            f"{what}: re-paired as (x[n−1−i], y[i]) the course is smooth (3-point residual "
+            f"{r0 * 1e3:.2f} → {r1 * 1e3:.3f} mm, turning {np.degrees(t0):.0f}° → {np.degrees(t1):.0f}°) and "
+            f"runs at {fixed:+.0f}°; as given it would be laid at {given:+.0f}° (fibre-angle error "
+            f"{err:.0f}°){note}"
+        )
+    else:  # the course alone is as smooth either way: its layer tells
+        msg = (
+            f"{what}, found in its layer: {evidence}; re-paired as (x[n−1−i], y[i]) the course runs at "
+            f"{fixed:+.0f}°, as given it would be laid at {given:+.0f}° (fibre-angle error {err:.0f}°){note}"
+        )
     figures = {
         "roughness_given": r0,
         "roughness_repaired": r1,
@@ -354,6 +433,7 @@ def _pairing(course: Course, st: _State, out: list[Defect]) -> None:
         "angle_given_deg": given,
         "angle_repaired_deg": fixed,
         "angle_error_deg": err,
+        "found_in_layer": not found,
     }
     first = 0
     d = Defect(
@@ -639,12 +719,79 @@ def _terraces(course: Course, st: _State, out: list[Defect]) -> None:
     )
 
 
-def find_defects(course: Course, min_length: float = DEFAULT_MIN_COURSE_LENGTH) -> list[Defect]:
+def _in_layer(course: Course, st: _State, out: list[Defect], layer: LayerEvidence) -> None:
+    for ov in layer.overlaps:
+        i = int(np.clip(ov.index, 0, len(course.lines) - 1))
+        line = int(course.lines[i])
+        figures = {
+            "other_course": ov.other,
+            "length": ov.length,
+            "fraction": ov.fraction,
+            "closest": ov.closest,
+            "xy": list(ov.xy),
+        }
+        where = f"({ov.xy[0] * 1e3:.1f}, {ov.xy[1] * 1e3:.1f}) mm"
+        if ov.duplicate:
+            out.append(
+                Defect(
+                    DefectKind.DUPLICATE_COURSE,
+                    course.layer,
+                    course.course,
+                    i,
+                    line,
+                    course.source,
+                    f"the course lies on course {ov.other} of the same layer over {ov.fraction:.0%} of its length "
+                    f"(centerlines {ov.closest * 1e3:.2f} mm apart at the closest, {where}): its tow would be laid "
+                    "on that one's; not laid",
+                    False,
+                    True,
+                    figures=figures,
+                )
+            )
+            st.repairable = False
+            continue
+        how = (
+            f"crosses course {ov.other} of the same layer at {where}"
+            if ov.length < OVERLAP_CROSSING_LENGTH
+            else f"lies on course {ov.other} of the same layer for {ov.length * 1e3:.0f} mm from about {where}"
+        )
+        out.append(
+            Defect(
+                DefectKind.COURSES_OVERLAP,
+                course.layer,
+                course.course,
+                i,
+                line,
+                course.source,
+                f"the course {how} (centerlines {ov.closest * 1e3:.2f} mm apart at the closest): the two tows "
+                "lie on each other there",
+                False,
+                False,
+                figures=figures,
+            )
+        )
+
+
+def overlap_warnings(course: Course, layer: LayerEvidence | None) -> list[str]:
+    """The planner's warnings for a laid course that crosses or lies on others of its layer."""
+    if layer is None or not layer.overlaps:
+        return []
+    out: list[Defect] = []
+    st = _State(course.points, course.lines, course.normals, np.arange(len(course.points)))
+    _in_layer(course, st, out, LayerEvidence(overlaps=tuple(o for o in layer.overlaps if not o.duplicate)))
+    return [f"{d.kind.value} (line {d.line}): {d.message}" for d in out]
+
+
+def find_defects(
+    course: Course, min_length: float = DEFAULT_MIN_COURSE_LENGTH, layer: LayerEvidence | None = None
+) -> list[Defect]:
     """Every defect of ``course`` (as read from its file), in the order they are repaired.
 
     Args:
         course: waypoints as given (laminate frame of the file, before any placement yaw).
         min_length: ``process.min_course_length``, m.
+        layer: what the other courses of its layer show about it
+            (:func:`~layla_planner.layer_checks.layer_evidence`); None: the course alone.
     """
     st = _State(
         np.asarray(course.points, float).copy(),
@@ -656,24 +803,29 @@ def find_defects(course: Course, min_length: float = DEFAULT_MIN_COURSE_LENGTH) 
     if _units(course, st, out):  # the other measures (in metres) mean nothing then
         return out
     _normals_into_mold(course, st, out)
-    _pairing(course, st, out)
+    _pairing(course, st, out, layer)
     _duplicates(course, st, out)
     _revisited(course, st, out)
     _out_of_order(course, st, out)
     _short(course, st, out, min_length)
     _terraces(course, st, out)
+    if layer is not None:
+        _in_layer(course, st, out, layer)
     return out
 
 
 def repair_course(
-    course: Course, defects: list[Defect] | None = None, min_length: float = DEFAULT_MIN_COURSE_LENGTH
+    course: Course,
+    defects: list[Defect] | None = None,
+    min_length: float = DEFAULT_MIN_COURSE_LENGTH,
+    layer: LayerEvidence | None = None,
 ) -> tuple[Course, list[Defect]]:
     """The course with its certain repairs applied, and the defects repaired.
 
     Repairs are applied only when every blocking defect of the course has a certain repair;
     otherwise the course is returned as given (and nothing is listed as repaired).
     """
-    defects = find_defects(course, min_length) if defects is None else defects
+    defects = find_defects(course, min_length, layer) if defects is None else defects
     if any(d.blocking and not d.certain for d in defects):
         return course, []
     done = [d for d in defects if d.certain and d.repaired is not None]
@@ -691,15 +843,20 @@ def repair_course(
 
 
 def screen_course(
-    course: Course, min_length: float = DEFAULT_MIN_COURSE_LENGTH, repair: bool = False
+    course: Course,
+    min_length: float = DEFAULT_MIN_COURSE_LENGTH,
+    repair: bool = False,
+    layer: LayerEvidence | None = None,
 ) -> tuple[Course, list[Defect]]:
-    """The planner's gate: the course to plan and the repairs applied to it.
+    """The planner's gate: the course to plan and the repairs applied to it (``layer``: what its
+    layer shows about it, :func:`~layla_planner.layer_checks.layer_evidence`; the overlaps it
+    reports that do not stop the course are the caller's to warn about, :func:`overlap_warnings`).
 
     Raises:
         PlanningError: a blocking defect (reason ``export defect: <name>`` or ``course too short``);
             the message names the defect, file and line and says whether ``--repair`` would fix it.
     """
-    defects = find_defects(course, min_length)
+    defects = find_defects(course, min_length, layer)
     blocking = [d for d in defects if d.blocking]
     name = f"layer {course.layer} course {course.course}"
     if blocking:
@@ -708,7 +865,9 @@ def screen_course(
             d = blocking[0]
             reason = d.kind.value if d.kind is DefectKind.SHORT_COURSE else f"export defect: {d.kind.value}"
             hint = ""
-            if d.kind is not DefectKind.SHORT_COURSE:
+            if d.kind is DefectKind.DUPLICATE_COURSE:
+                hint = "; correct the export (remove one of the two)"
+            elif d.kind is not DefectKind.SHORT_COURSE:
                 hint = ("; " + REPAIR_HINT) if fixable else "; no certain repair: correct the export"
             others = "".join(f"; also {o.kind.value} (line {o.line})" for o in blocking[1:])
             kind = Failure.SHORT_COURSE if d.kind is DefectKind.SHORT_COURSE else Failure.EXPORT_DEFECT
@@ -717,4 +876,4 @@ def screen_course(
             )
     if not repair:
         return course, []
-    return repair_course(course, defects, min_length)
+    return repair_course(course, defects, min_length, layer)

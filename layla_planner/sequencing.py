@@ -30,7 +30,7 @@ import numpy as np
 
 from .batch import CourseOutcome
 from .cell import CellConfig
-from .defects import screen_course
+from .defects import overlap_warnings, screen_course
 from .laminate import LaminateError, LaminateIndex
 from .pathsearch import REACH_FAILURES, Failure, PlanningError
 from .placement import Clearance, MoldBox, Placement, StackingDecision, prepare_course, resolve_stacking
@@ -663,6 +663,7 @@ def plan_laminate(
     stacking: StackingDecision | None = None,
     progress: Callable[[CourseOutcome], None] | None = None,
     mold=None,
+    layer_evidence: dict | None = None,
 ) -> LaminatePlan:
     """Plan a laminate: every selected course, its reach, the laying order and the transfers.
 
@@ -687,6 +688,9 @@ def plan_laminate(
             ``placement.stacking``).
         mold: the mold surface (:func:`layla_planner.surface.laminate_mold`; default: reconstructed
             from the file's waypoints, stacked and placed as ``placement`` says).
+        layer_evidence: ``(layer, course) → LayerEvidence``, what the courses of each layer show
+            about each other (:func:`layla_planner.layer_checks.layer_evidence`; default: worked
+            out here from the selected layers' courses).
         progress: called after each course is planned with its
             :class:`~layla_planner.batch.CourseOutcome` (layer, course, wall time and, when it
             failed in every direction, the last failure; no trajectory figures).
@@ -735,6 +739,11 @@ def plan_laminate(
         if missing:
             index.select(layer_list[0] if len(layer_list) == 1 else None, sorted(missing))  # raises
             raise LaminateError(index.source, None, f"course(s) {sorted(missing)} not in layers {layer_list}")
+    if layer_evidence is None:
+        from .layer_checks import layer_evidence as find_layer_evidence
+
+        chosen = {e.layer for e in entries}
+        layer_evidence = find_layer_evidence([index.read(e) for e in index.entries if e.layer in chosen])
     dirs = (False, True) if allow_reverse else (bool(options.reverse),)
     planned: dict[tuple[int, int], list[CoursePlan]] = {}
     problems: list[Problem] = []
@@ -744,9 +753,13 @@ def plan_laminate(
         t_course = time.perf_counter()
         course = index.read(e)
         got: list[CoursePlan] = []
-        if placement.yaw_deg:  # defects are found in the file's own axes, before the laminate turns
+        layer = layer_evidence.get((e.layer, e.course))
+        warnings = overlap_warnings(course, layer)
+        # defects are found in the file's own axes, before the laminate turns, with what the
+        # course's layer shows about it
+        if placement.yaw_deg or layer is not None:
             try:
-                course, _ = screen_course(course, cell.process.min_course_length, options.repair)
+                course, _ = screen_course(course, cell.process.min_course_length, options.repair, layer=layer)
             except PlanningError as err:
                 problems.extend(Problem(e.layer, e.course, rev, err.kind, err.reason, err.what) for rev in dirs)
                 course = None
@@ -772,6 +785,7 @@ def plan_laminate(
             except PlanningError as err:
                 problems.append(Problem(e.layer, e.course, rev, err.kind, err.reason, err.what))
                 continue
+            res.trajectory.info.warnings = warnings + res.trajectory.info.warnings
             got.append(CoursePlan(e.layer, e.course, rev, res.trajectory))
         if got:
             planned[(e.layer, e.course)] = got

@@ -197,6 +197,7 @@ def course_data(specs, cell, limits=None, repair: bool = False):
     cell's ``[mold] mesh``, whose digest only is sent — the planner reads its own cell's mesh —
     else reconstructed from all waypoints of the file). ``repair``: ``--repair``."""
     from layla_planner.laminate import index_laminate
+    from layla_planner.layer_checks import layer_evidence
     from layla_planner.messages import CourseData, MoldData
     from layla_planner.placement import MoldBox, Placement, course_as_laid, resolve_stacking
     from layla_planner.surface import SurfaceError, file_digest, laminate_mold
@@ -218,11 +219,43 @@ def course_data(specs, cell, limits=None, repair: bool = False):
                 )
             except SurfaceError as e:
                 raise ClientError(str(e)) from None
-            f = files[sp.source] = (idx, stacking, MoldBox.from_index(idx, cell, Placement(), stacking), surface)
-        idx, stacking, box, (mold, digest) = f
+            layers = layer_evidence([idx.read(e) for e in idx.entries])
+            f = files[sp.source] = (
+                idx,
+                stacking,
+                MoldBox.from_index(idx, cell, Placement(), stacking),
+                surface,
+                layers,
+            )
+        idx, stacking, box, (mold, digest), layers = f
+        _refuse_layer_defects(idx, sp, layers.get((sp.layer, sp.course)), cell)
         c = course_as_laid(idx, sp.layer, sp.course, cell, stacking=stacking)
         out.append(CourseData.for_course(c, sp.reversed, box, MoldData.of(mold, sp.layer, digest), repair))
     return out
+
+
+def _refuse_layer_defects(index, spec, layer, cell) -> None:
+    """A course that its layer shows is not to be laid as given (mis-paired, a copy of another)
+    is not enqueued: the daemon's planner sees one course at a time and could not tell.
+
+    Raises:
+        ClientError: naming the defect, the file and line, and what to do.
+    """
+    if layer is None or not (layer.mirrored or any(o.duplicate for o in layer.overlaps)):
+        return
+    from layla_planner.defects import find_defects
+
+    course = index.read(spec.layer, spec.course)
+    for d in find_defects(course, cell.process.min_course_length, layer):
+        if d.blocking and (d.figures or {}).get("found_in_layer", d.kind.name == "DUPLICATE_COURSE"):
+            fix = (
+                "write a repaired file with `layla check FILE --repair --out FIXED.txt` and enqueue that"
+                if d.certain
+                else "correct the export"
+            )
+            raise ClientError(
+                f"{spec.source} L{spec.layer} C{spec.course}: {d.kind.value} (line {d.line}): {d.message}; {fix}"
+            )
 
 
 def enqueue_requests(cell, items, max_bytes: int | None = None):
