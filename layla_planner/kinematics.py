@@ -212,6 +212,19 @@ def _inv_transform(T: np.ndarray) -> np.ndarray:
     return out
 
 
+def reach_bound(robot: RobotModel, tcp: np.ndarray | None = None) -> float:
+    """An upper bound (m) on how far from the robot's base origin ``tool0`` (or the TCP ``tcp``,
+    (4, 4) in ``tool0``) can be, in any configuration: the sum of the lengths of the fixed
+    offsets between the joint frames (triangle inequality; rotations do not change lengths).
+    Loose (the KR 210 R2700 extra: 3.6 m against its 2.7 m wrist reach) but certain: a point
+    farther than this is out of reach whatever the joints."""
+    r = float(np.linalg.norm(robot.joint_origins[:, :3, 3], axis=1).sum())
+    r += float(np.linalg.norm(robot.flange_to_tool0[:3, 3]))
+    if tcp is not None:
+        r += float(np.linalg.norm(np.asarray(tcp, float)[:3, 3]))
+    return r
+
+
 def wrap_angle(a: np.ndarray) -> np.ndarray:
     """Angles wrapped to (−π, π] (rad)."""
     return np.pi - np.mod(np.pi - np.asarray(a, float), _TWO_PI)

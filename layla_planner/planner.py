@@ -68,6 +68,51 @@ def flange_poses(path: ToolPath, s: np.ndarray, base_T_laminate: np.ndarray, tcp
     return stack_product(base_T_laminate, tcp_frames(path, s), tcp_inv)
 
 
+#: Units a file might be in instead of metres, for the out-of-reach message: (name, metres per unit).
+_OTHER_UNITS = (("centimetres", 0.01), ("inches", 0.0254), ("millimetres", 0.001))
+
+
+def _check_within_reach(course: Course, cell: CellConfig, robot: RobotModel, name: str) -> None:
+    """Refuse at once a course with a waypoint farther from the robot's base than any TCP can be
+    (:func:`~.kinematics.reach_bound`; the fit and the search would only find it out later, on a
+    course in centimetres after seconds), naming the waypoint, its line and, when the file's
+    coordinates read in another unit would be in reach, that unit.
+
+    Raises:
+        PlanningError: ``Failure.UNREACHABLE``.
+    """
+    from .kinematics import reach_bound
+
+    bound = reach_bound(robot, cell.tcp_matrix())
+    T = cell.laminate_matrix()
+
+    def dist(scale: float) -> np.ndarray:
+        return np.linalg.norm(scale * course.points @ T[:3, :3].T + T[:3, 3], axis=1)
+
+    r = dist(1.0)
+    far = np.flatnonzero(r > bound)
+    if not far.size:
+        return
+    i = int(far[np.argmax(r[far])])
+    units = [unit for unit, k in _OTHER_UNITS if dist(k).max() <= bound]
+    hint = (
+        f"; read in {', '.join(units[:-1]) + ' or ' if len(units) > 1 else ''}{units[-1]}, the course would be "
+        "in reach: is the file in metres?"
+        if units
+        else "; check the cell's laminate placement ([placement]) and the file's units (metres)"
+    )
+    raise PlanningError(
+        name,
+        "out of reach",
+        detail=(
+            f"waypoint {i} (line {int(course.lines[i])} of {course.source}) is {r[i]:.2f} m from the robot base, "
+            f"farther than any TCP of {robot.name} with this tool can be ({bound:.2f} m); "
+            f"{far.size} of the course's {len(r)} waypoints are beyond it{hint}"
+        ),
+        kind=Failure.UNREACHABLE,
+    )
+
+
 def plan_course(
     course: Course,
     cell: CellConfig,
@@ -110,6 +155,7 @@ def plan_course(
     # export defects (columns sorted on their own, …): refused, or repaired with options.repair
     t0 = time.thread_time()
     course, repaired = screen_course(course, proc.min_course_length, options.repair)
+    _check_within_reach(course, cell, robot, name)
     lap("defects", t0)
     points, normals = course.points, course.normals
     if options.reverse:

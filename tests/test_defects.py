@@ -375,6 +375,31 @@ def test_file_in_millimetres_is_named_not_planned(tmp_path):
     assert m.source == "flat"
 
 
+@pytest.mark.parametrize("unit, scale", [("centimetres", 100.0), ("inches", 1 / 0.0254)])
+def test_file_in_centimetres_or_inches_is_refused_at_once_as_out_of_reach(tmp_path, unit, scale):
+    """Coordinates in centimetres or inches stay under 50 m (not 'not metres'): the course lies
+    20–50 m from the robot. It is refused before any fit (the fit and search took 10 s to find it
+    unreachable at the approach's first sample), naming the farthest waypoint, its line, the
+    bound and the unit that would put it in reach. A course in reach is not touched by it."""
+    from layla_planner.kinematics import fk, reach_bound
+
+    t = np.linspace(0.0, 0.2, 31)
+    metres = np.column_stack((0.2 + t * np.cos(0.35), 0.1 + t * np.sin(0.35), np.zeros(31)))
+    path, first = _write(tmp_path, [metres * scale])  # coordinates up to 40 m
+    c = index_laminate(path).read(1, 1)
+    with pytest.raises(PlanningError) as err:
+        plan_course(c, CELL)
+    e = err.value
+    assert e.kind.value == "unreachable" and e.reason == "out of reach"
+    assert f"waypoint 30 (line {first[0] + 30} of {path})" in e.detail and unit in e.detail
+    # the bound is certain: no sampled configuration's TCP is beyond it
+    robot = CELL.robot_model()
+    q = np.random.default_rng(0).uniform(robot.lower, robot.upper, (20000, 6))
+    reach = np.linalg.norm((fk(robot, q) @ CELL.tcp_matrix())[:, :3, 3], axis=1)
+    assert reach.max() <= reach_bound(robot, CELL.tcp_matrix())
+    plan_course(synthetic.as_course(metres), CELL)  # in metres: planned
+
+
 def test_normals_pointing_into_the_mold_found_and_flipped(tmp_path):
     """Six-column normals exported with the sign flipped (z < 0, into the mold): named with the
     line — the planner said 'unreachable: A5 would be 163°' — and flipped by --repair when each
