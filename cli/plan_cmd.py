@@ -716,11 +716,11 @@ def run(args: argparse.Namespace) -> int:
     from layla_planner.batch import (
         BatchError,
         CoursePlanner,
+        GapReport,
         WorkerDied,
         WorkerPool,
         jobs_for,
         plan_all,
-        start_gaps,
         start_layer_evidence,
         summary_json,
     )
@@ -795,9 +795,16 @@ def run(args: argparse.Namespace) -> int:
         layers=layer_evidence,
     )
     progress = _Progress(len(entries), args.quiet)
+    # each layer's gap report is computed (in the workers) as soon as its courses are planned
+    gap_report = GapReport(pool, {la: index.courses(la) for la in dict.fromkeys(e.layer for e in entries)}, entries)
+
+    def advance(o: CourseOutcome) -> None:
+        progress.advance(o)
+        gap_report.add(o)
+
     t_plan = time.perf_counter()
     try:
-        outcomes = plan_all(planner, entries, args.jobs, progress.advance, pool)
+        outcomes = plan_all(planner, entries, args.jobs, advance, pool)
     except BatchError as e:
         raise CommandError(str(e), status=EXIT_FAILED if isinstance(e, WorkerDied) else 2) from None
     finally:
@@ -813,18 +820,17 @@ def run(args: argparse.Namespace) -> int:
     from .check_cmd import print_gaps
 
     t_report = time.perf_counter()
-    lines = {(o.layer, o.course): o.centerlines for o in outcomes if o.centerlines is not None}
+    lines = gap_report.lines
     try:
-        gaps_of = start_gaps(pool, {la: index.courses(la) for la in dict.fromkeys(e.layer for e in entries)}, lines)
         console = make_console(sys.stdout)
         print_report(console, outcomes, source=source, cell_name=cell.name, speed=speed, options=options, wall=wall)
         t_gaps = time.perf_counter()
-        layer_gaps = gaps_of()
+        layer_gaps = gap_report.result()
     finally:
         if pool is not None:
             pool.shutdown()
     gaps = [g.summary() for g in layer_gaps]
-    phases["gaps"] = time.perf_counter() - t_gaps  # waited for (the workers started it with the report)
+    phases["gaps"] = time.perf_counter() - t_gaps  # waited for (each layer's started when its courses were planned)
     print_gaps(console, gaps)
     _print_placement(console, index, entries, stacking, offset, yaw)
     if args.plot:

@@ -8,7 +8,8 @@ The same object runs in this process or, with ``jobs`` > 1, in worker processes 
 fork server (``forkserver``: a freshly started process that imports the planner once); never
 forked from the calling process, whose live Zenoh session or BLAS threads a child would inherit.
 :func:`plan_all` plans a list of entries and reports each outcome to a progress callback;
-:func:`start_gaps` computes the gap report of every layer (in the pool, while the caller prints);
+:class:`GapReport` computes the gap report of every layer (in the pool, each layer's as soon as
+its courses are planned);
 :func:`summary_json` is the summary.json document. ``layla plan`` parses, calls these and prints.
 """
 
@@ -360,6 +361,10 @@ class WorkerPool:
                 t.join(timeout=10.0)
 
 
+#: Tasks :func:`plan_all` keeps submitted per worker (the rest are submitted as these finish).
+IN_FLIGHT = 3
+
+
 def jobs_for(jobs: int, n: int) -> int:
     if jobs == 0:
         jobs = os.cpu_count() or 1
@@ -385,7 +390,7 @@ def plan_all(
         return done
 
     import pickle
-    from concurrent.futures import as_completed
+    from concurrent.futures import FIRST_COMPLETED, wait
     from concurrent.futures.process import BrokenProcessPool
 
     own = pool is None
@@ -393,15 +398,30 @@ def plan_all(
     data = pickle.dumps(planner)
     # a few courses per task (less traffic), enough tasks to keep every worker busy to the end
     size = max(1, min(4, len(entries) // (8 * pool.jobs)))
-    chunks = [list(range(i, min(i + size, len(entries)))) for i in range(0, len(entries), size)]
+    chunks = iter([list(range(i, min(i + size, len(entries)))) for i in range(0, len(entries), size)])
     results: list[CourseOutcome | None] = [None] * len(entries)
+    futures: dict = {}
+
+    def submit_next() -> None:
+        c = next(chunks, None)
+        if c is not None:
+            futures[pool.executor.submit(_worker_plan, id(data), data, [entries[i] for i in c])] = c
+
     try:
-        futures = {pool.executor.submit(_worker_plan, id(data), data, [entries[i] for i in c]): c for c in chunks}
-        for f in as_completed(futures):
-            for i, r in zip(futures[f], f.result()):
-                results[i] = r
-                if progress is not None:
-                    progress(r)
+        # a few tasks ahead of the workers, not all at once: what the progress callback submits
+        # (a layer's gap report, :class:`GapReport`) is then queued behind these, not behind
+        # every course
+        for _ in range(IN_FLIGHT * pool.jobs):
+            submit_next()
+        while futures:
+            finished, _ = wait(futures, return_when=FIRST_COMPLETED)
+            for f in finished:
+                c = futures.pop(f)
+                submit_next()
+                for i, r in zip(c, f.result()):
+                    results[i] = r
+                    if progress is not None:
+                        progress(r)
     except BrokenProcessPool as e:
         pool.shutdown(wait=False)
         raise WorkerDied(f"a planning worker process died ({e}); try --jobs 1") from None
@@ -446,17 +466,47 @@ def start_layer_evidence(pool: WorkerPool | None, index, layers: list[int]):
     return result
 
 
-def start_gaps(pool: WorkerPool | None, order: dict[int, list[int]], lines: dict):
-    """The gap report of every layer: computed by the pool's workers, one layer per task, while
-    this process prints the course report (without a pool: here, when asked for). Returns a
-    function giving the :class:`~layla_planner.coverage.LayerGaps` in layer order."""
-    if pool is None:
-        return lambda: _layer_gaps_task(order, lines)
-    futures = [
-        pool.executor.submit(_layer_gaps_task, {la: courses}, {k: v for k, v in lines.items() if k[0] == la})
-        for la, courses in order.items()
-    ]
-    return lambda: [g for f in futures for g in f.result()]
+class GapReport:
+    """The gap report of every layer (:func:`~layla_planner.coverage.laminate_gaps`), each layer's
+    started as soon as its last selected course is planned (:meth:`add` every outcome, e.g. from
+    :func:`plan_all`'s progress callback): in a worker of ``pool``, queued among the courses'
+    tasks, else here when asked for (:meth:`result`).
+
+    ``order``: layer → its course numbers in file order (neighbours are consecutive ones);
+    ``entries``: the courses selected, whose outcomes complete a layer."""
+
+    def __init__(self, pool: WorkerPool | None, order: dict[int, list[int]], entries: list) -> None:
+        self.pool = pool
+        self.order = order
+        self.lines: dict[tuple[int, int], tuple] = {}
+        """(layer, course) → (design waypoints, laid centerline samples) of every course laid."""
+        self._left: dict[int, set[int]] = {layer: set() for layer in order}
+        for e in entries:
+            self._left.setdefault(e.layer, set()).add(e.course)
+        self._futures: dict[int, Any] = {}
+
+    def _task_args(self, layer: int) -> tuple:
+        return {layer: self.order[layer]}, {k: v for k, v in self.lines.items() if k[0] == layer}
+
+    def add(self, outcome: CourseOutcome) -> None:
+        """One planned (or failed) course; the last of its layer starts the layer's report."""
+        if outcome.centerlines is not None:
+            self.lines[(outcome.layer, outcome.course)] = outcome.centerlines
+        left = self._left.get(outcome.layer)
+        if left is None or outcome.course not in left:
+            return
+        left.discard(outcome.course)
+        if not left and self.pool is not None and outcome.layer in self.order:
+            self._futures[outcome.layer] = self.pool.executor.submit(_layer_gaps_task, *self._task_args(outcome.layer))
+
+    def result(self) -> list:
+        """The :class:`~layla_planner.coverage.LayerGaps` in layer order (waits for the workers'
+        tasks; computes here the layers no worker was given)."""
+        out: list = []
+        for layer in self.order:
+            f = self._futures.get(layer)
+            out.extend(f.result() if f is not None else _layer_gaps_task(*self._task_args(layer)))
+        return out
 
 
 def totals(outcomes: list[CourseOutcome]) -> dict[str, Any]:

@@ -295,35 +295,39 @@ def geodesic_curvature(d1: np.ndarray, d2: np.ndarray, normals: np.ndarray | Non
     return np.sum(cross(d1, d2) * n, axis=-1) / sp**3
 
 
-def _basis_derivatives(t: np.ndarray, i: int, x: float) -> np.ndarray:
-    """The DEGREE + 1 B-splines of knots t non-zero on span i (row r: B_{i−DEGREE+r}) and all
-    their derivatives at x: (DEGREE + 1 derivative orders, DEGREE + 1) (Cox–de Boor and the
-    derivative recursion; used once per span to tabulate the polynomial pieces)."""
+def _basis_derivatives(t: np.ndarray, spans: np.ndarray) -> np.ndarray:
+    """The DEGREE + 1 B-splines non-zero on each span i of ``spans`` (S,) (row r: B_{i−DEGREE+r})
+    and all their derivatives at x = 0, for per-span knot vectors t (S, len): (S, DEGREE + 1
+    derivative orders, DEGREE + 1) (Cox–de Boor and the derivative recursion, every span at
+    once; used once per surface to tabulate the polynomial pieces)."""
     k = DEGREE
-    bases = [np.ones(1)]  # the non-zero basis of each degree 0..k on span i
+    n = len(spans)
+    rows = np.arange(n)[:, None]
+    bases = [np.ones((n, 1))]  # the non-zero basis of each degree 0..k on each span
     for j in range(1, k + 1):
-        prev, new, saved = bases[-1], np.empty(j + 1), 0.0
+        prev, new, saved = bases[-1], np.empty((n, j + 1)), np.zeros(n)
         for r in range(j):
-            right, left = t[i + r + 1] - x, x - t[i + 1 - j + r]
-            temp = prev[r] / (right + left)
-            new[r] = saved + right * temp
+            right, left = t[rows[:, 0], spans + r + 1] - 0.0, 0.0 - t[rows[:, 0], spans + 1 - j + r]
+            temp = prev[:, r] / (right + left)
+            new[:, r] = saved + right * temp
             saved = left * temp
-        new[j] = saved
+        new[:, j] = saved
         bases.append(new)
-    out = np.empty((k + 1, k + 1))
+    out = np.empty((n, k + 1, k + 1))
     for d in range(k + 1):
         D = bases[k - d]
         for p in range(
             k - d + 1, k + 1
         ):  # B′_{m,p} = p (B_{m,p−1}/(t_{m+p} − t_m) − B_{m+1,p−1}/(t_{m+p+1} − t_{m+1}))
-            Dp = np.concatenate(([0.0], D, [0.0]))
-            m = i - p + np.arange(p + 1)
-            den1, den2 = t[m + p] - t[m], t[m + p + 1] - t[m + 1]
+            Dp = np.zeros((n, p + 2))
+            Dp[:, 1:-1] = D
+            m = spans[:, None] - p + np.arange(p + 1)
+            den1, den2 = t[rows, m + p] - t[rows, m], t[rows, m + p + 1] - t[rows, m + 1]
             D = p * (
-                np.divide(Dp[:-1], den1, out=np.zeros(p + 1), where=den1 > 0.0)
-                - np.divide(Dp[1:], den2, out=np.zeros(p + 1), where=den2 > 0.0)
+                np.divide(Dp[:, :-1], den1, out=np.zeros((n, p + 1)), where=den1 > 0.0)
+                - np.divide(Dp[:, 1:], den2, out=np.zeros((n, p + 1)), where=den2 > 0.0)
             )
-        out[d] = D
+        out[:, d] = D
     return out
 
 
@@ -335,11 +339,8 @@ def _span_polynomials(t: np.ndarray) -> np.ndarray:
     k = DEGREE
     spans = np.arange(k, len(t) - k - 1)
     fact = np.cumprod(np.concatenate(([1.0], np.arange(1.0, k + 1))))
-    out = np.empty((len(spans), k + 1, k + 1))
-    for s, i in enumerate(spans):
-        unit = (t - t[i]) / (t[i + 1] - t[i])
-        out[s] = (_basis_derivatives(unit, int(i), 0.0) / fact[:, None]).T
-    return out
+    unit = (t[None, :] - t[spans, None]) / (t[spans + 1] - t[spans])[:, None]  # each span's knots
+    return (_basis_derivatives(unit, spans) / fact[:, None]).transpose(0, 2, 1)
 
 
 _POWERS = np.arange(DEGREE + 1, dtype=float)
