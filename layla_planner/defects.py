@@ -123,6 +123,12 @@ MAX_COORDINATE = 50.0
 NORMAL_FLIP_MIN = 0.05
 #: An overlap with another course shorter than this (m) is a crossing.
 OVERLAP_CROSSING_LENGTH = 10e-3
+#: Given normals whose median angle to the course's direction of travel is below this (deg) lie
+#: along the course, not across it (a mold normal is perpendicular to every course on it).
+NORMAL_ALONG_MAX_DEG = 45.0
+#: … the direction of travel measured over chords at least this long (m), so that height
+#: terraces (1–4 mm risers) do not tilt it much.
+NORMAL_ALONG_CHORD = 10e-3
 #: Default of ``process.min_course_length`` (m).
 DEFAULT_MIN_COURSE_LENGTH = 0.020
 #: Floors of the roughness measures (m, rad): below them a course counts as straight.
@@ -145,7 +151,9 @@ class DefectKind(enum.Enum):
     HEIGHT_TERRACE = "height terraces"
     NOT_METRES = "coordinates not in metres"
     NORMALS_INTO_MOLD = "normals point into the mold"
+    NORMALS_ALONG_COURSE = "normals along the course"
     DUPLICATE_COURSE = "duplicate course"
+    STACKED_COURSES = "courses above one another"
     COURSES_OVERLAP = "courses overlap"
 
 
@@ -159,14 +167,16 @@ BLOCKING = frozenset(
         DefectKind.SHORT_COURSE,
         DefectKind.NOT_METRES,
         DefectKind.NORMALS_INTO_MOLD,
+        DefectKind.NORMALS_ALONG_COURSE,
         DefectKind.DUPLICATE_COURSE,
+        DefectKind.STACKED_COURSES,
     }
 )
 
 
 @dataclass(frozen=True)
 class CourseOverlap:
-    """Where a course lies on, or crosses, another course of its layer (laminate plane, m):
+    """Where a course lies on, or crosses, another course of its layer (m, laminate frame):
     its tow centerline comes within :data:`~layla_planner.layer_checks.OVERLAP_TOL` of the
     other's, so the two tows lie on each other there."""
 
@@ -181,10 +191,13 @@ class CourseOverlap:
     index: int
     """Row of this course (as given) nearest the closest place."""
     xy: tuple[float, float]
-    """The closest place, laminate plane (m)."""
+    """The closest place, x and y in the laminate frame (m)."""
     duplicate: bool = False
     """This course is a copy of the other (lies on it over nearly all its length; of two copies
     of each other, the later in the file): not laid."""
+    stacked: bool = False
+    """In plan view this course lies on the other over nearly all its length, but apart from it
+    in space (``closest``: the median distance): one is above the other."""
 
 
 @dataclass(frozen=True)
@@ -671,6 +684,47 @@ def _normals_into_mold(course: Course, st: _State, out: list[Defect]) -> None:
     out.append(d)
 
 
+def _normals_along_course(course: Course, st: _State, out: list[Defect]) -> None:
+    """Six-column courses whose normals lie along the direction of travel: not a mold's normals
+    (another column exported in their place, the tangent most likely)."""
+    if st.normals is None or len(st.points) < 2:
+        return
+    p = st.points
+    s = np.concatenate(([0.0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))))
+    if s[-1] <= 0.0:
+        return
+    half = min(0.5 * NORMAL_ALONG_CHORD, 0.5 * s[-1])
+    lo = np.clip(np.searchsorted(s, s - half, side="right") - 1, 0, len(p) - 1)
+    hi = np.clip(np.searchsorted(s, s + half, side="left"), 0, len(p) - 1)
+    d = p[hi] - p[lo]
+    L = np.linalg.norm(d, axis=1)
+    n = st.normals / np.maximum(np.linalg.norm(st.normals, axis=1), 1e-300)[:, None]
+    ok = L > 0.0
+    if not ok.any():
+        return
+    cos = np.abs(np.sum(n[ok] * d[ok], axis=1)) / L[ok]
+    angle = float(np.degrees(np.arccos(np.clip(np.median(cos), 0.0, 1.0))))
+    if angle >= NORMAL_ALONG_MAX_DEG:
+        return
+    out.append(
+        Defect(
+            DefectKind.NORMALS_ALONG_COURSE,
+            course.layer,
+            course.course,
+            int(st.index[0]),
+            int(st.lines[0]),
+            course.source,
+            f"the given normals lie along the course, not across it (median {angle:.0f}° from the direction of "
+            f"travel; a mold normal is at 90° to every course on it): are columns 4–6 the course's tangent, or "
+            "another quantity than the mold normal?",
+            False,
+            True,
+            figures={"median_angle_deg": angle},
+        )
+    )
+    st.repairable = False
+
+
 def find_terraces(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Height steps of a course: ``(i, dz)`` for each riser between waypoints i and i+1.
 
@@ -720,7 +774,36 @@ def _terraces(course: Course, st: _State, out: list[Defect]) -> None:
 
 
 def _in_layer(course: Course, st: _State, out: list[Defect], layer: LayerEvidence) -> None:
+    copied = stacked = False
     for ov in layer.overlaps:
+        if ov.stacked:
+            if stacked or course.normals is not None:  # named once; six columns carry the normals
+                continue
+            stacked = True
+            i = int(np.clip(ov.index, 0, len(course.lines) - 1))
+            out.append(
+                Defect(
+                    DefectKind.STACKED_COURSES,
+                    course.layer,
+                    course.course,
+                    i,
+                    int(course.lines[i]),
+                    course.source,
+                    f"seen from above the course lies on course {ov.other} of the same layer over {ov.fraction:.0%} "
+                    f"of its length, {ov.closest * 1e3:.0f} mm from it in space: the layer's mold is not one "
+                    "surface seen from above (a vertical wall or an undercut), which three columns cannot describe "
+                    "(a mold reconstructed from them would press the roller down); give the mold normals "
+                    "(six columns: x y z nx ny nz)",
+                    False,
+                    True,
+                    figures={"other_course": ov.other, "fraction": ov.fraction, "distance": ov.closest},
+                )
+            )
+            st.repairable = False
+            continue
+        if ov.duplicate and copied:  # a copy of several: named once, after the first
+            continue
+        copied = copied or ov.duplicate
         i = int(np.clip(ov.index, 0, len(course.lines) - 1))
         line = int(course.lines[i])
         figures = {
@@ -778,7 +861,9 @@ def overlap_warnings(course: Course, layer: LayerEvidence | None) -> list[str]:
         return []
     out: list[Defect] = []
     st = _State(course.points, course.lines, course.normals, np.arange(len(course.points)))
-    _in_layer(course, st, out, LayerEvidence(overlaps=tuple(o for o in layer.overlaps if not o.duplicate)))
+    _in_layer(
+        course, st, out, LayerEvidence(overlaps=tuple(o for o in layer.overlaps if not (o.duplicate or o.stacked)))
+    )
     return [f"{d.kind.value} (line {d.line}): {d.message}" for d in out]
 
 
@@ -803,6 +888,7 @@ def find_defects(
     if _units(course, st, out):  # the other measures (in metres) mean nothing then
         return out
     _normals_into_mold(course, st, out)
+    _normals_along_course(course, st, out)
     _pairing(course, st, out, layer)
     _duplicates(course, st, out)
     _revisited(course, st, out)

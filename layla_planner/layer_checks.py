@@ -3,7 +3,8 @@
 The tows of one layer lie side by side: two tow centerlines of the same layer never come within
 :data:`OVERLAP_TOL` (2 mm) of each other in a design (neighbours are a tow width apart, 3–6 mm,
 less only where steered courses converge toward a tow drop). From the courses of a layer
-together, measured in the laminate plane (x, y; the heights are the mold's):
+together, measured in space (courses stacked up a steep or vertical wall coincide in plan view;
+height terraces of 1–4 mm only push two courses apart, and copies carry the same terraces):
 
 *mis-paired straight courses*
     A straight, evenly spaced course stored with each column sorted on its own reads as its
@@ -21,6 +22,12 @@ together, measured in the laminate plane (x, y; the heights are the mold's):
 *overlapping courses*
     Any other place where two courses of a layer come that close: a crossing, or a stretch of one
     on the other. Reported (``layla check``, the plan's warnings); the courses are laid.
+*courses above one another*
+    A course that in plan view lies on another of its layer (over :data:`DUPLICATE_FRACTION` of
+    its length) but apart from it in space: the layer's mold is not a surface z = f(x, y) seen
+    from above (a vertical wall, an undercut), which three columns cannot describe — the mold
+    reconstructed from them (a height field) would lay such courses with the roller pointing
+    down. Blocking for a three-column course (six columns carry their own normals).
 
 Pure: :func:`layer_evidence` takes the courses (as read) and returns, per course that has
 something to tell, a :class:`~.defects.LayerEvidence` for :func:`~.defects.find_defects` /
@@ -64,16 +71,18 @@ def _mirrored(p: np.ndarray) -> np.ndarray:
 
 
 def _overlaps(lines: list[np.ndarray], numbers: list[int]) -> dict[int, list[CourseOverlap]]:
-    """Every place where two of ``lines`` ((N, 2) polylines, m) come within :data:`OVERLAP_TOL`,
-    per line (by position in ``lines``)."""
+    """Every place where two of ``lines`` ((N, 3) polylines, m) come within :data:`OVERLAP_TOL`,
+    and every line that in plan view lies on another (over :data:`DUPLICATE_FRACTION` of it) but
+    apart from it in space (``stacked``), per line (by position in ``lines``)."""
     from scipy.spatial import cKDTree
 
     stations = [resample_polyline(p, STATION_SPACING) for p in lines]
     owner = np.concatenate([np.full(len(s), k) for k, s in enumerate(stations)])
     pts = np.concatenate(stations)
-    # a station within OVERLAP_TOL of another line has one of that line's stations within
-    # OVERLAP_TOL + half a spacing: the candidates; exact distances to the polyline below
-    pairs = cKDTree(pts).query_pairs(OVERLAP_TOL + 0.5 * STATION_SPACING, output_type="ndarray")
+    # a station within OVERLAP_TOL of another line (in space or in plan view) has one of that
+    # line's stations within OVERLAP_TOL + half a spacing in plan view: the candidates; exact
+    # distances to the polyline below
+    pairs = cKDTree(pts[:, :2]).query_pairs(OVERLAP_TOL + 0.5 * STATION_SPACING, output_type="ndarray")
     pairs = pairs[owner[pairs[:, 0]] != owner[pairs[:, 1]]]
     out: dict[int, list[CourseOverlap]] = {}
     if not len(pairs):
@@ -93,31 +102,54 @@ def _overlaps(lines: list[np.ndarray], numbers: list[int]) -> dict[int, list[Cou
         rows = rows[(rows > 0) & (rows < len(stations[a]) - 1)]
         if not len(rows):
             continue
-        d, _, inner = polyline_closest(stations[a][rows], lines[b])
+        st = stations[a][rows]
+        d, _, inner = polyline_closest(st, lines[b])
         close = inner & (d < OVERLAP_TOL)
-        if not close.any():
+        d2, _, inner2 = polyline_closest(st[:, :2], lines[b][:, :2])
+        plan = inner2 & (d2 < OVERLAP_TOL)
+        stacked = (
+            float(plan.sum()) * STATION_SPACING >= DUPLICATE_FRACTION * lengths[a] and close.sum() < 0.5 * plan.sum()
+        )
+        if not (close.any() or stacked):
             continue
-        k = int(np.argmin(np.where(close, d, np.inf)))
-        xy = stations[a][rows[k]]
+        if stacked:
+            close = plan
+            k = int(np.argmin(np.where(plan, d, np.inf)))
+            gap = float(np.median(d[plan]))
+        else:
+            k = int(np.argmin(np.where(close, d, np.inf)))
+            gap = float(d[k])
+        xyz = st[k]
         length = float(close.sum()) * STATION_SPACING
-        nearest = int(np.argmin(np.sum((lines[a] - xy) ** 2, axis=1)))
+        nearest = int(np.argmin(np.sum((lines[a] - xyz) ** 2, axis=1)))
         found[a, b] = CourseOverlap(
             other=numbers[b],
             length=length,
             fraction=min(1.0, length / max(lengths[a], 1e-12)),
-            closest=float(d[k]),
+            closest=gap,
             index=nearest,
-            xy=(float(xy[0]), float(xy[1])),
+            xy=(float(xyz[0]), float(xyz[1])),
+            stacked=stacked,
         )
     for (a, b), ov in sorted(found.items()):
         back = found.get((b, a))
-        copy = ov.fraction >= DUPLICATE_FRACTION and (
-            back is None or back.fraction < DUPLICATE_FRACTION or a > b  # of two copies: the later
+        copy = (
+            not ov.stacked
+            and ov.fraction >= DUPLICATE_FRACTION
+            and (back is None or back.fraction < DUPLICATE_FRACTION or a > b)  # of two copies: the later
         )
         out.setdefault(a, []).append(
-            CourseOverlap(ov.other, ov.length, ov.fraction, ov.closest, ov.index, ov.xy, duplicate=copy)
+            CourseOverlap(
+                ov.other, ov.length, ov.fraction, ov.closest, ov.index, ov.xy, duplicate=copy, stacked=ov.stacked
+            )
         )
     return out
+
+
+def _touching(ov: dict[int, list[CourseOverlap]]) -> dict[int, list[CourseOverlap]]:
+    """The overlaps in space only (not courses above one another)."""
+    kept = {k: [o for o in v if not o.stacked] for k, v in ov.items()}
+    return {k: v for k, v in kept.items() if v}
 
 
 def _pairs(ov: dict[int, list[CourseOverlap]], numbers: list[int]) -> int:
@@ -137,7 +169,7 @@ def layer_evidence(courses: Sequence[Course]) -> dict[Key, LayerEvidence]:
     for layer, cs in by_layer.items():
         if len(cs) < 2:
             continue
-        given = [np.ascontiguousarray(c.points[:, :2], float) for c in cs]
+        given = [np.ascontiguousarray(c.points, float) for c in cs]
         numbers = [c.course for c in cs]
         sorted_ = [k for k, c in enumerate(cs) if len(c.points) >= 3 and columns_sorted(c.points)]
         evident = {k for k in sorted_ if pairing_evident(cs[k].points)}
@@ -145,14 +177,15 @@ def layer_evidence(courses: Sequence[Course]) -> dict[Key, LayerEvidence]:
         ov = _overlaps(lines, numbers)
         ambiguous = [k for k in sorted_ if k not in evident]
         mirrored: set[int] = set()
-        if ambiguous and any(k in ov for k in ambiguous):
+        touching = _touching(ov)
+        if ambiguous and any(k in touching for k in ambiguous):
             alt = [_mirrored(p) if k in ambiguous else p for k, p in enumerate(lines)]
             ov_alt = _overlaps(alt, numbers)
-            if not ov_alt:
-                n_on = len(ov)
+            if not _touching(ov_alt):
+                n_on = len(touching)
                 why = (
                     f"as given, {n_on} of the layer's {len(cs)} courses cross or lie on one another "
-                    f"({_pairs(ov, numbers)} pairs closer than {OVERLAP_TOL * 1e3:g} mm); with the "
+                    f"({_pairs(touching, numbers)} pairs closer than {OVERLAP_TOL * 1e3:g} mm); with the "
                     f"{len(ambiguous) + len(evident)} whose columns are each sorted re-paired, none do"
                 )
                 mirrored = set(ambiguous)

@@ -429,3 +429,46 @@ def test_normals_pointing_into_the_mold_found_and_flipped(tmp_path):
     assert res.trajectory.info.normals_source == "file" and np.allclose(res.course.normals, n)
     with pytest.raises(PlanningError):
         plan_course(c3, CELL, options=PlanOptions(repair=True))
+
+
+@pytest.mark.parametrize("mold_name", ["cylinder", "sphere", "saddle"])
+def test_normals_that_lie_along_the_course_are_named(tmp_path, mold_name):
+    """Six columns whose last three are not the mold normal but the course's tangent (another
+    column exported in their place): named, with the line, not laid — they made the head collide
+    with the table ('penetration 101.8 mm'). The true normals of a terraced six-column file on
+    each analytic mold are never taken for it."""
+    import analytic_molds as am
+
+    mold = am.Mold(mold_name)
+    f = am.write_laminate(tmp_path / "true.txt", mold, am.courses_xy(30.0), normals=True)
+    ix = index_laminate(f)
+    for e in ix.entries:
+        assert DefectKind.NORMALS_ALONG_COURSE not in kinds(find_defects(ix.read(e))), (e.layer, e.course)
+    # the same file with the tangent in columns 4–6
+    rows, out = f.read_text().splitlines(), []
+    block: list[list[float]] = []
+
+    def flush():
+        if block:
+            p = np.array(block)[:, :3]
+            t = np.gradient(p, axis=0)
+            t /= np.linalg.norm(t, axis=1, keepdims=True)
+            out.extend(" ".join(repr(float(v)) for v in np.concatenate((a, b))) for a, b in zip(p, t))
+            block.clear()
+
+    for r in rows:
+        if r[:1].isalpha():
+            flush()
+            out.append(r)
+        else:
+            block.append([float(v) for v in r.split()])
+    flush()
+    bad = tmp_path / "tangent.txt"
+    bad.write_text("\n".join(out) + "\n")
+    ix = index_laminate(bad)
+    c = ix.read(ix.entries[0])
+    (d,) = [d for d in find_defects(c) if d.kind is DefectKind.NORMALS_ALONG_COURSE]
+    assert d.blocking and not d.certain and d.line == ix.entries[0].first_line
+    assert d.figures["median_angle_deg"] < 5.0
+    with pytest.raises(PlanningError, match="normals along the course"):
+        plan_course(c, CELL, options=PlanOptions(repair=True))

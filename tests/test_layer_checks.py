@@ -245,3 +245,43 @@ def test_enqueue_refuses_a_course_its_layer_shows_mis_paired(tmp_path):
     # the other layer is enqueued
     (item,) = course_data([CourseSpec(source=str(f), layer=2, course=2)], cell)
     assert item.layer == 2
+
+
+def _wall(normals: bool) -> list:
+    """Five horizontal courses up a vertical cylindrical wall (radius 0.3 m), 20 mm apart in
+    height: seen from above all five are one arc."""
+    out = []
+    for k in range(5):
+        a = np.linspace(-0.5, 0.5, 80)
+        p = np.column_stack((0.1 + 0.3 * np.cos(a), 0.2 + 0.3 * np.sin(a), np.full(80, 0.05 + 0.02 * k)))
+        if normals:
+            p = np.hstack((p, np.column_stack((np.cos(a), np.sin(a), np.zeros(80)))))
+        out.append(p)
+    return out
+
+
+def test_courses_above_one_another_on_a_wall_are_refused_with_three_columns(tmp_path):
+    """Three columns cannot describe a vertical wall: the mold reconstructed from them is a height
+    field, and the middle course (at the five courses' mean height, so on that fit) was planned
+    with the roller pressing down on a wall. Now every course is refused, naming the course
+    above or below; with six columns (the wall's normals) nothing blocks them."""
+    f = _write(tmp_path / "wall.txt", {1: _wall(False)})
+    ix = index_laminate(f)
+    cs = [ix.read(e) for e in ix.entries]
+    ev = layer_evidence(cs)
+    assert set(ev) == {(1, k) for k in range(1, 6)}
+    for c in cs:
+        e = ev[(1, c.course)]
+        assert all(o.stacked and not o.duplicate for o in e.overlaps)
+        ds = [d for d in find_defects(c, layer=e) if d.kind is DefectKind.STACKED_COURSES]
+        assert len(ds) == 1 and ds[0].blocking and "six columns" in ds[0].message
+        assert ds[0].figures["distance"] >= 0.019
+        with pytest.raises(PlanningError, match="courses above one another"):
+            screen_course(c, repair=True, layer=e)
+        assert overlap_warnings(c, e) == []
+    f6 = _write(tmp_path / "wall6.txt", {1: _wall(True)})
+    ix6 = index_laminate(f6)
+    cs6 = [ix6.read(e) for e in ix6.entries]
+    ev6 = layer_evidence(cs6)
+    for c in cs6:
+        assert not [d for d in find_defects(c, layer=ev6.get((1, c.course))) if d.blocking]
