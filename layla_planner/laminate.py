@@ -104,13 +104,21 @@ def _is_number(token: bytes) -> bool:
     return True
 
 
+def _comma_hint(token: bytes | str) -> str:
+    """' (a decimal comma? …)' when ``token`` is a number written with a decimal comma, else ''."""
+    t = token.decode("latin-1") if isinstance(token, bytes) else token
+    if t.count(",") == 1 and _is_number(t.replace(",", ".").encode()):
+        return " (a decimal comma? values are read with a decimal point: 0.3, not 0,3)"
+    return ""
+
+
 def _not_a_waypoint(text: bytes) -> str | None:
     """Why a line that is no header is not a waypoint either (its first word is no number,
     e.g. a ``#`` comment; a later word is none, e.g. a trailing comment), or None."""
     words = text.split()
     bad = [k for k, w in enumerate(words) if not _is_number(w)]
     if bad and bad[0] > 0:
-        return f"non-numeric value '{_shown(words[bad[0]])}' in column {bad[0] + 1}"
+        return f"non-numeric value '{_shown(words[bad[0]])}' in column {bad[0] + 1}{_comma_hint(words[bad[0]])}"
     if words and not _is_number(words[0]):
         hint = " (values separated by spaces or tabs, not commas)" if b"," in words[0] else ""
         return f"unrecognised line '{_shown(text.strip())}': expected 'Layer N', 'Course N' or a waypoint 'x y z'{hint}"
@@ -452,7 +460,9 @@ def _parse_block(block: bytes, line0: int, columns: int, source: str, first_line
             except ValueError:
                 shown = _shown(tok)
                 raise LaminateError(
-                    source, line0 + int(tok_line[i]), f"non-numeric value '{shown}' in column {i % columns + 1}"
+                    source,
+                    line0 + int(tok_line[i]),
+                    f"non-numeric value '{shown}' in column {i % columns + 1}{_comma_hint(tok)}",
                 ) from None
         raise  # numpy rejected something float() accepts: should not happen
     vals = vals.reshape(-1, columns)

@@ -466,6 +466,8 @@ def test_unrecognised_line(tmp_path):
         ("Course 1\n0,0,0\n1,1,1\n", 2, ("unrecognised line '0,0,0'", "not commas")),
         ("Course 1\n0 0 0\n1,1,1\n", 3, ("unrecognised line '1,1,1'", "not commas")),
         ("Course 1\n0 0 0\n1 1 1 # ok\n", 3, "non-numeric value '#' in column 4"),
+        ("Course 1\n0,3 0,1 0\n1 1 1\n", 2, ("non-numeric value '0,3' in column 1", "decimal comma")),
+        ("Course 1\n0 0 0\n1 0,5 1\n", 3, ("non-numeric value '0,5' in column 2", "decimal comma")),
     ],
 )
 def test_line_that_is_neither_header_nor_waypoint(tmp_path, text, line, expect):
