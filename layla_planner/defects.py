@@ -825,7 +825,8 @@ def _in_layer(course: Course, st: _State, out: list[Defect], layer: LayerEvidenc
                     course.source,
                     f"the course lies on course {ov.other} of the same layer over {ov.fraction:.0%} of its length "
                     f"(centerlines {ov.closest * 1e3:.2f} mm apart at the closest, {where}): its tow would be laid "
-                    "on that one's; not laid",
+                    "on that one's in the same ply; not laid (if the two belong to different plies, give each ply "
+                    "its own 'Layer N' header: the plies are then stacked)",
                     False,
                     True,
                     figures=figures,
