@@ -251,15 +251,22 @@ class SafetyConfig(msgspec.Struct, forbid_unknown_fields=True):
 
 
 class Obstacle(msgspec.Struct, forbid_unknown_fields=True):
-    """A fixed object of the cell (fence, creel, cabinet) as a box, ``[[obstacle]]``."""
+    """A fixed object of the cell (fence, creel, cabinet), ``[[obstacle]]``: a box, or a mesh."""
 
     name: str
     """Name used in collision messages."""
-    box: list[float]
+    box: list[float] = msgspec.field(default_factory=list)
     """xmin ymin zmin xmax ymax zmax, m, in ``frame``."""
     frame: str = "base"
     """"base" (the robot base frame) or "laminate" (the laminate frame)."""
+    mesh: str = ""
+    """Instead of ``box``: an STL, OBJ or PLY file (m, in ``frame``; relative: to the cell file),
+    checked as its smallest oriented bounding box (every point of the mesh is inside it: the check
+    is conservative, its distances are to the box)."""
 
+
+#: Cell coordinates beyond this (m, from a frame's origin) are not metres (as a laminate's).
+MAX_CELL_COORDINATE = 50.0
 
 #: What the daemon's queue does after a job fails (``[commands] after_failed_job``).
 AFTER_FAILED_JOB = ("go on", "pause")
@@ -319,12 +326,13 @@ class CellConfig(msgspec.Struct, forbid_unknown_fields=True):
     collision: CollisionConfig = msgspec.field(default_factory=CollisionConfig)
     safety: SafetyConfig = msgspec.field(default_factory=SafetyConfig)
     obstacle: list[Obstacle] = msgspec.field(default_factory=list)
-    """Fixed obstacles (fence, creel, cabinet) as boxes, checked against the arm and the head at
-    every 4 ms sample. Write each as a table of its own instead of this line, e.g.
+    """Fixed obstacles (fence, creel, cabinet) as boxes or meshes, checked against the arm and the
+    head at every 4 ms sample. Write each as a table of its own instead of this line, e.g.
         [[obstacle]]
         name = "creel"
         frame = "laminate"   # or "base" (the default): the frame of the box
-        box = [0.1, 0.1, 0.2, 0.3, 0.3, 0.5]   # xmin ymin zmin xmax ymax zmax, m"""
+        box = [0.1, 0.1, 0.2, 0.3, 0.3, 0.5]   # xmin ymin zmin xmax ymax zmax, m
+        # mesh = "creel.stl"  # instead of box: STL/OBJ/PLY in m, checked as its bounding box"""
 
     # --- SI accessors -------------------------------------------------------------------
     def robot_model(self) -> RobotModel:
@@ -403,12 +411,30 @@ def load_cell(path: str | Path | None) -> CellConfig:
     if not (math.isfinite(mc) and mc >= 0):
         raise ConfigError(f"{path}: `safety.min_clearance` must be a non-negative length in m, got {mc}")
     boxes = [("collision.table", col.table)] if col.table is not None else []
+    obstacles = []
     for k, ob in enumerate(cfg.obstacle):
+        what = f"obstacle {k + 1} ({ob.name!r})"
         if ob.frame not in ("base", "laminate"):
-            raise ConfigError(
-                f'{path}: obstacle {k + 1} ({ob.name!r}): `frame` = {ob.frame!r} is not "base" or "laminate"'
-            )
-        boxes.append((f"obstacle {k + 1} ({ob.name!r}) `box`", ob.box))
+            raise ConfigError(f'{path}: {what}: `frame` = {ob.frame!r} is not "base" or "laminate"')
+        if bool(ob.box) == bool(ob.mesh):
+            raise ConfigError(f"{path}: {what}: give either `box` or `mesh`, not {'both' if ob.box else 'neither'}")
+        if ob.mesh:
+            mesh = Path(ob.mesh).expanduser()
+            if not mesh.is_absolute():
+                mesh = path.parent / mesh
+            if not mesh.is_file():
+                raise ConfigError(f"{path}: {what}: `mesh` = {ob.mesh!r}: no such file ({mesh})")
+            ob = msgspec.structs.replace(ob, mesh=str(mesh))
+        else:
+            boxes.append((f"{what} `box`", ob.box))
+            far = max((abs(x) for x in ob.box if math.isfinite(x)), default=0.0)
+            if far > MAX_CELL_COORDINATE:
+                raise ConfigError(
+                    f"{path}: {what} `box` reaches {far:g} m from the frame's origin, beyond any robot cell: "
+                    "a box is given in metres; is this one in millimetres (divide by 1000)?"
+                )
+        obstacles.append(ob)
+    cfg = msgspec.structs.replace(cfg, obstacle=obstacles)
     for key, b in boxes:
         if len(b) != 6 or not all(math.isfinite(x) for x in b) or not all(b[i + 3] > b[i] for i in range(3)):
             raise ConfigError(

@@ -19,7 +19,8 @@ Bodies (frames as in the URDF; lengths m):
   only on its contact patch (a curved mold), and the lifts and the transfers' tool points keep it
   above the mold;
 * the table (box below its plane; under a curved mold :data:`CURVED_TABLE_DROP` lower), the mold box (:class:`~layla_planner.placement.MoldBox`) and
-  the cell file's ``[[obstacle]]`` boxes — fixed boxes.
+  the cell file's ``[[obstacle]]`` boxes — fixed boxes (a mesh obstacle: its smallest oriented
+  bounding box, which holds every vertex: conservative).
 
 Pairs: every arm/head body against every fixed box, and arm bodies against each other except
 adjacent links (they touch at their joint by construction) — filtered once, at build time. The
@@ -52,6 +53,7 @@ own bounds, and :func:`closest` the closest pair over every sample (branch and b
 
 from __future__ import annotations
 
+import functools
 import weakref
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -851,6 +853,41 @@ def _box_from_bounds(name: str, lo, hi, T: np.ndarray) -> Box:
     return Box(name, c, T[:3, :3].copy(), 0.5 * (hi - lo))
 
 
+def _box_around_mesh(name: str, path: str, T: np.ndarray) -> Box:
+    """The smallest oriented box around every vertex of the mesh file ``path`` (m, in the frame
+    ``T`` maps to the base frame), base frame."""
+    c, R, h = _mesh_obb(str(path), _mtime(path))
+    return Box(name, T[:3, :3] @ c + T[:3, 3], T[:3, :3] @ R, h)
+
+
+def _mtime(path: str) -> float:
+    import os
+
+    try:
+        return os.stat(path).st_mtime
+    except OSError:
+        return 0.0
+
+
+@functools.lru_cache(maxsize=32)
+def _mesh_obb(path: str, _mtime: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Centre, axes (columns) and half extents of a mesh file's oriented bounding box, in the
+    mesh's frame; read once per file version (``_mtime``: its modification time)."""
+    import trimesh
+
+    from .surface import load_mesh
+
+    mesh = load_mesh(path, "obstacle mesh")
+    to_origin, extents = trimesh.bounds.oriented_bounds(np.asarray(mesh.vertices, float))
+    box_T = np.linalg.inv(to_origin)
+    # 1 µm more all round: every vertex inside despite rounding (and a flat mesh, a fence panel, a thin box)
+    h = 0.5 * np.asarray(extents, float) + 1e-6
+    out = (box_T[:3, 3].copy(), box_T[:3, :3].copy(), h)
+    for a in out:
+        a.flags.writeable = False
+    return out
+
+
 def build_collision_model(
     robot: RobotModel,
     head: tuple[np.ndarray, np.ndarray, float],
@@ -995,7 +1032,10 @@ def cell_collision_model(
         boxes.append(_box_from_bounds("mold", lo_m, hi_m, base_T_lam))
     for ob in cell.obstacle:
         T = base_T_lam if ob.frame == "laminate" else np.eye(4)
-        boxes.append(_box_from_bounds(f"obstacle '{ob.name}'", ob.box[:3], ob.box[3:], T))
+        if ob.mesh:
+            boxes.append(_box_around_mesh(f"obstacle '{ob.name}'", ob.mesh, T))
+        else:
+            boxes.append(_box_from_bounds(f"obstacle '{ob.name}'", ob.box[:3], ob.box[3:], T))
     z_top = float(cell.tcp.xyz[2]) - col.head_clearance - col.head_radius
     head = (
         np.array([0.0, 0.0, col.head_start]),

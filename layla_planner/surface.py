@@ -32,7 +32,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import Any, TYPE_CHECKING
 
 import numpy as np
 
@@ -469,20 +469,30 @@ def reconstruct(points: np.ndarray) -> HeightField:
     return surf
 
 
-def mesh_samples(
-    path: str | Path, transform: np.ndarray | None = None, spacing: float = MESH_SAMPLE_SPACING
-) -> np.ndarray:
-    """Points (N, 3) on the upward-facing faces of a mesh file (STL, OBJ, PLY; m, laminate
-    frame), about ``spacing`` apart, plus its vertices on those faces."""
+def load_mesh(path: str | Path, what: str = "mold mesh") -> Any:
+    """The triangle mesh of an STL, OBJ or PLY file (``trimesh.Trimesh``, the file's units).
+
+    Raises:
+        SurfaceError: unreadable, or no triangles (the message names the file and ``what``).
+    """
     import trimesh
 
     path = Path(path)
     try:
         mesh = trimesh.load(str(path), force="mesh")
     except Exception as e:  # trimesh raises many kinds for unreadable files
-        raise SurfaceError(f"{path}: cannot read the mold mesh: {e}") from None
+        raise SurfaceError(f"{path}: cannot read the {what}: {e}") from None
     if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
-        raise SurfaceError(f"{path}: no triangles in the mold mesh")
+        raise SurfaceError(f"{path}: no triangles in the {what}")
+    return mesh
+
+
+def mesh_samples(
+    path: str | Path, transform: np.ndarray | None = None, spacing: float = MESH_SAMPLE_SPACING
+) -> np.ndarray:
+    """Points (N, 3) on the upward-facing faces of a mesh file (STL, OBJ, PLY; m, laminate
+    frame), about ``spacing`` apart, plus its vertices on those faces."""
+    mesh = load_mesh(path)
     V = np.asarray(mesh.vertices, float)
     if transform is not None:
         V = V @ transform[:3, :3].T + transform[:3, 3]

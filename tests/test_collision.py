@@ -727,3 +727,57 @@ def test_the_head_over_a_curved_mold_keeps_the_distance_it_really_has():
     j = [cm.pair_of(i) for i in range(V.shape[1])].index(("head", "mold surface"))
     assert np.all(V[:, j] <= coal_d + cm.surface.slack + 1e-6)  # lower bounds everywhere
     assert V[k, j] <= d + 1e-6 and d - cm.surface.slack - V[k, j] < 1e-3  # and true where it is closest
+
+
+def test_mesh_obstacle_is_checked_as_its_oriented_box(tmp_path):
+    """``[[obstacle]] mesh = "…"``: a crate given as an STL (turned 30° about z, in the base frame)
+    on a transfer's path is found with its pair at the first 4 ms sample the box form finds, and
+    the transfer goes round it; every vertex of the mesh is inside the box it is checked as."""
+    import trimesh
+
+    traj, q, k, mid_head, _ = _crate_on_transfer()
+    box = _demo_box()
+    crate = trimesh.creation.box(extents=(0.1, 0.1, 0.1))
+    Rz = trimesh.transformations.rotation_matrix(np.radians(30.0), (0, 0, 1))
+    crate.apply_transform(Rz)
+    crate.apply_translation(mid_head)
+    crate.export(tmp_path / "crate.stl")
+    f = tmp_path / "cell.toml"
+    f.write_text('[[obstacle]]\nname = "crate"\nmesh = "crate.stl"\n')
+    cell = _with(CELL, obstacle=load_cell(f).obstacle)
+    assert cell.obstacle[0].mesh == str(tmp_path / "crate.stl")  # resolved next to the cell file
+    cm = cell_collision_model(cell, box, ROBOT)
+    ob = next(b for b in cm.boxes if b.name == "obstacle 'crate'")
+    local = (np.asarray(trimesh.load(tmp_path / "crate.stl").vertices, float) - ob.c) @ ob.R
+    assert (np.abs(local) <= ob.h).all()
+    assert ob.h == pytest.approx(np.full(3, 0.05), abs=2e-6)  # the crate's own box, not an axis-aligned one
+    rep = check_samples(cm, q)
+    assert not rep.ok and rep.pair == ("head", "obstacle 'crate'") and 0 < rep.index <= k
+    assert check_samples(cm, q[: rep.index]).ok
+    t = plan_clear_transfer(
+        CELL.home(),
+        traj.q_array()[0],
+        transfer_limits(ROBOT, CELL.transfer),
+        0.004,
+        robot=ROBOT,
+        tcp=CELL.tcp_matrix(),
+        box=box,
+        collision=cm,
+        min_clearance=cell.safety.min_clearance,
+    )
+    assert t.kind == "raised"
+    _assert_clear_every_sample(cm, t.q, cell.safety.min_clearance)
+    # a bad obstacle entry is named at load
+    for text, match in (
+        ('mesh = "nope.stl"\n', r"obstacle 1 \('crate'\): `mesh` = 'nope.stl': no such file"),
+        ('mesh = "crate.stl"\nbox = [0, 0, 0, 1, 1, 1]\n', r"give either `box` or `mesh`, not both"),
+        ("", r"give either `box` or `mesh`, not neither"),
+        ("box = [100, 100, 200, 300, 300, 500]\n", r"reaches 500 m .* millimetres"),
+    ):
+        f.write_text('[[obstacle]]\nname = "crate"\n' + text)
+        with pytest.raises(ConfigError, match=match):
+            load_cell(f)
+    (tmp_path / "empty.stl").write_text("solid x\nendsolid x\n")
+    f.write_text('[[obstacle]]\nname = "crate"\nmesh = "empty.stl"\n')
+    with pytest.raises(Exception, match=r"empty.stl: (no triangles|cannot read) .*obstacle mesh"):
+        cell_collision_model(load_cell(f), box, ROBOT)
