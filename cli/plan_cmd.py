@@ -863,11 +863,11 @@ def run(args: argparse.Namespace) -> int:
         from rich.text import Text
 
         console.print(Text(roller, style="yellow"), soft_wrap=True)
-    lifts = _lifts_line(outcomes)
-    if lifts:
-        from rich.text import Text
+    for line in (_lifts_line(outcomes), _edge_tilt_line(outcomes)):
+        if line:
+            from rich.text import Text
 
-        console.print(Text(lifts, style="yellow"), soft_wrap=True)
+            console.print(Text(line, style="yellow"), soft_wrap=True)
 
     for o in outcomes:
         if o.traceback:
@@ -965,17 +965,37 @@ def _stacking_and_mold(args, index, cell, offset, yaw, pool=None):
 
 def _lifts_line(outcomes) -> str:
     """The planned courses whose approach or lift runs beyond the area the mold surface was fitted
-    to (there its clearance is the fit's linear continuation's), or ''."""
+    to (there the surface is the fit's continuation, and the tool rises by an allowance for a mold
+    bending up), or ''."""
     beyond = [o for o in outcomes if o.ok and o.info.lift_beyond_data > 0.0]
     if not beyond:
         return ""
     o = max(beyond, key=lambda o: o.info.lift_beyond_data)
+    a = max(beyond, key=lambda o: o.info.lift_allowance)
     return (
         f"Lifts: on {len(beyond)} planned course{'s' if len(beyond) != 1 else ''} the approach or lift runs beyond "
         f"the area the mold surface was fitted to (up to {o.info.lift_beyond_data * 1e3:.0f} mm, L{o.layer} "
-        f"C{o.course}); there its clearance is measured on the surface continued linearly, not on the mold. "
-        "A mold that bends up past the waypoints can be closer: give its mesh (--mold FILE, or [mold] mesh) "
-        "to check the lifts on it (summary.json: lift_beyond_data, totals.lifts_beyond_data)."
+        f"C{o.course}), where the surface is the fit's continuation, not the mold: there the tool rises higher, "
+        f"by an allowance for a mold that bends up as it does at the course's end (up to "
+        f"{a.info.lift_allowance * 1e3:.0f} mm, L{a.layer} C{a.course}). A mold bending up more sharply can still "
+        "be closer: give its mesh (--mold FILE, or [mold] mesh) to check the lifts on it (summary.json: "
+        "lift_beyond_data, lift_allowance, totals.lifts_beyond_data)."
+    )
+
+
+def _edge_tilt_line(outcomes) -> str:
+    """The planned courses whose roller may tilt more than 1° off the mold near an end at the edge
+    of the waypoints (a reconstructed surface is fitted from one side there), or ''."""
+    edge = [o for o in outcomes if o.ok and o.info.edge_tilt > math.radians(1.0)]
+    if not edge:
+        return ""
+    o = max(edge, key=lambda o: o.info.edge_tilt)
+    return (
+        f"Normals: on {len(edge)} planned course{'s' if len(edge) != 1 else ''} the roller may tilt more than 1° "
+        f"off the mold within 20 mm of an end at the edge of the waypoints (up to about "
+        f"{math.degrees(o.info.edge_tilt):.1f}°, L{o.layer} C{o.course}): the reconstructed surface is fitted from "
+        "one side there. Give the mold's mesh (--mold FILE, or [mold] mesh) to lay them within 1° (each one's "
+        "warning; summary.json: edge_tilt, totals.edge_tilt_over_1deg)."
     )
 
 

@@ -15,6 +15,7 @@ its courses are planned);
 
 from __future__ import annotations
 
+import math
 import os
 import threading
 import time
@@ -522,10 +523,15 @@ def totals(outcomes: list[CourseOutcome]) -> dict[str, Any]:
         "duration": sum(i.duration for i in ok),
         "planning_time": sum(o.wall_time for o in outcomes),
         "speed_reduced": sum(1 for i in ok if i.laydown_speed < i.requested_speed * (1 - 1e-9)),
-        # approaches/lifts beyond the area the mold was fitted to: their clearance is the fit's
-        # linear continuation's (TrajectoryInfo.lift_beyond_data)
+        # approaches/lifts beyond the area the mold was fitted to: there the surface is the fit's
+        # continuation and the tool rises by an allowance (TrajectoryInfo.lift_beyond_data,
+        # lift_allowance)
         "lifts_beyond_data": sum(1 for i in ok if i.lift_beyond_data > 0.0),
         "lift_beyond_data_max": max((i.lift_beyond_data for i in ok), default=0.0),
+        "lift_allowance_max": max((i.lift_allowance for i in ok), default=0.0),
+        # courses whose roller may tilt more than 1° near an end at the edge of the waypoints
+        # (TrajectoryInfo.edge_tilt; each has a warning)
+        "edge_tilt_over_1deg": sum(1 for i in ok if i.edge_tilt > math.radians(1.0)),
     }
 
 

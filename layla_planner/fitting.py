@@ -314,6 +314,7 @@ def penalised_fit(
     max_curvature: float | None = None,
     normal_distance: bool = True,
     normals: np.ndarray | None = None,
+    length_guard: bool = True,
 ) -> tuple[BSpline, float, np.ndarray]:
     """Smoothest quintic P-spline v(u) with max |v(u_i) − values_i| ≤ tol (bounded bisection).
 
@@ -328,11 +329,15 @@ def penalised_fit(
             (:func:`steering_curvature`) stays below it — waypoints that zig-zag (staircase digitisation) otherwise give a curve no tow
             can be steered along. The deviation then exceeds ``tol``; callers check it.
         normals: mold normals (N, 3) at u for that steering curvature (None: laminate +z).
+        length_guard: smooth further while the fit is much longer than the samples' polyline (a
+            curve oscillating between waypoints). False for samples that are not a curve in
+            space (unit normals: their polyline is short and the guard smoothed six-column
+            normals to the stiffest fit, 1.5° off the given ones at a course's end).
     Returns:
         (spline, λ, deviations (N,)). When even the least smoothing misses ``tol``, the least
         smoothed fit is returned.
     """
-    return PSplineProblem(u, values, knot_spacing, max_curvature, normal_distance, normals).fit(tol)
+    return PSplineProblem(u, values, knot_spacing, max_curvature, normal_distance, normals, length_guard).fit(tol)
 
 
 class PSplineProblem:
@@ -349,8 +354,10 @@ class PSplineProblem:
         max_curvature: float | None = None,
         normal_distance: bool = True,
         normals: np.ndarray | None = None,
+        length_guard: bool = True,
     ) -> None:
         k = DEGREE
+        self.length_guard = length_guard
         L = float(u[-1] - u[0])
         n_int = int(max(np.ceil(L / knot_spacing), 4))
         t = _uniform_knots(L, n_int, k) + u[0]
@@ -435,7 +442,7 @@ class PSplineProblem:
         # never hand on a divergent curve: one much longer than the waypoint polyline oscillates
         # between the waypoints; smooth more (a decade at a time) until it does not
         chord = float(np.sum(np.linalg.norm(np.diff(values, axis=0), axis=1)))
-        while log_lam < LOG_LAMBDA_MAX:
+        while self.length_guard and log_lam < LOG_LAMBDA_MAX:
             pts = self.B0 @ c_best
             if float(np.sum(np.linalg.norm(np.diff(pts, axis=0), axis=1))) <= chord * (1.0 + MAX_EXCESS_LENGTH):
                 break

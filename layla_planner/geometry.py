@@ -36,6 +36,16 @@ KAPPA_EPS = 1e-9
 JOIN_WINDOW = 0.012
 #: End curvature kept by the extension at most (1/m): tows are not steered tighter than ~0.2 m.
 KAPPA_KEEP = 5.0
+#: Where the approach or lift leaves the area the mold's data cover (no mesh there: the surface
+#: is the fit's continuation), the tool rises by an allowance for a mold that bends up there:
+#: ½κD², D the distance beyond the data (from where the foot leaves the area less the area's
+#: radius), κ this factor × the largest normal curvature along the course (a mold bending beyond
+#: the data as sharply as anywhere along the course: the curvature at the end alone missed the
+#: next wave of a wavy mold), at least the minimum (1/m: a mold bending at 0.5 m).
+UNKNOWN_CURVATURE_FACTOR = 1.5
+UNKNOWN_CURVATURE_MIN = 2.0
+#: The allowance sets in C³-smoothly over this distance (m).
+UNKNOWN_ONSET = 0.01
 
 
 @dataclass(frozen=True)
@@ -51,7 +61,8 @@ class ToolPath:
         s_end: retract end (> length), m.
         length: deposit length L, m; the deposit is s ∈ [0, L].
         fit: the centerline fit the path was built from.
-        lift_height: height of the TCP above the mold at the end of the lifts, m.
+        lift_height: height of the TCP above the mold at the end of the lifts, m (without
+            :attr:`unknown_allowance`).
     """
 
     curve: BSpline
@@ -60,6 +71,9 @@ class ToolPath:
     length: float
     fit: CourseFit
     lift_height: float = 0.0
+    unknown_allowance: float = 0.0
+    """How much higher (m) the tool ends beyond the area where the mold is known (the larger end):
+    :func:`unknown_allowance`, on top of ``lift_height``."""
 
     def position(self, s: np.ndarray, nu: int = 0) -> np.ndarray:
         """p(s) or its ``nu``-th derivative, (K, 3)."""
@@ -250,6 +264,7 @@ def build_tool_path(
     surface=None,
     offset: float = 0.0,
     lift_height: float = 0.010,
+    cover=None,
 ) -> ToolPath:
     """Build the arc-length tool path of a course from its centerline fit.
 
@@ -267,6 +282,9 @@ def build_tool_path(
         fit: the smoothed centerline.
         normals: optional per-waypoint surface normals (N, 3) for the *given* waypoints.
         spacing: arc-length spacing of the samples the final spline interpolates, m.
+        cover: the height field whose data cover (:meth:`~layla_planner.surface.HeightField.covered`)
+            is where the mold is known (None: everywhere). Where the foot runs beyond it the tool
+            rises by :func:`unknown_allowance` on top of the lift (see :data:`UNKNOWN_CURVATURE_FACTOR`).
     """
     # the deposit runs between the points of the curve closest to the first and last waypoint
     # (a smoothing fit's ends may sit a little along the curve from them)
@@ -303,7 +321,8 @@ def build_tool_path(
         foot = c_all
         if normals is not None:
             nrm = _unit(np.asarray(normals, float)[fit.kept])
-            nspl, _, _ = penalised_fit(fit.u - u_lo, nrm, 0.01, normal_distance=False)  # ≤ 0.6° from the given normals
+            # ≤ 0.6° from the given normals at the waypoints
+            nspl, _, _ = penalised_fit(fit.u - u_lo, nrm, 0.01, normal_distance=False, length_guard=False)
             n_all = np.concatenate(
                 (_taylor_extension(nspl, 0.0, -1.0, d_a, fade), nspl(u_in), _taylor_extension(nspl, U, 1.0, d_b, fade))
             )
@@ -321,8 +340,17 @@ def build_tool_path(
     sig -= np.interp(0.0, fine, sig_f)
     L = float(np.interp(U, uu, sig))
     slope, ramp = lift_profile(extension_length, lift_angle, lift_length, lift_height)
-    beyond = np.maximum(np.maximum(-sig, sig - L) - extension_length, 0.0)
-    h = lift_height_at(beyond, slope, max(ramp * lift_length, 1e-6))
+    past = np.maximum(-sig, sig - L)  # how far the foot is beyond the course's end
+    h = lift_height_at(np.maximum(past - extension_length, 0.0), slope, max(ramp * lift_length, 1e-6))
+    extra = np.zeros_like(h)
+    if cover is not None and getattr(cover, "cover", None) is not None:
+        u_dep = np.linspace(0.0, U, 200)
+        d1f, d2f = foot_spl(u_dep, 1), foot_spl(u_dep, 2)
+        nd = BSpline.construct_fast(fn_spl.t, fn_spl.c[:, 3:], fn_spl.k)(u_dep)
+        kn = np.abs(np.sum(d2f * _unit(nd), axis=1)) / np.maximum(np.sum(d1f * d1f, axis=1), 1e-18)
+        kappa = max(UNKNOWN_CURVATURE_MIN, UNKNOWN_CURVATURE_FACTOR * float(kn.max()))
+        extra = unknown_allowance(past, sig, L, cover.covered(foot[:, :2]), kappa)
+        h = h + extra
     tcp = foot + h[:, None] * n_unit
     # TCP arc length (= foot arc length on the deposit and the extensions, where h = 0)
     p_spl = interpolating_spline(uu, tcp, 5)
@@ -360,10 +388,51 @@ def build_tool_path(
     p_s = p_spl(u_s)
     head = _unit(foot_spl(u_s, 1))  # travel direction of the foot: the tool keeps its attitude on the lift
     n_s = BSpline.construct_fast(fn_spl.t, fn_spl.c[:, 3:], fn_spl.k)(u_s)
-    n_s = _unit(n_s - np.sum(n_s * head, axis=1, keepdims=True) * head)
+    if surface is None and normals is not None:
+        # the file's normals are the mold's: the roller axis follows them and the heading is made
+        # ⊥ to them. The fit smooths the curve's heights within its tolerance (at a 80 mm crest
+        # 0.15–0.45 mm, a tangent 1.9° off the mold's), so the normal made ⊥ the curve's tangent
+        # tilted the roller by as much; the tool now pitches that little against the path instead
+        n_s = _unit(n_s)
+        head = _unit(head - np.sum(head * n_s, axis=1, keepdims=True) * n_s)
+    else:  # on a surface the heading is its tangent: the normal made ⊥ it (rounding only)
+        n_s = _unit(n_s - np.sum(n_s * head, axis=1, keepdims=True) * head)
     curve = interpolating_spline(s_all, np.concatenate((p_s, head, n_s), axis=1), 5)
     h_end = float(lift_height_at(np.array([lift_length]), slope, max(ramp * lift_length, 1e-6))[0])
-    return ToolPath(curve, float(s_all[0]), float(s_all[-1]), L, fit, h_end)
+    ends = [float(np.interp(u, uu, extra)) for u in (u_start, u_end)]
+    return ToolPath(curve, float(s_all[0]), float(s_all[-1]), L, fit, h_end, max(ends))
+
+
+def unknown_allowance(
+    past: np.ndarray, sig: np.ndarray, length: float, covered: np.ndarray, kappa: float
+) -> np.ndarray:
+    """Height (m) the tool rises by beyond the area where the mold is known, at the samples of a
+    tool path's foot: ``past`` (n,) how far (m) each is beyond the course's end, ``sig`` (n,)
+    its arc length (0 … ``length`` on the deposit, increasing), ``covered`` (n,) whether it lies
+    in the area. At an end whose foot leaves the area, the data end about
+    :data:`~layla_planner.surface.COVER_RADIUS` R before (the area is the data grown by R): from
+    there (the last covered sample before the exit, less R; not before the course's end), at a
+    distance D beyond: ½κD̃² with D̃ = ∫₀ᴰ S(x/onset) dx (S the quintic smoothstep: zero with its
+    first three derivatives at D = 0, a C³ join), the deviation from its tangent of a mold
+    bending at κ (1/m). Within R the roller leaves the fit's surface by up to ½κR² (≈ 1–3 mm):
+    a mold bending up as much is that much higher there (the 30 mm extension past a course at
+    the part's edge ends where the area does)."""
+    from .surface import COVER_RADIUS
+
+    extra = np.zeros_like(past)
+    for side in (sig < 0.0, sig > length):
+        idx = np.flatnonzero(side)
+        if not len(idx):
+            continue
+        order = idx[np.argsort(past[idx])]  # from the course end outwards
+        out = np.flatnonzero(~covered[order])
+        if not len(out):
+            continue
+        k = int(out[0])
+        start = max((float(past[order[k - 1]]) if k > 0 else 0.0) - COVER_RADIUS, 0.0)
+        d = lift_height_at(np.maximum(past[idx] - start, 0.0), 1.0, UNKNOWN_ONSET)
+        extra[idx] = 0.5 * kappa * d * d
+    return extra
 
 
 def tcp_frames(path: ToolPath, s: np.ndarray) -> np.ndarray:

@@ -163,10 +163,14 @@ def plan_course(
         normals = normals[::-1] if normals is not None else None
     # the mold: the roller is pressed along its normal and the course lies on it
     surface, offset, height_corr = None, 0.0, 0.0
+    cover = None  # where the mold is known: beyond it the lifts rise by an allowance
     if normals is not None:
         source = "file"
+        if mold is not None and mold.source in ("mesh", "reconstructed"):
+            cover = mold.surface_of(course.layer)  # the file's normals, but its waypoints' area
     elif mold is not None and mold.source != "flat":
         surface, offset, source = mold.surface_of(course.layer), mold.offset(course.layer), mold.source
+        cover = surface
     else:
         source = "flat"
     fit_normals = normals
@@ -208,7 +212,7 @@ def plan_course(
     _check_fit(fit, course, options, proc, max_dev, name)
     t0 = lap("fit", t0)
     frames = (cell.laminate_matrix(), inverse(cell.tcp_matrix()))  # base ← laminate, TCP → tool0
-    geo = _geometry(fit, normals, surface, offset, cell, robot, course, options, name, lap, frames)
+    geo = _geometry(fit, normals, surface, offset, cell, robot, course, options, name, lap, frames, cover=cover)
     assert geo is not None  # None only for a refit that cannot win (beat)
     t0 = time.thread_time()
     # not reachable at the requested speed: spend the unused deviation budget on a smoother fit
@@ -235,6 +239,7 @@ def plan_course(
                     lap,
                     frames,
                     beat=(geo.limit.speed * 1.01, geo.limit.s, geo.fine_path),
+                    cover=cover,
                 )
             except PlanningError:
                 continue
@@ -313,8 +318,15 @@ def plan_course(
         sink, note = roller_sink_note(path, surface, offset, proc)
         if note:
             warnings.append(note)
-        beyond = lift_beyond_data(path, surface)
         lap("roller", t0)
+    edge_tilt = 0.0
+    if cover is not None:
+        ends = beyond_data_ends(path, cover)
+        beyond = max(ends)
+        if source == "reconstructed" and beyond > 0.0:
+            edge_tilt, note = edge_tilt_note(path, surface, ends)
+            if note:
+                warnings.append(note)
     usage = ratio.max(axis=0)
     info = TrajectoryInfo(
         length=path.length,
@@ -336,6 +348,8 @@ def plan_course(
         height_correction=height_corr,
         lift_clearance=geo.clearance,
         lift_beyond_data=beyond,
+        lift_allowance=path.unknown_allowance,
+        edge_tilt=edge_tilt,
         roller_sink=sink,
         min_distance=float(closest[0]) if np.isfinite(closest[0]) else None,
         closest_pair=list(closest[1]),
@@ -495,6 +509,7 @@ def _geometry(
     lap,
     frames,
     beat: tuple[float, float, JointPath] | None = None,
+    cover=None,
 ) -> _Geometry | None:
     """Tool path, its checks against the mold, joint path and the constant-speed limit of a fit.
     ``frames``: the laminate frame in the robot base and the inverse TCP transform (4, 4).
@@ -510,7 +525,7 @@ def _geometry(
     """
     proc = cell.process
     t0 = time.thread_time()
-    path = course_tool_path(fit, normals, surface, offset, proc)
+    path = course_tool_path(fit, normals, surface, offset, proc, cover)
     if beat is None:
         clearance = _check_mold(path, surface, offset, fit, course, options, proc, name)
     t0 = lap("path", t0)
@@ -574,9 +589,11 @@ def _may_beat(
     return bound.speed > speed
 
 
-def course_tool_path(fit: CourseFit, normals, surface, offset: float, proc) -> ToolPath:
+def course_tool_path(fit: CourseFit, normals, surface, offset: float, proc, cover=None) -> ToolPath:
     """The tool path the planner lays a fitted course on (``cell.process``: extensions, lifts
-    and their height with the planner's margin), on ``surface`` at ``offset`` when given."""
+    and their height with the planner's margin), on ``surface`` at ``offset`` when given.
+    ``cover``: the height field whose data say where the mold is known (default: ``surface``);
+    beyond that area the lifts rise by :func:`~layla_planner.geometry.unknown_allowance`."""
     return build_tool_path(
         fit,
         normals,
@@ -586,6 +603,7 @@ def course_tool_path(fit: CourseFit, normals, surface, offset: float, proc) -> T
         surface=surface,
         offset=offset,
         lift_height=LIFT_MARGIN * proc.lift_height,
+        cover=cover if cover is not None else surface,
     )
 
 
@@ -642,16 +660,50 @@ def lift_beyond_data(path: ToolPath, surface) -> float:
     (the file's waypoints, or a mesh's samples: :meth:`~layla_planner.surface.HeightField.covered`):
     from where it leaves that area to its farthest point outside it; 0 when it stays inside.
     Beyond it the clearance is measured on the fit's linear continuation, not on the mold."""
-    worst = 0.0
-    for s in (np.linspace(0.0, path.s_start, 60), np.linspace(path.length, path.s_end, 60)):
+    return max(beyond_data_ends(path, surface))
+
+
+def beyond_data_ends(path: ToolPath, surface) -> tuple[float, float]:
+    """:func:`lift_beyond_data` of the approach and of the retract (m)."""
+    worst = [0.0, 0.0]
+    for end, s in enumerate((np.linspace(0.0, path.s_start, 60), np.linspace(path.length, path.s_end, 60))):
         p = path.position(s)
         cov = surface.covered(p[:, :2])
         if cov.all():
             continue
         k = int(np.argmin(cov))  # the first sample outside, from the course end outwards
         border = p[max(k - 1, 0), :2]
-        worst = max(worst, float(np.linalg.norm(p[k:, :2] - border, axis=1).max()))
-    return worst
+        worst[end] = float(np.linalg.norm(p[k:, :2] - border, axis=1).max())
+    return worst[0], worst[1]
+
+
+#: A reconstructed surface is fitted from one side only near a course end at the edge of the
+#: waypoints: its normal there is uncertain by about the mold's bending over this distance (m,
+#: the data area's radius), said within this distance of the end (m) when it exceeds 1°.
+EDGE_TILT_DEPTH = 0.020
+
+
+def edge_tilt_note(path: ToolPath, surface, ends: tuple[float, float]) -> tuple[float, str]:
+    """(rad, warning or '') How far the roller may tilt off the mold near a course end that lies at
+    the edge of the waypoints (``ends``: :func:`beyond_data_ends`, > 0 there) of a reconstructed
+    ``surface``: its P-spline, continued linearly past the data, flattens towards that edge, so the
+    normal there is uncertain by about κ·R — κ the sharpest principal curvature along the deposit,
+    R :data:`~layla_planner.surface.COVER_RADIUS` (on analytic molds the measured end tilts were
+    1–7°, all below this). The tests' 1° cannot be promised there from the data; a mesh gives it."""
+    from .surface import COVER_RADIUS
+
+    s = np.linspace(0.0, path.length, max(int(path.length / 5e-3), 8))
+    kappa = float(np.abs(surface.principal_curvatures(path.position(s))).max())
+    tilt = kappa * COVER_RADIUS
+    if tilt <= np.radians(1.0):
+        return tilt, ""
+    where = " and ".join(w for w, b in zip(("start", "end"), ends) if b > 0.0)
+    return tilt, (
+        f"normals uncertain: within {EDGE_TILT_DEPTH * 1e3:.0f} mm of the course's {where} the tool axis may tilt "
+        f"about {np.degrees(tilt):.1f}° off the mold's normal, more than 1°: the course {'ends' if where == 'end' else 'starts' if where == 'start' else 'starts and ends'} "
+        f"at the edge of the waypoints, where the reconstructed surface is fitted from one side only, "
+        f"and the mold bends at a radius of {1e3 / max(kappa, 1e-9):.0f} mm; give the mold's mesh (--mold) to lay it within 1°"
+    )
 
 
 def roller_sink_note(path: ToolPath, surface, offset: float, proc) -> tuple[float, str]:

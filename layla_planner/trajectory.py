@@ -57,8 +57,18 @@ class TrajectoryInfo(msgspec.Struct, kw_only=True):
     """Smallest TCP height above the mold at the ends of the approach and retract, m."""
     lift_beyond_data: float = 0.0
     """How far the approach or retract runs beyond the area the mold surface was fitted to
-    (waypoints or mesh), m; there ``lift_clearance`` is measured on the fit's linear
-    continuation, not on the mold (a mesh that reaches further checks it)."""
+    (waypoints or mesh; for six-column courses the mold reconstructed from the file), m; there
+    ``lift_clearance`` is measured on the fit's linear continuation, not on the mold, and the
+    tool rises by ``lift_allowance`` more (a mesh that reaches further checks it)."""
+    lift_allowance: float = 0.0
+    """How much higher the tool ends its approach or lift for running beyond that area, m (the
+    larger end): :func:`layla_planner.geometry.unknown_allowance`, an allowance for a mold that
+    bends up there; 0 when the lifts stay where the mold is known."""
+    edge_tilt: float = 0.0
+    """On a reconstructed surface, a course starting or ending at the edge of the waypoints: how
+    far (rad) the roller may tilt off the mold within 20 mm of that end, where the surface is
+    fitted from one side only (:func:`layla_planner.planner.edge_tilt_note`; a warning when above
+    1°); 0 otherwise."""
     roller_sink: float | None = None
     """On a curved mold: how deep the roller would be in the mold anywhere but on its contact
     patch, m (≤ 0: clear; :mod:`layla_planner.roller`); a warning says where when it is deeper than

@@ -24,13 +24,33 @@ class Mold:
         self.name = name
 
     def f(self, x, y):
+        x, y = np.asarray(x, float), np.asarray(y, float)
+        u, v = x - 0.3, y - 0.2  # from the middle of the courses
         if self.name == "cylinder":  # R 0.25 m, axis along x at y = 0.2
             R = 0.25
-            return np.sqrt(R * R - (y - 0.2) ** 2) - R
+            return np.sqrt(R * R - v**2) - R
         if self.name == "sphere":  # R 0.5 m, centre above (0.3, 0.2)
             R = 0.5
-            return np.sqrt(R * R - (x - 0.3) ** 2 - (y - 0.2) ** 2) - R
-        return ((x - 0.3) ** 2 - (y - 0.2) ** 2) / (2 * 0.6)  # saddle, radii ±0.6 m
+            return np.sqrt(R * R - u**2 - v**2) - R
+        if self.name == "saddle":  # radii ±0.6 m
+            return (u**2 - v**2) / (2 * 0.6)
+        # the molds the first tests had not seen (#11: "checked on molds the tests have not seen")
+        if self.name == "cone":  # apex 0.6 m off the courses' middle (−y), flanks at 1 : 0.3
+            return -0.3 * (np.sqrt(u**2 + (v + 0.6) ** 2) - 0.6)
+        if self.name == "ellipsoid":  # cap of semi-axes 0.6 × 0.45 m, 0.15 m tall
+            return 0.15 * np.sqrt(np.maximum(1.0 - (u / 0.6) ** 2 - (v / 0.45) ** 2, 0.0)) - 0.15
+        if self.name == "tilted":  # a plane sloping 14° in x, 8.5° in y
+            return 0.25 * u - 0.15 * v
+        if self.name == "wavy":  # waves of 6 mm along x (250 mm long) and 5 mm along y (300 mm)
+            return 0.006 * np.sin(2 * np.pi * u / 0.25 + 0.5) + 0.005 * np.sin(2 * np.pi * v / 0.3)
+        if self.name == "bowl":  # concave, radius 0.35 m
+            return (u**2 + v**2) / (2 * 0.35)
+        if self.name == "oblique":  # cylinder R 0.25 m, its axis at 30° to x through the middle
+            d = -np.sin(np.radians(30.0)) * u + np.cos(np.radians(30.0)) * v
+            return np.sqrt(0.25**2 - d**2) - 0.25
+        if self.name == "ridge":  # a crest along x at y = 0.2 (radius 80 mm), flanks at 1 : 4
+            return -0.25 * (np.sqrt(v**2 + 0.02**2) - 0.02)
+        raise ValueError(f"no analytic mold {self.name!r}")
 
     def grad(self, x, y):
         h = 1e-6

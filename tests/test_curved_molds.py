@@ -90,9 +90,16 @@ def test_terraced_three_column_courses_are_laid_on_the_true_surface(tmp_path, na
         res = plan_course(idx.read(1, k + 1), CELL, ROBOT, mold=m)
         assert res.trajectory.info.normals_source == "reconstructed"
         assert res.trajectory.info.height_correction > 0.0  # terraces removed, not refused
-        assert_on_mold(
-            res, mold, xys[k], f"{name} {angle}° course {k + 1}", edge=0.02, edge_tilt=4.0, true_clearance=False
+        m_ = assert_on_mold(
+            res, mold, xys[k], f"{name} {angle}° course {k + 1}", edge=0.02, edge_tilt=3.5, true_clearance=False
         )
+        # within 20 mm of an end at the edge of the waypoints the surface is fitted from one side
+        # (measured up to 3.3°, cylinder at 90°): where that is more than 1° the plan says so, and
+        # never less than it is
+        info = res.trajectory.info
+        if m_["tilt"].max() > 1.0:
+            assert np.degrees(info.edge_tilt) >= m_["tilt"].max(), f"{name} {angle}° course {k + 1}: {info.warnings}"
+            assert any(w.startswith("normals uncertain: within 20 mm") for w in info.warnings)
 
 
 def test_without_the_mold_the_roller_would_tilt(tmp_path):
@@ -196,3 +203,63 @@ def test_the_lifts_beyond_the_waypoints_are_said_and_a_mesh_that_reaches_further
     )
     meshed = laminate_mold(idx, CELL, mesh=write_stl(tmp_path / "s.stl", mold))
     assert plan_course(idx.read(1, 5), CELL, ROBOT, mold=meshed).trajectory.info.lift_beyond_data == 0.0
+
+
+def _true_lifts(res, mold: Mold):
+    """FK heights (m) above the TRUE surface of a course's lifts beyond its extensions (where the
+    tool rises), at their ends, and of its extensions (the roller on the mold past the waypoints)."""
+    m = measure(res, mold, np.zeros((2, 2)))
+    s, L, ext = res.tick_s, res.path.length, CELL.process.extension_length
+    h = m["height"]
+    lift = (s < -ext) | (s > L + ext)
+    extension = ((s < 0) & (s >= -ext)) | ((s > L) & (s <= L + ext))
+    return h[lift], min(h[0], h[-1]), h[extension]
+
+
+@pytest.mark.parametrize("name,angle", [("wavy", 0.0), ("bowl", 35.0), ("ridge", 0.0)])
+@pytest.mark.parametrize("six", [False, True], ids=["terraced", "six-column"])
+def test_lifts_beyond_the_data_rise_clear_of_the_true_mold(tmp_path, name, angle, six):
+    """No mesh: the outer courses' approaches and lifts run beyond the waypoints, where the surface
+    is only the fit's continuation (a six-column course's, the curve's own). There the tool rises
+    by an allowance for a mold that bends up as sharply as the course does anywhere, and ends at
+    least ``process.lift_height`` above the TRUE surface — before, these lifts ended 3.8–6.7 mm
+    (wavy), 4.9–5.1 mm (bowl) inside it, a six-column wavy one 4.0 mm. The deposit is untouched:
+    its ends stay on their waypoints, at the speed its geometry allows."""
+    mold = Mold(name)
+    xys = courses_xy(angle)
+    idx = index_laminate(write_laminate(tmp_path / f"{name}.txt", mold, xys, normals=six, terraces=not six))
+    m = laminate_mold(idx, CELL)
+    for k in (0, 8):
+        res = plan_course(idx.read(1, k + 1), CELL, ROBOT, mold=m)
+        info = res.trajectory.info
+        assert info.lift_beyond_data > 0.03 and info.lift_allowance > 5e-3, f"{name} course {k + 1}: {info}"
+        lift, at_end, extension = _true_lifts(res, mold)
+        label = f"{name} {'six-column' if six else 'terraced'} course {k + 1}"
+        assert at_end >= CELL.process.lift_height, f"{label}: the lift ends {at_end * 1e3:.1f} mm above the true mold"
+        # the roller's extension stays on the fit's surface within the waypoints' reach: where a
+        # reconstruction from terraced heights is wrong at the data's edge (a bowl's by 2.4 mm),
+        # so is it; the lift only rises from there
+        assert extension.min() >= (-2.7e-3 if not six else -1.0e-3), (
+            f"{label}: the roller {-extension.min() * 1e3:.1f} mm in the true mold on its extension"
+        )
+        assert lift.min() >= min(extension.min(), 0.0) - 0.3e-3, (
+            f"{label}: the lift is {-lift.min() * 1e3:.1f} mm in the true mold"
+        )
+        meas = measure(res, mold, xys[k])
+        assert meas["start"] <= 0.5e-3 and meas["end"] <= 0.5e-3
+        assert meas["speed"] >= 0.9 * min(CELL.process.laydown_speed, deposit_only_limit(res)), label
+
+
+@pytest.mark.parametrize("name,angle", [("ridge", 90.0), ("ridge", 35.0), ("wavy", 90.0), ("bowl", 0.0)])
+def test_six_column_normals_are_followed_within_a_degree(tmp_path, name, angle):
+    """Six-column files carry the mold's normals: the roller follows them within 1° on the whole
+    deposit — across a ridge's 80 mm crest, where the fit rounds the curve's heights by up to
+    0.15 mm (the roller was made ⊥ the curve's tangent: 1.86°), and at a wavy course's ends
+    (the normals' own fit was smoothed to its stiffest by a guard meant for curves: 1.5°)."""
+    mold = Mold(name)
+    xys = courses_xy(angle, n=3)
+    idx = index_laminate(write_laminate(tmp_path / "n.txt", mold, xys, normals=True, terraces=False))
+    m = laminate_mold(idx, CELL)
+    res = plan_course(idx.read(1, 2), CELL, ROBOT, mold=m)
+    assert res.trajectory.info.normals_source == "file"
+    assert_on_mold(res, mold, xys[1], f"six-column {name} {angle}°", true_clearance=False)

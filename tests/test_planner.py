@@ -379,7 +379,8 @@ def test_trajectory_struct_and_csv_round_trip(tmp_path):
     back = decode(encode(traj))
     assert np.array_equal(back.q_array(), traj.q_array())
     assert back.info == traj.info
-    assert len(encode(traj)) < traj.n * 6 * 8 * 1.3 + 4096  # compact: raw float64, no text
+    # compact: raw float64, no text (the info's figures and words besides)
+    assert len(encode(traj)) < traj.n * 6 * 8 * 1.3 + 4096 + len(msgspec.msgpack.encode(traj.info))
     path = tmp_path / "c.csv"
     write_csv(traj, path)
     d = read_csv(path)
