@@ -623,9 +623,10 @@ def _check_mold(
             PlanningError(
                 name,
                 "mold too concave for the roller",
-                0,
+                None,  # the place is an arc length of the path, not a 4 ms sample
                 float(s[i]),
-                f"the mold is concave along the course at a radius of {1e3 / kn[i]:.1f} mm, tighter than the "
+                f"at arc length {s[i] * 1e3:.1f} mm the mold is concave along the course at a radius of "
+                f"{1e3 / kn[i]:.1f} mm, tighter than the "
                 f"{proc.roller_radius * 1e3:.0f} mm roller (process.roller_radius)",
                 kind=Failure.MOLD,
             ),

@@ -263,3 +263,50 @@ def test_six_column_normals_are_followed_within_a_degree(tmp_path, name, angle):
     res = plan_course(idx.read(1, 2), CELL, ROBOT, mold=m)
     assert res.trajectory.info.normals_source == "file"
     assert_on_mold(res, mold, xys[1], f"six-column {name} {angle}°", true_clearance=False)
+
+
+def test_a_mold_concave_along_the_course_tighter_than_the_roller_is_refused_naming_where(tmp_path):
+    """A trough of radius 27 mm across the course (given as a mesh), tighter than the 30 mm
+    roller: refused as 'mold too concave for the roller', naming the waypoint and its line near
+    the trough's bottom and the arc length — not 'at sample 0' (the place is an arc length, no
+    4 ms sample), and with a radius near the trough's."""
+    import trimesh
+
+    from layla_planner.pathsearch import Failure, PlanningError
+
+    R, x0 = 0.027, 0.4
+    xs = np.linspace(0.2, 0.6, 401)
+    half = 0.8 * R
+
+    def f(x):
+        u = np.clip(np.abs(x - x0), 0.0, half)
+        z = R - np.sqrt(R * R - u * u)
+        return np.where(np.abs(x - x0) <= half, z, z + (np.abs(x - x0) - half) * half / np.sqrt(R * R - half * half))
+
+    ys = np.linspace(0.0, 0.3, 31)
+    X, Y = np.meshgrid(xs, ys, indexing="ij")
+    V = np.column_stack((X.ravel(), Y.ravel(), f(X.ravel())))
+    n = len(ys)
+    F = []
+    for i in range(len(xs) - 1):
+        for j in range(n - 1):
+            a, b, c, d = i * n + j, (i + 1) * n + j, (i + 1) * n + j + 1, i * n + j + 1
+            F += [(a, b, c), (a, c, d)]
+    trimesh.Trimesh(V, np.array(F), process=False).export(tmp_path / "trough.stl")
+    x = np.linspace(0.3, 0.5, 101)
+    pts = np.column_stack((x, np.full_like(x, 0.15), f(x)))
+    lam = tmp_path / "trough.txt"
+    lam.write_text("Layer 1\nCourse 1\n" + "\n".join(" ".join(repr(float(v)) for v in p) for p in pts) + "\n")
+    ix = index_laminate(lam)
+    mold = laminate_mold(ix, CELL, mesh=str(tmp_path / "trough.stl"))
+    with pytest.raises(PlanningError) as err:
+        plan_course(ix.read(1, 1), CELL, ROBOT, mold=mold)
+    e = err.value
+    assert e.kind is Failure.MOLD and e.reason == "mold too concave for the roller" and e.index is None
+    assert "at sample" not in str(e)
+    k = int(np.argmin(np.abs(x - x0)))
+    got = int(str(e).split("near waypoint ")[1].split(" ")[0])
+    assert abs(got - k) <= 5, str(e)
+    assert f"(line {got + 3} of {lam})" in str(e) and "at arc length" in str(e)
+    radius = float(str(e).split("at a radius of ")[1].split(" mm")[0])
+    assert 15.0 <= radius < 30.0  # the fitted surface rounds the kinks where the trough meets its flanks
