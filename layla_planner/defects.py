@@ -730,7 +730,11 @@ def find_terraces(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
     A riser rises or falls by ≥ :data:`TERRACE_STEP` more than the course's median slope
     predicts over that step, at a slope ≥ :data:`TERRACE_STEEPNESS` × the median slope (and
-    ≥ 0.1). Args: points (N, 3), m. Returns index array and signed excess heights (m).
+    ≥ 0.1) and ≥ :data:`TERRACE_STEEPNESS` × the slope around it — the steeper of its two sides,
+    each side the gentler of its two steps: a riser stands out from the treads on both sides
+    (however short: the shipped demoCurved's are one step), a ramp of the mold is as steep as
+    the steps on at least one side of each of its steps. Args: points (N, 3), m. Returns index
+    array and signed excess heights (m).
     """
     p = np.asarray(points, float)
     if len(p) < 2:
@@ -746,6 +750,14 @@ def find_terraces(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     excess = dz - g * ds
     steep = np.abs(dz) > np.maximum(TERRACE_STEEPNESS * med, 0.1) * np.maximum(ds, DUPLICATE_TOL)
     hit = np.flatnonzero((np.abs(excess) >= TERRACE_STEP) & steep)
+    if len(hit):
+        all_slope = np.where(ok, np.abs(dz) / np.maximum(ds, DUPLICATE_TOL), np.nan)
+        pad = np.concatenate((np.full(2, np.nan), all_slope, np.full(2, np.nan)))
+        with np.errstate(all="ignore"):  # (a course end: a side without steps)
+            left = np.fmin(pad[hit], pad[hit + 1])  # steps k−2, k−1
+            right = np.fmin(pad[hit + 3], pad[hit + 4])  # steps k+1, k+2
+            local = np.nan_to_num(np.fmax(left, right), nan=0.0)
+        hit = hit[np.abs(dz[hit]) > TERRACE_STEEPNESS * local * np.maximum(ds[hit], DUPLICATE_TOL)]
     return hit, excess[hit]
 
 

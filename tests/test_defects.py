@@ -208,6 +208,23 @@ def test_synthetic_defects_found_with_lines(tmp_path):
     assert DefectKind.HEIGHT_TERRACE not in kinds(find_defects(synthetic.as_course(smooth)))
 
 
+def test_a_ramp_of_the_mold_is_not_a_terrace_but_one_step_treads_are():
+    """A course over a 45° ramp joined to the flat by a fillet (exact heights, 1.25 mm apart):
+    every step of the ramp is steep against the course's median slope (the flat), so it read as
+    186 'risers'; it is as steep as its neighbours, so none is. The terraces of the shipped
+    demoCurved (treads one 5 mm step long) are still found."""
+    x = np.linspace(0.25, 0.5, 200)
+    r, x0 = 0.015, 0.4
+    xe = x0 + r * np.sin(np.pi / 4)
+    z = np.where(x <= x0, 0.0, r - np.sqrt(np.maximum(r * r - (x - x0) ** 2, 0.0)))
+    z = np.where(x > xe, r - r * np.cos(np.pi / 4) + (x - xe), z)
+    ramp = np.column_stack((x, np.full_like(x, 0.1), np.minimum(z, 0.04)))
+    assert DefectKind.HEIGHT_TERRACE not in kinds(find_defects(synthetic.as_course(ramp)))
+    ix = index_laminate(LAMINATES / "demoCurved.txt")
+    terraced = [e for e in ix.entries if DefectKind.HEIGHT_TERRACE in kinds(find_defects(ix.read(e)))]
+    assert {e.layer for e in terraced} == {1} and len(terraced) == 5
+
+
 def test_shuffled_column_of_random_courses_always_found():
     """Not tuned to one file: −θ courses at many angles and offsets, sorted column-wise."""
     for k, (theta, y0) in enumerate([(10, 0.1), (20, 0.05), (35, 0.0), (45, 0.02), (60, 0.0), (75, 0.0)]):
