@@ -221,10 +221,11 @@ class SurfaceBody:
         c = np.clip(np.asarray(xy, float).reshape(-1, 2), self.lo, self.hi)
         if self.surface is not None:
             return np.asarray(self.surface.evaluate(c, 0)[0], float)
-        return self._interp(c)[0]
+        return self._interp(c, 1)[0]
 
-    def _interp(self, xy: np.ndarray) -> np.ndarray:
-        """Bilinear interpolation (6, n) of the node table at xy (n, 2) in the footprint."""
+    def _interp(self, xy: np.ndarray, rows: int = 6) -> np.ndarray:
+        """Bilinear interpolation (rows, n) of the node table's first ``rows`` rows (f, fx, fy,
+        fxx, fxy, fyy) at xy (n, 2) in the footprint."""
         u = (xy - self.lo) / self.step
         nx, ny = self.z.shape
         i0 = np.minimum(np.maximum(u[:, 0].astype(int), 0), nx - 2)
@@ -232,7 +233,7 @@ class SurfaceBody:
         a = np.clip(u[:, 0] - i0, 0.0, 1.0)
         b = np.clip(u[:, 1] - i1, 0.0, 1.0)
         k = i0 * ny + i1
-        N = self.nodes_t  # (6, nx·ny)
+        N = self.nodes_t[:rows]  # (rows, nx·ny)
         n00, n01, n10, n11 = N[:, k], N[:, k + 1], N[:, k + ny], N[:, k + ny + 1]
         return (n00 + (n01 - n00) * b) * (1 - a) + (n10 + (n11 - n10) * b) * a
 
@@ -309,13 +310,21 @@ class SurfaceBody:
         # closest point is either within a smaller disk D(p, ρ) — where a smaller λ holds — or
         # at least ρ away; each smaller map bounds the distance by min(ρ, its paraboloid's)
         off = np.hypot(px - x0, py - y0)
-        for drop in range(1, len(self.radii)):
-            lv = level - drop
-            rad = self.radii[np.maximum(lv, 0)] - off
-            use = np.flatnonzero((lv >= 0) & (rad >= ub - SURFACE_TOL) & (ub - lb > SURFACE_TOL))
+        # a smaller map serves where its radius less off still holds the ball (≥ ub − tol: no
+        # more than the maps between reach − tol and reach, almost never one), largest first
+        lmin = np.searchsorted(self.radii, reach - SURFACE_TOL)
+        todo = np.flatnonzero((lmin < level) & (ub - lb > SURFACE_TOL))
+        drop = 1
+        while len(todo):
+            lv = level[todo] - drop
+            todo, lv = todo[lv >= lmin[todo]], lv[lv >= lmin[todo]]
+            keep = ub[todo] - lb[todo] > SURFACE_TOL
+            use, lv = todo[keep], lv[keep]
+            drop += 1
             if not len(use):
                 continue
-            lam_s = np.maximum(self.lam.reshape(len(self.radii), -1)[lv[use], k[use]], _LAMBDA_MIN)
+            rad = self.radii[lv] - off[use]
+            lam_s = np.maximum(self.lam.reshape(len(self.radii), -1)[lv, k[use]], _LAMBDA_MIN)
             g1s, g2s = g1[use], g2[use]
             ms = np.stack(
                 (
@@ -331,7 +340,7 @@ class SurfaceBody:
                 axis=1,
             )
             small = self.model_bounds(ms, p[use], c[use], out[use])
-            lb[use] = np.maximum(lb[use], np.minimum(rad[use], small))
+            lb[use] = np.maximum(lb[use], np.minimum(rad, small))
         # whatever the bending: the surface within ρ of p_c (in xy) is below the highest node
         # within ρ of its nearest node (+ a step, + slack between nodes), the rest ρ away
         kc = np.rint((c - self.lo) / self.step).astype(int)
@@ -345,6 +354,38 @@ class SurfaceBody:
                 lb[weak] = np.maximum(lb[weak], ml)
                 ub[weak] = np.minimum(ub[weak], mu)
         return lb, ub
+
+    def rough_bounds(self, p_lam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Cheap lower and upper bounds (n,), (n,) of the signed distance (m) of points p_lam
+        (n, 3) (laminate frame), whatever the bending: the surface point at the node nearest to
+        p_c (p's xy clipped to the footprint, o from it) is the upper bound; the solid within
+        ρ_l of p_c (xy) lies below the height map H_l there (:attr:`height_maps`, + ``slack``),
+        and a point of it between ρ_(l−1) and ρ_l from p_c is at least
+        √(o² + ρ_(l−1)² + max(z − H_l, 0)²) from p (the footprint is convex: p_c is its nearest
+        point to p), so the smallest of those over the rings (ρ_(−1) = 0; the last map is the
+        whole footprint's) is the lower bound — or z − H_0 where p may be inside the mold."""
+        p = np.asarray(p_lam, float).reshape(-1, 3)
+        c = np.clip(p[:, :2], self.lo, self.hi)
+        z = p[:, 2]
+        o2 = (p[:, 0] - c[:, 0]) ** 2 + (p[:, 1] - c[:, 1]) ** 2
+        nx, ny = self.z.shape
+        i0 = np.minimum(np.maximum(np.rint((c[:, 0] - self.lo[0]) / self.step).astype(int), 0), nx - 1)
+        i1 = np.minimum(np.maximum(np.rint((c[:, 1] - self.lo[1]) / self.step).astype(int), 0), ny - 1)
+        k = i0 * ny + i1
+        ub = np.sqrt(
+            (p[:, 0] - self.lo[0] - self.step * i0) ** 2
+            + (p[:, 1] - self.lo[1] - self.step * i1) ** 2
+            + (z - self.nodes_t[0, k]) ** 2
+        )
+        h = z[None, :] - self.height_maps[:, k] - self.slack  # (L, n)
+        ring = np.min(o2[None, :] + self.ring_inner2[:, None] + np.maximum(h, 0.0) ** 2, axis=0)
+        lb = np.where((o2 > 0.0) | (h[0] > 0.0), np.sqrt(ring), h[0])
+        return lb, ub
+
+    @cached_property
+    def ring_inner2(self) -> np.ndarray:
+        """(L,) squared inner radii of the rings of :meth:`rough_bounds` (0, radii[0]², …), m²."""
+        return np.concatenate(([0.0], self.radii[:-1] ** 2))
 
     def mesh_bounds(self, p_lam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Lower and upper bounds (n,), (n,) of the signed distance (m) of points p_lam (n, 3)
@@ -362,17 +403,18 @@ class SurfaceBody:
         c = np.clip(p[:, :2], self.lo, self.hi)
         o = np.hypot(p[:, 0] - c[:, 0], p[:, 1] - c[:, 1])
         lb, ub = np.full(len(p), -np.inf), np.full(len(p), np.inf)
-        use = np.flatnonzero((o > 0.0) | (p[:, 2] > self._interp(c)[0] + 2.0 * self.slack))
+        use = np.flatnonzero((o > 0.0) | (p[:, 2] > self._interp(c, 1)[0] + 2.0 * self.slack))
         if not len(use):
             return lb, ub
         pts = p[use] @ self.T[:3, :3].T + self.T[:3, 3]
-        mesh, ball, at, eye = self.mesh(), coal.Sphere(_BALL), coal.Transform3s(), coal.Transform3s()
-        req, res = coal.DistanceRequest(), coal.DistanceResult()
+        # per call, not per body: a body may be shared by threads (the planner service's)
+        query = coal.ComputeDistance(coal.Sphere(_BALL), self.mesh())
+        at, eye, req, res = coal.Transform3s(), coal.Transform3s(), coal.DistanceRequest(), coal.DistanceResult()
         d = np.empty(len(use))
         for i, x in enumerate(pts):
             at.setTranslation(x)
             res.clear()
-            d[i] = coal.distance(ball, at, mesh, eye, req, res) + _BALL
+            d[i] = query(at, eye, req, res) + _BALL
         ou, zu = o[use], p[use, 2]
         wall = np.where((ou > 0.0) & (zu < self.edge_top), ou, np.inf)
         lb[use] = np.minimum(d - self.slack, wall)
@@ -488,12 +530,13 @@ def _surface_bounds(
     cm: CollisionModel,
     P0: np.ndarray,
     P1: np.ndarray,
-    cutoff: float = np.inf,
+    cutoff: float | np.ndarray = np.inf,
     tol: float = SURFACE_TOL,
     points: bool = False,
 ):
     """Lower and upper bounds (K, S), (K, S) of the signed distances (m) of the capsules
-    ``cm.surf_caps`` at segments P0, P1 (K, C, 3) to the mold surface (:func:`_surface_capsule`);
+    ``cm.surf_caps`` at segments P0, P1 (K, C, 3) to the mold surface (:func:`_surface_capsule`;
+    ``cutoff`` a scalar or per pair (K, S));
     with ``points`` also the lower bounds (K, S, len(_AXIS_POINTS)) of their axis points'."""
     K, S = len(P0), len(cm.surf_caps)
     lb, ub = np.full((K, S), np.inf), np.full((K, S), np.inf)
@@ -501,7 +544,8 @@ def _surface_bounds(
     if cm.surface is not None and K and S:  # every capsule at every sample in one pass
         c = cm.surf_caps
         n = np.broadcast_to(np.arange(S), (K, S)).ravel()
-        out = _surface_capsule(cm, n, P0[:, c].reshape(-1, 3), P1[:, c].reshape(-1, 3), cutoff, tol, points=True)
+        cut = np.broadcast_to(np.asarray(cutoff, float), (K, S)).ravel()
+        out = _surface_capsule(cm, n, P0[:, c].reshape(-1, 3), P1[:, c].reshape(-1, 3), cut, tol, points=True)
         lb, ub, pl = out[0].reshape(K, S), out[1].reshape(K, S), out[2].reshape(K, S, -1)
     return (lb, ub, pl) if points else (lb, ub)
 
@@ -511,13 +555,13 @@ def _surface_capsule(
     n,
     P0: np.ndarray,
     P1: np.ndarray,
-    cutoff: float = np.inf,
+    cutoff: float | np.ndarray = np.inf,
     tol: float = SURFACE_TOL,
     points: bool = False,
 ):
     """Lower and upper bounds (m,), (m,) of the signed distance (m) to the mold surface of the
     capsule ``cm.surf_caps[n]`` (n: one index, or one per row (m,)) with its axis at P0–P1
-    (m, 3) (base frame): within ``tol`` of
+    (m, 3) (base frame; ``cutoff`` a scalar or one per row): within ``tol`` of
     each other where the lower one is below ``cutoff`` (the axis bounded at its ends, then at 4,
     16, … points where the spacing loses more than that; see SurfaceBody); the capsule's
     distance to the box the mold lies in (footprint, below the surface's top) where that is
@@ -530,29 +574,26 @@ def _surface_capsule(
     K = len(A)
     r, L = (np.broadcast_to(x[np.asarray(n)], (K,)) for x in cm.surf_dims)  # radius, axis length per row
     # the mold lies in the box over the footprint up to the surface's top (its bottom far below):
-    # the capsule's distance to that box bounds it (its midpoint's less half its length first)
+    # the capsule is at least as far from it as its axis's bounding box (its lowest end above
+    # the top, its xy extent beside the footprint), and as its midpoint less half its length
+    lo_, hi_ = np.minimum(A, B), np.maximum(A, B)
+    gx = np.maximum(np.maximum(sb.lo[0] - hi_[:, 0], lo_[:, 0] - sb.hi[0]), 0.0)
+    gy = np.maximum(np.maximum(sb.lo[1] - hi_[:, 1], lo_[:, 1] - sb.hi[1]), 0.0)
+    gz = lo_[:, 2] - sb.top
+    low = np.where(
+        (gx > 0.0) | (gy > 0.0) | (gz > 0.0), np.sqrt(gx * gx + gy * gy + np.maximum(gz, 0.0) ** 2), gz
+    )  # inside the box, a point is at most as deep as it is below the top
     ctr = np.array([*(0.5 * (sb.lo + sb.hi)), sb.top - 5.0])
     half = np.array([*(0.5 * (sb.hi - sb.lo)), 5.0])
     e = np.abs(0.5 * (A + B) - ctr) - half
-    low = np.sqrt(_dot3(np.maximum(e, 0.0), np.maximum(e, 0.0))) + np.minimum(e.max(axis=1), 0.0) - 0.5 * L - r
-    k = np.flatnonzero(low < cutoff)
-    if len(k):
-        n_ = len(k)
-        low[k] = (
-            _seg_box(
-                A[k],
-                B[k],
-                np.broadcast_to(ctr, (n_, 3)),
-                np.broadcast_to(np.eye(3), (n_, 3, 3)),
-                np.broadcast_to(half, (n_, 3)),
-            )
-            - r[k]
-        )
+    mid = np.sqrt(_dot3(np.maximum(e, 0.0), np.maximum(e, 0.0))) + np.minimum(e.max(axis=1), 0.0) - 0.5 * L
+    low = np.maximum(low, mid) - r
     lb, ub = low.copy(), np.full(K, np.inf)
     pl = np.repeat((low + r)[:, None], len(_AXIS_POINTS), axis=1)
     near = np.flatnonzero(low < cutoff)
     if not len(near):
         return (lb, ub, pl) if points else (lb, ub)
+    cutoff = np.broadcast_to(np.asarray(cutoff, float), (K,))[near]  # per near row
     # points along the axis, closer near its ends (where the closest point usually is); then the
     # interval with the lowest tent is cut in 4, up to SURFACE_REFINE times, where the tent loses
     # more than ``tol`` below the points' bounds
@@ -561,25 +602,51 @@ def _surface_capsule(
     nn = len(near)
     uu = _AXIS_POINTS
     pts = (An[:, None, :] + uu[None, :, None] * (Bn - An)[:, None, :]).reshape(-1, 3)
-    lo0, up0 = sb.point_bounds(pts)
-    # where the surface bends too much for its own bounds: the grid mesh's distance at the points
-    # that matter — the ends of intervals whose bound is below the cutoff and more than ``tol``
-    # below the closest point's upper bound
     spacing = np.diff(uu)[None, :] * Ln[:, None]
-    short = _axis_bound(lo0.reshape(nn, -1)[:, :-1], lo0.reshape(nn, -1)[:, 1:], spacing)
-    short = short < np.minimum(cutoff + rn, up0.reshape(nn, -1).min(axis=1) - tol)[:, None]
-    ends = np.zeros((nn, len(uu)), bool)
-    ends[:, :-1] |= short
-    ends[:, 1:] |= short
-    weak = np.flatnonzero(ends.ravel() & (up0 - lo0 > tol))
-    if len(weak):
-        ml, mu = sb.mesh_bounds(pts[weak])
-        lo0[weak], up0[weak] = np.maximum(lo0[weak], ml), np.minimum(up0[weak], mu)
-    lo0, up0 = lo0.reshape(nn, -1), up0.reshape(nn, -1)
+    # the rough bounds of every point first (height maps, nearest node); then, at the ends of
+    # the intervals that could hold the closest point (below the cutoff and more than ``tol``
+    # below the smallest upper bound), the surface's own (point_bounds); where it bends too much
+    # for those, the grid mesh's distance at such ends still loose: first, per capsule, the one
+    # with the smallest upper bound (the likely closest), then the others still below the
+    # target or below the lower bound coal gave (its bounds are 2 × slack apart, which may be
+    # more than ``tol``: an interval at or above that bound does not lower the capsule's)
+    lo0, up0 = (x.reshape(nn, -1) for x in sb.rough_bounds(pts))
+    exact = np.zeros((nn, len(uu)), bool)  # the surface's own bounds taken
+    asked = np.zeros((nn, len(uu)), bool)  # coal's taken
+    coal_rounds = 0
+    for _ in range(6):
+        tents = _axis_tents(lo0, spacing)
+        target = np.minimum(cutoff + rn, up0.min(axis=1) - tol)
+        if coal_rounds:
+            target = np.minimum(target, np.where(asked, lo0, np.inf).min(axis=1))
+        short = tents < target[:, None]
+        ends = np.zeros((nn, len(uu)), bool)
+        ends[:, :-1] |= short
+        ends[:, 1:] |= short
+        sel = np.flatnonzero((ends & ~exact).ravel())
+        if len(sel):
+            ls, us = sb.point_bounds(pts[sel])
+            exact.ravel()[sel] = True
+        else:
+            cand = ends & (up0 - lo0 > tol) & ~asked
+            if not coal_rounds:
+                first = np.flatnonzero(cand.any(axis=1))
+                pick = np.zeros_like(cand)
+                pick[first, np.argmin(np.where(cand[first], up0[first], np.inf), axis=1)] = True
+                cand = pick
+            sel = np.flatnonzero(cand.ravel())
+            if not len(sel) or coal_rounds == 2:
+                break
+            ls, us = sb.mesh_bounds(pts[sel])
+            asked.ravel()[sel] = True
+            coal_rounds += 1
+        lo0.ravel()[sel] = np.maximum(lo0.ravel()[sel], ls)
+        up0.ravel()[sel] = np.minimum(up0.ravel()[sel], us)
+    else:
+        tents = _axis_tents(lo0, spacing)
     pl[near] = np.maximum(pl[near], lo0)
     best_p = lo0.min(axis=1)  # smallest point bound so far
     up = up0.min(axis=1)
-    tents = _axis_bound(lo0[:, :-1], lo0[:, 1:], spacing)
     j0 = np.argmin(tents, axis=1)
     i0 = np.arange(nn)
     act = tents[i0, j0]
@@ -591,14 +658,17 @@ def _surface_capsule(
         now = np.minimum(act[rows], rest[rows])
         # refined where it matters (below the cutoff), is loose, and the spacing is what loses
         rows = rows[
-            (now - rn[rows] < cutoff) & (up[rows] - now > tol) & (now < best_p[rows] - tol) & (act[rows] <= rest[rows])
+            (now - rn[rows] < cutoff[rows])
+            & (up[rows] - now > tol)
+            & (now < best_p[rows] - tol)
+            & (act[rows] <= rest[rows])
         ]
         if not len(rows):
             break
         w = ub_[rows] - ua[rows]
         f = ua[rows, None] + w[:, None] * np.array([0.25, 0.5, 0.75])[None, :]  # (n, 3)
         P_ = An[rows, None, :] + f[..., None] * (Bn[rows] - An[rows])[:, None, :]
-        below = np.minimum(cutoff + rn[rows], up[rows] + 0.25 * w * Ln[rows])
+        below = np.minimum(cutoff[rows] + rn[rows], up[rows] + 0.25 * w * Ln[rows])
         lp, upp = sb.point_bounds(P_.reshape(-1, 3), exact_below=np.repeat(below, 3))
         lp, upp = lp.reshape(-1, 3), upp.reshape(-1, 3)
         ends = np.column_stack((ea[rows], lp, eb[rows]))
@@ -645,6 +715,25 @@ def _surface_exact(
 
 #: Where along a capsule's axis (fraction) its distance to the surface is first bounded.
 _AXIS_POINTS = np.array([0.0, 1 / 8, 1 / 4, 1 / 2, 3 / 4, 7 / 8, 1.0])
+
+
+def _axis_tents(lo: np.ndarray, spacing: np.ndarray) -> np.ndarray:
+    """Lower bounds (n, A − 1) of the distance over each interval between neighbouring axis
+    points whose distances are at least lo (n, A), ``spacing`` (n, A − 1) apart: each interval's
+    :func:`_axis_bound`, or that of the interval two points long containing it (skipping the
+    point between: a loose bound there does not spoil the interval), the larger."""
+    m = lo.shape[1] - 1
+    if m < 2:
+        return _axis_bound(lo[:, :-1], lo[:, 1:], spacing)
+    both = _axis_bound(  # the intervals and the two-point ones, in one pass
+        np.concatenate((lo[:, :-1], lo[:, :-2]), axis=1),
+        np.concatenate((lo[:, 1:], lo[:, 2:]), axis=1),
+        np.concatenate((spacing, spacing[:, :-1] + spacing[:, 1:]), axis=1),
+    )
+    t, two = both[:, :m], both[:, m:]
+    t[:, :-1] = np.maximum(t[:, :-1], two)
+    t[:, 1:] = np.maximum(t[:, 1:], two)
+    return t
 
 
 def _tent(a, b, delta):
@@ -1162,44 +1251,53 @@ def _lower_bounds(
     cm: CollisionModel,
     P0: np.ndarray,
     P1: np.ndarray,
-    cutoff: float = np.inf,
+    cutoff: float | np.ndarray = np.inf,
     skip: np.ndarray | None = None,
     upper: bool = False,
 ):
     """Distances (K, P) of the self pairs and lower bounds (K, Q + S) of the capsule–box and
     capsule–surface signed distances (−: penetration) at the samples of P0, P1 (K, C, 3): exact
     (the surface's to :data:`SURFACE_TOL`) where a bound (for a box the segment midpoint's signed
-    distance less half the segment and the radius) is below ``cutoff`` (m), that bound
+    distance less half the segment and the radius) is below ``cutoff`` (m; a scalar or per
+    sample and body–fixed pair (K, Q + S)), that bound
     elsewhere; ``inf`` where ``skip`` (K, Q + S) is set (pairs the caller does not check at that
     sample: not measured at all). With ``upper``, also the surface pairs' upper bounds (K, S)
     (``inf`` where not measured) and their axis points' lower bounds (K, S, len(_AXIS_POINTS))."""
     r = np.array([c.radius for c in cm.capsules])
     sp = cm.self_pairs
     d_self = _seg_seg(P0[:, sp[:, 0]], P1[:, sp[:, 0]], P0[:, sp[:, 1]], P1[:, sp[:, 1]]) - (r[sp[:, 0]] + r[sp[:, 1]])
-    d_box = _box_bounds(cm, P0, P1, cutoff, None if skip is None else np.asarray(skip)[..., : len(cm.box_pairs)])
+    Q = len(cm.box_pairs)
+    cut = np.broadcast_to(np.asarray(cutoff, float), (len(P0), Q + len(cm.surf_caps)))
+    d_box = _box_bounds(cm, P0, P1, cut[..., :Q], None if skip is None else np.asarray(skip)[..., :Q])
     u_surf = np.full((len(P0), len(cm.surf_caps)), np.inf)
     p_surf = np.full((len(P0), len(cm.surf_caps), len(_AXIS_POINTS)), np.inf)
     if cm.surface is not None:
-        d_surf, u_surf, p_surf = _surface_bounds(cm, P0, P1, cutoff, points=True)
+        d_surf, u_surf, p_surf = _surface_bounds(cm, P0, P1, cut[..., Q:], points=True)
         d_box = np.concatenate((d_box, d_surf), axis=1)
     return (d_self, d_box, u_surf, p_surf) if upper else (d_self, d_box)
 
 
-def _box_bounds(cm: CollisionModel, P0, P1, cutoff: float, skip: np.ndarray | None) -> np.ndarray:
-    """The capsule–box part (K, Q) of :func:`_lower_bounds`."""
+def _box_bounds(cm: CollisionModel, P0, P1, cutoff, skip: np.ndarray | None) -> np.ndarray:
+    """The capsule–box part (K, Q) of :func:`_lower_bounds` (``cutoff`` a scalar or (K, Q))."""
     r = np.array([c.radius for c in cm.capsules])
     caps, bi = cm.box_pairs[:, 0], cm.box_pairs[:, 1]
     c, R, h = cm.box_c[bi], cm.box_R[bi], cm.box_h[bi]
     A, B = P0[:, caps], P1[:, caps]  # (K, Q, 3)
     half = 0.5 * np.linalg.norm(B - A, axis=-1)
+    # the ends in the box's frame
+    da, db = A - c, B - c
+    ea = [da[..., 0] * R[:, 0, i] + da[..., 1] * R[:, 1, i] + da[..., 2] * R[:, 2, i] for i in range(3)]
+    eb = [db[..., 0] * R[:, 0, i] + db[..., 1] * R[:, 1, i] + db[..., 2] * R[:, 2, i] for i in range(3)]
     # the signed distance to a box is 1-Lipschitz: the segment's midpoint's, less its half length
-    d = 0.5 * (A + B) - c
-    l0, l1, l2 = (
-        np.abs(d[..., 0] * R[:, 0, i] + d[..., 1] * R[:, 1, i] + d[..., 2] * R[:, 2, i]) - h[:, i] for i in range(3)
-    )
+    l0, l1, l2 = (np.abs(0.5 * (ea[i] + eb[i])) - h[:, i] for i in range(3))
     o0, o1, o2 = np.maximum(l0, 0.0), np.maximum(l1, 0.0), np.maximum(l2, 0.0)
     d_mid = np.sqrt(o0 * o0 + o1 * o1 + o2 * o2) + np.minimum(np.maximum(np.maximum(l0, l1), l2), 0.0)
-    d_box = d_mid - half - r[caps]
+    # and at least as far as the segment's bounding box in that frame is from the box
+    g0, g1, g2 = (
+        np.maximum(np.maximum(np.minimum(ea[i], eb[i]) - h[:, i], -h[:, i] - np.maximum(ea[i], eb[i])), 0.0)
+        for i in range(3)
+    )
+    d_box = np.maximum(d_mid - half, np.sqrt(g0 * g0 + g1 * g1 + g2 * g2)) - r[caps]
     if skip is not None:
         d_box[skip] = np.inf
     near = np.nonzero(d_box < cutoff)
@@ -1381,8 +1479,7 @@ def _distances(
     if ka[-1] != K - 1:
         ka = np.append(ka, K - 1)
     W = len(ka) - 1
-    off = np.zeros((K, P + NF), bool)
-    off[:, P:] = cm.contact_pairs[None, :] & contact[:, None]
+    cpx = np.concatenate((np.zeros(P, bool), cm.contact_pairs))  # (P + NF,) off on contact samples
     # the joints' path between neighbouring anchors (total variation) and how far it moves each pair
     step = np.concatenate((np.zeros((1, 6)), np.cumsum(np.abs(np.diff(q, axis=0)), axis=0)))
     dtv = step[ka[1:]] - step[ka[:-1]]  # (W, 6)
@@ -1393,16 +1490,18 @@ def _distances(
     all_on = free[ka[1:] + 1] - free[ka[:-1]] == 0  # (W,)
     both = np.concatenate(([True], all_on)) & np.concatenate((all_on, [True])) & contact[ka]
     Pa0, Pa1 = _segments(cm, q[ka])
-    ds, db, ua, pa = _lower_bounds(
-        cm, Pa0, Pa1, cutoff + float(move.max(initial=0.0)), cm.contact_pairs[None, :] & both[:, None], upper=True
-    )
+    # exact at an anchor up to the cutoff plus the larger move of its two windows (beyond, a
+    # bound: its windows' tents stay above the cutoff as the exact value's would)
+    mf = move[:, P:]
+    reach = cutoff + (np.maximum(np.vstack((mf[:1], mf)), np.vstack((mf, mf[-1:]))) if W else np.zeros((1, NF)))
+    ds, db, ua, pa = _lower_bounds(cm, Pa0, Pa1, reach, cm.contact_pairs[None, :] & both[:, None], upper=True)
     Va = np.concatenate((ds, db), axis=1)  # (A, P + NF)
     with np.errstate(invalid="ignore"):
         lbw = _tent(Va[:-1], Va[1:], move)
     lbw[:, P:][cm.contact_pairs[None, :] & all_on[:, None]] = np.inf
     limit = cutoff
     if tol is not None:
-        limit = min(cutoff, float(np.where(off[ka], np.inf, Va).min(initial=np.inf))) - tol
+        limit = min(cutoff, float(np.where(contact[ka][:, None] & cpx, np.inf, Va).min(initial=np.inf))) - tol
     wk = np.minimum(np.arange(K) // m, max(W - 1, 0))  # each sample's window
     V = lbw[wk] if W else np.array(Va)
     V[ka], measured = Va, np.zeros((K, P + NF), bool)
@@ -1417,10 +1516,13 @@ def _distances(
         start = np.repeat(ka[rw] + 1, n_in)
         idx = start + np.arange(int(n_in.sum())) - np.repeat(np.cumsum(n_in) - n_in, n_in)
         w = wk[idx]
-        ent = near[w] & ~off[idx]  # (n, P + NF) the pairs bounded at each
-        cols = ent.any(axis=0)
-        fu = np.flatnonzero(cols[P:])  # the fixed pairs bounded somewhere, and their capsules
-        F0, F1 = _segments(cm, q[idx], np.unique(np.concatenate((sp[cols[:P]].ravel(), fc[fu]))))
+        cs = np.flatnonzero(near[rw].any(axis=0))  # the pairs bounded somewhere (columns of ent)
+        ent = near[w][:, cs] & ~(contact[idx][:, None] & cpx[cs])  # (n, c) the pairs bounded at each
+        keep = ent.any(axis=0)
+        cs, ent = cs[keep], ent[:, keep]
+        fix = cs >= P
+        fu = cs[fix] - P  # the fixed pairs bounded somewhere, and their capsules
+        F0, F1 = _segments(cm, q[idx], np.unique(np.concatenate((sp[cs[~fix]].ravel(), fc[fu]))))
         # the fixed bodies: either anchor's distance less how far the capsule moved from / to it
         cu = fc[fu]
         f0, f1, A0, A1, Vu = F0[:, cu], F1[:, cu], Pa0[:, cu], Pa1[:, cu], Va[:, P + fu]
@@ -1434,22 +1536,26 @@ def _distances(
                 _surface_between(cm.surf_dims[0][fu[su] - Q], f0[:, su], f1[:, su], g0[:, su], g1[:, su],
                                  h0[:, su], h1[:, su], s, Vu[w][:, su], Vu[w + 1][:, su]),
             )  # fmt: skip
-        cur = V[idx][:, P + fu]
-        V[idx[:, None], P + fu[None, :]] = np.where(ent[:, P + fu], np.maximum(cur, Vf), cur)
-        if cm.surface is not None:  # still below: the chord bound of each axis point on its own
-            ks, js = np.nonzero(ent[:, S0:] & (V[idx, S0:] < limit))
+        cur = V[idx[:, None], P + fu[None, :]]
+        V[idx[:, None], P + fu[None, :]] = np.where(ent[:, fix], np.maximum(cur, Vf), cur)
+        sm = cs >= S0
+        if sm.any():  # still below: the chord bound of each axis point on its own
+            sc = cs[sm] - S0
+            ks, jj = np.nonzero(ent[:, sm] & (V[idx[:, None], S0 + sc[None, :]] < limit))
             if len(ks):
-                wk_ = w[ks]
+                js, wk_ = sc[jj], w[ks]
                 V[idx[ks], S0 + js] = np.maximum(
                     V[idx[ks], S0 + js],
                     _axis_between(cm, js, F0[ks], F1[ks], Pa0[wk_], Pa1[wk_], Pa0[wk_ + 1], Pa1[wk_ + 1],
                                   s[ks], pa[wk_, js], pa[wk_ + 1, js]),
                 )  # fmt: skip
         # the self pairs (exact, cheaper than bounding them), and the rest still below the limit
-        todo = ent & np.concatenate((np.ones((len(idx), P), bool), V[idx, P:] < limit), axis=1)
-        ks, js = np.nonzero(todo)
-        _measure(cm, F0, F1, ks, idx[ks], js, V, U, measured, cutoff)
-    V[off] = np.inf
+        todo = ent & (~fix | (V[idx[:, None], cs[None, :]] < limit))
+        ks, jc = np.nonzero(todo)
+        _measure(cm, F0, F1, ks, idx[ks], cs[jc], V, U, measured, cutoff)
+    cr, cc = np.flatnonzero(contact), np.flatnonzero(cpx)
+    if len(cr) and len(cc):  # the pairs not checked there
+        V[np.ix_(cr, cc)] = np.inf
     return V, measured, U
 
 
@@ -1508,9 +1614,9 @@ def _closest_of(
     measured distance d — where a surface pair's bounds there disagree by more than
     :data:`SURFACE_TOL` and twice the grid mesh's slack, coal's distance there first (at most
     :data:`CLOSEST_STEPS` times) — once no bound not measured is below d − ``tol`` (those are
-    measured, and it starts again); failing that, the smallest lower bound."""
+    measured, and it starts again); failing that, the smallest lower bound. V, measured and U
+    are updated in place (the caller's, made for this call)."""
     S0 = len(cm.self_pairs) + len(cm.box_pairs)
-    V, measured, U = V.copy(), measured.copy(), U.copy()
     slack = 0.0 if cm.surface is None else 2.0 * cm.surface.slack
     coal_n = 0
     for _ in range(4 * CLOSEST_STEPS):

@@ -82,6 +82,48 @@ def test_numpy_distances_agree_with_coal_through_pinocchio():
     assert (ds < 0).any() and (db < 0).any() and (db > 0).any()  # random poses do collide
 
 
+def test_box_bounds_below_the_cutoff_are_exact_and_beyond_it_never_above():
+    """The capsule–box screen (the midpoint's distance less half the segment, and the segment's
+    bounding box in the box's frame) never exceeds coal's distance, tilted boxes and segments
+    through them included; where it is below the cutoff it is the exact distance."""
+    import coal
+
+    from layla_planner.collision import _box_bounds, _capsule_transform
+
+    rng = np.random.default_rng(11)
+    q = rng.uniform(ROBOT.lower, ROBOT.upper, size=(60, 6))
+    tip = fk_tcp(ROBOT, q[0], CELL.tcp_matrix())[:3, 3]
+    cell = _with(CELL, obstacle=[Obstacle("crate", [float(x) for x in (*(tip - 0.3), *(tip + 0.3))])])
+    cm = cell_collision_model(cell, _demo_box(), ROBOT)
+    P0, P1 = _segments(cm, q)
+    bound = _box_bounds(cm, P0, P1, -np.inf, None)  # bounds only, nothing measured
+    exact = _box_bounds(cm, P0, P1, 0.3, None)
+    req, res = coal.DistanceRequest(), coal.DistanceResult()
+    gm = cm.geometry
+    C = len(cm.capsules)
+    n_exact = 0
+    for k in range(len(q)):
+        for p, (a, b) in enumerate(cm.box_pairs):
+            box = cm.boxes[b]
+            res.clear()
+            d = coal.distance(
+                gm.geometryObjects[int(a)].geometry,
+                _capsule_transform(P0[k, a], P1[k, a]),
+                gm.geometryObjects[C + int(b)].geometry,
+                coal.Transform3s(box.R, box.c),
+                req,
+                res,
+            )
+            if d > 0:
+                assert bound[k, p] <= d + 1e-9
+                if exact[k, p] < 0.3:
+                    assert exact[k, p] == pytest.approx(d, abs=1e-6)
+                    n_exact += 1
+            else:
+                assert bound[k, p] <= 1e-9
+    assert n_exact >= 10 and (bound < exact - 1e-3).any()
+
+
 def _crate_on_transfer():
     """The demo's transfer home → course 1/6's start (straight in joint space) and a 0.1 m crate
     centred on the head's axis 0.3 m above the TCP at its middle sample."""
@@ -484,6 +526,53 @@ class _Analytic:
 
 
 @pytest.mark.parametrize("kind", ["sphere", "trough"])
+def test_rough_surface_bounds_hold_on_analytic_molds(kind):
+    """The cheap bounds a capsule's axis points get first (height maps by rings, the nearest
+    node's surface point) hold round a sphere cap and a trough: above the mold the lower bound
+    is never above the analytic distance and the upper one never below it; inside the mold the
+    lower bound is negative and no higher than the height below the surface; beside the
+    footprint never above the distance to the surface over its edge. The other bounds of the
+    pipeline (the surface's own, coal's) hold at the same points."""
+    from layla_planner.placement import MoldBox
+
+    mold = _Analytic(kind)
+    box = MoldBox(np.array([0.0, 0.0, -0.2]), np.array([0.6, 0.4, 0.0]), -0.2, CELL.laminate_matrix())
+    sb = cell_collision_model(CELL, box, ROBOT, surface=mold).surface
+    rng = np.random.default_rng(13)
+    n = 4000
+    p = np.column_stack((rng.uniform(-0.15, 0.75, n), rng.uniform(-0.15, 0.55, n), np.zeros(n)))
+    c = np.clip(p[:, :2], sb.lo, sb.hi)
+    f = mold.evaluate(c)[0]
+    p[:, 2] = f + rng.uniform(-0.05, 0.4, n)
+    inside_fp = np.all((p[:, :2] >= sb.lo) & (p[:, :2] <= sb.hi), axis=1)
+    checks = {"rough": sb.rough_bounds(p), "own": sb.point_bounds(p), "coal": sb.mesh_bounds(p)}
+    cx, cy, cz = mold.centre(p[:, 0], p[:, 1])
+    v = p - np.column_stack(np.broadcast_arrays(cx, cy, cz))
+    if kind == "sphere":
+        dist = np.linalg.norm(v, axis=1) - mold.R
+        foot = np.column_stack(np.broadcast_arrays(cx, cy, cz)) + mold.R * v / np.linalg.norm(v, axis=1)[:, None]
+    else:
+        rad = np.hypot(v[:, 1], v[:, 2])
+        dist = mold.R - rad
+        foot = p + (v / rad[:, None]) * (mold.R - rad)[:, None] * np.array([0.0, 1.0, 1.0])
+    # above the mold, its closest point on the cap well inside the footprint: the analytic distance
+    above = inside_fp & (dist > 0) & np.all((foot[:, :2] > sb.lo + 0.03) & (foot[:, :2] < sb.hi - 0.03), axis=1)
+    above &= (foot[:, 2] > -0.25) & (foot[:, 2] < 0.05)
+    below = inside_fp & (p[:, 2] < f)
+    beside = ~inside_fp
+    o = np.hypot(p[:, 0] - c[:, 0], p[:, 1] - c[:, 1])
+    for name, (lb, ub) in checks.items():
+        assert np.all(lb[above] <= dist[above] + 1e-9), name
+        assert np.all(ub[above] >= dist[above] - 1e-9), name
+        assert np.all(lb[below] <= p[below, 2] - f[below] + 1e-9) and np.all(lb[below] < 0), name
+        assert np.all(lb[beside] <= np.hypot(o[beside], p[beside, 2] - f[beside]) + 1e-9), name
+        assert np.all(lb[beside] >= -1e-9) or name != "rough", name  # beside the mold: outside it
+    assert above.sum() > 500 and below.sum() > 100 and beside.sum() > 500
+    lr = checks["rough"][0]
+    assert np.median(dist[above] - lr[above]) < 0.05  # rough, but a bound that says something
+
+
+@pytest.mark.parametrize("kind", ["sphere", "trough"])
 def test_the_surface_distance_is_the_true_one_on_analytic_molds(kind):
     """A sphere cap and a cylindrical trough with their exact derivatives as the mold: every
     capsule's distance to the surface body equals the analytic one (the axis's distance to the
@@ -781,3 +870,39 @@ def test_mesh_obstacle_is_checked_as_its_oriented_box(tmp_path):
     f.write_text('[[obstacle]]\nname = "crate"\nmesh = "empty.stl"\n')
     with pytest.raises(Exception, match=r"empty.stl: (no triangles|cannot read) .*obstacle mesh"):
         cell_collision_model(load_cell(f), box, ROBOT)
+
+
+def test_the_planners_check_over_complex_paths_reconstructed_mold_is_true_to_coal():
+    """complexPath (its reconstructed mold bends with radii of 50–200 mm under the head: the
+    surface's own bounds are loose there, coal's distance to the grid mesh stands in at the
+    anchors' closest axis points): on a planned course, the planner's check (anchors every 16
+    samples, rough bounds first, coal only where they matter, the bounds between) gives at every
+    4th sample a head–surface bound no higher than coal's capsule distance to the grid mesh (+
+    its slack), the closest pair it reports is within CLOSEST_TOL (+ the mesh's slack both
+    ways) of the smallest of coal's, and a margin just above that minimum is found at or before
+    coal's first sample under it."""
+    from layla_planner.collision import REPORT_RANGE, _distances, closest_points
+    from layla_planner.surface import laminate_mold, mold_body
+
+    idx = index_laminate(DATA / "complexPath.txt")
+    box = MoldBox.from_index(idx, CELL, Placement())
+    mold = laminate_mold(idx, CELL)
+    cm = cell_collision_model(CELL, box, ROBOT, surface=mold_body(mold))
+    course = course_as_laid(idx, 1, 2, CELL, stacking=resolve_stacking(idx, CELL))
+    tr = plan_course(course, CELL, ROBOT, collision=cm, mold=mold).trajectory
+    q = tr.q_array()
+    contact = contact_mask(tr.phase_array(), tr.s_array(), CELL.process.extension_length)
+    ks = np.arange(0, len(q), 4)
+    coal_d = np.array([closest_points(cm, q[k], ("head", "mold surface"))[2] for k in ks])
+    slack = cm.surface.slack
+    V, _, _ = _distances(cm, q, contact, REPORT_RANGE, 16, CLOSEST_TOL)
+    j = [cm.pair_of(i) for i in range(V.shape[1])].index(("head", "mold surface"))
+    assert np.all(V[ks, j] <= coal_d + slack + 1e-6)  # lower bounds at every sample looked at
+    rep = check_samples(cm, q, contact)
+    assert rep.ok and rep.pair == ("head", "mold surface")
+    assert float(coal_d.min()) - slack - CLOSEST_TOL - 1e-6 <= rep.distance <= float(coal_d.min()) + slack + 1e-6
+    margin = float(coal_d.min()) + 0.002  # coal's own first sample under it (of those looked at)
+    hit = check_samples(dataclasses.replace(cm, margin=margin), q, contact, closest=False)
+    assert not hit.ok and hit.pair == ("head", "mold surface")
+    first = int(ks[np.flatnonzero(coal_d + slack < margin)[0]])  # surely under the margin there
+    assert hit.index <= first and hit.distance < margin
