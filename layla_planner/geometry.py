@@ -282,9 +282,10 @@ def build_tool_path(
         fit: the smoothed centerline.
         normals: optional per-waypoint surface normals (N, 3) for the *given* waypoints.
         spacing: arc-length spacing of the samples the final spline interpolates, m.
-        cover: the height field whose data cover (:meth:`~layla_planner.surface.HeightField.covered`)
-            is where the mold is known (None: everywhere). Where the foot runs beyond it the tool
-            rises by :func:`unknown_allowance` on top of the lift (see :data:`UNKNOWN_CURVATURE_FACTOR`).
+        cover: the mold's height field, whose data cover (:meth:`~layla_planner.surface.HeightField.covered`)
+            where it is known (None: nothing is known of it). Where the foot runs beyond that
+            area the tool rises by :func:`unknown_allowance` on top of the lift (see
+            :data:`UNKNOWN_CURVATURE_FACTOR`).
     """
     # the deposit runs between the points of the curve closest to the first and last waypoint
     # (a smoothing fit's ends may sit a little along the curve from them)

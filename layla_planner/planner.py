@@ -164,10 +164,11 @@ def plan_course(
     # the mold: the roller is pressed along its normal and the course lies on it
     surface, offset, height_corr = None, 0.0, 0.0
     cover = None  # where the mold is known: beyond it the lifts rise by an allowance
-    if normals is not None:
+    normals_note = ""
+    if normals is not None and not (mold is not None and mold.source == "mesh"):
         source = "file"
-        if mold is not None and mold.source in ("mesh", "reconstructed"):
-            cover = mold.surface_of(course.layer)  # the file's normals, but its waypoints' area
+        if mold is not None and mold.source == "reconstructed":
+            cover = mold.surface_of(course.layer)  # the file's normals, its waypoints' area
     elif mold is not None and mold.source != "flat":
         surface, offset, source = mold.surface_of(course.layer), mold.offset(course.layer), mold.source
         cover = surface
@@ -176,6 +177,8 @@ def plan_course(
     fit_normals = normals
     if surface is not None:
         foot, fit_normals = surface.lift(points, offset)
+        if normals is not None:  # a six-column course on a mesh: laid on it, its normals compared
+            normals_note = _normals_against(normals, fit_normals, course, options.reverse)
         gap = np.linalg.norm(points - foot, axis=1)
         height_corr = float(gap.max())
         if height_corr > proc.max_height_correction:
@@ -262,7 +265,7 @@ def plan_course(
     # the ramps happen on the lifts (the speed is constant from where the roller touches down)
     up = s_fine <= s_c0
     down = s_fine >= s_c1
-    warnings: list[str] = []
+    warnings: list[str] = [normals_note] if normals_note else []
     ramp_margin = timing.RAMP_MARGIN
     kinds = ("velocity", "acceleration", "jerk")
     for attempt in range(MAX_ATTEMPTS):
@@ -701,7 +704,7 @@ def edge_tilt_note(path: ToolPath, surface, ends: tuple[float, float]) -> tuple[
     where = " and ".join(w for w, b in zip(("start", "end"), ends) if b > 0.0)
     return tilt, (
         f"normals uncertain: within {EDGE_TILT_DEPTH * 1e3:.0f} mm of the course's {where} the tool axis may tilt "
-        f"about {np.degrees(tilt):.1f}° off the mold's normal, more than 1°: the course {'ends' if where == 'end' else 'starts' if where == 'start' else 'starts and ends'} "
+        f"by up to about {np.degrees(tilt):.1f}° off the mold's normal, more than 1°: the course {'ends' if where == 'end' else 'starts' if where == 'start' else 'starts and ends'} "
         f"at the edge of the waypoints, where the reconstructed surface is fitted from one side only, "
         f"and the mold bends at a radius of {1e3 / max(kappa, 1e-9):.0f} mm; give the mold's mesh (--mold) to lay it within 1°"
     )
@@ -732,6 +735,30 @@ def roller_sink_note(path: ToolPath, surface, offset: float, proc) -> tuple[floa
         f"the {proc.roller_width * 1e3:.0f} mm roller would be {sink.depth * 1e3:.2f} mm inside the mold "
         f"{sink.where()} at arc length {at * 1e3:.1f} mm{end}, outside its contact patch and deeper "
         f"than the {proc.roller_compliance * 1e3:.1f} mm its rubber gives (process.roller_compliance){why}"
+    )
+
+
+#: A six-column course laid on a mesh: its normals and the mesh's may differ this much (rad)
+#: before the plan says so.
+NORMALS_AGREE = np.radians(1.0)
+
+
+def _normals_against(given: np.ndarray, mesh: np.ndarray, course: Course, reverse: bool) -> str:
+    """A warning (or '') when a six-column course's normals ``given`` (N, 3) differ from the mold
+    mesh's at its waypoints ``mesh`` (N, 3, unit; in the order planned) by more than
+    :data:`NORMALS_AGREE`: the course is laid on the mesh (it describes the mold past the course
+    too, where the lifts go: the file's curve continued on its own ran a wavy mold's lifts 4–6 mm
+    into its mesh), so a file and a mesh that disagree are worth a look."""
+    g = given / np.linalg.norm(given, axis=1, keepdims=True)
+    ang = np.arccos(np.clip(np.sum(g * mesh, axis=1), -1.0, 1.0))
+    i = int(np.argmax(ang))
+    if ang[i] <= NORMALS_AGREE:
+        return ""
+    idx = len(given) - 1 - i if reverse else i
+    line = f" (line {int(course.lines[idx])} of {course.source})" if course.lines is not None else ""
+    return (
+        f"the file's normals differ from the mold mesh's by up to {np.degrees(ang[i]):.1f}° (waypoint {idx}{line}); "
+        "the course is laid on the mesh, the roller along its normal"
     )
 
 

@@ -11,6 +11,7 @@ of the mold.
 
 from __future__ import annotations
 
+import msgspec
 import numpy as np
 import pytest
 
@@ -310,3 +311,26 @@ def test_a_mold_concave_along_the_course_tighter_than_the_roller_is_refused_nami
     assert f"(line {got + 3} of {lam})" in str(e) and "at arc length" in str(e)
     radius = float(str(e).split("at a radius of ")[1].split(" mm")[0])
     assert 15.0 <= radius < 30.0  # the fitted surface rounds the kinks where the trough meets its flanks
+
+
+def test_six_column_courses_on_a_mesh_are_laid_on_it_and_their_normals_compared(tmp_path):
+    """With a mold mesh, a six-column course is laid on the mesh as a three-column one is: the
+    mesh knows the mold past the course, where the lifts go (the file's curve continued on its
+    own ran a wavy mold's lifts 4.0–6.4 mm into the true surface, unchecked, with 10.5 mm said).
+    The file's normals are compared with the mesh's: a file whose normals are 3° off says so."""
+    mold = Mold("wavy")
+    xys = courses_xy(0.0, n=3)
+    f = write_laminate(tmp_path / "w.txt", mold, xys, normals=True, terraces=False)
+    idx = index_laminate(f)
+    m = laminate_mold(idx, CELL, mesh=write_stl(tmp_path / "w.stl", mold))
+    res = plan_course(idx.read(1, 2), CELL, ROBOT, mold=m)
+    info = res.trajectory.info
+    assert info.normals_source == "mesh" and not any("normals differ" in w for w in info.warnings)
+    assert_on_mold(res, mold, xys[1], "six-column wavy on its mesh")  # lifts against the true surface
+    # the same course with its normals tipped 3° about the course's direction
+    c = idx.read(1, 2)
+    a = np.radians(3.0)
+    rot = np.array([[1.0, 0.0, 0.0], [0.0, np.cos(a), -np.sin(a)], [0.0, np.sin(a), np.cos(a)]])
+    tipped = msgspec.structs.replace(c, normals=c.normals @ rot.T)
+    warn = [w for w in plan_course(tipped, CELL, ROBOT, mold=m).trajectory.info.warnings if "normals differ" in w]
+    assert len(warn) == 1 and "3.0°" in warn[0] and "line" in warn[0], warn
