@@ -992,8 +992,13 @@ def _edge_tilt_line(outcomes) -> str:
     o = max(edge, key=lambda o: o.info.edge_tilt)
     return (
         f"Normals: on {len(edge)} planned course{'s' if len(edge) != 1 else ''} the roller may tilt more than 1° "
-        f"off the mold within 20 mm of an end at the edge of the waypoints (up to about "
-        f"{math.degrees(o.info.edge_tilt):.1f}°, L{o.layer} C{o.course}): the reconstructed surface is fitted from "
+        f"off the mold within 20 mm of an end at the edge of the waypoints (up to "
+        + (
+            f"about {math.degrees(o.info.edge_tilt):.1f}°"
+            if o.info.edge_tilt <= math.radians(10.0)
+            else "more than 10°"
+        )
+        + f", L{o.layer} C{o.course}): the reconstructed surface is fitted from "
         "one side there. Give the mold's mesh (--mold FILE, or [mold] mesh) to lay them within 1° (each one's "
         "warning; summary.json: edge_tilt, totals.edge_tilt_over_1deg)."
     )

@@ -691,20 +691,23 @@ def edge_tilt_note(path: ToolPath, surface, ends: tuple[float, float]) -> tuple[
     """(rad, warning or '') How far the roller may tilt off the mold near a course end that lies at
     the edge of the waypoints (``ends``: :func:`beyond_data_ends`, > 0 there) of a reconstructed
     ``surface``: its P-spline, continued linearly past the data, flattens towards that edge, so the
-    normal there is uncertain by about κ·R — κ the sharpest principal curvature along the deposit,
-    R :data:`~layla_planner.surface.COVER_RADIUS` (on analytic molds the measured end tilts were
+    normal there is uncertain by about κ·R — κ the sharpest principal curvature over the last R
+    of the deposit at that end, R :data:`~layla_planner.surface.COVER_RADIUS` (on analytic molds the measured end tilts were
     1–7°, all below this). The tests' 1° cannot be promised there from the data; a mesh gives it."""
     from .surface import COVER_RADIUS
 
-    s = np.linspace(0.0, path.length, max(int(path.length / 5e-3), 8))
+    r = min(COVER_RADIUS, path.length)
+    s = np.concatenate([np.linspace(a, a + r, 7) for a, b in zip((0.0, path.length - r), ends) if b > 0.0])
     kappa = float(np.abs(surface.principal_curvatures(path.position(s))).max())
     tilt = kappa * COVER_RADIUS
     if tilt <= np.radians(1.0):
         return tilt, ""
     where = " and ".join(w for w, b in zip(("start", "end"), ends) if b > 0.0)
+    # κ·R is a small-angle estimate: beyond some 10° it says only that the normal is not known
+    figure = f"about {np.degrees(tilt):.1f}°" if tilt <= np.radians(10.0) else "more than 10°"
     return tilt, (
         f"normals uncertain: within {EDGE_TILT_DEPTH * 1e3:.0f} mm of the course's {where} the tool axis may tilt "
-        f"by up to about {np.degrees(tilt):.1f}° off the mold's normal, more than 1°: the course {'ends' if where == 'end' else 'starts' if where == 'start' else 'starts and ends'} "
+        f"by up to {figure} off the mold's normal, more than 1°: the course {'ends' if where == 'end' else 'starts' if where == 'start' else 'starts and ends'} "
         f"at the edge of the waypoints, where the reconstructed surface is fitted from one side only, "
         f"and the mold bends at a radius of {1e3 / max(kappa, 1e-9):.0f} mm; give the mold's mesh (--mold) to lay it within 1°"
     )

@@ -334,3 +334,24 @@ def test_six_column_courses_on_a_mesh_are_laid_on_it_and_their_normals_compared(
     tipped = msgspec.structs.replace(c, normals=c.normals @ rot.T)
     warn = [w for w in plan_course(tipped, CELL, ROBOT, mold=m).trajectory.info.warnings if "normals differ" in w]
     assert len(warn) == 1 and "3.0°" in warn[0] and "line" in warn[0], warn
+
+
+def test_layla_plan_says_the_lift_allowance_and_the_uncertain_normals(tmp_path, capsys):
+    """The plan report and summary.json say how much higher the lifts run beyond the data and where
+    the roller's normal is uncertain at an end at the data's edge (a bowl's outer course)."""
+    import json
+
+    from cli.main import main
+
+    mold = Mold("bowl")
+    f = write_laminate(tmp_path / "bowl.txt", mold, courses_xy(0.0))
+    out = tmp_path / "out"
+    assert main(["plan", str(f), "--layer", "1", "--course", "1,5", "--out", str(out), "-j", "1"]) == 0
+    text = " ".join(capsys.readouterr().out.split())
+    assert "Lifts: on 2 planned courses" in text and "by an allowance for a mold that bends up" in text
+    assert "Normals: on 2 planned courses the roller may tilt more than 1°" in text
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["totals"]["lift_allowance_max"] > 5e-3 and summary["totals"]["edge_tilt_over_1deg"] == 2
+    c1 = next(c for c in summary["courses"] if c["course"] == 1)
+    assert c1["lift_allowance"] > 5e-3 and c1["edge_tilt"] > np.radians(1.0)
+    assert any(w.startswith("normals uncertain:") for w in c1["warnings"])
