@@ -746,9 +746,9 @@ def run(args: argparse.Namespace) -> int:
     try:
         from layla_planner.options import PlanOptions
 
-        # Check every selected course's values before planning any (bad input → exit 2 up front).
-        for e in entries:
-            index.read(e)
+        # Check every selected course's values before planning any (bad input → exit 2 up front);
+        # the courses are kept: the workers that build the mold and check the layers get them
+        index.load(entries)
 
         options = PlanOptions(
             speed=args.speed,

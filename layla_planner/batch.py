@@ -159,6 +159,7 @@ class CoursePlanner:
     def __getstate__(self) -> dict:
         state = self.__dict__.copy()
         state["_robot"] = None  # pinocchio objects stay in their process
+        state["index"] = self.index.without_kept()  # sent with every task: the worker reads its courses
         return state
 
     @property

@@ -65,6 +65,9 @@ __all__ = [
 
 #: Bytes read per step of the index pass (and per block of a course parse).
 CHUNK_SIZE = 8 << 20
+#: :meth:`LaminateIndex.load` keeps the courses it parsed while they hold at most this many
+#: waypoints in all (~40 MB of arrays).
+KEEP_POINTS = 2_000_000
 
 #: Normals shorter than this (in the file's units) are rejected as zero-length.
 MIN_NORMAL_LENGTH = 1e-9
@@ -474,14 +477,23 @@ def _parse_block(block: bytes, line0: int, columns: int, source: str, first_line
     return vals, line0 + wl.astype(np.int64)
 
 
+def _check_stamp(f, source: str, stamp: tuple[int, int] | None) -> None:
+    if stamp is not None:
+        st = os.fstat(f.fileno())
+        if (st.st_size, st.st_mtime_ns) != stamp:
+            raise LaminateError(source, None, "file changed since it was indexed; index it again")
+
+
 def _read_entry(path: Path, source: str, entry: CourseEntry, stamp: tuple[int, int] | None) -> Course:
     with open(path, "rb") as f:
-        if stamp is not None:
-            st = os.fstat(f.fileno())
-            if (st.st_size, st.st_mtime_ns) != stamp:
-                raise LaminateError(source, None, "file changed since it was indexed; index it again")
+        _check_stamp(f, source, stamp)
         f.seek(entry.start)
         data = f.read(entry.end - entry.start)
+    return _parse_entry(data, source, entry)
+
+
+def _parse_entry(data: bytes, source: str, entry: CourseEntry) -> Course:
+    """The course of ``entry`` from its byte range ``data``, every value checked."""
     vals_parts, line_parts = [], []
     pos, line = 0, entry.first_line
     while pos < len(data):
@@ -552,6 +564,7 @@ class LaminateIndex:
         self.path = Path(path)
         self.entries: list[CourseEntry] = entries
         self._stamp = _stamp
+        self._kept: dict[tuple[int, int], Course] = {}  # courses parsed by load(), by (layer, course)
         self._by_key = {(e.layer, e.course): e for e in entries}
         self._layers: dict[int, list[int]] = {}
         for e in entries:
@@ -631,10 +644,49 @@ class LaminateIndex:
             )
         return [self._by_key[(lay, c)] for lay in self._layers for c in courses if (lay, c) in self._by_key]
 
+    def load(self, entries: Sequence[CourseEntry] | None = None) -> list[Course]:
+        """Parse these courses (every one when None) in one read of the file, validating every
+        value as :meth:`read` does, and keep them while they hold at most :data:`KEEP_POINTS`
+        waypoints in all: :meth:`read` then returns them without reading the file again (the
+        file as it was when loaded), and so does a copy of this index pickled to another process
+        (the worker processes of ``layla plan``; :meth:`without_kept` is one without them)."""
+        entries = self.entries if entries is None else list(entries)
+        keep = sum(e.n_points for e in entries) + sum(len(c) for c in self._kept.values()) <= KEEP_POINTS
+        out = []
+        with open(self.path, "rb") as f:
+            _check_stamp(f, self.source, self._stamp)
+            for e in entries:
+                c = self._kept.get((e.layer, e.course))
+                if c is None:
+                    f.seek(e.start)
+                    c = _parse_entry(f.read(e.end - e.start), self.source, e)
+                    if keep:
+                        self._kept[(e.layer, e.course)] = c
+                out.append(c)
+        return out
+
+    def without_kept(self) -> "LaminateIndex":
+        """This index without the courses :meth:`load` kept (a small pickle)."""
+        if not self._kept:
+            return self
+        copy = LaminateIndex.__new__(LaminateIndex)
+        copy.__dict__.update(self.__dict__)
+        copy._kept = {}
+        return copy
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self.__dict__.setdefault("_kept", {})
+        for c in self._kept.values():  # pickling does not keep the arrays read-only
+            for a in (c.points, c.normals, c.lines):
+                if a is not None:
+                    a.flags.writeable = False
+
     def read(self, entry_or_layer: CourseEntry | int, course: int | None = None) -> Course:
         """Parse one course: ``read(entry)`` or ``read(layer, course)``.
 
-        Reads only that course's byte range and validates every value.
+        Reads only that course's byte range and validates every value (a course kept by
+        :meth:`load`: returned as parsed then).
         """
         if isinstance(entry_or_layer, CourseEntry):
             if course is not None:
@@ -644,6 +696,9 @@ class LaminateIndex:
             if course is None:
                 raise TypeError("read(layer, course) needs a course number")
             entry = self.entry(int(entry_or_layer), int(course))
+        kept = self._kept.get((entry.layer, entry.course))
+        if kept is not None:
+            return kept
         return _read_entry(self.path, self.source, entry, self._stamp)
 
     def summary(self) -> str:

@@ -520,6 +520,34 @@ def test_file_changed_after_indexing(tmp_path):
         ix.read(1, 1)
 
 
+def test_load_keeps_the_courses_it_checked(tmp_path):
+    """load() parses in one read what read() parses one by one; the courses it kept are
+    returned (and pickled to workers) without reading the file again."""
+    p = write(tmp_path, "Layer 1\nCourse 1\n0 0 0\n1 1 1\nCourse 2\n0 1 0\n1 2 0.5\n2 3 1\n")
+    ix = index_laminate(p)
+    loaded = ix.load()
+    fresh = [index_laminate(p).read(e) for e in ix.entries]
+    for a, b in zip(loaded, fresh):
+        assert (a.layer, a.course, a.line) == (b.layer, b.course, b.line)
+        assert np.array_equal(a.points, b.points) and np.array_equal(a.lines, b.lines)
+    p.write_text("Layer 1\nCourse 1\n0 0 0\n1 1 1\nCourse 2\n0 1 0\n1 2 0.5\n9 9 9\n")
+    os.utime(p, ns=(1, 1))
+    assert ix.read(1, 2) is loaded[1]  # the file as it was loaded
+    copy = pickle.loads(pickle.dumps(ix))
+    assert np.array_equal(copy.read(1, 2).points, loaded[1].points)
+    assert not copy.read(1, 2).points.flags.writeable
+    with pytest.raises(LaminateError, match="changed since it was indexed"):
+        ix.without_kept().read(1, 2)
+    assert len(pickle.dumps(ix.without_kept())) < len(pickle.dumps(ix))
+
+
+def test_load_checks_every_value(tmp_path):
+    p = write(tmp_path, "Course 1\n0 0 0\n1 x 1\n")
+    raises = pytest.raises(LaminateError, match="non-numeric value 'x'")
+    with raises:
+        index_laminate(p).load()
+
+
 def test_error_is_value_error_and_pickles(tmp_path):
     p = write(tmp_path, "Course 1\n0 0 0\n1 x 1\n")
     with pytest.raises(ValueError) as ei:
