@@ -25,6 +25,7 @@ from scipy.interpolate import BSpline, make_interp_spline
 from scipy.linalg.lapack import dpbsv
 
 from .surface import cross, geodesic_curvature
+from .transforms import row_norms
 
 DEGREE = 5
 PENALTY_ORDER = 3
@@ -398,9 +399,9 @@ class PSplineProblem:
         r = self.B @ c - self.values
         if self.normal_distance:  # distance to the curve, not to c(u_i): drop the part along it
             tng = self.Bu1 @ c
-            tng /= np.maximum(np.linalg.norm(tng, axis=1, keepdims=True), 1e-12)
+            tng /= np.maximum(row_norms(tng, keepdims=True), 1e-12)
             r = r - np.sum(r * tng, axis=1, keepdims=True) * tng
-        got = self._solved[log_lam] = (c, np.linalg.norm(r, axis=1))
+        got = self._solved[log_lam] = (c, row_norms(r))
         return got
 
     def too_curved(self, c: np.ndarray) -> bool:

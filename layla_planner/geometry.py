@@ -27,6 +27,7 @@ from scipy.interpolate import BSpline, make_interp_spline
 
 from .fitting import CourseFit, penalised_fit
 from .surface import cross
+from .transforms import row_norms
 
 #: Arc-length spacing of the samples the final quintic interpolates (m).
 SAMPLE_SPACING = 2e-3
@@ -106,7 +107,7 @@ def interpolating_spline(x: np.ndarray, y: np.ndarray, k: int) -> BSpline:
         return make_interp_spline(x, y, k=k)
     if np.any(x[1:] <= x[:-1]):
         raise ValueError("Expect x to be a 1D strictly increasing sequence.")
-    t = _NOT_A_KNOT(x, k)
+    t = _not_a_knot(x, k)
     nt = t.size - k - 1
     ab = np.zeros((3 * k + 1, nt), dtype=np.float64, order="F")
     _COLOC(x, t, k, ab.T, 0)
@@ -117,21 +118,35 @@ def interpolating_spline(x: np.ndarray, y: np.ndarray, k: int) -> BSpline:
     return BSpline.construct_fast(t, np.ascontiguousarray(c.reshape((nt,) + y.shape[1:])), k)
 
 
+def _not_a_knot(x: np.ndarray, k: int) -> np.ndarray:
+    """The knots of SciPy's not-a-knot interpolation of degree k through sites x
+    (``scipy.interpolate._bsplines._not_a_knot``: the same values, without its ``np.r_``):
+    k + 1 copies of each end, the interior sites between (odd k: all but k2 = (k+1)/2 at each
+    end; even k: the midpoints of the sites but k/2 at each end)."""
+    if k % 2 == 1:
+        k2 = (k + 1) // 2
+        inner = x[k2:-k2]
+    else:
+        k2 = k // 2
+        inner = ((x[1:] + x[:-1]) / 2)[k2:-k2]
+    return np.concatenate((np.full(k + 1, x[0]), inner, np.full(k + 1, x[-1])))
+
+
 def _scipy_interp_internals():
     try:
-        from scipy.interpolate import _bsplines, _dierckx
+        from scipy.interpolate import _dierckx
         from scipy.linalg.lapack import dgbsv
 
-        return _bsplines._not_a_knot, _dierckx._coloc, dgbsv
+        return _dierckx._coloc, dgbsv
     except (ImportError, AttributeError):  # pragma: no cover - another SciPy
-        return None, None, None
+        return None, None
 
 
-_NOT_A_KNOT, _COLOC, _gbsv = _scipy_interp_internals()
+_COLOC, _gbsv = _scipy_interp_internals()
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
-    return v / np.linalg.norm(v, axis=-1, keepdims=True)
+    return v / row_norms(v, keepdims=True)
 
 
 def arc_length_table(spline: BSpline, u_end: float, spacing: float) -> tuple[np.ndarray, np.ndarray]:
@@ -336,7 +351,7 @@ def build_tool_path(
     fn_spl = interpolating_spline(uu, np.hstack((foot, n_unit)), 5)
     fine = np.linspace(uu[0], uu[-1], 4 * len(uu) + 1)
     foot_spl = BSpline.construct_fast(fn_spl.t, fn_spl.c[:, :3], fn_spl.k)  # the foot's columns only
-    sig_f = cumulative_simpson(np.linalg.norm(foot_spl(fine, 1), axis=1), fine[1] - fine[0])
+    sig_f = cumulative_simpson(row_norms(foot_spl(fine, 1)), fine[1] - fine[0])
     sig = np.interp(uu, fine, sig_f)
     sig -= np.interp(0.0, fine, sig_f)
     L = float(np.interp(U, uu, sig))
@@ -355,7 +370,7 @@ def build_tool_path(
     tcp = foot + h[:, None] * n_unit
     # TCP arc length (= foot arc length on the deposit and the extensions, where h = 0)
     p_spl = interpolating_spline(uu, tcp, 5)
-    s_f = cumulative_simpson(np.linalg.norm(p_spl(fine, 1), axis=1), fine[1] - fine[0])
+    s_f = cumulative_simpson(row_norms(p_spl(fine, 1)), fine[1] - fine[0])
     s_f -= np.interp(0.0, fine, s_f)
     # the path ends where the foot is `la` beyond the course ends
     u_start = float(np.interp(-la, sig, uu))
@@ -379,7 +394,7 @@ def build_tool_path(
         [np.arange(c - w, c + w + 1e-12, spacing / 4) for c in (-extension_length, L + extension_length)]
     )
     dense = dense[(dense > s_start) & (dense < s_end)]
-    s_all = np.union1d(s_all, dense)
+    s_all = np.sort(np.concatenate((s_all, dense)))  # equal ones go with the near-equal ones:
     s_all = s_all[np.concatenate(([True], np.diff(s_all) > 0.1 * spacing / 4))]
     # u(s) by a cubic through the dense table: linear interpolation would leave ~10 nm errors
     # whose slope shows as a 1e-5 ripple of the laydown speed

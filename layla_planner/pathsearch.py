@@ -241,7 +241,13 @@ def follow(
         raise PlanningError(
             course, "unreachable", k, float(s[k]), _describe_unreachable(robot, poses[k]), kind=Failure.UNREACHABLE
         )
-    ref = np.stack([np.interp(s, guide.s, guide.q[:, j]) for j in range(6)], axis=1)
+    # the guide's joint values at s (linear interpolation; only the 2π variant nearest them is taken)
+    i = np.clip(np.searchsorted(guide.s, s, side="right") - 1, 0, max(len(guide.s) - 2, 0))
+    if len(guide.s) > 1:
+        w = np.clip((np.asarray(s, float) - guide.s[i]) / (guide.s[i + 1] - guide.s[i]), 0.0, 1.0)[:, None]
+        ref = guide.q[i] + w * (guide.q[i + 1] - guide.q[i])
+    else:
+        ref = np.broadcast_to(guide.q[0], q.shape)
     q = q + 2 * np.pi * np.round((ref - q) / (2 * np.pi))
     bad = ~robot.within_limits(q, 1e-9)
     if bad.any():

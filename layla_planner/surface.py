@@ -104,6 +104,9 @@ class HeightField:
     _xk: np.ndarray = field(init=False, repr=False)
     """Cell edges in x (the distinct knots), m."""
     _yk: np.ndarray = field(init=False, repr=False)
+    _hx: np.ndarray = field(init=False, repr=False)
+    """Cell widths in x, y, m."""
+    _hy: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         # the surface as one bivariate quintic per knot cell, in the cell's unit coordinates
@@ -119,6 +122,8 @@ class HeightField:
         object.__setattr__(self, "_cells", np.ascontiguousarray(cells))
         object.__setattr__(self, "_xk", np.ascontiguousarray(self.tx[k : len(self.tx) - k]))  # span edges
         object.__setattr__(self, "_yk", np.ascontiguousarray(self.ty[k : len(self.ty) - k]))
+        object.__setattr__(self, "_hx", np.diff(self._xk))  # span widths
+        object.__setattr__(self, "_hy", np.diff(self._yk))
 
     def __getstate__(self) -> dict:
         return {f.name: getattr(self, f.name) for f in fields(self) if f.init}  # the cells are rebuilt
@@ -152,10 +157,9 @@ class HeightField:
         j = np.searchsorted(yk, xy[:, 1], side="right") - 1
         np.minimum(np.maximum(i, 0, out=i), len(xk) - 2, out=i)  # beyond the knots: the boundary cells
         np.minimum(np.maximum(j, 0, out=j), len(yk) - 2, out=j)
-        x0, y0 = xk[i], yk[j]
-        hx, hy = xk[i + 1] - x0, yk[j + 1] - y0
-        px = _power_rows((xy[:, 0] - x0) / hx, order)  # (K, order+1, 6)
-        py = _power_rows((xy[:, 1] - y0) / hy, order)
+        hx, hy = self._hx[i], self._hy[j]
+        px = _power_rows((xy[:, 0] - xk[i]) / hx, order)  # (K, order+1, 6)
+        py = _power_rows((xy[:, 1] - yk[j]) / hy, order)
         # M[k, a, b] = ∂ᵃ_ξ ∂ᵇ_η f at point k
         m = px @ (self._cells[i, j] @ py.transpose(0, 2, 1))
         f = m[:, 0, 0]
@@ -269,7 +273,7 @@ class HeightField:
 def _normal(fx: np.ndarray, fy: np.ndarray) -> np.ndarray:
     """Unit normals (K, 3) (+z side) of a height field from its slopes fx, fy (K,)."""
     n = np.stack((-fx, -fy, np.ones_like(fx)), axis=-1)
-    return n / np.linalg.norm(n, axis=-1, keepdims=True)
+    return n / np.sqrt(np.add.reduce(n * n, axis=-1, keepdims=True))  # np.linalg.norm's arithmetic
 
 
 def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -347,15 +351,18 @@ _POWERS = np.arange(DEGREE + 1, dtype=float)
 
 
 def _power_rows(x: np.ndarray, order: int) -> np.ndarray:
-    """Rows (K, order + 1, DEGREE + 1): xᵖ (p = 0..DEGREE) and its first ``order`` derivatives."""
-    pw = np.vander(x, DEGREE + 1, increasing=True)
-    if order == 0:
-        return pw[:, None, :]
+    """Rows (K, order + 1, DEGREE + 1): xᵖ (p = 0..DEGREE) and its first ``order`` derivatives
+    (the powers as ``np.vander(x, DEGREE + 1, increasing=True)`` forms them, by successive
+    products, written in place)."""
     out = np.zeros((len(x), order + 1, DEGREE + 1))
-    out[:, 0] = pw
-    out[:, 1, 1:] = pw[:, :-1] * _POWERS[1:]
+    pw = out[:, 0]
+    pw[:, 0] = 1.0
+    pw[:, 1:] = x[:, None]
+    np.multiply.accumulate(pw[:, 1:], axis=1, out=pw[:, 1:])
+    if order >= 1:
+        np.multiply(pw[:, :-1], _POWERS[1:], out=out[:, 1, 1:])
     if order >= 2:
-        out[:, 2, 2:] = pw[:, :-2] * (_POWERS[2:] * _POWERS[1:-1])
+        np.multiply(pw[:, :-2], _POWERS[2:] * _POWERS[1:-1], out=out[:, 2, 2:])
     return out
 
 

@@ -43,6 +43,14 @@ def stack_product(left: np.ndarray | None, T: np.ndarray, right: np.ndarray | No
     return np.ascontiguousarray(T)
 
 
+def row_norms(v: np.ndarray, keepdims: bool = False) -> np.ndarray:
+    """Euclidean norms along the last axis of v (..., d): the arithmetic of
+    ``np.linalg.norm(v, axis=-1)`` (the square root of the summed squares, bit-identical)
+    without its argument handling, which costs more than the norms of a few hundred vectors."""
+    sq = v * v
+    return np.sqrt(np.add.reduce(sq, axis=-1, keepdims=True) if keepdims else np.add.reduce(sq, axis=-1))
+
+
 def apply(T: np.ndarray, p: np.ndarray) -> np.ndarray:
     """Transform points p (..., 3) by a single transform T (4, 4)."""
     return p @ T[:3, :3].T + T[:3, 3]
