@@ -355,7 +355,7 @@ class SurfaceBody:
                 ub[weak] = np.minimum(ub[weak], mu)
         return lb, ub
 
-    def rough_bounds(self, p_lam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def rough_bounds(self, p_lam: np.ndarray, nodes: bool = False):
         """Cheap lower and upper bounds (n,), (n,) of the signed distance (m) of points p_lam
         (n, 3) (laminate frame), whatever the bending: the surface point at the node nearest to
         p_c (p's xy clipped to the footprint, o from it) is the upper bound; the solid within
@@ -363,7 +363,8 @@ class SurfaceBody:
         and a point of it between ρ_(l−1) and ρ_l from p_c is at least
         √(o² + ρ_(l−1)² + max(z − H_l, 0)²) from p (the footprint is convex: p_c is its nearest
         point to p), so the smallest of those over the rings (ρ_(−1) = 0; the last map is the
-        whole footprint's) is the lower bound — or z − H_0 where p may be inside the mold."""
+        whole footprint's) is the lower bound — or z − H_0 where p may be inside the mold. With
+        ``nodes``, also the index (n,) of that nearest node (in the flattened grid)."""
         p = np.asarray(p_lam, float).reshape(-1, 3)
         c = np.clip(p[:, :2], self.lo, self.hi)
         z = p[:, 2]
@@ -380,7 +381,7 @@ class SurfaceBody:
         h = z[None, :] - self.height_maps[:, k] - self.slack  # (L, n)
         ring = np.min(o2[None, :] + self.ring_inner2[:, None] + np.maximum(h, 0.0) ** 2, axis=0)
         lb = np.where((o2 > 0.0) | (h[0] > 0.0), np.sqrt(ring), h[0])
-        return lb, ub
+        return (lb, ub, k) if nodes else (lb, ub)
 
     @cached_property
     def ring_inner2(self) -> np.ndarray:
@@ -610,8 +611,9 @@ def _surface_capsule(
     # with the smallest upper bound (the likely closest), then the others still below the
     # target or below the lower bound coal gave (its bounds are 2 × slack apart, which may be
     # more than ``tol``: an interval at or above that bound does not lower the capsule's)
-    lo0, up0 = (x.reshape(nn, -1) for x in sb.rough_bounds(pts))
-    exact = np.zeros((nn, len(uu)), bool)  # the surface's own bounds taken
+    lo0, up0, kn = sb.rough_bounds(pts, nodes=True)
+    lo0, up0 = lo0.reshape(nn, -1), up0.reshape(nn, -1)
+    exact = np.zeros((nn, len(uu)), bool)  # the surface's own bounds taken (or passed over)
     asked = np.zeros((nn, len(uu)), bool)  # coal's taken
     coal_rounds = 0
     for _ in range(6):
@@ -625,8 +627,16 @@ def _surface_capsule(
         ends[:, 1:] |= short
         sel = np.flatnonzero((ends & ~exact).ravel())
         if len(sel):
-            ls, us = sb.point_bounds(pts[sel])
             exact.ravel()[sel] = True
+            # where the surface within twice the distance bends up by more than 1/distance its
+            # own bounds would not hold (the point is beyond the focal distance): coal's instead
+            d = up0.ravel()[sel]
+            lev = np.minimum(np.searchsorted(sb.radii, 2.0 * d), len(sb.radii) - 1)
+            beyond = (sb.lam.reshape(len(sb.radii), -1)[lev, kn[sel]] * d > 1.0) & (lo0.ravel()[sel] > 0.0)
+            sel = sel[~beyond]
+            if not len(sel):
+                continue
+            ls, us = sb.point_bounds(pts[sel])
         else:
             cand = ends & (up0 - lo0 > tol) & ~asked
             if not coal_rounds:
