@@ -618,14 +618,23 @@ def _surface_capsule(
     coal_rounds = 0
     for _ in range(6):
         tents = _axis_tents(lo0, spacing)
-        target = np.minimum(cutoff + rn, up0.min(axis=1) - tol)
-        if coal_rounds:
-            target = np.minimum(target, np.where(asked, lo0, np.inf).min(axis=1))
-        short = tents < target[:, None]
+        up_min = up0.min(axis=1)
+        # the surface's own bounds wherever an interval is below the smallest upper bound by more
+        # than a quarter of ``tol`` (they are cheap: the capsule's bound then loses little to
+        # the rough ones); coal's where by more than ``tol``
+        short = tents < np.minimum(cutoff + rn, up_min - 0.25 * tol)[:, None]
         ends = np.zeros((nn, len(uu)), bool)
         ends[:, :-1] |= short
         ends[:, 1:] |= short
         sel = np.flatnonzero((ends & ~exact).ravel())
+        if not len(sel):
+            target = np.minimum(cutoff + rn, up_min - tol)
+            if coal_rounds:
+                target = np.minimum(target, np.where(asked, lo0, np.inf).min(axis=1))
+            short = tents < target[:, None]
+            ends = np.zeros((nn, len(uu)), bool)
+            ends[:, :-1] |= short
+            ends[:, 1:] |= short
         if len(sel):
             exact.ravel()[sel] = True
             # where the surface within twice the distance bends up by more than 1/distance its
