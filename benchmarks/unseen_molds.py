@@ -1,11 +1,11 @@
 """Courses on the analytic molds of tests/analytic_molds.py, measured by forward kinematics
 against the TRUE surface: roller tilt, the lifts' true clearance, deposit ends, laydown speed.
 
-    .venv/bin/python benchmarks/unseen_molds.py [--molds wavy,bowl] [--angles 0,35,90] [--kinds recon,six,mesh]
+    .venv/bin/python benchmarks/unseen_molds.py [--molds wavy,bowl] [--angles 0,35,90] [--kinds recon,six,mesh,sixmesh]
 
 Per mold, angle and kind (``recon``: terraced three-column file, the mold reconstructed from
 its waypoints; ``six``: six-column file, exact normals; ``mesh``: terraced three-column with the
-mold's STL) the outer and middle courses of layer 1 are planned; printed per course: the largest
+mold's STL; ``sixmesh``: six-column with the STL) the outer and middle courses of layer 1 are planned; printed per course: the largest
 tilt on the deposit (° and where: arc length from the nearer end), the lifts' lowest height
 above the true surface and at their ends (mm), what the plan says (lift clearance, lift beyond
 the data), the deposit ends' distance from the first/last waypoint (mm), the laydown speed.
@@ -56,10 +56,10 @@ def main(argv=None) -> int:
         for angle in map(float, args.angles.split(",")):
             xys = courses_xy(angle)
             for kind in args.kinds.split(","):
-                six = kind == "six"
+                six = kind in ("six", "sixmesh")
                 f = write_laminate(tmp / f"{name}_{angle:g}_{kind}.txt", mold, xys, normals=six, terraces=not six)
                 idx = index_laminate(f)
-                m = laminate_mold(idx, CELL, mesh=stl if kind == "mesh" else None)
+                m = laminate_mold(idx, CELL, mesh=stl if kind in ("mesh", "sixmesh") else None)
                 for c in map(int, args.courses.split(",")):
                     try:
                         res = plan_course(idx.read(1, c), CELL, ROBOT, mold=m)
