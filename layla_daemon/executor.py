@@ -78,11 +78,30 @@ def normal_priority() -> None:
         pass
 
 
-def worker_process_init() -> None:
+def worker_process_init(owner: int | None = None) -> None:
     """Initializer of the daemon's worker processes: normal priority, and gone with the daemon
-    (:func:`~layla_planner.workers.die_with_parent`: a SIGKILLed daemon leaves no workers)."""
+    (``owner``, its pid: :func:`~layla_planner.workers.die_with_parent`, a worker's parent is
+    the fork server; a SIGKILLed daemon leaves no workers)."""
     normal_priority()
-    die_with_parent()
+    die_with_parent(owner)
+
+
+#: What the daemon's worker processes run (records, transfers, checks; the command worker):
+#: imported once, by their fork server.
+_WORKER_PRELOAD = ("layla_daemon.executor", "layla_daemon.cmdworker")
+
+
+def worker_pool(max_workers: int) -> ProcessPoolExecutor:
+    """Worker processes of the daemon, forked from a fork server (``forkserver``: a freshly
+    started process, with no Zenoh session and not real-time, that imports the daemon's modules
+    once; the record pool and the command worker share it: each started its own interpreter and
+    imported them, about a CPU-second apiece) — never forked from the daemon, whose Zenoh session
+    a child would inherit. At normal scheduling priority; gone with the daemon."""
+    ctx = multiprocessing.get_context("forkserver")
+    ctx.set_forkserver_preload(list(_WORKER_PRELOAD))
+    return ProcessPoolExecutor(
+        max_workers=max_workers, mp_context=ctx, initializer=worker_process_init, initargs=(os.getpid(),)
+    )
 
 
 def s_reached(rows: dict[str, np.ndarray]) -> float:
@@ -114,13 +133,10 @@ LOCATE_TOL = np.radians(0.05)
 
 
 def record_pool() -> ProcessPoolExecutor:
-    """The daemon's worker processes (records, transfers, checks): spawned, never forked (a
-    Zenoh session is open), and at normal scheduling priority."""
+    """The daemon's worker processes (records, transfers, checks): :func:`worker_pool`."""
     global _POOL
     if _POOL is None:
-        _POOL = ProcessPoolExecutor(
-            max_workers=POOL_WORKERS, mp_context=multiprocessing.get_context("spawn"), initializer=worker_process_init
-        )
+        _POOL = worker_pool(POOL_WORKERS)
     return _POOL
 
 

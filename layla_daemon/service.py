@@ -25,7 +25,6 @@ import collections
 import contextlib
 import gc
 import logging
-import multiprocessing
 import os
 import signal
 import sys
@@ -64,7 +63,7 @@ from . import layer_time as LT
 from . import commands as C
 from . import queue as Q
 from .auth import PROTECTED_VERBS, IdentityChecker, IdentityError, ensure_token, token_path
-from .executor import POOL_WORKERS, Executor, normal_priority, record_pool, shutdown_record_pool, worker_process_init
+from .executor import POOL_WORKERS, Executor, normal_priority, record_pool, shutdown_record_pool, worker_pool
 from .executor import warm_up as executor_warm_up
 from .loop import RsiEndpoint
 from .records import record_paths, run_directory, where_the_record_ends
@@ -815,17 +814,14 @@ class Daemon:
         if self.notifier.ping_period is not None:  # from the start: systemd's watchdog runs during start-up too
             self._watchdog = asyncio.create_task(self.watchdog_task(), name="watchdog")
             log.info("systemd watchdog: %.1f s, pinged every %.2f s", self.notifier.watchdog, self.notifier.ping_period)
-        # start the worker processes first: before the robot's packets arrive (their imports take
-        # a CPU for a second), and before this thread turns real-time (they would inherit it)
+        # start the worker processes first: before the robot's packets arrive (their fork server
+        # imports the daemon's modules: a CPU for a second), and before this thread turns real-time.
+        # From a worker thread: the first start waits for those imports, the loop meanwhile pings
+        # systemd's watchdog
         self.notifier.status("starting: worker processes")
         pool = record_pool()
-        self._cmd_proc = ProcessPoolExecutor(
-            max_workers=1, mp_context=multiprocessing.get_context("spawn"), initializer=worker_process_init
-        )
-        await asyncio.gather(
-            *(self.loop.run_in_executor(pool, time.sleep, 0.3) for _ in range(POOL_WORKERS)),
-            self.loop.run_in_executor(self._cmd_proc, cmdworker.warm_up),
-        )
+        self._cmd_proc = worker_pool(1)
+        await asyncio.to_thread(_start_workers, pool, self._cmd_proc)
         self.notifier.status(f"starting: queue {self.queue_path}")
         self.queue = Q.CourseQueue(self.queue_path)
         for job in self.queue.list(Q.EXECUTING):  # where the robot was: from the record it left
@@ -944,6 +940,14 @@ class Daemon:
         if self._watchdog is not None:
             self._watchdog.cancel()
         self.notifier.close()
+
+
+def _start_workers(pool: ProcessPoolExecutor, cmd_proc: ProcessPoolExecutor) -> None:
+    """Start every worker process of ``pool`` (one task each, while none is idle) and the
+    command worker; return once all have run their task."""
+    futures = [pool.submit(time.sleep, 0.3) for _ in range(POOL_WORKERS)] + [cmd_proc.submit(cmdworker.warm_up)]
+    for f in futures:
+        f.result()
 
 
 def _view(j: Q.Job) -> JobView:
