@@ -21,9 +21,10 @@ def _wide(cell, width: float):
     return msgspec.structs.replace(cell, process=msgspec.structs.replace(cell.process, roller_width=width))
 
 
-def _field(f, spacing: float = 0.01):
-    """A height field fitted to z = f(x, y) on 0.4 m × 0.4 m around the origin."""
-    x, y = np.meshgrid(np.linspace(-0.2, 0.2, 161), np.linspace(-0.2, 0.2, 161))
+def _field(f, spacing: float = 0.01, half: float = 0.2):
+    """A height field fitted to z = f(x, y) on 2·half × 2·half (m) around the origin, 2.5 mm samples."""
+    n = int(round(2 * half / 0.0025)) + 1
+    x, y = np.meshgrid(np.linspace(-half, half, n), np.linspace(-half, half, n))
     pts = np.column_stack((x.ravel(), y.ravel(), f(x.ravel(), y.ravel())))
     return fit_height_field(pts, spacing, penalty=1e-8)
 
@@ -56,7 +57,8 @@ def test_concave_across_the_course_the_edges_sink_by_the_sagitta(R):
     the mold; on the ridge z = −y²/2R and on a plane nothing but the contact line touches."""
     w, r = 0.06, 0.03
     T = _poses_along_x()
-    sink = roller_sink(_field(lambda x, y: y * y / (2 * R)), 0.0, T, r, w)
+    trough = _field(lambda x, y: y * y / (2 * R))
+    sink = roller_sink(trough, 0.0, T, r, w)
     expected = (w / 2) ** 2 / (2 * R)  # vertical gap; the normal there tilts by w/2R: cos ≈ 1 − 1e-3
     assert sink.depth == pytest.approx(expected, rel=0.02)
     assert abs(sink.across) == pytest.approx(w / 2) and sink.angle == 0.0
@@ -65,9 +67,7 @@ def test_concave_across_the_course_the_edges_sink_by_the_sagitta(R):
         clear = roller_sink(_field(f), 0.0, T, r, w)
         assert clear.depth <= 1e-6
     # one ply higher (the offset surface): the same trough, the same sink
-    assert roller_sink(_field(lambda x, y: y * y / (2 * R)), 0.5e-3, T + _lift(0.5e-3), r, w).depth == pytest.approx(
-        expected, rel=0.03
-    )
+    assert roller_sink(trough, 0.5e-3, T + _lift(0.5e-3), r, w).depth == pytest.approx(expected, rel=0.03)
 
 
 def _lift(dz: float) -> np.ndarray:
@@ -81,7 +81,9 @@ def test_a_wall_ahead_of_the_roller_is_found_in_front_of_it():
     the 30 mm roller's front is in it, not its edges or its back."""
     T = _poses_along_x(1)
     T[0, 0, 3] = 0.0
-    step = _field(lambda x, y: 0.015 / (1.0 + np.exp(-(x - 0.018) / 0.002)), spacing=0.004)
+    # fitted on 0.16 m × 0.16 m: the roller's footprint (30 mm wide, radius 30 mm) lies well inside,
+    # the same sink to 1e-9 m as on 0.4 m × 0.4 m in a twelfth of the time
+    step = _field(lambda x, y: 0.015 / (1.0 + np.exp(-(x - 0.018) / 0.002)), spacing=0.004, half=0.08)
     sink = roller_sink(step, 0.0, T, 0.03, 0.03)
     assert sink.depth > 1e-3 and sink.angle > 0  # ahead of the bottom line
     assert "ahead of its bottom line" in sink.where()
