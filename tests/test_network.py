@@ -28,8 +28,6 @@ from layla_tools.localcell import EmulatorProcess
 from layla_tools.processes import emulator_argv, free_udp_port, spawn, write_cell
 from robot_view import demo_laid_once
 
-pytestmark = pytest.mark.xdist_group("netns")  # one set of namespaces at a time
-
 REPO = Path(__file__).resolve().parents[1]
 HOSTS = ("d", "p", "c")  # daemon + robot, the planners, client: each joined to the router's namespace
 PORT = 7447
@@ -179,6 +177,7 @@ def jobs_in(queue: Path) -> dict[int, tuple[int, int, str, str]]:
         db.close()
 
 
+@pytest.mark.xdist_group("netns")  # one set of namespaces at a time
 def test_cell_over_tls_across_namespaces_with_operators_and_a_router_restart(net, tmp_path):
     from tlscerts import CertAuthority
 
@@ -377,6 +376,13 @@ def test_status_all_lists_every_cell_on_the_router(tmp_path):
             procs, tmp_path, "planner", [py, "-m", "cli", "planner", "--cell", str(files["press1"])], env=env
         )
         end = time.monotonic() + 90
+        # each `layla status --all` is a process start: first the logs say the three serve
+        served = {"press1": "daemon for cell 'press1'", "press2": "daemon for cell 'press2'", "planner": "serving"}
+        while time.monotonic() < end and not all(
+            (tmp_path / f"{n}.log").exists() and text in (tmp_path / f"{n}.log").read_text()
+            for n, text in served.items()
+        ):
+            time.sleep(0.2)
         while True:
             r = status_all()
             if (r.stdout.count("\n") >= 2 and "planners" in r.stdout) or time.monotonic() > end:
@@ -410,10 +416,11 @@ def test_status_all_lists_every_cell_on_the_router(tmp_path):
         assert "cells that answer: press1, press2" in r.stderr, r.stderr
     finally:
         stop = {n: p for n, p in procs.items()}
-        for name in ("planner", "press1", "press2", "router"):
-            p = stop.get(name)
-            if p is not None and p.poll() is None:
+        for names in (("planner", "press1", "press2"), ("router",)):  # the router once they are gone
+            ending = [p for n in names if (p := stop.get(n)) is not None and p.poll() is None]
+            for p in ending:
                 p.send_signal(signal.SIGTERM)
+            for p in ending:
                 try:
                     p.wait(20)
                 except subprocess.TimeoutExpired:
