@@ -142,21 +142,22 @@ def start_emulator(
 
 def stop_processes(procs: dict[str, subprocess.Popen], timeout: float = 10.0) -> dict[str, int | None]:
     """SIGTERM the robot first (it leaves RSI cleanly), then the daemon (which finishes its
-    records), then the planners and anything else in ``procs``; one that does not end within
-    ``timeout`` s (e.g. stopped by SIGSTOP) is killed."""
+    records), then the planners and anything else in ``procs`` (all at once); one that does not
+    end within ``timeout`` s (e.g. stopped by SIGSTOP) is killed."""
     codes = {}
-    for name in ("emulator", "daemon", *sorted(set(procs) - {"emulator", "daemon"})):
-        p = procs.get(name)
-        if p is None:
-            continue
-        if p.poll() is None:
-            p.send_signal(signal.SIGTERM)
+    rest = tuple(sorted(set(procs) - {"emulator", "daemon"}))
+    for names in (("emulator",), ("daemon",), rest):
+        ending = [(n, p) for n in names if (p := procs.get(n)) is not None]
+        for _, p in ending:
+            if p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+        for name, p in ending:
             try:
                 p.wait(timeout)
             except subprocess.TimeoutExpired:
                 p.kill()
                 p.wait()
-        codes[name] = p.returncode
+            codes[name] = p.returncode
     return codes
 
 
