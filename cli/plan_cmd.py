@@ -999,8 +999,8 @@ def _edge_tilt_line(outcomes) -> str:
             else "more than 10°"
         )
         + f", L{o.layer} C{o.course}): the reconstructed surface is fitted from "
-        "one side there. Give the mold's mesh (--mold FILE, or [mold] mesh) to lay them within 1° (each one's "
-        "warning; summary.json: edge_tilt, totals.edge_tilt_over_1deg)."
+        "one side there. Give the mold's mesh (--mold FILE, or [mold] mesh) to lay them within 1° (summary.json: "
+        "each course's edge_tilt, totals.edge_tilt_over_1deg)."
     )
 
 

@@ -531,7 +531,7 @@ def totals(outcomes: list[CourseOutcome]) -> dict[str, Any]:
         "lift_beyond_data_max": max((i.lift_beyond_data for i in ok), default=0.0),
         "lift_allowance_max": max((i.lift_allowance for i in ok), default=0.0),
         # courses whose roller may tilt more than 1° near an end at the edge of the waypoints
-        # (TrajectoryInfo.edge_tilt; each has a warning)
+        # (TrajectoryInfo.edge_tilt; the plan report's Normals: line)
         "edge_tilt_over_1deg": sum(1 for i in ok if i.edge_tilt > math.radians(1.0)),
     }
 

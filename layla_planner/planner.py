@@ -327,9 +327,9 @@ def plan_course(
         ends = beyond_data_ends(path, cover)
         beyond = max(ends)
         if source == "reconstructed" and beyond > 0.0:
-            edge_tilt, note = edge_tilt_note(path, surface, ends)
-            if note:
-                warnings.append(note)
+            # a figure, not a warning: nearly every course of a part ends at the data's edge (the
+            # plan report's Normals: line counts them; one warning each drowned the others)
+            edge_tilt, _ = edge_tilt_note(path, surface, ends)
     usage = ratio.max(axis=0)
     info = TrajectoryInfo(
         length=path.length,

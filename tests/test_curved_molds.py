@@ -95,12 +95,11 @@ def test_terraced_three_column_courses_are_laid_on_the_true_surface(tmp_path, na
             res, mold, xys[k], f"{name} {angle}° course {k + 1}", edge=0.02, edge_tilt=3.5, true_clearance=False
         )
         # within 20 mm of an end at the edge of the waypoints the surface is fitted from one side
-        # (measured up to 3.3°, cylinder at 90°): where that is more than 1° the plan says so, and
-        # never less than it is
+        # (measured up to 3.3°, cylinder at 90°): where that is more than 1° the plan says so
+        # (edge_tilt, counted in the report's Normals: line), and never less than it is
         info = res.trajectory.info
         if m_["tilt"].max() > 1.0:
             assert np.degrees(info.edge_tilt) >= m_["tilt"].max(), f"{name} {angle}° course {k + 1}: {info.warnings}"
-            assert any(w.startswith("normals uncertain: within 20 mm") for w in info.warnings)
 
 
 def test_without_the_mold_the_roller_would_tilt(tmp_path):
@@ -354,4 +353,5 @@ def test_layla_plan_says_the_lift_allowance_and_the_uncertain_normals(tmp_path, 
     assert summary["totals"]["lift_allowance_max"] > 5e-3 and summary["totals"]["edge_tilt_over_1deg"] == 2
     c1 = next(c for c in summary["courses"] if c["course"] == 1)
     assert c1["lift_allowance"] > 5e-3 and c1["edge_tilt"] > np.radians(1.0)
-    assert any(w.startswith("normals uncertain:") for w in c1["warnings"])
+    # a figure and the report's line, not a warning on (nearly) every course
+    assert not any(w.startswith("normals uncertain:") for w in c1["warnings"])
