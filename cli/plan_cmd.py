@@ -992,7 +992,7 @@ def _edge_tilt_line(outcomes) -> str:
     o = max(edge, key=lambda o: o.info.edge_tilt)
     return (
         f"Normals: on {len(edge)} planned course{'s' if len(edge) != 1 else ''} the roller may tilt more than 1° "
-        f"off the mold within 20 mm of an end at the edge of the waypoints (up to "
+        "off the mold near an end at the edge of the waypoints (up to "
         + (
             f"about {math.degrees(o.info.edge_tilt):.1f}°"
             if o.info.edge_tilt <= math.radians(10.0)

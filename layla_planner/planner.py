@@ -322,14 +322,14 @@ def plan_course(
         if note:
             warnings.append(note)
         lap("roller", t0)
-    edge_tilt = 0.0
+    end_tilt = 0.0
     if cover is not None:
         ends = beyond_data_ends(path, cover)
         beyond = max(ends)
         if source == "reconstructed" and beyond > 0.0:
             # a figure, not a warning: nearly every course of a part ends at the data's edge (the
             # plan report's Normals: line counts them; one warning each drowned the others)
-            edge_tilt, _ = edge_tilt_note(path, surface, ends)
+            end_tilt = edge_tilt(path, surface, ends)
     usage = ratio.max(axis=0)
     info = TrajectoryInfo(
         length=path.length,
@@ -352,7 +352,7 @@ def plan_course(
         lift_clearance=geo.clearance,
         lift_beyond_data=beyond,
         lift_allowance=path.unknown_allowance,
-        edge_tilt=edge_tilt,
+        edge_tilt=end_tilt,
         roller_sink=sink,
         min_distance=float(closest[0]) if np.isfinite(closest[0]) else None,
         closest_pair=list(closest[1]),
@@ -683,34 +683,26 @@ def beyond_data_ends(path: ToolPath, surface) -> tuple[float, float]:
 
 #: A reconstructed surface is fitted from one side only near a course end at the edge of the
 #: waypoints: its normal there is uncertain by about the mold's bending over this distance (m,
-#: the data area's radius), said within this distance of the end (m) when it exceeds 1°.
+#: the data area's radius), said (the plan report's Normals: line) within this distance of the
+#: end (m) when it exceeds 1°.
 EDGE_TILT_DEPTH = 0.020
 
 
-def edge_tilt_note(path: ToolPath, surface, ends: tuple[float, float]) -> tuple[float, str]:
-    """(rad, warning or '') How far the roller may tilt off the mold near a course end that lies at
-    the edge of the waypoints (``ends``: :func:`beyond_data_ends`, > 0 there) of a reconstructed
-    ``surface``: its P-spline, continued linearly past the data, flattens towards that edge, so the
-    normal there is uncertain by about κ·R — κ the sharpest principal curvature over the last R
-    of the deposit at that end, R :data:`~layla_planner.surface.COVER_RADIUS` (on analytic molds the measured end tilts were
-    1–7°, all below this). The tests' 1° cannot be promised there from the data; a mesh gives it."""
+def edge_tilt(path: ToolPath, surface, ends: tuple[float, float]) -> float:
+    """How far (rad) the roller may tilt off the mold near a course end that lies at the edge of
+    the waypoints (``ends``: :func:`beyond_data_ends`, > 0 there) of a reconstructed ``surface``:
+    its P-spline, continued linearly past the data, flattens towards that edge, so the normal
+    there is uncertain by about κ·R — κ the sharpest principal curvature over the last R of the
+    deposit at that end, R :data:`~layla_planner.surface.COVER_RADIUS` (on analytic molds the
+    measured end tilts were 1–7°, all below this; a small-angle estimate, beyond some 10° it says
+    only that the normal is not known). The tests' 1° cannot be promised there from the data; a
+    mesh gives it. The plan report counts the courses above 1° (its Normals: line)."""
     from .surface import COVER_RADIUS
 
     r = min(COVER_RADIUS, path.length)
     s = np.concatenate([np.linspace(a, a + r, 7) for a, b in zip((0.0, path.length - r), ends) if b > 0.0])
     kappa = float(np.abs(surface.principal_curvatures(path.position(s))).max())
-    tilt = kappa * COVER_RADIUS
-    if tilt <= np.radians(1.0):
-        return tilt, ""
-    where = " and ".join(w for w, b in zip(("start", "end"), ends) if b > 0.0)
-    # κ·R is a small-angle estimate: beyond some 10° it says only that the normal is not known
-    figure = f"about {np.degrees(tilt):.1f}°" if tilt <= np.radians(10.0) else "more than 10°"
-    return tilt, (
-        f"normals uncertain: within {EDGE_TILT_DEPTH * 1e3:.0f} mm of the course's {where} the tool axis may tilt "
-        f"by up to {figure} off the mold's normal, more than 1°: the course {'ends' if where == 'end' else 'starts' if where == 'start' else 'starts and ends'} "
-        f"at the edge of the waypoints, where the reconstructed surface is fitted from one side only, "
-        f"and the mold bends at a radius of {1e3 / max(kappa, 1e-9):.0f} mm; give the mold's mesh (--mold) to lay it within 1°"
-    )
+    return kappa * COVER_RADIUS
 
 
 def roller_sink_note(path: ToolPath, surface, offset: float, proc) -> tuple[float, str]:

@@ -67,7 +67,7 @@ class TrajectoryInfo(msgspec.Struct, kw_only=True):
     edge_tilt: float = 0.0
     """On a reconstructed surface, a course starting or ending at the edge of the waypoints: how
     far (rad) the roller may tilt off the mold within 20 mm of that end, where the surface is
-    fitted from one side only (:func:`layla_planner.planner.edge_tilt_note`; counted in the plan
+    fitted from one side only (:func:`layla_planner.planner.edge_tilt`; counted in the plan
     report's Normals: line when above 1°); 0 otherwise."""
     roller_sink: float | None = None
     """On a curved mold: how deep the roller would be in the mold anywhere but on its contact
