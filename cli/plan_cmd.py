@@ -761,10 +761,12 @@ def run(args: argparse.Namespace) -> int:
         offset = tuple(args.offset) if args.offset else (0.0, 0.0, 0.0)
         yaw = args.yaw or 0.0
         phases = {"read": time.perf_counter() - t_start}  # wall time of each phase of the command, s
+        # the mold phase includes waiting for the workers: the first task submitted waits until
+        # the fork server has imported the planner and forked them
+        t_mold = time.perf_counter()
         # what each layer's courses show about each other (mis-paired, duplicate, overlapping
         # courses): one worker works it out while another builds the mold surface
         layers_of = start_layer_evidence(pool, index, list(dict.fromkeys(e.layer for e in entries)))
-        t_mold = time.perf_counter()
         stacking, mold = _stacking_and_mold(args, index, cell, offset, yaw, pool)
         try:
             layer_evidence = layers_of()
