@@ -408,14 +408,13 @@ class SurfaceBody:
         if not len(use):
             return lb, ub
         pts = p[use] @ self.T[:3, :3].T + self.T[:3, 3]
-        # per call, not per body: a body may be shared by threads (the planner service's)
-        query = coal.ComputeDistance(coal.Sphere(_BALL), self.mesh())
-        at, eye, req, res = coal.Transform3s(), coal.Transform3s(), coal.DistanceRequest(), coal.DistanceResult()
+        mesh, ball, at, eye = self.mesh(), coal.Sphere(_BALL), coal.Transform3s(), coal.Transform3s()
+        req, res = coal.DistanceRequest(), coal.DistanceResult()
         d = np.empty(len(use))
         for i, x in enumerate(pts):
             at.setTranslation(x)
             res.clear()
-            d[i] = query(at, eye, req, res) + _BALL
+            d[i] = coal.distance(ball, at, mesh, eye, req, res) + _BALL
         ou, zu = o[use], p[use, 2]
         wall = np.where((ou > 0.0) & (zu < self.edge_top), ou, np.inf)
         lb[use] = np.minimum(d - self.slack, wall)
