@@ -379,8 +379,12 @@ def test_trajectory_struct_and_csv_round_trip(tmp_path):
     back = decode(encode(traj))
     assert np.array_equal(back.q_array(), traj.q_array())
     assert back.info == traj.info
-    # compact: raw float64, no text (the info's figures and words besides)
-    assert len(encode(traj)) < traj.n * 6 * 8 * 1.3 + 4096 + len(msgspec.msgpack.encode(traj.info))
+    # compact: the arrays as raw bytes (q, s, laser float64, phase uint8), no text; besides them
+    # only the info's figures and words and the names (the source file's path is one: its length
+    # is the checkout's) — as text the 4 ms samples alone would take 2–3× the bytes
+    raw = traj.n * (6 * 8 + 8 + 8 + 1)
+    names = len(traj.source) + len(traj.robot) + len(traj.cell)
+    assert len(encode(traj)) <= raw + len(msgspec.msgpack.encode(traj.info)) + names + 256
     path = tmp_path / "c.csv"
     write_csv(traj, path)
     d = read_csv(path)
