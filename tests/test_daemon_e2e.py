@@ -141,8 +141,12 @@ def test_abort_stops_along_the_course_within_the_limits_the_robot_saw(tmp_path):
         rest = taken[k : k + int(stop.sum())]
         d = polyline_distance(tcp(rest), tcp(plan.q_array()))
         assert d.max() < 5e-5  # along the course
-        v = np.linalg.norm(np.diff(tcp(taken[k - 1 : k + int(stop.sum())]), axis=0), axis=1) / 0.004
-        assert v[-1] < 1e-3 and v[0] > 0.05  # from laydown speed to rest
+        v = np.linalg.norm(np.diff(tcp(taken[k - 6 : k + int(stop.sum())]), axis=0), axis=1) / 0.004
+        assert v[-1] < 1e-3 and v[:5].max() > 0.05  # from laydown speed to rest
+        # straight on from laydown speed, unless the robot held at the join (a loaded host: it
+        # then resumes from the held command, as it must)
+        if not robot.late[max(first_stop - 3, 0) : first_stop + 3].any():
+            assert v[5] > 0.05, v[:8]
         # the stop was checked against the collision model in the worker (along the course: clear)
         daemon_log = (tmp_path / "daemon.log").read_text()
         assert "abort stop" not in daemon_log and "could not be checked" not in daemon_log

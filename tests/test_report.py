@@ -537,25 +537,31 @@ def test_newest_run_order(tmp_path):
 def emulated_run(tmp_path_factory):
     for attempt in range(2):  # on a loaded machine the emulated robot may stop with an RSI timeout
         work = tmp_path_factory.mktemp("report_demo")
-        p = subprocess.run(
-            [
-                sys.executable,
-                "-m",
-                "cli",
-                "demo",
-                "--plain",
-                "--dir",
-                str(work),
-                "--layer",
-                "3",
-                "--name",
-                f"report-demo-{os.getpid()}",
-            ],  # not the fixed name: runs in parallel
-            cwd=ROOT,
-            capture_output=True,
-            text=True,
-            timeout=180,
-        )
+        try:
+            p = subprocess.run(
+                [
+                    sys.executable,
+                    "-m",
+                    "cli",
+                    "demo",
+                    "--plain",
+                    "--dir",
+                    str(work),
+                    "--layer",
+                    "3",
+                    "--name",
+                    f"report-demo-{os.getpid()}",
+                ],  # not the fixed name: runs in parallel
+                cwd=ROOT,
+                capture_output=True,
+                text=True,
+                # ~60 s on a quiet machine; a host at load 13–17 took over 180 s: that is a failed
+                # attempt too, not the end of the fixture
+                timeout=400,
+            )
+        except subprocess.TimeoutExpired as e:
+            out = e.stdout.decode() if isinstance(e.stdout, bytes) else (e.stdout or "")
+            p = subprocess.CompletedProcess(e.cmd, -9, out, f"timed out after {e.timeout} s")
         if p.returncode == 0:
             (work / "demo.out").write_text(p.stdout)
             break
