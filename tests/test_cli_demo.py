@@ -45,8 +45,9 @@ def test_cell_file_is_the_reference_cell_on_loopback(tmp_path):
 def test_refuses_a_name_already_running(tmp_path, capsys):
     """A daemon of that name on this machine (its rendezvous port listening): no second demo,
     whose commands would go to the running one's daemon."""
-    name = f"demo-test-{os.getpid()}"
-    assert not cell_running(name)
+    # a name whose rendezvous port nothing on this machine listens on (the port follows from the
+    # name: another cell, a benchmark beside the suite, can hold the first one tried)
+    name = next(n for k in range(50) if not cell_running(n := f"demo-test-{os.getpid()}-{k}"))
     host, port = bus.rendezvous_endpoints(name)["daemon"].removeprefix("tcp/").rsplit(":", 1)
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind((host, int(port)))
