@@ -990,6 +990,13 @@ class Executor:
             phase = np.concatenate((seg.phase[:1], seg.phase))
             h = 0
         if np.all(q[h:] == held):  # the rest of the segment stands there: nothing to rejoin
+            nxt = stream.pending[0] if stream.pending else None
+            if nxt is not None and nxt.kind == "stop" and not np.array_equal(nxt.after, after):
+                # held after the last sample kept before a stop that was spliced in while the
+                # robot moved: that stop goes on at the speed the robot no longer has (from rest,
+                # a jerk far over the limit); the robot already stands, so the stop is to stay
+                self._stay_instead(stream, nxt, held, after)
+                return
             stream.unfreeze()
             return
         try:
@@ -1041,6 +1048,29 @@ class Executor:
             playing.stop_segment = hold
             playing.outcome, playing.reason = "interrupted", f"the robot held and the plan could not be rejoined: {why}"
         self.raise_fault(FAULT_INTERNAL, f"could not rejoin the plan after the robot held: {why}", seg.job_id)
+
+    def _stay_instead(self, stream, stop: Segment, held: np.ndarray, after: np.ndarray) -> None:
+        """Replace the pending ``stop`` (planned from motion) by a stop that stays at ``held``,
+        where the robot stands (frozen): checked from that rest, as :meth:`_abort` does when the
+        abort comes while the robot holds."""
+        stay = make_segment(
+            "stop",
+            held[None],
+            self.rsi_start,
+            sensor_type=self.cell.rsi.sensor_type,
+            phase=np.full(1, STOP, np.uint8),
+            s=stop.s[:1],
+            job_id=stop.job_id,
+            after=after,
+        )
+        stream.replace_rest(stream.index, stay)
+        for r in self.running:
+            if r.stop_segment is stop:
+                r.stop_segment = stay
+        log.info(
+            "the robot held right before the stop spliced in while it moved: it stays where it stands (job %s)",
+            stop.job_id,
+        )
 
     def end_rsi(self) -> str:
         """Daemon shutdown: stop along the path (as :meth:`abort`, reason "daemon stopped"),
