@@ -906,27 +906,31 @@ class Executor:
         if stream.frozen:
             # the robot stands still at the sample it holds (several held cycles): the stop is to
             # stay there, checked after the robot's own view of the hold
-            held = stream.held_command()[None]
-            after, stop, why = np.repeat(held, 3, axis=0), (held, cur.s[max(at - 1, 0) :][:1]), ""
+            seg = self._stay_stop(
+                stream.held_command(), cur.s[max(at - 1, 0) :][:1], playing.job.id if playing else None
+            )
+            why = ""
         else:
             after = stream.history_before(at)
             stop, why = self._stop_from(cur, at, playing)
-        if stop is None:
+            seg = None
+        if seg is None and stop is None:
             if playing is not None:
                 playing.outcome, playing.reason = "interrupted", f"abort: {why}; the course ran to its end"
             stream.drop_pending()
             self.emit("abort-refused", playing.job.id if playing else None, why)
             return f"no stop passes the safety check ({why}): the robot completes the current segment and holds"
-        seg = make_segment(
-            "stop",
-            stop[0],
-            self.rsi_start,
-            sensor_type=self.cell.rsi.sensor_type,
-            phase=np.full(len(stop[0]), STOP, np.uint8),
-            s=stop[1],
-            job_id=playing.job.id if playing else None,
-            after=after,
-        )
+        if seg is None:
+            seg = make_segment(
+                "stop",
+                stop[0],
+                self.rsi_start,
+                sensor_type=self.cell.rsi.sensor_type,
+                phase=np.full(len(stop[0]), STOP, np.uint8),
+                s=stop[1],
+                job_id=playing.job.id if playing else None,
+                after=after,
+            )
         stream.replace_rest(at, seg)
         self._check_stop(seg, playing)
         for r in [r for r in self.running if r.started is None]:
@@ -995,7 +999,7 @@ class Executor:
                 # held after the last sample kept before a stop that was spliced in while the
                 # robot moved: that stop goes on at the speed the robot no longer has (from rest,
                 # a jerk far over the limit); the robot already stands, so the stop is to stay
-                self._stay_instead(stream, nxt, held, after)
+                self._stay_instead(stream, nxt, held)
                 return
             stream.unfreeze()
             return
@@ -1049,20 +1053,25 @@ class Executor:
             playing.outcome, playing.reason = "interrupted", f"the robot held and the plan could not be rejoined: {why}"
         self.raise_fault(FAULT_INTERNAL, f"could not rejoin the plan after the robot held: {why}", seg.job_id)
 
-    def _stay_instead(self, stream, stop: Segment, held: np.ndarray, after: np.ndarray) -> None:
-        """Replace the pending ``stop`` (planned from motion) by a stop that stays at ``held``,
-        where the robot stands (frozen): checked from that rest, as :meth:`_abort` does when the
-        abort comes while the robot holds."""
-        stay = make_segment(
+    def _stay_stop(self, held: np.ndarray, s: np.ndarray, job_id: int | None) -> Segment:
+        """A stop that stays at ``held`` (6,), where the robot stands (frozen), checked from that
+        rest (the held command three times); ``s``: its arc length (1,)."""
+        q = held[None]
+        return make_segment(
             "stop",
-            held[None],
+            q,
             self.rsi_start,
             sensor_type=self.cell.rsi.sensor_type,
             phase=np.full(1, STOP, np.uint8),
-            s=stop.s[:1],
-            job_id=stop.job_id,
-            after=after,
+            s=s,
+            job_id=job_id,
+            after=np.repeat(q, 3, axis=0),
         )
+
+    def _stay_instead(self, stream, stop: Segment, held: np.ndarray) -> None:
+        """Replace the pending ``stop`` (planned from motion) by one that stays at ``held``, where
+        the robot stands (frozen), as :meth:`_abort` does when the abort comes while it holds."""
+        stay = self._stay_stop(held, stop.s[:1], stop.job_id)
         stream.replace_rest(stream.index, stay)
         for r in self.running:
             if r.stop_segment is stop:
