@@ -115,11 +115,9 @@ def estimate_noise(points: np.ndarray, u: np.ndarray) -> float:
     i = np.arange(2, n - 2)
     nodes = np.stack([x[i - 2], x[i - 1], x[i + 1], x[i + 2]], axis=1)  # (m, 4)
     xi = x[i][:, None]
-    w = np.ones_like(nodes)
-    for a in range(4):
-        for b in range(4):
-            if a != b:
-                w[:, a] *= (xi[:, 0] - nodes[:, b]) / (nodes[:, a] - nodes[:, b])
+    # Lagrange weights w_a = ∏_{b≠a} (x_i − n_b)/(n_a − n_b), the three factors in ascending b
+    r = ((xi - nodes[:, _LAG_B]) / (nodes[:, _LAG_A] - nodes[:, _LAG_B])).reshape(-1, 4, 3)
+    w = r[:, :, 0] * r[:, :, 1] * r[:, :, 2]
     pred = (
         w[:, 0, None] * points[i - 2]
         + w[:, 1, None] * points[i - 1]
@@ -136,8 +134,25 @@ def estimate_noise(points: np.ndarray, u: np.ndarray) -> float:
     lateral = cross(up, chord)
     lateral /= np.maximum(np.linalg.norm(lateral, axis=1, keepdims=True), 1e-12)
     comps = np.stack([np.sum(r * lateral, axis=1), r[:, 2]], axis=1) / gain
-    sigma = np.median(np.abs(comps), axis=0) / 0.674
+    sigma = _column_medians(np.abs(comps)) / 0.674
     return float(sigma.max())
+
+
+#: The (a, b) pairs, b ≠ a, of :func:`estimate_noise`'s Lagrange weights, a-major.
+_LAG_A = np.repeat(np.arange(4), 3)
+_LAG_B = np.array([b for a in range(4) for b in range(4) if b != a])
+
+
+def _column_medians(x: np.ndarray) -> np.ndarray:
+    """``np.median(x, axis=0)`` of x (m, d) (the same values: the middle one, or the two middle
+    ones' sum halved), by one sort — np.median's checks cost more than the sort of a course's
+    few waypoints. NaNs go to np.median (its NaN result)."""
+    m = len(x)
+    s = np.sort(x, axis=0)
+    if np.isnan(s[-1]).any():
+        return np.median(x, axis=0)
+    h = m // 2
+    return s[h] if m % 2 else (s[h - 1] + s[h]) / 2.0
 
 
 def _uniform_knots(u_end: float, n_intervals: int, k: int) -> np.ndarray:
@@ -362,8 +377,12 @@ class PSplineProblem:
         L = float(u[-1] - u[0])
         n_int = int(max(np.ceil(L / knot_spacing), 4))
         t = _uniform_knots(L, n_int, k) + u[0]
-        B = BSpline.design_matrix(u, t, k).toarray()  # (n, nc): small, dense is faster
-        nc = B.shape[1]
+        nc = len(t) - k - 1
+        # every basis function at once (a spline whose coefficients are the identity): its values
+        # and derivatives at any x, bit-identical to BSpline.design_matrix's dense rows and made
+        # once (a design matrix and a BSpline per use were a third of a small course's fit)
+        basis = BSpline.construct_fast(t, np.eye(nc), k)
+        B = basis(u)  # (n, nc): small, dense is faster
         BtB = B.T @ B
         self.Bty = B.T @ values
         # penalty: integral of the squared third derivative (changes of curvature), normalised so
@@ -374,15 +393,15 @@ class PSplineProblem:
         self.BtB_banded = _to_upper_banded(BtB + ridge * np.eye(nc), k)
         self.P_banded = _to_upper_banded(P, k)
         x_check = np.linspace(u[0], u[-1], 4 * len(u) + 1)
-        self.B0 = BSpline.design_matrix(x_check, t, k).toarray()
+        self.B0 = basis(x_check)
         self.max_curvature = max_curvature
         if max_curvature is not None:
-            self.B1 = BSpline(t, np.eye(nc), k)(x_check, 1)
-            self.B2 = BSpline(t, np.eye(nc), k)(x_check, 2)
+            self.B1 = basis(x_check, 1)
+            self.B2 = basis(x_check, 2)
             self.n_check = normals_along(u, normals, x_check)
         self.normal_distance = normal_distance
         if normal_distance:
-            self.Bu1 = BSpline(t, np.eye(nc), k)(u, 1)
+            self.Bu1 = basis(u, 1)
         self.t, self.k, self.B, self.values = t, k, B, values
         self._solved: dict[float, tuple[np.ndarray, np.ndarray]] = {}
 
@@ -449,4 +468,6 @@ class PSplineProblem:
                 break
             log_lam = min(log_lam + 1.0, LOG_LAMBDA_MAX)
             c_best, dev_best = solve(log_lam)
-        return BSpline(self.t, c_best, self.k, extrapolate=True), float(10.0**log_lam), dev_best
+        # as BSpline(t, c, k) makes it, without its checks of the knots set up here
+        spline = BSpline.construct_fast(self.t, np.ascontiguousarray(c_best, dtype=float), self.k, extrapolate=True)
+        return spline, float(10.0**log_lam), dev_best
