@@ -1039,7 +1039,7 @@ class Executor:
             self.emit(
                 "rejoined",
                 seg.job_id,
-                f"the robot held for several cycles at sample {at - 1} of the "
+                f"the robot held for several cycles {f'at sample {at - 1} of the' if at else 'before the first sample of the'} "
                 f"{seg.kind}; rejoined the plan at sample {j - (0 if at else 1)} with a {m * self.dt * 1e3:.0f} ms ramp",
             )
             return

@@ -258,8 +258,15 @@ def build_parser() -> argparse.ArgumentParser:
         type=float,
         default=None,
         metavar="S",
-        help="instead of --stall-at: an axes stall this long after the sensor first commands laser "
-        "power (this far into the first deposit, however long what came before took), s",
+        help="instead of --stall-at: a stall this long after the sensor first commands "
+        "laser power (this far into the first deposit, however long what came before took), s",
+    )
+    g.add_argument(
+        "--stall-at-laser-off",
+        action="store_true",
+        help="instead of --stall-at: a replies stall from the first reply turning the laser off after "
+        "a deposit commanded power (that reply is lost: the robot holds the last deposit command; "
+        "with --stall-kind replies)",
     )
     g.add_argument(
         "--stall-kind",
@@ -319,6 +326,7 @@ def _args_fields(a: argparse.Namespace) -> dict:
         stall_at_s=a.stall_at,
         stall_for_s=a.stall_for,
         stall_after_laser_s=a.stall_after_laser,
+        stall_at_laser_off=a.stall_at_laser_off,
         stall_kind=a.stall_kind,
     )
     return dict(

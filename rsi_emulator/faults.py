@@ -55,7 +55,12 @@ class FaultConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fiel
     stall_after_laser_s: float | None = None
     """Instead of ``stall_at_s``: the stall starts this long after the sensor first commands
     laser power (a ``<Laser>`` above 0), i.e. this far into the first deposit whatever came
-    before it (planning, transfers, held cycles). 'axes' stalls only."""
+    before it (planning, transfers, held cycles)."""
+    stall_at_laser_off: bool = False
+    """Instead of ``stall_at_s``: a 'replies' stall that starts with the first reply turning the
+    laser off (``<Laser>`` 0) after one had commanded power — the first sample after a deposit,
+    e.g. the first of a stop spliced into it: that reply is lost, and the robot holds the last
+    deposit command."""
     stall_kind: StallKind = "axes"
     """'axes': the axes stop following the command (AIPos freezes, as if blocked);
     'link': the network goes silent (nothing is sent or received); 'replies': the sensor's
@@ -76,8 +81,13 @@ class FaultConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fiel
         if self.stall_after_laser_s is not None:
             if self.stall_at_s is not None:
                 raise ValueError("faults: give stall_at_s or stall_after_laser_s, not both")
-            if self.stall_after_laser_s < 0 or self.stall_kind != "axes":
-                raise ValueError("faults.stall_after_laser_s must be >= 0 and is for an 'axes' stall")
+            if self.stall_after_laser_s < 0:
+                raise ValueError("faults.stall_after_laser_s must be >= 0")
+        if self.stall_at_laser_off:
+            if self.stall_at_s is not None or self.stall_after_laser_s is not None:
+                raise ValueError("faults: give one of stall_at_s, stall_after_laser_s, stall_at_laser_off")
+            if self.stall_kind != "replies":
+                raise ValueError("faults.stall_at_laser_off is for a 'replies' stall")
 
     @property
     def any_network(self) -> bool:
@@ -92,6 +102,8 @@ class FaultConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fiel
             or self.in_latency_ms
             or self.in_jitter_ms
             or (self.stall_at_s is not None and self.stall_kind in ("link", "replies"))
+            or (self.stall_after_laser_s is not None and self.stall_kind in ("link", "replies"))
+            or self.stall_at_laser_off
         )
 
 
@@ -102,6 +114,9 @@ class FaultInjector:
         self.config = config
         #: when the sensor first commanded laser power, s since start (None: not yet)
         self.laser_on_at: float | None = None
+        #: when a reply first turned the laser off after power, s since start (``stall_at_laser_off``)
+        self.laser_off_at: float | None = None
+        self._laser_seen = False
         seed = config.seed
         # string seeds are hashed with SHA-512 by random.Random: stable across runs and hosts
         self._rng = {
@@ -167,12 +182,23 @@ class FaultInjector:
         if self.laser_on_at is None:
             self.laser_on_at = t_s
 
+    def reply_laser(self, t_s: float, laser: float | None) -> None:
+        """A reply commanding laser power ``laser`` (None: no ``<Laser>``) came in at time ``t_s``
+        (s since start), before any fault acts on it: the first one turning the laser off after
+        power places a stall given as ``stall_at_laser_off``."""
+        if laser is not None and laser > 0.0:
+            self._laser_seen = True
+        elif self._laser_seen and self.laser_off_at is None:
+            self.laser_off_at = t_s
+
     def stalled(self, t_s: float, kind: StallKind) -> bool:
         """Whether a stall of ``kind`` is in effect at time ``t_s`` (s since start)."""
         c = self.config
         at = c.stall_at_s
         if c.stall_after_laser_s is not None:
             at = None if self.laser_on_at is None else self.laser_on_at + c.stall_after_laser_s
+        elif c.stall_at_laser_off:
+            at = self.laser_off_at
         if at is None or c.stall_kind != kind or t_s < at - 1e-9:
             return False
         return c.stall_for_s is None or t_s < at + c.stall_for_s - 1e-9

@@ -54,6 +54,7 @@ _STRETCH_NS = 250_000  # clock='stretch': a tick taken later than this shifts th
 #: SO_TIMESTAMPNS (Linux; the constant is missing from some Python builds): SCM_TIMESTAMPNS too
 _SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
 _IPOC_RE = re.compile(rb"<IPOC>\s*(\d+)")
+_LASER_RE = re.compile(rb"<Laser>\s*([-+0-9.eE]+)")
 _JITTER_CAPACITY = 1 << 18  # samples kept (17 min at 4 ms)
 
 IDLE, RUNNING, STOPPED_OK, STOPPED_ERROR = "idle", "running", "stopped-ok", "stopped-error"
@@ -650,7 +651,12 @@ class Emulator:
         f = ctrl.faults
         fc = f.config
         delays = fc.in_latency_ms > 0 or fc.in_jitter_ms > 0
-        link_stall = fc.stall_at_s is not None and fc.stall_kind in ("link", "replies")
+        link_stall = (
+            (fc.stall_at_s is not None and fc.stall_kind in ("link", "replies"))
+            or (fc.stall_after_laser_s is not None and fc.stall_kind in ("link", "replies"))
+            or fc.stall_at_laser_off
+        )
+        laser_off = fc.stall_at_laser_off and f.laser_off_at is None
         sock = self._sock
         anc = socket.CMSG_SPACE(16)
         off = self._rt_off
@@ -669,6 +675,10 @@ class Emulator:
                 if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and len(raw) >= 16:
                     sec, nsec = int.from_bytes(raw[:8], sys.byteorder), int.from_bytes(raw[8:16], sys.byteorder)
                     ts = min(now, sec * 1_000_000_000 + nsec - off)
+            if laser_off:
+                m = _LASER_RE.search(data)
+                f.reply_laser((now - self._t0_ns) / 1e9, float(m.group(1)) if m else None)
+                laser_off = f.laser_off_at is None
             if (
                 link_stall
                 and (f.stalled((now - self._t0_ns) / 1e9, "link") or f.stalled((now - self._t0_ns) / 1e9, "replies"))

@@ -281,6 +281,79 @@ def test_abort_while_the_robot_stands_still_after_held_cycles_keeps_it_there(tmp
         assert np.abs(robot.cmd[first:] - robot.cmd[first]).max() < 1e-9
 
 
+def test_a_hold_at_the_first_sample_of_an_abort_stop_is_rejoined_from_that_rest(tmp_path):
+    """The operator aborts mid-deposit and the robot misses the stop's first sample (the first
+    reply turning the laser off is lost, 0.1 s of replies with it): it holds the last deposit
+    command, and the stop goes on from that rest — every start from a rest within the limits
+    the robot saw, the emulator's watchdogs untripped — and the course ends interrupted."""
+    with Cell(tmp_path) as c:
+        emu = c.start_all(["--stall-at-laser-off", "--stall-kind", "replies", "--stall-for", "0.1"], log=True)
+        ids = c.enqueue([(1, 8)])
+        c.resume()
+        c.wait_deposit(beyond=0.1)
+        reply = c.call("abort")
+        assert reply.ok and "stopping along the course" in reply.message, reply.message
+        job = c.wait_final(ids, timeout=60)[ids[0]]
+        assert job.state == "interrupted" and "aborted by the operator" in job.reason, job.reason
+        time.sleep(0.5)
+        assert emu.status == "running", emu.stop_reason
+        c.stop_emulator()
+        robot = robot_log(emu)
+    assert "held for several cycles before the first sample of the stop" in (tmp_path / "daemon.log").read_text()
+    for a, b, use in robot.usage_from_rests(ROBOT):
+        assert use.within(), f"rows {a}..{b}: {use}"
+    # the injected hold: 0.1 s of lost replies (25 cycles; a loaded host's own holds are shorter)
+    twenty = np.convolve(robot.late.astype(int), np.ones(20, int), "valid") == 20
+    assert twenty.any(), "the injected 0.1 s hold is not in the robot's log"
+    end = int(np.flatnonzero(twenty)[0]) + 20
+    while end < len(robot.late) and robot.late[end]:
+        end += 1
+    # the stop went on after the hold (the robot moved on from where it held, then came to rest)
+    after = robot.cmd[end:]
+    assert np.abs(after - robot.cmd[end - 1]).max() > 10 * QUANT
+    assert np.abs(np.diff(after[-25:], axis=0)).max() < 4 * QUANT
+
+
+def test_an_abort_while_the_robot_is_silent_mid_deposit_keeps_it_where_it_stands(tmp_path):
+    """The link goes silent for 0.3 s mid-deposit (no packet, no reply: the robot holds the
+    last command it took) and the operator aborts meanwhile, so the stop is spliced in from
+    the motion while the robot already stands. When the packets come back the robot has held
+    right after the last sample kept before that stop: the stop is to stay there, checked from
+    that rest. Before, the daemon found nothing to rejoin and sent the stop on at the speed the
+    robot no longer had (``benchmarks/abort_latency.py`` under load: A6 jerk 4384 rad/s³, the
+    emulator's watchdog stopped RSI)."""
+    with Cell(tmp_path) as c:
+        emu = c.start_all(["--stall-after-laser", "1.0", "--stall-kind", "link", "--stall-for", "0.3"], log=True)
+        ids = c.enqueue([(1, 8)])
+        c.resume()
+        c.wait_deposit()
+
+        def silent():
+            a = c.status().rsi.packets
+            time.sleep(0.02)  # 5 cycles
+            return c.status().rsi.packets == a
+
+        c.wait_for(silent, 30, "the link to go silent")
+        reply = c.call("abort")
+        assert reply.ok, reply.message
+        job = c.wait_final(ids, timeout=60)[ids[0]]
+        assert job.state == "interrupted" and "aborted by the operator" in job.reason, job.reason
+        time.sleep(0.5)
+        assert emu.status == "running", emu.stop_reason
+        c.stop_emulator()
+        robot = robot_log(emu)
+    log = (tmp_path / "daemon.log").read_text()
+    assert "the robot held right before the stop spliced in while it moved" in log
+    for a, b, use in robot.usage_from_rests(ROBOT):
+        assert use.within(), f"rows {a}..{b}: {use}"
+    # it stayed where it stood: from the silence (the first run of 60 cycles the robot held) on,
+    # the commands do not move
+    ten = np.convolve(robot.late.astype(int), np.ones(60, int), "valid") == 60
+    assert ten.any(), "the injected 0.3 s silence is not in the robot's log"
+    first = int(np.flatnonzero(ten)[0])
+    assert np.abs(robot.cmd[first:] - robot.cmd[first]).max() < 1e-9
+
+
 def test_a_robot_lost_while_its_course_is_being_stopped_leaves_no_job_executing(tmp_path):
     """The operator aborts mid-deposit and the robot goes silent during the stop (e-stop,
     cable): the course ends interrupted, saying both, with its record — it was left

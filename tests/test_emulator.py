@@ -395,8 +395,13 @@ def test_software_limit_stop_names_axis_value_and_limit():
     assert n >= 11
     r = emu.stop_reason
     assert (r.code, r.axis, r.limit) == ("position-limit", "A1", 185.0)
-    assert r.value == pytest.approx(185.01)
-    assert r.message == "Software limit switch +A1: commanded 185.0100° beyond 185.0000°"
+    # the first command beyond the limit the robot took: 185.01°, or on a loaded host, where a
+    # reply of this thread came late and the robot took the next one, a later step of 0.01°
+    k = round((r.value - 184.9) / 0.01)
+    assert r.value == pytest.approx(184.9 + 0.01 * k) and 11 <= k <= n, r.value
+    if emu.counters().stale == 0:
+        assert k == 11
+    assert r.message == f"Software limit switch +A1: commanded {184.9 + 0.01 * k:.4f}° beyond 185.0000°"
 
 
 def test_a_one_degree_step_stops_with_command_gear_torque():
@@ -600,6 +605,28 @@ def test_dropped_replies_lead_to_timeout():
     c = emu.counters()
     assert emu.stop_reason.code == "timeout" and c.on_time == 0
     assert c.rx_dropped in (len(got), len(got) - 1)  # the last reply may come after the stop
+
+
+def test_a_replies_stall_from_the_first_reply_turning_the_laser_off():
+    """``stall_at_laser_off``: replies are lost from the first one commanding laser 0 after
+    power (the sample after a deposit), for ``stall_for_s``; the robot holds meanwhile (its
+    Delay climbs) and takes replies again after. Replies without laser before power do not
+    place it."""
+
+    def laser_sen(k: int, rob) -> bytes:
+        power = "" if k < 5 else "<Laser>%.4f</Laser>" % (0.5 if k < 15 else 0.0)
+        return sen(rob.ipoc).replace(b"</Sen>", power.encode() + b"</Sen>")
+
+    faults = FaultConfig(stall_at_laser_off=True, stall_kind="replies", stall_for_s=0.02)
+    with Sensor() as s, emulator(s, faults=faults) as emu:
+        got = s.exchange(40, laser_sen)
+    c = emu.counters()
+    delay = {r.k: r.delay for r in got}
+    # the reply to tick 15 (laser 0) is the first lost: the robot's packets from tick 16 on are late
+    assert all(delay[k] == 0 for k in range(1, 16) if k in delay), delay
+    assert max(delay[k] for k in range(16, 24) if k in delay) >= 4, delay
+    assert delay[max(delay)] == 0 and c.rx_dropped >= 4, (delay, c)
+    assert emu.controller.faults.laser_off_at == pytest.approx(15 * 0.004, abs=0.004)
 
 
 def test_duplicated_and_reordered_packets():

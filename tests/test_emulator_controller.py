@@ -436,7 +436,11 @@ def test_an_axes_stall_after_the_laser_starts_that_far_into_the_deposit():
     with pytest.raises(ValueError):
         FaultConfig(stall_at_s=1.0, stall_after_laser_s=1.0)
     with pytest.raises(ValueError):
-        FaultConfig(stall_after_laser_s=1.0, stall_kind="link")
+        FaultConfig(stall_after_laser_s=-1.0)
+    with pytest.raises(ValueError):
+        FaultConfig(stall_at_laser_off=True, stall_kind="axes")
+    with pytest.raises(ValueError):
+        FaultConfig(stall_at_laser_off=True, stall_kind="replies", stall_at_s=1.0)
 
 
 def test_axes_stall_freezes_the_actual_position():
