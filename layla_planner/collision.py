@@ -537,17 +537,19 @@ def _surface_bounds(
     """Lower and upper bounds (K, S), (K, S) of the signed distances (m) of the capsules
     ``cm.surf_caps`` at segments P0, P1 (K, C, 3) to the mold surface (:func:`_surface_capsule`;
     ``cutoff`` a scalar or per pair (K, S));
-    with ``points`` also the lower bounds (K, S, len(_AXIS_POINTS)) of their axis points'."""
+    with ``points`` also the lower bounds (K, S, len(_AXIS_POINTS)) of their axis points' and
+    the capsules' upper bounds (K, S) of their distance to the grid mesh (``mesh_up`` of
+    :func:`_surface_capsule`)."""
     K, S = len(P0), len(cm.surf_caps)
-    lb, ub = np.full((K, S), np.inf), np.full((K, S), np.inf)
+    lb, ub, mu = np.full((K, S), np.inf), np.full((K, S), np.inf), np.full((K, S), np.inf)
     pl = np.full((K, S, len(_AXIS_POINTS)), np.inf)
     if cm.surface is not None and K and S:  # every capsule at every sample in one pass
         c = cm.surf_caps
         n = np.broadcast_to(np.arange(S), (K, S)).ravel()
         cut = np.broadcast_to(np.asarray(cutoff, float), (K, S)).ravel()
         out = _surface_capsule(cm, n, P0[:, c].reshape(-1, 3), P1[:, c].reshape(-1, 3), cut, tol, points=True)
-        lb, ub, pl = out[0].reshape(K, S), out[1].reshape(K, S), out[2].reshape(K, S, -1)
-    return (lb, ub, pl) if points else (lb, ub)
+        lb, ub, pl, mu = out[0].reshape(K, S), out[1].reshape(K, S), out[2].reshape(K, S, -1), out[3].reshape(K, S)
+    return (lb, ub, pl, mu) if points else (lb, ub)
 
 
 def _surface_capsule(
@@ -567,7 +569,11 @@ def _surface_capsule(
     distance to the box the mold lies in (footprint, below the surface's top) where that is
     ``cutoff`` or more (the upper bound inf). With ``points``, also lower bounds (m,
     len(_AXIS_POINTS)) of the distances of the axis's points at :data:`_AXIS_POINTS` (not less
-    the radius)."""
+    the radius) and ``mesh_up`` (m,): an upper bound of the capsule's distance to the grid mesh
+    (:meth:`SurfaceBody.mesh`), the smallest of coal's distances from its axis points to that
+    mesh less the radius (inf where none was asked) — coal's capsule distance to the mesh is no
+    larger (:func:`_surface_exact` need not ask it where this less the slack is at most the
+    lower bound)."""
     sb = cm.surface
     R, t = sb.T[:3, :3], sb.T[:3, 3]
     A, B = (P0 - t) @ R, (P1 - t) @ R
@@ -590,9 +596,10 @@ def _surface_capsule(
     low = np.maximum(low, mid) - r
     lb, ub = low.copy(), np.full(K, np.inf)
     pl = np.repeat((low + r)[:, None], len(_AXIS_POINTS), axis=1)
+    mesh_up = np.full(K, np.inf)
     near = np.flatnonzero(low < cutoff)
     if not len(near):
-        return (lb, ub, pl) if points else (lb, ub)
+        return (lb, ub, pl, mesh_up) if points else (lb, ub)
     cutoff = np.broadcast_to(np.asarray(cutoff, float), (K,))[near]  # per near row
     # points along the axis, closer near its ends (where the closest point usually is); then the
     # interval with the lowest tent is cut in 4, up to SURFACE_REFINE times, where the tent loses
@@ -614,6 +621,7 @@ def _surface_capsule(
     lo0, up0 = lo0.reshape(nn, -1), up0.reshape(nn, -1)
     exact = np.zeros((nn, len(uu)), bool)  # the surface's own bounds taken (or passed over)
     asked = np.zeros((nn, len(uu)), bool)  # coal's taken
+    coal_d = np.full(nn, np.inf)  # the smallest distance coal gave from an axis point to the mesh
     coal_rounds = 0
     for _ in range(6):
         tents = _axis_tents(lo0, spacing)
@@ -656,6 +664,7 @@ def _surface_capsule(
             if not len(sel) or coal_rounds == 2:
                 break
             ls, us = sb.mesh_bounds(pts[sel])
+            np.minimum.at(coal_d, sel // len(uu), us - sb.slack)
             asked.ravel()[sel] = True
             coal_rounds += 1
         lo0.ravel()[sel] = np.maximum(lo0.ravel()[sel], ls)
@@ -704,22 +713,26 @@ def _surface_capsule(
         ea[rows], eb[rows] = ends[i, j], ends[i, j + 1]
     lb[near] = np.maximum(low[near], np.minimum(act, rest) - rn)
     ub[near] = up - rn
-    return (lb, ub, pl) if points else (lb, ub)
+    mesh_up[near] = coal_d - rn
+    return (lb, ub, pl, mesh_up) if points else (lb, ub)
 
 
 def _surface_exact(
-    cm: CollisionModel, n: int, P0: np.ndarray, P1: np.ndarray, req=None, res=None, bounds=None
+    cm: CollisionModel, n: int, P0: np.ndarray, P1: np.ndarray, req=None, res=None, bounds=None, mesh_up=np.inf
 ) -> float:
     """The signed distance (m) of capsule ``cm.surf_caps[n]`` at segments P0, P1 (C, 3) to the
     mold surface: its bounds (:func:`_surface_capsule`, or ``bounds`` (lower, upper) already
     measured) where they agree to :data:`SURFACE_TOL` or it is in the mold; else coal's
-    distance to the surface's grid mesh, less its ``slack`` (never below the lower bound)."""
+    distance to the surface's grid mesh, less its ``slack`` (never below the lower bound) —
+    not asked where ``mesh_up`` (an upper bound of that distance: ``mesh_up`` of
+    :func:`_surface_capsule`) less the slack is at most the lower bound: coal's could not raise
+    it (only by its own GJK tolerance, by which it overestimates)."""
     c = int(cm.surf_caps[n])
     if bounds is None:
-        lb, ub = _surface_capsule(cm, n, P0[c][None], P1[c][None])
-        bounds = (float(lb[0]), float(ub[0]))
+        lb, ub, _, mu = _surface_capsule(cm, n, P0[c][None], P1[c][None], points=True)
+        bounds, mesh_up = (float(lb[0]), float(ub[0])), float(mu[0])
     lo, up = float(bounds[0]), float(bounds[1])
-    if up - lo <= SURFACE_TOL or up <= 0.0:
+    if up - lo <= SURFACE_TOL or up <= 0.0 or mesh_up - cm.surface.slack <= lo:
         return lo
     import coal
 
@@ -852,6 +865,22 @@ class CollisionModel:
             np.array([c.radius for c in caps], float),
             np.array([float(np.linalg.norm(c.p1 - c.p0)) for c in caps], float),
         )
+
+    @cached_property
+    def segment_map(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """For :func:`_segments`: the joint frame (index 0–5) carrying each moving capsule's
+        p0, then each one's p1 (2m,), those ends (2m, 3) in that frame, the moving capsules
+        (m,) and those on the base (n,), and the base ones' ends (2, n, 3) (fixed)."""
+        moving = np.array([c for c, cap in enumerate(self.capsules) if cap.joint > 0], int)
+        fixed = np.array([c for c, cap in enumerate(self.capsules) if cap.joint == 0], int)
+        frame = np.array([self.capsules[c].joint - 1 for c in moving] * 2, int)
+        H = np.array([self.capsules[c].p0 for c in moving] + [self.capsules[c].p1 for c in moving], float)
+        ends = np.array([[self.capsules[c].p0 for c in fixed], [self.capsules[c].p1 for c in fixed]], float)
+        ends = ends.reshape(2, len(fixed), 3)
+        out = (frame, H.reshape(-1, 3), moving, fixed, ends)
+        for a in out:
+            a.setflags(write=False)
+        return out
 
     @property
     def fixed_caps(self) -> np.ndarray:
@@ -1194,22 +1223,20 @@ def _candidates() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
 _S, _ACTIVE, _LU, _LV = _candidates()
 
 
-def _segments(cm: CollisionModel, q: np.ndarray, caps=None) -> tuple[np.ndarray, np.ndarray]:
-    """World segment ends (K, C, 3) of every capsule (of ``caps`` only, the others zero) at joint
-    values q (K, 6)."""
+def _segments(cm: CollisionModel, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """World segment ends (K, C, 3) of every capsule at joint values q (K, 6): each moving
+    capsule's joint frame [R | t] (:func:`~layla_planner.kinematics.joint_frames`) times its
+    homogeneous ends, all capsules at once (:attr:`CollisionModel.segment_map`; no BLAS: a
+    threaded matrix product spins on a loaded machine)."""
     F = joint_frames(cm.robot, q)  # (K, 6, 4, 4)
-    K = len(q)
-    C = len(cm.capsules)
-    P0 = np.zeros((K, C, 3))
-    P1 = np.zeros((K, C, 3))
-    for c in range(C) if caps is None else caps:
-        cap = cm.capsules[c]
-        if cap.joint == 0:
-            P0[:, c], P1[:, c] = cap.p0, cap.p1
-        else:
-            T = F[:, cap.joint - 1]
-            P0[:, c] = T[:, :3, :3] @ cap.p0 + T[:, :3, 3]
-            P1[:, c] = T[:, :3, :3] @ cap.p1 + T[:, :3, 3]
+    K, C = len(q), len(cm.capsules)
+    frame, H, moving, fixed, ends = cm.segment_map
+    Fc = F[:, frame, :3, :]  # (K, 2m, 3, 4): the frame of each moving capsule's p0s, then p1s
+    out = Fc[..., 0] * H[:, None, 0] + Fc[..., 1] * H[:, None, 1] + Fc[..., 2] * H[:, None, 2] + Fc[..., 3]
+    P0, P1 = np.empty((K, C, 3)), np.empty((K, C, 3))
+    m = len(moving)
+    P0[:, moving], P1[:, moving] = out[:, :m], out[:, m:]
+    P0[:, fixed], P1[:, fixed] = ends[0], ends[1]
     return P0, P1
 
 
@@ -1280,7 +1307,9 @@ def _lower_bounds(
     sample and body–fixed pair (K, Q + S)), that bound
     elsewhere; ``inf`` where ``skip`` (K, Q + S) is set (pairs the caller does not check at that
     sample: not measured at all). With ``upper``, also the surface pairs' upper bounds (K, S)
-    (``inf`` where not measured) and their axis points' lower bounds (K, S, len(_AXIS_POINTS))."""
+    (``inf`` where not measured), their axis points' lower bounds (K, S, len(_AXIS_POINTS)) and
+    their upper bounds of the distance to the grid mesh (K, S) (``mesh_up`` of
+    :func:`_surface_capsule`)."""
     r = np.array([c.radius for c in cm.capsules])
     sp = cm.self_pairs
     d_self = _seg_seg(P0[:, sp[:, 0]], P1[:, sp[:, 0]], P0[:, sp[:, 1]], P1[:, sp[:, 1]]) - (r[sp[:, 0]] + r[sp[:, 1]])
@@ -1289,10 +1318,11 @@ def _lower_bounds(
     d_box = _box_bounds(cm, P0, P1, cut[..., :Q], None if skip is None else np.asarray(skip)[..., :Q])
     u_surf = np.full((len(P0), len(cm.surf_caps)), np.inf)
     p_surf = np.full((len(P0), len(cm.surf_caps), len(_AXIS_POINTS)), np.inf)
+    m_surf = np.full((len(P0), len(cm.surf_caps)), np.inf)
     if cm.surface is not None:
-        d_surf, u_surf, p_surf = _surface_bounds(cm, P0, P1, cut[..., Q:], points=True)
+        d_surf, u_surf, p_surf, m_surf = _surface_bounds(cm, P0, P1, cut[..., Q:], points=True)
         d_box = np.concatenate((d_box, d_surf), axis=1)
-    return (d_self, d_box, u_surf, p_surf) if upper else (d_self, d_box)
+    return (d_self, d_box, u_surf, p_surf, m_surf) if upper else (d_self, d_box)
 
 
 def _box_bounds(cm: CollisionModel, P0, P1, cutoff, skip: np.ndarray | None) -> np.ndarray:
@@ -1420,11 +1450,11 @@ def check_samples(
     thr = cm.margin
     q = np.atleast_2d(np.asarray(q, float))
     if closest:  # the closest pair's bounds first: when every one is clear, that is the check too
-        V, measured, U = _distances(cm, q, contact, REPORT_RANGE, CLOSEST_STRIDE, CLOSEST_TOL)
+        V, measured, U, M = _distances(cm, q, contact, REPORT_RANGE, CLOSEST_STRIDE, CLOSEST_TOL)
         if float(V.min(initial=np.inf)) >= thr:  # lower bounds of every checked pair at every sample
-            d, j, k = _closest_of(cm, q, V, measured, U, REPORT_RANGE, CLOSEST_TOL)
+            d, j, k = _closest_of(cm, q, V, measured, U, M, REPORT_RANGE, CLOSEST_TOL)
             return CollisionReport(True, None, cm.pair_of(j), d, k, 0)
-    V, measured, U = _distances(cm, q, contact, thr, stride, None)
+    V, measured, U, M = _distances(cm, q, contact, thr, stride, None)
     S0 = len(cm.self_pairs) + len(cm.box_pairs)
     cand = np.argwhere(V < thr)  # measured (exact; the surface's bounds) wherever below the margin
     exact_n = 0
@@ -1443,7 +1473,7 @@ def check_samples(
             n = int(np.searchsorted(rows, i))
             if p >= S0:
                 bounds = (float(V[i, p]), float(U[i, p - S0]))
-                d = _surface_exact(cm, p - S0, F0[n], F1[n], req, res, bounds)
+                d = _surface_exact(cm, p - S0, F0[n], F1[n], req, res, bounds, float(M[i, p - S0]))
             else:
                 d = _exact(cm, shapes, F0[n], F1[n], "self" if p < P else "box", p if p < P else p - P, req, res)
             exact_n += 1
@@ -1466,11 +1496,13 @@ CLOSEST_STRIDE = 16
 
 def _distances(
     cm: CollisionModel, q, contact, cutoff: float, stride: int, tol: float | None
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Lower bounds V (K, P + Q + S) of every pair's signed distance at every sample of q (K, 6)
     (self pairs, then body–box, then body–surface; ``inf`` where a pair is not checked: the
     head–mold pairs on ``contact`` samples), which of them are measured (K, P + Q + S) bool, and
-    the surface pairs' upper bounds U (K, S) where measured (``inf`` elsewhere).
+    the surface pairs' upper bounds U (K, S) where measured (``inf`` elsewhere) and their upper
+    bounds M (K, S) of the distance to the grid mesh (``mesh_up`` of :func:`_surface_capsule`;
+    ``inf`` where coal gave none).
 
     Anchors — every ``stride``-th sample and the last — are measured (exact up to ``cutoff``
     plus the largest move; the surface's to :data:`SURFACE_TOL`, or to the grid mesh's where
@@ -1512,7 +1544,7 @@ def _distances(
     # bound: its windows' tents stay above the cutoff as the exact value's would)
     mf = move[:, P:]
     reach = cutoff + (np.maximum(np.vstack((mf[:1], mf)), np.vstack((mf, mf[-1:]))) if W else np.zeros((1, NF)))
-    ds, db, ua, pa = _lower_bounds(cm, Pa0, Pa1, reach, cm.contact_pairs[None, :] & both[:, None], upper=True)
+    ds, db, ua, pa, ma = _lower_bounds(cm, Pa0, Pa1, reach, cm.contact_pairs[None, :] & both[:, None], upper=True)
     Va = np.concatenate((ds, db), axis=1)  # (A, P + NF)
     with np.errstate(invalid="ignore"):
         lbw = _tent(Va[:-1], Va[1:], move)
@@ -1526,6 +1558,8 @@ def _distances(
     measured[ka] = True
     U = np.full((K, len(cm.surf_caps)), np.inf)
     U[ka] = ua
+    M = np.full((K, len(cm.surf_caps)), np.inf)
+    M[ka] = ma
     near = lbw < limit  # (W, P + NF)
     rw = np.flatnonzero(near.any(axis=1))
     if len(rw):
@@ -1540,7 +1574,7 @@ def _distances(
         cs, ent = cs[keep], ent[:, keep]
         fix = cs >= P
         fu = cs[fix] - P  # the fixed pairs bounded somewhere, and their capsules
-        F0, F1 = _segments(cm, q[idx], np.unique(np.concatenate((sp[cs[~fix]].ravel(), fc[fu]))))
+        F0, F1 = _segments(cm, q[idx])
         # the fixed bodies: either anchor's distance less how far the capsule moved from / to it
         cu = fc[fu]
         f0, f1, A0, A1, Vu = F0[:, cu], F1[:, cu], Pa0[:, cu], Pa1[:, cu], Va[:, P + fu]
@@ -1570,16 +1604,16 @@ def _distances(
         # the self pairs (exact, cheaper than bounding them), and the rest still below the limit
         todo = ent & (~fix | (V[idx[:, None], cs[None, :]] < limit))
         ks, jc = np.nonzero(todo)
-        _measure(cm, F0, F1, ks, idx[ks], cs[jc], V, U, measured, cutoff)
+        _measure(cm, F0, F1, ks, idx[ks], cs[jc], V, U, M, measured, cutoff)
     cr, cc = np.flatnonzero(contact), np.flatnonzero(cpx)
     if len(cr) and len(cc):  # the pairs not checked there
         V[np.ix_(cr, cc)] = np.inf
-    return V, measured, U
+    return V, measured, U, M
 
 
-def _measure(cm: CollisionModel, F0, F1, rows, ks, js, V, U, measured, cutoff: float) -> None:
+def _measure(cm: CollisionModel, F0, F1, rows, ks, js, V, U, M, measured, cutoff: float) -> None:
     """Measure pairs ``js`` at samples ``ks`` (their segments rows ``rows`` of F0, F1 (n, C, 3))
-    into V, U and ``measured`` of :func:`_distances`: self pairs and boxes exact, the surface
+    into V, U, M and ``measured`` of :func:`_distances`: self pairs and boxes exact, the surface
     as :func:`_surface_capsule` (to ``cutoff``)."""
     if not len(ks):
         return
@@ -1600,7 +1634,7 @@ def _measure(cm: CollisionModel, F0, F1, rows, ks, js, V, U, measured, cutoff: f
     if sf.any():
         n, ro = js[sf] - P - Q, rows[sf]
         c = cm.surf_caps[n]
-        vals[sf], U[ks[sf], n] = _surface_capsule(cm, n, F0[ro, c], F1[ro, c], cutoff)
+        vals[sf], U[ks[sf], n], _, M[ks[sf], n] = _surface_capsule(cm, n, F0[ro, c], F1[ro, c], cutoff, points=True)
     V[ks, js] = np.maximum(V[ks, js], vals)
     measured[ks, js] = True
 
@@ -1621,19 +1655,26 @@ def closest(
     :func:`check_samples`. Branch and bound over the samples (:func:`_distances`): a sample is
     measured only where it could be closer than the closest one measured less ``tol``."""
     q = np.atleast_2d(np.asarray(q, float))
-    V, measured, U = _distances(cm, q, contact, cutoff, stride, tol)
-    return _closest_of(cm, q, V, measured, U, cutoff, tol)
+    V, measured, U, M = _distances(cm, q, contact, cutoff, stride, tol)
+    return _closest_of(cm, q, V, measured, U, M, cutoff, tol)
 
 
 def _closest_of(
-    cm: CollisionModel, q: np.ndarray, V: np.ndarray, measured: np.ndarray, U: np.ndarray, cutoff: float, tol: float
+    cm: CollisionModel,
+    q: np.ndarray,
+    V: np.ndarray,
+    measured: np.ndarray,
+    U: np.ndarray,
+    M: np.ndarray,
+    cutoff: float,
+    tol: float,
 ) -> tuple[float, int, int]:
-    """:func:`closest` from its :func:`_distances` (V, measured, U) of q (K, 6): the smallest
+    """:func:`closest` from its :func:`_distances` (V, measured, U, M) of q (K, 6): the smallest
     measured distance d — where a surface pair's bounds there disagree by more than
     :data:`SURFACE_TOL` and twice the grid mesh's slack, coal's distance there first (at most
     :data:`CLOSEST_STEPS` times) — once no bound not measured is below d − ``tol`` (those are
-    measured, and it starts again); failing that, the smallest lower bound. V, measured and U
-    are updated in place (the caller's, made for this call)."""
+    measured, and it starts again); failing that, the smallest lower bound. V, measured, U and
+    M are updated in place (the caller's, made for this call)."""
     S0 = len(cm.self_pairs) + len(cm.box_pairs)
     slack = 0.0 if cm.surface is None else 2.0 * cm.surface.slack
     coal_n = 0
@@ -1645,8 +1686,9 @@ def _closest_of(
             if coal_n >= CLOSEST_STEPS:
                 break
             coal_n += 1  # a surface minimum whose bounds disagree: coal's distance there
-            P0, P1 = _segments(cm, q[k : k + 1])
-            V[k, j] = max(d, _surface_exact(cm, j - S0, P0[0], P1[0], bounds=(d, float(U[k, j - S0]))))
+            if M[k, j - S0] - cm.surface.slack > d:  # (else coal's could not raise it: _surface_exact)
+                P0, P1 = _segments(cm, q[k : k + 1])
+                V[k, j] = max(d, _surface_exact(cm, j - S0, P0[0], P1[0], bounds=(d, float(U[k, j - S0]))))
             U[k, j - S0] = V[k, j]
             continue
         if d >= cutoff:
@@ -1656,7 +1698,7 @@ def _closest_of(
             return d, j, k
         rows = np.unique(ks)  # closer bounds left unmeasured: measured, all at once
         F0, F1 = _segments(cm, q[rows])
-        _measure(cm, F0, F1, np.searchsorted(rows, ks), ks, js, V, U, measured, cutoff)
+        _measure(cm, F0, F1, np.searchsorted(rows, ks), ks, js, V, U, M, measured, cutoff)
     k, j = (int(x) for x in np.unravel_index(int(np.argmin(V)), V.shape))  # the smallest lower bound
     return float(V[k, j]), j, k
 
@@ -1679,7 +1721,7 @@ def sample_distances(
     :func:`check_samples`. No coal, no early exit; every ``stride``-th sample is measured and
     the others only where they could come below ``cutoff`` (:func:`_distances`). For the
     smallest distance alone, :func:`closest` is cheaper."""
-    V, _, _ = _distances(cm, q, contact, cutoff, stride, None)
+    V = _distances(cm, q, contact, cutoff, stride, None)[0]
     j = np.argmin(V, axis=1)
     return V[np.arange(len(V)), j], j
 

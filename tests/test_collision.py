@@ -482,7 +482,7 @@ def test_the_fast_check_agrees_with_every_pair_measured_at_every_sample_over_a_s
         up = lo.copy()
         up[:, S0:] = ub_s
         assert np.all(lo[:, S0:] == lb_s) and np.all(up >= lo)
-        V, measured, U = _distances(cm, q, None, 0.1, 16, CLOSEST_TOL)
+        V, measured, U, _ = _distances(cm, q, None, 0.1, 16, CLOSEST_TOL)
         assert np.all(V <= up + 1e-9)  # bounds everywhere, measured or not
         d, j, k = closest(cm, q)
         true_min = float(up.min())  # the smallest upper bound: at least the smallest true distance
@@ -812,7 +812,7 @@ def test_the_head_over_a_curved_mold_keeps_the_distance_it_really_has():
     k = int(np.argmin(coal_d))
     d = float(coal_d[k])
     assert 0.0490 <= d <= 0.0501 + cm.surface.slack and info.min_distance <= d + 1e-6
-    V, _, _ = _distances(cm, q, None, REPORT_RANGE, 8, None)
+    V = _distances(cm, q, None, REPORT_RANGE, 8, None)[0]
     j = [cm.pair_of(i) for i in range(V.shape[1])].index(("head", "mold surface"))
     assert np.all(V[:, j] <= coal_d + cm.surface.slack + 1e-6)  # lower bounds everywhere
     assert V[k, j] <= d + 1e-6 and d - cm.surface.slack - V[k, j] < 1e-3  # and true where it is closest
@@ -872,7 +872,22 @@ def test_mesh_obstacle_is_checked_as_its_oriented_box(tmp_path):
         cell_collision_model(load_cell(f), box, ROBOT)
 
 
-def test_the_planners_check_over_complex_paths_reconstructed_mold_is_true_to_coal():
+@pytest.fixture(scope="module")
+def complex_course():
+    """complexPath's reconstructed mold as the collision body and its course L1 C2 as planned:
+    (the model, q (K, 6), the contact mask (K,))."""
+    from layla_planner.surface import laminate_mold, mold_body
+
+    idx = index_laminate(DATA / "complexPath.txt")
+    box = MoldBox.from_index(idx, CELL, Placement())
+    mold = laminate_mold(idx, CELL)
+    cm = cell_collision_model(CELL, box, ROBOT, surface=mold_body(mold))
+    course = course_as_laid(idx, 1, 2, CELL, stacking=resolve_stacking(idx, CELL))
+    tr = plan_course(course, CELL, ROBOT, collision=cm, mold=mold).trajectory
+    return cm, tr.q_array(), contact_mask(tr.phase_array(), tr.s_array(), CELL.process.extension_length)
+
+
+def test_the_planners_check_over_complex_paths_reconstructed_mold_is_true_to_coal(complex_course):
     """complexPath (its reconstructed mold bends with radii of 50–200 mm under the head: the
     surface's own bounds are loose there, coal's distance to the grid mesh stands in at the
     anchors' closest axis points): on a planned course, the planner's check (anchors every 16
@@ -882,20 +897,12 @@ def test_the_planners_check_over_complex_paths_reconstructed_mold_is_true_to_coa
     ways) of the smallest of coal's, and a margin just above that minimum is found at or before
     coal's first sample under it."""
     from layla_planner.collision import REPORT_RANGE, _distances, closest_points
-    from layla_planner.surface import laminate_mold, mold_body
 
-    idx = index_laminate(DATA / "complexPath.txt")
-    box = MoldBox.from_index(idx, CELL, Placement())
-    mold = laminate_mold(idx, CELL)
-    cm = cell_collision_model(CELL, box, ROBOT, surface=mold_body(mold))
-    course = course_as_laid(idx, 1, 2, CELL, stacking=resolve_stacking(idx, CELL))
-    tr = plan_course(course, CELL, ROBOT, collision=cm, mold=mold).trajectory
-    q = tr.q_array()
-    contact = contact_mask(tr.phase_array(), tr.s_array(), CELL.process.extension_length)
+    cm, q, contact = complex_course
     ks = np.arange(0, len(q), 4)
     coal_d = np.array([closest_points(cm, q[k], ("head", "mold surface"))[2] for k in ks])
     slack = cm.surface.slack
-    V, _, _ = _distances(cm, q, contact, REPORT_RANGE, 16, CLOSEST_TOL)
+    V = _distances(cm, q, contact, REPORT_RANGE, 16, CLOSEST_TOL)[0]
     j = [cm.pair_of(i) for i in range(V.shape[1])].index(("head", "mold surface"))
     assert np.all(V[ks, j] <= coal_d + slack + 1e-6)  # lower bounds at every sample looked at
     rep = check_samples(cm, q, contact)
@@ -906,3 +913,26 @@ def test_the_planners_check_over_complex_paths_reconstructed_mold_is_true_to_coa
     assert not hit.ok and hit.pair == ("head", "mold surface")
     first = int(ks[np.flatnonzero(coal_d + slack < margin)[0]])  # surely under the margin there
     assert hit.index <= first and hit.distance < margin
+
+
+def test_the_mesh_upper_bound_of_a_capsule_holds_coals_capsule_distance(complex_course):
+    """Where coal gave axis points of a capsule their distance to the surface's grid mesh
+    (complexPath's head over troughs it is beyond the focal distance of), the smallest of them
+    less the radius (``mesh_up``) is at least coal's distance from the whole capsule to that
+    mesh: the planner's check does not ask coal for the capsule where that less the slack is at
+    most its lower bound (coal's could not raise it). And the surface's lower bound is no more
+    than that plus the slack (the surface is within it of the mesh)."""
+    from layla_planner.collision import SURFACE, _surface_bounds, closest_points
+
+    cm, q, _ = complex_course
+    ks = np.arange(0, len(q), 8)
+    P0, P1 = _segments(cm, q[ks])
+    lb, _, _, mu = _surface_bounds(cm, P0, P1, cutoff=0.1, points=True)
+    rows, cols = np.nonzero(np.isfinite(mu))
+    assert len(rows) >= 40
+    slack = cm.surface.slack
+    names = [cm.capsules[c].name for c in cm.surf_caps]
+    for i, n in zip(rows, cols):
+        d = closest_points(cm, q[ks[i]], (names[n], SURFACE))[2]  # coal: the capsule to the grid mesh
+        assert d <= mu[i, n] + 1e-9, (names[n], ks[i], d, mu[i, n])
+        assert lb[i, n] <= mu[i, n] + slack + 1e-9
