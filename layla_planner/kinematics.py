@@ -143,6 +143,7 @@ def fk_pinocchio(robot: RobotModel, q: np.ndarray) -> np.ndarray:
 
 import weakref  # noqa: E402  (kept beside the IK it serves)
 from dataclasses import dataclass  # noqa: E402
+from functools import cached_property  # noqa: E402
 
 _TWO_PI = 2.0 * np.pi
 
@@ -190,10 +191,12 @@ class OpwParameters:
     offset: np.ndarray
     tool: np.ndarray
 
-    @property
+    @cached_property
     def tool_inv(self) -> np.ndarray:
-        """(4, 4) pose of E in ``tool0``."""
-        return _inv_transform(self.tool)
+        """(4, 4) pose of E in ``tool0`` (computed once: every IK call uses it)."""
+        inv = _inv_transform(self.tool)
+        inv.setflags(write=False)
+        return inv
 
     def to_opw(self, q: np.ndarray) -> np.ndarray:
         """OPW angles θ (rad) of robot joint values q (…, 6) rad."""
@@ -621,6 +624,20 @@ def _variant_shifts(lower: float, upper: float) -> np.ndarray:
     return np.arange(n_lo, n_hi + 1)
 
 
+def _shift_table(robot: RobotModel) -> list[np.ndarray]:
+    """Per joint, :func:`_variant_shifts` of its limits (cached per robot, read-only arrays)."""
+    table = _SHIFT_CACHE.get(robot)
+    if table is None:
+        table = [_variant_shifts(robot.lower[j], robot.upper[j]) for j in range(6)]
+        for n in table:
+            n.setflags(write=False)
+        _SHIFT_CACHE[robot] = table
+    return table
+
+
+_SHIFT_CACHE: "weakref.WeakKeyDictionary[RobotModel, list[np.ndarray]]" = weakref.WeakKeyDictionary()
+
+
 def ik_variant_counts(robot: RobotModel, limits: bool = True, limit_tol: float = LIMIT_TOL) -> np.ndarray:
     """Per joint, the number of 2π variants slots :func:`ik_all` keeps: (6,) int.
 
@@ -628,7 +645,9 @@ def ik_variant_counts(robot: RobotModel, limits: bool = True, limit_tol: float =
     (⌊range/2π⌋ + 1, at most the candidate count); without: all candidates n. Cached per robot
     (read-only array).
     """
-    per_robot = _VARIANT_CACHE.setdefault(robot, {})
+    per_robot = _VARIANT_CACHE.get(robot)
+    if per_robot is None:
+        per_robot = _VARIANT_CACHE.setdefault(robot, {})
     key = (limits, limit_tol)
     if key not in per_robot:
         per_robot[key] = _variant_counts(robot, limits, limit_tol)
@@ -676,9 +695,9 @@ def ik_all(
     q8, v8 = ik(robot, poses)  # (K, 8, 6), (K, 8)
     K = q8.shape[0]
     m = ik_variant_counts(robot, limits, limit_tol)
+    along = None  # the (K, 8) index arrays of np.take_along_axis on the last axis, made once
     per_joint_q, per_joint_v = [], []
-    for j in range(6):
-        n = _variant_shifts(robot.lower[j], robot.upper[j])
+    for j, n in enumerate(_shift_table(robot)):
         cand = q8[..., j, None] + _TWO_PI * n  # (K, 8, n)
         if limits:
             lo, hi = robot.lower[j], robot.upper[j]
@@ -688,8 +707,10 @@ def ik_all(
                 per_joint_v.append(inside)
                 continue
             order = np.argsort(~inside, axis=-1, kind="stable")[..., : m[j]]
-            per_joint_q.append(np.clip(np.take_along_axis(cand, order, axis=-1), lo, hi))
-            per_joint_v.append(np.take_along_axis(inside, order, axis=-1))
+            if along is None:
+                along = (np.arange(K)[:, None, None], np.arange(8)[None, :, None])
+            per_joint_q.append(np.clip(cand[along + (order,)], lo, hi))
+            per_joint_v.append(inside[along + (order,)])
         else:
             per_joint_q.append(cand)
             per_joint_v.append(np.ones(cand.shape, bool))
