@@ -989,11 +989,10 @@ def _box_from_bounds(name: str, lo, hi, T: np.ndarray) -> Box:
     return Box(name, c, T[:3, :3].copy(), 0.5 * (hi - lo))
 
 
-def _box_around_mesh(name: str, path: str, T: np.ndarray) -> Box:
-    """The smallest oriented box around every vertex of the mesh file ``path`` (m, in the frame
-    ``T`` maps to the base frame), base frame."""
-    c, R, h = _mesh_obb(str(path), _mtime(path))
-    return Box(name, T[:3, :3] @ c + T[:3, 3], T[:3, :3] @ R, h)
+def _boxes_around_mesh(name: str, path: str, T: np.ndarray) -> list[Box]:
+    """Oriented boxes whose union holds every triangle of the mesh file ``path`` (m, in the frame
+    ``T`` maps to the base frame), base frame, all named ``name`` (:func:`_mesh_boxes`)."""
+    return [Box(name, T[:3, :3] @ c + T[:3, 3], T[:3, :3] @ R, h) for c, R, h in _mesh_boxes(str(path), _mtime(path))]
 
 
 def _mtime(path: str) -> float:
@@ -1005,22 +1004,90 @@ def _mtime(path: str) -> float:
         return 0.0
 
 
+#: A mesh obstacle is checked as at most this many boxes.
+MESH_MAX_BOXES = 24
+#: A box is split in two only if its halves' boxes take at most this share of its volume.
+MESH_SPLIT_GAIN = 0.7
+#: A mesh obstacle's triangles are first cut to edges of at most this (m) to be split finely.
+MESH_SPLIT_EDGE = 0.1
+#: Each box's extents are counted this much larger when volumes are compared (m): a flat panel
+#: has no volume, and a box is not worth splitting to gain less than this all round.
+MESH_SPLIT_PAD = 0.01
+
+
+def _obb(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Centre, axes (columns) and half extents of the smallest oriented box around ``points``
+    (n, 3), with 1 µm more all round: every point inside despite rounding (and a flat set, a
+    fence panel, gets a thin box)."""
+    import trimesh
+
+    to_origin, extents = trimesh.bounds.oriented_bounds(points)
+    box_T = np.linalg.inv(to_origin)
+    return box_T[:3, 3].copy(), box_T[:3, :3].copy(), 0.5 * np.asarray(extents, float) + 1e-6
+
+
 @functools.lru_cache(maxsize=32)
-def _mesh_obb(path: str, _mtime: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Centre, axes (columns) and half extents of a mesh file's oriented bounding box, in the
-    mesh's frame; read once per file version (``_mtime``: its modification time)."""
+def _mesh_boxes(path: str, _mtime: float) -> tuple[tuple[np.ndarray, np.ndarray, np.ndarray], ...]:
+    """A mesh file's triangles as oriented boxes (centre, axes as columns, half extents), in the
+    mesh's frame; read once per file version (``_mtime``: its modification time).
+
+    One box around a non-convex mesh — an L-shaped fence, a frame, a creel with its bays — holds
+    the space it surrounds, where the robot works. So the triangles (cut to edges of at most
+    ``MESH_SPLIT_EDGE``) are split in two by their centroids at the middle of one of the box's
+    axes (the longest that gains), and each half gets its own box around its triangles'
+    vertices, as long as the halves' boxes take at most ``MESH_SPLIT_GAIN`` of the box's volume
+    (extents padded by ``MESH_SPLIT_PAD``); the biggest box first, to at most
+    ``MESH_MAX_BOXES``. A convex solid (a crate, a cylinder) stays one box. Every triangle lies
+    in the box of its vertices, so the union holds the whole mesh: conservative, the distances
+    those to the boxes.
+    """
     import trimesh
 
     from .surface import load_mesh
 
     mesh = load_mesh(path, "obstacle mesh")
-    to_origin, extents = trimesh.bounds.oriented_bounds(np.asarray(mesh.vertices, float))
-    box_T = np.linalg.inv(to_origin)
-    # 1 µm more all round: every vertex inside despite rounding (and a flat mesh, a fence panel, a thin box)
-    h = 0.5 * np.asarray(extents, float) + 1e-6
-    out = (box_T[:3, 3].copy(), box_T[:3, :3].copy(), h)
-    for a in out:
-        a.flags.writeable = False
+    # long triangles (a wall's face is two) would each keep a whole wall in either half
+    verts, faces = trimesh.remesh.subdivide_to_size(
+        np.asarray(mesh.vertices, float), np.asarray(mesh.faces, np.int64), MESH_SPLIT_EDGE, max_iter=20
+    )
+    verts, faces = np.asarray(verts, float), np.asarray(faces, np.int64)
+    centroids = verts[faces].mean(axis=1)
+
+    def volume(h: np.ndarray) -> float:
+        return float(np.prod(2.0 * h + 2.0 * MESH_SPLIT_PAD))
+
+    def node(tri: np.ndarray) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray, np.ndarray]]:
+        return tri, _obb(verts[np.unique(faces[tri])])
+
+    def split(tri, box) -> list | None:
+        """The two halves that gain (their boxes), or None."""
+        c, R, h = box
+        if len(tri) < 2:
+            return None
+        for axis in np.argsort(-h):  # the longest axis first; a corner's box may be diagonal
+            along = (centroids[tri] - c) @ R[:, axis]
+            cut = 0.5 * (along.min() + along.max())
+            halves = [node(tri[along <= cut]), node(tri[along > cut])]
+            if len(halves[0][0]) and len(halves[1][0]):
+                if sum(volume(b[2]) for _, b in halves) <= MESH_SPLIT_GAIN * volume(h):
+                    return halves
+        return None
+
+    # the biggest box that gains is split first, until MESH_MAX_BOXES or none gains
+    leaves = [node(np.arange(len(faces)))]
+    final: list = []
+    while leaves and len(leaves) + len(final) < MESH_MAX_BOXES:
+        leaves.sort(key=lambda n: -volume(n[1][2]))
+        tri, box = leaves.pop(0)
+        halves = split(tri, box)
+        if halves is None:
+            final.append((tri, box))
+        else:
+            leaves += halves
+    out = tuple(box for _, box in final + leaves)
+    for box in out:
+        for a in box:
+            a.flags.writeable = False
     return out
 
 
@@ -1169,7 +1236,7 @@ def cell_collision_model(
     for ob in cell.obstacle:
         T = base_T_lam if ob.frame == "laminate" else np.eye(4)
         if ob.mesh:
-            boxes.append(_box_around_mesh(f"obstacle '{ob.name}'", ob.mesh, T))
+            boxes.extend(_boxes_around_mesh(f"obstacle '{ob.name}'", ob.mesh, T))
         else:
             boxes.append(_box_from_bounds(f"obstacle '{ob.name}'", ob.box[:3], ob.box[3:], T))
     z_top = float(cell.tcp.xyz[2]) - col.head_clearance - col.head_radius
