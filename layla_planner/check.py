@@ -149,7 +149,7 @@ def _reach(course: Course, fit: CourseFit, cell: CellConfig, robot, collision=No
         return _with_waypoint(e, fit, course, False).what, None
     if collision is None:
         return "ok", None
-    from .collision import check_samples, contact_mask
+    from .collision import check_samples, contact_mask, gap_text
     from .trajectory import APPROACH, DEPOSIT, RETRACT
 
     phase = np.where(jp.s < 0.0, APPROACH, np.where(jp.s > path.length, RETRACT, DEPOSIT))
@@ -160,9 +160,7 @@ def _reach(course: Course, fit: CourseFit, cell: CellConfig, robot, collision=No
     if rep.ok:
         text = f"{rep.pair[0]}–{rep.pair[1]} {d * 1e3:.1f} mm {where}"
     else:
-        text = f"{rep.pair[0]} collides with {rep.pair[1]} {where}" + (
-            f": penetration {-d * 1e3:.1f} mm" if d < 0 else f": {d * 1e3:.1f} mm apart, under the margin"
-        )
+        text = f"{rep.pair[0]} collides with {rep.pair[1]} {where}: {gap_text(d)}"
     return "ok", (rep, text)
 
 

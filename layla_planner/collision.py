@@ -973,9 +973,16 @@ class CollisionReport:
             where += f", arc length {float(s[i]) * 1e3:.1f} mm)" if s is not None else ")"
         if self.ok:
             return f"closest {self.pair[0]}–{self.pair[1]} {self.distance * 1e3:.1f} mm at {where}"
-        d = self.distance
-        depth = f"penetration {-d * 1e3:.1f} mm" if d < 0 else f"{d * 1e3:.1f} mm apart, under the margin"
-        return f"{self.pair[0]} collides with {self.pair[1]} at {where}: {depth}"
+        return f"{self.pair[0]} collides with {self.pair[1]} at {where}: {gap_text(self.distance)}"
+
+
+def gap_text(d: float) -> str:
+    """A colliding pair's signed distance ``d`` (m, under the margin) in words: the penetration
+    depth, or how far apart the pair still is; under 0.1 mm to two significant digits (not
+    "penetration 0.0 mm")."""
+    x = abs(float(d)) * 1e3
+    mm = f"{x:.1f} mm" if x >= 0.1 else f"{x:.2g} mm"
+    return f"penetration {mm}" if d < 0 else f"{mm} apart, under the margin"
 
 
 # --------------------------------------------------------------------------------------------

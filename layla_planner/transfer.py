@@ -846,10 +846,12 @@ class ClearPlanner:
             d, j = self.distances(np.stack((q0, q1)))
             for i, what in enumerate(("start", "target")):
                 if d[i] < self.cm.margin:
+                    from layla_planner.collision import gap_text
+
                     a, b = self.cm.pair_of(int(j[i]))
                     raise TransferError(
                         f"no clear transfer: at its {what} (A1..A6 = {np.round(np.degrees((q0, q1)[i]), 1).tolist()}°) "
-                        f"{a} collides with {b}: penetration {-d[i] * 1e3:.1f} mm"
+                        f"{a} collides with {b}: {gap_text(d[i])}"
                     )
             self.end_d = {q0.tobytes(): float(d[0]), q1.tobytes(): float(d[1])}
         g_ends = self.gaps(np.stack((q0, q1))).min(axis=1)
@@ -947,9 +949,11 @@ class ClearPlanner:
         gap, qw, why, pair, dist = worst if worst is not None else (-np.inf, q0, "", -1, np.nan)
         tip = self.box.to_laminate(self.points(qw[None])[0, 2])
         if pair >= 0 and self.cm is not None:
+            from layla_planner.collision import gap_text
+
             a, b = self.cm.pair_of(pair)
             near = (
-                f"{a} collides with {b} (penetration {-dist * 1e3:.1f} mm)"
+                f"{a} collides with {b} ({gap_text(dist)})"
                 if dist < self.cm.margin
                 else f"{a} would come {dist * 1e3:.1f} mm from {b} (safety.min_clearance {self.min_clear * 1e3:.0f} mm)"
             )
