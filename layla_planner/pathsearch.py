@@ -242,7 +242,8 @@ def follow(
             course, "unreachable", k, float(s[k]), _describe_unreachable(robot, poses[k]), kind=Failure.UNREACHABLE
         )
     # the guide's joint values at s (linear interpolation; only the 2π variant nearest them is taken)
-    i = np.clip(np.searchsorted(guide.s, s, side="right") - 1, 0, max(len(guide.s) - 2, 0))
+    # (integers: np.minimum/np.maximum are np.clip's values without its argument handling)
+    i = np.minimum(np.maximum(np.searchsorted(guide.s, s, side="right") - 1, 0), max(len(guide.s) - 2, 0))
     if len(guide.s) > 1:
         w = np.clip((np.asarray(s, float) - guide.s[i]) / (guide.s[i + 1] - guide.s[i]), 0.0, 1.0)[:, None]
         ref = guide.q[i] + w * (guide.q[i + 1] - guide.q[i])

@@ -670,9 +670,11 @@ def lift_beyond_data(path: ToolPath, surface) -> float:
 def beyond_data_ends(path: ToolPath, surface) -> tuple[float, float]:
     """:func:`lift_beyond_data` of the approach and of the retract (m)."""
     worst = [0.0, 0.0]
-    for end, s in enumerate((np.linspace(0.0, path.s_start, 60), np.linspace(path.length, path.s_end, 60))):
-        p = path.position(s)
-        cov = surface.covered(p[:, :2])
+    # both ends' samples in one evaluation and one look-up (each point's values are its own)
+    both = path.position(np.concatenate((np.linspace(0.0, path.s_start, 60), np.linspace(path.length, path.s_end, 60))))
+    cov_both = surface.covered(both[:, :2])
+    for end in (0, 1):
+        p, cov = both[60 * end : 60 * end + 60], cov_both[60 * end : 60 * end + 60]
         if cov.all():
             continue
         k = int(np.argmin(cov))  # the first sample outside, from the course end outwards
