@@ -788,6 +788,12 @@ def _axis_bound(a, b, delta):
     return np.where((tent > 0.0) & np.isfinite(g), np.maximum(tent, g), tent)
 
 
+def _frozen(a: np.ndarray) -> np.ndarray:
+    """``a``, read-only (a model's cached arrays are shared by every check)."""
+    a.setflags(write=False)
+    return a
+
+
 @dataclass(frozen=True)
 class Capsule:
     """A moving body: the points within ``radius`` of the segment p0–p1 (m, in joint ``joint``'s
@@ -858,6 +864,11 @@ class CollisionModel:
         return out
 
     @cached_property
+    def radii(self) -> np.ndarray:
+        """(C,) the capsules' radii, m."""
+        return _frozen(np.array([c.radius for c in self.capsules], float))
+
+    @cached_property
     def surf_dims(self) -> tuple[np.ndarray, np.ndarray]:
         """Radius and axis length (S,), (S,) of the capsules checked against the surface (m)."""
         caps = [self.capsules[int(c)] for c in self.surf_caps]
@@ -882,10 +893,10 @@ class CollisionModel:
             a.setflags(write=False)
         return out
 
-    @property
+    @cached_property
     def fixed_caps(self) -> np.ndarray:
         """(Q + S,) the capsule of each body–fixed pair (boxes, then the surface)."""
-        return np.concatenate((self.box_pairs[:, 0], self.surf_caps)).astype(int)
+        return _frozen(np.concatenate((self.box_pairs[:, 0], self.surf_caps)).astype(int))
 
     @cached_property
     def geometry(self) -> Any:
@@ -911,17 +922,17 @@ class CollisionModel:
             gm.addCollisionPair(pin.CollisionPair(int(a), C + int(b)))
         return gm
 
-    @property
+    @cached_property
     def box_c(self) -> np.ndarray:
-        return np.array([b.c for b in self.boxes]).reshape(-1, 3)
+        return _frozen(np.array([b.c for b in self.boxes], float).reshape(-1, 3))
 
-    @property
+    @cached_property
     def box_R(self) -> np.ndarray:
-        return np.array([b.R for b in self.boxes]).reshape(-1, 3, 3)
+        return _frozen(np.array([b.R for b in self.boxes], float).reshape(-1, 3, 3))
 
-    @property
+    @cached_property
     def box_h(self) -> np.ndarray:
-        return np.array([b.h for b in self.boxes]).reshape(-1, 3)
+        return _frozen(np.array([b.h for b in self.boxes], float).reshape(-1, 3))
 
     def pair_of(self, j: int) -> tuple[str, str]:
         """Names of pair ``j`` of :func:`sample_distances` (self pairs first, then body–box)."""
@@ -1297,20 +1308,33 @@ def _candidates() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
 _S, _ACTIVE, _LU, _LV = _candidates()
 
 
-def _segments(cm: CollisionModel, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """World segment ends (K, C, 3) of every capsule at joint values q (K, 6): each moving
-    capsule's joint frame [R | t] (:func:`~layla_planner.kinematics.joint_frames`) times its
-    homogeneous ends, all capsules at once (:attr:`CollisionModel.segment_map`; no BLAS: a
-    threaded matrix product spins on a loaded machine)."""
+def _segments(cm: CollisionModel, q: np.ndarray, caps=None) -> tuple[np.ndarray, np.ndarray]:
+    """World segment ends (K, C, 3) of every capsule (of ``caps`` only, the others zero) at
+    joint values q (K, 6): each moving capsule's joint frame [R | t]
+    (:func:`~layla_planner.kinematics.joint_frames`) times its homogeneous ends, all capsules at
+    once (:attr:`CollisionModel.segment_map`; no BLAS: a threaded matrix product spins on a
+    loaded machine)."""
     F = joint_frames(cm.robot, q)  # (K, 6, 4, 4)
     K, C = len(q), len(cm.capsules)
     frame, H, moving, fixed, ends = cm.segment_map
-    Fc = F[:, frame, :3, :]  # (K, 2m, 3, 4): the frame of each moving capsule's p0s, then p1s
-    out = Fc[..., 0] * H[:, None, 0] + Fc[..., 1] * H[:, None, 1] + Fc[..., 2] * H[:, None, 2] + Fc[..., 3]
-    P0, P1 = np.empty((K, C, 3)), np.empty((K, C, 3))
     m = len(moving)
-    P0[:, moving], P1[:, moving] = out[:, :m], out[:, m:]
-    P0[:, fixed], P1[:, fixed] = ends[0], ends[1]
+    if caps is None:
+        P0, P1 = np.empty((K, C, 3)), np.empty((K, C, 3))
+        mv, cols = moving, np.arange(2 * m)
+        P0[:, fixed], P1[:, fixed] = ends[0], ends[1]
+    else:
+        P0, P1 = np.zeros((K, C, 3)), np.zeros((K, C, 3))
+        want = np.zeros(C, bool)
+        want[caps] = True
+        at = np.flatnonzero(want[moving])
+        mv, cols = moving[at], np.concatenate((at, at + m))
+        fx = np.flatnonzero(want[fixed])
+        P0[:, fixed[fx]], P1[:, fixed[fx]] = ends[0][fx], ends[1][fx]
+    Fc = F[:, frame[cols], :3, :]  # (K, 2n, 3, 4): the frame of each moving capsule's p0, then p1
+    Hc = H[cols]
+    out = Fc[..., 0] * Hc[:, None, 0] + Fc[..., 1] * Hc[:, None, 1] + Fc[..., 2] * Hc[:, None, 2] + Fc[..., 3]
+    n = len(mv)
+    P0[:, mv], P1[:, mv] = out[:, :n], out[:, n:]
     return P0, P1
 
 
@@ -1384,7 +1408,7 @@ def _lower_bounds(
     (``inf`` where not measured), their axis points' lower bounds (K, S, len(_AXIS_POINTS)) and
     their upper bounds of the distance to the grid mesh (K, S) (``mesh_up`` of
     :func:`_surface_capsule`)."""
-    r = np.array([c.radius for c in cm.capsules])
+    r = cm.radii
     sp = cm.self_pairs
     d_self = _seg_seg(P0[:, sp[:, 0]], P1[:, sp[:, 0]], P0[:, sp[:, 1]], P1[:, sp[:, 1]]) - (r[sp[:, 0]] + r[sp[:, 1]])
     Q = len(cm.box_pairs)
@@ -1401,7 +1425,7 @@ def _lower_bounds(
 
 def _box_bounds(cm: CollisionModel, P0, P1, cutoff, skip: np.ndarray | None) -> np.ndarray:
     """The capsule–box part (K, Q) of :func:`_lower_bounds` (``cutoff`` a scalar or (K, Q))."""
-    r = np.array([c.radius for c in cm.capsules])
+    r = cm.radii
     caps, bi = cm.box_pairs[:, 0], cm.box_pairs[:, 1]
     c, R, h = cm.box_c[bi], cm.box_R[bi], cm.box_h[bi]
     A, B = P0[:, caps], P1[:, caps]  # (K, Q, 3)
@@ -1492,8 +1516,7 @@ def _axis_between(cm: CollisionModel, n, F0, F1, G0, G1, H0, H1, s, l0, l1) -> n
         chord = (1.0 - sv) * l0 + sv * l1 - sv * (1.0 - sv) * M2 / (2.0 * delta) - e
     chord = np.where(delta > 0.0, np.nan_to_num(chord, nan=-np.inf), -np.inf)
     b = np.maximum(chord, np.maximum(l0 - np.sqrt(_dot3(d0, d0)), l1 - np.sqrt(_dot3(d1, d1))))
-    L = np.array([float(np.linalg.norm(cm.capsules[i].p1 - cm.capsules[i].p0)) for i in c]).reshape(-1, 1)
-    r = np.array([cm.capsules[i].radius for i in c])
+    r, L = cm.surf_dims[0][n], cm.surf_dims[1][n][:, None]
     return _axis_bound(b[:, :-1], b[:, 1:], np.diff(_AXIS_POINTS)[None, :] * L).min(axis=1) - r
 
 
@@ -1648,7 +1671,7 @@ def _distances(
         cs, ent = cs[keep], ent[:, keep]
         fix = cs >= P
         fu = cs[fix] - P  # the fixed pairs bounded somewhere, and their capsules
-        F0, F1 = _segments(cm, q[idx])
+        F0, F1 = _segments(cm, q[idx], np.concatenate((sp[cs[~fix]].ravel(), fc[fu])))
         # the fixed bodies: either anchor's distance less how far the capsule moved from / to it
         cu = fc[fu]
         f0, f1, A0, A1, Vu = F0[:, cu], F1[:, cu], Pa0[:, cu], Pa1[:, cu], Va[:, P + fu]
@@ -1692,7 +1715,7 @@ def _measure(cm: CollisionModel, F0, F1, rows, ks, js, V, U, M, measured, cutoff
     if not len(ks):
         return
     P, Q = len(cm.self_pairs), len(cm.box_pairs)
-    r = np.array([c.radius for c in cm.capsules])
+    r = cm.radii
     vals = np.empty(len(ks))
     sf = js < P
     if sf.any():
