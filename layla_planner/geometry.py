@@ -105,17 +105,83 @@ def interpolating_spline(x: np.ndarray, y: np.ndarray, k: int) -> BSpline:
     y = np.asarray(y, float)
     if _COLOC is None or k < 2 or x.ndim != 1 or len(x) != len(y) or len(x) <= k:
         return make_interp_spline(x, y, k=k)
-    if np.any(x[1:] <= x[:-1]):
-        raise ValueError("Expect x to be a 1D strictly increasing sequence.")
-    t = _not_a_knot(x, k)
-    nt = t.size - k - 1
-    ab = np.zeros((3 * k + 1, nt), dtype=np.float64, order="F")
-    _COLOC(x, t, k, ab.T, 0)
-    rhs = np.array(y.reshape(len(x), -1), dtype=np.float64)  # a copy: gbsv overwrites it
-    _, _, c, info = _gbsv(k, k, ab, rhs, overwrite_ab=True, overwrite_b=True)
-    if info != 0:
-        raise np.linalg.LinAlgError(f"collocation matrix is singular (LAPACK gbsv info {info})")
-    return BSpline.construct_fast(t, np.ascontiguousarray(c.reshape((nt,) + y.shape[1:])), k)
+    return Collocation(x, k).spline(y)
+
+
+class Collocation:
+    """The not-a-knot collocation matrix of degree k at sites x (n,) (strictly increasing, n > k),
+    LU-factorised once (LAPACK ``gbtrf``): :meth:`spline` interpolates any data at those sites
+    with a banded back-substitution (``gbtrs``) — ``gbsv``'s two steps, the same coefficients
+    as :func:`interpolating_spline`."""
+
+    def __init__(self, x: np.ndarray, k: int) -> None:
+        x = np.asarray(x, float)
+        if (x[1:] <= x[:-1]).any():
+            raise ValueError("Expect x to be a 1D strictly increasing sequence.")
+        self.k = k
+        self.n = len(x)
+        self.t = _not_a_knot(x, k)
+        nt = self.t.size - k - 1
+        ab = np.zeros((3 * k + 1, nt), dtype=np.float64, order="F")
+        _COLOC(x, self.t, k, ab.T, 0)
+        self._lu, self._piv, info = _gbtrf(ab, k, k, overwrite_ab=True)
+        if info != 0:
+            raise np.linalg.LinAlgError(f"collocation matrix is singular (LAPACK gbtrf info {info})")
+
+    def spline(self, y: np.ndarray) -> BSpline:
+        """The interpolating spline through data y (n, …) at the sites."""
+        y = np.asarray(y, float)
+        rhs = np.array(y.reshape(self.n, -1), dtype=np.float64)  # a copy: gbtrs overwrites it
+        c, info = _gbtrs(self._lu, self.k, self.k, rhs, self._piv, overwrite_b=True)
+        if info != 0:  # pragma: no cover - only for invalid arguments
+            raise np.linalg.LinAlgError(f"LAPACK gbtrs info {info}")
+        return BSpline.construct_fast(self.t, np.ascontiguousarray(c.reshape((self.n,) + y.shape[1:])), self.k)
+
+
+def grid_values(spl: BSpline, x: np.ndarray, per: int, nu: int, grid: np.ndarray) -> np.ndarray:
+    """The ``nu``-th derivative (len(grid), …) of an interpolating spline (:func:`interpolating_spline`)
+    of odd degree k through sites x (n,), uniformly spaced but for the last, at points ``grid``
+    of which ``grid[per·i + r]`` lies at the fraction r/per of site interval i (i ≤ n − 2).
+
+    Away from the ends (where the knots of every B-spline in the span are uniform) the B-splines
+    at those fractions of a span are the same in every span: each value is a weighted sum of
+    k + 1 consecutive coefficients, one small matrix product for all instead of a de Boor
+    evaluation per point (the same values to rounding); the points near the ends are evaluated
+    as usual."""
+    n, k = len(x), spl.k
+    c = spl.c.reshape(len(spl.c), -1)
+    k2 = (k + 1) // 2
+    lo, hi = 2 * k + 1 - k2, n - 2 - k - k2  # site intervals whose B-splines have uniform knots
+    if k % 2 == 0 or hi - lo < 4:
+        return spl(grid, nu)
+    h = (x[n - 2] - x[0]) / (n - 2)
+    w = _cardinal_weights(k, per, nu) / h**nu  # (per, k + 1)
+    # site interval i is knot span i + k2; its B-splines are those of the coefficients i + k2 − k …
+    m = hi - lo + 1
+    j0 = lo + k2 - k
+    windows = np.empty((m, c.shape[1], k + 1))
+    for a in range(k + 1):
+        windows[:, :, a] = c[j0 + a : j0 + a + m]
+    mid = (windows.reshape(-1, k + 1) @ w.T).reshape(m, c.shape[1], per).transpose(0, 2, 1)
+    out = np.empty((len(grid), c.shape[1]))
+    a, b = per * lo, per * (hi + 1)
+    out[a:b] = mid.reshape(-1, c.shape[1])
+    out[:a] = spl(grid[:a], nu).reshape(a, -1)
+    out[b:] = spl(grid[b:], nu).reshape(len(grid) - b, -1)
+    return out.reshape((len(grid),) + spl.c.shape[1:])
+
+
+_CARDINAL: dict[tuple[int, int, int], np.ndarray] = {}
+
+
+def _cardinal_weights(k: int, per: int, nu: int) -> np.ndarray:
+    """(per, k + 1): the ``nu``-th derivatives of the k + 1 B-splines of degree k on the integer
+    knots 0 … 2k + 1 that are non-zero on the span [k, k + 1], at k + r/per (r = 0 … per − 1)."""
+    key = (k, per, nu)
+    if key not in _CARDINAL:
+        unit = BSpline.construct_fast(np.arange(2.0 * k + 2.0), np.eye(k + 1), k)
+        _CARDINAL[key] = np.ascontiguousarray(unit(k + np.arange(per) / per, nu))
+    return _CARDINAL[key]
 
 
 def _not_a_knot(x: np.ndarray, k: int) -> np.ndarray:
@@ -135,17 +201,49 @@ def _not_a_knot(x: np.ndarray, k: int) -> np.ndarray:
 def _scipy_interp_internals():
     try:
         from scipy.interpolate import _dierckx
-        from scipy.linalg.lapack import dgbsv
+        from scipy.linalg.lapack import dgbtrf, dgbtrs
 
-        return _dierckx._coloc, dgbsv
+        return _dierckx._coloc, dgbtrf, dgbtrs
     except (ImportError, AttributeError):  # pragma: no cover - another SciPy
-        return None, None
+        return None, None, None
 
 
-_COLOC, _gbsv = _scipy_interp_internals()
+_COLOC, _gbtrf, _gbtrs = _scipy_interp_internals()
+
+
+def _linspace(start: float, stop: float, num: int) -> np.ndarray:
+    """``np.linspace(start, stop, num)`` for floats (the same arithmetic: arange·step + start, the
+    last point exactly ``stop``) without its argument handling, which costs more than the
+    arithmetic at a tool path's sizes (several a path)."""
+    y = np.arange(num, dtype=np.float64)
+    if num > 1:
+        step = (stop - start) / (num - 1)
+        if step == 0:
+            y *= 0.0
+        else:
+            y *= step
+    y += start
+    if num > 1:
+        y[-1] = stop
+    return y
+
+
+def _dot3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise dot products (n,) of 3-vectors a, b (n, 3): ``np.sum(a * b, axis=1)``'s
+    arithmetic (the three products summed in order, bit-identical), as column sums, which cost a
+    quarter of a reduction along a short axis."""
+    p = a * b
+    return p[:, 0] + p[:, 1] + p[:, 2]
+
+
+def _norm3(v: np.ndarray) -> np.ndarray:
+    """Row norms (n,) of 3-vectors v (n, 3), bit-identical to :func:`~layla_planner.transforms.row_norms`."""
+    return np.sqrt(_dot3(v, v))
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
+    if v.ndim == 2 and v.shape[1] == 3:
+        return v / _norm3(v)[:, None]
     return v / row_norms(v, keepdims=True)
 
 
@@ -186,30 +284,55 @@ def cumulative_simpson(f: np.ndarray, h: float) -> np.ndarray:
     return out
 
 
+def hermite_inverse(s: np.ndarray, u: np.ndarray, speed: np.ndarray, s_at: np.ndarray) -> np.ndarray:
+    """u at arc lengths ``s_at`` (K,) from a table s(u) (n,) increasing at parameters u (n,) with
+    the speeds ds/du (n,) there: piecewise cubic Hermite interpolation (slopes du/ds = 1/speed),
+    fourth-order accurate as a cubic spline through the table, without its banded solve.
+    Beyond the table the end cubics are continued."""
+    i = np.searchsorted(s, s_at, side="right") - 1
+    np.clip(i, 0, len(s) - 2, out=i)
+    s0, u0 = s[i], u[i]
+    h = s[i + 1] - s0
+    t = (s_at - s0) / h
+    t2 = t * t
+    # u = u0 + (3t² − 2t³) Δu + (t³ − 2t² + t) h m0 + (t³ − t²) h m1
+    return (
+        u0
+        + t2 * (3.0 - 2.0 * t) * (u[i + 1] - u0)
+        + (t * (t2 - 2.0 * t + 1.0)) * (h / speed[i])
+        + (t2 * (t - 1.0)) * (h / speed[i + 1])
+    )
+
+
 def _smoothstep5(x: np.ndarray) -> np.ndarray:
     x = np.clip(x, 0.0, 1.0)
     return x * x * x * (10.0 + x * (-15.0 + 6.0 * x))
 
 
-def closest_parameter(spl: BSpline, p: np.ndarray, u0: float, steps: int = 8) -> float:
-    """Parameter u (near u0, may lie beyond the spline's ends) of the curve point closest to p."""
-    u = float(u0)
+def closest_parameters(spl: BSpline, p: np.ndarray, u0: np.ndarray, steps: int = 8) -> np.ndarray:
+    """Parameters u (K,) (near u0 (K,), may lie beyond the spline's ends) of the curve points
+    closest to points p (K, 3): Newton on |c(u) − p|², every point at once (one spline call per
+    derivative and step for all); a point stops where its step falls below 1e-12 or the
+    distance's second derivative is not positive."""
+    u = np.array(u0, float)
+    active = np.ones(len(u), bool)
     for _ in range(steps):
         r = spl(u) - p
         d1, d2 = spl(u, 1), spl(u, 2)
-        den = float(d1 @ d1 + r @ d2)
-        if den <= 0.0:
-            break
-        step = float(r @ d1) / den
+        den = np.sum(d1 * d1, axis=1) + np.sum(r * d2, axis=1)
+        active &= den > 0.0
+        step = np.sum(r * d1, axis=1) / np.where(active, den, 1.0)
+        step[~active] = 0.0
         u -= step
-        if abs(step) < 1e-12:
+        active &= np.abs(step) >= 1e-12
+        if not active.any():
             break
     return u
 
 
 def _shifted(spl: BSpline, u0: float) -> BSpline:
     """The same curve with its parameter shifted by −u0 (c̃(u) = c(u + u0))."""
-    return BSpline(spl.t - u0, spl.c, spl.k, extrapolate=True)
+    return BSpline.construct_fast(spl.t - u0, spl.c, spl.k, extrapolate=True)
 
 
 def _smoothstep7(x: np.ndarray) -> np.ndarray:
@@ -218,17 +341,25 @@ def _smoothstep7(x: np.ndarray) -> np.ndarray:
     return x**4 * (35.0 + x * (-84.0 + x * (70.0 - 20.0 * x)))
 
 
+def _end_derivatives(spl: BSpline, u_end: float) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """The derivatives c, c′, c″, c‴ of a spline c(u) at u = 0 and u = u_end, each with respect to
+    the parameter running outwards (−u at 0, +u at u_end): what :func:`_taylor_extension`
+    continues (one spline call per derivative for both ends)."""
+    d = [spl(np.array([0.0, u_end]), nu) for nu in range(4)]
+    return [v[0] * (-1.0) ** nu for nu, v in enumerate(d)], [v[1] for v in d]
+
+
 def _taylor_extension(
-    spl: BSpline, u_end: float, sign: float, delta: np.ndarray, fade: float, kappa_keep: float | None = None
+    d: list[np.ndarray], delta: np.ndarray, fade: float, kappa_keep: float | None = None
 ) -> np.ndarray:
-    """c(u_end + sign·δ) continued beyond an end of the spline c(u) by its third-order Taylor
+    """c(u_end + sign·δ) continued beyond an end of a spline c(u) by its third-order Taylor
     polynomial, the cubic term fading out over fade/3 (C³ at the join and wherever a blend ends,
-    no wild higher-order terms).
+    no wild higher-order terms). ``d``: c and its first three derivatives at the end with respect
+    to the outward parameter (:func:`_end_derivatives`).
 
     When ``kappa_keep`` is given and the end curvature is sharper (an end artefact of the fit), the
     quadratic term relaxes C³-smoothly to that curvature over ``fade``.
     """
-    d = [spl(u_end, nu) * sign**nu for nu in range(4)]
     x = delta / fade
     # the cubic term (the end's rate of change of curvature) fades out within a third of the
     # fade: continued longer it would build up curvature; S7 keeps c‴ continuous at both ends
@@ -305,25 +436,25 @@ def build_tool_path(
     # the deposit runs between the points of the curve closest to the first and last waypoint
     # (a smoothing fit's ends may sit a little along the curve from them)
     spl0 = fit.spline
-    u_lo = closest_parameter(spl0, fit.points[0], 0.0)
-    u_hi = closest_parameter(spl0, fit.points[-1], float(fit.u[-1]))
+    u_lo, u_hi = closest_parameters(spl0, fit.points[[0, -1]], np.array([0.0, float(fit.u[-1])]))
     spl = _shifted(spl0, u_lo)
     U = u_hi - u_lo
     la = extension_length + lift_length
     # the centerline on a uniform u grid, continued by ~la (+10 %) beyond both ends
-    sp0 = float(np.linalg.norm(spl(0.0, 1)))
-    sp1 = float(np.linalg.norm(spl(U, 1)))
+    end_a, end_b = _end_derivatives(spl, U)
+    sp0 = float(np.linalg.norm(end_a[1]))
+    sp1 = float(np.linalg.norm(end_b[1]))
     ua, ub = 1.1 * la / max(sp0, 1e-9), 1.1 * la / max(sp1, 1e-9)
     # 0.5 mm without a surface: the flat reference courses keep their speed ripple ≤ 2e-7; on a
     # surface 1 mm (each closest point costs; the ripple is still ≪ the ±0.5 % bar)
     du = (0.25 if surface is None else 0.5) * spacing
     n_in = int(max(np.ceil(U / du), 4))
-    u_in = np.linspace(0.0, U, n_in + 1)
+    u_in = _linspace(0.0, U, n_in + 1)
     d_a = np.arange(int(np.ceil(ua / (U / n_in))), 0, -1) * (U / n_in)
     d_b = np.arange(1, int(np.ceil(ub / (U / n_in))) + 1) * (U / n_in)
     fade = max(extension_length, 1e-3)
-    c_a = _taylor_extension(spl, 0.0, -1.0, d_a, fade / max(sp0, 1e-9), KAPPA_KEEP)
-    c_b = _taylor_extension(spl, U, 1.0, d_b, fade / max(sp1, 1e-9), KAPPA_KEEP)
+    c_a = _taylor_extension(end_a, d_a, fade / max(sp0, 1e-9), KAPPA_KEEP)
+    c_b = _taylor_extension(end_b, d_b, fade / max(sp1, 1e-9), KAPPA_KEEP)
     uu = np.concatenate((-d_a, u_in, U + d_b))
     c_all = np.concatenate((c_a, spl(u_in), c_b))
     if surface is not None:
@@ -331,7 +462,9 @@ def build_tool_path(
         # from the curve and the normal are interpolated (a quintic through 2 mm samples)
         sub = np.unique(np.concatenate((np.arange(0, len(uu), 4), [len(uu) - 1])))
         foot_s, n_s_sub = surface.project(c_all[sub], offset)
-        both = interpolating_spline(uu[sub], np.hstack((foot_s - c_all[sub], n_s_sub)), 5)(uu)
+        both = grid_values(
+            interpolating_spline(uu[sub], np.hstack((foot_s - c_all[sub], n_s_sub)), 5), uu[sub], 4, 0, uu
+        )
         foot, n_all = c_all + both[:, :3], both[:, 3:]
     else:
         foot = c_all
@@ -339,19 +472,19 @@ def build_tool_path(
             nrm = _unit(np.asarray(normals, float)[fit.kept])
             # ≤ 0.6° from the given normals at the waypoints
             nspl, _, _ = penalised_fit(fit.u - u_lo, nrm, 0.01, normal_distance=False, length_guard=False)
-            n_all = np.concatenate(
-                (_taylor_extension(nspl, 0.0, -1.0, d_a, fade), nspl(u_in), _taylor_extension(nspl, U, 1.0, d_b, fade))
-            )
+            n_a, n_b = _end_derivatives(nspl, U)
+            n_all = np.concatenate((_taylor_extension(n_a, d_a, fade), nspl(u_in), _taylor_extension(n_b, d_b, fade)))
             n_all = _unit(n_all)
         else:
             n_all = np.broadcast_to(np.array([0.0, 0.0, 1.0]), foot.shape)
     n_unit = _unit(np.asarray(n_all, float))
     # arc length of the foot (the tow's path on the mold), 0 at the first waypoint; the foot and
     # the normal interpolated together (one banded solve, the columns are independent)
-    fn_spl = interpolating_spline(uu, np.hstack((foot, n_unit)), 5)
-    fine = np.linspace(uu[0], uu[-1], 4 * len(uu) + 1)
+    coloc = Collocation(uu, 5)  # the foot's and the TCP's splines: the same sites
+    fn_spl = coloc.spline(np.hstack((foot, n_unit)))
     foot_spl = BSpline.construct_fast(fn_spl.t, fn_spl.c[:, :3], fn_spl.k)  # the foot's columns only
-    sig_f = cumulative_simpson(row_norms(foot_spl(fine, 1)), fine[1] - fine[0])
+    fine = _linspace(uu[0], uu[-1], 4 * len(uu) + 1)
+    sig_f = cumulative_simpson(_norm3(foot_spl(fine, 1)), fine[1] - fine[0])
     sig = np.interp(uu, fine, sig_f)
     sig -= np.interp(0.0, fine, sig_f)
     L = float(np.interp(U, uu, sig))
@@ -360,17 +493,18 @@ def build_tool_path(
     h = lift_height_at(np.maximum(past - extension_length, 0.0), slope, max(ramp * lift_length, 1e-6))
     extra = np.zeros_like(h)
     if cover is not None and getattr(cover, "cover", None) is not None:
-        u_dep = np.linspace(0.0, U, 200)
+        u_dep = _linspace(0.0, U, 200)
         d1f, d2f = foot_spl(u_dep, 1), foot_spl(u_dep, 2)
         nd = BSpline.construct_fast(fn_spl.t, fn_spl.c[:, 3:], fn_spl.k)(u_dep)
-        kn = np.abs(np.sum(d2f * _unit(nd), axis=1)) / np.maximum(np.sum(d1f * d1f, axis=1), 1e-18)
+        kn = np.abs(_dot3(d2f, _unit(nd))) / np.maximum(_dot3(d1f, d1f), 1e-18)
         kappa = max(UNKNOWN_CURVATURE_MIN, UNKNOWN_CURVATURE_FACTOR * float(kn.max()))
         extra = unknown_allowance(past, sig, L, cover.covered(foot[:, :2]), kappa)
         h = h + extra
     tcp = foot + h[:, None] * n_unit
     # TCP arc length (= foot arc length on the deposit and the extensions, where h = 0)
-    p_spl = interpolating_spline(uu, tcp, 5)
-    s_f = cumulative_simpson(row_norms(p_spl(fine, 1)), fine[1] - fine[0])
+    p_spl = coloc.spline(tcp)
+    speed_f = _norm3(p_spl(fine, 1))  # ds/du on the fine grid
+    s_f = cumulative_simpson(speed_f, fine[1] - fine[0])
     s_f -= np.interp(0.0, fine, s_f)
     # the path ends where the foot is `la` beyond the course ends
     u_start = float(np.interp(-la, sig, uu))
@@ -382,9 +516,9 @@ def build_tool_path(
     n_ret = int(max(np.ceil((s_end - L) / spacing), 2))
     s_all = np.concatenate(
         (
-            np.linspace(s_start, 0.0, n_app + 1)[:-1],
-            np.linspace(0.0, L, n_dep + 1),
-            np.linspace(L, s_end, n_ret + 1)[1:],
+            _linspace(s_start, 0.0, n_app + 1)[:-1],
+            _linspace(0.0, L, n_dep + 1),
+            _linspace(L, s_end, n_ret + 1)[1:],
         )
     )
     # 4× denser around where the lifts begin: the height's 4th derivative jumps there, and the
@@ -396,9 +530,10 @@ def build_tool_path(
     dense = dense[(dense > s_start) & (dense < s_end)]
     s_all = np.sort(np.concatenate((s_all, dense)))  # equal ones go with the near-equal ones:
     s_all = s_all[np.concatenate(([True], np.diff(s_all) > 0.1 * spacing / 4))]
-    # u(s) by a cubic through the dense table: linear interpolation would leave ~10 nm errors
-    # whose slope shows as a 1e-5 ripple of the laydown speed
-    u_s = interpolating_spline(s_f, fine, 3)(s_all)
+    # u(s) by cubic Hermite interpolation of the dense table, with its slopes du/ds = 1/|p′(u)|:
+    # linear interpolation would leave ~10 nm errors whose slope shows as a 1e-5 ripple of the
+    # laydown speed (a cubic spline through the table, as accurate, costs a banded solve)
+    u_s = hermite_inverse(s_f, fine, speed_f, s_all)
     u_s[np.argmin(np.abs(s_all))] = 0.0
     u_s[np.argmin(np.abs(s_all - L))] = U
     p_s = p_spl(u_s)
@@ -410,9 +545,9 @@ def build_tool_path(
         # 0.15–0.45 mm, a tangent 1.9° off the mold's), so the normal made ⊥ the curve's tangent
         # tilted the roller by as much; the tool now pitches that little against the path instead
         n_s = _unit(n_s)
-        head = _unit(head - np.sum(head * n_s, axis=1, keepdims=True) * n_s)
+        head = _unit(head - _dot3(head, n_s)[:, None] * n_s)
     else:  # on a surface the heading is its tangent: the normal made ⊥ it (rounding only)
-        n_s = _unit(n_s - np.sum(n_s * head, axis=1, keepdims=True) * head)
+        n_s = _unit(n_s - _dot3(n_s, head)[:, None] * head)
     curve = interpolating_spline(s_all, np.concatenate((p_s, head, n_s), axis=1), 5)
     h_end = float(lift_height_at(np.array([lift_length]), slope, max(ramp * lift_length, 1e-6))[0])
     ends = [float(np.interp(u, uu, extra)) for u in (u_start, u_end)]
@@ -461,7 +596,7 @@ def tcp_frames(path: ToolPath, s: np.ndarray) -> np.ndarray:
     p = c[:, :3]
     h = _unit(c[:, 3:6])
     n = c[:, 6:9]
-    n = _unit(n - np.sum(n * h, axis=1, keepdims=True) * h)
+    n = _unit(n - _dot3(n, h)[:, None] * h)
     T = np.zeros((len(s), 4, 4))
     T[:, :3, 0] = -h
     T[:, :3, 2] = -n

@@ -47,10 +47,12 @@ DOMAIN_MARGIN = 0.15
 #: Dimensionless weights of the second- and first-difference penalties.
 PENALTY_2 = 0.1
 PENALTY_1 = 1e-7
-#: Gauss-Newton steps of the closest-point projection (at most), and the xy step (m) below
-#: which it has converged.
+#: Steps of the closest-point projection (at most), and the xy step (m) below which it has
+#: converged: a Gauss-Newton step (linear convergence), a Newton step (quadratic: the error left
+#: is ~C·step², C ≈ 0.6 /m on the curved samples — a step of 1e-5 m leaves ≤ 6e-11 m).
 PROJECTION_STEPS = 8
 PROJECTION_TOL = 1e-9
+PROJECTION_NEWTON_TOL = 1e-5
 #: Planes: waypoint heights within this count as one height (m).
 FLAT_TOL = 1e-6
 #: Normals of mesh faces taken as the mold's top side have nz above this.
@@ -158,8 +160,9 @@ class HeightField:
         np.minimum(np.maximum(i, 0, out=i), len(xk) - 2, out=i)  # beyond the knots: the boundary cells
         np.minimum(np.maximum(j, 0, out=j), len(yk) - 2, out=j)
         hx, hy = self._hx[i], self._hy[j]
-        px = _power_rows((xy[:, 0] - xk[i]) / hx, order)  # (K, order+1, 6)
-        py = _power_rows((xy[:, 1] - yk[j]) / hy, order)
+        k = len(xy)
+        pxy = _power_rows(np.concatenate(((xy[:, 0] - xk[i]) / hx, (xy[:, 1] - yk[j]) / hy)), order)
+        px, py = pxy[:k], pxy[k:]  # (K, order+1, 6) each
         # M[k, a, b] = ∂ᵃ_ξ ∂ᵇ_η f at point k
         m = px @ (self._cells[i, j] @ py.transpose(0, 2, 1))
         f = m[:, 0, 0]
@@ -206,26 +209,56 @@ class HeightField:
 
     def project(self, p: np.ndarray, offset: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
         """Closest points (K, 3) on the surface offset by ``offset`` (m) along its normal, and the
-        unit normals (K, 3) there, for points p (K, 3) (Gauss-Newton on the foot's xy)."""
+        unit normals (K, 3) there, for points p (K, 3).
+
+        Newton's method on the foot's xy for ½|p − (x, y, f)|² (the closest point of the offset
+        surface lies on the same normal: its foot is the base surface's closest point), from the
+        points' own xy: the Hessian JᵀJ − r_z ∇²f, J = [[1, 0], [0, 1], [fx, fy]], converges
+        quadratically (2–3 steps for a point within a few cm of the mold, where Gauss-Newton's
+        JᵀJ alone took 5–7: :data:`PROJECTION_NEWTON_TOL`); where the Hessian is not positive definite (a point beyond the
+        centre of curvature of a concave bend) the step is Gauss-Newton's, and no step leaves the
+        disk the closest point lies in (within the distance of the surface point at hand)."""
         p = np.asarray(p, float).reshape(-1, 3)
         xy = p[:, :2].copy()
         for _ in range(PROJECTION_STEPS):
-            z, fx, fy = self.evaluate(xy, 1)
-            r = p - np.stack((xy[:, 0], xy[:, 1], z), axis=1)
-            if offset:  # the offset surface's normal, from the derivatives already at hand
-                w = np.sqrt(1.0 + fx * fx + fy * fy)
-                r -= offset * np.stack((-fx / w, -fy / w, 1.0 / w), axis=1)
-            # J = [[1, 0], [0, 1], [fx, fy]]: solve (JᵀJ) δ = Jᵀ r
-            a11, a12, a22 = 1.0 + fx * fx, fx * fy, 1.0 + fy * fy
-            b1, b2 = r[:, 0] + fx * r[:, 2], r[:, 1] + fy * r[:, 2]
+            z, fx, fy, fxx, fxy, fyy = self.evaluate(xy, 2)
+            rx, ry, rz = p[:, 0] - xy[:, 0], p[:, 1] - xy[:, 1], p[:, 2] - z
+            b1 = rx + fx * rz
+            b2 = ry + fy * rz
+            a11 = 1.0 + fx * fx - rz * fxx
+            a12 = fx * fy - rz * fxy
+            a22 = 1.0 + fy * fy - rz * fyy
             det = a11 * a22 - a12 * a12
+            tol = PROJECTION_NEWTON_TOL
+            convex = (a11 > 0.0) & (det > 0.0)
+            if not convex.all():  # Gauss-Newton where not convex
+                gn = ~convex
+                a11[gn], a12[gn], a22[gn] = 1.0 + fx[gn] ** 2, fx[gn] * fy[gn], 1.0 + fy[gn] ** 2
+                det[gn] = a11[gn] * a22[gn] - a12[gn] ** 2
+                tol = PROJECTION_TOL
             dx = (a22 * b1 - a12 * b2) / det
             dy = (a11 * b2 - a12 * b1) / det
+            # the closest point is no farther from p than the surface point at hand: a step that
+            # would leave that disk (xy within |r| of p's) ends on its rim
+            ox, oy = xy[:, 0] + dx - p[:, 0], xy[:, 1] + dy - p[:, 1]
+            far = ox * ox + oy * oy - (rx * rx + ry * ry + rz * rz)
+            if (far > 0.0).any():
+                rim = np.sqrt((ox * ox + oy * oy - far) / (ox * ox + oy * oy))
+                rim[far <= 0.0] = 1.0
+                dx, dy = p[:, 0] + ox * rim - xy[:, 0], p[:, 1] + oy * rim - xy[:, 1]
+                tol = PROJECTION_TOL
             xy[:, 0] += dx
             xy[:, 1] += dy
-            if float(np.max(np.abs(dx)) + np.max(np.abs(dy))) < PROJECTION_TOL:
+            if float(np.abs(dx).max() + np.abs(dy).max()) < tol:
+                # converged: the height and slopes at the last step's end from the derivatives
+                # at its start (second-order Taylor: the slopes' error ~½|f‴|·step², ≲ 3e-9
+                # for a step of 1e-5 m on a mold bending at 5 /m over 0.1 m; one evaluation less)
+                hx, hy = 0.5 * dx, 0.5 * dy
+                z = z + dx * (fx + fxx * hx + fxy * hy) + dy * (fy + fxy * hx + fyy * hy)
+                fx, fy = fx + fxx * dx + fxy * dy, fy + fxy * dx + fyy * dy
                 break
-        z, fx, fy = self.evaluate(xy, 1)
+        else:
+            z, fx, fy = self.evaluate(xy, 1)
         n = _normal(fx, fy)
         foot = np.column_stack((xy, z)) + offset * n
         return foot, n

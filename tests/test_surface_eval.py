@@ -67,3 +67,37 @@ def test_plane_and_pickle(surface):
     np.testing.assert_array_equal(back.evaluate(xy, 2), surface.evaluate(xy, 2))
     with pytest.raises(ValueError):
         surface.height(xy, (2, 1))
+
+
+def test_projection_with_an_offset_and_from_below(surface):
+    """Newton's steps from either side of the mold and onto an offset surface: the foot is the
+    point of the offset surface along the normal of the base surface's closest point."""
+    rng = np.random.default_rng(6)
+    xy = rng.uniform(-0.3, 0.3, (200, 2))
+    foot0 = np.column_stack((xy, surface.height(xy)))
+    n0 = surface.normal_xy(xy)
+    for offset in (0.0, 0.004):
+        p = foot0 + (offset + rng.uniform(-0.01, 0.03, (200, 1))) * n0
+        foot, n = surface.project(p, offset)
+        np.testing.assert_allclose(foot, foot0 + offset * n0, atol=1e-9)
+        np.testing.assert_allclose(n, n0, atol=1e-8)
+        np.testing.assert_allclose(surface.signed_distance(p, offset), np.sum((p - foot) * n, axis=1), atol=1e-12)
+
+
+def test_projection_beyond_the_centre_of_curvature_stays_near():
+    """Points above a concave trough farther than its radius (0.25 m): the distance's Hessian is
+    not positive definite at the point below them (Newton would head for a maximum), the step
+    is Gauss-Newton's, and no step leaves the disk the closest point lies in: the foot found is
+    a surface point at most as far as the one straight below, and nearer ones converge."""
+    rng = np.random.default_rng(8)
+    p = rng.uniform(-0.3, 0.3, (3000, 3))
+    p[:, 2] = 2.0 * p[:, 0] ** 2
+    trough = fit_height_field(p, 0.04)
+    q = np.array([[0.02, 0.0, 0.4], [-0.01, 0.05, 0.35], [0.02, 0.0, 0.2], [0.05, 0.0, 0.24], [0.1, 0.0, 0.02]])
+    foot, n = trough.project(q)
+    below = np.column_stack((q[:, :2], trough.height(q[:, :2])))
+    assert np.all(np.linalg.norm(q - foot, axis=1) <= np.linalg.norm(q - below, axis=1) + 1e-12)
+    np.testing.assert_allclose(foot[:, 2], trough.height(foot[:, :2]), atol=1e-15)
+    d = q - foot
+    tangential = np.linalg.norm(d - np.sum(d * n, axis=1, keepdims=True) * n, axis=1)
+    assert tangential[2:].max() < 1e-9  # below the centre of curvature: the closest point
