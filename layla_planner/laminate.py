@@ -115,6 +115,10 @@ def _comma_hint(token: bytes | str) -> str:
     return ""
 
 
+#: A word of a column header line as design tools write them: ``x``, ``Y``, ``nz``, ``x[mm]``, ``X(m)``.
+_HEADER_WORD = re.compile(rb"[A-Za-z_]{1,3}\d?(\[\w+\]|\(\w+\))?")
+
+
 def _not_a_waypoint(text: bytes) -> str | None:
     """Why a line that is no header is not a waypoint either (its first word is no number,
     e.g. a ``#`` comment; a later word is none, e.g. a trailing comment), or None."""
@@ -123,7 +127,14 @@ def _not_a_waypoint(text: bytes) -> str | None:
     if bad and bad[0] > 0:
         return f"non-numeric value '{_shown(words[bad[0]])}' in column {bad[0] + 1}{_comma_hint(words[bad[0]])}"
     if words and not _is_number(words[0]):
-        hint = " (values separated by spaces or tabs, not commas)" if b"," in words[0] else ""
+        hint = ""
+        for sep, name in ((b",", "commas"), (b";", "semicolons")):
+            if sep in words[0]:
+                hint = f" (values separated by spaces or tabs, not {name})"
+                break
+        else:
+            if 2 <= len(words) <= 9 and all(_HEADER_WORD.fullmatch(w) for w in words):
+                hint = " (a column header? the file has none: remove the line)"
         return f"unrecognised line '{_shown(text.strip())}': expected 'Layer N', 'Course N' or a waypoint 'x y z'{hint}"
     return None
 
@@ -367,7 +378,7 @@ class _Indexer:
             raise self.error(line, f"bad header '{shown}': expected '{kw} <number>'")
         first = text.split()[0].lower().lstrip(b"+-")
         if first[:1].isalpha() and first not in _FLOAT_WORDS:
-            raise self.error(line, f"unrecognised line '{shown}': expected 'Layer N', 'Course N' or a waypoint 'x y z'")
+            raise self.error(line, _not_a_waypoint(text) or f"unrecognised line '{shown}'")
         if not first[:1].isalnum() and first[:1] != b".":  # e.g. a '#' comment
             raise self.error(line, _not_a_waypoint(text) or f"unrecognised line '{shown}'")
         return None  # a waypoint (perhaps with a bad value: checked when the course is read)
