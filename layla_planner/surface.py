@@ -655,6 +655,7 @@ def laminate_mold(
     layers = index.layers()
     ranks = {layer: k + 1 for k, layer in enumerate(layers)}
     by_layer: dict[int, list[np.ndarray]] = {la: [] for la in layers}
+    where: list[tuple[int, int, object, np.ndarray, np.ndarray]] = []  # layer, course, file, lines, points
     for e in index.entries:
         raw = index.read(e)
         if repair:
@@ -666,6 +667,7 @@ def laminate_mold(
             continue  # not in metres (millimetres?): refused when planned, no part of the mold
         c = prepare_course(raw, 1, cell, "none", offset, yaw_deg)
         by_layer[e.layer].append(c.points)
+        where.append((e.layer, e.course, index.path, raw.lines, c.points))
     pts = {la: np.concatenate(v) for la, v in by_layer.items() if v}
     if not pts:  # no course in metres: nothing to shape a mold (every course is refused)
         z = np.zeros(2)
@@ -675,6 +677,7 @@ def laminate_mold(
     if mesh is not None:
         surf, detail = mesh_surface(mesh, placement_matrix(offset, yaw_deg))
         source = "mesh"
+        _check_mesh_under_courses(surf, Path(mesh).name, pts, where)
     elif float(np.ptp(every[:, 2])) <= FLAT_TOL:
         lo = every[:, :2].min(axis=0) - DOMAIN_MARGIN
         hi = every[:, :2].max(axis=0) + DOMAIN_MARGIN
@@ -715,6 +718,43 @@ def laminate_mold(
             above = 0.0
         offsets[la] = above + ((ranks[la] - 1) * t if stacking == "ply" else 0.0)
     return Mold(surf, source, detail, offsets)
+
+
+#: The lowest layer of a file lies on its mold mesh within this (m, median of its waypoints'
+#: distances along the normal): a ply stack's first plies, a mesh of the tool surface rather
+#: than the part's — not a mesh in another frame or of another mold.
+MESH_LOWEST_LAYER_TOL = 0.02
+
+
+def _check_mesh_under_courses(surf: HeightField, name: str, pts: dict, where: list) -> None:
+    """Refuse a mold mesh that is not under the file's courses: a waypoint outside the area the
+    mesh covers (seen from above), or the lowest layer's waypoints farther from the mesh than
+    :data:`MESH_LOWEST_LAYER_TOL` — a mesh in another frame (the robot's base, millimetres moved
+    to the origin) or of another part. The courses would be laid on the fit's continuation, or
+    lifted onto a surface the mold is not, and the collision check would measure the head
+    against that surface. Raises :class:`SurfaceError` naming the mesh, the course and line."""
+    for layer, course, path, lines, p in where:
+        out = ~surf.covered(p[:, :2])
+        if out.any():
+            k = int(np.flatnonzero(out)[0])
+            i, j = np.nonzero(surf.cover)
+            x0, y0 = surf.cover_lo
+            step = surf.cover_step
+            raise SurfaceError(
+                f"mold mesh {name}: L{layer} C{course} ({path}:{int(lines[k])}) runs outside the area the mesh covers "
+                f"({out.mean():.0%} of its waypoints; the first at x {p[k, 0]:.3f} y {p[k, 1]:.3f} m in the laminate "
+                f"frame, the mesh covers x {x0 + step * i.min():.3f}…{x0 + step * (i.max() + 1):.3f}, "
+                f"y {y0 + step * j.min():.3f}…{y0 + step * (j.max() + 1):.3f} m): is the mesh in the laminate frame, "
+                "and the mold of this part?"
+            )
+    above = {la: float(np.median(surf.signed_distance(p))) for la, p in pts.items()}
+    low = min(above, key=lambda la: (round(above[la], 9), la))  # a flat file's layers alike: the first
+    if abs(above[low]) > MESH_LOWEST_LAYER_TOL:
+        raise SurfaceError(
+            f"mold mesh {name}: the waypoints of layer {low}, the lowest, lie {abs(above[low]) * 1e3:.0f} mm "
+            f"{'above' if above[low] > 0 else 'below'} the mesh's surface (median; a laminate lies on its mold within "
+            f"{MESH_LOWEST_LAYER_TOL * 1e3:.0f} mm): is the mesh in the laminate frame, and the mold of this part?"
+        )
 
 
 def course_mold(points: np.ndarray) -> Mold:

@@ -355,3 +355,60 @@ def test_layla_plan_says_the_lift_allowance_and_the_uncertain_normals(tmp_path, 
     assert c1["lift_allowance"] > 5e-3 and c1["edge_tilt"] > np.radians(1.0)
     # a figure and the report's line, not a warning on (nearly) every course
     assert not any(w.startswith("normals uncertain:") for w in c1["warnings"])
+
+
+def test_a_mold_mesh_not_under_the_courses_is_refused_naming_the_course_and_line(tmp_path):
+    """A mesh in another frame or of another part: moved 2 m aside, half off the courses, 0.3 m
+    above them or 50 mm below — the courses had been laid on the fit's continuation, or at their
+    waypoints with the mesh ignored ("waypoint heights corrected by up to 0.00 mm"), and the
+    collision check measured against a surface the mold is not. Each is refused, naming the
+    mesh, the course and its file line or the lowest layer, and the distance; the plate in its
+    place is taken (the demo's courses, flat at z = 0 in the laminate frame)."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    import trimesh
+
+    from layla_planner.surface import SurfaceError
+
+    demo = Path(__file__).resolve().parents[1] / "layla_planner" / "data" / "laminates" / "demo.txt"
+    idx = index_laminate(demo)
+
+    def plate(name: str, dx: float = 0.0, dz: float = 0.0) -> Path:
+        m = trimesh.creation.box(extents=(0.6, 0.6, 0.05))
+        m.apply_translation((0.12 + dx, 0.28, -0.025 + dz))
+        m.export(tmp_path / name)
+        return tmp_path / name
+
+    mold = laminate_mold(idx, CELL, "ply", mesh=plate("ok.stl"))
+    assert mold.source == "mesh" and abs(mold.offset(1)) < 1e-6
+    first = idx.entries[0]
+    for name, dx, dz, words in (
+        ("aside.stl", 2.0, 0.0, ["L1 C6", f"demo.txt:{first.first_line})", "100% of its waypoints", "laminate frame"]),
+        ("half.stl", 0.3, 0.0, ["L1 C6", "runs outside the area the mesh covers"]),
+        ("up.stl", 0.0, 0.3, ["layer 1, the lowest, lie 300 mm below the mesh's surface"]),
+        ("down.stl", 0.0, -0.05, ["layer 1, the lowest, lie 50 mm above the mesh's surface"]),
+    ):
+        with pytest.raises(SurfaceError) as e:
+            laminate_mold(idx, CELL, "ply", mesh=plate(name, dx, dz))
+        assert f"mold mesh {name}" in str(e.value) and all(w in str(e.value) for w in words), str(e.value)
+    # as the user meets it: `layla plan` stops with that message, nothing planned
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "cli",
+            "plan",
+            str(demo),
+            "--mold",
+            str(tmp_path / "up.stl"),
+            "-o",
+            str(tmp_path / "out"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert r.returncode != 0 and "lie 300 mm below the mesh's surface" in r.stderr, r.stderr
+    assert not list((tmp_path / "out").glob("*.csv"))
