@@ -165,6 +165,14 @@ def plan_course(
     surface, offset, height_corr = None, 0.0, 0.0
     cover = None  # where the mold is known: beyond it the lifts rise by an allowance
     normals_note = ""
+    if normals is not None and mold is not None and mold.source == "flat":
+        # every waypoint of the file at one height: the mold is that plane, its normal certain;
+        # normals tilted off it are the export's (laid on the mold, as on a mesh, and said)
+        normals_note = _normals_against(
+            normals, np.tile([0.0, 0.0, 1.0], (len(normals), 1)), course, False, "flat mold"
+        )
+        if normals_note:
+            normals = None
     if normals is not None and not (mold is not None and mold.source == "mesh"):
         source = "file"
         if mold is not None and mold.source == "reconstructed":
@@ -178,7 +186,7 @@ def plan_course(
     if surface is not None:
         foot, fit_normals = surface.lift(points, offset)
         if normals is not None:  # a six-column course on a mesh: laid on it, its normals compared
-            normals_note = _normals_against(normals, fit_normals, course, options.reverse)
+            normals_note = _normals_against(normals, fit_normals, course, options.reverse, "mold mesh")
         gap = np.linalg.norm(points - foot, axis=1)
         height_corr = float(gap.max())
         if height_corr > proc.max_height_correction:
@@ -740,12 +748,13 @@ def roller_sink_note(path: ToolPath, surface, offset: float, proc) -> tuple[floa
 NORMALS_AGREE = np.radians(1.0)
 
 
-def _normals_against(given: np.ndarray, mesh: np.ndarray, course: Course, reverse: bool) -> str:
-    """A warning (or '') when a six-column course's normals ``given`` (N, 3) differ from the mold
-    mesh's at its waypoints ``mesh`` (N, 3, unit; in the order planned) by more than
-    :data:`NORMALS_AGREE`: the course is laid on the mesh (it describes the mold past the course
-    too, where the lifts go: the file's curve continued on its own ran a wavy mold's lifts 4–6 mm
-    into its mesh), so a file and a mesh that disagree are worth a look."""
+def _normals_against(given: np.ndarray, mesh: np.ndarray, course: Course, reverse: bool, what: str) -> str:
+    """A warning (or '') when a six-column course's normals ``given`` (N, 3) differ from the
+    mold's at its waypoints ``mesh`` (N, 3, unit; in the order planned) by more than
+    :data:`NORMALS_AGREE`: the course is laid on the mold — its mesh (it describes the mold past
+    the course too, where the lifts go: the file's curve continued on its own ran a wavy mold's
+    lifts 4–6 mm into its mesh), or the plane every waypoint of the file lies in (``what``: "mold
+    mesh", "flat mold") — so a file and a mold that disagree are worth a look."""
     g = given / np.linalg.norm(given, axis=1, keepdims=True)
     ang = np.arccos(np.clip(np.sum(g * mesh, axis=1), -1.0, 1.0))
     i = int(np.argmax(ang))
@@ -754,8 +763,8 @@ def _normals_against(given: np.ndarray, mesh: np.ndarray, course: Course, revers
     idx = len(given) - 1 - i if reverse else i
     line = f" (line {int(course.lines[idx])} of {course.source})" if course.lines is not None else ""
     return (
-        f"the file's normals differ from the mold mesh's by up to {np.degrees(ang[i]):.1f}° (waypoint {idx}{line}); "
-        "the course is laid on the mesh, the roller along its normal"
+        f"the file's normals differ from the {what}'s by up to {np.degrees(ang[i]):.1f}° (waypoint {idx}{line}); "
+        f"the course is laid on the {what.split()[-1]}, the roller along its normal"
     )
 
 

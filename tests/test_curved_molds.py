@@ -412,3 +412,41 @@ def test_a_mold_mesh_not_under_the_courses_is_refused_naming_the_course_and_line
     )
     assert r.returncode != 0 and "lie 300 mm below the mesh's surface" in r.stderr, r.stderr
     assert not list((tmp_path / "out").glob("*.csv"))
+
+
+def test_six_column_normals_tilted_off_a_flat_mold_are_said_and_the_roller_stays_normal_to_it(tmp_path):
+    """Every waypoint of the file at z = 0 (a flat mold, its normal certain) but the sixth
+    columns tilted 30°: the roller had been laid 30° off the plate, silently. Now the course is
+    laid on the mold — the tool's z along the plate's normal at every 4 ms deposit sample, by FK —
+    and the plan says the file's normals differ, with the waypoint's line; normals on the plate
+    (0 0 1) are taken as given, without a word."""
+    from pathlib import Path
+
+    from layla_planner.kinematics import fk_tcp
+    from layla_planner.placement import course_as_laid
+
+    demo = (Path(__file__).resolve().parents[1] / "layla_planner" / "data" / "laminates" / "demo.txt").read_text()
+
+    def six(normal: str) -> Path:
+        rows = [
+            ln + " " + normal if len(ln.split()) == 3 and ln[:1] in "-0123456789." else ln for ln in demo.splitlines()
+        ]
+        f = tmp_path / f"six_{normal.replace(' ', '_')}.txt"
+        f.write_text("\n".join(rows) + "\n")
+        return f
+
+    lam = np.linalg.inv(CELL.laminate_matrix())
+    for normal, said in (("0.5 0 0.866025", True), ("0 0 1", False)):
+        idx = index_laminate(six(normal))
+        mold = laminate_mold(idx, CELL, "ply")
+        assert mold.source == "flat"
+        course = course_as_laid(idx, 1, 6, CELL)
+        tr = plan_course(course, CELL, ROBOT, mold=mold).trajectory
+        warned = [w for w in tr.info.warnings if "differ from the flat mold's by up to 30.0°" in w]
+        assert bool(warned) == said, tr.info.warnings
+        if said:
+            assert f"line {course.lines[0]} of" in warned[0] and "laid on the mold" in warned[0]
+        q = tr.q_array()[np.asarray(tr.phase_array()) == DEPOSIT]
+        z = np.array([(lam @ fk_tcp(ROBOT, qk, CELL.tcp_matrix()))[:3, 2] for qk in q[::10]])
+        tilt = np.degrees(np.arccos(np.clip(-z[:, 2], -1.0, 1.0)))
+        assert tilt.max() < 0.05, tilt.max()
