@@ -1666,7 +1666,7 @@ def _distances(
         idx = start + np.arange(int(n_in.sum())) - np.repeat(np.cumsum(n_in) - n_in, n_in)
         w = wk[idx]
         cs = np.flatnonzero(near[rw].any(axis=0))  # the pairs bounded somewhere (columns of ent)
-        ent = near[w][:, cs] & ~(contact[idx][:, None] & cpx[cs])  # (n, c) the pairs bounded at each
+        ent = near[:, cs][w] & ~(contact[idx][:, None] & cpx[cs])  # (n, c) the pairs bounded at each
         keep = ent.any(axis=0)
         cs, ent = cs[keep], ent[:, keep]
         fix = cs >= P
