@@ -20,11 +20,24 @@ one course. Several laminates may be given; the load average is printed with eac
 time on a loaded host is inflated too: compare figures taken at similar loads).
 
     .venv/bin/python benchmarks/collision.py --laminate demoCurved complexPath ExampleRik2 --repeat 10
+
+Instructions instead of time (load does not inflate them): ``--callgrind`` plans the courses,
+checks each once (the caches warm), then runs only the planner's check of every course
+``--repeat`` times inside one ``functools.reduce`` call and prints how many checks it ran;
+under callgrind, collecting only within that call:
+
+    valgrind --tool=callgrind --callgrind-out-file=/dev/null --collect-atstart=no \
+        --toggle-collect=functools_reduce .venv/bin/python benchmarks/collision.py \
+        --laminate complexPath --repeat 1 --callgrind
+
+gives the instructions of those checks ("Collected"); divided by the checks, the mean per
+course (figures in docs/design.md, #16).
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
 import os
 import statistics
 import sys
@@ -48,10 +61,44 @@ def main() -> int:
     ap.add_argument("--laminate", nargs="+", default=["demo"], help="shipped laminate names (default demo)")
     ap.add_argument("--repeat", type=int, default=20, help="timed checks per course (default 20)")
     ap.add_argument("--max-courses", type=int, default=12, help="courses planned and timed (default 12)")
+    ap.add_argument(
+        "--callgrind", action="store_true", help="only the planner's checks, inside functools.reduce (see above)"
+    )
     args = ap.parse_args()
+    if args.callgrind:
+        jobs = [job for name in args.laminate for job in planned(name, args.max_courses)]
+        for cm, q, contact in jobs:  # caches (the grid mesh, height maps) built outside the count
+            check_samples(cm, q, contact, stride=COLLISION_STRIDE)
+        n = functools.reduce(
+            lambda k, job: k + bool(check_samples(*job, stride=COLLISION_STRIDE)), jobs * args.repeat, 0
+        )
+        print(f"{n} planner's checks of {len(jobs)} courses")
+        return 0
     for name in args.laminate:
         bench(name, args.repeat, args.max_courses)
     return 0
+
+
+def planned(name: str, max_courses: int) -> list:
+    """(collision model, q (K, 6), contact (K,)) of the first ``max_courses`` courses of a shipped
+    laminate that plan (as :func:`bench` plans them)."""
+    cell = default_cell()
+    robot = cell.robot_model()
+    idx = index_laminate(os.path.join(DATA, f"{name}.txt"))
+    mold = laminate_mold(idx, cell, mesh=cell.mold.mesh)
+    cm = cell_collision_model(cell, MoldBox.from_index(idx, cell, Placement()), robot, surface=mold_body(mold))
+    stacking, out = resolve_stacking(idx, cell), []
+    for e in idx.entries[:max_courses]:
+        try:
+            traj = plan_course(
+                course_as_laid(idx, e.layer, e.course, cell, stacking=stacking), cell, robot, collision=cm, mold=mold
+            ).trajectory
+        except PlanningError:
+            continue
+        out.append(
+            (cm, traj.q_array(), contact_mask(traj.phase_array(), traj.s_array(), cell.process.extension_length))
+        )
+    return out
 
 
 def bench(name: str, repeat: int, max_courses: int) -> None:
