@@ -78,21 +78,25 @@ class ToolPath:
 
     def position(self, s: np.ndarray, nu: int = 0) -> np.ndarray:
         """p(s) or its ``nu``-th derivative, (K, 3)."""
-        return self.columns(0, 3)(s, nu)
+        return _ev(self.columns(0, 3), s, nu)
 
     def heading(self, s: np.ndarray) -> np.ndarray:
         """Travel direction h(s), (K, 3), not normalised."""
-        return self.columns(3, 6)(s)
+        return _ev(self.columns(3, 6), s)
 
     def normal(self, s: np.ndarray) -> np.ndarray:
         """Surface normal n(s), (K, 3), not normalised."""
-        return self.columns(6, 9)(s)
+        return _ev(self.columns(6, 9), s)
 
     def columns(self, first: int, stop: int) -> BSpline:
         """The spline of columns ``first:stop`` of :attr:`curve` (the same values, evaluated
-        without the other columns)."""
-        c = self.curve
-        return BSpline.construct_fast(c.t, c.c[:, first:stop], c.k, extrapolate=c.extrapolate)
+        without the other columns), made once per path (the planner's stages evaluate the
+        position and the normal many times)."""
+        cache = self.__dict__.setdefault("_columns", {})  # frozen: the cache is not a field
+        key = (first, stop)
+        if key not in cache:
+            cache[key] = _columns(self.curve, first, stop)
+        return cache[key]
 
 
 def interpolating_spline(x: np.ndarray, y: np.ndarray, k: int) -> BSpline:
@@ -138,6 +142,69 @@ class Collocation:
         return BSpline.construct_fast(self.t, np.ascontiguousarray(c.reshape((self.n,) + y.shape[1:])), self.k)
 
 
+class UniformPieces:
+    """An interpolating spline (:func:`interpolating_spline`, odd degree k, not-a-knot) on uniformly
+    spaced sites x (n,), evaluated at sorted points by SciPy's piecewise-polynomial evaluator
+    (Horner's rule per point instead of a de Boor recursion: a fraction of its cost for the
+    thousands of points a tool path evaluates its splines at; the same values to rounding).
+
+    The knot spans away from the ends, where every B-spline's knots are uniform, share one basis
+    matrix (the cardinal B-splines' Taylor coefficients): their polynomials (power form,
+    ``PPoly``'s layout) are one matrix product of the coefficients' windows. Points in the few
+    spans near the ends are evaluated as usual."""
+
+    def __init__(self, spl: BSpline, x: np.ndarray) -> None:
+        k = spl.k
+        n = len(x)
+        k2 = (k + 1) // 2
+        self.spl = spl
+        c0 = _tc(spl)[1]
+        c = c0.reshape(len(c0), -1)
+        self.shape = c0.shape[1:]
+        # knot span s (of the distinct knots x[0], x[k2], …, x[n-1-k2], x[-1]) holds coefficients
+        # s … s + k; spans lo … hi have uniform knots all round, span s ≥ 1 starts at x[s + k2 − 1]
+        lo, hi = k + 1, n - 2 * k - 2
+        self.ok = _PPOLY_EVALUATE is not None and k % 2 == 1 and hi - lo >= 2
+        if not self.ok:
+            return
+        h = (x[-1] - x[0]) / (n - 1)
+        self.breaks = np.ascontiguousarray(x[lo + k2 - 1 : hi + k2 + 1])
+        w = np.empty((hi - lo + 1, c.shape[1], k + 1))
+        for a in range(k + 1):
+            w[:, :, a] = c[lo + a : hi + a + 1]
+        # (spans·columns, powers of x − span start), highest power first
+        taylor = w.reshape(-1, k + 1) @ (_cardinal_taylor(k) * h ** -np.arange(k + 1.0))[:, ::-1]
+        self.coef = np.ascontiguousarray(taylor.reshape(hi - lo + 1, c.shape[1], k + 1).transpose(2, 0, 1))
+
+    def __call__(self, xp: np.ndarray, nu: int = 0) -> np.ndarray:
+        """The spline's ``nu``-th derivative at points xp (K,) (sorted: else as usual)."""
+        if not self.ok or not bool((xp[1:] >= xp[:-1]).all()):
+            return _ev(self.spl, xp, nu)
+        xp = np.ascontiguousarray(xp, dtype=np.float64)
+        a, b = np.searchsorted(xp, self.breaks[[0, -1]])
+        out = np.empty((len(xp), self.coef.shape[2]))
+        _PPOLY_EVALUATE(self.coef, self.breaks, xp[a:b], nu, True, out[a:b])
+        if a:
+            out[:a] = _ev(self.spl, xp[:a], nu).reshape(a, -1)
+        if b < len(xp):
+            out[b:] = _ev(self.spl, xp[b:], nu).reshape(len(xp) - b, -1)
+        return out.reshape((len(xp),) + self.shape)
+
+
+_TAYLOR: dict[int, np.ndarray] = {}
+
+
+def _cardinal_taylor(k: int) -> np.ndarray:
+    """(k + 1, k + 1): row a, column p: the p-th Taylor coefficient at the span start, in the span's
+    unit coordinate, of the a-th of the k + 1 B-splines of degree k on the integer knots
+    0 … 2k + 1 that are non-zero on the span [k, k + 1]."""
+    if k not in _TAYLOR:
+        unit = BSpline.construct_fast(np.arange(2.0 * k + 2.0), np.eye(k + 1), k)
+        fact = np.cumprod(np.concatenate(([1.0], np.arange(1.0, k + 1))))
+        _TAYLOR[k] = np.stack([unit(np.array([float(k)]), p)[0] / fact[p] for p in range(k + 1)], axis=1)
+    return _TAYLOR[k]
+
+
 def grid_values(spl: BSpline, x: np.ndarray, per: int, nu: int, grid: np.ndarray) -> np.ndarray:
     """The ``nu``-th derivative (len(grid), …) of an interpolating spline (:func:`interpolating_spline`)
     of odd degree k through sites x (n,), uniformly spaced but for the last, at points ``grid``
@@ -149,11 +216,12 @@ def grid_values(spl: BSpline, x: np.ndarray, per: int, nu: int, grid: np.ndarray
     evaluation per point (the same values to rounding); the points near the ends are evaluated
     as usual."""
     n, k = len(x), spl.k
-    c = spl.c.reshape(len(spl.c), -1)
+    c0 = _tc(spl)[1]
+    c = c0.reshape(len(c0), -1)
     k2 = (k + 1) // 2
     lo, hi = 2 * k + 1 - k2, n - 2 - k - k2  # site intervals whose B-splines have uniform knots
     if k % 2 == 0 or hi - lo < 4:
-        return spl(grid, nu)
+        return _ev(spl, grid, nu)
     h = (x[n - 2] - x[0]) / (n - 2)
     w = _cardinal_weights(k, per, nu) / h**nu  # (per, k + 1)
     # site interval i is knot span i + k2; its B-splines are those of the coefficients i + k2 − k …
@@ -166,9 +234,9 @@ def grid_values(spl: BSpline, x: np.ndarray, per: int, nu: int, grid: np.ndarray
     out = np.empty((len(grid), c.shape[1]))
     a, b = per * lo, per * (hi + 1)
     out[a:b] = mid.reshape(-1, c.shape[1])
-    out[:a] = spl(grid[:a], nu).reshape(a, -1)
-    out[b:] = spl(grid[b:], nu).reshape(len(grid) - b, -1)
-    return out.reshape((len(grid),) + spl.c.shape[1:])
+    out[:a] = _ev(spl, grid[:a], nu).reshape(a, -1)
+    out[b:] = _ev(spl, grid[b:], nu).reshape(len(grid) - b, -1)
+    return out.reshape((len(grid),) + c0.shape[1:])
 
 
 _CARDINAL: dict[tuple[int, int, int], np.ndarray] = {}
@@ -209,6 +277,36 @@ def _scipy_interp_internals():
 
 
 _COLOC, _gbtrf, _gbtrs = _scipy_interp_internals()
+try:
+    from scipy.interpolate._dierckx import evaluate_spline as _EVALUATE
+    from scipy.interpolate._ppoly import evaluate as _PPOLY_EVALUATE
+except ImportError:  # pragma: no cover - another SciPy
+    _EVALUATE = _PPOLY_EVALUATE = None
+
+
+def _tc(spl: BSpline) -> tuple[np.ndarray, np.ndarray]:
+    """(knots, coefficients) of a SciPy B-spline as it stores them: its ``t`` and ``c``
+    properties pass them through the array-API layer on every access (~5 µs each)."""
+    t, c = getattr(spl, "_t", None), getattr(spl, "_c", None)
+    return (spl.t, spl.c) if t is None or c is None else (t, c)
+
+
+def _ev(spl: BSpline, x: np.ndarray, nu: int = 0) -> np.ndarray:
+    """spl(x, nu) (points x (K,) or a float) by SciPy's own evaluator without
+    ``BSpline.__call__``'s per-call argument handling (the same values): some twenty calls a
+    tool path, and the path's users evaluate it many times."""
+    t, c = _tc(spl)
+    if _EVALUATE is None or not c.flags.c_contiguous:
+        return spl(x, nu)
+    xa = np.asarray(x, dtype=np.float64)
+    out = _EVALUATE(t, c.reshape(len(c), -1), spl.k, np.ascontiguousarray(xa.reshape(-1)), nu, bool(spl.extrapolate))
+    return out.reshape(xa.shape + c.shape[1:])
+
+
+def _columns(spl: BSpline, first: int, stop: int) -> BSpline:
+    """The spline of columns ``first:stop`` of a spline of vectors (contiguous coefficients)."""
+    t, c = _tc(spl)
+    return BSpline.construct_fast(t, np.ascontiguousarray(c[:, first:stop]), spl.k, extrapolate=spl.extrapolate)
 
 
 def _linspace(start: float, stop: float, num: int) -> np.ndarray:
@@ -317,8 +415,8 @@ def closest_parameters(spl: BSpline, p: np.ndarray, u0: np.ndarray, steps: int =
     u = np.array(u0, float)
     active = np.ones(len(u), bool)
     for _ in range(steps):
-        r = spl(u) - p
-        d1, d2 = spl(u, 1), spl(u, 2)
+        r = _ev(spl, u) - p
+        d1, d2 = _ev(spl, u, 1), _ev(spl, u, 2)
         den = np.sum(d1 * d1, axis=1) + np.sum(r * d2, axis=1)
         active &= den > 0.0
         step = np.sum(r * d1, axis=1) / np.where(active, den, 1.0)
@@ -332,7 +430,8 @@ def closest_parameters(spl: BSpline, p: np.ndarray, u0: np.ndarray, steps: int =
 
 def _shifted(spl: BSpline, u0: float) -> BSpline:
     """The same curve with its parameter shifted by −u0 (c̃(u) = c(u + u0))."""
-    return BSpline.construct_fast(spl.t - u0, spl.c, spl.k, extrapolate=True)
+    t, c = _tc(spl)
+    return BSpline.construct_fast(t - u0, c, spl.k, extrapolate=True)
 
 
 def _smoothstep7(x: np.ndarray) -> np.ndarray:
@@ -345,7 +444,7 @@ def _end_derivatives(spl: BSpline, u_end: float) -> tuple[list[np.ndarray], list
     """The derivatives c, c′, c″, c‴ of a spline c(u) at u = 0 and u = u_end, each with respect to
     the parameter running outwards (−u at 0, +u at u_end): what :func:`_taylor_extension`
     continues (one spline call per derivative for both ends)."""
-    d = [spl(np.array([0.0, u_end]), nu) for nu in range(4)]
+    d = [_ev(spl, np.array([0.0, u_end]), nu) for nu in range(4)]
     return [v[0] * (-1.0) ** nu for nu, v in enumerate(d)], [v[1] for v in d]
 
 
@@ -456,7 +555,7 @@ def build_tool_path(
     c_a = _taylor_extension(end_a, d_a, fade / max(sp0, 1e-9), KAPPA_KEEP)
     c_b = _taylor_extension(end_b, d_b, fade / max(sp1, 1e-9), KAPPA_KEEP)
     uu = np.concatenate((-d_a, u_in, U + d_b))
-    c_all = np.concatenate((c_a, spl(u_in), c_b))
+    c_all = np.concatenate((c_a, _ev(spl, u_in), c_b))
     if surface is not None:
         # closest points at every 4th sample; between them the (smooth, small) displacement
         # from the curve and the normal are interpolated (a quintic through 2 mm samples)
@@ -473,7 +572,9 @@ def build_tool_path(
             # ≤ 0.6° from the given normals at the waypoints
             nspl, _, _ = penalised_fit(fit.u - u_lo, nrm, 0.01, normal_distance=False, length_guard=False)
             n_a, n_b = _end_derivatives(nspl, U)
-            n_all = np.concatenate((_taylor_extension(n_a, d_a, fade), nspl(u_in), _taylor_extension(n_b, d_b, fade)))
+            n_all = np.concatenate(
+                (_taylor_extension(n_a, d_a, fade), _ev(nspl, u_in), _taylor_extension(n_b, d_b, fade))
+            )
             n_all = _unit(n_all)
         else:
             n_all = np.broadcast_to(np.array([0.0, 0.0, 1.0]), foot.shape)
@@ -482,9 +583,10 @@ def build_tool_path(
     # the normal interpolated together (one banded solve, the columns are independent)
     coloc = Collocation(uu, 5)  # the foot's and the TCP's splines: the same sites
     fn_spl = coloc.spline(np.hstack((foot, n_unit)))
-    foot_spl = BSpline.construct_fast(fn_spl.t, fn_spl.c[:, :3], fn_spl.k)  # the foot's columns only
+    foot_spl, nrm_spl = _columns(fn_spl, 0, 3), _columns(fn_spl, 3, 6)  # the foot's columns, the normal's
     fine = _linspace(uu[0], uu[-1], 4 * len(uu) + 1)
-    sig_f = cumulative_simpson(_norm3(foot_spl(fine, 1)), fine[1] - fine[0])
+    foot_pp = UniformPieces(foot_spl, uu)  # the foot's spline evaluated at thousands of points
+    sig_f = cumulative_simpson(_norm3(foot_pp(fine, 1)), fine[1] - fine[0])
     sig = np.interp(uu, fine, sig_f)
     sig -= np.interp(0.0, fine, sig_f)
     L = float(np.interp(U, uu, sig))
@@ -494,8 +596,8 @@ def build_tool_path(
     extra = np.zeros_like(h)
     if cover is not None and getattr(cover, "cover", None) is not None:
         u_dep = _linspace(0.0, U, 200)
-        d1f, d2f = foot_spl(u_dep, 1), foot_spl(u_dep, 2)
-        nd = BSpline.construct_fast(fn_spl.t, fn_spl.c[:, 3:], fn_spl.k)(u_dep)
+        d1f, d2f = foot_pp(u_dep, 1), foot_pp(u_dep, 2)
+        nd = _ev(nrm_spl, u_dep)
         kn = np.abs(_dot3(d2f, _unit(nd))) / np.maximum(_dot3(d1f, d1f), 1e-18)
         kappa = max(UNKNOWN_CURVATURE_MIN, UNKNOWN_CURVATURE_FACTOR * float(kn.max()))
         extra = unknown_allowance(past, sig, L, cover.covered(foot[:, :2]), kappa)
@@ -503,7 +605,8 @@ def build_tool_path(
     tcp = foot + h[:, None] * n_unit
     # TCP arc length (= foot arc length on the deposit and the extensions, where h = 0)
     p_spl = coloc.spline(tcp)
-    speed_f = _norm3(p_spl(fine, 1))  # ds/du on the fine grid
+    p_pp = UniformPieces(p_spl, uu)
+    speed_f = _norm3(p_pp(fine, 1))  # ds/du on the fine grid
     s_f = cumulative_simpson(speed_f, fine[1] - fine[0])
     s_f -= np.interp(0.0, fine, s_f)
     # the path ends where the foot is `la` beyond the course ends
@@ -536,9 +639,9 @@ def build_tool_path(
     u_s = hermite_inverse(s_f, fine, speed_f, s_all)
     u_s[np.argmin(np.abs(s_all))] = 0.0
     u_s[np.argmin(np.abs(s_all - L))] = U
-    p_s = p_spl(u_s)
-    head = _unit(foot_spl(u_s, 1))  # travel direction of the foot: the tool keeps its attitude on the lift
-    n_s = BSpline.construct_fast(fn_spl.t, fn_spl.c[:, 3:], fn_spl.k)(u_s)
+    p_s = p_pp(u_s)
+    head = _unit(foot_pp(u_s, 1))  # travel direction of the foot: the tool keeps its attitude on the lift
+    n_s = _ev(nrm_spl, u_s)
     if surface is None and normals is not None:
         # the file's normals are the mold's: the roller axis follows them and the heading is made
         # ⊥ to them. The fit smooths the curve's heights within its tolerance (at a 80 mm crest
@@ -592,7 +695,7 @@ def tcp_frames(path: ToolPath, s: np.ndarray) -> np.ndarray:
     x = −heading (the tangent on the course), z = −surface normal made ⊥ x, y = z × x.
     """
     s = np.asarray(s, float)
-    c = path.curve(s)
+    c = _ev(path.curve, s)
     p = c[:, :3]
     h = _unit(c[:, 3:6])
     n = c[:, 6:9]

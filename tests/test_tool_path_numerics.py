@@ -6,6 +6,8 @@ from scipy.interpolate import BSpline, make_interp_spline
 
 from layla_planner.geometry import (
     Collocation,
+    ToolPath,
+    UniformPieces,
     closest_parameters,
     grid_values,
     hermite_inverse,
@@ -80,3 +82,31 @@ def test_closest_parameters_of_a_helix():
     got = closest_parameters(spl, p, u_true + np.array([0.02, -0.03, 0.01]))
     np.testing.assert_allclose(got, u_true, atol=1e-7)
     assert isinstance(spl, BSpline)
+
+
+@pytest.mark.parametrize("n", [12, 20, 45, 631])
+def test_uniform_pieces_are_the_splines_values(n):
+    """The piecewise-polynomial form of a spline on uniform sites: every derivative, in and beyond
+    the sites, sorted or not (too few sites for uniform spans: the spline itself)."""
+    rng = np.random.default_rng(n)
+    x = _sites(n, rng) if n > 60 else np.linspace(-0.1, 0.3, n)
+    spl = interpolating_spline(x, np.cumsum(rng.normal(size=(n, 3)), axis=0) * 1e-3, 5)
+    pieces = UniformPieces(spl, x)
+    assert pieces.ok == (n >= 20)
+    for xp in (np.linspace(x[0] - 0.01, x[-1] + 0.01, 4 * n + 1), rng.uniform(x[0], x[-1], 50)):
+        for nu in range(4):
+            ref = spl(xp, nu)
+            np.testing.assert_allclose(pieces(xp, nu), ref, rtol=0, atol=1e-13 * np.abs(ref).max())
+
+
+def test_tool_path_columns_are_the_curves():
+    rng = np.random.default_rng(9)
+    s = np.linspace(-0.1, 0.5, 200)
+    curve = interpolating_spline(s, rng.normal(size=(200, 9)), 5)
+    path = ToolPath(curve, -0.1, 0.5, 0.4, None)  # type: ignore[arg-type]
+    at = rng.uniform(-0.1, 0.5, 30)
+    np.testing.assert_array_equal(path.position(at), curve(at)[:, :3])
+    np.testing.assert_array_equal(path.position(at, 2), curve(at, 2)[:, :3])
+    np.testing.assert_array_equal(path.heading(at), curve(at)[:, 3:6])
+    np.testing.assert_array_equal(path.normal(at), curve(at)[:, 6:])
+    assert path.position(0.1).shape == (3,)
