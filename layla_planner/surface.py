@@ -53,6 +53,9 @@ PENALTY_1 = 1e-7
 PROJECTION_STEPS = 8
 PROJECTION_TOL = 1e-9
 PROJECTION_NEWTON_TOL = 1e-5
+#: A projection step whose largest xy part exceeds this (m) is checked against the disk the
+#: closest point lies in (smaller ones cannot throw a point far).
+PROJECTION_RIM_CHECK = 1e-3
 #: Planes: waypoint heights within this count as one height (m).
 FLAT_TOL = 1e-6
 #: Normals of mesh faces taken as the mold's top side have nz above this.
@@ -154,14 +157,18 @@ class HeightField:
         1 → (f, fx, fy); 2 → (f, fx, fy, fxx, fxy, fyy). Beyond the knots the boundary cells'
         polynomials are continued (as SciPy's B-splines with ``extrapolate=True``)."""
         xy = np.asarray(xy, float).reshape(-1, 2)
+        return self._evaluate(xy[:, 0], xy[:, 1], order)
+
+    def _evaluate(self, x: np.ndarray, y: np.ndarray, order: int) -> tuple[np.ndarray, ...]:
+        """:meth:`evaluate` at points (x (K,), y (K,))."""
         xk, yk = self._xk, self._yk
-        i = np.searchsorted(xk, xy[:, 0], side="right") - 1
-        j = np.searchsorted(yk, xy[:, 1], side="right") - 1
+        i = np.searchsorted(xk, x, side="right") - 1
+        j = np.searchsorted(yk, y, side="right") - 1
         np.minimum(np.maximum(i, 0, out=i), len(xk) - 2, out=i)  # beyond the knots: the boundary cells
         np.minimum(np.maximum(j, 0, out=j), len(yk) - 2, out=j)
         hx, hy = self._hx[i], self._hy[j]
-        k = len(xy)
-        pxy = _power_rows(np.concatenate(((xy[:, 0] - xk[i]) / hx, (xy[:, 1] - yk[j]) / hy)), order)
+        k = len(x)
+        pxy = _power_rows(np.concatenate(((x - xk[i]) / hx, (y - yk[j]) / hy)), order)
         px, py = pxy[:k], pxy[k:]  # (K, order+1, 6) each
         # M[k, a, b] = ∂ᵃ_ξ ∂ᵇ_η f at point k
         m = px @ (self._cells[i, j] @ py.transpose(0, 2, 1))
@@ -219,10 +226,11 @@ class HeightField:
         centre of curvature of a concave bend) the step is Gauss-Newton's, and no step leaves the
         disk the closest point lies in (within the distance of the surface point at hand)."""
         p = np.asarray(p, float).reshape(-1, 3)
-        xy = p[:, :2].copy()
+        px, py, pz = (np.ascontiguousarray(p[:, d]) for d in range(3))
+        x, y = px.copy(), py.copy()
         for _ in range(PROJECTION_STEPS):
-            z, fx, fy, fxx, fxy, fyy = self.evaluate(xy, 2)
-            rx, ry, rz = p[:, 0] - xy[:, 0], p[:, 1] - xy[:, 1], p[:, 2] - z
+            z, fx, fy, fxx, fxy, fyy = self._evaluate(x, y, 2)
+            rx, ry, rz = px - x, py - y, pz - z
             b1 = rx + fx * rz
             b2 = ry + fy * rz
             a11 = 1.0 + fx * fx - rz * fxx
@@ -238,18 +246,21 @@ class HeightField:
                 tol = PROJECTION_TOL
             dx = (a22 * b1 - a12 * b2) / det
             dy = (a11 * b2 - a12 * b1) / det
-            # the closest point is no farther from p than the surface point at hand: a step that
-            # would leave that disk (xy within |r| of p's) ends on its rim
-            ox, oy = xy[:, 0] + dx - p[:, 0], xy[:, 1] + dy - p[:, 1]
-            far = ox * ox + oy * oy - (rx * rx + ry * ry + rz * rz)
-            if (far > 0.0).any():
-                rim = np.sqrt((ox * ox + oy * oy - far) / (ox * ox + oy * oy))
-                rim[far <= 0.0] = 1.0
-                dx, dy = p[:, 0] + ox * rim - xy[:, 0], p[:, 1] + oy * rim - xy[:, 1]
-                tol = PROJECTION_TOL
-            xy[:, 0] += dx
-            xy[:, 1] += dy
-            if float(np.abs(dx).max() + np.abs(dy).max()) < tol:
+            step = float(np.abs(dx).max() + np.abs(dy).max())
+            if step > PROJECTION_RIM_CHECK:
+                # the closest point is no farther from p than the surface point at hand: a step
+                # that would leave that disk (xy within |r| of p's) ends on its rim
+                ox, oy = x + dx - px, y + dy - py
+                far = ox * ox + oy * oy - (rx * rx + ry * ry + rz * rz)
+                if (far > 0.0).any():
+                    rim = np.sqrt((ox * ox + oy * oy - far) / (ox * ox + oy * oy))
+                    rim[far <= 0.0] = 1.0
+                    dx, dy = px + ox * rim - x, py + oy * rim - y
+                    tol = PROJECTION_TOL
+                    step = float(np.abs(dx).max() + np.abs(dy).max())
+            x += dx
+            y += dy
+            if step < tol:
                 # converged: the height and slopes at the last step's end from the derivatives
                 # at its start (second-order Taylor: the slopes' error ~½|f‴|·step², ≲ 3e-9
                 # for a step of 1e-5 m on a mold bending at 5 /m over 0.1 m; one evaluation less)
@@ -258,9 +269,9 @@ class HeightField:
                 fx, fy = fx + fxx * dx + fxy * dy, fy + fxy * dx + fyy * dy
                 break
         else:
-            z, fx, fy = self.evaluate(xy, 1)
+            z, fx, fy = self._evaluate(x, y, 1)
         n = _normal(fx, fy)
-        foot = np.column_stack((xy, z)) + offset * n
+        foot = np.column_stack((x, y, z)) + offset * n
         return foot, n
 
     def lift(self, p: np.ndarray, offset: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
