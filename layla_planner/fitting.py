@@ -76,7 +76,7 @@ class CourseFit:
 
 def chord_parameter(points: np.ndarray) -> np.ndarray:
     """Cumulative chord length (N,) of a polyline (N, 3), starting at 0."""
-    return np.concatenate(([0.0], np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))))
+    return np.concatenate(([0.0], np.cumsum(row_norms(np.diff(points, axis=0)))))
 
 
 def drop_duplicates(points: np.ndarray, tol: float) -> np.ndarray:
@@ -88,12 +88,12 @@ def drop_duplicates(points: np.ndarray, tol: float) -> np.ndarray:
     n = len(points)
     if n < 2:
         return np.arange(n)
-    d = np.linalg.norm(np.diff(points, axis=0), axis=1)
+    d = row_norms(np.diff(points, axis=0))
     keep = np.concatenate(([True], d >= tol))
     idx = np.flatnonzero(keep)
     # a run of several tiny steps may add up beyond tol: keep it simple and re-check once
     if len(idx) > 1:
-        d2 = np.linalg.norm(np.diff(points[idx], axis=0), axis=1)
+        d2 = row_norms(np.diff(points[idx], axis=0))
         idx = idx[np.concatenate(([True], d2 >= tol))]
     if idx[-1] != n - 1:
         if len(idx) > 1 and np.linalg.norm(points[-1] - points[idx[-1]]) < tol:
@@ -126,14 +126,14 @@ def estimate_noise(points: np.ndarray, u: np.ndarray) -> float:
     )
     r = points[i] - pred
     chord = points[i + 1] - points[i - 1]
-    chord /= np.maximum(np.linalg.norm(chord, axis=1, keepdims=True), 1e-12)
-    r = r - np.sum(r * chord, axis=1, keepdims=True) * chord  # across the course only
-    gain = np.sqrt(1.0 + np.sum(w * w, axis=1))[:, None]
+    chord /= np.maximum(row_norms(chord, keepdims=True), 1e-12)
+    r = r - np.add.reduce(r * chord, axis=1, keepdims=True) * chord  # across the course only
+    gain = np.sqrt(1.0 + np.add.reduce(w * w, axis=1))[:, None]
     # per component (lateral in the plane, and height) the median of |N(0, σ²)| is 0.674 σ
     up = np.array([0.0, 0.0, 1.0])
     lateral = cross(up, chord)
-    lateral /= np.maximum(np.linalg.norm(lateral, axis=1, keepdims=True), 1e-12)
-    comps = np.stack([np.sum(r * lateral, axis=1), r[:, 2]], axis=1) / gain
+    lateral /= np.maximum(row_norms(lateral, keepdims=True), 1e-12)
+    comps = np.stack([np.add.reduce(r * lateral, axis=1), r[:, 2]], axis=1) / gain
     sigma = _column_medians(np.abs(comps)) / 0.674
     return float(sigma.max())
 
@@ -304,7 +304,7 @@ def normals_along(u: np.ndarray, normals: np.ndarray | None, x: np.ndarray) -> n
     if normals is None:
         return None
     n = np.stack([np.interp(x, u, normals[:, j]) for j in range(3)], axis=1)
-    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+    return n / np.maximum(row_norms(n, keepdims=True), 1e-12)
 
 
 def curve_max_curvature(
@@ -315,8 +315,8 @@ def curve_max_curvature(
     at ``u_nodes``: the mold normals along the curve (None: laminate +z)."""
     u = np.linspace(0.0, u_end, n)
     d1, d2 = spl(u, 1), spl(u, 2)
-    sp = np.maximum(np.linalg.norm(d1, axis=1), 1e-12)
-    kap = np.linalg.norm(cross(d1, d2), axis=1) / sp**3
+    sp = np.maximum(row_norms(d1), 1e-12)
+    kap = row_norms(cross(d1, d2)) / sp**3
     i = int(np.argmax(kap))
     nrm = normals_along(u_nodes, normals, u) if normals is not None else None
     return float(np.abs(steering_curvature(d1, d2, nrm)).max()), float(kap[i]), float(u[i])
@@ -419,7 +419,7 @@ class PSplineProblem:
         if self.normal_distance:  # distance to the curve, not to c(u_i): drop the part along it
             tng = self.Bu1 @ c
             tng /= np.maximum(row_norms(tng, keepdims=True), 1e-12)
-            r = r - np.sum(r * tng, axis=1, keepdims=True) * tng
+            r = r - np.add.reduce(r * tng, axis=1, keepdims=True) * tng
         got = self._solved[log_lam] = (c, row_norms(r))
         return got
 
@@ -461,10 +461,10 @@ class PSplineProblem:
         c_best, dev_best, log_lam = best
         # never hand on a divergent curve: one much longer than the waypoint polyline oscillates
         # between the waypoints; smooth more (a decade at a time) until it does not
-        chord = float(np.sum(np.linalg.norm(np.diff(values, axis=0), axis=1)))
+        chord = float(np.add.reduce(row_norms(np.diff(values, axis=0))))
         while self.length_guard and log_lam < LOG_LAMBDA_MAX:
             pts = self.B0 @ c_best
-            if float(np.sum(np.linalg.norm(np.diff(pts, axis=0), axis=1))) <= chord * (1.0 + MAX_EXCESS_LENGTH):
+            if float(np.add.reduce(row_norms(np.diff(pts, axis=0)))) <= chord * (1.0 + MAX_EXCESS_LENGTH):
                 break
             log_lam = min(log_lam + 1.0, LOG_LAMBDA_MAX)
             c_best, dev_best = solve(log_lam)
