@@ -417,9 +417,9 @@ def closest_parameters(spl: BSpline, p: np.ndarray, u0: np.ndarray, steps: int =
     for _ in range(steps):
         r = _ev(spl, u) - p
         d1, d2 = _ev(spl, u, 1), _ev(spl, u, 2)
-        den = np.sum(d1 * d1, axis=1) + np.sum(r * d2, axis=1)
+        den = _dot3(d1, d1) + _dot3(r, d2)
         active &= den > 0.0
-        step = np.sum(r * d1, axis=1) / np.where(active, den, 1.0)
+        step = _dot3(r, d1) / np.where(active, den, 1.0)
         step[~active] = 0.0
         u -= step
         active &= np.abs(step) >= 1e-12
@@ -436,7 +436,7 @@ def _shifted(spl: BSpline, u0: float) -> BSpline:
 
 def _smoothstep7(x: np.ndarray) -> np.ndarray:
     """0 → 1 on [0, 1] with zero first to third derivatives at both ends (C³ blends)."""
-    x = np.clip(x, 0.0, 1.0)
+    x = np.minimum(np.maximum(x, 0.0), 1.0)  # np.clip's values without its argument handling
     return x**4 * (35.0 + x * (-84.0 + x * (70.0 - 20.0 * x)))
 
 
@@ -492,7 +492,7 @@ def lift_profile(ext_len: float, lift_angle: float, lift_len: float, lift_height
 def lift_height_at(sigma: np.ndarray, slope: float, ramp_len: float) -> np.ndarray:
     """Height (m) above the mold at distance σ (m, ≥ 0) into the lift: ∫ slope·S(σ/ramp_len).
     Zero with its first three derivatives at σ = 0 (C³ join with the extension)."""
-    x = np.clip(sigma / ramp_len, 0.0, 1.0)
+    x = np.minimum(np.maximum(sigma / ramp_len, 0.0), 1.0)
     # ∫₀^x S = x⁴ (2.5 − 3x + x²)
     inside = ramp_len * x**4 * (2.5 + x * (-3.0 + x))
     return slope * np.where(sigma <= ramp_len, inside, 0.5 * ramp_len + (sigma - ramp_len))
@@ -703,7 +703,7 @@ def tcp_frames(path: ToolPath, s: np.ndarray) -> np.ndarray:
     T = np.zeros((len(s), 4, 4))
     T[:, :3, 0] = -h
     T[:, :3, 2] = -n
-    T[:, :3, 1] = cross(-n, -h)
+    T[:, :3, 1] = cross(n, h)  # (−n) × (−h)
     T[:, :3, 3] = p
     T[:, 3, 3] = 1.0
     return T
