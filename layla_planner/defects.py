@@ -69,6 +69,7 @@ import numpy as np
 
 from .laminate import Course
 from .pathsearch import Failure, PlanningError
+from .transforms import row_norms
 
 __all__ = [
     "DefectKind",
@@ -273,7 +274,7 @@ def _distinct(p: np.ndarray, tol: float = DUPLICATE_TOL) -> np.ndarray:
     """Rows of p without consecutive repeats closer than ``tol``."""
     if len(p) < 2:
         return p
-    keep = np.concatenate(([True], np.linalg.norm(np.diff(p, axis=0), axis=1) >= tol))
+    keep = np.concatenate(([True], row_norms(np.diff(p, axis=0)) >= tol))
     return p[keep]
 
 
@@ -285,7 +286,7 @@ def lateral_roughness(xy: np.ndarray) -> float:
     a, b, c = p[:-2], p[1:-1], p[2:]
     ac = c - a
     cross = np.abs(ac[:, 0] * (b - a)[:, 1] - ac[:, 1] * (b - a)[:, 0])
-    return float(np.sqrt(np.mean((cross / np.maximum(np.linalg.norm(ac, axis=1), 1e-15)) ** 2)))
+    return float(np.sqrt(np.mean((cross / np.maximum(row_norms(ac), 1e-15)) ** 2)))
 
 
 def total_turning(xy: np.ndarray) -> float:
@@ -301,7 +302,7 @@ def total_turning(xy: np.ndarray) -> float:
 def course_length(points: np.ndarray) -> float:
     """Length of the waypoint polyline, m."""
     p = np.asarray(points, float)
-    return float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum()) if len(p) > 1 else 0.0
+    return float(row_norms(np.diff(p, axis=0)).sum()) if len(p) > 1 else 0.0
 
 
 #: Chord between the waypoints :func:`waypoint_radius` takes (m): long enough that waypoint noise
@@ -322,7 +323,7 @@ def waypoint_radius(points: np.ndarray, chord: float = RADIUS_CHORD) -> tuple[fl
         return float("inf"), 0
     k = np.asarray(keep)
     a, b, c = p[k[:-2]], p[k[1:-1]], p[k[2:]]
-    ab, bc, ca = (np.linalg.norm(x, axis=1) for x in (b - a, c - b, a - c))
+    ab, bc, ca = (row_norms(x) for x in (b - a, c - b, a - c))
     area2 = np.abs((b - a)[:, 0] * (c - a)[:, 1] - (b - a)[:, 1] * (c - a)[:, 0])
     r = ab * bc * ca / np.maximum(2.0 * area2, 1e-300)
     j = int(np.argmin(r))
@@ -341,12 +342,12 @@ def _ply_angle(deg: float) -> float:
 
 
 def _s_xy(p: np.ndarray) -> np.ndarray:
-    return np.concatenate(([0.0], np.cumsum(np.linalg.norm(np.diff(p[:, :2], axis=0), axis=1))))
+    return np.concatenate(([0.0], np.cumsum(row_norms(np.diff(p[:, :2], axis=0)))))
 
 
 def _height_roughness(p: np.ndarray) -> float:
     """RMS second-difference residual of z against in-plane arc length (m)."""
-    keep = np.concatenate(([True], np.linalg.norm(np.diff(p[:, :2], axis=0), axis=1) >= DUPLICATE_TOL))
+    keep = np.concatenate(([True], row_norms(np.diff(p[:, :2], axis=0)) >= DUPLICATE_TOL))
     q = p[keep]
     if len(q) < 3:
         return 0.0
@@ -480,7 +481,7 @@ def _duplicates(course: Course, st: _State, out: list[Defect]) -> None:
     n = len(p)
     if n < 2:
         return
-    step = np.linalg.norm(np.diff(p, axis=0), axis=1)
+    step = row_norms(np.diff(p, axis=0))
     for kind, lo, hi in (
         (DefectKind.DUPLICATE, -1.0, DUPLICATE_TOL),
         (DefectKind.NEAR_DUPLICATE, DUPLICATE_TOL, NEAR_DUPLICATE_TOL),
@@ -560,7 +561,7 @@ def _out_of_order(course: Course, st: _State, out: list[Defect]) -> None:
 
     p = st.points
     d = np.diff(p[:, :2], axis=0)
-    L = np.linalg.norm(d, axis=1)
+    L = row_norms(d)
     # only steps long against the waypoint noise have a direction to turn back from (noise of
     # σ moves a waypoint by ~σ; the median-based estimate ignores a few rows out of order)
     q = _distinct(p, NEAR_DUPLICATE_TOL)
@@ -690,15 +691,15 @@ def _normals_along_course(course: Course, st: _State, out: list[Defect]) -> None
     if st.normals is None or len(st.points) < 2:
         return
     p = st.points
-    s = np.concatenate(([0.0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))))
+    s = np.concatenate(([0.0], np.cumsum(row_norms(np.diff(p, axis=0)))))
     if s[-1] <= 0.0:
         return
     half = min(0.5 * NORMAL_ALONG_CHORD, 0.5 * s[-1])
     lo = np.clip(np.searchsorted(s, s - half, side="right") - 1, 0, len(p) - 1)
     hi = np.clip(np.searchsorted(s, s + half, side="left"), 0, len(p) - 1)
     d = p[hi] - p[lo]
-    L = np.linalg.norm(d, axis=1)
-    n = st.normals / np.maximum(np.linalg.norm(st.normals, axis=1), 1e-300)[:, None]
+    L = row_norms(d)
+    n = st.normals / np.maximum(row_norms(st.normals), 1e-300)[:, None]
     ok = L > 0.0
     if not ok.any():
         return
@@ -739,7 +740,7 @@ def find_terraces(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     p = np.asarray(points, float)
     if len(p) < 2:
         return np.zeros(0, int), np.zeros(0)
-    ds = np.linalg.norm(np.diff(p[:, :2], axis=0), axis=1)
+    ds = row_norms(np.diff(p[:, :2], axis=0))
     dz = np.diff(p[:, 2])
     ok = ds > DUPLICATE_TOL
     if not ok.any():
