@@ -271,7 +271,9 @@ class HeightField:
         else:
             z, fx, fy = self._evaluate(x, y, 1)
         n = _normal(fx, fy)
-        foot = np.column_stack((x, y, z)) + offset * n
+        foot = np.column_stack((x, y, z))
+        if offset:
+            foot += offset * n
         return foot, n
 
     def lift(self, p: np.ndarray, offset: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
@@ -316,8 +318,12 @@ class HeightField:
 
 def _normal(fx: np.ndarray, fy: np.ndarray) -> np.ndarray:
     """Unit normals (K, 3) (+z side) of a height field from its slopes fx, fy (K,)."""
-    n = np.stack((-fx, -fy, np.ones_like(fx)), axis=-1)
-    return n / np.sqrt(np.add.reduce(n * n, axis=-1, keepdims=True))  # np.linalg.norm's arithmetic
+    w = np.sqrt(fx * fx + fy * fy + 1.0)  # np.linalg.norm's arithmetic: the squares summed in order
+    out = np.empty(np.shape(fx) + (3,))
+    np.divide(-fx, w, out=out[..., 0])
+    np.divide(-fy, w, out=out[..., 1])
+    np.divide(1.0, w, out=out[..., 2])
+    return out
 
 
 def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
