@@ -1776,9 +1776,12 @@ def _closest_of(
     slack = 0.0 if cm.surface is None else 2.0 * cm.surface.slack
     coal_n = 0
     for _ in range(4 * CLOSEST_STEPS):
-        Vm = np.where(measured, V, np.inf)
-        k, j = (int(x) for x in np.unravel_index(int(np.argmin(Vm)), V.shape))
-        d = float(Vm[k, j])
+        mr = np.flatnonzero(measured.any(axis=1))  # the samples with a measured pair (in order)
+        if not len(mr):
+            return np.inf, 0, 0
+        Vm = np.where(measured[mr], V[mr], np.inf)
+        i, j = (int(x) for x in np.unravel_index(int(np.argmin(Vm)), Vm.shape))
+        k, d = int(mr[i]), float(Vm[i, j])
         if j >= S0 and d < cutoff and U[k, j - S0] - d > max(SURFACE_TOL, slack):
             if coal_n >= CLOSEST_STEPS:
                 break
@@ -1790,7 +1793,7 @@ def _closest_of(
             continue
         if d >= cutoff:
             return d, j, k
-        ks, js = np.nonzero(~measured & (V < d - tol))
+        ks, js = np.nonzero(V < d - tol)  # (none measured: every measured value is d or more)
         if not len(ks):
             return d, j, k
         rows = np.unique(ks)  # closer bounds left unmeasured: measured, all at once
