@@ -281,6 +281,17 @@ def test_abort_while_the_robot_stands_still_after_held_cycles_keeps_it_there(tmp
         assert np.abs(robot.cmd[first:] - robot.cmd[first]).max() < 1e-9
 
 
+def _interrupted_by_the_operator(c: Cell, emu, ids: list[int]):
+    """The job ends interrupted by the operator's abort and the robot still runs RSI (no
+    watchdog tripped): what it received (the emulator stopped and its log read)."""
+    job = c.wait_final(ids, timeout=60)[ids[0]]
+    assert job.state == "interrupted" and "aborted by the operator" in job.reason, job.reason
+    time.sleep(0.5)
+    assert emu.status == "running", emu.stop_reason
+    c.stop_emulator()
+    return robot_log(emu)
+
+
 def test_a_hold_at_the_first_sample_of_an_abort_stop_is_rejoined_from_that_rest(tmp_path):
     """The operator aborts mid-deposit and the robot misses the stop's first sample (the first
     reply turning the laser off is lost, 0.1 s of replies with it): it holds the last deposit
@@ -293,12 +304,7 @@ def test_a_hold_at_the_first_sample_of_an_abort_stop_is_rejoined_from_that_rest(
         c.wait_deposit(beyond=0.1)
         reply = c.call("abort")
         assert reply.ok and "stopping along the course" in reply.message, reply.message
-        job = c.wait_final(ids, timeout=60)[ids[0]]
-        assert job.state == "interrupted" and "aborted by the operator" in job.reason, job.reason
-        time.sleep(0.5)
-        assert emu.status == "running", emu.stop_reason
-        c.stop_emulator()
-        robot = robot_log(emu)
+        robot = _interrupted_by_the_operator(c, emu, ids)
     assert "held for several cycles before the first sample of the stop" in (tmp_path / "daemon.log").read_text()
     for a, b, use in robot.usage_from_rests(ROBOT):
         assert use.within(), f"rows {a}..{b}: {use}"
@@ -336,12 +342,7 @@ def test_an_abort_while_the_robot_is_silent_mid_deposit_keeps_it_where_it_stands
         c.wait_for(silent, 30, "the link to go silent")
         reply = c.call("abort")
         assert reply.ok, reply.message
-        job = c.wait_final(ids, timeout=60)[ids[0]]
-        assert job.state == "interrupted" and "aborted by the operator" in job.reason, job.reason
-        time.sleep(0.5)
-        assert emu.status == "running", emu.stop_reason
-        c.stop_emulator()
-        robot = robot_log(emu)
+        robot = _interrupted_by_the_operator(c, emu, ids)
     log = (tmp_path / "daemon.log").read_text()
     assert "the robot held right before the stop spliced in while it moved" in log
     for a, b, use in robot.usage_from_rests(ROBOT):
