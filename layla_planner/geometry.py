@@ -124,6 +124,10 @@ class Collocation:
             raise ValueError("Expect x to be a 1D strictly increasing sequence.")
         self.k = k
         self.n = len(x)
+        self._x = x
+        if _COLOC is None or _gbtrf is None or k < 2 or self.n <= k:  # pragma: no cover - another SciPy
+            self._lu = None
+            return
         self.t = _not_a_knot(x, k)
         nt = self.t.size - k - 1
         ab = np.zeros((3 * k + 1, nt), dtype=np.float64, order="F")
@@ -135,6 +139,8 @@ class Collocation:
     def spline(self, y: np.ndarray) -> BSpline:
         """The interpolating spline through data y (n, …) at the sites."""
         y = np.asarray(y, float)
+        if self._lu is None:  # pragma: no cover - another SciPy
+            return make_interp_spline(self._x, y, k=self.k)
         rhs = np.array(y.reshape(self.n, -1), dtype=np.float64)  # a copy: gbtrs overwrites it
         c, info = _gbtrs(self._lu, self.k, self.k, rhs, self._piv, overwrite_b=True)
         if info != 0:  # pragma: no cover - only for invalid arguments
