@@ -57,7 +57,9 @@ def _run(work: Path, emu_args: list[str], action=None, courses=COURSES, timeout:
                 st = c.status(timeout=2.0)
             except Exception:
                 st = None  # the daemon was stopped (SIGTERM scenario)
-            if (st is not None and st.fault and not any(jobs[i].state == "executing" for i in ids)) or (
+            # a fault, or an operator's abort (paused), holding the queue with nothing being laid
+            held = st is not None and (st.fault or (st.paused and st.state == "idle"))
+            if (held and not any(jobs[i].state == "executing" for i in ids)) or (
                 st is None and "daemon" not in c.procs
             ):
                 time.sleep(1.0)
