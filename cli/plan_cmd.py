@@ -431,7 +431,7 @@ def _widest_rows(table) -> list[int]:
     return sorted(keep)
 
 
-def _print_table(console, make, outcomes: list[CourseOutcome]) -> None:
+def _print_table(console, make, outcomes: list[CourseOutcome], full=None, rows: list[int] | None = None) -> None:
     """``console.print(make(outcomes))``: the same text in a fraction of the time for a long
     table on a console without styles (a pipe or file). rich measures and lays out each of the
     thousands of cells on its own (~1 ms a row).
@@ -443,15 +443,20 @@ def _print_table(console, make, outcomes: list[CourseOutcome]) -> None:
     gives exactly rich's lines for each of those rows and for the first row with a wrapped cell,
     each rendered alone; a row with markup or a line break in a cell is rendered by rich alone
     at those widths. Whenever a check fails rich prints the whole table (at the fixed widths: no
-    second measuring pass)."""
+    second measuring pass).
+
+    ``full``, ``rows``: ``make(outcomes)`` and its :func:`_widest_rows` if the caller has them
+    (:func:`print_report` measured them to choose the table)."""
     from rich.cells import cell_len
     from rich.text import Text
 
-    full = make(outcomes)
+    if full is None:
+        full = make(outcomes)
     if console.color_system is not None or len(outcomes) < 50:
         console.print(full)
         return
-    rows = _widest_rows(full)
+    if rows is None:
+        rows = _widest_rows(full)
     sample = make([outcomes[i] for i in rows])
     ncol = len(sample.columns)
     pads = []
@@ -616,16 +621,20 @@ def print_report(
     )
     console.print(Text(title, style="bold"))
 
-    def fits(make, flex_max: int) -> bool:
+    def fits(make, flex_max: int) -> tuple | None:
+        """``(make(outcomes), its widest rows)`` if the table fits the console with its
+        wrapping columns capped at ``flex_max``, else None. The whole table is built once: the
+        cells do not depend on ``flex_max``, and the one printed is this one (uncapped)."""
         # a table is as wide as its widest cell per column: measure only the rows holding those
-        rows = _widest_rows(make(outcomes, flex_max=flex_max))
+        full = make(outcomes)
+        rows = _widest_rows(full)
         table = make([outcomes[i] for i in rows], flex_max=flex_max)
         unbounded = console.options.update_width(100_000)  # Measurement.get clamps to the width
-        return Measurement.get(console, unbounded, table).maximum <= console.width
+        return (full, rows) if Measurement.get(console, unbounded, table).maximum <= console.width else None
 
-    if fits(_wide_table, 12):
-        _print_table(console, _wide_table, outcomes)
-    elif fits(_compact_table, 10):
+    if (built := fits(_wide_table, 12)) is not None:
+        _print_table(console, _wide_table, outcomes, *built)
+    elif (built := fits(_compact_table, 10)) is not None:
         console.print(
             Text(
                 "m/s: achieved laydown speed; dev: fit deviation; peak %: joint velocity/"
@@ -633,7 +642,7 @@ def print_report(
                 style="dim",
             )
         )
-        _print_table(console, _compact_table, outcomes)
+        _print_table(console, _compact_table, outcomes, *built)
     else:  # very narrow: one paragraph per course
         for o in outcomes:
             console.print(_course_line(o))

@@ -99,8 +99,21 @@ def polyline_closest(p: np.ndarray, poly: np.ndarray) -> tuple[np.ndarray, np.nd
         from scipy.spatial import cKDTree
 
         _, v = cKDTree(poly).query(p, k=_TREE_K)
-        seg = np.clip(np.concatenate((v - 1, v), axis=1), 0, nseg - 1)
-        dist, foot, j, tj = _closest_on_segments(p, a[seg], ab[seg], L2[seg], seg)
+        # on a dense curve the nearest vertices are mostly consecutive, lo … lo + 7: their
+        # segments are then the 9 from lo − 1 to lo + 7, not 16 with 7 twice
+        lo = v.min(axis=1)
+        run = v.max(axis=1) - lo == _TREE_K - 1
+        dist = np.empty(len(p))
+        foot = np.empty_like(p)
+        j = np.empty(len(p), np.intp)
+        tj = np.empty(len(p))
+        for rows, seg in (
+            (run, lo[run, None] + np.arange(-1, _TREE_K)),
+            (~run, np.concatenate((v[~run] - 1, v[~run]), axis=1)),
+        ):
+            if rows.any():
+                seg = np.clip(seg, 0, nseg - 1)
+                dist[rows], foot[rows], j[rows], tj[rows] = _closest_on_segments(p[rows], a[seg], ab[seg], L2[seg], seg)
     else:
         dist = np.empty(len(p))
         foot = np.empty_like(p)
