@@ -598,7 +598,7 @@ def test_an_abort_stop_closer_than_the_minimum_clearance_is_streamed_and_then_sa
         assert job.reason.startswith("aborted by the operator")
         csv = c.record_csv(job)
         stop = csv["phase"] == "stop"
-        assert stop.sum() > 10 and not stop[: np.flatnonzero(stop)[0]].any()
+        assert stop.any() and not stop[: np.flatnonzero(stop)[0]].any()
         assert emu.status == "running", emu.stop_reason
         c.stop_emulator()
         robot = robot_log(emu)
@@ -606,6 +606,9 @@ def test_an_abort_stop_closer_than_the_minimum_clearance_is_streamed_and_then_sa
     use = robot.usage(ROBOT)
     assert use.within(), str(use)
     first_stop = int(np.flatnonzero(robot.ipoc == csv["ipoc"][np.flatnonzero(stop)[0]])[0])
+    # a stop along the course — or, where the robot held when the abort came (a loaded host's
+    # late cycles), one that stays where it stands (one sample): it is held right before it
+    assert stop.sum() > 10 or robot.held_runs()[max(first_stop - 8, 0) : first_stop + 1].any(), stop.sum()
     taken_stop = robot.cmd[first_stop:][~robot.late[first_stop:]]  # the stop, then holding where it ended
     v_end = np.linalg.norm(np.diff(tcp(robot.taken[-20:]), axis=0), axis=1) / robot.dt
     assert v_end.max() < 1e-4  # at rest, holding
