@@ -48,6 +48,9 @@ def row_norms(v: np.ndarray, keepdims: bool = False) -> np.ndarray:
     ``np.linalg.norm(v, axis=-1)`` (the square root of the summed squares, bit-identical)
     without its argument handling, which costs more than the norms of a few hundred vectors."""
     sq = v * v
+    if sq.shape[-1] == 3:  # 3-vectors, the common case: the same (x² + y²) + z², without a reduction
+        n = np.sqrt(sq[..., 0] + sq[..., 1] + sq[..., 2])
+        return n[..., None] if keepdims else n
     return np.sqrt(np.add.reduce(sq, axis=-1, keepdims=True) if keepdims else np.add.reduce(sq, axis=-1))
 
 

@@ -110,3 +110,15 @@ def test_tool_path_columns_are_the_curves():
     np.testing.assert_array_equal(path.heading(at), curve(at)[:, 3:6])
     np.testing.assert_array_equal(path.normal(at), curve(at)[:, 6:])
     assert path.position(0.1).shape == (3,)
+
+
+def test_row_norms_are_numpys_norms_bit_for_bit():
+    """``transforms.row_norms``: the arithmetic of ``np.linalg.norm(v, axis=-1)`` exactly, for
+    3-vectors (their own branch) and any other width, with and without ``keepdims``."""
+    from layla_planner.transforms import row_norms
+
+    rng = np.random.default_rng(11)
+    for shape in ((1000, 3), (7, 3), (40, 9, 3), (3,), (500, 2), (60, 6), (5, 4, 9)):
+        v = rng.standard_normal(shape) * 10.0 ** rng.uniform(-6, 3, shape[:-1] + (1,))
+        assert np.array_equal(row_norms(v), np.linalg.norm(v, axis=-1)), shape
+        assert np.array_equal(row_norms(v, keepdims=True), np.linalg.norm(v, axis=-1, keepdims=True)), shape
