@@ -83,7 +83,7 @@ def _fence_distances(cm, q: np.ndarray) -> np.ndarray:
     """The smallest coal distance of any moving body to any of the fence's boxes, per sample."""
     from layla_planner.collision import REPORT_RANGE, _distances
 
-    V, _, _ = _distances(cm, q, None, REPORT_RANGE, 8, None)
+    V = _distances(cm, q, None, REPORT_RANGE, 8, None)[0]
     cols = [j for j in range(V.shape[1]) if cm.pair_of(j)[1] == NAME]
     return V[:, cols].min(axis=1)
 
