@@ -251,18 +251,16 @@ def test_abort_while_the_robot_stands_still_after_held_cycles_keeps_it_there(tmp
     watchdog stopped (the fault campaign's 'axes blocked' row: the following-error abort came
     during a hold)."""
     with Cell(tmp_path) as c:
-        emu = c.start_all(["--stall-at", "6.0", "--stall-kind", "replies", "--stall-for", "0.3"], log=True)
+        # 0.3 s into the deposit, however long planning and the transfer took
+        emu = c.start_all(["--stall-after-laser", "0.3", "--stall-kind", "replies", "--stall-for", "0.3"], log=True)
         ids = c.enqueue([(1, 8)])
         c.resume()
-        c.wait_for(lambda: c.status().rsi.delay >= 3, 60, "the robot to hold several cycles")
+        # 20 held cycles in a row: the injected hold (a loaded host's own holds are shorter)
+        c.wait_for(lambda: c.status().rsi.delay >= 20, 60, "the robot to hold several cycles")
         reply = c.call("abort")
         assert reply.ok, reply.message
-        # (the hold may come in the transfer to the course or in the course: the job is then
-        # left ready or interrupted)
-        job = c.wait_for(
-            lambda: (j := c.jobs()[ids[0]]).state in ("interrupted", "ready") and j, 30, "the job to be stopped"
-        )
-        assert job.state == "ready" or "aborted by the operator" in job.reason, job.reason
+        job = c.wait_for(lambda: (j := c.jobs()[ids[0]]).state == "interrupted" and j, 30, "the job to be stopped")
+        assert "aborted by the operator" in job.reason, job.reason
         time.sleep(1.0)
         assert emu.status == "running", emu.stop_reason
         c.stop_emulator()
@@ -270,12 +268,10 @@ def test_abort_while_the_robot_stands_still_after_held_cycles_keeps_it_there(tmp
         assert robot.held_runs().sum() >= 3
         for a, b, use in robot.usage_from_rests(ROBOT):
             assert use.within(), f"rows {a}..{b}: {use}"
-        # it stayed where it stood: from the injected hold on (0.3 s from 6.0 s of the robot's
-        # time: the first run of at least 10 held cycles from then; a loaded host adds holds of
-        # its own, once 18 cycles on the transfer before it), the commands do not move
-        t = (robot.ipoc - robot.ipoc[0]) / 1000.0
-        ten = np.convolve(robot.late.astype(int), np.ones(10, int), "valid") == 10
-        ten &= t[: len(ten)] >= 6.0 - 0.01
+        # it stayed where it stood: from the injected hold on (0.3 s: the first run of 40 held
+        # cycles; a loaded host adds holds of its own, once 18 cycles on the transfer), the
+        # commands do not move
+        ten = np.convolve(robot.late.astype(int), np.ones(40, int), "valid") == 40
         assert ten.any(), "the injected 0.3 s hold is not in the robot's log"
         first = int(np.flatnonzero(ten)[0])
         assert np.abs(robot.cmd[first:] - robot.cmd[first]).max() < 1e-9
