@@ -795,14 +795,8 @@ def test_the_head_over_a_curved_mold_keeps_the_distance_it_really_has():
     is a lower bound at every sample and the true one where it is closest (the old slope bound
     said 13.6 mm)."""
     from layla_planner.collision import REPORT_RANGE, _distances, closest_points
-    from layla_planner.surface import laminate_mold, mold_body
 
-    idx = index_laminate(DATA / "demoCurved.txt")
-    box = MoldBox.from_index(idx, CELL, Placement())
-    mold = laminate_mold(idx, CELL)
-    cm = cell_collision_model(CELL, box, ROBOT, surface=mold_body(mold))
-    course = course_as_laid(idx, 1, 1, CELL, stacking=resolve_stacking(idx, CELL))
-    tr = plan_course(course, CELL, ROBOT, collision=cm, mold=mold).trajectory
+    cm, tr = _planned_on_its_mold("demoCurved", 1, 1)
     info = tr.info
     # the course's closest pair overall may be the arm's own (the link arm's edge and the
     # forearm, 49.5 mm at the approach's start): the head's distance to the surface is its pair's,
@@ -872,18 +866,24 @@ def test_mesh_obstacle_is_checked_as_its_oriented_box(tmp_path):
         cell_collision_model(load_cell(f), box, ROBOT)
 
 
+def _planned_on_its_mold(name: str, layer: int, course: int):
+    """A shipped laminate's reconstructed mold as the collision body and one of its courses
+    planned on it: (the model, the trajectory)."""
+    from layla_planner.surface import laminate_mold, mold_body
+
+    idx = index_laminate(DATA / f"{name}.txt")
+    box = MoldBox.from_index(idx, CELL, Placement())
+    mold = laminate_mold(idx, CELL)
+    cm = cell_collision_model(CELL, box, ROBOT, surface=mold_body(mold))
+    c = course_as_laid(idx, layer, course, CELL, stacking=resolve_stacking(idx, CELL))
+    return cm, plan_course(c, CELL, ROBOT, collision=cm, mold=mold).trajectory
+
+
 @pytest.fixture(scope="module")
 def complex_course():
     """complexPath's reconstructed mold as the collision body and its course L1 C2 as planned:
     (the model, q (K, 6), the contact mask (K,))."""
-    from layla_planner.surface import laminate_mold, mold_body
-
-    idx = index_laminate(DATA / "complexPath.txt")
-    box = MoldBox.from_index(idx, CELL, Placement())
-    mold = laminate_mold(idx, CELL)
-    cm = cell_collision_model(CELL, box, ROBOT, surface=mold_body(mold))
-    course = course_as_laid(idx, 1, 2, CELL, stacking=resolve_stacking(idx, CELL))
-    tr = plan_course(course, CELL, ROBOT, collision=cm, mold=mold).trajectory
+    cm, tr = _planned_on_its_mold("complexPath", 1, 2)
     return cm, tr.q_array(), contact_mask(tr.phase_array(), tr.s_array(), CELL.process.extension_length)
 
 
