@@ -12,7 +12,6 @@ import argparse
 import json
 import os
 import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -112,6 +111,8 @@ def lay_reference(out: Path, console, timeout: float = 150.0, attempts: int = 2)
 
     A run that fails (on a loaded machine the emulated robot can stop with an RSI timeout) is
     tried again, up to ``attempts`` times."""
+    from layla_tools.processes import demo_argv
+
     dirs = []
     for name in REFERENCE_LAMINATES:
         for attempt in range(1, attempts + 1):
@@ -123,21 +124,7 @@ def lay_reference(out: Path, console, timeout: float = 150.0, attempts: int = 2)
             with open(log, "w") as f:
                 try:
                     rc = subprocess.run(
-                        [
-                            sys.executable,
-                            "-m",
-                            "cli",
-                            "demo",
-                            "--plain",
-                            "--dir",
-                            str(d),
-                            "--laminate",
-                            name,
-                            "--timeout",
-                            str(timeout),
-                            "--name",
-                            f"layla-reference-{os.getpid()}",
-                        ],
+                        demo_argv(d, f"layla-reference-{os.getpid()}", "--laminate", name, "--timeout", str(timeout)),
                         stdout=f,
                         stderr=subprocess.STDOUT,
                         timeout=timeout + 60,

@@ -106,6 +106,13 @@ def start_services(work: Path, cell_file: Path, records: Path, queue: Path) -> d
     return procs
 
 
+def demo_argv(work: Path, name: str, *options: str) -> list[str]:
+    """The command line of a plain ``layla demo`` with its records, logs and cell file in
+    ``work`` under the cell name ``name`` (unique per caller: demos may run side by side);
+    ``options``: further demo options (``--layer 3``, ``--laminate NAME``, …)."""
+    return [sys.executable, "-m", "cli", "demo", "--plain", "--dir", str(work), *options, "--name", name]
+
+
 def emulator_argv(rsi_port: int, extra: list[str] | None = None) -> list[str]:  # noqa: D401
     """The emulated robot: RSI starts at home (as the KRL program does after its PTP home) with
     the AXISCORR window reaching the axis software limits (as the shipped RSI configuration)."""

@@ -15,7 +15,6 @@ from __future__ import annotations
 import json
 import os
 import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -23,6 +22,7 @@ import pytest
 
 from cli.main import main as layla
 from layla_tools import report as rp
+from layla_tools.processes import demo_argv
 from layla_daemon.records import write_course_record
 from layla_planner.cell import default_cell, load_cell
 from layla_planner.kinematics import branch_of, fk, ik_branch
@@ -539,19 +539,7 @@ def emulated_run(tmp_path_factory):
         work = tmp_path_factory.mktemp("report_demo")
         try:
             p = subprocess.run(
-                [
-                    sys.executable,
-                    "-m",
-                    "cli",
-                    "demo",
-                    "--plain",
-                    "--dir",
-                    str(work),
-                    "--layer",
-                    "3",
-                    "--name",
-                    f"report-demo-{os.getpid()}",
-                ],  # not the fixed name: runs in parallel
+                demo_argv(work, f"report-demo-{os.getpid()}", "--layer", "3"),  # not the fixed name: runs in parallel
                 cwd=ROOT,
                 capture_output=True,
                 text=True,

@@ -31,6 +31,7 @@ import pytest
 import viser  # noqa: F401  (a hard dependency: its absence is an error, not a skip)
 
 from cli.common import resolve_laminate
+from layla_tools.processes import demo_argv
 from layla_tools.viewer import LiveFollower, Playback, ViewerApp
 from layla_tools.viewer_timeline import build_planned, build_record, trail_segments
 from layla_tools.viewer_scene import ROBOT_COLOR, STATE_COLORS, rotation_wxyz, speed_colors
@@ -540,19 +541,7 @@ def _children(pid: int) -> list[int]:
 def test_live_view_against_demo(browser, tmp_path):
     work = tmp_path / "demo"
     demo = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "cli",
-            "demo",
-            "--plain",
-            "--dir",
-            str(work),
-            "--layer",
-            "3",
-            "--name",
-            f"viewer-demo-{os.getpid()}",
-        ],
+        demo_argv(work, f"viewer-demo-{os.getpid()}", "--layer", "3"),
         cwd=ROOT,
         stdout=open(tmp_path / "demo.out", "w"),
         stderr=subprocess.STDOUT,
