@@ -4,7 +4,11 @@ planner plans a large laminate in parallel.
     python benchmarks/rsi_loop.py [--duration 60]
 
 Prints receive→send latency p50/p99/p99.9/max (from the per-tick records), late replies (the
-daemon's own > 4 ms), late cycles as the robot counted them, IPOC gaps, and the robot's Delay.
+daemon's own > 4 ms), late cycles as the robot counted them, IPOC gaps, and the robot's Delay,
+and the emulator's late cycles by cause: ``sensor`` (our reply reached its socket after the next
+cycle began, by the kernel's receive time: a loop that did not read the packet in time counts
+here, though the daemon's own receive→send latency never sees it) and ``host`` (the emulator
+woke late: this machine's share).
 Target on a 2-core machine: zero late packets, p99.9 ≤ 1 ms.
 """
 
@@ -84,6 +88,9 @@ def main() -> int:
     print(f"  target zero late packets  {'met' if late == 0 and st.rsi.late_replies == 0 else 'NOT met'}")
     summary = (work / "emulator.log").read_text().strip().splitlines()
     print("  emulator: " + next((l for l in reversed(summary) if "jitter" in l), "?").strip())
+    # "sensor": the reply reached the robot's socket after the next cycle began (its kernel
+    # receive time): the daemon's share; "host": the emulator itself woke late (this machine's)
+    print("  emulator: " + next((l for l in reversed(summary) if "by cause" in l), "?").strip())
     print(f"  courses done              {st.queue.get('done', 0)}")
     return 0
 
