@@ -2,6 +2,8 @@
 
 import os
 
+import pytest
+
 # pytest-xdist workers get COLUMNS=80 from the controller; the CLI writes piped output 160
 # columns wide unless COLUMNS says otherwise (cli.common.make_console), which its tests check.
 os.environ.pop("COLUMNS", None)
@@ -35,3 +37,14 @@ LONGEST_FIRST = (
 def pytest_collection_modifyitems(session, config, items):
     rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
     items.sort(key=lambda item: rank.get(item.path.name, len(LONGEST_FIRST)))
+
+
+@pytest.fixture(scope="session")
+def demo_layer3(tmp_path_factory):
+    """The ``layla demo --layer 3`` shared by the tests of the xdist group ``demo``
+    (:class:`demo_run.DemoRun`: watched live by test_viewer.py, reported by test_report.py)."""
+    from demo_run import DemoRun
+
+    run = DemoRun(tmp_path_factory)
+    yield run
+    run.close()

@@ -13,8 +13,6 @@ figures.
 from __future__ import annotations
 
 import json
-import os
-import subprocess
 from pathlib import Path
 
 import numpy as np
@@ -22,7 +20,6 @@ import pytest
 
 from cli.main import main as layla
 from layla_tools import report as rp
-from layla_tools.processes import demo_argv
 from layla_daemon.records import write_course_record
 from layla_planner.cell import default_cell, load_cell
 from layla_planner.kinematics import branch_of, fk, ik_branch
@@ -533,30 +530,10 @@ def test_newest_run_order(tmp_path):
 # ------------------------------------------------------------------------------------------------
 # a real emulated run: planner → daemon → RSI emulator (layla demo, one layer of three courses)
 # ------------------------------------------------------------------------------------------------
-@pytest.fixture(scope="session")
-def emulated_run(tmp_path_factory):
-    for attempt in range(2):  # on a loaded machine the emulated robot may stop with an RSI timeout
-        work = tmp_path_factory.mktemp("report_demo")
-        try:
-            p = subprocess.run(
-                demo_argv(work, f"report-demo-{os.getpid()}", "--layer", "3"),  # not the fixed name: runs in parallel
-                cwd=ROOT,
-                capture_output=True,
-                text=True,
-                # ~60 s on a quiet machine; a host at load 13–17 took over 180 s: that is a failed
-                # attempt too, not the end of the fixture
-                timeout=400,
-            )
-        except subprocess.TimeoutExpired as e:
-            out = e.stdout.decode() if isinstance(e.stdout, bytes) else (e.stdout or "")
-            p = subprocess.CompletedProcess(e.cmd, -9, out, f"timed out after {e.timeout} s")
-        if p.returncode == 0:
-            (work / "demo.out").write_text(p.stdout)
-            break
-    if p.returncode != 0:
-        logs = "\n".join(f"--- {f.name}\n{f.read_text()[-3000:]}" for f in work.glob("*.log"))
-        pytest.fail(f"layla demo failed ({p.returncode}):\n{p.stdout[-3000:]}\n{p.stderr[-3000:]}\n{logs}")
-    return work
+@pytest.fixture
+def emulated_run(demo_layer3):
+    """The work directory of the shared demo (conftest ``demo_layer3``), once it ended well."""
+    return demo_layer3.finished().work
 
 
 def _png_size(path: Path) -> tuple[int, int]:
@@ -566,19 +543,21 @@ def _png_size(path: Path) -> tuple[int, int]:
 
 
 @pytest.mark.xdist_group("demo")
-def test_demo_says_how_to_attach_and_report(emulated_run):
+def test_demo_says_how_to_attach_and_report(demo_layer3):
     """The demo names its cell file for a second terminal and the report of this run."""
-    out = " ".join((emulated_run / "demo.out").read_text().split())
+    run = demo_layer3.finished()
+    emulated_run = run.work
+    out = " ".join(run.out.read_text().split())
     cell_file = emulated_run / "cell.toml"
     assert (
         f"watch it from another terminal: layla status --cell {cell_file} or layla view --live --cell {cell_file}"
         in out
     )
     assert f"accuracy report of this run: layla report {emulated_run} --out {emulated_run / 'report'}" in out
-    assert load_cell(cell_file).name == f"report-demo-{os.getpid()}"
+    assert load_cell(cell_file).name == run.name
 
 
-@pytest.mark.xdist_group("demo")  # one `layla demo` at a time: the demo's cell name is fixed
+@pytest.mark.xdist_group("demo")  # the demo's tests share one (conftest demo_layer3): one worker
 def test_report_of_an_emulated_run(emulated_run, tmp_path, capsys):
     out = tmp_path / "report"
     assert layla(["report", str(emulated_run), "--out", str(out)]) == 0

@@ -31,7 +31,6 @@ import pytest
 import viser  # noqa: F401  (a hard dependency: its absence is an error, not a skip)
 
 from cli.common import resolve_laminate
-from layla_tools.processes import demo_argv
 from layla_tools.viewer import LiveFollower, Playback, ViewerApp
 from layla_tools.viewer_timeline import build_planned, build_record, trail_segments
 from layla_tools.viewer_scene import ROBOT_COLOR, STATE_COLORS, rotation_wxyz, speed_colors
@@ -523,35 +522,16 @@ def test_cli(tmp_path):
 # --------------------------------------------------------------------------------------------------
 # live, against the demo cell (emulator + planner + daemon)
 # --------------------------------------------------------------------------------------------------
-def _children(pid: int) -> list[int]:
-    out = []
-    for d in Path("/proc").iterdir():
-        if d.name.isdigit():
-            try:
-                stat = (d / "stat").read_text()
-            except OSError:
-                continue
-            if int(stat.rsplit(")", 1)[1].split()[1]) == pid:
-                out.append(int(d.name))
-    return out
-
-
 @needs_chromium
-@pytest.mark.xdist_group("demo")  # one `layla demo` at a time: the demo's cell name is fixed
-def test_live_view_against_demo(browser, tmp_path):
-    work = tmp_path / "demo"
-    demo = subprocess.Popen(
-        demo_argv(work, f"viewer-demo-{os.getpid()}", "--layer", "3"),
-        cwd=ROOT,
-        stdout=open(tmp_path / "demo.out", "w"),
-        stderr=subprocess.STDOUT,
-    )
-    children: set[int] = set()
+@pytest.mark.xdist_group("demo")  # the demo's tests share one (conftest demo_layer3): one worker
+def test_live_view_against_demo(browser, tmp_path, demo_layer3):
+    demo = demo_layer3.watch()  # the shared demo while it runs (test_report reports it), or one of its own
+    work = demo.work
     app = None
     try:
         wait_for(lambda: (work / "cell.toml").exists(), 30, "the demo's cell file")
         time.sleep(0.2)
-        children.update(_children(demo.pid))
+        demo.note_children()
         cell = load_cell(work / "cell.toml")
         app = ViewerApp(cell, port=0)
         live = LiveFollower(app, cell)
@@ -575,7 +555,7 @@ def test_live_view_against_demo(browser, tmp_path):
             60,
             "joints from the daemon",
         )
-        children.update(_children(demo.pid))
+        demo.note_children()
         # the robot shown follows the daemon's status (compared as one snapshot: it may be moving)
         wait_for(
             lambda: np.abs(app.robot.q - np.asarray(live.status.q_act)).max() < 0.05,
@@ -594,20 +574,7 @@ def test_live_view_against_demo(browser, tmp_path):
     finally:
         if app is not None:
             app.stop()
-        children.update(_children(demo.pid))
-        if demo.poll() is None:
-            demo.send_signal(signal.SIGINT)  # the demo stops its processes on Ctrl-C
-            try:
-                demo.wait(30)
-            except subprocess.TimeoutExpired:
-                demo.kill()
-                demo.wait()
-        for pid in children:  # anything it left (its emulator, planner and daemon use this cell file)
-            try:
-                if str(work) in Path(f"/proc/{pid}/cmdline").read_bytes().decode(errors="replace"):
-                    os.kill(pid, signal.SIGKILL)
-            except (OSError, ProcessLookupError):
-                pass
+        demo.release()  # a demo of its own is stopped (Ctrl-C); the shared one lays on
 
 
 def test_state_colours_cover_queue_states():
