@@ -115,6 +115,9 @@ def run_daemon(args) -> int:
     from .common import load_cell_arg, one_blas_thread
 
     one_blas_thread()  # before numpy: idle BLAS threads would spin beside the reply path
+    from layla_daemon import start_worker_server
+
+    start_worker_server()  # its imports beside the daemon's own (the workers fork from it later)
     import msgspec
 
     from layla_daemon.service import main

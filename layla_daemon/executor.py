@@ -43,7 +43,7 @@ from .records import append_record_rows, record_paths, write_course_record, writ
 from layla_kuka.rsi_config import ReplyFormat
 from .safety import check_commands
 from .stream import PHASE_NAMES, STOP, CommandStream, Segment, make_segment
-from . import prepare
+from . import WORKER_PRELOAD, prepare
 from layla_planner.transfer import TransferError, joint_arc, plan_path_stop, plan_stop, tick_state, transfer_limits
 
 log = logging.getLogger("layla.executor")
@@ -86,11 +86,6 @@ def worker_process_init(owner: int | None = None) -> None:
     die_with_parent(owner)
 
 
-#: What the daemon's worker processes run (records, transfers, checks; the command worker):
-#: imported once, by their fork server.
-_WORKER_PRELOAD = ("layla_daemon.executor", "layla_daemon.cmdworker")
-
-
 def worker_pool(max_workers: int) -> ProcessPoolExecutor:
     """Worker processes of the daemon, forked from a fork server (``forkserver``: a freshly
     started process, with no Zenoh session and not real-time, that imports the daemon's modules
@@ -98,7 +93,7 @@ def worker_pool(max_workers: int) -> ProcessPoolExecutor:
     imported them, about a CPU-second apiece) — never forked from the daemon, whose Zenoh session
     a child would inherit. At normal scheduling priority; gone with the daemon."""
     ctx = multiprocessing.get_context("forkserver")
-    ctx.set_forkserver_preload(list(_WORKER_PRELOAD))
+    ctx.set_forkserver_preload(list(WORKER_PRELOAD))
     return ProcessPoolExecutor(
         max_workers=max_workers, mp_context=ctx, initializer=worker_process_init, initargs=(os.getpid(),)
     )
