@@ -105,7 +105,8 @@ class HeightField:
     cover_lo: tuple[float, float] = (0.0, 0.0)
     cover_step: float = COVER_STEP
     _cells: np.ndarray = field(init=False, repr=False)
-    """(cells x, cells y, 6, 6) power-form coefficients of each knot cell (see __post_init__)."""
+    """(cells x · cells y, 6, 6) power-form coefficients of each knot cell, cell (i, j) at
+    i · (cells y) + j (see __post_init__)."""
     _xk: np.ndarray = field(init=False, repr=False)
     """Cell edges in x (the distinct knots), m."""
     _yk: np.ndarray = field(init=False, repr=False)
@@ -124,7 +125,7 @@ class HeightField:
         r = np.arange(k + 1)
         patch = coef[(np.arange(nsx)[:, None] + r)[:, None, :, None], (np.arange(nsy)[:, None] + r)[None, :, None, :]]
         cells = np.einsum("iap,ijab,jbq->ijpq", mx, patch, my)  # (nsx, nsy, 6, 6)
-        object.__setattr__(self, "_cells", np.ascontiguousarray(cells))
+        object.__setattr__(self, "_cells", np.ascontiguousarray(cells).reshape(nsx * nsy, k + 1, k + 1))
         object.__setattr__(self, "_xk", np.ascontiguousarray(self.tx[k : len(self.tx) - k]))  # span edges
         object.__setattr__(self, "_yk", np.ascontiguousarray(self.ty[k : len(self.ty) - k]))
         object.__setattr__(self, "_hx", np.diff(self._xk))  # span widths
@@ -160,7 +161,14 @@ class HeightField:
         return self._evaluate(xy[:, 0], xy[:, 1], order)
 
     def _evaluate(self, x: np.ndarray, y: np.ndarray, order: int) -> tuple[np.ndarray, ...]:
-        """:meth:`evaluate` at points (x (K,), y (K,))."""
+        """:meth:`evaluate` at points (x (K,), y (K,)).
+
+        Every point's cell polynomial is gathered as (6, 6, K) and contracted with the powers
+        of its unit coordinates, (order + 1, 6, K) each, over whole rows of points: ∂ᵃ_ξ ∂ᵇ_η f
+        = Σ_p ξᵖ⁽ᵃ⁾ Σ_q C[p, q] ηᵠ⁽ᵇ⁾. A stacked matrix product per point
+        (``px @ (C @ pyᵀ)``) made one BLAS call per point and took ~12 % of a course's
+        instructions (the roller's ~8500 points); the sums' order differs from BLAS's (values
+        within rounding of it, ~1e-16 relative)."""
         xk, yk = self._xk, self._yk
         i = np.searchsorted(xk, x, side="right") - 1
         j = np.searchsorted(yk, y, side="right") - 1
@@ -168,17 +176,20 @@ class HeightField:
         np.minimum(np.maximum(j, 0, out=j), len(yk) - 2, out=j)
         hx, hy = self._hx[i], self._hy[j]
         k = len(x)
-        pxy = _power_rows(np.concatenate(((x - xk[i]) / hx, (y - yk[j]) / hy)), order)
-        px, py = pxy[:k], pxy[k:]  # (K, order+1, 6) each
-        # M[k, a, b] = ∂ᵃ_ξ ∂ᵇ_η f at point k
-        m = px @ (self._cells[i, j] @ py.transpose(0, 2, 1))
-        f = m[:, 0, 0]
+        pw = _powers(np.concatenate(((x - xk[i]) / hx, (y - yk[j]) / hy)), order)
+        px, py = pw[..., :k], pw[..., k:]  # (order+1, 6, K) each: ξᵖ, ηᵠ and their derivatives
+        # C[p, q] at each point as rows over the points, (6, 6, K): the cells gathered whole and
+        # turned (a gather along the last axis costs ~2.5× as much)
+        c = np.ascontiguousarray(np.take(self._cells, i * (len(yk) - 1) + j, axis=0).transpose(1, 2, 0))
+        # rows[b, p] = Σ_q C[p, q] ∂ᵇηᵠ, then ∂ᵃ_ξ ∂ᵇ_η f = M[a, b] = Σ_p ∂ᵃξᵖ rows[b, p]
+        rows = np.add.reduce(c * py[:, None], axis=2)  # (order+1, 6, K)
         if order == 0:
-            return (f,)
-        fx, fy = m[:, 1, 0] / hx, m[:, 0, 1] / hy
+            return (np.add.reduce(px[0] * rows[0], axis=0),)
+        m = np.add.reduce(px[:, None] * rows[None], axis=2)  # (order+1, order+1, K); a + b ≤ order used
+        f, fx, fy = m[0, 0], m[1, 0] / hx, m[0, 1] / hy
         if order == 1:
             return f, fx, fy
-        return f, fx, fy, m[:, 2, 0] / (hx * hx), m[:, 1, 1] / (hx * hy), m[:, 0, 2] / (hy * hy)
+        return f, fx, fy, m[2, 0] / (hx * hx), m[1, 1] / (hx * hy), m[0, 2] / (hy * hy)
 
     def height(self, xy: np.ndarray, nu: tuple[int, int] = (0, 0)) -> np.ndarray:
         """f or a partial derivative ∂^(a+b) f/∂x^a ∂y^b (a + b ≤ 2) at points xy (..., 2)."""
@@ -398,21 +409,23 @@ def _span_polynomials(t: np.ndarray) -> np.ndarray:
 
 
 _POWERS = np.arange(DEGREE + 1, dtype=float)
+#: The factors of the powers' first and second derivatives: p and p (p − 1).
+_POWER_FACTORS = (_POWERS[1:], _POWERS[2:] * _POWERS[1:-1])
 
 
-def _power_rows(x: np.ndarray, order: int) -> np.ndarray:
-    """Rows (K, order + 1, DEGREE + 1): xᵖ (p = 0..DEGREE) and its first ``order`` derivatives
-    (the powers as ``np.vander(x, DEGREE + 1, increasing=True)`` forms them, by successive
-    products, written in place)."""
-    out = np.zeros((len(x), order + 1, DEGREE + 1))
-    pw = out[:, 0]
-    pw[:, 0] = 1.0
-    pw[:, 1:] = x[:, None]
-    np.multiply.accumulate(pw[:, 1:], axis=1, out=pw[:, 1:])
-    if order >= 1:
-        np.multiply(pw[:, :-1], _POWERS[1:], out=out[:, 1, 1:])
-    if order >= 2:
-        np.multiply(pw[:, :-2], _POWERS[2:] * _POWERS[1:-1], out=out[:, 2, 2:])
+def _powers(x: np.ndarray, order: int) -> np.ndarray:
+    """(order + 1, DEGREE + 1, K): xᵖ (p = 0..DEGREE) at points x (K,) and their first
+    ``order`` derivatives, each power a row over the points (formed by successive products,
+    as ``np.vander`` does)."""
+    out = np.empty((order + 1, DEGREE + 1, len(x)))
+    pw = out[0]
+    pw[0] = 1.0
+    pw[1] = x
+    for p in range(2, DEGREE + 1):
+        np.multiply(pw[p - 1], x, out=pw[p])
+    for d in range(1, order + 1):
+        out[d, :d] = 0.0
+        np.multiply(pw[: DEGREE + 1 - d], _POWER_FACTORS[d - 1][:, None], out=out[d, d:])
     return out
 
 
