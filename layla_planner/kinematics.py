@@ -494,28 +494,29 @@ def _ik_solve(
     # --- wrist: Rw = Rc^T R = Rz(θ4) Ry(θ5) Rz(θ6) (ZYZ)
     ct1, st1 = np.cos(th1e), np.sin(th1e)
     cp, sp = np.cos(phi), np.sin(phi)
-    # Rc = Rz(θ1) Ry(φ); columns xc, yc, zc
-    Rc = np.empty(phi.shape + (3, 3))
-    Rc[..., 0, 0] = ct1 * cp
-    Rc[..., 0, 1] = -st1
-    Rc[..., 0, 2] = ct1 * sp
-    Rc[..., 1, 0] = st1 * cp
-    Rc[..., 1, 1] = ct1
-    Rc[..., 1, 2] = st1 * sp
-    Rc[..., 2, 0] = -sp
-    Rc[..., 2, 1] = 0.0
-    Rc[..., 2, 2] = cp
-    Rw = np.swapaxes(Rc, -1, -2) @ R[:, None, None]  # (K, 2, 2, 3, 3)
-    s5 = np.hypot(Rw[..., 0, 2], Rw[..., 1, 2])
-    th5 = np.arctan2(s5, Rw[..., 2, 2])  # ∈ [0, π]
+    # Rc = Rz(θ1) Ry(φ); columns xc = (ct1 cp, st1 cp, −sp), yc = (−st1, ct1, 0),
+    # zc = (ct1 sp, st1 sp, cp). Rw = Rcᵀ R, of which columns 0 and 2 are used: each entry
+    # a dot product of a column of Rc with one of R, written out (a stacked 3×3 product made
+    # one BLAS call per pose and branch, ~5 % of a course's instructions)
+    Rb = R[:, None, None]  # (K, 1, 1, 3, 3) against the branches (K, S, E)
+    xc0, xc1 = ct1 * cp, st1 * cp
+    zc0, zc1 = ct1 * sp, st1 * sp
+
+    def rw(col: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        r0, r1, r2 = Rb[..., 0, col], Rb[..., 1, col], Rb[..., 2, col]
+        return xc0 * r0 + xc1 * r1 - sp * r2, ct1 * r1 - st1 * r0, zc0 * r0 + zc1 * r1 + cp * r2
+
+    r00, r10, r20 = rw(0)
+    r02, r12, r22 = rw(2)
+    s5 = np.hypot(r02, r12)
+    th5 = np.arctan2(s5, r22)  # ∈ [0, π]
     wrist_sing = s5 < WRIST_SINGULAR_TOL
     th4_ref = prm.offset[3]  # A4 = 0
-    th4 = np.where(wrist_sing, th4_ref, np.arctan2(Rw[..., 1, 2], Rw[..., 0, 2]))
+    th4 = np.where(wrist_sing, th4_ref, np.arctan2(r12, r02))
     # θ6 from the remainder Ry(−θ5) Rz(−θ4) Rw = Rz(θ6): consistent even when θ4 is ill-conditioned
     c4_, s4_ = np.cos(th4), np.sin(th4)
     c5_, s5_ = np.cos(th5), np.sin(th5)
     # first column of Ry(−θ5)·Rz(−θ4)·Rw = Rz(θ6) gives (cos θ6, sin θ6, 0)
-    r00, r10, r20 = Rw[..., 0, 0], Rw[..., 1, 0], Rw[..., 2, 0]
     # Rz(−θ4)·col0
     v0 = c4_ * r00 + s4_ * r10
     v1 = -s4_ * r00 + c4_ * r10
