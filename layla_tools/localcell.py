@@ -190,6 +190,11 @@ class Cell:
             cfg = cfg.replace(faults=FaultConfig(**faults))
         if overrides:
             cfg = cfg.replace(**overrides)
+        # this process's GIL is the emulator's too: the client's first enqueue imports the planner
+        # (scipy among it: seconds of held GIL on a loaded machine, while the main thread, not
+        # real-time, waits for a CPU — the emulator's RSI timed out on every late cycle of it,
+        # 100 in a row). Done here, before the robot runs, that first read costs it nothing
+        self.course_items([(1, 6)])
         # SCHED_FIFO for the emulator's loop thread where permitted (root/CAP_SYS_NICE), as the
         # daemon gets in start_daemon: the test machine is shared, a real controller is not
         self.emulator = Emulator(cfg, realtime=True).start()
