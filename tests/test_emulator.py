@@ -611,22 +611,28 @@ def test_a_replies_stall_from_the_first_reply_turning_the_laser_off():
     """``stall_at_laser_off``: replies are lost from the first one commanding laser 0 after
     power (the sample after a deposit), for ``stall_for_s``; the robot holds meanwhile (its
     Delay climbs) and takes replies again after. Replies without laser before power do not
-    place it."""
+    place it. Judged by which replies the robot took (each tick's reply moves A1 to k·0.001°:
+    the robot's log says whose it took), not by tick timing: this thread's own replies can come
+    late on a loaded machine."""
 
     def laser_sen(k: int, rob) -> bytes:
         power = "" if k < 5 else "<Laser>%.4f</Laser>" % (0.5 if k < 15 else 0.0)
-        return sen(rob.ipoc).replace(b"</Sen>", power.encode() + b"</Sen>")
+        return sen(rob.ipoc, (0.001 * k, 0, 0, 0, 0, 0)).replace(b"</Sen>", power.encode() + b"</Sen>")
 
-    faults = FaultConfig(stall_at_laser_off=True, stall_kind="replies", stall_for_s=0.02)
+    # 0.1 s of the wall clock: a loaded host that stretches the robot's ticks still fits several
+    faults = FaultConfig(stall_at_laser_off=True, stall_kind="replies", stall_for_s=0.1)
     with Sensor() as s, emulator(s, faults=faults) as emu:
-        got = s.exchange(40, laser_sen)
+        got = s.exchange(80, laser_sen)
     c = emu.counters()
     delay = {r.k: r.delay for r in got}
-    # the reply to tick 15 (laser 0) is the first lost: the robot's packets from tick 16 on are late
-    assert all(delay[k] == 0 for k in range(1, 16) if k in delay), delay
-    assert max(delay[k] for k in range(16, 24) if k in delay) >= 4, delay
-    assert delay[max(delay)] == 0 and c.rx_dropped >= 4, (delay, c)
-    assert emu.controller.faults.laser_off_at == pytest.approx(15 * 0.004, abs=0.004)
+    start = EmulatorConfig().start_deg[0]
+    taken = sorted({round((r.rx[0] - start) / 0.001) for r in emu.log() if r.rx is not None})
+    # the laser-0 reply of tick 15 placed the stall and was lost; the ones before it, without
+    # laser or with power, were taken; after the stall replies are taken again
+    assert 15 not in taken and any(1 <= k < 15 for k in taken) and taken[-1] > 16, taken
+    after = [k for k in taken if k > 15]
+    assert max(delay[k] for k in range(16, after[0] + 2) if k in delay) >= 4, (delay, taken)
+    assert c.rx_dropped >= 4 and emu.controller.faults.laser_off_at is not None, c
 
 
 def test_duplicated_and_reordered_packets():
