@@ -61,7 +61,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from .kinematics import joint_frames
+from .kinematics import joint_points
 
 if TYPE_CHECKING:
     from .cell import CellConfig
@@ -1309,30 +1309,26 @@ _S, _ACTIVE, _LU, _LV = _candidates()
 
 
 def _segments(cm: CollisionModel, q: np.ndarray, caps=None) -> tuple[np.ndarray, np.ndarray]:
-    """World segment ends (K, C, 3) of every capsule (of ``caps`` only, the others zero) at
-    joint values q (K, 6): each moving capsule's joint frame [R | t]
-    (:func:`~layla_planner.kinematics.joint_frames`) times its homogeneous ends, all capsules at
-    once (:attr:`CollisionModel.segment_map`; no BLAS: a threaded matrix product spins on a
-    loaded machine)."""
-    F = joint_frames(cm.robot, q)  # (K, 6, 4, 4)
+    """World segment ends (K, C, 3) of every capsule (of ``caps`` only: the others' rows are
+    left as allocated, not computed) at joint values q (K, 6): each moving capsule's joint
+    frame [R | t] times its homogeneous ends (:func:`~layla_planner.kinematics.joint_points`:
+    the chain only up to the last joint those capsules ride on, no frames stored; no BLAS: a
+    threaded matrix product spins on a loaded machine)."""
     K, C = len(q), len(cm.capsules)
     frame, H, moving, fixed, ends = cm.segment_map
     m = len(moving)
+    P0, P1 = np.empty((K, C, 3)), np.empty((K, C, 3))
     if caps is None:
-        P0, P1 = np.empty((K, C, 3)), np.empty((K, C, 3))
         mv, cols = moving, np.arange(2 * m)
         P0[:, fixed], P1[:, fixed] = ends[0], ends[1]
     else:
-        P0, P1 = np.zeros((K, C, 3)), np.zeros((K, C, 3))
         want = np.zeros(C, bool)
         want[caps] = True
         at = np.flatnonzero(want[moving])
         mv, cols = moving[at], np.concatenate((at, at + m))
         fx = np.flatnonzero(want[fixed])
         P0[:, fixed[fx]], P1[:, fixed[fx]] = ends[0][fx], ends[1][fx]
-    Fc = F[:, frame[cols], :3, :]  # (K, 2n, 3, 4): the frame of each moving capsule's p0, then p1
-    Hc = H[cols]
-    out = Fc[..., 0] * Hc[:, None, 0] + Fc[..., 1] * Hc[:, None, 1] + Fc[..., 2] * Hc[:, None, 2] + Fc[..., 3]
+    out = joint_points(cm.robot, q, frame[cols], H[cols])  # (K, 2n, 3): each capsule's p0, then p1
     n = len(mv)
     P0[:, mv], P1[:, mv] = out[:, :n], out[:, n:]
     return P0, P1

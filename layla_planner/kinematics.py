@@ -91,6 +91,44 @@ def _joint_frames_axis_aligned(robot: RobotModel, q: np.ndarray, axes) -> np.nda
     return out
 
 
+def joint_points(robot: RobotModel, q: np.ndarray, joint: np.ndarray, H: np.ndarray) -> np.ndarray:
+    """Base-frame positions (K, n, 3) (m) of points H (n, 3) fixed in the frames of joints
+    ``joint`` (n,) (0–5: the frames of :func:`joint_frames`, after rotation) at joint values q
+    (K, 6) (rad): ``joint_frames(robot, q)[:, joint] @ (H, 1)`` with the same arithmetic, bit for
+    bit. On an arm whose axes are coordinate axes the frames are not stored: the chain runs up to
+    the last joint asked for and each joint's points are placed as it is passed (the collision
+    check's capsule ends: a (K, 6, 4, 4) array for one capsule's frame was most of its cost)."""
+    q = np.atleast_2d(np.asarray(q, float))
+    joint, H = np.asarray(joint, int), np.asarray(H, float).reshape(-1, 3)
+    axes = _coordinate_axes(robot)
+    if axes is None:
+        Fc = joint_frames(robot, q)[:, joint, :3, :]
+        return Fc[..., 0] * H[:, None, 0] + Fc[..., 1] * H[:, None, 1] + Fc[..., 2] * H[:, None, 2] + Fc[..., 3]
+    K = q.shape[0]
+    out = np.empty((len(joint), 3, K))
+    if not len(joint):
+        return out.transpose(2, 0, 1)
+    last = int(joint.max()) + 1
+    qt = np.ascontiguousarray(q[:, :last].T)  # (last, K): every product below runs along K
+    cq, sq = np.cos(qt), np.sin(qt)
+    eye = np.eye(3)
+    cols = [np.broadcast_to(eye[:, m, None], (3, K)) for m in range(3)]  # the frame's axes, (3, K) each
+    p = np.zeros((3, K))
+    for n in range(last):
+        k, i, j, sign = axes[n]
+        for m, tm in enumerate(robot.joint_origins[n][:3, 3]):
+            if tm != 0.0:
+                p = p + cols[m] * tm
+        c, s = cq[n], sq[n] if sign == 1.0 else sign * sq[n]
+        # R · Rot(σ e_k, θ): e_i ↦ c e_i + σ s e_j, e_j ↦ −σ s e_i + c e_j (as _joint_frames_axis_aligned)
+        cols[i], cols[j] = c * cols[i] + s * cols[j], c * cols[j] - s * cols[i]
+        at = np.flatnonzero(joint == n)
+        if len(at):
+            h = H[at][:, :, None, None]  # (a, 3, 1, 1)
+            out[at] = cols[0] * h[:, 0] + cols[1] * h[:, 1] + cols[2] * h[:, 2] + p
+    return out.transpose(2, 0, 1)
+
+
 _AXES_CACHE: "weakref.WeakKeyDictionary[RobotModel, list | None]"
 
 

@@ -19,6 +19,7 @@ from layla_planner.kinematics import (
     ik_all,
     ik_variant_counts,
     joint_frames,
+    joint_points,
     opw_fk,
     opw_parameters,
     wrap_angle,
@@ -133,6 +134,28 @@ def test_joint_frames_are_the_chain_of_joint_transforms(robot: RobotModel) -> No
             rot[:3, :3] = np.eye(3) + np.sin(q[k, i]) * A + (1.0 - np.cos(q[k, i])) * (A @ A)
             T = T @ robot.joint_origins[i] @ rot
             assert np.abs(F[k, i] - T).max() < 1e-14
+
+
+@pytest.mark.parametrize("robot", [ROBOT, SYNTH], ids=["KR 210 (axis-aligned chain)", "synthetic (general)"])
+def test_joint_points_are_the_joint_frames_times_the_points(robot: RobotModel) -> None:
+    """Points fixed in joint frames (some joints with several, some with none, not in order) are
+    placed as joint_frames' frames place them, bit for bit (the collision check's capsule ends
+    must not move when only their computation changes); the chain stops at the last joint asked
+    for."""
+    rng = np.random.default_rng(11)
+    q = rng.uniform(-3.0, 3.0, (50, 6))
+    joint = np.array([5, 1, 3, 1, 5, 0])
+    H = rng.uniform(-1.0, 1.0, (len(joint), 3))
+    F = joint_frames(robot, q)[:, joint]
+    want = F[..., :3, 0] * H[:, None, 0] + F[..., :3, 1] * H[:, None, 1] + F[..., :3, 2] * H[:, None, 2] + F[..., :3, 3]
+    got = joint_points(robot, q, joint, H)
+    assert got.shape == (50, len(joint), 3)
+    assert np.array_equal(got, want)
+    # only points of the first three joints asked for: joints 4–6 do not matter
+    q2 = q.copy()
+    q2[:, 3:] = rng.uniform(-3.0, 3.0, (50, 3))
+    assert np.array_equal(joint_points(robot, q2, joint[[1, 3, 5]], H[[1, 3, 5]]), want[:, [1, 3, 5]])
+    assert joint_points(robot, q, np.zeros(0, int), np.zeros((0, 3))).shape == (50, 0, 3)
 
 
 def test_fk_batch_shapes() -> None:
