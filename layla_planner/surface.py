@@ -84,6 +84,10 @@ class SurfaceError(ValueError):
     """A mold surface that cannot be built (message names the file and why)."""
 
 
+#: Points :meth:`HeightField.evaluate` takes at a time.
+EVALUATE_CHUNK = 16384
+
+
 @dataclass(frozen=True, eq=False)
 class HeightField:
     """A smooth surface z = f(x, y) in the laminate frame (quintic tensor-product B-spline).
@@ -168,7 +172,14 @@ class HeightField:
         = Σ_p ξᵖ⁽ᵃ⁾ Σ_q C[p, q] ηᵠ⁽ᵇ⁾. A stacked matrix product per point
         (``px @ (C @ pyᵀ)``) made one BLAS call per point and took ~12 % of a course's
         instructions (the roller's ~8500 points); the sums' order differs from BLAS's (values
-        within rounding of it, ~1e-16 relative)."""
+        within rounding of it, ~1e-16 relative). Many points are taken :data:`EVALUATE_CHUNK` at a
+        time (each point's values are its own): the temporaries stay under ~25 MB."""
+        if len(x) > EVALUATE_CHUNK:
+            parts = [
+                self._evaluate(x[a : a + EVALUATE_CHUNK], y[a : a + EVALUATE_CHUNK], order)
+                for a in range(0, len(x), EVALUATE_CHUNK)
+            ]
+            return tuple(np.concatenate(v) for v in zip(*parts))
         xk, yk = self._xk, self._yk
         i = np.searchsorted(xk, x, side="right") - 1
         j = np.searchsorted(yk, y, side="right") - 1
