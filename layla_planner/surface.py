@@ -84,8 +84,11 @@ class SurfaceError(ValueError):
     """A mold surface that cannot be built (message names the file and why)."""
 
 
-#: Points :meth:`HeightField.evaluate` takes at a time.
-EVALUATE_CHUNK = 16384
+#: Points :meth:`HeightField.evaluate` takes at a time: their temporaries (36 values a point
+#: and derivative order) then stay in the core's cache. In one piece the roller's ~8500 points
+#: took 3.7–4.8 ms (2.2× the stacked matrix products before), 3000 points at second order 2.7 ms
+#: at 4096 a piece; at 2048 0.8 and 0.45 ms (1.7 and 0.75 ms before).
+EVALUATE_CHUNK = 2048
 
 
 @dataclass(frozen=True, eq=False)
@@ -173,7 +176,7 @@ class HeightField:
         (``px @ (C @ pyᵀ)``) made one BLAS call per point and took ~12 % of a course's
         instructions (the roller's ~8500 points); the sums' order differs from BLAS's (values
         within rounding of it, ~1e-16 relative). Many points are taken :data:`EVALUATE_CHUNK` at a
-        time (each point's values are its own): the temporaries stay under ~25 MB."""
+        time (each point's values are its own, the same in any piece)."""
         if len(x) > EVALUATE_CHUNK:
             parts = [
                 self._evaluate(x[a : a + EVALUATE_CHUNK], y[a : a + EVALUATE_CHUNK], order)
