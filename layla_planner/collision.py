@@ -1334,6 +1334,13 @@ def _segments(cm: CollisionModel, q: np.ndarray, caps=None) -> tuple[np.ndarray,
     return P0, P1
 
 
+def _nonzero2(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Row and column indices of the set entries of a 2-D mask, in row-major order: what
+    ``np.nonzero`` gives, about ten times faster on a (K, pairs) mask (NumPy's 2-D nonzero is
+    ~90 µs on 1242 × 40, its flat one ~9)."""
+    return np.divmod(np.flatnonzero(mask), max(mask.shape[1], 1))
+
+
 def _dot3(u: np.ndarray, v: np.ndarray) -> np.ndarray:
     """Row-wise dot product over the last axis (length 3), summed in index order: the same
     value as ``np.sum(u * v, axis=-1)`` without a reduction over a 3-long axis (slow in NumPy)."""
@@ -1549,7 +1556,7 @@ def check_samples(
             return CollisionReport(True, None, cm.pair_of(j), d, k, 0)
     V, measured, U, M = _distances(cm, q, contact, thr, stride, None)
     S0 = len(cm.self_pairs) + len(cm.box_pairs)
-    cand = np.argwhere(V < thr)  # measured (exact; the surface's bounds) wherever below the margin
+    cand = np.column_stack(_nonzero2(V < thr))  # measured (exact; the surface's bounds) wherever below the margin
     exact_n = 0
     if len(cand):
         req, res = coal.DistanceRequest(), coal.DistanceResult()
@@ -1686,7 +1693,7 @@ def _distances(
         sm = cs >= S0
         if sm.any():  # still below: the chord bound of each axis point on its own
             sc = cs[sm] - S0
-            ks, jj = np.nonzero(ent[:, sm] & (V[idx[:, None], S0 + sc[None, :]] < limit))
+            ks, jj = _nonzero2(ent[:, sm] & (V[idx[:, None], S0 + sc[None, :]] < limit))
             if len(ks):
                 js, wk_ = sc[jj], w[ks]
                 V[idx[ks], S0 + js] = np.maximum(
@@ -1696,7 +1703,7 @@ def _distances(
                 )  # fmt: skip
         # the self pairs (exact, cheaper than bounding them), and the rest still below the limit
         todo = ent & (~fix | (V[idx[:, None], cs[None, :]] < limit))
-        ks, jc = np.nonzero(todo)
+        ks, jc = _nonzero2(todo)
         _measure(cm, F0, F1, ks, idx[ks], cs[jc], V, U, M, measured, cutoff)
     cr, cc = np.flatnonzero(contact), np.flatnonzero(cpx)
     if len(cr) and len(cc):  # the pairs not checked there
@@ -1789,7 +1796,7 @@ def _closest_of(
             continue
         if d >= cutoff:
             return d, j, k
-        ks, js = np.nonzero(V < d - tol)  # (none measured: every measured value is d or more)
+        ks, js = _nonzero2(V < d - tol)  # (none measured: every measured value is d or more)
         if not len(ks):
             return d, j, k
         rows = np.unique(ks)  # closer bounds left unmeasured: measured, all at once
