@@ -459,22 +459,28 @@ def _difference(n: int, order: int):
     return D
 
 
-def _design_matrix(xy: np.ndarray, tx: np.ndarray, ty: np.ndarray):
-    """Sparse (N, nx·ny) tensor-product B-spline collocation matrix (row-wise Kronecker of the
-    x and y collocation rows; index i·ny + j as in ``coef.ravel()``)."""
-    from scipy import sparse
+def _design_rows(xy: np.ndarray, tx: np.ndarray, ty: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The tensor-product B-spline collocation rows at points xy (N, 2): each point's 36
+    non-zero values (N, 36) (the row-wise Kronecker product of its x and y rows, value a·6 + b
+    for x basis ix + a and y basis iy + b) and its first coefficient index ix·ny + iy (N,)
+    (coefficient (i, j) at i·ny + j, as in ``coef.ravel()``); the columns of value a·6 + b are
+    that index plus :func:`_block_offsets`\\[a·6 + b]."""
     from scipy.interpolate import BSpline
 
-    nx, ny = len(tx) - DEGREE - 1, len(ty) - DEGREE - 1
+    ny = len(ty) - DEGREE - 1
     Bx = BSpline.design_matrix(np.clip(xy[:, 0], tx[0], tx[-1]), tx, DEGREE).tocsr()
     By = BSpline.design_matrix(np.clip(xy[:, 1], ty[0], ty[-1]), ty, DEGREE).tocsr()
     k1 = DEGREE + 1
     vx, ix = Bx.data.reshape(-1, k1), Bx.indices.reshape(-1, k1)
     vy, iy = By.data.reshape(-1, k1), By.indices.reshape(-1, k1)
     vals = (vx[:, :, None] * vy[:, None, :]).reshape(len(xy), -1)
-    cols = (ix[:, :, None] * ny + iy[:, None, :]).reshape(len(xy), -1)
-    rows = np.repeat(np.arange(len(xy)), k1 * k1)
-    return sparse.csr_matrix((vals.ravel(), (rows, cols.ravel())), shape=(len(xy), nx * ny))
+    return vals, ix[:, 0] * ny + iy[:, 0]
+
+
+def _block_offsets(ny: int) -> np.ndarray:
+    """(36,) column offsets of a point's 36 values from its first coefficient index."""
+    a = np.arange(DEGREE + 1)
+    return (a[:, None] * ny + a[None, :]).ravel()
 
 
 def fit_height_field(
@@ -485,9 +491,16 @@ def fit_height_field(
     The domain is the points' xy box grown by ``margin``; knots every ``spacing`` (m). Where
     there are no points (outside the covered area, between courses) the penalty continues the
     surface smoothly (linearly).
+
+    The normal equations are banded (a coefficient couples with those up to 5 knots away in x
+    and y: half-bandwidth 5·ny + 5) and positive definite: they are assembled in LAPACK's
+    banded storage — the points' part from one 36 × 36 Gram block per knot cell with points,
+    the penalties from their sparse differences — and solved by banded Cholesky
+    (``solveh_banded``). A sparse AᵀA and SuperLU took twice as long (a 1000-course file's
+    37 000 waypoints: 139 → ~60 ms a fit); the coefficients agree to rounding.
     """
     from scipy import sparse
-    from scipy.sparse.linalg import spsolve
+    from scipy.linalg import solveh_banded
 
     p = np.asarray(points, float).reshape(-1, 3)
     if len(p) < 3:
@@ -498,9 +511,28 @@ def fit_height_field(
     niy = int(max(np.ceil((hi[1] - lo[1]) / spacing), 2))
     tx, ty = _knots(lo[0], hi[0], nix), _knots(lo[1], hi[1], niy)
     nx, ny = len(tx) - DEGREE - 1, len(ty) - DEGREE - 1
-    A = _design_matrix(p[:, :2], tx, ty)
-    AtA = (A.T @ A).tocsr()
-    Aty = A.T @ p[:, 2]
+    n = nx * ny
+    vals, first = _design_rows(p[:, :2], tx, ty)
+    off = _block_offsets(ny)
+    cols = first[:, None] + off  # (N, 36)
+    z = p[:, 2]
+    Aty = np.bincount(cols.ravel(), weights=(vals * z[:, None]).ravel(), minlength=n)
+    # AᵀA: the points of one knot cell share their 36 columns; one Gram block per cell
+    order = np.argsort(first, kind="stable")
+    keys = first[order]
+    starts = np.flatnonzero(np.concatenate(([True], keys[1:] != keys[:-1])))
+    bounds = np.append(starts, len(keys))
+    sorted_vals = vals[order]
+    gram = np.stack([sorted_vals[a:b].T @ sorted_vals[a:b] for a, b in zip(bounds[:-1], bounds[1:])])
+    kd = DEGREE * ny + DEGREE  # half-bandwidth
+    upper = off[:, None] <= off[None, :]  # (36, 36): the pairs (row ≤ column) of the upper band
+    ra, cb = np.nonzero(upper)
+    band_row = kd + off[ra] - off[cb]  # LAPACK upper storage: ab[kd + i − j, j] = M[i, j]
+    band_col = keys[starts][:, None] + off[cb][None, :]  # (cells, pairs)
+    ab = np.bincount(
+        (band_row[None, :] * n + band_col).ravel(), weights=gram[:, ra, cb].ravel(), minlength=(kd + 1) * n
+    ).reshape(kd + 1, n)
+    scale = float(np.einsum("ij,ij->", vals, vals)) / n  # the mean of AᵀA's diagonal
     Ix, Iy = sparse.eye(nx), sparse.eye(ny)
     P2 = sum(
         D.T @ D
@@ -511,10 +543,15 @@ def fit_height_field(
         )
     )
     P1 = sum(D.T @ D for D in (sparse.kron(_difference(nx, 1), Iy), sparse.kron(Ix, _difference(ny, 1))))
-    scale = AtA.diagonal().sum() / (nx * ny)
-    M = AtA + penalty * scale * P2 + PENALTY_1 * scale * P1 + 1e-12 * scale * sparse.eye(nx * ny)
-    c = spsolve(M.tocsc(), Aty)
-    res = A @ c - p[:, 2]
+    pen = (penalty * scale * P2 + PENALTY_1 * scale * P1 + 1e-12 * scale * sparse.eye(n)).tocoo()
+    keep = pen.row <= pen.col
+    ab += np.bincount(
+        ((kd + pen.row[keep] - pen.col[keep]) * n + pen.col[keep]).astype(np.int64),
+        weights=pen.data[keep],
+        minlength=(kd + 1) * n,
+    ).reshape(kd + 1, n)
+    c = solveh_banded(ab, Aty, lower=False, check_finite=False)
+    res = np.einsum("ij,ij->i", vals, c[cols]) - z
     cover = _cover_map(p[:, :2], lo, hi)
     return HeightField(
         tx,
