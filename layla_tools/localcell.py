@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -111,7 +112,8 @@ class Cell:
         self.keys = bus.Keys(self.name)
         self.procs: dict[str, subprocess.Popen] = {}
         self.emulator: Emulator | EmulatorProcess | None = None
-        self.session = bus.open_session(self.cell.zenoh, cell=self.name, role="client")
+        self._session = None
+        self._session_lock = threading.Lock()
         self._token: str | None = None
 
     # --- processes ----------------------------------------------------------------------------
@@ -229,7 +231,9 @@ class Cell:
         self.stop_emulator()
         stop_processes(self.procs)
         self.procs.clear()
-        bus.close_session(self.session)
+        if self._session is not None:
+            bus.close_session(self._session)
+            self._session = None
 
     def __enter__(self) -> "Cell":
         return self
@@ -238,6 +242,17 @@ class Cell:
         self.close()
 
     # --- talking to the daemon ----------------------------------------------------------------
+    @property
+    def session(self):
+        """The harness's Zenoh client session, opened at its first use: a peer session waits
+        (zenoh's scouting delay, 0.5 s) for the cell's daemon and planner when they are not up
+        yet, as they never are when the cell is made; opened when the daemon is first waited
+        for, that wait is part of the daemon's start-up instead of coming before it."""
+        with self._session_lock:
+            if self._session is None:
+                self._session = bus.open_session(self.cell.zenoh, cell=self.name, role="client")
+            return self._session
+
     @property
     def token(self) -> str:
         """The operator token the daemon made at its first start (read once)."""
@@ -280,7 +295,12 @@ class Cell:
         )
 
     def enqueue(self, items: list[tuple[int, int]], source: Path = DEMO, repair: bool = False) -> list[int]:
-        r = self.call("enqueue", EnqueueRequest(items=self.course_items(items, source, repair=repair)), timeout=30.0)
+        return self.enqueue_data(self.course_items(items, source, repair=repair))
+
+    def enqueue_data(self, data: list) -> list[int]:
+        """Enqueue CourseData as :meth:`course_items` reads it (made once, looked at, then sent);
+        the new jobs' ids."""
+        r = self.call("enqueue", EnqueueRequest(items=data), timeout=30.0)
         assert r.ok, r.message
         return r.ids
 

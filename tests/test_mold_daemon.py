@@ -207,7 +207,7 @@ def test_the_planner_lays_on_the_mesh_its_cell_file_names(tmp_path):
         emu = c.start_emulator_process(log=True)
         (item,) = c.course_items([(1, 5)], source=f)
         assert item.mold.source == "mesh" and not item.mold.coef  # the surface does not travel
-        ids = c.enqueue([(1, 5)], source=f)
+        ids = c.enqueue_data([item])
         c.wait_for(lambda: c.status().rsi.connected, 20, "the robot to connect")
         c.resume()
         job = c.wait_final(ids, timeout=120)[ids[0]]
