@@ -108,7 +108,10 @@ def joint_points(robot: RobotModel, q: np.ndarray, joint: np.ndarray, H: np.ndar
     out = np.empty((len(joint), 3, K))
     if not len(joint):
         return out.transpose(2, 0, 1)
-    last = int(joint.max()) + 1
+    groups: list[list[int]] = [[] for _ in range(6)]  # each joint's points (a Python list: ≤ ~20 of them)
+    for e, n in enumerate(joint.tolist()):
+        groups[n].append(e)
+    last = max(n for n in range(6) if groups[n]) + 1
     qt = np.ascontiguousarray(q[:, :last].T)  # (last, K): every product below runs along K
     cq, sq = np.cos(qt), np.sin(qt)
     eye = np.eye(3)
@@ -122,8 +125,8 @@ def joint_points(robot: RobotModel, q: np.ndarray, joint: np.ndarray, H: np.ndar
         c, s = cq[n], sq[n] if sign == 1.0 else sign * sq[n]
         # R · Rot(σ e_k, θ): e_i ↦ c e_i + σ s e_j, e_j ↦ −σ s e_i + c e_j (as _joint_frames_axis_aligned)
         cols[i], cols[j] = c * cols[i] + s * cols[j], c * cols[j] - s * cols[i]
-        at = np.flatnonzero(joint == n)
-        if len(at):
+        at = groups[n]
+        if at:
             h = H[at][:, :, None, None]  # (a, 3, 1, 1)
             out[at] = cols[0] * h[:, 0] + cols[1] * h[:, 1] + cols[2] * h[:, 2] + p
     return out.transpose(2, 0, 1)
